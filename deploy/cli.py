@@ -1,0 +1,98 @@
+"""The ``flock`` command: one entry point, subcommands contributed by each package.
+
+Each module in ``COMMAND_MODULES`` has ``register(subparsers)`` adding its subcommands, each
+with a ``handler(args) -> int``. Handlers import their heavy dependencies themselves, so
+``flock --help`` stays fast. A :class:`~shared.errors.VisflockError` becomes a one-line
+message on stderr and exit status 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+import sys
+
+from shared.errors import VisflockError
+
+COMMAND_MODULES = (
+    "deploy.cli",
+    "sim.commands",
+    "administrator.commands",
+    "pyrobot.commands",
+    "deploy.commands",
+)
+
+
+def _json_list(text: str) -> list:
+    try:
+        value = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise argparse.ArgumentTypeError(f"not valid JSON ({exc.msg} at {exc.pos})") from None
+    if not isinstance(value, list):
+        raise argparse.ArgumentTypeError("expected a JSON list")
+    return value
+
+
+def _point(text: str) -> tuple[float, float]:
+    try:
+        x, y = (float(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected X,Y, got {text!r}") from None
+    return x, y
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("panorama", help="one observer's exact binary panorama of a scene")
+    p.add_argument("--positions", type=_json_list, required=True, help='JSON list of [x, y]')
+    p.add_argument("--headings", type=_json_list, required=True, help="JSON list of radians")
+    p.add_argument("--observer", type=int, required=True, help="index of the observer")
+    p.add_argument("--radius", type=float, default=1.0, help="disc radius a (default 1)")
+    p.add_argument("--anchor", type=_point, default=None, help="anchor centre X,Y")
+    p.add_argument("--anchor-radius", type=float, default=1.0, help="anchor disc radius")
+    p.add_argument("--json", action="store_true", help="print JSON (the only output format)")
+    p.set_defaults(handler=_panorama)
+
+
+def _panorama(args: argparse.Namespace) -> int:
+    from shared.errors import InputError
+    from shared.panorama import compute_panoramas
+
+    n = len(args.positions)
+    if not 0 <= args.observer < n:
+        raise InputError(f"--observer {args.observer}: must be in [0, {n - 1}]")
+    pans = compute_panoramas(args.positions, args.headings, radius=args.radius, anchor=args.anchor,
+                             anchor_radius=args.anchor_radius)
+    print(json.dumps(pans[args.observer].to_json(args.radius)))
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="flock", description="visflock: visual collective behaviour on robots")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    for name in COMMAND_MODULES:
+        try:
+            module = importlib.import_module(name)
+        except ModuleNotFoundError as exc:
+            if exc.name == name:
+                continue
+            raise
+        module.register(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.handler(args) or 0)
+    except VisflockError as exc:
+        print(f"flock: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("flock: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

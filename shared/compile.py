@@ -1,0 +1,65 @@
+"""Compile the scalar kernel modules with numba, on demand.
+
+The kernels in :mod:`shared.model.kernels` (and the simulator's batch kernels) are ordinary
+Python functions that call each other through their module's globals. :func:`compiled` clones
+each function into a private namespace in which every kernel name is bound to its compiled
+version, so numba sees compiled callees; the plain module stays untouched for pure-Python use.
+
+Compiled code is cached on disk under a directory keyed by a hash of every kernel source
+involved, because numba's own cache does not notice when a callee in another file changes.
+Nothing is imported or compiled until :func:`compiled` is first called.
+"""
+
+from __future__ import annotations
+
+import functools
+import hashlib
+import importlib
+import inspect
+import os
+import types
+from pathlib import Path
+
+
+def _cache_dir(module_names: tuple[str, ...]) -> Path:
+    digest = hashlib.sha256()
+    for name in module_names:
+        digest.update(inspect.getsource(importlib.import_module(name)).encode())
+    root = Path(os.environ.get("VISFLOCK_CACHE", Path.home() / ".cache" / "visflock"))
+    return root / "numba" / digest.hexdigest()[:16]
+
+
+@functools.cache
+def compiled(*module_names: str) -> types.SimpleNamespace:
+    """Compiled kernels of the given modules (each lists its kernels in ``KERNELS``).
+
+    Later modules may call kernels of earlier ones by name (``from a import f`` in the
+    source). Returns a namespace holding every compiled kernel by name.
+    """
+    if not module_names:
+        module_names = ("shared.model.kernels",)
+    import numba
+
+    cache_dir = _cache_dir(module_names)
+    cache_dir.mkdir(parents=True, exist_ok=True)
+    previous = numba.config.CACHE_DIR
+    numba.config.CACHE_DIR = str(cache_dir)
+    try:
+        namespace: dict[str, object] = {}
+        compiled_kernels: dict[str, object] = {}
+        for module_name in module_names:
+            module = importlib.import_module(module_name)
+            namespace.update({k: v for k, v in vars(module).items() if not k.startswith("__")})
+            namespace.update(compiled_kernels)
+            for name in module.KERNELS:
+                fn = getattr(module, name)
+                clone = types.FunctionType(fn.__code__, namespace, fn.__name__, fn.__defaults__, fn.__closure__)
+                clone.__qualname__ = fn.__qualname__
+                clone.__module__ = fn.__module__
+                clone.__doc__ = fn.__doc__
+                jitted = numba.njit(cache=True, nogil=True)(clone)
+                namespace[name] = jitted
+                compiled_kernels[name] = jitted
+    finally:
+        numba.config.CACHE_DIR = previous
+    return types.SimpleNamespace(**compiled_kernels)

@@ -1,0 +1,106 @@
+"""The model as the worker and the reference loop call it: panoramas in, heading rate out.
+
+Pure functions of what one robot sees (this panorama, the previous one, its own heading
+change and the time between them) and the parameters: no clock, socket or global state.
+The delay is the caller's business: :class:`DelayLine` keeps the history it needs.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from functools import lru_cache
+
+import numpy as np
+
+from shared.errors import InputError
+from shared.model import kernels
+from shared.model.kernels import AVERAGE_CODES, KernelParams
+from shared.model.params import ModelParams
+from shared.panorama import Panorama, kernel_backend
+
+
+@lru_cache(maxsize=256)
+def kernel_params(params: ModelParams) -> KernelParams:
+    """The flat float tuple the kernels take."""
+    f = float
+    return KernelParams(
+        k_att=f(params.k_att), k_par=f(params.k_par), k_anc=f(params.k_anc), eps=f(params.blind_spot_eps),
+        avoid=f(params.avoidance), avoid_distance=f(params.avoid_distance_a), avoid_strength=f(params.avoid_strength),
+        anchor=f(params.anchor), average=AVERAGE_CODES[params.average],
+        p_att=f(params.att_distance_power), p_par=f(params.par_distance_power), p_anc=f(params.anc_distance_power),
+        align_edges=f(params.alignment_at == "edges"), compensated=f(params.flow_frame == "compensated"),
+        gated=f(params.matching == "gated"), gate_rate=f(params.match_gate_rad_per_tu),
+        wide_formula=f(params.wide_objects == "formula"),
+        c_att=f(params.c_att), c_par=f(params.c_par), c_anc=f(params.c_anc),
+    )
+
+
+@dataclass(frozen=True)
+class Terms:
+    """The model's three terms for one observer at one instant (rad per time unit, ungained)."""
+
+    attraction: float
+    alignment: float
+    anchor: float
+    n_objects: int
+    n_matched: int
+
+    def heading_rate(self, params: ModelParams) -> float:
+        """``k_att w_att + k_par w_par + k_anc w_anc`` (rad per time unit), without noise."""
+        return kernels.heading_rate(self.attraction, self.alignment, self.anchor, kernel_params(params))
+
+
+ZERO_TERMS = Terms(0.0, 0.0, 0.0, 0, 0)
+
+
+def perceive(now: Panorama, previous: Panorama | None, params: ModelParams, dt_tu: float,
+             heading_change_rad: float = 0.0, compiled: bool = False) -> Terms:
+    """The model terms from two consecutive panoramas of one robot.
+
+    ``dt_tu``: time between ``previous`` and ``now`` (time units, > 0 when ``previous`` is
+    given); ``heading_change_rad``: the robot's own heading change over that time (used when
+    ``params.flow_frame == "compensated"``). Without ``previous`` there is no optic flow and
+    the alignment term is 0.
+    """
+    if previous is not None and not (math.isfinite(dt_tu) and dt_tu > 0):
+        raise InputError(f"dt_tu: must be a finite number > 0, got {dt_tu!r}")
+    if not math.isfinite(heading_change_rad):
+        raise InputError(f"heading_change_rad: must be finite, got {heading_change_rad!r}")
+    if params.anchor and now.anchor is None:
+        raise InputError("now: the parameters use the anchor but the panorama has no anchor channel")
+    k = kernel_backend(compiled)
+    kp = kernel_params(params)
+    edges = now.edges
+    prev = previous.edges if previous is not None else np.zeros((0, 2))
+    anchor = now.anchor if now.anchor is not None else np.zeros(2)
+    match = np.zeros(max(edges.shape[0], 1), dtype=np.int64)
+    w_att, w_par, w_anc, n_matched = k.perceive(
+        np.ascontiguousarray(edges[:, 0]), np.ascontiguousarray(edges[:, 1]), edges.shape[0],
+        np.ascontiguousarray(prev[:, 0]), np.ascontiguousarray(prev[:, 1]), prev.shape[0],
+        previous is not None, float(anchor[0]), float(anchor[1]),
+        float(heading_change_rad), float(dt_tu) if previous is not None else 0.0, kp, match,
+    )
+    return Terms(float(w_att), float(w_par), float(w_anc), int(edges.shape[0]), int(n_matched))
+
+
+class DelayLine:
+    """A fixed delay of ``steps`` pushes: ``push(x)`` returns what was pushed ``steps`` ago.
+
+    Until ``steps`` values have gone in, it returns ``initial`` (the agent has perceived
+    nothing yet). ``steps == 0`` passes values straight through.
+    """
+
+    def __init__(self, steps: int, initial: Terms = ZERO_TERMS) -> None:
+        if steps < 0:
+            raise InputError(f"steps: must be >= 0, got {steps}")
+        self._buffer: list[Terms] = [initial] * steps
+        self._index = 0
+
+    def push(self, value: Terms) -> Terms:
+        if not self._buffer:
+            return value
+        out = self._buffer[self._index]
+        self._buffer[self._index] = value
+        self._index = (self._index + 1) % len(self._buffer)
+        return out

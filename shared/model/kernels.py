@@ -1,0 +1,388 @@
+"""Scalar kernels of the visual model: panorama geometry, feature matching, closed-form terms.
+
+Written in the subset of Python that numba compiles (plain loops, ``math``, preallocated numpy
+arrays, a namedtuple of floats for the parameters), and nothing else: :mod:`shared.compile`
+compiles this very module for the simulator and the administrator, while the worker and the
+tests may run it as ordinary Python. One source, two speeds, the same numbers.
+
+Conventions (all angles in radians, observer frame, counter-clockwise positive, 0 = heading):
+
+- A retinal object is a closed interval ``[rise, fall]`` with ``rise`` in ``[-pi, pi)`` and
+  ``fall = rise + width`` (so ``fall`` may exceed ``pi`` for an object across the seam behind
+  the observer). Objects of one panorama are disjoint and sorted by ``rise``.
+- A full panorama (the observer surrounded) is the single object ``[-pi, pi]``.
+- Lengths are in agent radii ``a``; the apparent distance of an object of width ``w`` is
+  ``R / a = 1 / sin(w / 2)``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import namedtuple
+
+import numpy as np
+
+PI = math.pi
+TWO_PI = 2.0 * math.pi
+HALF_PI = 0.5 * math.pi
+
+# Every field is a float so the tuple is homogeneous for numba; switches are 0.0 or 1.0 and
+# ``average`` is 0 (mean over objects), 1 (plain sum) or 2 (field average, sum / 2 pi).
+KernelParams = namedtuple(
+    "KernelParams",
+    [
+        "k_att", "k_par", "k_anc", "eps",
+        "avoid", "avoid_distance", "avoid_strength",
+        "anchor", "average",
+        "p_att", "p_par", "p_anc",
+        "align_edges", "compensated", "gated", "gate_rate", "wide_formula",
+        "c_att", "c_par", "c_anc",
+    ],
+)
+
+AVERAGE_CODES = {"mean": 0.0, "sum": 1.0, "field": 2.0}
+
+
+def wrap_angle(x):
+    """``x`` wrapped into ``[-pi, pi)``."""
+    return x - TWO_PI * math.floor((x + PI) / TWO_PI)
+
+
+def disc_interval(dx, dy, heading, radius):
+    """Rise and half-width of a disc of ``radius`` centred at ``(dx, dy)`` from the observer.
+
+    A disc whose centre is within ``radius`` of the observer (the observer touching, or with
+    its centre inside, the other body) is seen as a half panorama (half-width pi/2): the clamp
+    ``alpha = arcsin(min(1, a / d))`` keeps the view continuous as ``d`` falls through ``a``.
+    Coincident centres (``d == 0``, numerically only) are taken as straight ahead.
+    """
+    d2 = dx * dx + dy * dy
+    r2 = radius * radius
+    if d2 > r2:
+        alpha = math.asin(radius / math.sqrt(d2))
+        centre = math.atan2(dy, dx) - heading
+    elif d2 > 0.0:
+        alpha = HALF_PI
+        centre = math.atan2(dy, dx) - heading
+    else:
+        alpha = HALF_PI
+        centre = 0.0
+    return wrap_angle(centre - alpha), alpha
+
+
+def sort_intervals(start, end, m):
+    """Sort the first ``m`` intervals by start, in place (insertion sort: m is small)."""
+    for q in range(1, m):
+        s = start[q]
+        e = end[q]
+        p = q - 1
+        while p >= 0 and start[p] > s:
+            start[p + 1] = start[p]
+            end[p + 1] = end[p]
+            p -= 1
+        start[p + 1] = s
+        end[p + 1] = e
+
+
+def merge_circular(start, end, m, out_rise, out_fall):
+    """Union of ``m`` intervals on the circle into disjoint sorted objects; returns their count.
+
+    ``start`` must lie in ``[-pi, pi)`` and ``end - start`` in ``[0, pi]``. Overlapping or
+    touching intervals merge into one retinal object (occlusion). ``start``/``end`` are used
+    as scratch and sorted in place.
+    """
+    if m == 0:
+        return 0
+    sort_intervals(start, end, m)
+    k = 0
+    cur_s = start[0]
+    cur_e = end[0]
+    for q in range(1, m):
+        if start[q] <= cur_e:
+            if end[q] > cur_e:
+                cur_e = end[q]
+        else:
+            out_rise[k] = cur_s
+            out_fall[k] = cur_e
+            k += 1
+            cur_s = start[q]
+            cur_e = end[q]
+    out_rise[k] = cur_s
+    out_fall[k] = cur_e
+    k += 1
+    # The last object may run past +pi and cover the first ones again: fold them into it.
+    last = k - 1
+    first = 0
+    while first < last and out_rise[first] + TWO_PI <= out_fall[last]:
+        wrapped = out_fall[first] + TWO_PI
+        if wrapped > out_fall[last]:
+            out_fall[last] = wrapped
+        first += 1
+    if out_fall[last] - out_rise[last] >= TWO_PI:
+        out_rise[0] = -PI
+        out_fall[0] = PI
+        return 1
+    if first > 0:
+        for q in range(first, k):
+            out_rise[q - first] = out_rise[q]
+            out_fall[q - first] = out_fall[q]
+        k -= first
+    return k
+
+
+def panoramas(px, py, heading, radius, rise, fall, count, start_buf, end_buf):
+    """Binary panoramas of all ``N`` observers among ``N`` discs of ``radius``.
+
+    ``px, py, heading``: ``(N,)``; writes ``rise, fall``: ``(N, K)`` with ``K >= N - 1`` and
+    ``count``: ``(N,)`` objects per observer. ``start_buf, end_buf``: ``(N,)`` scratch.
+    """
+    n = px.shape[0]
+    for i in range(n):
+        m = 0
+        for j in range(n):
+            if j == i:
+                continue
+            s, alpha = disc_interval(px[j] - px[i], py[j] - py[i], heading[i], radius)
+            start_buf[m] = s
+            end_buf[m] = s + 2.0 * alpha
+            m += 1
+        count[i] = merge_circular(start_buf, end_buf, m, rise[i], fall[i])
+
+
+def panorama_with_extra(px, py, heading, radius, i, ex, ey, n_extra, rise, fall, start_buf, end_buf):
+    """Panorama of observer ``i`` among the other ``N - 1`` discs plus ``n_extra`` more discs.
+
+    The extra discs (``ex, ey``: virtual agents of mixed reality) are seen like any other
+    neighbour. ``rise, fall``: ``(K,)`` outputs; returns the object count.
+    """
+    n = px.shape[0]
+    m = 0
+    for j in range(n):
+        if j == i:
+            continue
+        s, alpha = disc_interval(px[j] - px[i], py[j] - py[i], heading[i], radius)
+        start_buf[m] = s
+        end_buf[m] = s + 2.0 * alpha
+        m += 1
+    for j in range(n_extra):
+        s, alpha = disc_interval(ex[j] - px[i], ey[j] - py[i], heading[i], radius)
+        start_buf[m] = s
+        end_buf[m] = s + 2.0 * alpha
+        m += 1
+    return merge_circular(start_buf, end_buf, m, rise, fall)
+
+
+def anchor_interval(x, y, heading, ax, ay, anchor_radius):
+    """``(rise, fall)`` of the anchor disc seen from ``(x, y)``; never occluded, never occludes."""
+    s, alpha = disc_interval(ax - x, ay - y, heading, anchor_radius)
+    return s, s + 2.0 * alpha
+
+
+def distance_over_radius(width, wide_formula):
+    """Apparent distance ``R / a`` of an object of angular ``width``.
+
+    ``R = a / sin(width / 2)`` decreases until ``width = pi`` and grows again beyond; with
+    ``wide_formula == 0`` an object wider than ``pi`` is taken at contact distance (``R = a``).
+    A full panorama is at contact distance in both readings.
+    """
+    half = 0.5 * width
+    if half >= HALF_PI and (wide_formula == 0.0 or width >= TWO_PI):
+        return 1.0
+    return 1.0 / math.sin(half)
+
+
+def int_sin_b(lo, hi, eps):
+    """Integral of ``(1 + eps cos phi) sin phi`` over ``[lo, hi]``."""
+    s_hi = math.sin(hi)
+    s_lo = math.sin(lo)
+    return (math.cos(lo) - math.cos(hi)) + 0.5 * eps * (s_hi * s_hi - s_lo * s_lo)
+
+
+def int_cos_b(lo, hi, eps):
+    """Integral of ``(1 + eps cos phi) cos phi`` over ``[lo, hi]``."""
+    return (math.sin(hi) - math.sin(lo)) + eps * (
+        0.5 * (hi - lo) + 0.25 * (math.sin(2.0 * hi) - math.sin(2.0 * lo))
+    )
+
+
+def power(x, p):
+    """``x ** p`` with the common integer cases exact and cheap."""
+    if p == 0.0:
+        return 1.0
+    if p == 1.0:
+        return x
+    if p == 2.0:
+        return x * x
+    return x ** p
+
+
+def normalise(total, n, average):
+    """Apply the paper's ``<...>`` to a sum over ``n`` objects."""
+    if average == 0.0:
+        return total / n if n > 0 else 0.0
+    if average == 2.0:
+        return total / TWO_PI
+    return total
+
+
+def attraction(rise, fall, k, p):
+    """Attraction with avoidance ``< sum_k R^p A(R) int b sin >`` over ``k`` objects."""
+    total = 0.0
+    for q in range(k):
+        width = fall[q] - rise[q]
+        r = distance_over_radius(width, p.wide_formula)
+        factor = 1.0
+        if p.avoid != 0.0 and r < p.avoid_distance:
+            factor = p.avoid_strength
+        total += power(r, p.p_att) * factor * int_sin_b(rise[q], fall[q], p.eps)
+    return p.c_att * normalise(total, k, p.average)
+
+
+def match_objects(rise, fall, k, prev_rise, prev_fall, k_prev, dt, p, match):
+    """Match current objects to the previous panorama's; ``match[q]`` = index or -1.
+
+    ``paper``: only when both panoramas hold the same number of objects, in order with the
+    cyclic shift that minimises the squared change of centre and width (an object crossing
+    the seam behind the observer rotates the order); otherwise nothing is matched.
+    ``gated``: mutual nearest neighbours by the larger displacement of the two edges, within
+    ``gate_rate * dt``; a merge or split moves an edge far, so it drops only those objects.
+    Returns the number of matched objects.
+    """
+    for q in range(k):
+        match[q] = -1
+    if k == 0 or k_prev == 0:
+        return 0
+    if p.gated == 0.0:
+        if k != k_prev:
+            return 0
+        best_shift = 0
+        best_cost = 0.0
+        for shift in range(k):
+            cost = 0.0
+            for q in range(k):
+                r = q + shift
+                if r >= k:
+                    r -= k
+                dc = wrap_angle(0.5 * (rise[q] + fall[q]) - 0.5 * (prev_rise[r] + prev_fall[r]))
+                dw = (fall[q] - rise[q]) - (prev_fall[r] - prev_rise[r])
+                cost += dc * dc + dw * dw
+            if shift == 0 or cost < best_cost:
+                best_cost = cost
+                best_shift = shift
+        for q in range(k):
+            r = q + best_shift
+            if r >= k:
+                r -= k
+            match[q] = r
+        return k
+    gate = p.gate_rate * dt
+    matched = 0
+    for q in range(k):
+        best = -1
+        best_cost = 0.0
+        for r in range(k_prev):
+            c = edge_displacement(rise[q], fall[q], prev_rise[r], prev_fall[r])
+            if best < 0 or c < best_cost:
+                best = r
+                best_cost = c
+        if best < 0 or best_cost > gate:
+            continue
+        # Mutual: no other current object is nearer to that previous object.
+        mutual = True
+        for q2 in range(k):
+            if q2 == q:
+                continue
+            c2 = edge_displacement(rise[q2], fall[q2], prev_rise[best], prev_fall[best])
+            if c2 < best_cost or (c2 == best_cost and q2 < q):
+                mutual = False
+                break
+        if mutual:
+            match[q] = best
+            matched += 1
+    return matched
+
+
+def edge_displacement(r1, f1, r0, f0):
+    """The larger angular displacement of the rising and falling edges between two objects."""
+    a = abs(wrap_angle(r1 - r0))
+    b = abs(wrap_angle(f1 - f0))
+    return a if a > b else b
+
+
+def alignment(rise, fall, k, prev_rise, prev_fall, k_prev, dheading, dt, p, match):
+    """Alignment from optic flow, ``< sum_k R^p int (-D sin phi + O cos phi) b >`` over matched k.
+
+    Per matched object: azimuthal flow ``O`` = rate of change of its centre bearing (plus
+    ``dheading / dt`` when the flow is compensated for the observer's own turning) and
+    divergence ``D = -d ln R / dt``. Returns ``(w_par, n_matched)``.
+    """
+    n_matched = match_objects(rise, fall, k, prev_rise, prev_fall, k_prev, dt, p, match)
+    if n_matched == 0:
+        return 0.0, 0
+    total = 0.0
+    for q in range(k):
+        r = match[q]
+        if r < 0:
+            continue
+        width = fall[q] - rise[q]
+        width_prev = prev_fall[r] - prev_rise[r]
+        dist = distance_over_radius(width, p.wide_formula)
+        dist_prev = distance_over_radius(width_prev, p.wide_formula)
+        flow = wrap_angle(0.5 * (rise[q] + fall[q]) - 0.5 * (prev_rise[r] + prev_fall[r])) / dt
+        if p.compensated != 0.0:
+            flow += wrap_angle(dheading) / dt
+        div = -(math.log(dist) - math.log(dist_prev)) / dt
+        if p.align_edges != 0.0:
+            value = 0.0
+            for phi in (rise[q], fall[q]):
+                value += (-div * math.sin(phi) + flow * math.cos(phi)) * (1.0 + p.eps * math.cos(phi))
+        else:
+            value = -div * int_sin_b(rise[q], fall[q], p.eps) + flow * int_cos_b(rise[q], fall[q], p.eps)
+        total += power(dist, p.p_par) * value
+    return p.c_par * normalise(total, n_matched, p.average), n_matched
+
+
+def anchor_term(rise, fall, p):
+    """Anchor ``int R^p sin phi / a`` over its interval (no blind spot, never averaged)."""
+    width = fall - rise
+    r = distance_over_radius(width, p.wide_formula)
+    return p.c_anc * power(r, p.p_anc) * (math.cos(rise) - math.cos(fall))
+
+
+def perceive(rise, fall, k, prev_rise, prev_fall, k_prev, has_prev, anchor_rise, anchor_fall,
+             dheading, dt, p, match):
+    """The three model terms for one observer: ``(w_att, w_par, w_anc, n_matched)``.
+
+    ``rise, fall``: this panorama's ``k`` objects; ``prev_*``: the previous panorama's
+    (ignored unless ``has_prev``); ``dheading``: the observer's own heading change between
+    the two panoramas; ``dt``: the time between them (time units). ``match``: ``(>= k,)`` int
+    scratch. Terms switched off by the parameters are 0.
+    """
+    w_att = attraction(rise, fall, k, p)
+    w_par = 0.0
+    n_matched = 0
+    if has_prev and dt > 0.0:
+        w_par, n_matched = alignment(rise, fall, k, prev_rise, prev_fall, k_prev, dheading, dt, p, match)
+    w_anc = 0.0
+    if p.anchor != 0.0:
+        w_anc = anchor_term(anchor_rise, anchor_fall, p)
+    return w_att, w_par, w_anc, n_matched
+
+
+def heading_rate(w_att, w_par, w_anc, p):
+    """Deterministic heading rate ``k_att w_att + k_par w_par + k_anc w_anc`` (rad per time unit)."""
+    return p.k_att * w_att + p.k_par * w_par + p.k_anc * w_anc
+
+
+# Compiled together, in this order, by shared.compile (callees before callers).
+KERNELS = (
+    "wrap_angle", "disc_interval", "sort_intervals", "merge_circular", "panoramas",
+    "panorama_with_extra", "anchor_interval", "distance_over_radius", "int_sin_b", "int_cos_b",
+    "power", "normalise", "attraction", "edge_displacement", "match_objects", "alignment",
+    "anchor_term", "perceive", "heading_rate",
+)
+
+
+def empty_objects(n_max):
+    """Preallocated ``(rise, fall)`` arrays for up to ``n_max`` objects."""
+    return np.zeros(n_max), np.zeros(n_max)

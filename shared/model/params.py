@@ -1,0 +1,126 @@
+"""Model parameters: one frozen dataclass, every ambiguity of the paper a named option.
+
+Units are the model's own: lengths in agent radii ``a`` (suffix ``_a``), times in ``a/U``
+(suffix ``_tu``, "time units"), angles in radians. The paper's robots have ``a = 3.5 cm`` and
+``U = 0.14 m/s``, so one time unit is 0.25 s.
+
+See ``docs/model.md`` for what each option means and why its default was chosen.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import Literal
+
+from shared.config import setting, validate
+from shared.errors import ConfigError
+
+Average = Literal["mean", "sum", "field"]
+AlignmentAt = Literal["integral", "edges"]
+FlowFrame = Literal["self", "compensated"]
+Matching = Literal["paper", "gated"]
+WideObjects = Literal["contact", "formula"]
+Variant = Literal["original", "avoidance", "anchor", "supplemented"]
+
+VARIANTS: tuple[str, ...] = ("original", "avoidance", "anchor", "supplemented")
+PAPER_DELAY_TU = 2.4  # median robot-in-the-loop delay, 600 ms at 4 a/s
+
+
+@dataclass(frozen=True)
+class ModelParams:
+    """Gains, switches and interpretation options of the visual model (dimensionless)."""
+
+    k_att: float = setting(0.07, lo=-10.0, hi=10.0, doc="attraction gain k_odot")
+    k_par: float = setting(0.16, lo=-10.0, hi=10.0, doc="alignment gain k_parallel")
+    k_anc: float = setting(0.005, lo=-10.0, hi=10.0, doc="anchor gain k_c")
+    k_noise: float = setting(0.01, lo=0.0, hi=10.0, doc="heading noise k_eta (Wiener increment)")
+    blind_spot_eps: float = setting(1.0, lo=0.0, hi=1.0, doc="b(phi) = 1 + eps cos(phi)")
+
+    avoidance: bool = setting(True, doc="invert attraction for near objects (A = avoid_strength)")
+    avoid_distance_a: float = setting(3.0, lo=0.0, lo_open=True, hi=1e3, doc="avoid when R < this")
+    avoid_strength: float = setting(-5.0, lo=-1e3, hi=1e3, doc="A(R) for near objects")
+
+    anchor: bool = setting(True, doc="the virtual anchor channel is seen and obeyed")
+    anchor_radius_a: float = setting(1.0, lo=0.0, lo_open=True, hi=1e4, doc="radius of the anchor disc")
+
+    delay_tu: float = setting(PAPER_DELAY_TU, lo=0.0, hi=1e3, doc="perception-to-action delay tau")
+
+    average: str = setting("mean", choices=("mean", "sum", "field"),
+                           doc="<...>: mean over objects, plain sum, or field average (sum / 2 pi)")
+    att_distance_power: float = setting(2.0, lo=-4.0, hi=4.0, doc="attraction weight R^p")
+    par_distance_power: float = setting(0.0, lo=-4.0, hi=4.0, doc="alignment weight R^p")
+    anc_distance_power: float = setting(2.0, lo=-4.0, hi=4.0, doc="anchor weight R^p")
+    alignment_at: str = setting("integral", choices=("integral", "edges"),
+                                doc="alignment integrated over each object or summed at its two edges")
+    flow_frame: str = setting("compensated", choices=("self", "compensated"),
+                              doc="optic flow in the turning body frame or corrected by own turning")
+    matching: str = setting("paper", choices=("paper", "gated"), doc="feature-matching rule")
+    match_gate_rad_per_tu: float = setting(3.0, lo=0.0, lo_open=True, hi=1e3,
+                                           doc="gated rule: largest edge displacement rate matched")
+    wide_objects: str = setting("contact", choices=("contact", "formula"),
+                                doc="objects wider than pi: R = a (contact) or a / sin(dphi / 2)")
+    c_att: float = setting(1.0, lo=0.0, hi=1e3, doc="scale constant of the attraction term")
+    c_par: float = setting(1.0, lo=0.0, hi=1e3, doc="scale constant of the alignment term")
+    c_anc: float = setting(1.0, lo=0.0, hi=1e3, doc="scale constant of the anchor term")
+
+    def __post_init__(self) -> None:
+        validate(self)
+
+    def replace(self, **changes: object) -> "ModelParams":
+        """A copy with some fields changed (validated)."""
+        unknown = set(changes) - {f.name for f in dataclasses.fields(self)}
+        if unknown:
+            raise ConfigError(f"unknown model parameter {sorted(unknown)[0]}")
+        return dataclasses.replace(self, **changes)
+
+    def delay_steps(self, dt_tu: float) -> int:
+        """The delay as a whole number of steps of ``dt_tu``; raises if it is not one."""
+        if dt_tu <= 0:
+            raise ConfigError(f"dt = {dt_tu!r}: must be > 0")
+        steps = round(self.delay_tu / dt_tu)
+        if abs(steps * dt_tu - self.delay_tu) > 1e-9 * max(1.0, self.delay_tu):
+            raise ConfigError(f"delay_tu = {self.delay_tu!r} is not a whole number of steps of dt = {dt_tu!r}")
+        return int(steps)
+
+
+# Named readings of the paper's equations. "literal" is the equations as printed, read
+# plainly (see docs/model.md); the project default is the reading the reproduction study
+# (docs/reproduction.md) found closest to the paper's phase diagrams.
+INTERPRETATIONS: dict[str, dict[str, object]] = {
+    "literal": dict(
+        average="mean", att_distance_power=2.0, par_distance_power=0.0, anc_distance_power=2.0,
+        alignment_at="integral", flow_frame="compensated", matching="paper", wide_objects="formula",
+        anchor_radius_a=1.0, c_att=1.0, c_par=1.0, c_anc=1.0,
+    ),
+}
+DEFAULT_INTERPRETATION = "literal"
+
+
+def interpretation(name: str = DEFAULT_INTERPRETATION, **overrides: object) -> ModelParams:
+    """Parameters of a named reading of the paper, with optional overrides."""
+    try:
+        base = INTERPRETATIONS[name]
+    except KeyError:
+        raise ConfigError(f"interpretation = {name!r}: must be one of {', '.join(INTERPRETATIONS)}") from None
+    return ModelParams().replace(**{**base, **overrides})
+
+
+def with_variant(params: ModelParams, variant: str, delay_tu: float | None = None) -> ModelParams:
+    """Switch the terms of one of the paper's panels on or off.
+
+    ``original``: attraction and alignment only; ``avoidance``: + avoidance; ``anchor``:
+    + avoidance + anchor; ``supplemented``: + avoidance + anchor + delay (tau = 2.4 unless
+    ``delay_tu`` is given).
+    """
+    if variant not in VARIANTS:
+        raise ConfigError(f"variant = {variant!r}: must be one of {', '.join(VARIANTS)}")
+    switches = {
+        "original": dict(avoidance=False, anchor=False, delay_tu=0.0),
+        "avoidance": dict(avoidance=True, anchor=False, delay_tu=0.0),
+        "anchor": dict(avoidance=True, anchor=True, delay_tu=0.0),
+        "supplemented": dict(avoidance=True, anchor=True, delay_tu=PAPER_DELAY_TU),
+    }[variant]
+    if delay_tu is not None:
+        switches["delay_tu"] = delay_tu
+    return params.replace(**switches)

@@ -1,0 +1,160 @@
+"""Binary panoramas: what each agent sees, as ordered (rising, falling) edge pairs.
+
+``compute_panoramas`` gives every observer's exact panorama among discs of radius ``a``
+(occlusion merges overlapping discs into one retinal object), plus the anchor as a separate,
+always-visible channel. A :class:`Panorama` is also what travels on the wire to a robot's
+worker; :meth:`Panorama.from_edges` validates one received from outside.
+
+Angles are radians in the observer's frame, counter-clockwise positive, 0 straight ahead.
+Each object is ``[rise, fall]`` with ``rise`` in ``[-pi, pi)`` and ``fall = rise + width``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Sequence
+
+import numpy as np
+
+from shared.arrays import as_point, as_points, as_positive, as_vector
+from shared.errors import InputError
+
+TWO_PI = 2.0 * math.pi
+
+
+def kernel_backend(compiled: bool):
+    """The kernel functions: plain Python, or the numba-compiled versions of the same source."""
+    if compiled:
+        from shared.compile import compiled as _compiled
+
+        return _compiled("shared.model.kernels")
+    from shared.model import kernels
+
+    return kernels
+
+
+@dataclass(frozen=True, eq=False)
+class Panorama:
+    """One observer's binary panorama.
+
+    ``edges``: ``(K, 2)`` float64, rows ``[rise, fall]`` sorted by rise; ``anchor``: ``(2,)``
+    ``[rise, fall]`` of the anchor channel, or ``None`` when there is no anchor.
+    """
+
+    edges: np.ndarray
+    anchor: np.ndarray | None = None
+
+    @property
+    def count(self) -> int:
+        return int(self.edges.shape[0])
+
+    @property
+    def widths(self) -> np.ndarray:
+        """``(K,)`` angular widths (rad)."""
+        return self.edges[:, 1] - self.edges[:, 0]
+
+    @property
+    def centres(self) -> np.ndarray:
+        """``(K,)`` centre bearings (rad), wrapped to ``[-pi, pi)``."""
+        c = self.edges.mean(axis=1)
+        return c - TWO_PI * np.floor((c + math.pi) / TWO_PI)
+
+    def apparent_distance(self, radius: float = 1.0, wide_objects: str = "contact") -> np.ndarray:
+        """``(K,)`` apparent distances ``R = a / sin(width / 2)`` in the units of ``radius``."""
+        from shared.model.kernels import distance_over_radius
+
+        wide = 1.0 if wide_objects == "formula" else 0.0
+        return np.array([radius * distance_over_radius(w, wide) for w in self.widths])
+
+    @property
+    def coverage(self) -> float:
+        """Fraction of the panorama covered by objects (the anchor channel excluded)."""
+        return float(min(1.0, self.widths.sum() / TWO_PI))
+
+    def to_json(self, radius: float = 1.0) -> dict:
+        return {
+            "edges": self.edges.tolist(),
+            "anchor": None if self.anchor is None else self.anchor.tolist(),
+            "apparent_distance": self.apparent_distance(radius).tolist(),
+            "coverage": self.coverage,
+        }
+
+    @classmethod
+    def from_edges(cls, edges: object, anchor: object | None = None) -> "Panorama":
+        """A validated panorama from received edges; raises InputError naming the problem."""
+        arr = np.asarray(edges, dtype=np.float64) if not _is_empty(edges) else np.zeros((0, 2))
+        if arr.ndim != 2 or arr.shape[1] != 2:
+            raise InputError(f"edges: expected shape (K, 2), got {arr.shape}")
+        _check_objects("edges", arr)
+        anc = None
+        if anchor is not None:
+            anc = np.asarray(anchor, dtype=np.float64)
+            if anc.shape != (2,):
+                raise InputError(f"anchor: expected [rise, fall], got {anchor!r}")
+            _check_objects("anchor", anc[None, :], disjoint=False)
+        return cls(np.ascontiguousarray(arr), anc)
+
+
+def _is_empty(edges: object) -> bool:
+    return isinstance(edges, (list, tuple)) and len(edges) == 0
+
+
+def _check_objects(name: str, arr: np.ndarray, disjoint: bool = True) -> None:
+    if not np.all(np.isfinite(arr)):
+        raise InputError(f"{name}: edges must be finite")
+    rise, fall = arr[:, 0], arr[:, 1]
+    width = fall - rise
+    if np.any(rise < -math.pi) or np.any(rise >= math.pi):
+        raise InputError(f"{name}: every rise must lie in [-pi, pi)")
+    if np.any(width <= 0) or np.any(width > TWO_PI + 1e-12):
+        raise InputError(f"{name}: every width (fall - rise) must lie in (0, 2 pi]")
+    if disjoint and arr.shape[0] > 1:
+        if np.any(rise[1:] <= fall[:-1]):
+            raise InputError(f"{name}: objects must be sorted by rise and disjoint")
+        if fall[-1] - TWO_PI >= rise[0]:
+            raise InputError(f"{name}: the last object wraps onto the first")
+
+
+def compute_panoramas(
+    positions: object,
+    headings: object,
+    radius: float = 1.0,
+    anchor: Sequence[float] | None = None,
+    anchor_radius: float = 1.0,
+    extra_positions: object | None = None,
+    compiled: bool = False,
+) -> list[Panorama]:
+    """Every observer's panorama among discs of ``radius``.
+
+    ``positions``: ``(N, 2)``; ``headings``: ``(N,)`` rad (world frame, CCW from +x);
+    ``anchor``: ``(x, y)`` of the anchor disc of ``anchor_radius``, or ``None``;
+    ``extra_positions``: ``(M, 2)`` virtual agents that every observer also sees (mixed
+    reality). ``compiled`` selects the numba-compiled kernels (same code, faster for large N).
+    Returns ``N`` panoramas in the order of ``positions``.
+    """
+    pos = as_points("positions", positions)
+    n = pos.shape[0]
+    if n == 0:
+        raise InputError("positions: at least one agent is needed")
+    th = as_vector("headings", headings, n)
+    radius = as_positive("radius", radius)
+    extra = np.zeros((0, 2)) if extra_positions is None else as_points("extra_positions", extra_positions)
+    anchor_xy = None if anchor is None else as_point("anchor", anchor)
+    anchor_radius = as_positive("anchor_radius", anchor_radius)
+    k = kernel_backend(compiled)
+    m_total = n - 1 + extra.shape[0]
+    size = max(m_total, 1)
+    start, end = np.zeros(size), np.zeros(size)
+    rise, fall = np.zeros(size), np.zeros(size)
+    px, py = np.ascontiguousarray(pos[:, 0]), np.ascontiguousarray(pos[:, 1])
+    ex, ey = np.ascontiguousarray(extra[:, 0]), np.ascontiguousarray(extra[:, 1])
+    out = []
+    for i in range(n):
+        count = k.panorama_with_extra(px, py, th, radius, i, ex, ey, extra.shape[0], rise, fall, start, end)
+        edges = np.stack([rise[:count], fall[:count]], axis=1).copy()
+        anc = None
+        if anchor_xy is not None:
+            anc = np.array(k.anchor_interval(px[i], py[i], th[i], anchor_xy[0], anchor_xy[1], anchor_radius))
+        out.append(Panorama(edges, anc))
+    return out

@@ -1,0 +1,152 @@
+"""The vectorised simulator: ``B`` runs of ``N`` agents stepped together by a compiled kernel.
+
+Same semantics as :func:`sim.reference.run_reference` (the test suite checks agreement to
+1e-9). Each run draws its initial state and its noise from its own
+``numpy.random.Generator``, seeded by ``(seed, run_id)``, so a run's result does not depend
+on which batch, process or cluster worker computed it.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Callable, Sequence
+
+import numpy as np
+
+from shared.errors import InputError
+from shared.model.core import kernel_params
+from shared.model.params import ModelParams
+from sim.config import SimConfig
+
+CHUNK_STEPS = 2000  # noise is drawn per run in chunks of this many steps
+
+
+def run_rng(seed: int, run_id: int) -> np.random.Generator:
+    """The generator of run ``run_id`` of an experiment seeded with ``seed``."""
+    return np.random.default_rng(np.random.SeedSequence([int(seed), int(run_id)]))
+
+
+def _kernels():
+    from shared.compile import compiled
+
+    return compiled("shared.model.kernels", "sim.kernels")
+
+
+@dataclass
+class BatchResult:
+    """Samples every ``sample_every_tu``: ``t`` ``(S,)``; ``P, M, O, collision_agents``
+    ``(B, S)``; with ``record_state``, ``positions`` ``(B, S, N, 2)`` and ``headings``
+    ``(B, S, N)``; ``final_positions`` ``(B, N, 2)``, ``final_headings`` ``(B, N)``."""
+
+    t: np.ndarray
+    P: np.ndarray
+    M: np.ndarray
+    O: np.ndarray
+    collision_agents: np.ndarray
+    positions: np.ndarray | None
+    headings: np.ndarray | None
+    final_positions: np.ndarray
+    final_headings: np.ndarray
+
+
+def simulate_from(positions: np.ndarray, headings: np.ndarray, params: ModelParams, cfg: SimConfig,
+                  noise: Callable[[int, int], np.ndarray] | np.ndarray, record_state: bool = False,
+                  progress: Callable[[int], None] | None = None) -> BatchResult:
+    """Run ``B`` simulations from given states.
+
+    ``positions``: ``(B, N, 2)``; ``headings``: ``(B, N)``; ``noise``: either a ``(B, steps,
+    N)`` array of standard normals, or a function ``(b, n_steps) -> (n_steps, N)`` drawing the
+    next chunk of run ``b``. ``progress(steps_done)`` is called after each chunk.
+    """
+    pos = np.asarray(positions, dtype=np.float64)
+    th0 = np.asarray(headings, dtype=np.float64)
+    if pos.ndim != 3 or pos.shape[2] != 2 or th0.shape != pos.shape[:2]:
+        raise InputError(f"positions, headings: expected (B, N, 2) and (B, N), got {pos.shape} and {th0.shape}")
+    if not (np.all(np.isfinite(pos)) and np.all(np.isfinite(th0))):
+        raise InputError("positions, headings: must be finite")
+    n_runs, n = th0.shape
+    steps = cfg.steps
+    if isinstance(noise, np.ndarray) and noise.shape != (n_runs, steps, n):
+        raise InputError(f"noise: expected shape {(n_runs, steps, n)}, got {noise.shape}")
+    k = _kernels()
+    kp = kernel_params(params)
+    delay = params.delay_steps(cfg.dt_tu)
+    size = max(n - 1, 1)
+    px = np.ascontiguousarray(pos[:, :, 0])
+    py = np.ascontiguousarray(pos[:, :, 1])
+    th = th0.copy()
+    rise = np.zeros((n_runs, n, size))
+    fall = np.zeros((n_runs, n, size))
+    count = np.zeros((n_runs, n), dtype=np.int64)
+    prev_rise = np.zeros_like(rise)
+    prev_fall = np.zeros_like(fall)
+    prev_count = np.zeros_like(count)
+    has_prev = np.zeros(n_runs, dtype=np.int64)
+    prev_th = th.copy()
+    ring = np.zeros((n_runs, max(delay, 1), n, 3))
+    ring_pos = np.zeros(n_runs, dtype=np.int64)
+    anc_rise, anc_fall = np.zeros(n), np.zeros(n)
+    start_buf, end_buf = np.zeros(size), np.zeros(size)
+    match = np.zeros(size, dtype=np.int64)
+    every = cfg.sample_every
+    n_samples = (steps + every - 1) // every
+    metrics = np.zeros((n_runs, n_samples, 4))
+    shape_state = (n_runs, n_samples, n) if record_state else (n_runs, 1, n)
+    spx, spy, sth = np.zeros(shape_state), np.zeros(shape_state), np.zeros(shape_state)
+    anchor_x, anchor_y = cfg.anchor_xy_a
+    noise_scale = params.k_noise * math.sqrt(cfg.dt_tu)
+    done = 0
+    sample0 = 0
+    while done < steps:
+        chunk = min(CHUNK_STEPS, steps - done)
+        if isinstance(noise, np.ndarray):
+            xi = np.ascontiguousarray(noise[:, done:done + chunk, :])
+        else:
+            xi = np.stack([noise(b, chunk) for b in range(n_runs)])
+        n_chunk_samples = -(-(done + chunk) // every) - (-(-done // every))
+        out = np.zeros((n_runs, max(n_chunk_samples, 1), 4))
+        o_px = np.zeros((n_runs, max(n_chunk_samples, 1), n)) if record_state else spx
+        o_py = np.zeros_like(o_px) if record_state else spy
+        o_th = np.zeros_like(o_px) if record_state else sth
+        written = k.step_batch(
+            px, py, th, kp, cfg.dt_tu, chunk, done, delay, cfg.speed, cfg.radius,
+            float(anchor_x), float(anchor_y), params.anchor_radius_a * cfg.radius, noise_scale, xi, every,
+            rise, fall, count, prev_rise, prev_fall, prev_count, has_prev, prev_th,
+            ring, ring_pos, anc_rise, anc_fall, start_buf, end_buf, match,
+            out, o_px, o_py, o_th, record_state,
+        )
+        metrics[:, sample0:sample0 + written] = out[:, :written]
+        if record_state:
+            spx[:, sample0:sample0 + written] = o_px[:, :written]
+            spy[:, sample0:sample0 + written] = o_py[:, :written]
+            sth[:, sample0:sample0 + written] = o_th[:, :written]
+        sample0 += written
+        done += chunk
+        if progress is not None:
+            progress(done)
+    t = np.arange(n_samples) * every * cfg.dt_tu
+    return BatchResult(
+        t=t, P=metrics[:, :, 0], M=metrics[:, :, 1], O=metrics[:, :, 2],
+        collision_agents=metrics[:, :, 3].astype(np.int64),
+        positions=np.stack([spx, spy], axis=-1) if record_state else None,
+        headings=sth if record_state else None,
+        final_positions=np.stack([px, py], axis=-1), final_headings=th,
+    )
+
+
+def simulate(params: ModelParams, cfg: SimConfig, seed: int, run_ids: Sequence[int],
+             record_state: bool = False, progress: Callable[[int], None] | None = None) -> BatchResult:
+    """Run ``len(run_ids)`` seeded simulations: run ``r`` starts from and is driven by
+    :func:`run_rng` ``(seed, r)`` (initial state first, then the noise, chunk by chunk)."""
+    rngs = [run_rng(seed, r) for r in run_ids]
+    if not rngs:
+        raise InputError("run_ids: at least one run is needed")
+    starts = [cfg.init.sample(cfg.n_agents, rng, cfg.anchor_xy_a) for rng in rngs]
+    pos = np.stack([s[0] for s in starts])
+    th = np.stack([s[1] for s in starts])
+
+    def draw(b: int, n_steps: int) -> np.ndarray:
+        return rngs[b].standard_normal((n_steps, cfg.n_agents))
+
+    return simulate_from(pos, th, params, cfg, draw, record_state=record_state, progress=progress)

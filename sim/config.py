@@ -1,0 +1,93 @@
+"""Settings of a simulated run: size, step, horizon, window, seed and initial conditions.
+
+Lengths in agent radii (``_a``), times in time units ``a/U`` (``_tu``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from shared.config import setting, validate
+from shared.errors import ConfigError
+
+
+@dataclass(frozen=True)
+class InitialConditions:
+    """Where runs start (the paper does not say; see docs/model.md, "Initial conditions").
+
+    Positions uniform in a disc of ``disc_radius_a`` around the anchor, rejected until every
+    pair is at least ``min_separation_a`` apart; headings uniform on the circle. A compact,
+    disordered, collision-free start lets the dynamics choose the phase instead of the start.
+    """
+
+    disc_radius_a: float = setting(6.0, lo=0.0, lo_open=True, hi=1e4)
+    min_separation_a: float = setting(2.5, lo=0.0, hi=1e3)
+
+    def __post_init__(self) -> None:
+        validate(self, "init.")
+
+    def sample(self, n_agents: int, rng: np.random.Generator,
+               centre: tuple[float, float] = (0.0, 0.0)) -> tuple[np.ndarray, np.ndarray]:
+        """``(positions (N, 2), headings (N,))`` drawn from ``rng``."""
+        pos = np.zeros((n_agents, 2))
+        placed = 0
+        attempts = 0
+        while placed < n_agents:
+            attempts += 1
+            if attempts > 10000 * n_agents:
+                raise ConfigError(
+                    f"init: cannot place {n_agents} agents {self.min_separation_a} a apart "
+                    f"in a disc of radius {self.disc_radius_a} a"
+                )
+            r = self.disc_radius_a * np.sqrt(rng.random())
+            phi = rng.uniform(-np.pi, np.pi)
+            p = np.array([centre[0] + r * np.cos(phi), centre[1] + r * np.sin(phi)])
+            if placed and np.min(np.hypot(*(pos[:placed] - p).T)) < self.min_separation_a:
+                continue
+            pos[placed] = p
+            placed += 1
+        headings = rng.uniform(-np.pi, np.pi, n_agents)
+        return pos, headings
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    """One simulated run (or each run of a batch)."""
+
+    n_agents: int = setting(10, lo=1, hi=100000)
+    dt_tu: float = setting(0.1, lo=0.0, lo_open=True, hi=10.0)
+    duration_tu: float = setting(5000.0, lo=0.0, lo_open=True, hi=1e8)
+    window_tu: float = setting(1000.0, lo=0.0, lo_open=True, hi=1e8)
+    sample_every_tu: float = setting(1.0, lo=0.0, lo_open=True, hi=1e6)
+    speed: float = setting(1.0, lo=0.0, hi=1e3, doc="U in a per time unit")
+    radius: float = setting(1.0, lo=0.0, lo_open=True, hi=1e3, doc="agent radius a")
+    anchor_xy_a: tuple[float, float] = (0.0, 0.0)
+    init: InitialConditions = field(default_factory=InitialConditions)
+
+    def __post_init__(self) -> None:
+        validate(self)
+        if self.window_tu > self.duration_tu:
+            raise ConfigError(f"window_tu = {self.window_tu!r}: longer than duration_tu = {self.duration_tu!r}")
+        for name in ("duration_tu", "sample_every_tu"):
+            value = getattr(self, name)
+            steps = value / self.dt_tu
+            if abs(steps - round(steps)) > 1e-6:
+                raise ConfigError(f"{name} = {value!r}: not a whole number of steps of dt_tu = {self.dt_tu!r}")
+
+    @property
+    def steps(self) -> int:
+        return int(round(self.duration_tu / self.dt_tu))
+
+    @property
+    def sample_every(self) -> int:
+        return int(round(self.sample_every_tu / self.dt_tu))
+
+    @property
+    def n_samples(self) -> int:
+        return self.steps // self.sample_every
+
+    @property
+    def window_samples(self) -> int:
+        return max(1, int(round(self.window_tu / self.sample_every_tu)))

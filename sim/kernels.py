@@ -1,0 +1,143 @@
+"""The batch stepping kernel: many runs of the model, agents and steps in one compiled loop.
+
+Calls the model core's kernels (:mod:`shared.model.kernels`) for every agent, in exactly the
+order of :mod:`sim.reference`; only the bookkeeping (state arrays with the batch axis first,
+the delay ring buffer, in-loop metrics) lives here. Compiled by :func:`shared.compile.compiled`.
+"""
+
+from __future__ import annotations
+
+import math
+
+from shared.model.kernels import anchor_interval, heading_rate, panoramas, perceive
+
+TWO_PI = 2.0 * math.pi
+
+
+def sample_metrics(px, py, th, count, rise, fall, radius):
+    """``(P, M, O, agents in collision)`` of one run's state, as :mod:`shared.metrics` defines them."""
+    n = px.shape[0]
+    sc = 0.0
+    ss = 0.0
+    cx = 0.0
+    cy = 0.0
+    for i in range(n):
+        sc += math.cos(th[i])
+        ss += math.sin(th[i])
+        cx += px[i]
+        cy += py[i]
+    pol = math.hypot(sc / n, ss / n)
+    cx /= n
+    cy /= n
+    cross = 0.0
+    for i in range(n):
+        rx = px[i] - cx
+        ry = py[i] - cy
+        norm = math.hypot(rx, ry)
+        if norm > 0.0:
+            cross += (rx * math.sin(th[i]) - ry * math.cos(th[i])) / norm
+    mill = abs(cross / n)
+    cov_total = 0.0
+    for i in range(n):
+        w = 0.0
+        for q in range(count[i]):
+            w += fall[i, q] - rise[i, q]
+        cov = w / TWO_PI
+        if cov > 1.0:
+            cov = 1.0
+        cov_total += cov
+    opac = cov_total / n
+    limit = 4.0 * radius * radius
+    agents = 0
+    for i in range(n):
+        for j in range(n):
+            if j != i:
+                dx = px[j] - px[i]
+                dy = py[j] - py[i]
+                if dx * dx + dy * dy < limit:
+                    agents += 1
+                    break
+    return pol, mill, opac, agents
+
+
+def step_batch(px, py, th, p, dt, n_steps, step0, delay_steps, speed, radius,
+               anchor_x, anchor_y, anchor_radius, noise_scale, noise, sample_every,
+               rise, fall, count, prev_rise, prev_fall, prev_count, has_prev, prev_th,
+               ring, ring_pos, anc_rise, anc_fall, start_buf, end_buf, match,
+               out_metrics, out_px, out_py, out_th, record_state):
+    """Advance ``B`` runs by ``n_steps`` steps, in place.
+
+    State ``px, py, th``: ``(B, N)``. ``noise``: ``(B, n_steps, N)`` standard normals.
+    Panorama buffers ``rise, fall, prev_rise, prev_fall``: ``(B, N, K)``; ``count,
+    prev_count``: ``(B, N)`` int; ``has_prev``: ``(B,)`` int; ``prev_th``: ``(B, N)``.
+    Delay ring ``ring``: ``(B, max(delay_steps, 1), N, 3)``, write position ``ring_pos``: ``(B,)``.
+    Scratch: ``anc_rise, anc_fall``: ``(N,)``; ``start_buf, end_buf``: ``(N,)``; ``match``:
+    ``(N,)`` int. Samples of the step ``s`` state, for ``(step0 + s) % sample_every == 0``,
+    go to ``out_metrics[b, j] = (P, M, O, collision agents)`` (``(B, S, 4)``) and, when
+    ``record_state``, to ``out_px, out_py, out_th`` ``(B, S, N)``; ``j`` counts samples from
+    the first sampled step of this call. Returns the number of samples written per run.
+    """
+    n_runs = px.shape[0]
+    n = px.shape[1]
+    written = 0
+    for b in range(n_runs):
+        written = 0
+        for s in range(n_steps):
+            x = px[b]
+            y = py[b]
+            h = th[b]
+            panoramas(x, y, h, radius, rise[b], fall[b], count[b], start_buf, end_buf)
+            for i in range(n):
+                r0, f0 = anchor_interval(x[i], y[i], h[i], anchor_x, anchor_y, anchor_radius)
+                anc_rise[i] = r0
+                anc_fall[i] = f0
+            if (step0 + s) % sample_every == 0:
+                pol, mill, opac, agents = sample_metrics(x, y, h, count[b], rise[b], fall[b], radius)
+                out_metrics[b, written, 0] = pol
+                out_metrics[b, written, 1] = mill
+                out_metrics[b, written, 2] = opac
+                out_metrics[b, written, 3] = agents
+                if record_state:
+                    for i in range(n):
+                        out_px[b, written, i] = x[i]
+                        out_py[b, written, i] = y[i]
+                        out_th[b, written, i] = h[i]
+                written += 1
+            pos = ring_pos[b]
+            for i in range(n):
+                w_att, w_par, w_anc, n_matched = perceive(
+                    rise[b, i], fall[b, i], count[b, i],
+                    prev_rise[b, i], prev_fall[b, i], prev_count[b, i], has_prev[b] != 0,
+                    anc_rise[i], anc_fall[i], h[i] - prev_th[b, i], dt, p, match,
+                )
+                if delay_steps > 0:
+                    d_att = ring[b, pos, i, 0]
+                    d_par = ring[b, pos, i, 1]
+                    d_anc = ring[b, pos, i, 2]
+                    ring[b, pos, i, 0] = w_att
+                    ring[b, pos, i, 1] = w_par
+                    ring[b, pos, i, 2] = w_anc
+                else:
+                    d_att = w_att
+                    d_par = w_par
+                    d_anc = w_anc
+                rate = heading_rate(d_att, d_par, d_anc, p)
+                # The previous panorama of agent i is no longer needed once its terms are
+                # computed, so this panorama can take its place now.
+                k = count[b, i]
+                for q in range(k):
+                    prev_rise[b, i, q] = rise[b, i, q]
+                    prev_fall[b, i, q] = fall[b, i, q]
+                prev_count[b, i] = k
+                prev_th[b, i] = h[i]
+                h[i] = h[i] + dt * rate + noise_scale * noise[b, s, i]
+            if delay_steps > 0:
+                ring_pos[b] = (pos + 1) % delay_steps
+            has_prev[b] = 1
+            for i in range(n):
+                x[i] = x[i] + speed * dt * math.cos(h[i])
+                y[i] = y[i] + speed * dt * math.sin(h[i])
+    return written
+
+
+KERNELS = ("sample_metrics", "step_batch")

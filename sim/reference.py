@@ -1,0 +1,92 @@
+"""The one-run loop: the model core's public API stepped in plain Python.
+
+This is the oracle the vectorised simulator is tested against, and the exact sequence a
+robot's worker performs (panorama, previous panorama, own heading change, delay, rate).
+
+Step ``n`` (state ``x_n, theta_n`` at ``t_n = n dt``):
+
+1. every agent's panorama of the current state (and the anchor channel);
+2. terms from this panorama and the previous one (no optic flow at ``n = 0``);
+3. the terms pass through a delay line of ``tau / dt`` steps (zeros until it fills);
+4. ``theta_{n+1} = theta_n + dt * rate + k_noise * sqrt(dt) * xi_n``;
+5. ``x_{n+1} = x_n + U dt e(theta_{n+1})`` (the heading just chosen is the one driven).
+
+Samples (metrics, and optionally the state) are taken of state ``n`` before the update when
+``n`` is a multiple of ``sample_every``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from shared.errors import InputError
+from shared.model.core import DelayLine, Terms, perceive
+from shared.model.params import ModelParams
+from shared.metrics import collision_agents, milling, polarization
+from shared.panorama import compute_panoramas
+
+
+@dataclass
+class Trajectory:
+    """Samples of one run: ``t`` ``(T,)``; ``positions`` ``(T, N, 2)``; ``headings`` ``(T, N)``;
+    ``P, M, O`` ``(T,)``; ``collision_agents`` ``(T,)`` agents in a pair closer than 2a."""
+
+    t: np.ndarray
+    positions: np.ndarray
+    headings: np.ndarray
+    P: np.ndarray
+    M: np.ndarray
+    O: np.ndarray
+    collision_agents: np.ndarray
+    final_positions: np.ndarray
+    final_headings: np.ndarray
+
+
+def run_reference(positions: np.ndarray, headings: np.ndarray, params: ModelParams, dt_tu: float,
+                  steps: int, noise: np.ndarray, sample_every: int = 1, speed: float = 1.0,
+                  radius: float = 1.0, anchor_xy: tuple[float, float] = (0.0, 0.0),
+                  compiled: bool = False) -> Trajectory:
+    """Run one simulation for ``steps`` steps; ``noise``: ``(steps, N)`` standard normals."""
+    x = np.array(positions, dtype=np.float64)
+    theta = np.array(headings, dtype=np.float64)
+    n = x.shape[0]
+    if noise.shape != (steps, n):
+        raise InputError(f"noise: expected shape {(steps, n)}, got {noise.shape}")
+    delay = [DelayLine(params.delay_steps(dt_tu)) for _ in range(n)]
+    previous = None
+    previous_theta = theta.copy()
+    anchor = anchor_xy if params.anchor else None
+    samples: dict[str, list] = {k: [] for k in ("t", "pos", "th", "P", "M", "O", "C")}
+    noise_scale = params.k_noise * math.sqrt(dt_tu)
+    for step in range(steps):
+        pans = compute_panoramas(x, theta, radius=radius, anchor=anchor,
+                                 anchor_radius=params.anchor_radius_a * radius, compiled=compiled)
+        if step % sample_every == 0:
+            samples["t"].append(step * dt_tu)
+            samples["pos"].append(x.copy())
+            samples["th"].append(theta.copy())
+            samples["P"].append(float(polarization(theta)))
+            samples["M"].append(float(milling(x, theta)))
+            samples["O"].append(float(np.mean([p.coverage for p in pans])))
+            samples["C"].append(int(collision_agents(x, radius)))
+        rates = np.zeros(n)
+        for i in range(n):
+            if previous is None:
+                terms = perceive(pans[i], None, params, dt_tu, compiled=compiled)
+            else:
+                terms = perceive(pans[i], previous[i], params, dt_tu,
+                                 heading_change_rad=theta[i] - previous_theta[i], compiled=compiled)
+            delayed: Terms = delay[i].push(terms)
+            rates[i] = delayed.heading_rate(params)
+        previous, previous_theta = pans, theta.copy()
+        theta = theta + dt_tu * rates + noise_scale * noise[step]
+        x = x + speed * dt_tu * np.stack([np.cos(theta), np.sin(theta)], axis=1)
+    return Trajectory(
+        t=np.array(samples["t"]), positions=np.array(samples["pos"]).reshape(-1, n, 2),
+        headings=np.array(samples["th"]).reshape(-1, n), P=np.array(samples["P"]),
+        M=np.array(samples["M"]), O=np.array(samples["O"]), collision_agents=np.array(samples["C"]),
+        final_positions=x, final_headings=theta,
+    )
