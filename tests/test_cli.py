@@ -1,0 +1,91 @@
+"""The flock command line: panorama output, run folders, bad input as one-line errors."""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from deploy.cli import main
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def flock(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "deploy.cli", *args], capture_output=True, text=True, cwd=ROOT,
+                          timeout=300)
+
+
+def test_panorama_json(capsys) -> None:
+    rc = main(["panorama", "--positions", "[[0,0],[3,0],[-3,0.1]]", "--headings", "[0,0,0]",
+               "--observer", "0", "--anchor", "0,5", "--json"])
+    assert rc == 0
+    out = json.loads(capsys.readouterr().out)
+    assert set(out) == {"edges", "anchor", "apparent_distance", "coverage"}
+    assert len(out["edges"]) == 2
+    rise, fall = out["edges"][1]
+    assert -math.pi <= rise < math.pi and fall > math.pi  # the object behind, across the seam
+    assert out["edges"][0] == pytest.approx([-math.asin(1 / 3), math.asin(1 / 3)])
+    assert out["apparent_distance"][0] == pytest.approx(3.0)
+    assert out["anchor"][0] == pytest.approx(math.pi / 2 - math.asin(0.2))
+
+
+def test_panorama_without_neighbours_or_anchor(capsys) -> None:
+    assert main(["panorama", "--positions", "[[0,0]]", "--headings", "[0]", "--observer", "0", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out) == {"edges": [], "anchor": None, "apparent_distance": [],
+                                                   "coverage": 0.0}
+
+
+@pytest.mark.parametrize(
+    "args, fragment",
+    [
+        (["--positions", "[[0,0],[1,NaN]]", "--headings", "[0,0]", "--observer", "0"], "positions"),
+        (["--positions", "[[0,0],[1,1]]", "--headings", "[0]", "--observer", "0"], "headings"),
+        (["--positions", "[[0,0],[1,1]]", "--headings", "[0,0]", "--observer", "5"], "--observer"),
+        (["--positions", "[[0,0],[1,1]]", "--headings", "[0,0]", "--observer", "0", "--radius", "-1"], "radius"),
+        (["--positions", "not json", "--headings", "[0]", "--observer", "0"], "positions"),
+    ],
+)
+def test_panorama_bad_input_is_one_line_and_non_zero(args, fragment) -> None:
+    proc = flock("panorama", *args, "--json")
+    assert proc.returncode != 0
+    lines = [line for line in proc.stderr.strip().splitlines() if line.strip()]
+    assert fragment in lines[-1]
+    assert "Traceback" not in proc.stderr
+
+
+def test_sim_run_writes_a_run_folder(tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    proc = flock("sim", "run", "--k-att", "0.07", "--k-par", "0.16", "--time", "60", "--window", "30",
+                 "--seed", "3", "--out", str(out), "--json")
+    assert proc.returncode == 0, proc.stderr
+    summary = json.loads(proc.stdout)
+    for key in ("P", "M", "O", "collisions", "phase"):
+        assert key in summary
+    assert summary["phase"] in ("schooling", "milling", "swarming", "bistable")
+    for name in ("config.toml", "timeseries.csv", "summary.json", "trajectory.png", "trajectory.npz"):
+        assert (out / name).stat().st_size > 0
+    assert json.loads((out / "summary.json").read_text())["P"] == summary["P"]
+    again = flock("sim", "run", "--k-att", "0.07", "--k-par", "0.16", "--time", "60", "--window", "30",
+                  "--seed", "3", "--out", str(tmp_path / "again"), "--json")
+    assert json.loads(again.stdout)["P"] == summary["P"]  # same seed, same run
+
+
+@pytest.mark.parametrize(
+    "args, fragment",
+    [
+        (["--time", "-5"], "--time"),
+        (["--time", "100", "--window", "200"], "--window"),
+        (["--variant", "bogus"], "--variant"),
+        (["--dt", "0.07", "--time", "7", "--window", "3.5"], "--tau"),
+        (["--set", "average=median"], "average"),
+    ],
+)
+def test_sim_run_bad_arguments(tmp_path: Path, args, fragment) -> None:
+    proc = flock("sim", "run", "--k-att", "0.1", "--k-par", "0.1", "--out", str(tmp_path / "x"), *args)
+    assert proc.returncode != 0
+    assert fragment in proc.stderr.strip().splitlines()[-1]

@@ -1,0 +1,55 @@
+"""The vectorised simulator agrees with the one-run loop over the model core's public API."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from shared.model.params import VARIANTS, interpretation, with_variant
+from sim.batch import run_rng, simulate, simulate_from
+from sim.config import SimConfig
+from sim.reference import run_reference
+
+CFG = SimConfig(duration_tu=20.0, window_tu=10.0, sample_every_tu=0.5)
+
+
+@pytest.mark.parametrize("variant", VARIANTS)
+@pytest.mark.parametrize("matching", ["paper", "gated"])
+@pytest.mark.parametrize("frame", ["self", "compensated"])
+def test_vectorised_matches_reference_loop(variant: str, matching: str, frame: str) -> None:
+    params = with_variant(interpretation("literal", matching=matching, flow_frame=frame,
+                                         alignment_at="edges" if frame == "self" else "integral"), variant)
+    n_runs = 3
+    starts = [CFG.init.sample(CFG.n_agents, np.random.default_rng(s)) for s in range(n_runs)]
+    noise = np.random.default_rng(99).standard_normal((n_runs, CFG.steps, CFG.n_agents))
+    batch = simulate_from(np.stack([s[0] for s in starts]), np.stack([s[1] for s in starts]), params, CFG,
+                          noise, record_state=True)
+    every = CFG.sample_every
+    for b, (pos, th) in enumerate(starts):
+        ref = run_reference(pos, th, params, CFG.dt_tu, CFG.steps, noise[b], sample_every=every)
+        assert np.abs(batch.positions[b] - ref.positions).max() < 1e-9
+        assert np.abs(batch.headings[b] - ref.headings).max() < 1e-9
+        assert np.abs(batch.final_positions[b] - ref.final_positions).max() < 1e-9
+        for name in ("P", "M", "O"):
+            assert np.abs(getattr(batch, name)[b] - getattr(ref, name)).max() < 1e-9
+        assert np.array_equal(batch.collision_agents[b], ref.collision_agents)
+
+
+def test_a_run_does_not_depend_on_its_batch() -> None:
+    params = with_variant(interpretation("literal"), "supplemented")
+    together = simulate(params, CFG, seed=5, run_ids=[0, 1, 2, 3])
+    alone = simulate(params, CFG, seed=5, run_ids=[2])
+    assert np.array_equal(together.P[2], alone.P[0])
+    assert np.array_equal(together.final_positions[2], alone.final_positions[0])
+    again = simulate(params, CFG, seed=5, run_ids=[0, 1, 2, 3])
+    assert np.array_equal(together.P, again.P)
+    other_seed = simulate(params, CFG, seed=6, run_ids=[2])
+    assert not np.array_equal(other_seed.P[0], alone.P[0])
+
+
+def test_noise_drawn_in_chunks_equals_one_draw() -> None:
+    rng_a, rng_b = run_rng(1, 2), run_rng(1, 2)
+    whole = rng_a.standard_normal((5000, 10))
+    parts = np.concatenate([rng_b.standard_normal((2000, 10)), rng_b.standard_normal((2000, 10)),
+                            rng_b.standard_normal((1000, 10))])
+    assert np.array_equal(whole, parts)
