@@ -34,7 +34,8 @@ def compiled(*module_names: str) -> types.SimpleNamespace:
     """Compiled kernels of the given modules (each lists its kernels in ``KERNELS``).
 
     Later modules may call kernels of earlier ones by name (``from a import f`` in the
-    source). Returns a namespace holding every compiled kernel by name.
+    source). Kernels a module lists in ``INLINE`` are inlined into their compiled callers.
+    Returns a namespace holding every compiled kernel by name.
     """
     if not module_names:
         module_names = ("shared.model.kernels",)
@@ -57,7 +58,10 @@ def compiled(*module_names: str) -> types.SimpleNamespace:
                 clone.__qualname__ = fn.__qualname__
                 clone.__module__ = fn.__module__
                 clone.__doc__ = fn.__doc__
-                jitted = numba.njit(cache=True, nogil=True)(clone)
+                # Numba does not inline calls between compiled functions by itself; without
+                # this the per-call overhead of the small kernels doubles the step's cost.
+                inline = "always" if name in getattr(module, "INLINE", ()) else "never"
+                jitted = numba.njit(cache=True, nogil=True, error_model="numpy", inline=inline)(clone)
                 namespace[name] = jitted
                 compiled_kernels[name] = jitted
     finally:

@@ -143,16 +143,15 @@ def compute_panoramas(
     anchor_xy = None if anchor is None else as_point("anchor", anchor)
     anchor_radius = as_positive("anchor_radius", anchor_radius)
     k = kernel_backend(compiled)
-    m_total = n - 1 + extra.shape[0]
-    size = max(m_total, 1)
-    start, end = np.zeros(size), np.zeros(size)
-    rise, fall = np.zeros(size), np.zeros(size)
-    px, py = np.ascontiguousarray(pos[:, 0]), np.ascontiguousarray(pos[:, 1])
-    ex, ey = np.ascontiguousarray(extra[:, 0]), np.ascontiguousarray(extra[:, 1])
+    discs = np.concatenate([pos, extra]) if extra.shape[0] else pos
+    size = max(discs.shape[0] - 1, 1)
+    rise, fall = np.zeros((n, size)), np.zeros((n, size))
+    count = np.zeros(n, dtype=np.int64)
+    px, py = np.ascontiguousarray(discs[:, 0]), np.ascontiguousarray(discs[:, 1])
+    k.panoramas(px, py, th, n, radius, rise, fall, count)
     out = []
     for i in range(n):
-        count = k.panorama_with_extra(px, py, th, radius, i, ex, ey, extra.shape[0], rise, fall, start, end)
-        edges = np.stack([rise[:count], fall[:count]], axis=1).copy()
+        edges = np.stack([rise[i, : count[i]], fall[i, : count[i]]], axis=1)
         anc = None
         if anchor_xy is not None:
             anc = np.array(k.anchor_interval(px[i], py[i], th[i], anchor_xy[0], anchor_xy[1], anchor_radius))

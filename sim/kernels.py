@@ -63,7 +63,7 @@ def sample_metrics(px, py, th, count, rise, fall, radius):
 def step_batch(px, py, th, p, dt, n_steps, step0, delay_steps, speed, radius,
                anchor_x, anchor_y, anchor_radius, noise_scale, noise, sample_every,
                rise, fall, count, prev_rise, prev_fall, prev_count, has_prev, prev_th,
-               ring, ring_pos, anc_rise, anc_fall, start_buf, end_buf, match,
+               ring, ring_pos, anc_rise, anc_fall, match, trig,
                out_metrics, out_px, out_py, out_th, record_state):
     """Advance ``B`` runs by ``n_steps`` steps, in place.
 
@@ -71,8 +71,7 @@ def step_batch(px, py, th, p, dt, n_steps, step0, delay_steps, speed, radius,
     Panorama buffers ``rise, fall, prev_rise, prev_fall``: ``(B, N, K)``; ``count,
     prev_count``: ``(B, N)`` int; ``has_prev``: ``(B,)`` int; ``prev_th``: ``(B, N)``.
     Delay ring ``ring``: ``(B, max(delay_steps, 1), N, 3)``, write position ``ring_pos``: ``(B,)``.
-    Scratch: ``anc_rise, anc_fall``: ``(N,)``; ``start_buf, end_buf``: ``(N,)``; ``match``:
-    ``(N,)`` int. Samples of the step ``s`` state, for ``(step0 + s) % sample_every == 0``,
+    Scratch: ``anc_rise, anc_fall``: ``(N,)``; ``match``: ``(N,)`` int; ``trig``: ``(N, 5)``. Samples of the step ``s`` state, for ``(step0 + s) % sample_every == 0``,
     go to ``out_metrics[b, j] = (P, M, O, collision agents)`` (``(B, S, 4)``) and, when
     ``record_state``, to ``out_px, out_py, out_th`` ``(B, S, N)``; ``j`` counts samples from
     the first sampled step of this call. Returns the number of samples written per run.
@@ -86,7 +85,7 @@ def step_batch(px, py, th, p, dt, n_steps, step0, delay_steps, speed, radius,
             x = px[b]
             y = py[b]
             h = th[b]
-            panoramas(x, y, h, radius, rise[b], fall[b], count[b], start_buf, end_buf)
+            panoramas(x, y, h, n, radius, rise[b], fall[b], count[b])
             for i in range(n):
                 r0, f0 = anchor_interval(x[i], y[i], h[i], anchor_x, anchor_y, anchor_radius)
                 anc_rise[i] = r0
@@ -108,7 +107,7 @@ def step_batch(px, py, th, p, dt, n_steps, step0, delay_steps, speed, radius,
                 w_att, w_par, w_anc, n_matched = perceive(
                     rise[b, i], fall[b, i], count[b, i],
                     prev_rise[b, i], prev_fall[b, i], prev_count[b, i], has_prev[b] != 0,
-                    anc_rise[i], anc_fall[i], h[i] - prev_th[b, i], dt, p, match,
+                    anc_rise[i], anc_fall[i], h[i] - prev_th[b, i], dt, p, match, trig,
                 )
                 if delay_steps > 0:
                     d_att = ring[b, pos, i, 0]
@@ -141,3 +140,4 @@ def step_batch(px, py, th, p, dt, n_steps, step0, delay_steps, speed, radius,
 
 
 KERNELS = ("sample_metrics", "step_batch")
+INLINE = ("sample_metrics",)

@@ -39,7 +39,9 @@ def test_attraction_term_matches_quadrature_of_the_integrand() -> None:
         R = 1 / math.sin((f - r) / 2)
         A = -5.0 if R < 3.0 else 1.0
         expected += quad(lambda phi: R**2 * A * (1 + np.cos(phi)) * np.sin(phi), r, f)
-    assert K.attraction(rise, fall, 3, kp) == pytest.approx(expected, abs=1e-9)
+    trig = np.zeros((3, 5))
+    K.object_trig(rise, fall, 3, trig)
+    assert K.attraction(rise, fall, 3, trig, kp) == pytest.approx(expected, abs=1e-9)
 
 
 def test_alignment_term_matches_quadrature_of_the_integrand() -> None:
@@ -55,7 +57,10 @@ def test_alignment_term_matches_quadrature_of_the_integrand() -> None:
         D = -(math.log(R1) - math.log(R0)) / dt
         expected += R1 * quad(lambda phi: (-D * np.sin(phi) + O * np.cos(phi)) * (1 + np.cos(phi)), r1, f1)
     match = np.zeros(2, dtype=np.int64)
-    w, n = K.alignment(now[:, 0].copy(), now[:, 1].copy(), 2, prev[:, 0].copy(), prev[:, 1].copy(), 2, 0.0, dt, kp, match)
+    trig = np.zeros((2, 5))
+    K.object_trig(now[:, 0].copy(), now[:, 1].copy(), 2, trig)
+    w, n = K.alignment(now[:, 0].copy(), now[:, 1].copy(), 2, trig, prev[:, 0].copy(), prev[:, 1].copy(), 2,
+                       0.0, dt, kp, match)
     assert n == 2
     assert w == pytest.approx(expected, abs=1e-9)
 

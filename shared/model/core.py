@@ -75,11 +75,12 @@ def perceive(now: Panorama, previous: Panorama | None, params: ModelParams, dt_t
     prev = previous.edges if previous is not None else np.zeros((0, 2))
     anchor = now.anchor if now.anchor is not None else np.zeros(2)
     match = np.zeros(max(edges.shape[0], 1), dtype=np.int64)
+    trig = np.zeros((max(edges.shape[0], 1), 5))
     w_att, w_par, w_anc, n_matched = k.perceive(
         np.ascontiguousarray(edges[:, 0]), np.ascontiguousarray(edges[:, 1]), edges.shape[0],
         np.ascontiguousarray(prev[:, 0]), np.ascontiguousarray(prev[:, 1]), prev.shape[0],
         previous is not None, float(anchor[0]), float(anchor[1]),
-        float(heading_change_rad), float(dt_tu) if previous is not None else 0.0, kp, match,
+        float(heading_change_rad), float(dt_tu) if previous is not None else 0.0, kp, match, trig,
     )
     return Terms(float(w_att), float(w_par), float(w_anc), int(edges.shape[0]), int(n_matched))
 

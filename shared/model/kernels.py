@@ -25,6 +25,7 @@ import numpy as np
 PI = math.pi
 TWO_PI = 2.0 * math.pi
 HALF_PI = 0.5 * math.pi
+NAN = math.nan
 
 # Every field is a float so the tuple is homogeneous for numba; switches are 0.0 or 1.0 and
 # ``average`` is 0 (mean over objects), 1 (plain sum) or 2 (field average, sum / 2 pi).
@@ -45,7 +46,14 @@ AVERAGE_CODES = {"mean": 0.0, "sum": 1.0, "field": 2.0}
 
 def wrap_angle(x):
     """``x`` wrapped into ``[-pi, pi)``."""
-    return x - TWO_PI * math.floor((x + PI) / TWO_PI)
+    # Branches first: nearly every call is within a turn of the range, and floor is slow.
+    if x >= PI:
+        y = x - TWO_PI if x < 3.0 * PI else x - TWO_PI * math.floor((x + PI) / TWO_PI)
+    elif x < -PI:
+        y = x + TWO_PI if x >= -3.0 * PI else x - TWO_PI * math.floor((x + PI) / TWO_PI)
+    else:
+        return x
+    return -PI if y >= PI else y
 
 
 def disc_interval(dx, dy, heading, radius):
@@ -130,46 +138,51 @@ def merge_circular(start, end, m, out_rise, out_fall):
     return k
 
 
-def panoramas(px, py, heading, radius, rise, fall, count, start_buf, end_buf):
-    """Binary panoramas of all ``N`` observers among ``N`` discs of ``radius``.
+def panoramas(px, py, heading, n_obs, radius, rise, fall, count):
+    """Binary panoramas of the first ``n_obs`` of ``M`` discs of ``radius``, among all ``M``.
 
-    ``px, py, heading``: ``(N,)``; writes ``rise, fall``: ``(N, K)`` with ``K >= N - 1`` and
-    ``count``: ``(N,)`` objects per observer. ``start_buf, end_buf``: ``(N,)`` scratch.
+    ``px, py``: ``(M,)`` disc centres, observers first (any further discs are seen but do not
+    observe: the virtual agents of mixed reality); ``heading``: ``(>= n_obs,)``. Writes
+    ``rise, fall``: ``(n_obs, K)`` with ``K >= M - 1`` and ``count``: ``(n_obs,)`` objects per
+    observer. Each pair's distance and bearing is computed once for both ends.
     """
-    n = px.shape[0]
-    for i in range(n):
-        m = 0
-        for j in range(n):
-            if j == i:
-                continue
-            s, alpha = disc_interval(px[j] - px[i], py[j] - py[i], heading[i], radius)
-            start_buf[m] = s
-            end_buf[m] = s + 2.0 * alpha
-            m += 1
-        count[i] = merge_circular(start_buf, end_buf, m, rise[i], fall[i])
-
-
-def panorama_with_extra(px, py, heading, radius, i, ex, ey, n_extra, rise, fall, start_buf, end_buf):
-    """Panorama of observer ``i`` among the other ``N - 1`` discs plus ``n_extra`` more discs.
-
-    The extra discs (``ex, ey``: virtual agents of mixed reality) are seen like any other
-    neighbour. ``rise, fall``: ``(K,)`` outputs; returns the object count.
-    """
-    n = px.shape[0]
-    m = 0
-    for j in range(n):
-        if j == i:
-            continue
-        s, alpha = disc_interval(px[j] - px[i], py[j] - py[i], heading[i], radius)
-        start_buf[m] = s
-        end_buf[m] = s + 2.0 * alpha
-        m += 1
-    for j in range(n_extra):
-        s, alpha = disc_interval(ex[j] - px[i], ey[j] - py[i], heading[i], radius)
-        start_buf[m] = s
-        end_buf[m] = s + 2.0 * alpha
-        m += 1
-    return merge_circular(start_buf, end_buf, m, rise, fall)
+    m = px.shape[0]
+    for i in range(n_obs):
+        count[i] = 0
+    for i in range(n_obs):
+        for j in range(i + 1, m):
+            dx = px[j] - px[i]
+            dy = py[j] - py[i]
+            d2 = dx * dx + dy * dy
+            if d2 > radius * radius:
+                alpha = math.asin(radius / math.sqrt(d2))
+                bearing = math.atan2(dy, dx)
+            elif d2 > 0.0:
+                alpha = HALF_PI
+                bearing = math.atan2(dy, dx)
+            else:
+                alpha = HALF_PI
+                bearing = NAN
+            c = count[i]
+            if bearing != bearing:
+                start = -alpha  # coincident centres: straight ahead, by convention
+            else:
+                start = wrap_angle(bearing - heading[i] - alpha)
+            rise[i, c] = start
+            fall[i, c] = start + 2.0 * alpha
+            count[i] = c + 1
+            if j < n_obs:
+                c = count[j]
+                if bearing != bearing:
+                    start = -alpha
+                else:
+                    start = wrap_angle(bearing + PI - heading[j] - alpha)
+                rise[j, c] = start
+                fall[j, c] = start + 2.0 * alpha
+                count[j] = c + 1
+    for i in range(n_obs):
+        # In place: the merge writes object k only after reading interval q >= k.
+        count[i] = merge_circular(rise[i], fall[i], count[i], rise[i], fall[i])
 
 
 def anchor_interval(x, y, heading, ax, ay, anchor_radius):
@@ -185,24 +198,47 @@ def distance_over_radius(width, wide_formula):
     ``wide_formula == 0`` an object wider than ``pi`` is taken at contact distance (``R = a``).
     A full panorama is at contact distance in both readings.
     """
-    half = 0.5 * width
-    if half >= HALF_PI and (wide_formula == 0.0 or width >= TWO_PI):
+    return distance_from_half_sine(width, math.sin(0.5 * width), wide_formula)
+
+
+def distance_from_half_sine(width, sin_half, wide_formula):
+    """:func:`distance_over_radius` given ``sin(width / 2)`` already computed."""
+    if width >= PI and (wide_formula == 0.0 or width >= TWO_PI):
         return 1.0
-    return 1.0 / math.sin(half)
+    return 1.0 / sin_half
+
+
+def int_sin_b_trig(c_lo, s_lo, c_hi, s_hi, eps):
+    """Integral of ``(1 + eps cos phi) sin phi`` over ``[lo, hi]`` from the edges' cos and sin."""
+    return (c_lo - c_hi) + 0.5 * eps * (s_hi * s_hi - s_lo * s_lo)
+
+
+def int_cos_b_trig(lo, hi, c_lo, s_lo, c_hi, s_hi, eps):
+    """Integral of ``(1 + eps cos phi) cos phi`` over ``[lo, hi]`` from the edges' cos and sin."""
+    return (s_hi - s_lo) + eps * (0.5 * (hi - lo) + 0.5 * (s_hi * c_hi - s_lo * c_lo))
 
 
 def int_sin_b(lo, hi, eps):
     """Integral of ``(1 + eps cos phi) sin phi`` over ``[lo, hi]``."""
-    s_hi = math.sin(hi)
-    s_lo = math.sin(lo)
-    return (math.cos(lo) - math.cos(hi)) + 0.5 * eps * (s_hi * s_hi - s_lo * s_lo)
+    return int_sin_b_trig(math.cos(lo), math.sin(lo), math.cos(hi), math.sin(hi), eps)
 
 
 def int_cos_b(lo, hi, eps):
     """Integral of ``(1 + eps cos phi) cos phi`` over ``[lo, hi]``."""
-    return (math.sin(hi) - math.sin(lo)) + eps * (
-        0.5 * (hi - lo) + 0.25 * (math.sin(2.0 * hi) - math.sin(2.0 * lo))
-    )
+    return int_cos_b_trig(lo, hi, math.cos(lo), math.sin(lo), math.cos(hi), math.sin(hi), eps)
+
+
+def object_trig(rise, fall, k, trig):
+    """Per object ``q < k``: ``trig[q] = (cos rise, sin rise, cos fall, sin fall, sin(width/2))``.
+
+    Computed once per panorama so every term reuses them (``trig``: ``(>= k, 5)``).
+    """
+    for q in range(k):
+        trig[q, 0] = math.cos(rise[q])
+        trig[q, 1] = math.sin(rise[q])
+        trig[q, 2] = math.cos(fall[q])
+        trig[q, 3] = math.sin(fall[q])
+        trig[q, 4] = math.sin(0.5 * (fall[q] - rise[q]))
 
 
 def power(x, p):
@@ -225,16 +261,15 @@ def normalise(total, n, average):
     return total
 
 
-def attraction(rise, fall, k, p):
+def attraction(rise, fall, k, trig, p):
     """Attraction with avoidance ``< sum_k R^p A(R) int b sin >`` over ``k`` objects."""
     total = 0.0
     for q in range(k):
-        width = fall[q] - rise[q]
-        r = distance_over_radius(width, p.wide_formula)
+        r = distance_from_half_sine(fall[q] - rise[q], trig[q, 4], p.wide_formula)
         factor = 1.0
         if p.avoid != 0.0 and r < p.avoid_distance:
             factor = p.avoid_strength
-        total += power(r, p.p_att) * factor * int_sin_b(rise[q], fall[q], p.eps)
+        total += power(r, p.p_att) * factor * int_sin_b_trig(trig[q, 0], trig[q, 1], trig[q, 2], trig[q, 3], p.eps)
     return p.c_att * normalise(total, k, p.average)
 
 
@@ -255,6 +290,9 @@ def match_objects(rise, fall, k, prev_rise, prev_fall, k_prev, dt, p, match):
     if p.gated == 0.0:
         if k != k_prev:
             return 0
+        if k == 1:
+            match[0] = 0
+            return 1
         best_shift = 0
         best_cost = 0.0
         for shift in range(k):
@@ -266,6 +304,8 @@ def match_objects(rise, fall, k, prev_rise, prev_fall, k_prev, dt, p, match):
                 dc = wrap_angle(0.5 * (rise[q] + fall[q]) - 0.5 * (prev_rise[r] + prev_fall[r]))
                 dw = (fall[q] - rise[q]) - (prev_fall[r] - prev_rise[r])
                 cost += dc * dc + dw * dw
+                if shift > 0 and cost >= best_cost:
+                    break  # the terms are non-negative: this shift cannot win any more
             if shift == 0 or cost < best_cost:
                 best_cost = cost
                 best_shift = shift
@@ -309,7 +349,7 @@ def edge_displacement(r1, f1, r0, f0):
     return a if a > b else b
 
 
-def alignment(rise, fall, k, prev_rise, prev_fall, k_prev, dheading, dt, p, match):
+def alignment(rise, fall, k, trig, prev_rise, prev_fall, k_prev, dheading, dt, p, match):
     """Alignment from optic flow, ``< sum_k R^p int (-D sin phi + O cos phi) b >`` over matched k.
 
     Per matched object: azimuthal flow ``O`` = rate of change of its centre bearing (plus
@@ -319,6 +359,7 @@ def alignment(rise, fall, k, prev_rise, prev_fall, k_prev, dheading, dt, p, matc
     n_matched = match_objects(rise, fall, k, prev_rise, prev_fall, k_prev, dt, p, match)
     if n_matched == 0:
         return 0.0, 0
+    own = wrap_angle(dheading) / dt if p.compensated != 0.0 else 0.0
     total = 0.0
     for q in range(k):
         r = match[q]
@@ -326,18 +367,20 @@ def alignment(rise, fall, k, prev_rise, prev_fall, k_prev, dheading, dt, p, matc
             continue
         width = fall[q] - rise[q]
         width_prev = prev_fall[r] - prev_rise[r]
-        dist = distance_over_radius(width, p.wide_formula)
+        dist = distance_from_half_sine(width, trig[q, 4], p.wide_formula)
         dist_prev = distance_over_radius(width_prev, p.wide_formula)
-        flow = wrap_angle(0.5 * (rise[q] + fall[q]) - 0.5 * (prev_rise[r] + prev_fall[r])) / dt
-        if p.compensated != 0.0:
-            flow += wrap_angle(dheading) / dt
-        div = -(math.log(dist) - math.log(dist_prev)) / dt
+        flow = wrap_angle(0.5 * (rise[q] + fall[q]) - 0.5 * (prev_rise[r] + prev_fall[r])) / dt + own
+        div = math.log(dist_prev / dist) / dt
+        c_lo = trig[q, 0]
+        s_lo = trig[q, 1]
+        c_hi = trig[q, 2]
+        s_hi = trig[q, 3]
         if p.align_edges != 0.0:
-            value = 0.0
-            for phi in (rise[q], fall[q]):
-                value += (-div * math.sin(phi) + flow * math.cos(phi)) * (1.0 + p.eps * math.cos(phi))
+            value = ((-div * s_lo + flow * c_lo) * (1.0 + p.eps * c_lo)
+                     + (-div * s_hi + flow * c_hi) * (1.0 + p.eps * c_hi))
         else:
-            value = -div * int_sin_b(rise[q], fall[q], p.eps) + flow * int_cos_b(rise[q], fall[q], p.eps)
+            value = (-div * int_sin_b_trig(c_lo, s_lo, c_hi, s_hi, p.eps)
+                     + flow * int_cos_b_trig(rise[q], fall[q], c_lo, s_lo, c_hi, s_hi, p.eps))
         total += power(dist, p.p_par) * value
     return p.c_par * normalise(total, n_matched, p.average), n_matched
 
@@ -350,19 +393,20 @@ def anchor_term(rise, fall, p):
 
 
 def perceive(rise, fall, k, prev_rise, prev_fall, k_prev, has_prev, anchor_rise, anchor_fall,
-             dheading, dt, p, match):
+             dheading, dt, p, match, trig):
     """The three model terms for one observer: ``(w_att, w_par, w_anc, n_matched)``.
 
     ``rise, fall``: this panorama's ``k`` objects; ``prev_*``: the previous panorama's
     (ignored unless ``has_prev``); ``dheading``: the observer's own heading change between
-    the two panoramas; ``dt``: the time between them (time units). ``match``: ``(>= k,)`` int
-    scratch. Terms switched off by the parameters are 0.
+    the two panoramas; ``dt``: the time between them (time units). Scratch: ``match``:
+    ``(>= k,)`` int; ``trig``: ``(>= k, 5)`` float. Terms switched off by ``p`` are 0.
     """
-    w_att = attraction(rise, fall, k, p)
+    object_trig(rise, fall, k, trig)
+    w_att = attraction(rise, fall, k, trig, p)
     w_par = 0.0
     n_matched = 0
     if has_prev and dt > 0.0:
-        w_par, n_matched = alignment(rise, fall, k, prev_rise, prev_fall, k_prev, dheading, dt, p, match)
+        w_par, n_matched = alignment(rise, fall, k, trig, prev_rise, prev_fall, k_prev, dheading, dt, p, match)
     w_anc = 0.0
     if p.anchor != 0.0:
         w_anc = anchor_term(anchor_rise, anchor_fall, p)
@@ -374,15 +418,12 @@ def heading_rate(w_att, w_par, w_anc, p):
     return p.k_att * w_att + p.k_par * w_par + p.k_anc * w_anc
 
 
-# Compiled together, in this order, by shared.compile (callees before callers).
+# Compiled together, in this order, by shared.compile (callees before callers); every kernel
+# but the array-level entry points is inlined into its compiled callers.
 KERNELS = (
     "wrap_angle", "disc_interval", "sort_intervals", "merge_circular", "panoramas",
-    "panorama_with_extra", "anchor_interval", "distance_over_radius", "int_sin_b", "int_cos_b",
-    "power", "normalise", "attraction", "edge_displacement", "match_objects", "alignment",
-    "anchor_term", "perceive", "heading_rate",
+    "anchor_interval", "distance_from_half_sine", "distance_over_radius", "int_sin_b_trig",
+    "int_cos_b_trig", "int_sin_b", "int_cos_b", "object_trig", "power", "normalise", "attraction",
+    "edge_displacement", "match_objects", "alignment", "anchor_term", "perceive", "heading_rate",
 )
-
-
-def empty_objects(n_max):
-    """Preallocated ``(rise, fall)`` arrays for up to ``n_max`` objects."""
-    return np.zeros(n_max), np.zeros(n_max)
+INLINE = KERNELS
