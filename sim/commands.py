@@ -80,6 +80,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", type=Path, required=True, help="run folder to write")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.set_defaults(handler=_run)
+    register_sweep(ssub)
+
+    b = ssub.add_parser("bench", help="simulator throughput (agent-steps/s) and the paper preset's projected time")
+    b.add_argument("--quick", action="store_true", help="shorter runs (a smoke test, noisier figures)")
+    b.add_argument("--json", action="store_true", help="print the figures as JSON")
+    b.set_defaults(handler=_bench)
 
 
 def _run(args: argparse.Namespace) -> int:
@@ -112,4 +118,129 @@ def _run(args: argparse.Namespace) -> int:
     else:
         print(f"{summary['phase']}: P={summary['P']:.3f} M={summary['M']:.3f} O={summary['O']:.3f} "
               f"collisions={summary['collisions']:.1%}  -> {args.out}")
+    return 0
+
+
+PRESETS = {
+    "quick": dict(k_att="0:0.3:11", k_par="0:0.3:11", repeats=3, time=2000.0, window=500.0),
+    "paper": dict(k_att="0:0.3:31", k_par="0:0.3:31", repeats=10, time=5000.0, window=1000.0),
+}
+SWEEP_DEFAULTS = dict(k_att="0:0.3:16", k_par="0:0.3:16", repeats=10, time=5000.0, window=1000.0)
+
+
+def register_sweep(ssub: argparse._SubParsersAction) -> None:
+    p = ssub.add_parser("sweep", help="phase diagram over the (k_att, k_par) plane, resumable")
+    p.add_argument("--k-att", default=None, help="LO:HI:N (default 0:0.3:16)")
+    p.add_argument("--k-par", default=None, help="LO:HI:N (default 0:0.3:16)")
+    p.add_argument("--repeats", type=int, default=None, help="runs per point (default 10)")
+    p.add_argument("--time", type=_finite, default=None, help="duration in a/U (default 5000)")
+    p.add_argument("--window", type=_finite, default=None, help="averaging window at the end (default 1000)")
+    p.add_argument("--dt", type=_finite, default=0.1, help="time step in a/U (default 0.1)")
+    p.add_argument("--robots", type=int, default=10, help="agents per run (default 10)")
+    p.add_argument("--seed", type=int, default=0, help="experiment seed (repeat r uses (seed, r))")
+    p.add_argument("--preset", choices=sorted(PRESETS), default=None,
+                   help="quick: 11x11, 3 repeats, T=2000; paper: 31x31, 10 repeats, T=5000, last 1000")
+    p.add_argument("--workers", type=int, default=None, help="local processes (default: all cores)")
+    p.add_argument("--scheduler", default=None, metavar="tcp://HOST:PORT", help="run on a Dask cluster")
+    add_model_arguments(p)
+    variant = p._option_string_actions["--variant"]
+    variant.choices = (*variant.choices, "all")
+    variant.help = "which of the paper's panels, or all four (default: supplemented)"
+    p.add_argument("--out", type=Path, required=True, help="sweep folder (reused to resume)")
+    p.add_argument("--json", action="store_true", help="print a summary as JSON")
+    p.set_defaults(handler=_sweep)
+
+
+def sweep_specs(args: argparse.Namespace) -> list[tuple[str, "SweepSpec"]]:
+    """The sweep(s) the arguments ask for: one per variant."""
+    from shared.errors import ConfigError
+    from shared.model.params import VARIANTS
+    from sim.config import SimConfig
+    from sim.sweep import SweepSpec, parse_axis
+
+    chosen = dict(SWEEP_DEFAULTS)
+    if args.preset:
+        chosen.update(PRESETS[args.preset])
+    for key in chosen:
+        value = getattr(args, key)
+        if value is not None:
+            chosen[key] = value
+    if chosen["time"] <= 0:
+        raise InputError(f"--time {chosen['time']:g}: must be > 0")
+    if not 0 < chosen["window"] <= chosen["time"]:
+        raise InputError(f"--window {chosen['window']:g}: must be > 0 and at most --time {chosen['time']:g}")
+    if chosen["repeats"] < 1:
+        raise InputError(f"--repeats {chosen['repeats']}: must be >= 1")
+    if args.robots < 1:
+        raise InputError(f"--robots {args.robots}: must be >= 1")
+    if args.dt <= 0:
+        raise InputError(f"--dt {args.dt:g}: must be > 0")
+    k_att = parse_axis("--k-att", chosen["k_att"])
+    k_par = parse_axis("--k-par", chosen["k_par"])
+    sample = max(args.dt, round(1.0 / args.dt) * args.dt) if args.dt < 1 else args.dt
+    variants = VARIANTS if args.variant == "all" else (args.variant,)
+    specs = []
+    for variant in variants:
+        sub = argparse.Namespace(**{**vars(args), "variant": variant})
+        params = build_params(sub)
+        try:
+            cfg = SimConfig(n_agents=args.robots, dt_tu=args.dt, duration_tu=chosen["time"],
+                            window_tu=chosen["window"], sample_every_tu=sample)
+            params.delay_steps(args.dt)
+        except ConfigError as exc:
+            raise InputError(str(exc).replace("duration_tu", "--time").replace("window_tu", "--window")
+                             .replace("dt_tu", "--dt").replace("delay_tu", "--tau")) from None
+        labels = {"variant": variant, "interpretation": args.interpretation, "overrides": list(args.overrides)}
+        specs.append((variant, SweepSpec(k_att, k_par, chosen["repeats"], args.seed, params, cfg, labels)))
+    return specs
+
+
+def _sweep(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    from sim.report import write_sweep_outputs, write_variants_figure
+    from sim.sweep import run_sweep
+
+    specs = sweep_specs(args)
+    total_steps = sum(s.agent_steps for _, s in specs)
+    print(f"{len(specs)} sweep(s), {sum(len(s.points()) for _, s in specs)} points, {total_steps:.3g} agent-steps",
+          file=sys.stderr)
+    results = []
+    for variant, spec in specs:
+        out = args.out / variant if len(specs) > 1 else args.out
+        with tqdm(total=len(spec.points()), unit="point", desc=variant, dynamic_ncols=True) as bar:
+            def progress(done: int, total: int) -> None:
+                bar.n = done
+                bar.refresh()
+
+            arrays = run_sweep(spec, out, workers=args.workers, scheduler=args.scheduler, progress=progress)
+        summary = write_sweep_outputs(out, spec, arrays, workers=args.workers)
+        results.append((variant, spec, arrays, summary))
+    if len(results) > 1:
+        write_variants_figure(args.out / "phase_diagrams.png", [(v, a) for v, _, a, _ in results])
+    report = {v: s for v, _, _, s in results}
+    if args.json:
+        print(json.dumps(report if len(report) > 1 else next(iter(report.values()))))
+    else:
+        for variant, summary in report.items():
+            refs = ", ".join(f"{k}: {v['phase']} ({v['agreement']}/{v['runs']})"
+                             for k, v in summary["reference_points"].items())
+            print(f"{variant}: {refs}  -> {summary['folder']}")
+    return 0
+
+
+def _bench(args: argparse.Namespace) -> int:
+    from sim.bench import run_bench
+
+    figures = run_bench(quick=args.quick)
+    if args.json:
+        print(json.dumps(figures))
+        return 0
+    print("agent-steps/s   vectorised   one-run loop   ratio")
+    for n, rate in figures["agent_steps_per_s"].items():
+        loop = figures["loop_agent_steps_per_s"][n]
+        print(f"N = {n:>4}      {rate:11.3g}   {loop:12.3g}   {rate / loop:6.0f}x")
+    print(f"N = 10 on all {figures['cores']} cores: {figures['agent_steps_per_s_all_cores']['10']:.3g} agent-steps/s")
+    print(f"--preset paper ({figures['paper_preset_agent_steps']:.2g} agent-steps): projected "
+          f"{figures['paper_preset_projected_s'] / 60:.0f} min; peak RSS {figures['peak_rss_mb']:.0f} MB")
     return 0

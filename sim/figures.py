@@ -53,3 +53,97 @@ def trajectory_figure(path: Path, t: np.ndarray, positions: np.ndarray, headings
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+def phase_colours(P: np.ndarray, M: np.ndarray, O: np.ndarray, o_scale: float = 0.5) -> np.ndarray:
+    """RGB image from the order metrics: red = P (schooling), blue = M (milling), green = O / o_scale."""
+    return np.clip(np.stack([P, np.clip(O / o_scale, 0, 1), M], axis=-1), 0, 1)
+
+
+def draw_phase_diagram(ax, k_att: np.ndarray, k_par: np.ndarray, P: np.ndarray, M: np.ndarray,
+                       O: np.ndarray, title: str, o_level: float = 0.3) -> None:
+    """One panel in the paper's style: colour from (P, M, O); P = 0.5 dotted, M = 0.5 dashed,
+    O = ``o_level`` solid. Grids are ``(n_att, n_par)``; k_att on x, k_par on y."""
+    img = phase_colours(P, M, O).transpose(1, 0, 2)
+    dx = (k_att[1] - k_att[0]) / 2 if len(k_att) > 1 else 0.005
+    dy = (k_par[1] - k_par[0]) / 2 if len(k_par) > 1 else 0.005
+    ax.imshow(img, origin="lower", extent=(k_att[0] - dx, k_att[-1] + dx, k_par[0] - dy, k_par[-1] + dy),
+              aspect="auto", interpolation="nearest")
+    if len(k_att) > 1 and len(k_par) > 1:
+        X, Y = np.meshgrid(k_att, k_par, indexing="ij")
+        for field, level, style in ((P, 0.5, ":"), (M, 0.5, "--"), (O, o_level, "-")):
+            if field.min() < level < field.max():
+                ax.contour(X, Y, field, levels=[level], colors="white", linestyles=style, linewidths=1.2)
+    ax.set_xlabel("k_att")
+    ax.set_ylabel("k_par")
+    ax.set_title(title, fontsize=10)
+
+
+def sweep_figure(path: Path, panels: list[tuple[str, dict]], o_level: float = 0.3,
+                 markers: list[tuple[str, tuple[float, float]]] | None = None) -> None:
+    """Phase diagrams side by side; each panel is ``(title, results arrays)`` of a sweep."""
+    plt = _pyplot()
+    fig, axes = plt.subplots(1, len(panels), figsize=(4.2 * len(panels) + 0.6, 4.3), squeeze=False)
+    for ax, (title, arrays) in zip(axes[0], panels):
+        P, M, O = (arrays[k].mean(axis=-1) for k in ("P", "M", "O"))
+        draw_phase_diagram(ax, arrays["k_att"], arrays["k_par"], P, M, O, title, o_level)
+        for label, (x, y) in markers or []:
+            ax.plot(x, y, marker="o", mfc="none", mec="yellow", ms=8)
+            ax.annotate(label, (x, y), color="yellow", fontsize=7, xytext=(4, 4), textcoords="offset points")
+    fig.text(0.01, 0.01, f"colour: red = P, blue = M, green = O/0.5;  P = 0.5 dotted, M = 0.5 dashed, "
+             f"O = {o_level:g} solid", fontsize=8)
+    fig.tight_layout(rect=(0, 0.04, 1, 1))
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def collision_figure(path: Path, arrays: dict, title: str) -> None:
+    """Per point: mean share of time with a collision, and agents involved when colliding."""
+    plt = _pyplot()
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4.2))
+    k_att, k_par = arrays["k_att"], arrays["k_par"]
+    dx = (k_att[1] - k_att[0]) / 2 if len(k_att) > 1 else 0.005
+    dy = (k_par[1] - k_par[0]) / 2 if len(k_par) > 1 else 0.005
+    extent = (k_att[0] - dx, k_att[-1] + dx, k_par[0] - dy, k_par[-1] + dy)
+    for ax, name, label in ((axes[0], "collision_fraction", "share of time with a collision"),
+                            (axes[1], "collision_agents", "agents involved (when colliding)")):
+        im = ax.imshow(arrays[name].mean(axis=-1).T, origin="lower", extent=extent, aspect="auto",
+                       interpolation="nearest", cmap="magma")
+        fig.colorbar(im, ax=ax, label=label)
+        ax.set_xlabel("k_att")
+        ax.set_ylabel("k_par")
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def reference_series_figure(path: Path, series: list[tuple[str, np.ndarray, np.ndarray, np.ndarray, np.ndarray,
+                                                             np.ndarray, np.ndarray]], title: str) -> None:
+    """Rows of (trajectory tail, P/M/O series) for named runs.
+
+    Each item: ``(label, t (T,), positions (T, N, 2), headings (T, N), P, M, O (T,))``.
+    """
+    plt = _pyplot()
+    fig, axes = plt.subplots(len(series), 2, figsize=(12, 3.6 * len(series)), squeeze=False,
+                             gridspec_kw={"width_ratios": [1, 2.6]})
+    for row, (label, t, pos, heads, P, M, O) in zip(axes, series):
+        ax, axs = row
+        tail = t >= t[-1] - 100
+        for i in range(pos.shape[1]):
+            ax.plot(pos[tail, i, 0], pos[tail, i, 1], lw=0.7)
+            ax.plot(pos[-1, i, 0], pos[-1, i, 1], "o", ms=4, color="k")
+        ax.plot(0, 0, "rx")
+        ax.set_aspect("equal")
+        ax.set_title(label, fontsize=9)
+        axs.plot(t, P, lw=0.7, label="P")
+        axs.plot(t, M, lw=0.7, label="M")
+        axs.plot(t, O, lw=0.7, label="O")
+        axs.axhline(0.5, color="k", lw=0.5, ls=":")
+        axs.set_ylim(0, 1)
+        axs.legend(loc="upper right", fontsize=8)
+    axes[-1][1].set_xlabel("time (a/U)")
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)

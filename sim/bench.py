@@ -1,0 +1,101 @@
+"""``flock sim bench``: throughput of the vectorised simulator against the one-run loop.
+
+Measured in one run, so the ratios hold on a noisy machine: agent-steps per second for
+N = 10, 40, 200 with the full model (occlusion, optic flow, anchor, delay), for the
+vectorised simulator in one process and in one process per core, and for the one-run loop
+over the model core's public API; peak memory; the projected wall time of ``--preset paper``.
+"""
+
+from __future__ import annotations
+
+import os
+import resource
+import time
+from concurrent.futures import ProcessPoolExecutor
+from typing import Any
+
+import numpy as np
+
+from shared.model.params import interpretation, with_variant
+from sim.config import InitialConditions, SimConfig
+
+PAPER_AGENT_STEPS = 31 * 31 * 10 * 50000 * 10  # 4.8e9 at dt = 0.1
+
+
+def _params():
+    return with_variant(interpretation(), "supplemented")
+
+
+def _config(n: int, duration: float) -> SimConfig:
+    # Same density as the default start for every N.
+    return SimConfig(n_agents=n, duration_tu=duration, window_tu=duration,
+                     init=InitialConditions(disc_radius_a=6.0 * np.sqrt(n / 10)))
+
+
+def vectorised_rate(n: int, runs: int, duration: float, seed: int = 0) -> float:
+    """Agent-steps per second of :func:`sim.batch.simulate` (compile time excluded)."""
+    from sim.batch import simulate
+
+    params = _params()
+    simulate(params, _config(n, 1.0), seed, [0])  # compile or load the cache first
+    cfg = _config(n, duration)
+    start = time.perf_counter()
+    simulate(params, cfg, seed, range(runs))
+    return runs * n * cfg.steps / (time.perf_counter() - start)
+
+
+def loop_rate(n: int, duration: float, seed: int = 0) -> float:
+    """Agent-steps per second of :func:`sim.reference.run_reference` in plain Python."""
+    from sim.batch import run_rng
+    from sim.reference import run_reference
+
+    cfg = _config(n, duration)
+    rng = run_rng(seed, 0)
+    pos, th = cfg.init.sample(n, rng)
+    noise = rng.standard_normal((cfg.steps, n))
+    start = time.perf_counter()
+    run_reference(pos, th, _params(), cfg.dt_tu, cfg.steps, noise, sample_every=cfg.sample_every)
+    return n * cfg.steps / (time.perf_counter() - start)
+
+
+def _worker_rate(args: tuple[int, int, float, int]) -> float:
+    return vectorised_rate(*args)
+
+
+def parallel_rate(n: int, runs: int, duration: float, workers: int) -> float:
+    """Summed agent-steps per second of ``workers`` processes running at once."""
+    import multiprocessing
+
+    ctx = multiprocessing.get_context("spawn")
+    with ProcessPoolExecutor(workers, mp_context=ctx) as pool:
+        rates = list(pool.map(_worker_rate, [(n, runs, duration, s) for s in range(workers)]))
+    return float(sum(rates))
+
+
+def peak_rss_mb() -> float:
+    own = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    children = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
+    return max(own, children) / 1024.0
+
+
+def run_bench(quick: bool = False) -> dict[str, Any]:
+    workers = os.cpu_count() or 1
+    sizes = {10: (10, 100.0, 20.0), 40: (4, 50.0, 4.0), 200: (2, 10.0, 0.5)}
+    if quick:
+        sizes = {10: (4, 20.0, 5.0), 40: (2, 10.0, 1.0), 200: (1, 2.0, 0.2)}
+    vec, loop = {}, {}
+    for n, (runs, duration, loop_duration) in sizes.items():
+        vec[str(n)] = vectorised_rate(n, runs, duration)
+        loop[str(n)] = loop_rate(n, loop_duration)
+    runs10, duration10, _ = sizes[10]
+    all_cores = parallel_rate(10, runs10, duration10, workers) if workers > 1 else vec["10"]
+    return {
+        "agent_steps_per_s": vec,
+        "loop_agent_steps_per_s": loop,
+        "speedup_over_loop": {k: vec[k] / loop[k] for k in vec},
+        "agent_steps_per_s_all_cores": {"10": all_cores},
+        "cores": workers,
+        "paper_preset_agent_steps": PAPER_AGENT_STEPS,
+        "paper_preset_projected_s": PAPER_AGENT_STEPS / all_cores,
+        "peak_rss_mb": peak_rss_mb(),
+    }
