@@ -82,6 +82,23 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(handler=_run)
     register_sweep(ssub)
 
+    st = ssub.add_parser("study", help="all four panels of one reading, scored against the paper's claims")
+    st.add_argument("--k-att", default="0.02:0.3:8", help="LO:HI:N (default 0.02:0.3:8)")
+    st.add_argument("--k-par", default="0.02:0.3:8", help="LO:HI:N (default 0.02:0.3:8)")
+    st.add_argument("--repeats", type=int, default=3, help="runs per grid point (default 3)")
+    st.add_argument("--time", type=_finite, default=2000.0, help="duration of grid runs (default 2000)")
+    st.add_argument("--window", type=_finite, default=1000.0, help="averaging window (default 1000)")
+    st.add_argument("--ref-repeats", type=int, default=10, help="seeds at each reference point (default 10)")
+    st.add_argument("--ref-time", type=_finite, default=5000.0, help="duration at the reference points (default 5000)")
+    st.add_argument("--dt", type=_finite, default=0.1, help="time step (default 0.1)")
+    st.add_argument("--seed", type=int, default=0, help="experiment seed")
+    st.add_argument("--workers", type=int, default=None, help="local processes (default: all cores)")
+    st.add_argument("--scheduler", default=None, metavar="tcp://HOST:PORT", help="run on a Dask cluster")
+    add_model_arguments(st)
+    st.add_argument("--out", type=Path, required=True, help="study folder (reused to resume)")
+    st.add_argument("--json", action="store_true", help="print the claims as JSON")
+    st.set_defaults(handler=_study, robots=10, preset=None)
+
     b = ssub.add_parser("bench", help="simulator throughput (agent-steps/s) and the paper preset's projected time")
     b.add_argument("--quick", action="store_true", help="shorter runs (a smoke test, noisier figures)")
     b.add_argument("--json", action="store_true", help="print the figures as JSON")
@@ -243,4 +260,49 @@ def _bench(args: argparse.Namespace) -> int:
     print(f"N = 10 on all {figures['cores']} cores: {figures['agent_steps_per_s_all_cores']['10']:.3g} agent-steps/s")
     print(f"--preset paper ({figures['paper_preset_agent_steps']:.2g} agent-steps): projected "
           f"{figures['paper_preset_projected_s'] / 60:.0f} min; peak RSS {figures['peak_rss_mb']:.0f} MB")
+    return 0
+
+
+def _study(args: argparse.Namespace) -> int:
+    import numpy as np
+    from tqdm import tqdm
+
+    from sim.config import SimConfig
+    from sim.report import reference_runs
+    from sim.reproduction import claims_markdown, write_study
+    from sim.sweep import REFERENCE_POINTS, SweepSpec, run_sweep
+
+    if args.ref_repeats < 1:
+        raise InputError(f"--ref-repeats {args.ref_repeats}: must be >= 1")
+    if args.ref_time <= 0 or args.ref_time < args.window:
+        raise InputError(f"--ref-time {args.ref_time:g}: must be > 0 and at least --window {args.window:g}")
+    specs = sweep_specs(argparse.Namespace(**{**vars(args), "variant": "all"}))
+    panels = {}
+    for variant, spec in specs:
+        with tqdm(total=len(spec.points()), unit="point", desc=variant, dynamic_ncols=True) as bar:
+            def progress(done: int, total: int) -> None:
+                bar.n = done
+                bar.refresh()
+
+            panels[variant] = run_sweep(spec, args.out / variant, workers=args.workers, scheduler=args.scheduler,
+                                        progress=progress)
+    supp = dict(specs)["supplemented"]
+    ref_spec = SweepSpec(supp.k_att, supp.k_par, args.ref_repeats, args.seed, supp.params,
+                         SimConfig(n_agents=supp.sim.n_agents, dt_tu=supp.sim.dt_tu, duration_tu=args.ref_time,
+                                   window_tu=args.window, sample_every_tu=supp.sim.sample_every_tu),
+                         supp.labels)
+    refs = {}
+    for name in tqdm(REFERENCE_POINTS, desc="reference points", unit="point"):
+        runs, _ = reference_runs(ref_spec, name, record=False)
+        phases = [r["phase"] for r in runs]
+        refs[name] = {"counts": {p: phases.count(p) for p in set(phases)}, "runs": len(runs),
+                      "P": float(np.mean([r["P"] for r in runs])), "M": float(np.mean([r["M"] for r in runs])),
+                      "O": float(np.mean([r["O"] for r in runs])),
+                      "collisions": float(np.mean([r["collisions"] for r in runs]))}
+    label = f"{args.interpretation} {' '.join(args.overrides)}".strip()
+    report = write_study(args.out, label, panels, refs)
+    if args.json:
+        print(json.dumps(report))
+    else:
+        print(claims_markdown(report["claims"]))
     return 0
