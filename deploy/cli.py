@@ -18,6 +18,7 @@ from shared.errors import VisflockError
 COMMAND_MODULES = (
     "deploy.cli",
     "sim.commands",
+    "sim.world.commands",
     "administrator.commands",
     "pyrobot.commands",
     "deploy.commands",

@@ -1,0 +1,451 @@
+"""The administrator's side of the closed loop: publishing panoramas, supervising workers.
+
+- :class:`PanoramaPublisher`: the data plane's PUB; one frame per message, topic inside.
+- :class:`ControlServer`: the control plane's ROUTER: answers HELLO with CONFIG, sends
+  heartbeats and enable leases, collects frame acknowledgements and telemetry, notices a
+  silent worker (dead, hung or cut off) after ``liveness`` heartbeats, stops robots on request.
+- :class:`LoopHub`: both, plus the frame bookkeeping a loop needs: ``publish_frame`` and, for
+  the lockstep clock, ``wait_acks`` (re-publishing to the workers that have not answered, which
+  answer a repeated frame again without acting on it twice).
+
+Nothing here starts a thread: the caller's loop calls :meth:`ControlServer.service` (or the
+hub's methods, which do) often enough to keep heartbeats and leases on time; every wait takes
+a deadline. What to do about a lost worker is the caller's decision (:func:`kill_if_local`
+is the supervisor's usual answer on one host: a hung worker cannot stop its robot, killing it
+drops its robot link, and a BOLT whose link drops stops).
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket as pysocket
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from typing import Iterable, Sequence
+
+import numpy as np
+import zmq
+
+from shared.errors import DeadlineError, InputError, ProtocolError
+from shared.loop import LoopSettings
+from shared.panorama import Panorama
+from shared.wire import (Bye, Config, ConfigAck, Enable, FrameAck, Heartbeat, Hello, PanoramaMsg, SocketSettings,
+                         Stop, StopAck, Telemetry, decode_control, encode_control, encode_panorama, routing_id)
+
+NS = 1_000_000_000
+WORKER_KINDS = (Hello, ConfigAck, FrameAck, Heartbeat, Telemetry, StopAck, Bye)
+
+
+def apply_options(sock: zmq.Socket, pairs: list[tuple[str, int]]) -> None:
+    for name, value in pairs:
+        sock.setsockopt(getattr(zmq, name), value)
+
+
+class PanoramaPublisher:
+    """The data plane's PUB socket, bound to ``endpoint`` (``tcp://127.0.0.1:*`` picks a port:
+    read :attr:`endpoint`)."""
+
+    def __init__(self, ctx: zmq.Context, endpoint: str, sockets: SocketSettings) -> None:
+        self.sock = ctx.socket(zmq.PUB)
+        try:
+            apply_options(self.sock, sockets.options("pub"))
+            self.sock.bind(endpoint)
+        except BaseException:
+            self.sock.close(0)
+            raise
+        self.endpoint = self.sock.getsockopt_string(zmq.LAST_ENDPOINT)
+        self.sent = 0
+        self.dropped = 0
+
+    def send_frame(self, frame: bytes) -> bool:
+        try:
+            self.sock.send(frame, zmq.NOBLOCK)
+            self.sent += 1
+            return True
+        except zmq.Again:
+            self.dropped += 1
+            return False
+
+    def publish(self, msg: PanoramaMsg) -> bytes:
+        frame = encode_panorama(msg)
+        self.send_frame(frame)
+        return frame
+
+    def close(self) -> None:
+        self.sock.close()
+
+    def __enter__(self) -> "PanoramaPublisher":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+@dataclass
+class WorkerRecord:
+    """What the administrator knows of one robot's worker."""
+
+    robot: int
+    identity: bytes
+    pid: int
+    host: str
+    session: int
+    state: str = "hello"          # hello -> ready -> (lost <-> ready) -> gone
+    last_heard_ns: int = 0
+    worker_state: int = 1         # the STATE_* code it last reported
+    reason: str = "unconfigured"  # the stop rule it last reported holding ("ok": none)
+    enabled: bool = True
+    last_ack: FrameAck | None = None
+    acks: dict[int, FrameAck] = field(default_factory=dict)
+    telemetry: Telemetry | None = None
+    stop_acked: bool = False
+    lost_count: int = 0
+
+
+@dataclass(frozen=True)
+class Event:
+    """Something the caller may want to act on: ``kind`` is ``joined``, ``lost``, ``returned``,
+    ``bye`` or ``stop-ack``; ``worker`` the record at that moment."""
+
+    kind: str
+    robot: int
+    worker: WorkerRecord
+    at_ns: int
+
+
+class ControlServer:
+    """The control plane's ROUTER (see the module docstring).
+
+    ``robots``: the robots this run expects (others are refused, counted in ``refused``), or
+    ``None`` for any. ``epoch``: this run's epoch; default the wall clock in milliseconds, which
+    grows across restarts, so workers never mistake an old run's data for the new one's.
+    """
+
+    def __init__(self, ctx: zmq.Context, endpoint: str, settings: LoopSettings, sockets: SocketSettings,
+                 epoch: int | None = None, robots: Iterable[int] | None = None, clock=time.monotonic_ns) -> None:
+        self.settings = settings
+        self.epoch = int(time.time() * 1000) if epoch is None else int(epoch)
+        self.robots = None if robots is None else set(robots)
+        self.clock = clock
+        self.sock = ctx.socket(zmq.ROUTER)
+        try:
+            apply_options(self.sock, sockets.options("router"))
+            self.sock.bind(endpoint)
+        except BaseException:
+            self.sock.close(0)
+            raise
+        self.endpoint = self.sock.getsockopt_string(zmq.LAST_ENDPOINT)
+        self.workers: dict[int, WorkerRecord] = {}
+        self.invalid = 0
+        self.refused = 0
+        self.send_failures = 0
+        self._token = 0
+        now = clock()
+        self._next_hb = now
+        self._next_enable = now
+        self._stopped = False
+
+    # -- sending ------------------------------------------------------------------------------
+
+    def _send(self, identity: bytes, msg) -> bool:
+        try:
+            self.sock.send_multipart([identity, encode_control(msg)], zmq.NOBLOCK)
+            return True
+        except zmq.ZMQError:  # EAGAIN (its queue is full: hung) or EHOSTUNREACH (gone)
+            self.send_failures += 1
+            return False
+
+    def _config(self, rec: WorkerRecord) -> None:
+        self._send(rec.identity, Config(self.epoch, self.settings, self.clock()))
+
+    def set_enabled(self, robot: int, enabled: bool) -> None:
+        """Withhold (or grant again) one robot's permission to drive; it stops when its lease
+        lapses, within ``enable_lease_s``."""
+        if robot in self.workers:
+            self.workers[robot].enabled = enabled
+
+    def stop(self, robots: Iterable[int] | None = None, reason: str = "stop") -> None:
+        """Send STOP (latched for this epoch) to ``robots`` (default all known)."""
+        targets = self.workers.keys() if robots is None else robots
+        for r in list(targets):
+            rec = self.workers.get(r)
+            if rec is not None:
+                rec.stop_acked = False
+                self._send(rec.identity, Stop(self.epoch, reason[:64]))
+
+    # -- receiving ----------------------------------------------------------------------------
+
+    def service(self, timeout_s: float = 0.0) -> list[Event]:
+        """Wait at most ``timeout_s`` for messages, handle all that arrived, and return as
+        soon as some were handled; heartbeats and leases go out when due (also while
+        waiting) and silent workers are noticed."""
+        events: list[Event] = []
+        deadline = self.clock() + int(timeout_s * NS)
+        while True:
+            now = self.clock()
+            self._periodic(now, events)
+            wait_ns = max(0, min(deadline, self._next_hb, self._next_enable) - now)
+            handled = 0
+            if self.sock.poll(-(-wait_ns // 1_000_000), zmq.POLLIN):
+                for _ in range(1024):
+                    try:
+                        frames = self.sock.recv_multipart(zmq.NOBLOCK)
+                    except zmq.Again:
+                        break
+                    self._handle(frames, events)
+                    handled += 1
+            if handled or self.clock() >= deadline:
+                self._periodic(self.clock(), events)
+                return events
+
+    def _handle(self, frames: list[bytes], events: list[Event]) -> None:
+        now = self.clock()
+        if len(frames) != 2:
+            self.invalid += 1
+            return
+        identity, raw = frames
+        try:
+            msg = decode_control(raw, WORKER_KINDS)
+        except ProtocolError:
+            self.invalid += 1
+            return
+        robot = msg.robot
+        if identity != routing_id(robot):
+            self.invalid += 1  # a worker speaking for a robot that is not its own
+            return
+        if self.robots is not None and robot not in self.robots:
+            self.refused += 1
+            return
+        rec = self.workers.get(robot)
+        if isinstance(msg, Hello):
+            if rec is None or rec.session != msg.session or rec.state == "gone":
+                rec = WorkerRecord(robot, identity, msg.pid, msg.host, msg.session, last_heard_ns=now)
+                self.workers[robot] = rec
+            rec.last_heard_ns = now
+            if rec.state == "lost":
+                rec.state = "hello"
+            self._config(rec)
+            return
+        if rec is None or rec.state == "gone":
+            # Not introduced (an administrator restart): ask it to say hello by configuring it
+            # once it does; until then it hears nothing from us and keeps its robot still.
+            return
+        rec.last_heard_ns = now
+        if rec.state == "lost" and not isinstance(msg, Bye):
+            rec.state = "ready"
+            events.append(Event("returned", robot, rec, now))
+        if isinstance(msg, ConfigAck):
+            if msg.epoch == self.epoch and msg.session == rec.session and rec.state == "hello":
+                rec.state = "ready"
+                events.append(Event("joined", robot, rec, now))
+        elif isinstance(msg, FrameAck):
+            if msg.epoch == self.epoch:
+                rec.last_ack = msg
+                rec.acks[msg.seq] = msg
+                rec.worker_state = msg.state
+                if len(rec.acks) > 64:
+                    for seq in sorted(rec.acks)[:-32]:
+                        del rec.acks[seq]
+        elif isinstance(msg, Heartbeat):
+            if msg.epoch == self.epoch:
+                rec.worker_state = msg.state
+                rec.reason = msg.reason
+        elif isinstance(msg, Telemetry):
+            rec.telemetry = msg
+        elif isinstance(msg, StopAck):
+            if msg.epoch == self.epoch:
+                rec.stop_acked = True
+                events.append(Event("stop-ack", robot, rec, now))
+        elif isinstance(msg, Bye):
+            rec.state = "gone"
+            events.append(Event("bye", robot, rec, now))
+
+    def _periodic(self, now: int, events: list[Event]) -> None:
+        s = self.settings
+        silence = int(s.silence_s * NS)
+        for rec in self.workers.values():
+            if rec.state in ("hello", "ready") and now - rec.last_heard_ns > silence:
+                rec.state = "lost"
+                rec.lost_count += 1
+                events.append(Event("lost", rec.robot, rec, now))
+        if now >= self._next_hb:
+            for rec in self.workers.values():
+                if rec.state in ("hello", "ready"):
+                    self._send(rec.identity, Heartbeat(0, self.epoch, now, 0, ""))
+            self._next_hb = now + int(s.heartbeat_ivl_s * NS)
+        if now >= self._next_enable:
+            self._token += 1
+            lease = int(s.enable_lease_s * NS)
+            for rec in self.workers.values():
+                if rec.state == "ready" and rec.enabled:
+                    self._send(rec.identity, Enable(self.epoch, self._token, now, lease))
+            self._next_enable = now + int(s.enable_ivl_s * NS)
+
+    def ready(self, enabled: bool = False) -> set[int]:
+        """Robots whose workers acknowledged this run's CONFIG; with ``enabled``, only those
+        whose latest heartbeat says they hold a live enable lease (their remaining stop rule,
+        if any, is the missing panorama), so a first frame will be acted on."""
+        waiting = ("unconfigured", "admin-silent", "no-enable", "stop")
+        return {r for r, w in self.workers.items()
+                if w.state == "ready" and not (enabled and w.reason in waiting)}
+
+    def close(self) -> None:
+        self.sock.close()
+
+    def __enter__(self) -> "ControlServer":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+@dataclass(frozen=True)
+class Frame:
+    """One frame's worth of panoramas: ``robots`` ``(N,)`` ids, ``headings`` ``(N,)`` rad
+    (world frame, each robot's own), ``panoramas`` N panoramas (model units), ``capture_ns``
+    (administrator's monotonic clock) and ``scene_ns`` (the scene's clock)."""
+
+    capture_ns: int
+    scene_ns: int
+    robots: Sequence[int]
+    headings: Sequence[float]
+    panoramas: Sequence[Panorama]
+
+
+class LoopHub:
+    """Data and control planes of one run, with frame numbering and acknowledgements."""
+
+    def __init__(self, settings: LoopSettings, control: str = "tcp://127.0.0.1:*", data: str = "tcp://127.0.0.1:*",
+                 sockets: SocketSettings | None = None, epoch: int | None = None,
+                 robots: Iterable[int] | None = None, ctx: zmq.Context | None = None) -> None:
+        self._own_ctx = ctx is None
+        self.ctx = ctx or zmq.Context()
+        sockets = sockets or SocketSettings()
+        self.settings = settings
+        self.publisher = PanoramaPublisher(self.ctx, data, sockets)
+        try:
+            self.control = ControlServer(self.ctx, control, settings, sockets, epoch, robots)
+        except BaseException:
+            self.publisher.close()
+            raise
+        self.seq = 0
+        self._frames: dict[int, dict[int, bytes]] = {}
+        self.events: deque[Event] = deque(maxlen=10000)
+
+    @property
+    def epoch(self) -> int:
+        return self.control.epoch
+
+    @property
+    def endpoints(self) -> dict[str, str]:
+        return {"control": self.control.endpoint, "data": self.publisher.endpoint}
+
+    def service(self, timeout_s: float = 0.0) -> list[Event]:
+        ev = self.control.service(timeout_s)
+        self.events.extend(ev)
+        return ev
+
+    def wait_ready(self, robots: Iterable[int], timeout_s: float, enabled: bool = True) -> set[int]:
+        """Serve until every robot in ``robots`` has joined (and, with ``enabled``, reports a
+        live enable lease: what the lockstep clock needs for its first frame to be acted on
+        by all); raises DeadlineError naming the missing ones."""
+        want = set(robots)
+        deadline = time.monotonic() + timeout_s
+        while not want <= self.control.ready(enabled):
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                raise DeadlineError(f"workers not ready within {timeout_s:g} s: robots "
+                                    f"{sorted(want - self.control.ready(enabled))}")
+            self.service(min(0.05, remaining))
+        return self.control.ready(enabled)
+
+    def publish_frame(self, frame: Frame) -> int:
+        """Publish one panorama per robot; returns the frame's sequence number."""
+        if not (len(frame.robots) == len(frame.headings) == len(frame.panoramas)):
+            raise InputError("frame: robots, headings and panoramas differ in length")
+        self.seq += 1
+        seq = self.seq
+        encoded: dict[int, bytes] = {}
+        for robot, heading, pan in zip(frame.robots, frame.headings, frame.panoramas):
+            msg = PanoramaMsg(int(robot), self.epoch, seq, int(frame.capture_ns), int(frame.scene_ns),
+                              float(heading), pan)
+            encoded[int(robot)] = self.publisher.publish(msg)
+        self._frames[seq] = encoded
+        for old in [s for s in self._frames if s < seq - 4]:
+            del self._frames[old]
+        return seq
+
+    def acks(self, seq: int) -> dict[int, FrameAck]:
+        return {r: w.acks[seq] for r, w in self.control.workers.items() if seq in w.acks}
+
+    def wait_acks(self, seq: int, robots: Iterable[int], timeout_s: float, resend_s: float = 0.05) -> dict[int, FrameAck]:
+        """Serve until every robot in ``robots`` acknowledged frame ``seq`` or ``timeout_s``
+        passed; re-publishes the frame to the silent ones every ``resend_s`` (a subscriber that
+        connected late missed it). Returns the acknowledgements received."""
+        want = set(robots)
+        deadline = time.monotonic() + timeout_s
+        next_resend = time.monotonic() + resend_s
+        while True:
+            got = self.acks(seq)
+            if want <= got.keys():
+                return got
+            now = time.monotonic()
+            if now >= deadline:
+                return got
+            if now >= next_resend:
+                for r in want - got.keys():
+                    frame = self._frames.get(seq, {}).get(r)
+                    if frame is not None:
+                        self.publisher.send_frame(frame)
+                next_resend = now + resend_s
+            self.service(max(0.0, min(deadline, next_resend) - now))
+
+    def stop_all(self, timeout_s: float = 1.0, reason: str = "stop") -> set[int]:
+        """STOP every known worker; returns the robots that acknowledged within ``timeout_s``."""
+        self.control.stop(reason=reason)
+        deadline = time.monotonic() + timeout_s
+        targets = {r for r, w in self.control.workers.items() if w.state in ("hello", "ready")}
+        while True:
+            acked = {r for r in targets if self.control.workers[r].stop_acked}
+            remaining = deadline - time.monotonic()
+            if acked >= targets or remaining <= 0:
+                return acked
+            self.service(min(0.02, remaining))
+
+    def latencies_ms(self, seqs: Iterable[int] | None = None) -> np.ndarray:
+        """Capture -> command handed to the robot link (ms), over the stored acknowledgements
+        that carry a command (same-host clocks)."""
+        out = []
+        for w in self.control.workers.values():
+            for s, a in w.acks.items():
+                if a.queued_ns and (seqs is None or s in seqs):
+                    out.append((a.queued_ns - a.capture_ns) / 1e6)
+        return np.array(out)
+
+    def close(self) -> None:
+        self.control.close()
+        self.publisher.close()
+        if self._own_ctx:
+            self.ctx.term()
+
+    def __enter__(self) -> "LoopHub":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def kill_if_local(event: Event) -> bool:
+    """A supervisor's answer to a ``lost`` worker on this host: SIGKILL it (a hung process
+    cannot stop its robot; its death closes its robot link). Returns whether it was killed.
+    Refuses pids that are not on this host or are this process."""
+    w = event.worker
+    if w.host != pysocket.gethostname() or w.pid in (0, os.getpid()):
+        return False
+    try:
+        os.kill(w.pid, signal.SIGKILL)
+        return True
+    except ProcessLookupError:
+        return False

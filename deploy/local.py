@@ -1,0 +1,93 @@
+"""Child processes on this host for the loop's parts (world, workers), started and stopped
+with deadlines.
+
+A child that must report readiness prints one JSON line on stdout (the world does: its
+endpoints, since it binds free ports); :func:`spawn` waits for it with a deadline instead of
+sleeping and hoping.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import selectors
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from shared.errors import DeadlineError, HardwareError
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@dataclass
+class Child:
+    popen: subprocess.Popen
+    info: dict | None
+
+    @property
+    def pid(self) -> int:
+        return self.popen.pid
+
+    def alive(self) -> bool:
+        return self.popen.poll() is None
+
+
+def flock_argv(*args: str) -> list[str]:
+    """The command line running ``flock ARGS`` with this interpreter and this checkout."""
+    return [sys.executable, "-m", "deploy.cli", *args]
+
+
+def spawn(argv: list[str], ready: bool = False, timeout_s: float = 30.0, env: dict | None = None,
+          stderr=None) -> Child:
+    """Start ``argv``; with ``ready``, wait (deadline ``timeout_s``) for its JSON ready line."""
+    full_env = dict(os.environ if env is None else env)
+    full_env["PYTHONPATH"] = os.pathsep.join([str(ROOT), full_env.get("PYTHONPATH", "")]).rstrip(os.pathsep)
+    popen = subprocess.Popen(argv, cwd=ROOT, env=full_env, stdout=subprocess.PIPE if ready else subprocess.DEVNULL,
+                             stderr=stderr, text=True)
+    if not ready:
+        return Child(popen, None)
+    sel = selectors.DefaultSelector()
+    sel.register(popen.stdout, selectors.EVENT_READ)
+    deadline = time.monotonic() + timeout_s
+    try:
+        while True:
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                raise DeadlineError(f"{argv[3] if len(argv) > 3 else argv[0]}: not ready within {timeout_s:g} s")
+            if sel.select(remaining):
+                line = popen.stdout.readline()
+                if not line:
+                    raise HardwareError(f"{' '.join(argv[3:5])}: exited before it was ready "
+                                        f"(status {popen.wait(5)})")
+                try:
+                    info = json.loads(line)
+                except json.JSONDecodeError:
+                    continue
+                if isinstance(info, dict) and info.get("event") == "ready":
+                    return Child(popen, info)
+    except BaseException:
+        stop(Child(popen, None), 2.0)
+        raise
+    finally:
+        sel.close()
+
+
+def stop(child: Child, timeout_s: float = 5.0, sig: int = signal.SIGTERM) -> int:
+    """Signal the child (SIGTERM by default), wait ``timeout_s``, then SIGKILL; its status."""
+    if child.alive():
+        try:
+            child.popen.send_signal(sig)
+        except ProcessLookupError:
+            pass
+    try:
+        return child.popen.wait(timeout_s)
+    except subprocess.TimeoutExpired:
+        child.popen.kill()
+        return child.popen.wait(5.0)
+    finally:
+        if child.popen.stdout is not None:
+            child.popen.stdout.close()

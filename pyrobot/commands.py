@@ -1,0 +1,84 @@
+"""``flock worker``: run one robot's worker process."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("worker", help="run one robot's worker: panoramas in, drive commands to its BOLT")
+    p.add_argument("--config", type=Path, default=None, help="TOML file with a [worker] table")
+    p.add_argument("--robot", type=int, default=None, help="robot id (its panorama topic)")
+    p.add_argument("--control", default=None, help="administrator's control endpoint (ROUTER)")
+    p.add_argument("--data", default=None, help="administrator's panorama endpoint (PUB)")
+    p.add_argument("--link", default=None, metavar="tcp://HOST:PORT|bleak",
+                   help="robot transport: spherov2's TCP adapter to a relay or the world, or bleak")
+    p.add_argument("--name", default=None, help="the BOLT's Bluetooth name (SB-XXXX)")
+    p.add_argument("--address", default=None, help="the BOLT's address (skips the scan)")
+    p.add_argument("--bt-adapter", default=None, help="adapter whose connect lock to take (default hci0)")
+    p.add_argument("--yaw-offset-deg", type=float, default=None, help="known yaw offset; default: measure")
+    p.add_argument("--compiled", action="store_true", default=None, help="numba-compiled model kernels")
+    p.set_defaults(handler=_worker)
+
+
+def build_config(args: argparse.Namespace):
+    import tomllib
+
+    from shared.config import from_mapping, to_mapping
+    from shared.errors import ConfigError, InputError
+    from pyrobot.worker import WorkerConfig
+
+    data: dict = {}
+    if args.config is not None:
+        try:
+            data = tomllib.loads(args.config.read_text(encoding="utf-8")).get("worker", {})
+        except (OSError, tomllib.TOMLDecodeError) as exc:
+            raise ConfigError(f"{args.config}: {exc}") from None
+    identity_given = "identity" in data.get("link", {})
+    base = to_mapping(from_mapping(WorkerConfig, data, prefix="worker."))
+    link = base.setdefault("link", {})
+    for key, value in (("robot", args.robot), ("control", args.control), ("data", args.data),
+                       ("yaw_offset_deg", args.yaw_offset_deg), ("compiled", args.compiled)):
+        if value is not None:
+            base[key] = value
+    for key, value in (("name", args.name), ("address", args.address), ("bt_adapter", args.bt_adapter)):
+        if value is not None:
+            link[key] = value
+    if args.link is not None:
+        if args.link == "bleak":
+            link["transport"] = "bleak"
+        elif args.link.startswith("tcp://"):
+            host, sep, port = args.link[len("tcp://"):].rpartition(":")
+            if not sep or not port.isdigit():
+                raise InputError(f"--link {args.link!r}: expected tcp://HOST:PORT")
+            link.update(transport="tcp", tcp_host=host, tcp_port=int(port))
+        else:
+            raise InputError(f"--link {args.link!r}: expected tcp://HOST:PORT or bleak")
+    if not identity_given:
+        from shared.bolt import default_identity
+
+        link["identity"] = to_mapping(default_identity(base["robot"]))
+    return from_mapping(WorkerConfig, base, prefix="worker.")
+
+
+def _worker(args: argparse.Namespace) -> int:
+    import os
+    import signal
+    import sys
+    import threading
+
+    from pyrobot.worker import Worker
+
+    cfg = build_config(args)
+    worker = Worker(cfg)
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: worker.request_shutdown())
+    code = worker.run()
+    # spherov2's own threads are not daemons; if a dead relay left one blocked, do not hang
+    # here after the robot was already stopped and the link closed.
+    if any(t.is_alive() and not t.daemon for t in threading.enumerate() if t is not threading.main_thread()):
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(code)
+    return code

@@ -1,0 +1,196 @@
+"""The worker's stop rules and clock bookkeeping, as pure state machines (no I/O, no clock reads).
+
+Every method takes the current time (``now_ns``, the worker's monotonic clock) from its caller,
+so the rules are tested with made-up times and the worker loop stays a thin shell.
+
+The one rule that matters: the robot may drive only while every condition below holds, and
+:meth:`DriveGate.reason` names the first that does not. Stopping always wins.
+
+1. ``shutdown``: the worker is exiting (SIGINT, SIGTERM, end of run).
+2. ``stop``: the administrator sent STOP for this epoch (latched until a new epoch).
+3. ``unconfigured``: no CONFIG received yet.
+4. ``admin-silent``: nothing heard from the administrator for ``liveness`` heartbeats.
+5. ``no-enable``: the newest enable lease has lapsed (leases run from the administrator's
+   send time, so tokens that queued up while this process was frozen are already void).
+6. ``stale``: the newest accepted panorama is older than the staleness budget.
+"""
+
+from __future__ import annotations
+
+import math
+
+from shared.loop import LoopSettings
+
+NS = 1_000_000_000
+
+
+class ClockOffset:
+    """Estimate of ``local - remote`` clock offset from messages stamped by the remote side.
+
+    Each message gives ``recv_local - sent_remote = offset + transit``, an over-estimate, so
+    the estimate is the smallest sample seen, allowed to creep up by ``drift`` (s/s) to follow
+    slowly drifting clocks. A late message (queued while either process was frozen) can only
+    raise a sample, so it never makes old data look fresh. On one host both sides use the same
+    monotonic clock and the estimate is the smallest transit time, tens of microseconds.
+    """
+
+    def __init__(self, drift: float = 1e-4) -> None:
+        self.drift = drift
+        self._offset: float | None = None
+        self._at = 0
+
+    @property
+    def known(self) -> bool:
+        return self._offset is not None
+
+    def observe(self, sent_remote_ns: int, recv_local_ns: int) -> None:
+        sample = float(recv_local_ns - sent_remote_ns)
+        if self._offset is None:
+            self._offset = sample
+        else:
+            grown = self._offset + self.drift * max(0, recv_local_ns - self._at)
+            self._offset = min(grown, sample)
+        self._at = recv_local_ns
+
+    def to_local(self, remote_ns: int) -> int:
+        """``remote_ns`` on the local clock (assumes zero transit before the first sample)."""
+        return int(remote_ns + (self._offset or 0.0))
+
+
+class DriveGate:
+    """Whether the robot may drive now, and when that can next change."""
+
+    def __init__(self) -> None:
+        self.settings: LoopSettings | None = None
+        self.epoch: int | None = None
+        self.offset = ClockOffset()
+        self._shutdown = False
+        self._stopped = False
+        self._heard_ns: int | None = None
+        self._lease_until_ns: int | None = None
+        self._newest_capture_ns: int | None = None  # local clock
+
+    # -- inputs -------------------------------------------------------------------------------
+
+    def configure(self, settings: LoopSettings, epoch: int, now_ns: int) -> bool:
+        """Adopt a CONFIG. A new epoch clears a latched stop, the lease and the panorama
+        history; the same epoch again (a repeated CONFIG) changes nothing. Returns whether
+        the epoch changed."""
+        changed = epoch != self.epoch
+        self.settings = settings
+        if changed:
+            self.epoch = epoch
+            self._stopped = False
+            self._lease_until_ns = None
+            self._newest_capture_ns = None
+        self._heard_ns = now_ns
+        return changed
+
+    def heard(self, sent_remote_ns: int, now_ns: int) -> None:
+        """Any valid message from the administrator (``sent_remote_ns`` when it carries one)."""
+        if sent_remote_ns:
+            self.offset.observe(sent_remote_ns, now_ns)
+        self._heard_ns = now_ns
+
+    def enable(self, epoch: int, sent_remote_ns: int, lease_ns: int) -> None:
+        if epoch != self.epoch:
+            return
+        until = self.offset.to_local(sent_remote_ns) + lease_ns
+        if self._lease_until_ns is None or until > self._lease_until_ns:
+            self._lease_until_ns = until
+
+    def stop(self, epoch: int) -> bool:
+        """A STOP for ``epoch``; returns whether it applies (STOPs of other epochs do not)."""
+        if epoch != self.epoch:
+            return False
+        self._stopped = True
+        return True
+
+    def shutdown(self) -> None:
+        self._shutdown = True
+
+    def panorama_age_ns(self, capture_remote_ns: int, now_ns: int) -> int:
+        return now_ns - self.offset.to_local(capture_remote_ns)
+
+    def fresh(self, capture_remote_ns: int, now_ns: int) -> bool:
+        """Whether a panorama captured at ``capture_remote_ns`` is within the budget."""
+        if self.settings is None:
+            return False
+        return self.panorama_age_ns(capture_remote_ns, now_ns) <= self.settings.stale_budget_s * NS
+
+    def accepted(self, capture_remote_ns: int) -> None:
+        """A fresh panorama was accepted and acted on."""
+        local = self.offset.to_local(capture_remote_ns)
+        if self._newest_capture_ns is None or local > self._newest_capture_ns:
+            self._newest_capture_ns = local
+
+    def forget_panoramas(self) -> None:
+        self._newest_capture_ns = None
+
+    # -- outputs ------------------------------------------------------------------------------
+
+    @property
+    def is_shutdown(self) -> bool:
+        return self._shutdown
+
+    def reason(self, now_ns: int, need_panorama: bool = True) -> str | None:
+        """``None`` when the robot may drive, else the first stop rule that holds.
+        ``need_panorama=False`` skips the staleness rule (to judge a panorama being accepted)."""
+        if self._shutdown:
+            return "shutdown"
+        if self._stopped:
+            return "stop"
+        s = self.settings
+        if s is None:
+            return "unconfigured"
+        if self._heard_ns is None or now_ns - self._heard_ns > s.silence_s * NS:
+            return "admin-silent"
+        if self._lease_until_ns is None or now_ns > self._lease_until_ns:
+            return "no-enable"
+        if need_panorama and (self._newest_capture_ns is None
+                              or now_ns - self._newest_capture_ns > s.stale_budget_s * NS):
+            return "stale"
+        return None
+
+    def next_change_ns(self, now_ns: int) -> float:
+        """The earliest time a rule that now holds-off could start holding (when the robot
+        must be stopped without any new message); ``inf`` when nothing is pending."""
+        s = self.settings
+        if s is None or self._shutdown or self._stopped:
+            return math.inf
+        times = []
+        if self._heard_ns is not None:
+            times.append(self._heard_ns + s.silence_s * NS)
+        if self._lease_until_ns is not None:
+            times.append(self._lease_until_ns)
+        if self._newest_capture_ns is not None:
+            times.append(self._newest_capture_ns + s.stale_budget_s * NS)
+        future = [t for t in times if t > now_ns]
+        return min(future) if future else math.inf
+
+
+class SequenceFilter:
+    """Drops data-plane messages that are out of sequence within an epoch.
+
+    ``check(epoch, seq)`` returns ``"new"`` (act on it), ``"duplicate"`` (the last one again:
+    re-acknowledge, do not act), ``"old"`` (older than the last: drop) or ``"epoch"`` (not the
+    configured epoch: drop).
+    """
+
+    def __init__(self) -> None:
+        self.epoch: int | None = None
+        self.last: int | None = None
+
+    def reset(self, epoch: int) -> None:
+        self.epoch, self.last = epoch, None
+
+    def check(self, epoch: int, seq: int) -> str:
+        if epoch != self.epoch:
+            return "epoch"
+        if self.last is not None:
+            if seq == self.last:
+                return "duplicate"
+            if seq < self.last:
+                return "old"
+        self.last = seq
+        return "new"

@@ -1,0 +1,328 @@
+"""The pyrobot worker: one process per robot, from its panoramas to its BOLT.
+
+The loop waits in one ``poll`` over the panorama SUB, the control DEALER and a wake-up pipe
+(signals), with a timeout that never passes the next moment a stop rule could start to hold,
+so a robot is stopped on time even when nothing arrives. Per wake-up, in this order:
+
+1. control messages (STOP, CONFIG, ENABLE, heartbeats): a STOP that arrived with a frame is
+   obeyed before the frame;
+2. the newest panorama (``CONFLATE``: at most one is waiting): decoded strictly, dropped if
+   invalid, of another epoch, out of sequence or stale; else the model runs
+   (:class:`~pyrobot.controller.Controller`) and ONE ``drive_with_heading`` goes into the
+   link's latest-wins mailbox, and a FRAME_ACK tells the administrator what and when;
+3. heartbeats, hello (until configured, and again whenever the administrator falls silent)
+   and telemetry, when due;
+4. the stop rules (:class:`~pyrobot.rules.DriveGate`): if any holds and the robot was last
+   told to move, it is told to stop.
+
+Clocks: ``realtime`` leaves command pacing to spherov2 (75 ms) behind the mailbox;
+``lockstep`` sets spherov2's pause to 0 and paces commands in scene time instead (one per
+``link.command_interval_s``), and waits for the robot's acknowledgement before acknowledging
+the frame, so the world never steps before the command is in.
+
+Exit (SIGINT, SIGTERM, or an error): stop, wait (bounded) for the robot's acknowledgement,
+say BYE, close the link (which stops and disconnects), close the sockets.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import socket as pysocket
+import time
+from dataclasses import dataclass, field
+
+import zmq
+
+from pyrobot.bus import ControlClient, PanoramaSubscriber
+from pyrobot.controller import Command, Controller
+from pyrobot.link import LinkConfig, RobotLink, SpheroLink
+from pyrobot.rules import NS, DriveGate, SequenceFilter
+from shared.config import setting, validate
+from shared.errors import ProtocolError
+from shared.wire import (STATE_CALIBRATING, STATE_DRIVING, STATE_DROPPED, STATE_STOPPED, Bye, Config,
+                         ConfigAck, Enable, FrameAck, Heartbeat, Hello, SocketSettings, Stop, StopAck,
+                         Telemetry, decode_control, decode_panorama)
+
+ADMIN_KINDS = (Config, Enable, Heartbeat, Stop)
+
+
+@dataclass(frozen=True)
+class WorkerConfig:
+    """One worker: which robot, where the administrator is, how to reach the robot.
+
+    ``yaw_offset_deg``: the robot's yaw offset when known (world heading of BOLT heading 0,
+    degrees CCW); unset, the worker measures it at start by holding the robot at BOLT
+    heading 0 until the camera sees it settle. ``compiled``: numba kernels (about 12 us per
+    model step against 120 us, for 2 s more start-up).
+    """
+
+    robot: int = setting(0, lo=0, hi=65535)
+    control: str = "tcp://127.0.0.1:5560"
+    data: str = "tcp://127.0.0.1:5561"
+    yaw_offset_deg: float | None = None
+    compiled: bool = False
+    hello_ivl_s: float = setting(0.1, lo=0.005, hi=10.0)
+    max_poll_s: float = setting(0.05, lo=0.001, hi=1.0)
+    exit_stop_timeout_s: float = setting(1.0, lo=0.0, hi=30.0)
+    link: LinkConfig = field(default_factory=LinkConfig)
+    sockets: SocketSettings = field(default_factory=SocketSettings)
+
+    def __post_init__(self) -> None:
+        validate(self, "worker.")
+
+
+class Worker:
+    """The loop of one robot's worker (see the module docstring). ``link`` defaults to a
+    :class:`SpheroLink` on ``cfg.link``; ``clock`` returns monotonic nanoseconds."""
+
+    def __init__(self, cfg: WorkerConfig, link: RobotLink | None = None, clock=time.monotonic_ns) -> None:
+        self.cfg = cfg
+        self.robot = cfg.robot
+        self.link = link if link is not None else SpheroLink(cfg.link)
+        self.clock = clock
+        self.gate = DriveGate()
+        self.seq = SequenceFilter()
+        self.controller: Controller | None = None
+        self._yaw = None if cfg.yaw_offset_deg is None else math.radians(cfg.yaw_offset_deg)
+        self.session = time.monotonic_ns()
+        self.host = pysocket.gethostname()
+        self._wake_r, self._wake_w = os.pipe()
+        os.set_blocking(self._wake_r, False)
+        os.set_blocking(self._wake_w, False)
+        self._shutdown = False
+        self._moving = False          # the last command posted had speed > 0
+        self._last_ack: FrameAck | None = None
+        self._last_sent_scene_ns: int | None = None
+        self._state = STATE_STOPPED
+        self._reason = "unconfigured"
+        self.counts = dict(received=0, acted=0, invalid_dropped=0, stale_dropped=0, out_of_sequence=0,
+                           duplicates=0, epoch_dropped=0, unconfigured_dropped=0, control_invalid=0,
+                           stops=0, paced_out=0, undelivered=0)
+
+    # -- public -------------------------------------------------------------------------------
+
+    def request_shutdown(self) -> None:
+        """Safe from a signal handler: set a flag and wake the loop."""
+        self._shutdown = True
+        try:
+            os.write(self._wake_w, b"x")
+        except OSError:
+            pass
+
+    def run(self) -> int:
+        ctx = zmq.Context()
+        try:
+            with self.link:
+                self.link.connect(abort=lambda: self._shutdown)
+                if self._shutdown:
+                    return 0
+                with ControlClient(ctx, self.cfg.control, self.robot, self.cfg.sockets) as ctl, \
+                        PanoramaSubscriber(ctx, self.cfg.data, self.robot, self.cfg.sockets) as sub:
+                    try:
+                        self._loop(ctl, sub)
+                    finally:
+                        self._exit(ctl)
+            return 0
+        finally:
+            ctx.term()
+            os.close(self._wake_r)
+            os.close(self._wake_w)
+
+    # -- loop ---------------------------------------------------------------------------------
+
+    def _loop(self, ctl: ControlClient, sub: PanoramaSubscriber) -> None:
+        poller = zmq.Poller()
+        poller.register(sub.sock, zmq.POLLIN)
+        poller.register(ctl.sock, zmq.POLLIN)
+        poller.register(self._wake_r, zmq.POLLIN)
+        now = self.clock()
+        next_hb = next_hello = next_tele = now
+        while not self._shutdown:
+            now = self.clock()
+            due = [next_hb, next_tele, self.gate.next_change_ns(now)]
+            if self._needs_hello(now):
+                due.append(next_hello)
+            wait_ms = max(0.0, min(min(due) - now, self.cfg.max_poll_s * NS) / 1e6)
+            events = dict(poller.poll(math.ceil(wait_ms)))
+            if self._wake_r in events:
+                try:
+                    os.read(self._wake_r, 4096)
+                except BlockingIOError:
+                    pass
+            if self._shutdown:
+                break
+            for _ in range(256):  # bounded: a flood of control messages cannot starve the data
+                raw = ctl.recv()
+                if raw is None:
+                    break
+                self._on_control(raw, ctl)
+            raw = sub.recv()
+            if raw is not None:
+                self._on_panorama(raw, ctl)
+            now = self.clock()
+            s = self.gate.settings
+            if now >= next_hb:
+                ctl.send(Heartbeat(self.robot, self.gate.epoch or 0, now, self._state,
+                                   self.gate.reason(now) or "ok"))
+                next_hb = now + int((s.heartbeat_ivl_s if s else self.cfg.hello_ivl_s) * NS)
+            if self._needs_hello(now) and now >= next_hello:
+                ctl.send(Hello(self.robot, os.getpid(), self.host[:256], self.session, now))
+                next_hello = now + int(self.cfg.hello_ivl_s * NS)
+            if s is not None and now >= next_tele:
+                ctl.send(self._telemetry())
+                next_tele = now + int(s.telemetry_ivl_s * NS)
+            self._enforce(self.clock())
+
+    def _needs_hello(self, now: int) -> bool:
+        return self.gate.reason(now) in ("unconfigured", "admin-silent")
+
+    def _enforce(self, now: int) -> None:
+        """Stopping wins: if a rule holds and the robot was told to move, tell it to stop."""
+        reason = self.gate.reason(now)
+        if reason is None:
+            return
+        self._reason = reason
+        if self._state == STATE_DRIVING:
+            self._state = STATE_STOPPED
+        if self._moving:
+            self._stop_robot()
+            self.counts["stops"] += 1
+
+    def _stop_robot(self) -> int:
+        ticket = self.link.stop()
+        self._moving = False
+        self._state = STATE_STOPPED
+        self._last_sent_scene_ns = None
+        if self.controller is not None:
+            self.controller.reset()  # no optic flow across a stop; re-read the heading on resume
+        return ticket
+
+    # -- control plane ------------------------------------------------------------------------
+
+    def _on_control(self, raw: bytes, ctl: ControlClient) -> None:
+        now = self.clock()
+        try:
+            msg = decode_control(raw, ADMIN_KINDS)
+        except ProtocolError:
+            self.counts["control_invalid"] += 1
+            return
+        if isinstance(msg, Stop):
+            self.gate.heard(0, now)
+            if self.gate.stop(msg.epoch):
+                ticket = self._stop_robot()
+                self.counts["stops"] += 1
+                delivered = self.link.wait_delivered(ticket, self.cfg.link.ack_timeout_s)
+                ctl.send(StopAck(self.robot, msg.epoch, delivered))
+            return
+        if isinstance(msg, Config):
+            changed = self.gate.configure(msg.settings, msg.epoch, now)
+            self.gate.heard(msg.sent_ns, now)
+            if changed:
+                self.seq.reset(msg.epoch)
+                if self.controller is not None and self.controller.yaw_offset is not None:
+                    self._yaw = self.controller.yaw_offset  # the yaw offset belongs to the robot
+                self.controller = Controller(msg.settings, self.robot, self.cfg.link.max_speed_m_s,
+                                             self._yaw, self.cfg.compiled)
+                lockstep = msg.settings.clock == "lockstep"
+                self.link.set_command_interval(0.0 if lockstep else self.cfg.link.command_interval_s)
+                self._last_ack = None
+                self._last_sent_scene_ns = None
+            ctl.send(ConfigAck(self.robot, msg.epoch, self.session))
+            return
+        if isinstance(msg, Enable):
+            self.gate.heard(msg.sent_ns, now)
+            self.gate.enable(msg.epoch, msg.sent_ns, msg.lease_ns)
+            return
+        if isinstance(msg, Heartbeat):
+            self.gate.heard(msg.sent_ns, now)
+
+    def _telemetry(self) -> Telemetry:
+        st = self.link.stats()
+        counters = dict(self.counts)
+        counters.update(link_sent=st.sent, link_coalesced=st.coalesced, link_ack_timeouts=st.ack_timeouts,
+                        link_errors=st.errors, link_connects=st.connects)
+        return Telemetry(self.robot, self.gate.epoch or 0, counters, st.state)
+
+    # -- data plane ---------------------------------------------------------------------------
+
+    def _on_panorama(self, raw: bytes, ctl: ControlClient) -> None:
+        recv_ns = self.clock()
+        self.counts["received"] += 1
+        try:
+            msg = decode_panorama(raw, self.robot)
+        except ProtocolError:
+            self.counts["invalid_dropped"] += 1
+            return
+        if self.gate.settings is None or self.controller is None:
+            self.counts["unconfigured_dropped"] += 1
+            return
+        verdict = self.seq.check(msg.epoch, msg.seq)
+        if verdict == "duplicate":
+            # The administrator re-sent a frame it has no answer for: answer again, do not act.
+            self.counts["duplicates"] += 1
+            if self._last_ack is not None:
+                ctl.send(self._last_ack)
+            return
+        if verdict != "new":
+            self.counts["epoch_dropped" if verdict == "epoch" else "out_of_sequence"] += 1
+            return
+        if not self.gate.fresh(msg.capture_ns, recv_ns):
+            self.counts["stale_dropped"] += 1
+            if self._moving:
+                self._stop_robot()
+                self.counts["stops"] += 1
+            self._ack(ctl, msg, recv_ns, 0, 0, self.controller.hold(), STATE_DROPPED, "stale")
+            return
+        blocked = self.gate.reason(recv_ns, need_panorama=False)
+        if blocked is not None:
+            if self._moving:
+                self._stop_robot()
+                self.counts["stops"] += 1
+            self._reason = blocked
+            self._ack(ctl, msg, recv_ns, 0, 0, self.controller.hold(), STATE_STOPPED, blocked)
+            return
+        self.gate.accepted(msg.capture_ns)
+        cmd = self.controller.step(msg)
+        self.counts["acted"] += 1
+        queued = delivered = 0
+        lockstep = self.gate.settings.clock == "lockstep"
+        interval_ns = self.cfg.link.command_interval_s * NS
+        paced_out = (lockstep and self._last_sent_scene_ns is not None
+                     and msg.scene_ns - self._last_sent_scene_ns < interval_ns - 1000)
+        if paced_out:
+            # Lockstep: the BOLT takes one command per interval of world time; this one would
+            # have been replaced in the mailbox before the link was free.
+            self.counts["paced_out"] += 1
+        else:
+            ticket = self.link.drive(cmd.heading_deg, cmd.speed)
+            queued = self.clock()
+            self._moving = cmd.speed > 0
+            self._last_sent_scene_ns = msg.scene_ns
+            if lockstep:
+                if self.link.wait_delivered(ticket, 2 * self.cfg.link.ack_timeout_s):
+                    delivered = self.clock()
+                else:
+                    self.counts["undelivered"] += 1
+        self._state = cmd.state
+        self._reason = "calibrating" if cmd.state == STATE_CALIBRATING else "ok"
+        self._ack(ctl, msg, recv_ns, queued, delivered, cmd, cmd.state, self._reason)
+
+    def _ack(self, ctl: ControlClient, msg, recv_ns: int, queued: int, delivered: int, cmd: Command,
+             state: int, reason: str) -> None:
+        ack = FrameAck(self.robot, msg.epoch, msg.seq, msg.capture_ns, recv_ns, queued, delivered,
+                       cmd.heading_deg, cmd.speed if state in (STATE_DRIVING, STATE_CALIBRATING) else 0,
+                       state, reason[:64])
+        self._last_ack = ack
+        ctl.send(ack)
+
+    # -- exit ---------------------------------------------------------------------------------
+
+    def _exit(self, ctl: ControlClient) -> None:
+        """Stop first, then say goodbye; the link's close stops again and disconnects."""
+        self.gate.shutdown()
+        ticket = self._stop_robot()
+        delivered = self.link.wait_delivered(ticket, self.cfg.exit_stop_timeout_s)
+        if self.gate.epoch is not None:
+            ctl.send(StopAck(self.robot, self.gate.epoch, delivered))
+        ctl.send(Bye(self.robot, "shutdown" if self._shutdown else "error"))

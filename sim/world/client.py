@@ -1,0 +1,122 @@
+"""Talking to the world process: its control requests and its stream of poses.
+
+:class:`WorldClient` is what the administrator (or a test) uses to drive the lockstep clock
+and read the true poses; :class:`PoseSubscriber` is how a simulated camera follows the
+realtime world. Every wait has a deadline; every socket lingers 0 (a request the world did not
+take before close is not worth keeping).
+"""
+
+from __future__ import annotations
+
+import itertools
+import time
+
+import zmq
+
+from shared.errors import DeadlineError, ProtocolError, VisflockError
+from sim.world import protocol as W
+
+
+class WorldError(VisflockError):
+    """The world refused a request (the message says why)."""
+
+
+class WorldClient:
+    """Requests to the world's control endpoint (a DEALER; replies matched by request id)."""
+
+    def __init__(self, endpoint: str, ctx: zmq.Context | None = None, timeout_s: float = 10.0) -> None:
+        self._own_ctx = ctx is None
+        self.ctx = ctx or zmq.Context()
+        self.sock = self.ctx.socket(zmq.DEALER)
+        self.sock.setsockopt(zmq.LINGER, 0)
+        self.sock.connect(endpoint)
+        self.timeout_s = timeout_s
+        self._ids = itertools.count(1)
+        self.invalid = 0
+
+    def request(self, op: str, args: dict | None = None, timeout_s: float | None = None) -> object:
+        rid = next(self._ids)
+        self.sock.send(W.encode_request(op, rid, args))
+        deadline = time.monotonic() + (self.timeout_s if timeout_s is None else timeout_s)
+        while True:
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                raise DeadlineError(f"world: no answer to {op!r} within the deadline")
+            if not self.sock.poll(max(1, int(remaining * 1000)), zmq.POLLIN):
+                continue
+            try:
+                got, ok, payload = W.decode_reply(self.sock.recv(zmq.NOBLOCK))
+            except ProtocolError:
+                self.invalid += 1
+                continue
+            if got != rid:
+                continue  # the answer to an earlier request that timed out
+            if not ok:
+                raise WorldError(f"world: {op}: {payload}")
+            return payload
+
+    def info(self) -> dict:
+        return self.request("info")  # type: ignore[return-value]
+
+    def snapshot(self) -> W.WorldSnapshot:
+        return W.WorldSnapshot.from_wire(self.request("snapshot"))
+
+    def step(self, frames: int = 1, timeout_s: float | None = None) -> W.WorldSnapshot:
+        """Lockstep: advance ``frames`` frame periods; the snapshot at the end."""
+        return W.WorldSnapshot.from_wire(self.request("step", {"frames": frames}, timeout_s))
+
+    def state(self) -> dict:
+        return self.request("state")  # type: ignore[return-value]
+
+    def fault(self, robot: int, mode: str) -> dict:
+        """Fault injection: ``drop`` the BOLT's link, ``mute`` it (no effect, no answer), ``ok``."""
+        return self.request("fault", {"robot": robot, "mode": mode})  # type: ignore[return-value]
+
+    def shutdown(self, timeout_s: float = 5.0) -> None:
+        self.request("shutdown", timeout_s=timeout_s)
+
+    def close(self) -> None:
+        self.sock.close(0)
+        if self._own_ctx:
+            self.ctx.term()
+
+    def __enter__(self) -> "WorldClient":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+class PoseSubscriber:
+    """The world's snapshots as published (``CONFLATE``: only ever the newest)."""
+
+    def __init__(self, endpoint: str, ctx: zmq.Context | None = None) -> None:
+        self._own_ctx = ctx is None
+        self.ctx = ctx or zmq.Context()
+        self.sock = self.ctx.socket(zmq.SUB)
+        self.sock.setsockopt(zmq.LINGER, 0)
+        self.sock.setsockopt(zmq.CONFLATE, 1)
+        self.sock.setsockopt(zmq.SUBSCRIBE, W.POSES_TOPIC)
+        self.sock.connect(endpoint)
+        self.invalid = 0
+
+    def recv(self, timeout_s: float) -> W.WorldSnapshot | None:
+        """The newest snapshot, waiting at most ``timeout_s``; ``None`` if none came."""
+        if not self.sock.poll(int(timeout_s * 1000), zmq.POLLIN):
+            return None
+        try:
+            return W.decode_poses(self.sock.recv(zmq.NOBLOCK))
+        except ProtocolError:
+            self.invalid += 1
+            return None
+
+    def close(self) -> None:
+        self.sock.close(0)
+        if self._own_ctx:
+            self.ctx.term()
+
+    def __enter__(self) -> "PoseSubscriber":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
