@@ -23,7 +23,7 @@ import socket as pysocket
 import time
 from collections import deque
 from dataclasses import dataclass, field
-from typing import Iterable, Sequence
+from typing import Callable, Iterable, Sequence
 
 import numpy as np
 import zmq
@@ -138,6 +138,9 @@ class ControlServer:
             raise
         self.endpoint = self.sock.getsockopt_string(zmq.LAST_ENDPOINT)
         self.workers: dict[int, WorkerRecord] = {}
+        # Called with every valid FRAME_ACK of this epoch (a run log records them all; the
+        # records keep only the newest few dozen per worker).
+        self.on_ack: Callable[[FrameAck], None] | None = None
         self.invalid = 0
         self.refused = 0
         self.send_failures = 0
@@ -244,6 +247,8 @@ class ControlServer:
             if msg.epoch == self.epoch:
                 rec.last_ack = msg
                 rec.acks[msg.seq] = msg
+                if self.on_ack is not None:
+                    self.on_ack(msg)
                 rec.worker_state = msg.state
                 if len(rec.acks) > 64:
                     for seq in sorted(rec.acks)[:-32]:

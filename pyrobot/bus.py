@@ -48,7 +48,9 @@ class PanoramaSubscriber:
 
 
 class ControlClient:
-    """The worker's DEALER (routing id ``robot-<id>``, stable across restarts)."""
+    """The worker's DEALER (routing id ``robot-<id>``: the administrator checks that a worker
+    speaks only for its own robot, and its ROUTER refuses a second live connection with the
+    same id)."""
 
     def __init__(self, ctx: zmq.Context, endpoint: str, robot: int, sockets: SocketSettings) -> None:
         self.sock = ctx.socket(zmq.DEALER)

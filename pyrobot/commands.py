@@ -35,9 +35,9 @@ def build_config(args: argparse.Namespace):
             data = tomllib.loads(args.config.read_text(encoding="utf-8")).get("worker", {})
         except (OSError, tomllib.TOMLDecodeError) as exc:
             raise ConfigError(f"{args.config}: {exc}") from None
-    identity_given = "identity" in data.get("link", {})
-    base = to_mapping(from_mapping(WorkerConfig, data, prefix="worker."))
-    link = base.setdefault("link", {})
+    base = dict(data)  # validated once, after the command line's overrides
+    link = base["link"] = dict(base.get("link", {}))
+    identity_given = "identity" in link
     for key, value in (("robot", args.robot), ("control", args.control), ("data", args.data),
                        ("yaw_offset_deg", args.yaw_offset_deg), ("compiled", args.compiled)):
         if value is not None:
@@ -55,10 +55,10 @@ def build_config(args: argparse.Namespace):
             link.update(transport="tcp", tcp_host=host, tcp_port=int(port))
         else:
             raise InputError(f"--link {args.link!r}: expected tcp://HOST:PORT or bleak")
-    if not identity_given:
+    if not identity_given and isinstance(base.get("robot", 0), int):
         from shared.bolt import default_identity
 
-        link["identity"] = to_mapping(default_identity(base["robot"]))
+        link["identity"] = to_mapping(default_identity(base.get("robot", 0)))
     return from_mapping(WorkerConfig, base, prefix="worker.")
 
 

@@ -476,10 +476,12 @@ class SocketSettings:
             # CONFLATE keeps one frame: the newest panorama (one frame per message by design).
             return [("LINGER", self.data_linger_ms), ("CONFLATE", 1), ("MAXMSGSIZE", MAX_DATA_BYTES), *common]
         if role == "router":
-            # MANDATORY: a send to a gone or full worker raises instead of vanishing silently;
-            # HANDOVER: a restarted worker with the same routing id takes its place at once.
+            # MANDATORY: a send to a gone or full worker raises instead of vanishing silently.
+            # HANDOVER stays 0: while a worker's connection lives, a second process with the
+            # same routing id (a duplicate worker for one robot) is refused by the ROUTER
+            # itself; a killed worker's connection closes at once, so its restart gets in.
             return [("LINGER", self.control_linger_ms), ("SNDHWM", self.sndhwm), ("MAXMSGSIZE", MAX_CONTROL_BYTES),
-                    ("ROUTER_MANDATORY", 1), ("ROUTER_HANDOVER", 1), *common]
+                    ("ROUTER_MANDATORY", 1), ("ROUTER_HANDOVER", 0), *common]
         if role == "dealer":
             # IMMEDIATE: nothing queues for an administrator that is not connected; the worker
             # re-sends hello and heartbeats itself, so nothing stale arrives after a reconnect.
@@ -489,6 +491,6 @@ class SocketSettings:
 
 
 def routing_id(robot: int) -> bytes:
-    """The DEALER routing id of ``robot``'s worker (stable across restarts, see HANDOVER)."""
+    """The DEALER routing id of ``robot``'s worker (the same for every process of that robot)."""
     topic(robot)  # validates robot
     return b"robot-%d" % robot

@@ -50,7 +50,7 @@ def world_process(robots: int, clock: str, *extra: str) -> Iterator[tuple[Child,
 def worker_argv(robot: int, hub_endpoints: dict, info: dict, *extra: str) -> list[str]:
     return flock_argv("worker", "--robot", str(robot), "--control", hub_endpoints["control"],
                       "--data", hub_endpoints["data"], "--link", f"tcp://{info['tcp_host']}:{info['tcp_port']}",
-                      "--name", info["names"][robot], *extra)
+                      "--name", info["names"][robot], "--bt-adapter", f"world-{info['tcp_port']}", *extra)
 
 
 @contextlib.contextmanager

@@ -22,7 +22,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def _world(args: argparse.Namespace) -> int:
-    from shared.config import from_mapping, to_mapping
+    from shared.config import from_mapping
     from sim.world.config import WorldConfig
     from sim.world.server import run_world
 
@@ -36,7 +36,7 @@ def _world(args: argparse.Namespace) -> int:
             data = tomllib.loads(args.config.read_text(encoding="utf-8")).get("world", {})
         except (OSError, tomllib.TOMLDecodeError) as exc:
             raise ConfigError(f"{args.config}: {exc}") from None
-    base = to_mapping(from_mapping(WorldConfig, data))
+    base = dict(data)  # validated once, after the command line's overrides
     for key, value in (("robots", args.robots), ("clock", args.clock), ("frame_period_s", args.frame_period),
                        ("seed", args.seed), ("tcp_port", args.tcp_port), ("control", args.control),
                        ("poses", args.poses)):

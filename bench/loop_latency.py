@@ -1,0 +1,215 @@
+"""Closed-loop latency: capture -> command handed to the robot link, per stage, on one host.
+
+Runs the real pieces as separate processes over loopback: the simulated world (realtime, N
+emulated BOLTs behind spherov2's TCP protocol, snapshots at the camera's frame rate), N
+pyrobot workers (spherov2 client, real stop rules and model), and this script as the
+administrator, which turns each snapshot into panoramas (true poses; vision excluded),
+publishes them and collects every worker's frame acknowledgement.
+
+Stages (all on the host's monotonic clock):
+
+- ``world->admin``: the snapshot's capture time -> the administrator has it (stands in for the
+  camera's transfer; in the real system the camera timestamp starts the clock);
+- ``panoramas``: every robot's panorama from the poses;
+- ``publish``: encoding and sending that robot's message (from the end of ``panoramas``);
+- ``transport``: sent -> the worker received it;
+- ``worker``: received -> the drive command is in the link's mailbox (decode, stop rules,
+  model, mailbox);
+- ``total``: capture -> command in the mailbox ("written to the robot link"). The BOLT's
+  75 ms command interval comes after this point and is excluded, as the goal says.
+
+Then, separately, the link itself on an idle robot: mailbox -> spherov2's
+``drive_with_heading`` call, and -> the emulated BOLT's acknowledgement.
+
+    python bench/loop_latency.py --robots 10 --seconds 20
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+
+
+def pct(values) -> dict:
+    a = np.asarray(values, dtype=float)
+    if a.size == 0:
+        return {"p50": float("nan"), "p99": float("nan"), "max": float("nan"), "n": 0}
+    return {"p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)), "max": float(a.max()),
+            "n": int(a.size)}
+
+
+def cpu_model() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown"
+
+
+def link_idle_latency(info: dict, samples: int) -> dict:
+    """Mailbox -> spherov2 write, and -> the BOLT's answer, on a link with nothing queued."""
+    from pyrobot.link import LinkConfig, SpheroLink
+
+    cfg = LinkConfig(transport="tcp", name=info["names"][-1], tcp_host=info["tcp_host"], tcp_port=info["tcp_port"],
+                     bt_adapter="bench")
+    to_write, to_ack = [], []
+    with SpheroLink(cfg) as link:
+        link.connect(timeout_s=30)
+        for k in range(samples):
+            time.sleep(0.08)  # past spherov2's 75 ms pause: the sender is idle
+            t0 = time.monotonic_ns()
+            ticket = link.drive(k % 360, 0)
+            if not link.wait_delivered(ticket, 2.0):
+                continue
+            t2 = time.monotonic_ns()
+            to_write.append((link.stats().last_write_ns - t0) / 1e6)
+            to_ack.append((t2 - t0) / 1e6)
+    return {"mailbox->spherov2": pct(to_write), "mailbox->BOLT ack": pct(to_ack)}
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--robots", type=int, default=10)
+    p.add_argument("--seconds", type=float, default=20.0, help="measured duration")
+    p.add_argument("--warmup", type=float, default=3.0, help="seconds discarded after every robot drives")
+    p.add_argument("--frame-period", type=float, default=0.006, help="seconds (0.006: 167 fps, the camera's rate)")
+    p.add_argument("--compiled", action="store_true", help="numba kernels in the administrator and workers")
+    p.add_argument("--link-samples", type=int, default=40)
+    p.add_argument("--json", action="store_true")
+    args = p.parse_args(argv)
+
+    from administrator.loop import LoopHub
+    from administrator.truth import truth_frame
+    from deploy.local import flock_argv, spawn, stop
+    from shared.loop import LoopSettings
+    from shared.model.params import interpretation, with_variant
+    from shared.wire import STATE_DRIVING, PanoramaMsg, encode_panorama
+    from sim.world.client import PoseSubscriber, WorldClient
+
+    n = args.robots
+    params = with_variant(interpretation(), "anchor").replace(k_noise=0.0)
+    settings = LoopSettings(clock="realtime", frame_period_s=args.frame_period, stale_budget_frames=8, model=params)
+    world = spawn(flock_argv("world", "--robots", str(n), "--clock", "realtime", "--frame-period",
+                             str(args.frame_period)) + ["--config", str(ROOT / "bench" / "world-bench.toml")],
+                  ready=True)
+    info = world.info
+    workers = []
+    acks: dict[tuple[int, int], object] = {}
+    try:
+        with LoopHub(settings, robots=range(n)) as hub, PoseSubscriber(info["poses"]) as poses, \
+                WorldClient(info["control"]) as wc:
+            hub.control.on_ack = lambda a: acks.__setitem__((a.robot, a.seq), a)
+            extra = ["--compiled"] if args.compiled else []
+            for r in range(n):  # one after another, as on one Bluetooth adapter
+                workers.append(spawn(flock_argv("worker", "--robot", str(r), "--control", hub.endpoints["control"],
+                                                "--data", hub.endpoints["data"], "--link",
+                                                f"tcp://{info['tcp_host']}:{info['tcp_port']}",
+                                                "--name", info["names"][r], *extra)))
+            hub.wait_ready(range(n), 120)
+            admin: dict[int, dict] = {}
+            phase_end = None
+            measuring = False
+            t_end = time.monotonic() + 120
+            while time.monotonic() < t_end:
+                snap = poses.recv(0.5)
+                hub.service(0.0)
+                if snap is None:
+                    continue
+                t_got = time.monotonic_ns()
+                frame = truth_frame(snap, list(range(n)), info["radius_m"], (0.0, 0.0), params.anchor_radius_a,
+                                    compiled=args.compiled)
+                t_pan = time.monotonic_ns()
+                hub.seq += 1
+                seq = hub.seq
+                sent = {}
+                for r in range(n):
+                    msg = PanoramaMsg(r, hub.epoch, seq, snap.wall_ns, snap.scene_ns, frame.headings[r], frame.panoramas[r])
+                    hub.publisher.send_frame(encode_panorama(msg))
+                    sent[r] = time.monotonic_ns()
+                if measuring:
+                    admin[seq] = {"capture": snap.wall_ns, "got": t_got, "pan": t_pan, "sent": sent}
+                hub.service(0.0)
+                if not measuring:
+                    states = [w.last_ack.state if w.last_ack else None for w in hub.control.workers.values()]
+                    if len(states) == n and all(s == STATE_DRIVING for s in states):
+                        if phase_end is None:
+                            phase_end = time.monotonic() + args.warmup
+                        elif time.monotonic() >= phase_end:
+                            measuring = True
+                            t_end = time.monotonic() + args.seconds
+            hub.service(0.2)
+            stats = {k: [] for k in ("world->admin", "panoramas", "publish", "transport", "worker", "total")}
+            states = {}
+            for seq, a in admin.items():
+                stats["world->admin"].append((a["got"] - a["capture"]) / 1e6)
+                stats["panoramas"].append((a["pan"] - a["got"]) / 1e6)
+                for r in range(n):
+                    ack = acks.get((r, seq))
+                    if ack is None:
+                        states["skipped (conflated)"] = states.get("skipped (conflated)", 0) + 1
+                        continue
+                    states[ack.reason] = states.get(ack.reason, 0) + 1
+                    if not ack.queued_ns:
+                        continue
+                    stats["publish"].append((a["sent"][r] - a["pan"]) / 1e6)
+                    stats["transport"].append((ack.recv_ns - a["sent"][r]) / 1e6)
+                    stats["worker"].append((ack.queued_ns - ack.recv_ns) / 1e6)
+                    stats["total"].append((ack.queued_ns - a["capture"]) / 1e6)
+            world_state = wc.state()
+            hub.stop_all(2.0)
+            for w in workers:
+                stop(w, 5)
+            workers = []
+            link = link_idle_latency(info, args.link_samples)
+            wc.shutdown()
+    finally:
+        for w in workers:
+            stop(w, 5)
+        stop(world, 5)
+
+    frames = len(admin)
+    result = {
+        "command": "python bench/loop_latency.py " + " ".join(argv if argv is not None else sys.argv[1:]),
+        "robots": n, "frames": frames, "seconds": args.seconds, "frame_period_s": args.frame_period,
+        "fps": frames / args.seconds if args.seconds else float("nan"), "compiled": args.compiled,
+        "machine": {"cpus": os.cpu_count(), "cpu": cpu_model(), "python": platform.python_version(),
+                    "load_avg": os.getloadavg()},
+        "stages_ms": {k: pct(v) for k, v in stats.items()},
+        "link_idle_ms": link,
+        "frame_outcomes": states,
+        "bolt_min_interval_s": min((r["min_interval_s"] or 1.0) for r in world_state["robots"]),
+        "bolt_interval_violations": sum(r["counts"]["interval_violations"] for r in world_state["robots"]),
+    }
+    if args.json:
+        print(json.dumps(result, indent=2))
+        return 0
+    print(f"closed loop latency: N = {n}, {frames} frames in {args.seconds:g} s ({result['fps']:.0f} fps published),"
+          f" compiled={args.compiled}")
+    print(f"machine: {result['machine']['cpus']} CPUs, {result['machine']['cpu']}, Python {result['machine']['python']},"
+          f" load {', '.join(f'{x:.2f}' for x in result['machine']['load_avg'])}")
+    print(f"{'stage':<22}{'p50 ms':>9}{'p99 ms':>9}{'max ms':>9}{'n':>9}")
+    for k, v in result["stages_ms"].items():
+        print(f"{k:<22}{v['p50']:>9.3f}{v['p99']:>9.3f}{v['max']:>9.3f}{v['n']:>9}")
+    for k, v in link.items():
+        print(f"{k:<22}{v['p50']:>9.3f}{v['p99']:>9.3f}{v['max']:>9.3f}{v['n']:>9}  (idle link, not in total)")
+    print("frame outcomes:", ", ".join(f"{k} {v}" for k, v in sorted(states.items())))
+    print(f"BOLT command interval: min {result['bolt_min_interval_s'] * 1000:.1f} ms, "
+          f"violations {result['bolt_interval_violations']}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
