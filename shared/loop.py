@@ -12,9 +12,16 @@ from dataclasses import dataclass, field
 from shared.bolt import SPEED_M_S
 from shared.config import setting, validate
 from shared.errors import ConfigError
-from shared.model.params import ModelParams
+from shared.model.params import ModelParams, interpretation, with_variant
 
 CLOCKS = ("realtime", "lockstep")
+
+
+def robot_model() -> ModelParams:
+    """The model as the paper ran it on robots: avoidance and anchor on, and no simulated
+    delay or noise (``tau = k_eta = 0``: the robots bring their own), on the project's default
+    reading of the equations."""
+    return with_variant(interpretation(), "anchor").replace(k_noise=0.0)
 
 
 @dataclass(frozen=True)
@@ -33,6 +40,7 @@ class LoopSettings:
     - ``speed_m_s``: the cruise speed U every robot is driven at.
     - ``seed``: seeds each worker's heading-noise generator (with its robot id), used only when
       ``model.k_noise > 0`` (the paper sets it to 0 on robots).
+    - ``model``: default :func:`robot_model`.
     """
 
     clock: str = setting("realtime", choices=CLOCKS)
@@ -46,7 +54,7 @@ class LoopSettings:
     telemetry_ivl_s: float = setting(1.0, lo=0.05, hi=600.0)
     speed_m_s: float = setting(SPEED_M_S, lo=0.0, hi=2.0)
     seed: int = setting(0, lo=0, hi=2**63 - 1)
-    model: ModelParams = field(default_factory=ModelParams)
+    model: ModelParams = field(default_factory=robot_model)
 
     def __post_init__(self) -> None:
         validate(self)

@@ -10,10 +10,9 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from spherov2.commands.drive import DriveFlags
 from spherov2.controls.v2 import Packet as SpheroPacket
 
-from loophelp import wait_for, world_process
+from loophelp import lock_dir, wait_for, world_process  # noqa: F401 (lock_dir: autouse fixture)
 from pyrobot.link import AdapterLock, LinkConfig, SpheroLink
 from shared.bolt import DEFAULT_PALETTE, IdentityPattern
 from shared.errors import DeadlineError

@@ -17,7 +17,7 @@ import pytest
 from administrator.loop import LoopHub, kill_if_local
 from administrator.truth import ClosedLoop
 from deploy.local import stop
-from loophelp import wait_for, world_process, worker_processes
+from loophelp import lock_dir, wait_for, world_process, worker_processes  # noqa: F401 (lock_dir: autouse fixture)
 from shared.bolt import DEFAULT_PALETTE, default_identity
 from shared.loop import LoopSettings
 from shared.model.params import interpretation, with_variant

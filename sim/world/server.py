@@ -35,7 +35,7 @@ from shared.bolt import byte_to_speed
 from shared.errors import ProtocolError
 from sim.config import InitialConditions
 from sim.world import protocol as W
-from sim.world.bolt import FLAG_BACKWARD, EmulatedBolt
+from sim.world.bolt import FLAG_BACKWARD, DriveCommand, EmulatedBolt
 from sim.world.config import WorldConfig
 from sim.world.physics import Bodies, advance, wrap
 
@@ -68,7 +68,7 @@ class World:
                       for i in range(cfg.robots)]
         for i, bolt in enumerate(self.bolts):
             # A robot at rest holds the heading it has: its BOLT-frame heading now.
-            bolt.drive = bolt.drive.__class__(self._bolt_heading(i), 0, 0, 0)
+            bolt.drive = DriveCommand(self._bolt_heading(i), 0, 0, 0)
         self.by_address = {b.address: b for b in self.bolts}
         self._writers: dict[int, asyncio.StreamWriter] = {}
         self.by_name = {b.name: b for b in self.bolts}
@@ -104,7 +104,7 @@ class World:
                 bolt.yaw_resets.popleft()
                 # reset_yaw: the direction the robot faces now becomes its BOLT heading 0.
                 self.yaw_offset[i] = self.bodies.heading[i]
-                bolt.drive = bolt.drive.__class__(0, bolt.drive.speed, bolt.drive.flags, bolt.drive.received_ns)
+                bolt.drive = DriveCommand(0, bolt.drive.speed, bolt.drive.flags, bolt.drive.received_ns)
             cmd = bolt.apply_due(self.scene_ns)
             target_h[i] = self.yaw_offset[i] - math.radians(cmd.heading_deg)
             v = byte_to_speed(cmd.speed, dyn.max_speed_m_s)
