@@ -1,0 +1,13 @@
+"""The administrator: frames in, every robot's identity, pose and panorama out (the paper's
+``administrator.py``).
+
+- :mod:`administrator.frames`: the frame type and the source protocol.
+- :mod:`administrator.sources`: simulated feed, OpenCV video/camera, replay, Daheng, GenTL.
+- :mod:`administrator.vision`: detection, LED segmentation, identity, heading.
+- :mod:`administrator.tracking`: identities across frames, contacts, lost and found.
+- :mod:`administrator.calibration`: pixel to arena coordinates.
+- :mod:`administrator.pipeline`: all of it for one frame, with the panoramas.
+- :mod:`administrator.loop`: the frame loop with deadlines and counted drops.
+
+Importing the package imports nothing heavy; OpenCV, numba and vendor SDKs load on first use.
+"""

@@ -1,0 +1,130 @@
+"""Pixel to arena coordinates: a scale and origin, or a homography from four floor marks.
+
+Image points are ``(x_px, y_px)``: column, row (y down). Arena points are ``(x_m, y_m)`` in
+metres in the arena frame the panoramas use: headings counter-clockwise from +x *seen from
+above*. A camera looking down sees the floor with the image's y axis pointing towards the
+viewer's "down", so with ``y_up`` (the default) the scale mode flips y. A homography takes
+whatever handedness its four arena points define; :attr:`Calibration.mirrored` says whether it
+flips orientation relative to the image (it should, for a camera that looks down and does not
+mirror its image).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from administrator.config import CalibrationConfig
+from shared.arrays import as_points
+from shared.errors import ConfigError, InputError
+
+
+def homography_from_points(src: object, dst: object) -> np.ndarray:
+    """The ``(3, 3)`` homography ``H`` with ``dst ~ H @ [src, 1]`` from four point pairs
+    (the direct linear transform, ``H[2, 2] = 1``); ``ConfigError`` for a degenerate set."""
+    s = np.asarray(src, dtype=np.float64)
+    d = np.asarray(dst, dtype=np.float64)
+    if s.shape != (4, 2) or d.shape != (4, 2) or not (np.all(np.isfinite(s)) and np.all(np.isfinite(d))):
+        raise ConfigError("calibration: a homography needs four finite (x, y) points on each side")
+    for name, pts in (("image_points", s), ("arena_points", d)):
+        for i in range(4):
+            for j in range(i + 1, 4):
+                for k in range(j + 1, 4):
+                    a, b, c = pts[i], pts[j], pts[k]
+                    area = abs((b[0] - a[0]) * (c[1] - a[1]) - (b[1] - a[1]) * (c[0] - a[0]))
+                    scale = max(np.ptp(pts[:, 0]), np.ptp(pts[:, 1]), 1e-12) ** 2
+                    if area < 1e-6 * scale:
+                        raise ConfigError(f"calibration.{name}: points {i}, {j}, {k} are collinear")
+    a = np.zeros((8, 8))
+    rhs = np.zeros(8)
+    for i in range(4):
+        x, y = s[i]
+        u, v = d[i]
+        a[2 * i] = [x, y, 1, 0, 0, 0, -u * x, -u * y]
+        a[2 * i + 1] = [0, 0, 0, x, y, 1, -v * x, -v * y]
+        rhs[2 * i] = u
+        rhs[2 * i + 1] = v
+    try:
+        h = np.linalg.solve(a, rhs)
+    except np.linalg.LinAlgError:
+        raise ConfigError("calibration: the four point pairs do not define a homography") from None
+    return np.append(h, 1.0).reshape(3, 3)
+
+
+class Calibration:
+    """Maps image pixels to arena metres and back, and image headings to arena headings."""
+
+    def __init__(self, cfg: CalibrationConfig | None = None) -> None:
+        self.cfg = cfg or CalibrationConfig()
+        c = self.cfg
+        if c.mode == "scale":
+            s = c.metres_per_px
+            sy = -s if c.y_up else s
+            self.h = np.array([[s, 0.0, -s * c.origin_px[0]],
+                               [0.0, sy, -sy * c.origin_px[1]],
+                               [0.0, 0.0, 1.0]])
+        else:
+            self.h = homography_from_points(c.image_points, c.arena_points)
+        try:
+            self.h_inv = np.linalg.inv(self.h)
+        except np.linalg.LinAlgError:
+            raise ConfigError("calibration: the mapping is not invertible") from None
+
+    @property
+    def mirrored(self) -> bool:
+        """True when image orientation is reversed in the arena (counter-clockwise in the
+        arena is clockwise in the image), judged at the image origin."""
+        return float(np.linalg.det(self._jacobian(np.zeros((1, 2)))[0])) < 0
+
+    @staticmethod
+    def _apply(h: np.ndarray, pts: np.ndarray) -> np.ndarray:
+        w = pts @ h[:2, :2].T + h[:2, 2]
+        z = pts @ h[2, :2] + h[2, 2]
+        if np.any(np.abs(z) < 1e-12):
+            raise InputError("point maps to infinity under the calibration (behind the horizon)")
+        return w / z[:, None]
+
+    def px_to_arena(self, points_px: object) -> np.ndarray:
+        """``(N, 2)`` image points (px) to ``(N, 2)`` arena points (m)."""
+        return self._apply(self.h, as_points("points_px", points_px))
+
+    def arena_to_px(self, points_m: object) -> np.ndarray:
+        """``(N, 2)`` arena points (m) to ``(N, 2)`` image points (px)."""
+        return self._apply(self.h_inv, as_points("points_m", points_m))
+
+    def _jacobian(self, pts: np.ndarray) -> np.ndarray:
+        """``(N, 2, 2)`` derivative of the image-to-arena map at ``pts`` (px)."""
+        h = self.h
+        num = pts @ h[:2, :2].T + h[:2, 2]  # (N, 2)
+        z = pts @ h[2, :2] + h[2, 2]  # (N,)
+        # d(num/z)/dp = (A z - num g^T) / z^2, A = h[:2,:2], g = h[2,:2]
+        a = h[:2, :2][None, :, :] * z[:, None, None]
+        b = num[:, :, None] * h[2, :2][None, None, :]
+        return (a - b) / (z * z)[:, None, None]
+
+    def heading_px_to_arena(self, points_px: object, headings_px: object) -> np.ndarray:
+        """``(N,)`` image headings (rad, ``atan2(dy, dx)`` with y down) at ``points_px`` to
+        arena headings (rad, counter-clockwise from the arena's +x)."""
+        pts = as_points("points_px", points_px)
+        th = np.asarray(headings_px, dtype=np.float64).reshape(-1)
+        if th.shape[0] != pts.shape[0]:
+            raise InputError(f"headings_px: expected {pts.shape[0]} values, got {th.shape[0]}")
+        jac = self._jacobian(pts)
+        u = np.stack([np.cos(th), np.sin(th)], axis=1)
+        v = np.einsum("nij,nj->ni", jac, u)
+        return np.arctan2(v[:, 1], v[:, 0])
+
+    def heading_arena_to_px(self, points_m: object, headings_m: object) -> np.ndarray:
+        """The inverse of :meth:`heading_px_to_arena`."""
+        pts_px = self.arena_to_px(points_m)
+        th = np.asarray(headings_m, dtype=np.float64).reshape(-1)
+        jac = np.linalg.inv(self._jacobian(pts_px))
+        u = np.stack([np.cos(th), np.sin(th)], axis=1)
+        v = np.einsum("nij,nj->ni", jac, u)
+        return np.arctan2(v[:, 1], v[:, 0])
+
+    def metres_per_px_at(self, point_px: object) -> float:
+        """Local scale (m per px, geometric mean of the two axes) at one image point."""
+        jac = self._jacobian(as_points("point_px", [point_px]))[0]
+        return math.sqrt(abs(float(np.linalg.det(jac))))

@@ -1,0 +1,308 @@
+"""Find, place, orient and identify robots in one frame.
+
+1. *Detect* (coarse): one Bayer quad every ``coarse_stride`` pixels, R + G + B above the black
+   level, thresholded and labelled; nearby blobs merge into candidates (a robot's lights and
+   its glowing shell are one candidate, and so are touching robots); each candidate becomes a
+   full-resolution crop. Nothing else reads the whole frame.
+2. *Demosaic*: bilinear, crops only, black level off, white balance on, 10-bit DN.
+3. *Identify*: each crop splits into white pixels (the back half matrix) and coloured pixels
+   (the LEDs); components are grouped into robots (white half, back LED just behind it, front
+   LED ahead, on one line); the centre is the midpoint of the two LED centroids (chroma
+   weighted, sub-pixel), the heading the back-to-front vector; each LED's hue gives a
+   likelihood over the palette's colours, and the pair a likelihood over identities.
+
+Image conventions: ``x_px`` column, ``y_px`` row, pixel centres at integers; heading
+``atan2(dy, dx)`` in the image (y down).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from administrator.config import AdminConfig
+from administrator import kernels as K
+from administrator.frames import Frame
+from shared.errors import InputError
+from shared.palette import hue_distance_deg
+
+
+def _kernels():
+    from shared.compile import compiled
+
+    return compiled("administrator.kernels")
+
+
+def hue_deg(rgb: np.ndarray) -> np.ndarray:
+    """``(..., 3)`` R, G, B to hue in degrees ``[0, 360)`` (NaN where there is no chroma)."""
+    rgb = np.asarray(rgb, dtype=np.float64)
+    r, g, b = rgb[..., 0], rgb[..., 1], rgb[..., 2]
+    mx = np.maximum(np.maximum(r, g), b)
+    mn = np.minimum(np.minimum(r, g), b)
+    c = mx - mn
+    safe = np.where(c > 0, c, 1.0)
+    h = np.where(mx == r, ((g - b) / safe) % 6.0,
+                 np.where(mx == g, (b - r) / safe + 2.0, (r - g) / safe + 4.0))
+    return np.where(c > 0, (60.0 * h) % 360.0, np.nan)
+
+
+@dataclass(eq=False)
+class Detections:
+    """Robots found in one frame (``D`` of them), before tracking.
+
+    ``xy_px`` ``(D, 2)``, ``heading_rad`` ``(D,)`` (image convention); ``identity_loglik``
+    ``(D, N)`` log p(colours | identity k) for the ``N`` identities in play, normalised so that
+    each row's log-sum-exp is 0 (a posterior under a flat prior); ``identity``, ``identity_confidence``
+    its argmax and max; ``quality`` ``(D,)`` in [0, 1] (how well the lights fit a robot);
+    ``single`` ``(D,)`` only one LED was found; ``front_hue_deg``, ``back_hue_deg`` (NaN if
+    missing); ``candidate`` ``(D,)`` the coarse candidate (crop) each came from;
+    ``n_candidates`` how many crops there were; ``dropped`` why the frame was not processed.
+    """
+
+    xy_px: np.ndarray
+    heading_rad: np.ndarray
+    identity_loglik: np.ndarray
+    identity: np.ndarray
+    identity_confidence: np.ndarray
+    quality: np.ndarray
+    single: np.ndarray
+    front_hue_deg: np.ndarray
+    back_hue_deg: np.ndarray
+    candidate: np.ndarray
+    n_candidates: int = 0
+    dropped: str | None = None
+    timings_s: dict[str, float] = field(default_factory=dict)
+
+    @classmethod
+    def empty(cls, n_ids: int, dropped: str | None = None) -> "Detections":
+        z = np.zeros(0)
+        return cls(np.zeros((0, 2)), z, np.zeros((0, n_ids)), np.zeros(0, np.int64), z, z,
+                   np.zeros(0, bool), z, z, np.zeros(0, np.int64), 0, dropped)
+
+    def __len__(self) -> int:
+        return int(self.xy_px.shape[0])
+
+
+class Vision:
+    """Per-frame detection for one configuration; holds the scratch buffers between frames."""
+
+    def __init__(self, cfg: AdminConfig | None = None) -> None:
+        self.cfg = cfg or AdminConfig()
+        v = self.cfg.vision
+        pal = self.cfg.palette
+        self.ids = np.arange(pal.robots)
+        idx = np.array([pal.indices(k) for k in range(pal.robots)]).reshape(-1, 2)
+        self.front_index, self.back_index = idx[:, 0], idx[:, 1]
+        hues = v.measured_hues_deg or pal.hues_deg
+        if len(hues) != len(pal.colours):
+            raise InputError(f"vision.measured_hues_deg: {len(hues)} hues for {len(pal.colours)} palette colours")
+        self.hues = np.asarray(hues, dtype=np.float64)
+        self.radius = v.robot_radius_px
+        self._k = None
+        self._shape: tuple[int, int] | None = None
+        self._floor: tuple[float, float] | None = None
+        self._frames_since_floor = 0
+        self.max_comps = 4096
+        self.max_robots = max(4 * pal.robots + 16, 64)
+
+    # ------------------------------------------------------------ buffers
+    def _buffers(self, shape: tuple[int, int]) -> None:
+        if self._shape == shape:
+            return
+        v = self.cfg.vision
+        s = v.coarse_stride
+        hc, wc = (shape[0] - 2) // s + 1, (shape[1] - 2) // s + 1
+        self.coarse = np.zeros((hc, wc), np.float32)
+        self.parent = np.zeros(self.max_comps, np.int64)
+        self.prov = np.zeros((self.max_comps, K.COARSE_COLUMNS))
+        self.cstats = np.zeros((self.max_comps, K.COARSE_COLUMNS))
+        self.prev_row = np.zeros(wc, np.int64)
+        self.cur_row = np.zeros(wc, np.int64)
+        self.peak = np.zeros(1, np.int64)
+        self.boxes = np.zeros((v.max_candidates, 4), np.int64)
+        side = int(math.ceil(v.max_crop_r * self.radius + 2 * (v.crop_margin_r * self.radius + s + 2))) + 4
+        self.max_crop_px = side * side
+        # room for every candidate of a busy frame; more pixels than this is a cluttered frame
+        self.buf = np.zeros((max(500_000, 4 * self.max_crop_px), 3), np.float32)
+        self.offsets = np.zeros(v.max_candidates, np.int64)
+        self.kind_map = np.zeros(self.max_crop_px * 2, np.float32)
+        self.labels = np.zeros(self.max_crop_px * 2, np.int64)
+        self.stack = np.zeros(self.max_crop_px * 2, np.int64)
+        self.members = np.zeros(self.max_crop_px * 2, np.int64)
+        self.comps = np.zeros((self.max_comps, K.STAT_COLUMNS))
+        self.cand = np.zeros((4096, 4))
+        self.used = np.zeros(self.max_comps, np.int64)
+        self.robots = np.zeros((self.max_robots, K.ROBOT_COLUMNS))
+        self.wb = np.asarray(v.white_balance, np.float64)
+        self._shape = shape
+        self._floor = None
+
+    @property
+    def kernels(self):
+        if self._k is None:
+            self._k = _kernels()
+        return self._k
+
+    # ------------------------------------------------------------ stages
+    def detect(self, frame: Frame) -> Detections:
+        """Robots in ``frame`` (validated by the caller with ``frame_problem``)."""
+        k = self.kernels
+        v = self.cfg.vision
+        img = frame.image
+        if not img.flags.c_contiguous:
+            img = np.ascontiguousarray(img)
+        self._buffers(img.shape[:2])
+        n_ids = self.ids.shape[0]
+        fmt = frame.pixel_format
+        times: dict[str, float] = {}
+        t0 = time.perf_counter()
+        stride = v.coarse_stride
+        if fmt == "BayerRG10":
+            scale, black, top = 1.0, v.black_level_dn, 1023
+        elif fmt == "BayerRG8":
+            scale, black, top = 1023.0 / 255.0, v.black_level_dn * 255.0 / 1023.0, 255
+        else:  # BGR8: the camera's own conversion has already removed the black level
+            scale, black, top = 1023.0 / 255.0, 0.0, 255
+        if fmt.startswith("Bayer"):
+            k.coarse_mosaic(img, stride, black, scale, self.coarse, self.peak)
+        else:
+            k.coarse_colour(img, stride, scale, self.coarse, self.peak)
+        if int(self.peak[0]) > top:
+            return self._dropped(n_ids, "corrupt", times, t0)
+        if self._frames_since_floor >= v.background_every or self._floor is None:
+            self._estimate_floor()
+        self._frames_since_floor += 1
+        floor, noise = self._floor
+        threshold = floor + max(v.coarse_threshold_dn, v.coarse_sigmas * noise)
+        n = k.label_coarse(self.coarse, threshold, self.parent, self.prov, self.cstats, self.prev_row, self.cur_row)
+        if n < 0:
+            return self._dropped(n_ids, "cluttered", times, t0)
+        r = self.radius
+        margin = v.crop_margin_r * r + stride
+        # blobs whose crops would overlap go into one crop, so no light is seen by two crops
+        gap = max(v.cluster_gap_r * r, 2.0 * margin + 4.0)
+        nb = k.cluster_boxes(self.cstats, n, stride, v.coarse_min_count, gap, margin, v.max_crop_r * r,
+                             img.shape[0], img.shape[1], self.parent, self.boxes)
+        t1 = time.perf_counter()
+        times["detect"] = t1 - t0
+        if fmt.startswith("Bayer"):
+            npx = k.demosaic_crops(img, self.boxes, nb, black, self.wb, scale, self.buf, self.offsets)
+        else:
+            npx = k.colour_crops(img, self.boxes, nb, black, self.wb, scale, self.buf, self.offsets)
+        if npx < 0:
+            return self._dropped(n_ids, "cluttered", times, t0)
+        t2 = time.perf_counter()
+        times["demosaic"] = t2 - t1
+        m = k.segment_crops(self.buf, self.offsets, self.boxes, nb, floor / 3.0, v.white_dn, v.white_rel,
+                            v.chroma_dn, v.chroma_rel, v.saturation, v.clip_dn, v.min_component_px, v.hue_join_deg, v.split_r * r, self.kind_map,
+                            self.labels, self.stack, self.members, self.comps)
+        if m < 0:
+            return self._dropped(n_ids, "cluttered", times, t0)
+        nr = k.assemble_robots(self.comps, m, nb, r, v.led_offset_r, v.matrix_side_r, v.min_white_px,
+                               v.min_led_px, self.cand, self.used, self.robots)
+        det = self._identify(self.robots[:nr], self.comps, nb)
+        times["identify"] = time.perf_counter() - t2
+        det.timings_s = times
+        return det
+
+    def _estimate_floor(self) -> None:
+        """The floor's coarse level and noise (median and scaled MAD of every 4th coarse pixel
+        each way): robots cover a few per cent of the image, so the median is the floor."""
+        sample = self.coarse[::4, ::4].ravel()
+        med = float(np.median(sample))
+        mad = float(np.median(np.abs(sample - med)))
+        self._floor = (med, 1.4826 * mad)
+        self._frames_since_floor = 0
+
+    def _dropped(self, n_ids: int, reason: str, times: dict[str, float], t0: float) -> Detections:
+        det = Detections.empty(n_ids, reason)
+        times["detect"] = time.perf_counter() - t0
+        det.timings_s = times
+        return det
+
+    def _unique(self, robots: np.ndarray) -> np.ndarray:
+        """Drop the weaker of any two robots closer than one radius: shells cannot overlap, so
+        such a pair is one robot seen twice (fragments of its lights)."""
+        if robots.shape[0] < 2:
+            return robots
+        xy = robots[:, [K.R_X, K.R_Y]]
+        d = np.hypot(xy[:, None, 0] - xy[None, :, 0], xy[:, None, 1] - xy[None, :, 1])
+        close = np.triu(d < self.radius, k=1)
+        if not close.any():
+            return robots
+        rank = robots[:, K.R_SCORE] + robots[:, K.R_SINGLE]  # lower is better
+        keep = np.ones(robots.shape[0], bool)
+        for i, j in zip(*np.nonzero(close)):
+            if keep[i] and keep[j]:
+                keep[j if rank[j] >= rank[i] else i] = False
+        return robots[keep]
+
+    def _led_loglik(self, comps: np.ndarray, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(D, C)`` normalised log-likelihood of each palette colour for the LED components
+        ``rows`` (-1: missing, flat), and their hues."""
+        v = self.cfg.vision
+        d = rows.shape[0]
+        c = self.hues.shape[0]
+        ok = rows >= 0
+        sel = comps[np.where(ok, rows, 0)]
+        free = sel[:, K.C_NFREE] > 0
+        # hue from the pixels that did not clip (a clipped channel bends the hue); all of them
+        # when every pixel clipped
+        rgb = np.where(free[:, None], sel[:, [K.C_R, K.C_G, K.C_B]], sel[:, [K.C_RA, K.C_GA, K.C_BA]])
+        hue = hue_deg(rgb)
+        hue = np.where(ok, hue, np.nan)
+        dist = np.abs((hue[:, None] - self.hues[None, :] + 180.0) % 360.0 - 180.0)
+        like = np.exp(-0.5 * (dist / v.hue_sigma_deg) ** 2) + v.hue_outlier
+        like = np.where(np.isfinite(hue)[:, None], like, 1.0)
+        ll = np.log(like)
+        ll -= np.log(np.exp(ll).sum(axis=1, keepdims=True))
+        return ll.reshape(d, c), hue
+
+    def _identify(self, robots: np.ndarray, comps: np.ndarray, nb: int) -> Detections:
+        n_ids = self.ids.shape[0]
+        robots = self._unique(robots)
+        d = robots.shape[0]
+        if d == 0:
+            det = Detections.empty(n_ids)
+            det.n_candidates = nb
+            return det
+        front = robots[:, K.R_FRONT].astype(np.int64)
+        back = robots[:, K.R_BACK].astype(np.int64)
+        llf, hf = self._led_loglik(comps, front)
+        llb, hb = self._led_loglik(comps, back)
+        ll = llf[:, self.front_index] + llb[:, self.back_index]
+        ll -= ll.max(axis=1, keepdims=True)
+        ll -= np.log(np.exp(ll).sum(axis=1, keepdims=True))
+        best = ll.argmax(axis=1)
+        conf = np.exp(ll[np.arange(d), best])
+        single = robots[:, K.R_SINGLE] > 0
+        quality = np.clip(1.0 - robots[:, K.R_SCORE], 0.0, 1.0) * np.where(single, 0.5, 1.0)
+        xy = robots[:, [K.R_X, K.R_Y]].copy()
+        heading = robots[:, K.R_HEADING].copy()
+        v = self.cfg.vision
+        # parallax: the lights are above the floor, so they image too far from the optical
+        # axis; their ground point is the same ray scaled back to the floor
+        pp = np.asarray(v.principal_point_px)
+        xy = pp + (xy - pp) * ((v.camera_height_m - v.light_height_m) / v.camera_height_m)
+        off = v.centre_offset_r * self.radius
+        if off:
+            xy[:, 0] += off * np.cos(heading)
+            xy[:, 1] += off * np.sin(heading)
+        return Detections(xy, heading, ll, self.ids[best], conf, quality, single, hf, hb,
+                          robots[:, K.R_CROP].astype(np.int64), nb)
+
+
+def contact_pairs(xy_px: np.ndarray, radius_px: float, margin_px: float) -> list[tuple[int, int]]:
+    """Index pairs of robots whose centres are closer than two radii plus ``margin_px``."""
+    xy = np.asarray(xy_px, dtype=np.float64).reshape(-1, 2)
+    if xy.shape[0] < 2:
+        return []
+    d = np.hypot(xy[:, None, 0] - xy[None, :, 0], xy[:, None, 1] - xy[None, :, 1])
+    i, j = np.nonzero(np.triu(d < 2.0 * radius_px + margin_px, k=1))
+    return list(zip(i.tolist(), j.tolist()))
+
+
+__all__ = ["Detections", "Vision", "contact_pairs", "hue_deg", "hue_distance_deg"]

@@ -1,0 +1,444 @@
+"""Render Sphero BOLTs as the overhead camera sees them, down to the raw Bayer RG10 mosaic.
+
+Image conventions (shared with the administrator): ``x_px`` is the column, ``y_px`` the row,
+pixel centres at integers, ``(0, 0)`` the centre of the top-left pixel; headings are measured in
+the image, ``atan2(dy, dx)`` with x to the right and y *downward* (so +pi/2 points down the
+image). A robot's ``(x_px, y_px)`` is where the point of the floor under its centre images (a
+floor mark there would appear at that pixel): the lights, higher up, image further from the
+optical axis. The mosaic is RGGB: ``R`` at (even row, even column), ``B`` at (odd, odd).
+
+The pipeline follows the light: the robot's internal emitters (two LEDs, 32 matrix dots)
+sampled on a supersampled grid and area-averaged (a pixel integrates its area), diffused by the
+shell; the shell's glow lit by its own and its neighbours' LEDs; motion over the shutter time;
+the lens's point spread function (core plus halo); vignetting; the colour filter array with
+crosstalk and an imperfect white balance; pixel gain non-uniformity; shot and read noise from
+the electron counts; clipping at the full well and at the 10-bit range; quantisation.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Iterable, Sequence
+
+import numpy as np
+
+from shared.errors import InputError
+from shared.palette import PaletteConfig
+from sim.camera.config import REFERENCE_GAIN_DB, REFERENCE_SHUTTER_S, RenderConfig
+
+SUPERSAMPLE = 4
+_POSE_KEYS = {"id", "x_px", "y_px", "heading_rad", "vx_px_s", "vy_px_s", "pitch_rad"}
+
+
+@dataclass(frozen=True)
+class RobotPose:
+    """Where a robot is at mid-exposure: the image of its ground point, its heading in the
+    image (see the module's conventions).
+
+    ``vx_px_s, vy_px_s``: its velocity (blurs it over the shutter time); ``pitch_rad``: nose-up
+    tilt of its internals when it accelerates or rolls, which shifts the lights backwards.
+    """
+
+    id: int
+    x_px: float
+    y_px: float
+    heading_rad: float
+    vx_px_s: float = 0.0
+    vy_px_s: float = 0.0
+    pitch_rad: float = 0.0
+
+    def to_json(self) -> dict:
+        return {"id": self.id, "x_px": self.x_px, "y_px": self.y_px, "heading_rad": self.heading_rad,
+                "vx_px_s": self.vx_px_s, "vy_px_s": self.vy_px_s, "pitch_rad": self.pitch_rad}
+
+
+def poses_from_json(data: object) -> list[RobotPose]:
+    """Poses from a JSON list of ``{"id", "x_px", "y_px", "heading_rad"}`` (plus the optional
+    ``vx_px_s``, ``vy_px_s``, ``pitch_rad``); ``InputError`` names the first bad entry."""
+    if not isinstance(data, list):
+        raise InputError("poses: expected a JSON list of objects")
+    out: list[RobotPose] = []
+    seen: set[int] = set()
+    for i, item in enumerate(data):
+        if not isinstance(item, dict):
+            raise InputError(f"poses[{i}]: expected an object, got {item!r:.60}")
+        unknown = sorted(set(item) - _POSE_KEYS)
+        if unknown:
+            raise InputError(f"poses[{i}]: unknown key {unknown[0]!r} (known: {', '.join(sorted(_POSE_KEYS))})")
+        for key in ("id", "x_px", "y_px", "heading_rad"):
+            if key not in item:
+                raise InputError(f"poses[{i}]: missing {key!r}")
+        ident = item["id"]
+        if isinstance(ident, bool) or not isinstance(ident, int) or ident < 0:
+            raise InputError(f"poses[{i}].id = {ident!r}: expected an integer >= 0")
+        if ident in seen:
+            raise InputError(f"poses[{i}].id = {ident}: duplicate id")
+        seen.add(ident)
+        values = {}
+        for key in ("x_px", "y_px", "heading_rad", "vx_px_s", "vy_px_s", "pitch_rad"):
+            if key not in item:
+                continue
+            v = item[key]
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+                raise InputError(f"poses[{i}].{key} = {v!r}: expected a finite number")
+            values[key] = float(v)
+        if abs(values.get("pitch_rad", 0.0)) > 0.5 * math.pi:
+            raise InputError(f"poses[{i}].pitch_rad = {values['pitch_rad']!r}: must be within +-pi/2")
+        out.append(RobotPose(id=ident, **values))
+    return out
+
+
+def _gain(db: float) -> float:
+    return 10.0 ** (db / 20.0)
+
+
+def _gaussian_blur(img: np.ndarray, sigma: float) -> np.ndarray:
+    import cv2
+
+    if sigma <= 1e-3:
+        return img
+    return cv2.GaussianBlur(img, (0, 0), sigmaX=sigma, sigmaY=sigma, borderType=cv2.BORDER_CONSTANT)
+
+
+def _motion_kernel(dx: float, dy: float) -> np.ndarray | None:
+    """A normalised line kernel for a displacement ``(dx, dy)`` px over the exposure."""
+    length = math.hypot(dx, dy)
+    if length < 0.05:
+        return None
+    half = int(math.ceil(length / 2)) + 1
+    size = 2 * half + 1
+    k = np.zeros((size, size), np.float32)
+    steps = max(8, int(length * 8))
+    for t in (np.arange(steps) + 0.5) / steps - 0.5:
+        x, y = half + t * dx, half + t * dy
+        x0, y0 = int(math.floor(x)), int(math.floor(y))
+        fx, fy = x - x0, y - y0
+        k[y0, x0] += (1 - fx) * (1 - fy)
+        k[y0, x0 + 1] += fx * (1 - fy)
+        k[y0 + 1, x0] += (1 - fx) * fy
+        k[y0 + 1, x0 + 1] += fx * fy
+    return k / k.sum()
+
+
+@dataclass(frozen=True)
+class _RobotLook:
+    """One robot's fixed manufacturing differences (drawn once, never seen by vision)."""
+
+    front_gain: np.ndarray  # (3,) multiplies the front LED's emitters
+    back_gain: np.ndarray
+    matrix_gain: np.ndarray
+    front_offset: np.ndarray  # (2,) (along, across) the heading, px
+    back_offset: np.ndarray
+
+
+class Renderer:
+    """Renders frames of robots for one camera and scene.
+
+    ``cfg``: the camera, optics, robots' look and floor; ``palette``: the identity patterns.
+    The camera's fixed patterns (pixel gains, white-balance error) and the floor come from
+    ``cfg.scene.scene_seed``; each frame's noise from the generator passed to
+    :meth:`render_raw`, so a frame is a deterministic function of (configuration, poses, seed).
+    """
+
+    def __init__(self, cfg: RenderConfig | None = None, palette: PaletteConfig | None = None) -> None:
+        self.cfg = cfg or RenderConfig()
+        self.palette = palette or PaletteConfig()
+        s = self.cfg.sensor
+        self.shape = (s.height_px, s.width_px)
+        rng = np.random.default_rng([self.cfg.scene.scene_seed, 0xCA3E7A])
+        wb_err = self.cfg.optics.white_balance_error
+        self.wb = (1.0 + rng.uniform(-wb_err, wb_err, 3)).astype(np.float32)
+        self._prnu = None if s.prnu == 0 else (1.0 + s.prnu * rng.standard_normal(self.shape, dtype=np.float32))
+        self._floor_rng_seed = int(rng.integers(0, 2**62))
+        # hot pixels: a few sites with a large dark signal, the same in every frame
+        self._hot = None
+        if s.hot_pixels:
+            self._hot = (rng.integers(0, self.shape[0], s.hot_pixels), rng.integers(0, self.shape[1], s.hot_pixels),
+                         rng.uniform(0.2, 1.0, s.hot_pixels).astype(np.float32) * (2 ** s.bit_depth - 1))
+        self._floor: np.ndarray | None = None
+        self._floor_level: np.ndarray | None = None
+        self._looks: dict[int, _RobotLook] = {}
+        self._cfa_index = np.array([[0, 1], [1, 2]])  # RGGB
+        m = np.asarray(self.cfg.optics.crosstalk, np.float32) * self.wb[:, None]
+        self._response = m  # (filter, emitter)
+
+    # ----------------------------------------------------------------- fixed parts
+    @property
+    def exposure_scale(self) -> float:
+        """DN at the configured exposure per DN at the reference exposure."""
+        e = self.cfg.exposure
+        return (e.shutter_s / REFERENCE_SHUTTER_S) * _gain(e.gain_db) / _gain(REFERENCE_GAIN_DB)
+
+    def vignetting(self, xs: np.ndarray, ys: np.ndarray) -> np.ndarray:
+        """Relative illumination at pixel coordinates: 1 at the centre, ``1 - vignetting`` in
+        the corners, with the cos^4-like shape ``(1 + a rho^2)^-2``."""
+        h, w = self.shape
+        cx, cy = (w - 1) / 2.0, (h - 1) / 2.0
+        rho2 = ((xs - cx) ** 2 + (ys - cy) ** 2) / (cx * cx + cy * cy)
+        loss = self.cfg.optics.vignetting
+        a = (1.0 / math.sqrt(1.0 - loss)) - 1.0
+        return (1.0 + a * rho2) ** -2
+
+    def _cfa_response(self, x0: int, y0: int, h: int, w: int) -> np.ndarray:
+        """``(h, w, 3)``: each pixel's response to the three emitters (its filter's row)."""
+        rows = (np.arange(y0, y0 + h) % 2)[:, None]
+        cols = (np.arange(x0, x0 + w) % 2)[None, :]
+        idx = self._cfa_index[rows, cols]
+        return self._response[idx]
+
+    def floor_signal(self) -> np.ndarray:
+        """``(H, W)`` float32 mean signal of the empty floor, DN at the reference exposure."""
+        if self._floor is None:
+            import cv2
+
+            sc = self.cfg.scene
+            h, w = self.shape
+            rng = np.random.default_rng(self._floor_rng_seed)
+            gh = max(2, int(math.ceil(h / sc.floor_texture_scale_px)) + 1)
+            gw = max(2, int(math.ceil(w / sc.floor_texture_scale_px)) + 1)
+            coarse = rng.standard_normal((gh, gw)).astype(np.float32)
+            texture = cv2.resize(coarse, (w, h), interpolation=cv2.INTER_CUBIC)
+            texture = 1.0 + sc.floor_texture * texture / max(1e-6, float(coarse.std()))
+            self._floor_level = (sc.floor_dn * np.clip(texture, 0.0, None)).astype(np.float32)
+            ys, xs = np.mgrid[0:h, 0:w].astype(np.float32)
+            grey = self._cfa_response(0, 0, h, w).sum(axis=2)  # a grey floor, through the filters
+            self._floor = (self._floor_level * grey * self.vignetting(xs, ys)).astype(np.float32)
+        return self._floor
+
+    def _look(self, ident: int) -> _RobotLook:
+        look = self._looks.get(ident)
+        if look is None:
+            a = self.cfg.appearance
+            rng = np.random.default_rng([a.variation_seed, ident, 0x1ED])
+
+            def gains() -> np.ndarray:
+                overall = 1.0 + a.brightness_jitter * rng.uniform(-1, 1)
+                return (overall * (1.0 + a.colour_jitter * rng.uniform(-1, 1, 3))).astype(np.float32)
+
+            jit = a.position_jitter_r * a.radius_px
+            look = _RobotLook(gains(), gains(), gains(), jit * rng.standard_normal(2), jit * rng.standard_normal(2))
+            self._looks[ident] = look
+        return look
+
+    # ----------------------------------------------------------------- one robot
+    def _geometry(self, pose: RobotPose) -> tuple[np.ndarray, float, np.ndarray, float]:
+        """Where the camera sees a robot whose ground point images at ``(x_px, y_px)``:
+        ``(shell centre (2,), shell radius, light-pattern centre (2,), light magnification)``.
+
+        A camera at ``camera_height_px`` above the floor (in floor pixels) sees a point at
+        height ``z`` pushed away from the principal point by ``H / (H - z)``: the shell's centre
+        (height ``R``) and the lights (height ``light_height_r * R``) do not image where the
+        robot stands, by up to tens of pixels in the corners. Pitch tilts the lights backwards.
+        """
+        a, sc = self.cfg.appearance, self.cfg.scene
+        r = a.radius_px
+        pp = np.asarray(sc.principal_point_px, dtype=np.float64)
+        hcam = sc.camera_height_px
+        ground = np.array([pose.x_px, pose.y_px])
+        u = np.array([math.cos(pose.heading_rad), math.sin(pose.heading_rad)])
+        m_shell = hcam / (hcam - r)
+        z_light = a.light_height_r * r
+        m_light = hcam / (hcam - z_light)
+        shell = pp + (ground - pp) * m_shell
+        lights_floor = ground - (z_light - r) * math.sin(pose.pitch_rad) * u
+        lights = pp + (lights_floor - pp) * m_light
+        return shell, r * m_shell, lights, m_light
+
+    def _sources(self, pose: RobotPose) -> list[tuple[np.ndarray, np.ndarray]]:
+        """The robot's light sources as (image position (2,) px, total power (3,) DN px^2), for
+        the shell glow, the floor spill and the light its neighbours' shells pick up."""
+        a = self.cfg.appearance
+        look = self._look(pose.id)
+        pat = self.palette.pattern(pose.id)
+        _, _, c, mag = self._geometry(pose)
+        r = a.radius_px * mag
+        u = np.array([math.cos(pose.heading_rad), math.sin(pose.heading_rad)])
+        v = np.array([-u[1], u[0]])
+        emit = np.asarray(a.led_emitter_gain, np.float64)
+        led_area = math.pi * (a.led_radius_r * r) ** 2
+        out = []
+        for rgb, gain, off, sign in ((pat.front_rgb, look.front_gain, look.front_offset, 1.0),
+                                     (pat.back_rgb, look.back_gain, look.back_offset, -1.0)):
+            pos = c + (sign * a.led_offset_r * r + off[0]) * u + off[1] * v
+            out.append((pos, a.led_dn * led_area * emit * gain * np.asarray(rgb) / 255.0))
+        side = a.matrix_side_r * r
+        matrix_power = a.matrix_dot_dn * pat.matrix_level * (side * side / 2) * a.matrix_fill ** 2
+        out.append((c - 0.25 * side * u, matrix_power * emit * look.matrix_gain))
+        return out
+
+    def _internal(self, pose: RobotPose, x0: int, y0: int, h: int, w: int) -> np.ndarray:
+        """``(h, w, 3)`` sharp internal emission (LEDs and matrix), area-averaged per pixel."""
+        a = self.cfg.appearance
+        look = self._look(pose.id)
+        pat = self.palette.pattern(pose.id)
+        _, _, c, mag = self._geometry(pose)
+        r = a.radius_px * mag
+        ss = SUPERSAMPLE
+        sx = x0 - 0.5 + (np.arange(w * ss) + 0.5) / ss
+        sy = y0 - 0.5 + (np.arange(h * ss) + 0.5) / ss
+        ux, uy = math.cos(pose.heading_rad), math.sin(pose.heading_rad)
+        dx = sx[None, :] - c[0]
+        dy = sy[:, None] - c[1]
+        along = dx * ux + dy * uy  # (h*ss, w*ss)
+        across = -dx * uy + dy * ux
+        emit = np.asarray(a.led_emitter_gain, np.float32)
+        img = np.zeros((h * ss, w * ss, 3), np.float32)
+        rl2 = (a.led_radius_r * r) ** 2
+        for rgb, gain, off, sign in ((pat.front_rgb, look.front_gain, look.front_offset, 1.0),
+                                     (pat.back_rgb, look.back_gain, look.back_offset, -1.0)):
+            inside = (along - (sign * a.led_offset_r * r + off[0])) ** 2 + (across - off[1]) ** 2 < rl2
+            colour = a.led_dn * emit * gain * np.asarray(rgb, np.float32) / 255.0
+            img[inside] += colour
+        pitch = a.matrix_side_r * r / 8.0
+        ra = -along / pitch
+        rb = across / pitch + 4.0
+        row, col = np.floor(ra), np.floor(rb)
+        half_fill = a.matrix_fill / 2.0
+        lit = ((row >= 0) & (row < 4) & (np.abs(ra - row - 0.5) < half_fill)
+               & (col >= 0) & (col < 8) & (np.abs(rb - col - 0.5) < half_fill))
+        img[lit] += a.matrix_dot_dn * pat.matrix_level * emit * look.matrix_gain
+        return img.reshape(h, ss, w, ss, 3).mean(axis=(1, 3))
+
+    def _robot(self, pose: RobotPose, neighbour_sources: Sequence[tuple[np.ndarray, np.ndarray]],
+               own_sources: Sequence[tuple[np.ndarray, np.ndarray]]) -> tuple[int, int, np.ndarray] | None:
+        """The robot's contribution over the floor: ``(x0, y0, (h, w, 3) DN)`` or ``None``
+        when it lies wholly outside the image."""
+        cfg = self.cfg
+        a, o = cfg.appearance, cfg.optics
+        shell_c, shell_r, light_c, _ = self._geometry(pose)
+        r = a.radius_px
+        mx = pose.vx_px_s * cfg.exposure.shutter_s
+        my = pose.vy_px_s * cfg.exposure.shutter_s
+        spill_reach = 4.0 * a.spill_length_r * r if a.spill_fraction > 0 else 0.0
+        margin = max(3.0 * max(o.halo_sigma_px if o.halo_fraction > 0 else 0.0, o.blur_sigma_px, 1.0),
+                     spill_reach - r)
+        half = int(math.ceil(shell_r + margin + 0.5 * math.hypot(mx, my) + abs(shell_c - light_c).max() + 2))
+        hh, ww = self.shape
+        cx, cy = int(round(shell_c[0])), int(round(shell_c[1]))
+        x0, y0 = cx - half, cy - half
+        size = 2 * half + 1
+        if x0 + size <= 0 or y0 + size <= 0 or x0 >= ww or y0 >= hh:
+            return None
+        patch = np.zeros((size, size, 3), np.float32)
+        # internal lights, diffused by the shell
+        ih = int(math.ceil(r * 1.1 + 2))
+        ix0, iy0 = int(round(light_c[0])) - ih, int(round(light_c[1])) - ih
+        inner = self._internal(pose, ix0, iy0, 2 * ih + 1, 2 * ih + 1)
+        inner = _gaussian_blur(inner, a.diffuse_sigma_r * r)
+        oy, ox = iy0 - y0, ix0 - x0
+        patch[oy:oy + inner.shape[0], ox:ox + inner.shape[1]] += inner
+        # the shell: ambient look, a highlight of the room light, and glow from its own and
+        # its neighbours' lights; outside it, the lights spill onto the floor
+        xs = np.arange(x0, x0 + size, dtype=np.float32)[None, :]
+        ys = np.arange(y0, y0 + size, dtype=np.float32)[:, None]
+        dist = np.sqrt((xs - shell_c[0]) ** 2 + (ys - shell_c[1]) ** 2)
+        cover = np.clip(shell_r + 0.5 - dist, 0.0, 1.0)
+        lam = a.glow_length_r * r
+        norm = 1.0 / (2.0 * math.pi * lam * lam)
+        lam_s = a.spill_length_r * r
+        norm_s = 1.0 / (2.0 * math.pi * lam_s * lam_s)
+        glow = np.zeros((size, size, 3), np.float32)
+        spill = np.zeros((size, size, 3), np.float32)
+        for sources, fraction in ((own_sources, a.glow_fraction), (neighbour_sources, a.bleed_fraction)):
+            for pos, power in sources:
+                d = np.sqrt((xs - pos[0]) ** 2 + (ys - pos[1]) ** 2)
+                p32 = power.astype(np.float32)
+                if fraction > 0:
+                    glow += (fraction * norm * np.exp(-d / lam))[:, :, None] * p32
+                if a.spill_fraction > 0 and sources is own_sources:
+                    spill += (a.spill_fraction * norm_s * np.exp(-d / lam_s))[:, :, None] * p32
+        if a.specular_dn > 0:
+            hx, hy = shell_c + np.asarray(a.specular_offset_r) * shell_r
+            hs = max(0.3, a.specular_radius_r * r)
+            glow += (a.specular_dn * np.exp(-0.5 * ((xs - hx) ** 2 + (ys - hy) ** 2) / (hs * hs)))[:, :, None]
+        # the shell hides the floor under it: add the difference
+        shell = a.shell_ambient_dn - self._floor_patch(x0, y0, size)
+        patch += cover[:, :, None] * (glow + shell[:, :, None]) + (1.0 - cover)[:, :, None] * spill
+        # motion over the exposure, then the lens
+        kernel = _motion_kernel(mx, my)
+        if kernel is not None:
+            import cv2
+
+            patch = cv2.filter2D(patch, -1, kernel, borderType=cv2.BORDER_CONSTANT)
+        core = _gaussian_blur(patch, o.blur_sigma_px)
+        if o.halo_fraction > 0:
+            patch = (1.0 - o.halo_fraction) * core + o.halo_fraction * _gaussian_blur(patch, o.halo_sigma_px)
+        else:
+            patch = core
+        return x0, y0, patch
+
+    def _floor_patch(self, x0: int, y0: int, size: int) -> np.ndarray:
+        """The floor's grey level (DN, before filters and vignetting) under a patch,
+        edge-replicated outside the image."""
+        self.floor_signal()
+        floor = self._floor_level
+        h, w = self.shape
+        ys = np.clip(np.arange(y0, y0 + size), 0, h - 1)
+        xs = np.clip(np.arange(x0, x0 + size), 0, w - 1)
+        return floor[np.ix_(ys, xs)]
+
+    # ----------------------------------------------------------------- frames
+    def render_signal(self, poses: Iterable[RobotPose]) -> np.ndarray:
+        """``(H, W)`` float32 noise-free mean signal in DN at the configured exposure, above
+        the black level, before clipping: what the pixels would read on average."""
+        poses = list(poses)
+        for p in poses:
+            if p.id >= self.palette.capacity:
+                raise InputError(f"pose id {p.id}: the palette has only {self.palette.capacity} patterns")
+        signal = self.floor_signal().copy()
+        h, w = self.shape
+        sources = [self._sources(p) for p in poses]
+        centres = np.array([self._geometry(p)[0] for p in poses]).reshape(-1, 2)
+        reach = self.cfg.appearance.radius_px * (2.0 + 6.0 * self.cfg.appearance.glow_length_r)
+        for i, pose in enumerate(poses):
+            near = np.hypot(*(centres - centres[i]).T) < reach
+            near[i] = False
+            neighbour_sources = [s for j in np.flatnonzero(near) for s in sources[j]]
+            out = self._robot(pose, neighbour_sources, sources[i])
+            if out is None:
+                continue
+            x0, y0, patch = out
+            size = patch.shape[0]
+            # clip the patch to the image
+            ax0, ay0 = max(0, x0), max(0, y0)
+            ax1, ay1 = min(w, x0 + size), min(h, y0 + size)
+            sub = patch[ay0 - y0:ay1 - y0, ax0 - x0:ax1 - x0]
+            xs = np.arange(ax0, ax1, dtype=np.float32)[None, :]
+            ys = np.arange(ay0, ay1, dtype=np.float32)[:, None]
+            resp = self._cfa_response(ax0, ay0, ay1 - ay0, ax1 - ax0)
+            signal[ay0:ay1, ax0:ax1] += (resp * sub).sum(axis=2) * self.vignetting(xs, ys)
+        return signal * np.float32(self.exposure_scale)
+
+    def render_raw(self, poses: Iterable[RobotPose], rng: np.random.Generator) -> np.ndarray:
+        """``(H, W)`` uint16 raw Bayer RGGB mosaic, values in ``[0, 2**bit_depth - 1]``
+        (10-bit RG10 by default), noise drawn from ``rng``."""
+        if not isinstance(rng, np.random.Generator):
+            raise InputError("rng: expected a numpy.random.Generator")
+        s = self.cfg.sensor
+        signal = self.render_signal(poses)
+        if self._prnu is not None:
+            signal *= self._prnu
+        e_per_dn = s.e_per_dn_0db / _gain(self.cfg.exposure.gain_db) * (1023.0 / (2 ** s.bit_depth - 1))
+        electrons = np.clip(signal * np.float32(e_per_dn), 0.0, s.full_well_e)
+        if s.noise_scale > 0:
+            # Shot noise is Poisson in the electrons; for the counts that matter here (tens of
+            # electrons and up) its Gaussian approximation is exact to well under 1 %.
+            sigma = np.sqrt(electrons + np.float32(s.read_noise_e ** 2)) * np.float32(s.noise_scale)
+            electrons += sigma * rng.standard_normal(self.shape, dtype=np.float32)
+        dn = electrons / np.float32(e_per_dn) + np.float32(s.black_level_dn)
+        if self._hot is not None:
+            dn[self._hot[0], self._hot[1]] += self._hot[2]
+        top = 2 ** s.bit_depth - 1
+        return np.clip(np.rint(dn), 0, top).astype(np.uint16)
+
+
+def demosaic_bgr8(raw: np.ndarray, bit_depth: int = 10) -> np.ndarray:
+    """An 8-bit BGR image from a raw RGGB mosaic, as a camera's own conversion would give."""
+    import cv2
+
+    if raw.ndim != 2 or raw.dtype != np.uint16:
+        raise InputError(f"raw: expected a (H, W) uint16 mosaic, got {raw.dtype} {raw.shape}")
+    # OpenCV names Bayer patterns after the second row's first two pixels: RGGB is "BG".
+    bgr16 = cv2.cvtColor(raw, cv2.COLOR_BayerBG2BGR)
+    return np.clip(bgr16 >> (bit_depth - 8), 0, 255).astype(np.uint8)
