@@ -81,7 +81,7 @@ class VisionConfig:
     black_level_dn: float = setting(4.0, lo=0.0, hi=256.0)
     white_balance: tuple[float, float, float] = (1.0, 1.0, 1.0)
     coarse_stride: int = setting(4, choices=(2, 4, 8))
-    coarse_threshold_dn: float = setting(60.0, lo=1.0, hi=1e5, doc="R+G+B of a coarse quad above the floor")
+    coarse_threshold_dn: float = setting(60.0, lo=1.0, hi=1e5, doc="R+G of a coarse sample above the floor")
     coarse_sigmas: float = setting(8.0, lo=0.0, hi=1000.0, doc="... or this many floor noise sigmas, if more")
     background_every: int = setting(32, lo=1, hi=1_000_000, doc="frames between floor-level estimates")
     coarse_min_count: int = setting(2, lo=1, hi=10000, doc="coarse pixels a candidate needs")

@@ -2,9 +2,9 @@
 
 Plain Python functions over numpy arrays and scalars, compiled with numba through
 :func:`shared.compile.compiled` (``compiled("administrator.kernels")``), the same machinery as
-the model's kernels. Nothing here allocates per pixel from Python or touches the whole frame:
-the coarse pass reads one Bayer quad every ``stride`` pixels, and only the crops around
-candidate robots are demosaiced and segmented.
+the model's kernels. Nothing here touches the whole frame: the coarse pass reads two pixels of
+one Bayer quad every ``stride`` pixels (one mosaic row in ``stride``), and only the crops
+around candidate robots are demosaiced and segmented.
 
 Component statistics are rows of ``STAT_COLUMNS`` floats (see the ``C_*`` indices).
 """
@@ -16,9 +16,9 @@ import math
 import numpy as np
 
 KERNELS = (
-    "_find", "_union", "_label_rows", "_px", "_hue", "_hue_gap", "_flood", "_accumulate", "_two_means_cut",
+    "_find", "_union", "_label_row", "_finish_labels", "_mosaic_row", "_colour_row", "_px", "_bilinear", "_hue", "_hue_gap", "_flood", "_accumulate", "_two_means_cut",
     "_white_axis", "_absorb",
-    "coarse_mosaic", "coarse_colour", "label_coarse", "cluster_boxes", "demosaic_crops", "colour_crops", "segment_crops",
+    "coarse_mosaic", "coarse_colour", "label_coarse", "detect_mosaic", "detect_colour", "cluster_boxes", "demosaic_crops", "colour_crops", "segment_crops",
     "assemble_robots", "assign",
 )
 
@@ -58,60 +58,59 @@ def _union(parent, a, b):
         parent[ra] = rb
 
 
-def _label_rows(values, threshold, parent, prov, stats, prev_row, cur_row):
-    """Union-find labelling of ``values > threshold`` (8-connected), two row buffers.
-
-    Fills ``stats`` (rows indexed by final component) and returns the number of components, or
-    -1 when more than ``parent.shape[0]`` provisional labels are needed (a cluttered frame).
-    """
-    hc, wc = values.shape
-    n_prov = 0
+def _label_row(values, i, threshold, parent, prov, prev_row, cur_row, n_prov):
+    """Label row ``i`` of ``values > threshold`` (8-connected union-find against the previous
+    row's labels in ``prev_row``); returns the new provisional label count, or -1 when
+    ``parent`` is full (a cluttered frame). Leaves row ``i``'s labels in ``prev_row``."""
+    wc = values.shape[1]
     max_prov = parent.shape[0]
     for j in range(wc):
-        prev_row[j] = -1
-    for i in range(hc):
-        for j in range(wc):
-            v = values[i, j]
-            if v <= threshold:
-                cur_row[j] = -1
-                continue
-            lab = -1
-            if j > 0 and cur_row[j - 1] >= 0:
-                lab = cur_row[j - 1]
-            for dj in (-1, 0, 1):
-                jj = j + dj
-                if 0 <= jj < wc and prev_row[jj] >= 0:
-                    if lab < 0:
-                        lab = prev_row[jj]
-                    elif prev_row[jj] != lab:
-                        _union(parent, lab, prev_row[jj])
-            if lab < 0:
-                if n_prov >= max_prov:
-                    return -1
-                lab = n_prov
-                parent[lab] = lab
-                prov[lab, K_COUNT] = 0.0
-                prov[lab, K_SUM] = 0.0
-                prov[lab, K_SX] = 0.0
-                prov[lab, K_SY] = 0.0
-                prov[lab, K_XMIN] = j
-                prov[lab, K_XMAX] = j
-                prov[lab, K_YMIN] = i
-                prov[lab, K_YMAX] = i
-                n_prov += 1
-            cur_row[j] = lab
-            prov[lab, K_COUNT] += 1.0
-            prov[lab, K_SUM] += v
-            prov[lab, K_SX] += v * j
-            prov[lab, K_SY] += v * i
-            if j < prov[lab, K_XMIN]:
-                prov[lab, K_XMIN] = j
-            if j > prov[lab, K_XMAX]:
-                prov[lab, K_XMAX] = j
-            if i > prov[lab, K_YMAX]:
-                prov[lab, K_YMAX] = i
-        for j in range(wc):
-            prev_row[j] = cur_row[j]
+        v = values[i, j]
+        if v <= threshold:
+            cur_row[j] = -1
+            continue
+        lab = -1
+        if j > 0 and cur_row[j - 1] >= 0:
+            lab = cur_row[j - 1]
+        for dj in (-1, 0, 1):
+            jj = j + dj
+            if 0 <= jj < wc and prev_row[jj] >= 0:
+                if lab < 0:
+                    lab = prev_row[jj]
+                elif prev_row[jj] != lab:
+                    _union(parent, lab, prev_row[jj])
+        if lab < 0:
+            if n_prov >= max_prov:
+                return -1
+            lab = n_prov
+            parent[lab] = lab
+            prov[lab, K_COUNT] = 0.0
+            prov[lab, K_SUM] = 0.0
+            prov[lab, K_SX] = 0.0
+            prov[lab, K_SY] = 0.0
+            prov[lab, K_XMIN] = j
+            prov[lab, K_XMAX] = j
+            prov[lab, K_YMIN] = i
+            prov[lab, K_YMAX] = i
+            n_prov += 1
+        cur_row[j] = lab
+        prov[lab, K_COUNT] += 1.0
+        prov[lab, K_SUM] += v
+        prov[lab, K_SX] += v * j
+        prov[lab, K_SY] += v * i
+        if j < prov[lab, K_XMIN]:
+            prov[lab, K_XMIN] = j
+        if j > prov[lab, K_XMAX]:
+            prov[lab, K_XMAX] = j
+        if i > prov[lab, K_YMAX]:
+            prov[lab, K_YMAX] = i
+    for j in range(wc):
+        prev_row[j] = cur_row[j]
+    return n_prov
+
+
+def _finish_labels(parent, prov, stats, n_prov):
+    """Fold provisional labels into their components; returns the component count (or -1)."""
     # number the roots 0..n-1 (a root's parent becomes -(index + 1)), then fold every
     # provisional label's sums into its root's row
     for lab in range(n_prov):
@@ -131,7 +130,6 @@ def _label_rows(values, threshold, parent, prov, stats, prev_row, cur_row):
             stats[index, K_YMAX] = -1e18
             parent[lab] = -(index + 1)
             index += 1
-    n = index
     for lab in range(n_prov):
         root = lab
         while parent[root] >= 0:
@@ -145,45 +143,63 @@ def _label_rows(values, threshold, parent, prov, stats, prev_row, cur_row):
         stats[out, K_XMAX] = max(stats[out, K_XMAX], prov[lab, K_XMAX])
         stats[out, K_YMIN] = min(stats[out, K_YMIN], prov[lab, K_YMIN])
         stats[out, K_YMAX] = max(stats[out, K_YMAX], prov[lab, K_YMAX])
-    return n
+    return index
+
+
+def _mosaic_row(raw, coarse, i, stride, black, scale):
+    """Coarse row ``i`` of a raw RGGB mosaic: R + G of the quad's first row (the red row) at
+    ``(stride*i, stride*j)``, above black, times ``scale``. Reading one mosaic row in
+    ``stride`` touches a quarter of the frame's memory for stride 4 (the blue row would double
+    it); every robot carries the white matrix, which the red row sees. Returns the row's
+    largest raw value."""
+    y = i * stride
+    top = 0
+    for j in range(coarse.shape[1]):
+        x = j * stride
+        r = raw[y, x]
+        g = raw[y, x + 1]
+        if r > top:
+            top = r
+        if g > top:
+            top = g
+        coarse[i, j] = (float(r) + float(g) - 2.0 * black) * scale
+    return top
+
+
+def _colour_row(img, coarse, i, stride, scale):
+    y = i * stride
+    top = 0
+    for j in range(coarse.shape[1]):
+        x = j * stride
+        g = img[y, x, 1]
+        r = img[y, x, 2]
+        if r > top:
+            top = r
+        if g > top:
+            top = g
+        coarse[i, j] = (float(r) + float(g)) * scale
+    return top
 
 
 def coarse_mosaic(raw, stride, black, scale, coarse, peak):
-    """The coarse image of a raw RGGB mosaic: coarse pixel ``(i, j)`` is R + G + B of the
-    Bayer quad at ``(stride*i, stride*j)``, above the black level, times ``scale`` (to 10-bit
-    DN), into ``coarse`` ``(Hc, Wc)``. ``peak[0]`` receives the largest raw value read (a
-    corruption check): only these quads of the frame are read."""
-    hc, wc = coarse.shape
+    """The coarse image of a raw RGGB mosaic into ``coarse`` ``(Hc, Wc)`` (see
+    :func:`_mosaic_row`); ``peak[0]`` receives the largest raw value read (a corruption check:
+    only these samples of the frame are read)."""
     top = 0
-    for i in range(hc):
-        y = i * stride
-        for j in range(wc):
-            x = j * stride
-            r = raw[y, x]
-            g = raw[y, x + 1]
-            b = raw[y + 1, x + 1]
-            m = max(r, max(g, b))
-            if m > top:
-                top = m
-            coarse[i, j] = (float(r) + float(g) + float(b) - 3.0 * black) * scale
+    for i in range(coarse.shape[0]):
+        t = _mosaic_row(raw, coarse, i, stride, black, scale)
+        if t > top:
+            top = t
     peak[0] = top
 
 
 def coarse_colour(img, stride, scale, coarse, peak):
     """:func:`coarse_mosaic` for an already demosaiced ``(H, W, 3)`` image (B, G, R order)."""
-    hc, wc = coarse.shape
     top = 0
-    for i in range(hc):
-        y = i * stride
-        for j in range(wc):
-            x = j * stride
-            b = img[y, x, 0]
-            g = img[y, x, 1]
-            r = img[y, x, 2]
-            m = max(r, max(g, b))
-            if m > top:
-                top = m
-            coarse[i, j] = (float(r) + float(g) + float(b)) * scale
+    for i in range(coarse.shape[0]):
+        t = _colour_row(img, coarse, i, stride, scale)
+        if t > top:
+            top = t
     peak[0] = top
 
 
@@ -191,7 +207,51 @@ def label_coarse(coarse, threshold, parent, prov, stats, prev_row, cur_row):
     """Whole-robot blobs: 8-connected components of ``coarse > threshold``. ``parent``/``prov``:
     union-find scratch; ``stats``: ``(max_components, 8)`` output in coarse pixel units.
     Returns the component count, or -1 for a frame with too many blobs."""
-    return _label_rows(coarse, threshold, parent, prov, stats, prev_row, cur_row)
+    for j in range(coarse.shape[1]):
+        prev_row[j] = -1
+    n_prov = 0
+    for i in range(coarse.shape[0]):
+        n_prov = _label_row(coarse, i, threshold, parent, prov, prev_row, cur_row, n_prov)
+        if n_prov < 0:
+            return -1
+    return _finish_labels(parent, prov, stats, n_prov)
+
+
+def detect_mosaic(raw, stride, black, scale, threshold, coarse, parent, prov, stats, prev_row, cur_row, peak):
+    """:func:`coarse_mosaic` and :func:`label_coarse` in one pass (each coarse row is labelled
+    while it is still in cache), for when the threshold is already known."""
+    for j in range(coarse.shape[1]):
+        prev_row[j] = -1
+    n_prov = 0
+    top = 0
+    for i in range(coarse.shape[0]):
+        t = _mosaic_row(raw, coarse, i, stride, black, scale)
+        if t > top:
+            top = t
+        if n_prov >= 0:
+            n_prov = _label_row(coarse, i, threshold, parent, prov, prev_row, cur_row, n_prov)
+    peak[0] = top
+    if n_prov < 0:
+        return -1
+    return _finish_labels(parent, prov, stats, n_prov)
+
+
+def detect_colour(img, stride, scale, threshold, coarse, parent, prov, stats, prev_row, cur_row, peak):
+    """:func:`detect_mosaic` for an already demosaiced image."""
+    for j in range(coarse.shape[1]):
+        prev_row[j] = -1
+    n_prov = 0
+    top = 0
+    for i in range(coarse.shape[0]):
+        t = _colour_row(img, coarse, i, stride, scale)
+        if t > top:
+            top = t
+        if n_prov >= 0:
+            n_prov = _label_row(coarse, i, threshold, parent, prov, prev_row, cur_row, n_prov)
+    peak[0] = top
+    if n_prov < 0:
+        return -1
+    return _finish_labels(parent, prov, stats, n_prov)
 
 
 def cluster_boxes(stats, n, stride, min_count, gap_px, margin_px, max_side_px, height, width, parent, boxes):
@@ -275,12 +335,47 @@ def _px(raw, y, x, h, w):
     return float(raw[y, x])
 
 
-def demosaic_crops(raw, boxes, nb, black, wb, scale, buf, offsets):
+def _bilinear(raw, y, x, h, w, interior):
+    """Bilinear R, G, B at ``(y, x)`` of an RGGB mosaic (reflecting at the border unless
+    ``interior``, when every neighbour exists)."""
+    if interior:
+        c = float(raw[y, x])
+        n = float(raw[y - 1, x])
+        s = float(raw[y + 1, x])
+        e = float(raw[y, x + 1])
+        o = float(raw[y, x - 1])
+        ne = float(raw[y - 1, x + 1])
+        nw = float(raw[y - 1, x - 1])
+        se = float(raw[y + 1, x + 1])
+        sw = float(raw[y + 1, x - 1])
+    else:
+        c = _px(raw, y, x, h, w)
+        n = _px(raw, y - 1, x, h, w)
+        s = _px(raw, y + 1, x, h, w)
+        e = _px(raw, y, x + 1, h, w)
+        o = _px(raw, y, x - 1, h, w)
+        ne = _px(raw, y - 1, x + 1, h, w)
+        nw = _px(raw, y - 1, x - 1, h, w)
+        se = _px(raw, y + 1, x + 1, h, w)
+        sw = _px(raw, y + 1, x - 1, h, w)
+    ey = (y % 2) == 0
+    ex = (x % 2) == 0
+    if ey and ex:  # R site
+        return c, 0.25 * (n + s + e + o), 0.25 * (ne + nw + se + sw)
+    if ey:  # G on a red row
+        return 0.5 * (e + o), c, 0.5 * (n + s)
+    if ex:  # G on a blue row
+        return 0.5 * (n + s), c, 0.5 * (e + o)
+    return 0.25 * (ne + nw + se + sw), 0.25 * (n + s + e + o), c  # B site
+
+
+def demosaic_crops(raw, boxes, nb, black, wb, scale, top, buf, offsets):
     """Bilinear demosaic of each crop of an RGGB mosaic into ``buf`` (flat float32, RGB per
     pixel, black-subtracted, white-balanced by ``wb`` (3,) and scaled to 10-bit DN).
 
     ``offsets[k]`` receives where crop ``k`` starts in ``buf`` (in pixels); returns the total
-    pixel count, or -1 when ``buf`` is too small.
+    pixel count, -1 when ``buf`` is too small, -2 when a raw value exceeds ``top`` (the
+    format's range: a corrupted frame).
     """
     h, w = raw.shape
     pos = 0
@@ -289,31 +384,12 @@ def demosaic_crops(raw, boxes, nb, black, wb, scale, buf, offsets):
         if pos + (x1 - x0) * (y1 - y0) > buf.shape[0]:
             return -1
         offsets[k] = pos
+        interior = x0 >= 1 and y0 >= 1 and x1 <= w - 1 and y1 <= h - 1
         for y in range(y0, y1):
             for x in range(x0, x1):
-                c = float(raw[y, x])
-                ey = (y % 2) == 0
-                ex = (x % 2) == 0
-                if ey and ex:  # R site
-                    r = c
-                    g = 0.25 * (_px(raw, y - 1, x, h, w) + _px(raw, y + 1, x, h, w)
-                                + _px(raw, y, x - 1, h, w) + _px(raw, y, x + 1, h, w))
-                    b = 0.25 * (_px(raw, y - 1, x - 1, h, w) + _px(raw, y - 1, x + 1, h, w)
-                                + _px(raw, y + 1, x - 1, h, w) + _px(raw, y + 1, x + 1, h, w))
-                elif ey:  # G on a red row
-                    g = c
-                    r = 0.5 * (_px(raw, y, x - 1, h, w) + _px(raw, y, x + 1, h, w))
-                    b = 0.5 * (_px(raw, y - 1, x, h, w) + _px(raw, y + 1, x, h, w))
-                elif ex:  # G on a blue row
-                    g = c
-                    r = 0.5 * (_px(raw, y - 1, x, h, w) + _px(raw, y + 1, x, h, w))
-                    b = 0.5 * (_px(raw, y, x - 1, h, w) + _px(raw, y, x + 1, h, w))
-                else:  # B site
-                    b = c
-                    g = 0.25 * (_px(raw, y - 1, x, h, w) + _px(raw, y + 1, x, h, w)
-                                + _px(raw, y, x - 1, h, w) + _px(raw, y, x + 1, h, w))
-                    r = 0.25 * (_px(raw, y - 1, x - 1, h, w) + _px(raw, y - 1, x + 1, h, w)
-                                + _px(raw, y + 1, x - 1, h, w) + _px(raw, y + 1, x + 1, h, w))
+                if raw[y, x] > top:
+                    return -2
+                r, g, b = _bilinear(raw, y, x, h, w, interior)
                 buf[pos, 0] = (r - black) * wb[0] * scale
                 buf[pos, 1] = (g - black) * wb[1] * scale
                 buf[pos, 2] = (b - black) * wb[2] * scale
@@ -321,8 +397,9 @@ def demosaic_crops(raw, boxes, nb, black, wb, scale, buf, offsets):
     return pos
 
 
-def colour_crops(img, boxes, nb, black, wb, scale, buf, offsets):
-    """:func:`demosaic_crops` for an already demosaiced ``(H, W, 3)`` B, G, R image."""
+def colour_crops(img, boxes, nb, black, wb, scale, top, buf, offsets):
+    """:func:`demosaic_crops` for an already demosaiced ``(H, W, 3)`` B, G, R image (8-bit
+    values cannot exceed their range: ``top`` is unused, kept for one signature)."""
     pos = 0
     for k in range(nb):
         x0, y0, x1, y1 = boxes[k, 0], boxes[k, 1], boxes[k, 2], boxes[k, 3]

@@ -139,35 +139,36 @@ class Tracker:
                     continue
                 assigned[i] = j
         matched = assigned >= 0
-        # update matched tracks
-        for i in np.flatnonzero(matched):
-            j = assigned[i]
-            z = det.xy_px[j]
-            if active[i] and dt[i] > 0:
-                v_meas = (z - self.pos[i]) / dt[i]
-                self.vel[i] += cfg.velocity_gain * (v_meas - self.vel[i])
-            elif not active[i]:
-                self.vel[i] = 0.0
-                events.append(("found", int(self.ids[i])))
-            self.pos[i] = z
-            self.heading[i] = det.heading_rad[j]
-            self.t_seen[i] = t_s
-            p = float(np.exp(det.identity_loglik[j, i]))
-            if self.status[i] in (UNSEEN, LOST):
-                self.evidence[i] = p
-            else:
-                self.evidence[i] = cfg.identity_memory * self.evidence[i] + (1.0 - cfg.identity_memory) * p
-            self.quality[i] = det.quality[j]
-            self.status[i] = TRACKED
+        # update matched tracks (vectorised: this runs every frame for every robot)
+        mi = np.flatnonzero(matched)
+        if mi.size:
+            mj = assigned[mi]
+            z = det.xy_px[mj]
+            was_active = active[mi]
+            step = was_active & (dt[mi] > 0)
+            si = mi[step]
+            if si.size:
+                v_meas = (z[step] - self.pos[si]) / dt[si][:, None]
+                self.vel[si] += cfg.velocity_gain * (v_meas - self.vel[si])
+            self.vel[mi[~was_active]] = 0.0
+            events.extend(("found", int(self.ids[i])) for i in mi[~was_active])
+            self.pos[mi] = z
+            self.heading[mi] = det.heading_rad[mj]
+            self.t_seen[mi] = t_s
+            p = np.exp(det.identity_loglik[mj, mi])
+            fresh = (self.status[mi] == UNSEEN) | (self.status[mi] == LOST)
+            mem = cfg.identity_memory
+            self.evidence[mi] = np.where(fresh, p, mem * self.evidence[mi] + (1.0 - mem) * p)
+            self.quality[mi] = det.quality[mj]
+            self.status[mi] = TRACKED
         # coast or lose the others
-        for i in np.flatnonzero(~matched):
-            if self.status[i] == UNSEEN:
-                continue
-            if active[i] and dt[i] <= cfg.lost_after_s:
-                self.status[i] = COASTING
-            elif self.status[i] != LOST:
-                self.status[i] = LOST
-                events.append(("lost", int(self.ids[i])))
+        ui = np.flatnonzero(~matched & (self.status != UNSEEN))
+        if ui.size:
+            coast = active[ui] & (dt[ui] <= cfg.lost_after_s)
+            self.status[ui[coast]] = COASTING
+            newly_lost = ui[~coast & (self.status[ui] != LOST)]
+            self.status[newly_lost] = LOST
+            events.extend(("lost", int(self.ids[i])) for i in newly_lost)
         xy = np.where((self.status == COASTING)[:, None], pred, self.pos)
         age = np.where(np.isfinite(self.t_seen), t_s - self.t_seen, np.inf)
         conf = np.where(self.status == TRACKED, self.evidence * self.quality,

@@ -166,18 +166,28 @@ class Vision:
             scale, black, top = 1023.0 / 255.0, v.black_level_dn * 255.0 / 1023.0, 255
         else:  # BGR8: the camera's own conversion has already removed the black level
             scale, black, top = 1023.0 / 255.0, 0.0, 255
-        if fmt.startswith("Bayer"):
-            k.coarse_mosaic(img, stride, black, scale, self.coarse, self.peak)
-        else:
-            k.coarse_colour(img, stride, scale, self.coarse, self.peak)
-        if int(self.peak[0]) > top:
-            return self._dropped(n_ids, "corrupt", times, t0)
-        if self._frames_since_floor >= v.background_every or self._floor is None:
+        bayer = fmt.startswith("Bayer")
+        due = self._floor is None or self._frames_since_floor >= v.background_every
+        if due:
+            # the floor's level sets the threshold: sample, estimate, then label
+            if bayer:
+                k.coarse_mosaic(img, stride, black, scale, self.coarse, self.peak)
+            else:
+                k.coarse_colour(img, stride, scale, self.coarse, self.peak)
+            if int(self.peak[0]) > top:
+                return self._dropped(n_ids, "corrupt", times, t0)
             self._estimate_floor()
+            n = k.label_coarse(self.coarse, self._threshold(), self.parent, self.prov, self.cstats,
+                               self.prev_row, self.cur_row)
+        else:
+            # the last estimate stands: sample and label in one pass
+            args = (stride, black, scale, self._threshold(), self.coarse, self.parent, self.prov, self.cstats,
+                    self.prev_row, self.cur_row, self.peak)
+            n = k.detect_mosaic(img, *args) if bayer else k.detect_colour(img, stride, *args[2:])
+            if int(self.peak[0]) > top:
+                return self._dropped(n_ids, "corrupt", times, t0)
         self._frames_since_floor += 1
-        floor, noise = self._floor
-        threshold = floor + max(v.coarse_threshold_dn, v.coarse_sigmas * noise)
-        n = k.label_coarse(self.coarse, threshold, self.parent, self.prov, self.cstats, self.prev_row, self.cur_row)
+        floor = self._floor[0]
         if n < 0:
             return self._dropped(n_ids, "cluttered", times, t0)
         r = self.radius
@@ -188,15 +198,17 @@ class Vision:
                              img.shape[0], img.shape[1], self.parent, self.boxes)
         t1 = time.perf_counter()
         times["detect"] = t1 - t0
-        if fmt.startswith("Bayer"):
-            npx = k.demosaic_crops(img, self.boxes, nb, black, self.wb, scale, self.buf, self.offsets)
+        if bayer:
+            npx = k.demosaic_crops(img, self.boxes, nb, black, self.wb, scale, top, self.buf, self.offsets)
         else:
-            npx = k.colour_crops(img, self.boxes, nb, black, self.wb, scale, self.buf, self.offsets)
+            npx = k.colour_crops(img, self.boxes, nb, black, self.wb, scale, top, self.buf, self.offsets)
+        if npx == -2:
+            return self._dropped(n_ids, "corrupt", times, t0)
         if npx < 0:
             return self._dropped(n_ids, "cluttered", times, t0)
         t2 = time.perf_counter()
         times["demosaic"] = t2 - t1
-        m = k.segment_crops(self.buf, self.offsets, self.boxes, nb, floor / 3.0, v.white_dn, v.white_rel,
+        m = k.segment_crops(self.buf, self.offsets, self.boxes, nb, floor / 2.0, v.white_dn, v.white_rel,
                             v.chroma_dn, v.chroma_rel, v.saturation, v.clip_dn, v.min_component_px, v.hue_join_deg, v.split_r * r, self.kind_map,
                             self.labels, self.stack, self.members, self.comps)
         if m < 0:
@@ -207,6 +219,11 @@ class Vision:
         times["identify"] = time.perf_counter() - t2
         det.timings_s = times
         return det
+
+    def _threshold(self) -> float:
+        floor, noise = self._floor
+        v = self.cfg.vision
+        return floor + max(v.coarse_threshold_dn, v.coarse_sigmas * noise)
 
     def _estimate_floor(self) -> None:
         """The floor's coarse level and noise (median and scaled MAD of every 4th coarse pixel

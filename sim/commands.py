@@ -80,6 +80,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", type=Path, required=True, help="run folder to write")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.set_defaults(handler=_run)
+    from sim.camera.commands import register_render
+    register_render(ssub)
 
 
 def _run(args: argparse.Namespace) -> int:

@@ -310,7 +310,7 @@ class Renderer:
         r = a.radius_px
         mx = pose.vx_px_s * cfg.exposure.shutter_s
         my = pose.vy_px_s * cfg.exposure.shutter_s
-        spill_reach = 4.0 * a.spill_length_r * r if a.spill_fraction > 0 else 0.0
+        spill_reach = 3.0 * a.spill_length_r * r if a.spill_fraction > 0 else 0.0
         margin = max(3.0 * max(o.halo_sigma_px if o.halo_fraction > 0 else 0.0, o.blur_sigma_px, 1.0),
                      spill_reach - r)
         half = int(math.ceil(shell_r + margin + 0.5 * math.hypot(mx, my) + abs(shell_c - light_c).max() + 2))
@@ -334,27 +334,37 @@ class Renderer:
         ys = np.arange(y0, y0 + size, dtype=np.float32)[:, None]
         dist = np.sqrt((xs - shell_c[0]) ** 2 + (ys - shell_c[1]) ** 2)
         cover = np.clip(shell_r + 0.5 - dist, 0.0, 1.0)
+        # glow lives on the shell only: compute it on the shell's window
+        wh = int(math.ceil(shell_r + 1))
+        wy0, wx0 = max(0, cy - wh - y0), max(0, cx - wh - x0)
+        wy1, wx1 = min(size, cy + wh + 1 - y0), min(size, cx + wh + 1 - x0)
+        wxs, wys = xs[:, wx0:wx1], ys[wy0:wy1, :]
         lam = a.glow_length_r * r
         norm = 1.0 / (2.0 * math.pi * lam * lam)
-        lam_s = a.spill_length_r * r
-        norm_s = 1.0 / (2.0 * math.pi * lam_s * lam_s)
-        glow = np.zeros((size, size, 3), np.float32)
-        spill = np.zeros((size, size, 3), np.float32)
+        glow = np.zeros((wy1 - wy0, wx1 - wx0, 3), np.float32)
         for sources, fraction in ((own_sources, a.glow_fraction), (neighbour_sources, a.bleed_fraction)):
+            if fraction <= 0:
+                continue
             for pos, power in sources:
-                d = np.sqrt((xs - pos[0]) ** 2 + (ys - pos[1]) ** 2)
-                p32 = power.astype(np.float32)
-                if fraction > 0:
-                    glow += (fraction * norm * np.exp(-d / lam))[:, :, None] * p32
-                if a.spill_fraction > 0 and sources is own_sources:
-                    spill += (a.spill_fraction * norm_s * np.exp(-d / lam_s))[:, :, None] * p32
+                d = np.sqrt((wxs - pos[0]) ** 2 + (wys - pos[1]) ** 2)
+                glow += (fraction * norm * np.exp(-d / lam))[:, :, None] * power.astype(np.float32)
         if a.specular_dn > 0:
             hx, hy = shell_c + np.asarray(a.specular_offset_r) * shell_r
             hs = max(0.3, a.specular_radius_r * r)
-            glow += (a.specular_dn * np.exp(-0.5 * ((xs - hx) ** 2 + (ys - hy) ** 2) / (hs * hs)))[:, :, None]
+            glow += (a.specular_dn * np.exp(-0.5 * ((wxs - hx) ** 2 + (wys - hy) ** 2) / (hs * hs)))[:, :, None]
         # the shell hides the floor under it: add the difference
         shell = a.shell_ambient_dn - self._floor_patch(x0, y0, size)
-        patch += cover[:, :, None] * (glow + shell[:, :, None]) + (1.0 - cover)[:, :, None] * spill
+        patch += cover[:, :, None] * shell[:, :, None]
+        patch[wy0:wy1, wx0:wx1] += cover[wy0:wy1, wx0:wx1, None] * glow
+        # outside the shell, its lights spill onto the floor
+        if a.spill_fraction > 0:
+            lam_s = a.spill_length_r * r
+            norm_s = a.spill_fraction / (2.0 * math.pi * lam_s * lam_s)
+            spill = np.zeros((size, size, 3), np.float32)
+            for pos, power in own_sources:
+                d = np.sqrt((xs - pos[0]) ** 2 + (ys - pos[1]) ** 2)
+                spill += (norm_s * np.exp(-d / lam_s))[:, :, None] * power.astype(np.float32)
+            patch += (1.0 - cover)[:, :, None] * spill
         # motion over the exposure, then the lens
         kernel = _motion_kernel(mx, my)
         if kernel is not None:

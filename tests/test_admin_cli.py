@@ -1,0 +1,92 @@
+"""``flock sim render`` -> ``flock admin detect`` round trips, ``flock admin palette``, errors."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import pytest
+
+from deploy.cli import main
+
+POSES = [
+    {"id": 0, "x_px": 400.3, "y_px": 300.7, "heading_rad": 0.4},
+    {"id": 3, "x_px": 1500.0, "y_px": 900.2, "heading_rad": -2.5},
+    {"id": 5, "x_px": 960.0, "y_px": 600.0, "heading_rad": 1.57},
+    {"id": 6, "x_px": 991.6, "y_px": 600.0, "heading_rad": 3.0},  # touching robot 5
+]
+
+
+def run(capsys, *argv):
+    code = main(list(argv))
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+@pytest.mark.parametrize("bayer", [True, False])
+def test_render_then_detect_round_trip(tmp_path, capsys, bayer):
+    png = tmp_path / "frame.png"
+    args = ["sim", "render", "--poses", json.dumps(POSES), "--out", str(png), "--seed", "4"]
+    code, out, _ = run(capsys, *(args + (["--bayer"] if bayer else [])))
+    assert code == 0
+    info = json.loads(out)
+    assert info["format"] == ("BayerRG10" if bayer else "BGR8") and info["width"] == 1920
+    code, out, _ = run(capsys, "admin", "detect", str(png), "--json")
+    assert code == 0
+    found = json.loads(out)
+    assert [d["id"] for d in found] == [0, 3, 5, 6]
+    for d, truth in zip(found, POSES):
+        assert set(d) == {"id", "x_px", "y_px", "heading_rad", "confidence"}
+        assert math.hypot(d["x_px"] - truth["x_px"], d["y_px"] - truth["y_px"]) < 1.0
+        dh = (d["heading_rad"] - truth["heading_rad"] + math.pi) % (2 * math.pi) - math.pi
+        assert abs(dh) < math.radians(4)
+        assert 0.5 < d["confidence"] <= 1.0
+
+
+def test_render_reads_poses_from_a_file_and_is_deterministic(tmp_path, capsys):
+    poses = tmp_path / "poses.json"
+    poses.write_text(json.dumps(POSES[:2]), encoding="utf-8")
+    a, b = tmp_path / "a.png", tmp_path / "b.png"
+    for out in (a, b):
+        assert run(capsys, "sim", "render", "--poses", f"@{poses}", "--out", str(out), "--bayer")[0] == 0
+    assert a.read_bytes() == b.read_bytes()
+
+
+def test_palette_json(capsys):
+    code, out, _ = run(capsys, "admin", "palette", "--json")
+    pats = json.loads(out)
+    assert code == 0 and len(pats) == 10
+    assert pats[0]["front"]["name"] == "red" and pats[0]["matrix"]["white_level"] == 0.5
+
+
+def test_palette_from_a_config_file(tmp_path, capsys):
+    cfg = tmp_path / "fleet.toml"
+    cfg.write_text("[admin.palette]\nrobots = 16\ncolours = [[255, 0, 0], [0, 255, 0], [0, 0, 255], [255, 255, 0]]\n",
+                   encoding="utf-8")
+    code, out, _ = run(capsys, "admin", "palette", "--config", str(cfg), "--json")
+    pats = json.loads(out)
+    assert code == 0 and len(pats) == 16
+    assert {p["front"]["name"] for p in pats} == {"red", "green", "blue", "yellow"}
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["sim", "render", "--poses", "[{]", "--out", "x.png"], "not valid JSON"),
+    (["sim", "render", "--poses", '[{"id": 0}]', "--out", "x.png"], "missing 'x_px'"),
+    (["sim", "render", "--poses", '[{"id": 99, "x_px": 1, "y_px": 1, "heading_rad": 0}]', "--out", "x.png"],
+     "ids 0..35"),
+    (["admin", "detect", "/nonexistent.png", "--json"], "no such file"),
+])
+def test_errors_are_one_line_messages(tmp_path, capsys, monkeypatch, argv, message):
+    monkeypatch.chdir(tmp_path)
+    code, _, err = run(capsys, *argv)
+    assert code == 2 and message in err and err.startswith("flock: error:")
+
+
+def test_detect_rejects_a_corrupted_mosaic(tmp_path, capsys):
+    import cv2
+    import numpy as np
+
+    bad = tmp_path / "bad.png"
+    cv2.imwrite(str(bad), np.full((120, 160), 5000, np.uint16))
+    code, _, err = run(capsys, "admin", "detect", str(bad), "--json")
+    assert code == 2 and "corrupt" in err
