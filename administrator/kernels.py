@@ -17,7 +17,7 @@ import numpy as np
 
 KERNELS = (
     "_find", "_union", "_label_row", "_finish_labels", "_mosaic_row", "_colour_row", "_px", "_bilinear", "_hue", "_hue_gap", "_flood", "_accumulate", "_two_means_cut",
-    "_white_axis", "_absorb",
+    "_white_axis", "_absorb", "_led_loglik", "identify_robots", "track_step",
     "coarse_mosaic", "coarse_colour", "label_coarse", "detect_mosaic", "detect_colour", "cluster_boxes", "demosaic_crops", "colour_crops", "segment_crops",
     "assemble_robots", "assign",
 )
@@ -369,12 +369,13 @@ def _bilinear(raw, y, x, h, w, interior):
     return 0.25 * (ne + nw + se + sw), 0.25 * (n + s + e + o), c  # B site
 
 
-def demosaic_crops(raw, boxes, nb, black, wb, scale, top, buf, offsets):
-    """Bilinear demosaic of each crop of an RGGB mosaic into ``buf`` (flat float32, RGB per
-    pixel, black-subtracted, white-balanced by ``wb`` (3,) and scaled to 10-bit DN).
+def demosaic_crops(raw, boxes, nb, black, wb, scale, top, buf, offsets, tops):
+    """Bilinear demosaic of each crop of an RGGB mosaic into ``buf`` (float32, per pixel R, G,
+    B, min, max: black-subtracted, white-balanced by ``wb`` (3,), scaled to 10-bit DN).
 
-    ``offsets[k]`` receives where crop ``k`` starts in ``buf`` (in pixels); returns the total
-    pixel count, -1 when ``buf`` is too small, -2 when a raw value exceeds ``top`` (the
+    ``offsets[k]`` receives where crop ``k`` starts in ``buf`` (in pixels), ``tops[k]`` its
+    largest min-channel and largest chroma (for the crop's adaptive thresholds). Returns the
+    total pixel count, -1 when ``buf`` is too small, -2 when a raw value exceeds ``top`` (the
     format's range: a corrupted frame).
     """
     h, w = raw.shape
@@ -385,19 +386,59 @@ def demosaic_crops(raw, boxes, nb, black, wb, scale, top, buf, offsets):
             return -1
         offsets[k] = pos
         interior = x0 >= 1 and y0 >= 1 and x1 <= w - 1 and y1 <= h - 1
+        top_min = 0.0
+        top_chroma = 0.0
         for y in range(y0, y1):
+            red_row = (y & 1) == 0
             for x in range(x0, x1):
-                if raw[y, x] > top:
+                v = raw[y, x]
+                if v > top:
                     return -2
-                r, g, b = _bilinear(raw, y, x, h, w, interior)
-                buf[pos, 0] = (r - black) * wb[0] * scale
-                buf[pos, 1] = (g - black) * wb[1] * scale
-                buf[pos, 2] = (b - black) * wb[2] * scale
+                c = float(v)
+                red_col = (x & 1) == 0
+                if interior:
+                    # written out (no helper call): this loop runs for every crop pixel
+                    if red_row and red_col:  # R site
+                        r = c
+                        g = 0.25 * (float(raw[y - 1, x]) + float(raw[y + 1, x]) + float(raw[y, x - 1])
+                                    + float(raw[y, x + 1]))
+                        b = 0.25 * (float(raw[y - 1, x - 1]) + float(raw[y - 1, x + 1]) + float(raw[y + 1, x - 1])
+                                    + float(raw[y + 1, x + 1]))
+                    elif red_row:  # G on a red row
+                        r = 0.5 * (float(raw[y, x - 1]) + float(raw[y, x + 1]))
+                        g = c
+                        b = 0.5 * (float(raw[y - 1, x]) + float(raw[y + 1, x]))
+                    elif red_col:  # G on a blue row
+                        r = 0.5 * (float(raw[y - 1, x]) + float(raw[y + 1, x]))
+                        g = c
+                        b = 0.5 * (float(raw[y, x - 1]) + float(raw[y, x + 1]))
+                    else:  # B site
+                        r = 0.25 * (float(raw[y - 1, x - 1]) + float(raw[y - 1, x + 1]) + float(raw[y + 1, x - 1])
+                                    + float(raw[y + 1, x + 1]))
+                        g = 0.25 * (float(raw[y - 1, x]) + float(raw[y + 1, x]) + float(raw[y, x - 1])
+                                    + float(raw[y, x + 1]))
+                        b = c
+                else:
+                    r, g, b = _bilinear(raw, y, x, h, w, False)
+                r = (r - black) * wb[0] * scale
+                g = (g - black) * wb[1] * scale
+                b = (b - black) * wb[2] * scale
+                mx = max(r, max(g, b))
+                mn = min(r, min(g, b))
+                buf[pos, 0] = r
+                buf[pos, 1] = g
+                buf[pos, 2] = b
+                buf[pos, 3] = mn
+                buf[pos, 4] = mx
+                top_min = max(top_min, mn)
+                top_chroma = max(top_chroma, mx - mn)
                 pos += 1
+        tops[k, 0] = top_min
+        tops[k, 1] = top_chroma
     return pos
 
 
-def colour_crops(img, boxes, nb, black, wb, scale, top, buf, offsets):
+def colour_crops(img, boxes, nb, black, wb, scale, top, buf, offsets, tops):
     """:func:`demosaic_crops` for an already demosaiced ``(H, W, 3)`` B, G, R image (8-bit
     values cannot exceed their range: ``top`` is unused, kept for one signature)."""
     pos = 0
@@ -406,63 +447,90 @@ def colour_crops(img, boxes, nb, black, wb, scale, top, buf, offsets):
         if pos + (x1 - x0) * (y1 - y0) > buf.shape[0]:
             return -1
         offsets[k] = pos
+        top_min = 0.0
+        top_chroma = 0.0
         for y in range(y0, y1):
             for x in range(x0, x1):
-                buf[pos, 0] = (float(img[y, x, 2]) - black) * wb[0] * scale
-                buf[pos, 1] = (float(img[y, x, 1]) - black) * wb[1] * scale
-                buf[pos, 2] = (float(img[y, x, 0]) - black) * wb[2] * scale
+                r = (float(img[y, x, 2]) - black) * wb[0] * scale
+                g = (float(img[y, x, 1]) - black) * wb[1] * scale
+                b = (float(img[y, x, 0]) - black) * wb[2] * scale
+                mx = max(r, max(g, b))
+                mn = min(r, min(g, b))
+                buf[pos, 0] = r
+                buf[pos, 1] = g
+                buf[pos, 2] = b
+                buf[pos, 3] = mn
+                buf[pos, 4] = mx
+                top_min = max(top_min, mn)
+                top_chroma = max(top_chroma, mx - mn)
                 pos += 1
+        tops[k, 0] = top_min
+        tops[k, 1] = top_chroma
     return pos
 
 
 def _hue(r, g, b):
-    """Hue of an RGB triple in degrees, or -1 for a grey."""
+    """Hue of an RGB triple in degrees ``[0, 360)``, or -1 for a grey. (No ``%``: a
+    floating-point remainder costs tens of cycles, and this runs per LED pixel.)"""
     mx = max(r, max(g, b))
     mn = min(r, min(g, b))
     c = mx - mn
     if c <= 0.0:
         return -1.0
     if mx == r:
-        h = ((g - b) / c) % 6.0
+        h = (g - b) / c
+        if h < 0.0:
+            h += 6.0
     elif mx == g:
         h = (b - r) / c + 2.0
     else:
         h = (r - g) / c + 4.0
-    return (60.0 * h) % 360.0
+    h *= 60.0
+    return h - 360.0 if h >= 360.0 else h
 
 
 def _hue_gap(a, b):
-    d = abs(a - b) % 360.0
-    return min(d, 360.0 - d)
+    """Angular distance of two hues in ``[0, 360)``."""
+    d = abs(a - b)
+    return 360.0 - d if d > 180.0 else d
 
 
-def _flood(buf, base, cw, ch, kind_map, labels, start, stack, members, kind, hue_join, tag):
-    """Collect one component of ``kind`` grown from ``start`` into ``members`` (pixel indices
-    of the crop), marking it ``tag`` in ``labels``; returns its pixel count.
+def _flood(buf, base, cw, ch, kind_map, hue_map, labels, start, stack, members, kind, hue_join, tag):
+    """Collect one component of ``kind`` grown from ``start`` into ``members`` (rows of pixel
+    index in the crop, x, y), marking it ``tag`` in ``labels``; returns its pixel count.
+    ``stack`` is ``(capacity, 3)`` scratch of the same rows: carrying x and y spares every
+    pixel an integer division.
 
-    A coloured component only takes a neighbour whose hue is within ``hue_join`` degrees of
-    the component's hue so far: two LEDs of different colours that touch (robots face to face)
-    stay two components; the pixels left out seed their own.
+    A coloured component only takes a neighbour whose hue (``hue_map``) is within ``hue_join``
+    degrees of the component's hue so far: two LEDs of different colours that touch (robots
+    face to face) stay two components; the pixels left out seed their own.
     """
     top = 0
-    stack[top] = start
-    top += 1
+    stack[0, 0] = start
+    stack[0, 1] = start % cw
+    stack[0, 2] = start // cw
+    top = 1
     labels[start] = tag
     n = 0
     sr = 0.0
     sg = 0.0
     sb = 0.0
+    colour = kind == KIND_COLOUR and hue_join > 0.0
     while top > 0:
         top -= 1
-        p = stack[top]
-        members[n] = p
+        p = stack[top, 0]
+        px = stack[top, 1]
+        py = stack[top, 2]
+        members[n, 0] = p
+        members[n, 1] = px
+        members[n, 2] = py
         n += 1
-        py = p // cw
-        px = p - py * cw
-        sr += buf[base + p, 0]
-        sg += buf[base + p, 1]
-        sb += buf[base + p, 2]
-        mean_hue = _hue(sr, sg, sb) if kind == KIND_COLOUR else -1.0
+        mean_hue = -1.0
+        if colour:
+            sr += buf[base + p, 0]
+            sg += buf[base + p, 1]
+            sb += buf[base + p, 2]
+            mean_hue = _hue(sr, sg, sb)
         for dy in (-1, 0, 1):
             qy = py + dy
             if qy < 0 or qy >= ch:
@@ -471,15 +539,17 @@ def _flood(buf, base, cw, ch, kind_map, labels, start, stack, members, kind, hue
                 qx = px + dx
                 if qx < 0 or qx >= cw or (dx == 0 and dy == 0):
                     continue
-                q = qy * cw + qx
+                q = p + dy * cw + dx
                 if labels[q] >= 0 or kind_map[q] != kind:
                     continue
-                if mean_hue >= 0.0 and hue_join > 0.0:
-                    hq = _hue(buf[base + q, 0], buf[base + q, 1], buf[base + q, 2])
+                if mean_hue >= 0.0:
+                    hq = hue_map[q]
                     if hq >= 0.0 and _hue_gap(hq, mean_hue) > hue_join:
                         continue
                 labels[q] = tag
-                stack[top] = q
+                stack[top, 0] = q
+                stack[top, 1] = qx
+                stack[top, 2] = qy
                 top += 1
     return n
 
@@ -487,45 +557,74 @@ def _flood(buf, base, cw, ch, kind_map, labels, start, stack, members, kind, hue
 def _accumulate(buf, base, cw, members, n, kind, clip_dn, out, row, crop, x0, y0, ax, ay, cut, side):
     """Statistics of a component's pixels into ``out[row]``: all of them (``side == 0``) or
     those whose projection on ``(ax, ay)`` is below (``-1``) or at/above (``+1``) ``cut``."""
-    for c in range(STAT_COLUMNS):
-        out[row, c] = 0.0
-    out[row, C_CROP] = crop
-    out[row, C_KIND] = kind
+    # sums in locals, not in ``out``: the compiler cannot keep array elements in registers
+    count = 0.0
+    sw = 0.0
+    swx = 0.0
+    swy = 0.0
+    swxx = 0.0
+    swyy = 0.0
+    swxy = 0.0
+    sr = 0.0
+    sg = 0.0
+    sb = 0.0
+    sra = 0.0
+    sga = 0.0
+    sba = 0.0
+    nfree = 0.0
+    nclip = 0.0
+    white = kind == KIND_WHITE
     for i in range(n):
-        p = members[i]
-        py = p // cw
-        px = p - py * cw
-        fx = x0 + px
-        fy = y0 + py
+        p = members[i, 0]
+        fx = float(x0 + members[i, 1])
+        fy = float(y0 + members[i, 2])
         if side != 0:
             proj = fx * ax + fy * ay
             if (side < 0 and proj >= cut) or (side > 0 and proj < cut):
                 continue
-        r = buf[base + p, 0]
-        g = buf[base + p, 1]
-        b = buf[base + p, 2]
-        mx = max(r, max(g, b))
-        mn = min(r, min(g, b))
-        wgt = mn if kind == KIND_WHITE else mx - mn
+        q = base + p
+        r = buf[q, 0]
+        g = buf[q, 1]
+        b = buf[q, 2]
+        mn = buf[q, 3]
+        mx = buf[q, 4]
+        wgt = mn if white else mx - mn
         if wgt < 0.0:
             wgt = 0.0
-        out[row, C_COUNT] += 1.0
-        out[row, C_W] += wgt
-        out[row, C_WX] += wgt * fx
-        out[row, C_WY] += wgt * fy
-        out[row, C_WXX] += wgt * fx * fx
-        out[row, C_WYY] += wgt * fy * fy
-        out[row, C_WXY] += wgt * fx * fy
-        out[row, C_RA] += r
-        out[row, C_GA] += g
-        out[row, C_BA] += b
+        count += 1.0
+        sw += wgt
+        swx += wgt * fx
+        swy += wgt * fy
+        swxx += wgt * fx * fx
+        swyy += wgt * fy * fy
+        swxy += wgt * fx * fy
+        sra += r
+        sga += g
+        sba += b
         if mx < clip_dn:
-            out[row, C_R] += r
-            out[row, C_G] += g
-            out[row, C_B] += b
-            out[row, C_NFREE] += 1.0
+            sr += r
+            sg += g
+            sb += b
+            nfree += 1.0
         else:
-            out[row, C_NCLIP] += 1.0
+            nclip += 1.0
+    out[row, C_CROP] = crop
+    out[row, C_KIND] = kind
+    out[row, C_COUNT] = count
+    out[row, C_W] = sw
+    out[row, C_WX] = swx
+    out[row, C_WY] = swy
+    out[row, C_WXX] = swxx
+    out[row, C_WYY] = swyy
+    out[row, C_WXY] = swxy
+    out[row, C_R] = sr
+    out[row, C_G] = sg
+    out[row, C_B] = sb
+    out[row, C_NFREE] = nfree
+    out[row, C_NCLIP] = nclip
+    out[row, C_RA] = sra
+    out[row, C_GA] = sga
+    out[row, C_BA] = sba
 
 
 def _two_means_cut(buf, base, cw, members, n, x0, y0, ax, ay, cut):
@@ -539,14 +638,9 @@ def _two_means_cut(buf, base, cw, members, n, x0, y0, ax, ay, cut):
         s1 = 0.0
         w1 = 0.0
         for i in range(n):
-            p = members[i]
-            py = p // cw
-            px = p - py * cw
-            r = buf[base + p, 0]
-            g = buf[base + p, 1]
-            b = buf[base + p, 2]
-            wgt = max(r, max(g, b)) - min(r, min(g, b))
-            proj = (x0 + px) * ax + (y0 + py) * ay
+            p = members[i, 0]
+            wgt = buf[base + p, 4] - buf[base + p, 3]
+            proj = (x0 + members[i, 1]) * ax + (y0 + members[i, 2]) * ay
             if proj < cut:
                 s0 += wgt * proj
                 w0 += wgt
@@ -561,8 +655,8 @@ def _two_means_cut(buf, base, cw, members, n, x0, y0, ax, ay, cut):
     return cut, hi - lo
 
 
-def segment_crops(buf, offsets, boxes, nb, floor_dn, white_dn, white_rel, chroma_dn, chroma_rel, saturation,
-                  clip_dn, min_count, hue_join, split_px, kind_map, labels, stack, members, out):
+def segment_crops(buf, offsets, tops, boxes, nb, floor_dn, white_dn, white_rel, chroma_dn, chroma_rel, saturation,
+                  clip_dn, min_count, hue_join, split_px, kind_map, hue_map, labels, stack, members, out):
     """Split each demosaiced crop into white (matrix) and coloured (LED) components.
 
     Thresholds adapt to each crop, so that exposure, vignetting and a robot's own brightness
@@ -585,30 +679,18 @@ def segment_crops(buf, offsets, boxes, nb, floor_dn, white_dn, white_rel, chroma
         ch = y1 - y0
         base = offsets[k]
         n = cw * ch
-        top_min = 0.0
-        top_chroma = 0.0
-        for p in range(n):
-            r = buf[base + p, 0]
-            g = buf[base + p, 1]
-            b = buf[base + p, 2]
-            mx = max(r, max(g, b))
-            mn = min(r, min(g, b))
-            if mn > top_min:
-                top_min = mn
-            if mx - mn > top_chroma:
-                top_chroma = mx - mn
+        top_min = tops[k, 0]
+        top_chroma = tops[k, 1]
         white_t = floor_dn + max(white_dn, white_rel * (top_min - floor_dn))
         chroma_t = max(chroma_dn, chroma_rel * top_chroma)
         for p in range(n):
-            r = buf[base + p, 0]
-            g = buf[base + p, 1]
-            b = buf[base + p, 2]
-            mx = max(r, max(g, b))
-            mn = min(r, min(g, b))
+            mn = buf[base + p, 3]
+            mx = buf[base + p, 4]
             chroma = mx - mn
             labels[p] = -1
             if chroma > chroma_t and chroma > saturation * mx:
                 kind_map[p] = KIND_COLOUR
+                hue_map[p] = _hue(buf[base + p, 0], buf[base + p, 1], buf[base + p, 2])
             elif mn > white_t:
                 kind_map[p] = KIND_WHITE
             else:
@@ -619,7 +701,7 @@ def segment_crops(buf, offsets, boxes, nb, floor_dn, white_dn, white_rel, chroma
             if row + 2 >= out.shape[0]:
                 return -1
             kind = kind_map[p]
-            count = _flood(buf, base, cw, ch, kind_map, labels, p, stack, members, kind, hue_join, tag)
+            count = _flood(buf, base, cw, ch, kind_map, hue_map, labels, p, stack, members, kind, hue_join, tag)
             tag += 1
             if count < min_count:
                 continue  # a speck: stays labelled, gets no row
@@ -835,6 +917,85 @@ def assemble_robots(comps, m, nb, radius, led_offset_r, matrix_side_r, min_white
     return n_out
 
 
+def _led_loglik(comps, row, hues, sigma, outlier, out):
+    """Normalised log-likelihood of each palette colour (``out`` (C,)) for LED component
+    ``row`` (-1: missing, all colours equally likely); returns its hue (-1 when none).
+
+    The hue comes from the pixels that did not clip (a clipped channel bends the hue), or from
+    all of them when every pixel clipped.
+    """
+    c = hues.shape[0]
+    if row < 0:
+        for i in range(c):
+            out[i] = -math.log(c)
+        return -1.0
+    if comps[row, C_NFREE] > 0:
+        h = _hue(comps[row, C_R], comps[row, C_G], comps[row, C_B])
+    else:
+        h = _hue(comps[row, C_RA], comps[row, C_GA], comps[row, C_BA])
+    if h < 0.0:
+        for i in range(c):
+            out[i] = -math.log(c)
+        return -1.0
+    total = 0.0
+    for i in range(c):
+        d = _hue_gap(h, hues[i]) / sigma
+        out[i] = math.exp(-0.5 * d * d) + outlier
+        total += out[i]
+    for i in range(c):
+        out[i] = math.log(out[i] / total)
+    return h
+
+
+def identify_robots(robots, nr, comps, radius, hues, sigma, outlier, front_index, back_index, keep,
+                    llf, llb, ll, hue_out, best, conf):
+    """Identity of each assembled robot from its two LED hues.
+
+    First drops the weaker of any two robots closer than one ``radius`` (shells cannot
+    overlap: such a pair is one robot seen twice, from fragments of its lights), marking
+    ``keep``. Then, per kept robot ``j``, ``ll[j, k]`` = log p(identity k | colours) under a
+    flat prior over the identities in play (identity ``k`` shows colours ``front_index[k]``,
+    ``back_index[k]``), ``best[j]`` its argmax, ``conf[j]`` that posterior, ``hue_out[j]``
+    the front and back hues (-1 when missing). Returns the number kept (rows ``0 .. kept - 1``
+    of the outputs, in the order of ``robots``).
+    """
+    for i in range(nr):
+        keep[i] = 1
+    for i in range(nr):
+        for j in range(i + 1, nr):
+            if keep[i] and keep[j] and math.hypot(robots[i, R_X] - robots[j, R_X],
+                                                  robots[i, R_Y] - robots[j, R_Y]) < radius:
+                rank_i = robots[i, R_SCORE] + robots[i, R_SINGLE]
+                rank_j = robots[j, R_SCORE] + robots[j, R_SINGLE]
+                if rank_j >= rank_i:
+                    keep[j] = 0
+                else:
+                    keep[i] = 0
+    n_ids = front_index.shape[0]
+    d = 0
+    for i in range(nr):
+        if not keep[i]:
+            continue
+        hue_out[d, 0] = _led_loglik(comps, int(robots[i, R_FRONT]), hues, sigma, outlier, llf)
+        hue_out[d, 1] = _led_loglik(comps, int(robots[i, R_BACK]), hues, sigma, outlier, llb)
+        top = -1e300
+        for k in range(n_ids):
+            v = llf[front_index[k]] + llb[back_index[k]]
+            ll[d, k] = v
+            if v > top:
+                top = v
+                best[d] = k
+        total = 0.0
+        for k in range(n_ids):
+            total += math.exp(ll[d, k] - top)
+        norm = top + math.log(total)
+        for k in range(n_ids):
+            ll[d, k] -= norm
+        conf[d] = math.exp(ll[d, best[d]])
+        d += 1
+    return d
+
+
 def assign(cost, row_of_col, u, v, p, way, minv, used):
     """Minimum-cost assignment of every row of ``cost`` (``n <= m``) to a distinct column.
 
@@ -890,3 +1051,121 @@ def assign(cost, row_of_col, u, v, p, way, minv, used):
         if p[j] > 0:
             total += cost[p[j] - 1, j - 1]
     return total
+
+
+def track_step(t, pos, vel, heading, t_seen, status, evidence, quality, det_xy, det_heading, det_ll,
+               det_quality, d, params, cost, row_of_col, u, v, p, way, minv, used, assigned, event, xy_out,
+               conf_out, pairs):
+    """One tracker step for ``N`` identities and ``d`` detections (see
+    :class:`administrator.tracking.Tracker` for the model). Updates the state arrays in place.
+
+    ``params``: sigma_px, accel_px_s2, gate_px, max_speed_px_s, colour_weight,
+    unassigned_cost, reacquire_cost, reacquire_confidence, lost_after_s, velocity_gain,
+    identity_memory, confidence_tau_s, contact distance (px). ``cost`` ``(>= d, >= N + d)`` and
+    the assignment scratch are reused between frames. Outputs: ``assigned`` (N,) detection or
+    -1, ``event`` (N,) 1 found / 2 lost / 0, ``xy_out`` (N, 2) the pose to report,
+    ``conf_out`` (N,), ``pairs`` rows of track indices in contact. Returns the pair count.
+    """
+    sigma_px = params[0]
+    accel = params[1]
+    gate_px = params[2]
+    max_speed = params[3]
+    colour_w = params[4]
+    unassigned = params[5]
+    reacq_cost = params[6]
+    reacq_conf = params[7]
+    lost_after = params[8]
+    vel_gain = params[9]
+    memory = params[10]
+    tau = params[11]
+    contact_d = params[12]
+    n = pos.shape[0]
+    big = 1e9
+    # predictions for robots seen recently (status 1 tracked, 2 coasting)
+    for i in range(n):
+        assigned[i] = -1
+        event[i] = 0
+    m = n + d
+    if d > 0:
+        sub = cost[:d, :m]
+        for j in range(d):
+            top = -1e300
+            for i in range(n):
+                if det_ll[j, i] > top:
+                    top = det_ll[j, i]
+            for c in range(m):
+                sub[j, c] = big
+            sub[j, n + j] = unassigned
+            for i in range(n):
+                dt = t - t_seen[i]
+                active = (status[i] == 1 or status[i] == 2) and dt <= lost_after
+                colour = colour_w * (top - det_ll[j, i])
+                if active:
+                    px = pos[i, 0] + vel[i, 0] * dt
+                    py = pos[i, 1] + vel[i, 1] * dt
+                    dist = math.hypot(det_xy[j, 0] - px, det_xy[j, 1] - py)
+                    if dist <= gate_px + max_speed * dt:
+                        sigma = sigma_px + 0.5 * accel * dt * dt
+                        sub[j, i] = dist * dist / (2.0 * sigma * sigma) + colour
+                elif math.exp(det_ll[j, i]) >= reacq_conf:
+                    sub[j, i] = reacq_cost + colour
+        assign(sub, row_of_col[:m], u[:d + 1], v[:m + 1], p[:m + 1], way[:m + 1], minv[:m + 1], used[:m + 1])
+        for i in range(n):
+            j = row_of_col[i]
+            if j >= 0 and sub[j, i] < big:
+                assigned[i] = j
+    for i in range(n):
+        dt = t - t_seen[i]
+        active = (status[i] == 1 or status[i] == 2) and dt <= lost_after
+        j = assigned[i]
+        if j >= 0:
+            if active and dt > 0:
+                vel[i, 0] += vel_gain * ((det_xy[j, 0] - pos[i, 0]) / dt - vel[i, 0])
+                vel[i, 1] += vel_gain * ((det_xy[j, 1] - pos[i, 1]) / dt - vel[i, 1])
+            elif not active:
+                vel[i, 0] = 0.0
+                vel[i, 1] = 0.0
+                event[i] = 1
+            pr = math.exp(det_ll[j, i])
+            if status[i] == 0 or status[i] == 3:
+                evidence[i] = pr
+            else:
+                evidence[i] = memory * evidence[i] + (1.0 - memory) * pr
+            pos[i, 0] = det_xy[j, 0]
+            pos[i, 1] = det_xy[j, 1]
+            heading[i] = det_heading[j]
+            t_seen[i] = t
+            quality[i] = det_quality[j]
+            status[i] = 1
+            xy_out[i, 0] = pos[i, 0]
+            xy_out[i, 1] = pos[i, 1]
+            conf_out[i] = evidence[i] * quality[i]
+        elif status[i] == 0:
+            xy_out[i, 0] = pos[i, 0]
+            xy_out[i, 1] = pos[i, 1]
+            conf_out[i] = 0.0
+        elif active:
+            status[i] = 2
+            xy_out[i, 0] = pos[i, 0] + vel[i, 0] * dt
+            xy_out[i, 1] = pos[i, 1] + vel[i, 1] * dt
+            conf_out[i] = evidence[i] * quality[i] * math.exp(-dt / tau)
+        else:
+            if status[i] != 3:
+                event[i] = 2
+            status[i] = 3
+            xy_out[i, 0] = pos[i, 0]
+            xy_out[i, 1] = pos[i, 1]
+            conf_out[i] = 0.0
+        conf_out[i] = min(1.0, max(0.0, conf_out[i]))
+    n_pairs = 0
+    for a in range(n):
+        if status[a] != 1 and status[a] != 2:
+            continue
+        for b in range(a + 1, n):
+            if status[b] != 1 and status[b] != 2:
+                continue
+            if math.hypot(xy_out[a, 0] - xy_out[b, 0], xy_out[a, 1] - xy_out[b, 1]) < contact_d:
+                pairs[n_pairs, 0] = a
+                pairs[n_pairs, 1] = b
+                n_pairs += 1
+    return n_pairs

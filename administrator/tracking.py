@@ -23,11 +23,10 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from administrator.config import TrackerConfig
-from administrator.vision import Detections, contact_pairs
+from administrator.vision import Detections
 
 UNSEEN, TRACKED, COASTING, LOST = 0, 1, 2, 3
 STATUS_NAMES = ("unseen", "tracked", "coasting", "lost")
-_INFEASIBLE = 1e9
 
 
 @dataclass(eq=False)
@@ -81,14 +80,23 @@ class Tracker:
         self.quality = np.zeros(n)
         self._contacts: set[tuple[int, int]] = set()
         self._k = None
+        self._cost: np.ndarray | None = None
+        self._params = np.array([cfg.sigma_px, cfg.accel_px_s2, cfg.gate_px, cfg.max_speed_px_s, cfg.colour_weight,
+                                 cfg.unassigned_cost, cfg.reacquire_cost, cfg.reacquire_confidence, cfg.lost_after_s,
+                                 cfg.velocity_gain, cfg.identity_memory, cfg.confidence_tau_s,
+                                 2.0 * self.radius + self.margin])
         self.frames = 0
 
-    def _assign(self, cost: np.ndarray) -> np.ndarray:
-        """Row index (detection) assigned to each column, -1 for none."""
+    @property
+    def kernels(self):
         if self._k is None:
             from shared.compile import compiled
 
             self._k = compiled("administrator.kernels")
+        return self._k
+
+    def _assign(self, cost: np.ndarray) -> np.ndarray:
+        """Row index (detection) assigned to each column of ``cost``, -1 for none."""
         n, m = cost.shape
         row_of_col = np.full(m, -1, np.int64)
         if n == 0:
@@ -99,93 +107,51 @@ class Tracker:
         way = np.zeros(m + 1, np.int64)
         minv = np.zeros(m + 1)
         used = np.zeros(m + 1, np.int64)
-        self._k.assign(np.ascontiguousarray(cost), row_of_col, u, v, p, way, minv, used)
+        self.kernels.assign(np.ascontiguousarray(cost), row_of_col, u, v, p, way, minv, used)
         return row_of_col
+
+    def _scratch(self, d: int) -> None:
+        n = self.ids.shape[0]
+        if self._cost is None or self._cost.shape[0] < d:
+            cap = max(2 * d, 16)
+            m = n + cap
+            self._cost = np.zeros((cap, m))
+            self._row_of_col = np.zeros(m, np.int64)
+            self._u = np.zeros(cap + 1)
+            self._v = np.zeros(m + 1)
+            self._p = np.zeros(m + 1, np.int64)
+            self._way = np.zeros(m + 1, np.int64)
+            self._minv = np.zeros(m + 1)
+            self._used = np.zeros(m + 1, np.int64)
 
     def update(self, t_s: float, det: Detections) -> TrackState:
         """Advance to time ``t_s`` (seconds, the frame's capture time) with ``det``."""
         cfg = self.cfg
         n = self.ids.shape[0]
         d = len(det)
-        dt = np.where(np.isfinite(self.t_seen), t_s - self.t_seen, np.inf)
-        active = (self.status == TRACKED) | (self.status == COASTING)
-        active &= dt <= cfg.lost_after_s
-        dt_a = np.where(active, dt, 0.0)
-        pred = np.where(active[:, None], self.pos + self.vel * dt_a[:, None], self.pos)
+        self._scratch(d)
+        assigned = np.empty(n, np.int64)
+        event = np.empty(n, np.int64)
+        xy = np.empty((n, 2))
+        conf = np.empty(n)
+        pairs = np.empty((max(1, n * (n - 1) // 2), 2), np.int64)
+        ll = det.identity_loglik if d else np.zeros((0, n))
+        n_pairs = self.kernels.track_step(
+            float(t_s), self.pos, self.vel, self.heading, self.t_seen, self.status, self.evidence, self.quality,
+            np.ascontiguousarray(det.xy_px, dtype=np.float64).reshape(-1, 2), det.heading_rad,
+            np.ascontiguousarray(ll), det.quality, d, self._params, self._cost, self._row_of_col, self._u, self._v,
+            self._p, self._way, self._minv, self._used, assigned, event, xy, conf, pairs)
         events: list[tuple[str, int]] = []
-        assigned = np.full(n, -1, np.int64)
-        if d:
-            ll = det.identity_loglik  # (D, N), each row's best is near 0
-            colour = cfg.colour_weight * (ll.max(axis=1, keepdims=True) - ll)
-            cost = np.full((d, n + d), _INFEASIBLE)
-            # motion, for robots seen recently
-            sigma = cfg.sigma_px + 0.5 * cfg.accel_px_s2 * dt_a ** 2
-            gate = cfg.gate_px + cfg.max_speed_px_s * dt_a
-            diff = det.xy_px[:, None, :] - pred[None, :, :]
-            dist = np.hypot(diff[..., 0], diff[..., 1])
-            with np.errstate(invalid="ignore"):
-                motion = dist ** 2 / (2.0 * sigma[None, :] ** 2)
-            ok_motion = active[None, :] & (dist <= gate[None, :])
-            cost[:, :n] = np.where(ok_motion, motion + colour, _INFEASIBLE)
-            # (re)acquisition by colour, for robots not seen recently
-            posterior = np.exp(ll)
-            ok_colour = (~active)[None, :] & (posterior >= cfg.reacquire_confidence)
-            cost[:, :n] = np.where(ok_colour, cfg.reacquire_cost + colour, cost[:, :n])
-            cost[np.arange(d), n + np.arange(d)] = cfg.unassigned_cost
-            row_of_col = self._assign(cost)[:n]
-            for i in np.flatnonzero(row_of_col >= 0):
-                j = row_of_col[i]
-                if cost[j, i] >= _INFEASIBLE:
-                    continue
-                assigned[i] = j
-        matched = assigned >= 0
-        # update matched tracks (vectorised: this runs every frame for every robot)
-        mi = np.flatnonzero(matched)
-        if mi.size:
-            mj = assigned[mi]
-            z = det.xy_px[mj]
-            was_active = active[mi]
-            step = was_active & (dt[mi] > 0)
-            si = mi[step]
-            if si.size:
-                v_meas = (z[step] - self.pos[si]) / dt[si][:, None]
-                self.vel[si] += cfg.velocity_gain * (v_meas - self.vel[si])
-            self.vel[mi[~was_active]] = 0.0
-            events.extend(("found", int(self.ids[i])) for i in mi[~was_active])
-            self.pos[mi] = z
-            self.heading[mi] = det.heading_rad[mj]
-            self.t_seen[mi] = t_s
-            p = np.exp(det.identity_loglik[mj, mi])
-            fresh = (self.status[mi] == UNSEEN) | (self.status[mi] == LOST)
-            mem = cfg.identity_memory
-            self.evidence[mi] = np.where(fresh, p, mem * self.evidence[mi] + (1.0 - mem) * p)
-            self.quality[mi] = det.quality[mj]
-            self.status[mi] = TRACKED
-        # coast or lose the others
-        ui = np.flatnonzero(~matched & (self.status != UNSEEN))
-        if ui.size:
-            coast = active[ui] & (dt[ui] <= cfg.lost_after_s)
-            self.status[ui[coast]] = COASTING
-            newly_lost = ui[~coast & (self.status[ui] != LOST)]
-            self.status[newly_lost] = LOST
-            events.extend(("lost", int(self.ids[i])) for i in newly_lost)
-        xy = np.where((self.status == COASTING)[:, None], pred, self.pos)
-        age = np.where(np.isfinite(self.t_seen), t_s - self.t_seen, np.inf)
-        conf = np.where(self.status == TRACKED, self.evidence * self.quality,
-                        np.where(self.status == COASTING,
-                                 self.evidence * self.quality * np.exp(-age / cfg.confidence_tau_s), 0.0))
-        # contacts among robots with a pose
-        vis = np.flatnonzero((self.status == TRACKED) | (self.status == COASTING))
-        pairs = [(int(self.ids[vis[a]]), int(self.ids[vis[b]]))
-                 for a, b in contact_pairs(xy[vis], self.radius, self.margin)]
-        now = set(pairs)
+        if event.any():
+            names = ("", "found", "lost")
+            events = [(names[e], int(self.ids[i])) for i, e in enumerate(event.tolist()) if e]
+        ids = self.ids
+        now = {(int(ids[a]), int(ids[b])) for a, b in pairs[:n_pairs].tolist()}
         for pair in sorted(now - self._contacts):
-            events.append(("contact", pair[0]))
-            events.append(("contact", pair[1]))
+            events += [("contact", pair[0]), ("contact", pair[1])]
         for pair in sorted(self._contacts - now):
-            events.append(("separated", pair[0]))
-            events.append(("separated", pair[1]))
+            events += [("separated", pair[0]), ("separated", pair[1])]
         self._contacts = now
         self.frames += 1
-        return TrackState(self.ids.copy(), xy.copy(), self.heading.copy(), self.vel.copy(), self.status.copy(),
-                          np.clip(conf, 0.0, 1.0), assigned, sorted(pairs), events)
+        return TrackState(ids.copy(), xy, self.heading.copy(), self.vel.copy(), self.status.copy(), conf,
+                          assigned, sorted(now), events)

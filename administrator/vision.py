@@ -27,7 +27,6 @@ from administrator.config import AdminConfig
 from administrator import kernels as K
 from administrator.frames import Frame
 from shared.errors import InputError
-from shared.palette import hue_distance_deg
 
 
 def _kernels():
@@ -95,7 +94,8 @@ class Vision:
         pal = self.cfg.palette
         self.ids = np.arange(pal.robots)
         idx = np.array([pal.indices(k) for k in range(pal.robots)]).reshape(-1, 2)
-        self.front_index, self.back_index = idx[:, 0], idx[:, 1]
+        self.front_index = np.ascontiguousarray(idx[:, 0])
+        self.back_index = np.ascontiguousarray(idx[:, 1])
         hues = v.measured_hues_deg or pal.hues_deg
         if len(hues) != len(pal.colours):
             raise InputError(f"vision.measured_hues_deg: {len(hues)} hues for {len(pal.colours)} palette colours")
@@ -126,12 +126,14 @@ class Vision:
         side = int(math.ceil(v.max_crop_r * self.radius + 2 * (v.crop_margin_r * self.radius + s + 2))) + 4
         self.max_crop_px = side * side
         # room for every candidate of a busy frame; more pixels than this is a cluttered frame
-        self.buf = np.zeros((max(500_000, 4 * self.max_crop_px), 3), np.float32)
+        self.buf = np.zeros((max(500_000, 4 * self.max_crop_px), 5), np.float32)  # R, G, B, min, max
+        self.tops = np.zeros((v.max_candidates, 2))
         self.offsets = np.zeros(v.max_candidates, np.int64)
         self.kind_map = np.zeros(self.max_crop_px * 2, np.float32)
+        self.hue_map = np.zeros(self.max_crop_px * 2, np.float32)
         self.labels = np.zeros(self.max_crop_px * 2, np.int64)
-        self.stack = np.zeros(self.max_crop_px * 2, np.int64)
-        self.members = np.zeros(self.max_crop_px * 2, np.int64)
+        self.stack = np.zeros((self.max_crop_px * 2, 3), np.int64)
+        self.members = np.zeros((self.max_crop_px * 2, 3), np.int64)
         self.comps = np.zeros((self.max_comps, K.STAT_COLUMNS))
         self.cand = np.zeros((4096, 4))
         self.used = np.zeros(self.max_comps, np.int64)
@@ -199,18 +201,19 @@ class Vision:
         t1 = time.perf_counter()
         times["detect"] = t1 - t0
         if bayer:
-            npx = k.demosaic_crops(img, self.boxes, nb, black, self.wb, scale, top, self.buf, self.offsets)
+            npx = k.demosaic_crops(img, self.boxes, nb, black, self.wb, scale, top, self.buf, self.offsets, self.tops)
         else:
-            npx = k.colour_crops(img, self.boxes, nb, black, self.wb, scale, top, self.buf, self.offsets)
+            npx = k.colour_crops(img, self.boxes, nb, black, self.wb, scale, top, self.buf, self.offsets, self.tops)
         if npx == -2:
             return self._dropped(n_ids, "corrupt", times, t0)
         if npx < 0:
             return self._dropped(n_ids, "cluttered", times, t0)
         t2 = time.perf_counter()
         times["demosaic"] = t2 - t1
-        m = k.segment_crops(self.buf, self.offsets, self.boxes, nb, floor / 2.0, v.white_dn, v.white_rel,
-                            v.chroma_dn, v.chroma_rel, v.saturation, v.clip_dn, v.min_component_px, v.hue_join_deg, v.split_r * r, self.kind_map,
-                            self.labels, self.stack, self.members, self.comps)
+        m = k.segment_crops(self.buf, self.offsets, self.tops, self.boxes, nb, floor / 2.0, v.white_dn,
+                            v.white_rel, v.chroma_dn, v.chroma_rel, v.saturation, v.clip_dn, v.min_component_px,
+                            v.hue_join_deg, v.split_r * r, self.kind_map, self.hue_map, self.labels, self.stack,
+                            self.members, self.comps)
         if m < 0:
             return self._dropped(n_ids, "cluttered", times, t0)
         nr = k.assemble_robots(self.comps, m, nb, r, v.led_offset_r, v.matrix_side_r, v.min_white_px,
@@ -240,66 +243,30 @@ class Vision:
         det.timings_s = times
         return det
 
-    def _unique(self, robots: np.ndarray) -> np.ndarray:
-        """Drop the weaker of any two robots closer than one radius: shells cannot overlap, so
-        such a pair is one robot seen twice (fragments of its lights)."""
-        if robots.shape[0] < 2:
-            return robots
-        xy = robots[:, [K.R_X, K.R_Y]]
-        d = np.hypot(xy[:, None, 0] - xy[None, :, 0], xy[:, None, 1] - xy[None, :, 1])
-        close = np.triu(d < self.radius, k=1)
-        if not close.any():
-            return robots
-        rank = robots[:, K.R_SCORE] + robots[:, K.R_SINGLE]  # lower is better
-        keep = np.ones(robots.shape[0], bool)
-        for i, j in zip(*np.nonzero(close)):
-            if keep[i] and keep[j]:
-                keep[j if rank[j] >= rank[i] else i] = False
-        return robots[keep]
-
-    def _led_loglik(self, comps: np.ndarray, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """``(D, C)`` normalised log-likelihood of each palette colour for the LED components
-        ``rows`` (-1: missing, flat), and their hues."""
-        v = self.cfg.vision
-        d = rows.shape[0]
-        c = self.hues.shape[0]
-        ok = rows >= 0
-        sel = comps[np.where(ok, rows, 0)]
-        free = sel[:, K.C_NFREE] > 0
-        # hue from the pixels that did not clip (a clipped channel bends the hue); all of them
-        # when every pixel clipped
-        rgb = np.where(free[:, None], sel[:, [K.C_R, K.C_G, K.C_B]], sel[:, [K.C_RA, K.C_GA, K.C_BA]])
-        hue = hue_deg(rgb)
-        hue = np.where(ok, hue, np.nan)
-        dist = np.abs((hue[:, None] - self.hues[None, :] + 180.0) % 360.0 - 180.0)
-        like = np.exp(-0.5 * (dist / v.hue_sigma_deg) ** 2) + v.hue_outlier
-        like = np.where(np.isfinite(hue)[:, None], like, 1.0)
-        ll = np.log(like)
-        ll -= np.log(np.exp(ll).sum(axis=1, keepdims=True))
-        return ll.reshape(d, c), hue
-
     def _identify(self, robots: np.ndarray, comps: np.ndarray, nb: int) -> Detections:
+        v = self.cfg.vision
         n_ids = self.ids.shape[0]
-        robots = self._unique(robots)
-        d = robots.shape[0]
-        if d == 0:
+        nr = robots.shape[0]
+        if nr == 0:
             det = Detections.empty(n_ids)
             det.n_candidates = nb
             return det
-        front = robots[:, K.R_FRONT].astype(np.int64)
-        back = robots[:, K.R_BACK].astype(np.int64)
-        llf, hf = self._led_loglik(comps, front)
-        llb, hb = self._led_loglik(comps, back)
-        ll = llf[:, self.front_index] + llb[:, self.back_index]
-        ll -= ll.max(axis=1, keepdims=True)
-        ll -= np.log(np.exp(ll).sum(axis=1, keepdims=True))
-        best = ll.argmax(axis=1)
-        conf = np.exp(ll[np.arange(d), best])
+        c = self.hues.shape[0]
+        keep = np.zeros(nr, np.int64)
+        ll = np.zeros((nr, n_ids))
+        hues = np.zeros((nr, 2))
+        best = np.zeros(nr, np.int64)
+        conf = np.zeros(nr)
+        d = self.kernels.identify_robots(robots, nr, comps, self.radius, self.hues, v.hue_sigma_deg, v.hue_outlier,
+                                         self.front_index, self.back_index, keep, np.zeros(c), np.zeros(c), ll,
+                                         hues, best, conf)
+        robots = robots[keep.astype(bool)]
+        ll, hues, best, conf = ll[:d], hues[:d], best[:d], conf[:d]
+        hues[hues < 0] = np.nan
         single = robots[:, K.R_SINGLE] > 0
         quality = np.clip(1.0 - robots[:, K.R_SCORE], 0.0, 1.0) * np.where(single, 0.5, 1.0)
-        xy = robots[:, [K.R_X, K.R_Y]].copy()
+        xy = robots[:, K.R_X:K.R_Y + 1].copy()
         heading = robots[:, K.R_HEADING].copy()
-        v = self.cfg.vision
         # parallax: the lights are above the floor, so they image too far from the optical
         # axis; their ground point is the same ray scaled back to the floor
         pp = np.asarray(v.principal_point_px)
@@ -308,7 +275,7 @@ class Vision:
         if off:
             xy[:, 0] += off * np.cos(heading)
             xy[:, 1] += off * np.sin(heading)
-        return Detections(xy, heading, ll, self.ids[best], conf, quality, single, hf, hb,
+        return Detections(xy, heading, ll, self.ids[best], conf, quality, single, hues[:, 0], hues[:, 1],
                           robots[:, K.R_CROP].astype(np.int64), nb)
 
 
@@ -322,4 +289,4 @@ def contact_pairs(xy_px: np.ndarray, radius_px: float, margin_px: float) -> list
     return list(zip(i.tolist(), j.tolist()))
 
 
-__all__ = ["Detections", "Vision", "contact_pairs", "hue_deg", "hue_distance_deg"]
+__all__ = ["Detections", "Vision", "contact_pairs", "hue_deg"]

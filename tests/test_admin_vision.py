@@ -13,7 +13,7 @@ from administrator.evaluate import Score, in_contact, truth_arrays
 from administrator.frames import Frame
 from administrator.vision import Vision, hue_deg
 from shared.palette import PaletteConfig
-from sim.camera.config import ExposureConfig, OpticsConfig, RenderConfig, SensorConfig
+from sim.camera.config import ExposureConfig, RenderConfig
 from sim.camera.render import Renderer, RobotPose, demosaic_bgr8
 from sim.camera.scenes import random_scene
 
