@@ -31,6 +31,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                         description="Each robot's front and back LED colours (LED command 0..255, hue, "
                                     "name); the back half of the matrix is white at the palette's level.")
     p.add_argument("--config", type=Path, default=None, help="TOML file with an [admin.palette] table")
+    p.add_argument("--measure", type=Path, nargs="+", default=None, metavar="IMAGE",
+                   help="instead, measure the hue the camera sees for each colour in these images (robots "
+                        "identified with confidence >= 0.9), for vision.measured_hues_deg")
     p.add_argument("--json", action="store_true", help="print JSON")
     p.set_defaults(handler=_palette)
 
@@ -89,6 +92,8 @@ def _detect(args: argparse.Namespace) -> int:
 
 def _palette(args: argparse.Namespace) -> int:
     cfg = _config(args.config)
+    if args.measure:
+        return _measure(args, cfg)
     pats = [p.to_json() for p in cfg.palette.patterns()]
     if args.json:
         print(json.dumps(pats))
@@ -98,6 +103,33 @@ def _palette(args: argparse.Namespace) -> int:
         for p in pats:
             print(f"  id {p['id']:3d}  front {p['front']['name']:<10s} {tuple(p['front']['rgb'])!s:<16s}"
                   f"back {p['back']['name']:<10s} {tuple(p['back']['rgb'])!s}")
+    return 0
+
+
+def _measure(args: argparse.Namespace, cfg) -> int:
+    import dataclasses
+
+    from administrator.sources import read_image
+    from administrator.vision import Vision, measure_hues
+
+    dets = []
+    for path in args.measure:
+        frame = read_image(path)
+        h, w = frame.image.shape[:2]
+        vision = Vision(dataclasses.replace(cfg, camera=dataclasses.replace(cfg.camera, width_px=w, height_px=h)))
+        dets.append(vision.detect(frame))
+    hues = measure_hues(dets, cfg)
+    nominal = [round(h, 2) for h in cfg.palette.hues_deg]
+    if args.json:
+        print(json.dumps({"measured_hues_deg": hues, "nominal_hues_deg": nominal,
+                          "robots": [len(d) for d in dets]}))
+    else:
+        for c, (m, n) in enumerate(zip(hues, nominal)):
+            print(f"  colour {c}: nominal {n:6.1f} deg, measured {'-' if m is None else f'{m:6.1f}'} deg")
+        if all(m is not None for m in hues):
+            print(f"[admin.vision]\nmeasured_hues_deg = {json.dumps(hues)}")
+        else:
+            print("(some colours were not seen with confidence: no configuration line)")
     return 0
 
 

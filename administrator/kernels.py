@@ -16,7 +16,7 @@ import math
 import numpy as np
 
 KERNELS = (
-    "_find", "_union", "_label_row", "_finish_labels", "_mosaic_row", "_colour_row", "_px", "_bilinear", "_hue", "_hue_gap", "_flood", "_accumulate", "_two_means_cut",
+    "_find", "_union", "_label_row", "_finish_labels", "_mosaic_row", "_colour_row", "_row_lit", "_px", "_bilinear", "_hue", "_hue_gap", "_flood", "_accumulate", "_two_means_cut",
     "_white_axis", "_absorb", "_led_loglik", "identify_robots", "track_step",
     "coarse_mosaic", "coarse_colour", "label_coarse", "detect_mosaic", "detect_colour", "cluster_boxes", "demosaic_crops", "colour_crops", "segment_crops",
     "assemble_robots", "assign",
@@ -146,39 +146,40 @@ def _finish_labels(parent, prov, stats, n_prov):
     return index
 
 
-def _mosaic_row(raw, coarse, i, stride, black, scale):
+def _mosaic_row(raw, coarse, i, stride, black, scale, threshold):
     """Coarse row ``i`` of a raw RGGB mosaic: R + G of the quad's first row (the red row) at
     ``(stride*i, stride*j)``, above black, times ``scale``. Reading one mosaic row in
     ``stride`` touches a quarter of the frame's memory for stride 4 (the blue row would double
     it); every robot carries the white matrix, which the red row sees. Returns the row's
-    largest raw value."""
+    largest raw value and whether any sample exceeds ``threshold``."""
     y = i * stride
     top = 0
+    lit = False
+    off = 2.0 * black
     for j in range(coarse.shape[1]):
         x = j * stride
         r = raw[y, x]
         g = raw[y, x + 1]
-        if r > top:
-            top = r
-        if g > top:
-            top = g
-        coarse[i, j] = (float(r) + float(g) - 2.0 * black) * scale
-    return top
+        top = max(top, max(r, g))
+        v = (float(r) + float(g) - off) * scale
+        coarse[i, j] = v
+        lit |= v > threshold
+    return top, lit
 
 
-def _colour_row(img, coarse, i, stride, scale):
+def _colour_row(img, coarse, i, stride, scale, threshold):
     y = i * stride
     top = 0
+    lit = False
     for j in range(coarse.shape[1]):
         x = j * stride
         g = img[y, x, 1]
         r = img[y, x, 2]
-        if r > top:
-            top = r
-        if g > top:
-            top = g
-        coarse[i, j] = (float(r) + float(g)) * scale
-    return top
+        top = max(top, max(r, g))
+        v = (float(r) + float(g)) * scale
+        coarse[i, j] = v
+        lit |= v > threshold
+    return top, lit
 
 
 def coarse_mosaic(raw, stride, black, scale, coarse, peak):
@@ -187,9 +188,8 @@ def coarse_mosaic(raw, stride, black, scale, coarse, peak):
     only these samples of the frame are read)."""
     top = 0
     for i in range(coarse.shape[0]):
-        t = _mosaic_row(raw, coarse, i, stride, black, scale)
-        if t > top:
-            top = t
+        t, _ = _mosaic_row(raw, coarse, i, stride, black, scale, 0.0)
+        top = max(top, t)
     peak[0] = top
 
 
@@ -197,10 +197,16 @@ def coarse_colour(img, stride, scale, coarse, peak):
     """:func:`coarse_mosaic` for an already demosaiced ``(H, W, 3)`` image (B, G, R order)."""
     top = 0
     for i in range(coarse.shape[0]):
-        t = _colour_row(img, coarse, i, stride, scale)
-        if t > top:
-            top = t
+        t, _ = _colour_row(img, coarse, i, stride, scale, 0.0)
+        top = max(top, t)
     peak[0] = top
+
+
+def _row_lit(coarse, i, threshold):
+    for j in range(coarse.shape[1]):
+        if coarse[i, j] > threshold:
+            return True
+    return False
 
 
 def label_coarse(coarse, threshold, parent, prov, stats, prev_row, cur_row):
@@ -210,10 +216,15 @@ def label_coarse(coarse, threshold, parent, prov, stats, prev_row, cur_row):
     for j in range(coarse.shape[1]):
         prev_row[j] = -1
     n_prov = 0
+    open_row = False
     for i in range(coarse.shape[0]):
-        n_prov = _label_row(coarse, i, threshold, parent, prov, prev_row, cur_row, n_prov)
-        if n_prov < 0:
-            return -1
+        lit = _row_lit(coarse, i, threshold)
+        # a dark row after a dark row changes nothing: most rows of an arena are dark
+        if lit or open_row:
+            n_prov = _label_row(coarse, i, threshold, parent, prov, prev_row, cur_row, n_prov)
+            if n_prov < 0:
+                return -1
+        open_row = lit
     return _finish_labels(parent, prov, stats, n_prov)
 
 
@@ -224,12 +235,13 @@ def detect_mosaic(raw, stride, black, scale, threshold, coarse, parent, prov, st
         prev_row[j] = -1
     n_prov = 0
     top = 0
+    open_row = False
     for i in range(coarse.shape[0]):
-        t = _mosaic_row(raw, coarse, i, stride, black, scale)
-        if t > top:
-            top = t
-        if n_prov >= 0:
+        t, lit = _mosaic_row(raw, coarse, i, stride, black, scale, threshold)
+        top = max(top, t)
+        if (lit or open_row) and n_prov >= 0:
             n_prov = _label_row(coarse, i, threshold, parent, prov, prev_row, cur_row, n_prov)
+        open_row = lit
     peak[0] = top
     if n_prov < 0:
         return -1
@@ -242,12 +254,13 @@ def detect_colour(img, stride, scale, threshold, coarse, parent, prov, stats, pr
         prev_row[j] = -1
     n_prov = 0
     top = 0
+    open_row = False
     for i in range(coarse.shape[0]):
-        t = _colour_row(img, coarse, i, stride, scale)
-        if t > top:
-            top = t
-        if n_prov >= 0:
+        t, lit = _colour_row(img, coarse, i, stride, scale, threshold)
+        top = max(top, t)
+        if (lit or open_row) and n_prov >= 0:
             n_prov = _label_row(coarse, i, threshold, parent, prov, prev_row, cur_row, n_prov)
+        open_row = lit
     peak[0] = top
     if n_prov < 0:
         return -1

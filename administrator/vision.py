@@ -279,6 +279,33 @@ class Vision:
                           robots[:, K.R_CROP].astype(np.int64), nb)
 
 
+def measure_hues(detections: list[Detections], cfg: AdminConfig, min_confidence: float = 0.9) -> list[float | None]:
+    """The hue the camera sees for each palette colour (``vision.measured_hues_deg``), from
+    detections of robots identified with at least ``min_confidence``: per colour, the circular
+    mean of the hues of the LEDs showing it. ``None`` for a colour no confident LED showed.
+
+    Run it on a few frames of the real rig (robots still, lights on) when its filters and LEDs
+    shift hues far enough to cost confidence; with the defaults it is a check, not a necessity.
+    """
+    pal = cfg.palette
+    sums = np.zeros((len(pal.colours), 2))
+    for det in detections:
+        for j in range(len(det)):
+            if det.identity_confidence[j] < min_confidence:
+                continue
+            f, b = pal.indices(int(det.identity[j]))
+            for colour, hue in ((f, det.front_hue_deg[j]), (b, det.back_hue_deg[j])):
+                if np.isfinite(hue):
+                    sums[colour] += (math.cos(math.radians(hue)), math.sin(math.radians(hue)))
+    out: list[float | None] = []
+    for c, s in enumerate(sums):
+        if not s.any():
+            out.append(None)
+        else:
+            out.append(round(math.degrees(math.atan2(s[1], s[0])) % 360.0, 2))
+    return out
+
+
 def contact_pairs(xy_px: np.ndarray, radius_px: float, margin_px: float) -> list[tuple[int, int]]:
     """Index pairs of robots whose centres are closer than two radii plus ``margin_px``."""
     xy = np.asarray(xy_px, dtype=np.float64).reshape(-1, 2)
@@ -289,4 +316,4 @@ def contact_pairs(xy_px: np.ndarray, radius_px: float, margin_px: float) -> list
     return list(zip(i.tolist(), j.tolist()))
 
 
-__all__ = ["Detections", "Vision", "contact_pairs", "hue_deg"]
+__all__ = ["Detections", "Vision", "contact_pairs", "hue_deg", "measure_hues"]

@@ -90,3 +90,17 @@ def test_detect_rejects_a_corrupted_mosaic(tmp_path, capsys):
     cv2.imwrite(str(bad), np.full((120, 160), 5000, np.uint16))
     code, _, err = run(capsys, "admin", "detect", str(bad), "--json")
     assert code == 2 and "corrupt" in err
+
+
+def test_palette_measure_reports_the_hues_the_camera_sees(tmp_path, capsys):
+    poses = [{"id": k, "x_px": 300.0 + 220 * k, "y_px": 600.0, "heading_rad": 0.5 * k} for k in range(6)]
+    png = tmp_path / "six.png"
+    assert run(capsys, "sim", "render", "--poses", json.dumps(poses), "--out", str(png), "--bayer")[0] == 0
+    code, out, _ = run(capsys, "admin", "palette", "--measure", str(png), "--json")
+    res = json.loads(out)
+    assert code == 0 and res["robots"] == [6]
+    # every colour seen; the camera's filters shift them from nominal, but not by half a gap
+    for measured, nominal in zip(res["measured_hues_deg"], res["nominal_hues_deg"]):
+        gap = abs((measured - nominal + 180) % 360 - 180)
+        assert gap < 25
+    assert any(abs((m - n + 180) % 360 - 180) > 2 for m, n in zip(res["measured_hues_deg"], res["nominal_hues_deg"]))

@@ -122,9 +122,20 @@ def test_config_errors_name_the_key():
 
 
 def test_importing_sim_and_shared_stays_headless_and_light():
-    code = ("import sys, sim, sim.camera, sim.camera.render, sim.camera.config, sim.camera.scenes, shared, "
-            "shared.palette, administrator, administrator.config, administrator.frames; "
+    code = ("import sys, sim, sim.camera, sim.camera.render, sim.camera.config, sim.camera.scenes, "
+            "sim.camera.commands, shared, shared.palette, administrator.pipeline, administrator.sources, "
+            "administrator.loop, administrator.commands, administrator.bench; "
             "print(sorted(m for m in ('cv2', 'numba', 'matplotlib', 'zmq') if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
+                         cwd=str(__import__("pathlib").Path(__file__).resolve().parents[1]))
+    assert out.stdout.strip() == "[]"
+
+
+def test_vision_never_reads_the_renderer():
+    # the administrator's vision must work from its own configuration, as with a real camera:
+    # none of its modules imports the simulated camera
+    code = ("import sys, administrator.pipeline, administrator.sources, administrator.loop; "
+            "print(sorted(m for m in sys.modules if m.startswith('sim')))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
                          cwd=str(__import__("pathlib").Path(__file__).resolve().parents[1]))
     assert out.stdout.strip() == "[]"
