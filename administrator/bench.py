@@ -175,12 +175,14 @@ def speed(n: int, repeats: int, rng: np.random.Generator, n_frames: int = 8) -> 
         totals.append(time.perf_counter() - t0)
         for s in STAGES:
             stages[s].append(res.timings_s.get(s, 0.0))
-        if r % 4 == 0:  # the naive pipeline is slow: a quarter of the runs is plenty
-            for key, value in naive_pipeline(src.image).items():
-                naive[key].append(value)
-            t0 = time.perf_counter()
-            np.copyto(scratch, src.image)
-            copies.append(time.perf_counter() - t0)
+    # afterwards, not interleaved: the naive pipeline sweeps tens of megabytes through the caches
+    for r in range(max(5, repeats // 4)):
+        src = frames[order[r % len(order)]]
+        for key, value in naive_pipeline(src.image).items():
+            naive[key].append(value)
+        t0 = time.perf_counter()
+        np.copyto(scratch, src.image)
+        copies.append(time.perf_counter() - t0)
 
     def ms(values: list[float]) -> float:
         return 1e3 * float(np.median(values))

@@ -63,12 +63,14 @@ class VisionConfig:
     measured LED centroids. The lights are ``light_height_m`` above the floor and the camera
     ``camera_height_m`` above it, so they image further from the ``principal_point_px`` than
     the robot's ground point; vision scales them back (parallax). ``centre_offset_r``
-    corrects a robot whose LED midpoint is not over its centre (measure it once on the rig). Thresholds are in 10-bit DN above the black
-    level after white balance; the floor's level is estimated from the coarse image every
-``background_every`` frames, and the crop thresholds adapt to each crop (see
-:func:`administrator.kernels.segment_crops`). ``measured_hues_deg``: the hue the camera actually sees for
-    each palette colour (empty: the colours' nominal hues); calibrate them on a rig whose
-    filters and LEDs shift hues.
+    corrects a robot whose LED midpoint is not over its centre (measure it once on the rig).
+
+    Thresholds are in 10-bit DN above the black level after white balance; the floor's level
+    is estimated from the coarse image every ``background_every`` frames, and the crop
+    thresholds adapt to each crop (see :func:`administrator.kernels.segment_crops`).
+    ``measured_hues_deg``: the hue the camera actually sees for each palette colour (empty:
+    the colours' nominal hues); measure them with ``flock admin palette --measure`` on a rig
+    whose filters and LEDs shift hues.
     """
 
     robot_radius_px: float = setting(15.5, lo=2.0, hi=500.0)
