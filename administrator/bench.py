@@ -199,7 +199,37 @@ def speed(n: int, repeats: int, rng: np.random.Generator, n_frames: int = 8) -> 
     }
 
 
-def run_bench(frames: int = 10, repeats: int = 200, seed: int = 0) -> dict[str, Any]:
+ROBUSTNESS = {
+    # name: (section, field, value, speed multiple)
+    "defaults": (None, None, None, 1.0),
+    "noise x4": ("sensor", "noise_scale", 4.0, 1.0),
+    "blur 2 px": ("optics", "blur_sigma_px", 2.0, 1.0),
+    "exposure x0.4": ("exposure", "shutter_s", 0.01, 1.0),
+    "exposure x2": ("exposure", "shutter_s", 0.05, 1.0),
+    "exposure x4": ("exposure", "shutter_s", 0.1, 1.0),
+    "vignetting 60 %": ("optics", "vignetting", 0.6, 1.0),
+    "white balance off 15 %": ("optics", "white_balance_error", 0.15, 1.0),
+    "bleeding x4": ("appearance", "bleed_fraction", 0.12, 1.0),
+    "halo x4": ("optics", "halo_fraction", 0.12, 1.0),
+    "speed x5 (300 px/s)": (None, None, None, 5.0),
+}
+
+
+def robustness(frames: int, rng: np.random.Generator, n: int = 20) -> dict[str, Any]:
+    """Vision accuracy for ``n`` robots with one realism control pushed well past its default."""
+    from sim.camera.config import RenderConfig
+
+    base = RenderConfig()
+    out = {}
+    for name, (section, key, value, speed_x) in ROBUSTNESS.items():
+        cfg = base
+        if section is not None:
+            cfg = dataclasses.replace(base, **{section: dataclasses.replace(getattr(base, section), **{key: value})})
+        out[name] = accuracy(n, frames, rng, render_cfg=cfg, speed_px_s=speed_x * PAPER_SPEED_PX_S)
+    return out
+
+
+def run_bench(frames: int = 10, repeats: int = 200, seed: int = 0, with_robustness: bool = False) -> dict[str, Any]:
     import cv2
 
     cv2.setNumThreads(1)
@@ -218,8 +248,11 @@ def run_bench(frames: int = 10, repeats: int = 200, seed: int = 0) -> dict[str, 
         "time_n10_ms": spd["10"]["total_ms"] <= GOALS["time_n10_ms"],
         "time_n40_ms": spd["40"]["total_ms"] <= GOALS["time_n40_ms"],
     }
+    extra = {"robustness_n20": robustness(max(2, frames // 2), rng)} if with_robustness else {}
+    flag = " --robustness" if with_robustness else ""
     return {
-        "command": f"flock admin bench --frames {frames} --repeats {repeats} --seed {seed}",
+        **extra,
+        "command": f"flock admin bench --frames {frames} --repeats {repeats} --seed {seed}{flag}",
         "machine": _machine(), "seconds": round(time.perf_counter() - t_start, 1),
         "accuracy": acc, "accuracy_stressed_n20": stressed, "identity_keeping": keep, "speed": spd,
         "goals": GOALS, "goals_met": goals,
@@ -251,6 +284,15 @@ def format_report(rep: dict[str, Any]) -> str:
         lines.append(f"  {n:<4s}" + "  ".join(f"{s['stages_ms'][st]:9.3f}" for st in STAGES)
                      + f"   {s['total_ms']:7.3f} {s['total_p99_ms']:6.2f}   {s['naive_ms']['total']:8.2f}  "
                        f"{s['naive_over_ours_vision']:6.1f}x {s['frame_copy_ms']:5.2f}")
+    if "robustness_n20" in rep:
+        lines.append("")
+        lines.append("robustness, N = 20 (one control pushed past its default each)")
+        lines.append("  setting                   recall  pos err px med/p99   heading deg med/p99   id no-contact  id contact")
+        for name, a in rep["robustness_n20"].items():
+            lines.append(f"  {name:<25s} {a['recall']:6.3f}   {a['position_error_px']['median']:6.3f} / "
+                         f"{a['position_error_px']['p99']:6.3f}      {a['heading_error_deg']['median']:5.2f} / "
+                         f"{a['heading_error_deg']['p99']:5.2f}        {a['identity_accuracy_no_contact']:6.3f}"
+                         f"        {a['identity_accuracy_contact']:6.3f}")
     lines.append("")
     lines.append("goals: " + ", ".join(f"{g} {'met' if ok else 'MISSED'}" for g, ok in rep["goals_met"].items()))
     lines.append(f"({rep['seconds']} s)")

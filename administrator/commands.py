@@ -47,6 +47,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--repeats", type=int, default=200, help="timed runs per stage (default 200)")
     p.add_argument("--seed", type=int, default=0, help="seed of scenes and noise (default 0)")
     p.add_argument("--quick", action="store_true", help="a few frames and repeats (a smoke test)")
+    p.add_argument("--robustness", action="store_true",
+                   help="also N = 20 with each realism control pushed past its default (noise, blur, exposure, "
+                        "vignetting, white balance, bleeding, halo, speed)")
     p.set_defaults(handler=_bench)
 
 
@@ -140,6 +143,6 @@ def _bench(args: argparse.Namespace) -> int:
     if args.frames < 1 or args.repeats < 1:
         raise InputError("--frames and --repeats must be >= 1")
     frames, repeats = (2, 10) if args.quick else (args.frames, args.repeats)
-    report = run_bench(frames=frames, repeats=repeats, seed=args.seed)
+    report = run_bench(frames=frames, repeats=repeats, seed=args.seed, with_robustness=args.robustness)
     print(json.dumps(report, indent=1) if args.json else format_report(report))
     return 0

@@ -104,3 +104,21 @@ def test_palette_measure_reports_the_hues_the_camera_sees(tmp_path, capsys):
         gap = abs((measured - nominal + 180) % 360 - 180)
         assert gap < 25
     assert any(abs((m - n + 180) % 360 - 180) > 2 for m, n in zip(res["measured_hues_deg"], res["nominal_hues_deg"]))
+
+
+def test_bench_quick_runs_and_reports_every_figure(capsys, monkeypatch):
+    # a smoke test of the benchmark itself, tiny: one frame, few repeats
+    import administrator.bench as bench
+
+    monkeypatch.setattr(bench, "identity_keeping", lambda frames, rng: {
+        "frames": 0, "identity_kept": 1.0, "identity_kept_in_contact": 1.0, "contact_robot_frames": 0, "swaps": 0,
+        "contact_events": 0, "frame_rate_hz": 42.0})
+    rep = bench.run_bench(frames=1, repeats=3, seed=1)
+    for n in ("10", "20", "40"):
+        a = rep["accuracy"][n]
+        assert a["recall"] > 0.9 and a["position_error_px"]["median"] < 0.5
+    for n in ("10", "40"):
+        sp = rep["speed"][n]
+        assert set(sp["stages_ms"]) == {"detect", "demosaic", "identify", "track", "panoramas"}
+        assert sp["naive_over_ours_vision"] > 1.0 and sp["detected"] == int(n)
+    assert "goals_met" in rep and "goals:" in bench.format_report(rep)
