@@ -24,7 +24,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("image", type=Path, help="PNG (or any image OpenCV reads)")
     p.add_argument("--config", type=Path, default=None, help="TOML file with an [admin] table")
     p.add_argument("--json", action="store_true",
-                   help='print a JSON list of {"id", "x_px", "y_px", "heading_rad", "confidence"}')
+                   help='print a JSON list of {"id", "x_px", "y_px", "heading_rad", "confidence"}, by id; a '
+                        "robot whose colours name no identity with posterior >= tracker.reacquire_confidence "
+                        "(0.6) is left out")
     p.set_defaults(handler=_detect)
 
     p = asub.add_parser("palette", help="the identity patterns in use",

@@ -388,7 +388,8 @@ class DahengSource(FrameSource):
                 self.incomplete += 1
                 continue
             self._timeouts.ok()
-            return Frame(np.array(img, copy=True), self.clock(), int(raw.get_frame_id()), fmt,
+            # no copy: gxipy gives every image its own buffer, which the array keeps alive
+            return Frame(np.ascontiguousarray(img), self.clock(), int(raw.get_frame_id()), fmt,
                          {"source": "daheng", "device_timestamp": int(raw.get_timestamp())})
 
     def _close_device(self) -> None:

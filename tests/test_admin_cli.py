@@ -122,3 +122,17 @@ def test_bench_quick_runs_and_reports_every_figure(capsys, monkeypatch):
         assert set(sp["stages_ms"]) == {"detect", "demosaic", "identify", "track", "panoramas"}
         assert sp["naive_over_ours_vision"] > 1.0 and sp["detected"] == int(n)
     assert "goals_met" in rep and "goals:" in bench.format_report(rep)
+
+
+def test_render_config_file(tmp_path, capsys):
+    cfg = tmp_path / "cam.toml"
+    cfg.write_text("[render.sensor]\nwidth_px = 640\nheight_px = 480\n[render.scene]\nprincipal_point_px = [320.0, 240.0]\n",
+                   encoding="utf-8")
+    out = tmp_path / "small.png"
+    code, text, _ = run(capsys, "sim", "render", "--poses", json.dumps(POSES[:1]), "--out", str(out),
+                        "--config", str(cfg), "--bayer")
+    assert code == 0 and json.loads(text)["width"] == 640
+    cfg.write_text("[render.sensor]\nwidht_px = 640\n", encoding="utf-8")
+    code, _, err = run(capsys, "sim", "render", "--poses", json.dumps(POSES[:1]), "--out", str(out),
+                       "--config", str(cfg))
+    assert code == 2 and "unknown key render.sensor.widht_px" in err
