@@ -1,4 +1,16 @@
-"""The administrator: frames in, every robot's panorama out, workers supervised.
+"""The administrator: frames in, every robot's identity, pose and panorama out, workers
+supervised (the paper's ``administrator.py``).
 
-- :mod:`administrator.loop`: the data and control planes (publisher, control server, hub).
+- :mod:`administrator.frames`: the frame type and the source protocol.
+- :mod:`administrator.sources`: simulated feed, OpenCV video/camera, replay, Daheng, GenTL.
+- :mod:`administrator.vision`: detection, LED segmentation, identity, heading.
+- :mod:`administrator.tracking`: identities across frames, contacts, lost and found.
+- :mod:`administrator.calibration`: pixel to arena coordinates.
+- :mod:`administrator.pipeline`: all of it for one frame, with the panoramas.
+- :mod:`administrator.frame_loop`: the frame loop with deadlines and counted drops.
+- :mod:`administrator.loop`: the data and control planes to the workers (publisher, control
+  server, hub).
+- :mod:`administrator.truth`: the closed loop driven by poses (true poses, or vision's).
+
+Importing the package imports nothing heavy; OpenCV, numba and vendor SDKs load on first use.
 """

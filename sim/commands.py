@@ -103,6 +103,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     b.add_argument("--quick", action="store_true", help="shorter runs (a smoke test, noisier figures)")
     b.add_argument("--json", action="store_true", help="print the figures as JSON")
     b.set_defaults(handler=_bench)
+    from sim.camera.commands import register_render
+    register_render(ssub)
 
 
 def _run(args: argparse.Namespace) -> int:

@@ -1,0 +1,157 @@
+"""Keep every robot's identity from frame to frame.
+
+Each identity in play has one track. Every frame, detections are assigned to tracks by a
+minimum-cost assignment (Hungarian) whose costs are negative log-likelihoods: *motion* (how
+far the detection is from where the track's constant-velocity prediction puts it, relative to
+the prediction's uncertainty, gated) plus *colour* (how much less likely the detection's LED
+colours are under this track's identity than under the detection's best one). A detection
+may stay unassigned at a fixed cost (a false blob, an unknown robot).
+
+Statuses: ``unseen`` (never found), ``tracked`` (found this frame), ``coasting`` (not found
+this frame but seen within ``lost_after_s``: shown at its prediction; touching robots whose
+lights merge coast through the contact), ``lost``. A lost or unseen robot is *found* by a
+detection whose colours name it with confidence at least ``reacquire_confidence``.
+
+Touching robots: any two non-lost robots closer than two radii plus a margin are in contact;
+both keep their identities because the colour term, not only proximity, decides who is who.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from administrator.config import TrackerConfig
+from administrator.vision import Detections
+
+UNSEEN, TRACKED, COASTING, LOST = 0, 1, 2, 3
+STATUS_NAMES = ("unseen", "tracked", "coasting", "lost")
+
+
+@dataclass(eq=False)
+class TrackState:
+    """Every identity's state after one frame (``N`` identities, in id order).
+
+    ``xy_px`` ``(N, 2)`` and ``heading_rad`` ``(N,)``: measured this frame (``tracked``), the
+    prediction (``coasting``), the last known (``lost``) or NaN (``unseen``); ``velocity_px_s``
+    ``(N, 2)``; ``status`` ``(N,)`` codes (``STATUS_NAMES``); ``confidence`` ``(N,)`` in [0, 1];
+    ``detection`` ``(N,)`` index of the detection assigned this frame or -1; ``contacts``
+    pairs of ids in contact; ``events`` ``(kind, id)`` with kind ``found``, ``lost``,
+    ``contact`` (start), ``separated``.
+    """
+
+    ids: np.ndarray
+    xy_px: np.ndarray
+    heading_rad: np.ndarray
+    velocity_px_s: np.ndarray
+    status: np.ndarray
+    confidence: np.ndarray
+    detection: np.ndarray
+    contacts: list[tuple[int, int]] = field(default_factory=list)
+    events: list[tuple[str, int]] = field(default_factory=list)
+
+    def visible(self, include_coasting: bool = True) -> np.ndarray:
+        """``(N,)`` bool: robots with a usable pose this frame."""
+        ok = self.status == TRACKED
+        return ok | (self.status == COASTING) if include_coasting else ok
+
+
+class Tracker:
+    """Identity-keeping tracker for the identities ``ids``.
+
+    ``radius_px``: a robot's radius in the image (for contacts); ``contact_margin_px``: how much
+    further apart than touching still counts as contact.
+    """
+
+    def __init__(self, cfg: TrackerConfig, ids: np.ndarray | list[int], radius_px: float,
+                 contact_margin_px: float = 3.0) -> None:
+        self.cfg = cfg
+        self.ids = np.asarray(ids, dtype=np.int64)
+        n = self.ids.shape[0]
+        self.radius = float(radius_px)
+        self.margin = float(contact_margin_px)
+        self.pos = np.full((n, 2), np.nan)
+        self.vel = np.zeros((n, 2))
+        self.heading = np.full(n, np.nan)
+        self.t_seen = np.full(n, -np.inf)
+        self.status = np.full(n, UNSEEN, np.int64)
+        self.evidence = np.zeros(n)
+        self.quality = np.zeros(n)
+        self._contacts: set[tuple[int, int]] = set()
+        self._k = None
+        self._cost: np.ndarray | None = None
+        self._params = np.array([cfg.sigma_px, cfg.accel_px_s2, cfg.gate_px, cfg.max_speed_px_s, cfg.colour_weight,
+                                 cfg.unassigned_cost, cfg.reacquire_cost, cfg.reacquire_confidence, cfg.lost_after_s,
+                                 cfg.velocity_gain, cfg.identity_memory, cfg.confidence_tau_s,
+                                 2.0 * self.radius + self.margin])
+        self.frames = 0
+
+    @property
+    def kernels(self):
+        if self._k is None:
+            from shared.compile import compiled
+
+            self._k = compiled("administrator.kernels")
+        return self._k
+
+    def _assign(self, cost: np.ndarray) -> np.ndarray:
+        """Row index (detection) assigned to each column of ``cost``, -1 for none."""
+        n, m = cost.shape
+        row_of_col = np.full(m, -1, np.int64)
+        if n == 0:
+            return row_of_col
+        u = np.zeros(n + 1)
+        v = np.zeros(m + 1)
+        p = np.zeros(m + 1, np.int64)
+        way = np.zeros(m + 1, np.int64)
+        minv = np.zeros(m + 1)
+        used = np.zeros(m + 1, np.int64)
+        self.kernels.assign(np.ascontiguousarray(cost), row_of_col, u, v, p, way, minv, used)
+        return row_of_col
+
+    def _scratch(self, d: int) -> None:
+        n = self.ids.shape[0]
+        if self._cost is None or self._cost.shape[0] < d:
+            cap = max(2 * d, 16)
+            m = n + cap
+            self._cost = np.zeros((cap, m))
+            self._row_of_col = np.zeros(m, np.int64)
+            self._u = np.zeros(cap + 1)
+            self._v = np.zeros(m + 1)
+            self._p = np.zeros(m + 1, np.int64)
+            self._way = np.zeros(m + 1, np.int64)
+            self._minv = np.zeros(m + 1)
+            self._used = np.zeros(m + 1, np.int64)
+
+    def update(self, t_s: float, det: Detections) -> TrackState:
+        """Advance to time ``t_s`` (seconds, the frame's capture time) with ``det``."""
+        cfg = self.cfg
+        n = self.ids.shape[0]
+        d = len(det)
+        self._scratch(d)
+        assigned = np.empty(n, np.int64)
+        event = np.empty(n, np.int64)
+        xy = np.empty((n, 2))
+        conf = np.empty(n)
+        pairs = np.empty((max(1, n * (n - 1) // 2), 2), np.int64)
+        ll = det.identity_loglik if d else np.zeros((0, n))
+        n_pairs = self.kernels.track_step(
+            float(t_s), self.pos, self.vel, self.heading, self.t_seen, self.status, self.evidence, self.quality,
+            np.ascontiguousarray(det.xy_px, dtype=np.float64).reshape(-1, 2), det.heading_rad,
+            np.ascontiguousarray(ll), det.quality, d, self._params, self._cost, self._row_of_col, self._u, self._v,
+            self._p, self._way, self._minv, self._used, assigned, event, xy, conf, pairs)
+        events: list[tuple[str, int]] = []
+        if event.any():
+            names = ("", "found", "lost")
+            events = [(names[e], int(self.ids[i])) for i, e in enumerate(event.tolist()) if e]
+        ids = self.ids
+        now = {(int(ids[a]), int(ids[b])) for a, b in pairs[:n_pairs].tolist()}
+        for pair in sorted(now - self._contacts):
+            events += [("contact", pair[0]), ("contact", pair[1])]
+        for pair in sorted(self._contacts - now):
+            events += [("separated", pair[0]), ("separated", pair[1])]
+        self._contacts = now
+        self.frames += 1
+        return TrackState(ids.copy(), xy, self.heading.copy(), self.vel.copy(), self.status.copy(), conf,
+                          assigned, sorted(now), events)
