@@ -8,7 +8,6 @@ robot's own geometry is in robot radii (``_r``); brightness in 10-bit digital nu
 
 from __future__ import annotations
 
-import re
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
@@ -199,9 +198,4 @@ def load_admin_config(path: str | Path | None) -> AdminConfig:
     gives the defaults."""
     if path is None:
         return AdminConfig()
-    try:
-        return load_toml(path, AdminConfig, table="admin")
-    except ConfigError as exc:
-        # shared.config prefixes a nested table's own message with the table path again
-        # ("admin.vision.vision.x"); say each key once
-        raise ConfigError(re.sub(r"\b(\w+)\.\1\.", r"\1.", str(exc))) from None
+    return load_toml(path, AdminConfig, table="admin")

@@ -121,9 +121,24 @@ def from_mapping(cls: type[T], data: Mapping[str, Any], prefix: str = "") -> T:
     try:
         return cls(**kwargs)
     except ConfigError as exc:
-        if prefix and not str(exc).startswith(prefix):
-            raise ConfigError(prefix + str(exc)) from None
+        if prefix:
+            raise ConfigError(_with_path(prefix, str(exc))) from None
         raise
+
+
+def _with_path(prefix: str, message: str) -> str:
+    """``message`` naming its key by the full ``prefix`` path, once.
+
+    A settings class may already name its own table (``validate(self, "vision.")``); when it
+    is loaded as ``admin.vision`` the message must read ``admin.vision.x``, not
+    ``admin.vision.vision.x``.
+    """
+    parts = prefix.rstrip(".").split(".")
+    for i in range(len(parts)):
+        tail = ".".join(parts[i:]) + "."
+        if message.startswith(tail):
+            return prefix + message[len(tail):]
+    return prefix + message
 
 
 def to_mapping(obj: Any) -> dict[str, Any]:

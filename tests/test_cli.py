@@ -89,3 +89,17 @@ def test_sim_run_bad_arguments(tmp_path: Path, args, fragment) -> None:
     proc = flock("sim", "run", "--k-att", "0.1", "--k-par", "0.1", "--out", str(tmp_path / "x"), *args)
     assert proc.returncode != 0
     assert fragment in proc.stderr.strip().splitlines()[-1]
+
+
+def test_nested_configuration_errors_name_the_full_key_once(tmp_path: Path) -> None:
+    from shared.config import load_toml
+    from shared.errors import ConfigError
+    from sim.config import SimConfig
+
+    path = tmp_path / "run.toml"
+    path.write_text("[sim]\nn_agents = 10\n[sim.init]\ndisc_radius_a = -2.0\n")
+    with pytest.raises(ConfigError, match=r"^sim\.init\.disc_radius_a = -2\.0: must be > 0"):
+        load_toml(path, SimConfig, table="sim")
+    path.write_text("[sim]\nbogus = 1\n")
+    with pytest.raises(ConfigError, match=r"unknown key sim\.bogus"):
+        load_toml(path, SimConfig, table="sim")
