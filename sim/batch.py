@@ -84,11 +84,12 @@ def simulate_from(positions: np.ndarray, headings: np.ndarray, params: ModelPara
     prev_count = np.zeros_like(count)
     has_prev = np.zeros(n_runs, dtype=np.int64)
     prev_th = th.copy()
-    ring = np.zeros((n_runs, max(delay, 1), n, 3))
+    ring = np.zeros((n_runs, max(delay, 1), n, 4))
     ring_pos = np.zeros(n_runs, dtype=np.int64)
     anc_rise, anc_fall = np.zeros(n), np.zeros(n)
-    match = np.zeros(size, dtype=np.int64)
-    trig = np.zeros((size, 5))
+    match = np.zeros(size + 1, dtype=np.int64)
+    trig = np.zeros((size + 1, 5))
+    edges_buf = np.zeros((4, size + 1))
     every = cfg.sample_every
     n_samples = (steps + every - 1) // every
     metrics = np.zeros((n_runs, n_samples, 4))
@@ -113,7 +114,7 @@ def simulate_from(positions: np.ndarray, headings: np.ndarray, params: ModelPara
             px, py, th, kp, cfg.dt_tu, chunk, done, delay, cfg.speed, cfg.radius,
             float(anchor_x), float(anchor_y), params.anchor_radius_a * cfg.radius, noise_scale, xi, every,
             rise, fall, count, prev_rise, prev_fall, prev_count, has_prev, prev_th,
-            ring, ring_pos, anc_rise, anc_fall, match, trig,
+            ring, ring_pos, anc_rise, anc_fall, match, trig, edges_buf,
             out, o_px, o_py, o_th, record_state,
         )
         metrics[:, sample0:sample0 + written] = out[:, :written]

@@ -63,15 +63,16 @@ def sample_metrics(px, py, th, count, rise, fall, radius):
 def step_batch(px, py, th, p, dt, n_steps, step0, delay_steps, speed, radius,
                anchor_x, anchor_y, anchor_radius, noise_scale, noise, sample_every,
                rise, fall, count, prev_rise, prev_fall, prev_count, has_prev, prev_th,
-               ring, ring_pos, anc_rise, anc_fall, match, trig,
+               ring, ring_pos, anc_rise, anc_fall, match, trig, edges_buf,
                out_metrics, out_px, out_py, out_th, record_state):
     """Advance ``B`` runs by ``n_steps`` steps, in place.
 
     State ``px, py, th``: ``(B, N)``. ``noise``: ``(B, n_steps, N)`` standard normals.
     Panorama buffers ``rise, fall, prev_rise, prev_fall``: ``(B, N, K)``; ``count,
     prev_count``: ``(B, N)`` int; ``has_prev``: ``(B,)`` int; ``prev_th``: ``(B, N)``.
-    Delay ring ``ring``: ``(B, max(delay_steps, 1), N, 3)``, write position ``ring_pos``: ``(B,)``.
-    Scratch: ``anc_rise, anc_fall``: ``(N,)``; ``match``: ``(N,)`` int; ``trig``: ``(N, 5)``. Samples of the step ``s`` state, for ``(step0 + s) % sample_every == 0``,
+    Delay ring ``ring``: ``(B, max(delay_steps, 1), N, 4)``, write position ``ring_pos``: ``(B,)``.
+    Scratch: ``anc_rise, anc_fall``: ``(N,)``; ``match``: ``(N + 1,)`` int; ``trig``: ``(N + 1, 5)``;
+    ``edges_buf``: ``(4, N + 1)``. Samples of the step ``s`` state, for ``(step0 + s) % sample_every == 0``,
     go to ``out_metrics[b, j] = (P, M, O, collision agents)`` (``(B, S, 4)``) and, when
     ``record_state``, to ``out_px, out_py, out_th`` ``(B, S, N)``; ``j`` counts samples from
     the first sampled step of this call. Returns the number of samples written per run.
@@ -104,23 +105,26 @@ def step_batch(px, py, th, p, dt, n_steps, step0, delay_steps, speed, radius,
                 written += 1
             pos = ring_pos[b]
             for i in range(n):
-                w_att, w_par, w_anc, n_matched = perceive(
+                w_att, w_par, w_anc, w_div, n_matched = perceive(
                     rise[b, i], fall[b, i], count[b, i],
                     prev_rise[b, i], prev_fall[b, i], prev_count[b, i], has_prev[b] != 0,
-                    anc_rise[i], anc_fall[i], h[i] - prev_th[b, i], dt, p, match, trig,
+                    anc_rise[i], anc_fall[i], h[i] - prev_th[b, i], dt, p, match, trig, edges_buf,
                 )
                 if delay_steps > 0:
                     d_att = ring[b, pos, i, 0]
                     d_par = ring[b, pos, i, 1]
                     d_anc = ring[b, pos, i, 2]
+                    d_div = ring[b, pos, i, 3]
                     ring[b, pos, i, 0] = w_att
                     ring[b, pos, i, 1] = w_par
                     ring[b, pos, i, 2] = w_anc
+                    ring[b, pos, i, 3] = w_div
                 else:
                     d_att = w_att
                     d_par = w_par
                     d_anc = w_anc
-                rate = heading_rate(d_att, d_par, d_anc, p)
+                    d_div = w_div
+                rate = heading_rate(d_att, d_par, d_anc, d_div, p)
                 # The previous panorama of agent i is no longer needed once its terms are
                 # computed, so this panorama can take its place now.
                 k = count[b, i]

@@ -59,7 +59,7 @@ def test_alignment_term_matches_quadrature_of_the_integrand() -> None:
     match = np.zeros(2, dtype=np.int64)
     trig = np.zeros((2, 5))
     K.object_trig(now[:, 0].copy(), now[:, 1].copy(), 2, trig)
-    w, n = K.alignment(now[:, 0].copy(), now[:, 1].copy(), 2, trig, prev[:, 0].copy(), prev[:, 1].copy(), 2,
+    w, _, n = K.alignment(now[:, 0].copy(), now[:, 1].copy(), 2, trig, prev[:, 0].copy(), prev[:, 1].copy(), 2,
                        0.0, dt, kp, match)
     assert n == 2
     assert w == pytest.approx(expected, abs=1e-9)
@@ -272,3 +272,46 @@ def test_perceive_rejects_bad_arguments() -> None:
         perceive(pan, pan, BASE, 0.0)
     with pytest.raises(InputError, match="anchor channel"):
         perceive(pan, None, BASE.replace(anchor=True), 0.1)
+
+
+def test_looming_term_turns_away_from_an_approaching_neighbour() -> None:
+    params = BASE.replace(k_div=1.0, k_att=0.0, k_par=0.0)
+    dt = 0.1
+    # A neighbour ahead-left coming straight at the observer.
+    pos0 = np.array([[0.0, 0.0], [6.0, 3.0]])
+    th = np.array([0.0, math.atan2(-3.0, -6.0)])
+    pos1 = pos0 + dt * np.stack([np.cos(th), np.sin(th)], axis=1)
+    t = two_step_terms(params, pos0, th, pos1, th, dt=dt)
+    assert t.looming < 0 and t.heading_rate(params) < 0
+    # Receding: no looming at all.
+    t_away = two_step_terms(params, pos1, th + math.pi, pos0, th + math.pi, dt=dt)
+    assert t_away.looming == 0.0
+    assert BASE.k_div == 0.0  # off unless asked for: not part of the paper's model
+
+
+@pytest.mark.parametrize(
+    "edges, half, expected",
+    [
+        ([[-0.5, 0.5]], 0.5, [[-0.5, 0.5]]),
+        ([[2.5, 3.0]], 0.5, [[2.5, math.pi - 0.5]]),
+        ([[3.0, 3.6]], 0.5, []),  # entirely behind
+        ([[2.0, 4.5]], 0.5, [[-math.pi + 0.5, 4.5 - 2 * math.pi], [2.0, math.pi - 0.5]]),  # across: cut in two
+        ([[-math.pi, math.pi]], 0.5, [[-math.pi + 0.5, math.pi - 0.5]]),
+    ],
+)
+def test_blind_sector_clipping(edges, half, expected) -> None:
+    e = np.array(edges, dtype=float).reshape(-1, 2)
+    out_r, out_f = np.zeros(len(e) + 1), np.zeros(len(e) + 1)
+    m = K.clip_blind_sector(e[:, 0].copy(), e[:, 1].copy(), len(e), half, out_r, out_f)
+    got = np.stack([out_r[:m], out_f[:m]], axis=1).tolist()
+    assert np.allclose(got, expected) if expected else got == []
+
+
+def test_true_blind_sector_sees_nothing_behind() -> None:
+    pan = compute_panoramas([[0, 0], [-6.0, 1.0]], [0, 0])[0]  # behind, slightly left
+    eps_only = perceive(pan, None, BASE.replace(blind_spot_eps=0.0), 0.1)
+    sector = perceive(pan, None, BASE.replace(blind_spot_eps=0.0, blind_sector_rad=1.0), 0.1)
+    assert eps_only.attraction != 0.0
+    assert sector.attraction == 0.0
+    ahead = compute_panoramas([[0, 0], [6.0, 1.0]], [0, 0])[0]
+    assert perceive(ahead, None, BASE.replace(blind_sector_rad=1.0), 0.1) == perceive(ahead, None, BASE, 0.1)

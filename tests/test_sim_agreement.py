@@ -35,6 +35,16 @@ def test_vectorised_matches_reference_loop(variant: str, matching: str, frame: s
         assert np.array_equal(batch.collision_agents[b], ref.collision_agents)
 
 
+@pytest.mark.parametrize("extension", [{"k_div": 0.5}, {"blind_sector_rad": 1.2}])
+def test_vectorised_matches_reference_loop_with_extensions(extension: dict) -> None:
+    params = with_variant(interpretation("literal", flow_frame="self", **extension), "supplemented")
+    pos, th = CFG.init.sample(CFG.n_agents, np.random.default_rng(4))
+    noise = np.random.default_rng(5).standard_normal((1, CFG.steps, CFG.n_agents))
+    batch = simulate_from(pos[None], th[None], params, CFG, noise, record_state=True)
+    ref = run_reference(pos, th, params, CFG.dt_tu, CFG.steps, noise[0], sample_every=CFG.sample_every)
+    assert np.abs(batch.positions[0] - ref.positions).max() < 1e-9
+
+
 def test_a_run_does_not_depend_on_its_batch() -> None:
     params = with_variant(interpretation("literal"), "supplemented")
     together = simulate(params, CFG, seed=5, run_ids=[0, 1, 2, 3])

@@ -33,25 +33,31 @@ def kernel_params(params: ModelParams) -> KernelParams:
         gated=f(params.matching == "gated"), gate_rate=f(params.match_gate_rad_per_tu),
         wide_formula=f(params.wide_objects == "formula"),
         c_att=f(params.c_att), c_par=f(params.c_par), c_anc=f(params.c_anc),
+        k_div=f(params.k_div), blind_half=f(0.5 * params.blind_sector_rad),
     )
 
 
 @dataclass(frozen=True)
 class Terms:
-    """The model's three terms for one observer at one instant (rad per time unit, ungained)."""
+    """The model's terms for one observer at one instant (rad per time unit, ungained).
+
+    ``looming`` is the divergence-avoidance extension (weighted by ``k_div``, 0 by default).
+    """
 
     attraction: float
     alignment: float
     anchor: float
     n_objects: int
     n_matched: int
+    looming: float = 0.0
 
     def heading_rate(self, params: ModelParams) -> float:
-        """``k_att w_att + k_par w_par + k_anc w_anc`` (rad per time unit), without noise."""
-        return kernels.heading_rate(self.attraction, self.alignment, self.anchor, kernel_params(params))
+        """``k_att w_att + k_par w_par + k_anc w_anc + k_div w_div`` (rad per time unit), no noise."""
+        return kernels.heading_rate(self.attraction, self.alignment, self.anchor, self.looming,
+                                    kernel_params(params))
 
 
-ZERO_TERMS = Terms(0.0, 0.0, 0.0, 0, 0)
+ZERO_TERMS = Terms(0.0, 0.0, 0.0, 0, 0, 0.0)
 
 
 def perceive(now: Panorama, previous: Panorama | None, params: ModelParams, dt_tu: float,
@@ -74,15 +80,17 @@ def perceive(now: Panorama, previous: Panorama | None, params: ModelParams, dt_t
     edges = now.edges
     prev = previous.edges if previous is not None else np.zeros((0, 2))
     anchor = now.anchor if now.anchor is not None else np.zeros(2)
-    match = np.zeros(max(edges.shape[0], 1), dtype=np.int64)
-    trig = np.zeros((max(edges.shape[0], 1), 5))
-    w_att, w_par, w_anc, n_matched = k.perceive(
+    size = max(edges.shape[0], prev.shape[0]) + 1
+    match = np.zeros(size, dtype=np.int64)
+    trig = np.zeros((size, 5))
+    edges_buf = np.zeros((4, size))
+    w_att, w_par, w_anc, w_div, n_matched = k.perceive(
         np.ascontiguousarray(edges[:, 0]), np.ascontiguousarray(edges[:, 1]), edges.shape[0],
         np.ascontiguousarray(prev[:, 0]), np.ascontiguousarray(prev[:, 1]), prev.shape[0],
         previous is not None, float(anchor[0]), float(anchor[1]),
-        float(heading_change_rad), float(dt_tu) if previous is not None else 0.0, kp, match, trig,
+        float(heading_change_rad), float(dt_tu) if previous is not None else 0.0, kp, match, trig, edges_buf,
     )
-    return Terms(float(w_att), float(w_par), float(w_anc), int(edges.shape[0]), int(n_matched))
+    return Terms(float(w_att), float(w_par), float(w_anc), int(edges.shape[0]), int(n_matched), float(w_div))
 
 
 class DelayLine:

@@ -38,6 +38,7 @@ KernelParams = namedtuple(
         "p_att", "p_par", "p_anc",
         "align_edges", "compensated", "gated", "gate_rate", "wide_formula",
         "c_att", "c_par", "c_anc",
+        "k_div", "blind_half",
     ],
 )
 
@@ -354,13 +355,16 @@ def alignment(rise, fall, k, trig, prev_rise, prev_fall, k_prev, dheading, dt, p
 
     Per matched object: azimuthal flow ``O`` = rate of change of its centre bearing (plus
     ``dheading / dt`` when the flow is compensated for the observer's own turning) and
-    divergence ``D = -d ln R / dt``. Returns ``(w_par, n_matched)``.
+    divergence ``D = -d ln R / dt``. Also the looming term ``< sum_k -max(D, 0) int b sin >``
+    (turn away from what approaches; used when ``k_div != 0``). Returns
+    ``(w_par, w_div, n_matched)``.
     """
     n_matched = match_objects(rise, fall, k, prev_rise, prev_fall, k_prev, dt, p, match)
     if n_matched == 0:
-        return 0.0, 0
+        return 0.0, 0.0, 0
     own = wrap_angle(dheading) / dt if p.compensated != 0.0 else 0.0
     total = 0.0
+    looming = 0.0
     for q in range(k):
         r = match[q]
         if r < 0:
@@ -375,14 +379,41 @@ def alignment(rise, fall, k, trig, prev_rise, prev_fall, k_prev, dheading, dt, p
         s_lo = trig[q, 1]
         c_hi = trig[q, 2]
         s_hi = trig[q, 3]
+        side = int_sin_b_trig(c_lo, s_lo, c_hi, s_hi, p.eps)
         if p.align_edges != 0.0:
             value = ((-div * s_lo + flow * c_lo) * (1.0 + p.eps * c_lo)
                      + (-div * s_hi + flow * c_hi) * (1.0 + p.eps * c_hi))
         else:
-            value = (-div * int_sin_b_trig(c_lo, s_lo, c_hi, s_hi, p.eps)
-                     + flow * int_cos_b_trig(rise[q], fall[q], c_lo, s_lo, c_hi, s_hi, p.eps))
+            value = -div * side + flow * int_cos_b_trig(rise[q], fall[q], c_lo, s_lo, c_hi, s_hi, p.eps)
         total += power(dist, p.p_par) * value
-    return p.c_par * normalise(total, n_matched, p.average), n_matched
+        if div > 0.0:
+            looming -= div * side
+    return (p.c_par * normalise(total, n_matched, p.average), normalise(looming, n_matched, p.average),
+            n_matched)
+
+
+def clip_blind_sector(rise, fall, k, half, out_rise, out_fall):
+    """The objects with the sector ``|phi| > pi - half`` behind the observer removed.
+
+    An object reaching into the sector is cut at its border; one across it (through the seam)
+    becomes two. ``out_*``: ``(>= k + 1,)``; returns the new count, objects sorted by rise.
+    """
+    lo = -PI + half
+    hi = PI - half
+    m = 0
+    if k > 0 and fall[k - 1] - TWO_PI > lo:
+        # The part of the last object that runs past +pi reappears first, just after -pi + half.
+        out_rise[0] = lo
+        out_fall[0] = fall[k - 1] - TWO_PI
+        m = 1
+    for q in range(k):
+        a = rise[q] if rise[q] > lo else lo
+        b = fall[q] if fall[q] < hi else hi
+        if b > a:
+            out_rise[m] = a
+            out_fall[m] = b
+            m += 1
+    return m
 
 
 def anchor_term(rise, fall, p):
@@ -393,29 +424,42 @@ def anchor_term(rise, fall, p):
 
 
 def perceive(rise, fall, k, prev_rise, prev_fall, k_prev, has_prev, anchor_rise, anchor_fall,
-             dheading, dt, p, match, trig):
-    """The three model terms for one observer: ``(w_att, w_par, w_anc, n_matched)``.
+             dheading, dt, p, match, trig, edges_buf):
+    """The model terms for one observer: ``(w_att, w_par, w_anc, w_div, n_matched)``.
 
     ``rise, fall``: this panorama's ``k`` objects; ``prev_*``: the previous panorama's
     (ignored unless ``has_prev``); ``dheading``: the observer's own heading change between
     the two panoramas; ``dt``: the time between them (time units). Scratch: ``match``:
-    ``(>= k,)`` int; ``trig``: ``(>= k, 5)`` float. Terms switched off by ``p`` are 0.
+    ``(>= k + 1,)`` int; ``trig``: ``(>= k + 1, 5)``; ``edges_buf``: ``(4, >= max(k, k_prev) + 1)``
+    (used only with a blind sector). Terms switched off by ``p`` are 0; the anchor is virtual
+    and is seen even in the blind sector.
     """
+    if p.blind_half > 0.0:
+        k = clip_blind_sector(rise, fall, k, p.blind_half, edges_buf[0], edges_buf[1])
+        rise = edges_buf[0]
+        fall = edges_buf[1]
+        if has_prev:
+            k_prev = clip_blind_sector(prev_rise, prev_fall, k_prev, p.blind_half, edges_buf[2], edges_buf[3])
+            prev_rise = edges_buf[2]
+            prev_fall = edges_buf[3]
     object_trig(rise, fall, k, trig)
     w_att = attraction(rise, fall, k, trig, p)
     w_par = 0.0
+    w_div = 0.0
     n_matched = 0
     if has_prev and dt > 0.0:
-        w_par, n_matched = alignment(rise, fall, k, trig, prev_rise, prev_fall, k_prev, dheading, dt, p, match)
+        w_par, w_div, n_matched = alignment(rise, fall, k, trig, prev_rise, prev_fall, k_prev, dheading, dt,
+                                            p, match)
     w_anc = 0.0
     if p.anchor != 0.0:
         w_anc = anchor_term(anchor_rise, anchor_fall, p)
-    return w_att, w_par, w_anc, n_matched
+    return w_att, w_par, w_anc, w_div, n_matched
 
 
-def heading_rate(w_att, w_par, w_anc, p):
-    """Deterministic heading rate ``k_att w_att + k_par w_par + k_anc w_anc`` (rad per time unit)."""
-    return p.k_att * w_att + p.k_par * w_par + p.k_anc * w_anc
+def heading_rate(w_att, w_par, w_anc, w_div, p):
+    """Deterministic heading rate ``k_att w_att + k_par w_par + k_anc w_anc + k_div w_div``
+    (rad per time unit)."""
+    return p.k_att * w_att + p.k_par * w_par + p.k_anc * w_anc + p.k_div * w_div
 
 
 # Compiled together, in this order, by shared.compile (callees before callers); every kernel
@@ -424,6 +468,7 @@ KERNELS = (
     "wrap_angle", "disc_interval", "sort_intervals", "merge_circular", "panoramas",
     "anchor_interval", "distance_from_half_sine", "distance_over_radius", "int_sin_b_trig",
     "int_cos_b_trig", "int_sin_b", "int_cos_b", "object_trig", "power", "normalise", "attraction",
-    "edge_displacement", "match_objects", "alignment", "anchor_term", "perceive", "heading_rate",
+    "edge_displacement", "match_objects", "alignment", "clip_blind_sector", "anchor_term", "perceive",
+    "heading_rate",
 )
 INLINE = KERNELS

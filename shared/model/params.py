@@ -10,6 +10,7 @@ See ``docs/model.md`` for what each option means and why its default was chosen.
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass
 from typing import Literal
 
@@ -63,6 +64,12 @@ class ModelParams:
     c_att: float = setting(1.0, lo=0.0, hi=1e3, doc="scale constant of the attraction term")
     c_par: float = setting(1.0, lo=0.0, hi=1e3, doc="scale constant of the alignment term")
     c_anc: float = setting(1.0, lo=0.0, hi=1e3, doc="scale constant of the anchor term")
+
+    # Extensions from the paper's future work (off by default: not part of the paper's model).
+    k_div: float = setting(0.0, lo=-10.0, hi=10.0,
+                           doc="looming avoidance gain: turn away from objects whose divergence D > 0")
+    blind_sector_rad: float = setting(0.0, lo=0.0, hi=2.0 * math.pi - 1e-6,
+                                      doc="width of a true blind sector behind the agent (nothing seen there)")
 
     def __post_init__(self) -> None:
         validate(self)
