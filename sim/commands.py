@@ -293,16 +293,26 @@ def _study(args: argparse.Namespace) -> int:
                          SimConfig(n_agents=supp.sim.n_agents, dt_tu=supp.sim.dt_tu, duration_tu=args.ref_time,
                                    window_tu=args.window, sample_every_tu=supp.sim.sample_every_tu),
                          supp.labels)
-    refs = {}
-    for name in tqdm(REFERENCE_POINTS, desc="reference points", unit="point"):
-        runs, _ = reference_runs(ref_spec, name, record=False)
-        phases = [r["phase"] for r in runs]
-        refs[name] = {"counts": {p: phases.count(p) for p in set(phases)}, "runs": len(runs),
-                      "P": float(np.mean([r["P"] for r in runs])), "M": float(np.mean([r["M"] for r in runs])),
-                      "O": float(np.mean([r["O"] for r in runs])),
-                      "collisions": float(np.mean([r["collisions"] for r in runs]))}
+    def measure_refs(spec: SweepSpec, desc: str) -> dict:
+        refs = {}
+        for name in tqdm(REFERENCE_POINTS, desc=desc, unit="point"):
+            runs, _ = reference_runs(spec, name, record=False)
+            phases = [r["phase"] for r in runs]
+            refs[name] = {"counts": {p: phases.count(p) for p in sorted(set(phases))}, "runs": len(runs),
+                          "P": float(np.mean([r["P"] for r in runs])), "M": float(np.mean([r["M"] for r in runs])),
+                          "O": float(np.mean([r["O"] for r in runs])),
+                          "collisions": float(np.mean([r["collisions"] for r in runs]))}
+        return refs
+
+    refs = measure_refs(ref_spec, "reference points")
+    # The time step must not matter: the same points, the same seeds, dt halved.
+    half = SweepSpec(ref_spec.k_att, ref_spec.k_par, ref_spec.repeats, ref_spec.seed, ref_spec.params,
+                     SimConfig(n_agents=ref_spec.sim.n_agents, dt_tu=ref_spec.sim.dt_tu / 2,
+                               duration_tu=ref_spec.sim.duration_tu, window_tu=ref_spec.sim.window_tu,
+                               sample_every_tu=ref_spec.sim.sample_every_tu), ref_spec.labels)
+    refs_half_dt = measure_refs(half, f"reference points, dt = {half.sim.dt_tu:g}")
     label = f"{args.interpretation} {' '.join(args.overrides)}".strip()
-    report = write_study(args.out, label, panels, refs)
+    report = write_study(args.out, label, panels, refs, refs_half_dt)
     if args.json:
         print(json.dumps(report))
     else:

@@ -200,20 +200,32 @@ def claims_markdown(rows: list[dict[str, Any]]) -> str:
     return "\n".join(lines)
 
 
-def write_study(out: Path, label: str, panels: dict[str, dict], refs: dict[str, Any]) -> dict[str, Any]:
+def write_study(out: Path, label: str, panels: dict[str, dict], refs: dict[str, Any],
+                refs_half_dt: dict[str, Any] | None = None) -> dict[str, Any]:
     """Score, figure (four panels side by side) and ``claims.json`` / ``claims.md``."""
     from sim.figures import sweep_figure
 
     rows = score_claims(panels, refs)
+    dt_harmless = None
+    if refs_half_dt is not None:
+        def top(counts: dict) -> str:
+            return max(counts, key=counts.get)
+
+        dt_harmless = all(top(refs[n]["counts"]) == top(refs_half_dt[n]["counts"]) for n in refs)
     order = ("original", "avoidance", "anchor", "supplemented")
     titles = {"original": "original", "avoidance": "+ avoidance", "anchor": "+ anchor",
               "supplemented": "+ delay tau = 2.4"}
     sweep_figure(out / "phase_diagrams.png", [(titles[v], panels[v]) for v in order if v in panels],
                  markers=list(REFERENCE_POINTS.items()))
     report = {"label": label, "claims": rows, "passed": sum(r["pass"] for r in rows), "total": len(rows),
-              "reference_points": refs,
+              "reference_points": refs, "reference_points_half_dt": refs_half_dt, "dt_harmless": dt_harmless,
               "points_by_phase": {v: {p: int((majority(a) == CODE[p]).sum()) for p in PHASES}
                                   for v, a in panels.items()}}
     (out / "claims.json").write_text(json.dumps(report, indent=2) + "\n", encoding="utf-8")
-    (out / "claims.md").write_text(f"# {label}\n\n" + claims_markdown(rows) + "\n", encoding="utf-8")
+    text = f"# {label}\n\n" + claims_markdown(rows) + "\n"
+    if refs_half_dt is not None:
+        text += "\n| reference point | phases at dt | phases at dt / 2 |\n|---|---|---|\n"
+        for name in refs:
+            text += f"| {name} | {refs[name]['counts']} | {refs_half_dt[name]['counts']} |\n"
+    (out / "claims.md").write_text(text, encoding="utf-8")
     return report
