@@ -8,7 +8,8 @@
   the lockstep clock, ``wait_acks`` (re-publishing to the workers that have not answered, which
   answer a repeated frame again without acting on it twice).
 
-Nothing here starts a thread: the caller's loop calls :meth:`ControlServer.service` (or the
+Nothing here starts a thread except the ZAP authenticator under CURVE (libzmq asks it
+synchronously during handshakes; see :mod:`administrator.auth`): the caller's loop calls :meth:`ControlServer.service` (or the
 hub's methods, which do) often enough to keep heartbeats and leases on time; every wait takes
 a deadline. What to do about a lost worker is the caller's decision (:func:`kill_if_local`
 is the supervisor's usual answer on one host: a hung worker cannot stop its robot, killing it
@@ -28,14 +29,17 @@ from typing import Callable, Iterable, Sequence
 import numpy as np
 import zmq
 
+from administrator.auth import Authenticator, ServerKeys, TopicGate, apply_curve_server, user_id
+from shared.curve import require_loopback
 from shared.errors import DeadlineError, InputError, ProtocolError
 from shared.loop import LoopSettings
 from shared.panorama import Panorama
-from shared.wire import (Bye, Config, ConfigAck, Enable, FrameAck, Heartbeat, Hello, PanoramaMsg, SocketSettings,
-                         Stop, StopAck, Telemetry, decode_control, encode_control, encode_panorama, routing_id)
+from shared.wire import (Bye, Config, ConfigAck, Enable, FrameAck, Heartbeat, Hello, HostStatus, PanoramaMsg,
+                         SocketSettings, Stop, StopAck, Telemetry, decode_control, encode_control, encode_panorama,
+                         host_routing_id, routing_id)
 
 NS = 1_000_000_000
-WORKER_KINDS = (Hello, ConfigAck, FrameAck, Heartbeat, Telemetry, StopAck, Bye)
+WORKER_KINDS = (Hello, ConfigAck, FrameAck, Heartbeat, Telemetry, StopAck, Bye, HostStatus)
 
 
 def apply_options(sock: zmq.Socket, pairs: list[tuple[str, int]]) -> None:
@@ -44,20 +48,36 @@ def apply_options(sock: zmq.Socket, pairs: list[tuple[str, int]]) -> None:
 
 
 class PanoramaPublisher:
-    """The data plane's PUB socket, bound to ``endpoint`` (``tcp://127.0.0.1:*`` picks a port:
-    read :attr:`endpoint`)."""
+    """The data plane's publisher, bound to ``endpoint`` (``tcp://127.0.0.1:*`` picks a port:
+    read :attr:`endpoint`).
 
-    def __init__(self, ctx: zmq.Context, endpoint: str, sockets: SocketSettings) -> None:
-        self.sock = ctx.socket(zmq.PUB)
+    An XPUB with ``XPUB_MANUAL``: a subscription takes effect only once :meth:`service` has
+    let it through the :class:`~administrator.auth.TopicGate` (one exact robot topic; under
+    CURVE only the subscriber's own robot). Until then the subscriber receives nothing, which
+    is the safe side: the lockstep hub re-sends unanswered frames, and a realtime worker waits
+    for the next frame. ``keys``/``auth``: CURVE server identity and the running ZAP handler.
+    """
+
+    def __init__(self, ctx: zmq.Context, endpoint: str, sockets: SocketSettings, keys: ServerKeys | None = None,
+                 auth: Authenticator | None = None, robots: Iterable[int] | None = None) -> None:
+        self.sock = ctx.socket(zmq.XPUB)
         try:
             apply_options(self.sock, sockets.options("pub"))
+            self.sock.setsockopt(zmq.XPUB_MANUAL, 1)
+            if keys is not None:
+                apply_curve_server(self.sock, keys, auth)
             self.sock.bind(endpoint)
         except BaseException:
             self.sock.close(0)
             raise
         self.endpoint = self.sock.getsockopt_string(zmq.LAST_ENDPOINT)
+        self.gate = TopicGate(self.sock, keys is not None, None if robots is None else set(robots))
         self.sent = 0
         self.dropped = 0
+
+    def service(self) -> int:
+        """Decide the subscriptions that arrived (never blocks)."""
+        return self.gate.service()
 
     def send_frame(self, frame: bytes) -> bool:
         try:
@@ -104,15 +124,27 @@ class WorkerRecord:
     lost_count: int = 0
 
 
+@dataclass
+class HostRecord:
+    """What the administrator knows of one host agent (its newest health report)."""
+
+    name: str
+    state: str = "up"             # up -> lost (silent for host_silence_s) -> up
+    last_heard_ns: int = 0
+    status: HostStatus | None = None
+
+
 @dataclass(frozen=True)
 class Event:
     """Something the caller may want to act on: ``kind`` is ``joined``, ``lost``, ``returned``,
-    ``bye`` or ``stop-ack``; ``worker`` the record at that moment."""
+    ``bye`` or ``stop-ack`` (``worker`` the record at that moment), or ``host-up`` /
+    ``host-lost`` (``host`` names the agent, ``worker`` is None)."""
 
     kind: str
     robot: int
     worker: WorkerRecord
     at_ns: int
+    host: str = ""
 
 
 class ControlServer:
@@ -124,20 +156,29 @@ class ControlServer:
     """
 
     def __init__(self, ctx: zmq.Context, endpoint: str, settings: LoopSettings, sockets: SocketSettings,
-                 epoch: int | None = None, robots: Iterable[int] | None = None, clock=time.monotonic_ns) -> None:
+                 epoch: int | None = None, robots: Iterable[int] | None = None, clock=time.monotonic_ns,
+                 keys: ServerKeys | None = None, auth: Authenticator | None = None,
+                 host_silence_s: float = 2.0) -> None:
         self.settings = settings
         self.epoch = int(time.time() * 1000) if epoch is None else int(epoch)
         self.robots = None if robots is None else set(robots)
         self.clock = clock
+        self.curve = keys is not None
         self.sock = ctx.socket(zmq.ROUTER)
         try:
             apply_options(self.sock, sockets.options("router"))
+            if keys is not None:
+                apply_curve_server(self.sock, keys, auth)
             self.sock.bind(endpoint)
         except BaseException:
             self.sock.close(0)
             raise
         self.endpoint = self.sock.getsockopt_string(zmq.LAST_ENDPOINT)
         self.workers: dict[int, WorkerRecord] = {}
+        # Host agents' health reports (deploy.host): name -> record; lost after host_silence_s.
+        self.hosts: dict[str, HostRecord] = {}
+        self.host_silence_ns = int(host_silence_s * NS)
+        self.unauthorised = 0  # under CURVE: a message whose ZAP user id is not the id it claims
         # Called with every valid FRAME_ACK of this epoch (a run log records them all; the
         # records keep only the newest few dozen per worker).
         self.on_ack: Callable[[FrameAck], None] | None = None
@@ -194,7 +235,7 @@ class ControlServer:
             if self.sock.poll(-(-wait_ns // 1_000_000), zmq.POLLIN):
                 for _ in range(1024):
                     try:
-                        frames = self.sock.recv_multipart(zmq.NOBLOCK)
+                        frames = self.sock.recv_multipart(zmq.NOBLOCK, copy=False)
                     except zmq.Again:
                         break
                     self._handle(frames, events)
@@ -203,16 +244,24 @@ class ControlServer:
                 self._periodic(self.clock(), events)
                 return events
 
-    def _handle(self, frames: list[bytes], events: list[Event]) -> None:
+    def _handle(self, frames: list[zmq.Frame], events: list[Event]) -> None:
         now = self.clock()
         if len(frames) != 2:
             self.invalid += 1
             return
-        identity, raw = frames
+        identity, raw = frames[0].bytes, frames[1].bytes
         try:
             msg = decode_control(raw, WORKER_KINDS)
         except ProtocolError:
             self.invalid += 1
+            return
+        # The routing id is the client's own choice; under CURVE the ZAP user id is the
+        # administrator's (from the key), and the two must agree.
+        if self.curve and user_id(frames[1]).encode() != identity:
+            self.unauthorised += 1
+            return
+        if isinstance(msg, HostStatus):
+            self._host_status(identity, msg, now, events)
             return
         robot = msg.robot
         if identity != routing_id(robot):
@@ -267,8 +316,28 @@ class ControlServer:
             rec.state = "gone"
             events.append(Event("bye", robot, rec, now))
 
+    def _host_status(self, identity: bytes, msg: HostStatus, now: int, events: list[Event]) -> None:
+        try:
+            ok = identity == host_routing_id(msg.host)
+        except InputError:
+            ok = False
+        if not ok:
+            self.invalid += 1
+            return
+        rec = self.hosts.get(msg.host)
+        if rec is None or rec.state == "lost":
+            rec = self.hosts.setdefault(msg.host, HostRecord(msg.host))
+            rec.state = "up"
+            events.append(Event("host-up", -1, None, now, msg.host))  # type: ignore[arg-type]
+        rec.last_heard_ns = now
+        rec.status = msg
+
     def _periodic(self, now: int, events: list[Event]) -> None:
         s = self.settings
+        for h in self.hosts.values():
+            if h.state == "up" and now - h.last_heard_ns > self.host_silence_ns:
+                h.state = "lost"
+                events.append(Event("host-lost", -1, None, now, h.name))  # type: ignore[arg-type]
         silence = int(s.silence_s * NS)
         for rec in self.workers.values():
             if rec.state in ("hello", "ready") and now - rec.last_heard_ns > silence:
@@ -324,16 +393,32 @@ class LoopHub:
 
     def __init__(self, settings: LoopSettings, control: str = "tcp://127.0.0.1:*", data: str = "tcp://127.0.0.1:*",
                  sockets: SocketSettings | None = None, epoch: int | None = None,
-                 robots: Iterable[int] | None = None, ctx: zmq.Context | None = None) -> None:
+                 robots: Iterable[int] | None = None, ctx: zmq.Context | None = None,
+                 keys: ServerKeys | None = None) -> None:
+        """``keys``: CURVE on both planes, with a ZAP authenticator started (and bound) in the
+        hub's context before either socket binds. Without keys both endpoints must be
+        loopback (plain ZeroMQ never leaves this machine)."""
+        if keys is None:
+            require_loopback([control, data], "administrator without CURVE keys")
+        robots = None if robots is None else list(robots)
         self._own_ctx = ctx is None
         self.ctx = ctx or zmq.Context()
         sockets = sockets or SocketSettings()
         self.settings = settings
-        self.publisher = PanoramaPublisher(self.ctx, data, sockets)
+        self.auth = Authenticator(self.ctx, keys.users) if keys is not None else None
         try:
-            self.control = ControlServer(self.ctx, control, settings, sockets, epoch, robots)
+            self.publisher = PanoramaPublisher(self.ctx, data, sockets, keys, self.auth, robots)
+            try:
+                self.control = ControlServer(self.ctx, control, settings, sockets, epoch, robots, keys=keys,
+                                             auth=self.auth)
+            except BaseException:
+                self.publisher.close()
+                raise
         except BaseException:
-            self.publisher.close()
+            if self.auth is not None:
+                self.auth.close()
+            if self._own_ctx:
+                self.ctx.term()
             raise
         self.seq = 0
         self._frames: dict[int, dict[int, bytes]] = {}
@@ -348,7 +433,9 @@ class LoopHub:
         return {"control": self.control.endpoint, "data": self.publisher.endpoint}
 
     def service(self, timeout_s: float = 0.0) -> list[Event]:
+        self.publisher.service()
         ev = self.control.service(timeout_s)
+        self.publisher.service()
         self.events.extend(ev)
         return ev
 
@@ -432,6 +519,8 @@ class LoopHub:
     def close(self) -> None:
         self.control.close()
         self.publisher.close()
+        if self.auth is not None:
+            self.auth.close()
         if self._own_ctx:
             self.ctx.term()
 

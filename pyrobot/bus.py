@@ -3,12 +3,17 @@
 Both apply :class:`shared.wire.SocketSettings` (linger, ZMTP heartbeats, reconnect, connect
 timeout, message size limit) and never block: receives and sends use ``NOBLOCK``, the worker's
 loop waits in one ``poll`` with a deadline.
+
+Security: with :class:`~shared.curve.CurveClientConfig` keys both sockets are CURVE clients of
+the administrator (its public key, this worker's own key pair); without keys the endpoint must
+be loopback (:func:`shared.curve.require_loopback`), so plain ZeroMQ never leaves the machine.
 """
 
 from __future__ import annotations
 
 import zmq
 
+from shared.curve import CurveClientConfig, load_public, load_secret, require_loopback
 from shared.wire import SocketSettings, encode_control, routing_id, topic
 
 
@@ -17,14 +22,27 @@ def apply_options(sock: zmq.Socket, pairs: list[tuple[str, int]]) -> None:
         sock.setsockopt(getattr(zmq, name), value)
 
 
+def apply_security(sock: zmq.Socket, endpoint: str, security: CurveClientConfig | None) -> None:
+    """CURVE client keys on ``sock`` before it connects, or the loopback check for plain."""
+    if security is None or not security.enabled:
+        require_loopback([endpoint], "worker without CURVE keys")
+        return
+    public, secret = load_secret(security.key)
+    sock.setsockopt(zmq.CURVE_SERVERKEY, load_public(security.server_key))
+    sock.setsockopt(zmq.CURVE_PUBLICKEY, public)
+    sock.setsockopt(zmq.CURVE_SECRETKEY, secret)
+
+
 class PanoramaSubscriber:
     """One SUB per robot, ``CONFLATE=1``, subscribed to that robot's topic only, so a worker
     that falls behind reads the newest panorama, never a backlog."""
 
-    def __init__(self, ctx: zmq.Context, endpoint: str, robot: int, sockets: SocketSettings) -> None:
+    def __init__(self, ctx: zmq.Context, endpoint: str, robot: int, sockets: SocketSettings,
+                 security: CurveClientConfig | None = None) -> None:
         self.sock = ctx.socket(zmq.SUB)
         try:
             apply_options(self.sock, sockets.options("sub"))
+            apply_security(self.sock, endpoint, security)
             self.sock.setsockopt(zmq.SUBSCRIBE, topic(robot))
             self.sock.connect(endpoint)
         except BaseException:
@@ -52,12 +70,14 @@ class ControlClient:
     speaks only for its own robot, and its ROUTER refuses a second live connection with the
     same id)."""
 
-    def __init__(self, ctx: zmq.Context, endpoint: str, robot: int, sockets: SocketSettings) -> None:
+    def __init__(self, ctx: zmq.Context, endpoint: str, robot: int, sockets: SocketSettings,
+                 security: CurveClientConfig | None = None, identity: bytes | None = None) -> None:
         self.sock = ctx.socket(zmq.DEALER)
         self.send_failures = 0
         try:
             apply_options(self.sock, sockets.options("dealer"))
-            self.sock.setsockopt(zmq.ROUTING_ID, routing_id(robot))
+            apply_security(self.sock, endpoint, security)
+            self.sock.setsockopt(zmq.ROUTING_ID, routing_id(robot) if identity is None else identity)
             self.sock.connect(endpoint)
         except BaseException:
             self.sock.close(0)

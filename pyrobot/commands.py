@@ -19,6 +19,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--bt-adapter", default=None, help="adapter whose connect lock to take (default hci0)")
     p.add_argument("--yaw-offset-deg", type=float, default=None, help="known yaw offset; default: measure")
     p.add_argument("--compiled", action="store_true", default=None, help="numba-compiled model kernels")
+    p.add_argument("--server-key", default=None, help="administrator's public certificate (CURVE)")
+    p.add_argument("--key", default=None, help="this worker's secret certificate (CURVE)")
+    p.add_argument("--watchdog-fd", type=int, default=None,
+                   help="pipe to feed one byte per loop pass (given by the host agent)")
     p.set_defaults(handler=_worker)
 
 
@@ -45,6 +49,10 @@ def build_config(args: argparse.Namespace):
     for key, value in (("name", args.name), ("address", args.address), ("bt_adapter", args.bt_adapter)):
         if value is not None:
             link[key] = value
+    if args.server_key is not None or args.key is not None:
+        base["security"] = {**base.get("security", {}), **{k: v for k, v in
+                                                            (("server_key", args.server_key), ("key", args.key))
+                                                            if v is not None}}
     if args.link is not None:
         if args.link == "bleak":
             link["transport"] = "bleak"
@@ -71,7 +79,7 @@ def _worker(args: argparse.Namespace) -> int:
     from pyrobot.worker import Worker
 
     cfg = build_config(args)
-    worker = Worker(cfg)
+    worker = Worker(cfg, watchdog_fd=args.watchdog_fd)
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: worker.request_shutdown())
     code = worker.run()

@@ -88,7 +88,7 @@ class LinkConfig:
 
 
 class LinkStats(NamedTuple):
-    state: str            # "idle", "connecting", "up", "down", "closed"
+    state: str            # "idle", "connecting", "up", "unresponsive" (an ack timed out), "down", "closed"
     posted: int           # commands handed to the mailbox
     sent: int             # commands handed to spherov2
     coalesced: int        # commands replaced in the mailbox by a newer one before sending
@@ -184,6 +184,56 @@ def bolt_class():
 
         _BOLT_CLASS = PacedBOLT
     return _BOLT_CLASS
+
+
+_BLEAK_CLASSES: dict[str, type] = {}
+
+
+def bleak_adapter_class(adapter: str):
+    """spherov2's ``BleakAdapter`` on a chosen BlueZ adapter (``hci0``, ``hci1``, ...).
+
+    spherov2's adapter always uses the host's default adapter; bleak takes ``adapter=`` on
+    BlueZ for both scanning and connecting, so this subclass passes it through. Anything not
+    named ``hciN`` (a lock name such as ``relay-host:hci0``) means the default adapter."""
+    if not re.fullmatch(r"hci\d+", adapter):
+        adapter = ""
+    cls = _BLEAK_CLASSES.get(adapter)
+    if cls is not None:
+        return cls
+    import asyncio
+
+    import bleak
+    from spherov2.adapter.bleak_adapter import BleakAdapter
+
+    kw = {"adapter": adapter} if adapter else {}
+
+    class AdapterBleak(BleakAdapter):
+        @staticmethod
+        def scan_toys(timeout: float = 5.0):
+            return asyncio.run(bleak.BleakScanner.discover(timeout, **kw))
+
+        @staticmethod
+        def scan_toy(name: str, timeout: float = 5.0):
+            return asyncio.run(bleak.BleakScanner.find_device_by_filter(
+                lambda _, a: a.local_name == name, timeout, **kw))
+
+        def __init__(self, address):
+            # spherov2's __init__ with the client made on our adapter; its private attributes
+            # are name-mangled to _BleakAdapter__*, which its other methods use.
+            self._BleakAdapter__event_loop = asyncio.new_event_loop()
+            self._BleakAdapter__device = bleak.BleakClient(address, timeout=5.0, **kw)
+            self._BleakAdapter__lock = threading.Lock()
+            self._BleakAdapter__thread = threading.Thread(target=self._BleakAdapter__event_loop.run_forever)
+            self._BleakAdapter__thread.start()
+            try:
+                self._BleakAdapter__execute(self._BleakAdapter__device.connect())
+            except BaseException:
+                self.close(False)
+                raise
+
+    AdapterBleak.adapter_name = adapter or "default"
+    _BLEAK_CLASSES[adapter] = AdapterBleak
+    return AdapterBleak
 
 
 class _Device(NamedTuple):
@@ -356,6 +406,8 @@ class SpheroLink:
             try:
                 self._send(heading, speed)
                 timeouts = 0
+                if self._state == "unresponsive":
+                    self._state = "up"
                 with self._cond:
                     self._delivered = max(self._delivered, ticket)
                     self._cond.notify_all()
@@ -364,6 +416,9 @@ class SpheroLink:
                 # command is idempotent); too many in a row means the link is dead.
                 self._counts["ack_timeouts"] += 1
                 timeouts += 1
+                # Not "up" from the first timeout: the worker holds the robot (stop rule
+                # "link") instead of waiting max_ack_timeouts for the link to be dropped.
+                self._state = "unresponsive"
                 if timeouts >= self.config.max_ack_timeouts:
                     self._drop(cmd)
                 else:
@@ -403,9 +458,7 @@ class SpheroLink:
     def _adapter_class(self):
         cfg = self.config
         if cfg.transport == "bleak":
-            from spherov2.adapter.bleak_adapter import BleakAdapter
-
-            return BleakAdapter
+            return bleak_adapter_class(cfg.bt_adapter)
         from spherov2.adapter.tcp_adapter import get_tcp_adapter
 
         # spherov2 connects without a timeout (minutes when the relay host is down): probe first.

@@ -12,8 +12,16 @@ so a robot is stopped on time even when nothing arrives. Per wake-up, in this or
    link's latest-wins mailbox, and a FRAME_ACK tells the administrator what and when;
 3. heartbeats, hello (until configured, and again whenever the administrator falls silent)
    and telemetry, when due;
-4. the stop rules (:class:`~pyrobot.rules.DriveGate`): if any holds and the robot was last
-   told to move, it is told to stop.
+4. the stop rules (:class:`~pyrobot.rules.DriveGate`, plus ``link``: the robot link is not up
+   or the robot stopped acknowledging): if any holds and the robot was last told to move, it
+   is told to stop, and a heartbeat goes out at once so the administrator learns of it
+   within a millisecond rather than at the next heartbeat.
+
+Watchdog (``watchdog_fd``, given by the host agent): one byte per loop pass, written by the
+loop itself, so a hung loop starves it even while ZeroMQ's I/O thread still answers ZMTP
+heartbeats; the agent SIGKILLs a worker whose watchdog starves, which drops its robot link.
+If the agent is gone (the pipe is broken) the worker stops its robot and exits: a restarted
+agent starts its own workers.
 
 Clocks: ``realtime`` leaves command pacing to spherov2 (75 ms) behind the mailbox;
 ``lockstep`` sets spherov2's pause to 0 and paces commands in scene time instead (one per
@@ -39,6 +47,7 @@ from pyrobot.controller import Command, Controller
 from pyrobot.link import LinkConfig, RobotLink, SpheroLink
 from pyrobot.rules import NS, DriveGate, SequenceFilter
 from shared.config import setting, validate
+from shared.curve import CurveClientConfig
 from shared.errors import ProtocolError
 from shared.wire import (STATE_CALIBRATING, STATE_DRIVING, STATE_DROPPED, STATE_STOPPED, Bye, Config,
                          ConfigAck, Enable, FrameAck, Heartbeat, Hello, SocketSettings, Stop, StopAck,
@@ -67,6 +76,7 @@ class WorkerConfig:
     exit_stop_timeout_s: float = setting(1.0, lo=0.0, hi=30.0)
     link: LinkConfig = field(default_factory=LinkConfig)
     sockets: SocketSettings = field(default_factory=SocketSettings)
+    security: CurveClientConfig = field(default_factory=CurveClientConfig)
 
     def __post_init__(self) -> None:
         validate(self, "worker.")
@@ -76,8 +86,11 @@ class Worker:
     """The loop of one robot's worker (see the module docstring). ``link`` defaults to a
     :class:`SpheroLink` on ``cfg.link``; ``clock`` returns monotonic nanoseconds."""
 
-    def __init__(self, cfg: WorkerConfig, link: RobotLink | None = None, clock=time.monotonic_ns) -> None:
+    def __init__(self, cfg: WorkerConfig, link: RobotLink | None = None, clock=time.monotonic_ns,
+                 watchdog_fd: int | None = None) -> None:
         self.cfg = cfg
+        self.watchdog_fd = watchdog_fd
+        self._report_now = False
         self.robot = cfg.robot
         self.link = link if link is not None else SpheroLink(cfg.link)
         self.clock = clock
@@ -98,7 +111,7 @@ class Worker:
         self._reason = "unconfigured"
         self.counts = dict(received=0, acted=0, invalid_dropped=0, stale_dropped=0, out_of_sequence=0,
                            duplicates=0, epoch_dropped=0, unconfigured_dropped=0, control_invalid=0,
-                           stops=0, paced_out=0, undelivered=0)
+                           stops=0, paced_out=0, undelivered=0, link_blocked=0)
 
     # -- public -------------------------------------------------------------------------------
 
@@ -110,15 +123,34 @@ class Worker:
         except OSError:
             pass
 
+    def feed_watchdog(self, byte: bytes = b"+") -> None:
+        """One byte to the host agent's watchdog pipe (never blocks): ``.`` while connecting
+        the robot, ``+`` from the loop. A broken pipe means the agent is gone: stop the robot
+        and exit."""
+        if self.watchdog_fd is None:
+            return
+        try:
+            os.write(self.watchdog_fd, byte)
+        except BlockingIOError:
+            pass  # the agent has not read the last ones yet: it is fed
+        except OSError:
+            self.watchdog_fd = None
+            self.request_shutdown()
+
+    def _connect_abort(self) -> bool:
+        self.feed_watchdog(b".")  # connecting is progress: the connect loop polls every 50 ms
+        return self._shutdown
+
     def run(self) -> int:
         ctx = zmq.Context()
+        sec = self.cfg.security
         try:
             with self.link:
-                self.link.connect(abort=lambda: self._shutdown)
+                self.link.connect(abort=self._connect_abort)
                 if self._shutdown:
                     return 0
-                with ControlClient(ctx, self.cfg.control, self.robot, self.cfg.sockets) as ctl, \
-                        PanoramaSubscriber(ctx, self.cfg.data, self.robot, self.cfg.sockets) as sub:
+                with ControlClient(ctx, self.cfg.control, self.robot, self.cfg.sockets, sec) as ctl, \
+                        PanoramaSubscriber(ctx, self.cfg.data, self.robot, self.cfg.sockets, sec) as sub:
                     try:
                         self._loop(ctl, sub)
                     finally:
@@ -139,6 +171,7 @@ class Worker:
         now = self.clock()
         next_hb = next_hello = next_tele = now
         while not self._shutdown:
+            self.feed_watchdog()
             now = self.clock()
             due = [next_hb, next_tele, self.gate.next_change_ns(now)]
             if self._needs_hello(now):
@@ -162,9 +195,10 @@ class Worker:
                 self._on_panorama(raw, ctl)
             now = self.clock()
             s = self.gate.settings
-            if now >= next_hb:
-                ctl.send(Heartbeat(self.robot, self.gate.epoch or 0, now, self._state,
-                                   self.gate.reason(now) or "ok"))
+            self._enforce(now)
+            if now >= next_hb or self._report_now:
+                self._report_now = False
+                ctl.send(Heartbeat(self.robot, self.gate.epoch or 0, now, self._state, self._hold_reason(now) or "ok"))
                 next_hb = now + int((s.heartbeat_ivl_s if s else self.cfg.hello_ivl_s) * NS)
             if self._needs_hello(now) and now >= next_hello:
                 ctl.send(Hello(self.robot, os.getpid(), self.host[:256], self.session, now))
@@ -177,9 +211,19 @@ class Worker:
     def _needs_hello(self, now: int) -> bool:
         return self.gate.reason(now) in ("unconfigured", "admin-silent")
 
+    def _link_ok(self) -> bool:
+        return self.link.stats().state == "up"
+
+    def _hold_reason(self, now: int, need_panorama: bool = True) -> str | None:
+        """The first stop rule that holds: the gate's, then the robot link's."""
+        reason = self.gate.reason(now, need_panorama)
+        if reason is None and not self._link_ok():
+            reason = "link"
+        return reason
+
     def _enforce(self, now: int) -> None:
         """Stopping wins: if a rule holds and the robot was told to move, tell it to stop."""
-        reason = self.gate.reason(now)
+        reason = self._hold_reason(now)
         if reason is None:
             return
         self._reason = reason
@@ -191,6 +235,7 @@ class Worker:
 
     def _stop_robot(self) -> int:
         ticket = self.link.stop()
+        self._report_now = True  # tell the administrator now, not at the next heartbeat
         self._moving = False
         self._state = STATE_STOPPED
         self._last_sent_scene_ns = None
@@ -274,8 +319,10 @@ class Worker:
                 self.counts["stops"] += 1
             self._ack(ctl, msg, recv_ns, 0, 0, self.controller.hold(), STATE_DROPPED, "stale")
             return
-        blocked = self.gate.reason(recv_ns, need_panorama=False)
+        blocked = self._hold_reason(recv_ns, need_panorama=False)
         if blocked is not None:
+            if blocked == "link":
+                self.counts["link_blocked"] += 1
             if self._moving:
                 self._stop_robot()
                 self.counts["stops"] += 1

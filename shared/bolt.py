@@ -103,11 +103,21 @@ class IdentityPattern:
 
 
 # Distinct front/back colour pairs (the paper: 16 combinations from a small palette). Robot i
-# gets DEFAULT_PALETTE[i % len]; fleets override per robot in their configuration.
-_COLOURS: tuple[Rgb, ...] = ((255, 0, 0), (0, 255, 0), (0, 0, 255), (255, 255, 0))
-DEFAULT_PALETTE: tuple[IdentityPattern, ...] = tuple(
-    IdentityPattern(front=f, back=b) for f in _COLOURS for b in _COLOURS
-)
+# gets DEFAULT_PALETTE[i % len]; fleets choose per robot by palette index (deploy.fleet).
+DEFAULT_COLOURS: tuple[Rgb, ...] = ((255, 0, 0), (0, 255, 0), (0, 0, 255), (255, 255, 0))
+
+
+def make_palette(colours: tuple[Rgb, ...] = DEFAULT_COLOURS) -> tuple[IdentityPattern, ...]:
+    """Every ordered (front, back) pair of ``colours``: pattern ``k`` has front
+    ``colours[k // C]`` and back ``colours[k % C]``. The one rule that turns a colour list into
+    identity patterns, so a fleet with more colours (more than 16 robots under one camera)
+    numbers its patterns exactly as the default palette does."""
+    if len(colours) < 1 or len(set(map(tuple, colours))) != len(colours):
+        raise ConfigError(f"palette colours = {colours!r}: expected distinct colours")
+    return tuple(IdentityPattern(front=tuple(f), back=tuple(b)) for f in colours for b in colours)
+
+
+DEFAULT_PALETTE: tuple[IdentityPattern, ...] = make_palette(DEFAULT_COLOURS)
 
 
 def default_identity(robot: int) -> IdentityPattern:

@@ -64,6 +64,7 @@ class Kind(IntEnum):
     STOP_ACK = 9
     ENABLE = 10
     BYE = 11
+    HOST_STATUS = 12
 
 
 def topic(robot: int) -> bytes:
@@ -394,9 +395,31 @@ class Bye(_Control):
     CHECKS: ClassVar = (_ROBOT, _str(64))
 
 
+# Host agent worker states (HostStatus.states values).
+HOST_RUNNING = 0      # the worker process runs and its watchdog is fed
+HOST_STARTING = 1     # started, not yet fed its watchdog (connecting its robot)
+HOST_BACKOFF = 2      # exited or killed; waiting to be restarted
+HOST_STOPPED = 3      # not running and not to be restarted (agent stopping)
+
+
+@dataclass(frozen=True)
+class HostStatus(_Control):
+    """Host agent -> administrator every ``agent.health_ivl_s``: its workers' states
+    (``HOST_*`` codes) and restart counts, keyed by robot id as a decimal string. The agent's
+    routing id is ``host-<host>`` (and, under CURVE, so is its ZAP user id)."""
+
+    host: str
+    sent_ns: int
+    states: dict
+    restarts: dict
+    KIND: ClassVar[Kind] = Kind.HOST_STATUS
+    CHECKS: ClassVar = (_str(64), _U63, _counters, _counters)
+
+
 CONTROL_TYPES: dict[int, type] = {int(c.KIND): c for c in
-                                  (Hello, Config, ConfigAck, FrameAck, Heartbeat, Telemetry, Stop, StopAck, Enable, Bye)}
-ControlMsg = Hello | Config | ConfigAck | FrameAck | Heartbeat | Telemetry | Stop | StopAck | Enable | Bye
+                                  (Hello, Config, ConfigAck, FrameAck, Heartbeat, Telemetry, Stop, StopAck, Enable, Bye,
+                                   HostStatus)}
+ControlMsg = Hello | Config | ConfigAck | FrameAck | Heartbeat | Telemetry | Stop | StopAck | Enable | Bye | HostStatus
 
 
 def encode_control(msg: _Control) -> bytes:
@@ -491,6 +514,14 @@ class SocketSettings:
 
 
 def routing_id(robot: int) -> bytes:
-    """The DEALER routing id of ``robot``'s worker (the same for every process of that robot)."""
+    """The DEALER routing id of ``robot``'s worker (the same for every process of that robot).
+    Under CURVE it is also the ZAP user id the administrator gives that worker's key."""
     topic(robot)  # validates robot
     return b"robot-%d" % robot
+
+
+def host_routing_id(host: str) -> bytes:
+    """The DEALER routing id (and ZAP user id) of host ``host``'s agent."""
+    if not isinstance(host, str) or not 1 <= len(host) <= 64:
+        raise InputError(f"host: expected a name of 1..64 characters, got {host!r}")
+    return b"host-" + host.encode()

@@ -33,8 +33,9 @@ def ctx():
 
 def handshake(pub: PanoramaPublisher, sub_recv, robot: int) -> None:
     """Publish probes until the subscriber has one (the subscription has propagated)."""
+    # pub.service() lets the subscription through the publisher's topic gate (XPUB_MANUAL).
     wait_for(lambda: sub_recv() is not None, 5, "the subscription to propagate",
-             between=lambda: (pub.publish(msg(robot, 0)), time.sleep(0.002)))
+             between=lambda: (pub.service(), pub.publish(msg(robot, 0)), time.sleep(0.002)))
     while sub_recv() is not None:
         pass
 

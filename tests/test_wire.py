@@ -15,7 +15,7 @@ from shared.errors import ProtocolError
 from shared.loop import LoopSettings
 from shared.panorama import Panorama, compute_panoramas
 from shared.wire import (CONTROL_TYPES, MAX_CONTROL_BYTES, MAX_DATA_BYTES, WIRE_VERSION, Bye, Config, ConfigAck,
-                         Enable, FrameAck, Heartbeat, Hello, Kind, PanoramaMsg, SocketSettings, Stop, StopAck,
+                         Enable, FrameAck, Heartbeat, Hello, HostStatus, Kind, PanoramaMsg, SocketSettings, Stop, StopAck,
                          Telemetry, decode_control, decode_panorama, encode_control, encode_panorama, routing_id,
                          topic)
 
@@ -182,6 +182,7 @@ def control_examples() -> list:
         FrameAck(3, 7, 12, 100, 110, 120, 130, 359, 18, 0, "ok"), Heartbeat(3, 7, 555, 1, "stale"),
         Telemetry(3, 7, {"received": 10, "stale_dropped": 2}, "up"), Stop(7, "end of run"), StopAck(3, 7, True),
         Enable(7, 4, 1000, 400_000_000), Bye(3, "shutdown"),
+        HostStatus("h1", 77, {"3": 0, "4": 2}, {"3": 0, "4": 1}),
     ]
 
 

@@ -17,10 +17,15 @@ Fidelity notes (docs/loop.md has the full list):
   (``interval_violations``): spherov2 keeps 75 ms between packets, so a count here means a
   client bypassed that.
 - Unknown commands answer ``bad command id`` (known device) or ``bad device id``.
+- ``events`` logs, on the host's monotonic clock (shared by every process and network
+  namespace of this machine), when the link went up or down and when a received drive command
+  turned the robot from moving to stopped (``stop``) or back (``go``): what a fault test
+  needs to time "commanded to stop" without polling fast enough to catch it.
 """
 
 from __future__ import annotations
 
+import time
 from collections import deque
 from dataclasses import dataclass
 
@@ -89,6 +94,11 @@ class EmulatedBolt:
                            matrix_commands=0, unknown=0, wrong_target=0, bad_data=0,
                            interval_violations=0, connects=0, disconnects=0, muted_dropped=0)
         self.min_interval_seen_ns: int | None = None
+        self.events: deque[tuple[str, int]] = deque(maxlen=256)
+        self._moving_received = False
+
+    def _event(self, kind: str) -> None:
+        self.events.append((kind, time.monotonic_ns()))
 
     # -- link events --------------------------------------------------------------------------
 
@@ -97,12 +107,15 @@ class EmulatedBolt:
         self.unlocked = not self.require_unlock
         self.collector = P.Collector()
         self.counts["connects"] += 1
+        self._event("up")
 
     def link_down(self, now_ns: int, stop: bool) -> None:
         """The link dropped; with ``stop`` (the BOLT's behaviour on link loss) it stops at once."""
         self.connected = False
         self.counts["disconnects"] += 1
+        self._event("down")
         if stop:
+            self._moving_received = False
             self._pending.clear()
             self.drive = DriveCommand(self.drive.heading_deg, 0, 0, now_ns)
 
@@ -171,6 +184,9 @@ class EmulatedBolt:
                     self.counts["interval_violations"] += 1
             self.last_received = cmd
             self.counts["drives"] += 1
+            if (cmd.speed > 0) != self._moving_received:
+                self._moving_received = cmd.speed > 0
+                self._event("go" if cmd.speed > 0 else "stop")
             self._pending.append(cmd)
             return P.ERR_SUCCESS, b""
         if name == "reset_yaw":
@@ -227,6 +243,6 @@ class EmulatedBolt:
             "last_received": None if last is None else {"heading_deg": last.heading_deg, "speed": last.speed,
                                                         "flags": last.flags, "received_ns": last.received_ns},
             "front": list(self.front), "back": list(self.back), "matrix": self.matrix.tolist(),
-            "counts": dict(self.counts),
+            "counts": dict(self.counts), "events": [list(e) for e in self.events],
             "min_interval_s": None if self.min_interval_seen_ns is None else self.min_interval_seen_ns / 1e9,
         }

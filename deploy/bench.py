@@ -21,12 +21,11 @@ Stages (all on the host's monotonic clock):
 Then, separately, the link itself on an idle robot: mailbox -> spherov2's
 ``drive_with_heading`` call, and -> the emulated BOLT's acknowledgement.
 
-    python bench/loop_latency.py --robots 10 --seconds 20
+    flock loop bench --robots 10 --seconds 20
 """
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import platform
@@ -36,9 +35,7 @@ from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-if str(ROOT) not in sys.path:
-    sys.path.insert(0, str(ROOT))
+WORLD_BENCH = Path(__file__).resolve().parent / "examples" / "world-bench.toml"
 
 
 def pct(values) -> dict:
@@ -80,17 +77,8 @@ def link_idle_latency(info: dict, samples: int) -> dict:
     return {"mailbox->spherov2": pct(to_write), "mailbox->BOLT ack": pct(to_ack)}
 
 
-def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--robots", type=int, default=10)
-    p.add_argument("--seconds", type=float, default=20.0, help="measured duration")
-    p.add_argument("--warmup", type=float, default=3.0, help="seconds discarded after every robot drives")
-    p.add_argument("--frame-period", type=float, default=0.006, help="seconds (0.006: 167 fps, the camera's rate)")
-    p.add_argument("--compiled", action="store_true", help="numba kernels in the administrator and workers")
-    p.add_argument("--link-samples", type=int, default=40)
-    p.add_argument("--json", action="store_true")
-    args = p.parse_args(argv)
-
+def loop_latency(args) -> int:
+    """``flock loop bench``: see the module docstring."""
     from administrator.loop import LoopHub
     from administrator.truth import truth_frame
     from deploy.local import flock_argv, spawn, stop
@@ -103,7 +91,7 @@ def main(argv: list[str] | None = None) -> int:
     params = with_variant(interpretation(), "anchor").replace(k_noise=0.0)
     settings = LoopSettings(clock="realtime", frame_period_s=args.frame_period, stale_budget_frames=8, model=params)
     world = spawn(flock_argv("world", "--robots", str(n), "--clock", "realtime", "--frame-period",
-                             str(args.frame_period)) + ["--config", str(ROOT / "bench" / "world-bench.toml")],
+                             str(args.frame_period)) + ["--config", str(WORLD_BENCH)],
                   ready=True)
     info = world.info
     workers = []
@@ -182,7 +170,7 @@ def main(argv: list[str] | None = None) -> int:
 
     frames = len(admin)
     result = {
-        "command": "python bench/loop_latency.py " + " ".join(argv if argv is not None else sys.argv[1:]),
+        "command": "flock loop bench " + " ".join(sys.argv[3:]),
         "robots": n, "frames": frames, "seconds": args.seconds, "frame_period_s": args.frame_period,
         "fps": frames / args.seconds if args.seconds else float("nan"), "compiled": args.compiled,
         "machine": {"cpus": os.cpu_count(), "cpu": cpu_model(), "python": platform.python_version(),
@@ -210,6 +198,3 @@ def main(argv: list[str] | None = None) -> int:
           f"violations {result['bolt_interval_violations']}")
     return 0
 
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -1,0 +1,236 @@
+"""Fleet commands: ``flock deploy ...``, ``flock host``, ``flock loop ...``, ``flock faults``,
+``flock fuzz``, ``flock soak``. Handlers import what they need themselves (``flock --help``
+stays fast)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+
+def _print(obj, as_json: bool, text: str | None = None) -> None:
+    print(json.dumps(obj, indent=2) if as_json or text is None else text)
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    d = sub.add_parser("deploy", help="fleets over Bluetooth hosts: plan, keys, up/down/status, units")
+    dsub = d.add_subparsers(dest="deploy_command", required=True, metavar="ACTION")
+    p = dsub.add_parser("plan", help="which robot runs on which host and adapter")
+    p.add_argument("fleet", type=Path)
+    p.add_argument("--per-adapter", type=int, default=None, help="robots per adapter (default: limits.per_adapter, 6)")
+    p.add_argument("--camera-host", type=int, default=None, help="robots on the camera host (default 5)")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(handler=_plan)
+    p = dsub.add_parser("keys", help="CurveZMQ certificates for the administrator, every worker and host agent")
+    p.add_argument("fleet", type=Path)
+    p.add_argument("--force", action="store_true", help="make new keys even where keys exist")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(handler=_keys)
+    for op, text in (("up", "start the fleet's host agents (and administrator) over SSH"),
+                     ("down", "stop them (every worker stops its robot)"),
+                     ("status", "what runs where")):
+        p = dsub.add_parser(op, help=text)
+        p.add_argument("fleet", type=Path)
+        p.add_argument("--host", action="append", default=None, help="only this host (repeatable)")
+        p.add_argument("--json", action="store_true")
+        p.set_defaults(handler=_remote, op=op)
+    p = dsub.add_parser("units", help="render the systemd units for a host")
+    p.add_argument("fleet", type=Path)
+    p.add_argument("--host", required=True)
+    p.add_argument("--out", type=Path, required=True)
+    p.set_defaults(handler=_units)
+
+    h = sub.add_parser("host", help="the host agent: run this host's workers, restart them, report health")
+    h.add_argument("fleet", type=Path)
+    h.add_argument("--name", required=True, help="this host's name in the fleet file")
+    h.add_argument("--state-dir", type=Path, default=None, help="status, worker configs, logs (default: host.state_dir)")
+    h.add_argument("--keys", type=Path, default=None, help="key directory (default: the fleet's)")
+    h.add_argument("--status", action="store_true", help="print the running agent's status and exit")
+    h.add_argument("--stop", action="store_true", help="stop the running agent (SIGTERM) and wait")
+    h.add_argument("--json", action="store_true")
+    h.set_defaults(handler=_host)
+
+    lp = sub.add_parser("loop", help="closed loop without vision: fleet administrator, benchmarks")
+    lsub = lp.add_subparsers(dest="loop_command", required=True, metavar="ACTION")
+    p = lsub.add_parser("admin", help="a fleet's administrator on the simulated world's true poses")
+    p.add_argument("fleet", type=Path)
+    p.add_argument("--world-control", required=True)
+    p.add_argument("--world-poses", required=True)
+    p.add_argument("--keys", type=Path, default=None, help="key directory (default: the fleet's)")
+    p.add_argument("--stats-s", type=float, default=1.0)
+    p.add_argument("--duration", type=float, default=None, help="seconds (default: until SIGTERM)")
+    p.set_defaults(handler=_loop_admin)
+    p = lsub.add_parser("bench", help="closed-loop latency on one host, capture -> command in the link")
+    p.add_argument("--robots", type=int, default=10)
+    p.add_argument("--seconds", type=float, default=20.0)
+    p.add_argument("--warmup", type=float, default=3.0)
+    p.add_argument("--frame-period", type=float, default=0.006)
+    p.add_argument("--compiled", action="store_true")
+    p.add_argument("--link-samples", type=int, default=40)
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(handler=_loop_bench)
+    p = lsub.add_parser("scale", help="N emulated robots over H host agents: loop rate, latency, phase")
+    p.add_argument("--robots", type=int, default=40)
+    p.add_argument("--hosts", type=int, default=7)
+    p.add_argument("--seconds", type=float, default=60.0)
+    p.add_argument("--frame-period", type=float, default=0.025)
+    p.add_argument("--k-att", type=float, default=0.07)
+    p.add_argument("--k-par", type=float, default=0.16)
+    p.add_argument("--loopback", action="store_true", help="no network namespaces")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(handler=_loop_scale)
+
+    f = sub.add_parser("faults", help="fault scenarios on real processes: detect, stop, recover times")
+    f.add_argument("--hosts", type=int, default=2)
+    f.add_argument("--robots-per-host", type=int, default=2)
+    f.add_argument("--only", action="append", default=None, help="scenario name (repeatable)")
+    f.add_argument("--loopback", action="store_true", help="no network namespaces (partition is skipped)")
+    f.add_argument("--json", action="store_true")
+    f.set_defaults(handler=_faults)
+
+    z = sub.add_parser("fuzz", help="fuzz every message decoder and the fleet loader (hypothesis)")
+    z.add_argument("--cases", type=int, default=100_000, help="total cases over all targets")
+    z.add_argument("--seed", type=int, default=0)
+    z.add_argument("--json", action="store_true")
+    z.set_defaults(handler=_fuzz)
+
+    s = sub.add_parser("soak", help="the closed loop for minutes with random kills and restarts")
+    s.add_argument("--minutes", type=float, default=10.0)
+    s.add_argument("--hosts", type=int, default=2)
+    s.add_argument("--robots-per-host", type=int, default=3)
+    s.add_argument("--kill-every", type=float, default=20.0, help="mean seconds between kills")
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--loopback", action="store_true")
+    s.add_argument("--json", action="store_true")
+    s.set_defaults(handler=_soak)
+
+
+# ---------------------------------------------------------------------------------------------
+
+
+def _plan(args) -> int:
+    from deploy.fleet import format_plan, load_fleet, plan
+
+    fleet = load_fleet(args.fleet)
+    p = plan(fleet, args.per_adapter, args.camera_host)
+    _print(p.to_json(), args.json, format_plan(fleet, p))
+    return 0
+
+
+def _keys(args) -> int:
+    from deploy.fleet import load_fleet
+    from deploy.keys import make_keys
+
+    fleet = load_fleet(args.fleet)
+    made = make_keys(fleet, overwrite=args.force)
+    report = {"directory": str(fleet.keys_dir), "made": [n for n, m in made if m], "kept": [n for n, m in made if not m]}
+    _print(report, args.json, f"{fleet.keys_dir}: made {len(report['made'])} key pairs, kept {len(report['kept'])} "
+           "(secrets mode 0600)")
+    return 0
+
+
+def _remote(args) -> int:
+    from deploy.fleet import load_fleet
+    from deploy.remote import fleet_op
+
+    fleet = load_fleet(args.fleet)
+    out = fleet_op(fleet, args.fleet, args.op, args.host)
+    if args.json:
+        print(json.dumps(out, indent=2))
+    else:
+        for r in out:
+            if "error" in r:
+                print(f"{r['host']}: ERROR {r['error']}")
+            elif args.op == "status":
+                ws = r.get("workers", [])
+                line = ", ".join(f"#{w['robot']} {w['state']} (restarts {w['restarts']})" for w in ws)
+                print(f"{r['host']}: {'up' if r.get('alive') else 'DOWN'} pid {r.get('pid', '-')}: {line}")
+            else:
+                print(f"{r['host']}: {json.dumps({k: v for k, v in r.items() if k != 'host'})}")
+    failed = any("error" in r for r in out) or (args.op == "status" and not all(r.get("alive") for r in out))
+    return 1 if failed else 0
+
+
+def _units(args) -> int:
+    from deploy.fleet import load_fleet
+    from deploy.remote import admin_args, render_unit, _q
+
+    fleet = load_fleet(args.fleet)
+    host = fleet.host(args.host)
+    args.out.mkdir(parents=True, exist_ok=True)
+    written = []
+    (args.out / "visflock-host@.service").write_text(render_unit("visflock-host@.service", host), encoding="utf-8")
+    written.append("visflock-host@.service")
+    if host.name == fleet.administrator.host and fleet.administrator.command:
+        (args.out / "visflock-admin.service").write_text(
+            render_unit("visflock-admin.service", host, _q(*admin_args(fleet, host))), encoding="utf-8")
+        written.append("visflock-admin.service")
+    print("\n".join(str(args.out / w) for w in written))
+    return 0
+
+
+def _host(args) -> int:
+    from deploy.fleet import load_fleet
+    from deploy.host import HostAgent, read_status, stop_agent
+
+    fleet = load_fleet(args.fleet)
+    host = fleet.host(args.name)
+    state = args.state_dir or Path(host.state_dir)
+    if args.status:
+        st = read_status(state, args.name)
+        _print(st, args.json, json.dumps(st, indent=1))
+        return 0 if st["alive"] else 1
+    if args.stop:
+        out = stop_agent(state, args.name, timeout_s=fleet.agent.stop_timeout_s + 10)
+        _print(out, args.json, json.dumps(out))
+        return 0
+    import signal
+
+    agent = HostAgent(fleet, args.name, state, args.keys)
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, agent.request_stop)
+    return agent.run()
+
+
+def _loop_admin(args) -> int:
+    import dataclasses
+
+    from deploy.admin import run_admin
+    from deploy.fleet import load_fleet
+
+    fleet = load_fleet(args.fleet)
+    if args.keys is not None:
+        fleet = dataclasses.replace(fleet, security=dataclasses.replace(fleet.security, keys=str(args.keys.resolve())))
+    return run_admin(fleet, args.world_control, args.world_poses, args.stats_s, args.duration)
+
+
+def _loop_bench(args) -> int:
+    from deploy.bench import loop_latency
+
+    return loop_latency(args)
+
+
+def _loop_scale(args) -> int:
+    from deploy.bench import scale
+
+    return scale(args)
+
+
+def _faults(args) -> int:
+    from deploy.faults import main
+
+    return main(args)
+
+
+def _fuzz(args) -> int:
+    from deploy.fuzz import main
+
+    return main(args)
+
+
+def _soak(args) -> int:
+    from deploy.soak import main
+
+    return main(args)
+

@@ -1,0 +1,67 @@
+"""CurveZMQ keys of a fleet: made by ``flock deploy keys``, read by the administrator, the
+host agents and the workers.
+
+One certificate per party, in the fleet's key directory (``security.keys``):
+
+- ``admin``: the administrator's server key (its public half goes to every host);
+- ``robot-<id>``: each worker's client key (only the host running that robot gets the secret);
+- ``host-<name>``: each host agent's client key (health reports).
+
+The administrator knows every client by its public key; the ZAP user id it gives a key is
+the key's name, which is also the routing id that client must use.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from administrator.auth import ServerKeys
+from shared.curve import CurveClientConfig, load_public, load_secret, public_path, secret_path, write_keypair
+from deploy.fleet import Fleet
+
+ADMIN = "admin"
+
+
+def robot_key(robot: int) -> str:
+    return f"robot-{robot}"
+
+
+def host_key(host: str) -> str:
+    return f"host-{host}"
+
+
+def key_names(fleet: Fleet) -> list[str]:
+    return [ADMIN, *(robot_key(r) for r in fleet.robot_ids), *(host_key(h.name) for h in fleet.hosts)]
+
+
+def make_keys(fleet: Fleet, overwrite: bool = False, directory: str | Path | None = None) -> list[tuple[str, bool]]:
+    """Create every missing certificate (all of them with ``overwrite``); ``(name, made)``."""
+    d = Path(directory) if directory is not None else fleet.keys_dir
+    return [(name, write_keypair(d, name, overwrite)[2]) for name in key_names(fleet)]
+
+
+def server_keys(fleet: Fleet, directory: str | Path | None = None) -> ServerKeys:
+    """The administrator's key pair and every client public key of the fleet."""
+    d = Path(directory) if directory is not None else fleet.keys_dir
+    public, secret = load_secret(secret_path(d, ADMIN))
+    users = {}
+    for name in key_names(fleet)[1:]:
+        users[load_public(public_path(d, name))] = name
+    return ServerKeys(public, secret, users)
+
+
+def client_security(fleet: Fleet, name: str, directory: str | Path | None = None) -> CurveClientConfig:
+    """The CURVE client configuration of key ``name`` (its secret, the admin's public key)."""
+    if not fleet.curve:
+        return CurveClientConfig()
+    d = Path(directory) if directory is not None else fleet.keys_dir
+    return CurveClientConfig(server_key=str(public_path(d, ADMIN)), key=str(secret_path(d, name)))
+
+
+def host_files(fleet: Fleet, host: str, robots: list[int]) -> list[str]:
+    """Key files a host needs: the admin's public key, its own secret, its robots' secrets
+    (and the administrator's secret plus every public key when it runs the administrator)."""
+    files = [f"{ADMIN}.key", f"{host_key(host)}.key_secret", *(f"{robot_key(r)}.key_secret" for r in robots)]
+    if host == fleet.administrator.host:
+        files += [f"{ADMIN}.key_secret", *(f"{n}.key" for n in key_names(fleet)[1:])]
+    return sorted(set(files))
