@@ -198,3 +198,73 @@ def loop_latency(args) -> int:
           f"violations {result['bolt_interval_violations']}")
     return 0
 
+
+
+def scale(args) -> int:
+    """``flock loop scale``: N emulated robots over H host agents (each in its own network
+    namespace where the machine allows), CURVE, the fleet administrator on true poses: loop
+    rate, latency capture -> command in the link, and the phase the flock reaches."""
+    import tempfile
+
+    from deploy.lab import Lab
+    from shared.bolt import TIME_UNIT_S
+    from shared.metrics import classify, milling, polarization
+    from sim.world.client import PoseSubscriber
+
+    hosts = args.hosts
+    # The camera host takes at most five (the paper's practice); the others share the rest.
+    cam = min(5, args.robots // hosts)
+    rest = args.robots - cam
+    per = [cam] + [rest // (hosts - 1) + (1 if i < rest % (hosts - 1) else 0) for i in range(hosts - 1)]
+    t_setup = time.monotonic()
+    with tempfile.TemporaryDirectory(prefix="visflock-scale-") as d:
+        with Lab(d, hosts=hosts, per_host=per, netns=False if args.loopback else None,
+                 frame_period_s=args.frame_period, loop={"liveness": 4},
+                 model={"k_att": args.k_att, "k_par": args.k_par}) as lab:
+            lab.wait_driving(timeout_s=300)
+            setup_s = time.monotonic() - t_setup
+            t0 = time.monotonic_ns()
+            P, M, scene = [], [], []
+            with PoseSubscriber(lab.world_poses) as poses:
+                end = time.monotonic() + args.seconds
+                while time.monotonic() < end:
+                    lab.pump(0.0)
+                    snap = poses.recv(0.2)
+                    if snap is None:
+                        continue
+                    P.append(float(polarization(snap.headings)))
+                    M.append(float(milling(snap.positions, snap.headings)))
+                    scene.append(snap.scene_ns)
+            lab.pump(0.6)
+            stats = [e for e in lab.events_of("admin", "stats") if e["at_ns"] >= t0]
+            workers_restarts = len(lab.events_of("agent-*", "exited"))
+            contacts = (lab.world_state() or {}).get("contacts")
+            netns = lab.netns
+    frames = stats[-1]["frames"] - stats[0]["frames"] if len(stats) > 1 else 0
+    span_s = (stats[-1]["at_ns"] - stats[0]["at_ns"]) / 1e9 if len(stats) > 1 else float("nan")
+    p99s = [s["p99_ms"] for s in stats if "p99_ms" in s]
+    p50s = [s["p50_ms"] for s in stats if "p50_ms" in s]
+    acted = stats[-1]["acted"] - stats[0]["acted"] if len(stats) > 1 else 0
+    dt_tu = (np.diff(scene).mean() / 1e9 / TIME_UNIT_S) if len(scene) > 1 else 1.0
+    half = len(P) // 2  # the first half is the transient
+    phase = classify(np.array(P[half:]), np.array(M[half:]), dt_tu) if len(P) > 10 else None
+    result = {
+        "command": "flock loop scale " + " ".join(sys.argv[3:]),
+        "robots": args.robots, "hosts": hosts, "per_host": per, "network": "network namespaces" if netns else "loopback",
+        "security": "curve", "seconds": args.seconds, "setup_s": round(setup_s, 1),
+        "frame_period_s": args.frame_period, "loop_hz": round(frames / span_s, 1) if span_s == span_s else None,
+        "target_hz": round(1 / args.frame_period, 1),
+        "acted_per_s": round(acted / span_s, 1) if span_s == span_s else None,
+        "latency_ms": {"p50_median_window": float(np.median(p50s)) if p50s else None,
+                       "p99_median_window": float(np.median(p99s)) if p99s else None,
+                       "p99_worst_window": float(np.max(p99s)) if p99s else None, "window_s": 0.5},
+        "stale_acted": (stats[-1]["stale_acted"] - stats[0]["stale_acted"]) if len(stats) > 1 else None,
+        "worker_restarts": workers_restarts,
+        "phase": None if phase is None else {"phase": phase.phase, "P": round(phase.P, 3), "M": round(phase.M, 3),
+                                             "over_tu": round(len(P[half:]) * dt_tu, 1)},
+        "k_att": args.k_att, "k_par": args.k_par, "contacts": contacts,
+        "machine": {"cpus": os.cpu_count(), "cpu": cpu_model(), "python": platform.python_version(),
+                    "load_avg": os.getloadavg()},
+    }
+    print(json.dumps(result, indent=2) if args.json else "\n".join(f"{k}: {v}" for k, v in result.items()))
+    return 0

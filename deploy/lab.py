@@ -215,7 +215,9 @@ class Lab:
         self.ports = {"relay": free_port(), "wctl": free_port(), "wposes": free_port(),
                       "control": free_port(), "data": free_port()}
         world_cfg = self.workdir / "world.toml"
-        world_cfg.write_text(f'[world]\ntcp_host = "{ra}"\n', encoding="utf-8")
+        # The start disc grows with the flock (the world's default holds about a dozen).
+        disc_m = 0.035 * max(6.0, 3.0 * self.n ** 0.5)
+        world_cfg.write_text(f'[world]\ntcp_host = "{ra}"\ninit_disc_radius_m = {disc_m:.4f}\n', encoding="utf-8")
         self.world_control = f"tcp://{ra}:{self.ports['wctl']}"
         self.world_poses = f"tcp://{ra}:{self.ports['wposes']}"
         world_argv = flock_argv("world", "--robots", str(self.n), "--clock", "realtime", "--frame-period",
@@ -325,10 +327,17 @@ class Lab:
                 p.restart_at = None
                 self._launch(p.name, p.argv, restart=True, timeout_s=60)
 
-    def wait(self, condition, timeout_s: float, what: str):
+    def wait(self, condition, timeout_s: float, what: str, poll_s: float = 0.02):
+        """Pump events until ``condition()`` holds. The condition (which may ask the world for
+        its state, a large answer with many robots) runs every ``poll_s``; times come from
+        the events themselves, not from when they were polled."""
         deadline = time.monotonic() + timeout_s
+        next_check = 0.0
         while True:
             self.pump(0.005)
+            if time.monotonic() < next_check:
+                continue
+            next_check = time.monotonic() + poll_s
             v = condition()
             if v:
                 return v
@@ -342,8 +351,8 @@ class Lab:
 
     def world_state(self) -> dict | None:
         try:
-            return self.world.state()
-        except Exception:
+            return self.world.request("state", timeout_s=0.3)  # type: ignore[return-value]
+        except Exception:  # a dead or restarting world: nothing to observe now
             return None
 
     def driving(self) -> set[int]:

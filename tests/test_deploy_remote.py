@@ -1,0 +1,178 @@
+"""``flock deploy up|status|down`` for real: host agents started through the local runner and
+through OpenSSH to an sshd on loopback (skipped where no sshd is installed), an administrator
+started by ``up`` on its host, the world's robots driving, then everything stopped. Plus the
+systemd units and the host agent's sd_notify."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import tomli_w
+
+from deploy.local import stop
+from loophelp import lock_dir, wait_for, world_process  # noqa: F401 (lock_dir: autouse fixture)
+
+ROOT = Path(__file__).resolve().parents[1]
+SSHD = shutil.which("sshd") or ("/usr/sbin/sshd" if os.path.exists("/usr/sbin/sshd") else None)
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def cli(*args: str, timeout: float = 120) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "deploy.cli", *args], cwd=ROOT, capture_output=True, text=True,
+                          timeout=timeout)
+
+
+def fleet_file(tmp: Path, info: dict, hosts: list[dict], wctl: str, wposes: str) -> Path:
+    cport, dport = free_port(), free_port()
+    relay = f"tcp://{info['tcp_host']}:{info['tcp_port']}"
+    doc = {"name": "remote", "administrator": {"host": hosts[0]["name"], "address": "127.0.0.1",
+                                               "control_port": cport, "data_port": dport,
+                                               "command": ["loop", "admin", "{fleet}", "--world-control", wctl,
+                                                           "--world-poses", wposes, "--keys", "{keys}"]},
+           "limits": {"camera_host": 5}, "agent": {"health_ivl_s": 0.2},
+           "hosts": [{**h, "adapters": [{"name": "emu0", "relay": relay}],
+                      "python": f"env PYTHONPATH={ROOT} {sys.executable}"} for h in hosts],
+           "robots": [{"name": n, "host": hosts[i % len(hosts)]["name"]} for i, n in enumerate(info["names"])]}
+    p = tmp / "fleet.toml"
+    p.write_text(tomli_w.dumps(doc), encoding="utf-8")
+    r = cli("deploy", "keys", str(p))
+    assert r.returncode == 0, r.stderr
+    return p
+
+
+def up_status_down(fleet: Path, world, n: int) -> None:
+    r = cli("deploy", "up", str(fleet), "--json")
+    try:
+        assert r.returncode == 0, r.stdout + r.stderr
+        started = json.loads(r.stdout)
+        assert all("error" not in h for h in started), started
+
+        def all_running():
+            s = cli("deploy", "status", str(fleet), "--json")
+            hosts = json.loads(s.stdout)
+            return s.returncode == 0 and all(h["alive"] and h["workers"] and
+                                             all(w["state"] == "running" for w in h["workers"]) for h in hosts)
+        wait_for(all_running, 90, "every host's workers running", poll_s=0.5)
+        # the administrator that `up` started drives the world's robots through those workers
+        wait_for(lambda: all(r["drive"]["speed"] > 0 for r in world.state()["robots"][:n]), 60,
+                 "every robot driving", poll_s=0.2)
+    finally:
+        down = cli("deploy", "down", str(fleet), "--json")
+    assert down.returncode == 0, down.stdout + down.stderr
+    wait_for(lambda: all(r["drive"]["speed"] == 0 for r in world.state()["robots"][:n]), 20,
+             "every robot stopped after down", poll_s=0.2)
+    s = cli("deploy", "status", str(fleet), "--json")
+    assert s.returncode == 1 and not any(h["alive"] for h in json.loads(s.stdout))
+
+
+def test_deploy_up_status_down_local(tmp_path) -> None:
+    wctl, wposes = f"tcp://127.0.0.1:{free_port()}", f"tcp://127.0.0.1:{free_port()}"
+    with world_process(3, "realtime", "--control", wctl, "--poses", wposes) as (_, info, world):
+        hosts = [{"name": "a", "address": "127.0.0.1", "runner": "local", "state_dir": str(tmp_path / "st-a")},
+                 {"name": "b", "address": "127.0.0.1", "runner": "local", "state_dir": str(tmp_path / "st-b")}]
+        fleet = fleet_file(tmp_path, info, hosts, wctl, wposes)
+        up_status_down(fleet, world, 3)
+        # only the keys a host needs went to it: b has no administrator secret, no other robot's
+        keys_b = sorted(p.name for p in (tmp_path / "st-b" / "keys").iterdir())
+        assert keys_b == ["admin.key", "host-b.key_secret", "robot-1.key_secret"]
+        assert oct((tmp_path / "st-b" / "keys" / "robot-1.key_secret").stat().st_mode & 0o777) == "0o600"
+
+
+@pytest.fixture
+def sshd(tmp_path):
+    if SSHD is None or os.geteuid() != 0:
+        pytest.skip("no sshd on this machine (apt-get install openssh-server) or not root")
+    d = tmp_path / "sshd"
+    d.mkdir()
+    subprocess.run(["ssh-keygen", "-q", "-t", "ed25519", "-N", "", "-f", str(d / "host")], check=True)
+    subprocess.run(["ssh-keygen", "-q", "-t", "ed25519", "-N", "", "-f", str(d / "client")], check=True)
+    (d / "authorized_keys").write_text((d / "client.pub").read_text())
+    port = free_port()
+    (d / "config").write_text(f"Port {port}\nListenAddress 127.0.0.1\nHostKey {d}/host\nPidFile {d}/pid\n"
+                              f"AuthorizedKeysFile {d}/authorized_keys\nPermitRootLogin prohibit-password\n"
+                              "PasswordAuthentication no\nKbdInteractiveAuthentication no\nUsePAM no\nStrictModes no\n")
+    Path("/run/sshd").mkdir(exist_ok=True)
+    proc = subprocess.Popen([SSHD, "-D", "-e", "-f", str(d / "config")], stderr=subprocess.PIPE)
+    try:
+        opts = ["-i", str(d / "client"), "-o", "StrictHostKeyChecking=no", "-o", f"UserKnownHostsFile={d}/known"]
+        wait_for(lambda: subprocess.run(["ssh", "-o", "BatchMode=yes", "-p", str(port), *opts, "root@127.0.0.1",
+                                         "true"], capture_output=True, timeout=10).returncode == 0, 15, "sshd up",
+                 poll_s=0.2)
+        yield port, opts
+    finally:
+        proc.terminate()
+        proc.wait(5)
+
+
+def test_deploy_over_ssh(tmp_path, sshd) -> None:
+    port, opts = sshd
+    wctl, wposes = f"tcp://127.0.0.1:{free_port()}", f"tcp://127.0.0.1:{free_port()}"
+    with world_process(2, "realtime", "--control", wctl, "--poses", wposes) as (_, info, world):
+        hosts = [{"name": "s", "address": "127.0.0.1", "runner": "ssh", "ssh_user": "root", "ssh_port": port,
+                  "ssh_options": opts, "state_dir": str(tmp_path / "st-s")}]
+        fleet = fleet_file(tmp_path, info, hosts, wctl, wposes)
+        up_status_down(fleet, world, 2)
+
+
+def test_ssh_failure_is_reported_per_host(tmp_path) -> None:
+    from deploy.fleet import parse_fleet
+    from deploy.remote import fleet_op
+
+    text = (f'[administrator]\nhost = "x"\naddress = "127.0.0.1"\n[[hosts]]\nname = "x"\naddress = "127.0.0.1"\n'
+            f'ssh_port = {free_port()}\n')
+    p = tmp_path / "f.toml"
+    p.write_text(text)
+    out = fleet_op(parse_fleet(text), p, "status")
+    assert "ssh failed" in out[0]["error"]
+
+
+def test_units_render_and_agent_notifies_systemd(tmp_path) -> None:
+    text = ('[administrator]\nhost = "x"\naddress = "127.0.0.1"\ncommand = ["loop", "admin", "{fleet}"]\n'
+            '[security]\nmode = "plain"\n'
+            f'[[hosts]]\nname = "x"\naddress = "127.0.0.1"\npython = "{sys.executable}"\n'
+            f'state_dir = "{tmp_path}/st"\n')
+    (tmp_path / "f.toml").write_text(text)
+    r = cli("deploy", "units", str(tmp_path / "f.toml"), "--host", "x", "--out", str(tmp_path / "units"))
+    assert r.returncode == 0, r.stderr
+    host_unit = (tmp_path / "units" / "visflock-host@.service").read_text()
+    assert f"ExecStart={sys.executable} -m deploy.cli host {tmp_path}/st/fleet.toml --name %i" in host_unit
+    assert "Restart=on-failure" in host_unit and "WatchdogSec=" in host_unit and "Type=notify" in host_unit
+    admin_unit = (tmp_path / "units" / "visflock-admin.service").read_text()
+    assert f"loop admin {tmp_path}/st/fleet.toml" in admin_unit and "{" not in admin_unit
+    # The agent's sd_notify, to a datagram socket standing where systemd's would be.
+    sock_path = str(tmp_path / "notify")
+    s = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    s.bind(sock_path)
+    s.settimeout(30)
+    env = {**os.environ, "NOTIFY_SOCKET": sock_path, "PYTHONPATH": str(ROOT)}
+    agent = subprocess.Popen([sys.executable, "-m", "deploy.cli", "host", str(tmp_path / "f.toml"), "--name", "x",
+                              "--state-dir", str(tmp_path / "st")], cwd=ROOT, env=env, stdout=subprocess.DEVNULL)
+    try:
+        got = set()
+        deadline = time.monotonic() + 30
+        while not {"READY=1", "WATCHDOG=1"} <= got and time.monotonic() < deadline:
+            got.add(s.recv(256).decode())
+        assert {"READY=1", "WATCHDOG=1"} <= got
+        r = cli("host", str(tmp_path / "f.toml"), "--name", "x", "--state-dir", str(tmp_path / "st"), "--stop",
+                "--json")
+        assert r.returncode == 0 and json.loads(r.stdout)["stopped"]
+        assert agent.wait(10) == 0
+        assert "STOPPING=1" in {s.recv(256).decode() for _ in range(3)}
+    finally:
+        if agent.poll() is None:
+            agent.kill()
+            agent.wait(5)
+        s.close()
