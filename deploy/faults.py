@@ -7,7 +7,7 @@ driving, injects one fault at ``t0`` and reports (milliseconds from ``t0``):
 
 - ``detect_ms``: the first component that noticed (the agent saw its worker exit or starve
   its watchdog, the supervisor saw the administrator or world exit, the administrator lost a
-  worker, or a worker reported a stop);
+  worker, or a worker stopped its robot: reported, or seen by the BOLT);
 - ``stop_ms``: until every affected robot was commanded to stop. Evidence, in this order: the
   emulated BOLT received a stop command, or its link dropped (a BOLT whose link drops stops);
   where the BOLT cannot be observed (the world itself was killed, or the BOLT was muted) the
@@ -195,6 +195,9 @@ def run_scenario(lab: Lab, name: str, timeout_s: float = 30.0) -> dict:
                       if kind.startswith("host") or e.get("robot") in affected][:1]
     reports = [_worker_stop_report(lab, r, t0) for r in affected]
     times += [t for t in reports if t is not None]
+    # A worker that commanded a stop had noticed, even where its report cannot reach the
+    # administrator (a partitioned host): the BOLT's record of that stop counts too.
+    times += [t for t in (watch.first(r, ("stop",), t0) for r in affected) if t is not None]
     link = [watch.first(r, ("down",), t0) for r in affected] if name in ("bolt-drop",) else []
     times += [t for t in link if t is not None]
     result["detect_ms"] = round((min(times) - t0) / 1e6, 1) if times else None

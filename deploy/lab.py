@@ -369,7 +369,16 @@ class Lab:
 
     def wait_driving(self, robots=None, timeout_s: float = 60.0) -> None:
         want = set(range(self.n)) if robots is None else set(robots)
-        self.wait(lambda: want <= self.driving(), timeout_s, f"robots {sorted(want)} driving")
+
+        def reported() -> set[int]:
+            last: dict[int, int] = {}
+            for e in self.events_of("admin", "worker"):
+                last[e["robot"]] = e["worker_state"]
+            return {r for r, s in last.items() if s == 0}
+        # The administrator's events first (cheap); the world's state (large with many
+        # robots, and answered by the world's one loop) only when they all say driving.
+        self.wait(lambda: want <= reported() and want <= self.driving(), timeout_s,
+                  f"robots {sorted(want)} driving", poll_s=0.25 if self.n > 8 else 0.02)
 
     def worker_pid(self, robot: int) -> int:
         started = [e for s, e in self.events if e.get("event") == "started" and e.get("robot") == robot]

@@ -170,7 +170,9 @@ def test_units_render_and_agent_notifies_systemd(tmp_path) -> None:
                 "--json")
         assert r.returncode == 0 and json.loads(r.stdout)["stopped"]
         assert agent.wait(10) == 0
-        assert "STOPPING=1" in {s.recv(256).decode() for _ in range(3)}
+        s.settimeout(5)
+        while s.recv(256).decode() != "STOPPING=1":  # raises TimeoutError if it never came
+            pass
     finally:
         if agent.poll() is None:
             agent.kill()
