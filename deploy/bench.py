@@ -21,12 +21,11 @@ Stages (all on the host's monotonic clock):
 Then, separately, the link itself on an idle robot: mailbox -> spherov2's
 ``drive_with_heading`` call, and -> the emulated BOLT's acknowledgement.
 
-    python bench/loop_latency.py --robots 10 --seconds 20
+    flock loop bench --robots 10 --seconds 20
 """
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import platform
@@ -36,9 +35,7 @@ from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-if str(ROOT) not in sys.path:
-    sys.path.insert(0, str(ROOT))
+WORLD_BENCH = Path(__file__).resolve().parent / "examples" / "world-bench.toml"
 
 
 def pct(values) -> dict:
@@ -80,17 +77,8 @@ def link_idle_latency(info: dict, samples: int) -> dict:
     return {"mailbox->spherov2": pct(to_write), "mailbox->BOLT ack": pct(to_ack)}
 
 
-def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--robots", type=int, default=10)
-    p.add_argument("--seconds", type=float, default=20.0, help="measured duration")
-    p.add_argument("--warmup", type=float, default=3.0, help="seconds discarded after every robot drives")
-    p.add_argument("--frame-period", type=float, default=0.006, help="seconds (0.006: 167 fps, the camera's rate)")
-    p.add_argument("--compiled", action="store_true", help="numba kernels in the administrator and workers")
-    p.add_argument("--link-samples", type=int, default=40)
-    p.add_argument("--json", action="store_true")
-    args = p.parse_args(argv)
-
+def loop_latency(args) -> int:
+    """``flock loop bench``: see the module docstring."""
     from administrator.loop import LoopHub
     from administrator.truth import truth_frame
     from deploy.local import flock_argv, spawn, stop
@@ -103,7 +91,7 @@ def main(argv: list[str] | None = None) -> int:
     params = with_variant(interpretation(), "anchor").replace(k_noise=0.0)
     settings = LoopSettings(clock="realtime", frame_period_s=args.frame_period, stale_budget_frames=8, model=params)
     world = spawn(flock_argv("world", "--robots", str(n), "--clock", "realtime", "--frame-period",
-                             str(args.frame_period)) + ["--config", str(ROOT / "bench" / "world-bench.toml")],
+                             str(args.frame_period)) + ["--config", str(WORLD_BENCH)],
                   ready=True)
     info = world.info
     workers = []
@@ -182,7 +170,7 @@ def main(argv: list[str] | None = None) -> int:
 
     frames = len(admin)
     result = {
-        "command": "python bench/loop_latency.py " + " ".join(argv if argv is not None else sys.argv[1:]),
+        "command": "flock loop bench " + " ".join(sys.argv[3:]),
         "robots": n, "frames": frames, "seconds": args.seconds, "frame_period_s": args.frame_period,
         "fps": frames / args.seconds if args.seconds else float("nan"), "compiled": args.compiled,
         "machine": {"cpus": os.cpu_count(), "cpu": cpu_model(), "python": platform.python_version(),
@@ -211,5 +199,72 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-if __name__ == "__main__":
-    sys.exit(main())
+
+def scale(args) -> int:
+    """``flock loop scale``: N emulated robots over H host agents (each in its own network
+    namespace where the machine allows), CURVE, the fleet administrator on true poses: loop
+    rate, latency capture -> command in the link, and the phase the flock reaches."""
+    import tempfile
+
+    from deploy.lab import Lab
+    from shared.bolt import TIME_UNIT_S
+    from shared.metrics import classify, milling, polarization
+    from sim.world.client import PoseSubscriber
+
+    hosts = args.hosts
+    # The camera host takes at most five (the paper's practice); the others share the rest.
+    cam = min(5, args.robots // hosts)
+    rest = args.robots - cam
+    per = [cam] + [rest // (hosts - 1) + (1 if i < rest % (hosts - 1) else 0) for i in range(hosts - 1)]
+    t_setup = time.monotonic()
+    with tempfile.TemporaryDirectory(prefix="visflock-scale-") as d:
+        with Lab(d, hosts=hosts, per_host=per, netns=False if args.loopback else None,
+                 frame_period_s=args.frame_period, loop={"liveness": 4},
+                 model={"k_att": args.k_att, "k_par": args.k_par}) as lab:
+            lab.wait_driving(timeout_s=300)
+            setup_s = time.monotonic() - t_setup
+            t0 = time.monotonic_ns()
+            P, M, scene = [], [], []
+            with PoseSubscriber(lab.world_poses) as poses:
+                end = time.monotonic() + args.seconds
+                while time.monotonic() < end:
+                    lab.pump(0.0)
+                    snap = poses.recv(0.2)
+                    if snap is None:
+                        continue
+                    P.append(float(polarization(snap.headings)))
+                    M.append(float(milling(snap.positions, snap.headings)))
+                    scene.append(snap.scene_ns)
+            lab.pump(0.6)
+            stats = [e for e in lab.events_of("admin", "stats") if e["at_ns"] >= t0]
+            workers_restarts = len(lab.events_of("agent-*", "exited"))
+            contacts = (lab.world_state() or {}).get("contacts")
+            netns = lab.netns
+    frames = stats[-1]["frames"] - stats[0]["frames"] if len(stats) > 1 else 0
+    span_s = (stats[-1]["at_ns"] - stats[0]["at_ns"]) / 1e9 if len(stats) > 1 else float("nan")
+    p99s = [s["p99_ms"] for s in stats if "p99_ms" in s]
+    p50s = [s["p50_ms"] for s in stats if "p50_ms" in s]
+    acted = stats[-1]["acted"] - stats[0]["acted"] if len(stats) > 1 else 0
+    dt_tu = (np.diff(scene).mean() / 1e9 / TIME_UNIT_S) if len(scene) > 1 else 1.0
+    half = len(P) // 2  # the first half is the transient
+    phase = classify(np.array(P[half:]), np.array(M[half:]), dt_tu) if len(P) > 10 else None
+    result = {
+        "command": "flock loop scale " + " ".join(sys.argv[3:]),
+        "robots": args.robots, "hosts": hosts, "per_host": per, "network": "network namespaces" if netns else "loopback",
+        "security": "curve", "seconds": args.seconds, "setup_s": round(setup_s, 1),
+        "frame_period_s": args.frame_period, "loop_hz": round(frames / span_s, 1) if span_s == span_s else None,
+        "target_hz": round(1 / args.frame_period, 1),
+        "acted_per_s": round(acted / span_s, 1) if span_s == span_s else None,
+        "latency_ms": {"p50_median_window": float(np.median(p50s)) if p50s else None,
+                       "p99_median_window": float(np.median(p99s)) if p99s else None,
+                       "p99_worst_window": float(np.max(p99s)) if p99s else None, "window_s": 0.5},
+        "stale_acted": (stats[-1]["stale_acted"] - stats[0]["stale_acted"]) if len(stats) > 1 else None,
+        "worker_restarts": workers_restarts,
+        "phase": None if phase is None else {"phase": phase.phase, "P": round(phase.P, 3), "M": round(phase.M, 3),
+                                             "over_tu": round(len(P[half:]) * dt_tu, 1)},
+        "k_att": args.k_att, "k_par": args.k_par, "contacts": contacts,
+        "machine": {"cpus": os.cpu_count(), "cpu": cpu_model(), "python": platform.python_version(),
+                    "load_avg": os.getloadavg()},
+    }
+    print(json.dumps(result, indent=2) if args.json else "\n".join(f"{k}: {v}" for k, v in result.items()))
+    return 0
