@@ -72,7 +72,11 @@ def simulate_from(positions: np.ndarray, headings: np.ndarray, params: ModelPara
     k = _kernels()
     kp = kernel_params(params)
     delay = params.delay_steps(cfg.dt_tu)
-    size = max(n - 1, 1)
+    anchor_disc = cfg.anchor.seen_as in ("individual", "both")
+    if cfg.anchor.seen_as == "individual":
+        params = params.replace(anchor=False)
+        kp = kernel_params(params)
+    size = max(n - 1 + int(anchor_disc), 1)
     px = np.ascontiguousarray(pos[:, :, 0])
     py = np.ascontiguousarray(pos[:, :, 1])
     th = th0.copy()
@@ -95,7 +99,7 @@ def simulate_from(positions: np.ndarray, headings: np.ndarray, params: ModelPara
     metrics = np.zeros((n_runs, n_samples, 4))
     shape_state = (n_runs, n_samples, n) if record_state else (n_runs, 1, n)
     spx, spy, sth = np.zeros(shape_state), np.zeros(shape_state), np.zeros(shape_state)
-    anchor_x, anchor_y = cfg.anchor_xy_a
+    disc_x, disc_y = np.zeros(n + 1), np.zeros(n + 1)
     noise_scale = params.k_noise * math.sqrt(cfg.dt_tu)
     done = 0
     sample0 = 0
@@ -112,7 +116,8 @@ def simulate_from(positions: np.ndarray, headings: np.ndarray, params: ModelPara
         o_th = np.zeros_like(o_px) if record_state else sth
         written = k.step_batch(
             px, py, th, kp, cfg.dt_tu, chunk, done, delay, cfg.speed, cfg.radius,
-            float(anchor_x), float(anchor_y), params.anchor_radius_a * cfg.radius, noise_scale, xi, every,
+            cfg.anchor.positions((done + np.arange(chunk)) * cfg.dt_tu, cfg.anchor_xy_a),
+            params.anchor_radius_a * cfg.radius, anchor_disc, disc_x, disc_y, noise_scale, xi, every,
             rise, fall, count, prev_rise, prev_fall, prev_count, has_prev, prev_th,
             ring, ring_pos, anc_rise, anc_fall, match, trig, edges_buf,
             out, o_px, o_py, o_th, record_state,

@@ -53,6 +53,49 @@ class InitialConditions:
 
 
 @dataclass(frozen=True)
+class AnchorScene:
+    """Where the anchor is and how agents see it (the paper's future work, in the simulator).
+
+    ``motion``: ``static`` (at ``SimConfig.anchor_xy_a``, the paper), ``circle`` (a "guard
+    dog": the anchor moves around that point on a circle of ``circle_radius_a``, one turn per
+    ``circle_period_tu``, counter-clockwise, starting on the +x side) or ``path`` (piecewise
+    linear through ``path`` waypoints ``(t_tu, x_a, y_a)``, held at the ends).
+    ``seen_as``: ``channel`` (the paper's separate, always-visible channel), ``individual`` (a
+    disc of the agents' radius among the neighbours: it occludes and is occluded, attracts and
+    repels like any agent; no channel) or ``both``.
+    """
+
+    motion: str = setting("static", choices=("static", "circle", "path"))
+    circle_radius_a: float = setting(10.0, lo=0.0, hi=1e5)
+    circle_period_tu: float = setting(500.0, lo=0.0, lo_open=True, hi=1e8)
+    path: tuple[tuple[float, float, float], ...] = ()
+    seen_as: str = setting("channel", choices=("channel", "individual", "both"))
+
+    def __post_init__(self) -> None:
+        validate(self, "anchor.")
+        if self.motion == "path":
+            if not self.path:
+                raise ConfigError("anchor.path: needs at least one (t_tu, x_a, y_a) waypoint for motion = 'path'")
+            times = [w[0] for w in self.path]
+            if any(b <= a for a, b in zip(times, times[1:])):
+                raise ConfigError(f"anchor.path: waypoint times must increase, got {times}")
+            if not np.all(np.isfinite(np.asarray(self.path, dtype=float))):
+                raise ConfigError("anchor.path: waypoints must be finite")
+
+    def positions(self, t_tu: np.ndarray, centre: tuple[float, float]) -> np.ndarray:
+        """``(T, 2)`` anchor positions at times ``t_tu`` ``(T,)``."""
+        t = np.asarray(t_tu, dtype=np.float64)
+        if self.motion == "circle":
+            angle = 2.0 * np.pi * t / self.circle_period_tu
+            return np.stack([centre[0] + self.circle_radius_a * np.cos(angle),
+                             centre[1] + self.circle_radius_a * np.sin(angle)], axis=1)
+        if self.motion == "path":
+            w = np.asarray(self.path, dtype=np.float64)
+            return np.stack([np.interp(t, w[:, 0], w[:, 1]), np.interp(t, w[:, 0], w[:, 2])], axis=1)
+        return np.tile(np.asarray(centre, dtype=np.float64), (t.shape[0], 1))
+
+
+@dataclass(frozen=True)
 class SimConfig:
     """One simulated run (or each run of a batch)."""
 
@@ -64,6 +107,7 @@ class SimConfig:
     speed: float = setting(1.0, lo=0.0, hi=1e3, doc="U in a per time unit")
     radius: float = setting(1.0, lo=0.0, lo_open=True, hi=1e3, doc="agent radius a")
     anchor_xy_a: tuple[float, float] = (0.0, 0.0)
+    anchor: AnchorScene = field(default_factory=AnchorScene)
     init: InitialConditions = field(default_factory=InitialConditions)
 
     def __post_init__(self) -> None:

@@ -61,13 +61,16 @@ def sample_metrics(px, py, th, count, rise, fall, radius):
 
 
 def step_batch(px, py, th, p, dt, n_steps, step0, delay_steps, speed, radius,
-               anchor_x, anchor_y, anchor_radius, noise_scale, noise, sample_every,
+               anchor_xy, anchor_radius, anchor_disc, disc_x, disc_y, noise_scale, noise, sample_every,
                rise, fall, count, prev_rise, prev_fall, prev_count, has_prev, prev_th,
                ring, ring_pos, anc_rise, anc_fall, match, trig, edges_buf,
                out_metrics, out_px, out_py, out_th, record_state):
     """Advance ``B`` runs by ``n_steps`` steps, in place.
 
     State ``px, py, th``: ``(B, N)``. ``noise``: ``(B, n_steps, N)`` standard normals.
+    ``anchor_xy``: ``(n_steps, 2)`` the anchor's position at each step (a moving anchor is a
+    path); with ``anchor_disc`` the anchor is also a static individual every agent sees among
+    its neighbours (a disc of the agents' radius; ``disc_x, disc_y``: ``(N + 1,)`` scratch).
     Panorama buffers ``rise, fall, prev_rise, prev_fall``: ``(B, N, K)``; ``count,
     prev_count``: ``(B, N)`` int; ``has_prev``: ``(B,)`` int; ``prev_th``: ``(B, N)``.
     Delay ring ``ring``: ``(B, max(delay_steps, 1), N, 4)``, write position ``ring_pos``: ``(B,)``.
@@ -86,11 +89,22 @@ def step_batch(px, py, th, p, dt, n_steps, step0, delay_steps, speed, radius,
             x = px[b]
             y = py[b]
             h = th[b]
-            panoramas(x, y, h, n, radius, rise[b], fall[b], count[b])
-            for i in range(n):
-                r0, f0 = anchor_interval(x[i], y[i], h[i], anchor_x, anchor_y, anchor_radius)
-                anc_rise[i] = r0
-                anc_fall[i] = f0
+            ax = anchor_xy[s, 0]
+            ay = anchor_xy[s, 1]
+            if anchor_disc:
+                for i in range(n):
+                    disc_x[i] = x[i]
+                    disc_y[i] = y[i]
+                disc_x[n] = ax
+                disc_y[n] = ay
+                panoramas(disc_x, disc_y, h, n, radius, rise[b], fall[b], count[b])
+            else:
+                panoramas(x, y, h, n, radius, rise[b], fall[b], count[b])
+            if p.anchor != 0.0:
+                for i in range(n):
+                    r0, f0 = anchor_interval(x[i], y[i], h[i], ax, ay, anchor_radius)
+                    anc_rise[i] = r0
+                    anc_fall[i] = f0
             if (step0 + s) % sample_every == 0:
                 pol, mill, opac, agents = sample_metrics(x, y, h, count[b], rise[b], fall[b], radius)
                 out_metrics[b, written, 0] = pol

@@ -48,8 +48,14 @@ class Trajectory:
 def run_reference(positions: np.ndarray, headings: np.ndarray, params: ModelParams, dt_tu: float,
                   steps: int, noise: np.ndarray, sample_every: int = 1, speed: float = 1.0,
                   radius: float = 1.0, anchor_xy: tuple[float, float] = (0.0, 0.0),
-                  compiled: bool = False) -> Trajectory:
-    """Run one simulation for ``steps`` steps; ``noise``: ``(steps, N)`` standard normals."""
+                  compiled: bool = False, anchor_path: np.ndarray | None = None,
+                  anchor_seen_as: str = "channel") -> Trajectory:
+    """Run one simulation for ``steps`` steps; ``noise``: ``(steps, N)`` standard normals.
+
+    ``anchor_path``: ``(steps, 2)`` anchor positions per step (a moving anchor), else the anchor
+    stays at ``anchor_xy``. ``anchor_seen_as``: ``channel`` (the paper), ``individual`` (a disc
+    of ``radius`` among the neighbours, no channel) or ``both``.
+    """
     x = np.array(positions, dtype=np.float64)
     theta = np.array(headings, dtype=np.float64)
     n = x.shape[0]
@@ -58,12 +64,17 @@ def run_reference(positions: np.ndarray, headings: np.ndarray, params: ModelPara
     delay = [DelayLine(params.delay_steps(dt_tu)) for _ in range(n)]
     previous = None
     previous_theta = theta.copy()
-    anchor = anchor_xy if params.anchor else None
+    if anchor_seen_as == "individual":
+        params = params.replace(anchor=False)
+    disc = anchor_seen_as in ("individual", "both")
+    path = np.tile(np.asarray(anchor_xy, dtype=np.float64), (steps, 1)) if anchor_path is None else anchor_path
     samples: dict[str, list] = {k: [] for k in ("t", "pos", "th", "P", "M", "O", "C")}
     noise_scale = params.k_noise * math.sqrt(dt_tu)
     for step in range(steps):
+        anchor = tuple(path[step]) if params.anchor else None
         pans = compute_panoramas(x, theta, radius=radius, anchor=anchor,
-                                 anchor_radius=params.anchor_radius_a * radius, compiled=compiled)
+                                 anchor_radius=params.anchor_radius_a * radius, compiled=compiled,
+                                 extra_positions=path[step][None, :] if disc else None)
         if step % sample_every == 0:
             samples["t"].append(step * dt_tu)
             samples["pos"].append(x.copy())

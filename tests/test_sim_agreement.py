@@ -7,7 +7,8 @@ import pytest
 
 from shared.model.params import VARIANTS, interpretation, with_variant
 from sim.batch import run_rng, simulate, simulate_from
-from sim.config import SimConfig
+from shared.errors import ConfigError
+from sim.config import AnchorScene, SimConfig
 from sim.reference import run_reference
 
 CFG = SimConfig(duration_tu=20.0, window_tu=10.0, sample_every_tu=0.5)
@@ -43,6 +44,39 @@ def test_vectorised_matches_reference_loop_with_extensions(extension: dict) -> N
     batch = simulate_from(pos[None], th[None], params, CFG, noise, record_state=True)
     ref = run_reference(pos, th, params, CFG.dt_tu, CFG.steps, noise[0], sample_every=CFG.sample_every)
     assert np.abs(batch.positions[0] - ref.positions).max() < 1e-9
+
+
+@pytest.mark.parametrize("scene", [
+    AnchorScene(motion="circle", circle_radius_a=8.0, circle_period_tu=40.0),
+    AnchorScene(motion="path", path=((0.0, 0.0, 0.0), (10.0, 5.0, 0.0), (20.0, 5.0, 5.0))),
+    AnchorScene(seen_as="individual"),
+    AnchorScene(motion="circle", circle_radius_a=5.0, circle_period_tu=30.0, seen_as="both"),
+])
+def test_vectorised_matches_reference_loop_with_anchor_scenes(scene: AnchorScene) -> None:
+    cfg = SimConfig(duration_tu=20.0, window_tu=10.0, sample_every_tu=0.5, anchor=scene)
+    params = with_variant(interpretation("literal", flow_frame="self"), "anchor")
+    pos, th = cfg.init.sample(cfg.n_agents, np.random.default_rng(8))
+    noise = np.random.default_rng(9).standard_normal((1, cfg.steps, cfg.n_agents))
+    batch = simulate_from(pos[None], th[None], params, cfg, noise, record_state=True)
+    path = scene.positions(np.arange(cfg.steps) * cfg.dt_tu, cfg.anchor_xy_a)
+    ref = run_reference(pos, th, params, cfg.dt_tu, cfg.steps, noise[0], sample_every=cfg.sample_every,
+                        anchor_path=path, anchor_seen_as=scene.seen_as)
+    assert np.abs(batch.positions[0] - ref.positions).max() < 1e-9
+    assert np.abs(batch.O[0] - ref.O).max() < 1e-9
+
+
+def test_anchor_scene_positions_and_validation() -> None:
+    circle = AnchorScene(motion="circle", circle_radius_a=4.0, circle_period_tu=8.0)
+    pts = circle.positions(np.array([0.0, 2.0, 4.0]), (1.0, 1.0))
+    assert np.allclose(pts, [[5.0, 1.0], [1.0, 5.0], [-3.0, 1.0]])
+    path = AnchorScene(motion="path", path=((0.0, 0.0, 0.0), (10.0, 10.0, 0.0)))
+    assert path.positions(np.array([-1.0, 5.0, 20.0]), (0.0, 0.0)).tolist() == [[0, 0], [5, 0], [10, 0]]
+    with pytest.raises(ConfigError, match="anchor.path"):
+        AnchorScene(motion="path")
+    with pytest.raises(ConfigError, match="times must increase"):
+        AnchorScene(motion="path", path=((1.0, 0.0, 0.0), (1.0, 1.0, 1.0)))
+    with pytest.raises(ConfigError, match="anchor.seen_as"):
+        AnchorScene(seen_as="ghost")
 
 
 def test_a_run_does_not_depend_on_its_batch() -> None:
