@@ -219,7 +219,8 @@ def scale(args) -> int:
     t_setup = time.monotonic()
     with tempfile.TemporaryDirectory(prefix="visflock-scale-") as d:
         with Lab(d, hosts=hosts, per_host=per, netns=False if args.loopback else None,
-                 frame_period_s=args.frame_period, loop={"liveness": 4},
+                 frame_period_s=args.frame_period,
+                 loop={"liveness": args.liveness, "heartbeat_ivl_s": args.heartbeat_s},
                  model={"k_att": args.k_att, "k_par": args.k_par}) as lab:
             lab.wait_driving(timeout_s=300)
             setup_s = time.monotonic() - t_setup
@@ -252,7 +253,8 @@ def scale(args) -> int:
         "command": "flock loop scale " + " ".join(sys.argv[3:]),
         "robots": args.robots, "hosts": hosts, "per_host": per, "network": "network namespaces" if netns else "loopback",
         "security": "curve", "seconds": args.seconds, "setup_s": round(setup_s, 1),
-        "frame_period_s": args.frame_period, "loop_hz": round(frames / span_s, 1) if span_s == span_s else None,
+        "frame_period_s": args.frame_period, "heartbeat_s": args.heartbeat_s, "liveness": args.liveness,
+        "loop_hz": round(frames / span_s, 1) if span_s == span_s else None,
         "target_hz": round(1 / args.frame_period, 1),
         "acted_per_s": round(acted / span_s, 1) if span_s == span_s else None,
         "latency_ms": {"p50_median_window": float(np.median(p50s)) if p50s else None,

@@ -79,6 +79,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--k-par", type=float, default=0.16)
     p.add_argument("--loopback", action="store_true", help="no network namespaces")
     p.add_argument("--json", action="store_true")
+    p.add_argument("--heartbeat-s", type=float, default=0.05,
+                   help="heartbeat interval of every peer (default 0.05; raise it on a crowded machine)")
+    p.add_argument("--liveness", type=int, default=4, help="missed heartbeats before a peer is lost (default 4)")
     p.set_defaults(handler=_loop_scale)
 
     f = sub.add_parser("faults", help="fault scenarios on real processes: detect, stop, recover times")

@@ -99,6 +99,15 @@ def register(sub: argparse._SubParsersAction) -> None:
     st.add_argument("--json", action="store_true", help="print the claims as JSON")
     st.set_defaults(handler=_study, robots=10, preset=None)
 
+    se = ssub.add_parser("search", help="evolutionary search over readings of the model (see docs/reproduction.md)")
+    se.add_argument("--generations", type=int, default=20, help="generations to add (default 20)")
+    se.add_argument("--seeds", type=int, default=3, help="runs per target point (default 3)")
+    se.add_argument("--time", type=_finite, default=2000.0, help="duration of each run (default 2000)")
+    se.add_argument("--seed", type=int, default=0, help="the search's own generator seed")
+    se.add_argument("--workers", type=int, default=2, help="processes (default 2)")
+    se.add_argument("--out", type=Path, required=True, help="JSON-lines file (appended; a restart continues)")
+    se.set_defaults(handler=_search)
+
     b = ssub.add_parser("bench", help="simulator throughput (agent-steps/s) and the paper preset's projected time")
     b.add_argument("--quick", action="store_true", help="shorter runs (a smoke test, noisier figures)")
     b.add_argument("--json", action="store_true", help="print the figures as JSON")
@@ -317,4 +326,20 @@ def _study(args: argparse.Namespace) -> int:
         print(json.dumps(report))
     else:
         print(claims_markdown(report["claims"]))
+    return 0
+
+
+def _search(args: argparse.Namespace) -> int:
+    from sim.search import run_search
+
+    if args.generations < 1 or args.seeds < 1 or args.time <= 0:
+        raise InputError("--generations, --seeds and --time must be positive")
+
+    def progress(gen: int, best: dict) -> None:
+        print(f"generation {gen}: best score {best['score']:.3f} {best['params']}", file=sys.stderr, flush=True)
+
+    rows = run_search(args.out, args.generations, args.seed, args.time, args.seeds, args.workers,
+                      progress=progress)
+    best = max(rows, key=lambda r: r["score"])
+    print(json.dumps({"candidates": len(rows), "best": best}))
     return 0
