@@ -12,8 +12,11 @@ $(STAMP): pyproject.toml
 	$(BIN)/python -m pip install --quiet -e '.[test]'
 	touch $(STAMP)
 
+# The paper's system end to end on the emulated rig: 10 robots at the paper's milling point,
+# two minutes of scene time, lockstep (deterministic); a new run folder each time.
+RUN_OUT ?= runs/run-$(shell date +%Y%m%d-%H%M%S)
 run: $(STAMP)
-	$(BIN)/flock sim run --k-att 0.07 --k-par 0.16 --out runs/milling
+	$(BIN)/flock run --robots 10 --k-att 0.07 --k-par 0.16 --duration 120 --clock lockstep --seed 0 --out $(RUN_OUT)
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q

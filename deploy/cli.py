@@ -22,6 +22,7 @@ COMMAND_MODULES = (
     "administrator.commands",
     "pyrobot.commands",
     "deploy.commands",
+    "deploy.runcommands",
 )
 
 

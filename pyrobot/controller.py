@@ -93,7 +93,7 @@ class Controller:
         self.compiled = compiled
         self.speed_byte = speed_to_byte(settings.speed_m_s, max_speed_m_s)
         self.yaw_offset = yaw_offset_rad
-        self.calibrator = calibrator or YawCalibrator()
+        self.calibrator = calibrator or YawCalibrator(min_s=settings.calibration_min_s)
         self.rng = np.random.default_rng([settings.seed, robot])
         frame_tu = settings.frame_period_s / TIME_UNIT_S
         self._delay_steps = self.params.delay_steps(frame_tu) if self.params.delay_tu > 0 else 0

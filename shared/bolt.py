@@ -22,6 +22,7 @@ from dataclasses import dataclass
 
 from shared.config import setting, validate
 from shared.errors import ConfigError, InputError
+from shared.palette import PaletteConfig
 
 RADIUS_M = 0.035          # a: BOLT radius
 SPEED_M_S = 0.14          # U: the paper's cruise speed, 4 a/s
@@ -102,14 +103,21 @@ class IdentityPattern:
                 for y in range(MATRIX_SIZE)]
 
 
-# Distinct front/back colour pairs (the paper: 16 combinations from a small palette). Robot i
-# gets DEFAULT_PALETTE[i % len]; fleets override per robot in their configuration.
-_COLOURS: tuple[Rgb, ...] = ((255, 0, 0), (0, 255, 0), (0, 0, 255), (255, 255, 0))
-DEFAULT_PALETTE: tuple[IdentityPattern, ...] = tuple(
-    IdentityPattern(front=f, back=b) for f in _COLOURS for b in _COLOURS
-)
+def identity_pattern(robot: int, palette: PaletteConfig | None = None) -> IdentityPattern:
+    """The BOLT commands that show identity ``robot`` of ``palette`` (default: the default
+    :class:`~shared.palette.PaletteConfig`): its front and back LED colours and the back half
+    of the matrix at the palette's white level (0.5 -> 128, the paper's 50 %).
+
+    :mod:`shared.palette` is the one source of identity patterns: the workers set what this
+    returns, the emulated BOLT records it, the simulated camera renders what the BOLT shows,
+    and vision identifies robots with the same palette.
+    """
+    pattern = (palette or PaletteConfig()).pattern(robot)
+    return IdentityPattern(front=tuple(pattern.front_rgb), back=tuple(pattern.back_rgb),
+                           matrix_level=int(round(255 * pattern.matrix_level)))
 
 
 def default_identity(robot: int) -> IdentityPattern:
-    """The identity pattern robot ``robot`` uses unless its configuration says otherwise."""
-    return DEFAULT_PALETTE[robot % len(DEFAULT_PALETTE)]
+    """The identity pattern robot ``robot`` uses unless its configuration says otherwise:
+    its pattern in the default palette (:func:`identity_pattern`)."""
+    return identity_pattern(robot)

@@ -40,6 +40,10 @@ class LoopSettings:
     - ``speed_m_s``: the cruise speed U every robot is driven at.
     - ``seed``: seeds each worker's heading-noise generator (with its robot id), used only when
       ``model.k_noise > 0`` (the paper sets it to 0 on robots).
+    - ``calibration_min_s``: a worker measuring its robot's yaw offset holds it at BOLT
+      heading 0 at least this long (scene time) before it trusts the heading it sees; it must
+      exceed the rig's dead time from command to motion, or the robot is measured before it
+      has started to turn (``flock run`` sets it from the emulated delay).
     - ``model``: default :func:`robot_model`.
     """
 
@@ -54,6 +58,7 @@ class LoopSettings:
     telemetry_ivl_s: float = setting(1.0, lo=0.05, hi=600.0)
     speed_m_s: float = setting(SPEED_M_S, lo=0.0, hi=2.0)
     seed: int = setting(0, lo=0, hi=2**63 - 1)
+    calibration_min_s: float = setting(0.25, lo=0.0, hi=60.0)
     model: ModelParams = field(default_factory=robot_model)
 
     def __post_init__(self) -> None:

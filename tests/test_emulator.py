@@ -14,7 +14,7 @@ from spherov2.controls.v2 import Packet as SpheroPacket
 
 from loophelp import lock_dir, wait_for, world_process  # noqa: F401 (lock_dir: autouse fixture)
 from pyrobot.link import AdapterLock, LinkConfig, SpheroLink
-from shared.bolt import DEFAULT_PALETTE, IdentityPattern
+from shared.bolt import IdentityPattern, identity_pattern
 from shared.errors import DeadlineError
 from sim.world import packets as P
 from sim.world.bolt import PRIMARY, SECONDARY, EmulatedBolt
@@ -144,7 +144,7 @@ def link_to(info: dict, robot: int, **kw) -> SpheroLink:
 
 def test_world_decodes_what_every_link_sends() -> None:
     with world_process(3, "realtime") as (_, info, world):
-        links = [link_to(info, r, identity=DEFAULT_PALETTE[r + 5]) for r in range(3)]
+        links = [link_to(info, r, identity=identity_pattern(r + 5)) for r in range(3)]
         try:
             for link in links:  # one at a time, as on a Bluetooth adapter
                 link.connect(timeout_s=20)
@@ -153,7 +153,7 @@ def test_world_decodes_what_every_link_sends() -> None:
                 assert link.wait_delivered(t, 5)
             state = world.state()["robots"]
             for r, robot in enumerate(state):
-                pattern = DEFAULT_PALETTE[r + 5]
+                pattern = identity_pattern(r + 5)
                 assert robot["connected"] and robot["awake"]
                 assert robot["last_received"]["heading_deg"] == 90 * (r + 1)
                 assert robot["last_received"]["speed"] == 20 + r

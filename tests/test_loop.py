@@ -18,7 +18,8 @@ from administrator.loop import LoopHub, kill_if_local
 from administrator.truth import ClosedLoop
 from deploy.local import stop
 from loophelp import lock_dir, wait_for, world_process, worker_processes  # noqa: F401 (lock_dir: autouse fixture)
-from shared.bolt import DEFAULT_PALETTE, default_identity
+from shared.bolt import default_identity
+from shared.palette import PaletteConfig
 from shared.loop import LoopSettings
 from shared.model.params import interpretation, with_variant
 from shared.wire import STATE_DRIVING, PanoramaMsg
@@ -247,8 +248,9 @@ def test_lockstep_loop_moves_the_world_deterministically() -> None:
         if ack.queued_ns:
             assert robot["last_received"]["heading_deg"] == ack.heading_deg
             assert robot["last_received"]["speed"] == ack.speed == 18
-        assert tuple(robot["front"]) == DEFAULT_PALETTE[r].front
-        assert tuple(robot["back"]) == DEFAULT_PALETTE[r].back
+        pattern = PaletteConfig().pattern(r)  # the one palette: what vision identifies robots by
+        assert tuple(robot["front"]) == pattern.front_rgb
+        assert tuple(robot["back"]) == pattern.back_rgb
         assert robot["counts"]["interval_violations"] == 0  # paced in world time
     b = lockstep_run(n, frames, seed=5)
     np.testing.assert_array_equal(a["end"].positions, b["end"].positions)

@@ -31,6 +31,34 @@ SUPERSAMPLE = 4
 _POSE_KEYS = {"id", "x_px", "y_px", "heading_rad", "vx_px_s", "vy_px_s", "pitch_rad"}
 
 
+MATRIX_SIZE = 8
+
+
+@dataclass(frozen=True, eq=False)
+class Lights:
+    """What a robot's lights actually show, as its BOLT was told (the emulated BOLT records it).
+
+    ``front_rgb``, ``back_rgb``: LED commands (0..255 per channel); ``matrix``: ``(8, 8, 3)``
+    uint8 commands of the 8x8 matrix indexed ``[y, x]`` in the BOLT's matrix coordinates, row
+    ``y = 0`` at the front edge and ``y = 7`` at the back (so the identity pattern's rows 4..7
+    are the back half), column ``x`` across the heading. A robot whose worker never set its
+    LEDs is dark, and the camera sees it dark.
+    """
+
+    front_rgb: tuple[int, int, int]
+    back_rgb: tuple[int, int, int]
+    matrix: np.ndarray
+
+    def __post_init__(self) -> None:
+        m = np.asarray(self.matrix)
+        if m.shape != (MATRIX_SIZE, MATRIX_SIZE, 3):
+            raise InputError(f"lights.matrix: expected shape (8, 8, 3), got {m.shape}")
+        for name in ("front_rgb", "back_rgb"):
+            rgb = getattr(self, name)
+            if len(rgb) != 3 or any(not 0 <= int(c) <= 255 for c in rgb):
+                raise InputError(f"lights.{name} = {rgb!r}: expected three values 0..255")
+
+
 @dataclass(frozen=True)
 class RobotPose:
     """Where a robot is at mid-exposure: the image of its ground point, its heading in the
@@ -38,6 +66,8 @@ class RobotPose:
 
     ``vx_px_s, vy_px_s``: its velocity (blurs it over the shutter time); ``pitch_rad``: nose-up
     tilt of its internals when it accelerates or rolls, which shifts the lights backwards.
+    ``lights``: what its LEDs and matrix show; ``None`` draws its palette pattern (the
+    renderer's ``palette``, identity ``id``), as a robot configured correctly shows it.
     """
 
     id: int
@@ -47,10 +77,15 @@ class RobotPose:
     vx_px_s: float = 0.0
     vy_px_s: float = 0.0
     pitch_rad: float = 0.0
+    lights: Lights | None = None
 
     def to_json(self) -> dict:
-        return {"id": self.id, "x_px": self.x_px, "y_px": self.y_px, "heading_rad": self.heading_rad,
-                "vx_px_s": self.vx_px_s, "vy_px_s": self.vy_px_s, "pitch_rad": self.pitch_rad}
+        out = {"id": self.id, "x_px": self.x_px, "y_px": self.y_px, "heading_rad": self.heading_rad,
+               "vx_px_s": self.vx_px_s, "vy_px_s": self.vy_px_s, "pitch_rad": self.pitch_rad}
+        if self.lights is not None:
+            out["lights"] = {"front_rgb": list(self.lights.front_rgb), "back_rgb": list(self.lights.back_rgb),
+                             "matrix": np.asarray(self.lights.matrix).tolist()}
+        return out
 
 
 def poses_from_json(data: object) -> list[RobotPose]:
@@ -222,6 +257,22 @@ class Renderer:
         return look
 
     # ----------------------------------------------------------------- one robot
+    def _pattern(self, pose: RobotPose) -> tuple[tuple, tuple, np.ndarray]:
+        """``(front rgb, back rgb, matrix)`` of what the robot shows: LED commands 0..255 and
+        the matrix as ``(8, 8, 3)`` float32 fractions of full white, ``[y, x]`` with ``y = 0``
+        at the front edge. From ``pose.lights`` when given, else from the palette (the back
+        half, rows 4..7, at the palette's white level)."""
+        if pose.lights is not None:
+            lit = pose.lights
+            matrix = np.asarray(lit.matrix, np.float32) / np.float32(255.0)
+            return tuple(lit.front_rgb), tuple(lit.back_rgb), matrix
+        pat = self.palette.pattern(pose.id)
+        matrix = np.zeros((MATRIX_SIZE, MATRIX_SIZE, 3), np.float32)
+        # the level as the BOLT takes it (one byte per channel), so a robot drawn from the
+        # palette and one drawn from what its BOLT was told look the same
+        matrix[MATRIX_SIZE // 2:] = np.float32(round(255 * pat.matrix_level)) / np.float32(255.0)
+        return pat.front_rgb, pat.back_rgb, matrix
+
     def _geometry(self, pose: RobotPose) -> tuple[np.ndarray, float, np.ndarray, float]:
         """Where the camera sees a robot whose ground point images at ``(x_px, y_px)``:
         ``(shell centre (2,), shell radius, light-pattern centre (2,), light magnification)``.
@@ -250,7 +301,7 @@ class Renderer:
         the shell glow, the floor spill and the light its neighbours' shells pick up."""
         a = self.cfg.appearance
         look = self._look(pose.id)
-        pat = self.palette.pattern(pose.id)
+        front_rgb, back_rgb, matrix = self._pattern(pose)
         _, _, c, mag = self._geometry(pose)
         r = a.radius_px * mag
         u = np.array([math.cos(pose.heading_rad), math.sin(pose.heading_rad)])
@@ -258,20 +309,29 @@ class Renderer:
         emit = np.asarray(a.led_emitter_gain, np.float64)
         led_area = math.pi * (a.led_radius_r * r) ** 2
         out = []
-        for rgb, gain, off, sign in ((pat.front_rgb, look.front_gain, look.front_offset, 1.0),
-                                     (pat.back_rgb, look.back_gain, look.back_offset, -1.0)):
+        for rgb, gain, off, sign in ((front_rgb, look.front_gain, look.front_offset, 1.0),
+                                     (back_rgb, look.back_gain, look.back_offset, -1.0)):
             pos = c + (sign * a.led_offset_r * r + off[0]) * u + off[1] * v
             out.append((pos, a.led_dn * led_area * emit * gain * np.asarray(rgb) / 255.0))
-        side = a.matrix_side_r * r
-        matrix_power = a.matrix_dot_dn * pat.matrix_level * (side * side / 2) * a.matrix_fill ** 2
-        out.append((c - 0.25 * side * u, matrix_power * emit * look.matrix_gain))
+        # The matrix as one source at the brightness-weighted centre of its lit dots (the
+        # back half's centre, a quarter side behind the centre, for the identity pattern).
+        pitch = a.matrix_side_r * r / MATRIX_SIZE
+        weight = matrix.astype(np.float64).sum(axis=2)
+        total = float(weight.sum())
+        if total > 0:
+            ys, xs = np.mgrid[0:MATRIX_SIZE, 0:MATRIX_SIZE]
+            along = float(((MATRIX_SIZE / 2 - (ys + 0.5)) * weight).sum() / total) * pitch
+            across = float((((xs + 0.5) - MATRIX_SIZE / 2) * weight).sum() / total) * pitch
+            dot_area = (pitch * a.matrix_fill) ** 2
+            power = a.matrix_dot_dn * dot_area * matrix.astype(np.float64).sum(axis=(0, 1))
+            out.append((c + along * u + across * v, power * emit * look.matrix_gain))
         return out
 
     def _internal(self, pose: RobotPose, x0: int, y0: int, h: int, w: int) -> np.ndarray:
         """``(h, w, 3)`` sharp internal emission (LEDs and matrix), area-averaged per pixel."""
         a = self.cfg.appearance
         look = self._look(pose.id)
-        pat = self.palette.pattern(pose.id)
+        front_rgb, back_rgb, matrix = self._pattern(pose)
         _, _, c, mag = self._geometry(pose)
         r = a.radius_px * mag
         ss = SUPERSAMPLE
@@ -285,19 +345,23 @@ class Renderer:
         emit = np.asarray(a.led_emitter_gain, np.float32)
         img = np.zeros((h * ss, w * ss, 3), np.float32)
         rl2 = (a.led_radius_r * r) ** 2
-        for rgb, gain, off, sign in ((pat.front_rgb, look.front_gain, look.front_offset, 1.0),
-                                     (pat.back_rgb, look.back_gain, look.back_offset, -1.0)):
+        for rgb, gain, off, sign in ((front_rgb, look.front_gain, look.front_offset, 1.0),
+                                     (back_rgb, look.back_gain, look.back_offset, -1.0)):
             inside = (along - (sign * a.led_offset_r * r + off[0])) ** 2 + (across - off[1]) ** 2 < rl2
             colour = a.led_dn * emit * gain * np.asarray(rgb, np.float32) / 255.0
             img[inside] += colour
-        pitch = a.matrix_side_r * r / 8.0
-        ra = -along / pitch
-        rb = across / pitch + 4.0
-        row, col = np.floor(ra), np.floor(rb)
+        # Matrix dots: row y = 0 at the front edge (along = +side/2), y = 7 at the back;
+        # column x across the heading. Each dot lights ``matrix_fill`` of its pitch per axis.
+        pitch = a.matrix_side_r * r / MATRIX_SIZE
+        ry = MATRIX_SIZE / 2 - along / pitch
+        rx = across / pitch + MATRIX_SIZE / 2
+        row, col = np.floor(ry), np.floor(rx)
         half_fill = a.matrix_fill / 2.0
-        lit = ((row >= 0) & (row < 4) & (np.abs(ra - row - 0.5) < half_fill)
-               & (col >= 0) & (col < 8) & (np.abs(rb - col - 0.5) < half_fill))
-        img[lit] += a.matrix_dot_dn * pat.matrix_level * emit * look.matrix_gain
+        lit = ((row >= 0) & (row < MATRIX_SIZE) & (np.abs(ry - row - 0.5) < half_fill)
+               & (col >= 0) & (col < MATRIX_SIZE) & (np.abs(rx - col - 0.5) < half_fill))
+        if lit.any():
+            dots = matrix[row[lit].astype(np.intp), col[lit].astype(np.intp)]  # (K, 3) fractions of white
+            img[lit] += np.float32(a.matrix_dot_dn) * dots * emit * look.matrix_gain
         return img.reshape(h, ss, w, ss, 3).mean(axis=(1, 3))
 
     def _robot(self, pose: RobotPose, neighbour_sources: Sequence[tuple[np.ndarray, np.ndarray]],
@@ -392,6 +456,10 @@ class Renderer:
     def render_signal(self, poses: Iterable[RobotPose]) -> np.ndarray:
         """``(H, W)`` float32 noise-free mean signal in DN at the configured exposure, above
         the black level, before clipping: what the pixels would read on average."""
+        return self._signal(poses) * np.float32(self.exposure_scale)
+
+    def _signal(self, poses: Iterable[RobotPose]) -> np.ndarray:
+        """The mean signal at the reference exposure (see :meth:`render_signal`)."""
         poses = list(poses)
         for p in poses:
             if p.id >= self.palette.capacity:
@@ -418,29 +486,96 @@ class Renderer:
             ys = np.arange(ay0, ay1, dtype=np.float32)[:, None]
             resp = self._cfa_response(ax0, ay0, ay1 - ay0, ax1 - ax0)
             signal[ay0:ay1, ax0:ax1] += (resp * sub).sum(axis=2) * self.vignetting(xs, ys)
-        return signal * np.float32(self.exposure_scale)
+        return signal
 
-    def render_raw(self, poses: Iterable[RobotPose], rng: np.random.Generator) -> np.ndarray:
+    def render_raw(self, poses: Iterable[RobotPose], rng: np.random.Generator | None,
+                   normals: np.ndarray | None = None) -> np.ndarray:
         """``(H, W)`` uint16 raw Bayer RGGB mosaic, values in ``[0, 2**bit_depth - 1]``
-        (10-bit RG10 by default), noise drawn from ``rng``."""
+        (10-bit RG10 by default), noise drawn from ``rng``.
+
+        ``normals``: the frame's ``(H, W)`` float32 standard normals, drawn beforehand from
+        the same kind of generator (:class:`NoiseSource` draws the next frame's while this
+        one renders); given, ``rng`` is not used and may be ``None``."""
+        s = self.cfg.sensor
+        if normals is None:
+            if not isinstance(rng, np.random.Generator):
+                raise InputError("rng: expected a numpy.random.Generator")
+            normals = rng.standard_normal(self.shape, dtype=np.float32) if s.noise_scale > 0 else \
+                np.zeros((1, 1), np.float32)
+        elif s.noise_scale > 0 and (normals.shape != self.shape or normals.dtype != np.float32):
+            raise InputError(f"normals: expected {self.shape} float32, got {normals.shape} {normals.dtype}")
+        signal = self._signal(poses)
+        from shared.compile import compiled
+
+        k = compiled("sim.camera.kernels")
+        e_per_dn = s.e_per_dn_0db / _gain(self.cfg.exposure.gain_db) * (1023.0 / (2 ** s.bit_depth - 1))
+        out = np.empty(self.shape, np.uint16)
+        empty_i = np.zeros(0, np.int64)
+        hot_y, hot_x, hot_dn = self._hot if self._hot is not None else (empty_i, empty_i, np.zeros(0, np.float32))
+        prnu = self._prnu if self._prnu is not None else np.ones((1, 1), np.float32)
+        # Shot noise is Poisson in the electrons; for the counts that matter here (tens of
+        # electrons and up) its Gaussian approximation is exact to well under 1 %.
+        k.sensor_raw(signal, float(self.exposure_scale), prnu, self._prnu is not None, normals,
+                     float(s.noise_scale), float(e_per_dn), float(s.full_well_e), float(s.read_noise_e ** 2),
+                     float(s.black_level_dn), int(2 ** s.bit_depth - 1), hot_y.astype(np.int64),
+                     hot_x.astype(np.int64), hot_dn.astype(np.float32), out)
+        return out
+
+
+class NoiseSource:
+    """The sensor noise of successive frames, drawn ahead on a background thread.
+
+    Frame ``k`` gets the ``k``-th ``(H, W)`` float32 block of standard normals from ``rng``,
+    exactly what :meth:`Renderer.render_raw` would draw itself, so frames are the same for a
+    seed; drawing them while the previous frame renders (numpy releases the GIL while it
+    fills the block) takes that cost out of the frame's time on a machine with a core to
+    spare. ``ahead``: blocks kept ready. A context manager; every wait has a deadline.
+    """
+
+    def __init__(self, rng: np.random.Generator, shape: tuple[int, int], ahead: int = 2) -> None:
+        import queue
+        import threading
+
         if not isinstance(rng, np.random.Generator):
             raise InputError("rng: expected a numpy.random.Generator")
-        s = self.cfg.sensor
-        signal = self.render_signal(poses)
-        if self._prnu is not None:
-            signal *= self._prnu
-        e_per_dn = s.e_per_dn_0db / _gain(self.cfg.exposure.gain_db) * (1023.0 / (2 ** s.bit_depth - 1))
-        electrons = np.clip(signal * np.float32(e_per_dn), 0.0, s.full_well_e)
-        if s.noise_scale > 0:
-            # Shot noise is Poisson in the electrons; for the counts that matter here (tens of
-            # electrons and up) its Gaussian approximation is exact to well under 1 %.
-            sigma = np.sqrt(electrons + np.float32(s.read_noise_e ** 2)) * np.float32(s.noise_scale)
-            electrons += sigma * rng.standard_normal(self.shape, dtype=np.float32)
-        dn = electrons / np.float32(e_per_dn) + np.float32(s.black_level_dn)
-        if self._hot is not None:
-            dn[self._hot[0], self._hot[1]] += self._hot[2]
-        top = 2 ** s.bit_depth - 1
-        return np.clip(np.rint(dn), 0, top).astype(np.uint16)
+        self.rng, self.shape = rng, tuple(shape)
+        self._q: queue.Queue = queue.Queue(maxsize=max(1, ahead))
+        self._closed = threading.Event()
+        self._thread = threading.Thread(target=self._fill, name="camera-noise", daemon=True)
+        self._thread.start()
+
+    def _fill(self) -> None:
+        import queue
+
+        while not self._closed.is_set():
+            block = self.rng.standard_normal(self.shape, dtype=np.float32)
+            while not self._closed.is_set():
+                try:
+                    self._q.put(block, timeout=0.1)
+                    break
+                except queue.Full:
+                    continue
+
+    def next(self, timeout_s: float = 10.0) -> np.ndarray:
+        """The next frame's normals (DeadlineError if none within ``timeout_s``)."""
+        import queue
+
+        from shared.errors import DeadlineError
+
+        try:
+            return self._q.get(timeout=timeout_s)
+        except queue.Empty:
+            raise DeadlineError(f"camera noise: no block within {timeout_s:g} s") from None
+
+    def close(self) -> None:
+        self._closed.set()
+        self._thread.join(2.0)
+
+    def __enter__(self) -> "NoiseSource":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
 
 
 def demosaic_bgr8(raw: np.ndarray, bit_depth: int = 10) -> np.ndarray:

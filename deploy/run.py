@@ -1,0 +1,360 @@
+"""``flock run``: the whole emulated rig on this host, one process per part, and a run folder.
+
+Processes (all started by this supervisor, each in its own session so that a Ctrl-C in the
+terminal reaches only the supervisor, which then stops everything in order; each also gets
+SIGTERM from the kernel if the supervisor itself dies, so nothing outlives it):
+
+1. the world (``flock world``): N emulated BOLTs behind spherov2's TCP protocol;
+2. the administrator (``flock run-admin``, :mod:`deploy.runadmin`): simulated camera, vision,
+   tracking, panoramas, publishing, the run log;
+3. N workers (``flock worker``): the model, spherov2's BOLT client, the stop rules.
+
+Shutdown (the end of the run, Ctrl-C, SIGTERM, or a failure), every step with a deadline:
+the administrator sends every robot STOP and waits for the acknowledgements, lets the stops
+take effect, logs the final state and exits; then the workers get SIGTERM (each stops its
+robot again, says goodbye, closes its link); then the world is asked for its final state and
+shut down; whatever is still alive after its deadline is killed. Stopping the robots always
+comes before stopping any process.
+
+Afterwards the run folder is completed from the log (:mod:`deploy.runreport`): metric time
+series, ``summary.json``, plots.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import json
+import os
+import queue
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Callable
+
+from deploy.local import ROOT, Child, flock_argv
+from deploy.runconfig import RunConfig
+from shared.config import dump_toml, to_mapping
+from shared.errors import DeadlineError, HardwareError, InputError
+
+PR_SET_PDEATHSIG = 1
+
+
+def _die_with_parent() -> None:
+    """In the child, before exec: SIGTERM when the supervisor dies (Linux), so a killed
+    supervisor leaves no robot driving and no process behind."""
+    try:
+        libc = ctypes.CDLL("libc.so.6", use_errno=True)
+        libc.prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
+    except OSError:  # not Linux: the supervisor's own shutdown is the only guarantee
+        pass
+
+
+class Proc:
+    """A child process of the run: its stdout read line by line on a thread (JSON lines
+    become dicts on :attr:`lines`), its stderr to ``log_path``."""
+
+    def __init__(self, role: str, argv: list[str], log_path: Path, robot: int | None = None,
+                 read_stdout: bool = False) -> None:
+        self.role, self.argv, self.robot = role, argv, robot
+        env = dict(os.environ)
+        env["PYTHONPATH"] = os.pathsep.join([str(ROOT), env.get("PYTHONPATH", "")]).rstrip(os.pathsep)
+        self._err = open(log_path, "wb")
+        try:
+            popen = subprocess.Popen(argv, cwd=ROOT, env=env, stdin=subprocess.DEVNULL,
+                                     stdout=subprocess.PIPE if read_stdout else subprocess.DEVNULL,
+                                     stderr=self._err, start_new_session=True, preexec_fn=_die_with_parent)
+        except BaseException:
+            self._err.close()
+            raise
+        self.child = Child(popen, None)
+        self.lines: queue.Queue = queue.Queue()
+        self._reader = None
+        if read_stdout:
+            self._reader = threading.Thread(target=self._read, name=f"{role}-stdout", daemon=True)
+            self._reader.start()
+
+    @property
+    def pid(self) -> int:
+        return self.child.pid
+
+    def alive(self) -> bool:
+        return self.child.alive()
+
+    def _read(self) -> None:
+        for line in self.child.popen.stdout:
+            try:
+                item = json.loads(line)
+            except (json.JSONDecodeError, UnicodeDecodeError):
+                continue
+            if isinstance(item, dict):
+                self.lines.put(item)
+        self.lines.put({"event": "eof"})
+
+    def wait_event(self, kind: str, timeout_s: float, cancelled: Callable[[], bool] = lambda: False) -> dict:
+        """The next line whose ``event`` is ``kind``; DeadlineError after ``timeout_s``,
+        HardwareError if the process ends or reports an error first."""
+        deadline = time.monotonic() + timeout_s
+        while True:
+            remaining = deadline - time.monotonic()
+            if remaining <= 0 or cancelled():
+                raise DeadlineError(f"{self.role}: no {kind!r} within {timeout_s:g} s")
+            try:
+                item = self.lines.get(timeout=min(0.1, remaining))
+            except queue.Empty:
+                continue
+            if item.get("event") == kind:
+                return item
+            if item.get("event") in ("eof", "error"):
+                raise HardwareError(f"{self.role} ended before {kind!r}: {item.get('error', 'exited')} "
+                                    f"(see {self._err.name})")
+
+    def terminate(self, timeout_s: float, grace_s: float = 0.0) -> int:
+        """Wait ``grace_s`` for the process to end by itself (it was asked to), then SIGTERM,
+        wait ``timeout_s``, then SIGKILL: the exit status."""
+        popen = self.child.popen
+        if grace_s > 0:
+            try:
+                popen.wait(grace_s)
+            except subprocess.TimeoutExpired:
+                pass
+        if popen.poll() is None:
+            try:
+                popen.send_signal(signal.SIGTERM)
+            except ProcessLookupError:
+                pass
+        try:
+            code = popen.wait(timeout_s)
+        except subprocess.TimeoutExpired:
+            popen.kill()
+            code = popen.wait(5.0)
+        if self._reader is not None:
+            self._reader.join(2.0)  # the pipe is at its end once the process is gone
+        if popen.stdout is not None and (self._reader is None or not self._reader.is_alive()):
+            popen.stdout.close()
+        self._err.close()
+        return code
+
+    def describe(self) -> dict:
+        return {"role": self.role, "pid": self.pid, "host": socket.gethostname(), "robot": self.robot,
+                "argv": self.argv}
+
+
+class Supervisor:
+    """Starts, watches and stops one run's processes (see the module docstring).
+
+    ``out``: the run folder (must not hold a previous run); ``say``: where progress text
+    goes (one line per call)."""
+
+    def __init__(self, cfg: RunConfig, out: Path, say: Callable[[str], None] = print) -> None:
+        self.cfg, self.out, self.say = cfg, Path(out), say
+        self._stop = threading.Event()
+        self.stop_reason = ""
+        self.procs: list[Proc] = []
+        self.world: Proc | None = None
+        self.admin: Proc | None = None
+        self.workers: dict[int, Proc] = {}
+        self.world_final: dict | None = None
+        self.exit_codes: dict[str, int] = {}
+        self.events: list[dict] = []
+
+    def request_stop(self, reason: str) -> None:
+        if not self.stop_reason:
+            self.stop_reason = reason
+        self._stop.set()
+
+    # -- start --------------------------------------------------------------------------------
+
+    def _prepare(self) -> Path:
+        if self.out.exists() and any(self.out.iterdir()):
+            raise InputError(f"--out {self.out}: not empty (a run folder holds one run)")
+        (self.out / "logs").mkdir(parents=True, exist_ok=True)
+        (self.out / "workers").mkdir(exist_ok=True)
+        path = self.out / "config.toml"
+        path.write_text(self.cfg.to_toml(), encoding="utf-8")
+        return path
+
+    def _start(self, config: Path) -> None:
+        cfg = self.cfg
+        self.world = self._spawn("world", flock_argv("world", "--config", str(config)), read_stdout=True)
+        info = self.world.wait_event("ready", 60, self._stop.is_set)
+        self.world_info = info
+        self.admin = self._spawn("administrator", flock_argv("run-admin", str(self.out), "--world-control",
+                                                             info["control"]), read_stdout=True)
+        endpoints = self.admin.wait_event("ready", 120, self._stop.is_set)
+        self.say(f"world pid {self.world.pid}, administrator pid {self.admin.pid}; starting {cfg.run.robots} workers")
+        link = f"tcp://{info['tcp_host']}:{info['tcp_port']}"
+        for r in range(cfg.run.robots):
+            if self._stop.is_set():
+                return
+            wcfg = self._worker_config(r)
+            path = self.out / "workers" / f"robot-{r:02d}.toml"
+            path.write_text(dump_toml({"worker": to_mapping(wcfg)}), encoding="utf-8")
+            argv = flock_argv("worker", "--config", str(path), "--robot", str(r), "--control", endpoints["control"],
+                              "--data", endpoints["data"], "--link", link, "--name", info["names"][r],
+                              "--bt-adapter", f"world-{info['tcp_port']}")
+            self.workers[r] = self._spawn(f"worker-{r:02d}", argv, robot=r, role="worker")
+        self._write_processes()
+
+    def _worker_config(self, robot: int):
+        """The template ``[worker]`` with this robot's identity pattern from the run's palette
+        (the palette vision identifies it by)."""
+        import dataclasses
+
+        from shared.bolt import identity_pattern
+
+        w = self.cfg.worker
+        ident = identity_pattern(robot, self.cfg.admin.palette)
+        region_ok = dataclasses.replace(w.link.identity, front=ident.front, back=ident.back,
+                                        matrix_level=ident.matrix_level)
+        return dataclasses.replace(w, robot=robot, link=dataclasses.replace(w.link, identity=region_ok))
+
+    def _spawn(self, name: str, argv: list[str], robot: int | None = None, role: str | None = None,
+               read_stdout: bool = False) -> Proc:
+        proc = Proc(role or name, argv, self.out / "logs" / f"{name}.log", robot, read_stdout)
+        self.procs.append(proc)
+        return proc
+
+    def _write_processes(self) -> None:
+        rows = [{"role": "supervisor", "pid": os.getpid(), "host": socket.gethostname(), "robot": None,
+                 "argv": sys.argv}] + [p.describe() for p in self.procs]
+        tmp = self.out / "processes.json.tmp"
+        tmp.write_text(json.dumps(rows, indent=2) + "\n", encoding="utf-8")
+        tmp.replace(self.out / "processes.json")
+
+    # -- watch --------------------------------------------------------------------------------
+
+    def _watch(self) -> None:
+        while not self._stop.is_set():
+            try:
+                item = self.admin.lines.get(timeout=0.2)
+            except queue.Empty:
+                item = None
+            if item is None:
+                if not self.admin.alive():
+                    self.request_stop("administrator exited")
+                continue
+            kind = item.get("event")
+            if kind == "progress":
+                self.say(f"frame {item['frame'] + 1:>6}  t {item['scene_s']:6.1f}/{item['duration_s']:g} s  "
+                         f"P {item['P']:.2f}  M {item['M']:.2f}  O {item['O']:.2f}  {item['fps']:5.1f} fps  "
+                         f"drops: stale {item['stale_dropped']} invalid {item['invalid_dropped']} "
+                         f"vision {item['vision_dropped']}" + (f" skipped {item['skipped']}" if item['skipped'] else "")
+                         + (f"  inactive {item['inactive']}" if item["inactive"] else ""))
+            elif kind in ("lost", "returned", "bye"):
+                self.events.append(item)
+                self.say(f"worker of robot {item['robot']}: {kind}")
+            elif kind == "error":
+                self.say(f"administrator error: {item.get('error')}")
+                self.request_stop("administrator error")
+            elif kind in ("end", "eof"):
+                self.request_stop(self.stop_reason or "done")
+
+    # -- stop ---------------------------------------------------------------------------------
+
+    def _shutdown(self) -> None:
+        """Robots first, then processes; every step bounded."""
+        r = self.cfg.run
+        if self.admin is not None:
+            if self.admin.alive():
+                os.kill(self.admin.pid, signal.SIGTERM)  # it stops every robot, then exits
+            # it was just asked: give it its own shutdown's time before a second signal
+            self.exit_codes["administrator"] = self.admin.terminate(2.0, grace_s=r.stop_timeout_s + 20.0)
+        for robot, w in self.workers.items():
+            if w.alive():
+                try:
+                    os.kill(w.pid, signal.SIGTERM)  # each stops its robot and says goodbye
+                except ProcessLookupError:
+                    pass
+        for robot, w in self.workers.items():
+            self.exit_codes[f"worker-{robot:02d}"] = w.terminate(2.0, grace_s=r.stop_timeout_s)
+        if self.world is not None:
+            asked = False
+            if self.world.alive():
+                self.world_final = self._world_final()
+                asked = "error" not in (self.world_final or {"error": ""})
+            self.exit_codes["world"] = self.world.terminate(r.stop_timeout_s, grace_s=5.0 if asked else 0.0)
+        for p in self.procs:  # belt and braces: nothing outlives the run
+            if p.alive():
+                p.terminate(1.0)
+
+    def _world_final(self) -> dict | None:
+        """The world's state after every worker left (their links dropped: every BOLT
+        stopped), then ask it to shut down."""
+        from sim.world.client import WorldClient
+
+        try:
+            with WorldClient(self.world_info["control"], timeout_s=5) as wc:
+                state = wc.state()
+                wc.shutdown(timeout_s=5)
+                return state
+        except Exception as exc:  # a world that does not answer is killed by terminate()
+            return {"error": str(exc)}
+
+    # -- all ----------------------------------------------------------------------------------
+
+    def run(self) -> dict:
+        """Run, stop, complete the folder; returns the summary."""
+        from deploy.runreport import write_outputs
+
+        config = self._prepare()
+        t0 = time.monotonic()
+        try:
+            try:
+                self._start(config)
+                if not self._stop.is_set():
+                    self._watch()
+            except (DeadlineError, HardwareError) as exc:
+                if not self._stop.is_set():
+                    self.request_stop(f"error: {exc}")
+                    self.say(f"flock run: {exc}")
+        finally:
+            if self.procs and not (self.out / "processes.json").exists():
+                self._write_processes()
+            self._shutdown()
+        wall = time.monotonic() - t0
+        extra = {"stop_reason": self.stop_reason, "wall_s": wall, "exit_codes": self.exit_codes,
+                 "world_after_workers": _robots_brief(self.world_final)}
+        return write_outputs(self.out, self.cfg, extra)
+
+
+def _robots_brief(state: dict | None) -> list | dict | None:
+    if not state or "robots" not in state:
+        return state
+    return [{"connected": x["connected"], "speed": x["drive"]["speed"],
+             "last_received_speed": None if x["last_received"] is None else x["last_received"]["speed"]}
+            for x in state["robots"]]
+
+
+def run_command(cfg: RunConfig, out: Path) -> int:
+    """``flock run``: SIGINT/SIGTERM stop the run cleanly; the summary's main figures are
+    printed at the end. Exit status 0 when the run completed and every robot was confirmed
+    stopped, 130 when a SIGINT/SIGTERM ended it early with every robot stopped, 1 otherwise
+    (a part failed, or a robot was not confirmed stopped); 2 for configuration errors."""
+    def say(text: str) -> None:
+        print(text, flush=True)
+
+    sup = Supervisor(cfg, out, say)
+    previous = {}
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        previous[sig] = signal.signal(sig, lambda s, _f: sup.request_stop(signal.Signals(s).name))
+    try:
+        summary = sup.run()
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+    lat = summary.get("latency_ms", {})
+    delay = summary.get("effective_delay", {})
+    print(f"{summary.get('phase')}: P {summary.get('P', float('nan')):.3f}  M {summary.get('M', float('nan')):.3f}  "
+          f"O {summary.get('O', float('nan')):.3f}  collisions {summary.get('collisions', float('nan')):.3f}  "
+          f"frames {summary.get('frames')}  latency p50 {lat.get('p50', float('nan')):.2f} ms "
+          f"p99 {lat.get('p99', float('nan')):.2f} ms  effective delay {delay.get('measured_s', float('nan')):.3f} s")
+    print(f"run folder: {out}  (stopped: {summary.get('stop_reason')})")
+    if not summary.get("all_stopped"):
+        return 1
+    if summary.get("complete"):
+        return 0
+    return 130 if sup.stop_reason in ("SIGINT", "SIGTERM") else 1

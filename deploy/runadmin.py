@@ -1,0 +1,530 @@
+"""The administrator process of ``flock run``: the emulated rig's camera, vision and panoramas.
+
+Per frame: the world's snapshot is rendered by the simulated camera (:mod:`sim.camera.feed`,
+standing in for the overhead camera: it draws what every emulated BOLT actually shows), the
+frame goes through the administrator's vision (:class:`administrator.pipeline.Administrator`:
+detection, demosaic, identification, tracking, calibration, panoramas), each robot's panorama
+is published (:class:`administrator.loop.LoopHub`), and everything is appended to the run log
+(:mod:`deploy.runlog`): true poses, seen poses, panoramas, the workers' answers with their
+timestamps, events. Every ``record_every``-th raw frame is kept for ``flock replay`` and every
+``video_every``-th becomes a video frame; both are written by background threads, so the PNG
+encoder and the video codec do not hold up the loop.
+
+Clocks (``[run] clock``):
+
+- ``lockstep``: publish, wait until every robot that got a panorama answered (each worker
+  answers once its command reached its emulated BOLT), then tell the world to advance one
+  frame. A worker that falls silent is noticed after ``loop.liveness`` heartbeats, dropped
+  from the wait (killed when ``kill_lost_workers``: a hung worker cannot stop its robot) and
+  the other robots carry on.
+- ``realtime``: the newest published snapshot is rendered and processed; the world does not
+  wait. Frames the pipeline was too slow for are skipped (counted).
+
+The time a frame counts as *captured* is when the simulated camera delivered it (rendering
+done): rendering stands in for the camera's exposure and transfer, which on the paper's rig
+cost the administrator no CPU. The snapshot's own time is logged too.
+
+Progress goes to stdout as JSON lines (``{"event": "progress", ...}``); the first line is
+``{"event": "ready", "control": ..., "data": ...}`` with the endpoints the workers connect to.
+SIGINT/SIGTERM end the run at the next frame boundary: every robot is sent STOP (and must
+acknowledge it) before anything closes; in lockstep the world is then advanced until the stops
+have taken effect, and the final state of every BOLT is logged.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import queue
+import signal
+import sys
+import threading
+import time
+from collections import Counter
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from deploy.runconfig import RunConfig, read_run_config
+from deploy.runlog import RunLog
+
+NS = 1_000_000_000
+LOG_NAME = "log.bin"
+FRAMES_DIR = "camera"
+VIDEO_NAME = "video.avi"
+
+
+def f8(a: np.ndarray) -> bytes:
+    """Little-endian float64 bytes of an array (how arrays travel in the run log)."""
+    return np.ascontiguousarray(a, dtype="<f8").tobytes()
+
+
+class Background:
+    """One worker thread taking jobs from a bounded queue (the PNG recorder, the video).
+
+    ``offer`` waits at most ``wait_s`` for room; a job that does not fit is counted in
+    ``skipped``, never silently lost. ``close`` finishes the queue within a deadline."""
+
+    def __init__(self, name: str, job: Callable[[Any], None], size: int = 4) -> None:
+        self._q: queue.Queue = queue.Queue(maxsize=size)
+        self._job = job
+        self.done = 0
+        self.skipped = 0
+        self.error: BaseException | None = None
+        self._thread = threading.Thread(target=self._run, name=name, daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        while True:
+            item = self._q.get()
+            if item is None:
+                return
+            if self.error is not None:
+                continue
+            try:
+                self._job(item)
+                self.done += 1
+            except BaseException as exc:  # reported by the loop; the run goes on without it
+                self.error = exc
+
+    def offer(self, item: Any, wait_s: float) -> bool:
+        try:
+            self._q.put(item, timeout=wait_s)
+            return True
+        except queue.Full:
+            self.skipped += 1
+            return False
+
+    def close(self, timeout_s: float) -> bool:
+        """Finish the queued jobs (``timeout_s`` at most); whether the thread ended."""
+        deadline = time.monotonic() + timeout_s
+        while True:
+            try:
+                self._q.put(None, timeout=0.05)
+                break
+            except queue.Full:
+                if time.monotonic() >= deadline:
+                    break
+        self._thread.join(max(0.0, deadline - time.monotonic()))
+        return not self._thread.is_alive()
+
+
+class LiveAdmin:
+    """One run's administrator (see the module docstring).
+
+    ``cfg``: the resolved run configuration; ``folder``: the run folder; ``world_control``:
+    the world's control endpoint; ``emit``: where progress lines go (one dict each)."""
+
+    def __init__(self, cfg: RunConfig, folder: Path, world_control: str,
+                 emit: Callable[[dict], None] | None = None) -> None:
+        self.cfg = cfg
+        self.folder = Path(folder)
+        self.world_control = world_control
+        self.emit = emit or (lambda d: print(json.dumps(d), flush=True))
+        self._stop = threading.Event()
+        self.stop_reason = ""
+        self.n = cfg.run.robots
+        self.robots = list(range(self.n))
+        self.inactive: set[int] = set()
+        self.counts: Counter = Counter()
+        self._acks: list = []
+
+    def request_stop(self, reason: str = "signal") -> None:
+        """Safe from a signal handler: the loop stops at its next frame boundary."""
+        if not self.stop_reason:
+            self.stop_reason = reason
+        self._stop.set()
+
+    # -- set-up -----------------------------------------------------------------------------
+
+    def _vision(self):
+        from administrator.pipeline import Administrator
+
+        return Administrator(self.cfg.admin)
+
+    def _warm_up(self, snap) -> None:
+        """Compile vision's kernels on frames like the run's (the palette drawn where the
+        robots stand), so the first real frame does not stall the control plane for the
+        compiler; the tracker used here is then discarded."""
+        from administrator.frames import Frame
+        from sim.camera.feed import snapshot_poses
+
+        poses = [p.__class__(p.id, p.x_px, p.y_px, p.heading_rad) for p in
+                 snapshot_poses(snap, self.robots, self.cfg.placement)]
+        rng = np.random.default_rng([self.cfg.run.seed, 0x3A4])
+        warm = self._vision()
+        for k in range(2):
+            raw = self.renderer.render_raw(poses, rng)
+            warm.process(Frame(raw, k * self.cfg.run.frame_period_s, k, "BayerRG10"))
+
+    # -- the run ----------------------------------------------------------------------------
+
+    def run(self) -> int:
+        import contextlib
+
+        import zmq
+
+        from administrator.loop import LoopHub
+        from sim.camera.feed import WorldCamera
+        from sim.camera.render import Renderer
+        from sim.world.client import PoseSubscriber, WorldClient
+
+        cfg, r = self.cfg, self.cfg.run
+        with contextlib.ExitStack() as es:
+            ctx = zmq.Context()
+            es.callback(ctx.term)
+            world = es.enter_context(WorldClient(self.world_control, ctx=ctx, timeout_s=30))
+            info = world.info()
+            if info["robots"] != self.n or info["clock"] != r.clock:
+                raise RuntimeError(f"world has {info['robots']} robots on the {info['clock']} clock; "
+                                   f"the run wants {self.n} on {r.clock}")
+            poses = es.enter_context(PoseSubscriber(info["poses"], ctx=ctx)) if r.clock == "realtime" else None
+            hub = es.enter_context(LoopHub(cfg.loop, robots=self.robots, ctx=ctx))
+            hub.control.on_ack = self._acks.append
+            self.hub, self.world, self.poses = hub, world, poses
+            self.renderer = Renderer(cfg.render, cfg.admin.palette)
+            snap = world.snapshot()
+            self._warm_up(snap)
+            self.vision = self._vision()
+            self.camera = es.enter_context(WorldCamera(self.renderer, cfg.placement, self.robots,
+                                                       np.random.default_rng([r.seed, 0xCA])))
+            self.log = es.enter_context(RunLog(self.folder / LOG_NAME))
+            self._start_outputs(es)
+            self.emit({"event": "ready", "pid": os.getpid(), **hub.endpoints})
+            self.log.write({"k": "start", "wall_ns": time.monotonic_ns(), "epoch": hub.epoch, "robots": self.n,
+                            "clock": r.clock, "frame_period_s": r.frame_period_s, "world": info,
+                            "yaw_offset_rad": world.state()["yaw_offset_rad"],
+                            "actuation_latency_s": cfg.world.dynamics.actuation_latency_s,
+                            "command_interval_s": cfg.worker.link.command_interval_s,
+                            "placement": {"metres_per_px": cfg.placement.metres_per_px,
+                                          "origin_px": list(cfg.placement.origin_px), "y_up": cfg.placement.y_up}})
+            try:
+                self._wait_ready()
+                self.log.write({"k": "ready", "wall_ns": time.monotonic_ns(), "robots": sorted(hub.control.ready())})
+                self.emit({"event": "started", "robots": self.n})
+                if r.clock == "lockstep":
+                    self._lockstep(snap)
+                else:
+                    self._realtime()
+                if not self.stop_reason:
+                    self.stop_reason = "done"
+            except Exception as exc:
+                self.stop_reason = f"error: {type(exc).__name__}: {exc}"
+                raise
+            finally:
+                self._finish()
+        return 0
+
+    def _start_outputs(self, es) -> None:
+        from administrator.sources import FrameRecorder
+        from deploy.runvideo import VideoWriter, gamma_lut
+
+        r = self.cfg.run
+        self.recorder = None
+        self.video = None
+        if r.record_every:
+            rec = es.enter_context(FrameRecorder(self.folder / FRAMES_DIR))
+            self.recorder = Background("recorder", rec.write)
+        if r.video_every:
+            writer = es.enter_context(VideoWriter(self.folder / VIDEO_NAME,
+                                                  fps=1.0 / (r.frame_period_s * r.video_every)))
+            self._lut = gamma_lut(self.cfg.render.sensor.bit_depth)
+            self.video = Background("video", lambda item: writer.write(self._video_frame(*item)))
+
+    def _wait_ready(self) -> None:
+        """Every worker configured and holding a live enable lease (else its first frame would
+        be refused and the run would depend on timing); stop requests end the wait."""
+        deadline = time.monotonic() + self.cfg.run.ready_timeout_s
+        while not set(self.robots) <= self.hub.control.ready(enabled=True):
+            if self._stop.is_set():
+                return
+            if time.monotonic() >= deadline:
+                from shared.errors import DeadlineError
+
+                missing = sorted(set(self.robots) - self.hub.control.ready(enabled=True))
+                raise DeadlineError(f"workers not ready within {self.cfg.run.ready_timeout_s:g} s: robots {missing}")
+            self.hub.service(0.05)
+            self._events()
+
+    # -- one frame --------------------------------------------------------------------------
+
+    def _process(self, snap, frame_index: int) -> dict:
+        """Render, see, publish one snapshot; returns the frame's log record (acks added by
+        the caller)."""
+        from administrator.frames import Frame
+        from administrator.loop import Frame as PanoramaFrame
+
+        # Heartbeats and leases are served just before the render (the longest stage, tens of
+        # ms) and after publishing, never between capture and publish: that is the latency.
+        self.hub.service(0.0)
+        t_render = time.monotonic_ns()
+        raw = self.camera.render(snap)
+        t_capture = time.monotonic_ns()
+        t_vis0 = t_capture
+        res = self.vision.process(Frame(raw, snap.scene_ns / NS, frame_index, "BayerRG10"))
+        t_vision = time.monotonic_ns()
+        ids = self.robots
+        robots, headings, pans = [], [], []
+        for i in ids:
+            if i in res.panoramas and i not in self.inactive:
+                robots.append(i)
+                headings.append(float(res.heading_m[i]))
+                pans.append(res.panoramas[i])
+        seq = self.hub.publish_frame(PanoramaFrame(t_capture, snap.scene_ns, robots, headings, pans))
+        t_pub = time.monotonic_ns()
+        if res.dropped is not None:
+            self.counts["vision_dropped"] += 1
+        state = res.state
+        n = self.n
+        seen_px = state.xy_px if state is not None else np.full((n, 2), np.nan)
+        seen_h_px = state.heading_rad if state is not None else np.full(n, np.nan)
+        status = state.status if state is not None else np.zeros(n, np.int64)
+        conf = state.confidence if state is not None else np.zeros(n)
+        record = {
+            "k": "frame", "seq": seq, "frame": frame_index, "world_frame": snap.frame, "scene_ns": snap.scene_ns,
+            "t": {"snap": snap.wall_ns, "render": t_render, "capture": t_capture, "vision0": t_vis0,
+                  "vision": t_vision, "publish": t_pub},
+            "vision_s": {k: float(v) for k, v in res.timings_s.items()}, "dropped": res.dropped,
+            "true_xy": f8(snap.positions), "true_h": f8(snap.headings), "speed": f8(snap.speeds),
+            "contacts": snap.contacts, "wall_contacts": snap.wall_contacts,
+            "seen_xy": f8(res.xy_m), "seen_h": f8(res.heading_m), "seen_px": f8(seen_px), "seen_h_px": f8(seen_h_px),
+            "status": np.asarray(status, np.uint8).tobytes(), "confidence": f8(conf),
+            "published": robots,
+            "pano": [f8(p.edges) for p in pans],
+            "anchor": [None if p.anchor is None else [float(p.anchor[0]), float(p.anchor[1])] for p in pans],
+        }
+        r = self.cfg.run
+        if self.recorder is not None and frame_index % r.record_every == 0:
+            # lockstep waits (bounded) for the recorder so the recording is complete; realtime
+            # never waits: a frame the recorder cannot take is counted as skipped
+            self.recorder.offer(Frame(raw, snap.scene_ns / NS, frame_index, "BayerRG10"),
+                                2.0 if r.clock == "lockstep" else 0.0)
+        if self.video is not None and frame_index % r.video_every == 0:
+            robot = r.video_robot
+            strip = None
+            if 0 <= robot and robot in robots:
+                p = pans[robots.index(robot)]
+                strip = {"robot": robot, "edges": p.edges.copy(), "anchor": None if p.anchor is None else p.anchor.copy()}
+            self.video.offer((raw, res.robots(), snap.positions.copy(), snap.scene_ns, strip),
+                             1.0 if r.clock == "lockstep" else 0.0)
+        return record
+
+    def _video_frame(self, raw, seen, true_m, scene_ns, strip) -> np.ndarray:
+        from deploy.runvideo import draw_overlay, preview
+        from shared.metrics import milling, polarization
+        from sim.camera.feed import CameraPlacement
+
+        scale = self.cfg.run.video_scale
+        img = preview(raw, self._lut, scale)
+        placement: CameraPlacement = self.cfg.placement
+        true_px, _ = placement.to_image(true_m, np.zeros(true_m.shape[0]))
+        anchor_px = self.cfg.admin.panorama.anchor_px
+        h = np.array([s["heading_arena_rad"] if s["heading_arena_rad"] is not None else np.nan for s in seen])
+        ok = np.isfinite(h)
+        xy = np.array([[s["x_m"] or 0.0, s["y_m"] or 0.0] for s in seen])
+        pm = (f"P {polarization(h[ok]):.2f}  M {milling(xy[ok], h[ok]):.2f}" if ok.sum() > 1 else "")
+        text = f"t = {scene_ns / NS:7.2f} s   {pm}"
+        return draw_overlay(img, scale, seen, true_px, anchor_px, text, strip)
+
+    def _events(self) -> None:
+        from administrator.loop import kill_if_local
+
+        while self.hub.events:
+            ev = self.hub.events.popleft()
+            rec: dict = {"k": "event", "kind": ev.kind, "robot": ev.robot, "at_ns": ev.at_ns,
+                         "pid": ev.worker.pid}
+            if ev.kind == "lost":
+                self.inactive.add(ev.robot)
+                if self.cfg.run.kill_lost_workers:
+                    rec["killed"] = kill_if_local(ev)
+            elif ev.kind in ("returned", "joined"):
+                self.inactive.discard(ev.robot)
+            elif ev.kind == "bye":
+                self.inactive.add(ev.robot)
+            self.log.write(rec)
+            if ev.kind in ("lost", "returned", "bye"):
+                self.emit({"event": ev.kind, "robot": ev.robot})
+
+    def _take_acks(self) -> list:
+        acks, self._acks[:] = list(self._acks), []
+        return [[a.robot, a.seq, a.capture_ns, a.recv_ns, a.queued_ns, a.delivered_ns, a.heading_deg, a.speed,
+                 a.state, a.reason] for a in acks]
+
+    def _wait_acks(self, seq: int, want: set[int]) -> set[int]:
+        """Lockstep: serve until every robot in ``want`` that is still active answered frame
+        ``seq``; returns the robots that did not (a lost worker is dropped from the wait as
+        soon as it is noticed)."""
+        deadline = time.monotonic() + self.cfg.run.ack_timeout_s
+        while True:
+            got = self.hub.acks(seq).keys()
+            missing = want - got - self.inactive
+            remaining = deadline - time.monotonic()
+            if not missing or remaining <= 0 or self._stop.is_set():
+                return want - got
+            self.hub.wait_acks(seq, missing, min(remaining, 0.2))
+            self._events()
+
+    def _progress(self, frame_index: int, snap, record: dict, t0: float, first_ns: int) -> None:
+        from shared.metrics import milling, polarization
+
+        cov = [float(np.clip((np.frombuffer(b, "<f8").reshape(-1, 2) @ [-1.0, 1.0]).sum() / (2 * math.pi), 0, 1))
+               for b in record["pano"]]
+        elapsed = time.monotonic() - t0
+        tele = [w.telemetry.counters for w in self.hub.control.workers.values() if w.telemetry is not None]
+        self.emit({"event": "progress", "frame": frame_index, "scene_s": (snap.scene_ns - first_ns) / NS,
+                   "duration_s": self.cfg.run.duration_s,
+                   "wall_s": elapsed, "fps": (frame_index + 1) / elapsed if elapsed > 0 else 0.0,
+                   "P": float(polarization(snap.headings)), "M": float(milling(snap.positions, snap.headings)),
+                   "O": float(np.mean(cov)) if cov else 0.0,
+                   "stale_dropped": int(sum(t.get("stale_dropped", 0) for t in tele)),
+                   "invalid_dropped": int(sum(t.get("invalid_dropped", 0) for t in tele)),
+                   "vision_dropped": int(self.counts["vision_dropped"]), "skipped": int(self.counts["skipped"]),
+                   "inactive": sorted(self.inactive)})
+
+    # -- clocks -----------------------------------------------------------------------------
+
+    def _lockstep(self, snap) -> None:
+        r = self.cfg.run
+        t0 = time.monotonic()
+        next_progress = t0
+        first_ns = snap.scene_ns
+        for k in range(r.frames):
+            if self._stop.is_set():
+                break
+            record = self._process(snap, k)
+            want = set(record["published"])
+            missing = self._wait_acks(record["seq"], want)
+            t_acks = time.monotonic_ns()
+            nxt = self.world.step(1)
+            record["t"]["acks"], record["t"]["step"] = t_acks, time.monotonic_ns()
+            record["missing"] = sorted(missing)
+            record["acks"] = self._take_acks()
+            self.counts["missing"] += len(missing)
+            self._events()
+            self.log.write(record)
+            if time.monotonic() >= next_progress or k == r.frames - 1:
+                self._progress(k, snap, record, t0, first_ns)
+                next_progress = time.monotonic() + r.progress_s
+            snap = nxt
+
+    def _realtime(self) -> None:
+        r = self.cfg.run
+        t0 = time.monotonic()
+        next_progress = t0
+        first_ns = None
+        last_frame = None
+        k = 0
+        silent_deadline = time.monotonic() + 5.0
+        while not self._stop.is_set():
+            snap = self.poses.recv(0.02)
+            self.hub.service(0.0)
+            self._events()
+            if snap is None or snap.frame == last_frame:
+                if time.monotonic() > silent_deadline:
+                    from shared.errors import DeadlineError
+
+                    raise DeadlineError("realtime: the world published no snapshot for 5 s")
+                continue
+            silent_deadline = time.monotonic() + 5.0
+            if first_ns is None:
+                first_ns = snap.scene_ns
+            if snap.scene_ns - first_ns >= r.duration_s * NS:
+                break
+            if last_frame is not None and snap.frame > last_frame + 1:
+                self.counts["skipped"] += snap.frame - last_frame - 1
+            last_frame = snap.frame
+            record = self._process(snap, k)
+            # let this frame's answers land in its record (they come within milliseconds);
+            # the next snapshot is what the pipeline takes next anyway
+            want = set(record["published"])
+            end = time.monotonic() + min(0.05, r.frame_period_s)
+            while time.monotonic() < end and not (want - self.hub.acks(record["seq"]).keys() - self.inactive):
+                self.hub.service(max(0.0, min(0.005, end - time.monotonic())))
+            record["t"]["acks"] = time.monotonic_ns()
+            record["acks"] = self._take_acks()
+            self._events()
+            self.log.write(record)
+            if time.monotonic() >= next_progress:
+                self._progress(k, snap, record, t0, first_ns)
+                next_progress = time.monotonic() + r.progress_s
+            k += 1
+
+    # -- the end ----------------------------------------------------------------------------
+
+    def _finish(self) -> None:
+        """Stop every robot first (STOP, acknowledged), let the stops take effect, log the
+        final state, then let the outputs finish. Each step has a deadline."""
+        hub, r = self.hub, self.cfg.run
+        try:  # what every BOLT decoded last, before the stops overwrite it
+            before = self.world.state()
+            self.log.write({"k": "state", "at_ns": time.monotonic_ns(), "robots": [
+                {k: x.get(k) for k in ("connected", "drive", "last_received", "front", "back", "matrix", "counts")}
+                for x in before["robots"]], "yaw_offset_rad": before["yaw_offset_rad"]})
+        except Exception as exc:  # the world is gone: nothing to record
+            self.log.write({"k": "event", "kind": "world-error", "error": str(exc)})
+        t_stop = time.monotonic_ns()
+        before = {rb: id(w.telemetry) for rb, w in hub.control.workers.items()}
+        acked = hub.stop_all(timeout_s=min(3.0, r.stop_timeout_s), reason="end of run")
+        self._events()
+        self.log.write({"k": "stop", "at_ns": t_stop, "reason": self.stop_reason, "acked": sorted(acked),
+                        "acks": self._take_acks()})
+        self.emit({"event": "stopping", "reason": self.stop_reason, "stop_acked": sorted(acked)})
+        latency = self.cfg.world.dynamics.actuation_latency_s
+        if r.clock == "lockstep":
+            # the world stands still: advance it until every stop command is in effect
+            frames = int(math.ceil((latency + 0.05) / r.frame_period_s)) + 1
+            try:
+                self.world.step(frames, timeout_s=10)
+            except Exception as exc:  # the world is gone or refuses: recorded, nothing else to do
+                self.log.write({"k": "event", "kind": "world-error", "error": str(exc)})
+        # fresh telemetry (the counters as of the stop), bounded by one telemetry interval
+        deadline = time.monotonic() + self.cfg.loop.telemetry_ivl_s + 0.3
+        if r.clock == "realtime":
+            deadline = max(deadline, time.monotonic() + latency + 0.1)
+        live = {rb for rb, w in hub.control.workers.items() if w.state in ("ready", "hello")}
+        while time.monotonic() < deadline and any(id(hub.control.workers[rb].telemetry) == before.get(rb)
+                                                  for rb in live):
+            hub.service(0.02)
+        final: dict = {}
+        try:
+            final = self.world.state()
+        except Exception as exc:
+            final = {"error": str(exc)}
+        workers = {str(rb): {"state": w.state, "pid": w.pid, "lost_count": w.lost_count, "stop_acked": w.stop_acked,
+                             "counters": dict(w.telemetry.counters) if w.telemetry is not None else {}}
+                   for rb, w in hub.control.workers.items()}
+        outputs = {}
+        for name in ("recorder", "video"):
+            bg = getattr(self, name, None)
+            if bg is not None:
+                finished = bg.close(30.0)
+                outputs[name] = {"done": bg.done, "skipped": bg.skipped, "finished": finished,
+                                 "error": None if bg.error is None else str(bg.error)}
+        robots_final = [{k: x.get(k) for k in ("connected", "drive", "last_received", "front", "back", "counts")}
+                        for x in final.get("robots", [])]
+        self.log.write({"k": "end", "at_ns": time.monotonic_ns(), "reason": self.stop_reason,
+                        "counts": dict(self.counts), "workers": workers, "robots_final": robots_final,
+                        "world_frame": final.get("frame"), "total_contacts": final.get("total_contacts"),
+                        "control": {"invalid": hub.control.invalid, "refused": hub.control.refused,
+                                    "send_failures": hub.control.send_failures},
+                        "publisher": {"sent": hub.publisher.sent, "dropped": hub.publisher.dropped},
+                        "vision": {"frames": self.vision.stats.frames, "processed": self.vision.stats.processed,
+                                   "drops": dict(self.vision.stats.drops)},
+                        "outputs": outputs})
+        self.emit({"event": "end", "reason": self.stop_reason})
+
+
+def main_admin(folder: Path, world_control: str) -> int:
+    """``flock run-admin``: run the administrator of the run in ``folder``."""
+    cfg = read_run_config(folder / "config.toml")
+    admin = LiveAdmin(cfg, folder, world_control)
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: admin.request_stop("signal"))
+    try:
+        return admin.run()
+    except Exception as exc:
+        print(json.dumps({"event": "error", "error": f"{type(exc).__name__}: {exc}"}), flush=True)
+        print(f"flock run-admin: {type(exc).__name__}: {exc}", file=sys.stderr)
+        return 2

@@ -1,0 +1,90 @@
+"""``flock run``, ``flock replay`` and ``flock run-bench``: the whole emulated rig end to end.
+
+``flock run-admin`` is the administrator process ``flock run`` starts (not meant to be run by
+hand: it reads the run folder ``flock run`` prepared).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("run", help="the closed loop end to end: world, administrator (simulated camera, vision), "
+                                   "N workers; writes a run folder")
+    p.add_argument("--robots", type=int, default=None, help="number of robots (default 10)")
+    p.add_argument("--k-att", type=float, default=None, help="attraction gain (default 0.07)")
+    p.add_argument("--k-par", type=float, default=None, help="alignment gain (default 0.16)")
+    p.add_argument("--duration", type=float, default=None, help="scene time in seconds (default 120)")
+    p.add_argument("--clock", choices=("realtime", "lockstep"), default=None, help="default lockstep")
+    p.add_argument("--seed", type=int, default=None, help="start positions, yaw offsets, camera noise (default 0)")
+    p.add_argument("--delay", type=float, default=None,
+                   help="the emulated rig's perception-to-action delay, seconds (default 0.6, the paper's median)")
+    p.add_argument("--config", type=Path, default=None, help="TOML with [run], [loop], [world], [admin], [render], "
+                                                             "[placement], [worker] tables")
+    p.add_argument("--out", type=Path, required=True, help="the run folder to create (must be new or empty)")
+    p.set_defaults(handler=_run)
+
+    p = sub.add_parser("run-admin", help="(started by flock run) the administrator process of a run folder")
+    p.add_argument("folder", type=Path)
+    p.add_argument("--world-control", required=True)
+    p.set_defaults(handler=_run_admin)
+
+    p = sub.add_parser("replay", help="run vision again on a run folder's recorded frames; agreement with the live poses")
+    p.add_argument("folder", type=Path)
+    p.add_argument("--tol-px", type=float, default=0.5, help="positions closer than this agree (default 0.5 px)")
+    p.add_argument("--tol-deg", type=float, default=1.0, help="headings closer than this agree (default 1 deg)")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(handler=_replay)
+
+    p = sub.add_parser("run-bench", help="closed-loop latency with vision: a realtime flock run, per stage")
+    p.add_argument("--robots", type=int, default=10)
+    p.add_argument("--seconds", type=float, default=30.0, help="scene seconds measured")
+    p.add_argument("--out", type=Path, required=True, help="the run folder of the benchmark run")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(handler=_bench)
+
+
+def _overrides(args: argparse.Namespace) -> dict:
+    return {"robots": args.robots, "k_att": args.k_att, "k_par": args.k_par, "duration_s": args.duration,
+            "clock": args.clock, "seed": args.seed, "delay_s": args.delay}
+
+
+def _run(args: argparse.Namespace) -> int:
+    from deploy.run import run_command
+    from deploy.runconfig import read_run_config
+
+    cfg = read_run_config(args.config, _overrides(args))
+    return run_command(cfg, args.out)
+
+
+def _run_admin(args: argparse.Namespace) -> int:
+    from deploy.runadmin import main_admin
+
+    return main_admin(args.folder, args.world_control)
+
+
+def _replay(args: argparse.Namespace) -> int:
+    from deploy.replay import replay
+
+    report = replay(args.folder, args.tol_px, args.tol_deg)
+    if args.json:
+        print(json.dumps(report, indent=2))
+        return 0
+    pd, hd = report["position_difference_px"], report["heading_difference_deg"]
+    print(f"replayed {report['frames']} recorded frames: {report['robot_frames_both']} of "
+          f"{report['robot_frames_live']} robot-frames seen live were seen again; agreement "
+          f"{100 * report['agreement']:.1f} % within {args.tol_px:g} px and {args.tol_deg:g} deg")
+    print(f"difference from the live poses: position p50 {pd['p50']:.3f} px, max {pd['max']:.3f} px; "
+          f"heading p50 {hd['p50']:.3f} deg, max {hd['max']:.3f} deg")
+    ev = report["error_vs_truth_mm"]
+    print(f"error against the world's truth: live p50 {ev['live']['p50']:.2f} mm, replay p50 {ev['replay']['p50']:.2f} mm")
+    return 0
+
+
+def _bench(args: argparse.Namespace) -> int:
+    from deploy.runbench import bench_command
+
+    return bench_command(args.robots, args.seconds, args.out, args.json)

@@ -1,0 +1,200 @@
+"""The configuration of one ``flock run``: every process's settings in one TOML file.
+
+Tables: ``[run]`` (:class:`RunSettings`: the knobs of the experiment), ``[loop]`` (the
+:class:`~shared.loop.LoopSettings` sent to every worker, with ``[loop.model]``), ``[world]``
+(the emulated robots, :class:`~sim.world.config.WorldConfig`), ``[admin]`` (vision,
+tracking, calibration, panoramas, palette), ``[render]`` (the simulated camera),
+``[placement]`` (where that camera really hangs) and ``[worker]`` (the template every worker
+starts from). The ``world`` and ``worker`` tables are the ones ``flock world --config`` and
+``flock worker --config`` read, so each process reads the same file.
+
+:func:`resolve` makes the tables agree with ``[run]`` (robots, clock, frame period, seed,
+gains, the emulated delay, the palette, the camera size); the run folder keeps the resolved
+file, i.e. what actually ran.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from shared.bolt import COMMAND_INTERVAL_S, TIME_UNIT_S
+from shared.config import dump_toml, from_mapping, setting, to_mapping, validate
+from shared.errors import ConfigError
+from shared.loop import CLOCKS, LoopSettings
+from shared.model.params import PAPER_DELAY_TU
+
+
+def _lazy_types():
+    # The configuration pulls in every part's settings; imported here so ``flock --help``
+    # stays fast and importing this module has no cost beyond its own.
+    from administrator.config import AdminConfig
+    from pyrobot.worker import WorkerConfig
+    from sim.camera.config import RenderConfig
+    from sim.camera.feed import CameraPlacement
+    from sim.world.config import WorldConfig
+
+    return AdminConfig, WorkerConfig, RenderConfig, CameraPlacement, WorldConfig
+
+
+@dataclass(frozen=True)
+class RunSettings:
+    """The experiment.
+
+    - ``robots``, ``k_att``, ``k_par``, ``seed``: the flock, the model's two gains, the seed of
+      everything random (start positions, yaw offsets, camera noise);
+    - ``duration_s``: scene time (s) of the run (``120`` s = 480 time units);
+    - ``clock``: ``lockstep`` (the world waits for every robot's answer: deterministic) or
+      ``realtime`` (free-running);
+    - ``frame_period_s``: scene time between frames (25 ms: see docs/run.md for why);
+    - ``delay_s``: the emulated rig's perception-to-action delay (the paper's measured
+      median, 600 ms = 2.4 a/U). The emulated BOLTs act ``delay_s - command interval / 2``
+      after a command arrives (the other half-interval is the wait for the next command);
+      the effective delay is measured and recorded in ``summary.json``;
+    - ``record_every``: keep every ``record_every``-th raw camera frame for ``flock replay``
+      (0: none); ``video_every``: one video frame every ``video_every`` frames (0: none);
+      ``video_scale``: video size relative to the camera; ``video_robot``: the robot whose
+      panorama strip the video shows (-1: none);
+    - ``window_fraction``: the share of the run (its end) whose P, M decide the phase;
+    - ``ready_timeout_s``, ``ack_timeout_s``, ``stop_timeout_s``: deadlines for every worker
+      to be ready, for one frame's answers (lockstep), and for the shutdown;
+    - ``progress_s``: seconds between progress lines; ``kill_lost_workers``: SIGKILL a
+      worker that falls silent (it may be hung with its link up: killing it drops the link,
+      and its robot stops).
+    """
+
+    robots: int = setting(10, lo=1, hi=36)
+    k_att: float = setting(0.07, lo=-10.0, hi=10.0)
+    k_par: float = setting(0.16, lo=-10.0, hi=10.0)
+    duration_s: float = setting(120.0, lo=0.0, lo_open=True, hi=86400.0)
+    clock: str = setting("lockstep", choices=CLOCKS)
+    seed: int = setting(0, lo=0, hi=2**63 - 1)
+    frame_period_s: float = setting(0.025, lo=0.005, hi=1.0)
+    delay_s: float = setting(PAPER_DELAY_TU * TIME_UNIT_S, lo=0.0, hi=2.0)
+    record_every: int = setting(40, lo=0, hi=1_000_000)
+    video_every: int = setting(2, lo=0, hi=1_000_000)
+    video_scale: float = setting(0.5, lo=0.1, hi=1.0)
+    video_robot: int = setting(0, lo=-1, hi=35)
+    window_fraction: float = setting(0.5, lo=0.05, hi=1.0)
+    ready_timeout_s: float = setting(120.0, lo=1.0, hi=3600.0)
+    ack_timeout_s: float = setting(5.0, lo=0.05, hi=600.0)
+    stop_timeout_s: float = setting(10.0, lo=0.5, hi=600.0)
+    progress_s: float = setting(2.0, lo=0.05, hi=3600.0)
+    kill_lost_workers: bool = True
+
+    def __post_init__(self) -> None:
+        validate(self, "run.")
+
+    @property
+    def frames(self) -> int:
+        return max(1, int(round(self.duration_s / self.frame_period_s)))
+
+    def actuation_latency_s(self, command_interval_s: float = COMMAND_INTERVAL_S) -> float:
+        """What the emulated BOLTs add between a command's arrival and its effect so that the
+        rig's delay is ``delay_s``: a command is replaced after one command interval, so the
+        information it carries is on average half an interval older when it is replaced."""
+        return max(0.0, self.delay_s - command_interval_s / 2)
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    """Every table of a run's configuration (see the module docstring)."""
+
+    run: RunSettings = field(default_factory=RunSettings)
+    loop: LoopSettings = field(default_factory=LoopSettings)
+    world: Any = None
+    admin: Any = None
+    render: Any = None
+    placement: Any = None
+    worker: Any = None
+
+    def __post_init__(self) -> None:
+        AdminConfig, WorkerConfig, RenderConfig, CameraPlacement, WorldConfig = _lazy_types()
+        for name, cls in (("world", WorldConfig), ("admin", AdminConfig), ("render", RenderConfig),
+                          ("placement", CameraPlacement), ("worker", WorkerConfig)):
+            if getattr(self, name) is None:
+                object.__setattr__(self, name, cls())
+
+    def to_mapping(self) -> dict[str, Any]:
+        return {name: to_mapping(getattr(self, name)) for name in
+                ("run", "loop", "world", "admin", "render", "placement", "worker")}
+
+    def to_toml(self) -> str:
+        return dump_toml(self.to_mapping())
+
+
+def load_run_config(data: dict[str, Any]) -> RunConfig:
+    """A :class:`RunConfig` from parsed TOML (unknown tables or keys raise ``ConfigError``)."""
+    AdminConfig, WorkerConfig, RenderConfig, CameraPlacement, WorldConfig = _lazy_types()
+    known = {"run": RunSettings, "loop": LoopSettings, "world": WorldConfig, "admin": AdminConfig,
+             "render": RenderConfig, "placement": CameraPlacement, "worker": WorkerConfig}
+    unknown = sorted(set(data) - set(known))
+    if unknown:
+        raise ConfigError(f"unknown table [{unknown[0]}] (known: {', '.join(known)})")
+    worker = dict(data.get("worker", {}))
+    worker.setdefault("robot", 0)
+    parts = {name: from_mapping(cls, data[name] if name != "worker" else worker, prefix=name + ".")
+             for name, cls in known.items() if name in data}
+    return RunConfig(**parts)
+
+
+def read_run_config(path: str | Path | None, overrides: dict[str, Any] | None = None) -> RunConfig:
+    """The configuration in ``path`` (TOML; ``None``: defaults), ``overrides`` applied to its
+    ``[run]`` table (the command line's options), resolved."""
+    import tomllib
+
+    data: dict[str, Any] = {}
+    if path is not None:
+        try:
+            data = tomllib.loads(Path(path).read_text(encoding="utf-8"))
+        except FileNotFoundError:
+            raise ConfigError(f"{path}: no such configuration file") from None
+        except tomllib.TOMLDecodeError as exc:
+            raise ConfigError(f"{path}: not valid TOML ({exc})") from None
+    if overrides:
+        data = dict(data)
+        data["run"] = {**data.get("run", {}), **{k: v for k, v in overrides.items() if v is not None}}
+    return resolve(load_run_config(data))
+
+
+def resolve(cfg: RunConfig) -> RunConfig:
+    """Make every table agree with ``[run]``:
+
+    - world: robots, clock, frame period, seed, the emulated BOLTs' actuation latency;
+    - loop: clock, frame period, seed, the gains; a longer silence tolerance (the simulated
+      camera renders in the administrator's process, 40-140 ms per frame on a loaded 2-core
+      machine, during which nothing is served; in lockstep a worker that thought the
+      administrator silent would hold its robot and the run would depend on timing): at least
+      10 heartbeats in lockstep, 6 in realtime; the yaw calibration hold longer than the delay;
+    - admin: the palette's robots, the camera size the renderer produces;
+    - worker: the speed calibration the world uses.
+    """
+    r = cfg.run
+    rep = dataclasses.replace
+    world = cfg.world
+    if world.physics_dt_s > r.frame_period_s or not math.isclose(
+            r.frame_period_s / world.physics_dt_s, round(r.frame_period_s / world.physics_dt_s), abs_tol=1e-6):
+        raise ConfigError(f"run.frame_period_s = {r.frame_period_s!r}: must be a whole number of "
+                          f"world.physics_dt_s = {world.physics_dt_s!r}")
+    interval = cfg.worker.link.command_interval_s
+    world = rep(world, robots=r.robots, clock=r.clock, frame_period_s=r.frame_period_s, seed=r.seed,
+                dynamics=rep(world.dynamics, actuation_latency_s=r.actuation_latency_s(interval),
+                             min_command_interval_s=min(world.dynamics.min_command_interval_s, interval)))
+    loop = cfg.loop
+    model = loop.model.replace(k_att=r.k_att, k_par=r.k_par)
+    liveness = max(loop.liveness, 10 if r.clock == "lockstep" else 6)
+    loop = rep(loop, clock=r.clock, frame_period_s=r.frame_period_s, seed=r.seed, model=model, liveness=liveness,
+               calibration_min_s=max(loop.calibration_min_s, r.delay_s + 0.25))
+    admin = cfg.admin
+    sensor = cfg.render.sensor
+    admin = rep(admin, palette=rep(admin.palette, robots=r.robots),
+                camera=rep(admin.camera, width_px=sensor.width_px, height_px=sensor.height_px))
+    worker = cfg.worker
+    worker = rep(worker, link=rep(worker.link, max_speed_m_s=world.dynamics.max_speed_m_s))
+    if r.video_robot >= r.robots:
+        raise ConfigError(f"run.video_robot = {r.video_robot}: the run has robots 0..{r.robots - 1}")
+    return RunConfig(run=r, loop=loop, world=world, admin=admin, render=cfg.render, placement=cfg.placement,
+                     worker=worker)

@@ -1,0 +1,418 @@
+"""A run folder completed from its log: metric time series, summary, effective delay, plots.
+
+Everything here reads the run log (:mod:`deploy.runlog`), so a run whose administrator
+crashed still gets its figures up to the last complete record.
+
+- **Metrics** per frame, from the world's true poses: polarization ``P``, milling ``M``,
+  collisions (robots touching another: centres closer than ``2 a`` plus ``CONTACT_TOL_M``,
+  since the emulated robots are pushed apart and rest exactly at contact), and opacity ``O``,
+  the mean coverage of the panoramas the robots were sent (what they saw); ``P_seen`` and
+  ``M_seen`` from vision's poses.
+- **Phase**: :func:`shared.metrics.classify` over the last ``window_fraction`` of the run,
+  the rule the simulator's runs are named by.
+- **Latency**: capture (the simulated camera delivered the frame) to the command written to
+  the robot link (the worker's ``queued_ns``), over every command; the same from the world's
+  snapshot time; and per stage.
+- **Effective delay** (:func:`effective_delay`): how long after a frame was captured the
+  robots' true headings follow the heading the workers computed from it, measured as the lag
+  that best aligns the two series (see the function). This is the ``tau`` a pure simulation
+  must use to be compared with the run.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from deploy.runlog import LogReader
+from shared.bolt import RADIUS_M, TIME_UNIT_S
+from shared.errors import InputError
+from shared.wire import STATE_DRIVING
+
+CONTACT_TOL_M = 0.001
+
+
+
+def _arr(blob: bytes, shape: tuple[int, ...]) -> np.ndarray:
+    return np.frombuffer(blob, "<f8").reshape(shape)
+
+
+@dataclass
+class RunData:
+    """The log of one run as arrays (``F`` frames, ``N`` robots): ``scene_ns`` ``(F,)``;
+    ``true_xy`` ``(F, N, 2)`` m; ``true_h`` ``(F, N)`` rad; ``seen_xy``, ``seen_h`` likewise
+    (NaN where vision had no pose); ``seen_px`` ``(F, N, 2)``, ``status`` ``(F, N)`` codes;
+    ``coverage`` ``(F, N)`` (NaN for robots sent no panorama); ``times`` per frame (ns,
+    monotonic); ``acks``: every distinct worker answer ``(robot, seq)``; ``seq`` ``(F,)``."""
+
+    start: dict
+    frames: list[dict]
+    scene_ns: np.ndarray
+    seq: np.ndarray
+    true_xy: np.ndarray
+    true_h: np.ndarray
+    seen_xy: np.ndarray
+    seen_h: np.ndarray
+    seen_px: np.ndarray
+    status: np.ndarray
+    coverage: np.ndarray
+    acks: dict[tuple[int, int], list]
+    events: list[dict] = field(default_factory=list)
+    stop: dict | None = None
+    end: dict | None = None
+    tail_bytes: int = 0
+    tail_reason: str = ""
+
+    @property
+    def n(self) -> int:
+        return int(self.true_h.shape[1]) if self.true_h.ndim == 2 else 0
+
+
+def load_run(folder: str | Path) -> RunData:
+    """Read ``folder/log.bin`` (a torn last record is skipped and reported)."""
+    reader = LogReader(Path(folder) / "log.bin")
+    start, stop, end = None, None, None
+    frames, events = [], []
+    acks: dict[tuple[int, int], list] = {}
+    for rec in reader:
+        kind = rec.get("k")
+        if kind == "start":
+            start = rec
+        elif kind == "frame":
+            frames.append(rec)
+            for a in rec.get("acks", []):
+                acks.setdefault((a[0], a[1]), a)  # a re-sent frame is answered again: keep the first
+        elif kind == "event":
+            events.append(rec)
+        elif kind == "stop":
+            stop = rec
+            for a in rec.get("acks", []):
+                acks.setdefault((a[0], a[1]), a)
+        elif kind == "end":
+            end = rec
+    if start is None:
+        raise InputError(f"{folder}: the run log has no start record")
+    n = int(start["robots"])
+    f = len(frames)
+    true_xy = np.array([_arr(x["true_xy"], (n, 2)) for x in frames]).reshape(f, n, 2)
+    true_h = np.array([_arr(x["true_h"], (n,)) for x in frames]).reshape(f, n)
+    seen_xy = np.array([_arr(x["seen_xy"], (n, 2)) for x in frames]).reshape(f, n, 2)
+    seen_h = np.array([_arr(x["seen_h"], (n,)) for x in frames]).reshape(f, n)
+    seen_px = np.array([_arr(x["seen_px"], (n, 2)) for x in frames]).reshape(f, n, 2)
+    status = np.array([np.frombuffer(x["status"], np.uint8) for x in frames]).reshape(f, n)
+    coverage = np.full((f, n), np.nan)
+    for i, x in enumerate(frames):
+        for robot, blob in zip(x["published"], x["pano"]):
+            e = _arr(blob, (-1, 2))
+            coverage[i, robot] = min(1.0, float((e[:, 1] - e[:, 0]).sum()) / (2 * math.pi))
+    return RunData(start, frames, np.array([x["scene_ns"] for x in frames], np.int64),
+                   np.array([x["seq"] for x in frames], np.int64), true_xy, true_h, seen_xy, seen_h, seen_px, status,
+                   coverage, acks, events, stop, end, reader.tail_bytes, reader.tail_reason)
+
+
+def collision_agents_m(positions_m: np.ndarray, radius_m: float = RADIUS_M, tol_m: float = CONTACT_TOL_M) -> np.ndarray:
+    """Robots touching another: ``(..., N, 2)`` m -> ``(...)`` counts."""
+    from shared.metrics import collision_agents
+
+    return collision_agents(np.asarray(positions_m) / radius_m, radius=1.0 + tol_m / (2 * radius_m))
+
+
+def metric_series(run: RunData) -> dict[str, np.ndarray]:
+    """Per-frame metrics (see the module docstring); ``t_s`` scene seconds from the first frame."""
+    from shared.metrics import milling, polarization
+
+    t = (run.scene_ns - (run.scene_ns[0] if run.scene_ns.size else 0)) / 1e9
+    out = {"t_s": t, "t_tu": t / TIME_UNIT_S}
+    if run.scene_ns.size == 0:
+        for k in ("P", "M", "O", "collision_agents", "P_seen", "M_seen"):
+            out[k] = np.zeros(0)
+        return out
+    out["P"] = polarization(run.true_h)
+    out["M"] = milling(run.true_xy, run.true_h)
+    # mean over the robots that were sent a panorama (0 for a frame where none was)
+    sent = np.isfinite(run.coverage)
+    out["O"] = np.where(sent, run.coverage, 0.0).sum(axis=1) / np.maximum(sent.sum(axis=1), 1)
+    out["collision_agents"] = collision_agents_m(run.true_xy)
+    ps, ms = np.full(len(t), np.nan), np.full(len(t), np.nan)
+    for i in range(len(t)):
+        ok = np.isfinite(run.seen_h[i])
+        if ok.sum() >= 2:
+            ps[i] = polarization(run.seen_h[i, ok])
+            ms[i] = milling(run.seen_xy[i, ok], run.seen_h[i, ok])
+    out["P_seen"], out["M_seen"] = ps, ms
+    return out
+
+
+def effective_delay(run: RunData, frame_period_s: float, slew_rate_deg_s: float | None = None,
+                    max_lag_s: float = 2.0) -> dict[str, Any]:
+    """The rig's perception-to-action delay, measured from the run.
+
+    For every frame ``f`` a worker acted on while driving, its answer says which BOLT
+    heading it commanded from that frame; through the robot's true yaw offset (the world's)
+    that is the world heading ``d(t_f)`` the robot was told to take, computed from perception
+    at the frame's scene time ``t_f``. The robot's true heading ``h(t)`` follows it some time
+    ``L`` later; the delay is the ``L`` (in steps of one frame period, refined between steps
+    by a parabola through the three best) minimising the median absolute wrapped difference
+    ``|h(t_f + L) - d(t_f)|`` over every robot and frame, with ``h`` interpolated between
+    frames (realtime runs skip frames). While the flock turns, a wrong lag shows as an
+    offset of turn rate x lag error, so the minimum is sharp; a flock that never turns gives
+    no measurement (``measured_s`` NaN).
+
+    The median, not the mean, because a BOLT turns at most ``slew_rate_deg_s``: when the
+    model asks for faster turns the heading falls behind by more than any dead time, and a
+    mean would count those episodes as delay. ``slew_limited`` is the share of robot-frames
+    in which the commanded heading moved faster than the robot can turn (where the rig
+    cannot be a pure delay of the simulation); ``p90_error_deg_at_best`` shows how well a
+    pure delay describes the rest.
+    """
+    yaw = np.asarray(run.start["yaw_offset_rad"], dtype=np.float64)
+    f, n = run.true_h.shape
+    index = {int(s): i for i, s in enumerate(run.seq.tolist())}
+    desired = np.full((f, n), np.nan)
+    for (robot, seq), a in run.acks.items():
+        i = index.get(int(seq))
+        if i is None or a[8] != STATE_DRIVING or a[9] != "ok":
+            continue
+        desired[i, robot] = yaw[robot] - math.radians(a[6])
+    out: dict[str, Any] = {"method": "lag minimising the median |true heading - commanded heading|",
+                           "samples": int(np.isfinite(desired).sum()), "measured_s": float("nan")}
+    if f < 3:
+        return out
+    t = (run.scene_ns - run.scene_ns[0]) / 1e9
+    if slew_rate_deg_s is not None:
+        dt = np.diff(t)[:, None]
+        turn = np.abs(np.angle(np.exp(1j * np.diff(desired, axis=0)))) / np.where(dt > 0, dt, np.nan)
+        ok = np.isfinite(turn)
+        out["slew_limited"] = float((turn[ok] > math.radians(slew_rate_deg_s)).mean()) if ok.any() else float("nan")
+    unwrapped = np.unwrap(run.true_h, axis=0)
+    lags = np.arange(0, int(math.ceil(max_lag_s / frame_period_s)) + 1) * frame_period_s
+    med = np.full(lags.shape, np.nan)
+    p90 = np.full(lags.shape, np.nan)
+    for j, lag in enumerate(lags):
+        ok = np.isfinite(desired) & ((t + lag) <= t[-1])[:, None]
+        if ok.sum() < 20:
+            continue
+        rows, cols = np.nonzero(ok)
+        h = np.array([np.interp(t[i] + lag, t, unwrapped[:, c]) for i, c in zip(rows, cols)])
+        err = np.abs(np.angle(np.exp(1j * (h - desired[rows, cols]))))
+        med[j], p90[j] = float(np.median(err)), float(np.percentile(err, 90))
+    if not np.isfinite(med).any():
+        return out
+    j = int(np.nanargmin(med))
+    lag = float(lags[j])
+    if 0 < j < len(lags) - 1 and np.all(np.isfinite(med[j - 1:j + 2])):
+        a, b, c = med[j - 1], med[j], med[j + 1]
+        denom = a - 2 * b + c
+        if denom > 0:
+            lag += float(np.clip(0.5 * (a - c) / denom, -0.5, 0.5)) * frame_period_s
+    out.update({"measured_s": lag, "measured_tu": lag / TIME_UNIT_S,
+                "median_error_deg_at_best": math.degrees(med[j]), "p90_error_deg_at_best": math.degrees(p90[j]),
+                "lag_step_s": frame_period_s,
+                "median_error_by_lag_deg": [None if not np.isfinite(e) else round(math.degrees(e), 3) for e in med]})
+    return out
+
+
+def latency(run: RunData) -> dict[str, Any]:
+    """Capture -> command written to the robot link (ms), and per stage, over every command."""
+    from administrator.truth import latency_summary
+
+    by_seq = {int(x["seq"]): x for x in run.frames}
+    total, from_snap, vision, publish, transport, worker = [], [], [], [], [], []
+    for (robot, seq), a in run.acks.items():
+        _, _, capture, recv, queued = a[:5]
+        if not queued:
+            continue
+        total.append((queued - capture) / 1e6)
+        x = by_seq.get(int(seq))
+        if x is None:
+            continue
+        t = x["t"]
+        from_snap.append((queued - t["snap"]) / 1e6)
+        vision.append((t["vision"] - t["capture"]) / 1e6)
+        # the messages go out one robot after another: the one for this robot may arrive
+        # before the last is sent, so transport counts from the end of vision
+        publish.append((t["publish"] - t["vision"]) / 1e6)
+        transport.append((recv - t["vision"]) / 1e6)
+        worker.append((queued - recv) / 1e6)
+    out = latency_summary(np.array(total))
+    out["stages"] = {k: latency_summary(np.array(v)) for k, v in (
+        ("capture->vision done", vision), ("vision done->worker received", transport),
+        ("worker received->command in link", worker), ("publish, all robots", publish),
+        ("snapshot->command in link", from_snap))}
+    return out
+
+
+def vision_accuracy(run: RunData) -> dict[str, Any]:
+    """Vision against the truth over the robot-frames vision tracked."""
+    tracked = run.status == 1
+    if not tracked.any():
+        return {"robot_frames": 0}
+    d = np.hypot(*(run.seen_xy - run.true_xy)[tracked].T) * 1000.0
+    dh = np.degrees(np.abs(np.angle(np.exp(1j * (run.seen_h - run.true_h)[tracked]))))
+    return {"robot_frames": int(tracked.sum()), "tracked_fraction": float(tracked.mean()),
+            "position_error_mm": {"p50": float(np.median(d)), "p99": float(np.percentile(d, 99)), "max": float(d.max())},
+            "heading_error_deg": {"p50": float(np.median(dh)), "p99": float(np.percentile(dh, 99)),
+                                  "max": float(dh.max())}}
+
+
+def summarise(run: RunData, cfg, extra: dict | None = None) -> dict[str, Any]:
+    """The run's ``summary.json`` (see docs/run.md for every key)."""
+    from shared.metrics import classify, collision_stats
+
+    r = cfg.run
+    series = metric_series(run)
+    frames = len(run.frames)
+    out: dict[str, Any] = {"robots": r.robots, "k_att": r.k_att, "k_par": r.k_par, "clock": r.clock, "seed": r.seed,
+                           "frame_period_s": r.frame_period_s, "frames": frames,
+                           "scene_s": float(series["t_s"][-1] + r.frame_period_s) if frames else 0.0}
+    if frames >= 2:
+        w = max(2, int(round(r.window_fraction * frames)))
+        phase = classify(series["P"][-w:], series["M"][-w:], r.frame_period_s / TIME_UNIT_S)
+        coll = collision_stats(series["collision_agents"][-w:])
+        out.update({"phase": phase.phase, "P": phase.P, "M": phase.M, "O": float(np.mean(series["O"][-w:])),
+                    "collisions": coll.time_fraction, "collision_stats": coll.to_json(),
+                    "schooling_fraction": phase.schooling_fraction, "milling_fraction": phase.milling_fraction,
+                    "window_frames": w, "window_tu": w * r.frame_period_s / TIME_UNIT_S})
+    else:
+        out.update({"phase": None, "P": float("nan"), "M": float("nan"), "O": float("nan"),
+                    "collisions": float("nan")})
+    end = run.end or {}
+    workers = end.get("workers", {})
+    counters = [w.get("counters", {}) for w in workers.values()]
+    control = end.get("control", {})
+    out["stale_dropped"] = int(sum(c.get("stale_dropped", 0) for c in counters))
+    out["invalid_dropped"] = int(sum(c.get("invalid_dropped", 0) + c.get("control_invalid", 0) for c in counters)
+                                 + control.get("invalid", 0))
+    out["drops"] = {k: int(sum(c.get(k, 0) for c in counters)) for k in
+                    ("stale_dropped", "invalid_dropped", "control_invalid", "out_of_sequence", "epoch_dropped",
+                     "unconfigured_dropped", "duplicates", "paced_out", "undelivered")}
+    out["drops"]["admin_control_invalid"] = int(control.get("invalid", 0))
+    out["vision_dropped"] = int(sum(end.get("vision", {}).get("drops", {}).values())) if end else int(
+        sum(1 for x in run.frames if x.get("dropped")))
+    out["frames_missing_answers"] = int(sum(len(x.get("missing", [])) for x in run.frames))
+    out["latency_ms"] = latency(run)
+    delay = effective_delay(run, r.frame_period_s, cfg.world.dynamics.slew_rate_deg_s)
+    delay.update({"configured_s": r.delay_s, "actuation_latency_s": run.start.get("actuation_latency_s"),
+                  "command_interval_s": run.start.get("command_interval_s")})
+    out["effective_delay"] = delay
+    out["vision_accuracy"] = vision_accuracy(run)
+    out["events"] = [{k: e.get(k) for k in ("kind", "robot", "killed")} for e in run.events]
+    robots_final = end.get("robots_final", [])
+    stopped = [bool(x.get("last_received") is not None and x["last_received"]["speed"] == 0
+                    and x["drive"]["speed"] == 0) or (not x.get("connected") and x["drive"]["speed"] == 0)
+               for x in robots_final]
+    out["robots_final"] = [{"robot": i, "connected": x.get("connected"), "speed_in_effect": x["drive"]["speed"],
+                            "last_commanded_speed": None if x.get("last_received") is None else x["last_received"]["speed"],
+                            "stopped": s} for i, (x, s) in enumerate(zip(robots_final, stopped))]
+    out["complete"] = bool(run.end is not None and end.get("reason") == "done")
+    out["end_reason"] = end.get("reason", "no end record (the administrator did not finish)")
+    out["log"] = {"records": len(run.frames) + len(run.events) + (run.start is not None) + (run.stop is not None)
+                  + (run.end is not None), "tail_bytes": run.tail_bytes, "tail_reason": run.tail_reason}
+    out["outputs"] = end.get("outputs", {})
+    if extra:
+        out.update(extra)
+    after = out.get("world_after_workers")
+    after_ok = isinstance(after, list) and len(after) == r.robots and all(x["speed"] == 0 for x in after)
+    out["all_stopped"] = bool((len(stopped) == r.robots and all(stopped)) or after_ok)
+    return out
+
+
+def write_series(path: Path, series: dict[str, np.ndarray], frame_period_s: float) -> None:
+    keys = ["t_s", "t_tu", "P", "M", "O", "collision_agents", "P_seen", "M_seen"]
+    with path.open("w", newline="", encoding="utf-8") as fh:
+        w = csv.writer(fh)
+        w.writerow(["frame", *keys])
+        for i in range(len(series["t_s"])):
+            w.writerow([i] + [f"{series[k][i]:.6g}" for k in keys])
+
+
+def plot_metrics(path: Path, series: dict[str, np.ndarray], summary: dict, title: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(2, 1, figsize=(9, 6), sharex=True)
+    t = series["t_tu"]
+    ax = axes[0]
+    ax.plot(t, series["P"], label="P (true)", color="tab:blue")
+    ax.plot(t, series["M"], label="M (true)", color="tab:red")
+    ax.plot(t, series["O"], label="O (panoramas sent)", color="tab:green")
+    ax.plot(t, series["P_seen"], color="tab:blue", lw=0.6, alpha=0.5, label="P (vision)")
+    ax.plot(t, series["M_seen"], color="tab:red", lw=0.6, alpha=0.5, label="M (vision)")
+    if "window_frames" in summary and len(t):
+        ax.axvspan(t[-summary["window_frames"]], t[-1], color="0.9", zorder=0)
+    ax.axhline(0.5, color="0.5", lw=0.5, ls=":")
+    ax.set_ylim(0, 1.02)
+    ax.legend(loc="upper left", fontsize=7, ncol=3)
+    ax.set_title(title, fontsize=9)
+    axes[1].plot(t, series["collision_agents"], color="k", lw=0.8)
+    axes[1].set_ylabel("robots in contact")
+    axes[1].set_xlabel("time (a/U)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def plot_trajectories(path: Path, run: RunData, window_frames: int, title: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 6))
+    xy = run.true_xy[-window_frames:] if window_frames else run.true_xy
+    for i in range(run.n):
+        ax.plot(xy[:, i, 0], xy[:, i, 1], lw=0.6)
+        ax.plot(xy[-1, i, 0], xy[-1, i, 1], "o", ms=3, color="k")
+    ax.plot([0], [0], "+", color="tab:orange", ms=12, label="anchor")
+    ax.set_aspect("equal")
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.set_title(title, fontsize=9)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def write_outputs(folder: str | Path, cfg, extra: dict | None = None) -> dict[str, Any]:
+    """Complete ``folder`` from its log: ``timeseries.csv``, ``summary.json``,
+    ``metrics.png``, ``trajectories.png``; returns the summary. A folder whose log never
+    started (the run failed before) gets a summary saying so."""
+    folder = Path(folder)
+    try:
+        run = load_run(folder)
+    except InputError as exc:
+        summary = {"complete": False, "all_stopped": False, "end_reason": str(exc), "frames": 0, **(extra or {})}
+        after = summary.get("world_after_workers")
+        summary["all_stopped"] = bool(isinstance(after, list) and after and all(x["speed"] == 0 for x in after))
+        (folder / "summary.json").write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")
+        return summary
+    series = metric_series(run)
+    write_series(folder / "timeseries.csv", series, cfg.run.frame_period_s)
+    summary = summarise(run, cfg, extra)
+    (folder / "summary.json").write_text(json.dumps(summary, indent=2, default=_json_default) + "\n", encoding="utf-8")
+    if len(run.frames) >= 2:
+        r = cfg.run
+        title = (f"N={r.robots} k_att={r.k_att:g} k_par={r.k_par:g} {r.clock} seed {r.seed}: {summary['phase']} "
+                 f"(P={summary['P']:.2f}, M={summary['M']:.2f}, tau={summary['effective_delay']['measured_s']:.2f} s)")
+        plot_metrics(folder / "metrics.png", series, summary, title)
+        plot_trajectories(folder / "trajectories.png", run, summary.get("window_frames", 0), title)
+    return summary
+
+
+def _json_default(obj: object) -> object:
+    if isinstance(obj, (np.integer,)):
+        return int(obj)
+    if isinstance(obj, (np.floating,)):
+        return float(obj)
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    raise TypeError(f"not JSON serialisable: {type(obj).__name__}")

@@ -1,0 +1,221 @@
+"""``flock run`` end to end on real processes over loopback: world, administrator (simulated
+camera, vision, tracking, panoramas), workers (spherov2 client), emulated BOLTs.
+
+One lockstep run of three robots is shared by several tests: after ~100 frames worker 1 is
+killed (SIGKILL), the run goes on, then the run's process group gets SIGINT (Ctrl-C). A second
+run has its administrator killed with SIGKILL (the run log must survive it).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import tomllib
+
+import numpy as np
+import pytest
+
+from deploy.runlog import LogReader, read_log
+from runhelp import FlockRun, alive, write_config
+from shared.bolt import identity_pattern
+from shared.palette import PaletteConfig
+from shared.wire import STATE_DRIVING
+
+RUN = dict(robots=3, duration_s=60.0, clock="lockstep", seed=3, record_every=10, video_every=4, progress_s=0.3)
+KILLED = 1
+
+
+@pytest.fixture(scope="module")
+def interrupted(tmp_path_factory):
+    """The shared run: kill worker 1 at frame ~100, carry on ~100 frames, then Ctrl-C."""
+    base = tmp_path_factory.mktemp("run")
+    out = base / "out"
+    run = FlockRun(out, write_config(base / "run.toml", **RUN), base)
+    try:
+        run.wait_frame(100, 120)
+        procs = {(p["role"], p["robot"]): p for p in run.processes()}
+        victim = procs[("worker", KILLED)]["pid"]
+        os.kill(victim, signal.SIGKILL)
+        killed_at = run.frame
+        run.wait_line(lambda line: f"robot {KILLED}: lost" in line, 30, "the administrator to notice the killed worker")
+        run.wait_frame(killed_at + 100, 60)
+        run.ctrl_c()
+        code = run.wait(90)
+    finally:
+        run.kill()
+    return {"out": out, "code": code, "lines": run.lines, "procs": procs, "victim": victim}
+
+
+@pytest.fixture(scope="module")
+def records(interrupted):
+    return read_log(interrupted["out"] / "log.bin")
+
+
+@pytest.fixture(scope="module")
+def summary(interrupted):
+    return json.loads((interrupted["out"] / "summary.json").read_text())
+
+
+def frames_of(records):
+    return [r for r in records if r["k"] == "frame"]
+
+
+def test_ctrl_c_stops_every_robot_and_leaves_no_process(interrupted, records, summary):
+    assert interrupted["code"] == 130, interrupted["lines"][-10:]
+    for (role, robot), p in interrupted["procs"].items():
+        assert not alive(p["pid"]), (role, robot)
+    assert summary["stop_reason"] == "SIGINT" and not summary["complete"]
+    # robots first: the administrator's STOP was acknowledged by both live workers while their
+    # links were still up, and both emulated BOLTs decoded a stop as their last command
+    stop = next(r for r in records if r["k"] == "stop")
+    assert set(stop["acked"]) == {0, 2}
+    final = {x["robot"]: x for x in summary["robots_final"]}
+    for r in (0, 2):
+        assert final[r]["connected"] and final[r]["last_commanded_speed"] == 0 and final[r]["speed_in_effect"] == 0
+    assert not final[KILLED]["connected"] and final[KILLED]["speed_in_effect"] == 0
+    assert summary["all_stopped"]
+    # and after the workers exited, every BOLT was disconnected and still
+    assert all(not x["connected"] and x["speed"] == 0 for x in summary["world_after_workers"])
+    assert all(code == 0 for name, code in summary["exit_codes"].items() if name != f"worker-{KILLED:02d}")
+
+
+def test_a_killed_worker_is_noticed_its_robot_stops_the_others_carry_on(records):
+    lost = [r for r in records if r["k"] == "event" and r["kind"] == "lost"]
+    assert [r["robot"] for r in lost] == [KILLED]
+    frames = frames_of(records)
+    t_lost = lost[0]["at_ns"]
+    after = [f for f in frames if f["t"]["render"] > t_lost]
+    assert len(after) >= 80
+    # its panoramas stop; the others' keep coming and are acted on with commands to drive
+    assert all(KILLED not in f["published"] for f in after)
+    for r in (0, 2):
+        driving = [a for f in after for a in f["acks"] if a[0] == r and a[8] == STATE_DRIVING and a[4] and a[7] > 0]
+        assert len(driving) >= 20, r
+    # the robot stopped: its link dropped with its worker, the emulated BOLT stopped at once
+    # (its speed decays with the BOLT's 0.25 s speed lag); the others still roll
+    speeds = np.array([np.frombuffer(f["speed"], "<f8") for f in after])
+    assert speeds[-1, KILLED] < 0.01 and speeds[40:, KILLED].max() < 0.05
+    assert speeds[-1, [0, 2]].min() > 0.1
+    state = next(r for r in records if r["k"] == "state")["robots"]
+    assert not state[KILLED]["connected"] and state[KILLED]["drive"]["speed"] == 0
+
+
+def test_the_emulator_decoded_what_spherov2_sent_for_every_worker(records):
+    frames = frames_of(records)
+    state = next(r for r in records if r["k"] == "state")["robots"]
+    pal = PaletteConfig(robots=3)
+    for r in range(3):
+        ident = identity_pattern(r, pal)
+        assert tuple(state[r]["front"]) == ident.front == pal.pattern(r).front_rgb
+        assert tuple(state[r]["back"]) == ident.back == pal.pattern(r).back_rgb
+        assert state[r]["matrix"] == [[list(c) for c in row] for row in ident.matrix()]
+        assert state[r]["counts"]["bad_packets"] == 0 and state[r]["counts"]["interval_violations"] == 0
+        if r == KILLED:
+            continue
+        sent = [a for f in frames for a in f["acks"] if a[0] == r and a[4]]
+        last = sent[-1]  # lockstep: a worker answers only after its BOLT acknowledged the command
+        assert state[r]["last_received"]["heading_deg"] == last[6]
+        assert state[r]["last_received"]["speed"] == last[7] == 18  # 0.14 m/s at 2 m/s per 255
+
+
+def test_the_run_folder(interrupted, summary):
+    out = interrupted["out"]
+    cfg = tomllib.loads((out / "config.toml").read_text())
+    assert cfg["run"]["robots"] == 3 and cfg["world"]["robots"] == 3 and cfg["loop"]["clock"] == "lockstep"
+    assert cfg["world"]["dynamics"]["actuation_latency_s"] == pytest.approx(0.6 - 0.075 / 2)
+    roles = sorted((p["role"], p["robot"] if p["robot"] is not None else -1) for p in json.loads(
+        (out / "processes.json").read_text()))
+    assert roles == [("administrator", -1), ("supervisor", -1), ("worker", 0), ("worker", 1), ("worker", 2),
+                     ("world", -1)]
+    for p in json.loads((out / "processes.json").read_text()):
+        assert p["pid"] > 0 and p["host"]
+    for key in ("phase", "P", "M", "O", "collisions", "frames", "stale_dropped", "invalid_dropped"):
+        assert key in summary, key
+    assert summary["phase"] in ("schooling", "milling", "swarming", "bistable")
+    assert 0 <= summary["P"] <= 1 and 0 <= summary["M"] <= 1 and 0 <= summary["O"] <= 1
+    assert summary["frames"] >= 200 and summary["invalid_dropped"] == 0
+    lat = summary["latency_ms"]
+    assert 0 < lat["p50"] <= lat["p99"] < 1000
+    # the emulated rig's delay: configured as the paper's 600 ms, measured from the run
+    delay = summary["effective_delay"]
+    assert delay["configured_s"] == 0.6 and abs(delay["measured_s"] - 0.6) < 0.06, delay
+    assert summary["log"]["tail_bytes"] == 0
+    rows = (out / "timeseries.csv").read_text().splitlines()
+    assert rows[0].split(",")[:6] == ["frame", "t_s", "t_tu", "P", "M", "O"] and len(rows) == summary["frames"] + 1
+    import cv2
+
+    for png in ("metrics.png", "trajectories.png"):
+        img = cv2.imread(str(out / png))
+        assert img is not None and img.shape[0] > 200, png
+    video = cv2.VideoCapture(str(out / "video.avi"))
+    n = 0
+    while True:
+        ok, frame = video.read()
+        if not ok:
+            break
+        n += 1
+        assert frame.shape == (600, 960, 3)
+    video.release()
+    assert n == summary["outputs"]["video"]["done"] >= summary["frames"] // 4 - 1
+    recorded = (out / "camera" / "frames.csv").read_text().splitlines()
+    assert len(recorded) - 1 == summary["outputs"]["recorder"]["done"] >= summary["frames"] // 10 - 1
+
+
+def test_replay_agrees_with_the_live_poses(interrupted):
+    from deploy.replay import replay
+
+    report = replay(interrupted["out"])
+    assert report["frames"] >= 20
+    assert report["robot_frames_both"] >= 0.95 * report["robot_frames_live"]
+    assert report["agreement"] >= 0.95, report
+    assert report["position_difference_px"]["p50"] < 0.05
+    assert report["error_vs_truth_mm"]["replay"]["p50"] < 2.0  # vision is right, not only repeatable
+
+
+def test_the_log_survives_a_kill_of_the_administrator(tmp_path):
+    out = tmp_path / "out"
+    run = FlockRun(out, write_config(tmp_path / "run.toml", robots=2, duration_s=60.0, clock="lockstep",
+                                     record_every=0, video_every=0, progress_s=0.3), tmp_path)
+    try:
+        run.wait_frame(60, 120)
+        procs = run.processes()
+        admin = next(p["pid"] for p in procs if p["role"] == "administrator")
+        os.kill(admin, signal.SIGKILL)
+        code = run.wait(60)
+    finally:
+        run.kill()
+    assert code == 1
+    for p in procs:
+        assert not alive(p["pid"]), p
+    reader = LogReader(out / "log.bin")
+    recs = list(reader)
+    frames = [r for r in recs if r["k"] == "frame"]
+    assert recs[0]["k"] == "start" and len(frames) >= 59
+    assert [f["frame"] for f in frames] == list(range(len(frames)))  # nothing lost before the tail
+    biggest = max(len(json.dumps(f, default=lambda b: "x" * len(b))) for f in frames)
+    assert reader.tail_bytes < 2 * biggest  # at most the record being written, torn
+    summary = json.loads((out / "summary.json").read_text())
+    assert not summary["complete"] and summary["frames"] == len(frames)
+    assert summary["all_stopped"]  # the workers stopped their robots when told to exit
+
+
+def test_lockstep_runs_are_deterministic_for_a_seed(tmp_path):
+    """Same seed, same run: positions bit for bit (a shorter run is a prefix of a longer)."""
+    positions = []
+    for name, duration in (("a", 3.0), ("b", 2.0)):
+        out = tmp_path / name
+        run = FlockRun(out, write_config(tmp_path / f"{name}.toml", robots=2, duration_s=duration, clock="lockstep",
+                                         seed=11, record_every=0, video_every=0), tmp_path)
+        try:
+            assert run.wait(120) == 0, run.lines[-10:]
+        finally:
+            run.kill()
+        positions.append([f["true_xy"] for f in frames_of(read_log(out / "log.bin"))])
+    a, b = positions
+    assert len(a) == 120 and len(b) == 80
+    assert a[:80] == b
+    moved = np.frombuffer(a[-1], "<f8") - np.frombuffer(a[0], "<f8")
+    assert np.hypot(*moved.reshape(-1, 2).T).min() > 0.05  # they drove (after calibrating)
+    assert math.isfinite(moved.sum())
