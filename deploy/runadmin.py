@@ -128,6 +128,7 @@ class LiveAdmin:
         self.n = cfg.run.robots
         self.robots = list(range(self.n))
         self.inactive: set[int] = set()
+        self._lost: dict[int, tuple] = {}
         self.counts: Counter = Counter()
         self._acks: list = []
 
@@ -175,7 +176,9 @@ class LiveAdmin:
         with contextlib.ExitStack() as es:
             ctx = zmq.Context()
             es.callback(ctx.term)
-            world = es.enter_context(WorldClient(self.world_control, ctx=ctx, timeout_s=30))
+            # lockstep steps take milliseconds; 10 s covers a badly overloaded machine and
+            # bounds the wait for a world that died
+            world = es.enter_context(WorldClient(self.world_control, ctx=ctx, timeout_s=10))
             info = world.info()
             if info["robots"] != self.n or info["clock"] != r.clock:
                 raise RuntimeError(f"world has {info['robots']} robots on the {info['clock']} clock; "
@@ -190,6 +193,10 @@ class LiveAdmin:
             self.vision = self._vision()
             self.camera = es.enter_context(WorldCamera(self.renderer, cfg.placement, self.robots,
                                                        np.random.default_rng([r.seed, 0xCA])))
+            from concurrent.futures import ThreadPoolExecutor
+
+            self._render_pool = es.enter_context(ThreadPoolExecutor(1, thread_name_prefix="camera"))
+            self._rendered = threading.Event()
             self.log = es.enter_context(RunLog(self.folder / LOG_NAME))
             self._start_outputs(es)
             self.emit({"event": "ready", "pid": os.getpid(), **hub.endpoints})
@@ -256,12 +263,8 @@ class LiveAdmin:
         from administrator.frames import Frame
         from administrator.loop import Frame as PanoramaFrame
 
-        # Heartbeats and leases are served just before the render (the longest stage, tens of
-        # ms) and after publishing, never between capture and publish: that is the latency.
-        self.hub.service(0.0)
         t_render = time.monotonic_ns()
-        raw = self.camera.render(snap)
-        t_capture = time.monotonic_ns()
+        raw, t_capture = self._render(snap)
         t_vis0 = t_capture
         res = self.vision.process(Frame(raw, snap.scene_ns / NS, frame_index, "BayerRG10"))
         t_vision = time.monotonic_ns()
@@ -311,6 +314,35 @@ class LiveAdmin:
                              1.0 if r.clock == "lockstep" else 0.0)
         return record
 
+    def _render(self, snap) -> tuple[np.ndarray, int]:
+        """The simulated camera's frame of ``snap`` and when it was delivered (ns).
+
+        The camera is another device on a real rig; here it renders on a thread of this
+        process (numpy, OpenCV and the compiled sensor kernel release the GIL) while this
+        thread keeps serving heartbeats and leases: rendering takes tens of milliseconds
+        (hundreds on an overloaded machine), and the workers must not think the administrator
+        silent meanwhile. Between delivery and publishing nothing else is served: that is the
+        latency."""
+        done: dict = {}
+
+        def job() -> None:
+            try:
+                done["raw"] = self.camera.render(snap)
+            except BaseException as exc:  # re-raised in the loop's thread
+                done["error"] = exc
+            done["t"] = time.monotonic_ns()
+            self._rendered.set()
+
+        self._rendered.clear()
+        self._render_pool.submit(job)
+        # wait on the event (it wakes this thread the moment the frame is there) and serve
+        # the control plane without blocking in between
+        while not self._rendered.wait(0.002):
+            self.hub.service(0.0)
+        if "error" in done:
+            raise done["error"]
+        return done["raw"], done["t"]
+
     def _video_frame(self, raw, seen, true_m, scene_ns, strip) -> np.ndarray:
         from deploy.runvideo import draw_overlay, preview
         from shared.metrics import milling, polarization
@@ -329,23 +361,43 @@ class LiveAdmin:
         return draw_overlay(img, scale, seen, true_px, anchor_px, text, strip)
 
     def _events(self) -> None:
+        """Log the control plane's events and act on them: a lost worker is no longer waited
+        for; one still silent ``kill_grace_s`` later, while this process kept serving (so
+        its silence is not a backlog this process had not read yet), is killed when
+        ``kill_lost_workers``: it may be hung with its robot link up, and killing it drops the
+        link, which stops its robot."""
         from administrator.loop import kill_if_local
 
+        now = time.monotonic_ns()
         while self.hub.events:
             ev = self.hub.events.popleft()
-            rec: dict = {"k": "event", "kind": ev.kind, "robot": ev.robot, "at_ns": ev.at_ns,
-                         "pid": ev.worker.pid}
+            rec: dict = {"k": "event", "kind": ev.kind, "robot": ev.robot, "at_ns": ev.at_ns, "pid": ev.worker.pid}
             if ev.kind == "lost":
                 self.inactive.add(ev.robot)
-                if self.cfg.run.kill_lost_workers:
-                    rec["killed"] = kill_if_local(ev)
+                self._lost[ev.robot] = (now, ev)
             elif ev.kind in ("returned", "joined"):
                 self.inactive.discard(ev.robot)
+                self._lost.pop(ev.robot, None)
             elif ev.kind == "bye":
                 self.inactive.add(ev.robot)
+                self._lost.pop(ev.robot, None)
             self.log.write(rec)
             if ev.kind in ("lost", "returned", "bye"):
                 self.emit({"event": ev.kind, "robot": ev.robot})
+        if not self.cfg.run.kill_lost_workers:
+            return
+        grace = int(self.cfg.run.kill_grace_s * NS)
+        for robot, (since, ev) in list(self._lost.items()):
+            worker = self.hub.control.workers.get(robot)
+            if worker is None or worker.state != "lost":
+                self._lost.pop(robot, None)
+            elif now - since >= grace:
+                self.hub.service(0.0)  # read whatever it may have sent after all
+                if worker.state == "lost":
+                    killed = kill_if_local(ev)
+                    self.log.write({"k": "event", "kind": "killed", "robot": robot, "at_ns": time.monotonic_ns(),
+                                    "pid": ev.worker.pid, "killed": killed})
+                    self._lost.pop(robot, None)
 
     def _take_acks(self) -> list:
         acks, self._acks[:] = list(self._acks), []
@@ -357,11 +409,17 @@ class LiveAdmin:
         ``seq``; returns the robots that did not (a lost worker is dropped from the wait as
         soon as it is noticed)."""
         deadline = time.monotonic() + self.cfg.run.ack_timeout_s
+        stopping = False
         while True:
             got = self.hub.acks(seq).keys()
             missing = want - got - self.inactive
+            if self._stop.is_set() and not stopping:
+                # stopping: the commands of this frame already on their way get 0.2 s to be
+                # answered, so nothing is in flight when the robots are told to stop
+                stopping = True
+                deadline = min(deadline, time.monotonic() + 0.2)
             remaining = deadline - time.monotonic()
-            if not missing or remaining <= 0 or self._stop.is_set():
+            if not missing or remaining <= 0:
                 return want - got
             self.hub.wait_acks(seq, missing, min(remaining, 0.2))
             self._events()
@@ -397,7 +455,8 @@ class LiveAdmin:
             want = set(record["published"])
             missing = self._wait_acks(record["seq"], want)
             t_acks = time.monotonic_ns()
-            nxt = self.world.step(1)
+            # stopping: the frame's answers are logged, the world is not advanced any more
+            nxt = self.world.step(1) if not self._stop.is_set() else snap
             record["t"]["acks"], record["t"]["step"] = t_acks, time.monotonic_ns()
             record["missing"] = sorted(missing)
             record["acks"] = self._take_acks()
@@ -458,8 +517,9 @@ class LiveAdmin:
         final state, then let the outputs finish. Each step has a deadline."""
         hub, r = self.hub, self.cfg.run
         try:  # what every BOLT decoded last, before the stops overwrite it
-            before = self.world.state()
-            self.log.write({"k": "state", "at_ns": time.monotonic_ns(), "robots": [
+            asked = time.monotonic_ns()
+            before = self.world.request("state", timeout_s=3.0)
+            self.log.write({"k": "state", "asked_ns": asked, "at_ns": time.monotonic_ns(), "robots": [
                 {k: x.get(k) for k in ("connected", "drive", "last_received", "front", "back", "matrix", "counts")}
                 for x in before["robots"]], "yaw_offset_rad": before["yaw_offset_rad"]})
         except Exception as exc:  # the world is gone: nothing to record
@@ -476,7 +536,7 @@ class LiveAdmin:
             # the world stands still: advance it until every stop command is in effect
             frames = int(math.ceil((latency + 0.05) / r.frame_period_s)) + 1
             try:
-                self.world.step(frames, timeout_s=10)
+                self.world.step(frames, timeout_s=5.0)
             except Exception as exc:  # the world is gone or refuses: recorded, nothing else to do
                 self.log.write({"k": "event", "kind": "world-error", "error": str(exc)})
         # fresh telemetry (the counters as of the stop), bounded by one telemetry interval
@@ -489,7 +549,7 @@ class LiveAdmin:
             hub.service(0.02)
         final: dict = {}
         try:
-            final = self.world.state()
+            final = self.world.request("state", timeout_s=3.0)
         except Exception as exc:
             final = {"error": str(exc)}
         workers = {str(rb): {"state": w.state, "pid": w.pid, "lost_count": w.lost_count, "stop_acked": w.stop_acked,

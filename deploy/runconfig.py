@@ -62,8 +62,8 @@ class RunSettings:
     - ``ready_timeout_s``, ``ack_timeout_s``, ``stop_timeout_s``: deadlines for every worker
       to be ready, for one frame's answers (lockstep), and for the shutdown;
     - ``progress_s``: seconds between progress lines; ``kill_lost_workers``: SIGKILL a
-      worker that falls silent (it may be hung with its link up: killing it drops the link,
-      and its robot stops).
+      worker that stays silent ``kill_grace_s`` after it was noticed (it may be hung with its
+      link up: killing it drops the link, and its robot stops).
     """
 
     robots: int = setting(10, lo=1, hi=36)
@@ -84,6 +84,9 @@ class RunSettings:
     stop_timeout_s: float = setting(10.0, lo=0.5, hi=600.0)
     progress_s: float = setting(2.0, lo=0.05, hi=3600.0)
     kill_lost_workers: bool = True
+    # a worker killed by mistake (starved of CPU, not hung) loses its robot for the rest of
+    # the run; a second more of rolling for a truly hung one is the lesser harm
+    kill_grace_s: float = setting(1.0, lo=0.0, hi=60.0)
 
     def __post_init__(self) -> None:
         validate(self, "run.")

@@ -82,26 +82,37 @@ class FlockRun:
         os.killpg(self.popen.pid, signal.SIGINT)
 
     def wait(self, timeout_s: float) -> int:
+        """The exit status; the deadline is generous (the machine is shared): it exists so a
+        hung run fails the test instead of hanging it."""
         try:
             code = self.popen.wait(timeout_s)
         except subprocess.TimeoutExpired:
-            os.killpg(self.popen.pid, signal.SIGKILL)
-            self.popen.wait(5)
+            self.kill()
+            self._drain(0.5)
             raise AssertionError("flock run did not exit in time; output:\n" + "\n".join(self.lines[-30:]))
+        self._drain(2.0)
+        return code
+
+    def _drain(self, timeout_s: float) -> None:
         while True:  # the rest of its output
             try:
-                line = self._q.get(timeout=2)
+                line = self._q.get(timeout=timeout_s)
             except queue.Empty:
                 break
             if line is None:
                 break
             self.lines.append(line)
-        return code
 
-    def kill(self) -> None:
+    def kill(self, grace_s: float = 30.0) -> None:
+        """End it if it still runs: Ctrl-C (the run stops its robots and processes), then
+        SIGKILL after ``grace_s`` (its children get SIGTERM from the kernel then)."""
         if self.popen.poll() is None:
-            os.killpg(self.popen.pid, signal.SIGKILL)
-            self.popen.wait(5)
+            os.killpg(self.popen.pid, signal.SIGINT)
+            try:
+                self.popen.wait(grace_s)
+            except subprocess.TimeoutExpired:
+                os.killpg(self.popen.pid, signal.SIGKILL)
+                self.popen.wait(5)
 
 
 def alive(pid: int) -> bool:

@@ -102,9 +102,12 @@ def test_a_killed_worker_is_noticed_its_robot_stops_the_others_carry_on(records)
     assert not state[KILLED]["connected"] and state[KILLED]["drive"]["speed"] == 0
 
 
-def test_the_emulator_decoded_what_spherov2_sent_for_every_worker(records):
-    frames = frames_of(records)
-    state = next(r for r in records if r["k"] == "state")["robots"]
+def test_the_emulator_decoded_what_spherov2_sent_for_every_worker(interrupted, records):
+    from deploy.runreport import load_run
+
+    acks = load_run(interrupted["out"]).acks  # every answer, also those that came with the stop
+    snapshot = next(r for r in records if r["k"] == "state")
+    state = snapshot["robots"]
     pal = PaletteConfig(robots=3)
     for r in range(3):
         ident = identity_pattern(r, pal)
@@ -114,8 +117,10 @@ def test_the_emulator_decoded_what_spherov2_sent_for_every_worker(records):
         assert state[r]["counts"]["bad_packets"] == 0 and state[r]["counts"]["interval_violations"] == 0
         if r == KILLED:
             continue
-        sent = [a for f in frames for a in f["acks"] if a[0] == r and a[4]]
-        last = sent[-1]  # lockstep: a worker answers only after its BOLT acknowledged the command
+        # lockstep: a worker answers after its BOLT acknowledged the command; the newest one
+        # acknowledged before the world was asked is the one the BOLT must show
+        sent = sorted((a for (robot, _), a in acks.items() if robot == r and a[4] and a[5]), key=lambda a: a[1])
+        last = [a for a in sent if a[5] <= snapshot["asked_ns"]][-1]
         assert state[r]["last_received"]["heading_deg"] == last[6]
         assert state[r]["last_received"]["speed"] == last[7] == 18  # 0.14 m/s at 2 m/s per 255
 

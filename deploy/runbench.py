@@ -1,0 +1,142 @@
+"""``flock run-bench``: closed-loop latency with vision, capture to command, per stage.
+
+A realtime ``flock run`` (every part a separate process over loopback: the world with N
+emulated BOLTs, the administrator with the simulated camera and the real vision, N workers
+with spherov2's client), then the stages of every command written to a robot link, from the
+run log, all on the host's monotonic clock:
+
+- ``vision``: the frame delivered by the simulated camera -> panoramas ready (demosaic of the
+  crops, detection, identification, tracking, calibration, panoramas; per frame), with its
+  own sub-stages from the pipeline's timers;
+- ``publish``: encoding and sending all N robots' messages (per frame);
+- ``vision -> worker received``: publishing up to that robot's message, plus transport;
+- ``worker``: received -> the drive command in the link's mailbox (decode, stop rules,
+  model);
+- ``total``: capture -> command in the link ("written to the robot link").
+
+Rendering is excluded: it stands in for the camera's exposure and transfer (``snapshot ->
+capture`` is reported separately), as is the BOLT's own 75 ms command interval, which comes
+after the mailbox. Frames from before every robot drives (yaw calibration) plus ``warmup_s``
+are left out.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+
+def _pct(values) -> dict[str, float]:
+    a = np.asarray(values, dtype=float)
+    if a.size == 0:
+        return {"p50": float("nan"), "p99": float("nan"), "max": float("nan"), "n": 0}
+    return {"p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)), "max": float(a.max()),
+            "n": int(a.size)}
+
+
+def machine() -> dict[str, Any]:
+    cpu = platform.processor() or "unknown"
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    import zmq
+
+    return {"cpus": os.cpu_count(), "cpu": cpu, "python": platform.python_version(),
+            "pyzmq": zmq.__version__, "libzmq": zmq.zmq_version(), "load_avg_after": list(os.getloadavg())}
+
+
+def stages(folder: Path, warmup_s: float = 2.0) -> dict[str, Any]:
+    """Per-stage latency of every command written to a link in the run at ``folder``."""
+    from deploy.runreport import load_run
+    from shared.wire import STATE_DRIVING
+
+    run = load_run(folder)
+    by_seq = {int(x["seq"]): x for x in run.frames}
+    # the first frame after which every robot's answers say it drives, plus the warm-up
+    driving: set[int] = set()
+    start_ns = None
+    for x in run.frames:
+        for a in x["acks"]:
+            if a[8] == STATE_DRIVING:
+                driving.add(a[0])
+        if len(driving) == run.n:
+            start_ns = x["scene_ns"] + int(warmup_s * 1e9)
+            break
+    if start_ns is None:
+        raise RuntimeError(f"{folder}: not every robot drove during the run")
+    frames = [x for x in run.frames if x["scene_ns"] >= start_ns]
+    per_frame = {"vision (all robots)": [], "publish (all robots)": [], "snapshot -> capture (camera, excluded)": []}
+    sub = {k: [] for k in ("detect", "demosaic", "identify", "track", "panoramas")}
+    for x in frames:
+        t = x["t"]
+        per_frame["vision (all robots)"].append((t["vision"] - t["capture"]) / 1e6)
+        per_frame["publish (all robots)"].append((t["publish"] - t["vision"]) / 1e6)
+        per_frame["snapshot -> capture (camera, excluded)"].append((t["capture"] - t["snap"]) / 1e6)
+        for k in sub:
+            if k in x["vision_s"]:
+                sub[k].append(x["vision_s"][k] * 1000.0)
+    keep = {int(x["seq"]) for x in frames}
+    total, transport, worker = [], [], []
+    outcomes: dict[str, int] = {}
+    for (robot, seq), a in run.acks.items():
+        if seq not in keep:
+            continue
+        outcomes[a[9]] = outcomes.get(a[9], 0) + 1
+        capture, recv, queued = a[2], a[3], a[4]
+        if not queued:
+            continue
+        t = by_seq[seq]["t"]
+        total.append((queued - capture) / 1e6)
+        transport.append((recv - t["vision"]) / 1e6)
+        worker.append((queued - recv) / 1e6)
+    out = {k: _pct(v) for k, v in per_frame.items()}
+    out.update({f"  {k}": _pct(v) for k, v in sub.items()})
+    out["vision -> worker received (publish + transport)"] = _pct(transport)
+    out["worker (decode, stop rules, model, mailbox)"] = _pct(worker)
+    out["total: capture -> command in the link"] = _pct(total)
+    return {"stages_ms": out, "frames": len(frames), "scene_s": (frames[-1]["scene_ns"] - frames[0]["scene_ns"]) / 1e9
+            if frames else 0.0, "outcomes": outcomes}
+
+
+def bench_command(robots: int, seconds: float, out: Path, as_json: bool, compiled: bool = False) -> int:
+    import dataclasses
+
+    from deploy.run import Supervisor
+    from deploy.runconfig import RunConfig, RunSettings, resolve
+
+    warmup = 2.0
+    settings = RunSettings(robots=robots, duration_s=seconds + 6.0 + warmup, clock="realtime", record_every=0,
+                           video_every=0, progress_s=5.0)
+    base = RunConfig(run=settings)
+    cfg = resolve(dataclasses.replace(base, worker=dataclasses.replace(base.worker, compiled=compiled)))
+    summary = Supervisor(cfg, out, print if not as_json else (lambda _t: None)).run()
+    result = {"command": "flock run-bench " + " ".join(sys.argv[2:]), "robots": robots, "compiled": compiled,
+              "machine": machine(),
+              **stages(out, warmup), "run_complete": summary.get("complete"), "all_stopped": summary.get("all_stopped"),
+              "run_folder": str(out)}
+    fps = result["frames"] / result["scene_s"] if result["scene_s"] else float("nan")
+    result["fps_processed"] = fps
+    (out / "bench.json").write_text(json.dumps(result, indent=2) + "\n", encoding="utf-8")
+    if as_json:
+        print(json.dumps(result, indent=2))
+        return 0
+    m = result["machine"]
+    print(f"closed loop with vision: N = {robots}, {result['frames']} frames in {result['scene_s']:.1f} s "
+          f"({fps:.1f} fps processed, realtime), workers {'compiled' if compiled else 'pure Python'}")
+    print(f"machine: {m['cpus']} CPUs, {m['cpu']}, Python {m['python']}, pyzmq {m['pyzmq']} / libzmq {m['libzmq']}, "
+          f"load after {', '.join(f'{x:.2f}' for x in m['load_avg_after'])}")
+    print(f"{'stage':<52}{'p50 ms':>9}{'p99 ms':>9}{'max ms':>9}{'n':>8}")
+    for k, v in result["stages_ms"].items():
+        print(f"{k:<52}{v['p50']:>9.3f}{v['p99']:>9.3f}{v['max']:>9.3f}{v['n']:>8}")
+    print("frame outcomes:", ", ".join(f"{k} {v}" for k, v in sorted(result["outcomes"].items())))
+    return 0

@@ -1,0 +1,103 @@
+"""The closed loop on the simulated feed against the pure simulation.
+
+Each ``flock run`` here is the emulated rig end to end (lockstep: world, simulated camera,
+vision, tracking, panoramas, workers, spherov2, emulated BOLTs with the paper's 600 ms delay).
+Its phase must be the phase :func:`sim.batch.simulate` gives at the same point, with the same
+model parameters (the loop's own, read back from its run folder) and a delay ``tau`` equal to
+the loop's measured effective delay, the same number of robots, time step (one frame),
+horizon and averaging window. The expected phase is computed here from the current default
+interpretation of the model, never written down, so the test stays right when the
+reproduction study changes the default.
+
+CI runs one seed per point with 6 robots for 40 time units (both points at once); the full
+version (``--runslow``) runs 10 robots for 300 time units, three seeds per point, and asks
+for agreement in most seeds.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import pytest
+
+from runhelp import FlockRun, write_config
+
+POINTS = {"milling point": (0.07, 0.16), "swarming point": (0.25, 0.04)}
+
+
+def sim_phase(folder: Path, runs: int = 20) -> dict:
+    """The pure simulation's phase at the run's point: the majority over ``runs`` seeded
+    runs of :func:`sim.batch.simulate` with the loop's model, ``tau`` = the loop's measured
+    effective delay (whole steps), the loop's robots, step, horizon and window."""
+    from deploy.runconfig import read_run_config
+    from shared.bolt import TIME_UNIT_S
+    from shared.metrics import majority_phase
+    from sim.batch import simulate
+    from sim.config import SimConfig
+    from sim.run import summarise
+
+    cfg = read_run_config(folder / "config.toml")
+    summary = json.loads((folder / "summary.json").read_text())
+    dt = cfg.run.frame_period_s / TIME_UNIT_S
+    tau = round(summary["effective_delay"]["measured_tu"] / dt) * dt
+    params = cfg.loop.model.replace(delay_tu=tau)
+    duration = summary["frames"] * dt
+    window = summary["window_frames"] * dt
+    sim_cfg = SimConfig(n_agents=cfg.run.robots, dt_tu=dt, duration_tu=duration, window_tu=window, sample_every_tu=dt)
+    res = simulate(params, sim_cfg, seed=0, run_ids=list(range(runs)))
+    phases = [summarise(res, i, sim_cfg)["phase"] for i in range(runs)]
+    return {"phase": majority_phase(phases), "phases": phases, "tau_tu": tau, "params": params}
+
+
+def loop_runs(tmp_path: Path, jobs: list[tuple[str, float, float, int]], robots: int, duration_s: float) -> dict:
+    """Run the ``(name, k_att, k_par, seed)`` jobs as ``flock run`` processes, two at a time
+    (lockstep leaves the machine idle while it waits for answers); returns name -> folder."""
+    out: dict[str, Path] = {}
+    pending = list(jobs)
+    while pending:
+        batch, pending = pending[:2], pending[2:]
+        running = []
+        for name, k_att, k_par, seed in batch:
+            folder = tmp_path / name
+            cfg = write_config(tmp_path / f"{name}.toml", robots=robots, k_att=k_att, k_par=k_par, seed=seed,
+                               duration_s=duration_s, clock="lockstep", record_every=0, video_every=0)
+            running.append((name, folder, FlockRun(folder, cfg, tmp_path)))
+        try:
+            for name, folder, run in running:
+                assert run.wait(600 + 30 * duration_s) == 0, (name, run.lines[-10:])
+                out[name] = folder
+        finally:
+            for _, _, run in running:
+                run.kill()
+    return out
+
+
+def check(folders: dict, name_of: dict, min_agree: float) -> None:
+    by_point: dict[str, list] = {}
+    for name, folder in folders.items():
+        summary = json.loads((folder / "summary.json").read_text())
+        assert summary["complete"] and summary["all_stopped"]
+        delay = summary["effective_delay"]
+        assert abs(delay["measured_s"] - 0.6) < 0.1, delay  # the emulated rig's delay, measured
+        assert summary["frames_missing_answers"] == 0 and summary["invalid_dropped"] == 0
+        sim = sim_phase(folder)
+        by_point.setdefault(name_of[name], []).append((summary["phase"], sim["phase"], summary["P"], summary["M"],
+                                                       sim["tau_tu"], sim["phases"].count(sim["phase"])))
+    for point, results in by_point.items():
+        agree = sum(loop == sim for loop, sim, *_ in results)
+        assert agree >= math.ceil(min_agree * len(results)), (point, results)
+
+
+def test_closed_loop_phase_matches_the_pure_simulation(tmp_path):
+    jobs = [(f"ci-{i}", *k, 0) for i, k in enumerate(POINTS.values())]
+    folders = loop_runs(tmp_path, jobs, robots=6, duration_s=10.0)
+    check(folders, {f"ci-{i}": p for i, p in enumerate(POINTS)}, min_agree=1.0)
+
+
+@pytest.mark.slow
+def test_closed_loop_phase_matches_the_pure_simulation_full(tmp_path):
+    jobs = [(f"full-{i}-{seed}", *k, seed) for i, k in enumerate(POINTS.values()) for seed in range(3)]
+    folders = loop_runs(tmp_path, jobs, robots=10, duration_s=75.0)
+    check(folders, {f"full-{i}-{seed}": p for i, p in enumerate(POINTS) for seed in range(3)}, min_agree=0.6)
