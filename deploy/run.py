@@ -184,7 +184,10 @@ class Supervisor:
         self.world_info = info
         self.admin = self._spawn("administrator", flock_argv("run-admin", str(self.out), "--world-control",
                                                              info["control"]), read_stdout=True)
-        endpoints = self.admin.wait_event("ready", 120, self._stop.is_set)
+        self.admin.wait_event("warming", 120, self._stop.is_set)
+        self.say("administrator: compiling vision's kernels (cached after the first run), warming up")
+        # a deadline, not an estimate: the first run on a new machine compiles everything
+        endpoints = self.admin.wait_event("ready", 900, self._stop.is_set)
         self.say(f"world pid {self.world.pid}, administrator pid {self.admin.pid}; starting {cfg.run.robots} workers")
         link = f"tcp://{info['tcp_host']}:{info['tcp_port']}"
         for r in range(cfg.run.robots):

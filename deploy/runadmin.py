@@ -189,6 +189,7 @@ class LiveAdmin:
             self.hub, self.world, self.poses = hub, world, poses
             self.renderer = Renderer(cfg.render, cfg.admin.palette)
             snap = world.snapshot()
+            self.emit({"event": "warming", "pid": os.getpid()})
             self._warm_up(snap)
             self.vision = self._vision()
             self.camera = es.enter_context(WorldCamera(self.renderer, cfg.placement, self.robots,

@@ -74,7 +74,7 @@ class RunSettings:
     seed: int = setting(0, lo=0, hi=2**63 - 1)
     frame_period_s: float = setting(0.025, lo=0.005, hi=1.0)
     delay_s: float = setting(PAPER_DELAY_TU * TIME_UNIT_S, lo=0.0, hi=2.0)
-    record_every: int = setting(40, lo=0, hi=1_000_000)
+    record_every: int = setting(80, lo=0, hi=1_000_000)
     video_every: int = setting(2, lo=0, hi=1_000_000)
     video_scale: float = setting(0.5, lo=0.1, hi=1.0)
     video_robot: int = setting(0, lo=-1, hi=35)

@@ -198,9 +198,9 @@ def effective_delay(run: RunData, frame_period_s: float, slew_rate_deg_s: float 
         ok = np.isfinite(desired) & ((t + lag) <= t[-1])[:, None]
         if ok.sum() < 20:
             continue
-        rows, cols = np.nonzero(ok)
-        h = np.array([np.interp(t[i] + lag, t, unwrapped[:, c]) for i, c in zip(rows, cols)])
-        err = np.abs(np.angle(np.exp(1j * (h - desired[rows, cols]))))
+        err = np.concatenate([
+            np.abs(np.angle(np.exp(1j * (np.interp(t[ok[:, c]] + lag, t, unwrapped[:, c]) - desired[ok[:, c], c]))))
+            for c in range(n)])
         med[j], p90[j] = float(np.median(err)), float(np.percentile(err, 90))
     if not np.isfinite(med).any():
         return out
@@ -401,8 +401,9 @@ def write_outputs(folder: str | Path, cfg, extra: dict | None = None) -> dict[st
     (folder / "summary.json").write_text(json.dumps(summary, indent=2, default=_json_default) + "\n", encoding="utf-8")
     if len(run.frames) >= 2:
         r = cfg.run
-        title = (f"N={r.robots} k_att={r.k_att:g} k_par={r.k_par:g} {r.clock} seed {r.seed}: {summary['phase']} "
-                 f"(P={summary['P']:.2f}, M={summary['M']:.2f}, tau={summary['effective_delay']['measured_s']:.2f} s)")
+        title = (f"N={r.robots} k_att={r.k_att:g} k_par={r.k_par:g} {r.clock} seed {r.seed}\n{summary['phase']} "
+                 f"(P={summary['P']:.2f}, M={summary['M']:.2f}), effective delay "
+                 f"{summary['effective_delay']['measured_s']:.2f} s")
         plot_metrics(folder / "metrics.png", series, summary, title)
         plot_trajectories(folder / "trajectories.png", run, summary.get("window_frames", 0), title)
     return summary
