@@ -5,15 +5,18 @@ terminal reaches only the supervisor, which then stops everything in order; each
 SIGTERM from the kernel if the supervisor itself dies, so nothing outlives it):
 
 1. the world (``flock world``): N emulated BOLTs behind spherov2's TCP protocol;
-2. the administrator (``flock run-admin``, :mod:`deploy.runadmin`): simulated camera, vision,
-   tracking, panoramas, publishing, the run log;
-3. N workers (``flock worker``): the model, spherov2's BOLT client, the stop rules.
+2. the camera (``flock run-camera``, :mod:`deploy.runcamera`): the simulated overhead camera,
+   rendering world snapshots to raw frames;
+3. the administrator (``flock run-admin``, :mod:`deploy.runadmin`): vision, tracking,
+   panoramas, publishing, the run log, the video and the recorded frames;
+4. N workers (``flock worker``): the model, spherov2's BOLT client, the stop rules.
 
 Shutdown (the end of the run, Ctrl-C, SIGTERM, or a failure), every step with a deadline:
 the administrator sends every robot STOP and waits for the acknowledgements, lets the stops
 take effect, logs the final state and exits; then the workers get SIGTERM (each stops its
 robot again, says goodbye, closes its link); then the world is asked for its final state and
-shut down; whatever is still alive after its deadline is killed. Stopping the robots always
+shut down (the camera is stopped before it); whatever is still alive after its deadline is
+killed. Stopping the robots always
 comes before stopping any process.
 
 Afterwards the run folder is completed from the log (:mod:`deploy.runreport`): metric time
@@ -155,6 +158,7 @@ class Supervisor:
         self.stop_reason = ""
         self.procs: list[Proc] = []
         self.world: Proc | None = None
+        self.camera: Proc | None = None
         self.admin: Proc | None = None
         self.workers: dict[int, Proc] = {}
         self.world_final: dict | None = None
@@ -182,8 +186,11 @@ class Supervisor:
         self.world = self._spawn("world", flock_argv("world", "--config", str(config)), read_stdout=True)
         info = self.world.wait_event("ready", 60, self._stop.is_set)
         self.world_info = info
+        self.camera = self._spawn("camera", flock_argv("run-camera", str(self.out)), read_stdout=True)
+        camera = self.camera.wait_event("ready", 600, self._stop.is_set)
         self.admin = self._spawn("administrator", flock_argv("run-admin", str(self.out), "--world-control",
-                                                             info["control"]), read_stdout=True)
+                                                             info["control"], "--camera", camera["endpoint"]),
+                                 read_stdout=True)
         self.admin.wait_event("warming", 120, self._stop.is_set)
         self.say("administrator: compiling vision's kernels (cached after the first run), warming up")
         # a deadline, not an estimate: the first run on a new machine compiles everything
@@ -274,6 +281,8 @@ class Supervisor:
                     pass
         for robot, w in self.workers.items():
             self.exit_codes[f"worker-{robot:02d}"] = w.terminate(2.0, grace_s=r.stop_timeout_s)
+        if self.camera is not None:
+            self.exit_codes["camera"] = self.camera.terminate(2.0, grace_s=5.0)  # the administrator told it to stop
         if self.world is not None:
             asked = False
             if self.world.alive():

@@ -1,8 +1,8 @@
-"""The administrator process of ``flock run``: the emulated rig's camera, vision and panoramas.
+"""The administrator process of ``flock run``: vision, panoramas, the run log.
 
-Per frame: the world's snapshot is rendered by the simulated camera (:mod:`sim.camera.feed`,
-standing in for the overhead camera: it draws what every emulated BOLT actually shows), the
-frame goes through the administrator's vision (:class:`administrator.pipeline.Administrator`:
+Per frame: the world's snapshot is rendered by the camera process (:mod:`deploy.runcamera`,
+the simulated overhead camera of :mod:`sim.camera.feed`: it draws what every emulated BOLT
+actually shows), the frame goes through the administrator's vision (:class:`administrator.pipeline.Administrator`:
 detection, demosaic, identification, tracking, calibration, panoramas), each robot's panorama
 is published (:class:`administrator.loop.LoopHub`), and everything is appended to the run log
 (:mod:`deploy.runlog`): true poses, seen poses, panoramas, the workers' answers with their
@@ -20,9 +20,9 @@ Clocks (``[run] clock``):
 - ``realtime``: the newest published snapshot is rendered and processed; the world does not
   wait. Frames the pipeline was too slow for are skipped (counted).
 
-The time a frame counts as *captured* is when the simulated camera delivered it (rendering
-done): rendering stands in for the camera's exposure and transfer, which on the paper's rig
-cost the administrator no CPU. The snapshot's own time is logged too.
+The time a frame counts as *captured* is when the camera's frame is in this process's memory:
+rendering and the transfer stand in for the camera's exposure and transfer, which on the
+paper's rig cost the administrator no CPU. The snapshot's own time is logged too.
 
 Progress goes to stdout as JSON lines (``{"event": "progress", ...}``); the first line is
 ``{"event": "ready", "control": ..., "data": ...}`` with the endpoints the workers connect to.
@@ -98,7 +98,10 @@ class Background:
             return False
 
     def close(self, timeout_s: float) -> bool:
-        """Finish the queued jobs (``timeout_s`` at most); whether the thread ended."""
+        """Finish the queued jobs (``timeout_s`` at most); whether the thread ended. Closing
+        again returns at once."""
+        if not self._thread.is_alive():
+            return True
         deadline = time.monotonic() + timeout_s
         while True:
             try:
@@ -117,11 +120,12 @@ class LiveAdmin:
     ``cfg``: the resolved run configuration; ``folder``: the run folder; ``world_control``:
     the world's control endpoint; ``emit``: where progress lines go (one dict each)."""
 
-    def __init__(self, cfg: RunConfig, folder: Path, world_control: str,
+    def __init__(self, cfg: RunConfig, folder: Path, world_control: str, camera_endpoint: str,
                  emit: Callable[[dict], None] | None = None) -> None:
         self.cfg = cfg
         self.folder = Path(folder)
         self.world_control = world_control
+        self.camera_endpoint = camera_endpoint
         self.emit = emit or (lambda d: print(json.dumps(d), flush=True))
         self._stop = threading.Event()
         self.stop_reason = ""
@@ -146,18 +150,14 @@ class LiveAdmin:
         return Administrator(self.cfg.admin)
 
     def _warm_up(self, snap) -> None:
-        """Compile vision's kernels on frames like the run's (the palette drawn where the
-        robots stand), so the first real frame does not stall the control plane for the
-        compiler; the tracker used here is then discarded."""
+        """Compile vision's kernels on frames like the run's (the camera draws the palette
+        where the robots stand: they show nothing yet), so the first real frame does not stall
+        the control plane for the compiler; the tracker used here is then discarded."""
         from administrator.frames import Frame
-        from sim.camera.feed import snapshot_poses
 
-        poses = [p.__class__(p.id, p.x_px, p.y_px, p.heading_rad) for p in
-                 snapshot_poses(snap, self.robots, self.cfg.placement)]
-        rng = np.random.default_rng([self.cfg.run.seed, 0x3A4])
         warm = self._vision()
         for k in range(2):
-            raw = self.renderer.render_raw(poses, rng)
+            raw, _, _ = self.camera.request("warm", snap)
             warm.process(Frame(raw, k * self.cfg.run.frame_period_s, k, "BayerRG10"))
 
     # -- the run ----------------------------------------------------------------------------
@@ -168,8 +168,7 @@ class LiveAdmin:
         import zmq
 
         from administrator.loop import LoopHub
-        from sim.camera.feed import WorldCamera
-        from sim.camera.render import Renderer
+        from deploy.runcamera import CameraClient
         from sim.world.client import PoseSubscriber, WorldClient
 
         cfg, r = self.cfg, self.cfg.run
@@ -181,23 +180,20 @@ class LiveAdmin:
             world = es.enter_context(WorldClient(self.world_control, ctx=ctx, timeout_s=10))
             info = world.info()
             if info["robots"] != self.n or info["clock"] != r.clock:
-                raise RuntimeError(f"world has {info['robots']} robots on the {info['clock']} clock; "
-                                   f"the run wants {self.n} on {r.clock}")
+                from shared.errors import ConfigError
+
+                raise ConfigError(f"world has {info['robots']} robots on the {info['clock']} clock; "
+                                  f"the run wants {self.n} on {r.clock}")
             poses = es.enter_context(PoseSubscriber(info["poses"], ctx=ctx)) if r.clock == "realtime" else None
             hub = es.enter_context(LoopHub(cfg.loop, robots=self.robots, ctx=ctx))
             hub.control.on_ack = self._acks.append
             self.hub, self.world, self.poses = hub, world, poses
-            self.renderer = Renderer(cfg.render, cfg.admin.palette)
+            self.camera = es.enter_context(CameraClient(ctx, self.camera_endpoint))
+            es.callback(self.camera.stop)
             snap = world.snapshot()
             self.emit({"event": "warming", "pid": os.getpid()})
             self._warm_up(snap)
             self.vision = self._vision()
-            self.camera = es.enter_context(WorldCamera(self.renderer, cfg.placement, self.robots,
-                                                       np.random.default_rng([r.seed, 0xCA])))
-            from concurrent.futures import ThreadPoolExecutor
-
-            self._render_pool = es.enter_context(ThreadPoolExecutor(1, thread_name_prefix="camera"))
-            self._rendered = threading.Event()
             self.log = es.enter_context(RunLog(self.folder / LOG_NAME))
             self._start_outputs(es)
             self.emit({"event": "ready", "pid": os.getpid(), **hub.endpoints})
@@ -232,14 +228,17 @@ class LiveAdmin:
         r = self.cfg.run
         self.recorder = None
         self.video = None
+        # each thread is finished (bounded) before the file it writes is closed
         if r.record_every:
             rec = es.enter_context(FrameRecorder(self.folder / FRAMES_DIR))
             self.recorder = Background("recorder", rec.write)
+            es.callback(self.recorder.close, 30.0)
         if r.video_every:
             writer = es.enter_context(VideoWriter(self.folder / VIDEO_NAME,
                                                   fps=1.0 / (r.frame_period_s * r.video_every)))
             self._lut = gamma_lut(self.cfg.render.sensor.bit_depth)
             self.video = Background("video", lambda item: writer.write(self._video_frame(*item)))
+            es.callback(self.video.close, 30.0)
 
     def _wait_ready(self) -> None:
         """Every worker configured and holding a live enable lease (else its first frame would
@@ -316,33 +315,14 @@ class LiveAdmin:
         return record
 
     def _render(self, snap) -> tuple[np.ndarray, int]:
-        """The simulated camera's frame of ``snap`` and when it was delivered (ns).
-
-        The camera is another device on a real rig; here it renders on a thread of this
-        process (numpy, OpenCV and the compiled sensor kernel release the GIL) while this
-        thread keeps serving heartbeats and leases: rendering takes tens of milliseconds
-        (hundreds on an overloaded machine), and the workers must not think the administrator
-        silent meanwhile. Between delivery and publishing nothing else is served: that is the
-        latency."""
-        done: dict = {}
-
-        def job() -> None:
-            try:
-                done["raw"] = self.camera.render(snap)
-            except BaseException as exc:  # re-raised in the loop's thread
-                done["error"] = exc
-            done["t"] = time.monotonic_ns()
-            self._rendered.set()
-
-        self._rendered.clear()
-        self._render_pool.submit(job)
-        # wait on the event (it wakes this thread the moment the frame is there) and serve
-        # the control plane without blocking in between
-        while not self._rendered.wait(0.002):
-            self.hub.service(0.0)
-        if "error" in done:
-            raise done["error"]
-        return done["raw"], done["t"]
+        """The camera's frame of ``snap`` and when it was delivered (ns, this host's
+        monotonic clock): the capture time. The camera renders in its own process
+        (:mod:`deploy.runcamera`); waiting for it, this process keeps serving heartbeats and
+        leases (a frame takes tens of milliseconds, hundreds on an overloaded machine, and the
+        workers must not think the administrator silent meanwhile). Between delivery and
+        publishing nothing else is served: that is the latency."""
+        raw, _, delivered = self.camera.request("render", snap, serve=lambda: self.hub.service(0.0))
+        return raw, delivered
 
     def _video_frame(self, raw, seen, true_m, scene_ns, strip) -> np.ndarray:
         from deploy.runvideo import draw_overlay, preview
@@ -577,10 +557,10 @@ class LiveAdmin:
         self.emit({"event": "end", "reason": self.stop_reason})
 
 
-def main_admin(folder: Path, world_control: str) -> int:
+def main_admin(folder: Path, world_control: str, camera: str) -> int:
     """``flock run-admin``: run the administrator of the run in ``folder``."""
     cfg = read_run_config(folder / "config.toml")
-    admin = LiveAdmin(cfg, folder, world_control)
+    admin = LiveAdmin(cfg, folder, world_control, camera)
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: admin.request_stop("signal"))
     try:

@@ -55,8 +55,10 @@ def machine() -> dict[str, Any]:
             "pyzmq": zmq.__version__, "libzmq": zmq.zmq_version(), "load_avg_after": list(os.getloadavg())}
 
 
-def stages(folder: Path, warmup_s: float = 2.0) -> dict[str, Any]:
-    """Per-stage latency of every command written to a link in the run at ``folder``."""
+def stages(folder: Path, warmup_s: float = 2.0, seconds: float | None = None) -> dict[str, Any]:
+    """Per-stage latency of every command written to a link in the run at ``folder``, over
+    ``seconds`` of scene time (default: to the end) after every robot drives plus
+    ``warmup_s``."""
     from deploy.runreport import load_run
     from shared.wire import STATE_DRIVING
 
@@ -74,7 +76,8 @@ def stages(folder: Path, warmup_s: float = 2.0) -> dict[str, Any]:
             break
     if start_ns is None:
         raise RuntimeError(f"{folder}: not every robot drove during the run")
-    frames = [x for x in run.frames if x["scene_ns"] >= start_ns]
+    end_ns = start_ns + int(seconds * 1e9) if seconds is not None else None
+    frames = [x for x in run.frames if x["scene_ns"] >= start_ns and (end_ns is None or x["scene_ns"] < end_ns)]
     per_frame = {"vision (all robots)": [], "publish (all robots)": [], "snapshot -> capture (camera, excluded)": []}
     sub = {k: [] for k in ("detect", "demosaic", "identify", "track", "panoramas")}
     for x in frames:
@@ -115,14 +118,15 @@ def bench_command(robots: int, seconds: float, out: Path, as_json: bool, compile
     from deploy.runconfig import RunConfig, RunSettings, resolve
 
     warmup = 2.0
-    settings = RunSettings(robots=robots, duration_s=seconds + 6.0 + warmup, clock="realtime", record_every=0,
+    # the yaw calibration (the delay plus a hold, about 1.5 s) comes first, then the warm-up
+    settings = RunSettings(robots=robots, duration_s=seconds + 8.0 + warmup, clock="realtime", record_every=0,
                            video_every=0, progress_s=5.0)
     base = RunConfig(run=settings)
     cfg = resolve(dataclasses.replace(base, worker=dataclasses.replace(base.worker, compiled=compiled)))
     summary = Supervisor(cfg, out, print if not as_json else (lambda _t: None)).run()
     result = {"command": "flock run-bench " + " ".join(sys.argv[2:]), "robots": robots, "compiled": compiled,
               "machine": machine(),
-              **stages(out, warmup), "run_complete": summary.get("complete"), "all_stopped": summary.get("all_stopped"),
+              **stages(out, warmup, seconds), "run_complete": summary.get("complete"), "all_stopped": summary.get("all_stopped"),
               "run_folder": str(out)}
     fps = result["frames"] / result["scene_s"] if result["scene_s"] else float("nan")
     result["fps_processed"] = fps

@@ -1,7 +1,7 @@
 """``flock run``, ``flock replay`` and ``flock run-bench``: the whole emulated rig end to end.
 
-``flock run-admin`` is the administrator process ``flock run`` starts (not meant to be run by
-hand: it reads the run folder ``flock run`` prepared).
+``flock run-admin`` and ``flock run-camera`` are the administrator and camera processes
+``flock run`` starts (not meant to be run by hand: they read the run folder it prepared).
 """
 
 from __future__ import annotations
@@ -30,7 +30,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("run-admin", help="(started by flock run) the administrator process of a run folder")
     p.add_argument("folder", type=Path)
     p.add_argument("--world-control", required=True)
+    p.add_argument("--camera", required=True, help="the camera process's endpoint")
     p.set_defaults(handler=_run_admin)
+
+    p = sub.add_parser("run-camera", help="(started by flock run) the simulated camera process of a run folder")
+    p.add_argument("folder", type=Path)
+    p.set_defaults(handler=_run_camera)
 
     p = sub.add_parser("replay", help="run vision again on a run folder's recorded frames; agreement with the live poses")
     p.add_argument("folder", type=Path)
@@ -64,7 +69,13 @@ def _run(args: argparse.Namespace) -> int:
 def _run_admin(args: argparse.Namespace) -> int:
     from deploy.runadmin import main_admin
 
-    return main_admin(args.folder, args.world_control)
+    return main_admin(args.folder, args.world_control, args.camera)
+
+
+def _run_camera(args: argparse.Namespace) -> int:
+    from deploy.runcamera import main_camera
+
+    return main_camera(args.folder)
 
 
 def _replay(args: argparse.Namespace) -> int:

@@ -132,8 +132,8 @@ def test_the_run_folder(interrupted, summary):
     assert cfg["world"]["dynamics"]["actuation_latency_s"] == pytest.approx(0.6 - 0.075 / 2)
     roles = sorted((p["role"], p["robot"] if p["robot"] is not None else -1) for p in json.loads(
         (out / "processes.json").read_text()))
-    assert roles == [("administrator", -1), ("supervisor", -1), ("worker", 0), ("worker", 1), ("worker", 2),
-                     ("world", -1)]
+    assert roles == [("administrator", -1), ("camera", -1), ("supervisor", -1), ("worker", 0), ("worker", 1),
+                     ("worker", 2), ("world", -1)]
     for p in json.loads((out / "processes.json").read_text()):
         assert p["pid"] > 0 and p["host"]
     for key in ("phase", "P", "M", "O", "collisions", "frames", "stale_dropped", "invalid_dropped"):
