@@ -218,9 +218,10 @@ class Supervisor:
 
         w = self.cfg.worker
         ident = identity_pattern(robot, self.cfg.admin.palette)
-        region_ok = dataclasses.replace(w.link.identity, front=ident.front, back=ident.back,
-                                        matrix_level=ident.matrix_level)
-        return dataclasses.replace(w, robot=robot, link=dataclasses.replace(w.link, identity=region_ok))
+        # the template's matrix region stays (which half faces back depends on the robot)
+        identity = dataclasses.replace(w.link.identity, front=ident.front, back=ident.back,
+                                       matrix_level=ident.matrix_level)
+        return dataclasses.replace(w, robot=robot, link=dataclasses.replace(w.link, identity=identity))
 
     def _spawn(self, name: str, argv: list[str], robot: int | None = None, role: str | None = None,
                read_stdout: bool = False) -> Proc:
@@ -244,8 +245,9 @@ class Supervisor:
             except queue.Empty:
                 item = None
             if item is None:
-                if not self.admin.alive():
-                    self.request_stop("administrator exited")
+                for proc, what in ((self.admin, "administrator"), (self.camera, "camera"), (self.world, "world")):
+                    if proc is not None and not proc.alive():
+                        self.request_stop(f"{what} exited")
                 continue
             kind = item.get("event")
             if kind == "progress":

@@ -76,6 +76,22 @@ class YawCalibrator:
         return float(mean) if float(spread.max()) <= self.tolerance else None
 
 
+def warm_up_kernels() -> None:
+    """Run the compiled model once on made-up panoramas, so numba compiles (or loads from its
+    disk cache) every kernel a compiled :class:`Controller` calls. Numba compiles on the first
+    call, which takes seconds: a worker doing that on its first panorama answers nobody
+    meanwhile, and its administrator rightly takes it for hung. The kernels depend on the
+    argument types only, so any parameters do."""
+    from shared.loop import robot_model
+    from shared.panorama import compute_panoramas
+
+    params = robot_model()
+    now, prev = compute_panoramas([[0.0, 0.0], [3.0, 0.5], [-2.0, 2.5]], [0.0, 0.5, 1.0], anchor=(4.0, -3.0),
+                                  compiled=True)[:2]
+    perceive(now, None, params, 1.0, compiled=True)
+    perceive(now, prev, params, 0.1, heading_change_rad=0.01, compiled=True).heading_rate(params)
+
+
 class Controller:
     """The model loop of one robot (see the module docstring).
 

@@ -111,6 +111,10 @@ class Worker:
             pass
 
     def run(self) -> int:
+        if self.cfg.compiled:  # before anyone waits on this process (see warm_up_kernels)
+            from pyrobot.controller import warm_up_kernels
+
+            warm_up_kernels()
         ctx = zmq.Context()
         try:
             with self.link:
