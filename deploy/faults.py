@@ -198,8 +198,9 @@ def run_scenario(lab: Lab, name: str, timeout_s: float = 30.0) -> dict:
     # A worker that commanded a stop had noticed, even where its report cannot reach the
     # administrator (a partitioned host): the BOLT's record of that stop counts too.
     times += [t for t in (watch.first(r, ("stop",), t0) for r in affected) if t is not None]
-    link = [watch.first(r, ("down",), t0) for r in affected] if name in ("bolt-drop",) else []
-    times += [t for t in link if t is not None]
+    # A BOLT whose link drops stops by itself (a killed worker's socket closes): that is a
+    # detection too, and it can come before the agent reaps the worker.
+    times += [t for t in (watch.first(r, ("down",), t0) for r in affected) if t is not None]
     result["detect_ms"] = round((min(times) - t0) / 1e6, 1) if times else None
     result["stale_acted"] = _stale_acted(lab, t0)
     result["ok"] = ("error" not in result and result.get("stop_ms", 1e9) <= STOP_GOAL_MS

@@ -24,10 +24,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping
 
-from shared.bolt import DEFAULT_COLOURS, IdentityPattern, RADIUS_M, make_palette
+from shared.bolt import IdentityPattern, RADIUS_M, identity_pattern
 from shared.config import from_mapping, setting, to_mapping, validate
 from shared.errors import ConfigError
 from shared.loop import LoopSettings
+from shared.palette import DEFAULT_COLOURS, PaletteConfig
 
 MAX_LINKS = 7  # a Linux Bluetooth controller: at most seven links per interface (the paper)
 _NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,63}")
@@ -239,17 +240,19 @@ class ArenaSpec:
 
 @dataclass(frozen=True)
 class PaletteSpec:
-    """The identity colours (LED commands 0..255); pattern ``k`` is front ``colours[k // C]``,
-    back ``colours[k % C]`` (:func:`shared.bolt.make_palette`), so ``C`` colours name ``C*C``
-    robots under one camera. Default: the project's palette (:data:`shared.bolt.DEFAULT_PALETTE`)."""
+    """The identity colours (LED commands 0..255), numbered by :class:`shared.palette.PaletteConfig`
+    (the rule vision, the simulated camera and the workers share), so ``C`` colours name ``C*C``
+    robots under one camera. Default: the project's six colours (36 robots)."""
 
     colours: tuple[tuple[int, int, int], ...] = DEFAULT_COLOURS
 
     def __post_init__(self) -> None:
-        for i, c in enumerate(self.colours):
-            if any(not 0 <= v <= 255 for v in c):
-                raise ConfigError(f"colours[{i}] = {list(c)!r}: expected three integers 0..255")
-        make_palette(self.colours)
+        self.config  # validates colours (range, saturation, hue separation) with the palette's rule
+
+    @property
+    def config(self) -> PaletteConfig:
+        """The palette with every pattern in play."""
+        return PaletteConfig(colours=tuple(tuple(c) for c in self.colours), robots=len(self.colours) ** 2)
 
     @property
     def size(self) -> int:
@@ -339,7 +342,7 @@ class Fleet:
         return self.robot_id(index) if r.identity is None else r.identity
 
     def identity(self, index: int) -> IdentityPattern:
-        return make_palette(self.palette.colours)[self.identity_index(index)]
+        return identity_pattern(self.identity_index(index), self.palette.config)
 
     def host(self, name: str) -> HostSpec:
         for h in self.hosts:

@@ -40,6 +40,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from deploy.local import Child, flock_argv, spawn, stop
+from deploy.fleet import PaletteSpec
+from shared.palette import colours_needed, evenly_spaced
 from shared.errors import DeadlineError, HardwareError
 
 NS = 1_000_000_000
@@ -272,10 +274,10 @@ class Lab:
                "security": {"mode": "curve" if self.curve else "plain", "keys": "keys"},
                "limits": limits, "agent": self.agent_over, "link": self.link_over, "loop": loop,
                "hosts": hosts, "robots": robots}
-        # More than 16 robots: give the palette enough colours for distinct patterns.
-        if self.n > 16:
-            doc["palette"] = {"colours": [[255, 0, 0], [0, 255, 0], [0, 0, 255], [255, 255, 0], [0, 255, 255],
-                                          [255, 0, 255], [255, 128, 0]]}
+        # More robots than the default palette names: evenly spaced hues, as many as needed.
+        if self.n > PaletteSpec().size:
+            pal = evenly_spaced(colours_needed(self.n), self.n)
+            doc["palette"] = {"colours": [list(c) for c in pal.colours]}
         return tomli_w.dumps(doc)
 
     def _launch(self, name: str, argv: list[str], restart: bool, timeout_s: float) -> None:

@@ -142,6 +142,10 @@ class Worker:
         return self._shutdown
 
     def run(self) -> int:
+        if self.cfg.compiled:  # before anyone waits on this process (see warm_up_kernels)
+            from pyrobot.controller import warm_up_kernels
+
+            warm_up_kernels()
         ctx = zmq.Context()
         sec = self.cfg.security
         try:

@@ -11,7 +11,8 @@ from pathlib import Path
 import pytest
 
 from deploy.fleet import PlanError, format_plan, load_fleet, parse_fleet, plan
-from shared.bolt import DEFAULT_PALETTE, make_palette
+from shared.bolt import identity_pattern
+from shared.palette import PaletteConfig
 from shared.errors import ConfigError
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -56,7 +57,9 @@ def test_fleet_40_plans_within_the_papers_limits() -> None:
     # identity patterns: distinct, from the palette rule shared with the default palette
     idents = {fleet.identity(i) for i in range(40)}
     assert len(idents) == 40
-    assert make_palette()[:16] == DEFAULT_PALETTE
+    # the fleet numbers patterns exactly as vision and the camera do
+    pal = fleet.palette.config
+    assert all(fleet.identity(i) == identity_pattern(fleet.identity_index(i), pal) for i in range(40))
     assert fleet.loop.model.k_att == 0.07 and fleet.loop.model.k_par == 0.16
     assert "SB-" in format_plan(fleet, p)
 
@@ -98,8 +101,8 @@ def test_robot_errors() -> None:
         parse_fleet(SMALL + robots(1) + '[[robots]]\nname = "SB-0000"\n')
     with pytest.raises(ConfigError, match=r"robots\[1\]\.identity = 0: robot 'SB-0000' shows the same pattern"):
         parse_fleet(SMALL + robots(1) + '[[robots]]\nname = "SB-9999"\nidentity = 0\n')
-    with pytest.raises(ConfigError, match=r"robots\[16\]\.identity = 16: the palette has 16 patterns"):
-        parse_fleet(SMALL + robots(17))
+    with pytest.raises(ConfigError, match=r"robots\[36\]\.identity = 36: the palette has 36 patterns"):
+        parse_fleet(SMALL + robots(37))
     with pytest.raises(ConfigError, match=r"unknown key loop\.model\.k_at"):
         parse_fleet(SMALL + "[loop.model]\nk_at = 1\n")
     with pytest.raises(ConfigError, match=r"unknown key link\.ack"):
