@@ -172,7 +172,9 @@ def resolve(cfg: RunConfig) -> RunConfig:
       machine, during which nothing is served; in lockstep a worker that thought the
       administrator silent would hold its robot and the run would depend on timing): at least
       10 heartbeats in lockstep, 6 in realtime; the yaw calibration hold longer than the delay;
-    - admin: the palette's robots, the camera size the renderer produces;
+    - admin: the palette's robots, the camera size the renderer produces, the anchor disc's
+      radius from the model's ``anchor_radius_a`` (the administrator draws the anchor the
+      model was tuned for, in robot radii);
     - worker: the speed calibration the world uses.
     """
     r = cfg.run
@@ -193,7 +195,8 @@ def resolve(cfg: RunConfig) -> RunConfig:
                calibration_min_s=max(loop.calibration_min_s, r.delay_s + 0.25))
     admin = cfg.admin
     sensor = cfg.render.sensor
-    admin = rep(admin, palette=rep(admin.palette, robots=r.robots),
+    pano = rep(admin.panorama, anchor_radius_m=model.anchor_radius_a * admin.panorama.robot_radius_m)
+    admin = rep(admin, palette=rep(admin.palette, robots=r.robots), panorama=pano,
                 camera=rep(admin.camera, width_px=sensor.width_px, height_px=sensor.height_px))
     worker = cfg.worker
     worker = rep(worker, link=rep(worker.link, max_speed_m_s=world.dynamics.max_speed_m_s))

@@ -162,7 +162,8 @@ def effective_delay(run: RunData, frame_period_s: float, slew_rate_deg_s: float 
     ``|h(t_f + L) - d(t_f)|`` over every robot and frame, with ``h`` interpolated between
     frames (realtime runs skip frames). While the flock turns, a wrong lag shows as an
     offset of turn rate x lag error, so the minimum is sharp; a flock that never turns gives
-    no measurement (``measured_s`` NaN).
+    no measurement (``measured_s`` NaN). Commands are whole degrees, so a slowly turning
+    flock gives a plateau of equal medians: its centre is taken.
 
     The median, not the mean, because a BOLT turns at most ``slew_rate_deg_s``: when the
     model asks for faster turns the heading falls behind by more than any dead time, and a
@@ -205,8 +206,17 @@ def effective_delay(run: RunData, frame_period_s: float, slew_rate_deg_s: float 
     if not np.isfinite(med).any():
         return out
     j = int(np.nanargmin(med))
-    lag = float(lags[j])
-    if 0 < j < len(lags) - 1 and np.all(np.isfinite(med[j - 1:j + 2])):
+    # BOLT headings are whole degrees: a flock turning less than a degree per frame gives a
+    # plateau of equal medians around the true lag, and its first step would bias the
+    # estimate early. Take the plateau's centre.
+    flat = np.isfinite(med) & (med <= med[j] + 1e-9)
+    lo = hi = j
+    while lo > 0 and flat[lo - 1]:
+        lo -= 1
+    while hi < len(lags) - 1 and flat[hi + 1]:
+        hi += 1
+    lag = float(0.5 * (lags[lo] + lags[hi]))
+    if lo == hi and 0 < j < len(lags) - 1 and np.all(np.isfinite(med[j - 1:j + 2])):
         a, b, c = med[j - 1], med[j], med[j + 1]
         denom = a - 2 * b + c
         if denom > 0:

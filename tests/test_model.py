@@ -30,7 +30,7 @@ def test_closed_forms_match_quadrature(lo: float, width: float, eps: float) -> N
 
 
 def test_attraction_term_matches_quadrature_of_the_integrand() -> None:
-    p = ModelParams(avoidance=True, avoid_distance_a=3.0, avoid_strength=-5.0, average="sum")
+    p = interpretation("literal", avoidance=True, avoid_distance_a=3.0, avoid_strength=-5.0, average="sum")
     kp = kernel_params(p)
     rise = np.array([-2.0, 0.5, 2.9])
     fall = np.array([-1.2, 0.7, 3.5])
@@ -45,7 +45,7 @@ def test_attraction_term_matches_quadrature_of_the_integrand() -> None:
 
 
 def test_alignment_term_matches_quadrature_of_the_integrand() -> None:
-    p = ModelParams(average="sum", flow_frame="self", par_distance_power=1.0)
+    p = interpretation("literal", average="sum", flow_frame="self", par_distance_power=1.0)
     kp = kernel_params(p)
     prev = np.array([[-1.0, -0.6], [2.0, 2.3]])
     now = np.array([[-0.95, -0.5], [2.05, 2.3]])
@@ -219,9 +219,11 @@ def test_average_options() -> None:
 def test_scale_constants_and_distance_powers() -> None:
     pan = compute_panoramas([[0, 0], [8, 4]], [0, 0])[0]
     base = perceive(pan, None, BASE, 0.1).attraction
-    assert perceive(pan, None, BASE.replace(c_att=0.25), 0.1).attraction == pytest.approx(0.25 * base)
+    c = BASE.c_att
+    assert perceive(pan, None, BASE.replace(c_att=0.25 * c), 0.1).attraction == pytest.approx(0.25 * base)
     R = pan.apparent_distance()[0]
-    assert perceive(pan, None, BASE.replace(att_distance_power=0.0), 0.1).attraction == pytest.approx(base / R**2)
+    p = BASE.att_distance_power
+    assert perceive(pan, None, BASE.replace(att_distance_power=p + 2.0), 0.1).attraction == pytest.approx(base * R**2)
 
 
 def test_compiled_kernels_give_the_same_terms() -> None:
@@ -315,3 +317,12 @@ def test_true_blind_sector_sees_nothing_behind() -> None:
     assert sector.attraction == 0.0
     ahead = compute_panoramas([[0, 0], [6.0, 1.0]], [0, 0])[0]
     assert perceive(ahead, None, BASE.replace(blind_sector_rad=1.0), 0.1) == perceive(ahead, None, BASE, 0.1)
+
+
+def test_field_defaults_are_the_default_interpretation() -> None:
+    # A configuration that names only gains must get the project's reading, not a mixture.
+    from shared.model.params import DEFAULT_INTERPRETATION, INTERPRETATIONS
+
+    assert ModelParams() == interpretation(DEFAULT_INTERPRETATION)
+    assert interpretation("literal") != ModelParams()
+    assert set(INTERPRETATIONS) >= {"literal", "self-referred"}

@@ -53,6 +53,24 @@ def test_the_delay_estimator_works_on_skipped_frames():
     assert got["measured_s"] == pytest.approx(0.6, abs=0.015)
 
 
+@pytest.mark.parametrize("delay_s", [0.35, 0.6])
+def test_a_slowly_turning_flock_gives_the_centre_of_the_plateau(delay_s):
+    # Less than a degree per frame: the robot follows the whole-degree command exactly, so
+    # every lag within a few frames of the truth scores the same median error (zero).
+    run = synthetic_run(delay_s)
+    t = (run.scene_ns - run.scene_ns[0]) / 1e9
+    yaw = np.asarray(run.start["yaw_offset_rad"])
+    rate = np.radians(8.0)                                    # rad/s: 0.2 degree per frame
+    bolt = np.round(np.degrees(yaw[None, :] - rate * t[:, None])) % 360
+    follow = yaw[None, :] - np.radians(bolt)
+    lagged = np.array([follow[max(0, i - round(delay_s / 0.025))] for i in range(t.size)])
+    run.true_h[:] = np.angle(np.exp(1j * lagged))
+    for (r, seq), a in run.acks.items():
+        a[6] = int(bolt[seq - 1, r])
+    got = effective_delay(run, 0.025)
+    assert got["measured_s"] == pytest.approx(delay_s, abs=0.03)
+
+
 def test_no_turning_no_measurement():
     run = synthetic_run(0.6)
     run.true_h[:] = 0.0

@@ -138,7 +138,8 @@ def test_controller_runs_the_reference_loop(delay_tu: float) -> None:
     observer = 2
     ctl = Controller(settings, observer, max_speed_m_s=2.0, yaw_offset_rad=0.3)
     for step in range(traj.t.size - 1):
-        pans = compute_panoramas(traj.positions[step], traj.headings[step], anchor=(0.0, 0.0))
+        pans = compute_panoramas(traj.positions[step], traj.headings[step], anchor=(0.0, 0.0),
+                                 anchor_radius=params.anchor_radius_a)
         msg = PanoramaMsg(observer, 1, step + 1, 0, int(round(step * dt * TIME_UNIT_S * 1e9)),
                           wrap_rad(traj.headings[step, observer]), pans[observer])
         cmd = ctl.step(msg)

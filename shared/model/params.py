@@ -43,26 +43,26 @@ class ModelParams:
     avoid_strength: float = setting(-5.0, lo=-1e3, hi=1e3, doc="A(R) for near objects")
 
     anchor: bool = setting(True, doc="the virtual anchor channel is seen and obeyed")
-    anchor_radius_a: float = setting(1.0, lo=0.0, lo_open=True, hi=1e4, doc="radius of the anchor disc")
+    anchor_radius_a: float = setting(8.0, lo=0.0, lo_open=True, hi=1e4, doc="radius of the anchor disc")
 
     delay_tu: float = setting(PAPER_DELAY_TU, lo=0.0, hi=1e3, doc="perception-to-action delay tau")
 
     average: str = setting("mean", choices=("mean", "sum", "field"),
                            doc="<...>: mean over objects, plain sum, or field average (sum / 2 pi)")
-    att_distance_power: float = setting(2.0, lo=-4.0, hi=4.0, doc="attraction weight R^p")
-    par_distance_power: float = setting(0.0, lo=-4.0, hi=4.0, doc="alignment weight R^p")
+    att_distance_power: float = setting(0.0, lo=-4.0, hi=4.0, doc="attraction weight R^p")
+    par_distance_power: float = setting(1.0, lo=-4.0, hi=4.0, doc="alignment weight R^p")
     anc_distance_power: float = setting(2.0, lo=-4.0, hi=4.0, doc="anchor weight R^p")
     alignment_at: str = setting("integral", choices=("integral", "edges"),
                                 doc="alignment integrated over each object or summed at its two edges")
-    flow_frame: str = setting("compensated", choices=("self", "compensated"),
+    flow_frame: str = setting("self", choices=("self", "compensated"),
                               doc="optic flow in the turning body frame or corrected by own turning")
-    matching: str = setting("paper", choices=("paper", "gated"), doc="feature-matching rule")
+    matching: str = setting("gated", choices=("paper", "gated"), doc="feature-matching rule")
     match_gate_rad_per_tu: float = setting(3.0, lo=0.0, lo_open=True, hi=1e3,
                                            doc="gated rule: largest edge displacement rate matched")
     wide_objects: str = setting("contact", choices=("contact", "formula"),
                                 doc="objects wider than pi: R = a (contact) or a / sin(dphi / 2)")
-    c_att: float = setting(1.0, lo=0.0, hi=1e3, doc="scale constant of the attraction term")
-    c_par: float = setting(1.0, lo=0.0, hi=1e3, doc="scale constant of the alignment term")
+    c_att: float = setting(0.8, lo=0.0, hi=1e3, doc="scale constant of the attraction term")
+    c_par: float = setting(0.8, lo=0.0, hi=1e3, doc="scale constant of the alignment term")
     c_anc: float = setting(1.0, lo=0.0, hi=1e3, doc="scale constant of the anchor term")
 
     # Extensions from the paper's future work (off by default: not part of the paper's model).
@@ -92,16 +92,22 @@ class ModelParams:
 
 
 # Named readings of the paper's equations. "literal" is the equations as printed, read
-# plainly (see docs/model.md); the project default is the reading the reproduction study
-# (docs/reproduction.md) found closest to the paper's phase diagrams.
+# plainly (see docs/model.md); "self-referred" is the reading the reproduction study
+# (docs/reproduction.md) found closest to the paper's phase diagrams, and the project default:
+# the field defaults above are that reading, so a configuration that names only gains gets it.
 INTERPRETATIONS: dict[str, dict[str, object]] = {
     "literal": dict(
         average="mean", att_distance_power=2.0, par_distance_power=0.0, anc_distance_power=2.0,
         alignment_at="integral", flow_frame="compensated", matching="paper", wide_objects="formula",
         anchor_radius_a=1.0, c_att=1.0, c_par=1.0, c_anc=1.0,
     ),
+    "self-referred": dict(
+        average="mean", att_distance_power=0.0, par_distance_power=1.0, anc_distance_power=2.0,
+        alignment_at="integral", flow_frame="self", matching="gated", wide_objects="contact",
+        anchor_radius_a=8.0, c_att=0.8, c_par=0.8, c_anc=1.0,
+    ),
 }
-DEFAULT_INTERPRETATION = "literal"
+DEFAULT_INTERPRETATION = "self-referred"
 
 
 def interpretation(name: str = DEFAULT_INTERPRETATION, **overrides: object) -> ModelParams:

@@ -1,0 +1,61 @@
+"""The reproduction study (``flock sim study``) on the project's default reading.
+
+CI runs a reduced but real study: a 3 x 3 grid of every panel, one run per point, short runs,
+four seeds of T = 2000 at each reference point and the same seeds at dt / 2. It checks the study's
+outputs and the one reference result the default reading reproduces robustly (swarming at
+(0.25, 0.04): 10 of 10 seeds at T = 5000 in docs/reproduction.md), and that halving dt does not
+change that phase.
+
+``--runslow`` runs the study of docs/reproduction.md at reduced resolution (6 x 6, two runs per
+point, T = 2000; ten seeds of T = 5000 at the reference points) and asserts the claims that
+study found reproduced. The claims it did not reproduce are not asserted either way: they are
+reported in docs/reproduction.md with their measured values.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def study(out: Path, *args: str) -> dict:
+    cmd = [sys.executable, "-m", "deploy.cli", "sim", "study", "--out", str(out), "--json", *args]
+    proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=3000)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    return json.loads(proc.stdout)
+
+
+def test_reduced_study_of_the_default_reading(tmp_path: Path) -> None:
+    report = study(tmp_path / "study", "--k-att", "0.05:0.25:3", "--k-par", "0.05:0.25:3", "--repeats", "1",
+                   "--time", "600", "--window", "300", "--ref-repeats", "4", "--ref-time", "2000")
+    assert report["label"] == "self-referred"
+    assert report["total"] == 16 and len(report["claims"]) == 16
+    for row in report["claims"]:
+        assert isinstance(row["pass"], bool) and row["claim"] and row["rule"]
+    assert (tmp_path / "study" / "phase_diagrams.png").stat().st_size > 10_000
+    assert (tmp_path / "study" / "claims.md").read_text().count("| pass |") == report["passed"]
+    refs, half = report["reference_points"], report["reference_points_half_dt"]
+    assert refs["swarming"]["counts"] == {"swarming": 4}, refs
+    assert half["swarming"]["counts"] == {"swarming": 4}, half
+    assert set(refs) == {"swarming", "bistable", "milling"} and all(r["runs"] == 4 for r in refs.values())
+
+
+REPRODUCED = ("supplemented: swarming at (0.25, 0.04)", "avoidance removes the bistable region",
+              "avoidance lowers opacity", "the delay widens swarming")
+
+
+@pytest.mark.slow
+def test_study_of_the_default_reading(tmp_path: Path) -> None:
+    report = study(tmp_path / "study", "--k-att", "0.02:0.3:6", "--k-par", "0.02:0.3:6", "--repeats", "2",
+                   "--time", "2000", "--ref-repeats", "10")
+    by_claim = {row["claim"]: row for row in report["claims"]}
+    for claim in REPRODUCED:
+        assert by_claim[claim]["pass"], by_claim[claim]
+    assert report["dt_harmless"] in (True, False)
+    assert report["reference_points"]["swarming"]["counts"].get("swarming", 0) >= 9
