@@ -23,6 +23,7 @@ COMMAND_MODULES = (
     "pyrobot.commands",
     "deploy.commands",
     "deploy.runcommands",
+    "deploy.campaign",
 )
 
 

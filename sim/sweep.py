@@ -195,6 +195,22 @@ def run_sweep(spec: SweepSpec, out: Path, workers: int | None = None, scheduler:
     return assemble(out, spec)
 
 
+def _die_with_parent(parent_pid: int) -> None:
+    """Pool worker initialiser: SIGTERM when the sweep's process dies (Linux), so a killed
+    sweep leaves no worker computing for nobody (orphans held both cores for minutes). A
+    parent that died while this worker was still importing is caught by the pid check."""
+    import ctypes
+    import os
+    import signal
+
+    try:
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # 1 = PR_SET_PDEATHSIG
+    except OSError:  # not Linux: a killed sweep's workers finish their point and exit
+        pass
+    if os.getppid() != parent_pid:
+        os._exit(1)
+
+
 def _run_local(spec_json: dict, todo: list[tuple[int, int]], store: Callable, workers: int) -> None:
     if workers == 1:
         for ij in todo:
@@ -204,7 +220,8 @@ def _run_local(spec_json: dict, todo: list[tuple[int, int]], store: Callable, wo
 
     # Spawned workers do not inherit a half-initialised numba or thread state from the parent.
     ctx = multiprocessing.get_context("spawn")
-    with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
+    with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_die_with_parent,
+                             initargs=(os.getpid(),)) as pool:
         pending = {}
         queue = list(todo)
         # Keep a short queue so that a kill loses little and results land in order.
