@@ -24,6 +24,7 @@ COMMAND_MODULES = (
     "deploy.commands",
     "deploy.runcommands",
     "deploy.campaign",
+    "deploy.delay",
 )
 
 

@@ -15,7 +15,9 @@ The transport is configuration (:class:`LinkConfig`):
 Timing (why the mailbox): spherov2's sender thread sleeps 75 ms (``cmd_safe_interval``) after
 every packet and ``_execute`` blocks until the robot answers. The control loop never calls
 spherov2: it posts the newest command into a one-slot, latest-wins mailbox and returns at once;
-a sender thread owned by the link takes whatever is newest when spherov2 can take it. All
+a sender thread owned by the link takes whatever is newest when spherov2 can write it at once
+(one interval after the last write: handed over earlier, a command would sit in spherov2's
+queue during its sleep and go out up to 75 ms stale; measured with ``flock calibrate delay``). All
 spherov2 calls (connect, identity, drive, teardown) happen on that one thread.
 
 Failures: an acknowledgement later than ``ack_timeout_s`` counts as a timeout (spherov2's own
@@ -266,6 +268,7 @@ class SpheroLink:
         self._toy = None
         self._counts = dict(posted=0, sent=0, coalesced=0, ack_timeouts=0, errors=0, connects=0)
         self._last_write_ns = 0
+        self._idle_at_ns = 0  # monotonic ns when spherov2's sender has slept its interval
         self._thread = threading.Thread(target=self._run, name=f"link-{config.name}", daemon=True)
         self._started = False
 
@@ -380,9 +383,19 @@ class SpheroLink:
         timeouts = 0
         while True:
             with self._cond:
-                while not self._cancel.is_set() and not (self._want_connect and self._toy is None) \
-                        and (self._pending is None or self._toy is None):
-                    self._cond.wait(0.5)
+                while not self._cancel.is_set() and not (self._want_connect and self._toy is None):
+                    if self._pending is None or self._toy is None:
+                        self._cond.wait(0.5)
+                        continue
+                    # Hand spherov2 a command only when its sender can write it at once: it
+                    # sleeps one interval after every packet, and a command queued during that
+                    # sleep would go out up to an interval stale while newer ones wait here.
+                    # spherov2 wrote the last packet before its answer came: one interval after
+                    # the answer, its sender is idle.
+                    wait_s = (self._idle_at_ns - time.monotonic_ns()) / 1e9
+                    if wait_s <= 0:
+                        break
+                    self._cond.wait(wait_s)
                 if self._cancel.is_set():
                     break
                 need_connect = self._toy is None
@@ -445,6 +458,9 @@ class SpheroLink:
         self._last_write_ns = time.monotonic_ns()
         self._counts["sent"] += 1
         self._toy.drive_with_heading(speed, heading, DriveFlags.FORWARD)
+        # answered: spherov2 wrote it before the answer came and sleeps one interval from then
+        # (after a timeout, longer than the interval, its sender is idle already)
+        self._idle_at_ns = time.monotonic_ns() + int(self._interval * 1e9)
 
     def _find(self, adapter_cls) -> _Device:
         cfg = self.config
