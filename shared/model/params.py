@@ -56,7 +56,7 @@ class ModelParams:
                                 doc="alignment integrated over each object or summed at its two edges")
     flow_frame: str = setting("self", choices=("self", "compensated"),
                               doc="optic flow in the turning body frame or corrected by own turning")
-    matching: str = setting("gated", choices=("paper", "gated"), doc="feature-matching rule")
+    matching: str = setting("paper", choices=("paper", "gated"), doc="feature-matching rule")
     match_gate_rad_per_tu: float = setting(3.0, lo=0.0, lo_open=True, hi=1e3,
                                            doc="gated rule: largest edge displacement rate matched")
     wide_objects: str = setting("contact", choices=("contact", "formula"),
@@ -103,7 +103,7 @@ INTERPRETATIONS: dict[str, dict[str, object]] = {
     ),
     "self-referred": dict(
         average="mean", att_distance_power=0.0, par_distance_power=1.0, anc_distance_power=2.0,
-        alignment_at="integral", flow_frame="self", matching="gated", wide_objects="contact",
+        alignment_at="integral", flow_frame="self", matching="paper", wide_objects="contact",
         anchor_radius_a=8.0, c_att=0.8, c_par=0.8, c_anc=1.0,
     ),
 }
