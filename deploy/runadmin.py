@@ -257,6 +257,19 @@ class LiveAdmin:
 
     # -- one frame --------------------------------------------------------------------------
 
+    def _anchor_at(self, scene_ns: int) -> tuple[float, float] | None:
+        """The anchor's arena position (m) at ``scene_ns`` for a moving anchor (``[anchor]``),
+        ``None`` for the configured static one."""
+        scene = self.cfg.anchor
+        base = self.vision.anchor_m
+        if scene.motion == "static" or base is None:
+            return None
+        from shared.bolt import TIME_UNIT_S
+
+        a = self.cfg.admin.panorama.robot_radius_m
+        offset = scene.positions(np.array([scene_ns / NS / TIME_UNIT_S]), (0.0, 0.0))[0] * a
+        return (float(base[0] + offset[0]), float(base[1] + offset[1]))
+
     def _process(self, snap, frame_index: int) -> dict:
         """Render, see, publish one snapshot; returns the frame's log record (acks added by
         the caller)."""
@@ -266,7 +279,8 @@ class LiveAdmin:
         t_render = time.monotonic_ns()
         raw, t_capture = self._render(snap)
         t_vis0 = t_capture
-        res = self.vision.process(Frame(raw, snap.scene_ns / NS, frame_index, "BayerRG10"))
+        anchor_m = self._anchor_at(snap.scene_ns)
+        res = self.vision.process(Frame(raw, snap.scene_ns / NS, frame_index, "BayerRG10"), anchor_m=anchor_m)
         t_vision = time.monotonic_ns()
         ids = self.robots
         robots, headings, pans = [], [], []
@@ -297,6 +311,7 @@ class LiveAdmin:
             "published": robots,
             "pano": [f8(p.edges) for p in pans],
             "anchor": [None if p.anchor is None else [float(p.anchor[0]), float(p.anchor[1])] for p in pans],
+            "anchor_m": None if anchor_m is None else [float(anchor_m[0]), float(anchor_m[1])],
         }
         r = self.cfg.run
         if self.recorder is not None and frame_index % r.record_every == 0:
@@ -334,6 +349,9 @@ class LiveAdmin:
         placement: CameraPlacement = self.cfg.placement
         true_px, _ = placement.to_image(true_m, np.zeros(true_m.shape[0]))
         anchor_px = self.cfg.admin.panorama.anchor_px
+        moving = self._anchor_at(scene_ns)
+        if moving is not None:
+            anchor_px = tuple(self.vision.calibration.arena_to_px([moving])[0])
         h = np.array([s["heading_arena_rad"] if s["heading_arena_rad"] is not None else np.nan for s in seen])
         ok = np.isfinite(h)
         xy = np.array([[s["x_m"] or 0.0, s["y_m"] or 0.0] for s in seen])

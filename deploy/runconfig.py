@@ -4,8 +4,10 @@ Tables: ``[run]`` (:class:`RunSettings`: the knobs of the experiment), ``[loop]`
 :class:`~shared.loop.LoopSettings` sent to every worker, with ``[loop.model]``), ``[world]``
 (the emulated robots, :class:`~sim.world.config.WorldConfig`), ``[admin]`` (vision,
 tracking, calibration, panoramas, palette), ``[render]`` (the simulated camera),
-``[placement]`` (where that camera really hangs) and ``[worker]`` (the template every worker
-starts from). The ``world`` and ``worker`` tables are the ones ``flock world --config`` and
+``[placement]`` (where that camera really hangs), ``[worker]`` (the template every worker
+starts from) and ``[anchor]`` (:class:`~sim.config.AnchorScene`: a moving anchor, ``circle``
+(guard dog) or ``path``, in robot radii and time units relative to the configured anchor
+``admin.panorama.anchor_px``; the loop shows it as the paper's channel). The ``world`` and ``worker`` tables are the ones ``flock world --config`` and
 ``flock worker --config`` read, so each process reads the same file.
 
 :func:`resolve` makes the tables agree with ``[run]`` (robots, clock, frame period, seed,
@@ -38,6 +40,12 @@ def _lazy_types():
     from sim.world.config import WorldConfig
 
     return AdminConfig, WorkerConfig, RenderConfig, CameraPlacement, WorldConfig
+
+
+def _anchor_type():
+    from sim.config import AnchorScene
+
+    return AnchorScene
 
 
 @dataclass(frozen=True)
@@ -113,17 +121,18 @@ class RunConfig:
     render: Any = None
     placement: Any = None
     worker: Any = None
+    anchor: Any = None
 
     def __post_init__(self) -> None:
         AdminConfig, WorkerConfig, RenderConfig, CameraPlacement, WorldConfig = _lazy_types()
         for name, cls in (("world", WorldConfig), ("admin", AdminConfig), ("render", RenderConfig),
-                          ("placement", CameraPlacement), ("worker", WorkerConfig)):
+                          ("placement", CameraPlacement), ("worker", WorkerConfig), ("anchor", _anchor_type())):
             if getattr(self, name) is None:
                 object.__setattr__(self, name, cls())
 
     def to_mapping(self) -> dict[str, Any]:
         return {name: to_mapping(getattr(self, name)) for name in
-                ("run", "loop", "world", "admin", "render", "placement", "worker")}
+                ("run", "loop", "world", "admin", "render", "placement", "worker", "anchor")}
 
     def to_toml(self) -> str:
         return dump_toml(self.to_mapping())
@@ -133,7 +142,7 @@ def load_run_config(data: dict[str, Any]) -> RunConfig:
     """A :class:`RunConfig` from parsed TOML (unknown tables or keys raise ``ConfigError``)."""
     AdminConfig, WorkerConfig, RenderConfig, CameraPlacement, WorldConfig = _lazy_types()
     known = {"run": RunSettings, "loop": LoopSettings, "world": WorldConfig, "admin": AdminConfig,
-             "render": RenderConfig, "placement": CameraPlacement, "worker": WorkerConfig}
+             "render": RenderConfig, "placement": CameraPlacement, "worker": WorkerConfig, "anchor": _anchor_type()}
     unknown = sorted(set(data) - set(known))
     if unknown:
         raise ConfigError(f"unknown table [{unknown[0]}] (known: {', '.join(known)})")
@@ -202,5 +211,10 @@ def resolve(cfg: RunConfig) -> RunConfig:
     worker = rep(worker, link=rep(worker.link, max_speed_m_s=world.dynamics.max_speed_m_s))
     if r.video_robot >= r.robots:
         raise ConfigError(f"run.video_robot = {r.video_robot}: the run has robots 0..{r.robots - 1}")
+    if cfg.anchor.seen_as != "channel":
+        raise ConfigError(f"anchor.seen_as = {cfg.anchor.seen_as!r}: the closed loop shows the anchor as the "
+                          "paper's separate channel only ('channel'); 'individual' is a simulator scene")
+    if cfg.anchor.motion != "static" and admin.panorama.anchor_px is None:
+        raise ConfigError(f"anchor.motion = {cfg.anchor.motion!r}: admin.panorama.anchor_px is unset (no anchor to move)")
     return RunConfig(run=r, loop=loop, world=world, admin=admin, render=cfg.render, placement=cfg.placement,
-                     worker=worker)
+                     worker=worker, anchor=cfg.anchor)

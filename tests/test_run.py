@@ -224,3 +224,40 @@ def test_lockstep_runs_are_deterministic_for_a_seed(tmp_path):
     moved = np.frombuffer(a[-1], "<f8") - np.frombuffer(a[0], "<f8")
     assert np.hypot(*moved.reshape(-1, 2).T).min() > 0.05  # they drove (after calibrating)
     assert math.isfinite(moved.sum())
+
+
+def test_a_moving_anchor_is_what_the_workers_see(tmp_path):
+    """``[anchor] motion = "circle"``: the administrator moves the anchor round its configured
+    place (10 a, one turn per 20 time units) and every published panorama's anchor points at
+    it from the robot's seen pose."""
+    from shared.bolt import RADIUS_M, TIME_UNIT_S
+
+    out = tmp_path / "anchor"
+    cfg = write_config(tmp_path / "a.toml", robots=3, duration_s=2.0, clock="lockstep", seed=5, record_every=0,
+                       video_every=0, anchor={"motion": "circle", "circle_radius_a": 10.0, "circle_period_tu": 20.0})
+    run = FlockRun(out, cfg, tmp_path)
+    try:
+        assert run.wait(180) == 0, run.lines[-10:]
+    finally:
+        run.kill()
+    frames = frames_of(read_log(out / "log.bin"))
+    assert len(frames) == 80
+    base = np.array(frames[0]["anchor_m"]) - np.array([10 * RADIUS_M, 0.0])  # starts on the +x side
+    checked = 0
+    for f in frames:
+        t_tu = f["scene_ns"] / 1e9 / TIME_UNIT_S
+        angle = 2 * math.pi * t_tu / 20.0
+        want = base + 10 * RADIUS_M * np.array([math.cos(angle), math.sin(angle)])
+        assert np.allclose(f["anchor_m"], want, atol=1e-9), (t_tu, f["anchor_m"], want)
+        xy = np.frombuffer(f["seen_xy"], "<f8").reshape(-1, 2)
+        h = np.frombuffer(f["seen_h"], "<f8")
+        for k, robot in enumerate(f["published"]):
+            rise, fall = f["anchor"][k]
+            bearing = math.atan2(want[1] - xy[robot, 1], want[0] - xy[robot, 0]) - h[robot]
+            centre = 0.5 * (rise + fall)
+            assert abs(math.remainder(centre - bearing, 2 * math.pi)) < 1e-6
+            checked += 1
+    assert checked > 100
+    # 2 s = 8 time units: the anchor went 0.4 of a turn round its place
+    turned = math.atan2(*(np.array(frames[-1]["anchor_m"]) - base)[::-1])
+    assert turned == pytest.approx(2 * math.pi * frames[-1]["scene_ns"] / 1e9 / TIME_UNIT_S / 20.0, abs=1e-6)
