@@ -226,8 +226,11 @@ def compare(out: Path, spec: CampaignSpec, summaries: dict) -> dict[str, Any]:
     mse = float(np.mean((img_exp - img_sim) ** 2))
     maj_exp, maj_sim = majority_grid(exp["phase"]), majority_grid(sim["phase"])
     agreement = float(np.mean(maj_exp == maj_sim))
-    sweep_figure(out / "comparison.png", [(f"emulated rig ({spec.repeats} runs per point)", exp),
-                                          (f"simulation ({spec.sim_repeats} runs, tau = {sim_spec.params.delay_tu:g})", sim)])
+    def runs(n: int) -> str:
+        return f"{n} run{'' if n == 1 else 's'}"
+
+    sweep_figure(out / "comparison.png", [(f"emulated rig ({runs(spec.repeats)} per point)", exp),
+                                          (f"simulation ({runs(spec.sim_repeats)}, tau = {sim_spec.params.delay_tu:g})", sim)])
     points = [{"k_att": spec.k_att[i], "k_par": spec.k_par[j], "experiment": PHASES[maj_exp[i, j]],
                "simulation": PHASES[maj_sim[i, j]],
                "experiment_phases": [PHASES[c] for c in exp["phase"][i, j]],
