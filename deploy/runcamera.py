@@ -28,6 +28,7 @@ sensor kernel is loaded), and exits on ``stop``, SIGTERM or SIGINT.
 from __future__ import annotations
 
 import json
+import os
 import signal
 import sys
 import threading
@@ -54,6 +55,8 @@ def serve(folder: Path, endpoint: str = "tcp://127.0.0.1:*") -> int:
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
+    if r.camera_nice:
+        os.nice(r.camera_nice)  # stand in for a hardware camera: the loop gets the CPU first
     renderer = Renderer(cfg.render, cfg.admin.palette)
     ids = list(range(r.robots))
     warm_rng = np.random.default_rng([r.seed, 0x3A4])

@@ -49,6 +49,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seconds", type=float, default=30.0, help="scene seconds measured")
     p.add_argument("--out", type=Path, required=True, help="the run folder of the benchmark run")
     p.add_argument("--compiled", action="store_true", help="numba-compiled model kernels in the workers")
+    p.add_argument("--camera-nice", type=int, default=0,
+                   help="niceness of the simulated camera's process (0-19; a real camera takes no CPU)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(handler=_bench)
 
@@ -99,4 +101,4 @@ def _replay(args: argparse.Namespace) -> int:
 def _bench(args: argparse.Namespace) -> int:
     from deploy.runbench import bench_command
 
-    return bench_command(args.robots, args.seconds, args.out, args.json, args.compiled)
+    return bench_command(args.robots, args.seconds, args.out, args.json, args.compiled, args.camera_nice)

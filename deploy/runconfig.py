@@ -71,7 +71,10 @@ class RunSettings:
       to be ready, for one frame's answers (lockstep), and for the shutdown;
     - ``progress_s``: seconds between progress lines; ``kill_lost_workers``: SIGKILL a
       worker that stays silent ``kill_grace_s`` after it was noticed (it may be hung with its
-      link up: killing it drops the link, and its robot stops).
+      link up: killing it drops the link, and its robot stops);
+    - ``camera_nice``: scheduling niceness of the simulated camera's process (a real camera
+      is hardware and takes no CPU from the loop; on a small machine a niced renderer keeps
+      the loop's latency its own; lockstep results do not depend on it).
     """
 
     robots: int = setting(10, lo=1, hi=36)
@@ -95,6 +98,7 @@ class RunSettings:
     # a worker killed by mistake (starved of CPU, not hung) loses its robot for the rest of
     # the run; a second more of rolling for a truly hung one is the lesser harm
     kill_grace_s: float = setting(1.0, lo=0.0, hi=60.0)
+    camera_nice: int = setting(0, lo=0, hi=19)
 
     def __post_init__(self) -> None:
         validate(self, "run.")
