@@ -132,6 +132,7 @@ class LiveAdmin:
         self.n = cfg.run.robots
         self.robots = list(range(self.n))
         self.inactive: set[int] = set()
+        self.virtual = None  # the run's virtual agents (mixed reality), made once vision is ready
         self._lost: dict[int, tuple] = {}
         self.counts: Counter = Counter()
         self._acks: list = []
@@ -194,6 +195,7 @@ class LiveAdmin:
             self.emit({"event": "warming", "pid": os.getpid()})
             self._warm_up(snap)
             self.vision = self._vision()
+            self.virtual = self._virtual_flock()
             self.log = es.enter_context(RunLog(self.folder / LOG_NAME))
             self._start_outputs(es)
             self.emit({"event": "ready", "pid": os.getpid(), **hub.endpoints})
@@ -257,6 +259,22 @@ class LiveAdmin:
 
     # -- one frame --------------------------------------------------------------------------
 
+    def _virtual_flock(self):
+        """The run's virtual agents (``[virtual]``), or ``None``: they run the loop's model,
+        one step per frame, in robot radii around the anchor."""
+        v = self.cfg.virtual
+        if v.agents == 0:
+            return None
+        from shared.bolt import TIME_UNIT_S
+        from sim.virtual import VirtualFlock
+
+        a = self.cfg.admin.panorama.robot_radius_m
+        anchor = self.vision.anchor_m or (0.0, 0.0)
+        return VirtualFlock(v.agents, self.cfg.loop.model, self.cfg.run.frame_period_s / TIME_UNIT_S,
+                            np.random.default_rng([self.cfg.run.seed, v.seed, 0x717]),
+                            anchor_xy_a=(anchor[0] / a, anchor[1] / a), disc_radius_a=v.disc_radius_a,
+                            min_separation_a=v.min_separation_a)
+
     def _anchor_at(self, scene_ns: int) -> tuple[float, float] | None:
         """The anchor's arena position (m) at ``scene_ns`` for a moving anchor (``[anchor]``),
         ``None`` for the configured static one."""
@@ -280,7 +298,16 @@ class LiveAdmin:
         raw, t_capture = self._render(snap)
         t_vis0 = t_capture
         anchor_m = self._anchor_at(snap.scene_ns)
-        res = self.vision.process(Frame(raw, snap.scene_ns / NS, frame_index, "BayerRG10"), anchor_m=anchor_m)
+        a = self.cfg.admin.panorama.robot_radius_m
+        virtual_m = None if self.virtual is None else self.virtual.positions * a
+        res = self.vision.process(Frame(raw, snap.scene_ns / NS, frame_index, "BayerRG10"),
+                                  virtual_agents_m=virtual_m, anchor_m=anchor_m)
+        if self.virtual is not None:
+            # the virtual agents see what the robots' panoramas were built from: the robots'
+            # poses as vision found them in this frame (and each other)
+            if anchor_m is not None:
+                self.virtual.anchor = (anchor_m[0] / a, anchor_m[1] / a)
+            self.virtual.step(res.xy_m / a, res.heading_m)
         t_vision = time.monotonic_ns()
         ids = self.robots
         robots, headings, pans = [], [], []
@@ -312,6 +339,7 @@ class LiveAdmin:
             "pano": [f8(p.edges) for p in pans],
             "anchor": [None if p.anchor is None else [float(p.anchor[0]), float(p.anchor[1])] for p in pans],
             "anchor_m": None if anchor_m is None else [float(anchor_m[0]), float(anchor_m[1])],
+            "virtual_xy": None if virtual_m is None else f8(virtual_m),
         }
         r = self.cfg.run
         if self.recorder is not None and frame_index % r.record_every == 0:

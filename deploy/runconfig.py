@@ -7,7 +7,9 @@ tracking, calibration, panoramas, palette), ``[render]`` (the simulated camera),
 ``[placement]`` (where that camera really hangs), ``[worker]`` (the template every worker
 starts from) and ``[anchor]`` (:class:`~sim.config.AnchorScene`: a moving anchor, ``circle``
 (guard dog) or ``path``, in robot radii and time units relative to the configured anchor
-``admin.panorama.anchor_px``; the loop shows it as the paper's channel). The ``world`` and ``worker`` tables are the ones ``flock world --config`` and
+``admin.panorama.anchor_px``; the loop shows it as the paper's channel) and ``[virtual]``
+(:class:`~sim.virtual.VirtualAgents`: simulated individuals the robots see and that see the
+robots, mixed reality). The ``world`` and ``worker`` tables are the ones ``flock world --config`` and
 ``flock worker --config`` read, so each process reads the same file.
 
 :func:`resolve` makes the tables agree with ``[run]`` (robots, clock, frame period, seed,
@@ -46,6 +48,12 @@ def _anchor_type():
     from sim.config import AnchorScene
 
     return AnchorScene
+
+
+def _virtual_type():
+    from sim.virtual import VirtualAgents
+
+    return VirtualAgents
 
 
 @dataclass(frozen=True)
@@ -126,17 +134,19 @@ class RunConfig:
     placement: Any = None
     worker: Any = None
     anchor: Any = None
+    virtual: Any = None
 
     def __post_init__(self) -> None:
         AdminConfig, WorkerConfig, RenderConfig, CameraPlacement, WorldConfig = _lazy_types()
         for name, cls in (("world", WorldConfig), ("admin", AdminConfig), ("render", RenderConfig),
-                          ("placement", CameraPlacement), ("worker", WorkerConfig), ("anchor", _anchor_type())):
+                          ("placement", CameraPlacement), ("worker", WorkerConfig), ("anchor", _anchor_type()),
+                          ("virtual", _virtual_type())):
             if getattr(self, name) is None:
                 object.__setattr__(self, name, cls())
 
     def to_mapping(self) -> dict[str, Any]:
         return {name: to_mapping(getattr(self, name)) for name in
-                ("run", "loop", "world", "admin", "render", "placement", "worker", "anchor")}
+                ("run", "loop", "world", "admin", "render", "placement", "worker", "anchor", "virtual")}
 
     def to_toml(self) -> str:
         return dump_toml(self.to_mapping())
@@ -146,7 +156,8 @@ def load_run_config(data: dict[str, Any]) -> RunConfig:
     """A :class:`RunConfig` from parsed TOML (unknown tables or keys raise ``ConfigError``)."""
     AdminConfig, WorkerConfig, RenderConfig, CameraPlacement, WorldConfig = _lazy_types()
     known = {"run": RunSettings, "loop": LoopSettings, "world": WorldConfig, "admin": AdminConfig,
-             "render": RenderConfig, "placement": CameraPlacement, "worker": WorkerConfig, "anchor": _anchor_type()}
+             "render": RenderConfig, "placement": CameraPlacement, "worker": WorkerConfig, "anchor": _anchor_type(),
+             "virtual": _virtual_type()}
     unknown = sorted(set(data) - set(known))
     if unknown:
         raise ConfigError(f"unknown table [{unknown[0]}] (known: {', '.join(known)})")
@@ -221,4 +232,4 @@ def resolve(cfg: RunConfig) -> RunConfig:
     if cfg.anchor.motion != "static" and admin.panorama.anchor_px is None:
         raise ConfigError(f"anchor.motion = {cfg.anchor.motion!r}: admin.panorama.anchor_px is unset (no anchor to move)")
     return RunConfig(run=r, loop=loop, world=world, admin=admin, render=cfg.render, placement=cfg.placement,
-                     worker=worker, anchor=cfg.anchor)
+                     worker=worker, anchor=cfg.anchor, virtual=cfg.virtual)

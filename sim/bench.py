@@ -78,6 +78,32 @@ def peak_rss_mb() -> float:
     return max(own, children) / 1024.0
 
 
+def mixed_reality_ms(virtual: int = 200, robots: int = 10, frames: int = 200, seed: int = 0) -> dict[str, float]:
+    """Per frame, one core: stepping ``virtual`` agents among ``robots`` seen robots
+    (:class:`sim.virtual.VirtualFlock`) and the robots' panoramas among them (what the
+    administrator adds per frame for mixed reality), ms."""
+    from shared.panorama import compute_panoramas
+    from sim.virtual import VirtualFlock
+
+    rng = np.random.default_rng(seed)
+    params = with_variant(interpretation(), "anchor").replace(k_noise=0.0)
+    flock = VirtualFlock(virtual, params, 0.1, rng)
+    rxy = rng.uniform(-5.0, 5.0, (robots, 2))
+    rh = rng.uniform(-np.pi, np.pi, robots)
+    flock.step(rxy, rh)  # compile
+    compute_panoramas(rxy, rh, anchor=(0.0, 0.0), anchor_radius=8.0, extra_positions=flock.positions, compiled=True)
+    start = time.perf_counter()
+    for _ in range(frames):
+        flock.step(rxy, rh)
+    step_ms = (time.perf_counter() - start) / frames * 1e3
+    start = time.perf_counter()
+    for _ in range(frames):
+        compute_panoramas(rxy, rh, anchor=(0.0, 0.0), anchor_radius=8.0, extra_positions=flock.positions, compiled=True)
+    pano_ms = (time.perf_counter() - start) / frames * 1e3
+    return {"virtual": virtual, "robots": robots, "virtual_step_ms": step_ms, "robot_panoramas_ms": pano_ms,
+            "total_ms": step_ms + pano_ms, "camera_period_ms": 1000.0 / 168.0}
+
+
 def run_bench(quick: bool = False) -> dict[str, Any]:
     workers = os.cpu_count() or 1
     sizes = {10: (10, 100.0, 20.0), 40: (4, 50.0, 4.0), 200: (2, 10.0, 0.5)}
@@ -97,5 +123,6 @@ def run_bench(quick: bool = False) -> dict[str, Any]:
         "cores": workers,
         "paper_preset_agent_steps": PAPER_AGENT_STEPS,
         "paper_preset_projected_s": PAPER_AGENT_STEPS / all_cores,
+        "mixed_reality_per_frame": mixed_reality_ms(frames=50 if quick else 200),
         "peak_rss_mb": peak_rss_mb(),
     }

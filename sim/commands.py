@@ -271,6 +271,10 @@ def _bench(args: argparse.Namespace) -> int:
     print(f"N = 10 on all {figures['cores']} cores: {figures['agent_steps_per_s_all_cores']['10']:.3g} agent-steps/s")
     print(f"--preset paper ({figures['paper_preset_agent_steps']:.2g} agent-steps): projected "
           f"{figures['paper_preset_projected_s'] / 60:.0f} min; peak RSS {figures['peak_rss_mb']:.0f} MB")
+    mr = figures["mixed_reality_per_frame"]
+    print(f"mixed reality, {mr['virtual']} virtual agents + {mr['robots']} robots, one core: {mr['total_ms']:.2f} ms "
+          f"per frame (step {mr['virtual_step_ms']:.2f}, robots' panoramas {mr['robot_panoramas_ms']:.2f}; "
+          f"camera period {mr['camera_period_ms']:.2f} ms)")
     return 0
 
 

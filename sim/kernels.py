@@ -157,5 +157,61 @@ def step_batch(px, py, th, p, dt, n_steps, step0, delay_steps, speed, radius,
     return written
 
 
-KERNELS = ("sample_metrics", "step_batch")
+def step_virtual(x, y, h, n_v, p, dt, delay_steps, speed, radius, ax, ay, anchor_radius, noise_scale, noise,
+                 rise, fall, count, prev_rise, prev_fall, prev_count, has_prev, prev_th, ring, ring_pos,
+                 anc_rise, anc_fall, match, trig, edges_buf):
+    """One step of ``n_v`` virtual agents among real robots (mixed reality), in place.
+
+    ``x, y, h``: ``(N,)`` the virtual agents first, then the robots as seen this frame; only
+    the first ``n_v`` are stepped (the robots are discs the virtual agents see, occluding and
+    occluded like any agent). The same order of operations as :func:`step_batch` for one run:
+    panoramas of the current state, terms from this and the previous panorama, the delay
+    ring, heading, then position. ``noise``: ``(n_v,)`` standard normals. Buffers as in
+    :func:`step_batch` without the batch axis (``rise`` ``(N, K)``; ``ring``
+    ``(max(delay_steps, 1), n_v, 4)``; ``has_prev``, ``ring_pos``: ``(1,)``).
+    """
+    n = x.shape[0]
+    panoramas(x, y, h, n, radius, rise, fall, count)
+    if p.anchor != 0.0:
+        for i in range(n_v):
+            r0, f0 = anchor_interval(x[i], y[i], h[i], ax, ay, anchor_radius)
+            anc_rise[i] = r0
+            anc_fall[i] = f0
+    pos = ring_pos[0]
+    for i in range(n_v):
+        w_att, w_par, w_anc, w_div, n_matched = perceive(
+            rise[i], fall[i], count[i], prev_rise[i], prev_fall[i], prev_count[i], has_prev[0] != 0,
+            anc_rise[i], anc_fall[i], h[i] - prev_th[i], dt, p, match, trig, edges_buf,
+        )
+        if delay_steps > 0:
+            d_att = ring[pos, i, 0]
+            d_par = ring[pos, i, 1]
+            d_anc = ring[pos, i, 2]
+            d_div = ring[pos, i, 3]
+            ring[pos, i, 0] = w_att
+            ring[pos, i, 1] = w_par
+            ring[pos, i, 2] = w_anc
+            ring[pos, i, 3] = w_div
+        else:
+            d_att = w_att
+            d_par = w_par
+            d_anc = w_anc
+            d_div = w_div
+        rate = heading_rate(d_att, d_par, d_anc, d_div, p)
+        k = count[i]
+        for q in range(k):
+            prev_rise[i, q] = rise[i, q]
+            prev_fall[i, q] = fall[i, q]
+        prev_count[i] = k
+        prev_th[i] = h[i]
+        h[i] = h[i] + dt * rate + noise_scale * noise[i]
+    if delay_steps > 0:
+        ring_pos[0] = (pos + 1) % delay_steps
+    has_prev[0] = 1
+    for i in range(n_v):
+        x[i] = x[i] + speed * dt * math.cos(h[i])
+        y[i] = y[i] + speed * dt * math.sin(h[i])
+
+
+KERNELS = ("sample_metrics", "step_batch", "step_virtual")
 INLINE = ("sample_metrics",)

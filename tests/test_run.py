@@ -261,3 +261,40 @@ def test_a_moving_anchor_is_what_the_workers_see(tmp_path):
     # 2 s = 8 time units: the anchor went 0.4 of a turn round its place
     turned = math.atan2(*(np.array(frames[-1]["anchor_m"]) - base)[::-1])
     assert turned == pytest.approx(2 * math.pi * frames[-1]["scene_ns"] / 1e9 / TIME_UNIT_S / 20.0, abs=1e-6)
+
+
+def test_virtual_agents_are_in_the_robots_panoramas(tmp_path):
+    """``[virtual] agents = 30``: simulated individuals step with the robots (mixed reality);
+    every published panorama is exactly the one of the seen robots among the virtual agents
+    of that frame, and the virtual agents move (they run the loop's model)."""
+    from shared.panorama import compute_panoramas
+
+    out = tmp_path / "virtual"
+    cfg = write_config(tmp_path / "v.toml", robots=3, duration_s=2.0, clock="lockstep", seed=2, record_every=0,
+                       video_every=0, virtual={"agents": 30, "disc_radius_a": 20.0})
+    run = FlockRun(out, cfg, tmp_path)
+    try:
+        assert run.wait(180) == 0, run.lines[-10:]
+    finally:
+        run.kill()
+    frames = frames_of(read_log(out / "log.bin"))
+    assert len(frames) == 80
+    checked = 0
+    for f in frames[::4]:
+        virtual = np.frombuffer(f["virtual_xy"], "<f8").reshape(-1, 2)
+        assert virtual.shape == (30, 2) and np.all(np.isfinite(virtual))
+        if not f["published"]:
+            continue
+        xy = np.frombuffer(f["seen_xy"], "<f8").reshape(-1, 2)[f["published"]]
+        h = np.frombuffer(f["seen_h"], "<f8")[f["published"]]
+        want = compute_panoramas(xy, h, radius=0.035, extra_positions=virtual)
+        for k in range(len(f["published"])):
+            got = np.frombuffer(f["pano"][k], "<f8").reshape(-1, 2)
+            assert got.shape == want[k].edges.shape and np.allclose(got, want[k].edges, atol=1e-9)
+            checked += 1
+    assert checked >= 20
+    first = np.frombuffer(frames[0]["virtual_xy"], "<f8").reshape(-1, 2)
+    last = np.frombuffer(frames[-1]["virtual_xy"], "<f8").reshape(-1, 2)
+    moved = np.hypot(*(last - first).T)
+    path = 79 * 0.1 * 0.035  # 79 steps of 0.1 time units at U = a per time unit, in metres
+    assert moved.max() <= path + 1e-9 and np.median(moved) > 0.5 * path
