@@ -353,7 +353,8 @@ class LiveAdmin:
             if 0 <= robot and robot in robots:
                 p = pans[robots.index(robot)]
                 strip = {"robot": robot, "edges": p.edges.copy(), "anchor": None if p.anchor is None else p.anchor.copy()}
-            self.video.offer((raw, res.robots(), snap.positions.copy(), snap.scene_ns, strip),
+            virtual = None if virtual_m is None else np.array(virtual_m, copy=True)
+            self.video.offer((raw, res.robots(), snap.positions.copy(), snap.scene_ns, strip, virtual),
                              1.0 if r.clock == "lockstep" else 0.0)
         return record
 
@@ -367,7 +368,7 @@ class LiveAdmin:
         raw, _, delivered = self.camera.request("render", snap, serve=lambda: self.hub.service(0.0))
         return raw, delivered
 
-    def _video_frame(self, raw, seen, true_m, scene_ns, strip) -> np.ndarray:
+    def _video_frame(self, raw, seen, true_m, scene_ns, strip, virtual_m=None) -> np.ndarray:
         from deploy.runvideo import draw_overlay, preview
         from shared.metrics import milling, polarization
         from sim.camera.feed import CameraPlacement
@@ -385,7 +386,8 @@ class LiveAdmin:
         xy = np.array([[s["x_m"] or 0.0, s["y_m"] or 0.0] for s in seen])
         pm = (f"P {polarization(h[ok]):.2f}  M {milling(xy[ok], h[ok]):.2f}" if ok.sum() > 1 else "")
         text = f"t = {scene_ns / NS:7.2f} s   {pm}"
-        return draw_overlay(img, scale, seen, true_px, anchor_px, text, strip)
+        virtual_px = None if virtual_m is None else self.vision.calibration.arena_to_px(virtual_m)
+        return draw_overlay(img, scale, seen, true_px, anchor_px, text, strip, virtual_px)
 
     def _events(self) -> None:
         """Log the control plane's events and act on them: a lost worker is no longer waited

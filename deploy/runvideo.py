@@ -56,11 +56,13 @@ def _angle_x(phi: np.ndarray | float, width: int) -> np.ndarray:
 
 
 def draw_overlay(img: np.ndarray, scale_px: float, seen: list[dict], true_px: np.ndarray | None,
-                 anchor_px: tuple[float, float] | None, text: str, strip: dict | None = None) -> np.ndarray:
+                 anchor_px: tuple[float, float] | None, text: str, strip: dict | None = None,
+                 virtual_px: np.ndarray | None = None) -> np.ndarray:
     """Draw on ``img`` (BGR, modified and returned). ``scale_px``: video pixels per camera
     pixel; ``seen``: ``{"id", "x_px", "y_px", "heading_rad", "status"}`` in camera pixels and
     image headings; ``true_px``: ``(N, 2)`` camera pixels of the true positions; ``strip``:
-    ``{"robot", "edges" (K, 2), "anchor" (2,) or None}`` for the panorama strip."""
+    ``{"robot", "edges" (K, 2), "anchor" (2,) or None}`` for the panorama strip;
+    ``virtual_px``: ``(M, 2)`` camera pixels of virtual agents (mixed reality), drawn as discs."""
     import cv2
 
     s = scale_px
@@ -68,6 +70,11 @@ def draw_overlay(img: np.ndarray, scale_px: float, seen: list[dict], true_px: np
     if anchor_px is not None:
         ax, ay = int(round(anchor_px[0] * s)), int(round(anchor_px[1] * s))
         cv2.drawMarker(img, (ax, ay), (0, 140, 255), cv2.MARKER_CROSS, max(8, radius), 1)
+    if virtual_px is not None:
+        body = max(2, int(round(15.5 * s)))
+        for x, y in np.asarray(virtual_px).reshape(-1, 2):
+            if np.isfinite(x) and np.isfinite(y):
+                cv2.circle(img, (int(round(x * s)), int(round(y * s))), body, (255, 200, 0), 1, cv2.LINE_AA)
     if true_px is not None:
         for x, y in np.asarray(true_px).reshape(-1, 2):
             if np.isfinite(x) and np.isfinite(y):
