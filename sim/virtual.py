@@ -91,7 +91,6 @@ class VirtualFlock:
         self._x, self._y = pos[:, 0].copy(), pos[:, 1].copy()
         self._h = head.copy()
         self._noise_scale = params.k_noise * math.sqrt(self.dt)
-        self._buffers: dict[int, tuple] = {}
         self._prev = None  # per-agent previous panoramas, kept across robot counts
         self._prev_th = self._h.copy()
         self._ring = np.zeros((max(self.delay, 1), n, 4))
