@@ -353,8 +353,8 @@ class LiveAdmin:
             if 0 <= robot and robot in robots:
                 p = pans[robots.index(robot)]
                 strip = {"robot": robot, "edges": p.edges.copy(), "anchor": None if p.anchor is None else p.anchor.copy()}
-            virtual = None if virtual_m is None else np.array(virtual_m, copy=True)
-            self.video.offer((raw, res.robots(), snap.positions.copy(), snap.scene_ns, strip, virtual),
+            # virtual_m is a fresh array each frame (positions * a): the video thread may keep it
+            self.video.offer((raw, res.robots(), snap.positions.copy(), snap.scene_ns, strip, virtual_m),
                              1.0 if r.clock == "lockstep" else 0.0)
         return record
 

@@ -169,6 +169,10 @@ def step_virtual(x, y, h, n_v, p, dt, delay_steps, speed, radius, ax, ay, anchor
     ring, heading, then position. ``noise``: ``(n_v,)`` standard normals. Buffers as in
     :func:`step_batch` without the batch axis (``rise`` ``(N, K)``; ``ring``
     ``(max(delay_steps, 1), n_v, 4)``; ``has_prev``, ``ring_pos``: ``(1,)``).
+
+    The per-agent block repeats :func:`step_batch`'s on purpose: factored into one inlined
+    helper it cost the batch kernel 10-20 % (measured); ``tests/test_virtual.py`` holds the
+    two to the same numbers (1e-9 over 300 steps, with and without delay).
     """
     n = x.shape[0]
     panoramas(x, y, h, n, radius, rise, fall, count)

@@ -57,5 +57,5 @@ def test_study_of_the_default_reading(tmp_path: Path) -> None:
     by_claim = {row["claim"]: row for row in report["claims"]}
     for claim in REPRODUCED:
         assert by_claim[claim]["pass"], by_claim[claim]
-    assert report["dt_harmless"] in (True, False)
+    assert report["dt_harmless"] is True  # measured: every reference point keeps its majority at dt / 2
     assert report["reference_points"]["swarming"]["counts"].get("swarming", 0) >= 9

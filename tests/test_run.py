@@ -226,21 +226,27 @@ def test_lockstep_runs_are_deterministic_for_a_seed(tmp_path):
     assert math.isfinite(moved.sum())
 
 
+def lockstep_frames(tmp_path, name: str, **settings) -> list[dict]:
+    """Run ``flock run`` in lockstep with ``settings`` (``[run]`` keys, or tables as dicts)
+    and no recording or video; the frame records of its log."""
+    out = tmp_path / name
+    cfg = write_config(tmp_path / f"{name}.toml", clock="lockstep", record_every=0, video_every=0, **settings)
+    run = FlockRun(out, cfg, tmp_path)
+    try:
+        assert run.wait(180) == 0, run.lines[-10:]
+    finally:
+        run.kill()
+    return frames_of(read_log(out / "log.bin"))
+
+
 def test_a_moving_anchor_is_what_the_workers_see(tmp_path):
     """``[anchor] motion = "circle"``: the administrator moves the anchor round its configured
     place (10 a, one turn per 20 time units) and every published panorama's anchor points at
     it from the robot's seen pose."""
     from shared.bolt import RADIUS_M, TIME_UNIT_S
 
-    out = tmp_path / "anchor"
-    cfg = write_config(tmp_path / "a.toml", robots=3, duration_s=2.0, clock="lockstep", seed=5, record_every=0,
-                       video_every=0, anchor={"motion": "circle", "circle_radius_a": 10.0, "circle_period_tu": 20.0})
-    run = FlockRun(out, cfg, tmp_path)
-    try:
-        assert run.wait(180) == 0, run.lines[-10:]
-    finally:
-        run.kill()
-    frames = frames_of(read_log(out / "log.bin"))
+    frames = lockstep_frames(tmp_path, "anchor", robots=3, duration_s=2.0, seed=5,
+                             anchor={"motion": "circle", "circle_radius_a": 10.0, "circle_period_tu": 20.0})
     assert len(frames) == 80
     base = np.array(frames[0]["anchor_m"]) - np.array([10 * RADIUS_M, 0.0])  # starts on the +x side
     checked = 0
@@ -269,15 +275,8 @@ def test_virtual_agents_are_in_the_robots_panoramas(tmp_path):
     of that frame, and the virtual agents move (they run the loop's model)."""
     from shared.panorama import compute_panoramas
 
-    out = tmp_path / "virtual"
-    cfg = write_config(tmp_path / "v.toml", robots=3, duration_s=2.0, clock="lockstep", seed=2, record_every=0,
-                       video_every=0, virtual={"agents": 30, "disc_radius_a": 20.0})
-    run = FlockRun(out, cfg, tmp_path)
-    try:
-        assert run.wait(180) == 0, run.lines[-10:]
-    finally:
-        run.kill()
-    frames = frames_of(read_log(out / "log.bin"))
+    frames = lockstep_frames(tmp_path, "virtual", robots=3, duration_s=2.0, seed=2,
+                             virtual={"agents": 30, "disc_radius_a": 20.0})
     assert len(frames) == 80
     checked = 0
     for f in frames[::4]:
