@@ -27,6 +27,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--force", action="store_true", help="make new keys even where keys exist")
     p.add_argument("--json", action="store_true")
     p.set_defaults(handler=_keys)
+    p = dsub.add_parser("live-token", help="the live view's access token, derived from the fleet's administrator key")
+    p.add_argument("fleet", type=Path)
+    p.add_argument("--out", type=Path, required=True, help="file to write it to (mode 0600), for [live] token_file")
+    p.set_defaults(handler=_live_token)
     for op, text in (("up", "start the fleet's host agents (and administrator) over SSH"),
                      ("down", "stop them (every worker stops its robot)"),
                      ("status", "what runs where")):
@@ -130,6 +134,26 @@ def _keys(args) -> int:
     report = {"directory": str(fleet.keys_dir), "made": [n for n, m in made if m], "kept": [n for n, m in made if not m]}
     _print(report, args.json, f"{fleet.keys_dir}: made {len(report['made'])} key pairs, kept {len(report['kept'])} "
            "(secrets mode 0600)")
+    return 0
+
+
+def _live_token(args) -> int:
+    """The token whoever holds the fleet's credentials (its administrator key) can derive:
+    written where ``[live] token_file`` points, readable by its owner only."""
+    import os
+
+    from administrator.live import fleet_token
+    from deploy.fleet import load_fleet
+    from deploy.keys import ADMIN
+    from shared.curve import load_secret, secret_path
+
+    fleet = load_fleet(args.fleet)
+    _, secret = load_secret(secret_path(fleet.keys_dir, ADMIN))
+    fd = os.open(args.out, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    with os.fdopen(fd, "w", encoding="utf-8") as fh:
+        fh.write(fleet_token(secret) + "\n")
+    os.chmod(args.out, 0o600)
+    print(f"{args.out}: the live view's token (set [live] token_file = {str(args.out)!r})")
     return 0
 
 

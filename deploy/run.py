@@ -195,6 +195,9 @@ class Supervisor:
         self.say("administrator: compiling vision's kernels (cached after the first run), warming up")
         # a deadline, not an estimate: the first run on a new machine compiles everything
         endpoints = self.admin.wait_event("ready", 900, self._stop.is_set)
+        live = self.out / "live.json"
+        if live.exists():
+            self.say(f"live view: {json.loads(live.read_text(encoding='utf-8'))['url']}")
         self.say(f"world pid {self.world.pid}, administrator pid {self.admin.pid}; starting {cfg.run.robots} workers")
         link = f"tcp://{info['tcp_host']}:{info['tcp_port']}"
         for r in range(cfg.run.robots):
@@ -263,7 +266,7 @@ class Supervisor:
                 self.say(f"administrator error: {item.get('error')}")
                 self.request_stop("administrator error")
             elif kind in ("end", "eof"):
-                self.request_stop(self.stop_reason or "done")
+                self.request_stop(self.stop_reason or item.get("reason") or "done")
 
     # -- stop ---------------------------------------------------------------------------------
 
@@ -346,8 +349,9 @@ def _robots_brief(state: dict | None) -> list | dict | None:
 def run_command(cfg: RunConfig, out: Path) -> int:
     """``flock run``: SIGINT/SIGTERM stop the run cleanly; the summary's main figures are
     printed at the end. Exit status 0 when the run completed and every robot was confirmed
-    stopped, 130 when a SIGINT/SIGTERM ended it early with every robot stopped, 1 otherwise
-    (a part failed, or a robot was not confirmed stopped); 2 for configuration errors."""
+    stopped, 130 when a SIGINT/SIGTERM or the live page's stop-all ended it early with every
+    robot stopped, 1 otherwise (a part failed, or a robot was not confirmed stopped); 2 for
+    configuration errors."""
     def say(text: str) -> None:
         print(text, flush=True)
 
@@ -371,4 +375,5 @@ def run_command(cfg: RunConfig, out: Path) -> int:
         return 1
     if summary.get("complete"):
         return 0
-    return 130 if sup.stop_reason in ("SIGINT", "SIGTERM") else 1
+    # an operator's stop (Ctrl-C, SIGTERM, the live page's stop-all) is not a failure
+    return 130 if sup.stop_reason in ("SIGINT", "SIGTERM") or sup.stop_reason.startswith("stop-all") else 1

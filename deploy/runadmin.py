@@ -136,6 +136,8 @@ class LiveAdmin:
         self._lost: dict[int, tuple] = {}
         self.counts: Counter = Counter()
         self._acks: list = []
+        self.live = None  # the live view's server (administrator.live), when [live] enabled
+        self._live_next = 0.0
 
     def request_stop(self, reason: str = "signal") -> None:
         """Safe from a signal handler: the loop stops at its next frame boundary."""
@@ -196,6 +198,7 @@ class LiveAdmin:
             self._warm_up(snap)
             self.vision = self._vision()
             self.virtual = self._virtual_flock()
+            self._start_live(es)
             self.log = es.enter_context(RunLog(self.folder / LOG_NAME))
             self._start_outputs(es)
             self.emit({"event": "ready", "pid": os.getpid(), **hub.endpoints})
@@ -210,6 +213,8 @@ class LiveAdmin:
                 self._wait_ready()
                 self.log.write({"k": "ready", "wall_ns": time.monotonic_ns(), "robots": sorted(hub.control.ready())})
                 self.emit({"event": "started", "robots": self.n})
+                if self.live is not None:
+                    self.live.state.phase = "running"
                 if r.clock == "lockstep":
                     self._lockstep(snap)
                 else:
@@ -222,6 +227,89 @@ class LiveAdmin:
             finally:
                 self._finish()
         return 0
+
+    def _start_live(self, es) -> None:
+        """Serve the live view (``[live]``) and write its address to ``live.json``."""
+        s = self.cfg.live
+        if not s.enabled:
+            return
+        from administrator.live import LiveServer, LiveState
+
+        cam = self.cfg.admin.camera
+        corners = self.vision.calibration.px_to_arena([[0.0, 0.0], [cam.width_px, 0.0], [0.0, cam.height_px],
+                                                      [cam.width_px, cam.height_px]])
+        lo, hi = np.min(corners, axis=0), np.max(corners, axis=0)
+        pano = self.cfg.admin.panorama
+        info = {"robots": self.n, "clock": self.cfg.run.clock, "arena_m": [lo.tolist(), hi.tolist()],
+                "robot_radius_m": pano.robot_radius_m, "anchor_radius_m": pano.anchor_radius_m,
+                "anchor": self.vision.anchor_m is not None, "camera_view": bool(self.cfg.run.video_every),
+                "history_points": s.history_points, "frame_period_s": self.cfg.run.frame_period_s}
+        self.live = es.enter_context(LiveServer(s, LiveState(info, s.history_points), self.request_stop))
+        tmp = self.folder / "live.json.tmp"
+        tmp.write_text(json.dumps({"url": self.live.url, "host": s.host, "port": self.live.port,
+                                   "token_required": self.live.token is not None, "pid": os.getpid()}) + "\n",
+                       encoding="utf-8")
+        tmp.replace(self.folder / "live.json")
+        self.emit({"event": "live", "url": self.live.url})
+
+    def _live_update(self, frame_index: int, snap, res, robots: list[int], pans: list, anchor_m,
+                     virtual_m) -> None:
+        """Hand the live view a snapshot of this frame, at most ``live.update_hz`` per second
+        of wall time (its cost stays off every other frame)."""
+        now = time.monotonic()
+        if self.live is None or now < self._live_next:
+            return
+        self._live_next = now + 1.0 / self.cfg.live.update_hz
+        from administrator.live import snapshot
+        from deploy.runreport import collision_agents_m
+        from shared.metrics import milling, polarization
+
+        xy, h = res.xy_m, res.heading_m
+        seen = np.isfinite(h) & np.isfinite(xy).all(axis=1)
+        rows = [{"id": i, "x_m": float(xy[i, 0]), "y_m": float(xy[i, 1]), "heading_rad": float(h[i]),
+                 "status": "lost" if i in self.inactive else ("seen" if seen[i] else "unseen")} for i in self.robots]
+        cov = [float(np.clip((p.edges @ [-1.0, 1.0]).sum() / (2 * math.pi), 0, 1)) for p in pans]
+        metrics = {"P": float(polarization(h[seen])) if seen.sum() > 1 else None,
+                   "M": float(milling(xy[seen], h[seen])) if seen.sum() > 1 else None,
+                   "O": float(np.mean(cov)) if cov else None,
+                   "collisions": float(collision_agents_m(xy[seen])) / max(1, int(seen.sum())) if seen.any() else None}
+        panos = {i: {"edges": p.edges, "anchor": p.anchor} for i, p in zip(robots, pans)}
+        self.live.state.update(snapshot(frame_index, snap.scene_ns / NS, now, rows, anchor_m or self.vision.anchor_m,
+                                        virtual_m, panos, metrics, self._health()))
+
+    def _health(self) -> dict:
+        """Every robot's worker and every host as the live view's table shows them."""
+        import socket
+
+        now = time.monotonic_ns()
+        here = socket.gethostname()
+        robots = []
+        for rb in self.robots:
+            w = self.hub.control.workers.get(rb)
+            if w is None:
+                robots.append({"robot": rb, "state": "absent", "host": "", "pid": "", "heard_ms": None,
+                               "latency_ms": None, "link": "", "reason": "", "stale_dropped": 0, "invalid_dropped": 0})
+                continue
+            ack = w.last_ack
+            lat = None
+            # capture to command handed to the link, as summary.json counts it; the worker's
+            # clock is this one only on this host
+            if ack is not None and ack.queued_ns and ack.capture_ns and w.host == here:
+                lat = (ack.queued_ns - ack.capture_ns) / 1e6
+            c = w.telemetry.counters if w.telemetry is not None else {}
+            robots.append({"robot": rb, "state": w.state, "host": w.host, "pid": w.pid,
+                           "heard_ms": (now - w.last_heard_ns) / 1e6 if w.last_heard_ns else None,
+                           "latency_ms": lat, "link": w.telemetry.link if w.telemetry is not None else "",
+                           "reason": w.reason, "stale_dropped": int(c.get("stale_dropped", 0)),
+                           "invalid_dropped": int(c.get("invalid_dropped", 0))})
+        load = os.getloadavg()
+        hosts = [{"name": here, "state": "up",
+                  "detail": f"administrator pid {os.getpid()}; load {load[0]:.2f} {load[1]:.2f} {load[2]:.2f}"}]
+        for h in self.hub.control.hosts.values():
+            st = h.status
+            detail = "" if st is None else ", ".join(f"robot {k}: {v}" for k, v in sorted(st.states.items()))
+            hosts.append({"name": h.name, "state": h.state, "detail": detail})
+        return {"robots": robots, "hosts": hosts}
 
     def _start_outputs(self, es) -> None:
         from administrator.sources import FrameRecorder
@@ -239,7 +327,7 @@ class LiveAdmin:
             writer = es.enter_context(VideoWriter(self.folder / VIDEO_NAME,
                                                   fps=1.0 / (r.frame_period_s * r.video_every)))
             self._lut = gamma_lut(self.cfg.render.sensor.bit_depth)
-            self.video = Background("video", lambda item: writer.write(self._video_frame(*item)))
+            self.video = Background("video", lambda item: self._video_job(writer, item))
             es.callback(self.video.close, 30.0)
 
     def _wait_ready(self) -> None:
@@ -280,6 +368,10 @@ class LiveAdmin:
         ``None`` for the configured static one."""
         scene = self.cfg.anchor
         base = self.vision.anchor_m
+        if base is not None and self.live is not None:
+            asked = self.live.state.anchor_request
+            if asked is not None:  # moved from the live page: held there until reset
+                return asked
         if scene.motion == "static" or base is None:
             return None
         from shared.bolt import TIME_UNIT_S
@@ -318,6 +410,7 @@ class LiveAdmin:
                 pans.append(res.panoramas[i])
         seq = self.hub.publish_frame(PanoramaFrame(t_capture, snap.scene_ns, robots, headings, pans))
         t_pub = time.monotonic_ns()
+        self._live_update(frame_index, snap, res, robots, pans, anchor_m, virtual_m)
         if res.dropped is not None:
             self.counts["vision_dropped"] += 1
         state = res.state
@@ -367,6 +460,18 @@ class LiveAdmin:
         publishing nothing else is served: that is the latency."""
         raw, _, delivered = self.camera.request("render", snap, serve=lambda: self.hub.service(0.0))
         return raw, delivered
+
+    def _video_job(self, writer, item) -> None:
+        """One video frame, written; also the live view's camera picture when it is due."""
+        img = self._video_frame(*item)
+        writer.write(img)
+        live = self.live
+        if live is not None and live.state.view_age_s() >= self.cfg.live.view_every_s:
+            import cv2
+
+            ok, jpeg = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, 80])
+            if ok:
+                live.state.set_view(jpeg.tobytes())
 
     def _video_frame(self, raw, seen, true_m, scene_ns, strip, virtual_m=None) -> np.ndarray:
         from deploy.runvideo import draw_overlay, preview
@@ -545,6 +650,8 @@ class LiveAdmin:
         """Stop every robot first (STOP, acknowledged), let the stops take effect, log the
         final state, then let the outputs finish. Each step has a deadline."""
         hub, r = self.hub, self.cfg.run
+        if self.live is not None:
+            self.live.state.phase = "stopping"
         try:  # what every BOLT decoded last, before the stops overwrite it
             asked = time.monotonic_ns()
             before = self.world.request("state", timeout_s=3.0)
@@ -602,6 +709,9 @@ class LiveAdmin:
                         "vision": {"frames": self.vision.stats.frames, "processed": self.vision.stats.processed,
                                    "drops": dict(self.vision.stats.drops)},
                         "outputs": outputs})
+        if self.live is not None:
+            self.live.state.phase = "ended"
+            self.live.state.update_health(self._health())
         self.emit({"event": "end", "reason": self.stop_reason})
 
 

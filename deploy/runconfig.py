@@ -9,7 +9,8 @@ starts from) and ``[anchor]`` (:class:`~sim.config.AnchorScene`: a moving anchor
 (guard dog) or ``path``, in robot radii and time units relative to the configured anchor
 ``admin.panorama.anchor_px``; the loop shows it as the paper's channel) and ``[virtual]``
 (:class:`~sim.virtual.VirtualAgents`: simulated individuals the robots see and that see the
-robots, mixed reality). The ``world`` and ``worker`` tables are the ones ``flock world --config`` and
+robots, mixed reality) and ``[live]`` (:class:`~administrator.live.LiveSettings`: the web page the
+administrator serves during the run). The ``world`` and ``worker`` tables are the ones ``flock world --config`` and
 ``flock worker --config`` read, so each process reads the same file.
 
 :func:`resolve` makes the tables agree with ``[run]`` (robots, clock, frame period, seed,
@@ -54,6 +55,12 @@ def _virtual_type():
     from sim.virtual import VirtualAgents
 
     return VirtualAgents
+
+
+def _live_type():
+    from administrator.live import LiveSettings
+
+    return LiveSettings
 
 
 @dataclass(frozen=True)
@@ -135,18 +142,19 @@ class RunConfig:
     worker: Any = None
     anchor: Any = None
     virtual: Any = None
+    live: Any = None
 
     def __post_init__(self) -> None:
         AdminConfig, WorkerConfig, RenderConfig, CameraPlacement, WorldConfig = _lazy_types()
         for name, cls in (("world", WorldConfig), ("admin", AdminConfig), ("render", RenderConfig),
                           ("placement", CameraPlacement), ("worker", WorkerConfig), ("anchor", _anchor_type()),
-                          ("virtual", _virtual_type())):
+                          ("virtual", _virtual_type()), ("live", _live_type())):
             if getattr(self, name) is None:
                 object.__setattr__(self, name, cls())
 
     def to_mapping(self) -> dict[str, Any]:
         return {name: to_mapping(getattr(self, name)) for name in
-                ("run", "loop", "world", "admin", "render", "placement", "worker", "anchor", "virtual")}
+                ("run", "loop", "world", "admin", "render", "placement", "worker", "anchor", "virtual", "live")}
 
     def to_toml(self) -> str:
         return dump_toml(self.to_mapping())
@@ -157,7 +165,7 @@ def load_run_config(data: dict[str, Any]) -> RunConfig:
     AdminConfig, WorkerConfig, RenderConfig, CameraPlacement, WorldConfig = _lazy_types()
     known = {"run": RunSettings, "loop": LoopSettings, "world": WorldConfig, "admin": AdminConfig,
              "render": RenderConfig, "placement": CameraPlacement, "worker": WorkerConfig, "anchor": _anchor_type(),
-             "virtual": _virtual_type()}
+             "virtual": _virtual_type(), "live": _live_type()}
     unknown = sorted(set(data) - set(known))
     if unknown:
         raise ConfigError(f"unknown table [{unknown[0]}] (known: {', '.join(known)})")
@@ -232,4 +240,4 @@ def resolve(cfg: RunConfig) -> RunConfig:
     if cfg.anchor.motion != "static" and admin.panorama.anchor_px is None:
         raise ConfigError(f"anchor.motion = {cfg.anchor.motion!r}: admin.panorama.anchor_px is unset (no anchor to move)")
     return RunConfig(run=r, loop=loop, world=world, admin=admin, render=cfg.render, placement=cfg.placement,
-                     worker=worker, anchor=cfg.anchor, virtual=cfg.virtual)
+                     worker=worker, anchor=cfg.anchor, virtual=cfg.virtual, live=cfg.live)

@@ -132,3 +132,24 @@ def test_deploy_keys_makes_owner_only_secrets(tmp_path) -> None:
         assert stat.S_IMODE((keys / f"{name}.key_secret").stat().st_mode) == 0o600
     again = json.loads(cli("deploy", "keys", str(fleet_file), "--json").stdout)
     assert again["made"] == [] and len(again["kept"]) == 6
+
+
+def test_the_live_token_comes_from_the_fleets_administrator_key(tmp_path) -> None:
+    """``flock deploy live-token``: whoever holds the fleet's administrator key derives the
+    live view's token; new keys, a new token; the file is its owner's only."""
+    from administrator.live import LiveSettings, fleet_token
+    from shared.curve import load_secret
+
+    fleet_file = tmp_path / "fleet.toml"
+    fleet_file.write_text(SMALL + robots(2), encoding="utf-8")
+    assert cli("deploy", "live-token", str(fleet_file), "--out", str(tmp_path / "t")).returncode != 0  # no keys yet
+    assert cli("deploy", "keys", str(fleet_file)).returncode == 0
+    out = tmp_path / "live.token"
+    r = cli("deploy", "live-token", str(fleet_file), "--out", str(out))
+    assert r.returncode == 0, r.stderr
+    assert stat.S_IMODE(out.stat().st_mode) == 0o600
+    token = LiveSettings(host="0.0.0.0", token_file=str(out)).token()
+    assert token == fleet_token(load_secret(tmp_path / "keys" / "admin.key_secret")[1])
+    assert cli("deploy", "keys", str(fleet_file), "--force").returncode == 0
+    assert cli("deploy", "live-token", str(fleet_file), "--out", str(out)).returncode == 0
+    assert LiveSettings(host="0.0.0.0", token_file=str(out)).token() != token

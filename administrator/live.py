@@ -1,0 +1,435 @@
+"""The live view: a small web page the administrator serves while a run goes on.
+
+What the page shows (``live_page.html``, one self-contained file: the lab's network may be
+closed, so nothing is fetched from elsewhere): the overhead view (the camera's frame with its
+overlays, and a schematic of the arena with ids, headings, the anchor and any virtual agents),
+every robot's panorama, live P, M, O and collision plots, the health of every robot's worker
+and of every host, a stop-all button, and a click on the schematic moves the anchor.
+
+The administrator's loop never waits on the page: it hands a small snapshot to
+:class:`LiveState` (a lock held for a dict assignment) at most ``update_hz`` times per second,
+and the server's threads turn that into JSON when a browser asks. Requests from the page go the
+other way through the same object: ``stop_requested`` (an ``Event`` the loop polls at each
+frame) and ``anchor_request``.
+
+Who may use it:
+
+- the server binds ``127.0.0.1`` by default, and then checks the ``Host`` header so a page
+  on some other site cannot reach it through DNS rebinding;
+- any other address needs a token (``token_file``; :func:`fleet_token` derives one from the
+  fleet's administrator key, so whoever holds the fleet's credentials can open the page):
+  the page is opened once as ``/?token=...``, which sets an HttpOnly, SameSite=Strict cookie;
+- the two actions are POSTs that must carry an ``X-Visflock`` header: a cross-site form or
+  image cannot set one, and a cross-site script that tries needs a CORS preflight this server
+  never grants.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import hmac
+import http.server
+import ipaddress
+import json
+import math
+import secrets
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+from typing import Any, Callable
+from urllib.parse import parse_qs, urlsplit
+
+from shared.config import setting, validate
+from shared.errors import ConfigError
+
+ACTION_HEADER = "X-Visflock"
+COOKIE = "visflock_live"
+MAX_BODY = 4096
+
+
+def _is_loopback(host: str) -> bool:
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+@dataclass(frozen=True)
+class LiveSettings:
+    """``[live]``: the live view.
+
+    ``enabled``; ``host``, ``port`` (0: a free port; the address is written to the run folder,
+    ``live.json``); ``token_file``: a file holding the access token, required unless ``host``
+    is a loopback address; ``update_hz``: how often the loop hands the page a new snapshot
+    (scene frames in between are not shown); ``history_points``: the length of the plots;
+    ``view_every_s``: the least wall time between two JPEG encodings of the camera view.
+    """
+
+    enabled: bool = True
+    host: str = "127.0.0.1"
+    port: int = setting(0, lo=0, hi=65535)
+    token_file: str = ""
+    update_hz: float = setting(10.0, lo=0.1, hi=100.0)
+    history_points: int = setting(2400, lo=10, hi=1_000_000)
+    view_every_s: float = setting(0.5, lo=0.05, hi=60.0)
+
+    def __post_init__(self) -> None:
+        validate(self, "live.")
+        if not self.host:
+            raise ConfigError("live.host: empty")
+        if self.enabled and not _is_loopback(self.host) and not self.token_file:
+            raise ConfigError(f"live.host = {self.host!r}: not a loopback address, so live.token_file "
+                              "(the fleet's credentials: `flock deploy live-token`) is required")
+
+    def token(self) -> str | None:
+        """The access token (``None`` when none is configured)."""
+        if not self.token_file:
+            return None
+        try:
+            token = Path(self.token_file).read_text(encoding="utf-8").strip()
+        except OSError as exc:
+            raise ConfigError(f"live.token_file = {self.token_file!r}: cannot read it ({exc.strerror})") from None
+        if len(token) < 16:
+            raise ConfigError(f"live.token_file = {self.token_file!r}: the token is shorter than 16 characters")
+        return token
+
+
+def fleet_token(admin_secret_key: bytes) -> str:
+    """The live view's token for a fleet: derived from the administrator's CURVE secret key,
+    so it changes whenever the fleet's keys are made again (64 hex digits)."""
+    return hmac.new(admin_secret_key, b"visflock live view", hashlib.sha256).hexdigest()
+
+
+class LiveState:
+    """What the page shows, handed over by the loop (see the module docstring).
+
+    ``info``: what does not change during the run (robots, arena size in metres, camera
+    size); ``update`` takes one snapshot (a JSON-ready dict) and appends its ``metrics`` to the
+    plots' history."""
+
+    def __init__(self, info: dict, history_points: int) -> None:
+        self._lock = threading.Lock()
+        self.info = dict(info)
+        self._snapshot: dict = {"frame": -1}
+        self._history: deque = deque(maxlen=history_points)
+        self._view: bytes | None = None
+        self._view_at = 0.0
+        self.phase = "starting"
+        self.stop_requested = threading.Event()
+        self.stop_source = ""
+        self._anchor: tuple[float, float] | None = None
+        self.anchor_moves = 0
+
+    def update(self, snapshot: dict) -> None:
+        m = snapshot.get("metrics")
+        with self._lock:
+            self._snapshot = snapshot
+            if m is not None:
+                self._history.append([snapshot["scene_s"], m["P"], m["M"], m["O"], m["collisions"]])
+
+    def update_health(self, health: dict) -> None:
+        """Replace the newest snapshot's health table (after the last frame)."""
+        with self._lock:
+            self._snapshot = {**self._snapshot, "health": health}
+
+    def set_view(self, jpeg: bytes) -> None:
+        with self._lock:
+            self._view = jpeg
+            self._view_at = time.monotonic()
+
+    def view_age_s(self) -> float:
+        return time.monotonic() - self._view_at if self._view is not None else math.inf
+
+    def view(self) -> bytes | None:
+        with self._lock:
+            return self._view
+
+    def state_json(self, since: float | None) -> bytes:
+        """The page's poll: the newest snapshot, the history after scene time ``since``
+        (everything when ``None``), the phase and what the page asked for."""
+        with self._lock:
+            snap = self._snapshot
+            hist = list(self._history) if since is None else [h for h in self._history if h[0] > since]
+            anchor = self._anchor
+        body = {"info": self.info, "phase": self.phase, "stop_requested": self.stop_requested.is_set(),
+                "stop_source": self.stop_source, "anchor_request": anchor, "anchor_moves": self.anchor_moves,
+                "history": hist, **snap}
+        return json.dumps(body, allow_nan=False, default=_json_default).encode()
+
+    def request_stop(self, source: str) -> None:
+        if not self.stop_requested.is_set():
+            self.stop_source = source
+        self.stop_requested.set()
+
+    def request_anchor(self, xy_m: tuple[float, float] | None) -> None:
+        with self._lock:
+            self._anchor = xy_m
+            self.anchor_moves += 1
+
+    @property
+    def anchor_request(self) -> tuple[float, float] | None:
+        """Where the page put the anchor (arena metres), or ``None`` (the run's own anchor)."""
+        with self._lock:
+            return self._anchor
+
+
+def _json_default(x: Any) -> Any:
+    if hasattr(x, "tolist"):
+        return x.tolist()
+    raise TypeError(f"not JSON: {type(x).__name__}")
+
+
+def _finite(x: float | None, digits: int = 4) -> float | None:
+    """A JSON-safe float (NaN and infinities become ``None``)."""
+    if x is None or not math.isfinite(x):
+        return None
+    return round(float(x), digits)
+
+
+def page_html() -> bytes:
+    return resources.files("administrator").joinpath("live_page.html").read_bytes()
+
+
+class _Handler(http.server.BaseHTTPRequestHandler):
+    server_version = "visflock-live"
+    protocol_version = "HTTP/1.1"
+    live: "LiveServer"  # set on the subclass made per server
+
+    def log_message(self, format: str, *args: Any) -> None:  # the run's own log records what matters
+        pass
+
+    # -- checks ------------------------------------------------------------------------------
+
+    def _host_ok(self) -> bool:
+        if self.live.token is not None:
+            return True  # a wider bind is guarded by the token instead
+        host = (self.headers.get("Host") or "").strip()
+        port = self.live.port
+        return host in {f"127.0.0.1:{port}", f"localhost:{port}", f"[::1]:{port}"}
+
+    def _authorised(self, query: dict) -> tuple[bool, str | None]:
+        """Whether the request may proceed, and a token to set as the cookie (the first visit
+        with ``?token=``)."""
+        token = self.live.token
+        if token is None:
+            return True, None
+        offered = []
+        auth = self.headers.get("Authorization") or ""
+        if auth.startswith("Bearer "):
+            offered.append(auth[7:].strip())
+        for part in (self.headers.get("Cookie") or "").split(";"):
+            name, _, value = part.strip().partition("=")
+            if name == COOKIE:
+                offered.append(value)
+        from_query = query.get("token", [None])[0]
+        if from_query:
+            offered.append(from_query)
+        ok = any(hmac.compare_digest(o.encode(), token.encode()) for o in offered)
+        return ok, (from_query if ok and from_query else None)
+
+    def _send(self, code: int, body: bytes, ctype: str, headers: dict | None = None) -> None:
+        self.send_response(code)
+        self.send_header("Content-Type", ctype)
+        self.send_header("Content-Length", str(len(body)))
+        self.send_header("Cache-Control", "no-store")
+        self.send_header("X-Content-Type-Options", "nosniff")
+        self.send_header("Content-Security-Policy", "default-src 'self'; style-src 'self' 'unsafe-inline'; "
+                                                    "script-src 'self' 'unsafe-inline'; img-src 'self' blob:")
+        for k, v in (headers or {}).items():
+            self.send_header(k, v)
+        self.end_headers()
+        self.wfile.write(body)
+
+    def _error(self, code: int, why: str) -> None:
+        self._send(code, json.dumps({"error": why}).encode(), "application/json")
+
+    def _gate(self) -> tuple[bool, dict, str | None]:
+        url = urlsplit(self.path)
+        query = parse_qs(url.query)
+        if not self._host_ok():
+            self._error(403, "unexpected Host header")
+            return False, query, None
+        ok, cookie = self._authorised(query)
+        if not ok:
+            self._error(401, "token required")
+            return False, query, None
+        return True, query, cookie
+
+    # -- routes ------------------------------------------------------------------------------
+
+    def do_GET(self) -> None:
+        ok, query, cookie = self._gate()
+        if not ok:
+            return
+        path = urlsplit(self.path).path
+        live = self.live
+        if path == "/":
+            headers = {}
+            if cookie is not None:
+                headers["Set-Cookie"] = f"{COOKIE}={cookie}; HttpOnly; SameSite=Strict; Path=/"
+            self._send(200, page_html(), "text/html; charset=utf-8", headers)
+        elif path == "/state.json":
+            since = query.get("since", [None])[0]
+            try:
+                since_s = None if since is None else float(since)
+            except ValueError:
+                self._error(400, "since: not a number")
+                return
+            self._send(200, live.state.state_json(since_s), "application/json")
+        elif path == "/favicon.ico":
+            self._send(204, b"", "image/x-icon")
+        elif path == "/view.jpg":
+            jpeg = live.state.view()
+            if jpeg is None:
+                self._error(404, "no camera view yet")
+            else:
+                self._send(200, jpeg, "image/jpeg")
+        else:
+            self._error(404, "not found")
+
+    def do_POST(self) -> None:
+        ok, _query, _cookie = self._gate()
+        if not ok:
+            return
+        if self.headers.get(ACTION_HEADER) is None:
+            self._error(403, f"missing {ACTION_HEADER} header")
+            return
+        try:
+            length = int(self.headers.get("Content-Length") or 0)
+        except ValueError:
+            length = -1
+        if not 0 <= length <= MAX_BODY:
+            self._error(413, f"body larger than {MAX_BODY} bytes")
+            return
+        raw = self.rfile.read(length) if length else b""
+        try:
+            body = json.loads(raw) if raw else {}
+        except (json.JSONDecodeError, UnicodeDecodeError):
+            self._error(400, "body: not JSON")
+            return
+        if not isinstance(body, dict):
+            self._error(400, "body: not a JSON object")
+            return
+        path = urlsplit(self.path).path
+        if path == "/stop":
+            self.live.stop_all(f"stop-all (live view, {self.client_address[0]})")
+            self._send(200, b'{"stopping": true}', "application/json")
+        elif path == "/anchor":
+            self._anchor(body)
+        else:
+            self._error(404, "not found")
+
+    def _anchor(self, body: dict) -> None:
+        live = self.live
+        if not live.state.info.get("anchor"):
+            self._error(409, "this run has no anchor to move")
+            return
+        if body.get("reset"):
+            live.state.request_anchor(None)
+            self._send(200, b'{"anchor": null}', "application/json")
+            return
+        x, y = body.get("x_m"), body.get("y_m")
+        if not all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in (x, y)):
+            self._error(400, "x_m, y_m: two finite numbers expected")
+            return
+        (x0, y0), (x1, y1) = live.state.info["arena_m"]
+        if not (x0 <= x <= x1 and y0 <= y <= y1):
+            self._error(400, f"({x:g}, {y:g}) m: outside the arena")
+            return
+        live.state.request_anchor((float(x), float(y)))
+        self._send(200, json.dumps({"anchor": [x, y]}).encode(), "application/json")
+
+
+class LiveServer:
+    """The live view's HTTP server on its own threads; a context manager.
+
+    ``stop_all``: called (on a server thread) when the page's stop-all button is pressed; it
+    must only set a flag (the loop does the stopping)."""
+
+    def __init__(self, settings: LiveSettings, state: LiveState, stop_all: Callable[[str], None]) -> None:
+        self.settings = settings
+        self.state = state
+        self._stop_all = stop_all
+        self.token = settings.token()
+        self._httpd: http.server.ThreadingHTTPServer | None = None
+        self._thread: threading.Thread | None = None
+
+    @property
+    def port(self) -> int:
+        return self._httpd.server_address[1] if self._httpd is not None else 0
+
+    @property
+    def url(self) -> str:
+        host = self.settings.host
+        shown = f"[{host}]" if ":" in host else host
+        return f"http://{shown}:{self.port}/"
+
+    def stop_all(self, source: str) -> None:
+        self.state.request_stop(source)
+        self._stop_all(source)
+
+    def __enter__(self) -> "LiveServer":
+        handler = type("LiveHandler", (_Handler,), {"live": self})
+        cls = http.server.ThreadingHTTPServer
+        if ":" in self.settings.host:
+            import socket
+
+            cls = type("LiveHTTPServer6", (http.server.ThreadingHTTPServer,), {"address_family": socket.AF_INET6})
+        try:
+            self._httpd = cls((self.settings.host, self.settings.port), handler)
+        except OSError as exc:
+            raise ConfigError(f"live.host/live.port = {self.settings.host}:{self.settings.port}: "
+                              f"cannot listen ({exc.strerror})") from None
+        self._httpd.daemon_threads = True
+        # a browser tab left open must not keep the process alive: every handler is a daemon
+        # thread, and a request that stalls is cut after a few seconds
+        self._httpd.timeout = 5.0
+        self._thread = threading.Thread(target=self._httpd.serve_forever, kwargs={"poll_interval": 0.1},
+                                        name="live-view", daemon=True)
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def close(self) -> None:
+        if self._httpd is None:
+            return
+        self._httpd.shutdown()  # returns within one poll interval
+        self._httpd.server_close()
+        if self._thread is not None:
+            self._thread.join(2.0)
+        self._httpd = None
+
+
+def new_token() -> str:
+    """A random token for a ``token_file`` (when there is no fleet to derive one from)."""
+    return secrets.token_hex(32)
+
+
+def snapshot(frame: int, scene_s: float, wall_s: float, robots: list[dict], anchor_m, virtual_m,
+             panoramas: dict[int, dict], metrics: dict, health: dict) -> dict:
+    """One snapshot for :meth:`LiveState.update` from the loop's numbers, JSON-safe.
+
+    ``robots``: one dict per robot (``id``, ``x_m``, ``y_m``, ``heading_rad`` (``None`` when
+    not seen), ``status``); ``anchor_m``: ``(2,)`` or ``None``; ``virtual_m``: ``(V, 2)`` or
+    ``None``; ``panoramas``: robot id -> ``{"edges": (K, 2) rad, "anchor": (2,) rad or None}``;
+    ``metrics``: ``P``, ``M``, ``O``, ``collisions``."""
+    return {
+        "frame": int(frame), "scene_s": round(float(scene_s), 4), "wall_s": round(float(wall_s), 3),
+        "robots": [{"id": int(r["id"]), "x_m": _finite(r["x_m"]), "y_m": _finite(r["y_m"]),
+                    "heading_rad": _finite(r["heading_rad"]), "status": r.get("status", "")} for r in robots],
+        "anchor_m": None if anchor_m is None else [_finite(anchor_m[0]), _finite(anchor_m[1])],
+        "virtual_m": None if virtual_m is None else [[_finite(x, 3), _finite(y, 3)] for x, y in virtual_m],
+        "panoramas": {str(k): {"edges": [[_finite(a), _finite(b)] for a, b in v["edges"]],
+                               "anchor": None if v.get("anchor") is None else [_finite(v["anchor"][0]),
+                                                                               _finite(v["anchor"][1])]}
+                      for k, v in panoramas.items()},
+        "metrics": {k: _finite(metrics[k]) if metrics.get(k) is not None else 0.0 for k in ("P", "M", "O", "collisions")},
+        "health": health,
+    }
