@@ -126,7 +126,6 @@ class Tracker:
 
     def update(self, t_s: float, det: Detections) -> TrackState:
         """Advance to time ``t_s`` (seconds, the frame's capture time) with ``det``."""
-        cfg = self.cfg
         n = self.ids.shape[0]
         d = len(det)
         self._scratch(d)

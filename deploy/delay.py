@@ -161,11 +161,13 @@ def measure_delay_sim(robots: int = 3, steps: int = 12, delay_s: float = 0.6, pe
 
 def _driver(conn, info: dict, robots: int, identities, targets: list[int], period_s: float) -> None:
     """The link process: connect every robot (one at a time, as on one adapter), then hand
-    each robot's target to its link every ``period_s`` and a new target at once; ``None``
-    stops every robot and closes the links."""
+    each robot's target to its link every ``period_s`` and a new target at once; a target
+    is ``(robot, heading)`` (speed 0) or ``(robot, heading, speed byte)``. ``None`` stops
+    every robot and closes the links."""
     from pyrobot.link import LinkConfig, SpheroLink
 
     links = []
+    speeds = [0] * robots
     try:
         for r in range(robots):
             link = SpheroLink(LinkConfig(transport="tcp", name=info["names"][r], tcp_host=info["tcp_host"],
@@ -180,12 +182,13 @@ def _driver(conn, info: dict, robots: int, identities, targets: list[int], perio
                 msg = conn.recv()
                 if msg is None:
                     break
-                r, heading = msg
+                r, heading, *speed = msg
                 targets[r] = heading
-                links[r].drive(heading, 0)
+                speeds[r] = speed[0] if speed else 0
+                links[r].drive(heading, speeds[r])
                 continue
             for r, link in enumerate(links):
-                link.drive(targets[r], 0)
+                link.drive(targets[r], speeds[r])
             next_tick += period_s
     except Exception as exc:  # reported to the measuring process, which stops
         try:
@@ -247,8 +250,11 @@ def delay_command(args) -> int:
 
 
 def register(sub) -> None:
-    p = sub.add_parser("calibrate", help="measure the rig: the loop's perception-to-action delay")
+    from deploy.yaw import register as register_yaw
+
+    p = sub.add_parser("calibrate", help="measure the rig: the loop's delay, the robots' yaw offsets")
     csub = p.add_subparsers(dest="calibrate_command", required=True)
+    register_yaw(csub)
     d = csub.add_parser("delay", help="heading steps seen by the camera: the delay's distribution (sets tau)")
     d.add_argument("--sim", action="store_true", help="on the emulated rig (world, simulated camera, vision)")
     d.add_argument("--robots", type=int, default=3, help="robots measured at once (default 3)")

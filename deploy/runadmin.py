@@ -137,6 +137,8 @@ class LiveAdmin:
         self.counts: Counter = Counter()
         self._acks: list = []
         self.live = None  # the live view's server (administrator.live), when [live] enabled
+        self._flock_a: np.ndarray | None = None  # the flock vision saw last frame, (F, 2) robot radii
+        self._dog_a: np.ndarray | None = None    # the guard dog (``[anchor] motion = "guard"``), robot radii
         self._live_next = 0.0
 
     def request_stop(self, reason: str = "signal") -> None:
@@ -377,8 +379,29 @@ class LiveAdmin:
         from shared.bolt import TIME_UNIT_S
 
         a = self.cfg.admin.panorama.robot_radius_m
-        offset = scene.positions(np.array([scene_ns / NS / TIME_UNIT_S]), (0.0, 0.0))[0] * a
+        t_tu = scene_ns / NS / TIME_UNIT_S
+        if scene.motion == "guard":
+            return self._guard_dog(t_tu, base, a)
+        offset = scene.positions(np.array([t_tu]), (0.0, 0.0))[0] * a
         return (float(base[0] + offset[0]), float(base[1] + offset[1]))
+
+    def _guard_dog(self, t_tu: float, base: tuple[float, float], a: float) -> tuple[float, float]:
+        """The guard dog's place this frame (m): the simulator's rule
+        (:func:`sim.kernels.guard_dog_step`, one step per frame) around the flock as vision saw
+        it in the previous frame, the robots and any virtual agents; at the configured anchor
+        until a flock has been seen."""
+        from shared.bolt import TIME_UNIT_S
+        from sim.kernels import guard_dog_step
+
+        flock = self._flock_a
+        if flock is None or len(flock) == 0:
+            return base if self._dog_a is None else (float(self._dog_a[0] * a), float(self._dog_a[1] * a))
+        first = self._dog_a is None
+        if first:
+            self._dog_a = np.zeros(2)
+        guard = self.cfg.anchor.guard(self.cfg.run.frame_period_s / TIME_UNIT_S, 1.0)
+        guard_dog_step(self._dog_a, flock[:, 0], flock[:, 1], len(flock), t_tu, first, guard)
+        return (float(self._dog_a[0] * a), float(self._dog_a[1] * a))
 
     def _process(self, snap, frame_index: int) -> dict:
         """Render, see, publish one snapshot; returns the frame's log record (acks added by
@@ -401,6 +424,9 @@ class LiveAdmin:
                 self.virtual.anchor = (anchor_m[0] / a, anchor_m[1] / a)
             self.virtual.step(res.xy_m / a, res.heading_m)
         t_vision = time.monotonic_ns()
+        if self.cfg.anchor.motion == "guard":
+            seen = res.xy_m[np.isfinite(res.xy_m).all(axis=1)] / a
+            self._flock_a = seen if self.virtual is None else np.vstack([seen, self.virtual.positions])
         ids = self.robots
         robots, headings, pans = [], [], []
         for i in ids:
@@ -447,7 +473,7 @@ class LiveAdmin:
                 p = pans[robots.index(robot)]
                 strip = {"robot": robot, "edges": p.edges.copy(), "anchor": None if p.anchor is None else p.anchor.copy()}
             # virtual_m is a fresh array each frame (positions * a): the video thread may keep it
-            self.video.offer((raw, res.robots(), snap.positions.copy(), snap.scene_ns, strip, virtual_m),
+            self.video.offer((raw, res.robots(), snap.positions.copy(), snap.scene_ns, strip, virtual_m, anchor_m),
                              1.0 if r.clock == "lockstep" else 0.0)
         return record
 
@@ -473,7 +499,7 @@ class LiveAdmin:
             if ok:
                 live.state.set_view(jpeg.tobytes())
 
-    def _video_frame(self, raw, seen, true_m, scene_ns, strip, virtual_m=None) -> np.ndarray:
+    def _video_frame(self, raw, seen, true_m, scene_ns, strip, virtual_m=None, anchor_m=None) -> np.ndarray:
         from deploy.runvideo import draw_overlay, preview
         from shared.metrics import milling, polarization
         from sim.camera.feed import CameraPlacement
@@ -483,9 +509,8 @@ class LiveAdmin:
         placement: CameraPlacement = self.cfg.placement
         true_px, _ = placement.to_image(true_m, np.zeros(true_m.shape[0]))
         anchor_px = self.cfg.admin.panorama.anchor_px
-        moving = self._anchor_at(scene_ns)
-        if moving is not None:
-            anchor_px = tuple(self.vision.calibration.arena_to_px([moving])[0])
+        if anchor_m is not None:  # a moving anchor where it was this frame
+            anchor_px = tuple(self.vision.calibration.arena_to_px([anchor_m])[0])
         h = np.array([s["heading_arena_rad"] if s["heading_arena_rad"] is not None else np.nan for s in seen])
         ok = np.isfinite(h)
         xy = np.array([[s["x_m"] or 0.0, s["y_m"] or 0.0] for s in seen])

@@ -6,8 +6,9 @@ Tables: ``[run]`` (:class:`RunSettings`: the knobs of the experiment), ``[loop]`
 tracking, calibration, panoramas, palette), ``[render]`` (the simulated camera),
 ``[placement]`` (where that camera really hangs), ``[worker]`` (the template every worker
 starts from) and ``[anchor]`` (:class:`~sim.config.AnchorScene`: a moving anchor, ``circle``
-(guard dog) or ``path``, in robot radii and time units relative to the configured anchor
-``admin.panorama.anchor_px``; the loop shows it as the paper's channel) and ``[virtual]``
+or ``path`` in robot radii and time units relative to the configured anchor
+``admin.panorama.anchor_px``, or ``guard``, a guard dog patrolling around the flock the camera
+sees; the loop shows it as the paper's channel) and ``[virtual]``
 (:class:`~sim.virtual.VirtualAgents`: simulated individuals the robots see and that see the
 robots, mixed reality) and ``[live]`` (:class:`~administrator.live.LiveSettings`: the web page the
 administrator serves during the run). The ``world`` and ``worker`` tables are the ones ``flock world --config`` and

@@ -101,6 +101,8 @@ def simulate_from(positions: np.ndarray, headings: np.ndarray, params: ModelPara
     spx, spy, sth = np.zeros(shape_state), np.zeros(shape_state), np.zeros(shape_state)
     disc_x, disc_y = np.zeros(n + 1), np.zeros(n + 1)
     noise_scale = params.k_noise * math.sqrt(cfg.dt_tu)
+    guard = cfg.anchor.guard(cfg.dt_tu, cfg.speed)
+    dog = np.zeros((n_runs, 2))  # each run's guard dog (placed on its first step)
     done = 0
     sample0 = 0
     while done < steps:
@@ -116,7 +118,7 @@ def simulate_from(positions: np.ndarray, headings: np.ndarray, params: ModelPara
         o_th = np.zeros_like(o_px) if record_state else sth
         written = k.step_batch(
             px, py, th, kp, cfg.dt_tu, chunk, done, delay, cfg.speed, cfg.radius,
-            cfg.anchor.positions((done + np.arange(chunk)) * cfg.dt_tu, cfg.anchor_xy_a),
+            cfg.anchor.positions((done + np.arange(chunk)) * cfg.dt_tu, cfg.anchor_xy_a), guard, dog,
             params.anchor_radius_a * cfg.radius, anchor_disc, disc_x, disc_y, noise_scale, xi, every,
             rise, fall, count, prev_rise, prev_fall, prev_count, has_prev, prev_th,
             ring, ring_pos, anc_rise, anc_fall, match, trig, edges_buf,

@@ -7,8 +7,12 @@ import json
 import math
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from shared.errors import InputError
+
+if TYPE_CHECKING:
+    from sim.sweep import SweepSpec
 
 
 def _finite(text: str) -> float:

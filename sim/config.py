@@ -56,18 +56,25 @@ class InitialConditions:
 class AnchorScene:
     """Where the anchor is and how agents see it (the paper's future work, in the simulator).
 
-    ``motion``: ``static`` (at ``SimConfig.anchor_xy_a``, the paper), ``circle`` (a "guard
-    dog": the anchor moves around that point on a circle of ``circle_radius_a``, one turn per
-    ``circle_period_tu``, counter-clockwise, starting on the +x side) or ``path`` (piecewise
-    linear through ``path`` waypoints ``(t_tu, x_a, y_a)``, held at the ends).
+    ``motion``: ``static`` (at ``SimConfig.anchor_xy_a``, the paper), ``circle`` (the anchor
+    moves around that point on a circle of ``circle_radius_a``, one turn per
+    ``circle_period_tu``, counter-clockwise, starting on the +x side), ``path`` (piecewise
+    linear through ``path`` waypoints ``(t_tu, x_a, y_a)``, held at the ends) or ``guard``
+    (a "guard dog": an agent that patrols around the flock. Its goal at time ``t`` is the
+    flock's centre of mass plus ``circle_radius_a`` in the direction ``2 pi t /
+    circle_period_tu``; it runs toward the goal at ``guard_speed_u`` times the agents' speed
+    at most, so it lags behind a flock that moves off and catches up; it starts on its goal).
+    A guard dog depends on the agents, so :meth:`positions` cannot give it in advance: the
+    simulator and the loop move it step by step (:func:`sim.kernels.guard_dog_step`).
     ``seen_as``: ``channel`` (the paper's separate, always-visible channel), ``individual`` (a
     disc of the agents' radius among the neighbours: it occludes and is occluded, attracts and
     repels like any agent; no channel) or ``both``.
     """
 
-    motion: str = setting("static", choices=("static", "circle", "path"))
+    motion: str = setting("static", choices=("static", "circle", "path", "guard"))
     circle_radius_a: float = setting(10.0, lo=0.0, hi=1e5)
     circle_period_tu: float = setting(500.0, lo=0.0, lo_open=True, hi=1e8)
+    guard_speed_u: float = setting(2.0, lo=0.0, lo_open=True, hi=1e3)
     path: tuple[tuple[float, float, float], ...] = ()
     seen_as: str = setting("channel", choices=("channel", "individual", "both"))
 
@@ -82,8 +89,18 @@ class AnchorScene:
             if not np.all(np.isfinite(np.asarray(self.path, dtype=float))):
                 raise ConfigError("anchor.path: waypoints must be finite")
 
+    def guard(self, dt_tu: float, speed: float) -> np.ndarray:
+        """The guard dog's parameters for :func:`sim.kernels.guard_dog_step`: ``(4,)``
+        ``[on, radius (a), angular rate (rad per time unit), longest step (a)]``; all zero
+        unless ``motion == "guard"``."""
+        if self.motion != "guard":
+            return np.zeros(4)
+        return np.array([1.0, self.circle_radius_a, 2.0 * np.pi / self.circle_period_tu,
+                         self.guard_speed_u * speed * dt_tu])
+
     def positions(self, t_tu: np.ndarray, centre: tuple[float, float]) -> np.ndarray:
-        """``(T, 2)`` anchor positions at times ``t_tu`` ``(T,)``."""
+        """``(T, 2)`` anchor positions at times ``t_tu`` ``(T,)`` (a guard dog: ``centre``,
+        a placeholder; it moves with the agents)."""
         t = np.asarray(t_tu, dtype=np.float64)
         if self.motion == "circle":
             angle = 2.0 * np.pi * t / self.circle_period_tu

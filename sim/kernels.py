@@ -60,8 +60,31 @@ def sample_metrics(px, py, th, count, rise, fall, radius):
     return pol, mill, opac, agents
 
 
+def guard_dog_step(dog, x, y, n, t, first, guard):
+    """Move the guard dog ``dog`` ``(2,)`` in place one step (``sim.config.AnchorScene``,
+    ``motion = "guard"``): toward its goal, the centre of mass of the ``n`` agents at ``x, y``
+    plus ``guard[1]`` in the direction ``guard[2] * t``, by at most ``guard[3]``; on the
+    ``first`` step it is put on its goal."""
+    cx = 0.0
+    cy = 0.0
+    for i in range(n):
+        cx += x[i]
+        cy += y[i]
+    gx = cx / n + guard[1] * math.cos(guard[2] * t)
+    gy = cy / n + guard[1] * math.sin(guard[2] * t)
+    dx = gx - dog[0]
+    dy = gy - dog[1]
+    dist = math.hypot(dx, dy)
+    if first or dist <= guard[3]:
+        dog[0] = gx
+        dog[1] = gy
+    else:
+        dog[0] += dx / dist * guard[3]
+        dog[1] += dy / dist * guard[3]
+
+
 def step_batch(px, py, th, p, dt, n_steps, step0, delay_steps, speed, radius,
-               anchor_xy, anchor_radius, anchor_disc, disc_x, disc_y, noise_scale, noise, sample_every,
+               anchor_xy, guard, dog, anchor_radius, anchor_disc, disc_x, disc_y, noise_scale, noise, sample_every,
                rise, fall, count, prev_rise, prev_fall, prev_count, has_prev, prev_th,
                ring, ring_pos, anc_rise, anc_fall, match, trig, edges_buf,
                out_metrics, out_px, out_py, out_th, record_state):
@@ -69,7 +92,8 @@ def step_batch(px, py, th, p, dt, n_steps, step0, delay_steps, speed, radius,
 
     State ``px, py, th``: ``(B, N)``. ``noise``: ``(B, n_steps, N)`` standard normals.
     ``anchor_xy``: ``(n_steps, 2)`` the anchor's position at each step (a moving anchor is a
-    path); with ``anchor_disc`` the anchor is also a static individual every agent sees among
+    path), unless ``guard[0]`` (``(4,)``, :func:`guard_dog_step`): then the anchor is each
+    run's guard dog, ``dog`` ``(B, 2)``, moved at the start of every step; with ``anchor_disc`` the anchor is also a static individual every agent sees among
     its neighbours (a disc of the agents' radius; ``disc_x, disc_y``: ``(N + 1,)`` scratch).
     Panorama buffers ``rise, fall, prev_rise, prev_fall``: ``(B, N, K)``; ``count,
     prev_count``: ``(B, N)`` int; ``has_prev``: ``(B,)`` int; ``prev_th``: ``(B, N)``.
@@ -89,8 +113,13 @@ def step_batch(px, py, th, p, dt, n_steps, step0, delay_steps, speed, radius,
             x = px[b]
             y = py[b]
             h = th[b]
-            ax = anchor_xy[s, 0]
-            ay = anchor_xy[s, 1]
+            if guard[0] != 0.0:
+                guard_dog_step(dog[b], x, y, n, (step0 + s) * dt, step0 + s == 0, guard)
+                ax = dog[b, 0]
+                ay = dog[b, 1]
+            else:
+                ax = anchor_xy[s, 0]
+                ay = anchor_xy[s, 1]
             if anchor_disc:
                 for i in range(n):
                     disc_x[i] = x[i]
@@ -217,5 +246,5 @@ def step_virtual(x, y, h, n_v, p, dt, delay_steps, speed, radius, ax, ay, anchor
         y[i] = y[i] + speed * dt * math.sin(h[i])
 
 
-KERNELS = ("sample_metrics", "step_batch", "step_virtual")
+KERNELS = ("sample_metrics", "guard_dog_step", "step_batch", "step_virtual")
 INLINE = ("sample_metrics",)

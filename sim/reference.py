@@ -49,13 +49,17 @@ def run_reference(positions: np.ndarray, headings: np.ndarray, params: ModelPara
                   steps: int, noise: np.ndarray, sample_every: int = 1, speed: float = 1.0,
                   radius: float = 1.0, anchor_xy: tuple[float, float] = (0.0, 0.0),
                   compiled: bool = False, anchor_path: np.ndarray | None = None,
-                  anchor_seen_as: str = "channel") -> Trajectory:
+                  anchor_seen_as: str = "channel", guard: np.ndarray | None = None) -> Trajectory:
     """Run one simulation for ``steps`` steps; ``noise``: ``(steps, N)`` standard normals.
 
     ``anchor_path``: ``(steps, 2)`` anchor positions per step (a moving anchor), else the anchor
     stays at ``anchor_xy``. ``anchor_seen_as``: ``channel`` (the paper), ``individual`` (a disc
-    of ``radius`` among the neighbours, no channel) or ``both``.
+    of ``radius`` among the neighbours, no channel) or ``both``. ``guard``: ``(4,)`` guard-dog
+    parameters (``AnchorScene.guard``); when on, the anchor is a guard dog moved at the start
+    of every step (:func:`sim.kernels.guard_dog_step`, here uncompiled) instead.
     """
+    from sim.kernels import guard_dog_step
+
     x = np.array(positions, dtype=np.float64)
     theta = np.array(headings, dtype=np.float64)
     n = x.shape[0]
@@ -70,11 +74,16 @@ def run_reference(positions: np.ndarray, headings: np.ndarray, params: ModelPara
     path = np.tile(np.asarray(anchor_xy, dtype=np.float64), (steps, 1)) if anchor_path is None else anchor_path
     samples: dict[str, list] = {k: [] for k in ("t", "pos", "th", "P", "M", "O", "C")}
     noise_scale = params.k_noise * math.sqrt(dt_tu)
+    dog = np.zeros(2)
     for step in range(steps):
-        anchor = tuple(path[step]) if params.anchor else None
+        where = path[step]
+        if guard is not None and guard[0] != 0.0:
+            guard_dog_step(dog, x[:, 0], x[:, 1], n, step * dt_tu, step == 0, guard)
+            where = dog.copy()
+        anchor = tuple(where) if params.anchor else None
         pans = compute_panoramas(x, theta, radius=radius, anchor=anchor,
                                  anchor_radius=params.anchor_radius_a * radius, compiled=compiled,
-                                 extra_positions=path[step][None, :] if disc else None)
+                                 extra_positions=where[None, :] if disc else None)
         if step % sample_every == 0:
             samples["t"].append(step * dt_tu)
             samples["pos"].append(x.copy())

@@ -269,6 +269,44 @@ def test_a_moving_anchor_is_what_the_workers_see(tmp_path):
     assert turned == pytest.approx(2 * math.pi * frames[-1]["scene_ns"] / 1e9 / TIME_UNIT_S / 20.0, abs=1e-6)
 
 
+def test_a_guard_dog_patrols_around_the_flock_the_camera_sees(tmp_path):
+    """``[anchor] motion = "guard"``: every frame the administrator moves the anchor by the
+    simulator's rule (``sim.kernels.guard_dog_step``) around the flock vision saw in the
+    frame before, never faster than its speed; the workers' panoramas point at it."""
+    from shared.bolt import RADIUS_M, TIME_UNIT_S
+    from sim.config import AnchorScene
+    from sim.kernels import guard_dog_step
+
+    scene = {"motion": "guard", "circle_radius_a": 12.0, "circle_period_tu": 20.0, "guard_speed_u": 3.0}
+    frames = lockstep_frames(tmp_path, "guard", robots=3, duration_s=2.0, seed=6, anchor=scene)
+    assert len(frames) == 80
+    guard = AnchorScene(**scene).guard(0.025 / TIME_UNIT_S, 1.0)
+    base = frames[0]["anchor_m"]
+    dog, prev, steps = None, None, []
+    for f in frames:
+        want = np.array(base)
+        if prev is not None:
+            first = dog is None
+            dog = np.zeros(2) if first else dog
+            guard_dog_step(dog, prev[:, 0], prev[:, 1], len(prev), f["scene_ns"] / 1e9 / TIME_UNIT_S, first, guard)
+            want = dog * RADIUS_M
+        assert np.allclose(f["anchor_m"], want, atol=1e-12), (f["frame"], f["anchor_m"], want)
+        xy = np.frombuffer(f["seen_xy"], "<f8").reshape(-1, 2)
+        h = np.frombuffer(f["seen_h"], "<f8")
+        for k, robot in enumerate(f["published"]):
+            rise, fall = f["anchor"][k]
+            bearing = math.atan2(want[1] - xy[robot, 1], want[0] - xy[robot, 0]) - h[robot]
+            assert abs(math.remainder(0.5 * (rise + fall) - bearing, 2 * math.pi)) < 1e-6
+        seen = xy[np.isfinite(xy).all(axis=1)]
+        if len(seen):
+            prev = seen / RADIUS_M
+        steps.append(want)
+    hops = np.hypot(*np.diff(np.array(steps[2:]), axis=0).T)
+    assert hops.max() <= guard[3] * RADIUS_M + 1e-12  # 3 U at most
+    centre = prev.mean(axis=0) * RADIUS_M
+    assert np.hypot(*(np.array(frames[-1]["anchor_m"]) - centre)) < 14 * RADIUS_M  # about 12 a from the flock
+
+
 def test_virtual_agents_are_in_the_robots_panoramas(tmp_path):
     """``[virtual] agents = 30``: simulated individuals step with the robots (mixed reality);
     every published panorama is exactly the one of the seen robots among the virtual agents

@@ -51,6 +51,8 @@ def test_vectorised_matches_reference_loop_with_extensions(extension: dict) -> N
     AnchorScene(motion="path", path=((0.0, 0.0, 0.0), (10.0, 5.0, 0.0), (20.0, 5.0, 5.0))),
     AnchorScene(seen_as="individual"),
     AnchorScene(motion="circle", circle_radius_a=5.0, circle_period_tu=30.0, seen_as="both"),
+    AnchorScene(motion="guard", circle_radius_a=12.0, circle_period_tu=25.0, guard_speed_u=1.5),
+    AnchorScene(motion="guard", circle_radius_a=6.0, circle_period_tu=15.0, seen_as="individual"),
 ])
 def test_vectorised_matches_reference_loop_with_anchor_scenes(scene: AnchorScene) -> None:
     cfg = SimConfig(duration_tu=20.0, window_tu=10.0, sample_every_tu=0.5, anchor=scene)
@@ -60,7 +62,7 @@ def test_vectorised_matches_reference_loop_with_anchor_scenes(scene: AnchorScene
     batch = simulate_from(pos[None], th[None], params, cfg, noise, record_state=True)
     path = scene.positions(np.arange(cfg.steps) * cfg.dt_tu, cfg.anchor_xy_a)
     ref = run_reference(pos, th, params, cfg.dt_tu, cfg.steps, noise[0], sample_every=cfg.sample_every,
-                        anchor_path=path, anchor_seen_as=scene.seen_as)
+                        anchor_path=path, anchor_seen_as=scene.seen_as, guard=scene.guard(cfg.dt_tu, cfg.speed))
     assert np.abs(batch.positions[0] - ref.positions).max() < 1e-9
     assert np.abs(batch.O[0] - ref.O).max() < 1e-9
 
@@ -97,3 +99,45 @@ def test_noise_drawn_in_chunks_equals_one_draw() -> None:
     parts = np.concatenate([rng_b.standard_normal((2000, 10)), rng_b.standard_normal((2000, 10)),
                             rng_b.standard_normal((1000, 10))])
     assert np.array_equal(whole, parts)
+
+
+def test_the_guard_dog_patrols_around_the_flock_at_its_speed() -> None:
+    """A guard dog goes round the flock's centre of mass at its radius once per period, and
+    never faster than its speed: a flock that moves off leaves it behind until it catches up."""
+    from sim.kernels import guard_dog_step
+
+    scene = AnchorScene(motion="guard", circle_radius_a=10.0, circle_period_tu=40.0, guard_speed_u=2.0)
+    g = scene.guard(0.1, 1.0)
+    assert list(g) == [1.0, 10.0, pytest.approx(2 * np.pi / 40.0), pytest.approx(0.2)]
+    assert not AnchorScene(motion="circle").guard(0.1, 1.0).any()
+    dog = np.zeros(2)
+    flock = np.array([[0.0, 0.0], [2.0, 0.0], [1.0, 3.0]])
+    guard_dog_step(dog, flock[:, 0], flock[:, 1], 3, 0.0, True, g)
+    assert dog == pytest.approx([1.0 + 10.0, 1.0])  # on its goal at once
+    centre = flock.mean(axis=0)
+    for step in range(1, 101):  # a still flock: the dog keeps to its circle (the goal moves 0.157 a a step)
+        guard_dog_step(dog, flock[:, 0], flock[:, 1], 3, step * 0.1, False, g)
+        assert np.hypot(*(dog - centre)) == pytest.approx(10.0, abs=1e-9)
+    assert np.arctan2(*(dog - centre)[::-1]) == pytest.approx(2 * np.pi * 10.0 / 40.0)
+    moved = flock + [30.0, 0.0]  # the flock jumps 30 a away: the dog runs after it at 0.2 a per step
+    before = dog.copy()
+    guard_dog_step(dog, moved[:, 0], moved[:, 1], 3, 10.1, False, g)
+    assert np.hypot(*(dog - before)) == pytest.approx(0.2)
+    for step in range(200):
+        guard_dog_step(dog, moved[:, 0], moved[:, 1], 3, 10.2 + 0.1 * step, False, g)
+    assert np.hypot(*(dog - moved.mean(axis=0))) == pytest.approx(10.0, abs=1e-9)
+
+
+def test_a_guard_dog_is_the_same_for_every_batch_layout() -> None:
+    """Each run has its own dog: a run's result does not depend on which batch computed it."""
+    scene = AnchorScene(motion="guard", circle_radius_a=8.0, circle_period_tu=20.0)
+    cfg = SimConfig(duration_tu=10.0, window_tu=5.0, sample_every_tu=0.5, anchor=scene)
+    params = with_variant(interpretation("literal", flow_frame="self"), "anchor")
+    rng = np.random.default_rng(3)
+    starts = [cfg.init.sample(cfg.n_agents, rng) for _ in range(3)]
+    pos = np.stack([s[0] for s in starts])
+    th = np.stack([s[1] for s in starts])
+    noise = np.random.default_rng(4).standard_normal((3, cfg.steps, cfg.n_agents))
+    together = simulate_from(pos, th, params, cfg, noise, record_state=True)
+    alone = simulate_from(pos[2:], th[2:], params, cfg, noise[2:], record_state=True)
+    assert np.array_equal(together.positions[2], alone.positions[0])

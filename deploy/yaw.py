@@ -1,0 +1,305 @@
+"""``flock calibrate yaw --sim``: every robot's yaw offset, measured by driving it straight and
+watching it with the camera, and written into the fleet file.
+
+A BOLT's heading command is relative to its own yaw frame, which is wherever the robot
+faced when it woke (or last reset its yaw): its *yaw offset* is the world heading (rad, CCW)
+of BOLT heading 0, so ``world = offset - radians(bolt)`` (:func:`shared.bolt.bolt_deg_to_world`).
+A worker that knows the offset drives from its first panorama; one that does not holds its
+robot still for a while to measure it (``pyrobot.controller.YawCalibrator``).
+
+The routine drives one robot at a time (the others stand still, so nothing else moves in
+its way) along four legs at BOLT headings ``b, b + 180, b + 90, b + 270`` (``b`` random), so
+it ends near where it started. On each leg, once the turn and the rig's delay are over
+(``settle_s``), a least-squares line through the camera's positions gives the direction of
+travel, and ``direction + radians(bolt)`` is one estimate of the offset. A leg is refused
+when the robot covered less than 70 % of the commanded distance (it touched a wall or a
+robot) or the positions stray from the line. The robot's offset is the circular mean of its
+accepted legs; the spread of the legs is its quality. The heading vision reads off the LED
+pattern during the same legs gives a second, independent estimate, reported beside it.
+
+On the emulated rig the world's true offsets are known, so the report gives each robot's
+error. With ``--fleet FLEET`` the emulated rig stands in for that fleet's robots (one
+emulated BOLT per robot of the file, in its order) and each measured offset is written into
+the file as that robot's ``yaw_offset_deg`` (the file's text is edited in place: comments
+and layout stay). On real robots the same measurement needs the real camera and Bluetooth
+(not in this version: the command says so).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import multiprocessing
+import re
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+from shared.errors import ConfigError, DeadlineError, InputError
+
+NS = 1_000_000_000
+
+
+def leg_direction(t_s, xy_m) -> tuple[float, float, float] | None:
+    """Direction of travel (rad, CCW), speed (m/s) and the RMS distance (m) of the positions
+    from the fitted line, from samples ``t_s`` ``(T,)``, ``xy_m`` ``(T, 2)``; ``None`` with
+    fewer than three samples."""
+    import numpy as np
+
+    t = np.asarray(t_s, dtype=float)
+    xy = np.asarray(xy_m, dtype=float)
+    if t.size < 3:
+        return None
+    tc = t - t.mean()
+    vx, vy = (np.polyfit(tc, xy[:, k], 1)[0] for k in (0, 1))
+    direction = math.atan2(vy, vx)
+    e = np.array([-math.sin(direction), math.cos(direction)])
+    across = (xy - xy.mean(axis=0)) @ e
+    return direction, float(math.hypot(vx, vy)), float(np.sqrt(np.mean(across**2)))
+
+
+def circular_mean(angles_rad) -> tuple[float, float]:
+    """Mean (rad, in ``[-pi, pi)``) and largest deviation from it (rad) of ``angles_rad``."""
+    import numpy as np
+
+    a = np.asarray(angles_rad, dtype=float)
+    mean = math.atan2(float(np.sin(a).mean()), float(np.cos(a).mean()))
+    spread = float(np.abs(np.angle(np.exp(1j * (a - mean)))).max())
+    return mean, spread
+
+
+def measure_yaw_sim(robots: int = 3, seed: int = 0, leg_s: float = 2.5, settle_s: float = 1.4,
+                    speed_m_s: float = 0.14, timeout_s: float = 600.0, progress=None) -> dict[str, Any]:
+    """Four straight legs per robot on ``robots`` emulated BOLTs with random yaw offsets;
+    returns the report (see the module docstring)."""
+    import numpy as np
+
+    from administrator.frames import Frame
+    from administrator.pipeline import Administrator
+    from deploy.delay import _driver
+    from deploy.local import flock_argv, spawn, stop
+    from deploy.runconfig import read_run_config
+    from shared.bolt import identity_pattern, speed_to_byte
+    from sim.camera.feed import WorldCamera
+    from sim.camera.render import Renderer
+    from sim.world.client import WorldClient
+
+    if robots < 1:
+        raise InputError(f"--robots {robots}: must be >= 1")
+    if not 0.5 <= settle_s < leg_s <= 30:
+        raise InputError(f"--leg {leg_s!r} / --settle {settle_s!r}: need 0.5 <= settle < leg <= 30 s")
+    if not 0.02 <= speed_m_s <= 1.0:
+        raise InputError(f"--speed {speed_m_s!r}: must be in [0.02, 1] m/s")
+    cfg = read_run_config(None, {"robots": robots, "clock": "realtime", "seed": seed})
+    # spread the robots out: a robot driving a 0.3 m leg must not meet a standing one
+    import dataclasses
+
+    world_cfg = cfg.world
+    cfg = dataclasses.replace(cfg, world=dataclasses.replace(
+        world_cfg, init_disc_radius_m=min(1.0, world_cfg.arena_half_m - 0.35)))
+    speed_byte = speed_to_byte(speed_m_s, cfg.world.dynamics.max_speed_m_s)
+    rng = np.random.default_rng([seed, 0x7A3])
+    legs: list[dict] = []
+    with tempfile.TemporaryDirectory(prefix="visflock-yaw-") as d:
+        path = Path(d) / "config.toml"
+        path.write_text(cfg.to_toml(), encoding="utf-8")
+        world_proc = spawn(flock_argv("world", "--config", str(path)), ready=True, timeout_s=60)
+        ctx = multiprocessing.get_context("spawn")
+        conn, child_conn = ctx.Pipe()
+        info = world_proc.info
+        identities = [identity_pattern(r, cfg.admin.palette) for r in range(robots)]
+        driver = ctx.Process(target=_driver, args=(child_conn, info, robots, identities, [0] * robots,
+                                                   cfg.run.frame_period_s), daemon=True)
+        try:
+            driver.start()
+            if not conn.poll(60):
+                raise DeadlineError("yaw calibration: the robot links did not connect within 60 s")
+            hello = conn.recv()
+            if "error" in hello:
+                raise DeadlineError(f"yaw calibration: {hello['error']}")
+            with WorldClient(info["control"], timeout_s=10) as world, \
+                    WorldCamera(Renderer(cfg.render, cfg.admin.palette), cfg.placement, list(range(robots)),
+                                np.random.default_rng([seed, 0xCA])) as camera:
+                truth = world.state()["yaw_offset_rad"]  # after the links connected (no yaw reset since)
+                admin = Administrator(cfg.admin)
+                deadline = time.monotonic() + timeout_s
+                plan = [(r, k) for r in range(robots) for k in range(4)]
+                base = {r: int(rng.integers(0, 360)) for r in range(robots)}
+                current: dict | None = None
+                t_start = None
+                while plan or current is not None:
+                    if time.monotonic() > deadline:
+                        raise DeadlineError(f"yaw calibration: not finished within {timeout_s:g} s")
+                    if not driver.is_alive():
+                        raise DeadlineError("yaw calibration: the link process exited")
+                    snap = world.snapshot()
+                    t = snap.scene_ns / NS
+                    res = admin.process(Frame(camera.render(snap), t, int(snap.frame), "BayerRG10"))
+                    if t_start is None:
+                        t_start = t + 1.0  # vision locks on to every robot first
+                    if current is None:
+                        if t < t_start:
+                            continue
+                        r, k = plan.pop(0)
+                        bolt = (base[r] + (0, 180, 90, 270)[k]) % 360
+                        t_cmd = world.snapshot().scene_ns / NS
+                        conn.send((r, bolt, speed_byte))
+                        current = {"robot": r, "leg": k, "bolt_deg": bolt, "t_cmd": t_cmd, "t": [], "xy": [], "h": []}
+                        continue
+                    r = current["robot"]
+                    if t >= current["t_cmd"] + settle_s and res.state is not None:
+                        xy, h = res.xy_m[r], res.heading_m[r]
+                        if np.all(np.isfinite(xy)) and math.isfinite(h):
+                            current["t"].append(t)
+                            current["xy"].append([float(xy[0]), float(xy[1])])
+                            current["h"].append(float(h))
+                    if t >= current["t_cmd"] + leg_s:
+                        legs.append(_leg_result(current, speed_m_s, leg_s - settle_s))
+                        if current["leg"] == 3:
+                            conn.send((r, current["bolt_deg"], 0))  # this robot is done: stand still
+                        current = None
+                        if progress:
+                            progress(len(legs), robots * 4)
+        finally:
+            try:
+                conn.send(None)
+            except (BrokenPipeError, OSError):
+                pass
+            if driver.pid is not None:
+                driver.join(15)
+                if driver.is_alive():
+                    driver.terminate()
+            stop(world_proc, 5)
+    return _report(legs, truth, robots, speed_m_s)
+
+
+def _leg_result(leg: dict, speed_m_s: float, steady_s: float) -> dict:
+    """One leg's estimate of the offset (or why it was refused)."""
+    fit = leg_direction(leg["t"], leg["xy"])
+    out = {"robot": leg["robot"], "leg": leg["leg"], "bolt_deg": leg["bolt_deg"], "samples": len(leg["t"])}
+    if fit is None:
+        return {**out, "accepted": False, "why": "fewer than 3 frames saw the robot"}
+    direction, speed, rms = fit
+    out.update(speed_m_s=speed, line_rms_m=rms,
+               offset_rad=math.remainder(direction + math.radians(leg["bolt_deg"]), 2 * math.pi))
+    if leg["h"]:
+        seen, _ = circular_mean(leg["h"])
+        out["seen_heading_offset_rad"] = math.remainder(seen + math.radians(leg["bolt_deg"]), 2 * math.pi)
+    if speed < 0.7 * speed_m_s:
+        return {**out, "accepted": False, "why": f"{speed:.3f} m/s of {speed_m_s:g}: blocked (wall or robot)"}
+    if rms > 0.1 * speed_m_s * steady_s:
+        return {**out, "accepted": False, "why": f"not straight (RMS {1000 * rms:.1f} mm off the line)"}
+    return {**out, "accepted": True}
+
+
+def _report(legs: list[dict], truth_rad: list[float], robots: int, speed_m_s: float) -> dict[str, Any]:
+    per_robot = {}
+    for r in range(robots):
+        ok = [leg for leg in legs if leg["robot"] == r and leg["accepted"]]
+        row: dict[str, Any] = {"legs": sum(leg["robot"] == r for leg in legs), "accepted": len(ok)}
+        if ok:
+            mean, spread = circular_mean([leg["offset_rad"] for leg in ok])
+            row.update(yaw_offset_deg=round(math.degrees(mean), 2), spread_deg=round(math.degrees(spread), 2))
+            seen = [leg["seen_heading_offset_rad"] for leg in ok if "seen_heading_offset_rad" in leg]
+            if seen:
+                row["seen_heading_yaw_offset_deg"] = round(math.degrees(circular_mean(seen)[0]), 2)
+            row["true_yaw_offset_deg"] = round(math.degrees(truth_rad[r]), 2)
+            row["error_deg"] = round(math.degrees(math.remainder(mean - truth_rad[r], 2 * math.pi)), 2)
+        per_robot[str(r)] = row
+    errors = [abs(v["error_deg"]) for v in per_robot.values() if "error_deg" in v]
+    return {"method": "four straight legs per robot, direction of travel from a line through the camera's positions",
+            "speed_m_s": speed_m_s, "robots": per_robot, "measured": len(errors),
+            "max_abs_error_deg": max(errors) if errors else None, "legs": legs}
+
+
+_TABLE = re.compile(r"^\s*\[\[\s*robots\s*\]\]\s*(#.*)?$")
+_HEADER = re.compile(r"^\s*\[")
+_YAW = re.compile(r"^(\s*)yaw_offset_deg\s*=.*$")
+
+
+def write_yaw_offsets(fleet_path: str | Path, offsets_deg: dict[int, float]) -> None:
+    """Set ``yaw_offset_deg`` of the ``k``-th ``[[robots]]`` table of the fleet file for every
+    ``k`` in ``offsets_deg``, editing the text (comments, order and layout stay); the file is
+    replaced atomically and must still load as a fleet."""
+    from deploy.fleet import load_fleet, parse_fleet
+
+    path = Path(fleet_path)
+    fleet = load_fleet(path)
+    lines = path.read_text(encoding="utf-8").splitlines(keepends=True)
+    starts = [i for i, line in enumerate(lines) if _TABLE.match(line)]
+    if len(starts) != len(fleet.robots):
+        raise ConfigError(f"{path}: {len(fleet.robots)} robots but {len(starts)} [[robots]] tables "
+                          "(robots written inline cannot be edited in place)")
+    for k in sorted(offsets_deg, reverse=True):  # from the end: earlier indices stay valid
+        if not 0 <= k < len(starts):
+            raise ConfigError(f"robot #{k}: the fleet file has {len(starts)} robots")
+        value = f"yaw_offset_deg = {float(offsets_deg[k]):.2f}\n"
+        end = next((i for i in range(starts[k] + 1, len(lines)) if _HEADER.match(lines[i])), len(lines))
+        for i in range(starts[k] + 1, end):
+            m = _YAW.match(lines[i])
+            if m:
+                lines[i] = m.group(1) + value
+                break
+        else:
+            lines.insert(starts[k] + 1, value)
+    text = "".join(lines)
+    parse_fleet(text, str(path.parent))  # refuse to write a file that no longer loads
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(text, encoding="utf-8")
+    tmp.replace(path)
+
+
+def yaw_command(args) -> int:
+    """``flock calibrate yaw``."""
+    from tqdm import tqdm
+
+    if not args.sim:
+        raise ConfigError("flock calibrate yaw: only --sim (the emulated rig) is available in this version")
+    robots = args.robots
+    fleet = None
+    if args.fleet is not None:
+        from deploy.fleet import load_fleet
+
+        fleet = load_fleet(args.fleet)
+        robots = len(fleet.robots)
+        if robots == 0:
+            raise ConfigError(f"{args.fleet}: no robots")
+    with tqdm(total=robots * 4, unit="leg", desc="yaw", dynamic_ncols=True) as bar:
+        def progress(done: int, total: int) -> None:
+            bar.n = done
+            bar.refresh()
+
+        report = measure_yaw_sim(robots, args.seed, args.leg, args.settle, args.speed, progress=progress)
+    measured = {int(r): v["yaw_offset_deg"] for r, v in report["robots"].items() if "yaw_offset_deg" in v}
+    if fleet is not None and measured:
+        write_yaw_offsets(args.fleet, measured)
+        report["written"] = {"fleet": str(args.fleet), "robots": sorted(measured)}
+    if args.json:
+        print(json.dumps(report))
+    else:
+        for r, v in report["robots"].items():
+            if "yaw_offset_deg" in v:
+                print(f"robot {r}: yaw offset {v['yaw_offset_deg']:8.2f} deg (legs {v['accepted']}/{v['legs']}, "
+                      f"spread {v['spread_deg']:.2f}; LED heading says {v.get('seen_heading_yaw_offset_deg', math.nan):.2f}; "
+                      f"true {v['true_yaw_offset_deg']:.2f}, error {v['error_deg']:+.2f})")
+            else:
+                print(f"robot {r}: not measured (no accepted leg)")
+        if fleet is not None:
+            print(f"written to {args.fleet}: robots {sorted(measured)}")
+    return 0 if len(measured) == robots else 1
+
+
+def register(csub) -> None:
+    y = csub.add_parser("yaw", help="each robot's yaw offset: drive straight, watch with the camera (-> fleet file)")
+    y.add_argument("--sim", action="store_true", help="on the emulated rig (world, simulated camera, vision)")
+    y.add_argument("--robots", type=int, default=3, help="robots to calibrate (default 3; --fleet: the fleet's)")
+    y.add_argument("--fleet", type=Path, default=None,
+                   help="fleet file: its robots are calibrated and each yaw_offset_deg is written into it")
+    y.add_argument("--leg", type=float, default=2.5, help="seconds per straight leg (default 2.5)")
+    y.add_argument("--settle", type=float, default=1.4,
+                   help="seconds of each leg left out: the turn and the rig's delay (default 1.4)")
+    y.add_argument("--speed", type=float, default=0.14, help="driving speed, m/s (default 0.14 = U)")
+    y.add_argument("--seed", type=int, default=0)
+    y.add_argument("--json", action="store_true")
+    y.set_defaults(handler=yaw_command)
