@@ -17,7 +17,6 @@ from pathlib import Path
 import pytest
 import tomli_w
 
-from deploy.local import stop
 from loophelp import lock_dir, wait_for, world_process  # noqa: F401 (lock_dir: autouse fixture)
 
 ROOT = Path(__file__).resolve().parents[1]

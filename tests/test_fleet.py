@@ -12,7 +12,6 @@ import pytest
 
 from deploy.fleet import PlanError, format_plan, load_fleet, parse_fleet, plan
 from shared.bolt import identity_pattern
-from shared.palette import PaletteConfig
 from shared.errors import ConfigError
 
 ROOT = Path(__file__).resolve().parents[1]

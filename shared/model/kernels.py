@@ -20,7 +20,6 @@ from __future__ import annotations
 import math
 from collections import namedtuple
 
-import numpy as np
 
 PI = math.pi
 TWO_PI = 2.0 * math.pi
