@@ -136,6 +136,7 @@ class LiveAdmin:
         self._lost: dict[int, tuple] = {}
         self.counts: Counter = Counter()
         self._acks: list = []
+        self._latency_ms: dict[int, float] = {}  # robot -> its newest capture -> command (ms)
         self.live = None  # the live view's server (administrator.live), when [live] enabled
         self._flock_a: np.ndarray | None = None  # the flock vision saw last frame, (F, 2) robot radii
         self._dog_a: np.ndarray | None = None    # the guard dog (``[anchor] motion = "guard"``), robot radii
@@ -292,12 +293,9 @@ class LiveAdmin:
                 robots.append({"robot": rb, "state": "absent", "host": "", "pid": "", "heard_ms": None,
                                "latency_ms": None, "link": "", "reason": "", "stale_dropped": 0, "invalid_dropped": 0})
                 continue
-            ack = w.last_ack
-            lat = None
-            # capture to command handed to the link, as summary.json counts it; the worker's
-            # clock is this one only on this host
-            if ack is not None and ack.queued_ns and ack.capture_ns and w.host == here:
-                lat = (ack.queued_ns - ack.capture_ns) / 1e6
+            # the newest command handed to the link (an answer whose command was unchanged
+            # queues nothing); the worker's clock is this one only on this host
+            lat = self._latency_ms.get(rb) if w.host == here else None
             c = w.telemetry.counters if w.telemetry is not None else {}
             robots.append({"robot": rb, "state": w.state, "host": w.host, "pid": w.pid,
                            "heard_ms": (now - w.last_heard_ns) / 1e6 if w.last_heard_ns else None,
@@ -560,6 +558,9 @@ class LiveAdmin:
 
     def _take_acks(self) -> list:
         acks, self._acks[:] = list(self._acks), []
+        for a in acks:  # for the live view: capture -> command in the link, as summary.json counts it
+            if a.queued_ns and a.capture_ns:
+                self._latency_ms[a.robot] = (a.queued_ns - a.capture_ns) / 1e6
         return [[a.robot, a.seq, a.capture_ns, a.recv_ns, a.queued_ns, a.delivered_ns, a.heading_deg, a.speed,
                  a.state, a.reason] for a in acks]
 

@@ -37,7 +37,8 @@ def _kernels():
 class BatchResult:
     """Samples every ``sample_every_tu``: ``t`` ``(S,)``; ``P, M, O, collision_agents``
     ``(B, S)``; with ``record_state``, ``positions`` ``(B, S, N, 2)`` and ``headings``
-    ``(B, S, N)``; ``final_positions`` ``(B, N, 2)``, ``final_headings`` ``(B, N)``."""
+    ``(B, S, N)`` and the anchor's position ``anchor`` ``(B, S, 2)`` (a guard dog differs per
+    run); ``final_positions`` ``(B, N, 2)``, ``final_headings`` ``(B, N)``."""
 
     t: np.ndarray
     P: np.ndarray
@@ -48,6 +49,7 @@ class BatchResult:
     headings: np.ndarray | None
     final_positions: np.ndarray
     final_headings: np.ndarray
+    anchor: np.ndarray | None = None
 
 
 def simulate_from(positions: np.ndarray, headings: np.ndarray, params: ModelParams, cfg: SimConfig,
@@ -99,6 +101,7 @@ def simulate_from(positions: np.ndarray, headings: np.ndarray, params: ModelPara
     metrics = np.zeros((n_runs, n_samples, 4))
     shape_state = (n_runs, n_samples, n) if record_state else (n_runs, 1, n)
     spx, spy, sth = np.zeros(shape_state), np.zeros(shape_state), np.zeros(shape_state)
+    anchor_out = np.zeros((n_runs, n_samples, 2) if record_state else (n_runs, 1, 2))
     disc_x, disc_y = np.zeros(n + 1), np.zeros(n + 1)
     noise_scale = params.k_noise * math.sqrt(cfg.dt_tu)
     guard = cfg.anchor.guard(cfg.dt_tu, cfg.speed)
@@ -116,19 +119,21 @@ def simulate_from(positions: np.ndarray, headings: np.ndarray, params: ModelPara
         o_px = np.zeros((n_runs, max(n_chunk_samples, 1), n)) if record_state else spx
         o_py = np.zeros_like(o_px) if record_state else spy
         o_th = np.zeros_like(o_px) if record_state else sth
+        o_anchor = np.zeros((n_runs, o_px.shape[1], 2)) if record_state else anchor_out
         written = k.step_batch(
             px, py, th, kp, cfg.dt_tu, chunk, done, delay, cfg.speed, cfg.radius,
             cfg.anchor.positions((done + np.arange(chunk)) * cfg.dt_tu, cfg.anchor_xy_a), guard, dog,
             params.anchor_radius_a * cfg.radius, anchor_disc, disc_x, disc_y, noise_scale, xi, every,
             rise, fall, count, prev_rise, prev_fall, prev_count, has_prev, prev_th,
             ring, ring_pos, anc_rise, anc_fall, match, trig, edges_buf,
-            out, o_px, o_py, o_th, record_state,
+            out, o_px, o_py, o_th, o_anchor, record_state,
         )
         metrics[:, sample0:sample0 + written] = out[:, :written]
         if record_state:
             spx[:, sample0:sample0 + written] = o_px[:, :written]
             spy[:, sample0:sample0 + written] = o_py[:, :written]
             sth[:, sample0:sample0 + written] = o_th[:, :written]
+            anchor_out[:, sample0:sample0 + written] = o_anchor[:, :written]
         sample0 += written
         done += chunk
         if progress is not None:
@@ -140,6 +145,7 @@ def simulate_from(positions: np.ndarray, headings: np.ndarray, params: ModelPara
         positions=np.stack([spx, spy], axis=-1) if record_state else None,
         headings=sth if record_state else None,
         final_positions=np.stack([px, py], axis=-1), final_headings=th,
+        anchor=anchor_out if record_state else None,
     )
 
 

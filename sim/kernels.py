@@ -87,7 +87,7 @@ def step_batch(px, py, th, p, dt, n_steps, step0, delay_steps, speed, radius,
                anchor_xy, guard, dog, anchor_radius, anchor_disc, disc_x, disc_y, noise_scale, noise, sample_every,
                rise, fall, count, prev_rise, prev_fall, prev_count, has_prev, prev_th,
                ring, ring_pos, anc_rise, anc_fall, match, trig, edges_buf,
-               out_metrics, out_px, out_py, out_th, record_state):
+               out_metrics, out_px, out_py, out_th, out_anchor, record_state):
     """Advance ``B`` runs by ``n_steps`` steps, in place.
 
     State ``px, py, th``: ``(B, N)``. ``noise``: ``(B, n_steps, N)`` standard normals.
@@ -102,7 +102,8 @@ def step_batch(px, py, th, p, dt, n_steps, step0, delay_steps, speed, radius,
     ``edges_buf``: ``(4, N + 1)``. Samples of the step ``s`` state, for ``(step0 + s) % sample_every == 0``,
     go to ``out_metrics[b, j] = (P, M, O, collision agents)`` (``(B, S, 4)``) and, when
     ``record_state``, to ``out_px, out_py, out_th`` ``(B, S, N)``; ``j`` counts samples from
-    the first sampled step of this call. Returns the number of samples written per run.
+    the first sampled step of this call, and the anchor's position to ``out_anchor`` ``(B, S, 2)``.
+    Returns the number of samples written per run.
     """
     n_runs = px.shape[0]
     n = px.shape[1]
@@ -145,6 +146,8 @@ def step_batch(px, py, th, p, dt, n_steps, step0, delay_steps, speed, radius,
                         out_px[b, written, i] = x[i]
                         out_py[b, written, i] = y[i]
                         out_th[b, written, i] = h[i]
+                    out_anchor[b, written, 0] = ax
+                    out_anchor[b, written, 1] = ay
                 written += 1
             pos = ring_pos[b]
             for i in range(n):

@@ -13,6 +13,7 @@ import math
 import os
 import signal
 import tomllib
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -335,3 +336,13 @@ def test_virtual_agents_are_in_the_robots_panoramas(tmp_path):
     moved = np.hypot(*(last - first).T)
     path = 79 * 0.1 * 0.035  # 79 steps of 0.1 time units at U = a per time unit, in metres
     assert moved.max() <= path + 1e-9 and np.median(moved) > 0.5 * path
+
+
+@pytest.mark.parametrize("name", sorted(p.name for p in (Path(__file__).resolve().parents[1] / "deploy" / "examples")
+                                        .glob("*.toml") if not p.name.startswith(("fleet", "world"))))
+def test_every_example_run_configuration_loads(name):
+    """The run configurations the docs point to load and resolve (unknown keys would raise)."""
+    from deploy.runconfig import read_run_config
+
+    cfg = read_run_config(Path(__file__).resolve().parents[1] / "deploy" / "examples" / name)
+    assert cfg.run.robots == 10
