@@ -61,15 +61,21 @@ class Proc:
     become dicts on :attr:`lines`), its stderr to ``log_path``."""
 
     def __init__(self, role: str, argv: list[str], log_path: Path, robot: int | None = None,
-                 read_stdout: bool = False) -> None:
+                 read_stdout: bool = False, nice: int = 0) -> None:
         self.role, self.argv, self.robot = role, argv, robot
+
+        def before_exec() -> None:
+            _die_with_parent()
+            if nice:
+                os.nice(nice)
+
         env = dict(os.environ)
         env["PYTHONPATH"] = os.pathsep.join([str(ROOT), env.get("PYTHONPATH", "")]).rstrip(os.pathsep)
         self._err = open(log_path, "wb")
         try:
             popen = subprocess.Popen(argv, cwd=ROOT, env=env, stdin=subprocess.DEVNULL,
                                      stdout=subprocess.PIPE if read_stdout else subprocess.DEVNULL,
-                                     stderr=self._err, start_new_session=True, preexec_fn=_die_with_parent)
+                                     stderr=self._err, start_new_session=True, preexec_fn=before_exec)
         except BaseException:
             self._err.close()
             raise
@@ -183,7 +189,8 @@ class Supervisor:
 
     def _start(self, config: Path) -> None:
         cfg = self.cfg
-        self.world = self._spawn("world", flock_argv("world", "--config", str(config)), read_stdout=True)
+        self.world = self._spawn("world", flock_argv("world", "--config", str(config)), read_stdout=True,
+                                 nice=cfg.run.world_nice)
         info = self.world.wait_event("ready", 60, self._stop.is_set)
         self.world_info = info
         self.camera = self._spawn("camera", flock_argv("run-camera", str(self.out)), read_stdout=True)
@@ -227,8 +234,8 @@ class Supervisor:
         return dataclasses.replace(w, robot=robot, link=dataclasses.replace(w.link, identity=identity))
 
     def _spawn(self, name: str, argv: list[str], robot: int | None = None, role: str | None = None,
-               read_stdout: bool = False) -> Proc:
-        proc = Proc(role or name, argv, self.out / "logs" / f"{name}.log", robot, read_stdout)
+               read_stdout: bool = False, nice: int = 0) -> Proc:
+        proc = Proc(role or name, argv, self.out / "logs" / f"{name}.log", robot, read_stdout, nice)
         self.procs.append(proc)
         return proc
 

@@ -51,6 +51,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--compiled", action="store_true", help="numba-compiled model kernels in the workers")
     p.add_argument("--camera-nice", type=int, default=0,
                    help="niceness of the simulated camera's process (0-19; a real camera takes no CPU)")
+    p.add_argument("--world-nice", type=int, default=0,
+                   help="niceness of the emulated BOLTs' world process (0-19; real BOLTs take no CPU)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(handler=_bench)
 
@@ -101,4 +103,5 @@ def _replay(args: argparse.Namespace) -> int:
 def _bench(args: argparse.Namespace) -> int:
     from deploy.runbench import bench_command
 
-    return bench_command(args.robots, args.seconds, args.out, args.json, args.compiled, args.camera_nice)
+    return bench_command(args.robots, args.seconds, args.out, args.json, args.compiled, args.camera_nice,
+                         args.world_nice)

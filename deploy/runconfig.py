@@ -90,7 +90,8 @@ class RunSettings:
       link up: killing it drops the link, and its robot stops);
     - ``camera_nice``: scheduling niceness of the simulated camera's process (a real camera
       is hardware and takes no CPU from the loop; on a small machine a niced renderer keeps
-      the loop's latency its own; lockstep results do not depend on it).
+      the loop's latency its own; lockstep results do not depend on it); ``world_nice``
+      likewise for the emulated BOLTs' world (real BOLTs are hardware too).
     """
 
     robots: int = setting(10, lo=1, hi=36)
@@ -115,6 +116,7 @@ class RunSettings:
     # the run; a second more of rolling for a truly hung one is the lesser harm
     kill_grace_s: float = setting(1.0, lo=0.0, hi=60.0)
     camera_nice: int = setting(0, lo=0, hi=19)
+    world_nice: int = setting(0, lo=0, hi=19)
 
     def __post_init__(self) -> None:
         validate(self, "run.")
