@@ -459,11 +459,13 @@ class LoopHub:
             raise InputError("frame: robots, headings and panoramas differ in length")
         self.seq += 1
         seq = self.seq
-        encoded: dict[int, bytes] = {}
-        for robot, heading, pan in zip(frame.robots, frame.headings, frame.panoramas):
-            msg = PanoramaMsg(int(robot), self.epoch, seq, int(frame.capture_ns), int(frame.scene_ns),
-                              float(heading), pan)
-            encoded[int(robot)] = self.publisher.publish(msg)
+        # every message encoded before the first goes out: a send wakes that robot's worker,
+        # which on a small machine takes the CPU the remaining encodings would need
+        encoded = {int(robot): encode_panorama(PanoramaMsg(int(robot), self.epoch, seq, int(frame.capture_ns),
+                                                           int(frame.scene_ns), float(heading), pan))
+                   for robot, heading, pan in zip(frame.robots, frame.headings, frame.panoramas)}
+        for data in encoded.values():
+            self.publisher.send_frame(data)
         self._frames[seq] = encoded
         for old in [s for s in self._frames if s < seq - 4]:
             del self._frames[old]
