@@ -433,3 +433,57 @@ def snapshot(frame: int, scene_s: float, wall_s: float, robots: list[dict], anch
         "metrics": {k: _finite(metrics[k]) if metrics.get(k) is not None else 0.0 for k in ("P", "M", "O", "collisions")},
         "health": health,
     }
+
+
+def frame_metrics(xy_m, heading_rad, edges: list, radius_m: float) -> dict:
+    """The live plots' numbers for one frame: ``P``, ``M`` of the ``(N, 2)`` positions and
+    ``(N,)`` headings (``None`` with fewer than two robots), ``O`` the mean coverage of the
+    panoramas' ``(K, 2)`` edge lists, ``collisions`` the share of robots touching another
+    (centres closer than ``2 radius_m`` plus 1 mm, as ``summary.json`` counts them)."""
+    import numpy as np
+
+    from shared.metrics import collision_agents, milling, polarization
+
+    xy = np.asarray(xy_m, dtype=float).reshape(-1, 2)
+    h = np.asarray(heading_rad, dtype=float)
+    n = len(h)
+    cov = [float(np.clip((np.asarray(e).reshape(-1, 2) @ [-1.0, 1.0]).sum() / (2 * math.pi), 0, 1)) for e in edges]
+    contact = 1.0 + 0.001 / (2 * radius_m)
+    return {"P": float(polarization(h)) if n > 1 else None, "M": float(milling(xy, h)) if n > 1 else None,
+            "O": float(np.mean(cov)) if cov else None,
+            "collisions": float(collision_agents(xy / radius_m, radius=contact)) / n if n else None}
+
+
+def health_table(control, robots, latency_ms: dict[int, float]) -> dict:
+    """Every robot's worker and every host as the page's tables show them, from the control
+    plane (``administrator.loop.ControlServer``). ``latency_ms``: robot -> its newest
+    capture -> command time, shown for workers on this host only (the worker's clock is this
+    one only there)."""
+    import os
+    import socket
+
+    now = time.monotonic_ns()
+    here = socket.gethostname()
+    rows = []
+    for rb in robots:
+        w = control.workers.get(rb)
+        if w is None:
+            rows.append({"robot": rb, "state": "absent", "host": "", "pid": "", "heard_ms": None, "latency_ms": None,
+                         "link": "", "reason": "", "stale_dropped": 0, "invalid_dropped": 0})
+            continue
+        c = w.telemetry.counters if w.telemetry is not None else {}
+        rows.append({"robot": rb, "state": w.state, "host": w.host, "pid": w.pid,
+                     "heard_ms": (now - w.last_heard_ns) / 1e6 if w.last_heard_ns else None,
+                     "latency_ms": latency_ms.get(rb) if w.host == here else None,
+                     "link": w.telemetry.link if w.telemetry is not None else "", "reason": w.reason,
+                     "stale_dropped": int(c.get("stale_dropped", 0)), "invalid_dropped": int(c.get("invalid_dropped", 0))})
+    load = os.getloadavg()
+    hosts = [{"name": here, "state": "up",
+              "detail": f"administrator pid {os.getpid()}; load {load[0]:.2f} {load[1]:.2f} {load[2]:.2f}"}]
+    for h in control.hosts.values():
+        st = h.status
+        detail = "" if st is None else ", ".join(f"robot {k}: {v}" for k, v in sorted(st.states.items()))
+        if st is not None and any(st.restarts.values()):
+            detail += "; restarts " + ", ".join(f"{k}: {v}" for k, v in sorted(st.restarts.items()) if v)
+        hosts.append({"name": h.name, "state": h.state, "detail": detail})
+    return {"robots": rows, "hosts": hosts}

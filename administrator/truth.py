@@ -47,6 +47,7 @@ class StepResult:
     acks: dict[int, FrameAck] = field(default_factory=dict)
     missing: set[int] = field(default_factory=set)
     stage_ns: dict[str, int] = field(default_factory=dict)
+    frame: Frame | None = None
 
 
 class ClosedLoop:
@@ -106,7 +107,7 @@ class ClosedLoop:
         seq = self.hub.publish_frame(frame)
         self.snapshot = snap
         self.hub.service(0.0)
-        return StepResult(seq, snap)
+        return StepResult(seq, snap, frame=frame)
 
 
 def latency_summary(values_ms: np.ndarray) -> dict[str, float]:

@@ -38,8 +38,9 @@ class AckStats:
     """Running figures over the acknowledgements (``stale_acted`` counts every acted frame
     whose capture was older than the budget when its command went to the link)."""
 
-    def __init__(self, budget_s: float) -> None:
+    def __init__(self, budget_s: float, latest_ms: dict[int, float] | None = None) -> None:
         self.budget_ns = int(budget_s * NS)
+        self.latest_ms = latest_ms  # robot -> its newest capture -> command (ms), for the live view
         self.acks = 0
         self.acted = 0
         self.stale_acted = 0
@@ -50,6 +51,8 @@ class AckStats:
         if ack.queued_ns and ack.state == STATE_DRIVING:
             self.acted += 1
             age = ack.queued_ns - ack.capture_ns
+            if self.latest_ms is not None:
+                self.latest_ms[ack.robot] = age / 1e6
             if age > self.budget_ns:
                 self.stale_acted += 1
             self.window.append(age / 1e6)
@@ -86,8 +89,9 @@ def run_admin(fleet: Fleet, world_control: str, world_poses: str, stats_s: float
     if [r.name for r in fleet.robots] != names[:len(fleet.robots)] or len(names) < len(fleet.robots):
         raise ConfigError(f"world robots {names[:4]}...: the fleet's robots must be the world's, in order")
     with LoopHub(settings, control=a.bind_control, data=a.bind_data, robots=ids, epoch=epoch, keys=keys) as hub, \
-            PoseSubscriber(world_poses) as poses:
-        stats = AckStats(settings.stale_budget_s)
+            PoseSubscriber(world_poses) as poses, \
+            _live_view(fleet, ids, lambda source: stop.__setitem__("flag", True)) as live:
+        stats = AckStats(settings.stale_budget_s, live.latency_ms if live is not None else None)
         hub.control.on_ack = stats.on_ack
         loop = ClosedLoop(hub, ids, info["radius_m"], poses=poses)
         anchor = tuple(fleet.arena.anchor_m) if settings.model.anchor else None
@@ -96,7 +100,7 @@ def run_admin(fleet: Fleet, world_control: str, world_poses: str, stats_s: float
 
             loop.perceive = lambda snap: truth_frame(snap, ids, info["radius_m"], anchor, settings.model.anchor_radius_a)
         emit("ready", control=hub.endpoints["control"], data=hub.endpoints["data"], epoch=hub.epoch,
-             robots=ids, curve=keys is not None)
+             robots=ids, curve=keys is not None, live=live.server.url if live is not None else None)
         seen: dict[int, tuple] = {}
         frames = 0
         next_stats = time.monotonic() + stats_s
@@ -105,6 +109,8 @@ def run_admin(fleet: Fleet, world_control: str, world_poses: str, stats_s: float
             while not stop["flag"] and (end is None or time.monotonic() < end):
                 res = loop.step_realtime(0.2)
                 frames += res is not None
+                if live is not None:
+                    live.frame(frames, res, hub)
                 for ev in list(hub.events):
                     if ev.kind.startswith("host-"):
                         emit(ev.kind, host=ev.host, ev_ns=ev.at_ns)
@@ -125,6 +131,84 @@ def run_admin(fleet: Fleet, world_control: str, world_poses: str, stats_s: float
                          hosts={h: r.state for h, r in hub.control.hosts.items()})
                     next_stats = time.monotonic() + stats_s
         finally:
+            if live is not None:
+                live.server.state.phase = "stopping"
             acked = hub.stop_all(1.0, reason="administrator exit")
             emit("stopped", acked=sorted(acked))
+            if live is not None:
+                live.server.state.phase = "ended"
+                live.server.state.update_health(live.health(hub))
     return 0
+
+
+class _FleetLive:
+    """The live view of a fleet's administrator: the world's true poses (this administrator's
+    perception), every panorama it published, the fleet's workers and host agents."""
+
+    def __init__(self, fleet: Fleet, robots: list[int], server) -> None:
+        self.fleet, self.robots, self.server = fleet, robots, server
+        self.latency_ms: dict[int, float] = {}
+        self._next = 0.0
+
+    def health(self, hub) -> dict:
+        from administrator.live import health_table
+
+        return health_table(hub.control, self.robots, self.latency_ms)
+
+    def frame(self, count: int, res, hub) -> None:
+        now = time.monotonic()
+        if res is None or res.frame is None or now < self._next:
+            return
+        self._next = now + 1.0 / self.fleet.live.update_hz
+        from administrator.live import frame_metrics, snapshot
+
+        snap, frame = res.snapshot, res.frame
+        xy, h = np.asarray(snap.positions), np.asarray(snap.headings)
+        rows = [{"id": r, "x_m": float(xy[i, 0]), "y_m": float(xy[i, 1]), "heading_rad": float(h[i]),
+                 "status": hub.control.workers[r].state if r in hub.control.workers else "absent"}
+                for i, r in enumerate(self.robots)]
+        radius = self.fleet.arena.radius_m
+        # the published panoramas are in robot radii; the page draws them as angles only
+        panos = {r: {"edges": p.edges, "anchor": p.anchor} for r, p in zip(frame.robots, frame.panoramas)}
+        metrics = frame_metrics(xy, h, [p.edges for p in frame.panoramas], radius)
+        anchor = list(self.fleet.arena.anchor_m) if self.fleet.loop.model.anchor else None
+        self.server.state.update(snapshot(count, snap.scene_ns / NS, now, rows, anchor, None, panos, metrics,
+                                          self.health(hub)))
+
+
+class _NoLive:
+    def __enter__(self):
+        return None
+
+    def __exit__(self, *exc: object) -> None:
+        pass
+
+
+def _live_view(fleet: Fleet, robots: list[int], stop_all):
+    """The fleet administrator's live view (``[live]`` of the fleet file), or nothing."""
+    import contextlib
+    import dataclasses
+    from pathlib import Path
+
+    s = fleet.live
+    if not s.enabled:
+        return _NoLive()
+    from administrator.live import LiveServer, LiveState
+
+    if s.token_file and not Path(s.token_file).is_absolute():
+        s = dataclasses.replace(s, token_file=str(Path(fleet.base) / s.token_file))
+    half = fleet.arena.half_m
+    info = {"robots": len(robots), "clock": "realtime", "arena_m": [[-half, -half], [half, half]],
+            "robot_radius_m": fleet.arena.radius_m,
+            "anchor_radius_m": fleet.loop.model.anchor_radius_a * fleet.arena.radius_m,
+            "anchor": False, "camera_view": False, "history_points": s.history_points,
+            "frame_period_s": fleet.loop.frame_period_s}
+
+    @contextlib.contextmanager
+    def serving():
+        with LiveServer(s, LiveState(info, s.history_points), stop_all) as server:
+            emit("live", url=server.url)
+            server.state.phase = "running"
+            yield _FleetLive(fleet, robots, server)
+
+    return serving()

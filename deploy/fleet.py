@@ -2,7 +2,8 @@
 
 The fleet file (TOML) is the one description of a lab's fleet: where the administrator is,
 which hosts carry which Bluetooth adapters, which robots exist (Bluetooth name, identity
-pattern, yaw offset), where the keys live, and the loop's model and arena settings. It loads
+pattern, yaw offset), where the keys live, the loop's model and arena settings, and the
+administrator's live view (``[live]``: :class:`administrator.live.LiveSettings`). It loads
 into frozen dataclasses; an unknown key or a bad value raises ConfigError naming the key
 (``hosts[2].adapters[0].capacity``) and the value. ``docs/deploy.md`` is the reference.
 
@@ -24,6 +25,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping
 
+from administrator.live import LiveSettings
 from shared.bolt import IdentityPattern, RADIUS_M, identity_pattern
 from shared.config import from_mapping, setting, to_mapping, validate
 from shared.errors import ConfigError
@@ -279,6 +281,7 @@ class Fleet:
     arena: ArenaSpec = field(default_factory=ArenaSpec)
     palette: PaletteSpec = field(default_factory=PaletteSpec)
     loop: LoopSettings = field(default_factory=LoopSettings)
+    live: LiveSettings = field(default_factory=LiveSettings)
     link: dict = field(default_factory=dict)
     base: str = "."
 

@@ -263,53 +263,21 @@ class LiveAdmin:
         if self.live is None or now < self._live_next:
             return
         self._live_next = now + 1.0 / self.cfg.live.update_hz
-        from administrator.live import snapshot
-        from deploy.runreport import collision_agents_m
-        from shared.metrics import milling, polarization
+        from administrator.live import frame_metrics, snapshot
 
         xy, h = res.xy_m, res.heading_m
         seen = np.isfinite(h) & np.isfinite(xy).all(axis=1)
         rows = [{"id": i, "x_m": float(xy[i, 0]), "y_m": float(xy[i, 1]), "heading_rad": float(h[i]),
                  "status": "lost" if i in self.inactive else ("seen" if seen[i] else "unseen")} for i in self.robots]
-        cov = [float(np.clip((p.edges @ [-1.0, 1.0]).sum() / (2 * math.pi), 0, 1)) for p in pans]
-        metrics = {"P": float(polarization(h[seen])) if seen.sum() > 1 else None,
-                   "M": float(milling(xy[seen], h[seen])) if seen.sum() > 1 else None,
-                   "O": float(np.mean(cov)) if cov else None,
-                   "collisions": float(collision_agents_m(xy[seen])) / max(1, int(seen.sum())) if seen.any() else None}
         panos = {i: {"edges": p.edges, "anchor": p.anchor} for i, p in zip(robots, pans)}
+        metrics = frame_metrics(xy[seen], h[seen], [p.edges for p in pans], self.cfg.admin.panorama.robot_radius_m)
         self.live.state.update(snapshot(frame_index, snap.scene_ns / NS, now, rows, anchor_m or self.vision.anchor_m,
                                         virtual_m, panos, metrics, self._health()))
 
     def _health(self) -> dict:
-        """Every robot's worker and every host as the live view's table shows them."""
-        import socket
+        from administrator.live import health_table
 
-        now = time.monotonic_ns()
-        here = socket.gethostname()
-        robots = []
-        for rb in self.robots:
-            w = self.hub.control.workers.get(rb)
-            if w is None:
-                robots.append({"robot": rb, "state": "absent", "host": "", "pid": "", "heard_ms": None,
-                               "latency_ms": None, "link": "", "reason": "", "stale_dropped": 0, "invalid_dropped": 0})
-                continue
-            # the newest command handed to the link (an answer whose command was unchanged
-            # queues nothing); the worker's clock is this one only on this host
-            lat = self._latency_ms.get(rb) if w.host == here else None
-            c = w.telemetry.counters if w.telemetry is not None else {}
-            robots.append({"robot": rb, "state": w.state, "host": w.host, "pid": w.pid,
-                           "heard_ms": (now - w.last_heard_ns) / 1e6 if w.last_heard_ns else None,
-                           "latency_ms": lat, "link": w.telemetry.link if w.telemetry is not None else "",
-                           "reason": w.reason, "stale_dropped": int(c.get("stale_dropped", 0)),
-                           "invalid_dropped": int(c.get("invalid_dropped", 0))})
-        load = os.getloadavg()
-        hosts = [{"name": here, "state": "up",
-                  "detail": f"administrator pid {os.getpid()}; load {load[0]:.2f} {load[1]:.2f} {load[2]:.2f}"}]
-        for h in self.hub.control.hosts.values():
-            st = h.status
-            detail = "" if st is None else ", ".join(f"robot {k}: {v}" for k, v in sorted(st.states.items()))
-            hosts.append({"name": h.name, "state": h.state, "detail": detail})
-        return {"robots": robots, "hosts": hosts}
+        return health_table(self.hub.control, self.robots, self._latency_ms)
 
     def _start_outputs(self, es) -> None:
         from administrator.sources import FrameRecorder

@@ -16,6 +16,7 @@ import os
 import shutil
 import time
 
+import numpy as np
 import pytest
 
 from administrator.live import ACTION_HEADER, LiveServer, LiveSettings, LiveState, fleet_token, snapshot
@@ -254,3 +255,82 @@ def test_the_live_page_in_chromium_shows_the_run_moves_the_anchor_and_stops_ever
     moved = [f for f in frames if f["anchor_m"] is not None]
     assert moved and moved[-1]["anchor_m"] == pytest.approx(asked, abs=1e-9)
     assert summary["frames"] < 600 / 0.025 / 2  # it did stop early
+
+
+def test_the_fleet_administrators_live_view_shows_the_world_and_stops_it(tmp_path):
+    """``flock loop admin FLEET`` serves the same page: the world's robots, the published
+    panoramas, the fleet's (here absent) workers; stop-all ends the administrator, which
+    sends every robot STOP on its way out."""
+    import socket
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    import tomli_w
+
+    from deploy.local import flock_argv, spawn, stop
+    from sim.world.client import WorldClient
+
+    def free_port() -> int:
+        with socket.socket() as sk:
+            sk.bind(("127.0.0.1", 0))
+            return sk.getsockname()[1]
+
+    world = spawn(flock_argv("world", "--robots", "3", "--clock", "realtime"), ready=True, timeout_s=30)
+    admin = None
+    try:
+        info = world.info
+        fleet = tmp_path / "fleet.toml"
+        fleet.write_text(tomli_w.dumps({
+            "name": "livetest", "security": {"mode": "plain"},
+            "administrator": {"host": "cam", "address": "127.0.0.1", "control_port": free_port(),
+                              "data_port": free_port()},
+            "hosts": [{"name": "cam", "address": "127.0.0.1", "adapters": [{"name": "hci0"}]}],
+            "robots": [{"name": n} for n in info["names"]]}), encoding="utf-8")
+        admin = subprocess.Popen([sys.executable, "-m", "deploy.cli", "loop", "admin", str(fleet), "--world-control",
+                                  info["control"], "--world-poses", info["poses"], "--duration", "120"],
+                                 cwd=Path(__file__).resolve().parents[1], stdout=subprocess.PIPE, text=True)
+        events = {}
+        deadline = time.monotonic() + 60
+        while "ready" not in events:
+            assert time.monotonic() < deadline, events
+            line = admin.stdout.readline()
+            assert line, "the administrator exited before it was ready"
+            ev = json.loads(line)
+            events[ev["event"]] = ev
+        url = events["ready"]["live"]
+        assert url and url == events["live"]["url"] and url.startswith("http://127.0.0.1:")
+        port = int(url.rsplit(":", 1)[1].strip("/"))
+
+        def get(path: str) -> dict:
+            conn = http.client.HTTPConnection("127.0.0.1", port, timeout=5)
+            try:
+                conn.request("GET", path, headers={"Host": f"127.0.0.1:{port}"})
+                return json.loads(conn.getresponse().read())
+            finally:
+                conn.close()
+
+        deadline = time.monotonic() + 30
+        while get("/state.json")["frame"] < 5:
+            assert time.monotonic() < deadline, "the fleet administrator's page never updated"
+            time.sleep(0.05)  # polling the page's own state: nothing to connect
+        state = get("/state.json")
+        with WorldClient(info["control"], timeout_s=5) as wc:
+            truth = wc.snapshot().positions
+        assert len(state["robots"]) == 3 and state["info"]["clock"] == "realtime"
+        got = np.array([[r["x_m"], r["y_m"]] for r in state["robots"]])
+        assert np.abs(got - truth).max() < 0.05  # the world's true poses (robots stand still)
+        assert len(state["panoramas"]) == 3 and all(r["state"] == "absent" for r in state["health"]["robots"])
+        assert state["health"]["hosts"][0]["state"] == "up" and state["phase"] == "running"
+        conn = http.client.HTTPConnection("127.0.0.1", port, timeout=5)
+        conn.request("POST", "/stop", body=b"{}", headers={"Host": f"127.0.0.1:{port}", ACTION_HEADER: "1"})
+        assert conn.getresponse().status == 200
+        conn.close()
+        assert admin.wait(20) == 0  # stop-all ended it long before its 120 s
+        rest = [json.loads(line) for line in admin.stdout.read().splitlines() if line.startswith("{")]
+        assert any(e["event"] == "stopped" for e in rest)
+    finally:
+        if admin is not None and admin.poll() is None:
+            admin.kill()
+            admin.wait(5)
+        stop(world, 5)
