@@ -1,11 +1,14 @@
-"""``flock loop admin FLEET``: a fleet's administrator on the simulated world's true poses.
+"""``flock loop admin FLEET``: a fleet's administrator.
 
 It binds the fleet's control and data endpoints (CURVE with its ZAP authenticator unless the
 fleet asks for plain loopback), expects exactly the fleet's robots, hears the host agents'
-health, and drives the closed loop from the world's true poses
-(:class:`administrator.truth.ClosedLoop`, realtime). Vision is not in it: this is the
-administrator the fleet, fault and scale figures run on, and the seam where the vision
-pipeline's ``perceive`` replaces :func:`administrator.truth.truth_frame`.
+health, serves the live view (``[live]``) and drives the closed loop, realtime, from one of:
+
+- a frame source through vision (``--source``, :mod:`deploy.rig`): the lab's camera, a
+  recording, or the emulated world drawn by the simulated camera;
+- the world's true poses (no ``--source``: :class:`administrator.truth.ClosedLoop`): the
+  administrator the fleet, fault and scale figures run on, which measure messaging,
+  supervision and links, not vision.
 
 Output: JSON lines on stdout, ``at_ns`` on the host's monotonic clock: ``ready`` (endpoints,
 epoch), ``worker`` whenever a worker's reported state or stop reason changes (the worker
@@ -20,6 +23,7 @@ from __future__ import annotations
 import json
 import signal
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -67,8 +71,13 @@ class AckStats:
         return out
 
 
-def run_admin(fleet: Fleet, world_control: str, world_poses: str, stats_s: float = 1.0,
-              duration_s: float | None = None, epoch: int | None = None) -> int:
+def run_admin(fleet: Fleet, world_control: str | None, world_poses: str | None, stats_s: float = 1.0,
+              duration_s: float | None = None, epoch: int | None = None, source: str | None = None,
+              vision_path: str | Path | None = None) -> int:
+    """The fleet's administrator: on the world's true poses, or with ``source`` on a frame
+    source through vision (:mod:`deploy.rig`)."""
+    import contextlib
+
     from administrator.loop import LoopHub
     from administrator.truth import ClosedLoop
     from deploy.keys import server_keys
@@ -77,28 +86,44 @@ def run_admin(fleet: Fleet, world_control: str, world_poses: str, stats_s: float
     settings = fleet.loop
     if settings.clock != "realtime":
         raise ConfigError(f"loop.clock = {settings.clock!r}: a fleet runs in realtime")
+    if source is None and not (world_control and world_poses):
+        raise ConfigError("without --source the administrator runs on the world's true poses: "
+                          "--world-control and --world-poses are needed")
     keys = server_keys(fleet) if fleet.curve else None
     stop = {"flag": False}
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stop.__setitem__("flag", True))
     a = fleet.administrator
     ids = fleet.robot_ids
-    with WorldClient(world_control, timeout_s=10) as world:
-        info = world.info()
-    names = list(info["names"])
-    if [r.name for r in fleet.robots] != names[:len(fleet.robots)] or len(names) < len(fleet.robots):
-        raise ConfigError(f"world robots {names[:4]}...: the fleet's robots must be the world's, in order")
-    with LoopHub(settings, control=a.bind_control, data=a.bind_data, robots=ids, epoch=epoch, keys=keys) as hub, \
-            PoseSubscriber(world_poses) as poses, \
-            _live_view(fleet, ids, lambda source: stop.__setitem__("flag", True)) as live:
+    if world_control:
+        with WorldClient(world_control, timeout_s=10) as world:
+            info = world.info()
+        names = list(info["names"])
+        if [r.name for r in fleet.robots] != names[:len(fleet.robots)] or len(names) < len(fleet.robots):
+            raise ConfigError(f"world robots {names[:4]}...: the fleet's robots must be the world's, in order")
+    with contextlib.ExitStack() as es:
+        hub = es.enter_context(LoopHub(settings, control=a.bind_control, data=a.bind_data, robots=ids, epoch=epoch,
+                                       keys=keys))
+        live = es.enter_context(_live_view(fleet, ids, lambda _source: stop.__setitem__("flag", True)))
         stats = AckStats(settings.stale_budget_s, live.latency_ms if live is not None else None)
         hub.control.on_ack = stats.on_ack
-        loop = ClosedLoop(hub, ids, info["radius_m"], poses=poses)
-        anchor = tuple(fleet.arena.anchor_m) if settings.model.anchor else None
-        if anchor != (0.0, 0.0) and anchor is not None:
-            from administrator.truth import truth_frame
+        if source is not None:
+            from administrator.pipeline import Administrator
+            from deploy.rig import VisionLoop, open_source, rig_admin_config
 
-            loop.perceive = lambda snap: truth_frame(snap, ids, info["radius_m"], anchor, settings.model.anchor_radius_a)
+            cfg = rig_admin_config(fleet, vision_path)
+            frames_in = es.enter_context(open_source(source, cfg, fleet, world_poses, seed=settings.seed))
+            loop = VisionLoop(hub, frames_in, Administrator(cfg), ids,
+                              [fleet.identity_index(i) for i in range(len(ids))])
+        else:
+            poses = es.enter_context(PoseSubscriber(world_poses))
+            loop = ClosedLoop(hub, ids, info["radius_m"], poses=poses)
+            anchor = tuple(fleet.arena.anchor_m) if settings.model.anchor else None
+            if anchor != (0.0, 0.0) and anchor is not None:
+                from administrator.truth import truth_frame
+
+                loop.perceive = lambda snap: truth_frame(snap, ids, info["radius_m"], anchor,
+                                                         settings.model.anchor_radius_a)
         emit("ready", control=hub.endpoints["control"], data=hub.endpoints["data"], epoch=hub.epoch,
              robots=ids, curve=keys is not None, live=live.server.url if live is not None else None)
         seen: dict[int, tuple] = {}
@@ -142,11 +167,13 @@ def run_admin(fleet: Fleet, world_control: str, world_poses: str, stats_s: float
 
 
 class _FleetLive:
-    """The live view of a fleet's administrator: the world's true poses (this administrator's
-    perception), every panorama it published, the fleet's workers and host agents."""
+    """The live view of a fleet's administrator: the robots as it perceives them (the world's
+    true poses, or vision's poses on a frame source), every panorama it published, the
+    fleet's workers and host agents."""
 
     def __init__(self, fleet: Fleet, robots: list[int], server) -> None:
         self.fleet, self.robots, self.server = fleet, robots, server
+        self.identities = [fleet.identity_index(i) for i in range(len(robots))]
         self.latency_ms: dict[int, float] = {}
         self._next = 0.0
 
@@ -162,17 +189,23 @@ class _FleetLive:
         self._next = now + 1.0 / self.fleet.live.update_hz
         from administrator.live import frame_metrics, snapshot
 
-        snap, frame = res.snapshot, res.frame
-        xy, h = np.asarray(snap.positions), np.asarray(snap.headings)
+        from administrator.pipeline import FrameResult
+
+        seen, frame = res.snapshot, res.frame
+        if isinstance(seen, FrameResult):  # vision's poses, by pattern index
+            xy, h = seen.xy_m[self.identities], seen.heading_m[self.identities]
+        else:  # the world's true poses
+            xy, h = np.asarray(seen.positions), np.asarray(seen.headings)
+        ok = np.isfinite(h) & np.isfinite(xy).all(axis=1)
         rows = [{"id": r, "x_m": float(xy[i, 0]), "y_m": float(xy[i, 1]), "heading_rad": float(h[i]),
                  "status": hub.control.workers[r].state if r in hub.control.workers else "absent"}
                 for i, r in enumerate(self.robots)]
         radius = self.fleet.arena.radius_m
-        # the published panoramas are in robot radii; the page draws them as angles only
+        # the page draws the panoramas' edges as angles: the units of their distances do not matter
         panos = {r: {"edges": p.edges, "anchor": p.anchor} for r, p in zip(frame.robots, frame.panoramas)}
-        metrics = frame_metrics(xy, h, [p.edges for p in frame.panoramas], radius)
+        metrics = frame_metrics(xy[ok], h[ok], [p.edges for p in frame.panoramas], radius)
         anchor = list(self.fleet.arena.anchor_m) if self.fleet.loop.model.anchor else None
-        self.server.state.update(snapshot(count, snap.scene_ns / NS, now, rows, anchor, None, panos, metrics,
+        self.server.state.update(snapshot(count, frame.scene_ns / NS, now, rows, anchor, None, panos, metrics,
                                           self.health(hub)))
 
 

@@ -57,10 +57,15 @@ def register(sub: argparse._SubParsersAction) -> None:
 
     lp = sub.add_parser("loop", help="closed loop without vision: fleet administrator, benchmarks")
     lsub = lp.add_subparsers(dest="loop_command", required=True, metavar="ACTION")
-    p = lsub.add_parser("admin", help="a fleet's administrator on the simulated world's true poses")
+    p = lsub.add_parser("admin", help="a fleet's administrator: on a camera through vision (--source), "
+                                      "or on the simulated world's true poses")
     p.add_argument("fleet", type=Path)
-    p.add_argument("--world-control", required=True)
-    p.add_argument("--world-poses", required=True)
+    p.add_argument("--source", default=None,
+                   help="frames through vision: world (the emulated world drawn by the simulated camera), "
+                        "daheng, harvesters, camera:INDEX, video:PATH, replay:DIR (default: the world's true poses)")
+    p.add_argument("--vision", type=Path, default=None, help="TOML with the [admin] table: camera, vision, calibration")
+    p.add_argument("--world-control", default=None, help="the emulated world's control endpoint")
+    p.add_argument("--world-poses", default=None, help="the emulated world's snapshot stream")
     p.add_argument("--keys", type=Path, default=None, help="key directory (default: the fleet's)")
     p.add_argument("--stats-s", type=float, default=1.0)
     p.add_argument("--duration", type=float, default=None, help="seconds (default: until SIGTERM)")
@@ -229,7 +234,8 @@ def _loop_admin(args) -> int:
     fleet = load_fleet(args.fleet)
     if args.keys is not None:
         fleet = dataclasses.replace(fleet, security=dataclasses.replace(fleet.security, keys=str(args.keys.resolve())))
-    return run_admin(fleet, args.world_control, args.world_poses, args.stats_s, args.duration)
+    return run_admin(fleet, args.world_control, args.world_poses, args.stats_s, args.duration, source=args.source,
+                     vision_path=args.vision)
 
 
 def _loop_bench(args) -> int:

@@ -34,17 +34,21 @@ def cli(*args: str, timeout: float = 120) -> subprocess.CompletedProcess:
                           timeout=timeout)
 
 
-def fleet_file(tmp: Path, info: dict, hosts: list[dict], wctl: str, wposes: str) -> Path:
+def fleet_file(tmp: Path, info: dict, hosts: list[dict], wctl: str, wposes: str, admin_extra: tuple = (),
+               loop: dict | None = None) -> Path:
     cport, dport = free_port(), free_port()
     relay = f"tcp://{info['tcp_host']}:{info['tcp_port']}"
     doc = {"name": "remote", "administrator": {"host": hosts[0]["name"], "address": "127.0.0.1",
                                                "control_port": cport, "data_port": dport,
                                                "command": ["loop", "admin", "{fleet}", "--world-control", wctl,
-                                                           "--world-poses", wposes, "--keys", "{keys}"]},
+                                                           "--world-poses", wposes, "--keys", "{keys}",
+                                                           *admin_extra]},
            "limits": {"camera_host": 5}, "agent": {"health_ivl_s": 0.2},
            "hosts": [{**h, "adapters": [{"name": "emu0", "relay": relay}],
                       "python": f"env PYTHONPATH={ROOT} {sys.executable}"} for h in hosts],
            "robots": [{"name": n, "host": hosts[i % len(hosts)]["name"]} for i, n in enumerate(info["names"])]}
+    if loop:
+        doc["loop"] = loop
     p = tmp / "fleet.toml"
     p.write_text(tomli_w.dumps(doc), encoding="utf-8")
     r = cli("deploy", "keys", str(p))
@@ -88,6 +92,24 @@ def test_deploy_up_status_down_local(tmp_path) -> None:
         keys_b = sorted(p.name for p in (tmp_path / "st-b" / "keys").iterdir())
         assert keys_b == ["admin.key", "host-b.key_secret", "robot-1.key_secret"]
         assert oct((tmp_path / "st-b" / "keys" / "robot-1.key_secret").stat().st_mode & 0o777) == "0o600"
+
+
+def test_deploy_with_vision_in_the_loop(tmp_path) -> None:
+    """The real rig's path with emulators at both hardware boundaries: ``deploy up`` starts
+    the host agents and an administrator on a frame source (``--source world``: the emulated
+    world drawn by the simulated camera, each BOLT as its worker lit it through spherov2), so
+    every robot drives only once vision has found it by its LED pattern and its worker has
+    measured its yaw from what the camera saw; ``down`` stops them all."""
+    wctl, wposes = f"tcp://127.0.0.1:{free_port()}", f"tcp://127.0.0.1:{free_port()}"
+    with world_process(3, "realtime", "--control", wctl, "--poses", wposes) as (_, info, world):
+        hosts = [{"name": "a", "address": "127.0.0.1", "runner": "local", "state_dir": str(tmp_path / "st-a")}]
+        # the software camera draws about 10 frames a second here: the budgets follow the frame rate
+        loop = {"frame_period_s": 0.1, "heartbeat_ivl_s": 0.1, "liveness": 8, "calibration_min_s": 1.0}
+        fleet = fleet_file(tmp_path, info, hosts, wctl, wposes, ("--source", "world"), loop)
+        up_status_down(fleet, world, 3)
+    log = (tmp_path / "st-a" / "logs").glob("admin*")
+    text = "".join(p.read_text(errors="replace") for p in log)
+    assert "Traceback" not in text, text[-2000:]
 
 
 @pytest.fixture
