@@ -469,13 +469,14 @@ def health_table(control, robots, latency_ms: dict[int, float]) -> dict:
         w = control.workers.get(rb)
         if w is None:
             rows.append({"robot": rb, "state": "absent", "host": "", "pid": "", "heard_ms": None, "latency_ms": None,
-                         "link": "", "reason": "", "stale_dropped": 0, "invalid_dropped": 0})
+                         "link": "", "reason": "", "yaw_deg": None, "stale_dropped": 0, "invalid_dropped": 0})
             continue
         c = w.telemetry.counters if w.telemetry is not None else {}
         rows.append({"robot": rb, "state": w.state, "host": w.host, "pid": w.pid,
                      "heard_ms": (now - w.last_heard_ns) / 1e6 if w.last_heard_ns else None,
                      "latency_ms": latency_ms.get(rb) if w.host == here else None,
                      "link": w.telemetry.link if w.telemetry is not None else "", "reason": w.reason,
+                     "yaw_deg": None if "yaw_offset_mdeg" not in c else round(c["yaw_offset_mdeg"] / 1000.0, 1),
                      "stale_dropped": int(c.get("stale_dropped", 0)), "invalid_dropped": int(c.get("invalid_dropped", 0))})
     load = os.getloadavg()
     hosts = [{"name": here, "state": "up",

@@ -73,9 +73,11 @@ class AckStats:
 
 def run_admin(fleet: Fleet, world_control: str | None, world_poses: str | None, stats_s: float = 1.0,
               duration_s: float | None = None, epoch: int | None = None, source: str | None = None,
-              vision_path: str | Path | None = None) -> int:
+              vision_path: str | Path | None = None, write_yaw: str | Path | None = None) -> int:
     """The fleet's administrator: on the world's true poses, or with ``source`` on a frame
-    source through vision (:mod:`deploy.rig`)."""
+    source through vision (:mod:`deploy.rig`). ``write_yaw``: a fleet file (normally the
+    lab's own copy of this fleet) into which every yaw offset the workers measured is
+    written when the administrator stops."""
     import contextlib
 
     from administrator.loop import LoopHub
@@ -160,10 +162,41 @@ def run_admin(fleet: Fleet, world_control: str | None, world_poses: str | None, 
                 live.server.state.phase = "stopping"
             acked = hub.stop_all(1.0, reason="administrator exit")
             emit("stopped", acked=sorted(acked))
+            if write_yaw is not None:
+                _write_yaw(fleet, hub, write_yaw)
             if live is not None:
                 live.server.state.phase = "ended"
                 live.server.state.update_health(live.health(hub))
     return 0
+
+
+def measured_yaw_deg(hub) -> dict[int, float]:
+    """Robot id -> the yaw offset (degrees, in (-180, 180]) its worker last reported."""
+    out = {}
+    for robot, w in hub.control.workers.items():
+        mdeg = w.telemetry.counters.get("yaw_offset_mdeg") if w.telemetry is not None else None
+        if mdeg is not None:
+            deg = mdeg / 1000.0
+            out[robot] = round(deg - 360.0 if deg > 180.0 else deg, 2)
+    return out
+
+
+def _write_yaw(fleet: Fleet, hub, path: str | Path) -> None:
+    """Store the workers' measured yaw offsets in the fleet file at ``path`` (its robots must
+    be this fleet's, in order); reported as a ``yaw`` event, errors included."""
+    from deploy.fleet import load_fleet
+    from deploy.yaw import write_yaw_offsets
+
+    measured = measured_yaw_deg(hub)
+    try:
+        target = load_fleet(path)
+        if [r.name for r in target.robots] != [r.name for r in fleet.robots]:
+            raise ConfigError(f"{path}: its robots are not this fleet's")
+        index = {rid: i for i, rid in enumerate(fleet.robot_ids)}
+        write_yaw_offsets(path, {index[r]: deg for r, deg in measured.items() if r in index})
+        emit("yaw", written=str(path), yaw_offset_deg={str(r): d for r, d in sorted(measured.items())})
+    except ConfigError as exc:
+        emit("yaw", error=str(exc), yaw_offset_deg={str(r): d for r, d in sorted(measured.items())})
 
 
 class _FleetLive:

@@ -291,6 +291,11 @@ class Worker:
         counters = dict(self.counts)
         counters.update(link_sent=st.sent, link_coalesced=st.coalesced, link_ack_timeouts=st.ack_timeouts,
                         link_errors=st.errors, link_connects=st.connects)
+        yaw = self.controller.yaw_offset if self.controller is not None else self._yaw
+        if yaw is not None:
+            # the administrator may store it in the fleet file (counters are non-negative
+            # integers: millidegrees in [0, 360 000))
+            counters["yaw_offset_mdeg"] = int(round(math.degrees(yaw) * 1000.0)) % 360_000
         return Telemetry(self.robot, self.gate.epoch or 0, counters, st.state)
 
     # -- data plane ---------------------------------------------------------------------------

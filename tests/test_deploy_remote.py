@@ -49,14 +49,17 @@ def fleet_file(tmp: Path, info: dict, hosts: list[dict], wctl: str, wposes: str,
            "robots": [{"name": n, "host": hosts[i % len(hosts)]["name"]} for i, n in enumerate(info["names"])]}
     if loop:
         doc["loop"] = loop
+    robots = doc.pop("robots")
     p = tmp / "fleet.toml"
-    p.write_text(tomli_w.dumps(doc), encoding="utf-8")
+    # robots as [[robots]] tables, as a lab writes them (a yaw offset can be written into them)
+    p.write_text(tomli_w.dumps(doc) + "".join(f'\n[[robots]]\nname = "{r["name"]}"\nhost = "{r["host"]}"\n'
+                                              for r in robots), encoding="utf-8")
     r = cli("deploy", "keys", str(p))
     assert r.returncode == 0, r.stderr
     return p
 
 
-def up_status_down(fleet: Path, world, n: int) -> None:
+def up_status_down(fleet: Path, world, n: int, before_down=None) -> None:
     r = cli("deploy", "up", str(fleet), "--json")
     try:
         assert r.returncode == 0, r.stdout + r.stderr
@@ -72,6 +75,8 @@ def up_status_down(fleet: Path, world, n: int) -> None:
         # the administrator that `up` started drives the world's robots through those workers
         wait_for(lambda: all(r["drive"]["speed"] > 0 for r in world.state()["robots"][:n]), 60,
                  "every robot driving", poll_s=0.2)
+        if before_down is not None:
+            before_down()
     finally:
         down = cli("deploy", "down", str(fleet), "--json")
     assert down.returncode == 0, down.stdout + down.stderr
@@ -99,17 +104,49 @@ def test_deploy_with_vision_in_the_loop(tmp_path) -> None:
     the host agents and an administrator on a frame source (``--source world``: the emulated
     world drawn by the simulated camera, each BOLT as its worker lit it through spherov2), so
     every robot drives only once vision has found it by its LED pattern and its worker has
-    measured its yaw from what the camera saw; ``down`` stops them all."""
+    measured its yaw from what the camera saw; ``down`` stops them all, and the administrator
+    writes the yaw offsets the workers measured into the lab's fleet file (``--write-yaw``)."""
+    import http.client
+    import math
+
+    from deploy.fleet import load_fleet
+
     wctl, wposes = f"tcp://127.0.0.1:{free_port()}", f"tcp://127.0.0.1:{free_port()}"
+    master = tmp_path / "fleet.toml"
     with world_process(3, "realtime", "--control", wctl, "--poses", wposes) as (_, info, world):
         hosts = [{"name": "a", "address": "127.0.0.1", "runner": "local", "state_dir": str(tmp_path / "st-a")}]
         # the software camera draws about 10 frames a second here: the budgets follow the frame rate
-        loop = {"frame_period_s": 0.1, "heartbeat_ivl_s": 0.1, "liveness": 8, "calibration_min_s": 1.0}
-        fleet = fleet_file(tmp_path, info, hosts, wctl, wposes, ("--source", "world"), loop)
-        up_status_down(fleet, world, 3)
+        loop = {"frame_period_s": 0.1, "heartbeat_ivl_s": 0.1, "liveness": 8, "calibration_min_s": 1.0,
+                "telemetry_ivl_s": 0.2}
+        fleet = fleet_file(tmp_path, info, hosts, wctl, wposes, ("--source", "world", "--write-yaw", str(master)),
+                           loop)
+        assert fleet == master
+
+        def yaw_known() -> bool:  # every worker has told the administrator its robot's yaw offset
+            log = tmp_path / "st-a" / "logs" / "admin.log"
+            lines = log.read_text().splitlines() if log.exists() else []
+            ready = [e for e in map(json.loads, (x for x in lines if x.startswith("{"))) if e.get("event") == "ready"]
+            if not ready:
+                return False
+            port = int(ready[-1]["live"].rsplit(":", 1)[1].strip("/"))
+            conn = http.client.HTTPConnection("127.0.0.1", port, timeout=5)
+            try:
+                conn.request("GET", "/state.json", headers={"Host": f"127.0.0.1:{port}"})
+                rows = json.loads(conn.getresponse().read()).get("health", {}).get("robots", [])
+            finally:
+                conn.close()
+            return len(rows) == 3 and all(r["yaw_deg"] is not None for r in rows)
+
+        up_status_down(fleet, world, 3, before_down=lambda: wait_for(yaw_known, 30, "every yaw offset reported",
+                                                                      poll_s=0.2))
+        truth = world.state()["yaw_offset_rad"]
     log = (tmp_path / "st-a" / "logs").glob("admin*")
     text = "".join(p.read_text(errors="replace") for p in log)
     assert "Traceback" not in text, text[-2000:]
+    written = [r.yaw_offset_deg for r in load_fleet(master).robots]
+    for got, want in zip(written, truth):
+        # measured by the workers from the LED heading vision saw while each robot held still
+        assert abs(math.remainder(math.radians(got) - want, 2 * math.pi)) < math.radians(5), (written, truth)
 
 
 @pytest.fixture
