@@ -73,11 +73,14 @@ class AckStats:
 
 def run_admin(fleet: Fleet, world_control: str | None, world_poses: str | None, stats_s: float = 1.0,
               duration_s: float | None = None, epoch: int | None = None, source: str | None = None,
-              vision_path: str | Path | None = None, write_yaw: str | Path | None = None) -> int:
+              vision_path: str | Path | None = None, write_yaw: str | Path | None = None,
+              series: str | Path | None = None) -> int:
     """The fleet's administrator: on the world's true poses, or with ``source`` on a frame
     source through vision (:mod:`deploy.rig`). ``write_yaw``: a fleet file (normally the
     lab's own copy of this fleet) into which every yaw offset the workers measured is
-    written when the administrator stops."""
+    written when the administrator stops. ``series``: a CSV file of every published frame's
+    P, M, O and share of robots in contact, from the poses as this administrator perceived
+    them (what a campaign's phase is computed from)."""
     import contextlib
 
     from administrator.loop import LoopHub
@@ -128,6 +131,7 @@ def run_admin(fleet: Fleet, world_control: str | None, world_poses: str | None, 
                                                          settings.model.anchor_radius_a)
         emit("ready", control=hub.endpoints["control"], data=hub.endpoints["data"], epoch=hub.epoch,
              robots=ids, curve=keys is not None, live=live.server.url if live is not None else None)
+        recorder = es.enter_context(_SeriesWriter(series, fleet)) if series is not None else None
         seen: dict[int, tuple] = {}
         frames = 0
         next_stats = time.monotonic() + stats_s
@@ -138,6 +142,8 @@ def run_admin(fleet: Fleet, world_control: str | None, world_poses: str | None, 
                 frames += res is not None
                 if live is not None:
                     live.frame(frames, res, hub)
+                if recorder is not None and res is not None:
+                    recorder.write(res)
                 for ev in list(hub.events):
                     if ev.kind.startswith("host-"):
                         emit(ev.kind, host=ev.host, ev_ns=ev.at_ns)
@@ -199,6 +205,46 @@ def _write_yaw(fleet: Fleet, hub, path: str | Path) -> None:
         emit("yaw", error=str(exc), yaw_offset_deg={str(r): d for r, d in sorted(measured.items())})
 
 
+def perceived(res, identities: list[int]) -> tuple[np.ndarray, np.ndarray]:
+    """The fleet's robots' positions ``(N, 2)`` m and headings ``(N,)`` rad as the
+    administrator perceived them in step ``res`` (NaN where unseen): vision's poses by pattern
+    index, or the world's true poses."""
+    from administrator.pipeline import FrameResult
+
+    seen = res.snapshot
+    if isinstance(seen, FrameResult):
+        return seen.xy_m[identities], seen.heading_m[identities]
+    return np.asarray(seen.positions), np.asarray(seen.headings)
+
+
+class _SeriesWriter:
+    """``--series``: one CSV row per published frame (``t_s`` scene seconds, ``P``, ``M``,
+    ``O``, ``collisions``, ``seen`` robots), flushed per row so a killed administrator leaves
+    every row but the last."""
+
+    def __init__(self, path: str | Path, fleet: Fleet) -> None:
+        self.path, self.fleet = Path(path), fleet
+        self.identities = [fleet.identity_index(i) for i in range(len(fleet.robots))]
+
+    def __enter__(self) -> "_SeriesWriter":
+        self.fh = open(self.path, "w", encoding="utf-8", buffering=1)
+        self.fh.write("t_s,P,M,O,collisions,seen\n")
+        return self
+
+    def write(self, res) -> None:
+        from administrator.live import frame_metrics
+
+        xy, h = perceived(res, self.identities)
+        ok = np.isfinite(h) & np.isfinite(xy).all(axis=1)
+        frame = res.frame
+        m = frame_metrics(xy[ok], h[ok], [p.edges for p in frame.panoramas], self.fleet.arena.radius_m)
+        cells = [f"{frame.scene_ns / NS:.4f}"] + ["" if m[k] is None else f"{m[k]:.6f}" for k in ("P", "M", "O", "collisions")]
+        self.fh.write(",".join(cells) + f",{int(ok.sum())}\n")
+
+    def __exit__(self, *exc: object) -> None:
+        self.fh.close()
+
+
 class _FleetLive:
     """The live view of a fleet's administrator: the robots as it perceives them (the world's
     true poses, or vision's poses on a frame source), every panorama it published, the
@@ -222,13 +268,8 @@ class _FleetLive:
         self._next = now + 1.0 / self.fleet.live.update_hz
         from administrator.live import frame_metrics, snapshot
 
-        from administrator.pipeline import FrameResult
-
-        seen, frame = res.snapshot, res.frame
-        if isinstance(seen, FrameResult):  # vision's poses, by pattern index
-            xy, h = seen.xy_m[self.identities], seen.heading_m[self.identities]
-        else:  # the world's true poses
-            xy, h = np.asarray(seen.positions), np.asarray(seen.headings)
+        frame = res.frame
+        xy, h = perceived(res, self.identities)
         ok = np.isfinite(h) & np.isfinite(xy).all(axis=1)
         rows = [{"id": r, "x_m": float(xy[i, 0]), "y_m": float(xy[i, 1]), "heading_rad": float(h[i]),
                  "status": hub.control.workers[r].state if r in hub.control.workers else "absent"}

@@ -177,13 +177,26 @@ def experiment_arrays(spec: CampaignSpec, summaries: dict) -> dict:
     return arrays
 
 
-def simulated_spec(spec: CampaignSpec, summaries: dict):
-    """The :class:`~sim.sweep.SweepSpec` of the simulated diagram for the campaign's settings."""
+def simulated_spec(spec: CampaignSpec, summaries: dict, sim_setup: tuple | None = None):
+    """The :class:`~sim.sweep.SweepSpec` of the simulated diagram for the campaign's settings.
+
+    ``sim_setup``: ``(model, frame_period_s, tau_tu, why)`` for a fleet campaign (the fleet's
+    model at its frame period, ``tau`` given); default: the emulated rig's run configuration
+    with ``tau`` the median delay measured on the runs."""
     import numpy as np
     from shared.bolt import TIME_UNIT_S
     from sim.config import SimConfig
     from sim.sweep import SweepSpec
 
+    if sim_setup is not None:
+        model, period_s, tau_tu, why = sim_setup
+        dt = period_s / TIME_UNIT_S
+        steps = max(2, int(round(spec.duration_s / period_s)))
+        sim = SimConfig(n_agents=spec.robots, dt_tu=dt, duration_tu=steps * dt, window_tu=(steps // 2) * dt,
+                        sample_every_tu=dt)
+        params = model.replace(delay_tu=round(tau_tu / dt) * dt)
+        return SweepSpec(spec.k_att, spec.k_par, spec.sim_repeats, spec.seed, params, sim,
+                         {"variant": "campaign", "tau_from": why})
     cfg = run_config(spec, 0, 0, 0)
     dt = cfg.run.frame_period_s / TIME_UNIT_S
     delays = [s["effective_delay"]["measured_tu"] for s in summaries.values()
@@ -209,9 +222,11 @@ def majority_grid(phases):
     return np.argmax(point_phase_counts(phases), axis=-1)
 
 
-def compare(out: Path, spec: CampaignSpec, summaries: dict) -> dict[str, Any]:
+def compare(out: Path, spec: CampaignSpec, summaries: dict, sim_setup: tuple | None = None,
+            rig_label: str = "emulated rig") -> dict[str, Any]:
     """Build both diagrams, compare them, draw them side by side; writes ``experiment.npz``,
-    ``simulated/``, ``comparison.png`` and ``comparison.json``."""
+    ``simulated/``, ``comparison.png`` and ``comparison.json`` (``sim_setup``: see
+    :func:`simulated_spec`)."""
     import numpy as np
     from shared.metrics import PHASES
     from sim.figures import phase_colours, sweep_figure
@@ -219,7 +234,7 @@ def compare(out: Path, spec: CampaignSpec, summaries: dict) -> dict[str, Any]:
 
     exp = experiment_arrays(spec, summaries)
     np.savez(out / "experiment.npz", **exp)
-    sim_spec = simulated_spec(spec, summaries)
+    sim_spec = simulated_spec(spec, summaries, sim_setup)
     sim = run_sweep(sim_spec, out / "simulated")
     img_exp = phase_colours(*(exp[k].mean(axis=-1) for k in ("P", "M", "O")))
     img_sim = phase_colours(*(sim[k].mean(axis=-1) for k in ("P", "M", "O")))
@@ -229,7 +244,7 @@ def compare(out: Path, spec: CampaignSpec, summaries: dict) -> dict[str, Any]:
     def runs(n: int) -> str:
         return f"{n} run{'' if n == 1 else 's'}"
 
-    sweep_figure(out / "comparison.png", [(f"emulated rig ({runs(spec.repeats)} per point)", exp),
+    sweep_figure(out / "comparison.png", [(f"{rig_label} ({runs(spec.repeats)} per point)", exp),
                                           (f"simulation ({runs(spec.sim_repeats)}, tau = {sim_spec.params.delay_tu:g})", sim)])
     points = [{"k_att": spec.k_att[i], "k_par": spec.k_par[j], "experiment": PHASES[maj_exp[i, j]],
                "simulation": PHASES[maj_sim[i, j]],
@@ -238,12 +253,12 @@ def compare(out: Path, spec: CampaignSpec, summaries: dict) -> dict[str, Any]:
                "sim_P": float(sim["P"][i, j].mean()), "sim_M": float(sim["M"][i, j].mean()),
                "sim_O": float(sim["O"][i, j].mean())}
               for i in range(len(spec.k_att)) for j in range(len(spec.k_par))]
-    delays = [s["effective_delay"]["measured_s"] for s in summaries.values()]
+    delays = [d for d in (s["effective_delay"]["measured_s"] for s in summaries.values()) if math.isfinite(d)]
     report = {"mse": 100.0 * mse, "mse_unit": "percent (mean squared difference of the colour images in [0, 1])",
               "phase_agreement": agreement, "runs": len(summaries), "points": points,
               "tau_tu": sim_spec.params.delay_tu,
-              "effective_delay_s": {"median": float(np.nanmedian(delays)), "min": float(np.nanmin(delays)),
-                                    "max": float(np.nanmax(delays))},
+              "effective_delay_s": None if not delays else {"median": float(np.median(delays)),
+                                                            "min": float(np.min(delays)), "max": float(np.max(delays))},
               "sim_repeats": spec.sim_repeats}
     (out / "comparison.json").write_text(json.dumps(report, indent=2) + "\n", encoding="utf-8")
     return report
@@ -255,9 +270,10 @@ def campaign_command(args) -> int:
 
     from sim.sweep import parse_axis
 
-    if not args.sim:
-        raise ConfigError("flock campaign: only --sim (the emulated rig) is available in this version; "
-                          "a fleet campaign needs the live view's repositioning pause (not built yet)")
+    if args.sim == (args.fleet is not None):
+        raise ConfigError("flock campaign: give exactly one of --sim (the emulated rig) and --fleet FLEET")
+    if args.fleet is not None:
+        return _fleet_campaign(args)
     if args.robots < 2:
         raise InputError(f"--robots {args.robots}: a flock needs at least 2 robots")
     text = ""
@@ -285,6 +301,43 @@ def campaign_command(args) -> int:
     return 0
 
 
+def _fleet_campaign(args) -> int:
+    from tqdm import tqdm
+
+    from deploy.fleet import load_fleet
+    from deploy.fleetcampaign import check_rig, run_fleet_campaign
+    from sim.sweep import parse_axis
+
+    rig = check_rig(args)
+    fleet = load_fleet(rig.fleet_path)
+    if len(fleet.robots) < 2:
+        raise InputError(f"{rig.fleet_path}: a flock needs at least 2 robots")
+    # the campaign is its fleet and its rig: a changed fleet file or source is another campaign
+    text = json.dumps({"fleet": rig.fleet_path.read_text(encoding="utf-8"), "source": rig.source,
+                       "vision": None if rig.vision is None else Path(rig.vision).read_text(encoding="utf-8"),
+                       "tau_tu": rig.tau_tu})
+    spec = CampaignSpec(parse_axis("--k-att", args.k_att), parse_axis("--k-par", args.k_par), args.repeats,
+                        args.duration, len(fleet.robots), args.seed, args.sim_repeats, text)
+    with tqdm(total=len(spec.runs()), unit="run", desc="campaign", dynamic_ncols=True) as bar:
+        def progress(done: int, total: int, what: str) -> None:
+            bar.n = done
+            bar.set_postfix_str(what)
+            bar.refresh()
+
+        def ask(prompt: str) -> str:
+            bar.clear()
+            return input(prompt)
+
+        report = run_fleet_campaign(spec, rig, args.out, progress, ask)
+    if args.json:
+        print(json.dumps(report))
+    else:
+        print(f"image MSE {report['mse']:.2f} %, phase agreement {100 * report['phase_agreement']:.0f} % over "
+              f"{len(report['points'])} points ({report['runs']} runs; simulated tau = {report['tau_tu']:g})")
+        print(f"figure: {Path(args.out) / 'comparison.png'}")
+    return 0
+
+
 def register(sub) -> None:
     p = sub.add_parser("campaign", help="the closed loop over a gain grid; the experimental phase diagram "
                                         "compared with the simulated one")
@@ -298,6 +351,15 @@ def register(sub) -> None:
     p.add_argument("--config", type=Path, default=None, help="run configuration TOML (as flock run --config)")
     p.add_argument("--video", action="store_true", help="keep each run's video and recorded frames")
     p.add_argument("--sim", action="store_true", help="on the emulated rig (world, simulated camera, vision)")
+    f = p.add_argument_group("a fleet's campaign (--fleet FLEET): its robots, host agents, a camera")
+    f.add_argument("--fleet", type=Path, default=None, help="fleet file: run on its robots")
+    f.add_argument("--source", default=None, help="frame source of the administrator (as flock loop admin --source)")
+    f.add_argument("--vision", type=Path, default=None, help="TOML with the [admin] table for vision")
+    f.add_argument("--world-control", default=None, help="an emulated world: repositions its robots between runs")
+    f.add_argument("--world-poses", default=None, help="the emulated world's snapshots (--source world)")
+    f.add_argument("--no-pause", action="store_true", help="do not wait for the robots to be repositioned")
+    f.add_argument("--tau", type=float, default=2.4,
+                   help="the rig's delay in a/U for the simulated diagram (flock calibrate delay; default 2.4)")
     p.add_argument("--out", type=Path, required=True, help="campaign folder (reused to resume)")
     p.add_argument("--json", action="store_true", help="print the comparison as JSON")
     p.set_defaults(handler=campaign_command)

@@ -68,6 +68,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--world-poses", default=None, help="the emulated world's snapshot stream")
     p.add_argument("--write-yaw", type=Path, default=None, metavar="FLEET_FILE",
                    help="on exit, write every yaw offset the workers measured into this fleet file")
+    p.add_argument("--series", type=Path, default=None, metavar="CSV",
+                   help="write every frame's P, M, O and contacts (perceived poses) to this CSV file")
     p.add_argument("--keys", type=Path, default=None, help="key directory (default: the fleet's)")
     p.add_argument("--stats-s", type=float, default=1.0)
     p.add_argument("--duration", type=float, default=None, help="seconds (default: until SIGTERM)")
@@ -237,7 +239,7 @@ def _loop_admin(args) -> int:
     if args.keys is not None:
         fleet = dataclasses.replace(fleet, security=dataclasses.replace(fleet.security, keys=str(args.keys.resolve())))
     return run_admin(fleet, args.world_control, args.world_poses, args.stats_s, args.duration, source=args.source,
-                     vision_path=args.vision, write_yaw=args.write_yaw)
+                     vision_path=args.vision, write_yaw=args.write_yaw, series=args.series)
 
 
 def _loop_bench(args) -> int:

@@ -133,6 +133,12 @@ class DriveGate:
     def is_shutdown(self) -> bool:
         return self._shutdown
 
+    def silent(self, now_ns: int) -> bool:
+        """Whether the administrator has been silent longer than the settings tolerate (never
+        heard counts as silent)."""
+        s = self.settings
+        return s is None or self._heard_ns is None or now_ns - self._heard_ns > s.silence_s * NS
+
     def reason(self, now_ns: int, need_panorama: bool = True) -> str | None:
         """``None`` when the robot may drive, else the first stop rule that holds.
         ``need_panorama=False`` skips the staleness rule (to judge a panorama being accepted)."""

@@ -213,7 +213,10 @@ class Worker:
             self._enforce(self.clock())
 
     def _needs_hello(self, now: int) -> bool:
-        return self.gate.reason(now) in ("unconfigured", "admin-silent")
+        # A stopped worker whose administrator fell silent says hello again too: the next
+        # administrator (a new epoch: the next run of a campaign) may configure it; the stop
+        # stays latched until a new epoch's CONFIG clears it.
+        return self.gate.reason(now) in ("unconfigured", "admin-silent") or self.gate.silent(now)
 
     def _link_ok(self) -> bool:
         return self.link.stats().state == "up"

@@ -236,3 +236,34 @@ def test_units_render_and_agent_notifies_systemd(tmp_path) -> None:
             agent.kill()
             agent.wait(5)
         s.close()
+
+
+def test_a_fleet_campaign_with_vision_in_the_loop(tmp_path) -> None:
+    """``flock campaign --fleet``: host agents started once, the administrator run per
+    (point, repeat) on the world drawn by the simulated camera, the world repositioning the
+    robots between runs, each run's phase from the poses vision saw; the diagrams compared
+    with the simulator's; the agents stopped at the end, every robot still."""
+    wctl, wposes = f"tcp://127.0.0.1:{free_port()}", f"tcp://127.0.0.1:{free_port()}"
+    out = tmp_path / "campaign"
+    with world_process(3, "realtime", "--control", wctl, "--poses", wposes) as (_, info, world):
+        hosts = [{"name": "a", "address": "127.0.0.1", "runner": "local", "state_dir": str(tmp_path / "st-a")}]
+        loop = {"frame_period_s": 0.1, "heartbeat_ivl_s": 0.1, "liveness": 8, "calibration_min_s": 1.0}
+        fleet = fleet_file(tmp_path, info, hosts, wctl, wposes, (), loop)
+        start = world.snapshot().positions.copy()
+        r = cli("campaign", "--fleet", str(fleet), "--source", "world", "--world-control", wctl, "--world-poses",
+                wposes, "--k-att", "0.25", "--k-par", "0.04", "--repeats", "2", "--duration", "8",
+                "--sim-repeats", "2", "--out", str(out), "--json", timeout=300)
+        assert r.returncode == 0, r.stdout[-1500:] + r.stderr[-3000:]
+        report = json.loads(r.stdout.strip().splitlines()[-1])
+        assert {"mse", "phase_agreement"} <= report.keys() and report["runs"] == 2
+        assert 0.0 <= report["mse"] <= 100.0 and report["phase_agreement"] in (0.0, 1.0)
+        for rep in range(2):
+            s = json.loads((out / "runs" / f"00_00_r{rep}" / "summary.json").read_text())
+            assert s["all_stopped"] and s["stop_acked"] == [0, 1, 2] and s["frames"] >= 20
+            assert s["phase"] in ("swarming", "schooling", "milling", "bistable")
+        state = world.state()
+        assert all(b["drive"]["speed"] == 0 for b in state["robots"])
+        assert not (world.snapshot().positions == start).all()  # they moved (and were repositioned)
+    s = cli("deploy", "status", str(fleet), "--json")
+    assert s.returncode == 1 and not any(h["alive"] for h in json.loads(s.stdout))
+    assert (out / "comparison.png").stat().st_size > 10_000

@@ -175,3 +175,16 @@ def test_controller_noise_comes_from_its_generator() -> None:
 
     assert run(1) == run(1)
     assert run(1) != run(2)
+
+
+def test_a_stopped_gate_still_notices_the_administrator_fall_silent() -> None:
+    """After a STOP the reason stays ``stop``, but the worker must still learn that its
+    administrator went away: it says hello to the next one (a campaign's next run)."""
+    g, s = configured_gate(0)
+    assert not g.silent(0)
+    assert g.stop(epoch=5)
+    after = int(s.silence_s * NS) + 1
+    assert g.reason(after) == "stop" and g.silent(after)
+    g.heard(after, after)
+    assert not g.silent(after)
+    assert DriveGate().silent(0)  # never heard: silent

@@ -119,6 +119,13 @@ class EmulatedBolt:
             self._pending.clear()
             self.drive = DriveCommand(self.drive.heading_deg, 0, 0, now_ns)
 
+    def hold(self, heading_deg: int, now_ns: int) -> None:
+        """Stand still at ``heading_deg`` (BOLT frame) at once, dropping commands on their way
+        (the robot was picked up and put down elsewhere)."""
+        self._moving_received = False
+        self._pending.clear()
+        self.drive = DriveCommand(heading_deg, 0, 0, now_ns)
+
     def write_handshake(self, data: bytes) -> None:
         if data == UNLOCK:
             self.unlocked = True

@@ -72,6 +72,10 @@ class WorldClient:
         """Fault injection: ``drop`` the BOLT's link, ``mute`` it (no effect, no answer), ``ok``."""
         return self.request("fault", {"robot": robot, "mode": mode})  # type: ignore[return-value]
 
+    def place(self, seed: int) -> dict:
+        """Reposition every robot (new start positions and headings from ``seed``, at rest)."""
+        return self.request("place", {"seed": seed})  # type: ignore[return-value]
+
     def shutdown(self, timeout_s: float = 5.0) -> None:
         self.request("shutdown", timeout_s=timeout_s)
 

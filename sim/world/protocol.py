@@ -29,7 +29,7 @@ from shared.errors import ProtocolError
 VERSION = 1
 POSES_TOPIC = b"poses/"
 MAX_BYTES = 4 * 1024 * 1024
-OPS = ("info", "snapshot", "step", "state", "fault", "shutdown")
+OPS = ("info", "snapshot", "step", "state", "fault", "place", "shutdown")
 
 
 @dataclass(frozen=True, eq=False)

@@ -56,6 +56,7 @@ class World:
         a = cfg.radius_m
         init = InitialConditions(disc_radius_a=cfg.init_disc_radius_m / a,
                                  min_separation_a=cfg.init_min_separation_m / a)
+        self._init = init
         pos_a, headings = init.sample(cfg.robots, rng)
         self.bodies = Bodies(pos_a * a, wrap(headings), np.zeros(cfg.robots))
         if cfg.yaw_offsets == "random":
@@ -84,6 +85,22 @@ class World:
         self.info: dict = {}
 
     # -- physics ------------------------------------------------------------------------------
+
+    def place(self, seed: object) -> dict:
+        """Put every robot somewhere new, at rest, as a person repositioning the robots between
+        two experiments would: positions and headings drawn as at the start (the initial disc),
+        from ``seed``; each BOLT holds its new heading (its yaw offset is its own and stays:
+        its gyro follows the robot as it is turned). Commands still on their way are dropped."""
+        if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed < 2**63:
+            raise ValueError(f"place: seed must be an integer >= 0, got {seed!r:.20}")
+        a = self.cfg.radius_m
+        pos_a, headings = self._init.sample(self.cfg.robots, np.random.default_rng([self.cfg.seed, seed, 0x91ACE]))
+        self.bodies.pos[:] = pos_a * a
+        self.bodies.heading[:] = wrap(headings)
+        self.bodies.speed[:] = 0.0
+        for i, bolt in enumerate(self.bolts):
+            bolt.hold(self._bolt_heading(i), self.scene_ns)
+        return {"placed": self.cfg.robots, "positions_m": self.bodies.pos.tolist()}
 
     def _bolt_heading(self, i: int) -> int:
         return int(round(math.degrees(self.yaw_offset[i] - self.bodies.heading[i]))) % 360
@@ -251,6 +268,8 @@ class World:
             else:
                 bolt.muted = mode == "mute"
             return {"robot": robot, "mode": mode, "connected": bolt.connected}
+        if op == "place":
+            return self.place(args.get("seed"))
         if op == "step":
             if self.cfg.clock != "lockstep":
                 raise ValueError("step: the world runs on the realtime clock")
