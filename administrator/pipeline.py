@@ -114,10 +114,11 @@ class Administrator:
                            Detections.empty(n, reason), reason)
 
     def process(self, frame: Frame, virtual_agents_m: object | None = None,
-                anchor_m: tuple[float, float] | None = None) -> FrameResult:
+                anchor_m: tuple[float, float] | None = None, anchor_channel: bool = True) -> FrameResult:
         """Process one frame. ``virtual_agents_m``: ``(M, 2)`` arena positions of virtual
         agents every robot also sees (mixed reality); ``anchor_m``: overrides the configured
-        anchor for this frame (a moving anchor)."""
+        anchor for this frame (a moving anchor); ``anchor_channel``: whether the panoramas
+        carry the anchor channel (not when the anchor is seen as an individual instead)."""
         self.stats.frames += 1
         problem = frame_problem(frame, self.cfg.camera.shape)
         if problem is not None:
@@ -137,7 +138,8 @@ class Administrator:
             heading_m[vis] = self.calibration.heading_px_to_arena(state.xy_px[vis], state.heading_rad[vis])
         t1 = time.perf_counter()
         timings["track"] = t1 - t0
-        panoramas = self.panoramas(state.ids[vis], xy_m[vis], heading_m[vis], virtual_agents_m, anchor_m)
+        panoramas = self.panoramas(state.ids[vis], xy_m[vis], heading_m[vis], virtual_agents_m, anchor_m,
+                                   anchor_channel)
         timings["panoramas"] = time.perf_counter() - t1
         self.stats.processed += 1
         return FrameResult(frame.frame_id, frame.capture_time_s, state, xy_m, heading_m, panoramas, det, None,
@@ -145,13 +147,14 @@ class Administrator:
 
     def panoramas(self, ids: np.ndarray, xy_m: np.ndarray, heading_m: np.ndarray,
                   virtual_agents_m: object | None = None,
-                  anchor_m: tuple[float, float] | None = None) -> dict[int, Panorama]:
+                  anchor_m: tuple[float, float] | None = None, anchor_channel: bool = True) -> dict[int, Panorama]:
         """Panorama of each robot ``ids[i]`` at ``xy_m[i]`` heading ``heading_m[i]`` among the
-        others and the virtual agents, with the anchor channel."""
+        others and the virtual agents, with the anchor channel (unless ``anchor_channel`` is
+        false)."""
         if ids.shape[0] == 0:
             return {}
         p = self.cfg.panorama
-        anchor = anchor_m if anchor_m is not None else self.anchor_m
+        anchor = (anchor_m if anchor_m is not None else self.anchor_m) if anchor_channel else None
         pans = compute_panoramas(xy_m, heading_m, radius=p.robot_radius_m, anchor=anchor,
                                  anchor_radius=p.anchor_radius_m, extra_positions=virtual_agents_m, compiled=True)
         return dict(zip(ids.tolist(), pans))

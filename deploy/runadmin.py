@@ -381,14 +381,24 @@ class LiveAdmin:
         anchor_m = self._anchor_at(snap.scene_ns)
         a = self.cfg.admin.panorama.robot_radius_m
         virtual_m = None if self.virtual is None else self.virtual.positions * a
+        seen_as = self.cfg.anchor.seen_as
+        # the anchor as an individual: one more disc of a robot's size among the neighbours
+        # (occluding and occluded), wherever the anchor is this frame
+        where = anchor_m if anchor_m is not None else self.vision.anchor_m
+        anchor_disc = None if seen_as == "channel" or where is None else np.array([where], dtype=np.float64)
+        discs = virtual_m if anchor_disc is None else (
+            anchor_disc if virtual_m is None else np.vstack([virtual_m, anchor_disc]))
         res = self.vision.process(Frame(raw, snap.scene_ns / NS, frame_index, "BayerRG10"),
-                                  virtual_agents_m=virtual_m, anchor_m=anchor_m)
+                                  virtual_agents_m=discs, anchor_m=anchor_m, anchor_channel=seen_as != "individual")
         if self.virtual is not None:
             # the virtual agents see what the robots' panoramas were built from: the robots'
             # poses as vision found them in this frame (and each other)
             if anchor_m is not None:
                 self.virtual.anchor = (anchor_m[0] / a, anchor_m[1] / a)
-            self.virtual.step(res.xy_m / a, res.heading_m)
+            others_xy, others_h = res.xy_m / a, res.heading_m
+            if anchor_disc is not None:
+                others_xy, others_h = np.vstack([others_xy, anchor_disc / a]), np.append(others_h, 0.0)
+            self.virtual.step(others_xy, others_h)
         t_vision = time.monotonic_ns()
         if self.cfg.anchor.motion == "guard":
             seen = res.xy_m[np.isfinite(res.xy_m).all(axis=1)] / a

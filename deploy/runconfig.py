@@ -8,7 +8,7 @@ tracking, calibration, panoramas, palette), ``[render]`` (the simulated camera),
 starts from) and ``[anchor]`` (:class:`~sim.config.AnchorScene`: a moving anchor, ``circle``
 or ``path`` in robot radii and time units relative to the configured anchor
 ``admin.panorama.anchor_px``, or ``guard``, a guard dog patrolling around the flock the camera
-sees; the loop shows it as the paper's channel) and ``[virtual]``
+sees; ``seen_as`` the paper's channel, an individual among the neighbours, or both) and ``[virtual]``
 (:class:`~sim.virtual.VirtualAgents`: simulated individuals the robots see and that see the
 robots, mixed reality) and ``[live]`` (:class:`~administrator.live.LiveSettings`: the web page the
 administrator serves during the run). The ``world`` and ``worker`` tables are the ones ``flock world --config`` and
@@ -237,9 +237,11 @@ def resolve(cfg: RunConfig) -> RunConfig:
     worker = rep(worker, link=rep(worker.link, max_speed_m_s=world.dynamics.max_speed_m_s))
     if r.video_robot >= r.robots:
         raise ConfigError(f"run.video_robot = {r.video_robot}: the run has robots 0..{r.robots - 1}")
-    if cfg.anchor.seen_as != "channel":
-        raise ConfigError(f"anchor.seen_as = {cfg.anchor.seen_as!r}: the closed loop shows the anchor as the "
-                          "paper's separate channel only ('channel'); 'individual' is a simulator scene")
+    if cfg.anchor.seen_as != "channel" and admin.panorama.anchor_px is None:
+        raise ConfigError(f"anchor.seen_as = {cfg.anchor.seen_as!r}: admin.panorama.anchor_px is unset (no anchor)")
+    if cfg.anchor.seen_as == "individual":
+        # no channel: the workers' model has no anchor term (the anchor is among the neighbours)
+        loop = rep(loop, model=loop.model.replace(anchor=False))
     if cfg.anchor.motion != "static" and admin.panorama.anchor_px is None:
         raise ConfigError(f"anchor.motion = {cfg.anchor.motion!r}: admin.panorama.anchor_px is unset (no anchor to move)")
     return RunConfig(run=r, loop=loop, world=world, admin=admin, render=cfg.render, placement=cfg.placement,

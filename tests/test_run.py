@@ -308,6 +308,32 @@ def test_a_guard_dog_patrols_around_the_flock_the_camera_sees(tmp_path):
     assert np.hypot(*(np.array(frames[-1]["anchor_m"]) - centre)) < 14 * RADIUS_M  # about 12 a from the flock
 
 
+def test_the_anchor_seen_as_an_individual_is_a_disc_among_the_neighbours(tmp_path):
+    """``[anchor] seen_as = "individual"``: no anchor channel in any published panorama, and
+    every panorama is the one of the seen robots with the anchor as one more robot-sized disc
+    (occluding and occluded); the workers' model has no anchor term."""
+    from deploy.runconfig import read_run_config
+    from shared.panorama import compute_panoramas
+
+    cfg_path = write_config(tmp_path / "c.toml", robots=3, anchor={"seen_as": "individual"})
+    assert read_run_config(cfg_path).loop.model.anchor is False
+    frames = lockstep_frames(tmp_path, "individual", robots=3, duration_s=1.5, seed=4,
+                             anchor={"seen_as": "individual"})
+    checked = 0
+    for f in frames[::3]:
+        assert all(a is None for a in f["anchor"])
+        if not f["published"]:
+            continue
+        xy = np.frombuffer(f["seen_xy"], "<f8").reshape(-1, 2)[f["published"]]
+        h = np.frombuffer(f["seen_h"], "<f8")[f["published"]]
+        want = compute_panoramas(xy, h, radius=0.035, extra_positions=np.array([[0.0, 0.0]]))
+        for k in range(len(f["published"])):
+            got = np.frombuffer(f["pano"][k], "<f8").reshape(-1, 2)
+            assert got.shape == want[k].edges.shape and np.allclose(got, want[k].edges, atol=1e-9)
+            checked += 1
+    assert checked >= 20
+
+
 def test_virtual_agents_are_in_the_robots_panoramas(tmp_path):
     """``[virtual] agents = 30``: simulated individuals step with the robots (mixed reality);
     every published panorama is exactly the one of the seen robots among the virtual agents
