@@ -104,6 +104,58 @@ def mixed_reality_ms(virtual: int = 200, robots: int = 10, frames: int = 200, se
             "total_ms": step_ms + pano_ms, "camera_period_ms": 1000.0 / 168.0}
 
 
+def kernel_split_us(n: int = 10, reps: int = 100_000, seed: int = 0) -> dict[str, float]:
+    """Where a step's time goes, one core: microseconds per step of ``n`` agents for the
+    panoramas (:func:`shared.model.kernels.panoramas`) and for every agent's terms
+    (:func:`~shared.model.kernels.perceive` against a previous panorama), each in a compiled
+    loop of ``reps`` calls, next to the whole vectorised step (:func:`vectorised_rate`)."""
+    import numba
+
+    from shared.compile import compiled
+    from sim.batch import kernel_params
+
+    k = compiled("shared.model.kernels")
+    pan, perc = k.panoramas, k.perceive
+
+    @numba.njit(cache=False)
+    def loop_panoramas(px, py, h, reps, rise, fall, count):  # pragma: no cover - compiled
+        for _ in range(reps):
+            pan(px, py, h, px.shape[0], 1.0, rise, fall, count)
+        return count[0]
+
+    @numba.njit(cache=False)
+    def loop_terms(rise, fall, count, prise, pfall, pcount, reps, p, match, trig, eb):  # pragma: no cover
+        acc = 0.0
+        for _ in range(reps):
+            for i in range(count.shape[0]):
+                w = perc(rise[i], fall[i], count[i], prise[i], pfall[i], pcount[i], True, 0.1, 0.3, 0.001, 0.1,
+                         p, match, trig, eb)
+                acc += w[0]
+        return acc
+
+    rng = np.random.default_rng(seed)
+    from sim.config import InitialConditions
+
+    pos, h = InitialConditions().sample(n, rng)
+    rise, fall, count = np.zeros((n, n)), np.zeros((n, n)), np.zeros(n, np.int64)
+    prise, pfall, pcount = np.zeros((n, n)), np.zeros((n, n)), np.zeros(n, np.int64)
+    px, py = pos[:, 0].copy(), pos[:, 1].copy()
+    loop_panoramas(px + 0.01, py, h + 0.01, 1, prise, pfall, pcount)  # the previous panorama, a step before
+    loop_panoramas(px, py, h, 1, rise, fall, count)
+    t = time.perf_counter()
+    loop_panoramas(px, py, h, reps, rise, fall, count)
+    panoramas = (time.perf_counter() - t) / reps * 1e6
+    p = kernel_params(_params())
+    match, trig, eb = np.zeros(n + 1, np.int64), np.zeros((n + 1, 5)), np.zeros((4, n + 1))
+    loop_terms(rise, fall, count, prise, pfall, pcount, 1, p, match, trig, eb)
+    t = time.perf_counter()
+    loop_terms(rise, fall, count, prise, pfall, pcount, reps, p, match, trig, eb)
+    terms = (time.perf_counter() - t) / reps * 1e6
+    whole = n / vectorised_rate(n, 6, 100.0) * 1e6
+    return {"agents": n, "objects_per_panorama": float(count.mean()), "panoramas_us": panoramas,
+            "terms_us": terms, "whole_step_us": whole, "rest_us": whole - panoramas - terms}
+
+
 def run_bench(quick: bool = False) -> dict[str, Any]:
     workers = os.cpu_count() or 1
     sizes = {10: (10, 100.0, 20.0), 40: (4, 50.0, 4.0), 200: (2, 10.0, 0.5)}
@@ -124,5 +176,6 @@ def run_bench(quick: bool = False) -> dict[str, Any]:
         "paper_preset_agent_steps": PAPER_AGENT_STEPS,
         "paper_preset_projected_s": PAPER_AGENT_STEPS / all_cores,
         "mixed_reality_per_frame": mixed_reality_ms(frames=50 if quick else 200),
+        "kernel_split_us": kernel_split_us(reps=10_000 if quick else 100_000),
         "peak_rss_mb": peak_rss_mb(),
     }
