@@ -292,6 +292,10 @@ def campaign_command(args) -> int:
             bar.refresh()
 
         report = run_campaign(spec, args.out, progress)
+    return _print_report(report, args)
+
+
+def _print_report(report: dict, args) -> int:
     if args.json:
         print(json.dumps(report))
     else:
@@ -329,13 +333,7 @@ def _fleet_campaign(args) -> int:
             return input(prompt)
 
         report = run_fleet_campaign(spec, rig, args.out, progress, ask)
-    if args.json:
-        print(json.dumps(report))
-    else:
-        print(f"image MSE {report['mse']:.2f} %, phase agreement {100 * report['phase_agreement']:.0f} % over "
-              f"{len(report['points'])} points ({report['runs']} runs; simulated tau = {report['tau_tu']:g})")
-        print(f"figure: {Path(args.out) / 'comparison.png'}")
-    return 0
+    return _print_report(report, args)
 
 
 def register(sub) -> None:

@@ -57,6 +57,82 @@ def onset_time(t_s, seen_rad, t_cmd_s: float, start_rad: float, step_rad: float)
     return float(-intercept / slope)
 
 
+class EmulatedRig:
+    """A calibration's emulated rig (a context manager): a realtime world of ``cfg``'s robots,
+    their links in their own process (:func:`_driver`, spherov2's client behind the latest-wins
+    mailbox, every target handed over each frame period as a worker would), the simulated
+    camera and the administrator's vision. ``targets``: each robot's first BOLT heading.
+    Inside: ``world`` (a :class:`~sim.world.client.WorldClient`), ``camera`` (a
+    :class:`~sim.camera.feed.WorldCamera`), ``vision`` (an
+    :class:`~administrator.pipeline.Administrator`), ``send((robot, heading[, speed]))``
+    and ``check()`` (raises when the link process died)."""
+
+    def __init__(self, cfg, targets: list[int], seed: int, what: str) -> None:
+        self.cfg, self.targets, self.seed, self.what = cfg, [int(x) for x in targets], seed, what
+
+    def __enter__(self) -> "EmulatedRig":
+        import contextlib
+
+        import numpy as np
+
+        from administrator.pipeline import Administrator
+        from deploy.local import flock_argv, spawn, stop
+        from shared.bolt import identity_pattern
+        from sim.camera.feed import WorldCamera
+        from sim.camera.render import Renderer
+        from sim.world.client import WorldClient
+
+        cfg = self.cfg
+        robots = cfg.run.robots
+        self._es = es = contextlib.ExitStack()
+        try:
+            d = es.enter_context(tempfile.TemporaryDirectory(prefix="visflock-rig-"))
+            path = Path(d) / "config.toml"
+            path.write_text(cfg.to_toml(), encoding="utf-8")
+            world_proc = spawn(flock_argv("world", "--config", str(path)), ready=True, timeout_s=60)
+            es.callback(stop, world_proc, 5)
+            ctx = multiprocessing.get_context("spawn")
+            self._conn, child_conn = ctx.Pipe()
+            info = world_proc.info
+            identities = [identity_pattern(r, cfg.admin.palette) for r in range(robots)]
+            self._driver = ctx.Process(target=_driver, args=(child_conn, info, robots, identities, self.targets,
+                                                             cfg.run.frame_period_s), daemon=True)
+            self._driver.start()
+            es.callback(self._stop_driver)
+            if not self._conn.poll(60):
+                raise DeadlineError(f"{self.what}: the robot links did not connect within 60 s")
+            hello = self._conn.recv()
+            if "error" in hello:
+                raise DeadlineError(f"{self.what}: {hello['error']}")
+            self.world = es.enter_context(WorldClient(info["control"], timeout_s=10))
+            self.camera = es.enter_context(WorldCamera(Renderer(cfg.render, cfg.admin.palette), cfg.placement,
+                                                       list(range(robots)), np.random.default_rng([self.seed, 0xCA])))
+            self.vision = Administrator(cfg.admin)
+        except BaseException:
+            es.close()
+            raise
+        return self
+
+    def send(self, target: tuple) -> None:
+        self._conn.send(target)
+
+    def check(self) -> None:
+        if not self._driver.is_alive():
+            raise DeadlineError(f"{self.what}: the link process exited")
+
+    def _stop_driver(self) -> None:
+        try:
+            self._conn.send(None)
+        except (BrokenPipeError, OSError):
+            pass
+        self._driver.join(15)
+        if self._driver.is_alive():
+            self._driver.terminate()
+
+    def __exit__(self, *exc: object) -> None:
+        self._es.close()
+
+
 def measure_delay_sim(robots: int = 3, steps: int = 12, delay_s: float = 0.6, period_s: float = 2.0,
                       seed: int = 0, timeout_s: float = 600.0, progress=None) -> dict[str, Any]:
     """Heading steps on ``robots`` emulated BOLTs whose rig delay is ``delay_s``; ``steps``
@@ -64,13 +140,7 @@ def measure_delay_sim(robots: int = 3, steps: int = 12, delay_s: float = 0.6, pe
     import numpy as np
 
     from administrator.frames import Frame
-    from administrator.pipeline import Administrator
-    from deploy.local import flock_argv, spawn, stop
     from deploy.runconfig import read_run_config
-    from shared.bolt import identity_pattern
-    from sim.camera.feed import WorldCamera
-    from sim.camera.render import Renderer
-    from sim.world.client import WorldClient
 
     if robots < 1 or steps < 1:
         raise InputError(f"--robots {robots} / --steps {steps}: both must be >= 1")
@@ -78,84 +148,52 @@ def measure_delay_sim(robots: int = 3, steps: int = 12, delay_s: float = 0.6, pe
         raise InputError(f"--period {period_s!r}: must be in [0.1, 60] seconds")
     cfg = read_run_config(None, {"robots": robots, "delay_s": delay_s, "clock": "realtime", "seed": seed})
     rng = np.random.default_rng([seed, 0xDE1A])
-    with tempfile.TemporaryDirectory(prefix="visflock-delay-") as d:
-        path = Path(d) / "config.toml"
-        path.write_text(cfg.to_toml(), encoding="utf-8")
-        world_proc = spawn(flock_argv("world", "--config", str(path)), ready=True, timeout_s=60)
-
-        ctx = multiprocessing.get_context("spawn")
-        conn, child_conn = ctx.Pipe()
-        info = world_proc.info
-        target = rng.integers(0, 360, robots)
-        identities = [identity_pattern(r, cfg.admin.palette) for r in range(robots)]
-        driver = ctx.Process(target=_driver, args=(child_conn, info, robots, identities, [int(x) for x in target],
-                                                   cfg.run.frame_period_s), daemon=True)
-        try:
-            driver.start()
-            if not conn.poll(60):
-                raise DeadlineError("delay measurement: the robot links did not connect within 60 s")
-            hello = conn.recv()
-            if "error" in hello:
-                raise DeadlineError(f"delay measurement: {hello['error']}")
-            with WorldClient(info["control"], timeout_s=10) as world, \
-                    WorldCamera(Renderer(cfg.render, cfg.admin.palette), cfg.placement, list(range(robots)),
-                                np.random.default_rng([seed, 0xCA])) as camera:
-                admin = Administrator(cfg.admin)
-                # Robot r steps at phase r / robots of the period, so the steps do not coincide.
-                t_first = None
-                next_step = np.zeros(robots)
-                done = np.zeros(robots, dtype=int)
-                trials: list[dict] = []
-                open_trials: dict[int, dict] = {}
-                deadline = time.monotonic() + timeout_s
-                while done.min() < steps or open_trials:
-                    if time.monotonic() > deadline:
-                        raise DeadlineError(f"delay measurement: not finished within {timeout_s:g} s")
-                    if not driver.is_alive():
-                        raise DeadlineError("delay measurement: the link process exited")
-                    snap = world.snapshot()
-                    t = snap.scene_ns / NS
-                    res = admin.process(Frame(camera.render(snap), t, int(snap.frame), "BayerRG10"))
-                    if t_first is None:
-                        t_first = t + 1.5  # let every robot reach its first target
-                        next_step = t_first + period_s * np.arange(robots) / robots
-                    for r in range(robots):
-                        seen = float(res.heading_m[r]) if res.state is not None and r < len(res.heading_m) else math.nan
-                        tr = open_trials.get(r)
-                        if tr is not None and math.isfinite(seen):
-                            tr["t"].append(t)
-                            tr["seen"].append(seen)
-                            tr["truth"].append(float(snap.headings[r]))
-                            if t - tr["t_cmd"] > period_s * 0.9:
-                                onset = onset_time(tr["t"], tr["seen"], tr["t_cmd"], tr["start"], tr["step"])
-                                truth = onset_time(tr["t"], tr["truth"], tr["t_cmd"], tr["truth_start"], tr["step"])
-                                trials.append({"robot": r, "step_deg": round(math.degrees(-tr["step"]), 1),
-                                               "delay_s": None if onset is None else onset - tr["t_cmd"],
-                                               "true_pose_delay_s": None if truth is None else truth - tr["t_cmd"]})
-                                del open_trials[r]
-                        if tr is None and done[r] < steps and t >= next_step[r] and math.isfinite(seen):
-                            step_deg = int(rng.integers(60, 151)) * (1 if rng.random() < 0.5 else -1)
-                            target[r] = (target[r] + step_deg) % 360
-                            t_cmd = world.snapshot().scene_ns / NS  # scene time when handed over
-                            conn.send((r, int(target[r])))
-                            # BOLT headings are clockwise: a step of +d degrees turns the world heading by -d
-                            open_trials[r] = {"t_cmd": t_cmd, "start": seen, "step": -math.radians(step_deg),
-                                              "truth_start": float(snap.headings[r]), "t": [], "seen": [],
-                                              "truth": []}
-                            done[r] += 1
-                            next_step[r] += period_s
-                    if progress:
-                        progress(len(trials), robots * steps)
-        finally:
-            try:
-                conn.send(None)
-            except (BrokenPipeError, OSError):
-                pass
-            if driver.pid is not None:
-                driver.join(15)
-                if driver.is_alive():
-                    driver.terminate()
-            stop(world_proc, 5)
+    target = rng.integers(0, 360, robots)
+    with EmulatedRig(cfg, list(target), seed, "delay measurement") as rig:
+        world, camera, admin = rig.world, rig.camera, rig.vision
+        # Robot r steps at phase r / robots of the period, so the steps do not coincide.
+        t_first = None
+        next_step = np.zeros(robots)
+        done = np.zeros(robots, dtype=int)
+        trials: list[dict] = []
+        open_trials: dict[int, dict] = {}
+        deadline = time.monotonic() + timeout_s
+        while done.min() < steps or open_trials:
+            if time.monotonic() > deadline:
+                raise DeadlineError(f"delay measurement: not finished within {timeout_s:g} s")
+            rig.check()
+            snap = world.snapshot()
+            t = snap.scene_ns / NS
+            res = admin.process(Frame(camera.render(snap), t, int(snap.frame), "BayerRG10"))
+            if t_first is None:
+                t_first = t + 1.5  # let every robot reach its first target
+                next_step = t_first + period_s * np.arange(robots) / robots
+            for r in range(robots):
+                seen = float(res.heading_m[r]) if res.state is not None and r < len(res.heading_m) else math.nan
+                tr = open_trials.get(r)
+                if tr is not None and math.isfinite(seen):
+                    tr["t"].append(t)
+                    tr["seen"].append(seen)
+                    tr["truth"].append(float(snap.headings[r]))
+                    if t - tr["t_cmd"] > period_s * 0.9:
+                        onset = onset_time(tr["t"], tr["seen"], tr["t_cmd"], tr["start"], tr["step"])
+                        truth = onset_time(tr["t"], tr["truth"], tr["t_cmd"], tr["truth_start"], tr["step"])
+                        trials.append({"robot": r, "step_deg": round(math.degrees(-tr["step"]), 1),
+                                       "delay_s": None if onset is None else onset - tr["t_cmd"],
+                                       "true_pose_delay_s": None if truth is None else truth - tr["t_cmd"]})
+                        del open_trials[r]
+                if tr is None and done[r] < steps and t >= next_step[r] and math.isfinite(seen):
+                    step_deg = int(rng.integers(60, 151)) * (1 if rng.random() < 0.5 else -1)
+                    target[r] = (target[r] + step_deg) % 360
+                    t_cmd = world.snapshot().scene_ns / NS  # scene time when handed over
+                    rig.send((r, int(target[r])))
+                    # BOLT headings are clockwise: a step of +d degrees turns the world heading by -d
+                    open_trials[r] = {"t_cmd": t_cmd, "start": seen, "step": -math.radians(step_deg),
+                                      "truth_start": float(snap.headings[r]), "t": [], "seen": [], "truth": []}
+                    done[r] += 1
+                    next_step[r] += period_s
+            if progress:
+                progress(len(trials), robots * steps)
     return _report(trials, cfg, robots, steps)
 
 

@@ -29,9 +29,7 @@ from __future__ import annotations
 
 import json
 import math
-import multiprocessing
 import re
-import tempfile
 import time
 from pathlib import Path
 from typing import Any
@@ -73,17 +71,14 @@ def measure_yaw_sim(robots: int = 3, seed: int = 0, leg_s: float = 2.5, settle_s
                     speed_m_s: float = 0.14, timeout_s: float = 600.0, progress=None) -> dict[str, Any]:
     """Four straight legs per robot on ``robots`` emulated BOLTs with random yaw offsets;
     returns the report (see the module docstring)."""
+    import dataclasses
+
     import numpy as np
 
     from administrator.frames import Frame
-    from administrator.pipeline import Administrator
-    from deploy.delay import _driver
-    from deploy.local import flock_argv, spawn, stop
+    from deploy.delay import EmulatedRig
     from deploy.runconfig import read_run_config
-    from shared.bolt import identity_pattern, speed_to_byte
-    from sim.camera.feed import WorldCamera
-    from sim.camera.render import Renderer
-    from sim.world.client import WorldClient
+    from shared.bolt import speed_to_byte
 
     if robots < 1:
         raise InputError(f"--robots {robots}: must be >= 1")
@@ -93,84 +88,52 @@ def measure_yaw_sim(robots: int = 3, seed: int = 0, leg_s: float = 2.5, settle_s
         raise InputError(f"--speed {speed_m_s!r}: must be in [0.02, 1] m/s")
     cfg = read_run_config(None, {"robots": robots, "clock": "realtime", "seed": seed})
     # spread the robots out: a robot driving a 0.3 m leg must not meet a standing one
-    import dataclasses
-
     world_cfg = cfg.world
     cfg = dataclasses.replace(cfg, world=dataclasses.replace(
         world_cfg, init_disc_radius_m=min(1.0, world_cfg.arena_half_m - 0.35)))
     speed_byte = speed_to_byte(speed_m_s, cfg.world.dynamics.max_speed_m_s)
     rng = np.random.default_rng([seed, 0x7A3])
     legs: list[dict] = []
-    with tempfile.TemporaryDirectory(prefix="visflock-yaw-") as d:
-        path = Path(d) / "config.toml"
-        path.write_text(cfg.to_toml(), encoding="utf-8")
-        world_proc = spawn(flock_argv("world", "--config", str(path)), ready=True, timeout_s=60)
-        ctx = multiprocessing.get_context("spawn")
-        conn, child_conn = ctx.Pipe()
-        info = world_proc.info
-        identities = [identity_pattern(r, cfg.admin.palette) for r in range(robots)]
-        driver = ctx.Process(target=_driver, args=(child_conn, info, robots, identities, [0] * robots,
-                                                   cfg.run.frame_period_s), daemon=True)
-        try:
-            driver.start()
-            if not conn.poll(60):
-                raise DeadlineError("yaw calibration: the robot links did not connect within 60 s")
-            hello = conn.recv()
-            if "error" in hello:
-                raise DeadlineError(f"yaw calibration: {hello['error']}")
-            with WorldClient(info["control"], timeout_s=10) as world, \
-                    WorldCamera(Renderer(cfg.render, cfg.admin.palette), cfg.placement, list(range(robots)),
-                                np.random.default_rng([seed, 0xCA])) as camera:
-                truth = world.state()["yaw_offset_rad"]  # after the links connected (no yaw reset since)
-                admin = Administrator(cfg.admin)
-                deadline = time.monotonic() + timeout_s
-                plan = [(r, k) for r in range(robots) for k in range(4)]
-                base = {r: int(rng.integers(0, 360)) for r in range(robots)}
-                current: dict | None = None
-                t_start = None
-                while plan or current is not None:
-                    if time.monotonic() > deadline:
-                        raise DeadlineError(f"yaw calibration: not finished within {timeout_s:g} s")
-                    if not driver.is_alive():
-                        raise DeadlineError("yaw calibration: the link process exited")
-                    snap = world.snapshot()
-                    t = snap.scene_ns / NS
-                    res = admin.process(Frame(camera.render(snap), t, int(snap.frame), "BayerRG10"))
-                    if t_start is None:
-                        t_start = t + 1.0  # vision locks on to every robot first
-                    if current is None:
-                        if t < t_start:
-                            continue
-                        r, k = plan.pop(0)
-                        bolt = (base[r] + (0, 180, 90, 270)[k]) % 360
-                        t_cmd = world.snapshot().scene_ns / NS
-                        conn.send((r, bolt, speed_byte))
-                        current = {"robot": r, "leg": k, "bolt_deg": bolt, "t_cmd": t_cmd, "t": [], "xy": [], "h": []}
-                        continue
-                    r = current["robot"]
-                    if t >= current["t_cmd"] + settle_s and res.state is not None:
-                        xy, h = res.xy_m[r], res.heading_m[r]
-                        if np.all(np.isfinite(xy)) and math.isfinite(h):
-                            current["t"].append(t)
-                            current["xy"].append([float(xy[0]), float(xy[1])])
-                            current["h"].append(float(h))
-                    if t >= current["t_cmd"] + leg_s:
-                        legs.append(_leg_result(current, speed_m_s, leg_s - settle_s))
-                        if current["leg"] == 3:
-                            conn.send((r, current["bolt_deg"], 0))  # this robot is done: stand still
-                        current = None
-                        if progress:
-                            progress(len(legs), robots * 4)
-        finally:
-            try:
-                conn.send(None)
-            except (BrokenPipeError, OSError):
-                pass
-            if driver.pid is not None:
-                driver.join(15)
-                if driver.is_alive():
-                    driver.terminate()
-            stop(world_proc, 5)
+    with EmulatedRig(cfg, [0] * robots, seed, "yaw calibration") as rig:
+        world, camera, admin = rig.world, rig.camera, rig.vision
+        truth = world.state()["yaw_offset_rad"]  # after the links connected (no yaw reset since)
+        deadline = time.monotonic() + timeout_s
+        plan = [(r, k) for r in range(robots) for k in range(4)]
+        base = {r: int(rng.integers(0, 360)) for r in range(robots)}
+        current: dict | None = None
+        t_start = None
+        while plan or current is not None:
+            if time.monotonic() > deadline:
+                raise DeadlineError(f"yaw calibration: not finished within {timeout_s:g} s")
+            rig.check()
+            snap = world.snapshot()
+            t = snap.scene_ns / NS
+            res = admin.process(Frame(camera.render(snap), t, int(snap.frame), "BayerRG10"))
+            if t_start is None:
+                t_start = t + 1.0  # vision locks on to every robot first
+            if current is None:
+                if t < t_start:
+                    continue
+                r, k = plan.pop(0)
+                bolt = (base[r] + (0, 180, 90, 270)[k]) % 360
+                t_cmd = world.snapshot().scene_ns / NS
+                rig.send((r, bolt, speed_byte))
+                current = {"robot": r, "leg": k, "bolt_deg": bolt, "t_cmd": t_cmd, "t": [], "xy": [], "h": []}
+                continue
+            r = current["robot"]
+            if t >= current["t_cmd"] + settle_s and res.state is not None:
+                xy, h = res.xy_m[r], res.heading_m[r]
+                if np.all(np.isfinite(xy)) and math.isfinite(h):
+                    current["t"].append(t)
+                    current["xy"].append([float(xy[0]), float(xy[1])])
+                    current["h"].append(float(h))
+            if t >= current["t_cmd"] + leg_s:
+                legs.append(_leg_result(current, speed_m_s, leg_s - settle_s))
+                if current["leg"] == 3:
+                    rig.send((r, current["bolt_deg"], 0))  # this robot is done: stand still
+                current = None
+                if progress:
+                    progress(len(legs), robots * 4)
     return _report(legs, truth, robots, speed_m_s)
 
 

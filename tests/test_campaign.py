@@ -69,7 +69,14 @@ def test_campaign_bad_input_is_named(tmp_path: Path) -> None:
         CampaignSpec((0.1,), (0.1,), 1, float("nan"), 4, 0, 3)
     proc = subprocess.run([sys.executable, "-m", "deploy.cli", "campaign", "--out", str(tmp_path / "x")],
                           cwd=ROOT, capture_output=True, text=True, timeout=120)
-    assert proc.returncode != 0 and "only --sim" in proc.stderr
+    assert proc.returncode == 2 and "exactly one of --sim" in proc.stderr
+    for args, why in (([ "--fleet", str(tmp_path / "f.toml")], "needs --source"),
+                      (["--fleet", str(tmp_path / "f.toml"), "--source", "world"], "needs --world-poses"),
+                      (["--fleet", str(tmp_path / "f.toml"), "--source", "daheng"], "no such fleet file"),
+                      (["--sim", "--fleet", str(tmp_path / "f.toml")], "exactly one of")):
+        proc = subprocess.run([sys.executable, "-m", "deploy.cli", "campaign", *args, "--out", str(tmp_path / "y")],
+                              cwd=ROOT, capture_output=True, text=True, timeout=120)
+        assert proc.returncode == 2 and why in proc.stderr, (args, proc.stderr)
     spec = CampaignSpec((0.1, 0.2), (0.3,), 2, 10.0, 4, 5, 3)
     cfg = run_config(spec, 1, 0, 1)
     assert (cfg.run.k_att, cfg.run.k_par, cfg.run.seed, cfg.run.robots) == (0.2, 0.3, 6, 4)
