@@ -1,4 +1,4 @@
-"""``flock calibrate delay --sim``: the loop's perception-to-action delay, measured as the paper
+"""``flock calibrate delay``: the loop's perception-to-action delay, measured as the paper
 measured it (median 600 ms, so tau = 2.4): the time between a commanded heading change and
 the change the camera sees.
 
@@ -21,8 +21,9 @@ moved keeps the estimate independent of the frame rate the renderer allows (abou
 per second on a 2-core machine) and of the vision's heading noise (about 1 degree).
 
 The result: every step's delay, per robot and overall (median, p10, p90), against the
-configured delay of the emulated rig. On real robots the same measurement needs the camera and
-the fleet (``--fleet``, not built: see docs/campaign.md).
+configured delay of the emulated rig. On a fleet's own robots (``--fleet FLEET --source
+SPEC``, :class:`FleetRig`) the same steps are driven through one host's adapters and watched
+through its camera; only the rig differs (``frame``, ``now``, ``send``).
 """
 
 from __future__ import annotations
@@ -57,61 +58,45 @@ def onset_time(t_s, seen_rad, t_cmd_s: float, start_rad: float, step_rad: float)
     return float(-intercept / slope)
 
 
-class EmulatedRig:
-    """A calibration's emulated rig (a context manager): a realtime world of ``cfg``'s robots,
-    their links in their own process (:func:`_driver`, spherov2's client behind the latest-wins
-    mailbox, every target handed over each frame period as a worker would), the simulated
-    camera and the administrator's vision. ``targets``: each robot's first BOLT heading.
-    Inside: ``world`` (a :class:`~sim.world.client.WorldClient`), ``camera`` (a
-    :class:`~sim.camera.feed.WorldCamera`), ``vision`` (an
-    :class:`~administrator.pipeline.Administrator`), ``send((robot, heading[, speed]))``
-    and ``check()`` (raises when the link process died)."""
+class _Rig:
+    """What a calibration drives and watches (a context manager): ``robots`` robots, their
+    links in their own process (:func:`_driver`: spherov2's client behind the latest-wins
+    mailbox, every target handed over each frame period as a worker would), frames through the
+    administrator's vision. ``frame()`` -> ``(t_s, result, true headings or None)``;
+    ``heading(result, k)``, ``position(result, k)``: robot ``k`` as vision saw it;
+    ``send((k, heading[, speed]))``; ``check()`` raises when the link process died;
+    ``truth_yaw_rad()``: the robots' true yaw offsets where they are known (emulation)."""
 
-    def __init__(self, cfg, targets: list[int], seed: int, what: str) -> None:
-        self.cfg, self.targets, self.seed, self.what = cfg, [int(x) for x in targets], seed, what
+    what = "calibration"
+    robots = 0
+    identities: list[int] = []
 
-    def __enter__(self) -> "EmulatedRig":
-        import contextlib
+    def _start_links(self, es, links: list, targets: list[int], period_s: float) -> None:
+        ctx = multiprocessing.get_context("spawn")
+        self._conn, child_conn = ctx.Pipe()
+        self._driver = ctx.Process(target=_driver, args=(child_conn, links, [int(x) for x in targets], period_s),
+                                   daemon=True)
+        self._driver.start()
+        es.callback(self._stop_driver)
+        if not self._conn.poll(60):
+            raise DeadlineError(f"{self.what}: the robot links did not connect within 60 s")
+        hello = self._conn.recv()
+        if "error" in hello:
+            raise DeadlineError(f"{self.what}: {hello['error']}")
 
-        import numpy as np
+    def now(self) -> float:
+        """The frames' clock now (seconds): frame times and this are comparable."""
+        raise NotImplementedError  # each rig has its own clock
 
-        from administrator.pipeline import Administrator
-        from deploy.local import flock_argv, spawn, stop
-        from shared.bolt import identity_pattern
-        from sim.camera.feed import WorldCamera
-        from sim.camera.render import Renderer
-        from sim.world.client import WorldClient
+    def heading(self, res, k: int) -> float:
+        i = self.identities[k]
+        return float(res.heading_m[i]) if res.state is not None and i < len(res.heading_m) else math.nan
 
-        cfg = self.cfg
-        robots = cfg.run.robots
-        self._es = es = contextlib.ExitStack()
-        try:
-            d = es.enter_context(tempfile.TemporaryDirectory(prefix="visflock-rig-"))
-            path = Path(d) / "config.toml"
-            path.write_text(cfg.to_toml(), encoding="utf-8")
-            world_proc = spawn(flock_argv("world", "--config", str(path)), ready=True, timeout_s=60)
-            es.callback(stop, world_proc, 5)
-            ctx = multiprocessing.get_context("spawn")
-            self._conn, child_conn = ctx.Pipe()
-            info = world_proc.info
-            identities = [identity_pattern(r, cfg.admin.palette) for r in range(robots)]
-            self._driver = ctx.Process(target=_driver, args=(child_conn, info, robots, identities, self.targets,
-                                                             cfg.run.frame_period_s), daemon=True)
-            self._driver.start()
-            es.callback(self._stop_driver)
-            if not self._conn.poll(60):
-                raise DeadlineError(f"{self.what}: the robot links did not connect within 60 s")
-            hello = self._conn.recv()
-            if "error" in hello:
-                raise DeadlineError(f"{self.what}: {hello['error']}")
-            self.world = es.enter_context(WorldClient(info["control"], timeout_s=10))
-            self.camera = es.enter_context(WorldCamera(Renderer(cfg.render, cfg.admin.palette), cfg.placement,
-                                                       list(range(robots)), np.random.default_rng([self.seed, 0xCA])))
-            self.vision = Administrator(cfg.admin)
-        except BaseException:
-            es.close()
-            raise
-        return self
+    def position(self, res, k: int):
+        return res.xy_m[self.identities[k]]
+
+    def truth_yaw_rad(self) -> list[float] | None:
+        return None
 
     def send(self, target: tuple) -> None:
         self._conn.send(target)
@@ -133,84 +118,232 @@ class EmulatedRig:
         self._es.close()
 
 
+class EmulatedRig(_Rig):
+    """A calibration's emulated rig: a realtime world of ``cfg``'s robots behind spherov2's
+    TCP relay, the simulated camera drawing it, vision. ``targets``: each robot's first BOLT
+    heading. Also ``world`` (a :class:`~sim.world.client.WorldClient`), for the truth."""
+
+    def __init__(self, cfg, targets: list[int], seed: int, what: str) -> None:
+        self.cfg, self.targets, self.seed, self.what = cfg, [int(x) for x in targets], seed, what
+        self.robots = cfg.run.robots
+        self.identities = list(range(self.robots))
+
+    def __enter__(self) -> "EmulatedRig":
+        import contextlib
+
+        import numpy as np
+
+        from administrator.pipeline import Administrator
+        from deploy.local import flock_argv, spawn, stop
+        from pyrobot.link import LinkConfig
+        from shared.bolt import identity_pattern
+        from sim.camera.feed import WorldCamera
+        from sim.camera.render import Renderer
+        from sim.world.client import WorldClient
+
+        cfg = self.cfg
+        self._es = es = contextlib.ExitStack()
+        try:
+            d = es.enter_context(tempfile.TemporaryDirectory(prefix="visflock-rig-"))
+            path = Path(d) / "config.toml"
+            path.write_text(cfg.to_toml(), encoding="utf-8")
+            world_proc = spawn(flock_argv("world", "--config", str(path)), ready=True, timeout_s=60)
+            es.callback(stop, world_proc, 5)
+            info = world_proc.info
+            links = [LinkConfig(transport="tcp", name=info["names"][r], tcp_host=info["tcp_host"],
+                                tcp_port=info["tcp_port"], bt_adapter=f"rig-{info['tcp_port']}",
+                                identity=identity_pattern(r, cfg.admin.palette)) for r in range(self.robots)]
+            self._start_links(es, links, self.targets, cfg.run.frame_period_s)
+            self.world = es.enter_context(WorldClient(info["control"], timeout_s=10))
+            self.camera = es.enter_context(WorldCamera(Renderer(cfg.render, cfg.admin.palette), cfg.placement,
+                                                       list(range(self.robots)),
+                                                       np.random.default_rng([self.seed, 0xCA])))
+            self.vision = Administrator(cfg.admin)
+        except BaseException:
+            es.close()
+            raise
+        return self
+
+    def frame(self):
+        from administrator.frames import Frame
+
+        snap = self.world.snapshot()
+        t = snap.scene_ns / NS
+        res = self.vision.process(Frame(self.camera.render(snap), t, int(snap.frame), "BayerRG10"))
+        return t, res, snap.headings
+
+    def now(self) -> float:
+        return self.world.snapshot().scene_ns / NS
+
+    def truth_yaw_rad(self) -> list[float]:
+        return list(self.world.state()["yaw_offset_rad"])
+
+
+class FleetRig(_Rig):
+    """A calibration on a fleet's own robots from one of its hosts: the robots the fleet's
+    plan puts on ``host`` (default the administrator's), linked from this process through
+    their adapters (bleak, or the adapter's relay), seen through ``source``
+    (:func:`deploy.rig.open_source`) and vision (:func:`deploy.rig.rig_admin_config`).
+    ``fleet_indices``: which of the fleet's robots (positions in the file) these are."""
+
+    def __init__(self, fleet, source: str, vision_path=None, world_poses: str | None = None, host: str = "",
+                 seed: int = 0, what: str = "calibration", targets: list[int] | None = None) -> None:
+        from deploy.fleet import plan
+
+        self.fleet, self.source_spec, self.vision_path, self.world_poses = fleet, source, vision_path, world_poses
+        self.host = host or fleet.administrator.host
+        self.seed, self.what = seed, what
+        self.placements = plan(fleet).on_host(self.host)
+        if not self.placements:
+            from shared.errors import ConfigError
+
+            raise ConfigError(f"host {self.host!r}: the fleet's plan puts no robot there (choose one with --host)")
+        self.robots = len(self.placements)
+        self.fleet_indices = [p.index for p in self.placements]
+        self.identities = [fleet.identity_index(i) for i in self.fleet_indices]
+        self.targets = [0] * self.robots if targets is None else [int(x) for x in targets]
+
+    def __enter__(self) -> "FleetRig":
+        import contextlib
+
+        from administrator.pipeline import Administrator
+        from deploy.rig import open_source, rig_admin_config
+
+        self._es = es = contextlib.ExitStack()
+        try:
+            cfg = rig_admin_config(self.fleet, self.vision_path)
+            links = [self.fleet.link_config(p.index, p.adapter, p.relay, self.host) for p in self.placements]
+            self._start_links(es, links, self.targets, self.fleet.loop.frame_period_s)
+            self.source = es.enter_context(open_source(self.source_spec, cfg, self.fleet, self.world_poses,
+                                                       seed=self.seed))
+            self.vision = Administrator(cfg)
+        except BaseException:
+            es.close()
+            raise
+        return self
+
+    def frame(self):
+        frame = self.source.read(1.0)
+        # the frames' clock against this host's: a live camera stamps this host's monotonic
+        # clock (offset about 0); a recording or the emulated world has its own
+        received = frame.meta.get("received_monotonic", time.monotonic())
+        self._offset = frame.capture_time_s - received
+        return frame.capture_time_s, self.vision.process(frame), None
+
+    def now(self) -> float:
+        return time.monotonic() + self._offset
+
+
 def measure_delay_sim(robots: int = 3, steps: int = 12, delay_s: float = 0.6, period_s: float = 2.0,
                       seed: int = 0, timeout_s: float = 600.0, progress=None) -> dict[str, Any]:
     """Heading steps on ``robots`` emulated BOLTs whose rig delay is ``delay_s``; ``steps``
     per robot. Returns the report (see the module docstring)."""
     import numpy as np
 
-    from administrator.frames import Frame
     from deploy.runconfig import read_run_config
 
-    if robots < 1 or steps < 1:
-        raise InputError(f"--robots {robots} / --steps {steps}: both must be >= 1")
-    if not 0.1 <= period_s <= 60:
-        raise InputError(f"--period {period_s!r}: must be in [0.1, 60] seconds")
+    _check_steps(robots, steps, period_s)
     cfg = read_run_config(None, {"robots": robots, "delay_s": delay_s, "clock": "realtime", "seed": seed})
     rng = np.random.default_rng([seed, 0xDE1A])
     target = rng.integers(0, 360, robots)
     with EmulatedRig(cfg, list(target), seed, "delay measurement") as rig:
-        world, camera, admin = rig.world, rig.camera, rig.vision
-        # Robot r steps at phase r / robots of the period, so the steps do not coincide.
-        t_first = None
-        next_step = np.zeros(robots)
-        done = np.zeros(robots, dtype=int)
-        trials: list[dict] = []
-        open_trials: dict[int, dict] = {}
-        deadline = time.monotonic() + timeout_s
-        while done.min() < steps or open_trials:
-            if time.monotonic() > deadline:
-                raise DeadlineError(f"delay measurement: not finished within {timeout_s:g} s")
-            rig.check()
-            snap = world.snapshot()
-            t = snap.scene_ns / NS
-            res = admin.process(Frame(camera.render(snap), t, int(snap.frame), "BayerRG10"))
-            if t_first is None:
-                t_first = t + 1.5  # let every robot reach its first target
-                next_step = t_first + period_s * np.arange(robots) / robots
-            for r in range(robots):
-                seen = float(res.heading_m[r]) if res.state is not None and r < len(res.heading_m) else math.nan
-                tr = open_trials.get(r)
-                if tr is not None and math.isfinite(seen):
-                    tr["t"].append(t)
-                    tr["seen"].append(seen)
-                    tr["truth"].append(float(snap.headings[r]))
-                    if t - tr["t_cmd"] > period_s * 0.9:
-                        onset = onset_time(tr["t"], tr["seen"], tr["t_cmd"], tr["start"], tr["step"])
-                        truth = onset_time(tr["t"], tr["truth"], tr["t_cmd"], tr["truth_start"], tr["step"])
-                        trials.append({"robot": r, "step_deg": round(math.degrees(-tr["step"]), 1),
-                                       "delay_s": None if onset is None else onset - tr["t_cmd"],
-                                       "true_pose_delay_s": None if truth is None else truth - tr["t_cmd"]})
-                        del open_trials[r]
-                if tr is None and done[r] < steps and t >= next_step[r] and math.isfinite(seen):
-                    step_deg = int(rng.integers(60, 151)) * (1 if rng.random() < 0.5 else -1)
-                    target[r] = (target[r] + step_deg) % 360
-                    t_cmd = world.snapshot().scene_ns / NS  # scene time when handed over
-                    rig.send((r, int(target[r])))
-                    # BOLT headings are clockwise: a step of +d degrees turns the world heading by -d
-                    open_trials[r] = {"t_cmd": t_cmd, "start": seen, "step": -math.radians(step_deg),
-                                      "truth_start": float(snap.headings[r]), "t": [], "seen": [], "truth": []}
-                    done[r] += 1
-                    next_step[r] += period_s
-            if progress:
-                progress(len(trials), robots * steps)
-    return _report(trials, cfg, robots, steps)
+        trials = step_trials(rig, target, steps, period_s, rng, timeout_s, progress)
+    return _report(trials, robots, steps, {"configured_delay_s": cfg.run.delay_s,
+                                           "command_interval_s": cfg.worker.link.command_interval_s,
+                                           "actuation_latency_s": cfg.world.dynamics.actuation_latency_s})
 
 
-def _driver(conn, info: dict, robots: int, identities, targets: list[int], period_s: float) -> None:
-    """The link process: connect every robot (one at a time, as on one adapter), then hand
-    each robot's target to its link every ``period_s`` and a new target at once; a target
-    is ``(robot, heading)`` (speed 0) or ``(robot, heading, speed byte)``. ``None`` stops
-    every robot and closes the links."""
-    from pyrobot.link import LinkConfig, SpheroLink
+def measure_delay_fleet(fleet, source: str, vision_path=None, world_poses: str | None = None, host: str = "",
+                        steps: int = 12, period_s: float = 2.0, seed: int = 0, timeout_s: float = 600.0,
+                        progress=None) -> dict[str, Any]:
+    """The same heading steps on a fleet's robots on one host (:class:`FleetRig`)."""
+    import numpy as np
+
+    rng = np.random.default_rng([seed, 0xDE1A])
+    rig = FleetRig(fleet, source, vision_path, world_poses, host, seed, "delay measurement")
+    _check_steps(rig.robots, steps, period_s)
+    target = rng.integers(0, 360, rig.robots)
+    rig.targets = [int(x) for x in target]
+    with rig:
+        trials = step_trials(rig, target, steps, period_s, rng, timeout_s, progress)
+    report = _report(trials, rig.robots, steps, {"host": rig.host, "source": source})
+    report["robot_names"] = {str(k): fleet.robots[i].name for k, i in enumerate(rig.fleet_indices)}
+    return report
+
+
+def _check_steps(robots: int, steps: int, period_s: float) -> None:
+    if robots < 1 or steps < 1:
+        raise InputError(f"--robots {robots} / --steps {steps}: both must be >= 1")
+    if not 0.1 <= period_s <= 60:
+        raise InputError(f"--period {period_s!r}: must be in [0.1, 60] seconds")
+
+
+def step_trials(rig, target, steps: int, period_s: float, rng, timeout_s: float, progress=None) -> list[dict]:
+    """Drive the heading steps on ``rig`` and time each one (see the module docstring);
+    ``target``: ``(robots,)`` the current BOLT headings, updated in place."""
+    import numpy as np
+
+    robots = rig.robots
+    # Robot r steps at phase r / robots of the period, so the steps do not coincide.
+    t_first = None
+    next_step = np.zeros(robots)
+    done = np.zeros(robots, dtype=int)
+    trials: list[dict] = []
+    open_trials: dict[int, dict] = {}
+    deadline = time.monotonic() + timeout_s
+    while done.min() < steps or open_trials:
+        if time.monotonic() > deadline:
+            raise DeadlineError(f"delay measurement: not finished within {timeout_s:g} s")
+        rig.check()
+        t, res, truth_h = rig.frame()
+        if t_first is None:
+            t_first = t + 1.5  # let every robot reach its first target
+            next_step = t_first + period_s * np.arange(robots) / robots
+        for r in range(robots):
+            seen = rig.heading(res, r)
+            tr = open_trials.get(r)
+            if tr is not None and math.isfinite(seen):
+                tr["t"].append(t)
+                tr["seen"].append(seen)
+                if truth_h is not None:
+                    tr["truth"].append(float(truth_h[r]))
+                if t - tr["t_cmd"] > period_s * 0.9:
+                    onset = onset_time(tr["t"], tr["seen"], tr["t_cmd"], tr["start"], tr["step"])
+                    truth = None if truth_h is None else onset_time(tr["t"], tr["truth"], tr["t_cmd"],
+                                                                    tr["truth_start"], tr["step"])
+                    trials.append({"robot": r, "step_deg": round(math.degrees(-tr["step"]), 1),
+                                   "delay_s": None if onset is None else onset - tr["t_cmd"],
+                                   "true_pose_delay_s": None if truth is None else truth - tr["t_cmd"]})
+                    del open_trials[r]
+            if tr is None and done[r] < steps and t >= next_step[r] and math.isfinite(seen):
+                step_deg = int(rng.integers(60, 151)) * (1 if rng.random() < 0.5 else -1)
+                target[r] = (target[r] + step_deg) % 360
+                t_cmd = rig.now()  # on the frames' clock, when the step is handed over
+                rig.send((r, int(target[r])))
+                # BOLT headings are clockwise: a step of +d degrees turns the world heading by -d
+                open_trials[r] = {"t_cmd": t_cmd, "start": seen, "step": -math.radians(step_deg),
+                                  "truth_start": None if truth_h is None else float(truth_h[r]), "t": [], "seen": [],
+                                  "truth": []}
+                done[r] += 1
+                next_step[r] += period_s
+        if progress:
+            progress(len(trials), robots * steps)
+    return trials
+
+
+def _driver(conn, link_configs: list, targets: list[int], period_s: float) -> None:
+    """The link process: connect every robot (``link_configs``: each one's
+    :class:`~pyrobot.link.LinkConfig`, one at a time, as on one adapter), then hand each
+    robot's target to its link every ``period_s`` and a new target at once; a target is
+    ``(robot, heading)`` (speed 0) or ``(robot, heading, speed byte)``. ``None`` stops every
+    robot and closes the links."""
+    from pyrobot.link import SpheroLink
 
     links = []
-    speeds = [0] * robots
+    speeds = [0] * len(link_configs)
     try:
-        for r in range(robots):
-            link = SpheroLink(LinkConfig(transport="tcp", name=info["names"][r], tcp_host=info["tcp_host"],
-                                         tcp_port=info["tcp_port"], bt_adapter=f"delay-{info['tcp_port']}",
-                                         identity=identities[r]))
+        for cfg in link_configs:
+            link = SpheroLink(cfg)
             link.connect(timeout_s=30)
             links.append(link)
         conn.send({"ready": True})
@@ -238,7 +371,7 @@ def _driver(conn, info: dict, robots: int, identities, targets: list[int], perio
             link.close()
 
 
-def _report(trials: list[dict], cfg, robots: int, steps: int) -> dict[str, Any]:
+def _report(trials: list[dict], robots: int, steps: int, setup: dict) -> dict[str, Any]:
     import numpy as np
 
     def stats(values: list[float]) -> dict[str, Any]:
@@ -252,9 +385,7 @@ def _report(trials: list[dict], cfg, robots: int, steps: int) -> dict[str, Any]:
     per_robot = {str(r): stats([t["delay_s"] for t in trials if t["robot"] == r and t["delay_s"] is not None])
                  for r in range(robots)}
     return {"method": "heading steps at speed 0; onset from a line through the seen slew (15-85 % of the step)",
-            "configured_delay_s": cfg.run.delay_s, "command_interval_s": cfg.worker.link.command_interval_s,
-            "actuation_latency_s": cfg.world.dynamics.actuation_latency_s,
-            "steps": len(trials), "unmeasured": sum(t["delay_s"] is None for t in trials),
+            **setup, "steps": len(trials), "unmeasured": sum(t["delay_s"] is None for t in trials),
             "overall": stats(ok), "per_robot": per_robot, "tau_tu": None if not ok else float(np.median(ok)) / 0.25,
             "trials": trials}
 
@@ -263,14 +394,19 @@ def delay_command(args) -> int:
     """``flock calibrate delay``."""
     from tqdm import tqdm
 
-    if not args.sim:
-        raise ConfigError("flock calibrate delay: only --sim (the emulated rig) is available in this version")
-    with tqdm(total=args.robots * args.steps, unit="step", desc="delay", dynamic_ncols=True) as bar:
+    fleet = _fleet_args(args, "delay")
+    total = args.robots * args.steps if fleet is None else None
+    with tqdm(total=total, unit="step", desc="delay", dynamic_ncols=True) as bar:
         def progress(done: int, total: int) -> None:
+            bar.total = total
             bar.n = done
             bar.refresh()
 
-        report = measure_delay_sim(args.robots, args.steps, args.delay, args.period, args.seed, progress=progress)
+        if fleet is None:
+            report = measure_delay_sim(args.robots, args.steps, args.delay, args.period, args.seed, progress=progress)
+        else:
+            report = measure_delay_fleet(fleet, args.source, args.vision, args.world_poses, args.host, args.steps,
+                                         args.period, args.seed, progress=progress)
     if args.json:
         print(json.dumps(report))
         return 0
@@ -278,13 +414,37 @@ def delay_command(args) -> int:
     if o["n"] == 0:
         print("no step measured")
         return 1
+    configured = report.get("configured_delay_s")
     print(f"delay over {o['n']} steps: median {1000 * o['median_s']:.0f} ms (p10 {1000 * o['p10_s']:.0f}, "
-          f"p90 {1000 * o['p90_s']:.0f}); configured {1000 * report['configured_delay_s']:.0f} ms; "
-          f"tau = {report['tau_tu']:.2f} a/U")
+          f"p90 {1000 * o['p90_s']:.0f})" + ("" if configured is None else f"; configured {1000 * configured:.0f} ms")
+          + f"; tau = {report['tau_tu']:.2f} a/U")
     for r, s in report["per_robot"].items():
         if s["n"]:
             print(f"  robot {r}: median {1000 * s['median_s']:.0f} ms over {s['n']} steps")
     return 0
+
+
+def _fleet_args(args, what: str):
+    """The fleet of ``flock calibrate ... --fleet FLEET --source SPEC`` (its own robots), or
+    ``None`` for the emulated rig (``--sim``); one of the two is required."""
+    if args.sim:
+        return None
+    if args.fleet is None or args.source is None:
+        raise ConfigError(f"flock calibrate {what}: --sim (the emulated rig), or --fleet FLEET --source SPEC "
+                          "(the fleet's robots on one host, seen through its camera)")
+    from deploy.fleet import load_fleet
+
+    return load_fleet(args.fleet)
+
+
+def add_rig_arguments(p) -> None:
+    """The options of a calibration on a fleet's own robots."""
+    g = p.add_argument_group("on a fleet's robots (without --sim)")
+    g.add_argument("--source", default=None,
+                   help="frames: daheng, harvesters, camera:INDEX, video:PATH, replay:DIR or world (--world-poses)")
+    g.add_argument("--vision", type=Path, default=None, help="TOML with the [admin] table for vision")
+    g.add_argument("--world-poses", default=None, help="an emulated world's snapshots (--source world)")
+    g.add_argument("--host", default="", help="the fleet host whose robots are measured (default: the administrator's)")
 
 
 def register(sub) -> None:
@@ -295,10 +455,12 @@ def register(sub) -> None:
     register_yaw(csub)
     d = csub.add_parser("delay", help="heading steps seen by the camera: the delay's distribution (sets tau)")
     d.add_argument("--sim", action="store_true", help="on the emulated rig (world, simulated camera, vision)")
-    d.add_argument("--robots", type=int, default=3, help="robots measured at once (default 3)")
+    d.add_argument("--fleet", type=Path, default=None, help="fleet file: measure its robots (with --source)")
+    d.add_argument("--robots", type=int, default=3, help="robots measured at once (--sim; default 3)")
     d.add_argument("--steps", type=int, default=12, help="heading steps per robot (default 12)")
     d.add_argument("--period", type=float, default=2.0, help="seconds between a robot's steps (default 2)")
     d.add_argument("--delay", type=float, default=0.6, help="the emulated rig's configured delay, s (default 0.6)")
     d.add_argument("--seed", type=int, default=0)
+    add_rig_arguments(d)
     d.add_argument("--json", action="store_true")
     d.set_defaults(handler=delay_command)

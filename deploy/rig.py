@@ -80,11 +80,14 @@ class WorldFeed(FrameSource):
             if remaining <= 0:
                 raise DeadlineError("world feed: no new snapshot")
             snap = self.poses.recv(remaining)
+            received = time.monotonic()
         self._last = snap.frame
         raw = self.camera.render(snap)
         self._count += 1
+        # received_monotonic: when the snapshot arrived, before it was drawn (the world's clock
+        # against this host's, for whoever times commands against frames)
         return Frame(raw, snap.scene_ns / NS, self._count - 1, "BayerRG10",
-                     {"source": self.name, "world_frame": int(snap.frame)})
+                     {"source": self.name, "world_frame": int(snap.frame), "received_monotonic": received})
 
     def close(self) -> None:
         self.camera.close()

@@ -1,4 +1,4 @@
-"""``flock calibrate yaw --sim``: every robot's yaw offset, measured by driving it straight and
+"""``flock calibrate yaw``: every robot's yaw offset, measured by driving it straight and
 watching it with the camera, and written into the fleet file.
 
 A BOLT's heading command is relative to its own yaw frame, which is wherever the robot
@@ -21,8 +21,9 @@ On the emulated rig the world's true offsets are known, so the report gives each
 error. With ``--fleet FLEET`` the emulated rig stands in for that fleet's robots (one
 emulated BOLT per robot of the file, in its order) and each measured offset is written into
 the file as that robot's ``yaw_offset_deg`` (the file's text is edited in place: comments
-and layout stay). On real robots the same measurement needs the real camera and Bluetooth
-(not in this version: the command says so).
+and layout stay). Without ``--sim``, ``--fleet FLEET --source SPEC`` drives the fleet's own
+robots on one host (:class:`deploy.delay.FleetRig`: that host's adapters, the camera through
+vision) and writes their offsets into the file.
 """
 
 from __future__ import annotations
@@ -67,74 +68,102 @@ def circular_mean(angles_rad) -> tuple[float, float]:
     return mean, spread
 
 
-def measure_yaw_sim(robots: int = 3, seed: int = 0, leg_s: float = 2.5, settle_s: float = 1.4,
-                    speed_m_s: float = 0.14, timeout_s: float = 600.0, progress=None) -> dict[str, Any]:
-    """Four straight legs per robot on ``robots`` emulated BOLTs with random yaw offsets;
-    returns the report (see the module docstring)."""
-    import dataclasses
-
-    import numpy as np
-
-    from administrator.frames import Frame
-    from deploy.delay import EmulatedRig
-    from deploy.runconfig import read_run_config
-    from shared.bolt import speed_to_byte
-
+def _check_legs(robots: int, leg_s: float, settle_s: float, speed_m_s: float) -> None:
     if robots < 1:
         raise InputError(f"--robots {robots}: must be >= 1")
     if not 0.5 <= settle_s < leg_s <= 30:
         raise InputError(f"--leg {leg_s!r} / --settle {settle_s!r}: need 0.5 <= settle < leg <= 30 s")
     if not 0.02 <= speed_m_s <= 1.0:
         raise InputError(f"--speed {speed_m_s!r}: must be in [0.02, 1] m/s")
+
+
+def measure_yaw_sim(robots: int = 3, seed: int = 0, leg_s: float = 2.5, settle_s: float = 1.4,
+                    speed_m_s: float = 0.14, timeout_s: float = 600.0, progress=None) -> dict[str, Any]:
+    """Four straight legs per robot on ``robots`` emulated BOLTs with random yaw offsets;
+    returns the report (see the module docstring)."""
+    import dataclasses
+
+    from deploy.delay import EmulatedRig
+    from deploy.runconfig import read_run_config
+
+    _check_legs(robots, leg_s, settle_s, speed_m_s)
     cfg = read_run_config(None, {"robots": robots, "clock": "realtime", "seed": seed})
     # spread the robots out: a robot driving a 0.3 m leg must not meet a standing one
     world_cfg = cfg.world
     cfg = dataclasses.replace(cfg, world=dataclasses.replace(
         world_cfg, init_disc_radius_m=min(1.0, world_cfg.arena_half_m - 0.35)))
-    speed_byte = speed_to_byte(speed_m_s, cfg.world.dynamics.max_speed_m_s)
-    rng = np.random.default_rng([seed, 0x7A3])
-    legs: list[dict] = []
     with EmulatedRig(cfg, [0] * robots, seed, "yaw calibration") as rig:
-        world, camera, admin = rig.world, rig.camera, rig.vision
-        truth = world.state()["yaw_offset_rad"]  # after the links connected (no yaw reset since)
-        deadline = time.monotonic() + timeout_s
-        plan = [(r, k) for r in range(robots) for k in range(4)]
-        base = {r: int(rng.integers(0, 360)) for r in range(robots)}
-        current: dict | None = None
-        t_start = None
-        while plan or current is not None:
-            if time.monotonic() > deadline:
-                raise DeadlineError(f"yaw calibration: not finished within {timeout_s:g} s")
-            rig.check()
-            snap = world.snapshot()
-            t = snap.scene_ns / NS
-            res = admin.process(Frame(camera.render(snap), t, int(snap.frame), "BayerRG10"))
-            if t_start is None:
-                t_start = t + 1.0  # vision locks on to every robot first
-            if current is None:
-                if t < t_start:
-                    continue
-                r, k = plan.pop(0)
-                bolt = (base[r] + (0, 180, 90, 270)[k]) % 360
-                t_cmd = world.snapshot().scene_ns / NS
-                rig.send((r, bolt, speed_byte))
-                current = {"robot": r, "leg": k, "bolt_deg": bolt, "t_cmd": t_cmd, "t": [], "xy": [], "h": []}
-                continue
-            r = current["robot"]
-            if t >= current["t_cmd"] + settle_s and res.state is not None:
-                xy, h = res.xy_m[r], res.heading_m[r]
-                if np.all(np.isfinite(xy)) and math.isfinite(h):
-                    current["t"].append(t)
-                    current["xy"].append([float(xy[0]), float(xy[1])])
-                    current["h"].append(float(h))
-            if t >= current["t_cmd"] + leg_s:
-                legs.append(_leg_result(current, speed_m_s, leg_s - settle_s))
-                if current["leg"] == 3:
-                    rig.send((r, current["bolt_deg"], 0))  # this robot is done: stand still
-                current = None
-                if progress:
-                    progress(len(legs), robots * 4)
+        truth = rig.truth_yaw_rad()  # after the links connected (no yaw reset since)
+        legs = drive_legs(rig, cfg.world.dynamics.max_speed_m_s, seed, leg_s, settle_s, speed_m_s, timeout_s, progress)
     return _report(legs, truth, robots, speed_m_s)
+
+
+def measure_yaw_fleet(fleet, source: str, vision_path=None, world_poses: str | None = None, host: str = "",
+                      seed: int = 0, leg_s: float = 2.5, settle_s: float = 1.4, speed_m_s: float = 0.14,
+                      timeout_s: float = 600.0, progress=None) -> dict[str, Any]:
+    """The same legs on a fleet's robots on one host (:class:`deploy.delay.FleetRig`); the
+    report's robots are numbered by their position in the fleet file."""
+    from deploy.delay import FleetRig
+
+    rig = FleetRig(fleet, source, vision_path, world_poses, host, seed, "yaw calibration")
+    _check_legs(rig.robots, leg_s, settle_s, speed_m_s)
+    max_speed = fleet.link_config(rig.fleet_indices[0], "x", "").max_speed_m_s
+    with rig:
+        legs = drive_legs(rig, max_speed, seed, leg_s, settle_s, speed_m_s, timeout_s, progress)
+    report = _report(legs, None, rig.robots, speed_m_s)
+    report["robots"] = {str(rig.fleet_indices[int(k)]): v for k, v in report["robots"].items()}
+    report["host"], report["source"] = rig.host, source
+    return report
+
+
+def drive_legs(rig, max_speed_m_s: float, seed: int, leg_s: float, settle_s: float, speed_m_s: float,
+               timeout_s: float, progress=None) -> list[dict]:
+    """Drive every robot of ``rig`` along its four legs, one robot at a time, and fit each
+    leg (see the module docstring)."""
+    import numpy as np
+
+    from shared.bolt import speed_to_byte
+
+    speed_byte = speed_to_byte(speed_m_s, max_speed_m_s)
+    rng = np.random.default_rng([seed, 0x7A3])
+    robots = rig.robots
+    legs: list[dict] = []
+    deadline = time.monotonic() + timeout_s
+    plan = [(r, k) for r in range(robots) for k in range(4)]
+    base = {r: int(rng.integers(0, 360)) for r in range(robots)}
+    current: dict | None = None
+    t_start = None
+    while plan or current is not None:
+        if time.monotonic() > deadline:
+            raise DeadlineError(f"yaw calibration: not finished within {timeout_s:g} s")
+        rig.check()
+        t, res, _ = rig.frame()
+        if t_start is None:
+            t_start = t + 1.0  # vision locks on to every robot first
+        if current is None:
+            if t < t_start:
+                continue
+            r, k = plan.pop(0)
+            bolt = (base[r] + (0, 180, 90, 270)[k]) % 360
+            t_cmd = rig.now()
+            rig.send((r, bolt, speed_byte))
+            current = {"robot": r, "leg": k, "bolt_deg": bolt, "t_cmd": t_cmd, "t": [], "xy": [], "h": []}
+            continue
+        r = current["robot"]
+        if t >= current["t_cmd"] + settle_s and res.state is not None:
+            xy, h = rig.position(res, r), rig.heading(res, r)
+            if np.all(np.isfinite(xy)) and math.isfinite(h):
+                current["t"].append(t)
+                current["xy"].append([float(xy[0]), float(xy[1])])
+                current["h"].append(float(h))
+        if t >= current["t_cmd"] + leg_s:
+            legs.append(_leg_result(current, speed_m_s, leg_s - settle_s))
+            if current["leg"] == 3:
+                rig.send((r, current["bolt_deg"], 0))  # this robot is done: stand still
+            current = None
+            if progress:
+                progress(len(legs), robots * 4)
+    return legs
 
 
 def _leg_result(leg: dict, speed_m_s: float, steady_s: float) -> dict:
@@ -156,7 +185,7 @@ def _leg_result(leg: dict, speed_m_s: float, steady_s: float) -> dict:
     return {**out, "accepted": True}
 
 
-def _report(legs: list[dict], truth_rad: list[float], robots: int, speed_m_s: float) -> dict[str, Any]:
+def _report(legs: list[dict], truth_rad: list[float] | None, robots: int, speed_m_s: float) -> dict[str, Any]:
     per_robot = {}
     for r in range(robots):
         ok = [leg for leg in legs if leg["robot"] == r and leg["accepted"]]
@@ -167,8 +196,9 @@ def _report(legs: list[dict], truth_rad: list[float], robots: int, speed_m_s: fl
             seen = [leg["seen_heading_offset_rad"] for leg in ok if "seen_heading_offset_rad" in leg]
             if seen:
                 row["seen_heading_yaw_offset_deg"] = round(math.degrees(circular_mean(seen)[0]), 2)
-            row["true_yaw_offset_deg"] = round(math.degrees(truth_rad[r]), 2)
-            row["error_deg"] = round(math.degrees(math.remainder(mean - truth_rad[r], 2 * math.pi)), 2)
+            if truth_rad is not None:
+                row["true_yaw_offset_deg"] = round(math.degrees(truth_rad[r]), 2)
+                row["error_deg"] = round(math.degrees(math.remainder(mean - truth_rad[r], 2 * math.pi)), 2)
         per_robot[str(r)] = row
     errors = [abs(v["error_deg"]) for v in per_robot.values() if "error_deg" in v]
     return {"method": "four straight legs per robot, direction of travel from a line through the camera's positions",
@@ -217,23 +247,29 @@ def yaw_command(args) -> int:
     """``flock calibrate yaw``."""
     from tqdm import tqdm
 
-    if not args.sim:
-        raise ConfigError("flock calibrate yaw: only --sim (the emulated rig) is available in this version")
+    from deploy.delay import _fleet_args
+
+    own = _fleet_args(args, "yaw") if not (args.sim and args.fleet is not None) else None
+    fleet = own
     robots = args.robots
-    fleet = None
-    if args.fleet is not None:
+    if args.sim and args.fleet is not None:  # the emulated rig stands in for the fleet's robots
         from deploy.fleet import load_fleet
 
         fleet = load_fleet(args.fleet)
         robots = len(fleet.robots)
         if robots == 0:
             raise ConfigError(f"{args.fleet}: no robots")
-    with tqdm(total=robots * 4, unit="leg", desc="yaw", dynamic_ncols=True) as bar:
+    with tqdm(total=robots * 4 if own is None else None, unit="leg", desc="yaw", dynamic_ncols=True) as bar:
         def progress(done: int, total: int) -> None:
+            bar.total = total
             bar.n = done
             bar.refresh()
 
-        report = measure_yaw_sim(robots, args.seed, args.leg, args.settle, args.speed, progress=progress)
+        if own is None:
+            report = measure_yaw_sim(robots, args.seed, args.leg, args.settle, args.speed, progress=progress)
+        else:
+            report = measure_yaw_fleet(own, args.source, args.vision, args.world_poses, args.host, args.seed,
+                                       args.leg, args.settle, args.speed, progress=progress)
     measured = {int(r): v["yaw_offset_deg"] for r, v in report["robots"].items() if "yaw_offset_deg" in v}
     if fleet is not None and measured:
         write_yaw_offsets(args.fleet, measured)
@@ -243,26 +279,32 @@ def yaw_command(args) -> int:
     else:
         for r, v in report["robots"].items():
             if "yaw_offset_deg" in v:
+                truth = (f"; true {v['true_yaw_offset_deg']:.2f}, error {v['error_deg']:+.2f}"
+                         if "error_deg" in v else "")
                 print(f"robot {r}: yaw offset {v['yaw_offset_deg']:8.2f} deg (legs {v['accepted']}/{v['legs']}, "
-                      f"spread {v['spread_deg']:.2f}; LED heading says {v.get('seen_heading_yaw_offset_deg', math.nan):.2f}; "
-                      f"true {v['true_yaw_offset_deg']:.2f}, error {v['error_deg']:+.2f})")
+                      f"spread {v['spread_deg']:.2f}; LED heading says "
+                      f"{v.get('seen_heading_yaw_offset_deg', math.nan):.2f}{truth})")
             else:
                 print(f"robot {r}: not measured (no accepted leg)")
         if fleet is not None:
             print(f"written to {args.fleet}: robots {sorted(measured)}")
-    return 0 if len(measured) == robots else 1
+    return 0 if len(measured) == len(report["robots"]) else 1
 
 
 def register(csub) -> None:
+    from deploy.delay import add_rig_arguments
+
     y = csub.add_parser("yaw", help="each robot's yaw offset: drive straight, watch with the camera (-> fleet file)")
     y.add_argument("--sim", action="store_true", help="on the emulated rig (world, simulated camera, vision)")
-    y.add_argument("--robots", type=int, default=3, help="robots to calibrate (default 3; --fleet: the fleet's)")
+    y.add_argument("--robots", type=int, default=3, help="robots to calibrate (--sim; default 3)")
     y.add_argument("--fleet", type=Path, default=None,
-                   help="fleet file: its robots are calibrated and each yaw_offset_deg is written into it")
+                   help="fleet file: each measured yaw_offset_deg is written into it (with --sim the emulated "
+                        "rig stands in for its robots; with --source its own robots on one host are driven)")
     y.add_argument("--leg", type=float, default=2.5, help="seconds per straight leg (default 2.5)")
     y.add_argument("--settle", type=float, default=1.4,
                    help="seconds of each leg left out: the turn and the rig's delay (default 1.4)")
     y.add_argument("--speed", type=float, default=0.14, help="driving speed, m/s (default 0.14 = U)")
     y.add_argument("--seed", type=int, default=0)
+    add_rig_arguments(y)
     y.add_argument("--json", action="store_true")
     y.set_defaults(handler=yaw_command)

@@ -267,3 +267,38 @@ def test_a_fleet_campaign_with_vision_in_the_loop(tmp_path) -> None:
     s = cli("deploy", "status", str(fleet), "--json")
     assert s.returncode == 1 and not any(h["alive"] for h in json.loads(s.stdout))
     assert (out / "comparison.png").stat().st_size > 10_000
+
+
+def test_calibrations_on_a_fleets_own_robots(tmp_path) -> None:
+    """``flock calibrate delay|yaw --fleet FLEET --source SPEC``: the fleet's robots on one
+    host, linked through that host's adapter (here its relay to the emulated world), seen
+    through the frame source (here the world drawn by the simulated camera) and vision: the
+    delay comes out as the world's configured one, the yaw offsets as the world's, and the
+    offsets are written into the fleet file."""
+    import math
+
+    from deploy.fleet import load_fleet
+
+    latency = 0.3  # the world's actuation latency; the rig adds half a command interval on average
+    world_cfg = tmp_path / "world.toml"
+    world_cfg.write_text(f"[world]\nclock = 'realtime'\nrobots = 2\ninit_disc_radius_m = 0.8\n"
+                         f"[world.dynamics]\nactuation_latency_s = {latency}\n", encoding="utf-8")
+    wctl, wposes = f"tcp://127.0.0.1:{free_port()}", f"tcp://127.0.0.1:{free_port()}"
+    with world_process(2, "realtime", "--config", str(world_cfg), "--control", wctl, "--poses", wposes) as \
+            (_, info, world):
+        hosts = [{"name": "a", "address": "127.0.0.1", "runner": "local", "state_dir": str(tmp_path / "st-a")}]
+        fleet = fleet_file(tmp_path, info, hosts, wctl, wposes)
+        r = cli("calibrate", "delay", "--fleet", str(fleet), "--source", "world", "--world-poses", wposes,
+                "--steps", "4", "--period", "2.5", "--json", timeout=300)
+        assert r.returncode == 0, r.stderr[-3000:]
+        delay = json.loads(r.stdout)
+        assert delay["host"] == "a" and delay["overall"]["n"] >= 6
+        assert abs(delay["overall"]["median_s"] - (latency + 0.0375)) < 0.08, delay["overall"]
+        r = cli("calibrate", "yaw", "--fleet", str(fleet), "--source", "world", "--world-poses", wposes, "--json",
+                timeout=300)
+        assert r.returncode == 0, r.stderr[-3000:]
+        yaw = json.loads(r.stdout)
+        truth = world.state()["yaw_offset_rad"]
+    assert yaw["written"]["robots"] == [0, 1]
+    for k, spec in enumerate(load_fleet(fleet).robots):
+        assert abs(math.remainder(math.radians(spec.yaw_offset_deg) - truth[k], 2 * math.pi)) < math.radians(1.0)

@@ -109,7 +109,9 @@ def test_calibrate_yaw_refuses_what_it_cannot_do(tmp_path):
                               capture_output=True, text=True, timeout=60)
 
     r = run("--robots", "2")
-    assert r.returncode == 2 and "only --sim" in r.stderr
+    assert r.returncode == 2 and "--sim (the emulated rig), or --fleet FLEET --source SPEC" in r.stderr
+    r = run("--fleet", str(tmp_path / "f.toml"))  # a fleet's own robots need a camera
+    assert r.returncode == 2 and "--source" in r.stderr
     r = run("--sim", "--robots", "0")
     assert r.returncode == 2 and "--robots" in r.stderr
     r = run("--sim", "--leg", "1.0", "--settle", "1.4")
