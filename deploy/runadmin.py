@@ -141,6 +141,7 @@ class LiveAdmin:
         self._flock_a: np.ndarray | None = None  # the flock vision saw last frame, (F, 2) robot radii
         self._dog_a: np.ndarray | None = None    # the guard dog (``[anchor] motion = "guard"``), robot radii
         self._live_next = 0.0
+        self._live_pending: tuple | None = None
 
     def request_stop(self, reason: str = "signal") -> None:
         """Safe from a signal handler: the loop stops at its next frame boundary."""
@@ -254,6 +255,12 @@ class LiveAdmin:
                        encoding="utf-8")
         tmp.replace(self.folder / "live.json")
         self.emit({"event": "live", "url": self.live.url})
+
+    def _live_flush(self) -> None:
+        """The live view's snapshot of the frame just answered (see :meth:`_live_update`)."""
+        pending, self._live_pending = self._live_pending, None
+        if pending is not None:
+            self._live_update(*pending)
 
     def _live_update(self, frame_index: int, snap, res, robots: list[int], pans: list, anchor_m,
                      virtual_m) -> None:
@@ -412,7 +419,9 @@ class LiveAdmin:
                 pans.append(res.panoramas[i])
         seq = self.hub.publish_frame(PanoramaFrame(t_capture, snap.scene_ns, robots, headings, pans))
         t_pub = time.monotonic_ns()
-        self._live_update(frame_index, snap, res, robots, pans, anchor_m, virtual_m)
+        # the live view's snapshot is taken once this frame's answers are in (_live_flush):
+        # computed here it would share the CPU with the workers while they answer
+        self._live_pending = (frame_index, snap, res, robots, pans, anchor_m, virtual_m)
         if res.dropped is not None:
             self.counts["vision_dropped"] += 1
         state = res.state
@@ -598,6 +607,7 @@ class LiveAdmin:
             record["t"]["acks"], record["t"]["step"] = t_acks, time.monotonic_ns()
             record["missing"] = sorted(missing)
             record["acks"] = self._take_acks()
+            self._live_flush()
             self.counts["missing"] += len(missing)
             self._events()
             self.log.write(record)
@@ -641,6 +651,7 @@ class LiveAdmin:
                 self.hub.service(max(0.0, min(0.005, end - time.monotonic())))
             record["t"]["acks"] = time.monotonic_ns()
             record["acks"] = self._take_acks()
+            self._live_flush()
             self._events()
             self.log.write(record)
             if time.monotonic() >= next_progress:
