@@ -32,7 +32,6 @@ import http.server
 import ipaddress
 import json
 import math
-import secrets
 import threading
 import time
 from collections import deque
@@ -405,11 +404,6 @@ class LiveServer:
         if self._thread is not None:
             self._thread.join(2.0)
         self._httpd = None
-
-
-def new_token() -> str:
-    """A random token for a ``token_file`` (when there is no fleet to derive one from)."""
-    return secrets.token_hex(32)
 
 
 def snapshot(frame: int, scene_s: float, wall_s: float, robots: list[dict], anchor_m, virtual_m,
