@@ -119,7 +119,7 @@ def run_admin(fleet: Fleet, world_control: str | None, world_poses: str | None, 
             cfg = rig_admin_config(fleet, vision_path)
             frames_in = es.enter_context(open_source(source, cfg, fleet, world_poses, seed=settings.seed))
             loop = VisionLoop(hub, frames_in, Administrator(cfg), ids,
-                              [fleet.identity_index(i) for i in range(len(ids))])
+                              fleet.identity_indices)
         else:
             poses = es.enter_context(PoseSubscriber(world_poses))
             loop = ClosedLoop(hub, ids, info["radius_m"], poses=poses)
@@ -224,7 +224,7 @@ class _SeriesWriter:
 
     def __init__(self, path: str | Path, fleet: Fleet) -> None:
         self.path, self.fleet = Path(path), fleet
-        self.identities = [fleet.identity_index(i) for i in range(len(fleet.robots))]
+        self.identities = fleet.identity_indices
 
     def __enter__(self) -> "_SeriesWriter":
         self.fh = open(self.path, "w", encoding="utf-8", buffering=1)
@@ -252,7 +252,7 @@ class _FleetLive:
 
     def __init__(self, fleet: Fleet, robots: list[int], server) -> None:
         self.fleet, self.robots, self.server = fleet, robots, server
-        self.identities = [fleet.identity_index(i) for i in range(len(robots))]
+        self.identities = fleet.identity_indices
         self.latency_ms: dict[int, float] = {}
         self._next = 0.0
 

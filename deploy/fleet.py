@@ -344,6 +344,11 @@ class Fleet:
         r = self.robots[index]
         return self.robot_id(index) if r.identity is None else r.identity
 
+    @property
+    def identity_indices(self) -> list[int]:
+        """Each robot's pattern index in the palette, in the file's order (how vision knows it)."""
+        return [self.identity_index(i) for i in range(len(self.robots))]
+
     def identity(self, index: int) -> IdentityPattern:
         return identity_pattern(self.identity_index(index), self.palette.config)
 

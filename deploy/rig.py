@@ -46,7 +46,7 @@ def rig_admin_config(fleet, path: str | Path | None = None):
     from administrator.config import load_admin_config
 
     cfg = load_admin_config(path)
-    identities = [fleet.identity_index(i) for i in range(len(fleet.robots))]
+    identities = fleet.identity_indices
     palette = dataclasses.replace(fleet.palette.config, robots=max(identities) + 1 if identities else 1,
                                   matrix_level=cfg.palette.matrix_level)
     model = fleet.loop.model
@@ -112,7 +112,7 @@ def open_source(spec: str, cfg, fleet, world_poses: str | None = None, seed: int
         if render.sensor.width_px != cfg.camera.width_px or render.sensor.height_px != cfg.camera.height_px:
             raise ConfigError(f"admin.camera: {cfg.camera.width_px}x{cfg.camera.height_px}, but the simulated camera "
                               f"draws {render.sensor.width_px}x{render.sensor.height_px}")
-        identities = [fleet.identity_index(i) for i in range(len(fleet.robots))]
+        identities = fleet.identity_indices
         camera = WorldCamera(Renderer(render, cfg.palette), placement, identities,
                              np.random.default_rng([seed, 0xCA3E]))
         return WorldFeed(PoseSubscriber(world_poses), camera)
