@@ -117,10 +117,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     b.add_argument("--json", action="store_true", help="print the figures as JSON")
     b.set_defaults(handler=_bench)
     from sim.camera.commands import register_render
+    from sim.anchorstudy import register as register_anchor
     from sim.scenes import register as register_scenes
 
     register_render(ssub)
     register_scenes(ssub)
+    register_anchor(ssub)
 
 
 def _run(args: argparse.Namespace) -> int:
