@@ -101,18 +101,19 @@ def _is_empty(edges: object) -> bool:
 
 
 def _check_objects(name: str, arr: np.ndarray, disjoint: bool = True) -> None:
-    if not np.all(np.isfinite(arr)):
+    # Plain floats: a panorama holds a handful of objects, where a dozen tiny numpy reductions
+    # cost a worker ten times more than these loops (it validates every frame it receives).
+    rows = arr.tolist()
+    if not all(math.isfinite(r) and math.isfinite(f) for r, f in rows):
         raise InputError(f"{name}: edges must be finite")
-    rise, fall = arr[:, 0], arr[:, 1]
-    width = fall - rise
-    if np.any(rise < -math.pi) or np.any(rise >= math.pi):
+    if not all(-math.pi <= r < math.pi for r, _ in rows):
         raise InputError(f"{name}: every rise must lie in [-pi, pi)")
-    if np.any(width <= 0) or np.any(width > TWO_PI + 1e-12):
+    if not all(0.0 < f - r <= TWO_PI + 1e-12 for r, f in rows):
         raise InputError(f"{name}: every width (fall - rise) must lie in (0, 2 pi]")
-    if disjoint and arr.shape[0] > 1:
-        if np.any(rise[1:] <= fall[:-1]):
+    if disjoint and len(rows) > 1:
+        if any(rows[q + 1][0] <= rows[q][1] for q in range(len(rows) - 1)):
             raise InputError(f"{name}: objects must be sorted by rise and disjoint")
-        if fall[-1] - TWO_PI >= rise[0]:
+        if rows[-1][1] - TWO_PI >= rows[0][0]:
             raise InputError(f"{name}: the last object wraps onto the first")
 
 
