@@ -114,6 +114,7 @@ class Controller:
         frame_tu = settings.frame_period_s / TIME_UNIT_S
         self._delay_steps = self.params.delay_steps(frame_tu) if self.params.delay_tu > 0 else 0
         self._max_gap_ns = settings.stale_budget_frames * settings.frame_period_s * 1e9
+        self._undelayed = self.params.replace(delay_tu=0.0)
         self.last_bolt_deg: int | None = None
         self.seen_rad: float | None = None
         self.reset()
@@ -122,10 +123,15 @@ class Controller:
         """Forget the flow history and the desired heading (after a stop or a gap): the next
         panorama starts afresh from the heading the camera sees."""
         self._previous: Panorama | None = None
+        self._previous_view: Panorama | None = None
         self._previous_scene_ns = 0
         self._previous_heading = 0.0
         self.desired: float | None = None
         self._delay = DelayLine(self._delay_steps)
+        # delay_frame = "current": the delay holds what was seen (and the heading it was seen
+        # from), and every percept is turned into the frame of the heading last commanded.
+        self._scene_delay = DelayLine(self._delay_steps, initial=None)
+        self._previous_frame = 0.0
 
     def hold(self) -> Command:
         """The command that holds the robot still: speed 0, pointing where it was last sent
@@ -154,6 +160,8 @@ class Controller:
             prev = None  # no optic flow across a gap (or a scene clock that went backwards)
         if self.desired is None:
             self.desired = msg.heading_rad
+        if self.params.delay_frame == "current":
+            return self._step_in_current_frame(msg, prev is not None, dt_ns)
         if prev is None:
             terms = perceive(now, None, self.params, 1.0, compiled=self.compiled)
             dt_tu = self.settings.frame_period_s / TIME_UNIT_S
@@ -162,11 +170,33 @@ class Controller:
             turn = wrap_rad(msg.heading_rad - self._previous_heading)
             terms = perceive(now, prev, self.params, dt_tu, heading_change_rad=turn, compiled=self.compiled)
         rate = self._delay.push(terms).heading_rate(self.params)
+        return self._turn(msg, rate, dt_tu)
+
+    def _step_in_current_frame(self, msg: PanoramaMsg, has_prev: bool, dt_ns: int) -> Command:
+        """``delay_frame = "current"``: act on the (model-)delayed panorama turned from the
+        heading it was seen from into the heading last commanded, the one the robot is turning
+        to while this command travels (an efference copy of its own turning)."""
+        dt_tu = dt_ns / 1e9 / TIME_UNIT_S if has_prev else self.settings.frame_period_s / TIME_UNIT_S
+        seen = self._scene_delay.push((msg.panorama, msg.heading_rad))
+        rate = 0.0
+        if seen is not None:
+            frame = self.desired
+            view = seen[0].rotated(wrap_rad(frame - seen[1]))
+            if self._previous_view is None or not has_prev:
+                terms = perceive(view, None, self._undelayed, 1.0, compiled=self.compiled)
+            else:
+                terms = perceive(view, self._previous_view, self._undelayed, dt_tu,
+                                 heading_change_rad=wrap_rad(frame - self._previous_frame), compiled=self.compiled)
+            rate = terms.heading_rate(self.params)
+            self._previous_view, self._previous_frame = view, frame
+        return self._turn(msg, rate, dt_tu)
+
+    def _turn(self, msg: PanoramaMsg, rate: float, dt_tu: float) -> Command:
         step = dt_tu * rate
         if self.params.k_noise > 0:
             step += self.params.k_noise * math.sqrt(dt_tu) * float(self.rng.standard_normal())
         self.desired = wrap_rad(self.desired + step)
-        self._previous, self._previous_scene_ns, self._previous_heading = now, msg.scene_ns, msg.heading_rad
+        self._previous, self._previous_scene_ns, self._previous_heading = msg.panorama, msg.scene_ns, msg.heading_rad
         bolt = world_to_bolt_deg(self.desired, self.yaw_offset)
         self.last_bolt_deg = bolt
         return Command(bolt, self.speed_byte, STATE_DRIVING, rate, self.desired)

@@ -72,6 +72,25 @@ class Panorama:
         """Fraction of the panorama covered by objects (the anchor channel excluded)."""
         return float(min(1.0, self.widths.sum() / TWO_PI))
 
+    def rotated(self, turn_rad: float) -> "Panorama":
+        """The same scene seen from a body turned by ``turn_rad`` (counter-clockwise): every
+        bearing decreases by it. Objects keep their widths; the order is re-sorted by rise (a
+        full panorama stays full). Used to act on an old panorama in the current body frame."""
+        if not math.isfinite(turn_rad):
+            raise InputError(f"turn_rad: must be finite, got {turn_rad!r}")
+
+        def turn(rows: np.ndarray) -> np.ndarray:
+            width = rows[:, 1] - rows[:, 0]
+            full = width >= TWO_PI
+            rise = rows[:, 0] - turn_rad
+            rise = rise - TWO_PI * np.floor((rise + math.pi) / TWO_PI)
+            rise = np.where(rise >= math.pi, -math.pi, rise)  # floor's round-off at the seam
+            out = np.stack([np.where(full, -math.pi, rise), np.where(full, math.pi, rise + width)], axis=1)
+            return out[np.argsort(out[:, 0], kind="stable")]
+
+        anchor = None if self.anchor is None else turn(self.anchor[None, :])[0]
+        return Panorama(np.ascontiguousarray(turn(self.edges)) if self.count else self.edges, anchor)
+
     def to_json(self, radius: float = 1.0) -> dict:
         return {
             "edges": self.edges.tolist(),

@@ -92,6 +92,10 @@ def simulate_from(positions: np.ndarray, headings: np.ndarray, params: ModelPara
     prev_th = th.copy()
     ring = np.zeros((n_runs, max(delay, 1), n, 4))
     ring_pos = np.zeros(n_runs, dtype=np.int64)
+    scene_delay = params.delay_frame == "current" and delay > 0
+    ring_xy = np.zeros((n_runs, max(delay, 1) if scene_delay else 1, n + 1, 2))
+    now_rise, now_fall = np.zeros((n, size)), np.zeros((n, size))
+    now_count = np.zeros(n, dtype=np.int64)
     anc_rise, anc_fall = np.zeros(n), np.zeros(n)
     match = np.zeros(size + 1, dtype=np.int64)
     trig = np.zeros((size + 1, 5))
@@ -125,7 +129,7 @@ def simulate_from(positions: np.ndarray, headings: np.ndarray, params: ModelPara
             cfg.anchor.positions((done + np.arange(chunk)) * cfg.dt_tu, cfg.anchor_xy_a), guard, dog,
             params.anchor_radius_a * cfg.radius, anchor_disc, disc_x, disc_y, noise_scale, xi, every,
             rise, fall, count, prev_rise, prev_fall, prev_count, has_prev, prev_th,
-            ring, ring_pos, anc_rise, anc_fall, match, trig, edges_buf,
+            ring, ring_pos, ring_xy, now_rise, now_fall, now_count, anc_rise, anc_fall, match, trig, edges_buf,
             out, o_px, o_py, o_th, o_anchor, record_state,
         )
         metrics[:, sample0:sample0 + written] = out[:, :written]

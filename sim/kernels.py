@@ -86,7 +86,7 @@ def guard_dog_step(dog, x, y, n, t, first, guard):
 def step_batch(px, py, th, p, dt, n_steps, step0, delay_steps, speed, radius,
                anchor_xy, guard, dog, anchor_radius, anchor_disc, disc_x, disc_y, noise_scale, noise, sample_every,
                rise, fall, count, prev_rise, prev_fall, prev_count, has_prev, prev_th,
-               ring, ring_pos, anc_rise, anc_fall, match, trig, edges_buf,
+               ring, ring_pos, ring_xy, now_rise, now_fall, now_count, anc_rise, anc_fall, match, trig, edges_buf,
                out_metrics, out_px, out_py, out_th, out_anchor, record_state):
     """Advance ``B`` runs by ``n_steps`` steps, in place.
 
@@ -98,6 +98,11 @@ def step_batch(px, py, th, p, dt, n_steps, step0, delay_steps, speed, radius,
     Panorama buffers ``rise, fall, prev_rise, prev_fall``: ``(B, N, K)``; ``count,
     prev_count``: ``(B, N)`` int; ``has_prev``: ``(B,)`` int; ``prev_th``: ``(B, N)``.
     Delay ring ``ring``: ``(B, max(delay_steps, 1), N, 4)``, write position ``ring_pos``: ``(B,)``.
+    With ``p.delay_now`` (``delay_frame = "current"``) the ring holds the scene instead:
+    ``ring_xy`` ``(B, max(delay_steps, 1), N + 1, 2)``, every agent's position and the
+    anchor's (last row), and each agent perceives the scene of ``delay_steps`` ago in its
+    current body frame (no terms act before that scene exists); ``now_rise, now_fall``
+    ``(N, K)``, ``now_count`` ``(N,)``: the current panoramas, for the opacity samples.
     Scratch: ``anc_rise, anc_fall``: ``(N,)``; ``match``: ``(N + 1,)`` int; ``trig``: ``(N + 1, 5)``;
     ``edges_buf``: ``(4, N + 1)``. Samples of the step ``s`` state, for ``(step0 + s) % sample_every == 0``,
     go to ``out_metrics[b, j] = (P, M, O, collision agents)`` (``(B, S, 4)``) and, when
@@ -108,6 +113,7 @@ def step_batch(px, py, th, p, dt, n_steps, step0, delay_steps, speed, radius,
     n_runs = px.shape[0]
     n = px.shape[1]
     written = 0
+    scene_delay = p.delay_now != 0.0 and delay_steps > 0
     for b in range(n_runs):
         written = 0
         for s in range(n_steps):
@@ -121,22 +127,57 @@ def step_batch(px, py, th, p, dt, n_steps, step0, delay_steps, speed, radius,
             else:
                 ax = anchor_xy[s, 0]
                 ay = anchor_xy[s, 1]
-            if anchor_disc:
+            sampled = (step0 + s) % sample_every == 0
+            pos = ring_pos[b]
+            # What the agents perceive this step: the scene now, or (scene_delay) the scene
+            # of delay_steps ago, which the ring slot about to be overwritten holds.
+            sx = x
+            sy = y
+            sax = ax
+            say = ay
+            perceives = True
+            if scene_delay:
+                perceives = step0 + s >= delay_steps
+                if perceives:
+                    sx = ring_xy[b, pos, :n, 0].copy()
+                    sy = ring_xy[b, pos, :n, 1].copy()
+                    sax = ring_xy[b, pos, n, 0]
+                    say = ring_xy[b, pos, n, 1]
                 for i in range(n):
-                    disc_x[i] = x[i]
-                    disc_y[i] = y[i]
-                disc_x[n] = ax
-                disc_y[n] = ay
-                panoramas(disc_x, disc_y, h, n, radius, rise[b], fall[b], count[b])
-            else:
-                panoramas(x, y, h, n, radius, rise[b], fall[b], count[b])
-            if p.anchor != 0.0:
-                for i in range(n):
-                    r0, f0 = anchor_interval(x[i], y[i], h[i], ax, ay, anchor_radius)
-                    anc_rise[i] = r0
-                    anc_fall[i] = f0
-            if (step0 + s) % sample_every == 0:
-                pol, mill, opac, agents = sample_metrics(x, y, h, count[b], rise[b], fall[b], radius)
+                    ring_xy[b, pos, i, 0] = x[i]
+                    ring_xy[b, pos, i, 1] = y[i]
+                ring_xy[b, pos, n, 0] = ax
+                ring_xy[b, pos, n, 1] = ay
+            if perceives:
+                if anchor_disc:
+                    for i in range(n):
+                        disc_x[i] = sx[i]
+                        disc_y[i] = sy[i]
+                    disc_x[n] = sax
+                    disc_y[n] = say
+                    panoramas(disc_x, disc_y, h, n, radius, rise[b], fall[b], count[b])
+                else:
+                    panoramas(sx, sy, h, n, radius, rise[b], fall[b], count[b])
+                if p.anchor != 0.0:
+                    for i in range(n):
+                        r0, f0 = anchor_interval(sx[i], sy[i], h[i], sax, say, anchor_radius)
+                        anc_rise[i] = r0
+                        anc_fall[i] = f0
+            if sampled:
+                if scene_delay:
+                    # Opacity is of the flock as it is, not as the agents last saw it.
+                    if anchor_disc:
+                        for i in range(n):
+                            disc_x[i] = x[i]
+                            disc_y[i] = y[i]
+                        disc_x[n] = ax
+                        disc_y[n] = ay
+                        panoramas(disc_x, disc_y, h, n, radius, now_rise, now_fall, now_count)
+                    else:
+                        panoramas(x, y, h, n, radius, now_rise, now_fall, now_count)
+                    pol, mill, opac, agents = sample_metrics(x, y, h, now_count, now_rise, now_fall, radius)
+                else:
+                    pol, mill, opac, agents = sample_metrics(x, y, h, count[b], rise[b], fall[b], radius)
                 out_metrics[b, written, 0] = pol
                 out_metrics[b, written, 1] = mill
                 out_metrics[b, written, 2] = opac
@@ -149,40 +190,42 @@ def step_batch(px, py, th, p, dt, n_steps, step0, delay_steps, speed, radius,
                     out_anchor[b, written, 0] = ax
                     out_anchor[b, written, 1] = ay
                 written += 1
-            pos = ring_pos[b]
             for i in range(n):
-                w_att, w_par, w_anc, w_div, n_matched = perceive(
-                    rise[b, i], fall[b, i], count[b, i],
-                    prev_rise[b, i], prev_fall[b, i], prev_count[b, i], has_prev[b] != 0,
-                    anc_rise[i], anc_fall[i], h[i] - prev_th[b, i], dt, p, match, trig, edges_buf,
-                )
-                if delay_steps > 0:
-                    d_att = ring[b, pos, i, 0]
-                    d_par = ring[b, pos, i, 1]
-                    d_anc = ring[b, pos, i, 2]
-                    d_div = ring[b, pos, i, 3]
-                    ring[b, pos, i, 0] = w_att
-                    ring[b, pos, i, 1] = w_par
-                    ring[b, pos, i, 2] = w_anc
-                    ring[b, pos, i, 3] = w_div
-                else:
-                    d_att = w_att
-                    d_par = w_par
-                    d_anc = w_anc
-                    d_div = w_div
-                rate = heading_rate(d_att, d_par, d_anc, d_div, p)
-                # The previous panorama of agent i is no longer needed once its terms are
-                # computed, so this panorama can take its place now.
-                k = count[b, i]
-                for q in range(k):
-                    prev_rise[b, i, q] = rise[b, i, q]
-                    prev_fall[b, i, q] = fall[b, i, q]
-                prev_count[b, i] = k
-                prev_th[b, i] = h[i]
+                rate = 0.0
+                if perceives:
+                    w_att, w_par, w_anc, w_div, n_matched = perceive(
+                        rise[b, i], fall[b, i], count[b, i],
+                        prev_rise[b, i], prev_fall[b, i], prev_count[b, i], has_prev[b] != 0,
+                        anc_rise[i], anc_fall[i], h[i] - prev_th[b, i], dt, p, match, trig, edges_buf,
+                    )
+                    if delay_steps > 0 and not scene_delay:
+                        d_att = ring[b, pos, i, 0]
+                        d_par = ring[b, pos, i, 1]
+                        d_anc = ring[b, pos, i, 2]
+                        d_div = ring[b, pos, i, 3]
+                        ring[b, pos, i, 0] = w_att
+                        ring[b, pos, i, 1] = w_par
+                        ring[b, pos, i, 2] = w_anc
+                        ring[b, pos, i, 3] = w_div
+                    else:
+                        d_att = w_att
+                        d_par = w_par
+                        d_anc = w_anc
+                        d_div = w_div
+                    rate = heading_rate(d_att, d_par, d_anc, d_div, p)
+                    # The previous panorama of agent i is no longer needed once its terms are
+                    # computed, so this panorama can take its place now.
+                    k = count[b, i]
+                    for q in range(k):
+                        prev_rise[b, i, q] = rise[b, i, q]
+                        prev_fall[b, i, q] = fall[b, i, q]
+                    prev_count[b, i] = k
+                    prev_th[b, i] = h[i]
                 h[i] = h[i] + dt * rate + noise_scale * noise[b, s, i]
             if delay_steps > 0:
                 ring_pos[b] = (pos + 1) % delay_steps
-            has_prev[b] = 1
+            if perceives:
+                has_prev[b] = 1
             for i in range(n):
                 x[i] = x[i] + speed * dt * math.cos(h[i])
                 y[i] = y[i] + speed * dt * math.sin(h[i])

@@ -7,7 +7,9 @@ Step ``n`` (state ``x_n, theta_n`` at ``t_n = n dt``):
 
 1. every agent's panorama of the current state (and the anchor channel);
 2. terms from this panorama and the previous one (no optic flow at ``n = 0``);
-3. the terms pass through a delay line of ``tau / dt`` steps (zeros until it fills);
+3. the terms pass through a delay line of ``tau / dt`` steps (zeros until it fills); with
+   ``delay_frame = "current"`` the scene does instead: step ``n`` perceives every position of
+   step ``n - tau / dt`` in the current body frame (no terms before that step);
 4. ``theta_{n+1} = theta_n + dt * rate + k_noise * sqrt(dt) * xi_n``;
 5. ``x_{n+1} = x_n + U dt e(theta_{n+1})`` (the heading just chosen is the one driven).
 
@@ -75,33 +77,51 @@ def run_reference(positions: np.ndarray, headings: np.ndarray, params: ModelPara
     samples: dict[str, list] = {k: [] for k in ("t", "pos", "th", "P", "M", "O", "C")}
     noise_scale = params.k_noise * math.sqrt(dt_tu)
     dog = np.zeros(2)
+    # delay_frame = "current": the delay holds the scene (positions, anchor), not the terms;
+    # each agent perceives the scene of lag steps ago in its current body frame.
+    lag = params.delay_steps(dt_tu)
+    scene_delay = params.delay_frame == "current" and lag > 0
+    scenes: list[tuple[np.ndarray, np.ndarray]] = []
+    undelayed = params.replace(delay_tu=0.0)
+
+    def view(xy: np.ndarray, where: np.ndarray) -> list:
+        return compute_panoramas(xy, theta, radius=radius, anchor=tuple(where) if params.anchor else None,
+                                 anchor_radius=params.anchor_radius_a * radius, compiled=compiled,
+                                 extra_positions=where[None, :] if disc else None)
+
     for step in range(steps):
         where = path[step]
         if guard is not None and guard[0] != 0.0:
             guard_dog_step(dog, x[:, 0], x[:, 1], n, step * dt_tu, step == 0, guard)
             where = dog.copy()
-        anchor = tuple(where) if params.anchor else None
-        pans = compute_panoramas(x, theta, radius=radius, anchor=anchor,
-                                 anchor_radius=params.anchor_radius_a * radius, compiled=compiled,
-                                 extra_positions=where[None, :] if disc else None)
+        if scene_delay:
+            scenes.append((x.copy(), np.array(where, dtype=np.float64)))
+            pans = view(*scenes.pop(0)) if len(scenes) > lag else None
+        else:
+            pans = view(x, where)
         if step % sample_every == 0:
             samples["t"].append(step * dt_tu)
             samples["pos"].append(x.copy())
             samples["th"].append(theta.copy())
             samples["P"].append(float(polarization(theta)))
             samples["M"].append(float(milling(x, theta)))
-            samples["O"].append(float(np.mean([p.coverage for p in pans])))
+            seen = view(x, where) if scene_delay else pans
+            samples["O"].append(float(np.mean([p.coverage for p in seen])))
             samples["C"].append(int(collision_agents(x, radius)))
         rates = np.zeros(n)
-        for i in range(n):
-            if previous is None:
-                terms = perceive(pans[i], None, params, dt_tu, compiled=compiled)
-            else:
-                terms = perceive(pans[i], previous[i], params, dt_tu,
-                                 heading_change_rad=theta[i] - previous_theta[i], compiled=compiled)
-            delayed: Terms = delay[i].push(terms)
-            rates[i] = delayed.heading_rate(params)
-        previous, previous_theta = pans, theta.copy()
+        if pans is not None:
+            for i in range(n):
+                if previous is None:
+                    terms = perceive(pans[i], None, params, dt_tu, compiled=compiled)
+                else:
+                    terms = perceive(pans[i], previous[i], params, dt_tu,
+                                     heading_change_rad=theta[i] - previous_theta[i], compiled=compiled)
+                if scene_delay:
+                    rates[i] = terms.heading_rate(undelayed)
+                else:
+                    delayed: Terms = delay[i].push(terms)
+                    rates[i] = delayed.heading_rate(params)
+            previous, previous_theta = pans, theta.copy()
         theta = theta + dt_tu * rates + noise_scale * noise[step]
         x = x + speed * dt_tu * np.stack([np.cos(theta), np.sin(theta)], axis=1)
     return Trajectory(

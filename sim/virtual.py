@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from shared.config import setting, validate
-from shared.errors import InputError
+from shared.errors import ConfigError, InputError
 from shared.model.params import ModelParams
 
 
@@ -76,6 +76,9 @@ class VirtualFlock:
             raise InputError("rng: expected a numpy.random.Generator")
         if n < 1:
             raise InputError(f"virtual agents: n = {n}: must be >= 1")
+        if params.delay_frame != "past" and params.delay_tu > 0:
+            raise ConfigError("model.delay_frame = 'current': not available for virtual agents (their delay "
+                              "line holds terms); use 'past' or no delay")
         self.n, self.params, self.dt, self.rng = n, params, float(dt_tu), rng
         self.anchor = tuple(map(float, anchor_xy_a))
         self.speed, self.radius = speed, radius

@@ -202,3 +202,33 @@ def test_bad_input_names_the_problem(positions, headings, radius, message) -> No
 def test_received_edges_are_validated(edges, message) -> None:
     with pytest.raises(InputError, match=message):
         Panorama.from_edges(edges)
+
+
+def test_a_rotated_panorama_is_the_view_from_the_turned_body() -> None:
+    """``Panorama.rotated(d)`` equals the panorama computed with every heading turned by d,
+    objects across the seam and the anchor included."""
+    import math
+
+    import numpy as np
+
+    from shared.panorama import compute_panoramas
+
+    rng = np.random.default_rng(21)
+    for trial in range(40):
+        pos = rng.uniform(-6, 6, (7, 2))
+        th = rng.uniform(-math.pi, math.pi, 7)
+        turn = rng.uniform(-4, 4)
+        base = compute_panoramas(pos, th, anchor=(1.0, 2.0), anchor_radius=2.0)
+        want = compute_panoramas(pos, th + turn, anchor=(1.0, 2.0), anchor_radius=2.0)
+        for got, exp in zip((p.rotated(turn) for p in base), want):
+            assert got.count == exp.count
+            d = np.abs(got.edges - exp.edges)
+            d = np.minimum(d, np.abs(d - 2 * math.pi))
+            assert d.max() < 1e-9, trial
+            assert np.allclose(got.edges[:, 1] - got.edges[:, 0], exp.edges[:, 1] - exp.edges[:, 0], atol=1e-9)
+            assert np.abs(got.anchor - exp.anchor).max() < 1e-9 or np.abs(np.abs(got.anchor - exp.anchor) - 2 * math.pi).max() < 1e-9
+    from shared.panorama import Panorama
+
+    full = Panorama.from_edges([[-math.pi, math.pi]])
+    assert full.rotated(1.0).edges.tolist() == [[-math.pi, math.pi]]
+    assert Panorama.from_edges([]).rotated(0.5).count == 0

@@ -47,6 +47,41 @@ def test_vectorised_matches_reference_loop_with_extensions(extension: dict) -> N
 
 
 @pytest.mark.parametrize("scene", [
+    AnchorScene(),
+    AnchorScene(motion="circle", circle_radius_a=6.0, circle_period_tu=30.0, seen_as="both"),
+    AnchorScene(motion="guard", circle_radius_a=10.0, circle_period_tu=20.0, guard_speed_u=1.5),
+])
+@pytest.mark.parametrize("reading", ["literal", "self-referred"])
+def test_vectorised_matches_reference_loop_with_the_delay_in_the_current_frame(scene: AnchorScene,
+                                                                               reading: str) -> None:
+    """``delay_frame = "current"``: the delayed scene (agents and anchor) in the current body frame."""
+    cfg = SimConfig(duration_tu=20.0, window_tu=10.0, sample_every_tu=0.5, anchor=scene)
+    params = with_variant(interpretation(reading, delay_frame="current"), "supplemented")
+    pos, th = cfg.init.sample(cfg.n_agents, np.random.default_rng(12))
+    noise = np.random.default_rng(13).standard_normal((1, cfg.steps, cfg.n_agents))
+    batch = simulate_from(pos[None], th[None], params, cfg, noise, record_state=True)
+    path = scene.positions(np.arange(cfg.steps) * cfg.dt_tu, cfg.anchor_xy_a)
+    ref = run_reference(pos, th, params, cfg.dt_tu, cfg.steps, noise[0], sample_every=cfg.sample_every,
+                        anchor_path=path, anchor_seen_as=scene.seen_as, guard=scene.guard(cfg.dt_tu, cfg.speed))
+    assert np.abs(batch.positions[0] - ref.positions).max() < 1e-9
+    assert np.abs(batch.headings[0] - ref.headings).max() < 1e-9
+    for name in ("P", "M", "O"):
+        assert np.abs(getattr(batch, name)[0] - getattr(ref, name)).max() < 1e-9
+    # It is a different model from the delayed terms once the agents turn.
+    past = simulate_from(pos[None], th[None], params.replace(delay_frame="past"), cfg, noise, record_state=True)
+    assert np.abs(past.headings[0] - batch.headings[0]).max() > 1e-3
+
+
+def test_the_delay_frame_does_not_matter_without_delay() -> None:
+    params = with_variant(interpretation("self-referred"), "anchor")
+    pos, th = CFG.init.sample(CFG.n_agents, np.random.default_rng(14))
+    noise = np.random.default_rng(15).standard_normal((1, CFG.steps, CFG.n_agents))
+    a = simulate_from(pos[None], th[None], params, CFG, noise, record_state=True)
+    b = simulate_from(pos[None], th[None], params.replace(delay_frame="current"), CFG, noise, record_state=True)
+    assert np.array_equal(a.headings, b.headings) and np.array_equal(a.O, b.O)
+
+
+@pytest.mark.parametrize("scene", [
     AnchorScene(motion="circle", circle_radius_a=8.0, circle_period_tu=40.0),
     AnchorScene(motion="path", path=((0.0, 0.0, 0.0), (10.0, 5.0, 0.0), (20.0, 5.0, 5.0))),
     AnchorScene(seen_as="individual"),

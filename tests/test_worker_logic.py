@@ -118,8 +118,8 @@ def test_yaw_calibrator_settles_on_the_mean() -> None:
     assert got == pytest.approx(1.2, abs=1e-3)
 
 
-def _reference_case(delay_tu: float):
-    params = with_variant(interpretation(), "anchor").replace(k_noise=0.0, delay_tu=delay_tu)
+def _reference_case(delay_tu: float, delay_frame: str = "past"):
+    params = with_variant(interpretation(), "anchor").replace(k_noise=0.0, delay_tu=delay_tu, delay_frame=delay_frame)
     dt = 0.1
     rng = np.random.default_rng(4)
     n, steps = 5, 80
@@ -129,11 +129,13 @@ def _reference_case(delay_tu: float):
     return params, dt, traj
 
 
-@pytest.mark.parametrize("delay_tu", [0.0, 0.5])
-def test_controller_runs_the_reference_loop(delay_tu: float) -> None:
+@pytest.mark.parametrize("delay_tu, delay_frame", [(0.0, "past"), (0.5, "past"), (0.0, "current"), (0.5, "current")])
+def test_controller_runs_the_reference_loop(delay_tu: float, delay_frame: str) -> None:
     """Fed the reference run's own panoramas, the controller's desired heading is the
-    reference's next heading, step after step: the worker runs the simulator's model."""
-    params, dt, traj = _reference_case(delay_tu)
+    reference's next heading, step after step: the worker runs the simulator's model
+    (with ``delay_frame = "current"`` it delays what it saw and turns it into the frame of
+    the heading it last commanded)."""
+    params, dt, traj = _reference_case(delay_tu, delay_frame)
     settings = LoopSettings(frame_period_s=dt * TIME_UNIT_S, model=params, stale_budget_frames=4.0)
     observer = 2
     ctl = Controller(settings, observer, max_speed_m_s=2.0, yaw_offset_rad=0.3)

@@ -34,6 +34,7 @@ def kernel_params(params: ModelParams) -> KernelParams:
         wide_formula=f(params.wide_objects == "formula"),
         c_att=f(params.c_att), c_par=f(params.c_par), c_anc=f(params.c_anc),
         k_div=f(params.k_div), blind_half=f(0.5 * params.blind_sector_rad),
+        delay_now=f(params.delay_frame == "current"),
     )
 
 

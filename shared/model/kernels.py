@@ -37,7 +37,7 @@ KernelParams = namedtuple(
         "p_att", "p_par", "p_anc",
         "align_edges", "compensated", "gated", "gate_rate", "wide_formula",
         "c_att", "c_par", "c_anc",
-        "k_div", "blind_half",
+        "k_div", "blind_half", "delay_now",
     ],
 )
 

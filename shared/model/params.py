@@ -46,6 +46,9 @@ class ModelParams:
     anchor_radius_a: float = setting(8.0, lo=0.0, lo_open=True, hi=1e4, doc="radius of the anchor disc")
 
     delay_tu: float = setting(PAPER_DELAY_TU, lo=0.0, hi=1e3, doc="perception-to-action delay tau")
+    delay_frame: str = setting("past", choices=("past", "current"),
+                               doc="the delayed panorama in the body frame the agent had then (past) or has "
+                                   "now (current: the scene of t - tau turned by the agent's own turn since)")
 
     average: str = setting("mean", choices=("mean", "sum", "field"),
                            doc="<...>: mean over objects, plain sum, or field average (sum / 2 pi)")
