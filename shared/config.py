@@ -108,22 +108,49 @@ def _coerce(name: str, value: Any, hint: Any) -> Any:
     return value
 
 
-def from_mapping(cls: type[T], data: Mapping[str, Any], prefix: str = "") -> T:
-    """Build ``cls`` from a mapping (a parsed TOML table); unknown keys raise ConfigError."""
+def from_mapping(cls: type[T], data: Mapping[str, Any], prefix: str = "", base: T | None = None) -> T:
+    """Build ``cls`` from a mapping (a parsed TOML table); unknown keys raise ConfigError.
+
+    With ``base`` the table changes that instance instead of the class's defaults. A nested
+    table always changes its field's default: ``[loop.model] k_att = 0.1`` keeps the loop's
+    robot model (no simulated delay or noise), not the simulator's defaults.
+    """
     if not isinstance(data, Mapping):
         raise ConfigError(f"{prefix.rstrip('.') or 'configuration'}: expected a table, got {data!r}")
     hints = _resolved_hints(cls)
-    names = {f.name for f in dataclasses.fields(cls)}
-    unknown = sorted(set(data) - names)
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - set(fields))
     if unknown:
-        raise ConfigError(f"unknown key {prefix}{unknown[0]!s} (known: {', '.join(sorted(names))})")
-    kwargs = {k: _coerce(prefix + k, v, hints[k]) for k, v in data.items()}
+        raise ConfigError(f"unknown key {prefix}{unknown[0]!s} (known: {', '.join(sorted(fields))})")
+    kwargs = {}
+    for k, v in data.items():
+        nested = None
+        if isinstance(v, Mapping):
+            nested = _dataclass_default(fields[k]) if base is None else getattr(base, k)
+        if nested is not None and dataclasses.is_dataclass(nested) and not isinstance(nested, type):
+            kwargs[k] = from_mapping(type(nested), v, prefix=prefix + k + ".", base=nested)
+        else:
+            kwargs[k] = _coerce(prefix + k, v, hints[k])
     try:
-        return cls(**kwargs)
+        return cls(**kwargs) if base is None else dataclasses.replace(base, **kwargs)
     except ConfigError as exc:
         if prefix:
             raise ConfigError(_with_path(prefix, str(exc))) from None
         raise
+
+
+def _dataclass_default(f: dataclasses.Field) -> Any:
+    """The field's default when it is a dataclass instance (else ``None``)."""
+    if f.default is not dataclasses.MISSING:
+        value = f.default
+    elif f.default_factory is not dataclasses.MISSING:
+        try:
+            value = f.default_factory()
+        except ConfigError:  # a default that is only a placeholder (filled in by the table)
+            return None
+    else:
+        return None
+    return value if dataclasses.is_dataclass(value) and not isinstance(value, type) else None
 
 
 def _with_path(prefix: str, message: str) -> str:

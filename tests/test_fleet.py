@@ -152,3 +152,13 @@ def test_the_live_token_comes_from_the_fleets_administrator_key(tmp_path) -> Non
     assert cli("deploy", "keys", str(fleet_file), "--force").returncode == 0
     assert cli("deploy", "live-token", str(fleet_file), "--out", str(out)).returncode == 0
     assert LiveSettings(host="0.0.0.0", token_file=str(out)).token() != token
+
+
+def test_a_partial_loop_model_table_keeps_the_robot_model() -> None:
+    """``[loop.model] k_att = ...`` changes the loop's robot model (no simulated delay, no
+    noise: the rig brings its own), not the simulator's defaults (delay 2.4, noise 0.01)."""
+    from shared.loop import robot_model
+
+    fleet = parse_fleet(SMALL + "[loop.model]\nk_att = 0.1\nanchor_radius_a = 1.0\n")
+    assert fleet.loop.model == robot_model().replace(k_att=0.1, anchor_radius_a=1.0)
+    assert fleet.loop.model.delay_tu == 0.0 and fleet.loop.model.k_noise == 0.0
