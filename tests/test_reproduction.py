@@ -46,6 +46,29 @@ def test_reduced_study_of_the_default_reading(tmp_path: Path) -> None:
     assert set(refs) == {"swarming", "bistable", "milling"} and all(r["runs"] == 4 for r in refs.values())
 
 
+def test_the_efference_reading_mills_and_swarms_where_the_paper_does() -> None:
+    """The supplemented model (delay 2.4) under ``--interpretation efference``: the paper's
+    milling point mills and its swarming point swarms (4 seeds, 2000 a/U; measured 10 of 10
+    each over 5000 a/U). Under the default reading the milling point does not mill."""
+    from collections import Counter
+
+    from shared.model.params import interpretation, with_variant
+    from sim.batch import simulate
+    from sim.config import SimConfig
+    from sim.run import summarise
+
+    cfg = SimConfig(duration_tu=2000.0, window_tu=1000.0)
+    phases = {}
+    for reading in ("efference", "self-referred"):
+        params = with_variant(interpretation(reading), "supplemented")
+        for name, (ka, kp) in {"milling": (0.07, 0.16), "swarming": (0.25, 0.04)}.items():
+            res = simulate(params.replace(k_att=ka, k_par=kp), cfg, 0, list(range(4)))
+            phases[reading, name] = Counter(summarise(res, b, cfg)["phase"] for b in range(4))
+    assert phases["efference", "milling"]["milling"] >= 3, phases
+    assert phases["efference", "swarming"]["swarming"] == 4, phases
+    assert phases["self-referred", "milling"]["milling"] <= 1, phases
+
+
 REPRODUCED = ("supplemented: swarming at (0.25, 0.04)", "avoidance removes the bistable region",
               "avoidance lowers opacity", "the delay widens swarming")
 

@@ -102,12 +102,21 @@ INTERPRETATIONS: dict[str, dict[str, object]] = {
     "literal": dict(
         average="mean", att_distance_power=2.0, par_distance_power=0.0, anc_distance_power=2.0,
         alignment_at="integral", flow_frame="compensated", matching="paper", wide_objects="formula",
-        anchor_radius_a=1.0, c_att=1.0, c_par=1.0, c_anc=1.0,
+        anchor_radius_a=1.0, c_att=1.0, c_par=1.0, c_anc=1.0, delay_frame="past",
     ),
     "self-referred": dict(
         average="mean", att_distance_power=0.0, par_distance_power=1.0, anc_distance_power=2.0,
         alignment_at="integral", flow_frame="self", matching="paper", wide_objects="contact",
-        anchor_radius_a=8.0, c_att=0.8, c_par=0.8, c_anc=1.0,
+        anchor_radius_a=8.0, c_att=0.8, c_par=0.8, c_anc=1.0, delay_frame="past",
+    ),
+    # The default with the paper's own anchor size (a disc of radius a, the size its k_c
+    # criterion points to) and the delayed scene seen in the current body frame (an efference
+    # copy of the agent's own turning): the first reading measured to mill at (0.07, 0.16) and
+    # swarm at (0.25, 0.04) with the delay (docs/reproduction.md, "The anchor and the delay").
+    "efference": dict(
+        average="mean", att_distance_power=0.0, par_distance_power=1.0, anc_distance_power=2.0,
+        alignment_at="integral", flow_frame="self", matching="paper", wide_objects="contact",
+        anchor_radius_a=1.0, c_att=0.8, c_par=0.8, c_anc=1.0, delay_frame="current",
     ),
 }
 DEFAULT_INTERPRETATION = "self-referred"
