@@ -126,96 +126,37 @@ def flock_phases(base, radii: list[float], taus: list[float], seeds: int, time_t
     return out
 
 
-def efference_series(params, seed: int, run: int, time_tu: float, dt_tu: float = 0.1) -> tuple:
-    """``(P, M, cfg)`` of one run in which the delay is compensated by an efference copy (a probe,
-    not one of the paper's readings): at step ``t`` the agent acts on what it saw at
-    ``t - tau`` (every agent's position then, the anchor's) but in its *current* body frame,
-    as if it rotated the old panorama by its own heading change since (which it knows: it
-    commanded it). The flow is taken between consecutive such panoramas. No terms act before
-    the first delayed panorama (as the delay line's zeros). Plain Python round the compiled
-    kernels: about 30 s per run of 5000 a/U here. Start and noise as :func:`sim.batch.simulate`
-    for ``(seed, run)``."""
-    import math
-
-    from shared.metrics import milling, polarization
-    from shared.model.core import perceive
-    from shared.panorama import compute_panoramas
-    from sim.batch import run_rng
+def efference_phases(base, radii: list[float], seeds: int, time_tu: float, seed: int = 1,
+                     progress: Callable[[str], None] | None = None) -> list[dict[str, Any]]:
+    """Phase counts at the reference points with the delay in the agents' current body frame
+    (``delay_frame = "current"``: the scene of ``t - tau`` seen from the heading of now, an
+    efference copy of the agent's own turning), per anchor radius; same starts and noise as
+    :func:`flock_phases`."""
+    from shared.metrics import classify
+    from sim.batch import simulate
     from sim.config import SimConfig
 
-    cfg = SimConfig(duration_tu=time_tu, window_tu=min(1000.0, time_tu / 2), dt_tu=dt_tu)
-    rng = run_rng(seed, run)
-    x, th = cfg.init.sample(cfg.n_agents, rng, cfg.anchor_xy_a)
-    n = cfg.n_agents
-    lag = params.delay_steps(dt_tu)
-    undelayed = params.replace(delay_tu=0.0)
-    noise_scale = params.k_noise * math.sqrt(dt_tu)
-    past: list[np.ndarray] = []
-    prev = None
-    prev_th = th.copy()
-    P, M = [], []
-    for step in range(cfg.steps):
-        past.append(x.copy())
-        if len(past) > lag + 1:
-            past.pop(0)
-        if step % cfg.sample_every == 0:
-            P.append(polarization(th))
-            M.append(milling(x, th))
-        rates = np.zeros(n)
-        if step >= lag:
-            pans = compute_panoramas(past[0], th, anchor=cfg.anchor_xy_a if params.anchor else None,
-                                     anchor_radius=params.anchor_radius_a, compiled=True)
-            for i in range(n):
-                terms = perceive(pans[i], None if prev is None else prev[i], undelayed, dt_tu,
-                                 heading_change_rad=th[i] - prev_th[i], compiled=True)
-                rates[i] = terms.heading_rate(params)
-            prev, prev_th = pans, th.copy()
-        th = th + dt_tu * rates + noise_scale * rng.standard_normal(n)
-        x = x + cfg.speed * dt_tu * np.stack([np.cos(th), np.sin(th)], axis=1)
-    return np.array(P), np.array(M), cfg
-
-
-def efference_run(params, seed: int, run: int, time_tu: float) -> str:
-    """The phase of :func:`efference_series` over its last window."""
-    from shared.metrics import classify
-
-    P, M, cfg = efference_series(params, seed, run, time_tu)
+    cfg = SimConfig(duration_tu=time_tu, window_tu=min(1000.0, time_tu / 2))
     w = slice(-cfg.window_samples, None)
-    return classify(P[w], M[w], cfg.sample_every_tu).phase
-
-
-def _efference_job(job: tuple) -> tuple:
-    params, seed, run, time_tu, key = job
-    return key, efference_run(params, seed, run, time_tu)
-
-
-def efference_phases(base, radii: list[float], seeds: int, time_tu: float, workers: int = 2,
-                     progress: Callable[[str], None] | None = None) -> list[dict[str, Any]]:
-    """Phase counts at the reference points with the delay compensated by an efference copy
-    (:func:`efference_run`), per anchor radius, over ``workers`` processes."""
-    import multiprocessing
-    from concurrent.futures import ProcessPoolExecutor
-
-    jobs = [(base.replace(anchor_radius_a=r, k_att=ka, k_par=kp), 1, s, time_tu, (r, name))
-            for r in radii for name, (ka, kp) in REFERENCE_POINTS.items() for s in range(seeds)]
-    found: dict[tuple, list[str]] = {}
-    # Spawned workers do not inherit a half-initialised numba or thread state from the parent.
-    with ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn")) as pool:
-        for key, phase in pool.map(_efference_job, jobs):
-            found.setdefault(key, []).append(phase)
-            if progress and len(found[key]) == seeds:
-                progress(f"efference: anchor {key[0]:g} a, {key[1]} point")
-    return [{"anchor_radius_a": r, "point": name, "tau": base.delay_tu,
-             "phases": {ph: v.count(ph) for ph in sorted(set(v))}} for (r, name), v in found.items()]
+    rows = []
+    for r in radii:
+        p = base.replace(anchor_radius_a=r, delay_frame="current")
+        for name, (ka, kp) in REFERENCE_POINTS.items():
+            res = simulate(p.replace(k_att=ka, k_par=kp), cfg, seed, list(range(seeds)))
+            phases = [classify(res.P[b, w], res.M[b, w], cfg.sample_every_tu).phase for b in range(seeds)]
+            rows.append({"anchor_radius_a": r, "point": name, "tau": base.delay_tu,
+                         "phases": {ph: phases.count(ph) for ph in sorted(set(phases))}})
+            if progress:
+                progress(f"efference: anchor {r:g} a, {name} point")
+    return rows
 
 
 def run_anchor_study(out: Path, radii: list[float], taus: list[float], seeds: int, ref_time_tu: float,
                      lone_time_tu: float = ROBOT_RUN_TU, overrides: dict | None = None,
-                     progress: Callable[[str], None] | None = None, efference: bool = False,
-                     workers: int = 2) -> dict[str, Any]:
+                     progress: Callable[[str], None] | None = None, efference: bool = False) -> dict[str, Any]:
     """All three measurements, written to ``out`` (``anchor.json``, ``anchor.png``); with
-    ``efference``, also the reference points with the paper's delay compensated by an
-    efference copy (:func:`efference_phases`, slow: plain Python round the kernels)."""
+    ``efference``, also the reference points with the delayed scene in the current body
+    frame (:func:`efference_phases`)."""
     from shared.model.params import interpretation, with_variant
 
     if not radii or any(r <= 0 for r in radii):
@@ -235,7 +176,7 @@ def run_anchor_study(out: Path, radii: list[float], taus: list[float], seeds: in
     orbit = orbit_growth(base, radii, taus)
     flock = flock_phases(base, radii, taus, seeds, ref_time_tu, progress)
     if efference:
-        flock["efference"] = efference_phases(base, radii, seeds, ref_time_tu, workers, progress)
+        flock["efference"] = efference_phases(base, radii, seeds, ref_time_tu, progress=progress)
     report = {"radii_a": radii, "taus": taus, "seeds": seeds, "ref_time_tu": ref_time_tu,
               "lone_time_tu": lone_time_tu, "arena_radius_a": ARENA_RADIUS_A, "overrides": overrides or {},
               "lone_agent": [{k: v for k, v in row.items() if k != "path"} for row in lone],
@@ -312,7 +253,7 @@ def anchor_command(args) -> int:
             bar.update(1)
 
         report = run_anchor_study(args.out, radii, taus, args.seeds, args.ref_time, args.lone_time,
-                                  _model_overrides(args.overrides), progress, args.efference, args.workers)
+                                  _model_overrides(args.overrides), progress, args.efference)
     if args.json:
         print(json.dumps(report))
         return 0
@@ -353,8 +294,8 @@ def register(ssub) -> None:
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="change a model parameter everywhere (see docs/model.md), repeatable")
     p.add_argument("--efference", action="store_true",
-                   help="also the reference points with the delay compensated by an efference copy (slow)")
-    p.add_argument("--workers", type=int, default=2, help="processes for --efference (default 2)")
+                   help="also the reference points with the delayed scene in the current body frame "
+                        "(delay_frame = current)")
     p.add_argument("--out", type=Path, required=True, help="folder for anchor.json and anchor.png")
     p.add_argument("--json", action="store_true")
     p.set_defaults(handler=anchor_command)

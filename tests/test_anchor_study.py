@@ -37,11 +37,13 @@ def test_the_anchor_orbit_is_neutral_without_delay_and_grows_with_it(base):
 
 
 def test_the_study_writes_its_report_and_figure(tmp_path):
-    report = run_anchor_study(tmp_path, [1.0, 8.0], [0.0, 2.4], seeds=1, ref_time_tu=60.0, lone_time_tu=60.0)
+    report = run_anchor_study(tmp_path, [1.0, 8.0], [0.0, 2.4], seeds=1, ref_time_tu=60.0, lone_time_tu=60.0,
+                              efference=True)
     saved = json.loads((tmp_path / "anchor.json").read_text())
     assert saved["radii_a"] == [1.0, 8.0] and saved == json.loads(json.dumps(report))
     assert len(saved["reference_points"]) == 2 * 2 * 3 and len(saved["perfect_mill"]) == 4
-    assert all(sum(x["phases"].values()) == 1 for x in saved["reference_points"])
+    assert all(sum(x["phases"].values()) == 1 for x in saved["reference_points"] + saved["efference"])
+    assert len(saved["efference"]) == 2 * 3
     assert (tmp_path / "anchor.png").stat().st_size > 20_000
 
 
@@ -67,26 +69,3 @@ def test_the_command_refuses_a_malformed_list(tmp_path):
     r = subprocess.run([sys.executable, "-m", "deploy.cli", "sim", "anchor", "--radii", "1,x", "--out",
                         str(tmp_path)], cwd=root, capture_output=True, text=True, timeout=120)
     assert r.returncode == 2 and "--radii '1,x'" in r.stderr
-
-
-def test_the_efference_probe_without_delay_is_the_simulator(base):
-    """With no delay there is nothing to compensate: the probe's loop must be the model."""
-    import numpy as np
-
-    from sim.anchorstudy import efference_series
-    from sim.batch import simulate
-    from sim.config import SimConfig
-
-    params = base.replace(delay_tu=0.0, anchor_radius_a=1.0)
-    P, M, cfg = efference_series(params, 1, 2, 30.0)
-    res = simulate(params, SimConfig(duration_tu=30.0, window_tu=15.0), 1, [2])
-    np.testing.assert_allclose(P, res.P[0], atol=1e-9)
-    np.testing.assert_allclose(M, res.M[0], atol=1e-9)
-
-
-def test_the_efference_probe_acts_on_the_old_scene_in_the_new_frame(base):
-    """With the delay, no term acts before the first delayed panorama: the agents run straight."""
-    from sim.anchorstudy import efference_series
-
-    P, M, cfg = efference_series(base.replace(k_noise=0.0), 1, 0, 2.0)
-    assert len(P) == 2 and abs(P[1] - P[0]) < 1e-12   # 2 a/U < tau = 2.4: headings unchanged
