@@ -83,6 +83,21 @@ def guard_dog_step(dog, x, y, n, t, first, guard):
         dog[1] += dy / dist * guard[3]
 
 
+def scene_panoramas(x, y, h, n, ax, ay, anchor_disc, disc_x, disc_y, radius, rise, fall, count):
+    """The ``n`` agents' panoramas of agents at ``x, y`` ``(N,)`` with headings ``h``; with
+    ``anchor_disc`` the anchor at ``(ax, ay)`` is one more disc among them (``disc_x, disc_y``:
+    ``(N + 1,)`` scratch). Writes ``rise, fall`` ``(N, K)`` and ``count`` ``(N,)``."""
+    if anchor_disc:
+        for i in range(n):
+            disc_x[i] = x[i]
+            disc_y[i] = y[i]
+        disc_x[n] = ax
+        disc_y[n] = ay
+        panoramas(disc_x, disc_y, h, n, radius, rise, fall, count)
+    else:
+        panoramas(x, y, h, n, radius, rise, fall, count)
+
+
 def step_batch(px, py, th, p, dt, n_steps, step0, delay_steps, speed, radius,
                anchor_xy, guard, dog, anchor_radius, anchor_disc, disc_x, disc_y, noise_scale, noise, sample_every,
                rise, fall, count, prev_rise, prev_fall, prev_count, has_prev, prev_th,
@@ -149,15 +164,7 @@ def step_batch(px, py, th, p, dt, n_steps, step0, delay_steps, speed, radius,
                 ring_xy[b, pos, n, 0] = ax
                 ring_xy[b, pos, n, 1] = ay
             if perceives:
-                if anchor_disc:
-                    for i in range(n):
-                        disc_x[i] = sx[i]
-                        disc_y[i] = sy[i]
-                    disc_x[n] = sax
-                    disc_y[n] = say
-                    panoramas(disc_x, disc_y, h, n, radius, rise[b], fall[b], count[b])
-                else:
-                    panoramas(sx, sy, h, n, radius, rise[b], fall[b], count[b])
+                scene_panoramas(sx, sy, h, n, sax, say, anchor_disc, disc_x, disc_y, radius, rise[b], fall[b], count[b])
                 if p.anchor != 0.0:
                     for i in range(n):
                         r0, f0 = anchor_interval(sx[i], sy[i], h[i], sax, say, anchor_radius)
@@ -166,15 +173,7 @@ def step_batch(px, py, th, p, dt, n_steps, step0, delay_steps, speed, radius,
             if sampled:
                 if scene_delay:
                     # Opacity is of the flock as it is, not as the agents last saw it.
-                    if anchor_disc:
-                        for i in range(n):
-                            disc_x[i] = x[i]
-                            disc_y[i] = y[i]
-                        disc_x[n] = ax
-                        disc_y[n] = ay
-                        panoramas(disc_x, disc_y, h, n, radius, now_rise, now_fall, now_count)
-                    else:
-                        panoramas(x, y, h, n, radius, now_rise, now_fall, now_count)
+                    scene_panoramas(x, y, h, n, ax, ay, anchor_disc, disc_x, disc_y, radius, now_rise, now_fall, now_count)
                     pol, mill, opac, agents = sample_metrics(x, y, h, now_count, now_rise, now_fall, radius)
                 else:
                     pol, mill, opac, agents = sample_metrics(x, y, h, count[b], rise[b], fall[b], radius)
@@ -292,5 +291,5 @@ def step_virtual(x, y, h, n_v, p, dt, delay_steps, speed, radius, ax, ay, anchor
         y[i] = y[i] + speed * dt * math.sin(h[i])
 
 
-KERNELS = ("sample_metrics", "guard_dog_step", "step_batch", "step_virtual")
+KERNELS = ("sample_metrics", "guard_dog_step", "scene_panoramas", "step_batch", "step_virtual")
 INLINE = ("sample_metrics",)

@@ -46,6 +46,19 @@ def test_vectorised_matches_reference_loop_with_extensions(extension: dict) -> N
     assert np.abs(batch.positions[0] - ref.positions).max() < 1e-9
 
 
+def _scene_run(scene: AnchorScene, params, seed: int):
+    """One run of 20 a/U under ``scene``, vectorised and in the reference loop, same start
+    and noise: ``(cfg, positions, headings, noise, batch, reference)``."""
+    cfg = SimConfig(duration_tu=20.0, window_tu=10.0, sample_every_tu=0.5, anchor=scene)
+    pos, th = cfg.init.sample(cfg.n_agents, np.random.default_rng(seed))
+    noise = np.random.default_rng(seed + 1).standard_normal((1, cfg.steps, cfg.n_agents))
+    batch = simulate_from(pos[None], th[None], params, cfg, noise, record_state=True)
+    path = scene.positions(np.arange(cfg.steps) * cfg.dt_tu, cfg.anchor_xy_a)
+    ref = run_reference(pos, th, params, cfg.dt_tu, cfg.steps, noise[0], sample_every=cfg.sample_every,
+                        anchor_path=path, anchor_seen_as=scene.seen_as, guard=scene.guard(cfg.dt_tu, cfg.speed))
+    return cfg, pos, th, noise, batch, ref
+
+
 @pytest.mark.parametrize("scene", [
     AnchorScene(),
     AnchorScene(motion="circle", circle_radius_a=6.0, circle_period_tu=30.0, seen_as="both"),
@@ -55,14 +68,8 @@ def test_vectorised_matches_reference_loop_with_extensions(extension: dict) -> N
 def test_vectorised_matches_reference_loop_with_the_delay_in_the_current_frame(scene: AnchorScene,
                                                                                reading: str) -> None:
     """``delay_frame = "current"``: the delayed scene (agents and anchor) in the current body frame."""
-    cfg = SimConfig(duration_tu=20.0, window_tu=10.0, sample_every_tu=0.5, anchor=scene)
     params = with_variant(interpretation(reading, delay_frame="current"), "supplemented")
-    pos, th = cfg.init.sample(cfg.n_agents, np.random.default_rng(12))
-    noise = np.random.default_rng(13).standard_normal((1, cfg.steps, cfg.n_agents))
-    batch = simulate_from(pos[None], th[None], params, cfg, noise, record_state=True)
-    path = scene.positions(np.arange(cfg.steps) * cfg.dt_tu, cfg.anchor_xy_a)
-    ref = run_reference(pos, th, params, cfg.dt_tu, cfg.steps, noise[0], sample_every=cfg.sample_every,
-                        anchor_path=path, anchor_seen_as=scene.seen_as, guard=scene.guard(cfg.dt_tu, cfg.speed))
+    cfg, pos, th, noise, batch, ref = _scene_run(scene, params, 12)
     assert np.abs(batch.positions[0] - ref.positions).max() < 1e-9
     assert np.abs(batch.headings[0] - ref.headings).max() < 1e-9
     for name in ("P", "M", "O"):
@@ -90,14 +97,8 @@ def test_the_delay_frame_does_not_matter_without_delay() -> None:
     AnchorScene(motion="guard", circle_radius_a=6.0, circle_period_tu=15.0, seen_as="individual"),
 ])
 def test_vectorised_matches_reference_loop_with_anchor_scenes(scene: AnchorScene) -> None:
-    cfg = SimConfig(duration_tu=20.0, window_tu=10.0, sample_every_tu=0.5, anchor=scene)
     params = with_variant(interpretation("literal", flow_frame="self"), "anchor")
-    pos, th = cfg.init.sample(cfg.n_agents, np.random.default_rng(8))
-    noise = np.random.default_rng(9).standard_normal((1, cfg.steps, cfg.n_agents))
-    batch = simulate_from(pos[None], th[None], params, cfg, noise, record_state=True)
-    path = scene.positions(np.arange(cfg.steps) * cfg.dt_tu, cfg.anchor_xy_a)
-    ref = run_reference(pos, th, params, cfg.dt_tu, cfg.steps, noise[0], sample_every=cfg.sample_every,
-                        anchor_path=path, anchor_seen_as=scene.seen_as, guard=scene.guard(cfg.dt_tu, cfg.speed))
+    cfg, pos, th, noise, batch, ref = _scene_run(scene, params, 8)
     assert np.abs(batch.positions[0] - ref.positions).max() < 1e-9
     assert np.abs(batch.O[0] - ref.O).max() < 1e-9
 
