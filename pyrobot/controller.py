@@ -114,7 +114,6 @@ class Controller:
         frame_tu = settings.frame_period_s / TIME_UNIT_S
         self._delay_steps = self.params.delay_steps(frame_tu) if self.params.delay_tu > 0 else 0
         self._max_gap_ns = settings.stale_budget_frames * settings.frame_period_s * 1e9
-        self._undelayed = self.params.replace(delay_tu=0.0)
         self.last_bolt_deg: int | None = None
         self.seen_rad: float | None = None
         self.reset()
@@ -183,9 +182,9 @@ class Controller:
             frame = self.desired
             view = seen[0].rotated(wrap_rad(frame - seen[1]))
             if self._previous_view is None or not has_prev:
-                terms = perceive(view, None, self._undelayed, 1.0, compiled=self.compiled)
+                terms = perceive(view, None, self.params, 1.0, compiled=self.compiled)
             else:
-                terms = perceive(view, self._previous_view, self._undelayed, dt_tu,
+                terms = perceive(view, self._previous_view, self.params, dt_tu,
                                  heading_change_rad=wrap_rad(frame - self._previous_frame), compiled=self.compiled)
             rate = terms.heading_rate(self.params)
             self._previous_view, self._previous_frame = view, frame

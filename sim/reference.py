@@ -82,7 +82,6 @@ def run_reference(positions: np.ndarray, headings: np.ndarray, params: ModelPara
     lag = params.delay_steps(dt_tu)
     scene_delay = params.delay_frame == "current" and lag > 0
     scenes: list[tuple[np.ndarray, np.ndarray]] = []
-    undelayed = params.replace(delay_tu=0.0)
 
     def view(xy: np.ndarray, where: np.ndarray) -> list:
         return compute_panoramas(xy, theta, radius=radius, anchor=tuple(where) if params.anchor else None,
@@ -116,11 +115,9 @@ def run_reference(positions: np.ndarray, headings: np.ndarray, params: ModelPara
                 else:
                     terms = perceive(pans[i], previous[i], params, dt_tu,
                                      heading_change_rad=theta[i] - previous_theta[i], compiled=compiled)
-                if scene_delay:
-                    rates[i] = terms.heading_rate(undelayed)
-                else:
-                    delayed: Terms = delay[i].push(terms)
-                    rates[i] = delayed.heading_rate(params)
+                # With the scene delayed, the terms act at once; otherwise they are delayed.
+                delayed: Terms = terms if scene_delay else delay[i].push(terms)
+                rates[i] = delayed.heading_rate(params)
             previous, previous_theta = pans, theta.copy()
         theta = theta + dt_tu * rates + noise_scale * noise[step]
         x = x + speed * dt_tu * np.stack([np.cos(theta), np.sin(theta)], axis=1)

@@ -98,16 +98,17 @@ class DelayLine:
     """A fixed delay of ``steps`` pushes: ``push(x)`` returns what was pushed ``steps`` ago.
 
     Until ``steps`` values have gone in, it returns ``initial`` (the agent has perceived
-    nothing yet). ``steps == 0`` passes values straight through.
+    nothing yet). ``steps == 0`` passes values straight through. It holds terms by default;
+    the worker's ``delay_frame = "current"`` holds ``(panorama, heading)`` pairs, ``initial=None``.
     """
 
-    def __init__(self, steps: int, initial: Terms = ZERO_TERMS) -> None:
+    def __init__(self, steps: int, initial: object = ZERO_TERMS) -> None:
         if steps < 0:
             raise InputError(f"steps: must be >= 0, got {steps}")
-        self._buffer: list[Terms] = [initial] * steps
+        self._buffer: list = [initial] * steps
         self._index = 0
 
-    def push(self, value: Terms) -> Terms:
+    def push(self, value):
         if not self._buffer:
             return value
         out = self._buffer[self._index]
