@@ -21,8 +21,16 @@ import types
 from pathlib import Path
 
 
+# Every kernel is compiled with these options. ``_nrt=False`` turns numba's reference
+# counting off: the kernels never allocate, and without it every array view made in a loop
+# (``rise[b, i]``) and every array passed to an inlined helper paid two atomic operations,
+# 28 % of the simulator's time (measured with perf, 2026-12-15). A kernel that allocates
+# fails to compile, which is the point.
+JIT_OPTIONS = {"cache": True, "nogil": True, "error_model": "numpy", "_nrt": False}
+
+
 def _cache_dir(module_names: tuple[str, ...]) -> Path:
-    digest = hashlib.sha256()
+    digest = hashlib.sha256(repr(sorted(JIT_OPTIONS.items())).encode())
     for name in module_names:
         digest.update(inspect.getsource(importlib.import_module(name)).encode())
     root = Path(os.environ.get("VISFLOCK_CACHE", Path.home() / ".cache" / "visflock"))
@@ -61,7 +69,7 @@ def compiled(*module_names: str) -> types.SimpleNamespace:
                 # Numba does not inline calls between compiled functions by itself; without
                 # this the per-call overhead of the small kernels doubles the step's cost.
                 inline = "always" if name in getattr(module, "INLINE", ()) else "never"
-                jitted = numba.njit(cache=True, nogil=True, error_model="numpy", inline=inline)(clone)
+                jitted = numba.njit(inline=inline, **JIT_OPTIONS)(clone)
                 namespace[name] = jitted
                 compiled_kernels[name] = jitted
     finally:

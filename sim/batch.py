@@ -87,6 +87,7 @@ def simulate_from(positions: np.ndarray, headings: np.ndarray, params: ModelPara
     count = np.zeros((n_runs, n), dtype=np.int64)
     prev_rise = np.zeros_like(rise)
     prev_fall = np.zeros_like(fall)
+    prev_half = np.zeros_like(fall)
     prev_count = np.zeros_like(count)
     has_prev = np.zeros(n_runs, dtype=np.int64)
     prev_th = th.copy()
@@ -96,10 +97,11 @@ def simulate_from(positions: np.ndarray, headings: np.ndarray, params: ModelPara
     ring_xy = np.zeros((n_runs, max(delay, 1) if scene_delay else 1, n + 1, 2))
     now_rise, now_fall = np.zeros((n, size)), np.zeros((n, size))
     now_count = np.zeros(n, dtype=np.int64)
-    anc_rise, anc_fall = np.zeros(n), np.zeros(n)
+    anc_half, anc_diff = np.zeros(n), np.zeros(n)
+    head_cos, head_sin = np.zeros((n_runs, n)), np.zeros((n_runs, n))
     match = np.zeros(size + 1, dtype=np.int64)
     trig = np.zeros((size + 1, 5))
-    edges_buf = np.zeros((4, size + 1))
+    edges_buf = np.zeros((5, size + 1))
     every = cfg.sample_every
     n_samples = (steps + every - 1) // every
     metrics = np.zeros((n_runs, n_samples, 4))
@@ -107,6 +109,7 @@ def simulate_from(positions: np.ndarray, headings: np.ndarray, params: ModelPara
     spx, spy, sth = np.zeros(shape_state), np.zeros(shape_state), np.zeros(shape_state)
     anchor_out = np.zeros((n_runs, n_samples, 2) if record_state else (n_runs, 1, 2))
     disc_x, disc_y = np.zeros(n + 1), np.zeros(n + 1)
+    scene_x, scene_y = np.zeros(n), np.zeros(n)
     noise_scale = params.k_noise * math.sqrt(cfg.dt_tu)
     guard = cfg.anchor.guard(cfg.dt_tu, cfg.speed)
     dog = np.zeros((n_runs, 2))  # each run's guard dog (placed on its first step)
@@ -128,9 +131,9 @@ def simulate_from(positions: np.ndarray, headings: np.ndarray, params: ModelPara
             px, py, th, kp, cfg.dt_tu, chunk, done, delay, cfg.speed, cfg.radius,
             cfg.anchor.positions((done + np.arange(chunk)) * cfg.dt_tu, cfg.anchor_xy_a), guard, dog,
             params.anchor_radius_a * cfg.radius, anchor_disc, disc_x, disc_y, noise_scale, xi, every,
-            rise, fall, count, prev_rise, prev_fall, prev_count, has_prev, prev_th,
-            ring, ring_pos, ring_xy, now_rise, now_fall, now_count, anc_rise, anc_fall, match, trig, edges_buf,
-            out, o_px, o_py, o_th, o_anchor, record_state,
+            rise, fall, count, prev_rise, prev_fall, prev_half, prev_count, has_prev, prev_th, head_cos, head_sin,
+            ring, ring_pos, ring_xy, now_rise, now_fall, now_count, anc_half, anc_diff, match, trig, edges_buf,
+            scene_x, scene_y, out, o_px, o_py, o_th, o_anchor, record_state,
         )
         metrics[:, sample0:sample0 + written] = out[:, :written]
         if record_state:

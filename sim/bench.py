@@ -117,19 +117,19 @@ def kernel_split_us(n: int = 10, reps: int = 100_000, seed: int = 0) -> dict[str
     k = compiled("shared.model.kernels")
     pan, perc = k.panoramas, k.perceive
 
-    @numba.njit(cache=False)
+    @numba.njit(cache=False, _nrt=False)
     def loop_panoramas(px, py, h, reps, rise, fall, count):  # pragma: no cover - compiled
         for _ in range(reps):
             pan(px, py, h, px.shape[0], 1.0, rise, fall, count)
         return count[0]
 
-    @numba.njit(cache=False)
-    def loop_terms(rise, fall, count, prise, pfall, pcount, reps, p, match, trig, eb):  # pragma: no cover
+    @numba.njit(cache=False, _nrt=False)
+    def loop_terms(rise, fall, count, prise, pfall, phalf, pcount, reps, p, match, trig, eb):  # pragma: no cover
         acc = 0.0
         for _ in range(reps):
             for i in range(count.shape[0]):
-                w = perc(rise[i], fall[i], count[i], prise[i], pfall[i], pcount[i], True, 0.1, 0.3, 0.001, 0.1,
-                         p, match, trig, eb)
+                w = perc(rise[i], fall[i], count[i], prise[i], pfall[i], phalf[i], pcount[i], True, 0.05, 0.01,
+                         0.001, 0.1, p, match, trig, eb)
                 acc += w[0]
         return acc
 
@@ -146,10 +146,13 @@ def kernel_split_us(n: int = 10, reps: int = 100_000, seed: int = 0) -> dict[str
     loop_panoramas(px, py, h, reps, rise, fall, count)
     panoramas = (time.perf_counter() - t) / reps * 1e6
     p = kernel_params(_params())
-    match, trig, eb = np.zeros(n + 1, np.int64), np.zeros((n + 1, 5)), np.zeros((4, n + 1))
-    loop_terms(rise, fall, count, prise, pfall, pcount, 1, p, match, trig, eb)
+    match, trig, eb = np.zeros(n + 1, np.int64), np.zeros((n + 1, 5)), np.zeros((5, n + 1))
+    phalf = np.zeros((n, n))
+    for i in range(n):
+        k.half_sines(prise[i], pfall[i], pcount[i], phalf[i])
+    loop_terms(rise, fall, count, prise, pfall, phalf, pcount, 1, p, match, trig, eb)
     t = time.perf_counter()
-    loop_terms(rise, fall, count, prise, pfall, pcount, reps, p, match, trig, eb)
+    loop_terms(rise, fall, count, prise, pfall, phalf, pcount, reps, p, match, trig, eb)
     terms = (time.perf_counter() - t) / reps * 1e6
     whole = n / vectorised_rate(n, 6, 100.0) * 1e6
     return {"agents": n, "objects_per_panorama": float(count.mean()), "panoramas_us": panoramas,

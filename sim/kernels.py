@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import math
 
-from shared.model.kernels import anchor_interval, heading_rate, panoramas, perceive
+from shared.model.kernels import anchor_view_at, heading_rate, panoramas, perceive
 
 TWO_PI = 2.0 * math.pi
 
@@ -100,9 +100,9 @@ def scene_panoramas(x, y, h, n, ax, ay, anchor_disc, disc_x, disc_y, radius, ris
 
 def step_batch(px, py, th, p, dt, n_steps, step0, delay_steps, speed, radius,
                anchor_xy, guard, dog, anchor_radius, anchor_disc, disc_x, disc_y, noise_scale, noise, sample_every,
-               rise, fall, count, prev_rise, prev_fall, prev_count, has_prev, prev_th,
-               ring, ring_pos, ring_xy, now_rise, now_fall, now_count, anc_rise, anc_fall, match, trig, edges_buf,
-               out_metrics, out_px, out_py, out_th, out_anchor, record_state):
+               rise, fall, count, prev_rise, prev_fall, prev_half, prev_count, has_prev, prev_th, head_cos, head_sin,
+               ring, ring_pos, ring_xy, now_rise, now_fall, now_count, anc_half, anc_diff, match, trig, edges_buf,
+               scene_x, scene_y, out_metrics, out_px, out_py, out_th, out_anchor, record_state):
     """Advance ``B`` runs by ``n_steps`` steps, in place.
 
     State ``px, py, th``: ``(B, N)``. ``noise``: ``(B, n_steps, N)`` standard normals.
@@ -110,16 +110,19 @@ def step_batch(px, py, th, p, dt, n_steps, step0, delay_steps, speed, radius,
     path), unless ``guard[0]`` (``(4,)``, :func:`guard_dog_step`): then the anchor is each
     run's guard dog, ``dog`` ``(B, 2)``, moved at the start of every step; with ``anchor_disc`` the anchor is also a static individual every agent sees among
     its neighbours (a disc of the agents' radius; ``disc_x, disc_y``: ``(N + 1,)`` scratch).
-    Panorama buffers ``rise, fall, prev_rise, prev_fall``: ``(B, N, K)``; ``count,
-    prev_count``: ``(B, N)`` int; ``has_prev``: ``(B,)`` int; ``prev_th``: ``(B, N)``.
+    Panorama buffers ``rise, fall, prev_rise, prev_fall``: ``(B, N, K)``, and
+    ``prev_half`` ``(B, N, K)`` the previous objects' half-width sines (kept from the terms'
+    ``trig``, so no object's sine is computed twice); ``count, prev_count``: ``(B, N)`` int;
+    ``has_prev``: ``(B,)`` int; ``prev_th``: ``(B, N)``. ``head_cos, head_sin``: ``(B, N)``
+    scratch, the cos and sin of each heading (set on entry, then kept from the integration).
     Delay ring ``ring``: ``(B, max(delay_steps, 1), N, 4)``, write position ``ring_pos``: ``(B,)``.
     With ``p.delay_now`` (``delay_frame = "current"``) the ring holds the scene instead:
     ``ring_xy`` ``(B, max(delay_steps, 1), N + 1, 2)``, every agent's position and the
     anchor's (last row), and each agent perceives the scene of ``delay_steps`` ago in its
     current body frame (no terms act before that scene exists); ``now_rise, now_fall``
     ``(N, K)``, ``now_count`` ``(N,)``: the current panoramas, for the opacity samples.
-    Scratch: ``anc_rise, anc_fall``: ``(N,)``; ``match``: ``(N + 1,)`` int; ``trig``: ``(N + 1, 5)``;
-    ``edges_buf``: ``(4, N + 1)``. Samples of the step ``s`` state, for ``(step0 + s) % sample_every == 0``,
+    Scratch: ``anc_half, anc_diff``: ``(N,)`` (the anchor's view, ``anchor_view_at``); ``match``:
+    ``(N + 1,)`` int; ``trig``: ``(N + 1, 5)``; ``edges_buf``: ``(5, N + 1)``; ``scene_x, scene_y``: ``(N,)`` (the delayed scene's agents). Samples of the step ``s`` state, for ``(step0 + s) % sample_every == 0``,
     go to ``out_metrics[b, j] = (P, M, O, collision agents)`` (``(B, S, 4)``) and, when
     ``record_state``, to ``out_px, out_py, out_th`` ``(B, S, N)``; ``j`` counts samples from
     the first sampled step of this call, and the anchor's position to ``out_anchor`` ``(B, S, 2)``.
@@ -129,6 +132,10 @@ def step_batch(px, py, th, p, dt, n_steps, step0, delay_steps, speed, radius,
     n = px.shape[1]
     written = 0
     scene_delay = p.delay_now != 0.0 and delay_steps > 0
+    for b in range(n_runs):
+        for i in range(n):
+            head_cos[b, i] = math.cos(th[b, i])
+            head_sin[b, i] = math.sin(th[b, i])
     for b in range(n_runs):
         written = 0
         for s in range(n_steps):
@@ -154,8 +161,11 @@ def step_batch(px, py, th, p, dt, n_steps, step0, delay_steps, speed, radius,
             if scene_delay:
                 perceives = step0 + s >= delay_steps
                 if perceives:
-                    sx = ring_xy[b, pos, :n, 0].copy()
-                    sy = ring_xy[b, pos, :n, 1].copy()
+                    for i in range(n):
+                        scene_x[i] = ring_xy[b, pos, i, 0]
+                        scene_y[i] = ring_xy[b, pos, i, 1]
+                    sx = scene_x
+                    sy = scene_y
                     sax = ring_xy[b, pos, n, 0]
                     say = ring_xy[b, pos, n, 1]
                 for i in range(n):
@@ -167,9 +177,9 @@ def step_batch(px, py, th, p, dt, n_steps, step0, delay_steps, speed, radius,
                 scene_panoramas(sx, sy, h, n, sax, say, anchor_disc, disc_x, disc_y, radius, rise[b], fall[b], count[b])
                 if p.anchor != 0.0:
                     for i in range(n):
-                        r0, f0 = anchor_interval(sx[i], sy[i], h[i], sax, say, anchor_radius)
-                        anc_rise[i] = r0
-                        anc_fall[i] = f0
+                        s0, c0 = anchor_view_at(sax - sx[i], say - sy[i], head_cos[b, i], head_sin[b, i], anchor_radius)
+                        anc_half[i] = s0
+                        anc_diff[i] = c0
             if sampled:
                 if scene_delay:
                     # Opacity is of the flock as it is, not as the agents last saw it.
@@ -194,8 +204,8 @@ def step_batch(px, py, th, p, dt, n_steps, step0, delay_steps, speed, radius,
                 if perceives:
                     w_att, w_par, w_anc, w_div, n_matched = perceive(
                         rise[b, i], fall[b, i], count[b, i],
-                        prev_rise[b, i], prev_fall[b, i], prev_count[b, i], has_prev[b] != 0,
-                        anc_rise[i], anc_fall[i], h[i] - prev_th[b, i], dt, p, match, trig, edges_buf,
+                        prev_rise[b, i], prev_fall[b, i], prev_half[b, i], prev_count[b, i], has_prev[b] != 0,
+                        anc_half[i], anc_diff[i], h[i] - prev_th[b, i], dt, p, match, trig, edges_buf,
                     )
                     if delay_steps > 0 and not scene_delay:
                         d_att = ring[b, pos, i, 0]
@@ -218,6 +228,7 @@ def step_batch(px, py, th, p, dt, n_steps, step0, delay_steps, speed, radius,
                     for q in range(k):
                         prev_rise[b, i, q] = rise[b, i, q]
                         prev_fall[b, i, q] = fall[b, i, q]
+                        prev_half[b, i, q] = trig[q, 4]  # valid without a blind sector; perceive redoes it with one
                     prev_count[b, i] = k
                     prev_th[b, i] = h[i]
                 h[i] = h[i] + dt * rate + noise_scale * noise[b, s, i]
@@ -226,14 +237,18 @@ def step_batch(px, py, th, p, dt, n_steps, step0, delay_steps, speed, radius,
             if perceives:
                 has_prev[b] = 1
             for i in range(n):
-                x[i] = x[i] + speed * dt * math.cos(h[i])
-                y[i] = y[i] + speed * dt * math.sin(h[i])
+                c = math.cos(h[i])
+                sn = math.sin(h[i])
+                head_cos[b, i] = c
+                head_sin[b, i] = sn
+                x[i] = x[i] + speed * dt * c
+                y[i] = y[i] + speed * dt * sn
     return written
 
 
 def step_virtual(x, y, h, n_v, p, dt, delay_steps, speed, radius, ax, ay, anchor_radius, noise_scale, noise,
-                 rise, fall, count, prev_rise, prev_fall, prev_count, has_prev, prev_th, ring, ring_pos,
-                 anc_rise, anc_fall, match, trig, edges_buf):
+                 rise, fall, count, prev_rise, prev_fall, prev_half, prev_count, has_prev, prev_th, ring, ring_pos,
+                 anc_half, anc_diff, match, trig, edges_buf):
     """One step of ``n_v`` virtual agents among real robots (mixed reality), in place.
 
     ``x, y, h``: ``(N,)`` the virtual agents first, then the robots as seen this frame; only
@@ -252,14 +267,14 @@ def step_virtual(x, y, h, n_v, p, dt, delay_steps, speed, radius, ax, ay, anchor
     panoramas(x, y, h, n, radius, rise, fall, count)
     if p.anchor != 0.0:
         for i in range(n_v):
-            r0, f0 = anchor_interval(x[i], y[i], h[i], ax, ay, anchor_radius)
-            anc_rise[i] = r0
-            anc_fall[i] = f0
+            s0, c0 = anchor_view_at(ax - x[i], ay - y[i], math.cos(h[i]), math.sin(h[i]), anchor_radius)
+            anc_half[i] = s0
+            anc_diff[i] = c0
     pos = ring_pos[0]
     for i in range(n_v):
         w_att, w_par, w_anc, w_div, n_matched = perceive(
-            rise[i], fall[i], count[i], prev_rise[i], prev_fall[i], prev_count[i], has_prev[0] != 0,
-            anc_rise[i], anc_fall[i], h[i] - prev_th[i], dt, p, match, trig, edges_buf,
+            rise[i], fall[i], count[i], prev_rise[i], prev_fall[i], prev_half[i], prev_count[i], has_prev[0] != 0,
+            anc_half[i], anc_diff[i], h[i] - prev_th[i], dt, p, match, trig, edges_buf,
         )
         if delay_steps > 0:
             d_att = ring[pos, i, 0]
@@ -280,6 +295,7 @@ def step_virtual(x, y, h, n_v, p, dt, delay_steps, speed, radius, ax, ay, anchor
         for q in range(k):
             prev_rise[i, q] = rise[i, q]
             prev_fall[i, q] = fall[i, q]
+            prev_half[i, q] = trig[q, 4]
         prev_count[i] = k
         prev_th[i] = h[i]
         h[i] = h[i] + dt * rate + noise_scale * noise[i]

@@ -121,10 +121,11 @@ class VirtualFlock:
         n, m = self.n, self.n + rxy.shape[0]
         size = max(m - 1, 1)
         if self._prev is None or self._prev[0].shape[1] < size:
-            grown = (np.zeros((n, size)), np.zeros((n, size)), np.zeros(n, dtype=np.int64))
+            # previous rise, fall, half-width sines (n, size) and object counts (n,)
+            grown = (np.zeros((n, size)), np.zeros((n, size)), np.zeros((n, size)), np.zeros(n, dtype=np.int64))
             if self._prev is not None:
                 old = self._prev[0].shape[1]
-                grown[0][:, :old], grown[1][:, :old], grown[2][:] = self._prev
+                grown[0][:, :old], grown[1][:, :old], grown[2][:, :old], grown[3][:] = self._prev
             self._prev = grown
         rise, fall = np.zeros((m, self._prev[0].shape[1])), np.zeros((m, self._prev[0].shape[1]))
         count = np.zeros(m, dtype=np.int64)
@@ -135,7 +136,7 @@ class VirtualFlock:
         self._k.step_virtual(
             x, y, h, n, self._kp, self.dt, self.delay, self.speed, self.radius, self.anchor[0], self.anchor[1],
             self.params.anchor_radius_a * self.radius, self._noise_scale, self.rng.standard_normal(n),
-            rise, fall, count, self._prev[0], self._prev[1], self._prev[2], self._has_prev, self._prev_th,
+            rise, fall, count, *self._prev, self._has_prev, self._prev_th,
             self._ring, self._ring_pos, self._anc[0], self._anc[1], np.zeros(k + 1, dtype=np.int64),
-            np.zeros((k + 1, 5)), np.zeros((4, k + 1)))
+            np.zeros((k + 1, 5)), np.zeros((5, k + 1)))
         self._x, self._y, self._h = x[:n].copy(), y[:n].copy(), h[:n].copy()

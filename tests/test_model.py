@@ -59,8 +59,9 @@ def test_alignment_term_matches_quadrature_of_the_integrand() -> None:
     match = np.zeros(2, dtype=np.int64)
     trig = np.zeros((2, 5))
     K.object_trig(now[:, 0].copy(), now[:, 1].copy(), 2, trig)
-    w, _, n = K.alignment(now[:, 0].copy(), now[:, 1].copy(), 2, trig, prev[:, 0].copy(), prev[:, 1].copy(), 2,
-                       0.0, dt, kp, match)
+    prev_half = np.sin(0.5 * (prev[:, 1] - prev[:, 0]))
+    w, _, n = K.alignment(now[:, 0].copy(), now[:, 1].copy(), 2, trig, prev[:, 0].copy(), prev[:, 1].copy(),
+                          prev_half, 2, 0.0, dt, kp, match)
     assert n == 2
     assert w == pytest.approx(expected, abs=1e-9)
 

@@ -84,11 +84,16 @@ def perceive(now: Panorama, previous: Panorama | None, params: ModelParams, dt_t
     size = max(edges.shape[0], prev.shape[0]) + 1
     match = np.zeros(size, dtype=np.int64)
     trig = np.zeros((size, 5))
-    edges_buf = np.zeros((4, size))
+    edges_buf = np.zeros((5, size))
+    prev_rise = np.ascontiguousarray(prev[:, 0])
+    prev_fall = np.ascontiguousarray(prev[:, 1])
+    prev_half_sine = np.zeros(size)
+    k.half_sines(prev_rise, prev_fall, prev.shape[0], prev_half_sine)
+    anchor_half_sine, anchor_cos_diff = k.anchor_view(float(anchor[0]), float(anchor[1]))
     w_att, w_par, w_anc, w_div, n_matched = k.perceive(
         np.ascontiguousarray(edges[:, 0]), np.ascontiguousarray(edges[:, 1]), edges.shape[0],
-        np.ascontiguousarray(prev[:, 0]), np.ascontiguousarray(prev[:, 1]), prev.shape[0],
-        previous is not None, float(anchor[0]), float(anchor[1]),
+        prev_rise, prev_fall, prev_half_sine, prev.shape[0], previous is not None,
+        anchor_half_sine, anchor_cos_diff,
         float(heading_change_rad), float(dt_tu) if previous is not None else 0.0, kp, match, trig, edges_buf,
     )
     return Terms(float(w_att), float(w_par), float(w_anc), int(edges.shape[0]), int(n_matched), float(w_div))

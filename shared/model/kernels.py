@@ -228,17 +228,35 @@ def int_cos_b(lo, hi, eps):
     return int_cos_b_trig(lo, hi, math.cos(lo), math.sin(lo), math.cos(hi), math.sin(hi), eps)
 
 
+def half_width_sine(c_lo, s_lo, c_hi, s_hi):
+    """``sin(w / 2)`` of an object of width ``w = hi - lo`` in ``[0, 2 pi]`` from its edges'
+    cos and sin, without a trigonometric call (the simulator's hottest line).
+
+    ``sin^2(w / 2) = (1 - cos w) / 2``; where ``cos w > 0`` that difference cancels, so it is
+    taken as ``sin^2 w / (2 (1 + cos w))`` instead: a few ulp from ``sin(w / 2)`` everywhere.
+    """
+    cos_w = c_hi * c_lo + s_hi * s_lo
+    if cos_w > 0.0:
+        sin_w = s_hi * c_lo - c_hi * s_lo
+        return math.sqrt(sin_w * sin_w / (2.0 * (1.0 + cos_w)))
+    return math.sqrt(0.5 * (1.0 - cos_w))
+
+
 def object_trig(rise, fall, k, trig):
     """Per object ``q < k``: ``trig[q] = (cos rise, sin rise, cos fall, sin fall, sin(width/2))``.
 
     Computed once per panorama so every term reuses them (``trig``: ``(>= k, 5)``).
     """
     for q in range(k):
-        trig[q, 0] = math.cos(rise[q])
-        trig[q, 1] = math.sin(rise[q])
-        trig[q, 2] = math.cos(fall[q])
-        trig[q, 3] = math.sin(fall[q])
-        trig[q, 4] = math.sin(0.5 * (fall[q] - rise[q]))
+        c_lo = math.cos(rise[q])
+        s_lo = math.sin(rise[q])
+        c_hi = math.cos(fall[q])
+        s_hi = math.sin(fall[q])
+        trig[q, 0] = c_lo
+        trig[q, 1] = s_lo
+        trig[q, 2] = c_hi
+        trig[q, 3] = s_hi
+        trig[q, 4] = half_width_sine(c_lo, s_lo, c_hi, s_hi)
 
 
 def power(x, p):
@@ -349,8 +367,10 @@ def edge_displacement(r1, f1, r0, f0):
     return a if a > b else b
 
 
-def alignment(rise, fall, k, trig, prev_rise, prev_fall, k_prev, dheading, dt, p, match):
+def alignment(rise, fall, k, trig, prev_rise, prev_fall, prev_half_sine, k_prev, dheading, dt, p, match):
     """Alignment from optic flow, ``< sum_k R^p int (-D sin phi + O cos phi) b >`` over matched k.
+
+    ``prev_half_sine``: ``sin(width / 2)`` of each previous object (:func:`half_sines`).
 
     Per matched object: azimuthal flow ``O`` = rate of change of its centre bearing (plus
     ``dheading / dt`` when the flow is compensated for the observer's own turning) and
@@ -371,7 +391,7 @@ def alignment(rise, fall, k, trig, prev_rise, prev_fall, k_prev, dheading, dt, p
         width = fall[q] - rise[q]
         width_prev = prev_fall[r] - prev_rise[r]
         dist = distance_from_half_sine(width, trig[q, 4], p.wide_formula)
-        dist_prev = distance_over_radius(width_prev, p.wide_formula)
+        dist_prev = distance_from_half_sine(width_prev, prev_half_sine[r], p.wide_formula)
         flow = wrap_angle(0.5 * (rise[q] + fall[q]) - 0.5 * (prev_rise[r] + prev_fall[r])) / dt + own
         div = math.log(dist_prev / dist) / dt
         c_lo = trig[q, 0]
@@ -415,23 +435,51 @@ def clip_blind_sector(rise, fall, k, half, out_rise, out_fall):
     return m
 
 
-def anchor_term(rise, fall, p):
-    """Anchor ``int R^p sin phi / a`` over its interval (no blind spot, never averaged)."""
-    width = fall - rise
-    r = distance_over_radius(width, p.wide_formula)
-    return p.c_anc * power(r, p.p_anc) * (math.cos(rise) - math.cos(fall))
+def anchor_view(rise, fall):
+    """``(sin(w / 2), cos rise - cos fall)`` of the anchor's interval ``[rise, fall]`` (width
+    ``w <= pi``): all :func:`anchor_term` needs of it."""
+    return math.sin(0.5 * (fall - rise)), math.cos(rise) - math.cos(fall)
 
 
-def perceive(rise, fall, k, prev_rise, prev_fall, k_prev, has_prev, anchor_rise, anchor_fall,
-             dheading, dt, p, match, trig, edges_buf):
+def anchor_view_at(dx, dy, cos_h, sin_h, anchor_radius):
+    """:func:`anchor_view` of the anchor disc of ``anchor_radius`` centred at ``(dx, dy)`` from
+    an observer heading ``(cos_h, sin_h)``, without a trigonometric call: the interval is
+    ``c -+ alpha`` about the bearing ``c``, so ``cos rise - cos fall = 2 sin c sin alpha`` with
+    ``sin alpha = a / d`` (1 inside the disc, as :func:`disc_interval` clamps it)."""
+    d2 = dx * dx + dy * dy
+    if d2 == 0.0:
+        return 1.0, 0.0  # coincident centres: straight ahead, by convention
+    d = math.sqrt(d2)
+    sin_c = (dy * cos_h - dx * sin_h) / d
+    sin_alpha = anchor_radius / d if d2 > anchor_radius * anchor_radius else 1.0
+    return sin_alpha, 2.0 * sin_c * sin_alpha
+
+
+def anchor_term(half_sine, cos_diff, p):
+    """Anchor ``int R^p sin phi / a`` over its interval (no blind spot, never averaged), from
+    :func:`anchor_view`: the anchor is never wider than pi, so ``R / a = 1 / sin(w / 2)``."""
+    return p.c_anc * power(1.0 / half_sine, p.p_anc) * cos_diff
+
+
+def half_sines(rise, fall, k, out):
+    """``out[q] = sin(width / 2)`` of the first ``k`` objects, exactly as :func:`object_trig`
+    computes it (``out``: ``(>= k,)``)."""
+    for q in range(k):
+        out[q] = half_width_sine(math.cos(rise[q]), math.sin(rise[q]), math.cos(fall[q]), math.sin(fall[q]))
+
+
+def perceive(rise, fall, k, prev_rise, prev_fall, prev_half_sine, k_prev, has_prev, anchor_half_sine,
+             anchor_cos_diff, dheading, dt, p, match, trig, edges_buf):
     """The model terms for one observer: ``(w_att, w_par, w_anc, w_div, n_matched)``.
 
     ``rise, fall``: this panorama's ``k`` objects; ``prev_*``: the previous panorama's
-    (ignored unless ``has_prev``); ``dheading``: the observer's own heading change between
-    the two panoramas; ``dt``: the time between them (time units). Scratch: ``match``:
-    ``(>= k + 1,)`` int; ``trig``: ``(>= k + 1, 5)``; ``edges_buf``: ``(4, >= max(k, k_prev) + 1)``
-    (used only with a blind sector). Terms switched off by ``p`` are 0; the anchor is virtual
-    and is seen even in the blind sector.
+    (ignored unless ``has_prev``), with ``prev_half_sine`` their :func:`half_sines` (the
+    simulator keeps them from the previous step's ``trig``); ``anchor_*``: the anchor's
+    :func:`anchor_view`; ``dheading``: the observer's own heading change between the two
+    panoramas; ``dt``: the time between them (time units). Scratch: ``match``: ``(>= k + 1,)``
+    int; ``trig``: ``(>= k + 1, 5)``, left holding this panorama's :func:`object_trig`;
+    ``edges_buf``: ``(5, >= max(k, k_prev) + 1)`` (used only with a blind sector). Terms
+    switched off by ``p`` are 0; the anchor is virtual and is seen even in the blind sector.
     """
     if p.blind_half > 0.0:
         k = clip_blind_sector(rise, fall, k, p.blind_half, edges_buf[0], edges_buf[1])
@@ -441,17 +489,20 @@ def perceive(rise, fall, k, prev_rise, prev_fall, k_prev, has_prev, anchor_rise,
             k_prev = clip_blind_sector(prev_rise, prev_fall, k_prev, p.blind_half, edges_buf[2], edges_buf[3])
             prev_rise = edges_buf[2]
             prev_fall = edges_buf[3]
+            # Clipping changes the widths, so the kept half sines no longer apply.
+            half_sines(prev_rise, prev_fall, k_prev, edges_buf[4])
+            prev_half_sine = edges_buf[4]
     object_trig(rise, fall, k, trig)
     w_att = attraction(rise, fall, k, trig, p)
     w_par = 0.0
     w_div = 0.0
     n_matched = 0
     if has_prev and dt > 0.0:
-        w_par, w_div, n_matched = alignment(rise, fall, k, trig, prev_rise, prev_fall, k_prev, dheading, dt,
-                                            p, match)
+        w_par, w_div, n_matched = alignment(rise, fall, k, trig, prev_rise, prev_fall, prev_half_sine, k_prev,
+                                            dheading, dt, p, match)
     w_anc = 0.0
     if p.anchor != 0.0:
-        w_anc = anchor_term(anchor_rise, anchor_fall, p)
+        w_anc = anchor_term(anchor_half_sine, anchor_cos_diff, p)
     return w_att, w_par, w_anc, w_div, n_matched
 
 
@@ -466,8 +517,9 @@ def heading_rate(w_att, w_par, w_anc, w_div, p):
 KERNELS = (
     "wrap_angle", "disc_interval", "sort_intervals", "merge_circular", "panoramas",
     "anchor_interval", "distance_from_half_sine", "distance_over_radius", "int_sin_b_trig",
-    "int_cos_b_trig", "int_sin_b", "int_cos_b", "object_trig", "power", "normalise", "attraction",
-    "edge_displacement", "match_objects", "alignment", "clip_blind_sector", "anchor_term", "perceive",
+    "int_cos_b_trig", "int_sin_b", "int_cos_b", "half_width_sine", "object_trig", "power", "normalise", "attraction",
+    "edge_displacement", "match_objects", "alignment", "clip_blind_sector", "anchor_view", "anchor_view_at",
+    "anchor_term", "half_sines", "perceive",
     "heading_rate",
 )
 INLINE = KERNELS
