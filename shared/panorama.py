@@ -168,7 +168,9 @@ def compute_panoramas(
     rise, fall = np.zeros((n, size)), np.zeros((n, size))
     count = np.zeros(n, dtype=np.int64)
     px, py = np.ascontiguousarray(discs[:, 0]), np.ascontiguousarray(discs[:, 1])
-    k.panoramas(px, py, th, n, radius, rise, fall, count)
+    no_trig = np.zeros((0, 0, 0))  # the edges' cos and sin are the terms' business
+    k.panoramas(px, py, th, th, th, n, radius, rise, fall, count, False, no_trig, no_trig,
+                np.zeros((3, size), dtype=np.int64))
     out = []
     for i in range(n):
         edges = np.stack([rise[i, : count[i]], fall[i, : count[i]]], axis=1)

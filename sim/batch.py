@@ -100,7 +100,9 @@ def simulate_from(positions: np.ndarray, headings: np.ndarray, params: ModelPara
     anc_half, anc_diff = np.zeros(n), np.zeros(n)
     head_cos, head_sin = np.zeros((n_runs, n)), np.zeros((n_runs, n))
     match = np.zeros(size + 1, dtype=np.int64)
-    trig = np.zeros((size + 1, 5))
+    slot_trig = np.zeros((n, size, 4))
+    edge_trig = np.zeros((n, size + 1, 5))
+    work = np.zeros((3, size), dtype=np.int64)
     edges_buf = np.zeros((5, size + 1))
     every = cfg.sample_every
     n_samples = (steps + every - 1) // every
@@ -132,8 +134,8 @@ def simulate_from(positions: np.ndarray, headings: np.ndarray, params: ModelPara
             cfg.anchor.positions((done + np.arange(chunk)) * cfg.dt_tu, cfg.anchor_xy_a), guard, dog,
             params.anchor_radius_a * cfg.radius, anchor_disc, disc_x, disc_y, noise_scale, xi, every,
             rise, fall, count, prev_rise, prev_fall, prev_half, prev_count, has_prev, prev_th, head_cos, head_sin,
-            ring, ring_pos, ring_xy, now_rise, now_fall, now_count, anc_half, anc_diff, match, trig, edges_buf,
-            scene_x, scene_y, out, o_px, o_py, o_th, o_anchor, record_state,
+            ring, ring_pos, ring_xy, now_rise, now_fall, now_count, anc_half, anc_diff, match, slot_trig, edge_trig,
+            work, edges_buf, scene_x, scene_y, out, o_px, o_py, o_th, o_anchor, record_state,
         )
         metrics[:, sample0:sample0 + written] = out[:, :written]
         if record_state:

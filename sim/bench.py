@@ -118,18 +118,18 @@ def kernel_split_us(n: int = 10, reps: int = 100_000, seed: int = 0) -> dict[str
     pan, perc = k.panoramas, k.perceive
 
     @numba.njit(cache=False, _nrt=False)
-    def loop_panoramas(px, py, h, reps, rise, fall, count):  # pragma: no cover - compiled
+    def loop_panoramas(px, py, h, ch, sh, reps, rise, fall, count, slot_trig, edge_trig, work):  # pragma: no cover
         for _ in range(reps):
-            pan(px, py, h, px.shape[0], 1.0, rise, fall, count)
+            pan(px, py, h, ch, sh, px.shape[0], 1.0, rise, fall, count, True, slot_trig, edge_trig, work)
         return count[0]
 
     @numba.njit(cache=False, _nrt=False)
-    def loop_terms(rise, fall, count, prise, pfall, phalf, pcount, reps, p, match, trig, eb):  # pragma: no cover
+    def loop_terms(rise, fall, count, prise, pfall, phalf, pcount, reps, p, match, edge_trig, eb):  # pragma: no cover
         acc = 0.0
         for _ in range(reps):
             for i in range(count.shape[0]):
                 w = perc(rise[i], fall[i], count[i], prise[i], pfall[i], phalf[i], pcount[i], True, 0.05, 0.01,
-                         0.001, 0.1, p, match, trig, eb)
+                         0.001, 0.1, p, match, edge_trig[i], True, eb)
                 acc += w[0]
         return acc
 
@@ -140,19 +140,23 @@ def kernel_split_us(n: int = 10, reps: int = 100_000, seed: int = 0) -> dict[str
     rise, fall, count = np.zeros((n, n)), np.zeros((n, n)), np.zeros(n, np.int64)
     prise, pfall, pcount = np.zeros((n, n)), np.zeros((n, n)), np.zeros(n, np.int64)
     px, py = pos[:, 0].copy(), pos[:, 1].copy()
-    loop_panoramas(px + 0.01, py, h + 0.01, 1, prise, pfall, pcount)  # the previous panorama, a step before
-    loop_panoramas(px, py, h, 1, rise, fall, count)
+    slot_trig, edge_trig, work = np.zeros((n, n, 4)), np.zeros((n, n + 1, 5)), np.zeros((3, n), np.int64)
+    h0 = h + 0.01
+    # the previous panorama, a step before
+    loop_panoramas(px + 0.01, py, h0, np.cos(h0), np.sin(h0), 1, prise, pfall, pcount, slot_trig, edge_trig, work)
+    ch, sh = np.cos(h), np.sin(h)
+    loop_panoramas(px, py, h, ch, sh, 1, rise, fall, count, slot_trig, edge_trig, work)
     t = time.perf_counter()
-    loop_panoramas(px, py, h, reps, rise, fall, count)
+    loop_panoramas(px, py, h, ch, sh, reps, rise, fall, count, slot_trig, edge_trig, work)
     panoramas = (time.perf_counter() - t) / reps * 1e6
     p = kernel_params(_params())
-    match, trig, eb = np.zeros(n + 1, np.int64), np.zeros((n + 1, 5)), np.zeros((5, n + 1))
+    match, eb = np.zeros(n + 1, np.int64), np.zeros((5, n + 1))
     phalf = np.zeros((n, n))
     for i in range(n):
         k.half_sines(prise[i], pfall[i], pcount[i], phalf[i])
-    loop_terms(rise, fall, count, prise, pfall, phalf, pcount, 1, p, match, trig, eb)
+    loop_terms(rise, fall, count, prise, pfall, phalf, pcount, 1, p, match, edge_trig, eb)
     t = time.perf_counter()
-    loop_terms(rise, fall, count, prise, pfall, phalf, pcount, reps, p, match, trig, eb)
+    loop_terms(rise, fall, count, prise, pfall, phalf, pcount, reps, p, match, edge_trig, eb)
     terms = (time.perf_counter() - t) / reps * 1e6
     whole = n / vectorised_rate(n, 6, 100.0) * 1e6
     return {"agents": n, "objects_per_panorama": float(count.mean()), "panoramas_us": panoramas,

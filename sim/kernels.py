@@ -83,26 +83,29 @@ def guard_dog_step(dog, x, y, n, t, first, guard):
         dog[1] += dy / dist * guard[3]
 
 
-def scene_panoramas(x, y, h, n, ax, ay, anchor_disc, disc_x, disc_y, radius, rise, fall, count):
+def scene_panoramas(x, y, h, cos_h, sin_h, n, ax, ay, anchor_disc, disc_x, disc_y, radius, rise, fall, count,
+                    want_trig, slot_trig, edge_trig, work):
     """The ``n`` agents' panoramas of agents at ``x, y`` ``(N,)`` with headings ``h``; with
     ``anchor_disc`` the anchor at ``(ax, ay)`` is one more disc among them (``disc_x, disc_y``:
-    ``(N + 1,)`` scratch). Writes ``rise, fall`` ``(N, K)`` and ``count`` ``(N,)``."""
+    ``(N + 1,)`` scratch). Writes ``rise, fall`` ``(N, K)`` and ``count`` ``(N,)``, and with
+    ``want_trig`` the objects' trig to ``edge_trig`` (:func:`shared.model.kernels.panoramas`)."""
     if anchor_disc:
         for i in range(n):
             disc_x[i] = x[i]
             disc_y[i] = y[i]
         disc_x[n] = ax
         disc_y[n] = ay
-        panoramas(disc_x, disc_y, h, n, radius, rise, fall, count)
+        panoramas(disc_x, disc_y, h, cos_h, sin_h, n, radius, rise, fall, count, want_trig, slot_trig, edge_trig,
+                  work)
     else:
-        panoramas(x, y, h, n, radius, rise, fall, count)
+        panoramas(x, y, h, cos_h, sin_h, n, radius, rise, fall, count, want_trig, slot_trig, edge_trig, work)
 
 
 def step_batch(px, py, th, p, dt, n_steps, step0, delay_steps, speed, radius,
                anchor_xy, guard, dog, anchor_radius, anchor_disc, disc_x, disc_y, noise_scale, noise, sample_every,
                rise, fall, count, prev_rise, prev_fall, prev_half, prev_count, has_prev, prev_th, head_cos, head_sin,
-               ring, ring_pos, ring_xy, now_rise, now_fall, now_count, anc_half, anc_diff, match, trig, edges_buf,
-               scene_x, scene_y, out_metrics, out_px, out_py, out_th, out_anchor, record_state):
+               ring, ring_pos, ring_xy, now_rise, now_fall, now_count, anc_half, anc_diff, match, slot_trig, edge_trig,
+               work, edges_buf, scene_x, scene_y, out_metrics, out_px, out_py, out_th, out_anchor, record_state):
     """Advance ``B`` runs by ``n_steps`` steps, in place.
 
     State ``px, py, th``: ``(B, N)``. ``noise``: ``(B, n_steps, N)`` standard normals.
@@ -122,7 +125,8 @@ def step_batch(px, py, th, p, dt, n_steps, step0, delay_steps, speed, radius,
     current body frame (no terms act before that scene exists); ``now_rise, now_fall``
     ``(N, K)``, ``now_count`` ``(N,)``: the current panoramas, for the opacity samples.
     Scratch: ``anc_half, anc_diff``: ``(N,)`` (the anchor's view, ``anchor_view_at``); ``match``:
-    ``(N + 1,)`` int; ``trig``: ``(N + 1, 5)``; ``edges_buf``: ``(5, N + 1)``; ``scene_x, scene_y``: ``(N,)`` (the delayed scene's agents). Samples of the step ``s`` state, for ``(step0 + s) % sample_every == 0``,
+    ``(N + 1,)`` int; ``slot_trig`` ``(N, K, 4)``, ``edge_trig`` ``(N, K + 1, 5)`` and ``work``
+    ``(3, K)`` int (the panoramas' edge trig); ``edges_buf``: ``(5, N + 1)``; ``scene_x, scene_y``: ``(N,)`` (the delayed scene's agents). Samples of the step ``s`` state, for ``(step0 + s) % sample_every == 0``,
     go to ``out_metrics[b, j] = (P, M, O, collision agents)`` (``(B, S, 4)``) and, when
     ``record_state``, to ``out_px, out_py, out_th`` ``(B, S, N)``; ``j`` counts samples from
     the first sampled step of this call, and the anchor's position to ``out_anchor`` ``(B, S, 2)``.
@@ -174,7 +178,8 @@ def step_batch(px, py, th, p, dt, n_steps, step0, delay_steps, speed, radius,
                 ring_xy[b, pos, n, 0] = ax
                 ring_xy[b, pos, n, 1] = ay
             if perceives:
-                scene_panoramas(sx, sy, h, n, sax, say, anchor_disc, disc_x, disc_y, radius, rise[b], fall[b], count[b])
+                scene_panoramas(sx, sy, h, head_cos[b], head_sin[b], n, sax, say, anchor_disc, disc_x, disc_y, radius,
+                                rise[b], fall[b], count[b], True, slot_trig, edge_trig, work)
                 if p.anchor != 0.0:
                     for i in range(n):
                         s0, c0 = anchor_view_at(sax - sx[i], say - sy[i], head_cos[b, i], head_sin[b, i], anchor_radius)
@@ -183,7 +188,8 @@ def step_batch(px, py, th, p, dt, n_steps, step0, delay_steps, speed, radius,
             if sampled:
                 if scene_delay:
                     # Opacity is of the flock as it is, not as the agents last saw it.
-                    scene_panoramas(x, y, h, n, ax, ay, anchor_disc, disc_x, disc_y, radius, now_rise, now_fall, now_count)
+                    scene_panoramas(x, y, h, head_cos[b], head_sin[b], n, ax, ay, anchor_disc, disc_x, disc_y, radius,
+                                    now_rise, now_fall, now_count, False, slot_trig, edge_trig, work)
                     pol, mill, opac, agents = sample_metrics(x, y, h, now_count, now_rise, now_fall, radius)
                 else:
                     pol, mill, opac, agents = sample_metrics(x, y, h, count[b], rise[b], fall[b], radius)
@@ -205,7 +211,7 @@ def step_batch(px, py, th, p, dt, n_steps, step0, delay_steps, speed, radius,
                     w_att, w_par, w_anc, w_div, n_matched = perceive(
                         rise[b, i], fall[b, i], count[b, i],
                         prev_rise[b, i], prev_fall[b, i], prev_half[b, i], prev_count[b, i], has_prev[b] != 0,
-                        anc_half[i], anc_diff[i], h[i] - prev_th[b, i], dt, p, match, trig, edges_buf,
+                        anc_half[i], anc_diff[i], h[i] - prev_th[b, i], dt, p, match, edge_trig[i], True, edges_buf,
                     )
                     if delay_steps > 0 and not scene_delay:
                         d_att = ring[b, pos, i, 0]
@@ -228,7 +234,7 @@ def step_batch(px, py, th, p, dt, n_steps, step0, delay_steps, speed, radius,
                     for q in range(k):
                         prev_rise[b, i, q] = rise[b, i, q]
                         prev_fall[b, i, q] = fall[b, i, q]
-                        prev_half[b, i, q] = trig[q, 4]  # valid without a blind sector; perceive redoes it with one
+                        prev_half[b, i, q] = edge_trig[i, q, 4]  # without a blind sector; perceive redoes it with one
                     prev_count[b, i] = k
                     prev_th[b, i] = h[i]
                 h[i] = h[i] + dt * rate + noise_scale * noise[b, s, i]
@@ -248,7 +254,7 @@ def step_batch(px, py, th, p, dt, n_steps, step0, delay_steps, speed, radius,
 
 def step_virtual(x, y, h, n_v, p, dt, delay_steps, speed, radius, ax, ay, anchor_radius, noise_scale, noise,
                  rise, fall, count, prev_rise, prev_fall, prev_half, prev_count, has_prev, prev_th, ring, ring_pos,
-                 anc_half, anc_diff, match, trig, edges_buf):
+                 anc_half, anc_diff, match, trig, edges_buf, work):
     """One step of ``n_v`` virtual agents among real robots (mixed reality), in place.
 
     ``x, y, h``: ``(N,)`` the virtual agents first, then the robots as seen this frame; only
@@ -264,7 +270,9 @@ def step_virtual(x, y, h, n_v, p, dt, delay_steps, speed, radius, ax, ay, anchor
     two to the same numbers (1e-9 over 300 steps, with and without delay).
     """
     n = x.shape[0]
-    panoramas(x, y, h, n, radius, rise, fall, count)
+    # No edge trig here (the ring only stands in for the untouched trig arrays): the robots'
+    # headings change between frames, so nothing would be kept.
+    panoramas(x, y, h, h, h, n, radius, rise, fall, count, False, ring, ring, work)
     if p.anchor != 0.0:
         for i in range(n_v):
             s0, c0 = anchor_view_at(ax - x[i], ay - y[i], math.cos(h[i]), math.sin(h[i]), anchor_radius)
@@ -274,7 +282,7 @@ def step_virtual(x, y, h, n_v, p, dt, delay_steps, speed, radius, ax, ay, anchor
     for i in range(n_v):
         w_att, w_par, w_anc, w_div, n_matched = perceive(
             rise[i], fall[i], count[i], prev_rise[i], prev_fall[i], prev_half[i], prev_count[i], has_prev[0] != 0,
-            anc_half[i], anc_diff[i], h[i] - prev_th[i], dt, p, match, trig, edges_buf,
+            anc_half[i], anc_diff[i], h[i] - prev_th[i], dt, p, match, trig, False, edges_buf,
         )
         if delay_steps > 0:
             d_att = ring[pos, i, 0]

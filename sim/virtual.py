@@ -138,5 +138,5 @@ class VirtualFlock:
             self.params.anchor_radius_a * self.radius, self._noise_scale, self.rng.standard_normal(n),
             rise, fall, count, *self._prev, self._has_prev, self._prev_th,
             self._ring, self._ring_pos, self._anc[0], self._anc[1], np.zeros(k + 1, dtype=np.int64),
-            np.zeros((k + 1, 5)), np.zeros((5, k + 1)))
+            np.zeros((k + 1, 5)), np.zeros((5, k + 1)), np.zeros((3, max(m - 1, 1)), dtype=np.int64))
         self._x, self._y, self._h = x[:n].copy(), y[:n].copy(), h[:n].copy()

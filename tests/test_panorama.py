@@ -232,3 +232,34 @@ def test_a_rotated_panorama_is_the_view_from_the_turned_body() -> None:
     full = Panorama.from_edges([[-math.pi, math.pi]])
     assert full.rotated(1.0).edges.tolist() == [[-math.pi, math.pi]]
     assert Panorama.from_edges([]).rotated(0.5).count == 0
+
+
+@pytest.mark.parametrize("compiled", [False, True])
+def test_panorama_edge_trig_from_the_geometry_is_the_edges_cos_and_sin(compiled: bool) -> None:
+    """The simulator takes each object's edge cos and sin from the discs' geometry (no
+    trigonometric call); they must be those of the edges the panorama reports, through
+    occlusion, the seam behind the observer, contact, coincident centres and full views."""
+    from shared.panorama import kernel_backend
+
+    k = kernel_backend(compiled)
+    rng = np.random.default_rng(3)
+    checked = 0
+    for scene in range(150):
+        n = int(rng.integers(2, 12))
+        spread = [0.8, 3.0, 12.0][scene % 3]  # crowded (contact, full views), dense, sparse
+        pos = rng.normal(0.0, spread, (n, 2))
+        if scene % 10 == 0:
+            pos[1] = pos[0]  # coincident centres
+        h = rng.uniform(-np.pi, np.pi, n)
+        size = n - 1
+        rise, fall, count = np.zeros((n, size)), np.zeros((n, size)), np.zeros(n, dtype=np.int64)
+        slot_trig, edge_trig = np.zeros((n, size, 4)), np.zeros((n, size + 1, 5))
+        k.panoramas(pos[:, 0].copy(), pos[:, 1].copy(), h, np.cos(h), np.sin(h), n, 1.0, rise, fall, count,
+                    True, slot_trig, edge_trig, np.zeros((3, size), dtype=np.int64))
+        for i in range(n):
+            r, f = rise[i, :count[i]], fall[i, :count[i]]
+            got = edge_trig[i, :count[i]]
+            want = np.stack([np.cos(r), np.sin(r), np.cos(f), np.sin(f), np.sin(0.5 * (f - r))], axis=1)
+            assert np.abs(got - want).max() < 1e-12, (scene, i)
+            checked += count[i]
+    assert checked > 500

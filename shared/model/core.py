@@ -94,7 +94,7 @@ def perceive(now: Panorama, previous: Panorama | None, params: ModelParams, dt_t
         np.ascontiguousarray(edges[:, 0]), np.ascontiguousarray(edges[:, 1]), edges.shape[0],
         prev_rise, prev_fall, prev_half_sine, prev.shape[0], previous is not None,
         anchor_half_sine, anchor_cos_diff,
-        float(heading_change_rad), float(dt_tu) if previous is not None else 0.0, kp, match, trig, edges_buf,
+        float(heading_change_rad), float(dt_tu) if previous is not None else 0.0, kp, match, trig, False, edges_buf,
     )
     return Terms(float(w_att), float(w_par), float(w_anc), int(edges.shape[0]), int(n_matched), float(w_div))
 

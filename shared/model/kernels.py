@@ -78,45 +78,60 @@ def disc_interval(dx, dy, heading, radius):
     return wrap_angle(centre - alpha), alpha
 
 
-def sort_intervals(start, end, m):
-    """Sort the first ``m`` intervals by start, in place (insertion sort: m is small)."""
+def sort_intervals(start, end, slot, m):
+    """Sort the first ``m`` intervals by start, in place, with ``slot`` (int) following them
+    (insertion sort: m is small)."""
     for q in range(1, m):
         s = start[q]
         e = end[q]
+        w = slot[q]
         p = q - 1
         while p >= 0 and start[p] > s:
             start[p + 1] = start[p]
             end[p + 1] = end[p]
+            slot[p + 1] = slot[p]
             p -= 1
         start[p + 1] = s
         end[p + 1] = e
+        slot[p + 1] = w
 
 
-def merge_circular(start, end, m, out_rise, out_fall):
+def merge_circular(start, end, slot, m, out_rise, out_fall, rise_slot, fall_slot):
     """Union of ``m`` intervals on the circle into disjoint sorted objects; returns their count.
 
     ``start`` must lie in ``[-pi, pi)`` and ``end - start`` in ``[0, pi]``. Overlapping or
-    touching intervals merge into one retinal object (occlusion). ``start``/``end`` are used
-    as scratch and sorted in place.
+    touching intervals merge into one retinal object (occlusion). ``start``/``end``/``slot``
+    are used as scratch and sorted in place. ``slot[q]`` names interval ``q``; object ``k``'s
+    rising edge is the start of interval ``rise_slot[k]`` and its falling edge the end of
+    ``fall_slot[k]`` (``-1`` for both when the objects cover the whole circle).
     """
     if m == 0:
         return 0
-    sort_intervals(start, end, m)
+    sort_intervals(start, end, slot, m)
     k = 0
     cur_s = start[0]
     cur_e = end[0]
+    slot_s = slot[0]
+    slot_e = slot[0]
     for q in range(1, m):
         if start[q] <= cur_e:
             if end[q] > cur_e:
                 cur_e = end[q]
+                slot_e = slot[q]
         else:
             out_rise[k] = cur_s
             out_fall[k] = cur_e
+            rise_slot[k] = slot_s
+            fall_slot[k] = slot_e
             k += 1
             cur_s = start[q]
             cur_e = end[q]
+            slot_s = slot[q]
+            slot_e = slot[q]
     out_rise[k] = cur_s
     out_fall[k] = cur_e
+    rise_slot[k] = slot_s
+    fall_slot[k] = slot_e
     k += 1
     # The last object may run past +pi and cover the first ones again: fold them into it.
     last = k - 1
@@ -125,28 +140,67 @@ def merge_circular(start, end, m, out_rise, out_fall):
         wrapped = out_fall[first] + TWO_PI
         if wrapped > out_fall[last]:
             out_fall[last] = wrapped
+            fall_slot[last] = fall_slot[first]
         first += 1
     if out_fall[last] - out_rise[last] >= TWO_PI:
         out_rise[0] = -PI
         out_fall[0] = PI
+        rise_slot[0] = -1
+        fall_slot[0] = -1
         return 1
     if first > 0:
         for q in range(first, k):
             out_rise[q - first] = out_rise[q]
             out_fall[q - first] = out_fall[q]
+            rise_slot[q - first] = rise_slot[q]
+            fall_slot[q - first] = fall_slot[q]
         k -= first
     return k
 
 
-def panoramas(px, py, heading, n_obs, radius, rise, fall, count):
+def half_width_sine(c_lo, s_lo, c_hi, s_hi):
+    """``sin(w / 2)`` of an object of width ``w = hi - lo`` in ``[0, 2 pi]`` from its edges'
+    cos and sin, without a trigonometric call (the simulator's hottest line).
+
+    ``sin^2(w / 2) = (1 - cos w) / 2``; where ``cos w > 0`` that difference cancels, so it is
+    taken as ``sin^2 w / (2 (1 + cos w))`` instead: a few ulp from ``sin(w / 2)`` everywhere.
+    """
+    cos_w = c_hi * c_lo + s_hi * s_lo
+    if cos_w > 0.0:
+        sin_w = s_hi * c_lo - c_hi * s_lo
+        return math.sqrt(sin_w * sin_w / (2.0 * (1.0 + cos_w)))
+    return math.sqrt(0.5 * (1.0 - cos_w))
+
+
+def _edge_directions(vx, vy, sin_a, cos_a, slot_trig, c):
+    """Store the unit vectors of the two edges of a disc seen in direction ``(vx, vy)`` (observer
+    frame) under half-width ``alpha`` as ``slot_trig[c] = (cos, sin)`` of rise then fall."""
+    slot_trig[c, 0] = vx * cos_a + vy * sin_a
+    slot_trig[c, 1] = vy * cos_a - vx * sin_a
+    slot_trig[c, 2] = vx * cos_a - vy * sin_a
+    slot_trig[c, 3] = vy * cos_a + vx * sin_a
+
+
+def panoramas(px, py, heading, cos_h, sin_h, n_obs, radius, rise, fall, count, want_trig, slot_trig, edge_trig,
+              work):
     """Binary panoramas of the first ``n_obs`` of ``M`` discs of ``radius``, among all ``M``.
 
     ``px, py``: ``(M,)`` disc centres, observers first (any further discs are seen but do not
     observe: the virtual agents of mixed reality); ``heading``: ``(>= n_obs,)``. Writes
     ``rise, fall``: ``(n_obs, K)`` with ``K >= M - 1`` and ``count``: ``(n_obs,)`` objects per
-    observer. Each pair's distance and bearing is computed once for both ends.
+    observer. Each pair's distance and bearing is computed once for both ends. Scratch:
+    ``work``: ``(3, K)`` int.
+
+    With ``want_trig``, also ``edge_trig[i, q]`` ``(n_obs, K + 1, 5)`` = :func:`object_trig`
+    of each object, from the geometry instead of trigonometric calls (the edges' unit
+    vectors are the bearing's turned by the half-width): ``cos_h, sin_h`` ``(>= n_obs,)`` are
+    the headings' cos and sin, ``slot_trig`` ``(n_obs, K, 4)`` scratch. Without it those
+    three are not touched.
     """
     m = px.shape[0]
+    slot = work[0]
+    rise_slot = work[1]
+    fall_slot = work[2]
     for i in range(n_obs):
         count[i] = 0
     for i in range(n_obs):
@@ -171,6 +225,27 @@ def panoramas(px, py, heading, n_obs, radius, rise, fall, count):
             rise[i, c] = start
             fall[i, c] = start + 2.0 * alpha
             count[i] = c + 1
+            if want_trig:
+                if bearing != bearing:
+                    ux = 0.0
+                    uy = 0.0
+                    sin_a = 1.0
+                    cos_a = 0.0
+                else:
+                    d = math.sqrt(d2)
+                    ux = dx / d
+                    uy = dy / d
+                    if d2 > radius * radius:
+                        sin_a = radius / d
+                        cos_a = math.sqrt((d2 - radius * radius)) / d
+                    else:
+                        sin_a = 1.0
+                        cos_a = 0.0
+                if bearing != bearing:
+                    _edge_directions(1.0, 0.0, sin_a, cos_a, slot_trig[i], c)
+                else:
+                    _edge_directions(ux * cos_h[i] + uy * sin_h[i], uy * cos_h[i] - ux * sin_h[i], sin_a, cos_a,
+                                     slot_trig[i], c)
             if j < n_obs:
                 c = count[j]
                 if bearing != bearing:
@@ -180,9 +255,38 @@ def panoramas(px, py, heading, n_obs, radius, rise, fall, count):
                 rise[j, c] = start
                 fall[j, c] = start + 2.0 * alpha
                 count[j] = c + 1
+                if want_trig:
+                    if bearing != bearing:
+                        _edge_directions(1.0, 0.0, sin_a, cos_a, slot_trig[j], c)
+                    else:
+                        _edge_directions(-ux * cos_h[j] - uy * sin_h[j], ux * sin_h[j] - uy * cos_h[j], sin_a,
+                                         cos_a, slot_trig[j], c)
     for i in range(n_obs):
+        k = count[i]
+        for q in range(k):
+            slot[q] = q
         # In place: the merge writes object k only after reading interval q >= k.
-        count[i] = merge_circular(rise[i], fall[i], count[i], rise[i], fall[i])
+        k = merge_circular(rise[i], fall[i], slot, k, rise[i], fall[i], rise_slot, fall_slot)
+        count[i] = k
+        if want_trig:
+            for q in range(k):
+                r = rise_slot[q]
+                f = fall_slot[q]
+                if r < 0:
+                    c_lo = math.cos(rise[i, q])
+                    s_lo = math.sin(rise[i, q])
+                    c_hi = math.cos(fall[i, q])
+                    s_hi = math.sin(fall[i, q])
+                else:
+                    c_lo = slot_trig[i, r, 0]
+                    s_lo = slot_trig[i, r, 1]
+                    c_hi = slot_trig[i, f, 2]
+                    s_hi = slot_trig[i, f, 3]
+                edge_trig[i, q, 0] = c_lo
+                edge_trig[i, q, 1] = s_lo
+                edge_trig[i, q, 2] = c_hi
+                edge_trig[i, q, 3] = s_hi
+                edge_trig[i, q, 4] = half_width_sine(c_lo, s_lo, c_hi, s_hi)
 
 
 def anchor_interval(x, y, heading, ax, ay, anchor_radius):
@@ -226,20 +330,6 @@ def int_sin_b(lo, hi, eps):
 def int_cos_b(lo, hi, eps):
     """Integral of ``(1 + eps cos phi) cos phi`` over ``[lo, hi]``."""
     return int_cos_b_trig(lo, hi, math.cos(lo), math.sin(lo), math.cos(hi), math.sin(hi), eps)
-
-
-def half_width_sine(c_lo, s_lo, c_hi, s_hi):
-    """``sin(w / 2)`` of an object of width ``w = hi - lo`` in ``[0, 2 pi]`` from its edges'
-    cos and sin, without a trigonometric call (the simulator's hottest line).
-
-    ``sin^2(w / 2) = (1 - cos w) / 2``; where ``cos w > 0`` that difference cancels, so it is
-    taken as ``sin^2 w / (2 (1 + cos w))`` instead: a few ulp from ``sin(w / 2)`` everywhere.
-    """
-    cos_w = c_hi * c_lo + s_hi * s_lo
-    if cos_w > 0.0:
-        sin_w = s_hi * c_lo - c_hi * s_lo
-        return math.sqrt(sin_w * sin_w / (2.0 * (1.0 + cos_w)))
-    return math.sqrt(0.5 * (1.0 - cos_w))
 
 
 def object_trig(rise, fall, k, trig):
@@ -469,7 +559,7 @@ def half_sines(rise, fall, k, out):
 
 
 def perceive(rise, fall, k, prev_rise, prev_fall, prev_half_sine, k_prev, has_prev, anchor_half_sine,
-             anchor_cos_diff, dheading, dt, p, match, trig, edges_buf):
+             anchor_cos_diff, dheading, dt, p, match, trig, trig_given, edges_buf):
     """The model terms for one observer: ``(w_att, w_par, w_anc, w_div, n_matched)``.
 
     ``rise, fall``: this panorama's ``k`` objects; ``prev_*``: the previous panorama's
@@ -477,7 +567,9 @@ def perceive(rise, fall, k, prev_rise, prev_fall, prev_half_sine, k_prev, has_pr
     simulator keeps them from the previous step's ``trig``); ``anchor_*``: the anchor's
     :func:`anchor_view`; ``dheading``: the observer's own heading change between the two
     panoramas; ``dt``: the time between them (time units). Scratch: ``match``: ``(>= k + 1,)``
-    int; ``trig``: ``(>= k + 1, 5)``, left holding this panorama's :func:`object_trig`;
+    int; ``trig``: ``(>= k + 1, 5)``, left holding this panorama's :func:`object_trig` (with
+    ``trig_given`` it holds them already, as :func:`panoramas` makes them, unless a blind sector
+    changes the objects);
     ``edges_buf``: ``(5, >= max(k, k_prev) + 1)`` (used only with a blind sector). Terms
     switched off by ``p`` are 0; the anchor is virtual and is seen even in the blind sector.
     """
@@ -492,7 +584,8 @@ def perceive(rise, fall, k, prev_rise, prev_fall, prev_half_sine, k_prev, has_pr
             # Clipping changes the widths, so the kept half sines no longer apply.
             half_sines(prev_rise, prev_fall, k_prev, edges_buf[4])
             prev_half_sine = edges_buf[4]
-    object_trig(rise, fall, k, trig)
+    if p.blind_half > 0.0 or not trig_given:
+        object_trig(rise, fall, k, trig)
     w_att = attraction(rise, fall, k, trig, p)
     w_par = 0.0
     w_div = 0.0
@@ -515,9 +608,10 @@ def heading_rate(w_att, w_par, w_anc, w_div, p):
 # Compiled together, in this order, by shared.compile (callees before callers); every kernel
 # but the array-level entry points is inlined into its compiled callers.
 KERNELS = (
-    "wrap_angle", "disc_interval", "sort_intervals", "merge_circular", "panoramas",
+    "wrap_angle", "disc_interval", "sort_intervals", "merge_circular", "half_width_sine", "_edge_directions",
+    "panoramas",
     "anchor_interval", "distance_from_half_sine", "distance_over_radius", "int_sin_b_trig",
-    "int_cos_b_trig", "int_sin_b", "int_cos_b", "half_width_sine", "object_trig", "power", "normalise", "attraction",
+    "int_cos_b_trig", "int_sin_b", "int_cos_b", "object_trig", "power", "normalise", "attraction",
     "edge_displacement", "match_objects", "alignment", "clip_blind_sector", "anchor_view", "anchor_view_at",
     "anchor_term", "half_sines", "perceive",
     "heading_rate",
