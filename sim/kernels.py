@@ -252,7 +252,8 @@ def step_batch(px, py, th, p, dt, n_steps, step0, delay_steps, speed, radius,
     return written
 
 
-def step_virtual(x, y, h, n_v, p, dt, delay_steps, speed, radius, ax, ay, anchor_radius, noise_scale, noise,
+def step_virtual(x, y, h, n_v, p, dt, delay_steps, speed, radius, anchor_radius, noise_scale, noise,
+                 scene_x, scene_y, scene_ax, scene_ay, perceives,
                  rise, fall, count, prev_rise, prev_fall, prev_half, prev_count, has_prev, prev_th, ring, ring_pos,
                  anc_half, anc_diff, match, trig, edges_buf, work):
     """One step of ``n_v`` virtual agents among real robots (mixed reality), in place.
@@ -260,56 +261,64 @@ def step_virtual(x, y, h, n_v, p, dt, delay_steps, speed, radius, ax, ay, anchor
     ``x, y, h``: ``(N,)`` the virtual agents first, then the robots as seen this frame; only
     the first ``n_v`` are stepped (the robots are discs the virtual agents see, occluding and
     occluded like any agent). The same order of operations as :func:`step_batch` for one run:
-    panoramas of the current state, terms from this and the previous panorama, the delay
-    ring, heading, then position. ``noise``: ``(n_v,)`` standard normals. Buffers as in
-    :func:`step_batch` without the batch axis (``rise`` ``(N, K)``; ``ring``
+    panoramas, terms from this and the previous panorama, the delay ring, heading, then
+    position. What the agents see is the scene ``scene_x, scene_y`` ``(M,)`` (virtual agents
+    first) with the anchor at ``(scene_ax, scene_ay)``, in their current body frames: the
+    current ``x, y`` and anchor, or with ``delay_frame = "current"`` the scene of ``tau`` ago
+    (the caller keeps it; then ``delay_steps`` must be 0 here, and ``perceives`` is false until
+    that scene exists). ``noise``: ``(n_v,)`` standard normals. Buffers as in
+    :func:`step_batch` without the batch axis (``rise`` ``(M, K)``; ``ring``
     ``(max(delay_steps, 1), n_v, 4)``; ``has_prev``, ``ring_pos``: ``(1,)``).
 
     The per-agent block repeats :func:`step_batch`'s on purpose: factored into one inlined
     helper it cost the batch kernel 10-20 % (measured); ``tests/test_virtual.py`` holds the
-    two to the same numbers (1e-9 over 300 steps, with and without delay).
+    two to the same numbers (1e-9 over 300 steps, with and without delay, in both frames).
     """
-    n = x.shape[0]
-    # No edge trig here (the ring only stands in for the untouched trig arrays): the robots'
-    # headings change between frames, so nothing would be kept.
-    panoramas(x, y, h, h, h, n, radius, rise, fall, count, False, ring, ring, work)
-    if p.anchor != 0.0:
-        for i in range(n_v):
-            s0, c0 = anchor_view_at(ax - x[i], ay - y[i], math.cos(h[i]), math.sin(h[i]), anchor_radius)
-            anc_half[i] = s0
-            anc_diff[i] = c0
+    if perceives:
+        # No edge trig here (the ring only stands in for the untouched trig arrays): the
+        # robots' number changes between frames, so a kept buffer would not fit.
+        panoramas(scene_x, scene_y, h, h, h, n_v, radius, rise, fall, count, False, ring, ring, work)
+        if p.anchor != 0.0:
+            for i in range(n_v):
+                s0, c0 = anchor_view_at(scene_ax - scene_x[i], scene_ay - scene_y[i], math.cos(h[i]), math.sin(h[i]),
+                                        anchor_radius)
+                anc_half[i] = s0
+                anc_diff[i] = c0
     pos = ring_pos[0]
     for i in range(n_v):
-        w_att, w_par, w_anc, w_div, n_matched = perceive(
-            rise[i], fall[i], count[i], prev_rise[i], prev_fall[i], prev_half[i], prev_count[i], has_prev[0] != 0,
-            anc_half[i], anc_diff[i], h[i] - prev_th[i], dt, p, match, trig, False, edges_buf,
-        )
-        if delay_steps > 0:
-            d_att = ring[pos, i, 0]
-            d_par = ring[pos, i, 1]
-            d_anc = ring[pos, i, 2]
-            d_div = ring[pos, i, 3]
-            ring[pos, i, 0] = w_att
-            ring[pos, i, 1] = w_par
-            ring[pos, i, 2] = w_anc
-            ring[pos, i, 3] = w_div
-        else:
-            d_att = w_att
-            d_par = w_par
-            d_anc = w_anc
-            d_div = w_div
-        rate = heading_rate(d_att, d_par, d_anc, d_div, p)
-        k = count[i]
-        for q in range(k):
-            prev_rise[i, q] = rise[i, q]
-            prev_fall[i, q] = fall[i, q]
-            prev_half[i, q] = trig[q, 4]
-        prev_count[i] = k
-        prev_th[i] = h[i]
+        rate = 0.0
+        if perceives:
+            w_att, w_par, w_anc, w_div, n_matched = perceive(
+                rise[i], fall[i], count[i], prev_rise[i], prev_fall[i], prev_half[i], prev_count[i],
+                has_prev[0] != 0, anc_half[i], anc_diff[i], h[i] - prev_th[i], dt, p, match, trig, False, edges_buf,
+            )
+            if delay_steps > 0:
+                d_att = ring[pos, i, 0]
+                d_par = ring[pos, i, 1]
+                d_anc = ring[pos, i, 2]
+                d_div = ring[pos, i, 3]
+                ring[pos, i, 0] = w_att
+                ring[pos, i, 1] = w_par
+                ring[pos, i, 2] = w_anc
+                ring[pos, i, 3] = w_div
+            else:
+                d_att = w_att
+                d_par = w_par
+                d_anc = w_anc
+                d_div = w_div
+            rate = heading_rate(d_att, d_par, d_anc, d_div, p)
+            k = count[i]
+            for q in range(k):
+                prev_rise[i, q] = rise[i, q]
+                prev_fall[i, q] = fall[i, q]
+                prev_half[i, q] = trig[q, 4]
+            prev_count[i] = k
+            prev_th[i] = h[i]
         h[i] = h[i] + dt * rate + noise_scale * noise[i]
     if delay_steps > 0:
         ring_pos[0] = (pos + 1) % delay_steps
-    has_prev[0] = 1
+    if perceives:
+        has_prev[0] = 1
     for i in range(n_v):
         x[i] = x[i] + speed * dt * math.cos(h[i])
         y[i] = y[i] + speed * dt * math.sin(h[i])

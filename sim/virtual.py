@@ -12,12 +12,13 @@ robot's panorama shows them too. Units: robot radii ``a`` and time units ``a/U``
 from __future__ import annotations
 
 import math
+from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
 
 from shared.config import setting, validate
-from shared.errors import ConfigError, InputError
+from shared.errors import InputError
 from shared.model.params import ModelParams
 
 
@@ -76,9 +77,6 @@ class VirtualFlock:
             raise InputError("rng: expected a numpy.random.Generator")
         if n < 1:
             raise InputError(f"virtual agents: n = {n}: must be >= 1")
-        if params.delay_frame != "past" and params.delay_tu > 0:
-            raise ConfigError("model.delay_frame = 'current': not available for virtual agents (their delay "
-                              "line holds terms); use 'past' or no delay")
         self.n, self.params, self.dt, self.rng = n, params, float(dt_tu), rng
         self.anchor = tuple(map(float, anchor_xy_a))
         self.speed, self.radius = speed, radius
@@ -100,6 +98,10 @@ class VirtualFlock:
         self._ring_pos = np.zeros(1, dtype=np.int64)
         self._has_prev = np.zeros(1, dtype=np.int64)
         self._anc = (np.zeros(n), np.zeros(n))
+        # delay_frame = "current": the scenes (every disc's position, virtual agents first, and
+        # the anchor) of the last delay frames; the agents see the oldest in their current frame.
+        self._scene_delay = params.delay_frame == "current" and self.delay > 0
+        self._scenes: deque = deque()
 
     @property
     def positions(self) -> np.ndarray:
@@ -118,8 +120,17 @@ class VirtualFlock:
             raise InputError(f"robots: {rxy.shape[0]} positions and {rh.shape[0]} headings")
         ok = np.all(np.isfinite(rxy), axis=1) & np.isfinite(rh)
         rxy, rh = rxy[ok], rh[ok]
-        n, m = self.n, self.n + rxy.shape[0]
-        size = max(m - 1, 1)
+        n = self.n
+        x = np.concatenate([self._x, rxy[:, 0]])
+        y = np.concatenate([self._y, rxy[:, 1]])
+        h = np.concatenate([self._h, rh])
+        sx, sy, (sax, say), perceives = x, y, self.anchor, True
+        if self._scene_delay:
+            self._scenes.append((x.copy(), y.copy(), self.anchor))
+            perceives = len(self._scenes) > self.delay
+            if perceives:
+                sx, sy, (sax, say) = self._scenes.popleft()
+        size = max(sx.shape[0] - 1, 1)
         if self._prev is None or self._prev[0].shape[1] < size:
             # previous rise, fall, half-width sines (n, size) and object counts (n,)
             grown = (np.zeros((n, size)), np.zeros((n, size)), np.zeros((n, size)), np.zeros(n, dtype=np.int64))
@@ -127,16 +138,14 @@ class VirtualFlock:
                 old = self._prev[0].shape[1]
                 grown[0][:, :old], grown[1][:, :old], grown[2][:, :old], grown[3][:] = self._prev
             self._prev = grown
-        rise, fall = np.zeros((m, self._prev[0].shape[1])), np.zeros((m, self._prev[0].shape[1]))
-        count = np.zeros(m, dtype=np.int64)
-        x = np.concatenate([self._x, rxy[:, 0]])
-        y = np.concatenate([self._y, rxy[:, 1]])
-        h = np.concatenate([self._h, rh])
         k = self._prev[0].shape[1]
+        rise, fall = np.zeros((sx.shape[0], k)), np.zeros((sx.shape[0], k))
+        count = np.zeros(sx.shape[0], dtype=np.int64)
         self._k.step_virtual(
-            x, y, h, n, self._kp, self.dt, self.delay, self.speed, self.radius, self.anchor[0], self.anchor[1],
-            self.params.anchor_radius_a * self.radius, self._noise_scale, self.rng.standard_normal(n),
+            x, y, h, n, self._kp, self.dt, 0 if self._scene_delay else self.delay, self.speed, self.radius,
+            self.params.anchor_radius_a * self.radius, self._noise_scale,
+            self.rng.standard_normal(n), sx, sy, float(sax), float(say), perceives,
             rise, fall, count, *self._prev, self._has_prev, self._prev_th,
             self._ring, self._ring_pos, self._anc[0], self._anc[1], np.zeros(k + 1, dtype=np.int64),
-            np.zeros((k + 1, 5)), np.zeros((5, k + 1)), np.zeros((3, max(m - 1, 1)), dtype=np.int64))
+            np.zeros((k + 1, 5)), np.zeros((5, k + 1)), np.zeros((3, k), dtype=np.int64))
         self._x, self._y, self._h = x[:n].copy(), y[:n].copy(), h[:n].copy()

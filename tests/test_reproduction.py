@@ -2,9 +2,10 @@
 
 CI runs a reduced but real study: a 3 x 3 grid of every panel, one run per point, short runs,
 four seeds of T = 2000 at each reference point and the same seeds at dt / 2. It checks the study's
-outputs and the one reference result the default reading reproduces robustly (swarming at
-(0.25, 0.04): 10 of 10 seeds at T = 5000 in docs/reproduction.md), and that halving dt does not
-change that phase.
+outputs and the two reference results the default reading (``efference``) reproduces (swarming
+at (0.25, 0.04) and milling at (0.07, 0.16): 10 of 10 seeds each at T = 5000 in
+docs/reproduction.md; at T = 2000 a mill has not always formed, so three of four seeds are
+asked for), and that halving dt does not change them.
 
 ``--runslow`` runs the study of docs/reproduction.md at reduced resolution (6 x 6, two runs per
 point, T = 2000; ten seeds of T = 5000 at the reference points) and asserts the claims that
@@ -34,7 +35,7 @@ def study(out: Path, *args: str) -> dict:
 def test_reduced_study_of_the_default_reading(tmp_path: Path) -> None:
     report = study(tmp_path / "study", "--k-att", "0.05:0.25:3", "--k-par", "0.05:0.25:3", "--repeats", "1",
                    "--time", "600", "--window", "300", "--ref-repeats", "4", "--ref-time", "2000")
-    assert report["label"] == "self-referred"
+    assert report["label"] == "efference"
     assert report["total"] == 16 and len(report["claims"]) == 16
     for row in report["claims"]:
         assert isinstance(row["pass"], bool) and row["claim"] and row["rule"]
@@ -43,13 +44,16 @@ def test_reduced_study_of_the_default_reading(tmp_path: Path) -> None:
     refs, half = report["reference_points"], report["reference_points_half_dt"]
     assert refs["swarming"]["counts"] == {"swarming": 4}, refs
     assert half["swarming"]["counts"] == {"swarming": 4}, half
+    assert refs["milling"]["counts"].get("milling", 0) >= 3, refs
+    assert half["milling"]["counts"].get("milling", 0) >= 3, half
     assert set(refs) == {"swarming", "bistable", "milling"} and all(r["runs"] == 4 for r in refs.values())
 
 
-def test_the_efference_reading_mills_and_swarms_where_the_paper_does() -> None:
-    """The supplemented model (delay 2.4) under ``--interpretation efference``: the paper's
-    milling point mills and its swarming point swarms (4 seeds, 2000 a/U; measured 10 of 10
-    each over 5000 a/U). Under the default reading the milling point does not mill."""
+def test_the_default_reading_mills_where_the_paper_does_and_self_referred_does_not() -> None:
+    """The supplemented model (delay 2.4) under the default reading (``efference``): the
+    paper's milling point mills and its swarming point swarms (4 seeds, 2000 a/U; measured 10
+    of 10 each over 5000 a/U). Under ``self-referred`` (8 a anchor, the delayed panorama in
+    its own body frame) the milling point does not mill: the delay breaks the mill."""
     from collections import Counter
 
     from shared.model.params import interpretation, with_variant
@@ -69,8 +73,8 @@ def test_the_efference_reading_mills_and_swarms_where_the_paper_does() -> None:
     assert phases["self-referred", "milling"]["milling"] <= 1, phases
 
 
-REPRODUCED = ("supplemented: swarming at (0.25, 0.04)", "avoidance removes the bistable region",
-              "avoidance lowers opacity", "the delay widens swarming")
+REPRODUCED = ("supplemented: swarming at (0.25, 0.04)", "supplemented: milling at (0.07, 0.16)",
+              "avoidance removes the bistable region", "avoidance lowers opacity", "the delay widens swarming")
 
 
 @pytest.mark.slow

@@ -13,8 +13,9 @@ from sim.virtual import VirtualFlock, start_positions
 
 
 @pytest.mark.parametrize("variant", ["anchor", "supplemented"])
-def test_without_robots_virtual_agents_are_the_simulator(variant: str) -> None:
-    params = with_variant(interpretation(), variant)
+@pytest.mark.parametrize("frame", ["past", "current"])
+def test_without_robots_virtual_agents_are_the_simulator(variant: str, frame: str) -> None:
+    params = with_variant(interpretation(delay_frame=frame), variant)
     n, steps, dt = 12, 300, 0.1
     rng = np.random.default_rng(4)
     xy = start_positions(n, 6.0, 2.5, rng)
@@ -39,6 +40,22 @@ def test_robots_are_seen_by_the_virtual_agents() -> None:
         beside.step(np.array([[6.0, 4.0], [np.nan, 0.0]]), np.array([0.0, 0.0]))  # the NaN robot is unseen
     # a robot ahead-left attracts: the virtual agent turns left of where it turns alone
     assert beside.headings[0] > alone.headings[0] + 1e-3
+
+
+def test_with_the_delay_in_the_current_frame_robots_are_seen_tau_late() -> None:
+    """The default reading (``delay_frame = "current"``): a virtual agent sees the scene of
+    ``tau`` ago, robots included, so nothing turns it before ``tau`` has passed."""
+    params = with_variant(interpretation(), "supplemented").replace(k_noise=0.0)
+    assert params.delay_frame == "current"
+    delay = params.delay_steps(0.1)
+    flock = VirtualFlock(1, params, 0.1, np.random.default_rng(0), start_xy_a=np.zeros((1, 2)),
+                         start_h=np.zeros(1))
+    headings = []
+    for _ in range(delay + 3):
+        flock.step(np.array([[6.0, 4.0]]), np.array([0.0]))
+        headings.append(flock.headings[0])
+    assert headings[delay - 1] == 0.0  # blind until the first delayed scene
+    assert headings[delay] > 1e-4  # then the robot ahead-left (and the anchor) turn it left
 
 
 def test_bad_input_is_named() -> None:

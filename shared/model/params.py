@@ -43,10 +43,10 @@ class ModelParams:
     avoid_strength: float = setting(-5.0, lo=-1e3, hi=1e3, doc="A(R) for near objects")
 
     anchor: bool = setting(True, doc="the virtual anchor channel is seen and obeyed")
-    anchor_radius_a: float = setting(8.0, lo=0.0, lo_open=True, hi=1e4, doc="radius of the anchor disc")
+    anchor_radius_a: float = setting(1.0, lo=0.0, lo_open=True, hi=1e4, doc="radius of the anchor disc")
 
     delay_tu: float = setting(PAPER_DELAY_TU, lo=0.0, hi=1e3, doc="perception-to-action delay tau")
-    delay_frame: str = setting("past", choices=("past", "current"),
+    delay_frame: str = setting("current", choices=("past", "current"),
                                doc="the delayed panorama in the body frame the agent had then (past) or has "
                                    "now (current: the scene of t - tau turned by the agent's own turn since)")
 
@@ -95,9 +95,15 @@ class ModelParams:
 
 
 # Named readings of the paper's equations. "literal" is the equations as printed, read
-# plainly (see docs/model.md); "self-referred" is the reading the reproduction study
-# (docs/reproduction.md) found closest to the paper's phase diagrams, and the project default:
-# the field defaults above are that reading, so a configuration that names only gains gets it.
+# plainly (see docs/model.md). "self-referred" is the reading of the terms the reproduction
+# study (docs/reproduction.md) found closest to the paper's diagrams without the delay, with an
+# anchor of 8 a and the delayed panorama in the body frame of its time. "efference" is the
+# project default (the field defaults above are that reading, so a configuration that names
+# only gains gets it): the same terms with the paper's own anchor size (a disc of radius a,
+# the size its k_c criterion points to) and the delayed scene seen in the current body frame
+# (an efference copy of the agent's own turning) -- the reading measured to reproduce the most
+# of the paper with its delay: milling at (0.07, 0.16) and swarming at (0.25, 0.04), each in
+# 10 of 10 seeds, and the milling/swarming split of the supplemented panel.
 INTERPRETATIONS: dict[str, dict[str, object]] = {
     "literal": dict(
         average="mean", att_distance_power=2.0, par_distance_power=0.0, anc_distance_power=2.0,
@@ -109,17 +115,13 @@ INTERPRETATIONS: dict[str, dict[str, object]] = {
         alignment_at="integral", flow_frame="self", matching="paper", wide_objects="contact",
         anchor_radius_a=8.0, c_att=0.8, c_par=0.8, c_anc=1.0, delay_frame="past",
     ),
-    # The default with the paper's own anchor size (a disc of radius a, the size its k_c
-    # criterion points to) and the delayed scene seen in the current body frame (an efference
-    # copy of the agent's own turning): the first reading measured to mill at (0.07, 0.16) and
-    # swarm at (0.25, 0.04) with the delay (docs/reproduction.md, "The anchor and the delay").
     "efference": dict(
         average="mean", att_distance_power=0.0, par_distance_power=1.0, anc_distance_power=2.0,
         alignment_at="integral", flow_frame="self", matching="paper", wide_objects="contact",
         anchor_radius_a=1.0, c_att=0.8, c_par=0.8, c_anc=1.0, delay_frame="current",
     ),
 }
-DEFAULT_INTERPRETATION = "self-referred"
+DEFAULT_INTERPRETATION = "efference"
 
 
 def interpretation(name: str = DEFAULT_INTERPRETATION, **overrides: object) -> ModelParams:
