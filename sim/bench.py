@@ -23,7 +23,11 @@ PAPER_AGENT_STEPS = 31 * 31 * 10 * 50000 * 10  # 4.8e9 at dt = 0.1
 
 
 def _params():
-    return with_variant(interpretation(), "supplemented")
+    # The delayed panorama in its own frame ("past"): it perceives from the first step, while
+    # the default's "current" frame sees nothing for the first tau, which would flatter the
+    # short runs at N = 40 and 200 (the one-run loop at N = 200 runs 5 steps). The paper-preset
+    # sweep in BENCHMARKS.md measures the default itself.
+    return with_variant(interpretation(delay_frame="past"), "supplemented")
 
 
 def _config(n: int, duration: float) -> SimConfig:
