@@ -1,7 +1,8 @@
 """Scalar kernels of the visual model: panorama geometry, feature matching, closed-form terms.
 
 Written in the subset of Python that numba compiles (plain loops, ``math``, preallocated numpy
-arrays, a namedtuple of floats for the parameters), and nothing else: :mod:`shared.compile`
+arrays, a namedtuple of floats for the parameters; no allocation, since they are compiled
+without reference counting), and nothing else: :mod:`shared.compile`
 compiles this very module for the simulator and the administrator, while the worker and the
 tests may run it as ordinary Python. One source, two speeds, the same numbers.
 
