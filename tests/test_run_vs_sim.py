@@ -10,8 +10,10 @@ interpretation of the model, never written down, so the test stays right when th
 reproduction study changes the default.
 
 CI runs one seed per point with 6 robots for 40 time units (both points at once); the full
-version (``--runslow``) runs 10 robots for 300 time units, three seeds per point, and asks
-for agreement in most seeds.
+version (``--runslow``, about two hours here) runs 10 robots, three seeds per point, 480 s
+(1920 a/U) at the milling point, long enough for the default reading's mills to form (one
+such run measured 2026-12-15: the loop mills, P 0.24, M 0.93; the simulation mills in 16 of 20
+seeds), and 240 s at the swarming point, and asks for agreement in most seeds.
 """
 
 from __future__ import annotations
@@ -51,25 +53,27 @@ def sim_phase(folder: Path, runs: int = 20) -> dict:
     return {"phase": majority_phase(phases), "phases": phases, "tau_tu": tau, "params": params}
 
 
-def loop_runs(tmp_path: Path, jobs: list[tuple[str, float, float, int]], robots: int, duration_s: float) -> dict:
-    """Run the ``(name, k_att, k_par, seed)`` jobs as ``flock run`` processes, two at a time
-    (lockstep leaves the machine idle while it waits for answers); returns name -> folder."""
+def loop_runs(tmp_path: Path, jobs: list[tuple], robots: int, duration_s: float) -> dict:
+    """Run the ``(name, k_att, k_par, seed[, duration_s])`` jobs as ``flock run`` processes, two
+    at a time (lockstep leaves the machine idle while it waits for answers); returns name ->
+    folder."""
     out: dict[str, Path] = {}
     pending = list(jobs)
     while pending:
         batch, pending = pending[:2], pending[2:]
         running = []
-        for name, k_att, k_par, seed in batch:
+        for name, k_att, k_par, seed, *own in batch:
             folder = tmp_path / name
+            seconds = own[0] if own else duration_s
             cfg = write_config(tmp_path / f"{name}.toml", robots=robots, k_att=k_att, k_par=k_par, seed=seed,
-                               duration_s=duration_s, clock="lockstep", record_every=0, video_every=0)
-            running.append((name, folder, FlockRun(folder, cfg, tmp_path)))
+                               duration_s=seconds, clock="lockstep", record_every=0, video_every=0)
+            running.append((name, folder, FlockRun(folder, cfg, tmp_path), seconds))
         try:
-            for name, folder, run in running:
-                assert run.wait(600 + 30 * duration_s) == 0, (name, run.lines[-10:])
+            for name, folder, run, seconds in running:
+                assert run.wait(600 + 30 * seconds) == 0, (name, run.lines[-10:])
                 out[name] = folder
         finally:
-            for _, _, run in running:
+            for _, _, run, _ in running:
                 run.kill()
     return out
 
@@ -98,6 +102,7 @@ def test_closed_loop_phase_matches_the_pure_simulation(tmp_path):
 
 @pytest.mark.slow
 def test_closed_loop_phase_matches_the_pure_simulation_full(tmp_path):
-    jobs = [(f"full-{i}-{seed}", *k, seed) for i, k in enumerate(POINTS.values()) for seed in range(3)]
-    folders = loop_runs(tmp_path, jobs, robots=10, duration_s=75.0)
+    seconds = {"milling point": 480.0, "swarming point": 240.0}
+    jobs = [(f"full-{i}-{seed}", *k, seed, seconds[p]) for i, (p, k) in enumerate(POINTS.items()) for seed in range(3)]
+    folders = loop_runs(tmp_path, jobs, robots=10, duration_s=240.0)
     check(folders, {f"full-{i}-{seed}": p for i, p in enumerate(POINTS) for seed in range(3)}, min_agree=0.6)
