@@ -209,8 +209,9 @@ def panoramas(px, py, heading, cos_h, sin_h, n_obs, radius, rise, fall, count, w
             dx = px[j] - px[i]
             dy = py[j] - py[i]
             d2 = dx * dx + dy * dy
+            d = math.sqrt(d2)
             if d2 > radius * radius:
-                alpha = math.asin(radius / math.sqrt(d2))
+                alpha = math.asin(radius / d)
                 bearing = math.atan2(dy, dx)
             elif d2 > 0.0:
                 alpha = HALF_PI
@@ -227,21 +228,16 @@ def panoramas(px, py, heading, cos_h, sin_h, n_obs, radius, rise, fall, count, w
             fall[i, c] = start + 2.0 * alpha
             count[i] = c + 1
             if want_trig:
-                if bearing != bearing:
-                    ux = 0.0
-                    uy = 0.0
-                    sin_a = 1.0
-                    cos_a = 0.0
-                else:
-                    d = math.sqrt(d2)
+                ux = 0.0
+                uy = 0.0
+                sin_a = 1.0
+                cos_a = 0.0
+                if bearing == bearing:
                     ux = dx / d
                     uy = dy / d
                     if d2 > radius * radius:
                         sin_a = radius / d
-                        cos_a = math.sqrt((d2 - radius * radius)) / d
-                    else:
-                        sin_a = 1.0
-                        cos_a = 0.0
+                        cos_a = math.sqrt(d2 - radius * radius) / d
                 if bearing != bearing:
                     _edge_directions(1.0, 0.0, sin_a, cos_a, slot_trig[i], c)
                 else:
