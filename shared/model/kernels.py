@@ -173,6 +173,16 @@ def half_width_sine(c_lo, s_lo, c_hi, s_hi):
     return math.sqrt(0.5 * (1.0 - cos_w))
 
 
+def set_trig(trig, q, c_lo, s_lo, c_hi, s_hi):
+    """``trig[q] = (cos rise, sin rise, cos fall, sin fall, sin(width / 2))`` from the edges'
+    cos and sin: the row :func:`object_trig` and :func:`panoramas` both write."""
+    trig[q, 0] = c_lo
+    trig[q, 1] = s_lo
+    trig[q, 2] = c_hi
+    trig[q, 3] = s_hi
+    trig[q, 4] = half_width_sine(c_lo, s_lo, c_hi, s_hi)
+
+
 def _edge_directions(vx, vy, sin_a, cos_a, slot_trig, c):
     """Store the unit vectors of the two edges of a disc seen in direction ``(vx, vy)`` (observer
     frame) under half-width ``alpha`` as ``slot_trig[c] = (cos, sin)`` of rise then fall."""
@@ -279,11 +289,7 @@ def panoramas(px, py, heading, cos_h, sin_h, n_obs, radius, rise, fall, count, w
                     s_lo = slot_trig[i, r, 1]
                     c_hi = slot_trig[i, f, 2]
                     s_hi = slot_trig[i, f, 3]
-                edge_trig[i, q, 0] = c_lo
-                edge_trig[i, q, 1] = s_lo
-                edge_trig[i, q, 2] = c_hi
-                edge_trig[i, q, 3] = s_hi
-                edge_trig[i, q, 4] = half_width_sine(c_lo, s_lo, c_hi, s_hi)
+                set_trig(edge_trig[i], q, c_lo, s_lo, c_hi, s_hi)
 
 
 def anchor_interval(x, y, heading, ax, ay, anchor_radius):
@@ -339,11 +345,7 @@ def object_trig(rise, fall, k, trig):
         s_lo = math.sin(rise[q])
         c_hi = math.cos(fall[q])
         s_hi = math.sin(fall[q])
-        trig[q, 0] = c_lo
-        trig[q, 1] = s_lo
-        trig[q, 2] = c_hi
-        trig[q, 3] = s_hi
-        trig[q, 4] = half_width_sine(c_lo, s_lo, c_hi, s_hi)
+        set_trig(trig, q, c_lo, s_lo, c_hi, s_hi)
 
 
 def power(x, p):
@@ -605,8 +607,8 @@ def heading_rate(w_att, w_par, w_anc, w_div, p):
 # Compiled together, in this order, by shared.compile (callees before callers); every kernel
 # but the array-level entry points is inlined into its compiled callers.
 KERNELS = (
-    "wrap_angle", "disc_interval", "sort_intervals", "merge_circular", "half_width_sine", "_edge_directions",
-    "panoramas",
+    "wrap_angle", "disc_interval", "sort_intervals", "merge_circular", "half_width_sine", "set_trig",
+    "_edge_directions", "panoramas",
     "anchor_interval", "distance_from_half_sine", "distance_over_radius", "int_sin_b_trig",
     "int_cos_b_trig", "int_sin_b", "int_cos_b", "object_trig", "power", "normalise", "attraction",
     "edge_displacement", "match_objects", "alignment", "clip_blind_sector", "anchor_view", "anchor_view_at",
