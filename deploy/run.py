@@ -56,18 +56,32 @@ def _die_with_parent() -> None:
         pass
 
 
+def stand_in_priority(nice: int, idle: bool) -> None:
+    """Lower this process's CPU priority: it stands in for hardware (the camera, the BOLTs)
+    that takes no CPU from the loop on a rig.
+
+    ``idle``: the SCHED_IDLE policy, under which any ordinary process that wakes takes the
+    CPU at once; a niced process keeps it until its slice runs out (milliseconds under
+    Linux's EEVDF scheduler), which lands in the loop's latency. Else ``nice`` (0-19)."""
+    if idle:
+        if not hasattr(os, "sched_setscheduler"):
+            raise HardwareError("SCHED_IDLE: this platform has no sched_setscheduler (Linux only)")
+        os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
+    elif nice:
+        os.nice(nice)
+
+
 class Proc:
     """A child process of the run: its stdout read line by line on a thread (JSON lines
     become dicts on :attr:`lines`), its stderr to ``log_path``."""
 
     def __init__(self, role: str, argv: list[str], log_path: Path, robot: int | None = None,
-                 read_stdout: bool = False, nice: int = 0) -> None:
+                 read_stdout: bool = False, nice: int = 0, idle: bool = False) -> None:
         self.role, self.argv, self.robot = role, argv, robot
 
         def before_exec() -> None:
             _die_with_parent()
-            if nice:
-                os.nice(nice)
+            stand_in_priority(nice, idle)
 
         env = dict(os.environ)
         env["PYTHONPATH"] = os.pathsep.join([str(ROOT), env.get("PYTHONPATH", "")]).rstrip(os.pathsep)
@@ -190,7 +204,7 @@ class Supervisor:
     def _start(self, config: Path) -> None:
         cfg = self.cfg
         self.world = self._spawn("world", flock_argv("world", "--config", str(config)), read_stdout=True,
-                                 nice=cfg.run.world_nice)
+                                 nice=cfg.run.world_nice, idle=cfg.run.world_idle)
         info = self.world.wait_event("ready", 60, self._stop.is_set)
         self.world_info = info
         self.camera = self._spawn("camera", flock_argv("run-camera", str(self.out)), read_stdout=True)
@@ -234,8 +248,8 @@ class Supervisor:
         return dataclasses.replace(w, robot=robot, link=dataclasses.replace(w.link, identity=identity))
 
     def _spawn(self, name: str, argv: list[str], robot: int | None = None, role: str | None = None,
-               read_stdout: bool = False, nice: int = 0) -> Proc:
-        proc = Proc(role or name, argv, self.out / "logs" / f"{name}.log", robot, read_stdout, nice)
+               read_stdout: bool = False, nice: int = 0, idle: bool = False) -> Proc:
+        proc = Proc(role or name, argv, self.out / "logs" / f"{name}.log", robot, read_stdout, nice, idle)
         self.procs.append(proc)
         return proc
 

@@ -48,6 +48,7 @@ from typing import Any, Callable
 import numpy as np
 
 from deploy.runconfig import RunConfig, read_run_config
+from shared.heap import settle_heap
 from deploy.runlog import RunLog
 
 NS = 1_000_000_000
@@ -201,6 +202,7 @@ class LiveAdmin:
             self.emit({"event": "warming", "pid": os.getpid()})
             self._warm_up(snap)
             self.vision = self._vision()
+            settle_heap()
             self.virtual = self._virtual_flock()
             self._start_live(es)
             self.log = es.enter_context(RunLog(self.folder / LOG_NAME))

@@ -112,7 +112,7 @@ def stages(folder: Path, warmup_s: float = 2.0, seconds: float | None = None) ->
 
 
 def bench_command(robots: int, seconds: float, out: Path, as_json: bool, compiled: bool = False,
-                  camera_nice: int = 0, world_nice: int = 0) -> int:
+                  camera_nice: int = 0, world_nice: int = 0, camera_idle: bool = False, world_idle: bool = False) -> int:
     import dataclasses
 
     from deploy.run import Supervisor
@@ -121,12 +121,14 @@ def bench_command(robots: int, seconds: float, out: Path, as_json: bool, compile
     warmup = 2.0
     # the yaw calibration (the delay plus a hold, about 1.5 s) comes first, then the warm-up
     settings = RunSettings(robots=robots, duration_s=seconds + 8.0 + warmup, clock="realtime", record_every=0,
-                           video_every=0, progress_s=5.0, camera_nice=camera_nice, world_nice=world_nice)
+                           video_every=0, progress_s=5.0, camera_nice=camera_nice, world_nice=world_nice,
+                           camera_idle=camera_idle, world_idle=world_idle)
     base = RunConfig(run=settings)
     cfg = resolve(dataclasses.replace(base, worker=dataclasses.replace(base.worker, compiled=compiled)))
     summary = Supervisor(cfg, out, print if not as_json else (lambda _t: None)).run()
     result = {"command": "flock run-bench " + " ".join(sys.argv[2:]), "robots": robots, "compiled": compiled,
-              "camera_nice": camera_nice, "world_nice": world_nice,
+              "camera_nice": camera_nice, "world_nice": world_nice, "camera_idle": camera_idle,
+              "world_idle": world_idle,
               "machine": machine(),
               **stages(out, warmup, seconds), "run_complete": summary.get("complete"), "all_stopped": summary.get("all_stopped"),
               "run_folder": str(out)}

@@ -28,7 +28,6 @@ sensor kernel is loaded), and exits on ``stop``, SIGTERM or SIGINT.
 from __future__ import annotations
 
 import json
-import os
 import signal
 import sys
 import threading
@@ -55,8 +54,9 @@ def serve(folder: Path, endpoint: str = "tcp://127.0.0.1:*") -> int:
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
-    if r.camera_nice:
-        os.nice(r.camera_nice)  # stand in for a hardware camera: the loop gets the CPU first
+    from deploy.run import stand_in_priority
+
+    stand_in_priority(r.camera_nice, r.camera_idle)  # before the noise thread starts: it inherits
     renderer = Renderer(cfg.render, cfg.admin.palette)
     ids = list(range(r.robots))
     warm_rng = np.random.default_rng([r.seed, 0x3A4])

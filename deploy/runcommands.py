@@ -53,6 +53,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="niceness of the simulated camera's process (0-19; a real camera takes no CPU)")
     p.add_argument("--world-nice", type=int, default=0,
                    help="niceness of the emulated BOLTs' world process (0-19; real BOLTs take no CPU)")
+    p.add_argument("--camera-idle", action="store_true",
+                   help="the simulated camera under SCHED_IDLE (Linux): the loop preempts it at once")
+    p.add_argument("--world-idle", action="store_true", help="the emulated BOLTs' world under SCHED_IDLE (Linux)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(handler=_bench)
 
@@ -104,4 +107,4 @@ def _bench(args: argparse.Namespace) -> int:
     from deploy.runbench import bench_command
 
     return bench_command(args.robots, args.seconds, args.out, args.json, args.compiled, args.camera_nice,
-                         args.world_nice)
+                         args.world_nice, args.camera_idle, args.world_idle)

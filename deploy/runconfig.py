@@ -91,7 +91,11 @@ class RunSettings:
     - ``camera_nice``: scheduling niceness of the simulated camera's process (a real camera
       is hardware and takes no CPU from the loop; on a small machine a niced renderer keeps
       the loop's latency its own; lockstep results do not depend on it); ``world_nice``
-      likewise for the emulated BOLTs' world (real BOLTs are hardware too).
+      likewise for the emulated BOLTs' world (real BOLTs are hardware too);
+    - ``camera_idle``, ``world_idle``: run that process under Linux's SCHED_IDLE policy
+      instead (it gets a CPU only when no other process wants one, and gives it up the
+      moment one wakes; a niced process finishes its slice first, which shows in the
+      loop's latency tail). Either replaces the niceness.
     """
 
     robots: int = setting(10, lo=1, hi=36)
@@ -117,6 +121,8 @@ class RunSettings:
     kill_grace_s: float = setting(1.0, lo=0.0, hi=60.0)
     camera_nice: int = setting(0, lo=0, hi=19)
     world_nice: int = setting(0, lo=0, hi=19)
+    camera_idle: bool = False
+    world_idle: bool = False
 
     def __post_init__(self) -> None:
         validate(self, "run.")

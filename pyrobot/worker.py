@@ -49,6 +49,7 @@ from pyrobot.rules import NS, DriveGate, SequenceFilter
 from shared.config import setting, validate
 from shared.curve import CurveClientConfig
 from shared.errors import ProtocolError
+from shared.heap import settle_heap
 from shared.wire import (STATE_CALIBRATING, STATE_DRIVING, STATE_DROPPED, STATE_STOPPED, Bye, Config,
                          ConfigAck, Enable, FrameAck, Heartbeat, Hello, SocketSettings, Stop, StopAck,
                          Telemetry, decode_control, decode_panorama)
@@ -155,6 +156,7 @@ class Worker:
                     return 0
                 with ControlClient(ctx, self.cfg.control, self.robot, self.cfg.sockets, sec) as ctl, \
                         PanoramaSubscriber(ctx, self.cfg.data, self.robot, self.cfg.sockets, sec) as sub:
+                    settle_heap()
                     try:
                         self._loop(ctl, sub)
                     finally:

@@ -13,7 +13,7 @@ import pytest
 from shared.errors import ConfigError, InputError
 from shared.palette import PaletteConfig
 from sim.camera.config import AppearanceConfig, ExposureConfig, OpticsConfig, RenderConfig, SceneConfig, SensorConfig
-from sim.camera.render import Renderer, RobotPose, demosaic_bgr8, poses_from_json
+from sim.camera.render import NOISE_CODES, Renderer, RobotPose, demosaic_bgr8, noise_codes, normal_quantiles, poses_from_json
 
 
 def small(**sensor) -> RenderConfig:
@@ -62,6 +62,50 @@ def test_shot_noise_grows_with_the_signal():
     mean_ratio = (frames_b.mean() - 4) / (frames.mean() - 4)
     # Poisson: variance in DN grows linearly with the mean (read noise adds a little to both)
     assert var_bright / var_dim == pytest.approx(mean_ratio, rel=0.25)
+
+
+def test_noise_codes_map_to_standard_normals():
+    q = normal_quantiles()
+    assert q.shape == (NOISE_CODES,) and q.dtype == np.float32
+    assert np.all(np.diff(q) > 0) and np.allclose(q, -q[::-1], atol=1e-6)  # increasing, symmetric
+    assert 4.3 < q[-1] < 4.35  # the table's tails stop at the middle of its last slice
+    codes = noise_codes(np.random.default_rng(1), (600, 801))  # an odd size: codes come four per draw
+    assert codes.shape == (600, 801) and codes.dtype == np.uint16
+    assert np.array_equal(codes, noise_codes(np.random.default_rng(1), (600, 801)))
+    z = q[codes].astype(np.float64)
+    assert abs(z.mean()) < 5e-3 and abs(z.std() - 1.0) < 5e-3
+    # the tails of a normal, not of a uniform or a truncated shape: P(|z| > 2) and P(|z| > 3)
+    assert np.mean(np.abs(z) > 2.0) == pytest.approx(0.0455, rel=0.03)
+    assert np.mean(np.abs(z) > 3.0) == pytest.approx(0.0027, rel=0.15)
+    # successive codes are independent: no correlation between neighbours in a row
+    assert abs(np.corrcoef(z[:, :-1].ravel(), z[:, 1:].ravel())[0, 1]) < 5e-3
+
+
+def test_internal_lights_carry_their_power():
+    # area-averaged LED discs: the patch holds each LED's colour times its area (the
+    # supersampled edge costs at most a few per cent), the matrix's dots likewise
+    from shared.compile import compiled
+
+    k = compiled("sim.camera.kernels")
+    leds = np.array([[6.0, 0.0, 100.0, 0.0, 0.0], [-6.0, 0.0, 0.0, 0.0, 50.0]], np.float32)
+    out = np.empty((41, 41, 3), np.float32)
+    r2 = 3.0 ** 2
+    k.internal_emission(-20, -20, 4, 0.3, -0.2, 1.0, 0.0, r2, leds, 1.0, 0.35, np.zeros((8, 8, 3), np.float32),
+                        np.ones(3, np.float32), out)
+    area = np.pi * r2
+    assert out[:, :, 0].sum() == pytest.approx(100.0 * area, rel=0.03)
+    assert out[:, :, 2].sum() == pytest.approx(50.0 * area, rel=0.03)
+    assert out[:, :, 1].sum() == 0.0
+    # the red LED sits in front (+x for heading 0), the blue one behind
+    assert out[:, 26, 0].sum() > 0 and out[:, 26, 2].sum() == 0 and out[:, 14, 2].sum() > 0
+    matrix = np.zeros((8, 8, 3), np.float32)
+    matrix[4:] = 0.5  # the back half at half white
+    # a pitch of 5 px puts 20 samples across each dot's pitch, so 0.7 of it is 14 samples
+    k.internal_emission(-20, -20, 4, 0.0, 0.0, 1.0, 0.0, 0.0, leds, 5.0, 0.35, matrix,
+                        np.full(3, 10.0, np.float32), out)
+    dot_area = (5.0 * 0.7) ** 2
+    assert out[:, :, 1].sum() == pytest.approx(32 * dot_area * 0.5 * 10.0, rel=1e-5)
+    assert out[:, 21:, 1].sum() == 0.0  # behind the centre only (row 0 is the front edge)
 
 
 def test_overexposure_clips_at_the_top_of_the_range():

@@ -1,4 +1,5 @@
-"""``flock sim render``: one simulated camera frame from poses."""
+"""``flock sim render``: one simulated camera frame from poses; ``flock sim render-bench``:
+what a frame costs."""
 
 from __future__ import annotations
 
@@ -26,6 +27,18 @@ def register_render(ssub: argparse._SubParsersAction) -> None:
     p.add_argument("--config", type=Path, default=None,
                    help="TOML file: [render] for the camera and scene, [admin.palette] for the patterns")
     p.set_defaults(handler=_render)
+
+    b = ssub.add_parser("render-bench", help="the simulated camera's time per frame (one thread)")
+    b.add_argument("--robots", type=int, default=10)
+    b.add_argument("--frames", type=int, default=30)
+    b.add_argument("--json", action="store_true")
+    b.set_defaults(handler=_render_bench)
+
+
+def _render_bench(args: argparse.Namespace) -> int:
+    from sim.camera.bench import render_bench_command
+
+    return render_bench_command(args.robots, args.frames, args.json)
 
 
 def _load(args: argparse.Namespace, max_id: int):

@@ -19,7 +19,7 @@ import numpy as np
 
 from shared.config import setting, validate
 from shared.errors import InputError
-from sim.camera.render import Lights, NoiseSource, Renderer, RobotPose
+from sim.camera.render import Lights, Renderer, RobotPose
 
 
 @dataclass(frozen=True)
@@ -73,29 +73,21 @@ class WorldCamera:
     """Raw frames of world snapshots: :func:`snapshot_poses` then the renderer.
 
     ``renderer``: the simulated camera (its palette matters only for robots drawn without
-    recorded lights: none here); ``rng``: the sensor noise, one ``(H, W)`` block of normals
-    per frame, drawn a frame ahead on a background thread (:class:`NoiseSource`) unless
-    ``prefetch`` is false; either way a seed gives the same frames for the same world.
-    A context manager (it owns that thread)."""
+    recorded lights: none here); ``rng``: the sensor noise, drawn frame by frame, so a seed
+    gives the same frames for the same world. A context manager, as every frame source is."""
 
     def __init__(self, renderer: Renderer, placement: CameraPlacement, ids: Sequence[int],
-                 rng: np.random.Generator, prefetch: bool = True) -> None:
+                 rng: np.random.Generator) -> None:
         if not isinstance(rng, np.random.Generator):
             raise InputError("rng: expected a numpy.random.Generator")
         self.renderer, self.placement, self.ids, self.rng = renderer, placement, list(ids), rng
-        noisy = renderer.cfg.sensor.noise_scale > 0
-        self.noise = NoiseSource(rng, renderer.shape) if prefetch and noisy else None
 
     def render(self, snap) -> np.ndarray:
         """``(H, W)`` uint16 raw RGGB mosaic of ``snap`` (see :meth:`Renderer.render_raw`)."""
-        poses = snapshot_poses(snap, self.ids, self.placement)
-        if self.noise is not None:
-            return self.renderer.render_raw(poses, None, self.noise.next())
-        return self.renderer.render_raw(poses, self.rng)
+        return self.renderer.render_raw(snapshot_poses(snap, self.ids, self.placement), self.rng)
 
     def close(self) -> None:
-        if self.noise is not None:
-            self.noise.close()
+        pass
 
     def __enter__(self) -> "WorldCamera":
         return self

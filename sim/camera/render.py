@@ -17,6 +17,7 @@ the electron counts; clipping at the full well and at the 10-bit range; quantisa
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 from typing import Iterable, Sequence
@@ -156,6 +157,15 @@ def _motion_kernel(dx: float, dy: float) -> np.ndarray | None:
     return k / k.sum()
 
 
+def _source_rows(sources: Sequence[tuple[np.ndarray, np.ndarray]]) -> np.ndarray:
+    """``(K, 5)`` float64 rows ``(x, y, r, g, b)`` of light sources ``(position, power)``."""
+    rows = np.zeros((len(sources), 5), np.float64)
+    for q, (pos, power) in enumerate(sources):
+        rows[q, :2] = pos
+        rows[q, 2:] = power
+    return rows
+
+
 @dataclass(frozen=True)
 class _RobotLook:
     """One robot's fixed manufacturing differences (drawn once, never seen by vision)."""
@@ -211,9 +221,11 @@ class Renderer:
         h, w = self.shape
         cx, cy = (w - 1) / 2.0, (h - 1) / 2.0
         rho2 = ((xs - cx) ** 2 + (ys - cy) ** 2) / (cx * cx + cy * cy)
-        loss = self.cfg.optics.vignetting
-        a = (1.0 / math.sqrt(1.0 - loss)) - 1.0
-        return (1.0 + a * rho2) ** -2
+        return (1.0 + self._vignetting_a * rho2) ** -2
+
+    @property
+    def _vignetting_a(self) -> float:
+        return (1.0 / math.sqrt(1.0 - self.cfg.optics.vignetting)) - 1.0
 
     def _cfa_response(self, x0: int, y0: int, h: int, w: int) -> np.ndarray:
         """``(h, w, 3)``: each pixel's response to the three emitters (its filter's row)."""
@@ -329,45 +341,36 @@ class Renderer:
 
     def _internal(self, pose: RobotPose, x0: int, y0: int, h: int, w: int) -> np.ndarray:
         """``(h, w, 3)`` sharp internal emission (LEDs and matrix), area-averaged per pixel."""
+        from shared.compile import compiled
+
         a = self.cfg.appearance
         look = self._look(pose.id)
         front_rgb, back_rgb, matrix = self._pattern(pose)
         _, _, c, mag = self._geometry(pose)
         r = a.radius_px * mag
-        ss = SUPERSAMPLE
-        sx = x0 - 0.5 + (np.arange(w * ss) + 0.5) / ss
-        sy = y0 - 0.5 + (np.arange(h * ss) + 0.5) / ss
-        ux, uy = math.cos(pose.heading_rad), math.sin(pose.heading_rad)
-        dx = sx[None, :] - c[0]
-        dy = sy[:, None] - c[1]
-        along = dx * ux + dy * uy  # (h*ss, w*ss)
-        across = -dx * uy + dy * ux
         emit = np.asarray(a.led_emitter_gain, np.float32)
-        img = np.zeros((h * ss, w * ss, 3), np.float32)
-        rl2 = (a.led_radius_r * r) ** 2
-        for rgb, gain, off, sign in ((front_rgb, look.front_gain, look.front_offset, 1.0),
-                                     (back_rgb, look.back_gain, look.back_offset, -1.0)):
-            inside = (along - (sign * a.led_offset_r * r + off[0])) ** 2 + (across - off[1]) ** 2 < rl2
-            colour = a.led_dn * emit * gain * np.asarray(rgb, np.float32) / 255.0
-            img[inside] += colour
-        # Matrix dots: row y = 0 at the front edge (along = +side/2), y = 7 at the back;
-        # column x across the heading. Each dot lights ``matrix_fill`` of its pitch per axis.
-        pitch = a.matrix_side_r * r / MATRIX_SIZE
-        ry = MATRIX_SIZE / 2 - along / pitch
-        rx = across / pitch + MATRIX_SIZE / 2
-        row, col = np.floor(ry), np.floor(rx)
-        half_fill = a.matrix_fill / 2.0
-        lit = ((row >= 0) & (row < MATRIX_SIZE) & (np.abs(ry - row - 0.5) < half_fill)
-               & (col >= 0) & (col < MATRIX_SIZE) & (np.abs(rx - col - 0.5) < half_fill))
-        if lit.any():
-            dots = matrix[row[lit].astype(np.intp), col[lit].astype(np.intp)]  # (K, 3) fractions of white
-            img[lit] += np.float32(a.matrix_dot_dn) * dots * emit * look.matrix_gain
-        return img.reshape(h, ss, w, ss, 3).mean(axis=(1, 3))
+        leds = np.empty((2, 5), np.float32)
+        for q, (rgb, gain, off, sign) in enumerate(((front_rgb, look.front_gain, look.front_offset, 1.0),
+                                                     (back_rgb, look.back_gain, look.back_offset, -1.0))):
+            leds[q, 0] = sign * a.led_offset_r * r + off[0]
+            leds[q, 1] = off[1]
+            leds[q, 2:] = a.led_dn * emit * gain * np.asarray(rgb, np.float32) / 255.0
+        # Matrix dots: row y = 0 at the front edge, y = 7 at the back; column x across the
+        # heading. Each dot lights ``matrix_fill`` of its pitch per axis.
+        dot_scale = (np.float32(a.matrix_dot_dn) * emit * look.matrix_gain).astype(np.float32)
+        out = np.empty((h, w, 3), np.float32)
+        compiled("sim.camera.kernels").internal_emission(
+            x0, y0, SUPERSAMPLE, float(c[0]), float(c[1]), math.cos(pose.heading_rad), math.sin(pose.heading_rad),
+            float((a.led_radius_r * r) ** 2), leds, float(a.matrix_side_r * r / MATRIX_SIZE), a.matrix_fill / 2.0,
+            np.ascontiguousarray(matrix, np.float32), dot_scale, out)
+        return out
 
     def _robot(self, pose: RobotPose, neighbour_sources: Sequence[tuple[np.ndarray, np.ndarray]],
                own_sources: Sequence[tuple[np.ndarray, np.ndarray]]) -> tuple[int, int, np.ndarray] | None:
         """The robot's contribution over the floor: ``(x0, y0, (h, w, 3) DN)`` or ``None``
         when it lies wholly outside the image."""
+        from shared.compile import compiled
+
         cfg = self.cfg
         a, o = cfg.appearance, cfg.optics
         shell_c, shell_r, light_c, _ = self._geometry(pose)
@@ -393,42 +396,22 @@ class Renderer:
         oy, ox = iy0 - y0, ix0 - x0
         patch[oy:oy + inner.shape[0], ox:ox + inner.shape[1]] += inner
         # the shell: ambient look, a highlight of the room light, and glow from its own and
-        # its neighbours' lights; outside it, the lights spill onto the floor
-        xs = np.arange(x0, x0 + size, dtype=np.float32)[None, :]
-        ys = np.arange(y0, y0 + size, dtype=np.float32)[:, None]
-        dist = np.sqrt((xs - shell_c[0]) ** 2 + (ys - shell_c[1]) ** 2)
-        cover = np.clip(shell_r + 0.5 - dist, 0.0, 1.0)
-        # glow lives on the shell only: compute it on the shell's window
+        # its neighbours' lights (on the shell's window only); outside it, the lights spill
+        # onto the floor
         wh = int(math.ceil(shell_r + 1))
         wy0, wx0 = max(0, cy - wh - y0), max(0, cx - wh - x0)
         wy1, wx1 = min(size, cy + wh + 1 - y0), min(size, cx + wh + 1 - x0)
-        wxs, wys = xs[:, wx0:wx1], ys[wy0:wy1, :]
         lam = a.glow_length_r * r
         norm = 1.0 / (2.0 * math.pi * lam * lam)
-        glow = np.zeros((wy1 - wy0, wx1 - wx0, 3), np.float32)
-        for sources, fraction in ((own_sources, a.glow_fraction), (neighbour_sources, a.bleed_fraction)):
-            if fraction <= 0:
-                continue
-            for pos, power in sources:
-                d = np.sqrt((wxs - pos[0]) ** 2 + (wys - pos[1]) ** 2)
-                glow += (fraction * norm * np.exp(-d / lam))[:, :, None] * power.astype(np.float32)
-        if a.specular_dn > 0:
-            hx, hy = shell_c + np.asarray(a.specular_offset_r) * shell_r
-            hs = max(0.3, a.specular_radius_r * r)
-            glow += (a.specular_dn * np.exp(-0.5 * ((wxs - hx) ** 2 + (wys - hy) ** 2) / (hs * hs)))[:, :, None]
-        # the shell hides the floor under it: add the difference
-        shell = a.shell_ambient_dn - self._floor_patch(x0, y0, size)
-        patch += cover[:, :, None] * shell[:, :, None]
-        patch[wy0:wy1, wx0:wx1] += cover[wy0:wy1, wx0:wx1, None] * glow
-        # outside the shell, its lights spill onto the floor
-        if a.spill_fraction > 0:
-            lam_s = a.spill_length_r * r
-            norm_s = a.spill_fraction / (2.0 * math.pi * lam_s * lam_s)
-            spill = np.zeros((size, size, 3), np.float32)
-            for pos, power in own_sources:
-                d = np.sqrt((xs - pos[0]) ** 2 + (ys - pos[1]) ** 2)
-                spill += (norm_s * np.exp(-d / lam_s))[:, :, None] * power.astype(np.float32)
-            patch += (1.0 - cover)[:, :, None] * spill
+        lam_s = a.spill_length_r * r
+        spill_weight = a.spill_fraction / (2.0 * math.pi * lam_s * lam_s) if a.spill_fraction > 0 else 0.0
+        hx, hy = shell_c + np.asarray(a.specular_offset_r) * shell_r
+        specular = np.array([hx, hy, max(0.3, a.specular_radius_r * r), a.specular_dn], np.float64)
+        compiled("sim.camera.kernels").shell_light(
+            x0, y0, float(shell_c[0]), float(shell_c[1]), float(shell_r), self._floor_patch(x0, y0, size),
+            float(a.shell_ambient_dn), wx0, wx1, wy0, wy1, lam, _source_rows(own_sources),
+            a.glow_fraction * norm if a.glow_fraction > 0 else 0.0, _source_rows(neighbour_sources),
+            a.bleed_fraction * norm if a.bleed_fraction > 0 else 0.0, specular, lam_s, spill_weight, patch)
         # motion over the exposure, then the lens
         kernel = _motion_kernel(mx, my)
         if kernel is not None:
@@ -464,8 +447,10 @@ class Renderer:
         for p in poses:
             if p.id >= self.palette.capacity:
                 raise InputError(f"pose id {p.id}: the palette has only {self.palette.capacity} patterns")
+        from shared.compile import compiled
+
+        k = compiled("sim.camera.kernels")
         signal = self.floor_signal().copy()
-        h, w = self.shape
         sources = [self._sources(p) for p in poses]
         centres = np.array([self._geometry(p)[0] for p in poses]).reshape(-1, 2)
         reach = self.cfg.appearance.radius_px * (2.0 + 6.0 * self.cfg.appearance.glow_length_r)
@@ -477,33 +462,17 @@ class Renderer:
             if out is None:
                 continue
             x0, y0, patch = out
-            size = patch.shape[0]
-            # clip the patch to the image
-            ax0, ay0 = max(0, x0), max(0, y0)
-            ax1, ay1 = min(w, x0 + size), min(h, y0 + size)
-            sub = patch[ay0 - y0:ay1 - y0, ax0 - x0:ax1 - x0]
-            xs = np.arange(ax0, ax1, dtype=np.float32)[None, :]
-            ys = np.arange(ay0, ay1, dtype=np.float32)[:, None]
-            resp = self._cfa_response(ax0, ay0, ay1 - ay0, ax1 - ax0)
-            signal[ay0:ay1, ax0:ax1] += (resp * sub).sum(axis=2) * self.vignetting(xs, ys)
+            k.add_patch(signal, np.ascontiguousarray(patch, np.float32), x0, y0, self._response.astype(np.float64),
+                        self._vignetting_a)
         return signal
 
-    def render_raw(self, poses: Iterable[RobotPose], rng: np.random.Generator | None,
-                   normals: np.ndarray | None = None) -> np.ndarray:
+    def render_raw(self, poses: Iterable[RobotPose], rng: np.random.Generator) -> np.ndarray:
         """``(H, W)`` uint16 raw Bayer RGGB mosaic, values in ``[0, 2**bit_depth - 1]``
-        (10-bit RG10 by default), noise drawn from ``rng``.
-
-        ``normals``: the frame's ``(H, W)`` float32 standard normals, drawn beforehand from
-        the same kind of generator (:class:`NoiseSource` draws the next frame's while this
-        one renders); given, ``rng`` is not used and may be ``None``."""
+        (10-bit RG10 by default), the sensor noise drawn from ``rng`` (:func:`noise_codes`)."""
+        if not isinstance(rng, np.random.Generator):
+            raise InputError("rng: expected a numpy.random.Generator")
         s = self.cfg.sensor
-        if normals is None:
-            if not isinstance(rng, np.random.Generator):
-                raise InputError("rng: expected a numpy.random.Generator")
-            normals = rng.standard_normal(self.shape, dtype=np.float32) if s.noise_scale > 0 else \
-                np.zeros((1, 1), np.float32)
-        elif s.noise_scale > 0 and (normals.shape != self.shape or normals.dtype != np.float32):
-            raise InputError(f"normals: expected {self.shape} float32, got {normals.shape} {normals.dtype}")
+        codes = noise_codes(rng, self.shape) if s.noise_scale > 0 else np.zeros((1, 1), np.uint16)
         signal = self._signal(poses)
         from shared.compile import compiled
 
@@ -515,67 +484,38 @@ class Renderer:
         prnu = self._prnu if self._prnu is not None else np.ones((1, 1), np.float32)
         # Shot noise is Poisson in the electrons; for the counts that matter here (tens of
         # electrons and up) its Gaussian approximation is exact to well under 1 %.
-        k.sensor_raw(signal, float(self.exposure_scale), prnu, self._prnu is not None, normals,
+        k.sensor_raw(signal, float(self.exposure_scale), prnu, self._prnu is not None, codes, normal_quantiles(),
                      float(s.noise_scale), float(e_per_dn), float(s.full_well_e), float(s.read_noise_e ** 2),
                      float(s.black_level_dn), int(2 ** s.bit_depth - 1), hot_y.astype(np.int64),
                      hot_x.astype(np.int64), hot_dn.astype(np.float32), out)
         return out
 
 
-class NoiseSource:
-    """The sensor noise of successive frames, drawn ahead on a background thread.
+NOISE_CODES = 1 << 16
 
-    Frame ``k`` gets the ``k``-th ``(H, W)`` float32 block of standard normals from ``rng``,
-    exactly what :meth:`Renderer.render_raw` would draw itself, so frames are the same for a
-    seed; drawing them while the previous frame renders (numpy releases the GIL while it
-    fills the block) takes that cost out of the frame's time on a machine with a core to
-    spare. ``ahead``: blocks kept ready. A context manager; every wait has a deadline.
-    """
 
-    def __init__(self, rng: np.random.Generator, shape: tuple[int, int], ahead: int = 2) -> None:
-        import queue
-        import threading
+@functools.cache
+def normal_quantiles() -> np.ndarray:
+    """``(65536,)`` float32: the standard normal's quantile at the middle of each of 65536
+    equal slices of probability, so a uniform 16-bit code maps to a standard normal.
 
-        if not isinstance(rng, np.random.Generator):
-            raise InputError("rng: expected a numpy.random.Generator")
-        self.rng, self.shape = rng, tuple(shape)
-        self._q: queue.Queue = queue.Queue(maxsize=max(1, ahead))
-        self._closed = threading.Event()
-        self._thread = threading.Thread(target=self._fill, name="camera-noise", daemon=True)
-        self._thread.start()
+    The sensor's noise is drawn this way instead of with ``standard_normal``: 16 random bits
+    per pixel come from the generator 15x faster than a normal (1.6 ms against 26 ms for a
+    1920x1200 frame here), and the table is finer than anything that survives rounding to
+    DN (steps of 4e-5 sigma near the mean). Its tails stop at 4.32 sigma, beyond which a
+    normal has 1.5e-5 of its mass: no image is told apart by that."""
+    from statistics import NormalDist
 
-    def _fill(self) -> None:
-        import queue
+    inv = NormalDist().inv_cdf
+    return np.array([inv((k + 0.5) / NOISE_CODES) for k in range(NOISE_CODES)], np.float32)
 
-        while not self._closed.is_set():
-            block = self.rng.standard_normal(self.shape, dtype=np.float32)
-            while not self._closed.is_set():
-                try:
-                    self._q.put(block, timeout=0.1)
-                    break
-                except queue.Full:
-                    continue
 
-    def next(self, timeout_s: float = 10.0) -> np.ndarray:
-        """The next frame's normals (DeadlineError if none within ``timeout_s``)."""
-        import queue
-
-        from shared.errors import DeadlineError
-
-        try:
-            return self._q.get(timeout=timeout_s)
-        except queue.Empty:
-            raise DeadlineError(f"camera noise: no block within {timeout_s:g} s") from None
-
-    def close(self) -> None:
-        self._closed.set()
-        self._thread.join(2.0)
-
-    def __enter__(self) -> "NoiseSource":
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
+def noise_codes(rng: np.random.Generator, shape: tuple[int, int]) -> np.ndarray:
+    """``shape`` uint16 uniform codes for :func:`normal_quantiles`, from ``rng``'s bit
+    generator (four codes per 64-bit draw): the same seed gives the same frame's noise."""
+    size = int(np.prod(shape))
+    raw = rng.bit_generator.random_raw((size + 3) // 4)
+    return raw.view(np.uint16)[:size].reshape(shape)
 
 
 def demosaic_bgr8(raw: np.ndarray, bit_depth: int = 10) -> np.ndarray:
