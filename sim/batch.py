@@ -54,12 +54,14 @@ class BatchResult:
 
 def simulate_from(positions: np.ndarray, headings: np.ndarray, params: ModelParams, cfg: SimConfig,
                   noise: Callable[[int, int], np.ndarray] | np.ndarray, record_state: bool = False,
-                  progress: Callable[[int], None] | None = None) -> BatchResult:
+                  progress: Callable[[int], None] | None = None, window_only: bool = False) -> BatchResult:
     """Run ``B`` simulations from given states.
 
     ``positions``: ``(B, N, 2)``; ``headings``: ``(B, N)``; ``noise``: either a ``(B, steps,
     N)`` array of standard normals, or a function ``(b, n_steps) -> (n_steps, N)`` drawing the
     next chunk of run ``b``. ``progress(steps_done)`` is called after each chunk.
+    ``window_only``: sample only the last ``cfg.window_samples`` sample times (what a sweep
+    averages; the result's ``t`` says which), the trajectory being the same either way.
     """
     pos = np.asarray(positions, dtype=np.float64)
     th0 = np.asarray(headings, dtype=np.float64)
@@ -106,6 +108,9 @@ def simulate_from(positions: np.ndarray, headings: np.ndarray, params: ModelPara
     edges_buf = np.zeros((5, size + 1))
     every = cfg.sample_every
     n_samples = (steps + every - 1) // every
+    first_sample = max(0, n_samples - cfg.window_samples) if window_only else 0
+    sample_from = first_sample * every
+    n_samples -= first_sample
     metrics = np.zeros((n_runs, n_samples, 4))
     shape_state = (n_runs, n_samples, n) if record_state else (n_runs, 1, n)
     spx, spy, sth = np.zeros(shape_state), np.zeros(shape_state), np.zeros(shape_state)
@@ -123,7 +128,7 @@ def simulate_from(positions: np.ndarray, headings: np.ndarray, params: ModelPara
             xi = np.ascontiguousarray(noise[:, done:done + chunk, :])
         else:
             xi = np.stack([noise(b, chunk) for b in range(n_runs)])
-        n_chunk_samples = -(-(done + chunk) // every) - (-(-done // every))
+        n_chunk_samples = max(0, -(-(done + chunk) // every) - (-(-max(done, sample_from) // every)))
         out = np.zeros((n_runs, max(n_chunk_samples, 1), 4))
         o_px = np.zeros((n_runs, max(n_chunk_samples, 1), n)) if record_state else spx
         o_py = np.zeros_like(o_px) if record_state else spy
@@ -133,7 +138,7 @@ def simulate_from(positions: np.ndarray, headings: np.ndarray, params: ModelPara
             px, py, th, kp, cfg.dt_tu, chunk, done, delay, cfg.speed, cfg.radius,
             cfg.anchor.positions((done + np.arange(chunk)) * cfg.dt_tu, cfg.anchor_xy_a), guard, dog,
             params.anchor_radius_a * cfg.radius, anchor_disc, disc_x, disc_y, noise_scale, xi, every,
-            rise, fall, count, prev_rise, prev_fall, prev_half, prev_count, has_prev, prev_th, head_cos, head_sin,
+            sample_from, rise, fall, count, prev_rise, prev_fall, prev_half, prev_count, has_prev, prev_th, head_cos, head_sin,
             ring, ring_pos, ring_xy, now_rise, now_fall, now_count, anc_half, anc_diff, match, slot_trig, edge_trig,
             work, edges_buf, scene_x, scene_y, out, o_px, o_py, o_th, o_anchor, record_state,
         )
@@ -147,7 +152,7 @@ def simulate_from(positions: np.ndarray, headings: np.ndarray, params: ModelPara
         done += chunk
         if progress is not None:
             progress(done)
-    t = np.arange(n_samples) * every * cfg.dt_tu
+    t = (first_sample + np.arange(n_samples)) * every * cfg.dt_tu
     return BatchResult(
         t=t, P=metrics[:, :, 0], M=metrics[:, :, 1], O=metrics[:, :, 2],
         collision_agents=metrics[:, :, 3].astype(np.int64),
@@ -159,9 +164,11 @@ def simulate_from(positions: np.ndarray, headings: np.ndarray, params: ModelPara
 
 
 def simulate(params: ModelParams, cfg: SimConfig, seed: int, run_ids: Sequence[int],
-             record_state: bool = False, progress: Callable[[int], None] | None = None) -> BatchResult:
+             record_state: bool = False, progress: Callable[[int], None] | None = None,
+             window_only: bool = False) -> BatchResult:
     """Run ``len(run_ids)`` seeded simulations: run ``r`` starts from and is driven by
-    :func:`run_rng` ``(seed, r)`` (initial state first, then the noise, chunk by chunk)."""
+    :func:`run_rng` ``(seed, r)`` (initial state first, then the noise, chunk by chunk).
+    ``window_only``: see :func:`simulate_from`."""
     rngs = [run_rng(seed, r) for r in run_ids]
     if not rngs:
         raise InputError("run_ids: at least one run is needed")
@@ -172,4 +179,5 @@ def simulate(params: ModelParams, cfg: SimConfig, seed: int, run_ids: Sequence[i
     def draw(b: int, n_steps: int) -> np.ndarray:
         return rngs[b].standard_normal((n_steps, cfg.n_agents))
 
-    return simulate_from(pos, th, params, cfg, draw, record_state=record_state, progress=progress)
+    return simulate_from(pos, th, params, cfg, draw, record_state=record_state, progress=progress,
+                         window_only=window_only)

@@ -103,7 +103,7 @@ def scene_panoramas(x, y, h, cos_h, sin_h, n, ax, ay, anchor_disc, disc_x, disc_
 
 def step_batch(px, py, th, p, dt, n_steps, step0, delay_steps, speed, radius,
                anchor_xy, guard, dog, anchor_radius, anchor_disc, disc_x, disc_y, noise_scale, noise, sample_every,
-               rise, fall, count, prev_rise, prev_fall, prev_half, prev_count, has_prev, prev_th, head_cos, head_sin,
+               sample_from, rise, fall, count, prev_rise, prev_fall, prev_half, prev_count, has_prev, prev_th, head_cos, head_sin,
                ring, ring_pos, ring_xy, now_rise, now_fall, now_count, anc_half, anc_diff, match, slot_trig, edge_trig,
                work, edges_buf, scene_x, scene_y, out_metrics, out_px, out_py, out_th, out_anchor, record_state):
     """Advance ``B`` runs by ``n_steps`` steps, in place.
@@ -126,7 +126,8 @@ def step_batch(px, py, th, p, dt, n_steps, step0, delay_steps, speed, radius,
     ``(N, K)``, ``now_count`` ``(N,)``: the current panoramas, for the opacity samples.
     Scratch: ``anc_half, anc_diff``: ``(N,)`` (the anchor's view, ``anchor_view_at``); ``match``:
     ``(N + 1,)`` int; ``slot_trig`` ``(N, K, 4)``, ``edge_trig`` ``(N, K + 1, 5)`` and ``work``
-    ``(3, K)`` int (the panoramas' edge trig); ``edges_buf``: ``(5, N + 1)``; ``scene_x, scene_y``: ``(N,)`` (the delayed scene's agents). Samples of the step ``s`` state, for ``(step0 + s) % sample_every == 0``,
+    ``(3, K)`` int (the panoramas' edge trig); ``edges_buf``: ``(5, N + 1)``; ``scene_x, scene_y``: ``(N,)`` (the delayed scene's agents). Samples of the step ``s`` state, for ``(step0 + s) % sample_every == 0`` and ``step0 + s >= sample_from``
+    (a sweep needs only its window's: samples cost a tenth of the run),
     go to ``out_metrics[b, j] = (P, M, O, collision agents)`` (``(B, S, 4)``) and, when
     ``record_state``, to ``out_px, out_py, out_th`` ``(B, S, N)``; ``j`` counts samples from
     the first sampled step of this call, and the anchor's position to ``out_anchor`` ``(B, S, 2)``.
@@ -153,7 +154,7 @@ def step_batch(px, py, th, p, dt, n_steps, step0, delay_steps, speed, radius,
             else:
                 ax = anchor_xy[s, 0]
                 ay = anchor_xy[s, 1]
-            sampled = (step0 + s) % sample_every == 0
+            sampled = (step0 + s) % sample_every == 0 and step0 + s >= sample_from
             pos = ring_pos[b]
             # What the agents perceive this step: the scene now, or (scene_delay) the scene
             # of delay_steps ago, which the ring slot about to be overwritten holds.

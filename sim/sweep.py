@@ -118,7 +118,7 @@ def run_point(spec_json: dict[str, Any], i: int, j: int) -> dict[str, np.ndarray
 
     spec = SweepSpec.from_json(spec_json)
     cfg = spec.sim
-    result = simulate(spec.point_params(i, j), cfg, spec.seed, range(spec.repeats))
+    result = simulate(spec.point_params(i, j), cfg, spec.seed, range(spec.repeats), window_only=True)
     w = slice(-cfg.window_samples, None)
     out: dict[str, list] = {name: [] for name in POINT_FIELDS}
     rule = PhaseRule()

@@ -263,3 +263,4 @@ def test_panorama_edge_trig_from_the_geometry_is_the_edges_cos_and_sin(compiled:
             assert np.abs(got - want).max() < 1e-12, (scene, i)
             checked += count[i]
     assert checked > 500
+

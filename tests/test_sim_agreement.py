@@ -181,3 +181,18 @@ def test_a_guard_dog_is_the_same_for_every_batch_layout() -> None:
     together = simulate_from(pos, th, params, cfg, noise, record_state=True)
     alone = simulate_from(pos[2:], th[2:], params, cfg, noise[2:], record_state=True)
     assert np.array_equal(together.positions[2], alone.positions[0])
+
+
+@pytest.mark.parametrize("frame", ["past", "current"])
+def test_window_only_sampling_gives_the_window_and_the_same_runs(frame: str) -> None:
+    # a sweep samples only its window: the same window numbers, the same trajectories
+    params = with_variant(interpretation(delay_frame=frame), "supplemented")
+    cfg = SimConfig(duration_tu=30.0, window_tu=10.0, sample_every_tu=0.7)
+    full = simulate(params, cfg, 3, range(2), record_state=True)
+    window = simulate(params, cfg, 3, range(2), record_state=True, window_only=True)
+    w = cfg.window_samples
+    assert window.P.shape == (2, w) and np.array_equal(window.t, full.t[-w:])
+    for name in ("P", "M", "O", "collision_agents", "positions", "headings", "anchor"):
+        assert np.array_equal(getattr(window, name), getattr(full, name)[:, -w:]), name
+    assert np.array_equal(window.final_positions, full.final_positions)
+    assert np.array_equal(window.final_headings, full.final_headings)
