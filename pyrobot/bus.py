@@ -33,6 +33,19 @@ def apply_security(sock: zmq.Socket, endpoint: str, security: CurveClientConfig 
     sock.setsockopt(zmq.CURVE_SECRETKEY, secret)
 
 
+def recv_ready(sock: zmq.Socket) -> bytes | None:
+    """The next message if one is queued, else ``None``, without blocking.
+
+    Asks the socket first: an empty ``recv(NOBLOCK)`` raises ``zmq.Again``, and building that
+    exception was a tenth of a worker's CPU per frame (py-spy, 2026-12-15)."""
+    if not sock.getsockopt(zmq.EVENTS) & zmq.POLLIN:
+        return None
+    try:
+        return sock.recv(zmq.NOBLOCK)
+    except zmq.Again:
+        return None
+
+
 class PanoramaSubscriber:
     """One SUB per robot, ``CONFLATE=1``, subscribed to that robot's topic only, so a worker
     that falls behind reads the newest panorama, never a backlog."""
@@ -50,10 +63,7 @@ class PanoramaSubscriber:
             raise
 
     def recv(self) -> bytes | None:
-        try:
-            return self.sock.recv(zmq.NOBLOCK)
-        except zmq.Again:
-            return None
+        return recv_ready(self.sock)
 
     def close(self) -> None:
         self.sock.close()
@@ -93,10 +103,7 @@ class ControlClient:
             return False
 
     def recv(self) -> bytes | None:
-        try:
-            return self.sock.recv(zmq.NOBLOCK)
-        except zmq.Again:
-            return None
+        return recv_ready(self.sock)
 
     def close(self) -> None:
         self.sock.close()

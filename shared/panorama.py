@@ -79,14 +79,22 @@ class Panorama:
         if not math.isfinite(turn_rad):
             raise InputError(f"turn_rad: must be finite, got {turn_rad!r}")
 
+        # Plain floats: a panorama has a handful of objects, and this runs in the worker for
+        # every frame, where a dozen numpy calls on tiny arrays cost more than the loop.
         def turn(rows: np.ndarray) -> np.ndarray:
-            width = rows[:, 1] - rows[:, 0]
-            full = width >= TWO_PI
-            rise = rows[:, 0] - turn_rad
-            rise = rise - TWO_PI * np.floor((rise + math.pi) / TWO_PI)
-            rise = np.where(rise >= math.pi, -math.pi, rise)  # floor's round-off at the seam
-            out = np.stack([np.where(full, -math.pi, rise), np.where(full, math.pi, rise + width)], axis=1)
-            return out[np.argsort(out[:, 0], kind="stable")]
+            out = []
+            for lo, hi in rows.tolist():
+                width = hi - lo
+                if width >= TWO_PI:
+                    out.append((-math.pi, math.pi))
+                    continue
+                rise = lo - turn_rad
+                rise -= TWO_PI * math.floor((rise + math.pi) / TWO_PI)
+                if rise >= math.pi:  # floor's round-off at the seam
+                    rise = -math.pi
+                out.append((rise, rise + width))
+            out.sort(key=lambda edge: edge[0])  # stable, as the order of equal rises must be
+            return np.array(out, dtype=np.float64).reshape(-1, 2)
 
         anchor = None if self.anchor is None else turn(self.anchor[None, :])[0]
         return Panorama(np.ascontiguousarray(turn(self.edges)) if self.count else self.edges, anchor)
