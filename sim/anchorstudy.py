@@ -142,7 +142,7 @@ def efference_phases(base, radii: list[float], seeds: int, time_tu: float, seed:
     for r in radii:
         p = base.replace(anchor_radius_a=r, delay_frame="current")
         for name, (ka, kp) in REFERENCE_POINTS.items():
-            res = simulate(p.replace(k_att=ka, k_par=kp), cfg, seed, list(range(seeds)))
+            res = simulate(p.replace(k_att=ka, k_par=kp), cfg, seed, list(range(seeds)), window_only=True)
             phases = [classify(res.P[b, w], res.M[b, w], cfg.sample_every_tu).phase for b in range(seeds)]
             rows.append({"anchor_radius_a": r, "point": name, "tau": base.delay_tu,
                          "phases": {ph: phases.count(ph) for ph in sorted(set(phases))}})

@@ -59,7 +59,7 @@ def evaluate(candidate: dict[str, Any], duration_tu: float, seeds: int) -> dict[
         base = with_variant(interpretation("literal", **candidate), variant)
         phases = []
         for (k_att, k_par), _ in targets:
-            r = simulate(base.replace(k_att=k_att, k_par=k_par), cfg, 0, range(seeds))
+            r = simulate(base.replace(k_att=k_att, k_par=k_par), cfg, 0, range(seeds), window_only=True)
             phases.append([classify(r.P[b, w], r.M[b, w], cfg.sample_every_tu).phase for b in range(seeds)])
         out[variant] = phases
     return out

@@ -48,7 +48,7 @@ def sim_phase(folder: Path, runs: int = 20) -> dict:
     duration = summary["frames"] * dt
     window = summary["window_frames"] * dt
     sim_cfg = SimConfig(n_agents=cfg.run.robots, dt_tu=dt, duration_tu=duration, window_tu=window, sample_every_tu=dt)
-    res = simulate(params, sim_cfg, seed=0, run_ids=list(range(runs)))
+    res = simulate(params, sim_cfg, seed=0, run_ids=list(range(runs)), window_only=True)
     phases = [summarise(res, i, sim_cfg)["phase"] for i in range(runs)]
     return {"phase": majority_phase(phases), "phases": phases, "tau_tu": tau, "params": params}
 
