@@ -183,3 +183,14 @@ def test_vision_never_reads_the_renderer():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
                          cwd=str(__import__("pathlib").Path(__file__).resolve().parents[1]))
     assert out.stdout.strip() == "[]"
+
+
+def test_render_bench_reports_per_frame_times_and_refuses_bad_counts():
+    from sim.camera.bench import render_bench
+
+    out = render_bench(robots=2, frames=2)
+    assert out["robots"] == 2 and out["frames"] == 2
+    assert 0 < out["signal_ms"]["p50"] <= out["frame_ms"]["p99"] and out["fps"] > 0
+    for robots, frames in ((-1, 2), (2, 0)):
+        with pytest.raises(InputError, match="--robots"):
+            render_bench(robots=robots, frames=frames)
