@@ -17,7 +17,7 @@ import numpy as np
 
 KERNELS = ("sensor_raw", "internal_emission", "shell_light", "add_patch")
 
-MATRIX_SIZE = 8
+MATRIX_SIZE = 8  # dots per side of the BOLT's LED matrix
 
 
 def sensor_raw(signal: np.ndarray, scale: float, prnu: np.ndarray, has_prnu: bool, codes: np.ndarray,

@@ -27,12 +27,11 @@ import numpy as np
 from shared.errors import InputError
 from shared.palette import PaletteConfig
 from sim.camera.config import REFERENCE_GAIN_DB, REFERENCE_SHUTTER_S, RenderConfig
+from sim.camera.kernels import MATRIX_SIZE  # the BOLT's 8 x 8 LED matrix (plain Python module)
 
 SUPERSAMPLE = 4
 _POSE_KEYS = {"id", "x_px", "y_px", "heading_rad", "vx_px_s", "vy_px_s", "pitch_rad"}
 
-
-MATRIX_SIZE = 8
 
 
 @dataclass(frozen=True, eq=False)
