@@ -10,7 +10,7 @@ interpretation of the model, never written down, so the test stays right when th
 reproduction study changes the default.
 
 CI runs one seed per point with 6 robots for 40 time units (both points at once); the full
-version (``--runslow``, about two hours here) runs 10 robots, three seeds per point, 480 s
+version (``--runslow``, 52 minutes here) runs 10 robots, three seeds per point, 480 s
 (1920 a/U) at the milling point, long enough for the default reading's mills to form (one
 such run measured 2026-12-15: the loop mills, P 0.24, M 0.93; the simulation mills in 16 of 20
 seeds), and 240 s at the swarming point, and asks for agreement in most seeds.
