@@ -191,6 +191,6 @@ def test_render_bench_reports_per_frame_times_and_refuses_bad_counts():
     out = render_bench(robots=2, frames=2)
     assert out["robots"] == 2 and out["frames"] == 2
     assert 0 < out["signal_ms"]["p50"] <= out["frame_ms"]["p99"] and out["fps"] > 0
-    for robots, frames in ((-1, 2), (2, 0)):
+    for robots, frames in ((0, 2), (2, 0)):
         with pytest.raises(InputError, match="--robots"):
             render_bench(robots=robots, frames=frames)

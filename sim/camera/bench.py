@@ -21,17 +21,16 @@ def render_bench(robots: int = 10, frames: int = 30, seed: int = 0) -> dict:
     from sim.camera.render import Renderer
     from sim.camera.scenes import random_scene
 
-    if robots < 0 or frames < 1:
-        raise InputError(f"--robots {robots} / --frames {frames}: need robots >= 0 and frames >= 1")
+    if robots < 1 or frames < 1:
+        raise InputError(f"--robots {robots} / --frames {frames}: need robots >= 1 and frames >= 1")
     rng = np.random.default_rng(seed)
     renderer = Renderer()
-    scene = random_scene(robots, rng)
-    poses = scene[0] if isinstance(scene, tuple) else scene
+    poses = random_scene(robots, rng)
     renderer.render_raw(poses, rng)  # compile or load the kernels, build the floor
     signal, frame = [], []
     for _ in range(frames):
         t0 = time.perf_counter()
-        renderer._signal(poses)
+        renderer.render_signal(poses)
         t1 = time.perf_counter()
         renderer.render_raw(poses, rng)
         t2 = time.perf_counter()
