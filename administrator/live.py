@@ -43,6 +43,7 @@ from urllib.parse import parse_qs, urlsplit
 
 from shared.config import setting, validate
 from shared.errors import ConfigError
+from shared.priority import background_thread
 
 ACTION_HEADER = "X-Visflock"
 COOKIE = "visflock_live"
@@ -388,10 +389,13 @@ class LiveServer:
         # a browser tab left open must not keep the process alive: every handler is a daemon
         # thread, and a request that stalls is cut after a few seconds
         self._httpd.timeout = 5.0
-        self._thread = threading.Thread(target=self._httpd.serve_forever, kwargs={"poll_interval": 0.1},
-                                        name="live-view", daemon=True)
+        self._thread = threading.Thread(target=self._serve, name="live-view", daemon=True)
         self._thread.start()
         return self
+
+    def _serve(self) -> None:
+        background_thread()  # the request threads inherit this thread's policy: never above the loop's
+        self._httpd.serve_forever(poll_interval=0.1)
 
     def __exit__(self, *exc: object) -> None:
         self.close()

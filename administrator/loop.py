@@ -34,6 +34,7 @@ from shared.curve import require_loopback
 from shared.errors import DeadlineError, InputError, ProtocolError
 from shared.loop import LoopSettings
 from shared.panorama import Panorama
+from shared.sockets import readable
 from shared.wire import (Bye, Config, ConfigAck, Enable, FrameAck, Heartbeat, Hello, HostStatus, PanoramaMsg,
                          SocketSettings, Stop, StopAck, Telemetry, decode_control, encode_control, encode_panorama,
                          host_routing_id, routing_id)
@@ -234,6 +235,8 @@ class ControlServer:
             handled = 0
             if self.sock.poll(-(-wait_ns // 1_000_000), zmq.POLLIN):
                 for _ in range(1024):
+                    if not readable(self.sock):  # no zmq.Again to build when drained
+                        break
                     try:
                         frames = self.sock.recv_multipart(zmq.NOBLOCK, copy=False)
                     except zmq.Again:

@@ -219,7 +219,8 @@ class AgentSpec:
     ``restart_*``: exponential restart backoff, reset after ``stable_s`` of running;
     ``start_timeout_s``: how long a new worker may take to connect its robot before its
     watchdog starts counting; ``health_ivl_s``: how often the agent reports to the
-    administrator."""
+    administrator; ``worker_fifo_priority``: 1-99 runs each worker's loop under SCHED_FIFO
+    (``[worker] fifo_priority``; the host unit allows it up to 50 without root), 0 not."""
 
     watchdog_s: float = setting(0.25, lo=0.05, hi=60.0)
     restart_initial_s: float = setting(0.2, lo=0.0, hi=60.0)
@@ -228,6 +229,10 @@ class AgentSpec:
     start_timeout_s: float = setting(90.0, lo=1.0, hi=3600.0)
     health_ivl_s: float = setting(0.5, lo=0.05, hi=60.0)
     stop_timeout_s: float = setting(5.0, lo=0.1, hi=120.0)
+    worker_fifo_priority: int = setting(0, lo=0, hi=99)
+
+    def __post_init__(self) -> None:
+        validate(self, "agent.")
 
 
 @dataclass(frozen=True)

@@ -91,6 +91,8 @@ def worker_config(fleet: Fleet, place: Placement, keys_dir: Path) -> dict:
             "link": to_mapping(link), "security": to_mapping(sec)}
     if r.yaw_offset_deg is not None:
         data["yaw_offset_deg"] = r.yaw_offset_deg
+    if fleet.agent.worker_fifo_priority:
+        data["fifo_priority"] = fleet.agent.worker_fifo_priority
     return {"worker": data}
 
 

@@ -42,6 +42,7 @@ from deploy.local import ROOT, Child, flock_argv
 from deploy.runconfig import RunConfig
 from shared.config import dump_toml, to_mapping
 from shared.errors import DeadlineError, HardwareError, InputError
+from shared.priority import check_fifo
 
 PR_SET_PDEATHSIG = 1
 
@@ -193,6 +194,8 @@ class Supervisor:
     # -- start --------------------------------------------------------------------------------
 
     def _prepare(self) -> Path:
+        if self.cfg.run.loop_fifo_priority:
+            check_fifo(self.cfg.run.loop_fifo_priority, "run.loop_fifo_priority")
         if self.out.exists() and any(self.out.iterdir()):
             raise InputError(f"--out {self.out}: not empty (a run folder holds one run)")
         (self.out / "logs").mkdir(parents=True, exist_ok=True)
@@ -245,7 +248,8 @@ class Supervisor:
         # the template's matrix region stays (which half faces back depends on the robot)
         identity = dataclasses.replace(w.link.identity, front=ident.front, back=ident.back,
                                        matrix_level=ident.matrix_level)
-        return dataclasses.replace(w, robot=robot, link=dataclasses.replace(w.link, identity=identity))
+        return dataclasses.replace(w, robot=robot, link=dataclasses.replace(w.link, identity=identity),
+                                   fifo_priority=self.cfg.run.loop_fifo_priority or w.fifo_priority)
 
     def _spawn(self, name: str, argv: list[str], robot: int | None = None, role: str | None = None,
                read_stdout: bool = False, nice: int = 0, idle: bool = False) -> Proc:

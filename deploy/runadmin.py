@@ -49,6 +49,7 @@ import numpy as np
 
 from deploy.runconfig import RunConfig, read_run_config
 from shared.heap import settle_heap
+from shared.priority import background_thread, enter_fifo
 from deploy.runlog import RunLog
 
 NS = 1_000_000_000
@@ -78,6 +79,7 @@ class Background:
         self._thread.start()
 
     def _run(self) -> None:
+        background_thread()  # bulk work: under SCHED_FIFO it would hold a CPU against the workers
         while True:
             item = self._q.get()
             if item is None:
@@ -217,6 +219,8 @@ class LiveAdmin:
                                           "origin_px": list(cfg.placement.origin_px), "y_up": cfg.placement.y_up}})
             try:
                 self._wait_ready()
+                if r.loop_fifo_priority:  # set-up is over: from here on the loop runs first
+                    enter_fifo(r.loop_fifo_priority)
                 self.log.write({"k": "ready", "wall_ns": time.monotonic_ns(), "robots": sorted(hub.control.ready())})
                 self.emit({"event": "started", "robots": self.n})
                 if self.live is not None:

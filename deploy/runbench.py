@@ -112,7 +112,8 @@ def stages(folder: Path, warmup_s: float = 2.0, seconds: float | None = None) ->
 
 
 def bench_command(robots: int, seconds: float, out: Path, as_json: bool, compiled: bool = False,
-                  camera_nice: int = 0, world_nice: int = 0, camera_idle: bool = False, world_idle: bool = False) -> int:
+                  camera_nice: int = 0, world_nice: int = 0, camera_idle: bool = False, world_idle: bool = False,
+                  loop_fifo: int = 0) -> int:
     import dataclasses
 
     from deploy.run import Supervisor
@@ -122,13 +123,13 @@ def bench_command(robots: int, seconds: float, out: Path, as_json: bool, compile
     # the yaw calibration (the delay plus a hold, about 1.5 s) comes first, then the warm-up
     settings = RunSettings(robots=robots, duration_s=seconds + 8.0 + warmup, clock="realtime", record_every=0,
                            video_every=0, progress_s=5.0, camera_nice=camera_nice, world_nice=world_nice,
-                           camera_idle=camera_idle, world_idle=world_idle)
+                           camera_idle=camera_idle, world_idle=world_idle, loop_fifo_priority=loop_fifo)
     base = RunConfig(run=settings)
     cfg = resolve(dataclasses.replace(base, worker=dataclasses.replace(base.worker, compiled=compiled)))
     summary = Supervisor(cfg, out, print if not as_json else (lambda _t: None)).run()
     result = {"command": "flock run-bench " + " ".join(sys.argv[2:]), "robots": robots, "compiled": compiled,
               "camera_nice": camera_nice, "world_nice": world_nice, "camera_idle": camera_idle,
-              "world_idle": world_idle,
+              "world_idle": world_idle, "loop_fifo_priority": loop_fifo,
               "machine": machine(),
               **stages(out, warmup, seconds), "run_complete": summary.get("complete"), "all_stopped": summary.get("all_stopped"),
               "run_folder": str(out)}
@@ -140,7 +141,8 @@ def bench_command(robots: int, seconds: float, out: Path, as_json: bool, compile
         return 0
     m = result["machine"]
     print(f"closed loop with vision: N = {robots}, {result['frames']} frames in {result['scene_s']:.1f} s "
-          f"({fps:.1f} fps processed, realtime), workers {'compiled' if compiled else 'pure Python'}")
+          f"({fps:.1f} fps processed, realtime), workers {'compiled' if compiled else 'pure Python'}"
+          + (f", loop under SCHED_FIFO {loop_fifo}" if loop_fifo else ""))
     print(f"machine: {m['cpus']} CPUs, {m['cpu']}, Python {m['python']}, pyzmq {m['pyzmq']} / libzmq {m['libzmq']}, "
           f"load after {', '.join(f'{x:.2f}' for x in m['load_avg_after'])}")
     print(f"{'stage':<52}{'p50 ms':>9}{'p99 ms':>9}{'max ms':>9}{'n':>8}")

@@ -56,6 +56,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--camera-idle", action="store_true",
                    help="the simulated camera under SCHED_IDLE (Linux): the loop preempts it at once")
     p.add_argument("--world-idle", action="store_true", help="the emulated BOLTs' world under SCHED_IDLE (Linux)")
+    p.add_argument("--loop-fifo", type=int, default=0, metavar="PRIORITY",
+                   help="the administrator and the workers under SCHED_FIFO at PRIORITY (1-99; Linux, needs "
+                        "root or CAP_SYS_NICE; 0: the ordinary policy)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(handler=_bench)
 
@@ -107,4 +110,4 @@ def _bench(args: argparse.Namespace) -> int:
     from deploy.runbench import bench_command
 
     return bench_command(args.robots, args.seconds, args.out, args.json, args.compiled, args.camera_nice,
-                         args.world_nice, args.camera_idle, args.world_idle)
+                         args.world_nice, args.camera_idle, args.world_idle, args.loop_fifo)

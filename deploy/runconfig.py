@@ -95,7 +95,12 @@ class RunSettings:
     - ``camera_idle``, ``world_idle``: run that process under Linux's SCHED_IDLE policy
       instead (it gets a CPU only when no other process wants one, and gives it up the
       moment one wakes; a niced process finishes its slice first, which shows in the
-      loop's latency tail). Either replaces the niceness.
+      loop's latency tail). Either replaces the niceness;
+    - ``loop_fifo_priority``: 0 leaves the administrator and the workers under the ordinary
+      policy; 1-99 runs them under Linux's SCHED_FIFO at that priority (:mod:`shared.priority`:
+      each runs until it waits, so N workers woken by one frame answer one after the other
+      instead of preempting each other; needs root, CAP_SYS_NICE or ``ulimit -r``; checked
+      before anything starts). Their bulk threads (video, recorder, live view) stay ordinary.
     """
 
     robots: int = setting(10, lo=1, hi=36)
@@ -123,6 +128,7 @@ class RunSettings:
     world_nice: int = setting(0, lo=0, hi=19)
     camera_idle: bool = False
     world_idle: bool = False
+    loop_fifo_priority: int = setting(0, lo=0, hi=99)
 
     def __post_init__(self) -> None:
         validate(self, "run.")

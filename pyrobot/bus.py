@@ -14,6 +14,7 @@ from __future__ import annotations
 import zmq
 
 from shared.curve import CurveClientConfig, load_public, load_secret, require_loopback
+from shared.sockets import recv_ready
 from shared.wire import SocketSettings, encode_control, routing_id, topic
 
 
@@ -31,19 +32,6 @@ def apply_security(sock: zmq.Socket, endpoint: str, security: CurveClientConfig 
     sock.setsockopt(zmq.CURVE_SERVERKEY, load_public(security.server_key))
     sock.setsockopt(zmq.CURVE_PUBLICKEY, public)
     sock.setsockopt(zmq.CURVE_SECRETKEY, secret)
-
-
-def recv_ready(sock: zmq.Socket) -> bytes | None:
-    """The next message if one is queued, else ``None``, without blocking.
-
-    Asks the socket first: an empty ``recv(NOBLOCK)`` raises ``zmq.Again``, and building that
-    exception was a tenth of a worker's CPU per frame (py-spy, 2026-12-15)."""
-    if not sock.getsockopt(zmq.EVENTS) & zmq.POLLIN:
-        return None
-    try:
-        return sock.recv(zmq.NOBLOCK)
-    except zmq.Again:
-        return None
 
 
 class PanoramaSubscriber:

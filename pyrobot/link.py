@@ -269,6 +269,9 @@ class SpheroLink:
         self._counts = dict(posted=0, sent=0, coalesced=0, ack_timeouts=0, errors=0, connects=0)
         self._last_write_ns = 0
         self._idle_at_ns = 0  # monotonic ns when spherov2's sender has slept its interval
+        # the sender thread waits for a command (not for spherov2's interval to pass): only
+        # then does a new command need to wake it
+        self._awaiting_command = False
         self._thread = threading.Thread(target=self._run, name=f"link-{config.name}", daemon=True)
         self._started = False
 
@@ -369,7 +372,11 @@ class SpheroLink:
         self._pending = (self._ticket, heading, speed)
         self._last_heading = heading
         self._counts["posted"] += 1
-        self._cond.notify_all()
+        if self._awaiting_command:
+            # Else the sender sleeps out spherov2's interval and takes the newest command when
+            # it wakes; woken now it would only go back to sleep, and take the GIL from the
+            # worker's loop mid-frame to do so (one wake-up per frame per worker).
+            self._cond.notify_all()
         return self._ticket
 
     def _apply_interval(self, toy) -> None:
@@ -385,7 +392,9 @@ class SpheroLink:
             with self._cond:
                 while not self._cancel.is_set() and not (self._want_connect and self._toy is None):
                     if self._pending is None or self._toy is None:
+                        self._awaiting_command = True
                         self._cond.wait(0.5)
+                        self._awaiting_command = False
                         continue
                     # Hand spherov2 a command only when its sender can write it at once: it
                     # sleeps one interval after every packet, and a command queued during that

@@ -50,6 +50,7 @@ from shared.config import setting, validate
 from shared.curve import CurveClientConfig
 from shared.errors import ProtocolError
 from shared.heap import settle_heap
+from shared.priority import enter_fifo
 from shared.wire import (STATE_CALIBRATING, STATE_DRIVING, STATE_DROPPED, STATE_STOPPED, Bye, Config,
                          ConfigAck, Enable, FrameAck, Heartbeat, Hello, SocketSettings, Stop, StopAck,
                          Telemetry, decode_control, decode_panorama)
@@ -64,7 +65,10 @@ class WorkerConfig:
     ``yaw_offset_deg``: the robot's yaw offset when known (world heading of BOLT heading 0,
     degrees CCW); unset, the worker measures it at start by holding the robot at BOLT
     heading 0 until the camera sees it settle. ``compiled``: numba kernels (about 12 us per
-    model step against 120 us, for 2 s more start-up).
+    model step against 120 us, for 2 s more start-up). ``fifo_priority``: 1-99 runs the
+    loop (every thread of the process) under Linux's SCHED_FIFO at that priority once the
+    robot is connected (:mod:`shared.priority`; needs root, CAP_SYS_NICE or ``ulimit -r``);
+    0, the ordinary policy.
     """
 
     robot: int = setting(0, lo=0, hi=65535)
@@ -72,6 +76,7 @@ class WorkerConfig:
     data: str = "tcp://127.0.0.1:5561"
     yaw_offset_deg: float | None = None
     compiled: bool = False
+    fifo_priority: int = setting(0, lo=0, hi=99)
     hello_ivl_s: float = setting(0.1, lo=0.005, hi=10.0)
     max_poll_s: float = setting(0.05, lo=0.001, hi=1.0)
     exit_stop_timeout_s: float = setting(1.0, lo=0.0, hi=30.0)
@@ -157,6 +162,8 @@ class Worker:
                 with ControlClient(ctx, self.cfg.control, self.robot, self.cfg.sockets, sec) as ctl, \
                         PanoramaSubscriber(ctx, self.cfg.data, self.robot, self.cfg.sockets, sec) as sub:
                     settle_heap()
+                    if self.cfg.fifo_priority:
+                        enter_fifo(self.cfg.fifo_priority)
                     try:
                         self._loop(ctl, sub)
                     finally:

@@ -249,9 +249,14 @@ class _Control:
 
     KIND: ClassVar[Kind]
     CHECKS: ClassVar[tuple[Callable[[str, Any], Any], ...]]
+    # set once per class below (_layout): field names, and their labels for error messages;
+    # dataclasses.fields() on every message was a good part of a worker's per-frame CPU
+    NAMES: ClassVar[tuple[str, ...]] = ()
+    LABELS: ClassVar[tuple[str, ...]] = ()
+    HEAD: ClassVar[tuple[int, int]] = (0, 0)
 
     def _values(self) -> list[Any]:
-        return [getattr(self, f.name) for f in dataclasses.fields(self)]  # type: ignore[arg-type]
+        return [getattr(self, name) for name in self.NAMES]
 
 
 @dataclass(frozen=True)
@@ -419,12 +424,24 @@ class HostStatus(_Control):
 CONTROL_TYPES: dict[int, type] = {int(c.KIND): c for c in
                                   (Hello, Config, ConfigAck, FrameAck, Heartbeat, Telemetry, Stop, StopAck, Enable, Bye,
                                    HostStatus)}
+
+
+def _layout() -> None:
+    for cls in CONTROL_TYPES.values():
+        cls.NAMES = tuple(f.name for f in dataclasses.fields(cls))
+        cls.LABELS = tuple(f"{cls.__name__}.{name}" for name in cls.NAMES)
+        cls.HEAD = (WIRE_VERSION, int(cls.KIND))
+        if len(cls.CHECKS) != len(cls.NAMES):
+            raise TypeError(f"{cls.__name__}: {len(cls.NAMES)} fields but {len(cls.CHECKS)} checks")
+
+
+_layout()
 ControlMsg = Hello | Config | ConfigAck | FrameAck | Heartbeat | Telemetry | Stop | StopAck | Enable | Bye | HostStatus
 
 
 def encode_control(msg: _Control) -> bytes:
     """The msgpack bytes of a control message (one ZeroMQ frame)."""
-    return msgpack.packb([WIRE_VERSION, int(msg.KIND), *msg._values()], use_bin_type=True)
+    return msgpack.packb([*msg.HEAD, *msg._values()], use_bin_type=True)
 
 
 def decode_control(data: bytes, allowed: tuple[type, ...] | None = None) -> ControlMsg:
@@ -440,12 +457,10 @@ def decode_control(data: bytes, allowed: tuple[type, ...] | None = None) -> Cont
         raise ProtocolError(f"kind: unknown control message kind {kind!r:.20}")
     if allowed is not None and cls not in allowed:
         raise ProtocolError(f"kind: {cls.__name__} is not accepted here")
-    fields = dataclasses.fields(cls)
     values = obj[2:]
-    if len(values) != len(fields):
-        raise ProtocolError(f"{cls.__name__}: expected {len(fields)} fields, got {len(values)}")
-    checked = [check(f"{cls.__name__}.{f.name}", v) for f, check, v in zip(fields, cls.CHECKS, values)]
-    return cls(*checked)
+    if len(values) != len(cls.NAMES):
+        raise ProtocolError(f"{cls.__name__}: expected {len(cls.NAMES)} fields, got {len(values)}")
+    return cls(*[check(label, v) for label, check, v in zip(cls.LABELS, cls.CHECKS, values)])
 
 
 # ---------------------------------------------------------------------------------------------

@@ -162,3 +162,16 @@ def test_a_partial_loop_model_table_keeps_the_robot_model() -> None:
     fleet = parse_fleet(SMALL + "[loop.model]\nk_att = 0.1\nanchor_radius_a = 1.0\n")
     assert fleet.loop.model == robot_model().replace(k_att=0.1, anchor_radius_a=1.0)
     assert fleet.loop.model.delay_tu == 0.0 and fleet.loop.model.k_noise == 0.0
+
+
+def test_the_agent_gives_its_workers_the_fleets_fifo_priority(tmp_path) -> None:
+    from deploy.host import worker_config
+
+    for extra, want in (("", None), ("[agent]\nworker_fifo_priority = 20\n", 20)):
+        fleet = parse_fleet(SMALL + robots(2) + extra)
+        place = plan(fleet).on_host("b")[0]
+        assert worker_config(fleet, place, tmp_path)["worker"].get("fifo_priority") == want
+    with pytest.raises(ConfigError, match=r"agent\.worker_fifo_priority"):
+        parse_fleet(SMALL + robots(1) + "[agent]\nworker_fifo_priority = 120\n")
+    with pytest.raises(ConfigError, match=r"agent\.watchdog_s"):
+        parse_fleet(SMALL + robots(1) + "[agent]\nwatchdog_s = 0.001\n")

@@ -209,3 +209,20 @@ def test_send_failures_never_block(ctx) -> None:
         assert encode_control(Heartbeat(0, 0, 0, 0, "ok"))
     finally:
         c.close()
+
+
+def test_recv_ready_reads_what_waits_and_never_blocks(ctx) -> None:
+    from shared.sockets import readable, recv_ready
+
+    a, b = ctx.socket(zmq.PAIR), ctx.socket(zmq.PAIR)
+    try:
+        a.bind("inproc://recv-ready")
+        b.connect("inproc://recv-ready")
+        assert recv_ready(b) is None and not readable(b)
+        a.send(b"one")
+        a.send(b"two")
+        wait_for(lambda: readable(b), 5.0, "the first message")
+        assert [recv_ready(b), recv_ready(b), recv_ready(b)] == [b"one", b"two", None]
+    finally:
+        a.close(0)
+        b.close(0)

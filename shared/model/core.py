@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from functools import lru_cache
 
 import numpy as np
 
@@ -20,9 +19,19 @@ from shared.model.params import ModelParams
 from shared.panorama import Panorama, kernel_backend
 
 
-@lru_cache(maxsize=256)
 def kernel_params(params: ModelParams) -> KernelParams:
-    """The flat float tuple the kernels take."""
+    """The flat float tuple the kernels take (derived once per parameter set: a worker asks
+    twice a frame, and hashing the parameters for a cache lookup cost more than the lookup
+    saved)."""
+    # kept beside the instance's fields, outside them: equality, hashing and to_mapping see
+    # only the fields, as for functools.cached_property on a frozen dataclass
+    cached = params.__dict__.get("_kernel_params")
+    if cached is None:
+        cached = params.__dict__["_kernel_params"] = _kernel_params(params)
+    return cached
+
+
+def _kernel_params(params: ModelParams) -> KernelParams:
     f = float
     return KernelParams(
         k_att=f(params.k_att), k_par=f(params.k_par), k_anc=f(params.k_anc), eps=f(params.blind_spot_eps),
