@@ -57,5 +57,6 @@ def run_loop(source: FrameSource, admin: Administrator, on_result: Callable[[Fra
         else:
             stats.processed += 1
         if on_result is not None:
-            on_result(result)
+            on_result(result)  # publishes the panoramas
+        admin.between_frames()
     return stats

@@ -113,6 +113,12 @@ class Administrator:
         return FrameResult(fid, t, None, np.full((n, 2), np.nan), np.full(n, np.nan), {},
                            Detections.empty(n, reason), reason)
 
+    def between_frames(self) -> None:
+        """Work the last frame left that can wait until its panoramas are out (the floor's
+        level, every ``vision.background_every`` frames): call after publishing. Skipped, it
+        is done at the start of the next :meth:`process` instead, on the latency's path."""
+        self.vision.refresh_background()
+
     def process(self, frame: Frame, virtual_agents_m: object | None = None,
                 anchor_m: tuple[float, float] | None = None, anchor_channel: bool = True) -> FrameResult:
         """Process one frame. ``virtual_agents_m``: ``(M, 2)`` arena positions of virtual

@@ -105,6 +105,8 @@ class Vision:
         self._shape: tuple[int, int] | None = None
         self._floor: tuple[float, float] | None = None
         self._frames_since_floor = 0
+        # the last frame's coarse image is due for a floor estimate (refresh_background)
+        self._floor_due = False
         self.max_comps = 4096
         self.max_robots = max(4 * pal.robots + 16, 64)
 
@@ -141,6 +143,7 @@ class Vision:
         self.wb = np.asarray(v.white_balance, np.float64)
         self._shape = shape
         self._floor = None
+        self._floor_due = False
 
     @property
     def kernels(self):
@@ -169,9 +172,10 @@ class Vision:
         else:  # BGR8: the camera's own conversion has already removed the black level
             scale, black, top = 1023.0 / 255.0, 0.0, 255
         bayer = fmt.startswith("Bayer")
-        due = self._floor is None or self._frames_since_floor >= v.background_every
-        if due:
-            # the floor's level sets the threshold: sample, estimate, then label
+        if self._floor_due:
+            self.refresh_background()  # nobody did after the last frame: now, from its coarse image
+        if self._floor is None:
+            # the first frame: the floor's level sets the threshold: sample, estimate, then label
             if bayer:
                 k.coarse_mosaic(img, stride, black, scale, self.coarse, self.peak)
             else:
@@ -188,6 +192,10 @@ class Vision:
             n = k.detect_mosaic(img, *args) if bayer else k.detect_colour(img, stride, *args[2:])
             if int(self.peak[0]) > top:
                 return self._dropped(n_ids, "corrupt", times, t0)
+            # A new estimate from this frame's coarse image (the same samples) is due; it waits
+            # for refresh_background, after the frame's panoramas are out: made here it cost
+            # 0.4-1 ms every background_every frames, 3 % of frames, all in the latency's p99.
+            self._floor_due = self._frames_since_floor + 1 >= v.background_every
         self._frames_since_floor += 1
         floor = self._floor[0]
         if n < 0:
@@ -222,6 +230,15 @@ class Vision:
         times["identify"] = time.perf_counter() - t2
         det.timings_s = times
         return det
+
+    def refresh_background(self) -> None:
+        """Work a frame leaves that can wait until its panoramas are out: the floor's level
+        from that frame's coarse image, when due (every ``background_every`` frames; it sets the
+        detection threshold from the next frame on). Call between frames; :meth:`detect` does
+        it itself first if nobody did."""
+        if self._floor_due:
+            self._floor_due = False
+            self._estimate_floor()
 
     def _threshold(self) -> float:
         floor, noise = self._floor

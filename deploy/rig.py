@@ -168,5 +168,6 @@ class VisionLoop:
             pans.append(pan)
         loop_frame = LoopFrame(t_capture, int(round(frame.capture_time_s * NS)), ids, headings, pans)
         seq = self.hub.publish_frame(loop_frame)
+        self.vision.between_frames()
         self.hub.service(0.0)
         return StepResult(seq, res, stage_ns={"vision": t_vision - t_capture}, frame=loop_frame)

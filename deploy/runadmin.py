@@ -425,6 +425,7 @@ class LiveAdmin:
                 pans.append(res.panoramas[i])
         seq = self.hub.publish_frame(PanoramaFrame(t_capture, snap.scene_ns, robots, headings, pans))
         t_pub = time.monotonic_ns()
+        self.vision.between_frames()
         # the live view's snapshot is taken once this frame's answers are in (_live_flush):
         # computed here it would share the CPU with the workers while they answer
         self._live_pending = (frame_index, snap, res, robots, pans, anchor_m, virtual_m)

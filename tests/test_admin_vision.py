@@ -133,3 +133,40 @@ def test_wrong_measured_hue_count_is_an_error():
 
     with pytest.raises(InputError, match="measured_hues_deg"):
         Vision(AdminConfig(vision=VisionConfig(measured_hues_deg=(0.0, 120.0))))
+
+
+def test_the_floor_estimate_waits_for_between_frames_and_changes_nothing_it_finds(scenes, monkeypatch):
+    """The floor's level is estimated from a due frame's coarse image after that frame
+    (``refresh_background``, off the latency's path), or at the start of the next frame when
+    nobody asked: the same samples either way, so the same detections."""
+    pal, frames = scenes
+    every = 4
+    cfg = AdminConfig(palette=pal, vision=VisionConfig(background_every=every))
+    asked, lazy = Vision(cfg), Vision(cfg)
+    phase = {"now": ""}
+    made = {"asked": [], "lazy": []}
+    for name, v in (("asked", asked), ("lazy", lazy)):
+        original = v._estimate_floor
+
+        def counting(name=name, original=original):
+            made[name].append(phase["now"])
+            original()
+        monkeypatch.setattr(v, "_estimate_floor", counting)
+    floors = []
+    for k in range(13):
+        raw = frames[k % len(frames)][1]
+        if k in (5, 6, 7, 8):  # the floor brightens for a while: the estimate must follow
+            raw = np.minimum(raw.astype(np.int32) + 24, 1023).astype(np.uint16)
+        phase["now"] = "detect"
+        a = asked.detect(Frame(raw, k / 40.0, k))
+        b = lazy.detect(Frame(raw, k / 40.0, k))
+        phase["now"] = "refresh"
+        asked.refresh_background()
+        floors.append(asked._floor[0])
+        np.testing.assert_array_equal(a.xy_px, b.xy_px)
+        np.testing.assert_array_equal(a.identity, b.identity)
+    # the first frame's, then one every `every` frames (after frames 3, 7, 11)
+    assert made["asked"] == ["detect", "refresh", "refresh", "refresh"]
+    assert made["lazy"] == ["detect"] * 4  # and at the start of frames 4, 8 and 12 instead
+    assert not lazy._floor_due and not asked._floor_due
+    assert floors[7] > floors[3] + 10 and floors[11] < floors[7] - 10
