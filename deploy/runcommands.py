@@ -22,6 +22,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=None, help="start positions, yaw offsets, camera noise (default 0)")
     p.add_argument("--delay", type=float, default=None,
                    help="the emulated rig's perception-to-action delay, seconds (default 0.6, the paper's median)")
+    p.add_argument("--loop-fifo", type=int, default=None, metavar="PRIORITY",
+                   help="[run] loop_fifo_priority: the administrator and the workers under SCHED_FIFO (1-99, "
+                        "Linux, root or CAP_SYS_NICE; default 0, the ordinary policy)")
     p.add_argument("--config", type=Path, default=None, help="TOML with [run], [loop], [world], [admin], [render], "
                                                              "[placement], [worker] tables")
     p.add_argument("--out", type=Path, required=True, help="the run folder to create (must be new or empty)")
@@ -65,7 +68,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def _overrides(args: argparse.Namespace) -> dict:
     return {"robots": args.robots, "k_att": args.k_att, "k_par": args.k_par, "duration_s": args.duration,
-            "clock": args.clock, "seed": args.seed, "delay_s": args.delay}
+            "clock": args.clock, "seed": args.seed, "delay_s": args.delay, "loop_fifo_priority": args.loop_fifo}
 
 
 def _run(args: argparse.Namespace) -> int:

@@ -115,3 +115,14 @@ def test_enter_fifo_moves_every_thread_but_the_background_ones():
     fifo, other = out["FIFO"], out["OTHER"]
     assert (out["main"], out["plain"], out["later"], out["bulk"]) == (fifo, fifo, fifo, other)
     assert out["moved"] >= 2
+
+
+def test_flock_run_takes_the_priority_from_its_flag(tmp_path):
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    res = subprocess.run([sys.executable, "-m", "deploy.cli", "run", "--loop-fifo", "200", "--out", str(tmp_path / "r")],
+                         capture_output=True, text=True, timeout=120, cwd=root)
+    assert res.returncode != 0 and "run.loop_fifo_priority = 200" in res.stderr
+    assert not (tmp_path / "r").exists()  # refused before anything started
+    from deploy.runconfig import read_run_config
+
+    assert read_run_config(None, {"loop_fifo_priority": 7, "robots": None}).run.loop_fifo_priority == 7
