@@ -194,7 +194,7 @@ class Vision:
                 return self._dropped(n_ids, "corrupt", times, t0)
             # A new estimate from this frame's coarse image (the same samples) is due; it waits
             # for refresh_background, after the frame's panoramas are out: made here it cost
-            # 0.4-1 ms every background_every frames, 3 % of frames, all in the latency's p99.
+            # 0.3-1 ms every background_every frames, 3 % of frames, all in the latency's p99.
             self._floor_due = self._frames_since_floor + 1 >= v.background_every
         self._frames_since_floor += 1
         floor = self._floor[0]

@@ -66,7 +66,7 @@ _background: set[int] = set()
 def enter_fifo(priority: int) -> int:
     """Every thread of this process (but the ones that called :func:`background_thread`)
     under SCHED_FIFO at ``priority``; threads started afterwards inherit it from their
-    creator. Call once set-up is over (imports, compilation, connecting the robot: minutes of
+    creator. Call once set-up is over (imports, compilation, connecting the robot: seconds of
     CPU that must not hold a CPU against the stand-ins it waits for) and before the loop.
     Returns how many threads moved. Raises :class:`HardwareError` when not permitted."""
     fifo, _ = _policies()

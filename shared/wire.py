@@ -250,7 +250,8 @@ class _Control:
     KIND: ClassVar[Kind]
     CHECKS: ClassVar[tuple[Callable[[str, Any], Any], ...]]
     # set once per class below (_layout): field names, and their labels for error messages;
-    # dataclasses.fields() on every message was a good part of a worker's per-frame CPU
+    # dataclasses.fields() on every message was a third of encoding or decoding one (a frame
+    # answer: 3.0 -> 1.8 us to encode, 8.1 -> 5.4 us to decode)
     NAMES: ClassVar[tuple[str, ...]] = ()
     LABELS: ClassVar[tuple[str, ...]] = ()
     HEAD: ClassVar[tuple[int, int]] = (0, 0)
