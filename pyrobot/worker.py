@@ -203,7 +203,10 @@ class Worker:
                 if raw is None:
                     break
                 self._on_control(raw, ctl)
-            raw = sub.recv()
+            # the control socket is read on every pass (a STOP that came meanwhile wins); the
+            # panorama socket only when the poll saw one: asking an empty socket costs a
+            # getsockopt, two thirds of the passes (heartbeats, timers) bring no panorama
+            raw = sub.recv() if sub.sock in events else None
             if raw is not None:
                 self._on_panorama(raw, ctl)
             now = self.clock()
