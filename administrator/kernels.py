@@ -16,11 +16,14 @@ import math
 import numpy as np
 
 KERNELS = (
-    "_find", "_union", "_label_row", "_finish_labels", "_mosaic_row", "_colour_row", "_row_lit", "_px", "_bilinear", "_hue", "_hue_gap", "_flood", "_accumulate", "_two_means_cut",
+    "_find", "_union", "_label_row", "_finish_labels", "_mosaic_span", "_mosaic_row", "_colour_row", "_row_lit", "_px", "_bilinear", "_hue", "_hue_gap", "_flood", "_accumulate", "_two_means_cut",
     "_white_axis", "_absorb", "_led_loglik", "identify_robots", "track_step",
     "coarse_mosaic", "coarse_colour", "label_coarse", "detect_mosaic", "detect_colour", "cluster_boxes", "demosaic_crops", "colour_crops", "segment_crops",
     "assemble_robots", "assign",
 )
+
+# with a literal stride the compiler vectorises the coarse pass (see _mosaic_span)
+INLINE = ("_mosaic_span",)
 
 # coarse component statistics
 K_COUNT, K_SUM, K_SX, K_SY, K_XMIN, K_XMAX, K_YMIN, K_YMAX = range(8)
@@ -146,50 +149,71 @@ def _finish_labels(parent, prov, stats, n_prov):
     return index
 
 
+def _mosaic_span(row, out, step, off, scale):
+    """``out[j] = (row[step*j] + row[step*j + 1] - off) * scale`` for every ``j``; returns the
+    OR of the raw values read and the largest ``out`` value. Inlined with ``step`` a literal,
+    so the compiler knows the stride and vectorises the loop: 0.40 -> 0.22 ms for a 1920x1200
+    frame at stride 4 (``max`` of the raw values and a per-sample ``lit`` flag kept it scalar)."""
+    bits = row[0] & 0  # the mosaic's own integer type
+    peak = -np.inf
+    for j in range(out.shape[0]):
+        r = row[step * j]
+        g = row[step * j + 1]
+        bits |= r | g
+        v = (np.float64(r) + np.float64(g) - off) * scale
+        out[j] = v
+        peak = max(peak, v)
+    return bits, peak
+
+
 def _mosaic_row(raw, coarse, i, stride, black, scale, threshold):
     """Coarse row ``i`` of a raw RGGB mosaic: R + G of the quad's first row (the red row) at
     ``(stride*i, stride*j)``, above black, times ``scale``. Reading one mosaic row in
     ``stride`` touches a quarter of the frame's memory for stride 4 (the blue row would double
-    it); every robot carries the white matrix, which the red row sees. Returns the row's
-    largest raw value and whether any sample exceeds ``threshold``."""
-    y = i * stride
-    top = 0
-    lit = False
+    it); every robot carries the white matrix, which the red row sees. Returns the OR of the
+    raw values read (a value above the format's ``2**bits - 1`` sets a bit above them) and
+    whether any sample exceeds ``threshold``."""
+    row = raw[i * stride]
+    out = coarse[i]
     off = 2.0 * black
-    for j in range(coarse.shape[1]):
-        x = j * stride
-        r = raw[y, x]
-        g = raw[y, x + 1]
-        top = max(top, max(r, g))
-        v = (float(r) + float(g) - off) * scale
-        coarse[i, j] = v
-        lit |= v > threshold
-    return top, lit
+    # one literal stride per configurable choice (2, 4, 8): see _mosaic_span
+    if stride == 4:
+        bits, peak = _mosaic_span(row, out, 4, off, scale)
+    elif stride == 2:
+        bits, peak = _mosaic_span(row, out, 2, off, scale)
+    elif stride == 8:
+        bits, peak = _mosaic_span(row, out, 8, off, scale)
+    else:
+        bits, peak = _mosaic_span(row, out, stride, off, scale)
+    return bits, peak > threshold
 
 
 def _colour_row(img, coarse, i, stride, scale, threshold):
+    """:func:`_mosaic_row` for a demosaiced ``(H, W, 3)`` (B, G, R) image: R + G at the
+    sample."""
     y = i * stride
-    top = 0
-    lit = False
+    bits = img[0, 0, 0] & 0
+    peak = -np.inf
     for j in range(coarse.shape[1]):
         x = j * stride
         g = img[y, x, 1]
         r = img[y, x, 2]
-        top = max(top, max(r, g))
-        v = (float(r) + float(g)) * scale
+        bits |= r | g
+        v = (np.float64(r) + np.float64(g)) * scale
         coarse[i, j] = v
-        lit |= v > threshold
-    return top, lit
+        peak = max(peak, v)
+    return bits, peak > threshold
 
 
 def coarse_mosaic(raw, stride, black, scale, coarse, peak):
     """The coarse image of a raw RGGB mosaic into ``coarse`` ``(Hc, Wc)`` (see
-    :func:`_mosaic_row`); ``peak[0]`` receives the largest raw value read (a corruption check:
-    only these samples of the frame are read)."""
+    :func:`_mosaic_row`); ``peak[0]`` receives the OR of the raw values read, which exceeds
+    the format's ``2**bits - 1`` exactly when one of them does (a corruption check: only these
+    samples of the frame are read)."""
     top = 0
     for i in range(coarse.shape[0]):
         t, _ = _mosaic_row(raw, coarse, i, stride, black, scale, 0.0)
-        top = max(top, t)
+        top |= t
     peak[0] = top
 
 
@@ -198,7 +222,7 @@ def coarse_colour(img, stride, scale, coarse, peak):
     top = 0
     for i in range(coarse.shape[0]):
         t, _ = _colour_row(img, coarse, i, stride, scale, 0.0)
-        top = max(top, t)
+        top |= t
     peak[0] = top
 
 
@@ -238,7 +262,7 @@ def detect_mosaic(raw, stride, black, scale, threshold, coarse, parent, prov, st
     open_row = False
     for i in range(coarse.shape[0]):
         t, lit = _mosaic_row(raw, coarse, i, stride, black, scale, threshold)
-        top = max(top, t)
+        top |= t
         if (lit or open_row) and n_prov >= 0:
             n_prov = _label_row(coarse, i, threshold, parent, prov, prev_row, cur_row, n_prov)
         open_row = lit
@@ -257,7 +281,7 @@ def detect_colour(img, stride, scale, threshold, coarse, parent, prov, stats, pr
     open_row = False
     for i in range(coarse.shape[0]):
         t, lit = _colour_row(img, coarse, i, stride, scale, threshold)
-        top = max(top, t)
+        top |= t
         if (lit or open_row) and n_prov >= 0:
             n_prov = _label_row(coarse, i, threshold, parent, prov, prev_row, cur_row, n_prov)
         open_row = lit

@@ -123,7 +123,7 @@ class Vision:
         self.cstats = np.zeros((self.max_comps, K.COARSE_COLUMNS))
         self.prev_row = np.zeros(wc, np.int64)
         self.cur_row = np.zeros(wc, np.int64)
-        self.peak = np.zeros(1, np.int64)
+        self.peak = np.zeros(1, np.int64)  # the OR of the raw values the coarse pass read
         self.boxes = np.zeros((v.max_candidates, 4), np.int64)
         side = int(math.ceil(v.max_crop_r * self.radius + 2 * (v.crop_margin_r * self.radius + s + 2))) + 4
         self.max_crop_px = side * side

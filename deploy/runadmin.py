@@ -49,7 +49,7 @@ import numpy as np
 
 from deploy.runconfig import RunConfig, read_run_config
 from shared.heap import settle_heap
-from shared.priority import background_thread, enter_fifo
+from shared.priority import FrameUrgency, background_thread, enter_fifo
 from deploy.runlog import RunLog
 
 NS = 1_000_000_000
@@ -145,6 +145,7 @@ class LiveAdmin:
         self._dog_a: np.ndarray | None = None    # the guard dog (``[anchor] motion = "guard"``), robot radii
         self._live_next = 0.0
         self._live_pending: tuple | None = None
+        self._urgency: FrameUrgency | None = None  # under SCHED_FIFO: see _process
 
     def request_stop(self, reason: str = "signal") -> None:
         """Safe from a signal handler: the loop stops at its next frame boundary."""
@@ -221,6 +222,8 @@ class LiveAdmin:
                 self._wait_ready()
                 if r.loop_fifo_priority:  # set-up is over: from here on the loop runs first
                     enter_fifo(r.loop_fifo_priority)
+                    self._urgency = FrameUrgency(r.loop_fifo_priority)
+                    self._urgency.yielding()
                 self.log.write({"k": "ready", "wall_ns": time.monotonic_ns(), "robots": sorted(hub.control.ready())})
                 self.emit({"event": "started", "robots": self.n})
                 if self.live is not None:
@@ -390,6 +393,9 @@ class LiveAdmin:
 
         t_render = time.monotonic_ns()
         raw, t_capture = self._render(snap)
+        urgency = self._urgency
+        if urgency is not None:
+            urgency.urgent()  # from capture until the panoramas are out, no worker preempts this
         t_vis0 = t_capture
         anchor_m = self._anchor_at(snap.scene_ns)
         a = self.cfg.admin.panorama.robot_radius_m
@@ -425,6 +431,8 @@ class LiveAdmin:
                 pans.append(res.panoramas[i])
         seq = self.hub.publish_frame(PanoramaFrame(t_capture, snap.scene_ns, robots, headings, pans))
         t_pub = time.monotonic_ns()
+        if urgency is not None:
+            urgency.yielding()  # the rest of the frame waits for the workers it just woke
         self.vision.between_frames()
         # the live view's snapshot is taken once this frame's answers are in (_live_flush):
         # computed here it would share the CPU with the workers while they answer

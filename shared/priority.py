@@ -86,6 +86,39 @@ def enter_fifo(priority: int) -> int:
     return moved
 
 
+class FrameUrgency:
+    """Two SCHED_FIFO levels for the calling thread of a process that :func:`enter_fifo` put
+    at ``priority``: :meth:`urgent` (``priority``) from a frame's capture until its panoramas
+    are out, :meth:`yielding` (one below) for the rest of the frame (its log record, the floor
+    estimate, reading the answers).
+
+    Why: the panoramas wake N workers at ``priority``; a thread of theirs at the same level
+    that keeps computing holds its CPU against them (FIFO does not preempt equals) for what is
+    not urgent, and every one of its wake-ups for an answer does it again. One level below,
+    the workers preempt it until they have answered. Before the panoramas are out it must not
+    be preempted (a worker woken by the first panorama would delay the other N - 1).
+    ``priority`` 1 has no level below: both are 1. Each switch is one ``sched_setparam``.
+    """
+
+    def __init__(self, priority: int) -> None:
+        if not 1 <= priority <= MAX_FIFO_PRIORITY:
+            raise ConfigError(f"a SCHED_FIFO priority is 1..{MAX_FIFO_PRIORITY}, not {priority!r}")
+        self.high = priority
+        self.low = max(1, priority - 1)
+        self._level = priority
+
+    def urgent(self) -> None:
+        self._set(self.high)
+
+    def yielding(self) -> None:
+        self._set(self.low)
+
+    def _set(self, level: int) -> None:
+        if level != self._level:
+            os.sched_setparam(0, os.sched_param(level))  # 0: the calling thread (Linux)
+            self._level = level
+
+
 def background_thread() -> None:
     """Call first in a bulk thread (video, recorder, live view): it stays under the ordinary
     policy, now and when its process enters SCHED_FIFO later; threads it starts inherit that."""

@@ -170,3 +170,32 @@ def test_the_floor_estimate_waits_for_between_frames_and_changes_nothing_it_find
     assert made["lazy"] == ["detect"] * 4  # and at the start of frames 4, 8 and 12 instead
     assert not lazy._floor_due and not asked._floor_due
     assert floors[7] > floors[3] + 10 and floors[11] < floors[7] - 10
+
+
+@pytest.mark.parametrize("stride", [2, 4, 8])
+@pytest.mark.parametrize("dtype, black, scale, top", [(np.uint16, 4.0, 1.0, 1023), (np.uint8, 1.0, 1023 / 255, 255)])
+def test_the_coarse_pass_is_red_plus_green_of_every_strideth_quad(stride, dtype, black, scale, top):
+    """The compiled coarse pass (one loop per literal stride) against numpy: R + G of the
+    quad's red row above black, times scale, on every stride-th quad; its peak is the OR of
+    what it read, above ``top`` exactly when a value read is (a bright pixel it does not read
+    changes nothing)."""
+    from administrator.vision import _kernels
+
+    k = _kernels()
+    rng = np.random.default_rng(stride)
+    raw = rng.integers(0, top + 1, size=(98, 130), dtype=dtype)
+    hc, wc = (raw.shape[0] - 2) // stride + 1, (raw.shape[1] - 2) // stride + 1
+    coarse, peak = np.zeros((hc, wc), np.float32), np.zeros(1, np.int64)
+    k.coarse_mosaic(raw, stride, black, scale, coarse, peak)
+    r = raw[::stride, ::stride][:hc, :wc].astype(np.float64)
+    g = raw[::stride, 1::stride][:hc, :wc].astype(np.float64)
+    np.testing.assert_array_equal(coarse, ((r + g - 2.0 * black) * scale).astype(np.float32))
+    assert peak[0] <= top
+    if dtype == np.uint16:
+        unread = raw.copy()
+        unread[1, 0] = 4000  # the blue row: never read
+        k.coarse_mosaic(unread, stride, black, scale, coarse, peak)
+        assert peak[0] <= top
+        raw[stride, stride + 1] = 1024  # a green sample one bit too many
+        k.coarse_mosaic(raw, stride, black, scale, coarse, peak)
+        assert peak[0] > top

@@ -126,3 +126,96 @@ def test_flock_run_takes_the_priority_from_its_flag(tmp_path):
     from deploy.runconfig import read_run_config
 
     assert read_run_config(None, {"loop_fifo_priority": 7, "robots": None}).run.loop_fifo_priority == 7
+
+
+URGENCY_CHILD = textwrap.dedent("""
+    import json, os, threading
+    from shared.priority import FrameUrgency, enter_fifo
+    enter_fifo(5)
+    other = {}
+    go, done = threading.Event(), threading.Event()
+    def sibling():
+        go.wait(10); other["p"] = os.sched_getparam(0).sched_priority; done.set()
+    t = threading.Thread(target=sibling); t.start()
+    u = FrameUrgency(5)
+    seen = []
+    u.yielding(); seen.append(os.sched_getparam(0).sched_priority)
+    go.set(); done.wait(10)
+    u.urgent(); seen.append(os.sched_getparam(0).sched_priority)
+    u.yielding(); u.yielding(); seen.append(os.sched_getparam(0).sched_priority)
+    floor = FrameUrgency(1)
+    floor.yielding(); floor_seen = os.sched_getparam(0).sched_priority
+    t.join()
+    print(json.dumps({"seen": seen, "sibling": other["p"], "policy": os.sched_getscheduler(0) == os.SCHED_FIFO,
+                      "floor": [floor.high, floor.low, floor_seen]}))
+""")
+
+
+@linux_only
+def test_frame_urgency_moves_only_the_calling_thread_one_level_down_and_back():
+    if not fifo_permitted():
+        pytest.skip("SCHED_FIFO not permitted for this user (root, CAP_SYS_NICE or ulimit -r)")
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    res = subprocess.run([sys.executable, "-c", URGENCY_CHILD], capture_output=True, text=True, timeout=60, cwd=root,
+                         env={**os.environ, "PYTHONPATH": root})
+    assert res.returncode == 0, res.stderr
+    out = json.loads(res.stdout)
+    assert out["seen"] == [4, 5, 4] and out["policy"]
+    assert out["sibling"] == 5  # the other threads (ZeroMQ's I/O thread, in a run) stay where they were
+    assert out["floor"][:2] == [1, 1]  # priority 1 has no level below it
+
+
+def test_frame_urgency_range():
+    from shared.priority import FrameUrgency
+
+    for bad in (0, 100):
+        with pytest.raises(ConfigError, match="SCHED_FIFO priority"):
+            FrameUrgency(bad)
+
+
+def thread_priorities(pid: int) -> dict[str, list[tuple[int, int]]]:
+    """``comm -> [(policy, priority), ...]`` for every thread of ``pid``."""
+    out: dict[str, list[tuple[int, int]]] = {}
+    for name in os.listdir(f"/proc/{pid}/task"):
+        tid = int(name)
+        try:
+            with open(f"/proc/{pid}/task/{tid}/comm", encoding="utf-8") as fh:
+                comm = fh.read().strip()
+            out.setdefault(comm, []).append((os.sched_getscheduler(tid), os.sched_getparam(tid).sched_priority))
+        except (FileNotFoundError, ProcessLookupError):
+            continue
+    return out
+
+
+@linux_only
+def test_a_fifo_run_puts_the_workers_at_its_priority_and_the_administrator_one_below_between_frames(tmp_path):
+    """``[run] loop_fifo_priority = 5``, end to end: every worker thread at 5 (once connected),
+    the administrator's I/O thread at 5, its loop thread at 4 while it waits for frames and
+    answers (5 only from capture to publishing); the run completes and every robot stops."""
+    if not fifo_permitted():
+        pytest.skip("SCHED_FIFO not permitted for this user (root, CAP_SYS_NICE or ulimit -r)")
+    from runhelp import FlockRun, write_config
+
+    out = tmp_path / "out"
+    run = FlockRun(out, write_config(tmp_path / "run.toml", robots=2, duration_s=6.0, clock="lockstep",
+                                     record_every=0, video_every=0, progress_s=0.3, loop_fifo_priority=5), tmp_path)
+    fifo = os.SCHED_FIFO
+    try:
+        run.wait_frame(40, 180)
+        procs = {(p["role"], p["robot"]): p["pid"] for p in run.processes()}
+        for robot in (0, 1):
+            threads = thread_priorities(procs[("worker", robot)])
+            assert all(pp == (fifo, 5) for comm in threads for pp in threads[comm]), threads
+        admin = procs[("administrator", None)]
+        assert thread_priorities(admin)["ZMQbg/IO/0"] == [(fifo, 5)]
+        main_levels = set()
+        for _ in range(200):
+            main_levels.add((os.sched_getscheduler(admin), os.sched_getparam(admin).sched_priority))
+            if (fifo, 4) in main_levels:
+                break
+        assert (fifo, 4) in main_levels and main_levels <= {(fifo, 4), (fifo, 5)}, main_levels
+        assert run.wait(120) == 0, run.lines[-10:]
+    finally:
+        run.kill()
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["complete"] and summary["all_stopped"]
