@@ -198,14 +198,16 @@ class Worker:
                     pass
             if self._shutdown:
                 break
-            for _ in range(256):  # bounded: a flood of control messages cannot starve the data
-                raw = ctl.recv()
-                if raw is None:
-                    break
-                self._on_control(raw, ctl)
-            # the control socket is read on every pass (a STOP that came meanwhile wins); the
-            # panorama socket only when the poll saw one: asking an empty socket costs a
-            # getsockopt, two thirds of the passes (heartbeats, timers) bring no panorama
+            # Each socket is read only when the poll saw a message on it: asking an empty
+            # socket costs a getsockopt (in a loaded frame, 10-20 us of a worker's 0.3 ms).
+            # Control first, so a STOP that came with a frame is obeyed before the frame; one
+            # that comes after the poll returned is read by the next poll, which returns at once.
+            if ctl.sock in events:
+                for _ in range(256):  # bounded: a flood of control messages cannot starve the data
+                    raw = ctl.recv()
+                    if raw is None:
+                        break
+                    self._on_control(raw, ctl)
             raw = sub.recv() if sub.sock in events else None
             if raw is not None:
                 self._on_panorama(raw, ctl)

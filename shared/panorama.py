@@ -11,7 +11,9 @@ Each object is ``[rise, fall]`` with ``rise`` in ``[-pi, pi)`` and ``fall = rise
 
 from __future__ import annotations
 
+import functools
 import math
+import operator
 from dataclasses import dataclass
 from typing import Sequence
 
@@ -26,12 +28,33 @@ TWO_PI = 2.0 * math.pi
 def kernel_backend(compiled: bool):
     """The kernel functions: plain Python, or the numba-compiled versions of the same source."""
     if compiled:
-        from shared.compile import compiled as _compiled
-
-        return _compiled("shared.model.kernels")
+        return _compiled_kernels()
     from shared.model import kernels
 
     return kernels
+
+
+@functools.cache
+def _compiled_kernels():
+    # cached here: the import statement alone was 0.9 us of a worker's every model step
+    from shared.compile import compiled
+
+    return compiled("shared.model.kernels")
+
+
+def _turned_edge(lo: float, hi: float, turn_rad: float) -> tuple[float, float]:
+    """One object ``[lo, hi]`` seen from a body turned by ``turn_rad`` (see ``rotated``)."""
+    width = hi - lo
+    if width >= TWO_PI:
+        return -math.pi, math.pi
+    rise = lo - turn_rad
+    rise -= TWO_PI * math.floor((rise + math.pi) / TWO_PI)
+    if rise >= math.pi:  # floor's round-off at the seam
+        rise = -math.pi
+    return rise, rise + width
+
+
+_rise_of = operator.itemgetter(0)
 
 
 @dataclass(frozen=True, eq=False)
@@ -78,26 +101,17 @@ class Panorama:
         full panorama stays full). Used to act on an old panorama in the current body frame."""
         if not math.isfinite(turn_rad):
             raise InputError(f"turn_rad: must be finite, got {turn_rad!r}")
-
         # Plain floats: a panorama has a handful of objects, and this runs in the worker for
         # every frame, where a dozen numpy calls on tiny arrays cost more than the loop.
-        def turn(rows: np.ndarray) -> np.ndarray:
-            out = []
-            for lo, hi in rows.tolist():
-                width = hi - lo
-                if width >= TWO_PI:
-                    out.append((-math.pi, math.pi))
-                    continue
-                rise = lo - turn_rad
-                rise -= TWO_PI * math.floor((rise + math.pi) / TWO_PI)
-                if rise >= math.pi:  # floor's round-off at the seam
-                    rise = -math.pi
-                out.append((rise, rise + width))
-            out.sort(key=lambda edge: edge[0])  # stable, as the order of equal rises must be
-            return np.array(out, dtype=np.float64).reshape(-1, 2)
-
-        anchor = None if self.anchor is None else turn(self.anchor[None, :])[0]
-        return Panorama(np.ascontiguousarray(turn(self.edges)) if self.count else self.edges, anchor)
+        anchor = None
+        if self.anchor is not None:
+            lo, hi = self.anchor.tolist()
+            anchor = np.array(_turned_edge(lo, hi, turn_rad), dtype=np.float64)
+        if not self.count:
+            return Panorama(self.edges, anchor)
+        rows = [_turned_edge(lo, hi, turn_rad) for lo, hi in self.edges.tolist()]
+        rows.sort(key=_rise_of)  # stable, as the order of equal rises must be
+        return Panorama(np.array(rows, dtype=np.float64), anchor)
 
     def to_json(self, radius: float = 1.0) -> dict:
         return {
@@ -128,9 +142,26 @@ def _is_empty(edges: object) -> bool:
 
 
 def _check_objects(name: str, arr: np.ndarray, disjoint: bool = True) -> None:
-    # Plain floats: a panorama holds a handful of objects, where a dozen tiny numpy reductions
-    # cost a worker ten times more than these loops (it validates every frame it receives).
-    rows = arr.tolist()
+    check_edge_rows(name, arr.tolist(), disjoint)
+
+
+def check_edge_rows(name: str, rows: list, disjoint: bool = True) -> None:
+    """Raise :class:`InputError` (naming ``name``) unless ``rows``, ``[[rise, fall], ...]`` as
+    plain floats, are valid objects: finite, rise in ``[-pi, pi)``, width in ``(0, 2 pi]``, and
+    (``disjoint``) sorted by rise without overlap or wrap-around onto the first."""
+    # Plain floats in one loop: a panorama holds a handful of objects, and a worker validates
+    # every frame it receives (a dozen tiny numpy reductions cost ten times more; all() over
+    # generators, 2.0 us against 0.6 for three objects). A comparison with NaN is false, so
+    # the rise range and the width catch non-finite values. Only a failure looks further, for
+    # the message.
+    last = -math.inf
+    for r, f in rows:
+        if not (-math.pi <= r < math.pi and 0.0 < f - r <= TWO_PI + 1e-12 and (r > last or not disjoint)):
+            break
+        last = f
+    else:
+        if not disjoint or len(rows) < 2 or rows[-1][1] - TWO_PI < rows[0][0]:
+            return
     if not all(math.isfinite(r) and math.isfinite(f) for r, f in rows):
         raise InputError(f"{name}: edges must be finite")
     if not all(-math.pi <= r < math.pi for r, _ in rows):
@@ -142,6 +173,7 @@ def _check_objects(name: str, arr: np.ndarray, disjoint: bool = True) -> None:
             raise InputError(f"{name}: objects must be sorted by rise and disjoint")
         if rows[-1][1] - TWO_PI >= rows[0][0]:
             raise InputError(f"{name}: the last object wraps onto the first")
+    raise InputError(f"{name}: invalid edges")  # unreachable: the loop above fails only where these do
 
 
 def compute_panoramas(
@@ -179,11 +211,12 @@ def compute_panoramas(
     no_trig = np.zeros((0, 0, 0))  # the edges' cos and sin are the terms' business
     k.panoramas(px, py, th, th, th, n, radius, rise, fall, count, False, no_trig, no_trig,
                 np.zeros((3, size), dtype=np.int64))
-    out = []
-    for i in range(n):
-        edges = np.stack([rise[i, : count[i]], fall[i, : count[i]]], axis=1)
-        anc = None
-        if anchor_xy is not None:
-            anc = np.array(k.anchor_interval(px[i], py[i], th[i], anchor_xy[0], anchor_xy[1], anchor_radius))
-        out.append(Panorama(edges, anc))
-    return out
+    # one (N, size, 2) array and one anchor call for all: each panorama's edges are its leading
+    # rows (C-contiguous views); per observer, np.stack and a kernel call cost 4 us apiece
+    both = np.stack([rise, fall], axis=2)
+    anchors = None
+    if anchor_xy is not None:
+        anchors = np.zeros((n, 2))
+        k.anchor_intervals(px, py, th, n, float(anchor_xy[0]), float(anchor_xy[1]), anchor_radius, anchors)
+    counts = count.tolist()
+    return [Panorama(both[i, :counts[i]], None if anchors is None else anchors[i]) for i in range(n)]

@@ -39,7 +39,7 @@ import numpy as np
 from shared.config import from_mapping, setting, to_mapping, validate
 from shared.errors import ConfigError, InputError, ProtocolError
 from shared.loop import LoopSettings
-from shared.panorama import Panorama
+from shared.panorama import Panorama, check_edge_rows
 
 WIRE_VERSION = 1
 MAX_ROBOT = 65535
@@ -130,6 +130,8 @@ def _settings(name: str, v: Any) -> LoopSettings:
 
 
 _ROBOT = _int(0, MAX_ROBOT)
+_HEADING = _float(-math.pi, math.pi)
+_F8 = np.dtype("<f8")
 _U63 = _int(0, U63)
 _U32 = _int(0, 2**32 - 1)
 _DEG = _int(0, 359)
@@ -224,17 +226,27 @@ def decode_panorama(frame: bytes, robot: int | None = None) -> PanoramaMsg:
         raise ProtocolError(f"panorama for robot {rid}, expected {robot}")
     epoch, seq = _U63("epoch", epoch), _U63("seq", seq)
     capture_ns, scene_ns = _U63("capture_ns", capture_ns), _U63("scene_ns", scene_ns)
-    heading = _float(-math.pi, math.pi)("heading_rad", heading)
+    heading = _HEADING("heading_rad", heading)
     has_anchor = _bool("has_anchor", has_anchor)
     if not isinstance(blob, bytes) or len(blob) % 16:
         raise ProtocolError("edges: expected bytes holding float64 [rise, fall] pairs")
-    rows = np.frombuffer(blob, dtype="<f8").astype(np.float64).reshape(-1, 2)
-    if has_anchor and rows.shape[0] == 0:
+    n_rows = len(blob) // 16
+    if has_anchor and n_rows == 0:
         raise ProtocolError("edges: the anchor flag is set but there is no anchor pair")
-    if rows.shape[0] - int(has_anchor) > MAX_EDGES:
+    if n_rows - int(has_anchor) > MAX_EDGES:
         raise ProtocolError(f"edges: more than {MAX_EDGES} objects")
+    # One array (native float64, writable) and one list of its rows for the checks: a worker
+    # decodes every frame, and Panorama.from_edges' conversions were half of decoding one
+    rows = np.frombuffer(blob, dtype=_F8).astype(np.float64).reshape(-1, 2)
+    pairs = rows.tolist()
     try:
-        pan = (Panorama.from_edges(rows[:-1], rows[-1]) if has_anchor else Panorama.from_edges(rows))
+        if has_anchor:
+            check_edge_rows("edges", pairs[:-1])
+            check_edge_rows("anchor", pairs[-1:], disjoint=False)
+            pan = Panorama(rows[:-1], rows[-1])
+        else:
+            check_edge_rows("edges", pairs)
+            pan = Panorama(rows)
     except InputError as exc:
         raise ProtocolError(f"edges: {exc}") from None
     return PanoramaMsg(rid, epoch, seq, capture_ns, scene_ns, heading, pan)

@@ -327,3 +327,16 @@ def test_field_defaults_are_the_default_interpretation() -> None:
     assert ModelParams() == interpretation(DEFAULT_INTERPRETATION)
     assert interpretation("literal") != ModelParams()
     assert set(INTERPRETATIONS) >= {"literal", "self-referred"}
+
+
+def test_the_parameter_array_holds_every_kernel_parameter_in_order():
+    """perceive_edges takes the parameters as a float array (params_from_array names every
+    field by position): a field added to KernelParams must be added there too."""
+    from shared.model import kernels
+    from shared.model.core import kernel_params
+    from shared.model.params import ModelParams
+
+    kp = kernel_params(ModelParams(k_att=0.07, k_par=0.16, k_noise=0.0))
+    assert len(kernels.KernelParams._fields) == 23
+    assert all(isinstance(v, float) for v in kp)
+    assert kernels.params_from_array(np.array(kp, dtype=np.float64)) == kp

@@ -264,3 +264,48 @@ def test_panorama_edge_trig_from_the_geometry_is_the_edges_cos_and_sin(compiled:
             checked += count[i]
     assert checked > 500
 
+
+
+def _reference_problem(rows, disjoint):
+    """The rules of an object list, one at a time (what check_edge_rows must enforce)."""
+    for r, f in rows:
+        if not (math.isfinite(r) and math.isfinite(f)):
+            return "finite"
+        if not -math.pi <= r < math.pi:
+            return "rise"
+        if not 0.0 < f - r <= 2 * math.pi + 1e-12:
+            return "width"
+    if disjoint and len(rows) > 1:
+        if any(rows[q + 1][0] <= rows[q][1] for q in range(len(rows) - 1)):
+            return "order"
+        if rows[-1][1] - 2 * math.pi >= rows[0][0]:
+            return "wrap"
+    return None
+
+
+def test_edge_row_checks_refuse_exactly_what_the_rules_refuse():
+    """check_edge_rows' one-loop fast path accepts exactly the valid lists (random lists with
+    NaN, infinities, seams, overlaps, wrap-around and full circles mixed in)."""
+    from shared.panorama import check_edge_rows
+
+    rng = np.random.default_rng(11)
+    special = [math.nan, math.inf, -math.inf, -math.pi, math.pi, math.pi - 1e-15, 0.0, 2 * math.pi]
+    seen = {None: 0, "finite": 0, "rise": 0, "width": 0, "order": 0, "wrap": 0}
+    for _ in range(6000):
+        k = int(rng.integers(0, 6))
+        rises = np.sort(rng.uniform(-math.pi, math.pi, k))
+        rows = [[float(r), float(r + rng.uniform(0.01, 1.5))] for r in rises]
+        for _ in range(int(rng.integers(0, 3))):
+            if rows:
+                q, side = int(rng.integers(0, len(rows))), int(rng.integers(0, 2))
+                rows[q][side] = special[int(rng.integers(0, len(special)))] if rng.random() < 0.5 else \
+                    rows[q][side] + float(rng.normal(0, 1.0))
+        for disjoint in (True, False):
+            want = _reference_problem(rows, disjoint)
+            seen[want] += 1
+            if want is None:
+                check_edge_rows("edges", rows, disjoint)
+            else:
+                with pytest.raises(InputError, match="^edges: "):
+                    check_edge_rows("edges", rows, disjoint)
+    assert all(n > 20 for n in seen.values()), seen

@@ -31,6 +31,15 @@ def kernel_params(params: ModelParams) -> KernelParams:
     return cached
 
 
+def _kernel_params_array(params: ModelParams) -> np.ndarray:
+    """:func:`kernel_params` as a float64 array, as ``perceive_edges`` takes it (kept like it)."""
+    cached = params.__dict__.get("_kernel_params_array")
+    if cached is None:
+        cached = params.__dict__["_kernel_params_array"] = np.array(kernel_params(params), dtype=np.float64)
+        cached.flags.writeable = False
+    return cached
+
+
 def _kernel_params(params: ModelParams) -> KernelParams:
     f = float
     return KernelParams(
@@ -68,6 +77,8 @@ class Terms:
 
 
 ZERO_TERMS = Terms(0.0, 0.0, 0.0, 0, 0, 0.0)
+_NO_EDGES = np.zeros((0, 2))  # read only by the kernels
+_NO_ANCHOR = np.zeros(2)
 
 
 def perceive(now: Panorama, previous: Panorama | None, params: ModelParams, dt_tu: float,
@@ -86,24 +97,14 @@ def perceive(now: Panorama, previous: Panorama | None, params: ModelParams, dt_t
     if params.anchor and now.anchor is None:
         raise InputError("now: the parameters use the anchor but the panorama has no anchor channel")
     k = kernel_backend(compiled)
-    kp = kernel_params(params)
-    edges = now.edges
-    prev = previous.edges if previous is not None else np.zeros((0, 2))
-    anchor = now.anchor if now.anchor is not None else np.zeros(2)
+    edges = np.ascontiguousarray(now.edges)
+    prev = np.ascontiguousarray(previous.edges) if previous is not None else _NO_EDGES
+    anchor = now.anchor if now.anchor is not None else _NO_ANCHOR
     size = max(edges.shape[0], prev.shape[0]) + 1
-    match = np.zeros(size, dtype=np.int64)
-    trig = np.zeros((size, 5))
-    edges_buf = np.zeros((5, size))
-    prev_rise = np.ascontiguousarray(prev[:, 0])
-    prev_fall = np.ascontiguousarray(prev[:, 1])
-    prev_half_sine = np.zeros(size)
-    k.half_sines(prev_rise, prev_fall, prev.shape[0], prev_half_sine)
-    anchor_half_sine, anchor_cos_diff = k.anchor_view(float(anchor[0]), float(anchor[1]))
-    w_att, w_par, w_anc, w_div, n_matched = k.perceive(
-        np.ascontiguousarray(edges[:, 0]), np.ascontiguousarray(edges[:, 1]), edges.shape[0],
-        prev_rise, prev_fall, prev_half_sine, prev.shape[0], previous is not None,
-        anchor_half_sine, anchor_cos_diff,
-        float(heading_change_rad), float(dt_tu) if previous is not None else 0.0, kp, match, trig, False, edges_buf,
+    w_att, w_par, w_anc, w_div, n_matched = k.perceive_edges(
+        edges, edges.shape[0], prev, prev.shape[0], previous is not None, float(anchor[0]), float(anchor[1]),
+        float(heading_change_rad), float(dt_tu) if previous is not None else 0.0, _kernel_params_array(params),
+        np.zeros(size, dtype=np.int64), np.zeros((size, 5)), np.zeros((10, size)),
     )
     return Terms(float(w_att), float(w_par), float(w_anc), int(edges.shape[0]), int(n_matched), float(w_div))
 

@@ -298,6 +298,14 @@ def anchor_interval(x, y, heading, ax, ay, anchor_radius):
     return s, s + 2.0 * alpha
 
 
+def anchor_intervals(px, py, heading, n, ax, ay, anchor_radius, out):
+    """:func:`anchor_interval` of the first ``n`` observers into ``out`` ``(>= n, 2)``."""
+    for i in range(n):
+        rise, fall = anchor_interval(px[i], py[i], heading[i], ax, ay, anchor_radius)
+        out[i, 0] = rise
+        out[i, 1] = fall
+
+
 def distance_over_radius(width, wide_formula):
     """Apparent distance ``R / a`` of an object of angular ``width``.
 
@@ -598,6 +606,43 @@ def perceive(rise, fall, k, prev_rise, prev_fall, prev_half_sine, k_prev, has_pr
     return w_att, w_par, w_anc, w_div, n_matched
 
 
+def params_from_array(a):
+    """The :class:`KernelParams` held in a float64 array ``a`` (its fields in order): how the
+    worker's :func:`perceive_edges` takes them, because numba types a 23-field tuple argument
+    field by field on every call (2.1 us, a quarter of a worker's model step) and an array in
+    0.1 us. Every field is a float, so the kernels compute exactly as with the tuple."""
+    return KernelParams(
+        a[0], a[1], a[2], a[3], a[4], a[5], a[6], a[7], a[8], a[9], a[10], a[11], a[12], a[13], a[14],
+        a[15], a[16], a[17], a[18], a[19], a[20], a[21], a[22],
+    )
+
+
+def perceive_edges(edges, k, prev_edges, k_prev, has_prev, anchor_rise, anchor_fall, dheading, dt, p_array, match,
+                   trig, buf):
+    """:func:`perceive` for one observer's panoramas as ``(K, 2)`` ``[rise, fall]`` arrays
+    (``edges`` with ``k`` rows, ``prev_edges`` with ``k_prev``), the anchor as its interval,
+    the parameters as :func:`params_from_array` takes them: the worker's step, one call from
+    Python instead of three plus six array copies. Scratch:
+    ``match`` ``(>= n,)`` int, ``trig`` ``(>= n, 5)``, ``buf`` ``(10, >= n)`` with
+    ``n = max(k, k_prev) + 1``. Same arithmetic as :func:`perceive` (the same inlined code)."""
+    p = params_from_array(p_array)
+    rise = buf[0]
+    fall = buf[1]
+    prev_rise = buf[2]
+    prev_fall = buf[3]
+    prev_half_sine = buf[4]
+    for q in range(k):
+        rise[q] = edges[q, 0]
+        fall[q] = edges[q, 1]
+    for q in range(k_prev):
+        prev_rise[q] = prev_edges[q, 0]
+        prev_fall[q] = prev_edges[q, 1]
+    half_sines(prev_rise, prev_fall, k_prev, prev_half_sine)
+    anchor_half_sine, anchor_cos_diff = anchor_view(anchor_rise, anchor_fall)
+    return perceive(rise, fall, k, prev_rise, prev_fall, prev_half_sine, k_prev, has_prev, anchor_half_sine,
+                    anchor_cos_diff, dheading, dt, p, match, trig, False, buf[5:])
+
+
 def heading_rate(w_att, w_par, w_anc, w_div, p):
     """Deterministic heading rate ``k_att w_att + k_par w_par + k_anc w_anc + k_div w_div``
     (rad per time unit)."""
@@ -609,10 +654,10 @@ def heading_rate(w_att, w_par, w_anc, w_div, p):
 KERNELS = (
     "wrap_angle", "disc_interval", "sort_intervals", "merge_circular", "half_width_sine", "set_trig",
     "_edge_directions", "panoramas",
-    "anchor_interval", "distance_from_half_sine", "distance_over_radius", "int_sin_b_trig",
+    "anchor_interval", "anchor_intervals", "distance_from_half_sine", "distance_over_radius", "int_sin_b_trig",
     "int_cos_b_trig", "int_sin_b", "int_cos_b", "object_trig", "power", "normalise", "attraction",
     "edge_displacement", "match_objects", "alignment", "clip_blind_sector", "anchor_view", "anchor_view_at",
-    "anchor_term", "half_sines", "perceive",
+    "anchor_term", "half_sines", "perceive", "params_from_array", "perceive_edges",
     "heading_rate",
 )
 INLINE = KERNELS
