@@ -72,6 +72,19 @@ def stand_in_priority(nice: int, idle: bool) -> None:
         os.nice(nice)
 
 
+def idle_process(pid: int) -> int:
+    """Every thread of process ``pid`` under SCHED_IDLE (threads it starts later inherit it);
+    returns how many moved. Lowering a child's policy needs no privilege."""
+    moved = 0
+    for name in os.listdir(f"/proc/{pid}/task"):
+        try:
+            os.sched_setscheduler(int(name), os.SCHED_IDLE, os.sched_param(0))
+            moved += 1
+        except ProcessLookupError:
+            continue  # that thread ended meanwhile
+    return moved
+
+
 class Proc:
     """A child process of the run: its stdout read line by line on a thread (JSON lines
     become dicts on :attr:`lines`), its stderr to ``log_path``."""
@@ -206,8 +219,11 @@ class Supervisor:
 
     def _start(self, config: Path) -> None:
         cfg = self.cfg
+        # world_idle takes effect once every worker is ready (_watch): at SCHED_IDLE from the
+        # start, the world got no CPU while ten workers imported and compiled, its BOLTs
+        # answered nobody, and workers gave up connecting (3 of 30 benchmark runs, measured)
         self.world = self._spawn("world", flock_argv("world", "--config", str(config)), read_stdout=True,
-                                 nice=cfg.run.world_nice, idle=cfg.run.world_idle)
+                                 nice=cfg.run.world_nice)
         info = self.world.wait_event("ready", 60, self._stop.is_set)
         self.world_info = info
         self.camera = self._spawn("camera", flock_argv("run-camera", str(self.out)), read_stdout=True)
@@ -284,6 +300,9 @@ class Supervisor:
                          f"drops: stale {item['stale_dropped']} invalid {item['invalid_dropped']} "
                          f"vision {item['vision_dropped']}" + (f" skipped {item['skipped']}" if item['skipped'] else "")
                          + (f"  inactive {item['inactive']}" if item["inactive"] else ""))
+            elif kind == "started":
+                if self.cfg.run.world_idle and self.world is not None and self.world.alive():
+                    idle_process(self.world.pid)
             elif kind in ("lost", "returned", "bye"):
                 self.events.append(item)
                 self.say(f"worker of robot {item['robot']}: {kind}")

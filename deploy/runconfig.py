@@ -95,7 +95,8 @@ class RunSettings:
     - ``camera_idle``, ``world_idle``: run that process under Linux's SCHED_IDLE policy
       instead (it gets a CPU only when no other process wants one, and gives it up the
       moment one wakes; a niced process finishes its slice first, which shows in the
-      loop's latency tail). Either replaces the niceness;
+      loop's latency tail). Either replaces the niceness; the world's from the moment every
+      worker is ready (idle while they start, it could starve their connections);
     - ``loop_fifo_priority``: 0 leaves the administrator and the workers under the ordinary
       policy; 1-99 runs them under Linux's SCHED_FIFO at that priority (:mod:`shared.priority`:
       each runs until it waits, so N workers woken by one frame answer one after the other

@@ -50,7 +50,7 @@ from shared.config import setting, validate
 from shared.curve import CurveClientConfig
 from shared.errors import ProtocolError
 from shared.heap import settle_heap
-from shared.priority import enter_fifo
+from shared.priority import FrameUrgency, enter_fifo
 from shared.wire import (STATE_CALIBRATING, STATE_DRIVING, STATE_DROPPED, STATE_STOPPED, Bye, Config,
                          ConfigAck, Enable, FrameAck, Heartbeat, Hello, SocketSettings, Stop, StopAck,
                          Telemetry, decode_control, decode_panorama)
@@ -113,6 +113,7 @@ class Worker:
         self._moving = False          # the last command posted had speed > 0
         self._last_ack: FrameAck | None = None
         self._last_sent_scene_ns: int | None = None
+        self._urgency: FrameUrgency | None = None  # under SCHED_FIFO (see _loop)
         self._state = STATE_STOPPED
         self._reason = "unconfigured"
         self.counts = dict(received=0, acted=0, invalid_dropped=0, stale_dropped=0, out_of_sequence=0,
@@ -164,6 +165,7 @@ class Worker:
                     settle_heap()
                     if self.cfg.fifo_priority:
                         enter_fifo(self.cfg.fifo_priority)
+                        self._urgency = FrameUrgency(self.cfg.fifo_priority)
                     try:
                         self._loop(ctl, sub)
                     finally:
@@ -190,6 +192,13 @@ class Worker:
             if self._needs_hello(now):
                 due.append(next_hello)
             wait_ms = max(0.0, min(min(due) - now, self.cfg.max_poll_s * NS) / 1e6)
+            if self._urgency is not None:
+                # Under SCHED_FIFO the loop waits at its priority (what wakes it may be a
+                # frame) and _on_panorama lowers it one level once the frame's command is in
+                # the link: the rest of that pass (the frame's answer, the stop rules, the
+                # heartbeat, the watchdog) then waits for the other workers of the frame
+                # instead of holding a CPU against them. A no-op when already at that level.
+                self._urgency.urgent()
             events = dict(poller.poll(math.ceil(wait_ms)))
             if self._wake_r in events:
                 try:
@@ -370,6 +379,8 @@ class Worker:
         else:
             ticket = self.link.drive(cmd.heading_deg, cmd.speed)
             queued = self.clock()
+            if self._urgency is not None:
+                self._urgency.yielding()  # the command is in: the rest of the pass can wait
             self._moving = cmd.speed > 0
             self._last_sent_scene_ns = msg.scene_ns
             if lockstep:

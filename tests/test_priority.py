@@ -173,15 +173,15 @@ def test_frame_urgency_range():
             FrameUrgency(bad)
 
 
-def thread_priorities(pid: int) -> dict[str, list[tuple[int, int]]]:
-    """``comm -> [(policy, priority), ...]`` for every thread of ``pid``."""
-    out: dict[str, list[tuple[int, int]]] = {}
+def thread_priorities(pid: int) -> dict[int, tuple[str, int, int]]:
+    """``tid -> (comm, policy, priority)`` for every thread of ``pid``."""
+    out: dict[int, tuple[str, int, int]] = {}
     for name in os.listdir(f"/proc/{pid}/task"):
         tid = int(name)
         try:
             with open(f"/proc/{pid}/task/{tid}/comm", encoding="utf-8") as fh:
                 comm = fh.read().strip()
-            out.setdefault(comm, []).append((os.sched_getscheduler(tid), os.sched_getparam(tid).sched_priority))
+            out[tid] = (comm, os.sched_getscheduler(tid), os.sched_getparam(tid).sched_priority)
         except (FileNotFoundError, ProcessLookupError):
             continue
     return out
@@ -189,25 +189,34 @@ def thread_priorities(pid: int) -> dict[str, list[tuple[int, int]]]:
 
 @linux_only
 def test_a_fifo_run_puts_the_workers_at_its_priority_and_the_administrator_one_below_between_frames(tmp_path):
-    """``[run] loop_fifo_priority = 5``, end to end: every worker thread at 5 (once connected),
-    the administrator's I/O thread at 5, its loop thread at 4 while it waits for frames and
-    answers (5 only from capture to publishing); the run completes and every robot stops."""
+    """``[run] loop_fifo_priority = 5``, end to end: every worker thread at 5 (once connected)
+    but the loop's, at 4 or 5; the administrator's I/O thread at 5, its loop thread at 4 while
+    it waits for frames and answers (5 only from capture to publishing); the world under
+    SCHED_IDLE (``world_idle``, once the workers are ready); the run completes and every
+    robot stops."""
     if not fifo_permitted():
         pytest.skip("SCHED_FIFO not permitted for this user (root, CAP_SYS_NICE or ulimit -r)")
     from runhelp import FlockRun, write_config
 
     out = tmp_path / "out"
     run = FlockRun(out, write_config(tmp_path / "run.toml", robots=2, duration_s=6.0, clock="lockstep",
-                                     record_every=0, video_every=0, progress_s=0.3, loop_fifo_priority=5), tmp_path)
+                                     record_every=0, video_every=0, progress_s=0.3, loop_fifo_priority=5,
+                                     world_idle=True), tmp_path)
     fifo = os.SCHED_FIFO
     try:
         run.wait_frame(40, 180)
         procs = {(p["role"], p["robot"]): p["pid"] for p in run.processes()}
         for robot in (0, 1):
-            threads = thread_priorities(procs[("worker", robot)])
-            assert all(pp == (fifo, 5) for comm in threads for pp in threads[comm]), threads
+            pid = procs[("worker", robot)]
+            threads = thread_priorities(pid)
+            # the loop thread (tid = pid) waits at 5 and drops to 4 once a frame's command is in
+            assert threads.pop(pid)[1:] in {(fifo, 4), (fifo, 5)}
+            assert threads and all(t[1:] == (fifo, 5) for t in threads.values()), threads
+        # the world (the emulated BOLTs) went under SCHED_IDLE once the workers were ready
+        world = thread_priorities(procs[("world", None)])
+        assert world and all(t[1] == os.SCHED_IDLE for t in world.values()), world
         admin = procs[("administrator", None)]
-        assert thread_priorities(admin)["ZMQbg/IO/0"] == [(fifo, 5)]
+        assert [t[1:] for t in thread_priorities(admin).values() if t[0] == "ZMQbg/IO/0"] == [(fifo, 5)]
         main_levels = set()
         for _ in range(200):
             main_levels.add((os.sched_getscheduler(admin), os.sched_getparam(admin).sched_priority))
