@@ -35,6 +35,25 @@ def _policies() -> tuple[int, int]:
     return os.SCHED_FIFO, os.SCHED_OTHER
 
 
+def _usable_cpus() -> int:
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:
+        return os.cpu_count() or 1
+
+
+def _one_cpu_problem(priority: int) -> str | None:
+    # Measured: each worker's threads pinned to one CPU under FIFO livelocked at start (its
+    # loop thread at 92 % of the CPU, its ZeroMQ I/O and link threads runnable but never run:
+    # equal FIFO priorities on one CPU do not share it). Real-time throttling only lends the
+    # leftover 5 % to ordinary threads, not to the process's own.
+    n = _usable_cpus()
+    if n < 2:
+        return (f"SCHED_FIFO priority {priority} needs at least 2 CPUs for this process, it may use {n} "
+                f"(its threads share one priority and would starve each other)")
+    return None
+
+
 def check_fifo(priority: int, key: str) -> None:
     """Raise a :class:`HardwareError` naming ``key`` unless this process may run threads
     under SCHED_FIFO at ``priority`` (root, CAP_SYS_NICE, or an RLIMIT_RTPRIO at least that
@@ -42,6 +61,9 @@ def check_fifo(priority: int, key: str) -> None:
     if not 1 <= priority <= MAX_FIFO_PRIORITY:
         raise ConfigError(f"{key} = {priority!r}: a SCHED_FIFO priority is 1..{MAX_FIFO_PRIORITY}")
     fifo, other = _policies()
+    problem = _one_cpu_problem(priority)
+    if problem is not None:
+        raise HardwareError(f"{key} = {priority}: {problem}; set {key} = 0")
     failure: list[OSError] = []
 
     def attempt() -> None:
@@ -68,8 +90,12 @@ def enter_fifo(priority: int) -> int:
     under SCHED_FIFO at ``priority``; threads started afterwards inherit it from their
     creator. Call once set-up is over (imports, compilation, connecting the robot: seconds of
     CPU that must not hold a CPU against the stand-ins it waits for) and before the loop.
-    Returns how many threads moved. Raises :class:`HardwareError` when not permitted."""
+    Returns how many threads moved. Raises :class:`HardwareError` when not permitted, or when
+    the process may use only one CPU."""
     fifo, _ = _policies()
+    problem = _one_cpu_problem(priority)
+    if problem is not None:
+        raise HardwareError(problem)
     moved = 0
     for name in os.listdir("/proc/self/task"):
         tid = int(name)

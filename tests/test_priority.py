@@ -228,3 +228,15 @@ def test_a_fifo_run_puts_the_workers_at_its_priority_and_the_administrator_one_b
         run.kill()
     summary = json.loads((out / "summary.json").read_text())
     assert summary["complete"] and summary["all_stopped"]
+
+
+@linux_only
+def test_fifo_on_a_single_cpu_is_refused_naming_the_key(monkeypatch):
+    """One CPU under FIFO livelocked a worker (measured): refused before anything starts."""
+    from shared.priority import enter_fifo
+
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: {0})
+    with pytest.raises(HardwareError, match=r"run\.loop_fifo_priority = 4: .*at least 2 CPUs.*= 0"):
+        check_fifo(4, "run.loop_fifo_priority")
+    with pytest.raises(HardwareError, match="at least 2 CPUs"):
+        enter_fifo(4)
