@@ -74,6 +74,18 @@ def test_the_run_gives_its_priority_to_every_worker():
     assert Supervisor(plain, "/nonexistent-run-folder", lambda _t: None)._worker_config(0).fifo_priority == 0
 
 
+def fifo_child(code: str) -> dict:
+    """Run ``code`` in a child Python (so this process's scheduling stays as it was) and
+    return the JSON it prints; skips where FIFO is not permitted."""
+    if not fifo_permitted():
+        pytest.skip("SCHED_FIFO not permitted for this user (root, CAP_SYS_NICE or ulimit -r)")
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, cwd=root,
+                         env={**os.environ, "PYTHONPATH": root})
+    assert res.returncode == 0, res.stderr
+    return json.loads(res.stdout)
+
+
 CHILD = textwrap.dedent("""
     import json, os, threading
     from shared.priority import background_thread, enter_fifo
@@ -104,14 +116,7 @@ CHILD = textwrap.dedent("""
 
 @linux_only
 def test_enter_fifo_moves_every_thread_but_the_background_ones():
-    if not fifo_permitted():
-        pytest.skip("SCHED_FIFO not permitted for this user (root, CAP_SYS_NICE or ulimit -r)")
-    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-    # in a child: the test process's own scheduling stays as it was
-    res = subprocess.run([sys.executable, "-c", CHILD], capture_output=True, text=True, timeout=60, cwd=root,
-                         env={**os.environ, "PYTHONPATH": root})
-    assert res.returncode == 0, res.stderr
-    out = json.loads(res.stdout)
+    out = fifo_child(CHILD)
     fifo, other = out["FIFO"], out["OTHER"]
     assert (out["main"], out["plain"], out["later"], out["bulk"]) == (fifo, fifo, fifo, other)
     assert out["moved"] >= 2
@@ -153,13 +158,7 @@ URGENCY_CHILD = textwrap.dedent("""
 
 @linux_only
 def test_frame_urgency_moves_only_the_calling_thread_one_level_down_and_back():
-    if not fifo_permitted():
-        pytest.skip("SCHED_FIFO not permitted for this user (root, CAP_SYS_NICE or ulimit -r)")
-    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-    res = subprocess.run([sys.executable, "-c", URGENCY_CHILD], capture_output=True, text=True, timeout=60, cwd=root,
-                         env={**os.environ, "PYTHONPATH": root})
-    assert res.returncode == 0, res.stderr
-    out = json.loads(res.stdout)
+    out = fifo_child(URGENCY_CHILD)
     assert out["seen"] == [4, 5, 4] and out["policy"]
     assert out["sibling"] == 5  # the other threads (ZeroMQ's I/O thread, in a run) stay where they were
     assert out["floor"][:2] == [1, 1]  # priority 1 has no level below it
