@@ -44,9 +44,10 @@ def _usable_cpus() -> int:
 
 def _one_cpu_problem(priority: int) -> str | None:
     # Measured: each worker's threads pinned to one CPU under FIFO livelocked at start (its
-    # loop thread at 92 % of the CPU, its ZeroMQ I/O and link threads runnable but never run:
-    # equal FIFO priorities on one CPU do not share it). Real-time throttling only lends the
-    # leftover 5 % to ordinary threads, not to the process's own.
+    # loop thread at 92 % of the CPU, its ZeroMQ I/O and link threads runnable but never run;
+    # why the loop thread did not block was not found). A FIFO thread keeps its CPU from
+    # threads of its own priority until it blocks, and real-time throttling lends the leftover
+    # 5 % only to ordinary threads: on one CPU, nothing would break such a spin.
     n = _usable_cpus()
     if n < 2:
         return (f"SCHED_FIFO priority {priority} needs at least 2 CPUs for this process, it may use {n} "
@@ -114,16 +115,18 @@ def enter_fifo(priority: int) -> int:
 
 class FrameUrgency:
     """Two SCHED_FIFO levels for the calling thread of a process that :func:`enter_fifo` put
-    at ``priority``: :meth:`urgent` (``priority``) from a frame's capture until its panoramas
-    are out, :meth:`yielding` (one below) for the rest of the frame (its log record, the floor
-    estimate, reading the answers).
+    at ``priority``: :meth:`urgent` (``priority``) for the part of a frame that others wait
+    on, :meth:`yielding` (one below) for the rest. The administrator is urgent from a frame's
+    capture until its panoramas are out, then yields (log record, floor estimate, reading the
+    answers); a worker waits and computes urgently until its command is in the link, then
+    yields (its answer, stop rules, heartbeat, watchdog).
 
-    Why: the panoramas wake N workers at ``priority``; a thread of theirs at the same level
-    that keeps computing holds its CPU against them (FIFO does not preempt equals) for what is
-    not urgent, and every one of its wake-ups for an answer does it again. One level below,
-    the workers preempt it until they have answered. Before the panoramas are out it must not
-    be preempted (a worker woken by the first panorama would delay the other N - 1).
-    ``priority`` 1 has no level below: both are 1. Each switch is one ``sched_setparam``.
+    Why: the panoramas wake N workers at ``priority``; a thread at the same level that keeps
+    computing holds its CPU against them (FIFO does not preempt equals) for what is not
+    urgent, and every one of its wake-ups does it again. One level below, they preempt it.
+    Before the panoramas are out the administrator must not be preempted (a worker woken by
+    the first one would delay the other N - 1). ``priority`` 1 has no level below: both are
+    1. Each switch is one ``sched_setparam``; asking for the level already held costs none.
     """
 
     def __init__(self, priority: int) -> None:
