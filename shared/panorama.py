@@ -122,6 +122,22 @@ class Panorama:
         }
 
     @classmethod
+    def from_rows(cls, rows: np.ndarray, has_anchor: bool) -> "Panorama":
+        """A validated panorama from one ``(K, 2)`` native float64 array of ``[rise, fall]``
+        rows, the anchor's last when ``has_anchor`` (as the wire carries it); the panorama
+        keeps views of ``rows``. Raises InputError naming the problem. One list of the rows
+        for the checks, no other conversion: a worker does this for every frame."""
+        pairs = rows.tolist()
+        if has_anchor:
+            if not pairs:
+                raise InputError("anchor: the anchor flag is set but there is no anchor pair")
+            _check_rows("edges", pairs[:-1])
+            _check_rows("anchor", pairs[-1:], disjoint=False)
+            return cls(rows[:-1], rows[-1])
+        _check_rows("edges", pairs)
+        return cls(rows)
+
+    @classmethod
     def from_edges(cls, edges: object, anchor: object | None = None) -> "Panorama":
         """A validated panorama from received edges; raises InputError naming the problem."""
         arr = np.asarray(edges, dtype=np.float64) if not _is_empty(edges) else np.zeros((0, 2))
@@ -142,10 +158,10 @@ def _is_empty(edges: object) -> bool:
 
 
 def _check_objects(name: str, arr: np.ndarray, disjoint: bool = True) -> None:
-    check_edge_rows(name, arr.tolist(), disjoint)
+    _check_rows(name, arr.tolist(), disjoint)
 
 
-def check_edge_rows(name: str, rows: list, disjoint: bool = True) -> None:
+def _check_rows(name: str, rows: list, disjoint: bool = True) -> None:
     """Raise :class:`InputError` (naming ``name``) unless ``rows``, ``[[rise, fall], ...]`` as
     plain floats, are valid objects: finite, rise in ``[-pi, pi)``, width in ``(0, 2 pi]``, and
     (``disjoint``) sorted by rise without overlap or wrap-around onto the first."""

@@ -39,7 +39,7 @@ import numpy as np
 from shared.config import from_mapping, setting, to_mapping, validate
 from shared.errors import ConfigError, InputError, ProtocolError
 from shared.loop import LoopSettings
-from shared.panorama import Panorama, check_edge_rows
+from shared.panorama import Panorama
 
 WIRE_VERSION = 1
 MAX_ROBOT = 65535
@@ -235,18 +235,11 @@ def decode_panorama(frame: bytes, robot: int | None = None) -> PanoramaMsg:
         raise ProtocolError("edges: the anchor flag is set but there is no anchor pair")
     if n_rows - int(has_anchor) > MAX_EDGES:
         raise ProtocolError(f"edges: more than {MAX_EDGES} objects")
-    # One array (native float64, writable) and one list of its rows for the checks: a worker
-    # decodes every frame, and Panorama.from_edges' conversions were half of decoding one
+    # native float64 and writable (a copy); from_rows, not from_edges: its conversions of
+    # arbitrary input were half of decoding a frame, which a worker does for every one
     rows = np.frombuffer(blob, dtype=_F8).astype(np.float64).reshape(-1, 2)
-    pairs = rows.tolist()
     try:
-        if has_anchor:
-            check_edge_rows("edges", pairs[:-1])
-            check_edge_rows("anchor", pairs[-1:], disjoint=False)
-            pan = Panorama(rows[:-1], rows[-1])
-        else:
-            check_edge_rows("edges", pairs)
-            pan = Panorama(rows)
+        pan = Panorama.from_rows(rows, has_anchor)
     except InputError as exc:
         raise ProtocolError(f"edges: {exc}") from None
     return PanoramaMsg(rid, epoch, seq, capture_ns, scene_ns, heading, pan)

@@ -267,7 +267,7 @@ def test_panorama_edge_trig_from_the_geometry_is_the_edges_cos_and_sin(compiled:
 
 
 def _reference_problem(rows, disjoint):
-    """The rules of an object list, one at a time (what check_edge_rows must enforce)."""
+    """The rules of an object list, one at a time (what _check_rows must enforce)."""
     for r, f in rows:
         if not (math.isfinite(r) and math.isfinite(f)):
             return "finite"
@@ -284,9 +284,9 @@ def _reference_problem(rows, disjoint):
 
 
 def test_edge_row_checks_refuse_exactly_what_the_rules_refuse():
-    """check_edge_rows' one-loop fast path accepts exactly the valid lists (random lists with
+    """The edge checks' one-loop fast path accepts exactly the valid lists (random lists with
     NaN, infinities, seams, overlaps, wrap-around and full circles mixed in)."""
-    from shared.panorama import check_edge_rows
+    from shared.panorama import _check_rows
 
     rng = np.random.default_rng(11)
     special = [math.nan, math.inf, -math.inf, -math.pi, math.pi, math.pi - 1e-15, 0.0, 2 * math.pi]
@@ -304,8 +304,8 @@ def test_edge_row_checks_refuse_exactly_what_the_rules_refuse():
             want = _reference_problem(rows, disjoint)
             seen[want] += 1
             if want is None:
-                check_edge_rows("edges", rows, disjoint)
+                _check_rows("edges", rows, disjoint)
             else:
                 with pytest.raises(InputError, match="^edges: "):
-                    check_edge_rows("edges", rows, disjoint)
+                    _check_rows("edges", rows, disjoint)
     assert all(n > 20 for n in seen.values()), seen

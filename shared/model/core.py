@@ -23,21 +23,27 @@ def kernel_params(params: ModelParams) -> KernelParams:
     """The flat float tuple the kernels take (derived once per parameter set: a worker asks
     twice a frame, and hashing the parameters for a cache lookup cost more than the lookup
     saved)."""
-    # kept beside the instance's fields, outside them: equality, hashing and to_mapping see
-    # only the fields, as for functools.cached_property on a frozen dataclass
-    cached = params.__dict__.get("_kernel_params")
-    if cached is None:
-        cached = params.__dict__["_kernel_params"] = _kernel_params(params)
-    return cached
+    return _derived(params, "_kernel_params", _kernel_params)
 
 
 def _kernel_params_array(params: ModelParams) -> np.ndarray:
-    """:func:`kernel_params` as a float64 array, as ``perceive_edges`` takes it (kept like it)."""
-    cached = params.__dict__.get("_kernel_params_array")
-    if cached is None:
-        cached = params.__dict__["_kernel_params_array"] = np.array(kernel_params(params), dtype=np.float64)
-        cached.flags.writeable = False
-    return cached
+    """:func:`kernel_params` as a read-only float64 array, as ``perceive_edges`` takes it."""
+    return _derived(params, "_kernel_params_array", _params_array)
+
+
+def _derived(params: ModelParams, key: str, make):
+    # kept beside the instance's fields, outside them: equality, hashing and to_mapping see
+    # only the fields, as for functools.cached_property on a frozen dataclass
+    value = params.__dict__.get(key)
+    if value is None:
+        value = params.__dict__[key] = make(params)
+    return value
+
+
+def _params_array(params: ModelParams) -> np.ndarray:
+    a = np.array(kernel_params(params), dtype=np.float64)
+    a.flags.writeable = False
+    return a
 
 
 def _kernel_params(params: ModelParams) -> KernelParams:
