@@ -242,10 +242,12 @@ def anchor_command(args) -> int:
     """``flock sim anchor``."""
     from tqdm import tqdm
 
+    from shared.folders import claim_folder
     from sim.commands import _model_overrides
 
     radii = _floats(args.radii, "--radii")
     taus = _floats(args.taus, "--taus")
+    claim_folder(args.out, args.force)
     total = 1 + len(radii) * len(taus) + (3 * len(radii) if args.efference else 0)
     with tqdm(total=total, unit="step", desc="anchor", dynamic_ncols=True) as bar:
         def progress(name: str) -> None:
@@ -296,6 +298,7 @@ def register(ssub) -> None:
     p.add_argument("--efference", action="store_true",
                    help="also the reference points with the delayed scene in the current body frame "
                         "(delay_frame = current)")
-    p.add_argument("--out", type=Path, required=True, help="folder for anchor.json and anchor.png")
+    p.add_argument("--out", type=Path, required=True, help="folder for anchor.json and anchor.png (new or empty)")
+    p.add_argument("--force", action="store_true", help="write into a folder that holds an earlier result")
     p.add_argument("--json", action="store_true")
     p.set_defaults(handler=anchor_command)

@@ -81,7 +81,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=0, help="seed of the run's generator")
     p.add_argument("--robots", type=int, default=10, help="number of agents N (default 10)")
     add_model_arguments(p)
-    p.add_argument("--out", type=Path, required=True, help="run folder to write")
+    p.add_argument("--out", type=Path, required=True, help="run folder to write (new or empty)")
+    p.add_argument("--force", action="store_true", help="write into a folder that holds an earlier result")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.set_defaults(handler=_run)
     register_sweep(ssub)
@@ -127,6 +128,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def _run(args: argparse.Namespace) -> int:
     from shared.errors import ConfigError
+    from shared.folders import claim_folder
     from sim.config import SimConfig
     from sim.run import run_to_folder
 
@@ -149,6 +151,7 @@ def _run(args: argparse.Namespace) -> int:
         raise InputError(str(exc).replace("duration_tu", "--time").replace("window_tu", "--window")
                          .replace("dt_tu", "--dt").replace("delay_tu", "--tau")) from None
     labels = {"variant": args.variant, "interpretation": args.interpretation}
+    claim_folder(args.out, args.force)
     summary = run_to_folder(params, cfg, args.seed, args.out, labels, show_progress=sys.stderr.isatty())
     if args.json:
         print(json.dumps(summary))

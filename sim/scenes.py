@@ -194,9 +194,11 @@ def scenes_command(args) -> int:
     """``flock sim scenes``."""
     from tqdm import tqdm
 
+    from shared.folders import claim_folder
     from sim.commands import _model_overrides
 
     overrides = _model_overrides(args.overrides)
+    claim_folder(args.out, args.force)
     names = [s.name for s in scenes(args.time)] if not args.only else args.only.split(",")
     with tqdm(total=len(names), unit="scene", desc="scenes", dynamic_ncols=True) as bar:
         def progress(name: str) -> None:
@@ -230,6 +232,7 @@ def register(ssub) -> None:
     p.add_argument("--only", default=None, help="comma-separated scene names (default: all)")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="change a model parameter in every scene (see docs/model.md), repeatable")
-    p.add_argument("--out", type=Path, required=True, help="folder for the figures and scenes.json")
+    p.add_argument("--out", type=Path, required=True, help="folder for the figures and scenes.json (new or empty)")
+    p.add_argument("--force", action="store_true", help="write into a folder that holds an earlier result")
     p.add_argument("--json", action="store_true")
     p.set_defaults(handler=scenes_command)

@@ -73,6 +73,28 @@ def test_sim_run_writes_a_run_folder(tmp_path: Path) -> None:
     again = flock("sim", "run", "--k-att", "0.07", "--k-par", "0.16", "--time", "60", "--window", "30",
                   "--seed", "3", "--out", str(tmp_path / "again"), "--json")
     assert json.loads(again.stdout)["P"] == summary["P"]  # same seed, same run
+    before = (out / "summary.json").read_bytes()
+    refused = flock("sim", "run", "--k-att", "0.2", "--k-par", "0.02", "--time", "60", "--window", "30",
+                    "--out", str(out))
+    assert refused.returncode != 0
+    assert "--out" in refused.stderr and "not empty" in refused.stderr
+    assert (out / "summary.json").read_bytes() == before  # the earlier result is untouched
+    forced = flock("sim", "run", "--k-att", "0.2", "--k-par", "0.02", "--time", "60", "--window", "30",
+                   "--out", str(out), "--force", "--json")
+    assert forced.returncode == 0, forced.stderr
+    assert json.loads((out / "summary.json").read_text())["P"] == json.loads(forced.stdout)["P"]
+
+
+@pytest.mark.parametrize("command", [["sim", "anchor", "--radii", "1", "--taus", "0", "--seeds", "1"],
+                                     ["sim", "scenes", "--only", "static", "--seeds", "1"]])
+def test_study_commands_refuse_a_folder_that_holds_a_result(tmp_path: Path, command) -> None:
+    out = tmp_path / "earlier"
+    out.mkdir()
+    (out / "scenes.json").write_text("{}")
+    proc = flock(*command, "--out", str(out))
+    assert proc.returncode != 0
+    assert "not empty" in proc.stderr.strip().splitlines()[-1]
+    assert (out / "scenes.json").read_text() == "{}"
 
 
 @pytest.mark.parametrize(
