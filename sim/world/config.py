@@ -16,6 +16,37 @@ CLOCKS = ("realtime", "lockstep")
 
 
 @dataclass(frozen=True)
+class BoltPower:
+    """Sleep and battery of an emulated BOLT (estimates, not measurements; world time).
+
+    A BOLT that received no command for ``sleep_after_idle_s`` sleeps (0: never): it sends
+    will-sleep (19/25) ``will_sleep_notice_s`` before, did-sleep (19/26) when it sleeps, stops,
+    darkens its LEDs and matrix and answers every command but power and ping with ``target
+    unavailable`` until woken (19/13); for ``wake_ready_s`` after a wake its secondary processor
+    (drive, matrix) still answers ``target unavailable``. Its battery starts at
+    ``battery_start_v`` and drains ``battery_drain_v_h`` volts per hour; voltage state (19/23) is
+    low below ``battery_low_v`` and critical below ``battery_critical_v``.
+    """
+
+    sleep_after_idle_s: float = setting(300.0, lo=0.0, hi=86400.0, doc="idle time before sleeping; 0 = never")
+    will_sleep_notice_s: float = setting(10.0, lo=0.0, hi=3600.0)
+    wake_ready_s: float = setting(0.2, lo=0.0, hi=10.0, doc="secondary processor not ready after a wake")
+    battery_start_v: float = setting(4.1, lo=2.5, hi=5.0)
+    battery_drain_v_h: float = setting(0.2, lo=0.0, hi=100000.0)
+    battery_low_v: float = setting(3.6, lo=2.5, hi=5.0)
+    battery_critical_v: float = setting(3.4, lo=2.5, hi=5.0)
+
+    def __post_init__(self) -> None:
+        validate(self, "world.dynamics.power.")
+        if not self.battery_critical_v < self.battery_low_v:
+            raise ConfigError(f"world.dynamics.power.battery_critical_v = {self.battery_critical_v!r}: must be "
+                              f"below battery_low_v = {self.battery_low_v!r}")
+        if self.sleep_after_idle_s and self.will_sleep_notice_s >= self.sleep_after_idle_s:
+            raise ConfigError(f"world.dynamics.power.will_sleep_notice_s = {self.will_sleep_notice_s!r}: must be "
+                              f"shorter than sleep_after_idle_s = {self.sleep_after_idle_s!r}")
+
+
+@dataclass(frozen=True)
 class BoltDynamics:
     """How an emulated BOLT moves and answers (figures are estimates, not measurements: see
     docs/loop.md). ``max_speed_m_s`` must match the workers' ``link.max_speed_m_s``."""
@@ -28,6 +59,7 @@ class BoltDynamics:
     min_command_interval_s: float = setting(COMMAND_INTERVAL_S, lo=0.0, hi=1.0)
     stop_on_disconnect: bool = setting(True, doc="a BOLT whose link drops stops at once")
     require_unlock: bool = setting(True, doc="ignore commands until the unlock handshake")
+    power: BoltPower = field(default_factory=BoltPower)
 
     def __post_init__(self) -> None:
         validate(self, "world.dynamics.")

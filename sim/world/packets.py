@@ -34,6 +34,7 @@ ERR_BAD_CID = 0x02
 ERR_BAD_DATA_LENGTH = 0x05
 ERR_BAD_PARAMETER = 0x07
 ERR_BAD_TARGET = 0x09
+ERR_TARGET_UNAVAILABLE = 0x0A  # spherov2: target_unavailable (asleep, or not ready just after a wake)
 
 MAX_PACKET = 512  # escaped bytes; the BOLT's largest commands are far smaller
 
