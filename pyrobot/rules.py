@@ -13,6 +13,11 @@ The one rule that matters: the robot may drive only while every condition below 
 5. ``no-enable``: the newest enable lease has lapsed (leases run from the administrator's
    send time, so tokens that queued up while this process was frozen are already void).
 6. ``stale``: the newest accepted panorama is older than the staleness budget.
+
+A panorama is judged on the worker's own receive time as well as on its stamp: one stamped
+later than it was received (beyond ``max_clock_skew_s``) is refused, and the one accepted
+counts as captured no later than it was received, so no stamp can make the stale rule wait
+longer than the budget after the last panorama that actually arrived.
 """
 
 from __future__ import annotations
@@ -32,11 +37,19 @@ class ClockOffset:
     slowly drifting clocks. A late message (queued while either process was frozen) can only
     raise a sample, so it never makes old data look fresh. On one host both sides use the same
     monotonic clock and the estimate is the smallest transit time, tens of microseconds.
+
+    A sample below the estimate by more than ``jump_s`` is taken only once the next sample
+    confirms it (lies within ``jump_s`` of it): one message with a stamp far in the future
+    would otherwise set the estimate so low that every panorama looks stale and every lease
+    lapsed for as long as the drift allowance takes to climb back (for ever, in practice).
+    A genuine fall that large (the first sample was late) costs one more message.
     """
 
-    def __init__(self, drift: float = 1e-4) -> None:
+    def __init__(self, drift: float = 1e-4, jump_s: float = 0.05) -> None:
         self.drift = drift
+        self.jump_ns = jump_s * 1e9
         self._offset: float | None = None
+        self._pending: float | None = None
         self._at = 0
 
     @property
@@ -47,9 +60,18 @@ class ClockOffset:
         sample = float(recv_local_ns - sent_remote_ns)
         if self._offset is None:
             self._offset = sample
+            self._at = recv_local_ns
+            return
+        grown = self._offset + self.drift * max(0, recv_local_ns - self._at)
+        if sample < grown - self.jump_ns:
+            pending, self._pending = self._pending, sample
+            if pending is None or abs(sample - pending) > self.jump_ns:
+                return  # unconfirmed: the estimate (and its time) stays as it was
+            self._pending = None
+            sample = min(sample, pending)
         else:
-            grown = self._offset + self.drift * max(0, recv_local_ns - self._at)
-            self._offset = min(grown, sample)
+            self._pending = None
+        self._offset = min(grown, sample)
         self._at = recv_local_ns
 
     def to_local(self, remote_ns: int) -> int:
@@ -112,15 +134,31 @@ class DriveGate:
     def panorama_age_ns(self, capture_remote_ns: int, now_ns: int) -> int:
         return now_ns - self.offset.to_local(capture_remote_ns)
 
-    def fresh(self, capture_remote_ns: int, now_ns: int) -> bool:
-        """Whether a panorama captured at ``capture_remote_ns`` is within the budget."""
-        if self.settings is None:
-            return False
-        return self.panorama_age_ns(capture_remote_ns, now_ns) <= self.settings.stale_budget_s * NS
+    def timing(self, capture_remote_ns: int, recv_ns: int) -> str | None:
+        """``None`` when a panorama captured at ``capture_remote_ns`` (remote clock) and
+        received at ``recv_ns`` (local) may be acted on, else ``"stale"`` (older than the
+        budget; also when unconfigured) or ``"future"`` (stamped later than it arrived by more
+        than ``max_clock_skew_s``: a broken clock or a forged stamp)."""
+        s = self.settings
+        if s is None:
+            return "stale"
+        age = recv_ns - self.offset.to_local(capture_remote_ns)
+        if age > s.stale_budget_s * NS:
+            return "stale"
+        if -age > s.max_clock_skew_s * NS:
+            return "future"
+        return None
 
-    def accepted(self, capture_remote_ns: int) -> None:
-        """A fresh panorama was accepted and acted on."""
-        local = self.offset.to_local(capture_remote_ns)
+    def fresh(self, capture_remote_ns: int, now_ns: int) -> bool:
+        """Whether a panorama captured at ``capture_remote_ns`` is neither stale nor from the
+        future (see :meth:`timing`)."""
+        return self.timing(capture_remote_ns, now_ns) is None
+
+    def accepted(self, capture_remote_ns: int, recv_ns: int) -> None:
+        """A panorama received at ``recv_ns`` passed every check and was acted on. It counts
+        as captured no later than it was received: the stale rule runs from there at the
+        latest, whatever the stamp says."""
+        local = min(self.offset.to_local(capture_remote_ns), recv_ns)
         if self._newest_capture_ns is None or local > self._newest_capture_ns:
             self._newest_capture_ns = local
 
@@ -160,17 +198,20 @@ class DriveGate:
 
     def next_change_ns(self, now_ns: int) -> float:
         """The earliest time a rule that now holds-off could start holding (when the robot
-        must be stopped without any new message); ``inf`` when nothing is pending."""
+        must be stopped without any new message); ``inf`` when nothing is pending. The
+        rules hold once a limit is passed (``>``), so this is the limit plus 1 ns: a loop
+        that wakes on the limit itself would otherwise find nothing pending and sleep its
+        whole longest wait past it."""
         s = self.settings
         if s is None or self._shutdown or self._stopped:
             return math.inf
         times = []
         if self._heard_ns is not None:
-            times.append(self._heard_ns + s.silence_s * NS)
+            times.append(self._heard_ns + s.silence_s * NS + 1)
         if self._lease_until_ns is not None:
-            times.append(self._lease_until_ns)
+            times.append(self._lease_until_ns + 1)
         if self._newest_capture_ns is not None:
-            times.append(self._newest_capture_ns + s.stale_budget_s * NS)
+            times.append(self._newest_capture_ns + s.stale_budget_s * NS + 1)
         future = [t for t in times if t > now_ns]
         return min(future) if future else math.inf
 
@@ -178,9 +219,12 @@ class DriveGate:
 class SequenceFilter:
     """Drops data-plane messages that are out of sequence within an epoch.
 
-    ``check(epoch, seq)`` returns ``"new"`` (act on it), ``"duplicate"`` (the last one again:
-    re-acknowledge, do not act), ``"old"`` (older than the last: drop) or ``"epoch"`` (not the
-    configured epoch: drop).
+    ``check(epoch, seq)`` returns ``"new"`` (may be acted on), ``"duplicate"`` (the last one
+    acted on again: re-acknowledge, do not act), ``"old"`` (older than that: drop) or
+    ``"epoch"`` (not the configured epoch: drop). It changes nothing: only :meth:`commit`,
+    called once a frame has passed every other check too and was acted on, moves the
+    sequence, so a frame that is refused for any reason (stale, from the future, unusable)
+    cannot make the genuine ones after it look old.
     """
 
     def __init__(self) -> None:
@@ -198,5 +242,8 @@ class SequenceFilter:
                 return "duplicate"
             if seq < self.last:
                 return "old"
-        self.last = seq
         return "new"
+
+    def commit(self, seq: int) -> None:
+        """The frame ``seq`` of the current epoch (``check`` said ``"new"``) was acted on."""
+        self.last = seq

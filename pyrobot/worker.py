@@ -48,7 +48,7 @@ from pyrobot.link import LinkConfig, RobotLink, SpheroLink
 from pyrobot.rules import NS, DriveGate, SequenceFilter
 from shared.config import setting, validate
 from shared.curve import CurveClientConfig
-from shared.errors import ProtocolError
+from shared.errors import InputError, ProtocolError
 from shared.heap import settle_heap
 from shared.priority import FrameUrgency, enter_fifo
 from shared.wire import (STATE_CALIBRATING, STATE_DRIVING, STATE_DROPPED, STATE_STOPPED, Bye, Config,
@@ -118,7 +118,8 @@ class Worker:
         self._reason = "unconfigured"
         self.counts = dict(received=0, acted=0, invalid_dropped=0, stale_dropped=0, out_of_sequence=0,
                            duplicates=0, epoch_dropped=0, unconfigured_dropped=0, control_invalid=0,
-                           stops=0, paced_out=0, undelivered=0, link_blocked=0)
+                           stops=0, paced_out=0, undelivered=0, link_blocked=0, future_dropped=0,
+                           unusable_dropped=0, model_errors=0)
 
     # -- public -------------------------------------------------------------------------------
 
@@ -291,14 +292,22 @@ class Worker:
                 ctl.send(StopAck(self.robot, msg.epoch, delivered))
             return
         if isinstance(msg, Config):
+            controller = None
+            if msg.epoch != self.gate.epoch:
+                if self.controller is not None and self.controller.yaw_offset is not None:
+                    self._yaw = self.controller.yaw_offset  # the yaw offset belongs to the robot
+                try:
+                    controller = Controller(msg.settings, self.robot, self.cfg.link.max_speed_m_s,
+                                            self._yaw, self.cfg.compiled)
+                except (InputError, ArithmeticError):
+                    # settings that decode but that this worker cannot run: refused, unanswered
+                    self.counts["control_invalid"] += 1
+                    return
             changed = self.gate.configure(msg.settings, msg.epoch, now)
             self.gate.heard(msg.sent_ns, now)
             if changed:
                 self.seq.reset(msg.epoch)
-                if self.controller is not None and self.controller.yaw_offset is not None:
-                    self._yaw = self.controller.yaw_offset  # the yaw offset belongs to the robot
-                self.controller = Controller(msg.settings, self.robot, self.cfg.link.max_speed_m_s,
-                                             self._yaw, self.cfg.compiled)
+                self.controller = controller
                 lockstep = msg.settings.clock == "lockstep"
                 self.link.set_command_interval(0.0 if lockstep else self.cfg.link.command_interval_s)
                 self._last_ack = None
@@ -327,6 +336,10 @@ class Worker:
     # -- data plane ---------------------------------------------------------------------------
 
     def _on_panorama(self, raw: bytes, ctl: ControlClient) -> None:
+        """One data frame. Every check comes before any state moves (the sequence, the
+        newest capture, the controller's history, the acknowledgement a duplicate gets): a
+        frame refused for any reason leaves the worker as it found it, except that a late
+        frame (stale or from the future) stops a moving robot, since stopping always wins."""
         recv_ns = self.clock()
         self.counts["received"] += 1
         try:
@@ -347,12 +360,18 @@ class Worker:
         if verdict != "new":
             self.counts["epoch_dropped" if verdict == "epoch" else "out_of_sequence"] += 1
             return
-        if not self.gate.fresh(msg.capture_ns, recv_ns):
-            self.counts["stale_dropped"] += 1
+        late = self.gate.timing(msg.capture_ns, recv_ns)
+        if late is not None:
+            self.counts["stale_dropped" if late == "stale" else "future_dropped"] += 1
             if self._moving:
                 self._stop_robot()
                 self.counts["stops"] += 1
-            self._ack(ctl, msg, recv_ns, 0, 0, self.controller.hold(), STATE_DROPPED, "stale")
+            self._ack(ctl, msg, recv_ns, 0, 0, self.controller.hold(), STATE_DROPPED, late, remember=False)
+            return
+        if self.controller.params.anchor and msg.panorama.anchor is None:
+            # wire-valid, but this model cannot use it (perceive would raise)
+            self.counts["unusable_dropped"] += 1
+            self._ack(ctl, msg, recv_ns, 0, 0, self.controller.hold(), STATE_DROPPED, "unusable", remember=False)
             return
         blocked = self._hold_reason(recv_ns, need_panorama=False)
         if blocked is not None:
@@ -362,10 +381,20 @@ class Worker:
                 self._stop_robot()
                 self.counts["stops"] += 1
             self._reason = blocked
-            self._ack(ctl, msg, recv_ns, 0, 0, self.controller.hold(), STATE_STOPPED, blocked)
+            self._ack(ctl, msg, recv_ns, 0, 0, self.controller.hold(), STATE_STOPPED, blocked, remember=False)
             return
-        self.gate.accepted(msg.capture_ns)
-        cmd = self.controller.step(msg)
+        try:
+            cmd = self.controller.step(msg)
+        except (InputError, ArithmeticError):
+            # A wire-valid frame the model cannot digest (the decoder is strict, so none is
+            # known): drop and count it, never end the worker. The step may have pushed into
+            # the controller's history before failing; start that afresh.
+            self.counts["model_errors"] += 1
+            self.controller.reset()
+            self._ack(ctl, msg, recv_ns, 0, 0, self.controller.hold(), STATE_DROPPED, "unusable", remember=False)
+            return
+        self.seq.commit(msg.seq)
+        self.gate.accepted(msg.capture_ns, recv_ns)
         self.counts["acted"] += 1
         queued = delivered = 0
         lockstep = self.gate.settings.clock == "lockstep"
@@ -393,11 +422,14 @@ class Worker:
         self._ack(ctl, msg, recv_ns, queued, delivered, cmd, cmd.state, self._reason)
 
     def _ack(self, ctl: ControlClient, msg, recv_ns: int, queued: int, delivered: int, cmd: Command,
-             state: int, reason: str) -> None:
+             state: int, reason: str, remember: bool = True) -> None:
+        """Answer frame ``msg``; ``remember``: it was acted on, and is the answer a duplicate
+        of it gets (the answer of a refused frame is not the answer of the sequence's last)."""
         ack = FrameAck(self.robot, msg.epoch, msg.seq, msg.capture_ns, recv_ns, queued, delivered,
                        cmd.heading_deg, cmd.speed if state in (STATE_DRIVING, STATE_CALIBRATING) else 0,
                        state, reason[:64])
-        self._last_ack = ack
+        if remember:
+            self._last_ack = ack
         ctl.send(ack)
 
     # -- exit ---------------------------------------------------------------------------------

@@ -44,6 +44,11 @@ class LoopSettings:
       heading 0 at least this long (scene time) before it trusts the heading it sees; it must
       exceed the rig's dead time from command to motion, or the robot is measured before it
       has started to turn (``flock run`` sets it from the emulated delay).
+    - ``max_clock_skew_s``: a worker refuses a panorama whose capture stamp (on its own
+      clock, through its offset estimate) is later than the panorama's arrival by more than
+      this: the residue of the offset estimate is microseconds on one host and the transit
+      jitter of the control plane across hosts, far below it; a stamp beyond it is a broken
+      clock or a forged frame, and acting on it would defeat the stale rule.
     - ``model``: default :func:`robot_model`.
     """
 
@@ -59,6 +64,7 @@ class LoopSettings:
     speed_m_s: float = setting(SPEED_M_S, lo=0.0, hi=2.0)
     seed: int = setting(0, lo=0, hi=2**63 - 1)
     calibration_min_s: float = setting(0.25, lo=0.0, hi=60.0)
+    max_clock_skew_s: float = setting(0.01, lo=0.0, hi=10.0)
     model: ModelParams = field(default_factory=robot_model)
 
     def __post_init__(self) -> None:

@@ -35,18 +35,18 @@ def test_gate_rules_in_order() -> None:
     assert g.reason(1) == "no-enable"
     g.enable(5, sent_remote_ns=0, lease_ns=int(s.enable_lease_s * NS))
     assert g.reason(1) == "stale"
-    g.accepted(capture_remote_ns=0)
+    g.accepted(capture_remote_ns=0, recv_ns=0)
     assert g.reason(1) is None
     # stale: the newest panorama older than the budget (4 frames of 25 ms)
     assert g.reason(int(s.stale_budget_s * NS)) is None
     assert g.reason(int(s.stale_budget_s * NS) + 1) == "stale"
     # the administrator falls silent
-    g.accepted(int(0.15 * NS))
+    g.accepted(int(0.15 * NS), int(0.15 * NS))
     assert g.reason(int(0.19 * NS)) is None
     assert g.reason(int(s.silence_s * NS) + 1) == "admin-silent"
     # the lease lapses (heard recently, fresh panorama)
     g.heard(int(0.39 * NS), int(0.39 * NS))
-    g.accepted(int(0.39 * NS))
+    g.accepted(int(0.39 * NS), int(0.39 * NS))
     assert g.reason(int(0.40 * NS) + 1) == "no-enable"
     # STOP latches for the epoch; a STOP of another epoch is ignored
     assert not g.stop(epoch=4)
@@ -67,17 +67,19 @@ def test_lease_runs_from_the_send_time() -> None:
     # a token sent at remote time 0, received 5 s later (we were SIGSTOPped)
     g.heard(0, 5 * NS)
     g.enable(5, sent_remote_ns=0, lease_ns=lease)
-    g.accepted(5 * NS - 10 * MS)
+    g.accepted(5 * NS - 10 * MS, 5 * NS)
     assert g.reason(5 * NS) == "no-enable"
 
 
 def test_next_change_bounds_the_wait() -> None:
     g, s = configured_gate(0)
     g.enable(5, 0, int(s.enable_lease_s * NS))
-    g.accepted(0)
+    g.accepted(0, 0)
     t = g.next_change_ns(1)
     assert t == pytest.approx(s.stale_budget_s * NS)  # the earliest rule to start holding
-    assert g.reason(int(t)) is None and g.reason(int(t) + 1) == "stale"
+    assert g.reason(int(t) - 1) is None and g.reason(int(t)) == "stale"
+    # woken on the limit itself, the loop still has the rule pending (it holds 1 ns later)
+    assert g.next_change_ns(int(t) - 1) == t
 
 
 def test_clock_offset_ignores_late_samples() -> None:
@@ -92,8 +94,44 @@ def test_sequence_filter() -> None:
     f = SequenceFilter()
     assert f.check(1, 1) == "epoch"
     f.reset(1)
-    assert [f.check(1, s) for s in (1, 2, 2, 1, 5, 4, 6)] == ["new", "new", "duplicate", "old", "new", "old", "new"]
+
+    def acted(seq: int) -> str:
+        verdict = f.check(1, seq)
+        if verdict == "new":
+            f.commit(seq)
+        return verdict
+
+    assert [acted(s) for s in (1, 2, 2, 1, 5, 4, 6)] == ["new", "new", "duplicate", "old", "new", "old", "new"]
     assert f.check(2, 7) == "epoch"
+    # a frame checked but not acted on (refused by a later check) moves nothing
+    assert f.check(1, 400) == "new"
+    assert f.check(1, 7) == "new" and f.last == 6
+
+
+def test_gate_refuses_stamps_from_the_future_and_runs_from_arrival() -> None:
+    g, s = configured_gate(0, max_clock_skew_s=0.01)
+    g.enable(5, 0, int(s.enable_lease_s * NS))
+    now = 50 * MS
+    assert g.timing(now - int(s.stale_budget_s * NS), now) is None
+    assert g.timing(now - int(s.stale_budget_s * NS) - 1, now) == "stale"
+    assert g.timing(now + 10 * MS, now) is None
+    assert g.timing(now + 10 * MS + 1, now) == "future"
+    g.accepted(now + 10 * MS, now)  # within the skew: counts from its arrival, not its stamp
+    assert g.next_change_ns(now) == now + s.stale_budget_s * NS + 1
+    assert g.reason(now + int(s.stale_budget_s * NS) + 1) == "stale"
+
+
+def test_clock_offset_takes_a_large_fall_only_when_confirmed() -> None:
+    c = ClockOffset(drift=0.0, jump_s=0.05)
+    c.observe(0, 2 * NS)             # a late first sample: offset 2 s
+    c.observe(10 * NS, 10 * NS + 1000)  # the true offset (1 us): a fall of 2 s, unconfirmed
+    assert c.to_local(0) == 2 * NS
+    c.observe(11 * NS, 11 * NS + 2000)  # confirmed
+    assert c.to_local(0) == 1000
+    c.observe(2**63 - 1, 12 * NS)    # one stamp from the far future: ignored
+    c.observe(13 * NS, 13 * NS + 1500)
+    c.observe(2**63 - 1, 14 * NS)    # and again, not twice in a row: still ignored
+    assert c.to_local(0) == 1000
 
 
 def test_bolt_heading_conversions() -> None:
