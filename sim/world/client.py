@@ -72,6 +72,15 @@ class WorldClient:
         """Fault injection: ``drop`` the BOLT's link, ``mute`` it (no effect, no answer), ``ok``."""
         return self.request("fault", {"robot": robot, "mode": mode})  # type: ignore[return-value]
 
+    def disconnect(self, robot: int | None = None, address: str | None = None,
+                   timeout_s: float | None = None) -> dict:
+        """BlueZ's ``Device1.Disconnect`` on one emulated BOLT, named by index or address:
+        ``{robot, address, was, connected}`` (``was``: ``connected``, ``held`` or ``idle``)."""
+        if (robot is None) == (address is None):
+            raise ValueError("disconnect: give exactly one of robot and address")
+        args = {"robot": robot} if robot is not None else {"address": address}
+        return self.request("disconnect", args, timeout_s)  # type: ignore[return-value]
+
     def place(self, seed: int) -> dict:
         """Reposition every robot (new start positions and headings from ``seed``, at rest)."""
         return self.request("place", {"seed": seed})  # type: ignore[return-value]

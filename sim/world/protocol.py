@@ -8,9 +8,15 @@ where ``payload`` is the result (``ok``) or an error message. Operations:
 - ``snapshot``: the poses now (:class:`WorldSnapshot`);
 - ``step {frames}``: lockstep only: advance ``frames`` frame periods, publish and return the
   snapshot at the end;
-- ``state``: what every emulated BOLT was told (drive command, LEDs, matrix, counters);
-- ``fault {robot, mode}``: fault injection: ``drop`` closes that BOLT's link, ``mute`` makes
-  it ignore everything it is sent (a hung robot: no effect, no answer), ``ok`` clears ``mute``;
+- ``state``: what every emulated BOLT was told (drive command, LEDs, matrix, counters), and
+  ``held``: the robots whose link a dead client left up;
+- ``fault {robot, mode}``: fault injection: ``drop`` closes that BOLT's link (radio loss: a
+  live client's connection or a link held for a dead client), ``mute`` makes it ignore
+  everything it is sent (a hung robot: no effect, no answer), ``ok`` clears ``mute``;
+- ``disconnect {robot | address | name}``: what BlueZ's ``org.bluez.Device1.Disconnect`` does: the
+  link goes down whoever holds it (a live client, or none: a client killed without ending its
+  link leaves it held, see :mod:`sim.world.server`), and the BOLT stops as on any link loss;
+  replies ``{robot, address, was: "connected" | "held" | "idle", connected: false}``;
 - ``shutdown``: stop every robot, close, exit.
 
 Poses (the world's PUB, one frame per message, topic ``b"poses/"`` then msgpack): the
@@ -29,7 +35,7 @@ from shared.errors import ProtocolError
 VERSION = 1
 POSES_TOPIC = b"poses/"
 MAX_BYTES = 4 * 1024 * 1024
-OPS = ("info", "snapshot", "step", "state", "fault", "place", "shutdown")
+OPS = ("info", "snapshot", "step", "state", "fault", "disconnect", "place", "shutdown")
 
 
 @dataclass(frozen=True, eq=False)

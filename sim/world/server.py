@@ -9,7 +9,13 @@ never race:
   characteristic), ``WRITE``, ``END``; answers ``OK``/``ERROR`` with the request's sequence
   byte and ``ON_DATA`` notifications carrying the BOLT's response packets in <= 20-byte
   pieces, as BLE notifications would. spherov2's ``get_tcp_adapter`` client connects to it
-  unchanged; one TCP connection is one BLE link, and closing it drops the link;
+  unchanged; one TCP connection is one BLE link as BlueZ holds it for the process that opened
+  it. A client that ends it (``END``, what spherov2's ``close`` sends: bleak's
+  ``disconnect``) drops the link and its BOLT stops. A client that vanishes without ``END``
+  (killed) leaves the link **held**, as BlueZ does for a crashed process: the BOLT stays
+  connected and keeps its last command, does not advertise (absent from ``SCAN``, ``FIND``
+  finds nothing, ``INIT`` is refused) until the control request ``disconnect`` (BlueZ's
+  ``org.bluez.Device1.Disconnect``) drops it; the ``drop`` fault drops a live link (radio);
 - a ZeroMQ ROUTER for control requests (:mod:`sim.world.protocol`) and a PUB of snapshots;
 - the clock: ``realtime`` advances physics to the wall clock every ``physics_dt_s`` and
   publishes every frame; ``lockstep`` stands still until a ``step`` request, then advances
@@ -71,7 +77,10 @@ class World:
             # A robot at rest holds the heading it has: its BOLT-frame heading now.
             bolt.drive = DriveCommand(self._bolt_heading(i), 0, 0, 0)
         self.by_address = {b.address: b for b in self.bolts}
+        # robot index -> the writer of the TCP connection that holds its link now
         self._writers: dict[int, asyncio.StreamWriter] = {}
+        # robots whose client vanished without ending its link (BlueZ keeps such links)
+        self.held: set[int] = set()
         self.by_name = {b.name: b for b in self.bolts}
         self.scene_ns = 0
         self.frame = 0
@@ -152,7 +161,39 @@ class World:
 
     def state(self) -> dict:
         return {"frame": self.frame, "scene_ns": self.scene_ns, "total_contacts": self.total_contacts,
-                "yaw_offset_rad": self.yaw_offset.tolist(), "robots": [b.state() for b in self.bolts]}
+                "yaw_offset_rad": self.yaw_offset.tolist(), "held": sorted(self.held),
+                "robots": [b.state() for b in self.bolts]}
+
+    def drop_link(self, index: int) -> str:
+        """The link of robot ``index`` goes down now, whoever holds it (a live client's
+        connection is closed; a dead client's held link is released); its BOLT stops as a BOLT
+        does when its link drops. Returns what the link was: ``connected``, ``held`` or ``idle``."""
+        bolt = self.bolts[index]
+        writer = self._writers.pop(index, None)
+        was = "held" if index in self.held else "connected" if writer is not None else "idle"
+        self.held.discard(index)
+        if was != "idle":
+            bolt.link_down(self.now_ns(), self.cfg.dynamics.stop_on_disconnect)
+        if writer is not None:
+            writer.close()
+        return was
+
+    def _robot_arg(self, op: str, args: dict) -> int:
+        """The robot an op names by ``robot`` (index), ``address`` or ``name`` (what BlueZ knows)."""
+        if "name" in args and "address" not in args:
+            bolt = self.by_name.get(args["name"]) if isinstance(args["name"], str) else None
+            if bolt is None:
+                raise ValueError(f"{op}: no device named {args['name']!r:.40}")
+            return bolt.index
+        if "address" in args:
+            bolt = self.by_address.get(args["address"]) if isinstance(args["address"], str) else None
+            if bolt is None:
+                raise ValueError(f"{op}: no device with address {args['address']!r:.40}")
+            return bolt.index
+        robot = args.get("robot")
+        if isinstance(robot, bool) or not isinstance(robot, int) or not 0 <= robot < len(self.bolts):
+            raise ValueError(f"{op}: robot must be 0..{len(self.bolts) - 1}, got {robot!r:.20}")
+        return robot
 
     # -- serving ------------------------------------------------------------------------------
 
@@ -190,6 +231,8 @@ class World:
             for t in tasks:
                 t.cancel()
             server.close()
+            self._writers.clear()  # a link closed below is down already
+            self.held.clear()
             for bolt in self.bolts:  # shutting down: every robot stops
                 bolt.link_down(self.scene_ns, True)
             control.close(0)
@@ -261,13 +304,15 @@ class World:
             if mode not in ("drop", "mute", "ok"):
                 raise ValueError(f"fault: mode must be drop, mute or ok, got {mode!r:.20}")
             bolt = self.bolts[robot]
-            if mode == "drop":
-                writer = self._writers.get(robot)
-                if writer is not None:
-                    writer.close()
+            if mode == "drop":  # radio loss: the link drops, held by a dead client or not
+                self.drop_link(robot)
             else:
                 bolt.muted = mode == "mute"
             return {"robot": robot, "mode": mode, "connected": bolt.connected}
+        if op == "disconnect":
+            robot = self._robot_arg("disconnect", args)
+            was = self.drop_link(robot)
+            return {"robot": robot, "address": self.bolts[robot].address, "was": was, "connected": False}
         if op == "place":
             return self.place(args.get("seed"))
         if op == "step":
@@ -287,6 +332,7 @@ class World:
     async def _serve_link(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
         bolt: EmulatedBolt | None = None
         notify = False
+        ended = False  # the client ended the link itself (END, or it broke the protocol)
 
         def send_error(message: str, seq: int | None) -> None:
             err = message.encode("utf-8")[:0xFFFF]
@@ -305,11 +351,14 @@ class World:
             while True:
                 op = (await reader.readexactly(1))[0]
                 if op == OP_END:
+                    ended = True
                     break
                 if op == OP_SCAN:
                     await reader.readexactly(4)  # scan timeout: the emulated robots answer at once
-                    out = RESP_OK + struct.pack("!H", len(self.bolts))
-                    for b in self.bolts:
+                    # a connected BOLT does not advertise: a scan sees only free ones
+                    free = [b for b in self.bolts if not b.connected]
+                    out = RESP_OK + struct.pack("!H", len(free))
+                    for b in free:
                         name, addr = b.name.encode(), b.address.encode("ascii")
                         out += struct.pack("!H", len(name)) + name + struct.pack("!H", len(addr)) + addr
                     writer.write(out)
@@ -318,7 +367,7 @@ class World:
                     name = (await reader.readexactly(size)).decode("utf-8", "replace")
                     await reader.readexactly(4)
                     b = self.by_name.get(name)
-                    if b is None:
+                    if b is None or b.connected:
                         writer.write(RESP_ERROR + b"\x00\x00")
                     else:
                         n, a = b.name.encode(), b.address.encode("ascii")
@@ -368,15 +417,20 @@ class World:
                         else:
                             send_error(f"unknown characteristic {arg}", seq)
                 else:
+                    ended = True
                     break  # not spherov2's protocol: drop the connection
                 await writer.drain()
         except (asyncio.IncompleteReadError, ConnectionError, OSError):
             pass
         finally:
-            if bolt is not None:
-                bolt.link_down(self.now_ns(), self.cfg.dynamics.stop_on_disconnect)
-                if self._writers.get(bolt.index) is writer:
+            if bolt is not None and self._writers.get(bolt.index) is writer:
+                if ended:
+                    self.drop_link(bolt.index)
+                else:
+                    # The client vanished without ending its link (killed): BlueZ keeps such a
+                    # link up, so the BOLT stays connected with its last command.
                     del self._writers[bolt.index]
+                    self.held.add(bolt.index)
             writer.close()
             try:
                 await writer.wait_closed()
