@@ -52,6 +52,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     h.add_argument("--keys", type=Path, default=None, help="key directory (default: the fleet's)")
     h.add_argument("--status", action="store_true", help="print the running agent's status and exit")
     h.add_argument("--stop", action="store_true", help="stop the running agent (SIGTERM) and wait")
+    h.add_argument("--world-control", default=None, metavar="ENDPOINT",
+                   help="the robots are the emulated world's: release a dead worker's robot through "
+                        "the world's disconnect request (default: BlueZ over D-Bus)")
     h.add_argument("--json", action="store_true")
     h.set_defaults(handler=_host)
 
@@ -223,7 +226,12 @@ def _host(args) -> int:
         return 0
     import signal
 
-    agent = HostAgent(fleet, args.name, state, args.keys)
+    disconnect = None
+    if args.world_control:
+        from pyrobot.bluez import WorldDisconnect
+
+        disconnect = WorldDisconnect(args.world_control)
+    agent = HostAgent(fleet, args.name, state, args.keys, disconnect=disconnect)
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, agent.request_stop)
     return agent.run()

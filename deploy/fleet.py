@@ -215,12 +215,13 @@ class LimitsSpec:
 @dataclass(frozen=True)
 class AgentSpec:
     """The host agent (:mod:`deploy.host`). ``watchdog_s``: a worker whose loop has not fed
-    its watchdog for this long is hung and is killed (which drops its robot link);
+    its watchdog for this long is hung and is killed (and its robot disconnected);
     ``restart_*``: exponential restart backoff, reset after ``stable_s`` of running;
     ``start_timeout_s``: how long a new worker may take to connect its robot before its
     watchdog starts counting; ``health_ivl_s``: how often the agent reports to the
     administrator; ``worker_fifo_priority``: 1-99 runs each worker's loop under SCHED_FIFO
-    (``[worker] fifo_priority``; the host unit allows it up to 50 without root), 0 not."""
+    (``[worker] fifo_priority``; the host unit allows it up to 50 without root), 0 not;
+    ``disconnect_timeout_s``: deadline of the BlueZ-level disconnect of a dead worker's robot."""
 
     watchdog_s: float = setting(0.25, lo=0.05, hi=60.0)
     restart_initial_s: float = setting(0.2, lo=0.0, hi=60.0)
@@ -230,6 +231,7 @@ class AgentSpec:
     health_ivl_s: float = setting(0.5, lo=0.05, hi=60.0)
     stop_timeout_s: float = setting(5.0, lo=0.1, hi=120.0)
     worker_fifo_priority: int = setting(0, lo=0, hi=99)
+    disconnect_timeout_s: float = setting(3.0, lo=0.1, hi=60.0)
 
     def __post_init__(self) -> None:
         validate(self, "agent.")

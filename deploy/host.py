@@ -8,7 +8,17 @@
 - **Watchdog**: each worker gets the write end of a pipe (``--watchdog-fd``) and writes one
   byte per loop pass (``.`` while connecting, ``+`` once its loop runs). A worker whose pipe
   stays silent for ``agent.watchdog_s`` is hung (its ZMTP heartbeats may still pass): the
-  agent SIGKILLs it, which drops its robot link, and a BOLT whose link drops stops.
+  agent SIGKILLs it.
+- **Robots released at the Bluetooth stack**: BlueZ does not disconnect a dead process's
+  devices, so a killed worker's BOLT stays connected, rolling on its last command and not
+  advertising (its next worker cannot find it). Whenever a worker has exited or been killed,
+  and once for every robot when the agent starts (a previous agent's worker may hold it), the
+  agent disconnects the robot through a :class:`pyrobot.bluez.RobotDisconnect` (BlueZ over
+  D-Bus for robots on this host's adapters; the emulated world's ``disconnect`` with
+  ``--world-control``) in a background thread, bounded by ``agent.disconnect_timeout_s``; a
+  BOLT whose link drops stops. The robot's next worker starts only after that (or after the
+  attempt failed: the failure is an event, the worker then tries as usual). Robots behind a
+  relay are the relay's to release (``flock relay`` drops a link whose client is gone).
 - **Restarts** with exponential backoff (``restart_initial_s`` doubling to ``restart_max_s``,
   reset after ``stable_s`` of running); a worker that exits is restarted whatever its status.
 - **Health**: a ``HostStatus`` to the administrator every ``health_ivl_s`` (a DEALER with
@@ -30,6 +40,7 @@ import socket
 import subprocess
 import sys
 import time
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -80,6 +91,8 @@ class Slot:
     next_start_ns: int = 0
     kills: int = 0
     exits: list = field(default_factory=list)
+    releasing: Future | None = None   # the BlueZ-level disconnect of its robot, under way
+    release_started_ns: int = 0
 
 
 def worker_config(fleet: Fleet, place: Placement, keys_dir: Path) -> dict:
@@ -101,7 +114,10 @@ class HostAgent:
     (keys are read from ``keys_dir``, default the fleet's)."""
 
     def __init__(self, fleet: Fleet, name: str, state_dir: str | Path, keys_dir: str | Path | None = None,
-                 python: str = sys.executable) -> None:
+                 python: str = sys.executable, disconnect=None) -> None:
+        """``disconnect``: a :class:`pyrobot.bluez.RobotDisconnect` for every robot of this
+        host; default: BlueZ over D-Bus for robots on this host's own adapters, none for
+        relayed ones."""
         self.fleet = fleet
         self.host = fleet.host(name)
         self.name = name
@@ -124,6 +140,42 @@ class HostAgent:
         os.set_blocking(self._wake_r, False)
         os.set_blocking(self._wake_w, False)
         self._sel.register(self._wake_r, selectors.EVENT_READ, None)
+        # given: it releases every robot of this host; default: BlueZ for this host's own adapters
+        self._disconnect, self._disconnect_relayed = disconnect, disconnect is not None
+        if disconnect is None and any(not p.relay for p in self.places):
+            from pyrobot.bluez import BluezDisconnect
+
+            self._disconnect = BluezDisconnect()
+        self._pool: ThreadPoolExecutor | None = None
+
+    # -- robots at the Bluetooth stack ---------------------------------------------------------
+
+    def _release(self, slot: Slot, now: int) -> None:
+        """Disconnect ``slot``'s robot at the Bluetooth stack (background, bounded)."""
+        if self._disconnect is None or (slot.place.relay and not self._disconnect_relayed) or slot.releasing:
+            return
+        from pyrobot.bluez import Robot
+
+        if self._pool is None:
+            self._pool = ThreadPoolExecutor(max_workers=4, thread_name_prefix="release")
+        robot = Robot(slot.place.name, self.fleet.robots[slot.place.index].address, slot.place.adapter)
+        slot.releasing = self._pool.submit(self._disconnect.disconnect, robot, self.cfg.disconnect_timeout_s)
+        slot.release_started_ns = now
+
+    def _released(self, slot: Slot, now: int) -> bool:
+        """Whether ``slot``'s robot may be connected again (no disconnect under way)."""
+        f = slot.releasing
+        if f is None:
+            return True
+        if not f.done():
+            return False
+        slot.releasing = None
+        ms = round((now - slot.release_started_ns) / 1e6, 1)
+        try:
+            emit("released", host=self.name, robot=slot.place.robot, was=f.result(), ms=ms)
+        except Exception as exc:  # noqa: BLE001 (any failure is reported; the worker tries anyway)
+            emit("release-failed", host=self.name, robot=slot.place.robot, error=str(exc)[:200], ms=ms)
+        return True
 
     # -- signals ------------------------------------------------------------------------------
 
@@ -185,9 +237,11 @@ class HostAgent:
         emit("exited", host=self.name, robot=slot.place.robot, status=code, why=why, ran_s=round(ran_s, 3))
         if self._stop:
             slot.state = HOST_STOPPED
+            self._release(slot, now)  # stopped by SIGKILL after the stop timeout: it may hold it
             return
         slot.restarts += 1
         self._backoff(slot, now)
+        self._release(slot, now)
 
     def _kill(self, slot: Slot, now: int, why: str) -> None:
         if slot.proc is not None and slot.proc.poll() is None:
@@ -232,7 +286,8 @@ class HostAgent:
         # One connecting worker per adapter at a time (Bluetooth controllers fail otherwise).
         busy = {s.place.adapter for s in self.slots if s.state == HOST_STARTING}
         for slot in self.slots:
-            if slot.state == HOST_BACKOFF and now >= slot.next_start_ns and slot.place.adapter not in busy:
+            if (slot.state == HOST_BACKOFF and now >= slot.next_start_ns and slot.place.adapter not in busy
+                    and self._released(slot, now)):
                 self._start(slot, now)
                 busy.add(slot.place.adapter)
 
@@ -276,6 +331,9 @@ class HostAgent:
                 emit("ready", host=self.name, pid=os.getpid(), robots=[s.place.robot for s in self.slots],
                      adapters=sorted({s.place.adapter for s in self.slots}))
                 sd_notify("READY=1")
+                start_ns = time.monotonic_ns()
+                for slot in self.slots:  # a previous agent's worker may still hold its robot
+                    self._release(slot, start_ns)
                 next_health = next_status = 0
                 while True:
                     now = time.monotonic_ns()
@@ -298,6 +356,7 @@ class HostAgent:
                         else:
                             self._feed(key.data, time.monotonic_ns())
                 self._shutdown_workers()
+                self._wait_released()
                 self._report(health)
                 self._write_status()
             return 0
@@ -306,6 +365,8 @@ class HostAgent:
                 if slot.proc is not None and slot.proc.poll() is None:
                     slot.proc.kill()
                     slot.proc.wait(5.0)
+            if self._pool is not None:
+                self._pool.shutdown(wait=False, cancel_futures=True)
             ctx.term()
             self._sel.close()
             os.close(self._wake_r)
@@ -328,6 +389,13 @@ class HostAgent:
             self._reap(s, time.monotonic_ns(), "stop")
         for s in self.slots:
             s.state = HOST_STOPPED
+
+    def _wait_released(self) -> None:
+        """Bounded: every disconnect under way has its own deadline; this one is a backstop."""
+        deadline = time.monotonic() + self.cfg.disconnect_timeout_s + 1.0
+        for s in self.slots:
+            while not self._released(s, time.monotonic_ns()) and time.monotonic() < deadline:
+                time.sleep(0.01)
 
 
 STATE_NAMES = {HOST_RUNNING: "running", HOST_STARTING: "starting", HOST_BACKOFF: "backoff", HOST_STOPPED: "stopped"}
