@@ -1,0 +1,138 @@
+"""``flock run`` attacked from outside: ``tests/adversary.py`` (a separate process that imports
+only pyzmq, msgpack and the standard library) sends thousands of messages at every endpoint a
+local process can find (the workers' command lines in ``/proc`` name the administrator's
+control and data endpoints and the world's link port; ``live.json`` the live view): every
+control message kind in valid, boundary, wrong-type, huge, negative, NaN, truncated and
+extra-field forms, from routing ids such as ``host-x`` and ``robot-<id>``, HELLOs claiming the
+pid of a process the run did not start, odd subscriptions, spherov2 TCP garbage, malformed
+HTTP. Then: no process of the run ended or was killed, the claimed pid lives, every target
+still answers, the run reaches its end (exit 0, stop reason "done") with its robots still
+acting on frames after the attack, and no robot moved on an unacceptable frame (every moving
+acknowledgement in the run log is of a frame the administrator published, fresh on receipt).
+
+CI sends 5 000 messages; the benchmark (``--runslow``) sends 10^5.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from deploy.runlog import read_log
+from runhelp import FlockRun, alive, write_config
+from shared.loop import LoopSettings
+from shared.wire import STATE_DRIVING
+
+ADVERSARY = Path(__file__).resolve().parent / "adversary.py"
+
+
+def _endpoints(run: FlockRun) -> dict:
+    """What any local process can read: the workers' and the administrator's argv
+    (``/proc/<pid>/cmdline``), live.json."""
+    procs = run.processes()
+
+    def argv(role: str) -> list[str]:
+        pid = next(p for p in procs if p["role"] == role)["pid"]
+        return Path(f"/proc/{pid}/cmdline").read_bytes().decode().split("\0")
+
+    w = argv("worker")
+    ep = {"control": w[w.index("--control") + 1], "data": w[w.index("--data") + 1],
+          "world_tcp": w[w.index("--link") + 1].removeprefix("tcp://")}
+    a = argv("administrator")
+    if "--keys" in a:
+        ep["keys"] = Path(a[a.index("--keys") + 1])
+    live = run.out / "live.json"
+    if live.exists():
+        ep["http"] = json.loads(live.read_text(encoding="utf-8"))["url"].rstrip("/")
+    return ep
+
+
+def _attack(tmp_path: Path, count: int, duration_s: float, rate: float) -> dict:
+    """Two attacks on one run: an outsider without keys (``count`` messages), then a process
+    holding robot 0's key (``count // 2``), when the run has per-run keys."""
+    robots = 3
+    locks = tmp_path / "locks"
+    locks.mkdir()
+    run = FlockRun(tmp_path / "out", write_config(tmp_path / "run.toml", robots=robots, duration_s=duration_s,
+                                                   clock="realtime", seed=1, record_every=0, video_every=0,
+                                                   progress_s=0.5), locks)
+    bystander = subprocess.Popen(["sleep", "600"])
+    reports = {}
+    try:
+        run.wait_frame(40, 600)
+        before = {(p["role"], p["robot"]): p["pid"] for p in run.processes()}
+        ep = _endpoints(run)
+        base = [sys.executable, str(ADVERSARY), "--control", ep["control"], "--data", ep["data"],
+                "--world-tcp", ep["world_tcp"], "--robots", str(robots), "--host", "x", "--host", "vm",
+                "--claim-pid", str(bystander.pid), "--claim-pid", str(before[("worker", 0)]),
+                "--seconds", str(duration_s * 0.3), "--rate", str(rate)]
+        if "http" in ep:
+            base += ["--http", ep["http"]]
+        phases = [("outsider", count, [])]
+        if "keys" in ep:
+            phases.append(("robot-0 key", count // 2, ["--server-key", str(ep["keys"] / "admin.key"),
+                                                       "--client-secret", str(ep["keys"] / "robot-0.key_secret")]))
+        for i, (name, n, extra) in enumerate(phases):
+            adv = subprocess.run(base + ["--count", str(n), "--seed", str(i), *extra], capture_output=True, text=True,
+                                 timeout=duration_s + 60)
+            assert adv.returncode == 0, adv.stderr[-3000:]
+            reports[name] = (n, json.loads(adv.stdout))
+        attack_end_ns = time.monotonic_ns()
+        still = {k: alive(pid) for k, pid in before.items()}
+        bystander_alive = bystander.poll() is None
+        code = run.wait(duration_s + 120)
+    finally:
+        bystander.kill()
+        bystander.wait(5)
+        run.kill()
+    summary = json.loads((run.out / "summary.json").read_text(encoding="utf-8"))
+    return {"reports": reports, "before": before, "still": still, "bystander": bystander_alive, "code": code,
+            "summary": summary, "lines": run.lines, "attack_end_ns": attack_end_ns, "out": run.out}
+
+
+def _check(r: dict) -> None:
+    s = r["summary"]
+    assert s["stop_reason"] == "done" and r["code"] == 0, (r["code"], s["stop_reason"], r["lines"][-15:])
+    for name, (n, rep) in r["reports"].items():
+        assert rep["steps"] == n, (name, rep)
+        assert all(rep["probe"].values()), (name, rep["probe"])   # every target still accepts connections
+        if name != "outsider":   # with a key of the run, the messages reach the handlers
+            assert rep["targets"]["control"]["sent"] > n // 4, (name, rep)
+    assert r["bystander"], "a HELLO claiming its pid got a process killed that the run did not start"
+    assert all(r["still"].values()), r["still"]               # no process of the run ended
+    assert not [e for e in s["events"] if e["kind"] in ("lost", "exited", "hung") or e.get("killed")], s["events"]
+    assert s["exit_codes"] == {k: 0 for k in s["exit_codes"]}, s["exit_codes"]
+    # acting after the attack, and never on an unacceptable frame
+    budget_ns = int(LoopSettings().stale_budget_s * 1e9)
+    published: dict[int, set[int]] = {}
+    moving_after = 0
+    bad = []
+    for rec in read_log(r["out"] / "log.bin"):
+        if rec["k"] != "frame":
+            continue
+        for robot in rec.get("published") or []:
+            published.setdefault(robot, set()).add(rec["seq"])
+        for robot, seq, capture_ns, recv_ns, _q, _d, _h, speed, state, _reason in rec.get("acks") or []:
+            if speed > 0 and state == STATE_DRIVING:
+                if seq not in published.get(robot, ()) or recv_ns - capture_ns > budget_ns:
+                    bad.append((robot, seq, recv_ns - capture_ns))
+                if rec["t"]["publish"] > r["attack_end_ns"] + 1_000_000_000:
+                    moving_after += 1
+    assert not bad, bad[:10]
+    assert moving_after > 0, "no robot drove after the attack"
+
+
+def test_an_outside_process_cannot_end_wedge_or_steer_a_run(tmp_path) -> None:
+    r = _attack(tmp_path, count=5000, duration_s=30.0, rate=2500.0)
+    _check(r)
+
+
+@pytest.mark.slow
+def test_a_hundred_thousand_messages_from_outside(tmp_path) -> None:
+    r = _attack(tmp_path, count=100_000, duration_s=150.0, rate=2500.0)
+    _check(r)
