@@ -25,6 +25,13 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="pipe to feed one byte per loop pass (given by the host agent)")
     p.set_defaults(handler=_worker)
 
+    r = sub.add_parser("relay", help="one Bluetooth adapter's robots behind spherov2's TCP relay protocol")
+    r.add_argument("--adapter", required=True, help="BlueZ adapter (hci0, hci1, ...)")
+    r.add_argument("--port", type=int, required=True, help="TCP port workers connect to (0: any free one)")
+    r.add_argument("--bind", default="127.0.0.1", help="address to listen on (default 127.0.0.1; 0.0.0.0: all)")
+    r.add_argument("--max-links", type=int, default=None, help="robots on this adapter at once (default 7)")
+    r.set_defaults(handler=_relay)
+
 
 def build_config(args: argparse.Namespace):
     import tomllib
@@ -90,3 +97,16 @@ def _worker(args: argparse.Namespace) -> int:
         sys.stderr.flush()
         os._exit(code)
     return code
+
+
+def _relay(args: argparse.Namespace) -> int:
+    import json
+
+    from shared.config import from_mapping
+    from pyrobot.relay import RelayConfig, run_relay
+
+    data = {"adapter": args.adapter, "port": args.port, "bind": args.bind}
+    if args.max_links is not None:
+        data["max_links"] = args.max_links
+    cfg = from_mapping(RelayConfig, data, prefix="relay.")
+    return run_relay(cfg, lambda info: print(json.dumps(info), flush=True))
