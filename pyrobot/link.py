@@ -7,7 +7,10 @@ rolling when its controller hangs.
 
 The transport is configuration (:class:`LinkConfig`):
 
-- ``bleak``: spherov2's ``BleakAdapter`` on this host's default Bluetooth adapter;
+- ``bleak``: spherov2's ``BleakAdapter`` on one of this host's Bluetooth adapters
+  (``bt_adapter``, handed to bleak as ``bluez={"adapter": ...}``); the device found by the
+  scan (a ``BLEDevice``) and ``connect_timeout_s`` go to bleak's connect, so bleak does not
+  scan again inside spherov2's fixed 5 s;
 - ``tcp``: spherov2's TCP adapter to a relay that speaks spherov2's TCP protocol: spherov2's
   own ``tcp_server`` in front of a Bluetooth adapter on another host, or the simulated world's
   emulated BOLTs (:mod:`sim.world`). The worker's code is the same for all three.
@@ -26,6 +29,19 @@ error, drops the link and reconnects with exponential backoff, then re-sends the
 pattern and the newest command. :meth:`SpheroLink.close` sends a stop, waits for it (bounded)
 and disconnects. Once closing, no drive command is accepted: stopping wins.
 
+Robot errors: every answer's error code is checked (spherov2 ignores them): a refused command
+is not delivered, and its code is counted (``LinkStats.error_codes``) and logged. ``target
+unavailable`` (0x0A) means the robot sleeps or, just after a wake, is not ready: the link wakes
+it, shows the identity pattern again (retrying while the robot is not ready, up to
+``wake_retry_s``) and re-sends the newest command.
+
+Sleep and battery: a BOLT sleeps after some idle time and then ignores drive commands. When
+nothing was written for ``keepalive_s`` the link sends a wake (harmless when awake); on the
+BOLT's will-sleep notification it sends one at once; on did-sleep it wakes the robot, shows the
+identity again and re-sends the newest command. The battery's voltage state (19/23) and voltage
+(19/3) are read at connect and every ``battery_period_s`` (``LinkStats.battery_state``,
+``battery_v``); the worker holds a robot whose battery is critical.
+
 Connecting: Bluetooth controllers fail when two connects run at once on one adapter, so every
 connect (scan, connect, handshake, identity pattern) holds an :class:`AdapterLock`: an
 exclusive ``flock`` on a file named after the adapter, shared by every process on the host.
@@ -37,6 +53,7 @@ from __future__ import annotations
 
 import errno
 import fcntl
+import logging
 import os
 import re
 import socket
@@ -51,6 +68,28 @@ from shared.config import setting, validate
 from shared.errors import ConfigError, DeadlineError, HardwareError
 
 TRANSPORTS = ("tcp", "bleak")
+TARGET_UNAVAILABLE = 0x0A  # spherov2's Packet.Error.target_unavailable
+BATTERY_STATES = ("unknown", "ok", "low", "critical")  # spherov2's BatteryVoltageStates 0..3
+
+log = logging.getLogger(__name__)
+
+
+class RobotError(HardwareError):
+    """The robot answered a command with an error code (``code``, spherov2's
+    ``Packet.Error``) for command ``(did, cid)``."""
+
+    def __init__(self, code: int, did: int, cid: int) -> None:
+        self.code, self.did, self.cid = code, did, cid
+        super().__init__(f"robot answered {_error_name(code)} (0x{code:02X}) to command {did}/{cid}")
+
+
+def _error_name(code: int) -> str:
+    from spherov2.controls.v2 import Packet
+
+    try:
+        return Packet.Error(code).name
+    except ValueError:
+        return "unknown error"
 
 
 @dataclass(frozen=True)
@@ -78,6 +117,9 @@ class LinkConfig:
     backoff_max_s: float = setting(5.0, lo=0.01, hi=600.0)
     command_interval_s: float = setting(COMMAND_INTERVAL_S, lo=0.0, hi=1.0)
     close_timeout_s: float = setting(2.0, lo=0.05, hi=60.0)
+    keepalive_s: float = setting(10.0, lo=0.1, hi=600.0, doc="wake a robot nothing was sent to for this long")
+    battery_period_s: float = setting(30.0, lo=0.5, hi=3600.0, doc="how often the battery state is read")
+    wake_retry_s: float = setting(2.0, lo=0.0, hi=60.0, doc="how long a robot may answer 'not ready' after a wake")
     max_speed_m_s: float = setting(2.0, lo=0.01, hi=10.0, doc="ground speed at speed byte 255 (calibrate)")
     identity: IdentityPattern = field(default_factory=IdentityPattern)
 
@@ -98,6 +140,13 @@ class LinkStats(NamedTuple):
     errors: int
     connects: int         # successful connects (1 + reconnects)
     last_write_ns: int    # when the newest command was handed to spherov2 (monotonic)
+    robot_errors: int = 0         # answers with an error code (any command)
+    error_codes: tuple = ()       # ((code, count), ...) of those answers, by code
+    wakes: int = 0                # wakes after a sleep or a "not ready" (identity shown again)
+    sleeps: int = 0               # did-sleep notifications
+    keepalives: int = 0           # wakes sent to keep an idle robot awake
+    battery_state: str = ""       # "", or one of BATTERY_STATES (last read)
+    battery_v: float = 0.0        # last read battery voltage (V), 0 before the first read
 
 
 class RobotLink(Protocol):
@@ -171,9 +220,11 @@ _BOLT_CLASS = None
 
 
 def bolt_class():
-    """spherov2's BOLT toy with two knobs made explicit: how long ``_execute`` waits for the
-    robot's answer (``ack_timeout_s``; spherov2 waits 10 s) and the command interval (per
-    instance ``toy_type``). Everything else, packets included, is spherov2's own code."""
+    """spherov2's BOLT toy with three knobs made explicit: how long ``_execute`` waits for the
+    robot's answer (``ack_timeout_s``; spherov2 waits 10 s), the command interval (per instance
+    ``toy_type``), and the answer's error code, which raises :class:`RobotError` (spherov2
+    passes ``check_error=False``: any answer would count as delivered). Everything else,
+    packets included, is spherov2's own code."""
     global _BOLT_CLASS
     if _BOLT_CLASS is None:
         from spherov2.toy.bolt import BOLT
@@ -184,22 +235,42 @@ def bolt_class():
             def _wait_packet(self, key, timeout=None, check_error=False):
                 return super()._wait_packet(key, self.ack_timeout_s if timeout is None else timeout, check_error)
 
+            def _execute(self, packet):
+                answer = super()._execute(packet)
+                if int(answer.err) != 0:
+                    raise RobotError(int(answer.err), packet.did, packet.cid)
+                return answer
+
         _BOLT_CLASS = PacedBOLT
     return _BOLT_CLASS
 
 
-_BLEAK_CLASSES: dict[str, type] = {}
+# private attributes of spherov2 0.12's BleakAdapter that AdapterBleak sets and cleans up
+# (name-mangled; tests/test_link_versions.py checks the installed spherov2 still uses them)
+BLEAK_ADAPTER_PRIVATES = ("_BleakAdapter__event_loop", "_BleakAdapter__device", "_BleakAdapter__lock",
+                          "_BleakAdapter__thread", "_BleakAdapter__execute")
+
+_BLEAK_CLASSES: dict[tuple, type] = {}
 
 
-def bleak_adapter_class(adapter: str):
+def bleak_adapter_class(adapter: str, backends: tuple[type, type] | None = None):
     """spherov2's ``BleakAdapter`` on a chosen BlueZ adapter (``hci0``, ``hci1``, ...).
 
-    spherov2's adapter always uses the host's default adapter; bleak takes ``adapter=`` on
-    BlueZ for both scanning and connecting, so this subclass passes it through. Anything not
-    named ``hciN`` (a lock name such as ``relay-host:hci0``) means the default adapter."""
+    spherov2's adapter always uses the host's default adapter, scans again inside its connect
+    (it passes bleak an address) with a fixed 5 s timeout, and leaks its event-loop thread when
+    bleak's ``disconnect`` raises. This subclass passes ``bluez={"adapter": ...}`` to bleak's
+    scanner and client, takes a ``BLEDevice`` (or an address) and a connect timeout
+    (``AdapterBleak(device, connect_timeout_s=...)``), and stops, joins and closes its event
+    loop whatever ``close`` meets. Anything not named ``hciN`` (a lock name such as
+    ``relay-host:hci0``) means the default adapter.
+
+    ``backends``: ``(client backend, scanner backend)`` classes handed to bleak's
+    ``BleakClient(..., backend=)`` / ``BleakScanner(backend=)`` (tests: the emulated BOLTs of
+    :mod:`sim.world.bleak_backend`); ``None``: bleak's platform backend."""
     if not re.fullmatch(r"hci\d+", adapter):
         adapter = ""
-    cls = _BLEAK_CLASSES.get(adapter)
+    key = (adapter, backends)
+    cls = _BLEAK_CLASSES.get(key)
     if cls is not None:
         return cls
     import asyncio
@@ -207,25 +278,28 @@ def bleak_adapter_class(adapter: str):
     import bleak
     from spherov2.adapter.bleak_adapter import BleakAdapter
 
-    kw = {"adapter": adapter} if adapter else {}
+    common = {"bluez": {"adapter": adapter}} if adapter else {}
+    client_kw = dict(common, **({"backend": backends[0]} if backends else {}))
+    scan_kw = dict(common, **({"backend": backends[1]} if backends else {}))
 
     class AdapterBleak(BleakAdapter):
         @staticmethod
         def scan_toys(timeout: float = 5.0):
-            return asyncio.run(bleak.BleakScanner.discover(timeout, **kw))
+            return asyncio.run(bleak.BleakScanner.discover(timeout, **scan_kw))
 
         @staticmethod
         def scan_toy(name: str, timeout: float = 5.0):
             return asyncio.run(bleak.BleakScanner.find_device_by_filter(
-                lambda _, a: a.local_name == name, timeout, **kw))
+                lambda _, a: a.local_name == name, timeout, **scan_kw))
 
-        def __init__(self, address):
-            # spherov2's __init__ with the client made on our adapter; its private attributes
-            # are name-mangled to _BleakAdapter__*, which its other methods use.
+        def __init__(self, address_or_device, connect_timeout_s: float = 5.0):
+            # spherov2's __init__ with the client made our way; its private attributes are
+            # name-mangled to _BleakAdapter__*, which its other methods use.
             self._BleakAdapter__event_loop = asyncio.new_event_loop()
-            self._BleakAdapter__device = bleak.BleakClient(address, timeout=5.0, **kw)
+            self._BleakAdapter__device = bleak.BleakClient(address_or_device, timeout=connect_timeout_s, **client_kw)
             self._BleakAdapter__lock = threading.Lock()
-            self._BleakAdapter__thread = threading.Thread(target=self._BleakAdapter__event_loop.run_forever)
+            self._BleakAdapter__thread = threading.Thread(target=self._BleakAdapter__event_loop.run_forever,
+                                                          name="bleak-loop", daemon=True)
             self._BleakAdapter__thread.start()
             try:
                 self._BleakAdapter__execute(self._BleakAdapter__device.connect())
@@ -233,14 +307,27 @@ def bleak_adapter_class(adapter: str):
                 self.close(False)
                 raise
 
+        def close(self, disconnect=True):
+            try:
+                super().close(disconnect)
+            finally:
+                # spherov2 stops its loop only after a disconnect that did not raise
+                loop, thread = self._BleakAdapter__event_loop, self._BleakAdapter__thread
+                if not loop.is_closed():
+                    loop.call_soon_threadsafe(loop.stop)
+                    thread.join(5.0)
+                    if not thread.is_alive():
+                        loop.close()
+
     AdapterBleak.adapter_name = adapter or "default"
-    _BLEAK_CLASSES[adapter] = AdapterBleak
+    _BLEAK_CLASSES[key] = AdapterBleak
     return AdapterBleak
 
 
 class _Device(NamedTuple):
     name: str
     address: str
+    handle: object = None  # what the transport connects with (bleak: the scanned BLEDevice)
 
 
 class _LinkDown(Exception):
@@ -248,10 +335,14 @@ class _LinkDown(Exception):
 
 
 class SpheroLink:
-    """:class:`RobotLink` on spherov2's BOLT client (see the module docstring)."""
+    """:class:`RobotLink` on spherov2's BOLT client (see the module docstring).
 
-    def __init__(self, config: LinkConfig) -> None:
+    ``bleak_backends``: ``(client, scanner)`` backend classes for bleak (transport ``bleak``
+    only; tests pass :mod:`sim.world.bleak_backend`'s); ``None``: bleak's platform backend."""
+
+    def __init__(self, config: LinkConfig, bleak_backends: tuple[type, type] | None = None) -> None:
         self.config = config
+        self._bleak_backends = bleak_backends
         self._cond = threading.Condition()
         self._pending: tuple[int, int, int] | None = None  # (ticket, heading, speed)
         self._ticket = 0
@@ -266,7 +357,16 @@ class SpheroLink:
         self._last_heading = 0
         self._state = "idle"
         self._toy = None
-        self._counts = dict(posted=0, sent=0, coalesced=0, ack_timeouts=0, errors=0, connects=0)
+        self._counts = dict(posted=0, sent=0, coalesced=0, ack_timeouts=0, errors=0, connects=0,
+                            robot_errors=0, wakes=0, sleeps=0, keepalives=0)
+        self._error_codes: dict[int, int] = {}
+        self._battery = ("", 0.0)
+        self._last_cmd: tuple[int, int, int] | None = None  # the newest command sent
+        # housekeeping, all on the sender thread: a wake is owed (the robot slept or was not
+        # ready), the next keep-alive and the next battery read are due (monotonic ns)
+        self._need_wake = False
+        self._keepalive_due_ns = 0
+        self._battery_due_ns = 0
         self._last_write_ns = 0
         self._idle_at_ns = 0  # monotonic ns when spherov2's sender has slept its interval
         # the sender thread waits for a command (not for spherov2's interval to pass): only
@@ -350,7 +450,8 @@ class SpheroLink:
     def stats(self) -> LinkStats:
         c = self._counts
         return LinkStats(self._state, c["posted"], c["sent"], c["coalesced"], c["ack_timeouts"], c["errors"],
-                         c["connects"], self._last_write_ns)
+                         c["connects"], self._last_write_ns, c["robot_errors"], tuple(sorted(self._error_codes.items())),
+                         c["wakes"], c["sleeps"], c["keepalives"], *self._battery)
 
     @property
     def delivered_ticket(self) -> int:
@@ -385,32 +486,45 @@ class SpheroLink:
         t = type(toy).toy_type
         toy.toy_type = ToyType(t.display_name, t.prefix, t.filter_prefix, self._interval)
 
+    def _chore_due_ns(self) -> int:
+        """When the sender next has housekeeping to do (0: now)."""
+        if self._need_wake:
+            return 0
+        return min(self._keepalive_due_ns, self._battery_due_ns)
+
     def _run(self) -> None:
         backoff = self.config.backoff_initial_s
         timeouts = 0
         while True:
             with self._cond:
                 while not self._cancel.is_set() and not (self._want_connect and self._toy is None):
-                    if self._pending is None or self._toy is None:
+                    if self._toy is None:
                         self._awaiting_command = True
                         self._cond.wait(0.5)
                         self._awaiting_command = False
                         continue
-                    # Hand spherov2 a command only when its sender can write it at once: it
+                    now = time.monotonic_ns()
+                    chore_ns = self._chore_due_ns()
+                    if self._pending is None and now < chore_ns:
+                        self._awaiting_command = True
+                        self._cond.wait(min(0.5, (chore_ns - now) / 1e9))
+                        self._awaiting_command = False
+                        continue
+                    # Hand spherov2 a packet only when its sender can write it at once: it
                     # sleeps one interval after every packet, and a command queued during that
                     # sleep would go out up to an interval stale while newer ones wait here.
                     # spherov2 wrote the last packet before its answer came: one interval after
                     # the answer, its sender is idle.
-                    wait_s = (self._idle_at_ns - time.monotonic_ns()) / 1e9
+                    wait_s = (self._idle_at_ns - now) / 1e9
                     if wait_s <= 0:
                         break
                     self._cond.wait(wait_s)
                 if self._cancel.is_set():
                     break
                 need_connect = self._toy is None
-                cmd = None if need_connect else self._pending
-                if cmd is not None:
-                    self._pending = None
+                cmd = None
+                if not need_connect and not self._need_wake:  # a sleeping robot is woken first
+                    cmd, self._pending = self._pending, None
             if need_connect:
                 try:
                     self._open()
@@ -420,19 +534,34 @@ class SpheroLink:
                     self._connect_error = exc
                     self._counts["errors"] += 1
                     self._state = "down"
+                    if isinstance(exc, RobotError):
+                        self._robot_error(exc)
                     if self._cancel.wait(backoff):
                         break
                     backoff = min(backoff * 2, self.config.backoff_max_s)
                 continue
-            ticket, heading, speed = cmd
             try:
-                self._send(heading, speed)
+                if cmd is None:
+                    self._chores()
+                else:
+                    self._send(cmd[1], cmd[2])
+                    self._last_cmd = cmd
+                    with self._cond:
+                        self._delivered = max(self._delivered, cmd[0])
+                        self._cond.notify_all()
                 timeouts = 0
                 if self._state == "unresponsive":
                     self._state = "up"
-                with self._cond:
-                    self._delivered = max(self._delivered, ticket)
-                    self._cond.notify_all()
+            except RobotError as exc:
+                # answered, so the link lives; the command was refused, not delivered
+                timeouts = 0
+                if self._state == "unresponsive":
+                    self._state = "up"
+                self._robot_error(exc)
+                if exc.code == TARGET_UNAVAILABLE:
+                    self._need_wake = True
+                    if cmd is not None:
+                        self._requeue(cmd)
             except TimeoutError:
                 # Unconfirmed: send it again unless something newer is waiting (a drive
                 # command is idempotent); too many in a row means the link is dead.
@@ -443,18 +572,54 @@ class SpheroLink:
                 self._state = "unresponsive"
                 if timeouts >= self.config.max_ack_timeouts:
                     self._drop(cmd)
-                else:
+                elif cmd is not None:
                     self._requeue(cmd)
             except Exception:  # transport failure of any kind: the link is down
                 self._counts["errors"] += 1
                 self._drop(cmd)
         self._teardown()
 
-    def _drop(self, cmd: tuple[int, int, int]) -> None:
+    def _robot_error(self, exc: RobotError) -> None:
+        self._counts["robot_errors"] += 1
+        self._error_codes[exc.code] = self._error_codes.get(exc.code, 0) + 1
+        log.warning("robot %s: %s", self.config.name, exc)
+
+    def _chores(self) -> None:
+        """Housekeeping on the sender thread: the wake owed, else the battery read or the
+        keep-alive that is due."""
+        toy = self._toy
+        if self._need_wake:
+            # cleared first: a refusal other than "not ready" is not retried (the handler in
+            # _run sets it again for "not ready")
+            self._need_wake = False
+            self._wake_and_show(toy)
+            self._counts["wakes"] += 1
+            # the robot stopped when it slept: the newest command again, unless a newer waits
+            if self._last_cmd is not None:
+                self._requeue(self._last_cmd)
+        elif time.monotonic_ns() >= self._battery_due_ns:
+            self._battery_due_ns = time.monotonic_ns() + int(self.config.battery_period_s * 1e9)
+            self._read_battery(toy)
+        else:
+            self._wrote()
+            toy.wake()
+            self._counts["keepalives"] += 1
+        self._answered()
+
+    def _wrote(self) -> None:
+        self._keepalive_due_ns = time.monotonic_ns() + int(self.config.keepalive_s * 1e9)
+
+    def _answered(self) -> None:
+        # spherov2 wrote the packet before its answer came and sleeps one interval from then
+        # (after a timeout, longer than the interval, its sender is idle already)
+        self._idle_at_ns = time.monotonic_ns() + int(self._interval * 1e9)
+
+    def _drop(self, cmd: tuple[int, int, int] | None) -> None:
         """Tear the link down; keep ``cmd`` for the next connection unless a newer one waits."""
         self._teardown()
         self._state = "down"
-        self._requeue(cmd)
+        if cmd is not None:
+            self._requeue(cmd)
 
     def _requeue(self, cmd: tuple[int, int, int]) -> None:
         with self._cond:
@@ -465,11 +630,28 @@ class SpheroLink:
         from spherov2.commands.drive import DriveFlags
 
         self._last_write_ns = time.monotonic_ns()
+        self._wrote()
         self._counts["sent"] += 1
         self._toy.drive_with_heading(speed, heading, DriveFlags.FORWARD)
-        # answered: spherov2 wrote it before the answer came and sleeps one interval from then
-        # (after a timeout, longer than the interval, its sender is idle already)
-        self._idle_at_ns = time.monotonic_ns() + int(self._interval * 1e9)
+        self._answered()
+
+    def _read_battery(self, toy) -> None:
+        self._wrote()
+        state = int(toy.get_battery_voltage_state())
+        volts = float(toy.get_battery_voltage())
+        self._battery = (BATTERY_STATES[state] if 0 <= state < len(BATTERY_STATES) else "unknown", volts)
+
+    def _on_will_sleep(self) -> None:
+        # spherov2 calls listeners on a thread of their own: the sender thread does the work
+        with self._cond:
+            self._keepalive_due_ns = 0
+            self._cond.notify_all()
+
+    def _on_did_sleep(self) -> None:
+        with self._cond:
+            self._counts["sleeps"] += 1
+            self._need_wake = True
+            self._cond.notify_all()
 
     def _find(self, adapter_cls) -> _Device:
         cfg = self.config
@@ -478,12 +660,12 @@ class SpheroLink:
         found = adapter_cls.scan_toy(cfg.name, cfg.scan_timeout_s)
         if found is None:
             raise HardwareError(f"robot {cfg.name}: not found within {cfg.scan_timeout_s:g} s")
-        return _Device(found.name, found.address)
+        return _Device(found.name or cfg.name, found.address, found)
 
     def _adapter_class(self):
         cfg = self.config
         if cfg.transport == "bleak":
-            return bleak_adapter_class(cfg.bt_adapter)
+            return bleak_adapter_class(cfg.bt_adapter, self._bleak_backends)
         from spherov2.adapter.tcp_adapter import get_tcp_adapter
 
         # spherov2 connects without a timeout (minutes when the relay host is down): probe first.
@@ -495,30 +677,61 @@ class SpheroLink:
 
     def _open(self) -> None:
         self._state = "connecting"
-        lock = AdapterLock(self.config.bt_adapter)
-        lock.acquire(self.config.lock_timeout_s, self._cancel)
+        cfg = self.config
+        lock = AdapterLock(cfg.bt_adapter)
+        lock.acquire(cfg.lock_timeout_s, self._cancel)
         try:
             adapter_cls = self._adapter_class()
             device = self._find(adapter_cls)
-            toy = bolt_class()(device, adapter_cls)
-            toy.ack_timeout_s = self.config.ack_timeout_s
+            opener = adapter_cls
+            if cfg.transport == "bleak":
+                # spherov2 hands its adapter the address only: give bleak the scanned device
+                # (no second scan) and our connect timeout instead of spherov2's 5 s
+                def opener(address, _cls=adapter_cls, _dev=device.handle):
+                    return _cls(_dev if _dev is not None else address, connect_timeout_s=cfg.connect_timeout_s)
+            toy = bolt_class()(device, opener)
+            toy.ack_timeout_s = cfg.ack_timeout_s
             self._apply_interval(toy)
             toy.__enter__()
             try:
-                toy.wake()
-                self._show_identity(toy)
+                toy.add_will_sleep_notify_listener(self._on_will_sleep)
+                toy.add_did_sleep_notify_listener(self._on_did_sleep)
+                self._need_wake = False
+                self._wake_and_show(toy)
+                self._read_battery(toy)
             except BaseException:
                 self._exit_toy(toy)
                 raise
         finally:
             lock.release()
+        self._battery_due_ns = time.monotonic_ns() + int(cfg.battery_period_s * 1e9)
+        self._answered()
         self._toy = toy
         self._counts["connects"] += 1
         self._state = "up"
         self._connected_once.set()
 
+    def _wake_and_show(self, toy) -> None:
+        """Wake the robot and show the identity pattern; while the robot answers that it is not
+        ready (just after a wake), retry for up to ``wake_retry_s``."""
+        deadline = time.monotonic() + self.config.wake_retry_s
+        self._wrote()
+        toy.wake()
+        while True:
+            try:
+                self._show_identity(toy)
+                return
+            except RobotError as exc:
+                if exc.code != TARGET_UNAVAILABLE or time.monotonic() >= deadline:
+                    raise
+                self._robot_error(exc)
+            if self._cancel.wait(0.05):
+                raise HardwareError(f"robot {self.config.name}: closed while waking")
+            toy.wake()
+
     def _show_identity(self, toy) -> None:
         p = self._identity
+        self._wrote()
         # Front and back LEDs in one command: mask bits 0..5 = front R, G, B, back R, G, B.
         toy.set_all_leds_with_8_bit_mask(0x3F, [*p.front, *p.back])
         toy.draw_compressed_frame_player_fill(0, 0, 7, 7, 0, 0, 0)

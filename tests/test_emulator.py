@@ -110,6 +110,121 @@ def test_emulated_bolt_executes_and_answers() -> None:
     assert bolt.drive.speed == 0 and bolt.apply_due(10**10).speed == 0
 
 
+# -- spherov2's own BOLT commands, straight into the firmware -----------------------------------
+
+class _DirectBolt:
+    """spherov2's real BOLT toy whose ``_execute`` hands the packet spherov2 built to an
+    emulated BOLT at world time ``now_ns`` and returns spherov2's parse of its answer (error
+    codes checked as spherov2's ``check_error=True`` does)."""
+
+    def __new__(cls, bolt: EmulatedBolt):
+        from spherov2.toy.bolt import BOLT
+
+        class DirectBOLT(BOLT):
+            now_ns = 0
+
+            def _execute(self, packet):
+                answers = [SpheroPacket.parse_response(list(a)) for a in bolt.write_api(bytes(packet.build()), self.now_ns)]
+                (answer,) = [a for a in answers if a.id == packet.id]
+                answer.check_error()
+                return answer
+
+        return DirectBOLT(type("Dev", (), {"address": bolt.address, "name": bolt.name})(), None)
+
+
+def _powered_bolt(**power) -> EmulatedBolt:
+    from sim.world.config import BoltPower
+
+    bolt = EmulatedBolt(0, "SB-E000", "EM:00", 0, 0, require_unlock=False, power=BoltPower(**power))
+    bolt.link_up()
+    return bolt
+
+
+def test_battery_voltage_and_state_as_spherov2_reads_them() -> None:
+    from spherov2.commands.power import BatteryVoltageStates, Power
+    from spherov2.controls import CommandExecuteError
+
+    bolt = _powered_bolt(battery_start_v=3.75, battery_drain_v_h=3600.0, battery_low_v=3.6, battery_critical_v=3.4)
+    toy = _DirectBolt(bolt)
+    assert toy.get_battery_voltage() == pytest.approx(3.75)
+    assert toy.get_battery_voltage_state() == BatteryVoltageStates.OK
+    toy.now_ns = 200_000_000  # 1 V/s: 3.55 V
+    assert toy.get_battery_voltage() == pytest.approx(3.55)
+    assert toy.get_battery_voltage_state() == BatteryVoltageStates.LOW
+    toy.now_ns = 400_000_000
+    assert toy.get_battery_voltage_state() == BatteryVoltageStates.CRITICAL
+    # the percentage command spherov2's BOLT toy does not use: unknown, as on a BOLT
+    with pytest.raises(CommandExecuteError) as exc:
+        Power.get_battery_percentage(toy)
+    assert exc.value.args[0] == SpheroPacket.Error.bad_command_id
+
+
+def test_drive_leds_and_matrix_from_spherov2_s_own_commands() -> None:
+    from spherov2.commands.drive import DriveFlags
+    from spherov2.controls import CommandExecuteError
+
+    bolt = _powered_bolt()
+    toy = _DirectBolt(bolt)
+    toy.drive_with_heading(77, 300, DriveFlags.FORWARD)
+    assert (bolt.last_received.speed, bolt.last_received.heading_deg) == (77, 300)
+    toy.set_all_leds_with_8_bit_mask(0x3F, [1, 2, 3, 4, 5, 6])
+    toy.draw_compressed_frame_player_fill(0, 4, 7, 7, 9, 9, 9)
+    assert (bolt.front, bolt.back) == ((1, 2, 3), (4, 5, 6)) and bolt.matrix[4:].min() == 9 and not bolt.matrix[:4].any()
+    with pytest.raises(CommandExecuteError) as exc:
+        toy.draw_compressed_frame_player_fill(0, 0, 8, 7, 1, 1, 1)
+    assert exc.value.args[0] == SpheroPacket.Error.bad_parameter_value
+    with pytest.raises(CommandExecuteError) as exc:
+        toy.get_ambient_light_sensor_value()  # a command this firmware does not emulate
+    assert exc.value.args[0] in (SpheroPacket.Error.bad_device_id, SpheroPacket.Error.bad_command_id)
+
+
+def test_bolt_sleeps_when_idle_ignores_drive_and_is_not_ready_just_after_a_wake() -> None:
+    from spherov2.commands.drive import DriveFlags
+    from spherov2.controls import CommandExecuteError
+
+    s = 1_000_000_000
+    bolt = _powered_bolt(sleep_after_idle_s=2.0, will_sleep_notice_s=0.5, wake_ready_s=0.3)
+    toy = _DirectBolt(bolt)
+    toy.drive_with_heading(50, 10, DriveFlags.FORWARD)
+    toy.set_all_leds_with_8_bit_mask(0x3F, [9] * 6)
+    assert bolt.tick(int(1.4 * s)) == []
+    (will,) = [SpheroPacket.parse_response(list(p)) for p in bolt.tick(int(1.6 * s))]
+    assert will.id == (19, 25, 0xFF)  # spherov2's will-sleep listener key
+    assert bolt.awake and bolt.apply_due(int(1.6 * s)).speed == 50
+    (did,) = [SpheroPacket.parse_response(list(p)) for p in bolt.tick(2 * s)]
+    assert did.id == (19, 26, 0xFF) and not bolt.awake
+    assert bolt.apply_due(2 * s).speed == 0 and bolt.front == (0, 0, 0)
+    toy.now_ns = int(2.5 * s)
+    for command in (lambda: toy.drive_with_heading(60, 20, DriveFlags.FORWARD),
+                    lambda: toy.set_all_leds_with_8_bit_mask(0x3F, [1] * 6)):
+        with pytest.raises(CommandExecuteError) as exc:
+            command()
+        assert exc.value.args[0] == SpheroPacket.Error.target_unavailable
+    assert bolt.last_received.speed == 50 and bolt.apply_due(3 * s).speed == 0  # ignored while asleep
+    toy.get_battery_voltage_state()  # power commands are answered while asleep
+    toy.wake()
+    assert bolt.awake
+    toy.set_all_leds_with_8_bit_mask(0x3F, [1] * 6)  # the primary processor is ready at once
+    with pytest.raises(CommandExecuteError) as exc:  # the secondary (drive, matrix) not yet
+        toy.drive_with_heading(60, 20, DriveFlags.FORWARD)
+    assert exc.value.args[0] == SpheroPacket.Error.target_unavailable
+    toy.now_ns = int(2.9 * s)
+    toy.drive_with_heading(60, 20, DriveFlags.FORWARD)
+    assert bolt.last_received.speed == 60 and bolt.counts["sleeps"] == 1 and bolt.counts["wakes"] == 1
+
+
+def test_power_settings_are_checked() -> None:
+    from shared.errors import ConfigError
+    from sim.world.config import BoltPower
+
+    with pytest.raises(ConfigError, match="battery_critical_v"):
+        BoltPower(battery_low_v=3.3, battery_critical_v=3.4)
+    with pytest.raises(ConfigError, match="will_sleep_notice_s"):
+        BoltPower(sleep_after_idle_s=5.0, will_sleep_notice_s=5.0)
+    with pytest.raises(ConfigError, match="sleep_after_idle_s"):
+        BoltPower(sleep_after_idle_s=-1.0)
+
+
 # -- physics ----------------------------------------------------------------------------------
 
 def test_heading_slews_and_speed_lags() -> None:

@@ -5,12 +5,16 @@ BleakAdapter and BOLT toy, and pyrobot.link's bleak transport, on top of it."""
 from __future__ import annotations
 
 import asyncio
+import threading
+import time
 
 import bleak
 import pytest
 from spherov2.controls.v2 import Packet as SpheroPacket
 
-from loophelp import lock_dir, world_process  # noqa: F401 (lock_dir: autouse fixture)
+from loophelp import lock_dir, wait_for, world_process  # noqa: F401 (lock_dir: autouse fixture)
+from pyrobot.link import LinkConfig, SpheroLink
+from shared.bolt import identity_pattern
 from sim.world.bleak_backend import API_UUID, HANDSHAKE_UUID, EmulatedRadio, WorldRadio
 from sim.world.bolt import EmulatedBolt
 
@@ -113,3 +117,108 @@ def test_world_radio_reaches_the_world_s_bolts() -> None:
         assert [(a.id[:2], int(a.err)) for a in answers] == [((22, 7), 0)]
         robot = world.state()["robots"][1]
         assert robot["last_received"]["heading_deg"] == 256 and robot["last_received"]["speed"] == 33
+
+
+# -- pyrobot.link's bleak transport on bleak's real front end ----------------------------------
+
+def bleak_link(radio, name: str = "SB-E000", **kw) -> SpheroLink:
+    cfg = dict(transport="bleak", name=name, bt_adapter="hci1", ack_timeout_s=1.0, backoff_initial_s=0.05)
+    cfg.update(kw)
+    return SpheroLink(LinkConfig(**cfg), bleak_backends=radio.backends)
+
+
+@pytest.mark.filterwarnings("error::DeprecationWarning")  # bleak 3: adapter= is deprecated
+def test_link_connects_with_the_scanned_device_and_its_own_timeout() -> None:
+    bolts = make_bolts(2)
+    radio = EmulatedRadio(bolts)
+    with bleak_link(radio, "SB-E001", connect_timeout_s=7.0, identity=identity_pattern(3)) as link:
+        link.connect(timeout_s=10)
+        assert link.wait_delivered(link.drive(123, 45), 5)
+        assert (bolts[1].last_received.heading_deg, bolts[1].last_received.speed) == (123, 45)
+        pattern = identity_pattern(3)
+        assert (bolts[1].front, bolts[1].back) == (pattern.front, pattern.back)
+        assert bolts[1].matrix.tolist() == [[list(c) for c in row] for row in pattern.matrix()]
+    # one scan (the link's); bleak connected with the BLEDevice it found and the link's timeout
+    assert radio.scans == 1 and radio.scan_adapters == ["hci1"]
+    assert radio.connects == [("EM:00:00:00:00:01", 7.0, False)]
+    assert not bolts[1].connected and bolts[1].last_received.speed == 0
+
+
+def test_a_sleeping_robot_is_woken_shown_and_driven_again() -> None:
+    from sim.world.config import BoltPower
+
+    (bolt,) = make_bolts(1, power=BoltPower(wake_ready_s=0.3))
+    radio = EmulatedRadio([bolt])
+    with bleak_link(radio) as link:
+        link.connect(timeout_s=10)
+        assert link.wait_delivered(link.drive(10, 20), 5)
+        with radio.lock:  # the robot sleeps; its did-sleep notification reaches the link
+            bolt.fall_asleep(radio.clock_ns())
+        wait_for(lambda: link.stats().wakes >= 1 and bolt.last_received.received_ns > 0 and bolt.awake
+                 and bolt.apply_due(radio.clock_ns()).speed == 20, 10, "the robot driving again")
+        st = link.stats()
+        assert st.sleeps == 1 and bolt.front == link.config.identity.front
+        assert dict(st.error_codes).get(0x0A, 0) >= 1  # "not ready" just after the wake, retried
+        # a sleep whose notification was lost: the drive is refused, counted, and retried after a wake
+        with radio.lock:
+            bolt.fall_asleep(radio.clock_ns())
+            bolt.tick(radio.clock_ns())  # swallow the did-sleep notification
+        before = dict(link.stats().error_codes).get(0x0A, 0)
+        ticket = link.drive(30, 25)
+        assert link.wait_delivered(ticket, 10)
+        assert (bolt.last_received.heading_deg, bolt.last_received.speed) == (30, 25) and bolt.awake
+        st = link.stats()
+        assert dict(st.error_codes)[0x0A] > before and st.robot_errors >= 2 and st.wakes == 2
+
+
+def test_an_idle_link_keeps_its_robot_awake() -> None:
+    from sim.world.config import BoltPower
+
+    # keep-alive well under the sleep time; and on will-sleep at once (keep-alive too slow)
+    for keepalive_s, power in ((0.2, BoltPower(sleep_after_idle_s=0.8, will_sleep_notice_s=0.1)),
+                               (60.0, BoltPower(sleep_after_idle_s=0.8, will_sleep_notice_s=0.5))):
+        (bolt,) = make_bolts(1, power=power)
+        radio = EmulatedRadio([bolt])
+        with bleak_link(radio, keepalive_s=keepalive_s) as link:
+            link.connect(timeout_s=10)
+            assert link.wait_delivered(link.stop(), 5)
+            t_end = time.monotonic() + 2.0
+            while time.monotonic() < t_end:
+                assert bolt.awake, f"slept with keepalive_s={keepalive_s}"
+                time.sleep(0.05)
+            assert bolt.counts["sleeps"] == 0 and link.stats().keepalives >= 1
+
+
+def test_battery_is_read_at_connect_and_periodically() -> None:
+    from sim.world.config import BoltPower
+
+    (bolt,) = make_bolts(1, power=BoltPower(battery_start_v=3.7, battery_drain_v_h=3600 * 0.1))  # 0.1 V/s
+    radio = EmulatedRadio([bolt])
+    with bleak_link(radio, battery_period_s=0.5) as link:
+        link.connect(timeout_s=10)
+        st = link.stats()
+        assert st.battery_state == "ok" and 3.6 <= st.battery_v <= 3.7
+        wait_for(lambda: link.stats().battery_state == "low", 10, "battery low")
+        wait_for(lambda: link.stats().battery_state == "critical", 10, "battery critical")
+        assert link.stats().battery_v < 3.4
+
+
+def test_failed_teardowns_leak_no_thread() -> None:
+    (bolt,) = make_bolts(1)
+    radio = EmulatedRadio([bolt])
+    radio.disconnect_error = EOFError("org.bluez.Error.Failed")  # bleak's disconnect raises
+
+    def cycle() -> None:
+        with bleak_link(radio, address=bolt.address) as link:
+            link.connect(timeout_s=10)
+            assert link.wait_delivered(link.drive(0, 5), 5)
+
+    cycle()
+    base = threading.active_count()
+    for _ in range(4):
+        cycle()
+    deadline = time.monotonic() + 5
+    while threading.active_count() > base and time.monotonic() < deadline:
+        time.sleep(0.02)  # spherov2's listener threads end on their own
+    assert threading.active_count() <= base, [t.name for t in threading.enumerate()]
+    assert bolt.counts["connects"] == 5 and not bolt.connected

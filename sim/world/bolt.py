@@ -150,7 +150,8 @@ class EmulatedBolt:
                               tid=0x01, sid=PRIMARY)
             self._notices.append(P.encode(pkt))
 
-    def _fall_asleep(self, now_ns: int) -> None:
+    def fall_asleep(self, now_ns: int) -> None:
+        """Sleep now (as after the idle time, or a sleep command): did-sleep, stop, go dark."""
         self.asleep = True
         self.counts["sleeps"] += 1
         self._event("sleep")
@@ -173,7 +174,7 @@ class EmulatedBolt:
             self._warned = True
             self._notify(WILL_SLEEP)
         if idle_ns >= idle_s * 1e9:
-            self._fall_asleep(now_ns)
+            self.fall_asleep(now_ns)
 
     def tick(self, now_ns: int) -> list[bytes]:
         """Advance sleep to world time ``now_ns``; the notifications to send (API packets)."""
@@ -266,7 +267,7 @@ class EmulatedBolt:
             return P.ERR_SUCCESS, b""
         if name == "sleep":
             if not self.asleep:
-                self._fall_asleep(now_ns)
+                self.fall_asleep(now_ns)
             return P.ERR_SUCCESS, b""
         if name == "battery_voltage":
             return P.ERR_SUCCESS, int(round(self.battery_v(now_ns) * 100)).to_bytes(2, "big")
