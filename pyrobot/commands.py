@@ -30,6 +30,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     r.add_argument("--port", type=int, required=True, help="TCP port workers connect to (0: any free one)")
     r.add_argument("--bind", default="127.0.0.1", help="address to listen on (default 127.0.0.1; 0.0.0.0: all)")
     r.add_argument("--max-links", type=int, default=None, help="robots on this adapter at once (default 7)")
+    r.add_argument("--world", default=None, metavar="HOST:PORT",
+                   help="emulated radio: the robots of the simulated world's link endpoint, through bleak's "
+                        "front end on an emulated backend (fault tests; default: BlueZ)")
+    r.add_argument("--world-control", default=None, metavar="ENDPOINT",
+                   help="with --world: the world's control endpoint, for releasing a robot bleak could not disconnect")
     r.set_defaults(handler=_relay)
 
 
@@ -109,4 +114,20 @@ def _relay(args: argparse.Namespace) -> int:
     if args.max_links is not None:
         data["max_links"] = args.max_links
     cfg = from_mapping(RelayConfig, data, prefix="relay.")
-    return run_relay(cfg, lambda info: print(json.dumps(info), flush=True))
+    kw: dict = {}
+    if args.world is not None:
+        from shared.errors import InputError
+        from pyrobot.bluez import WorldDisconnect
+        from sim.world.bleak_backend import WorldRadio
+
+        host, sep, port = args.world.rpartition(":")
+        if not sep or not port.isdigit() or not host:
+            raise InputError(f"--world {args.world!r}: expected HOST:PORT")
+        client_backend, scanner_backend = WorldRadio(host, int(port)).backends
+        kw = {"client_backend": client_backend, "scanner_backend": scanner_backend,
+              "release": WorldDisconnect(args.world_control) if args.world_control else None}
+    elif args.world_control is not None:
+        from shared.errors import InputError
+
+        raise InputError("--world-control needs --world")
+    return run_relay(cfg, lambda info: print(json.dumps(info), flush=True), **kw)
