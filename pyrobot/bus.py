@@ -7,6 +7,9 @@ loop waits in one ``poll`` with a deadline.
 Security: with :class:`~shared.curve.CurveClientConfig` keys both sockets are CURVE clients of
 the administrator (its public key, this worker's own key pair); without keys the endpoint must
 be loopback (:func:`shared.curve.require_loopback`), so plain ZeroMQ never leaves the machine.
+
+The SUB is watched (a socket monitor) so the worker can rebuild it when libzmq dropped its
+connection for good (see :class:`pyrobot.rules.DataWatch`).
 """
 
 from __future__ import annotations
@@ -14,7 +17,7 @@ from __future__ import annotations
 import zmq
 
 from shared.curve import CurveClientConfig, load_public, load_secret, require_loopback
-from shared.sockets import recv_ready
+from shared.sockets import readable, recv_ready
 from shared.wire import SocketSettings, encode_control, routing_id, topic
 
 
@@ -34,27 +37,71 @@ def apply_security(sock: zmq.Socket, endpoint: str, security: CurveClientConfig 
     sock.setsockopt(zmq.CURVE_SECRETKEY, secret)
 
 
+# Monitor events after which libzmq may not reconnect by itself: a connection dropped (after a
+# protocol error, such as a frame above MAXMSGSIZE, it never does) or a failed handshake.
+LOST_EVENTS = (zmq.EVENT_DISCONNECTED | zmq.EVENT_HANDSHAKE_FAILED_PROTOCOL | zmq.EVENT_HANDSHAKE_FAILED_AUTH
+               | zmq.EVENT_HANDSHAKE_FAILED_NO_DETAIL)
+
+
 class PanoramaSubscriber:
     """One SUB per robot, ``CONFLATE=1``, subscribed to that robot's topic only, so a worker
-    that falls behind reads the newest panorama, never a backlog."""
+    that falls behind reads the newest panorama, never a backlog.
+
+    ``monitor`` is a PAIR that receives the SUB's :data:`LOST_EVENTS`; :meth:`lost` drains it.
+    :meth:`rebuild` replaces both sockets with new ones on the same endpoint (the caller
+    re-registers ``sock`` and ``monitor`` in its poller)."""
 
     def __init__(self, ctx: zmq.Context, endpoint: str, robot: int, sockets: SocketSettings,
                  security: CurveClientConfig | None = None) -> None:
-        self.sock = ctx.socket(zmq.SUB)
+        self._ctx, self._endpoint, self._robot = ctx, endpoint, robot
+        self._sockets, self._security = sockets, security
+        self.sock, self.monitor = self._open()
+
+    def _open(self) -> tuple[zmq.Socket, zmq.Socket]:
+        sock = self._ctx.socket(zmq.SUB)
+        monitor = None
         try:
-            apply_options(self.sock, sockets.options("sub"))
-            apply_security(self.sock, endpoint, security)
-            self.sock.setsockopt(zmq.SUBSCRIBE, topic(robot))
-            self.sock.connect(endpoint)
+            apply_options(sock, self._sockets.options("sub"))
+            apply_security(sock, self._endpoint, self._security)
+            sock.setsockopt(zmq.SUBSCRIBE, topic(self._robot))
+            monitor = sock.get_monitor_socket(LOST_EVENTS)  # before connect: no event is missed
+            sock.connect(self._endpoint)
         except BaseException:
-            self.sock.close(0)
+            self._close(sock, monitor)
             raise
+        return sock, monitor
+
+    @staticmethod
+    def _close(sock: zmq.Socket, monitor: zmq.Socket | None) -> None:
+        if monitor is not None:
+            try:
+                sock.disable_monitor()
+            except zmq.ZMQError:
+                pass
+            monitor.close(0)
+        sock.close()
 
     def recv(self) -> bytes | None:
         return recv_ready(self.sock)
 
+    def lost(self) -> bool:
+        """Whether the monitor reported a lost connection since last asked (never blocks)."""
+        lost = False
+        while readable(self.monitor):
+            try:
+                self.monitor.recv_multipart(zmq.NOBLOCK)  # [event and value, endpoint]
+            except zmq.Again:
+                break
+            lost = True  # only LOST_EVENTS are monitored
+        return lost
+
+    def rebuild(self) -> None:
+        """Close the SUB and its monitor and open new ones on the same endpoint."""
+        self._close(self.sock, self.monitor)
+        self.sock, self.monitor = self._open()
+
     def close(self) -> None:
-        self.sock.close()
+        self._close(self.sock, self.monitor)
 
     def __enter__(self) -> "PanoramaSubscriber":
         return self

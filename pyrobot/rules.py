@@ -247,3 +247,55 @@ class SequenceFilter:
     def commit(self, seq: int) -> None:
         """The frame ``seq`` of the current epoch (``check`` said ``"new"``) was acted on."""
         self.last = seq
+
+
+class DataWatch:
+    """When the worker must rebuild its panorama SUB socket.
+
+    libzmq does not reconnect a connection it dropped for a protocol error (one frame above
+    the SUB's ``MAXMSGSIZE`` is one): the worker would stay alive, heard and heartbeating on
+    its control plane, but deaf to its data. Two signs call for a rebuild (close, open,
+    connect, subscribe again):
+
+    - :meth:`lost`: the socket's monitor reported the connection dropped or a handshake
+      failed;
+    - the fallback: no data frame for ``silence_ns`` while the control plane lives (the
+      worker is configured and heard from), whatever the monitor said.
+
+    Rebuilds are spaced: at least ``min_ivl_ns`` apart, doubling up to ``max_ivl_ns`` while
+    no frame arrives in between (a publisher that refuses every handshake is not hammered);
+    a frame resets the spacing. Pure: times come from the caller.
+    """
+
+    def __init__(self, silence_ns: int, min_ivl_ns: int, max_ivl_ns: int) -> None:
+        self.silence_ns = silence_ns
+        self.min_ivl_ns = min_ivl_ns
+        self.max_ivl_ns = max(min_ivl_ns, max_ivl_ns)
+        self._ivl_ns = min_ivl_ns
+        self._data_ns: int | None = None
+        self._next_ok_ns = 0
+        self._lost = False
+
+    def started(self, now_ns: int) -> None:
+        self._data_ns = now_ns
+
+    def data(self, now_ns: int) -> None:
+        """A data frame arrived (valid or not: the connection works)."""
+        self._data_ns = now_ns
+        self._ivl_ns = self.min_ivl_ns
+
+    def lost(self) -> None:
+        self._lost = True
+
+    def due(self, now_ns: int, control_alive: bool) -> bool:
+        if now_ns < self._next_ok_ns:
+            return False
+        if self._lost:
+            return True
+        return control_alive and self._data_ns is not None and now_ns - self._data_ns > self.silence_ns
+
+    def rebuilt(self, now_ns: int) -> None:
+        self._lost = False
+        self._data_ns = now_ns  # the fallback's silence runs from the new socket
+        self._next_ok_ns = now_ns + self._ivl_ns
+        self._ivl_ns = min(2 * self._ivl_ns, self.max_ivl_ns)

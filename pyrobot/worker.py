@@ -9,7 +9,13 @@ so a robot is stopped on time even when nothing arrives. Per wake-up, in this or
 2. the newest panorama (``CONFLATE``: at most one is waiting): decoded strictly, dropped if
    invalid, of another epoch, out of sequence or stale; else the model runs
    (:class:`~pyrobot.controller.Controller`) and ONE ``drive_with_heading`` goes into the
-   link's latest-wins mailbox, and a FRAME_ACK tells the administrator what and when;
+   link's latest-wins mailbox, and a FRAME_ACK tells the administrator what and when; a
+   frame stamped later than it arrived (beyond ``max_clock_skew_s``) is dropped too, and only
+   a frame acted on moves any state (sequence, newest capture, the model's history); then
+   the panorama SUB is rebuilt if its monitor reported the connection dropped (libzmq never
+   reconnects after a protocol error, such as one frame above ``MAXMSGSIZE``) or data fell
+   silent while the control plane lives (:class:`~pyrobot.rules.DataWatch`; counted as
+   ``data_lost`` and ``data_rebuilds``);
 3. heartbeats, hello (until configured, and again whenever the administrator falls silent)
    and telemetry, when due;
 4. the stop rules (:class:`~pyrobot.rules.DriveGate`, plus ``link``: the robot link is not up
@@ -45,7 +51,7 @@ import zmq
 from pyrobot.bus import ControlClient, PanoramaSubscriber
 from pyrobot.controller import Command, Controller
 from pyrobot.link import LinkConfig, RobotLink, SpheroLink
-from pyrobot.rules import NS, DriveGate, SequenceFilter
+from pyrobot.rules import NS, DataWatch, DriveGate, SequenceFilter
 from shared.config import setting, validate
 from shared.curve import CurveClientConfig
 from shared.errors import InputError, ProtocolError
@@ -68,7 +74,9 @@ class WorkerConfig:
     model step against 120 us, for 2 s more start-up). ``fifo_priority``: 1-99 runs the
     loop (every thread of the process) under Linux's SCHED_FIFO at that priority once the
     robot is connected (:mod:`shared.priority`; needs root, CAP_SYS_NICE or ``ulimit -r``);
-    0, the ordinary policy.
+    0, the ordinary policy. ``data_silence_s``: the panorama socket is rebuilt when no data
+    frame came for this long while the administrator is heard (besides at once when its
+    monitor reports the connection lost; see :class:`~pyrobot.rules.DataWatch`).
     """
 
     robot: int = setting(0, lo=0, hi=65535)
@@ -80,6 +88,7 @@ class WorkerConfig:
     hello_ivl_s: float = setting(0.1, lo=0.005, hi=10.0)
     max_poll_s: float = setting(0.05, lo=0.001, hi=1.0)
     exit_stop_timeout_s: float = setting(1.0, lo=0.0, hi=30.0)
+    data_silence_s: float = setting(1.0, lo=0.05, hi=600.0)
     link: LinkConfig = field(default_factory=LinkConfig)
     sockets: SocketSettings = field(default_factory=SocketSettings)
     security: CurveClientConfig = field(default_factory=CurveClientConfig)
@@ -102,6 +111,9 @@ class Worker:
         self.clock = clock
         self.gate = DriveGate()
         self.seq = SequenceFilter()
+        sk = cfg.sockets
+        self.data_watch = DataWatch(int(cfg.data_silence_s * NS), sk.reconnect_ivl_ms * 1_000_000,
+                                    max(sk.reconnect_ivl_ms, sk.reconnect_ivl_max_ms) * 1_000_000)
         self.controller: Controller | None = None
         self._yaw = None if cfg.yaw_offset_deg is None else math.radians(cfg.yaw_offset_deg)
         self.session = time.monotonic_ns()
@@ -119,7 +131,7 @@ class Worker:
         self.counts = dict(received=0, acted=0, invalid_dropped=0, stale_dropped=0, out_of_sequence=0,
                            duplicates=0, epoch_dropped=0, unconfigured_dropped=0, control_invalid=0,
                            stops=0, paced_out=0, undelivered=0, link_blocked=0, future_dropped=0,
-                           unusable_dropped=0, model_errors=0)
+                           unusable_dropped=0, model_errors=0, data_lost=0, data_rebuilds=0)
 
     # -- public -------------------------------------------------------------------------------
 
@@ -182,9 +194,11 @@ class Worker:
     def _loop(self, ctl: ControlClient, sub: PanoramaSubscriber) -> None:
         poller = zmq.Poller()
         poller.register(sub.sock, zmq.POLLIN)
+        poller.register(sub.monitor, zmq.POLLIN)
         poller.register(ctl.sock, zmq.POLLIN)
         poller.register(self._wake_r, zmq.POLLIN)
         now = self.clock()
+        self.data_watch.started(now)
         next_hb = next_hello = next_tele = now
         while not self._shutdown:
             self.feed_watchdog()
@@ -222,6 +236,13 @@ class Worker:
             if raw is not None:
                 self._on_panorama(raw, ctl)
             now = self.clock()
+            if raw is not None:
+                self.data_watch.data(now)
+            if sub.monitor in events and sub.lost():
+                self.counts["data_lost"] += 1
+                self.data_watch.lost()
+            if self.data_watch.due(now, not self.gate.silent(now)):
+                self._rebuild_data(sub, poller, now)
             s = self.gate.settings
             self._enforce(now)
             if now >= next_hb or self._report_now:
@@ -235,6 +256,16 @@ class Worker:
                 ctl.send(self._telemetry())
                 next_tele = now + int(s.telemetry_ivl_s * NS)
             self._enforce(self.clock())
+
+    def _rebuild_data(self, sub: PanoramaSubscriber, poller: zmq.Poller, now: int) -> None:
+        """A new SUB socket (and monitor) in place of one libzmq may have given up on."""
+        poller.unregister(sub.sock)
+        poller.unregister(sub.monitor)
+        sub.rebuild()
+        poller.register(sub.sock, zmq.POLLIN)
+        poller.register(sub.monitor, zmq.POLLIN)
+        self.data_watch.rebuilt(now)
+        self.counts["data_rebuilds"] += 1
 
     def _needs_hello(self, now: int) -> bool:
         # A stopped worker whose administrator fell silent says hello again too: the next

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from pyrobot.controller import Controller, YawCalibrator
-from pyrobot.rules import NS, ClockOffset, DriveGate, SequenceFilter
+from pyrobot.rules import NS, ClockOffset, DataWatch, DriveGate, SequenceFilter
 from shared.bolt import TIME_UNIT_S, bolt_deg_to_world, world_to_bolt_deg, wrap_rad
 from shared.loop import LoopSettings
 from shared.model.params import interpretation, with_variant
@@ -228,3 +228,29 @@ def test_a_stopped_gate_still_notices_the_administrator_fall_silent() -> None:
     g.heard(after, after)
     assert not g.silent(after)
     assert DriveGate().silent(0)  # never heard: silent
+
+
+def test_data_watch_rebuilds_on_loss_and_on_silence_with_spacing() -> None:
+    w = DataWatch(silence_ns=1000 * MS, min_ivl_ns=100 * MS, max_ivl_ns=400 * MS)
+    assert not w.due(0, control_alive=True)  # not started: no silence to judge
+    w.started(0)
+    assert not w.due(1000 * MS, True) and w.due(1000 * MS + 1, True)
+    assert not w.due(5000 * MS, control_alive=False)  # the administrator is silent too: not ours to fix
+    w.lost()
+    assert w.due(0, control_alive=False)  # the monitor saw the connection go: at once
+    t = 5000 * MS
+    gaps = []
+    for _ in range(4):  # a publisher that drops every connection: rebuilds back off
+        w.rebuilt(t)
+        w.lost()
+        nxt = next(x for x in range(t, t + 10**10, MS) if w.due(x, True))
+        gaps.append((nxt - t) // MS)
+        t = nxt
+    assert gaps == [100, 200, 400, 400]
+    w.rebuilt(t)
+    w.data(t + 10 * MS)  # a frame: the spacing starts again from the minimum
+    w.lost()
+    assert not w.due(t + 99 * MS, True) and w.due(t + 400 * MS, True)
+    w.rebuilt(t + 400 * MS)
+    w.lost()
+    assert w.due(t + 500 * MS, True)
