@@ -11,20 +11,34 @@
 Nothing here starts a thread except the ZAP authenticator under CURVE (libzmq asks it
 synchronously during handshakes; see :mod:`administrator.auth`): the caller's loop calls :meth:`ControlServer.service` (or the
 hub's methods, which do) often enough to keep heartbeats and leases on time; every wait takes
-a deadline. What to do about a lost worker is the caller's decision (:func:`kill_if_local`
-is the supervisor's usual answer on one host: a hung worker cannot stop its robot, killing it
+a deadline. What to do about a lost worker is the caller's decision (:func:`kill_if_local`,
+for the pids the caller started itself, is the supervisor's usual answer on one host: a hung worker cannot stop its robot, killing it
 drops its robot link, and a BOLT whose link drops stops).
+
+Liveness is judged on this process's own time (see :class:`ControlServer`): a process that
+was itself stalled (SIGSTOP, swapped out, a compiler holding the loop) cannot have heard
+anyone meanwhile, so when the gap between two of its services exceeds the silence budget its
+peers get a fresh grace period counted from the wake, and what queued up during the stall is
+read before anyone is judged. The budget itself follows what the machine schedules: it never
+falls below a multiple of the longest scheduling gap this process saw, nor of the longest
+silence after which a peer turned out to be alive (capped at ``silence_cap_s``); a budget
+larger than the configured one goes to the workers in a repeated CONFIG (same epoch, so they
+only adopt the longer liveness). A peer that keeps being lost and coming back is reported
+once (a ``flapping`` event, with the silences seen), early, so a run that cannot get going
+says why.
 """
 
 from __future__ import annotations
 
+import dataclasses
+import math
 import os
 import signal
 import socket as pysocket
 import time
 from collections import deque
 from dataclasses import dataclass, field
-from typing import Callable, Iterable, Sequence
+from typing import Callable, Collection, Iterable, Sequence
 
 import numpy as np
 import zmq
@@ -41,6 +55,10 @@ from shared.wire import (Bye, Config, ConfigAck, Enable, FrameAck, Heartbeat, He
 
 NS = 1_000_000_000
 WORKER_KINDS = (Hello, ConfigAck, FrameAck, Heartbeat, Telemetry, StopAck, Bye, HostStatus)
+MAX_HOSTS = 256          # host agents remembered when any name is accepted (the records are kept)
+FLAP_REPORT = 3          # lost -> returned cycles of one peer before it is reported as flapping
+SCHED_MARGIN = 2.0       # the silence budget is at least this many times the longest scheduling gap seen
+RETURN_MARGIN = 1.5      # ... and this many times the longest silence of a peer that came back
 
 
 def apply_options(sock: zmq.Socket, pairs: list[tuple[str, int]]) -> None:
@@ -123,6 +141,8 @@ class WorkerRecord:
     telemetry: Telemetry | None = None
     stop_acked: bool = False
     lost_count: int = 0
+    silences_ms: list[float] = field(default_factory=list)  # the silences after which it came back
+    admin_silent_count: int = 0   # how often it reported that it could not hear the administrator
 
 
 @dataclass
@@ -138,29 +158,52 @@ class HostRecord:
 @dataclass(frozen=True)
 class Event:
     """Something the caller may want to act on: ``kind`` is ``joined``, ``lost``, ``returned``,
-    ``bye`` or ``stop-ack`` (``worker`` the record at that moment), or ``host-up`` /
-    ``host-lost`` (``host`` names the agent, ``worker`` is None)."""
+    ``bye``, ``stop-ack`` or ``flapping`` (``worker`` the record at that moment), or ``host-up``
+    / ``host-lost`` (``host`` names the agent, ``robot`` is -1 and ``worker`` is None: check
+    before reading it). ``flapping``: ``detail`` says what was seen."""
 
     kind: str
     robot: int
-    worker: WorkerRecord
+    worker: WorkerRecord | None
     at_ns: int
     host: str = ""
+    detail: str = ""
+
+    @property
+    def pid(self) -> int | None:
+        """The worker's pid as it claimed it (None for host events)."""
+        return None if self.worker is None else self.worker.pid
 
 
 class ControlServer:
     """The control plane's ROUTER (see the module docstring).
 
     ``robots``: the robots this run expects (others are refused, counted in ``refused``), or
-    ``None`` for any. ``epoch``: this run's epoch; default the wall clock in milliseconds, which
-    grows across restarts, so workers never mistake an old run's data for the new one's.
+    ``None`` for any. ``hosts``: the host agents it expects (``()`` for none: a run without
+    agents refuses every health report), ``None`` for any (at most ``MAX_HOSTS`` remembered).
+    ``epoch``: this run's epoch; default the wall clock in milliseconds, which grows across
+    restarts, so workers never mistake an old run's data for the new one's.
+
+    Liveness (see the module docstring): a worker is lost when nothing came from it for
+    :attr:`silence_ns`, and this process has been awake that long plus the time a peer takes
+    to reconnect (``sockets.reconnect_ivl_max_ms`` + ``heartbeat_ivl_ms``: during a stall
+    both ends' ZMTP heartbeats time out and the connections are rebuilt) since its last stall
+    (a gap of more than the budget between two services). The budget is
+    ``settings.silence_s`` raised, up to ``silence_cap_s``, to follow the scheduling gaps
+    and the peers' silences measured here (:attr:`settings_sent` carries it to the workers).
     """
 
     def __init__(self, ctx: zmq.Context, endpoint: str, settings: LoopSettings, sockets: SocketSettings,
                  epoch: int | None = None, robots: Iterable[int] | None = None, clock=time.monotonic_ns,
                  keys: ServerKeys | None = None, auth: Authenticator | None = None,
-                 host_silence_s: float = 2.0) -> None:
+                 host_silence_s: float = 2.0, hosts: Iterable[str] | None = None,
+                 silence_cap_s: float = 1.0) -> None:
+        if not (isinstance(silence_cap_s, (int, float)) and math.isfinite(silence_cap_s) and silence_cap_s > 0):
+            raise InputError(f"silence_cap_s = {silence_cap_s!r}: expected a positive number of seconds")
         self.settings = settings
+        self.settings_sent = settings   # what CONFIG carries: the settings with the budget in force
+        self.silence_cap_ns = int(max(silence_cap_s, settings.silence_s) * NS)
+        self.expected_hosts = None if hosts is None else set(hosts)
         self.epoch = int(time.time() * 1000) if epoch is None else int(epoch)
         self.robots = None if robots is None else set(robots)
         self.clock = clock
@@ -186,11 +229,19 @@ class ControlServer:
         self.invalid = 0
         self.refused = 0
         self.send_failures = 0
+        self.stalls = 0              # services after a gap longer than the silence budget
+        self.longest_gap_ns = 0      # the longest gap between two services beyond a requested wait
+        self._floor_ns = 0           # the budget's floor from measurements (see silence_ns)
         self._token = 0
         now = clock()
         self._next_hb = now
         self._next_enable = now
         self._stopped = False
+        self._last_tick_ns = now     # the end of this process's last look at the clock in service()
+        self._wake_ns = -(1 << 62)   # the last wake from a stall (none yet: a worker is judged from its HELLO)
+        # After a stall of this process both ends' ZMTP heartbeats have timed out, so every
+        # peer reconnects (within its reconnect backoff's maximum) before it is heard again.
+        self._rejoin_ns = int((sockets.reconnect_ivl_max_ms + sockets.heartbeat_ivl_ms) * 1_000_000)
 
     # -- sending ------------------------------------------------------------------------------
 
@@ -203,7 +254,47 @@ class ControlServer:
             return False
 
     def _config(self, rec: WorkerRecord) -> None:
-        self._send(rec.identity, Config(self.epoch, self.settings, self.clock()))
+        self._send(rec.identity, Config(self.epoch, self.settings_sent, self.clock()))
+
+    # -- liveness -----------------------------------------------------------------------------
+
+    @property
+    def silence_ns(self) -> int:
+        """The silence budget in force (ns): the configured one, or the measured floor."""
+        return max(int(self.settings.silence_s * NS), self._floor_ns)
+
+    def _raise_floor(self, ns: float) -> None:
+        """Raise the measured floor (never above the cap); a longer budget than the one the
+        workers hold goes to them in a repeated CONFIG of this epoch."""
+        ns = int(min(ns, self.silence_cap_ns))
+        if ns <= self._floor_ns:
+            return
+        self._floor_ns = ns
+        s = self.settings
+        liveness = max(s.liveness, min(100, math.ceil(self.silence_ns / (s.heartbeat_ivl_s * NS))))
+        if liveness > self.settings_sent.liveness:
+            self.settings_sent = dataclasses.replace(s, liveness=liveness)
+            for rec in self.workers.values():
+                if rec.state in ("hello", "ready", "lost"):
+                    self._config(rec)
+
+    def _tick(self, now: int, allowed_ns: int, scheduling: bool) -> bool:
+        """This process looked at the clock at ``now``, having asked to wait ``allowed_ns``
+        since the last look: a gap beyond the silence budget is a stall, after which every
+        peer is judged from ``now``. ``scheduling``: the gap is the kernel's (a wait that
+        overran), not the caller's own work between two services (a compiler, a slow frame),
+        so it measures what the machine schedules and feeds the budget's floor; gaps above the
+        cap are faults (a SIGSTOP), not scheduling. Returns whether it was a stall."""
+        late = now - self._last_tick_ns - allowed_ns
+        self._last_tick_ns = now
+        if scheduling and late > self.longest_gap_ns and late <= self.silence_cap_ns:
+            self.longest_gap_ns = late
+            self._raise_floor(SCHED_MARGIN * late)
+        if late > self.silence_ns:
+            self.stalls += 1
+            self._wake_ns = now
+            return True
+        return False
 
     def set_enabled(self, robot: int, enabled: bool) -> None:
         """Withhold (or grant again) one robot's permission to drive; it stops when its lease
@@ -225,27 +316,41 @@ class ControlServer:
     def service(self, timeout_s: float = 0.0) -> list[Event]:
         """Wait at most ``timeout_s`` for messages, handle all that arrived, and return as
         soon as some were handled; heartbeats and leases go out when due (also while
-        waiting) and silent workers are noticed."""
+        waiting) and silent workers are noticed. Whatever is already queued is read before
+        anyone is judged silent."""
         events: list[Event] = []
-        deadline = self.clock() + int(timeout_s * NS)
+        start = self.clock()
+        self._tick(start, 0, scheduling=False)
+        deadline = start + int(timeout_s * NS)
+        handled = self._drain(events)
         while True:
             now = self.clock()
             self._periodic(now, events)
             wait_ns = max(0, min(deadline, self._next_hb, self._next_enable) - now)
-            handled = 0
-            if self.sock.poll(-(-wait_ns // 1_000_000), zmq.POLLIN):
-                for _ in range(1024):
-                    if not readable(self.sock):  # no zmq.Again to build when drained
-                        break
-                    try:
-                        frames = self.sock.recv_multipart(zmq.NOBLOCK, copy=False)
-                    except zmq.Again:
-                        break
-                    self._handle(frames, events)
-                    handled += 1
+            if not handled and self.sock.poll(-(-wait_ns // 1_000_000), zmq.POLLIN):
+                # a stall during the wait (this process stopped in poll) counts like one between calls
+                self._tick(self.clock(), wait_ns + 1_000_000, scheduling=True)
+                handled += self._drain(events)
+            else:
+                self._tick(self.clock(), wait_ns + 1_000_000, scheduling=True)
             if handled or self.clock() >= deadline:
                 self._periodic(self.clock(), events)
+                self._last_tick_ns = self.clock()
                 return events
+
+    def _drain(self, events: list[Event], limit: int = 1024) -> int:
+        """Handle the messages waiting (at most ``limit``, never blocks); how many."""
+        handled = 0
+        for _ in range(limit):
+            if not readable(self.sock):  # no zmq.Again to build when drained
+                break
+            try:
+                frames = self.sock.recv_multipart(zmq.NOBLOCK, copy=False)
+            except zmq.Again:
+                break
+            self._handle(frames, events)
+            handled += 1
+        return handled
 
     def _handle(self, frames: list[zmq.Frame], events: list[Event]) -> None:
         now = self.clock()
@@ -287,10 +392,12 @@ class ControlServer:
             # Not introduced (an administrator restart): ask it to say hello by configuring it
             # once it does; until then it hears nothing from us and keeps its robot still.
             return
+        silent_ns = now - rec.last_heard_ns
         rec.last_heard_ns = now
         if rec.state == "lost" and not isinstance(msg, Bye):
             rec.state = "ready"
             events.append(Event("returned", robot, rec, now))
+            self._returned(rec, silent_ns, now, events)
         if isinstance(msg, ConfigAck):
             if msg.epoch == self.epoch and msg.session == rec.session and rec.state == "hello":
                 rec.state = "ready"
@@ -307,6 +414,8 @@ class ControlServer:
                         del rec.acks[seq]
         elif isinstance(msg, Heartbeat):
             if msg.epoch == self.epoch:
+                if msg.reason == "admin-silent" and rec.reason != "admin-silent":
+                    rec.admin_silent_count += 1
                 rec.worker_state = msg.state
                 rec.reason = msg.reason
         elif isinstance(msg, Telemetry):
@@ -319,6 +428,23 @@ class ControlServer:
             rec.state = "gone"
             events.append(Event("bye", robot, rec, now))
 
+    def _returned(self, rec: WorkerRecord, silent_ns: int, now: int, events: list[Event]) -> None:
+        """A lost worker spoke again after ``silent_ns``: it was alive, so the budget was too
+        short for what this machine (or that host) schedules; a peer that keeps doing it is
+        reported, with the silences seen."""
+        rec.silences_ms.append(round(silent_ns / 1e6, 1))
+        del rec.silences_ms[:-16]
+        if silent_ns <= self.silence_cap_ns:  # longer: a fault it recovered from, not scheduling
+            self._raise_floor(RETURN_MARGIN * silent_ns)
+        cycles = rec.lost_count
+        if cycles == FLAP_REPORT or (cycles > FLAP_REPORT and cycles % (4 * FLAP_REPORT) == 0):
+            detail = (f"robot {rec.robot} (pid {rec.pid} on {rec.host!r}) lost and back {cycles} times; "
+                      f"silences {rec.silences_ms[-FLAP_REPORT:]} ms against a budget of "
+                      f"{self.silence_ns / 1e6:.0f} ms; this process's longest scheduling gap "
+                      f"{self.longest_gap_ns / 1e6:.0f} ms, {self.stalls} stalls; the worker reported "
+                      f"admin-silent {rec.admin_silent_count} times")
+            events.append(Event("flapping", rec.robot, rec, now, detail=detail))
+
     def _host_status(self, identity: bytes, msg: HostStatus, now: int, events: list[Event]) -> None:
         try:
             ok = identity == host_routing_id(msg.host)
@@ -328,22 +454,27 @@ class ControlServer:
             self.invalid += 1
             return
         rec = self.hosts.get(msg.host)
+        if rec is None and (len(self.hosts) >= MAX_HOSTS if self.expected_hosts is None
+                            else msg.host not in self.expected_hosts):
+            self.refused += 1  # not one of this run's agents (or too many names): not remembered
+            return
         if rec is None or rec.state == "lost":
             rec = self.hosts.setdefault(msg.host, HostRecord(msg.host))
             rec.state = "up"
-            events.append(Event("host-up", -1, None, now, msg.host))  # type: ignore[arg-type]
+            events.append(Event("host-up", -1, None, now, msg.host))
         rec.last_heard_ns = now
         rec.status = msg
 
     def _periodic(self, now: int, events: list[Event]) -> None:
         s = self.settings
+        awake = now - self._wake_ns - self._rejoin_ns  # how long the peers have had to rejoin
         for h in self.hosts.values():
-            if h.state == "up" and now - h.last_heard_ns > self.host_silence_ns:
+            if h.state == "up" and now - h.last_heard_ns > self.host_silence_ns and awake > self.host_silence_ns:
                 h.state = "lost"
-                events.append(Event("host-lost", -1, None, now, h.name))  # type: ignore[arg-type]
-        silence = int(s.silence_s * NS)
+                events.append(Event("host-lost", -1, None, now, h.name))
+        silence = self.silence_ns
         for rec in self.workers.values():
-            if rec.state in ("hello", "ready") and now - rec.last_heard_ns > silence:
+            if rec.state in ("hello", "ready") and now - rec.last_heard_ns > silence and awake > silence:
                 rec.state = "lost"
                 rec.lost_count += 1
                 events.append(Event("lost", rec.robot, rec, now))
@@ -397,10 +528,11 @@ class LoopHub:
     def __init__(self, settings: LoopSettings, control: str = "tcp://127.0.0.1:*", data: str = "tcp://127.0.0.1:*",
                  sockets: SocketSettings | None = None, epoch: int | None = None,
                  robots: Iterable[int] | None = None, ctx: zmq.Context | None = None,
-                 keys: ServerKeys | None = None) -> None:
+                 keys: ServerKeys | None = None, hosts: Iterable[str] | None = None) -> None:
         """``keys``: CURVE on both planes, with a ZAP authenticator started (and bound) in the
         hub's context before either socket binds. Without keys both endpoints must be
-        loopback (plain ZeroMQ never leaves this machine)."""
+        loopback (plain ZeroMQ never leaves this machine). ``hosts``: the host agents whose
+        health reports are taken (see :class:`ControlServer`)."""
         if keys is None:
             require_loopback([control, data], "administrator without CURVE keys")
         robots = None if robots is None else list(robots)
@@ -413,7 +545,7 @@ class LoopHub:
             self.publisher = PanoramaPublisher(self.ctx, data, sockets, keys, self.auth, robots)
             try:
                 self.control = ControlServer(self.ctx, control, settings, sockets, epoch, robots, keys=keys,
-                                             auth=self.auth)
+                                             auth=self.auth, hosts=hosts)
             except BaseException:
                 self.publisher.close()
                 raise
@@ -536,15 +668,18 @@ class LoopHub:
         self.close()
 
 
-def kill_if_local(event: Event) -> bool:
+def kill_if_local(event: Event, started: Collection[int]) -> bool:
     """A supervisor's answer to a ``lost`` worker on this host: SIGKILL it (a hung process
     cannot stop its robot; its death closes its robot link). Returns whether it was killed.
-    Refuses pids that are not on this host or are this process."""
+
+    The pid is the worker's own claim (its HELLO), so it is killed only if it is one of
+    ``started``, the pids this caller started itself (and not this process): a message can
+    never make a supervisor kill a process it did not start."""
     w = event.worker
-    if w.host != pysocket.gethostname() or w.pid in (0, os.getpid()):
+    if w is None or w.host != pysocket.gethostname() or w.pid in (0, os.getpid()) or w.pid not in started:
         return False
     try:
         os.kill(w.pid, signal.SIGKILL)
         return True
-    except ProcessLookupError:
+    except (ProcessLookupError, PermissionError, OverflowError):
         return False

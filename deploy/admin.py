@@ -12,7 +12,8 @@ health, serves the live view (``[live]``) and drives the closed loop, realtime, 
 
 Output: JSON lines on stdout, ``at_ns`` on the host's monotonic clock: ``ready`` (endpoints,
 epoch), ``worker`` whenever a worker's reported state or stop reason changes (the worker
-reports a stop at once), ``lost``/``joined``/``returned``/``bye``, ``host-up``/``host-lost``,
+reports a stop at once), ``lost``/``joined``/``returned``/``bye``, ``flapping`` (a worker lost
+and back again and again: which, and the silences seen), ``host-up``/``host-lost``,
 and ``stats`` every ``--stats-s`` (frames published, acknowledgements, latency capture ->
 command in the link, ``stale_acted``: acknowledged drive commands computed from a frame older
 than the staleness budget, the authenticator's and topic gate's counters).
@@ -108,7 +109,7 @@ def run_admin(fleet: Fleet, world_control: str | None, world_poses: str | None, 
             raise ConfigError(f"world robots {names[:4]}...: the fleet's robots must be the world's, in order")
     with contextlib.ExitStack() as es:
         hub = es.enter_context(LoopHub(settings, control=a.bind_control, data=a.bind_data, robots=ids, epoch=epoch,
-                                       keys=keys))
+                                       keys=keys, hosts=[h.name for h in fleet.hosts]))
         live = es.enter_context(_live_view(fleet, ids, lambda _source: stop.__setitem__("flag", True)))
         stats = AckStats(settings.stale_budget_s, live.latency_ms if live is not None else None)
         hub.control.on_ack = stats.on_ack
@@ -144,12 +145,7 @@ def run_admin(fleet: Fleet, world_control: str | None, world_poses: str | None, 
                     live.frame(frames, res, hub)
                 if recorder is not None and res is not None:
                     recorder.write(res)
-                for ev in list(hub.events):
-                    if ev.kind.startswith("host-"):
-                        emit(ev.kind, host=ev.host, ev_ns=ev.at_ns)
-                    else:
-                        emit(ev.kind, robot=ev.robot, ev_ns=ev.at_ns, pid=ev.worker.pid, host=ev.worker.host)
-                hub.events.clear()
+                emit_events(hub)
                 for r, w in hub.control.workers.items():
                     key = (w.state, w.worker_state, w.reason)
                     if seen.get(r) != key:
@@ -160,6 +156,8 @@ def run_admin(fleet: Fleet, world_control: str | None, world_poses: str | None, 
                     auth = hub.auth.counts.as_dict() if hub.auth is not None else {}
                     emit("stats", frames=frames, **stats.take(), invalid=hub.control.invalid,
                          unauthorised=hub.control.unauthorised, refused=hub.control.refused, auth=auth,
+                         stalls=hub.control.stalls, silence_ms=round(hub.control.silence_ns / 1e6, 1),
+                         longest_gap_ms=round(hub.control.longest_gap_ns / 1e6, 1),
                          topics=hub.publisher.gate.counts.as_dict(),
                          hosts={h: r.state for h, r in hub.control.hosts.items()})
                     next_stats = time.monotonic() + stats_s
@@ -174,6 +172,19 @@ def run_admin(fleet: Fleet, world_control: str | None, world_poses: str | None, 
                 live.server.state.phase = "ended"
                 live.server.state.update_health(live.health(hub))
     return 0
+
+
+def emit_events(hub) -> None:
+    """One JSON line per control-plane event, taken off ``hub.events``: host events name the
+    host (they have no worker), ``flapping`` carries what was seen."""
+    while hub.events:
+        ev = hub.events.popleft()
+        if ev.worker is None:
+            emit(ev.kind, host=ev.host, ev_ns=ev.at_ns)
+        elif ev.kind == "flapping":
+            emit(ev.kind, robot=ev.robot, ev_ns=ev.at_ns, detail=ev.detail)
+        else:
+            emit(ev.kind, robot=ev.robot, ev_ns=ev.at_ns, pid=ev.worker.pid, host=ev.worker.host)
 
 
 def measured_yaw_deg(hub) -> dict[int, float]:

@@ -65,3 +65,47 @@ def host_files(fleet: Fleet, host: str, robots: list[int]) -> list[str]:
     if host == fleet.administrator.host:
         files += [f"{ADMIN}.key_secret", *(f"{n}.key" for n in key_names(fleet)[1:])]
     return sorted(set(files))
+
+
+# -- one run's keys (flock run) -----------------------------------------------------------------
+
+
+def make_run_keys(robots: list[int], parent: str | Path | None = None) -> Path:
+    """Fresh CURVE keys for one ``flock run``: ``admin`` and ``robot-<id>`` for every robot,
+    made with ``zmq.curve_keypair`` in a new directory only the owner may enter (0700, from
+    :func:`tempfile.mkdtemp`; each secret file 0600 from its creation). The run's processes
+    read them at start; the supervisor removes the directory when the run ends
+    (:func:`remove_run_keys`). With them even a run on loopback takes orders only from the
+    processes it started: another local process has no key the administrator knows."""
+    import tempfile
+
+    d = Path(tempfile.mkdtemp(prefix="flock-run-keys-", dir=parent))
+    try:
+        for name in [ADMIN, *(robot_key(r) for r in robots)]:
+            write_keypair(d, name)
+    except BaseException:
+        remove_run_keys(d)
+        raise
+    return d
+
+
+def load_run_keys(directory: str | Path, robots: list[int]) -> ServerKeys:
+    """The administrator's side of :func:`make_run_keys`: its key pair and the robots' public keys."""
+    d = Path(directory)
+    public, secret = load_secret(secret_path(d, ADMIN))
+    return ServerKeys(public, secret, {load_public(public_path(d, robot_key(r))): robot_key(r) for r in robots})
+
+
+def run_client_security(directory: str | Path, robot: int) -> CurveClientConfig:
+    """A worker's side of :func:`make_run_keys`."""
+    d = Path(directory)
+    return CurveClientConfig(server_key=str(public_path(d, ADMIN)), key=str(secret_path(d, robot_key(robot))))
+
+
+def remove_run_keys(directory: str | Path) -> None:
+    """Delete a run's key directory (what :func:`make_run_keys` made, nothing else)."""
+    import shutil
+
+    d = Path(directory)
+    if d.name.startswith("flock-run-keys-") and d.is_dir():
+        shutil.rmtree(d, ignore_errors=True)

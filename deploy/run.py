@@ -11,6 +11,13 @@ SIGTERM from the kernel if the supervisor itself dies, so nothing outlives it):
    panoramas, publishing, the run log, the video and the recorded frames;
 4. N workers (``flock worker``): the model, spherov2's BOLT client, the stop rules.
 
+The administrator's two planes are CURVE servers even on loopback, with keys made for this
+run only (:func:`deploy.keys.make_run_keys`: a 0700 directory, 0600 secrets, removed at the
+end): it takes orders only from the workers this supervisor started, never from another
+local process. A worker the administrator finds hung is killed by this supervisor, which
+kills only its own child of that robot (the administrator asks with a ``kill`` line naming
+the robot); no pid from any message is ever signalled.
+
 Shutdown (the end of the run, Ctrl-C, SIGTERM, or a failure), every step with a deadline:
 the administrator sends every robot STOP and waits for the acknowledgements, lets the stops
 take effect, logs the final state and exits; then the workers get SIGTERM (each stops its
@@ -198,6 +205,7 @@ class Supervisor:
         self.world_final: dict | None = None
         self.exit_codes: dict[str, int] = {}
         self.events: list[dict] = []
+        self.keys_dir: Path | None = None
 
     def request_stop(self, reason: str) -> None:
         if not self.stop_reason:
@@ -228,8 +236,12 @@ class Supervisor:
         self.world_info = info
         self.camera = self._spawn("camera", flock_argv("run-camera", str(self.out)), read_stdout=True)
         camera = self.camera.wait_event("ready", 600, self._stop.is_set)
+        from deploy.keys import make_run_keys
+
+        self.keys_dir = make_run_keys(list(range(cfg.run.robots)))
         self.admin = self._spawn("administrator", flock_argv("run-admin", str(self.out), "--world-control",
-                                                             info["control"], "--camera", camera["endpoint"]),
+                                                             info["control"], "--camera", camera["endpoint"],
+                                                             "--keys", str(self.keys_dir)),
                                  read_stdout=True)
         self.admin.wait_event("warming", 120, self._stop.is_set)
         self.say("administrator: compiling vision's kernels (cached after the first run), warming up")
@@ -257,6 +269,7 @@ class Supervisor:
         (the palette vision identifies it by)."""
         import dataclasses
 
+        from deploy.keys import run_client_security
         from shared.bolt import identity_pattern
 
         w = self.cfg.worker
@@ -264,8 +277,10 @@ class Supervisor:
         # the template's matrix region stays (which half faces back depends on the robot)
         identity = dataclasses.replace(w.link.identity, front=ident.front, back=ident.back,
                                        matrix_level=ident.matrix_level)
+        security = run_client_security(self.keys_dir, robot) if self.keys_dir is not None else w.security
         return dataclasses.replace(w, robot=robot, link=dataclasses.replace(w.link, identity=identity),
-                                   fifo_priority=self.cfg.run.loop_fifo_priority or w.fifo_priority)
+                                   fifo_priority=self.cfg.run.loop_fifo_priority or w.fifo_priority,
+                                   security=security)
 
     def _spawn(self, name: str, argv: list[str], robot: int | None = None, role: str | None = None,
                read_stdout: bool = False, nice: int = 0, idle: bool = False) -> Proc:
@@ -306,11 +321,26 @@ class Supervisor:
             elif kind in ("lost", "returned", "bye"):
                 self.events.append(item)
                 self.say(f"worker of robot {item['robot']}: {kind}")
+            elif kind == "kill":
+                self.events.append({**item, "killed": self._kill_worker(item.get("robot"))})
+            elif kind == "flapping":
+                self.events.append(item)
+                self.say(f"worker of robot {item.get('robot')} flapping: {item.get('detail')}")
             elif kind == "error":
                 self.say(f"administrator error: {item.get('error')}")
                 self.request_stop("administrator error")
             elif kind in ("end", "eof"):
                 self.request_stop(self.stop_reason or item.get("reason") or "done")
+
+    def _kill_worker(self, robot) -> bool:
+        """SIGKILL this supervisor's own worker process of ``robot`` (the administrator found
+        it hung); whether one was killed. Only a child started here can be named."""
+        w = self.workers.get(robot) if isinstance(robot, int) and not isinstance(robot, bool) else None
+        if w is None or not w.alive():
+            return False
+        w.child.popen.kill()
+        self.say(f"worker of robot {robot}: hung, killed (pid {w.pid})")
+        return True
 
     # -- stop ---------------------------------------------------------------------------------
 
@@ -341,6 +371,10 @@ class Supervisor:
         for p in self.procs:  # belt and braces: nothing outlives the run
             if p.alive():
                 p.terminate(1.0)
+        if self.keys_dir is not None:  # every process that read them has ended
+            from deploy.keys import remove_run_keys
+
+            remove_run_keys(self.keys_dir)
 
     def _world_final(self) -> dict | None:
         """The world's state after every worker left (their links dropped: every BOLT

@@ -124,8 +124,11 @@ class LiveAdmin:
     the world's control endpoint; ``emit``: where progress lines go (one dict each)."""
 
     def __init__(self, cfg: RunConfig, folder: Path, world_control: str, camera_endpoint: str,
-                 emit: Callable[[dict], None] | None = None) -> None:
+                 emit: Callable[[dict], None] | None = None, keys_dir: Path | None = None) -> None:
+        """``keys_dir``: the run's CURVE keys (:func:`deploy.keys.write_run_keys`, made by the
+        supervisor): both planes are then CURVE servers that know only this run's workers."""
         self.cfg = cfg
+        self.keys_dir = keys_dir
         self.folder = Path(folder)
         self.world_control = world_control
         self.camera_endpoint = camera_endpoint
@@ -137,6 +140,7 @@ class LiveAdmin:
         self.inactive: set[int] = set()
         self.virtual = None  # the run's virtual agents (mixed reality), made once vision is ready
         self._lost: dict[int, tuple] = {}
+        self._flapping: dict[int, str] = {}  # robot -> what the control plane saw of its flapping
         self.counts: Counter = Counter()
         self._acks: list = []
         self._latency_ms: dict[int, float] = {}  # robot -> its newest capture -> command (ms)
@@ -196,7 +200,13 @@ class LiveAdmin:
                 raise ConfigError(f"world has {info['robots']} robots on the {info['clock']} clock; "
                                   f"the run wants {self.n} on {r.clock}")
             poses = es.enter_context(PoseSubscriber(info["poses"], ctx=ctx)) if r.clock == "realtime" else None
-            hub = es.enter_context(LoopHub(cfg.loop, robots=self.robots, ctx=ctx))
+            keys = None
+            if self.keys_dir is not None:
+                from deploy.keys import load_run_keys
+
+                keys = load_run_keys(self.keys_dir, self.robots)
+            # hosts=(): a run has no host agents, so no health report is taken from anyone
+            hub = es.enter_context(LoopHub(cfg.loop, robots=self.robots, ctx=ctx, keys=keys, hosts=()))
             hub.control.on_ack = self._acks.append
             self.hub, self.world, self.poses = hub, world, poses
             self.camera = es.enter_context(CameraClient(ctx, self.camera_endpoint))
@@ -210,7 +220,7 @@ class LiveAdmin:
             self._start_live(es)
             self.log = es.enter_context(RunLog(self.folder / LOG_NAME))
             self._start_outputs(es)
-            self.emit({"event": "ready", "pid": os.getpid(), **hub.endpoints})
+            self.emit({"event": "ready", "pid": os.getpid(), "curve": keys is not None, **hub.endpoints})
             self.log.write({"k": "start", "wall_ns": time.monotonic_ns(), "epoch": hub.epoch, "robots": self.n,
                             "clock": r.clock, "frame_period_s": r.frame_period_s, "world": info,
                             "yaw_offset_rad": world.state()["yaw_offset_rad"],
@@ -325,7 +335,9 @@ class LiveAdmin:
                 from shared.errors import DeadlineError
 
                 missing = sorted(set(self.robots) - self.hub.control.ready(enabled=True))
-                raise DeadlineError(f"workers not ready within {self.cfg.run.ready_timeout_s:g} s: robots {missing}")
+                flaps = "; ".join(self._flapping[r] for r in missing if r in self._flapping)
+                raise DeadlineError(f"workers not ready within {self.cfg.run.ready_timeout_s:g} s: robots {missing}"
+                                    + (f" (flapping: {flaps})" if flaps else ""))
             self.hub.service(0.05)
             self._events()
 
@@ -522,15 +534,19 @@ class LiveAdmin:
     def _events(self) -> None:
         """Log the control plane's events and act on them: a lost worker is no longer waited
         for; one still silent ``kill_grace_s`` later, while this process kept serving (so
-        its silence is not a backlog this process had not read yet), is killed when
-        ``kill_lost_workers``: it may be hung with its robot link up, and killing it drops the
-        link, which stops its robot."""
-        from administrator.loop import kill_if_local
-
+        its silence is not a backlog this process had not read yet), is to be killed when
+        ``kill_lost_workers``: it may be hung with its robot link up. This process did not
+        start the workers and a pid is only a worker's claim, so it asks the supervisor (a
+        ``kill`` line naming the robot), which kills its own child of that robot, never a pid
+        from a message. A ``flapping`` peer is reported at once, with what was seen."""
         now = time.monotonic_ns()
         while self.hub.events:
             ev = self.hub.events.popleft()
-            rec: dict = {"k": "event", "kind": ev.kind, "robot": ev.robot, "at_ns": ev.at_ns, "pid": ev.worker.pid}
+            rec: dict = {"k": "event", "kind": ev.kind, "robot": ev.robot, "at_ns": ev.at_ns, "pid": ev.pid}
+            if ev.worker is None:  # a host agent's event (none are taken in a run): logged, nothing else
+                rec["host"] = ev.host
+                self.log.write(rec)
+                continue
             if ev.kind == "lost":
                 self.inactive.add(ev.robot)
                 self._lost[ev.robot] = (now, ev)
@@ -540,9 +556,14 @@ class LiveAdmin:
             elif ev.kind == "bye":
                 self.inactive.add(ev.robot)
                 self._lost.pop(ev.robot, None)
+            elif ev.kind == "flapping":
+                self._flapping[ev.robot] = ev.detail
+                rec["detail"] = ev.detail
             self.log.write(rec)
             if ev.kind in ("lost", "returned", "bye"):
                 self.emit({"event": ev.kind, "robot": ev.robot})
+            elif ev.kind == "flapping":
+                self.emit({"event": "flapping", "robot": ev.robot, "detail": ev.detail})
         if not self.cfg.run.kill_lost_workers:
             return
         grace = int(self.cfg.run.kill_grace_s * NS)
@@ -553,9 +574,9 @@ class LiveAdmin:
             elif now - since >= grace:
                 self.hub.service(0.0)  # read whatever it may have sent after all
                 if worker.state == "lost":
-                    killed = kill_if_local(ev)
+                    self.emit({"event": "kill", "robot": robot})
                     self.log.write({"k": "event", "kind": "killed", "robot": robot, "at_ns": time.monotonic_ns(),
-                                    "pid": ev.worker.pid, "killed": killed})
+                                    "pid": ev.pid, "killed": "asked the supervisor"})
                     self._lost.pop(robot, None)
 
     def _take_acks(self) -> list:
@@ -745,10 +766,11 @@ class LiveAdmin:
         self.emit({"event": "end", "reason": self.stop_reason})
 
 
-def main_admin(folder: Path, world_control: str, camera: str) -> int:
-    """``flock run-admin``: run the administrator of the run in ``folder``."""
+def main_admin(folder: Path, world_control: str, camera: str, keys_dir: Path | None = None) -> int:
+    """``flock run-admin``: run the administrator of the run in ``folder`` (``keys_dir``: the
+    run's CURVE keys)."""
     cfg = read_run_config(folder / "config.toml")
-    admin = LiveAdmin(cfg, folder, world_control, camera)
+    admin = LiveAdmin(cfg, folder, world_control, camera, keys_dir=keys_dir)
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: admin.request_stop("signal"))
     try:

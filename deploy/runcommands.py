@@ -34,6 +34,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("folder", type=Path)
     p.add_argument("--world-control", required=True)
     p.add_argument("--camera", required=True, help="the camera process's endpoint")
+    p.add_argument("--keys", type=Path, default=None, help="the run's CURVE key directory (made by flock run)")
     p.set_defaults(handler=_run_admin)
 
     p = sub.add_parser("run-camera", help="(started by flock run) the simulated camera process of a run folder")
@@ -82,7 +83,7 @@ def _run(args: argparse.Namespace) -> int:
 def _run_admin(args: argparse.Namespace) -> int:
     from deploy.runadmin import main_admin
 
-    return main_admin(args.folder, args.world_control, args.camera)
+    return main_admin(args.folder, args.world_control, args.camera, args.keys)
 
 
 def _run_camera(args: argparse.Namespace) -> int:

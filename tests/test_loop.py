@@ -176,25 +176,30 @@ def test_lost_workers_are_noticed_and_their_robots_stop(rig_factory) -> None:
         return next((e for e in rig.events if e.kind == "lost" and e.robot == robot), None)
 
     # SIGSTOP: the process hangs with its link up. The administrator notices it within
-    # liveness heartbeats; the supervisor kills it, which drops its link; its BOLT stops.
+    # liveness heartbeats; the supervisor kills it (only a pid it started itself) and, since
+    # the Bluetooth stack keeps a dead client's link (BlueZ does, and so does the world),
+    # releases its robot at the stack; its BOLT stops.
     os.kill(w2.pid, signal.SIGSTOP)
     t0 = time.monotonic_ns()
     event = rig.run(lambda: lost(2), 5, "the hung worker to be noticed")
     assert (event.at_ns - t0) / 1e9 <= s.silence_s + SLACK_S
-    assert kill_if_local(event)
+    assert not kill_if_local(event, set())  # a pid it did not start: never
+    assert kill_if_local(event, {c.pid for c in rig.children.values()})
+    rig.world.disconnect(robot=2)
     took = rig.time_to_stop([2], t0, 5)
     assert took[2] <= s.silence_s + 2 * SLACK_S, took
     assert not rig.robots()[2]["connected"]
     assert rig.driving(0) and rig.driving(1)  # the others carry on
 
-    # SIGKILL: noticed the same way; the link dropped with the process, so its BOLT stopped
-    # without anybody's help.
+    # SIGKILL: noticed the same way; its link outlives it (held), so the supervisor releases
+    # the robot once the loss is noticed, and its BOLT stops.
     os.kill(w1.pid, signal.SIGKILL)
     t0 = time.monotonic_ns()
-    took = rig.time_to_stop([1], t0, 5)
-    assert took[1] <= SLACK_S + LINK_INTERVAL_S, took
     event = rig.run(lambda: lost(1), 5, "the killed worker to be noticed")
     assert (event.at_ns - t0) / 1e9 <= s.silence_s + SLACK_S
+    rig.world.disconnect(robot=1)
+    took = rig.time_to_stop([1], t0, 5)
+    assert took[1] <= s.silence_s + 2 * SLACK_S + LINK_INTERVAL_S, took
     sent = rig.robots()[0]["counts"]["drives"]
     rig.run(lambda: rig.robots()[0]["counts"]["drives"] > sent + 3, 5, "robot 0 to keep receiving commands")
     assert rig.driving(0)

@@ -1,0 +1,103 @@
+"""``flock run`` as a real process tree: its administrator is frozen (SIGSTOP) for 2 s and then
+resumed (SIGCONT). The robots stop during the freeze (their workers' own rules); afterwards the
+administrator must not blame the workers for its own silence: no worker is marked lost or
+killed, and every robot drives again within 3 s of SIGCONT, without anyone's help.
+
+A second run is attacked from an outside process while it runs: a plaintext health report
+from ``host-x`` (which once ended the administrator with an AttributeError) and a plaintext
+HELLO claiming robot 0 with the pid of a process the run did not start. The run completes
+(its planes are CURVE with this run's keys: the attacker gets no handshake) and the decoy
+lives.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+
+from deploy.runlog import read_log
+from runhelp import FlockRun, alive, write_config
+from shared.wire import STATE_DRIVING, WIRE_VERSION
+
+RUN = dict(robots=3, clock="realtime", seed=5, record_every=0, video_every=0, progress_s=0.5)
+
+
+def pids(run: FlockRun, role: str) -> dict:
+    return {p["robot"]: p["pid"] for p in run.processes() if p["role"] == role}
+
+
+def test_a_frozen_administrator_does_not_kill_its_fleet_and_the_robots_drive_again(tmp_path) -> None:
+    out = tmp_path / "out"
+    run = FlockRun(out, write_config(tmp_path / "run.toml", duration_s=30.0, **RUN), tmp_path)
+    try:
+        run.wait_frame(80, 240)
+        admin = pids(run, "administrator")[None]
+        workers = pids(run, "worker")
+        os.kill(admin, signal.SIGSTOP)
+        try:
+            time.sleep(2.0)  # the fault itself: a 2 s freeze, not a wait for anything
+        finally:
+            os.kill(admin, signal.SIGCONT)
+        t_cont = time.monotonic_ns()
+        run.wait_frame(run.frame + 60, 60)
+        assert all(alive(pid) for pid in workers.values()), "a worker died after the administrator's freeze"
+        code = run.wait(120)
+    finally:
+        run.kill()
+    assert code == 0, "\n".join(run.lines[-20:])
+    records = read_log(out / "log.bin")
+    events = [(r["kind"], r["robot"]) for r in records if r["k"] == "event"]
+    assert not [e for e in events if e[0] in ("lost", "killed")], events
+    summary = json.loads((out / "summary.json").read_text())
+    assert all(c == 0 for c in summary["exit_codes"].values()), summary["exit_codes"]
+    # acks: [robot, seq, capture, recv, queued, delivered, heading, speed, state, reason]
+    acks = [a for r in records if r["k"] == "frame" for a in r["acks"]]
+    resumed = {}
+    for a in acks:
+        if a[4] > t_cont and a[8] == STATE_DRIVING and a[7] > 0 and a[0] not in resumed:
+            resumed[a[0]] = (a[4] - t_cont) / 1e9
+    assert set(resumed) == {0, 1, 2}, resumed
+    assert max(resumed.values()) < 3.0, resumed
+
+
+ATTACK = r"""
+import sys, msgpack, zmq
+endpoint, version, decoy, host = sys.argv[1], int(sys.argv[2]), int(sys.argv[3]), sys.argv[4]
+ctx = zmq.Context()
+for rid, body in ((b"host-x", [version, 12, "x", 1, {"0": 0}, {"0": 0}]),
+                  (b"robot-0", [version, 2, 0, decoy, host, 777, 1])):
+    s = ctx.socket(zmq.DEALER)
+    s.setsockopt(zmq.LINGER, 1000)
+    s.setsockopt(zmq.ROUTING_ID, rid)
+    s.connect(endpoint)
+    for _ in range(20):
+        s.send(msgpack.packb(body))
+    s.close()
+ctx.term()
+"""
+
+
+def test_a_run_takes_no_orders_from_a_process_it_did_not_start(tmp_path) -> None:
+    decoy = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(300)"])
+    out = tmp_path / "out"
+    run = FlockRun(out, write_config(tmp_path / "run.toml", duration_s=12.0, **RUN), tmp_path)
+    try:
+        run.wait_frame(20, 240)
+        argv = next(p["argv"] for p in run.processes() if p["role"] == "worker")
+        control = argv[argv.index("--control") + 1]
+        subprocess.run([sys.executable, "-c", ATTACK, control, str(WIRE_VERSION), str(decoy.pid),
+                        socket.gethostname()], check=True, timeout=30)
+        code = run.wait(120)
+        assert decoy.poll() is None, "the run killed a process it did not start"
+    finally:
+        run.kill()
+        decoy.kill()
+        decoy.wait(5)
+    assert code == 0, "\n".join(run.lines[-20:])
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["complete"] and summary["all_stopped"]
