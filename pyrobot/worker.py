@@ -50,7 +50,7 @@ import zmq
 
 from pyrobot.bus import ControlClient, PanoramaSubscriber
 from pyrobot.controller import Command, Controller
-from pyrobot.link import LinkConfig, RobotLink, SpheroLink
+from pyrobot.link import BATTERY_STATES, LinkConfig, RobotLink, SpheroLink
 from pyrobot.rules import NS, DataWatch, DriveGate, SequenceFilter
 from shared.config import setting, validate
 from shared.curve import CurveClientConfig
@@ -281,6 +281,8 @@ class Worker:
         reason = self.gate.reason(now, need_panorama)
         if reason is None and not self._link_ok():
             reason = "link"
+        if reason is None and self.link.stats().battery_state == "critical":
+            reason = "battery"  # a BOLT at critical voltage soon shuts down wherever it is
         return reason
 
     def _enforce(self, now: int) -> None:
@@ -356,7 +358,11 @@ class Worker:
         st = self.link.stats()
         counters = dict(self.counts)
         counters.update(link_sent=st.sent, link_coalesced=st.coalesced, link_ack_timeouts=st.ack_timeouts,
-                        link_errors=st.errors, link_connects=st.connects)
+                        link_errors=st.errors, link_connects=st.connects, link_robot_errors=st.robot_errors,
+                        link_wakes=st.wakes, link_sleeps=st.sleeps,
+                        # battery: millivolts, state 0 unread/unknown, 1 ok, 2 low, 3 critical
+                        battery_mv=int(round(max(0.0, st.battery_v) * 1000)),
+                        battery_state=BATTERY_STATES.index(st.battery_state) if st.battery_state in BATTERY_STATES else 0)
         yaw = self.controller.yaw_offset if self.controller is not None else self._yaw
         if yaw is not None:
             # the administrator may store it in the fleet file (counters are non-negative
