@@ -452,6 +452,9 @@ def frame_metrics(xy_m, heading_rad, edges: list, radius_m: float) -> dict:
             "collisions": float(collision_agents(xy / radius_m, radius=contact)) / n if n else None}
 
 
+BATTERY_NAMES = {1: "ok", 2: "low", 3: "critical"}  # the worker's battery_state counter
+
+
 def health_table(control, robots, latency_ms: dict[int, float]) -> dict:
     """Every robot's worker and every host as the page's tables show them, from the control
     plane (``administrator.loop.ControlServer``). ``latency_ms``: robot -> its newest
@@ -467,7 +470,8 @@ def health_table(control, robots, latency_ms: dict[int, float]) -> dict:
         w = control.workers.get(rb)
         if w is None:
             rows.append({"robot": rb, "state": "absent", "host": "", "pid": "", "heard_ms": None, "latency_ms": None,
-                         "link": "", "reason": "", "yaw_deg": None, "stale_dropped": 0, "invalid_dropped": 0})
+                         "link": "", "reason": "", "yaw_deg": None, "stale_dropped": 0, "invalid_dropped": 0,
+                         "battery_v": None, "battery": ""})
             continue
         c = w.telemetry.counters if w.telemetry is not None else {}
         rows.append({"robot": rb, "state": w.state, "host": w.host, "pid": w.pid,
@@ -475,7 +479,10 @@ def health_table(control, robots, latency_ms: dict[int, float]) -> dict:
                      "latency_ms": latency_ms.get(rb) if w.host == here else None,
                      "link": w.telemetry.link if w.telemetry is not None else "", "reason": w.reason,
                      "yaw_deg": None if "yaw_offset_mdeg" not in c else round(c["yaw_offset_mdeg"] / 1000.0, 1),
-                     "stale_dropped": int(c.get("stale_dropped", 0)), "invalid_dropped": int(c.get("invalid_dropped", 0))})
+                     "stale_dropped": int(c.get("stale_dropped", 0)), "invalid_dropped": int(c.get("invalid_dropped", 0)),
+                     # the worker's telemetry: battery_mv, battery_state 0 unread, 1 ok, 2 low, 3 critical
+                     "battery_v": c["battery_mv"] / 1000.0 if c.get("battery_mv") else None,
+                     "battery": BATTERY_NAMES.get(c.get("battery_state", 0), "")})
     load = os.getloadavg()
     hosts = [{"name": here, "state": "up",
               "detail": f"administrator pid {os.getpid()}; load {load[0]:.2f} {load[1]:.2f} {load[2]:.2f}"}]

@@ -37,3 +37,21 @@ def test_a_critical_battery_holds_the_robot_and_shows_in_telemetry() -> None:
         (ack,) = [m for m in bench.sink.sent if isinstance(m, FrameAck)]
         assert ack.reason == "battery" and ack.speed == 0
         assert bench.worker._telemetry().counters["battery_state"] == 3
+
+
+def test_the_live_view_shows_each_robot_s_battery() -> None:
+    from types import SimpleNamespace
+
+    from administrator.live import health_table
+    from administrator.loop import WorkerRecord
+
+    with Bench() as bench:
+        bench.link = bench.worker.link = BatteryLink(bench.clock)
+        bench.link.battery = ("low", 3.55)
+        low = bench.worker._telemetry()
+    records = {0: WorkerRecord(0, b"w0", 11, "h", 1, state="ready", telemetry=low),
+               1: WorkerRecord(1, b"w1", 12, "h", 1, state="ready")}
+    # the control server's two tables, as health_table reads them
+    rows = health_table(SimpleNamespace(workers=records, hosts={}), [0, 1, 2], {})["robots"]
+    assert (rows[0]["battery_v"], rows[0]["battery"]) == (3.55, "low")
+    assert rows[1]["battery_v"] is None and rows[2]["battery_v"] is None
