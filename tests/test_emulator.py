@@ -329,6 +329,24 @@ def test_link_reconnects_after_a_drop_and_a_hang() -> None:
             assert world.state()["robots"][0]["last_received"]["heading_deg"] == 30
 
 
+def test_a_robot_put_to_sleep_in_the_world_is_woken_shown_and_driven_again() -> None:
+    with world_process(1, "realtime") as (_, info, world):
+        with link_to(info, 0, identity=identity_pattern(2)) as link:
+            link.connect(timeout_s=20)
+            assert link.wait_delivered(link.drive(40, 10), 5)
+            world.fault(0, "sleep")
+            r = world.state()["robots"][0]
+            assert r["asleep"] and r["front"] == [0, 0, 0] and r["drive"]["speed"] == 0
+            ticket = link.drive(50, 12)  # refused (asleep), then re-sent after the wake
+            assert link.wait_delivered(ticket, 10)
+            r = world.state()["robots"][0]
+            assert not r["asleep"] and tuple(r["front"]) == identity_pattern(2).front
+            assert (r["last_received"]["heading_deg"], r["last_received"]["speed"]) == (50, 12)
+            st = link.stats()
+            assert dict(st.error_codes).get(0x0A, 0) >= 1 and st.wakes >= 1
+            assert st.battery_state == "ok" and 3.5 < st.battery_v <= 4.1
+
+
 def test_adapter_lock_is_exclusive_and_has_a_deadline(tmp_path) -> None:
     a = AdapterLock("hci9", tmp_path)
     b = AdapterLock("hci9", tmp_path)

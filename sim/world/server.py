@@ -71,7 +71,7 @@ class World:
             self.yaw_offset = np.zeros(cfg.robots)
         dyn = cfg.dynamics
         self.bolts = [EmulatedBolt(i, cfg.name(i), cfg.address(i), int(dyn.actuation_latency_s * 1e9),
-                                   int(dyn.min_command_interval_s * 1e9), dyn.require_unlock)
+                                   int(dyn.min_command_interval_s * 1e9), dyn.require_unlock, dyn.power)
                       for i in range(cfg.robots)]
         for i, bolt in enumerate(self.bolts):
             # A robot at rest holds the heading it has: its BOLT-frame heading now.
@@ -301,11 +301,13 @@ class World:
             robot, mode = args.get("robot"), args.get("mode")
             if isinstance(robot, bool) or not isinstance(robot, int) or not 0 <= robot < len(self.bolts):
                 raise ValueError(f"fault: robot must be 0..{len(self.bolts) - 1}, got {robot!r:.20}")
-            if mode not in ("drop", "mute", "ok"):
-                raise ValueError(f"fault: mode must be drop, mute or ok, got {mode!r:.20}")
+            if mode not in ("drop", "mute", "ok", "sleep"):
+                raise ValueError(f"fault: mode must be drop, mute, ok or sleep, got {mode!r:.20}")
             bolt = self.bolts[robot]
             if mode == "drop":  # radio loss: the link drops, held by a dead client or not
                 self.drop_link(robot)
+            elif mode == "sleep":  # as after its idle time; did-sleep goes out with its next answer
+                bolt.fall_asleep(self.now_ns())
             else:
                 bolt.muted = mode == "mute"
             return {"robot": robot, "mode": mode, "connected": bolt.connected}
