@@ -557,8 +557,10 @@ def read_key(path: str) -> bytes:
     """The first z85 key (40 characters) in a key file: what ``zmq.auth`` and ``flock keys`` write."""
     text = open(path, encoding="ascii", errors="replace").read()
     for line in text.splitlines():
-        line = line.strip()
-        for part in line.replace('"', " ").replace("=", " ").split():
+        quoted = line.split('"')  # z85 has "=" in its alphabet: take the quoted value whole
+        if len(quoted) >= 3 and len(quoted[1]) == 40:
+            return quoted[1].encode("ascii")
+        for part in line.strip().split():
             if len(part) == 40:
                 return part.encode("ascii")
     raise SystemExit(f"adversary: no z85 key in {path}")
