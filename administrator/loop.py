@@ -12,8 +12,9 @@ Nothing here starts a thread except the ZAP authenticator under CURVE (libzmq as
 synchronously during handshakes; see :mod:`administrator.auth`): the caller's loop calls :meth:`ControlServer.service` (or the
 hub's methods, which do) often enough to keep heartbeats and leases on time; every wait takes
 a deadline. What to do about a lost worker is the caller's decision (:func:`kill_if_local`,
-for the pids the caller started itself, is the supervisor's usual answer on one host: a hung worker cannot stop its robot, killing it
-drops its robot link, and a BOLT whose link drops stops).
+for the pids the caller started itself, is the supervisor's usual answer on one host: a hung
+worker cannot stop its robot; once it is killed its supervisor releases the robot at the
+Bluetooth stack, which keeps a dead client's link).
 
 Liveness is judged on this process's own time (see :class:`ControlServer`): a process that
 was itself stalled (SIGSTOP, swapped out, a compiler holding the loop) cannot have heard
@@ -239,6 +240,7 @@ class ControlServer:
         self._stopped = False
         self._last_tick_ns = now     # the end of this process's last look at the clock in service()
         self._wake_ns = -(1 << 62)   # the last wake from a stall (none yet: a worker is judged from its HELLO)
+        self._last_stall_ns = -(1 << 62)
         # After a stall of this process both ends' ZMTP heartbeats have timed out, so every
         # peer reconnects (within its reconnect backoff's maximum) before it is heard again.
         self._rejoin_ns = int((sockets.reconnect_ivl_max_ms + sockets.heartbeat_ivl_ms) * 1_000_000)
@@ -292,7 +294,11 @@ class ControlServer:
             self._raise_floor(SCHED_MARGIN * late)
         if late > self.silence_ns:
             self.stalls += 1
-            self._wake_ns = now
+            # only a stall after a spell without one opens a grace: else a loop slower than
+            # the budget every time would never judge anyone
+            if now - self._last_stall_ns > self.silence_ns + self._rejoin_ns:
+                self._wake_ns = now
+            self._last_stall_ns = now
             return True
         return False
 

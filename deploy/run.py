@@ -16,7 +16,9 @@ run only (:func:`deploy.keys.make_run_keys`: a 0700 directory, 0600 secrets, rem
 end): it takes orders only from the workers this supervisor started, never from another
 local process. A worker the administrator finds hung is killed by this supervisor, which
 kills only its own child of that robot (the administrator asks with a ``kill`` line naming
-the robot); no pid from any message is ever signalled.
+the robot); no pid from any message is ever signalled. A worker that died (killed or not)
+leaves its robot's link up, as BlueZ does for a dead client: the supervisor releases that
+robot at the world's emulated Bluetooth stack, so it stops.
 
 Shutdown (the end of the run, Ctrl-C, SIGTERM, or a failure), every step with a deadline:
 the administrator sends every robot STOP and waits for the acknowledgements, lets the stops
@@ -206,6 +208,7 @@ class Supervisor:
         self.exit_codes: dict[str, int] = {}
         self.events: list[dict] = []
         self.keys_dir: Path | None = None
+        self._released: set[int] = set()  # robots whose dead worker's link was released
 
     def request_stop(self, reason: str) -> None:
         if not self.stop_reason:
@@ -303,6 +306,7 @@ class Supervisor:
                 item = self.admin.lines.get(timeout=0.2)
             except queue.Empty:
                 item = None
+            self._release_dead_workers()
             if item is None:
                 for proc, what in ((self.admin, "administrator"), (self.camera, "camera"), (self.world, "world")):
                     if proc is not None and not proc.alive():
@@ -332,6 +336,24 @@ class Supervisor:
             elif kind in ("end", "eof"):
                 self.request_stop(self.stop_reason or item.get("reason") or "done")
 
+    def _release_dead_workers(self) -> None:
+        """A worker that died (killed, crashed) leaves its link up, as BlueZ does for a dead
+        client, and its BOLT keeps its last command: release the robot at the (emulated)
+        Bluetooth stack, once per death, so it stops."""
+        for robot, w in self.workers.items():
+            if robot in self._released or w.alive():
+                continue
+            self._released.add(robot)
+            from sim.world.client import WorldClient
+
+            try:
+                with WorldClient(self.world_info["control"], timeout_s=2.0) as wc:
+                    was = wc.disconnect(robot=robot, timeout_s=2.0).get("was")
+                self.events.append({"event": "released", "robot": robot, "was": was})
+                self.say(f"worker of robot {robot} exited; its robot released ({was})")
+            except Exception as exc:  # the world is gone or busy: recorded, the run goes on
+                self.events.append({"event": "released", "robot": robot, "error": str(exc)})
+
     def _kill_worker(self, robot) -> bool:
         """SIGKILL this supervisor's own worker process of ``robot`` (the administrator found
         it hung); whether one was killed. Only a child started here can be named."""
@@ -339,7 +361,12 @@ class Supervisor:
         if w is None or not w.alive():
             return False
         w.child.popen.kill()
+        try:
+            w.child.popen.wait(2.0)
+        except subprocess.TimeoutExpired:  # released once it is reaped (_watch)
+            return True
         self.say(f"worker of robot {robot}: hung, killed (pid {w.pid})")
+        self._release_dead_workers()
         return True
 
     # -- stop ---------------------------------------------------------------------------------

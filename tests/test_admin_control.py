@@ -196,3 +196,13 @@ def test_host_reports_carry_no_worker_and_strangers_are_not_remembered(plane) ->
     finally:
         for s in agents.values():
             s.close(0)
+
+
+def test_a_caller_slower_than_the_budget_every_time_still_judges_its_peers(plane) -> None:
+    server, peers, clock = plane()
+    serve_for(server, peers, clock, 0.5)
+    # every service comes 250 ms after the last (a budget of 200 ms): each gap is a stall,
+    # but only the first opens a grace; robot 1 has died, robot 0 talks
+    events = serve_for(server, peers, clock, 3.0, step_s=0.25, talking=[0])
+    assert [(e.kind, e.robot) for e in events if e.kind == "lost"] == [("lost", 1)]
+    assert server.stalls >= 10
