@@ -581,8 +581,9 @@ class SpheroLink:
 
     def _robot_error(self, exc: RobotError) -> None:
         self._counts["robot_errors"] += 1
-        self._error_codes[exc.code] = self._error_codes.get(exc.code, 0) + 1
-        log.warning("robot %s: %s", self.config.name, exc)
+        n = self._error_codes[exc.code] = self._error_codes.get(exc.code, 0) + 1
+        if n & (n - 1) == 0:  # the 1st, 2nd, 4th, 8th ... of each code: a refusing robot cannot flood the log
+            log.warning("robot %s: %s (%d so far)", self.config.name, exc, n)
 
     def _chores(self) -> None:
         """Housekeeping on the sender thread: the wake owed, else the battery read or the
@@ -636,9 +637,16 @@ class SpheroLink:
         self._answered()
 
     def _read_battery(self, toy) -> None:
+        """Voltage state (19/23) and voltage (19/3). A robot that refuses them is counted and
+        its battery "unknown": no reason to drop a link that drives."""
         self._wrote()
-        state = int(toy.get_battery_voltage_state())
-        volts = float(toy.get_battery_voltage())
+        try:
+            state = int(toy.get_battery_voltage_state())
+            volts = float(toy.get_battery_voltage())
+        except RobotError as exc:
+            self._robot_error(exc)
+            self._battery = ("unknown", self._battery[1])
+            return
         self._battery = (BATTERY_STATES[state] if 0 <= state < len(BATTERY_STATES) else "unknown", volts)
 
     def _on_will_sleep(self) -> None:
