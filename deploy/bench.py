@@ -200,6 +200,34 @@ def loop_latency(args) -> int:
 
 
 
+def wait_driving_or_explain(lab, timeout_s: float, slice_s: float = 5.0, say=None) -> None:
+    """Wait (``timeout_s``) for every robot of ``lab`` to drive; meanwhile every ``flapping``
+    report of the administrator (a worker lost and back again and again: which, the silences
+    seen, the budget, the administrator's own scheduling gaps) is printed as soon as it comes,
+    and a start that does not get going ends with them in its error, not only "not within"."""
+    from shared.errors import DeadlineError
+
+    say = say or (lambda text: print(text, file=sys.stderr, flush=True))
+    deadline = time.monotonic() + timeout_s
+    told: set[tuple] = set()
+    while True:
+        remaining = deadline - time.monotonic()
+        try:
+            lab.wait_driving(timeout_s=max(0.05, min(slice_s, remaining)))
+            return
+        except DeadlineError as exc:
+            flaps = lab.events_of("admin", "flapping")
+            for e in flaps:
+                key = (e.get("robot"), e.get("ev_ns"))
+                if key not in told:
+                    told.add(key)
+                    say(f"flock loop scale: flapping: {e.get('detail')}")
+            if time.monotonic() >= deadline:
+                detail = "; ".join(dict.fromkeys(e.get("detail", "") for e in flaps[-8:]))
+                raise DeadlineError(f"{exc}" + (f" (flapping: {detail})" if detail else
+                                                " (no worker flapped: none was lost and back)")) from None
+
+
 def scale(args) -> int:
     """``flock loop scale``: N emulated robots over H host agents (each in its own network
     namespace where the machine allows), CURVE, the fleet administrator on true poses: loop
@@ -222,7 +250,7 @@ def scale(args) -> int:
                  frame_period_s=args.frame_period,
                  loop={"liveness": args.liveness, "heartbeat_ivl_s": args.heartbeat_s},
                  model={"k_att": args.k_att, "k_par": args.k_par}) as lab:
-            lab.wait_driving(timeout_s=300)
+            wait_driving_or_explain(lab, 300)
             setup_s = time.monotonic() - t_setup
             t0 = time.monotonic_ns()
             P, M, scene = [], [], []
