@@ -222,3 +222,21 @@ def test_failed_teardowns_leak_no_thread() -> None:
         time.sleep(0.02)  # spherov2's listener threads end on their own
     assert threading.active_count() <= base, [t.name for t in threading.enumerate()]
     assert bolt.counts["connects"] == 5 and not bolt.connected
+
+
+# spherov2's own sender thread dies ("Service Discovery has not been performed yet") when its
+# link drops: expected, the link notices the silence and reconnects.
+@pytest.mark.filterwarnings("ignore::pytest.PytestUnhandledThreadExceptionWarning")
+def test_link_s_bleak_transport_drives_a_world_robot() -> None:
+    with world_process(2, "realtime") as (_, info, world):
+        radio = WorldRadio(info["tcp_host"], info["tcp_port"])
+        with bleak_link(radio, info["names"][0], bt_adapter=f"test-{info['tcp_port']}") as link:
+            link.connect(timeout_s=20)
+            assert link.wait_delivered(link.drive(200, 30), 5)
+            r = world.state()["robots"][0]
+            assert r["connected"] and (r["last_received"]["heading_deg"], r["last_received"]["speed"]) == (200, 30)
+            assert link.stats().battery_state == "ok"
+            world.fault(0, "drop")  # the world drops the link: bleak's disconnected path, then a reconnect
+            wait_for(lambda: link.wait_delivered(link.drive(210, 31), 0.2), 15, "a command after the drop")
+            assert link.stats().connects == 2
+        assert not world.state()["robots"][0]["connected"]
