@@ -39,10 +39,11 @@ class ClockOffset:
     monotonic clock and the estimate is the smallest transit time, tens of microseconds.
 
     A sample below the estimate by more than ``jump_s`` is taken only once the next sample
-    confirms it (lies within ``jump_s`` of it): one message with a stamp far in the future
-    would otherwise set the estimate so low that every panorama looks stale and every lease
-    lapsed for as long as the drift allowance takes to climb back (for ever, in practice).
-    A genuine fall that large (the first sample was late) costs one more message.
+    confirms it (lies within ``jump_s`` of it), and so is the first: one message with a stamp
+    far in the future would otherwise set the estimate so low that every panorama looks
+    stale and every lease lapsed for as long as the drift allowance takes to climb back (for
+    ever, in practice). A genuine fall that large (the first sample was late) costs one more
+    message. Until two samples agree the offset is not :attr:`known`.
     """
 
     def __init__(self, drift: float = 1e-4, jump_s: float = 0.05) -> None:
@@ -58,19 +59,13 @@ class ClockOffset:
 
     def observe(self, sent_remote_ns: int, recv_local_ns: int) -> None:
         sample = float(recv_local_ns - sent_remote_ns)
-        if self._offset is None:
-            self._offset = sample
-            self._at = recv_local_ns
-            return
-        grown = self._offset + self.drift * max(0, recv_local_ns - self._at)
+        grown = math.inf if self._offset is None else self._offset + self.drift * max(0, recv_local_ns - self._at)
         if sample < grown - self.jump_ns:
             pending, self._pending = self._pending, sample
             if pending is None or abs(sample - pending) > self.jump_ns:
                 return  # unconfirmed: the estimate (and its time) stays as it was
-            self._pending = None
             sample = min(sample, pending)
-        else:
-            self._pending = None
+        self._pending = None
         self._offset = min(grown, sample)
         self._at = recv_local_ns
 
@@ -95,13 +90,15 @@ class DriveGate:
     # -- inputs -------------------------------------------------------------------------------
 
     def configure(self, settings: LoopSettings, epoch: int, now_ns: int) -> bool:
-        """Adopt a CONFIG. A new epoch clears a latched stop, the lease and the panorama
-        history; the same epoch again (a repeated CONFIG) changes nothing. Returns whether
-        the epoch changed."""
+        """Adopt a CONFIG. A new epoch clears a latched stop, the lease, the panorama
+        history and the clock offset (the next run's administrator may run on another host);
+        the same epoch again (a repeated CONFIG) changes nothing. Returns whether the epoch
+        changed."""
         changed = epoch != self.epoch
         self.settings = settings
         if changed:
             self.epoch = epoch
+            self.offset = ClockOffset()
             self._stopped = False
             self._lease_until_ns = None
             self._newest_capture_ns = None
@@ -115,7 +112,9 @@ class DriveGate:
         self._heard_ns = now_ns
 
     def enable(self, epoch: int, sent_remote_ns: int, lease_ns: int) -> None:
-        if epoch != self.epoch:
+        """A lease for ``epoch``; ignored until the clock offset is known (its end is on the
+        sender's clock)."""
+        if epoch != self.epoch or not self.offset.known:
             return
         until = self.offset.to_local(sent_remote_ns) + lease_ns
         if self._lease_until_ns is None or until > self._lease_until_ns:
@@ -138,9 +137,10 @@ class DriveGate:
         """``None`` when a panorama captured at ``capture_remote_ns`` (remote clock) and
         received at ``recv_ns`` (local) may be acted on, else ``"stale"`` (older than the
         budget; also when unconfigured) or ``"future"`` (stamped later than it arrived by more
-        than ``max_clock_skew_s``: a broken clock or a forged stamp)."""
+        than ``max_clock_skew_s``: a broken clock or a forged stamp). Before the clock offset
+        is known every panorama counts as stale."""
         s = self.settings
-        if s is None:
+        if s is None or not self.offset.known:
             return "stale"
         age = recv_ns - self.offset.to_local(capture_remote_ns)
         if age > s.stale_budget_s * NS:
@@ -170,6 +170,11 @@ class DriveGate:
     @property
     def is_shutdown(self) -> bool:
         return self._shutdown
+
+    @property
+    def is_stopped(self) -> bool:
+        """A STOP of the current epoch is latched."""
+        return self._stopped
 
     def silent(self, now_ns: int) -> bool:
         """Whether the administrator has been silent longer than the settings tolerate (never

@@ -318,10 +318,13 @@ class Worker:
             return
         if isinstance(msg, Stop):
             self.gate.heard(0, now)
+            again = self.gate.is_stopped
             if self.gate.stop(msg.epoch):
                 ticket = self._stop_robot()
                 self.counts["stops"] += 1
-                delivered = self.link.wait_delivered(ticket, self.cfg.link.ack_timeout_s)
+                # A repeated STOP stops again but does not wait again: a run of them (256 are
+                # read per pass) must not hold the loop for ack_timeout_s apiece.
+                delivered = self.link.wait_delivered(ticket, 0.0 if again else self.cfg.link.ack_timeout_s)
                 ctl.send(StopAck(self.robot, msg.epoch, delivered))
             return
         if isinstance(msg, Config):

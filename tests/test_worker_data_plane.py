@@ -47,6 +47,9 @@ class RecordingLink:
         self.commands: list[tuple[int, int, int]] = []  # (time ns, heading deg, speed byte)
         self.state = "up"
         self.command_interval_s: float | None = None
+        self.waits: list[float] = []      # the timeouts the worker waited for delivery with
+        self.undeliverable = False        # the robot never acknowledges
+        self.battery_state = ""           # "" (unread) or one of pyrobot.link.BATTERY_STATES
 
     def connect(self, timeout_s=None, abort=None) -> None:
         pass
@@ -66,7 +69,8 @@ class RecordingLink:
         return len(self.commands)
 
     def wait_delivered(self, ticket: int, timeout_s: float) -> bool:
-        return ticket <= len(self.commands)
+        self.waits.append(timeout_s)
+        return ticket <= len(self.commands) and not self.undeliverable
 
     def set_command_interval(self, seconds: float) -> None:
         self.command_interval_s = seconds
@@ -77,7 +81,7 @@ class RecordingLink:
     def stats(self) -> LinkStats:
         last = self.commands[-1][0] if self.commands else 0
         n = len(self.commands)
-        return LinkStats(self.state, n, n, 0, 0, 0, 1, last)
+        return LinkStats(self.state, n, n, 0, 0, 0, 1, last, battery_state=self.battery_state)
 
     def __enter__(self) -> "RecordingLink":
         return self
@@ -377,3 +381,17 @@ def test_oversized_and_garbage_frames_are_counted(bench: Bench) -> None:
     bench.deliver(b"")
     bench.deliver(bench.frame_bytes()[:-3])
     assert bench.worker.counts["invalid_dropped"] == 3
+
+
+def test_repeated_stops_do_not_hold_the_loop(bench: Bench) -> None:
+    """A STOP waits (bounded) for the robot's acknowledgement; the same STOP again, or 255
+    more in one pass, stop again without waiting again."""
+    bench.go(2)
+    bench.link.undeliverable = True
+    for _ in range(256):
+        bench.stop()
+    assert not bench.link.moving
+    assert bench.link.waits[0] == bench.worker.cfg.link.ack_timeout_s
+    assert sum(bench.link.waits) == bench.link.waits[0]
+    acks = [m for m in bench.sink.sent if type(m).__name__ == "StopAck"]
+    assert len(acks) == 256 and not any(a.delivered for a in acks)

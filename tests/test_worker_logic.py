@@ -24,7 +24,9 @@ def configured_gate(now: int = 0, **kw) -> tuple[DriveGate, LoopSettings]:
     s = LoopSettings(**kw)
     g = DriveGate()
     g.configure(s, epoch=5, now_ns=now)
-    g.heard(now, now)
+    g.heard(1, 1)
+    g.heard(1, 1)  # two samples that agree: the clock offset (0) is known
+    g.heard(0, now)  # (no stamp: heard, no sample)
     return g, s
 
 
@@ -123,7 +125,10 @@ def test_gate_refuses_stamps_from_the_future_and_runs_from_arrival() -> None:
 
 def test_clock_offset_takes_a_large_fall_only_when_confirmed() -> None:
     c = ClockOffset(drift=0.0, jump_s=0.05)
-    c.observe(0, 2 * NS)             # a late first sample: offset 2 s
+    c.observe(0, 2 * NS)             # a late first sample: offset 2 s, not yet known
+    assert not c.known
+    c.observe(NS, 3 * NS)            # as late: confirmed
+    assert c.known and c.to_local(0) == 2 * NS
     c.observe(10 * NS, 10 * NS + 1000)  # the true offset (1 us): a fall of 2 s, unconfirmed
     assert c.to_local(0) == 2 * NS
     c.observe(11 * NS, 11 * NS + 2000)  # confirmed
@@ -132,6 +137,25 @@ def test_clock_offset_takes_a_large_fall_only_when_confirmed() -> None:
     c.observe(13 * NS, 13 * NS + 1500)
     c.observe(2**63 - 1, 14 * NS)    # and again, not twice in a row: still ignored
     assert c.to_local(0) == 1000
+    # a forged stamp as the very first sample is not adopted either
+    c = ClockOffset(drift=0.0, jump_s=0.05)
+    c.observe(2**63 - 1, NS)
+    c.observe(NS, NS + 1000)
+    assert not c.known
+    c.observe(2 * NS, 2 * NS + 1200)
+    assert c.to_local(0) == 1000
+
+
+def test_no_lease_and_no_fresh_panorama_before_the_offset_is_known() -> None:
+    s = LoopSettings()
+    g = DriveGate()
+    g.configure(s, epoch=5, now_ns=0)
+    g.heard(1, 1)
+    g.enable(5, 1, int(s.enable_lease_s * NS))
+    assert g.timing(1, 1) == "stale" and g.reason(1) == "no-enable"
+    g.heard(2, 2)
+    g.enable(5, 2, int(s.enable_lease_s * NS))
+    assert g.timing(2, 2) is None and g.reason(2) == "stale"
 
 
 def test_bolt_heading_conversions() -> None:
@@ -254,3 +278,16 @@ def test_data_watch_rebuilds_on_loss_and_on_silence_with_spacing() -> None:
     w.rebuilt(t + 400 * MS)
     w.lost()
     assert w.due(t + 500 * MS, True)
+
+
+def test_a_new_epoch_learns_the_clock_offset_afresh() -> None:
+    """The next run's administrator may stamp on another host's clock, one that lags this
+    one: the smallest sample of the last run would make all its data look 1 s old."""
+    g, s = configured_gate(0)
+    assert g.offset.to_local(0) == 0
+    g.configure(s, epoch=6, now_ns=NS)
+    g.heard(1, NS)  # its clock is 1 s behind ours
+    g.heard(5 * MS, NS + 5 * MS)
+    assert g.offset.to_local(0) == NS - 1
+    g.enable(6, 5 * MS, int(s.enable_lease_s * NS))
+    assert g.timing(10 * MS, NS + 10 * MS) is None

@@ -5,13 +5,14 @@ its stop rules, called as its loop calls them; a recording robot link and a made
 see :class:`test_worker_data_plane.Bench`) with random sequences of genuine, stale,
 future-stamped, replayed, wrong-epoch, anchorless, mutated, truncated and oversized frames
 (real wire bytes from the project's encoder), heartbeats, enable leases, STOPs, CONFIGs of the
-same or a new epoch, the robot link going down and up, and time passing.
+same or a new epoch, control stamps from the future, the robot link going down and up, its
+battery going critical, and time passing.
 
 A small model of the administrator's side says which frames are ACCEPTABLE: they decode, are
 for the configured epoch, newer than the last acceptable one, no older than the staleness
 budget and not stamped later than their arrival beyond the skew, carry the anchor the model
 needs, and arrive while the robot may drive (configured, not stopped, heard from within the
-silence budget, under a live lease, link up). Invariants:
+silence budget, under a live lease, link up, battery not critical). Invariants:
 
 - the robot is never commanded to move by a frame that is not acceptable;
 - while it is told to move, the newest acceptable frame is within its budget (counted from
@@ -31,7 +32,7 @@ from hypothesis.stateful import RuleBasedStateMachine, invariant, precondition, 
 
 from pyrobot.rules import NS
 from shared.errors import ProtocolError
-from shared.wire import MAX_DATA_BYTES, STATE_DRIVING, decode_panorama, topic
+from shared.wire import MAX_DATA_BYTES, STATE_DRIVING, U63, Heartbeat, decode_panorama, topic
 from test_worker_data_plane import MS, ROBOT, Bench
 
 NEVER = -math.inf
@@ -57,22 +58,32 @@ class WorkerMachine(RuleBasedStateMachine):
         self.frame_until: float = NEVER  # the newest acceptable frame's staleness limit
         self.delivered: list[bytes] = []
         self.acceptable_frames = 0
+        self.forged_last = False
+        self.honest_run = 0             # honest clock samples in a row (stamped control messages)
+        self.offset_known = False
 
     def teardown(self) -> None:
         self.b.close()
 
     # -- the model ----------------------------------------------------------------------------
 
+    def link_ok(self) -> bool:
+        return self.b.link.state == "up" and self.b.link.battery_state != "critical"
+
     def may_drive_until(self) -> float:
         """The last instant (ns) the robot may still be told to move, as far as the model knows."""
-        if self.epoch is None or self.stopped or self.b.link.state != "up":
+        if self.epoch is None or self.stopped or not self.link_ok():
             return NEVER
         return min(self.frame_until, self.lease_until, self.heard_ns + self.silence_ns)
 
     def _heard(self, sent_ns: int | None) -> None:
         self.heard_ns = self.b.clock.now + self.b.transit_ns
         if sent_ns:
-            self.offset = self.b.transit_ns
+            self.honest_run += 1
+            self.forged_last = False  # the next clock sample (a STOP carries none) is honest
+            if self.honest_run >= 2:  # two samples in a row that agree (see ClockOffset)
+                self.offset = self.b.transit_ns
+                self.offset_known = True
 
     def acceptable(self, raw: bytes, recv_ns: int) -> tuple[bool, float]:
         """Whether the worker may act on ``raw`` arriving at ``recv_ns``, and the staleness
@@ -85,11 +96,13 @@ class WorkerMachine(RuleBasedStateMachine):
             return False, NEVER
         if self.last_seq is not None and msg.seq <= self.last_seq:
             return False, NEVER
+        if not self.offset_known:
+            return False, NEVER
         local = int(msg.capture_ns + float(self.offset))
         age = recv_ns - local
         if age > self.budget_ns or -age > self.skew_ns or msg.panorama.anchor is None:
             return False, NEVER
-        if (self.stopped or self.b.link.state != "up" or recv_ns - self.heard_ns > self.silence_ns
+        if (self.stopped or not self.link_ok() or recv_ns - self.heard_ns > self.silence_ns
                 or recv_ns > self.lease_until):
             return False, NEVER
         return True, min(local, recv_ns) + self.budget_ns
@@ -121,7 +134,7 @@ class WorkerMachine(RuleBasedStateMachine):
     def enable(self) -> None:
         sent = self.b.clock.now
         self._heard(sent)
-        if self.epoch is not None and self.b.epoch == self.epoch:
+        if self.epoch is not None and self.b.epoch == self.epoch and self.offset_known:
             self.lease_until = max(self.lease_until, sent + self.offset + self.lease_ns)
         self.b.enable()
 
@@ -141,17 +154,34 @@ class WorkerMachine(RuleBasedStateMachine):
             epoch = self.next_epoch
         else:
             epoch = self.epoch
-        self._heard(self.b.clock.now)
         if epoch != self.epoch:
             self.epoch, self.stopped, self.lease_until = epoch, False, NEVER
             self.last_seq, self.frame_until = None, NEVER
+            self.honest_run, self.offset_known = 0, False  # a new epoch learns the offset afresh
             self.b.seq = 0
+        self._heard(self.b.clock.now)
         self.b.configure(epoch)
 
     @rule(up=st.booleans())
     def link(self, up: bool) -> None:
         self.b.link.state = "up" if up else "down"
         self.b.advance(0)
+
+    @rule(state=st.sampled_from(["", "ok", "low", "critical"]))
+    def battery(self, state: str) -> None:
+        self.b.link.battery_state = state
+        self.b.advance(0)
+
+    @precondition(lambda self: not self.forged_last)
+    @rule(ahead_s=st.one_of(st.floats(0.06, 1e3), st.floats(1e3, 1e9), st.none()))
+    def forged_stamp(self, ahead_s: float | None) -> None:
+        """A heartbeat stamped far ahead of the clock (never two in a row: see ClockOffset):
+        it is heard, but must not move the clock offset."""
+        self.heard_ns = self.b.clock.now + self.b.transit_ns
+        sent = U63 if ahead_s is None else self.b.clock.now + int(ahead_s * NS)
+        self.b.control(Heartbeat(0, self.b.epoch, sent, 0, ""))
+        self.forged_last = True
+        self.honest_run = 0
 
     # -- data plane ---------------------------------------------------------------------------
 
@@ -224,6 +254,7 @@ class WorkerMachine(RuleBasedStateMachine):
         if self.epoch is None or self.stopped:
             self.configure(True)
         self.link(True)
+        self.battery("ok")
         if self.last_seq is not None:
             self.b.seq = max(self.b.seq, self.last_seq)
         period = int(self.b.settings.frame_period_s * NS)
