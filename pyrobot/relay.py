@@ -19,7 +19,8 @@ run concurrently. This relay:
   finding a dead peer after ``keepalive_s``) writes a stop to the robot (``drive_with_heading``
   at speed 0, best effort) and disconnects it; if bleak's disconnect fails or times out, the
   robot is disconnected at the BlueZ level (:class:`pyrobot.bluez.RobotDisconnect`);
-- when the robot's link drops, closes that TCP connection, so the client reconnects;
+- when the robot's link drops, fails every further request of that TCP connection (an
+  ``ERROR`` answer: the client's robot link reconnects), never a request left unanswered;
 - bounds every wait: scans by ``scan_timeout_s`` (whatever the client asks), connects by
   ``connect_timeout_s``, the adapter lock by ``lock_timeout_s``, each GATT operation and each
   disconnect by ``io_timeout_s``.
@@ -35,6 +36,7 @@ import math
 import re
 import socket
 import struct
+import threading
 from dataclasses import dataclass
 from typing import Any, Callable
 
@@ -204,6 +206,8 @@ class Relay:
                 try:
                     if op == OP_INIT:
                         await self._connect(link, arg)
+                    elif link.dropped:
+                        raise ConnectionError("the robot's link dropped")
                     elif link.client is None:
                         raise ConnectionError("not connected")
                     elif op == OP_SET_CALLBACK:
@@ -216,8 +220,6 @@ class Relay:
                     error(f"{arg}: {exc or type(exc).__name__}", seq)
                 else:
                     writer.write(RESP_OK + bytes([seq]))
-                if link.dropped:
-                    return
             else:
                 return  # not spherov2's protocol
             await asyncio.wait_for(writer.drain(), cfg.io_timeout_s)
@@ -241,9 +243,15 @@ class Relay:
 
         lock = AdapterLock(self.cfg.adapter, self._lock_dir)
         await asyncio.wait_for(self._adapter_lock.acquire(), self.cfg.lock_timeout_s + 0.1)
+        cancel = threading.Event()
+        taken = asyncio.get_running_loop().run_in_executor(None, lock.acquire, self.cfg.lock_timeout_s, cancel)
         try:
-            await asyncio.to_thread(lock.acquire, self.cfg.lock_timeout_s)
+            await asyncio.shield(taken)
         except BaseException:
+            # cancelled while the thread waits for the file lock: stop it waiting, and release
+            # the lock should it have been taken meanwhile (release is a no-op otherwise)
+            cancel.set()
+            taken.add_done_callback(lambda _: lock.release())
             self._adapter_lock.release()
             raise
         return _Held(self._adapter_lock, lock)
@@ -282,8 +290,8 @@ class Relay:
     async def _connect(self, link: _Link, address: str) -> None:
         import bleak
 
-        if link.client is not None:
-            raise ConnectionError(f"this connection holds {link.address} already")
+        if link.client is not None or link.dropped:
+            raise ConnectionError(f"this connection held {link.address} already: open a new one")
         if address in self._links:
             raise ConnectionError(f"{address}: already connected through this relay")
         if len(self._links) >= self.cfg.max_links:
@@ -293,10 +301,17 @@ class Relay:
         link.address, link.name = address, self._names.get(address, "")
 
         def dropped(_client) -> None:
+            # The robot's side went away. The TCP connection stays open and every further
+            # request of it fails: spherov2's TCPAdapter never fails a request in flight when
+            # its connection closes (its sender thread would wait for ever), but it raises on
+            # an ERROR answer, and the robot link then reconnects.
+            if link.dropped or link.client is None:
+                return
             link.dropped = True
             self.counts["dropped"] += 1
-            if not link.writer.is_closing():
-                link.writer.close()  # the robot's side went away: the TCP client must notice
+            task = asyncio.get_running_loop().create_task(self._let_go(link))
+            self._tasks.add(task)
+            task.add_done_callback(self._tasks.discard)
 
         kw = {} if self._client_backend is None else {"backend": self._client_backend}
         client = bleak.BleakClient(self._devices.get(address, address), timeout=self.cfg.connect_timeout_s,

@@ -183,7 +183,7 @@ def test_two_robots_on_one_adapter_connect_one_at_a_time(tmp_path) -> None:
         assert not r.bolt(0)["connected"] and not r.bolt(1)["connected"]
 
 
-def test_the_robots_side_dropping_the_link_closes_the_client_which_reconnects(tmp_path) -> None:
+def test_the_robots_side_dropping_the_link_fails_the_clients_requests_and_it_reconnects(tmp_path) -> None:
     radio = EmulatedRadio(bolts(1))
     with RunningRelay(radio, tmp_path) as r:
         with r.link(0, backoff_initial_s=0.05) as link:
