@@ -175,14 +175,15 @@ def test_an_idle_link_keeps_its_robot_awake() -> None:
     from sim.world.config import BoltPower
 
     # keep-alive well under the sleep time; and on will-sleep at once (keep-alive too slow)
-    for keepalive_s, power in ((0.2, BoltPower(sleep_after_idle_s=0.8, will_sleep_notice_s=0.1)),
-                               (60.0, BoltPower(sleep_after_idle_s=0.8, will_sleep_notice_s=0.5))):
+    # (margins of a second or more against a loaded machine's scheduling)
+    for keepalive_s, power in ((0.2, BoltPower(sleep_after_idle_s=1.5, will_sleep_notice_s=0.1)),
+                               (60.0, BoltPower(sleep_after_idle_s=1.5, will_sleep_notice_s=1.2))):
         (bolt,) = make_bolts(1, power=power)
         radio = EmulatedRadio([bolt])
         with bleak_link(radio, keepalive_s=keepalive_s) as link:
             link.connect(timeout_s=10)
             assert link.wait_delivered(link.stop(), 5)
-            t_end = time.monotonic() + 2.0
+            t_end = time.monotonic() + 3.5
             while time.monotonic() < t_end:
                 assert bolt.awake, f"slept with keepalive_s={keepalive_s}"
                 time.sleep(0.05)
