@@ -15,12 +15,13 @@ import pytest
 import zmq
 
 import pyrobot.bus
+from administrator.loop import PanoramaPublisher
 from pyrobot.rules import NS
 from pyrobot.worker import Worker, WorkerConfig
 from shared.errors import ProtocolError
 from shared.loop import LoopSettings
 from shared.wire import (MAX_DATA_BYTES, STATE_DRIVING, Config, Enable, FrameAck, Heartbeat, Hello, PanoramaMsg,
-                         Telemetry, decode_control, encode_control, encode_panorama, topic)
+                         SocketSettings, Telemetry, decode_control, encode_control, encode_panorama, topic)
 from test_worker_data_plane import PANORAMAS, RecordingLink
 
 ROBOT = 5
@@ -33,31 +34,29 @@ class Administrator:
     def __init__(self, ctx: zmq.Context, settings: LoopSettings) -> None:
         self.settings = settings
         self.router = ctx.socket(zmq.ROUTER)
-        self.xpub = ctx.socket(zmq.XPUB)
-        for s in (self.router, self.xpub):
-            s.linger = 0
+        self.router.linger = 0
         self.control = f"tcp://127.0.0.1:{self.router.bind_to_random_port('tcp://127.0.0.1')}"
-        self.data = f"tcp://127.0.0.1:{self.xpub.bind_to_random_port('tcp://127.0.0.1')}"
+        self.publisher = PanoramaPublisher(ctx, "tcp://127.0.0.1:*", SocketSettings(), robots=[ROBOT])
+        self.data = self.publisher.endpoint
         self.worker_id: bytes | None = None
         self.seq = 0
         self.acks: list[FrameAck] = []
         self.telemetry: list[Telemetry] = []
-        self.subscriptions: list[bytes] = []
 
     def close(self) -> None:
         self.router.close(0)
-        self.xpub.close(0)
+        self.publisher.close()
 
     def serve(self, timeout_ms: int = 5) -> None:
-        """Read what the worker said and what the XPUB learnt (subscriptions)."""
+        """Read what the worker said, and let the publisher decide its subscriptions."""
         poller = zmq.Poller()
         poller.register(self.router, zmq.POLLIN)
-        poller.register(self.xpub, zmq.POLLIN)
+        poller.register(self.publisher.sock, zmq.POLLIN)
         for sock, _ in poller.poll(timeout_ms):
+            if sock is self.publisher.sock:
+                self.publisher.service()
+                continue
             while sock.poll(0):
-                if sock is self.xpub:
-                    self.subscriptions.append(self.xpub.recv())
-                    continue
                 ident, raw = self.router.recv_multipart()
                 try:
                     msg = decode_control(raw)
@@ -75,7 +74,7 @@ class Administrator:
         self.router.send_multipart([self.worker_id, encode_control(msg)])
 
     def subscribed(self) -> bool:
-        return bool(self.subscriptions) and self.subscriptions[-1] == b"\x01" + topic(ROBOT)
+        return self.publisher.gate.counts.applied >= 1
 
     def tick(self) -> None:
         """One frame period's worth of the administrator: heartbeat, lease, one panorama."""
@@ -84,7 +83,7 @@ class Administrator:
             self.send(Heartbeat(0, EPOCH, now, 0, ""))
             self.send(Enable(EPOCH, self.seq, now, int(self.settings.enable_lease_s * NS)))
         self.seq += 1
-        self.xpub.send(encode_panorama(PanoramaMsg(ROBOT, EPOCH, self.seq, now, self.seq * 25_000_000, 0.3,
+        self.publisher.send_frame(encode_panorama(PanoramaMsg(ROBOT, EPOCH, self.seq, now, self.seq * 25_000_000, 0.3,
                                                    PANORAMAS[0])))
         self.serve(20)
 
@@ -138,7 +137,7 @@ def _oversized_then_valid(admin: Administrator) -> None:
               tick=False)
     run_until(admin, lambda: admin.driving_after(0), 20, "the worker driving on valid frames")
     mark = admin.seq
-    admin.xpub.send(topic(ROBOT) + b"\x00" * (MAX_DATA_BYTES + 100))
+    admin.publisher.send_frame(topic(ROBOT) + b"\x00" * (MAX_DATA_BYTES + 100))
     run_until(admin, lambda: admin.driving_after(mark), 15, "the worker driving on valid frames again")
 
 
