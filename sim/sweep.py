@@ -235,7 +235,11 @@ def _run_local(spec_json: dict, todo: list[tuple[int, int]], store: Callable, wo
 
 
 def _run_dask(address: str, spec_json: dict, todo: list[tuple[int, int]], store: Callable) -> None:
-    from distributed import Client, as_completed
+    try:
+        from distributed import Client, as_completed
+    except ImportError:
+        raise InputError("--scheduler: Dask is not installed here (pip install 'visflock[cluster]', the same "
+                         "version as on the cluster's workers)") from None
 
     with Client(address, timeout="30s") as client:
         futures = {client.submit(run_point, spec_json, i, j, pure=False): (i, j) for i, j in todo}
