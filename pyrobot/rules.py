@@ -280,17 +280,32 @@ class DataWatch:
         self._data_ns: int | None = None
         self._next_ok_ns = 0
         self._lost = False
+        # the earliest time due() can be true: the loop compares with it on every pass and
+        # asks due() (and the gate whether the control plane lives) only from then on
+        self.check_at_ns: float = math.inf
+
+    def _update(self) -> None:
+        if self._lost:
+            self.check_at_ns = self._next_ok_ns
+        elif self._data_ns is None:
+            self.check_at_ns = math.inf
+        else:
+            self.check_at_ns = max(self._next_ok_ns, self._data_ns + self.silence_ns + 1)
 
     def started(self, now_ns: int) -> None:
         self._data_ns = now_ns
+        self._update()
 
     def data(self, now_ns: int) -> None:
         """A data frame arrived (valid or not: the connection works)."""
         self._data_ns = now_ns
         self._ivl_ns = self.min_ivl_ns
+        if not self._lost:
+            self.check_at_ns = max(self._next_ok_ns, now_ns + self.silence_ns + 1)
 
     def lost(self) -> None:
         self._lost = True
+        self._update()
 
     def due(self, now_ns: int, control_alive: bool) -> bool:
         if now_ns < self._next_ok_ns:
@@ -304,3 +319,4 @@ class DataWatch:
         self._data_ns = now_ns  # the fallback's silence runs from the new socket
         self._next_ok_ns = now_ns + self._ivl_ns
         self._ivl_ns = min(2 * self._ivl_ns, self.max_ivl_ns)
+        self._update()

@@ -241,7 +241,7 @@ class Worker:
             if sub.monitor in events and sub.lost():
                 self.counts["data_lost"] += 1
                 self.data_watch.lost()
-            if self.data_watch.due(now, not self.gate.silent(now)):
+            if now >= self.data_watch.check_at_ns and self.data_watch.due(now, not self.gate.silent(now)):
                 self._rebuild_data(sub, poller, now)
             s = self.gate.settings
             self._enforce(now)

@@ -280,6 +280,28 @@ def test_data_watch_rebuilds_on_loss_and_on_silence_with_spacing() -> None:
     assert w.due(t + 500 * MS, True)
 
 
+def test_data_watch_says_when_to_ask() -> None:
+    """``check_at_ns`` is never later than the first time ``due`` is true (the loop asks only
+    from then on)."""
+    rng = np.random.default_rng(17)
+    w = DataWatch(silence_ns=300, min_ivl_ns=20, max_ivl_ns=160)
+    w.started(0)
+    t = 0
+    for _ in range(3000):
+        t += int(rng.integers(1, 40))
+        event = rng.integers(0, 4)
+        if event == 0:
+            w.data(t)
+        elif event == 1:
+            w.lost()
+        alive = bool(rng.integers(0, 2))
+        if w.due(t, alive):
+            assert t >= w.check_at_ns
+            w.rebuilt(t)
+        elif t < w.check_at_ns:
+            assert not w.due(t, True)
+
+
 def test_a_new_epoch_learns_the_clock_offset_afresh() -> None:
     """The next run's administrator may stamp on another host's clock, one that lags this
     one: the smallest sample of the last run would make all its data look 1 s old."""
