@@ -15,7 +15,8 @@ never race:
   (killed) leaves the link **held**, as BlueZ does for a crashed process: the BOLT stays
   connected and keeps its last command, does not advertise (absent from ``SCAN``, ``FIND``
   finds nothing, ``INIT`` is refused) until the control request ``disconnect`` (BlueZ's
-  ``org.bluez.Device1.Disconnect``) drops it; the ``drop`` fault drops a live link (radio);
+  ``org.bluez.Device1.Disconnect``) drops it; the ``drop`` fault (radio loss) drops a link,
+  live or held;
 - a ZeroMQ ROUTER for control requests (:mod:`sim.world.protocol`) and a PUB of snapshots;
 - the clock: ``realtime`` advances physics to the wall clock every ``physics_dt_s`` and
   publishes every frame; ``lockstep`` stands still until a ``step`` request, then advances
