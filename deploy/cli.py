@@ -9,7 +9,9 @@ message on stderr and exit status 2.
 from __future__ import annotations
 
 import argparse
+import difflib
 import importlib
+import importlib.metadata
 import json
 import sys
 
@@ -71,8 +73,42 @@ def _panorama(args: argparse.Namespace) -> int:
     return 0
 
 
+class FlockParser(argparse.ArgumentParser):
+    """argparse, with a mistyped flag reported as itself under its own subcommand's usage.
+
+    Plain argparse reports ``--k-parr`` as "the following arguments are required: --k-par"
+    (the required check runs first), and an unknown flag of a subcommand under the top-level
+    usage. Subcommands inherit this class (``add_subparsers`` uses the parent's class)."""
+
+    def parse_known_args(self, args=None, namespace=None):
+        if self._subparsers is None and args is not None:
+            self._refuse_unknown_flags(list(args))
+        return super().parse_known_args(args, namespace)
+
+    def _refuse_unknown_flags(self, args: list[str]) -> None:
+        known = [o for action in self._actions for o in action.option_strings]
+        for arg in args:
+            if arg == "--":
+                return
+            if not arg.startswith("--") or len(arg) == 2:
+                continue
+            flag = arg.split("=", 1)[0]
+            if flag in known or any(o.startswith(flag) for o in known):  # argparse takes abbreviations
+                continue
+            near = difflib.get_close_matches(flag, known, n=1, cutoff=0.75)
+            self.error(f"unrecognized argument {flag}" + (f" (did you mean {near[0]}?)" if near else ""))
+
+
+def version() -> str:
+    try:
+        return importlib.metadata.version("visflock")
+    except importlib.metadata.PackageNotFoundError:  # a checkout that was never installed
+        return "unknown (not installed)"
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="flock", description="visflock: visual collective behaviour on robots")
+    parser = FlockParser(prog="flock", description="visflock: visual collective behaviour on robots")
+    parser.add_argument("--version", action="version", version=f"%(prog)s {version()}")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for name in COMMAND_MODULES:
         try:

@@ -125,3 +125,30 @@ def test_nested_configuration_errors_name_the_full_key_once(tmp_path: Path) -> N
     path.write_text("[sim]\nbogus = 1\n")
     with pytest.raises(ConfigError, match=r"unknown key sim\.bogus"):
         load_toml(path, SimConfig, table="sim")
+
+
+@pytest.mark.parametrize("argv, usage, fragment", [
+    (["sim", "run", "--k-att", "0.1", "--k-parr", "0.2", "--out", "x"], "usage: flock sim run",
+     "unrecognized argument --k-parr (did you mean --k-par?)"),
+    (["run", "--robots", "3", "--bogus", "1", "--out", "x"], "usage: flock run", "unrecognized argument --bogus"),
+])
+def test_a_mistyped_flag_is_named_under_its_subcommand(argv, usage, fragment, capsys) -> None:
+    from deploy.cli import main
+
+    with pytest.raises(SystemExit) as exc:
+        main(argv)
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    assert err.startswith(usage)
+    assert err.strip().splitlines()[-1].endswith(fragment)
+
+
+def test_version(capsys) -> None:
+    from importlib.metadata import version
+
+    from deploy.cli import main
+
+    with pytest.raises(SystemExit) as exc:
+        main(["--version"])
+    assert exc.value.code == 0
+    assert capsys.readouterr().out.strip() == f"flock {version('visflock')}"
