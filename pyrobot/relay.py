@@ -58,6 +58,7 @@ class RelayConfig:
     bind: str = "127.0.0.1"
     port: int = setting(50004, lo=0, hi=65535)
     max_links: int = setting(7, lo=1, hi=64, doc="robots on this adapter at once")
+    max_clients: int = setting(64, lo=1, hi=4096, doc="TCP connections at once (scans and links)")
     scan_timeout_s: float = setting(5.0, lo=0.1, hi=60.0)
     connect_timeout_s: float = setting(10.0, lo=0.5, hi=120.0)
     lock_timeout_s: float = setting(30.0, lo=0.0, hi=600.0)
@@ -138,6 +139,10 @@ class Relay:
     # -- one TCP client -----------------------------------------------------------------------
 
     async def _serve(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        if len(self._tasks) >= self.cfg.max_clients:  # no client can exhaust the relay
+            self.counts["refused"] += 1
+            writer.close()
+            return
         task = asyncio.current_task()
         self._tasks.add(task)
         self.counts["clients"] += 1

@@ -222,6 +222,22 @@ def test_the_link_limit_refuses_one_more_robot(tmp_path) -> None:
             assert first.wait_delivered(first.drive(1, 1), 10)
 
 
+def test_connections_beyond_the_limit_are_closed_and_garbage_ends_only_its_own(tmp_path) -> None:
+    import socket
+
+    radio = EmulatedRadio(bolts(1))
+    with RunningRelay(radio, tmp_path, max_clients=2) as r:
+        with r.link(0) as link:
+            link.connect(timeout_s=20)  # one connection held by the link
+            with socket.create_connection(("127.0.0.1", r.port), timeout=5) as idle, \
+                    socket.create_connection(("127.0.0.1", r.port), timeout=5) as extra:
+                assert extra.recv(1) == b""  # over the limit: closed at once
+                idle.sendall(b"\x7fnot spherov2")  # not the protocol: that connection ends
+                assert idle.recv(1) == b""
+            assert link.wait_delivered(link.drive(3, 3), 10)  # the robot's link is untouched
+            assert r.bolt(0)["connected"]
+
+
 def test_config_names_the_key() -> None:
     with pytest.raises(ConfigError, match="relay.adapter"):
         RelayConfig(adapter="relay-host:hci0")
