@@ -324,6 +324,49 @@ def bleak_adapter_class(adapter: str, backends: tuple[type, type] | None = None)
     return AdapterBleak
 
 
+def tcp_adapter_class(host: str, port: int, request_timeout_s: float):
+    """spherov2's ``TCPAdapter`` to the relay at ``host:port``, with its one unbounded wait
+    bounded. spherov2 waits for the relay's answer to each request without a deadline, and when
+    the relay closes the connection its receiver thread ends but leaves every request in flight
+    waiting for ever: the toy's sender thread hangs in ``write``, the toy's teardown (which
+    joins that thread) never returns, and the link stays down for good. Here the receiver's end
+    fails every waiting request, and no request waits longer than ``request_timeout_s`` (the
+    relay's connect to its robot included)."""
+    from concurrent.futures import Future
+
+    from spherov2.adapter.tcp_adapter import get_tcp_adapter
+
+    base = get_tcp_adapter(host, port)
+
+    class RelayAdapter(base):
+        # spherov2's private names, as its own methods spell them (name-mangled)
+        def _TCPAdapter__recv(self):  # the receiver thread spherov2's __init__ starts
+            try:
+                super()._TCPAdapter__recv()
+            finally:
+                waiting = self._TCPAdapter__sequence_wait
+                lost = ConnectionError(f"relay {host}:{port} closed the connection")
+                for seq in list(waiting):
+                    future = waiting.pop(seq, None)
+                    if future is not None and not future.done():
+                        future.set_exception(lost)
+
+        def _TCPAdapter__send(self, op, payload):
+            if not self._TCPAdapter__thread.is_alive():
+                raise ConnectionError(f"relay {host}:{port}: connection lost")
+            seq = self._TCPAdapter__sequence
+            self._TCPAdapter__sequence = (seq + 1) % 0x100
+            answer = self._TCPAdapter__sequence_wait[seq] = Future()
+            self._TCPAdapter__socket.sendall(op + bytes([seq]) + payload)
+            try:
+                answer.result(request_timeout_s)
+            except TimeoutError:
+                self._TCPAdapter__sequence_wait.pop(seq, None)
+                raise TimeoutError(f"relay {host}:{port}: no answer within {request_timeout_s:g} s") from None
+
+    return RelayAdapter
+
+
 class _Device(NamedTuple):
     name: str
     address: str
@@ -674,14 +717,12 @@ class SpheroLink:
         cfg = self.config
         if cfg.transport == "bleak":
             return bleak_adapter_class(cfg.bt_adapter, self._bleak_backends)
-        from spherov2.adapter.tcp_adapter import get_tcp_adapter
-
         # spherov2 connects without a timeout (minutes when the relay host is down): probe first.
         try:
             socket.create_connection((cfg.tcp_host, cfg.tcp_port), timeout=min(2.0, cfg.connect_timeout_s)).close()
         except OSError as exc:
             raise HardwareError(f"relay {cfg.tcp_host}:{cfg.tcp_port}: {exc}") from None
-        return get_tcp_adapter(cfg.tcp_host, cfg.tcp_port)
+        return tcp_adapter_class(cfg.tcp_host, cfg.tcp_port, cfg.connect_timeout_s)
 
     def _open(self) -> None:
         self._state = "connecting"
