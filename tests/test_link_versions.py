@@ -60,3 +60,15 @@ def test_bleak_takes_bluez_options_and_a_backend() -> None:
         params = inspect.signature(cls.__init__).parameters
         assert "bluez" in params and "backend" in params, cls
     assert "timeout" in inspect.signature(bleak.BleakClient.__init__).parameters
+
+
+def test_spherov2s_tcp_adapter_still_has_the_private_parts_the_link_overrides() -> None:
+    from spherov2.adapter.tcp_adapter import get_tcp_adapter
+
+    cls = get_tcp_adapter("127.0.0.1", 1)
+    # tcp_adapter_class overrides the receiver and the request, and reads the state they share
+    assert callable(getattr(cls, "_TCPAdapter__recv")) and callable(getattr(cls, "_TCPAdapter__send"))
+    names = set(cls.__init__.__code__.co_names) | set(cls._TCPAdapter__send.__code__.co_names)
+    for name in ("_TCPAdapter__socket", "_TCPAdapter__sequence", "_TCPAdapter__sequence_wait",
+                 "_TCPAdapter__thread", "_TCPAdapter__recv", "_TCPAdapter__send"):
+        assert name in names, name
