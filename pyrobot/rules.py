@@ -92,8 +92,9 @@ class DriveGate:
     def configure(self, settings: LoopSettings, epoch: int, now_ns: int) -> bool:
         """Adopt a CONFIG. A new epoch clears a latched stop, the lease, the panorama
         history and the clock offset (the next run's administrator may run on another host);
-        the same epoch again (a repeated CONFIG) changes nothing. Returns whether the epoch
-        changed."""
+        the same epoch again (a repeated CONFIG) keeps them and adopts only its settings (the
+        administrator sends a longer liveness it measured that way). Returns whether the
+        epoch changed."""
         changed = epoch != self.epoch
         self.settings = settings
         if changed:
@@ -148,11 +149,6 @@ class DriveGate:
         if -age > s.max_clock_skew_s * NS:
             return "future"
         return None
-
-    def fresh(self, capture_remote_ns: int, now_ns: int) -> bool:
-        """Whether a panorama captured at ``capture_remote_ns`` is neither stale nor from the
-        future (see :meth:`timing`)."""
-        return self.timing(capture_remote_ns, now_ns) is None
 
     def accepted(self, capture_remote_ns: int, recv_ns: int) -> None:
         """A panorama received at ``recv_ns`` passed every check and was acted on. It counts
