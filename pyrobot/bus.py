@@ -8,8 +8,8 @@ Security: with :class:`~shared.curve.CurveClientConfig` keys both sockets are CU
 the administrator (its public key, this worker's own key pair); without keys the endpoint must
 be loopback (:func:`shared.curve.require_loopback`), so plain ZeroMQ never leaves the machine.
 
-The SUB is watched (a socket monitor) so the worker can rebuild it when libzmq dropped its
-connection for good (see :class:`pyrobot.rules.DataWatch`).
+Both can be watched (a socket monitor) so the worker can rebuild one whose connection libzmq
+dropped for good (see :class:`Watched` and :class:`pyrobot.rules.SocketWatch`).
 """
 
 from __future__ import annotations
@@ -37,71 +37,91 @@ def apply_security(sock: zmq.Socket, endpoint: str, security: CurveClientConfig 
     sock.setsockopt(zmq.CURVE_SECRETKEY, secret)
 
 
-# Monitor events after which libzmq may not reconnect by itself: a connection dropped (after a
-# protocol error, such as a frame above MAXMSGSIZE, it never does) or a failed handshake.
-LOST_EVENTS = (zmq.EVENT_DISCONNECTED | zmq.EVENT_HANDSHAKE_FAILED_PROTOCOL | zmq.EVENT_HANDSHAKE_FAILED_AUTH
+# Socket monitor events: a connection dropped or a handshake failed, and libzmq at work on it
+# (reconnecting, connected). A drop that no reconnect follows is one libzmq gave up on: after
+# a protocol error (a frame above MAXMSGSIZE) it never reconnects.
+DROP_EVENTS = (zmq.EVENT_DISCONNECTED | zmq.EVENT_HANDSHAKE_FAILED_PROTOCOL | zmq.EVENT_HANDSHAKE_FAILED_AUTH
                | zmq.EVENT_HANDSHAKE_FAILED_NO_DETAIL)
+BACK_EVENTS = zmq.EVENT_CONNECT_RETRIED | zmq.EVENT_CONNECTED | zmq.EVENT_HANDSHAKE_SUCCEEDED
+WATCHED_EVENTS = DROP_EVENTS | BACK_EVENTS
 
 
-class PanoramaSubscriber:
-    """One SUB per robot, ``CONFLATE=1``, subscribed to that robot's topic only, so a worker
-    that falls behind reads the newest panorama, never a backlog.
+class Watched:
+    """A socket with a monitor (a PAIR receiving its :data:`WATCHED_EVENTS`) that can be
+    rebuilt on the same endpoint. Subclasses set up the socket in ``_setup`` (options,
+    security, subscription, connect); the caller re-registers ``sock`` and ``monitor`` in
+    its poller after :meth:`rebuild`."""
 
-    ``monitor`` is a PAIR that receives the SUB's :data:`LOST_EVENTS`; :meth:`lost` drains it.
-    :meth:`rebuild` replaces both sockets with new ones on the same endpoint (the caller
-    re-registers ``sock`` and ``monitor`` in its poller)."""
+    sock: zmq.Socket
+    monitor: zmq.Socket | None
 
-    def __init__(self, ctx: zmq.Context, endpoint: str, robot: int, sockets: SocketSettings,
-                 security: CurveClientConfig | None = None) -> None:
-        self._ctx, self._endpoint, self._robot = ctx, endpoint, robot
-        self._sockets, self._security = sockets, security
-        self.sock, self.monitor = self._open()
-
-    def _open(self) -> tuple[zmq.Socket, zmq.Socket]:
-        sock = self._ctx.socket(zmq.SUB)
+    def _open(self, ctx: zmq.Context, kind: int, watch: bool) -> None:
+        sock = ctx.socket(kind)
         monitor = None
         try:
-            apply_options(sock, self._sockets.options("sub"))
-            apply_security(sock, self._endpoint, self._security)
-            sock.setsockopt(zmq.SUBSCRIBE, topic(self._robot))
-            monitor = sock.get_monitor_socket(LOST_EVENTS)  # before connect: no event is missed
-            sock.connect(self._endpoint)
+            if watch:
+                monitor = sock.get_monitor_socket(WATCHED_EVENTS)  # before connect: no event is missed
+            self._setup(sock)  # the subclass's options, security, subscription, connect
         except BaseException:
-            self._close(sock, monitor)
+            self._close(sock, monitor, 0)
             raise
-        return sock, monitor
+        self._kind = kind
+        self.sock, self.monitor = sock, monitor
 
     @staticmethod
-    def _close(sock: zmq.Socket, monitor: zmq.Socket | None) -> None:
+    def _close(sock: zmq.Socket, monitor: zmq.Socket | None, linger: int | None = None) -> None:
         if monitor is not None:
             try:
                 sock.disable_monitor()
             except zmq.ZMQError:
                 pass
             monitor.close(0)
-        sock.close()
+        sock.close(linger)
 
-    def recv(self) -> bytes | None:
-        return recv_ready(self.sock)
-
-    def lost(self) -> bool:
-        """Whether the monitor reported a lost connection since last asked (never blocks)."""
-        lost = False
-        while readable(self.monitor):
+    def news(self) -> tuple[int, bool | None]:
+        """Drain the monitor (never blocks): how many drops it reported, and whether the last
+        event was a drop (``True``), libzmq reconnecting or connected (``False``), or there
+        was none (``None``)."""
+        drops, last = 0, None
+        while self.monitor is not None and readable(self.monitor):
             try:
-                self.monitor.recv_multipart(zmq.NOBLOCK)  # [event and value, endpoint]
+                frames = self.monitor.recv_multipart(zmq.NOBLOCK)  # [event (u16) + value (u32), endpoint]
             except zmq.Again:
                 break
-            lost = True  # only LOST_EVENTS are monitored
-        return lost
+            event = int.from_bytes(frames[0][:2], "little")
+            last = bool(event & DROP_EVENTS)
+            drops += last
+        return drops, last
 
     def rebuild(self) -> None:
-        """Close the SUB and its monitor and open new ones on the same endpoint."""
+        """Close the socket and its monitor and open new ones on the same endpoint."""
+        watch = self.monitor is not None
         self._close(self.sock, self.monitor)
-        self.sock, self.monitor = self._open()
+        self._open(self._ctx, self._kind, watch)
 
     def close(self) -> None:
         self._close(self.sock, self.monitor)
+
+
+class PanoramaSubscriber(Watched):
+    """One SUB per robot, ``CONFLATE=1``, subscribed to that robot's topic only, so a worker
+    that falls behind reads the newest panorama, never a backlog. Watched (see
+    :class:`Watched`)."""
+
+    def __init__(self, ctx: zmq.Context, endpoint: str, robot: int, sockets: SocketSettings,
+                 security: CurveClientConfig | None = None) -> None:
+        self._ctx, self._endpoint, self._robot = ctx, endpoint, robot
+        self._sockets, self._security = sockets, security
+        self._open(ctx, zmq.SUB, True)
+
+    def _setup(self, sock: zmq.Socket) -> None:
+        apply_options(sock, self._sockets.options("sub"))
+        apply_security(sock, self._endpoint, self._security)
+        sock.setsockopt(zmq.SUBSCRIBE, topic(self._robot))
+        sock.connect(self._endpoint)
+
+    def recv(self) -> bytes | None:
+        return recv_ready(self.sock)
 
     def __enter__(self) -> "PanoramaSubscriber":
         return self
@@ -110,23 +130,24 @@ class PanoramaSubscriber:
         self.close()
 
 
-class ControlClient:
+class ControlClient(Watched):
     """The worker's DEALER (routing id ``robot-<id>``: the administrator checks that a worker
     speaks only for its own robot, and its ROUTER refuses a second live connection with the
-    same id)."""
+    same id). ``watch``: with a monitor, so the worker can rebuild it (see :class:`Watched`)."""
 
     def __init__(self, ctx: zmq.Context, endpoint: str, robot: int, sockets: SocketSettings,
-                 security: CurveClientConfig | None = None, identity: bytes | None = None) -> None:
-        self.sock = ctx.socket(zmq.DEALER)
+                 security: CurveClientConfig | None = None, identity: bytes | None = None,
+                 watch: bool = False) -> None:
+        self._ctx, self._endpoint, self._sockets, self._security = ctx, endpoint, sockets, security
+        self._identity = routing_id(robot) if identity is None else identity
         self.send_failures = 0
-        try:
-            apply_options(self.sock, sockets.options("dealer"))
-            apply_security(self.sock, endpoint, security)
-            self.sock.setsockopt(zmq.ROUTING_ID, routing_id(robot) if identity is None else identity)
-            self.sock.connect(endpoint)
-        except BaseException:
-            self.sock.close(0)
-            raise
+        self._open(ctx, zmq.DEALER, watch)
+
+    def _setup(self, sock: zmq.Socket) -> None:
+        apply_options(sock, self._sockets.options("dealer"))
+        apply_security(sock, self._endpoint, self._security)
+        sock.setsockopt(zmq.ROUTING_ID, self._identity)
+        sock.connect(self._endpoint)
 
     def send(self, msg) -> bool:
         """Send a control message; ``False`` (counted) when it cannot leave now."""
@@ -139,9 +160,6 @@ class ControlClient:
 
     def recv(self) -> bytes | None:
         return recv_ready(self.sock)
-
-    def close(self) -> None:
-        self.sock.close()
 
     def __enter__(self) -> "ControlClient":
         return self

@@ -250,69 +250,79 @@ class SequenceFilter:
         self.last = seq
 
 
-class DataWatch:
-    """When the worker must rebuild its panorama SUB socket.
+class SocketWatch:
+    """When the worker must rebuild one of its sockets (the panorama SUB, the control DEALER).
 
-    libzmq does not reconnect a connection it dropped for a protocol error (one frame above
-    the SUB's ``MAXMSGSIZE`` is one): the worker would stay alive, heard and heartbeating on
-    its control plane, but deaf to its data. Two signs call for a rebuild (close, open,
-    connect, subscribe again):
+    libzmq reconnects a dropped connection by itself (its monitor reports ``CONNECT_RETRIED``
+    right after ``DISCONNECTED``), except after a protocol error: one frame above the
+    socket's ``MAXMSGSIZE`` is one, and so is a failed handshake. That connection is gone for
+    good, and the worker, alive and heartbeating, would be deaf on that socket. Signs that
+    call for a rebuild (close, open, connect, subscribe again):
 
-    - :meth:`lost`: the socket's monitor reported the connection dropped or a handshake
-      failed;
-    - the fallback: no data frame for ``silence_ns`` while the control plane lives (the
-      worker is configured and heard from), whatever the monitor said.
+    - the monitor reported the connection dropped (:meth:`dropped`) and, within ``grace_ns``,
+      nothing saying that libzmq reconnects or reconnected (:meth:`retrying`);
+    - with ``silence_ns`` (the data plane): no frame for ``silence_ns`` while the other
+      plane lives (the worker is configured and heard from), whatever the monitor said.
 
     Rebuilds are spaced: at least ``min_ivl_ns`` apart, doubling up to ``max_ivl_ns`` while
-    no frame arrives in between (a publisher that refuses every handshake is not hammered);
-    a frame resets the spacing. Pure: times come from the caller.
+    no traffic arrives in between (a peer that refuses every handshake is not hammered);
+    traffic resets the spacing. Pure: times come from the caller.
     """
 
-    def __init__(self, silence_ns: int, min_ivl_ns: int, max_ivl_ns: int) -> None:
-        self.silence_ns = silence_ns
+    def __init__(self, silence_ns: int | None, min_ivl_ns: int, max_ivl_ns: int, grace_ns: int) -> None:
+        self.silence_ns = math.inf if silence_ns is None else silence_ns
         self.min_ivl_ns = min_ivl_ns
         self.max_ivl_ns = max(min_ivl_ns, max_ivl_ns)
+        self.grace_ns = grace_ns
         self._ivl_ns = min_ivl_ns
-        self._data_ns: int | None = None
+        self._traffic_ns: int | None = None
         self._next_ok_ns = 0
-        self._lost = False
+        self._dropped_ns: int | None = None
         # the earliest time due() can be true: the loop compares with it on every pass and
-        # asks due() (and the gate whether the control plane lives) only from then on
+        # asks due() (and the gate whether the other plane lives) only from then on
         self.check_at_ns: float = math.inf
 
     def _update(self) -> None:
-        if self._lost:
-            self.check_at_ns = self._next_ok_ns
-        elif self._data_ns is None:
-            self.check_at_ns = math.inf
-        else:
-            self.check_at_ns = max(self._next_ok_ns, self._data_ns + self.silence_ns + 1)
+        at = math.inf if self._traffic_ns is None else self._traffic_ns + self.silence_ns + 1
+        if self._dropped_ns is not None:
+            at = min(at, self._dropped_ns + self.grace_ns + 1)
+        self.check_at_ns = max(self._next_ok_ns, at)
 
     def started(self, now_ns: int) -> None:
-        self._data_ns = now_ns
+        self._traffic_ns = now_ns
         self._update()
 
-    def data(self, now_ns: int) -> None:
-        """A data frame arrived (valid or not: the connection works)."""
-        self._data_ns = now_ns
+    def traffic(self, now_ns: int) -> None:
+        """A message arrived on the socket (valid or not: the connection works)."""
+        self._traffic_ns = now_ns
         self._ivl_ns = self.min_ivl_ns
-        if not self._lost:
+        if self._dropped_ns is None:
             self.check_at_ns = max(self._next_ok_ns, now_ns + self.silence_ns + 1)
+        else:
+            self._update()
 
-    def lost(self) -> None:
-        self._lost = True
-        self._update()
+    def dropped(self, now_ns: int) -> None:
+        """The monitor reported the connection dropped or a handshake failed."""
+        if self._dropped_ns is None:
+            self._dropped_ns = now_ns
+            self._update()
 
-    def due(self, now_ns: int, control_alive: bool) -> bool:
+    def retrying(self) -> None:
+        """The monitor reported libzmq reconnecting or reconnected: nothing to rebuild."""
+        if self._dropped_ns is not None:
+            self._dropped_ns = None
+            self._update()
+
+    def due(self, now_ns: int, other_alive: bool) -> bool:
         if now_ns < self._next_ok_ns:
             return False
-        if self._lost:
+        if self._dropped_ns is not None and now_ns - self._dropped_ns > self.grace_ns:
             return True
-        return control_alive and self._data_ns is not None and now_ns - self._data_ns > self.silence_ns
+        return other_alive and self._traffic_ns is not None and now_ns - self._traffic_ns > self.silence_ns
 
     def rebuilt(self, now_ns: int) -> None:
-        self._lost = False
-        self._data_ns = now_ns  # the fallback's silence runs from the new socket
+        self._dropped_ns = None
+        self._traffic_ns = now_ns  # the fallback's silence runs from the new socket
         self._next_ok_ns = now_ns + self._ivl_ns
         self._ivl_ns = min(2 * self._ivl_ns, self.max_ivl_ns)
         self._update()

@@ -12,10 +12,11 @@ so a robot is stopped on time even when nothing arrives. Per wake-up, in this or
    link's latest-wins mailbox, and a FRAME_ACK tells the administrator what and when; a
    frame stamped later than it arrived (beyond ``max_clock_skew_s``) is dropped too, and only
    a frame acted on moves any state (sequence, newest capture, the model's history); then
-   the panorama SUB is rebuilt if its monitor reported the connection dropped (libzmq never
-   reconnects after a protocol error, such as one frame above ``MAXMSGSIZE``) or data fell
-   silent while the control plane lives (:class:`~pyrobot.rules.DataWatch`; counted as
-   ``data_lost`` and ``data_rebuilds``);
+   a socket is rebuilt if its monitor reported its connection dropped and no reconnect
+   (libzmq never reconnects after a protocol error, such as one frame above ``MAXMSGSIZE``),
+   and the panorama SUB also if data fell silent while the control plane lives
+   (:class:`~pyrobot.rules.SocketWatch`; counted as ``data_drops``, ``data_rebuilds``,
+   ``control_drops``, ``control_rebuilds``);
 3. heartbeats, hello (until configured, and again whenever the administrator falls silent)
    and telemetry, when due;
 4. the stop rules (:class:`~pyrobot.rules.DriveGate`, plus ``link``: the robot link is not up
@@ -51,7 +52,7 @@ import zmq
 from pyrobot.bus import ControlClient, PanoramaSubscriber
 from pyrobot.controller import Command, Controller
 from pyrobot.link import BATTERY_STATES, LinkConfig, RobotLink, SpheroLink
-from pyrobot.rules import NS, DataWatch, DriveGate, SequenceFilter
+from pyrobot.rules import NS, DriveGate, SequenceFilter, SocketWatch
 from shared.config import setting, validate
 from shared.curve import CurveClientConfig
 from shared.errors import InputError, ProtocolError
@@ -75,8 +76,8 @@ class WorkerConfig:
     loop (every thread of the process) under Linux's SCHED_FIFO at that priority once the
     robot is connected (:mod:`shared.priority`; needs root, CAP_SYS_NICE or ``ulimit -r``);
     0, the ordinary policy. ``data_silence_s``: the panorama socket is rebuilt when no data
-    frame came for this long while the administrator is heard (besides at once when its
-    monitor reports the connection lost; see :class:`~pyrobot.rules.DataWatch`).
+    frame came for this long while the administrator is heard (besides when its monitor
+    reports the connection dropped for good; see :class:`~pyrobot.rules.SocketWatch`).
     """
 
     robot: int = setting(0, lo=0, hi=65535)
@@ -112,8 +113,10 @@ class Worker:
         self.gate = DriveGate()
         self.seq = SequenceFilter()
         sk = cfg.sockets
-        self.data_watch = DataWatch(int(cfg.data_silence_s * NS), sk.reconnect_ivl_ms * 1_000_000,
-                                    max(sk.reconnect_ivl_ms, sk.reconnect_ivl_max_ms) * 1_000_000)
+        ivl, ivl_max = sk.reconnect_ivl_ms * 1_000_000, max(sk.reconnect_ivl_ms, sk.reconnect_ivl_max_ms) * 1_000_000
+        # libzmq reports a reconnect right after the drop it follows: 100 ms is generous
+        self.data_watch = SocketWatch(int(cfg.data_silence_s * NS), ivl, ivl_max, grace_ns=100_000_000)
+        self.control_watch = SocketWatch(None, ivl, ivl_max, grace_ns=100_000_000)
         self.controller: Controller | None = None
         self._yaw = None if cfg.yaw_offset_deg is None else math.radians(cfg.yaw_offset_deg)
         self.session = time.monotonic_ns()
@@ -131,7 +134,8 @@ class Worker:
         self.counts = dict(received=0, acted=0, invalid_dropped=0, stale_dropped=0, out_of_sequence=0,
                            duplicates=0, epoch_dropped=0, unconfigured_dropped=0, control_invalid=0,
                            stops=0, paced_out=0, undelivered=0, link_blocked=0, future_dropped=0,
-                           unusable_dropped=0, model_errors=0, data_lost=0, data_rebuilds=0)
+                           unusable_dropped=0, model_errors=0, data_drops=0, data_rebuilds=0,
+                           control_drops=0, control_rebuilds=0)
 
     # -- public -------------------------------------------------------------------------------
 
@@ -173,7 +177,7 @@ class Worker:
                 self.link.connect(abort=self._connect_abort)
                 if self._shutdown:
                     return 0
-                with ControlClient(ctx, self.cfg.control, self.robot, self.cfg.sockets, sec) as ctl, \
+                with ControlClient(ctx, self.cfg.control, self.robot, self.cfg.sockets, sec, watch=True) as ctl, \
                         PanoramaSubscriber(ctx, self.cfg.data, self.robot, self.cfg.sockets, sec) as sub:
                     settle_heap()
                     if self.cfg.fifo_priority:
@@ -193,12 +197,11 @@ class Worker:
 
     def _loop(self, ctl: ControlClient, sub: PanoramaSubscriber) -> None:
         poller = zmq.Poller()
-        poller.register(sub.sock, zmq.POLLIN)
-        poller.register(sub.monitor, zmq.POLLIN)
-        poller.register(ctl.sock, zmq.POLLIN)
-        poller.register(self._wake_r, zmq.POLLIN)
+        for sock in (sub.sock, sub.monitor, ctl.sock, ctl.monitor, self._wake_r):
+            poller.register(sock, zmq.POLLIN)
         now = self.clock()
         self.data_watch.started(now)
+        self.control_watch.started(now)
         next_hb = next_hello = next_tele = now
         while not self._shutdown:
             self.feed_watchdog()
@@ -226,23 +229,28 @@ class Worker:
             # socket costs a getsockopt (in a loaded frame, 10-20 us of a worker's 0.3 ms).
             # Control first, so a STOP that came with a frame is obeyed before the frame; one
             # that comes after the poll returned is read by the next poll, which returns at once.
+            heard = False
             if ctl.sock in events:
                 for _ in range(256):  # bounded: a flood of control messages cannot starve the data
                     raw = ctl.recv()
                     if raw is None:
                         break
+                    heard = True
                     self._on_control(raw, ctl)
             raw = sub.recv() if sub.sock in events else None
             if raw is not None:
                 self._on_panorama(raw, ctl)
             now = self.clock()
+            if heard:
+                self.control_watch.traffic(now)
             if raw is not None:
-                self.data_watch.data(now)
-            if sub.monitor in events and sub.lost():
-                self.counts["data_lost"] += 1
-                self.data_watch.lost()
+                self.data_watch.traffic(now)
+            if sub.monitor in events or ctl.monitor in events:  # rare: connection events only
+                self._watch_news(events, ctl, sub, now)
             if now >= self.data_watch.check_at_ns and self.data_watch.due(now, not self.gate.silent(now)):
-                self._rebuild_data(sub, poller, now)
+                self._rebuild(sub, self.data_watch, poller, now, "data")
+            if now >= self.control_watch.check_at_ns and self.control_watch.due(now, False):
+                self._rebuild(ctl, self.control_watch, poller, now, "control")
             s = self.gate.settings
             self._enforce(now)
             if now >= next_hb or self._report_now:
@@ -257,15 +265,27 @@ class Worker:
                 next_tele = now + int(s.telemetry_ivl_s * NS)
             self._enforce(self.clock())
 
-    def _rebuild_data(self, sub: PanoramaSubscriber, poller: zmq.Poller, now: int) -> None:
-        """A new SUB socket (and monitor) in place of one libzmq may have given up on."""
-        poller.unregister(sub.sock)
-        poller.unregister(sub.monitor)
-        sub.rebuild()
-        poller.register(sub.sock, zmq.POLLIN)
-        poller.register(sub.monitor, zmq.POLLIN)
-        self.data_watch.rebuilt(now)
-        self.counts["data_rebuilds"] += 1
+    def _watch_news(self, events: dict, ctl: ControlClient, sub: PanoramaSubscriber, now: int) -> None:
+        for client, watch, plane in ((sub, self.data_watch, "data"), (ctl, self.control_watch, "control")):
+            if client.monitor in events:
+                drops, last = client.news()
+                self.counts[plane + "_drops"] += drops
+                if last is True:
+                    watch.dropped(now)
+                elif last is False:
+                    watch.retrying()
+
+    def _rebuild(self, client: PanoramaSubscriber | ControlClient, watch: SocketWatch, poller: zmq.Poller,
+                 now: int, plane: str) -> None:
+        """A new socket (and monitor) in place of one libzmq gave up on (or, for the data,
+        that fell silent while the control plane lives)."""
+        poller.unregister(client.sock)
+        poller.unregister(client.monitor)
+        client.rebuild()
+        poller.register(client.sock, zmq.POLLIN)
+        poller.register(client.monitor, zmq.POLLIN)
+        watch.rebuilt(now)
+        self.counts[plane + "_rebuilds"] += 1
 
     def _needs_hello(self, now: int) -> bool:
         # A stopped worker whose administrator fell silent says hello again too: the next

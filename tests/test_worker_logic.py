@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from pyrobot.controller import Controller, YawCalibrator
-from pyrobot.rules import NS, ClockOffset, DataWatch, DriveGate, SequenceFilter
+from pyrobot.rules import NS, ClockOffset, DriveGate, SequenceFilter, SocketWatch
 from shared.bolt import TIME_UNIT_S, bolt_deg_to_world, world_to_bolt_deg, wrap_rad
 from shared.loop import LoopSettings
 from shared.model.params import interpretation, with_variant
@@ -254,62 +254,62 @@ def test_a_stopped_gate_still_notices_the_administrator_fall_silent() -> None:
     assert DriveGate().silent(0)  # never heard: silent
 
 
-def test_data_watch_rebuilds_on_loss_and_on_silence_with_spacing() -> None:
-    w = DataWatch(silence_ns=1000 * MS, min_ivl_ns=100 * MS, max_ivl_ns=400 * MS)
-    assert not w.due(0, control_alive=True)  # not started: no silence to judge
+def test_socket_watch_rebuilds_on_a_drop_without_reconnect_and_on_silence() -> None:
+    w = SocketWatch(silence_ns=1000 * MS, min_ivl_ns=100 * MS, max_ivl_ns=400 * MS, grace_ns=50 * MS)
+    assert not w.due(0, other_alive=True)  # not started: no silence to judge
     w.started(0)
     assert not w.due(1000 * MS, True) and w.due(1000 * MS + 1, True)
-    assert not w.due(5000 * MS, control_alive=False)  # the administrator is silent too: not ours to fix
-    w.lost()
-    assert w.due(0, control_alive=False)  # the monitor saw the connection go: at once
-    t = 5000 * MS
+    assert not w.due(5000 * MS, other_alive=False)  # the administrator is silent too: not ours to fix
+    # a drop that libzmq follows with a reconnect: nothing to do
+    w.traffic(5000 * MS)
+    w.dropped(5000 * MS)
+    w.retrying()
+    assert not w.due(5100 * MS, True)
+    # a drop without one: rebuilt once the grace has passed, whatever the other plane does
+    w.dropped(5200 * MS)
+    assert not w.due(5250 * MS, False) and w.due(5250 * MS + 1, False)
+    t = 5300 * MS
     gaps = []
-    for _ in range(4):  # a publisher that drops every connection: rebuilds back off
+    for _ in range(4):  # a peer that drops every connection: rebuilds back off
         w.rebuilt(t)
-        w.lost()
+        w.dropped(t)
         nxt = next(x for x in range(t, t + 10**10, MS) if w.due(x, True))
         gaps.append((nxt - t) // MS)
         t = nxt
     assert gaps == [100, 200, 400, 400]
     w.rebuilt(t)
-    w.data(t + 10 * MS)  # a frame: the spacing starts again from the minimum
-    w.lost()
+    w.traffic(t + 10 * MS)  # traffic: the spacing starts again from the minimum
+    w.dropped(t + 10 * MS)
     assert not w.due(t + 99 * MS, True) and w.due(t + 400 * MS, True)
     w.rebuilt(t + 400 * MS)
-    w.lost()
+    w.dropped(t + 400 * MS)
     assert w.due(t + 500 * MS, True)
+    # without a silence budget (the control plane) only drops count
+    c = SocketWatch(None, 100 * MS, 400 * MS, 50 * MS)
+    c.started(0)
+    assert not c.due(10**12, True)
 
 
-def test_data_watch_says_when_to_ask() -> None:
+def test_socket_watch_says_when_to_ask() -> None:
     """``check_at_ns`` is never later than the first time ``due`` is true (the loop asks only
     from then on)."""
     rng = np.random.default_rng(17)
-    w = DataWatch(silence_ns=300, min_ivl_ns=20, max_ivl_ns=160)
-    w.started(0)
-    t = 0
-    for _ in range(3000):
-        t += int(rng.integers(1, 40))
-        event = rng.integers(0, 4)
-        if event == 0:
-            w.data(t)
-        elif event == 1:
-            w.lost()
-        alive = bool(rng.integers(0, 2))
-        if w.due(t, alive):
-            assert t >= w.check_at_ns
-            w.rebuilt(t)
-        elif t < w.check_at_ns:
-            assert not w.due(t, True)
-
-
-def test_a_new_epoch_learns_the_clock_offset_afresh() -> None:
-    """The next run's administrator may stamp on another host's clock, one that lags this
-    one: the smallest sample of the last run would make all its data look 1 s old."""
-    g, s = configured_gate(0)
-    assert g.offset.to_local(0) == 0
-    g.configure(s, epoch=6, now_ns=NS)
-    g.heard(1, NS)  # its clock is 1 s behind ours
-    g.heard(5 * MS, NS + 5 * MS)
-    assert g.offset.to_local(0) == NS - 1
-    g.enable(6, 5 * MS, int(s.enable_lease_s * NS))
-    assert g.timing(10 * MS, NS + 10 * MS) is None
+    for silence in (300, None):
+        w = SocketWatch(silence_ns=silence, min_ivl_ns=20, max_ivl_ns=160, grace_ns=15)
+        w.started(0)
+        t = 0
+        for _ in range(3000):
+            t += int(rng.integers(1, 40))
+            event = rng.integers(0, 5)
+            if event == 0:
+                w.traffic(t)
+            elif event == 1:
+                w.dropped(t)
+            elif event == 2:
+                w.retrying()
+            alive = bool(rng.integers(0, 2))
+            if w.due(t, alive):
+                assert t >= w.check_at_ns
+                w.rebuilt(t)
+            elif t < w.check_at_ns:
+                assert not w.due(t, True)

@@ -20,7 +20,7 @@ from pyrobot.rules import NS
 from pyrobot.worker import Worker, WorkerConfig
 from shared.errors import ProtocolError
 from shared.loop import LoopSettings
-from shared.wire import (MAX_DATA_BYTES, STATE_DRIVING, Config, Enable, FrameAck, Heartbeat, Hello, PanoramaMsg,
+from shared.wire import (MAX_CONTROL_BYTES, MAX_DATA_BYTES, STATE_DRIVING, Config, Enable, FrameAck, Heartbeat, Hello, PanoramaMsg,
                          SocketSettings, Telemetry, decode_control, encode_control, encode_panorama, topic)
 from test_worker_data_plane import PANORAMAS, RecordingLink
 
@@ -147,14 +147,30 @@ def test_one_oversized_frame_does_not_deafen_the_worker(rig) -> None:
     _oversized_then_valid(admin)
     run_until(admin, lambda: any(t.counters.get("data_rebuilds", 0) >= 1 for t in admin.telemetry), 10,
               "telemetry counting the rebuild")
-    assert w.counts["data_lost"] >= 1  # the monitor saw it (not the silence fallback)
+    assert w.counts["data_drops"] >= 1  # the monitor saw it (not the silence fallback)
 
 
 def test_the_silence_fallback_alone_rebuilds_the_socket(rig, monkeypatch) -> None:
     """With the socket's events not watched, data falling silent while the control plane
     lives is what rebuilds it."""
-    monkeypatch.setattr(pyrobot.bus, "LOST_EVENTS", 0)
+    monkeypatch.setattr(pyrobot.bus, "WATCHED_EVENTS", 0)
     admin, start = rig
     w = start(data_silence_s=0.3)
     _oversized_then_valid(admin)
-    assert w.counts["data_rebuilds"] >= 1 and w.counts["data_lost"] == 0
+    assert w.counts["data_rebuilds"] >= 1 and w.counts["data_drops"] == 0
+
+
+def test_one_oversized_control_message_does_not_deafen_the_worker(rig) -> None:
+    """The same on the control plane: a message above the DEALER's ``MAXMSGSIZE`` drops its
+    connection for good (nothing the worker says arrives, nothing reaches it); the worker
+    rebuilds the socket, is heard and hears again, and acts on frames again."""
+    admin, start = rig
+    w = start()
+    run_until(admin, lambda: admin.worker_id is not None and admin.subscribed(), 20, "hello and subscription",
+              tick=False)
+    run_until(admin, lambda: admin.driving_after(0), 20, "the worker driving on valid frames")
+    admin.router.send_multipart([admin.worker_id, b"\x00" * (MAX_CONTROL_BYTES + 100)])
+    mark = admin.seq
+    run_until(admin, lambda: admin.driving_after(mark) and w.counts["control_rebuilds"] >= 1, 15,
+              "the worker rebuilt its control socket and driving again")
+    assert w.counts["control_drops"] >= 1
