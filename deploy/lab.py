@@ -23,10 +23,25 @@ The lab supervises the administrator and the world the way systemd would with
 recover without a person; the host agents supervise their workers themselves. Every child
 prints JSON lines (``at_ns`` on the host's monotonic clock, shared by all namespaces); the lab
 collects them all.
+
+The host agents are told the robots are the world's (``flock host --world-control``): the
+world keeps a killed worker's link up as BlueZ does, and the agent releases it through the
+world's ``disconnect`` (what it does with ``org.bluez.Device1.Disconnect`` on a real host).
+
+With ``tap=True`` the last host's workers reach the administrator's data plane through a
+**data tap** (:func:`tap_main`, its own process, in the administrator's namespace): a TCP
+forwarder that, on the lab's command, cuts that host's data connections and hands their
+reconnections to an **impostor** publisher holding the administrator's own keys (the lab
+generated them), which sends chosen frames (oversized, future-stamped, ...) to one robot and
+nothing to the others, until the lab heals the tap (connections cut again, reconnections go
+to the administrator). That is how the fault scenarios put a bad frame on a worker's data
+plane without changing the administrator: a process with the administrator's key and its
+address is the strongest sender a worker can meet.
 """
 
 from __future__ import annotations
 
+import argparse
 import json
 import os
 import queue
@@ -175,7 +190,8 @@ class Lab:
     def __init__(self, workdir: str | Path, hosts: int = 2, robots_per_host: int = 2, netns: bool | None = None,
                  frame_period_s: float = 0.025, loop: dict | None = None, agent: dict | None = None,
                  link: dict | None = None, model: dict | None = None, curve: bool = True, seed: int = 0,
-                 restart_s: float = 0.5, per_host: list[int] | None = None) -> None:
+                 restart_s: float = 0.5, per_host: list[int] | None = None, tap: bool = False,
+                 world_power: dict | None = None, release_via_world: bool = True) -> None:
         self.workdir = Path(workdir)
         self.workdir.mkdir(parents=True, exist_ok=True)
         self.host_names = ["cam"] + [f"h{i}" for i in range(1, hosts)]
@@ -190,6 +206,9 @@ class Lab:
                           "backoff_max_s": 1.0, **(link or {})}
         self.model_over = model or {}
         self.curve, self.seed, self.restart_s = curve, seed, restart_s
+        self.tap, self.world_power, self.release_via_world = tap, dict(world_power or {}), release_via_world
+        self.tapped_host = self.host_names[-1] if tap else None
+        self._tap_cmd = None
         self.q: queue.Queue = queue.Queue()
         self.events: list[tuple[str, dict]] = []
         self.procs: dict[str, Proc] = {}
@@ -215,11 +234,14 @@ class Lab:
         self.net = Net(self.host_names, "cam", self.netns)
         ra = self.net.radio_addr
         self.ports = {"relay": free_port(), "wctl": free_port(), "wposes": free_port(),
-                      "control": free_port(), "data": free_port()}
+                      "control": free_port(), "data": free_port(), "tap": free_port()}
         world_cfg = self.workdir / "world.toml"
         # The start disc grows with the flock (the world's default holds about a dozen).
         disc_m = 0.035 * max(6.0, 3.0 * self.n ** 0.5)
-        world_cfg.write_text(f'[world]\ntcp_host = "{ra}"\ninit_disc_radius_m = {disc_m:.4f}\n', encoding="utf-8")
+        text = f'[world]\ntcp_host = "{ra}"\ninit_disc_radius_m = {disc_m:.4f}\n'
+        if self.world_power:
+            text += "[world.dynamics.power]\n" + "".join(f"{k} = {v!r}\n" for k, v in self.world_power.items())
+        world_cfg.write_text(text, encoding="utf-8")
         self.world_control = f"tcp://{ra}:{self.ports['wctl']}"
         self.world_poses = f"tcp://{ra}:{self.ports['wposes']}"
         world_argv = flock_argv("world", "--robots", str(self.n), "--clock", "realtime", "--frame-period",
@@ -246,12 +268,69 @@ class Lab:
                                                         self.world_control, "--world-poses", self.world_poses,
                                                         "--stats-s", "0.5")
         self._launch("admin", admin_argv, restart=True, timeout_s=60)
+        if self.tapped_host is not None:
+            self._start_tap()
         for h in self.host_names:
-            argv = self.net.prefix(h) + flock_argv("host", str(self.fleet_path), "--name", h, "--state-dir",
+            fleet_path = self.fleet_path
+            if h == self.tapped_host:
+                fleet_path = self.workdir / f"fleet-{h}.toml"
+                fleet_path.write_text(self.fleet_text(data_port=self.ports["tap"]), encoding="utf-8")
+            argv = self.net.prefix(h) + flock_argv("host", str(fleet_path), "--name", h, "--state-dir",
                                                    str(self.workdir / "state" / h))
+            if self.release_via_world:
+                argv += ["--world-control", self.world_control]
             self._launch(f"agent-{h}", argv, restart=False, timeout_s=60)
 
-    def fleet_text(self) -> str:
+    def _start_tap(self) -> None:
+        import zmq
+
+        self._tap_ipc = f"ipc://{self.workdir / 'tap.ipc'}"
+        addr = self.net.lab_addr
+        argv = self.net.prefix("cam") + [sys.executable, "-c", "import sys; from deploy.lab import tap_main; "
+                                         "sys.exit(tap_main(sys.argv[1:]))", "--listen", f"{addr}:{self.ports['tap']}",
+                                         "--upstream", f"{addr}:{self.ports['data']}", "--commands", self._tap_ipc]
+        if self.curve:
+            argv += ["--server-secret", str(self.workdir / "keys" / "admin.key_secret")]
+        self._launch("tap", argv, restart=False, timeout_s=30)
+        self._tap_ctx = zmq.Context()
+        self._tap_cmd = self._tap_ctx.socket(zmq.PUSH)
+        self._tap_cmd.setsockopt(zmq.LINGER, 0)
+        self._tap_cmd.connect(self._tap_ipc)
+
+    def tap_inject(self, robot: int, frames: list[bytes], stamp_offset_ns: int | None = None) -> None:
+        """Cut the tapped host's data connections; their reconnections meet the impostor, which
+        sends ``frames`` (whole ZeroMQ messages, topic included) once to ``robot``'s subscription
+        and nothing else. ``stamp_offset_ns``: the impostor stamps each panorama's capture and
+        scene times with its clock at sending plus this (else the frames go as given). Events:
+        ``tap`` ``cut``, then ``injected``."""
+        if self._tap_cmd is None:
+            raise HardwareError("the lab was started without tap=True")
+        self._tap_cmd.send_json({"op": "inject", "robot_topic": f"pano/{robot}/", "frames": [f.hex() for f in frames],
+                                 "stamp_offset_ns": stamp_offset_ns})
+
+    def tap_heal(self) -> None:
+        """Cut the impostor's connections; reconnections go to the administrator again."""
+        if self._tap_cmd is None:
+            raise HardwareError("the lab was started without tap=True")
+        self._tap_cmd.send_json({"op": "heal"})
+
+    def epoch(self) -> int:
+        """The running administrator's epoch (from its newest ready line)."""
+        return self.events_of("admin", "ready")[-1]["epoch"]
+
+    def seq_estimate(self) -> int:
+        """About the sequence number the administrator publishes now: frames counted in its
+        newest stats line plus the frame periods since (one number per frame)."""
+        stats = [e for e in self.events_of("admin", "stats")]
+        ready = self.events_of("admin", "ready")[-1]
+        stats = [e for e in stats if e["at_ns"] >= ready["at_ns"]]
+        if not stats:
+            return 1 + int((time.monotonic_ns() - ready["at_ns"]) / 1e9 / self.frame_period_s)
+        last = stats[-1]
+        return last["frames"] + int((time.monotonic_ns() - last["at_ns"]) / 1e9 / self.frame_period_s)
+
+    def fleet_text(self, data_port: int | None = None) -> str:
+        """The lab's fleet file; ``data_port``: the one the workers connect to (a tap's)."""
         import tomli_w
 
         hosts = []
@@ -270,7 +349,8 @@ class Lab:
         if self.model_over:
             loop["model"] = dict(self.model_over)
         doc = {"name": "lab", "administrator": {"host": "cam", "address": self.net.lab_addr,
-                                                "control_port": self.ports["control"], "data_port": self.ports["data"]},
+                                                "control_port": self.ports["control"],
+                                                "data_port": self.ports["data"] if data_port is None else data_port},
                "security": {"mode": "curve" if self.curve else "plain", "keys": "keys"},
                "limits": limits, "agent": self.agent_over, "link": self.link_over, "loop": loop,
                "hosts": hosts, "robots": robots}
@@ -401,7 +481,145 @@ class Lab:
             p.restart_s = None
             if p.child is not None:
                 stop(p.child, 10.0)
+        if self._tap_cmd is not None:
+            self._tap_cmd.close(0)
+            self._tap_ctx.term()
+            self._tap_cmd = None
         if hasattr(self, "world"):
             self.world.close()
         if self.net is not None:
             self.net.close()
+
+
+# ---------------------------------------------------------------------------------------------
+# The data tap (a process of its own: see the module docstring)
+
+
+def tap_main(argv: list[str]) -> int:
+    """``--listen H:P --upstream H:P --commands ipc://... [--server-secret FILE]``: forward TCP
+    connections from ``--listen`` to ``--upstream`` (the administrator's XPUB); commands (JSON
+    on a PULL socket): ``inject`` (cut every connection; reconnections go to the impostor XPUB,
+    which sends the given frames once to the given topic's subscriber), ``heal`` (cut again;
+    reconnections go upstream). Prints JSON lines: ``ready``, ``cut``, ``injected``, ``healed``."""
+    import zmq
+
+    p = argparse.ArgumentParser(prog="lab-tap")
+    p.add_argument("--listen", required=True)
+    p.add_argument("--upstream", required=True)
+    p.add_argument("--commands", required=True)
+    p.add_argument("--server-secret", default=None)
+    a = p.parse_args(argv)
+
+    def hp(text: str) -> tuple[str, int]:
+        h, _, port = text.rpartition(":")
+        return h, int(port)
+
+    def say(event: str, **fields) -> None:
+        print(json.dumps({"event": event, "at_ns": time.monotonic_ns(), **fields}), flush=True)
+
+    ctx = zmq.Context()
+    cmd = ctx.socket(zmq.PULL)
+    cmd.setsockopt(zmq.LINGER, 0)
+    cmd.bind(a.commands)
+    imp = ctx.socket(zmq.XPUB)
+    imp.setsockopt(zmq.LINGER, 0)
+    imp.setsockopt(zmq.XPUB_VERBOSE, 1)
+    if a.server_secret:
+        from shared.curve import load_secret
+
+        _public, secret = load_secret(a.server_secret)
+        imp.setsockopt(zmq.CURVE_SERVER, 1)
+        imp.setsockopt(zmq.CURVE_SECRETKEY, secret)
+    imp.bind("tcp://127.0.0.1:*")
+    imp_addr = ("127.0.0.1", int(imp.getsockopt_string(zmq.LAST_ENDPOINT).rsplit(":", 1)[1]))
+    upstream = hp(a.upstream)
+    lsock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+    lsock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    lsock.bind(hp(a.listen))
+    lsock.listen(128)
+    peers: dict[socket.socket, socket.socket] = {}
+    mode = "forward"
+    pending: tuple[bytes, list[bytes]] | None = None
+    stamp: int | None = None
+
+    def cut_all() -> None:
+        for s_ in list(peers):
+            s_.close()
+        peers.clear()
+
+    say("ready", pid=os.getpid(), impostor=imp_addr[1])
+    try:
+        while True:
+            poller = zmq.Poller()
+            poller.register(lsock, zmq.POLLIN)
+            poller.register(cmd, zmq.POLLIN)
+            poller.register(imp, zmq.POLLIN)
+            for s_ in peers:
+                poller.register(s_, zmq.POLLIN)
+            ready = dict(poller.poll(200))
+            if cmd in ready:
+                c = cmd.recv_json()
+                if c.get("op") == "inject":
+                    mode = "impostor"
+                    pending = (b"\x01" + c["robot_topic"].encode(), [bytes.fromhex(f) for f in c["frames"]])
+                    stamp = c.get("stamp_offset_ns")
+                    cut_all()
+                    say("cut", topic=c["robot_topic"])
+                elif c.get("op") == "heal":
+                    mode, pending = "forward", None
+                    cut_all()
+                    say("healed")
+                elif c.get("op") == "stop":
+                    break
+            if imp in ready:
+                while imp.poll(0, zmq.POLLIN):
+                    sub = imp.recv()
+                    if pending is not None and sub == pending[0]:
+                        for f in pending[1]:
+                            imp.send(f if stamp is None else _restamp(f, time.monotonic_ns() + stamp), zmq.NOBLOCK)
+                        say("injected", topic=pending[0][1:].decode(), sizes=[len(f) for f in pending[1]])
+                        pending = None
+            if lsock.fileno() in ready or lsock in ready:
+                down, _ = lsock.accept()
+                try:
+                    up = socket.create_connection(upstream if mode == "forward" else imp_addr, timeout=0.5)
+                except OSError:
+                    down.close()
+                else:
+                    for s_ in (down, up):
+                        s_.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+                        s_.settimeout(1.0)
+                    peers[down], peers[up] = up, down
+            for s_ in list(peers):
+                if s_ not in ready and s_.fileno() not in ready:
+                    continue
+                other = peers.get(s_)
+                if other is None:
+                    continue
+                try:
+                    data = s_.recv(65536)
+                    if data:
+                        other.sendall(data)
+                except OSError:
+                    data = b""
+                if not data:  # one side ended: so does the other (what a direct link would show)
+                    for x in (s_, other):
+                        peers.pop(x, None)
+                        x.close()
+    finally:
+        cut_all()
+        lsock.close()
+        cmd.close(0)
+        imp.close(0)
+        ctx.term()
+    return 0
+
+
+def _restamp(frame: bytes, capture_ns: int) -> bytes:
+    """A panorama message with its capture and scene stamps (payload fields 5 and 6) replaced."""
+    import msgpack
+
+    end = frame.index(b"/", 5) + 1
+    obj = msgpack.unpackb(frame[end:], raw=False)
+    obj[5] = obj[6] = max(0, capture_ns)
+    return frame[:end] + msgpack.packb(obj, use_bin_type=True)
