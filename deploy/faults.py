@@ -129,13 +129,14 @@ class Ctx:
 
 @dataclass(frozen=True)
 class Scenario:
-    """One fault. ``affected``: ``robot`` (the victim), ``host`` (the victim host's robots),
+    """One fault. ``affected``: ``robot`` (the victim), ``relay`` (the robot behind the lab's
+    relay), ``host`` (the victim host's robots),
     ``all``, or ``none`` (nothing may stop: foreign-control); ``detect``: (lab source, event
     kind) pairs that count as noticing, besides the workers' and BOLTs' own stops;
     ``evidence``: ``world`` (the BOLT's record) or ``worker`` (its report); ``hold_s``: a
     lasting fault is held this long after every affected robot stopped, then ``heal`` runs (None:
     the fault ends at ``t0``); ``needs``: what the lab must offer (``netns``, ``tap``, ``held``,
-    ``sleep``), else the scenario is reported skipped; ``must_not_end``: processes that must
+    ``sleep``, ``relay``), else the scenario is reported skipped; ``must_not_end``: processes that must
     survive it (``admin``, ``world``, ``workers``: the affected robots' workers)."""
 
     name: str
@@ -304,6 +305,9 @@ TABLE: dict[str, Scenario] = {s.name: s for s in (
     Scenario("kill-worker-held", "kill-worker, counted only where the world kept the dead worker's link up "
              "(held_ms: kill -> released)", "robot", _kill_worker,
              detect=(("agent-{host}", "exited"), ("agent-{host}", "released")), needs=("held",)),
+    Scenario("relay-client-gone", "SIGKILL the worker of the robot behind the project's relay: its TCP client is "
+             "gone, and the relay (or the agent's release) must stop and disconnect the robot", "relay",
+             _kill_worker, detect=(("agent-{host}", "exited"), ("agent-{host}", "released")), needs=("relay",)),
     Scenario("kill-admin", "SIGKILL the administrator; the lab restarts it", "all",
              lambda c: c.lab.kill("admin", signal.SIGKILL), detect=(("supervisor", "admin"),)),
     Scenario("kill-world", "SIGKILL the world (every BOLT and link); the lab restarts it", "all",
@@ -338,14 +342,14 @@ TABLE: dict[str, Scenario] = {s.name: s for s in (
              "none", _foreign_control, must_not_end=("admin", "world", "workers")),
 )}
 SCENARIOS = tuple(TABLE)
-# relay-client-gone (a relay's TCP client leaves: the relay must stop and disconnect its robot)
-# needs the project's own relay (issue 17, defect 8), which the lab does not run yet.
 
 
 def _unavailable(lab: Lab, sc: Scenario, watch: Watch) -> str | None:
     for need in sc.needs:
         if need == "netns" and not lab.netns:
             return "needs network namespaces (loopback fallback)"
+        if need == "relay" and lab.relay_robot is None:
+            return "needs the lab's relay (Lab(relay=True))"
         if need == "tap" and lab.tapped_host is None:
             return "needs the lab's data tap (Lab(tap=True))"
         if need == "sleep" and not lab.world_power.get("sleep_after_idle_s"):
@@ -383,8 +387,9 @@ def run_scenario(lab: Lab, name: str, timeout_s: float = 30.0) -> dict:
         return {"scenario": name, "skipped": why}
     host = lab.tapped_host or lab.host_names[-1]
     victims = [p.robot for p in lab.plan.placements if p.host == host]
-    c = Ctx(lab, victims[0], host, victims)
-    affected = {"robot": [c.robot], "host": victims, "all": list(range(lab.n)), "none": []}[sc.affected]
+    c = Ctx(lab, lab.relay_robot if sc.affected == "relay" else victims[0], host, victims)
+    affected = {"robot": [c.robot], "relay": [c.robot], "host": victims, "all": list(range(lab.n)),
+                "none": []}[sc.affected]
     result: dict = {"scenario": name, "robots": affected, "stop_evidence": sc.evidence}
     t0 = time.monotonic_ns()
     c.state["healed"] = sc.heal is None
@@ -469,7 +474,9 @@ def _stop_and_resume(lab: Lab, sc: Scenario, c: Ctx, watch: Watch, affected: lis
     lab.wait(recovered, timeout_s, f"{sc.name}: driving again")
     goes = [watch.first(r, ("go",), max(end_ns, stops[r])) for r in affected]
     result["resume_ms"] = round((max(goes) - end_ns) / 1e6, 1)
-    if sc.name.startswith("kill-worker"):
+    if len(affected) > 1:
+        result["resume_ms_by_robot"] = {r: round((g - end_ns) / 1e6, 1) for r, g in zip(affected, goes)}
+    if sc.name.startswith("kill-worker") or sc.name == "relay-client-gone":
         rel = [e for e in lab.events_of(f"agent-{c.host}", "released", t0) if e.get("robot") == c.robot]
         result["link_held"] = c.robot in watch.held or bool(rel and rel[0].get("was") == "held")
         result["held_ms"] = round((rel[0]["at_ns"] - t0) / 1e6, 1) if rel else None
@@ -515,9 +522,9 @@ def _detection(lab: Lab, sc: Scenario, c: Ctx, watch: Watch, affected: list[int]
 
 
 def faults_lab(workdir, hosts: int = 2, robots_per_host: int = 2, netns: bool | None = None, **kw) -> Lab:
-    """The lab `flock faults` runs its scenarios in: the data tap on the last host, BOLTs that
-    sleep after :data:`SLEEP_IDLE_S` idle."""
-    return Lab(workdir, hosts=hosts, robots_per_host=robots_per_host, netns=netns, tap=True,
+    """The lab `flock faults` runs its scenarios in: the data tap on the last host, its last
+    robot behind the project's relay, BOLTs that sleep after :data:`SLEEP_IDLE_S` idle."""
+    return Lab(workdir, hosts=hosts, robots_per_host=robots_per_host, netns=netns, tap=True, relay=True,
                world_power={"sleep_after_idle_s": SLEEP_IDLE_S, "will_sleep_notice_s": SLEEP_NOTICE_S}, **kw)
 
 

@@ -37,6 +37,10 @@ nothing to the others, until the lab heals the tap (connections cut again, recon
 to the administrator). That is how the fault scenarios put a bad frame on a worker's data
 plane without changing the administrator: a process with the administrator's key and its
 address is the strongest sender a worker can meet.
+
+With ``relay=True`` the last robot reaches its BOLT through the project's own relay
+(``flock relay --world``: bleak's real front end over the world's radio, in that host's
+namespace) on the last host's second adapter ``hci1``.
 """
 
 from __future__ import annotations
@@ -191,7 +195,7 @@ class Lab:
                  frame_period_s: float = 0.025, loop: dict | None = None, agent: dict | None = None,
                  link: dict | None = None, model: dict | None = None, curve: bool = True, seed: int = 0,
                  restart_s: float = 0.5, per_host: list[int] | None = None, tap: bool = False,
-                 world_power: dict | None = None, release_via_world: bool = True) -> None:
+                 world_power: dict | None = None, release_via_world: bool = True, relay: bool = False) -> None:
         self.workdir = Path(workdir)
         self.workdir.mkdir(parents=True, exist_ok=True)
         self.host_names = ["cam"] + [f"h{i}" for i in range(1, hosts)]
@@ -208,6 +212,11 @@ class Lab:
         self.curve, self.seed, self.restart_s = curve, seed, restart_s
         self.tap, self.world_power, self.release_via_world = tap, dict(world_power or {}), release_via_world
         self.tapped_host = self.host_names[-1] if tap else None
+        # relay: the last robot of the last host reaches its BOLT through the project's relay
+        # (flock relay, on bleak's front end over the world's radio) on that host's second
+        # adapter "hci1", as a robot behind a relay on a Bluetooth host would
+        self.relay_host = self.host_names[-1] if relay else None
+        self.relay_robot = self.n - 1 if relay else None
         self._tap_cmd = None
         self.q: queue.Queue = queue.Queue()
         self.events: list[tuple[str, dict]] = []
@@ -234,7 +243,8 @@ class Lab:
         self.net = Net(self.host_names, "cam", self.netns)
         ra = self.net.radio_addr
         self.ports = {"relay": free_port(), "wctl": free_port(), "wposes": free_port(),
-                      "control": free_port(), "data": free_port(), "tap": free_port()}
+                      "control": free_port(), "data": free_port(), "tap": free_port(),
+                      "own_relay": free_port()}
         world_cfg = self.workdir / "world.toml"
         # The start disc grows with the flock (the world's default holds about a dozen).
         disc_m = 0.035 * max(6.0, 3.0 * self.n ** 0.5)
@@ -270,6 +280,11 @@ class Lab:
         self._launch("admin", admin_argv, restart=True, timeout_s=60)
         if self.tapped_host is not None:
             self._start_tap()
+        if self.relay_host is not None:
+            argv = self.net.prefix(self.relay_host) + flock_argv(
+                "relay", "--adapter", "hci1", "--port", str(self.ports["own_relay"]), "--bind", "127.0.0.1",
+                "--world", f"{ra}:{self.ports['relay']}", "--world-control", self.world_control)
+            self._launch("relay", argv, restart=False, timeout_s=60)
         for h in self.host_names:
             fleet_path = self.fleet_path
             if h == self.tapped_host:
@@ -335,14 +350,18 @@ class Lab:
 
         hosts = []
         for h in self.host_names:
+            adapters = [{"name": "emu0", "relay": f"tcp://{self.net.radio_addr}:{self.ports['relay']}"}]
+            if h == self.relay_host:
+                adapters.append({"name": "hci1", "relay": f"tcp://127.0.0.1:{self.ports['own_relay']}"})
             hosts.append({"name": h, "address": "127.0.0.1", "runner": "local", "python": sys.executable,
-                          "state_dir": str(self.workdir / "state" / h),
-                          "adapters": [{"name": "emu0", "relay": f"tcp://{self.net.radio_addr}:{self.ports['relay']}"}]})
+                          "state_dir": str(self.workdir / "state" / h), "adapters": adapters})
         robots = []
         i = 0
         for h, k in zip(self.host_names, self.per_host):
             for _ in range(k):
                 robots.append({"name": self.names[i], "id": i, "yaw_offset_deg": self.yaw_deg[i], "host": h})
+                if i == self.relay_robot:
+                    robots[-1]["adapter"] = "hci1"
                 i += 1
         limits = {"per_adapter": 7, "camera_host": max(self.per_host[0], 0)}
         loop = {"clock": "realtime", "frame_period_s": self.frame_period_s, **self.loop_over}
