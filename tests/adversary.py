@@ -503,7 +503,7 @@ class HttpAttack:
             with socket.create_connection(self.addr, timeout=0.5) as s:
                 s.setsockopt(socket.SOL_SOCKET, socket.SO_LINGER, struct.pack("ii", 1, 0))
                 s.sendall(self.request())
-                s.settimeout(0.2)
+                s.settimeout(0.05)   # the answer's status if it comes at once; a slow one is not waited for
                 try:
                     head = s.recv(64)
                     code = head.split(b" ")[1].decode("ascii", "replace") if head.startswith(b"HTTP/") else "none"

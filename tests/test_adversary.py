@@ -70,7 +70,7 @@ def _attack(tmp_path: Path, count: int, duration_s: float, rate: float) -> dict:
         base = [sys.executable, str(ADVERSARY), "--control", ep["control"], "--data", ep["data"],
                 "--world-tcp", ep["world_tcp"], "--robots", str(robots), "--host", "x", "--host", "vm",
                 "--claim-pid", str(bystander.pid), "--claim-pid", str(before[("worker", 0)]),
-                "--seconds", str(duration_s * 0.3), "--rate", str(rate)]
+                "--seconds", str(duration_s * 0.4), "--rate", str(rate)]
         if "http" in ep:
             base += ["--http", ep["http"]]
         phases = [("outsider", count, [])]
