@@ -209,15 +209,8 @@ class ControlServer:
         self.robots = None if robots is None else set(robots)
         self.clock = clock
         self.curve = keys is not None
-        self.sock = ctx.socket(zmq.ROUTER)
-        try:
-            apply_options(self.sock, sockets.options("router"))
-            if keys is not None:
-                apply_curve_server(self.sock, keys, auth)
-            self.sock.bind(endpoint)
-        except BaseException:
-            self.sock.close(0)
-            raise
+        self._ctx, self._sockets, self._keys, self._auth = ctx, sockets, keys, auth
+        self.sock = self._bound(endpoint)
         self.endpoint = self.sock.getsockopt_string(zmq.LAST_ENDPOINT)
         self.workers: dict[int, WorkerRecord] = {}
         # Host agents' health reports (deploy.host): name -> record; lost after host_silence_s.
@@ -231,6 +224,9 @@ class ControlServer:
         self.refused = 0
         self.send_failures = 0
         self.stalls = 0              # services after a gap longer than the silence budget
+        self.rebinds = 0             # fresh ROUTERs after this process was frozen (see _rebind)
+        self._unbound = False
+        self._cpu_ns = time.process_time_ns()
         self.longest_gap_ns = 0      # the longest gap between two services beyond a requested wait
         self._floor_ns = 0           # the budget's floor from measurements (see silence_ns)
         self._token = 0
@@ -244,6 +240,43 @@ class ControlServer:
         # After a stall of this process both ends' ZMTP heartbeats have timed out, so every
         # peer reconnects (within its reconnect backoff's maximum) before it is heard again.
         self._rejoin_ns = int((sockets.reconnect_ivl_max_ms + sockets.heartbeat_ivl_ms) * 1_000_000)
+
+    def _bound(self, endpoint: str) -> zmq.Socket:
+        sock = self._ctx.socket(zmq.ROUTER)
+        try:
+            apply_options(sock, self._sockets.options("router"))
+            if self._keys is not None:
+                apply_curve_server(sock, self._keys, self._auth)
+            sock.bind(endpoint)
+        except BaseException:
+            sock.close(0)
+            raise
+        return sock
+
+    def _rebind(self, timeout_s: float = 2.0) -> bool:
+        """A fresh ROUTER on the same endpoint, every connection dropped (the workers
+        reconnect within their reconnect interval). Why: after this whole process was frozen,
+        a worker whose connection timed out meanwhile reconnects while the old connection's
+        pipe may still hold its routing id here; libzmq then refuses the new one for good
+        (``ROUTER_HANDOVER`` stays 0, so another key holder cannot take a worker's place) and
+        that worker, alive and connected, is never heard again. Whether it worked; on failure
+        (the port not free again within ``timeout_s``) a new bind is tried at the next stall."""
+        self.sock.close(0)
+        deadline = time.monotonic() + timeout_s
+        while True:
+            try:
+                self.sock = self._bound(self.endpoint)
+                self.rebinds += 1
+                return True
+            except zmq.ZMQError:
+                if time.monotonic() >= deadline:
+                    break
+                time.sleep(0.005)  # the I/O thread closes the old listener asynchronously
+        # no socket: a closed placeholder keeps every call failing softly until the next try
+        self.sock = self._ctx.socket(zmq.ROUTER)
+        self.sock.setsockopt(zmq.LINGER, 0)
+        self._unbound = True
+        return False
 
     # -- sending ------------------------------------------------------------------------------
 
@@ -288,7 +321,10 @@ class ControlServer:
         so it measures what the machine schedules and feeds the budget's floor; gaps above the
         cap are faults (a SIGSTOP), not scheduling. Returns whether it was a stall."""
         late = now - self._last_tick_ns - allowed_ns
+        gap = now - self._last_tick_ns
         self._last_tick_ns = now
+        cpu = time.process_time_ns()
+        cpu_ns, self._cpu_ns = cpu - self._cpu_ns, cpu
         if scheduling and late > self.longest_gap_ns and late <= self.silence_cap_ns:
             self.longest_gap_ns = late
             self._raise_floor(SCHED_MARGIN * late)
@@ -298,6 +334,10 @@ class ControlServer:
             # the budget every time would never judge anyone
             if now - self._last_stall_ns > self.silence_ns + self._rejoin_ns:
                 self._wake_ns = now
+                # frozen (SIGSTOP, swapped out): no thread of this process ran, libzmq's I/O
+                # thread included; a busy caller (a compiler, a slow frame) burns CPU instead
+                if (cpu_ns < gap // 2 or self._unbound) and self.endpoint.startswith(("tcp://", "ipc://")):
+                    self._unbound = not self._rebind()
             self._last_stall_ns = now
             return True
         return False
@@ -325,6 +365,8 @@ class ControlServer:
         waiting) and silent workers are noticed. Whatever is already queued is read before
         anyone is judged silent."""
         events: list[Event] = []
+        if self._unbound:  # the last rebind found the port busy: try again
+            self._unbound = not self._rebind(0.0)
         start = self.clock()
         self._tick(start, 0, scheduling=False)
         deadline = start + int(timeout_s * NS)

@@ -206,3 +206,52 @@ def test_a_caller_slower_than_the_budget_every_time_still_judges_its_peers(plane
     events = serve_for(server, peers, clock, 3.0, step_s=0.25, talking=[0])
     assert [(e.kind, e.robot) for e in events if e.kind == "lost"] == [("lost", 1)]
     assert server.stalls >= 10
+
+
+def test_after_a_freeze_a_worker_that_reconnected_is_heard_again(plane) -> None:
+    """Over TCP: a worker whose connection timed out while this process was frozen
+    reconnects with its routing id while the old connection's pipe may still hold it here;
+    libzmq refuses the new connection for good (shown first, as the control). A thawed
+    server (the fake clock jumped 2 s while hardly any CPU time passed) rebinds, so the
+    worker's next connection is a fresh one."""
+    import time
+
+    ctx = zmq.Context()
+    clock = Clock()
+    server = ControlServer(ctx, "tcp://127.0.0.1:*", SETTINGS, SOCK, epoch=7, robots=[1], clock=clock)
+    socks = []
+
+    def dealer() -> zmq.Socket:
+        s = ctx.socket(zmq.DEALER)
+        s.setsockopt(zmq.LINGER, 0)
+        s.setsockopt(zmq.ROUTING_ID, routing_id(1))
+        s.setsockopt(zmq.RECONNECT_IVL, 20)
+        s.connect(server.endpoint)
+        socks.append(s)
+        return s
+
+    def answered(s: zmq.Socket, seconds: float) -> bool:
+        deadline = time.monotonic() + seconds
+        while time.monotonic() < deadline:
+            s.send(encode_control(Hello(1, 1, "h", 5, clock())), zmq.NOBLOCK)
+            server.service(0.0)
+            if s.poll(20):
+                return True
+        return False
+
+    try:
+        old = dealer()
+        assert answered(old, 10)
+        new = dealer()               # the worker's new connection, the old one still up here
+        assert not answered(new, 0.5)  # refused: the routing id is taken
+        old.close(0)
+        assert not answered(new, 0.5)  # and still, for good, once the old one is gone
+        clock.advance(2.0)           # frozen: 2 s of wall time, no CPU time
+        server.service(0.0)
+        assert server.stalls == 1 and server.rebinds == 1
+        assert answered(new, 10)     # it reconnected to the fresh socket and is heard
+    finally:
+        for s in socks:
+            s.close(0)
+        server.close()
+        ctx.term()
