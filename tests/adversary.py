@@ -447,12 +447,13 @@ class LinkAttack:
             with socket.create_connection(self.addr, timeout=0.5) as s:
                 s.setsockopt(socket.SOL_SOCKET, socket.SO_LINGER, struct.pack("ii", 1, 0))  # reset, no TIME_WAIT
                 s.sendall(self.payload())
-                s.settimeout(0.02)
-                try:
-                    if s.recv(4096):
-                        self.answers += 1
-                except (socket.timeout, OSError):
-                    pass
+                if self.rng.random() < 0.1:   # now and then, what it answers (else: no waiting)
+                    s.settimeout(0.02)
+                    try:
+                        if s.recv(4096):
+                            self.answers += 1
+                    except (socket.timeout, OSError):
+                        pass
             self.sent += 1
         except OSError:
             self.connect_failures += 1
@@ -503,13 +504,14 @@ class HttpAttack:
             with socket.create_connection(self.addr, timeout=0.5) as s:
                 s.setsockopt(socket.SOL_SOCKET, socket.SO_LINGER, struct.pack("ii", 1, 0))
                 s.sendall(self.request())
-                s.settimeout(0.05)   # the answer's status if it comes at once; a slow one is not waited for
-                try:
-                    head = s.recv(64)
-                    code = head.split(b" ")[1].decode("ascii", "replace") if head.startswith(b"HTTP/") else "none"
-                except (socket.timeout, OSError, IndexError):
-                    code = "none"
-                self.status[code] = self.status.get(code, 0) + 1
+                if self.rng.random() < 0.2:   # now and then, the answer's status (else: no waiting)
+                    s.settimeout(0.05)
+                    try:
+                        head = s.recv(64)
+                        code = head.split(b" ")[1].decode("ascii", "replace") if head.startswith(b"HTTP/") else "none"
+                    except (socket.timeout, OSError, IndexError):
+                        code = "none"
+                    self.status[code] = self.status.get(code, 0) + 1
             self.sent += 1
         except OSError:
             self.connect_failures += 1

@@ -10,7 +10,9 @@ still answers, the run reaches its end (exit 0, stop reason "done") with its rob
 acting on frames after the attack, and no robot moved on an unacceptable frame (every moving
 acknowledgement in the run log is of a frame the administrator published, fresh on receipt).
 
-CI sends 5 000 messages; the benchmark (``--runslow``) sends 10^5.
+CI sends 5 000 messages; the benchmark (``--runslow``) sends 10^5. The fleet's own loop (the
+lab: ``flock loop admin`` under CURVE, host agents, the world) gets the same attack, as an
+outsider and with a host's key.
 """
 
 from __future__ import annotations
@@ -23,7 +25,9 @@ from pathlib import Path
 
 import pytest
 
+from deploy.lab import Lab
 from deploy.runlog import read_log
+from loophelp import lock_dir  # noqa: F401 (autouse fixture)
 from runhelp import FlockRun, alive, write_config
 from shared.loop import LoopSettings
 from shared.wire import STATE_DRIVING
@@ -46,6 +50,8 @@ def _endpoints(run: FlockRun) -> dict:
     a = argv("administrator")
     if "--keys" in a:
         ep["keys"] = Path(a[a.index("--keys") + 1])
+    if "--world-control" in a:
+        ep["world_control"] = a[a.index("--world-control") + 1]
     live = run.out / "live.json"
     if live.exists():
         ep["http"] = json.loads(live.read_text(encoding="utf-8"))["url"].rstrip("/")
@@ -73,6 +79,8 @@ def _attack(tmp_path: Path, count: int, duration_s: float, rate: float) -> dict:
                 "--seconds", str(duration_s * 0.4), "--rate", str(rate)]
         if "http" in ep:
             base += ["--http", ep["http"]]
+        if "world_control" in ep:
+            base += ["--world-control", ep["world_control"]]
         phases = [("outsider", count, [])]
         if "keys" in ep:
             phases.append(("robot-0 key", count // 2, ["--server-key", str(ep["keys"] / "admin.key"),
@@ -136,3 +144,43 @@ def test_an_outside_process_cannot_end_wedge_or_steer_a_run(tmp_path) -> None:
 def test_a_hundred_thousand_messages_from_outside(tmp_path) -> None:
     r = _attack(tmp_path, count=100_000, duration_s=150.0, rate=2500.0)
     _check(r)
+
+
+def test_the_fleet_administrator_and_agents_survive_an_outside_process(tmp_path) -> None:
+    """The fleet's loop (``flock loop admin``, CURVE, host agents, the world) on loopback: an
+    outsider, then a process holding host h1's key, each with the routing ids and host names of
+    the fleet. No process ends, no worker is lost or restarted, nothing acts on a stale frame,
+    and every robot still drives afterwards."""
+    with Lab(tmp_path / "lab", hosts=2, robots_per_host=2, netns=False) as lab:
+        lab.wait_driving(timeout_s=90)
+        ready = lab.events_of("admin", "ready")[-1]
+        t0 = time.monotonic_ns()
+        bystander = subprocess.Popen(["sleep", "600"])
+        try:
+            base = [sys.executable, str(ADVERSARY), "--control", ready["control"], "--data", ready["data"],
+                    "--world-control", lab.world_control, "--world-tcp", f"127.0.0.1:{lab.ports['relay']}",
+                    "--robots", str(lab.n), "--epoch", str(ready["epoch"]), "--claim-pid", str(bystander.pid),
+                    "--count", "3000", "--seconds", "30", "--rate", "2500"]
+            for h in lab.host_names:
+                base += ["--host", h]
+            keys = lab.workdir / "keys"
+            for i, extra in enumerate(([], ["--server-key", str(keys / "admin.key"),
+                                            "--client-secret", str(keys / "host-h1.key_secret")])):
+                p = subprocess.Popen(base + ["--seed", str(i), *extra], stdout=subprocess.PIPE, text=True)
+                lab.wait(lambda: p.poll() is not None, 60, "the adversary")   # the lab's events keep flowing
+                assert p.returncode == 0
+                rep = json.loads(p.stdout.read())
+                assert rep["steps"] == 3000 and all(rep["probe"].values()), rep
+            lab.wait_driving(timeout_s=30)
+            assert bystander.poll() is None, "a HELLO claiming its pid got a process killed"
+        finally:
+            bystander.kill()
+            bystander.wait(5)
+        assert all(not p.exits for p in lab.procs.values()), {n: p.exits for n, p in lab.procs.items()}
+        assert not lab.events_of("agent-*", "started", t0), lab.events_of("agent-*", "started", t0)
+        assert not lab.events_of("admin", "lost", t0), lab.events_of("admin", "lost", t0)
+        t_end = time.monotonic_ns()
+        lab.wait(lambda: lab.events_of("admin", "stats", t_end), 5, "a stats line after the attack")
+        stats = lab.events_of("admin", "stats")[-1]
+        assert stats["stale_acted"] == 0, stats
+        assert set(stats["hosts"]) == set(lab.host_names), stats["hosts"]   # no host "x" made up
