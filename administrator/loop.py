@@ -226,6 +226,7 @@ class ControlServer:
         self.stalls = 0              # services after a gap longer than the silence budget
         self.rebinds = 0             # fresh ROUTERs after this process was frozen (see _rebind)
         self._unbound = False
+        self._rebind_due = False
         self._cpu_ns = time.process_time_ns()
         self.longest_gap_ns = 0      # the longest gap between two services beyond a requested wait
         self._floor_ns = 0           # the budget's floor from measurements (see silence_ns)
@@ -336,8 +337,8 @@ class ControlServer:
                 self._wake_ns = now
                 # frozen (SIGSTOP, swapped out): no thread of this process ran, libzmq's I/O
                 # thread included; a busy caller (a compiler, a slow frame) burns CPU instead
-                if (cpu_ns < gap // 2 or self._unbound) and self.endpoint.startswith(("tcp://", "ipc://")):
-                    self._unbound = not self._rebind()
+                if cpu_ns < gap // 2 and self.endpoint.startswith(("tcp://", "ipc://")):
+                    self._rebind_due = True  # once what is queued has been read (service)
             self._last_stall_ns = now
             return True
         return False
@@ -371,6 +372,7 @@ class ControlServer:
         self._tick(start, 0, scheduling=False)
         deadline = start + int(timeout_s * NS)
         handled = self._drain(events)
+        handled += self._thawed(events)
         while True:
             now = self.clock()
             self._periodic(now, events)
@@ -381,10 +383,25 @@ class ControlServer:
                 handled += self._drain(events)
             else:
                 self._tick(self.clock(), wait_ns + 1_000_000, scheduling=True)
+            handled += self._thawed(events)
             if handled or self.clock() >= deadline:
                 self._periodic(self.clock(), events)
                 self._last_tick_ns = self.clock()
                 return events
+
+    def _thawed(self, events: list[Event]) -> int:
+        """After a freeze (see :meth:`_rebind`): read everything queued, then rebind."""
+        if not self._rebind_due:
+            return 0
+        self._rebind_due = False
+        handled = 0
+        for _ in range(64):
+            n = self._drain(events)
+            handled += n
+            if n < 1024:
+                break
+        self._unbound = not self._rebind()
+        return handled
 
     def _drain(self, events: list[Event], limit: int = 1024) -> int:
         """Handle the messages waiting (at most ``limit``, never blocks); how many."""
