@@ -1,7 +1,9 @@
 """``flock run`` as a real process tree: its administrator is frozen (SIGSTOP) for 2 s and then
-resumed (SIGCONT). The robots stop during the freeze (their workers' own rules); afterwards the
-administrator must not blame the workers for its own silence: no worker is marked lost or
-killed, and every robot drives again within 3 s of SIGCONT, without anyone's help.
+resumed (SIGCONT). The robots stop during the freeze by their workers' own rules (timed by
+``flock faults``' sigstop-admin); afterwards the administrator must not blame the workers for
+its own silence: no worker is marked lost or killed, and every robot drives again within 3 s
+of SIGCONT, without anyone's help (a worker that reconnected during the freeze included: see
+``ControlServer._rebind``).
 
 A second run is attacked from an outside process while it runs: a plaintext health report
 from ``host-x`` (which once ended the administrator with an AttributeError) and a plaintext
