@@ -99,6 +99,8 @@ def _attack(tmp_path: Path, count: int, duration_s: float, rate: float) -> dict:
         bystander.wait(5)
         run.kill()
     summary = json.loads((run.out / "summary.json").read_text(encoding="utf-8"))
+    # the adversary's own account, beside the run it attacked (read it for the benchmark's figures)
+    (tmp_path / "adversary.json").write_text(json.dumps(reports, indent=1), encoding="utf-8")
     return {"reports": reports, "before": before, "still": still, "bystander": bystander_alive, "code": code,
             "summary": summary, "lines": run.lines, "attack_end_ns": attack_end_ns, "out": run.out}
 
