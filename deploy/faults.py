@@ -20,7 +20,9 @@ driving, injects one fault at ``t0`` and reports (milliseconds from ``t0``):
 - ``stale_acted``: drive commands the workers computed from a frame older than the staleness
   budget, over the scenario (the administrator's count from the acknowledgements);
 - ``ended``: processes that ended during a scenario that must not end any (a bad frame, a
-  foreign control message, a stalled administrator's peers).
+  foreign control message, a stalled administrator's peers);
+- ``admin_lost``: workers the administrator declared lost meanwhile (0 is a goal where the
+  fault is not a worker's: its own stall, a bad frame, a stranger's message).
 
 The scenarios are the rows of :data:`TABLE` (``flock faults --json`` prints it with the
 measurements): each names its affected robots, what detects it, its stop evidence, and its
@@ -137,7 +139,9 @@ class Scenario:
     lasting fault is held this long after every affected robot stopped, then ``heal`` runs (None:
     the fault ends at ``t0``); ``needs``: what the lab must offer (``netns``, ``tap``, ``held``,
     ``sleep``, ``relay``), else the scenario is reported skipped; ``must_not_end``: processes that must
-    survive it (``admin``, ``world``, ``workers``: the affected robots' workers)."""
+    survive it (``admin``, ``world``, ``workers``: the affected robots' workers);
+    ``no_worker_lost``: the administrator must lose no worker meanwhile (its own stall, a bad
+    frame or a stranger's message is no worker's silence)."""
 
     name: str
     doc: str
@@ -149,13 +153,14 @@ class Scenario:
     hold_s: float = 0.0
     needs: tuple[str, ...] = ()
     must_not_end: tuple[str, ...] = ()
+    no_worker_lost: bool = False
     stop_timeout_s: float = 10.0
 
     def row(self) -> dict:
         return {"scenario": self.name, "doc": self.doc, "affected": self.affected,
                 "detect": [f"{s}:{k}" for s, k in self.detect], "evidence": self.evidence,
                 "lasting": self.heal is not None, "hold_s": self.hold_s, "needs": list(self.needs),
-                "must_not_end": list(self.must_not_end)}
+                "must_not_end": list(self.must_not_end), "no_worker_lost": self.no_worker_lost}
 
 
 def _kill_worker(c: Ctx) -> None:
@@ -316,7 +321,7 @@ TABLE: dict[str, Scenario] = {s.name: s for s in (
              detect=(("agent-{host}", "killed"), ("admin", "lost"))),
     Scenario("sigstop-admin", f"SIGSTOP the administrator {SIGSTOP_S:g} s, then SIGCONT: nothing may blame its "
              "peers for its own stall", "all", _sigstop_admin, heal=_sigcont_admin, hold_s=SIGSTOP_S,
-             must_not_end=("admin", "world", "workers")),
+             must_not_end=("admin", "world", "workers"), no_worker_lost=True),
     Scenario("partition-host", "cut one host's lab network link, heal it", "host", _partition, heal=_unpartition,
              detect=(("admin", "lost"), ("admin", "host-lost")), hold_s=HOLD_S, needs=("netns",)),
     Scenario("bolt-mute", "one BOLT ignores everything (a hung robot); the worker's link gives up on it",
@@ -329,17 +334,17 @@ TABLE: dict[str, Scenario] = {s.name: s for s in (
              needs=("sleep",)),
     Scenario("future-frame", "the victim host's data plane taken over; its robot gets one panorama stamped 30 s "
              "ahead, then nothing until the heal", "host", _future_frame, heal=_heal_tap, hold_s=HOLD_S,
-             needs=("tap",), must_not_end=("admin", "workers")),
+             needs=("tap",), must_not_end=("admin", "workers"), no_worker_lost=True),
     Scenario("oversized-frame", "as future-frame, with one frame of twice the SUB's MAXMSGSIZE (libzmq drops that "
              "connection)", "host", _oversized_frame, heal=_heal_tap, hold_s=HOLD_S, needs=("tap",),
-             must_not_end=("admin", "workers")),
+             must_not_end=("admin", "workers"), no_worker_lost=True),
     Scenario("stale-seq-frame", "as future-frame, with one stale frame whose sequence is 400 ahead", "host",
-             _stale_seq_frame, heal=_heal_tap, hold_s=HOLD_S, needs=("tap",), must_not_end=("admin", "workers")),
+             _stale_seq_frame, heal=_heal_tap, hold_s=HOLD_S, needs=("tap",), must_not_end=("admin", "workers"), no_worker_lost=True),
     Scenario("anchorless-frame", "as future-frame, with one wire-valid panorama without its anchor channel", "host",
-             _anchorless_frame, heal=_heal_tap, hold_s=HOLD_S, needs=("tap",), must_not_end=("admin", "workers")),
+             _anchorless_frame, heal=_heal_tap, hold_s=HOLD_S, needs=("tap",), must_not_end=("admin", "workers"), no_worker_lost=True),
     Scenario("foreign-control", "plaintext DEALERs (and one holding a host's key) send HostStatus, Hello claiming a "
              "bystander's pid, Heartbeat, Bye as host-x, host-<h>, robot-<id>: nothing may stop, end or be killed",
-             "none", _foreign_control, must_not_end=("admin", "world", "workers")),
+             "none", _foreign_control, must_not_end=("admin", "world", "workers"), no_worker_lost=True),
 )}
 SCENARIOS = tuple(TABLE)
 
@@ -421,7 +426,8 @@ def run_scenario(lab: Lab, name: str, timeout_s: float = 30.0) -> dict:
     result["worker_starts"] = len(lab.events_of("agent-*", "started", t0))
     stop_ok = sc.affected == "none" or result.get("stop_ms", math.inf) <= STOP_GOAL_MS
     resume_ok = sc.affected == "none" or result.get("resume_ms", math.inf) <= RESUME_GOAL_MS
-    result["ok"] = bool("error" not in result and stop_ok and resume_ok and result["stale_acted"] == 0
+    lost_ok = not sc.no_worker_lost or result["admin_lost"] == 0
+    result["ok"] = bool("error" not in result and stop_ok and resume_ok and lost_ok and result["stale_acted"] == 0
                         and not result.get("moved_during_fault", False) and not result["ended"]
                         and not result.get("disturbed") and not result.get("bystander_killed"))
     return result

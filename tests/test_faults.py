@@ -41,6 +41,8 @@ def test_scenario(lab, name) -> None:
     assert r["stale_acted"] == 0, r
     assert r["ended"] == [], r
     assert not r.get("moved_during_fault", False), r
+    if TABLE[name].no_worker_lost:   # a stalled administrator, a bad frame, a stranger: no worker's fault
+        assert r["admin_lost"] == 0, r
     if TABLE[name].affected == "none":
         assert not r["disturbed"] and not r.get("bystander_killed"), r
         return
