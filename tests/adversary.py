@@ -25,6 +25,10 @@ Targets (each optional; give the ones the run has):
 - ``--world-tcp H:P``: the world's spherov2 TCP link port: garbage, truncated headers, huge
   sizes, scans, finds and inits of unknown names and addresses, writes without a link. Never
   an init of a real robot's address (that is a radio attack on a free robot, not a defect).
+- ``--raw H:P`` (repeatable): any listening TCP port (a ZeroMQ endpoint the script has no
+  other name for, such as a camera's PAIR or a PUB): raw bytes, ZMTP greetings with odd
+  versions and mechanisms, frames announcing huge sizes, an HTTP request, each on a new
+  connection ended by a reset.
 - ``--http http://H:P``: the live view: GETs of random paths, malformed request lines, huge
   headers, cut-off requests, POSTs to paths that do not exist (never ``/stop``/``/anchor``).
 
@@ -523,6 +527,50 @@ class HttpAttack:
         return {"sent": self.sent, "status": self.status, "connect_failures": self.connect_failures}
 
 
+class RawAttack:
+    """Byte streams at listening ports: what a ZeroMQ peer's greeting and framing look like,
+    wrong (re-stated from ZMTP 3: a 10-byte signature, version, a 20-byte mechanism, as-server,
+    filler; then frames of flags and a 1- or 8-byte size)."""
+
+    def __init__(self, addrs: list[tuple[str, int]], rng: random.Random) -> None:
+        self.addrs, self.rng = addrs, rng
+        self.sent = 0
+        self.connect_failures = 0
+
+    def payload(self) -> bytes:
+        r = self.rng
+        sig = b"\xff" + bytes(8) + b"\x7f"
+        mech = r.choice([b"NULL", b"CURVE", b"PLAIN", b"GSSAPI", b"X" * 20, b""]).ljust(20, b"\x00")[:20]
+        greeting = sig + bytes([r.choice([3, 2, 1, 0, 255]), r.choice([0, 1, 255])]) + mech + \
+            bytes([r.choice([0, 1, 7])]) + bytes(31)
+        frames = [b"\x04\x05READY", b"\x06" + struct.pack("!Q", 2**62) + b"x", b"\x00\xffshort",
+                  b"\x02" + struct.pack("!Q", 10**9), bytes(r.randint(0, 255) for _ in range(r.randint(1, 80)))]
+        return r.choice([
+            bytes(r.randint(0, 255) for _ in range(r.randint(1, 200))),
+            greeting,
+            greeting + r.choice(frames),
+            sig,                                      # cut after the signature
+            greeting[:r.randint(1, len(greeting) - 1)],
+            b"GET / HTTP/1.1\r\nHost: x\r\n\r\n",
+        ])
+
+    def step(self) -> None:
+        addr = self.rng.choice(self.addrs)
+        try:
+            with socket.create_connection(addr, timeout=0.5) as s:
+                s.setsockopt(socket.SOL_SOCKET, socket.SO_LINGER, struct.pack("ii", 1, 0))
+                s.sendall(self.payload())
+            self.sent += 1
+        except OSError:
+            self.connect_failures += 1
+
+    def close(self) -> None:
+        pass
+
+    def report(self) -> dict:
+        return {"sent": self.sent, "ports": len(self.addrs), "connect_failures": self.connect_failures}
+
+
 def probe(args, ctx: zmq.Context) -> dict:
     """After the attack: does each target still accept connections, does the world answer."""
     out: dict[str, object] = {}
@@ -533,6 +581,8 @@ def probe(args, ctx: zmq.Context) -> dict:
     for name, ep in (("world_tcp", args.world_tcp), ("http", args.http)):
         if ep:
             out[name] = _tcp_open(*host_port(ep))
+    if args.raw:
+        out["raw"] = all(_tcp_open(*host_port(a)) for a in args.raw)
     if args.world_control:
         s = ctx.socket(zmq.DEALER)
         s.setsockopt(zmq.LINGER, 0)
@@ -590,6 +640,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--world-control")
     p.add_argument("--world-tcp", help="host:port of the world's spherov2 TCP link port")
     p.add_argument("--http", help="http://host:port of the live view")
+    p.add_argument("--raw", action="append", default=[], help="host:port of any listening port (repeatable)")
     p.add_argument("--robots", type=int, default=4, help="robots of the run (ids 0..N-1)")
     p.add_argument("--host", action="append", default=[], help="a host name of the fleet (repeatable)")
     p.add_argument("--epoch", type=int, default=None, help="the run's epoch, for messages that look current")
@@ -635,6 +686,9 @@ def main(argv: list[str] | None = None) -> int:
         if args.http:
             targets["http"] = HttpAttack(host_port(args.http), rng)
             weights["http"] = 0.3
+        if args.raw:
+            targets["raw"] = RawAttack([host_port(a) for a in args.raw], rng)
+            weights["raw"] = 0.5
         if not targets:
             raise SystemExit("adversary: no target given")
         names = list(targets)

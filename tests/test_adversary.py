@@ -5,7 +5,7 @@ control and data endpoints and the world's link port; ``live.json`` the live vie
 control message kind in valid, boundary, wrong-type, huge, negative, NaN, truncated and
 extra-field forms, from routing ids such as ``host-x`` and ``robot-<id>``, HELLOs claiming the
 pid of a process the run did not start, odd subscriptions, spherov2 TCP garbage, malformed
-HTTP. Then: no process of the run ended or was killed, the claimed pid lives, every target
+HTTP, and ZMTP garbage at every port the run's processes listen on (found in /proc). Then: no process of the run ended or was killed, the claimed pid lives, every target
 still answers, the run reaches its end (exit 0, stop reason "done") with its robots still
 acting on frames after the attack, and no robot moved on an unacceptable frame (every moving
 acknowledgement in the run log is of a frame the administrator published, fresh on receipt).
@@ -18,6 +18,7 @@ outsider and with a host's key.
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 import time
@@ -58,6 +59,32 @@ def _endpoints(run: FlockRun) -> dict:
     return ep
 
 
+def _listening(pids: list[int]) -> list[str]:
+    """``127.0.0.1:port`` of every TCP port the processes ``pids`` listen on (from /proc, as
+    any local process can read it)."""
+    inodes: dict[str, int] = {}
+    for line in Path("/proc/net/tcp").read_text().splitlines()[1:]:
+        f = line.split()
+        local, state, inode = f[1], f[3], f[9]
+        addr, port = local.split(":")
+        if state == "0A" and addr in ("0100007F", "00000000"):   # LISTEN on loopback or any
+            inodes[inode] = int(port, 16)
+    ports = set()
+    for pid in pids:
+        try:
+            fds = list(Path(f"/proc/{pid}/fd").iterdir())
+        except OSError:
+            continue
+        for fd in fds:
+            try:
+                target = os.readlink(fd)
+            except OSError:
+                continue
+            if target.startswith("socket:[") and target[8:-1] in inodes:
+                ports.add(inodes[target[8:-1]])
+    return [f"127.0.0.1:{p}" for p in sorted(ports)]
+
+
 def _attack(tmp_path: Path, count: int, duration_s: float, rate: float) -> dict:
     """Two attacks on one run: an outsider without keys (``count`` messages), then a process
     holding robot 0's key (``count // 2``), when the run has per-run keys."""
@@ -81,6 +108,10 @@ def _attack(tmp_path: Path, count: int, duration_s: float, rate: float) -> dict:
             base += ["--http", ep["http"]]
         if "world_control" in ep:
             base += ["--world-control", ep["world_control"]]
+        raw = _listening([p["pid"] for p in run.processes()])
+        assert len(raw) >= 5, raw   # world control, poses, link; camera; control, data; live view
+        for a in raw:
+            base += ["--raw", a]
         phases = [("outsider", count, [])]
         if "keys" in ep:
             phases.append(("robot-0 key", count // 2, ["--server-key", str(ep["keys"] / "admin.key"),
