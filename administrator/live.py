@@ -32,6 +32,7 @@ import http.server
 import ipaddress
 import json
 import math
+import sys
 import threading
 import time
 from collections import deque
@@ -193,6 +194,19 @@ def _finite(x: float | None, digits: int = 4) -> float | None:
 
 def page_html() -> bytes:
     return resources.files("administrator").joinpath("live_page.html").read_bytes()
+
+
+class _LiveHTTPServer(http.server.ThreadingHTTPServer):
+    """A client that hangs up mid-answer (a closed tab, a port scanner, a flood) is routine, not
+    an error: counted in ``clients_gone``, not printed as a traceback into the run's log."""
+
+    clients_gone = 0
+
+    def handle_error(self, request, client_address) -> None:
+        if isinstance(sys.exc_info()[1], (ConnectionError, TimeoutError)):
+            self.clients_gone += 1
+            return
+        super().handle_error(request, client_address)
 
 
 class _Handler(http.server.BaseHTTPRequestHandler):
@@ -375,11 +389,11 @@ class LiveServer:
 
     def __enter__(self) -> "LiveServer":
         handler = type("LiveHandler", (_Handler,), {"live": self})
-        cls = http.server.ThreadingHTTPServer
+        cls = _LiveHTTPServer
         if ":" in self.settings.host:
             import socket
 
-            cls = type("LiveHTTPServer6", (http.server.ThreadingHTTPServer,), {"address_family": socket.AF_INET6})
+            cls = type("LiveHTTPServer6", (_LiveHTTPServer,), {"address_family": socket.AF_INET6})
         try:
             self._httpd = cls((self.settings.host, self.settings.port), handler)
         except OSError as exc:

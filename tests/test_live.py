@@ -334,3 +334,21 @@ def test_the_fleet_administrators_live_view_shows_the_world_and_stops_it(tmp_pat
             admin.kill()
             admin.wait(5)
         stop(world, 5)
+
+
+def test_clients_that_hang_up_are_counted_not_printed(capfd):
+    import socket
+    import struct
+
+    with Served() as s:
+        for _ in range(20):
+            c = socket.create_connection(("127.0.0.1", s.server.port), timeout=5)
+            c.sendall(b"GET /state.json HTTP/1.1\r\nHost: 127.0.0.1\r\n")  # the headers never end
+            c.setsockopt(socket.SOL_SOCKET, socket.SO_LINGER, struct.pack("ii", 1, 0))
+            c.close()  # a reset, as a flood or a killed browser leaves
+        deadline = time.monotonic() + 10
+        while s.server._httpd.clients_gone == 0 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert s.server._httpd.clients_gone > 0
+        assert s.request("GET", "/state.json")[0] == 200  # still serving
+    assert "Traceback" not in capfd.readouterr().err
