@@ -4,11 +4,19 @@ The world holds a dead client's link up, as BlueZ does; the relay is the world's
 (bleak's front end on :class:`sim.world.bleak_backend.WorldRadio`), so a worker killed with
 SIGKILL behind the relay must still get its robot stopped and disconnected: by the relay,
 which notices its TCP client gone. The other robot on the same relay keeps driving.
+
+While the world is down (killed, restarting) its BOLTs are out of range, as robots that lost
+power are to BlueZ: a scan goes on and finds them when they advertise again (kill-world of
+``flock faults``: a find started during the outage used to wait out its whole timeout, and the
+robot behind the relay drove again ~6 s after the world was back).
 """
 
 from __future__ import annotations
 
+import asyncio
 import json
+import threading
+import time
 import os
 import signal
 import subprocess
@@ -17,8 +25,10 @@ import textwrap
 
 import pytest
 
+from deploy.lab import free_port
 from loophelp import lock_dir, wait_for, world_process  # noqa: F401 (lock_dir: autouse fixture)
 from pyrobot.link import LinkConfig, SpheroLink
+from sim.world.bleak_backend import WorldRadio
 
 pytestmark = pytest.mark.filterwarnings("ignore::pytest.PytestUnhandledThreadExceptionWarning")  # spherov2's sender thread dies with its link
 
@@ -78,3 +88,27 @@ def test_a_killed_client_behind_the_relay_gets_its_world_robot_stopped(tmp_path)
                     p.kill()
                     p.wait(5)
                     p.stdout.close()
+
+
+def test_a_scan_started_while_the_world_is_down_finds_the_robot_once_the_world_is_back() -> None:
+    import bleak
+
+    port = free_port()
+    radio = WorldRadio("127.0.0.1", port)
+    found: list = []
+
+    def find() -> None:
+        # bleak's real scanner front end: the relay's FIND of a worker that reconnects
+        found.append(asyncio.run(bleak.BleakScanner.find_device_by_name("SB-E001", 30.0,
+                                                                        backend=radio.scanner_backend)))
+
+    t = threading.Thread(target=find, daemon=True)
+    t.start()
+    wait_for(lambda: radio.scans >= 1, 10, "the scan started")
+    with world_process(2, "realtime", "--tcp-port", str(port)):
+        back = time.monotonic()
+        t.join(40)
+        took_s = time.monotonic() - back
+    assert not t.is_alive() and found and found[0] is not None, found
+    assert found[0].name == "SB-E001" and radio.unreachable >= 1
+    assert took_s < 15.0, took_s  # found when it advertised, not when the scan's 30 s ran out

@@ -39,7 +39,10 @@ into an :class:`~sim.world.bolt.EmulatedBolt` holds ``radio.lock``. Times come f
 :class:`WorldRadio` reaches the BOLTs of a running world (:mod:`sim.world.server`) through the
 world's spherov2-protocol TCP link instead (scan, connect = INIT, writes, notifications), so
 its physics, faults and events apply; ``disconnect_error`` and ``disconnect_keeps_link`` work
-the same (keeping the link = leaving the TCP session open).
+the same (keeping the link = leaving the TCP session open). A world that cannot be reached
+(killed, restarting) is every BOLT out of range: a scan goes on and reports nothing until the
+world answers again (``radio.unreachable`` counts those polls), as BlueZ goes on discovering
+while the robots are off; it does not fail.
 """
 
 from __future__ import annotations
@@ -310,7 +313,8 @@ class _WorldSession(_Session):
 
 class WorldRadio(_Radio):
     """The BOLTs of a running world, through its TCP link at ``host:port`` (module docstring).
-    A BOLT counts as advertising while the world reports it not connected."""
+    A BOLT counts as advertising while the world reports it not connected; while the world
+    cannot be reached none advertises (a scan goes on and finds them when it is back)."""
 
     def __init__(self, host: str, port: int, *, advertise_delay_s: float = 0.02, advertise_interval_s: float = 0.05,
                  connect_delay_s: float = 0.0, io_timeout_s: float = 5.0) -> None:
@@ -318,8 +322,21 @@ class WorldRadio(_Radio):
                          connect_delay_s=connect_delay_s, ack_latency_s=0.0)
         self.host, self.port, self.io_timeout_s = host, port, io_timeout_s
         self.connected: set[str] = set()  # addresses with a session open through this radio
+        self.unreachable = 0  # scan polls that found the world unreachable (nothing advertised)
 
     async def advertising(self) -> list[tuple[str, str]]:
+        # A world that cannot be reached (killed, restarting) is every BOLT out of range: BlueZ
+        # keeps discovering and reports a device as soon as it advertises again; the scan does
+        # not fail, so neither may this poll (it would end the scan's advertising task, and a
+        # find started during the outage would wait out its whole timeout).
+        try:
+            return await self._advertising()
+        except (OSError, asyncio.IncompleteReadError, TimeoutError):
+            with self.lock:
+                self.unreachable += 1
+            return []
+
+    async def _advertising(self) -> list[tuple[str, str]]:
         async with asyncio.timeout(self.io_timeout_s):
             reader, writer = await asyncio.open_connection(self.host, self.port)
             try:
