@@ -26,8 +26,13 @@ spherov2 calls (connect, identity, drive, teardown) happen on that one thread.
 Failures: an acknowledgement later than ``ack_timeout_s`` counts as a timeout (spherov2's own
 wait is 10 s, too long to notice a dead link); ``max_ack_timeouts`` in a row, or any transport
 error, drops the link and reconnects with exponential backoff, then re-sends the identity
-pattern and the newest command. :meth:`SpheroLink.close` sends a stop, waits for it (bounded)
-and disconnects. Once closing, no drive command is accepted: stopping wins.
+pattern and the newest command. spherov2's sender thread ends on the first write its transport
+refuses (a relay answering ERROR because the robot's side dropped): the link counts that as a
+transport error at once, not as acknowledgement timeouts. The backoff counts from the start of
+the failed attempt (a scan that found nothing has waited already), and while a relay refuses
+connections it is probed every ``backoff_initial_s``, so a relay or robot that is back is used
+at once rather than after a grown backoff. :meth:`SpheroLink.close` sends a stop, waits for it
+(bounded) and disconnects. Once closing, no drive command is accepted: stopping wins.
 
 Robot errors: every answer's error code is checked (spherov2 ignores them): a refused command
 is not delivered, and its code is counted (``LinkStats.error_codes``) and logged. ``target
@@ -231,11 +236,43 @@ def bolt_class():
 
         class PacedBOLT(BOLT):
             ack_timeout_s = 0.5
+            sender_error: BaseException | None = None  # why spherov2's sender thread ended
+
+            def _Toy__process_packet(self):
+                # spherov2's sender thread (started by Toy.__enter__) ends on the first write
+                # its transport refuses (a relay's ERROR answer, a lost connection); every
+                # command after that would sit in its queue and only time out. Record why,
+                # and fail the answers waited for now: the link sees a transport error at
+                # once, not max_ack_timeouts acknowledgement timeouts later.
+                try:
+                    super()._Toy__process_packet()
+                except BaseException as exc:  # noqa: BLE001 (the thread's end is reported, not raised)
+                    self.sender_error = exc
+                    log.debug("robot %s: spherov2's sender ended: %s", self.name, exc)
+                    lost = ConnectionError(f"the transport refused a write: {exc}")
+                    for waiting in list(self._Toy__waiting.values()):
+                        while not waiting.empty():
+                            future = waiting.get()
+                            if not future.done():
+                                future.set_exception(lost)
+
+            def _sender_lost(self) -> ConnectionError | None:
+                exc = self.sender_error
+                return None if exc is None else ConnectionError(f"the transport refused a write: {exc}")
 
             def _wait_packet(self, key, timeout=None, check_error=False):
-                return super()._wait_packet(key, self.ack_timeout_s if timeout is None else timeout, check_error)
+                try:
+                    return super()._wait_packet(key, self.ack_timeout_s if timeout is None else timeout, check_error)
+                except TimeoutError:
+                    lost = self._sender_lost()  # it ended before this wait was registered
+                    if lost is not None:
+                        raise lost from None
+                    raise
 
             def _execute(self, packet):
+                lost = self._sender_lost()
+                if lost is not None:
+                    raise lost  # nobody would write it
                 answer = super()._execute(packet)
                 if int(answer.err) != 0:
                     raise RobotError(int(answer.err), packet.did, packet.cid)
@@ -244,6 +281,10 @@ def bolt_class():
         _BOLT_CLASS = PacedBOLT
     return _BOLT_CLASS
 
+
+# private attributes of spherov2 0.12's Toy that PacedBOLT overrides or reads (name-mangled;
+# tests/test_link_versions.py checks the installed spherov2 still has them)
+TOY_PRIVATES = ("_Toy__process_packet", "_Toy__waiting", "_Toy__packet_queue")
 
 # private attributes of spherov2 0.12's BleakAdapter that AdapterBleak sets and cleans up
 # (name-mangled; tests/test_link_versions.py checks the installed spherov2 still uses them)
@@ -375,6 +416,10 @@ class _Device(NamedTuple):
 
 class _LinkDown(Exception):
     """The transport failed; reconnect."""
+
+
+class _RelayUnreachable(HardwareError):
+    """The relay (``transport = "tcp"``) refused or did not answer a TCP connect."""
 
 
 class SpheroLink:
@@ -569,6 +614,7 @@ class SpheroLink:
                 if not need_connect and not self._need_wake:  # a sleeping robot is woken first
                     cmd, self._pending = self._pending, None
             if need_connect:
+                started = time.monotonic()
                 try:
                     self._open()
                     backoff = self.config.backoff_initial_s
@@ -579,7 +625,7 @@ class SpheroLink:
                     self._state = "down"
                     if isinstance(exc, RobotError):
                         self._robot_error(exc)
-                    if self._cancel.wait(backoff):
+                    if self._back_off(started + backoff, exc):
                         break
                     backoff = min(backoff * 2, self.config.backoff_max_s)
                 continue
@@ -621,6 +667,32 @@ class SpheroLink:
                 self._counts["errors"] += 1
                 self._drop(cmd)
         self._teardown()
+
+    def _back_off(self, until: float, exc: Exception) -> bool:
+        """Wait before the next connect attempt, until ``until`` (monotonic s); True when closed.
+
+        The backoff counts from the start of the failed attempt: one that failed slowly (a
+        scan that found nothing for ``scan_timeout_s``) has waited already. When the relay
+        itself could not be reached, it is probed every ``backoff_initial_s`` meanwhile and
+        the next attempt starts as soon as it accepts: a restarted relay is used at once, not
+        a grown backoff later."""
+        probe = isinstance(exc, _RelayUnreachable)
+        while True:
+            remaining = until - time.monotonic()
+            if remaining <= 0:
+                return self._cancel.is_set()
+            if self._cancel.wait(min(remaining, self.config.backoff_initial_s) if probe else remaining):
+                return True
+            if probe and self._relay_reachable():
+                return self._cancel.is_set()
+
+    def _relay_reachable(self) -> bool:
+        cfg = self.config
+        try:
+            socket.create_connection((cfg.tcp_host, cfg.tcp_port), timeout=min(0.5, cfg.connect_timeout_s)).close()
+        except OSError:
+            return False
+        return True
 
     def _robot_error(self, exc: RobotError) -> None:
         self._counts["robot_errors"] += 1
@@ -721,7 +793,7 @@ class SpheroLink:
         try:
             socket.create_connection((cfg.tcp_host, cfg.tcp_port), timeout=min(2.0, cfg.connect_timeout_s)).close()
         except OSError as exc:
-            raise HardwareError(f"relay {cfg.tcp_host}:{cfg.tcp_port}: {exc}") from None
+            raise _RelayUnreachable(f"relay {cfg.tcp_host}:{cfg.tcp_port}: {exc}") from None
         return tcp_adapter_class(cfg.tcp_host, cfg.tcp_port, cfg.connect_timeout_s)
 
     def _open(self) -> None:

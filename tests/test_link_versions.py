@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-from pyrobot.link import BLEAK_ADAPTER_PRIVATES
+from pyrobot.link import BLEAK_ADAPTER_PRIVATES, TOY_PRIVATES
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -41,8 +41,12 @@ def test_spherov2_still_has_the_private_parts_the_link_uses() -> None:
     for name in BLEAK_ADAPTER_PRIVATES:
         assert name in used or hasattr(BleakAdapter, name), name
     assert callable(getattr(BleakAdapter, "_BleakAdapter__execute"))
-    # the link's teardown frees spherov2's sender thread through its queue
+    # the link's teardown frees spherov2's sender thread through its queue; PacedBOLT wraps
+    # that thread's body (started by __enter__) and fails the answers waited for when it ends
     assert "_Toy__packet_queue" in Toy.__init__.__code__.co_names
+    for name in TOY_PRIVATES:
+        assert name in set(Toy.__init__.__code__.co_names) | set(Toy.__enter__.__code__.co_names), name
+    assert callable(getattr(Toy, "_Toy__process_packet"))
     # the BOLT toy's hooks: answer timeout and errors, power commands and sleep listeners
     from spherov2.toy.bolt import BOLT
 

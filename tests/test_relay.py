@@ -60,7 +60,7 @@ class RunningRelay:
 
     def __init__(self, radio: EmulatedRadio, tmp_path, release=None, **cfg) -> None:
         self.radio = radio
-        self.relay = Relay(RelayConfig(adapter=ADAPTER, port=0, **cfg), *radio.backends, release=release,
+        self.relay = Relay(RelayConfig(**{"adapter": ADAPTER, "port": 0, **cfg}), *radio.backends, release=release,
                            lock_dir=str(tmp_path))
         self.loop = asyncio.new_event_loop()
         self.thread = threading.Thread(target=self.loop.run_forever, daemon=True)
@@ -193,6 +193,65 @@ def test_the_robots_side_dropping_the_link_fails_the_clients_requests_and_it_rec
             wait_for(lambda: link.wait_delivered(link.drive(6, 40), 0.1), 15, "a command after the drop")
             assert link.stats().connects == 2 and r.relay.counts["dropped"] == 1
             assert r.bolt(0)["connected"] and r.bolt(0)["heading"] == 6
+
+
+def test_a_refused_write_fails_the_link_at_once_not_after_acknowledgement_timeouts(tmp_path) -> None:
+    # spherov2's sender thread ends on the relay's ERROR answer; the commands after it used to
+    # sit in its queue until max_ack_timeouts acknowledgements had timed out (kill-world of
+    # flock faults: 3 x 0.15 s before the robot behind the relay even tried to reconnect)
+    radio = EmulatedRadio(bolts(1))
+    with RunningRelay(radio, tmp_path) as r:
+        # generous acknowledgement timeouts: none may pass on a loaded machine, and waiting
+        # them out (3 x 5 s) would take longer than the deadline below
+        with r.link(0, backoff_initial_s=0.05, ack_timeout_s=5.0, max_ack_timeouts=3) as link:
+            link.connect(timeout_s=20)
+            assert link.wait_delivered(link.drive(5, 40), 10)
+            radio.drop("EE:00:00:00:00:00")
+            wait_for(lambda: link.wait_delivered(link.drive(6, 40), 0.1), 10, "a command after the drop")
+            s = link.stats()
+            assert s.connects == 2 and s.errors >= 1 and s.ack_timeouts == 0, s
+            assert r.bolt(0)["connected"] and r.bolt(0)["heading"] == 6
+
+
+def test_a_restarted_relay_is_used_at_once_not_after_the_grown_backoff(tmp_path) -> None:
+    from deploy.lab import free_port
+
+    port = free_port()
+    radio = EmulatedRadio(bolts(1))
+    link = SpheroLink(LinkConfig(transport="tcp", name="SB-R000", tcp_host="127.0.0.1", tcp_port=port,
+                                 bt_adapter="relay-client", backoff_initial_s=0.05, backoff_max_s=60.0))
+    with link:
+        with pytest.raises(DeadlineError):
+            link.connect(timeout_s=0.01)  # starts the link; it keeps trying on its own
+        # 8 refused attempts: the backoff after the 8th is 0.05 * 2**7 = 6.4 s
+        wait_for(lambda: link.stats().errors >= 8, 30, "8 refused connects")
+        with RunningRelay(radio, tmp_path, port=port):
+            back = time.monotonic()
+            link.connect(timeout_s=30)
+            took_s = time.monotonic() - back
+            assert link.wait_delivered(link.drive(7, 30), 10)
+            link.close()  # before the relay: it would reconnect to a relay that closes
+    assert took_s < 4.0, took_s  # the relay was probed while refusing; connected when it accepted
+
+
+def test_the_backoff_counts_from_the_start_of_a_slow_failed_attempt(tmp_path) -> None:
+    # A find that waited out its scan has waited already: a robot that advertises again just
+    # after it is tried backoff - scan later, not a whole backoff later.
+    radio = EmulatedRadio(bolts(1))
+    with RunningRelay(radio, tmp_path) as r:
+        with r.link(0, client_lock="relay-holder") as holder:  # holds the robot: it does not advertise
+            holder.connect(timeout_s=20)
+            link = r.link(0, scan_timeout_s=3.5, backoff_initial_s=4.0, backoff_max_s=4.0)
+            with link:
+                with pytest.raises(DeadlineError):
+                    link.connect(timeout_s=0.01)  # starts the link; it keeps trying on its own
+                wait_for(lambda: link.stats().errors >= 1, 20, "a find that found nothing")
+                failed = time.monotonic()
+                holder.close()
+                link.connect(timeout_s=20)
+                took_s = time.monotonic() - failed
+                assert link.wait_delivered(link.drive(8, 30), 10)
+    assert took_s < 3.0, took_s  # 4.0 s backoff - 3.5 s scan, then the find and connect; not 4 s + that
 
 
 def test_when_bleak_cannot_disconnect_the_robot_is_released_at_the_stack(tmp_path) -> None:
