@@ -19,8 +19,7 @@ MARGIN_MS = 150.0          # scheduling on a loaded 2-core machine (the goal its
 RESUME_MARGIN_MS = 3000.0  # likewise for driving again (the goal itself is 3 s)
 # Found by these scenarios and not fixed yet (reported): a result beyond the margins there is
 # an expected failure, and passes as soon as the fix lands.
-KNOWN = {"kill-world": "the robot behind the project's relay drives again only about 6.3 s after the world "
-                       "(its radio) is back, the directly linked ones in 1.6-2.0 s (measured three times)"}
+KNOWN: dict[str, str] = {}  # scenario -> what is known to be wrong there (none now)
 
 
 @pytest.fixture(scope="module")
