@@ -17,7 +17,6 @@ import os
 import signal
 import subprocess
 import sys
-import textwrap
 import threading
 import time
 
@@ -109,25 +108,15 @@ def test_connect_drive_and_a_clean_close_stops_and_disconnects(tmp_path) -> None
         assert r.relay.counts["stops"] >= 1 and r.relay.counts["disconnects"] == 1
 
 
-CLIENT = textwrap.dedent("""
-    import sys, time
-    from pyrobot.link import LinkConfig, SpheroLink
-    port, name = int(sys.argv[1]), sys.argv[2]
-    link = SpheroLink(LinkConfig(transport="tcp", name=name, tcp_host="127.0.0.1", tcp_port=port,
-                                 bt_adapter="relay-client-proc"))
-    link.connect(timeout_s=20)
-    assert link.wait_delivered(link.drive(180, 70), 10)
-    print("driving", flush=True)
-    time.sleep(600)  # until killed
-""")
+CLIENT = os.path.join(ROOT, "tests", "relay_client.py")  # a robot link in a process of its own
 
 
 def test_a_client_killed_with_sigkill_gets_its_robot_stopped_and_disconnected(tmp_path) -> None:
     radio = EmulatedRadio(bolts(2))
     with RunningRelay(radio, tmp_path) as r:
         env = dict(os.environ, PYTHONPATH=ROOT)
-        p = subprocess.Popen([sys.executable, "-c", CLIENT, str(r.port), "SB-R001"], stdout=subprocess.PIPE,
-                             env=env, cwd=ROOT, text=True)
+        p = subprocess.Popen([sys.executable, CLIENT, str(r.port), "SB-R001", "180", "70", "relay-client-proc"],
+                             stdout=subprocess.PIPE, env=env, cwd=ROOT, text=True)
         try:
             assert p.stdout.readline().strip() == "driving"
             assert r.bolt(1)["speed"] == 70 and r.bolt(1)["connected"]

@@ -21,7 +21,6 @@ import os
 import signal
 import subprocess
 import sys
-import textwrap
 
 import pytest
 
@@ -35,17 +34,7 @@ pytestmark = pytest.mark.filterwarnings("ignore::pytest.PytestUnhandledThreadExc
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 ENV = dict(os.environ, PYTHONPATH=ROOT)
 
-CLIENT = textwrap.dedent("""
-    import sys, time
-    from pyrobot.link import LinkConfig, SpheroLink
-    port, name = int(sys.argv[1]), sys.argv[2]
-    link = SpheroLink(LinkConfig(transport="tcp", name=name, tcp_host="127.0.0.1", tcp_port=port,
-                                 bt_adapter="relay-world-client"))
-    link.connect(timeout_s=20)
-    assert link.wait_delivered(link.drive(270, 60), 10)
-    print("driving", flush=True)
-    time.sleep(600)  # until killed
-""")
+CLIENT = os.path.join(ROOT, "tests", "relay_client.py")  # a robot link in a process of its own
 
 
 def test_a_killed_client_behind_the_relay_gets_its_world_robot_stopped(tmp_path) -> None:
@@ -59,7 +48,8 @@ def test_a_killed_client_behind_the_relay_gets_its_world_robot_stopped(tmp_path)
             ready = json.loads(relay.stdout.readline())
             assert ready["event"] == "ready", ready
             port = ready["port"]
-            client = subprocess.Popen([sys.executable, "-c", CLIENT, str(port), info["names"][0]],
+            client = subprocess.Popen([sys.executable, CLIENT, str(port), info["names"][0], "270", "60",
+                                       "relay-world-client"],
                                       stdout=subprocess.PIPE, env=ENV, cwd=ROOT, text=True)
             assert client.stdout.readline().strip() == "driving"
             with SpheroLink(LinkConfig(transport="tcp", name=info["names"][1], tcp_host="127.0.0.1",
