@@ -87,7 +87,8 @@ class RunSettings:
       to be ready, for one frame's answers (lockstep), and for the shutdown;
     - ``progress_s``: seconds between progress lines; ``kill_lost_workers``: SIGKILL a
       worker that stays silent ``kill_grace_s`` after it was noticed (it may be hung with its
-      link up: killing it drops the link, and its robot stops);
+      link up; once it is killed its robot is released at the world, which, as BlueZ, keeps
+      a dead client's link up);
     - ``camera_nice``: scheduling niceness of the simulated camera's process (a real camera
       is hardware and takes no CPU from the loop; on a small machine a niced renderer keeps
       the loop's latency its own; lockstep results do not depend on it); ``world_nice``

@@ -11,9 +11,11 @@ The transport is configuration (:class:`LinkConfig`):
   (``bt_adapter``, handed to bleak as ``bluez={"adapter": ...}``); the device found by the
   scan (a ``BLEDevice``) and ``connect_timeout_s`` go to bleak's connect, so bleak does not
   scan again inside spherov2's fixed 5 s;
-- ``tcp``: spherov2's TCP adapter to a relay that speaks spherov2's TCP protocol: spherov2's
-  own ``tcp_server`` in front of a Bluetooth adapter on another host, or the simulated world's
-  emulated BOLTs (:mod:`sim.world`). The worker's code is the same for all three.
+- ``tcp``: spherov2's TCP adapter (its unbounded waits bounded: :func:`tcp_adapter_class`) to
+  a relay that speaks spherov2's TCP protocol: the project's ``flock relay``
+  (:mod:`pyrobot.relay`; spherov2's own ``tcp_server`` is broken with bleak 3) in front of a
+  Bluetooth adapter on another host, or the simulated world's emulated BOLTs
+  (:mod:`sim.world`). The worker's code is the same for all three.
 
 Timing (why the mailbox): spherov2's sender thread sleeps 75 ms (``cmd_safe_interval``) after
 every packet and ``_execute`` blocks until the robot answers. The control loop never calls

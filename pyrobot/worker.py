@@ -26,7 +26,8 @@ so a robot is stopped on time even when nothing arrives. Per wake-up, in this or
 
 Watchdog (``watchdog_fd``, given by the host agent): one byte per loop pass, written by the
 loop itself, so a hung loop starves it even while ZeroMQ's I/O thread still answers ZMTP
-heartbeats; the agent SIGKILLs a worker whose watchdog starves, which drops its robot link.
+heartbeats; the agent SIGKILLs a worker whose watchdog starves and releases its robot at the
+Bluetooth stack (BlueZ keeps a dead client's link up).
 If the agent is gone (the pipe is broken) the worker stops its robot and exits: a restarted
 agent starts its own workers.
 
