@@ -294,16 +294,15 @@ class Worker:
         # stays latched until a new epoch's CONFIG clears it.
         return self.gate.reason(now) in ("unconfigured", "admin-silent") or self.gate.silent(now)
 
-    def _link_ok(self) -> bool:
-        return self.link.stats().state == "up"
-
     def _hold_reason(self, now: int, need_panorama: bool = True) -> str | None:
-        """The first stop rule that holds: the gate's, then the robot link's."""
+        """The first stop rule that holds: the gate's, then the robot link's, then its battery's."""
         reason = self.gate.reason(now, need_panorama)
-        if reason is None and not self._link_ok():
-            reason = "link"
-        if reason is None and self.link.stats().battery_state == "critical":
-            reason = "battery"  # a BOLT at critical voltage soon shuts down wherever it is
+        if reason is None:
+            link = self.link.stats()  # one snapshot per judgement: it is built on every call
+            if link.state != "up":
+                reason = "link"
+            elif link.battery_state == "critical":
+                reason = "battery"  # a BOLT at critical voltage soon shuts down wherever it is
         return reason
 
     def _enforce(self, now: int) -> None:
