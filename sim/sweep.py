@@ -136,11 +136,17 @@ def run_point(spec_json: dict[str, Any], i: int, j: int) -> dict[str, np.ndarray
     return {k: np.asarray(v) for k, v in out.items()}
 
 
-def _atomic_savez(path: Path, **arrays: np.ndarray) -> None:
+def atomic_savez(path: Path, **arrays: np.ndarray) -> None:
+    """``np.savez`` to ``path`` through a temporary file in the same folder and a rename, so
+    a killed sweep never leaves a half-written file; the file gets the mode an ordinary
+    ``open`` would (``mkstemp`` makes it 0600: lab-mates could not read the results)."""
     fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp.npz")
     os.close(fd)
     try:
         np.savez(tmp, **arrays)
+        umask = os.umask(0o022)  # read it the only way POSIX offers, and put it back at once
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
@@ -182,7 +188,7 @@ def run_sweep(spec: SweepSpec, out: Path, workers: int | None = None, scheduler:
 
     def store(ij: tuple[int, int], arrays: dict[str, np.ndarray]) -> None:
         nonlocal done
-        _atomic_savez(point_path(out, *ij), **arrays)
+        atomic_savez(point_path(out, *ij), **arrays)
         done += 1
         if progress:
             progress(done, total)
@@ -258,7 +264,7 @@ def assemble(out: Path, spec: SweepSpec) -> dict[str, np.ndarray]:
     grids["phase"] = grids["phase"].astype(np.int64)
     arrays = dict(grids, k_att=np.array(spec.k_att), k_par=np.array(spec.k_par),
                   phase_names=np.array(PHASES), spec_json=np.array(json.dumps(spec.to_json())))
-    _atomic_savez(out / "results.npz", **arrays)
+    atomic_savez(out / "results.npz", **arrays)
     return arrays
 
 

@@ -155,3 +155,18 @@ def test_bad_sweep_arguments_are_named(tmp_path: Path, args, fragment) -> None:
                           cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert proc.returncode != 0
     assert fragment in proc.stderr.strip().splitlines()[-1]
+
+
+@pytest.mark.parametrize("umask, mode", [(0o022, 0o644), (0o077, 0o600), (0o002, 0o664)])
+def test_results_are_written_with_the_users_umask(tmp_path, umask, mode) -> None:
+    import os
+
+    from sim.sweep import atomic_savez
+
+    old = os.umask(umask)
+    try:
+        atomic_savez(tmp_path / "results.npz", P=np.zeros((2, 2)))
+    finally:
+        os.umask(old)
+    assert (tmp_path / "results.npz").stat().st_mode & 0o777 == mode
+    assert not list(tmp_path.glob("*.tmp.npz"))
