@@ -418,13 +418,56 @@ class WorldControlAttack:
         return {"sent": self.sent, "replies": self.replies}
 
 
-class LinkAttack:
-    """Short TCP sessions of spherov2's relay protocol, malformed or aimed at nothing real."""
+class TcpAttack:
+    """One short TCP session per step at one of ``addrs``: connect, send :meth:`payload`, close
+    with a reset (no TIME_WAIT piles up); with probability ``peek_p``, first read what the
+    target answers (:meth:`answered`). Subclasses say what to send and what an answer means."""
 
-    def __init__(self, addr: tuple[str, int], rng: random.Random) -> None:
-        self.addr, self.rng = addr, rng
+    peek_p = 0.0
+    peek_s = 0.02
+    peek_bytes = 4096
+
+    def __init__(self, addrs: list[tuple[str, int]], rng: random.Random) -> None:
+        self.addrs, self.rng = addrs, rng
         self.sent = 0
         self.connect_failures = 0
+
+    def payload(self) -> bytes:
+        raise NotImplementedError
+
+    def answered(self, head: bytes) -> None:
+        pass
+
+    def step(self) -> None:
+        try:
+            with socket.create_connection(self.rng.choice(self.addrs), timeout=0.5) as s:
+                s.setsockopt(socket.SOL_SOCKET, socket.SO_LINGER, struct.pack("ii", 1, 0))
+                s.sendall(self.payload())
+                if self.peek_p and self.rng.random() < self.peek_p:  # else: no waiting
+                    s.settimeout(self.peek_s)
+                    try:
+                        head = s.recv(self.peek_bytes)
+                    except (socket.timeout, OSError):
+                        head = b""
+                    self.answered(head)
+            self.sent += 1
+        except OSError:
+            self.connect_failures += 1
+
+    def close(self) -> None:
+        pass
+
+    def report(self) -> dict:
+        return {"sent": self.sent, "connect_failures": self.connect_failures}
+
+
+class LinkAttack(TcpAttack):
+    """Short TCP sessions of spherov2's relay protocol, malformed or aimed at nothing real."""
+
+    peek_p = 0.1
+
+    def __init__(self, addr: tuple[str, int], rng: random.Random) -> None:
+        super().__init__([addr], rng)
         self.answers = 0
 
     def payload(self) -> bytes:
@@ -446,41 +489,24 @@ class LinkAttack:
         ]
         return r.choice(choices) * r.choice([1, 1, 1, 3])
 
-    def step(self) -> None:
-        try:
-            with socket.create_connection(self.addr, timeout=0.5) as s:
-                s.setsockopt(socket.SOL_SOCKET, socket.SO_LINGER, struct.pack("ii", 1, 0))  # reset, no TIME_WAIT
-                s.sendall(self.payload())
-                if self.rng.random() < 0.1:   # now and then, what it answers (else: no waiting)
-                    s.settimeout(0.02)
-                    try:
-                        if s.recv(4096):
-                            self.answers += 1
-                    except (socket.timeout, OSError):
-                        pass
-            self.sent += 1
-        except OSError:
-            self.connect_failures += 1
-
-    def close(self) -> None:
-        pass
+    def answered(self, head: bytes) -> None:
+        self.answers += bool(head)
 
     def report(self) -> dict:
-        return {"sent": self.sent, "answers": self.answers, "connect_failures": self.connect_failures}
+        return {**super().report(), "answers": self.answers}
 
 
-class HttpAttack:
+class HttpAttack(TcpAttack):
     """Malformed and random requests to the live view (never its two action endpoints)."""
 
     AVOID = ("/stop", "/anchor")
+    peek_p, peek_s, peek_bytes = 0.2, 0.05, 64  # now and then, the answer's status
 
     def __init__(self, addr: tuple[str, int], rng: random.Random) -> None:
-        self.addr, self.rng = addr, rng
-        self.sent = 0
-        self.connect_failures = 0
+        super().__init__([addr], rng)
         self.status: dict[str, int] = {}
 
-    def request(self) -> bytes:
+    def payload(self) -> bytes:
         r = self.rng
         path = r.choice(["/", "/state.json", "/view.jpg", "/favicon.ico", "/nope", "/%00", "/" + "a" * 5000,
                          "/state.json?x=" + "%" * 50, "//", "/../../etc/passwd"])
@@ -503,39 +529,19 @@ class HttpAttack:
                 return b"GET / HTTP/1.0\r\n\r\n"
         return req
 
-    def step(self) -> None:
-        try:
-            with socket.create_connection(self.addr, timeout=0.5) as s:
-                s.setsockopt(socket.SOL_SOCKET, socket.SO_LINGER, struct.pack("ii", 1, 0))
-                s.sendall(self.request())
-                if self.rng.random() < 0.2:   # now and then, the answer's status (else: no waiting)
-                    s.settimeout(0.05)
-                    try:
-                        head = s.recv(64)
-                        code = head.split(b" ")[1].decode("ascii", "replace") if head.startswith(b"HTTP/") else "none"
-                    except (socket.timeout, OSError, IndexError):
-                        code = "none"
-                    self.status[code] = self.status.get(code, 0) + 1
-            self.sent += 1
-        except OSError:
-            self.connect_failures += 1
-
-    def close(self) -> None:
-        pass
+    def answered(self, head: bytes) -> None:
+        parts = head.split(b" ")
+        code = parts[1].decode("ascii", "replace") if head.startswith(b"HTTP/") and len(parts) > 1 else "none"
+        self.status[code] = self.status.get(code, 0) + 1
 
     def report(self) -> dict:
-        return {"sent": self.sent, "status": self.status, "connect_failures": self.connect_failures}
+        return {**super().report(), "status": self.status}
 
 
-class RawAttack:
+class RawAttack(TcpAttack):
     """Byte streams at listening ports: what a ZeroMQ peer's greeting and framing look like,
     wrong (re-stated from ZMTP 3: a 10-byte signature, version, a 20-byte mechanism, as-server,
     filler; then frames of flags and a 1- or 8-byte size)."""
-
-    def __init__(self, addrs: list[tuple[str, int]], rng: random.Random) -> None:
-        self.addrs, self.rng = addrs, rng
-        self.sent = 0
-        self.connect_failures = 0
 
     def payload(self) -> bytes:
         r = self.rng
@@ -554,21 +560,8 @@ class RawAttack:
             b"GET / HTTP/1.1\r\nHost: x\r\n\r\n",
         ])
 
-    def step(self) -> None:
-        addr = self.rng.choice(self.addrs)
-        try:
-            with socket.create_connection(addr, timeout=0.5) as s:
-                s.setsockopt(socket.SOL_SOCKET, socket.SO_LINGER, struct.pack("ii", 1, 0))
-                s.sendall(self.payload())
-            self.sent += 1
-        except OSError:
-            self.connect_failures += 1
-
-    def close(self) -> None:
-        pass
-
     def report(self) -> dict:
-        return {"sent": self.sent, "ports": len(self.addrs), "connect_failures": self.connect_failures}
+        return {**super().report(), "ports": len(self.addrs)}
 
 
 def probe(args, ctx: zmq.Context) -> dict:
