@@ -108,15 +108,15 @@ def test_connect_drive_and_a_clean_close_stops_and_disconnects(tmp_path) -> None
         assert r.relay.counts["stops"] >= 1 and r.relay.counts["disconnects"] == 1
 
 
-CLIENT = os.path.join(ROOT, "tests", "relay_client.py")  # a robot link in a process of its own
+CLIENT = os.path.join(ROOT, "tests", "link_client.py")  # a robot link in a process of its own
 
 
 def test_a_client_killed_with_sigkill_gets_its_robot_stopped_and_disconnected(tmp_path) -> None:
     radio = EmulatedRadio(bolts(2))
     with RunningRelay(radio, tmp_path) as r:
         env = dict(os.environ, PYTHONPATH=ROOT)
-        p = subprocess.Popen([sys.executable, CLIENT, str(r.port), "SB-R001", "180", "70", "relay-client-proc"],
-                             stdout=subprocess.PIPE, env=env, cwd=ROOT, text=True)
+        p = subprocess.Popen([sys.executable, CLIENT, "127.0.0.1", str(r.port), "SB-R001", "180", "70",
+                              "relay-client-proc"], stdout=subprocess.PIPE, env=env, cwd=ROOT, text=True)
         try:
             assert p.stdout.readline().strip() == "driving"
             assert r.bolt(1)["speed"] == 70 and r.bolt(1)["connected"]

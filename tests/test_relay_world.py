@@ -34,7 +34,7 @@ pytestmark = pytest.mark.filterwarnings("ignore::pytest.PytestUnhandledThreadExc
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 ENV = dict(os.environ, PYTHONPATH=ROOT)
 
-CLIENT = os.path.join(ROOT, "tests", "relay_client.py")  # a robot link in a process of its own
+CLIENT = os.path.join(ROOT, "tests", "link_client.py")  # a robot link in a process of its own
 
 
 def test_a_killed_client_behind_the_relay_gets_its_world_robot_stopped(tmp_path) -> None:
@@ -48,7 +48,7 @@ def test_a_killed_client_behind_the_relay_gets_its_world_robot_stopped(tmp_path)
             ready = json.loads(relay.stdout.readline())
             assert ready["event"] == "ready", ready
             port = ready["port"]
-            client = subprocess.Popen([sys.executable, CLIENT, str(port), info["names"][0], "270", "60",
+            client = subprocess.Popen([sys.executable, CLIENT, "127.0.0.1", str(port), info["names"][0], "270", "60",
                                        "relay-world-client"],
                                       stdout=subprocess.PIPE, env=ENV, cwd=ROOT, text=True)
             assert client.stdout.readline().strip() == "driving"

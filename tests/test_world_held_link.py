@@ -13,7 +13,6 @@ import os
 import signal
 import subprocess
 import sys
-import textwrap
 
 import pytest
 
@@ -27,22 +26,14 @@ pytestmark = pytest.mark.filterwarnings("ignore::pytest.PytestUnhandledThreadExc
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 # The client: the project's robot link (spherov2's TCPAdapter and BOLT toy), in its own process.
-CLIENT = textwrap.dedent("""
-    import sys, time
-    from pyrobot.link import LinkConfig, SpheroLink
-    host, port, name, adapter = sys.argv[1], int(sys.argv[2]), sys.argv[3], sys.argv[4]
-    link = SpheroLink(LinkConfig(transport="tcp", name=name, tcp_host=host, tcp_port=port, bt_adapter=adapter))
-    link.connect(timeout_s=20)
-    assert link.wait_delivered(link.drive(90, 80), 10)
-    print("driving", flush=True)
-    time.sleep(600)  # until killed
-""")
+CLIENT = os.path.join(ROOT, "tests", "link_client.py")
+
 
 
 def driving_client(info: dict, robot: int) -> subprocess.Popen:
     env = dict(os.environ, PYTHONPATH=ROOT)
-    p = subprocess.Popen([sys.executable, "-c", CLIENT, info["tcp_host"], str(info["tcp_port"]), info["names"][robot],
-                          f"held-{info['tcp_port']}"], stdout=subprocess.PIPE, env=env, cwd=ROOT, text=True)
+    p = subprocess.Popen([sys.executable, CLIENT, info["tcp_host"], str(info["tcp_port"]), info["names"][robot],
+                          "90", "80", f"held-{info['tcp_port']}"], stdout=subprocess.PIPE, env=env, cwd=ROOT, text=True)
     try:
         line = p.stdout.readline()  # the pipe closes if the client dies: no wait without end
         assert line.strip() == "driving", line
@@ -53,6 +44,15 @@ def driving_client(info: dict, robot: int) -> subprocess.Popen:
     return p
 
 
+def kill_driving_client(info: dict, world, robot: int) -> None:
+    """A client drives ``robot``, is killed with SIGKILL, and the world holds its link."""
+    client = driving_client(info, robot)
+    os.kill(client.pid, signal.SIGKILL)
+    client.wait(5)
+    client.stdout.close()
+    wait_for(lambda: robot in world.state()["held"], 5, "the dead client's link to be held")
+
+
 def link_to(info: dict, robot: int, **kw) -> SpheroLink:
     return SpheroLink(LinkConfig(transport="tcp", name=info["names"][robot], tcp_host=info["tcp_host"],
                                  tcp_port=info["tcp_port"], bt_adapter=f"held-{info['tcp_port']}", **kw))
@@ -60,11 +60,7 @@ def link_to(info: dict, robot: int, **kw) -> SpheroLink:
 
 def test_a_killed_clients_link_stays_up_until_a_bluez_disconnect() -> None:
     with world_process(2, "realtime") as (_, info, world):
-        client = driving_client(info, 0)
-        os.kill(client.pid, signal.SIGKILL)
-        client.wait(5)
-        client.stdout.close()
-        wait_for(lambda: 0 in world.state()["held"], 5, "the dead client's link to be held")
+        kill_driving_client(info, world, 0)
         # BlueZ kept the link: the BOLT is connected and rolls on its last command (once the
         # actuation latency has passed)
         wait_for(lambda: world.state()["robots"][0]["drive"]["speed"] == 80, 5, "the last command in effect")
@@ -113,11 +109,8 @@ def test_a_client_that_ends_its_link_drops_it_and_the_drop_fault_still_works() -
 
 def test_the_drop_fault_releases_a_held_link() -> None:
     with world_process(1, "realtime") as (_, info, world):
-        client = driving_client(info, 0)
-        os.kill(client.pid, signal.SIGKILL)
-        client.wait(5)
-        client.stdout.close()
-        wait_for(lambda: world.state()["held"] == [0], 5, "the dead client's link to be held")
+        kill_driving_client(info, world, 0)
+        assert world.state()["held"] == [0]
         world.fault(0, "drop")  # radio loss ends a held link too: the BOLT stops
         r = world.state()
         assert r["held"] == [] and not r["robots"][0]["connected"] and r["robots"][0]["drive"]["speed"] == 0
