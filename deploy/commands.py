@@ -1,6 +1,6 @@
-"""Fleet commands: ``flock deploy ...``, ``flock host``, ``flock loop ...``, ``flock faults``,
-``flock fuzz``, ``flock soak``. Handlers import what they need themselves (``flock --help``
-stays fast)."""
+"""Fleet commands: ``flock deploy ...``, ``flock host``, ``flock relay``, ``flock loop ...``,
+``flock faults``, ``flock fuzz``, ``flock soak``. Handlers import what they need themselves
+(``flock --help`` stays fast)."""
 
 from __future__ import annotations
 
@@ -14,6 +14,17 @@ def _print(obj, as_json: bool, text: str | None = None) -> None:
 
 
 def register(sub: argparse._SubParsersAction) -> None:
+    r = sub.add_parser("relay", help="one Bluetooth adapter's robots behind spherov2's TCP relay protocol")
+    r.add_argument("--adapter", required=True, help="BlueZ adapter (hci0, hci1, ...)")
+    r.add_argument("--port", type=int, required=True, help="TCP port workers connect to (0: any free one)")
+    r.add_argument("--bind", default="127.0.0.1", help="address to listen on (default 127.0.0.1; 0.0.0.0: all)")
+    r.add_argument("--max-links", type=int, default=None, help="robots on this adapter at once (default 7)")
+    r.add_argument("--world", default=None, metavar="HOST:PORT",
+                   help="emulated radio: the robots of the simulated world's link endpoint, through bleak's "
+                        "front end on an emulated backend (fault tests; default: BlueZ)")
+    r.add_argument("--world-control", default=None, metavar="ENDPOINT",
+                   help="with --world: the world's control endpoint, for releasing a robot bleak could not disconnect")
+    r.set_defaults(handler=_relay)
     d = sub.add_parser("deploy", help="fleets over Bluetooth hosts: plan, keys, up/down/status, units")
     dsub = d.add_subparsers(dest="deploy_command", required=True, metavar="ACTION")
     p = dsub.add_parser("plan", help="which robot runs on which host and adapter")
@@ -228,7 +239,7 @@ def _host(args) -> int:
 
     disconnect = None
     if args.world_control:
-        from pyrobot.bluez import WorldDisconnect
+        from sim.world.client import WorldDisconnect
 
         disconnect = WorldDisconnect(args.world_control)
     agent = HostAgent(fleet, args.name, state, args.keys, disconnect=disconnect)
@@ -279,3 +290,29 @@ def _soak(args) -> int:
 
     return main(args)
 
+
+def _relay(args: argparse.Namespace) -> int:
+    from shared.config import from_mapping
+    from pyrobot.relay import RelayConfig, run_relay
+
+    data = {"adapter": args.adapter, "port": args.port, "bind": args.bind}
+    if args.max_links is not None:
+        data["max_links"] = args.max_links
+    cfg = from_mapping(RelayConfig, data, prefix="relay.")
+    kw: dict = {}
+    if args.world is not None:
+        from shared.errors import InputError
+        from sim.world.bleak_backend import WorldRadio
+        from sim.world.client import WorldDisconnect
+
+        host, sep, port = args.world.rpartition(":")
+        if not sep or not port.isdigit() or not host:
+            raise InputError(f"--world {args.world!r}: expected HOST:PORT")
+        client_backend, scanner_backend = WorldRadio(host, int(port)).backends
+        kw = {"client_backend": client_backend, "scanner_backend": scanner_backend,
+              "release": WorldDisconnect(args.world_control) if args.world_control else None}
+    elif args.world_control is not None:
+        from shared.errors import InputError
+
+        raise InputError("--world-control needs --world")
+    return run_relay(cfg, lambda info: print(json.dumps(info), flush=True), **kw)

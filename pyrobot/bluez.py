@@ -13,8 +13,9 @@ disconnects its robot here: a BOLT whose link drops stops.
   (``drive_with_heading`` speed 0, built by spherov2's own packet encoder) to its API
   characteristic while the link is still up (best effort), then
   ``org.bluez.Device1.Disconnect`` and wait for ``Connected`` to turn false;
-- :class:`WorldDisconnect`: the emulated world's ``disconnect`` request, which emulates
-  ``Device1.Disconnect`` on its BOLTs (:mod:`sim.world.server`).
+- :class:`sim.world.client.WorldDisconnect`: the emulated world's ``disconnect`` request,
+  which emulates ``Device1.Disconnect`` on its BOLTs (it lives with the world's client, so
+  this package never imports the simulator).
 
 Every call has a deadline (``timeout_s``: :class:`~shared.errors.DeadlineError` past it) and
 raises :class:`~shared.errors.HardwareError` when the robot could not be disconnected.
@@ -163,29 +164,3 @@ def _find_characteristic(objects: dict, device_path: str, uuid: str) -> str | No
         if char is not None and path.startswith(device_path + "/") and char["UUID"].value.lower() == uuid:
             return path
     return None
-
-
-class WorldDisconnect:
-    """:class:`RobotDisconnect` on the emulated world (its ``disconnect`` control request).
-    Safe from several threads: one short-lived socket per call."""
-
-    def __init__(self, control: str) -> None:
-        self.control = control
-
-    def disconnect(self, robot: Robot, timeout_s: float) -> str:
-        import zmq
-
-        from sim.world.client import WorldClient, WorldError
-
-        args = {"address": robot.address} if robot.address else {"name": robot.name}
-        ctx = zmq.Context()
-        try:
-            with WorldClient(self.control, ctx, timeout_s=timeout_s) as world:
-                out = world.request("disconnect", args)
-        except WorldError as exc:
-            if "no device" in str(exc):
-                return "unknown"
-            raise HardwareError(str(exc)) from None
-        finally:
-            ctx.term()
-        return str(out["was"])  # type: ignore[index]

@@ -25,18 +25,6 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="pipe to feed one byte per loop pass (given by the host agent)")
     p.set_defaults(handler=_worker)
 
-    r = sub.add_parser("relay", help="one Bluetooth adapter's robots behind spherov2's TCP relay protocol")
-    r.add_argument("--adapter", required=True, help="BlueZ adapter (hci0, hci1, ...)")
-    r.add_argument("--port", type=int, required=True, help="TCP port workers connect to (0: any free one)")
-    r.add_argument("--bind", default="127.0.0.1", help="address to listen on (default 127.0.0.1; 0.0.0.0: all)")
-    r.add_argument("--max-links", type=int, default=None, help="robots on this adapter at once (default 7)")
-    r.add_argument("--world", default=None, metavar="HOST:PORT",
-                   help="emulated radio: the robots of the simulated world's link endpoint, through bleak's "
-                        "front end on an emulated backend (fault tests; default: BlueZ)")
-    r.add_argument("--world-control", default=None, metavar="ENDPOINT",
-                   help="with --world: the world's control endpoint, for releasing a robot bleak could not disconnect")
-    r.set_defaults(handler=_relay)
-
 
 def build_config(args: argparse.Namespace):
     import tomllib
@@ -102,32 +90,3 @@ def _worker(args: argparse.Namespace) -> int:
         sys.stderr.flush()
         os._exit(code)
     return code
-
-
-def _relay(args: argparse.Namespace) -> int:
-    import json
-
-    from shared.config import from_mapping
-    from pyrobot.relay import RelayConfig, run_relay
-
-    data = {"adapter": args.adapter, "port": args.port, "bind": args.bind}
-    if args.max_links is not None:
-        data["max_links"] = args.max_links
-    cfg = from_mapping(RelayConfig, data, prefix="relay.")
-    kw: dict = {}
-    if args.world is not None:
-        from shared.errors import InputError
-        from pyrobot.bluez import WorldDisconnect
-        from sim.world.bleak_backend import WorldRadio
-
-        host, sep, port = args.world.rpartition(":")
-        if not sep or not port.isdigit() or not host:
-            raise InputError(f"--world {args.world!r}: expected HOST:PORT")
-        client_backend, scanner_backend = WorldRadio(host, int(port)).backends
-        kw = {"client_backend": client_backend, "scanner_backend": scanner_backend,
-              "release": WorldDisconnect(args.world_control) if args.world_control else None}
-    elif args.world_control is not None:
-        from shared.errors import InputError
-
-        raise InputError("--world-control needs --world")
-    return run_relay(cfg, lambda info: print(json.dumps(info), flush=True), **kw)

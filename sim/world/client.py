@@ -13,7 +13,7 @@ import time
 
 import zmq
 
-from shared.errors import DeadlineError, ProtocolError, VisflockError
+from shared.errors import DeadlineError, HardwareError, ProtocolError, VisflockError
 from sim.world import protocol as W
 
 
@@ -133,3 +133,27 @@ class PoseSubscriber:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+class WorldDisconnect:
+    """:class:`pyrobot.bluez.RobotDisconnect` on the emulated world: its ``disconnect``
+    control request, the world's ``org.bluez.Device1.Disconnect``. ``robot``: anything with
+    the ``name`` and ``address`` of :class:`pyrobot.bluez.Robot`. Safe from several threads:
+    one short-lived socket per call."""
+
+    def __init__(self, control: str) -> None:
+        self.control = control
+
+    def disconnect(self, robot, timeout_s: float) -> str:
+        args = {"address": robot.address} if robot.address else {"name": robot.name}
+        ctx = zmq.Context()
+        try:
+            with WorldClient(self.control, ctx, timeout_s=timeout_s) as world:
+                out = world.request("disconnect", args)
+        except WorldError as exc:
+            if "no device" in str(exc):
+                return "unknown"
+            raise HardwareError(str(exc)) from None
+        finally:
+            ctx.term()
+        return str(out["was"])  # type: ignore[index]
