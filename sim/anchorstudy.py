@@ -27,6 +27,11 @@ from typing import Any, Callable
 import numpy as np
 
 from shared.errors import InputError
+from shared.metrics import classify
+from shared.model.params import interpretation, with_variant
+from sim.batch import run_rng, simulate, simulate_from
+from sim.config import InitialConditions, SimConfig
+from sim.figures import pyplot
 
 ARENA_RADIUS_A = 1.35 / 0.035  # the paper's 2.7 m arena in BOLT radii (3.5 cm)
 ROBOT_RUN_TU = 960.0           # 240 s at U = 4 a/s
@@ -45,9 +50,6 @@ def lone_reach(base, radii: list[float], taus: list[float], noises: list[float],
                time_tu: float, seed: int = 3) -> list[dict[str, Any]]:
     """Farthest distance from the anchor of a lone agent, per (radius, tau, noise), over
     ``seeds`` runs of ``time_tu``; with run 0's path ``(S, 2)`` for the figure."""
-    from sim.batch import simulate
-    from sim.config import InitialConditions, SimConfig
-
     rows = []
     cfg = SimConfig(n_agents=1, duration_tu=time_tu, window_tu=min(100.0, time_tu),
                     init=InitialConditions(disc_radius_a=2.0))
@@ -67,9 +69,6 @@ def lone_reach(base, radii: list[float], taus: list[float], noises: list[float],
 def orbit_growth(base, radii: list[float], taus: list[float], time_tu: float = 300.0) -> list[dict[str, Any]]:
     """A noiseless lone agent started 5 % outside its circular orbit ``rho* = sqrt(U / k)``:
     the radial oscillation's half range over the first and second halves of ``time_tu``."""
-    from sim.batch import simulate_from
-    from sim.config import SimConfig
-
     rows = []
     for r in radii:
         for tau in taus:
@@ -93,10 +92,6 @@ def flock_phases(base, radii: list[float], taus: list[float], seeds: int, time_t
                  progress: Callable[[str], None] | None = None, seed: int = 1) -> dict[str, Any]:
     """Phase counts at the reference points (seeded starts) and from a perfect mill round the
     anchor (radius 6 a, tangent headings, at the milling point), per anchor radius and delay."""
-    from shared.metrics import classify
-    from sim.batch import run_rng, simulate, simulate_from
-    from sim.config import SimConfig
-
     cfg = SimConfig(duration_tu=time_tu, window_tu=min(1000.0, time_tu / 2))
     w = slice(-cfg.window_samples, None)
 
@@ -132,10 +127,6 @@ def efference_phases(base, radii: list[float], seeds: int, time_tu: float, seed:
     (``delay_frame = "current"``: the scene of ``t - tau`` seen from the heading of now, an
     efference copy of the agent's own turning), per anchor radius; same starts and noise as
     :func:`flock_phases`."""
-    from shared.metrics import classify
-    from sim.batch import simulate
-    from sim.config import SimConfig
-
     cfg = SimConfig(duration_tu=time_tu, window_tu=min(1000.0, time_tu / 2))
     w = slice(-cfg.window_samples, None)
     rows = []
@@ -157,8 +148,6 @@ def run_anchor_study(out: Path, radii: list[float], taus: list[float], seeds: in
     """All three measurements, written to ``out`` (``anchor.json``, ``anchor.png``); with
     ``efference``, also the reference points with the delayed scene in the current body
     frame (:func:`efference_phases`)."""
-    from shared.model.params import interpretation, with_variant
-
     if not radii or any(r <= 0 for r in radii):
         raise InputError(f"--radii {radii}: needs at least one radius, all > 0")
     if not taus or any(t < 0 for t in taus):
@@ -187,9 +176,7 @@ def run_anchor_study(out: Path, radii: list[float], taus: list[float], seeds: in
 
 
 def _figure(path: Path, lone: list[dict], report: dict) -> None:
-    from sim.figures import _pyplot
-
-    plt = _pyplot()
+    plt = pyplot()
     radii = report["radii_a"]
     shown = [r for r in (min(radii), max(radii))]
     taus = sorted({row["tau"] for row in lone})
@@ -229,76 +216,3 @@ def _figure(path: Path, lone: list[dict], report: dict) -> None:
     fig.tight_layout()
     fig.savefig(path, dpi=90)
     plt.close(fig)
-
-
-def _floats(text: str, name: str) -> list[float]:
-    try:
-        return [float(x) for x in text.split(",") if x.strip()]
-    except ValueError:
-        raise InputError(f"{name} {text!r}: expected comma-separated numbers") from None
-
-
-def anchor_command(args) -> int:
-    """``flock sim anchor``."""
-    from tqdm import tqdm
-
-    from shared.folders import claim_folder
-    from sim.commands import _model_overrides
-
-    radii = _floats(args.radii, "--radii")
-    taus = _floats(args.taus, "--taus")
-    claim_folder(args.out, args.force)
-    total = 1 + len(radii) * len(taus) + (3 * len(radii) if args.efference else 0)
-    with tqdm(total=total, unit="step", desc="anchor", dynamic_ncols=True) as bar:
-        def progress(name: str) -> None:
-            bar.set_postfix_str(name)
-            bar.update(1)
-
-        report = run_anchor_study(args.out, radii, taus, args.seeds, args.ref_time, args.lone_time,
-                                  _model_overrides(args.overrides), progress, args.efference)
-    if args.json:
-        print(json.dumps(report))
-        return 0
-    print(f"a lone agent, {report['lone_time_tu']:g} a/U from within 2 a of the anchor: farthest distance (a)")
-    print("  anchor   tau  noise   median    p90    max   beyond the arena")
-    for x in report["lone_agent"]:
-        print(f"  {x['anchor_radius_a']:6g} {x['tau']:5g} {x['k_noise']:6g} {x['reach_median_a']:8.1f} "
-              f"{x['reach_p90_a']:6.1f} {x['reach_max_a']:6.1f}   {x['beyond_arena']:.0%}")
-    print("its orbit, started 5 % outside: radial half range over the first and second half of 300 a/U")
-    for x in report["orbit"]:
-        print(f"  anchor {x['anchor_radius_a']:g} a, tau {x['tau']:g}: orbit {x['orbit_radius_a']:.1f} a, "
-              f"{x['amplitude_first_a']:.2f} -> {x['amplitude_second_a']:.2f} a, closest {x['closest_a']:.1f} a")
-    print(f"the flock ({report['seeds']} seeds, {report['ref_time_tu']:g} a/U)")
-    for x in report["reference_points"]:
-        phases = ", ".join(f"{k} {v}" for k, v in x["phases"].items())
-        print(f"  anchor {x['anchor_radius_a']:g} a, tau {x['tau']:g}, {x['point']:9s} point: {phases}")
-    for x in report["perfect_mill"]:
-        phases = ", ".join(f"{k} {v}" for k, v in x["phases"].items())
-        print(f"  anchor {x['anchor_radius_a']:g} a, tau {x['tau']:g}, from a perfect mill: {phases}")
-    for x in report.get("efference", []):
-        phases = ", ".join(f"{k} {v}" for k, v in x["phases"].items())
-        print(f"  anchor {x['anchor_radius_a']:g} a, tau {x['tau']:g} with an efference copy, {x['point']:9s} point: "
-              f"{phases}")
-    print(f"anchor.json and anchor.png in {args.out}")
-    return 0
-
-
-def register(ssub) -> None:
-    from sim.commands import _finite
-
-    p = ssub.add_parser("anchor", help="the anchor alone and with the delay (lone agent, orbit, flock)")
-    p.add_argument("--radii", default="1,2,4,8", help="anchor disc radii in a, comma-separated (default 1,2,4,8)")
-    p.add_argument("--taus", default="0,0.6,1.2,2.4", help="delays in a/U, comma-separated (default 0,0.6,1.2,2.4)")
-    p.add_argument("--seeds", type=int, default=10, help="flock runs per case (default 10; lone agent: at least 20)")
-    p.add_argument("--ref-time", type=_finite, default=5000.0, help="flock run length, a/U (default 5000)")
-    p.add_argument("--lone-time", type=_finite, default=ROBOT_RUN_TU,
-                   help=f"lone agent run length, a/U (default {ROBOT_RUN_TU:g}: the paper's 240 s)")
-    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                   help="change a model parameter everywhere (see docs/model.md), repeatable")
-    p.add_argument("--efference", action="store_true",
-                   help="also the reference points with the delayed scene in the current body frame "
-                        "(delay_frame = current)")
-    p.add_argument("--out", type=Path, required=True, help="folder for anchor.json and anchor.png (new or empty)")
-    p.add_argument("--force", action="store_true", help="write into a folder that holds an earlier result")
-    p.add_argument("--json", action="store_true")
-    p.set_defaults(handler=anchor_command)

@@ -14,6 +14,7 @@ from typing import Callable, Sequence
 
 import numpy as np
 
+from shared.compile import compiled
 from shared.errors import InputError
 from shared.model.core import kernel_params
 from shared.model.params import ModelParams
@@ -27,9 +28,8 @@ def run_rng(seed: int, run_id: int) -> np.random.Generator:
     return np.random.default_rng(np.random.SeedSequence([int(seed), int(run_id)]))
 
 
-def _kernels():
-    from shared.compile import compiled
-
+def kernels():
+    """The model's and the simulator's kernels, compiled (on the first call; cached on disk)."""
     return compiled("shared.model.kernels", "sim.kernels")
 
 
@@ -73,7 +73,7 @@ def simulate_from(positions: np.ndarray, headings: np.ndarray, params: ModelPara
     steps = cfg.steps
     if isinstance(noise, np.ndarray) and noise.shape != (n_runs, steps, n):
         raise InputError(f"noise: expected shape {(n_runs, steps, n)}, got {noise.shape}")
-    k = _kernels()
+    k = kernels()
     kp = kernel_params(params)
     delay = params.delay_steps(cfg.dt_tu)
     anchor_disc = cfg.anchor.seen_as in ("individual", "both")

@@ -6,6 +6,7 @@ import argparse
 import json
 import math
 import sys
+import tomllib
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -16,6 +17,7 @@ if TYPE_CHECKING:
 
 
 def _finite(text: str) -> float:
+    """An argparse ``type``: ``text`` as a finite float (``ArgumentTypeError`` otherwise)."""
     try:
         value = float(text)
     except ValueError:
@@ -26,9 +28,8 @@ def _finite(text: str) -> float:
 
 
 def _model_overrides(pairs: list[str]) -> dict[str, object]:
-    """``KEY=VALUE`` pairs (``--set att_distance_power=1``) parsed as TOML values."""
-    import tomllib
-
+    """``KEY=VALUE`` pairs (``--set att_distance_power=1``) parsed as TOML values (a value
+    that is not TOML stays a string)."""
     out: dict[str, object] = {}
     for pair in pairs:
         key, sep, value = pair.partition("=")
@@ -118,8 +119,6 @@ def register(sub: argparse._SubParsersAction) -> None:
     b.add_argument("--json", action="store_true", help="print the figures as JSON")
     b.set_defaults(handler=_bench)
     from sim.camera.commands import register_render
-    from sim.anchorstudy import register as register_anchor
-    from sim.scenes import register as register_scenes
 
     register_render(ssub)
     register_scenes(ssub)
@@ -359,3 +358,121 @@ def _search(args: argparse.Namespace) -> int:
     best = max(rows, key=lambda r: r["score"])
     print(json.dumps({"candidates": len(rows), "best": best}))
     return 0
+
+
+def _scenes(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    from shared.folders import claim_folder
+    from sim.scenes import run_scenes, scenes
+
+    overrides = _model_overrides(args.overrides)
+    claim_folder(args.out, args.force)
+    names = [s.name for s in scenes(args.time)] if not args.only else args.only.split(",")
+    with tqdm(total=len(names), unit="scene", desc="scenes", dynamic_ncols=True) as bar:
+        def progress(name: str) -> None:
+            bar.set_postfix_str(name)
+            bar.update(1)
+
+        report = run_scenes(args.k_att, args.k_par, args.seeds, args.time, args.robots, args.out,
+                            args.only.split(",") if args.only else None, args.seed, progress=progress,
+                            overrides=overrides)
+    if args.json:
+        print(json.dumps(report))
+        return 0
+    for name, r in report["scenes"].items():
+        phases = ", ".join(f"{k} {v}" for k, v in r["phases"].items())
+        print(f"{name:11s} {phases:32s} P {r['P']:.2f}  M {r['M']:.2f}  O {r['O']:.2f}  collisions {r['collisions']:5.1%}"
+              f"  flock-anchor {r['anchor_distance_a']:6.1f} a")
+    print(f"figures and scenes.json in {args.out}")
+    return 0
+
+
+def register_scenes(ssub: argparse._SubParsersAction) -> None:
+    p = ssub.add_parser("scenes", help="the paper's future-work scenes (moving anchors, guard dog, extensions)")
+    p.add_argument("--k-att", type=_finite, default=0.07, help="attraction gain (default 0.07)")
+    p.add_argument("--k-par", type=_finite, default=0.16, help="alignment gain (default 0.16)")
+    p.add_argument("--seeds", type=int, default=10, help="runs per scene (default 10)")
+    p.add_argument("--time", type=_finite, default=1200.0, help="duration of each run, a/U (default 1200)")
+    p.add_argument("--robots", type=int, default=10, help="agents N (default 10)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--only", default=None, help="comma-separated scene names (default: all)")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="change a model parameter in every scene (see docs/model.md), repeatable")
+    p.add_argument("--out", type=Path, required=True, help="folder for the figures and scenes.json (new or empty)")
+    p.add_argument("--force", action="store_true", help="write into a folder that holds an earlier result")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(handler=_scenes)
+
+
+def _floats(text: str, name: str) -> list[float]:
+    try:
+        return [float(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        raise InputError(f"{name} {text!r}: expected comma-separated numbers") from None
+
+
+def _anchor(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    from shared.folders import claim_folder
+    from sim.anchorstudy import ROBOT_RUN_TU, run_anchor_study
+
+    radii = _floats(args.radii, "--radii")
+    taus = _floats(args.taus, "--taus")
+    lone_time = ROBOT_RUN_TU if args.lone_time is None else args.lone_time
+    claim_folder(args.out, args.force)
+    total = 1 + len(radii) * len(taus) + (3 * len(radii) if args.efference else 0)
+    with tqdm(total=total, unit="step", desc="anchor", dynamic_ncols=True) as bar:
+        def progress(name: str) -> None:
+            bar.set_postfix_str(name)
+            bar.update(1)
+
+        report = run_anchor_study(args.out, radii, taus, args.seeds, args.ref_time, lone_time,
+                                  _model_overrides(args.overrides), progress, args.efference)
+    if args.json:
+        print(json.dumps(report))
+        return 0
+    print(f"a lone agent, {report['lone_time_tu']:g} a/U from within 2 a of the anchor: farthest distance (a)")
+    print("  anchor   tau  noise   median    p90    max   beyond the arena")
+    for x in report["lone_agent"]:
+        print(f"  {x['anchor_radius_a']:6g} {x['tau']:5g} {x['k_noise']:6g} {x['reach_median_a']:8.1f} "
+              f"{x['reach_p90_a']:6.1f} {x['reach_max_a']:6.1f}   {x['beyond_arena']:.0%}")
+    print("its orbit, started 5 % outside: radial half range over the first and second half of 300 a/U")
+    for x in report["orbit"]:
+        print(f"  anchor {x['anchor_radius_a']:g} a, tau {x['tau']:g}: orbit {x['orbit_radius_a']:.1f} a, "
+              f"{x['amplitude_first_a']:.2f} -> {x['amplitude_second_a']:.2f} a, closest {x['closest_a']:.1f} a")
+    print(f"the flock ({report['seeds']} seeds, {report['ref_time_tu']:g} a/U)")
+    for x in report["reference_points"]:
+        phases = ", ".join(f"{k} {v}" for k, v in x["phases"].items())
+        print(f"  anchor {x['anchor_radius_a']:g} a, tau {x['tau']:g}, {x['point']:9s} point: {phases}")
+    for x in report["perfect_mill"]:
+        phases = ", ".join(f"{k} {v}" for k, v in x["phases"].items())
+        print(f"  anchor {x['anchor_radius_a']:g} a, tau {x['tau']:g}, from a perfect mill: {phases}")
+    for x in report.get("efference", []):
+        phases = ", ".join(f"{k} {v}" for k, v in x["phases"].items())
+        print(f"  anchor {x['anchor_radius_a']:g} a, tau {x['tau']:g} with an efference copy, {x['point']:9s} point: "
+              f"{phases}")
+    print(f"anchor.json and anchor.png in {args.out}")
+    return 0
+
+
+def register_anchor(ssub: argparse._SubParsersAction) -> None:
+    p = ssub.add_parser("anchor", help="the anchor alone and with the delay (lone agent, orbit, flock)")
+    p.add_argument("--radii", default="1,2,4,8", help="anchor disc radii in a, comma-separated (default 1,2,4,8)")
+    p.add_argument("--taus", default="0,0.6,1.2,2.4", help="delays in a/U, comma-separated (default 0,0.6,1.2,2.4)")
+    p.add_argument("--seeds", type=int, default=10, help="flock runs per case (default 10; lone agent: at least 20)")
+    p.add_argument("--ref-time", type=_finite, default=5000.0, help="flock run length, a/U (default 5000)")
+    # the default, ROBOT_RUN_TU, is read by the handler: importing the study here would load
+    # the simulator on every `flock --help`
+    p.add_argument("--lone-time", type=_finite, default=None,
+                   help="lone agent run length, a/U (default 960: the paper's 240 s)")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="change a model parameter everywhere (see docs/model.md), repeatable")
+    p.add_argument("--efference", action="store_true",
+                   help="also the reference points with the delayed scene in the current body frame "
+                        "(delay_frame = current)")
+    p.add_argument("--out", type=Path, required=True, help="folder for anchor.json and anchor.png (new or empty)")
+    p.add_argument("--force", action="store_true", help="write into a folder that holds an earlier result")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(handler=_anchor)

@@ -7,7 +7,9 @@ from pathlib import Path
 import numpy as np
 
 
-def _pyplot():
+def pyplot():
+    """matplotlib's pyplot on the headless Agg backend (imported on first use: matplotlib is
+    heavy, and most commands draw nothing)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -23,7 +25,7 @@ def trajectory_figure(path: Path, t: np.ndarray, positions: np.ndarray, headings
 
     ``positions``: ``(T, N, 2)``; ``headings``: ``(T, N)``; ``P, M, O``: ``(T,)``.
     """
-    plt = _pyplot()
+    plt = pyplot()
     fig, (ax, axs) = plt.subplots(1, 2, figsize=(12, 5.2), gridspec_kw={"width_ratios": [1, 1.4]})
     tail = t >= t[-1] - tail_tu
     n = positions.shape[1]
@@ -82,7 +84,7 @@ def draw_phase_diagram(ax, k_att: np.ndarray, k_par: np.ndarray, P: np.ndarray, 
 def sweep_figure(path: Path, panels: list[tuple[str, dict]], o_level: float = 0.3,
                  markers: list[tuple[str, tuple[float, float]]] | None = None) -> None:
     """Phase diagrams side by side; each panel is ``(title, results arrays)`` of a sweep."""
-    plt = _pyplot()
+    plt = pyplot()
     fig, axes = plt.subplots(1, len(panels), figsize=(4.2 * len(panels) + 0.6, 4.3), squeeze=False)
     for ax, (title, arrays) in zip(axes[0], panels):
         P, M, O = (arrays[k].mean(axis=-1) for k in ("P", "M", "O"))
@@ -99,7 +101,7 @@ def sweep_figure(path: Path, panels: list[tuple[str, dict]], o_level: float = 0.
 
 def collision_figure(path: Path, arrays: dict, title: str) -> None:
     """Per point: mean share of time with a collision, and agents involved when colliding."""
-    plt = _pyplot()
+    plt = pyplot()
     fig, axes = plt.subplots(1, 2, figsize=(10, 4.2))
     k_att, k_par = arrays["k_att"], arrays["k_par"]
     dx = (k_att[1] - k_att[0]) / 2 if len(k_att) > 1 else 0.005
@@ -124,7 +126,7 @@ def reference_series_figure(path: Path, series: list[tuple[str, np.ndarray, np.n
 
     Each item: ``(label, t (T,), positions (T, N, 2), headings (T, N), P, M, O (T,))``.
     """
-    plt = _pyplot()
+    plt = pyplot()
     fig, axes = plt.subplots(len(series), 2, figsize=(12, 3.6 * len(series)), squeeze=False,
                              gridspec_kw={"width_ratios": [1, 2.6]})
     for row, (label, t, pos, heads, P, M, O) in zip(axes, series):

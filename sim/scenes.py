@@ -31,6 +31,11 @@ from typing import Any, Callable
 import numpy as np
 
 from shared.errors import InputError
+from shared.metrics import classify, collision_stats
+from shared.model.params import interpretation, with_variant
+from sim.batch import simulate
+from sim.config import AnchorScene, SimConfig
+from sim.figures import pyplot
 
 
 @dataclass(frozen=True)
@@ -65,11 +70,6 @@ def run_scenes(k_att: float, k_par: float, seeds: int, time_tu: float, robots: i
     """Run every scene (or those in ``only``), write the figures and ``scenes.json`` to
     ``out``; returns the report. ``overrides``: model parameters changed in every scene
     (before the scene's own change)."""
-    from shared.metrics import classify, collision_stats
-    from shared.model.params import interpretation, with_variant
-    from sim.batch import simulate
-    from sim.config import AnchorScene, SimConfig
-
     if seeds < 1 or robots < 1:
         raise InputError(f"--seeds {seeds} / --robots {robots}: both must be >= 1")
     if not 50 <= time_tu <= 1e6:
@@ -142,9 +142,7 @@ def _paths(ax, plt, res, tail_tu: float, show_anchor: bool) -> None:
 
 
 def _scene_figure(path: Path, sc: Scene, res, cfg, tail_tu: float, row: dict) -> None:
-    from sim.figures import _pyplot
-
-    plt = _pyplot()
+    plt = pyplot()
     fig, (ax, axs) = plt.subplots(1, 2, figsize=(12, 5.2), gridspec_kw={"width_ratios": [1, 1.4]})
     _paths(ax, plt, res, tail_tu, True)
     ax.legend(loc="upper right", fontsize=8)
@@ -167,11 +165,9 @@ def _scene_figure(path: Path, sc: Scene, res, cfg, tail_tu: float, row: dict) ->
 
 
 def _overview(path: Path, drawn: list, tail_tu: float, report: dict) -> None:
-    from sim.figures import _pyplot
-
     if not drawn:
         return
-    plt = _pyplot()
+    plt = pyplot()
     cols = min(4, len(drawn))
     rows = -(-len(drawn) // cols)
     fig, axes = plt.subplots(rows, cols, figsize=(4.2 * cols, 4.3 * rows), squeeze=False)
@@ -188,51 +184,3 @@ def _overview(path: Path, drawn: list, tail_tu: float, report: dict) -> None:
     fig.tight_layout()
     fig.savefig(path, dpi=90)
     plt.close(fig)
-
-
-def scenes_command(args) -> int:
-    """``flock sim scenes``."""
-    from tqdm import tqdm
-
-    from shared.folders import claim_folder
-    from sim.commands import _model_overrides
-
-    overrides = _model_overrides(args.overrides)
-    claim_folder(args.out, args.force)
-    names = [s.name for s in scenes(args.time)] if not args.only else args.only.split(",")
-    with tqdm(total=len(names), unit="scene", desc="scenes", dynamic_ncols=True) as bar:
-        def progress(name: str) -> None:
-            bar.set_postfix_str(name)
-            bar.update(1)
-
-        report = run_scenes(args.k_att, args.k_par, args.seeds, args.time, args.robots, args.out,
-                            args.only.split(",") if args.only else None, args.seed, progress=progress,
-                            overrides=overrides)
-    if args.json:
-        print(json.dumps(report))
-        return 0
-    for name, r in report["scenes"].items():
-        phases = ", ".join(f"{k} {v}" for k, v in r["phases"].items())
-        print(f"{name:11s} {phases:32s} P {r['P']:.2f}  M {r['M']:.2f}  O {r['O']:.2f}  collisions {r['collisions']:5.1%}"
-              f"  flock-anchor {r['anchor_distance_a']:6.1f} a")
-    print(f"figures and scenes.json in {args.out}")
-    return 0
-
-
-def register(ssub) -> None:
-    from sim.commands import _finite
-
-    p = ssub.add_parser("scenes", help="the paper's future-work scenes (moving anchors, guard dog, extensions)")
-    p.add_argument("--k-att", type=_finite, default=0.07, help="attraction gain (default 0.07)")
-    p.add_argument("--k-par", type=_finite, default=0.16, help="alignment gain (default 0.16)")
-    p.add_argument("--seeds", type=int, default=10, help="runs per scene (default 10)")
-    p.add_argument("--time", type=_finite, default=1200.0, help="duration of each run, a/U (default 1200)")
-    p.add_argument("--robots", type=int, default=10, help="agents N (default 10)")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--only", default=None, help="comma-separated scene names (default: all)")
-    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                   help="change a model parameter in every scene (see docs/model.md), repeatable")
-    p.add_argument("--out", type=Path, required=True, help="folder for the figures and scenes.json (new or empty)")
-    p.add_argument("--force", action="store_true", help="write into a folder that holds an earlier result")
-    p.add_argument("--json", action="store_true")
-    p.set_defaults(handler=scenes_command)

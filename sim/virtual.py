@@ -19,7 +19,9 @@ import numpy as np
 
 from shared.config import setting, validate
 from shared.errors import InputError
+from shared.model.core import kernel_params
 from shared.model.params import ModelParams
+from sim.batch import kernels
 
 
 @dataclass(frozen=True)
@@ -70,9 +72,6 @@ class VirtualFlock:
                  anchor_xy_a: tuple[float, float] = (0.0, 0.0), disc_radius_a: float = 25.0,
                  min_separation_a: float = 2.5, speed: float = 1.0, radius: float = 1.0,
                  start_xy_a: np.ndarray | None = None, start_h: np.ndarray | None = None) -> None:
-        from shared.model.core import kernel_params
-        from sim.batch import _kernels
-
         if not isinstance(rng, np.random.Generator):
             raise InputError("rng: expected a numpy.random.Generator")
         if n < 1:
@@ -80,7 +79,7 @@ class VirtualFlock:
         self.n, self.params, self.dt, self.rng = n, params, float(dt_tu), rng
         self.anchor = tuple(map(float, anchor_xy_a))
         self.speed, self.radius = speed, radius
-        self._k = _kernels()
+        self._k = kernels()
         self._kp = kernel_params(params)
         self.delay = params.delay_steps(self.dt)
         if start_xy_a is None:

@@ -11,9 +11,10 @@ import json
 
 import pytest
 
+from deploy.cli import main
 from shared.errors import InputError
 from shared.model.params import interpretation, with_variant
-from sim.anchorstudy import ARENA_RADIUS_A, lone_reach, orbit_growth, run_anchor_study
+from sim.anchorstudy import ARENA_RADIUS_A, ROBOT_RUN_TU, lone_reach, orbit_growth, run_anchor_study
 
 
 @pytest.fixture(scope="module")
@@ -69,3 +70,11 @@ def test_the_command_refuses_a_malformed_list(tmp_path):
     r = subprocess.run([sys.executable, "-m", "deploy.cli", "sim", "anchor", "--radii", "1,x", "--out",
                         str(tmp_path)], cwd=root, capture_output=True, text=True, timeout=120)
     assert r.returncode == 2 and "--radii '1,x'" in r.stderr
+
+
+def test_the_lone_agents_default_run_is_the_one_the_help_names(capsys) -> None:
+    # flock sim anchor reads ROBOT_RUN_TU only when it runs (not on --help): its help says
+    # the number by itself and must keep saying the right one
+    with pytest.raises(SystemExit):
+        main(["sim", "anchor", "--help"])
+    assert f"(default {ROBOT_RUN_TU:g}: the paper's 240 s)" in " ".join(capsys.readouterr().out.split())
