@@ -1,16 +1,13 @@
-"""Test configuration: the checkout under test comes first on sys.path; --runslow runs the
-long reproductions that CI runs only in reduced form."""
+"""Test configuration: fixtures every test shares, and --runslow, which runs the long
+reproductions that CI runs only in reduced form.
+
+The checkout under test comes first on ``sys.path`` through ``pythonpath`` in pyproject's
+``[tool.pytest.ini_options]``, not from here.
+"""
 
 from __future__ import annotations
 
-import sys
-from pathlib import Path
-
 import pytest
-
-ROOT = Path(__file__).resolve().parents[1]
-if str(ROOT) not in sys.path:
-    sys.path.insert(0, str(ROOT))
 
 
 def pytest_addoption(parser: pytest.Parser) -> None:
@@ -24,3 +21,14 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
     for item in items:
         if "slow" in item.keywords:
             item.add_marker(skip)
+
+
+@pytest.fixture(autouse=True)
+def lock_dir(tmp_path_factory: pytest.TempPathFactory, monkeypatch: pytest.MonkeyPatch):
+    """Adapter lock files (``VISFLOCK_LOCK_DIR``) of the test's links and workers, and of every
+    process it starts, go to a directory of its own, so a test never contends with a real
+    rig's workers or with another test for ``/tmp/visflock-bt-*.lock``. Every test, not only
+    those known to open a link: one missed would share ``/tmp``. Returns the directory."""
+    path = tmp_path_factory.mktemp("locks")
+    monkeypatch.setenv("VISFLOCK_LOCK_DIR", str(path))
+    return path

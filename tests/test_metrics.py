@@ -20,13 +20,26 @@ def mill_state(n: int = 10, radius: float = 5.0, direction: float = 1.0):
 
 
 def test_perfect_school_has_p_one_and_m_zero() -> None:
+    # a school whose shape is symmetric about its centre of mass: each agent's angular momentum
+    # about the centre is cancelled by its mirror image's, whatever the common heading
     rng = np.random.default_rng(0)
-    pos = rng.uniform(-5, 5, (10, 2))
-    heads = np.full(10, 0.7)
-    assert polarization(heads) == pytest.approx(1.0)
-    assert milling(pos, heads) < 1.0  # a school is not a mill in general
-    line = np.stack([np.arange(10.0), np.zeros(10)], axis=1)
+    half = rng.uniform(-5, 5, (5, 2))
+    pos = np.concatenate([half, -half]) + [3.0, -2.0]
+    for heading in (0.0, 0.7, 2.0, -2.5):
+        heads = np.full(10, heading)
+        assert polarization(heads) == pytest.approx(1.0)
+        assert milling(pos, heads) == pytest.approx(0.0, abs=1e-12)
+    line = np.stack([np.arange(10.0), np.zeros(10)], axis=1)  # a file moving along itself
     assert milling(line, np.zeros(10)) == pytest.approx(0.0, abs=1e-12)
+
+
+def test_an_asymmetric_school_mills_as_much_as_its_shape_says() -> None:
+    # three agents at the corners of a right triangle heading +x: centre (1, 1), offsets
+    # (-1, -1), (2, -1), (-1, 2); y_i x e_i = -dy_i / |r_i| = 1/sqrt 2, 1/sqrt 5, -2/sqrt 5
+    pos = np.array([[0.0, 0.0], [3.0, 0.0], [0.0, 3.0]])
+    expected = (1 / math.sqrt(2) - 1 / math.sqrt(5)) / 3
+    assert milling(pos, np.zeros(3)) == pytest.approx(expected)
+    assert polarization(np.zeros(3)) == pytest.approx(1.0)
 
 
 @pytest.mark.parametrize("direction", [1.0, -1.0])
