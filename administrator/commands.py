@@ -1,4 +1,5 @@
-"""``flock admin ...``: the administrator's vision on single images, the palette, benchmarks."""
+"""``flock admin ...``: the administrator's vision on single images, the palette (``flock admin
+bench``, which needs the simulated camera, is registered by :mod:`deploy.bench.commands`)."""
 
 from __future__ import annotations
 
@@ -38,21 +39,6 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "identified with confidence >= 0.9), for vision.measured_hues_deg")
     p.add_argument("--json", action="store_true", help="print JSON")
     p.set_defaults(handler=_palette)
-
-    p = asub.add_parser("bench", help="accuracy and speed of the vision pipeline on simulated frames",
-                        description="Accuracy for N = 10, 20, 40 on simulated frames with noise, blur and "
-                                    "contacts, identity keeping through contacts, and per-stage time per "
-                                    "1920x1200 frame on one core, with a naive full-frame pipeline for "
-                                    "comparison.")
-    p.add_argument("--json", action="store_true", help="print the figures as JSON")
-    p.add_argument("--frames", type=int, default=10, help="frames per N for accuracy (default 10)")
-    p.add_argument("--repeats", type=int, default=200, help="timed runs per stage (default 200)")
-    p.add_argument("--seed", type=int, default=0, help="seed of scenes and noise (default 0)")
-    p.add_argument("--quick", action="store_true", help="a few frames and repeats (a smoke test)")
-    p.add_argument("--robustness", action="store_true",
-                   help="also N = 20 with each realism control pushed past its default (noise, blur, exposure, "
-                        "vignetting, white balance, bleeding, halo, speed)")
-    p.set_defaults(handler=_bench)
 
 
 def _config(path: Path | None):
@@ -135,16 +121,4 @@ def _measure(args: argparse.Namespace, cfg) -> int:
             print(f"[admin.vision]\nmeasured_hues_deg = {json.dumps(hues)}")
         else:
             print("(some colours were not seen with confidence: no configuration line)")
-    return 0
-
-
-def _bench(args: argparse.Namespace) -> int:
-    from administrator.bench import format_report, run_bench
-    from shared.errors import InputError
-
-    if args.frames < 1 or args.repeats < 1:
-        raise InputError("--frames and --repeats must be >= 1")
-    frames, repeats = (2, 10) if args.quick else (args.frames, args.repeats)
-    report = run_bench(frames=frames, repeats=repeats, seed=args.seed, with_robustness=args.robustness)
-    print(json.dumps(report, indent=1) if args.json else format_report(report))
     return 0

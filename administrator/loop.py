@@ -213,7 +213,7 @@ class ControlServer:
         self.sock = self._bound(endpoint)
         self.endpoint = self.sock.getsockopt_string(zmq.LAST_ENDPOINT)
         self.workers: dict[int, WorkerRecord] = {}
-        # Host agents' health reports (deploy.host): name -> record; lost after host_silence_s.
+        # Host agents' health reports (deploy.fleet.host): name -> record; lost after host_silence_s.
         self.hosts: dict[str, HostRecord] = {}
         self.host_silence_ns = int(host_silence_s * NS)
         self.unauthorised = 0  # under CURVE: a message whose ZAP user id is not the id it claims

@@ -23,11 +23,27 @@ COMMAND_MODULES = (
     "sim.world.commands",
     "administrator.commands",
     "pyrobot.commands",
-    "deploy.commands",
-    "deploy.runcommands",
-    "deploy.campaign",
-    "deploy.delay",
+    "deploy.fleet.commands",
+    "deploy.stress.commands",
+    "deploy.run.commands",
+    "deploy.bench.commands",  # after administrator.commands and deploy.fleet.commands: joins their groups
+    "deploy.campaign.commands",
+    "deploy.calibrate.commands",
 )
+
+
+def subcommands(sub: argparse._SubParsersAction, group: str) -> argparse._SubParsersAction:
+    """The subcommands of the group ``group`` (``flock admin``, ``flock loop``) another module
+    registered on ``sub`` already, for adding one to it from a package that group's own
+    package may not import (``flock admin bench`` needs the simulated camera)."""
+    try:
+        parser = sub.choices[group]
+    except KeyError:
+        raise LookupError(f"flock {group}: not registered (yet): check the order of COMMAND_MODULES") from None
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            return action
+    raise LookupError(f"flock {group} has no subcommands")
 
 
 def _json_list(text: str) -> list:

@@ -11,7 +11,7 @@ from typing import Callable, Iterator
 
 import pytest
 
-from deploy.local import Child, flock_argv, spawn, stop
+from deploy.processes import Child, flock_argv, spawn, stop
 from sim.world.client import WorldClient
 
 

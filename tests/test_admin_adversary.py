@@ -3,8 +3,8 @@ msgpack (no project code builds its messages): every kind a worker or host may s
 random field values and routing ids, including a health report from ``host-x`` (which once
 ended ``flock run``) and HELLOs claiming a robot with the pid of a process the administrator
 did not start. Everything downstream of the ROUTER runs on what arrives: ``flock run``'s
-event handling (:class:`deploy.runadmin.LiveAdmin`), the fleet administrator's event lines
-(:func:`deploy.admin.emit_events`), the live view's health table. Nothing may raise, nothing
+event handling (:class:`deploy.run.admin.LiveAdmin`), the fleet administrator's event lines
+(:func:`deploy.fleet.admin.emit_events`), the live view's health table. Nothing may raise, nothing
 may be killed, and the real workers' state machine must still work afterwards.
 """
 
@@ -20,10 +20,10 @@ import zmq
 
 from administrator.live import health_table
 from administrator.loop import LoopHub, kill_if_local
-from deploy.admin import emit_events
-from deploy.runadmin import LiveAdmin
-from deploy.runconfig import read_run_config
-from deploy.runlog import RunLog, read_log
+from deploy.fleet.admin import emit_events
+from deploy.run.admin import LiveAdmin
+from deploy.run.config import read_run_config
+from deploy.run.log import RunLog, read_log
 from shared.loop import LoopSettings
 from shared.wire import WIRE_VERSION, ConfigAck, Hello, SocketSettings, encode_control, routing_id
 

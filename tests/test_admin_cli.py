@@ -108,7 +108,7 @@ def test_palette_measure_reports_the_hues_the_camera_sees(tmp_path, capsys):
 
 def test_bench_quick_runs_and_reports_every_figure(capsys, monkeypatch):
     # a smoke test of the benchmark itself, tiny: one frame, few repeats
-    import administrator.bench as bench
+    import deploy.bench.vision as bench
 
     monkeypatch.setattr(bench, "identity_keeping", lambda frames, rng: {
         "frames": 0, "identity_kept": 1.0, "identity_kept_in_contact": 1.0, "contact_robot_frames": 0, "swaps": 0,

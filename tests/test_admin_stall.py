@@ -22,7 +22,7 @@ import subprocess
 import sys
 import time
 
-from deploy.runlog import read_log
+from deploy.run.log import read_log
 from runhelp import FlockRun, alive, write_config
 from shared.wire import STATE_DRIVING, WIRE_VERSION
 

@@ -26,8 +26,8 @@ from pathlib import Path
 
 import pytest
 
-from deploy.lab import Lab
-from deploy.runlog import read_log
+from deploy.fleet.lab import Lab
+from deploy.run.log import read_log
 from loophelp import lock_dir  # noqa: F401 (autouse fixture)
 from runhelp import FlockRun, alive, write_config
 from shared.loop import LoopSettings

@@ -109,7 +109,7 @@ def test_deploy_with_vision_in_the_loop(tmp_path) -> None:
     import http.client
     import math
 
-    from deploy.fleet import load_fleet
+    from deploy.fleet.plan import load_fleet
 
     wctl, wposes = f"tcp://127.0.0.1:{free_port()}", f"tcp://127.0.0.1:{free_port()}"
     master = tmp_path / "fleet.toml"
@@ -186,8 +186,8 @@ def test_deploy_over_ssh(tmp_path, sshd) -> None:
 
 
 def test_ssh_failure_is_reported_per_host(tmp_path) -> None:
-    from deploy.fleet import parse_fleet
-    from deploy.remote import fleet_op
+    from deploy.fleet.plan import parse_fleet
+    from deploy.fleet.remote import fleet_op
 
     text = (f'[administrator]\nhost = "x"\naddress = "127.0.0.1"\n[[hosts]]\nname = "x"\naddress = "127.0.0.1"\n'
             f'ssh_port = {free_port()}\n')
@@ -277,7 +277,7 @@ def test_calibrations_on_a_fleets_own_robots(tmp_path) -> None:
     offsets are written into the fleet file."""
     import math
 
-    from deploy.fleet import load_fleet
+    from deploy.fleet.plan import load_fleet
 
     latency = 0.3  # the world's actuation latency; the rig adds half a command interval on average
     world_cfg = tmp_path / "world.toml"

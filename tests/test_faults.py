@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import pytest
 
-from deploy.faults import RESUME_GOAL_MS, SCENARIOS, STOP_GOAL_MS, TABLE, faults_lab, main, run_scenario
+from deploy.stress.faults import RESUME_GOAL_MS, SCENARIOS, STOP_GOAL_MS, TABLE, faults_lab, main, run_scenario
 from loophelp import lock_dir  # noqa: F401 (autouse fixture)
 from shared.errors import InputError
 

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from deploy.fleet import PlanError, format_plan, load_fleet, parse_fleet, plan
+from deploy.fleet.plan import PlanError, format_plan, load_fleet, parse_fleet, plan
 from shared.bolt import identity_pattern
 from shared.errors import ConfigError
 
@@ -165,7 +165,7 @@ def test_a_partial_loop_model_table_keeps_the_robot_model() -> None:
 
 
 def test_the_agent_gives_its_workers_the_fleets_fifo_priority(tmp_path) -> None:
-    from deploy.host import worker_config
+    from deploy.fleet.host import worker_config
 
     for extra, want in (("", None), ("[agent]\nworker_fifo_priority = 20\n", 20)):
         fleet = parse_fleet(SMALL + robots(2) + extra)

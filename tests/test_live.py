@@ -185,7 +185,7 @@ def _browser_or_skip():
 def test_the_live_page_in_chromium_shows_the_run_moves_the_anchor_and_stops_every_robot(tmp_path):
     from runhelp import FlockRun, write_config
 
-    from deploy.runlog import read_log
+    from deploy.run.log import read_log
 
     sync_playwright = _browser_or_skip()
     out = tmp_path / "run"
@@ -268,7 +268,7 @@ def test_the_fleet_administrators_live_view_shows_the_world_and_stops_it(tmp_pat
 
     import tomli_w
 
-    from deploy.local import flock_argv, spawn, stop
+    from deploy.processes import flock_argv, spawn, stop
     from sim.world.client import WorldClient
 
     def free_port() -> int:

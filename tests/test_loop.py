@@ -16,7 +16,7 @@ import pytest
 
 from administrator.loop import LoopHub, kill_if_local
 from administrator.truth import ClosedLoop
-from deploy.local import stop
+from deploy.processes import stop
 from loophelp import lock_dir, wait_for, world_process, worker_processes  # noqa: F401 (lock_dir: autouse fixture)
 from shared.bolt import default_identity
 from shared.palette import PaletteConfig

@@ -9,7 +9,7 @@ import subprocess
 import sys
 import time
 
-from deploy.local import ROOT
+from deploy.processes import ROOT
 from loophelp import wait_for
 
 

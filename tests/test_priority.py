@@ -52,7 +52,7 @@ def test_check_leaves_the_callers_policy_alone():
 
 
 def test_settings_range_checked():
-    from deploy.runconfig import RunSettings
+    from deploy.run.config import RunSettings
     from pyrobot.worker import WorkerConfig
 
     with pytest.raises(ConfigError, match="run.loop_fifo_priority"):
@@ -64,8 +64,8 @@ def test_settings_range_checked():
 def test_the_run_gives_its_priority_to_every_worker():
     import dataclasses
 
-    from deploy.run import Supervisor
-    from deploy.runconfig import RunConfig, RunSettings, resolve
+    from deploy.run.supervisor import Supervisor
+    from deploy.run.config import RunConfig, RunSettings, resolve
 
     cfg = resolve(RunConfig(run=RunSettings(robots=2, loop_fifo_priority=12)))
     sup = Supervisor(cfg, "/nonexistent-run-folder", lambda _t: None)
@@ -128,7 +128,7 @@ def test_flock_run_takes_the_priority_from_its_flag(tmp_path):
                          capture_output=True, text=True, timeout=120, cwd=root)
     assert res.returncode != 0 and "run.loop_fifo_priority = 200" in res.stderr
     assert not (tmp_path / "r").exists()  # refused before anything started
-    from deploy.runconfig import read_run_config
+    from deploy.run.config import read_run_config
 
     assert read_run_config(None, {"loop_fifo_priority": 7, "robots": None}).run.loop_fifo_priority == 7
 

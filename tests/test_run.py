@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from deploy.runlog import LogReader, read_log
+from deploy.run.log import LogReader, read_log
 from runhelp import FlockRun, alive, write_config
 from shared.bolt import identity_pattern
 from shared.palette import PaletteConfig
@@ -104,7 +104,7 @@ def test_a_killed_worker_is_noticed_its_robot_stops_the_others_carry_on(records)
 
 
 def test_the_emulator_decoded_what_spherov2_sent_for_every_worker(interrupted, records):
-    from deploy.runreport import load_run
+    from deploy.run.report import load_run
 
     acks = load_run(interrupted["out"]).acks  # every answer, also those that came with the stop
     snapshot = next(r for r in records if r["k"] == "state")
@@ -170,7 +170,7 @@ def test_the_run_folder(interrupted, summary):
 
 
 def test_replay_agrees_with_the_live_poses(interrupted):
-    from deploy.replay import replay
+    from deploy.run.replay import replay
 
     report = replay(interrupted["out"])
     assert report["frames"] >= 20
@@ -312,7 +312,7 @@ def test_the_anchor_seen_as_an_individual_is_a_disc_among_the_neighbours(tmp_pat
     """``[anchor] seen_as = "individual"``: no anchor channel in any published panorama, and
     every panorama is the one of the seen robots with the anchor as one more robot-sized disc
     (occluding and occluded); the workers' model has no anchor term."""
-    from deploy.runconfig import read_run_config
+    from deploy.run.config import read_run_config
     from shared.panorama import compute_panoramas
 
     cfg_path = write_config(tmp_path / "c.toml", robots=3, anchor={"seen_as": "individual"})
@@ -368,7 +368,7 @@ def test_virtual_agents_are_in_the_robots_panoramas(tmp_path):
                                         .glob("*.toml") if not p.name.startswith(("fleet", "world"))))
 def test_every_example_run_configuration_loads(name):
     """The run configurations the docs point to load and resolve (unknown keys would raise)."""
-    from deploy.runconfig import read_run_config
+    from deploy.run.config import read_run_config
 
     cfg = read_run_config(Path(__file__).resolve().parents[1] / "deploy" / "examples" / name)
     assert cfg.run.robots == 10

@@ -33,7 +33,7 @@ def sim_phase(folder: Path, runs: int = 20) -> dict:
     """The pure simulation's phase at the run's point: the majority over ``runs`` seeded
     runs of :func:`sim.batch.simulate` with the loop's model, ``tau`` = the loop's measured
     effective delay (whole steps), the loop's robots, step, horizon and window."""
-    from deploy.runconfig import read_run_config
+    from deploy.run.config import read_run_config
     from shared.bolt import TIME_UNIT_S
     from shared.metrics import majority_phase
     from sim.batch import simulate

@@ -6,7 +6,7 @@ import os
 
 import pytest
 
-from deploy.runlog import HEADER, LogReader, RunLog, encode_record, read_log
+from deploy.run.log import HEADER, LogReader, RunLog, encode_record, read_log
 from shared.errors import InputError
 
 

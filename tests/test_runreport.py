@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 
-from deploy.runreport import RunData, collision_agents_m, effective_delay
+from deploy.run.report import RunData, collision_agents_m, effective_delay
 from shared.wire import STATE_DRIVING, STATE_STOPPED
 
 

@@ -8,7 +8,7 @@ import math
 
 import numpy as np
 
-from deploy.runvideo import STRIP_H, draw_overlay
+from deploy.run.video import STRIP_H, draw_overlay
 
 ORANGE, CYAN, MAGENTA, GREEN, GREY, WHITE = (0, 140, 255), (255, 200, 0), (255, 0, 255), (80, 255, 80), \
     (160, 160, 160), (255, 255, 255)

@@ -72,7 +72,7 @@ def test_bad_input_is_named() -> None:
 def test_the_mixed_reality_example_loads() -> None:
     from pathlib import Path
 
-    from deploy.runconfig import read_run_config
+    from deploy.run.config import read_run_config
 
     cfg = read_run_config(Path(__file__).resolve().parents[1] / "deploy/examples/mixed-reality.toml")
     assert cfg.virtual.agents == 200 and cfg.anchor.motion == "circle" and cfg.run.robots == 10

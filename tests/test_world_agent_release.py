@@ -4,7 +4,7 @@ restarts the worker (issue 17, defect 7).
 
 Real processes throughout: the world, the administrator, a host agent (``flock host`` with
 ``--world-control``: the world's ``disconnect`` is its Device1.Disconnect) and its workers with
-spherov2's client, on loopback (:class:`deploy.lab.Lab`).
+spherov2's client, on loopback (:class:`deploy.fleet.lab.Lab`).
 """
 
 from __future__ import annotations
@@ -14,7 +14,7 @@ import time
 
 import pytest
 
-from deploy.lab import Lab
+from deploy.fleet.lab import Lab
 from loophelp import lock_dir  # noqa: F401 (autouse fixture)
 
 STOP_S = 3.0  # kill -> robot stopped by the agent's disconnect (generous: a loaded 2-core machine)

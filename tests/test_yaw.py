@@ -14,8 +14,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from deploy.fleet import load_fleet
-from deploy.yaw import circular_mean, leg_direction, write_yaw_offsets
+from deploy.fleet.plan import load_fleet
+from deploy.calibrate.yaw import circular_mean, leg_direction, write_yaw_offsets
 from shared.errors import ConfigError
 
 ROOT = Path(__file__).resolve().parents[1]

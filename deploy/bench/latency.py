@@ -35,7 +35,7 @@ from pathlib import Path
 
 import numpy as np
 
-WORLD_BENCH = Path(__file__).resolve().parent / "examples" / "world-bench.toml"
+WORLD_BENCH = Path(__file__).resolve().parents[1] / "examples" / "world-bench.toml"
 
 
 def pct(values) -> dict:
@@ -81,7 +81,7 @@ def loop_latency(args) -> int:
     """``flock loop bench``: see the module docstring."""
     from administrator.loop import LoopHub
     from administrator.truth import truth_frame
-    from deploy.local import flock_argv, spawn, stop
+    from deploy.processes import flock_argv, spawn, stop
     from shared.loop import LoopSettings
     from shared.model.params import interpretation, with_variant
     from shared.wire import STATE_DRIVING, PanoramaMsg, encode_panorama
@@ -234,7 +234,7 @@ def scale(args) -> int:
     rate, latency capture -> command in the link, and the phase the flock reaches."""
     import tempfile
 
-    from deploy.lab import Lab
+    from deploy.fleet.lab import Lab
     from shared.bolt import TIME_UNIT_S
     from shared.metrics import classify, milling, polarization
     from sim.world.client import PoseSubscriber

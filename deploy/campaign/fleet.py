@@ -20,7 +20,7 @@ run (point, repeat), in the order of :meth:`CampaignSpec.runs`:
 
 At the end (or on any failure) the host agents are stopped (``deploy down``: every worker
 stops its robot). The diagrams and their comparison are the emulated campaign's
-(:func:`deploy.campaign.compare`), the simulator run with the fleet's model at its frame
+(:func:`deploy.campaign.emulated.compare`), the simulator run with the fleet's model at its frame
 period and ``tau`` from ``--tau`` (the rig's measured delay: ``flock calibrate delay``; the
 paper's 2.4 by default). Resumable like any campaign: complete runs are kept.
 """
@@ -58,7 +58,7 @@ class FleetRig:
 def _fleet_copy(fleet, path: Path, **loop_model) -> Path:
     """The fleet written to ``path`` with no administrator command, absolute key and token
     paths (it lives in the campaign folder), and the model's ``loop_model`` changes."""
-    from deploy.fleet import dump_fleet
+    from deploy.fleet.plan import dump_fleet
 
     live = fleet.live
     if live.token_file and not Path(live.token_file).is_absolute():
@@ -99,7 +99,7 @@ def series_summary(path: Path, duration_s: float, window_fraction: float = 0.5) 
 def _admin_run(run_fleet: Path, rig: FleetRig, duration_s: float, series: Path, log: Path,
                timeout_s: float) -> dict:
     """One administrator run; returns its ``stopped`` event (which robots acknowledged STOP)."""
-    from deploy.local import flock_argv
+    from deploy.processes import flock_argv
 
     argv = flock_argv("loop", "admin", str(run_fleet), "--source", rig.source, "--duration", f"{duration_s:g}",
                       "--series", str(series))
@@ -132,9 +132,9 @@ def run_fleet_campaign(spec, rig: FleetRig, out: Path, progress: Callable[[int, 
                        ask: Callable[[str], str] = input) -> dict[str, Any]:
     """Run every missing run of ``spec`` on the fleet ``rig``, then compare with the
     simulator (see the module docstring)."""
-    from deploy.campaign import _prepare, compare
-    from deploy.fleet import load_fleet
-    from deploy.remote import fleet_op
+    from deploy.campaign.emulated import _prepare, compare
+    from deploy.fleet.plan import load_fleet
+    from deploy.fleet.remote import fleet_op
     from sim.world.client import WorldClient
 
     out = Path(out)

@@ -214,7 +214,7 @@ class LimitsSpec:
 
 @dataclass(frozen=True)
 class AgentSpec:
-    """The host agent (:mod:`deploy.host`). ``watchdog_s``: a worker whose loop has not fed
+    """The host agent (:mod:`deploy.fleet.host`). ``watchdog_s``: a worker whose loop has not fed
     its watchdog for this long is hung and is killed (and its robot disconnected);
     ``restart_*``: exponential restart backoff, reset after ``stable_s`` of running;
     ``start_timeout_s``: how long a new worker may take to connect its robot before its

@@ -22,13 +22,12 @@ error. With ``--fleet FLEET`` the emulated rig stands in for that fleet's robots
 emulated BOLT per robot of the file, in its order) and each measured offset is written into
 the file as that robot's ``yaw_offset_deg`` (the file's text is edited in place: comments
 and layout stay). Without ``--sim``, ``--fleet FLEET --source SPEC`` drives the fleet's own
-robots on one host (:class:`deploy.delay.FleetRig`: that host's adapters, the camera through
+robots on one host (:class:`deploy.calibrate.delay.FleetRig`: that host's adapters, the camera through
 vision) and writes their offsets into the file.
 """
 
 from __future__ import annotations
 
-import json
 import math
 import re
 import time
@@ -83,8 +82,8 @@ def measure_yaw_sim(robots: int = 3, seed: int = 0, leg_s: float = 2.5, settle_s
     returns the report (see the module docstring)."""
     import dataclasses
 
-    from deploy.delay import EmulatedRig
-    from deploy.runconfig import read_run_config
+    from deploy.calibrate.delay import EmulatedRig
+    from deploy.run.config import read_run_config
 
     _check_legs(robots, leg_s, settle_s, speed_m_s)
     cfg = read_run_config(None, {"robots": robots, "clock": "realtime", "seed": seed})
@@ -101,9 +100,9 @@ def measure_yaw_sim(robots: int = 3, seed: int = 0, leg_s: float = 2.5, settle_s
 def measure_yaw_fleet(fleet, source: str, vision_path=None, world_poses: str | None = None, host: str = "",
                       seed: int = 0, leg_s: float = 2.5, settle_s: float = 1.4, speed_m_s: float = 0.14,
                       timeout_s: float = 600.0, progress=None) -> dict[str, Any]:
-    """The same legs on a fleet's robots on one host (:class:`deploy.delay.FleetRig`); the
+    """The same legs on a fleet's robots on one host (:class:`deploy.calibrate.delay.FleetRig`); the
     report's robots are numbered by their position in the fleet file."""
-    from deploy.delay import FleetRig
+    from deploy.calibrate.delay import FleetRig
 
     rig = FleetRig(fleet, source, vision_path, world_poses, host, seed, "yaw calibration")
     _check_legs(rig.robots, leg_s, settle_s, speed_m_s)
@@ -215,7 +214,7 @@ def write_yaw_offsets(fleet_path: str | Path, offsets_deg: dict[int, float]) -> 
     """Set ``yaw_offset_deg`` of the ``k``-th ``[[robots]]`` table of the fleet file for every
     ``k`` in ``offsets_deg``, editing the text (comments, order and layout stay); the file is
     replaced atomically and must still load as a fleet."""
-    from deploy.fleet import load_fleet, parse_fleet
+    from deploy.fleet.plan import load_fleet, parse_fleet
 
     path = Path(fleet_path)
     fleet = load_fleet(path)
@@ -241,70 +240,3 @@ def write_yaw_offsets(fleet_path: str | Path, offsets_deg: dict[int, float]) -> 
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_text(text, encoding="utf-8")
     tmp.replace(path)
-
-
-def yaw_command(args) -> int:
-    """``flock calibrate yaw``."""
-    from tqdm import tqdm
-
-    from deploy.delay import _fleet_args
-
-    own = _fleet_args(args, "yaw") if not (args.sim and args.fleet is not None) else None
-    fleet = own
-    robots = args.robots
-    if args.sim and args.fleet is not None:  # the emulated rig stands in for the fleet's robots
-        from deploy.fleet import load_fleet
-
-        fleet = load_fleet(args.fleet)
-        robots = len(fleet.robots)
-        if robots == 0:
-            raise ConfigError(f"{args.fleet}: no robots")
-    with tqdm(total=robots * 4 if own is None else None, unit="leg", desc="yaw", dynamic_ncols=True) as bar:
-        def progress(done: int, total: int) -> None:
-            bar.total = total
-            bar.n = done
-            bar.refresh()
-
-        if own is None:
-            report = measure_yaw_sim(robots, args.seed, args.leg, args.settle, args.speed, progress=progress)
-        else:
-            report = measure_yaw_fleet(own, args.source, args.vision, args.world_poses, args.host, args.seed,
-                                       args.leg, args.settle, args.speed, progress=progress)
-    measured = {int(r): v["yaw_offset_deg"] for r, v in report["robots"].items() if "yaw_offset_deg" in v}
-    if fleet is not None and measured:
-        write_yaw_offsets(args.fleet, measured)
-        report["written"] = {"fleet": str(args.fleet), "robots": sorted(measured)}
-    if args.json:
-        print(json.dumps(report))
-    else:
-        for r, v in report["robots"].items():
-            if "yaw_offset_deg" in v:
-                truth = (f"; true {v['true_yaw_offset_deg']:.2f}, error {v['error_deg']:+.2f}"
-                         if "error_deg" in v else "")
-                print(f"robot {r}: yaw offset {v['yaw_offset_deg']:8.2f} deg (legs {v['accepted']}/{v['legs']}, "
-                      f"spread {v['spread_deg']:.2f}; LED heading says "
-                      f"{v.get('seen_heading_yaw_offset_deg', math.nan):.2f}{truth})")
-            else:
-                print(f"robot {r}: not measured (no accepted leg)")
-        if fleet is not None:
-            print(f"written to {args.fleet}: robots {sorted(measured)}")
-    return 0 if len(measured) == len(report["robots"]) else 1
-
-
-def register(csub) -> None:
-    from deploy.delay import add_rig_arguments
-
-    y = csub.add_parser("yaw", help="each robot's yaw offset: drive straight, watch with the camera (-> fleet file)")
-    y.add_argument("--sim", action="store_true", help="on the emulated rig (world, simulated camera, vision)")
-    y.add_argument("--robots", type=int, default=3, help="robots to calibrate (--sim; default 3)")
-    y.add_argument("--fleet", type=Path, default=None,
-                   help="fleet file: each measured yaw_offset_deg is written into it (with --sim the emulated "
-                        "rig stands in for its robots; with --source its own robots on one host are driven)")
-    y.add_argument("--leg", type=float, default=2.5, help="seconds per straight leg (default 2.5)")
-    y.add_argument("--settle", type=float, default=1.4,
-                   help="seconds of each leg left out: the turn and the rig's delay (default 1.4)")
-    y.add_argument("--speed", type=float, default=0.14, help="driving speed, m/s (default 0.14 = U)")
-    y.add_argument("--seed", type=int, default=0)
-    add_rig_arguments(y)
-    y.add_argument("--json", action="store_true")
-    y.set_defaults(handler=yaw_command)

@@ -1,6 +1,6 @@
 """``flock soak``: the fleet's closed loop for minutes with random kills and restarts.
 
-A :class:`~deploy.lab.Lab` (CURVE, network namespaces where possible) runs while, at random
+A :class:`~deploy.fleet.lab.Lab` (CURVE, network namespaces where possible) runs while, at random
 (exponential gaps, mean ``--kill-every`` s), a worker is SIGKILLed or SIGSTOPped, or an
 emulated BOLT's link is dropped; once, half-way, the administrator is SIGKILLed. Every 10 s
 it samples the resident memory and open file descriptors of the long-lived processes (the
@@ -20,7 +20,7 @@ import time
 
 import numpy as np
 
-from deploy.lab import Lab
+from deploy.fleet.lab import Lab
 
 
 def _proc(pid: int) -> tuple[int, int] | None:
@@ -89,7 +89,7 @@ def main(args) -> int:
             except Exception:
                 recovered = False
             stats = lab.events_of("admin", "stats")
-            from deploy.faults import _stale_acted
+            from deploy.stress.faults import _stale_acted
 
             stale = _stale_acted(lab, 0)
     p99 = [(s["t"], s["p99_ms"]) for s in samples if s.get("p99_ms") is not None]

@@ -44,7 +44,7 @@ def serve(folder: Path, endpoint: str = "tcp://127.0.0.1:*") -> int:
     """Run the camera of the run in ``folder`` until told to stop."""
     import zmq
 
-    from deploy.runconfig import read_run_config
+    from deploy.run.config import read_run_config
     from sim.camera.feed import WorldCamera, snapshot_poses
     from sim.camera.render import Renderer, RobotPose
     from sim.world.protocol import WorldSnapshot
@@ -54,7 +54,7 @@ def serve(folder: Path, endpoint: str = "tcp://127.0.0.1:*") -> int:
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
-    from deploy.run import stand_in_priority
+    from deploy.run.supervisor import stand_in_priority
 
     stand_in_priority(r.camera_nice, r.camera_idle)  # before the noise thread starts: it inherits
     renderer = Renderer(cfg.render, cfg.admin.palette)

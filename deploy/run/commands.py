@@ -1,4 +1,4 @@
-"""``flock run``, ``flock replay`` and ``flock run-bench``: the whole emulated rig end to end.
+"""``flock run`` and ``flock replay``: the whole emulated rig end to end.
 
 ``flock run-admin`` and ``flock run-camera`` are the administrator and camera processes
 ``flock run`` starts (not meant to be run by hand: they read the run folder it prepared).
@@ -48,24 +48,6 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--json", action="store_true")
     p.set_defaults(handler=_replay)
 
-    p = sub.add_parser("run-bench", help="closed-loop latency with vision: a realtime flock run, per stage")
-    p.add_argument("--robots", type=int, default=10)
-    p.add_argument("--seconds", type=float, default=30.0, help="scene seconds measured")
-    p.add_argument("--out", type=Path, required=True, help="the run folder of the benchmark run")
-    p.add_argument("--compiled", action="store_true", help="numba-compiled model kernels in the workers")
-    p.add_argument("--camera-nice", type=int, default=0,
-                   help="niceness of the simulated camera's process (0-19; a real camera takes no CPU)")
-    p.add_argument("--world-nice", type=int, default=0,
-                   help="niceness of the emulated BOLTs' world process (0-19; real BOLTs take no CPU)")
-    p.add_argument("--camera-idle", action="store_true",
-                   help="the simulated camera under SCHED_IDLE (Linux): the loop preempts it at once")
-    p.add_argument("--world-idle", action="store_true", help="the emulated BOLTs' world under SCHED_IDLE (Linux)")
-    p.add_argument("--loop-fifo", type=int, default=0, metavar="PRIORITY",
-                   help="the administrator and the workers under SCHED_FIFO at PRIORITY (1-99; Linux, needs "
-                        "root or CAP_SYS_NICE; 0: the ordinary policy)")
-    p.add_argument("--json", action="store_true")
-    p.set_defaults(handler=_bench)
-
 
 def _overrides(args: argparse.Namespace) -> dict:
     return {"robots": args.robots, "k_att": args.k_att, "k_par": args.k_par, "duration_s": args.duration,
@@ -73,27 +55,27 @@ def _overrides(args: argparse.Namespace) -> dict:
 
 
 def _run(args: argparse.Namespace) -> int:
-    from deploy.run import run_command
-    from deploy.runconfig import read_run_config
+    from deploy.run.supervisor import run_command
+    from deploy.run.config import read_run_config
 
     cfg = read_run_config(args.config, _overrides(args))
     return run_command(cfg, args.out)
 
 
 def _run_admin(args: argparse.Namespace) -> int:
-    from deploy.runadmin import main_admin
+    from deploy.run.admin import main_admin
 
     return main_admin(args.folder, args.world_control, args.camera, args.keys)
 
 
 def _run_camera(args: argparse.Namespace) -> int:
-    from deploy.runcamera import main_camera
+    from deploy.run.camera import main_camera
 
     return main_camera(args.folder)
 
 
 def _replay(args: argparse.Namespace) -> int:
-    from deploy.replay import replay
+    from deploy.run.replay import replay
 
     report = replay(args.folder, args.tol_px, args.tol_deg)
     if args.json:
@@ -108,10 +90,3 @@ def _replay(args: argparse.Namespace) -> int:
     ev = report["error_vs_truth_mm"]
     print(f"error against the world's truth: live p50 {ev['live']['p50']:.2f} mm, replay p50 {ev['replay']['p50']:.2f} mm")
     return 0
-
-
-def _bench(args: argparse.Namespace) -> int:
-    from deploy.runbench import bench_command
-
-    return bench_command(args.robots, args.seconds, args.out, args.json, args.compiled, args.camera_nice,
-                         args.world_nice, args.camera_idle, args.world_idle, args.loop_fifo)

@@ -28,7 +28,6 @@ through its camera; only the rig differs (``frame``, ``now``, ``send``).
 
 from __future__ import annotations
 
-import json
 import math
 import multiprocessing
 import tempfile
@@ -36,7 +35,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from shared.errors import ConfigError, DeadlineError, InputError
+from shared.errors import DeadlineError, InputError
 
 NS = 1_000_000_000
 
@@ -134,7 +133,7 @@ class EmulatedRig(_Rig):
         import numpy as np
 
         from administrator.pipeline import Administrator
-        from deploy.local import flock_argv, spawn, stop
+        from deploy.processes import flock_argv, spawn, stop
         from pyrobot.link import LinkConfig
         from shared.bolt import identity_pattern
         from sim.camera.feed import WorldCamera
@@ -183,12 +182,12 @@ class FleetRig(_Rig):
     """A calibration on a fleet's own robots from one of its hosts: the robots the fleet's
     plan puts on ``host`` (default the administrator's), linked from this process through
     their adapters (bleak, or the adapter's relay), seen through ``source``
-    (:func:`deploy.rig.open_source`) and vision (:func:`deploy.rig.rig_admin_config`).
+    (:func:`deploy.fleet.vision.open_source`) and vision (:func:`deploy.fleet.vision.rig_admin_config`).
     ``fleet_indices``: which of the fleet's robots (positions in the file) these are."""
 
     def __init__(self, fleet, source: str, vision_path=None, world_poses: str | None = None, host: str = "",
                  seed: int = 0, what: str = "calibration", targets: list[int] | None = None) -> None:
-        from deploy.fleet import plan
+        from deploy.fleet.plan import plan
 
         self.fleet, self.source_spec, self.vision_path, self.world_poses = fleet, source, vision_path, world_poses
         self.host = host or fleet.administrator.host
@@ -207,7 +206,7 @@ class FleetRig(_Rig):
         import contextlib
 
         from administrator.pipeline import Administrator
-        from deploy.rig import open_source, rig_admin_config
+        from deploy.fleet.vision import open_source, rig_admin_config
 
         self._es = es = contextlib.ExitStack()
         try:
@@ -240,7 +239,7 @@ def measure_delay_sim(robots: int = 3, steps: int = 12, delay_s: float = 0.6, pe
     per robot. Returns the report (see the module docstring)."""
     import numpy as np
 
-    from deploy.runconfig import read_run_config
+    from deploy.run.config import read_run_config
 
     _check_steps(robots, steps, period_s)
     cfg = read_run_config(None, {"robots": robots, "delay_s": delay_s, "clock": "realtime", "seed": seed})
@@ -388,79 +387,3 @@ def _report(trials: list[dict], robots: int, steps: int, setup: dict) -> dict[st
             **setup, "steps": len(trials), "unmeasured": sum(t["delay_s"] is None for t in trials),
             "overall": stats(ok), "per_robot": per_robot, "tau_tu": None if not ok else float(np.median(ok)) / 0.25,
             "trials": trials}
-
-
-def delay_command(args) -> int:
-    """``flock calibrate delay``."""
-    from tqdm import tqdm
-
-    fleet = _fleet_args(args, "delay")
-    total = args.robots * args.steps if fleet is None else None
-    with tqdm(total=total, unit="step", desc="delay", dynamic_ncols=True) as bar:
-        def progress(done: int, total: int) -> None:
-            bar.total = total
-            bar.n = done
-            bar.refresh()
-
-        if fleet is None:
-            report = measure_delay_sim(args.robots, args.steps, args.delay, args.period, args.seed, progress=progress)
-        else:
-            report = measure_delay_fleet(fleet, args.source, args.vision, args.world_poses, args.host, args.steps,
-                                         args.period, args.seed, progress=progress)
-    if args.json:
-        print(json.dumps(report))
-        return 0
-    o = report["overall"]
-    if o["n"] == 0:
-        print("no step measured")
-        return 1
-    configured = report.get("configured_delay_s")
-    print(f"delay over {o['n']} steps: median {1000 * o['median_s']:.0f} ms (p10 {1000 * o['p10_s']:.0f}, "
-          f"p90 {1000 * o['p90_s']:.0f})" + ("" if configured is None else f"; configured {1000 * configured:.0f} ms")
-          + f"; tau = {report['tau_tu']:.2f} a/U")
-    for r, s in report["per_robot"].items():
-        if s["n"]:
-            print(f"  robot {r}: median {1000 * s['median_s']:.0f} ms over {s['n']} steps")
-    return 0
-
-
-def _fleet_args(args, what: str):
-    """The fleet of ``flock calibrate ... --fleet FLEET --source SPEC`` (its own robots), or
-    ``None`` for the emulated rig (``--sim``); one of the two is required."""
-    if args.sim:
-        return None
-    if args.fleet is None or args.source is None:
-        raise ConfigError(f"flock calibrate {what}: --sim (the emulated rig), or --fleet FLEET --source SPEC "
-                          "(the fleet's robots on one host, seen through its camera)")
-    from deploy.fleet import load_fleet
-
-    return load_fleet(args.fleet)
-
-
-def add_rig_arguments(p) -> None:
-    """The options of a calibration on a fleet's own robots."""
-    g = p.add_argument_group("on a fleet's robots (without --sim)")
-    g.add_argument("--source", default=None,
-                   help="frames: daheng, harvesters, camera:INDEX, video:PATH, replay:DIR or world (--world-poses)")
-    g.add_argument("--vision", type=Path, default=None, help="TOML with the [admin] table for vision")
-    g.add_argument("--world-poses", default=None, help="an emulated world's snapshots (--source world)")
-    g.add_argument("--host", default="", help="the fleet host whose robots are measured (default: the administrator's)")
-
-
-def register(sub) -> None:
-    from deploy.yaw import register as register_yaw
-
-    p = sub.add_parser("calibrate", help="measure the rig: the loop's delay, the robots' yaw offsets")
-    csub = p.add_subparsers(dest="calibrate_command", required=True)
-    register_yaw(csub)
-    d = csub.add_parser("delay", help="heading steps seen by the camera: the delay's distribution (sets tau)")
-    d.add_argument("--sim", action="store_true", help="on the emulated rig (world, simulated camera, vision)")
-    d.add_argument("--fleet", type=Path, default=None, help="fleet file: measure its robots (with --source)")
-    d.add_argument("--robots", type=int, default=3, help="robots measured at once (--sim; default 3)")
-    d.add_argument("--steps", type=int, default=12, help="heading steps per robot (default 12)")
-    d.add_argument("--period", type=float, default=2.0, help="seconds between a robot's steps (default 2)")
-    d.add_argument("--delay", type=float, default=0.6, help="the emulated rig's configured delay, s (default 0.6)")
-    d.add_argument("--seed", type=int, default=0)
-    add_rig_arguments(d)
-    d.add_argument("--json", action="store_true")
-    d.set_defaults(handler=delay_command)

@@ -1,11 +1,11 @@
 """The administrator process of ``flock run``: vision, panoramas, the run log.
 
-Per frame: the world's snapshot is rendered by the camera process (:mod:`deploy.runcamera`,
+Per frame: the world's snapshot is rendered by the camera process (:mod:`deploy.run.camera`,
 the simulated overhead camera of :mod:`sim.camera.feed`: it draws what every emulated BOLT
 actually shows), the frame goes through the administrator's vision (:class:`administrator.pipeline.Administrator`:
 detection, demosaic, identification, tracking, calibration, panoramas), each robot's panorama
 is published (:class:`administrator.loop.LoopHub`), and everything is appended to the run log
-(:mod:`deploy.runlog`): true poses, seen poses, panoramas, the workers' answers with their
+(:mod:`deploy.run.log`): true poses, seen poses, panoramas, the workers' answers with their
 timestamps, events. Every ``record_every``-th raw frame is kept for ``flock replay`` and every
 ``video_every``-th becomes a video frame; both are written by background threads, so the PNG
 encoder and the video codec do not hold up the loop.
@@ -47,10 +47,10 @@ from typing import Any, Callable
 
 import numpy as np
 
-from deploy.runconfig import RunConfig, read_run_config
+from deploy.run.config import RunConfig, read_run_config
 from shared.heap import settle_heap
 from shared.priority import FrameUrgency, background_thread, enter_fifo
-from deploy.runlog import RunLog
+from deploy.run.log import RunLog
 
 NS = 1_000_000_000
 LOG_NAME = "log.bin"
@@ -183,7 +183,7 @@ class LiveAdmin:
         import zmq
 
         from administrator.loop import LoopHub
-        from deploy.runcamera import CameraClient
+        from deploy.run.camera import CameraClient
         from sim.world.client import PoseSubscriber, WorldClient
 
         cfg, r = self.cfg, self.cfg.run
@@ -307,7 +307,7 @@ class LiveAdmin:
 
     def _start_outputs(self, es) -> None:
         from administrator.sources import FrameRecorder
-        from deploy.runvideo import VideoWriter, gamma_lut
+        from deploy.run.video import VideoWriter, gamma_lut
 
         r = self.cfg.run
         self.recorder = None
@@ -492,7 +492,7 @@ class LiveAdmin:
     def _render(self, snap) -> tuple[np.ndarray, int]:
         """The camera's frame of ``snap`` and when it was delivered (ns, this host's
         monotonic clock): the capture time. The camera renders in its own process
-        (:mod:`deploy.runcamera`); waiting for it, this process keeps serving heartbeats and
+        (:mod:`deploy.run.camera`); waiting for it, this process keeps serving heartbeats and
         leases (a frame takes tens of milliseconds, hundreds on an overloaded machine, and the
         workers must not think the administrator silent meanwhile). Between delivery and
         publishing nothing else is served: that is the latency."""
@@ -512,7 +512,7 @@ class LiveAdmin:
                 live.state.set_view(jpeg.tobytes())
 
     def _video_frame(self, raw, seen, true_m, scene_ns, strip, virtual_m=None, anchor_m=None) -> np.ndarray:
-        from deploy.runvideo import draw_overlay, preview
+        from deploy.run.video import draw_overlay, preview
         from shared.metrics import milling, polarization
         from sim.camera.feed import CameraPlacement
 

@@ -4,7 +4,7 @@ It binds the fleet's control and data endpoints (CURVE with its ZAP authenticato
 fleet asks for plain loopback), expects exactly the fleet's robots, hears the host agents'
 health, serves the live view (``[live]``) and drives the closed loop, realtime, from one of:
 
-- a frame source through vision (``--source``, :mod:`deploy.rig`): the lab's camera, a
+- a frame source through vision (``--source``, :mod:`deploy.fleet.vision`): the lab's camera, a
   recording, or the emulated world drawn by the simulated camera;
 - the world's true poses (no ``--source``: :class:`administrator.truth.ClosedLoop`): the
   administrator the fleet, fault and scale figures run on, which measure messaging,
@@ -28,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-from deploy.fleet import Fleet
+from deploy.fleet.plan import Fleet
 from shared.errors import ConfigError
 from shared.wire import STATE_DRIVING, FrameAck
 
@@ -77,7 +77,7 @@ def run_admin(fleet: Fleet, world_control: str | None, world_poses: str | None, 
               vision_path: str | Path | None = None, write_yaw: str | Path | None = None,
               series: str | Path | None = None) -> int:
     """The fleet's administrator: on the world's true poses, or with ``source`` on a frame
-    source through vision (:mod:`deploy.rig`). ``write_yaw``: a fleet file (normally the
+    source through vision (:mod:`deploy.fleet.vision`). ``write_yaw``: a fleet file (normally the
     lab's own copy of this fleet) into which every yaw offset the workers measured is
     written when the administrator stops. ``series``: a CSV file of every published frame's
     P, M, O and share of robots in contact, from the poses as this administrator perceived
@@ -115,7 +115,7 @@ def run_admin(fleet: Fleet, world_control: str | None, world_poses: str | None, 
         hub.control.on_ack = stats.on_ack
         if source is not None:
             from administrator.pipeline import Administrator
-            from deploy.rig import VisionLoop, open_source, rig_admin_config
+            from deploy.fleet.vision import VisionLoop, open_source, rig_admin_config
 
             cfg = rig_admin_config(fleet, vision_path)
             frames_in = es.enter_context(open_source(source, cfg, fleet, world_poses, seed=settings.seed))
@@ -201,8 +201,8 @@ def measured_yaw_deg(hub) -> dict[int, float]:
 def _write_yaw(fleet: Fleet, hub, path: str | Path) -> None:
     """Store the workers' measured yaw offsets in the fleet file at ``path`` (its robots must
     be this fleet's, in order); reported as a ``yaw`` event, errors included."""
-    from deploy.fleet import load_fleet
-    from deploy.yaw import write_yaw_offsets
+    from deploy.fleet.plan import load_fleet
+    from deploy.calibrate.yaw import write_yaw_offsets
 
     measured = measured_yaw_deg(hub)
     try:

@@ -1,6 +1,6 @@
 """A run folder completed from its log: metric time series, summary, effective delay, plots.
 
-Everything here reads the run log (:mod:`deploy.runlog`), so a run whose administrator
+Everything here reads the run log (:mod:`deploy.run.log`), so a run whose administrator
 crashed still gets its figures up to the last complete record.
 
 - **Metrics** per frame, from the world's true poses: polarization ``P``, milling ``M``,
@@ -30,7 +30,7 @@ from typing import Any
 
 import numpy as np
 
-from deploy.runlog import LogReader
+from deploy.run.log import LogReader
 from shared.bolt import RADIUS_M, TIME_UNIT_S
 from shared.errors import InputError
 from shared.wire import STATE_DRIVING

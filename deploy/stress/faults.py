@@ -1,10 +1,10 @@
 """``flock faults``: each fault scenario on real processes, timed.
 
-A :class:`~deploy.lab.Lab` runs the world, the administrator (CURVE) and one host agent per
+A :class:`~deploy.fleet.lab.Lab` runs the world, the administrator (CURVE) and one host agent per
 host, in network namespaces where the machine allows (else loopback, where the partition
 scenario cannot run and is reported as skipped), the last host's data plane through the lab's
 data tap (how the frame scenarios put a bad frame on a worker's data plane: an impostor with
-the administrator's keys, see :mod:`deploy.lab`). Every scenario starts with every robot
+the administrator's keys, see :mod:`deploy.fleet.lab`). Every scenario starts with every robot
 driving, injects one fault at ``t0`` and reports (milliseconds from ``t0``):
 
 - ``detect_ms``: the first component that noticed (the agent saw its worker exit or starve
@@ -44,7 +44,7 @@ import time
 from dataclasses import dataclass, field
 from typing import Callable
 
-from deploy.lab import Lab
+from deploy.fleet.lab import Lab
 
 NS = 1_000_000_000
 HOLD_S = 1.0          # how long a lasting fault (partition, mute, a tapped data plane) is held

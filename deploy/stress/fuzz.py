@@ -3,7 +3,7 @@
 Targets: the data plane (:func:`shared.wire.decode_panorama`), the control plane
 (:func:`shared.wire.decode_control`, every kind), the world's requests, replies and pose
 messages (:mod:`sim.world.protocol`), the topic gate's subscription parser, and the fleet
-loader (:func:`deploy.fleet.parse_fleet`). Inputs: random bytes, random msgpack structures,
+loader (:func:`deploy.fleet.plan.parse_fleet`). Inputs: random bytes, random msgpack structures,
 and valid messages (or the shipped 40-robot fleet file) with bytes flipped, cut, inserted or
 values replaced. Every case must end in a valid value or the target's own rejection
 (``ProtocolError``/``ConfigError``, counted); anything else is a crash and is reported.
@@ -27,7 +27,7 @@ from hypothesis import strategies as st
 
 from shared.errors import ConfigError, InputError, ProtocolError
 
-FLEET_40 = Path(__file__).resolve().parent / "examples" / "fleet-40.toml"
+FLEET_40 = Path(__file__).resolve().parents[1] / "examples" / "fleet-40.toml"
 
 
 def _examples():
@@ -138,7 +138,7 @@ def fuzz(cases: int, seed: int = 0, worker_sink=None) -> dict:
     """Run about ``cases`` cases split over the targets; ``worker_sink(kind, bytes)`` receives
     every data/control case as well (the no-motion check)."""
     from administrator.auth import topic_robot
-    from deploy.fleet import parse_fleet
+    from deploy.fleet.plan import parse_fleet
     from shared.wire import decode_control, decode_panorama
     from sim.world import protocol as W
 
@@ -243,7 +243,7 @@ class WorkerSink:
 def main(args) -> int:
     import tempfile
 
-    from deploy.local import flock_argv, spawn, stop
+    from deploy.processes import flock_argv, spawn, stop
     from sim.world.client import WorldClient
 
     with tempfile.TemporaryDirectory(prefix="visflock-fuzz-") as d:

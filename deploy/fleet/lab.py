@@ -58,8 +58,8 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from deploy.local import Child, flock_argv, spawn, stop
-from deploy.fleet import PaletteSpec
+from deploy.processes import Child, flock_argv, spawn, stop
+from deploy.fleet.plan import PaletteSpec
 from shared.palette import colours_needed, evenly_spaced
 from shared.errors import DeadlineError, HardwareError
 
@@ -266,7 +266,7 @@ class Lab:
         self.yaw_deg = [round(float(v) * 180.0 / 3.141592653589793, 6) for v in st["yaw_offset_rad"]]
         self.fleet_path = self.workdir / "fleet.toml"
         self.fleet_path.write_text(self.fleet_text(), encoding="utf-8")
-        from deploy.fleet import load_fleet, plan
+        from deploy.fleet.plan import load_fleet, plan
 
         self.fleet = load_fleet(self.fleet_path)
         self.plan = plan(self.fleet)
@@ -301,7 +301,7 @@ class Lab:
 
         self._tap_ipc = f"ipc://{self.workdir / 'tap.ipc'}"
         addr = self.net.lab_addr
-        argv = self.net.prefix("cam") + [sys.executable, "-c", "import sys; from deploy.lab import tap_main; "
+        argv = self.net.prefix("cam") + [sys.executable, "-c", "import sys; from deploy.fleet.lab import tap_main; "
                                          "sys.exit(tap_main(sys.argv[1:]))", "--listen", f"{addr}:{self.ports['tap']}",
                                          "--upstream", f"{addr}:{self.ports['data']}", "--commands", self._tap_ipc]
         if self.curve:

@@ -5,9 +5,9 @@ terminal reaches only the supervisor, which then stops everything in order; each
 SIGTERM from the kernel if the supervisor itself dies, so nothing outlives it):
 
 1. the world (``flock world``): N emulated BOLTs behind spherov2's TCP protocol;
-2. the camera (``flock run-camera``, :mod:`deploy.runcamera`): the simulated overhead camera,
+2. the camera (``flock run-camera``, :mod:`deploy.run.camera`): the simulated overhead camera,
    rendering world snapshots to raw frames;
-3. the administrator (``flock run-admin``, :mod:`deploy.runadmin`): vision, tracking,
+3. the administrator (``flock run-admin``, :mod:`deploy.run.admin`): vision, tracking,
    panoramas, publishing, the run log, the video and the recorded frames;
 4. N workers (``flock worker``): the model, spherov2's BOLT client, the stop rules.
 
@@ -28,7 +28,7 @@ shut down (the camera is stopped before it); whatever is still alive after its d
 killed. Stopping the robots always
 comes before stopping any process.
 
-Afterwards the run folder is completed from the log (:mod:`deploy.runreport`): metric time
+Afterwards the run folder is completed from the log (:mod:`deploy.run.report`): metric time
 series, ``summary.json``, plots.
 """
 
@@ -47,8 +47,8 @@ import time
 from pathlib import Path
 from typing import Callable
 
-from deploy.local import ROOT, Child, flock_argv
-from deploy.runconfig import RunConfig
+from deploy.processes import ROOT, Child, flock_argv
+from deploy.run.config import RunConfig
 from shared.config import dump_toml, to_mapping
 from shared.errors import DeadlineError, HardwareError, InputError
 from shared.priority import check_fifo
@@ -420,7 +420,7 @@ class Supervisor:
 
     def run(self) -> dict:
         """Run, stop, complete the folder; returns the summary."""
-        from deploy.runreport import write_outputs
+        from deploy.run.report import write_outputs
 
         config = self._prepare()
         t0 = time.monotonic()

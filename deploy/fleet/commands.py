@@ -1,6 +1,5 @@
-"""Fleet commands: ``flock deploy ...``, ``flock host``, ``flock relay``, ``flock loop ...``,
-``flock faults``, ``flock fuzz``, ``flock soak``. Handlers import what they need themselves
-(``flock --help`` stays fast)."""
+"""Fleet commands: ``flock deploy ...``, ``flock host``, ``flock relay``, ``flock loop admin``.
+Handlers import what they need themselves (``flock --help`` stays fast)."""
 
 from __future__ import annotations
 
@@ -88,59 +87,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--stats-s", type=float, default=1.0)
     p.add_argument("--duration", type=float, default=None, help="seconds (default: until SIGTERM)")
     p.set_defaults(handler=_loop_admin)
-    p = lsub.add_parser("bench", help="closed-loop latency on one host, capture -> command in the link")
-    p.add_argument("--robots", type=int, default=10)
-    p.add_argument("--seconds", type=float, default=20.0)
-    p.add_argument("--warmup", type=float, default=3.0)
-    p.add_argument("--frame-period", type=float, default=0.006)
-    p.add_argument("--compiled", action="store_true")
-    p.add_argument("--link-samples", type=int, default=40)
-    p.add_argument("--json", action="store_true")
-    p.set_defaults(handler=_loop_bench)
-    p = lsub.add_parser("scale", help="N emulated robots over H host agents: loop rate, latency, phase")
-    p.add_argument("--robots", type=int, default=40)
-    p.add_argument("--hosts", type=int, default=7)
-    p.add_argument("--seconds", type=float, default=60.0)
-    p.add_argument("--frame-period", type=float, default=0.025)
-    p.add_argument("--k-att", type=float, default=0.07)
-    p.add_argument("--k-par", type=float, default=0.16)
-    p.add_argument("--loopback", action="store_true", help="no network namespaces")
-    p.add_argument("--json", action="store_true")
-    p.add_argument("--heartbeat-s", type=float, default=0.05,
-                   help="heartbeat interval of every peer (default 0.05; raise it on a crowded machine)")
-    p.add_argument("--liveness", type=int, default=4, help="missed heartbeats before a peer is lost (default 4)")
-    p.set_defaults(handler=_loop_scale)
-
-    f = sub.add_parser("faults", help="fault scenarios on real processes: detect, stop, recover times")
-    f.add_argument("--hosts", type=int, default=2)
-    f.add_argument("--robots-per-host", type=int, default=2)
-    f.add_argument("--only", action="append", default=None, help="scenario name (repeatable)")
-    f.add_argument("--loopback", action="store_true", help="no network namespaces (partition is skipped)")
-    f.add_argument("--json", action="store_true")
-    f.set_defaults(handler=_faults)
-
-    z = sub.add_parser("fuzz", help="fuzz every message decoder and the fleet loader (hypothesis)")
-    z.add_argument("--cases", type=int, default=100_000, help="total cases over all targets")
-    z.add_argument("--seed", type=int, default=0)
-    z.add_argument("--json", action="store_true")
-    z.set_defaults(handler=_fuzz)
-
-    s = sub.add_parser("soak", help="the closed loop for minutes with random kills and restarts")
-    s.add_argument("--minutes", type=float, default=10.0)
-    s.add_argument("--hosts", type=int, default=2)
-    s.add_argument("--robots-per-host", type=int, default=3)
-    s.add_argument("--kill-every", type=float, default=20.0, help="mean seconds between kills")
-    s.add_argument("--seed", type=int, default=0)
-    s.add_argument("--loopback", action="store_true")
-    s.add_argument("--json", action="store_true")
-    s.set_defaults(handler=_soak)
 
 
 # ---------------------------------------------------------------------------------------------
 
 
 def _plan(args) -> int:
-    from deploy.fleet import format_plan, load_fleet, plan
+    from deploy.fleet.plan import format_plan, load_fleet, plan
 
     fleet = load_fleet(args.fleet)
     p = plan(fleet, args.per_adapter, args.camera_host)
@@ -149,7 +102,7 @@ def _plan(args) -> int:
 
 
 def _keys(args) -> int:
-    from deploy.fleet import load_fleet
+    from deploy.fleet.plan import load_fleet
     from deploy.keys import make_keys
 
     fleet = load_fleet(args.fleet)
@@ -166,7 +119,7 @@ def _live_token(args) -> int:
     import os
 
     from administrator.live import fleet_token
-    from deploy.fleet import load_fleet
+    from deploy.fleet.plan import load_fleet
     from deploy.keys import ADMIN
     from shared.curve import load_secret, secret_path
 
@@ -181,8 +134,8 @@ def _live_token(args) -> int:
 
 
 def _remote(args) -> int:
-    from deploy.fleet import load_fleet
-    from deploy.remote import fleet_op
+    from deploy.fleet.plan import load_fleet
+    from deploy.fleet.remote import fleet_op
 
     fleet = load_fleet(args.fleet)
     out = fleet_op(fleet, args.fleet, args.op, args.host)
@@ -203,8 +156,8 @@ def _remote(args) -> int:
 
 
 def _units(args) -> int:
-    from deploy.fleet import load_fleet
-    from deploy.remote import admin_args, render_unit, _q
+    from deploy.fleet.plan import load_fleet
+    from deploy.fleet.remote import admin_args, render_unit, _q
 
     fleet = load_fleet(args.fleet)
     host = fleet.host(args.host)
@@ -221,8 +174,8 @@ def _units(args) -> int:
 
 
 def _host(args) -> int:
-    from deploy.fleet import load_fleet
-    from deploy.host import HostAgent, read_status, stop_agent
+    from deploy.fleet.plan import load_fleet
+    from deploy.fleet.host import HostAgent, read_status, stop_agent
 
     fleet = load_fleet(args.fleet)
     host = fleet.host(args.name)
@@ -251,44 +204,14 @@ def _host(args) -> int:
 def _loop_admin(args) -> int:
     import dataclasses
 
-    from deploy.admin import run_admin
-    from deploy.fleet import load_fleet
+    from deploy.fleet.admin import run_admin
+    from deploy.fleet.plan import load_fleet
 
     fleet = load_fleet(args.fleet)
     if args.keys is not None:
         fleet = dataclasses.replace(fleet, security=dataclasses.replace(fleet.security, keys=str(args.keys.resolve())))
     return run_admin(fleet, args.world_control, args.world_poses, args.stats_s, args.duration, source=args.source,
                      vision_path=args.vision, write_yaw=args.write_yaw, series=args.series)
-
-
-def _loop_bench(args) -> int:
-    from deploy.bench import loop_latency
-
-    return loop_latency(args)
-
-
-def _loop_scale(args) -> int:
-    from deploy.bench import scale
-
-    return scale(args)
-
-
-def _faults(args) -> int:
-    from deploy.faults import main
-
-    return main(args)
-
-
-def _fuzz(args) -> int:
-    from deploy.fuzz import main
-
-    return main(args)
-
-
-def _soak(args) -> int:
-    from deploy.soak import main
-
-    return main(args)
 
 
 def _relay(args: argparse.Namespace) -> int:

@@ -44,14 +44,14 @@ from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from deploy.fleet import Fleet, Placement, plan
+from deploy.fleet.plan import Fleet, Placement, plan
 from deploy.keys import client_security, host_key, robot_key
 from shared.config import dump_toml, to_mapping
 from shared.errors import ConfigError
 from shared.wire import HOST_BACKOFF, HOST_RUNNING, HOST_STARTING, HOST_STOPPED, HostStatus, SocketSettings
 
 NS = 1_000_000_000
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 
 def sd_notify(message: str) -> bool:

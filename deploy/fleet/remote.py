@@ -25,11 +25,11 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Protocol
 
-from deploy.fleet import Fleet, HostSpec, plan
+from deploy.fleet.plan import Fleet, HostSpec, plan
 from deploy.keys import host_files
 from shared.errors import ConfigError, DeadlineError, HardwareError
 
-UNIT_DIR = Path(__file__).resolve().parent / "systemd"
+UNIT_DIR = Path(__file__).resolve().parents[1] / "systemd"
 
 
 @dataclass(frozen=True)

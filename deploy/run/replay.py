@@ -29,12 +29,12 @@ def replay(folder: str | Path, tol_px: float = 0.5, tol_deg: float = 1.0) -> dic
     """Replay ``folder``'s recording; returns the report (also written to ``replay.json``)."""
     from administrator.pipeline import Administrator
     from administrator.sources import ReplaySource
-    from deploy.runconfig import read_run_config
-    from deploy.runreport import load_run
+    from deploy.run.config import read_run_config
+    from deploy.run.report import load_run
 
     folder = Path(folder)
     cfg = read_run_config(folder / "config.toml")
-    from deploy.runadmin import FRAMES_DIR
+    from deploy.run.admin import FRAMES_DIR
 
     if not (folder / FRAMES_DIR / "frames.csv").is_file():
         raise InputError(f"{folder}: no recorded frames (the run had record_every = 0?)")

@@ -59,7 +59,7 @@ def stages(folder: Path, warmup_s: float = 2.0, seconds: float | None = None) ->
     """Per-stage latency of every command written to a link in the run at ``folder``, over
     ``seconds`` of scene time (default: to the end) after every robot drives plus
     ``warmup_s``."""
-    from deploy.runreport import load_run
+    from deploy.run.report import load_run
     from shared.wire import STATE_DRIVING
 
     run = load_run(folder)
@@ -116,8 +116,8 @@ def bench_command(robots: int, seconds: float, out: Path, as_json: bool, compile
                   loop_fifo: int = 0) -> int:
     import dataclasses
 
-    from deploy.run import Supervisor
-    from deploy.runconfig import RunConfig, RunSettings, resolve
+    from deploy.run.supervisor import Supervisor
+    from deploy.run.config import RunConfig, RunSettings, resolve
 
     warmup = 2.0
     # the yaw calibration (the delay plus a hold, about 1.5 s) comes first, then the warm-up

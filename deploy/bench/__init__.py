@@ -1,0 +1,1 @@
+"""Benchmarks: the vision pipeline, closed-loop latency and scale, the emulated rig's latency per stage."""

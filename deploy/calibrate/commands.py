@@ -1,0 +1,153 @@
+"""``flock calibrate delay`` and ``flock calibrate yaw``: measuring the rig, on the emulated rig
+(``--sim``) or on a fleet's own robots on one host (``--fleet FLEET --source SPEC``). The
+measurements are :mod:`deploy.calibrate.delay` and :mod:`deploy.calibrate.yaw`; handlers import
+them themselves (``flock --help`` stays fast)."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+from shared.errors import ConfigError
+
+
+def delay_command(args) -> int:
+    """``flock calibrate delay``."""
+    from tqdm import tqdm
+
+    from deploy.calibrate.delay import measure_delay_fleet, measure_delay_sim
+
+    fleet = _fleet_args(args, "delay")
+    total = args.robots * args.steps if fleet is None else None
+    with tqdm(total=total, unit="step", desc="delay", dynamic_ncols=True) as bar:
+        def progress(done: int, total: int) -> None:
+            bar.total = total
+            bar.n = done
+            bar.refresh()
+
+        if fleet is None:
+            report = measure_delay_sim(args.robots, args.steps, args.delay, args.period, args.seed, progress=progress)
+        else:
+            report = measure_delay_fleet(fleet, args.source, args.vision, args.world_poses, args.host, args.steps,
+                                         args.period, args.seed, progress=progress)
+    if args.json:
+        print(json.dumps(report))
+        return 0
+    o = report["overall"]
+    if o["n"] == 0:
+        print("no step measured")
+        return 1
+    configured = report.get("configured_delay_s")
+    print(f"delay over {o['n']} steps: median {1000 * o['median_s']:.0f} ms (p10 {1000 * o['p10_s']:.0f}, "
+          f"p90 {1000 * o['p90_s']:.0f})" + ("" if configured is None else f"; configured {1000 * configured:.0f} ms")
+          + f"; tau = {report['tau_tu']:.2f} a/U")
+    for r, s in report["per_robot"].items():
+        if s["n"]:
+            print(f"  robot {r}: median {1000 * s['median_s']:.0f} ms over {s['n']} steps")
+    return 0
+
+
+def _fleet_args(args, what: str):
+    """The fleet of ``flock calibrate ... --fleet FLEET --source SPEC`` (its own robots), or
+    ``None`` for the emulated rig (``--sim``); one of the two is required."""
+    if args.sim:
+        return None
+    if args.fleet is None or args.source is None:
+        raise ConfigError(f"flock calibrate {what}: --sim (the emulated rig), or --fleet FLEET --source SPEC "
+                          "(the fleet's robots on one host, seen through its camera)")
+    from deploy.fleet.plan import load_fleet
+
+    return load_fleet(args.fleet)
+
+
+def add_rig_arguments(p) -> None:
+    """The options of a calibration on a fleet's own robots."""
+    g = p.add_argument_group("on a fleet's robots (without --sim)")
+    g.add_argument("--source", default=None,
+                   help="frames: daheng, harvesters, camera:INDEX, video:PATH, replay:DIR or world (--world-poses)")
+    g.add_argument("--vision", type=Path, default=None, help="TOML with the [admin] table for vision")
+    g.add_argument("--world-poses", default=None, help="an emulated world's snapshots (--source world)")
+    g.add_argument("--host", default="", help="the fleet host whose robots are measured (default: the administrator's)")
+
+
+def yaw_command(args) -> int:
+    """``flock calibrate yaw``."""
+    from tqdm import tqdm
+
+    from deploy.calibrate.yaw import measure_yaw_fleet, measure_yaw_sim, write_yaw_offsets
+
+    own = _fleet_args(args, "yaw") if not (args.sim and args.fleet is not None) else None
+    fleet = own
+    robots = args.robots
+    if args.sim and args.fleet is not None:  # the emulated rig stands in for the fleet's robots
+        from deploy.fleet.plan import load_fleet
+
+        fleet = load_fleet(args.fleet)
+        robots = len(fleet.robots)
+        if robots == 0:
+            raise ConfigError(f"{args.fleet}: no robots")
+    with tqdm(total=robots * 4 if own is None else None, unit="leg", desc="yaw", dynamic_ncols=True) as bar:
+        def progress(done: int, total: int) -> None:
+            bar.total = total
+            bar.n = done
+            bar.refresh()
+
+        if own is None:
+            report = measure_yaw_sim(robots, args.seed, args.leg, args.settle, args.speed, progress=progress)
+        else:
+            report = measure_yaw_fleet(own, args.source, args.vision, args.world_poses, args.host, args.seed,
+                                       args.leg, args.settle, args.speed, progress=progress)
+    measured = {int(r): v["yaw_offset_deg"] for r, v in report["robots"].items() if "yaw_offset_deg" in v}
+    if fleet is not None and measured:
+        write_yaw_offsets(args.fleet, measured)
+        report["written"] = {"fleet": str(args.fleet), "robots": sorted(measured)}
+    if args.json:
+        print(json.dumps(report))
+    else:
+        for r, v in report["robots"].items():
+            if "yaw_offset_deg" in v:
+                truth = (f"; true {v['true_yaw_offset_deg']:.2f}, error {v['error_deg']:+.2f}"
+                         if "error_deg" in v else "")
+                print(f"robot {r}: yaw offset {v['yaw_offset_deg']:8.2f} deg (legs {v['accepted']}/{v['legs']}, "
+                      f"spread {v['spread_deg']:.2f}; LED heading says "
+                      f"{v.get('seen_heading_yaw_offset_deg', math.nan):.2f}{truth})")
+            else:
+                print(f"robot {r}: not measured (no accepted leg)")
+        if fleet is not None:
+            print(f"written to {args.fleet}: robots {sorted(measured)}")
+    return 0 if len(measured) == len(report["robots"]) else 1
+
+
+def register(sub) -> None:
+    p = sub.add_parser("calibrate", help="measure the rig: the loop's delay, the robots' yaw offsets")
+    csub = p.add_subparsers(dest="calibrate_command", required=True)
+    _register_yaw(csub)
+    d = csub.add_parser("delay", help="heading steps seen by the camera: the delay's distribution (sets tau)")
+    d.add_argument("--sim", action="store_true", help="on the emulated rig (world, simulated camera, vision)")
+    d.add_argument("--fleet", type=Path, default=None, help="fleet file: measure its robots (with --source)")
+    d.add_argument("--robots", type=int, default=3, help="robots measured at once (--sim; default 3)")
+    d.add_argument("--steps", type=int, default=12, help="heading steps per robot (default 12)")
+    d.add_argument("--period", type=float, default=2.0, help="seconds between a robot's steps (default 2)")
+    d.add_argument("--delay", type=float, default=0.6, help="the emulated rig's configured delay, s (default 0.6)")
+    d.add_argument("--seed", type=int, default=0)
+    add_rig_arguments(d)
+    d.add_argument("--json", action="store_true")
+    d.set_defaults(handler=delay_command)
+
+
+def _register_yaw(csub) -> None:
+    y = csub.add_parser("yaw", help="each robot's yaw offset: drive straight, watch with the camera (-> fleet file)")
+    y.add_argument("--sim", action="store_true", help="on the emulated rig (world, simulated camera, vision)")
+    y.add_argument("--robots", type=int, default=3, help="robots to calibrate (--sim; default 3)")
+    y.add_argument("--fleet", type=Path, default=None,
+                   help="fleet file: each measured yaw_offset_deg is written into it (with --sim the emulated "
+                        "rig stands in for its robots; with --source its own robots on one host are driven)")
+    y.add_argument("--leg", type=float, default=2.5, help="seconds per straight leg (default 2.5)")
+    y.add_argument("--settle", type=float, default=1.4,
+                   help="seconds of each leg left out: the turn and the rig's delay (default 1.4)")
+    y.add_argument("--speed", type=float, default=0.14, help="driving speed, m/s (default 0.14 = U)")
+    y.add_argument("--seed", type=int, default=0)
+    add_rig_arguments(y)
+    y.add_argument("--json", action="store_true")
+    y.set_defaults(handler=yaw_command)

@@ -1,0 +1,110 @@
+"""``flock campaign``: the command line of a campaign on the emulated rig (``--sim``,
+:mod:`deploy.campaign.emulated`) or on a fleet's robots (``--fleet``, :mod:`deploy.campaign.fleet`)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from shared.errors import ConfigError, InputError
+
+
+def campaign_command(args) -> int:
+    """``flock campaign`` (see :func:`register`)."""
+    from tqdm import tqdm
+
+    from deploy.campaign.emulated import CampaignSpec, run_campaign, run_config
+    from sim.sweep import parse_axis
+
+    if args.sim == (args.fleet is not None):
+        raise ConfigError("flock campaign: give exactly one of --sim (the emulated rig) and --fleet FLEET")
+    if args.fleet is not None:
+        return _fleet_campaign(args)
+    if args.robots < 2:
+        raise InputError(f"--robots {args.robots}: a flock needs at least 2 robots")
+    text = ""
+    if args.config is not None:
+        try:
+            text = Path(args.config).read_text(encoding="utf-8")
+        except FileNotFoundError:
+            raise ConfigError(f"{args.config}: no such configuration file") from None
+    spec = CampaignSpec(parse_axis("--k-att", args.k_att), parse_axis("--k-par", args.k_par), args.repeats,
+                        args.duration, args.robots, args.seed, args.sim_repeats, text, args.video)
+    run_config(spec, 0, 0, 0)  # configuration errors now, not after the first run
+    with tqdm(total=len(spec.runs()), unit="run", desc="campaign", dynamic_ncols=True) as bar:
+        def progress(done: int, total: int, what: str) -> None:
+            bar.n = done
+            bar.set_postfix_str(what)
+            bar.refresh()
+
+        report = run_campaign(spec, args.out, progress)
+    return _print_report(report, args)
+
+
+def _print_report(report: dict, args) -> int:
+    if args.json:
+        print(json.dumps(report))
+    else:
+        print(f"image MSE {report['mse']:.2f} %, phase agreement {100 * report['phase_agreement']:.0f} % over "
+              f"{len(report['points'])} points ({report['runs']} runs; simulated tau = {report['tau_tu']:g})")
+        print(f"figure: {Path(args.out) / 'comparison.png'}")
+    return 0
+
+
+def _fleet_campaign(args) -> int:
+    from tqdm import tqdm
+
+    from deploy.campaign.emulated import CampaignSpec
+    from deploy.campaign.fleet import check_rig, run_fleet_campaign
+    from deploy.fleet.plan import load_fleet
+    from sim.sweep import parse_axis
+
+    rig = check_rig(args)
+    fleet = load_fleet(rig.fleet_path)
+    if len(fleet.robots) < 2:
+        raise InputError(f"{rig.fleet_path}: a flock needs at least 2 robots")
+    # the campaign is its fleet and its rig: a changed fleet file or source is another campaign
+    text = json.dumps({"fleet": rig.fleet_path.read_text(encoding="utf-8"), "source": rig.source,
+                       "vision": None if rig.vision is None else Path(rig.vision).read_text(encoding="utf-8"),
+                       "tau_tu": rig.tau_tu})
+    spec = CampaignSpec(parse_axis("--k-att", args.k_att), parse_axis("--k-par", args.k_par), args.repeats,
+                        args.duration, len(fleet.robots), args.seed, args.sim_repeats, text)
+    with tqdm(total=len(spec.runs()), unit="run", desc="campaign", dynamic_ncols=True) as bar:
+        def progress(done: int, total: int, what: str) -> None:
+            bar.n = done
+            bar.set_postfix_str(what)
+            bar.refresh()
+
+        def ask(prompt: str) -> str:
+            bar.clear()
+            return input(prompt)
+
+        report = run_fleet_campaign(spec, rig, args.out, progress, ask)
+    return _print_report(report, args)
+
+
+def register(sub) -> None:
+    p = sub.add_parser("campaign", help="the closed loop over a gain grid; the experimental phase diagram "
+                                        "compared with the simulated one")
+    p.add_argument("--k-att", default="0.05:0.25:3", help="LO:HI:N or one value (default 0.05:0.25:3)")
+    p.add_argument("--k-par", default="0.04:0.24:3", help="LO:HI:N or one value (default 0.04:0.24:3)")
+    p.add_argument("--repeats", type=int, default=5, help="runs per point (default 5, as the paper)")
+    p.add_argument("--duration", type=float, default=240.0, help="scene seconds per run (default 240, as the paper)")
+    p.add_argument("--robots", type=int, default=10, help="robots (default 10)")
+    p.add_argument("--seed", type=int, default=0, help="repeat r starts from seed + r")
+    p.add_argument("--sim-repeats", type=int, default=10, help="simulated runs per point (default 10)")
+    p.add_argument("--config", type=Path, default=None, help="run configuration TOML (as flock run --config)")
+    p.add_argument("--video", action="store_true", help="keep each run's video and recorded frames")
+    p.add_argument("--sim", action="store_true", help="on the emulated rig (world, simulated camera, vision)")
+    f = p.add_argument_group("a fleet's campaign (--fleet FLEET): its robots, host agents, a camera")
+    f.add_argument("--fleet", type=Path, default=None, help="fleet file: run on its robots")
+    f.add_argument("--source", default=None, help="frame source of the administrator (as flock loop admin --source)")
+    f.add_argument("--vision", type=Path, default=None, help="TOML with the [admin] table for vision")
+    f.add_argument("--world-control", default=None, help="an emulated world: repositions its robots between runs")
+    f.add_argument("--world-poses", default=None, help="the emulated world's snapshots (--source world)")
+    f.add_argument("--no-pause", action="store_true", help="do not wait for the robots to be repositioned")
+    f.add_argument("--tau", type=float, default=2.4,
+                   help="the rig's delay in a/U for the simulated diagram (flock calibrate delay; default 2.4)")
+    p.add_argument("--out", type=Path, required=True, help="campaign folder (reused to resume)")
+    p.add_argument("--json", action="store_true", help="print the comparison as JSON")
+    p.set_defaults(handler=campaign_command)

@@ -1,0 +1,1 @@
+"""Stress on real processes: fault scenarios, fuzzing of the decoders, soak runs."""
