@@ -17,7 +17,7 @@ from pathlib import Path
 
 from administrator.auth import ServerKeys
 from shared.curve import CurveClientConfig, load_public, load_secret, public_path, secret_path, write_keypair
-from deploy.fleet import Fleet
+from deploy.fleet.plan import Fleet
 
 ADMIN = "admin"
 
