@@ -1,0 +1,211 @@
+"""The docs: generated references up to date, no path outside the repository, every relative
+link (and its anchor) resolving, BENCHMARKS.md under 10 KB.
+
+Each check is a function over a checkout's files that returns its offenders, so that it is
+run once on this checkout and once on a planted bad doc: a check that finds nothing in a bad
+doc fails too.
+"""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import pytest
+
+from deploy.reference import REFERENCES, REGENERATE
+
+ROOT = Path(__file__).resolve().parents[1]
+BENCHMARKS_MAX_BYTES = 10_000
+
+
+def docs(root: Path) -> list[Path]:
+    """Every Markdown file a reader meets: the top level's (README.md, BENCHMARKS.md, ...)
+    and everything under docs/."""
+    return sorted([*root.glob("*.md"), *(root / "docs").rglob("*.md")])
+
+
+def _prose(text: str) -> str:
+    """``text`` without fenced code blocks (their lines blanked, so line numbers hold)."""
+    out, fenced = [], False
+    for line in text.splitlines():
+        if line.lstrip().startswith(("```", "~~~")):
+            fenced = not fenced
+            out.append("")
+            continue
+        out.append("" if fenced else line)
+    return "\n".join(out)
+
+
+# An absolute path in a scratch or home folder, where a fresh clone has nothing. Preceded by
+# neither a word character nor a URL's "/", ":" or ".": https://host/tmp/x is not a path here.
+# Allowed: the temporary folder itself named as a default (``/tmp``, no file in it) and the
+# software's own files there (``/tmp/visflock-bt-hci0.lock``, the adapter locks).
+OUTSIDE = re.compile(r"(?<![\w.:/~-])(?:/(?:work|home|root|Users|mnt|scratch)(?=/|\b)|/(?:var/)?tmp/(?!visflock-)|~/)")
+PARENT = re.compile(r"(?<![\w.])(?:\.\./)+[\w.\-/]*")
+
+
+def outside_paths(root: Path) -> list[str]:
+    """``file:line: path`` for each path a doc names outside the checkout ``root``: absolute
+    scratch or home paths, the checkout's own absolute path, and ``../`` paths that climb
+    out of ``root`` from the doc's folder (``../figures/x.png`` from docs/explanations/ is
+    inside, and fine)."""
+    bad = []
+    for doc in docs(root):
+        rel = doc.relative_to(root)
+        for n, line in enumerate(doc.read_text(encoding="utf-8").splitlines(), 1):
+            for m in OUTSIDE.finditer(line):
+                bad.append(f"{rel}:{n}: {line[m.start():m.start() + 40].split()[0]}")
+            if str(root) in line:
+                bad.append(f"{rel}:{n}: {root}")
+            for m in PARENT.finditer(line):
+                target = (doc.parent / m.group(0)).resolve()
+                if not target.is_relative_to(root.resolve()):
+                    bad.append(f"{rel}:{n}: {m.group(0)}")
+    return bad
+
+
+LINK = re.compile(r"!?\[[^\]]*\]\(\s*<?([^)\s>]+)>?(?:\s+\"[^\"]*\")?\s*\)")
+REF_LINK = re.compile(r"^\s{0,3}\[[^\]]+\]:\s*<?(\S+?)>?(?:\s+\"[^\"]*\")?\s*$", re.MULTILINE)
+CODE_SPAN = re.compile(r"(`+).*?\1")
+
+
+def github_slug(heading: str) -> str:
+    """The anchor GitHub gives a heading: lower case, punctuation dropped, spaces to hyphens."""
+    text = re.sub(r"\[([^\]]*)\]\([^)]*\)", r"\1", heading)  # a link in a heading: its text
+    return re.sub(r"[^\w\- ]", "", text.strip().lower()).replace(" ", "-")
+
+
+def anchors(doc: Path) -> set[str]:
+    """The anchors of a Markdown file: its headings' (a repeated heading gets ``-1``,
+    ``-2``, ...) and explicit ``<a id=...>`` / ``<a name=...>``."""
+    text = _prose(doc.read_text(encoding="utf-8"))
+    out: set[str] = set()
+    counts: dict[str, int] = {}
+    for m in re.finditer(r"^#{1,6}\s+(.+?)\s*#*\s*$", text, re.MULTILINE):
+        base = github_slug(m.group(1))
+        n = counts.get(base, 0)
+        counts[base] = n + 1
+        out.add(base if n == 0 else f"{base}-{n}")
+    out.update(re.findall(r"<a\s+(?:id|name)=\"([^\"]+)\"", text))
+    return out
+
+
+def broken_links(root: Path) -> list[str]:
+    """``file:line: target`` for each relative link (or image) of a doc whose file does not
+    exist inside ``root``, or whose ``#anchor`` is not a heading of a Markdown target.
+    Links with a scheme (``https:``, ``mailto:``) are not followed."""
+    bad = []
+    root = root.resolve()
+    for doc in docs(root):
+        rel = doc.relative_to(root)
+        for n, line in enumerate(_prose(doc.read_text(encoding="utf-8")).splitlines(), 1):
+            line = CODE_SPAN.sub("", line)
+            for target in [*LINK.findall(line), *REF_LINK.findall(line)]:
+                if re.match(r"^[a-zA-Z][a-zA-Z0-9+.-]*:", target):
+                    continue
+                path, _, anchor = target.partition("#")
+                dest = (doc.parent / path).resolve() if path else doc
+                if not dest.is_relative_to(root) or not dest.exists():
+                    bad.append(f"{rel}:{n}: {target} (no such file)")
+                elif anchor and dest.suffix == ".md" and anchor not in anchors(dest):
+                    bad.append(f"{rel}:{n}: {target} (no such heading in {dest.relative_to(root)})")
+    return bad
+
+
+def oversized_benchmarks(root: Path) -> list[str]:
+    path = root / "BENCHMARKS.md"
+    size = path.stat().st_size if path.exists() else 0
+    return [f"BENCHMARKS.md is {size} bytes (at most {BENCHMARKS_MAX_BYTES})"] if size > BENCHMARKS_MAX_BYTES else []
+
+
+def stale_references(root: Path) -> list[str]:
+    return [rel for rel, render in REFERENCES.items()
+            if not (root / rel).exists() or (root / rel).read_text(encoding="utf-8") != render()]
+
+
+# --- this checkout ------------------------------------------------------------------------
+
+def test_generated_references_are_up_to_date():
+    stale = stale_references(ROOT)
+    assert not stale, f"{', '.join(stale)} out of date with the code: run `{REGENERATE}` and commit the result"
+
+
+def test_no_doc_names_a_path_outside_the_repository():
+    bad = outside_paths(ROOT)
+    assert not bad, "paths outside the repository (a fresh clone has none of them):\n" + "\n".join(bad)
+
+
+def test_every_relative_link_resolves():
+    bad = broken_links(ROOT)
+    assert not bad, "broken links:\n" + "\n".join(bad)
+
+
+def test_benchmarks_under_10_kb():
+    assert not oversized_benchmarks(ROOT), oversized_benchmarks(ROOT)
+
+
+def test_the_docs_are_found():
+    found = {p.relative_to(ROOT).as_posix() for p in docs(ROOT)}
+    assert {"README.md", "BENCHMARKS.md", *REFERENCES} <= found
+
+
+# --- each check on a planted bad doc --------------------------------------------------------
+
+@pytest.fixture
+def checkout(tmp_path: Path) -> Path:
+    """A minimal checkout: a README, a BENCHMARKS.md, docs/guide/a.md with a heading twice,
+    docs/figures/x.png, all clean."""
+    (tmp_path / "docs" / "guide").mkdir(parents=True)
+    (tmp_path / "docs" / "figures").mkdir()
+    (tmp_path / "docs" / "figures" / "x.png").write_bytes(b"")
+    (tmp_path / "README.md").write_text("# Top\n\nSee [a](docs/guide/a.md#usage-1), https://example.org/tmp/x and the locks in "
+                                        "`/tmp` (`/tmp/visflock-bt-hci0.lock`).\n",
+                                        encoding="utf-8")
+    (tmp_path / "BENCHMARKS.md").write_text("# Bench\n\n`flock sim bench --out runs/bench`\n", encoding="utf-8")
+    (tmp_path / "docs" / "guide" / "a.md").write_text(
+        "# The `flock sim` guide\n\n## Usage\n\n## Usage\n\n![x](../figures/x.png) [top](../../README.md#top) "
+        "[self](#the-flock-sim-guide)\n\n```sh\ncat [not](a/link.md)\n```\n", encoding="utf-8")
+    return tmp_path
+
+
+def test_a_clean_checkout_passes_every_check(checkout: Path):
+    assert outside_paths(checkout) == []
+    assert broken_links(checkout) == []
+    assert oversized_benchmarks(checkout) == []
+
+
+@pytest.mark.parametrize("text", ["results in /work/main/runs/x", "a scratch script, /tmp/rb/run.py", "--out /tmp/rb",
+                                  "`~/lab/fleet.toml`", "see ../../../../other-checkout/notes.md",
+                                  "/home/someone/bench.txt"])
+def test_a_path_outside_is_found(checkout: Path, text: str):
+    (checkout / "docs" / "guide" / "bad.md").write_text(f"# Bad\n\n{text}\n", encoding="utf-8")
+    assert [b.split(": ", 1)[0] for b in outside_paths(checkout)] == ["docs/guide/bad.md:3"]
+
+
+def test_the_checkouts_own_path_is_found(checkout: Path):
+    (checkout / "BENCHMARKS.md").write_text(f"# Bench\n\nin {checkout}/runs\n", encoding="utf-8")
+    assert outside_paths(checkout)
+
+
+@pytest.mark.parametrize("link", ["[gone](missing.md)", "![gone](../figures/y.png)", "[far](../../../x.md)",
+                                  "[no heading](a.md#nowhere)", "[second usage](a.md#usage-2)", "[here](#nothing)",
+                                  "[ref]: missing/ref.md"])
+def test_a_broken_link_is_found(checkout: Path, link: str):
+    (checkout / "docs" / "guide" / "bad.md").write_text(f"# Bad\n\n{link}\n", encoding="utf-8")
+    assert [b.split(": ", 1)[0] for b in broken_links(checkout)] == ["docs/guide/bad.md:3"]
+
+
+def test_oversized_benchmarks_are_found(checkout: Path):
+    (checkout / "BENCHMARKS.md").write_text("x" * (BENCHMARKS_MAX_BYTES + 1), encoding="utf-8")
+    assert oversized_benchmarks(checkout)
+
+
+def test_a_stale_reference_is_found(tmp_path: Path):
+    for rel, render in REFERENCES.items():
+        (tmp_path / rel).parent.mkdir(parents=True, exist_ok=True)
+        (tmp_path / rel).write_text(render(), encoding="utf-8")
+    assert stale_references(tmp_path) == []
+    first = next(iter(REFERENCES))
+    (tmp_path / first).write_text((tmp_path / first).read_text(encoding="utf-8") + "edited by hand\n", encoding="utf-8")
+    assert stale_references(tmp_path) == [first]
