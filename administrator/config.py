@@ -66,7 +66,7 @@ class VisionConfig:
 
     Thresholds are in 10-bit DN above the black level after white balance; the floor's level
     is estimated from the coarse image every ``background_every`` frames, and the crop
-    thresholds adapt to each crop (see :func:`administrator.kernels.segment_crops`).
+    thresholds adapt to each crop (see :func:`administrator.kernels.segment.segment_crops`).
     ``measured_hues_deg``: the hue the camera actually sees for each palette colour (empty:
     the colours' nominal hues); measure them with ``flock admin palette --measure`` on a rig
     whose filters and LEDs shift hues.

@@ -23,7 +23,9 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from administrator.config import TrackerConfig
+from administrator.kernels.track import AssignScratch, Detected, StepOutput, Tracks, TrackerParams
 from administrator.vision import Detections
+from shared.compile import compiled
 
 UNSEEN, TRACKED, COASTING, LOST = 0, 1, 2, 3
 STATUS_NAMES = ("unseen", "tracked", "coasting", "lost")
@@ -71,28 +73,26 @@ class Tracker:
         n = self.ids.shape[0]
         self.radius = float(radius_px)
         self.margin = float(contact_margin_px)
-        self.pos = np.full((n, 2), np.nan)
-        self.vel = np.zeros((n, 2))
-        self.heading = np.full(n, np.nan)
-        self.t_seen = np.full(n, -np.inf)
-        self.status = np.full(n, UNSEEN, np.int64)
-        self.evidence = np.zeros(n)
-        self.quality = np.zeros(n)
+        self.tracks = Tracks(pos=np.full((n, 2), np.nan), vel=np.zeros((n, 2)), heading=np.full(n, np.nan),
+                             t_seen=np.full(n, -np.inf), status=np.full(n, UNSEEN, np.int64),
+                             evidence=np.zeros(n), quality=np.zeros(n))
         self._contacts: set[tuple[int, int]] = set()
         self._k = None
-        self._cost: np.ndarray | None = None
-        self._params = np.array([cfg.sigma_px, cfg.accel_px_s2, cfg.gate_px, cfg.max_speed_px_s, cfg.colour_weight,
-                                 cfg.unassigned_cost, cfg.reacquire_cost, cfg.reacquire_confidence, cfg.lost_after_s,
-                                 cfg.velocity_gain, cfg.identity_memory, cfg.confidence_tau_s,
-                                 2.0 * self.radius + self.margin])
+        self._scratch_arrays: AssignScratch | None = None
+        params = TrackerParams(
+            sigma_px=float(cfg.sigma_px), accel_px_s2=float(cfg.accel_px_s2), gate_px=float(cfg.gate_px),
+            max_speed_px_s=float(cfg.max_speed_px_s), colour_weight=float(cfg.colour_weight),
+            unassigned_cost=float(cfg.unassigned_cost), reacquire_cost=float(cfg.reacquire_cost),
+            reacquire_confidence=float(cfg.reacquire_confidence), lost_after_s=float(cfg.lost_after_s),
+            velocity_gain=float(cfg.velocity_gain), identity_memory=float(cfg.identity_memory),
+            confidence_tau_s=float(cfg.confidence_tau_s), contact_px=2.0 * self.radius + self.margin)
+        self._params = np.array(params, dtype=np.float64)  # as track_step takes them (tracker_params)
         self.frames = 0
 
     @property
     def kernels(self):
         if self._k is None:
-            from shared.compile import compiled
-
-            self._k = compiled("administrator.kernels")
+            self._k = compiled("administrator.kernels.track")
         return self._k
 
     def _assign(self, cost: np.ndarray) -> np.ndarray:
@@ -110,36 +110,30 @@ class Tracker:
         self.kernels.assign(np.ascontiguousarray(cost), row_of_col, u, v, p, way, minv, used)
         return row_of_col
 
-    def _scratch(self, d: int) -> None:
+    def _scratch(self, d: int) -> AssignScratch:
+        """The assignment's arrays for at least ``d`` detections (grown, never shrunk)."""
         n = self.ids.shape[0]
-        if self._cost is None or self._cost.shape[0] < d:
+        if self._scratch_arrays is None or self._scratch_arrays.cost.shape[0] < d:
             cap = max(2 * d, 16)
             m = n + cap
-            self._cost = np.zeros((cap, m))
-            self._row_of_col = np.zeros(m, np.int64)
-            self._u = np.zeros(cap + 1)
-            self._v = np.zeros(m + 1)
-            self._p = np.zeros(m + 1, np.int64)
-            self._way = np.zeros(m + 1, np.int64)
-            self._minv = np.zeros(m + 1)
-            self._used = np.zeros(m + 1, np.int64)
+            self._scratch_arrays = AssignScratch(
+                cost=np.zeros((cap, m)), row_of_col=np.zeros(m, np.int64), u=np.zeros(cap + 1), v=np.zeros(m + 1),
+                p=np.zeros(m + 1, np.int64), way=np.zeros(m + 1, np.int64), minv=np.zeros(m + 1),
+                used=np.zeros(m + 1, np.int64))
+        return self._scratch_arrays
 
     def update(self, t_s: float, det: Detections) -> TrackState:
         """Advance to time ``t_s`` (seconds, the frame's capture time) with ``det``."""
         n = self.ids.shape[0]
         d = len(det)
-        self._scratch(d)
-        assigned = np.empty(n, np.int64)
-        event = np.empty(n, np.int64)
-        xy = np.empty((n, 2))
-        conf = np.empty(n)
-        pairs = np.empty((max(1, n * (n - 1) // 2), 2), np.int64)
+        scratch = self._scratch(d)
+        out = StepOutput(assigned=np.empty(n, np.int64), event=np.empty(n, np.int64), xy=np.empty((n, 2)),
+                         confidence=np.empty(n), pairs=np.empty((max(1, n * (n - 1) // 2), 2), np.int64))
         ll = det.identity_loglik if d else np.zeros((0, n))
-        n_pairs = self.kernels.track_step(
-            float(t_s), self.pos, self.vel, self.heading, self.t_seen, self.status, self.evidence, self.quality,
-            np.ascontiguousarray(det.xy_px, dtype=np.float64).reshape(-1, 2), det.heading_rad,
-            np.ascontiguousarray(ll), det.quality, d, self._params, self._cost, self._row_of_col, self._u, self._v,
-            self._p, self._way, self._minv, self._used, assigned, event, xy, conf, pairs)
+        detected = Detected(xy=np.ascontiguousarray(det.xy_px, dtype=np.float64).reshape(-1, 2),
+                            heading=det.heading_rad, loglik=np.ascontiguousarray(ll), quality=det.quality)
+        n_pairs = self.kernels.track_step(float(t_s), self.tracks, detected, d, self._params, scratch, out)
+        event, pairs, tracks = out.event, out.pairs, self.tracks
         events: list[tuple[str, int]] = []
         if event.any():
             names = ("", "found", "lost")
@@ -152,5 +146,5 @@ class Tracker:
             events += [("separated", pair[0]), ("separated", pair[1])]
         self._contacts = now
         self.frames += 1
-        return TrackState(ids.copy(), xy, self.heading.copy(), self.vel.copy(), self.status.copy(), conf,
-                          assigned, sorted(now), events)
+        return TrackState(ids.copy(), out.xy, tracks.heading.copy(), tracks.vel.copy(), tracks.status.copy(),
+                          out.confidence, out.assigned, sorted(now), events)

@@ -24,15 +24,26 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from administrator.config import AdminConfig
-from administrator import kernels as K
 from administrator.frames import Frame
+from administrator.kernels.assemble import R_CROP, R_HEADING, R_SCORE, R_SINGLE, R_X, R_Y, ROBOT_COLUMNS
+from administrator.kernels.labels import COARSE_COLUMNS
+from administrator.kernels.segment import STAT_COLUMNS
+from shared.compile import compiled
 from shared.errors import InputError
 
+# the stages' kernel modules in calling order (a module calls the kernels of those before it)
+KERNEL_MODULES = (
+    "administrator.kernels.labels",
+    "administrator.kernels.detect",
+    "administrator.kernels.crops",
+    "administrator.kernels.segment",
+    "administrator.kernels.assemble",
+)
 
-def _kernels():
-    from shared.compile import compiled
 
-    return compiled("administrator.kernels")
+def kernels():
+    """Vision's kernels, compiled (on the first call; cached on disk, keyed by their sources)."""
+    return compiled(*KERNEL_MODULES)
 
 
 def hue_deg(rgb: np.ndarray) -> np.ndarray:
@@ -119,8 +130,8 @@ class Vision:
         hc, wc = (shape[0] - 2) // s + 1, (shape[1] - 2) // s + 1
         self.coarse = np.zeros((hc, wc), np.float32)
         self.parent = np.zeros(self.max_comps, np.int64)
-        self.prov = np.zeros((self.max_comps, K.COARSE_COLUMNS))
-        self.cstats = np.zeros((self.max_comps, K.COARSE_COLUMNS))
+        self.prov = np.zeros((self.max_comps, COARSE_COLUMNS))
+        self.cstats = np.zeros((self.max_comps, COARSE_COLUMNS))
         self.prev_row = np.zeros(wc, np.int64)
         self.cur_row = np.zeros(wc, np.int64)
         self.peak = np.zeros(1, np.int64)  # the OR of the raw values the coarse pass read
@@ -136,10 +147,10 @@ class Vision:
         self.labels = np.zeros(self.max_crop_px * 2, np.int64)
         self.stack = np.zeros((self.max_crop_px * 2, 3), np.int64)
         self.members = np.zeros((self.max_crop_px * 2, 3), np.int64)
-        self.comps = np.zeros((self.max_comps, K.STAT_COLUMNS))
+        self.comps = np.zeros((self.max_comps, STAT_COLUMNS))
         self.cand = np.zeros((4096, 4))
         self.used = np.zeros(self.max_comps, np.int64)
-        self.robots = np.zeros((self.max_robots, K.ROBOT_COLUMNS))
+        self.robots = np.zeros((self.max_robots, ROBOT_COLUMNS))
         self.wb = np.asarray(v.white_balance, np.float64)
         self._shape = shape
         self._floor = None
@@ -148,7 +159,7 @@ class Vision:
     @property
     def kernels(self):
         if self._k is None:
-            self._k = _kernels()
+            self._k = kernels()
         return self._k
 
     # ------------------------------------------------------------ stages
@@ -280,10 +291,10 @@ class Vision:
         robots = robots[keep.astype(bool)]
         ll, hues, best, conf = ll[:d], hues[:d], best[:d], conf[:d]
         hues[hues < 0] = np.nan
-        single = robots[:, K.R_SINGLE] > 0
-        quality = np.clip(1.0 - robots[:, K.R_SCORE], 0.0, 1.0) * np.where(single, 0.5, 1.0)
-        xy = robots[:, K.R_X:K.R_Y + 1].copy()
-        heading = robots[:, K.R_HEADING].copy()
+        single = robots[:, R_SINGLE] > 0
+        quality = np.clip(1.0 - robots[:, R_SCORE], 0.0, 1.0) * np.where(single, 0.5, 1.0)
+        xy = robots[:, R_X:R_Y + 1].copy()
+        heading = robots[:, R_HEADING].copy()
         # parallax: the lights are above the floor, so they image too far from the optical
         # axis; their ground point is the same ray scaled back to the floor
         pp = np.asarray(v.principal_point_px)
@@ -293,7 +304,7 @@ class Vision:
             xy[:, 0] += off * np.cos(heading)
             xy[:, 1] += off * np.sin(heading)
         return Detections(xy, heading, ll, self.ids[best], conf, quality, single, hues[:, 0], hues[:, 1],
-                          robots[:, K.R_CROP].astype(np.int64), nb)
+                          robots[:, R_CROP].astype(np.int64), nb)
 
 
 def measure_hues(detections: list[Detections], cfg: AdminConfig, min_confidence: float = 0.9) -> list[float | None]:

@@ -11,9 +11,12 @@ from hypothesis import given, settings, strategies as st
 from administrator.config import AdminConfig, TrackerConfig
 from administrator.evaluate import TrackScore
 from administrator.frames import Frame
+from administrator.kernels import track as track_kernels
+from administrator.kernels.track import TrackerParams
 from administrator.pipeline import Administrator
 from administrator.tracking import COASTING, LOST, TRACKED, UNSEEN, Tracker
 from administrator.vision import Detections
+from shared.compile import compiled
 from shared.palette import PaletteConfig
 from sim.camera.render import Renderer
 from sim.camera.scenes import contact_sequence
@@ -109,3 +112,18 @@ def test_identities_kept_through_rendered_contacts():
     assert (0, 1) in contacts_seen and (2, 3) in contacts_seen
     assert s["contact_robot_frames"] > 40
     assert s["identity_kept"] == 1.0 and s["swaps"] == 0
+
+
+def test_the_tracker_parameters_reach_the_kernel_by_name() -> None:
+    """Every field of TrackerParams survives the float64 array the kernel takes, in place (a
+    field added to the tuple but not to tracker_params, or two swapped, fails), compiled and
+    plain; and the tracker builds that array from its configuration field by field."""
+    params = TrackerParams(*(float(k) + 0.5 for k in range(len(TrackerParams._fields))))
+    array = np.array(params, dtype=np.float64)
+    assert track_kernels.tracker_params(array) == params
+    assert compiled("administrator.kernels.track").tracker_params(array) == params
+    cfg = TrackerConfig()
+    tracker = Tracker(cfg, [0, 1], R, contact_margin_px=3.0)
+    named = track_kernels.tracker_params(tracker._params)
+    assert named.gate_px == cfg.gate_px and named.lost_after_s == cfg.lost_after_s
+    assert named.confidence_tau_s == cfg.confidence_tau_s and named.contact_px == 2 * R + 3.0

@@ -179,9 +179,9 @@ def test_the_coarse_pass_is_red_plus_green_of_every_strideth_quad(stride, dtype,
     quad's red row above black, times scale, on every stride-th quad; its peak is the OR of
     what it read, above ``top`` exactly when a value read is (a bright pixel it does not read
     changes nothing)."""
-    from administrator.vision import _kernels
+    from administrator.vision import kernels
 
-    k = _kernels()
+    k = kernels()
     rng = np.random.default_rng(stride)
     raw = rng.integers(0, top + 1, size=(98, 130), dtype=dtype)
     hc, wc = (raw.shape[0] - 2) // stride + 1, (raw.shape[1] - 2) // stride + 1

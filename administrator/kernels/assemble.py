@@ -1,0 +1,304 @@
+"""Assemble crop components into robots (white half, back LED just behind it, front LED
+ahead, on one line: centre and heading) and identify each from its LEDs' hues.
+
+Assembled robots are rows of ``ROBOT_COLUMNS`` floats (see the ``R_*`` indices).
+"""
+
+from __future__ import annotations
+
+import math
+
+from administrator.kernels.segment import (
+    C_B,
+    C_BA,
+    C_COUNT,
+    C_CROP,
+    C_G,
+    C_GA,
+    C_KIND,
+    C_NFREE,
+    C_R,
+    C_RA,
+    C_W,
+    C_WX,
+    C_WXX,
+    C_WXY,
+    C_WY,
+    C_WYY,
+    KIND_COLOUR,
+    KIND_WHITE,
+    hue,
+    hue_gap,
+)
+
+KERNELS = (
+    "_white_axis",
+    "_absorb",
+    "assemble_robots",
+    "_led_loglik",
+    "identify_robots",
+)
+
+# assembled robots
+(R_CROP, R_X, R_Y, R_HEADING, R_WHITE, R_FRONT, R_BACK, R_SCORE, R_SINGLE) = range(9)
+ROBOT_COLUMNS = 9
+
+
+def _white_axis(comps, w):
+    """Long-axis angle of white component ``w`` and how elongated it is (0 round, 1 a line)."""
+    sw = comps[w, C_W]
+    mx = comps[w, C_WX] / sw
+    my = comps[w, C_WY] / sw
+    cxx = comps[w, C_WXX] / sw - mx * mx
+    cyy = comps[w, C_WYY] / sw - my * my
+    cxy = comps[w, C_WXY] / sw - mx * my
+    angle = 0.5 * math.atan2(2.0 * cxy, cxx - cyy)
+    spread = math.sqrt((cxx - cyy) ** 2 + 4.0 * cxy * cxy)
+    total = cxx + cyy
+    elong = spread / total if total > 0 else 0.0
+    return angle, elong
+
+
+def _absorb(comps, start, end, used, x, y, reach):
+    """Mark every component of the crop whose centroid lies within ``reach`` of a robot found
+    at ``(x, y)`` as used: fragments of its lights must not make a second robot."""
+    for c in range(start, end):
+        if used[c]:
+            continue
+        cx = comps[c, C_WX] / comps[c, C_W]
+        cy = comps[c, C_WY] / comps[c, C_W]
+        if math.hypot(cx - x, cy - y) < reach:
+            used[c] = 1
+
+
+def assemble_robots(comps, m, nb, radius, led_offset_r, matrix_side_r, min_white, min_led,
+                    cand, used, out):
+    """Group each crop's components into robots: one white half-matrix, a back LED just behind
+    it and a front LED further ahead, on one line.
+
+    Geometry (nominal, in robot radii ``R``): LEDs at +-``led_offset_r``; the white half's
+    centroid ``matrix_side_r / 4`` behind the centre, its long axis across the heading. A
+    (white, front, back) triple is scored by how far the white centroid is from where the LED
+    pair puts it, how far the LED separation is from nominal, and how far the white half's
+    long axis is from square to the LED axis; the best-scoring disjoint triples win, and each
+    robot found absorbs the other fragments within ``0.9 R`` of its centre. A white half left
+    with a single usable LED gives a *single* detection (pose from the white centroid and that
+    LED, lower confidence). ``cand``: ``(K, 4)`` scratch; ``used``: ``(m,)`` scratch. Writes
+    ``ROBOT_COLUMNS`` per robot to ``out``; returns the count.
+    """
+    sep0 = 2.0 * led_offset_r * radius
+    m_off = 0.25 * matrix_side_r * radius
+    reach = 0.9 * radius
+    for i in range(m):
+        used[i] = 0
+    n_out = 0
+    start = 0
+    for k in range(nb):
+        # rows of crop k are contiguous
+        end = start
+        while end < m and int(comps[end, C_CROP]) == k:
+            end += 1
+        n_c = 0
+        for w in range(start, end):
+            if comps[w, C_KIND] != KIND_WHITE or comps[w, C_COUNT] < min_white:
+                continue
+            wx = comps[w, C_WX] / comps[w, C_W]
+            wy = comps[w, C_WY] / comps[w, C_W]
+            w_angle, w_elong = _white_axis(comps, w)
+            for f in range(start, end):
+                if comps[f, C_KIND] != KIND_COLOUR or comps[f, C_COUNT] < min_led:
+                    continue
+                fx = comps[f, C_WX] / comps[f, C_W]
+                fy = comps[f, C_WY] / comps[f, C_W]
+                for b in range(start, end):
+                    if b == f or comps[b, C_KIND] != KIND_COLOUR or comps[b, C_COUNT] < min_led:
+                        continue
+                    bx = comps[b, C_WX] / comps[b, C_W]
+                    by = comps[b, C_WY] / comps[b, C_W]
+                    s = math.hypot(fx - bx, fy - by)
+                    if s < 0.6 * sep0 or s > 1.4 * sep0:
+                        continue
+                    ux = (fx - bx) / s
+                    uy = (fy - by) / s
+                    px = 0.5 * (fx + bx) - m_off * ux
+                    py = 0.5 * (fy + by) - m_off * uy
+                    e = math.hypot(wx - px, wy - py)
+                    if e > 0.45 * radius:
+                        continue
+                    # the half matrix lies across the heading: its long axis is square to it
+                    skew = abs(math.cos(math.atan2(uy, ux) - w_angle)) * w_elong
+                    if skew > 0.6:
+                        continue
+                    score = e / radius + abs(s - sep0) / sep0 + 0.5 * skew
+                    if n_c < cand.shape[0]:
+                        cand[n_c, 0] = score
+                        cand[n_c, 1] = w
+                        cand[n_c, 2] = f
+                        cand[n_c, 3] = b
+                        n_c += 1
+        # greedy: best score first, components used once
+        while True:
+            best = -1
+            for c in range(n_c):
+                if cand[c, 0] >= 0.0 and (best < 0 or cand[c, 0] < cand[best, 0]):
+                    best = c
+            if best < 0:
+                break
+            score = cand[best, 0]
+            cand[best, 0] = -1.0
+            w = int(cand[best, 1])
+            f = int(cand[best, 2])
+            b = int(cand[best, 3])
+            if used[w] or used[f] or used[b] or n_out >= out.shape[0]:
+                continue
+            used[w] = 1
+            used[f] = 1
+            used[b] = 1
+            fx = comps[f, C_WX] / comps[f, C_W]
+            fy = comps[f, C_WY] / comps[f, C_W]
+            bx = comps[b, C_WX] / comps[b, C_W]
+            by = comps[b, C_WY] / comps[b, C_W]
+            x = 0.5 * (fx + bx)
+            y = 0.5 * (fy + by)
+            out[n_out, R_CROP] = k
+            out[n_out, R_X] = x
+            out[n_out, R_Y] = y
+            out[n_out, R_HEADING] = math.atan2(fy - by, fx - bx)
+            out[n_out, R_WHITE] = w
+            out[n_out, R_FRONT] = f
+            out[n_out, R_BACK] = b
+            out[n_out, R_SCORE] = score
+            out[n_out, R_SINGLE] = 0.0
+            n_out += 1
+            _absorb(comps, start, end, used, x, y, reach)
+        # a white half with only one LED left: pose from the white centroid and that LED
+        for w in range(start, end):
+            if used[w] or comps[w, C_KIND] != KIND_WHITE or comps[w, C_COUNT] < min_white:
+                continue
+            wx = comps[w, C_WX] / comps[w, C_W]
+            wy = comps[w, C_WY] / comps[w, C_W]
+            w_angle, w_elong = _white_axis(comps, w)
+            best = -1
+            best_e = 1e18
+            best_front = False
+            for j in range(start, end):
+                if used[j] or comps[j, C_KIND] != KIND_COLOUR or comps[j, C_COUNT] < min_led:
+                    continue
+                jx = comps[j, C_WX] / comps[j, C_W]
+                jy = comps[j, C_WY] / comps[j, C_W]
+                d = math.hypot(jx - wx, jy - wy)
+                if abs(math.cos(math.atan2(jy - wy, jx - wx) - w_angle)) * w_elong > 0.6:
+                    continue
+                ef = abs(d - (0.5 * sep0 + m_off))
+                eb = abs(d - (0.5 * sep0 - m_off))
+                e = min(ef, eb)
+                if e < 0.25 * radius and e < best_e:
+                    best = j
+                    best_e = e
+                    best_front = ef <= eb
+            if best < 0 or n_out >= out.shape[0]:
+                continue
+            used[w] = 1
+            used[best] = 1
+            jx = comps[best, C_WX] / comps[best, C_W]
+            jy = comps[best, C_WY] / comps[best, C_W]
+            d = math.hypot(jx - wx, jy - wy)
+            ux = (jx - wx) / d
+            uy = (jy - wy) / d
+            if not best_front:
+                ux = -ux
+                uy = -uy
+            x = wx + m_off * ux
+            y = wy + m_off * uy
+            out[n_out, R_CROP] = k
+            out[n_out, R_X] = x
+            out[n_out, R_Y] = y
+            out[n_out, R_HEADING] = math.atan2(uy, ux)
+            out[n_out, R_WHITE] = w
+            out[n_out, R_FRONT] = best if best_front else -1
+            out[n_out, R_BACK] = -1 if best_front else best
+            out[n_out, R_SCORE] = best_e / radius + 0.5
+            out[n_out, R_SINGLE] = 1.0
+            n_out += 1
+            _absorb(comps, start, end, used, x, y, reach)
+        start = end
+    return n_out
+
+
+def _led_loglik(comps, row, hues, sigma, outlier, out):
+    """Normalised log-likelihood of each palette colour (``out`` (C,)) for LED component
+    ``row`` (-1: missing, all colours equally likely); returns its hue (-1 when none).
+
+    The hue comes from the pixels that did not clip (a clipped channel bends the hue), or from
+    all of them when every pixel clipped.
+    """
+    c = hues.shape[0]
+    if row < 0:
+        for i in range(c):
+            out[i] = -math.log(c)
+        return -1.0
+    if comps[row, C_NFREE] > 0:
+        h = hue(comps[row, C_R], comps[row, C_G], comps[row, C_B])
+    else:
+        h = hue(comps[row, C_RA], comps[row, C_GA], comps[row, C_BA])
+    if h < 0.0:
+        for i in range(c):
+            out[i] = -math.log(c)
+        return -1.0
+    total = 0.0
+    for i in range(c):
+        d = hue_gap(h, hues[i]) / sigma
+        out[i] = math.exp(-0.5 * d * d) + outlier
+        total += out[i]
+    for i in range(c):
+        out[i] = math.log(out[i] / total)
+    return h
+
+
+def identify_robots(robots, nr, comps, radius, hues, sigma, outlier, front_index, back_index, keep,
+                    llf, llb, ll, hue_out, best, conf):
+    """Identity of each assembled robot from its two LED hues.
+
+    First drops the weaker of any two robots closer than one ``radius`` (shells cannot
+    overlap: such a pair is one robot seen twice, from fragments of its lights), marking
+    ``keep``. Then, per kept robot ``j``, ``ll[j, k]`` = log p(identity k | colours) under a
+    flat prior over the identities in play (identity ``k`` shows colours ``front_index[k]``,
+    ``back_index[k]``), ``best[j]`` its argmax, ``conf[j]`` that posterior, ``hue_out[j]``
+    the front and back hues (-1 when missing). Returns the number kept (rows ``0 .. kept - 1``
+    of the outputs, in the order of ``robots``).
+    """
+    for i in range(nr):
+        keep[i] = 1
+    for i in range(nr):
+        for j in range(i + 1, nr):
+            if keep[i] and keep[j] and math.hypot(robots[i, R_X] - robots[j, R_X],
+                                                  robots[i, R_Y] - robots[j, R_Y]) < radius:
+                rank_i = robots[i, R_SCORE] + robots[i, R_SINGLE]
+                rank_j = robots[j, R_SCORE] + robots[j, R_SINGLE]
+                if rank_j >= rank_i:
+                    keep[j] = 0
+                else:
+                    keep[i] = 0
+    n_ids = front_index.shape[0]
+    d = 0
+    for i in range(nr):
+        if not keep[i]:
+            continue
+        hue_out[d, 0] = _led_loglik(comps, int(robots[i, R_FRONT]), hues, sigma, outlier, llf)
+        hue_out[d, 1] = _led_loglik(comps, int(robots[i, R_BACK]), hues, sigma, outlier, llb)
+        top = -1e300
+        for k in range(n_ids):
+            v = llf[front_index[k]] + llb[back_index[k]]
+            ll[d, k] = v
+            if v > top:
+                top = v
+                best[d] = k
+        total = 0.0
+        for k in range(n_ids):
+            total += math.exp(ll[d, k] - top)
+        norm = top + math.log(total)
+        for k in range(n_ids):
+            ll[d, k] -= norm
+        conf[d] = math.exp(ll[d, best[d]])
+        d += 1
+    return d
