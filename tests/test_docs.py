@@ -1,5 +1,6 @@
 """The docs: generated references up to date, no path outside the repository, every relative
-link (and its anchor) resolving, BENCHMARKS.md under 10 KB.
+link (and its anchor) resolving, every ``flock`` command and option they name existing,
+BENCHMARKS.md under 10 KB.
 
 Each check is a function over a checkout's files that returns its offenders, so that it is
 run once on this checkout and once on a planted bad doc: a check that finds nothing in a bad
@@ -8,11 +9,13 @@ doc fails too.
 
 from __future__ import annotations
 
+import argparse
 import re
 from pathlib import Path
 
 import pytest
 
+from deploy.cli import build_parser
 from deploy.reference import REFERENCES, REGENERATE
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -113,6 +116,58 @@ def broken_links(root: Path) -> list[str]:
     return bad
 
 
+def _commands(doc: Path) -> list[tuple[int, str]]:
+    """``(line, command)`` of every ``flock ...`` a doc names: a code span, or a line of a
+    code block (continued with a trailing backslash, its comment dropped)."""
+    out, fenced, pending = [], False, None
+    for n, line in enumerate(doc.read_text(encoding="utf-8").splitlines(), 1):
+        if line.lstrip().startswith(("```", "~~~")):
+            fenced, pending = not fenced, None
+            continue
+        if not fenced:
+            out += [(n, m.group(1)) for m in re.finditer(r"`((?:\.venv/bin/)?flock(?: [^`]+)?)`", line)]
+            continue
+        text = line.split(" #")[0].strip()
+        if pending is not None:
+            pending = (pending[0], pending[1] + " " + text.rstrip("\\"))
+        elif re.match(r"(?:\.venv/bin/)?flock\b", text):
+            pending = (n, text.rstrip("\\"))
+        if pending is not None and not text.endswith("\\"):
+            out.append(pending)
+            pending = None
+    return out
+
+
+def _subparsers(parser: argparse.ArgumentParser) -> dict[str, argparse.ArgumentParser]:
+    return next((a.choices for a in parser._actions if isinstance(a, argparse._SubParsersAction)), {})
+
+
+def unknown_commands(root: Path, parser: argparse.ArgumentParser | None = None) -> list[str]:
+    """``file:line: what`` for each ``flock`` subcommand or ``--option`` a doc names that the
+    parser does not have. The words after ``flock`` are followed down the subcommands; a
+    placeholder (``COMMAND``, ``delay|yaw``, ``...``) for a subcommand ends the check; every
+    ``--option`` after the command reached must be one of its own (exactly: no abbreviation)."""
+    parser = parser if parser is not None else build_parser()
+    bad = []
+    for doc in docs(root):
+        for n, command in _commands(doc):
+            words, p, path = command.split()[1:], parser, "flock"
+            while words and _subparsers(p) and not words[0].startswith("-"):
+                if words[0] not in _subparsers(p):
+                    break
+                p, path = _subparsers(p)[words[0]], f"{path} {words.pop(0)}"
+            if words and _subparsers(p) and not words[0].startswith("-"):
+                if re.fullmatch(r"[a-z][a-z-]*", words[0]):
+                    bad.append(f"{doc.relative_to(root)}:{n}: {path} has no subcommand {words[0]!r}")
+                continue  # which subcommand's options follow is not known
+            options = {o for a in p._actions for o in a.option_strings}
+            for word in words:
+                option = word.split("=", 1)[0].rstrip(",.;:)")
+                if option.startswith("--") and len(option) > 2 and option not in options:
+                    bad.append(f"{doc.relative_to(root)}:{n}: {path} has no option {option}")
+    return bad
+
+
 def oversized_benchmarks(root: Path) -> list[str]:
     path = root / "BENCHMARKS.md"
     size = path.stat().st_size if path.exists() else 0
@@ -141,6 +196,11 @@ def test_every_relative_link_resolves():
     assert not bad, "broken links:\n" + "\n".join(bad)
 
 
+def test_every_flock_command_and_option_named_exists():
+    bad = unknown_commands(ROOT)
+    assert not bad, "commands or options the docs name that flock does not have:\n" + "\n".join(bad)
+
+
 def test_benchmarks_under_10_kb():
     assert not oversized_benchmarks(ROOT), oversized_benchmarks(ROOT)
 
@@ -162,7 +222,9 @@ def checkout(tmp_path: Path) -> Path:
     (tmp_path / "README.md").write_text("# Top\n\nSee [a](docs/guide/a.md#usage-1), https://example.org/tmp/x and the locks in "
                                         "`/tmp` (`/tmp/visflock-bt-hci0.lock`).\n",
                                         encoding="utf-8")
-    (tmp_path / "BENCHMARKS.md").write_text("# Bench\n\n`flock sim bench --out runs/bench`\n", encoding="utf-8")
+    (tmp_path / "BENCHMARKS.md").write_text(
+        "# Bench\n\n`flock sim bench --json`, `flock COMMAND --help`, `flock calibrate delay|yaw --fleet`\n\n"
+        "```sh\nflock run --robots 10 \\\n    --out runs/x   # a run\n```\n", encoding="utf-8")
     (tmp_path / "docs" / "guide" / "a.md").write_text(
         "# The `flock sim` guide\n\n## Usage\n\n## Usage\n\n![x](../figures/x.png) [top](../../README.md#top) "
         "[self](#the-flock-sim-guide)\n\n```sh\ncat [not](a/link.md)\n```\n", encoding="utf-8")
@@ -172,6 +234,7 @@ def checkout(tmp_path: Path) -> Path:
 def test_a_clean_checkout_passes_every_check(checkout: Path):
     assert outside_paths(checkout) == []
     assert broken_links(checkout) == []
+    assert unknown_commands(checkout) == []
     assert oversized_benchmarks(checkout) == []
 
 
@@ -194,6 +257,14 @@ def test_the_checkouts_own_path_is_found(checkout: Path):
 def test_a_broken_link_is_found(checkout: Path, link: str):
     (checkout / "docs" / "guide" / "bad.md").write_text(f"# Bad\n\n{link}\n", encoding="utf-8")
     assert [b.split(": ", 1)[0] for b in broken_links(checkout)] == ["docs/guide/bad.md:3"]
+
+
+@pytest.mark.parametrize("text", ["`flock sim swep --out runs/x`", "`flock run --robotz 3`", "`flock runn`",
+                                  "```sh\nflock loop scale --robots 4 \\\n    --hostz 2\n```",
+                                  "`.venv/bin/flock sim bench --jsn`"])
+def test_an_unknown_command_or_option_is_found(checkout: Path, text: str):
+    (checkout / "docs" / "guide" / "bad.md").write_text(f"# Bad\n\n{text}\n", encoding="utf-8")
+    assert [b.split(":", 1)[0] for b in unknown_commands(checkout)] == ["docs/guide/bad.md"]
 
 
 def test_oversized_benchmarks_are_found(checkout: Path):
