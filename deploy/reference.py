@@ -35,36 +35,43 @@ from sim.config import SimConfig
 ROOT = Path(__file__).resolve().parents[1]
 REGENERATE = "python -m deploy.reference"
 
-# Units of the key names' suffixes (docs: "units in names"), longest suffix first.
+# Units of the key names' suffixes (docs: "units in names").
 UNITS: tuple[tuple[str, str], ...] = (
-    ("_px_s2", "pixels per second squared"),
-    ("_px_s", "pixels per second"),
-    ("_m_s", "metres per second"),
-    ("_deg", "degrees"),
-    ("_rad", "radians"),
+    ("_s", "seconds"),
+    ("_ms", "milliseconds"),
     ("_tu", "time units a/U"),
     ("_hz", "hertz"),
-    ("_db", "decibels"),
-    ("_dn", "digital numbers (sensor counts)"),
-    ("_px", "pixels"),
-    ("_ms", "milliseconds"),
-    ("_mm", "millimetres"),
-    ("_kb", "kilobytes"),
-    ("_mb", "megabytes"),
-    ("_s", "seconds"),
     ("_m", "metres"),
+    ("_mm", "millimetres"),
+    ("_px", "pixels"),
     ("_a", "agent radii a"),
     ("_r", "robot radii"),
+    ("_deg", "degrees"),
+    ("_rad", "radians"),
+    ("_m_s", "metres per second"),
     ("_u", "agent speeds U"),
+    ("_px_s", "pixels per second"),
+    ("_px_s2", "pixels per second squared"),
+    ("_deg_s", "degrees per second"),
+    ("_rad_per_tu", "radians per time unit"),
+    ("_metres_per_px", "metres per pixel"),
+    ("_dn", "digital numbers (10-bit sensor counts)"),
+    ("_e_per_dn_0db", "electrons per digital number at 0 dB gain"),
+    ("_e", "electrons"),
+    ("_db", "decibels"),
+    ("_v", "volts"),
+    ("_v_h", "volts per hour"),
+    ("_kb", "kilobytes"),
+    ("_mb", "megabytes"),
 )
 
 
 def unit_of(key: str) -> str:
-    """The unit a key's name carries (``duration_s`` -> seconds), or ``""``."""
-    for suffix, unit in UNITS:
-        if key.endswith(suffix):
-            return unit
-    return ""
+    """The unit a key's name carries (``duration_s`` -> seconds, ``slew_rate_deg_s`` ->
+    degrees per second), or ``""``: the longest suffix of :data:`UNITS` that ends it."""
+    name = "_" + key
+    matches = [(len(suffix), unit) for suffix, unit in UNITS if name.endswith(suffix)]
+    return max(matches)[1] if matches else ""
 
 
 def _cell(text: str) -> str:
@@ -176,8 +183,8 @@ def render_cli(parser: argparse.ArgumentParser | None = None) -> str:
         "# Command line reference",
         "",
         (f"Generated from the `flock` parser by `{REGENERATE}`: do not edit by hand. "
-         "`flock COMMAND --help` prints the same. Every command exits 0 on success and 2 with a "
-         "one-line `flock: error: ...` on a configuration or input error."),
+         "`flock COMMAND --help` prints the same; `flock --version` the installed version. A configuration or input error ends any command "
+         "with a one-line `flock: error: ...` and exit status 2."),
         "",
         "| command | what it does |",
         "|---|---|",
@@ -296,7 +303,9 @@ def toml_value(value: Any) -> str:
         return "true" if value else "false"
     if isinstance(value, str):
         return '"' + value.replace("\\", "\\\\").replace('"', '\\"') + '"'
-    if isinstance(value, (int, float)):
+    if isinstance(value, float):
+        return repr(float(f"{value:.12g}"))  # 0.21, not the 0.21000000000000002 of 6 * 0.035
+    if isinstance(value, int):
         return repr(value)
     if isinstance(value, (tuple, list)):
         return "[" + ", ".join(toml_value(v) for v in value) + "]"
@@ -306,7 +315,7 @@ def toml_value(value: Any) -> str:
 
 
 def _bound(value: float) -> str:
-    if isinstance(value, int) or (value.is_integer() and abs(value) < 1e6):
+    if isinstance(value, int) or (value.is_integer() and abs(value) < 1e12):
         return str(int(value))
     return f"{value:g}"
 
@@ -345,8 +354,8 @@ _NAMED = re.compile(r"^((?:``\w+``(?:, | and | or |/)?)+):\s*")
 
 def key_docs(cls: type) -> dict[str, str]:
     """Each key's doc: ``setting(doc=...)``, else the clause of the class's docstring that
-    names it (````key````): the one that opens with its name, else the first that mentions it.
-    A clause opening with that key alone loses the name (the table says it)."""
+    opens with its name (````key````: ..., or ````a````, ````key````: ...), else ``""``. A
+    clause opening with that key alone loses the name (the table says it)."""
     clauses: list[str] = []
     for paragraph in _paragraphs(cls):
         items = _bullets(paragraph)
@@ -356,8 +365,10 @@ def key_docs(cls: type) -> dict[str, str]:
     for f in dataclasses.fields(cls):
         doc = f.metadata.get("doc", "")
         if not doc:
-            named = [c for c in clauses if (m := _NAMED.match(c)) and f"``{f.name}``" in m.group(1)]
-            doc = next(iter(named), None) or next((c for c in clauses if f"``{f.name}``" in c), "")
+            # only a clause that opens with the key: one that merely mentions it is in the
+            # prose above the table, and repeating a long sentence on every key it names hides
+            # the key's own line
+            doc = next((c for c in clauses if (m := _NAMED.match(c)) and f"``{f.name}``" in m.group(1)), "")
             m = _NAMED.match(doc)
             if m and m.group(1) == f"``{f.name}``":
                 doc = doc[m.end():]
