@@ -8,7 +8,7 @@ supervised (the paper's ``administrator.py``).
 - :mod:`administrator.calibration`: pixel to arena coordinates.
 - :mod:`administrator.pipeline`: all of it for one frame, with the panoramas.
 - :mod:`administrator.frame_loop`: the frame loop with deadlines and counted drops.
-- :mod:`administrator.loop`: the data and control planes to the workers (publisher, control
+- :mod:`administrator.hub`: the data and control planes to the workers (publisher, control
   server, hub).
 - :mod:`administrator.truth`: the closed loop driven by poses (true poses, or vision's).
 

@@ -471,7 +471,7 @@ BATTERY_NAMES = {1: "ok", 2: "low", 3: "critical"}  # the worker's battery_state
 
 def health_table(control, robots, latency_ms: dict[int, float]) -> dict:
     """Every robot's worker and every host as the page's tables show them, from the control
-    plane (``administrator.loop.ControlServer``). ``latency_ms``: robot -> its newest
+    plane (``administrator.hub.ControlServer``). ``latency_ms``: robot -> its newest
     capture -> command time, shown for workers on this host only (the worker's clock is this
     one only there)."""
     import os

@@ -1,7 +1,7 @@
 """The closed loop driven by the world's true poses instead of vision ("perfect vision").
 
 This is the seam where vision plugs in: :class:`ClosedLoop` takes a ``perceive`` callable
-that turns a :class:`~sim.world.protocol.WorldSnapshot` into a :class:`~administrator.loop.Frame`;
+that turns a :class:`~sim.world.protocol.WorldSnapshot` into a :class:`~administrator.hub.PanoramaFrame`;
 :func:`truth_frame` is the one that reads the true poses. The simulated camera feed replaces it
 with render -> vision -> panoramas, and nothing else changes.
 
@@ -22,13 +22,13 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from administrator.loop import Frame, LoopHub
+from administrator.hub import LoopHub, PanoramaFrame
 from shared.panorama import compute_panoramas
 from shared.wire import FrameAck
 
 
 def truth_frame(snap, robots: Sequence[int], radius_m: float, anchor_m: tuple[float, float] | None,
-                anchor_radius_a: float = 1.0, compiled: bool = False) -> Frame:
+                anchor_radius_a: float = 1.0, compiled: bool = False) -> PanoramaFrame:
     """Every robot's exact panorama from the world's poses (metres -> agent radii here).
 
     ``robots[i]`` is the id of the world's i-th BOLT; ``anchor_m`` the anchor's centre (m) or
@@ -37,7 +37,7 @@ def truth_frame(snap, robots: Sequence[int], radius_m: float, anchor_m: tuple[fl
     anchor = None if anchor_m is None else (anchor_m[0] / a, anchor_m[1] / a)
     pans = compute_panoramas(snap.positions / a, snap.headings, radius=1.0, anchor=anchor,
                              anchor_radius=anchor_radius_a, compiled=compiled)
-    return Frame(snap.wall_ns, snap.scene_ns, list(robots), snap.headings.tolist(), pans)
+    return PanoramaFrame(snap.wall_ns, snap.scene_ns, list(robots), snap.headings.tolist(), pans)
 
 
 @dataclass
@@ -47,7 +47,7 @@ class StepResult:
     acks: dict[int, FrameAck] = field(default_factory=dict)
     missing: set[int] = field(default_factory=set)
     stage_ns: dict[str, int] = field(default_factory=dict)
-    frame: Frame | None = None
+    frame: PanoramaFrame | None = None
 
 
 class ClosedLoop:
@@ -55,7 +55,7 @@ class ClosedLoop:
 
     ``hub``: the data and control planes; ``world``: a :class:`~sim.world.client.WorldClient`
     (lockstep) and/or ``poses``: a :class:`~sim.world.client.PoseSubscriber` (realtime);
-    ``robots``: ids of the world's BOLTs in order; ``perceive``: snapshot -> Frame (default
+    ``robots``: ids of the world's BOLTs in order; ``perceive``: snapshot -> PanoramaFrame (default
     :func:`truth_frame` with the anchor at the origin when the model uses one).
     """
 
@@ -78,7 +78,7 @@ class ClosedLoop:
         t0 = time.monotonic_ns()
         frame = self.perceive(self.snapshot)
         # In lockstep the world stood still since the snapshot: the capture is "now".
-        frame = Frame(time.monotonic_ns(), frame.scene_ns, frame.robots, frame.headings, frame.panoramas)
+        frame = PanoramaFrame(time.monotonic_ns(), frame.scene_ns, frame.robots, frame.headings, frame.panoramas)
         t1 = time.monotonic_ns()
         seq = self.hub.publish_frame(frame)
         t2 = time.monotonic_ns()

@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import math
 
-from shared.loop import LoopSettings
+from shared.loop_settings import LoopSettings
 
 NS = 1_000_000_000
 

@@ -38,7 +38,7 @@ import numpy as np
 
 from shared.config import from_mapping, setting, to_mapping, validate
 from shared.errors import ConfigError, InputError, ProtocolError
-from shared.loop import LoopSettings
+from shared.loop_settings import LoopSettings
 from shared.panorama import Panorama
 
 WIRE_VERSION = 1

@@ -19,12 +19,12 @@ import time
 import zmq
 
 from administrator.live import health_table
-from administrator.loop import LoopHub, kill_if_local
+from administrator.hub import LoopHub, kill_if_local
 from deploy.fleet.admin import emit_events
 from deploy.run.admin import LiveAdmin
 from deploy.run.config import read_run_config
 from deploy.run.log import RunLog, read_log
-from shared.loop import LoopSettings
+from shared.loop_settings import LoopSettings
 from shared.wire import WIRE_VERSION, ConfigAck, Hello, SocketSettings, encode_control, routing_id
 
 SOCK = SocketSettings(data_linger_ms=0, control_linger_ms=0)

@@ -14,8 +14,8 @@ import itertools
 import pytest
 import zmq
 
-from administrator.loop import NS, ControlServer
-from shared.loop import LoopSettings
+from administrator.hub import NS, ControlServer
+from shared.loop_settings import LoopSettings
 from shared.wire import (Config, ConfigAck, Enable, Heartbeat, Hello, HostStatus, SocketSettings, decode_control,
                          encode_control, host_routing_id, routing_id)
 

@@ -157,7 +157,7 @@ def test_the_live_token_comes_from_the_fleets_administrator_key(tmp_path) -> Non
 def test_a_partial_loop_model_table_keeps_the_robot_model() -> None:
     """``[loop.model] k_att = ...`` changes the loop's robot model (no simulated delay, no
     noise: the rig brings its own), not the simulator's defaults (delay 2.4, noise 0.01)."""
-    from shared.loop import robot_model
+    from shared.loop_settings import robot_model
 
     fleet = parse_fleet(SMALL + "[loop.model]\nk_att = 0.1\nanchor_radius_a = 1.0\n")
     assert fleet.loop.model == robot_model().replace(k_att=0.1, anchor_radius_a=1.0)

@@ -43,7 +43,7 @@ def test_the_live_view_shows_each_robot_s_battery() -> None:
     from types import SimpleNamespace
 
     from administrator.live import health_table
-    from administrator.loop import WorkerRecord
+    from administrator.hub import WorkerRecord
 
     with Bench() as bench:
         bench.link = bench.worker.link = BatteryLink(bench.clock)

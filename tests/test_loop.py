@@ -14,13 +14,13 @@ import time
 import numpy as np
 import pytest
 
-from administrator.loop import LoopHub, kill_if_local
+from administrator.hub import LoopHub, kill_if_local
 from administrator.truth import ClosedLoop
 from deploy.processes import stop
 from loophelp import lock_dir, wait_for, world_process, worker_processes  # noqa: F401 (lock_dir: autouse fixture)
 from shared.bolt import default_identity
 from shared.palette import PaletteConfig
-from shared.loop import LoopSettings
+from shared.loop_settings import LoopSettings
 from shared.model.params import interpretation, with_variant
 from shared.wire import STATE_DRIVING, PanoramaMsg
 from sim.world.client import PoseSubscriber

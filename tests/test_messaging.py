@@ -8,10 +8,10 @@ import time
 import zmq
 import pytest
 
-from administrator.loop import ControlServer, PanoramaPublisher
+from administrator.hub import ControlServer, PanoramaPublisher
 from loophelp import wait_for
 from pyrobot.bus import ControlClient, PanoramaSubscriber, apply_options
-from shared.loop import LoopSettings
+from shared.loop_settings import LoopSettings
 from shared.panorama import compute_panoramas
 from shared.wire import (Bye, Config, ConfigAck, Enable, Heartbeat, Hello, PanoramaMsg, SocketSettings, Stop, StopAck,
                          decode_control, decode_panorama, encode_control, topic)

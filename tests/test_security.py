@@ -16,12 +16,12 @@ import pytest
 import zmq
 
 from administrator.auth import Authenticator, ServerKeys, apply_curve_server
-from administrator.loop import LoopHub
+from administrator.hub import LoopHub
 from loophelp import wait_for
 from pyrobot.bus import ControlClient, PanoramaSubscriber
 from shared.curve import CurveClientConfig, load_secret, write_keypair
 from shared.errors import ConfigError
-from shared.loop import LoopSettings
+from shared.loop_settings import LoopSettings
 from shared.panorama import compute_panoramas
 from shared.wire import Hello, PanoramaMsg, SocketSettings, encode_panorama, topic
 

@@ -12,7 +12,7 @@ from hypothesis import strategies as st
 
 from shared.config import to_mapping
 from shared.errors import ProtocolError
-from shared.loop import LoopSettings
+from shared.loop_settings import LoopSettings
 from shared.panorama import Panorama, compute_panoramas
 from shared.wire import (CONTROL_TYPES, MAX_CONTROL_BYTES, MAX_DATA_BYTES, WIRE_VERSION, Bye, Config, ConfigAck,
                          Enable, FrameAck, Heartbeat, Hello, HostStatus, Kind, PanoramaMsg, SocketSettings, Stop, StopAck,

@@ -18,7 +18,7 @@ from pyrobot.link import LinkStats
 from pyrobot.rules import NS
 from pyrobot.worker import Worker, WorkerConfig
 from shared.errors import ConfigError
-from shared.loop import LoopSettings
+from shared.loop_settings import LoopSettings
 from shared.panorama import Panorama, compute_panoramas
 from shared.wire import (MAX_DATA_BYTES, STATE_DRIVING, U63, WIRE_VERSION, Config, Enable, Heartbeat, Kind,
                          PanoramaMsg, Stop, decode_control, encode_control, encode_panorama, topic)

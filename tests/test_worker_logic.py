@@ -11,7 +11,7 @@ import pytest
 from pyrobot.controller import Controller, YawCalibrator
 from pyrobot.rules import NS, ClockOffset, DriveGate, SequenceFilter, SocketWatch
 from shared.bolt import TIME_UNIT_S, bolt_deg_to_world, world_to_bolt_deg, wrap_rad
-from shared.loop import LoopSettings
+from shared.loop_settings import LoopSettings
 from shared.model.params import interpretation, with_variant
 from shared.panorama import compute_panoramas
 from shared.wire import STATE_CALIBRATING, STATE_DRIVING, PanoramaMsg

@@ -15,11 +15,11 @@ import pytest
 import zmq
 
 import pyrobot.bus
-from administrator.loop import PanoramaPublisher
+from administrator.hub import PanoramaPublisher
 from pyrobot.rules import NS
 from pyrobot.worker import Worker, WorkerConfig
 from shared.errors import ProtocolError
-from shared.loop import LoopSettings
+from shared.loop_settings import LoopSettings
 from shared.wire import (MAX_CONTROL_BYTES, MAX_DATA_BYTES, STATE_DRIVING, Config, Enable, FrameAck, Heartbeat, Hello, PanoramaMsg,
                          SocketSettings, Telemetry, decode_control, encode_control, encode_panorama, topic)
 from test_worker_data_plane import PANORAMAS, RecordingLink

@@ -79,10 +79,10 @@ def link_idle_latency(info: dict, samples: int) -> dict:
 
 def loop_latency(args) -> int:
     """``flock loop bench``: see the module docstring."""
-    from administrator.loop import LoopHub
+    from administrator.hub import LoopHub
     from administrator.truth import truth_frame
     from deploy.processes import flock_argv, spawn, stop
-    from shared.loop import LoopSettings
+    from shared.loop_settings import LoopSettings
     from shared.model.params import interpretation, with_variant
     from shared.wire import STATE_DRIVING, PanoramaMsg, encode_panorama
     from sim.world.client import PoseSubscriber, WorldClient

@@ -84,7 +84,7 @@ def run_admin(fleet: Fleet, world_control: str | None, world_poses: str | None, 
     them (what a campaign's phase is computed from)."""
     import contextlib
 
-    from administrator.loop import LoopHub
+    from administrator.hub import LoopHub
     from administrator.truth import ClosedLoop
     from deploy.keys import server_keys
     from sim.world.client import PoseSubscriber, WorldClient

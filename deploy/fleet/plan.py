@@ -29,7 +29,7 @@ from administrator.live import LiveSettings
 from shared.bolt import IdentityPattern, RADIUS_M, identity_pattern
 from shared.config import from_mapping, setting, to_mapping, validate
 from shared.errors import ConfigError
-from shared.loop import LoopSettings
+from shared.loop_settings import LoopSettings
 from shared.palette import DEFAULT_COLOURS, PaletteConfig
 
 MAX_LINKS = 7  # a Linux Bluetooth controller: at most seven links per interface (the paper)

@@ -146,7 +146,7 @@ class VisionLoop:
         self.last = None  # the newest vision result
 
     def step_realtime(self, timeout_s: float = 1.0):
-        from administrator.loop import Frame as LoopFrame
+        from administrator.hub import PanoramaFrame
         from administrator.truth import StepResult
 
         self.hub.service(0.0)
@@ -166,7 +166,7 @@ class VisionLoop:
             ids.append(robot)
             headings.append(float(res.heading_m[identity]))
             pans.append(pan)
-        loop_frame = LoopFrame(t_capture, int(round(frame.capture_time_s * NS)), ids, headings, pans)
+        loop_frame = PanoramaFrame(t_capture, int(round(frame.capture_time_s * NS)), ids, headings, pans)
         seq = self.hub.publish_frame(loop_frame)
         self.vision.between_frames()
         self.hub.service(0.0)

@@ -4,7 +4,7 @@ Per frame: the world's snapshot is rendered by the camera process (:mod:`deploy.
 the simulated overhead camera of :mod:`sim.camera.feed`: it draws what every emulated BOLT
 actually shows), the frame goes through the administrator's vision (:class:`administrator.pipeline.Administrator`:
 detection, demosaic, identification, tracking, calibration, panoramas), each robot's panorama
-is published (:class:`administrator.loop.LoopHub`), and everything is appended to the run log
+is published (:class:`administrator.hub.LoopHub`), and everything is appended to the run log
 (:mod:`deploy.run.log`): true poses, seen poses, panoramas, the workers' answers with their
 timestamps, events. Every ``record_every``-th raw frame is kept for ``flock replay`` and every
 ``video_every``-th becomes a video frame; both are written by background threads, so the PNG
@@ -182,7 +182,7 @@ class LiveAdmin:
 
         import zmq
 
-        from administrator.loop import LoopHub
+        from administrator.hub import LoopHub
         from deploy.run.camera import CameraClient
         from sim.world.client import PoseSubscriber, WorldClient
 
@@ -401,7 +401,7 @@ class LiveAdmin:
         """Render, see, publish one snapshot; returns the frame's log record (acks added by
         the caller)."""
         from administrator.frames import Frame
-        from administrator.loop import Frame as PanoramaFrame
+        from administrator.hub import PanoramaFrame
 
         t_render = time.monotonic_ns()
         raw, t_capture = self._render(snap)

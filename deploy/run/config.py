@@ -1,7 +1,7 @@
 """The configuration of one ``flock run``: every process's settings in one TOML file.
 
 Tables: ``[run]`` (:class:`RunSettings`: the knobs of the experiment), ``[loop]`` (the
-:class:`~shared.loop.LoopSettings` sent to every worker, with ``[loop.model]``), ``[world]``
+:class:`~shared.loop_settings.LoopSettings` sent to every worker, with ``[loop.model]``), ``[world]``
 (the emulated robots, :class:`~sim.world.config.WorldConfig`), ``[admin]`` (vision,
 tracking, calibration, panoramas, palette), ``[render]`` (the simulated camera),
 ``[placement]`` (where that camera really hangs), ``[worker]`` (the template every worker
@@ -30,7 +30,7 @@ from typing import Any
 from shared.bolt import COMMAND_INTERVAL_S, TIME_UNIT_S
 from shared.config import dump_toml, from_mapping, setting, to_mapping, validate
 from shared.errors import ConfigError
-from shared.loop import CLOCKS, LoopSettings
+from shared.loop_settings import CLOCKS, LoopSettings
 from shared.model.params import PAPER_DELAY_TU
 
 

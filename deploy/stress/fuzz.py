@@ -31,7 +31,7 @@ FLEET_40 = Path(__file__).resolve().parents[1] / "examples" / "fleet-40.toml"
 
 
 def _examples():
-    from shared.loop import LoopSettings
+    from shared.loop_settings import LoopSettings
     from shared.panorama import compute_panoramas
     from shared.wire import (Bye, Config, ConfigAck, Enable, FrameAck, Heartbeat, Hello, HostStatus, PanoramaMsg,
                              Stop, StopAck, Telemetry, encode_control, encode_panorama)
@@ -196,7 +196,7 @@ class WorkerSink:
         from pyrobot.bus import ControlClient
         from pyrobot.link import LinkConfig, SpheroLink
         from pyrobot.worker import Worker, WorkerConfig
-        from shared.loop import LoopSettings
+        from shared.loop_settings import LoopSettings
         from shared.wire import Config, encode_control
 
         os.environ["VISFLOCK_LOCK_DIR"] = lock_dir

@@ -47,7 +47,7 @@ import zmq
 from administrator.auth import Authenticator, ServerKeys, TopicGate, apply_curve_server, user_id
 from shared.curve import require_loopback
 from shared.errors import DeadlineError, InputError, ProtocolError
-from shared.loop import LoopSettings
+from shared.loop_settings import LoopSettings
 from shared.panorama import Panorama
 from shared.sockets import readable
 from shared.wire import (Bye, Config, ConfigAck, Enable, FrameAck, Heartbeat, Hello, HostStatus, PanoramaMsg,
@@ -575,7 +575,7 @@ class ControlServer:
 
 
 @dataclass(frozen=True)
-class Frame:
+class PanoramaFrame:
     """One frame's worth of panoramas: ``robots`` ``(N,)`` ids, ``headings`` ``(N,)`` rad
     (world frame, each robot's own), ``panoramas`` N panoramas (model units), ``capture_ns``
     (administrator's monotonic clock) and ``scene_ns`` (the scene's clock)."""
@@ -653,7 +653,7 @@ class LoopHub:
             self.service(min(0.05, remaining))
         return self.control.ready(enabled)
 
-    def publish_frame(self, frame: Frame) -> int:
+    def publish_frame(self, frame: PanoramaFrame) -> int:
         """Publish one panorama per robot; returns the frame's sequence number."""
         if not (len(frame.robots) == len(frame.headings) == len(frame.panoramas)):
             raise InputError("frame: robots, headings and panoramas differ in length")
