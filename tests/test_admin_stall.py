@@ -22,7 +22,7 @@ import subprocess
 import sys
 import time
 
-from deploy.run.log import read_log
+from deploy.run.log import acks_of, read_log
 from runhelp import FlockRun, alive, write_config
 from shared.wire import STATE_DRIVING, WIRE_VERSION
 
@@ -57,12 +57,11 @@ def test_a_frozen_administrator_does_not_kill_its_fleet_and_the_robots_drive_aga
     assert not [e for e in events if e[0] in ("lost", "killed")], events
     summary = json.loads((out / "summary.json").read_text())
     assert all(c == 0 for c in summary["exit_codes"].values()), summary["exit_codes"]
-    # acks: [robot, seq, capture, recv, queued, delivered, heading, speed, state, reason]
-    acks = [a for r in records if r["k"] == "frame" for a in r["acks"]]
+    acks = [a for r in records if r["k"] == "frame" for a in acks_of(r)]
     resumed = {}
     for a in acks:
-        if a[4] > t_cont and a[8] == STATE_DRIVING and a[7] > 0 and a[0] not in resumed:
-            resumed[a[0]] = (a[4] - t_cont) / 1e9
+        if a.queued_ns > t_cont and a.state == STATE_DRIVING and a.speed > 0 and a.robot not in resumed:
+            resumed[a.robot] = (a.queued_ns - t_cont) / 1e9
     assert set(resumed) == {0, 1, 2}, resumed
     assert max(resumed.values()) < 3.0, resumed
 

@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from deploy.run.log import LogReader, read_log
+from deploy.run.log import LogReader, acks_of, read_log
 from runhelp import FlockRun, alive, write_config
 from shared.bolt import identity_pattern
 from shared.palette import PaletteConfig
@@ -92,7 +92,8 @@ def test_a_killed_worker_is_noticed_its_robot_stops_the_others_carry_on(records)
     # its panoramas stop; the others' keep coming and are acted on with commands to drive
     assert all(KILLED not in f["published"] for f in after)
     for r in (0, 2):
-        driving = [a for f in after for a in f["acks"] if a[0] == r and a[8] == STATE_DRIVING and a[4] and a[7] > 0]
+        driving = [a for f in after for a in acks_of(f)
+                   if a.robot == r and a.state == STATE_DRIVING and a.queued_ns and a.speed > 0]
         assert len(driving) >= 20, r
     # the robot stopped: its link dropped with its worker, the emulated BOLT stopped at once
     # (its speed decays with the BOLT's 0.25 s speed lag); the others still roll
@@ -120,10 +121,11 @@ def test_the_emulator_decoded_what_spherov2_sent_for_every_worker(interrupted, r
             continue
         # lockstep: a worker answers after its BOLT acknowledged the command; the newest one
         # acknowledged before the world was asked is the one the BOLT must show
-        sent = sorted((a for (robot, _), a in acks.items() if robot == r and a[4] and a[5]), key=lambda a: a[1])
-        last = [a for a in sent if a[5] <= snapshot["asked_ns"]][-1]
-        assert state[r]["last_received"]["heading_deg"] == last[6]
-        assert state[r]["last_received"]["speed"] == last[7] == 18  # 0.14 m/s at 2 m/s per 255
+        sent = sorted((a for (robot, _), a in acks.items() if robot == r and a.queued_ns and a.delivered_ns),
+                      key=lambda a: a.seq)
+        last = [a for a in sent if a.delivered_ns <= snapshot["asked_ns"]][-1]
+        assert state[r]["last_received"]["heading_deg"] == last.heading_deg
+        assert state[r]["last_received"]["speed"] == last.speed == 18  # 0.14 m/s at 2 m/s per 255
 
 
 def test_the_run_folder(interrupted, summary):

@@ -6,8 +6,9 @@ import os
 
 import pytest
 
-from deploy.run.log import HEADER, LogReader, RunLog, encode_record, read_log
+from deploy.run.log import HEADER, Ack, LogReader, RunLog, ack_row, acks_of, encode_record, read_log, stop_record
 from shared.errors import InputError
+from shared.wire import STATE_DRIVING, FrameAck
 
 
 def write(path, records):
@@ -82,3 +83,23 @@ def test_writes_go_straight_to_the_file(tmp_path):
 def test_missing_log_is_an_input_error(tmp_path):
     with pytest.raises(InputError):
         LogReader(tmp_path / "nope.bin")
+
+
+def test_worker_answers_are_rows_on_disk_and_named_when_read(tmp_path):
+    path = tmp_path / "log.bin"
+    ack = FrameAck(robot=2, epoch=7, seq=41, capture_ns=1_000, recv_ns=2_000, queued_ns=3_000, delivered_ns=0,
+                   heading_deg=270, speed=18, state=STATE_DRIVING, reason="ok")
+    write(path, [{"k": "frame", "seq": 41, "acks": [ack_row(ack)]}, stop_record(5_000, "done", [2], []),
+                 {"k": "start"}])
+    frame, stop, start = read_log(path)
+    # the file keeps the row of ten fields (old run folders read the same); no epoch
+    assert frame["acks"] == [[2, 41, 1_000, 2_000, 3_000, 0, 270, 18, STATE_DRIVING, "ok"]]
+    (got,) = acks_of(frame)
+    assert got == Ack(2, 41, 1_000, 2_000, 3_000, 0, 270, 18, STATE_DRIVING, "ok")
+    assert (got.robot, got.seq, got.queued_ns - got.capture_ns, got.heading_deg, got.reason) == (2, 41, 2_000, 270, "ok")
+    assert acks_of(stop) == [] and acks_of(start) == []
+
+
+def test_an_answer_row_of_the_wrong_length_is_an_input_error():
+    with pytest.raises(InputError, match="9 fields"):
+        acks_of({"k": "frame", "acks": [[2, 41, 1_000, 2_000, 3_000, 0, 270, 18, 0]]})

@@ -8,6 +8,7 @@ import math
 import numpy as np
 import pytest
 
+from deploy.run.log import Ack
 from deploy.run.report import RunData, collision_agents_m, effective_delay
 from shared.wire import STATE_DRIVING, STATE_STOPPED
 
@@ -34,7 +35,7 @@ def synthetic_run(delay_s: float, frame_s: float = 0.025, frames: int = 800, n: 
     for i in keep:
         for r in range(n):
             state = STATE_DRIVING if t[i] > 0.5 else STATE_STOPPED  # nothing before the start
-            acks[(r, int(i + 1))] = [r, int(i + 1), 0, 0, 1, 1, int(bolt_deg[i, r]), 18, state, "ok"]
+            acks[(r, int(i + 1))] = Ack(r, int(i + 1), 0, 0, 1, 1, int(bolt_deg[i, r]), 18, state, "ok")
     f = len(keep)
     return RunData({"yaw_offset_rad": yaw.tolist(), "robots": n}, [], (t[keep] * 1e9).astype(np.int64), seq,
                    np.zeros((f, n, 2)), np.angle(np.exp(1j * true_h[keep])), np.zeros((f, n, 2)), np.zeros((f, n)),
@@ -66,7 +67,7 @@ def test_a_slowly_turning_flock_gives_the_centre_of_the_plateau(delay_s):
     lagged = np.array([follow[max(0, i - round(delay_s / 0.025))] for i in range(t.size)])
     run.true_h[:] = np.angle(np.exp(1j * lagged))
     for (r, seq), a in run.acks.items():
-        a[6] = int(bolt[seq - 1, r])
+        run.acks[(r, seq)] = a._replace(heading_deg=int(bolt[seq - 1, r]))
     got = effective_delay(run, 0.025)
     assert got["measured_s"] == pytest.approx(delay_s, abs=0.03)
 
@@ -75,7 +76,7 @@ def test_no_turning_no_measurement():
     run = synthetic_run(0.6)
     run.true_h[:] = 0.0
     for key, a in run.acks.items():
-        a[6] = int(round(math.degrees(run.start["yaw_offset_rad"][key[0]]))) % 360
+        run.acks[key] = a._replace(heading_deg=int(round(math.degrees(run.start["yaw_offset_rad"][key[0]]))) % 360)
     got = effective_delay(run, 0.025)
     # every lag fits equally well (up to rounding): the estimate is whatever lag is first
     # best, and the error there is the rounding only; the caller sees the flat curve

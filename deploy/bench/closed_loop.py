@@ -22,6 +22,7 @@ are left out.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import platform
@@ -30,6 +31,13 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import zmq
+
+from deploy.run.config import RunConfig, RunSettings, resolve
+from deploy.run.log import acks_of
+from deploy.run.report import load_run
+from deploy.run.supervisor import Supervisor
+from shared.wire import STATE_DRIVING
 
 
 def _pct(values) -> dict[str, float]:
@@ -49,8 +57,6 @@ def machine() -> dict[str, Any]:
                 break
     except OSError:
         pass
-    import zmq
-
     return {"cpus": os.cpu_count(), "cpu": cpu, "python": platform.python_version(),
             "pyzmq": zmq.__version__, "libzmq": zmq.zmq_version(), "load_avg_after": list(os.getloadavg())}
 
@@ -59,18 +65,15 @@ def stages(folder: Path, warmup_s: float = 2.0, seconds: float | None = None) ->
     """Per-stage latency of every command written to a link in the run at ``folder``, over
     ``seconds`` of scene time (default: to the end) after every robot drives plus
     ``warmup_s``."""
-    from deploy.run.report import load_run
-    from shared.wire import STATE_DRIVING
-
     run = load_run(folder)
     by_seq = {int(x["seq"]): x for x in run.frames}
     # the first frame after which every robot's answers say it drives, plus the warm-up
     driving: set[int] = set()
     start_ns = None
     for x in run.frames:
-        for a in x["acks"]:
-            if a[8] == STATE_DRIVING:
-                driving.add(a[0])
+        for a in acks_of(x):
+            if a.state == STATE_DRIVING:
+                driving.add(a.robot)
         if len(driving) == run.n:
             start_ns = x["scene_ns"] + int(warmup_s * 1e9)
             break
@@ -94,14 +97,13 @@ def stages(folder: Path, warmup_s: float = 2.0, seconds: float | None = None) ->
     for (robot, seq), a in run.acks.items():
         if seq not in keep:
             continue
-        outcomes[a[9]] = outcomes.get(a[9], 0) + 1
-        capture, recv, queued = a[2], a[3], a[4]
-        if not queued:
+        outcomes[a.reason] = outcomes.get(a.reason, 0) + 1
+        if not a.queued_ns:
             continue
         t = by_seq[seq]["t"]
-        total.append((queued - capture) / 1e6)
-        transport.append((recv - t["vision"]) / 1e6)
-        worker.append((queued - recv) / 1e6)
+        total.append((a.queued_ns - a.capture_ns) / 1e6)
+        transport.append((a.recv_ns - t["vision"]) / 1e6)
+        worker.append((a.queued_ns - a.recv_ns) / 1e6)
     out = {k: _pct(v) for k, v in per_frame.items()}
     out.update({f"  {k}": _pct(v) for k, v in sub.items()})
     out["vision -> worker received (publish + transport)"] = _pct(transport)
@@ -114,11 +116,8 @@ def stages(folder: Path, warmup_s: float = 2.0, seconds: float | None = None) ->
 def bench_command(robots: int, seconds: float, out: Path, as_json: bool, compiled: bool = False,
                   camera_nice: int = 0, world_nice: int = 0, camera_idle: bool = False, world_idle: bool = False,
                   loop_fifo: int = 0) -> int:
-    import dataclasses
-
-    from deploy.run.supervisor import Supervisor
-    from deploy.run.config import RunConfig, RunSettings, resolve
-
+    """``flock run-bench``: see the module docstring (``out``: the run folder, which also
+    gets ``bench.json``)."""
     warmup = 2.0
     # the yaw calibration (the delay plus a hold, about 1.5 s) comes first, then the warm-up
     settings = RunSettings(robots=robots, duration_s=seconds + 8.0 + warmup, clock="realtime", record_every=0,

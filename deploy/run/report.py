@@ -30,9 +30,11 @@ from typing import Any
 
 import numpy as np
 
-from deploy.run.log import LogReader
+from administrator.truth import latency_summary
+from deploy.run.log import Ack, LogReader, acks_of
 from shared.bolt import RADIUS_M, TIME_UNIT_S
 from shared.errors import InputError
+from shared.metrics import classify, collision_agents, collision_stats, milling, polarization
 from shared.wire import STATE_DRIVING
 
 CONTACT_TOL_M = 0.001
@@ -49,7 +51,7 @@ class RunData:
     ``true_xy`` ``(F, N, 2)`` m; ``true_h`` ``(F, N)`` rad; ``seen_xy``, ``seen_h`` likewise
     (NaN where vision had no pose); ``seen_px`` ``(F, N, 2)``, ``status`` ``(F, N)`` codes;
     ``coverage`` ``(F, N)`` (NaN for robots sent no panorama); ``times`` per frame (ns,
-    monotonic); ``acks``: every distinct worker answer ``(robot, seq)``; ``seq`` ``(F,)``."""
+    monotonic); ``acks``: every distinct worker answer by ``(robot, seq)``; ``seq`` ``(F,)``."""
 
     start: dict
     frames: list[dict]
@@ -62,7 +64,7 @@ class RunData:
     seen_px: np.ndarray
     status: np.ndarray
     coverage: np.ndarray
-    acks: dict[tuple[int, int], list]
+    acks: dict[tuple[int, int], Ack]
     events: list[dict] = field(default_factory=list)
     stop: dict | None = None
     end: dict | None = None
@@ -79,21 +81,21 @@ def load_run(folder: str | Path) -> RunData:
     reader = LogReader(Path(folder) / "log.bin")
     start, stop, end = None, None, None
     frames, events = [], []
-    acks: dict[tuple[int, int], list] = {}
+    acks: dict[tuple[int, int], Ack] = {}
     for rec in reader:
         kind = rec.get("k")
         if kind == "start":
             start = rec
         elif kind == "frame":
             frames.append(rec)
-            for a in rec.get("acks", []):
-                acks.setdefault((a[0], a[1]), a)  # a re-sent frame is answered again: keep the first
+            for a in acks_of(rec):
+                acks.setdefault((a.robot, a.seq), a)  # a re-sent frame is answered again: keep the first
         elif kind == "event":
             events.append(rec)
         elif kind == "stop":
             stop = rec
-            for a in rec.get("acks", []):
-                acks.setdefault((a[0], a[1]), a)
+            for a in acks_of(rec):
+                acks.setdefault((a.robot, a.seq), a)
         elif kind == "end":
             end = rec
     if start is None:
@@ -118,15 +120,11 @@ def load_run(folder: str | Path) -> RunData:
 
 def collision_agents_m(positions_m: np.ndarray, radius_m: float = RADIUS_M, tol_m: float = CONTACT_TOL_M) -> np.ndarray:
     """Robots touching another: ``(..., N, 2)`` m -> ``(...)`` counts."""
-    from shared.metrics import collision_agents
-
     return collision_agents(np.asarray(positions_m) / radius_m, radius=1.0 + tol_m / (2 * radius_m))
 
 
 def metric_series(run: RunData) -> dict[str, np.ndarray]:
     """Per-frame metrics (see the module docstring); ``t_s`` scene seconds from the first frame."""
-    from shared.metrics import milling, polarization
-
     t = (run.scene_ns - (run.scene_ns[0] if run.scene_ns.size else 0)) / 1e9
     out = {"t_s": t, "t_tu": t / TIME_UNIT_S}
     if run.scene_ns.size == 0:
@@ -178,9 +176,9 @@ def effective_delay(run: RunData, frame_period_s: float, slew_rate_deg_s: float 
     desired = np.full((f, n), np.nan)
     for (robot, seq), a in run.acks.items():
         i = index.get(int(seq))
-        if i is None or a[8] != STATE_DRIVING or a[9] != "ok":
+        if i is None or a.state != STATE_DRIVING or a.reason != "ok":
             continue
-        desired[i, robot] = yaw[robot] - math.radians(a[6])
+        desired[i, robot] = yaw[robot] - math.radians(a.heading_deg)
     out: dict[str, Any] = {"method": "lag minimising the median |true heading - commanded heading|",
                            "samples": int(np.isfinite(desired).sum()), "measured_s": float("nan")}
     if f < 3:
@@ -230,12 +228,10 @@ def effective_delay(run: RunData, frame_period_s: float, slew_rate_deg_s: float 
 
 def latency(run: RunData) -> dict[str, Any]:
     """Capture -> command written to the robot link (ms), and per stage, over every command."""
-    from administrator.truth import latency_summary
-
     by_seq = {int(x["seq"]): x for x in run.frames}
     total, from_snap, vision, publish, transport, worker = [], [], [], [], [], []
     for (robot, seq), a in run.acks.items():
-        _, _, capture, recv, queued = a[:5]
+        capture, recv, queued = a.capture_ns, a.recv_ns, a.queued_ns
         if not queued:
             continue
         total.append((queued - capture) / 1e6)
@@ -272,9 +268,7 @@ def vision_accuracy(run: RunData) -> dict[str, Any]:
 
 
 def summarise(run: RunData, cfg, extra: dict | None = None) -> dict[str, Any]:
-    """The run's ``summary.json`` (see docs/run.md for every key)."""
-    from shared.metrics import classify, collision_stats
-
+    """The run's ``summary.json`` (see docs/getting-started/emulated-rig.md for every key)."""
     r = cfg.run
     series = metric_series(run)
     frames = len(run.frames)

@@ -1,0 +1,170 @@
+"""What ``flock run``'s administrator writes beside the loop: the raw frames and the video.
+
+Every ``record_every``-th raw frame is kept (PNG, for ``flock replay``) by :class:`Recording`
+and every ``video_every``-th becomes a frame of ``video.avi`` by :class:`VideoOutput` (drawn
+by :mod:`deploy.run.video`; also the live view's camera picture when it is due). Each runs on
+a :class:`Background` thread, so the PNG encoder and the video codec do not hold up the loop;
+a frame that does not fit the queue in time is counted as skipped, never silently lost.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import queue
+import threading
+import time
+from pathlib import Path
+from typing import Any, Callable
+
+import cv2
+import numpy as np
+
+from administrator.frames import Frame
+from administrator.sources import FrameRecorder
+from deploy.run.config import RunConfig
+from deploy.run.video import VideoWriter, draw_overlay, gamma_lut, preview
+from shared.metrics import milling, polarization
+from shared.priority import background_thread
+
+NS = 1_000_000_000
+
+
+class Background:
+    """One worker thread taking jobs from a bounded queue (the PNG recorder, the video).
+
+    ``offer`` waits at most ``wait_s`` for room; a job that does not fit is counted in
+    ``skipped``, never silently lost. ``close`` finishes the queue within a deadline."""
+
+    def __init__(self, name: str, job: Callable[[Any], None], size: int = 4) -> None:
+        self._q: queue.Queue = queue.Queue(maxsize=size)
+        self._job = job
+        self.done = 0
+        self.skipped = 0
+        self.error: BaseException | None = None
+        self._thread = threading.Thread(target=self._run, name=name, daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        background_thread()  # bulk work: under SCHED_FIFO it would hold a CPU against the workers
+        while True:
+            item = self._q.get()
+            if item is None:
+                return
+            if self.error is not None:
+                continue
+            try:
+                self._job(item)
+                self.done += 1
+            except BaseException as exc:  # reported by the loop; the run goes on without it
+                self.error = exc
+
+    def offer(self, item: Any, wait_s: float) -> bool:
+        try:
+            self._q.put(item, timeout=wait_s)
+            return True
+        except queue.Full:
+            self.skipped += 1
+            return False
+
+    def close(self, timeout_s: float) -> bool:
+        """Finish the queued jobs (``timeout_s`` at most); whether the thread ended. Closing
+        again returns at once."""
+        if not self._thread.is_alive():
+            return True
+        deadline = time.monotonic() + timeout_s
+        while True:
+            try:
+                self._q.put(None, timeout=0.05)
+                break
+            except queue.Full:
+                if time.monotonic() >= deadline:
+                    break
+        self._thread.join(max(0.0, deadline - time.monotonic()))
+        return not self._thread.is_alive()
+
+    def report(self, timeout_s: float) -> dict:
+        """Close (``timeout_s``) and say how it went: ``done``, ``skipped``, ``finished``,
+        ``error`` (the end record's ``outputs``)."""
+        finished = self.close(timeout_s)
+        return {"done": self.done, "skipped": self.skipped, "finished": finished,
+                "error": None if self.error is None else str(self.error)}
+
+
+class Recording:
+    """Every ``every``-th raw frame into ``folder`` (PNG, :class:`administrator.sources.FrameRecorder`).
+    ``wait_s``: how long a frame may wait for room (lockstep waits so the recording is
+    complete; realtime never waits). Opened on ``es``, which closes the thread (bounded)
+    before the recorder."""
+
+    def __init__(self, es: contextlib.ExitStack, folder: Path, every: int, wait_s: float) -> None:
+        rec = es.enter_context(FrameRecorder(folder))
+        self.every, self.wait_s = every, wait_s
+        self.thread = Background("recorder", rec.write)
+        es.callback(self.thread.close, 30.0)
+
+    def offer(self, frame_index: int, raw: np.ndarray, scene_ns: int) -> None:
+        """``raw``: the camera's ``(H, W)`` RG10 mosaic of frame ``frame_index``."""
+        if frame_index % self.every == 0:
+            self.thread.offer(Frame(raw, scene_ns / NS, frame_index, "BayerRG10"), self.wait_s)
+
+
+class VideoOutput:
+    """Every ``[run] video_every``-th frame into ``path`` (MJPG AVI), the camera's picture
+    with what the loop knew drawn on top (:func:`deploy.run.video.draw_overlay`); also the
+    live view's camera picture every ``live.view_every_s`` (``view``: the live view's
+    :class:`administrator.live.LiveState`, or ``None``). ``calibration``: vision's, for
+    arena metres -> camera pixels. Opened on ``es``, which closes the thread (bounded) before
+    the file."""
+
+    def __init__(self, es: contextlib.ExitStack, path: Path, cfg: RunConfig, calibration, view=None) -> None:
+        r = cfg.run
+        self.cfg, self.calibration, self.view = cfg, calibration, view
+        self.every = r.video_every
+        self.wait_s = 1.0 if r.clock == "lockstep" else 0.0
+        writer = es.enter_context(VideoWriter(path, fps=1.0 / (r.frame_period_s * r.video_every)))
+        self._lut = gamma_lut(cfg.render.sensor.bit_depth)
+        self.thread = Background("video", lambda item: self._job(writer, item))
+        es.callback(self.thread.close, 30.0)
+
+    def offer(self, frame_index: int, raw: np.ndarray, res, true_m: np.ndarray, scene_ns: int,
+              published: list[int], pans: list, virtual_m: np.ndarray | None,
+              anchor_m: tuple[float, float] | None) -> None:
+        """Frame ``frame_index``: ``raw`` the camera's mosaic, ``res`` vision's result (its
+        robots are drawn), ``true_m`` ``(N, 2)`` the true positions (m), ``published``
+        and ``pans`` the panoramas sent (the strip shows ``[run] video_robot``'s),
+        ``virtual_m`` ``(M, 2)`` virtual agents (a fresh array: the thread keeps it),
+        ``anchor_m`` a moving anchor this frame."""
+        if frame_index % self.every:
+            return
+        robot = self.cfg.run.video_robot
+        strip = None
+        if 0 <= robot and robot in published:
+            p = pans[published.index(robot)]
+            strip = {"robot": robot, "edges": p.edges.copy(), "anchor": None if p.anchor is None else p.anchor.copy()}
+        self.thread.offer((raw, res.robots(), true_m.copy(), scene_ns, strip, virtual_m, anchor_m), self.wait_s)
+
+    def _job(self, writer: VideoWriter, item: tuple) -> None:
+        """One video frame, written; also the live view's camera picture when it is due."""
+        img = self.frame(*item)
+        writer.write(img)
+        view = self.view
+        if view is not None and view.view_age_s() >= self.cfg.live.view_every_s:
+            ok, jpeg = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, 80])
+            if ok:
+                view.set_view(jpeg.tobytes())
+
+    def frame(self, raw, seen, true_m, scene_ns, strip, virtual_m=None, anchor_m=None) -> np.ndarray:
+        """The video's BGR picture of one frame (see :meth:`offer` for the arguments)."""
+        scale = self.cfg.run.video_scale
+        img = preview(raw, self._lut, scale)
+        true_px, _ = self.cfg.placement.to_image(true_m, np.zeros(true_m.shape[0]))
+        anchor_px = self.cfg.admin.panorama.anchor_px
+        if anchor_m is not None:  # a moving anchor where it was this frame
+            anchor_px = tuple(self.calibration.arena_to_px([anchor_m])[0])
+        h = np.array([s["heading_arena_rad"] if s["heading_arena_rad"] is not None else np.nan for s in seen])
+        ok = np.isfinite(h)
+        xy = np.array([[s["x_m"] or 0.0, s["y_m"] or 0.0] for s in seen])
+        pm = (f"P {polarization(h[ok]):.2f}  M {milling(xy[ok], h[ok]):.2f}" if ok.sum() > 1 else "")
+        text = f"t = {scene_ns / NS:7.2f} s   {pm}"
+        virtual_px = None if virtual_m is None else self.calibration.arena_to_px(virtual_m)
+        return draw_overlay(img, scale, seen, true_px, anchor_px, text, strip, virtual_px)
