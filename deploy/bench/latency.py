@@ -30,10 +30,24 @@ import json
 import os
 import platform
 import sys
+import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
+
+from administrator.hub import LoopHub
+from administrator.truth import truth_frame
+from deploy.fleet.lab import Lab
+from deploy.processes import Child, flock_argv, spawn, stop
+from pyrobot.link import LinkConfig, SpheroLink
+from shared.bolt import TIME_UNIT_S
+from shared.errors import DeadlineError
+from shared.loop_settings import LoopSettings
+from shared.metrics import classify, milling, polarization
+from shared.model.params import interpretation, with_variant
+from shared.wire import STATE_DRIVING, FrameAck, PanoramaMsg, encode_panorama
+from sim.world.client import PoseSubscriber, WorldClient
 
 WORLD_BENCH = Path(__file__).resolve().parents[1] / "examples" / "world-bench.toml"
 
@@ -58,8 +72,6 @@ def cpu_model() -> str:
 
 def link_idle_latency(info: dict, samples: int) -> dict:
     """Mailbox -> spherov2 write, and -> the BOLT's answer, on a link with nothing queued."""
-    from pyrobot.link import LinkConfig, SpheroLink
-
     cfg = LinkConfig(transport="tcp", name=info["names"][-1], tcp_host=info["tcp_host"], tcp_port=info["tcp_port"],
                      bt_adapter="bench")
     to_write, to_ack = [], []
@@ -77,16 +89,109 @@ def link_idle_latency(info: dict, samples: int) -> dict:
     return {"mailbox->spherov2": pct(to_write), "mailbox->BOLT ack": pct(to_ack)}
 
 
-def loop_latency(args) -> int:
-    """``flock loop bench``: see the module docstring."""
-    from administrator.hub import LoopHub
-    from administrator.truth import truth_frame
-    from deploy.processes import flock_argv, spawn, stop
-    from shared.loop_settings import LoopSettings
-    from shared.model.params import interpretation, with_variant
-    from shared.wire import STATE_DRIVING, PanoramaMsg, encode_panorama
-    from sim.world.client import PoseSubscriber, WorldClient
+def spawn_workers(hub: LoopHub, info: dict, n: int, compiled: bool) -> list[Child]:
+    """One ``flock worker`` per robot of the world ``info`` (its ``tcp_host``, ``tcp_port``,
+    ``names``), connected to ``hub``: one after another, as on one Bluetooth adapter."""
+    extra = ["--compiled"] if compiled else []
+    return [spawn(flock_argv("worker", "--robot", str(r), "--control", hub.endpoints["control"],
+                             "--data", hub.endpoints["data"], "--link", f"tcp://{info['tcp_host']}:{info['tcp_port']}",
+                             "--name", info["names"][r], *extra))
+            for r in range(n)]
 
+
+def publish_truth(hub: LoopHub, snap, info: dict, params, n: int, compiled: bool) -> dict:
+    """Every robot's panorama from the true poses of ``snap``, published one robot after
+    another; returns the frame's times (monotonic ns): ``capture`` (the snapshot's),
+    ``got`` (this process had it), ``pan`` (panoramas ready), ``sent`` ``{robot: ns}``, and
+    its ``seq``."""
+    t_got = time.monotonic_ns()
+    frame = truth_frame(snap, list(range(n)), info["radius_m"], (0.0, 0.0), params.anchor_radius_a, compiled=compiled)
+    t_pan = time.monotonic_ns()
+    hub.seq += 1
+    seq = hub.seq
+    sent = {}
+    for r in range(n):
+        msg = PanoramaMsg(r, hub.epoch, seq, snap.wall_ns, snap.scene_ns, frame.headings[r], frame.panoramas[r])
+        hub.publisher.send_frame(encode_panorama(msg))
+        sent[r] = time.monotonic_ns()
+    return {"seq": seq, "capture": snap.wall_ns, "got": t_got, "pan": t_pan, "sent": sent}
+
+
+def measure(hub: LoopHub, poses: PoseSubscriber, info: dict, params, args) -> dict[int, dict]:
+    """Publish every snapshot the world sends; once every robot drives and ``args.warmup``
+    more seconds have passed, keep ``args.seconds`` of frames: ``{seq: times}``
+    (:func:`publish_truth`). Two minutes at most before the measurement starts."""
+    n = args.robots
+    admin: dict[int, dict] = {}
+    phase_end = None
+    measuring = False
+    t_end = time.monotonic() + 120
+    while time.monotonic() < t_end:
+        snap = poses.recv(0.5)
+        hub.service(0.0)
+        if snap is None:
+            continue
+        times = publish_truth(hub, snap, info, params, n, args.compiled)
+        if measuring:
+            admin[times.pop("seq")] = times
+        hub.service(0.0)
+        if not measuring:
+            states = [w.last_ack.state if w.last_ack else None for w in hub.control.workers.values()]
+            if len(states) == n and all(s == STATE_DRIVING for s in states):
+                if phase_end is None:
+                    phase_end = time.monotonic() + args.warmup
+                elif time.monotonic() >= phase_end:
+                    measuring = True
+                    t_end = time.monotonic() + args.seconds
+    return admin
+
+
+def stage_latencies(admin: dict[int, dict], acks: dict[tuple[int, int], FrameAck],
+                    n: int) -> tuple[dict[str, list[float]], dict[str, int]]:
+    """Per stage, every measured frame's (ms; see the module docstring), and how the frames
+    ended per robot (the workers' ``reason``, or ``skipped (conflated)``: never answered)."""
+    stats: dict[str, list[float]] = {k: [] for k in ("world->admin", "panoramas", "publish", "transport", "worker",
+                                                     "total")}
+    states: dict[str, int] = {}
+    for seq, a in admin.items():
+        stats["world->admin"].append((a["got"] - a["capture"]) / 1e6)
+        stats["panoramas"].append((a["pan"] - a["got"]) / 1e6)
+        for r in range(n):
+            ack = acks.get((r, seq))
+            if ack is None:
+                states["skipped (conflated)"] = states.get("skipped (conflated)", 0) + 1
+                continue
+            states[ack.reason] = states.get(ack.reason, 0) + 1
+            if not ack.queued_ns:
+                continue
+            stats["publish"].append((a["sent"][r] - a["pan"]) / 1e6)
+            stats["transport"].append((ack.recv_ns - a["sent"][r]) / 1e6)
+            stats["worker"].append((ack.queued_ns - ack.recv_ns) / 1e6)
+            stats["total"].append((ack.queued_ns - a["capture"]) / 1e6)
+    return stats, states
+
+
+def print_latency(result: dict) -> None:
+    """The table of :func:`loop_latency`'s ``result``."""
+    n, frames, link, states = result["robots"], result["frames"], result["link_idle_ms"], result["frame_outcomes"]
+    print(f"closed loop latency: N = {n}, {frames} frames in {result['seconds']:g} s ({result['fps']:.0f} fps published),"
+          f" compiled={result['compiled']}")
+    print(f"machine: {result['machine']['cpus']} CPUs, {result['machine']['cpu']}, Python {result['machine']['python']},"
+          f" load {', '.join(f'{x:.2f}' for x in result['machine']['load_avg'])}")
+    print(f"{'stage':<22}{'p50 ms':>9}{'p99 ms':>9}{'max ms':>9}{'n':>9}")
+    for k, v in result["stages_ms"].items():
+        print(f"{k:<22}{v['p50']:>9.3f}{v['p99']:>9.3f}{v['max']:>9.3f}{v['n']:>9}")
+    for k, v in link.items():
+        print(f"{k:<22}{v['p50']:>9.3f}{v['p99']:>9.3f}{v['max']:>9.3f}{v['n']:>9}  (idle link, not in total)")
+    print("frame outcomes:", ", ".join(f"{k} {v}" for k, v in sorted(states.items())))
+    print(f"BOLT command interval: min {result['bolt_min_interval_s'] * 1000:.1f} ms, "
+          f"violations {result['bolt_interval_violations']}")
+
+
+def loop_latency(args) -> int:
+    """``flock loop bench``: see the module docstring. The world, then the workers, are
+    started; frames are published and timed (:func:`measure`); the robots are stopped and
+    the workers ended; the idle link is timed; everything the bench started is stopped."""
     n = args.robots
     params = with_variant(interpretation(), "anchor").replace(k_noise=0.0)
     settings = LoopSettings(clock="realtime", frame_period_s=args.frame_period, stale_budget_frames=8, model=params)
@@ -94,68 +199,17 @@ def loop_latency(args) -> int:
                              str(args.frame_period)) + ["--config", str(WORLD_BENCH)],
                   ready=True)
     info = world.info
-    workers = []
-    acks: dict[tuple[int, int], object] = {}
+    workers: list[Child] = []
+    acks: dict[tuple[int, int], FrameAck] = {}
     try:
         with LoopHub(settings, robots=range(n)) as hub, PoseSubscriber(info["poses"]) as poses, \
                 WorldClient(info["control"]) as wc:
             hub.control.on_ack = lambda a: acks.__setitem__((a.robot, a.seq), a)
-            extra = ["--compiled"] if args.compiled else []
-            for r in range(n):  # one after another, as on one Bluetooth adapter
-                workers.append(spawn(flock_argv("worker", "--robot", str(r), "--control", hub.endpoints["control"],
-                                                "--data", hub.endpoints["data"], "--link",
-                                                f"tcp://{info['tcp_host']}:{info['tcp_port']}",
-                                                "--name", info["names"][r], *extra)))
+            workers = spawn_workers(hub, info, n, args.compiled)
             hub.wait_ready(range(n), 120)
-            admin: dict[int, dict] = {}
-            phase_end = None
-            measuring = False
-            t_end = time.monotonic() + 120
-            while time.monotonic() < t_end:
-                snap = poses.recv(0.5)
-                hub.service(0.0)
-                if snap is None:
-                    continue
-                t_got = time.monotonic_ns()
-                frame = truth_frame(snap, list(range(n)), info["radius_m"], (0.0, 0.0), params.anchor_radius_a,
-                                    compiled=args.compiled)
-                t_pan = time.monotonic_ns()
-                hub.seq += 1
-                seq = hub.seq
-                sent = {}
-                for r in range(n):
-                    msg = PanoramaMsg(r, hub.epoch, seq, snap.wall_ns, snap.scene_ns, frame.headings[r], frame.panoramas[r])
-                    hub.publisher.send_frame(encode_panorama(msg))
-                    sent[r] = time.monotonic_ns()
-                if measuring:
-                    admin[seq] = {"capture": snap.wall_ns, "got": t_got, "pan": t_pan, "sent": sent}
-                hub.service(0.0)
-                if not measuring:
-                    states = [w.last_ack.state if w.last_ack else None for w in hub.control.workers.values()]
-                    if len(states) == n and all(s == STATE_DRIVING for s in states):
-                        if phase_end is None:
-                            phase_end = time.monotonic() + args.warmup
-                        elif time.monotonic() >= phase_end:
-                            measuring = True
-                            t_end = time.monotonic() + args.seconds
+            admin = measure(hub, poses, info, params, args)
             hub.service(0.2)
-            stats = {k: [] for k in ("world->admin", "panoramas", "publish", "transport", "worker", "total")}
-            states = {}
-            for seq, a in admin.items():
-                stats["world->admin"].append((a["got"] - a["capture"]) / 1e6)
-                stats["panoramas"].append((a["pan"] - a["got"]) / 1e6)
-                for r in range(n):
-                    ack = acks.get((r, seq))
-                    if ack is None:
-                        states["skipped (conflated)"] = states.get("skipped (conflated)", 0) + 1
-                        continue
-                    states[ack.reason] = states.get(ack.reason, 0) + 1
-                    if not ack.queued_ns:
-                        continue
-                    stats["publish"].append((a["sent"][r] - a["pan"]) / 1e6)
-                    stats["transport"].append((ack.recv_ns - a["sent"][r]) / 1e6)
-                    stats["worker"].append((ack.queued_ns - ack.recv_ns) / 1e6)
-                    stats["total"].append((ack.queued_ns - a["capture"]) / 1e6)
+            stats, states = stage_latencies(admin, acks, n)
             world_state = wc.state()
             hub.stop_all(2.0)
             for w in workers:
@@ -184,20 +238,8 @@ def loop_latency(args) -> int:
     if args.json:
         print(json.dumps(result, indent=2))
         return 0
-    print(f"closed loop latency: N = {n}, {frames} frames in {args.seconds:g} s ({result['fps']:.0f} fps published),"
-          f" compiled={args.compiled}")
-    print(f"machine: {result['machine']['cpus']} CPUs, {result['machine']['cpu']}, Python {result['machine']['python']},"
-          f" load {', '.join(f'{x:.2f}' for x in result['machine']['load_avg'])}")
-    print(f"{'stage':<22}{'p50 ms':>9}{'p99 ms':>9}{'max ms':>9}{'n':>9}")
-    for k, v in result["stages_ms"].items():
-        print(f"{k:<22}{v['p50']:>9.3f}{v['p99']:>9.3f}{v['max']:>9.3f}{v['n']:>9}")
-    for k, v in link.items():
-        print(f"{k:<22}{v['p50']:>9.3f}{v['p99']:>9.3f}{v['max']:>9.3f}{v['n']:>9}  (idle link, not in total)")
-    print("frame outcomes:", ", ".join(f"{k} {v}" for k, v in sorted(states.items())))
-    print(f"BOLT command interval: min {result['bolt_min_interval_s'] * 1000:.1f} ms, "
-          f"violations {result['bolt_interval_violations']}")
+    print_latency(result)
     return 0
-
 
 
 def wait_driving_or_explain(lab, timeout_s: float, slice_s: float = 5.0, say=None) -> None:
@@ -205,8 +247,6 @@ def wait_driving_or_explain(lab, timeout_s: float, slice_s: float = 5.0, say=Non
     report of the administrator (a worker lost and back again and again: which, the silences
     seen, the budget, the administrator's own scheduling gaps) is printed as soon as it comes,
     and a start that does not get going ends with them in its error, not only "not within"."""
-    from shared.errors import DeadlineError
-
     say = say or (lambda text: print(text, file=sys.stderr, flush=True))
     deadline = time.monotonic() + timeout_s
     told: set[tuple] = set()
@@ -232,13 +272,6 @@ def scale(args) -> int:
     """``flock loop scale``: N emulated robots over H host agents (each in its own network
     namespace where the machine allows), CURVE, the fleet administrator on true poses: loop
     rate, latency capture -> command in the link, and the phase the flock reaches."""
-    import tempfile
-
-    from deploy.fleet.lab import Lab
-    from shared.bolt import TIME_UNIT_S
-    from shared.metrics import classify, milling, polarization
-    from sim.world.client import PoseSubscriber
-
     hosts = args.hosts
     # The camera host takes at most five (the paper's practice); the others share the rest.
     cam = min(5, args.robots // hosts)
