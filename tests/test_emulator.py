@@ -4,6 +4,8 @@ commands, the physics, and spherov2's real client (through the robot link) drivi
 from __future__ import annotations
 
 import math
+import os
+import signal
 import time
 
 import numpy as np
@@ -12,7 +14,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from spherov2.controls.v2 import Packet as SpheroPacket
 
-from loophelp import lock_dir, wait_for, world_process  # noqa: F401 (lock_dir: autouse fixture)
+from loophelp import wait_for, world_process
 from pyrobot.link import AdapterLock, LinkConfig, SpheroLink
 from shared.bolt import IdentityPattern, identity_pattern
 from shared.errors import DeadlineError
@@ -283,26 +285,39 @@ def test_world_decodes_what_every_link_sends() -> None:
 
 
 def test_mailbox_is_latest_wins_and_never_blocks() -> None:
-    with world_process(1, "realtime") as (_, info, world):
-        with link_to(info, 0) as link:
+    with world_process(1, "realtime") as (child, info, world):
+        with link_to(info, 0, ack_timeout_s=2.0) as link:
             link.connect(timeout_s=20)
             assert link.wait_delivered(link.drive(0, 0), 5)
-            worst = 0.0
-            tickets = []
-            t_end = time.monotonic() + 0.5
-            k = 0
-            while time.monotonic() < t_end:  # a 200 Hz control loop for half a second
-                t0 = time.perf_counter()
-                tickets.append(link.drive(k % 360, 10))
-                worst = max(worst, time.perf_counter() - t0)
-                k += 1
-                time.sleep(0.005)
-            assert worst < 0.005  # the caller never waits for spherov2 (75 ms per packet)
-            assert link.wait_delivered(tickets[-1], 5)
+            drives_before = world.state()["robots"][0]["counts"]["drives"]
+            before = link.stats()
+            # The robot falls silent (its world frozen): once spherov2 has the first command it
+            # waits for an answer that cannot come, and a drive() that waited for spherov2 would
+            # wait out that answer's timeout (ack_timeout_s, 2 s here: 400 times the
+            # interpreter's switch interval, where a loaded machine's scheduling is milliseconds).
+            os.kill(child.pid, signal.SIGSTOP)
+            try:
+                first = link.drive(1, 10)
+                wait_for(lambda: link.stats().sent > before.sent, 5, "the first command handed to spherov2")
+                worst, bound_s = 0.0, link.config.ack_timeout_s / 2
+                tickets = []
+                for k in range(2, 202):
+                    t0 = time.perf_counter()
+                    tickets.append(link.drive(k % 360, 10))
+                    worst = max(worst, time.perf_counter() - t0)
+                    if worst >= bound_s:
+                        break  # it waited: fail once, below, not 200 times over
+                frozen = link.stats()
+                assert not link.wait_delivered(first, 0)  # still unanswered: every call above ran meanwhile
+            finally:
+                os.kill(child.pid, signal.SIGCONT)
+            assert worst < bound_s, worst
+            assert frozen.sent == before.sent + 1 and frozen.ack_timeouts == before.ack_timeouts
+            assert frozen.posted - before.posted == 201 and frozen.coalesced - before.coalesced == 199
+            assert link.wait_delivered(tickets[-1], 10)
             r = world.state()["robots"][0]
-            assert r["last_received"]["heading_deg"] == (k - 1) % 360  # the newest won
-            assert 3 <= r["counts"]["drives"] <= 12                    # the rest were replaced unsent
-            assert link.stats().coalesced >= k - 12
+            assert r["last_received"]["heading_deg"] == 201  # the newest won
+            assert r["counts"]["drives"] - drives_before <= 3  # the rest were replaced unsent
             # spherov2 kept its 75 ms between packets
             assert r["counts"]["interval_violations"] == 0 and r["min_interval_s"] >= 0.07
 
