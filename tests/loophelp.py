@@ -9,16 +9,8 @@ import contextlib
 import time
 from typing import Callable, Iterator
 
-import pytest
-
 from deploy.processes import Child, flock_argv, spawn, stop
 from sim.world.client import WorldClient
-
-
-@pytest.fixture(autouse=True)
-def lock_dir(tmp_path_factory, monkeypatch):
-    """Adapter lock files of the test's links and workers go to a temporary directory."""
-    monkeypatch.setenv("VISFLOCK_LOCK_DIR", str(tmp_path_factory.mktemp("locks")))
 
 
 def wait_for(condition: Callable[[], object], timeout_s: float, what: str, poll_s: float = 0.01,

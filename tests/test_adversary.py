@@ -28,7 +28,6 @@ import pytest
 
 from deploy.fleet.lab import Lab
 from deploy.run.log import read_log
-from loophelp import lock_dir  # noqa: F401 (autouse fixture)
 from runhelp import FlockRun, alive, write_config
 from shared.loop_settings import LoopSettings
 from shared.wire import STATE_DRIVING

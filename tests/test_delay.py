@@ -9,7 +9,6 @@ import numpy as np
 import pytest
 
 from deploy.calibrate.delay import measure_delay_sim, onset_time
-from loophelp import lock_dir  # noqa: F401 (autouse fixture)
 from shared.errors import InputError
 
 

@@ -17,7 +17,7 @@ from pathlib import Path
 import pytest
 import tomli_w
 
-from loophelp import lock_dir, wait_for, world_process  # noqa: F401 (lock_dir: autouse fixture)
+from loophelp import wait_for, world_process
 
 ROOT = Path(__file__).resolve().parents[1]
 SSHD = shutil.which("sshd") or ("/usr/sbin/sshd" if os.path.exists("/usr/sbin/sshd") else None)

@@ -12,7 +12,6 @@ from __future__ import annotations
 import pytest
 
 from deploy.stress.faults import RESUME_GOAL_MS, SCENARIOS, STOP_GOAL_MS, TABLE, faults_lab, main, run_scenario
-from loophelp import lock_dir  # noqa: F401 (autouse fixture)
 from shared.errors import InputError
 
 MARGIN_MS = 150.0          # scheduling on a loaded 2-core machine (the goal itself is 300 ms)

@@ -12,7 +12,7 @@ import bleak
 import pytest
 from spherov2.controls.v2 import Packet as SpheroPacket
 
-from loophelp import lock_dir, wait_for, world_process  # noqa: F401 (lock_dir: autouse fixture)
+from loophelp import wait_for, world_process
 from pyrobot.link import LinkConfig, SpheroLink
 from shared.bolt import identity_pattern
 from sim.world.bleak_backend import API_UUID, HANDSHAKE_UUID, EmulatedRadio, WorldRadio

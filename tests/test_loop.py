@@ -17,7 +17,7 @@ import pytest
 from administrator.hub import LoopHub, kill_if_local
 from administrator.truth import ClosedLoop
 from deploy.processes import stop
-from loophelp import lock_dir, wait_for, world_process, worker_processes  # noqa: F401 (lock_dir: autouse fixture)
+from loophelp import wait_for, world_process, worker_processes
 from shared.bolt import default_identity
 from shared.palette import PaletteConfig
 from shared.loop_settings import LoopSettings

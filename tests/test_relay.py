@@ -23,7 +23,7 @@ import time
 import pytest
 from bleak.exc import BleakError
 
-from loophelp import lock_dir, wait_for  # noqa: F401 (lock_dir: autouse fixture)
+from loophelp import wait_for
 from pyrobot.bluez import Robot
 from pyrobot.link import LinkConfig, SpheroLink
 from pyrobot.relay import Relay, RelayConfig

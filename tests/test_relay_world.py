@@ -25,7 +25,7 @@ import sys
 import pytest
 
 from deploy.fleet.lab import free_port
-from loophelp import lock_dir, wait_for, world_process  # noqa: F401 (lock_dir: autouse fixture)
+from loophelp import wait_for, world_process
 from pyrobot.link import LinkConfig, SpheroLink
 from sim.world.bleak_backend import WorldRadio
 

@@ -15,7 +15,6 @@ import time
 import pytest
 
 from deploy.fleet.lab import Lab
-from loophelp import lock_dir  # noqa: F401 (autouse fixture)
 
 STOP_S = 3.0  # kill -> robot stopped by the agent's disconnect (generous: a loaded 2-core machine)
 

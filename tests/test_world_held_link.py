@@ -16,7 +16,7 @@ import sys
 
 import pytest
 
-from loophelp import lock_dir, wait_for, world_process  # noqa: F401 (lock_dir: autouse fixture)
+from loophelp import wait_for, world_process
 from pyrobot.link import LinkConfig, SpheroLink
 from shared.errors import DeadlineError
 from sim.world.client import WorldError
