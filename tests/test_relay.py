@@ -252,7 +252,9 @@ def test_when_bleak_cannot_disconnect_the_robot_is_released_at_the_stack(tmp_pat
         with r.link(0) as link:
             link.connect(timeout_s=20)
             assert link.wait_delivered(link.drive(5, 40), 10)
-        wait_for(lambda: not r.bolt(0)["connected"], 10, "the robot released")
+        # the relay counts the release once the stack's call has returned, after the robot let go
+        wait_for(lambda: not r.bolt(0)["connected"] and r.relay.counts["released"] + r.relay.counts["release_errors"],
+                 10, "the robot released")
         assert [x.address for x in release.calls] == ["EE:00:00:00:00:00"]
         assert release.calls[0].adapter == ADAPTER and r.relay.counts["released"] == 1
         assert r.bolt(0)["speed"] == 0
