@@ -94,7 +94,17 @@ class FlockParser(argparse.ArgumentParser):
 
     Plain argparse reports ``--k-parr`` as "the following arguments are required: --k-par"
     (the required check runs first), and an unknown flag of a subcommand under the top-level
-    usage. Subcommands inherit this class (``add_subparsers`` uses the parent's class)."""
+    usage. An unknown command lists only the commands ``--help`` shows. Subcommands inherit this
+    class (``add_subparsers`` uses the parent's class)."""
+
+    def _check_value(self, action, value):
+        # an unknown command is answered with the commands --help lists: the internal ones,
+        # registered without a help line (flock run-admin, run-camera), stay out of sight
+        if isinstance(action, argparse._SubParsersAction) and value not in action.choices:
+            shown = [c.dest for c in action._choices_actions] or list(action.choices)
+            raise argparse.ArgumentError(action, f"invalid choice: {value!r} (choose from "
+                                                 + ", ".join(repr(c) for c in shown) + ")")
+        super()._check_value(action, value)
 
     def parse_known_args(self, args=None, namespace=None):
         if self._subparsers is None and args is not None:

@@ -13,11 +13,13 @@ the key's name, which is also the routing id that client must use.
 
 from __future__ import annotations
 
+import shutil
+import tempfile
 from pathlib import Path
 
 from administrator.auth import ServerKeys
-from shared.curve import CurveClientConfig, load_public, load_secret, public_path, secret_path, write_keypair
 from deploy.fleet.plan import Fleet
+from shared.curve import CurveClientConfig, load_public, load_secret, public_path, secret_path, write_keypair
 
 ADMIN = "admin"
 
@@ -77,8 +79,6 @@ def make_run_keys(robots: list[int], parent: str | Path | None = None) -> Path:
     read them at start; the supervisor removes the directory when the run ends
     (:func:`remove_run_keys`). With them even a run on loopback takes orders only from the
     processes it started: another local process has no key the administrator knows."""
-    import tempfile
-
     d = Path(tempfile.mkdtemp(prefix="flock-run-keys-", dir=parent))
     try:
         for name in [ADMIN, *(robot_key(r) for r in robots)]:
@@ -104,8 +104,6 @@ def run_client_security(directory: str | Path, robot: int) -> CurveClientConfig:
 
 def remove_run_keys(directory: str | Path) -> None:
     """Delete a run's key directory (what :func:`make_run_keys` made, nothing else)."""
-    import shutil
-
     d = Path(directory)
     if d.name.startswith("flock-run-keys-") and d.is_dir():
         shutil.rmtree(d, ignore_errors=True)

@@ -168,7 +168,7 @@ def test_config_errors_name_the_key():
 def test_importing_sim_and_shared_stays_headless_and_light():
     code = ("import sys, sim, sim.camera, sim.camera.render, sim.camera.config, sim.camera.scenes, "
             "sim.camera.commands, shared, shared.palette, administrator.pipeline, administrator.sources, "
-            "administrator.frame_loop, administrator.commands, deploy.bench.vision; "
+            "administrator.frame_loop, administrator.commands; "
             "print(sorted(m for m in ('cv2', 'numba', 'matplotlib', 'zmq') if m in sys.modules))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
                          cwd=str(__import__("pathlib").Path(__file__).resolve().parents[1]))

@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from deploy.campaign.emulated import CampaignSpec, majority_grid, run_config
+from deploy.campaign.grid import CampaignSpec, majority_grid, run_config
 from shared.errors import InputError
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -19,10 +19,12 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
 import platform
 import time
 from typing import Any
 
+import cv2
 import numpy as np
 
 from administrator.config import AdminConfig
@@ -30,6 +32,9 @@ from administrator.evaluate import Score, TrackScore
 from administrator.frames import Frame
 from administrator.pipeline import STAGES, Administrator
 from shared.palette import PaletteConfig, colours_needed, evenly_spaced
+from sim.camera.config import RenderConfig
+from sim.camera.render import Renderer, RobotPose
+from sim.camera.scenes import contact_sequence, random_scene
 
 GOALS = {
     "position_median_px": 0.5,
@@ -50,7 +55,6 @@ def palette_for(n: int) -> PaletteConfig:
 
 
 def _machine() -> dict[str, str]:
-    import cv2
     import numba
 
     cpu = platform.processor() or ""
@@ -62,7 +66,6 @@ def _machine() -> dict[str, str]:
                     break
     except OSError:
         pass
-    import os
 
     return {"cpu": cpu, "cores": str(os.cpu_count()), "python": platform.python_version(),
             "numpy": np.__version__, "opencv": cv2.__version__, "numba": numba.__version__,
@@ -70,8 +73,6 @@ def _machine() -> dict[str, str]:
 
 
 def _stressed():
-    from sim.camera.config import RenderConfig
-
     base = RenderConfig()
     return dataclasses.replace(
         base,
@@ -83,9 +84,6 @@ def _stressed():
 
 def accuracy(n: int, frames: int, rng: np.random.Generator, render_cfg=None, speed_px_s: float = PAPER_SPEED_PX_S,
              contact_fraction: float = 0.3) -> dict[str, Any]:
-    from sim.camera.render import Renderer
-    from sim.camera.scenes import random_scene
-
     pal = palette_for(n)
     renderer = Renderer(render_cfg, pal)
     radius = renderer.cfg.appearance.radius_px
@@ -101,9 +99,6 @@ def accuracy(n: int, frames: int, rng: np.random.Generator, render_cfg=None, spe
 
 
 def identity_keeping(frames: int, rng: np.random.Generator, frame_rate_hz: float = 42.0) -> dict[str, Any]:
-    from sim.camera.render import Renderer
-    from sim.camera.scenes import contact_sequence
-
     pal = PaletteConfig(robots=10)
     renderer = Renderer(None, pal)
     radius = renderer.cfg.appearance.radius_px
@@ -123,9 +118,6 @@ def identity_keeping(frames: int, rng: np.random.Generator, frame_rate_hz: float
 
 def _moving_frames(n: int, count: int, rng: np.random.Generator) -> list[Frame]:
     """``count`` consecutive 168 fps frames of ``n`` robots rolling at the paper's speed."""
-    from sim.camera.render import Renderer, RobotPose
-    from sim.camera.scenes import random_scene
-
     pal = palette_for(n)
     renderer = Renderer(None, pal)
     poses = random_scene(n, rng, contact_fraction=0.3, speed_px_s=PAPER_SPEED_PX_S)
@@ -142,8 +134,6 @@ def naive_pipeline(raw: np.ndarray) -> dict[str, float]:
     """The obvious full-frame approach, timed per step: demosaic the whole frame, convert to
     HSV, threshold it for coloured and white pixels, label both masks. (It stops where ours
     starts grouping lights into robots: it is already slower by then.)"""
-    import cv2
-
     t0 = time.perf_counter()
     bgr16 = cv2.cvtColor(raw, cv2.COLOR_BayerBG2BGR)
     bgr = cv2.convertScaleAbs(bgr16, alpha=255.0 / 1023.0)
@@ -217,8 +207,6 @@ ROBUSTNESS = {
 
 def robustness(frames: int, rng: np.random.Generator, n: int = 20) -> dict[str, Any]:
     """Vision accuracy for ``n`` robots with one realism control pushed well past its default."""
-    from sim.camera.config import RenderConfig
-
     base = RenderConfig()
     out = {}
     for name, (section, key, value, speed_x) in ROBUSTNESS.items():
@@ -230,8 +218,6 @@ def robustness(frames: int, rng: np.random.Generator, n: int = 20) -> dict[str, 
 
 
 def run_bench(frames: int = 10, repeats: int = 200, seed: int = 0, with_robustness: bool = False) -> dict[str, Any]:
-    import cv2
-
     cv2.setNumThreads(1)
     rng = np.random.default_rng(seed)
     t_start = time.perf_counter()

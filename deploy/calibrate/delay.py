@@ -22,19 +22,20 @@ per second on a 2-core machine) and of the vision's heading noise (about 1 degre
 
 The result: every step's delay, per robot and overall (median, p10, p90), against the
 configured delay of the emulated rig. On a fleet's own robots (``--fleet FLEET --source
-SPEC``, :class:`FleetRig`) the same steps are driven through one host's adapters and watched
+SPEC``, :class:`~deploy.calibrate.rigs.FleetRig`) the same steps are driven through one host's adapters and watched
 through its camera; only the rig differs (``frame``, ``now``, ``send``).
 """
 
 from __future__ import annotations
 
 import math
-import multiprocessing
-import tempfile
 import time
-from pathlib import Path
 from typing import Any
 
+import numpy as np
+
+from deploy.calibrate.rigs import EmulatedRig, FleetRig
+from deploy.run.config import read_run_config
 from shared.errors import DeadlineError, InputError
 
 NS = 1_000_000_000
@@ -44,8 +45,6 @@ def onset_time(t_s, seen_rad, t_cmd_s: float, start_rad: float, step_rad: float)
     """Where the turn toward ``start + step`` began, from samples ``(t_s, seen_rad)`` after
     ``t_cmd_s``: a least-squares line through the samples between 15 % and 85 % of the step,
     extrapolated back to the start heading. ``None`` if fewer than two samples lie in the turn."""
-    import numpy as np
-
     t = np.asarray(t_s, dtype=float)
     moved = np.angle(np.exp(1j * (np.asarray(seen_rad, dtype=float) - start_rad))) / step_rad  # 0 -> 1
     keep = (t >= t_cmd_s) & (moved > 0.15) & (moved < 0.85)
@@ -57,190 +56,10 @@ def onset_time(t_s, seen_rad, t_cmd_s: float, start_rad: float, step_rad: float)
     return float(-intercept / slope)
 
 
-class _Rig:
-    """What a calibration drives and watches (a context manager): ``robots`` robots, their
-    links in their own process (:func:`_driver`: spherov2's client behind the latest-wins
-    mailbox, every target handed over each frame period as a worker would), frames through the
-    administrator's vision. ``frame()`` -> ``(t_s, result, true headings or None)``;
-    ``heading(result, k)``, ``position(result, k)``: robot ``k`` as vision saw it;
-    ``send((k, heading[, speed]))``; ``check()`` raises when the link process died;
-    ``truth_yaw_rad()``: the robots' true yaw offsets where they are known (emulation)."""
-
-    what = "calibration"
-    robots = 0
-    identities: list[int] = []
-
-    def _start_links(self, es, links: list, targets: list[int], period_s: float) -> None:
-        ctx = multiprocessing.get_context("spawn")
-        self._conn, child_conn = ctx.Pipe()
-        self._driver = ctx.Process(target=_driver, args=(child_conn, links, [int(x) for x in targets], period_s),
-                                   daemon=True)
-        self._driver.start()
-        es.callback(self._stop_driver)
-        if not self._conn.poll(60):
-            raise DeadlineError(f"{self.what}: the robot links did not connect within 60 s")
-        hello = self._conn.recv()
-        if "error" in hello:
-            raise DeadlineError(f"{self.what}: {hello['error']}")
-
-    def now(self) -> float:
-        """The frames' clock now (seconds): frame times and this are comparable."""
-        raise NotImplementedError  # each rig has its own clock
-
-    def heading(self, res, k: int) -> float:
-        i = self.identities[k]
-        return float(res.heading_m[i]) if res.state is not None and i < len(res.heading_m) else math.nan
-
-    def position(self, res, k: int):
-        return res.xy_m[self.identities[k]]
-
-    def truth_yaw_rad(self) -> list[float] | None:
-        return None
-
-    def send(self, target: tuple) -> None:
-        self._conn.send(target)
-
-    def check(self) -> None:
-        if not self._driver.is_alive():
-            raise DeadlineError(f"{self.what}: the link process exited")
-
-    def _stop_driver(self) -> None:
-        try:
-            self._conn.send(None)
-        except (BrokenPipeError, OSError):
-            pass
-        self._driver.join(15)
-        if self._driver.is_alive():
-            self._driver.terminate()
-
-    def __exit__(self, *exc: object) -> None:
-        self._es.close()
-
-
-class EmulatedRig(_Rig):
-    """A calibration's emulated rig: a realtime world of ``cfg``'s robots behind spherov2's
-    TCP relay, the simulated camera drawing it, vision. ``targets``: each robot's first BOLT
-    heading. Also ``world`` (a :class:`~sim.world.client.WorldClient`), for the truth."""
-
-    def __init__(self, cfg, targets: list[int], seed: int, what: str) -> None:
-        self.cfg, self.targets, self.seed, self.what = cfg, [int(x) for x in targets], seed, what
-        self.robots = cfg.run.robots
-        self.identities = list(range(self.robots))
-
-    def __enter__(self) -> "EmulatedRig":
-        import contextlib
-
-        import numpy as np
-
-        from administrator.pipeline import Administrator
-        from deploy.processes import flock_argv, spawn, stop
-        from pyrobot.link import LinkConfig
-        from shared.bolt import identity_pattern
-        from sim.camera.feed import WorldCamera
-        from sim.camera.render import Renderer
-        from sim.world.client import WorldClient
-
-        cfg = self.cfg
-        self._es = es = contextlib.ExitStack()
-        try:
-            d = es.enter_context(tempfile.TemporaryDirectory(prefix="visflock-rig-"))
-            path = Path(d) / "config.toml"
-            path.write_text(cfg.to_toml(), encoding="utf-8")
-            world_proc = spawn(flock_argv("world", "--config", str(path)), ready=True, timeout_s=60)
-            es.callback(stop, world_proc, 5)
-            info = world_proc.info
-            links = [LinkConfig(transport="tcp", name=info["names"][r], tcp_host=info["tcp_host"],
-                                tcp_port=info["tcp_port"], bt_adapter=f"rig-{info['tcp_port']}",
-                                identity=identity_pattern(r, cfg.admin.palette)) for r in range(self.robots)]
-            self._start_links(es, links, self.targets, cfg.run.frame_period_s)
-            self.world = es.enter_context(WorldClient(info["control"], timeout_s=10))
-            self.camera = es.enter_context(WorldCamera(Renderer(cfg.render, cfg.admin.palette), cfg.placement,
-                                                       list(range(self.robots)),
-                                                       np.random.default_rng([self.seed, 0xCA])))
-            self.vision = Administrator(cfg.admin)
-        except BaseException:
-            es.close()
-            raise
-        return self
-
-    def frame(self):
-        from administrator.frames import Frame
-
-        snap = self.world.snapshot()
-        t = snap.scene_ns / NS
-        res = self.vision.process(Frame(self.camera.render(snap), t, int(snap.frame), "BayerRG10"))
-        return t, res, snap.headings
-
-    def now(self) -> float:
-        return self.world.snapshot().scene_ns / NS
-
-    def truth_yaw_rad(self) -> list[float]:
-        return list(self.world.state()["yaw_offset_rad"])
-
-
-class FleetRig(_Rig):
-    """A calibration on a fleet's own robots from one of its hosts: the robots the fleet's
-    plan puts on ``host`` (default the administrator's), linked from this process through
-    their adapters (bleak, or the adapter's relay), seen through ``source``
-    (:func:`deploy.fleet.vision.open_source`) and vision (:func:`deploy.fleet.vision.rig_admin_config`).
-    ``fleet_indices``: which of the fleet's robots (positions in the file) these are."""
-
-    def __init__(self, fleet, source: str, vision_path=None, world_poses: str | None = None, host: str = "",
-                 seed: int = 0, what: str = "calibration", targets: list[int] | None = None) -> None:
-        from deploy.fleet.plan import plan
-
-        self.fleet, self.source_spec, self.vision_path, self.world_poses = fleet, source, vision_path, world_poses
-        self.host = host or fleet.administrator.host
-        self.seed, self.what = seed, what
-        self.placements = plan(fleet).on_host(self.host)
-        if not self.placements:
-            from shared.errors import ConfigError
-
-            raise ConfigError(f"host {self.host!r}: the fleet's plan puts no robot there (choose one with --host)")
-        self.robots = len(self.placements)
-        self.fleet_indices = [p.index for p in self.placements]
-        self.identities = [fleet.identity_index(i) for i in self.fleet_indices]
-        self.targets = [0] * self.robots if targets is None else [int(x) for x in targets]
-
-    def __enter__(self) -> "FleetRig":
-        import contextlib
-
-        from administrator.pipeline import Administrator
-        from deploy.fleet.vision import open_source, rig_admin_config
-
-        self._es = es = contextlib.ExitStack()
-        try:
-            cfg = rig_admin_config(self.fleet, self.vision_path)
-            links = [self.fleet.link_config(p.index, p.adapter, p.relay, self.host) for p in self.placements]
-            self._start_links(es, links, self.targets, self.fleet.loop.frame_period_s)
-            self.source = es.enter_context(open_source(self.source_spec, cfg, self.fleet, self.world_poses,
-                                                       seed=self.seed))
-            self.vision = Administrator(cfg)
-        except BaseException:
-            es.close()
-            raise
-        return self
-
-    def frame(self):
-        frame = self.source.read(1.0)
-        # the frames' clock against this host's: a live camera stamps this host's monotonic
-        # clock (offset about 0); a recording or the emulated world has its own
-        received = frame.meta.get("received_monotonic", time.monotonic())
-        self._offset = frame.capture_time_s - received
-        return frame.capture_time_s, self.vision.process(frame), None
-
-    def now(self) -> float:
-        return time.monotonic() + self._offset
-
-
 def measure_delay_sim(robots: int = 3, steps: int = 12, delay_s: float = 0.6, period_s: float = 2.0,
                       seed: int = 0, timeout_s: float = 600.0, progress=None) -> dict[str, Any]:
     """Heading steps on ``robots`` emulated BOLTs whose rig delay is ``delay_s``; ``steps``
     per robot. Returns the report (see the module docstring)."""
-    import numpy as np
-
-    from deploy.run.config import read_run_config
-
     _check_steps(robots, steps, period_s)
     cfg = read_run_config(None, {"robots": robots, "delay_s": delay_s, "clock": "realtime", "seed": seed})
     rng = np.random.default_rng([seed, 0xDE1A])
@@ -255,9 +74,7 @@ def measure_delay_sim(robots: int = 3, steps: int = 12, delay_s: float = 0.6, pe
 def measure_delay_fleet(fleet, source: str, vision_path=None, world_poses: str | None = None, host: str = "",
                         steps: int = 12, period_s: float = 2.0, seed: int = 0, timeout_s: float = 600.0,
                         progress=None) -> dict[str, Any]:
-    """The same heading steps on a fleet's robots on one host (:class:`FleetRig`)."""
-    import numpy as np
-
+    """The same heading steps on a fleet's robots on one host (:class:`~deploy.calibrate.rigs.FleetRig`)."""
     rng = np.random.default_rng([seed, 0xDE1A])
     rig = FleetRig(fleet, source, vision_path, world_poses, host, seed, "delay measurement")
     _check_steps(rig.robots, steps, period_s)
@@ -280,8 +97,6 @@ def _check_steps(robots: int, steps: int, period_s: float) -> None:
 def step_trials(rig, target, steps: int, period_s: float, rng, timeout_s: float, progress=None) -> list[dict]:
     """Drive the heading steps on ``rig`` and time each one (see the module docstring);
     ``target``: ``(robots,)`` the current BOLT headings, updated in place."""
-    import numpy as np
-
     robots = rig.robots
     # Robot r steps at phase r / robots of the period, so the steps do not coincide.
     t_first = None
@@ -330,49 +145,7 @@ def step_trials(rig, target, steps: int, period_s: float, rng, timeout_s: float,
     return trials
 
 
-def _driver(conn, link_configs: list, targets: list[int], period_s: float) -> None:
-    """The link process: connect every robot (``link_configs``: each one's
-    :class:`~pyrobot.link.LinkConfig`, one at a time, as on one adapter), then hand each
-    robot's target to its link every ``period_s`` and a new target at once; a target is
-    ``(robot, heading)`` (speed 0) or ``(robot, heading, speed byte)``. ``None`` stops every
-    robot and closes the links."""
-    from pyrobot.link import SpheroLink
-
-    links = []
-    speeds = [0] * len(link_configs)
-    try:
-        for cfg in link_configs:
-            link = SpheroLink(cfg)
-            link.connect(timeout_s=30)
-            links.append(link)
-        conn.send({"ready": True})
-        next_tick = time.monotonic()
-        while True:
-            if conn.poll(max(0.0, next_tick - time.monotonic())):
-                msg = conn.recv()
-                if msg is None:
-                    break
-                r, heading, *speed = msg
-                targets[r] = heading
-                speeds[r] = speed[0] if speed else 0
-                links[r].drive(heading, speeds[r])
-                continue
-            for r, link in enumerate(links):
-                link.drive(targets[r], speeds[r])
-            next_tick += period_s
-    except Exception as exc:  # reported to the measuring process, which stops
-        try:
-            conn.send({"error": f"{type(exc).__name__}: {exc}"})
-        except OSError:
-            pass
-    finally:
-        for link in links:
-            link.close()
-
-
 def _report(trials: list[dict], robots: int, steps: int, setup: dict) -> dict[str, Any]:
-    import numpy as np
-
     def stats(values: list[float]) -> dict[str, Any]:
         if not values:
             return {"n": 0}

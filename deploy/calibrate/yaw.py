@@ -22,18 +22,25 @@ error. With ``--fleet FLEET`` the emulated rig stands in for that fleet's robots
 emulated BOLT per robot of the file, in its order) and each measured offset is written into
 the file as that robot's ``yaw_offset_deg`` (the file's text is edited in place: comments
 and layout stay). Without ``--sim``, ``--fleet FLEET --source SPEC`` drives the fleet's own
-robots on one host (:class:`deploy.calibrate.delay.FleetRig`: that host's adapters, the camera through
+robots on one host (:class:`deploy.calibrate.rigs.FleetRig`: that host's adapters, the camera through
 vision) and writes their offsets into the file.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import re
 import time
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
+from deploy.calibrate.rigs import EmulatedRig, FleetRig
+from deploy.fleet.plan import load_fleet, parse_fleet
+from deploy.run.config import read_run_config
+from shared.bolt import speed_to_byte
 from shared.errors import ConfigError, DeadlineError, InputError
 
 NS = 1_000_000_000
@@ -43,8 +50,6 @@ def leg_direction(t_s, xy_m) -> tuple[float, float, float] | None:
     """Direction of travel (rad, CCW), speed (m/s) and the RMS distance (m) of the positions
     from the fitted line, from samples ``t_s`` ``(T,)``, ``xy_m`` ``(T, 2)``; ``None`` with
     fewer than three samples."""
-    import numpy as np
-
     t = np.asarray(t_s, dtype=float)
     xy = np.asarray(xy_m, dtype=float)
     if t.size < 3:
@@ -59,8 +64,6 @@ def leg_direction(t_s, xy_m) -> tuple[float, float, float] | None:
 
 def circular_mean(angles_rad) -> tuple[float, float]:
     """Mean (rad, in ``[-pi, pi)``) and largest deviation from it (rad) of ``angles_rad``."""
-    import numpy as np
-
     a = np.asarray(angles_rad, dtype=float)
     mean = math.atan2(float(np.sin(a).mean()), float(np.cos(a).mean()))
     spread = float(np.abs(np.angle(np.exp(1j * (a - mean)))).max())
@@ -80,11 +83,6 @@ def measure_yaw_sim(robots: int = 3, seed: int = 0, leg_s: float = 2.5, settle_s
                     speed_m_s: float = 0.14, timeout_s: float = 600.0, progress=None) -> dict[str, Any]:
     """Four straight legs per robot on ``robots`` emulated BOLTs with random yaw offsets;
     returns the report (see the module docstring)."""
-    import dataclasses
-
-    from deploy.calibrate.delay import EmulatedRig
-    from deploy.run.config import read_run_config
-
     _check_legs(robots, leg_s, settle_s, speed_m_s)
     cfg = read_run_config(None, {"robots": robots, "clock": "realtime", "seed": seed})
     # spread the robots out: a robot driving a 0.3 m leg must not meet a standing one
@@ -100,10 +98,8 @@ def measure_yaw_sim(robots: int = 3, seed: int = 0, leg_s: float = 2.5, settle_s
 def measure_yaw_fleet(fleet, source: str, vision_path=None, world_poses: str | None = None, host: str = "",
                       seed: int = 0, leg_s: float = 2.5, settle_s: float = 1.4, speed_m_s: float = 0.14,
                       timeout_s: float = 600.0, progress=None) -> dict[str, Any]:
-    """The same legs on a fleet's robots on one host (:class:`deploy.calibrate.delay.FleetRig`); the
+    """The same legs on a fleet's robots on one host (:class:`deploy.calibrate.rigs.FleetRig`); the
     report's robots are numbered by their position in the fleet file."""
-    from deploy.calibrate.delay import FleetRig
-
     rig = FleetRig(fleet, source, vision_path, world_poses, host, seed, "yaw calibration")
     _check_legs(rig.robots, leg_s, settle_s, speed_m_s)
     max_speed = fleet.link_config(rig.fleet_indices[0], "x", "").max_speed_m_s
@@ -119,10 +115,6 @@ def drive_legs(rig, max_speed_m_s: float, seed: int, leg_s: float, settle_s: flo
                timeout_s: float, progress=None) -> list[dict]:
     """Drive every robot of ``rig`` along its four legs, one robot at a time, and fit each
     leg (see the module docstring)."""
-    import numpy as np
-
-    from shared.bolt import speed_to_byte
-
     speed_byte = speed_to_byte(speed_m_s, max_speed_m_s)
     rng = np.random.default_rng([seed, 0x7A3])
     robots = rig.robots
@@ -214,8 +206,6 @@ def write_yaw_offsets(fleet_path: str | Path, offsets_deg: dict[int, float]) -> 
     """Set ``yaw_offset_deg`` of the ``k``-th ``[[robots]]`` table of the fleet file for every
     ``k`` in ``offsets_deg``, editing the text (comments, order and layout stay); the file is
     replaced atomically and must still load as a fleet."""
-    from deploy.fleet.plan import load_fleet, parse_fleet
-
     path = Path(fleet_path)
     fleet = load_fleet(path)
     lines = path.read_text(encoding="utf-8").splitlines(keepends=True)

@@ -13,7 +13,8 @@ def campaign_command(args) -> int:
     """``flock campaign`` (see :func:`register`)."""
     from tqdm import tqdm
 
-    from deploy.campaign.emulated import CampaignSpec, run_campaign, run_config
+    from deploy.campaign.emulated import run_campaign
+    from deploy.campaign.grid import CampaignSpec, run_config
     from sim.sweep import parse_axis
 
     if args.sim == (args.fleet is not None):
@@ -54,7 +55,7 @@ def _print_report(report: dict, args) -> int:
 def _fleet_campaign(args) -> int:
     from tqdm import tqdm
 
-    from deploy.campaign.emulated import CampaignSpec
+    from deploy.campaign.grid import CampaignSpec
     from deploy.campaign.fleet import check_rig, run_fleet_campaign
     from deploy.fleet.plan import load_fleet
     from sim.sweep import parse_axis

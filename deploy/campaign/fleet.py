@@ -20,7 +20,7 @@ run (point, repeat), in the order of :meth:`CampaignSpec.runs`:
 
 At the end (or on any failure) the host agents are stopped (``deploy down``: every worker
 stops its robot). The diagrams and their comparison are the emulated campaign's
-(:func:`deploy.campaign.emulated.compare`), the simulator run with the fleet's model at its frame
+(:func:`deploy.campaign.grid.compare`), the simulator run with the fleet's model at its frame
 period and ``tau`` from ``--tau`` (the rig's measured delay: ``flock calibrate delay``; the
 paper's 2.4 by default). Resumable like any campaign: complete runs are kept.
 """
@@ -37,13 +37,20 @@ from typing import Any, Callable
 
 import numpy as np
 
+from deploy.campaign.grid import compare, prepare_folder
+from deploy.fleet.plan import dump_fleet, load_fleet
+from deploy.fleet.remote import fleet_op
+from deploy.processes import flock_argv
+from shared.bolt import TIME_UNIT_S
 from shared.errors import ConfigError, HardwareError, InputError
+from shared.metrics import classify
+from sim.world.client import WorldClient
 
 NS = 1_000_000_000
 
 
 @dataclasses.dataclass(frozen=True)
-class FleetRig:
+class FleetCampaignRig:
     """Where a fleet campaign's frames come from and how robots are repositioned."""
 
     fleet_path: Path
@@ -58,8 +65,6 @@ class FleetRig:
 def _fleet_copy(fleet, path: Path, **loop_model) -> Path:
     """The fleet written to ``path`` with no administrator command, absolute key and token
     paths (it lives in the campaign folder), and the model's ``loop_model`` changes."""
-    from deploy.fleet.plan import dump_fleet
-
     live = fleet.live
     if live.token_file and not Path(live.token_file).is_absolute():
         live = dataclasses.replace(live, token_file=str(Path(fleet.base) / live.token_file))
@@ -75,9 +80,6 @@ def _fleet_copy(fleet, path: Path, **loop_model) -> Path:
 def series_summary(path: Path, duration_s: float, window_fraction: float = 0.5) -> dict[str, Any]:
     """A run's summary from its ``series.csv``: the phase over the last ``window_fraction``
     of the frames, window means of P, M, O, the share of frames with robots in contact."""
-    from shared.bolt import TIME_UNIT_S
-    from shared.metrics import classify
-
     rows = np.genfromtxt(path, delimiter=",", names=True, filling_values=np.nan)
     rows = np.atleast_1d(rows)
     ok = np.isfinite(rows["P"]) & np.isfinite(rows["M"])
@@ -96,11 +98,9 @@ def series_summary(path: Path, duration_s: float, window_fraction: float = 0.5) 
             "effective_delay": {"measured_s": math.nan, "measured_tu": math.nan}}
 
 
-def _admin_run(run_fleet: Path, rig: FleetRig, duration_s: float, series: Path, log: Path,
+def _admin_run(run_fleet: Path, rig: FleetCampaignRig, duration_s: float, series: Path, log: Path,
                timeout_s: float) -> dict:
     """One administrator run; returns its ``stopped`` event (which robots acknowledged STOP)."""
-    from deploy.processes import flock_argv
-
     argv = flock_argv("loop", "admin", str(run_fleet), "--source", rig.source, "--duration", f"{duration_s:g}",
                       "--series", str(series))
     if rig.vision is not None:
@@ -128,18 +128,13 @@ def _admin_run(run_fleet: Path, rig: FleetRig, duration_s: float, series: Path, 
     return stopped
 
 
-def run_fleet_campaign(spec, rig: FleetRig, out: Path, progress: Callable[[int, int, str], None] | None = None,
+def run_fleet_campaign(spec, rig: FleetCampaignRig, out: Path, progress: Callable[[int, int, str], None] | None = None,
                        ask: Callable[[str], str] = input) -> dict[str, Any]:
     """Run every missing run of ``spec`` on the fleet ``rig``, then compare with the
     simulator (see the module docstring)."""
-    from deploy.campaign.emulated import _prepare, compare
-    from deploy.fleet.plan import load_fleet
-    from deploy.fleet.remote import fleet_op
-    from sim.world.client import WorldClient
-
     out = Path(out)
     fleet = load_fleet(rig.fleet_path)
-    _prepare(out, spec)
+    prepare_folder(out, spec)
     agents = _fleet_copy(fleet, out / "fleet-agents.toml")
     ids = fleet.robot_ids
     runs = spec.runs()
@@ -185,7 +180,7 @@ def run_fleet_campaign(spec, rig: FleetRig, out: Path, progress: Callable[[int, 
                                                      "the rig's delay: --tau"))
 
 
-def check_rig(args) -> FleetRig:
+def check_rig(args) -> FleetCampaignRig:
     """The ``--fleet`` options of ``flock campaign``, checked."""
     if args.source is None:
         raise InputError("--fleet: needs --source (world, daheng, harvesters, camera:INDEX, video:PATH, replay:DIR)")
@@ -195,5 +190,5 @@ def check_rig(args) -> FleetRig:
         raise InputError(f"--tau {args.tau!r}: must be in [0, 100] a/U")
     if not Path(args.fleet).exists():
         raise ConfigError(f"{args.fleet}: no such fleet file")
-    return FleetRig(Path(args.fleet), args.source, args.vision, args.world_control, args.world_poses,
+    return FleetCampaignRig(Path(args.fleet), args.source, args.vision, args.world_control, args.world_poses,
                     not args.no_pause, args.tau)

@@ -21,6 +21,8 @@ than the staleness budget, the authenticator's and topic gate's counters).
 
 from __future__ import annotations
 
+import contextlib
+import dataclasses
 import json
 import signal
 import time
@@ -28,9 +30,17 @@ from pathlib import Path
 
 import numpy as np
 
-from deploy.fleet.plan import Fleet
+from administrator.live import LiveServer, LiveState, frame_metrics, health_table, snapshot
+from administrator.hub import LoopHub
+from administrator.pipeline import Administrator, FrameResult
+from administrator.truth import ClosedLoop, truth_frame
+from deploy.calibrate.yaw import write_yaw_offsets
+from deploy.fleet.plan import Fleet, load_fleet
+from deploy.fleet.vision import VisionLoop, open_source, rig_admin_config
+from deploy.keys import server_keys
 from shared.errors import ConfigError
 from shared.wire import STATE_DRIVING, FrameAck
+from sim.world.client import PoseSubscriber, WorldClient
 
 NS = 1_000_000_000
 
@@ -82,13 +92,6 @@ def run_admin(fleet: Fleet, world_control: str | None, world_poses: str | None, 
     written when the administrator stops. ``series``: a CSV file of every published frame's
     P, M, O and share of robots in contact, from the poses as this administrator perceived
     them (what a campaign's phase is computed from)."""
-    import contextlib
-
-    from administrator.hub import LoopHub
-    from administrator.truth import ClosedLoop
-    from deploy.keys import server_keys
-    from sim.world.client import PoseSubscriber, WorldClient
-
     settings = fleet.loop
     if settings.clock != "realtime":
         raise ConfigError(f"loop.clock = {settings.clock!r}: a fleet runs in realtime")
@@ -114,9 +117,6 @@ def run_admin(fleet: Fleet, world_control: str | None, world_poses: str | None, 
         stats = AckStats(settings.stale_budget_s, live.latency_ms if live is not None else None)
         hub.control.on_ack = stats.on_ack
         if source is not None:
-            from administrator.pipeline import Administrator
-            from deploy.fleet.vision import VisionLoop, open_source, rig_admin_config
-
             cfg = rig_admin_config(fleet, vision_path)
             frames_in = es.enter_context(open_source(source, cfg, fleet, world_poses, seed=settings.seed))
             loop = VisionLoop(hub, frames_in, Administrator(cfg), ids,
@@ -126,8 +126,6 @@ def run_admin(fleet: Fleet, world_control: str | None, world_poses: str | None, 
             loop = ClosedLoop(hub, ids, info["radius_m"], poses=poses)
             anchor = tuple(fleet.arena.anchor_m) if settings.model.anchor else None
             if anchor != (0.0, 0.0) and anchor is not None:
-                from administrator.truth import truth_frame
-
                 loop.perceive = lambda snap: truth_frame(snap, ids, info["radius_m"], anchor,
                                                          settings.model.anchor_radius_a)
         emit("ready", control=hub.endpoints["control"], data=hub.endpoints["data"], epoch=hub.epoch,
@@ -201,9 +199,6 @@ def measured_yaw_deg(hub) -> dict[int, float]:
 def _write_yaw(fleet: Fleet, hub, path: str | Path) -> None:
     """Store the workers' measured yaw offsets in the fleet file at ``path`` (its robots must
     be this fleet's, in order); reported as a ``yaw`` event, errors included."""
-    from deploy.fleet.plan import load_fleet
-    from deploy.calibrate.yaw import write_yaw_offsets
-
     measured = measured_yaw_deg(hub)
     try:
         target = load_fleet(path)
@@ -220,8 +215,6 @@ def perceived(res, identities: list[int]) -> tuple[np.ndarray, np.ndarray]:
     """The fleet's robots' positions ``(N, 2)`` m and headings ``(N,)`` rad as the
     administrator perceived them in step ``res`` (NaN where unseen): vision's poses by pattern
     index, or the world's true poses."""
-    from administrator.pipeline import FrameResult
-
     seen = res.snapshot
     if isinstance(seen, FrameResult):
         return seen.xy_m[identities], seen.heading_m[identities]
@@ -243,8 +236,6 @@ class _SeriesWriter:
         return self
 
     def write(self, res) -> None:
-        from administrator.live import frame_metrics
-
         xy, h = perceived(res, self.identities)
         ok = np.isfinite(h) & np.isfinite(xy).all(axis=1)
         frame = res.frame
@@ -268,8 +259,6 @@ class _FleetLive:
         self._next = 0.0
 
     def health(self, hub) -> dict:
-        from administrator.live import health_table
-
         return health_table(hub.control, self.robots, self.latency_ms)
 
     def frame(self, count: int, res, hub) -> None:
@@ -277,7 +266,6 @@ class _FleetLive:
         if res is None or res.frame is None or now < self._next:
             return
         self._next = now + 1.0 / self.fleet.live.update_hz
-        from administrator.live import frame_metrics, snapshot
 
         frame = res.frame
         xy, h = perceived(res, self.identities)
@@ -304,14 +292,9 @@ class _NoLive:
 
 def _live_view(fleet: Fleet, robots: list[int], stop_all):
     """The fleet administrator's live view (``[live]`` of the fleet file), or nothing."""
-    import contextlib
-    import dataclasses
-    from pathlib import Path
-
     s = fleet.live
     if not s.enabled:
         return _NoLive()
-    from administrator.live import LiveServer, LiveState
 
     if s.token_file and not Path(s.token_file).is_absolute():
         s = dataclasses.replace(s, token_file=str(Path(fleet.base) / s.token_file))

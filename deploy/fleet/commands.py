@@ -68,7 +68,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     h.add_argument("--json", action="store_true")
     h.set_defaults(handler=_host)
 
-    lp = sub.add_parser("loop", help="closed loop without vision: fleet administrator, benchmarks")
+    lp = sub.add_parser("loop", help="a fleet's closed loop: its administrator (through vision on a camera, or on the "
+                                     "emulated world's true poses); latency and scale benchmarks")
     lsub = lp.add_subparsers(dest="loop_command", required=True, metavar="ACTION")
     p = lsub.add_parser("admin", help="a fleet's administrator: on a camera through vision (--source), "
                                       "or on the simulated world's true poses")
@@ -157,7 +158,7 @@ def _remote(args) -> int:
 
 def _units(args) -> int:
     from deploy.fleet.plan import load_fleet
-    from deploy.fleet.remote import admin_args, render_unit, _q
+    from deploy.fleet.remote import admin_args, render_unit, shell_join
 
     fleet = load_fleet(args.fleet)
     host = fleet.host(args.host)
@@ -167,7 +168,7 @@ def _units(args) -> int:
     written.append("visflock-host@.service")
     if host.name == fleet.administrator.host and fleet.administrator.command:
         (args.out / "visflock-admin.service").write_text(
-            render_unit("visflock-admin.service", host, _q(*admin_args(fleet, host))), encoding="utf-8")
+            render_unit("visflock-admin.service", host, shell_join(*admin_args(fleet, host))), encoding="utf-8")
         written.append("visflock-admin.service")
     print("\n".join(str(args.out / w) for w in written))
     return 0

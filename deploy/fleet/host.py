@@ -44,11 +44,23 @@ from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import zmq
+
 from deploy.fleet.plan import Fleet, Placement, plan
 from deploy.keys import client_security, host_key, robot_key
+from pyrobot.bluez import BluezDisconnect, Robot
+from pyrobot.bus import ControlClient
 from shared.config import dump_toml, to_mapping
 from shared.errors import ConfigError
-from shared.wire import HOST_BACKOFF, HOST_RUNNING, HOST_STARTING, HOST_STOPPED, HostStatus, SocketSettings
+from shared.wire import (
+    HOST_BACKOFF,
+    HOST_RUNNING,
+    HOST_STARTING,
+    HOST_STOPPED,
+    HostStatus,
+    SocketSettings,
+    host_routing_id,
+)
 
 NS = 1_000_000_000
 ROOT = Path(__file__).resolve().parents[2]
@@ -143,8 +155,6 @@ class HostAgent:
         # given: it releases every robot of this host; default: BlueZ for this host's own adapters
         self._disconnect, self._disconnect_relayed = disconnect, disconnect is not None
         if disconnect is None and any(not p.relay for p in self.places):
-            from pyrobot.bluez import BluezDisconnect
-
             self._disconnect = BluezDisconnect()
         self._pool: ThreadPoolExecutor | None = None
 
@@ -154,7 +164,6 @@ class HostAgent:
         """Disconnect ``slot``'s robot at the Bluetooth stack (background, bounded)."""
         if self._disconnect is None or (slot.place.relay and not self._disconnect_relayed) or slot.releasing:
             return
-        from pyrobot.bluez import Robot
 
         if self._pool is None:
             self._pool = ThreadPoolExecutor(max_workers=4, thread_name_prefix="release")
@@ -305,10 +314,7 @@ class HostAgent:
         os.replace(tmp, self.status_path)
 
     def _health_socket(self, ctx):
-        from pyrobot.bus import ControlClient
-
         sec = client_security(self.fleet, host_key(self.name), self.keys_dir)
-        from shared.wire import host_routing_id
 
         # A ControlClient speaks the control plane's framing; robot 0 is only a placeholder
         # for its constructor's validation, the routing id is the agent's own.
@@ -323,8 +329,6 @@ class HostAgent:
     # -- main ---------------------------------------------------------------------------------
 
     def run(self) -> int:
-        import zmq
-
         ctx = zmq.Context()
         try:
             with self._health_socket(ctx) as health:

@@ -58,10 +58,17 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import msgpack
+import tomli_w
+import zmq
+
+from deploy.fleet.plan import PaletteSpec, load_fleet, plan
+from deploy.keys import make_keys
 from deploy.processes import Child, flock_argv, spawn, stop
-from deploy.fleet.plan import PaletteSpec
-from shared.palette import colours_needed, evenly_spaced
+from shared.curve import load_secret
 from shared.errors import DeadlineError, HardwareError
+from shared.palette import colours_needed, evenly_spaced
+from sim.world.client import WorldClient
 
 NS = 1_000_000_000
 
@@ -238,8 +245,6 @@ class Lab:
         self.close()
 
     def start(self, timeout_s: float = 120.0) -> None:
-        from sim.world.client import WorldClient
-
         self.net = Net(self.host_names, "cam", self.netns)
         ra = self.net.radio_addr
         self.ports = {"relay": free_port(), "wctl": free_port(), "wposes": free_port(),
@@ -266,13 +271,10 @@ class Lab:
         self.yaw_deg = [round(float(v) * 180.0 / 3.141592653589793, 6) for v in st["yaw_offset_rad"]]
         self.fleet_path = self.workdir / "fleet.toml"
         self.fleet_path.write_text(self.fleet_text(), encoding="utf-8")
-        from deploy.fleet.plan import load_fleet, plan
 
         self.fleet = load_fleet(self.fleet_path)
         self.plan = plan(self.fleet)
         if self.curve:
-            from deploy.keys import make_keys
-
             make_keys(self.fleet)
         admin_argv = self.net.prefix("cam") + flock_argv("loop", "admin", str(self.fleet_path), "--world-control",
                                                         self.world_control, "--world-poses", self.world_poses,
@@ -297,8 +299,6 @@ class Lab:
             self._launch(f"agent-{h}", argv, restart=False, timeout_s=60)
 
     def _start_tap(self) -> None:
-        import zmq
-
         self._tap_ipc = f"ipc://{self.workdir / 'tap.ipc'}"
         addr = self.net.lab_addr
         argv = self.net.prefix("cam") + [sys.executable, "-c", "import sys; from deploy.fleet.lab import tap_main; "
@@ -346,8 +346,6 @@ class Lab:
 
     def fleet_text(self, data_port: int | None = None) -> str:
         """The lab's fleet file; ``data_port``: the one the workers connect to (a tap's)."""
-        import tomli_w
-
         hosts = []
         for h in self.host_names:
             adapters = [{"name": "emu0", "relay": f"tcp://{self.net.radio_addr}:{self.ports['relay']}"}]
@@ -520,8 +518,6 @@ def tap_main(argv: list[str]) -> int:
     on a PULL socket): ``inject`` (cut every connection; reconnections go to the impostor XPUB,
     which sends the given frames once to the given topic's subscriber), ``heal`` (cut again;
     reconnections go upstream). Prints JSON lines: ``ready``, ``cut``, ``injected``, ``healed``."""
-    import zmq
-
     p = argparse.ArgumentParser(prog="lab-tap")
     p.add_argument("--listen", required=True)
     p.add_argument("--upstream", required=True)
@@ -544,8 +540,6 @@ def tap_main(argv: list[str]) -> int:
     imp.setsockopt(zmq.LINGER, 0)
     imp.setsockopt(zmq.XPUB_VERBOSE, 1)
     if a.server_secret:
-        from shared.curve import load_secret
-
         _public, secret = load_secret(a.server_secret)
         imp.setsockopt(zmq.CURVE_SERVER, 1)
         imp.setsockopt(zmq.CURVE_SECRETKEY, secret)
@@ -636,8 +630,6 @@ def tap_main(argv: list[str]) -> int:
 
 def _restamp(frame: bytes, capture_ns: int) -> bytes:
     """A panorama message with its capture and scene stamps (payload fields 5 and 6) replaced."""
-    import msgpack
-
     end = frame.index(b"/", 5) + 1
     obj = msgpack.unpackb(frame[end:], raw=False)
     obj[5] = obj[6] = max(0, capture_ns)

@@ -26,8 +26,10 @@ from pathlib import Path
 from typing import Any, Mapping
 
 from administrator.live import LiveSettings
-from shared.bolt import IdentityPattern, RADIUS_M, identity_pattern
-from shared.config import from_mapping, setting, to_mapping, validate
+from pyrobot.link import LinkConfig
+from shared.bolt import RADIUS_M, IdentityPattern, identity_pattern
+from shared.config import dump_toml, from_mapping, setting, to_mapping, validate
+from shared.curve import require_loopback
 from shared.errors import ConfigError
 from shared.loop_settings import LoopSettings
 from shared.palette import DEFAULT_COLOURS, PaletteConfig
@@ -331,8 +333,6 @@ class Fleet:
             raise ConfigError(f"unknown key link.{unknown[0]} (known: {', '.join(LINK_KEYS)})")
         self.link_config(0, "hci0", "")  # validates the [link] values now, not on a host later
         if self.security.mode == "plain":
-            from shared.curve import require_loopback
-
             eps = [self.administrator.control, self.administrator.data,
                    self.administrator.bind_control, self.administrator.bind_data]
             try:
@@ -386,8 +386,6 @@ class Fleet:
 
     def link_config(self, index: int, adapter: str, relay: str, host: str = ""):
         """The robot link of robot ``index`` on ``adapter`` (relayed when ``relay``)."""
-        from pyrobot.link import LinkConfig
-
         data: dict[str, Any] = dict(self.link)
         if self.robots:
             r = self.robots[index]
@@ -440,8 +438,6 @@ def fleet_to_mapping(fleet: Fleet) -> dict[str, Any]:
 
 
 def dump_fleet(fleet: Fleet) -> str:
-    from shared.config import dump_toml
-
     return dump_toml(fleet_to_mapping(fleet))
 
 

@@ -87,14 +87,15 @@ def runner_for(host: HostSpec) -> Runner:
     return LocalRunner(host) if host.runner == "local" else SshRunner(host)
 
 
-def _q(*parts: str) -> str:
+def shell_join(*parts: str) -> str:
+    """``parts`` as one shell command line, each quoted (``shlex.quote``)."""
     return " ".join(shlex.quote(p) for p in parts)
 
 
 def _flock(host: HostSpec, *args: str) -> str:
     # host.python may carry an environment prefix ("env PYTHONPATH=... /venv/bin/python"):
     # it is the fleet owner's text, split as a shell would.
-    return " ".join([*(shlex.quote(p) for p in shlex.split(host.python)), "-m", "deploy.cli", _q(*args)])
+    return " ".join([*(shlex.quote(p) for p in shlex.split(host.python)), "-m", "deploy.cli", shell_join(*args)])
 
 
 def _check(r: Result, what: str) -> Result:
@@ -123,7 +124,7 @@ def _copy(runner: Runner, host: HostSpec, path: str, data: bytes, mode: int) -> 
 def host_up(fleet: Fleet, fleet_text: bytes, host: HostSpec, runner: Runner, timeout_s: float = 30.0) -> dict:
     robots = [p.robot for p in plan(fleet).on_host(host.name)]
     st = host.state_dir
-    _check(runner.run(f"umask 077 && mkdir -p {_q(st)}/keys {_q(st)}/logs && chmod 700 {_q(st)} {_q(st)}/keys"),
+    _check(runner.run(f"umask 077 && mkdir -p {shell_join(st)}/keys {shell_join(st)}/logs && chmod 700 {shell_join(st)} {shell_join(st)}/keys"),
            f"host {host.name}: state directory")
     _copy(runner, host, f"{st}/fleet.toml", fleet_text, 0o644)
     keys = fleet.keys_dir
@@ -138,25 +139,25 @@ def host_up(fleet: Fleet, fleet_text: bytes, host: HostSpec, runner: Runner, tim
     if host.launcher == "systemd":
         units = [("visflock-host@.service", "")]
         if host.name == fleet.administrator.host and fleet.administrator.command:
-            units.append(("visflock-admin.service", _q(*admin_args(fleet, host))))
+            units.append(("visflock-admin.service", shell_join(*admin_args(fleet, host))))
         for unit, args in units:
             _copy(runner, host, f"/etc/systemd/system/{unit}", render_unit(unit, host, args).encode(), 0o644)
-        cmd = "systemctl daemon-reload && systemctl enable --now " + _q(f"visflock-host@{host.name}")
+        cmd = "systemctl daemon-reload && systemctl enable --now " + shell_join(f"visflock-host@{host.name}")
         if len(units) > 1:
             cmd += " visflock-admin.service"
         _check(runner.run(cmd), f"host {host.name}: systemctl")
         started.append("systemd")
     else:
         if host.name == fleet.administrator.host and fleet.administrator.command:
-            cmd = (f"cd {_q(st)} && (setsid nohup {_flock(host, *admin_args(fleet, host))} "
-                   f"> {_q(st)}/logs/admin.log 2>&1 < /dev/null & echo $! > {_q(st)}/admin.pid)")
+            cmd = (f"cd {shell_join(st)} && (setsid nohup {_flock(host, *admin_args(fleet, host))} "
+                   f"> {shell_join(st)}/logs/admin.log 2>&1 < /dev/null & echo $! > {shell_join(st)}/admin.pid)")
             _check(runner.run(cmd), f"host {host.name}: start the administrator")
             started.append("administrator")
         status = _host_status(host, runner)
         if status.get("alive"):
             return {"host": host.name, "started": [], "note": f"agent already running (pid {status.get('pid')})",
                     "robots": robots}
-        cmd = (f"cd {_q(st)} && (setsid nohup {_flock(host, *agent)} > {_q(st)}/logs/agent.log 2>&1 "
+        cmd = (f"cd {shell_join(st)} && (setsid nohup {_flock(host, *agent)} > {shell_join(st)}/logs/agent.log 2>&1 "
                f"< /dev/null &)")
         _check(runner.run(cmd), f"host {host.name}: start the agent")
         started.append("agent")
@@ -166,7 +167,7 @@ def host_up(fleet: Fleet, fleet_text: bytes, host: HostSpec, runner: Runner, tim
         if status.get("alive"):
             return {"host": host.name, "started": started, "pid": status.get("pid"), "robots": robots}
         if time.monotonic() >= deadline:
-            log = runner.run(f"tail -n 20 {_q(st)}/logs/agent.log").out
+            log = runner.run(f"tail -n 20 {shell_join(st)}/logs/agent.log").out
             raise DeadlineError(f"host {host.name}: agent not up within {timeout_s:g} s; its log ends:\n{log}")
         time.sleep(0.2)
 
@@ -186,7 +187,7 @@ def _host_status(host: HostSpec, runner: Runner) -> dict:
 def host_down(fleet: Fleet, host: HostSpec, runner: Runner) -> dict:
     st = host.state_dir
     if host.launcher == "systemd":
-        cmd = "systemctl stop " + _q(f"visflock-host@{host.name}")
+        cmd = "systemctl stop " + shell_join(f"visflock-host@{host.name}")
         if host.name == fleet.administrator.host and fleet.administrator.command:
             cmd += " visflock-admin.service"
         _check(runner.run(cmd, timeout_s=60), f"host {host.name}: systemctl stop")
@@ -196,8 +197,8 @@ def host_down(fleet: Fleet, host: HostSpec, runner: Runner) -> dict:
     _check(r, f"host {host.name}: stop")
     out = json.loads(r.out)
     if host.name == fleet.administrator.host and fleet.administrator.command:
-        r2 = runner.run(f"test -f {_q(st)}/admin.pid && kill -TERM $(cat {_q(st)}/admin.pid) 2>/dev/null; "
-                        f"rm -f {_q(st)}/admin.pid; true")
+        r2 = runner.run(f"test -f {shell_join(st)}/admin.pid && kill -TERM $(cat {shell_join(st)}/admin.pid) 2>/dev/null; "
+                        f"rm -f {shell_join(st)}/admin.pid; true")
         out["administrator"] = "signalled" if r2.code == 0 else r2.err.strip()
     return out
 

@@ -32,8 +32,17 @@ from pathlib import Path
 
 import numpy as np
 
+from administrator import sources
+from administrator.calibration import Calibration
+from administrator.config import load_admin_config
 from administrator.frames import Frame, FrameSource
+from administrator.hub import PanoramaFrame
+from administrator.truth import StepResult
 from shared.errors import ConfigError, DeadlineError, InputError
+from sim.camera.config import RenderConfig
+from sim.camera.feed import CameraPlacement, WorldCamera
+from sim.camera.render import Renderer
+from sim.world.client import PoseSubscriber
 
 NS = 1_000_000_000
 SOURCES = ("world", "daheng", "harvesters", "camera:INDEX", "video:PATH", "replay:DIR")
@@ -42,9 +51,6 @@ SOURCES = ("world", "daheng", "harvesters", "camera:INDEX", "video:PATH", "repla
 def rig_admin_config(fleet, path: str | Path | None = None):
     """The vision configuration (``[admin]`` of ``path``, or the defaults) made to agree with
     the fleet: palette, robot radius, anchor."""
-    from administrator.calibration import Calibration
-    from administrator.config import load_admin_config
-
     cfg = load_admin_config(path)
     identities = fleet.identity_indices
     palette = dataclasses.replace(fleet.palette.config, robots=max(identities) + 1 if identities else 1,
@@ -95,16 +101,10 @@ class WorldFeed(FrameSource):
 
 def open_source(spec: str, cfg, fleet, world_poses: str | None = None, seed: int = 0) -> FrameSource:
     """The frame source ``spec`` (one of :data:`SOURCES`) with vision's camera settings."""
-    from administrator import sources
-
     kind, _, arg = spec.partition(":")
     if kind == "world":
         if not world_poses:
             raise InputError("--source world: needs --world-poses (the world's snapshots)")
-        from sim.camera.config import RenderConfig
-        from sim.camera.feed import CameraPlacement, WorldCamera
-        from sim.camera.render import Renderer
-        from sim.world.client import PoseSubscriber
 
         c = cfg.calibration
         placement = CameraPlacement(metres_per_px=c.metres_per_px, origin_px=tuple(c.origin_px), y_up=c.y_up)
@@ -146,9 +146,6 @@ class VisionLoop:
         self.last = None  # the newest vision result
 
     def step_realtime(self, timeout_s: float = 1.0):
-        from administrator.hub import PanoramaFrame
-        from administrator.truth import StepResult
-
         self.hub.service(0.0)
         try:
             frame = self.source.read(timeout_s)

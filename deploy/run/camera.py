@@ -36,25 +36,25 @@ from pathlib import Path
 
 import msgpack
 import numpy as np
+import zmq
+
+from deploy.processes import stand_in_priority
+from deploy.run.config import read_run_config
+from shared.errors import DeadlineError, HardwareError
+from sim.camera.feed import WorldCamera, snapshot_poses
+from sim.camera.render import Renderer, RobotPose
+from sim.world.protocol import WorldSnapshot
 
 MAX_REQUEST = 4 * 1024 * 1024
 
 
 def serve(folder: Path, endpoint: str = "tcp://127.0.0.1:*") -> int:
     """Run the camera of the run in ``folder`` until told to stop."""
-    import zmq
-
-    from deploy.run.config import read_run_config
-    from sim.camera.feed import WorldCamera, snapshot_poses
-    from sim.camera.render import Renderer, RobotPose
-    from sim.world.protocol import WorldSnapshot
-
     cfg = read_run_config(folder / "config.toml")
     r = cfg.run
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
-    from deploy.run.supervisor import stand_in_priority
 
     stand_in_priority(r.camera_nice, r.camera_idle)  # before the noise thread starts: it inherits
     renderer = Renderer(cfg.render, cfg.admin.palette)
@@ -112,8 +112,6 @@ class CameraClient:
     polls, with a deadline."""
 
     def __init__(self, ctx, endpoint: str, timeout_s: float = 30.0) -> None:
-        import zmq
-
         self.zmq = zmq
         self.sock = ctx.socket(zmq.PAIR)
         self.sock.setsockopt(zmq.LINGER, 0)
@@ -124,8 +122,6 @@ class CameraClient:
     def request(self, op: str, snap, serve=None) -> tuple[np.ndarray, dict, int]:
         """``(raw (H, W) uint16, header, delivered_ns)``: the frame and when it was in this
         process's memory (the capture time a camera driver would report)."""
-        from shared.errors import DeadlineError, HardwareError
-
         zmq = self.zmq
         self.sock.send(msgpack.packb({"op": op, "snap": snap.to_wire()}, use_bin_type=True))
         deadline = time.monotonic() + self.timeout_s

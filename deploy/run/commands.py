@@ -1,7 +1,8 @@
 """``flock run`` and ``flock replay``: the whole emulated rig end to end.
 
 ``flock run-admin`` and ``flock run-camera`` are the administrator and camera processes
-``flock run`` starts (not meant to be run by hand: they read the run folder it prepared).
+``flock run`` starts (not meant to be run by hand: they read the run folder it prepared), hidden
+from ``flock --help``.
 """
 
 from __future__ import annotations
@@ -30,14 +31,15 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", type=Path, required=True, help="the run folder to create (must be new or empty)")
     p.set_defaults(handler=_run)
 
-    p = sub.add_parser("run-admin", help="(started by flock run) the administrator process of a run folder")
+    # internal (started by flock run): registered without a help line, so left out of flock --help
+    p = sub.add_parser("run-admin", description="(started by flock run) the administrator process of a run folder")
     p.add_argument("folder", type=Path)
     p.add_argument("--world-control", required=True)
     p.add_argument("--camera", required=True, help="the camera process's endpoint")
     p.add_argument("--keys", type=Path, default=None, help="the run's CURVE key directory (made by flock run)")
     p.set_defaults(handler=_run_admin)
 
-    p = sub.add_parser("run-camera", help="(started by flock run) the simulated camera process of a run folder")
+    p = sub.add_parser("run-camera", description="(started by flock run) the simulated camera process of a run folder")
     p.add_argument("folder", type=Path)
     p.set_defaults(handler=_run_camera)
 

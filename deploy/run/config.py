@@ -23,44 +23,42 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from administrator.config import AdminConfig
+from administrator.live import LiveSettings
+from pyrobot.worker import WorkerConfig
 from shared.bolt import COMMAND_INTERVAL_S, TIME_UNIT_S
 from shared.config import dump_toml, from_mapping, setting, to_mapping, validate
 from shared.errors import ConfigError
 from shared.loop_settings import CLOCKS, LoopSettings
 from shared.model.params import PAPER_DELAY_TU
+from sim.camera.config import RenderConfig
+from sim.camera.feed import CameraPlacement
+from sim.config import AnchorScene
+from sim.virtual import VirtualAgents
+from sim.world.config import WorldConfig
 
 
 def _lazy_types():
     # The configuration pulls in every part's settings; imported here so ``flock --help``
     # stays fast and importing this module has no cost beyond its own.
-    from administrator.config import AdminConfig
-    from pyrobot.worker import WorkerConfig
-    from sim.camera.config import RenderConfig
-    from sim.camera.feed import CameraPlacement
-    from sim.world.config import WorldConfig
 
     return AdminConfig, WorkerConfig, RenderConfig, CameraPlacement, WorldConfig
 
 
 def _anchor_type():
-    from sim.config import AnchorScene
-
     return AnchorScene
 
 
 def _virtual_type():
-    from sim.virtual import VirtualAgents
-
     return VirtualAgents
 
 
 def _live_type():
-    from administrator.live import LiveSettings
-
     return LiveSettings
 
 
@@ -196,8 +194,6 @@ def load_run_config(data: dict[str, Any]) -> RunConfig:
 def read_run_config(path: str | Path | None, overrides: dict[str, Any] | None = None) -> RunConfig:
     """The configuration in ``path`` (TOML; ``None``: defaults), ``overrides`` applied to its
     ``[run]`` table (the command line's options), resolved."""
-    import tomllib
-
     data: dict[str, Any] = {}
     if path is not None:
         try:

@@ -22,19 +22,18 @@ from typing import Any
 
 import numpy as np
 
+from administrator.pipeline import Administrator
+from administrator.sources import ReplaySource
+from deploy.run.admin import FRAMES_DIR
+from deploy.run.config import read_run_config
+from deploy.run.report import load_run
 from shared.errors import InputError
 
 
 def replay(folder: str | Path, tol_px: float = 0.5, tol_deg: float = 1.0) -> dict[str, Any]:
     """Replay ``folder``'s recording; returns the report (also written to ``replay.json``)."""
-    from administrator.pipeline import Administrator
-    from administrator.sources import ReplaySource
-    from deploy.run.config import read_run_config
-    from deploy.run.report import load_run
-
     folder = Path(folder)
     cfg = read_run_config(folder / "config.toml")
-    from deploy.run.admin import FRAMES_DIR
 
     if not (folder / FRAMES_DIR / "frames.csv").is_file():
         raise InputError(f"{folder}: no recorded frames (the run had record_every = 0?)")

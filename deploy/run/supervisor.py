@@ -35,6 +35,7 @@ series, ``summary.json``, plots.
 from __future__ import annotations
 
 import ctypes
+import dataclasses
 import json
 import os
 import queue
@@ -47,11 +48,15 @@ import time
 from pathlib import Path
 from typing import Callable
 
-from deploy.processes import ROOT, Child, flock_argv
+from deploy.keys import make_run_keys, remove_run_keys, run_client_security
+from deploy.processes import ROOT, Child, flock_argv, stand_in_priority
 from deploy.run.config import RunConfig
+from deploy.run.report import write_outputs
+from shared.bolt import identity_pattern
 from shared.config import dump_toml, to_mapping
 from shared.errors import DeadlineError, HardwareError, InputError
 from shared.priority import check_fifo
+from sim.world.client import WorldClient
 
 PR_SET_PDEATHSIG = 1
 
@@ -64,21 +69,6 @@ def _die_with_parent() -> None:
         libc.prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
     except OSError:  # not Linux: the supervisor's own shutdown is the only guarantee
         pass
-
-
-def stand_in_priority(nice: int, idle: bool) -> None:
-    """Lower this process's CPU priority: it stands in for hardware (the camera, the BOLTs)
-    that takes no CPU from the loop on a rig.
-
-    ``idle``: the SCHED_IDLE policy, under which any ordinary process that wakes takes the
-    CPU at once; a niced process keeps it until its slice runs out (milliseconds under
-    Linux's EEVDF scheduler), which lands in the loop's latency. Else ``nice`` (0-19)."""
-    if idle:
-        if not hasattr(os, "sched_setscheduler"):
-            raise HardwareError("SCHED_IDLE: this platform has no sched_setscheduler (Linux only)")
-        os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
-    elif nice:
-        os.nice(nice)
 
 
 def idle_process(pid: int) -> int:
@@ -239,7 +229,6 @@ class Supervisor:
         self.world_info = info
         self.camera = self._spawn("camera", flock_argv("run-camera", str(self.out)), read_stdout=True)
         camera = self.camera.wait_event("ready", 600, self._stop.is_set)
-        from deploy.keys import make_run_keys
 
         self.keys_dir = make_run_keys(list(range(cfg.run.robots)))
         self.admin = self._spawn("administrator", flock_argv("run-admin", str(self.out), "--world-control",
@@ -270,11 +259,6 @@ class Supervisor:
     def _worker_config(self, robot: int):
         """The template ``[worker]`` with this robot's identity pattern from the run's palette
         (the palette vision identifies it by)."""
-        import dataclasses
-
-        from deploy.keys import run_client_security
-        from shared.bolt import identity_pattern
-
         w = self.cfg.worker
         ident = identity_pattern(robot, self.cfg.admin.palette)
         # the template's matrix region stays (which half faces back depends on the robot)
@@ -344,7 +328,6 @@ class Supervisor:
             if robot in self._released or w.alive():
                 continue
             self._released.add(robot)
-            from sim.world.client import WorldClient
 
             try:
                 with WorldClient(self.world_info["control"], timeout_s=2.0) as wc:
@@ -399,15 +382,12 @@ class Supervisor:
             if p.alive():
                 p.terminate(1.0)
         if self.keys_dir is not None:  # every process that read them has ended
-            from deploy.keys import remove_run_keys
 
             remove_run_keys(self.keys_dir)
 
     def _world_final(self) -> dict | None:
         """The world's state after every worker left (their links dropped: every BOLT
         stopped), then ask it to shut down."""
-        from sim.world.client import WorldClient
-
         try:
             with WorldClient(self.world_info["control"], timeout_s=5) as wc:
                 state = wc.state()
@@ -420,8 +400,6 @@ class Supervisor:
 
     def run(self) -> dict:
         """Run, stop, complete the folder; returns the summary."""
-        from deploy.run.report import write_outputs
-
         config = self._prepare()
         t0 = time.monotonic()
         try:

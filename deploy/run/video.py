@@ -18,6 +18,7 @@ from __future__ import annotations
 import math
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 from shared.errors import HardwareError
@@ -35,8 +36,6 @@ def gamma_lut(bit_depth: int = 10, gamma: float = 0.45, gain: float = 1.0) -> np
 def preview(raw: np.ndarray, lut: np.ndarray, scale: float) -> np.ndarray:
     """``(H*scale, W*scale, 3)`` uint8 BGR image of an ``(H, W)`` RGGB mosaic: one pixel per
     Bayer quad (R, mean of the two G, B), through ``lut``, then resized by ``scale * 2``."""
-    import cv2
-
     r = raw[0::2, 0::2]
     g = ((raw[0::2, 1::2].astype(np.uint32) + raw[1::2, 0::2]) >> 1).astype(raw.dtype)
     b = raw[1::2, 1::2]
@@ -63,8 +62,6 @@ def draw_overlay(img: np.ndarray, scale_px: float, seen: list[dict], true_px: np
     image headings; ``true_px``: ``(N, 2)`` camera pixels of the true positions; ``strip``:
     ``{"robot", "edges" (K, 2), "anchor" (2,) or None}`` for the panorama strip;
     ``virtual_px``: ``(M, 2)`` camera pixels of virtual agents (mixed reality), drawn as discs."""
-    import cv2
-
     s = scale_px
     radius = max(3, int(round(15.5 * s * 1.25)))
     if anchor_px is not None:
@@ -126,8 +123,6 @@ class VideoWriter:
         self.frames = 0
 
     def write(self, img: np.ndarray) -> None:
-        import cv2
-
         if self._w is None:
             h, w = img.shape[:2]
             self._w = cv2.VideoWriter(str(self.path), cv2.VideoWriter_fourcc(*"MJPG"), self.fps, (w, h))

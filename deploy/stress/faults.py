@@ -39,12 +39,32 @@ import json
 import math
 import os
 import signal
+import subprocess
+import sys
 import tempfile
 import time
 from dataclasses import dataclass, field
 from typing import Callable
 
+import msgpack
+
 from deploy.fleet.lab import Lab
+from shared.curve import load_public, load_secret
+from shared.errors import InputError
+from shared.panorama import compute_panoramas
+from shared.wire import (
+    MAX_DATA_BYTES,
+    WIRE_VERSION,
+    Bye,
+    Heartbeat,
+    Hello,
+    HostStatus,
+    Kind,
+    PanoramaMsg,
+    encode_control,
+    encode_panorama,
+    topic,
+)
 
 NS = 1_000_000_000
 HOLD_S = 1.0          # how long a lasting fault (partition, mute, a tapped data plane) is held
@@ -95,7 +115,7 @@ def _worker_stop_report(lab: Lab, robot: int, after_ns: int) -> int | None:
     return None
 
 
-def _stale_acted(lab: Lab, since_ns: int) -> int:
+def stale_acted(lab: Lab, since_ns: int) -> int:
     """Sum over administrator instances of the growth of ``stale_acted`` since ``since_ns``."""
     total = 0
     runs: list[list[dict]] = [[]]
@@ -193,9 +213,6 @@ def _frame_fields(c: Ctx) -> dict:
 
 
 def _panorama_frame(robot: int, epoch: int, seq: int, capture_ns: int, anchor: bool = True) -> bytes:
-    from shared.panorama import compute_panoramas
-    from shared.wire import PanoramaMsg, encode_panorama
-
     pans = compute_panoramas([[0.0, 0.0], [0.3, 0.0], [0.0, 0.4]], [0.0, 1.0, 2.0],
                              anchor=(0.0, 0.0) if anchor else None)
     return encode_panorama(PanoramaMsg(robot, epoch, seq, capture_ns, capture_ns, 0.0, pans[0]))
@@ -207,10 +224,6 @@ def _future_frame(c: Ctx) -> None:
 
 
 def _oversized_frame(c: Ctx) -> None:
-    import msgpack
-
-    from shared.wire import MAX_DATA_BYTES, WIRE_VERSION, Kind, topic
-
     f = _frame_fields(c)
     rows = b"\x00" * (16 * ((2 * MAX_DATA_BYTES) // 16))   # well past the SUB's MAXMSGSIZE
     body = msgpack.packb([WIRE_VERSION, int(Kind.PANORAMA), c.robot, f["epoch"], f["seq"], f["now"], f["now"], 0.0,
@@ -269,11 +282,6 @@ def _foreign_control(c: Ctx) -> None:
     say they are ``host-x``, ``host-<victim host>``, ``robot-<victim>`` and a robot outside the
     fleet, sending a HostStatus, a Hello claiming the pid of a process the lab started for the
     purpose, a Heartbeat and a Bye."""
-    import subprocess
-    import sys
-
-    from shared.wire import Bye, Heartbeat, Hello, HostStatus, encode_control
-
     lab = c.lab
     bystander = subprocess.Popen(["sleep", "600"])
     c.state["bystander"] = bystander
@@ -285,8 +293,6 @@ def _foreign_control(c: Ctx) -> None:
     ids = [b"host-x", b"host-" + c.host.encode(), b"robot-%d" % c.robot, b"robot-%d" % (lab.n + 7)]
     keys: list = [None]
     if lab.curve:
-        from shared.curve import load_public, load_secret
-
         kd = lab.workdir / "keys"
         pub, sec = load_secret(kd / f"host-{c.host}.key_secret")
         keys.append([load_public(kd / "admin.key").decode(), pub.decode(), sec.decode()])
@@ -418,7 +424,7 @@ def run_scenario(lab: Lab, name: str, timeout_s: float = 30.0) -> dict:
             by.kill()
             by.wait(5)
     _detection(lab, sc, c, watch, affected, t0, result)
-    result["stale_acted"] = _stale_acted(lab, t0)
+    result["stale_acted"] = stale_acted(lab, t0)
     result["ended"] = _ended(lab, sc, c, affected, t0)
     # what the loop did meanwhile (why a resume took long): workers the administrator lost,
     # workers the agents (re)started
@@ -542,8 +548,6 @@ def main(args) -> int:
     names = tuple(args.only) if args.only else SCENARIOS
     bad = [n for n in names if n not in SCENARIOS]
     if bad:
-        from shared.errors import InputError
-
         raise InputError(f"--only {bad[0]!r}: scenarios are {', '.join(SCENARIOS)}")
     with tempfile.TemporaryDirectory(prefix="visflock-faults-") as d:
         with faults_lab(d, hosts=args.hosts, robots_per_host=args.robots_per_host,

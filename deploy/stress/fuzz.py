@@ -18,24 +18,49 @@ lease was accepted, which is then reported).
 from __future__ import annotations
 
 import json
+import os
+import tempfile
 import time
 from pathlib import Path
 
 import msgpack
-from hypothesis import HealthCheck, given, settings
-from hypothesis import strategies as st
+import zmq
+from hypothesis import HealthCheck, given, settings, strategies as st
 
+from administrator.auth import topic_robot
+from deploy.fleet.plan import parse_fleet
+from deploy.processes import flock_argv, spawn, stop
+from pyrobot.bus import ControlClient
+from pyrobot.link import LinkConfig, SpheroLink
+from pyrobot.worker import Worker, WorkerConfig
 from shared.errors import ConfigError, InputError, ProtocolError
+from shared.loop_settings import LoopSettings
+from shared.panorama import compute_panoramas
+from shared.wire import (
+    Bye,
+    Config,
+    ConfigAck,
+    Enable,
+    FrameAck,
+    Heartbeat,
+    Hello,
+    HostStatus,
+    PanoramaMsg,
+    Stop,
+    StopAck,
+    Telemetry,
+    decode_control,
+    decode_panorama,
+    encode_control,
+    encode_panorama,
+)
+from sim.world import protocol as W
+from sim.world.client import WorldClient
 
 FLEET_40 = Path(__file__).resolve().parents[1] / "examples" / "fleet-40.toml"
 
 
 def _examples():
-    from shared.loop_settings import LoopSettings
-    from shared.panorama import compute_panoramas
-    from shared.wire import (Bye, Config, ConfigAck, Enable, FrameAck, Heartbeat, Hello, HostStatus, PanoramaMsg,
-                             Stop, StopAck, Telemetry, encode_control, encode_panorama)
-
     pans = compute_panoramas([[0, 0], [3, 0], [0, 4], [-5, 1]], [0.0, 1.0, 2.0, 3.0], anchor=(0.0, 0.0))
     data = [encode_panorama(PanoramaMsg(0, 7, s, 10 + s, 20 + s, 0.5, pans[s % 4])) for s in range(4)]
     control = [encode_control(m) for m in (
@@ -137,11 +162,6 @@ def _hyp(n: int, seed: int):
 def fuzz(cases: int, seed: int = 0, worker_sink=None) -> dict:
     """Run about ``cases`` cases split over the targets; ``worker_sink(kind, bytes)`` receives
     every data/control case as well (the no-motion check)."""
-    from administrator.auth import topic_robot
-    from deploy.fleet.plan import parse_fleet
-    from shared.wire import decode_control, decode_panorama
-    from sim.world import protocol as W
-
     data, control = _examples()
     world_bases = [W.encode_request("state", 1, None), W.encode_request("fault", 2, {"robot": 0, "mode": "drop"})]
     targets = {
@@ -189,16 +209,6 @@ class WorkerSink:
     """A real worker on a real emulated BOLT, fed every fuzz case (see the module docstring)."""
 
     def __init__(self, world_info: dict, lock_dir: str) -> None:
-        import os
-
-        import zmq
-
-        from pyrobot.bus import ControlClient
-        from pyrobot.link import LinkConfig, SpheroLink
-        from pyrobot.worker import Worker, WorkerConfig
-        from shared.loop_settings import LoopSettings
-        from shared.wire import Config, encode_control
-
         os.environ["VISFLOCK_LOCK_DIR"] = lock_dir
         self.ctx = zmq.Context()
         self.router = self.ctx.socket(zmq.ROUTER)
@@ -216,8 +226,6 @@ class WorkerSink:
         self.enabled_by_fuzz = 0
 
     def __call__(self, kind: str, b: bytes) -> None:
-        import zmq
-
         w = self.worker
         if kind == "data":
             w._on_panorama(b, self.ctl)
@@ -241,11 +249,6 @@ class WorkerSink:
 
 
 def main(args) -> int:
-    import tempfile
-
-    from deploy.processes import flock_argv, spawn, stop
-    from sim.world.client import WorldClient
-
     with tempfile.TemporaryDirectory(prefix="visflock-fuzz-") as d:
         world = spawn(flock_argv("world", "--robots", "1", "--clock", "realtime"), ready=True)
         try:

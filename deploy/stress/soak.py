@@ -21,6 +21,7 @@ import time
 import numpy as np
 
 from deploy.fleet.lab import Lab
+from deploy.stress.faults import stale_acted
 
 
 def _proc(pid: int) -> tuple[int, int] | None:
@@ -89,9 +90,8 @@ def main(args) -> int:
             except Exception:
                 recovered = False
             stats = lab.events_of("admin", "stats")
-            from deploy.stress.faults import _stale_acted
 
-            stale = _stale_acted(lab, 0)
+            stale = stale_acted(lab, 0)
     p99 = [(s["t"], s["p99_ms"]) for s in samples if s.get("p99_ms") is not None]
     first = [v for t, v in p99 if t <= 60]
     last = [v for t, v in p99 if t >= duration - 60]

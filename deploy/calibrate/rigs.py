@@ -1,0 +1,185 @@
+"""What a calibration drives and watches: a rig of robots whose links live in their own process
+(:mod:`deploy.calibrate.links`) and whose frames go through the administrator's vision, on the
+emulated rig (:class:`EmulatedRig`: world, simulated camera) or on a fleet's own robots on one
+host (:class:`FleetRig`: its adapters, its camera). :mod:`deploy.calibrate.delay` and
+:mod:`deploy.calibrate.yaw` measure on either.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import multiprocessing
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from administrator.frames import Frame
+from administrator.pipeline import Administrator
+from deploy.calibrate.links import drive_links
+from deploy.fleet.plan import plan
+from deploy.fleet.vision import open_source, rig_admin_config
+from deploy.processes import flock_argv, spawn, stop
+from pyrobot.link import LinkConfig
+from shared.bolt import identity_pattern
+from shared.errors import ConfigError, DeadlineError
+from sim.camera.feed import WorldCamera
+from sim.camera.render import Renderer
+from sim.world.client import WorldClient
+
+NS = 1_000_000_000
+
+
+class _Rig:
+    """What a calibration drives and watches (a context manager): ``robots`` robots, their
+    links in their own process (:func:`deploy.calibrate.links.drive_links`: spherov2's client behind the latest-wins
+    mailbox, every target handed over each frame period as a worker would), frames through the
+    administrator's vision. ``frame()`` -> ``(t_s, result, true headings or None)``;
+    ``heading(result, k)``, ``position(result, k)``: robot ``k`` as vision saw it;
+    ``send((k, heading[, speed]))``; ``check()`` raises when the link process died;
+    ``truth_yaw_rad()``: the robots' true yaw offsets where they are known (emulation)."""
+
+    what = "calibration"
+    robots = 0
+    identities: list[int] = []
+
+    def _start_links(self, es, links: list, targets: list[int], period_s: float) -> None:
+        ctx = multiprocessing.get_context("spawn")
+        self._conn, child_conn = ctx.Pipe()
+        self._driver = ctx.Process(target=drive_links, args=(child_conn, links, [int(x) for x in targets], period_s),
+                                   daemon=True)
+        self._driver.start()
+        es.callback(self._stop_driver)
+        if not self._conn.poll(60):
+            raise DeadlineError(f"{self.what}: the robot links did not connect within 60 s")
+        hello = self._conn.recv()
+        if "error" in hello:
+            raise DeadlineError(f"{self.what}: {hello['error']}")
+
+    def now(self) -> float:
+        """The frames' clock now (seconds): frame times and this are comparable."""
+        raise NotImplementedError  # each rig has its own clock
+
+    def heading(self, res, k: int) -> float:
+        i = self.identities[k]
+        return float(res.heading_m[i]) if res.state is not None and i < len(res.heading_m) else math.nan
+
+    def position(self, res, k: int):
+        return res.xy_m[self.identities[k]]
+
+    def truth_yaw_rad(self) -> list[float] | None:
+        return None
+
+    def send(self, target: tuple) -> None:
+        self._conn.send(target)
+
+    def check(self) -> None:
+        if not self._driver.is_alive():
+            raise DeadlineError(f"{self.what}: the link process exited")
+
+    def _stop_driver(self) -> None:
+        try:
+            self._conn.send(None)
+        except (BrokenPipeError, OSError):
+            pass
+        self._driver.join(15)
+        if self._driver.is_alive():
+            self._driver.terminate()
+
+    def __exit__(self, *exc: object) -> None:
+        self._es.close()
+
+
+class EmulatedRig(_Rig):
+    """A calibration's emulated rig: a realtime world of ``cfg``'s robots behind spherov2's
+    TCP relay, the simulated camera drawing it, vision. ``targets``: each robot's first BOLT
+    heading. Also ``world`` (a :class:`~sim.world.client.WorldClient`), for the truth."""
+
+    def __init__(self, cfg, targets: list[int], seed: int, what: str) -> None:
+        self.cfg, self.targets, self.seed, self.what = cfg, [int(x) for x in targets], seed, what
+        self.robots = cfg.run.robots
+        self.identities = list(range(self.robots))
+
+    def __enter__(self) -> "EmulatedRig":
+        cfg = self.cfg
+        self._es = es = contextlib.ExitStack()
+        try:
+            d = es.enter_context(tempfile.TemporaryDirectory(prefix="visflock-rig-"))
+            path = Path(d) / "config.toml"
+            path.write_text(cfg.to_toml(), encoding="utf-8")
+            world_proc = spawn(flock_argv("world", "--config", str(path)), ready=True, timeout_s=60)
+            es.callback(stop, world_proc, 5)
+            info = world_proc.info
+            links = [LinkConfig(transport="tcp", name=info["names"][r], tcp_host=info["tcp_host"],
+                                tcp_port=info["tcp_port"], bt_adapter=f"rig-{info['tcp_port']}",
+                                identity=identity_pattern(r, cfg.admin.palette)) for r in range(self.robots)]
+            self._start_links(es, links, self.targets, cfg.run.frame_period_s)
+            self.world = es.enter_context(WorldClient(info["control"], timeout_s=10))
+            self.camera = es.enter_context(WorldCamera(Renderer(cfg.render, cfg.admin.palette), cfg.placement,
+                                                       list(range(self.robots)),
+                                                       np.random.default_rng([self.seed, 0xCA])))
+            self.vision = Administrator(cfg.admin)
+        except BaseException:
+            es.close()
+            raise
+        return self
+
+    def frame(self):
+        snap = self.world.snapshot()
+        t = snap.scene_ns / NS
+        res = self.vision.process(Frame(self.camera.render(snap), t, int(snap.frame), "BayerRG10"))
+        return t, res, snap.headings
+
+    def now(self) -> float:
+        return self.world.snapshot().scene_ns / NS
+
+    def truth_yaw_rad(self) -> list[float]:
+        return list(self.world.state()["yaw_offset_rad"])
+
+
+class FleetRig(_Rig):
+    """A calibration on a fleet's own robots from one of its hosts: the robots the fleet's
+    plan puts on ``host`` (default the administrator's), linked from this process through
+    their adapters (bleak, or the adapter's relay), seen through ``source``
+    (:func:`deploy.fleet.vision.open_source`) and vision (:func:`deploy.fleet.vision.rig_admin_config`).
+    ``fleet_indices``: which of the fleet's robots (positions in the file) these are."""
+
+    def __init__(self, fleet, source: str, vision_path=None, world_poses: str | None = None, host: str = "",
+                 seed: int = 0, what: str = "calibration", targets: list[int] | None = None) -> None:
+        self.fleet, self.source_spec, self.vision_path, self.world_poses = fleet, source, vision_path, world_poses
+        self.host = host or fleet.administrator.host
+        self.seed, self.what = seed, what
+        self.placements = plan(fleet).on_host(self.host)
+        if not self.placements:
+            raise ConfigError(f"host {self.host!r}: the fleet's plan puts no robot there (choose one with --host)")
+        self.robots = len(self.placements)
+        self.fleet_indices = [p.index for p in self.placements]
+        self.identities = [fleet.identity_index(i) for i in self.fleet_indices]
+        self.targets = [0] * self.robots if targets is None else [int(x) for x in targets]
+
+    def __enter__(self) -> "FleetRig":
+        self._es = es = contextlib.ExitStack()
+        try:
+            cfg = rig_admin_config(self.fleet, self.vision_path)
+            links = [self.fleet.link_config(p.index, p.adapter, p.relay, self.host) for p in self.placements]
+            self._start_links(es, links, self.targets, self.fleet.loop.frame_period_s)
+            self.source = es.enter_context(open_source(self.source_spec, cfg, self.fleet, self.world_poses,
+                                                       seed=self.seed))
+            self.vision = Administrator(cfg)
+        except BaseException:
+            es.close()
+            raise
+        return self
+
+    def frame(self):
+        frame = self.source.read(1.0)
+        # the frames' clock against this host's: a live camera stamps this host's monotonic
+        # clock (offset about 0); a recording or the emulated world has its own
+        received = frame.meta.get("received_monotonic", time.monotonic())
+        self._offset = frame.capture_time_s - received
+        return frame.capture_time_s, self.vision.process(frame), None
+
+    def now(self) -> float:
+        return time.monotonic() + self._offset
