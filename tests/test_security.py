@@ -23,7 +23,7 @@ from shared.curve import CurveClientConfig, load_secret, write_keypair
 from shared.errors import ConfigError
 from shared.loop_settings import LoopSettings
 from shared.panorama import compute_panoramas
-from shared.wire import Hello, PanoramaMsg, SocketSettings, encode_panorama, topic
+from shared.wire import Hello, PanoramaMsg, SocketSettings, decode_panorama, encode_panorama, topic
 
 SOCK = SocketSettings(data_linger_ms=0, control_linger_ms=0)
 PAN = compute_panoramas([[0, 0], [3, 0]], [0.0, 0.0])[0]
@@ -142,7 +142,7 @@ def test_only_a_known_worker_gets_its_own_topic(keys) -> None:
                 except zmq.Again:
                     return None
             assert publish_until(hub, 1, own.recv, 5) is not None  # the control: its own robot arrives
-            for s in (other, stranger, plain):
+            for s in (stranger, plain):
                 assert publish_until(hub, 1, lambda: nb(s), 0.5) is None
             assert hub.auth.counts.unknown_key >= 1          # the stranger's key was refused by ZAP
             assert hub.publisher.gate.counts.refused_user >= 1  # robot 2 asked for robot 1's topic
@@ -150,12 +150,22 @@ def test_only_a_known_worker_gets_its_own_topic(keys) -> None:
             own2 = PanoramaSubscriber(ctx, ep, 2, SOCK, client(d, "robot-2"))
             try:
                 assert publish_until(hub, 2, own2.recv, 5) is not None
-                time.sleep(0.05)  # let the last robot-2 frames in flight arrive, then drop them
-                while own2.recv() is not None:
-                    pass
-                assert publish_until(hub, 1, own2.recv, 0.3) is None
             finally:
                 own2.close()
+            # The socket with robot 2's key that asked for robot 1's topic (and everything) asks
+            # for its own too. Robot 1's frame goes out before robot 2's each time, and one
+            # connection keeps the order, so had any of robot 1's got through (here or above),
+            # the first frame to arrive would be robot 1's.
+            other.setsockopt(zmq.SUBSCRIBE, topic(2))
+
+            def robot_1_then_2() -> bytes | None:
+                hub.service(0.0)
+                for robot in (1, 2):
+                    hub.publisher.send_frame(encode_panorama(PanoramaMsg(robot, hub.epoch, 1, time.monotonic_ns(), 1,
+                                                                         0.0, PAN)))
+                return nb(other)
+            first = wait_for(robot_1_then_2, 5, "robot 2's frame on the socket with robot 2's key")
+            assert decode_panorama(first).robot == 2
         finally:
             own.close()
             for s in (other, stranger, plain):
