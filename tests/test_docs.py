@@ -1,6 +1,6 @@
 """The docs: generated references up to date, no path outside the repository, every relative
-link (and its anchor) resolving, every ``flock`` command and option they name existing,
-BENCHMARKS.md under 10 KB.
+link (and its anchor) and every repository path named in the text existing, every ``flock``
+command and option they name existing, BENCHMARKS.md under 10 KB.
 
 Each check is a function over a checkout's files that returns its offenders, so that it is
 run once on this checkout and once on a planted bad doc: a check that finds nothing in a bad
@@ -116,6 +116,28 @@ def broken_links(root: Path) -> list[str]:
     return bad
 
 
+# A path in the checkout named in a doc's text: a top-level folder, then anything up to a
+# word character, ``*`` (a glob) or ``@`` (a systemd template).
+REPO_PATH = re.compile(r"(?<![\w./-])((?:shared|sim|administrator|pyrobot|deploy|tests|docs|\.ci)/[\w./@*-]*[\w*@])")
+
+
+def missing_paths(root: Path, skip: tuple[str, ...] = ()) -> list[str]:
+    """``file:line: path`` for each repository path a doc names (``deploy/run/config.py``,
+    ``docs/figures/scenes/scene-*.png``) that does not exist in ``root`` (a glob: matches
+    nothing). ``skip``: docs (relative paths) not checked."""
+    bad = []
+    for doc in docs(root):
+        rel = doc.relative_to(root).as_posix()
+        if rel in skip:
+            continue
+        for n, line in enumerate(doc.read_text(encoding="utf-8").splitlines(), 1):
+            for path in REPO_PATH.findall(line):
+                found = any(root.glob(path)) if "*" in path else (root / path).exists()
+                if not found:
+                    bad.append(f"{rel}:{n}: {path}")
+    return bad
+
+
 def _commands(doc: Path) -> list[tuple[int, str]]:
     """``(line, command)`` of every ``flock ...`` a doc names: a code span, or a line of a
     code block (continued with a trailing backslash, its comment dropped)."""
@@ -196,6 +218,14 @@ def test_every_relative_link_resolves():
     assert not bad, "broken links:\n" + "\n".join(bad)
 
 
+def test_every_repository_path_named_exists():
+    # The generated references quote the code's help and docstrings, some of which still name
+    # the docs' old paths (docs/model.md, docs/run.md, docs/loop.md): fixed where the code's
+    # owners write them, then this skip goes.
+    bad = missing_paths(ROOT, skip=tuple(REFERENCES))
+    assert not bad, "paths the docs name that the checkout does not have:\n" + "\n".join(bad)
+
+
 def test_every_flock_command_and_option_named_exists():
     bad = unknown_commands(ROOT)
     assert not bad, "commands or options the docs name that flock does not have:\n" + "\n".join(bad)
@@ -227,7 +257,8 @@ def checkout(tmp_path: Path) -> Path:
         "```sh\nflock run --robots 10 \\\n    --out runs/x   # a run\n```\n", encoding="utf-8")
     (tmp_path / "docs" / "guide" / "a.md").write_text(
         "# The `flock sim` guide\n\n## Usage\n\n## Usage\n\n![x](../figures/x.png) [top](../../README.md#top) "
-        "[self](#the-flock-sim-guide)\n\n```sh\ncat [not](a/link.md)\n```\n", encoding="utf-8")
+        "[self](#the-flock-sim-guide)\n\nFigures in `docs/figures/x*.png`, this page docs/guide/a.md.\n\n"
+        "```sh\ncat [not](a/link.md)\n```\n", encoding="utf-8")
     return tmp_path
 
 
@@ -235,6 +266,7 @@ def test_a_clean_checkout_passes_every_check(checkout: Path):
     assert outside_paths(checkout) == []
     assert broken_links(checkout) == []
     assert unknown_commands(checkout) == []
+    assert missing_paths(checkout) == []
     assert oversized_benchmarks(checkout) == []
 
 
@@ -265,6 +297,14 @@ def test_a_broken_link_is_found(checkout: Path, link: str):
 def test_an_unknown_command_or_option_is_found(checkout: Path, text: str):
     (checkout / "docs" / "guide" / "bad.md").write_text(f"# Bad\n\n{text}\n", encoding="utf-8")
     assert [b.split(":", 1)[0] for b in unknown_commands(checkout)] == ["docs/guide/bad.md"]
+
+
+@pytest.mark.parametrize("text", ["see docs/model.md.", "`deploy/runconfig.py`", "in docs/figures/y*.png",
+                                  "(sim/nothing/)"])
+def test_a_missing_repository_path_is_found(checkout: Path, text: str):
+    (checkout / "docs" / "guide" / "bad.md").write_text(f"# Bad\n\n{text}\n", encoding="utf-8")
+    assert [b.split(": ", 1)[0] for b in missing_paths(checkout)] == ["docs/guide/bad.md:3"]
+    assert missing_paths(checkout, skip=("docs/guide/bad.md",)) == []
 
 
 def test_oversized_benchmarks_are_found(checkout: Path):
