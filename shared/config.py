@@ -15,6 +15,8 @@ import typing
 from pathlib import Path
 from typing import Any, Mapping, TypeVar
 
+import tomli_w
+
 from shared.errors import ConfigError
 
 T = TypeVar("T")
@@ -200,6 +202,4 @@ def load_toml(path: str | Path, cls: type[T], table: str | None = None) -> T:
 
 def dump_toml(mapping: Mapping[str, Any]) -> str:
     """TOML text for a mapping of plain data."""
-    import tomli_w
-
     return tomli_w.dumps(dict(mapping))

@@ -22,6 +22,8 @@ import stat
 from dataclasses import dataclass
 from pathlib import Path
 
+import zmq
+
 from shared.errors import ConfigError
 
 KEY_LEN = 40
@@ -67,8 +69,6 @@ def _write(path: Path, text: str, mode: int) -> None:
 def write_keypair(directory: str | Path, name: str, overwrite: bool = False) -> tuple[Path, Path, bool]:
     """Create ``NAME.key`` and ``NAME.key_secret`` in ``directory`` (made 0700 if new).
     Existing keys are kept unless ``overwrite``. Returns the paths and whether keys were made."""
-    import zmq
-
     d = Path(directory)
     d.mkdir(mode=0o700, parents=True, exist_ok=True)
     pub, sec = public_path(d, name), secret_path(d, name)

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-from shared.bolt import SPEED_M_S
+from shared.bolt import SPEED_M_S, TIME_UNIT_S
 from shared.config import setting, validate
 from shared.errors import ConfigError
 from shared.model.params import ModelParams, interpretation, with_variant
@@ -73,8 +73,6 @@ class LoopSettings:
             raise ConfigError(f"enable_lease_s = {self.enable_lease_s!r}: must exceed enable_ivl_s = "
                               f"{self.enable_ivl_s!r} or every lease lapses before it is renewed")
         if self.model.delay_tu > 0:
-            from shared.bolt import TIME_UNIT_S
-
             self.model.delay_steps(self.frame_period_s / TIME_UNIT_S)
 
     @property

@@ -20,7 +20,9 @@ from typing import Sequence
 import numpy as np
 
 from shared.arrays import as_point, as_points, as_positive, as_vector
+from shared.compile import compiled
 from shared.errors import InputError
+from shared.model import kernels
 
 TWO_PI = 2.0 * math.pi
 
@@ -29,16 +31,12 @@ def kernel_backend(compiled: bool):
     """The kernel functions: plain Python, or the numba-compiled versions of the same source."""
     if compiled:
         return _compiled_kernels()
-    from shared.model import kernels
-
     return kernels
 
 
 @functools.cache
 def _compiled_kernels():
-    # cached here: the import statement alone was 0.9 us of a worker's every model step
-    from shared.compile import compiled
-
+    # cached: a worker asks on its every model step
     return compiled("shared.model.kernels")
 
 
@@ -85,10 +83,8 @@ class Panorama:
 
     def apparent_distance(self, radius: float = 1.0, wide_objects: str = "contact") -> np.ndarray:
         """``(K,)`` apparent distances ``R = a / sin(width / 2)`` in the units of ``radius``."""
-        from shared.model.kernels import distance_over_radius
-
         wide = 1.0 if wide_objects == "formula" else 0.0
-        return np.array([radius * distance_over_radius(w, wide) for w in self.widths])
+        return np.array([radius * kernels.distance_over_radius(w, wide) for w in self.widths])
 
     @property
     def coverage(self) -> float:
