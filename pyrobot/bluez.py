@@ -28,6 +28,8 @@ import re
 import time
 from typing import NamedTuple, Protocol
 
+from spherov2.controls.v2 import Packet
+
 from shared.errors import DeadlineError, HardwareError
 
 BLUEZ = "org.bluez"
@@ -62,8 +64,6 @@ class RobotDisconnect(Protocol):
 def stop_packet(heading_deg: int = 0) -> bytes:
     """A BOLT ``drive_with_heading`` at speed 0, as spherov2 encodes it (to the secondary
     processor, asking for no answer: nobody listens for one)."""
-    from spherov2.controls.v2 import Packet
-
     flags = Packet.Flags.is_activity | Packet.Flags.has_target_id | Packet.Flags.has_source_id
     h = int(heading_deg) % 360
     return bytes(Packet(flags, 0x16, 0x07, 0, 0x12, 0x01, bytearray([0, h >> 8, h & 0xFF, 0])).build())

@@ -26,9 +26,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from shared.bolt import TIME_UNIT_S, speed_to_byte, world_to_bolt_deg, wrap_rad
-from shared.loop_settings import LoopSettings
+from shared.loop_settings import LoopSettings, robot_model
 from shared.model.core import DelayLine, perceive
-from shared.panorama import Panorama
+from shared.panorama import Panorama, compute_panoramas
 from shared.wire import STATE_CALIBRATING, STATE_DRIVING, PanoramaMsg
 
 
@@ -82,9 +82,6 @@ def warm_up_kernels() -> None:
     call, which takes seconds: a worker doing that on its first panorama answers nobody
     meanwhile, and its administrator rightly takes it for hung. The kernels depend on the
     argument types only, so any parameters do."""
-    from shared.loop_settings import robot_model
-    from shared.panorama import compute_panoramas
-
     params = robot_model()
     now, prev = compute_panoramas([[0.0, 0.0], [3.0, 0.5], [-2.0, 2.5]], [0.0, 0.5, 1.0], anchor=(4.0, -3.0),
                                   compiled=True)[:2]

@@ -58,6 +58,7 @@ adapter. The lock does not span hosts: a relay host serialises its own connects.
 
 from __future__ import annotations
 
+import asyncio
 import errno
 import fcntl
 import logging
@@ -66,9 +67,18 @@ import re
 import socket
 import threading
 import time
+from concurrent.futures import Future
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, NamedTuple, Protocol
+
+import bleak
+from spherov2.adapter.bleak_adapter import BleakAdapter
+from spherov2.adapter.tcp_adapter import get_tcp_adapter
+from spherov2.commands.drive import DriveFlags
+from spherov2.controls.v2 import Packet
+from spherov2.toy.bolt import BOLT
+from spherov2.types import ToyType
 
 from shared.bolt import COMMAND_INTERVAL_S, IdentityPattern
 from shared.config import setting, validate
@@ -91,8 +101,6 @@ class RobotError(HardwareError):
 
 
 def _error_name(code: int) -> str:
-    from spherov2.controls.v2 import Packet
-
     try:
         return Packet.Error(code).name
     except ValueError:
@@ -234,8 +242,6 @@ def bolt_class():
     packets included, is spherov2's own code."""
     global _BOLT_CLASS
     if _BOLT_CLASS is None:
-        from spherov2.toy.bolt import BOLT
-
         class PacedBOLT(BOLT):
             ack_timeout_s = 0.5
             sender_error: BaseException | None = None  # why spherov2's sender thread ended
@@ -316,10 +322,6 @@ def bleak_adapter_class(adapter: str, backends: tuple[type, type] | None = None)
     cls = _BLEAK_CLASSES.get(key)
     if cls is not None:
         return cls
-    import asyncio
-
-    import bleak
-    from spherov2.adapter.bleak_adapter import BleakAdapter
 
     common = {"bluez": {"adapter": adapter}} if adapter else {}
     client_kw = dict(common, **({"backend": backends[0]} if backends else {}))
@@ -375,10 +377,6 @@ def tcp_adapter_class(host: str, port: int, request_timeout_s: float):
     joins that thread) never returns, and the link stays down for good. Here the receiver's end
     fails every waiting request, and no request waits longer than ``request_timeout_s`` (the
     relay's connect to its robot included)."""
-    from concurrent.futures import Future
-
-    from spherov2.adapter.tcp_adapter import get_tcp_adapter
-
     base = get_tcp_adapter(host, port)
 
     class RelayAdapter(base):
@@ -571,8 +569,6 @@ class SpheroLink:
         return self._ticket
 
     def _apply_interval(self, toy) -> None:
-        from spherov2.types import ToyType
-
         t = type(toy).toy_type
         toy.toy_type = ToyType(t.display_name, t.prefix, t.filter_prefix, self._interval)
 
@@ -745,8 +741,6 @@ class SpheroLink:
                 self._pending = cmd
 
     def _send(self, heading: int, speed: int) -> None:
-        from spherov2.commands.drive import DriveFlags
-
         self._last_write_ns = time.monotonic_ns()
         self._wrote()
         self._counts["sent"] += 1

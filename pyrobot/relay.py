@@ -33,13 +33,19 @@ from __future__ import annotations
 
 import asyncio
 import math
+import os
 import re
+import signal
 import socket
 import struct
 import threading
 from dataclasses import dataclass
 from typing import Any, Callable
 
+import bleak
+
+from pyrobot.bluez import BluezDisconnect, Robot, stop_packet
+from pyrobot.link import AdapterLock
 from shared.config import setting, validate
 from shared.errors import ConfigError
 
@@ -94,8 +100,6 @@ class Relay:
         self._client_backend = client_backend
         self._scanner_backend = scanner_backend
         if release == "bluez":
-            from pyrobot.bluez import BluezDisconnect
-
             release = BluezDisconnect()
         self._release = release
         self._lock_dir = lock_dir
@@ -244,8 +248,6 @@ class Relay:
 
     async def _exclusive(self):
         """The adapter, for one scan or connect: this relay's lock, then the host's file lock."""
-        from pyrobot.link import AdapterLock
-
         lock = AdapterLock(self.cfg.adapter, self._lock_dir)
         await asyncio.wait_for(self._adapter_lock.acquire(), self.cfg.lock_timeout_s + 0.1)
         cancel = threading.Event()
@@ -268,8 +270,6 @@ class Relay:
         return {} if self._scanner_backend is None else {"backend": self._scanner_backend}
 
     async def _scan(self, timeout_s: float) -> list:
-        import bleak
-
         held = await self._exclusive()
         try:
             found = await bleak.BleakScanner.discover(timeout_s, bluez=self._bluez(), **self._scanner_kw())
@@ -280,8 +280,6 @@ class Relay:
         return found
 
     async def _find(self, name: str, timeout_s: float):
-        import bleak
-
         held = await self._exclusive()
         try:
             d = await bleak.BleakScanner.find_device_by_name(name, timeout_s, bluez=self._bluez(), **self._scanner_kw())
@@ -293,8 +291,6 @@ class Relay:
         return d
 
     async def _connect(self, link: _Link, address: str) -> None:
-        import bleak
-
         if link.client is not None or link.dropped:
             raise ConnectionError(f"this connection held {link.address} already: open a new one")
         if address in self._links:
@@ -349,8 +345,6 @@ class Relay:
         link.client = None
         try:
             if client.is_connected and not link.dropped:
-                from pyrobot.bluez import stop_packet
-
                 try:
                     await asyncio.wait_for(client.write_gatt_char(API_UUID, stop_packet(), True), self.cfg.io_timeout_s)
                     self.counts["stops"] += 1
@@ -363,8 +357,6 @@ class Relay:
             except Exception:  # noqa: BLE001 (bleak gave up: the device may still be connected)
                 pass
             if self._release is not None:
-                from pyrobot.bluez import Robot
-
                 try:
                     await asyncio.to_thread(self._release.disconnect, Robot(link.name, address, self.cfg.adapter),
                                             self.cfg.io_timeout_s)
@@ -410,9 +402,6 @@ def _keepalive(writer: asyncio.StreamWriter, idle_s: float) -> None:
 
 def run_relay(cfg: RelayConfig, on_ready: Callable[[dict], None], **kw: Any) -> int:
     """Serve until SIGINT/SIGTERM, then stop and disconnect every robot; an exit status."""
-    import os
-    import signal
-
     async def main() -> None:
         relay = Relay(cfg, **kw)
         stop = asyncio.Event()

@@ -51,7 +51,7 @@ from dataclasses import dataclass, field
 import zmq
 
 from pyrobot.bus import ControlClient, PanoramaSubscriber
-from pyrobot.controller import Command, Controller
+from pyrobot.controller import Command, Controller, warm_up_kernels
 from pyrobot.link import BATTERY_STATES, LinkConfig, RobotLink, SpheroLink
 from pyrobot.rules import NS, DriveGate, SequenceFilter, SocketWatch
 from shared.config import setting, validate
@@ -168,7 +168,6 @@ class Worker:
 
     def run(self) -> int:
         if self.cfg.compiled:  # before anyone waits on this process (see warm_up_kernels)
-            from pyrobot.controller import warm_up_kernels
 
             warm_up_kernels()
         ctx = zmq.Context()
