@@ -32,6 +32,8 @@ import http.server
 import ipaddress
 import json
 import math
+import os
+import socket
 import sys
 import threading
 import time
@@ -42,8 +44,11 @@ from pathlib import Path
 from typing import Any, Callable
 from urllib.parse import parse_qs, urlsplit
 
+import numpy as np
+
 from shared.config import setting, validate
 from shared.errors import ConfigError
+from shared.metrics import collision_agents, milling, polarization
 from shared.priority import background_thread
 
 ACTION_HEADER = "X-Visflock"
@@ -391,8 +396,6 @@ class LiveServer:
         handler = type("LiveHandler", (_Handler,), {"live": self})
         cls = _LiveHTTPServer
         if ":" in self.settings.host:
-            import socket
-
             cls = type("LiveHTTPServer6", (_LiveHTTPServer,), {"address_family": socket.AF_INET6})
         try:
             self._httpd = cls((self.settings.host, self.settings.port), handler)
@@ -452,10 +455,6 @@ def frame_metrics(xy_m, heading_rad, edges: list, radius_m: float) -> dict:
     ``(N,)`` headings (``None`` with fewer than two robots), ``O`` the mean coverage of the
     panoramas' ``(K, 2)`` edge lists, ``collisions`` the share of robots touching another
     (centres closer than ``2 radius_m`` plus 1 mm, as ``summary.json`` counts them)."""
-    import numpy as np
-
-    from shared.metrics import collision_agents, milling, polarization
-
     xy = np.asarray(xy_m, dtype=float).reshape(-1, 2)
     h = np.asarray(heading_rad, dtype=float)
     n = len(h)
@@ -474,9 +473,6 @@ def health_table(control, robots, latency_ms: dict[int, float]) -> dict:
     plane (``administrator.hub.ControlServer``). ``latency_ms``: robot -> its newest
     capture -> command time, shown for workers on this host only (the worker's clock is this
     one only there)."""
-    import os
-    import socket
-
     now = time.monotonic_ns()
     here = socket.gethostname()
     rows = []
