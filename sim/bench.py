@@ -8,6 +8,7 @@ over the model core's public API; peak memory; the projected wall time of ``--pr
 
 from __future__ import annotations
 
+import multiprocessing
 import os
 import resource
 import time
@@ -16,8 +17,14 @@ from typing import Any
 
 import numpy as np
 
+from shared.compile import compiled
+from shared.model.core import kernel_params
 from shared.model.params import interpretation, with_variant
+from shared.panorama import compute_panoramas
+from sim.batch import run_rng, simulate
 from sim.config import InitialConditions, SimConfig
+from sim.reference import run_reference
+from sim.virtual import VirtualFlock
 
 PAPER_AGENT_STEPS = 31 * 31 * 10 * 50000 * 10  # 4.8e9 at dt = 0.1
 
@@ -38,8 +45,6 @@ def _config(n: int, duration: float) -> SimConfig:
 
 def vectorised_rate(n: int, runs: int, duration: float, seed: int = 0) -> float:
     """Agent-steps per second of :func:`sim.batch.simulate` (compile time excluded)."""
-    from sim.batch import simulate
-
     params = _params()
     simulate(params, _config(n, 1.0), seed, [0])  # compile or load the cache first
     cfg = _config(n, duration)
@@ -50,9 +55,6 @@ def vectorised_rate(n: int, runs: int, duration: float, seed: int = 0) -> float:
 
 def loop_rate(n: int, duration: float, seed: int = 0) -> float:
     """Agent-steps per second of :func:`sim.reference.run_reference` in plain Python."""
-    from sim.batch import run_rng
-    from sim.reference import run_reference
-
     cfg = _config(n, duration)
     rng = run_rng(seed, 0)
     pos, th = cfg.init.sample(n, rng)
@@ -68,8 +70,6 @@ def _worker_rate(args: tuple[int, int, float, int]) -> float:
 
 def parallel_rate(n: int, runs: int, duration: float, workers: int) -> float:
     """Summed agent-steps per second of ``workers`` processes running at once."""
-    import multiprocessing
-
     ctx = multiprocessing.get_context("spawn")
     with ProcessPoolExecutor(workers, mp_context=ctx) as pool:
         rates = list(pool.map(_worker_rate, [(n, runs, duration, s) for s in range(workers)]))
@@ -86,9 +86,6 @@ def mixed_reality_ms(virtual: int = 200, robots: int = 10, frames: int = 200, se
     """Per frame, one core: stepping ``virtual`` agents among ``robots`` seen robots
     (:class:`sim.virtual.VirtualFlock`) and the robots' panoramas among them (what the
     administrator adds per frame for mixed reality), ms."""
-    from shared.panorama import compute_panoramas
-    from sim.virtual import VirtualFlock
-
     rng = np.random.default_rng(seed)
     params = with_variant(interpretation(), "anchor").replace(k_noise=0.0)
     flock = VirtualFlock(virtual, params, 0.1, rng)
@@ -115,9 +112,6 @@ def kernel_split_us(n: int = 10, reps: int = 100_000, seed: int = 0) -> dict[str
     loop of ``reps`` calls, next to the whole vectorised step (:func:`vectorised_rate`)."""
     import numba
 
-    from shared.compile import compiled
-    from sim.batch import kernel_params
-
     k = compiled("shared.model.kernels")
     pan, perc = k.panoramas, k.perceive
 
@@ -138,7 +132,6 @@ def kernel_split_us(n: int = 10, reps: int = 100_000, seed: int = 0) -> dict[str
         return acc
 
     rng = np.random.default_rng(seed)
-    from sim.config import InitialConditions
 
     pos, h = InitialConditions().sample(n, rng)
     rise, fall, count = np.zeros((n, n)), np.zeros((n, n)), np.zeros(n, np.int64)

@@ -29,6 +29,7 @@ from shared.model.core import DelayLine, Terms, perceive
 from shared.model.params import ModelParams
 from shared.metrics import collision_agents, milling, polarization
 from shared.panorama import compute_panoramas
+from sim.kernels import guard_dog_step
 
 
 @dataclass
@@ -60,8 +61,6 @@ def run_reference(positions: np.ndarray, headings: np.ndarray, params: ModelPara
     parameters (``AnchorScene.guard``); when on, the anchor is a guard dog moved at the start
     of every step (:func:`sim.kernels.guard_dog_step`, here uncompiled) instead.
     """
-    from sim.kernels import guard_dog_step
-
     x = np.array(positions, dtype=np.float64)
     theta = np.array(headings, dtype=np.float64)
     n = x.shape[0]

@@ -9,14 +9,14 @@ from typing import Any
 import numpy as np
 
 from shared.metrics import PHASES, PhaseRule, classify, collision_stats, majority_phase
+from sim.batch import simulate
+from sim.figures import collision_figure, reference_series_figure, sweep_figure
 from sim.sweep import REFERENCE_POINTS, SweepSpec, point_phase_counts
 
 
 def reference_runs(spec: SweepSpec, name: str, record: bool) -> tuple[list[dict[str, Any]], Any]:
     """Every repeat at one of the paper's reference points (exactly there, not the nearest
     grid point); with ``record``, the batch with states for figures."""
-    from sim.batch import simulate
-
     k_att, k_par = REFERENCE_POINTS[name]
     params = spec.params.replace(k_att=k_att, k_par=k_par)
     result = simulate(params, spec.sim, spec.seed, range(spec.repeats), record_state=record)
@@ -31,8 +31,6 @@ def reference_runs(spec: SweepSpec, name: str, record: bool) -> tuple[list[dict[
 
 def write_sweep_outputs(out: Path, spec: SweepSpec, arrays: dict, workers: int | None = None) -> dict[str, Any]:
     """Figures (phase diagram, collisions, reference-point series) and ``summary.json``."""
-    from sim.figures import collision_figure, reference_series_figure, sweep_figure
-
     variant = spec.labels.get("variant", "")
     title = f"{variant} ({spec.labels.get('interpretation', '')}), N={spec.sim.n_agents}, {spec.repeats} runs/point"
     markers = [(name, xy) for name, xy in REFERENCE_POINTS.items()]
@@ -70,6 +68,4 @@ def write_sweep_outputs(out: Path, spec: SweepSpec, arrays: dict, workers: int |
 
 
 def write_variants_figure(path: Path, panels: list[tuple[str, dict]]) -> None:
-    from sim.figures import sweep_figure
-
     sweep_figure(path, panels, markers=list(REFERENCE_POINTS.items()))

@@ -17,6 +17,7 @@ from typing import Any, Callable
 import numpy as np
 
 from shared.metrics import PHASES
+from sim.figures import sweep_figure
 from sim.sweep import PHASE_CODES, REFERENCE_POINTS, point_phase_counts
 
 CODE = {name: code for name, code in PHASE_CODES.items()}
@@ -203,8 +204,6 @@ def claims_markdown(rows: list[dict[str, Any]]) -> str:
 def write_study(out: Path, label: str, panels: dict[str, dict], refs: dict[str, Any],
                 refs_half_dt: dict[str, Any] | None = None) -> dict[str, Any]:
     """Score, figure (four panels side by side) and ``claims.json`` / ``claims.md``."""
-    from sim.figures import sweep_figure
-
     rows = score_claims(panels, refs)
     dt_harmless = None
     if refs_half_dt is not None:

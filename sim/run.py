@@ -8,12 +8,14 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from tqdm import tqdm
 
 from shared.config import dump_toml, to_mapping
 from shared.metrics import PhaseRule, classify, collision_stats
 from shared.model.params import ModelParams
 from sim.batch import BatchResult, simulate
 from sim.config import SimConfig
+from sim.figures import trajectory_figure
 
 
 def summarise(result: BatchResult, run: int, cfg: SimConfig, rule: PhaseRule = PhaseRule()) -> dict[str, Any]:
@@ -37,8 +39,6 @@ def summarise(result: BatchResult, run: int, cfg: SimConfig, rule: PhaseRule = P
 def run_to_folder(params: ModelParams, cfg: SimConfig, seed: int, out: Path, labels: dict[str, Any],
                   show_progress: bool = True) -> dict[str, Any]:
     """Simulate one run (seed ``seed``, run id 0) and write ``out``; returns the summary."""
-    from tqdm import tqdm
-
     out.mkdir(parents=True, exist_ok=True)
     config = {"labels": labels, "seed": seed, "model": to_mapping(params), "sim": to_mapping(cfg)}
     (out / "config.toml").write_text(dump_toml(config), encoding="utf-8")
@@ -60,7 +60,6 @@ def run_to_folder(params: ModelParams, cfg: SimConfig, seed: int, out: Path, lab
     np.savez_compressed(out / "trajectory.npz", t=result.t, positions=result.positions[0],
                         headings=result.headings[0])
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")
-    from sim.figures import trajectory_figure
 
     title = (f"{labels.get('variant', '')} k_att={params.k_att:g} k_par={params.k_par:g} "
              f"tau={params.delay_tu:g}: {summary['phase']} (P={summary['P']:.2f}, M={summary['M']:.2f})")

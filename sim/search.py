@@ -17,11 +17,17 @@ Results are appended to a JSON-lines file (one candidate per line); a restart co
 from __future__ import annotations
 
 import json
+import multiprocessing
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from typing import Any, Callable
 
 import numpy as np
+
+from shared.metrics import classify
+from shared.model.params import interpretation, with_variant
+from sim.batch import simulate
+from sim.config import SimConfig
 
 SUPPLEMENTED_TARGETS = (
     ((0.25, 0.04), ("swarming",)), ((0.25, 0.15), ("swarming",)), ((0.20, 0.25), ("bistable",)),
@@ -47,11 +53,6 @@ LOG_UNIFORM = {"c_att": (0.01, 3.0), "c_par": (0.05, 50.0), "anchor_radius_a": (
 
 def evaluate(candidate: dict[str, Any], duration_tu: float, seeds: int) -> dict[str, list[list[str]]]:
     """Phases of ``seeds`` runs at every target point of both panels."""
-    from shared.metrics import classify
-    from shared.model.params import interpretation, with_variant
-    from sim.batch import simulate
-    from sim.config import SimConfig
-
     cfg = SimConfig(duration_tu=duration_tu, window_tu=duration_tu / 2)
     w = slice(-cfg.window_samples, None)
     out: dict[str, list[list[str]]] = {}
@@ -110,7 +111,6 @@ def run_search(out: Path, generations: int, seed: int, duration_tu: float = 2000
     """Append ``generations`` generations of candidates to ``out``; return every row."""
     rng = np.random.default_rng(seed)
     rows = [json.loads(line) for line in out.read_text().splitlines()] if out.exists() else []
-    import multiprocessing
 
     ctx = multiprocessing.get_context("spawn")
     with ProcessPoolExecutor(workers, mp_context=ctx) as pool, out.open("a", encoding="utf-8") as fh:

@@ -16,9 +16,12 @@ netCDF), with every parameter and the seed stored as JSON inside (``spec_json``)
 
 from __future__ import annotations
 
+import ctypes
 import json
 import math
+import multiprocessing
 import os
+import signal
 import tempfile
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import dataclass, field
@@ -31,6 +34,7 @@ from shared.config import from_mapping, to_mapping
 from shared.errors import InputError
 from shared.metrics import PHASES, PhaseRule, classify, collision_stats
 from shared.model.params import ModelParams
+from sim.batch import simulate
 from sim.config import SimConfig
 
 REFERENCE_POINTS = {"swarming": (0.25, 0.04), "bistable": (0.20, 0.25), "milling": (0.07, 0.16)}
@@ -114,8 +118,6 @@ def run_point(spec_json: dict[str, Any], i: int, j: int) -> dict[str, np.ndarray
 
     Takes the spec as JSON so it can be shipped to a process pool or a Dask worker as is.
     """
-    from sim.batch import simulate
-
     spec = SweepSpec.from_json(spec_json)
     cfg = spec.sim
     result = simulate(spec.point_params(i, j), cfg, spec.seed, range(spec.repeats), window_only=True)
@@ -205,10 +207,6 @@ def _die_with_parent(parent_pid: int) -> None:
     """Pool worker initialiser: SIGTERM when the sweep's process dies (Linux), so a killed
     sweep leaves no worker computing for nobody (orphans held both cores for minutes). A
     parent that died while this worker was still importing is caught by the pid check."""
-    import ctypes
-    import os
-    import signal
-
     try:
         ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # 1 = PR_SET_PDEATHSIG
     except OSError:  # not Linux: a killed sweep's workers finish their point and exit
@@ -222,7 +220,6 @@ def _run_local(spec_json: dict, todo: list[tuple[int, int]], store: Callable, wo
         for ij in todo:
             store(ij, run_point(spec_json, *ij))
         return
-    import multiprocessing
 
     # Spawned workers do not inherit a half-initialised numba or thread state from the parent.
     ctx = multiprocessing.get_context("spawn")

@@ -10,17 +10,19 @@ rounding), median and p99 over ``frames`` frames of a random scene.
 from __future__ import annotations
 
 import json
+import os
+import platform
 import time
 
 import numpy as np
 
+from shared.errors import InputError
+from sim.camera.render import Renderer
+from sim.camera.scenes import random_scene
+
 
 def render_bench(robots: int = 10, frames: int = 30, seed: int = 0) -> dict:
     """``{"robots", "frames", "signal_ms": {"p50", "p99"}, "frame_ms": {...}, "fps"}``."""
-    from shared.errors import InputError
-    from sim.camera.render import Renderer
-    from sim.camera.scenes import random_scene
-
     if robots < 1 or frames < 1:
         raise InputError(f"--robots {robots} / --frames {frames}: need robots >= 1 and frames >= 1")
     rng = np.random.default_rng(seed)
@@ -46,9 +48,6 @@ def render_bench(robots: int = 10, frames: int = 30, seed: int = 0) -> dict:
 
 
 def render_bench_command(robots: int, frames: int, as_json: bool) -> int:
-    import os
-    import platform
-
     result = render_bench(robots, frames)
     if as_json:
         print(json.dumps(result))

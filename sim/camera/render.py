@@ -20,10 +20,12 @@ from __future__ import annotations
 import functools
 import math
 from dataclasses import dataclass
+from statistics import NormalDist
 from typing import Iterable, Sequence
 
 import numpy as np
 
+from shared.compile import compiled
 from shared.errors import InputError
 from shared.palette import PaletteConfig
 from sim.camera.config import REFERENCE_GAIN_DB, REFERENCE_SHUTTER_S, RenderConfig
@@ -340,8 +342,6 @@ class Renderer:
 
     def _internal(self, pose: RobotPose, x0: int, y0: int, h: int, w: int) -> np.ndarray:
         """``(h, w, 3)`` sharp internal emission (LEDs and matrix), area-averaged per pixel."""
-        from shared.compile import compiled
-
         a = self.cfg.appearance
         look = self._look(pose.id)
         front_rgb, back_rgb, matrix = self._pattern(pose)
@@ -368,8 +368,6 @@ class Renderer:
                own_sources: Sequence[tuple[np.ndarray, np.ndarray]]) -> tuple[int, int, np.ndarray] | None:
         """The robot's contribution over the floor: ``(x0, y0, (h, w, 3) DN)`` or ``None``
         when it lies wholly outside the image."""
-        from shared.compile import compiled
-
         cfg = self.cfg
         a, o = cfg.appearance, cfg.optics
         shell_c, shell_r, light_c, _ = self._geometry(pose)
@@ -446,7 +444,6 @@ class Renderer:
         for p in poses:
             if p.id >= self.palette.capacity:
                 raise InputError(f"pose id {p.id}: the palette has only {self.palette.capacity} patterns")
-        from shared.compile import compiled
 
         k = compiled("sim.camera.kernels")
         signal = self.floor_signal().copy()
@@ -473,7 +470,6 @@ class Renderer:
         s = self.cfg.sensor
         codes = noise_codes(rng, self.shape) if s.noise_scale > 0 else np.zeros((1, 1), np.uint16)
         signal = self._signal(poses)
-        from shared.compile import compiled
 
         k = compiled("sim.camera.kernels")
         e_per_dn = s.e_per_dn_0db / _gain(self.cfg.exposure.gain_db) * (1023.0 / (2 ** s.bit_depth - 1))
@@ -503,8 +499,6 @@ def normal_quantiles() -> np.ndarray:
     1920x1200 frame here), and the table is finer than anything that survives rounding to
     DN (steps of 4e-5 sigma near the mean). Its tails stop at 4.32 sigma, beyond which a
     normal has 1.5e-5 of its mass: no image is told apart by that."""
-    from statistics import NormalDist
-
     inv = NormalDist().inv_cdf
     return np.array([inv((k + 0.5) / NOISE_CODES) for k in range(NOISE_CODES)], np.float32)
 

@@ -53,6 +53,7 @@ import threading
 import time
 from typing import Any, Callable
 
+from bleak import BleakScanner
 from bleak.backends.characteristic import BleakGATTCharacteristic
 from bleak.backends.client import BaseBleakClient, NotifyCallback
 from bleak.backends.device import BLEDevice
@@ -444,8 +445,6 @@ class EmulatedBleakClient(BaseBleakClient):
             self.radio.connects.append((self.address, float(timeout), scanned))
         async with asyncio.timeout(timeout):
             if self._device is None:
-                from bleak import BleakScanner
-
                 found = await BleakScanner.find_device_by_address(
                     self.address, timeout=timeout, bluez={} if self.adapter is None else {"adapter": self.adapter},
                     backend=self.radio.scanner_backend)

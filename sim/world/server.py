@@ -30,6 +30,7 @@ from __future__ import annotations
 import asyncio
 import math
 import os
+import signal
 import struct
 import time
 from typing import Callable
@@ -443,8 +444,6 @@ class World:
 
 def run_world(cfg: WorldConfig, on_ready: Callable[[dict], None]) -> int:
     """Run the world until a ``shutdown`` request or SIGINT/SIGTERM; returns an exit status."""
-    import signal
-
     world = World(cfg)
 
     async def main() -> None:
