@@ -15,8 +15,8 @@ from pathlib import Path
 
 import pytest
 
-from deploy.cli import build_parser
-from deploy.reference import REFERENCES, REGENERATE
+from deploy.cli import FlockParser, build_parser
+from deploy.reference import REFERENCES, REGENERATE, render_cli, unit_of
 
 ROOT = Path(__file__).resolve().parents[1]
 BENCHMARKS_MAX_BYTES = 10_000
@@ -320,3 +320,32 @@ def test_a_stale_reference_is_found(tmp_path: Path):
     first = next(iter(REFERENCES))
     (tmp_path / first).write_text((tmp_path / first).read_text(encoding="utf-8") + "edited by hand\n", encoding="utf-8")
     assert stale_references(tmp_path) == [first]
+
+
+# --- the generator on a parser of known shape --------------------------------------------
+
+def test_the_cli_reference_walks_the_parser_and_leaves_internal_commands_out(monkeypatch: pytest.MonkeyPatch):
+    parser = FlockParser(prog="flock")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    p = sub.add_parser("go", help="drive | fast")
+    p.add_argument("--speed-m-s", type=float, default=0.14, help="cruise speed (default %(default)s)")
+    p.add_argument("--mode", choices=("a", "b"), default="a")
+    p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--secret", help=argparse.SUPPRESS)
+    sub.add_parser("go-internal", description="started by go")  # no help: hidden from --help
+    monkeypatch.setenv("COLUMNS", "20")  # format_help would wrap to this; the reference must not
+    text = render_cli(parser)
+    assert "| [`flock go`](#flock-go) | drive \\| fast |" in text
+    assert "| `--speed-m-s` | number | `0.14` | cruise speed (default 0.14) |" in text
+    assert "| `--mode` | one of `a`, `b` | `a` |  |" in text
+    assert "| `--out` | path | required |  |" in text
+    assert "--secret" not in text and "go-internal" not in text
+    monkeypatch.setenv("COLUMNS", "200")
+    assert render_cli(parser) == text
+
+
+@pytest.mark.parametrize(("key", "unit"), [("duration_s", "seconds"), ("slew_rate_deg_s", "degrees per second"),
+                                           ("accel_px_s2", "pixels per second squared"), ("metres_per_px", "metres per pixel"),
+                                           ("robots", ""), ("stale_budget_frames", "")])
+def test_units_come_from_the_longest_suffix(key: str, unit: str):
+    assert unit_of(key) == unit
