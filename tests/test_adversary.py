@@ -173,6 +173,7 @@ def test_an_outside_process_cannot_end_wedge_or_steer_a_run(tmp_path) -> None:
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(1200)  # a 150 s run after its start, then the checks
 def test_a_hundred_thousand_messages_from_outside(tmp_path) -> None:
     r = _attack(tmp_path, count=100_000, duration_s=150.0, rate=2500.0)
     _check(r)

@@ -78,6 +78,7 @@ REPRODUCED = ("supplemented: swarming at (0.25, 0.04)", "supplemented: milling a
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(3 * 3600)
 def test_study_of_the_default_reading(tmp_path: Path) -> None:
     report = study(tmp_path / "study", "--k-att", "0.02:0.3:6", "--k-par", "0.02:0.3:6", "--repeats", "2",
                    "--time", "2000", "--ref-repeats", "10")

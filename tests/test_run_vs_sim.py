@@ -9,11 +9,18 @@ horizon and averaging window. The expected phase is computed here from the curre
 interpretation of the model, never written down, so the test stays right when the
 reproduction study changes the default.
 
-CI runs one seed per point with 6 robots for 40 time units (both points at once); the full
-version (``--runslow``, 52 minutes here) runs 10 robots, three seeds per point, 480 s
+The full version (``--runslow``, 52 minutes here) runs 10 robots, three seeds per point, 480 s
 (1920 a/U) at the milling point, long enough for the default reading's mills to form (one
 such run measured 2026-12-15: the loop mills, P 0.24, M 0.93; the simulation mills in 16 of 20
 seeds), and 240 s at the swarming point, and asks for agreement in most seeds.
+
+CI runs one seed per point with 6 robots for 40 time units (both points at once). That is too
+short for mills (the milling point swarms there, in the loop and in most of the simulation's
+seeds), so matching phase names at those two points passes with both points swarming. CI
+therefore runs a point that orders within 40 a/U instead (``k_par`` 1: the simulation is
+schooling, milling or bistable in 96 % of its seeds there) against the swarming point (82 %
+swarming) and asks the loop to be ordered at the first and disordered at the second, as the
+simulation's majority is: a loop that swarms (or orders) everywhere fails.
 """
 
 from __future__ import annotations
@@ -27,6 +34,7 @@ import pytest
 from runhelp import FlockRun, write_config
 
 POINTS = {"milling point": (0.07, 0.16), "swarming point": (0.25, 0.04)}
+CI_POINTS = {"ordered point": (0.0, 1.0), "swarming point": (0.25, 0.04)}
 
 
 def sim_phase(folder: Path, runs: int = 20) -> dict:
@@ -78,7 +86,9 @@ def loop_runs(tmp_path: Path, jobs: list[tuple], robots: int, duration_s: float)
     return out
 
 
-def check(folders: dict, name_of: dict, min_agree: float) -> None:
+def compare(folders: dict, name_of: dict) -> dict[str, list[tuple]]:
+    """Each run checked for a clean loop, then ``point -> [(loop phase, simulation's majority
+    phase, loop P, loop M, tau (a/U), seeds of the simulation in its majority phase), ...]``."""
     by_point: dict[str, list] = {}
     for name, folder in folders.items():
         summary = json.loads((folder / "summary.json").read_text())
@@ -89,18 +99,29 @@ def check(folders: dict, name_of: dict, min_agree: float) -> None:
         sim = sim_phase(folder)
         by_point.setdefault(name_of[name], []).append((summary["phase"], sim["phase"], summary["P"], summary["M"],
                                                        sim["tau_tu"], sim["phases"].count(sim["phase"])))
+    return by_point
+
+
+def check(folders: dict, name_of: dict, min_agree: float) -> None:
+    by_point = compare(folders, name_of)
     for point, results in by_point.items():
         agree = sum(loop == sim for loop, sim, *_ in results)
         assert agree >= math.ceil(min_agree * len(results)), (point, results)
 
 
-def test_closed_loop_phase_matches_the_pure_simulation(tmp_path):
-    jobs = [(f"ci-{i}", *k, 0) for i, k in enumerate(POINTS.values())]
+def test_closed_loop_orders_where_the_pure_simulation_does_and_swarms_where_it_swarms(tmp_path):
+    jobs = [(f"ci-{i}", *k, 0) for i, k in enumerate(CI_POINTS.values())]
     folders = loop_runs(tmp_path, jobs, robots=6, duration_s=10.0)
-    check(folders, {f"ci-{i}": p for i, p in enumerate(POINTS)}, min_agree=1.0)
+    by_point = compare(folders, {f"ci-{i}": p for i, p in enumerate(CI_POINTS)})
+    (ordered,), (swarming,) = by_point["ordered point"], by_point["swarming point"]
+    # the points tell order from disorder in the simulation (else this test could not)...
+    assert ordered[1] != "swarming" and swarming[1] == "swarming", by_point
+    # ...and in the loop
+    assert ordered[0] != "swarming" and swarming[0] == "swarming", by_point
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(3 * 3600)  # 52 minutes measured on 2 cores
 def test_closed_loop_phase_matches_the_pure_simulation_full(tmp_path):
     seconds = {"milling point": 480.0, "swarming point": 240.0}
     jobs = [(f"full-{i}-{seed}", *k, seed, seconds[p]) for i, (p, k) in enumerate(POINTS.items()) for seed in range(3)]
