@@ -1,6 +1,6 @@
 """Who may talk to the administrator: CurveZMQ, a ZAP authenticator, per-robot topics.
 
-Three layers, each closing a hole the one before leaves open (measured, architecture.md):
+Three layers, each closing a hole the one before leaves open (see docs/reference/wire.md, "Security"):
 
 1. **CURVE** on the PUB (an XPUB here) and the ROUTER: a plaintext peer cannot complete the
    handshake, so it gets nothing.

@@ -1,6 +1,6 @@
 """Wire messages of the closed loop: what the administrator and the workers say to each other.
 
-Two planes (see docs/loop.md):
+Two planes (see docs/reference/wire.md):
 
 - **Data plane** (PUB/SUB): one :class:`PanoramaMsg` per robot per frame, in ONE ZeroMQ
   frame that starts with the robot's topic (``b"pano/<id>/"``) so a SUB socket with
@@ -475,7 +475,7 @@ def decode_control(data: bytes, allowed: tuple[type, ...] | None = None) -> Cont
 
 @dataclass(frozen=True)
 class SocketSettings:
-    """ZeroMQ options of every loop socket, with why (measured figures in architecture.md).
+    """ZeroMQ options of every loop socket, with why (docs/reference/wire.md, "Socket options").
 
     - ``linger_ms``: libzmq's default of -1 can hang shutdown forever; a panorama or command
       that did not leave before close is worthless, so the data plane drops it at once and the

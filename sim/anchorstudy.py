@@ -1,6 +1,6 @@
 """``flock sim anchor``: the anchor on its own, and what the delay does to it.
 
-Three measurements behind docs/reproduction.md, "The anchor and the delay":
+Three measurements behind docs/explanations/reproduction.md, "The anchor and the delay":
 
 - **A lone agent** under the anchor alone (``k_att = k_par = 0``), started within 2 a of it:
   how far from the anchor it gets in one robot run (960 time units, the paper's 240 s), for

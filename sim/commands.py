@@ -52,7 +52,7 @@ def add_model_arguments(p: argparse.ArgumentParser) -> None:
                    help=f"reading of the paper's equations (default: {DEFAULT_INTERPRETATION})")
     p.add_argument("--tau", type=_finite, default=None, help="delay tau in a/U (supplemented: 2.4)")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                   help="override any model parameter (see docs/model.md), repeatable")
+                   help="override any model parameter (see docs/explanations/model.md), repeatable")
 
 
 def build_params(args: argparse.Namespace, k_att: float | None = None, k_par: float | None = None):
@@ -105,7 +105,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     st.add_argument("--json", action="store_true", help="print the claims as JSON")
     st.set_defaults(handler=_study, robots=10, preset=None)
 
-    se = ssub.add_parser("search", help="evolutionary search over readings of the model (see docs/reproduction.md)")
+    se = ssub.add_parser("search", help="evolutionary search over readings of the model (see docs/explanations/reproduction.md)")
     se.add_argument("--generations", type=int, default=20, help="generations to add (default 20)")
     se.add_argument("--seeds", type=int, default=3, help="runs per target point (default 3)")
     se.add_argument("--time", type=_finite, default=2000.0, help="duration of each run (default 2000)")
@@ -398,7 +398,7 @@ def register_scenes(ssub: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--only", default=None, help="comma-separated scene names (default: all)")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                   help="change a model parameter in every scene (see docs/model.md), repeatable")
+                   help="change a model parameter in every scene (see docs/explanations/model.md), repeatable")
     p.add_argument("--out", type=Path, required=True, help="folder for the figures and scenes.json (new or empty)")
     p.add_argument("--force", action="store_true", help="write into a folder that holds an earlier result")
     p.add_argument("--json", action="store_true")
@@ -468,7 +468,7 @@ def register_anchor(ssub: argparse._SubParsersAction) -> None:
     p.add_argument("--lone-time", type=_finite, default=None,
                    help="lone agent run length, a/U (default 960: the paper's 240 s)")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                   help="change a model parameter everywhere (see docs/model.md), repeatable")
+                   help="change a model parameter everywhere (see docs/explanations/model.md), repeatable")
     p.add_argument("--efference", action="store_true",
                    help="also the reference points with the delayed scene in the current body frame "
                         "(delay_frame = current)")

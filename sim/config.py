@@ -15,7 +15,7 @@ from shared.errors import ConfigError
 
 @dataclass(frozen=True)
 class InitialConditions:
-    """Where runs start (the paper does not say; see docs/model.md, "Initial conditions").
+    """Where runs start (the paper does not say; see docs/explanations/model.md, "Initial conditions").
 
     Positions uniform in a disc of ``disc_radius_a`` around the anchor, rejected until every
     pair is at least ``min_separation_a`` apart; headings uniform on the circle. A compact,

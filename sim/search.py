@@ -1,5 +1,5 @@
 """Search over readings of the model: which options and scale constants come closest to the
-paper's diagrams? (``flock sim search``; the method behind docs/reproduction.md.)
+paper's diagrams? (``flock sim search``; the method behind docs/explanations/reproduction.md.)
 
 A candidate is a set of interpretation options (distance weightings, flow frame, where
 alignment is evaluated, matching rule, averaging, wide objects) and continuous unknowns

@@ -1,4 +1,4 @@
-"""``flock sim anchor``: the anchor's physics that docs/reproduction.md relies on.
+"""``flock sim anchor``: the anchor's physics that docs/explanations/reproduction.md relies on.
 
 A lone agent under the paper's literal anchor (a disc of radius a) stays about inside the
 paper's arena, under the project's 8 a anchor it does not; the anchor's circular orbit is

@@ -4,13 +4,13 @@ CI runs a reduced but real study: a 3 x 3 grid of every panel, one run per point
 four seeds of T = 2000 at each reference point and the same seeds at dt / 2. It checks the study's
 outputs and the two reference results the default reading (``efference``) reproduces (swarming
 at (0.25, 0.04) and milling at (0.07, 0.16): 10 of 10 seeds each at T = 5000 in
-docs/reproduction.md; at T = 2000 a mill has not always formed, so three of four seeds are
+docs/explanations/reproduction.md; at T = 2000 a mill has not always formed, so three of four seeds are
 asked for), and that halving dt does not change them.
 
-``--runslow`` runs the study of docs/reproduction.md at reduced resolution (6 x 6, two runs per
+``--runslow`` runs the study of docs/explanations/reproduction.md at reduced resolution (6 x 6, two runs per
 point, T = 2000; ten seeds of T = 5000 at the reference points) and asserts the claims that
 study found reproduced. The claims it did not reproduce are not asserted either way: they are
-reported in docs/reproduction.md with their measured values.
+reported in docs/explanations/reproduction.md with their measured values.
 """
 
 from __future__ import annotations

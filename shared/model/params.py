@@ -4,7 +4,7 @@ Units are the model's own: lengths in agent radii ``a`` (suffix ``_a``), times i
 (suffix ``_tu``, "time units"), angles in radians. The paper's robots have ``a = 3.5 cm`` and
 ``U = 0.14 m/s``, so one time unit is 0.25 s.
 
-See ``docs/model.md`` for what each option means and why its default was chosen.
+See ``docs/explanations/model.md`` for what each option means and why its default was chosen.
 """
 
 from __future__ import annotations
@@ -95,8 +95,8 @@ class ModelParams:
 
 
 # Named readings of the paper's equations. "literal" is the equations as printed, read
-# plainly (see docs/model.md). "self-referred" is the reading of the terms the reproduction
-# study (docs/reproduction.md) found closest to the paper's diagrams without the delay, with an
+# plainly (see docs/explanations/model.md). "self-referred" is the reading of the terms the reproduction
+# study (docs/explanations/reproduction.md) found closest to the paper's diagrams without the delay, with an
 # anchor of 8 a and the delayed panorama in the body frame of its time. "efference" is the
 # project default (the field defaults above are that reading, so a configuration that names
 # only gains gets it): the same terms with the paper's own anchor size (a disc of radius a,

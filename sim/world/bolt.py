@@ -6,7 +6,7 @@ a response packet with the same device id, command id and sequence number, ids s
 error code, and data where the command returns some. It records what it was told: the drive
 command (heading, speed, flags), the front and back LEDs, the 8x8 matrix, and counters.
 
-Fidelity notes (docs/loop.md has the full list):
+Fidelity notes (docs/explanations/closed-loop.md has the full list):
 
 - Commands are routed by target processor as spherov2 sends them to a BOLT: drive and
   matrix to the secondary processor (0x12), the LED mask to the primary (0x11); a command at

@@ -49,7 +49,7 @@ class BoltPower:
 @dataclass(frozen=True)
 class BoltDynamics:
     """How an emulated BOLT moves and answers (figures are estimates, not measurements: see
-    docs/loop.md). ``max_speed_m_s`` must match the workers' ``link.max_speed_m_s``."""
+    docs/explanations/closed-loop.md). ``max_speed_m_s`` must match the workers' ``link.max_speed_m_s``."""
 
     slew_rate_deg_s: float = setting(360.0, lo=1.0, hi=10000.0, doc="fastest turn toward the commanded heading")
     speed_tau_s: float = setting(0.25, lo=0.0, hi=10.0, doc="time constant of the speed controller")
