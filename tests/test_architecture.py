@@ -52,9 +52,6 @@ HEAVY_OPTIONAL = {
     "dbus_fast": "BlueZ over D-Bus: Linux hosts only",
 }
 
-# issue 18: H2 is clearing function-level imports in these packages while this test lands;
-# expected to fail there (not strict: they pass once cleared), and the lead removes this
-BEING_CLEARED = {"function_level": {"shared", "sim", "administrator", "pyrobot"}}
 
 
 @dataclass(frozen=True)
@@ -240,11 +237,6 @@ def _of(package: str, found: list[Import]) -> list[Import]:
     return [i for i in found if _top(i.importer) == package]
 
 
-def _packages(rule: str) -> list:
-    return [pytest.param(p, marks=pytest.mark.xfail(reason="issue 18: being cleared", strict=False))
-            if p in BEING_CLEARED.get(rule, ()) else p for p in PACKAGES]
-
-
 def test_the_graph_is_read():
     # a reader that found nothing would pass every rule below
     assert len(modules(ROOT)) > 100
@@ -271,7 +263,7 @@ def test_no_private_name_imported_across_modules(package):
     assert not bad, "private names imported from another module (make them public where both import):\n" + "\n".join(bad)
 
 
-@pytest.mark.parametrize("package", _packages("function_level"))
+@pytest.mark.parametrize("package", PACKAGES)
 def test_function_level_imports_only_in_cli_handlers(package):
     bad = function_level_imports(_of(package, FOUND))
     assert not bad, ("function-level imports outside the CLI modules (commands.py, deploy/cli.py) of other than "

@@ -219,10 +219,7 @@ def test_every_relative_link_resolves():
 
 
 def test_every_repository_path_named_exists():
-    # The generated references quote the code's help and docstrings, some of which still name
-    # the docs' old paths (docs/model.md, docs/run.md, docs/loop.md): fixed where the code's
-    # owners write them, then this skip goes.
-    bad = missing_paths(ROOT, skip=tuple(REFERENCES))
+    bad = missing_paths(ROOT)
     assert not bad, "paths the docs name that the checkout does not have:\n" + "\n".join(bad)
 
 

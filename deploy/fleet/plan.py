@@ -5,7 +5,7 @@ which hosts carry which Bluetooth adapters, which robots exist (Bluetooth name, 
 pattern, yaw offset), where the keys live, the loop's model and arena settings, and the
 administrator's live view (``[live]``: :class:`administrator.live.LiveSettings`). It loads
 into frozen dataclasses; an unknown key or a bad value raises ConfigError naming the key
-(``hosts[2].adapters[0].capacity``) and the value. ``docs/deploy.md`` is the reference.
+(``hosts[2].adapters[0].capacity``) and the value. ``docs/getting-started/real-fleet.md`` is the reference.
 
 Planning (:func:`plan`) follows the paper's practice: a Bluetooth controller holds at most
 seven links (an adapter's ``capacity``, at most 7); in practice at most six per adapter

@@ -71,7 +71,7 @@ class RunSettings:
     - ``duration_s``: scene time (s) of the run (``120`` s = 480 time units);
     - ``clock``: ``lockstep`` (the world waits for every robot's answer: deterministic) or
       ``realtime`` (free-running);
-    - ``frame_period_s``: scene time between frames (25 ms: see docs/run.md for why);
+    - ``frame_period_s``: scene time between frames (25 ms: see docs/getting-started/emulated-rig.md for why);
     - ``delay_s``: the emulated rig's perception-to-action delay (the paper's measured
       median, 600 ms = 2.4 a/U). The emulated BOLTs act ``delay_s - command interval / 2``
       after a command arrives (the other half-interval is the wait for the next command);
