@@ -30,34 +30,18 @@ import sys
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import zmq
 
 from deploy.run.config import RunConfig, RunSettings, resolve
 from deploy.run.log import acks_of
 from deploy.run.report import load_run
 from deploy.run.supervisor import Supervisor
+from shared.benchmarks import cpu_model, percentiles
 from shared.wire import STATE_DRIVING
 
 
-def _pct(values) -> dict[str, float]:
-    a = np.asarray(values, dtype=float)
-    if a.size == 0:
-        return {"p50": float("nan"), "p99": float("nan"), "max": float("nan"), "n": 0}
-    return {"p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)), "max": float(a.max()),
-            "n": int(a.size)}
-
-
 def machine() -> dict[str, Any]:
-    cpu = platform.processor() or "unknown"
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    return {"cpus": os.cpu_count(), "cpu": cpu, "python": platform.python_version(),
+    return {"cpus": os.cpu_count(), "cpu": cpu_model(), "python": platform.python_version(),
             "pyzmq": zmq.__version__, "libzmq": zmq.zmq_version(), "load_avg_after": list(os.getloadavg())}
 
 
@@ -104,11 +88,11 @@ def stages(folder: Path, warmup_s: float = 2.0, seconds: float | None = None) ->
         total.append((a.queued_ns - a.capture_ns) / 1e6)
         transport.append((a.recv_ns - t["vision"]) / 1e6)
         worker.append((a.queued_ns - a.recv_ns) / 1e6)
-    out = {k: _pct(v) for k, v in per_frame.items()}
-    out.update({f"  {k}": _pct(v) for k, v in sub.items()})
-    out["vision -> worker received (publish + transport)"] = _pct(transport)
-    out["worker (decode, stop rules, model, mailbox)"] = _pct(worker)
-    out["total: capture -> command in the link"] = _pct(total)
+    out = {k: percentiles(v) for k, v in per_frame.items()}
+    out.update({f"  {k}": percentiles(v) for k, v in sub.items()})
+    out["vision -> worker received (publish + transport)"] = percentiles(transport)
+    out["worker (decode, stop rules, model, mailbox)"] = percentiles(worker)
+    out["total: capture -> command in the link"] = percentiles(total)
     return {"stages_ms": out, "frames": len(frames), "scene_s": (frames[-1]["scene_ns"] - frames[0]["scene_ns"]) / 1e9
             if frames else 0.0, "outcomes": outcomes}
 

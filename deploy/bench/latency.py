@@ -41,6 +41,7 @@ from administrator.truth import truth_frame
 from deploy.fleet.lab import Lab
 from deploy.processes import Child, flock_argv, spawn, stop
 from pyrobot.link import LinkConfig, SpheroLink
+from shared.benchmarks import cpu_model, percentiles
 from shared.bolt import TIME_UNIT_S
 from shared.errors import DeadlineError
 from shared.loop_settings import LoopSettings
@@ -50,24 +51,6 @@ from shared.wire import STATE_DRIVING, FrameAck, PanoramaMsg, encode_panorama
 from sim.world.client import PoseSubscriber, WorldClient
 
 WORLD_BENCH = Path(__file__).resolve().parents[1] / "examples" / "world-bench.toml"
-
-
-def pct(values) -> dict:
-    a = np.asarray(values, dtype=float)
-    if a.size == 0:
-        return {"p50": float("nan"), "p99": float("nan"), "max": float("nan"), "n": 0}
-    return {"p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)), "max": float(a.max()),
-            "n": int(a.size)}
-
-
-def cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
 
 
 def link_idle_latency(info: dict, samples: int) -> dict:
@@ -86,7 +69,7 @@ def link_idle_latency(info: dict, samples: int) -> dict:
             t2 = time.monotonic_ns()
             to_write.append((link.stats().last_write_ns - t0) / 1e6)
             to_ack.append((t2 - t0) / 1e6)
-    return {"mailbox->spherov2": pct(to_write), "mailbox->BOLT ack": pct(to_ack)}
+    return {"mailbox->spherov2": percentiles(to_write), "mailbox->BOLT ack": percentiles(to_ack)}
 
 
 def spawn_workers(hub: LoopHub, info: dict, n: int, compiled: bool) -> list[Child]:
@@ -229,7 +212,7 @@ def loop_latency(args) -> int:
         "fps": frames / args.seconds if args.seconds else float("nan"), "compiled": args.compiled,
         "machine": {"cpus": os.cpu_count(), "cpu": cpu_model(), "python": platform.python_version(),
                     "load_avg": os.getloadavg()},
-        "stages_ms": {k: pct(v) for k, v in stats.items()},
+        "stages_ms": {k: percentiles(v) for k, v in stats.items()},
         "link_idle_ms": link,
         "frame_outcomes": states,
         "bolt_min_interval_s": min((r["min_interval_s"] or 1.0) for r in world_state["robots"]),

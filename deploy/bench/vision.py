@@ -31,6 +31,7 @@ from administrator.config import AdminConfig
 from administrator.evaluate import Score, TrackScore
 from administrator.frames import Frame
 from administrator.pipeline import STAGES, Administrator
+from shared.benchmarks import cpu_model
 from shared.palette import PaletteConfig, colours_needed, evenly_spaced
 from sim.camera.config import RenderConfig
 from sim.camera.render import Renderer, RobotPose
@@ -57,17 +58,7 @@ def palette_for(n: int) -> PaletteConfig:
 def _machine() -> dict[str, str]:
     import numba
 
-    cpu = platform.processor() or ""
-    try:
-        with open("/proc/cpuinfo", encoding="utf-8") as fh:
-            for line in fh:
-                if line.startswith("model name"):
-                    cpu = line.split(":", 1)[1].strip()
-                    break
-    except OSError:
-        pass
-
-    return {"cpu": cpu, "cores": str(os.cpu_count()), "python": platform.python_version(),
+    return {"cpu": cpu_model(), "cores": str(os.cpu_count()), "python": platform.python_version(),
             "numpy": np.__version__, "opencv": cv2.__version__, "numba": numba.__version__,
             "platform": platform.platform()}
 

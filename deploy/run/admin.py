@@ -61,7 +61,7 @@ from deploy.keys import load_run_keys
 from deploy.run.camera import CameraClient
 from deploy.run.config import RunConfig, read_run_config
 from deploy.run.liveview import LiveFeed
-from deploy.run.log import (RunLog, ack_row, end_record, event_record, frame_record, ready_record, start_record,
+from deploy.run.log import (FRAMES_DIR, LOG_NAME, RunLog, ack_row, end_record, event_record, frame_record, ready_record, start_record,
                             state_record, stop_record, world_error_record)
 from deploy.run.outputs import Recording, VideoOutput
 from deploy.run.virtual import virtual_agents
@@ -75,8 +75,6 @@ from sim.motion import AnchorMotion
 from sim.world.client import PoseSubscriber, WorldClient
 
 NS = 1_000_000_000
-LOG_NAME = "log.bin"
-FRAMES_DIR = "camera"
 VIDEO_NAME = "video.avi"
 
 

@@ -37,6 +37,10 @@ import numpy as np
 from shared.errors import InputError
 from shared.wire import FrameAck
 
+# a run folder's layout: the log, the recorded camera frames (what `flock replay` reads)
+LOG_NAME = "log.bin"
+FRAMES_DIR = "camera"
+
 HEADER = struct.Struct("<II")
 MAX_RECORD = 64 * 1024 * 1024  # a frame record is a few kB; anything this big is corruption
 

@@ -31,7 +31,7 @@ from typing import Any
 import numpy as np
 
 from administrator.truth import latency_summary
-from deploy.run.log import Ack, LogReader, acks_of
+from deploy.run.log import LOG_NAME, Ack, LogReader, acks_of
 from shared.bolt import RADIUS_M, TIME_UNIT_S
 from shared.errors import InputError
 from shared.metrics import classify, collision_agents, collision_stats, milling, polarization
@@ -78,7 +78,7 @@ class RunData:
 
 def load_run(folder: str | Path) -> RunData:
     """Read ``folder/log.bin`` (a torn last record is skipped and reported)."""
-    reader = LogReader(Path(folder) / "log.bin")
+    reader = LogReader(Path(folder) / LOG_NAME)
     start, stop, end = None, None, None
     frames, events = [], []
     acks: dict[tuple[int, int], Ack] = {}

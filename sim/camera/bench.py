@@ -16,6 +16,7 @@ import time
 
 import numpy as np
 
+from shared.benchmarks import cpu_model, percentiles
 from shared.errors import InputError
 from sim.camera.render import Renderer
 from sim.camera.scenes import random_scene
@@ -39,10 +40,7 @@ def render_bench(robots: int = 10, frames: int = 30, seed: int = 0) -> dict:
         signal.append((t1 - t0) * 1e3)
         frame.append((t2 - t1) * 1e3)
 
-    def pct(v: list[float]) -> dict:
-        return {"p50": float(np.percentile(v, 50)), "p99": float(np.percentile(v, 99))}
-
-    out = {"robots": robots, "frames": frames, "signal_ms": pct(signal), "frame_ms": pct(frame)}
+    out = {"robots": robots, "frames": frames, "signal_ms": percentiles(signal), "frame_ms": percentiles(frame)}
     out["fps"] = 1e3 / out["frame_ms"]["p50"]
     return out
 
@@ -52,7 +50,7 @@ def render_bench_command(robots: int, frames: int, as_json: bool) -> int:
     if as_json:
         print(json.dumps(result))
         return 0
-    print(f"machine: {platform.processor() or platform.machine()} ({os.cpu_count()} cores), "
+    print(f"machine: {cpu_model()} ({os.cpu_count()} cores), "
           f"Python {platform.python_version()}, numpy {np.__version__}")
     print(f"simulated camera, 1920x1200 RG10, {robots} robots, {frames} frames, one thread:")
     print(f"  robots' light (signal)  p50 {result['signal_ms']['p50']:6.2f} ms  p99 {result['signal_ms']['p99']:6.2f} ms")
