@@ -4,20 +4,15 @@ from __future__ import annotations
 
 import json
 import math
+import shutil
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
 
+from clihelp import flock, flock_child
 from deploy.cli import main
-
-ROOT = Path(__file__).resolve().parents[1]
-
-
-def flock(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "deploy.cli", *args], capture_output=True, text=True, cwd=ROOT,
-                          timeout=300)
 
 
 def test_panorama_json(capsys) -> None:
@@ -133,8 +128,6 @@ def test_nested_configuration_errors_name_the_full_key_once(tmp_path: Path) -> N
     (["run", "--robots", "3", "--bogus", "1", "--out", "x"], "usage: flock run", "unrecognized argument --bogus"),
 ])
 def test_a_mistyped_flag_is_named_under_its_subcommand(argv, usage, fragment, capsys) -> None:
-    from deploy.cli import main
-
     with pytest.raises(SystemExit) as exc:
         main(argv)
     assert exc.value.code == 2
@@ -146,9 +139,24 @@ def test_a_mistyped_flag_is_named_under_its_subcommand(argv, usage, fragment, ca
 def test_version(capsys) -> None:
     from importlib.metadata import version
 
-    from deploy.cli import main
-
     with pytest.raises(SystemExit) as exc:
         main(["--version"])
     assert exc.value.code == 0
     assert capsys.readouterr().out.strip() == f"flock {version('visflock')}"
+
+
+def test_the_installed_entry_point_runs_and_a_failing_command_exits_non_zero() -> None:
+    """The ``flock`` script pip installed (next to this interpreter), once: it starts, and a
+    command's error is its exit status as a shell sees it."""
+    script = Path(sys.executable).with_name("flock")
+    if not script.exists():
+        script = Path(shutil.which("flock") or script)
+    if not script.exists():
+        pytest.skip("no installed flock script (pip install -e . puts one next to the interpreter)")
+    ok = subprocess.run([str(script), "--version"], capture_output=True, text=True, timeout=60, check=False)
+    assert ok.returncode == 0 and ok.stdout.startswith("flock "), ok
+    bad = subprocess.run([str(script), "panorama", "--positions", "[[0,0]]", "--headings", "[0]", "--observer", "3"],
+                         capture_output=True, text=True, timeout=60, check=False)
+    assert bad.returncode == 2 and "--observer" in bad.stderr and "Traceback" not in bad.stderr, bad
+    # and as python -m deploy.cli, which the tests' other children run
+    assert flock_child("--version").stdout == ok.stdout

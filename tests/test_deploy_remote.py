@@ -17,6 +17,7 @@ from pathlib import Path
 import pytest
 import tomli_w
 
+from clihelp import flock, flock_child
 from loophelp import wait_for, world_process
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -27,11 +28,6 @@ def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
-
-
-def cli(*args: str, timeout: float = 120) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "deploy.cli", *args], cwd=ROOT, capture_output=True, text=True,
-                          timeout=timeout)
 
 
 def fleet_file(tmp: Path, info: dict, hosts: list[dict], wctl: str, wposes: str, admin_extra: tuple = (),
@@ -54,20 +50,21 @@ def fleet_file(tmp: Path, info: dict, hosts: list[dict], wctl: str, wposes: str,
     # robots as [[robots]] tables, as a lab writes them (a yaw offset can be written into them)
     p.write_text(tomli_w.dumps(doc) + "".join(f'\n[[robots]]\nname = "{r["name"]}"\nhost = "{r["host"]}"\n'
                                               for r in robots), encoding="utf-8")
-    r = cli("deploy", "keys", str(p))
+    r = flock("deploy", "keys", str(p))
     assert r.returncode == 0, r.stderr
     return p
 
 
 def up_status_down(fleet: Path, world, n: int, before_down=None) -> None:
-    r = cli("deploy", "up", str(fleet), "--json")
+    # up and down as a shell runs them: a process whose host agents outlive it
+    r = flock_child("deploy", "up", str(fleet), "--json", timeout_s=120)
     try:
         assert r.returncode == 0, r.stdout + r.stderr
         started = json.loads(r.stdout)
         assert all("error" not in h for h in started), started
 
         def all_running():
-            s = cli("deploy", "status", str(fleet), "--json")
+            s = flock("deploy", "status", str(fleet), "--json")
             hosts = json.loads(s.stdout)
             return s.returncode == 0 and all(h["alive"] and h["workers"] and
                                              all(w["state"] == "running" for w in h["workers"]) for h in hosts)
@@ -78,11 +75,11 @@ def up_status_down(fleet: Path, world, n: int, before_down=None) -> None:
         if before_down is not None:
             before_down()
     finally:
-        down = cli("deploy", "down", str(fleet), "--json")
+        down = flock_child("deploy", "down", str(fleet), "--json", timeout_s=120)
     assert down.returncode == 0, down.stdout + down.stderr
     wait_for(lambda: all(r["drive"]["speed"] == 0 for r in world.state()["robots"][:n]), 20,
              "every robot stopped after down", poll_s=0.2)
-    s = cli("deploy", "status", str(fleet), "--json")
+    s = flock("deploy", "status", str(fleet), "--json")
     assert s.returncode == 1 and not any(h["alive"] for h in json.loads(s.stdout))
 
 
@@ -203,7 +200,7 @@ def test_units_render_and_agent_notifies_systemd(tmp_path) -> None:
             f'[[hosts]]\nname = "x"\naddress = "127.0.0.1"\npython = "{sys.executable}"\n'
             f'state_dir = "{tmp_path}/st"\n')
     (tmp_path / "f.toml").write_text(text)
-    r = cli("deploy", "units", str(tmp_path / "f.toml"), "--host", "x", "--out", str(tmp_path / "units"))
+    r = flock("deploy", "units", str(tmp_path / "f.toml"), "--host", "x", "--out", str(tmp_path / "units"))
     assert r.returncode == 0, r.stderr
     host_unit = (tmp_path / "units" / "visflock-host@.service").read_text()
     assert f"ExecStart={sys.executable} -m deploy.cli host {tmp_path}/st/fleet.toml --name %i" in host_unit
@@ -224,8 +221,8 @@ def test_units_render_and_agent_notifies_systemd(tmp_path) -> None:
         while not {"READY=1", "WATCHDOG=1"} <= got and time.monotonic() < deadline:
             got.add(s.recv(256).decode())
         assert {"READY=1", "WATCHDOG=1"} <= got
-        r = cli("host", str(tmp_path / "f.toml"), "--name", "x", "--state-dir", str(tmp_path / "st"), "--stop",
-                "--json")
+        r = flock("host", str(tmp_path / "f.toml"), "--name", "x", "--state-dir", str(tmp_path / "st"), "--stop",
+                  "--json")
         assert r.returncode == 0 and json.loads(r.stdout)["stopped"]
         assert agent.wait(10) == 0
         s.settimeout(5)
@@ -250,9 +247,10 @@ def test_a_fleet_campaign_with_vision_in_the_loop(tmp_path) -> None:
         loop = {"frame_period_s": 0.1, "heartbeat_ivl_s": 0.1, "liveness": 8, "calibration_min_s": 1.0}
         fleet = fleet_file(tmp_path, info, hosts, wctl, wposes, (), loop)
         start = world.snapshot().positions.copy()
-        r = cli("campaign", "--fleet", str(fleet), "--source", "world", "--world-control", wctl, "--world-poses",
-                wposes, "--k-att", "0.25", "--k-par", "0.04", "--repeats", "2", "--duration", "8",
-                "--sim-repeats", "2", "--out", str(out), "--json", timeout=300)
+        # as a child, like up: the host agents it starts must not be this process's children
+        r = flock_child("campaign", "--fleet", str(fleet), "--source", "world", "--world-control", wctl,
+                        "--world-poses", wposes, "--k-att", "0.25", "--k-par", "0.04", "--repeats", "2", "--duration",
+                        "8", "--sim-repeats", "2", "--out", str(out), "--json")
         assert r.returncode == 0, r.stdout[-1500:] + r.stderr[-3000:]
         report = json.loads(r.stdout.strip().splitlines()[-1])
         assert {"mse", "phase_agreement"} <= report.keys() and report["runs"] == 2
@@ -264,7 +262,7 @@ def test_a_fleet_campaign_with_vision_in_the_loop(tmp_path) -> None:
         state = world.state()
         assert all(b["drive"]["speed"] == 0 for b in state["robots"])
         assert not (world.snapshot().positions == start).all()  # they moved (and were repositioned)
-    s = cli("deploy", "status", str(fleet), "--json")
+    s = flock("deploy", "status", str(fleet), "--json")
     assert s.returncode == 1 and not any(h["alive"] for h in json.loads(s.stdout))
     assert (out / "comparison.png").stat().st_size > 10_000
 
@@ -288,14 +286,15 @@ def test_calibrations_on_a_fleets_own_robots(tmp_path) -> None:
             (_, info, world):
         hosts = [{"name": "a", "address": "127.0.0.1", "runner": "local", "state_dir": str(tmp_path / "st-a")}]
         fleet = fleet_file(tmp_path, info, hosts, wctl, wposes)
-        r = cli("calibrate", "delay", "--fleet", str(fleet), "--source", "world", "--world-poses", wposes,
-                "--steps", "4", "--period", "2.5", "--json", timeout=300)
+        # as children, like up: the robots' workers they start must not be this process's children
+        r = flock_child("calibrate", "delay", "--fleet", str(fleet), "--source", "world", "--world-poses", wposes,
+                        "--steps", "4", "--period", "2.5", "--json")
         assert r.returncode == 0, r.stderr[-3000:]
         delay = json.loads(r.stdout)
         assert delay["host"] == "a" and delay["overall"]["n"] >= 6
         assert abs(delay["overall"]["median_s"] - (latency + 0.0375)) < 0.08, delay["overall"]
-        r = cli("calibrate", "yaw", "--fleet", str(fleet), "--source", "world", "--world-poses", wposes, "--json",
-                timeout=300)
+        r = flock_child("calibrate", "yaw", "--fleet", str(fleet), "--source", "world", "--world-poses", wposes,
+                        "--json")
         assert r.returncode == 0, r.stderr[-3000:]
         yaw = json.loads(r.stdout)
         truth = world.state()["yaw_offset_rad"]

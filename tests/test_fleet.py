@@ -4,12 +4,11 @@ from __future__ import annotations
 
 import json
 import stat
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
 
+from clihelp import flock
 from deploy.fleet.plan import PlanError, format_plan, load_fleet, parse_fleet, plan
 from shared.bolt import identity_pattern
 from shared.errors import ConfigError
@@ -35,11 +34,6 @@ adapters = [{ name = "hci0" }, { name = "hci1", capacity = 3 }]
 
 def robots(n: int, extra: str = "") -> str:
     return "".join(f'[[robots]]\nname = "SB-{i:04X}"\n{extra}' for i in range(n))
-
-
-def cli(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "deploy.cli", *args], cwd=ROOT, capture_output=True, text=True,
-                          timeout=60)
 
 
 def test_fleet_40_plans_within_the_papers_limits() -> None:
@@ -76,10 +70,10 @@ def test_impossible_plans_name_what_overflows() -> None:
 
 
 def test_deploy_plan_command_exit_codes() -> None:
-    ok = cli("deploy", "plan", str(FLEET_40), "--json")
+    ok = flock("deploy", "plan", str(FLEET_40), "--json")
     assert ok.returncode == 0, ok.stderr
     assert len(json.loads(ok.stdout)["robots"]) == 40
-    bad = cli("deploy", "plan", str(FLEET_40), "--per-adapter", "4")
+    bad = flock("deploy", "plan", str(FLEET_40), "--per-adapter", "4")
     assert bad.returncode != 0 and "does not fit" in bad.stderr and "bt-a [hci0 4/4" in bad.stderr
 
 
@@ -121,7 +115,7 @@ def test_link_config_per_adapter() -> None:
 def test_deploy_keys_makes_owner_only_secrets(tmp_path) -> None:
     fleet_file = tmp_path / "fleet.toml"
     fleet_file.write_text(SMALL + robots(3), encoding="utf-8")
-    r = cli("deploy", "keys", str(fleet_file), "--json")
+    r = flock("deploy", "keys", str(fleet_file), "--json")
     assert r.returncode == 0, r.stderr
     made = json.loads(r.stdout)["made"]
     assert sorted(made) == sorted(["admin", "robot-0", "robot-1", "robot-2", "host-cam", "host-b"])
@@ -129,7 +123,7 @@ def test_deploy_keys_makes_owner_only_secrets(tmp_path) -> None:
     assert stat.S_IMODE(keys.stat().st_mode) == 0o700
     for name in made:
         assert stat.S_IMODE((keys / f"{name}.key_secret").stat().st_mode) == 0o600
-    again = json.loads(cli("deploy", "keys", str(fleet_file), "--json").stdout)
+    again = json.loads(flock("deploy", "keys", str(fleet_file), "--json").stdout)
     assert again["made"] == [] and len(again["kept"]) == 6
 
 
@@ -141,16 +135,16 @@ def test_the_live_token_comes_from_the_fleets_administrator_key(tmp_path) -> Non
 
     fleet_file = tmp_path / "fleet.toml"
     fleet_file.write_text(SMALL + robots(2), encoding="utf-8")
-    assert cli("deploy", "live-token", str(fleet_file), "--out", str(tmp_path / "t")).returncode != 0  # no keys yet
-    assert cli("deploy", "keys", str(fleet_file)).returncode == 0
+    assert flock("deploy", "live-token", str(fleet_file), "--out", str(tmp_path / "t")).returncode != 0  # no keys yet
+    assert flock("deploy", "keys", str(fleet_file)).returncode == 0
     out = tmp_path / "live.token"
-    r = cli("deploy", "live-token", str(fleet_file), "--out", str(out))
+    r = flock("deploy", "live-token", str(fleet_file), "--out", str(out))
     assert r.returncode == 0, r.stderr
     assert stat.S_IMODE(out.stat().st_mode) == 0o600
     token = LiveSettings(host="0.0.0.0", token_file=str(out)).token()
     assert token == fleet_token(load_secret(tmp_path / "keys" / "admin.key_secret")[1])
-    assert cli("deploy", "keys", str(fleet_file), "--force").returncode == 0
-    assert cli("deploy", "live-token", str(fleet_file), "--out", str(out)).returncode == 0
+    assert flock("deploy", "keys", str(fleet_file), "--force").returncode == 0
+    assert flock("deploy", "live-token", str(fleet_file), "--out", str(out)).returncode == 0
     assert LiveSettings(host="0.0.0.0", token_file=str(out)).token() != token
 
 

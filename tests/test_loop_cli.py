@@ -6,16 +6,11 @@ from __future__ import annotations
 import os
 import signal
 import subprocess
-import sys
 import time
 
-from deploy.processes import ROOT
+from clihelp import flock
+from deploy.processes import ROOT, flock_argv
 from loophelp import wait_for
-
-
-def flock(*args: str, timeout: float = 30) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "deploy.cli", *args], cwd=ROOT, capture_output=True, text=True,
-                          timeout=timeout)
 
 
 def test_worker_config_errors_name_the_key(tmp_path) -> None:
@@ -40,8 +35,8 @@ def test_world_rejects_bad_settings() -> None:
 def test_sigterm_while_connecting_exits_promptly(tmp_path) -> None:
     # Nothing listens on port 1: the link keeps retrying with backoff until told to stop.
     env = {**os.environ, "VISFLOCK_LOCK_DIR": str(tmp_path)}
-    p = subprocess.Popen([sys.executable, "-m", "deploy.cli", "worker", "--robot", "0", "--link", "tcp://127.0.0.1:1",
-                          "--bt-adapter", "cli-test"], cwd=ROOT, stderr=subprocess.PIPE, text=True, env=env)
+    p = subprocess.Popen(flock_argv("worker", "--robot", "0", "--link", "tcp://127.0.0.1:1", "--bt-adapter", "cli-test"),
+                         cwd=ROOT, stderr=subprocess.PIPE, text=True, env=env)
     try:
         # The adapter lock file appears when the link starts connecting.
         wait_for(lambda: (tmp_path / "visflock-bt-cli-test.lock").exists() or p.poll() is not None, 20,
