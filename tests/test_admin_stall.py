@@ -35,7 +35,9 @@ def pids(run: FlockRun, role: str) -> dict:
 
 def test_a_frozen_administrator_does_not_kill_its_fleet_and_the_robots_drive_again(tmp_path) -> None:
     out = tmp_path / "out"
-    run = FlockRun(out, write_config(tmp_path / "run.toml", duration_s=30.0, **RUN), tmp_path)
+    # 12 s: 2 s before the freeze, 2 s frozen, then 10 s for the robots to drive again (3 s
+    # allowed) and the run to end on its own
+    run = FlockRun(out, write_config(tmp_path / "run.toml", duration_s=12.0, **RUN), tmp_path)
     try:
         run.wait_frame(80, 240)
         admin = pids(run, "administrator")[None]
