@@ -1,4 +1,4 @@
-"""``flock run`` and ``flock replay``: the whole emulated rig end to end.
+"""``flock run``, ``flock replay`` and ``flock export``: the whole emulated rig end to end.
 
 ``flock run-admin`` and ``flock run-camera`` are the administrator and camera processes
 ``flock run`` starts (not meant to be run by hand: they read the run folder it prepared), hidden
@@ -50,6 +50,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--json", action="store_true")
     p.set_defaults(handler=_replay)
 
+    p = sub.add_parser("export", help="write a run folder's trajectories.parquet and timeseries.parquet from its "
+                                      "log.bin (for folders made before flock run wrote them)")
+    p.add_argument("folder", type=Path)
+    p.add_argument("--force", action="store_true", help="overwrite the tables if the folder has them")
+    p.set_defaults(handler=_export)
+
 
 def _overrides(args: argparse.Namespace) -> dict:
     return {"robots": args.robots, "k_att": args.k_att, "k_par": args.k_par, "duration_s": args.duration,
@@ -91,4 +97,16 @@ def _replay(args: argparse.Namespace) -> int:
           f"heading p50 {hd['p50']:.3f} deg, max {hd['max']:.3f} deg")
     ev = report["error_vs_truth_mm"]
     print(f"error against the world's truth: live p50 {ev['live']['p50']:.2f} mm, replay p50 {ev['replay']['p50']:.2f} mm")
+    return 0
+
+
+def _export(args: argparse.Namespace) -> int:
+    from deploy.run.export import write_tables
+    from deploy.run.report import load_run, metric_series
+
+    run = load_run(args.folder)
+    for path in write_tables(args.folder, run, metric_series(run), force=args.force):
+        print(path)
+    tail = f"; the log's last {run.tail_bytes} bytes were unreadable ({run.tail_reason})" if run.tail_bytes else ""
+    print(f"{len(run.frames)} frames x {run.n} robots{tail}")
     return 0

@@ -31,8 +31,10 @@ from typing import Any
 import numpy as np
 
 from administrator.truth import latency_summary
+from deploy.run.export import write_tables
 from deploy.run.log import LOG_NAME, Ack, LogReader, acks_of
 from shared.bolt import RADIUS_M, TIME_UNIT_S
+from shared.config import to_mapping
 from shared.errors import InputError
 from shared.metrics import classify, collision_agents, collision_stats, milling, polarization
 from shared.wire import STATE_DRIVING
@@ -267,6 +269,95 @@ def vision_accuracy(run: RunData) -> dict[str, Any]:
                                   "max": float(dh.max())}}
 
 
+def robots_lost(run: RunData) -> dict[str, list[int]]:
+    """Robots whose worker was lost (fell silent, hung, died) while the run went on, before
+    the robots were told to stop: ``lost`` every one, ``returned`` those that came back
+    after their last loss, ``lost_for_good`` the others (a killed worker never returns)."""
+    stop_ns = (run.stop or {}).get("at_ns")
+    last: dict[int, str] = {}
+    lost: set[int] = set()
+    for e in run.events:
+        robot = e.get("robot")
+        if not isinstance(robot, int) or (stop_ns is not None and e.get("at_ns") is not None and e["at_ns"] >= stop_ns):
+            continue
+        kind = e.get("kind")
+        if kind in ("lost", "killed"):
+            lost.add(robot)
+            last[robot] = "lost"
+        elif kind in ("returned", "joined") and robot in lost and last.get(robot) == "lost":
+            last[robot] = "returned"
+        elif kind == "bye" and robot in lost:
+            last[robot] = "lost"  # said goodbye before the end: it does not come back
+    return {"lost": sorted(lost), "returned": sorted(r for r in lost if last[r] == "returned"),
+            "lost_for_good": sorted(r for r in lost if last[r] == "lost")}
+
+
+def health(run: RunData, cfg) -> dict[str, Any]:
+    """Whether the run went as designed: frame rate, skipped frames, tracked robot-frames,
+    lost robots, each against ``cfg.health``'s threshold; ``degraded`` lists one sentence
+    per threshold crossed (empty: a healthy run)."""
+    r, h = cfg.run, cfg.health
+    designed = 1.0 / r.frame_period_s
+    f = len(run.frames)
+    out: dict[str, Any] = {"clock": r.clock, "designed_fps": designed, "frames": f}
+    degraded: list[str] = []
+    capture = np.array([x["t"]["capture"] for x in run.frames], np.int64) if f else np.zeros(0, np.int64)
+    wall_span_s = float(capture[-1] - capture[0]) / 1e9 if f >= 2 else 0.0
+    scene_span_s = float(run.scene_ns[-1] - run.scene_ns[0]) / 1e9 if f >= 2 else 0.0
+    wall_fps = (f - 1) / wall_span_s if wall_span_s > 0 else float("nan")
+    if r.clock == "lockstep":
+        achieved, per = ((f - 1) / scene_span_s if scene_span_s > 0 else float("nan")), "scene second"
+    else:
+        achieved, per = wall_fps, "wall second"
+    skipped = int((run.end or {}).get("counts", {}).get("skipped", 0))
+    tracked = float((run.status == 1).mean()) if run.status.size else float("nan")
+    lost = robots_lost(run)
+    out.update({"achieved_fps": achieved, "achieved_per": per, "rate_fraction": achieved / designed,
+                "wall_fps": wall_fps, "wall_fraction": wall_fps / designed, "skipped_frames": skipped,
+                "skipped_fraction": skipped / (f + skipped) if f + skipped else 0.0, "tracked_fraction": tracked,
+                "robots_lost": lost["lost"], "robots_returned": lost["returned"],
+                "robots_lost_for_good": lost["lost_for_good"], "thresholds": to_mapping(h)})
+    if f < 2:
+        degraded.append(f"{f} frame{'s' if f != 1 else ''} logged: no frame rate, no run to judge")
+    else:
+        if not achieved >= h.min_rate_fraction * designed:
+            degraded.append(f"achieved {achieved:.1f} frames per {per}, {100 * achieved / designed:.0f} % of the "
+                            f"designed {designed:g} (health.min_rate_fraction {h.min_rate_fraction:g})")
+        if r.clock == "lockstep" and h.min_lockstep_wall_fraction > 0 and not wall_fps >= (
+                h.min_lockstep_wall_fraction * designed):
+            degraded.append(f"lockstep ran at {wall_fps:.1f} frames per wall second, {100 * wall_fps / designed:.0f} % "
+                            f"of the designed {designed:g} (health.min_lockstep_wall_fraction "
+                            f"{h.min_lockstep_wall_fraction:g})")
+        if out["skipped_fraction"] > h.max_skipped_fraction:
+            degraded.append(f"{skipped} frames skipped, {100 * out['skipped_fraction']:.1f} % of the world's "
+                            f"(health.max_skipped_fraction {h.max_skipped_fraction:g})")
+        if not tracked >= h.min_tracked_fraction:
+            degraded.append(f"vision tracked {100 * tracked:.1f} % of the robot-frames "
+                            f"(health.min_tracked_fraction {h.min_tracked_fraction:g})")
+    if len(lost["lost_for_good"]) > h.max_robots_lost:
+        degraded.append(f"robot{'s' if len(lost['lost_for_good']) > 1 else ''} "
+                        f"{', '.join(map(str, lost['lost_for_good']))} lost for good "
+                        f"(health.max_robots_lost {h.max_robots_lost})")
+    out["degraded"] = degraded
+    return out
+
+
+def health_line(h: dict | None) -> str:
+    """The terminal's line for ``summary.json`` ``health``."""
+    if not h:
+        return "health: unknown (no health in the summary)"
+    if "achieved_fps" not in h:
+        return "health: DEGRADED: " + "; ".join(h.get("degraded", []))
+    lost = h.get("robots_lost", [])
+    text = (f"{h['achieved_fps']:.1f} of {h['designed_fps']:g} frames per {h['achieved_per']}"
+            + (f" ({h['wall_fps']:.1f} per wall second)" if h["clock"] == "lockstep" else "")
+            + f", {h['skipped_frames']} skipped, tracked {100 * h['tracked_fraction']:.1f} %, "
+            + (f"robots lost {lost} (returned {h['robots_returned']})" if lost else "no robot lost"))
+    if h.get("degraded"):
+        return "health: DEGRADED: " + "; ".join(h["degraded"]) + f"  [{text}]"
+    return f"health: ok ({text})"
+
+
 def summarise(run: RunData, cfg, extra: dict | None = None) -> dict[str, Any]:
     """The run's ``summary.json`` (see docs/getting-started/emulated-rig.md for every key)."""
     r = cfg.run
@@ -306,6 +397,7 @@ def summarise(run: RunData, cfg, extra: dict | None = None) -> dict[str, Any]:
                   "command_interval_s": run.start.get("command_interval_s")})
     out["effective_delay"] = delay
     out["vision_accuracy"] = vision_accuracy(run)
+    out["health"] = health(run, cfg)
     out["events"] = [{k: e.get(k) for k in ("kind", "robot", "killed")} for e in run.events]
     robots_final = end.get("robots_final", [])
     stopped = [bool(x.get("last_received") is not None and x["last_received"]["speed"] == 0
@@ -388,7 +480,7 @@ def plot_trajectories(path: Path, run: RunData, window_frames: int, title: str) 
 
 def write_outputs(folder: str | Path, cfg, extra: dict | None = None) -> dict[str, Any]:
     """Complete ``folder`` from its log: ``timeseries.csv``, ``summary.json``,
-    ``metrics.png``, ``trajectories.png``; returns the summary. A folder whose log never
+    ``metrics.png``, ``trajectories.png``, then ``README.md`` (:func:`write_readme`); returns the summary. A folder whose log never
     started (the run failed before) gets a summary saying so."""
     folder = Path(folder)
     try:
@@ -397,10 +489,14 @@ def write_outputs(folder: str | Path, cfg, extra: dict | None = None) -> dict[st
         summary = {"complete": False, "all_stopped": False, "end_reason": str(exc), "frames": 0, **(extra or {})}
         after = summary.get("world_after_workers")
         summary["all_stopped"] = bool(isinstance(after, list) and after and all(x["speed"] == 0 for x in after))
+        summary["health"] = {"clock": cfg.run.clock, "designed_fps": 1.0 / cfg.run.frame_period_s, "frames": 0,
+                             "degraded": [f"no run to judge ({exc})"]}
         (folder / "summary.json").write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")
+        write_readme(folder)
         return summary
     series = metric_series(run)
     write_series(folder / "timeseries.csv", series, cfg.run.frame_period_s)
+    write_tables(folder, run, series)  # trajectories.parquet, timeseries.parquet (deploy/run/export.py)
     summary = summarise(run, cfg, extra)
     (folder / "summary.json").write_text(json.dumps(summary, indent=2, default=_json_default) + "\n", encoding="utf-8")
     if len(run.frames) >= 2:
@@ -410,7 +506,51 @@ def write_outputs(folder: str | Path, cfg, extra: dict | None = None) -> dict[st
                  f"{summary['effective_delay']['measured_s']:.2f} s")
         plot_metrics(folder / "metrics.png", series, summary, title)
         plot_trajectories(folder / "trajectories.png", run, summary.get("window_frames", 0), title)
+    write_readme(folder)
     return summary
+
+
+README_NAME = "README.md"
+# what each file of a run folder is (a folder holds those its run wrote: see write_readme)
+FOLDER_FILES = {
+    README_NAME: "this file: what each file of the folder is",
+    "summary.json": "the run's figures: phase, P, M, O, collisions, latency, effective delay, `health` (frame "
+                    "rate, skipped frames, tracked fraction, lost robots, why the run is degraded if it is)",
+    "run.log": "every process's log records, one a line: UTC time, process, level, logger, message",
+    "config.toml": "the resolved configuration that ran (every table, `flock run --config` reads it back)",
+    "processes.json": "every process of the run: role, pid, host, robot, command line",
+    "log.bin": "the run log: every frame's true and seen poses, panoramas, the workers' answers, events "
+               "(length + CRC + msgpack records; `deploy.run.report.load_run` reads it)",
+    "trajectories.parquet": "one row per frame and robot: time, true and seen pose, vision's status, the command "
+                            "(`pandas.read_parquet`)",
+    "timeseries.parquet": "timeseries.csv as a Parquet table",
+    "timeseries.csv": "per frame: time (s, a/U), P, M, O, robots in contact, P and M from vision's poses",
+    "metrics.png": "P, M, O and contacts over the run",
+    "trajectories.png": "the robots' true paths over the phase window",
+    "video.avi": "the camera's view with vision's detections and one robot's panorama",
+    "video.mp4": "the camera's view with vision's detections and one robot's panorama",
+    "live.json": "the live view's address while the run went on",
+    "camera": "every record_every-th raw camera frame, for `flock replay`",
+    "workers": "each worker's configuration (robot-NN.toml)",
+    "logs": "each process's stderr (runs before run.log)",
+}
+
+
+def write_readme(folder: str | Path) -> Path:
+    """``folder/README.md``: one line per file or folder that is in ``folder`` now (itself
+    included), saying what it is; a name this module does not know is listed as such."""
+    folder = Path(folder)
+    path = folder / README_NAME
+    names = sorted({p.name for p in folder.iterdir() if not p.name.endswith(".tmp")} | {README_NAME})
+    lines = [f"# {folder.name}: a `flock run` folder", "",
+             "| file | what it is |", "|---|---|"]
+    for name in names:
+        what = FOLDER_FILES.get(name, "not written by flock run (added later)")
+        lines.append(f"| `{name}{'/' if (folder / name).is_dir() else ''}` | {what} |")
+    tmp = folder / (README_NAME + ".tmp")
+    tmp.write_text("\n".join(lines) + "\n", encoding="utf-8")
+    tmp.replace(path)
+    return path
 
 
 def _json_default(obj: object) -> object:
