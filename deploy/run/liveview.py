@@ -20,9 +20,8 @@ from typing import Callable
 import numpy as np
 
 from administrator.live import LiveServer, LiveState, frame_metrics, snapshot
+from deploy.run.clock import RunClock
 from deploy.run.config import RunConfig
-
-NS = 1_000_000_000
 
 
 class LiveFeed:
@@ -57,6 +56,7 @@ class LiveFeed:
         emit({"event": "live", "url": self.server.url})
         self._next = 0.0
         self._pending: tuple | None = None
+        self.clock = RunClock()  # the page's times: seconds since the run's first frame
 
     @property
     def anchor_request(self) -> tuple[float, float] | None:
@@ -72,6 +72,7 @@ class LiveFeed:
         """Keep frame ``frame_index`` (``snap`` the world's snapshot, ``res`` vision's
         result, the panoramas ``pans`` sent to ``published``, a moving anchor and the virtual
         agents in m) for :meth:`flush`."""
+        self.clock.seconds(snap.scene_ns)  # every frame passes here, frame 0 first: the run's start
         self._pending = (frame_index, snap, res, published, pans, anchor_m, virtual_m)
 
     def flush(self, inactive: set[int]) -> None:
@@ -91,7 +92,7 @@ class LiveFeed:
                  "status": "lost" if i in inactive else ("seen" if seen[i] else "unseen")} for i in self.robots]
         panos = {i: {"edges": p.edges, "anchor": p.anchor} for i, p in zip(published, pans)}
         metrics = frame_metrics(xy[seen], h[seen], [p.edges for p in pans], self.cfg.admin.panorama.robot_radius_m)
-        self.state.update(snapshot(frame_index, snap.scene_ns / NS, now, rows, anchor_m or self.vision.anchor_m,
+        self.state.update(snapshot(frame_index, self.clock.seconds(snap.scene_ns), now, rows, anchor_m or self.vision.anchor_m,
                                    virtual_m, panos, metrics, self.health()))
 
     def ended(self) -> None:

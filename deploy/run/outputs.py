@@ -21,6 +21,7 @@ import numpy as np
 
 from administrator.frames import Frame
 from administrator.sources import FrameRecorder
+from deploy.run.clock import RunClock
 from deploy.run.config import RunConfig
 from deploy.run.video import VideoWriter, draw_overlay, gamma_lut, preview
 from shared.metrics import milling, polarization
@@ -114,12 +115,20 @@ class VideoOutput:
     live view's camera picture every ``live.view_every_s`` (``view``: the live view's
     :class:`administrator.live.LiveState`, or ``None``). ``calibration``: vision's, for
     arena metres -> camera pixels. Opened on ``es``, which closes the thread (bounded) before
-    the file."""
+    the file.
+
+    Its times are the run's clock (:mod:`deploy.run.clock`: the first frame offered is the
+    run's start, 0 s). The file opens at the designed rate, ``1 / (frame_period_s *
+    video_every)``, and closes at the rate its frames' scene times give (the writer measures
+    it): the same in lockstep, where every frame is a step of the scene; in realtime, where
+    the loop may skip the world's frames, the rate they were recorded at, so a video of 55 s
+    of scene lasts 55 s."""
 
     def __init__(self, es: contextlib.ExitStack, path: Path, cfg: RunConfig, calibration, view=None) -> None:
         r = cfg.run
         self.cfg, self.calibration, self.view = cfg, calibration, view
         self.every = r.video_every
+        self.clock = RunClock()
         self.wait_s = 1.0 if r.clock == "lockstep" else 0.0
         writer = es.enter_context(VideoWriter(path, fps=1.0 / (r.frame_period_s * r.video_every)))
         self._lut = gamma_lut(cfg.render.sensor.bit_depth)
@@ -134,6 +143,7 @@ class VideoOutput:
         and ``pans`` the panoramas sent (the strip shows ``[run] video_robot``'s),
         ``virtual_m`` ``(M, 2)`` virtual agents (a fresh array: the thread keeps it),
         ``anchor_m`` a moving anchor this frame."""
+        t_s = self.clock.seconds(scene_ns)  # frame 0 comes first: the run's start
         if frame_index % self.every:
             return
         robot = self.cfg.run.video_robot
@@ -141,20 +151,21 @@ class VideoOutput:
         if 0 <= robot and robot in published:
             p = pans[published.index(robot)]
             strip = {"robot": robot, "edges": p.edges.copy(), "anchor": None if p.anchor is None else p.anchor.copy()}
-        self.thread.offer((raw, res.robots(), true_m.copy(), scene_ns, strip, virtual_m, anchor_m), self.wait_s)
+        self.thread.offer((raw, res.robots(), true_m.copy(), t_s, strip, virtual_m, anchor_m), self.wait_s)
 
     def _job(self, writer: VideoWriter, item: tuple) -> None:
         """One video frame, written; also the live view's camera picture when it is due."""
         img = self.frame(*item)
-        writer.write(img)
+        writer.write(img, item[3])
         view = self.view
         if view is not None and view.view_age_s() >= self.cfg.live.view_every_s:
             ok, jpeg = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, 80])
             if ok:
                 view.set_view(jpeg.tobytes())
 
-    def frame(self, raw, seen, true_m, scene_ns, strip, virtual_m=None, anchor_m=None) -> np.ndarray:
-        """The video's BGR picture of one frame (see :meth:`offer` for the arguments)."""
+    def frame(self, raw, seen, true_m, t_s, strip, virtual_m=None, anchor_m=None) -> np.ndarray:
+        """The video's BGR picture of one frame (see :meth:`offer` for the arguments; ``t_s``
+        the frame's time on the run's clock)."""
         scale = self.cfg.run.video_scale
         img = preview(raw, self._lut, scale)
         true_px, _ = self.cfg.placement.to_image(true_m, np.zeros(true_m.shape[0]))
@@ -165,6 +176,6 @@ class VideoOutput:
         ok = np.isfinite(h)
         xy = np.array([[s["x_m"] or 0.0, s["y_m"] or 0.0] for s in seen])
         pm = (f"P {polarization(h[ok]):.2f}  M {milling(xy[ok], h[ok]):.2f}" if ok.sum() > 1 else "")
-        text = f"t = {scene_ns / NS:7.2f} s   {pm}"
+        text = f"t = {t_s:7.2f} s   {pm}"
         virtual_px = None if virtual_m is None else self.calibration.arena_to_px(virtual_m)
         return draw_overlay(img, scale, seen, true_px, anchor_px, text, strip, virtual_px)

@@ -10,18 +10,23 @@ scene time and P, M, and optionally one robot's binary panorama as a strip along
 channel orange).
 
 Written by :class:`VideoWriter` with OpenCV's MJPG codec in an AVI container, which
-opencv-python-headless writes on every platform without external codecs.
+opencv-python-headless writes on every platform without external codecs. The file's frame rate
+follows the frames' own times: OpenCV needs a rate before the first frame, so the writer opens
+at a nominal one and, on closing, rewrites the AVI header's rate (:func:`set_avi_rate`) to the
+rate the frames were recorded at (frames per second of their times), so the video plays the
+scene at its pace whether the loop kept up or skipped frames.
 """
 
 from __future__ import annotations
 
 import math
+import struct
 from pathlib import Path
 
 import cv2
 import numpy as np
 
-from shared.errors import HardwareError
+from shared.errors import HardwareError, InputError
 
 STRIP_H = 28
 
@@ -113,16 +118,70 @@ def draw_overlay(img: np.ndarray, scale_px: float, seen: list[dict], true_px: np
     return img
 
 
+def set_avi_rate(path: str | Path, fps: float) -> None:
+    """Rewrite an AVI's frame rate in place (the main header's microseconds per frame, the
+    first video stream's ``dwRate / dwScale``); frames and index are untouched. Raises
+    ``InputError`` for a file that is not an AVI with a video stream."""
+    if not (math.isfinite(fps) and fps > 0):
+        raise InputError(f"video {path}: frame rate {fps!r} is not a positive number")
+    with open(path, "r+b") as fh:
+        head = fh.read(1 << 16)  # the header lists come first and are a few kB
+        if head[:4] != b"RIFF" or head[8:12] != b"AVI ":
+            raise InputError(f"video {path}: not an AVI file")
+        avih, strh = _avi_header_chunks(head)
+        if avih is None or strh is None:
+            raise InputError(f"video {path}: no main header or video stream header")
+        scale = 1000
+        fh.seek(avih)
+        fh.write(struct.pack("<I", int(round(1e6 / fps))))
+        fh.seek(strh + 20)  # dwScale, dwRate follow fccType, fccHandler, dwFlags, wPriority, wLanguage, dwInitialFrames
+        fh.write(struct.pack("<II", scale, max(1, int(round(fps * scale)))))
+
+
+def _avi_header_chunks(data: bytes) -> tuple[int | None, int | None]:
+    """Offsets of the ``avih`` chunk's data and of the first ``vids`` ``strh`` chunk's data
+    inside ``hdrl`` (``None`` when missing)."""
+    avih = strh = None
+
+    def walk(start: int, end: int) -> None:
+        nonlocal avih, strh
+        pos = start
+        while pos + 8 <= end:
+            tag, size = data[pos:pos + 4], struct.unpack_from("<I", data, pos + 4)[0]
+            body = pos + 8
+            if tag == b"LIST" and data[body:body + 4] in (b"hdrl", b"strl"):
+                walk(body + 4, min(end, body + size))
+            elif tag == b"avih" and avih is None:
+                avih = body
+            elif tag == b"strh" and strh is None and data[body:body + 4] == b"vids":
+                strh = body
+            pos = body + size + (size & 1)  # chunks are padded to even sizes
+
+    walk(12, len(data))
+    return avih, strh
+
+
 class VideoWriter:
-    """An MJPG AVI at ``fps`` frames per second; raises ``HardwareError`` if OpenCV cannot
-    open it. Frames must all have the size of the first."""
+    """An MJPG AVI; raises ``HardwareError`` if OpenCV cannot open it. Frames must all have
+    the size of the first. ``fps`` is the rate the file opens at; frames written with their
+    times (``write(img, t_s)``) set the rate on closing to theirs: ``(frames - 1)`` over the
+    span of their times (``fps`` stays when fewer than two frames or no span). ``rate`` is
+    the rate the file was closed with."""
 
     def __init__(self, path: str | Path, fps: float) -> None:
         self.path, self.fps = Path(path), float(fps)
         self._w = None
         self.frames = 0
+        self.rate: float | None = None
+        self._t: list[float] = []  # first and last frame time (s), when given
 
-    def write(self, img: np.ndarray) -> None:
+    def measured_fps(self) -> float | None:
+        """Frames per second of the frame times given, or ``None`` (fewer than two, no span)."""
+        if len(self._t) < 2 or self.frames < 2 or self._t[1] <= self._t[0]:
+            return None
+        return (self.frames - 1) / (self._t[1] - self._t[0])
+
+    def write(self, img: np.ndarray, t_s: float | None = None) -> None:
         if self._w is None:
             h, w = img.shape[:2]
             self._w = cv2.VideoWriter(str(self.path), cv2.VideoWriter_fourcc(*"MJPG"), self.fps, (w, h))
@@ -131,11 +190,17 @@ class VideoWriter:
                 raise HardwareError(f"video {self.path}: OpenCV cannot write MJPG AVI here")
         self._w.write(img)
         self.frames += 1
+        if t_s is not None:
+            self._t = [float(t_s)] if not self._t else [self._t[0], float(t_s)]
 
     def close(self) -> None:
         if self._w is not None:
             self._w.release()
             self._w = None
+            measured = self.measured_fps()
+            self.rate = self.fps if measured is None else measured
+            if measured is not None and abs(measured - self.fps) > 1e-6 * self.fps:
+                set_avi_rate(self.path, measured)
 
     def __enter__(self) -> "VideoWriter":
         return self
