@@ -290,12 +290,11 @@ def _bench(args: argparse.Namespace) -> int:
 
 
 def _study(args: argparse.Namespace) -> int:
-    import numpy as np
     from tqdm import tqdm
 
     from sim.config import SimConfig
     from sim.report import reference_runs
-    from sim.reproduction import claims_markdown, write_study
+    from sim.reproduction import claims_markdown, summarise_reference_runs, write_study
     from sim.sweep import REFERENCE_POINTS, SweepSpec, run_sweep
 
     if args.ref_repeats < 1:
@@ -321,11 +320,7 @@ def _study(args: argparse.Namespace) -> int:
         refs = {}
         for name in tqdm(REFERENCE_POINTS, desc=desc, unit="point"):
             runs, _ = reference_runs(spec, name, record=False)
-            phases = [r["phase"] for r in runs]
-            refs[name] = {"counts": {p: phases.count(p) for p in sorted(set(phases))}, "runs": len(runs),
-                          "P": float(np.mean([r["P"] for r in runs])), "M": float(np.mean([r["M"] for r in runs])),
-                          "O": float(np.mean([r["O"] for r in runs])),
-                          "collisions": float(np.mean([r["collisions"] for r in runs]))}
+            refs[name] = summarise_reference_runs(runs)
         return refs
 
     refs = measure_refs(ref_spec, "reference points")

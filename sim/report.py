@@ -16,7 +16,9 @@ from sim.sweep import REFERENCE_POINTS, SweepSpec, point_phase_counts
 
 def reference_runs(spec: SweepSpec, name: str, record: bool) -> tuple[list[dict[str, Any]], Any]:
     """Every repeat at one of the paper's reference points (exactly there, not the nearest
-    grid point); with ``record``, the batch with states for figures."""
+    grid point); with ``record``, the batch with states for figures. Each run's
+    ``collisions`` is the share of its averaging window in collision, ``collisions_whole`` the
+    share of the whole run (every sample from t = 0)."""
     k_att, k_par = REFERENCE_POINTS[name]
     params = spec.params.replace(k_att=k_att, k_par=k_par)
     result = simulate(params, spec.sim, spec.seed, range(spec.repeats), record_state=record)
@@ -25,7 +27,8 @@ def reference_runs(spec: SweepSpec, name: str, record: bool) -> tuple[list[dict[
     for r in range(spec.repeats):
         phase = classify(result.P[r, w], result.M[r, w], spec.sim.sample_every_tu, PhaseRule())
         runs.append({"phase": phase.phase, "P": phase.P, "M": phase.M, "O": float(result.O[r, w].mean()),
-                     "collisions": collision_stats(result.collision_agents[r, w]).time_fraction})
+                     "collisions": collision_stats(result.collision_agents[r, w]).time_fraction,
+                     "collisions_whole": collision_stats(result.collision_agents[r]).time_fraction})
     return runs, result
 
 

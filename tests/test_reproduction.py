@@ -36,11 +36,13 @@ def test_reduced_study_of_the_default_reading(tmp_path: Path) -> None:
     report = study(tmp_path / "study", "--k-att", "0.05:0.25:3", "--k-par", "0.05:0.25:3", "--repeats", "1",
                    "--time", "600", "--window", "300", "--ref-repeats", "4", "--ref-time", "2000")
     assert report["label"] == "efference"
-    assert report["total"] == 16 and len(report["claims"]) == 16
-    for row in report["claims"]:
-        assert isinstance(row["pass"], bool) and row["claim"] and row["rule"]
+    assert report["total"] == 16 and set(report["claims"]) == {"strict", "paper-text"}
+    for rules, rows in report["claims"].items():
+        assert len(rows) == 16 and report["passed"][rules] == sum(row["pass"] for row in rows)
+        for row in rows:
+            assert isinstance(row["pass"], bool) and row["claim"] and row["rule"]
     assert (tmp_path / "study" / "phase_diagrams.png").stat().st_size > 10_000
-    assert (tmp_path / "study" / "claims.md").read_text().count("| pass |") == report["passed"]
+    assert (tmp_path / "study" / "claims.md").read_text().count(": pass |") == sum(report["passed"].values())
     refs, half = report["reference_points"], report["reference_points_half_dt"]
     assert refs["swarming"]["counts"] == {"swarming": 4}, refs
     assert half["swarming"]["counts"] == {"swarming": 4}, half
@@ -82,7 +84,7 @@ REPRODUCED = ("supplemented: swarming at (0.25, 0.04)", "supplemented: milling a
 def test_study_of_the_default_reading(tmp_path: Path) -> None:
     report = study(tmp_path / "study", "--k-att", "0.02:0.3:6", "--k-par", "0.02:0.3:6", "--repeats", "2",
                    "--time", "2000", "--ref-repeats", "10")
-    by_claim = {row["claim"]: row for row in report["claims"]}
+    by_claim = {row["claim"]: row for row in report["claims"]["strict"]}
     for claim in REPRODUCED:
         assert by_claim[claim]["pass"], by_claim[claim]
     assert report["dt_harmless"] is True  # measured: every reference point keeps its majority at dt / 2
