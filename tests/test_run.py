@@ -211,17 +211,20 @@ def test_the_log_survives_a_kill_of_the_administrator(tmp_path):
 
 def test_lockstep_runs_are_deterministic_for_a_seed(tmp_path):
     """Same seed, same run: positions bit for bit (a shorter run is a prefix of a longer)."""
-    positions = []
-    for name, duration in (("a", 3.0), ("b", 2.0)):
-        out = tmp_path / name
-        run = FlockRun(out, write_config(tmp_path / f"{name}.toml", robots=2, duration_s=duration, clock="lockstep",
-                                         seed=11, record_every=0, video_every=0), tmp_path)
-        try:
+    # both at once: lockstep waits for every answer, so load does not change a run, and each
+    # run's start-up (more than its seconds of frames) overlaps the other's
+    runs = {}
+    try:
+        for name, duration in (("a", 3.0), ("b", 2.0)):
+            runs[name] = FlockRun(tmp_path / name, write_config(tmp_path / f"{name}.toml", robots=2,
+                                                                duration_s=duration, clock="lockstep", seed=11,
+                                                                record_every=0, video_every=0), tmp_path)
+        for run in runs.values():
             assert run.wait(120) == 0, run.lines[-10:]
-        finally:
+    finally:
+        for run in runs.values():
             run.kill()
-        positions.append([f["true_xy"] for f in frames_of(read_log(out / "log.bin"))])
-    a, b = positions
+    a, b = ([f["true_xy"] for f in frames_of(read_log(tmp_path / name / "log.bin"))] for name in ("a", "b"))
     assert len(a) == 120 and len(b) == 80
     assert a[:80] == b
     moved = np.frombuffer(a[-1], "<f8") - np.frombuffer(a[0], "<f8")
@@ -229,27 +232,48 @@ def test_lockstep_runs_are_deterministic_for_a_seed(tmp_path):
     assert math.isfinite(moved.sum())
 
 
-def lockstep_frames(tmp_path, name: str, **settings) -> list[dict]:
-    """Run ``flock run`` in lockstep with ``settings`` (``[run]`` keys, or tables as dicts)
-    and no recording or video; the frame records of its log."""
-    out = tmp_path / name
-    cfg = write_config(tmp_path / f"{name}.toml", clock="lockstep", record_every=0, video_every=0, **settings)
-    run = FlockRun(out, cfg, tmp_path)
+def lockstep_frames(tmp_path, runs: dict[str, dict]) -> dict[str, list[dict]]:
+    """Run ``flock run`` in lockstep for each ``name -> settings`` (``[run]`` keys, or tables
+    as dicts), all at once, with no recording or video; ``name ->`` the frame records of its
+    log. At once: lockstep waits for every answer, so load changes no run, and a run's
+    start-up costs more than its 2 s of frames."""
+    started = {}
     try:
-        assert run.wait(180) == 0, run.lines[-10:]
+        for name, settings in runs.items():
+            cfg = write_config(tmp_path / f"{name}.toml", clock="lockstep", record_every=0, video_every=0, **settings)
+            started[name] = FlockRun(tmp_path / name, cfg, tmp_path)
+        for run in started.values():
+            assert run.wait(240) == 0, run.lines[-10:]
     finally:
-        run.kill()
-    return frames_of(read_log(out / "log.bin"))
+        for run in started.values():
+            run.kill()
+    return {name: frames_of(read_log(tmp_path / name / "log.bin")) for name in runs}
 
 
-def test_a_moving_anchor_is_what_the_workers_see(tmp_path):
+GUARD = {"motion": "guard", "circle_radius_a": 12.0, "circle_period_tu": 20.0, "guard_speed_u": 3.0}
+
+
+@pytest.fixture(scope="module")
+def scenes(tmp_path_factory) -> dict[str, list[dict]]:
+    """The frames of three lockstep runs, for four tests: a moving anchor with 30 virtual
+    agents (neither changes what the other's test checks: the anchor's channel is occluded by
+    no disc, and the anchor is no disc among the edges), a guard dog, the anchor seen as an
+    individual."""
+    return lockstep_frames(tmp_path_factory.mktemp("scenes"), {
+        "anchor-virtual": dict(robots=3, duration_s=2.0, seed=5, virtual={"agents": 30, "disc_radius_a": 20.0},
+                               anchor={"motion": "circle", "circle_radius_a": 10.0, "circle_period_tu": 20.0}),
+        "guard": dict(robots=3, duration_s=2.0, seed=6, anchor=GUARD),
+        "individual": dict(robots=3, duration_s=1.5, seed=4, anchor={"seen_as": "individual"}),
+    })
+
+
+def test_a_moving_anchor_is_what_the_workers_see(scenes):
     """``[anchor] motion = "circle"``: the administrator moves the anchor round its configured
     place (10 a, one turn per 20 time units) and every published panorama's anchor points at
     it from the robot's seen pose."""
     from shared.bolt import RADIUS_M, TIME_UNIT_S
 
-    frames = lockstep_frames(tmp_path, "anchor", robots=3, duration_s=2.0, seed=5,
-                             anchor={"motion": "circle", "circle_radius_a": 10.0, "circle_period_tu": 20.0})
+    frames = scenes["anchor-virtual"]
     assert len(frames) == 80
     base = np.array(frames[0]["anchor_m"]) - np.array([10 * RADIUS_M, 0.0])  # starts on the +x side
     checked = 0
@@ -272,7 +296,7 @@ def test_a_moving_anchor_is_what_the_workers_see(tmp_path):
     assert turned == pytest.approx(2 * math.pi * frames[-1]["scene_ns"] / 1e9 / TIME_UNIT_S / 20.0, abs=1e-6)
 
 
-def test_a_guard_dog_patrols_around_the_flock_the_camera_sees(tmp_path):
+def test_a_guard_dog_patrols_around_the_flock_the_camera_sees(scenes):
     """``[anchor] motion = "guard"``: every frame the administrator moves the anchor by the
     simulator's rule (``sim.kernels.guard_dog_step``) around the flock vision saw in the
     frame before, never faster than its speed; the workers' panoramas point at it."""
@@ -280,10 +304,9 @@ def test_a_guard_dog_patrols_around_the_flock_the_camera_sees(tmp_path):
     from sim.config import AnchorScene
     from sim.kernels import guard_dog_step
 
-    scene = {"motion": "guard", "circle_radius_a": 12.0, "circle_period_tu": 20.0, "guard_speed_u": 3.0}
-    frames = lockstep_frames(tmp_path, "guard", robots=3, duration_s=2.0, seed=6, anchor=scene)
+    frames = scenes["guard"]
     assert len(frames) == 80
-    guard = AnchorScene(**scene).guard(0.025 / TIME_UNIT_S, 1.0)
+    guard = AnchorScene(**GUARD).guard(0.025 / TIME_UNIT_S, 1.0)
     base = frames[0]["anchor_m"]
     dog, prev, steps = None, None, []
     for f in frames:
@@ -310,7 +333,7 @@ def test_a_guard_dog_patrols_around_the_flock_the_camera_sees(tmp_path):
     assert np.hypot(*(np.array(frames[-1]["anchor_m"]) - centre)) < 14 * RADIUS_M  # about 12 a from the flock
 
 
-def test_the_anchor_seen_as_an_individual_is_a_disc_among_the_neighbours(tmp_path):
+def test_the_anchor_seen_as_an_individual_is_a_disc_among_the_neighbours(scenes, tmp_path):
     """``[anchor] seen_as = "individual"``: no anchor channel in any published panorama, and
     every panorama is the one of the seen robots with the anchor as one more robot-sized disc
     (occluding and occluded); the workers' model has no anchor term."""
@@ -319,8 +342,7 @@ def test_the_anchor_seen_as_an_individual_is_a_disc_among_the_neighbours(tmp_pat
 
     cfg_path = write_config(tmp_path / "c.toml", robots=3, anchor={"seen_as": "individual"})
     assert read_run_config(cfg_path).loop.model.anchor is False
-    frames = lockstep_frames(tmp_path, "individual", robots=3, duration_s=1.5, seed=4,
-                             anchor={"seen_as": "individual"})
+    frames = scenes["individual"]
     checked = 0
     for f in frames[::3]:
         assert all(a is None for a in f["anchor"])
@@ -336,14 +358,13 @@ def test_the_anchor_seen_as_an_individual_is_a_disc_among_the_neighbours(tmp_pat
     assert checked >= 20
 
 
-def test_virtual_agents_are_in_the_robots_panoramas(tmp_path):
+def test_virtual_agents_are_in_the_robots_panoramas(scenes):
     """``[virtual] agents = 30``: simulated individuals step with the robots (mixed reality);
     every published panorama is exactly the one of the seen robots among the virtual agents
     of that frame, and the virtual agents move (they run the loop's model)."""
     from shared.panorama import compute_panoramas
 
-    frames = lockstep_frames(tmp_path, "virtual", robots=3, duration_s=2.0, seed=2,
-                             virtual={"agents": 30, "disc_radius_a": 20.0})
+    frames = scenes["anchor-virtual"]
     assert len(frames) == 80
     checked = 0
     for f in frames[::4]:
