@@ -12,16 +12,20 @@ from __future__ import annotations
 import contextlib
 import json
 import time
+import urllib.request
 from types import SimpleNamespace
 
 import cv2
 import numpy as np
+import pyarrow.parquet as pq
 import pytest
+from runhelp import FlockRun, write_config
 
 import deploy.run.outputs as outputs
 from deploy.run.clock import RunClock, run_seconds
 from deploy.run.config import read_run_config
 from deploy.run.liveview import LiveFeed
+from deploy.run.log import read_log
 from deploy.run.outputs import VideoOutput
 from deploy.run.video import VideoWriter, set_avi_rate
 from shared.errors import InputError
@@ -125,3 +129,54 @@ def test_the_live_page_counts_from_the_run_start(tmp_path):
             time.sleep(1.0 / cfg.live.update_hz + 0.01)  # the page is updated at most update_hz
     assert [s["scene_s"] for s in shown] == [0.0, 1.0, 2.0]
     assert [h[0] for h in shown[-1]["history"]] == [0.0, 1.0, 2.0]
+
+
+def test_a_realtime_run_shows_one_clock_from_its_first_frame(tmp_path):
+    """The world runs while vision warms up, so its clock is seconds ahead at frame 0; on this
+    2-core machine the loop also skips frames. The page, the table and the video count from
+    frame 0, and the video lasts what the scene did."""
+    duration_s = 6.0
+    out = tmp_path / "run"
+    run = FlockRun(out, write_config(tmp_path / "run.toml", robots=3, duration_s=duration_s, clock="realtime",
+                                     seed=1, record_every=0, video_every=2, progress_s=0.5), tmp_path)
+    states = []
+    try:
+        deadline = time.monotonic() + 240
+        while not (out / "live.json").exists():  # written once the live view serves
+            assert run.popen.poll() is None and time.monotonic() < deadline, run.lines[-20:]
+            time.sleep(0.05)
+        url = json.loads((out / "live.json").read_text())["url"].rstrip("/") + "/state.json"
+        while run.popen.poll() is None and time.monotonic() < deadline:
+            try:
+                with urllib.request.urlopen(url, timeout=2) as r:
+                    states.append(json.loads(r.read()))
+            except OSError:  # the run ended between the check and the request
+                break
+            time.sleep(0.1)
+        code = run.wait(240)
+    finally:
+        run.kill()
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["complete"], run.lines[-20:]
+    assert code == 0 or summary.get("health", {}).get("degraded"), run.lines[-20:]  # a slow machine: degraded
+    frames = [x for x in read_log(out / "log.bin") if x["k"] == "frame"]
+    scene = np.array([x["scene_ns"] for x in frames])
+    t = pq.read_table(out / "trajectories.parquet").column("t_s").to_numpy().reshape(len(frames), -1)[:, 0]
+    np.testing.assert_allclose(t, (scene - scene[0]) / NS)
+    shown = [s for s in states if s.get("frame", -1) >= 0]
+    assert shown, "the live page was never polled while the run went on"
+    assert all(0.0 <= s["scene_s"] <= duration_s + 0.5 for s in shown)
+    assert shown[0]["history"][0][0] == 0.0  # the plots start at the run's start
+    for s in shown:  # the page's time of a frame is the table's
+        assert s["scene_s"] == pytest.approx(t[s["frame"]], abs=1e-3)
+    cap = cv2.VideoCapture(str(out / "video.avi"))
+    try:
+        fps, count = cap.get(cv2.CAP_PROP_FPS), int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
+    finally:
+        cap.release()
+    offered = t[::2]  # frames 0, 2, 4 ... (video_every 2); the first always fits the video's queue
+    skipped = summary["outputs"]["video"]["skipped"]  # realtime never waits for the video thread
+    assert count == len(offered) - skipped
+    # the video lasts the scene time its frames span (nominal 20 fps would give about half)
+    lasts = (count - 1) / fps
+    assert offered[-1 - skipped] * 0.99 <= lasts <= offered[-1] * 1.01
