@@ -13,9 +13,11 @@ import difflib
 import importlib
 import importlib.metadata
 import json
+import os
 import sys
 
 from shared.errors import VisflockError
+from shared.logs import PROCESS_ENV, configure, env_level, level_of
 
 COMMAND_MODULES = (
     "deploy.cli",
@@ -135,6 +137,10 @@ def version() -> str:
 def build_parser() -> argparse.ArgumentParser:
     parser = FlockParser(prog="flock", description="visflock: visual collective behaviour on robots")
     parser.add_argument("--version", action="version", version=f"%(prog)s {version()}")
+    parser.add_argument("-v", "--verbose", action="count", default=0,
+                        help="more log records (on stderr, and in a run folder's run.log): -v info, -vv debug")
+    parser.add_argument("-q", "--quiet", action="count", default=0,
+                        help="fewer: warnings only on stderr (flock run keeps its progress lines), -qq errors only")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for name in COMMAND_MODULES:
         try:
@@ -150,6 +156,12 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    args.verbosity = args.verbose - args.quiet
+    # a process flock run started logs at the level and under the name the run gave it
+    # (its stderr becomes the run's run.log); any other command logs warnings to stderr
+    level = env_level()
+    configure(os.environ.get(PROCESS_ENV) or f"flock-{args.command}",
+              level if level is not None else level_of(args.verbosity))
     try:
         return int(args.handler(args) or 0)
     except VisflockError as exc:

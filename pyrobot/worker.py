@@ -42,6 +42,7 @@ say BYE, close the link (which stops and disconnects), close the sockets.
 
 from __future__ import annotations
 
+import logging
 import math
 import os
 import socket as pysocket
@@ -64,6 +65,8 @@ from shared.wire import (STATE_CALIBRATING, STATE_DRIVING, STATE_DROPPED, STATE_
                          Telemetry, decode_control, decode_panorama)
 
 ADMIN_KINDS = (Config, Enable, Heartbeat, Stop)
+
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -131,12 +134,28 @@ class Worker:
         self._last_sent_scene_ns: int | None = None
         self._urgency: FrameUrgency | None = None  # under SCHED_FIFO (see _loop)
         self._state = STATE_STOPPED
-        self._reason = "unconfigured"
+        self._why = "unconfigured"
+        self._reasons_seen = {"unconfigured"}
         self.counts = dict(received=0, acted=0, invalid_dropped=0, stale_dropped=0, out_of_sequence=0,
                            duplicates=0, epoch_dropped=0, unconfigured_dropped=0, control_invalid=0,
                            stops=0, paced_out=0, undelivered=0, link_blocked=0, future_dropped=0,
                            unusable_dropped=0, model_errors=0, data_drops=0, data_rebuilds=0,
                            control_drops=0, control_rebuilds=0)
+
+    @property
+    def _reason(self) -> str:
+        """Why the robot holds (or ``ok``, ``calibrating``): what the last answer said."""
+        return self._why
+
+    @_reason.setter
+    def _reason(self, reason: str) -> None:
+        # a reason seen for the first time at info, every change after at debug: a realtime
+        # run's frames can go stale and fresh again each frame
+        if reason != self._why:
+            first = reason not in self._reasons_seen
+            self._reasons_seen.add(reason)
+            log.log(logging.INFO if first else logging.DEBUG, "robot %d: %s -> %s", self.robot, self._why, reason)
+            self._why = reason
 
     # -- public -------------------------------------------------------------------------------
 
@@ -174,9 +193,13 @@ class Worker:
         sec = self.cfg.security
         try:
             with self.link:
+                t_link = time.monotonic()
                 self.link.connect(abort=self._connect_abort)
                 if self._shutdown:
+                    log.info("robot %d: shut down while connecting", self.robot)
                     return 0
+                log.info("robot %d: link up after %.1f s; control %s, data %s", self.robot,
+                         time.monotonic() - t_link, self.cfg.control, self.cfg.data)
                 with ControlClient(ctx, self.cfg.control, self.robot, self.cfg.sockets, sec, watch=True) as ctl, \
                         PanoramaSubscriber(ctx, self.cfg.data, self.robot, self.cfg.sockets, sec) as sub:
                     settle_heap()
@@ -501,3 +524,6 @@ class Worker:
         if self.gate.epoch is not None:
             ctl.send(StopAck(self.robot, self.gate.epoch, delivered))
         ctl.send(Bye(self.robot, "shutdown" if self._shutdown else "error"))
+        log.log(logging.INFO if delivered else logging.WARNING, "robot %d: %s; final stop %s; %s", self.robot,
+                "shutting down" if self._shutdown else "leaving on an error", "delivered" if delivered else
+                "NOT confirmed delivered", ", ".join(f"{k} {v}" for k, v in self.counts.items() if v))

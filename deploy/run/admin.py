@@ -41,10 +41,10 @@ from __future__ import annotations
 
 import contextlib
 import json
+import logging
 import math
 import os
 import signal
-import sys
 import threading
 import time
 from collections import Counter
@@ -76,6 +76,8 @@ from sim.world.client import PoseSubscriber, WorldClient
 
 NS = 1_000_000_000
 VIDEO_NAME = "video.avi"
+
+log = logging.getLogger(__name__)
 
 
 class LiveAdmin:
@@ -142,9 +144,13 @@ class LiveAdmin:
             self.camera = es.enter_context(CameraClient(ctx, self.camera_endpoint))
             es.callback(self.camera.stop)
             snap = world.snapshot()
+            log.info("world: %d robots on the %s clock; warming up vision (its kernels compile on the first run)",
+                     self.n, r.clock)
             self.emit({"event": "warming", "pid": os.getpid()})
+            t_warm = time.monotonic()
             RunVision.warm_up(cfg, self.camera, snap)
             self.vision = RunVision(cfg)
+            log.info("vision ready after %.1f s", time.monotonic() - t_warm)
             settle_heap()
             self._start_parts(es)
             self.log = es.enter_context(RunLog(self.folder / LOG_NAME))
@@ -155,8 +161,11 @@ class LiveAdmin:
                 cfg.world.dynamics.actuation_latency_s, cfg.worker.link.command_interval_s,
                 {"metres_per_px": cfg.placement.metres_per_px, "origin_px": list(cfg.placement.origin_px),
                  "y_up": cfg.placement.y_up}))
+            log.info("serving: control %s, data %s%s", hub.endpoints.get("control"), hub.endpoints.get("data"),
+                     " (CURVE)" if keys is not None else "")
             try:
                 self._wait_ready()
+                log.info("every worker ready: %d robots, %d frames to go", self.n, r.frames)
                 if r.loop_fifo_priority:  # set-up is over: from here on the loop runs first
                     enter_fifo(r.loop_fifo_priority)
                     self._urgency = FrameUrgency(r.loop_fifo_priority)
@@ -173,6 +182,7 @@ class LiveAdmin:
                     self.stop_reason = "done"
             except Exception as exc:
                 self.stop_reason = f"error: {type(exc).__name__}: {exc}"
+                log.error("the run failed: %s", self.stop_reason)
                 raise
             finally:
                 self._finish()
@@ -320,6 +330,8 @@ class LiveAdmin:
                 self._flapping[ev.robot] = ev.detail
                 rec["detail"] = ev.detail
             self.log.write(rec)
+            log.log(logging.WARNING if ev.kind in ("lost", "flapping") else logging.INFO, "robot %s: worker %s%s",
+                    ev.robot, ev.kind, f" ({ev.detail})" if ev.kind == "flapping" else "")
             if ev.kind in ("lost", "returned", "bye"):
                 self.emit({"event": ev.kind, "robot": ev.robot})
             elif ev.kind == "flapping":
@@ -334,6 +346,8 @@ class LiveAdmin:
             elif now - since >= grace:
                 self.hub.service(0.0)  # read whatever it may have sent after all
                 if worker.state == "lost":
+                    log.warning("robot %d: worker silent %.1f s after it was lost: asking the supervisor to kill it",
+                                robot, (now - since) / NS)
                     self.emit({"event": "kill", "robot": robot})
                     self.log.write(event_record("killed", robot, time.monotonic_ns(), ev.pid,
                                                 killed="asked the supervisor"))
@@ -469,6 +483,8 @@ class LiveAdmin:
         acked = hub.stop_all(timeout_s=min(3.0, r.stop_timeout_s), reason="end of run")
         self._events()
         self.log.write(stop_record(t_stop, self.stop_reason, sorted(acked), self._take_acks()))
+        log.log(logging.INFO if len(acked) == self.n else logging.WARNING,
+                "stopping (%s): %d of %d robots acknowledged STOP", self.stop_reason, len(acked), self.n)
         self.emit({"event": "stopping", "reason": self.stop_reason, "stop_acked": sorted(acked)})
         latency = self.cfg.world.dynamics.actuation_latency_s
         if r.clock == "lockstep":
@@ -494,6 +510,8 @@ class LiveAdmin:
         outputs = {name: part.thread.report(30.0) for name, part in (("recorder", self.recorder),
                                                                         ("video", self.video)) if part is not None}
         self.log.write(end_record(self.stop_reason, self.counts, hub, final, self.vision.stats, outputs))
+        log.info("end (%s): %s", self.stop_reason, ", ".join(f"{k} {v}" for k, v in sorted(self.counts.items()))
+                 or "nothing dropped or skipped")
         if self.live is not None:
             self.live.ended()
         self.emit({"event": "end", "reason": self.stop_reason})
@@ -510,5 +528,5 @@ def main_admin(folder: Path, world_control: str, camera: str, keys_dir: Path | N
         return admin.run()
     except Exception as exc:
         print(json.dumps({"event": "error", "error": f"{type(exc).__name__}: {exc}"}), flush=True)
-        print(f"flock run-admin: {type(exc).__name__}: {exc}", file=sys.stderr)
+        log.exception("flock run-admin: %s: %s", type(exc).__name__, exc)
         return 2

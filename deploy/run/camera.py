@@ -28,8 +28,8 @@ sensor kernel is loaded), and exits on ``stop``, SIGTERM or SIGINT.
 from __future__ import annotations
 
 import json
+import logging
 import signal
-import sys
 import threading
 import time
 from pathlib import Path
@@ -46,6 +46,8 @@ from sim.camera.render import Renderer, RobotPose
 from sim.world.protocol import WorldSnapshot
 
 MAX_REQUEST = 4 * 1024 * 1024
+
+log = logging.getLogger(__name__)
 
 
 def serve(folder: Path, endpoint: str = "tcp://127.0.0.1:*") -> int:
@@ -68,7 +70,11 @@ def serve(folder: Path, endpoint: str = "tcp://127.0.0.1:*") -> int:
             sock.setsockopt(zmq.MAXMSGSIZE, MAX_REQUEST)
             sock.bind(endpoint)
             # load (or compile) the sensor kernel before saying ready
+            t_warm = time.monotonic()
             renderer.render_raw([], np.random.default_rng(0))
+            log.info("renderer ready after %.1f s (%d robots, %dx%d px); serving at %s", time.monotonic() - t_warm,
+                     r.robots, cfg.render.sensor.width_px, cfg.render.sensor.height_px,
+                     sock.getsockopt_string(zmq.LAST_ENDPOINT))
             print(json.dumps({"event": "ready", "endpoint": sock.getsockopt_string(zmq.LAST_ENDPOINT)}), flush=True)
             while not stop.is_set():
                 if not sock.poll(100, zmq.POLLIN):
@@ -77,6 +83,7 @@ def serve(folder: Path, endpoint: str = "tcp://127.0.0.1:*") -> int:
                     req = msgpack.unpackb(sock.recv(zmq.NOBLOCK), raw=False)
                     op = req.get("op") if isinstance(req, dict) else None
                     if op == "stop":
+                        log.info("asked to stop")
                         sock.send(msgpack.packb({"stopped": True}), zmq.NOBLOCK)
                         break
                     if op not in ("render", "warm"):
@@ -97,6 +104,7 @@ def serve(folder: Path, endpoint: str = "tcp://127.0.0.1:*") -> int:
                 except zmq.Again:
                     continue  # the administrator is gone: nothing to answer
                 except Exception as exc:  # a bad request is answered, never acted on
+                    log.warning("refused a request: %s: %s", type(exc).__name__, exc)
                     try:
                         sock.send(msgpack.packb({"error": f"{type(exc).__name__}: {exc}"[:500]}), zmq.NOBLOCK)
                     except zmq.Again:
@@ -162,5 +170,5 @@ def main_camera(folder: Path) -> int:
         return serve(folder)
     except Exception as exc:
         print(json.dumps({"event": "error", "error": f"{type(exc).__name__}: {exc}"}), flush=True)
-        print(f"flock run-camera: {type(exc).__name__}: {exc}", file=sys.stderr)
+        log.exception("flock run-camera: %s: %s", type(exc).__name__, exc)
         return 2

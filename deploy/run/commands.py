@@ -14,7 +14,13 @@ from pathlib import Path
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("run", help="the closed loop end to end: world, administrator (simulated camera, vision), "
-                                   "N workers; writes a run folder")
+                                   "N workers; writes a run folder",
+                       epilog="exit status: 0 the run completed, every robot confirmed stopped, health ok; "
+                              "3 the same but degraded (summary.json health.degraded says why, thresholds in the "
+                              "[health] table); 130 stopped early (Ctrl-C, SIGTERM, the live page's stop-all), every "
+                              "robot stopped; 1 a part failed or a robot was not confirmed stopped; 2 a configuration "
+                              "or command-line error. flock -v run: debug records in run.log and on the terminal; "
+                              "flock -q run: only warnings besides the progress lines")
     p.add_argument("--robots", type=int, default=None, help="number of robots (default 10)")
     p.add_argument("--k-att", type=float, default=None, help="attraction gain (default 0.07)")
     p.add_argument("--k-par", type=float, default=None, help="alignment gain (default 0.16)")
@@ -67,7 +73,7 @@ def _run(args: argparse.Namespace) -> int:
     from deploy.run.config import read_run_config
 
     cfg = read_run_config(args.config, _overrides(args))
-    return run_command(cfg, args.out)
+    return run_command(cfg, args.out, getattr(args, "verbosity", 0))
 
 
 def _run_admin(args: argparse.Namespace) -> int:

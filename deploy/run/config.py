@@ -10,8 +10,9 @@ or ``path`` in robot radii and time units relative to the configured anchor
 ``admin.panorama.anchor_px``, or ``guard``, a guard dog patrolling around the flock the camera
 sees; ``seen_as`` the paper's channel, an individual among the neighbours, or both) and ``[virtual]``
 (:class:`~sim.virtual.VirtualAgents`: simulated individuals the robots see and that see the
-robots, mixed reality) and ``[live]`` (:class:`~administrator.live.LiveSettings`: the web page the
-administrator serves during the run). The ``world`` and ``worker`` tables are the ones ``flock world --config`` and
+robots, mixed reality), ``[live]`` (:class:`~administrator.live.LiveSettings`: the web page the
+administrator serves during the run) and ``[health]`` (:class:`HealthSettings`: when a run
+counts as degraded). The ``world`` and ``worker`` tables are the ones ``flock world --config`` and
 ``flock worker --config`` read, so each process reads the same file.
 
 :func:`resolve` makes the tables agree with ``[run]`` (robots, clock, frame period, seed,
@@ -145,6 +146,33 @@ class RunSettings:
 
 
 @dataclass(frozen=True)
+class HealthSettings:
+    """When a run counts as degraded (``summary.json`` ``health``; ``flock run`` then exits
+    with :data:`deploy.run.supervisor.EXIT_DEGRADED`). A run is degraded when any holds:
+
+    - ``min_rate_fraction``: the achieved frame rate is below this share of the designed one
+      (``1 / run.frame_period_s``; frames per scene second in lockstep, per wall second in
+      realtime);
+    - ``max_skipped_fraction``: more than this share of the world's frames were skipped
+      (realtime: the pipeline was too slow for them);
+    - ``min_tracked_fraction``: vision saw fewer than this share of the robot-frames;
+    - ``max_robots_lost``: more than this many robots were lost and never returned (their
+      worker fell silent, hung or died before the end of the run);
+    - ``min_lockstep_wall_fraction``: in lockstep, frames per wall second below this share of
+      the designed rate (0: never; a lockstep run slower than real time is still exact).
+    """
+
+    min_rate_fraction: float = setting(0.8, lo=0.0, hi=1.0)
+    max_skipped_fraction: float = setting(0.05, lo=0.0, hi=1.0)
+    min_tracked_fraction: float = setting(0.9, lo=0.0, hi=1.0)
+    max_robots_lost: int = setting(0, lo=0, hi=36)
+    min_lockstep_wall_fraction: float = setting(0.0, lo=0.0, hi=1.0)
+
+    def __post_init__(self) -> None:
+        validate(self, "health.")
+
+
+@dataclass(frozen=True)
 class RunConfig:
     """Every table of a run's configuration (see the module docstring)."""
 
@@ -158,6 +186,7 @@ class RunConfig:
     anchor: Any = None
     virtual: Any = None
     live: Any = None
+    health: HealthSettings = field(default_factory=HealthSettings)
 
     def __post_init__(self) -> None:
         AdminConfig, WorkerConfig, RenderConfig, CameraPlacement, WorldConfig = _lazy_types()
@@ -169,7 +198,8 @@ class RunConfig:
 
     def to_mapping(self) -> dict[str, Any]:
         return {name: to_mapping(getattr(self, name)) for name in
-                ("run", "loop", "world", "admin", "render", "placement", "worker", "anchor", "virtual", "live")}
+                ("run", "loop", "world", "admin", "render", "placement", "worker", "anchor", "virtual", "live",
+                 "health")}
 
     def to_toml(self) -> str:
         return dump_toml(self.to_mapping())
@@ -180,7 +210,7 @@ def load_run_config(data: dict[str, Any]) -> RunConfig:
     AdminConfig, WorkerConfig, RenderConfig, CameraPlacement, WorldConfig = _lazy_types()
     known = {"run": RunSettings, "loop": LoopSettings, "world": WorldConfig, "admin": AdminConfig,
              "render": RenderConfig, "placement": CameraPlacement, "worker": WorkerConfig, "anchor": _anchor_type(),
-             "virtual": _virtual_type(), "live": _live_type()}
+             "virtual": _virtual_type(), "live": _live_type(), "health": HealthSettings}
     unknown = sorted(set(data) - set(known))
     if unknown:
         raise ConfigError(f"unknown table [{unknown[0]}] (known: {', '.join(known)})")
@@ -255,4 +285,4 @@ def resolve(cfg: RunConfig) -> RunConfig:
     if cfg.anchor.motion != "static" and admin.panorama.anchor_px is None:
         raise ConfigError(f"anchor.motion = {cfg.anchor.motion!r}: admin.panorama.anchor_px is unset (no anchor to move)")
     return RunConfig(run=r, loop=loop, world=world, admin=admin, render=cfg.render, placement=cfg.placement,
-                     worker=worker, anchor=cfg.anchor, virtual=cfg.virtual, live=cfg.live)
+                     worker=worker, anchor=cfg.anchor, virtual=cfg.virtual, live=cfg.live, health=cfg.health)

@@ -20,12 +20,18 @@ What the records of ``flock run``'s administrator hold is built here too (``star
 ``frame_record``, ``event_record``, ``state_record``, ``stop_record``, ``end_record``), so the
 writer and every reader meet in one place; a frame's and the stop's worker answers are rows
 of :class:`Ack` fields, read back as :class:`Ack` with :func:`acks_of`.
+
+The run's text log, ``run.log`` (:class:`TextLog`), is another file: every process's log
+records as :mod:`shared.logs` lines, each line one ``os.write`` on an ``O_APPEND`` file, so
+lines written from several threads never mix and a crash loses none that were written.
 """
 
 from __future__ import annotations
 
+import logging
 import os
 import struct
+import threading
 import time
 import zlib
 from pathlib import Path
@@ -35,11 +41,13 @@ import msgpack
 import numpy as np
 
 from shared.errors import InputError
+from shared.logs import LineFormatter
 from shared.wire import FrameAck
 
 # a run folder's layout: the log, the recorded camera frames (what `flock replay` reads)
 LOG_NAME = "log.bin"
 FRAMES_DIR = "camera"
+TEXT_LOG_NAME = "run.log"
 
 HEADER = struct.Struct("<II")
 MAX_RECORD = 64 * 1024 * 1024  # a frame record is a few kB; anything this big is corruption
@@ -281,3 +289,50 @@ def end_record(reason: str, counts: dict, hub, final: dict, vision_stats, output
             "vision": {"frames": vision_stats.frames, "processed": vision_stats.processed,
                        "drops": dict(vision_stats.drops)},
             "outputs": outputs}
+
+
+class TextLog:
+    """Appends whole lines to ``path`` (``run.log``), from any thread; after :meth:`close`
+    a line is dropped (a child's last words after the run's end)."""
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = Path(path)
+        self._fd: int | None = os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o666)
+        self._lock = threading.Lock()
+        self.lines = 0
+
+    def write(self, text: str) -> None:
+        """``text``: one or more lines (a newline ends each; one is added if missing)."""
+        data = (text if text.endswith("\n") else text + "\n").encode("utf-8", "replace")
+        with self._lock:
+            if self._fd is None:
+                return
+            os.write(self._fd, data)
+            self.lines += data.count(b"\n")
+
+    def close(self) -> None:
+        with self._lock:
+            if self._fd is not None:
+                os.close(self._fd)
+                self._fd = None
+
+    def __enter__(self) -> "TextLog":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+class TextLogHandler(logging.Handler):
+    """This process's log records into a :class:`TextLog`, as lines of process ``process``."""
+
+    def __init__(self, log: TextLog, process: str, level: int = logging.INFO) -> None:
+        super().__init__(level)
+        self.log = log
+        self.setFormatter(LineFormatter(process))
+
+    def emit(self, record: logging.LogRecord) -> None:
+        try:
+            self.log.write(self.format(record))
+        except Exception:  # logging must never take the run down
+            self.handleError(record)

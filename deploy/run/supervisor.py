@@ -29,7 +29,13 @@ killed. Stopping the robots always
 comes before stopping any process.
 
 Afterwards the run folder is completed from the log (:mod:`deploy.run.report`): metric time
-series, ``summary.json``, plots.
+series, ``summary.json`` (with the run's ``health``), plots, ``README.md``.
+
+Logs: every child logs to its stderr in :mod:`shared.logs`' line format, under the name and
+at the level this supervisor gives it in its environment; a thread per child reads those
+lines into the run folder's ``run.log`` (a line that is not a record, a traceback say, becomes
+a ``STDERR`` record of that process), where this process's own records and progress lines go
+too. A child's warnings and errors are shown on the terminal as well.
 """
 
 from __future__ import annotations
@@ -37,6 +43,7 @@ from __future__ import annotations
 import ctypes
 import dataclasses
 import json
+import logging
 import os
 import queue
 import signal
@@ -51,14 +58,21 @@ from typing import Callable
 from deploy.keys import make_run_keys, remove_run_keys, run_client_security
 from deploy.processes import ROOT, Child, flock_argv, stand_in_priority
 from deploy.run.config import RunConfig
-from deploy.run.report import write_outputs
+from deploy.run.log import TEXT_LOG_NAME, TextLog, TextLogHandler
+from deploy.run.report import README_NAME, health_line, write_outputs
 from shared.bolt import identity_pattern
 from shared.config import dump_toml, to_mapping
 from shared.errors import DeadlineError, HardwareError, InputError
+from shared.logs import (LEVEL_ENV, NO_CONSOLE, PROCESS_ENV, STDERR_LEVEL, format_line, levels, parse_line,
+                         set_levels)
 from shared.priority import check_fifo
 from sim.world.client import WorldClient
 
 PR_SET_PDEATHSIG = 1
+# flock run's exit statuses (2, a configuration error, is deploy.cli's): see run_command
+EXIT_OK, EXIT_FAILED, EXIT_DEGRADED, EXIT_STOPPED = 0, 1, 3, 130
+
+log = logging.getLogger(__name__)
 
 
 def _die_with_parent() -> None:
@@ -86,11 +100,14 @@ def idle_process(pid: int) -> int:
 
 class Proc:
     """A child process of the run: its stdout read line by line on a thread (JSON lines
-    become dicts on :attr:`lines`), its stderr to ``log_path``."""
+    become dicts on :attr:`lines`), its stderr likewise, each line given to ``on_stderr``
+    (the run's ``run.log``); ``name`` is the process's name in the log, ``log_level`` the
+    level it logs at."""
 
-    def __init__(self, role: str, argv: list[str], log_path: Path, robot: int | None = None,
-                 read_stdout: bool = False, nice: int = 0, idle: bool = False) -> None:
-        self.role, self.argv, self.robot = role, argv, robot
+    def __init__(self, role: str, argv: list[str], name: str, on_stderr: Callable[[str, str], None],
+                 robot: int | None = None, read_stdout: bool = False, nice: int = 0, idle: bool = False,
+                 log_level: int = logging.INFO) -> None:
+        self.role, self.argv, self.robot, self.name = role, argv, robot, name
 
         def before_exec() -> None:
             _die_with_parent()
@@ -98,16 +115,16 @@ class Proc:
 
         env = dict(os.environ)
         env["PYTHONPATH"] = os.pathsep.join([str(ROOT), env.get("PYTHONPATH", "")]).rstrip(os.pathsep)
-        self._err = open(log_path, "wb")
-        try:
-            popen = subprocess.Popen(argv, cwd=ROOT, env=env, stdin=subprocess.DEVNULL,
-                                     stdout=subprocess.PIPE if read_stdout else subprocess.DEVNULL,
-                                     stderr=self._err, start_new_session=True, preexec_fn=before_exec)
-        except BaseException:
-            self._err.close()
-            raise
+        env[PROCESS_ENV], env[LEVEL_ENV] = name, logging.getLevelName(log_level)
+        popen = subprocess.Popen(argv, cwd=ROOT, env=env, stdin=subprocess.DEVNULL,
+                                 stdout=subprocess.PIPE if read_stdout else subprocess.DEVNULL,
+                                 stderr=subprocess.PIPE, start_new_session=True, preexec_fn=before_exec)
         self.child = Child(popen, None)
         self.lines: queue.Queue = queue.Queue()
+        self._on_stderr = on_stderr
+        # a child blocks once its stderr pipe is full: read it from the start, whatever it says
+        self._err_reader = threading.Thread(target=self._read_stderr, name=f"{name}-stderr", daemon=True)
+        self._err_reader.start()
         self._reader = None
         if read_stdout:
             self._reader = threading.Thread(target=self._read, name=f"{role}-stdout", daemon=True)
@@ -119,6 +136,13 @@ class Proc:
 
     def alive(self) -> bool:
         return self.child.alive()
+
+    def _read_stderr(self) -> None:
+        for raw in self.child.popen.stderr:
+            try:
+                self._on_stderr(self.name, raw.decode("utf-8", "replace").rstrip("\r\n"))
+            except Exception:  # the log must not stop the reading: the child would block
+                continue
 
     def _read(self) -> None:
         for line in self.child.popen.stdout:
@@ -146,7 +170,7 @@ class Proc:
                 return item
             if item.get("event") in ("eof", "error"):
                 raise HardwareError(f"{self.role} ended before {kind!r}: {item.get('error', 'exited')} "
-                                    f"(see {self._err.name})")
+                                    f"(see {TEXT_LOG_NAME}, process {self.name})")
 
     def terminate(self, timeout_s: float, grace_s: float = 0.0) -> int:
         """Wait ``grace_s`` for the process to end by itself (it was asked to), then SIGTERM,
@@ -171,7 +195,9 @@ class Proc:
             self._reader.join(2.0)  # the pipe is at its end once the process is gone
         if popen.stdout is not None and (self._reader is None or not self._reader.is_alive()):
             popen.stdout.close()
-        self._err.close()
+        self._err_reader.join(2.0)
+        if not self._err_reader.is_alive():
+            popen.stderr.close()
         return code
 
     def describe(self) -> dict:
@@ -182,11 +208,16 @@ class Proc:
 class Supervisor:
     """Starts, watches and stops one run's processes (see the module docstring).
 
-    ``out``: the run folder (must not hold a previous run); ``say``: where progress text
-    goes (one line per call)."""
+    ``out``: the run folder (must not hold a previous run); ``say``: where the terminal's
+    text goes (one line per call): progress lines always, other notes at ``console_level``
+    and above (a child's at WARNING at least); ``log_level``: the level of ``run.log``, this
+    process's and every child's."""
 
-    def __init__(self, cfg: RunConfig, out: Path, say: Callable[[str], None] = print) -> None:
+    def __init__(self, cfg: RunConfig, out: Path, say: Callable[[str], None] = print,
+                 console_level: int = logging.INFO, log_level: int = logging.INFO) -> None:
         self.cfg, self.out, self.say = cfg, Path(out), say
+        self.console_level, self.log_level = console_level, log_level
+        self.text_log: TextLog | None = None
         self._stop = threading.Event()
         self.stop_reason = ""
         self.procs: list[Proc] = []
@@ -205,6 +236,33 @@ class Supervisor:
             self.stop_reason = reason
         self._stop.set()
 
+    # -- the terminal and run.log ----------------------------------------------------------
+
+    def _note(self, level: int, text: str) -> None:
+        """A note of this process: in run.log, and on the terminal at ``console_level``."""
+        log.log(level, text, extra=NO_CONSOLE)
+        if level >= self.console_level:
+            self.say(text)
+
+    def _progress_line(self, text: str) -> None:
+        """A progress line: always on the terminal, in run.log at INFO."""
+        log.info(text, extra=NO_CONSOLE)
+        self.say(text)
+
+    def _child_line(self, name: str, line: str) -> None:
+        """One line of child ``name``'s stderr, into run.log; its warnings to the terminal."""
+        rec = parse_line(line)
+        if self.text_log is None:
+            return
+        if rec is None:
+            if line.strip():
+                self.text_log.write(format_line(name, STDERR_LEVEL, "stderr", line))
+            return
+        self.text_log.write(line)
+        level = logging.getLevelName(rec["level"])
+        if isinstance(level, int) and level >= max(logging.WARNING, self.console_level):
+            self.say(f"{name}: {rec['level'].lower()}: {rec['message']}")
+
     # -- start --------------------------------------------------------------------------------
 
     def _prepare(self) -> Path:
@@ -212,11 +270,35 @@ class Supervisor:
             check_fifo(self.cfg.run.loop_fifo_priority, "run.loop_fifo_priority")
         if self.out.exists() and any(self.out.iterdir()):
             raise InputError(f"--out {self.out}: not empty (a run folder holds one run)")
-        (self.out / "logs").mkdir(parents=True, exist_ok=True)
-        (self.out / "workers").mkdir(exist_ok=True)
+        (self.out / "workers").mkdir(parents=True, exist_ok=True)
+        self._open_log()
         path = self.out / "config.toml"
-        path.write_text(self.cfg.to_toml(), encoding="utf-8")
+        try:
+            path.write_text(self.cfg.to_toml(), encoding="utf-8")
+        except BaseException:
+            self._close_log()
+            raise
         return path
+
+    def _open_log(self) -> None:
+        """run.log, with this process's records (from any module) in it until :meth:`_close_log`."""
+        self.text_log = TextLog(self.out / TEXT_LOG_NAME)
+        self._log_handler = TextLogHandler(self.text_log, "supervisor", self.log_level)
+        root = logging.getLogger()
+        self._levels = levels()
+        set_levels(min(logging.getLogger("deploy").getEffectiveLevel(), self.log_level))
+        root.addHandler(self._log_handler)
+        log.info("flock run: %d robots, %s clock, %g s of scene time, frame period %g s; folder %s",
+                 self.cfg.run.robots, self.cfg.run.clock, self.cfg.run.duration_s, self.cfg.run.frame_period_s,
+                 self.out, extra=NO_CONSOLE)
+
+    def _close_log(self) -> None:
+        if self.text_log is None:
+            return
+        root = logging.getLogger()
+        root.removeHandler(self._log_handler)
+        set_levels(self._levels)
+        self.text_log.close()
 
     def _start(self, config: Path) -> None:
         cfg = self.cfg
@@ -236,13 +318,14 @@ class Supervisor:
                                                              "--keys", str(self.keys_dir)),
                                  read_stdout=True)
         self.admin.wait_event("warming", 120, self._stop.is_set)
-        self.say("administrator: compiling vision's kernels (cached after the first run), warming up")
+        self._note(logging.INFO, "administrator: compiling vision's kernels (cached after the first run), warming up")
         # a deadline, not an estimate: the first run on a new machine compiles everything
         endpoints = self.admin.wait_event("ready", 900, self._stop.is_set)
         live = self.out / "live.json"
         if live.exists():
-            self.say(f"live view: {json.loads(live.read_text(encoding='utf-8'))['url']}")
-        self.say(f"world pid {self.world.pid}, administrator pid {self.admin.pid}; starting {cfg.run.robots} workers")
+            self._note(logging.INFO, f"live view: {json.loads(live.read_text(encoding='utf-8'))['url']}")
+        self._note(logging.INFO, f"world pid {self.world.pid}, administrator pid {self.admin.pid}; "
+                                 f"starting {cfg.run.robots} workers")
         link = f"tcp://{info['tcp_host']}:{info['tcp_port']}"
         for r in range(cfg.run.robots):
             if self._stop.is_set():
@@ -271,8 +354,9 @@ class Supervisor:
 
     def _spawn(self, name: str, argv: list[str], robot: int | None = None, role: str | None = None,
                read_stdout: bool = False, nice: int = 0, idle: bool = False) -> Proc:
-        proc = Proc(role or name, argv, self.out / "logs" / f"{name}.log", robot, read_stdout, nice, idle)
+        proc = Proc(role or name, argv, name, self._child_line, robot, read_stdout, nice, idle, self.log_level)
         self.procs.append(proc)
+        self._note(logging.DEBUG, f"started {name}: pid {proc.pid}")
         return proc
 
     def _write_processes(self) -> None:
@@ -298,7 +382,7 @@ class Supervisor:
                 continue
             kind = item.get("event")
             if kind == "progress":
-                self.say(f"frame {item['frame'] + 1:>6}  t {item['scene_s']:6.1f}/{item['duration_s']:g} s  "
+                self._progress_line(f"frame {item['frame'] + 1:>6}  t {item['scene_s']:6.1f}/{item['duration_s']:g} s  "
                          f"P {item['P']:.2f}  M {item['M']:.2f}  O {item['O']:.2f}  {item['fps']:5.1f} fps  "
                          f"drops: stale {item['stale_dropped']} invalid {item['invalid_dropped']} "
                          f"vision {item['vision_dropped']}" + (f" skipped {item['skipped']}" if item['skipped'] else "")
@@ -308,14 +392,14 @@ class Supervisor:
                     idle_process(self.world.pid)
             elif kind in ("lost", "returned", "bye"):
                 self.events.append(item)
-                self.say(f"worker of robot {item['robot']}: {kind}")
+                self._note(logging.INFO if kind == "bye" else logging.WARNING, f"worker of robot {item['robot']}: {kind}")
             elif kind == "kill":
                 self.events.append({**item, "killed": self._kill_worker(item.get("robot"))})
             elif kind == "flapping":
                 self.events.append(item)
-                self.say(f"worker of robot {item.get('robot')} flapping: {item.get('detail')}")
+                self._note(logging.WARNING, f"worker of robot {item.get('robot')} flapping: {item.get('detail')}")
             elif kind == "error":
-                self.say(f"administrator error: {item.get('error')}")
+                self._note(logging.ERROR, f"administrator error: {item.get('error')}")
                 self.request_stop("administrator error")
             elif kind in ("end", "eof"):
                 self.request_stop(self.stop_reason or item.get("reason") or "done")
@@ -333,9 +417,10 @@ class Supervisor:
                 with WorldClient(self.world_info["control"], timeout_s=2.0) as wc:
                     was = wc.disconnect(robot=robot, timeout_s=2.0).get("was")
                 self.events.append({"event": "released", "robot": robot, "was": was})
-                self.say(f"worker of robot {robot} exited; its robot released ({was})")
+                self._note(logging.WARNING, f"worker of robot {robot} exited; its robot released ({was})")
             except Exception as exc:  # the world is gone or busy: recorded, the run goes on
                 self.events.append({"event": "released", "robot": robot, "error": str(exc)})
+                self._note(logging.ERROR, f"worker of robot {robot} exited; releasing its robot failed: {exc}")
 
     def _kill_worker(self, robot) -> bool:
         """SIGKILL this supervisor's own worker process of ``robot`` (the administrator found
@@ -348,7 +433,7 @@ class Supervisor:
             w.child.popen.wait(2.0)
         except subprocess.TimeoutExpired:  # released once it is reaped (_watch)
             return True
-        self.say(f"worker of robot {robot}: hung, killed (pid {w.pid})")
+        self._note(logging.WARNING, f"worker of robot {robot}: hung, killed (pid {w.pid})")
         self._release_dead_workers()
         return True
 
@@ -362,6 +447,7 @@ class Supervisor:
                 os.kill(self.admin.pid, signal.SIGTERM)  # it stops every robot, then exits
             # it was just asked: give it its own shutdown's time before a second signal
             self.exit_codes["administrator"] = self.admin.terminate(2.0, grace_s=r.stop_timeout_s + 20.0)
+            self._note(logging.DEBUG, f"administrator exited: {self.exit_codes['administrator']}")
         for robot, w in self.workers.items():
             if w.alive():
                 try:
@@ -370,14 +456,17 @@ class Supervisor:
                     pass
         for robot, w in self.workers.items():
             self.exit_codes[f"worker-{robot:02d}"] = w.terminate(2.0, grace_s=r.stop_timeout_s)
+            self._note(logging.DEBUG, f"worker of robot {robot} exited: {self.exit_codes[f'worker-{robot:02d}']}")
         if self.camera is not None:
             self.exit_codes["camera"] = self.camera.terminate(2.0, grace_s=5.0)  # the administrator told it to stop
+            self._note(logging.DEBUG, f"camera exited: {self.exit_codes['camera']}")
         if self.world is not None:
             asked = False
             if self.world.alive():
                 self.world_final = self._world_final()
                 asked = "error" not in (self.world_final or {"error": ""})
             self.exit_codes["world"] = self.world.terminate(r.stop_timeout_s, grace_s=5.0 if asked else 0.0)
+            self._note(logging.DEBUG, f"world exited: {self.exit_codes['world']}")
         for p in self.procs:  # belt and braces: nothing outlives the run
             if p.alive():
                 p.terminate(1.0)
@@ -410,15 +499,30 @@ class Supervisor:
             except (DeadlineError, HardwareError) as exc:
                 if not self._stop.is_set():
                     self.request_stop(f"error: {exc}")
-                    self.say(f"flock run: {exc}")
+                    self._note(logging.ERROR, f"flock run: {exc}")
         finally:
-            if self.procs and not (self.out / "processes.json").exists():
-                self._write_processes()
-            self._shutdown()
-        wall = time.monotonic() - t0
-        extra = {"stop_reason": self.stop_reason, "wall_s": wall, "exit_codes": self.exit_codes,
-                 "world_after_workers": _robots_brief(self.world_final)}
-        return write_outputs(self.out, self.cfg, extra)
+            try:
+                if self.procs and not (self.out / "processes.json").exists():
+                    self._write_processes()
+                self._shutdown()
+            except BaseException:
+                log.exception("shutdown failed", extra=NO_CONSOLE)
+                self._close_log()
+                raise
+        try:
+            wall = time.monotonic() - t0
+            log.info("stopped (%s) after %.1f s; exit codes %s", self.stop_reason, wall, self.exit_codes,
+                     extra=NO_CONSOLE)
+            extra = {"stop_reason": self.stop_reason, "wall_s": wall, "exit_codes": self.exit_codes,
+                     "world_after_workers": _robots_brief(self.world_final)}
+            summary = write_outputs(self.out, self.cfg, extra)
+            health = summary.get("health") or {}
+            for reason in health.get("degraded", []):
+                log.warning("degraded: %s", reason, extra=NO_CONSOLE)
+            log.info(health_line(health), extra=NO_CONSOLE)
+            return summary
+        finally:
+            self._close_log()
 
 
 def _robots_brief(state: dict | None) -> list | dict | None:
@@ -429,16 +533,17 @@ def _robots_brief(state: dict | None) -> list | dict | None:
             for x in state["robots"]]
 
 
-def run_command(cfg: RunConfig, out: Path) -> int:
-    """``flock run``: SIGINT/SIGTERM stop the run cleanly; the summary's main figures are
-    printed at the end. Exit status 0 when the run completed and every robot was confirmed
-    stopped, 130 when a SIGINT/SIGTERM or the live page's stop-all ended it early with every
-    robot stopped, 1 otherwise (a part failed, or a robot was not confirmed stopped); 2 for
-    configuration errors."""
+def run_command(cfg: RunConfig, out: Path, verbosity: int = 0) -> int:
+    """``flock run``: SIGINT/SIGTERM stop the run cleanly; the summary's main figures and the
+    run's health are printed at the end, then the folder and its main files. ``verbosity``
+    (``flock -v``: 1, ``-q``: -1): the terminal's notes from debug (1) to warnings (-1),
+    run.log's records from debug (1) or info. Exit status: :func:`exit_status`."""
     def say(text: str) -> None:
         print(text, flush=True)
 
-    sup = Supervisor(cfg, out, say)
+    console = logging.DEBUG if verbosity > 0 else logging.INFO if verbosity == 0 else logging.WARNING
+    sup = Supervisor(cfg, out, say, console_level=console,
+                     log_level=logging.DEBUG if verbosity > 0 else logging.INFO)
     previous = {}
     for sig in (signal.SIGINT, signal.SIGTERM):
         previous[sig] = signal.signal(sig, lambda s, _f: sup.request_stop(signal.Signals(s).name))
@@ -453,10 +558,25 @@ def run_command(cfg: RunConfig, out: Path) -> int:
           f"O {summary.get('O', float('nan')):.3f}  collisions {summary.get('collisions', float('nan')):.3f}  "
           f"frames {summary.get('frames')}  latency p50 {lat.get('p50', float('nan')):.2f} ms "
           f"p99 {lat.get('p99', float('nan')):.2f} ms  effective delay {delay.get('measured_s', float('nan')):.3f} s")
-    print(f"run folder: {out}  (stopped: {summary.get('stop_reason')})")
+    print(health_line(summary.get("health")))
+    code = exit_status(summary, sup.stop_reason)
+    main = [n for n in ("summary.json", TEXT_LOG_NAME, "trajectories.parquet", "timeseries.csv", "metrics.png",
+                        "video.avi", "video.mp4", README_NAME) if (Path(out) / n).exists()]
+    print(f"run folder: {out}  (stopped: {summary.get('stop_reason')}; exit {code}): {', '.join(main)}"
+          + (f" ({README_NAME} says what each file is)" if README_NAME in main else ""))
+    return code
+
+
+def exit_status(summary: dict, stop_reason: str) -> int:
+    """``flock run``'s exit status for ``summary`` (``flock run --help`` lists them):
+    :data:`EXIT_OK` when the run completed, every robot was confirmed stopped and its health
+    is ok; :data:`EXIT_DEGRADED` when the same holds but the run is degraded (``health``
+    ``degraded``); :data:`EXIT_STOPPED` when a SIGINT/SIGTERM or the live page's stop-all
+    ended it early with every robot stopped; :data:`EXIT_FAILED` otherwise (a part failed,
+    or a robot was not confirmed stopped). 2 is a configuration error (:mod:`deploy.cli`)."""
     if not summary.get("all_stopped"):
-        return 1
+        return EXIT_FAILED
     if summary.get("complete"):
-        return 0
+        return EXIT_DEGRADED if (summary.get("health") or {}).get("degraded") else EXIT_OK
     # an operator's stop (Ctrl-C, SIGTERM, the live page's stop-all) is not a failure
-    return 130 if sup.stop_reason in ("SIGINT", "SIGTERM") or sup.stop_reason.startswith("stop-all") else 1
+    return EXIT_STOPPED if stop_reason in ("SIGINT", "SIGTERM") or stop_reason.startswith("stop-all") else EXIT_FAILED

@@ -28,6 +28,7 @@ never race:
 from __future__ import annotations
 
 import asyncio
+import logging
 import math
 import os
 import signal
@@ -46,6 +47,8 @@ from sim.world import protocol as W
 from sim.world.bolt import FLAG_BACKWARD, DriveCommand, EmulatedBolt
 from sim.world.config import WorldConfig
 from sim.world.physics import Bodies, advance, wrap
+
+log = logging.getLogger(__name__)
 
 # spherov2's TCP relay protocol (spherov2/adapter/tcp_consts.py)
 OP_SCAN, OP_INIT, OP_SET_CALLBACK, OP_WRITE, OP_FIND, OP_END = 0x00, 0x01, 0x02, 0x03, 0x04, 0xFF
@@ -175,6 +178,7 @@ class World:
         was = "held" if index in self.held else "connected" if writer is not None else "idle"
         self.held.discard(index)
         if was != "idle":
+            log.info("%s (robot %d): link dropped (it was %s)", bolt.name, index, was)
             bolt.link_down(self.now_ns(), self.cfg.dynamics.stop_on_disconnect)
         if writer is not None:
             writer.close()
@@ -226,10 +230,13 @@ class World:
         tasks = [asyncio.ensure_future(self._control_loop(control))]
         if self.cfg.clock == "realtime":
             tasks.append(asyncio.ensure_future(self._ticker()))
+        log.info("serving %d robots on the %s clock: spherov2 at %s:%d, control %s", self.cfg.robots, self.cfg.clock,
+                 self.cfg.tcp_host, port, self.info["control"])
         on_ready(self.info)
         try:
             await self._stop.wait()
         finally:
+            log.info("shutting down: every robot stops")
             for t in tasks:
                 t.cancel()
             server.close()
@@ -392,6 +399,7 @@ class World:
                             send_error(f"{arg}: already connected", seq)
                         else:
                             bolt = target
+                            log.info("%s (robot %d): link up", bolt.name, bolt.index)
                             bolt.link_up()
                             self._writers[bolt.index] = writer
                             writer.write(RESP_OK + bytes([seq]))
@@ -433,6 +441,8 @@ class World:
                 else:
                     # The client vanished without ending its link (killed): BlueZ keeps such a
                     # link up, so the BOLT stays connected with its last command.
+                    log.warning("%s (robot %d): its client vanished; the link is held, its last command goes on",
+                                bolt.name, bolt.index)
                     del self._writers[bolt.index]
                     self.held.add(bolt.index)
             writer.close()
