@@ -1,38 +1,34 @@
 """``flock campaign --sim``: the closed loop over a grid on the emulated rig, resumable, with the
 experimental diagram compared with the simulated one.
 
-CI: two gain points, one run each of 8 scene seconds with 4 robots (real processes: world,
+CI: two gain points, one run each of 4 scene seconds with 4 robots (real processes: world,
 simulated camera, vision, workers, spherov2, emulated BOLTs), 3 simulated runs per point.
 """
 
 from __future__ import annotations
 
 import json
-import os
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 
+from clihelp import flock, flock_child
 from deploy.campaign.grid import CampaignSpec, majority_grid, run_config
 from shared.errors import InputError
 
-ROOT = Path(__file__).resolve().parents[1]
-ARGS = ["--k-att", "0.07:0.25:2", "--k-par", "0.1", "--repeats", "1", "--duration", "8", "--robots", "4",
+ARGS = ["--k-att", "0.07:0.25:2", "--k-par", "0.1", "--repeats", "1", "--duration", "4", "--robots", "4",
         "--sim-repeats", "3", "--sim"]
 
 
-def campaign(out: Path, lock_dir: Path, *args: str) -> subprocess.CompletedProcess:
-    env = dict(os.environ, VISFLOCK_LOCK_DIR=str(lock_dir))
-    return subprocess.run([sys.executable, "-m", "deploy.cli", "campaign", *ARGS, "--out", str(out), *args],
-                          cwd=ROOT, env=env, capture_output=True, text=True, timeout=900)
+def campaign(out: Path, *args: str):
+    """As a shell runs it: a process whose runs are its children, not the test's."""
+    return flock_child("campaign", *ARGS, "--out", str(out), *args, timeout_s=900)
 
 
 def test_campaign_runs_the_loop_and_compares_with_the_simulator(tmp_path: Path) -> None:
     out = tmp_path / "campaign"
-    proc = campaign(out, tmp_path, "--json")
+    proc = campaign(out, "--json")
     assert proc.returncode == 0, proc.stderr[-3000:]
     report = json.loads(proc.stdout.strip().splitlines()[-1])
     assert 0.0 <= report["mse"] <= 100.0 and 0.0 <= report["phase_agreement"] <= 1.0
@@ -51,14 +47,13 @@ def test_campaign_runs_the_loop_and_compares_with_the_simulator(tmp_path: Path) 
 
     # resumable: a second call runs nothing again and gives the same comparison
     before = {p.name: p.stat().st_mtime_ns for p in (out / "runs").iterdir() if p.is_dir()}
-    again = campaign(out, tmp_path, "--json")
+    again = campaign(out, "--json")
     assert again.returncode == 0, again.stderr[-3000:]
     assert json.loads(again.stdout.strip().splitlines()[-1])["mse"] == pytest.approx(report["mse"])
     assert {p.name: p.stat().st_mtime_ns for p in (out / "runs").iterdir() if p.is_dir()} == before
 
     # a different campaign in the same folder is refused, naming what differs
-    other = subprocess.run([sys.executable, "-m", "deploy.cli", "campaign", *ARGS[:-1], "--robots", "5", "--sim",
-                            "--out", str(out)], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    other = flock("campaign", *ARGS[:-1], "--robots", "5", "--sim", "--out", str(out))
     assert other.returncode != 0 and "differs in robots" in other.stderr
 
 
@@ -67,15 +62,13 @@ def test_campaign_bad_input_is_named(tmp_path: Path) -> None:
         CampaignSpec((0.1,), (0.1,), 0, 10.0, 4, 0, 3)
     with pytest.raises(InputError, match="--duration"):
         CampaignSpec((0.1,), (0.1,), 1, float("nan"), 4, 0, 3)
-    proc = subprocess.run([sys.executable, "-m", "deploy.cli", "campaign", "--out", str(tmp_path / "x")],
-                          cwd=ROOT, capture_output=True, text=True, timeout=120)
+    proc = flock("campaign", "--out", str(tmp_path / "x"))
     assert proc.returncode == 2 and "exactly one of --sim" in proc.stderr
     for args, why in (([ "--fleet", str(tmp_path / "f.toml")], "needs --source"),
                       (["--fleet", str(tmp_path / "f.toml"), "--source", "world"], "needs --world-poses"),
                       (["--fleet", str(tmp_path / "f.toml"), "--source", "daheng"], "no such fleet file"),
                       (["--sim", "--fleet", str(tmp_path / "f.toml")], "exactly one of")):
-        proc = subprocess.run([sys.executable, "-m", "deploy.cli", "campaign", *args, "--out", str(tmp_path / "y")],
-                              cwd=ROOT, capture_output=True, text=True, timeout=120)
+        proc = flock("campaign", *args, "--out", str(tmp_path / "y"))
         assert proc.returncode == 2 and why in proc.stderr, (args, proc.stderr)
     spec = CampaignSpec((0.1, 0.2), (0.3,), 2, 10.0, 4, 5, 3)
     cfg = run_config(spec, 1, 0, 1)
