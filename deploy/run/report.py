@@ -496,9 +496,9 @@ def write_outputs(folder: str | Path, cfg, extra: dict | None = None) -> dict[st
         return summary
     series = metric_series(run)
     write_series(folder / "timeseries.csv", series, cfg.run.frame_period_s)
-    write_tables(folder, run, series)  # trajectories.parquet, timeseries.parquet (deploy/run/export.py)
     summary = summarise(run, cfg, extra)
     (folder / "summary.json").write_text(json.dumps(summary, indent=2, default=_json_default) + "\n", encoding="utf-8")
+    write_tables(folder, run, series)  # trajectories.parquet, timeseries.parquet (deploy/run/export.py)
     if len(run.frames) >= 2:
         r = cfg.run
         title = (f"N={r.robots} k_att={r.k_att:g} k_par={r.k_par:g} {r.clock} seed {r.seed}\n{summary['phase']} "
