@@ -14,18 +14,17 @@ import contextlib
 import io
 import subprocess
 import sys
-from dataclasses import dataclass
 from pathlib import Path
+from typing import NamedTuple
 
 from deploy.cli import main
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
-@dataclass(frozen=True)
-class CliResult:
-    """What a command returned (``returncode``) and printed (``stdout``, ``stderr``), as
-    :class:`subprocess.CompletedProcess` has them."""
+class CliResult(NamedTuple):
+    """What a command returned (``returncode``) and printed (``stdout``, ``stderr``), by the
+    names :class:`subprocess.CompletedProcess` has (or unpacked in that order)."""
 
     returncode: int
     stdout: str

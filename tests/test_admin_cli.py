@@ -7,7 +7,7 @@ import math
 
 import pytest
 
-from deploy.cli import main
+from clihelp import flock
 
 POSES = [
     {"id": 0, "x_px": 400.3, "y_px": 300.7, "heading_rad": 0.4},
@@ -17,21 +17,15 @@ POSES = [
 ]
 
 
-def run(capsys, *argv):
-    code = main(list(argv))
-    out, err = capsys.readouterr()
-    return code, out, err
-
-
 @pytest.mark.parametrize("bayer", [True, False])
-def test_render_then_detect_round_trip(tmp_path, capsys, bayer):
+def test_render_then_detect_round_trip(tmp_path, bayer):
     png = tmp_path / "frame.png"
     args = ["sim", "render", "--poses", json.dumps(POSES), "--out", str(png), "--seed", "4"]
-    code, out, _ = run(capsys, *(args + (["--bayer"] if bayer else [])))
+    code, out, _ = flock(*(args + (["--bayer"] if bayer else [])))
     assert code == 0
     info = json.loads(out)
     assert info["format"] == ("BayerRG10" if bayer else "BGR8") and info["width"] == 1920
-    code, out, _ = run(capsys, "admin", "detect", str(png), "--json")
+    code, out, _ = flock("admin", "detect", str(png), "--json")
     assert code == 0
     found = json.loads(out)
     assert [d["id"] for d in found] == [0, 3, 5, 6]
@@ -43,27 +37,27 @@ def test_render_then_detect_round_trip(tmp_path, capsys, bayer):
         assert 0.5 < d["confidence"] <= 1.0
 
 
-def test_render_reads_poses_from_a_file_and_is_deterministic(tmp_path, capsys):
+def test_render_reads_poses_from_a_file_and_is_deterministic(tmp_path):
     poses = tmp_path / "poses.json"
     poses.write_text(json.dumps(POSES[:2]), encoding="utf-8")
     a, b = tmp_path / "a.png", tmp_path / "b.png"
     for out in (a, b):
-        assert run(capsys, "sim", "render", "--poses", f"@{poses}", "--out", str(out), "--bayer")[0] == 0
+        assert flock("sim", "render", "--poses", f"@{poses}", "--out", str(out), "--bayer")[0] == 0
     assert a.read_bytes() == b.read_bytes()
 
 
-def test_palette_json(capsys):
-    code, out, _ = run(capsys, "admin", "palette", "--json")
+def test_palette_json():
+    code, out, _ = flock("admin", "palette", "--json")
     pats = json.loads(out)
     assert code == 0 and len(pats) == 10
     assert pats[0]["front"]["name"] == "red" and pats[0]["matrix"]["white_level"] == 0.5
 
 
-def test_palette_from_a_config_file(tmp_path, capsys):
+def test_palette_from_a_config_file(tmp_path):
     cfg = tmp_path / "fleet.toml"
     cfg.write_text("[admin.palette]\nrobots = 16\ncolours = [[255, 0, 0], [0, 255, 0], [0, 0, 255], [255, 255, 0]]\n",
                    encoding="utf-8")
-    code, out, _ = run(capsys, "admin", "palette", "--config", str(cfg), "--json")
+    code, out, _ = flock("admin", "palette", "--config", str(cfg), "--json")
     pats = json.loads(out)
     assert code == 0 and len(pats) == 16
     assert {p["front"]["name"] for p in pats} == {"red", "green", "blue", "yellow"}
@@ -76,27 +70,27 @@ def test_palette_from_a_config_file(tmp_path, capsys):
      "ids 0..35"),
     (["admin", "detect", "/nonexistent.png", "--json"], "no such file"),
 ])
-def test_errors_are_one_line_messages(tmp_path, capsys, monkeypatch, argv, message):
+def test_errors_are_one_line_messages(tmp_path, monkeypatch, argv, message):
     monkeypatch.chdir(tmp_path)
-    code, _, err = run(capsys, *argv)
+    code, _, err = flock(*argv)
     assert code == 2 and message in err and err.startswith("flock: error:")
 
 
-def test_detect_rejects_a_corrupted_mosaic(tmp_path, capsys):
+def test_detect_rejects_a_corrupted_mosaic(tmp_path):
     import cv2
     import numpy as np
 
     bad = tmp_path / "bad.png"
     cv2.imwrite(str(bad), np.full((120, 160), 5000, np.uint16))
-    code, _, err = run(capsys, "admin", "detect", str(bad), "--json")
+    code, _, err = flock("admin", "detect", str(bad), "--json")
     assert code == 2 and "corrupt" in err
 
 
-def test_palette_measure_reports_the_hues_the_camera_sees(tmp_path, capsys):
+def test_palette_measure_reports_the_hues_the_camera_sees(tmp_path):
     poses = [{"id": k, "x_px": 300.0 + 220 * k, "y_px": 600.0, "heading_rad": 0.5 * k} for k in range(6)]
     png = tmp_path / "six.png"
-    assert run(capsys, "sim", "render", "--poses", json.dumps(poses), "--out", str(png), "--bayer")[0] == 0
-    code, out, _ = run(capsys, "admin", "palette", "--measure", str(png), "--json")
+    assert flock("sim", "render", "--poses", json.dumps(poses), "--out", str(png), "--bayer")[0] == 0
+    code, out, _ = flock("admin", "palette", "--measure", str(png), "--json")
     res = json.loads(out)
     assert code == 0 and res["robots"] == [6]
     # every colour seen; the camera's filters shift them from nominal, but not by half a gap
@@ -106,7 +100,7 @@ def test_palette_measure_reports_the_hues_the_camera_sees(tmp_path, capsys):
     assert any(abs((m - n + 180) % 360 - 180) > 2 for m, n in zip(res["measured_hues_deg"], res["nominal_hues_deg"]))
 
 
-def test_bench_quick_runs_and_reports_every_figure(capsys, monkeypatch):
+def test_bench_quick_runs_and_reports_every_figure(monkeypatch):
     # a smoke test of the benchmark itself, tiny: one frame, few repeats
     import deploy.bench.vision as bench
 
@@ -124,15 +118,15 @@ def test_bench_quick_runs_and_reports_every_figure(capsys, monkeypatch):
     assert "goals_met" in rep and "goals:" in bench.format_report(rep)
 
 
-def test_render_config_file(tmp_path, capsys):
+def test_render_config_file(tmp_path):
     cfg = tmp_path / "cam.toml"
     cfg.write_text("[render.sensor]\nwidth_px = 640\nheight_px = 480\n[render.scene]\nprincipal_point_px = [320.0, 240.0]\n",
                    encoding="utf-8")
     out = tmp_path / "small.png"
-    code, text, _ = run(capsys, "sim", "render", "--poses", json.dumps(POSES[:1]), "--out", str(out),
-                        "--config", str(cfg), "--bayer")
+    code, text, _ = flock("sim", "render", "--poses", json.dumps(POSES[:1]), "--out", str(out),
+                          "--config", str(cfg), "--bayer")
     assert code == 0 and json.loads(text)["width"] == 640
     cfg.write_text("[render.sensor]\nwidht_px = 640\n", encoding="utf-8")
-    code, _, err = run(capsys, "sim", "render", "--poses", json.dumps(POSES[:1]), "--out", str(out),
-                       "--config", str(cfg))
+    code, _, err = flock("sim", "render", "--poses", json.dumps(POSES[:1]), "--out", str(out),
+                         "--config", str(cfg))
     assert code == 2 and "unknown key render.sensor.widht_px" in err

@@ -11,6 +11,7 @@ import json
 
 import pytest
 
+from clihelp import flock
 from deploy.cli import main
 from shared.errors import InputError
 from shared.model.params import interpretation, with_variant
@@ -62,13 +63,7 @@ def test_bad_input_names_the_flag(tmp_path, kwargs, flag):
 
 
 def test_the_command_refuses_a_malformed_list(tmp_path):
-    import subprocess
-    import sys
-    from pathlib import Path
-
-    root = Path(__file__).resolve().parents[1]
-    r = subprocess.run([sys.executable, "-m", "deploy.cli", "sim", "anchor", "--radii", "1,x", "--out",
-                        str(tmp_path)], cwd=root, capture_output=True, text=True, timeout=120)
+    r = flock("sim", "anchor", "--radii", "1,x", "--out", str(tmp_path))
     assert r.returncode == 2 and "--radii '1,x'" in r.stderr
 
 

@@ -10,6 +10,7 @@ import textwrap
 
 import pytest
 
+from clihelp import flock
 from shared.errors import ConfigError, HardwareError
 from shared.priority import check_fifo
 
@@ -123,9 +124,7 @@ def test_enter_fifo_moves_every_thread_but_the_background_ones():
 
 
 def test_flock_run_takes_the_priority_from_its_flag(tmp_path):
-    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-    res = subprocess.run([sys.executable, "-m", "deploy.cli", "run", "--loop-fifo", "200", "--out", str(tmp_path / "r")],
-                         capture_output=True, text=True, timeout=120, cwd=root)
+    res = flock("run", "--loop-fifo", "200", "--out", str(tmp_path / "r"))
     assert res.returncode != 0 and "run.loop_fifo_priority = 200" in res.stderr
     assert not (tmp_path / "r").exists()  # refused before anything started
     from deploy.run.config import read_run_config

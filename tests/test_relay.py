@@ -23,6 +23,7 @@ import time
 import pytest
 from bleak.exc import BleakError
 
+from clihelp import flock
 from loophelp import wait_for
 from pyrobot.bluez import Robot
 from pyrobot.link import LinkConfig, SpheroLink
@@ -310,6 +311,5 @@ def test_flock_relay_serves_and_stops_on_sigterm() -> None:
         p.wait(5)
         p.stdout.close()
         p.stderr.close()
-    bad = subprocess.run([sys.executable, "-m", "deploy.cli", "relay", "--adapter", "usb0", "--port", "0"],
-                         capture_output=True, env=env, cwd=ROOT, text=True, timeout=60)
+    bad = flock("relay", "--adapter", "usb0", "--port", "0")
     assert bad.returncode == 2 and "relay.adapter" in bad.stderr

@@ -4,17 +4,14 @@ refused naming the option."""
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
 
+from clihelp import flock
 from shared.errors import InputError
 from sim.scenes import run_scenes, scenes
 
-ROOT = Path(__file__).resolve().parents[1]
 
 
 def test_every_scene_runs_and_is_drawn(tmp_path):
@@ -46,6 +43,5 @@ def test_bad_input_names_the_option(tmp_path):
         run_scenes(0.07, 0.16, 0, 60.0, 5, tmp_path)
     with pytest.raises(InputError, match="--time"):
         run_scenes(0.07, 0.16, 1, 10.0, 5, tmp_path)
-    r = subprocess.run([sys.executable, "-m", "deploy.cli", "sim", "scenes", "--only", "nope", "--out",
-                        str(tmp_path / "x")], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    r = flock("sim", "scenes", "--only", "nope", "--out", str(tmp_path / "x"))
     assert r.returncode == 2 and "--only 'nope'" in r.stderr

@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from clihelp import flock
 from shared.errors import InputError
 from shared.model.params import interpretation, with_variant
 from sim.config import SimConfig
@@ -151,8 +152,7 @@ def test_dask_cluster_gives_the_same_numbers(tmp_path: Path) -> None:
     ],
 )
 def test_bad_sweep_arguments_are_named(tmp_path: Path, args, fragment) -> None:
-    proc = subprocess.run([sys.executable, "-m", "deploy.cli", "sim", "sweep", *args, "--out", str(tmp_path / "x")],
-                          cwd=ROOT, capture_output=True, text=True, timeout=120)
+    proc = flock("sim", "sweep", *args, "--out", str(tmp_path / "x"))
     assert proc.returncode != 0
     assert fragment in proc.stderr.strip().splitlines()[-1]
 

@@ -7,18 +7,15 @@ from __future__ import annotations
 
 import json
 import math
-import subprocess
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
 
+from clihelp import flock, flock_child
 from deploy.fleet.plan import load_fleet
 from deploy.calibrate.yaw import circular_mean, leg_direction, write_yaw_offsets
 from shared.errors import ConfigError
 
-ROOT = Path(__file__).resolve().parents[1]
 
 FLEET = '''# the lab's fleet
 name = "lab"
@@ -87,8 +84,8 @@ def test_inline_robots_cannot_be_edited(tmp_path):
 def test_calibrate_yaw_on_the_emulated_rig_recovers_the_offsets_into_the_fleet_file(tmp_path):
     path = tmp_path / "fleet.toml"
     path.write_text(FLEET, encoding="utf-8")
-    r = subprocess.run([sys.executable, "-m", "deploy.cli", "calibrate", "yaw", "--sim", "--fleet", str(path),
-                        "--seed", "4", "--json"], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    # as a child: the emulated rig's world, link and camera processes are its children
+    r = flock_child("calibrate", "yaw", "--sim", "--fleet", str(path), "--seed", "4", "--json")
     assert r.returncode == 0, r.stderr[-2000:]
     report = json.loads(r.stdout)
     assert report["written"]["robots"] == [0, 1]
@@ -105,8 +102,7 @@ def test_calibrate_yaw_on_the_emulated_rig_recovers_the_offsets_into_the_fleet_f
 
 def test_calibrate_yaw_refuses_what_it_cannot_do(tmp_path):
     def run(*args):
-        return subprocess.run([sys.executable, "-m", "deploy.cli", "calibrate", "yaw", *args], cwd=ROOT,
-                              capture_output=True, text=True, timeout=60)
+        return flock("calibrate", "yaw", *args)
 
     r = run("--robots", "2")
     assert r.returncode == 2 and "--sim (the emulated rig), or --fleet FLEET --source SPEC" in r.stderr
