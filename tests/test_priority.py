@@ -197,7 +197,8 @@ def test_a_fifo_run_puts_the_workers_at_its_priority_and_the_administrator_one_b
     from runhelp import FlockRun, write_config
 
     out = tmp_path / "out"
-    run = FlockRun(out, write_config(tmp_path / "run.toml", robots=2, duration_s=6.0, clock="lockstep",
+    # 3 s: the checks need frame 40 (1 s); the rest shows the run completes under the policies
+    run = FlockRun(out, write_config(tmp_path / "run.toml", robots=2, duration_s=3.0, clock="lockstep",
                                      record_every=0, video_every=0, progress_s=0.3, loop_fifo_priority=5,
                                      world_idle=True), tmp_path)
     fifo = os.SCHED_FIFO
