@@ -203,6 +203,8 @@ def test_flock_export_rebuilds_the_same_tables_and_refuses_to_overwrite(folder, 
     assert r.returncode == 0, r.stderr
     assert (old / "trajectories.parquet").stat().st_mtime_ns != stamp
     assert not list(old.glob("*.tmp"))
+    readme = (old / "README.md").read_text(encoding="utf-8")  # the folder says what the tables are
+    assert "`trajectories.parquet`" in readme and "`timeseries.parquet`" in readme
 
 
 def test_flock_export_of_a_folder_without_a_log_says_so(tmp_path):

@@ -108,11 +108,12 @@ def _replay(args: argparse.Namespace) -> int:
 
 def _export(args: argparse.Namespace) -> int:
     from deploy.run.export import write_tables
-    from deploy.run.report import load_run, metric_series
+    from deploy.run.report import load_run, metric_series, write_readme
 
     run = load_run(args.folder)
     for path in write_tables(args.folder, run, metric_series(run), force=args.force):
         print(path)
+    write_readme(args.folder)  # the folder's README lists the tables now there
     tail = f"; the log's last {run.tail_bytes} bytes were unreadable ({run.tail_reason})" if run.tail_bytes else ""
     print(f"{len(run.frames)} frames x {run.n} robots{tail}")
     return 0
