@@ -9,6 +9,9 @@ from __future__ import annotations
 
 import pytest
 
+# fixtures that live with their helpers: bus_address (a private D-Bus daemon) in bluezhelp
+pytest_plugins = ["bluezhelp"]
+
 
 def pytest_addoption(parser: pytest.Parser) -> None:
     parser.addoption("--runslow", action="store_true", default=False, help="run tests marked slow")

@@ -2,7 +2,7 @@
 
 A real ``flock host`` process whose robot is on a local adapter (bleak, no relay), with the
 system bus pointed (``DBUS_SYSTEM_BUS_ADDRESS``, which dbus-fast honours) at a private
-``dbus-daemon`` carrying the stand-in BlueZ objects of :mod:`test_bluez`. The robot is
+``dbus-daemon`` carrying the stand-in BlueZ objects of :mod:`bluezhelp`. The robot is
 connected and rolling, as a previous agent's killed worker would leave it: the agent releases
 it (a stop through its characteristic, then ``Device1.Disconnect``) before starting its worker.
 """
@@ -14,8 +14,10 @@ import sys
 import threading
 import time
 
-from test_bluez import ADDRESS, StandInBluez, bus_address, connected_bolt  # noqa: F401 (bus_address: fixture)
-from test_bluez import pytestmark  # noqa: F401 (needs dbus-daemon)
+from bluezhelp import ADDRESS, StandInBluez, connected_bolt, needs_dbus
+from loophelp import free_port
+
+pytestmark = needs_dbus
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -39,14 +41,6 @@ name = "SB-E007"
 address = "{address}"
 host = "b"
 """
-
-
-def free_port() -> int:
-    import socket
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def test_the_agent_releases_a_held_robot_through_bluez_before_starting_its_worker(bus_address, tmp_path) -> None:

@@ -18,16 +18,10 @@ import pytest
 import tomli_w
 
 from clihelp import flock, flock_child
-from loophelp import wait_for, world_process
+from loophelp import free_port, wait_for, world_process
 
 ROOT = Path(__file__).resolve().parents[1]
 SSHD = shutil.which("sshd") or ("/usr/sbin/sshd" if os.path.exists("/usr/sbin/sshd") else None)
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def fleet_file(tmp: Path, info: dict, hosts: list[dict], wctl: str, wposes: str, admin_extra: tuple = (),

@@ -261,7 +261,6 @@ def test_the_fleet_administrators_live_view_shows_the_world_and_stops_it(tmp_pat
     """``flock loop admin FLEET`` serves the same page: the world's robots, the published
     panoramas, the fleet's (here absent) workers; stop-all ends the administrator, which
     sends every robot STOP on its way out."""
-    import socket
     import subprocess
     import sys
     from pathlib import Path
@@ -269,12 +268,8 @@ def test_the_fleet_administrators_live_view_shows_the_world_and_stops_it(tmp_pat
     import tomli_w
 
     from deploy.processes import flock_argv, spawn, stop
+    from loophelp import free_port
     from sim.world.client import WorldClient
-
-    def free_port() -> int:
-        with socket.socket() as sk:
-            sk.bind(("127.0.0.1", 0))
-            return sk.getsockname()[1]
 
     world = spawn(flock_argv("world", "--robots", "3", "--clock", "realtime"), ready=True, timeout_s=30)
     admin = None
