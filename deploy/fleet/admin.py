@@ -34,6 +34,7 @@ from administrator.live import LiveServer, LiveState, frame_metrics, health_tabl
 from administrator.hub import LoopHub
 from administrator.pipeline import Administrator, FrameResult
 from administrator.truth import ClosedLoop, truth_frame
+from deploy.run.clock import RunClock
 from deploy.calibrate.yaw import write_yaw_offsets
 from deploy.fleet.plan import Fleet, load_fleet
 from deploy.fleet.vision import VisionLoop, open_source, rig_admin_config
@@ -229,6 +230,7 @@ class _SeriesWriter:
     def __init__(self, path: str | Path, fleet: Fleet) -> None:
         self.path, self.fleet = Path(path), fleet
         self.identities = fleet.identity_indices
+        self.clock = RunClock()
 
     def __enter__(self) -> "_SeriesWriter":
         self.fh = open(self.path, "w", encoding="utf-8", buffering=1)
@@ -240,7 +242,7 @@ class _SeriesWriter:
         ok = np.isfinite(h) & np.isfinite(xy).all(axis=1)
         frame = res.frame
         m = frame_metrics(xy[ok], h[ok], [p.edges for p in frame.panoramas], self.fleet.arena.radius_m)
-        cells = [f"{frame.scene_ns / NS:.4f}"] + ["" if m[k] is None else f"{m[k]:.6f}" for k in ("P", "M", "O", "collisions")]
+        cells = [f"{self.clock.seconds(frame.scene_ns):.4f}"] + ["" if m[k] is None else f"{m[k]:.6f}" for k in ("P", "M", "O", "collisions")]
         self.fh.write(",".join(cells) + f",{int(ok.sum())}\n")
 
     def __exit__(self, *exc: object) -> None:
@@ -257,6 +259,7 @@ class _FleetLive:
         self.identities = fleet.identity_indices
         self.latency_ms: dict[int, float] = {}
         self._next = 0.0
+        self.clock = RunClock()  # the page says seconds since start: the camera's clock is not
 
     def health(self, hub) -> dict:
         return health_table(hub.control, self.robots, self.latency_ms)
@@ -278,7 +281,7 @@ class _FleetLive:
         panos = {r: {"edges": p.edges, "anchor": p.anchor} for r, p in zip(frame.robots, frame.panoramas)}
         metrics = frame_metrics(xy[ok], h[ok], [p.edges for p in frame.panoramas], radius)
         anchor = list(self.fleet.arena.anchor_m) if self.fleet.loop.model.anchor else None
-        self.server.state.update(snapshot(count, frame.scene_ns / NS, now, rows, anchor, None, panos, metrics,
+        self.server.state.update(snapshot(count, self.clock.seconds(frame.scene_ns), now, rows, anchor, None, panos, metrics,
                                           self.health(hub)))
 
 
