@@ -26,7 +26,10 @@ from deploy.run.log import acks_of, read_log
 from runhelp import FlockRun, alive, write_config
 from shared.wire import STATE_DRIVING, WIRE_VERSION
 
-RUN = dict(robots=3, clock="realtime", seed=5, record_every=0, video_every=0, progress_s=0.5)
+# realtime on a shared machine, and frozen on purpose: the frame rate is not what these
+# tests judge (exit 0 must not depend on the machine's speed), the rest of the health is
+RUN = dict(robots=3, clock="realtime", seed=5, record_every=0, video_every=0, progress_s=0.5,
+           health={"min_rate_fraction": 0.0, "max_skipped_fraction": 1.0})
 
 
 def pids(run: FlockRun, role: str) -> dict:

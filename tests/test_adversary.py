@@ -92,7 +92,11 @@ def _attack(tmp_path: Path, count: int, duration_s: float, rate: float) -> dict:
     locks.mkdir()
     run = FlockRun(tmp_path / "out", write_config(tmp_path / "run.toml", robots=robots, duration_s=duration_s,
                                                    clock="realtime", seed=1, record_every=0, video_every=0,
-                                                   progress_s=0.5), locks)
+                                                   progress_s=0.5,
+                                                   # a realtime run on a shared machine: its frame rate is
+                                                   # not what this test judges (exit 0 must not depend on it)
+                                                   health={"min_rate_fraction": 0.0, "max_skipped_fraction": 1.0}),
+                   locks)
     bystander = subprocess.Popen(["sleep", "600"])
     reports = {}
     try:
