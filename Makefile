@@ -6,10 +6,13 @@ STAMP := $(VENV)/.installed
 
 .PHONY: run test test-full bench clean
 
+# Installing also compiles the simulator's kernels into the shared disk cache (flock sim warm),
+# so that the first command does not wait for the compiler.
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
 	$(BIN)/python -m pip install --quiet -e '.[test]'
+	$(BIN)/flock sim warm
 	touch $(STAMP)
 
 # The paper's system end to end on the emulated rig: 10 robots at the paper's milling point,

@@ -13,7 +13,7 @@ import os
 import resource
 import time
 from concurrent.futures import ProcessPoolExecutor
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 
@@ -160,17 +160,37 @@ def kernel_split_us(n: int = 10, reps: int = 100_000, seed: int = 0) -> dict[str
             "terms_us": terms, "whole_step_us": whole, "rest_us": whole - panoramas - terms}
 
 
-def run_bench(quick: bool = False) -> dict[str, Any]:
+def run_bench(quick: bool = False, progress: Callable[[int, int, str], None] | None = None) -> dict[str, Any]:
+    """Every figure of ``flock sim bench``; ``progress(done, total, next_step)`` is called as
+    each of its measurements starts (and with ``next_step`` empty at the end)."""
     workers = os.cpu_count() or 1
     sizes = {10: (10, 100.0, 20.0), 40: (4, 50.0, 4.0), 200: (2, 10.0, 0.5)}
     if quick:
         sizes = {10: (4, 20.0, 5.0), 40: (2, 10.0, 1.0), 200: (1, 2.0, 0.2)}
+    total = 2 * len(sizes) + 3
+    done = 0
+
+    def step(name: str) -> None:
+        nonlocal done
+        if progress:
+            progress(done, total, name)
+        done += 1
+
     vec, loop = {}, {}
     for n, (runs, duration, loop_duration) in sizes.items():
+        step(f"vectorised, N = {n}")
         vec[str(n)] = vectorised_rate(n, runs, duration)
+        step(f"one-run loop, N = {n}")
         loop[str(n)] = loop_rate(n, loop_duration)
     runs10, duration10, _ = sizes[10]
+    step(f"N = 10 on {workers} cores")
     all_cores = parallel_rate(10, runs10, duration10, workers) if workers > 1 else vec["10"]
+    step("mixed reality")
+    mixed = mixed_reality_ms(frames=50 if quick else 200)
+    step("kernel split")
+    split = kernel_split_us(reps=10_000 if quick else 100_000)
+    if progress:
+        progress(total, total, "")
     return {
         "agent_steps_per_s": vec,
         "loop_agent_steps_per_s": loop,
@@ -179,7 +199,7 @@ def run_bench(quick: bool = False) -> dict[str, Any]:
         "cores": workers,
         "paper_preset_agent_steps": PAPER_AGENT_STEPS,
         "paper_preset_projected_s": PAPER_AGENT_STEPS / all_cores,
-        "mixed_reality_per_frame": mixed_reality_ms(frames=50 if quick else 200),
-        "kernel_split_us": kernel_split_us(reps=10_000 if quick else 100_000),
+        "mixed_reality_per_frame": mixed,
+        "kernel_split_us": split,
         "peak_rss_mb": peak_rss_mb(),
     }

@@ -118,6 +118,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     b.add_argument("--quick", action="store_true", help="shorter runs (a smoke test, noisier figures)")
     b.add_argument("--json", action="store_true", help="print the figures as JSON")
     b.set_defaults(handler=_bench)
+
+    w = ssub.add_parser("warm", help="compile the simulator's kernels into the shared disk cache (make does it at install)")
+    w.set_defaults(handler=_warm)
     from sim.camera.commands import register_render
 
     register_render(ssub)
@@ -151,7 +154,7 @@ def _run(args: argparse.Namespace) -> int:
                          .replace("dt_tu", "--dt").replace("delay_tu", "--tau")) from None
     labels = {"variant": args.variant, "interpretation": args.interpretation}
     claim_folder(args.out, args.force)
-    summary = run_to_folder(params, cfg, args.seed, args.out, labels, show_progress=sys.stderr.isatty())
+    summary = run_to_folder(params, cfg, args.seed, args.out, labels)
     if args.json:
         print(json.dumps(summary))
     else:
@@ -235,8 +238,7 @@ def sweep_specs(args: argparse.Namespace) -> list[tuple[str, "SweepSpec"]]:
 
 
 def _sweep(args: argparse.Namespace) -> int:
-    from tqdm import tqdm
-
+    from shared.progress import bar, set_done
     from sim.report import write_sweep_outputs, write_variants_figure
     from sim.sweep import run_sweep
 
@@ -247,12 +249,9 @@ def _sweep(args: argparse.Namespace) -> int:
     results = []
     for variant, spec in specs:
         out = args.out / variant if len(specs) > 1 else args.out
-        with tqdm(total=len(spec.points()), unit="point", desc=variant, dynamic_ncols=True) as bar:
-            def progress(done: int, total: int) -> None:
-                bar.n = done
-                bar.refresh()
-
-            arrays = run_sweep(spec, out, workers=args.workers, scheduler=args.scheduler, progress=progress)
+        with bar(len(spec.points()), variant, unit="point") as line:
+            arrays = run_sweep(spec, out, workers=args.workers, scheduler=args.scheduler,
+                               progress=lambda done, total: set_done(line, done))
         summary = write_sweep_outputs(out, spec, arrays, workers=args.workers)
         results.append((variant, spec, arrays, summary))
     if len(results) > 1:
@@ -268,10 +267,27 @@ def _sweep(args: argparse.Namespace) -> int:
     return 0
 
 
+def _warm(args: argparse.Namespace) -> int:
+    from shared.compile import COMPILE_TIMES_S, cache_root
+    from sim.run import warm_kernels
+
+    seconds = warm_kernels()
+    what = f"compiled in {seconds:.0f} s" if COMPILE_TIMES_S else "already compiled"
+    print(f"simulator kernels {what} (cache {cache_root()})", file=sys.stderr)
+    return 0
+
+
 def _bench(args: argparse.Namespace) -> int:
+    from shared.progress import bar, set_done
     from sim.bench import run_bench
 
-    figures = run_bench(quick=args.quick)
+    with bar(None, "benchmarking", unit="step") as line:
+        def progress(done: int, total: int, step: str) -> None:
+            line.total = total
+            line.set_postfix_str(step, refresh=False)
+            set_done(line, done)
+
+        figures = run_bench(quick=args.quick, progress=progress)
     if args.json:
         print(json.dumps(figures))
         return 0
@@ -290,8 +306,7 @@ def _bench(args: argparse.Namespace) -> int:
 
 
 def _study(args: argparse.Namespace) -> int:
-    from tqdm import tqdm
-
+    from shared.progress import bar, set_done
     from sim.config import SimConfig
     from sim.report import reference_runs
     from sim.reproduction import claims_markdown, summarise_reference_runs, write_study
@@ -304,13 +319,9 @@ def _study(args: argparse.Namespace) -> int:
     specs = sweep_specs(argparse.Namespace(**{**vars(args), "variant": "all"}))
     panels = {}
     for variant, spec in specs:
-        with tqdm(total=len(spec.points()), unit="point", desc=variant, dynamic_ncols=True) as bar:
-            def progress(done: int, total: int) -> None:
-                bar.n = done
-                bar.refresh()
-
+        with bar(len(spec.points()), variant, unit="point") as line:
             panels[variant] = run_sweep(spec, args.out / variant, workers=args.workers, scheduler=args.scheduler,
-                                        progress=progress)
+                                        progress=lambda done, total: set_done(line, done))
     supp = dict(specs)["supplemented"]
     ref_spec = SweepSpec(supp.k_att, supp.k_par, args.ref_repeats, args.seed, supp.params,
                          SimConfig(n_agents=supp.sim.n_agents, dt_tu=supp.sim.dt_tu, duration_tu=args.ref_time,
@@ -318,9 +329,11 @@ def _study(args: argparse.Namespace) -> int:
                          supp.labels)
     def measure_refs(spec: SweepSpec, desc: str) -> dict:
         refs = {}
-        for name in tqdm(REFERENCE_POINTS, desc=desc, unit="point"):
-            runs, _ = reference_runs(spec, name, record=False)
-            refs[name] = summarise_reference_runs(runs)
+        with bar(len(REFERENCE_POINTS), desc, unit="point") as line:
+            for name in REFERENCE_POINTS:
+                runs, _ = reference_runs(spec, name, record=False)
+                refs[name] = summarise_reference_runs(runs)
+                line.update(1)
         return refs
 
     refs = measure_refs(ref_spec, "reference points")
@@ -340,34 +353,37 @@ def _study(args: argparse.Namespace) -> int:
 
 
 def _search(args: argparse.Namespace) -> int:
+    from shared.progress import bar, set_done
     from sim.search import run_search
 
     if args.generations < 1 or args.seeds < 1 or args.time <= 0:
         raise InputError("--generations, --seeds and --time must be positive")
 
-    def progress(gen: int, best: dict) -> None:
-        print(f"generation {gen}: best score {best['score']:.3f} {best['params']}", file=sys.stderr, flush=True)
+    with bar(None, "search", unit="candidate") as line:
+        def progress(done: int, total: int, best: dict) -> None:
+            line.total = total
+            line.set_postfix_str(f"best score {best['score']:.3f}", refresh=False)
+            set_done(line, done)
 
-    rows = run_search(args.out, args.generations, args.seed, args.time, args.seeds, args.workers,
-                      progress=progress)
+        rows = run_search(args.out, args.generations, args.seed, args.time, args.seeds, args.workers,
+                          progress=progress)
     best = max(rows, key=lambda r: r["score"])
     print(json.dumps({"candidates": len(rows), "best": best}))
     return 0
 
 
 def _scenes(args: argparse.Namespace) -> int:
-    from tqdm import tqdm
-
     from shared.folders import claim_folder
+    from shared.progress import bar
     from sim.scenes import run_scenes, scenes
 
     overrides = _model_overrides(args.overrides)
     claim_folder(args.out, args.force)
     names = [s.name for s in scenes(args.time)] if not args.only else args.only.split(",")
-    with tqdm(total=len(names), unit="scene", desc="scenes", dynamic_ncols=True) as bar:
+    with bar(len(names), "scenes", unit="scene") as line:
         def progress(name: str) -> None:
-            bar.set_postfix_str(name)
-            bar.update(1)
+            line.set_postfix_str(name, refresh=False)
+            line.update(1)
 
         report = run_scenes(args.k_att, args.k_par, args.seeds, args.time, args.robots, args.out,
                             args.only.split(",") if args.only else None, args.seed, progress=progress,
@@ -408,9 +424,8 @@ def _floats(text: str, name: str) -> list[float]:
 
 
 def _anchor(args: argparse.Namespace) -> int:
-    from tqdm import tqdm
-
     from shared.folders import claim_folder
+    from shared.progress import bar
     from sim.anchorstudy import ROBOT_RUN_TU, run_anchor_study
 
     radii = _floats(args.radii, "--radii")
@@ -418,10 +433,10 @@ def _anchor(args: argparse.Namespace) -> int:
     lone_time = ROBOT_RUN_TU if args.lone_time is None else args.lone_time
     claim_folder(args.out, args.force)
     total = 1 + len(radii) * len(taus) + (3 * len(radii) if args.efference else 0)
-    with tqdm(total=total, unit="step", desc="anchor", dynamic_ncols=True) as bar:
+    with bar(total, "anchor", unit="step") as line:
         def progress(name: str) -> None:
-            bar.set_postfix_str(name)
-            bar.update(1)
+            line.set_postfix_str(name, refresh=False)
+            line.update(1)
 
         report = run_anchor_study(args.out, radii, taus, args.seeds, args.ref_time, lone_time,
                                   _model_overrides(args.overrides), progress, args.efference)

@@ -137,6 +137,11 @@ def step_batch(px, py, th, p, dt, n_steps, step0, delay_steps, speed, radius,
     n = px.shape[1]
     written = 0
     scene_delay = p.delay_now != 0.0 and delay_steps > 0
+    # want_trig as runtime booleans, not the constants True and False: numba compiles a callee
+    # once per literal argument, and the two constants cost a second compile of
+    # scene_panoramas (6 to 9 s of a cold start, measured); non-literal booleans cost one.
+    trig_on = n >= 0
+    trig_off = not trig_on
     for b in range(n_runs):
         for i in range(n):
             head_cos[b, i] = math.cos(th[b, i])
@@ -180,7 +185,7 @@ def step_batch(px, py, th, p, dt, n_steps, step0, delay_steps, speed, radius,
                 ring_xy[b, pos, n, 1] = ay
             if perceives:
                 scene_panoramas(sx, sy, h, head_cos[b], head_sin[b], n, sax, say, anchor_disc, disc_x, disc_y, radius,
-                                rise[b], fall[b], count[b], True, slot_trig, edge_trig, work)
+                                rise[b], fall[b], count[b], trig_on, slot_trig, edge_trig, work)
                 if p.anchor != 0.0:
                     for i in range(n):
                         s0, c0 = anchor_view_at(sax - sx[i], say - sy[i], head_cos[b, i], head_sin[b, i], anchor_radius)
@@ -190,7 +195,7 @@ def step_batch(px, py, th, p, dt, n_steps, step0, delay_steps, speed, radius,
                 if scene_delay:
                     # Opacity is of the flock as it is, not as the agents last saw it.
                     scene_panoramas(x, y, h, head_cos[b], head_sin[b], n, ax, ay, anchor_disc, disc_x, disc_y, radius,
-                                    now_rise, now_fall, now_count, False, slot_trig, edge_trig, work)
+                                    now_rise, now_fall, now_count, trig_off, slot_trig, edge_trig, work)
                     pol, mill, opac, agents = sample_metrics(x, y, h, now_count, now_rise, now_fall, radius)
                 else:
                     pol, mill, opac, agents = sample_metrics(x, y, h, count[b], rise[b], fall[b], radius)

@@ -4,15 +4,16 @@ from __future__ import annotations
 
 import csv
 import json
+import time
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-from tqdm import tqdm
 
 from shared.config import dump_toml, to_mapping
 from shared.metrics import PhaseRule, classify, collision_stats
-from shared.model.params import ModelParams
+from shared.model.params import ModelParams, interpretation, with_variant
+from shared.progress import bar, set_done
 from sim.batch import BatchResult, simulate
 from sim.config import SimConfig
 from sim.figures import trajectory_figure
@@ -38,18 +39,27 @@ def summarise(result: BatchResult, run: int, cfg: SimConfig, rule: PhaseRule = P
 
 def run_to_folder(params: ModelParams, cfg: SimConfig, seed: int, out: Path, labels: dict[str, Any],
                   show_progress: bool = True) -> dict[str, Any]:
-    """Simulate one run (seed ``seed``, run id 0) and write ``out``; returns the summary."""
+    """Simulate one run (seed ``seed``, run id 0) and write ``out``; returns the summary.
+
+    ``show_progress``: a progress line on stderr where :mod:`shared.progress` shows one (a
+    terminal); the compile before the first step shows its own."""
     out.mkdir(parents=True, exist_ok=True)
     config = {"labels": labels, "seed": seed, "model": to_mapping(params), "sim": to_mapping(cfg)}
     (out / "config.toml").write_text(dump_toml(config), encoding="utf-8")
-    with tqdm(total=cfg.steps, unit="step", disable=not show_progress, desc="simulating", leave=False) as bar:
-        last = [0]
+    # The bar opens at the first chunk, after the compile's own line has gone: one line at a time.
+    line = None
 
-        def progress(done: int) -> None:
-            bar.update(done - last[0])
-            last[0] = done
+    def progress(done: int) -> None:
+        nonlocal line
+        if line is None:
+            line = bar(cfg.steps, "simulating", unit="step")
+        set_done(line, done)
 
-        result = simulate(params, cfg, seed, [0], record_state=True, progress=progress)
+    try:
+        result = simulate(params, cfg, seed, [0], record_state=True, progress=progress if show_progress else None)
+    finally:
+        if line is not None:
+            line.close()
     summary = summarise(result, 0, cfg)
     summary.update({"seed": seed, **labels})
     with (out / "timeseries.csv").open("w", newline="", encoding="utf-8") as fh:
@@ -67,3 +77,16 @@ def run_to_folder(params: ModelParams, cfg: SimConfig, seed: int, out: Path, lab
                       result.P[0], result.M[0], result.O[0], cfg.duration_tu - cfg.window_tu,
                       cfg.anchor_xy_a if params.anchor else None, title)
     return summary
+
+
+def warm_kernels() -> float:
+    """Compile (or load from the disk cache) every kernel a simulated run or sweep calls, by
+    simulating a few steps; returns the wall time, s. ``make`` calls it at install
+    (``flock sim warm``) so that the first real command does not wait for the compiler."""
+    start = time.perf_counter()
+    cfg = SimConfig(n_agents=3, dt_tu=0.1, duration_tu=1.0, window_tu=0.5, sample_every_tu=0.1)
+    # the commands' default model: the types numba compiles for depend on it (delay, anchor)
+    params = with_variant(interpretation(), "supplemented")
+    simulate(params, cfg, 0, [0], record_state=True)
+    simulate(params, cfg, 0, [0, 1], window_only=True)
+    return time.perf_counter() - start

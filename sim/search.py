@@ -107,11 +107,16 @@ def _job(args: tuple[dict[str, Any], float, int]) -> dict[str, list[list[str]]]:
 
 def run_search(out: Path, generations: int, seed: int, duration_tu: float = 2000.0, seeds: int = 3,
                workers: int = 2, per_generation: int = 40,
-               progress: Callable[[int, dict[str, Any]], None] | None = None) -> list[dict[str, Any]]:
-    """Append ``generations`` generations of candidates to ``out``; return every row."""
+               progress: Callable[[int, int, dict[str, Any]], None] | None = None) -> list[dict[str, Any]]:
+    """Append ``generations`` generations of candidates to ``out``; return every row.
+
+    ``progress(done, total, best)`` is called as each candidate is scored (``done`` of this
+    call's ``total`` candidates; ``best``: the best row so far, old rows included)."""
     rng = np.random.default_rng(seed)
     rows = [json.loads(line) for line in out.read_text().splitlines()] if out.exists() else []
+    first = len(rows)
 
+    total = generations * per_generation
     ctx = multiprocessing.get_context("spawn")
     with ProcessPoolExecutor(workers, mp_context=ctx) as pool, out.open("a", encoding="utf-8") as fh:
         for gen in range(generations):
@@ -128,6 +133,6 @@ def run_search(out: Path, generations: int, seed: int, duration_tu: float = 2000
                 rows.append(row)
                 fh.write(json.dumps(row) + "\n")
                 fh.flush()
-            if progress:
-                progress(gen, max(rows, key=lambda r: r["score"]))
+                if progress:
+                    progress(len(rows) - first, total, max(rows, key=lambda r: r["score"]))
     return rows

@@ -11,12 +11,17 @@ Repeat ``r`` of every point starts from and is driven by the generator
 not depend on which process or cluster worker computed it.
 
 Data are NPZ (numpy only, no extra dependency; a labelled grid of a few arrays does not need
-netCDF), with every parameter and the seed stored as JSON inside (``spec_json``).
+netCDF), with every parameter and the seed stored as JSON inside (``spec_json``). The same
+numbers are also a long-form table, one row per run (:data:`RUN_COLUMNS`), as ``runs.csv``
+and ``runs.parquet`` beside ``results.npz``: ``pandas.read_parquet(DIR / "runs.parquet")``.
 """
 
 from __future__ import annotations
 
+import csv
 import ctypes
+import dataclasses
+import io
 import json
 import math
 import multiprocessing
@@ -29,9 +34,11 @@ from pathlib import Path
 from typing import Any, Callable, Iterable
 
 import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
 
 from shared.config import from_mapping, to_mapping
-from shared.errors import InputError
+from shared.errors import ConfigError, InputError
 from shared.metrics import PHASES, PhaseRule, classify, collision_stats
 from shared.model.params import ModelParams
 from sim.batch import simulate
@@ -199,14 +206,33 @@ def run_sweep(spec: SweepSpec, out: Path, workers: int | None = None, scheduler:
         if scheduler:
             _run_dask(scheduler, spec_json, todo, store)
         else:
-            _run_local(spec_json, todo, store, workers or os.cpu_count() or 1)
+            workers = workers or os.cpu_count() or 1
+            if workers > 1:
+                warm_kernels(spec, *todo[0])
+            _run_local(spec_json, todo, store, workers)
     return assemble(out, spec)
+
+
+def warm_kernels(spec: SweepSpec, i: int, j: int) -> None:
+    """Compile (or load from the disk cache) the kernels point ``(i, j)`` needs, in this
+    process, by simulating two samples of it: the pool's workers then load them from the
+    shared cache instead of each compiling the same code at once (a cold start's compile
+    once, with its one progress line, where two workers spent both cores on it twice)."""
+    cfg = spec.sim
+    short = 2 * cfg.sample_every_tu
+    try:
+        cfg = dataclasses.replace(cfg, duration_tu=short, window_tu=short)
+    except ConfigError:  # a configuration that cannot be shortened: the workers compile
+        return
+    simulate(spec.point_params(i, j), cfg, spec.seed, [0], window_only=True)
 
 
 def _die_with_parent(parent_pid: int) -> None:
     """Pool worker initialiser: SIGTERM when the sweep's process dies (Linux), so a killed
     sweep leaves no worker computing for nobody (orphans held both cores for minutes). A
-    parent that died while this worker was still importing is caught by the pid check."""
+    parent that died while this worker was still importing is caught by the pid check.
+    Workers draw no progress of their own: the parent's bar is the one line."""
+    os.environ["VISFLOCK_PROGRESS"] = "off"
     try:
         ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # 1 = PR_SET_PDEATHSIG
     except OSError:  # not Linux: a killed sweep's workers finish their point and exit
@@ -251,7 +277,8 @@ def _run_dask(address: str, spec_json: dict, todo: list[tuple[int, int]], store:
 
 
 def assemble(out: Path, spec: SweepSpec) -> dict[str, np.ndarray]:
-    """Stack the per-point files into grids ``(n_att, n_par, R)`` and write ``results.npz``."""
+    """Stack the per-point files into grids ``(n_att, n_par, R)`` and write ``results.npz``
+    and the long-form table (:func:`write_runs_table`)."""
     n_att, n_par = len(spec.k_att), len(spec.k_par)
     grids = {name: np.zeros((n_att, n_par, spec.repeats)) for name in POINT_FIELDS}
     for i, j in spec.points():
@@ -262,7 +289,93 @@ def assemble(out: Path, spec: SweepSpec) -> dict[str, np.ndarray]:
     arrays = dict(grids, k_att=np.array(spec.k_att), k_par=np.array(spec.k_par),
                   phase_names=np.array(PHASES), spec_json=np.array(json.dumps(spec.to_json())))
     atomic_savez(out / "results.npz", **arrays)
+    write_runs_table(out, spec, grids)
     return arrays
+
+
+# The long-form table's columns: (name, pyarrow type, meaning). A run is repeat ``run`` of
+# grid point (k_att, k_par), driven by the generator (seed, run) (sim.batch.run_rng).
+RUN_COLUMNS = (
+    ("variant", pa.string(), "the paper's panel (labels)"),
+    ("interpretation", pa.string(), "reading of the model's equations (labels)"),
+    ("tau", pa.float64(), "delay, a/U"),
+    ("n_agents", pa.int64(), "agents per run"),
+    ("k_att", pa.float64(), "attraction gain"),
+    ("k_par", pa.float64(), "alignment gain"),
+    ("i_att", pa.int64(), "index of k_att on the grid's first axis"),
+    ("j_par", pa.int64(), "index of k_par on the grid's second axis"),
+    ("seed", pa.int64(), "the sweep's seed"),
+    ("run", pa.int64(), "repeat index r: the run's generator is (seed, r)"),
+    ("P", pa.float64(), "polarisation, window mean"),
+    ("M", pa.float64(), "milling, window mean"),
+    ("O", pa.float64(), "opacity, window mean"),
+    ("collisions", pa.float64(), "fraction of the window's samples with a collision"),
+    ("collision_agents", pa.float64(), "mean agents in contact when colliding"),
+    ("phase", pa.string(), "phase by the window's rule (shared.metrics.PHASES)"),
+    ("schooling_fraction", pa.float64(), "fraction of the window classified schooling"),
+    ("milling_fraction", pa.float64(), "fraction of the window classified milling"),
+)
+_GRID_OF_COLUMN = {"collisions": "collision_fraction"}
+
+
+def runs_table(spec: SweepSpec, grids: dict[str, np.ndarray]) -> pa.Table:
+    """The grids ``(n_att, n_par, R)`` as one row per run (:data:`RUN_COLUMNS`), in the order
+    k_att, then k_par, then run."""
+    n_att, n_par, n_runs = len(spec.k_att), len(spec.k_par), spec.repeats
+    i, j, r = (a.ravel() for a in np.meshgrid(np.arange(n_att), np.arange(n_par), np.arange(n_runs),
+                                               indexing="ij"))
+    rows = n_att * n_par * n_runs
+    columns = {
+        "variant": [str(spec.labels.get("variant", ""))] * rows,
+        "interpretation": [str(spec.labels.get("interpretation", ""))] * rows,
+        "tau": np.full(rows, float(spec.params.delay_tu)),
+        "n_agents": np.full(rows, spec.sim.n_agents, dtype=np.int64),
+        "k_att": np.asarray(spec.k_att, dtype=np.float64)[i],
+        "k_par": np.asarray(spec.k_par, dtype=np.float64)[j],
+        "i_att": i.astype(np.int64),
+        "j_par": j.astype(np.int64),
+        "seed": np.full(rows, spec.seed, dtype=np.int64),
+        "run": r.astype(np.int64),
+        "phase": [PHASES[int(code)] for code in grids["phase"].ravel()],
+    }
+    for name, _, _ in RUN_COLUMNS:
+        if name not in columns:
+            columns[name] = np.asarray(grids[_GRID_OF_COLUMN.get(name, name)], dtype=np.float64).ravel()
+    schema = pa.schema([pa.field(name, kind, metadata={"description": meaning}) for name, kind, meaning in RUN_COLUMNS],
+                       metadata={"sweep_json": json.dumps(spec.to_json())})
+    return pa.table({name: pa.array(columns[name], type=kind) for name, kind, _ in RUN_COLUMNS}, schema=schema)
+
+
+def write_runs_table(out: Path, spec: SweepSpec, grids: dict[str, np.ndarray]) -> pa.Table:
+    """Write ``runs.parquet`` and ``runs.csv`` (the same rows, :func:`runs_table`) into
+    ``out``, each atomically and with the user's umask."""
+    table = runs_table(spec, grids)
+    sink = pa.BufferOutputStream()
+    pq.write_table(table, sink)
+    _atomic_bytes(out / "runs.parquet", sink.getvalue().to_pybytes())
+    text = io.StringIO()
+    writer = csv.writer(text, lineterminator="\n")
+    writer.writerow(table.column_names)
+    # repr of a float round-trips exactly, so the CSV's numbers are the NPZ's
+    writer.writerows(zip(*(table.column(name).to_pylist() for name in table.column_names)))
+    _atomic_bytes(out / "runs.csv", text.getvalue().encode("utf-8"))
+    return table
+
+
+def _atomic_bytes(path: Path, data: bytes) -> None:
+    """``data`` to ``path`` through a temporary file and a rename, with the mode an ordinary
+    ``open`` would give (as :func:`atomic_savez`)."""
+    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(data)
+        umask = os.umask(0o022)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
 
 
 def load_results(path: Path) -> tuple[SweepSpec, dict[str, np.ndarray]]:

@@ -11,10 +11,9 @@ from shared.errors import ConfigError, InputError
 
 def campaign_command(args) -> int:
     """``flock campaign`` (see :func:`register`)."""
-    from tqdm import tqdm
-
     from deploy.campaign.emulated import run_campaign
     from deploy.campaign.grid import CampaignSpec, run_config
+    from shared.progress import bar, set_done
     from sim.sweep import parse_axis
 
     if args.sim == (args.fleet is not None):
@@ -32,11 +31,10 @@ def campaign_command(args) -> int:
     spec = CampaignSpec(parse_axis("--k-att", args.k_att), parse_axis("--k-par", args.k_par), args.repeats,
                         args.duration, args.robots, args.seed, args.sim_repeats, text, args.video)
     run_config(spec, 0, 0, 0)  # configuration errors now, not after the first run
-    with tqdm(total=len(spec.runs()), unit="run", desc="campaign", dynamic_ncols=True) as bar:
+    with bar(len(spec.runs()), "campaign", unit="run") as line:
         def progress(done: int, total: int, what: str) -> None:
-            bar.n = done
-            bar.set_postfix_str(what)
-            bar.refresh()
+            line.set_postfix_str(what, refresh=False)
+            set_done(line, done)
 
         report = run_campaign(spec, args.out, progress)
     return _print_report(report, args)
@@ -53,11 +51,10 @@ def _print_report(report: dict, args) -> int:
 
 
 def _fleet_campaign(args) -> int:
-    from tqdm import tqdm
-
-    from deploy.campaign.grid import CampaignSpec
     from deploy.campaign.fleet import check_rig, run_fleet_campaign
+    from deploy.campaign.grid import CampaignSpec
     from deploy.fleet.plan import load_fleet
+    from shared.progress import bar, set_done
     from sim.sweep import parse_axis
 
     rig = check_rig(args)
@@ -70,14 +67,13 @@ def _fleet_campaign(args) -> int:
                        "tau_tu": rig.tau_tu})
     spec = CampaignSpec(parse_axis("--k-att", args.k_att), parse_axis("--k-par", args.k_par), args.repeats,
                         args.duration, len(fleet.robots), args.seed, args.sim_repeats, text)
-    with tqdm(total=len(spec.runs()), unit="run", desc="campaign", dynamic_ncols=True) as bar:
+    with bar(len(spec.runs()), "campaign", unit="run") as line:
         def progress(done: int, total: int, what: str) -> None:
-            bar.n = done
-            bar.set_postfix_str(what)
-            bar.refresh()
+            line.set_postfix_str(what, refresh=False)
+            set_done(line, done)
 
         def ask(prompt: str) -> str:
-            bar.clear()
+            line.clear()
             return input(prompt)
 
         report = run_fleet_campaign(spec, rig, args.out, progress, ask)
