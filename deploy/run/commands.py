@@ -19,8 +19,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                               "3 the same but degraded (summary.json health.degraded says why, thresholds in the "
                               "[health] table); 130 stopped early (Ctrl-C, SIGTERM, the live page's stop-all), every "
                               "robot stopped; 1 a part failed or a robot was not confirmed stopped; 2 a configuration "
-                              "or command-line error. flock -v run: debug records in run.log and on the terminal; "
-                              "flock -q run: only warnings besides the progress lines")
+                              "or command-line error. flock -v run: debug records in run.log (the supervisor's on the "
+                              "terminal too); flock -q run: only warnings besides the progress and the end")
     p.add_argument("--robots", type=int, default=None, help="number of robots (default 10)")
     p.add_argument("--k-att", type=float, default=None, help="attraction gain (default 0.07)")
     p.add_argument("--k-par", type=float, default=None, help="alignment gain (default 0.16)")
