@@ -3,7 +3,8 @@
 Each module in ``COMMAND_MODULES`` has ``register(subparsers)`` adding its subcommands, each
 with a ``handler(args) -> int``. Handlers import their heavy dependencies themselves, so
 ``flock --help`` stays fast. A :class:`~shared.errors.VisflockError` becomes a one-line
-message on stderr and exit status 2.
+message on stderr and exit status 2. ``-v``/``-q`` set the level of the log records on stderr
+(:mod:`shared.logs`; a process ``flock run`` started takes its level and name from the run).
 """
 
 from __future__ import annotations
@@ -138,9 +139,10 @@ def build_parser() -> argparse.ArgumentParser:
     parser = FlockParser(prog="flock", description="visflock: visual collective behaviour on robots")
     parser.add_argument("--version", action="version", version=f"%(prog)s {version()}")
     parser.add_argument("-v", "--verbose", action="count", default=0,
-                        help="more log records (on stderr, and in a run folder's run.log): -v info, -vv debug")
+                        help="more log records on stderr than its warnings: -v info, -vv debug (flock run: -v "
+                             "debug, in its run.log too)")
     parser.add_argument("-q", "--quiet", action="count", default=0,
-                        help="fewer: warnings only on stderr (flock run keeps its progress lines), -qq errors only")
+                        help="fewer: -q errors only, -qq none (flock run: -q its warnings, progress and end only)")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for name in COMMAND_MODULES:
         try:
