@@ -238,9 +238,11 @@ def sweep_specs(args: argparse.Namespace) -> list[tuple[str, "SweepSpec"]]:
 
 
 def _sweep(args: argparse.Namespace) -> int:
+    import pyarrow as pa
+
     from shared.progress import bar, set_done
     from sim.report import write_sweep_outputs, write_variants_figure
-    from sim.sweep import run_sweep
+    from sim.sweep import run_sweep, runs_table, write_table
 
     specs = sweep_specs(args)
     total_steps = sum(s.agent_steps for _, s in specs)
@@ -256,6 +258,10 @@ def _sweep(args: argparse.Namespace) -> int:
         results.append((variant, spec, arrays, summary))
     if len(results) > 1:
         write_variants_figure(args.out / "phase_diagrams.png", [(v, a) for v, _, a, _ in results])
+        # every panel's runs in one table beside the panels' folders (the variant column tells them apart)
+        table = pa.concat_tables([runs_table(s, a) for _, s, a, _ in results])
+        write_table(args.out, table.replace_schema_metadata(
+            {"sweeps_json": json.dumps([s.to_json() for _, s, _, _ in results])}))
     report = {v: s for v, _, _, s in results}
     if args.json:
         print(json.dumps(report if len(report) > 1 else next(iter(report.values()))))

@@ -349,7 +349,12 @@ def runs_table(spec: SweepSpec, grids: dict[str, np.ndarray]) -> pa.Table:
 def write_runs_table(out: Path, spec: SweepSpec, grids: dict[str, np.ndarray]) -> pa.Table:
     """Write ``runs.parquet`` and ``runs.csv`` (the same rows, :func:`runs_table`) into
     ``out``, each atomically and with the user's umask."""
-    table = runs_table(spec, grids)
+    return write_table(out, runs_table(spec, grids))
+
+
+def write_table(out: Path, table: pa.Table) -> pa.Table:
+    """``table`` as ``out/runs.parquet`` and ``out/runs.csv``; several sweeps' tables
+    (``pa.concat_tables``, the same columns) make one long-form table of them all."""
     sink = pa.BufferOutputStream()
     pq.write_table(table, sink)
     _atomic_bytes(out / "runs.parquet", sink.getvalue().to_pybytes())

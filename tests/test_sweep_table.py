@@ -79,3 +79,19 @@ def test_flock_sim_sweep_writes_the_table_beside_the_npz(tmp_path: Path) -> None
     _, grids = load_results(out)
     assert table.num_rows == grids["P"].size == 4
     np.testing.assert_array_equal(np.asarray(table.column("P")), grids["P"].ravel())
+
+
+def test_every_panels_runs_in_one_table(tmp_path: Path) -> None:
+    out = tmp_path / "all"
+    result = flock("sim", "sweep", "--variant", "all", "--k-att", "0.1", "--k-par", "0.1:0.2:2", "--repeats", "1",
+                   "--time", "20", "--window", "10", "--workers", "1", "--out", str(out))
+    assert result.returncode == 0, result.stderr
+    table = pq.read_table(out / "runs.parquet")
+    variants = table.column("variant").to_pylist()
+    assert sorted(set(variants)) == sorted(p.name for p in out.iterdir() if p.is_dir())
+    assert len(variants) == 4 * 2
+    assert len(json.loads(table.schema.metadata[b"sweeps_json"])) == 4
+    for variant in set(variants):
+        own = pq.read_table(out / variant / "runs.parquet")
+        rows = [r for r in table.to_pylist() if r["variant"] == variant]
+        assert rows == own.to_pylist()
