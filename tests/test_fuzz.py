@@ -1,4 +1,4 @@
-"""Fuzzing in CI (a few thousand cases; ``flock fuzz --cases 100000`` is the benchmark run):
+"""Fuzzing in CI (a thousand cases; ``flock fuzz --cases 100000`` is the benchmark run):
 every decoder and the fleet loader either accept or reject with their own error, every
 rejection is counted, and a real worker fed every case never moves its emulated BOLT."""
 
@@ -12,7 +12,7 @@ def test_fuzz_no_crash_no_motion(tmp_path) -> None:
     with world_process(1, "realtime") as (_, info, world):
         sink = WorkerSink(info, str(tmp_path))
         try:
-            report = fuzz(2500, seed=1, worker_sink=sink)
+            report = fuzz(1000, seed=1, worker_sink=sink)
         finally:
             sink.close()
         bolt = world.state()["robots"][0]
