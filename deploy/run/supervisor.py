@@ -299,6 +299,7 @@ class Supervisor:
         root.removeHandler(self._log_handler)
         set_levels(self._levels)
         self.text_log.close()
+        self.text_log = None  # a child's line after this is dropped, not said to a closed terminal
 
     def _start(self, config: Path) -> None:
         cfg = self.cfg
