@@ -182,20 +182,36 @@ def test_replay_agrees_with_the_live_poses(interrupted):
     assert report["error_vs_truth_mm"]["replay"]["p50"] < 2.0  # vision is right, not only repeatable
 
 
-def test_the_log_survives_a_kill_of_the_administrator(tmp_path):
-    out = tmp_path / "out"
-    run = FlockRun(out, write_config(tmp_path / "run.toml", robots=2, duration_s=60.0, clock="lockstep",
-                                     record_every=0, video_every=0, progress_s=0.3), tmp_path)
+@pytest.fixture(scope="module")
+def seed_11(tmp_path_factory) -> dict:
+    """Two lockstep runs of seed 11, started at once (lockstep waits for every answer, so load
+    changes no run, and each run's start-up, more than its seconds of frames, overlaps the
+    other's): ``a`` runs its 3 s; ``killed`` is to run 60 s, but its administrator is killed
+    (SIGKILL) after frame 60."""
+    base = tmp_path_factory.mktemp("seed-11")
+    runs: dict[str, FlockRun] = {}
     try:
-        run.wait_frame(60, 120)
-        procs = run.processes()
+        for name, duration in (("a", 3.0), ("killed", 60.0)):
+            runs[name] = FlockRun(base / name, write_config(base / f"{name}.toml", robots=2, duration_s=duration,
+                                                            clock="lockstep", seed=11, record_every=0, video_every=0,
+                                                            progress_s=0.3), base)
+        killed = runs["killed"]
+        killed.wait_frame(60, 120)
+        procs = killed.processes()
         admin = next(p["pid"] for p in procs if p["role"] == "administrator")
         os.kill(admin, signal.SIGKILL)
-        code = run.wait(60)
+        killed_code = killed.wait(60)
+        assert runs["a"].wait(120) == 0, runs["a"].lines[-10:]
     finally:
-        run.kill()
-    assert code == 1
-    for p in procs:
+        for run in runs.values():
+            run.kill()
+    return {"a": base / "a", "killed": base / "killed", "killed_code": killed_code, "killed_procs": procs}
+
+
+def test_the_log_survives_a_kill_of_the_administrator(seed_11):
+    out = seed_11["killed"]
+    assert seed_11["killed_code"] == 1
+    for p in seed_11["killed_procs"]:
         assert not alive(p["pid"]), p
     reader = LogReader(out / "log.bin")
     recs = list(reader)
@@ -209,24 +225,13 @@ def test_the_log_survives_a_kill_of_the_administrator(tmp_path):
     assert summary["all_stopped"]  # the workers stopped their robots when told to exit
 
 
-def test_lockstep_runs_are_deterministic_for_a_seed(tmp_path):
-    """Same seed, same run: positions bit for bit (a shorter run is a prefix of a longer)."""
-    # both at once: lockstep waits for every answer, so load does not change a run, and each
-    # run's start-up (more than its seconds of frames) overlaps the other's
-    runs = {}
-    try:
-        for name, duration in (("a", 3.0), ("b", 2.0)):
-            runs[name] = FlockRun(tmp_path / name, write_config(tmp_path / f"{name}.toml", robots=2,
-                                                                duration_s=duration, clock="lockstep", seed=11,
-                                                                record_every=0, video_every=0), tmp_path)
-        for run in runs.values():
-            assert run.wait(120) == 0, run.lines[-10:]
-    finally:
-        for run in runs.values():
-            run.kill()
-    a, b = ([f["true_xy"] for f in frames_of(read_log(tmp_path / name / "log.bin"))] for name in ("a", "b"))
-    assert len(a) == 120 and len(b) == 80
-    assert a[:80] == b
+def test_lockstep_runs_are_deterministic_for_a_seed(seed_11):
+    """Same seed, same run: positions bit for bit (a shorter run, here one whose administrator
+    was killed, is a prefix of a longer)."""
+    a, b = ([f["true_xy"] for f in frames_of(read_log(seed_11[name] / "log.bin"))] for name in ("a", "killed"))
+    n = min(len(a), len(b))
+    assert len(a) == 120 and n >= 59
+    assert a[:n] == b[:n]
     moved = np.frombuffer(a[-1], "<f8") - np.frombuffer(a[0], "<f8")
     assert np.hypot(*moved.reshape(-1, 2).T).min() > 0.05  # they drove (after calibrating)
     assert math.isfinite(moved.sum())
