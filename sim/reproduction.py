@@ -128,8 +128,8 @@ def reference_point_paper(target: str, phases: Sequence[str], P: Sequence[float]
     run and the smaller of the milling and schooling shares (the across-runs evidence).
 
     The paper shows "one video for each phase" and "Illustration of the phases observed in
-    simulation [...]: a) Swarming (k = 0.25, k = 0.04); b) Bistable (k = 0.2, k = 0.25);
-    c) Milling (k = 0.07, k = 0.16)", on diagrams of "the mean values of P, M, and O" over 10
+    simulation [...]: a) Swarming (k⊙ = 0.25, k∥ = 0.04); b) Bistable (k⊙ = 0.2, k∥ = 0.25);
+    c) Milling (k⊙ = 0.07, k∥ = 0.16)", on diagrams of "the mean values of P, M, and O" over 10
     simulations.
     """
     if target not in PHASES:
