@@ -57,7 +57,7 @@ class _CompileDisplay:
             line = activity(f"compiling {name} (first run only, cached after)")
             stack.append((name, time.perf_counter(), line, line.__enter__()))
         else:
-            stack[0][3].set_postfix_str(f" {name}")
+            stack[0][3].set_postfix_str(name)
             stack.append((name, 0.0, None, None))
 
     def on_end(self, event) -> None:

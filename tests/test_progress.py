@@ -93,7 +93,7 @@ def test_a_bar_on_a_terminal_shows_done_of_total(terminal) -> None:
 def test_an_activity_redraws_its_elapsed_time_while_the_block_holds_on(terminal) -> None:
     master, tty = terminal
     with progress.activity("compiling thing", file=tty) as line:
-        line.set_postfix_str(" callee")
+        line.set_postfix_str("callee")
         time.sleep(1.2)  # the 0.5 s redraw prints the line at least twice meanwhile
     shown = read_all(master, 0.5)
     assert shown.count("compiling thing") >= 2, shown
