@@ -93,7 +93,12 @@ def test_a_worker_sees_only_its_own_robot(ctx) -> None:
     with PanoramaPublisher(ctx, "tcp://127.0.0.1:*", SOCK) as pub, \
             PanoramaSubscriber(ctx, pub.endpoint, 1, SOCK) as sub:
         handshake(pub, sub.recv, 1)
-        for r in (10, 11, 100, 2, 0):
+        # the subscriber keeps only the newest frame (CONFLATE), so a leaked frame published
+        # before robot 1's would be hidden by it: the subscription's bytes must not be a prefix
+        # of any other robot's topic (ZeroMQ filters by prefix)
+        others = (10, 11, 100, 2, 0)
+        assert not [r for r in others if topic(r).startswith(topic(1))]
+        for r in others:
             pub.publish(msg(r, 5))
         pub.publish(msg(1, 6))
         raw = wait_for(sub.recv, 5, "robot 1's frame")
