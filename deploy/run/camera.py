@@ -27,6 +27,7 @@ sensor kernel is loaded), and exits on ``stop``, SIGTERM or SIGINT.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import signal
@@ -84,7 +85,10 @@ def serve(folder: Path, endpoint: str = "tcp://127.0.0.1:*") -> int:
                     op = req.get("op") if isinstance(req, dict) else None
                     if op == "stop":
                         log.info("asked to stop")
-                        sock.send(msgpack.packb({"stopped": True}), zmq.NOBLOCK)
+                        # the administrator closes its end right after asking: an answer it
+                        # cannot take must not keep this process waiting for the SIGTERM
+                        with contextlib.suppress(zmq.Again):
+                            sock.send(msgpack.packb({"stopped": True}), zmq.NOBLOCK)
                         break
                     if op not in ("render", "warm"):
                         raise ValueError(f"unknown op {op!r:.40}")
