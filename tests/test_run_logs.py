@@ -128,9 +128,13 @@ def test_health_figures_and_reasons():
     status[:20, 0] = 0  # 20 of 300 robot-frames not seen
     events = [{"kind": "lost", "robot": 1, "at_ns": 100}, {"kind": "returned", "robot": 1, "at_ns": 200},
               {"kind": "lost", "robot": 2, "at_ns": 300}, {"kind": "killed", "robot": 2, "at_ns": 400},
-              {"kind": "lost", "robot": 0, "at_ns": 20_000}]  # after the stop: the end of the run, not a loss
+              {"kind": "lost", "robot": 0, "at_ns": 20_000},  # after the stop: the end of the run, not a loss
+              {"kind": "bye", "robot": 0, "at_ns": 20_001}]
     run = _run_data(status, events, np.arange(100) / 20.0, skipped=100)  # 20 frames per wall second
     assert robots_lost(run) == {"lost": [1, 2], "returned": [1], "lost_for_good": [2]}
+    left = _run_data(status, [{"kind": "joined", "robot": 0, "at_ns": 50}, {"kind": "bye", "robot": 0, "at_ns": 60}],
+                     np.arange(100) / 20.0)
+    assert robots_lost(left) == {"lost": [0], "returned": [], "lost_for_good": [0]}  # left before the end
     h = health(run, cfg)
     assert h["achieved_fps"] == pytest.approx(20.0) and h["achieved_per"] == "wall second"
     assert h["rate_fraction"] == pytest.approx(0.5)

@@ -270,9 +270,10 @@ def vision_accuracy(run: RunData) -> dict[str, Any]:
 
 
 def robots_lost(run: RunData) -> dict[str, list[int]]:
-    """Robots whose worker was lost (fell silent, hung, died) while the run went on, before
-    the robots were told to stop: ``lost`` every one, ``returned`` those that came back
-    after their last loss, ``lost_for_good`` the others (a killed worker never returns)."""
+    """Robots whose worker was lost (fell silent, hung, died, or said goodbye) while the run
+    went on, before the robots were told to stop: ``lost`` every one, ``returned`` those that
+    came back after their last loss, ``lost_for_good`` the others (a killed worker never
+    returns)."""
     stop_ns = (run.stop or {}).get("at_ns")
     last: dict[int, str] = {}
     lost: set[int] = set()
@@ -286,8 +287,9 @@ def robots_lost(run: RunData) -> dict[str, list[int]]:
             last[robot] = "lost"
         elif kind in ("returned", "joined") and robot in lost and last.get(robot) == "lost":
             last[robot] = "returned"
-        elif kind == "bye" and robot in lost:
-            last[robot] = "lost"  # said goodbye before the end: it does not come back
+        elif kind == "bye":  # left before the end (an error): its robot no longer takes part
+            lost.add(robot)
+            last[robot] = "lost"
     return {"lost": sorted(lost), "returned": sorted(r for r in lost if last[r] == "returned"),
             "lost_for_good": sorted(r for r in lost if last[r] == "lost")}
 
