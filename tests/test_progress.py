@@ -169,3 +169,32 @@ def test_commands_print_no_progress_off_a_terminal(tmp_path: Path) -> None:
     json.loads(result.stdout)
     # the one line announcing the sweep's size, and no bar's carriage returns
     assert "\r" not in result.stderr and len(result.stderr.splitlines()) == 1, result.stderr
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(900)
+def test_flock_sim_warm_leaves_nothing_for_the_first_run_to_compile(tmp_path: Path) -> None:
+    """A cold cache: ``flock sim warm`` (what make runs at install) compiles, then a first
+    ``flock sim run`` and a two-worker sweep in other processes compile nothing."""
+    cache = tmp_path / "cache"
+    env = {**os.environ, "VISFLOCK_CACHE": str(cache), "VISFLOCK_PROGRESS": "lines"}
+
+    def compiled_files() -> dict[str, int]:
+        return {str(p): p.stat().st_mtime_ns for p in cache.rglob("*.nbc")}
+
+    def flock_sim(*args: str) -> subprocess.CompletedProcess:
+        return subprocess.run([sys.executable, "-m", "deploy.cli", "sim", *args], cwd=ROOT, env=env,
+                              capture_output=True, text=True, timeout=600, check=True)
+
+    warm = flock_sim("warm")
+    assert "compiling step_batch" in warm.stderr and "simulator kernels compiled in" in warm.stderr
+    before = compiled_files()
+    assert before
+    run = flock_sim("run", "--k-att", "0.07", "--k-par", "0.16", "--time", "40", "--out", str(tmp_path / "run"),
+                    "--json")
+    sweep = flock_sim("sweep", "--k-att", "0.1:0.2:2", "--k-par", "0.1", "--repeats", "1", "--time", "20",
+                      "--window", "10", "--workers", "2", "--out", str(tmp_path / "sweep"), "--json")
+    for proc in (run, sweep):
+        assert "compiling" not in proc.stderr
+        json.loads(proc.stdout)
+    assert compiled_files() == before  # nothing compiled, in the commands or the sweep's workers
