@@ -535,6 +535,8 @@ FOLDER_FILES = {
     "camera": "every record_every-th raw camera frame, for `flock replay`",
     "workers": "each worker's configuration (robot-NN.toml)",
     "logs": "each process's stderr (runs before run.log)",
+    "replay.json": "`flock replay`'s comparison of vision run again on camera/ with the live poses",
+    "bench.json": "`flock run-bench`'s latency figures per stage",
 }
 
 
