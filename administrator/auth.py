@@ -136,7 +136,7 @@ class Authenticator:
             self._thread.join(timeout_s)
         self._stop.close(0)
 
-    def __enter__(self) -> "Authenticator":
+    def __enter__(self) -> Authenticator:
         return self
 
     def __exit__(self, *exc: object) -> None:

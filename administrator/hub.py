@@ -38,8 +38,8 @@ import signal
 import socket as pysocket
 import time
 from collections import deque
+from collections.abc import Callable, Collection, Iterable, Sequence
 from dataclasses import dataclass, field
-from typing import Callable, Collection, Iterable, Sequence
 
 import numpy as np
 import zmq
@@ -50,9 +50,26 @@ from shared.errors import DeadlineError, InputError, ProtocolError
 from shared.loop_settings import LoopSettings
 from shared.panorama import Panorama
 from shared.sockets import readable
-from shared.wire import (Bye, Config, ConfigAck, Enable, FrameAck, Heartbeat, Hello, HostStatus, PanoramaMsg,
-                         SocketSettings, Stop, StopAck, Telemetry, decode_control, encode_control, encode_panorama,
-                         host_routing_id, routing_id)
+from shared.wire import (
+    Bye,
+    Config,
+    ConfigAck,
+    Enable,
+    FrameAck,
+    Heartbeat,
+    Hello,
+    HostStatus,
+    PanoramaMsg,
+    SocketSettings,
+    Stop,
+    StopAck,
+    Telemetry,
+    decode_control,
+    encode_control,
+    encode_panorama,
+    host_routing_id,
+    routing_id,
+)
 
 NS = 1_000_000_000
 WORKER_KINDS = (Hello, ConfigAck, FrameAck, Heartbeat, Telemetry, StopAck, Bye, HostStatus)
@@ -116,7 +133,7 @@ class PanoramaPublisher:
     def close(self) -> None:
         self.sock.close()
 
-    def __enter__(self) -> "PanoramaPublisher":
+    def __enter__(self) -> PanoramaPublisher:
         return self
 
     def __exit__(self, *exc: object) -> None:
@@ -567,7 +584,7 @@ class ControlServer:
     def close(self) -> None:
         self.sock.close()
 
-    def __enter__(self) -> "ControlServer":
+    def __enter__(self) -> ControlServer:
         return self
 
     def __exit__(self, *exc: object) -> None:
@@ -726,7 +743,7 @@ class LoopHub:
         if self._own_ctx:
             self.ctx.term()
 
-    def __enter__(self) -> "LoopHub":
+    def __enter__(self) -> LoopHub:
         return self
 
     def __exit__(self, *exc: object) -> None:

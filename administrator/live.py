@@ -38,10 +38,11 @@ import sys
 import threading
 import time
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 from urllib.parse import parse_qs, urlsplit
 
 import numpy as np
@@ -217,7 +218,7 @@ class _LiveHTTPServer(http.server.ThreadingHTTPServer):
 class _Handler(http.server.BaseHTTPRequestHandler):
     server_version = "visflock-live"
     protocol_version = "HTTP/1.1"
-    live: "LiveServer"  # set on the subclass made per server
+    live: LiveServer  # set on the subclass made per server
 
     def log_message(self, format: str, *args: Any) -> None:  # the run's own log records what matters
         pass
@@ -392,7 +393,7 @@ class LiveServer:
         self.state.request_stop(source)
         self._stop_all(source)
 
-    def __enter__(self) -> "LiveServer":
+    def __enter__(self) -> LiveServer:
         handler = type("LiveHandler", (_Handler,), {"live": self})
         cls = _LiveHTTPServer
         if ":" in self.settings.host:

@@ -22,7 +22,7 @@ import numpy as np
 from administrator.calibration import Calibration
 from administrator.config import AdminConfig
 from administrator.frames import Frame, frame_problem
-from administrator.tracking import COASTING, STATUS_NAMES, TRACKED, TrackState, Tracker
+from administrator.tracking import COASTING, STATUS_NAMES, TRACKED, Tracker, TrackState
 from administrator.vision import Detections, Vision
 from shared.errors import InputError
 from shared.panorama import Panorama, compute_panoramas

@@ -15,8 +15,8 @@ import math
 import queue
 import threading
 import time
+from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Callable, Sequence
 
 import numpy as np
 
@@ -225,7 +225,7 @@ class FrameRecorder:
         if not self._fh.closed:
             self._fh.close()
 
-    def __enter__(self) -> "FrameRecorder":
+    def __enter__(self) -> FrameRecorder:
         return self
 
     def __exit__(self, *exc: object) -> None:

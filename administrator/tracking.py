@@ -23,7 +23,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from administrator.config import TrackerConfig
-from administrator.kernels.track import AssignScratch, Detected, StepOutput, Tracks, TrackerParams
+from administrator.kernels.track import AssignScratch, Detected, StepOutput, TrackerParams, Tracks
 from administrator.vision import Detections
 from shared.compile import compiled
 

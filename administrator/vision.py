@@ -87,7 +87,7 @@ class Detections:
     timings_s: dict[str, float] = field(default_factory=dict)
 
     @classmethod
-    def empty(cls, n_ids: int, dropped: str | None = None) -> "Detections":
+    def empty(cls, n_ids: int, dropped: str | None = None) -> Detections:
         z = np.zeros(0)
         return cls(np.zeros((0, 2)), z, np.zeros((0, n_ids)), np.zeros(0, np.int64), z, z,
                    np.zeros(0, bool), z, z, np.zeros(0, np.int64), 0, dropped)
@@ -326,7 +326,7 @@ def measure_hues(detections: list[Detections], cfg: AdminConfig, min_confidence:
                 if np.isfinite(hue):
                     sums[colour] += (math.cos(math.radians(hue)), math.sin(math.radians(hue)))
     out: list[float | None] = []
-    for c, s in enumerate(sums):
+    for _c, s in enumerate(sums):
         if not s.any():
             out.append(None)
         else:

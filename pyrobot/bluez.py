@@ -87,7 +87,7 @@ class BluezDisconnect:
         async def bounded() -> str:
             try:
                 return await asyncio.wait_for(self._disconnect(robot, timeout_s), timeout_s)
-            except asyncio.TimeoutError:
+            except TimeoutError:
                 raise DeadlineError(f"disconnect {robot.name or robot.address} on {robot.adapter}: "
                                     f"not done within {timeout_s:g} s") from None
 

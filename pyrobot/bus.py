@@ -123,7 +123,7 @@ class PanoramaSubscriber(Watched):
     def recv(self) -> bytes | None:
         return recv_ready(self.sock)
 
-    def __enter__(self) -> "PanoramaSubscriber":
+    def __enter__(self) -> PanoramaSubscriber:
         return self
 
     def __exit__(self, *exc: object) -> None:
@@ -161,7 +161,7 @@ class ControlClient(Watched):
     def recv(self) -> bytes | None:
         return recv_ready(self.sock)
 
-    def __enter__(self) -> "ControlClient":
+    def __enter__(self) -> ControlClient:
         return self
 
     def __exit__(self, *exc: object) -> None:

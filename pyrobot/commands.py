@@ -29,9 +29,9 @@ def register(sub: argparse._SubParsersAction) -> None:
 def build_config(args: argparse.Namespace):
     import tomllib
 
+    from pyrobot.worker import WorkerConfig
     from shared.config import from_mapping, to_mapping
     from shared.errors import ConfigError, InputError
-    from pyrobot.worker import WorkerConfig
 
     data: dict = {}
     if args.config is not None:

@@ -67,10 +67,11 @@ import re
 import socket
 import threading
 import time
+from collections.abc import Callable
 from concurrent.futures import Future
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, NamedTuple, Protocol
+from typing import NamedTuple, Protocol
 
 import bleak
 from spherov2.adapter.bleak_adapter import BleakAdapter
@@ -177,7 +178,7 @@ class RobotLink(Protocol):
     def set_command_interval(self, seconds: float) -> None: ...
     def close(self) -> None: ...
     def stats(self) -> LinkStats: ...
-    def __enter__(self) -> "RobotLink": ...
+    def __enter__(self) -> RobotLink: ...
     def __exit__(self, *exc: object) -> None: ...
 
 
@@ -224,7 +225,7 @@ class AdapterLock:
                 os.close(self._fd)
                 self._fd = None
 
-    def __enter__(self) -> "AdapterLock":
+    def __enter__(self) -> AdapterLock:
         return self
 
     def __exit__(self, *exc: object) -> None:
@@ -545,7 +546,7 @@ class SpheroLink:
     def delivered_ticket(self) -> int:
         return self._delivered
 
-    def __enter__(self) -> "SpheroLink":
+    def __enter__(self) -> SpheroLink:
         return self
 
     def __exit__(self, *exc: object) -> None:

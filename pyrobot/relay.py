@@ -39,8 +39,9 @@ import signal
 import socket
 import struct
 import threading
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, Callable
+from typing import Any
 
 import bleak
 
@@ -133,7 +134,7 @@ class Relay:
         if self._server is not None:
             try:
                 await asyncio.wait_for(self._server.wait_closed(), self.cfg.io_timeout_s)
-            except asyncio.TimeoutError:
+            except TimeoutError:
                 pass
 
     def links(self) -> dict[str, str]:
@@ -223,7 +224,7 @@ class Relay:
                         await asyncio.wait_for(link.client.start_notify(arg, self._notifier(link)), cfg.io_timeout_s)
                     else:
                         await asyncio.wait_for(link.client.write_gatt_char(arg, payload, True), cfg.io_timeout_s)
-                except asyncio.TimeoutError:
+                except TimeoutError:
                     error(f"{arg}: no answer within {cfg.io_timeout_s:g} s", seq)
                 except Exception as exc:  # noqa: BLE001 (bleak's and BlueZ's errors go to the client)
                     error(f"{arg}: {exc or type(exc).__name__}", seq)

@@ -60,9 +60,25 @@ from shared.curve import CurveClientConfig
 from shared.errors import InputError, ProtocolError
 from shared.heap import settle_heap
 from shared.priority import FrameUrgency, enter_fifo
-from shared.wire import (STATE_CALIBRATING, STATE_DRIVING, STATE_DROPPED, STATE_STOPPED, Bye, Config,
-                         ConfigAck, Enable, FrameAck, Heartbeat, Hello, SocketSettings, Stop, StopAck,
-                         Telemetry, decode_control, decode_panorama)
+from shared.wire import (
+    STATE_CALIBRATING,
+    STATE_DRIVING,
+    STATE_DROPPED,
+    STATE_STOPPED,
+    Bye,
+    Config,
+    ConfigAck,
+    Enable,
+    FrameAck,
+    Heartbeat,
+    Hello,
+    SocketSettings,
+    Stop,
+    StopAck,
+    Telemetry,
+    decode_control,
+    decode_panorama,
+)
 
 ADMIN_KINDS = (Config, Enable, Heartbeat, Stop)
 

@@ -14,8 +14,8 @@ from __future__ import annotations
 import functools
 import math
 import operator
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Sequence
 
 import numpy as np
 
@@ -91,7 +91,7 @@ class Panorama:
         """Fraction of the panorama covered by objects (the anchor channel excluded)."""
         return float(min(1.0, self.widths.sum() / TWO_PI))
 
-    def rotated(self, turn_rad: float) -> "Panorama":
+    def rotated(self, turn_rad: float) -> Panorama:
         """The same scene seen from a body turned by ``turn_rad`` (counter-clockwise): every
         bearing decreases by it. Objects keep their widths; the order is re-sorted by rise (a
         full panorama stays full). Used to act on an old panorama in the current body frame."""
@@ -118,7 +118,7 @@ class Panorama:
         }
 
     @classmethod
-    def from_rows(cls, rows: np.ndarray, has_anchor: bool) -> "Panorama":
+    def from_rows(cls, rows: np.ndarray, has_anchor: bool) -> Panorama:
         """A validated panorama from one ``(K, 2)`` native float64 array of ``[rise, fall]``
         rows, the anchor's last when ``has_anchor`` (as the wire carries it); the panorama
         keeps views of ``rows``. Raises InputError naming the problem. One list of the rows
@@ -134,7 +134,7 @@ class Panorama:
         return cls(rows)
 
     @classmethod
-    def from_edges(cls, edges: object, anchor: object | None = None) -> "Panorama":
+    def from_edges(cls, edges: object, anchor: object | None = None) -> Panorama:
         """A validated panorama from received edges; raises InputError naming the problem."""
         arr = np.asarray(edges, dtype=np.float64) if not _is_empty(edges) else np.zeros((0, 2))
         if arr.ndim != 2 or arr.shape[1] != 2:

@@ -29,9 +29,10 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from enum import IntEnum
-from typing import Any, Callable, ClassVar
+from typing import Any, ClassVar
 
 import msgpack
 import numpy as np

@@ -129,7 +129,7 @@ def reference_series_figure(path: Path, series: list[tuple[str, np.ndarray, np.n
     plt = pyplot()
     fig, axes = plt.subplots(len(series), 2, figsize=(12, 3.6 * len(series)), squeeze=False,
                              gridspec_kw={"width_ratios": [1, 2.6]})
-    for row, (label, t, pos, heads, P, M, O) in zip(axes, series):
+    for row, (label, t, pos, _heads, P, M, O) in zip(axes, series):
         ax, axs = row
         tail = t >= t[-1] - 100
         for i in range(pos.shape[1]):

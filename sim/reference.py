@@ -25,9 +25,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from shared.errors import InputError
+from shared.metrics import collision_agents, milling, polarization
 from shared.model.core import DelayLine, Terms, perceive
 from shared.model.params import ModelParams
-from shared.metrics import collision_agents, milling, polarization
 from shared.panorama import compute_panoramas
 from sim.kernels import guard_dog_step
 

@@ -447,7 +447,7 @@ class TcpAttack:
                     s.settimeout(self.peek_s)
                     try:
                         head = s.recv(self.peek_bytes)
-                    except (socket.timeout, OSError):
+                    except (TimeoutError, OSError):
                         head = b""
                     self.answered(head)
             self.sent += 1

@@ -96,7 +96,7 @@ class StandInBluez:
                 return outer.bolt.address
 
             @dbus_property(PropertyAccess.READ)
-            def Name(self) -> "s":  # noqa: F821
+            def Name(self) -> "s":  # noqa: F821, F722
                 return outer.bolt.name
 
             @dbus_property(PropertyAccess.READ)
@@ -118,7 +118,7 @@ class StandInBluez:
                 return API_UUID
 
             @dbus_method()
-            def WriteValue(self, value: "ay", options: "a{sv}"):  # noqa: F821
+            def WriteValue(self, value: "ay", options: "a{sv}"):  # noqa: F821, F722
                 outer.writes.append(bytes(value))
                 outer.bolt.write_api(bytes(value), 1000)
 

@@ -8,7 +8,7 @@ from __future__ import annotations
 import contextlib
 import socket
 import time
-from typing import Callable, Iterator
+from collections.abc import Callable, Iterator
 
 from deploy.processes import Child, flock_argv, spawn, stop
 from sim.world.client import WorldClient

@@ -89,7 +89,7 @@ class FlockRun:
         except subprocess.TimeoutExpired:
             self.kill()
             self._drain(0.5)
-            raise AssertionError("flock run did not exit in time; output:\n" + "\n".join(self.lines[-30:]))
+            raise AssertionError("flock run did not exit in time; output:\n" + "\n".join(self.lines[-30:])) from None
         self._drain(2.0)
         return code
 

@@ -18,8 +18,8 @@ import time
 
 import zmq
 
-from administrator.live import health_table
 from administrator.hub import LoopHub, kill_if_local
+from administrator.live import health_table
 from deploy.fleet.admin import emit_events
 from deploy.run.admin import LiveAdmin
 from deploy.run.config import read_run_config

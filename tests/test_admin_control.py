@@ -16,8 +16,19 @@ import zmq
 
 from administrator.hub import NS, ControlServer
 from shared.loop_settings import LoopSettings
-from shared.wire import (Config, ConfigAck, Enable, Heartbeat, Hello, HostStatus, SocketSettings, decode_control,
-                         encode_control, host_routing_id, routing_id)
+from shared.wire import (
+    Config,
+    ConfigAck,
+    Enable,
+    Heartbeat,
+    Hello,
+    HostStatus,
+    SocketSettings,
+    decode_control,
+    encode_control,
+    host_routing_id,
+    routing_id,
+)
 
 SOCK = SocketSettings(data_linger_ms=0, control_linger_ms=0)
 SETTINGS = LoopSettings(clock="realtime", frame_period_s=0.05)   # silence budget 4 x 50 ms
@@ -167,7 +178,7 @@ def test_a_flapping_peer_is_reported_early_with_its_silences(plane) -> None:
     server, peers, clock = plane(silence_cap_s=SETTINGS.silence_s)
     serve_for(server, peers, clock, 0.5)
     reports = []
-    for cycle in range(3):
+    for _cycle in range(3):
         serve_for(server, peers, clock, 0.3, talking=[0])
         peers[1].heartbeat(7, "admin-silent")
         reports += [e for e in serve_for(server, peers, clock, 0.1) if e.kind == "flapping"]

@@ -7,8 +7,8 @@ import threading
 import numpy as np
 import pytest
 
-from administrator.frames import EndOfStream, Frame, FrameSource
 from administrator.frame_loop import run_loop
+from administrator.frames import EndOfStream, Frame, FrameSource
 from administrator.pipeline import Administrator
 from shared.errors import DeadlineError, HardwareError
 

@@ -11,8 +11,16 @@ import pytest
 
 from administrator.config import CameraConfig
 from administrator.frames import EndOfStream, Frame
-from administrator.sources import (GXIPY_MISSING, DahengSource, FrameRecorder, HarvestersSource, ReplaySource,
-                                   SimulatedSource, VideoSource, read_image)
+from administrator.sources import (
+    GXIPY_MISSING,
+    DahengSource,
+    FrameRecorder,
+    HarvestersSource,
+    ReplaySource,
+    SimulatedSource,
+    VideoSource,
+    read_image,
+)
 from shared.errors import DeadlineError, HardwareError, InputError
 from shared.palette import PaletteConfig
 from sim.camera.config import RenderConfig, SceneConfig, SensorConfig

@@ -23,8 +23,9 @@ import sys
 import time
 
 from deploy.run.log import acks_of, read_log
-from runhelp import FlockRun, alive, write_config
 from shared.wire import STATE_DRIVING, WIRE_VERSION
+
+from runhelp import FlockRun, alive, write_config
 
 # realtime on a shared machine, and frozen on purpose: the frame rate is not what these
 # tests judge (exit 0 must not depend on the machine's speed), the rest of the health is

@@ -28,9 +28,10 @@ import pytest
 
 from deploy.fleet.lab import Lab
 from deploy.run.log import read_log
-from runhelp import FlockRun, alive, write_config
 from shared.loop_settings import LoopSettings
 from shared.wire import STATE_DRIVING
+
+from runhelp import FlockRun, alive, write_config
 
 ADVERSARY = Path(__file__).resolve().parent / "adversary.py"
 
@@ -205,7 +206,7 @@ def test_the_fleet_administrator_and_agents_survive_an_outside_process(tmp_path)
             for i, extra in enumerate(([], ["--server-key", str(keys / "admin.key"),
                                             "--client-secret", str(keys / "host-h1.key_secret")])):
                 p = subprocess.Popen(base + ["--seed", str(i), *extra], stdout=subprocess.PIPE, text=True)
-                lab.wait(lambda: p.poll() is not None, 60, "the adversary")   # the lab's events keep flowing
+                lab.wait(lambda: p.poll() is not None, 60, "the adversary")  # noqa: B023   # the lab's events keep flowing
                 assert p.returncode == 0
                 rep = json.loads(p.stdout.read())
                 assert rep["steps"] == 3000 and all(rep["probe"].values()), rep

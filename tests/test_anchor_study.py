@@ -11,11 +11,12 @@ import json
 
 import pytest
 
-from clihelp import flock
 from deploy.cli import main
 from shared.errors import InputError
 from shared.model.params import interpretation, with_variant
 from sim.anchorstudy import ARENA_RADIUS_A, ROBOT_RUN_TU, lone_reach, orbit_growth, run_anchor_study
+
+from clihelp import flock
 
 
 @pytest.fixture(scope="module")

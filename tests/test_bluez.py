@@ -15,10 +15,11 @@ from __future__ import annotations
 
 import pytest
 
-from bluezhelp import ADDRESS, StandInBluez, connected_bolt, needs_dbus
 from pyrobot.bluez import BluezDisconnect, Robot, stop_packet
 from shared.errors import DeadlineError, HardwareError
 from sim.world import packets as P
+
+from bluezhelp import ADDRESS, StandInBluez, connected_bolt, needs_dbus
 
 pytestmark = needs_dbus
 

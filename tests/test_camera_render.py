@@ -13,7 +13,15 @@ import pytest
 from shared.errors import ConfigError, InputError
 from shared.palette import PaletteConfig
 from sim.camera.config import AppearanceConfig, ExposureConfig, OpticsConfig, RenderConfig, SceneConfig, SensorConfig
-from sim.camera.render import NOISE_CODES, Renderer, RobotPose, demosaic_bgr8, noise_codes, normal_quantiles, poses_from_json
+from sim.camera.render import (
+    NOISE_CODES,
+    Renderer,
+    RobotPose,
+    demosaic_bgr8,
+    noise_codes,
+    normal_quantiles,
+    poses_from_json,
+)
 
 
 def small(**sensor) -> RenderConfig:

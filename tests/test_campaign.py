@@ -13,9 +13,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from clihelp import flock, flock_child
 from deploy.campaign.grid import CampaignSpec, majority_grid, run_config
 from shared.errors import InputError
+
+from clihelp import flock, flock_child
 
 ARGS = ["--k-att", "0.07:0.25:2", "--k-par", "0.1", "--repeats", "1", "--duration", "4", "--robots", "4",
         "--sim-repeats", "3", "--sim"]

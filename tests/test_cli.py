@@ -11,8 +11,9 @@ from pathlib import Path
 
 import pytest
 
-from clihelp import flock, flock_child
 from deploy.cli import main
+
+from clihelp import flock, flock_child
 
 
 def test_panorama_json(capsys) -> None:

@@ -14,13 +14,14 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from spherov2.controls.v2 import Packet as SpheroPacket
 
-from loophelp import wait_for, world_process
 from pyrobot.link import AdapterLock, LinkConfig, SpheroLink
 from shared.bolt import IdentityPattern, identity_pattern
 from shared.errors import DeadlineError
 from sim.world import packets as P
 from sim.world.bolt import PRIMARY, SECONDARY, EmulatedBolt
 from sim.world.physics import Bodies, advance, resolve_contacts
+
+from loophelp import wait_for, world_process
 
 # -- packets ----------------------------------------------------------------------------------
 

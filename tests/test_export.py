@@ -19,11 +19,12 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
-from clihelp import flock
-from runhelp import FlockRun, write_config
 
 from administrator.tracking import STATUS_NAMES
 from deploy.run.log import acks_of, read_log
+
+from clihelp import flock
+from runhelp import FlockRun, write_config
 
 ROBOTS = 3
 PERIOD_S = 0.025

@@ -8,10 +8,11 @@ from pathlib import Path
 
 import pytest
 
-from clihelp import flock
 from deploy.fleet.plan import PlanError, format_plan, load_fleet, parse_fleet, plan
 from shared.bolt import identity_pattern
 from shared.errors import ConfigError
+
+from clihelp import flock
 
 ROOT = Path(__file__).resolve().parents[1]
 FLEET_40 = ROOT / "deploy" / "examples" / "fleet-40.toml"

@@ -5,6 +5,7 @@ rejection is counted, and a real worker fed every case never moves its emulated 
 from __future__ import annotations
 
 from deploy.stress.fuzz import WorkerSink, fuzz
+
 from loophelp import world_process
 
 

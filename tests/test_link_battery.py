@@ -4,8 +4,9 @@ administrator in the worker's telemetry: the real Worker's handlers on the data-
 
 from __future__ import annotations
 
-from shared.wire import FrameAck, Telemetry
 from test_worker_data_plane import MS, Bench, RecordingLink
+
+from shared.wire import FrameAck, Telemetry
 
 
 class BatteryLink(RecordingLink):
@@ -42,8 +43,8 @@ def test_a_critical_battery_holds_the_robot_and_shows_in_telemetry() -> None:
 def test_the_live_view_shows_each_robot_s_battery() -> None:
     from types import SimpleNamespace
 
-    from administrator.live import health_table
     from administrator.hub import WorkerRecord
+    from administrator.live import health_table
 
     with Bench() as bench:
         bench.link = bench.worker.link = BatteryLink(bench.clock)

@@ -12,11 +12,12 @@ import bleak
 import pytest
 from spherov2.controls.v2 import Packet as SpheroPacket
 
-from loophelp import wait_for, world_process
 from pyrobot.link import LinkConfig, SpheroLink
 from shared.bolt import identity_pattern
 from sim.world.bleak_backend import API_UUID, HANDSHAKE_UUID, EmulatedRadio, WorldRadio
 from sim.world.bolt import EmulatedBolt
+
+from loophelp import wait_for, world_process
 
 
 def make_bolts(n: int = 1, **kw) -> list[EmulatedBolt]:

@@ -40,13 +40,13 @@ def test_spherov2_still_has_the_private_parts_the_link_uses() -> None:
     used = set(BleakAdapter.__init__.__code__.co_names) | set(BleakAdapter.close.__code__.co_names)
     for name in BLEAK_ADAPTER_PRIVATES:
         assert name in used or hasattr(BleakAdapter, name), name
-    assert callable(getattr(BleakAdapter, "_BleakAdapter__execute"))
+    assert callable(BleakAdapter._BleakAdapter__execute)
     # the link's teardown frees spherov2's sender thread through its queue; PacedBOLT wraps
     # that thread's body (started by __enter__) and fails the answers waited for when it ends
     assert "_Toy__packet_queue" in Toy.__init__.__code__.co_names
     for name in TOY_PRIVATES:
         assert name in set(Toy.__init__.__code__.co_names) | set(Toy.__enter__.__code__.co_names), name
-    assert callable(getattr(Toy, "_Toy__process_packet"))
+    assert callable(Toy._Toy__process_packet)
     # the BOLT toy's hooks: answer timeout and errors, power commands and sleep listeners
     from spherov2.toy.bolt import BOLT
 
@@ -71,7 +71,7 @@ def test_spherov2s_tcp_adapter_still_has_the_private_parts_the_link_overrides() 
 
     cls = get_tcp_adapter("127.0.0.1", 1)
     # tcp_adapter_class overrides the receiver and the request, and reads the state they share
-    assert callable(getattr(cls, "_TCPAdapter__recv")) and callable(getattr(cls, "_TCPAdapter__send"))
+    assert callable(cls._TCPAdapter__recv) and callable(cls._TCPAdapter__send)
     names = set(cls.__init__.__code__.co_names) | set(cls._TCPAdapter__send.__code__.co_names)
     for name in ("_TCPAdapter__socket", "_TCPAdapter__sequence", "_TCPAdapter__sequence_wait",
                  "_TCPAdapter__thread", "_TCPAdapter__recv", "_TCPAdapter__send"):

@@ -42,7 +42,7 @@ class Served:
         self.state = LiveState(info or INFO, 100)
         self.server = LiveServer(settings or LiveSettings(), self.state, self.stops.append)
 
-    def __enter__(self) -> "Served":
+    def __enter__(self) -> Served:
         self.server.__enter__()
         return self
 
@@ -183,9 +183,9 @@ def _browser_or_skip():
 
 
 def test_the_live_page_in_chromium_shows_the_run_moves_the_anchor_and_stops_every_robot(tmp_path):
-    from runhelp import FlockRun, write_config
-
     from deploy.run.log import read_log
+
+    from runhelp import FlockRun, write_config
 
     sync_playwright = _browser_or_skip()
     out = tmp_path / "run"
@@ -268,8 +268,9 @@ def test_the_fleet_administrators_live_view_shows_the_world_and_stops_it(tmp_pat
     import tomli_w
 
     from deploy.processes import flock_argv, spawn, stop
-    from loophelp import free_port
     from sim.world.client import WorldClient
+
+    from loophelp import free_port
 
     world = spawn(flock_argv("world", "--robots", "3", "--clock", "realtime"), ready=True, timeout_s=30)
     admin = None

@@ -17,13 +17,14 @@ import pytest
 from administrator.hub import LoopHub, kill_if_local
 from administrator.truth import ClosedLoop
 from deploy.processes import stop
-from loophelp import wait_for, world_process, worker_processes
 from shared.bolt import default_identity
-from shared.palette import PaletteConfig
 from shared.loop_settings import LoopSettings
 from shared.model.params import interpretation, with_variant
+from shared.palette import PaletteConfig
 from shared.wire import STATE_DRIVING, PanoramaMsg
 from sim.world.client import PoseSubscriber
+
+from loophelp import wait_for, worker_processes, world_process
 
 PARAMS = with_variant(interpretation(), "anchor").replace(k_noise=0.0)
 SLACK_S = 0.12           # scheduling margin on a loaded 2-core machine

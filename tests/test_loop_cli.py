@@ -8,8 +8,9 @@ import signal
 import subprocess
 import time
 
-from clihelp import flock
 from deploy.processes import ROOT, flock_argv
+
+from clihelp import flock
 from loophelp import wait_for
 
 

@@ -5,16 +5,31 @@ from __future__ import annotations
 
 import time
 
-import zmq
 import pytest
+import zmq
 
 from administrator.hub import ControlServer, PanoramaPublisher
-from loophelp import wait_for
 from pyrobot.bus import ControlClient, PanoramaSubscriber, apply_options
 from shared.loop_settings import LoopSettings
 from shared.panorama import compute_panoramas
-from shared.wire import (Bye, Config, ConfigAck, Enable, Heartbeat, Hello, PanoramaMsg, SocketSettings, Stop, StopAck,
-                         decode_control, decode_panorama, encode_control, topic)
+from shared.wire import (
+    Bye,
+    Config,
+    ConfigAck,
+    Enable,
+    Heartbeat,
+    Hello,
+    PanoramaMsg,
+    SocketSettings,
+    Stop,
+    StopAck,
+    decode_control,
+    decode_panorama,
+    encode_control,
+    topic,
+)
+
+from loophelp import wait_for
 
 SOCK = SocketSettings(data_linger_ms=0, control_linger_ms=0)
 PAN = compute_panoramas([[0, 0], [3, 0], [0, 4]], [0.0, 0.0, 0.0], anchor=(0.0, 0.0))[0]

@@ -8,8 +8,17 @@ import numpy as np
 import pytest
 
 from shared.errors import InputError
-from shared.metrics import (PhaseRule, classify, collision_agents, collision_pairs, collision_stats,
-                            majority_phase, milling, opacity, polarization)
+from shared.metrics import (
+    PhaseRule,
+    classify,
+    collision_agents,
+    collision_pairs,
+    collision_stats,
+    majority_phase,
+    milling,
+    opacity,
+    polarization,
+)
 from shared.panorama import compute_panoramas
 
 

@@ -38,7 +38,7 @@ def test_attraction_term_matches_quadrature_of_the_integrand() -> None:
     for r, f in zip(rise, fall):
         R = 1 / math.sin((f - r) / 2)
         A = -5.0 if R < 3.0 else 1.0
-        expected += quad(lambda phi: R**2 * A * (1 + np.cos(phi)) * np.sin(phi), r, f)
+        expected += quad(lambda phi: R**2 * A * (1 + np.cos(phi)) * np.sin(phi), r, f)  # noqa: B023
     trig = np.zeros((3, 5))
     K.object_trig(rise, fall, 3, trig)
     assert K.attraction(rise, fall, 3, trig, kp) == pytest.approx(expected, abs=1e-9)
@@ -55,7 +55,7 @@ def test_alignment_term_matches_quadrature_of_the_integrand() -> None:
         R0, R1 = 1 / math.sin((f0 - r0) / 2), 1 / math.sin((f1 - r1) / 2)
         O = ((r1 + f1) / 2 - (r0 + f0) / 2) / dt
         D = -(math.log(R1) - math.log(R0)) / dt
-        expected += R1 * quad(lambda phi: (-D * np.sin(phi) + O * np.cos(phi)) * (1 + np.cos(phi)), r1, f1)
+        expected += R1 * quad(lambda phi: (-D * np.sin(phi) + O * np.cos(phi)) * (1 + np.cos(phi)), r1, f1)  # noqa: B023
     match = np.zeros(2, dtype=np.int64)
     trig = np.zeros((2, 5))
     K.object_trig(now[:, 0].copy(), now[:, 1].copy(), 2, trig)

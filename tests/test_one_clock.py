@@ -19,7 +19,6 @@ import cv2
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
-from runhelp import FlockRun, write_config
 
 import deploy.run.outputs as outputs
 from deploy.run.clock import RunClock, run_seconds
@@ -29,6 +28,8 @@ from deploy.run.log import read_log
 from deploy.run.outputs import VideoOutput
 from deploy.run.video import VideoWriter, set_avi_rate
 from shared.errors import InputError
+
+from runhelp import FlockRun, write_config
 
 NS = 1_000_000_000
 WORLD_START_NS = 146 * NS  # where the world's clock stood at the run's first frame

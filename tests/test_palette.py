@@ -5,8 +5,15 @@ from __future__ import annotations
 import pytest
 
 from shared.errors import ConfigError, InputError
-from shared.palette import (PaletteConfig, colour_name, colours_needed, evenly_spaced, hue_distance_deg,
-                            hue_rgb, rgb_hue_deg)
+from shared.palette import (
+    PaletteConfig,
+    colour_name,
+    colours_needed,
+    evenly_spaced,
+    hue_distance_deg,
+    hue_rgb,
+    rgb_hue_deg,
+)
 
 
 def test_default_palette_has_36_distinct_patterns():

@@ -10,9 +10,10 @@ import textwrap
 
 import pytest
 
-from clihelp import flock
 from shared.errors import ConfigError, HardwareError
 from shared.priority import check_fifo
+
+from clihelp import flock
 
 linux_only = pytest.mark.skipif(not hasattr(os, "sched_setscheduler"), reason="Linux scheduling API")
 
@@ -65,8 +66,8 @@ def test_settings_range_checked():
 def test_the_run_gives_its_priority_to_every_worker():
     import dataclasses
 
-    from deploy.run.supervisor import Supervisor
     from deploy.run.config import RunConfig, RunSettings, resolve
+    from deploy.run.supervisor import Supervisor
 
     cfg = resolve(RunConfig(run=RunSettings(robots=2, loop_fifo_priority=12)))
     sup = Supervisor(cfg, "/nonexistent-run-folder", lambda _t: None)

@@ -23,14 +23,15 @@ import time
 import pytest
 from bleak.exc import BleakError
 
-from clihelp import flock
-from loophelp import wait_for
 from pyrobot.bluez import Robot
 from pyrobot.link import LinkConfig, SpheroLink
 from pyrobot.relay import Relay, RelayConfig
 from shared.errors import ConfigError, DeadlineError
 from sim.world.bleak_backend import EmulatedRadio
 from sim.world.bolt import EmulatedBolt
+
+from clihelp import flock
+from loophelp import wait_for
 
 pytestmark = pytest.mark.filterwarnings("ignore::pytest.PytestUnhandledThreadExceptionWarning")  # spherov2's sender thread dies with its link
 
@@ -65,7 +66,7 @@ class RunningRelay:
         self.loop = asyncio.new_event_loop()
         self.thread = threading.Thread(target=self.loop.run_forever, daemon=True)
 
-    def __enter__(self) -> "RunningRelay":
+    def __enter__(self) -> RunningRelay:
         self.thread.start()
         self.port = asyncio.run_coroutine_threadsafe(self.relay.start(), self.loop).result(10)
         return self

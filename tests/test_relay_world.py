@@ -15,19 +15,20 @@ from __future__ import annotations
 
 import asyncio
 import json
-import threading
-import time
 import os
 import signal
 import subprocess
 import sys
+import threading
+import time
 
 import pytest
 
 from deploy.fleet.lab import free_port
-from loophelp import wait_for, world_process
 from pyrobot.link import LinkConfig, SpheroLink
 from sim.world.bleak_backend import WorldRadio
+
+from loophelp import wait_for, world_process
 
 pytestmark = pytest.mark.filterwarnings("ignore::pytest.PytestUnhandledThreadExceptionWarning")  # spherov2's sender thread dies with its link
 

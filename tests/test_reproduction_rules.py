@@ -9,7 +9,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from clihelp import flock
 
 from shared.errors import InputError
 from sim.reproduction import (
@@ -27,6 +26,8 @@ from sim.reproduction import (
     summarise_reference_runs,
 )
 from sim.sweep import PHASE_CODES
+
+from clihelp import flock
 
 # Window means a run of each phase typically has (P, M).
 TYPICAL = {"swarming": (0.1, 0.1), "schooling": (0.9, 0.1), "milling": (0.1, 0.8), "bistable": (0.5, 0.4)}

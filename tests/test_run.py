@@ -19,10 +19,11 @@ import numpy as np
 import pytest
 
 from deploy.run.log import LogReader, acks_of, read_log
-from runhelp import FlockRun, alive, write_config
 from shared.bolt import identity_pattern
 from shared.palette import PaletteConfig
 from shared.wire import STATE_DRIVING
+
+from runhelp import FlockRun, alive, write_config
 
 RUN = dict(robots=3, duration_s=60.0, clock="lockstep", seed=3, record_every=10, video_every=4, progress_s=0.3)
 KILLED = 1

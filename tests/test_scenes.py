@@ -8,10 +8,10 @@ import json
 import numpy as np
 import pytest
 
-from clihelp import flock
 from shared.errors import InputError
 from sim.scenes import run_scenes, scenes
 
+from clihelp import flock
 
 
 def test_every_scene_runs_and_is_drawn(tmp_path):

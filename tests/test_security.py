@@ -17,13 +17,14 @@ import zmq
 
 from administrator.auth import Authenticator, ServerKeys, apply_curve_server
 from administrator.hub import LoopHub
-from loophelp import wait_for
 from pyrobot.bus import ControlClient, PanoramaSubscriber
 from shared.curve import CurveClientConfig, load_secret, write_keypair
 from shared.errors import ConfigError
 from shared.loop_settings import LoopSettings
 from shared.panorama import compute_panoramas
 from shared.wire import Hello, PanoramaMsg, SocketSettings, decode_panorama, encode_panorama, topic
+
+from loophelp import wait_for
 
 SOCK = SocketSettings(data_linger_ms=0, control_linger_ms=0)
 PAN = compute_panoramas([[0, 0], [3, 0]], [0.0, 0.0])[0]
@@ -143,7 +144,7 @@ def test_only_a_known_worker_gets_its_own_topic(keys) -> None:
                     return None
             assert publish_until(hub, 1, own.recv, 5) is not None  # the control: its own robot arrives
             for s in (stranger, plain):
-                assert publish_until(hub, 1, lambda: nb(s), 0.5) is None
+                assert publish_until(hub, 1, lambda: nb(s), 0.5) is None  # noqa: B023
             assert hub.auth.counts.unknown_key >= 1          # the stranger's key was refused by ZAP
             assert hub.publisher.gate.counts.refused_user >= 1  # robot 2 asked for robot 1's topic
             # robot 2, asking for its own topic, is let through: the refusal above was the topic

@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from shared.errors import ConfigError
 from shared.model.params import VARIANTS, interpretation, with_variant
 from sim.batch import run_rng, simulate, simulate_from
-from shared.errors import ConfigError
 from sim.config import AnchorScene, SimConfig
 from sim.reference import run_reference
 

@@ -12,11 +12,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from clihelp import flock
 from shared.errors import InputError
 from shared.model.params import interpretation, with_variant
 from sim.config import SimConfig
 from sim.sweep import POINT_FIELDS, SweepSpec, load_results, parse_axis, point_path, run_sweep
+
+from clihelp import flock
 
 ROOT = Path(__file__).resolve().parents[1]
 

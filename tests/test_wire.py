@@ -14,10 +14,32 @@ from shared.config import to_mapping
 from shared.errors import ProtocolError
 from shared.loop_settings import LoopSettings
 from shared.panorama import Panorama, compute_panoramas
-from shared.wire import (CONTROL_TYPES, MAX_CONTROL_BYTES, MAX_DATA_BYTES, WIRE_VERSION, Bye, Config, ConfigAck,
-                         Enable, FrameAck, Heartbeat, Hello, HostStatus, Kind, PanoramaMsg, SocketSettings, Stop, StopAck,
-                         Telemetry, decode_control, decode_panorama, encode_control, encode_panorama, routing_id,
-                         topic)
+from shared.wire import (
+    CONTROL_TYPES,
+    MAX_CONTROL_BYTES,
+    MAX_DATA_BYTES,
+    WIRE_VERSION,
+    Bye,
+    Config,
+    ConfigAck,
+    Enable,
+    FrameAck,
+    Heartbeat,
+    Hello,
+    HostStatus,
+    Kind,
+    PanoramaMsg,
+    SocketSettings,
+    Stop,
+    StopAck,
+    Telemetry,
+    decode_control,
+    decode_panorama,
+    encode_control,
+    encode_panorama,
+    routing_id,
+    topic,
+)
 
 U63 = 2**63 - 1
 

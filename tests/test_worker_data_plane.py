@@ -20,8 +20,22 @@ from pyrobot.worker import Worker, WorkerConfig
 from shared.errors import ConfigError
 from shared.loop_settings import LoopSettings
 from shared.panorama import Panorama, compute_panoramas
-from shared.wire import (MAX_DATA_BYTES, STATE_DRIVING, U63, WIRE_VERSION, Config, Enable, Heartbeat, Kind,
-                         PanoramaMsg, Stop, decode_control, encode_control, encode_panorama, topic)
+from shared.wire import (
+    MAX_DATA_BYTES,
+    STATE_DRIVING,
+    U63,
+    WIRE_VERSION,
+    Config,
+    Enable,
+    Heartbeat,
+    Kind,
+    PanoramaMsg,
+    Stop,
+    decode_control,
+    encode_control,
+    encode_panorama,
+    topic,
+)
 
 MS = 1_000_000
 ROBOT = 3
@@ -83,7 +97,7 @@ class RecordingLink:
         n = len(self.commands)
         return LinkStats(self.state, n, n, 0, 0, 0, 1, last, battery_state=self.battery_state)
 
-    def __enter__(self) -> "RecordingLink":
+    def __enter__(self) -> RecordingLink:
         return self
 
     def __exit__(self, *exc: object) -> None:
@@ -130,7 +144,7 @@ class Bench:
         os.close(self.worker._wake_r)
         os.close(self.worker._wake_w)
 
-    def __enter__(self) -> "Bench":
+    def __enter__(self) -> Bench:
         return self
 
     def __exit__(self, *exc: object) -> None:
@@ -351,7 +365,7 @@ def extreme_frames(b: Bench) -> list[tuple[str, bytes]]:
     ]
     from shared.wire import decode_panorama
 
-    for name, raw in out:
+    for _name, raw in out:
         decode_panorama(raw, ROBOT)  # wire-valid: the worker must cope with it past the decoder
     return out
 
@@ -360,7 +374,7 @@ def test_wire_valid_extremes_never_end_the_worker(bench: Bench) -> None:
     """Every handler of a frame or control message that decodes survives it, and the worker
     drives again on genuine frames afterwards."""
     bench.go(2)
-    for name, raw in extreme_frames(bench):
+    for _name, raw in extreme_frames(bench):
         bench.deliver(raw)
         bench.advance(5 * MS)
     bench.seq += 10  # past the sequence numbers the extremes used

@@ -13,6 +13,7 @@ import time
 
 import pytest
 import zmq
+from test_worker_data_plane import PANORAMAS, RecordingLink
 
 import pyrobot.bus
 from administrator.hub import PanoramaPublisher
@@ -20,9 +21,23 @@ from pyrobot.rules import NS
 from pyrobot.worker import Worker, WorkerConfig
 from shared.errors import ProtocolError
 from shared.loop_settings import LoopSettings
-from shared.wire import (MAX_CONTROL_BYTES, MAX_DATA_BYTES, STATE_DRIVING, Config, Enable, FrameAck, Heartbeat, Hello, PanoramaMsg,
-                         SocketSettings, Telemetry, decode_control, encode_control, encode_panorama, topic)
-from test_worker_data_plane import PANORAMAS, RecordingLink
+from shared.wire import (
+    MAX_CONTROL_BYTES,
+    MAX_DATA_BYTES,
+    STATE_DRIVING,
+    Config,
+    Enable,
+    FrameAck,
+    Heartbeat,
+    Hello,
+    PanoramaMsg,
+    SocketSettings,
+    Telemetry,
+    decode_control,
+    encode_control,
+    encode_panorama,
+    topic,
+)
 
 ROBOT = 5
 EPOCH = 3

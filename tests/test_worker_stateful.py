@@ -27,13 +27,14 @@ from __future__ import annotations
 
 import math
 
-from hypothesis import HealthCheck, settings, strategies as st
+from hypothesis import HealthCheck, settings
+from hypothesis import strategies as st
 from hypothesis.stateful import RuleBasedStateMachine, invariant, precondition, rule
+from test_worker_data_plane import MS, ROBOT, Bench
 
 from pyrobot.rules import NS
 from shared.errors import ProtocolError
 from shared.wire import MAX_DATA_BYTES, STATE_DRIVING, U63, Heartbeat, decode_panorama, topic
-from test_worker_data_plane import MS, ROBOT, Bench
 
 NEVER = -math.inf
 

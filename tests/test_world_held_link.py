@@ -16,10 +16,11 @@ import sys
 
 import pytest
 
-from loophelp import wait_for, world_process
 from pyrobot.link import LinkConfig, SpheroLink
 from shared.errors import DeadlineError
 from sim.world.client import WorldError
+
+from loophelp import wait_for, world_process
 
 pytestmark = pytest.mark.filterwarnings("ignore::pytest.PytestUnhandledThreadExceptionWarning")  # spherov2's sender thread dies with its link
 

@@ -11,11 +11,11 @@ import math
 import numpy as np
 import pytest
 
-from clihelp import flock, flock_child
-from deploy.fleet.plan import load_fleet
 from deploy.calibrate.yaw import circular_mean, leg_direction, write_yaw_offsets
+from deploy.fleet.plan import load_fleet
 from shared.errors import ConfigError
 
+from clihelp import flock, flock_child
 
 FLEET = '''# the lab's fleet
 name = "lab"

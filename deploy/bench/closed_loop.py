@@ -78,7 +78,7 @@ def stages(folder: Path, warmup_s: float = 2.0, seconds: float | None = None) ->
     keep = {int(x["seq"]) for x in frames}
     total, transport, worker = [], [], []
     outcomes: dict[str, int] = {}
-    for (robot, seq), a in run.acks.items():
+    for (_robot, seq), a in run.acks.items():
         if seq not in keep:
             continue
         outcomes[a.reason] = outcomes.get(a.reason, 0) + 1

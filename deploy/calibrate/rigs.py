@@ -102,7 +102,7 @@ class EmulatedRig(_Rig):
         self.robots = cfg.run.robots
         self.identities = list(range(self.robots))
 
-    def __enter__(self) -> "EmulatedRig":
+    def __enter__(self) -> EmulatedRig:
         cfg = self.cfg
         self._es = es = contextlib.ExitStack()
         try:
@@ -159,7 +159,7 @@ class FleetRig(_Rig):
         self.identities = [fleet.identity_index(i) for i in self.fleet_indices]
         self.targets = [0] * self.robots if targets is None else [int(x) for x in targets]
 
-    def __enter__(self) -> "FleetRig":
+    def __enter__(self) -> FleetRig:
         self._es = es = contextlib.ExitStack()
         try:
             cfg = rig_admin_config(self.fleet, self.vision_path)

@@ -30,15 +30,15 @@ from pathlib import Path
 
 import numpy as np
 
-from administrator.live import LiveServer, LiveState, frame_metrics, health_table, snapshot
 from administrator.hub import LoopHub
+from administrator.live import LiveServer, LiveState, frame_metrics, health_table, snapshot
 from administrator.pipeline import Administrator, FrameResult
 from administrator.truth import ClosedLoop, truth_frame
-from deploy.run.clock import RunClock
 from deploy.calibrate.yaw import write_yaw_offsets
 from deploy.fleet.plan import Fleet, load_fleet
 from deploy.fleet.vision import VisionLoop, open_source, rig_admin_config
 from deploy.keys import server_keys
+from deploy.run.clock import RunClock
 from shared.errors import ConfigError
 from shared.wire import STATE_DRIVING, FrameAck
 from sim.world.client import PoseSubscriber, WorldClient
@@ -232,7 +232,7 @@ class _SeriesWriter:
         self.identities = fleet.identity_indices
         self.clock = RunClock()
 
-    def __enter__(self) -> "_SeriesWriter":
+    def __enter__(self) -> _SeriesWriter:
         self.fh = open(self.path, "w", encoding="utf-8", buffering=1)
         self.fh.write("t_s,P,M,O,collisions,seen\n")
         return self

@@ -175,8 +175,8 @@ def _units(args) -> int:
 
 
 def _host(args) -> int:
-    from deploy.fleet.plan import load_fleet
     from deploy.fleet.host import HostAgent, read_status, stop_agent
+    from deploy.fleet.plan import load_fleet
 
     fleet = load_fleet(args.fleet)
     host = fleet.host(args.name)
@@ -216,8 +216,8 @@ def _loop_admin(args) -> int:
 
 
 def _relay(args: argparse.Namespace) -> int:
-    from shared.config import from_mapping
     from pyrobot.relay import RelayConfig, run_relay
+    from shared.config import from_mapping
 
     data = {"adapter": args.adapter, "port": args.port, "bind": args.bind}
     if args.max_links is not None:

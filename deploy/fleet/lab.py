@@ -233,7 +233,7 @@ class Lab:
 
     # -- setup --------------------------------------------------------------------------------
 
-    def __enter__(self) -> "Lab":
+    def __enter__(self) -> Lab:
         try:
             self.start()
         except BaseException:

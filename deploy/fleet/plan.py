@@ -21,9 +21,10 @@ from __future__ import annotations
 import dataclasses
 import re
 import tomllib
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any
 
 from administrator.live import LiveSettings
 from pyrobot.link import LinkConfig
@@ -258,7 +259,7 @@ class PaletteSpec:
     colours: tuple[tuple[int, int, int], ...] = DEFAULT_COLOURS
 
     def __post_init__(self) -> None:
-        self.config  # validates colours (range, saturation, hue separation) with the palette's rule
+        self.config  # noqa: B018 -- validates colours (range, saturation, hue separation) with the palette's rule
 
     @property
     def config(self) -> PaletteConfig:

@@ -48,21 +48,32 @@ import signal
 import threading
 import time
 from collections import Counter
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 import zmq
 
+from administrator.hub import LoopHub, PanoramaFrame
 from administrator.live import health_table
-from administrator.hub import PanoramaFrame
-from administrator.hub import LoopHub
 from deploy.keys import load_run_keys
 from deploy.run.camera import CameraClient
 from deploy.run.config import RunConfig, read_run_config
 from deploy.run.liveview import LiveFeed
-from deploy.run.log import (FRAMES_DIR, LOG_NAME, RunLog, ack_row, end_record, event_record, frame_record, ready_record, start_record,
-                            state_record, stop_record, world_error_record)
+from deploy.run.log import (
+    FRAMES_DIR,
+    LOG_NAME,
+    RunLog,
+    ack_row,
+    end_record,
+    event_record,
+    frame_record,
+    ready_record,
+    start_record,
+    state_record,
+    stop_record,
+    world_error_record,
+)
 from deploy.run.outputs import Recording, VideoOutput
 from deploy.run.virtual import virtual_agents
 from deploy.run.vision import RunVision

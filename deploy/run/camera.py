@@ -161,7 +161,7 @@ class CameraClient:
     def close(self) -> None:
         self.sock.close(0)
 
-    def __enter__(self) -> "CameraClient":
+    def __enter__(self) -> CameraClient:
         return self
 
     def __exit__(self, *exc: object) -> None:

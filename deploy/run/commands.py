@@ -69,8 +69,8 @@ def _overrides(args: argparse.Namespace) -> dict:
 
 
 def _run(args: argparse.Namespace) -> int:
-    from deploy.run.supervisor import run_command
     from deploy.run.config import read_run_config
+    from deploy.run.supervisor import run_command
 
     cfg = read_run_config(args.config, _overrides(args))
     return run_command(cfg, args.out, getattr(args, "verbosity", 0))

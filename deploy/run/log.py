@@ -34,8 +34,9 @@ import struct
 import threading
 import time
 import zlib
+from collections.abc import Iterator
 from pathlib import Path
-from typing import Any, Iterator, NamedTuple
+from typing import Any, NamedTuple
 
 import msgpack
 import numpy as np
@@ -94,7 +95,7 @@ class RunLog:
                 os.close(self._fd)
                 self._fd = None
 
-    def __enter__(self) -> "RunLog":
+    def __enter__(self) -> RunLog:
         return self
 
     def __exit__(self, *exc: object) -> None:
@@ -316,7 +317,7 @@ class TextLog:
                 os.close(self._fd)
                 self._fd = None
 
-    def __enter__(self) -> "TextLog":
+    def __enter__(self) -> TextLog:
         return self
 
     def __exit__(self, *exc) -> None:

@@ -24,8 +24,8 @@ import numpy as np
 
 from administrator.pipeline import Administrator
 from administrator.sources import ReplaySource
-from deploy.run.log import FRAMES_DIR
 from deploy.run.config import read_run_config
+from deploy.run.log import FRAMES_DIR
 from deploy.run.report import load_run
 from shared.errors import InputError
 

@@ -232,7 +232,7 @@ def latency(run: RunData) -> dict[str, Any]:
     """Capture -> command written to the robot link (ms), and per stage, over every command."""
     by_seq = {int(x["seq"]): x for x in run.frames}
     total, from_snap, vision, publish, transport, worker = [], [], [], [], [], []
-    for (robot, seq), a in run.acks.items():
+    for (_robot, seq), a in run.acks.items():
         capture, recv, queued = a.capture_ns, a.recv_ns, a.queued_ns
         if not queued:
             continue

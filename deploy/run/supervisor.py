@@ -52,8 +52,8 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable
 
 from deploy.keys import make_run_keys, remove_run_keys, run_client_security
 from deploy.processes import ROOT, Child, flock_argv, stand_in_priority
@@ -63,8 +63,7 @@ from deploy.run.report import README_NAME, health_line, write_outputs
 from shared.bolt import identity_pattern
 from shared.config import dump_toml, to_mapping
 from shared.errors import DeadlineError, HardwareError, InputError
-from shared.logs import (LEVEL_ENV, NO_CONSOLE, PROCESS_ENV, STDERR_LEVEL, format_line, levels, parse_line,
-                         set_levels)
+from shared.logs import LEVEL_ENV, NO_CONSOLE, PROCESS_ENV, STDERR_LEVEL, format_line, levels, parse_line, set_levels
 from shared.priority import check_fifo
 from sim.world.client import WorldClient
 
@@ -449,7 +448,7 @@ class Supervisor:
             # it was just asked: give it its own shutdown's time before a second signal
             self.exit_codes["administrator"] = self.admin.terminate(2.0, grace_s=r.stop_timeout_s + 20.0)
             self._note(logging.DEBUG, f"administrator exited: {self.exit_codes['administrator']}")
-        for robot, w in self.workers.items():
+        for w in self.workers.values():
             if w.alive():
                 try:
                     os.kill(w.pid, signal.SIGTERM)  # each stops its robot and says goodbye

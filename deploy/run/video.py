@@ -202,7 +202,7 @@ class VideoWriter:
             if measured is not None and abs(measured - self.fps) > 1e-6 * self.fps:
                 set_avi_rate(self.path, measured)
 
-    def __enter__(self) -> "VideoWriter":
+    def __enter__(self) -> VideoWriter:
         return self
 
     def __exit__(self, *exc: object) -> None:

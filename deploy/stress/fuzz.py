@@ -25,7 +25,8 @@ from pathlib import Path
 
 import msgpack
 import zmq
-from hypothesis import HealthCheck, given, settings, strategies as st
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from administrator.auth import topic_robot
 from deploy.fleet.plan import parse_fleet
@@ -184,9 +185,9 @@ def fuzz(cases: int, seed: int = 0, worker_sink=None) -> dict:
         @_hyp(n, seed)
         @given(_inputs(bases))
         def case(b: bytes) -> None:
-            c.run(fn, b, rej)
-            if worker_sink is not None and sink_kind is not None:
-                worker_sink(sink_kind, b)
+            c.run(fn, b, rej)  # noqa: B023 (called in this iteration only)
+            if worker_sink is not None and sink_kind is not None:  # noqa: B023
+                worker_sink(sink_kind, b)  # noqa: B023
 
         case()
         report[name] = c.as_dict()

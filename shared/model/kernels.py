@@ -21,7 +21,6 @@ from __future__ import annotations
 import math
 from collections import namedtuple
 
-
 PI = math.pi
 TWO_PI = 2.0 * math.pi
 HALF_PI = 0.5 * math.pi

@@ -77,7 +77,7 @@ class ModelParams:
     def __post_init__(self) -> None:
         validate(self)
 
-    def replace(self, **changes: object) -> "ModelParams":
+    def replace(self, **changes: object) -> ModelParams:
         """A copy with some fields changed (validated)."""
         unknown = set(changes) - {f.name for f in dataclasses.fields(self)}
         if unknown:

@@ -12,8 +12,8 @@ whose worker set the wrong pattern, or never connected, looks wrong or dark, as 
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Sequence
 
 import numpy as np
 
@@ -89,7 +89,7 @@ class WorldCamera:
     def close(self) -> None:
         pass
 
-    def __enter__(self) -> "WorldCamera":
+    def __enter__(self) -> WorldCamera:
         return self
 
     def __exit__(self, *exc: object) -> None:

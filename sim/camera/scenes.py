@@ -89,7 +89,7 @@ def contact_sequence(rng: np.random.Generator, n_frames: int, frame_rate_hz: flo
     x_mid, y_lane = width_px * 0.6, height_px * 0.5
     # keep the free robots' circles away from the contact scenes
     free = []
-    for k in range(n_free):
+    for _robot in range(n_free):
         for _ in range(1000):
             c = (rng.uniform(0.1, 0.9) * width_px, rng.uniform(0.15, 0.85) * height_px)
             if (math.hypot(c[0] - cx, c[1] - cy) > 8 * r and math.hypot(c[0] - x_mid, c[1] - y_lane) > 12 * r

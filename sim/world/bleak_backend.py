@@ -51,7 +51,8 @@ import asyncio
 import struct
 import threading
 import time
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 from bleak import BleakScanner
 from bleak.backends.characteristic import BleakGATTCharacteristic
@@ -93,7 +94,7 @@ class _Session:
     notifications go to ``on_notify`` on the client's loop), ``close`` it."""
 
     on_notify: Callable[[bytes], None] | None = None
-    client: "EmulatedBleakClient | None" = None
+    client: EmulatedBleakClient | None = None
     closed = False
 
     async def write(self, uuid: str, data: bytes) -> None:
@@ -134,7 +135,7 @@ class _Radio:
 
 
 class _LocalSession(_Session):
-    def __init__(self, radio: "EmulatedRadio", bolt: EmulatedBolt) -> None:
+    def __init__(self, radio: EmulatedRadio, bolt: EmulatedBolt) -> None:
         self.radio, self.bolt = radio, bolt
         self.loop = asyncio.get_running_loop()
         self.closed = False
@@ -236,7 +237,7 @@ class EmulatedRadio(_Radio):
 
 
 class _WorldSession(_Session):
-    def __init__(self, radio: "WorldRadio", address: str, reader: asyncio.StreamReader,
+    def __init__(self, radio: WorldRadio, address: str, reader: asyncio.StreamReader,
                  writer: asyncio.StreamWriter) -> None:
         self.radio, self.address = radio, address
         self.reader, self.writer = reader, writer

@@ -93,7 +93,7 @@ class WorldClient:
         if self._own_ctx:
             self.ctx.term()
 
-    def __enter__(self) -> "WorldClient":
+    def __enter__(self) -> WorldClient:
         return self
 
     def __exit__(self, *exc: object) -> None:
@@ -128,7 +128,7 @@ class PoseSubscriber:
         if self._own_ctx:
             self.ctx.term()
 
-    def __enter__(self) -> "PoseSubscriber":
+    def __enter__(self) -> PoseSubscriber:
         return self
 
     def __exit__(self, *exc: object) -> None:

@@ -79,7 +79,7 @@ class WorldSnapshot:
         }
 
     @classmethod
-    def from_wire(cls, d: object) -> "WorldSnapshot":
+    def from_wire(cls, d: object) -> WorldSnapshot:
         if not isinstance(d, dict):
             raise ProtocolError("snapshot: expected a map")
         try:
