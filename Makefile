@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: run test test-full bench clean
+.PHONY: run test test-full lint format clean
 
 # Installing also compiles the simulator's kernels into the shared disk cache (flock sim warm),
 # so that the first command does not wait for the compiler.
@@ -26,6 +26,15 @@ test: $(STAMP)
 
 test-full: $(STAMP)
 	$(BIN)/python -m pytest -q --runslow
+
+# ruff's lint and format checks (configured in pyproject.toml); `make format` rewrites in place
+lint: $(STAMP)
+	$(BIN)/ruff check .
+	$(BIN)/ruff format --check .
+
+format: $(STAMP)
+	$(BIN)/ruff check --fix .
+	$(BIN)/ruff format .
 
 clean:
 	rm -rf $(VENV) runs

@@ -21,8 +21,9 @@ Three measurements behind docs/explanations/reproduction.md, "The anchor and the
 from __future__ import annotations
 
 import json
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 
@@ -114,7 +115,7 @@ def flock_phases(base, radii: list[float], taus: list[float], seeds: int, time_t
             rngs = [run_rng(seed, b) for b in range(seeds)]
             ka, kp = REFERENCE_POINTS["milling"]
             res = simulate_from(pos, th, p.replace(k_att=ka, k_par=kp), cfg,
-                                lambda b, steps: rngs[b].standard_normal((steps, n)))
+                                lambda b, steps: rngs[b].standard_normal((steps, n)))  # noqa: B023 (used in this iteration)
             out["perfect_mill"].append({"anchor_radius_a": r, "tau": tau, "phases": counts(res)})
             if progress:
                 progress(f"anchor {r:g} a, tau {tau:g}")

@@ -193,7 +193,7 @@ def register_sweep(ssub: argparse._SubParsersAction) -> None:
     p.set_defaults(handler=_sweep)
 
 
-def sweep_specs(args: argparse.Namespace) -> list[tuple[str, "SweepSpec"]]:
+def sweep_specs(args: argparse.Namespace) -> list[tuple[str, SweepSpec]]:
     """The sweep(s) the arguments ask for: one per variant."""
     from shared.errors import ConfigError
     from shared.model.params import VARIANTS

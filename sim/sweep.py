@@ -28,10 +28,11 @@ import multiprocessing
 import os
 import signal
 import tempfile
+from collections.abc import Callable, Iterable
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Iterable
+from typing import Any
 
 import numpy as np
 import pyarrow as pa
@@ -94,7 +95,7 @@ class SweepSpec:
                 "model": to_mapping(self.params), "sim": to_mapping(self.sim), "labels": self.labels}
 
     @classmethod
-    def from_json(cls, data: dict[str, Any]) -> "SweepSpec":
+    def from_json(cls, data: dict[str, Any]) -> SweepSpec:
         return cls(tuple(data["k_att"]), tuple(data["k_par"]), int(data["repeats"]), int(data["seed"]),
                    from_mapping(ModelParams, data["model"]), from_mapping(SimConfig, data["sim"]),
                    dict(data.get("labels", {})))

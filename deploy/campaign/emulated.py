@@ -16,8 +16,9 @@ point (the same start positions across the grid, as in a sweep).
 from __future__ import annotations
 
 import shutil
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 from deploy.campaign.grid import CampaignSpec, compare, complete_summary, prepare_folder, run_config
 from deploy.run.supervisor import Supervisor
