@@ -158,8 +158,10 @@ def apply_curve_server(sock: zmq.Socket, keys: ServerKeys, auth: Authenticator |
     authenticator on the socket's own context: libzmq would accept any client holding the
     public key."""
     if auth is None or not auth.running or auth.ctx is not sock.context:
-        raise ConfigError("CURVE server without a running ZAP authenticator on its context: it would accept "
-                          "any client holding its public key")
+        raise ConfigError(
+            "CURVE server without a running ZAP authenticator on its context: it would accept "
+            "any client holding its public key"
+        )
     sock.setsockopt(zmq.ZAP_DOMAIN, auth.domain)
     sock.setsockopt(zmq.CURVE_SERVER, 1)
     sock.setsockopt(zmq.CURVE_SECRETKEY, keys.secret)
@@ -179,7 +181,7 @@ def topic_robot(t: bytes) -> int | None:
     ``pano/`` or ``pano/1`` would match other robots' messages)."""
     if not t.startswith(TOPIC_PREFIX) or not t.endswith(b"/"):
         return None
-    digits = t[len(TOPIC_PREFIX):-1]
+    digits = t[len(TOPIC_PREFIX) : -1]
     if not digits.isdigit() or (len(digits) > 1 and digits.startswith(b"0")) or len(digits) > 5:
         return None
     robot = int(digits)
@@ -190,8 +192,8 @@ def topic_robot(t: bytes) -> int | None:
 class TopicCounts:
     applied: int = 0
     unsubscribed: int = 0
-    refused_topic: int = 0     # not one exact robot topic, or a robot not in the run
-    refused_user: int = 0      # a known client asking for a robot that is not its own
+    refused_topic: int = 0  # not one exact robot topic, or a robot not in the run
+    refused_user: int = 0  # a known client asking for a robot that is not its own
     malformed: int = 0
 
     def as_dict(self) -> dict[str, int]:
@@ -238,4 +240,3 @@ class TopicGate:
             self.sock.setsockopt(zmq.SUBSCRIBE, t)
             self.counts.applied += 1
         return n
-

@@ -61,9 +61,7 @@ class Calibration:
         if c.mode == "scale":
             s = c.metres_per_px
             sy = -s if c.y_up else s
-            self.h = np.array([[s, 0.0, -s * c.origin_px[0]],
-                               [0.0, sy, -sy * c.origin_px[1]],
-                               [0.0, 0.0, 1.0]])
+            self.h = np.array([[s, 0.0, -s * c.origin_px[0]], [0.0, sy, -sy * c.origin_px[1]], [0.0, 0.0, 1.0]])
         else:
             self.h = homography_from_points(c.image_points, c.arena_points)
         try:

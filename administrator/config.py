@@ -87,7 +87,9 @@ class VisionConfig:
     background_every: int = setting(32, lo=1, hi=1_000_000, doc="frames between floor-level estimates")
     coarse_min_count: int = setting(2, lo=1, hi=10000, doc="coarse pixels a candidate needs")
     cluster_gap_r: float = setting(0.8, lo=0.0, hi=5.0)
-    crop_margin_r: float = setting(0.35, lo=0.0, hi=3.0, doc="crop margin beyond the coarse blob, besides one stride (less truncates dim LEDs)")
+    crop_margin_r: float = setting(
+        0.35, lo=0.0, hi=3.0, doc="crop margin beyond the coarse blob, besides one stride (less truncates dim LEDs)"
+    )
     max_crop_r: float = setting(12.0, lo=2.0, hi=100.0, doc="longest side of one crop")
     white_dn: float = setting(30.0, lo=1.0, hi=1e5, doc="a white pixel's min channel above the floor, at least")
     white_rel: float = setting(0.4, lo=0.0, hi=1.0, doc="... and above this fraction of the crop's brightest white")
@@ -177,7 +179,9 @@ class PanoramaConfig:
     robot_radius_m: float = setting(0.035, lo=1e-4, hi=10.0)
     anchor_px: tuple[float, float] | None = (959.5, 599.5)
     anchor_radius_m: float = setting(0.035, lo=1e-4, hi=100.0)
-    include_coasting: bool = setting(True, doc="robots briefly unseen (contact, occlusion) stay visible at their prediction")
+    include_coasting: bool = setting(
+        True, doc="robots briefly unseen (contact, occlusion) stay visible at their prediction"
+    )
 
     def __post_init__(self) -> None:
         validate(self, "panorama.")

@@ -88,10 +88,12 @@ class Score:
             "false_positives": self.false_positives,
             "position_error_px": {"median": q(pe, 50), "p99": q(pe, 99), "max": q(pe, 100)},
             "heading_error_deg": {"median": q(he, 50), "p99": q(he, 99), "max": q(he, 100)},
-            "identity_accuracy_no_contact": (self.id_correct_free / self.id_total_free
-                                             if self.id_total_free else math.nan),
-            "identity_accuracy_contact": (self.id_correct_contact / self.id_total_contact
-                                          if self.id_total_contact else math.nan),
+            "identity_accuracy_no_contact": (
+                self.id_correct_free / self.id_total_free if self.id_total_free else math.nan
+            ),
+            "identity_accuracy_contact": (
+                self.id_correct_contact / self.id_total_contact if self.id_total_contact else math.nan
+            ),
             "robots_in_contact": self.id_total_contact,
         }
 
@@ -116,8 +118,10 @@ class TrackScore:
         self.frames += 1
         for i, ident in enumerate(ids.tolist()):
             j = col[ident]
-            ok = bool(state.status[j] == TRACKED or state.status[j] == 2) and \
-                math.hypot(*(state.xy_px[j] - xy[i])) < 0.5 * radius_px
+            ok = (
+                bool(state.status[j] == TRACKED or state.status[j] == 2)
+                and math.hypot(*(state.xy_px[j] - xy[i])) < 0.5 * radius_px
+            )
             self.robot_frames += 1
             self.correct += ok
             if contact[i]:
@@ -134,8 +138,9 @@ class TrackScore:
         return {
             "frames": self.frames,
             "identity_kept": self.correct / self.robot_frames if self.robot_frames else math.nan,
-            "identity_kept_in_contact": (self.contact_correct / self.contact_robot_frames
-                                         if self.contact_robot_frames else math.nan),
+            "identity_kept_in_contact": (
+                self.contact_correct / self.contact_robot_frames if self.contact_robot_frames else math.nan
+            ),
             "contact_robot_frames": self.contact_robot_frames,
             "swaps": self.swaps,
         }

@@ -27,9 +27,14 @@ class LoopStats:
     ended: str = ""
 
 
-def run_loop(source: FrameSource, admin: Administrator, on_result: Callable[[FrameResult], None] | None = None,
-             max_frames: int | None = None, read_timeout_s: float | None = None,
-             stop: threading.Event | None = None) -> LoopStats:
+def run_loop(
+    source: FrameSource,
+    admin: Administrator,
+    on_result: Callable[[FrameResult], None] | None = None,
+    max_frames: int | None = None,
+    read_timeout_s: float | None = None,
+    stop: threading.Event | None = None,
+) -> LoopStats:
     """Process frames from ``source`` until it ends, ``max_frames`` are read, or ``stop`` is
     set. ``on_result`` gets every result, dropped frames included (``result.dropped``)."""
     stats = LoopStats()

@@ -73,10 +73,10 @@ from shared.wire import (
 
 NS = 1_000_000_000
 WORKER_KINDS = (Hello, ConfigAck, FrameAck, Heartbeat, Telemetry, StopAck, Bye, HostStatus)
-MAX_HOSTS = 256          # host agents remembered when any name is accepted (the records are kept)
-FLAP_REPORT = 3          # lost -> returned cycles of one peer before it is reported as flapping
-SCHED_MARGIN = 2.0       # the silence budget is at least this many times the longest scheduling gap seen
-RETURN_MARGIN = 1.5      # ... and this many times the longest silence of a peer that came back
+MAX_HOSTS = 256  # host agents remembered when any name is accepted (the records are kept)
+FLAP_REPORT = 3  # lost -> returned cycles of one peer before it is reported as flapping
+SCHED_MARGIN = 2.0  # the silence budget is at least this many times the longest scheduling gap seen
+RETURN_MARGIN = 1.5  # ... and this many times the longest silence of a peer that came back
 
 
 def apply_options(sock: zmq.Socket, pairs: list[tuple[str, int]]) -> None:
@@ -95,8 +95,15 @@ class PanoramaPublisher:
     for the next frame. ``keys``/``auth``: CURVE server identity and the running ZAP handler.
     """
 
-    def __init__(self, ctx: zmq.Context, endpoint: str, sockets: SocketSettings, keys: ServerKeys | None = None,
-                 auth: Authenticator | None = None, robots: Iterable[int] | None = None) -> None:
+    def __init__(
+        self,
+        ctx: zmq.Context,
+        endpoint: str,
+        sockets: SocketSettings,
+        keys: ServerKeys | None = None,
+        auth: Authenticator | None = None,
+        robots: Iterable[int] | None = None,
+    ) -> None:
         self.sock = ctx.socket(zmq.XPUB)
         try:
             apply_options(self.sock, sockets.options("pub"))
@@ -149,9 +156,9 @@ class WorkerRecord:
     pid: int
     host: str
     session: int
-    state: str = "hello"          # hello -> ready -> (lost <-> ready) -> gone
+    state: str = "hello"  # hello -> ready -> (lost <-> ready) -> gone
     last_heard_ns: int = 0
-    worker_state: int = 1         # the STATE_* code it last reported
+    worker_state: int = 1  # the STATE_* code it last reported
     reason: str = "unconfigured"  # the stop rule it last reported holding ("ok": none)
     enabled: bool = True
     last_ack: FrameAck | None = None
@@ -160,7 +167,7 @@ class WorkerRecord:
     stop_acked: bool = False
     lost_count: int = 0
     silences_ms: list[float] = field(default_factory=list)  # the silences after which it came back
-    admin_silent_count: int = 0   # how often it reported that it could not hear the administrator
+    admin_silent_count: int = 0  # how often it reported that it could not hear the administrator
 
 
 @dataclass
@@ -168,7 +175,7 @@ class HostRecord:
     """What the administrator knows of one host agent (its newest health report)."""
 
     name: str
-    state: str = "up"             # up -> lost (silent for host_silence_s) -> up
+    state: str = "up"  # up -> lost (silent for host_silence_s) -> up
     last_heard_ns: int = 0
     status: HostStatus | None = None
 
@@ -211,15 +218,25 @@ class ControlServer:
     and the peers' silences measured here (:attr:`settings_sent` carries it to the workers).
     """
 
-    def __init__(self, ctx: zmq.Context, endpoint: str, settings: LoopSettings, sockets: SocketSettings,
-                 epoch: int | None = None, robots: Iterable[int] | None = None, clock=time.monotonic_ns,
-                 keys: ServerKeys | None = None, auth: Authenticator | None = None,
-                 host_silence_s: float = 2.0, hosts: Iterable[str] | None = None,
-                 silence_cap_s: float = 1.0) -> None:
+    def __init__(
+        self,
+        ctx: zmq.Context,
+        endpoint: str,
+        settings: LoopSettings,
+        sockets: SocketSettings,
+        epoch: int | None = None,
+        robots: Iterable[int] | None = None,
+        clock=time.monotonic_ns,
+        keys: ServerKeys | None = None,
+        auth: Authenticator | None = None,
+        host_silence_s: float = 2.0,
+        hosts: Iterable[str] | None = None,
+        silence_cap_s: float = 1.0,
+    ) -> None:
         if not (isinstance(silence_cap_s, (int, float)) and math.isfinite(silence_cap_s) and silence_cap_s > 0):
             raise InputError(f"silence_cap_s = {silence_cap_s!r}: expected a positive number of seconds")
         self.settings = settings
-        self.settings_sent = settings   # what CONFIG carries: the settings with the budget in force
+        self.settings_sent = settings  # what CONFIG carries: the settings with the budget in force
         self.silence_cap_ns = int(max(silence_cap_s, settings.silence_s) * NS)
         self.expected_hosts = None if hosts is None else set(hosts)
         self.epoch = int(time.time() * 1000) if epoch is None else int(epoch)
@@ -240,20 +257,20 @@ class ControlServer:
         self.invalid = 0
         self.refused = 0
         self.send_failures = 0
-        self.stalls = 0              # services after a gap longer than the silence budget
-        self.rebinds = 0             # fresh ROUTERs after this process was frozen (see _rebind)
+        self.stalls = 0  # services after a gap longer than the silence budget
+        self.rebinds = 0  # fresh ROUTERs after this process was frozen (see _rebind)
         self._unbound = False
         self._rebind_due = False
         self._cpu_ns = time.process_time_ns()
-        self.longest_gap_ns = 0      # the longest gap between two services beyond a requested wait
-        self._floor_ns = 0           # the budget's floor from measurements (see silence_ns)
+        self.longest_gap_ns = 0  # the longest gap between two services beyond a requested wait
+        self._floor_ns = 0  # the budget's floor from measurements (see silence_ns)
         self._token = 0
         now = clock()
         self._next_hb = now
         self._next_enable = now
         self._stopped = False
-        self._last_tick_ns = now     # the end of this process's last look at the clock in service()
-        self._wake_ns = -(1 << 62)   # the last wake from a stall (none yet: a worker is judged from its HELLO)
+        self._last_tick_ns = now  # the end of this process's last look at the clock in service()
+        self._wake_ns = -(1 << 62)  # the last wake from a stall (none yet: a worker is judged from its HELLO)
         self._last_stall_ns = -(1 << 62)
         # After a stall of this process both ends' ZMTP heartbeats have timed out, so every
         # peer reconnects (within its reconnect backoff's maximum) before it is heard again.
@@ -520,11 +537,13 @@ class ControlServer:
             self._raise_floor(RETURN_MARGIN * silent_ns)
         cycles = rec.lost_count
         if cycles == FLAP_REPORT or (cycles > FLAP_REPORT and cycles % (4 * FLAP_REPORT) == 0):
-            detail = (f"robot {rec.robot} (pid {rec.pid} on {rec.host!r}) lost and back {cycles} times; "
-                      f"silences {rec.silences_ms[-FLAP_REPORT:]} ms against a budget of "
-                      f"{self.silence_ns / 1e6:.0f} ms; this process's longest scheduling gap "
-                      f"{self.longest_gap_ns / 1e6:.0f} ms, {self.stalls} stalls; the worker reported "
-                      f"admin-silent {rec.admin_silent_count} times")
+            detail = (
+                f"robot {rec.robot} (pid {rec.pid} on {rec.host!r}) lost and back {cycles} times; "
+                f"silences {rec.silences_ms[-FLAP_REPORT:]} ms against a budget of "
+                f"{self.silence_ns / 1e6:.0f} ms; this process's longest scheduling gap "
+                f"{self.longest_gap_ns / 1e6:.0f} ms, {self.stalls} stalls; the worker reported "
+                f"admin-silent {rec.admin_silent_count} times"
+            )
             events.append(Event("flapping", rec.robot, rec, now, detail=detail))
 
     def _host_status(self, identity: bytes, msg: HostStatus, now: int, events: list[Event]) -> None:
@@ -536,8 +555,9 @@ class ControlServer:
             self.invalid += 1
             return
         rec = self.hosts.get(msg.host)
-        if rec is None and (len(self.hosts) >= MAX_HOSTS if self.expected_hosts is None
-                            else msg.host not in self.expected_hosts):
+        if rec is None and (
+            len(self.hosts) >= MAX_HOSTS if self.expected_hosts is None else msg.host not in self.expected_hosts
+        ):
             self.refused += 1  # not one of this run's agents (or too many names): not remembered
             return
         if rec is None or rec.state == "lost":
@@ -578,8 +598,7 @@ class ControlServer:
         whose latest heartbeat says they hold a live enable lease (their remaining stop rule,
         if any, is the missing panorama), so a first frame will be acted on."""
         waiting = ("unconfigured", "admin-silent", "no-enable", "stop")
-        return {r for r, w in self.workers.items()
-                if w.state == "ready" and not (enabled and w.reason in waiting)}
+        return {r for r, w in self.workers.items() if w.state == "ready" and not (enabled and w.reason in waiting)}
 
     def close(self) -> None:
         self.sock.close()
@@ -607,10 +626,18 @@ class PanoramaFrame:
 class LoopHub:
     """Data and control planes of one run, with frame numbering and acknowledgements."""
 
-    def __init__(self, settings: LoopSettings, control: str = "tcp://127.0.0.1:*", data: str = "tcp://127.0.0.1:*",
-                 sockets: SocketSettings | None = None, epoch: int | None = None,
-                 robots: Iterable[int] | None = None, ctx: zmq.Context | None = None,
-                 keys: ServerKeys | None = None, hosts: Iterable[str] | None = None) -> None:
+    def __init__(
+        self,
+        settings: LoopSettings,
+        control: str = "tcp://127.0.0.1:*",
+        data: str = "tcp://127.0.0.1:*",
+        sockets: SocketSettings | None = None,
+        epoch: int | None = None,
+        robots: Iterable[int] | None = None,
+        ctx: zmq.Context | None = None,
+        keys: ServerKeys | None = None,
+        hosts: Iterable[str] | None = None,
+    ) -> None:
         """``keys``: CURVE on both planes, with a ZAP authenticator started (and bound) in the
         hub's context before either socket binds. Without keys both endpoints must be
         loopback (plain ZeroMQ never leaves this machine). ``hosts``: the host agents whose
@@ -626,8 +653,9 @@ class LoopHub:
         try:
             self.publisher = PanoramaPublisher(self.ctx, data, sockets, keys, self.auth, robots)
             try:
-                self.control = ControlServer(self.ctx, control, settings, sockets, epoch, robots, keys=keys,
-                                             auth=self.auth, hosts=hosts)
+                self.control = ControlServer(
+                    self.ctx, control, settings, sockets, epoch, robots, keys=keys, auth=self.auth, hosts=hosts
+                )
             except BaseException:
                 self.publisher.close()
                 raise
@@ -665,8 +693,9 @@ class LoopHub:
         while not want <= self.control.ready(enabled):
             remaining = deadline - time.monotonic()
             if remaining <= 0:
-                raise DeadlineError(f"workers not ready within {timeout_s:g} s: robots "
-                                    f"{sorted(want - self.control.ready(enabled))}")
+                raise DeadlineError(
+                    f"workers not ready within {timeout_s:g} s: robots {sorted(want - self.control.ready(enabled))}"
+                )
             self.service(min(0.05, remaining))
         return self.control.ready(enabled)
 
@@ -678,9 +707,14 @@ class LoopHub:
         seq = self.seq
         # every message encoded before the first goes out: a send wakes that robot's worker,
         # which on a small machine takes the CPU the remaining encodings would need
-        encoded = {int(robot): encode_panorama(PanoramaMsg(int(robot), self.epoch, seq, int(frame.capture_ns),
-                                                           int(frame.scene_ns), float(heading), pan))
-                   for robot, heading, pan in zip(frame.robots, frame.headings, frame.panoramas)}
+        encoded = {
+            int(robot): encode_panorama(
+                PanoramaMsg(
+                    int(robot), self.epoch, seq, int(frame.capture_ns), int(frame.scene_ns), float(heading), pan
+                )
+            )
+            for robot, heading, pan in zip(frame.robots, frame.headings, frame.panoramas)
+        }
         for data in encoded.values():
             self.publisher.send_frame(data)
         self._frames[seq] = encoded
@@ -691,7 +725,9 @@ class LoopHub:
     def acks(self, seq: int) -> dict[int, FrameAck]:
         return {r: w.acks[seq] for r, w in self.control.workers.items() if seq in w.acks}
 
-    def wait_acks(self, seq: int, robots: Iterable[int], timeout_s: float, resend_s: float = 0.05) -> dict[int, FrameAck]:
+    def wait_acks(
+        self, seq: int, robots: Iterable[int], timeout_s: float, resend_s: float = 0.05
+    ) -> dict[int, FrameAck]:
         """Serve until every robot in ``robots`` acknowledged frame ``seq`` or ``timeout_s``
         passed; re-publishes the frame to the silent ones every ``resend_s`` (a subscriber that
         connected late missed it). Returns the acknowledgements received."""

@@ -90,8 +90,10 @@ class LiveSettings:
         if not self.host:
             raise ConfigError("live.host: empty")
         if self.enabled and not _is_loopback(self.host) and not self.token_file:
-            raise ConfigError(f"live.host = {self.host!r}: not a loopback address, so live.token_file "
-                              "(the fleet's credentials: `flock deploy live-token`) is required")
+            raise ConfigError(
+                f"live.host = {self.host!r}: not a loopback address, so live.token_file "
+                "(the fleet's credentials: `flock deploy live-token`) is required"
+            )
 
     def token(self) -> str | None:
         """The access token (``None`` when none is configured)."""
@@ -163,9 +165,16 @@ class LiveState:
             snap = self._snapshot
             hist = list(self._history) if since is None else [h for h in self._history if h[0] > since]
             anchor = self._anchor
-        body = {"info": self.info, "phase": self.phase, "stop_requested": self.stop_requested.is_set(),
-                "stop_source": self.stop_source, "anchor_request": anchor, "anchor_moves": self.anchor_moves,
-                "history": hist, **snap}
+        body = {
+            "info": self.info,
+            "phase": self.phase,
+            "stop_requested": self.stop_requested.is_set(),
+            "stop_source": self.stop_source,
+            "anchor_request": anchor,
+            "anchor_moves": self.anchor_moves,
+            "history": hist,
+            **snap,
+        }
         return json.dumps(body, allow_nan=False, default=_json_default).encode()
 
     def request_stop(self, source: str) -> None:
@@ -258,8 +267,11 @@ class _Handler(http.server.BaseHTTPRequestHandler):
         self.send_header("Content-Length", str(len(body)))
         self.send_header("Cache-Control", "no-store")
         self.send_header("X-Content-Type-Options", "nosniff")
-        self.send_header("Content-Security-Policy", "default-src 'self'; style-src 'self' 'unsafe-inline'; "
-                                                    "script-src 'self' 'unsafe-inline'; img-src 'self' blob:")
+        self.send_header(
+            "Content-Security-Policy",
+            "default-src 'self'; style-src 'self' 'unsafe-inline'; "
+            "script-src 'self' 'unsafe-inline'; img-src 'self' blob:",
+        )
         for k, v in (headers or {}).items():
             self.send_header(k, v)
         self.end_headers()
@@ -401,8 +413,9 @@ class LiveServer:
         try:
             self._httpd = cls((self.settings.host, self.settings.port), handler)
         except OSError as exc:
-            raise ConfigError(f"live.host/live.port = {self.settings.host}:{self.settings.port}: "
-                              f"cannot listen ({exc.strerror})") from None
+            raise ConfigError(
+                f"live.host/live.port = {self.settings.host}:{self.settings.port}: cannot listen ({exc.strerror})"
+            ) from None
         self._httpd.daemon_threads = True
         # a browser tab left open must not keep the process alive: every handler is a daemon
         # thread, and a request that stalls is cut after a few seconds
@@ -428,8 +441,17 @@ class LiveServer:
         self._httpd = None
 
 
-def snapshot(frame: int, scene_s: float, wall_s: float, robots: list[dict], anchor_m, virtual_m,
-             panoramas: dict[int, dict], metrics: dict, health: dict) -> dict:
+def snapshot(
+    frame: int,
+    scene_s: float,
+    wall_s: float,
+    robots: list[dict],
+    anchor_m,
+    virtual_m,
+    panoramas: dict[int, dict],
+    metrics: dict,
+    health: dict,
+) -> dict:
     """One snapshot for :meth:`LiveState.update` from the loop's numbers, JSON-safe.
 
     ``robots``: one dict per robot (``id``, ``x_m``, ``y_m``, ``heading_rad`` (``None`` when
@@ -437,16 +459,31 @@ def snapshot(frame: int, scene_s: float, wall_s: float, robots: list[dict], anch
     ``None``; ``panoramas``: robot id -> ``{"edges": (K, 2) rad, "anchor": (2,) rad or None}``;
     ``metrics``: ``P``, ``M``, ``O``, ``collisions``."""
     return {
-        "frame": int(frame), "scene_s": round(float(scene_s), 4), "wall_s": round(float(wall_s), 3),
-        "robots": [{"id": int(r["id"]), "x_m": _finite(r["x_m"]), "y_m": _finite(r["y_m"]),
-                    "heading_rad": _finite(r["heading_rad"]), "status": r.get("status", "")} for r in robots],
+        "frame": int(frame),
+        "scene_s": round(float(scene_s), 4),
+        "wall_s": round(float(wall_s), 3),
+        "robots": [
+            {
+                "id": int(r["id"]),
+                "x_m": _finite(r["x_m"]),
+                "y_m": _finite(r["y_m"]),
+                "heading_rad": _finite(r["heading_rad"]),
+                "status": r.get("status", ""),
+            }
+            for r in robots
+        ],
         "anchor_m": None if anchor_m is None else [_finite(anchor_m[0]), _finite(anchor_m[1])],
         "virtual_m": None if virtual_m is None else [[_finite(x, 3), _finite(y, 3)] for x, y in virtual_m],
-        "panoramas": {str(k): {"edges": [[_finite(a), _finite(b)] for a, b in v["edges"]],
-                               "anchor": None if v.get("anchor") is None else [_finite(v["anchor"][0]),
-                                                                               _finite(v["anchor"][1])]}
-                      for k, v in panoramas.items()},
-        "metrics": {k: _finite(metrics[k]) if metrics.get(k) is not None else 0.0 for k in ("P", "M", "O", "collisions")},
+        "panoramas": {
+            str(k): {
+                "edges": [[_finite(a), _finite(b)] for a, b in v["edges"]],
+                "anchor": None if v.get("anchor") is None else [_finite(v["anchor"][0]), _finite(v["anchor"][1])],
+            }
+            for k, v in panoramas.items()
+        },
+        "metrics": {
+            k: _finite(metrics[k]) if metrics.get(k) is not None else 0.0 for k in ("P", "M", "O", "collisions")
+        },
         "health": health,
     }
 
@@ -461,9 +498,12 @@ def frame_metrics(xy_m, heading_rad, edges: list, radius_m: float) -> dict:
     n = len(h)
     cov = [float(np.clip((np.asarray(e).reshape(-1, 2) @ [-1.0, 1.0]).sum() / (2 * math.pi), 0, 1)) for e in edges]
     contact = 1.0 + 0.001 / (2 * radius_m)
-    return {"P": float(polarization(h)) if n > 1 else None, "M": float(milling(xy, h)) if n > 1 else None,
-            "O": float(np.mean(cov)) if cov else None,
-            "collisions": float(collision_agents(xy / radius_m, radius=contact)) / n if n else None}
+    return {
+        "P": float(polarization(h)) if n > 1 else None,
+        "M": float(milling(xy, h)) if n > 1 else None,
+        "O": float(np.mean(cov)) if cov else None,
+        "collisions": float(collision_agents(xy / radius_m, radius=contact)) / n if n else None,
+    }
 
 
 BATTERY_NAMES = {1: "ok", 2: "low", 3: "critical"}  # the worker's battery_state counter
@@ -480,23 +520,51 @@ def health_table(control, robots, latency_ms: dict[int, float]) -> dict:
     for rb in robots:
         w = control.workers.get(rb)
         if w is None:
-            rows.append({"robot": rb, "state": "absent", "host": "", "pid": "", "heard_ms": None, "latency_ms": None,
-                         "link": "", "reason": "", "yaw_deg": None, "stale_dropped": 0, "invalid_dropped": 0,
-                         "battery_v": None, "battery": ""})
+            rows.append(
+                {
+                    "robot": rb,
+                    "state": "absent",
+                    "host": "",
+                    "pid": "",
+                    "heard_ms": None,
+                    "latency_ms": None,
+                    "link": "",
+                    "reason": "",
+                    "yaw_deg": None,
+                    "stale_dropped": 0,
+                    "invalid_dropped": 0,
+                    "battery_v": None,
+                    "battery": "",
+                }
+            )
             continue
         c = w.telemetry.counters if w.telemetry is not None else {}
-        rows.append({"robot": rb, "state": w.state, "host": w.host, "pid": w.pid,
-                     "heard_ms": (now - w.last_heard_ns) / 1e6 if w.last_heard_ns else None,
-                     "latency_ms": latency_ms.get(rb) if w.host == here else None,
-                     "link": w.telemetry.link if w.telemetry is not None else "", "reason": w.reason,
-                     "yaw_deg": None if "yaw_offset_mdeg" not in c else round(c["yaw_offset_mdeg"] / 1000.0, 1),
-                     "stale_dropped": int(c.get("stale_dropped", 0)), "invalid_dropped": int(c.get("invalid_dropped", 0)),
-                     # the worker's telemetry: battery_mv, battery_state 0 unread, 1 ok, 2 low, 3 critical
-                     "battery_v": c["battery_mv"] / 1000.0 if c.get("battery_mv") else None,
-                     "battery": BATTERY_NAMES.get(c.get("battery_state", 0), "")})
+        rows.append(
+            {
+                "robot": rb,
+                "state": w.state,
+                "host": w.host,
+                "pid": w.pid,
+                "heard_ms": (now - w.last_heard_ns) / 1e6 if w.last_heard_ns else None,
+                "latency_ms": latency_ms.get(rb) if w.host == here else None,
+                "link": w.telemetry.link if w.telemetry is not None else "",
+                "reason": w.reason,
+                "yaw_deg": None if "yaw_offset_mdeg" not in c else round(c["yaw_offset_mdeg"] / 1000.0, 1),
+                "stale_dropped": int(c.get("stale_dropped", 0)),
+                "invalid_dropped": int(c.get("invalid_dropped", 0)),
+                # the worker's telemetry: battery_mv, battery_state 0 unread, 1 ok, 2 low, 3 critical
+                "battery_v": c["battery_mv"] / 1000.0 if c.get("battery_mv") else None,
+                "battery": BATTERY_NAMES.get(c.get("battery_state", 0), ""),
+            }
+        )
     load = os.getloadavg()
-    hosts = [{"name": here, "state": "up",
-              "detail": f"administrator pid {os.getpid()}; load {load[0]:.2f} {load[1]:.2f} {load[2]:.2f}"}]
+    hosts = [
+        {
+            "name": here,
+            "state": "up",
+            "detail": f"administrator pid {os.getpid()}; load {load[0]:.2f} {load[1]:.2f} {load[2]:.2f}",
+        }
+    ]
     for h in control.hosts.values():
         st = h.status
         detail = "" if st is None else ", ".join(f"robot {k}: {v}" for k, v in sorted(st.states.items()))

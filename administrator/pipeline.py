@@ -62,15 +62,24 @@ class FrameResult:
             touching.setdefault(b, []).append(a)
         out = []
         for i, ident in enumerate(s.ids.tolist()):
+
             def num(x: float) -> float | None:
                 return None if not math.isfinite(x) else float(x)
 
-            out.append({
-                "id": ident, "x_px": num(s.xy_px[i, 0]), "y_px": num(s.xy_px[i, 1]),
-                "heading_rad": num(s.heading_rad[i]), "x_m": num(self.xy_m[i, 0]), "y_m": num(self.xy_m[i, 1]),
-                "heading_arena_rad": num(self.heading_m[i]), "confidence": float(s.confidence[i]),
-                "status": STATUS_NAMES[s.status[i]], "contact": sorted(touching.get(ident, [])),
-            })
+            out.append(
+                {
+                    "id": ident,
+                    "x_px": num(s.xy_px[i, 0]),
+                    "y_px": num(s.xy_px[i, 1]),
+                    "heading_rad": num(s.heading_rad[i]),
+                    "x_m": num(self.xy_m[i, 0]),
+                    "y_m": num(self.xy_m[i, 1]),
+                    "heading_arena_rad": num(self.heading_m[i]),
+                    "confidence": float(s.confidence[i]),
+                    "status": STATUS_NAMES[s.status[i]],
+                    "contact": sorted(touching.get(ident, [])),
+                }
+            )
         return out
 
     def edge_tuples(self, ident: int) -> list[tuple[float, float]]:
@@ -96,8 +105,9 @@ class Administrator:
     def __init__(self, cfg: AdminConfig | None = None) -> None:
         self.cfg = cfg or AdminConfig()
         self.vision = Vision(self.cfg)
-        self.tracker = Tracker(self.cfg.tracker, self.vision.ids, self.cfg.vision.robot_radius_px,
-                               self.cfg.vision.contact_margin_px)
+        self.tracker = Tracker(
+            self.cfg.tracker, self.vision.ids, self.cfg.vision.robot_radius_px, self.cfg.vision.contact_margin_px
+        )
         self.calibration = Calibration(self.cfg.calibration)
         self.stats = PipelineStats()
         anchor = self.cfg.panorama.anchor_px
@@ -110,8 +120,9 @@ class Administrator:
         n = self.vision.ids.shape[0]
         fid = frame.frame_id if isinstance(frame, Frame) else -1
         t = frame.capture_time_s if isinstance(frame, Frame) else math.nan
-        return FrameResult(fid, t, None, np.full((n, 2), np.nan), np.full(n, np.nan), {},
-                           Detections.empty(n, reason), reason)
+        return FrameResult(
+            fid, t, None, np.full((n, 2), np.nan), np.full(n, np.nan), {}, Detections.empty(n, reason), reason
+        )
 
     def between_frames(self) -> None:
         """Work the last frame left that can wait until its panoramas are out (the floor's
@@ -119,8 +130,13 @@ class Administrator:
         is done at the start of the next :meth:`process` instead, on the latency's path."""
         self.vision.refresh_background()
 
-    def process(self, frame: Frame, virtual_agents_m: object | None = None,
-                anchor_m: tuple[float, float] | None = None, anchor_channel: bool = True) -> FrameResult:
+    def process(
+        self,
+        frame: Frame,
+        virtual_agents_m: object | None = None,
+        anchor_m: tuple[float, float] | None = None,
+        anchor_channel: bool = True,
+    ) -> FrameResult:
         """Process one frame. ``virtual_agents_m``: ``(M, 2)`` arena positions of virtual
         agents every robot also sees (mixed reality); ``anchor_m``: overrides the configured
         anchor for this frame (a moving anchor); ``anchor_channel``: whether the panoramas
@@ -144,16 +160,22 @@ class Administrator:
             heading_m[vis] = self.calibration.heading_px_to_arena(state.xy_px[vis], state.heading_rad[vis])
         t1 = time.perf_counter()
         timings["track"] = t1 - t0
-        panoramas = self.panoramas(state.ids[vis], xy_m[vis], heading_m[vis], virtual_agents_m, anchor_m,
-                                   anchor_channel)
+        panoramas = self.panoramas(
+            state.ids[vis], xy_m[vis], heading_m[vis], virtual_agents_m, anchor_m, anchor_channel
+        )
         timings["panoramas"] = time.perf_counter() - t1
         self.stats.processed += 1
-        return FrameResult(frame.frame_id, frame.capture_time_s, state, xy_m, heading_m, panoramas, det, None,
-                           timings)
+        return FrameResult(frame.frame_id, frame.capture_time_s, state, xy_m, heading_m, panoramas, det, None, timings)
 
-    def panoramas(self, ids: np.ndarray, xy_m: np.ndarray, heading_m: np.ndarray,
-                  virtual_agents_m: object | None = None,
-                  anchor_m: tuple[float, float] | None = None, anchor_channel: bool = True) -> dict[int, Panorama]:
+    def panoramas(
+        self,
+        ids: np.ndarray,
+        xy_m: np.ndarray,
+        heading_m: np.ndarray,
+        virtual_agents_m: object | None = None,
+        anchor_m: tuple[float, float] | None = None,
+        anchor_channel: bool = True,
+    ) -> dict[int, Panorama]:
         """Panorama of each robot ``ids[i]`` at ``xy_m[i]`` heading ``heading_m[i]`` among the
         others and the virtual agents, with the anchor channel (unless ``anchor_channel`` is
         false)."""
@@ -161,8 +183,15 @@ class Administrator:
             return {}
         p = self.cfg.panorama
         anchor = (anchor_m if anchor_m is not None else self.anchor_m) if anchor_channel else None
-        pans = compute_panoramas(xy_m, heading_m, radius=p.robot_radius_m, anchor=anchor,
-                                 anchor_radius=p.anchor_radius_m, extra_positions=virtual_agents_m, compiled=True)
+        pans = compute_panoramas(
+            xy_m,
+            heading_m,
+            radius=p.robot_radius_m,
+            anchor=anchor,
+            anchor_radius=p.anchor_radius_m,
+            extra_positions=virtual_agents_m,
+            compiled=True,
+        )
         return dict(zip(ids.tolist(), pans))
 
 

@@ -36,8 +36,9 @@ class _TimeoutCounter:
     def timeout(self, waited_s: float) -> None:
         self.count += 1
         if self.count >= self.limit:
-            raise HardwareError(f"{self.what} stopped delivering frames: {self.count} reads in a row "
-                                f"timed out ({waited_s:.3g} s each)")
+            raise HardwareError(
+                f"{self.what} stopped delivering frames: {self.count} reads in a row timed out ({waited_s:.3g} s each)"
+            )
         raise DeadlineError(f"{self.what}: no frame within {waited_s:.3g} s")
 
     def ok(self) -> None:
@@ -57,9 +58,17 @@ class SimulatedSource(FrameSource):
 
     name = "simulated"
 
-    def __init__(self, renderer, poses_at: Callable[[float], Sequence], rng: np.random.Generator,
-                 frame_rate_hz: float = 168.0, t0_s: float = 0.0, max_frames: int | None = None,
-                 clock: Clock | None = None, sleep: Callable[[float], None] | None = None) -> None:
+    def __init__(
+        self,
+        renderer,
+        poses_at: Callable[[float], Sequence],
+        rng: np.random.Generator,
+        frame_rate_hz: float = 168.0,
+        t0_s: float = 0.0,
+        max_frames: int | None = None,
+        clock: Clock | None = None,
+        sleep: Callable[[float], None] | None = None,
+    ) -> None:
         if not isinstance(rng, np.random.Generator):
             raise InputError("rng: expected a numpy.random.Generator")
         if not frame_rate_hz > 0:
@@ -113,8 +122,9 @@ class VideoSource(FrameSource):
 
     name = "video"
 
-    def __init__(self, target: str | int | Path, timeout_s: float = 0.5, max_timeouts: int = 10,
-                 clock: Clock = time.monotonic) -> None:
+    def __init__(
+        self, target: str | int | Path, timeout_s: float = 0.5, max_timeouts: int = 10, clock: Clock = time.monotonic
+    ) -> None:
         import cv2
 
         self.cv2 = cv2
@@ -243,8 +253,13 @@ class ReplaySource(FrameSource):
 
     name = "replay"
 
-    def __init__(self, folder: str | Path, pace: bool = False, clock: Clock = time.monotonic,
-                 sleep: Callable[[float], None] = time.sleep) -> None:
+    def __init__(
+        self,
+        folder: str | Path,
+        pace: bool = False,
+        clock: Clock = time.monotonic,
+        sleep: Callable[[float], None] = time.sleep,
+    ) -> None:
         import cv2
 
         self.cv2 = cv2
@@ -259,7 +274,9 @@ class ReplaySource(FrameSource):
             self.rows = []
             for n, row in enumerate(reader, start=2):
                 try:
-                    self.rows.append((int(row["frame_id"]), float(row["capture_time_s"]), row["pixel_format"], row["file"]))
+                    self.rows.append(
+                        (int(row["frame_id"]), float(row["capture_time_s"]), row["pixel_format"], row["file"])
+                    )
                 except (TypeError, ValueError):
                     raise InputError(f"replay {index}, line {n}: malformed row {row!r}") from None
         self.pace, self.clock, self.sleep = pace, clock, sleep
@@ -318,15 +335,17 @@ class DahengSource(FrameSource):
         self.manager = gx.DeviceManager()
         count, infos = self.manager.update_device_list()
         if not count:
-            raise HardwareError("Daheng camera: gxipy found no camera (check the USB3 cable, power and "
-                                "that no other program holds it)")
+            raise HardwareError(
+                "Daheng camera: gxipy found no camera (check the USB3 cable, power and that no other program holds it)"
+            )
         try:
             if self.cfg.serial:
                 self.cam = self.manager.open_device_by_sn(self.cfg.serial)
             else:
                 if self.cfg.device_index > count:
-                    raise HardwareError(f"Daheng camera: device_index {self.cfg.device_index}, but only "
-                                        f"{count} camera(s) found")
+                    raise HardwareError(
+                        f"Daheng camera: device_index {self.cfg.device_index}, but only {count} camera(s) found"
+                    )
                 self.cam = self.manager.open_device_by_index(self.cfg.device_index)
         except HardwareError:
             raise
@@ -346,8 +365,10 @@ class DahengSource(FrameSource):
         gx, cam, c = self.gx, self.cam, self.cfg
         formats = {"BayerRG10": gx.GxPixelFormatEntry.BAYER_RG10, "BayerRG8": gx.GxPixelFormatEntry.BAYER_RG8}
         if c.pixel_format not in formats:
-            raise HardwareError(f"Daheng camera: pixel_format {c.pixel_format!r} is not a raw format it delivers "
-                                f"(use BayerRG10 or BayerRG8)")
+            raise HardwareError(
+                f"Daheng camera: pixel_format {c.pixel_format!r} is not a raw format it delivers "
+                f"(use BayerRG10 or BayerRG8)"
+            )
         cam.TriggerMode.set(gx.GxSwitchEntry.OFF)
         cam.PixelFormat.set(formats[c.pixel_format])
         cam.Width.set(c.width_px)
@@ -357,8 +378,14 @@ class DahengSource(FrameSource):
         cam.GainAuto.set(gx.GxAutoEntry.OFF)
         cam.Gain.set(float(c.gain_db))
         cam.BalanceWhiteAuto.set(gx.GxAutoEntry.OFF)
-        for selector, ratio in zip((gx.GxBalanceRatioSelectorEntry.RED, gx.GxBalanceRatioSelectorEntry.GREEN,
-                                    gx.GxBalanceRatioSelectorEntry.BLUE), c.balance_ratios):
+        for selector, ratio in zip(
+            (
+                gx.GxBalanceRatioSelectorEntry.RED,
+                gx.GxBalanceRatioSelectorEntry.GREEN,
+                gx.GxBalanceRatioSelectorEntry.BLUE,
+            ),
+            c.balance_ratios,
+        ):
             cam.BalanceRatioSelector.set(selector)
             cam.BalanceRatio.set(float(ratio))
         cam.AcquisitionFrameRateMode.set(gx.GxSwitchEntry.ON)
@@ -389,8 +416,13 @@ class DahengSource(FrameSource):
                 continue
             self._timeouts.ok()
             # no copy: gxipy gives every image its own buffer, which the array keeps alive
-            return Frame(np.ascontiguousarray(img), self.clock(), int(raw.get_frame_id()), fmt,
-                         {"source": "daheng", "device_timestamp": int(raw.get_timestamp())})
+            return Frame(
+                np.ascontiguousarray(img),
+                self.clock(),
+                int(raw.get_frame_id()),
+                fmt,
+                {"source": "daheng", "device_timestamp": int(raw.get_timestamp())},
+            )
 
     def _close_device(self) -> None:
         try:
@@ -420,11 +452,12 @@ class HarvestersSource(FrameSource):
         try:
             from harvesters.core import Harvester
         except ImportError:
-            raise HardwareError("the GenTL backend needs the harvesters package (`pip install harvesters`) "
-                                "and a GenTL producer (.cti) from your camera's vendor") from None
+            raise HardwareError(
+                "the GenTL backend needs the harvesters package (`pip install harvesters`) "
+                "and a GenTL producer (.cti) from your camera's vendor"
+            ) from None
         if not self.cfg.gentl_producer or not Path(self.cfg.gentl_producer).is_file():
-            raise HardwareError(f"GenTL camera: camera.gentl_producer = {self.cfg.gentl_producer!r} is not a "
-                                f".cti file")
+            raise HardwareError(f"GenTL camera: camera.gentl_producer = {self.cfg.gentl_producer!r} is not a .cti file")
         self.clock = clock
         self._timeouts = _TimeoutCounter("GenTL camera", self.cfg.max_timeouts)
         self.h = Harvester()
@@ -497,10 +530,20 @@ def read_image(path: str | Path) -> Frame:
     elif img.ndim == 3 and img.dtype == np.uint8 and img.shape[2] in (3, 4):
         img, fmt = np.ascontiguousarray(img[:, :, :3]), "BGR8"
     else:
-        raise InputError(f"{path}: unsupported image ({img.dtype}, shape {img.shape}); expected a 16-bit or "
-                         f"8-bit mosaic or an 8-bit colour image")
+        raise InputError(
+            f"{path}: unsupported image ({img.dtype}, shape {img.shape}); expected a 16-bit or "
+            f"8-bit mosaic or an 8-bit colour image"
+        )
     return Frame(img, 0.0, 0, fmt, {"source": str(path)})
 
 
-__all__ = ["SimulatedSource", "VideoSource", "FrameRecorder", "ReplaySource", "DahengSource",
-           "HarvestersSource", "read_image", "GXIPY_MISSING"]
+__all__ = [
+    "SimulatedSource",
+    "VideoSource",
+    "FrameRecorder",
+    "ReplaySource",
+    "DahengSource",
+    "HarvestersSource",
+    "read_image",
+    "GXIPY_MISSING",
+]

@@ -66,26 +66,41 @@ class Tracker:
     further apart than touching still counts as contact.
     """
 
-    def __init__(self, cfg: TrackerConfig, ids: np.ndarray | list[int], radius_px: float,
-                 contact_margin_px: float = 3.0) -> None:
+    def __init__(
+        self, cfg: TrackerConfig, ids: np.ndarray | list[int], radius_px: float, contact_margin_px: float = 3.0
+    ) -> None:
         self.cfg = cfg
         self.ids = np.asarray(ids, dtype=np.int64)
         n = self.ids.shape[0]
         self.radius = float(radius_px)
         self.margin = float(contact_margin_px)
-        self.tracks = Tracks(pos=np.full((n, 2), np.nan), vel=np.zeros((n, 2)), heading=np.full(n, np.nan),
-                             t_seen=np.full(n, -np.inf), status=np.full(n, UNSEEN, np.int64),
-                             evidence=np.zeros(n), quality=np.zeros(n))
+        self.tracks = Tracks(
+            pos=np.full((n, 2), np.nan),
+            vel=np.zeros((n, 2)),
+            heading=np.full(n, np.nan),
+            t_seen=np.full(n, -np.inf),
+            status=np.full(n, UNSEEN, np.int64),
+            evidence=np.zeros(n),
+            quality=np.zeros(n),
+        )
         self._contacts: set[tuple[int, int]] = set()
         self._k = None
         self._scratch_arrays: AssignScratch | None = None
         params = TrackerParams(
-            sigma_px=float(cfg.sigma_px), accel_px_s2=float(cfg.accel_px_s2), gate_px=float(cfg.gate_px),
-            max_speed_px_s=float(cfg.max_speed_px_s), colour_weight=float(cfg.colour_weight),
-            unassigned_cost=float(cfg.unassigned_cost), reacquire_cost=float(cfg.reacquire_cost),
-            reacquire_confidence=float(cfg.reacquire_confidence), lost_after_s=float(cfg.lost_after_s),
-            velocity_gain=float(cfg.velocity_gain), identity_memory=float(cfg.identity_memory),
-            confidence_tau_s=float(cfg.confidence_tau_s), contact_px=2.0 * self.radius + self.margin)
+            sigma_px=float(cfg.sigma_px),
+            accel_px_s2=float(cfg.accel_px_s2),
+            gate_px=float(cfg.gate_px),
+            max_speed_px_s=float(cfg.max_speed_px_s),
+            colour_weight=float(cfg.colour_weight),
+            unassigned_cost=float(cfg.unassigned_cost),
+            reacquire_cost=float(cfg.reacquire_cost),
+            reacquire_confidence=float(cfg.reacquire_confidence),
+            lost_after_s=float(cfg.lost_after_s),
+            velocity_gain=float(cfg.velocity_gain),
+            identity_memory=float(cfg.identity_memory),
+            confidence_tau_s=float(cfg.confidence_tau_s),
+            contact_px=2.0 * self.radius + self.margin,
+        )
         self._params = np.array(params, dtype=np.float64)  # as track_step takes them (tracker_params)
         self.frames = 0
 
@@ -117,9 +132,15 @@ class Tracker:
             cap = max(2 * d, 16)
             m = n + cap
             self._scratch_arrays = AssignScratch(
-                cost=np.zeros((cap, m)), row_of_col=np.zeros(m, np.int64), u=np.zeros(cap + 1), v=np.zeros(m + 1),
-                p=np.zeros(m + 1, np.int64), way=np.zeros(m + 1, np.int64), minv=np.zeros(m + 1),
-                used=np.zeros(m + 1, np.int64))
+                cost=np.zeros((cap, m)),
+                row_of_col=np.zeros(m, np.int64),
+                u=np.zeros(cap + 1),
+                v=np.zeros(m + 1),
+                p=np.zeros(m + 1, np.int64),
+                way=np.zeros(m + 1, np.int64),
+                minv=np.zeros(m + 1),
+                used=np.zeros(m + 1, np.int64),
+            )
         return self._scratch_arrays
 
     def update(self, t_s: float, det: Detections) -> TrackState:
@@ -127,11 +148,20 @@ class Tracker:
         n = self.ids.shape[0]
         d = len(det)
         scratch = self._scratch(d)
-        out = StepOutput(assigned=np.empty(n, np.int64), event=np.empty(n, np.int64), xy=np.empty((n, 2)),
-                         confidence=np.empty(n), pairs=np.empty((max(1, n * (n - 1) // 2), 2), np.int64))
+        out = StepOutput(
+            assigned=np.empty(n, np.int64),
+            event=np.empty(n, np.int64),
+            xy=np.empty((n, 2)),
+            confidence=np.empty(n),
+            pairs=np.empty((max(1, n * (n - 1) // 2), 2), np.int64),
+        )
         ll = det.identity_loglik if d else np.zeros((0, n))
-        detected = Detected(xy=np.ascontiguousarray(det.xy_px, dtype=np.float64).reshape(-1, 2),
-                            heading=det.heading_rad, loglik=np.ascontiguousarray(ll), quality=det.quality)
+        detected = Detected(
+            xy=np.ascontiguousarray(det.xy_px, dtype=np.float64).reshape(-1, 2),
+            heading=det.heading_rad,
+            loglik=np.ascontiguousarray(ll),
+            quality=det.quality,
+        )
         n_pairs = self.kernels.track_step(float(t_s), self.tracks, detected, d, self._params, scratch, out)
         event, pairs, tracks = out.event, out.pairs, self.tracks
         events: list[tuple[str, int]] = []
@@ -146,5 +176,14 @@ class Tracker:
             events += [("separated", pair[0]), ("separated", pair[1])]
         self._contacts = now
         self.frames += 1
-        return TrackState(ids.copy(), out.xy, tracks.heading.copy(), tracks.vel.copy(), tracks.status.copy(),
-                          out.confidence, out.assigned, sorted(now), events)
+        return TrackState(
+            ids.copy(),
+            out.xy,
+            tracks.heading.copy(),
+            tracks.vel.copy(),
+            tracks.status.copy(),
+            out.confidence,
+            out.assigned,
+            sorted(now),
+            events,
+        )

@@ -27,16 +27,23 @@ from shared.panorama import compute_panoramas
 from shared.wire import FrameAck
 
 
-def truth_frame(snap, robots: Sequence[int], radius_m: float, anchor_m: tuple[float, float] | None,
-                anchor_radius_a: float = 1.0, compiled: bool = False) -> PanoramaFrame:
+def truth_frame(
+    snap,
+    robots: Sequence[int],
+    radius_m: float,
+    anchor_m: tuple[float, float] | None,
+    anchor_radius_a: float = 1.0,
+    compiled: bool = False,
+) -> PanoramaFrame:
     """Every robot's exact panorama from the world's poses (metres -> agent radii here).
 
     ``robots[i]`` is the id of the world's i-th BOLT; ``anchor_m`` the anchor's centre (m) or
     ``None``; the capture time is the snapshot's ``wall_ns`` (when the world took it)."""
     a = radius_m
     anchor = None if anchor_m is None else (anchor_m[0] / a, anchor_m[1] / a)
-    pans = compute_panoramas(snap.positions / a, snap.headings, radius=1.0, anchor=anchor,
-                             anchor_radius=anchor_radius_a, compiled=compiled)
+    pans = compute_panoramas(
+        snap.positions / a, snap.headings, radius=1.0, anchor=anchor, anchor_radius=anchor_radius_a, compiled=compiled
+    )
     return PanoramaFrame(snap.wall_ns, snap.scene_ns, list(robots), snap.headings.tolist(), pans)
 
 
@@ -59,14 +66,23 @@ class ClosedLoop:
     :func:`truth_frame` with the anchor at the origin when the model uses one).
     """
 
-    def __init__(self, hub: LoopHub, robots: Sequence[int], radius_m: float, world=None, poses=None,
-                 perceive: Callable | None = None, ack_timeout_s: float = 5.0) -> None:
+    def __init__(
+        self,
+        hub: LoopHub,
+        robots: Sequence[int],
+        radius_m: float,
+        world=None,
+        poses=None,
+        perceive: Callable | None = None,
+        ack_timeout_s: float = 5.0,
+    ) -> None:
         self.hub, self.world, self.poses = hub, world, poses
         self.robots = list(robots)
         params = hub.settings.model
         anchor = (0.0, 0.0) if params.anchor else None
-        self.perceive = perceive or (lambda snap: truth_frame(snap, self.robots, radius_m, anchor,
-                                                              params.anchor_radius_a))
+        self.perceive = perceive or (
+            lambda snap: truth_frame(snap, self.robots, radius_m, anchor, params.anchor_radius_a)
+        )
         self.ack_timeout_s = ack_timeout_s
         self.snapshot = None
         self.missing_total = 0
@@ -89,8 +105,9 @@ class ClosedLoop:
         snap = self.snapshot
         self.snapshot = self.world.step(1)
         t4 = time.monotonic_ns()
-        return StepResult(seq, snap, acks, missing,
-                          {"perceive": t1 - t0, "publish": t2 - t1, "acks": t3 - t2, "world_step": t4 - t3})
+        return StepResult(
+            seq, snap, acks, missing, {"perceive": t1 - t0, "publish": t2 - t1, "acks": t3 - t2, "world_step": t4 - t3}
+        )
 
     def step_realtime(self, timeout_s: float = 1.0) -> StepResult | None:
         """Publish panoramas of the newest world snapshot (waiting at most ``timeout_s`` for
@@ -114,5 +131,9 @@ def latency_summary(values_ms: np.ndarray) -> dict[str, float]:
     """``p50``, ``p99`` and ``max`` (ms) of a latency sample; NaN when empty."""
     if values_ms.size == 0:
         return {"p50": float("nan"), "p99": float("nan"), "max": float("nan"), "n": 0}
-    return {"p50": float(np.percentile(values_ms, 50)), "p99": float(np.percentile(values_ms, 99)),
-            "max": float(values_ms.max()), "n": int(values_ms.size)}
+    return {
+        "p50": float(np.percentile(values_ms, 50)),
+        "p99": float(np.percentile(values_ms, 99)),
+        "max": float(values_ms.max()),
+        "n": int(values_ms.size),
+    }

@@ -54,8 +54,7 @@ def hue_deg(rgb: np.ndarray) -> np.ndarray:
     mn = np.minimum(np.minimum(r, g), b)
     c = mx - mn
     safe = np.where(c > 0, c, 1.0)
-    h = np.where(mx == r, ((g - b) / safe) % 6.0,
-                 np.where(mx == g, (b - r) / safe + 2.0, (r - g) / safe + 4.0))
+    h = np.where(mx == r, ((g - b) / safe) % 6.0, np.where(mx == g, (b - r) / safe + 2.0, (r - g) / safe + 4.0))
     return np.where(c > 0, (60.0 * h) % 360.0, np.nan)
 
 
@@ -89,8 +88,20 @@ class Detections:
     @classmethod
     def empty(cls, n_ids: int, dropped: str | None = None) -> Detections:
         z = np.zeros(0)
-        return cls(np.zeros((0, 2)), z, np.zeros((0, n_ids)), np.zeros(0, np.int64), z, z,
-                   np.zeros(0, bool), z, z, np.zeros(0, np.int64), 0, dropped)
+        return cls(
+            np.zeros((0, 2)),
+            z,
+            np.zeros((0, n_ids)),
+            np.zeros(0, np.int64),
+            z,
+            z,
+            np.zeros(0, bool),
+            z,
+            z,
+            np.zeros(0, np.int64),
+            0,
+            dropped,
+        )
 
     def __len__(self) -> int:
         return int(self.xy_px.shape[0])
@@ -194,12 +205,24 @@ class Vision:
             if int(self.peak[0]) > top:
                 return self._dropped(n_ids, "corrupt", times, t0)
             self._estimate_floor()
-            n = k.label_coarse(self.coarse, self._threshold(), self.parent, self.prov, self.cstats,
-                               self.prev_row, self.cur_row)
+            n = k.label_coarse(
+                self.coarse, self._threshold(), self.parent, self.prov, self.cstats, self.prev_row, self.cur_row
+            )
         else:
             # the last estimate stands: sample and label in one pass
-            args = (stride, black, scale, self._threshold(), self.coarse, self.parent, self.prov, self.cstats,
-                    self.prev_row, self.cur_row, self.peak)
+            args = (
+                stride,
+                black,
+                scale,
+                self._threshold(),
+                self.coarse,
+                self.parent,
+                self.prov,
+                self.cstats,
+                self.prev_row,
+                self.cur_row,
+                self.peak,
+            )
             n = k.detect_mosaic(img, *args) if bayer else k.detect_colour(img, stride, *args[2:])
             if int(self.peak[0]) > top:
                 return self._dropped(n_ids, "corrupt", times, t0)
@@ -215,8 +238,19 @@ class Vision:
         margin = v.crop_margin_r * r + stride
         # blobs whose crops would overlap go into one crop, so no light is seen by two crops
         gap = max(v.cluster_gap_r * r, 2.0 * margin + 4.0)
-        nb = k.cluster_boxes(self.cstats, n, stride, v.coarse_min_count, gap, margin, v.max_crop_r * r,
-                             img.shape[0], img.shape[1], self.parent, self.boxes)
+        nb = k.cluster_boxes(
+            self.cstats,
+            n,
+            stride,
+            v.coarse_min_count,
+            gap,
+            margin,
+            v.max_crop_r * r,
+            img.shape[0],
+            img.shape[1],
+            self.parent,
+            self.boxes,
+        )
         t1 = time.perf_counter()
         times["detect"] = t1 - t0
         if bayer:
@@ -229,14 +263,44 @@ class Vision:
             return self._dropped(n_ids, "cluttered", times, t0)
         t2 = time.perf_counter()
         times["demosaic"] = t2 - t1
-        m = k.segment_crops(self.buf, self.offsets, self.tops, self.boxes, nb, floor / 2.0, v.white_dn,
-                            v.white_rel, v.chroma_dn, v.chroma_rel, v.saturation, v.clip_dn, v.min_component_px,
-                            v.hue_join_deg, v.split_r * r, self.kind_map, self.hue_map, self.labels, self.stack,
-                            self.members, self.comps)
+        m = k.segment_crops(
+            self.buf,
+            self.offsets,
+            self.tops,
+            self.boxes,
+            nb,
+            floor / 2.0,
+            v.white_dn,
+            v.white_rel,
+            v.chroma_dn,
+            v.chroma_rel,
+            v.saturation,
+            v.clip_dn,
+            v.min_component_px,
+            v.hue_join_deg,
+            v.split_r * r,
+            self.kind_map,
+            self.hue_map,
+            self.labels,
+            self.stack,
+            self.members,
+            self.comps,
+        )
         if m < 0:
             return self._dropped(n_ids, "cluttered", times, t0)
-        nr = k.assemble_robots(self.comps, m, nb, r, v.led_offset_r, v.matrix_side_r, v.min_white_px,
-                               v.min_led_px, self.cand, self.used, self.robots)
+        nr = k.assemble_robots(
+            self.comps,
+            m,
+            nb,
+            r,
+            v.led_offset_r,
+            v.matrix_side_r,
+            v.min_white_px,
+            v.min_led_px,
+            self.cand,
+            self.used,
+            self.robots,
+        )
         det = self._identify(self.robots[:nr], self.comps, nb)
         times["identify"] = time.perf_counter() - t2
         det.timings_s = times
@@ -285,15 +349,30 @@ class Vision:
         hues = np.zeros((nr, 2))
         best = np.zeros(nr, np.int64)
         conf = np.zeros(nr)
-        d = self.kernels.identify_robots(robots, nr, comps, self.radius, self.hues, v.hue_sigma_deg, v.hue_outlier,
-                                         self.front_index, self.back_index, keep, np.zeros(c), np.zeros(c), ll,
-                                         hues, best, conf)
+        d = self.kernels.identify_robots(
+            robots,
+            nr,
+            comps,
+            self.radius,
+            self.hues,
+            v.hue_sigma_deg,
+            v.hue_outlier,
+            self.front_index,
+            self.back_index,
+            keep,
+            np.zeros(c),
+            np.zeros(c),
+            ll,
+            hues,
+            best,
+            conf,
+        )
         robots = robots[keep.astype(bool)]
         ll, hues, best, conf = ll[:d], hues[:d], best[:d], conf[:d]
         hues[hues < 0] = np.nan
         single = robots[:, R_SINGLE] > 0
         quality = np.clip(1.0 - robots[:, R_SCORE], 0.0, 1.0) * np.where(single, 0.5, 1.0)
-        xy = robots[:, R_X:R_Y + 1].copy()
+        xy = robots[:, R_X : R_Y + 1].copy()
         heading = robots[:, R_HEADING].copy()
         # parallax: the lights are above the floor, so they image too far from the optical
         # axis; their ground point is the same ray scaled back to the floor
@@ -303,8 +382,19 @@ class Vision:
         if off:
             xy[:, 0] += off * np.cos(heading)
             xy[:, 1] += off * np.sin(heading)
-        return Detections(xy, heading, ll, self.ids[best], conf, quality, single, hues[:, 0], hues[:, 1],
-                          robots[:, R_CROP].astype(np.int64), nb)
+        return Detections(
+            xy,
+            heading,
+            ll,
+            self.ids[best],
+            conf,
+            quality,
+            single,
+            hues[:, 0],
+            hues[:, 1],
+            robots[:, R_CROP].astype(np.int64),
+            nb,
+        )
 
 
 def measure_hues(detections: list[Detections], cfg: AdminConfig, min_confidence: float = 0.9) -> list[float | None]:

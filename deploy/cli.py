@@ -69,7 +69,7 @@ def _point(text: str) -> tuple[float, float]:
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("panorama", help="one observer's exact binary panorama of a scene")
-    p.add_argument("--positions", type=_json_list, required=True, help='JSON list of [x, y]')
+    p.add_argument("--positions", type=_json_list, required=True, help="JSON list of [x, y]")
     p.add_argument("--headings", type=_json_list, required=True, help="JSON list of radians")
     p.add_argument("--observer", type=int, required=True, help="index of the observer")
     p.add_argument("--radius", type=float, default=1.0, help="disc radius a (default 1)")
@@ -86,8 +86,9 @@ def _panorama(args: argparse.Namespace) -> int:
     n = len(args.positions)
     if not 0 <= args.observer < n:
         raise InputError(f"--observer {args.observer}: must be in [0, {n - 1}]")
-    pans = compute_panoramas(args.positions, args.headings, radius=args.radius, anchor=args.anchor,
-                             anchor_radius=args.anchor_radius)
+    pans = compute_panoramas(
+        args.positions, args.headings, radius=args.radius, anchor=args.anchor, anchor_radius=args.anchor_radius
+    )
     print(json.dumps(pans[args.observer].to_json(args.radius)))
     return 0
 
@@ -105,8 +106,9 @@ class FlockParser(argparse.ArgumentParser):
         # registered without a help line (flock run-admin, run-camera), stay out of sight
         if isinstance(action, argparse._SubParsersAction) and value not in action.choices:
             shown = [c.dest for c in action._choices_actions] or list(action.choices)
-            raise argparse.ArgumentError(action, f"invalid choice: {value!r} (choose from "
-                                                 + ", ".join(repr(c) for c in shown) + ")")
+            raise argparse.ArgumentError(
+                action, f"invalid choice: {value!r} (choose from " + ", ".join(repr(c) for c in shown) + ")"
+            )
         super()._check_value(action, value)
 
     def parse_known_args(self, args=None, namespace=None):
@@ -138,11 +140,21 @@ def version() -> str:
 def build_parser() -> argparse.ArgumentParser:
     parser = FlockParser(prog="flock", description="visflock: visual collective behaviour on robots")
     parser.add_argument("--version", action="version", version=f"%(prog)s {version()}")
-    parser.add_argument("-v", "--verbose", action="count", default=0,
-                        help="more log records on stderr than its warnings: -v info, -vv debug (flock run: -v "
-                             "debug, in its run.log too)")
-    parser.add_argument("-q", "--quiet", action="count", default=0,
-                        help="fewer: -q errors only, -qq none (flock run: -q its warnings, progress and end only)")
+    parser.add_argument(
+        "-v",
+        "--verbose",
+        action="count",
+        default=0,
+        help="more log records on stderr than its warnings: -v info, -vv debug (flock run: -v "
+        "debug, in its run.log too)",
+    )
+    parser.add_argument(
+        "-q",
+        "--quiet",
+        action="count",
+        default=0,
+        help="fewer: -q errors only, -qq none (flock run: -q its warnings, progress and end only)",
+    )
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for name in COMMAND_MODULES:
         try:
@@ -162,8 +174,9 @@ def main(argv: list[str] | None = None) -> int:
     # a process flock run started logs at the level and under the name the run gave it
     # (its stderr becomes the run's run.log); any other command logs warnings to stderr
     level = env_level()
-    configure(os.environ.get(PROCESS_ENV) or f"flock-{args.command}",
-              level if level is not None else level_of(args.verbosity))
+    configure(
+        os.environ.get(PROCESS_ENV) or f"flock-{args.command}", level if level is not None else level_of(args.verbosity)
+    )
     try:
         return int(args.handler(args) or 0)
     except VisflockError as exc:

@@ -41,13 +41,13 @@ def flock_argv(*args: str) -> list[str]:
     return [sys.executable, "-m", "deploy.cli", *args]
 
 
-def spawn(argv: list[str], ready: bool = False, timeout_s: float = 30.0, env: dict | None = None,
-          stderr=None) -> Child:
+def spawn(argv: list[str], ready: bool = False, timeout_s: float = 30.0, env: dict | None = None, stderr=None) -> Child:
     """Start ``argv``; with ``ready``, wait (deadline ``timeout_s``) for its JSON ready line."""
     full_env = dict(os.environ if env is None else env)
     full_env["PYTHONPATH"] = os.pathsep.join([str(ROOT), full_env.get("PYTHONPATH", "")]).rstrip(os.pathsep)
-    popen = subprocess.Popen(argv, cwd=ROOT, env=full_env, stdout=subprocess.PIPE if ready else subprocess.DEVNULL,
-                             stderr=stderr, text=True)
+    popen = subprocess.Popen(
+        argv, cwd=ROOT, env=full_env, stdout=subprocess.PIPE if ready else subprocess.DEVNULL, stderr=stderr, text=True
+    )
     if not ready:
         return Child(popen, None)
     sel = selectors.DefaultSelector()
@@ -61,8 +61,7 @@ def spawn(argv: list[str], ready: bool = False, timeout_s: float = 30.0, env: di
             if sel.select(remaining):
                 line = popen.stdout.readline()
                 if not line:
-                    raise HardwareError(f"{' '.join(argv[3:5])}: exited before it was ready "
-                                        f"(status {popen.wait(5)})")
+                    raise HardwareError(f"{' '.join(argv[3:5])}: exited before it was ready (status {popen.wait(5)})")
                 try:
                     info = json.loads(line)
                 except json.JSONDecodeError:

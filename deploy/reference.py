@@ -81,8 +81,11 @@ def _cell(text: str) -> str:
 
 def _prose(text: str) -> str:
     """Docstring text as Markdown: reST literals and roles as code, paragraphs kept."""
-    text = re.sub(r":[a-z]+:`(~?)([^`]+)`",
-                  lambda m: "``" + (m.group(2).rsplit(".", 1)[-1] if m.group(1) else m.group(2)) + "``", text)
+    text = re.sub(
+        r":[a-z]+:`(~?)([^`]+)`",
+        lambda m: "``" + (m.group(2).rsplit(".", 1)[-1] if m.group(1) else m.group(2)) + "``",
+        text,
+    )
     return text.replace("``", "`")
 
 
@@ -93,6 +96,7 @@ def slug(heading: str) -> str:
 
 
 # --- the command line --------------------------------------------------------------------
+
 
 def _subcommands(parser: argparse.ArgumentParser) -> list[tuple[str, str, argparse.ArgumentParser]]:
     """``(name, help, parser)`` of each subcommand ``parser --help`` lists, in its order.
@@ -111,8 +115,15 @@ def _subcommands(parser: argparse.ArgumentParser) -> list[tuple[str, str, argpar
 
 
 # What an option's ``type`` converter reads, by the converter's name (others: the name itself).
-VALUE_KINDS = {"int": "integer", "float": "number", "_finite": "number", "str": "text", "Path": "path",
-               "_json_list": "JSON list", "_point": "X,Y"}
+VALUE_KINDS = {
+    "int": "integer",
+    "float": "number",
+    "_finite": "number",
+    "str": "text",
+    "Path": "path",
+    "_json_list": "JSON list",
+    "_point": "X,Y",
+}
 
 
 def _value(action: argparse.Action) -> str:
@@ -162,10 +173,17 @@ def _command_sections(parser: argparse.ArgumentParser, path: str) -> Iterator[st
             lines += ["", _cell(sub.description)]
         children = _subcommands(sub)
         if children:
-            lines += ["", "Subcommands: " + ", ".join(f"[`{child}`](#{slug(f'{command} {child}')})"
-                                                    for child, _, _ in children) + "."]
-        rows = [a for a in sub._actions
-                if a.help is not argparse.SUPPRESS and not isinstance(a, (argparse._HelpAction, argparse._SubParsersAction))]
+            lines += [
+                "",
+                "Subcommands: "
+                + ", ".join(f"[`{child}`](#{slug(f'{command} {child}')})" for child, _, _ in children)
+                + ".",
+            ]
+        rows = [
+            a
+            for a in sub._actions
+            if a.help is not argparse.SUPPRESS and not isinstance(a, (argparse._HelpAction, argparse._SubParsersAction))
+        ]
         if rows:
             lines += ["", "| argument | value | default | help |", "|---|---|---|---|"]
             for a in rows:
@@ -182,9 +200,11 @@ def render_cli(parser: argparse.ArgumentParser | None = None) -> str:
     head = [
         "# Command line reference",
         "",
-        (f"Generated from the `flock` parser by `{REGENERATE}`: do not edit by hand. "
-         "`flock COMMAND --help` prints the same; `flock --version` the installed version. A configuration or input error ends any command "
-         "with a one-line `flock: error: ...` and exit status 2."),
+        (
+            f"Generated from the `flock` parser by `{REGENERATE}`: do not edit by hand. "
+            "`flock COMMAND --help` prints the same; `flock --version` the installed version. A configuration or input error ends any command "
+            "with a one-line `flock: error: ...` and exit status 2."
+        ),
         "",
         "| command | what it does |",
         "|---|---|",
@@ -194,6 +214,7 @@ def render_cli(parser: argparse.ArgumentParser | None = None) -> str:
 
 
 # --- the configuration -------------------------------------------------------------------
+
 
 @dataclasses.dataclass(frozen=True)
 class Table:
@@ -242,7 +263,12 @@ def _is_instance(value: Any) -> bool:
 def _array_item(hint: Any) -> type | None:
     """The settings class of ``tuple[Spec, ...]`` (an array of tables), else None."""
     args = typing.get_args(hint)
-    if typing.get_origin(hint) is tuple and len(args) == 2 and args[1] is Ellipsis and dataclasses.is_dataclass(args[0]):
+    if (
+        typing.get_origin(hint) is tuple
+        and len(args) == 2
+        and args[1] is Ellipsis
+        and dataclasses.is_dataclass(args[0])
+    ):
         return args[0]
     return None
 
@@ -292,7 +318,9 @@ def _type_name(hint: Any, value: Any) -> str:
         return "[" + ", ".join(_type_name(a, None) for a in args) + "]"
     if hint is dict or origin is dict:
         return "table"
-    return {bool: "bool", int: "integer", float: "number", str: "string"}.get(hint, getattr(hint, "__name__", str(hint)))
+    return {bool: "bool", int: "integer", float: "number", str: "string"}.get(
+        hint, getattr(hint, "__name__", str(hint))
+    )
 
 
 def toml_value(value: Any) -> str:
@@ -371,7 +399,7 @@ def key_docs(cls: type) -> dict[str, str]:
             doc = next((c for c in clauses if (m := _NAMED.match(c)) and f"``{f.name}``" in m.group(1)), "")
             m = _NAMED.match(doc)
             if m and m.group(1) == f"``{f.name}``":
-                doc = doc[m.end():]
+                doc = doc[m.end() :]
         out[f.name] = _prose(doc).rstrip(";").strip()
     return out
 
@@ -383,18 +411,27 @@ def _heading(table: Table) -> str:
 def _render_table(table: Table, level: str, seen: dict[type, tuple[str, Any]]) -> str:
     heading = _heading(table)
     lines = [f"{level} `{heading}`" if table.name else f"{level} {heading}", ""]
-    fields = [f for f in dataclasses.fields(table.cls) if f.init and (table.cls, f.name) not in LOADER_KEYS
-              and (table.keys is None or f.name in table.keys)]
-    defaults = {f.name: getattr(table.defaults, f.name) if table.defaults is not None else _field_default(f)
-                for f in fields}
+    fields = [
+        f
+        for f in dataclasses.fields(table.cls)
+        if f.init and (table.cls, f.name) not in LOADER_KEYS and (table.keys is None or f.name in table.keys)
+    ]
+    defaults = {
+        f.name: getattr(table.defaults, f.name) if table.defaults is not None else _field_default(f) for f in fields
+    }
     first = seen.get(table.cls)
     if first is not None and table.keys is None:
         anchor, other = first
-        changed = [f"`{k} = {toml_value(v)}`" for k, v in defaults.items()
-                   if not _nested(table.cls, next(f for f in fields if f.name == k), v)
-                   and (other is None or getattr(other, k) != v)]
-        lines.append(f"The keys of [`{anchor}`](#{slug(anchor)})"
-                     + (f", with these defaults: {', '.join(changed)}." if changed and other is not None else "."))
+        changed = [
+            f"`{k} = {toml_value(v)}`"
+            for k, v in defaults.items()
+            if not _nested(table.cls, next(f for f in fields if f.name == k), v)
+            and (other is None or getattr(other, k) != v)
+        ]
+        lines.append(
+            f"The keys of [`{anchor}`](#{slug(anchor)})"
+            + (f", with these defaults: {', '.join(changed)}." if changed and other is not None else ".")
+        )
         return "\n".join(lines)
     if table.keys is None:
         seen[table.cls] = (heading, table.defaults)
@@ -406,8 +443,10 @@ def _render_table(table: Table, level: str, seen: dict[type, tuple[str, Any]]) -
         if _nested(table.cls, f, value) is not None or (table.cls, f.name) in PLAIN_TABLES:
             continue
         unit = unit_of(f.name)
-        rows.append(f"| `{f.name}` | {_cell(_type_name(hints.get(f.name, Any), value))} | `{_cell(toml_value(value))}` "
-                    f"| {_cell(_range(f.metadata))} | {unit} | {_cell(docs.get(f.name, ''))} |")
+        rows.append(
+            f"| `{f.name}` | {_cell(_type_name(hints.get(f.name, Any), value))} | `{_cell(toml_value(value))}` "
+            f"| {_cell(_range(f.metadata))} | {unit} | {_cell(docs.get(f.name, ''))} |"
+        )
     if rows:
         lines += ["| key | type | default | range | unit | doc |", "|---|---|---|---|---|---|", *rows]
     else:
@@ -418,30 +457,46 @@ def _render_table(table: Table, level: str, seen: dict[type, tuple[str, Any]]) -
 def _files() -> list[tuple[str, str, list[Table]]]:
     """``(title, what reads it, tables)`` of every TOML file a user writes."""
     return [
-        ("The run configuration",
-         ("`flock run --config FILE` and `flock campaign --config FILE` read every table; `flock world "
-         "--config` reads `[world]`, `flock worker --config` `[worker]`, `flock sim render --config` "
-         "`[render]` and `[admin.palette]`. `[run]` wins over the other tables where they overlap "
-         "(robots, clock, frame period, seed, gains); the run folder keeps the resolved file, i.e. "
-         "what ran."),
-         list(tables("", RunConfig, RunConfig()))[1:]),
-        ("The administrator's configuration",
-         ("For vision on a real camera: `flock loop admin FLEET --vision FILE`, the calibrations' and "
-          "fleet campaigns' `--vision FILE` and `flock admin detect --config FILE` read the run "
-          "configuration's [`[admin]`](#admin) tables (with a fleet, its palette, robot radius and anchor win); `flock admin "
-          "palette --config FILE` reads [`[admin.palette]`](#adminpalette)."),
-         []),
-        ("The fleet file",
-         ("`flock deploy ... FLEET`, `flock host`, `flock loop admin FLEET`, `flock campaign --fleet`, "
-         "`flock calibrate ... --fleet`: the hosts, adapters and robots of a real fleet. `hosts` and "
-         "`robots` are arrays of tables (`[[hosts]]`, `[[robots]]`); a relative path is read from the "
-         "fleet file's folder."),
-         list(tables("", Fleet))),
-        ("The simulator",
-         ("`flock sim ... --set KEY=VALUE` sets a key of `[model]` (repeatable); a simulated run's or "
-         "sweep's folder records both tables (`config.toml`, the sweep's spec), which is how a sweep "
-         "resumes."),
-         [*tables("model", ModelParams, ModelParams()), *tables("sim", SimConfig, SimConfig())]),
+        (
+            "The run configuration",
+            (
+                "`flock run --config FILE` and `flock campaign --config FILE` read every table; `flock world "
+                "--config` reads `[world]`, `flock worker --config` `[worker]`, `flock sim render --config` "
+                "`[render]` and `[admin.palette]`. `[run]` wins over the other tables where they overlap "
+                "(robots, clock, frame period, seed, gains); the run folder keeps the resolved file, i.e. "
+                "what ran."
+            ),
+            list(tables("", RunConfig, RunConfig()))[1:],
+        ),
+        (
+            "The administrator's configuration",
+            (
+                "For vision on a real camera: `flock loop admin FLEET --vision FILE`, the calibrations' and "
+                "fleet campaigns' `--vision FILE` and `flock admin detect --config FILE` read the run "
+                "configuration's [`[admin]`](#admin) tables (with a fleet, its palette, robot radius and anchor win); `flock admin "
+                "palette --config FILE` reads [`[admin.palette]`](#adminpalette)."
+            ),
+            [],
+        ),
+        (
+            "The fleet file",
+            (
+                "`flock deploy ... FLEET`, `flock host`, `flock loop admin FLEET`, `flock campaign --fleet`, "
+                "`flock calibrate ... --fleet`: the hosts, adapters and robots of a real fleet. `hosts` and "
+                "`robots` are arrays of tables (`[[hosts]]`, `[[robots]]`); a relative path is read from the "
+                "fleet file's folder."
+            ),
+            list(tables("", Fleet)),
+        ),
+        (
+            "The simulator",
+            (
+                "`flock sim ... --set KEY=VALUE` sets a key of `[model]` (repeatable); a simulated run's or "
+                "sweep's folder records both tables (`config.toml`, the sweep's spec), which is how a sweep "
+                "resumes."
+            ),
+            [*tables("model", ModelParams, ModelParams()), *tables("sim", SimConfig, SimConfig())],
+        ),
     ]
 
 
@@ -450,10 +505,12 @@ def render_configuration() -> str:
     out = [
         "# Configuration reference",
         "",
-        (f"Generated from the settings dataclasses by `{REGENERATE}`: do not edit by hand. Every "
-         "file is TOML. An unknown table or key, a value of the wrong type or outside its range "
-         "is refused before anything starts, naming the full key (`admin.vision.white_dn`) and "
-         "the value. A key's unit is in its name:"),
+        (
+            f"Generated from the settings dataclasses by `{REGENERATE}`: do not edit by hand. Every "
+            "file is TOML. An unknown table or key, a value of the wrong type or outside its range "
+            "is refused before anything starts, naming the full key (`admin.vision.white_dn`) and "
+            "the value. A key's unit is in its name:"
+        ),
         "",
         "| suffix | unit |",
         "|---|---|",

@@ -81,15 +81,17 @@ class BluezDisconnect:
         if not robot.name and not robot.address:
             raise HardwareError("disconnect: a robot needs a name or an address")
         if not re.fullmatch(r"hci\d+", robot.adapter):
-            raise HardwareError(f"disconnect {robot.name or robot.address}: adapter {robot.adapter!r} "
-                                "is not a BlueZ adapter (hciN)")
+            raise HardwareError(
+                f"disconnect {robot.name or robot.address}: adapter {robot.adapter!r} is not a BlueZ adapter (hciN)"
+            )
 
         async def bounded() -> str:
             try:
                 return await asyncio.wait_for(self._disconnect(robot, timeout_s), timeout_s)
             except TimeoutError:
-                raise DeadlineError(f"disconnect {robot.name or robot.address} on {robot.adapter}: "
-                                    f"not done within {timeout_s:g} s") from None
+                raise DeadlineError(
+                    f"disconnect {robot.name or robot.address} on {robot.adapter}: not done within {timeout_s:g} s"
+                ) from None
 
         return asyncio.run(bounded())
 
@@ -107,11 +109,20 @@ class BluezDisconnect:
             raise HardwareError(f"disconnect {robot.name or robot.address}: D-Bus: {exc}") from None
 
         async def call(path: str, interface: str, member: str, signature: str = "", body: list | None = None):
-            reply = await bus.call(Message(destination=BLUEZ, path=path, interface=interface, member=member,
-                                           signature=signature, body=body or []))
+            reply = await bus.call(
+                Message(
+                    destination=BLUEZ,
+                    path=path,
+                    interface=interface,
+                    member=member,
+                    signature=signature,
+                    body=body or [],
+                )
+            )
             if reply.message_type == MessageType.ERROR:
-                raise HardwareError(f"{interface}.{member} on {path}: {reply.error_name}: "
-                                    f"{reply.body[0] if reply.body else ''}")
+                raise HardwareError(
+                    f"{interface}.{member} on {path}: {reply.error_name}: {reply.body[0] if reply.body else ''}"
+                )
             return reply.body
 
         try:
@@ -126,8 +137,13 @@ class BluezDisconnect:
                 char = _find_characteristic(objects, path, API_UUID)
                 if char is not None:
                     try:  # best effort: the disconnect below stops a BOLT anyway
-                        await call(char, GATT_CHAR1, "WriteValue", "aya{sv}",
-                                   [stop_packet(), {"type": Variant("s", "command")}])
+                        await call(
+                            char,
+                            GATT_CHAR1,
+                            "WriteValue",
+                            "aya{sv}",
+                            [stop_packet(), {"type": Variant("s", "command")}],
+                        )
                     except HardwareError:
                         pass
             await call(path, DEVICE1, "Disconnect")

@@ -40,8 +40,12 @@ def apply_security(sock: zmq.Socket, endpoint: str, security: CurveClientConfig 
 # Socket monitor events: a connection dropped or a handshake failed, and libzmq at work on it
 # (reconnecting, connected). A drop that no reconnect follows is one libzmq gave up on: after
 # a protocol error (a frame above MAXMSGSIZE) it never reconnects.
-DROP_EVENTS = (zmq.EVENT_DISCONNECTED | zmq.EVENT_HANDSHAKE_FAILED_PROTOCOL | zmq.EVENT_HANDSHAKE_FAILED_AUTH
-               | zmq.EVENT_HANDSHAKE_FAILED_NO_DETAIL)
+DROP_EVENTS = (
+    zmq.EVENT_DISCONNECTED
+    | zmq.EVENT_HANDSHAKE_FAILED_PROTOCOL
+    | zmq.EVENT_HANDSHAKE_FAILED_AUTH
+    | zmq.EVENT_HANDSHAKE_FAILED_NO_DETAIL
+)
 BACK_EVENTS = zmq.EVENT_CONNECT_RETRIED | zmq.EVENT_CONNECTED | zmq.EVENT_HANDSHAKE_SUCCEEDED
 WATCHED_EVENTS = DROP_EVENTS | BACK_EVENTS
 
@@ -108,8 +112,14 @@ class PanoramaSubscriber(Watched):
     that falls behind reads the newest panorama, never a backlog. Watched (see
     :class:`Watched`)."""
 
-    def __init__(self, ctx: zmq.Context, endpoint: str, robot: int, sockets: SocketSettings,
-                 security: CurveClientConfig | None = None) -> None:
+    def __init__(
+        self,
+        ctx: zmq.Context,
+        endpoint: str,
+        robot: int,
+        sockets: SocketSettings,
+        security: CurveClientConfig | None = None,
+    ) -> None:
         self._ctx, self._endpoint, self._robot = ctx, endpoint, robot
         self._sockets, self._security = sockets, security
         self._open(ctx, zmq.SUB, True)
@@ -135,9 +145,16 @@ class ControlClient(Watched):
     speaks only for its own robot, and its ROUTER refuses a second live connection with the
     same id). ``watch``: with a monitor, so the worker can rebuild it (see :class:`Watched`)."""
 
-    def __init__(self, ctx: zmq.Context, endpoint: str, robot: int, sockets: SocketSettings,
-                 security: CurveClientConfig | None = None, identity: bytes | None = None,
-                 watch: bool = False) -> None:
+    def __init__(
+        self,
+        ctx: zmq.Context,
+        endpoint: str,
+        robot: int,
+        sockets: SocketSettings,
+        security: CurveClientConfig | None = None,
+        identity: bytes | None = None,
+        watch: bool = False,
+    ) -> None:
         self._ctx, self._endpoint, self._sockets, self._security = ctx, endpoint, sockets, security
         self._identity = routing_id(robot) if identity is None else identity
         self.send_failures = 0

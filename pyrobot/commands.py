@@ -12,8 +12,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--robot", type=int, default=None, help="robot id (its panorama topic)")
     p.add_argument("--control", default=None, help="administrator's control endpoint (ROUTER)")
     p.add_argument("--data", default=None, help="administrator's panorama endpoint (PUB)")
-    p.add_argument("--link", default=None, metavar="tcp://HOST:PORT|bleak",
-                   help="robot transport: spherov2's TCP adapter to a relay or the world, or bleak")
+    p.add_argument(
+        "--link",
+        default=None,
+        metavar="tcp://HOST:PORT|bleak",
+        help="robot transport: spherov2's TCP adapter to a relay or the world, or bleak",
+    )
     p.add_argument("--name", default=None, help="the BOLT's Bluetooth name (SB-XXXX)")
     p.add_argument("--address", default=None, help="the BOLT's address (skips the scan)")
     p.add_argument("--bt-adapter", default=None, help="adapter whose connect lock to take (default hci0)")
@@ -21,8 +25,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--compiled", action="store_true", default=None, help="numba-compiled model kernels")
     p.add_argument("--server-key", default=None, help="administrator's public certificate (CURVE)")
     p.add_argument("--key", default=None, help="this worker's secret certificate (CURVE)")
-    p.add_argument("--watchdog-fd", type=int, default=None,
-                   help="pipe to feed one byte per loop pass (given by the host agent)")
+    p.add_argument(
+        "--watchdog-fd", type=int, default=None, help="pipe to feed one byte per loop pass (given by the host agent)"
+    )
     p.set_defaults(handler=_worker)
 
 
@@ -42,22 +47,28 @@ def build_config(args: argparse.Namespace):
     base = dict(data)  # validated once, after the command line's overrides
     link = base["link"] = dict(base.get("link", {}))
     identity_given = "identity" in link
-    for key, value in (("robot", args.robot), ("control", args.control), ("data", args.data),
-                       ("yaw_offset_deg", args.yaw_offset_deg), ("compiled", args.compiled)):
+    for key, value in (
+        ("robot", args.robot),
+        ("control", args.control),
+        ("data", args.data),
+        ("yaw_offset_deg", args.yaw_offset_deg),
+        ("compiled", args.compiled),
+    ):
         if value is not None:
             base[key] = value
     for key, value in (("name", args.name), ("address", args.address), ("bt_adapter", args.bt_adapter)):
         if value is not None:
             link[key] = value
     if args.server_key is not None or args.key is not None:
-        base["security"] = {**base.get("security", {}), **{k: v for k, v in
-                                                            (("server_key", args.server_key), ("key", args.key))
-                                                            if v is not None}}
+        base["security"] = {
+            **base.get("security", {}),
+            **{k: v for k, v in (("server_key", args.server_key), ("key", args.key)) if v is not None},
+        }
     if args.link is not None:
         if args.link == "bleak":
             link["transport"] = "bleak"
         elif args.link.startswith("tcp://"):
-            host, sep, port = args.link[len("tcp://"):].rpartition(":")
+            host, sep, port = args.link[len("tcp://") :].rpartition(":")
             if not sep or not port.isdigit():
                 raise InputError(f"--link {args.link!r}: expected tcp://HOST:PORT")
             link.update(transport="tcp", tcp_host=host, tcp_port=int(port))

@@ -83,8 +83,9 @@ def warm_up_kernels() -> None:
     meanwhile, and its administrator rightly takes it for hung. The kernels depend on the
     argument types only, so any parameters do."""
     params = robot_model()
-    now, prev = compute_panoramas([[0.0, 0.0], [3.0, 0.5], [-2.0, 2.5]], [0.0, 0.5, 1.0], anchor=(4.0, -3.0),
-                                  compiled=True)[:2]
+    now, prev = compute_panoramas(
+        [[0.0, 0.0], [3.0, 0.5], [-2.0, 2.5]], [0.0, 0.5, 1.0], anchor=(4.0, -3.0), compiled=True
+    )[:2]
     perceive(now, None, params, 1.0, compiled=True)
     perceive(now, prev, params, 0.1, heading_change_rad=0.01, compiled=True).heading_rate(params)
 
@@ -98,9 +99,15 @@ class Controller:
     ``compiled``: run the numba-compiled kernels (same code, about 10x faster per step).
     """
 
-    def __init__(self, settings: LoopSettings, robot: int, max_speed_m_s: float,
-                 yaw_offset_rad: float | None = None, compiled: bool = False,
-                 calibrator: YawCalibrator | None = None) -> None:
+    def __init__(
+        self,
+        settings: LoopSettings,
+        robot: int,
+        max_speed_m_s: float,
+        yaw_offset_rad: float | None = None,
+        compiled: bool = False,
+        calibrator: YawCalibrator | None = None,
+    ) -> None:
         self.settings = settings
         self.params = settings.model
         self.compiled = compiled
@@ -181,8 +188,14 @@ class Controller:
             if self._previous_view is None or not has_prev:
                 terms = perceive(view, None, self.params, 1.0, compiled=self.compiled)
             else:
-                terms = perceive(view, self._previous_view, self.params, dt_tu,
-                                 heading_change_rad=wrap_rad(frame - self._previous_frame), compiled=self.compiled)
+                terms = perceive(
+                    view,
+                    self._previous_view,
+                    self.params,
+                    dt_tu,
+                    heading_change_rad=wrap_rad(frame - self._previous_frame),
+                    compiled=self.compiled,
+                )
             rate = terms.heading_rate(self.params)
             self._previous_view, self._previous_frame = view, frame
         return self._turn(msg, rate, dt_tu)

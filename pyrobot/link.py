@@ -148,21 +148,21 @@ class LinkConfig:
 
 
 class LinkStats(NamedTuple):
-    state: str            # "idle", "connecting", "up", "unresponsive" (an ack timed out), "down", "closed"
-    posted: int           # commands handed to the mailbox
-    sent: int             # commands handed to spherov2
-    coalesced: int        # commands replaced in the mailbox by a newer one before sending
+    state: str  # "idle", "connecting", "up", "unresponsive" (an ack timed out), "down", "closed"
+    posted: int  # commands handed to the mailbox
+    sent: int  # commands handed to spherov2
+    coalesced: int  # commands replaced in the mailbox by a newer one before sending
     ack_timeouts: int
     errors: int
-    connects: int         # successful connects (1 + reconnects)
-    last_write_ns: int    # when the newest command was handed to spherov2 (monotonic)
-    robot_errors: int = 0         # answers with an error code (any command)
-    error_codes: tuple = ()       # ((code, count), ...) of those answers, by code
-    wakes: int = 0                # wakes after a sleep or a "not ready" (identity shown again)
-    sleeps: int = 0               # did-sleep notifications
-    keepalives: int = 0           # wakes sent to keep an idle robot awake
-    battery_state: str = ""       # "", or one of BATTERY_STATES (last read)
-    battery_v: float = 0.0        # last read battery voltage (V), 0 before the first read
+    connects: int  # successful connects (1 + reconnects)
+    last_write_ns: int  # when the newest command was handed to spherov2 (monotonic)
+    robot_errors: int = 0  # answers with an error code (any command)
+    error_codes: tuple = ()  # ((code, count), ...) of those answers, by code
+    wakes: int = 0  # wakes after a sleep or a "not ready" (identity shown again)
+    sleeps: int = 0  # did-sleep notifications
+    keepalives: int = 0  # wakes sent to keep an idle robot awake
+    battery_state: str = ""  # "", or one of BATTERY_STATES (last read)
+    battery_v: float = 0.0  # last read battery voltage (V), 0 before the first read
 
 
 class RobotLink(Protocol):
@@ -209,8 +209,9 @@ class AdapterLock:
                     if exc.errno not in (errno.EWOULDBLOCK, errno.EAGAIN):
                         raise
                 if time.monotonic() >= deadline or (cancelled is not None and cancelled.is_set()):
-                    raise DeadlineError(f"Bluetooth adapter {self.path.name}: another connect held it "
-                                        f"for more than {timeout_s:g} s")
+                    raise DeadlineError(
+                        f"Bluetooth adapter {self.path.name}: another connect held it for more than {timeout_s:g} s"
+                    )
                 time.sleep(0.02)
         except BaseException:
             if self._fd is None:
@@ -243,6 +244,7 @@ def bolt_class():
     packets included, is spherov2's own code."""
     global _BOLT_CLASS
     if _BOLT_CLASS is None:
+
         class PacedBOLT(BOLT):
             ack_timeout_s = 0.5
             sender_error: BaseException | None = None  # why spherov2's sender thread ended
@@ -297,8 +299,13 @@ TOY_PRIVATES = ("_Toy__process_packet", "_Toy__waiting", "_Toy__packet_queue")
 
 # private attributes of spherov2 0.12's BleakAdapter that AdapterBleak sets and cleans up
 # (name-mangled; tests/test_link_versions.py checks the installed spherov2 still uses them)
-BLEAK_ADAPTER_PRIVATES = ("_BleakAdapter__event_loop", "_BleakAdapter__device", "_BleakAdapter__lock",
-                          "_BleakAdapter__thread", "_BleakAdapter__execute")
+BLEAK_ADAPTER_PRIVATES = (
+    "_BleakAdapter__event_loop",
+    "_BleakAdapter__device",
+    "_BleakAdapter__lock",
+    "_BleakAdapter__thread",
+    "_BleakAdapter__execute",
+)
 
 _BLEAK_CLASSES: dict[tuple, type] = {}
 
@@ -335,8 +342,9 @@ def bleak_adapter_class(adapter: str, backends: tuple[type, type] | None = None)
 
         @staticmethod
         def scan_toy(name: str, timeout: float = 5.0):
-            return asyncio.run(bleak.BleakScanner.find_device_by_filter(
-                lambda _, a: a.local_name == name, timeout, **scan_kw))
+            return asyncio.run(
+                bleak.BleakScanner.find_device_by_filter(lambda _, a: a.local_name == name, timeout, **scan_kw)
+            )
 
         def __init__(self, address_or_device, connect_timeout_s: float = 5.0):
             # spherov2's __init__ with the client made our way; its private attributes are
@@ -344,8 +352,9 @@ def bleak_adapter_class(adapter: str, backends: tuple[type, type] | None = None)
             self._BleakAdapter__event_loop = asyncio.new_event_loop()
             self._BleakAdapter__device = bleak.BleakClient(address_or_device, timeout=connect_timeout_s, **client_kw)
             self._BleakAdapter__lock = threading.Lock()
-            self._BleakAdapter__thread = threading.Thread(target=self._BleakAdapter__event_loop.run_forever,
-                                                          name="bleak-loop", daemon=True)
+            self._BleakAdapter__thread = threading.Thread(
+                target=self._BleakAdapter__event_loop.run_forever, name="bleak-loop", daemon=True
+            )
             self._BleakAdapter__thread.start()
             try:
                 self._BleakAdapter__execute(self._BleakAdapter__device.connect())
@@ -446,8 +455,18 @@ class SpheroLink:
         self._last_heading = 0
         self._state = "idle"
         self._toy = None
-        self._counts = dict(posted=0, sent=0, coalesced=0, ack_timeouts=0, errors=0, connects=0,
-                            robot_errors=0, wakes=0, sleeps=0, keepalives=0)
+        self._counts = dict(
+            posted=0,
+            sent=0,
+            coalesced=0,
+            ack_timeouts=0,
+            errors=0,
+            connects=0,
+            robot_errors=0,
+            wakes=0,
+            sleeps=0,
+            keepalives=0,
+        )
         self._error_codes: dict[int, int] = {}
         self._battery = ("", 0.0)
         self._last_cmd: tuple[int, int, int] | None = None  # the newest command sent
@@ -484,8 +503,10 @@ class SpheroLink:
                 return
             if time.monotonic() >= deadline:
                 err = self._connect_error
-                raise DeadlineError(f"robot {self.config.name}: not connected within {timeout:g} s"
-                                    + (f" (last error: {err})" if err else ""))
+                raise DeadlineError(
+                    f"robot {self.config.name}: not connected within {timeout:g} s"
+                    + (f" (last error: {err})" if err else "")
+                )
 
     def set_identity(self, pattern: IdentityPattern) -> None:
         """Use ``pattern``; sent on every (re)connect. Set it before :meth:`connect`."""
@@ -538,9 +559,22 @@ class SpheroLink:
 
     def stats(self) -> LinkStats:
         c = self._counts
-        return LinkStats(self._state, c["posted"], c["sent"], c["coalesced"], c["ack_timeouts"], c["errors"],
-                         c["connects"], self._last_write_ns, c["robot_errors"], tuple(sorted(self._error_codes.items())),
-                         c["wakes"], c["sleeps"], c["keepalives"], *self._battery)
+        return LinkStats(
+            self._state,
+            c["posted"],
+            c["sent"],
+            c["coalesced"],
+            c["ack_timeouts"],
+            c["errors"],
+            c["connects"],
+            self._last_write_ns,
+            c["robot_errors"],
+            tuple(sorted(self._error_codes.items())),
+            c["wakes"],
+            c["sleeps"],
+            c["keepalives"],
+            *self._battery,
+        )
 
     @property
     def delivered_ticket(self) -> int:
@@ -807,6 +841,7 @@ class SpheroLink:
                 # (no second scan) and our connect timeout instead of spherov2's 5 s
                 def opener(address, _cls=adapter_cls, _dev=device.handle):
                     return _cls(_dev if _dev is not None else address, connect_timeout_s=cfg.connect_timeout_s)
+
             toy = bolt_class()(device, opener)
             toy.ack_timeout_s = cfg.ack_timeout_s
             self._apply_interval(toy)

@@ -83,10 +83,10 @@ class _Link:
 
     def __init__(self, writer: asyncio.StreamWriter) -> None:
         self.writer = writer
-        self.client: Any = None       # bleak.BleakClient once connected
+        self.client: Any = None  # bleak.BleakClient once connected
         self.address = ""
         self.name = ""
-        self.dropped = False          # the robot's side dropped the link
+        self.dropped = False  # the robot's side dropped the link
 
 
 class Relay:
@@ -95,8 +95,14 @@ class Relay:
     when bleak cannot disconnect (default: BlueZ over D-Bus; ``None`` for none);
     ``lock_dir``: where the adapter's file lock lives (default: :class:`AdapterLock`'s)."""
 
-    def __init__(self, cfg: RelayConfig, client_backend: type | None = None, scanner_backend: type | None = None,
-                 release: Any = "bluez", lock_dir: str | None = None) -> None:
+    def __init__(
+        self,
+        cfg: RelayConfig,
+        client_backend: type | None = None,
+        scanner_backend: type | None = None,
+        release: Any = "bluez",
+        lock_dir: str | None = None,
+    ) -> None:
         self.cfg = cfg
         self._client_backend = client_backend
         self._scanner_backend = scanner_backend
@@ -105,14 +111,23 @@ class Relay:
         self._release = release
         self._lock_dir = lock_dir
         self._adapter_lock: asyncio.Lock | None = None
-        self._links: dict[str, _Link] = {}       # address -> the link that holds it
-        self._devices: dict[str, Any] = {}       # address -> BLEDevice from the newest scan
+        self._links: dict[str, _Link] = {}  # address -> the link that holds it
+        self._devices: dict[str, Any] = {}  # address -> BLEDevice from the newest scan
         self._names: dict[str, str] = {}
         self._server: asyncio.base_events.Server | None = None
         self._tasks: set[asyncio.Task] = set()
         self.port = 0
-        self.counts = dict(clients=0, refused=0, connects=0, connect_errors=0, stops=0, disconnects=0,
-                           released=0, release_errors=0, dropped=0)
+        self.counts = dict(
+            clients=0,
+            refused=0,
+            connects=0,
+            connect_errors=0,
+            stops=0,
+            disconnects=0,
+            released=0,
+            release_errors=0,
+            dropped=0,
+        )
 
     # -- serving ------------------------------------------------------------------------------
 
@@ -241,8 +256,9 @@ class Relay:
                 return
             uuid = char.uuid.encode("ascii")
             for i in range(0, len(data), 255):
-                piece = bytes(data[i:i + 255])
+                piece = bytes(data[i : i + 255])
                 w.write(RESP_ON_DATA + struct.pack("!H", len(uuid)) + uuid + bytes([len(piece)]) + piece)
+
         return notify
 
     # -- the adapter: scans and connects one at a time -----------------------------------------
@@ -316,8 +332,13 @@ class Relay:
             task.add_done_callback(self._tasks.discard)
 
         kw = {} if self._client_backend is None else {"backend": self._client_backend}
-        client = bleak.BleakClient(self._devices.get(address, address), timeout=self.cfg.connect_timeout_s,
-                                   disconnected_callback=dropped, bluez=self._bluez(), **kw)
+        client = bleak.BleakClient(
+            self._devices.get(address, address),
+            timeout=self.cfg.connect_timeout_s,
+            disconnected_callback=dropped,
+            bluez=self._bluez(),
+            **kw,
+        )
         try:
             held = await self._exclusive()
             try:
@@ -359,8 +380,9 @@ class Relay:
                 pass
             if self._release is not None:
                 try:
-                    await asyncio.to_thread(self._release.disconnect, Robot(link.name, address, self.cfg.adapter),
-                                            self.cfg.io_timeout_s)
+                    await asyncio.to_thread(
+                        self._release.disconnect, Robot(link.name, address, self.cfg.adapter), self.cfg.io_timeout_s
+                    )
                     self.counts["released"] += 1
                 except Exception:  # noqa: BLE001
                     self.counts["release_errors"] += 1
@@ -403,6 +425,7 @@ def _keepalive(writer: asyncio.StreamWriter, idle_s: float) -> None:
 
 def run_relay(cfg: RelayConfig, on_ready: Callable[[dict], None], **kw: Any) -> int:
     """Serve until SIGINT/SIGTERM, then stop and disconnect every robot; an exit status."""
+
     async def main() -> None:
         relay = Relay(cfg, **kw)
         stop = asyncio.Event()

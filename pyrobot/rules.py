@@ -192,8 +192,9 @@ class DriveGate:
             return "admin-silent"
         if self._lease_until_ns is None or now_ns > self._lease_until_ns:
             return "no-enable"
-        if need_panorama and (self._newest_capture_ns is None
-                              or now_ns - self._newest_capture_ns > s.stale_budget_s * NS):
+        if need_panorama and (
+            self._newest_capture_ns is None or now_ns - self._newest_capture_ns > s.stale_budget_s * NS
+        ):
             return "stale"
         return None
 

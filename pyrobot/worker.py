@@ -122,8 +122,9 @@ class Worker:
     """The loop of one robot's worker (see the module docstring). ``link`` defaults to a
     :class:`SpheroLink` on ``cfg.link``; ``clock`` returns monotonic nanoseconds."""
 
-    def __init__(self, cfg: WorkerConfig, link: RobotLink | None = None, clock=time.monotonic_ns,
-                 watchdog_fd: int | None = None) -> None:
+    def __init__(
+        self, cfg: WorkerConfig, link: RobotLink | None = None, clock=time.monotonic_ns, watchdog_fd: int | None = None
+    ) -> None:
         self.cfg = cfg
         self.watchdog_fd = watchdog_fd
         self._report_now = False
@@ -145,18 +146,35 @@ class Worker:
         os.set_blocking(self._wake_r, False)
         os.set_blocking(self._wake_w, False)
         self._shutdown = False
-        self._moving = False          # the last command posted had speed > 0
+        self._moving = False  # the last command posted had speed > 0
         self._last_ack: FrameAck | None = None
         self._last_sent_scene_ns: int | None = None
         self._urgency: FrameUrgency | None = None  # under SCHED_FIFO (see _loop)
         self._state = STATE_STOPPED
         self._why = "unconfigured"
         self._reasons_seen = {"unconfigured"}
-        self.counts = dict(received=0, acted=0, invalid_dropped=0, stale_dropped=0, out_of_sequence=0,
-                           duplicates=0, epoch_dropped=0, unconfigured_dropped=0, control_invalid=0,
-                           stops=0, paced_out=0, undelivered=0, link_blocked=0, future_dropped=0,
-                           unusable_dropped=0, model_errors=0, data_drops=0, data_rebuilds=0,
-                           control_drops=0, control_rebuilds=0)
+        self.counts = dict(
+            received=0,
+            acted=0,
+            invalid_dropped=0,
+            stale_dropped=0,
+            out_of_sequence=0,
+            duplicates=0,
+            epoch_dropped=0,
+            unconfigured_dropped=0,
+            control_invalid=0,
+            stops=0,
+            paced_out=0,
+            undelivered=0,
+            link_blocked=0,
+            future_dropped=0,
+            unusable_dropped=0,
+            model_errors=0,
+            data_drops=0,
+            data_rebuilds=0,
+            control_drops=0,
+            control_rebuilds=0,
+        )
 
     @property
     def _reason(self) -> str:
@@ -203,7 +221,6 @@ class Worker:
 
     def run(self) -> int:
         if self.cfg.compiled:  # before anyone waits on this process (see warm_up_kernels)
-
             warm_up_kernels()
         ctx = zmq.Context()
         sec = self.cfg.security
@@ -214,10 +231,17 @@ class Worker:
                 if self._shutdown:
                     log.info("robot %d: shut down while connecting", self.robot)
                     return 0
-                log.info("robot %d: link up after %.1f s; control %s, data %s", self.robot,
-                         time.monotonic() - t_link, self.cfg.control, self.cfg.data)
-                with ControlClient(ctx, self.cfg.control, self.robot, self.cfg.sockets, sec, watch=True) as ctl, \
-                        PanoramaSubscriber(ctx, self.cfg.data, self.robot, self.cfg.sockets, sec) as sub:
+                log.info(
+                    "robot %d: link up after %.1f s; control %s, data %s",
+                    self.robot,
+                    time.monotonic() - t_link,
+                    self.cfg.control,
+                    self.cfg.data,
+                )
+                with (
+                    ControlClient(ctx, self.cfg.control, self.robot, self.cfg.sockets, sec, watch=True) as ctl,
+                    PanoramaSubscriber(ctx, self.cfg.data, self.robot, self.cfg.sockets, sec) as sub,
+                ):
                     settle_heap()
                     if self.cfg.fifo_priority:
                         enter_fifo(self.cfg.fifo_priority)
@@ -314,8 +338,9 @@ class Worker:
                 elif last is False:
                     watch.retrying()
 
-    def _rebuild(self, client: PanoramaSubscriber | ControlClient, watch: SocketWatch, poller: zmq.Poller,
-                 now: int, plane: str) -> None:
+    def _rebuild(
+        self, client: PanoramaSubscriber | ControlClient, watch: SocketWatch, poller: zmq.Poller, now: int, plane: str
+    ) -> None:
         """A new socket (and monitor) in place of one libzmq gave up on (or, for the data,
         that fell silent while the control plane lives)."""
         poller.unregister(client.sock)
@@ -391,8 +416,9 @@ class Worker:
                 if self.controller is not None and self.controller.yaw_offset is not None:
                     self._yaw = self.controller.yaw_offset  # the yaw offset belongs to the robot
                 try:
-                    controller = Controller(msg.settings, self.robot, self.cfg.link.max_speed_m_s,
-                                            self._yaw, self.cfg.compiled)
+                    controller = Controller(
+                        msg.settings, self.robot, self.cfg.link.max_speed_m_s, self._yaw, self.cfg.compiled
+                    )
                 except (InputError, ArithmeticError):
                     # settings that decode but that this worker cannot run: refused, unanswered
                     self.counts["control_invalid"] += 1
@@ -418,12 +444,19 @@ class Worker:
     def _telemetry(self) -> Telemetry:
         st = self.link.stats()
         counters = dict(self.counts)
-        counters.update(link_sent=st.sent, link_coalesced=st.coalesced, link_ack_timeouts=st.ack_timeouts,
-                        link_errors=st.errors, link_connects=st.connects, link_robot_errors=st.robot_errors,
-                        link_wakes=st.wakes, link_sleeps=st.sleeps,
-                        # battery: millivolts, state 0 unread/unknown, 1 ok, 2 low, 3 critical
-                        battery_mv=int(round(max(0.0, st.battery_v) * 1000)),
-                        battery_state=BATTERY_STATES.index(st.battery_state) if st.battery_state in BATTERY_STATES else 0)
+        counters.update(
+            link_sent=st.sent,
+            link_coalesced=st.coalesced,
+            link_ack_timeouts=st.ack_timeouts,
+            link_errors=st.errors,
+            link_connects=st.connects,
+            link_robot_errors=st.robot_errors,
+            link_wakes=st.wakes,
+            link_sleeps=st.sleeps,
+            # battery: millivolts, state 0 unread/unknown, 1 ok, 2 low, 3 critical
+            battery_mv=int(round(max(0.0, st.battery_v) * 1000)),
+            battery_state=BATTERY_STATES.index(st.battery_state) if st.battery_state in BATTERY_STATES else 0,
+        )
         yaw = self.controller.yaw_offset if self.controller is not None else self._yaw
         if yaw is not None:
             # the administrator may store it in the fleet file (counters are non-negative
@@ -497,8 +530,11 @@ class Worker:
         queued = delivered = 0
         lockstep = self.gate.settings.clock == "lockstep"
         interval_ns = self.cfg.link.command_interval_s * NS
-        paced_out = (lockstep and self._last_sent_scene_ns is not None
-                     and msg.scene_ns - self._last_sent_scene_ns < interval_ns - 1000)
+        paced_out = (
+            lockstep
+            and self._last_sent_scene_ns is not None
+            and msg.scene_ns - self._last_sent_scene_ns < interval_ns - 1000
+        )
         if paced_out:
             # Lockstep: the BOLT takes one command per interval of world time; this one would
             # have been replaced in the mailbox before the link was free.
@@ -519,13 +555,33 @@ class Worker:
         self._reason = "calibrating" if cmd.state == STATE_CALIBRATING else "ok"
         self._ack(ctl, msg, recv_ns, queued, delivered, cmd, cmd.state, self._reason)
 
-    def _ack(self, ctl: ControlClient, msg, recv_ns: int, queued: int, delivered: int, cmd: Command,
-             state: int, reason: str, remember: bool = True) -> None:
+    def _ack(
+        self,
+        ctl: ControlClient,
+        msg,
+        recv_ns: int,
+        queued: int,
+        delivered: int,
+        cmd: Command,
+        state: int,
+        reason: str,
+        remember: bool = True,
+    ) -> None:
         """Answer frame ``msg``; ``remember``: it was acted on, and is the answer a duplicate
         of it gets (the answer of a refused frame is not the answer of the sequence's last)."""
-        ack = FrameAck(self.robot, msg.epoch, msg.seq, msg.capture_ns, recv_ns, queued, delivered,
-                       cmd.heading_deg, cmd.speed if state in (STATE_DRIVING, STATE_CALIBRATING) else 0,
-                       state, reason[:64])
+        ack = FrameAck(
+            self.robot,
+            msg.epoch,
+            msg.seq,
+            msg.capture_ns,
+            recv_ns,
+            queued,
+            delivered,
+            cmd.heading_deg,
+            cmd.speed if state in (STATE_DRIVING, STATE_CALIBRATING) else 0,
+            state,
+            reason[:64],
+        )
         if remember:
             self._last_ack = ack
         ctl.send(ack)
@@ -540,6 +596,11 @@ class Worker:
         if self.gate.epoch is not None:
             ctl.send(StopAck(self.robot, self.gate.epoch, delivered))
         ctl.send(Bye(self.robot, "shutdown" if self._shutdown else "error"))
-        log.log(logging.INFO if delivered else logging.WARNING, "robot %d: %s; final stop %s; %s", self.robot,
-                "shutting down" if self._shutdown else "leaving on an error", "delivered" if delivered else
-                "NOT confirmed delivered", ", ".join(f"{k} {v}" for k, v in self.counts.items() if v))
+        log.log(
+            logging.INFO if delivered else logging.WARNING,
+            "robot %d: %s; final stop %s; %s",
+            self.robot,
+            "shutting down" if self._shutdown else "leaving on an error",
+            "delivered" if delivered else "NOT confirmed delivered",
+            ", ".join(f"{k} {v}" for k, v in self.counts.items() if v),
+        )

@@ -24,8 +24,8 @@ from shared.config import setting, validate
 from shared.errors import ConfigError, InputError
 from shared.palette import PaletteConfig
 
-RADIUS_M = 0.035          # a: BOLT radius
-SPEED_M_S = 0.14          # U: the paper's cruise speed, 4 a/s
+RADIUS_M = 0.035  # a: BOLT radius
+SPEED_M_S = 0.14  # U: the paper's cruise speed, 4 a/s
 TIME_UNIT_S = RADIUS_M / SPEED_M_S  # 0.25 s
 COMMAND_INTERVAL_S = 0.075  # spherov2's cmd_safe_interval for the BOLT
 MATRIX_SIZE = 8
@@ -99,8 +99,10 @@ class IdentityPattern:
         """The 8x8 matrix this pattern shows, indexed ``[y][x]``."""
         x1, y1, x2, y2 = self.matrix_region
         lit = (self.matrix_level,) * 3
-        return [[lit if (x1 <= x <= x2 and y1 <= y <= y2) else (0, 0, 0) for x in range(MATRIX_SIZE)]
-                for y in range(MATRIX_SIZE)]
+        return [
+            [lit if (x1 <= x <= x2 and y1 <= y <= y2) else (0, 0, 0) for x in range(MATRIX_SIZE)]
+            for y in range(MATRIX_SIZE)
+        ]
 
 
 def identity_pattern(robot: int, palette: PaletteConfig | None = None) -> IdentityPattern:
@@ -113,8 +115,11 @@ def identity_pattern(robot: int, palette: PaletteConfig | None = None) -> Identi
     and vision identifies robots with the same palette.
     """
     pattern = (palette or PaletteConfig()).pattern(robot)
-    return IdentityPattern(front=tuple(pattern.front_rgb), back=tuple(pattern.back_rgb),
-                           matrix_level=int(round(255 * pattern.matrix_level)))
+    return IdentityPattern(
+        front=tuple(pattern.front_rgb),
+        back=tuple(pattern.back_rgb),
+        matrix_level=int(round(255 * pattern.matrix_level)),
+    )
 
 
 def default_identity(robot: int) -> IdentityPattern:

@@ -23,9 +23,16 @@ from shared.errors import ConfigError
 T = TypeVar("T")
 
 
-def setting(default: Any, *, lo: float | None = None, hi: float | None = None,
-            lo_open: bool = False, hi_open: bool = False,
-            choices: tuple[Any, ...] | None = None, doc: str = "") -> Any:
+def setting(
+    default: Any,
+    *,
+    lo: float | None = None,
+    hi: float | None = None,
+    lo_open: bool = False,
+    hi_open: bool = False,
+    choices: tuple[Any, ...] | None = None,
+    doc: str = "",
+) -> Any:
     """A dataclass field with an allowed range (``lo``..``hi``, open or closed) or choice set."""
     meta = {"lo": lo, "hi": hi, "lo_open": lo_open, "hi_open": hi_open, "choices": choices, "doc": doc}
     if isinstance(default, (list, dict, set)):
@@ -167,7 +174,7 @@ def _with_path(prefix: str, message: str) -> str:
     for i in range(len(parts)):
         tail = ".".join(parts[i:]) + "."
         if message.startswith(tail):
-            return prefix + message[len(tail):]
+            return prefix + message[len(tail) :]
     return prefix + message
 
 

@@ -46,9 +46,13 @@ def secret_path(directory: str | Path, name: str) -> Path:
 
 
 def _cert_text(public: str, secret: str | None) -> str:
-    lines = ["#   visflock CurveZMQ certificate (ZeroMQ's certificate format)",
-             "#   " + ("SECRET: keep it on the host that uses it, mode 0600" if secret else "public key"),
-             "metadata", "curve", f'    public-key = "{public}"']
+    lines = [
+        "#   visflock CurveZMQ certificate (ZeroMQ's certificate format)",
+        "#   " + ("SECRET: keep it on the host that uses it, mode 0600" if secret else "public key"),
+        "metadata",
+        "curve",
+        f'    public-key = "{public}"',
+    ]
     if secret is not None:
         lines.append(f'    secret-key = "{secret}"')
     return "\n".join(lines) + "\n"
@@ -125,8 +129,10 @@ class CurveClientConfig:
 
     def __post_init__(self) -> None:
         if bool(self.server_key) != bool(self.key):
-            raise ConfigError(f"security: server_key = {self.server_key!r} and key = {self.key!r}: "
-                              "give both (CURVE) or neither (plain, loopback only)")
+            raise ConfigError(
+                f"security: server_key = {self.server_key!r} and key = {self.key!r}: "
+                "give both (CURVE) or neither (plain, loopback only)"
+            )
 
     @property
     def enabled(self) -> bool:
@@ -140,7 +146,7 @@ def is_loopback(endpoint: str) -> bool:
         return True
     if not endpoint.startswith("tcp://"):
         return False
-    rest = endpoint[len("tcp://"):]
+    rest = endpoint[len("tcp://") :]
     host = rest.rsplit(":", 1)[0] if ":" in rest else rest
     host = host.split(";")[-1].strip("[]")  # "source;dest" form: the destination decides
     if host == "localhost":
@@ -155,5 +161,7 @@ def require_loopback(endpoints: list[str], what: str) -> None:
     """Plain ZeroMQ only on loopback: raise ConfigError naming the first endpoint that is not."""
     for e in endpoints:
         if not is_loopback(e):
-            raise ConfigError(f"{what}: endpoint {e!r} is not loopback; plain ZeroMQ is allowed only on "
-                              "loopback: configure CURVE keys (flock deploy keys)")
+            raise ConfigError(
+                f"{what}: endpoint {e!r} is not loopback; plain ZeroMQ is allowed only on "
+                "loopback: configure CURVE keys (flock deploy keys)"
+            )

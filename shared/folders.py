@@ -19,7 +19,8 @@ def claim_folder(path: Path | str, force: bool = False, flag: str = "--out") -> 
     if path.exists() and not path.is_dir():
         raise InputError(f"{flag} {path}: exists and is not a folder")
     if not force and path.is_dir() and any(path.iterdir()):
-        raise InputError(f"{flag} {path}: not empty (it holds an earlier result; "
-                         f"choose a new folder, or --force to write over it)")
+        raise InputError(
+            f"{flag} {path}: not empty (it holds an earlier result; choose a new folder, or --force to write over it)"
+        )
     path.mkdir(parents=True, exist_ok=True)
     return path

@@ -70,8 +70,10 @@ class LoopSettings:
     def __post_init__(self) -> None:
         validate(self)
         if self.enable_lease_s <= self.enable_ivl_s:
-            raise ConfigError(f"enable_lease_s = {self.enable_lease_s!r}: must exceed enable_ivl_s = "
-                              f"{self.enable_ivl_s!r} or every lease lapses before it is renewed")
+            raise ConfigError(
+                f"enable_lease_s = {self.enable_lease_s!r}: must exceed enable_ivl_s = "
+                f"{self.enable_ivl_s!r} or every lease lapses before it is renewed"
+            )
         if self.model.delay_tu > 0:
             self.model.delay_steps(self.frame_period_s / TIME_UNIT_S)
 

@@ -27,11 +27,27 @@ Rgb = tuple[int, int, int]
 # LED commands (0..255 per channel) of the default colours: six hues 60 degrees apart, the
 # widest spacing six fully saturated colours allow, so the hue classifier has +-30 degrees.
 DEFAULT_COLOURS: tuple[Rgb, ...] = (
-    (255, 0, 0), (255, 255, 0), (0, 255, 0), (0, 255, 255), (0, 0, 255), (255, 0, 255),
+    (255, 0, 0),
+    (255, 255, 0),
+    (0, 255, 0),
+    (0, 255, 255),
+    (0, 0, 255),
+    (255, 0, 255),
 )
-_NAMES = ((0, "red"), (30, "orange"), (60, "yellow"), (90, "chartreuse"), (120, "green"),
-          (150, "spring"), (180, "cyan"), (210, "azure"), (240, "blue"), (270, "violet"),
-          (300, "magenta"), (330, "rose"))
+_NAMES = (
+    (0, "red"),
+    (30, "orange"),
+    (60, "yellow"),
+    (90, "chartreuse"),
+    (120, "green"),
+    (150, "spring"),
+    (180, "cyan"),
+    (210, "azure"),
+    (240, "blue"),
+    (270, "violet"),
+    (300, "magenta"),
+    (330, "rose"),
+)
 MIN_HUE_SEPARATION_DEG = 20.0
 
 
@@ -77,10 +93,18 @@ class Pattern:
     def to_json(self) -> dict:
         return {
             "id": self.id,
-            "front": {"index": self.front_index, "name": colour_name(self.front_rgb),
-                      "rgb": list(self.front_rgb), "hue_deg": round(self.front_hue_deg, 3)},
-            "back": {"index": self.back_index, "name": colour_name(self.back_rgb),
-                     "rgb": list(self.back_rgb), "hue_deg": round(self.back_hue_deg, 3)},
+            "front": {
+                "index": self.front_index,
+                "name": colour_name(self.front_rgb),
+                "rgb": list(self.front_rgb),
+                "hue_deg": round(self.front_hue_deg, 3),
+            },
+            "back": {
+                "index": self.back_index,
+                "name": colour_name(self.back_rgb),
+                "rgb": list(self.back_rgb),
+                "hue_deg": round(self.back_hue_deg, 3),
+            },
             "matrix": {"half": "back", "white_level": self.matrix_level},
         }
 
@@ -115,11 +139,14 @@ class PaletteConfig:
                 if hue_distance_deg(hues[i], hues[j]) < MIN_HUE_SEPARATION_DEG:
                     raise ConfigError(
                         f"palette.colours[{i}] = {self.colours[i]!r}: hue {hues[i]:.0f} deg is within "
-                        f"{MIN_HUE_SEPARATION_DEG:g} deg of colours[{j}] ({hues[j]:.0f} deg)")
+                        f"{MIN_HUE_SEPARATION_DEG:g} deg of colours[{j}] ({hues[j]:.0f} deg)"
+                    )
         capacity = len(self.colours) ** 2
         if self.robots > capacity:
-            raise ConfigError(f"palette.robots = {self.robots}: {len(self.colours)} colours give only "
-                              f"{capacity} patterns; add colours")
+            raise ConfigError(
+                f"palette.robots = {self.robots}: {len(self.colours)} colours give only "
+                f"{capacity} patterns; add colours"
+            )
 
     @property
     def capacity(self) -> int:
@@ -141,8 +168,9 @@ class PaletteConfig:
     def pattern(self, identity: int) -> Pattern:
         f, b = self.indices(identity)
         hues = self.hues_deg
-        return Pattern(identity, f, b, tuple(self.colours[f]), tuple(self.colours[b]), hues[f], hues[b],
-                       self.matrix_level)
+        return Pattern(
+            identity, f, b, tuple(self.colours[f]), tuple(self.colours[b]), hues[f], hues[b], self.matrix_level
+        )
 
     def patterns(self) -> list[Pattern]:
         """The patterns of identities ``0 .. robots - 1``."""

@@ -221,8 +221,9 @@ def compute_panoramas(
     count = np.zeros(n, dtype=np.int64)
     px, py = np.ascontiguousarray(discs[:, 0]), np.ascontiguousarray(discs[:, 1])
     no_trig = np.zeros((0, 0, 0))  # the edges' cos and sin are the terms' business
-    k.panoramas(px, py, th, th, th, n, radius, rise, fall, count, False, no_trig, no_trig,
-                np.zeros((3, size), dtype=np.int64))
+    k.panoramas(
+        px, py, th, th, th, n, radius, rise, fall, count, False, no_trig, no_trig, np.zeros((3, size), dtype=np.int64)
+    )
     # one (N, size, 2) array and one anchor call for all: each panorama's edges are its leading
     # rows (C-contiguous views); per observer, np.stack and a kernel call cost 4 us apiece
     both = np.stack([rise, fall], axis=2)
@@ -231,4 +232,4 @@ def compute_panoramas(
         anchors = np.zeros((n, 2))
         k.anchor_intervals(px, py, th, n, float(anchor_xy[0]), float(anchor_xy[1]), anchor_radius, anchors)
     counts = count.tolist()
-    return [Panorama(both[i, :counts[i]], None if anchors is None else anchors[i]) for i in range(n)]
+    return [Panorama(both[i, : counts[i]], None if anchors is None else anchors[i]) for i in range(n)]

@@ -50,8 +50,10 @@ def _one_cpu_problem(priority: int) -> str | None:
     # 5 % only to ordinary threads: on one CPU, nothing would break such a spin.
     n = _usable_cpus()
     if n < 2:
-        return (f"SCHED_FIFO priority {priority} needs at least 2 CPUs for this process, it may use {n} "
-                f"(its threads share one priority and would starve each other)")
+        return (
+            f"SCHED_FIFO priority {priority} needs at least 2 CPUs for this process, it may use {n} "
+            f"(its threads share one priority and would starve each other)"
+        )
     return None
 
 
@@ -78,8 +80,10 @@ def check_fifo(priority: int, key: str) -> None:
     probe.start()
     probe.join(5.0)
     if failure:
-        raise HardwareError(f"{key} = {priority}: SCHED_FIFO is not permitted here ({failure[0].strerror}); "
-                            f"it needs root, CAP_SYS_NICE or `ulimit -r {priority}`, or set {key} = 0")
+        raise HardwareError(
+            f"{key} = {priority}: SCHED_FIFO is not permitted here ({failure[0].strerror}); "
+            f"it needs root, CAP_SYS_NICE or `ulimit -r {priority}`, or set {key} = 0"
+        )
 
 
 # native ids of this process's bulk threads: enter_fifo leaves them under the ordinary policy
@@ -108,8 +112,9 @@ def enter_fifo(priority: int) -> int:
         except ProcessLookupError:
             continue  # the thread ended meanwhile
         except OSError as exc:
-            raise HardwareError(f"SCHED_FIFO priority {priority}: {exc.strerror} (needs root, CAP_SYS_NICE "
-                                f"or `ulimit -r {priority}`)") from None
+            raise HardwareError(
+                f"SCHED_FIFO priority {priority}: {exc.strerror} (needs root, CAP_SYS_NICE or `ulimit -r {priority}`)"
+            ) from None
     return moved
 
 

@@ -102,8 +102,9 @@ class _Lines:
         self.close()
 
 
-def bar(total: int | None, desc: str, unit: str = "it", file: IO[str] | None = None, initial: int = 0,
-        enabled: bool = True):
+def bar(
+    total: int | None, desc: str, unit: str = "it", file: IO[str] | None = None, initial: int = 0, enabled: bool = True
+):
     """A progress bar over ``total`` units of work (a context manager with tqdm's ``update``,
     ``n``, ``refresh``, ``set_postfix_str``, ``close``). Shows done/total, rate and ETA on a
     terminal; ``enabled=False`` shows nothing anywhere."""
@@ -113,8 +114,17 @@ def bar(total: int | None, desc: str, unit: str = "it", file: IO[str] | None = N
         lines = _Lines(total, desc, unit, file)
         lines.n = initial
         return lines
-    return tqdm(total=total, desc=desc, unit=unit, file=file, initial=initial, leave=False,
-                dynamic_ncols=True, disable=chosen == "off", mininterval=0.2)
+    return tqdm(
+        total=total,
+        desc=desc,
+        unit=unit,
+        file=file,
+        initial=initial,
+        leave=False,
+        dynamic_ncols=True,
+        disable=chosen == "off",
+        mininterval=0.2,
+    )
 
 
 def set_done(progress, done: int) -> None:
@@ -145,8 +155,15 @@ def activity(desc: str, file: IO[str] | None = None) -> Iterator[object]:
         yield _Null()
         print(f"{desc}: {time.monotonic() - start:.0f} s", file=file, flush=True)
         return
-    line = tqdm(total=None, desc=desc, file=file, leave=False, dynamic_ncols=True,
-                bar_format="{desc} {elapsed}{postfix}", mininterval=0)
+    line = tqdm(
+        total=None,
+        desc=desc,
+        file=file,
+        leave=False,
+        dynamic_ncols=True,
+        bar_format="{desc} {elapsed}{postfix}",
+        mininterval=0,
+    )
     stop = threading.Event()
 
     def redraw() -> None:

@@ -44,7 +44,7 @@ from shared.panorama import Panorama
 
 WIRE_VERSION = 1
 MAX_ROBOT = 65535
-MAX_EDGES = 512                       # retinal objects per panorama (10 robots make at most 9)
+MAX_EDGES = 512  # retinal objects per panorama (10 robots make at most 9)
 MAX_DATA_BYTES = 128 + 16 * (MAX_EDGES + 1)
 MAX_CONTROL_BYTES = 16384
 MAX_STR = 256
@@ -85,6 +85,7 @@ def _int(lo: int, hi: int) -> Callable[[str, Any], int]:
         if isinstance(v, bool) or not isinstance(v, int) or not lo <= v <= hi:
             raise ProtocolError(f"{name}: expected an integer in [{lo}, {hi}], got {v!r:.60}")
         return v
+
     return check
 
 
@@ -93,6 +94,7 @@ def _float(lo: float, hi: float) -> Callable[[str, Any], float]:
         if not isinstance(v, float) or not math.isfinite(v) or not lo <= v <= hi:
             raise ProtocolError(f"{name}: expected a finite float in [{lo}, {hi}], got {v!r:.60}")
         return v
+
     return check
 
 
@@ -101,6 +103,7 @@ def _str(max_len: int = MAX_STR) -> Callable[[str, Any], str]:
         if not isinstance(v, str) or len(v) > max_len:
             raise ProtocolError(f"{name}: expected a string of at most {max_len} characters, got {v!r:.60}")
         return v
+
     return check
 
 
@@ -145,9 +148,17 @@ def _unpack(data: bytes, limit: int) -> Any:
     if len(data) > limit:
         raise ProtocolError(f"message of {len(data)} bytes exceeds the limit of {limit}")
     try:
-        return msgpack.unpackb(data, raw=False, use_list=True, strict_map_key=True, max_ext_len=0,
-                               max_str_len=limit, max_bin_len=limit, max_array_len=MAX_EDGES * 2 + 64,
-                               max_map_len=256)
+        return msgpack.unpackb(
+            data,
+            raw=False,
+            use_list=True,
+            strict_map_key=True,
+            max_ext_len=0,
+            max_str_len=limit,
+            max_bin_len=limit,
+            max_array_len=MAX_EDGES * 2 + 64,
+            max_map_len=256,
+        )
     except Exception as exc:  # msgpack raises several unrelated types; all mean "malformed"
         raise ProtocolError(f"malformed msgpack ({type(exc).__name__}: {exc})") from None
 
@@ -186,9 +197,21 @@ def encode_panorama(msg: PanoramaMsg) -> bytes:
     if not math.isfinite(heading):
         raise InputError(f"heading_rad: must be finite, got {heading!r}")
     heading = heading - 2 * math.pi * math.floor((heading + math.pi) / (2 * math.pi))
-    body = msgpack.packb([WIRE_VERSION, int(Kind.PANORAMA), int(msg.robot), int(msg.epoch), int(msg.seq),
-                          int(msg.capture_ns), int(msg.scene_ns), heading, pan.anchor is not None, blob],
-                         use_bin_type=True)
+    body = msgpack.packb(
+        [
+            WIRE_VERSION,
+            int(Kind.PANORAMA),
+            int(msg.robot),
+            int(msg.epoch),
+            int(msg.seq),
+            int(msg.capture_ns),
+            int(msg.scene_ns),
+            heading,
+            pan.anchor is not None,
+            blob,
+        ],
+        use_bin_type=True,
+    )
     return topic(msg.robot) + body
 
 
@@ -196,7 +219,7 @@ def _parse_topic(frame: bytes) -> tuple[int, int]:
     if not frame.startswith(TOPIC_PREFIX):
         raise ProtocolError("data frame does not start with a panorama topic")
     end = frame.find(b"/", len(TOPIC_PREFIX), len(TOPIC_PREFIX) + 7)
-    digits = frame[len(TOPIC_PREFIX):end] if end > 0 else b""
+    digits = frame[len(TOPIC_PREFIX) : end] if end > 0 else b""
     if not digits.isdigit() or (len(digits) > 1 and digits.startswith(b"0")):
         raise ProtocolError("data frame has a malformed topic")
     robot = int(digits)
@@ -306,9 +329,9 @@ class ConfigAck(_Control):
 
 # State codes a worker reports with every frame acknowledgement and heartbeat.
 STATE_DRIVING = 0
-STATE_STOPPED = 1      # a stop rule holds (see ``reason``)
+STATE_STOPPED = 1  # a stop rule holds (see ``reason``)
 STATE_CALIBRATING = 2  # measuring the yaw offset, robot held still
-STATE_DROPPED = 3      # the frame was dropped (stale, out of sequence, duplicate): not acted on
+STATE_DROPPED = 3  # the frame was dropped (stale, out of sequence, duplicate): not acted on
 
 
 @dataclass(frozen=True)
@@ -408,10 +431,10 @@ class Bye(_Control):
 
 
 # Host agent worker states (HostStatus.states values).
-HOST_RUNNING = 0      # the worker process runs and its watchdog is fed
-HOST_STARTING = 1     # started, not yet fed its watchdog (connecting its robot)
-HOST_BACKOFF = 2      # exited or killed; waiting to be restarted
-HOST_STOPPED = 3      # not running and not to be restarted (agent stopping)
+HOST_RUNNING = 0  # the worker process runs and its watchdog is fed
+HOST_STARTING = 1  # started, not yet fed its watchdog (connecting its robot)
+HOST_BACKOFF = 2  # exited or killed; waiting to be restarted
+HOST_STOPPED = 3  # not running and not to be restarted (agent stopping)
 
 
 @dataclass(frozen=True)
@@ -428,9 +451,10 @@ class HostStatus(_Control):
     CHECKS: ClassVar = (_str(64), _U63, _counters, _counters)
 
 
-CONTROL_TYPES: dict[int, type] = {int(c.KIND): c for c in
-                                  (Hello, Config, ConfigAck, FrameAck, Heartbeat, Telemetry, Stop, StopAck, Enable, Bye,
-                                   HostStatus)}
+CONTROL_TYPES: dict[int, type] = {
+    int(c.KIND): c
+    for c in (Hello, Config, ConfigAck, FrameAck, Heartbeat, Telemetry, Stop, StopAck, Enable, Bye, HostStatus)
+}
 
 
 def _layout() -> None:
@@ -525,13 +549,24 @@ class SocketSettings:
             # HANDOVER stays 0: while a worker's connection lives, a second process with the
             # same routing id (a duplicate worker for one robot) is refused by the ROUTER
             # itself; a killed worker's connection closes at once, so its restart gets in.
-            return [("LINGER", self.control_linger_ms), ("SNDHWM", self.sndhwm), ("MAXMSGSIZE", MAX_CONTROL_BYTES),
-                    ("ROUTER_MANDATORY", 1), ("ROUTER_HANDOVER", 0), *common]
+            return [
+                ("LINGER", self.control_linger_ms),
+                ("SNDHWM", self.sndhwm),
+                ("MAXMSGSIZE", MAX_CONTROL_BYTES),
+                ("ROUTER_MANDATORY", 1),
+                ("ROUTER_HANDOVER", 0),
+                *common,
+            ]
         if role == "dealer":
             # IMMEDIATE: nothing queues for an administrator that is not connected; the worker
             # re-sends hello and heartbeats itself, so nothing stale arrives after a reconnect.
-            return [("LINGER", self.control_linger_ms), ("SNDHWM", self.sndhwm), ("MAXMSGSIZE", MAX_CONTROL_BYTES),
-                    ("IMMEDIATE", 1), *common]
+            return [
+                ("LINGER", self.control_linger_ms),
+                ("SNDHWM", self.sndhwm),
+                ("MAXMSGSIZE", MAX_CONTROL_BYTES),
+                ("IMMEDIATE", 1),
+                *common,
+            ]
         raise InputError(f"role: expected pub, sub, router or dealer, got {role!r}")
 
 

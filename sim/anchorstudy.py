@@ -35,7 +35,7 @@ from sim.config import InitialConditions, SimConfig
 from sim.figures import pyplot
 
 ARENA_RADIUS_A = 1.35 / 0.035  # the paper's 2.7 m arena in BOLT radii (3.5 cm)
-ROBOT_RUN_TU = 960.0           # 240 s at U = 4 a/s
+ROBOT_RUN_TU = 960.0  # 240 s at U = 4 a/s
 REFERENCE_POINTS = {"swarming": (0.25, 0.04), "bistable": (0.20, 0.25), "milling": (0.07, 0.16)}
 
 
@@ -47,23 +47,33 @@ def _anchor_gain_per_a(params) -> float:
     return 2.0 * params.k_anc * params.c_anc / params.anchor_radius_a
 
 
-def lone_reach(base, radii: list[float], taus: list[float], noises: list[float], seeds: int,
-               time_tu: float, seed: int = 3) -> list[dict[str, Any]]:
+def lone_reach(
+    base, radii: list[float], taus: list[float], noises: list[float], seeds: int, time_tu: float, seed: int = 3
+) -> list[dict[str, Any]]:
     """Farthest distance from the anchor of a lone agent, per (radius, tau, noise), over
     ``seeds`` runs of ``time_tu``; with run 0's path ``(S, 2)`` for the figure."""
     rows = []
-    cfg = SimConfig(n_agents=1, duration_tu=time_tu, window_tu=min(100.0, time_tu),
-                    init=InitialConditions(disc_radius_a=2.0))
+    cfg = SimConfig(
+        n_agents=1, duration_tu=time_tu, window_tu=min(100.0, time_tu), init=InitialConditions(disc_radius_a=2.0)
+    )
     for r in radii:
         for tau in taus:
             for noise in noises:
                 p = base.replace(anchor_radius_a=r, delay_tu=tau, k_noise=noise, k_att=0.0, k_par=0.0)
                 res = simulate(p, cfg, seed, list(range(seeds)), record_state=True)
                 far = np.hypot(res.positions[:, :, 0, 0], res.positions[:, :, 0, 1]).max(axis=1)
-                rows.append({"anchor_radius_a": r, "tau": tau, "k_noise": noise,
-                             "reach_median_a": float(np.median(far)), "reach_p90_a": float(np.percentile(far, 90)),
-                             "reach_max_a": float(far.max()), "beyond_arena": float(np.mean(far > ARENA_RADIUS_A)),
-                             "path": res.positions[0, :, 0, :]})
+                rows.append(
+                    {
+                        "anchor_radius_a": r,
+                        "tau": tau,
+                        "k_noise": noise,
+                        "reach_median_a": float(np.median(far)),
+                        "reach_p90_a": float(np.percentile(far, 90)),
+                        "reach_max_a": float(far.max()),
+                        "beyond_arena": float(np.mean(far > ARENA_RADIUS_A)),
+                        "path": res.positions[0, :, 0, :],
+                    }
+                )
     return rows
 
 
@@ -77,20 +87,40 @@ def orbit_growth(base, radii: list[float], taus: list[float], time_tu: float = 3
             k = _anchor_gain_per_a(p)
             rho = 1.0 / np.sqrt(k)  # U = 1
             cfg = SimConfig(n_agents=1, duration_tu=time_tu, window_tu=time_tu / 2)
-            res = simulate_from(np.array([[[1.05 * rho, 0.0]]]), np.array([[np.pi / 2]]), p, cfg,
-                                lambda b, n: np.zeros((n, 1)), record_state=True)
+            res = simulate_from(
+                np.array([[[1.05 * rho, 0.0]]]),
+                np.array([[np.pi / 2]]),
+                p,
+                cfg,
+                lambda b, n: np.zeros((n, 1)),
+                record_state=True,
+            )
             d = np.hypot(res.positions[0, :, 0, 0], res.positions[0, :, 0, 1])
             half = res.t < time_tu / 2
             first, second = np.ptp(d[half]) / 2, np.ptp(d[~half]) / 2
-            rows.append({"anchor_radius_a": r, "tau": tau, "orbit_radius_a": float(rho),
-                         "amplitude_first_a": float(first), "amplitude_second_a": float(second),
-                         "growth_per_tu": float(np.log(second / first) / (time_tu / 2)),
-                         "closest_a": float(d.min())})
+            rows.append(
+                {
+                    "anchor_radius_a": r,
+                    "tau": tau,
+                    "orbit_radius_a": float(rho),
+                    "amplitude_first_a": float(first),
+                    "amplitude_second_a": float(second),
+                    "growth_per_tu": float(np.log(second / first) / (time_tu / 2)),
+                    "closest_a": float(d.min()),
+                }
+            )
     return rows
 
 
-def flock_phases(base, radii: list[float], taus: list[float], seeds: int, time_tu: float,
-                 progress: Callable[[str], None] | None = None, seed: int = 1) -> dict[str, Any]:
+def flock_phases(
+    base,
+    radii: list[float],
+    taus: list[float],
+    seeds: int,
+    time_tu: float,
+    progress: Callable[[str], None] | None = None,
+    seed: int = 1,
+) -> dict[str, Any]:
     """Phase counts at the reference points (seeded starts) and from a perfect mill round the
     anchor (radius 6 a, tangent headings, at the milling point), per anchor radius and delay."""
     cfg = SimConfig(duration_tu=time_tu, window_tu=min(1000.0, time_tu / 2))
@@ -108,22 +138,29 @@ def flock_phases(base, radii: list[float], taus: list[float], seeds: int, time_t
             p = base.replace(anchor_radius_a=r, delay_tu=tau)
             for name, (ka, kp) in REFERENCE_POINTS.items():
                 res = simulate(p.replace(k_att=ka, k_par=kp), cfg, seed, list(range(seeds)))
-                out["reference_points"].append({"anchor_radius_a": r, "tau": tau, "point": name,
-                                                "k_att": ka, "k_par": kp, "phases": counts(res)})
+                out["reference_points"].append(
+                    {"anchor_radius_a": r, "tau": tau, "point": name, "k_att": ka, "k_par": kp, "phases": counts(res)}
+                )
             pos = np.repeat(np.stack([6.0 * np.cos(ang), 6.0 * np.sin(ang)], -1)[None], seeds, 0)
             th = np.repeat((ang + np.pi / 2)[None], seeds, 0)
             rngs = [run_rng(seed, b) for b in range(seeds)]
             ka, kp = REFERENCE_POINTS["milling"]
-            res = simulate_from(pos, th, p.replace(k_att=ka, k_par=kp), cfg,
-                                lambda b, steps: rngs[b].standard_normal((steps, n)))  # noqa: B023 (used in this iteration)
+            res = simulate_from(
+                pos,
+                th,
+                p.replace(k_att=ka, k_par=kp),
+                cfg,
+                lambda b, steps: rngs[b].standard_normal((steps, n)),  # noqa: B023 (used in this iteration)
+            )
             out["perfect_mill"].append({"anchor_radius_a": r, "tau": tau, "phases": counts(res)})
             if progress:
                 progress(f"anchor {r:g} a, tau {tau:g}")
     return out
 
 
-def efference_phases(base, radii: list[float], seeds: int, time_tu: float, seed: int = 1,
-                     progress: Callable[[str], None] | None = None) -> list[dict[str, Any]]:
+def efference_phases(
+    base, radii: list[float], seeds: int, time_tu: float, seed: int = 1, progress: Callable[[str], None] | None = None
+) -> list[dict[str, Any]]:
     """Phase counts at the reference points with the delay in the agents' current body frame
     (``delay_frame = "current"``: the scene of ``t - tau`` seen from the heading of now, an
     efference copy of the agent's own turning), per anchor radius; same starts and noise as
@@ -136,16 +173,30 @@ def efference_phases(base, radii: list[float], seeds: int, time_tu: float, seed:
         for name, (ka, kp) in REFERENCE_POINTS.items():
             res = simulate(p.replace(k_att=ka, k_par=kp), cfg, seed, list(range(seeds)), window_only=True)
             phases = [classify(res.P[b, w], res.M[b, w], cfg.sample_every_tu).phase for b in range(seeds)]
-            rows.append({"anchor_radius_a": r, "point": name, "tau": base.delay_tu,
-                         "phases": {ph: phases.count(ph) for ph in sorted(set(phases))}})
+            rows.append(
+                {
+                    "anchor_radius_a": r,
+                    "point": name,
+                    "tau": base.delay_tu,
+                    "phases": {ph: phases.count(ph) for ph in sorted(set(phases))},
+                }
+            )
             if progress:
                 progress(f"efference: anchor {r:g} a, {name} point")
     return rows
 
 
-def run_anchor_study(out: Path, radii: list[float], taus: list[float], seeds: int, ref_time_tu: float,
-                     lone_time_tu: float = ROBOT_RUN_TU, overrides: dict | None = None,
-                     progress: Callable[[str], None] | None = None, efference: bool = False) -> dict[str, Any]:
+def run_anchor_study(
+    out: Path,
+    radii: list[float],
+    taus: list[float],
+    seeds: int,
+    ref_time_tu: float,
+    lone_time_tu: float = ROBOT_RUN_TU,
+    overrides: dict | None = None,
+    progress: Callable[[str], None] | None = None,
+    efference: bool = False,
+) -> dict[str, Any]:
     """All three measurements, written to ``out`` (``anchor.json``, ``anchor.png``); with
     ``efference``, also the reference points with the delayed scene in the current body
     frame (:func:`efference_phases`)."""
@@ -167,10 +218,18 @@ def run_anchor_study(out: Path, radii: list[float], taus: list[float], seeds: in
     flock = flock_phases(base, radii, taus, seeds, ref_time_tu, progress)
     if efference:
         flock["efference"] = efference_phases(base, radii, seeds, ref_time_tu, progress=progress)
-    report = {"radii_a": radii, "taus": taus, "seeds": seeds, "ref_time_tu": ref_time_tu,
-              "lone_time_tu": lone_time_tu, "arena_radius_a": ARENA_RADIUS_A, "overrides": overrides or {},
-              "lone_agent": [{k: v for k, v in row.items() if k != "path"} for row in lone],
-              "orbit": orbit, **flock}
+    report = {
+        "radii_a": radii,
+        "taus": taus,
+        "seeds": seeds,
+        "ref_time_tu": ref_time_tu,
+        "lone_time_tu": lone_time_tu,
+        "arena_radius_a": ARENA_RADIUS_A,
+        "overrides": overrides or {},
+        "lone_agent": [{k: v for k, v in row.items() if k != "path"} for row in lone],
+        "orbit": orbit,
+        **flock,
+    }
     _figure(out / "anchor.png", lone, report)
     (out / "anchor.json").write_text(json.dumps(report, indent=2) + "\n", encoding="utf-8")
     return report
@@ -188,8 +247,13 @@ def _figure(path: Path, lone: list[dict], report: dict) -> None:
     for ax, r in zip(axes[:2], shown):
         for tau, colour in zip(show_taus, ("tab:blue", "tab:red")):
             row = next(x for x in lone if x["anchor_radius_a"] == r and x["tau"] == tau and x["k_noise"] == noise)
-            ax.plot(row["path"][:, 0], row["path"][:, 1], lw=0.6, color=colour,
-                    label=f"tau = {tau:g}: reach {row['reach_median_a']:.0f} a (median)")
+            ax.plot(
+                row["path"][:, 0],
+                row["path"][:, 1],
+                lw=0.6,
+                color=colour,
+                label=f"tau = {tau:g}: reach {row['reach_median_a']:.0f} a (median)",
+            )
         ax.add_patch(plt.Circle((0, 0), arena, fill=False, ls="--", color="k", label="the paper's arena"))
         ax.add_patch(plt.Circle((0, 0), r, color="red", alpha=0.5))
         drawn = [x for x in lone if x["anchor_radius_a"] == r and x["tau"] in show_taus and x["k_noise"] == noise]
@@ -204,10 +268,20 @@ def _figure(path: Path, lone: list[dict], report: dict) -> None:
     ax = axes[2]
     for tau, colour in zip(taus, plt.cm.coolwarm(np.linspace(0, 1, len(taus)))):
         rows = [x for x in lone if x["tau"] == tau and x["k_noise"] == noise]
-        ax.plot([x["anchor_radius_a"] for x in rows], [x["reach_median_a"] for x in rows], "o-", color=colour,
-                label=f"tau = {tau:g} (median)")
-        ax.fill_between([x["anchor_radius_a"] for x in rows], [x["reach_median_a"] for x in rows],
-                        [x["reach_p90_a"] for x in rows], color=colour, alpha=0.2)
+        ax.plot(
+            [x["anchor_radius_a"] for x in rows],
+            [x["reach_median_a"] for x in rows],
+            "o-",
+            color=colour,
+            label=f"tau = {tau:g} (median)",
+        )
+        ax.fill_between(
+            [x["anchor_radius_a"] for x in rows],
+            [x["reach_median_a"] for x in rows],
+            [x["reach_p90_a"] for x in rows],
+            color=colour,
+            alpha=0.2,
+        )
     ax.axhline(arena, ls="--", color="k", label="the paper's arena (38 a)")
     ax.set_xscale("log", base=2)
     ax.set_xlabel("anchor disc radius (a)")

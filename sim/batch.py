@@ -52,9 +52,16 @@ class BatchResult:
     anchor: np.ndarray | None = None
 
 
-def simulate_from(positions: np.ndarray, headings: np.ndarray, params: ModelParams, cfg: SimConfig,
-                  noise: Callable[[int, int], np.ndarray] | np.ndarray, record_state: bool = False,
-                  progress: Callable[[int], None] | None = None, window_only: bool = False) -> BatchResult:
+def simulate_from(
+    positions: np.ndarray,
+    headings: np.ndarray,
+    params: ModelParams,
+    cfg: SimConfig,
+    noise: Callable[[int, int], np.ndarray] | np.ndarray,
+    record_state: bool = False,
+    progress: Callable[[int], None] | None = None,
+    window_only: bool = False,
+) -> BatchResult:
     """Run ``B`` simulations from given states.
 
     ``positions``: ``(B, N, 2)``; ``headings``: ``(B, N)``; ``noise``: either a ``(B, steps,
@@ -125,7 +132,7 @@ def simulate_from(positions: np.ndarray, headings: np.ndarray, params: ModelPara
     while done < steps:
         chunk = min(CHUNK_STEPS, steps - done)
         if isinstance(noise, np.ndarray):
-            xi = np.ascontiguousarray(noise[:, done:done + chunk, :])
+            xi = np.ascontiguousarray(noise[:, done : done + chunk, :])
         else:
             xi = np.stack([noise(b, chunk) for b in range(n_runs)])
         n_chunk_samples = max(0, -(-(done + chunk) // every) - (-(-max(done, sample_from) // every)))
@@ -135,37 +142,94 @@ def simulate_from(positions: np.ndarray, headings: np.ndarray, params: ModelPara
         o_th = np.zeros_like(o_px) if record_state else sth
         o_anchor = np.zeros((n_runs, o_px.shape[1], 2)) if record_state else anchor_out
         written = k.step_batch(
-            px, py, th, kp, cfg.dt_tu, chunk, done, delay, cfg.speed, cfg.radius,
-            cfg.anchor.positions((done + np.arange(chunk)) * cfg.dt_tu, cfg.anchor_xy_a), guard, dog,
-            params.anchor_radius_a * cfg.radius, anchor_disc, disc_x, disc_y, noise_scale, xi, every,
-            sample_from, rise, fall, count, prev_rise, prev_fall, prev_half, prev_count, has_prev, prev_th, head_cos, head_sin,
-            ring, ring_pos, ring_xy, now_rise, now_fall, now_count, anc_half, anc_diff, match, slot_trig, edge_trig,
-            work, edges_buf, scene_x, scene_y, out, o_px, o_py, o_th, o_anchor, record_state,
+            px,
+            py,
+            th,
+            kp,
+            cfg.dt_tu,
+            chunk,
+            done,
+            delay,
+            cfg.speed,
+            cfg.radius,
+            cfg.anchor.positions((done + np.arange(chunk)) * cfg.dt_tu, cfg.anchor_xy_a),
+            guard,
+            dog,
+            params.anchor_radius_a * cfg.radius,
+            anchor_disc,
+            disc_x,
+            disc_y,
+            noise_scale,
+            xi,
+            every,
+            sample_from,
+            rise,
+            fall,
+            count,
+            prev_rise,
+            prev_fall,
+            prev_half,
+            prev_count,
+            has_prev,
+            prev_th,
+            head_cos,
+            head_sin,
+            ring,
+            ring_pos,
+            ring_xy,
+            now_rise,
+            now_fall,
+            now_count,
+            anc_half,
+            anc_diff,
+            match,
+            slot_trig,
+            edge_trig,
+            work,
+            edges_buf,
+            scene_x,
+            scene_y,
+            out,
+            o_px,
+            o_py,
+            o_th,
+            o_anchor,
+            record_state,
         )
-        metrics[:, sample0:sample0 + written] = out[:, :written]
+        metrics[:, sample0 : sample0 + written] = out[:, :written]
         if record_state:
-            spx[:, sample0:sample0 + written] = o_px[:, :written]
-            spy[:, sample0:sample0 + written] = o_py[:, :written]
-            sth[:, sample0:sample0 + written] = o_th[:, :written]
-            anchor_out[:, sample0:sample0 + written] = o_anchor[:, :written]
+            spx[:, sample0 : sample0 + written] = o_px[:, :written]
+            spy[:, sample0 : sample0 + written] = o_py[:, :written]
+            sth[:, sample0 : sample0 + written] = o_th[:, :written]
+            anchor_out[:, sample0 : sample0 + written] = o_anchor[:, :written]
         sample0 += written
         done += chunk
         if progress is not None:
             progress(done)
     t = (first_sample + np.arange(n_samples)) * every * cfg.dt_tu
     return BatchResult(
-        t=t, P=metrics[:, :, 0], M=metrics[:, :, 1], O=metrics[:, :, 2],
+        t=t,
+        P=metrics[:, :, 0],
+        M=metrics[:, :, 1],
+        O=metrics[:, :, 2],
         collision_agents=metrics[:, :, 3].astype(np.int64),
         positions=np.stack([spx, spy], axis=-1) if record_state else None,
         headings=sth if record_state else None,
-        final_positions=np.stack([px, py], axis=-1), final_headings=th,
+        final_positions=np.stack([px, py], axis=-1),
+        final_headings=th,
         anchor=anchor_out if record_state else None,
     )
 
 
-def simulate(params: ModelParams, cfg: SimConfig, seed: int, run_ids: Sequence[int],
-             record_state: bool = False, progress: Callable[[int], None] | None = None,
-             window_only: bool = False) -> BatchResult:
+def simulate(
+    params: ModelParams,
+    cfg: SimConfig,
+    seed: int,
+    run_ids: Sequence[int],
+    record_state: bool = False,
+    progress: Callable[[int], None] | None = None,
+    window_only: bool = False,
+) -> BatchResult:
     """Run ``len(run_ids)`` seeded simulations: run ``r`` starts from and is driven by
     :func:`run_rng` ``(seed, r)`` (initial state first, then the noise, chunk by chunk).
     ``window_only``: see :func:`simulate_from`."""
@@ -179,5 +243,6 @@ def simulate(params: ModelParams, cfg: SimConfig, seed: int, run_ids: Sequence[i
     def draw(b: int, n_steps: int) -> np.ndarray:
         return rngs[b].standard_normal((n_steps, cfg.n_agents))
 
-    return simulate_from(pos, th, params, cfg, draw, record_state=record_state, progress=progress,
-                         window_only=window_only)
+    return simulate_from(
+        pos, th, params, cfg, draw, record_state=record_state, progress=progress, window_only=window_only
+    )

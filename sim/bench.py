@@ -40,8 +40,12 @@ def _params():
 
 def _config(n: int, duration: float) -> SimConfig:
     # Same density as the default start for every N.
-    return SimConfig(n_agents=n, duration_tu=duration, window_tu=duration,
-                     init=InitialConditions(disc_radius_a=6.0 * np.sqrt(n / 10)))
+    return SimConfig(
+        n_agents=n,
+        duration_tu=duration,
+        window_tu=duration,
+        init=InitialConditions(disc_radius_a=6.0 * np.sqrt(n / 10)),
+    )
 
 
 def vectorised_rate(n: int, runs: int, duration: float, seed: int = 0) -> float:
@@ -102,8 +106,14 @@ def mixed_reality_ms(virtual: int = 200, robots: int = 10, frames: int = 200, se
     for _ in range(frames):
         compute_panoramas(rxy, rh, anchor=(0.0, 0.0), anchor_radius=8.0, extra_positions=flock.positions, compiled=True)
     pano_ms = (time.perf_counter() - start) / frames * 1e3
-    return {"virtual": virtual, "robots": robots, "virtual_step_ms": step_ms, "robot_panoramas_ms": pano_ms,
-            "total_ms": step_ms + pano_ms, "camera_period_ms": 1000.0 / 168.0}
+    return {
+        "virtual": virtual,
+        "robots": robots,
+        "virtual_step_ms": step_ms,
+        "robot_panoramas_ms": pano_ms,
+        "total_ms": step_ms + pano_ms,
+        "camera_period_ms": 1000.0 / 168.0,
+    }
 
 
 def kernel_split_us(n: int = 10, reps: int = 100_000, seed: int = 0) -> dict[str, float]:
@@ -127,8 +137,25 @@ def kernel_split_us(n: int = 10, reps: int = 100_000, seed: int = 0) -> dict[str
         acc = 0.0
         for _ in range(reps):
             for i in range(count.shape[0]):
-                w = perc(rise[i], fall[i], count[i], prise[i], pfall[i], phalf[i], pcount[i], True, 0.05, 0.01,
-                         0.001, 0.1, p, match, edge_trig[i], True, eb)
+                w = perc(
+                    rise[i],
+                    fall[i],
+                    count[i],
+                    prise[i],
+                    pfall[i],
+                    phalf[i],
+                    pcount[i],
+                    True,
+                    0.05,
+                    0.01,
+                    0.001,
+                    0.1,
+                    p,
+                    match,
+                    edge_trig[i],
+                    True,
+                    eb,
+                )
                 acc += w[0]
         return acc
 
@@ -157,8 +184,14 @@ def kernel_split_us(n: int = 10, reps: int = 100_000, seed: int = 0) -> dict[str
     loop_terms(rise, fall, count, prise, pfall, phalf, pcount, reps, p, match, edge_trig, eb)
     terms = (time.perf_counter() - t) / reps * 1e6
     whole = n / vectorised_rate(n, 6, 100.0) * 1e6
-    return {"agents": n, "objects_per_panorama": float(count.mean()), "panoramas_us": panoramas,
-            "terms_us": terms, "whole_step_us": whole, "rest_us": whole - panoramas - terms}
+    return {
+        "agents": n,
+        "objects_per_panorama": float(count.mean()),
+        "panoramas_us": panoramas,
+        "terms_us": terms,
+        "whole_step_us": whole,
+        "rest_us": whole - panoramas - terms,
+    }
 
 
 def run_bench(quick: bool = False, progress: Callable[[int, int, str], None] | None = None) -> dict[str, Any]:

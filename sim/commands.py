@@ -46,13 +46,27 @@ def add_model_arguments(p: argparse.ArgumentParser) -> None:
     """Options shared by every command that builds model parameters."""
     from shared.model.params import DEFAULT_INTERPRETATION, INTERPRETATIONS, VARIANTS
 
-    p.add_argument("--variant", default="supplemented", choices=VARIANTS,
-                   help="which of the paper's panels (default: supplemented)")
-    p.add_argument("--interpretation", default=DEFAULT_INTERPRETATION, choices=sorted(INTERPRETATIONS),
-                   help=f"reading of the paper's equations (default: {DEFAULT_INTERPRETATION})")
+    p.add_argument(
+        "--variant",
+        default="supplemented",
+        choices=VARIANTS,
+        help="which of the paper's panels (default: supplemented)",
+    )
+    p.add_argument(
+        "--interpretation",
+        default=DEFAULT_INTERPRETATION,
+        choices=sorted(INTERPRETATIONS),
+        help=f"reading of the paper's equations (default: {DEFAULT_INTERPRETATION})",
+    )
     p.add_argument("--tau", type=_finite, default=None, help="delay tau in a/U (supplemented: 2.4)")
-    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                   help="override any model parameter (see docs/explanations/model.md), repeatable")
+    p.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override any model parameter (see docs/explanations/model.md), repeatable",
+    )
 
 
 def build_params(args: argparse.Namespace, k_att: float | None = None, k_par: float | None = None):
@@ -76,8 +90,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--k-att", type=_finite, required=True, help="attraction gain")
     p.add_argument("--k-par", type=_finite, required=True, help="alignment gain")
     p.add_argument("--time", type=_finite, default=5000.0, help="duration in a/U (default 5000)")
-    p.add_argument("--window", type=_finite, default=None,
-                   help="averaging window at the end, a/U (default min(1000, time / 2))")
+    p.add_argument(
+        "--window", type=_finite, default=None, help="averaging window at the end, a/U (default min(1000, time / 2))"
+    )
     p.add_argument("--dt", type=_finite, default=0.1, help="time step in a/U (default 0.1)")
     p.add_argument("--seed", type=int, default=0, help="seed of the run's generator")
     p.add_argument("--robots", type=int, default=10, help="number of agents N (default 10)")
@@ -105,7 +120,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     st.add_argument("--json", action="store_true", help="print the claims as JSON")
     st.set_defaults(handler=_study, robots=10, preset=None)
 
-    se = ssub.add_parser("search", help="evolutionary search over readings of the model (see docs/explanations/reproduction.md)")
+    se = ssub.add_parser(
+        "search", help="evolutionary search over readings of the model (see docs/explanations/reproduction.md)"
+    )
     se.add_argument("--generations", type=int, default=20, help="generations to add (default 20)")
     se.add_argument("--seeds", type=int, default=3, help="runs per target point (default 3)")
     se.add_argument("--time", type=_finite, default=2000.0, help="duration of each run (default 2000)")
@@ -119,7 +136,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     b.add_argument("--json", action="store_true", help="print the figures as JSON")
     b.set_defaults(handler=_bench)
 
-    w = ssub.add_parser("warm", help="compile the simulator's kernels into the shared disk cache (make does it at install)")
+    w = ssub.add_parser(
+        "warm", help="compile the simulator's kernels into the shared disk cache (make does it at install)"
+    )
     w.set_defaults(handler=_warm)
     from sim.camera.commands import register_render
 
@@ -146,20 +165,28 @@ def _run(args: argparse.Namespace) -> int:
     params = build_params(args, args.k_att, args.k_par)
     sample = max(args.dt, round(1.0 / args.dt) * args.dt) if args.dt < 1 else args.dt
     try:
-        cfg = SimConfig(n_agents=args.robots, dt_tu=args.dt, duration_tu=args.time, window_tu=window,
-                        sample_every_tu=sample)
+        cfg = SimConfig(
+            n_agents=args.robots, dt_tu=args.dt, duration_tu=args.time, window_tu=window, sample_every_tu=sample
+        )
         params.delay_steps(args.dt)
     except ConfigError as exc:
-        raise InputError(str(exc).replace("duration_tu", "--time").replace("window_tu", "--window")
-                         .replace("dt_tu", "--dt").replace("delay_tu", "--tau")) from None
+        raise InputError(
+            str(exc)
+            .replace("duration_tu", "--time")
+            .replace("window_tu", "--window")
+            .replace("dt_tu", "--dt")
+            .replace("delay_tu", "--tau")
+        ) from None
     labels = {"variant": args.variant, "interpretation": args.interpretation}
     claim_folder(args.out, args.force)
     summary = run_to_folder(params, cfg, args.seed, args.out, labels)
     if args.json:
         print(json.dumps(summary))
     else:
-        print(f"{summary['phase']}: P={summary['P']:.3f} M={summary['M']:.3f} O={summary['O']:.3f} "
-              f"collisions={summary['collisions']:.1%}  -> {args.out}")
+        print(
+            f"{summary['phase']}: P={summary['P']:.3f} M={summary['M']:.3f} O={summary['O']:.3f} "
+            f"collisions={summary['collisions']:.1%}  -> {args.out}"
+        )
     return 0
 
 
@@ -180,8 +207,12 @@ def register_sweep(ssub: argparse._SubParsersAction) -> None:
     p.add_argument("--dt", type=_finite, default=0.1, help="time step in a/U (default 0.1)")
     p.add_argument("--robots", type=int, default=10, help="agents per run (default 10)")
     p.add_argument("--seed", type=int, default=0, help="experiment seed (repeat r uses (seed, r))")
-    p.add_argument("--preset", choices=sorted(PRESETS), default=None,
-                   help="quick: 11x11, 3 repeats, T=2000; paper: 31x31, 10 repeats, T=5000, last 1000")
+    p.add_argument(
+        "--preset",
+        choices=sorted(PRESETS),
+        default=None,
+        help="quick: 11x11, 3 repeats, T=2000; paper: 31x31, 10 repeats, T=5000, last 1000",
+    )
     p.add_argument("--workers", type=int, default=None, help="local processes (default: all cores)")
     p.add_argument("--scheduler", default=None, metavar="tcp://HOST:PORT", help="run on a Dask cluster")
     add_model_arguments(p)
@@ -226,12 +257,22 @@ def sweep_specs(args: argparse.Namespace) -> list[tuple[str, SweepSpec]]:
         sub = argparse.Namespace(**{**vars(args), "variant": variant})
         params = build_params(sub)
         try:
-            cfg = SimConfig(n_agents=args.robots, dt_tu=args.dt, duration_tu=chosen["time"],
-                            window_tu=chosen["window"], sample_every_tu=sample)
+            cfg = SimConfig(
+                n_agents=args.robots,
+                dt_tu=args.dt,
+                duration_tu=chosen["time"],
+                window_tu=chosen["window"],
+                sample_every_tu=sample,
+            )
             params.delay_steps(args.dt)
         except ConfigError as exc:
-            raise InputError(str(exc).replace("duration_tu", "--time").replace("window_tu", "--window")
-                             .replace("dt_tu", "--dt").replace("delay_tu", "--tau")) from None
+            raise InputError(
+                str(exc)
+                .replace("duration_tu", "--time")
+                .replace("window_tu", "--window")
+                .replace("dt_tu", "--dt")
+                .replace("delay_tu", "--tau")
+            ) from None
         labels = {"variant": variant, "interpretation": args.interpretation, "overrides": list(args.overrides)}
         specs.append((variant, SweepSpec(k_att, k_par, chosen["repeats"], args.seed, params, cfg, labels)))
     return specs
@@ -246,29 +287,39 @@ def _sweep(args: argparse.Namespace) -> int:
 
     specs = sweep_specs(args)
     total_steps = sum(s.agent_steps for _, s in specs)
-    print(f"{len(specs)} sweep(s), {sum(len(s.points()) for _, s in specs)} points, {total_steps:.3g} agent-steps",
-          file=sys.stderr)
+    print(
+        f"{len(specs)} sweep(s), {sum(len(s.points()) for _, s in specs)} points, {total_steps:.3g} agent-steps",
+        file=sys.stderr,
+    )
     results = []
     for variant, spec in specs:
         out = args.out / variant if len(specs) > 1 else args.out
         with bar(len(spec.points()), variant, unit="point") as line:
-            arrays = run_sweep(spec, out, workers=args.workers, scheduler=args.scheduler,
-                               progress=lambda done, total: set_done(line, done))
+            arrays = run_sweep(
+                spec,
+                out,
+                workers=args.workers,
+                scheduler=args.scheduler,
+                progress=lambda done, total: set_done(line, done),
+            )
         summary = write_sweep_outputs(out, spec, arrays, workers=args.workers)
         results.append((variant, spec, arrays, summary))
     if len(results) > 1:
         write_variants_figure(args.out / "phase_diagrams.png", [(v, a) for v, _, a, _ in results])
         # every panel's runs in one table beside the panels' folders (the variant column tells them apart)
         table = pa.concat_tables([runs_table(s, a) for _, s, a, _ in results])
-        write_table(args.out, table.replace_schema_metadata(
-            {"sweeps_json": json.dumps([s.to_json() for _, s, _, _ in results])}))
+        write_table(
+            args.out,
+            table.replace_schema_metadata({"sweeps_json": json.dumps([s.to_json() for _, s, _, _ in results])}),
+        )
     report = {v: s for v, _, _, s in results}
     if args.json:
         print(json.dumps(report if len(report) > 1 else next(iter(report.values()))))
     else:
         for variant, summary in report.items():
-            refs = ", ".join(f"{k}: {v['phase']} ({v['agreement']}/{v['runs']})"
-                             for k, v in summary["reference_points"].items())
+            refs = ", ".join(
+                f"{k}: {v['phase']} ({v['agreement']}/{v['runs']})" for k, v in summary["reference_points"].items()
+            )
             print(f"{variant}: {refs}  -> {summary['folder']}")
     return 0
 
@@ -288,6 +339,7 @@ def _bench(args: argparse.Namespace) -> int:
     from sim.bench import run_bench
 
     with bar(None, "benchmarking", unit="step") as line:
+
         def progress(done: int, total: int, step: str) -> None:
             line.total = total
             line.set_postfix_str(step, refresh=False)
@@ -302,12 +354,16 @@ def _bench(args: argparse.Namespace) -> int:
         loop = figures["loop_agent_steps_per_s"][n]
         print(f"N = {n:>4}      {rate:11.3g}   {loop:12.3g}   {rate / loop:6.0f}x")
     print(f"N = 10 on all {figures['cores']} cores: {figures['agent_steps_per_s_all_cores']['10']:.3g} agent-steps/s")
-    print(f"--preset paper ({figures['paper_preset_agent_steps']:.2g} agent-steps): projected "
-          f"{figures['paper_preset_projected_s'] / 60:.0f} min; peak RSS {figures['peak_rss_mb']:.0f} MB")
+    print(
+        f"--preset paper ({figures['paper_preset_agent_steps']:.2g} agent-steps): projected "
+        f"{figures['paper_preset_projected_s'] / 60:.0f} min; peak RSS {figures['peak_rss_mb']:.0f} MB"
+    )
     mr = figures["mixed_reality_per_frame"]
-    print(f"mixed reality, {mr['virtual']} virtual agents + {mr['robots']} robots, one core: {mr['total_ms']:.2f} ms "
-          f"per frame (step {mr['virtual_step_ms']:.2f}, robots' panoramas {mr['robot_panoramas_ms']:.2f}; "
-          f"camera period {mr['camera_period_ms']:.2f} ms)")
+    print(
+        f"mixed reality, {mr['virtual']} virtual agents + {mr['robots']} robots, one core: {mr['total_ms']:.2f} ms "
+        f"per frame (step {mr['virtual_step_ms']:.2f}, robots' panoramas {mr['robot_panoramas_ms']:.2f}; "
+        f"camera period {mr['camera_period_ms']:.2f} ms)"
+    )
     return 0
 
 
@@ -326,13 +382,30 @@ def _study(args: argparse.Namespace) -> int:
     panels = {}
     for variant, spec in specs:
         with bar(len(spec.points()), variant, unit="point") as line:
-            panels[variant] = run_sweep(spec, args.out / variant, workers=args.workers, scheduler=args.scheduler,
-                                        progress=lambda done, total: set_done(line, done))
+            panels[variant] = run_sweep(
+                spec,
+                args.out / variant,
+                workers=args.workers,
+                scheduler=args.scheduler,
+                progress=lambda done, total: set_done(line, done),
+            )
     supp = dict(specs)["supplemented"]
-    ref_spec = SweepSpec(supp.k_att, supp.k_par, args.ref_repeats, args.seed, supp.params,
-                         SimConfig(n_agents=supp.sim.n_agents, dt_tu=supp.sim.dt_tu, duration_tu=args.ref_time,
-                                   window_tu=args.window, sample_every_tu=supp.sim.sample_every_tu),
-                         supp.labels)
+    ref_spec = SweepSpec(
+        supp.k_att,
+        supp.k_par,
+        args.ref_repeats,
+        args.seed,
+        supp.params,
+        SimConfig(
+            n_agents=supp.sim.n_agents,
+            dt_tu=supp.sim.dt_tu,
+            duration_tu=args.ref_time,
+            window_tu=args.window,
+            sample_every_tu=supp.sim.sample_every_tu,
+        ),
+        supp.labels,
+    )
+
     def measure_refs(spec: SweepSpec, desc: str) -> dict:
         refs = {}
         with bar(len(REFERENCE_POINTS), desc, unit="point") as line:
@@ -344,10 +417,21 @@ def _study(args: argparse.Namespace) -> int:
 
     refs = measure_refs(ref_spec, "reference points")
     # The time step must not matter: the same points, the same seeds, dt halved.
-    half = SweepSpec(ref_spec.k_att, ref_spec.k_par, ref_spec.repeats, ref_spec.seed, ref_spec.params,
-                     SimConfig(n_agents=ref_spec.sim.n_agents, dt_tu=ref_spec.sim.dt_tu / 2,
-                               duration_tu=ref_spec.sim.duration_tu, window_tu=ref_spec.sim.window_tu,
-                               sample_every_tu=ref_spec.sim.sample_every_tu), ref_spec.labels)
+    half = SweepSpec(
+        ref_spec.k_att,
+        ref_spec.k_par,
+        ref_spec.repeats,
+        ref_spec.seed,
+        ref_spec.params,
+        SimConfig(
+            n_agents=ref_spec.sim.n_agents,
+            dt_tu=ref_spec.sim.dt_tu / 2,
+            duration_tu=ref_spec.sim.duration_tu,
+            window_tu=ref_spec.sim.window_tu,
+            sample_every_tu=ref_spec.sim.sample_every_tu,
+        ),
+        ref_spec.labels,
+    )
     refs_half_dt = measure_refs(half, f"reference points, dt = {half.sim.dt_tu:g}")
     label = f"{args.interpretation} {' '.join(args.overrides)}".strip()
     report = write_study(args.out, label, panels, refs, refs_half_dt)
@@ -366,13 +450,13 @@ def _search(args: argparse.Namespace) -> int:
         raise InputError("--generations, --seeds and --time must be positive")
 
     with bar(None, "search", unit="candidate") as line:
+
         def progress(done: int, total: int, best: dict) -> None:
             line.total = total
             line.set_postfix_str(f"best score {best['score']:.3f}", refresh=False)
             set_done(line, done)
 
-        rows = run_search(args.out, args.generations, args.seed, args.time, args.seeds, args.workers,
-                          progress=progress)
+        rows = run_search(args.out, args.generations, args.seed, args.time, args.seeds, args.workers, progress=progress)
     best = max(rows, key=lambda r: r["score"])
     print(json.dumps({"candidates": len(rows), "best": best}))
     return 0
@@ -387,20 +471,32 @@ def _scenes(args: argparse.Namespace) -> int:
     claim_folder(args.out, args.force)
     names = [s.name for s in scenes(args.time)] if not args.only else args.only.split(",")
     with bar(len(names), "scenes", unit="scene") as line:
+
         def progress(name: str) -> None:
             line.set_postfix_str(name, refresh=False)
             line.update(1)
 
-        report = run_scenes(args.k_att, args.k_par, args.seeds, args.time, args.robots, args.out,
-                            args.only.split(",") if args.only else None, args.seed, progress=progress,
-                            overrides=overrides)
+        report = run_scenes(
+            args.k_att,
+            args.k_par,
+            args.seeds,
+            args.time,
+            args.robots,
+            args.out,
+            args.only.split(",") if args.only else None,
+            args.seed,
+            progress=progress,
+            overrides=overrides,
+        )
     if args.json:
         print(json.dumps(report))
         return 0
     for name, r in report["scenes"].items():
         phases = ", ".join(f"{k} {v}" for k, v in r["phases"].items())
-        print(f"{name:11s} {phases:32s} P {r['P']:.2f}  M {r['M']:.2f}  O {r['O']:.2f}  collisions {r['collisions']:5.1%}"
-              f"  flock-anchor {r['anchor_distance_a']:6.1f} a")
+        print(
+            f"{name:11s} {phases:32s} P {r['P']:.2f}  M {r['M']:.2f}  O {r['O']:.2f}  collisions {r['collisions']:5.1%}"
+            f"  flock-anchor {r['anchor_distance_a']:6.1f} a"
+        )
     print(f"figures and scenes.json in {args.out}")
     return 0
 
@@ -414,8 +510,14 @@ def register_scenes(ssub: argparse._SubParsersAction) -> None:
     p.add_argument("--robots", type=int, default=10, help="agents N (default 10)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--only", default=None, help="comma-separated scene names (default: all)")
-    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                   help="change a model parameter in every scene (see docs/explanations/model.md), repeatable")
+    p.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="change a model parameter in every scene (see docs/explanations/model.md), repeatable",
+    )
     p.add_argument("--out", type=Path, required=True, help="folder for the figures and scenes.json (new or empty)")
     p.add_argument("--force", action="store_true", help="write into a folder that holds an earlier result")
     p.add_argument("--json", action="store_true")
@@ -440,24 +542,38 @@ def _anchor(args: argparse.Namespace) -> int:
     claim_folder(args.out, args.force)
     total = 1 + len(radii) * len(taus) + (3 * len(radii) if args.efference else 0)
     with bar(total, "anchor", unit="step") as line:
+
         def progress(name: str) -> None:
             line.set_postfix_str(name, refresh=False)
             line.update(1)
 
-        report = run_anchor_study(args.out, radii, taus, args.seeds, args.ref_time, lone_time,
-                                  _model_overrides(args.overrides), progress, args.efference)
+        report = run_anchor_study(
+            args.out,
+            radii,
+            taus,
+            args.seeds,
+            args.ref_time,
+            lone_time,
+            _model_overrides(args.overrides),
+            progress,
+            args.efference,
+        )
     if args.json:
         print(json.dumps(report))
         return 0
     print(f"a lone agent, {report['lone_time_tu']:g} a/U from within 2 a of the anchor: farthest distance (a)")
     print("  anchor   tau  noise   median    p90    max   beyond the arena")
     for x in report["lone_agent"]:
-        print(f"  {x['anchor_radius_a']:6g} {x['tau']:5g} {x['k_noise']:6g} {x['reach_median_a']:8.1f} "
-              f"{x['reach_p90_a']:6.1f} {x['reach_max_a']:6.1f}   {x['beyond_arena']:.0%}")
+        print(
+            f"  {x['anchor_radius_a']:6g} {x['tau']:5g} {x['k_noise']:6g} {x['reach_median_a']:8.1f} "
+            f"{x['reach_p90_a']:6.1f} {x['reach_max_a']:6.1f}   {x['beyond_arena']:.0%}"
+        )
     print("its orbit, started 5 % outside: radial half range over the first and second half of 300 a/U")
     for x in report["orbit"]:
-        print(f"  anchor {x['anchor_radius_a']:g} a, tau {x['tau']:g}: orbit {x['orbit_radius_a']:.1f} a, "
-              f"{x['amplitude_first_a']:.2f} -> {x['amplitude_second_a']:.2f} a, closest {x['closest_a']:.1f} a")
+        print(
+            f"  anchor {x['anchor_radius_a']:g} a, tau {x['tau']:g}: orbit {x['orbit_radius_a']:.1f} a, "
+            f"{x['amplitude_first_a']:.2f} -> {x['amplitude_second_a']:.2f} a, closest {x['closest_a']:.1f} a"
+        )
     print(f"the flock ({report['seeds']} seeds, {report['ref_time_tu']:g} a/U)")
     for x in report["reference_points"]:
         phases = ", ".join(f"{k} {v}" for k, v in x["phases"].items())
@@ -467,8 +583,10 @@ def _anchor(args: argparse.Namespace) -> int:
         print(f"  anchor {x['anchor_radius_a']:g} a, tau {x['tau']:g}, from a perfect mill: {phases}")
     for x in report.get("efference", []):
         phases = ", ".join(f"{k} {v}" for k, v in x["phases"].items())
-        print(f"  anchor {x['anchor_radius_a']:g} a, tau {x['tau']:g} with an efference copy, {x['point']:9s} point: "
-              f"{phases}")
+        print(
+            f"  anchor {x['anchor_radius_a']:g} a, tau {x['tau']:g} with an efference copy, {x['point']:9s} point: "
+            f"{phases}"
+        )
     print(f"anchor.json and anchor.png in {args.out}")
     return 0
 
@@ -481,13 +599,22 @@ def register_anchor(ssub: argparse._SubParsersAction) -> None:
     p.add_argument("--ref-time", type=_finite, default=5000.0, help="flock run length, a/U (default 5000)")
     # the default, ROBOT_RUN_TU, is read by the handler: importing the study here would load
     # the simulator on every `flock --help`
-    p.add_argument("--lone-time", type=_finite, default=None,
-                   help="lone agent run length, a/U (default 960: the paper's 240 s)")
-    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                   help="change a model parameter everywhere (see docs/explanations/model.md), repeatable")
-    p.add_argument("--efference", action="store_true",
-                   help="also the reference points with the delayed scene in the current body frame "
-                        "(delay_frame = current)")
+    p.add_argument(
+        "--lone-time", type=_finite, default=None, help="lone agent run length, a/U (default 960: the paper's 240 s)"
+    )
+    p.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="change a model parameter everywhere (see docs/explanations/model.md), repeatable",
+    )
+    p.add_argument(
+        "--efference",
+        action="store_true",
+        help="also the reference points with the delayed scene in the current body frame (delay_frame = current)",
+    )
     p.add_argument("--out", type=Path, required=True, help="folder for anchor.json and anchor.png (new or empty)")
     p.add_argument("--force", action="store_true", help="write into a folder that holds an earlier result")
     p.add_argument("--json", action="store_true")

@@ -28,8 +28,9 @@ class InitialConditions:
     def __post_init__(self) -> None:
         validate(self, "init.")
 
-    def sample(self, n_agents: int, rng: np.random.Generator,
-               centre: tuple[float, float] = (0.0, 0.0)) -> tuple[np.ndarray, np.ndarray]:
+    def sample(
+        self, n_agents: int, rng: np.random.Generator, centre: tuple[float, float] = (0.0, 0.0)
+    ) -> tuple[np.ndarray, np.ndarray]:
         """``(positions (N, 2), headings (N,))`` drawn from ``rng``."""
         pos = np.zeros((n_agents, 2))
         placed = 0
@@ -95,8 +96,9 @@ class AnchorScene:
         unless ``motion == "guard"``."""
         if self.motion != "guard":
             return np.zeros(4)
-        return np.array([1.0, self.circle_radius_a, 2.0 * np.pi / self.circle_period_tu,
-                         self.guard_speed_u * speed * dt_tu])
+        return np.array(
+            [1.0, self.circle_radius_a, 2.0 * np.pi / self.circle_period_tu, self.guard_speed_u * speed * dt_tu]
+        )
 
     def positions(self, t_tu: np.ndarray, centre: tuple[float, float]) -> np.ndarray:
         """``(T, 2)`` anchor positions at times ``t_tu`` ``(T,)`` (a guard dog: ``centre``,
@@ -104,8 +106,10 @@ class AnchorScene:
         t = np.asarray(t_tu, dtype=np.float64)
         if self.motion == "circle":
             angle = 2.0 * np.pi * t / self.circle_period_tu
-            return np.stack([centre[0] + self.circle_radius_a * np.cos(angle),
-                             centre[1] + self.circle_radius_a * np.sin(angle)], axis=1)
+            return np.stack(
+                [centre[0] + self.circle_radius_a * np.cos(angle), centre[1] + self.circle_radius_a * np.sin(angle)],
+                axis=1,
+            )
         if self.motion == "path":
             w = np.asarray(self.path, dtype=np.float64)
             return np.stack([np.interp(t, w[:, 0], w[:, 1]), np.interp(t, w[:, 0], w[:, 2])], axis=1)

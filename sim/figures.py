@@ -18,9 +18,19 @@ def pyplot():
     return plt
 
 
-def trajectory_figure(path: Path, t: np.ndarray, positions: np.ndarray, headings: np.ndarray,
-                      P: np.ndarray, M: np.ndarray, O: np.ndarray, window_start_tu: float,
-                      anchor_xy: tuple[float, float] | None, title: str, tail_tu: float = 100.0) -> None:
+def trajectory_figure(
+    path: Path,
+    t: np.ndarray,
+    positions: np.ndarray,
+    headings: np.ndarray,
+    P: np.ndarray,
+    M: np.ndarray,
+    O: np.ndarray,
+    window_start_tu: float,
+    anchor_xy: tuple[float, float] | None,
+    title: str,
+    tail_tu: float = 100.0,
+) -> None:
     """Paths over the last ``tail_tu`` with final headings, and P, M, O against time.
 
     ``positions``: ``(T, N, 2)``; ``headings``: ``(T, N)``; ``P, M, O``: ``(T,)``.
@@ -34,8 +44,15 @@ def trajectory_figure(path: Path, t: np.ndarray, positions: np.ndarray, headings
         ax.plot(positions[tail, i, 0], positions[tail, i, 1], lw=0.8, color=colours[i], alpha=0.8)
         x, y = positions[-1, i]
         ax.add_patch(plt.Circle((x, y), 1.0, color=colours[i], alpha=0.6))
-        ax.arrow(x, y, 1.6 * np.cos(headings[-1, i]), 1.6 * np.sin(headings[-1, i]), head_width=0.5,
-                 color="k", length_includes_head=True)
+        ax.arrow(
+            x,
+            y,
+            1.6 * np.cos(headings[-1, i]),
+            1.6 * np.sin(headings[-1, i]),
+            head_width=0.5,
+            color="k",
+            length_includes_head=True,
+        )
     if anchor_xy is not None:
         ax.plot(*anchor_xy, marker="x", color="red", ms=10, mew=2, label="anchor")
         ax.legend(loc="upper right")
@@ -62,15 +79,28 @@ def phase_colours(P: np.ndarray, M: np.ndarray, O: np.ndarray, o_scale: float = 
     return np.clip(np.stack([P, np.clip(O / o_scale, 0, 1), M], axis=-1), 0, 1)
 
 
-def draw_phase_diagram(ax, k_att: np.ndarray, k_par: np.ndarray, P: np.ndarray, M: np.ndarray,
-                       O: np.ndarray, title: str, o_level: float = 0.3) -> None:
+def draw_phase_diagram(
+    ax,
+    k_att: np.ndarray,
+    k_par: np.ndarray,
+    P: np.ndarray,
+    M: np.ndarray,
+    O: np.ndarray,
+    title: str,
+    o_level: float = 0.3,
+) -> None:
     """One panel in the paper's style: colour from (P, M, O); P = 0.5 dotted, M = 0.5 dashed,
     O = ``o_level`` solid. Grids are ``(n_att, n_par)``; k_att on x, k_par on y."""
     img = phase_colours(P, M, O).transpose(1, 0, 2)
     dx = (k_att[1] - k_att[0]) / 2 if len(k_att) > 1 else 0.005
     dy = (k_par[1] - k_par[0]) / 2 if len(k_par) > 1 else 0.005
-    ax.imshow(img, origin="lower", extent=(k_att[0] - dx, k_att[-1] + dx, k_par[0] - dy, k_par[-1] + dy),
-              aspect="auto", interpolation="nearest")
+    ax.imshow(
+        img,
+        origin="lower",
+        extent=(k_att[0] - dx, k_att[-1] + dx, k_par[0] - dy, k_par[-1] + dy),
+        aspect="auto",
+        interpolation="nearest",
+    )
     if len(k_att) > 1 and len(k_par) > 1:
         X, Y = np.meshgrid(k_att, k_par, indexing="ij")
         for field, level, style in ((P, 0.5, ":"), (M, 0.5, "--"), (O, o_level, "-")):
@@ -81,8 +111,12 @@ def draw_phase_diagram(ax, k_att: np.ndarray, k_par: np.ndarray, P: np.ndarray, 
     ax.set_title(title, fontsize=10)
 
 
-def sweep_figure(path: Path, panels: list[tuple[str, dict]], o_level: float = 0.3,
-                 markers: list[tuple[str, tuple[float, float]]] | None = None) -> None:
+def sweep_figure(
+    path: Path,
+    panels: list[tuple[str, dict]],
+    o_level: float = 0.3,
+    markers: list[tuple[str, tuple[float, float]]] | None = None,
+) -> None:
     """Phase diagrams side by side; each panel is ``(title, results arrays)`` of a sweep."""
     plt = pyplot()
     fig, axes = plt.subplots(1, len(panels), figsize=(4.2 * len(panels) + 0.6, 4.3), squeeze=False)
@@ -92,8 +126,12 @@ def sweep_figure(path: Path, panels: list[tuple[str, dict]], o_level: float = 0.
         for label, (x, y) in markers or []:
             ax.plot(x, y, marker="o", mfc="none", mec="yellow", ms=8)
             ax.annotate(label, (x, y), color="yellow", fontsize=7, xytext=(4, 4), textcoords="offset points")
-    fig.text(0.01, 0.01, f"colour: red = P, blue = M, green = O/0.5;  P = 0.5 dotted, M = 0.5 dashed, "
-             f"O = {o_level:g} solid", fontsize=8)
+    fig.text(
+        0.01,
+        0.01,
+        f"colour: red = P, blue = M, green = O/0.5;  P = 0.5 dotted, M = 0.5 dashed, O = {o_level:g} solid",
+        fontsize=8,
+    )
     fig.tight_layout(rect=(0, 0.04, 1, 1))
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -107,10 +145,18 @@ def collision_figure(path: Path, arrays: dict, title: str) -> None:
     dx = (k_att[1] - k_att[0]) / 2 if len(k_att) > 1 else 0.005
     dy = (k_par[1] - k_par[0]) / 2 if len(k_par) > 1 else 0.005
     extent = (k_att[0] - dx, k_att[-1] + dx, k_par[0] - dy, k_par[-1] + dy)
-    for ax, name, label in ((axes[0], "collision_fraction", "share of time with a collision"),
-                            (axes[1], "collision_agents", "agents involved (when colliding)")):
-        im = ax.imshow(arrays[name].mean(axis=-1).T, origin="lower", extent=extent, aspect="auto",
-                       interpolation="nearest", cmap="magma")
+    for ax, name, label in (
+        (axes[0], "collision_fraction", "share of time with a collision"),
+        (axes[1], "collision_agents", "agents involved (when colliding)"),
+    ):
+        im = ax.imshow(
+            arrays[name].mean(axis=-1).T,
+            origin="lower",
+            extent=extent,
+            aspect="auto",
+            interpolation="nearest",
+            cmap="magma",
+        )
         fig.colorbar(im, ax=ax, label=label)
         ax.set_xlabel("k_att")
         ax.set_ylabel("k_par")
@@ -120,15 +166,19 @@ def collision_figure(path: Path, arrays: dict, title: str) -> None:
     plt.close(fig)
 
 
-def reference_series_figure(path: Path, series: list[tuple[str, np.ndarray, np.ndarray, np.ndarray, np.ndarray,
-                                                             np.ndarray, np.ndarray]], title: str) -> None:
+def reference_series_figure(
+    path: Path,
+    series: list[tuple[str, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]],
+    title: str,
+) -> None:
     """Rows of (trajectory tail, P/M/O series) for named runs.
 
     Each item: ``(label, t (T,), positions (T, N, 2), headings (T, N), P, M, O (T,))``.
     """
     plt = pyplot()
-    fig, axes = plt.subplots(len(series), 2, figsize=(12, 3.6 * len(series)), squeeze=False,
-                             gridspec_kw={"width_ratios": [1, 2.6]})
+    fig, axes = plt.subplots(
+        len(series), 2, figsize=(12, 3.6 * len(series)), squeeze=False, gridspec_kw={"width_ratios": [1, 2.6]}
+    )
     for row, (label, t, pos, _heads, P, M, O) in zip(axes, series):
         ax, axs = row
         tail = t >= t[-1] - 100

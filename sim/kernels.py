@@ -83,8 +83,27 @@ def guard_dog_step(dog, x, y, n, t, first, guard):
         dog[1] += dy / dist * guard[3]
 
 
-def scene_panoramas(x, y, h, cos_h, sin_h, n, ax, ay, anchor_disc, disc_x, disc_y, radius, rise, fall, count,
-                    want_trig, slot_trig, edge_trig, work):
+def scene_panoramas(
+    x,
+    y,
+    h,
+    cos_h,
+    sin_h,
+    n,
+    ax,
+    ay,
+    anchor_disc,
+    disc_x,
+    disc_y,
+    radius,
+    rise,
+    fall,
+    count,
+    want_trig,
+    slot_trig,
+    edge_trig,
+    work,
+):
     """The ``n`` agents' panoramas of agents at ``x, y`` ``(N,)`` with headings ``h``; with
     ``anchor_disc`` the anchor at ``(ax, ay)`` is one more disc among them (``disc_x, disc_y``:
     ``(N + 1,)`` scratch). Writes ``rise, fall`` ``(N, K)`` and ``count`` ``(N,)``, and with
@@ -95,17 +114,66 @@ def scene_panoramas(x, y, h, cos_h, sin_h, n, ax, ay, anchor_disc, disc_x, disc_
             disc_y[i] = y[i]
         disc_x[n] = ax
         disc_y[n] = ay
-        panoramas(disc_x, disc_y, h, cos_h, sin_h, n, radius, rise, fall, count, want_trig, slot_trig, edge_trig,
-                  work)
+        panoramas(disc_x, disc_y, h, cos_h, sin_h, n, radius, rise, fall, count, want_trig, slot_trig, edge_trig, work)
     else:
         panoramas(x, y, h, cos_h, sin_h, n, radius, rise, fall, count, want_trig, slot_trig, edge_trig, work)
 
 
-def step_batch(px, py, th, p, dt, n_steps, step0, delay_steps, speed, radius,
-               anchor_xy, guard, dog, anchor_radius, anchor_disc, disc_x, disc_y, noise_scale, noise, sample_every,
-               sample_from, rise, fall, count, prev_rise, prev_fall, prev_half, prev_count, has_prev, prev_th, head_cos, head_sin,
-               ring, ring_pos, ring_xy, now_rise, now_fall, now_count, anc_half, anc_diff, match, slot_trig, edge_trig,
-               work, edges_buf, scene_x, scene_y, out_metrics, out_px, out_py, out_th, out_anchor, record_state):
+def step_batch(
+    px,
+    py,
+    th,
+    p,
+    dt,
+    n_steps,
+    step0,
+    delay_steps,
+    speed,
+    radius,
+    anchor_xy,
+    guard,
+    dog,
+    anchor_radius,
+    anchor_disc,
+    disc_x,
+    disc_y,
+    noise_scale,
+    noise,
+    sample_every,
+    sample_from,
+    rise,
+    fall,
+    count,
+    prev_rise,
+    prev_fall,
+    prev_half,
+    prev_count,
+    has_prev,
+    prev_th,
+    head_cos,
+    head_sin,
+    ring,
+    ring_pos,
+    ring_xy,
+    now_rise,
+    now_fall,
+    now_count,
+    anc_half,
+    anc_diff,
+    match,
+    slot_trig,
+    edge_trig,
+    work,
+    edges_buf,
+    scene_x,
+    scene_y,
+    out_metrics,
+    out_px,
+    out_py,
+    out_th,
+    out_anchor,
+    record_state,
+):
     """Advance ``B`` runs by ``n_steps`` steps, in place.
 
     State ``px, py, th``: ``(B, N)``. ``noise``: ``(B, n_steps, N)`` standard normals.
@@ -184,8 +252,27 @@ def step_batch(px, py, th, p, dt, n_steps, step0, delay_steps, speed, radius,
                 ring_xy[b, pos, n, 0] = ax
                 ring_xy[b, pos, n, 1] = ay
             if perceives:
-                scene_panoramas(sx, sy, h, head_cos[b], head_sin[b], n, sax, say, anchor_disc, disc_x, disc_y, radius,
-                                rise[b], fall[b], count[b], trig_on, slot_trig, edge_trig, work)
+                scene_panoramas(
+                    sx,
+                    sy,
+                    h,
+                    head_cos[b],
+                    head_sin[b],
+                    n,
+                    sax,
+                    say,
+                    anchor_disc,
+                    disc_x,
+                    disc_y,
+                    radius,
+                    rise[b],
+                    fall[b],
+                    count[b],
+                    trig_on,
+                    slot_trig,
+                    edge_trig,
+                    work,
+                )
                 if p.anchor != 0.0:
                     for i in range(n):
                         s0, c0 = anchor_view_at(sax - sx[i], say - sy[i], head_cos[b, i], head_sin[b, i], anchor_radius)
@@ -194,8 +281,27 @@ def step_batch(px, py, th, p, dt, n_steps, step0, delay_steps, speed, radius,
             if sampled:
                 if scene_delay:
                     # Opacity is of the flock as it is, not as the agents last saw it.
-                    scene_panoramas(x, y, h, head_cos[b], head_sin[b], n, ax, ay, anchor_disc, disc_x, disc_y, radius,
-                                    now_rise, now_fall, now_count, trig_off, slot_trig, edge_trig, work)
+                    scene_panoramas(
+                        x,
+                        y,
+                        h,
+                        head_cos[b],
+                        head_sin[b],
+                        n,
+                        ax,
+                        ay,
+                        anchor_disc,
+                        disc_x,
+                        disc_y,
+                        radius,
+                        now_rise,
+                        now_fall,
+                        now_count,
+                        trig_off,
+                        slot_trig,
+                        edge_trig,
+                        work,
+                    )
                     pol, mill, opac, agents = sample_metrics(x, y, h, now_count, now_rise, now_fall, radius)
                 else:
                     pol, mill, opac, agents = sample_metrics(x, y, h, count[b], rise[b], fall[b], radius)
@@ -215,9 +321,23 @@ def step_batch(px, py, th, p, dt, n_steps, step0, delay_steps, speed, radius,
                 rate = 0.0
                 if perceives:
                     w_att, w_par, w_anc, w_div, n_matched = perceive(
-                        rise[b, i], fall[b, i], count[b, i],
-                        prev_rise[b, i], prev_fall[b, i], prev_half[b, i], prev_count[b, i], has_prev[b] != 0,
-                        anc_half[i], anc_diff[i], h[i] - prev_th[b, i], dt, p, match, edge_trig[i], True, edges_buf,
+                        rise[b, i],
+                        fall[b, i],
+                        count[b, i],
+                        prev_rise[b, i],
+                        prev_fall[b, i],
+                        prev_half[b, i],
+                        prev_count[b, i],
+                        has_prev[b] != 0,
+                        anc_half[i],
+                        anc_diff[i],
+                        h[i] - prev_th[b, i],
+                        dt,
+                        p,
+                        match,
+                        edge_trig[i],
+                        True,
+                        edges_buf,
                     )
                     if delay_steps > 0 and not scene_delay:
                         d_att = ring[b, pos, i, 0]
@@ -258,10 +378,42 @@ def step_batch(px, py, th, p, dt, n_steps, step0, delay_steps, speed, radius,
     return written
 
 
-def step_virtual(x, y, h, n_v, p, dt, delay_steps, speed, radius, anchor_radius, noise_scale, noise,
-                 scene_x, scene_y, scene_ax, scene_ay, perceives,
-                 rise, fall, count, prev_rise, prev_fall, prev_half, prev_count, has_prev, prev_th, ring, ring_pos,
-                 anc_half, anc_diff, match, trig, edges_buf, work):
+def step_virtual(
+    x,
+    y,
+    h,
+    n_v,
+    p,
+    dt,
+    delay_steps,
+    speed,
+    radius,
+    anchor_radius,
+    noise_scale,
+    noise,
+    scene_x,
+    scene_y,
+    scene_ax,
+    scene_ay,
+    perceives,
+    rise,
+    fall,
+    count,
+    prev_rise,
+    prev_fall,
+    prev_half,
+    prev_count,
+    has_prev,
+    prev_th,
+    ring,
+    ring_pos,
+    anc_half,
+    anc_diff,
+    match,
+    trig,
+    edges_buf,
+    work,
+):
     """One step of ``n_v`` virtual agents among real robots (mixed reality), in place.
 
     ``x, y, h``: ``(N,)`` the virtual agents first, then the robots as seen this frame; only
@@ -286,8 +438,9 @@ def step_virtual(x, y, h, n_v, p, dt, delay_steps, speed, radius, anchor_radius,
         panoramas(scene_x, scene_y, h, h, h, n_v, radius, rise, fall, count, False, ring, ring, work)
         if p.anchor != 0.0:
             for i in range(n_v):
-                s0, c0 = anchor_view_at(scene_ax - scene_x[i], scene_ay - scene_y[i], math.cos(h[i]), math.sin(h[i]),
-                                        anchor_radius)
+                s0, c0 = anchor_view_at(
+                    scene_ax - scene_x[i], scene_ay - scene_y[i], math.cos(h[i]), math.sin(h[i]), anchor_radius
+                )
                 anc_half[i] = s0
                 anc_diff[i] = c0
     pos = ring_pos[0]
@@ -295,8 +448,23 @@ def step_virtual(x, y, h, n_v, p, dt, delay_steps, speed, radius, anchor_radius,
         rate = 0.0
         if perceives:
             w_att, w_par, w_anc, w_div, n_matched = perceive(
-                rise[i], fall[i], count[i], prev_rise[i], prev_fall[i], prev_half[i], prev_count[i],
-                has_prev[0] != 0, anc_half[i], anc_diff[i], h[i] - prev_th[i], dt, p, match, trig, False, edges_buf,
+                rise[i],
+                fall[i],
+                count[i],
+                prev_rise[i],
+                prev_fall[i],
+                prev_half[i],
+                prev_count[i],
+                has_prev[0] != 0,
+                anc_half[i],
+                anc_diff[i],
+                h[i] - prev_th[i],
+                dt,
+                p,
+                match,
+                trig,
+                False,
+                edges_buf,
             )
             if delay_steps > 0:
                 d_att = ring[pos, i, 0]

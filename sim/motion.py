@@ -27,14 +27,15 @@ class AnchorMotion:
     lengths; ``frame_period_tu``: one frame in time units (a guard dog takes one step of at
     most ``guard_speed_u * frame_period_tu`` robot radii per frame)."""
 
-    def __init__(self, scene: AnchorScene, base_m: tuple[float, float] | None, radius_m: float,
-                 frame_period_tu: float) -> None:
+    def __init__(
+        self, scene: AnchorScene, base_m: tuple[float, float] | None, radius_m: float, frame_period_tu: float
+    ) -> None:
         self.scene = scene
         self.base_m = base_m
         self.radius_m = float(radius_m)
         self.frame_period_tu = float(frame_period_tu)
         self._flock_a: np.ndarray | None = None  # the flock seen last frame, (F, 2) robot radii
-        self._dog_a: np.ndarray | None = None    # the guard dog, (2,) robot radii
+        self._dog_a: np.ndarray | None = None  # the guard dog, (2,) robot radii
 
     @property
     def moving(self) -> bool:

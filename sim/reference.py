@@ -48,11 +48,22 @@ class Trajectory:
     final_headings: np.ndarray
 
 
-def run_reference(positions: np.ndarray, headings: np.ndarray, params: ModelParams, dt_tu: float,
-                  steps: int, noise: np.ndarray, sample_every: int = 1, speed: float = 1.0,
-                  radius: float = 1.0, anchor_xy: tuple[float, float] = (0.0, 0.0),
-                  compiled: bool = False, anchor_path: np.ndarray | None = None,
-                  anchor_seen_as: str = "channel", guard: np.ndarray | None = None) -> Trajectory:
+def run_reference(
+    positions: np.ndarray,
+    headings: np.ndarray,
+    params: ModelParams,
+    dt_tu: float,
+    steps: int,
+    noise: np.ndarray,
+    sample_every: int = 1,
+    speed: float = 1.0,
+    radius: float = 1.0,
+    anchor_xy: tuple[float, float] = (0.0, 0.0),
+    compiled: bool = False,
+    anchor_path: np.ndarray | None = None,
+    anchor_seen_as: str = "channel",
+    guard: np.ndarray | None = None,
+) -> Trajectory:
     """Run one simulation for ``steps`` steps; ``noise``: ``(steps, N)`` standard normals.
 
     ``anchor_path``: ``(steps, 2)`` anchor positions per step (a moving anchor), else the anchor
@@ -83,9 +94,15 @@ def run_reference(positions: np.ndarray, headings: np.ndarray, params: ModelPara
     scenes: list[tuple[np.ndarray, np.ndarray]] = []
 
     def view(xy: np.ndarray, where: np.ndarray) -> list:
-        return compute_panoramas(xy, theta, radius=radius, anchor=tuple(where) if params.anchor else None,
-                                 anchor_radius=params.anchor_radius_a * radius, compiled=compiled,
-                                 extra_positions=where[None, :] if disc else None)
+        return compute_panoramas(
+            xy,
+            theta,
+            radius=radius,
+            anchor=tuple(where) if params.anchor else None,
+            anchor_radius=params.anchor_radius_a * radius,
+            compiled=compiled,
+            extra_positions=where[None, :] if disc else None,
+        )
 
     for step in range(steps):
         where = path[step]
@@ -112,8 +129,14 @@ def run_reference(positions: np.ndarray, headings: np.ndarray, params: ModelPara
                 if previous is None:
                     terms = perceive(pans[i], None, params, dt_tu, compiled=compiled)
                 else:
-                    terms = perceive(pans[i], previous[i], params, dt_tu,
-                                     heading_change_rad=theta[i] - previous_theta[i], compiled=compiled)
+                    terms = perceive(
+                        pans[i],
+                        previous[i],
+                        params,
+                        dt_tu,
+                        heading_change_rad=theta[i] - previous_theta[i],
+                        compiled=compiled,
+                    )
                 # With the scene delayed, the terms act at once; otherwise they are delayed.
                 delayed: Terms = terms if scene_delay else delay[i].push(terms)
                 rates[i] = delayed.heading_rate(params)
@@ -121,8 +144,13 @@ def run_reference(positions: np.ndarray, headings: np.ndarray, params: ModelPara
         theta = theta + dt_tu * rates + noise_scale * noise[step]
         x = x + speed * dt_tu * np.stack([np.cos(theta), np.sin(theta)], axis=1)
     return Trajectory(
-        t=np.array(samples["t"]), positions=np.array(samples["pos"]).reshape(-1, n, 2),
-        headings=np.array(samples["th"]).reshape(-1, n), P=np.array(samples["P"]),
-        M=np.array(samples["M"]), O=np.array(samples["O"]), collision_agents=np.array(samples["C"]),
-        final_positions=x, final_headings=theta,
+        t=np.array(samples["t"]),
+        positions=np.array(samples["pos"]).reshape(-1, n, 2),
+        headings=np.array(samples["th"]).reshape(-1, n),
+        P=np.array(samples["P"]),
+        M=np.array(samples["M"]),
+        O=np.array(samples["O"]),
+        collision_agents=np.array(samples["C"]),
+        final_positions=x,
+        final_headings=theta,
     )

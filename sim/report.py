@@ -26,9 +26,16 @@ def reference_runs(spec: SweepSpec, name: str, record: bool) -> tuple[list[dict[
     runs = []
     for r in range(spec.repeats):
         phase = classify(result.P[r, w], result.M[r, w], spec.sim.sample_every_tu, PhaseRule())
-        runs.append({"phase": phase.phase, "P": phase.P, "M": phase.M, "O": float(result.O[r, w].mean()),
-                     "collisions": collision_stats(result.collision_agents[r, w]).time_fraction,
-                     "collisions_whole": collision_stats(result.collision_agents[r]).time_fraction})
+        runs.append(
+            {
+                "phase": phase.phase,
+                "P": phase.P,
+                "M": phase.M,
+                "O": float(result.O[r, w].mean()),
+                "collisions": collision_stats(result.collision_agents[r, w]).time_fraction,
+                "collisions_whole": collision_stats(result.collision_agents[r]).time_fraction,
+            }
+        )
     return runs, result
 
 
@@ -47,14 +54,28 @@ def write_sweep_outputs(out: Path, spec: SweepSpec, arrays: dict, workers: int |
         runs, result = reference_runs(spec, name, record=True)
         phases = [r["phase"] for r in runs]
         refs[name] = {
-            "k_att": k_att, "k_par": k_par, "phase": majority_phase(phases),
-            "counts": {p: phases.count(p) for p in PHASES}, "agreement": phases.count(name), "runs": len(runs),
-            "P": float(np.mean([r["P"] for r in runs])), "M": float(np.mean([r["M"] for r in runs])),
+            "k_att": k_att,
+            "k_par": k_par,
+            "phase": majority_phase(phases),
+            "counts": {p: phases.count(p) for p in PHASES},
+            "agreement": phases.count(name),
+            "runs": len(runs),
+            "P": float(np.mean([r["P"] for r in runs])),
+            "M": float(np.mean([r["M"] for r in runs])),
             "O": float(np.mean([r["O"] for r in runs])),
             "collisions": float(np.mean([r["collisions"] for r in runs])),
         }
-        series.append((f"{name} target at ({k_att}, {k_par}): run 0 is {phases[0]}", result.t, result.positions[0],
-                       result.headings[0], result.P[0], result.M[0], result.O[0]))
+        series.append(
+            (
+                f"{name} target at ({k_att}, {k_par}): run 0 is {phases[0]}",
+                result.t,
+                result.positions[0],
+                result.headings[0],
+                result.P[0],
+                result.M[0],
+                result.O[0],
+            )
+        )
     reference_series_figure(out / "reference_series.png", series, title)
     summary = {
         "folder": str(out),
@@ -63,7 +84,9 @@ def write_sweep_outputs(out: Path, spec: SweepSpec, arrays: dict, workers: int |
         "grid": {"k_att": list(spec.k_att), "k_par": list(spec.k_par), "repeats": spec.repeats},
         "points_by_majority_phase": {p: int((majority == p).sum()) for p in PHASES},
         "reference_points": refs,
-        "mean_P": float(arrays["P"].mean()), "mean_M": float(arrays["M"].mean()), "mean_O": float(arrays["O"].mean()),
+        "mean_P": float(arrays["P"].mean()),
+        "mean_M": float(arrays["M"].mean()),
+        "mean_O": float(arrays["O"].mean()),
         "collision_time_fraction": float(arrays["collision_fraction"].mean()),
     }
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")

@@ -116,8 +116,9 @@ def paper_phases(arrays: dict) -> np.ndarray:
     return out
 
 
-def reference_point_paper(target: str, phases: Sequence[str], P: Sequence[float],
-                          M: Sequence[float]) -> tuple[float, bool]:
+def reference_point_paper(
+    target: str, phases: Sequence[str], P: Sequence[float], M: Sequence[float]
+) -> tuple[float, bool]:
     """Whether a reference point shows ``target`` under the paper-text rules, from its runs'
     phases and window-mean ``P``, ``M`` (``(R,)``): ``(value, passed)``.
 
@@ -170,13 +171,19 @@ def summarise_reference_runs(runs: Sequence[dict[str, Any]]) -> dict[str, Any]:
     if not runs:
         raise InputError("runs: none")
     phases = [r["phase"] for r in runs]
-    return {"counts": {p: phases.count(p) for p in sorted(set(phases))}, "runs": len(runs),
-            "P": float(np.mean([r["P"] for r in runs])), "M": float(np.mean([r["M"] for r in runs])),
-            "O": float(np.mean([r["O"] for r in runs])),
-            "collisions": float(np.mean([r["collisions"] for r in runs])),
-            "collisions_whole_run": float(np.mean([r["collisions_whole"] for r in runs])),
-            "run_phases": phases, "run_P": [float(r["P"]) for r in runs], "run_M": [float(r["M"]) for r in runs],
-            "run_collisions_whole": [float(r["collisions_whole"]) for r in runs]}
+    return {
+        "counts": {p: phases.count(p) for p in sorted(set(phases))},
+        "runs": len(runs),
+        "P": float(np.mean([r["P"] for r in runs])),
+        "M": float(np.mean([r["M"] for r in runs])),
+        "O": float(np.mean([r["O"] for r in runs])),
+        "collisions": float(np.mean([r["collisions"] for r in runs])),
+        "collisions_whole_run": float(np.mean([r["collisions_whole"] for r in runs])),
+        "run_phases": phases,
+        "run_P": [float(r["P"]) for r in runs],
+        "run_M": [float(r["M"]) for r in runs],
+        "run_collisions_whole": [float(r["collisions_whole"]) for r in runs],
+    }
 
 
 def _mesh(arrays: dict) -> tuple[np.ndarray, np.ndarray]:
@@ -358,71 +365,137 @@ def _collisions_milling_paper(panels: dict, refs: dict) -> tuple[float, bool]:
 
 def _grid(key: str, text: str, words: str, rule: str, factory: Callable[[PhaseMap], Measure]) -> Claim:
     """A claim about a diagram's regions, the same rule over the strict and the paper-text phases."""
-    return Claim(key, text, words, Rule(rule + " (a point: its runs' most common phase)", factory(majority)),
-                 Rule(rule + " (a point: its runs' mean P, M; bistable across runs)", factory(paper_phases)))
+    return Claim(
+        key,
+        text,
+        words,
+        Rule(rule + " (a point: its runs' most common phase)", factory(majority)),
+        Rule(rule + " (a point: its runs' mean P, M; bistable across runs)", factory(paper_phases)),
+    )
 
 
 def _reference(name: str, xy: str, words: str) -> Claim:
-    strict = {"swarming": ">= 90% of seeds swarm", "bistable": ">= 90% of seeds bistable",
-              "milling": ">= 90% of seeds mill"}[name]
+    strict = {
+        "swarming": ">= 90% of seeds swarm",
+        "bistable": ">= 90% of seeds bistable",
+        "milling": ">= 90% of seeds mill",
+    }[name]
     if name == "bistable":
-        paper = ("most seeds bistable within the run, or >= 20% of seeds mill and >= 20% school "
-                 "(value: the larger share)")
+        paper = (
+            "most seeds bistable within the run, or >= 20% of seeds mill and >= 20% school (value: the larger share)"
+        )
     else:
         paper = "the seeds' mean P, M and their most common phase both name it (value: share of seeds)"
-    return Claim(f"ref_{name}", f"supplemented: {name} at {xy}", words, Rule(strict, _ref_strict(name)),
-                 Rule(paper, _ref_paper(name)))
+    return Claim(
+        f"ref_{name}",
+        f"supplemented: {name} at {xy}",
+        words,
+        Rule(strict, _ref_strict(name)),
+        Rule(paper, _ref_paper(name)),
+    )
 
 
 CLAIMS = (
     _reference("swarming", "(0.25, 0.04)", "a) Swarming (k⊙ = 0.25, k∥ = 0.04)"),
     _reference("bistable", "(0.20, 0.25)", "b) Bistable (k⊙ = 0.2, k∥ = 0.25)"),
     _reference("milling", "(0.07, 0.16)", "c) Milling (k⊙ = 0.07, k∥ = 0.16)"),
-    _grid("swarming_region", "supplemented: swarming above k_att = 0.17 or below k_par = 0.08",
-          "causes the swarming phase to expand to values above k⊙ = 0.17 or when k∥ < 0.08",
-          ">= 75% of those points swarm (or are bistable)", _swarming_region),
-    _grid("milling_box", "supplemented: milling only for k_par > 0.1 and 0.06 < k_att < 0.17",
-          "the milling phase is reduced to an area for alignment above k∥ = 0.1 and medium attraction "
-          "(0.06 < k⊙ < 0.17)", "recall and precision of milling in that box both >= 60%", _milling_box),
-    _grid("low_att_bistable", "supplemented: bistable for k_att < 0.03",
-          "For low attraction (k⊙ < 0.03), there is bistability",
-          ">= 50% of points with k_att < 0.03, k_par > 0.08 bistable", _low_attraction_bistable),
-    _grid("original_phases", "original: swarming, schooling and milling all appear",
-          "showcases the reproduction of the main three phases (swarming, schooling, and milling)",
-          "each is the phase of at least one point", _original_three_phases),
-    _grid("original_bistable", "original: bistable above (0.15, 0.15)",
-          "with the area above k⊙ > 0.15 and k∥ > 0.15 being bistable",
-          ">= 50% of points with both gains > 0.15 bistable", _original_bistable_corner),
-    _grid("avoidance_no_bistable", "avoidance removes the bistable region",
-          "By adding repulsion to the model, this bistable phase is removed", "<= 5% of points bistable",
-          _avoidance_no_bistable),
-    _grid("avoidance_halves_milling", "avoidance roughly halves the milling area",
-          "the area where milling appears shrinks to roughly half of the original",
-          "milling area ratio avoidance / original in [0.3, 0.7]", _avoidance_halves_milling),
-    Claim("avoidance_opacity", "avoidance lowers opacity", "while the final opacity of the flocks is reduced",
-          Rule("mean O lower than the original's", _avoidance_lowers_opacity),
-          Rule("mean O lower than the original's (the same rule)", _avoidance_lowers_opacity)),
-    _grid("anchor_no_schooling", "the anchor removes schooling",
-          "the introduction of the anchor, which eliminates the schooling phase", "<= 5% of points schooling",
-          _anchor_removes_schooling),
-    _grid("anchor_swarming_area", "the anchor leaves the swarming area unchanged",
-          "while the swarming phase area remains unchanged",
-          "swarming area ratio anchor / avoidance in [0.67, 1.5]", _anchor_keeps_swarming),
-    _grid("delay_widens_swarming", "the delay widens swarming",
-          "Adding a time delay (τ = 2.4[a/U]) [...] causes the swarming phase to expand",
-          "more swarming points with tau = 2.4 than without", _delay_widens_swarming),
-    Claim("collisions_overall", "about 14% of the time in collision (reference points)",
-          "on average, in one video for each phase, the flock in simulation spent 14% of their time "
-          "experiencing collisions",
-          Rule("last 1000 a/U of every seed, mean over the three reference points in [7%, 28%]",
-               _collisions_overall_strict),
-          Rule("whole runs, one value per phase at its reference point, mean of the three in [7%, 28%]",
-               _collisions_overall_paper)),
-    Claim("collisions_milling", "about 6% of the time in collision when milling",
-          "the fewest collisions occurred during the milling phase. The simulation only showed a 6% "
-          "collision rate",
-          Rule("last 1000 a/U of every seed at the milling point, in [3%, 12%]", _collisions_milling_strict),
-          Rule("whole runs at the milling point, in [3%, 12%]", _collisions_milling_paper)),
+    _grid(
+        "swarming_region",
+        "supplemented: swarming above k_att = 0.17 or below k_par = 0.08",
+        "causes the swarming phase to expand to values above k⊙ = 0.17 or when k∥ < 0.08",
+        ">= 75% of those points swarm (or are bistable)",
+        _swarming_region,
+    ),
+    _grid(
+        "milling_box",
+        "supplemented: milling only for k_par > 0.1 and 0.06 < k_att < 0.17",
+        "the milling phase is reduced to an area for alignment above k∥ = 0.1 and medium attraction (0.06 < k⊙ < 0.17)",
+        "recall and precision of milling in that box both >= 60%",
+        _milling_box,
+    ),
+    _grid(
+        "low_att_bistable",
+        "supplemented: bistable for k_att < 0.03",
+        "For low attraction (k⊙ < 0.03), there is bistability",
+        ">= 50% of points with k_att < 0.03, k_par > 0.08 bistable",
+        _low_attraction_bistable,
+    ),
+    _grid(
+        "original_phases",
+        "original: swarming, schooling and milling all appear",
+        "showcases the reproduction of the main three phases (swarming, schooling, and milling)",
+        "each is the phase of at least one point",
+        _original_three_phases,
+    ),
+    _grid(
+        "original_bistable",
+        "original: bistable above (0.15, 0.15)",
+        "with the area above k⊙ > 0.15 and k∥ > 0.15 being bistable",
+        ">= 50% of points with both gains > 0.15 bistable",
+        _original_bistable_corner,
+    ),
+    _grid(
+        "avoidance_no_bistable",
+        "avoidance removes the bistable region",
+        "By adding repulsion to the model, this bistable phase is removed",
+        "<= 5% of points bistable",
+        _avoidance_no_bistable,
+    ),
+    _grid(
+        "avoidance_halves_milling",
+        "avoidance roughly halves the milling area",
+        "the area where milling appears shrinks to roughly half of the original",
+        "milling area ratio avoidance / original in [0.3, 0.7]",
+        _avoidance_halves_milling,
+    ),
+    Claim(
+        "avoidance_opacity",
+        "avoidance lowers opacity",
+        "while the final opacity of the flocks is reduced",
+        Rule("mean O lower than the original's", _avoidance_lowers_opacity),
+        Rule("mean O lower than the original's (the same rule)", _avoidance_lowers_opacity),
+    ),
+    _grid(
+        "anchor_no_schooling",
+        "the anchor removes schooling",
+        "the introduction of the anchor, which eliminates the schooling phase",
+        "<= 5% of points schooling",
+        _anchor_removes_schooling,
+    ),
+    _grid(
+        "anchor_swarming_area",
+        "the anchor leaves the swarming area unchanged",
+        "while the swarming phase area remains unchanged",
+        "swarming area ratio anchor / avoidance in [0.67, 1.5]",
+        _anchor_keeps_swarming,
+    ),
+    _grid(
+        "delay_widens_swarming",
+        "the delay widens swarming",
+        "Adding a time delay (τ = 2.4[a/U]) [...] causes the swarming phase to expand",
+        "more swarming points with tau = 2.4 than without",
+        _delay_widens_swarming,
+    ),
+    Claim(
+        "collisions_overall",
+        "about 14% of the time in collision (reference points)",
+        "on average, in one video for each phase, the flock in simulation spent 14% of their time "
+        "experiencing collisions",
+        Rule(
+            "last 1000 a/U of every seed, mean over the three reference points in [7%, 28%]", _collisions_overall_strict
+        ),
+        Rule(
+            "whole runs, one value per phase at its reference point, mean of the three in [7%, 28%]",
+            _collisions_overall_paper,
+        ),
+    ),
+    Claim(
+        "collisions_milling",
+        "about 6% of the time in collision when milling",
+        "the fewest collisions occurred during the milling phase. The simulation only showed a 6% collision rate",
+        Rule("last 1000 a/U of every seed at the milling point, in [3%, 12%]", _collisions_milling_strict),
+        Rule("whole runs at the milling point, in [3%, 12%]", _collisions_milling_paper),
+    ),
 )
 
 
@@ -436,8 +509,16 @@ def score_claims(panels: dict[str, dict], refs: dict[str, Any], rules: str = "st
     for claim in CLAIMS:
         rule = claim.strict if rules == "strict" else claim.paper
         value, passed = rule.measure(panels, refs)
-        out.append({"key": claim.key, "claim": claim.text, "words": claim.words, "rule": rule.text,
-                    "value": None if value != value else round(float(value), 3), "pass": bool(passed)})
+        out.append(
+            {
+                "key": claim.key,
+                "claim": claim.text,
+                "words": claim.words,
+                "rule": rule.text,
+                "value": None if value != value else round(float(value), 3),
+                "pass": bool(passed),
+            }
+        )
     return out
 
 
@@ -448,43 +529,63 @@ def score_all(panels: dict[str, dict], refs: dict[str, Any]) -> dict[str, list[d
 
 def claims_markdown(claims: dict[str, list[dict[str, Any]]]) -> str:
     """Both rule sets' verdicts side by side (``claims``: rule set -> :func:`score_claims` rows)."""
+
     def cell(row: dict) -> str:
         value = "n/a" if row["value"] is None else f"{row['value']:g}"
         return f"{value}: {'pass' if row['pass'] else 'FAIL'}"
 
     strict, paper = claims["strict"], claims["paper-text"]
-    lines = ["| claim | the paper's words | strict rule | strict | paper-text rule | paper-text |",
-             "|---|---|---|---|---|---|"]
+    lines = [
+        "| claim | the paper's words | strict rule | strict | paper-text rule | paper-text |",
+        "|---|---|---|---|---|---|",
+    ]
     for s, p in zip(strict, paper):
-        lines.append(f"| {s['claim']} | \"{s['words']}\" | {s['rule']} | {cell(s)} | {p['rule']} | {cell(p)} |")
-    lines.append(f"\nstrict: {sum(r['pass'] for r in strict)} of {len(strict)} claims pass; "
-                 f"paper-text: {sum(r['pass'] for r in paper)} of {len(paper)}.")
+        lines.append(f'| {s["claim"]} | "{s["words"]}" | {s["rule"]} | {cell(s)} | {p["rule"]} | {cell(p)} |')
+    lines.append(
+        f"\nstrict: {sum(r['pass'] for r in strict)} of {len(strict)} claims pass; "
+        f"paper-text: {sum(r['pass'] for r in paper)} of {len(paper)}."
+    )
     return "\n".join(lines)
 
 
-def write_study(out: Path, label: str, panels: dict[str, dict], refs: dict[str, Any],
-                refs_half_dt: dict[str, Any] | None = None) -> dict[str, Any]:
+def write_study(
+    out: Path, label: str, panels: dict[str, dict], refs: dict[str, Any], refs_half_dt: dict[str, Any] | None = None
+) -> dict[str, Any]:
     """Score, figure (four panels side by side) and ``claims.json`` / ``claims.md``."""
     claims = score_all(panels, refs)
     dt_harmless = None
     if refs_half_dt is not None:
+
         def top(counts: dict) -> str:
             return max(counts, key=counts.get)
 
         dt_harmless = all(top(refs[n]["counts"]) == top(refs_half_dt[n]["counts"]) for n in refs)
     order = ("original", "avoidance", "anchor", "supplemented")
-    titles = {"original": "original", "avoidance": "+ avoidance", "anchor": "+ anchor",
-              "supplemented": "+ delay tau = 2.4"}
-    sweep_figure(out / "phase_diagrams.png", [(titles[v], panels[v]) for v in order if v in panels],
-                 markers=list(REFERENCE_POINTS.items()))
-    report = {"label": label, "claims": claims, "passed": {k: sum(r["pass"] for r in rows) for k, rows in claims.items()},
-              "total": len(CLAIMS), "reference_points": refs, "reference_points_half_dt": refs_half_dt,
-              "dt_harmless": dt_harmless,
-              "collisions_per_phase_whole_run": _whole_run_collisions(refs),
-              "points_by_phase": {v: {p: int((majority(a) == CODE[p]).sum()) for p in PHASES}
-                                  for v, a in panels.items()},
-              "points_by_phase_paper_text": {v: {p: int((paper_phases(a) == CODE[p]).sum()) for p in PHASES}
-                                             for v, a in panels.items()}}
+    titles = {
+        "original": "original",
+        "avoidance": "+ avoidance",
+        "anchor": "+ anchor",
+        "supplemented": "+ delay tau = 2.4",
+    }
+    sweep_figure(
+        out / "phase_diagrams.png",
+        [(titles[v], panels[v]) for v in order if v in panels],
+        markers=list(REFERENCE_POINTS.items()),
+    )
+    report = {
+        "label": label,
+        "claims": claims,
+        "passed": {k: sum(r["pass"] for r in rows) for k, rows in claims.items()},
+        "total": len(CLAIMS),
+        "reference_points": refs,
+        "reference_points_half_dt": refs_half_dt,
+        "dt_harmless": dt_harmless,
+        "collisions_per_phase_whole_run": _whole_run_collisions(refs),
+        "points_by_phase": {v: {p: int((majority(a) == CODE[p]).sum()) for p in PHASES} for v, a in panels.items()},
+        "points_by_phase_paper_text": {
+            v: {p: int((paper_phases(a) == CODE[p]).sum()) for p in PHASES} for v, a in panels.items()
+        },
+    }
     (out / "claims.json").write_text(json.dumps(report, indent=2) + "\n", encoding="utf-8")
     text = f"# {label}\n\n" + claims_markdown(claims) + "\n"
     if refs_half_dt is not None:

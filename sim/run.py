@@ -37,8 +37,9 @@ def summarise(result: BatchResult, run: int, cfg: SimConfig, rule: PhaseRule = P
     }
 
 
-def run_to_folder(params: ModelParams, cfg: SimConfig, seed: int, out: Path, labels: dict[str, Any],
-                  show_progress: bool = True) -> dict[str, Any]:
+def run_to_folder(
+    params: ModelParams, cfg: SimConfig, seed: int, out: Path, labels: dict[str, Any], show_progress: bool = True
+) -> dict[str, Any]:
     """Simulate one run (seed ``seed``, run id 0) and write ``out``; returns the summary.
 
     ``show_progress``: a progress line on stderr where :mod:`shared.progress` shows one (a
@@ -67,15 +68,25 @@ def run_to_folder(params: ModelParams, cfg: SimConfig, seed: int, out: Path, lab
         writer.writerow(["t_tu", "P", "M", "O", "collision_agents"])
         for row in zip(result.t, result.P[0], result.M[0], result.O[0], result.collision_agents[0]):
             writer.writerow([f"{row[0]:.6g}", f"{row[1]:.6f}", f"{row[2]:.6f}", f"{row[3]:.6f}", int(row[4])])
-    np.savez_compressed(out / "trajectory.npz", t=result.t, positions=result.positions[0],
-                        headings=result.headings[0])
+    np.savez_compressed(out / "trajectory.npz", t=result.t, positions=result.positions[0], headings=result.headings[0])
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")
 
-    title = (f"{labels.get('variant', '')} k_att={params.k_att:g} k_par={params.k_par:g} "
-             f"tau={params.delay_tu:g}: {summary['phase']} (P={summary['P']:.2f}, M={summary['M']:.2f})")
-    trajectory_figure(out / "trajectory.png", result.t, result.positions[0], result.headings[0],
-                      result.P[0], result.M[0], result.O[0], cfg.duration_tu - cfg.window_tu,
-                      cfg.anchor_xy_a if params.anchor else None, title)
+    title = (
+        f"{labels.get('variant', '')} k_att={params.k_att:g} k_par={params.k_par:g} "
+        f"tau={params.delay_tu:g}: {summary['phase']} (P={summary['P']:.2f}, M={summary['M']:.2f})"
+    )
+    trajectory_figure(
+        out / "trajectory.png",
+        result.t,
+        result.positions[0],
+        result.headings[0],
+        result.P[0],
+        result.M[0],
+        result.O[0],
+        cfg.duration_tu - cfg.window_tu,
+        cfg.anchor_xy_a if params.anchor else None,
+        title,
+    )
     return summary
 
 

@@ -43,8 +43,8 @@ from sim.figures import pyplot
 class Scene:
     name: str
     title: str
-    anchor: dict = field(default_factory=dict)   # AnchorScene fields
-    model: dict = field(default_factory=dict)    # ModelParams changes
+    anchor: dict = field(default_factory=dict)  # AnchorScene fields
+    model: dict = field(default_factory=dict)  # ModelParams changes
 
 
 def scenes(time_tu: float) -> list[Scene]:
@@ -52,22 +52,43 @@ def scenes(time_tu: float) -> list[Scene]:
     third = time_tu / 3
     return [
         Scene("static", "the paper: a still anchor at the origin"),
-        Scene("circle", "moving anchor: a circle of 20 a, one turn per 400 a/U",
-              {"motion": "circle", "circle_radius_a": 20.0, "circle_period_tu": 400.0}),
-        Scene("path", "moving anchor: a path out, across and back",
-              {"motion": "path", "path": ((0.0, 0.0, 0.0), (third, 40.0, 0.0), (2 * third, 40.0, 40.0),
-                                          (time_tu, 0.0, 40.0))}),
-        Scene("guard", "guard dog: patrols 15 a round the flock, one turn per 150 a/U, at 2 U",
-              {"motion": "guard", "circle_radius_a": 15.0, "circle_period_tu": 150.0, "guard_speed_u": 2.0}),
+        Scene(
+            "circle",
+            "moving anchor: a circle of 20 a, one turn per 400 a/U",
+            {"motion": "circle", "circle_radius_a": 20.0, "circle_period_tu": 400.0},
+        ),
+        Scene(
+            "path",
+            "moving anchor: a path out, across and back",
+            {
+                "motion": "path",
+                "path": ((0.0, 0.0, 0.0), (third, 40.0, 0.0), (2 * third, 40.0, 40.0), (time_tu, 0.0, 40.0)),
+            },
+        ),
+        Scene(
+            "guard",
+            "guard dog: patrols 15 a round the flock, one turn per 150 a/U, at 2 U",
+            {"motion": "guard", "circle_radius_a": 15.0, "circle_period_tu": 150.0, "guard_speed_u": 2.0},
+        ),
         Scene("individual", "the anchor as a still individual (no anchor channel)", {"seen_as": "individual"}),
         Scene("divergence", "collision avoidance from optic-flow divergence (k_div = 0.5)", {}, {"k_div": 0.5}),
         Scene("blind", "a true blind sector of 90 degrees behind", {}, {"blind_sector_rad": math.pi / 2}),
     ]
 
 
-def run_scenes(k_att: float, k_par: float, seeds: int, time_tu: float, robots: int, out: Path,
-               only: list[str] | None = None, seed: int = 0, tail_tu: float = 150.0,
-               progress: Callable[[str], None] | None = None, overrides: dict | None = None) -> dict[str, Any]:
+def run_scenes(
+    k_att: float,
+    k_par: float,
+    seeds: int,
+    time_tu: float,
+    robots: int,
+    out: Path,
+    only: list[str] | None = None,
+    seed: int = 0,
+    tail_tu: float = 150.0,
+    progress: Callable[[str], None] | None = None,
+    overrides: dict | None = None,
+) -> dict[str, Any]:
     """Run every scene (or those in ``only``), write the figures and ``scenes.json`` to
     ``out``; returns the report. ``overrides``: model parameters changed in every scene
     (before the scene's own change)."""
@@ -84,15 +105,29 @@ def run_scenes(k_att: float, k_par: float, seeds: int, time_tu: float, robots: i
         chosen = [s for s in chosen if s.name in only]
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    base = with_variant(interpretation("self-referred"), "supplemented").replace(k_att=k_att, k_par=k_par,
-                                                                                  **(overrides or {}))
-    report: dict[str, Any] = {"k_att": k_att, "k_par": k_par, "seeds": seeds, "time_tu": time_tu, "robots": robots,
-                              "seed": seed, "reading": "self-referred, supplemented", "overrides": overrides or {},
-                              "scenes": {}}
+    base = with_variant(interpretation("self-referred"), "supplemented").replace(
+        k_att=k_att, k_par=k_par, **(overrides or {})
+    )
+    report: dict[str, Any] = {
+        "k_att": k_att,
+        "k_par": k_par,
+        "seeds": seeds,
+        "time_tu": time_tu,
+        "robots": robots,
+        "seed": seed,
+        "reading": "self-referred, supplemented",
+        "overrides": overrides or {},
+        "scenes": {},
+    }
     drawn = []
     for sc in chosen:
-        cfg = SimConfig(n_agents=robots, duration_tu=time_tu, window_tu=time_tu / 2, sample_every_tu=1.0,
-                        anchor=AnchorScene(**sc.anchor))
+        cfg = SimConfig(
+            n_agents=robots,
+            duration_tu=time_tu,
+            window_tu=time_tu / 2,
+            sample_every_tu=1.0,
+            anchor=AnchorScene(**sc.anchor),
+        )
         params = base.replace(**sc.model)
         res = simulate(params, cfg, seed, list(range(seeds)), record_state=True)
         w = slice(-cfg.window_samples, None)
@@ -100,14 +135,25 @@ def run_scenes(k_att: float, k_par: float, seeds: int, time_tu: float, robots: i
         for b in range(seeds):
             ph = classify(res.P[b, w], res.M[b, w], cfg.sample_every_tu)
             centre = res.positions[b, w].mean(axis=1)
-            rows.append({"phase": ph.phase, "P": ph.P, "M": ph.M, "O": float(res.O[b, w].mean()),
-                         "collisions": collision_stats(res.collision_agents[b, w]).time_fraction,
-                         "anchor_distance_a": float(np.hypot(*(centre - res.anchor[b, w]).T).mean())})
+            rows.append(
+                {
+                    "phase": ph.phase,
+                    "P": ph.P,
+                    "M": ph.M,
+                    "O": float(res.O[b, w].mean()),
+                    "collisions": collision_stats(res.collision_agents[b, w]).time_fraction,
+                    "anchor_distance_a": float(np.hypot(*(centre - res.anchor[b, w]).T).mean()),
+                }
+            )
         phases = {p: sum(r["phase"] == p for r in rows) for p in sorted({r["phase"] for r in rows})}
         report["scenes"][sc.name] = {
-            "title": sc.title, "anchor": _jsonable(sc.anchor), "model": sc.model, "phases": phases,
+            "title": sc.title,
+            "anchor": _jsonable(sc.anchor),
+            "model": sc.model,
+            "phases": phases,
             **{k: float(np.mean([r[k] for r in rows])) for k in ("P", "M", "O", "collisions", "anchor_distance_a")},
-            "runs": rows}
+            "runs": rows,
+        }
         _scene_figure(out / f"scene-{sc.name}.png", sc, res, cfg, tail_tu, report["scenes"][sc.name])
         drawn.append((sc, res))
         if progress:
@@ -131,8 +177,9 @@ def _paths(ax, plt, res, tail_tu: float, show_anchor: bool) -> None:
         ax.plot(pos[tail, i, 0], pos[tail, i, 1], lw=0.7, color=colours[i], alpha=0.8)
         ax.add_patch(plt.Circle(tuple(pos[-1, i]), 1.0, color=colours[i], alpha=0.7))
         h = res.headings[0, -1, i]
-        ax.arrow(*pos[-1, i], 1.8 * math.cos(h), 1.8 * math.sin(h), head_width=0.6, color="k",
-                 length_includes_head=True)
+        ax.arrow(
+            *pos[-1, i], 1.8 * math.cos(h), 1.8 * math.sin(h), head_width=0.6, color="k", length_includes_head=True
+        )
     if show_anchor:
         anc = res.anchor[0]
         ax.plot(anc[tail, 0], anc[tail, 1], color="red", lw=1.2, ls="--", label="anchor path")
@@ -157,8 +204,11 @@ def _scene_figure(path: Path, sc: Scene, res, cfg, tail_tu: float, row: dict) ->
     axs.set_xlabel("time (a/U)")
     axs.legend(loc="upper left", fontsize=8, ncol=4)
     phases = ", ".join(f"{k} {v}" for k, v in row["phases"].items())
-    axs.set_title(f"{len(row['runs'])} runs: {phases}; P {row['P']:.2f} M {row['M']:.2f} O {row['O']:.2f}, "
-                  f"collisions {row['collisions']:.0%}", fontsize=9)
+    axs.set_title(
+        f"{len(row['runs'])} runs: {phases}; P {row['P']:.2f} M {row['M']:.2f} O {row['O']:.2f}, "
+        f"collisions {row['collisions']:.0%}",
+        fontsize=9,
+    )
     fig.suptitle(f"{sc.name}: {sc.title}")
     fig.tight_layout()
     fig.savefig(path, dpi=100)
@@ -172,16 +222,21 @@ def _overview(path: Path, drawn: list, tail_tu: float, report: dict) -> None:
     cols = min(4, len(drawn))
     rows = -(-len(drawn) // cols)
     fig, axes = plt.subplots(rows, cols, figsize=(4.2 * cols, 4.3 * rows), squeeze=False)
-    for ax in axes.ravel()[len(drawn):]:
+    for ax in axes.ravel()[len(drawn) :]:
         ax.axis("off")
     for ax, (sc, res) in zip(axes.ravel(), drawn):
         _paths(ax, plt, res, tail_tu, True)
         r = report["scenes"][sc.name]
         top = max(r["phases"], key=r["phases"].get)
-        ax.set_title(f"{sc.name}: {top} {r['phases'][top]}/{len(r['runs'])}\nP {r['P']:.2f} M {r['M']:.2f} "
-                     f"O {r['O']:.2f}, coll. {r['collisions']:.0%}", fontsize=9)
-    fig.suptitle(f"scenes at k_att = {report['k_att']:g}, k_par = {report['k_par']:g} (N = {report['robots']}, "
-                 f"run 0's last {tail_tu:g} a/U; red: the anchor)")
+        ax.set_title(
+            f"{sc.name}: {top} {r['phases'][top]}/{len(r['runs'])}\nP {r['P']:.2f} M {r['M']:.2f} "
+            f"O {r['O']:.2f}, coll. {r['collisions']:.0%}",
+            fontsize=9,
+        )
+    fig.suptitle(
+        f"scenes at k_att = {report['k_att']:g}, k_par = {report['k_par']:g} (N = {report['robots']}, "
+        f"run 0's last {tail_tu:g} a/U; red: the anchor)"
+    )
     fig.tight_layout()
     fig.savefig(path, dpi=90)
     plt.close(fig)

@@ -31,10 +31,17 @@ from sim.batch import simulate
 from sim.config import SimConfig
 
 SUPPLEMENTED_TARGETS = (
-    ((0.25, 0.04), ("swarming",)), ((0.25, 0.15), ("swarming",)), ((0.20, 0.25), ("bistable",)),
-    ((0.10, 0.03), ("swarming",)), ((0.15, 0.05), ("swarming",)), ((0.07, 0.16), ("milling",)),
-    ((0.12, 0.25), ("milling",)), ((0.10, 0.20), ("milling",)), ((0.14, 0.13), ("milling",)),
-    ((0.02, 0.20), ("bistable",)), ((0.28, 0.28), ("swarming", "bistable")),
+    ((0.25, 0.04), ("swarming",)),
+    ((0.25, 0.15), ("swarming",)),
+    ((0.20, 0.25), ("bistable",)),
+    ((0.10, 0.03), ("swarming",)),
+    ((0.15, 0.05), ("swarming",)),
+    ((0.07, 0.16), ("milling",)),
+    ((0.12, 0.25), ("milling",)),
+    ((0.10, 0.20), ("milling",)),
+    ((0.14, 0.13), ("milling",)),
+    ((0.02, 0.20), ("bistable",)),
+    ((0.28, 0.28), ("swarming", "bistable")),
 )
 # The anchor removes schooling: where the supplemented panel mills, the anchor panel mills.
 ANCHOR_TARGETS = (((0.07, 0.16), ("milling",)), ((0.12, 0.25), ("milling",)))
@@ -106,9 +113,16 @@ def _job(args: tuple[dict[str, Any], float, int]) -> dict[str, list[list[str]]]:
     return evaluate(*args)
 
 
-def run_search(out: Path, generations: int, seed: int, duration_tu: float = 2000.0, seeds: int = 3,
-               workers: int = 2, per_generation: int = 40,
-               progress: Callable[[int, int, dict[str, Any]], None] | None = None) -> list[dict[str, Any]]:
+def run_search(
+    out: Path,
+    generations: int,
+    seed: int,
+    duration_tu: float = 2000.0,
+    seeds: int = 3,
+    workers: int = 2,
+    per_generation: int = 40,
+    progress: Callable[[int, int, dict[str, Any]], None] | None = None,
+) -> list[dict[str, Any]]:
     """Append ``generations`` generations of candidates to ``out``; return every row.
 
     ``progress(done, total, best)`` is called as each candidate is scored (``done`` of this
@@ -129,8 +143,14 @@ def run_search(out: Path, generations: int, seed: int, duration_tu: float = 2000
                 cands = [mutate(rng, elite[int(rng.integers(len(elite)))]["params"]) for _ in range(n_mut)]
                 cands += [random_candidate(rng) for _ in range(per_generation - n_mut)]
             for cand, phases in zip(cands, pool.map(_job, [(c, duration_tu, seeds) for c in cands])):
-                row = {"params": cand, "score": score(phases), "phases": phases, "duration_tu": duration_tu,
-                       "seeds": seeds, "generation": gen}
+                row = {
+                    "params": cand,
+                    "score": score(phases),
+                    "phases": phases,
+                    "duration_tu": duration_tu,
+                    "seeds": seeds,
+                    "generation": gen,
+                }
                 rows.append(row)
                 fh.write(json.dumps(row) + "\n")
                 fh.flush()

@@ -91,14 +91,27 @@ class SweepSpec:
             raise InputError(f"--repeats {self.repeats}: must be >= 1")
 
     def to_json(self) -> dict[str, Any]:
-        return {"k_att": list(self.k_att), "k_par": list(self.k_par), "repeats": self.repeats, "seed": self.seed,
-                "model": to_mapping(self.params), "sim": to_mapping(self.sim), "labels": self.labels}
+        return {
+            "k_att": list(self.k_att),
+            "k_par": list(self.k_par),
+            "repeats": self.repeats,
+            "seed": self.seed,
+            "model": to_mapping(self.params),
+            "sim": to_mapping(self.sim),
+            "labels": self.labels,
+        }
 
     @classmethod
     def from_json(cls, data: dict[str, Any]) -> SweepSpec:
-        return cls(tuple(data["k_att"]), tuple(data["k_par"]), int(data["repeats"]), int(data["seed"]),
-                   from_mapping(ModelParams, data["model"]), from_mapping(SimConfig, data["sim"]),
-                   dict(data.get("labels", {})))
+        return cls(
+            tuple(data["k_att"]),
+            tuple(data["k_par"]),
+            int(data["repeats"]),
+            int(data["seed"]),
+            from_mapping(ModelParams, data["model"]),
+            from_mapping(SimConfig, data["sim"]),
+            dict(data.get("labels", {})),
+        )
 
     def identity(self) -> dict[str, Any]:
         """What must match for a restart to continue this sweep (labels excluded)."""
@@ -117,8 +130,16 @@ class SweepSpec:
         return len(self.k_att) * len(self.k_par) * self.repeats * self.sim.steps * self.sim.n_agents
 
 
-POINT_FIELDS = ("P", "M", "O", "collision_fraction", "collision_agents", "phase", "schooling_fraction",
-                "milling_fraction")
+POINT_FIELDS = (
+    "P",
+    "M",
+    "O",
+    "collision_fraction",
+    "collision_agents",
+    "phase",
+    "schooling_fraction",
+    "milling_fraction",
+)
 
 
 def run_point(spec_json: dict[str, Any], i: int, j: int) -> dict[str, np.ndarray]:
@@ -181,8 +202,13 @@ def prepare(out: Path, spec: SweepSpec) -> list[tuple[int, int]]:
     return [(i, j) for i, j in spec.points() if not point_path(out, i, j).exists()]
 
 
-def run_sweep(spec: SweepSpec, out: Path, workers: int | None = None, scheduler: str | None = None,
-              progress: Callable[[int, int], None] | None = None) -> dict[str, np.ndarray]:
+def run_sweep(
+    spec: SweepSpec,
+    out: Path,
+    workers: int | None = None,
+    scheduler: str | None = None,
+    progress: Callable[[int, int], None] | None = None,
+) -> dict[str, np.ndarray]:
     """Compute every missing point of ``spec`` into ``out`` and assemble ``results.npz``.
 
     ``workers``: processes on this machine (default: all cores); ``scheduler``: address of a
@@ -250,8 +276,9 @@ def _run_local(spec_json: dict, todo: list[tuple[int, int]], store: Callable, wo
 
     # Spawned workers do not inherit a half-initialised numba or thread state from the parent.
     ctx = multiprocessing.get_context("spawn")
-    with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_die_with_parent,
-                             initargs=(os.getpid(),)) as pool:
+    with ProcessPoolExecutor(
+        max_workers=workers, mp_context=ctx, initializer=_die_with_parent, initargs=(os.getpid(),)
+    ) as pool:
         pending = {}
         queue = list(todo)
         # Keep a short queue so that a kill loses little and results land in order.
@@ -268,8 +295,10 @@ def _run_dask(address: str, spec_json: dict, todo: list[tuple[int, int]], store:
     try:
         from distributed import Client, as_completed
     except ImportError:
-        raise InputError("--scheduler: Dask is not installed here (pip install 'visflock[cluster]', the same "
-                         "version as on the cluster's workers)") from None
+        raise InputError(
+            "--scheduler: Dask is not installed here (pip install 'visflock[cluster]', the same "
+            "version as on the cluster's workers)"
+        ) from None
 
     with Client(address, timeout="30s") as client:
         futures = {client.submit(run_point, spec_json, i, j, pure=False): (i, j) for i, j in todo}
@@ -287,8 +316,13 @@ def assemble(out: Path, spec: SweepSpec) -> dict[str, np.ndarray]:
             for name in POINT_FIELDS:
                 grids[name][i, j] = data[name]
     grids["phase"] = grids["phase"].astype(np.int64)
-    arrays = dict(grids, k_att=np.array(spec.k_att), k_par=np.array(spec.k_par),
-                  phase_names=np.array(PHASES), spec_json=np.array(json.dumps(spec.to_json())))
+    arrays = dict(
+        grids,
+        k_att=np.array(spec.k_att),
+        k_par=np.array(spec.k_par),
+        phase_names=np.array(PHASES),
+        spec_json=np.array(json.dumps(spec.to_json())),
+    )
     atomic_savez(out / "results.npz", **arrays)
     write_runs_table(out, spec, grids)
     return arrays
@@ -323,8 +357,7 @@ def runs_table(spec: SweepSpec, grids: dict[str, np.ndarray]) -> pa.Table:
     """The grids ``(n_att, n_par, R)`` as one row per run (:data:`RUN_COLUMNS`), in the order
     k_att, then k_par, then run."""
     n_att, n_par, n_runs = len(spec.k_att), len(spec.k_par), spec.repeats
-    i, j, r = (a.ravel() for a in np.meshgrid(np.arange(n_att), np.arange(n_par), np.arange(n_runs),
-                                               indexing="ij"))
+    i, j, r = (a.ravel() for a in np.meshgrid(np.arange(n_att), np.arange(n_par), np.arange(n_runs), indexing="ij"))
     rows = n_att * n_par * n_runs
     columns = {
         "variant": [str(spec.labels.get("variant", ""))] * rows,
@@ -342,8 +375,10 @@ def runs_table(spec: SweepSpec, grids: dict[str, np.ndarray]) -> pa.Table:
     for name, _, _ in RUN_COLUMNS:
         if name not in columns:
             columns[name] = np.asarray(grids[_GRID_OF_COLUMN.get(name, name)], dtype=np.float64).ravel()
-    schema = pa.schema([pa.field(name, kind, metadata={"description": meaning}) for name, kind, meaning in RUN_COLUMNS],
-                       metadata={"sweep_json": json.dumps(spec.to_json())})
+    schema = pa.schema(
+        [pa.field(name, kind, metadata={"description": meaning}) for name, kind, meaning in RUN_COLUMNS],
+        metadata={"sweep_json": json.dumps(spec.to_json())},
+    )
     return pa.table({name: pa.array(columns[name], type=kind) for name, kind, _ in RUN_COLUMNS}, schema=schema)
 
 

@@ -39,16 +39,24 @@ class VirtualAgents:
         validate(self, "virtual.")
 
 
-def start_positions(n: int, disc_radius: float, min_separation: float, rng: np.random.Generator,
-                    centre: tuple[float, float] = (0.0, 0.0), max_tries: int = 200_000) -> np.ndarray:
+def start_positions(
+    n: int,
+    disc_radius: float,
+    min_separation: float,
+    rng: np.random.Generator,
+    centre: tuple[float, float] = (0.0, 0.0),
+    max_tries: int = 200_000,
+) -> np.ndarray:
     """``(n, 2)`` uniform in the disc, every pair at least ``min_separation`` apart."""
     out = np.zeros((n, 2))
     placed = tries = 0
     while placed < n:
         tries += 1
         if tries > max_tries:
-            raise InputError(f"virtual agents: cannot place {n} agents {min_separation:g} a apart in a disc of "
-                             f"{disc_radius:g} a; enlarge virtual.disc_radius_a")
+            raise InputError(
+                f"virtual agents: cannot place {n} agents {min_separation:g} a apart in a disc of "
+                f"{disc_radius:g} a; enlarge virtual.disc_radius_a"
+            )
         r = disc_radius * math.sqrt(rng.random())
         t = 2 * math.pi * rng.random()
         p = np.array([centre[0] + r * math.cos(t), centre[1] + r * math.sin(t)])
@@ -68,10 +76,20 @@ class VirtualFlock:
     poses; :attr:`positions` ``(n, 2)`` and :attr:`headings` ``(n,)`` are the state.
     """
 
-    def __init__(self, n: int, params: ModelParams, dt_tu: float, rng: np.random.Generator,
-                 anchor_xy_a: tuple[float, float] = (0.0, 0.0), disc_radius_a: float = 25.0,
-                 min_separation_a: float = 2.5, speed: float = 1.0, radius: float = 1.0,
-                 start_xy_a: np.ndarray | None = None, start_h: np.ndarray | None = None) -> None:
+    def __init__(
+        self,
+        n: int,
+        params: ModelParams,
+        dt_tu: float,
+        rng: np.random.Generator,
+        anchor_xy_a: tuple[float, float] = (0.0, 0.0),
+        disc_radius_a: float = 25.0,
+        min_separation_a: float = 2.5,
+        speed: float = 1.0,
+        radius: float = 1.0,
+        start_xy_a: np.ndarray | None = None,
+        start_h: np.ndarray | None = None,
+    ) -> None:
         if not isinstance(rng, np.random.Generator):
             raise InputError("rng: expected a numpy.random.Generator")
         if n < 1:
@@ -141,10 +159,36 @@ class VirtualFlock:
         rise, fall = np.zeros((sx.shape[0], k)), np.zeros((sx.shape[0], k))
         count = np.zeros(sx.shape[0], dtype=np.int64)
         self._k.step_virtual(
-            x, y, h, n, self._kp, self.dt, 0 if self._scene_delay else self.delay, self.speed, self.radius,
-            self.params.anchor_radius_a * self.radius, self._noise_scale,
-            self.rng.standard_normal(n), sx, sy, float(sax), float(say), perceives,
-            rise, fall, count, *self._prev, self._has_prev, self._prev_th,
-            self._ring, self._ring_pos, self._anc[0], self._anc[1], np.zeros(k + 1, dtype=np.int64),
-            np.zeros((k + 1, 5)), np.zeros((5, k + 1)), np.zeros((3, k), dtype=np.int64))
+            x,
+            y,
+            h,
+            n,
+            self._kp,
+            self.dt,
+            0 if self._scene_delay else self.delay,
+            self.speed,
+            self.radius,
+            self.params.anchor_radius_a * self.radius,
+            self._noise_scale,
+            self.rng.standard_normal(n),
+            sx,
+            sy,
+            float(sax),
+            float(say),
+            perceives,
+            rise,
+            fall,
+            count,
+            *self._prev,
+            self._has_prev,
+            self._prev_th,
+            self._ring,
+            self._ring_pos,
+            self._anc[0],
+            self._anc[1],
+            np.zeros(k + 1, dtype=np.int64),
+            np.zeros((k + 1, 5)),
+            np.zeros((5, k + 1)),
+            np.zeros((3, k), dtype=np.int64),
+        )
         self._x, self._y, self._h = x[:n].copy(), y[:n].copy(), h[:n].copy()

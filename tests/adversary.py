@@ -78,11 +78,30 @@ CONTROL = {
     11: ("Bye", ("robot", "str64")),
     12: ("HostStatus", ("host", "u63", "counters", "counters")),
 }
-RANGES = {"robot": (0, MAX_ROBOT), "u32": (0, 2**32 - 1), "u63": (0, U63), "deg": (0, 359), "byte": (0, 255),
-          "state": (0, 3), "lease": (1, 600 * 10**9)}
+RANGES = {
+    "robot": (0, MAX_ROBOT),
+    "u32": (0, 2**32 - 1),
+    "u63": (0, U63),
+    "deg": (0, 359),
+    "byte": (0, 255),
+    "state": (0, 3),
+    "lease": (1, 600 * 10**9),
+}
 STR_MAX = {"str256": 256, "str64": 64, "host": 64}
-MODES = ("valid", "boundary", "wrong_type", "huge", "negative", "nan", "truncated", "extra", "garbage",
-         "unknown_kind", "multipart", "cut_bytes")
+MODES = (
+    "valid",
+    "boundary",
+    "wrong_type",
+    "huge",
+    "negative",
+    "nan",
+    "truncated",
+    "extra",
+    "garbage",
+    "unknown_kind",
+    "multipart",
+    "cut_bytes",
+)
 
 # spherov2's TCP adapter protocol, as the world serves it (sim/world/server.py).
 OP_SCAN, OP_INIT, OP_SET_CALLBACK, OP_WRITE, OP_FIND, OP_END = 0x00, 0x01, 0x02, 0x03, 0x04, 0xFF
@@ -125,15 +144,16 @@ def host_port(text: str) -> tuple[str, int]:
 class Values:
     """Random values of each field kind, in each of the attack's forms."""
 
-    def __init__(self, rng: random.Random, robots: list[int], hosts: list[str], epoch: int | None,
-                 claim_pids: list[int]) -> None:
+    def __init__(
+        self, rng: random.Random, robots: list[int], hosts: list[str], epoch: int | None, claim_pids: list[int]
+    ) -> None:
         self.rng, self.robots, self.hosts, self.epoch, self.claim_pids = rng, robots, hosts, epoch, claim_pids
 
     def valid(self, kind: str, pos: int, msg_kind: int):
         r = self.rng
         if kind == "robot":
             return r.choice(self.robots + [max(self.robots) + 1, 0, 1, MAX_ROBOT])
-        if kind == "u32" and msg_kind == 2:   # Hello's pid
+        if kind == "u32" and msg_kind == 2:  # Hello's pid
             return r.choice(self.claim_pids) if self.claim_pids and r.random() < 0.8 else r.randrange(1, 2**22)
         if kind == "u63":
             if pos == 1 and self.epoch is not None and r.random() < 0.7:  # epoch fields come second or first
@@ -154,8 +174,16 @@ class Values:
             keys = [str(x) for x in self.robots] + ["received", "acted", "-1", "99999"]
             return {r.choice(keys): r.randint(0, 3) for _ in range(r.randint(0, 6))}
         if kind == "settings":
-            return r.choice([{}, {"frame_period_s": 0.025}, {"liveness": 1}, {"frame_period_s": -1.0},
-                             {"nope": 1}, {"stale_budget_s": 1e300}])
+            return r.choice(
+                [
+                    {},
+                    {"frame_period_s": 0.025},
+                    {"liveness": 1},
+                    {"frame_period_s": -1.0},
+                    {"nope": 1},
+                    {"stale_budget_s": 1e300},
+                ]
+            )
         raise AssertionError(kind)
 
     def boundary(self, kind: str):
@@ -166,8 +194,16 @@ class Values:
             n = STR_MAX[kind]
             return self.rng.choice(["", "a" * n, "a" * (n + 1)])
         if kind == "counters":
-            return self.rng.choice([{}, {str(i): 0 for i in range(64)}, {str(i): 0 for i in range(65)},
-                                    {"k" * 64: U63}, {"k" * 65: 1}, {"1": U63 + 1}])
+            return self.rng.choice(
+                [
+                    {},
+                    {str(i): 0 for i in range(64)},
+                    {str(i): 0 for i in range(65)},
+                    {"k" * 64: U63},
+                    {"k" * 65: 1},
+                    {"1": U63 + 1},
+                ]
+            )
         return self.wrong_type(kind)
 
     def wrong_type(self, kind: str):
@@ -179,11 +215,21 @@ class Values:
         return self.rng.choice(choices)
 
     def huge(self, kind: str):
-        return self.rng.choice([2**64 - 1, -2**63, 10**18, "H" * 20000, b"B" * 20000, [0] * 5000,
-                                {str(i): i for i in range(300)}, [[[[[[[[[[1]]]]]]]]]]])
+        return self.rng.choice(
+            [
+                2**64 - 1,
+                -(2**63),
+                10**18,
+                "H" * 20000,
+                b"B" * 20000,
+                [0] * 5000,
+                {str(i): i for i in range(300)},
+                [[[[[[[[[[1]]]]]]]]]],
+            ]
+        )
 
     def negative(self, kind: str):
-        return self.rng.choice([-1, -2**31, -2**63, -0.0, -1.0])
+        return self.rng.choice([-1, -(2**31), -(2**63), -0.0, -1.0])
 
     def nan(self, kind: str):
         return self.rng.choice([math.nan, math.inf, -math.inf, 1e308, 5e-324])
@@ -194,15 +240,32 @@ class ControlAttack:
 
     POOL = 48
 
-    def __init__(self, ctx: zmq.Context, endpoint: str, values: Values, rng: random.Random, curve: dict | None,
-                 robots: list[int], hosts: list[str]) -> None:
+    def __init__(
+        self,
+        ctx: zmq.Context,
+        endpoint: str,
+        values: Values,
+        rng: random.Random,
+        curve: dict | None,
+        robots: list[int],
+        hosts: list[str],
+    ) -> None:
         self.ctx, self.endpoint, self.v, self.rng, self.curve = ctx, endpoint, values, rng, curve
-        ids = [b"host-x", b"host-", b"host-" + b"y" * 64, b"robot-99999", b"robot--1", b"robot-x", b"admin",
-               b"\xff" * 8, b"a" * 255]
+        ids = [
+            b"host-x",
+            b"host-",
+            b"host-" + b"y" * 64,
+            b"robot-99999",
+            b"robot--1",
+            b"robot-x",
+            b"admin",
+            b"\xff" * 8,
+            b"a" * 255,
+        ]
         ids += [b"host-" + h.encode() for h in hosts] + [b"robot-%d" % r for r in robots + [max(robots) + 1]]
         self.ids = ids
         self.pool: list[zmq.Socket] = []
-        self.named: dict[bytes, zmq.Socket] = {}   # one DEALER per claimed sender, kept open
+        self.named: dict[bytes, zmq.Socket] = {}  # one DEALER per claimed sender, kept open
         self.sent = 0
         self.by_mode: dict[str, int] = {}
         self.by_kind: dict[str, int] = {}
@@ -214,8 +277,13 @@ class ControlAttack:
         s.setsockopt(zmq.LINGER, 0)
         s.setsockopt(zmq.SNDHWM, 200)
         if ident is None:
-            ident = self.rng.choice(self.ids) if self.rng.random() < 0.8 else bytes(
-                [self.rng.randint(1, 255)] + [self.rng.randint(0, 255) for _ in range(self.rng.randint(0, 20))])
+            ident = (
+                self.rng.choice(self.ids)
+                if self.rng.random() < 0.8
+                else bytes(
+                    [self.rng.randint(1, 255)] + [self.rng.randint(0, 255) for _ in range(self.rng.randint(0, 20))]
+                )
+            )
         s.setsockopt(zmq.ROUTING_ID, ident)
         if self.curve is not None:
             s.setsockopt(zmq.CURVE_SERVERKEY, self.curve["server"])
@@ -251,7 +319,7 @@ class ControlAttack:
             head = [r.choice([0, 2, True, "1", 1.0]), kind]
         body = head + vals
         if mode == "truncated":
-            body = body[:r.randint(0, len(body) - 1)]
+            body = body[: r.randint(0, len(body) - 1)]
         elif mode == "extra":
             body = body + [r.choice([0, "x", None, [1], {"a": 1}]) for _ in range(r.randint(1, 3))]
         try:
@@ -259,7 +327,7 @@ class ControlAttack:
         except (OverflowError, ValueError, TypeError):
             data = b"\xc1"
         if mode == "cut_bytes" and len(data) > 1:
-            data = data[:r.randrange(1, len(data))]
+            data = data[: r.randrange(1, len(data))]
         if mode == "multipart":
             return mode, name, ([data, data] if r.random() < 0.5 else [b"", data]), claimed
         return mode, name, [data], claimed
@@ -296,15 +364,21 @@ class ControlAttack:
         self.pool, self.named = [], {}
 
     def report(self) -> dict:
-        return {"sent": self.sent, "send_refused": self.send_refused, "replies": self.replies,
-                "by_mode": self.by_mode, "by_kind": self.by_kind}
+        return {
+            "sent": self.sent,
+            "send_refused": self.send_refused,
+            "replies": self.replies,
+            "by_mode": self.by_mode,
+            "by_kind": self.by_kind,
+        }
 
 
 class DataAttack:
     """SUBs with odd subscriptions and an XSUB sending raw subscription frames."""
 
-    def __init__(self, ctx: zmq.Context, endpoint: str, rng: random.Random, curve: dict | None,
-                 robots: list[int]) -> None:
+    def __init__(
+        self, ctx: zmq.Context, endpoint: str, rng: random.Random, curve: dict | None, robots: list[int]
+    ) -> None:
         self.ctx, self.endpoint, self.rng, self.curve, self.robots = ctx, endpoint, rng, curve, robots
         self.subs: list[zmq.Socket] = []
         self.xsub = self._socket(zmq.XSUB)
@@ -325,9 +399,24 @@ class DataAttack:
 
     def topic(self) -> bytes:
         r = self.rng
-        return r.choice([b"", b"p", b"pano", b"pano/", b"pano/%d/" % r.choice(self.robots), b"pano/%d" % r.choice(self.robots),
-                         b"pano/00/", b"pano/65536/", b"pano/-1/", b"pano/1/extra", b"poses/", b"\x00" * 8,
-                         b"T" * r.choice([255, 4096, 60000]), bytes(r.randint(0, 255) for _ in range(r.randint(1, 30)))])
+        return r.choice(
+            [
+                b"",
+                b"p",
+                b"pano",
+                b"pano/",
+                b"pano/%d/" % r.choice(self.robots),
+                b"pano/%d" % r.choice(self.robots),
+                b"pano/00/",
+                b"pano/65536/",
+                b"pano/-1/",
+                b"pano/1/extra",
+                b"poses/",
+                b"\x00" * 8,
+                b"T" * r.choice([255, 4096, 60000]),
+                bytes(r.randint(0, 255) for _ in range(r.randint(1, 30))),
+            ]
+        )
 
     def step(self) -> None:
         r = self.rng
@@ -349,7 +438,7 @@ class DataAttack:
             while s.poll(0, zmq.POLLIN):
                 msg = s.recv(zmq.NOBLOCK)
                 self.received += 1
-                t = msg[:msg.find(b"/", 5) + 1] if msg.startswith(b"pano/") else msg[:8]
+                t = msg[: msg.find(b"/", 5) + 1] if msg.startswith(b"pano/") else msg[:8]
                 key = t.decode("ascii", "replace")
                 self.received_topics[key] = self.received_topics.get(key, 0) + 1
 
@@ -391,10 +480,17 @@ class WorldControlAttack:
         if choice < 0.9:
             op = r.choice(WORLD_ACTION_OPS)
             bad_robot = r.choice([-1, self.n + 1000, 2**40, "0", None, 1.5, True, [0]])
-            args = r.choice([{"robot": bad_robot, "mode": r.choice(["drop", "ok", "explode", 3, None])},
-                             {"robot": bad_robot}, {"address": r.choice(["", "zz", 5, None, "X" * 300])},
-                             {"frames": r.choice([-1, 0, "1", 10**12, None])}, {}, []])
-            if op == "step":   # lockstep only: a realtime world refuses every step
+            args = r.choice(
+                [
+                    {"robot": bad_robot, "mode": r.choice(["drop", "ok", "explode", 3, None])},
+                    {"robot": bad_robot},
+                    {"address": r.choice(["", "zz", 5, None, "X" * 300])},
+                    {"frames": r.choice([-1, 0, "1", 10**12, None])},
+                    {},
+                    [],
+                ]
+            )
+            if op == "step":  # lockstep only: a realtime world refuses every step
                 args = {"frames": r.choice([-1, 0, "1", None, 1.5, [1]])}
             if isinstance(args, dict) and op == "disconnect" and "address" not in args and "robot" not in args:
                 args = {"robot": bad_robot}
@@ -476,12 +572,16 @@ class LinkAttack(TcpAttack):
         choices = [
             bytes(r.randint(0, 255) for _ in range(r.randint(1, 64))),
             bytes([OP_SCAN]) + struct.pack("!f", 1.0),
-            bytes([OP_SCAN]),                                         # cut off
+            bytes([OP_SCAN]),  # cut off
             bytes([OP_FIND]) + struct.pack("!H", len(name)) + name + struct.pack("!f", 0.5),
             bytes([OP_FIND]) + struct.pack("!H", 0xFFFF) + b"short",  # size larger than what follows
             bytes([OP_INIT, 7]) + struct.pack("!H", 17) + b"ZZ:ZZ:ZZ:ZZ:ZZ:ZZ",
             bytes([OP_INIT, 7]) + struct.pack("!H", 4) + b"\xff\xfe\xfd\xfc",
-            bytes([OP_WRITE, 3]) + struct.pack("!H", len(API_UUID)) + API_UUID + struct.pack("!H", 4) + b"\x8d\x0a\x16\xd8",
+            bytes([OP_WRITE, 3])
+            + struct.pack("!H", len(API_UUID))
+            + API_UUID
+            + struct.pack("!H", 4)
+            + b"\x8d\x0a\x16\xd8",
             bytes([OP_SET_CALLBACK, 2]) + struct.pack("!H", len(API_UUID)) + API_UUID,
             bytes([OP_WRITE, 3]) + struct.pack("!H", 0xFFFF),
             bytes([OP_END]),
@@ -508,8 +608,20 @@ class HttpAttack(TcpAttack):
 
     def payload(self) -> bytes:
         r = self.rng
-        path = r.choice(["/", "/state.json", "/view.jpg", "/favicon.ico", "/nope", "/%00", "/" + "a" * 5000,
-                         "/state.json?x=" + "%" * 50, "//", "/../../etc/passwd"])
+        path = r.choice(
+            [
+                "/",
+                "/state.json",
+                "/view.jpg",
+                "/favicon.ico",
+                "/nope",
+                "/%00",
+                "/" + "a" * 5000,
+                "/state.json?x=" + "%" * 50,
+                "//",
+                "/../../etc/passwd",
+            ]
+        )
         post_path = r.choice(["/nope", "/stopx", "/anchorx", "/state.json", "/"])
         choices = [
             f"GET {path} HTTP/1.1\r\nHost: x\r\n\r\n".encode(),
@@ -517,7 +629,7 @@ class HttpAttack(TcpAttack):
             b"GET / HTTP/1.1\r\nHost: x\r\nX-Big: " + b"h" * 70000 + b"\r\n\r\n",
             b"GARBAGE\r\n\r\n",
             bytes(r.randint(0, 255) for _ in range(r.randint(1, 200))),
-            b"GET / HTTP/1.1\r\nHost:",                                     # cut off
+            b"GET / HTTP/1.1\r\nHost:",  # cut off
             f"POST {post_path} HTTP/1.1\r\nHost: x\r\nContent-Length: 5\r\n\r\n{{x:1}}".encode(),
             f"POST {post_path} HTTP/1.1\r\nHost: x\r\nContent-Length: 999999\r\n\r\nshort".encode(),
             f"POST {post_path} HTTP/1.1\r\nHost: x\r\nContent-Length: -5\r\n\r\n".encode(),
@@ -547,18 +659,30 @@ class RawAttack(TcpAttack):
         r = self.rng
         sig = b"\xff" + bytes(8) + b"\x7f"
         mech = r.choice([b"NULL", b"CURVE", b"PLAIN", b"GSSAPI", b"X" * 20, b""]).ljust(20, b"\x00")[:20]
-        greeting = sig + bytes([r.choice([3, 2, 1, 0, 255]), r.choice([0, 1, 255])]) + mech + \
-            bytes([r.choice([0, 1, 7])]) + bytes(31)
-        frames = [b"\x04\x05READY", b"\x06" + struct.pack("!Q", 2**62) + b"x", b"\x00\xffshort",
-                  b"\x02" + struct.pack("!Q", 10**9), bytes(r.randint(0, 255) for _ in range(r.randint(1, 80)))]
-        return r.choice([
-            bytes(r.randint(0, 255) for _ in range(r.randint(1, 200))),
-            greeting,
-            greeting + r.choice(frames),
-            sig,                                      # cut after the signature
-            greeting[:r.randint(1, len(greeting) - 1)],
-            b"GET / HTTP/1.1\r\nHost: x\r\n\r\n",
-        ])
+        greeting = (
+            sig
+            + bytes([r.choice([3, 2, 1, 0, 255]), r.choice([0, 1, 255])])
+            + mech
+            + bytes([r.choice([0, 1, 7])])
+            + bytes(31)
+        )
+        frames = [
+            b"\x04\x05READY",
+            b"\x06" + struct.pack("!Q", 2**62) + b"x",
+            b"\x00\xffshort",
+            b"\x02" + struct.pack("!Q", 10**9),
+            bytes(r.randint(0, 255) for _ in range(r.randint(1, 80))),
+        ]
+        return r.choice(
+            [
+                bytes(r.randint(0, 255) for _ in range(r.randint(1, 200))),
+                greeting,
+                greeting + r.choice(frames),
+                sig,  # cut after the signature
+                greeting[: r.randint(1, len(greeting) - 1)],
+                b"GET / HTTP/1.1\r\nHost: x\r\n\r\n",
+            ]
+        )
 
     def report(self) -> dict:
         return {**super().report(), "ports": len(self.addrs)}
@@ -637,8 +761,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--robots", type=int, default=4, help="robots of the run (ids 0..N-1)")
     p.add_argument("--host", action="append", default=[], help="a host name of the fleet (repeatable)")
     p.add_argument("--epoch", type=int, default=None, help="the run's epoch, for messages that look current")
-    p.add_argument("--claim-pid", type=int, action="append", default=[],
-                   help="a pid the Hello messages claim (repeatable): it must survive the attack")
+    p.add_argument(
+        "--claim-pid",
+        type=int,
+        action="append",
+        default=[],
+        help="a pid the Hello messages claim (repeatable): it must survive the attack",
+    )
     p.add_argument("--server-key", help="the administrator's public key file (CURVE)")
     p.add_argument("--client-secret", help="a client's secret key file (CURVE; with --server-key)")
     p.add_argument("--count", type=int, default=5000)
@@ -696,17 +825,21 @@ def main(argv: list[str] | None = None) -> int:
             if due > now:
                 time.sleep(min(due - now, deadline - now, 0.05))
                 continue
-            targets[rng.choices(names, w)[0]].step()   # type: ignore[attr-defined]
+            targets[rng.choices(names, w)[0]].step()  # type: ignore[attr-defined]
             sent += 1
         elapsed = time.monotonic() - start
         for t in targets.values():
-            t.close()   # type: ignore[attr-defined]
-        out = {"steps": sent, "elapsed_s": round(elapsed, 2), "finished": "count" if sent >= args.count else "time",
-               "targets": {n: t.report() for n, t in targets.items()},   # type: ignore[attr-defined]
-               "probe": probe(args, ctx)}
+            t.close()  # type: ignore[attr-defined]
+        out = {
+            "steps": sent,
+            "elapsed_s": round(elapsed, 2),
+            "finished": "count" if sent >= args.count else "time",
+            "targets": {n: t.report() for n, t in targets.items()},  # type: ignore[attr-defined]
+            "probe": probe(args, ctx),
+        }
     finally:
         for t in targets.values():
-            t.close()   # type: ignore[attr-defined]
+            t.close()  # type: ignore[attr-defined]
         ctx.term()
     json.dump(out, sys.stdout)
     sys.stdout.write("\n")

@@ -43,8 +43,12 @@ API_UUID = "00010002-574f-4f20-5370-6865726f2121"
 def bus_address(tmp_path):
     conf = tmp_path / "bus.conf"
     conf.write_text(BUS_CONF.format(dir=tmp_path), encoding="utf-8")
-    proc = subprocess.Popen(["dbus-daemon", f"--config-file={conf}", "--nofork", "--print-address=1"],
-                            stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    proc = subprocess.Popen(
+        ["dbus-daemon", f"--config-file={conf}", "--nofork", "--print-address=1"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.DEVNULL,
+        text=True,
+    )
     try:
         address = proc.stdout.readline().strip()  # EOF (empty) if the daemon died
         assert address.startswith("unix:"), address
@@ -57,8 +61,14 @@ def bus_address(tmp_path):
 class StandInBluez:
     """BlueZ's device and characteristic objects for one emulated BOLT, on its own loop."""
 
-    def __init__(self, bus_address: str, bolt: EmulatedBolt, adapter: str = "hci0",
-                 disconnect_delay_s: float = 0.05, disconnect_works: bool = True) -> None:
+    def __init__(
+        self,
+        bus_address: str,
+        bolt: EmulatedBolt,
+        adapter: str = "hci0",
+        disconnect_delay_s: float = 0.05,
+        disconnect_works: bool = True,
+    ) -> None:
         self.bus_address, self.bolt, self.adapter = bus_address, bolt, adapter
         self.delay_s, self.works = disconnect_delay_s, disconnect_works
         self.writes: list[bytes] = []

@@ -46,5 +46,12 @@ def flock(*args: str) -> CliResult:
 
 def flock_child(*args: str, timeout_s: float = 300, env: dict | None = None) -> subprocess.CompletedProcess:
     """``flock ARGS`` as a child process of this checkout, its output captured as text."""
-    return subprocess.run([sys.executable, "-m", "deploy.cli", *args], cwd=ROOT, capture_output=True, text=True,
-                          timeout=timeout_s, env=env, check=False)
+    return subprocess.run(
+        [sys.executable, "-m", "deploy.cli", *args],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=timeout_s,
+        env=env,
+        check=False,
+    )

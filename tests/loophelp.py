@@ -22,8 +22,13 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def wait_for(condition: Callable[[], object], timeout_s: float, what: str, poll_s: float = 0.01,
-             between: Callable[[], object] | None = None):
+def wait_for(
+    condition: Callable[[], object],
+    timeout_s: float,
+    what: str,
+    poll_s: float = 0.01,
+    between: Callable[[], object] | None = None,
+):
     """Poll ``condition`` until truthy (returned) or raise AssertionError after ``timeout_s``.
     ``between`` runs between polls (e.g. serving the administrator's control plane)."""
     deadline = time.monotonic() + timeout_s
@@ -41,8 +46,7 @@ def wait_for(condition: Callable[[], object], timeout_s: float, what: str, poll_
 
 @contextlib.contextmanager
 def world_process(robots: int, clock: str, *extra: str) -> Iterator[tuple[Child, dict, WorldClient]]:
-    child = spawn(flock_argv("world", "--robots", str(robots), "--clock", clock, *extra), ready=True,
-                  timeout_s=30)
+    child = spawn(flock_argv("world", "--robots", str(robots), "--clock", clock, *extra), ready=True, timeout_s=30)
     client = WorldClient(child.info["control"], timeout_s=10)
     try:
         yield child, child.info, client
@@ -57,9 +61,22 @@ def world_process(robots: int, clock: str, *extra: str) -> Iterator[tuple[Child,
 
 
 def worker_argv(robot: int, hub_endpoints: dict, info: dict, *extra: str) -> list[str]:
-    return flock_argv("worker", "--robot", str(robot), "--control", hub_endpoints["control"],
-                      "--data", hub_endpoints["data"], "--link", f"tcp://{info['tcp_host']}:{info['tcp_port']}",
-                      "--name", info["names"][robot], "--bt-adapter", f"world-{info['tcp_port']}", *extra)
+    return flock_argv(
+        "worker",
+        "--robot",
+        str(robot),
+        "--control",
+        hub_endpoints["control"],
+        "--data",
+        hub_endpoints["data"],
+        "--link",
+        f"tcp://{info['tcp_host']}:{info['tcp_port']}",
+        "--name",
+        info["names"][robot],
+        "--bt-adapter",
+        f"world-{info['tcp_port']}",
+        *extra,
+    )
 
 
 @contextlib.contextmanager

@@ -39,9 +39,15 @@ class FlockRun:
         env["PYTHONPATH"] = os.pathsep.join([str(ROOT), env.get("PYTHONPATH", "")]).rstrip(os.pathsep)
         env["VISFLOCK_LOCK_DIR"] = str(lock_dir)
         self.out = out
-        self.popen = subprocess.Popen([sys.executable, "-m", "deploy.cli", "run", "--config", str(config), "--out",
-                                       str(out), *extra], cwd=ROOT, env=env, stdout=subprocess.PIPE,
-                                      stderr=subprocess.STDOUT, text=True, start_new_session=True)
+        self.popen = subprocess.Popen(
+            [sys.executable, "-m", "deploy.cli", "run", "--config", str(config), "--out", str(out), *extra],
+            cwd=ROOT,
+            env=env,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+            start_new_session=True,
+        )
         self.lines: list[str] = []
         self._q: queue.Queue = queue.Queue()
         self.frame = 0
@@ -57,14 +63,17 @@ class FlockRun:
         while True:
             remaining = deadline - time.monotonic()
             if remaining <= 0:
-                raise AssertionError(f"timed out after {timeout_s:g} s waiting for {what}; output:\n"
-                                     + "\n".join(self.lines[-30:]))
+                raise AssertionError(
+                    f"timed out after {timeout_s:g} s waiting for {what}; output:\n" + "\n".join(self.lines[-30:])
+                )
             try:
                 line = self._q.get(timeout=min(0.2, remaining))
             except queue.Empty:
                 continue
             if line is None:
-                raise AssertionError(f"flock run ended while waiting for {what}; output:\n" + "\n".join(self.lines[-30:]))
+                raise AssertionError(
+                    f"flock run ended while waiting for {what}; output:\n" + "\n".join(self.lines[-30:])
+                )
             self.lines.append(line)
             m = PROGRESS.match(line)
             if m:

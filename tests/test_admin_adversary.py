@@ -89,18 +89,29 @@ def test_any_message_from_an_outside_process_ends_nothing_and_kills_nothing(tmp_
             admin.log = RunLog(tmp_path / "log.bin")
             import socket
 
-            attacker = subprocess.Popen([sys.executable, "-c", ATTACKER, hub.endpoints["control"],
-                                         str(WIRE_VERSION), str(decoy.pid), "3000", socket.gethostname()],
-                                        stdout=subprocess.PIPE, text=True)
+            attacker = subprocess.Popen(
+                [
+                    sys.executable,
+                    "-c",
+                    ATTACKER,
+                    hub.endpoints["control"],
+                    str(WIRE_VERSION),
+                    str(decoy.pid),
+                    "3000",
+                    socket.gethostname(),
+                ],
+                stdout=subprocess.PIPE,
+                text=True,
+            )
             lost = []
             deadline = time.monotonic() + 60
             while attacker.poll() is None or hub.control.sock.poll(0):
                 assert time.monotonic() < deadline, "the attacker did not finish within 60 s"
                 events = hub.service(0.02)
                 lost += [e for e in events if e.kind == "lost"]
-                emit_events(hub)           # the fleet administrator's consumer ...
+                emit_events(hub)  # the fleet administrator's consumer ...
                 hub.events.extend(events)
-                admin._events()            # ... flock run's ...
+                admin._events()  # ... flock run's ...
                 health_table(hub.control, [0, 1, 3], {})  # ... and the live view's
             assert attacker.stdout.read().strip() == "sent" and attacker.wait(5) == 0
             # what was decoded was judged; what was not was counted

@@ -25,12 +25,16 @@ def test_scale_mode_maps_origin_and_flips_y():
 
 
 @settings(max_examples=40, deadline=None)
-@given(st.lists(st.tuples(st.floats(0, 1920), st.floats(0, 1200)), min_size=1, max_size=20),
-       st.lists(st.floats(-math.pi, math.pi), min_size=20, max_size=20))
+@given(
+    st.lists(st.tuples(st.floats(0, 1920), st.floats(0, 1200)), min_size=1, max_size=20),
+    st.lists(st.floats(-math.pi, math.pi), min_size=20, max_size=20),
+)
 def test_homography_round_trip(points, headings):
-    cfg = CalibrationConfig(mode="homography",
-                            image_points=((100.0, 80.0), (1800.0, 120.0), (1750.0, 1150.0), (150.0, 1100.0)),
-                            arena_points=((-1.3, 1.3), (1.3, 1.3), (1.3, -1.3), (-1.3, -1.3)))
+    cfg = CalibrationConfig(
+        mode="homography",
+        image_points=((100.0, 80.0), (1800.0, 120.0), (1750.0, 1150.0), (150.0, 1100.0)),
+        arena_points=((-1.3, 1.3), (1.3, 1.3), (1.3, -1.3), (-1.3, -1.3)),
+    )
     cal = Calibration(cfg)
     pts = np.array(points)
     back = cal.arena_to_px(cal.px_to_arena(pts))
@@ -46,8 +50,9 @@ def test_homography_reproduces_its_four_points_and_a_known_rotation():
     rot = np.array([[math.cos(ang), -math.sin(ang)], [math.sin(ang), math.cos(ang)]])
     dst = src @ rot.T * 0.01 + [1.0, 2.0]
     h = homography_from_points(src, dst)
-    cal = Calibration(CalibrationConfig(mode="homography", image_points=tuple(map(tuple, src)),
-                                        arena_points=tuple(map(tuple, dst))))
+    cal = Calibration(
+        CalibrationConfig(mode="homography", image_points=tuple(map(tuple, src)), arena_points=tuple(map(tuple, dst)))
+    )
     np.testing.assert_allclose(cal.px_to_arena(src), dst, atol=1e-9)
     np.testing.assert_allclose(h[2, :2], 0.0, atol=1e-12)  # a similarity has no perspective part
     assert cal.heading_px_to_arena([[50.0, 50.0]], [0.0])[0] == pytest.approx(ang)

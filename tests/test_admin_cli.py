@@ -55,21 +55,28 @@ def test_palette_json():
 
 def test_palette_from_a_config_file(tmp_path):
     cfg = tmp_path / "fleet.toml"
-    cfg.write_text("[admin.palette]\nrobots = 16\ncolours = [[255, 0, 0], [0, 255, 0], [0, 0, 255], [255, 255, 0]]\n",
-                   encoding="utf-8")
+    cfg.write_text(
+        "[admin.palette]\nrobots = 16\ncolours = [[255, 0, 0], [0, 255, 0], [0, 0, 255], [255, 255, 0]]\n",
+        encoding="utf-8",
+    )
     code, out, _ = flock("admin", "palette", "--config", str(cfg), "--json")
     pats = json.loads(out)
     assert code == 0 and len(pats) == 16
     assert {p["front"]["name"] for p in pats} == {"red", "green", "blue", "yellow"}
 
 
-@pytest.mark.parametrize("argv, message", [
-    (["sim", "render", "--poses", "[{]", "--out", "x.png"], "not valid JSON"),
-    (["sim", "render", "--poses", '[{"id": 0}]', "--out", "x.png"], "missing 'x_px'"),
-    (["sim", "render", "--poses", '[{"id": 99, "x_px": 1, "y_px": 1, "heading_rad": 0}]', "--out", "x.png"],
-     "ids 0..35"),
-    (["admin", "detect", "/nonexistent.png", "--json"], "no such file"),
-])
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["sim", "render", "--poses", "[{]", "--out", "x.png"], "not valid JSON"),
+        (["sim", "render", "--poses", '[{"id": 0}]', "--out", "x.png"], "missing 'x_px'"),
+        (
+            ["sim", "render", "--poses", '[{"id": 99, "x_px": 1, "y_px": 1, "heading_rad": 0}]', "--out", "x.png"],
+            "ids 0..35",
+        ),
+        (["admin", "detect", "/nonexistent.png", "--json"], "no such file"),
+    ],
+)
 def test_errors_are_one_line_messages(tmp_path, monkeypatch, argv, message):
     monkeypatch.chdir(tmp_path)
     code, _, err = flock(*argv)
@@ -104,9 +111,19 @@ def test_bench_quick_runs_and_reports_every_figure(monkeypatch):
     # a smoke test of the benchmark itself, tiny: one frame, few repeats
     import deploy.bench.vision as bench
 
-    monkeypatch.setattr(bench, "identity_keeping", lambda frames, rng: {
-        "frames": 0, "identity_kept": 1.0, "identity_kept_in_contact": 1.0, "contact_robot_frames": 0, "swaps": 0,
-        "contact_events": 0, "frame_rate_hz": 42.0})
+    monkeypatch.setattr(
+        bench,
+        "identity_keeping",
+        lambda frames, rng: {
+            "frames": 0,
+            "identity_kept": 1.0,
+            "identity_kept_in_contact": 1.0,
+            "contact_robot_frames": 0,
+            "swaps": 0,
+            "contact_events": 0,
+            "frame_rate_hz": 42.0,
+        },
+    )
     rep = bench.run_bench(frames=1, repeats=3, seed=1)
     for n in ("10", "20", "40"):
         a = rep["accuracy"][n]
@@ -120,13 +137,15 @@ def test_bench_quick_runs_and_reports_every_figure(monkeypatch):
 
 def test_render_config_file(tmp_path):
     cfg = tmp_path / "cam.toml"
-    cfg.write_text("[render.sensor]\nwidth_px = 640\nheight_px = 480\n[render.scene]\nprincipal_point_px = [320.0, 240.0]\n",
-                   encoding="utf-8")
+    cfg.write_text(
+        "[render.sensor]\nwidth_px = 640\nheight_px = 480\n[render.scene]\nprincipal_point_px = [320.0, 240.0]\n",
+        encoding="utf-8",
+    )
     out = tmp_path / "small.png"
-    code, text, _ = flock("sim", "render", "--poses", json.dumps(POSES[:1]), "--out", str(out),
-                          "--config", str(cfg), "--bayer")
+    code, text, _ = flock(
+        "sim", "render", "--poses", json.dumps(POSES[:1]), "--out", str(out), "--config", str(cfg), "--bayer"
+    )
     assert code == 0 and json.loads(text)["width"] == 640
     cfg.write_text("[render.sensor]\nwidht_px = 640\n", encoding="utf-8")
-    code, _, err = flock("sim", "render", "--poses", json.dumps(POSES[:1]), "--out", str(out),
-                         "--config", str(cfg))
+    code, _, err = flock("sim", "render", "--poses", json.dumps(POSES[:1]), "--out", str(out), "--config", str(cfg))
     assert code == 2 and "unknown key render.sensor.widht_px" in err

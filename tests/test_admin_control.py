@@ -31,7 +31,7 @@ from shared.wire import (
 )
 
 SOCK = SocketSettings(data_linger_ms=0, control_linger_ms=0)
-SETTINGS = LoopSettings(clock="realtime", frame_period_s=0.05)   # silence budget 4 x 50 ms
+SETTINGS = LoopSettings(clock="realtime", frame_period_s=0.05)  # silence budget 4 x 50 ms
 MS = 1_000_000
 _eps = itertools.count()
 
@@ -81,8 +81,9 @@ def plane():
     made = []
 
     def make(robots=(0, 1), **kw):
-        server = ControlServer(ctx, f"inproc://control-{next(_eps)}", SETTINGS, SOCK, epoch=7, robots=robots,
-                               clock=clock, **kw)
+        server = ControlServer(
+            ctx, f"inproc://control-{next(_eps)}", SETTINGS, SOCK, epoch=7, robots=robots, clock=clock, **kw
+        )
         peers = {r: Peer(ctx, server.endpoint, r, clock) for r in robots}
         made.append((server, peers))
         for p in peers.values():
@@ -103,8 +104,9 @@ def plane():
     ctx.term()
 
 
-def serve_for(server: ControlServer, peers: dict, clock: Clock, seconds: float, step_s: float = 0.05,
-              talking=None) -> list:
+def serve_for(
+    server: ControlServer, peers: dict, clock: Clock, seconds: float, step_s: float = 0.05, talking=None
+) -> list:
     """``seconds`` of fake time in ``step_s`` steps: the ``talking`` peers (default all) send a
     heartbeat each step, and the server is served once per step."""
     events = []
@@ -253,14 +255,14 @@ def test_after_a_freeze_a_worker_that_reconnected_is_heard_again(plane) -> None:
     try:
         old = dealer()
         assert answered(old, 10)
-        new = dealer()               # the worker's new connection, the old one still up here
+        new = dealer()  # the worker's new connection, the old one still up here
         assert not answered(new, 0.5)  # refused: the routing id is taken
         old.close(0)
         assert not answered(new, 0.5)  # and still, for good, once the old one is gone
-        clock.advance(2.0)           # frozen: 2 s of wall time, no CPU time
+        clock.advance(2.0)  # frozen: 2 s of wall time, no CPU time
         server.service(0.0)
         assert server.stalls == 1 and server.rebinds == 1
-        assert answered(new, 10)     # it reconnected to the fresh socket and is heard
+        assert answered(new, 10)  # it reconnected to the fresh socket and is heard
     finally:
         for s in socks:
             s.close(0)

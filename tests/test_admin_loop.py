@@ -33,8 +33,14 @@ def good(k):
 
 
 def test_timeouts_and_bad_frames_are_counted_and_the_loop_goes_on():
-    script = [good(0), DeadlineError("late"), DeadlineError("late"), None,
-              Frame(np.zeros((5, 5), np.uint16), 0.02, 3), good(4)]
+    script = [
+        good(0),
+        DeadlineError("late"),
+        DeadlineError("late"),
+        None,
+        Frame(np.zeros((5, 5), np.uint16), 0.02, 3),
+        good(4),
+    ]
     results = []
     stats = run_loop(Scripted(script), Administrator(), results.append)
     assert stats.ended == "end_of_stream"

@@ -24,14 +24,17 @@ def frame_and_poses():
     return pal, poses, raw
 
 
-@pytest.mark.parametrize("bad, reason", [
-    (None, "empty"),
-    (Frame(np.zeros((0, 0), np.uint16), 0.0, 1), "empty"),
-    (Frame(np.zeros((1200, 1920), np.float32), 0.0, 1), "wrong_type"),
-    (Frame(np.zeros((1200, 1920, 3), np.uint8), 0.0, 1, "BayerRG10"), "wrong_type"),
-    (Frame(np.zeros((600, 960), np.uint16), 0.0, 1), "wrong_size"),
-    (Frame(np.full((1200, 1920), 4000, np.uint16), 0.0, 1), "corrupt"),
-])
+@pytest.mark.parametrize(
+    "bad, reason",
+    [
+        (None, "empty"),
+        (Frame(np.zeros((0, 0), np.uint16), 0.0, 1), "empty"),
+        (Frame(np.zeros((1200, 1920), np.float32), 0.0, 1), "wrong_type"),
+        (Frame(np.zeros((1200, 1920, 3), np.uint8), 0.0, 1, "BayerRG10"), "wrong_type"),
+        (Frame(np.zeros((600, 960), np.uint16), 0.0, 1), "wrong_size"),
+        (Frame(np.full((1200, 1920), 4000, np.uint16), 0.0, 1), "corrupt"),
+    ],
+)
 def test_bad_frames_are_counted_drops(bad, reason):
     admin = Administrator()
     res = admin.process(bad)

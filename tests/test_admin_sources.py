@@ -41,8 +41,9 @@ class FakeClock:
 
 
 def small_renderer() -> Renderer:
-    cfg = RenderConfig(sensor=SensorConfig(width_px=160, height_px=120),
-                       scene=SceneConfig(principal_point_px=(80.0, 60.0)))
+    cfg = RenderConfig(
+        sensor=SensorConfig(width_px=160, height_px=120), scene=SceneConfig(principal_point_px=(80.0, 60.0))
+    )
     return Renderer(cfg, PaletteConfig(robots=2))
 
 
@@ -64,8 +65,9 @@ def test_simulated_feed_is_deterministic_and_timed():
 
 def test_simulated_feed_paced_to_a_clock_respects_deadlines():
     clock = FakeClock()
-    src = SimulatedSource(small_renderer(), lambda t: [], np.random.default_rng(0), frame_rate_hz=10.0,
-                          clock=clock, sleep=clock.sleep)
+    src = SimulatedSource(
+        small_renderer(), lambda t: [], np.random.default_rng(0), frame_rate_hz=10.0, clock=clock, sleep=clock.sleep
+    )
     src.read(timeout_s=1.0)  # frame 0 is due now
     with pytest.raises(DeadlineError):
         src.read(timeout_s=0.01)  # frame 1 is due in 0.1 s
@@ -187,9 +189,21 @@ class _Stream:
 class _Device:
     def __init__(self, log, script, clock):
         self.log = log
-        for name in ("TriggerMode", "PixelFormat", "Width", "Height", "ExposureAuto", "ExposureTime", "GainAuto",
-                     "Gain", "BalanceWhiteAuto", "BalanceRatioSelector", "BalanceRatio",
-                     "AcquisitionFrameRateMode", "AcquisitionFrameRate"):
+        for name in (
+            "TriggerMode",
+            "PixelFormat",
+            "Width",
+            "Height",
+            "ExposureAuto",
+            "ExposureTime",
+            "GainAuto",
+            "Gain",
+            "BalanceWhiteAuto",
+            "BalanceRatioSelector",
+            "BalanceRatio",
+            "AcquisitionFrameRateMode",
+            "AcquisitionFrameRate",
+        ):
             setattr(self, name, _Feature(log, name))
         self.data_stream = [_Stream(script, clock)]
 

@@ -29,8 +29,15 @@ from runhelp import FlockRun, alive, write_config
 
 # realtime on a shared machine, and frozen on purpose: the frame rate is not what these
 # tests judge (exit 0 must not depend on the machine's speed), the rest of the health is
-RUN = dict(robots=3, clock="realtime", seed=5, record_every=0, video_every=0, progress_s=0.5,
-           health={"min_rate_fraction": 0.0, "max_skipped_fraction": 1.0})
+RUN = dict(
+    robots=3,
+    clock="realtime",
+    seed=5,
+    record_every=0,
+    video_every=0,
+    progress_s=0.5,
+    health={"min_rate_fraction": 0.0, "max_skipped_fraction": 1.0},
+)
 
 
 def pids(run: FlockRun, role: str) -> dict:
@@ -97,8 +104,11 @@ def test_a_run_takes_no_orders_from_a_process_it_did_not_start(tmp_path) -> None
         run.wait_frame(20, 240)
         argv = next(p["argv"] for p in run.processes() if p["role"] == "worker")
         control = argv[argv.index("--control") + 1]
-        subprocess.run([sys.executable, "-c", ATTACK, control, str(WIRE_VERSION), str(decoy.pid),
-                        socket.gethostname()], check=True, timeout=30)
+        subprocess.run(
+            [sys.executable, "-c", ATTACK, control, str(WIRE_VERSION), str(decoy.pid), socket.gethostname()],
+            check=True,
+            timeout=30,
+        )
         code = run.wait(120)
         assert decoy.poll() is None, "the run killed a process it did not start"
     finally:

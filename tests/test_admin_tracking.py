@@ -35,8 +35,19 @@ def detections(xy, ids, n_ids, confidence=0.95) -> Detections:
             post[j] = (1 - confidence) / max(1, n_ids - 1)
             post[j, k] = confidence if n_ids > 1 else 1.0
     ll = np.log(post)
-    return Detections(xy, np.zeros(d), ll, post.argmax(1), post.max(1), np.ones(d), np.zeros(d, bool),
-                      np.full(d, np.nan), np.full(d, np.nan), np.zeros(d, np.int64), d)
+    return Detections(
+        xy,
+        np.zeros(d),
+        ll,
+        post.argmax(1),
+        post.max(1),
+        np.ones(d),
+        np.zeros(d, bool),
+        np.full(d, np.nan),
+        np.full(d, np.nan),
+        np.zeros(d, np.int64),
+        d,
+    )
 
 
 @settings(max_examples=60, deadline=None)

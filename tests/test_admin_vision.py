@@ -66,8 +66,12 @@ def test_parallax_correction_is_what_makes_corner_robots_accurate():
     # robots near the corners: their lights image ~15 px outwards; without the correction the
     # error would be that large
     pal = PaletteConfig(robots=4)
-    poses = [RobotPose(0, 80.0, 80.0, 0.5), RobotPose(1, 1840.0, 80.0, 2.0), RobotPose(2, 80.0, 1120.0, -1.0),
-             RobotPose(3, 1840.0, 1120.0, 3.0)]
+    poses = [
+        RobotPose(0, 80.0, 80.0, 0.5),
+        RobotPose(1, 1840.0, 80.0, 2.0),
+        RobotPose(2, 80.0, 1120.0, -1.0),
+        RobotPose(3, 1840.0, 1120.0, 3.0),
+    ]
     raw = Renderer(None, pal).render_raw(poses, np.random.default_rng(0))
     good = Vision(AdminConfig(palette=pal)).detect(Frame(raw, 0.0, 0))
     flat = Vision(AdminConfig(palette=pal, vision=VisionConfig(light_height_m=0.0))).detect(Frame(raw, 0.0, 0))
@@ -123,8 +127,9 @@ def test_an_empty_arena_gives_no_detections():
 
 
 def test_hue_of_rgb():
-    np.testing.assert_allclose(hue_deg(np.array([[255, 0, 0], [0, 255, 0], [0, 0, 255], [255, 255, 0]])),
-                               [0, 120, 240, 60])
+    np.testing.assert_allclose(
+        hue_deg(np.array([[255, 0, 0], [0, 255, 0], [0, 0, 255], [255, 255, 0]])), [0, 120, 240, 60]
+    )
     assert np.isnan(hue_deg(np.array([5.0, 5.0, 5.0])))
 
 
@@ -151,6 +156,7 @@ def test_the_floor_estimate_waits_for_between_frames_and_changes_nothing_it_find
         def counting(name=name, original=original):
             made[name].append(phase["now"])
             original()
+
         monkeypatch.setattr(v, "_estimate_floor", counting)
     floors = []
     for k in range(13):

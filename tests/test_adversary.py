@@ -46,8 +46,11 @@ def _endpoints(run: FlockRun) -> dict:
         return Path(f"/proc/{pid}/cmdline").read_bytes().decode().split("\0")
 
     w = argv("worker")
-    ep = {"control": w[w.index("--control") + 1], "data": w[w.index("--data") + 1],
-          "world_tcp": w[w.index("--link") + 1].removeprefix("tcp://")}
+    ep = {
+        "control": w[w.index("--control") + 1],
+        "data": w[w.index("--data") + 1],
+        "world_tcp": w[w.index("--link") + 1].removeprefix("tcp://"),
+    }
     a = argv("administrator")
     if "--keys" in a:
         ep["keys"] = Path(a[a.index("--keys") + 1])
@@ -67,7 +70,7 @@ def _listening(pids: list[int]) -> list[str]:
         f = line.split()
         local, state, inode = f[1], f[3], f[9]
         addr, port = local.split(":")
-        if state == "0A" and addr in ("0100007F", "00000000"):   # LISTEN on loopback or any
+        if state == "0A" and addr in ("0100007F", "00000000"):  # LISTEN on loopback or any
             inodes[inode] = int(port, 16)
     ports = set()
     for pid in pids:
@@ -91,38 +94,82 @@ def _attack(tmp_path: Path, count: int, duration_s: float, rate: float) -> dict:
     robots = 3
     locks = tmp_path / "locks"
     locks.mkdir()
-    run = FlockRun(tmp_path / "out", write_config(tmp_path / "run.toml", robots=robots, duration_s=duration_s,
-                                                   clock="realtime", seed=1, record_every=0, video_every=0,
-                                                   progress_s=0.5,
-                                                   # a realtime run on a shared machine: its frame rate is
-                                                   # not what this test judges (exit 0 must not depend on it)
-                                                   health={"min_rate_fraction": 0.0, "max_skipped_fraction": 1.0}),
-                   locks)
+    run = FlockRun(
+        tmp_path / "out",
+        write_config(
+            tmp_path / "run.toml",
+            robots=robots,
+            duration_s=duration_s,
+            clock="realtime",
+            seed=1,
+            record_every=0,
+            video_every=0,
+            progress_s=0.5,
+            # a realtime run on a shared machine: its frame rate is
+            # not what this test judges (exit 0 must not depend on it)
+            health={"min_rate_fraction": 0.0, "max_skipped_fraction": 1.0},
+        ),
+        locks,
+    )
     bystander = subprocess.Popen(["sleep", "600"])
     reports = {}
     try:
         run.wait_frame(40, 600)
         before = {(p["role"], p["robot"]): p["pid"] for p in run.processes()}
         ep = _endpoints(run)
-        base = [sys.executable, str(ADVERSARY), "--control", ep["control"], "--data", ep["data"],
-                "--world-tcp", ep["world_tcp"], "--robots", str(robots), "--host", "x", "--host", "vm",
-                "--claim-pid", str(bystander.pid), "--claim-pid", str(before[("worker", 0)]),
-                "--seconds", str(duration_s * 0.4), "--rate", str(rate)]
+        base = [
+            sys.executable,
+            str(ADVERSARY),
+            "--control",
+            ep["control"],
+            "--data",
+            ep["data"],
+            "--world-tcp",
+            ep["world_tcp"],
+            "--robots",
+            str(robots),
+            "--host",
+            "x",
+            "--host",
+            "vm",
+            "--claim-pid",
+            str(bystander.pid),
+            "--claim-pid",
+            str(before[("worker", 0)]),
+            "--seconds",
+            str(duration_s * 0.4),
+            "--rate",
+            str(rate),
+        ]
         if "http" in ep:
             base += ["--http", ep["http"]]
         if "world_control" in ep:
             base += ["--world-control", ep["world_control"]]
         raw = _listening([p["pid"] for p in run.processes()])
-        assert len(raw) >= 5, raw   # world control, poses, link; camera; control, data; live view
+        assert len(raw) >= 5, raw  # world control, poses, link; camera; control, data; live view
         for a in raw:
             base += ["--raw", a]
         phases = [("outsider", count, [])]
         if "keys" in ep:
-            phases.append(("robot-0 key", count // 2, ["--server-key", str(ep["keys"] / "admin.key"),
-                                                       "--client-secret", str(ep["keys"] / "robot-0.key_secret")]))
+            phases.append(
+                (
+                    "robot-0 key",
+                    count // 2,
+                    [
+                        "--server-key",
+                        str(ep["keys"] / "admin.key"),
+                        "--client-secret",
+                        str(ep["keys"] / "robot-0.key_secret"),
+                    ],
+                )
+            )
         for i, (name, n, extra) in enumerate(phases):
-            adv = subprocess.run(base + ["--count", str(n), "--seed", str(i), *extra], capture_output=True, text=True,
-                                 timeout=duration_s + 60)
+            adv = subprocess.run(
+                base + ["--count", str(n), "--seed", str(i), *extra],
+                capture_output=True,
+                text=True,
+                timeout=duration_s + 60,
+            )
             assert adv.returncode == 0, adv.stderr[-3000:]
             reports[name] = (n, json.loads(adv.stdout))
         attack_end_ns = time.monotonic_ns()
@@ -136,8 +183,17 @@ def _attack(tmp_path: Path, count: int, duration_s: float, rate: float) -> dict:
     summary = json.loads((run.out / "summary.json").read_text(encoding="utf-8"))
     # the adversary's own account, beside the run it attacked (read it for the benchmark's figures)
     (tmp_path / "adversary.json").write_text(json.dumps(reports, indent=1), encoding="utf-8")
-    return {"reports": reports, "before": before, "still": still, "bystander": bystander_alive, "code": code,
-            "summary": summary, "lines": run.lines, "attack_end_ns": attack_end_ns, "out": run.out}
+    return {
+        "reports": reports,
+        "before": before,
+        "still": still,
+        "bystander": bystander_alive,
+        "code": code,
+        "summary": summary,
+        "lines": run.lines,
+        "attack_end_ns": attack_end_ns,
+        "out": run.out,
+    }
 
 
 def _check(r: dict) -> None:
@@ -145,11 +201,11 @@ def _check(r: dict) -> None:
     assert s["stop_reason"] == "done" and r["code"] == 0, (r["code"], s["stop_reason"], r["lines"][-15:])
     for name, (n, rep) in r["reports"].items():
         assert rep["steps"] == n, (name, rep)
-        assert all(rep["probe"].values()), (name, rep["probe"])   # every target still accepts connections
-        if name != "outsider":   # with a key of the run, the messages reach the handlers
+        assert all(rep["probe"].values()), (name, rep["probe"])  # every target still accepts connections
+        if name != "outsider":  # with a key of the run, the messages reach the handlers
             assert rep["targets"]["control"]["sent"] > n // 4, (name, rep)
     assert r["bystander"], "a HELLO claiming its pid got a process killed that the run did not start"
-    assert all(r["still"].values()), r["still"]               # no process of the run ended
+    assert all(r["still"].values()), r["still"]  # no process of the run ended
     assert not [e for e in s["events"] if e["kind"] in ("lost", "exited", "hung") or e.get("killed")], s["events"]
     assert s["exit_codes"] == {k: 0 for k in s["exit_codes"]}, s["exit_codes"]
     # acting after the attack, and never on an unacceptable frame
@@ -196,15 +252,36 @@ def test_the_fleet_administrator_and_agents_survive_an_outside_process(tmp_path)
         t0 = time.monotonic_ns()
         bystander = subprocess.Popen(["sleep", "600"])
         try:
-            base = [sys.executable, str(ADVERSARY), "--control", ready["control"], "--data", ready["data"],
-                    "--world-control", lab.world_control, "--world-tcp", f"127.0.0.1:{lab.ports['relay']}",
-                    "--robots", str(lab.n), "--epoch", str(ready["epoch"]), "--claim-pid", str(bystander.pid),
-                    "--count", "3000", "--seconds", "30", "--rate", "2500"]
+            base = [
+                sys.executable,
+                str(ADVERSARY),
+                "--control",
+                ready["control"],
+                "--data",
+                ready["data"],
+                "--world-control",
+                lab.world_control,
+                "--world-tcp",
+                f"127.0.0.1:{lab.ports['relay']}",
+                "--robots",
+                str(lab.n),
+                "--epoch",
+                str(ready["epoch"]),
+                "--claim-pid",
+                str(bystander.pid),
+                "--count",
+                "3000",
+                "--seconds",
+                "30",
+                "--rate",
+                "2500",
+            ]
             for h in lab.host_names:
                 base += ["--host", h]
             keys = lab.workdir / "keys"
-            for i, extra in enumerate(([], ["--server-key", str(keys / "admin.key"),
-                                            "--client-secret", str(keys / "host-h1.key_secret")])):
+            for i, extra in enumerate(
+                ([], ["--server-key", str(keys / "admin.key"), "--client-secret", str(keys / "host-h1.key_secret")])
+            ):
                 p = subprocess.Popen(base + ["--seed", str(i), *extra], stdout=subprocess.PIPE, text=True)
                 lab.wait(lambda: p.poll() is not None, 60, "the adversary")  # noqa: B023   # the lab's events keep flowing
                 assert p.returncode == 0
@@ -222,4 +299,4 @@ def test_the_fleet_administrator_and_agents_survive_an_outside_process(tmp_path)
         lab.wait(lambda: lab.events_of("admin", "stats", t_end), 5, "a stats line after the attack")
         stats = lab.events_of("admin", "stats")[-1]
         assert stats["stale_acted"] == 0, stats
-        assert set(stats["hosts"]) == set(lab.host_names), stats["hosts"]   # no host "x" made up
+        assert set(stats["hosts"]) == set(lab.host_names), stats["hosts"]  # no host "x" made up

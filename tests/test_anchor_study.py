@@ -27,8 +27,8 @@ def base():
 def test_a_lone_agent_under_the_literal_anchor_stays_near_the_arena(base):
     rows = lone_reach(base, [1.0, 8.0], [0.0], [0.0], seeds=20, time_tu=400.0)
     literal, large = rows
-    assert literal["reach_median_a"] < ARENA_RADIUS_A          # 28-31 a measured
-    assert large["reach_median_a"] > 2.0 * ARENA_RADIUS_A      # about 88 a measured
+    assert literal["reach_median_a"] < ARENA_RADIUS_A  # 28-31 a measured
+    assert large["reach_median_a"] > 2.0 * ARENA_RADIUS_A  # about 88 a measured
 
 
 def test_the_anchor_orbit_is_neutral_without_delay_and_grows_with_it(base):
@@ -36,12 +36,13 @@ def test_the_anchor_orbit_is_neutral_without_delay_and_grows_with_it(base):
     assert abs(still["amplitude_second_a"] / still["amplitude_first_a"] - 1.0) < 0.1
     assert still["closest_a"] > 0.8 * still["orbit_radius_a"]
     assert delayed["amplitude_second_a"] > 2.0 * delayed["amplitude_first_a"]
-    assert delayed["closest_a"] < 2.0   # it swings through the anchor
+    assert delayed["closest_a"] < 2.0  # it swings through the anchor
 
 
 def test_the_study_writes_its_report_and_figure(tmp_path):
-    report = run_anchor_study(tmp_path, [1.0, 8.0], [0.0, 2.4], seeds=1, ref_time_tu=60.0, lone_time_tu=60.0,
-                              efference=True)
+    report = run_anchor_study(
+        tmp_path, [1.0, 8.0], [0.0, 2.4], seeds=1, ref_time_tu=60.0, lone_time_tu=60.0, efference=True
+    )
     saved = json.loads((tmp_path / "anchor.json").read_text())
     assert saved["radii_a"] == [1.0, 8.0] and saved == json.loads(json.dumps(report))
     assert len(saved["reference_points"]) == 2 * 2 * 3 and len(saved["perfect_mill"]) == 4
@@ -50,13 +51,16 @@ def test_the_study_writes_its_report_and_figure(tmp_path):
     assert (tmp_path / "anchor.png").stat().st_size > 20_000
 
 
-@pytest.mark.parametrize("kwargs, flag", [
-    (dict(radii=[], taus=[0.0]), "--radii"),
-    (dict(radii=[0.0], taus=[0.0]), "--radii"),
-    (dict(radii=[1.0], taus=[-1.0]), "--taus"),
-    (dict(radii=[1.0], taus=[0.0], seeds=0), "--seeds"),
-    (dict(radii=[1.0], taus=[0.0], ref_time_tu=-5.0), "--ref-time"),
-])
+@pytest.mark.parametrize(
+    "kwargs, flag",
+    [
+        (dict(radii=[], taus=[0.0]), "--radii"),
+        (dict(radii=[0.0], taus=[0.0]), "--radii"),
+        (dict(radii=[1.0], taus=[-1.0]), "--taus"),
+        (dict(radii=[1.0], taus=[0.0], seeds=0), "--seeds"),
+        (dict(radii=[1.0], taus=[0.0], ref_time_tu=-5.0), "--ref-time"),
+    ],
+)
 def test_bad_input_names_the_flag(tmp_path, kwargs, flag):
     args = dict(seeds=1, ref_time_tu=60.0, lone_time_tu=60.0) | kwargs
     with pytest.raises(InputError, match=flag):

@@ -53,7 +53,6 @@ HEAVY_OPTIONAL = {
 }
 
 
-
 @dataclass(frozen=True)
 class Import:
     """One import statement's edge: ``importer`` (module name) -> ``target`` (the module
@@ -105,8 +104,9 @@ class _Visitor(ast.NodeVisitor):
 
     def visit_Import(self, node: ast.Import) -> None:
         for alias in node.names:
-            self.found.append(Import(self.module, _resolve(alias.name, self.known), (), node.lineno,
-                                     self.depth > 0, self.path))
+            self.found.append(
+                Import(self.module, _resolve(alias.name, self.known), (), node.lineno, self.depth > 0, self.path)
+            )
 
     def visit_ImportFrom(self, node: ast.ImportFrom) -> None:
         if node.level:
@@ -126,8 +126,9 @@ class _Visitor(ast.NodeVisitor):
             else:
                 plain.append(alias.name)
         if plain or not node.names:
-            self.found.append(Import(self.module, _resolve(source, self.known), tuple(plain), node.lineno,
-                                     self.depth > 0, self.path))
+            self.found.append(
+                Import(self.module, _resolve(source, self.known), tuple(plain), node.lineno, self.depth > 0, self.path)
+            )
 
 
 def imports(root: Path = ROOT, packages=PACKAGES) -> list[Import]:
@@ -202,9 +203,11 @@ def _where(imp: Import) -> str:
 
 
 def layer_violations(found: list[Import], packages=PACKAGES) -> list[str]:
-    return [f"{_where(i)}: {i.importer} imports {i.target}" for i in found
-            if _top(i.importer) in LAYERS and _top(i.target) in packages
-            and _top(i.target) not in LAYERS[_top(i.importer)]]
+    return [
+        f"{_where(i)}: {i.importer} imports {i.target}"
+        for i in found
+        if _top(i.importer) in LAYERS and _top(i.target) in packages and _top(i.target) not in LAYERS[_top(i.importer)]
+    ]
 
 
 def private_imports(found: list[Import], packages=PACKAGES) -> list[str]:
@@ -224,8 +227,11 @@ def is_cli_module(name: str) -> bool:
 
 
 def function_level_imports(found: list[Import]) -> list[str]:
-    return [f"{_where(i)}: {i.importer} imports {i.target} inside a function" for i in found
-            if i.lazy and not is_cli_module(i.importer) and _top(i.target) not in HEAVY_OPTIONAL]
+    return [
+        f"{_where(i)}: {i.importer} imports {i.target} inside a function"
+        for i in found
+        if i.lazy and not is_cli_module(i.importer) and _top(i.target) not in HEAVY_OPTIONAL
+    ]
 
 
 # ---------------------------------------------------------------------------------------------
@@ -260,14 +266,18 @@ def test_layer_order(package):
 @pytest.mark.parametrize("package", PACKAGES)
 def test_no_private_name_imported_across_modules(package):
     bad = private_imports(_of(package, FOUND))
-    assert not bad, "private names imported from another module (make them public where both import):\n" + "\n".join(bad)
+    assert not bad, "private names imported from another module (make them public where both import):\n" + "\n".join(
+        bad
+    )
 
 
 @pytest.mark.parametrize("package", PACKAGES)
 def test_function_level_imports_only_in_cli_handlers(package):
     bad = function_level_imports(_of(package, FOUND))
-    assert not bad, ("function-level imports outside the CLI modules (commands.py, deploy/cli.py) of other than "
-                     f"{sorted(HEAVY_OPTIONAL)}: move them to module level:\n" + "\n".join(bad))
+    assert not bad, (
+        "function-level imports outside the CLI modules (commands.py, deploy/cli.py) of other than "
+        f"{sorted(HEAVY_OPTIONAL)}: move them to module level:\n" + "\n".join(bad)
+    )
 
 
 def test_every_rule_finds_a_deliberately_bad_tree(tmp_path):
@@ -289,8 +299,10 @@ def test_every_rule_finds_a_deliberately_bad_tree(tmp_path):
         (tmp_path / name).write_text(text, encoding="utf-8")
     found = imports(tmp_path)
     assert cycles(found) == [["sim.a", "sim.b"]]
-    assert sorted(v.split(": ", 1)[1] for v in layer_violations(found)) == ["administrator.x imports sim.a",
-                                                                          "shared.base imports sim.a"]
+    assert sorted(v.split(": ", 1)[1] for v in layer_violations(found)) == [
+        "administrator.x imports sim.a",
+        "shared.base imports sim.a",
+    ]
     assert [v.split(": ", 1)[1] for v in private_imports(found)] == ["sim.b takes _secret from sim.a"]
     assert [v.split(": ", 1)[1] for v in function_level_imports(found)] == ["sim.b imports sim.a inside a function"]
     assert "sim/b.py:2" in function_level_imports(found)[0]

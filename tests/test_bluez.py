@@ -23,6 +23,7 @@ from bluezhelp import ADDRESS, StandInBluez, connected_bolt, needs_dbus
 
 pytestmark = needs_dbus
 
+
 def test_stop_packet_is_a_speed_zero_drive_the_emulator_decodes() -> None:
     pkt = P.decode(stop_packet(123))
     assert (pkt.did, pkt.cid, pkt.tid, pkt.data) == (22, 7, 0x12, bytes([0, 0, 123, 0]))

@@ -45,14 +45,20 @@ host = "b"
 
 def test_the_agent_releases_a_held_robot_through_bluez_before_starting_its_worker(bus_address, tmp_path) -> None:
     fleet = tmp_path / "fleet.toml"
-    fleet.write_text(FLEET.format(control=free_port(), data=free_port(), state=tmp_path / "state", address=ADDRESS),
-                     encoding="utf-8")
+    fleet.write_text(
+        FLEET.format(control=free_port(), data=free_port(), state=tmp_path / "state", address=ADDRESS), encoding="utf-8"
+    )
     bolt = connected_bolt()
     with StandInBluez(bus_address, bolt) as bluez:
-        env = dict(os.environ, PYTHONPATH=ROOT, DBUS_SYSTEM_BUS_ADDRESS=bus_address,
-                   VISFLOCK_LOCK_DIR=str(tmp_path))
-        agent = subprocess.Popen([sys.executable, "-m", "deploy.cli", "host", str(fleet), "--name", "b"],
-                                 stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, env=env, cwd=ROOT, text=True)
+        env = dict(os.environ, PYTHONPATH=ROOT, DBUS_SYSTEM_BUS_ADDRESS=bus_address, VISFLOCK_LOCK_DIR=str(tmp_path))
+        agent = subprocess.Popen(
+            [sys.executable, "-m", "deploy.cli", "host", str(fleet), "--name", "b"],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.DEVNULL,
+            env=env,
+            cwd=ROOT,
+            text=True,
+        )
         events: list[dict] = []
         reader = threading.Thread(target=lambda: events.extend(json.loads(line) for line in agent.stdout), daemon=True)
         reader.start()

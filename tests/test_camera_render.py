@@ -26,8 +26,9 @@ from sim.camera.render import (
 
 def small(**sensor) -> RenderConfig:
     s = {"width_px": 320, "height_px": 240, **sensor}
-    return RenderConfig(sensor=SensorConfig(**s), scene=SceneConfig(principal_point_px=(160.0, 120.0),
-                                                                    camera_height_px=1022.0))
+    return RenderConfig(
+        sensor=SensorConfig(**s), scene=SceneConfig(principal_point_px=(160.0, 120.0), camera_height_px=1022.0)
+    )
 
 
 def test_same_seed_same_frame_other_seed_other_noise():
@@ -54,7 +55,7 @@ def test_bayer_sites_see_the_led_colour():
     r = Renderer(small(noise_scale=0.0), pal)
     sig = r.render_signal([RobotPose(0, 160.0, 120.0, 0.0)])
     x, y = 2 * int(round((160 + 0.7 * 15.56) / 2)), 120  # the front LED, to the right (even: an R site)
-    win = sig[y - 4:y + 4, x - 4:x + 4]
+    win = sig[y - 4 : y + 4, x - 4 : x + 4]
     red, blue = win[0::2, 0::2].max(), win[1::2, 1::2].max()
     assert red > 5 * blue
 
@@ -97,9 +98,23 @@ def test_internal_lights_carry_their_power():
     k = compiled("sim.camera.kernels")
     leds = np.array([[6.0, 0.0, 100.0, 0.0, 0.0], [-6.0, 0.0, 0.0, 0.0, 50.0]], np.float32)
     out = np.empty((41, 41, 3), np.float32)
-    r2 = 3.0 ** 2
-    k.internal_emission(-20, -20, 4, 0.3, -0.2, 1.0, 0.0, r2, leds, 1.0, 0.35, np.zeros((8, 8, 3), np.float32),
-                        np.ones(3, np.float32), out)
+    r2 = 3.0**2
+    k.internal_emission(
+        -20,
+        -20,
+        4,
+        0.3,
+        -0.2,
+        1.0,
+        0.0,
+        r2,
+        leds,
+        1.0,
+        0.35,
+        np.zeros((8, 8, 3), np.float32),
+        np.ones(3, np.float32),
+        out,
+    )
     area = np.pi * r2
     assert out[:, :, 0].sum() == pytest.approx(100.0 * area, rel=0.03)
     assert out[:, :, 2].sum() == pytest.approx(50.0 * area, rel=0.03)
@@ -109,8 +124,9 @@ def test_internal_lights_carry_their_power():
     matrix = np.zeros((8, 8, 3), np.float32)
     matrix[4:] = 0.5  # the back half at half white
     # a pitch of 5 px puts 20 samples across each dot's pitch, so 0.7 of it is 14 samples
-    k.internal_emission(-20, -20, 4, 0.0, 0.0, 1.0, 0.0, 0.0, leds, 5.0, 0.35, matrix,
-                        np.full(3, 10.0, np.float32), out)
+    k.internal_emission(
+        -20, -20, 4, 0.0, 0.0, 1.0, 0.0, 0.0, leds, 5.0, 0.35, matrix, np.full(3, 10.0, np.float32), out
+    )
     dot_area = (5.0 * 0.7) ** 2
     assert out[:, :, 1].sum() == pytest.approx(32 * dot_area * 0.5 * 10.0, rel=1e-5)
     assert out[:, 21:, 1].sum() == 0.0  # behind the centre only (row 0 is the front edge)
@@ -126,8 +142,9 @@ def test_overexposure_clips_at_the_top_of_the_range():
 
 def test_vignetting_darkens_corners():
     cfg = small(noise_scale=0.0, prnu=0.0, hot_pixels=0)
-    cfg = dataclasses.replace(cfg, scene=dataclasses.replace(cfg.scene, floor_texture=0.0),
-                              optics=OpticsConfig(vignetting=0.4))
+    cfg = dataclasses.replace(
+        cfg, scene=dataclasses.replace(cfg.scene, floor_texture=0.0), optics=OpticsConfig(vignetting=0.4)
+    )
     sig = Renderer(cfg).render_signal([])
     assert sig[:8, :8].mean() / sig[116:124, 156:164].mean() == pytest.approx(0.6, abs=0.03)
 
@@ -151,11 +168,13 @@ def test_demosaic_preview_is_8_bit_colour():
 def test_poses_from_json_validates_and_names_the_entry():
     poses = poses_from_json([{"id": 1, "x_px": 5, "y_px": 6.5, "heading_rad": 0.1, "vx_px_s": 3}])
     assert poses[0] == RobotPose(1, 5.0, 6.5, 0.1, 3.0, 0.0, 0.0)
-    for bad, match in [({"id": 1, "x_px": 1, "y_px": 1}, "missing 'heading_rad'"),
-                       ({"id": -1, "x_px": 1, "y_px": 1, "heading_rad": 0}, r"poses\[0\]\.id"),
-                       ({"id": 1, "x_px": "a", "y_px": 1, "heading_rad": 0}, "finite number"),
-                       ({"id": 1, "x_px": 1, "y_px": 1, "heading_rad": 0, "z": 1}, "unknown key 'z'"),
-                       ({"id": 1, "x_px": float("nan"), "y_px": 1, "heading_rad": 0}, "finite")]:
+    for bad, match in [
+        ({"id": 1, "x_px": 1, "y_px": 1}, "missing 'heading_rad'"),
+        ({"id": -1, "x_px": 1, "y_px": 1, "heading_rad": 0}, r"poses\[0\]\.id"),
+        ({"id": 1, "x_px": "a", "y_px": 1, "heading_rad": 0}, "finite number"),
+        ({"id": 1, "x_px": 1, "y_px": 1, "heading_rad": 0, "z": 1}, "unknown key 'z'"),
+        ({"id": 1, "x_px": float("nan"), "y_px": 1, "heading_rad": 0}, "finite"),
+    ]:
         with pytest.raises(InputError, match=match):
             poses_from_json([bad])
     with pytest.raises(InputError, match="duplicate"):
@@ -174,22 +193,36 @@ def test_config_errors_name_the_key():
 
 
 def test_importing_sim_and_shared_stays_headless_and_light():
-    code = ("import sys, sim, sim.camera, sim.camera.render, sim.camera.config, sim.camera.scenes, "
-            "sim.camera.commands, shared, shared.palette, administrator.pipeline, administrator.sources, "
-            "administrator.frame_loop, administrator.commands; "
-            "print(sorted(m for m in ('cv2', 'numba', 'matplotlib', 'zmq') if m in sys.modules))")
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
-                         cwd=str(__import__("pathlib").Path(__file__).resolve().parents[1]))
+    code = (
+        "import sys, sim, sim.camera, sim.camera.render, sim.camera.config, sim.camera.scenes, "
+        "sim.camera.commands, shared, shared.palette, administrator.pipeline, administrator.sources, "
+        "administrator.frame_loop, administrator.commands; "
+        "print(sorted(m for m in ('cv2', 'numba', 'matplotlib', 'zmq') if m in sys.modules))"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code],
+        capture_output=True,
+        text=True,
+        check=True,
+        cwd=str(__import__("pathlib").Path(__file__).resolve().parents[1]),
+    )
     assert out.stdout.strip() == "[]"
 
 
 def test_vision_never_reads_the_renderer():
     # the administrator's vision must work from its own configuration, as with a real camera:
     # none of its modules imports the simulated camera
-    code = ("import sys, administrator.pipeline, administrator.sources, administrator.frame_loop; "
-            "print(sorted(m for m in sys.modules if m.startswith('sim')))")
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
-                         cwd=str(__import__("pathlib").Path(__file__).resolve().parents[1]))
+    code = (
+        "import sys, administrator.pipeline, administrator.sources, administrator.frame_loop; "
+        "print(sorted(m for m in sys.modules if m.startswith('sim')))"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code],
+        capture_output=True,
+        text=True,
+        check=True,
+        cwd=str(__import__("pathlib").Path(__file__).resolve().parents[1]),
+    )
     assert out.stdout.strip() == "[]"
 
 

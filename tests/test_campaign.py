@@ -18,8 +18,21 @@ from shared.errors import InputError
 
 from clihelp import flock, flock_child
 
-ARGS = ["--k-att", "0.07:0.25:2", "--k-par", "0.1", "--repeats", "1", "--duration", "4", "--robots", "4",
-        "--sim-repeats", "3", "--sim"]
+ARGS = [
+    "--k-att",
+    "0.07:0.25:2",
+    "--k-par",
+    "0.1",
+    "--repeats",
+    "1",
+    "--duration",
+    "4",
+    "--robots",
+    "4",
+    "--sim-repeats",
+    "3",
+    "--sim",
+]
 
 
 def campaign(out: Path, *args: str):
@@ -65,10 +78,12 @@ def test_campaign_bad_input_is_named(tmp_path: Path) -> None:
         CampaignSpec((0.1,), (0.1,), 1, float("nan"), 4, 0, 3)
     proc = flock("campaign", "--out", str(tmp_path / "x"))
     assert proc.returncode == 2 and "exactly one of --sim" in proc.stderr
-    for args, why in (([ "--fleet", str(tmp_path / "f.toml")], "needs --source"),
-                      (["--fleet", str(tmp_path / "f.toml"), "--source", "world"], "needs --world-poses"),
-                      (["--fleet", str(tmp_path / "f.toml"), "--source", "daheng"], "no such fleet file"),
-                      (["--sim", "--fleet", str(tmp_path / "f.toml")], "exactly one of")):
+    for args, why in (
+        (["--fleet", str(tmp_path / "f.toml")], "needs --source"),
+        (["--fleet", str(tmp_path / "f.toml"), "--source", "world"], "needs --world-poses"),
+        (["--fleet", str(tmp_path / "f.toml"), "--source", "daheng"], "no such fleet file"),
+        (["--sim", "--fleet", str(tmp_path / "f.toml")], "exactly one of"),
+    ):
         proc = flock("campaign", *args, "--out", str(tmp_path / "y"))
         assert proc.returncode == 2 and why in proc.stderr, (args, proc.stderr)
     spec = CampaignSpec((0.1, 0.2), (0.3,), 2, 10.0, 4, 5, 3)

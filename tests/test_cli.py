@@ -17,8 +17,20 @@ from clihelp import flock, flock_child
 
 
 def test_panorama_json(capsys) -> None:
-    rc = main(["panorama", "--positions", "[[0,0],[3,0],[-3,0.1]]", "--headings", "[0,0,0]",
-               "--observer", "0", "--anchor", "0,5", "--json"])
+    rc = main(
+        [
+            "panorama",
+            "--positions",
+            "[[0,0],[3,0],[-3,0.1]]",
+            "--headings",
+            "[0,0,0]",
+            "--observer",
+            "0",
+            "--anchor",
+            "0,5",
+            "--json",
+        ]
+    )
     assert rc == 0
     out = json.loads(capsys.readouterr().out)
     assert set(out) == {"edges", "anchor", "apparent_distance", "coverage"}
@@ -32,8 +44,12 @@ def test_panorama_json(capsys) -> None:
 
 def test_panorama_without_neighbours_or_anchor(capsys) -> None:
     assert main(["panorama", "--positions", "[[0,0]]", "--headings", "[0]", "--observer", "0", "--json"]) == 0
-    assert json.loads(capsys.readouterr().out) == {"edges": [], "anchor": None, "apparent_distance": [],
-                                                   "coverage": 0.0}
+    assert json.loads(capsys.readouterr().out) == {
+        "edges": [],
+        "anchor": None,
+        "apparent_distance": [],
+        "coverage": 0.0,
+    }
 
 
 @pytest.mark.parametrize(
@@ -56,8 +72,23 @@ def test_panorama_bad_input_is_one_line_and_non_zero(args, fragment) -> None:
 
 def test_sim_run_writes_a_run_folder(tmp_path: Path) -> None:
     out = tmp_path / "run"
-    proc = flock("sim", "run", "--k-att", "0.07", "--k-par", "0.16", "--time", "60", "--window", "30",
-                 "--seed", "3", "--out", str(out), "--json")
+    proc = flock(
+        "sim",
+        "run",
+        "--k-att",
+        "0.07",
+        "--k-par",
+        "0.16",
+        "--time",
+        "60",
+        "--window",
+        "30",
+        "--seed",
+        "3",
+        "--out",
+        str(out),
+        "--json",
+    )
     assert proc.returncode == 0, proc.stderr
     summary = json.loads(proc.stdout)
     for key in ("P", "M", "O", "collisions", "phase"):
@@ -66,23 +97,58 @@ def test_sim_run_writes_a_run_folder(tmp_path: Path) -> None:
     for name in ("config.toml", "timeseries.csv", "summary.json", "trajectory.png", "trajectory.npz"):
         assert (out / name).stat().st_size > 0
     assert json.loads((out / "summary.json").read_text())["P"] == summary["P"]
-    again = flock("sim", "run", "--k-att", "0.07", "--k-par", "0.16", "--time", "60", "--window", "30",
-                  "--seed", "3", "--out", str(tmp_path / "again"), "--json")
+    again = flock(
+        "sim",
+        "run",
+        "--k-att",
+        "0.07",
+        "--k-par",
+        "0.16",
+        "--time",
+        "60",
+        "--window",
+        "30",
+        "--seed",
+        "3",
+        "--out",
+        str(tmp_path / "again"),
+        "--json",
+    )
     assert json.loads(again.stdout)["P"] == summary["P"]  # same seed, same run
     before = (out / "summary.json").read_bytes()
-    refused = flock("sim", "run", "--k-att", "0.2", "--k-par", "0.02", "--time", "60", "--window", "30",
-                    "--out", str(out))
+    refused = flock(
+        "sim", "run", "--k-att", "0.2", "--k-par", "0.02", "--time", "60", "--window", "30", "--out", str(out)
+    )
     assert refused.returncode != 0
     assert "--out" in refused.stderr and "not empty" in refused.stderr
     assert (out / "summary.json").read_bytes() == before  # the earlier result is untouched
-    forced = flock("sim", "run", "--k-att", "0.2", "--k-par", "0.02", "--time", "60", "--window", "30",
-                   "--out", str(out), "--force", "--json")
+    forced = flock(
+        "sim",
+        "run",
+        "--k-att",
+        "0.2",
+        "--k-par",
+        "0.02",
+        "--time",
+        "60",
+        "--window",
+        "30",
+        "--out",
+        str(out),
+        "--force",
+        "--json",
+    )
     assert forced.returncode == 0, forced.stderr
     assert json.loads((out / "summary.json").read_text())["P"] == json.loads(forced.stdout)["P"]
 
 
-@pytest.mark.parametrize("command", [["sim", "anchor", "--radii", "1", "--taus", "0", "--seeds", "1"],
-                                     ["sim", "scenes", "--only", "static", "--seeds", "1"]])
+@pytest.mark.parametrize(
+    "command",
+    [
+        ["sim", "anchor", "--radii", "1", "--taus", "0", "--seeds", "1"],
+        ["sim", "scenes", "--only", "static", "--seeds", "1"],
+    ],
+)
 def test_study_commands_refuse_a_folder_that_holds_a_result(tmp_path: Path, command) -> None:
     out = tmp_path / "earlier"
     out.mkdir()
@@ -123,11 +189,17 @@ def test_nested_configuration_errors_name_the_full_key_once(tmp_path: Path) -> N
         load_toml(path, SimConfig, table="sim")
 
 
-@pytest.mark.parametrize("argv, usage, fragment", [
-    (["sim", "run", "--k-att", "0.1", "--k-parr", "0.2", "--out", "x"], "usage: flock sim run",
-     "unrecognized argument --k-parr (did you mean --k-par?)"),
-    (["run", "--robots", "3", "--bogus", "1", "--out", "x"], "usage: flock run", "unrecognized argument --bogus"),
-])
+@pytest.mark.parametrize(
+    "argv, usage, fragment",
+    [
+        (
+            ["sim", "run", "--k-att", "0.1", "--k-parr", "0.2", "--out", "x"],
+            "usage: flock sim run",
+            "unrecognized argument --k-parr (did you mean --k-par?)",
+        ),
+        (["run", "--robots", "3", "--bogus", "1", "--out", "x"], "usage: flock run", "unrecognized argument --bogus"),
+    ],
+)
 def test_a_mistyped_flag_is_named_under_its_subcommand(argv, usage, fragment, capsys) -> None:
     with pytest.raises(SystemExit) as exc:
         main(argv)
@@ -156,8 +228,13 @@ def test_the_installed_entry_point_runs_and_a_failing_command_exits_non_zero() -
         pytest.skip("no installed flock script (pip install -e . puts one next to the interpreter)")
     ok = subprocess.run([str(script), "--version"], capture_output=True, text=True, timeout=60, check=False)
     assert ok.returncode == 0 and ok.stdout.startswith("flock "), ok
-    bad = subprocess.run([str(script), "panorama", "--positions", "[[0,0]]", "--headings", "[0]", "--observer", "3"],
-                         capture_output=True, text=True, timeout=60, check=False)
+    bad = subprocess.run(
+        [str(script), "panorama", "--positions", "[[0,0]]", "--headings", "[0]", "--observer", "3"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=False,
+    )
     assert bad.returncode == 2 and "--observer" in bad.stderr and "Traceback" not in bad.stderr, bad
     # and as python -m deploy.cli, which the tests' other children run
     assert flock_child("--version").stdout == ok.stdout

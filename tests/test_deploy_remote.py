@@ -24,26 +24,48 @@ ROOT = Path(__file__).resolve().parents[1]
 SSHD = shutil.which("sshd") or ("/usr/sbin/sshd" if os.path.exists("/usr/sbin/sshd") else None)
 
 
-def fleet_file(tmp: Path, info: dict, hosts: list[dict], wctl: str, wposes: str, admin_extra: tuple = (),
-               loop: dict | None = None) -> Path:
+def fleet_file(
+    tmp: Path, info: dict, hosts: list[dict], wctl: str, wposes: str, admin_extra: tuple = (), loop: dict | None = None
+) -> Path:
     cport, dport = free_port(), free_port()
     relay = f"tcp://{info['tcp_host']}:{info['tcp_port']}"
-    doc = {"name": "remote", "administrator": {"host": hosts[0]["name"], "address": "127.0.0.1",
-                                               "control_port": cport, "data_port": dport,
-                                               "command": ["loop", "admin", "{fleet}", "--world-control", wctl,
-                                                           "--world-poses", wposes, "--keys", "{keys}",
-                                                           *admin_extra]},
-           "limits": {"camera_host": 5}, "agent": {"health_ivl_s": 0.2},
-           "hosts": [{**h, "adapters": [{"name": "emu0", "relay": relay}],
-                      "python": f"env PYTHONPATH={ROOT} {sys.executable}"} for h in hosts],
-           "robots": [{"name": n, "host": hosts[i % len(hosts)]["name"]} for i, n in enumerate(info["names"])]}
+    doc = {
+        "name": "remote",
+        "administrator": {
+            "host": hosts[0]["name"],
+            "address": "127.0.0.1",
+            "control_port": cport,
+            "data_port": dport,
+            "command": [
+                "loop",
+                "admin",
+                "{fleet}",
+                "--world-control",
+                wctl,
+                "--world-poses",
+                wposes,
+                "--keys",
+                "{keys}",
+                *admin_extra,
+            ],
+        },
+        "limits": {"camera_host": 5},
+        "agent": {"health_ivl_s": 0.2},
+        "hosts": [
+            {**h, "adapters": [{"name": "emu0", "relay": relay}], "python": f"env PYTHONPATH={ROOT} {sys.executable}"}
+            for h in hosts
+        ],
+        "robots": [{"name": n, "host": hosts[i % len(hosts)]["name"]} for i, n in enumerate(info["names"])],
+    }
     if loop:
         doc["loop"] = loop
     robots = doc.pop("robots")
     p = tmp / "fleet.toml"
     # robots as [[robots]] tables, as a lab writes them (a yaw offset can be written into them)
-    p.write_text(tomli_w.dumps(doc) + "".join(f'\n[[robots]]\nname = "{r["name"]}"\nhost = "{r["host"]}"\n'
-                                              for r in robots), encoding="utf-8")
+    p.write_text(
+        tomli_w.dumps(doc) + "".join(f'\n[[robots]]\nname = "{r["name"]}"\nhost = "{r["host"]}"\n' for r in robots),
+        encoding="utf-8",
+    )
     r = flock("deploy", "keys", str(p))
     assert r.returncode == 0, r.stderr
     return p
@@ -60,19 +82,29 @@ def up_status_down(fleet: Path, world, n: int, before_down=None) -> None:
         def all_running():
             s = flock("deploy", "status", str(fleet), "--json")
             hosts = json.loads(s.stdout)
-            return s.returncode == 0 and all(h["alive"] and h["workers"] and
-                                             all(w["state"] == "running" for w in h["workers"]) for h in hosts)
+            return s.returncode == 0 and all(
+                h["alive"] and h["workers"] and all(w["state"] == "running" for w in h["workers"]) for h in hosts
+            )
+
         wait_for(all_running, 90, "every host's workers running", poll_s=0.5)
         # the administrator that `up` started drives the world's robots through those workers
-        wait_for(lambda: all(r["drive"]["speed"] > 0 for r in world.state()["robots"][:n]), 60,
-                 "every robot driving", poll_s=0.2)
+        wait_for(
+            lambda: all(r["drive"]["speed"] > 0 for r in world.state()["robots"][:n]),
+            60,
+            "every robot driving",
+            poll_s=0.2,
+        )
         if before_down is not None:
             before_down()
     finally:
         down = flock_child("deploy", "down", str(fleet), "--json", timeout_s=120)
     assert down.returncode == 0, down.stdout + down.stderr
-    wait_for(lambda: all(r["drive"]["speed"] == 0 for r in world.state()["robots"][:n]), 20,
-             "every robot stopped after down", poll_s=0.2)
+    wait_for(
+        lambda: all(r["drive"]["speed"] == 0 for r in world.state()["robots"][:n]),
+        20,
+        "every robot stopped after down",
+        poll_s=0.2,
+    )
     s = flock("deploy", "status", str(fleet), "--json")
     assert s.returncode == 1 and not any(h["alive"] for h in json.loads(s.stdout))
 
@@ -80,8 +112,10 @@ def up_status_down(fleet: Path, world, n: int, before_down=None) -> None:
 def test_deploy_up_status_down_local(tmp_path) -> None:
     wctl, wposes = f"tcp://127.0.0.1:{free_port()}", f"tcp://127.0.0.1:{free_port()}"
     with world_process(3, "realtime", "--control", wctl, "--poses", wposes) as (_, info, world):
-        hosts = [{"name": "a", "address": "127.0.0.1", "runner": "local", "state_dir": str(tmp_path / "st-a")},
-                 {"name": "b", "address": "127.0.0.1", "runner": "local", "state_dir": str(tmp_path / "st-b")}]
+        hosts = [
+            {"name": "a", "address": "127.0.0.1", "runner": "local", "state_dir": str(tmp_path / "st-a")},
+            {"name": "b", "address": "127.0.0.1", "runner": "local", "state_dir": str(tmp_path / "st-b")},
+        ]
         fleet = fleet_file(tmp_path, info, hosts, wctl, wposes)
         up_status_down(fleet, world, 3)
         # only the keys a host needs went to it: b has no administrator secret, no other robot's
@@ -107,10 +141,14 @@ def test_deploy_with_vision_in_the_loop(tmp_path) -> None:
     with world_process(3, "realtime", "--control", wctl, "--poses", wposes) as (_, info, world):
         hosts = [{"name": "a", "address": "127.0.0.1", "runner": "local", "state_dir": str(tmp_path / "st-a")}]
         # the software camera draws about 10 frames a second here: the budgets follow the frame rate
-        loop = {"frame_period_s": 0.1, "heartbeat_ivl_s": 0.1, "liveness": 8, "calibration_min_s": 1.0,
-                "telemetry_ivl_s": 0.2}
-        fleet = fleet_file(tmp_path, info, hosts, wctl, wposes, ("--source", "world", "--write-yaw", str(master)),
-                           loop)
+        loop = {
+            "frame_period_s": 0.1,
+            "heartbeat_ivl_s": 0.1,
+            "liveness": 8,
+            "calibration_min_s": 1.0,
+            "telemetry_ivl_s": 0.2,
+        }
+        fleet = fleet_file(tmp_path, info, hosts, wctl, wposes, ("--source", "world", "--write-yaw", str(master)), loop)
         assert fleet == master
 
         def yaw_known() -> bool:  # every worker has told the administrator its robot's yaw offset
@@ -128,8 +166,9 @@ def test_deploy_with_vision_in_the_loop(tmp_path) -> None:
                 conn.close()
             return len(rows) == 3 and all(r["yaw_deg"] is not None for r in rows)
 
-        up_status_down(fleet, world, 3, before_down=lambda: wait_for(yaw_known, 30, "every yaw offset reported",
-                                                                      poll_s=0.2))
+        up_status_down(
+            fleet, world, 3, before_down=lambda: wait_for(yaw_known, 30, "every yaw offset reported", poll_s=0.2)
+        )
         truth = world.state()["yaw_offset_rad"]
     log = (tmp_path / "st-a" / "logs").glob("admin*")
     text = "".join(p.read_text(errors="replace") for p in log)
@@ -150,16 +189,28 @@ def sshd(tmp_path):
     subprocess.run(["ssh-keygen", "-q", "-t", "ed25519", "-N", "", "-f", str(d / "client")], check=True)
     (d / "authorized_keys").write_text((d / "client.pub").read_text())
     port = free_port()
-    (d / "config").write_text(f"Port {port}\nListenAddress 127.0.0.1\nHostKey {d}/host\nPidFile {d}/pid\n"
-                              f"AuthorizedKeysFile {d}/authorized_keys\nPermitRootLogin prohibit-password\n"
-                              "PasswordAuthentication no\nKbdInteractiveAuthentication no\nUsePAM no\nStrictModes no\n")
+    (d / "config").write_text(
+        f"Port {port}\nListenAddress 127.0.0.1\nHostKey {d}/host\nPidFile {d}/pid\n"
+        f"AuthorizedKeysFile {d}/authorized_keys\nPermitRootLogin prohibit-password\n"
+        "PasswordAuthentication no\nKbdInteractiveAuthentication no\nUsePAM no\nStrictModes no\n"
+    )
     Path("/run/sshd").mkdir(exist_ok=True)
     proc = subprocess.Popen([SSHD, "-D", "-e", "-f", str(d / "config")], stderr=subprocess.PIPE)
     try:
         opts = ["-i", str(d / "client"), "-o", "StrictHostKeyChecking=no", "-o", f"UserKnownHostsFile={d}/known"]
-        wait_for(lambda: subprocess.run(["ssh", "-o", "BatchMode=yes", "-p", str(port), *opts, "root@127.0.0.1",
-                                         "true"], capture_output=True, timeout=10).returncode == 0, 15, "sshd up",
-                 poll_s=0.2)
+        wait_for(
+            lambda: (
+                subprocess.run(
+                    ["ssh", "-o", "BatchMode=yes", "-p", str(port), *opts, "root@127.0.0.1", "true"],
+                    capture_output=True,
+                    timeout=10,
+                ).returncode
+                == 0
+            ),
+            15,
+            "sshd up",
+            poll_s=0.2,
+        )
         yield port, opts
     finally:
         proc.terminate()
@@ -170,8 +221,17 @@ def test_deploy_over_ssh(tmp_path, sshd) -> None:
     port, opts = sshd
     wctl, wposes = f"tcp://127.0.0.1:{free_port()}", f"tcp://127.0.0.1:{free_port()}"
     with world_process(2, "realtime", "--control", wctl, "--poses", wposes) as (_, info, world):
-        hosts = [{"name": "s", "address": "127.0.0.1", "runner": "ssh", "ssh_user": "root", "ssh_port": port,
-                  "ssh_options": opts, "state_dir": str(tmp_path / "st-s")}]
+        hosts = [
+            {
+                "name": "s",
+                "address": "127.0.0.1",
+                "runner": "ssh",
+                "ssh_user": "root",
+                "ssh_port": port,
+                "ssh_options": opts,
+                "state_dir": str(tmp_path / "st-s"),
+            }
+        ]
         fleet = fleet_file(tmp_path, info, hosts, wctl, wposes)
         up_status_down(fleet, world, 2)
 
@@ -180,8 +240,10 @@ def test_ssh_failure_is_reported_per_host(tmp_path) -> None:
     from deploy.fleet.plan import parse_fleet
     from deploy.fleet.remote import fleet_op
 
-    text = (f'[administrator]\nhost = "x"\naddress = "127.0.0.1"\n[[hosts]]\nname = "x"\naddress = "127.0.0.1"\n'
-            f'ssh_port = {free_port()}\n')
+    text = (
+        f'[administrator]\nhost = "x"\naddress = "127.0.0.1"\n[[hosts]]\nname = "x"\naddress = "127.0.0.1"\n'
+        f"ssh_port = {free_port()}\n"
+    )
     p = tmp_path / "f.toml"
     p.write_text(text)
     out = fleet_op(parse_fleet(text), p, "status")
@@ -189,10 +251,12 @@ def test_ssh_failure_is_reported_per_host(tmp_path) -> None:
 
 
 def test_units_render_and_agent_notifies_systemd(tmp_path) -> None:
-    text = ('[administrator]\nhost = "x"\naddress = "127.0.0.1"\ncommand = ["loop", "admin", "{fleet}"]\n'
-            '[security]\nmode = "plain"\n'
-            f'[[hosts]]\nname = "x"\naddress = "127.0.0.1"\npython = "{sys.executable}"\n'
-            f'state_dir = "{tmp_path}/st"\n')
+    text = (
+        '[administrator]\nhost = "x"\naddress = "127.0.0.1"\ncommand = ["loop", "admin", "{fleet}"]\n'
+        '[security]\nmode = "plain"\n'
+        f'[[hosts]]\nname = "x"\naddress = "127.0.0.1"\npython = "{sys.executable}"\n'
+        f'state_dir = "{tmp_path}/st"\n'
+    )
     (tmp_path / "f.toml").write_text(text)
     r = flock("deploy", "units", str(tmp_path / "f.toml"), "--host", "x", "--out", str(tmp_path / "units"))
     assert r.returncode == 0, r.stderr
@@ -207,16 +271,31 @@ def test_units_render_and_agent_notifies_systemd(tmp_path) -> None:
     s.bind(sock_path)
     s.settimeout(30)
     env = {**os.environ, "NOTIFY_SOCKET": sock_path, "PYTHONPATH": str(ROOT)}
-    agent = subprocess.Popen([sys.executable, "-m", "deploy.cli", "host", str(tmp_path / "f.toml"), "--name", "x",
-                              "--state-dir", str(tmp_path / "st")], cwd=ROOT, env=env, stdout=subprocess.DEVNULL)
+    agent = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "deploy.cli",
+            "host",
+            str(tmp_path / "f.toml"),
+            "--name",
+            "x",
+            "--state-dir",
+            str(tmp_path / "st"),
+        ],
+        cwd=ROOT,
+        env=env,
+        stdout=subprocess.DEVNULL,
+    )
     try:
         got = set()
         deadline = time.monotonic() + 30
         while not {"READY=1", "WATCHDOG=1"} <= got and time.monotonic() < deadline:
             got.add(s.recv(256).decode())
         assert {"READY=1", "WATCHDOG=1"} <= got
-        r = flock("host", str(tmp_path / "f.toml"), "--name", "x", "--state-dir", str(tmp_path / "st"), "--stop",
-                  "--json")
+        r = flock(
+            "host", str(tmp_path / "f.toml"), "--name", "x", "--state-dir", str(tmp_path / "st"), "--stop", "--json"
+        )
         assert r.returncode == 0 and json.loads(r.stdout)["stopped"]
         assert agent.wait(10) == 0
         s.settimeout(5)
@@ -242,9 +321,30 @@ def test_a_fleet_campaign_with_vision_in_the_loop(tmp_path) -> None:
         fleet = fleet_file(tmp_path, info, hosts, wctl, wposes, (), loop)
         start = world.snapshot().positions.copy()
         # as a child, like up: the host agents it starts must not be this process's children
-        r = flock_child("campaign", "--fleet", str(fleet), "--source", "world", "--world-control", wctl,
-                        "--world-poses", wposes, "--k-att", "0.25", "--k-par", "0.04", "--repeats", "2", "--duration",
-                        "8", "--sim-repeats", "2", "--out", str(out), "--json")
+        r = flock_child(
+            "campaign",
+            "--fleet",
+            str(fleet),
+            "--source",
+            "world",
+            "--world-control",
+            wctl,
+            "--world-poses",
+            wposes,
+            "--k-att",
+            "0.25",
+            "--k-par",
+            "0.04",
+            "--repeats",
+            "2",
+            "--duration",
+            "8",
+            "--sim-repeats",
+            "2",
+            "--out",
+            str(out),
+            "--json",
+        )
         assert r.returncode == 0, r.stdout[-1500:] + r.stderr[-3000:]
         report = json.loads(r.stdout.strip().splitlines()[-1])
         assert {"mse", "phase_agreement"} <= report.keys() and report["runs"] == 2
@@ -273,22 +373,42 @@ def test_calibrations_on_a_fleets_own_robots(tmp_path) -> None:
 
     latency = 0.3  # the world's actuation latency; the rig adds half a command interval on average
     world_cfg = tmp_path / "world.toml"
-    world_cfg.write_text(f"[world]\nclock = 'realtime'\nrobots = 2\ninit_disc_radius_m = 0.8\n"
-                         f"[world.dynamics]\nactuation_latency_s = {latency}\n", encoding="utf-8")
+    world_cfg.write_text(
+        f"[world]\nclock = 'realtime'\nrobots = 2\ninit_disc_radius_m = 0.8\n"
+        f"[world.dynamics]\nactuation_latency_s = {latency}\n",
+        encoding="utf-8",
+    )
     wctl, wposes = f"tcp://127.0.0.1:{free_port()}", f"tcp://127.0.0.1:{free_port()}"
-    with world_process(2, "realtime", "--config", str(world_cfg), "--control", wctl, "--poses", wposes) as \
-            (_, info, world):
+    with world_process(2, "realtime", "--config", str(world_cfg), "--control", wctl, "--poses", wposes) as (
+        _,
+        info,
+        world,
+    ):
         hosts = [{"name": "a", "address": "127.0.0.1", "runner": "local", "state_dir": str(tmp_path / "st-a")}]
         fleet = fleet_file(tmp_path, info, hosts, wctl, wposes)
         # as children, like up: the robots' workers they start must not be this process's children
-        r = flock_child("calibrate", "delay", "--fleet", str(fleet), "--source", "world", "--world-poses", wposes,
-                        "--steps", "4", "--period", "2.5", "--json")
+        r = flock_child(
+            "calibrate",
+            "delay",
+            "--fleet",
+            str(fleet),
+            "--source",
+            "world",
+            "--world-poses",
+            wposes,
+            "--steps",
+            "4",
+            "--period",
+            "2.5",
+            "--json",
+        )
         assert r.returncode == 0, r.stderr[-3000:]
         delay = json.loads(r.stdout)
         assert delay["host"] == "a" and delay["overall"]["n"] >= 6
         assert abs(delay["overall"]["median_s"] - (latency + 0.0375)) < 0.08, delay["overall"]
-        r = flock_child("calibrate", "yaw", "--fleet", str(fleet), "--source", "world", "--world-poses", wposes,
-                        "--json")
+        r = flock_child(
+            "calibrate", "yaw", "--fleet", str(fleet), "--source", "world", "--world-poses", wposes, "--json"
+        )
         assert r.returncode == 0, r.stderr[-3000:]
         yaw = json.loads(r.stdout)
         truth = world.state()["yaw_offset_rad"]

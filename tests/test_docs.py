@@ -58,7 +58,7 @@ def outside_paths(root: Path) -> list[str]:
         rel = doc.relative_to(root)
         for n, line in enumerate(doc.read_text(encoding="utf-8").splitlines(), 1):
             for m in OUTSIDE.finditer(line):
-                bad.append(f"{rel}:{n}: {line[m.start():m.start() + 40].split()[0]}")
+                bad.append(f"{rel}:{n}: {line[m.start() : m.start() + 40].split()[0]}")
             if str(root) in line:
                 bad.append(f"{rel}:{n}: {root}")
             for m in PARENT.finditer(line):
@@ -197,11 +197,15 @@ def oversized_benchmarks(root: Path) -> list[str]:
 
 
 def stale_references(root: Path) -> list[str]:
-    return [rel for rel, render in REFERENCES.items()
-            if not (root / rel).exists() or (root / rel).read_text(encoding="utf-8") != render()]
+    return [
+        rel
+        for rel, render in REFERENCES.items()
+        if not (root / rel).exists() or (root / rel).read_text(encoding="utf-8") != render()
+    ]
 
 
 # --- this checkout ------------------------------------------------------------------------
+
 
 def test_generated_references_are_up_to_date():
     stale = stale_references(ROOT)
@@ -239,6 +243,7 @@ def test_the_docs_are_found():
 
 # --- each check on a planted bad doc --------------------------------------------------------
 
+
 @pytest.fixture
 def checkout(tmp_path: Path) -> Path:
     """A minimal checkout: a README, a BENCHMARKS.md, docs/guide/a.md with a heading twice,
@@ -246,16 +251,22 @@ def checkout(tmp_path: Path) -> Path:
     (tmp_path / "docs" / "guide").mkdir(parents=True)
     (tmp_path / "docs" / "figures").mkdir()
     (tmp_path / "docs" / "figures" / "x.png").write_bytes(b"")
-    (tmp_path / "README.md").write_text("# Top\n\nSee [a](docs/guide/a.md#usage-1), https://example.org/tmp/x and the locks in "
-                                        "`/tmp` (`/tmp/visflock-bt-hci0.lock`).\n",
-                                        encoding="utf-8")
+    (tmp_path / "README.md").write_text(
+        "# Top\n\nSee [a](docs/guide/a.md#usage-1), https://example.org/tmp/x and the locks in "
+        "`/tmp` (`/tmp/visflock-bt-hci0.lock`).\n",
+        encoding="utf-8",
+    )
     (tmp_path / "BENCHMARKS.md").write_text(
         "# Bench\n\n`flock sim bench --json`, `flock COMMAND --help`, `flock calibrate delay|yaw --fleet`\n\n"
-        "```sh\nflock run --robots 10 \\\n    --out runs/x   # a run\n```\n", encoding="utf-8")
+        "```sh\nflock run --robots 10 \\\n    --out runs/x   # a run\n```\n",
+        encoding="utf-8",
+    )
     (tmp_path / "docs" / "guide" / "a.md").write_text(
         "# The `flock sim` guide\n\n## Usage\n\n## Usage\n\n![x](../figures/x.png) [top](../../README.md#top) "
         "[self](#the-flock-sim-guide)\n\nFigures in `docs/figures/x*.png`, this page docs/guide/a.md.\n\n"
-        "```sh\ncat [not](a/link.md)\n```\n", encoding="utf-8")
+        "```sh\ncat [not](a/link.md)\n```\n",
+        encoding="utf-8",
+    )
     return tmp_path
 
 
@@ -267,9 +278,17 @@ def test_a_clean_checkout_passes_every_check(checkout: Path):
     assert oversized_benchmarks(checkout) == []
 
 
-@pytest.mark.parametrize("text", ["results in /work/main/runs/x", "a scratch script, /tmp/rb/run.py", "--out /tmp/rb",
-                                  "`~/lab/fleet.toml`", "see ../../../../other-checkout/notes.md",
-                                  "/home/someone/bench.txt"])
+@pytest.mark.parametrize(
+    "text",
+    [
+        "results in /work/main/runs/x",
+        "a scratch script, /tmp/rb/run.py",
+        "--out /tmp/rb",
+        "`~/lab/fleet.toml`",
+        "see ../../../../other-checkout/notes.md",
+        "/home/someone/bench.txt",
+    ],
+)
 def test_a_path_outside_is_found(checkout: Path, text: str):
     (checkout / "docs" / "guide" / "bad.md").write_text(f"# Bad\n\n{text}\n", encoding="utf-8")
     assert [b.split(": ", 1)[0] for b in outside_paths(checkout)] == ["docs/guide/bad.md:3"]
@@ -280,24 +299,41 @@ def test_the_checkouts_own_path_is_found(checkout: Path):
     assert outside_paths(checkout)
 
 
-@pytest.mark.parametrize("link", ["[gone](missing.md)", "![gone](../figures/y.png)", "[far](../../../x.md)",
-                                  "[no heading](a.md#nowhere)", "[second usage](a.md#usage-2)", "[here](#nothing)",
-                                  "[ref]: missing/ref.md"])
+@pytest.mark.parametrize(
+    "link",
+    [
+        "[gone](missing.md)",
+        "![gone](../figures/y.png)",
+        "[far](../../../x.md)",
+        "[no heading](a.md#nowhere)",
+        "[second usage](a.md#usage-2)",
+        "[here](#nothing)",
+        "[ref]: missing/ref.md",
+    ],
+)
 def test_a_broken_link_is_found(checkout: Path, link: str):
     (checkout / "docs" / "guide" / "bad.md").write_text(f"# Bad\n\n{link}\n", encoding="utf-8")
     assert [b.split(": ", 1)[0] for b in broken_links(checkout)] == ["docs/guide/bad.md:3"]
 
 
-@pytest.mark.parametrize("text", ["`flock sim swep --out runs/x`", "`flock run --robotz 3`", "`flock runn`",
-                                  "```sh\nflock loop scale --robots 4 \\\n    --hostz 2\n```",
-                                  "`.venv/bin/flock sim bench --jsn`"])
+@pytest.mark.parametrize(
+    "text",
+    [
+        "`flock sim swep --out runs/x`",
+        "`flock run --robotz 3`",
+        "`flock runn`",
+        "```sh\nflock loop scale --robots 4 \\\n    --hostz 2\n```",
+        "`.venv/bin/flock sim bench --jsn`",
+    ],
+)
 def test_an_unknown_command_or_option_is_found(checkout: Path, text: str):
     (checkout / "docs" / "guide" / "bad.md").write_text(f"# Bad\n\n{text}\n", encoding="utf-8")
     assert [b.split(":", 1)[0] for b in unknown_commands(checkout)] == ["docs/guide/bad.md"]
 
 
-@pytest.mark.parametrize("text", ["see docs/model.md.", "`deploy/runconfig.py`", "in docs/figures/y*.png",
-                                  "(sim/nothing/)"])
+@pytest.mark.parametrize(
+    "text", ["see docs/model.md.", "`deploy/runconfig.py`", "in docs/figures/y*.png", "(sim/nothing/)"]
+)
 def test_a_missing_repository_path_is_found(checkout: Path, text: str):
     (checkout / "docs" / "guide" / "bad.md").write_text(f"# Bad\n\n{text}\n", encoding="utf-8")
     assert [b.split(": ", 1)[0] for b in missing_paths(checkout)] == ["docs/guide/bad.md:3"]
@@ -321,6 +357,7 @@ def test_a_stale_reference_is_found(tmp_path: Path):
 
 # --- the generator on a parser of known shape --------------------------------------------
 
+
 def test_the_cli_reference_walks_the_parser_and_leaves_internal_commands_out(monkeypatch: pytest.MonkeyPatch):
     parser = FlockParser(prog="flock")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
@@ -341,8 +378,16 @@ def test_the_cli_reference_walks_the_parser_and_leaves_internal_commands_out(mon
     assert render_cli(parser) == text
 
 
-@pytest.mark.parametrize(("key", "unit"), [("duration_s", "seconds"), ("slew_rate_deg_s", "degrees per second"),
-                                           ("accel_px_s2", "pixels per second squared"), ("metres_per_px", "metres per pixel"),
-                                           ("robots", ""), ("stale_budget_frames", "")])
+@pytest.mark.parametrize(
+    ("key", "unit"),
+    [
+        ("duration_s", "seconds"),
+        ("slew_rate_deg_s", "degrees per second"),
+        ("accel_px_s2", "pixels per second squared"),
+        ("metres_per_px", "metres per pixel"),
+        ("robots", ""),
+        ("stale_budget_frames", ""),
+    ],
+)
 def test_units_come_from_the_longest_suffix(key: str, unit: str):
     assert unit_of(key) == unit

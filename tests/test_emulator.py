@@ -29,8 +29,14 @@ ids = st.integers(0, 255)
 
 
 @settings(max_examples=300, deadline=None)
-@given(did=ids, cid=ids, seq=ids, target=st.sampled_from([None, 0x11, 0x12]),
-       data=st.binary(max_size=40) | st.lists(st.sampled_from([0x8D, 0xD8, 0xAB, 0x23, 0x05, 0x50]), max_size=12).map(bytes))
+@given(
+    did=ids,
+    cid=ids,
+    seq=ids,
+    target=st.sampled_from([None, 0x11, 0x12]),
+    data=st.binary(max_size=40)
+    | st.lists(st.sampled_from([0x8D, 0xD8, 0xAB, 0x23, 0x05, 0x50]), max_size=12).map(bytes),
+)
 def test_decodes_what_spherov2_encodes(did, cid, seq, target, data) -> None:
     flags = SpheroPacket.Flags.requests_response | SpheroPacket.Flags.is_activity
     sid = None
@@ -39,15 +45,29 @@ def test_decodes_what_spherov2_encodes(did, cid, seq, target, data) -> None:
         sid = 0x01
     raw = bytes(SpheroPacket(flags, did, cid, seq, target, sid, bytearray(data)).build())
     got = P.decode(raw)
-    assert (got.flags, got.did, got.cid, got.seq, got.tid, got.sid, got.data) == (flags, did, cid, seq, target, sid, data)
+    assert (got.flags, got.did, got.cid, got.seq, got.tid, got.sid, got.data) == (
+        flags,
+        did,
+        cid,
+        seq,
+        target,
+        sid,
+        data,
+    )
     assert got.wants_response
 
 
 @settings(max_examples=300, deadline=None)
 @given(did=ids, cid=ids, seq=ids, err=st.integers(0, 10), target=st.booleans(), data=st.binary(max_size=40))
 def test_spherov2_parses_what_the_emulator_answers(did, cid, seq, err, target, data) -> None:
-    req = P.ApiPacket(P.FLAG_REQUESTS_RESPONSE | (P.FLAG_HAS_TARGET | P.FLAG_HAS_SOURCE if target else 0),
-                      did, cid, seq, 0x12 if target else None, 0x01 if target else None)
+    req = P.ApiPacket(
+        P.FLAG_REQUESTS_RESPONSE | (P.FLAG_HAS_TARGET | P.FLAG_HAS_SOURCE if target else 0),
+        did,
+        cid,
+        seq,
+        0x12 if target else None,
+        0x01 if target else None,
+    )
     raw = P.encode(P.response_to(req, err, data))
     parsed = SpheroPacket.parse_response(list(raw))
     assert parsed.id == (did, cid, seq)
@@ -59,12 +79,13 @@ def test_spherov2_parses_what_the_emulator_answers(did, cid, seq, err, target, d
 @settings(max_examples=100, deadline=None)
 @given(st.lists(st.binary(min_size=0, max_size=10), min_size=1, max_size=6), st.integers(1, 25))
 def test_collector_reassembles_any_split(payloads, chunk) -> None:
-    stream = b"\x00\x17" + b"".join(P.encode(P.ApiPacket(P.FLAG_REQUESTS_RESPONSE, 22, 7, i, data=d))
-                                   for i, d in enumerate(payloads))
+    stream = b"\x00\x17" + b"".join(
+        P.encode(P.ApiPacket(P.FLAG_REQUESTS_RESPONSE, 22, 7, i, data=d)) for i, d in enumerate(payloads)
+    )
     c = P.Collector()
     out = []
     for i in range(0, len(stream), chunk):
-        out += c.feed(stream[i:i + chunk])
+        out += c.feed(stream[i : i + chunk])
     assert [p.data for p in out] == payloads
     assert c.garbage == 2
 
@@ -79,6 +100,7 @@ def test_bad_packets_are_rejected() -> None:
 
 
 # -- the firmware side ------------------------------------------------------------------------
+
 
 def _request(did: int, cid: int, seq: int, data: list[int], tid: int | None) -> bytes:
     flags = SpheroPacket.Flags.requests_response | SpheroPacket.Flags.is_activity
@@ -97,14 +119,16 @@ def test_emulated_bolt_executes_and_answers() -> None:
     answers = bolt.write_api(_request(22, 7, 2, [50, 1, 14, 0], SECONDARY), 1000)  # heading 270
     (resp,) = [SpheroPacket.parse_response(list(a)) for a in answers]
     assert resp.id == (22, 7, 2) and int(resp.err) == 0
-    assert bolt.apply_due(1000).speed == 0                    # not yet: actuation latency
+    assert bolt.apply_due(1000).speed == 0  # not yet: actuation latency
     assert bolt.apply_due(30_001_000).heading_deg == 270
     bolt.write_api(_request(26, 28, 3, [0x3F, 1, 2, 3, 4, 5, 6], PRIMARY), 2000)
     assert (bolt.front, bolt.back) == ((1, 2, 3), (4, 5, 6))
     bolt.write_api(_request(26, 62, 4, [0, 4, 7, 7, 128, 128, 128], SECONDARY), 3000)
     assert bolt.matrix[4:, :].tolist() == [[[128] * 3] * 8] * 4 and not bolt.matrix[:4].any()
     # drive at the wrong processor: refused
-    (resp,) = [SpheroPacket.parse_response(list(a)) for a in bolt.write_api(_request(22, 7, 5, [9, 0, 0, 0], PRIMARY), 4000)]
+    (resp,) = [
+        SpheroPacket.parse_response(list(a)) for a in bolt.write_api(_request(22, 7, 5, [9, 0, 0, 0], PRIMARY), 4000)
+    ]
     assert int(resp.err) == P.ERR_BAD_TARGET
     # faster than the command interval: executed but counted
     bolt.write_api(_request(22, 7, 6, [9, 0, 10, 0], SECONDARY), 5000)
@@ -114,6 +138,7 @@ def test_emulated_bolt_executes_and_answers() -> None:
 
 
 # -- spherov2's own BOLT commands, straight into the firmware -----------------------------------
+
 
 class _DirectBolt:
     """spherov2's real BOLT toy whose ``_execute`` hands the packet spherov2 built to an
@@ -127,7 +152,9 @@ class _DirectBolt:
             now_ns = 0
 
             def _execute(self, packet):
-                answers = [SpheroPacket.parse_response(list(a)) for a in bolt.write_api(bytes(packet.build()), self.now_ns)]
+                answers = [
+                    SpheroPacket.parse_response(list(a)) for a in bolt.write_api(bytes(packet.build()), self.now_ns)
+                ]
                 (answer,) = [a for a in answers if a.id == packet.id]
                 answer.check_error()
                 return answer
@@ -172,7 +199,9 @@ def test_drive_leds_and_matrix_from_spherov2_s_own_commands() -> None:
     assert (bolt.last_received.speed, bolt.last_received.heading_deg) == (77, 300)
     toy.set_all_leds_with_8_bit_mask(0x3F, [1, 2, 3, 4, 5, 6])
     toy.draw_compressed_frame_player_fill(0, 4, 7, 7, 9, 9, 9)
-    assert (bolt.front, bolt.back) == ((1, 2, 3), (4, 5, 6)) and bolt.matrix[4:].min() == 9 and not bolt.matrix[:4].any()
+    assert (
+        (bolt.front, bolt.back) == ((1, 2, 3), (4, 5, 6)) and bolt.matrix[4:].min() == 9 and not bolt.matrix[:4].any()
+    )
     with pytest.raises(CommandExecuteError) as exc:
         toy.draw_compressed_frame_player_fill(0, 0, 8, 7, 1, 1, 1)
     assert exc.value.args[0] == SpheroPacket.Error.bad_parameter_value
@@ -198,8 +227,10 @@ def test_bolt_sleeps_when_idle_ignores_drive_and_is_not_ready_just_after_a_wake(
     assert did.id == (19, 26, 0xFF) and not bolt.awake
     assert bolt.apply_due(2 * s).speed == 0 and bolt.front == (0, 0, 0)
     toy.now_ns = int(2.5 * s)
-    for command in (lambda: toy.drive_with_heading(60, 20, DriveFlags.FORWARD),
-                    lambda: toy.set_all_leds_with_8_bit_mask(0x3F, [1] * 6)):
+    for command in (
+        lambda: toy.drive_with_heading(60, 20, DriveFlags.FORWARD),
+        lambda: toy.set_all_leds_with_8_bit_mask(0x3F, [1] * 6),
+    ):
         with pytest.raises(CommandExecuteError) as exc:
             command()
         assert exc.value.args[0] == SpheroPacket.Error.target_unavailable
@@ -230,6 +261,7 @@ def test_power_settings_are_checked() -> None:
 
 # -- physics ----------------------------------------------------------------------------------
 
+
 def test_heading_slews_and_speed_lags() -> None:
     b = Bodies(np.zeros((1, 2)), np.array([0.0]), np.array([0.0]))
     advance(b, np.array([math.pi / 2]), np.array([1.0]), 0.01, math.radians(360), 0.25, 0.035, 10.0)
@@ -254,9 +286,16 @@ def test_discs_do_not_overlap_and_stay_in_the_arena() -> None:
 
 # -- spherov2's client against the world --------------------------------------------------------
 
+
 def link_to(info: dict, robot: int, **kw) -> SpheroLink:
-    cfg = LinkConfig(transport="tcp", name=info["names"][robot], tcp_host=info["tcp_host"], tcp_port=info["tcp_port"],
-                     bt_adapter=f"test-{info['tcp_port']}", **kw)
+    cfg = LinkConfig(
+        transport="tcp",
+        name=info["names"][robot],
+        tcp_host=info["tcp_host"],
+        tcp_port=info["tcp_port"],
+        bt_adapter=f"test-{info['tcp_port']}",
+        **kw,
+    )
     return SpheroLink(cfg)
 
 

@@ -30,23 +30,53 @@ ROBOTS = 3
 PERIOD_S = 0.025
 VIDEO_EVERY = 3
 DELAY_S = 0.6
-RUN = dict(robots=ROBOTS, duration_s=5.0, clock="lockstep", seed=2, frame_period_s=PERIOD_S, delay_s=DELAY_S,
-           record_every=0,
-           video_every=VIDEO_EVERY, progress_s=0.5)
+RUN = dict(
+    robots=ROBOTS,
+    duration_s=5.0,
+    clock="lockstep",
+    seed=2,
+    frame_period_s=PERIOD_S,
+    delay_s=DELAY_S,
+    record_every=0,
+    video_every=VIDEO_EVERY,
+    progress_s=0.5,
+)
 
 # the file's contract: a column renamed, retyped or dropped is a change for every reader
 SCHEMA = {
-    "frame": pa.int64(), "seq": pa.int64(), "t_s": pa.float64(), "robot": pa.int32(),
-    "x_true_m": pa.float64(), "y_true_m": pa.float64(), "heading_true_rad": pa.float64(),
+    "frame": pa.int64(),
+    "seq": pa.int64(),
+    "t_s": pa.float64(),
+    "robot": pa.int32(),
+    "x_true_m": pa.float64(),
+    "y_true_m": pa.float64(),
+    "heading_true_rad": pa.float64(),
     "speed_true_m_s": pa.float64(),
-    "x_seen_m": pa.float64(), "y_seen_m": pa.float64(), "heading_seen_rad": pa.float64(),
-    "status": pa.string(), "confidence": pa.float64(), "published": pa.bool_(),
-    "command_heading_deg": pa.int16(), "command_heading_rad": pa.float64(), "command_speed": pa.int16(),
-    "command_latency_s": pa.float64(), "worker_state": pa.string(), "worker_reason": pa.string(),
+    "x_seen_m": pa.float64(),
+    "y_seen_m": pa.float64(),
+    "heading_seen_rad": pa.float64(),
+    "status": pa.string(),
+    "confidence": pa.float64(),
+    "published": pa.bool_(),
+    "command_heading_deg": pa.int16(),
+    "command_heading_rad": pa.float64(),
+    "command_speed": pa.int16(),
+    "command_latency_s": pa.float64(),
+    "worker_state": pa.string(),
+    "worker_reason": pa.string(),
 }
 UNITS = ("_m", "_rad", "_s", "_m_s", "_deg")
-UNITLESS = {"frame", "seq", "robot", "status", "confidence", "published", "command_speed", "worker_state",
-            "worker_reason"}
+UNITLESS = {
+    "frame",
+    "seq",
+    "robot",
+    "status",
+    "confidence",
+    "published",
+    "command_speed",
+    "worker_state",
+    "worker_reason",
+}
 
 
 @pytest.fixture(scope="module")
@@ -129,8 +159,10 @@ def test_rows_agree_with_the_log(table, frames):
             assert d["seq"][row] == x["seq"]
             assert (d["x_true_m"][row], d["y_true_m"][row]) == tuple(true_xy[rb])
             assert d["heading_true_rad"][row] == true_h[rb]
-            np.testing.assert_array_equal([d["x_seen_m"][row], d["y_seen_m"][row], d["heading_seen_rad"][row]],
-                                          [seen_xy[rb, 0], seen_xy[rb, 1], seen_h[rb]])
+            np.testing.assert_array_equal(
+                [d["x_seen_m"][row], d["y_seen_m"][row], d["heading_seen_rad"][row]],
+                [seen_xy[rb, 0], seen_xy[rb, 1], seen_h[rb]],
+            )
             assert d["status"][row] == STATUS_NAMES[status[rb]]
             assert d["published"][row] == (rb in x["published"])
             true_seen_differ += bool(np.isfinite(seen_h[rb]) and seen_xy[rb, 0] != true_xy[rb, 0])

@@ -14,7 +14,7 @@ import pytest
 from deploy.stress.faults import RESUME_GOAL_MS, SCENARIOS, STOP_GOAL_MS, TABLE, faults_lab, main, run_scenario
 from shared.errors import InputError
 
-MARGIN_MS = 150.0          # scheduling on a loaded 2-core machine (the goal itself is 300 ms)
+MARGIN_MS = 150.0  # scheduling on a loaded 2-core machine (the goal itself is 300 ms)
 RESUME_MARGIN_MS = 3000.0  # likewise for driving again (the goal itself is 3 s)
 # Found by these scenarios and not fixed yet (reported): a result beyond the margins there is
 # an expected failure, and passes as soon as the fix lands.
@@ -39,7 +39,7 @@ def test_scenario(lab, name) -> None:
     assert r["stale_acted"] == 0, r
     assert r["ended"] == [], r
     assert not r.get("moved_during_fault", False), r
-    if TABLE[name].no_worker_lost:   # a stalled administrator, a bad frame, a stranger: no worker's fault
+    if TABLE[name].no_worker_lost:  # a stalled administrator, a bad frame, a stranger: no worker's fault
         assert r["admin_lost"] == 0, r
     if TABLE[name].affected == "none":
         assert not r["disturbed"] and not r.get("bystander_killed"), r
@@ -49,7 +49,7 @@ def test_scenario(lab, name) -> None:
     if name in KNOWN and r["resume_ms"] > RESUME_GOAL_MS + RESUME_MARGIN_MS:
         pytest.xfail(f"{KNOWN[name]}: {r}")
     assert r["resume_ms"] is not None and r["resume_ms"] <= RESUME_GOAL_MS + RESUME_MARGIN_MS, r
-    if "tap" in TABLE[name].needs:   # the bad frame really went out to the victim's worker
+    if "tap" in TABLE[name].needs:  # the bad frame really went out to the victim's worker
         assert r["injected_ms"] is not None, r
     if name == "kill-worker-held":
         assert r["link_held"] and r["held_ms"] is not None, r
@@ -62,7 +62,7 @@ def test_agent_connects_one_robot_at_a_time_per_adapter(lab) -> None:
         for adapter in {e["adapter"] for e in evs if e["event"] == "started"}:
             first = [e for e in evs if e["event"] == "started" and e["adapter"] == adapter][:2]
             if len({e["robot"] for e in first}) < 2:
-                continue   # one robot on this adapter (the relay's)
+                continue  # one robot on this adapter (the relay's)
             running = [e for e in evs if e["event"] == "running"]
             # the second worker of the adapter started only after the first one had connected
             first_running = next(e for e in running if e["robot"] == first[0]["robot"])
@@ -82,11 +82,19 @@ def test_every_scenario_is_a_row_of_the_table_and_unknown_names_are_refused() ->
     assert len(set(SCENARIOS)) == len(SCENARIOS) == len(TABLE)
     for name, sc in TABLE.items():
         row = sc.row()
-        assert row["scenario"] == name and row["doc"] and row["affected"] in ("robot", "relay", "host", "all", "none"), row
+        assert (
+            row["scenario"] == name and row["doc"] and row["affected"] in ("robot", "relay", "host", "all", "none")
+        ), row
         assert row["evidence"] in ("world", "worker"), row
-        assert (sc.heal is None) == (sc.hold_s == 0.0), row   # a lasting fault is held, then healed
-    for needed in ("sigstop-admin", "kill-worker-held", "robot-asleep", "oversized-frame", "future-frame",
-                   "foreign-control"):
+        assert (sc.heal is None) == (sc.hold_s == 0.0), row  # a lasting fault is held, then healed
+    for needed in (
+        "sigstop-admin",
+        "kill-worker-held",
+        "robot-asleep",
+        "oversized-frame",
+        "future-frame",
+        "foreign-control",
+    ):
         assert needed in TABLE
 
     class Args:

@@ -17,7 +17,7 @@ from clihelp import flock
 ROOT = Path(__file__).resolve().parents[1]
 FLEET_40 = ROOT / "deploy" / "examples" / "fleet-40.toml"
 
-SMALL = '''
+SMALL = """
 name = "small"
 [administrator]
 host = "cam"
@@ -30,7 +30,7 @@ adapters = [{ name = "hci0" }]
 name = "b"
 address = "10.0.0.2"
 adapters = [{ name = "hci0" }, { name = "hci1", capacity = 3 }]
-'''
+"""
 
 
 def robots(n: int, extra: str = "") -> str:
@@ -78,13 +78,16 @@ def test_deploy_plan_command_exit_codes() -> None:
     assert bad.returncode != 0 and "does not fit" in bad.stderr and "bt-a [hci0 4/4" in bad.stderr
 
 
-@pytest.mark.parametrize("change, message", [
-    (("capacity = 3", "capacity = 8"), r"hosts\[1\]\.adapters\[1\]\.capacity = 8: must be <= 7"),
-    (('address = "10.0.0.2"', 'address = ""'), r"hosts\[1\]\.address = ''"),
-    (('host = "cam"', 'host = "nowhere"'), "administrator.host = 'nowhere'"),
-    (('name = "b"', 'name = "cam"'), r"hosts\[1\]\.name = 'cam': two hosts"),
-    (('[[hosts]]\nname = "b"', '[[hosts]]\nsize = 3\nname = "b"'), r"unknown key hosts\[1\]\.size"),
-])
+@pytest.mark.parametrize(
+    "change, message",
+    [
+        (("capacity = 3", "capacity = 8"), r"hosts\[1\]\.adapters\[1\]\.capacity = 8: must be <= 7"),
+        (('address = "10.0.0.2"', 'address = ""'), r"hosts\[1\]\.address = ''"),
+        (('host = "cam"', 'host = "nowhere"'), "administrator.host = 'nowhere'"),
+        (('name = "b"', 'name = "cam"'), r"hosts\[1\]\.name = 'cam': two hosts"),
+        (('[[hosts]]\nname = "b"', '[[hosts]]\nsize = 3\nname = "b"'), r"unknown key hosts\[1\]\.size"),
+    ],
+)
 def test_errors_name_the_key_and_the_value(change, message) -> None:
     with pytest.raises(ConfigError, match=message):
         parse_fleet((SMALL + robots(2)).replace(*change, 1))
@@ -106,7 +109,7 @@ def test_robot_errors() -> None:
 
 
 def test_link_config_per_adapter() -> None:
-    fleet = parse_fleet(SMALL + robots(2) + '[link]\nack_timeout_s = 0.15\n')
+    fleet = parse_fleet(SMALL + robots(2) + "[link]\nack_timeout_s = 0.15\n")
     ble = fleet.link_config(0, "hci1", "")
     assert (ble.transport, ble.bt_adapter, ble.ack_timeout_s, ble.name) == ("bleak", "hci1", 0.15, "SB-0000")
     relay = fleet.link_config(1, "emu0", "tcp://198.19.0.1:50004", "b")

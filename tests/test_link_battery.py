@@ -50,8 +50,10 @@ def test_the_live_view_shows_each_robot_s_battery() -> None:
         bench.link = bench.worker.link = BatteryLink(bench.clock)
         bench.link.battery = ("low", 3.55)
         low = bench.worker._telemetry()
-    records = {0: WorkerRecord(0, b"w0", 11, "h", 1, state="ready", telemetry=low),
-               1: WorkerRecord(1, b"w1", 12, "h", 1, state="ready")}
+    records = {
+        0: WorkerRecord(0, b"w0", 11, "h", 1, state="ready", telemetry=low),
+        1: WorkerRecord(1, b"w1", 12, "h", 1, state="ready"),
+    }
     # the control server's two tables, as health_table reads them
     rows = health_table(SimpleNamespace(workers=records, hosts={}), [0, 1, 2], {})["robots"]
     assert (rows[0]["battery_v"], rows[0]["battery"]) == (3.55, "low")

@@ -47,8 +47,9 @@ def test_bleak_front_end_scans_connects_and_talks_to_an_emulated_bolt() -> None:
     m = SpheroPacket.Manager()
 
     async def main():
-        answers, client = await _session(radio, "SB-E001", [m.new_packet(19, 3, None, None),
-                                                            m.new_packet(22, 7, 0x12, [40, 0, 90, 0])])
+        answers, client = await _session(
+            radio, "SB-E001", [m.new_packet(19, 3, None, None), m.new_packet(22, 7, 0x12, [40, 0, 90, 0])]
+        )
         assert client.is_connected and bolts[1].connected and not bolts[0].connected
         # a connected BOLT does not advertise
         assert await bleak.BleakScanner.find_device_by_name("SB-E001", 0.3, backend=radio.scanner_backend) is None
@@ -91,8 +92,9 @@ def test_a_raising_disconnect_can_keep_the_link_up() -> None:
         assert not client.is_connected and bolts[0].connected  # BlueZ: the device may stay connected
         # a new client given the address takes the connection over (no scan finds a connected BOLT)
         radio.disconnect_error = None
-        again = bleak.BleakClient(bleak.BLEDevice("EM:00:00:00:00:00", "SB-E000", {}), timeout=1.0,
-                                  backend=radio.client_backend)
+        again = bleak.BleakClient(
+            bleak.BLEDevice("EM:00:00:00:00:00", "SB-E000", {}), timeout=1.0, backend=radio.client_backend
+        )
         await again.connect()
         await again.disconnect()
 
@@ -106,8 +108,9 @@ def test_world_radio_reaches_the_world_s_bolts() -> None:
         m = SpheroPacket.Manager()
 
         async def main():
-            answers, client = await _session(radio, info["names"][1],
-                                             [m.new_packet(22, 7, 0x12, [33, 1, 0, 0])], settle_s=0.3)
+            answers, client = await _session(
+                radio, info["names"][1], [m.new_packet(22, 7, 0x12, [33, 1, 0, 0])], settle_s=0.3
+            )
             assert world.state()["robots"][1]["connected"]
             names = [d.name for d in await bleak.BleakScanner.discover(0.2, backend=radio.scanner_backend)]
             assert names == [info["names"][0]]  # the connected one does not advertise
@@ -121,6 +124,7 @@ def test_world_radio_reaches_the_world_s_bolts() -> None:
 
 
 # -- pyrobot.link's bleak transport on bleak's real front end ----------------------------------
+
 
 def bleak_link(radio, name: str = "SB-E000", **kw) -> SpheroLink:
     cfg = dict(transport="bleak", name=name, bt_adapter="hci1", ack_timeout_s=1.0, backoff_initial_s=0.05)
@@ -155,8 +159,16 @@ def test_a_sleeping_robot_is_woken_shown_and_driven_again() -> None:
         assert link.wait_delivered(link.drive(10, 20), 5)
         with radio.lock:  # the robot sleeps; its did-sleep notification reaches the link
             bolt.fall_asleep(radio.clock_ns())
-        wait_for(lambda: link.stats().wakes >= 1 and bolt.last_received.received_ns > 0 and bolt.awake
-                 and bolt.apply_due(radio.clock_ns()).speed == 20, 10, "the robot driving again")
+        wait_for(
+            lambda: (
+                link.stats().wakes >= 1
+                and bolt.last_received.received_ns > 0
+                and bolt.awake
+                and bolt.apply_due(radio.clock_ns()).speed == 20
+            ),
+            10,
+            "the robot driving again",
+        )
         st = link.stats()
         assert st.sleeps == 1 and bolt.front == link.config.identity.front
         assert dict(st.error_codes).get(0x0A, 0) >= 1  # "not ready" just after the wake, retried
@@ -177,8 +189,10 @@ def test_an_idle_link_keeps_its_robot_awake() -> None:
 
     # keep-alive well under the sleep time; and on will-sleep at once (keep-alive too slow)
     # (margins of a second or more against a loaded machine's scheduling)
-    for keepalive_s, power in ((0.2, BoltPower(sleep_after_idle_s=1.5, will_sleep_notice_s=0.1)),
-                               (60.0, BoltPower(sleep_after_idle_s=1.5, will_sleep_notice_s=1.2))):
+    for keepalive_s, power in (
+        (0.2, BoltPower(sleep_after_idle_s=1.5, will_sleep_notice_s=0.1)),
+        (60.0, BoltPower(sleep_after_idle_s=1.5, will_sleep_notice_s=1.2)),
+    ):
         (bolt,) = make_bolts(1, power=power)
         radio = EmulatedRadio([bolt])
         with bleak_link(radio, keepalive_s=keepalive_s) as link:

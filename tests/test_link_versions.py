@@ -51,9 +51,16 @@ def test_spherov2_still_has_the_private_parts_the_link_uses() -> None:
     from spherov2.toy.bolt import BOLT
 
     assert list(inspect.signature(Toy._wait_packet).parameters) == ["self", "key", "timeout", "check_error"]
-    for name in ("wake", "get_battery_voltage", "get_battery_voltage_state", "add_will_sleep_notify_listener",
-                 "add_did_sleep_notify_listener", "drive_with_heading", "set_all_leds_with_8_bit_mask",
-                 "draw_compressed_frame_player_fill"):
+    for name in (
+        "wake",
+        "get_battery_voltage",
+        "get_battery_voltage_state",
+        "add_will_sleep_notify_listener",
+        "add_did_sleep_notify_listener",
+        "drive_with_heading",
+        "set_all_leds_with_8_bit_mask",
+        "draw_compressed_frame_player_fill",
+    ):
         assert hasattr(BOLT, name), name
 
 
@@ -73,6 +80,12 @@ def test_spherov2s_tcp_adapter_still_has_the_private_parts_the_link_overrides() 
     # tcp_adapter_class overrides the receiver and the request, and reads the state they share
     assert callable(cls._TCPAdapter__recv) and callable(cls._TCPAdapter__send)
     names = set(cls.__init__.__code__.co_names) | set(cls._TCPAdapter__send.__code__.co_names)
-    for name in ("_TCPAdapter__socket", "_TCPAdapter__sequence", "_TCPAdapter__sequence_wait",
-                 "_TCPAdapter__thread", "_TCPAdapter__recv", "_TCPAdapter__send"):
+    for name in (
+        "_TCPAdapter__socket",
+        "_TCPAdapter__sequence",
+        "_TCPAdapter__sequence_wait",
+        "_TCPAdapter__thread",
+        "_TCPAdapter__recv",
+        "_TCPAdapter__send",
+    ):
         assert name in names, name

@@ -22,18 +22,37 @@ import pytest
 from administrator.live import ACTION_HEADER, LiveServer, LiveSettings, LiveState, fleet_token, snapshot
 from shared.errors import ConfigError
 
-INFO = {"robots": 2, "clock": "lockstep", "arena_m": [[-1.0, -1.0], [1.0, 1.0]], "robot_radius_m": 0.035,
-        "anchor_radius_m": 0.28, "anchor": True, "camera_view": False, "history_points": 100}
+INFO = {
+    "robots": 2,
+    "clock": "lockstep",
+    "arena_m": [[-1.0, -1.0], [1.0, 1.0]],
+    "robot_radius_m": 0.035,
+    "anchor_radius_m": 0.28,
+    "anchor": True,
+    "camera_view": False,
+    "history_points": 100,
+}
 
 
 def one_snapshot(frame: int, scene_s: float) -> dict:
     import numpy as np
 
-    robots = [{"id": 0, "x_m": 0.1, "y_m": 0.2, "heading_rad": 0.3}, {"id": 1, "x_m": float("nan"),
-                                                                       "y_m": float("nan"), "heading_rad": float("nan")}]
+    robots = [
+        {"id": 0, "x_m": 0.1, "y_m": 0.2, "heading_rad": 0.3},
+        {"id": 1, "x_m": float("nan"), "y_m": float("nan"), "heading_rad": float("nan")},
+    ]
     panos = {0: {"edges": np.array([[-0.5, -0.4]]), "anchor": np.array([1.0, 1.2])}}
-    return snapshot(frame, scene_s, 0.0, robots, (0.0, 0.0), None, panos,
-                    {"P": 0.5, "M": float("nan"), "O": 0.1, "collisions": 0.0}, {"robots": [], "hosts": []})
+    return snapshot(
+        frame,
+        scene_s,
+        0.0,
+        robots,
+        (0.0, 0.0),
+        None,
+        panos,
+        {"P": 0.5, "M": float("nan"), "O": 0.1, "collisions": 0.0},
+        {"robots": [], "hosts": []},
+    )
 
 
 class Served:
@@ -49,8 +68,14 @@ class Served:
     def __exit__(self, *exc) -> None:
         self.server.close()
 
-    def request(self, method: str, path: str, body: dict | bytes | None = None, headers: dict | None = None,
-                host: str | None = None) -> tuple[int, bytes, http.client.HTTPResponse]:
+    def request(
+        self,
+        method: str,
+        path: str,
+        body: dict | bytes | None = None,
+        headers: dict | None = None,
+        host: str | None = None,
+    ) -> tuple[int, bytes, http.client.HTTPResponse]:
         conn = http.client.HTTPConnection("127.0.0.1", self.server.port, timeout=5)
         try:
             data = json.dumps(body).encode() if isinstance(body, dict) else body
@@ -165,8 +190,15 @@ def test_the_server_closes_promptly_with_a_client_connected():
 # -- the page in a browser against a real run -------------------------------------------------
 
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
-CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run", "--disable-sync",
-                 "--disable-background-networking", "--disable-component-update"]
+CHROMIUM_ARGS = [
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-quic",
+    "--no-first-run",
+    "--disable-sync",
+    "--disable-background-networking",
+    "--disable-component-update",
+]
 
 
 def _browser_or_skip():
@@ -189,8 +221,9 @@ def test_the_live_page_in_chromium_shows_the_run_moves_the_anchor_and_stops_ever
 
     sync_playwright = _browser_or_skip()
     out = tmp_path / "run"
-    cfg = write_config(tmp_path / "run.toml", robots=3, duration_s=600.0, clock="lockstep", record_every=0,
-                       video_every=4, seed=3)
+    cfg = write_config(
+        tmp_path / "run.toml", robots=3, duration_s=600.0, clock="lockstep", record_every=0, video_every=4, seed=3
+    )
     run = FlockRun(out, cfg, tmp_path)
     try:
         run.wait_line(lambda line: line.startswith("live view: http://127.0.0.1:"), 600, "the live view's address")
@@ -204,21 +237,25 @@ def test_the_live_page_in_chromium_shows_the_run_moves_the_anchor_and_stops_ever
                 errors: list[str] = []
                 page.on("pageerror", lambda e: errors.append(str(e)))
                 page.goto(url)
-                page.wait_for_function("document.getElementById('run-info').textContent === '3 robots, lockstep'",
-                                       timeout=20_000)
+                page.wait_for_function(
+                    "document.getElementById('run-info').textContent === '3 robots, lockstep'", timeout=20_000
+                )
                 first = int(page.text_content("#frame"))
-                page.wait_for_function(f"parseInt(document.getElementById('frame').textContent) > {first + 10}",
-                                       timeout=30_000)
+                page.wait_for_function(
+                    f"parseInt(document.getElementById('frame').textContent) > {first + 10}", timeout=30_000
+                )
                 assert page.text_content("#phase").startswith("running")
                 page.wait_for_function("document.querySelectorAll('#panoramas canvas').length === 3", timeout=10_000)
-                page.wait_for_function("document.querySelectorAll('#health tbody tr td.ok').length === 3",
-                                       timeout=10_000)
+                page.wait_for_function(
+                    "document.querySelectorAll('#health tbody tr td.ok').length === 3", timeout=10_000
+                )
                 page.wait_for_function("document.getElementById('camera').naturalWidth > 0", timeout=20_000)
                 # a click at the canvas's centre puts the anchor at the arena's centre
                 box = page.locator("#overhead").bounding_box()
                 page.mouse.click(box["x"] + box["width"] / 2, box["y"] + box["height"] / 2)
-                page.wait_for_function("document.getElementById('anchor-info').textContent.startsWith('anchor asked')",
-                                       timeout=10_000)
+                page.wait_for_function(
+                    "document.getElementById('anchor-info').textContent.startsWith('anchor asked')", timeout=10_000
+                )
                 state = page.evaluate("fetch('/state.json').then(r => r.json())")
                 (x0, y0), (x1, y1) = state["info"]["arena_m"]
                 asked = state["anchor_request"]
@@ -233,10 +270,12 @@ def test_the_live_page_in_chromium_shows_the_run_moves_the_anchor_and_stops_ever
                     assert time.monotonic() < deadline, "the loop did not take the anchor the page asked for"
                     page.wait_for_timeout(100)
                 page.click("#stop-all")
-                page.wait_for_function("document.getElementById('phase').textContent.startsWith('stopping')"
-                                       " || document.getElementById('phase').textContent.startsWith('ended')"
-                                       " || document.getElementById('phase').textContent.includes('stop asked')",
-                                       timeout=10_000)
+                page.wait_for_function(
+                    "document.getElementById('phase').textContent.startsWith('stopping')"
+                    " || document.getElementById('phase').textContent.startsWith('ended')"
+                    " || document.getElementById('phase').textContent.includes('stop asked')",
+                    timeout=10_000,
+                )
                 assert errors == []
             finally:
                 browser.close()
@@ -277,15 +316,42 @@ def test_the_fleet_administrators_live_view_shows_the_world_and_stops_it(tmp_pat
     try:
         info = world.info
         fleet = tmp_path / "fleet.toml"
-        fleet.write_text(tomli_w.dumps({
-            "name": "livetest", "security": {"mode": "plain"},
-            "administrator": {"host": "cam", "address": "127.0.0.1", "control_port": free_port(),
-                              "data_port": free_port()},
-            "hosts": [{"name": "cam", "address": "127.0.0.1", "adapters": [{"name": "hci0"}]}],
-            "robots": [{"name": n} for n in info["names"]]}), encoding="utf-8")
-        admin = subprocess.Popen([sys.executable, "-m", "deploy.cli", "loop", "admin", str(fleet), "--world-control",
-                                  info["control"], "--world-poses", info["poses"], "--duration", "120"],
-                                 cwd=Path(__file__).resolve().parents[1], stdout=subprocess.PIPE, text=True)
+        fleet.write_text(
+            tomli_w.dumps(
+                {
+                    "name": "livetest",
+                    "security": {"mode": "plain"},
+                    "administrator": {
+                        "host": "cam",
+                        "address": "127.0.0.1",
+                        "control_port": free_port(),
+                        "data_port": free_port(),
+                    },
+                    "hosts": [{"name": "cam", "address": "127.0.0.1", "adapters": [{"name": "hci0"}]}],
+                    "robots": [{"name": n} for n in info["names"]],
+                }
+            ),
+            encoding="utf-8",
+        )
+        admin = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "deploy.cli",
+                "loop",
+                "admin",
+                str(fleet),
+                "--world-control",
+                info["control"],
+                "--world-poses",
+                info["poses"],
+                "--duration",
+                "120",
+            ],
+            cwd=Path(__file__).resolve().parents[1],
+            stdout=subprocess.PIPE,
+            text=True,
+        )
         events = {}
         deadline = time.monotonic() + 60
         while "ready" not in events:

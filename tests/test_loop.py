@@ -27,9 +27,9 @@ from sim.world.client import PoseSubscriber
 from loophelp import wait_for, worker_processes, world_process
 
 PARAMS = with_variant(interpretation(), "anchor").replace(k_noise=0.0)
-SLACK_S = 0.12           # scheduling margin on a loaded 2-core machine
+SLACK_S = 0.12  # scheduling margin on a loaded 2-core machine
 LINK_INTERVAL_S = 0.075 + 0.03  # a stop may wait behind the BOLT's command interval, then
-                                # takes the emulated BOLT's actuation latency to act
+# takes the emulated BOLT's actuation latency to act
 
 
 def realtime_settings(**kw) -> LoopSettings:
@@ -219,9 +219,11 @@ def test_lost_workers_are_noticed_and_their_robots_stop(rig_factory) -> None:
 
 def lockstep_run(n: int, frames: int, seed: int) -> dict:
     settings = LoopSettings(clock="lockstep", frame_period_s=0.025, model=PARAMS)
-    with world_process(n, "lockstep", "--seed", str(seed)) as (_, info, world), \
-            LoopHub(settings, robots=range(n)) as hub, \
-            worker_processes(range(n), hub.endpoints, info):
+    with (
+        world_process(n, "lockstep", "--seed", str(seed)) as (_, info, world),
+        LoopHub(settings, robots=range(n)) as hub,
+        worker_processes(range(n), hub.endpoints, info),
+    ):
         hub.wait_ready(range(n), 60)
         loop = ClosedLoop(hub, list(range(n)), info["radius_m"], world=world)
         start = world.snapshot()
@@ -235,8 +237,15 @@ def lockstep_run(n: int, frames: int, seed: int) -> dict:
         end = loop.snapshot
         state = world.state()
         acks = {r: w.last_ack for r, w in hub.control.workers.items()}
-        return {"start": start, "end": end, "state": state, "acks": acks, "missing": missing,
-                "latency_ms": hub.latencies_ms(), "stages": stages}
+        return {
+            "start": start,
+            "end": end,
+            "state": state,
+            "acks": acks,
+            "missing": missing,
+            "latency_ms": hub.latencies_ms(),
+            "stages": stages,
+        }
 
 
 def test_lockstep_loop_moves_the_world_deterministically() -> None:

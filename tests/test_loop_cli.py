@@ -36,12 +36,20 @@ def test_world_rejects_bad_settings() -> None:
 def test_sigterm_while_connecting_exits_promptly(tmp_path) -> None:
     # Nothing listens on port 1: the link keeps retrying with backoff until told to stop.
     env = {**os.environ, "VISFLOCK_LOCK_DIR": str(tmp_path)}
-    p = subprocess.Popen(flock_argv("worker", "--robot", "0", "--link", "tcp://127.0.0.1:1", "--bt-adapter", "cli-test"),
-                         cwd=ROOT, stderr=subprocess.PIPE, text=True, env=env)
+    p = subprocess.Popen(
+        flock_argv("worker", "--robot", "0", "--link", "tcp://127.0.0.1:1", "--bt-adapter", "cli-test"),
+        cwd=ROOT,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=env,
+    )
     try:
         # The adapter lock file appears when the link starts connecting.
-        wait_for(lambda: (tmp_path / "visflock-bt-cli-test.lock").exists() or p.poll() is not None, 20,
-                 "the worker to start connecting")
+        wait_for(
+            lambda: (tmp_path / "visflock-bt-cli-test.lock").exists() or p.poll() is not None,
+            20,
+            "the worker to start connecting",
+        )
         assert p.poll() is None
         t0 = time.monotonic()
         p.send_signal(signal.SIGTERM)

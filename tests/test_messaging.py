@@ -49,8 +49,12 @@ def ctx():
 def handshake(pub: PanoramaPublisher, sub_recv, robot: int) -> None:
     """Publish probes until the subscriber has one (the subscription has propagated)."""
     # pub.service() lets the subscription through the publisher's topic gate (XPUB_MANUAL).
-    wait_for(lambda: sub_recv() is not None, 5, "the subscription to propagate",
-             between=lambda: (pub.service(), pub.publish(msg(robot, 0)), time.sleep(0.002)))
+    wait_for(
+        lambda: sub_recv() is not None,
+        5,
+        "the subscription to propagate",
+        between=lambda: (pub.service(), pub.publish(msg(robot, 0)), time.sleep(0.002)),
+    )
     while sub_recv() is not None:
         pass
 
@@ -74,8 +78,10 @@ def burst_then_read(pub: PanoramaPublisher, recv, robot: int, n: int) -> list[in
 def test_conflate_keeps_a_slow_worker_on_the_newest_panorama(ctx) -> None:
     # A deep publisher queue, so that nothing is dropped before it reaches the subscriber:
     # what is under test is what the subscriber keeps.
-    with PanoramaPublisher(ctx, "tcp://127.0.0.1:*", SocketSettings(sndhwm=100000, data_linger_ms=0)) as pub, \
-            PanoramaSubscriber(ctx, pub.endpoint, 4, SOCK) as sub:
+    with (
+        PanoramaPublisher(ctx, "tcp://127.0.0.1:*", SocketSettings(sndhwm=100000, data_linger_ms=0)) as pub,
+        PanoramaSubscriber(ctx, pub.endpoint, 4, SOCK) as sub,
+    ):
         handshake(pub, sub.recv, 4)
         got = burst_then_read(pub, sub.recv, 4, 2000)
     assert got[-1] == 2000
@@ -105,8 +111,10 @@ def test_without_conflate_the_backlog_is_delivered(ctx) -> None:
 
 
 def test_a_worker_sees_only_its_own_robot(ctx) -> None:
-    with PanoramaPublisher(ctx, "tcp://127.0.0.1:*", SOCK) as pub, \
-            PanoramaSubscriber(ctx, pub.endpoint, 1, SOCK) as sub:
+    with (
+        PanoramaPublisher(ctx, "tcp://127.0.0.1:*", SOCK) as pub,
+        PanoramaSubscriber(ctx, pub.endpoint, 1, SOCK) as sub,
+    ):
         handshake(pub, sub.recv, 1)
         # the subscriber keeps only the newest frame (CONFLATE), so a leaked frame published
         # before robot 1's would be hidden by it: the subscription's bytes must not be a prefix
@@ -139,6 +147,7 @@ class Dealer:
 def serve_until(server: ControlServer, condition, timeout_s: float, what: str, events: list):
     def step():
         events.extend(server.service(0.01))
+
     return wait_for(condition, timeout_s, what, between=step)
 
 
@@ -183,8 +192,12 @@ def test_control_server_handshake_heartbeats_and_loss(ctx) -> None:
             serve_until(server, lambda: any(e.kind == "returned" for e in events), 5, "its return", events)
             # Stop with acknowledgement.
             server.stop()
-            stop = wait_for(lambda: next((m for m in iter(w.recv, None) if isinstance(m, Stop)), None), 5, "STOP",
-                            between=lambda: events.extend(server.service(0.005)))
+            stop = wait_for(
+                lambda: next((m for m in iter(w.recv, None) if isinstance(m, Stop)), None),
+                5,
+                "STOP",
+                between=lambda: events.extend(server.service(0.005)),
+            )
             assert stop.epoch == 42
             w.client.send(StopAck(3, 42, True))
             serve_until(server, lambda: server.workers[3].stop_acked, 5, "the stop acknowledgement", events)
@@ -199,17 +212,19 @@ def test_control_server_refuses_impostors_and_garbage(ctx) -> None:
     with ControlServer(ctx, "tcp://127.0.0.1:*", settings, SOCK, epoch=1, robots={3}) as server:
         events: list = []
         impostor = Dealer(ctx, server.endpoint, 4)  # routing id robot-4, claims to be robot 3
-        stranger = Dealer(ctx, server.endpoint, 5)                           # not in this run
+        stranger = Dealer(ctx, server.endpoint, 5)  # not in this run
         raw = ctx.socket(zmq.DEALER)
         raw.setsockopt(zmq.LINGER, 0)
         raw.connect(server.endpoint)
         try:
+
             def tried():
                 impostor.client.send(Hello(3, 1, "h", 1, 1))
                 stranger.client.send(Hello(5, 1, "h", 1, 1))
                 raw.send(b"\xc1garbage")
                 raw.send_multipart([b"a", b"b"])
                 return server.invalid >= 3 and server.refused >= 1
+
             serve_until(server, tried, 5, "the rejections to be counted", events)
             assert server.workers == {} and events == []
             assert impostor.recv() is None and stranger.recv() is None

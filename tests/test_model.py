@@ -21,12 +21,18 @@ def quad(f, lo: float, hi: float) -> float:
     return float(0.5 * (hi - lo) * np.sum(GL_W * f(x)))
 
 
-@pytest.mark.parametrize("lo, width", [(-3.0, 0.4), (-0.2, 0.4), (2.9, 0.6), (3.1, 2.5), (-math.pi, 2 * math.pi), (1.0, 0.01)])
+@pytest.mark.parametrize(
+    "lo, width", [(-3.0, 0.4), (-0.2, 0.4), (2.9, 0.6), (3.1, 2.5), (-math.pi, 2 * math.pi), (1.0, 0.01)]
+)
 @pytest.mark.parametrize("eps", [0.0, 0.5, 1.0])
 def test_closed_forms_match_quadrature(lo: float, width: float, eps: float) -> None:
     hi = lo + width
-    assert K.int_sin_b(lo, hi, eps) == pytest.approx(quad(lambda p: (1 + eps * np.cos(p)) * np.sin(p), lo, hi), abs=1e-9)
-    assert K.int_cos_b(lo, hi, eps) == pytest.approx(quad(lambda p: (1 + eps * np.cos(p)) * np.cos(p), lo, hi), abs=1e-9)
+    assert K.int_sin_b(lo, hi, eps) == pytest.approx(
+        quad(lambda p: (1 + eps * np.cos(p)) * np.sin(p), lo, hi), abs=1e-9
+    )
+    assert K.int_cos_b(lo, hi, eps) == pytest.approx(
+        quad(lambda p: (1 + eps * np.cos(p)) * np.cos(p), lo, hi), abs=1e-9
+    )
 
 
 def test_attraction_term_matches_quadrature_of_the_integrand() -> None:
@@ -60,8 +66,20 @@ def test_alignment_term_matches_quadrature_of_the_integrand() -> None:
     trig = np.zeros((2, 5))
     K.object_trig(now[:, 0].copy(), now[:, 1].copy(), 2, trig)
     prev_half = np.sin(0.5 * (prev[:, 1] - prev[:, 0]))
-    w, _, n = K.alignment(now[:, 0].copy(), now[:, 1].copy(), 2, trig, prev[:, 0].copy(), prev[:, 1].copy(),
-                          prev_half, 2, 0.0, dt, kp, match)
+    w, _, n = K.alignment(
+        now[:, 0].copy(),
+        now[:, 1].copy(),
+        2,
+        trig,
+        prev[:, 0].copy(),
+        prev[:, 1].copy(),
+        prev_half,
+        2,
+        0.0,
+        dt,
+        kp,
+        match,
+    )
     assert n == 2
     assert w == pytest.approx(expected, abs=1e-9)
 
@@ -172,8 +190,17 @@ def objects(*pairs) -> Panorama:
 
 def match_of(now: Panorama, prev: Panorama, params: ModelParams, dt: float = 0.1) -> list[int]:
     m = np.zeros(max(now.count, 1), dtype=np.int64)
-    K.match_objects(now.edges[:, 0].copy(), now.edges[:, 1].copy(), now.count,
-                    prev.edges[:, 0].copy(), prev.edges[:, 1].copy(), prev.count, dt, kernel_params(params), m)
+    K.match_objects(
+        now.edges[:, 0].copy(),
+        now.edges[:, 1].copy(),
+        now.count,
+        prev.edges[:, 0].copy(),
+        prev.edges[:, 1].copy(),
+        prev.count,
+        dt,
+        kernel_params(params),
+        m,
+    )
     return m[: now.count].tolist()
 
 

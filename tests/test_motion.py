@@ -31,7 +31,7 @@ def test_a_path_is_followed_between_waypoints_and_held_at_its_ends() -> None:
     scene = AnchorScene(motion="path", path=((0.0, 0.0, 0.0), (10.0, 2.0, -4.0)))
     m = AnchorMotion(scene, (1.0, 1.0), A, 0.1)
     assert m.at(-5.0) == pytest.approx((1.0, 1.0))
-    assert m.at(5.0) == pytest.approx((1.5, 0.0))    # half way: (1, -2) radii
+    assert m.at(5.0) == pytest.approx((1.5, 0.0))  # half way: (1, -2) radii
     assert m.at(99.0) == pytest.approx((2.0, -1.0))  # the last waypoint, held
 
 

@@ -74,8 +74,9 @@ def video_frames(tmp_path, monkeypatch, scene_ns: list[int], every: int) -> tupl
 def test_the_video_counts_from_the_run_start_and_plays_lockstep_at_scene_pace(tmp_path, monkeypatch):
     period_ns = read_run_config(None).run.frame_period_s * NS
     every = 3
-    texts, fps, count = video_frames(tmp_path, monkeypatch,
-                                     [WORLD_START_NS + round(k * period_ns) for k in range(30)], every)
+    texts, fps, count = video_frames(
+        tmp_path, monkeypatch, [WORLD_START_NS + round(k * period_ns) for k in range(30)], every
+    )
     assert count == 10 and len(texts) == 10
     assert texts[0].startswith("t =    0.00 s")
     assert texts[1].startswith(f"t = {every * period_ns / NS:7.2f} s")
@@ -84,8 +85,9 @@ def test_the_video_counts_from_the_run_start_and_plays_lockstep_at_scene_pace(tm
 
 def test_a_video_of_skipped_frames_plays_at_the_rate_they_were_recorded(tmp_path, monkeypatch):
     # realtime on a slow machine: the loop took the world's frames 0.37 s apart, not 0.025 s
-    texts, fps, count = video_frames(tmp_path, monkeypatch,
-                                     [WORLD_START_NS + round(k * 0.37 * NS) for k in range(12)], 2)
+    texts, fps, count = video_frames(
+        tmp_path, monkeypatch, [WORLD_START_NS + round(k * 0.37 * NS) for k in range(12)], 2
+    )
     assert count == 6 and texts[0].startswith("t =    0.00 s") and texts[-1].startswith("t =    3.70 s")
     assert fps == pytest.approx(1 / 0.74, rel=1e-3)
     assert (count - 1) / fps == pytest.approx(3.70, rel=1e-3)  # the video lasts what the scene did
@@ -117,8 +119,9 @@ def test_set_avi_rate_refuses_what_is_not_an_avi(tmp_path):
 
 def test_the_live_page_counts_from_the_run_start(tmp_path):
     cfg = read_run_config(None, {"robots": 2})
-    vision = SimpleNamespace(calibration=SimpleNamespace(px_to_arena=lambda pts: np.asarray(pts, float) * 1e-3),
-                             anchor_m=None)
+    vision = SimpleNamespace(
+        calibration=SimpleNamespace(px_to_arena=lambda pts: np.asarray(pts, float) * 1e-3), anchor_m=None
+    )
     res = SimpleNamespace(xy_m=np.array([[0.0, 0.0], [0.1, 0.0]]), heading_m=np.array([0.0, 0.5]))
     with contextlib.ExitStack() as es:
         feed = LiveFeed(es, cfg, tmp_path, vision, lambda source: None, lambda: {}, lambda event: None)
@@ -138,8 +141,20 @@ def test_a_realtime_run_shows_one_clock_from_its_first_frame(tmp_path):
     frame 0, and the video lasts what the scene did."""
     duration_s = 6.0
     out = tmp_path / "run"
-    run = FlockRun(out, write_config(tmp_path / "run.toml", robots=3, duration_s=duration_s, clock="realtime",
-                                     seed=1, record_every=0, video_every=2, progress_s=0.5), tmp_path)
+    run = FlockRun(
+        out,
+        write_config(
+            tmp_path / "run.toml",
+            robots=3,
+            duration_s=duration_s,
+            clock="realtime",
+            seed=1,
+            record_every=0,
+            video_every=2,
+            progress_s=0.5,
+        ),
+        tmp_path,
+    )
     states = []
     try:
         deadline = time.monotonic() + 240

@@ -50,13 +50,16 @@ def test_hues_and_names():
         rgb_hue_deg((10, 10, 10))
 
 
-@pytest.mark.parametrize("kwargs, match", [
-    ({"robots": 37}, "only 36 patterns"),
-    ({"colours": ((255, 0, 0), (255, 20, 0))}, "within 20 deg"),
-    ({"colours": ((255, 0, 0), (128, 128, 128))}, "grey has no hue"),
-    ({"colours": ((255, 0, 0), (0, 300, 0))}, r"colours\[1\]"),
-    ({"robots": 0}, "palette.robots"),
-])
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        ({"robots": 37}, "only 36 patterns"),
+        ({"colours": ((255, 0, 0), (255, 20, 0))}, "within 20 deg"),
+        ({"colours": ((255, 0, 0), (128, 128, 128))}, "grey has no hue"),
+        ({"colours": ((255, 0, 0), (0, 300, 0))}, r"colours\[1\]"),
+        ({"robots": 0}, "palette.robots"),
+    ],
+)
 def test_invalid_palettes_name_the_problem(kwargs, match):
     with pytest.raises(ConfigError, match=match):
         PaletteConfig(**kwargs)

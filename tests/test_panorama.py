@@ -226,7 +226,10 @@ def test_a_rotated_panorama_is_the_view_from_the_turned_body() -> None:
             d = np.minimum(d, np.abs(d - 2 * math.pi))
             assert d.max() < 1e-9, trial
             assert np.allclose(got.edges[:, 1] - got.edges[:, 0], exp.edges[:, 1] - exp.edges[:, 0], atol=1e-9)
-            assert np.abs(got.anchor - exp.anchor).max() < 1e-9 or np.abs(np.abs(got.anchor - exp.anchor) - 2 * math.pi).max() < 1e-9
+            assert (
+                np.abs(got.anchor - exp.anchor).max() < 1e-9
+                or np.abs(np.abs(got.anchor - exp.anchor) - 2 * math.pi).max() < 1e-9
+            )
     from shared.panorama import Panorama
 
     full = Panorama.from_edges([[-math.pi, math.pi]])
@@ -254,16 +257,29 @@ def test_panorama_edge_trig_from_the_geometry_is_the_edges_cos_and_sin(compiled:
         size = n - 1
         rise, fall, count = np.zeros((n, size)), np.zeros((n, size)), np.zeros(n, dtype=np.int64)
         slot_trig, edge_trig = np.zeros((n, size, 4)), np.zeros((n, size + 1, 5))
-        k.panoramas(pos[:, 0].copy(), pos[:, 1].copy(), h, np.cos(h), np.sin(h), n, 1.0, rise, fall, count,
-                    True, slot_trig, edge_trig, np.zeros((3, size), dtype=np.int64))
+        k.panoramas(
+            pos[:, 0].copy(),
+            pos[:, 1].copy(),
+            h,
+            np.cos(h),
+            np.sin(h),
+            n,
+            1.0,
+            rise,
+            fall,
+            count,
+            True,
+            slot_trig,
+            edge_trig,
+            np.zeros((3, size), dtype=np.int64),
+        )
         for i in range(n):
-            r, f = rise[i, :count[i]], fall[i, :count[i]]
-            got = edge_trig[i, :count[i]]
+            r, f = rise[i, : count[i]], fall[i, : count[i]]
+            got = edge_trig[i, : count[i]]
             want = np.stack([np.cos(r), np.sin(r), np.cos(f), np.sin(f), np.sin(0.5 * (f - r))], axis=1)
             assert np.abs(got - want).max() < 1e-12, (scene, i)
             checked += count[i]
     assert checked > 500
-
 
 
 def _reference_problem(rows, disjoint):
@@ -298,8 +314,11 @@ def test_edge_row_checks_refuse_exactly_what_the_rules_refuse():
         for _ in range(int(rng.integers(0, 3))):
             if rows:
                 q, side = int(rng.integers(0, len(rows))), int(rng.integers(0, 2))
-                rows[q][side] = special[int(rng.integers(0, len(special)))] if rng.random() < 0.5 else \
-                    rows[q][side] + float(rng.normal(0, 1.0))
+                rows[q][side] = (
+                    special[int(rng.integers(0, len(special)))]
+                    if rng.random() < 0.5
+                    else rows[q][side] + float(rng.normal(0, 1.0))
+                )
         for disjoint in (True, False):
             want = _reference_problem(rows, disjoint)
             seen[want] += 1

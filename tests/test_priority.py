@@ -82,8 +82,14 @@ def fifo_child(code: str) -> dict:
     if not fifo_permitted():
         pytest.skip("SCHED_FIFO not permitted for this user (root, CAP_SYS_NICE or ulimit -r)")
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, cwd=root,
-                         env={**os.environ, "PYTHONPATH": root})
+    res = subprocess.run(
+        [sys.executable, "-c", code],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        cwd=root,
+        env={**os.environ, "PYTHONPATH": root},
+    )
     assert res.returncode == 0, res.stderr
     return json.loads(res.stdout)
 
@@ -199,9 +205,21 @@ def test_a_fifo_run_puts_the_workers_at_its_priority_and_the_administrator_one_b
 
     out = tmp_path / "out"
     # 3 s: the checks need frame 40 (1 s); the rest shows the run completes under the policies
-    run = FlockRun(out, write_config(tmp_path / "run.toml", robots=2, duration_s=3.0, clock="lockstep",
-                                     record_every=0, video_every=0, progress_s=0.3, loop_fifo_priority=5,
-                                     world_idle=True), tmp_path)
+    run = FlockRun(
+        out,
+        write_config(
+            tmp_path / "run.toml",
+            robots=2,
+            duration_s=3.0,
+            clock="lockstep",
+            record_every=0,
+            video_every=0,
+            progress_s=0.3,
+            loop_fifo_priority=5,
+            world_idle=True,
+        ),
+        tmp_path,
+    )
     fifo = os.SCHED_FIFO
     try:
         run.wait_frame(40, 180)

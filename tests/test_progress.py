@@ -117,12 +117,15 @@ def test_a_compile_shows_its_line_and_is_timed(tmp_path: Path, terminal, monkeyp
     fresh process compiles nothing."""
     master, tty = terminal
     module = "h9_progress_kernels"
-    (tmp_path / f"{module}.py").write_text(textwrap.dedent("""
+    (tmp_path / f"{module}.py").write_text(
+        textwrap.dedent("""
         KERNELS = ("twice",)
 
         def twice(x):
             return 2.0 * x
-    """), encoding="utf-8")
+    """),
+        encoding="utf-8",
+    )
     monkeypatch.syspath_prepend(str(tmp_path))
     monkeypatch.setenv("VISFLOCK_CACHE", str(tmp_path / "cache"))
     monkeypatch.setattr(sys, "stderr", tty)
@@ -130,10 +133,19 @@ def test_a_compile_shows_its_line_and_is_timed(tmp_path: Path, terminal, monkeyp
     assert "twice" in COMPILE_TIMES_S
     assert "compiling twice" in read_all(master, 0.5)
     again = subprocess.run(
-        [sys.executable, "-c", f"from shared.compile import COMPILE_TIMES_S, compiled; "
-                               f"compiled({module!r}).twice(1.5); print(sorted(COMPILE_TIMES_S))"],
-        cwd=ROOT, capture_output=True, text=True, timeout=120, check=True,
-        env={**os.environ, "PYTHONPATH": f"{ROOT}{os.pathsep}{tmp_path}"})
+        [
+            sys.executable,
+            "-c",
+            f"from shared.compile import COMPILE_TIMES_S, compiled; "
+            f"compiled({module!r}).twice(1.5); print(sorted(COMPILE_TIMES_S))",
+        ],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=120,
+        check=True,
+        env={**os.environ, "PYTHONPATH": f"{ROOT}{os.pathsep}{tmp_path}"},
+    )
     assert again.stdout.strip() == "[]", again.stdout  # loaded from the shared disk cache
 
 
@@ -141,9 +153,28 @@ def test_json_on_stdout_stays_json_with_progress_on_a_terminal(tmp_path: Path) -
     """stderr a terminal (progress shown there), stdout a pipe: stdout is the JSON alone."""
     master, slave = open_terminal()
     try:
-        proc = subprocess.Popen([sys.executable, "-m", "deploy.cli", "sim", "run", "--k-att", "0.07", "--k-par",
-                                 "0.16", "--time", "40", "--out", str(tmp_path / "run"), "--json"],
-                                cwd=ROOT, stdout=subprocess.PIPE, stderr=slave, text=True)
+        proc = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "deploy.cli",
+                "sim",
+                "run",
+                "--k-att",
+                "0.07",
+                "--k-par",
+                "0.16",
+                "--time",
+                "40",
+                "--out",
+                str(tmp_path / "run"),
+                "--json",
+            ],
+            cwd=ROOT,
+            stdout=subprocess.PIPE,
+            stderr=slave,
+            text=True,
+        )
         os.close(slave)
         slave = -1
         shown = []
@@ -163,8 +194,25 @@ def test_json_on_stdout_stays_json_with_progress_on_a_terminal(tmp_path: Path) -
 
 
 def test_commands_print_no_progress_off_a_terminal(tmp_path: Path) -> None:
-    result = flock("sim", "sweep", "--k-att", "0.1:0.2:2", "--k-par", "0.1", "--repeats", "1", "--time", "20",
-                   "--window", "10", "--workers", "1", "--out", str(tmp_path / "sweep"), "--json")
+    result = flock(
+        "sim",
+        "sweep",
+        "--k-att",
+        "0.1:0.2:2",
+        "--k-par",
+        "0.1",
+        "--repeats",
+        "1",
+        "--time",
+        "20",
+        "--window",
+        "10",
+        "--workers",
+        "1",
+        "--out",
+        str(tmp_path / "sweep"),
+        "--json",
+    )
     assert result.returncode == 0
     json.loads(result.stdout)
     # the one line announcing the sweep's size, and no bar's carriage returns
@@ -183,17 +231,41 @@ def test_flock_sim_warm_leaves_nothing_for_the_first_run_to_compile(tmp_path: Pa
         return {str(p): p.stat().st_mtime_ns for p in cache.rglob("*.nbc")}
 
     def flock_sim(*args: str) -> subprocess.CompletedProcess:
-        return subprocess.run([sys.executable, "-m", "deploy.cli", "sim", *args], cwd=ROOT, env=env,
-                              capture_output=True, text=True, timeout=600, check=True)
+        return subprocess.run(
+            [sys.executable, "-m", "deploy.cli", "sim", *args],
+            cwd=ROOT,
+            env=env,
+            capture_output=True,
+            text=True,
+            timeout=600,
+            check=True,
+        )
 
     warm = flock_sim("warm")
     assert "compiling step_batch" in warm.stderr and "simulator kernels compiled in" in warm.stderr
     before = compiled_files()
     assert before
-    run = flock_sim("run", "--k-att", "0.07", "--k-par", "0.16", "--time", "40", "--out", str(tmp_path / "run"),
-                    "--json")
-    sweep = flock_sim("sweep", "--k-att", "0.1:0.2:2", "--k-par", "0.1", "--repeats", "1", "--time", "20",
-                      "--window", "10", "--workers", "2", "--out", str(tmp_path / "sweep"), "--json")
+    run = flock_sim(
+        "run", "--k-att", "0.07", "--k-par", "0.16", "--time", "40", "--out", str(tmp_path / "run"), "--json"
+    )
+    sweep = flock_sim(
+        "sweep",
+        "--k-att",
+        "0.1:0.2:2",
+        "--k-par",
+        "0.1",
+        "--repeats",
+        "1",
+        "--time",
+        "20",
+        "--window",
+        "10",
+        "--workers",
+        "2",
+        "--out",
+        str(tmp_path / "sweep"),
+        "--json",
+    )
     for proc in (run, sweep):
         assert "compiling" not in proc.stderr
         json.loads(proc.stdout)

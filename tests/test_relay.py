@@ -33,7 +33,9 @@ from sim.world.bolt import EmulatedBolt
 from clihelp import flock
 from loophelp import wait_for
 
-pytestmark = pytest.mark.filterwarnings("ignore::pytest.PytestUnhandledThreadExceptionWarning")  # spherov2's sender thread dies with its link
+pytestmark = pytest.mark.filterwarnings(
+    "ignore::pytest.PytestUnhandledThreadExceptionWarning"
+)  # spherov2's sender thread dies with its link
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 ADAPTER = "hci3"
@@ -61,8 +63,12 @@ class RunningRelay:
 
     def __init__(self, radio: EmulatedRadio, tmp_path, release=None, **cfg) -> None:
         self.radio = radio
-        self.relay = Relay(RelayConfig(**{"adapter": ADAPTER, "port": 0, **cfg}), *radio.backends, release=release,
-                           lock_dir=str(tmp_path))
+        self.relay = Relay(
+            RelayConfig(**{"adapter": ADAPTER, "port": 0, **cfg}),
+            *radio.backends,
+            release=release,
+            lock_dir=str(tmp_path),
+        )
         self.loop = asyncio.new_event_loop()
         self.thread = threading.Thread(target=self.loop.run_forever, daemon=True)
 
@@ -78,17 +84,29 @@ class RunningRelay:
         self.loop.close()
 
     def link(self, robot: int, client_lock: str = "relay-client", **kw) -> SpheroLink:
-        return SpheroLink(LinkConfig(transport="tcp", name=f"SB-R{robot:03d}", tcp_host="127.0.0.1",
-                                     tcp_port=self.port, bt_adapter=client_lock, **kw))
+        return SpheroLink(
+            LinkConfig(
+                transport="tcp",
+                name=f"SB-R{robot:03d}",
+                tcp_host="127.0.0.1",
+                tcp_port=self.port,
+                bt_adapter=client_lock,
+                **kw,
+            )
+        )
 
     def bolt(self, robot: int) -> dict:
         """A consistent view of one emulated BOLT."""
         with self.radio.lock:
             b = self.radio.bolts[f"EE:00:00:00:00:{robot:02X}"]
             last = b.last_received
-            return {"connected": b.connected, "speed": None if last is None else last.speed,
-                    "heading": None if last is None else last.heading_deg, "counts": dict(b.counts),
-                    "events": list(b.events)}
+            return {
+                "connected": b.connected,
+                "speed": None if last is None else last.speed,
+                "heading": None if last is None else last.heading_deg,
+                "counts": dict(b.counts),
+                "events": list(b.events),
+            }
 
 
 def test_connect_drive_and_a_clean_close_stops_and_disconnects(tmp_path) -> None:
@@ -117,8 +135,13 @@ def test_a_client_killed_with_sigkill_gets_its_robot_stopped_and_disconnected(tm
     radio = EmulatedRadio(bolts(2))
     with RunningRelay(radio, tmp_path) as r:
         env = dict(os.environ, PYTHONPATH=ROOT)
-        p = subprocess.Popen([sys.executable, CLIENT, "127.0.0.1", str(r.port), "SB-R001", "180", "70",
-                              "relay-client-proc"], stdout=subprocess.PIPE, env=env, cwd=ROOT, text=True)
+        p = subprocess.Popen(
+            [sys.executable, CLIENT, "127.0.0.1", str(r.port), "SB-R001", "180", "70", "relay-client-proc"],
+            stdout=subprocess.PIPE,
+            env=env,
+            cwd=ROOT,
+            text=True,
+        )
         try:
             assert p.stdout.readline().strip() == "driving"
             assert r.bolt(1)["speed"] == 70 and r.bolt(1)["connected"]
@@ -209,8 +232,17 @@ def test_a_restarted_relay_is_used_at_once_not_after_the_grown_backoff(tmp_path)
 
     port = free_port()
     radio = EmulatedRadio(bolts(1))
-    link = SpheroLink(LinkConfig(transport="tcp", name="SB-R000", tcp_host="127.0.0.1", tcp_port=port,
-                                 bt_adapter="relay-client", backoff_initial_s=0.05, backoff_max_s=60.0))
+    link = SpheroLink(
+        LinkConfig(
+            transport="tcp",
+            name="SB-R000",
+            tcp_host="127.0.0.1",
+            tcp_port=port,
+            bt_adapter="relay-client",
+            backoff_initial_s=0.05,
+            backoff_max_s=60.0,
+        )
+    )
     with link:
         with pytest.raises(DeadlineError):
             link.connect(timeout_s=0.01)  # starts the link; it keeps trying on its own
@@ -255,8 +287,11 @@ def test_when_bleak_cannot_disconnect_the_robot_is_released_at_the_stack(tmp_pat
             link.connect(timeout_s=20)
             assert link.wait_delivered(link.drive(5, 40), 10)
         # the relay counts the release once the stack's call has returned, after the robot let go
-        wait_for(lambda: not r.bolt(0)["connected"] and r.relay.counts["released"] + r.relay.counts["release_errors"],
-                 10, "the robot released")
+        wait_for(
+            lambda: not r.bolt(0)["connected"] and r.relay.counts["released"] + r.relay.counts["release_errors"],
+            10,
+            "the robot released",
+        )
         assert [x.address for x in release.calls] == ["EE:00:00:00:00:00"]
         assert release.calls[0].adapter == ADAPTER and r.relay.counts["released"] == 1
         assert r.bolt(0)["speed"] == 0
@@ -281,8 +316,10 @@ def test_connections_beyond_the_limit_are_closed_and_garbage_ends_only_its_own(t
     with RunningRelay(radio, tmp_path, max_clients=2) as r:
         with r.link(0) as link:
             link.connect(timeout_s=20)  # one connection held by the link
-            with socket.create_connection(("127.0.0.1", r.port), timeout=5) as idle, \
-                    socket.create_connection(("127.0.0.1", r.port), timeout=5) as extra:
+            with (
+                socket.create_connection(("127.0.0.1", r.port), timeout=5) as idle,
+                socket.create_connection(("127.0.0.1", r.port), timeout=5) as extra,
+            ):
                 assert extra.recv(1) == b""  # over the limit: closed at once
                 idle.sendall(b"\x7fnot spherov2")  # not the protocol: that connection ends
                 assert idle.recv(1) == b""
@@ -299,8 +336,14 @@ def test_config_names_the_key() -> None:
 
 def test_flock_relay_serves_and_stops_on_sigterm() -> None:
     env = dict(os.environ, PYTHONPATH=ROOT)
-    p = subprocess.Popen([sys.executable, "-m", "deploy.cli", "relay", "--adapter", "hci9", "--port", "0"],
-                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env, cwd=ROOT, text=True)
+    p = subprocess.Popen(
+        [sys.executable, "-m", "deploy.cli", "relay", "--adapter", "hci9", "--port", "0"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        env=env,
+        cwd=ROOT,
+        text=True,
+    )
     try:
         ready = json.loads(p.stdout.readline())
         assert ready["event"] == "ready" and ready["adapter"] == "hci9" and ready["port"] > 0

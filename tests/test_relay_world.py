@@ -30,7 +30,9 @@ from sim.world.bleak_backend import WorldRadio
 
 from loophelp import wait_for, world_process
 
-pytestmark = pytest.mark.filterwarnings("ignore::pytest.PytestUnhandledThreadExceptionWarning")  # spherov2's sender thread dies with its link
+pytestmark = pytest.mark.filterwarnings(
+    "ignore::pytest.PytestUnhandledThreadExceptionWarning"
+)  # spherov2's sender thread dies with its link
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 ENV = dict(os.environ, PYTHONPATH=ROOT)
@@ -40,21 +42,48 @@ CLIENT = os.path.join(ROOT, "tests", "link_client.py")  # a robot link in a proc
 
 def test_a_killed_client_behind_the_relay_gets_its_world_robot_stopped(tmp_path) -> None:
     with world_process(2, "realtime") as (_, info, world):
-        relay = subprocess.Popen([sys.executable, "-m", "deploy.cli", "relay", "--adapter", "hci0", "--port", "0",
-                                  "--world", f"{info['tcp_host']}:{info['tcp_port']}", "--world-control",
-                                  info["control"]], stdout=subprocess.PIPE, env=dict(ENV, VISFLOCK_LOCK_DIR=str(tmp_path)),
-                                 cwd=ROOT, text=True)
+        relay = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "deploy.cli",
+                "relay",
+                "--adapter",
+                "hci0",
+                "--port",
+                "0",
+                "--world",
+                f"{info['tcp_host']}:{info['tcp_port']}",
+                "--world-control",
+                info["control"],
+            ],
+            stdout=subprocess.PIPE,
+            env=dict(ENV, VISFLOCK_LOCK_DIR=str(tmp_path)),
+            cwd=ROOT,
+            text=True,
+        )
         client = None
         try:
             ready = json.loads(relay.stdout.readline())
             assert ready["event"] == "ready", ready
             port = ready["port"]
-            client = subprocess.Popen([sys.executable, CLIENT, "127.0.0.1", str(port), info["names"][0], "270", "60",
-                                       "relay-world-client"],
-                                      stdout=subprocess.PIPE, env=ENV, cwd=ROOT, text=True)
+            client = subprocess.Popen(
+                [sys.executable, CLIENT, "127.0.0.1", str(port), info["names"][0], "270", "60", "relay-world-client"],
+                stdout=subprocess.PIPE,
+                env=ENV,
+                cwd=ROOT,
+                text=True,
+            )
             assert client.stdout.readline().strip() == "driving"
-            with SpheroLink(LinkConfig(transport="tcp", name=info["names"][1], tcp_host="127.0.0.1",
-                                       tcp_port=port, bt_adapter="relay-world-other")) as other:
+            with SpheroLink(
+                LinkConfig(
+                    transport="tcp",
+                    name=info["names"][1],
+                    tcp_host="127.0.0.1",
+                    tcp_port=port,
+                    bt_adapter="relay-world-other",
+                )
+            ) as other:
                 other.connect(timeout_s=20)
                 assert other.wait_delivered(other.drive(90, 40), 10)
                 wait_for(lambda: world.state()["robots"][0]["drive"]["speed"] == 60, 5, "robot 0 driving")
@@ -90,8 +119,9 @@ def test_a_scan_started_while_the_world_is_down_finds_the_robot_once_the_world_i
 
     def find() -> None:
         # bleak's real scanner front end: the relay's FIND of a worker that reconnects
-        found.append(asyncio.run(bleak.BleakScanner.find_device_by_name("SB-E001", 30.0,
-                                                                        backend=radio.scanner_backend)))
+        found.append(
+            asyncio.run(bleak.BleakScanner.find_device_by_name("SB-E001", 30.0, backend=radio.scanner_backend))
+        )
 
     t = threading.Thread(target=find, daemon=True)
     t.start()

@@ -33,8 +33,23 @@ def study(out: Path, *args: str) -> dict:
 
 
 def test_reduced_study_of_the_default_reading(tmp_path: Path) -> None:
-    report = study(tmp_path / "study", "--k-att", "0.05:0.25:3", "--k-par", "0.05:0.25:3", "--repeats", "1",
-                   "--time", "600", "--window", "300", "--ref-repeats", "4", "--ref-time", "2000")
+    report = study(
+        tmp_path / "study",
+        "--k-att",
+        "0.05:0.25:3",
+        "--k-par",
+        "0.05:0.25:3",
+        "--repeats",
+        "1",
+        "--time",
+        "600",
+        "--window",
+        "300",
+        "--ref-repeats",
+        "4",
+        "--ref-time",
+        "2000",
+    )
     assert report["label"] == "efference"
     assert report["total"] == 16 and set(report["claims"]) == {"strict", "paper-text"}
     for rules, rows in report["claims"].items():
@@ -75,15 +90,31 @@ def test_the_default_reading_mills_where_the_paper_does_and_self_referred_does_n
     assert phases["self-referred", "milling"]["milling"] <= 1, phases
 
 
-REPRODUCED = ("supplemented: swarming at (0.25, 0.04)", "supplemented: milling at (0.07, 0.16)",
-              "avoidance removes the bistable region", "avoidance lowers opacity", "the delay widens swarming")
+REPRODUCED = (
+    "supplemented: swarming at (0.25, 0.04)",
+    "supplemented: milling at (0.07, 0.16)",
+    "avoidance removes the bistable region",
+    "avoidance lowers opacity",
+    "the delay widens swarming",
+)
 
 
 @pytest.mark.slow
 @pytest.mark.timeout(3 * 3600)
 def test_study_of_the_default_reading(tmp_path: Path) -> None:
-    report = study(tmp_path / "study", "--k-att", "0.02:0.3:6", "--k-par", "0.02:0.3:6", "--repeats", "2",
-                   "--time", "2000", "--ref-repeats", "10")
+    report = study(
+        tmp_path / "study",
+        "--k-att",
+        "0.02:0.3:6",
+        "--k-par",
+        "0.02:0.3:6",
+        "--repeats",
+        "2",
+        "--time",
+        "2000",
+        "--ref-repeats",
+        "10",
+    )
     by_claim = {row["claim"]: row for row in report["claims"]["strict"]}
     for claim in REPRODUCED:
         assert by_claim[claim]["pass"], by_claim[claim]

@@ -33,11 +33,14 @@ from clihelp import flock
 TYPICAL = {"swarming": (0.1, 0.1), "schooling": (0.9, 0.1), "milling": (0.1, 0.8), "bistable": (0.5, 0.4)}
 
 
-def runs_of(phases: list[str], collisions: float = 0.3, whole: float = 0.1,
-            means: dict[str, tuple[float, float]] | None = None) -> list[dict]:
+def runs_of(
+    phases: list[str], collisions: float = 0.3, whole: float = 0.1, means: dict[str, tuple[float, float]] | None = None
+) -> list[dict]:
     means = {**TYPICAL, **(means or {})}
-    return [{"phase": p, "P": means[p][0], "M": means[p][1], "O": 0.2, "collisions": collisions,
-             "collisions_whole": whole} for p in phases]
+    return [
+        {"phase": p, "P": means[p][0], "M": means[p][1], "O": 0.2, "collisions": collisions, "collisions_whole": whole}
+        for p in phases
+    ]
 
 
 def grid(phases: list[list[list[str]]], opacity: float = 0.2) -> dict:
@@ -46,8 +49,14 @@ def grid(phases: list[list[list[str]]], opacity: float = 0.2) -> dict:
     P = np.vectorize(lambda p: TYPICAL[p][0])(np.array(phases))
     M = np.vectorize(lambda p: TYPICAL[p][1])(np.array(phases))
     n_att, n_par = codes.shape[:2]
-    return {"phase": codes, "P": P, "M": M, "O": np.full(codes.shape, opacity),
-            "k_att": np.linspace(0.0, 0.3, n_att), "k_par": np.linspace(0.0, 0.3, n_par)}
+    return {
+        "phase": codes,
+        "P": P,
+        "M": M,
+        "O": np.full(codes.shape, opacity),
+        "k_att": np.linspace(0.0, 0.3, n_att),
+        "k_par": np.linspace(0.0, 0.3, n_par),
+    }
 
 
 def uniform_panels(phase: str = "swarming") -> dict:
@@ -139,8 +148,15 @@ def test_collisions_per_phase_are_whole_runs_one_value_per_phase() -> None:
     with pytest.raises(InputError):
         collisions_per_phase({"milling": []})
     # windows pooled (strict) collide 30 % of the time; whole runs as above (paper-text)
-    refs = refs_of(**{name: [*runs_of(["swarming"], collisions=0.3, whole=w[0]),
-                              *runs_of(["swarming"], collisions=0.3, whole=w[1])] for name, w in whole.items()})
+    refs = refs_of(
+        **{
+            name: [
+                *runs_of(["swarming"], collisions=0.3, whole=w[0]),
+                *runs_of(["swarming"], collisions=0.3, whole=w[1]),
+            ]
+            for name, w in whole.items()
+        }
+    )
     strict = score_claims(uniform_panels(), refs, "strict")
     paper = score_claims(uniform_panels(), refs, "paper-text")
     assert verdict(strict, "collisions_overall") == (0.3, False)
@@ -167,9 +183,29 @@ def test_every_claim_is_scored_under_both_rule_sets_with_the_papers_words() -> N
 @pytest.mark.timeout(300)
 def test_a_reduced_study_scores_both_rule_sets_from_the_same_runs(tmp_path: Path) -> None:
     out = tmp_path / "study"
-    result = flock("sim", "study", "--out", str(out), "--json", "--k-att", "0.05:0.25:2", "--k-par",
-                   "0.05:0.25:2", "--repeats", "1", "--time", "300", "--window", "300", "--ref-repeats", "3",
-                   "--ref-time", "600", "--workers", "1")
+    result = flock(
+        "sim",
+        "study",
+        "--out",
+        str(out),
+        "--json",
+        "--k-att",
+        "0.05:0.25:2",
+        "--k-par",
+        "0.05:0.25:2",
+        "--repeats",
+        "1",
+        "--time",
+        "300",
+        "--window",
+        "300",
+        "--ref-repeats",
+        "3",
+        "--ref-time",
+        "600",
+        "--workers",
+        "1",
+    )
     assert result.returncode == 0, result.stderr[-3000:]
     report = json.loads(result.stdout)
     assert set(report["claims"]) == {"strict", "paper-text"}
@@ -186,4 +222,7 @@ def test_a_reduced_study_scores_both_rule_sets_from_the_same_runs(tmp_path: Path
         strict_value = next(r["value"] for r in report["claims"]["strict"] if r["key"] == f"ref_{name}")
         assert strict_value == round(ref["counts"].get(name, 0) / 3, 3)
     md = (out / "claims.md").read_text()
-    assert f"strict: {report['passed']['strict']} of 16 claims pass; paper-text: {report['passed']['paper-text']} of 16." in md
+    assert (
+        f"strict: {report['passed']['strict']} of 16 claims pass; paper-text: {report['passed']['paper-text']} of 16."
+        in md
+    )

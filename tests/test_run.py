@@ -93,8 +93,12 @@ def test_a_killed_worker_is_noticed_its_robot_stops_the_others_carry_on(records)
     # its panoramas stop; the others' keep coming and are acted on with commands to drive
     assert all(KILLED not in f["published"] for f in after)
     for r in (0, 2):
-        driving = [a for f in after for a in acks_of(f)
-                   if a.robot == r and a.state == STATE_DRIVING and a.queued_ns and a.speed > 0]
+        driving = [
+            a
+            for f in after
+            for a in acks_of(f)
+            if a.robot == r and a.state == STATE_DRIVING and a.queued_ns and a.speed > 0
+        ]
         assert len(driving) >= 20, r
     # the robot stopped: its link dropped with its worker, the emulated BOLT stopped at once
     # (its speed decays with the BOLT's 0.25 s speed lag); the others still roll
@@ -122,8 +126,9 @@ def test_the_emulator_decoded_what_spherov2_sent_for_every_worker(interrupted, r
             continue
         # lockstep: a worker answers after its BOLT acknowledged the command; the newest one
         # acknowledged before the world was asked is the one the BOLT must show
-        sent = sorted((a for (robot, _), a in acks.items() if robot == r and a.queued_ns and a.delivered_ns),
-                      key=lambda a: a.seq)
+        sent = sorted(
+            (a for (robot, _), a in acks.items() if robot == r and a.queued_ns and a.delivered_ns), key=lambda a: a.seq
+        )
         last = [a for a in sent if a.delivered_ns <= snapshot["asked_ns"]][-1]
         assert state[r]["last_received"]["heading_deg"] == last.heading_deg
         assert state[r]["last_received"]["speed"] == last.speed == 18  # 0.14 m/s at 2 m/s per 255
@@ -134,10 +139,19 @@ def test_the_run_folder(interrupted, summary):
     cfg = tomllib.loads((out / "config.toml").read_text())
     assert cfg["run"]["robots"] == 3 and cfg["world"]["robots"] == 3 and cfg["loop"]["clock"] == "lockstep"
     assert cfg["world"]["dynamics"]["actuation_latency_s"] == pytest.approx(0.6 - 0.075 / 2)
-    roles = sorted((p["role"], p["robot"] if p["robot"] is not None else -1) for p in json.loads(
-        (out / "processes.json").read_text()))
-    assert roles == [("administrator", -1), ("camera", -1), ("supervisor", -1), ("worker", 0), ("worker", 1),
-                     ("worker", 2), ("world", -1)]
+    roles = sorted(
+        (p["role"], p["robot"] if p["robot"] is not None else -1)
+        for p in json.loads((out / "processes.json").read_text())
+    )
+    assert roles == [
+        ("administrator", -1),
+        ("camera", -1),
+        ("supervisor", -1),
+        ("worker", 0),
+        ("worker", 1),
+        ("worker", 2),
+        ("world", -1),
+    ]
     for p in json.loads((out / "processes.json").read_text()):
         assert p["pid"] > 0 and p["host"]
     for key in ("phase", "P", "M", "O", "collisions", "frames", "stale_dropped", "invalid_dropped"):
@@ -193,9 +207,20 @@ def seed_11(tmp_path_factory) -> dict:
     runs: dict[str, FlockRun] = {}
     try:
         for name, duration in (("a", 3.0), ("killed", 60.0)):
-            runs[name] = FlockRun(base / name, write_config(base / f"{name}.toml", robots=2, duration_s=duration,
-                                                            clock="lockstep", seed=11, record_every=0, video_every=0,
-                                                            progress_s=0.3), base)
+            runs[name] = FlockRun(
+                base / name,
+                write_config(
+                    base / f"{name}.toml",
+                    robots=2,
+                    duration_s=duration,
+                    clock="lockstep",
+                    seed=11,
+                    record_every=0,
+                    video_every=0,
+                    progress_s=0.3,
+                ),
+                base,
+            )
         killed = runs["killed"]
         killed.wait_frame(60, 120)
         procs = killed.processes()
@@ -265,12 +290,20 @@ def scenes(tmp_path_factory) -> dict[str, list[dict]]:
     agents (neither changes what the other's test checks: the anchor's channel is occluded by
     no disc, and the anchor is no disc among the edges), a guard dog, the anchor seen as an
     individual."""
-    return lockstep_frames(tmp_path_factory.mktemp("scenes"), {
-        "anchor-virtual": dict(robots=3, duration_s=2.0, seed=5, virtual={"agents": 30, "disc_radius_a": 20.0},
-                               anchor={"motion": "circle", "circle_radius_a": 10.0, "circle_period_tu": 20.0}),
-        "guard": dict(robots=3, duration_s=2.0, seed=6, anchor=GUARD),
-        "individual": dict(robots=3, duration_s=1.5, seed=4, anchor={"seen_as": "individual"}),
-    })
+    return lockstep_frames(
+        tmp_path_factory.mktemp("scenes"),
+        {
+            "anchor-virtual": dict(
+                robots=3,
+                duration_s=2.0,
+                seed=5,
+                virtual={"agents": 30, "disc_radius_a": 20.0},
+                anchor={"motion": "circle", "circle_radius_a": 10.0, "circle_period_tu": 20.0},
+            ),
+            "guard": dict(robots=3, duration_s=2.0, seed=6, anchor=GUARD),
+            "individual": dict(robots=3, duration_s=1.5, seed=4, anchor={"seen_as": "individual"}),
+        },
+    )
 
 
 def test_a_moving_anchor_is_what_the_workers_see(scenes):
@@ -393,8 +426,14 @@ def test_virtual_agents_are_in_the_robots_panoramas(scenes):
     assert moved.max() <= path + 1e-9 and np.median(moved) > 0.5 * path
 
 
-@pytest.mark.parametrize("name", sorted(p.name for p in (Path(__file__).resolve().parents[1] / "deploy" / "examples")
-                                        .glob("*.toml") if not p.name.startswith(("fleet", "world"))))
+@pytest.mark.parametrize(
+    "name",
+    sorted(
+        p.name
+        for p in (Path(__file__).resolve().parents[1] / "deploy" / "examples").glob("*.toml")
+        if not p.name.startswith(("fleet", "world"))
+    ),
+)
 def test_every_example_run_configuration_loads(name):
     """The run configurations the docs point to load and resolve (unknown keys would raise)."""
     from deploy.run.config import read_run_config

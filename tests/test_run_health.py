@@ -25,8 +25,14 @@ def _start(*args: str) -> subprocess.Popen:
     env = dict(os.environ)
     env.pop("VISFLOCK_LOG_LEVEL", None)
     env.pop("VISFLOCK_LOG_PROCESS", None)
-    return subprocess.Popen([sys.executable, "-m", "deploy.cli", *args], cwd=ROOT, env=env, text=True,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    return subprocess.Popen(
+        [sys.executable, "-m", "deploy.cli", *args],
+        cwd=ROOT,
+        env=env,
+        text=True,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+    )
 
 
 @pytest.fixture(scope="module")
@@ -34,10 +40,18 @@ def runs(tmp_path_factory):
     base = tmp_path_factory.mktemp("health")
     cfg = base / "degrade.toml"
     cfg.write_text("[run]\nframe_period_s = 0.005\n\n[health]\nmin_lockstep_wall_fraction = 1.0\n", encoding="utf-8")
-    procs = {"healthy": (_start("-v", "run", "--robots", "3", "--duration", "5", "--out", str(base / "healthy")),
-                         base / "healthy"),
-             "degraded": (_start("-q", "run", "--robots", "2", "--duration", "1", "--config", str(cfg),
-                                 "--out", str(base / "degraded")), base / "degraded")}
+    procs = {
+        "healthy": (
+            _start("-v", "run", "--robots", "3", "--duration", "5", "--out", str(base / "healthy")),
+            base / "healthy",
+        ),
+        "degraded": (
+            _start(
+                "-q", "run", "--robots", "2", "--duration", "1", "--config", str(cfg), "--out", str(base / "degraded")
+            ),
+            base / "degraded",
+        ),
+    }
     out = {}
     for name, (proc, folder) in procs.items():
         stdout, stderr = proc.communicate(timeout=540)
@@ -89,8 +103,10 @@ def test_run_log_holds_every_process(runs):
     by = {p: [x for x in records if x["process"] == p] for p in processes}
     assert any(x["logger"] == "pyrobot.worker" and "link up" in x["message"] for x in by["worker-01"])
     assert any(x["logger"] == "sim.world.server" and "serving 3 robots" in x["message"] for x in by["world"])
-    assert any(x["logger"] == "deploy.run.admin" and "3 of 3 robots acknowledged STOP" in x["message"]
-               for x in by["administrator"])
+    assert any(
+        x["logger"] == "deploy.run.admin" and "3 of 3 robots acknowledged STOP" in x["message"]
+        for x in by["administrator"]
+    )
     assert any(x["logger"] == "deploy.run.camera" for x in by["camera"])
     # the supervisor's console is in it too: progress lines and the health
     assert any(x["message"].startswith("frame    200") for x in by["supervisor"])
@@ -110,7 +126,12 @@ def test_verbose_and_quiet(runs):
     assert "frame " in degraded["stdout"] and "health: DEGRADED" in degraded["stdout"]
     log = degraded["folder"] / "run.log"
     assert {parse_line(x)["level"] for x in log.read_text(encoding="utf-8").splitlines()} <= {
-        "INFO", "WARNING", "ERROR", "CRITICAL", "STDERR"}
+        "INFO",
+        "WARNING",
+        "ERROR",
+        "CRITICAL",
+        "STDERR",
+    }
     # the notes -q kept off the terminal are still in the log
     assert "administrator: compiling" in log.read_text(encoding="utf-8")
 

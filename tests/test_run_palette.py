@@ -57,8 +57,10 @@ def test_vision_reads_what_the_robot_shows_not_who_it_was_meant_to_be():
     r = Renderer(None, pal)
     admin = Administrator(AdminConfig(palette=pal))
     # robot 0 stands there but its BOLT was told robot 4's pattern; robot 1's never got one
-    poses = [RobotPose(0, 800.0, 600.0, 0.3, lights=bolt_lights(identity_pattern(4, pal))),
-             RobotPose(1, 1000.0, 500.0, -1.0, lights=Lights((0, 0, 0), (0, 0, 0), np.zeros((8, 8, 3), np.uint8)))]
+    poses = [
+        RobotPose(0, 800.0, 600.0, 0.3, lights=bolt_lights(identity_pattern(4, pal))),
+        RobotPose(1, 1000.0, 500.0, -1.0, lights=Lights((0, 0, 0), (0, 0, 0), np.zeros((8, 8, 3), np.uint8))),
+    ]
     res = admin.process(Frame(r.render_raw(poses, np.random.default_rng(5)), 0.0, 0))
     seen = {d["id"] for d in res.robots() if d["status"] == "tracked"}
     assert seen == {4}
@@ -69,9 +71,19 @@ def test_world_snapshot_to_image_poses_with_recorded_lights():
     n = 2
     matrix = np.zeros((n, 8, 8, 3), np.uint8)
     matrix[1, 4:] = 128
-    snap = WorldSnapshot(3, 75_000_000, 1, np.array([[0.0, 0.0], [0.45, -0.27]]), np.array([0.0, math.pi / 2]),
-                         np.array([0.0, 0.14]), np.array([[255, 0, 0], [0, 255, 0]], np.uint8),
-                         np.array([[0, 0, 255], [255, 0, 255]], np.uint8), matrix, 0, 0)
+    snap = WorldSnapshot(
+        3,
+        75_000_000,
+        1,
+        np.array([[0.0, 0.0], [0.45, -0.27]]),
+        np.array([0.0, math.pi / 2]),
+        np.array([0.0, 0.14]),
+        np.array([[255, 0, 0], [0, 255, 0]], np.uint8),
+        np.array([[0, 0, 255], [255, 0, 255]], np.uint8),
+        matrix,
+        0,
+        0,
+    )
     poses = snapshot_poses(snap, [0, 1], placement)
     assert (poses[0].x_px, poses[0].y_px) == placement.origin_px
     # 0.45 m right, 0.27 m down (the arena's y is up the image), 2.25 mm per pixel

@@ -73,8 +73,17 @@ def loop_runs(tmp_path: Path, jobs: list[tuple], robots: int, duration_s: float)
         for name, k_att, k_par, seed, *own in batch:
             folder = tmp_path / name
             seconds = own[0] if own else duration_s
-            cfg = write_config(tmp_path / f"{name}.toml", robots=robots, k_att=k_att, k_par=k_par, seed=seed,
-                               duration_s=seconds, clock="lockstep", record_every=0, video_every=0)
+            cfg = write_config(
+                tmp_path / f"{name}.toml",
+                robots=robots,
+                k_att=k_att,
+                k_par=k_par,
+                seed=seed,
+                duration_s=seconds,
+                clock="lockstep",
+                record_every=0,
+                video_every=0,
+            )
             running.append((name, folder, FlockRun(folder, cfg, tmp_path), seconds))
         try:
             for name, folder, run, seconds in running:
@@ -97,8 +106,16 @@ def compare(folders: dict, name_of: dict) -> dict[str, list[tuple]]:
         assert abs(delay["measured_s"] - 0.6) < 0.1, delay  # the emulated rig's delay, measured
         assert summary["frames_missing_answers"] == 0 and summary["invalid_dropped"] == 0
         sim = sim_phase(folder)
-        by_point.setdefault(name_of[name], []).append((summary["phase"], sim["phase"], summary["P"], summary["M"],
-                                                       sim["tau_tu"], sim["phases"].count(sim["phase"])))
+        by_point.setdefault(name_of[name], []).append(
+            (
+                summary["phase"],
+                sim["phase"],
+                summary["P"],
+                summary["M"],
+                sim["tau_tu"],
+                sim["phases"].count(sim["phase"]),
+            )
+        )
     return by_point
 
 

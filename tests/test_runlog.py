@@ -87,16 +87,34 @@ def test_missing_log_is_an_input_error(tmp_path):
 
 def test_worker_answers_are_rows_on_disk_and_named_when_read(tmp_path):
     path = tmp_path / "log.bin"
-    ack = FrameAck(robot=2, epoch=7, seq=41, capture_ns=1_000, recv_ns=2_000, queued_ns=3_000, delivered_ns=0,
-                   heading_deg=270, speed=18, state=STATE_DRIVING, reason="ok")
-    write(path, [{"k": "frame", "seq": 41, "acks": [ack_row(ack)]}, stop_record(5_000, "done", [2], []),
-                 {"k": "start"}])
+    ack = FrameAck(
+        robot=2,
+        epoch=7,
+        seq=41,
+        capture_ns=1_000,
+        recv_ns=2_000,
+        queued_ns=3_000,
+        delivered_ns=0,
+        heading_deg=270,
+        speed=18,
+        state=STATE_DRIVING,
+        reason="ok",
+    )
+    write(
+        path, [{"k": "frame", "seq": 41, "acks": [ack_row(ack)]}, stop_record(5_000, "done", [2], []), {"k": "start"}]
+    )
     frame, stop, start = read_log(path)
     # the file keeps the row of ten fields (old run folders read the same); no epoch
     assert frame["acks"] == [[2, 41, 1_000, 2_000, 3_000, 0, 270, 18, STATE_DRIVING, "ok"]]
     (got,) = acks_of(frame)
     assert got == Ack(2, 41, 1_000, 2_000, 3_000, 0, 270, 18, STATE_DRIVING, "ok")
-    assert (got.robot, got.seq, got.queued_ns - got.capture_ns, got.heading_deg, got.reason) == (2, 41, 2_000, 270, "ok")
+    assert (got.robot, got.seq, got.queued_ns - got.capture_ns, got.heading_deg, got.reason) == (
+        2,
+        41,
+        2_000,
+        270,
+        "ok",
+    )
     assert acks_of(stop) == [] and acks_of(start) == []
 
 

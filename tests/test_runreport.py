@@ -13,8 +13,14 @@ from deploy.run.report import RunData, collision_agents_m, effective_delay
 from shared.wire import STATE_DRIVING, STATE_STOPPED
 
 
-def synthetic_run(delay_s: float, frame_s: float = 0.025, frames: int = 800, n: int = 3,
-                  rng: np.random.Generator | None = None, skip: int = 1) -> RunData:
+def synthetic_run(
+    delay_s: float,
+    frame_s: float = 0.025,
+    frames: int = 800,
+    n: int = 3,
+    rng: np.random.Generator | None = None,
+    skip: int = 1,
+) -> RunData:
     """Robots whose true heading is the commanded one ``delay_s`` later, commanded headings
     turning at varying rates (whole degrees, as a BOLT takes them); ``skip``: keep every
     ``skip``-th frame (a realtime run skips frames)."""
@@ -23,11 +29,12 @@ def synthetic_run(delay_s: float, frame_s: float = 0.025, frames: int = 800, n: 
     yaw = rng.uniform(-math.pi, math.pi, n)
     rates = rng.uniform(0.3, 2.0, n)
     wobble = rng.uniform(0.5, 1.5, n)
+
     def commanded(tt: float) -> np.ndarray:  # (N,) world headings, rad
         return rates * tt + wobble * math.sin(0.7 * tt)
 
-    desired = np.array([commanded(x) for x in t])             # (F, N)
-    bolt_deg = np.round(np.degrees(yaw - desired)) % 360       # what the workers sent
+    desired = np.array([commanded(x) for x in t])  # (F, N)
+    bolt_deg = np.round(np.degrees(yaw - desired)) % 360  # what the workers sent
     true_h = np.array([commanded(max(0.0, x - delay_s)) for x in t])
     keep = np.arange(0, frames, skip)
     seq = np.arange(1, frames + 1)[keep]
@@ -37,9 +44,20 @@ def synthetic_run(delay_s: float, frame_s: float = 0.025, frames: int = 800, n: 
             state = STATE_DRIVING if t[i] > 0.5 else STATE_STOPPED  # nothing before the start
             acks[(r, int(i + 1))] = Ack(r, int(i + 1), 0, 0, 1, 1, int(bolt_deg[i, r]), 18, state, "ok")
     f = len(keep)
-    return RunData({"yaw_offset_rad": yaw.tolist(), "robots": n}, [], (t[keep] * 1e9).astype(np.int64), seq,
-                   np.zeros((f, n, 2)), np.angle(np.exp(1j * true_h[keep])), np.zeros((f, n, 2)), np.zeros((f, n)),
-                   np.zeros((f, n, 2)), np.ones((f, n), np.uint8), np.zeros((f, n)), acks)
+    return RunData(
+        {"yaw_offset_rad": yaw.tolist(), "robots": n},
+        [],
+        (t[keep] * 1e9).astype(np.int64),
+        seq,
+        np.zeros((f, n, 2)),
+        np.angle(np.exp(1j * true_h[keep])),
+        np.zeros((f, n, 2)),
+        np.zeros((f, n)),
+        np.zeros((f, n, 2)),
+        np.ones((f, n), np.uint8),
+        np.zeros((f, n)),
+        acks,
+    )
 
 
 @pytest.mark.parametrize("delay_s", [0.3, 0.6, 0.61, 0.9])
@@ -61,7 +79,7 @@ def test_a_slowly_turning_flock_gives_the_centre_of_the_plateau(delay_s):
     run = synthetic_run(delay_s)
     t = (run.scene_ns - run.scene_ns[0]) / 1e9
     yaw = np.asarray(run.start["yaw_offset_rad"])
-    rate = np.radians(8.0)                                    # rad/s: 0.2 degree per frame
+    rate = np.radians(8.0)  # rad/s: 0.2 degree per frame
     bolt = np.round(np.degrees(yaw[None, :] - rate * t[:, None])) % 360
     follow = yaw[None, :] - np.radians(bolt)
     lagged = np.array([follow[max(0, i - round(delay_s / 0.025))] for i in range(t.size)])

@@ -11,8 +11,10 @@ from sim.search import ANCHOR_TARGETS, SUPPLEMENTED_TARGETS, mutate, random_cand
 
 
 def phases_where(fill) -> dict:
-    return {"supplemented": [[fill(acc)] for _, acc in SUPPLEMENTED_TARGETS],
-            "anchor": [[fill(acc)] for _, acc in ANCHOR_TARGETS]}
+    return {
+        "supplemented": [[fill(acc)] for _, acc in SUPPLEMENTED_TARGETS],
+        "anchor": [[fill(acc)] for _, acc in ANCHOR_TARGETS],
+    }
 
 
 def test_score_is_balanced_over_target_phases() -> None:

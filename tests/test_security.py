@@ -51,7 +51,9 @@ def publish_until(hub: LoopHub, robot: int, recv, timeout_s: float) -> bytes | N
     while time.monotonic() < deadline:
         seq += 1
         hub.service(0.0)
-        hub.publisher.send_frame(encode_panorama(PanoramaMsg(robot, hub.epoch, seq, time.monotonic_ns(), seq, 0.0, PAN)))
+        hub.publisher.send_frame(
+            encode_panorama(PanoramaMsg(robot, hub.epoch, seq, time.monotonic_ns(), seq, 0.0, PAN))
+        )
         got = recv()
         if got is not None:
             return got
@@ -107,6 +109,7 @@ def test_curve_server_without_authenticator_is_refused_and_the_pitfall_is_real(k
         def got():
             pub.send(b"pano/1/x")
             return sub.poll(10)
+
         wait_for(got, 5, "the unauthenticated stranger to receive (the pitfall)")
         pub.close(0)
         sub.close(0)
@@ -142,10 +145,11 @@ def test_only_a_known_worker_gets_its_own_topic(keys) -> None:
                     return s.recv(zmq.NOBLOCK)
                 except zmq.Again:
                     return None
+
             assert publish_until(hub, 1, own.recv, 5) is not None  # the control: its own robot arrives
             for s in (stranger, plain):
                 assert publish_until(hub, 1, lambda: nb(s), 0.5) is None  # noqa: B023
-            assert hub.auth.counts.unknown_key >= 1          # the stranger's key was refused by ZAP
+            assert hub.auth.counts.unknown_key >= 1  # the stranger's key was refused by ZAP
             assert hub.publisher.gate.counts.refused_user >= 1  # robot 2 asked for robot 1's topic
             # robot 2, asking for its own topic, is let through: the refusal above was the topic
             own2 = PanoramaSubscriber(ctx, ep, 2, SOCK, client(d, "robot-2"))
@@ -162,9 +166,11 @@ def test_only_a_known_worker_gets_its_own_topic(keys) -> None:
             def robot_1_then_2() -> bytes | None:
                 hub.service(0.0)
                 for robot in (1, 2):
-                    hub.publisher.send_frame(encode_panorama(PanoramaMsg(robot, hub.epoch, 1, time.monotonic_ns(), 1,
-                                                                         0.0, PAN)))
+                    hub.publisher.send_frame(
+                        encode_panorama(PanoramaMsg(robot, hub.epoch, 1, time.monotonic_ns(), 1, 0.0, PAN))
+                    )
                 return nb(other)
+
             first = wait_for(robot_1_then_2, 5, "robot 2's frame on the socket with robot 2's key")
             assert decode_panorama(first).robot == 2
         finally:
@@ -182,11 +188,13 @@ def test_control_plane_checks_keys_and_routing_ids(keys) -> None:
         liar = ControlClient(ctx, ep, 1, SOCK, client(d, "robot-2"))
         good = ControlClient(ctx, ep, 2, SOCK, client(d, "robot-2"))
         try:
+
             def tried():
                 liar.send(Hello(1, 1, "h", 1, time.monotonic_ns()))
                 good.send(Hello(2, 1, "h", 1, time.monotonic_ns()))
                 hub.service(0.02)
                 return hub.control.unauthorised >= 1 and 2 in hub.control.workers
+
             wait_for(tried, 5, "the liar refused and the honest worker heard")
             assert 1 not in hub.control.workers
         finally:

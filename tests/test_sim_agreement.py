@@ -18,13 +18,18 @@ CFG = SimConfig(duration_tu=20.0, window_tu=10.0, sample_every_tu=0.5)
 @pytest.mark.parametrize("matching", ["paper", "gated"])
 @pytest.mark.parametrize("frame", ["self", "compensated"])
 def test_vectorised_matches_reference_loop(variant: str, matching: str, frame: str) -> None:
-    params = with_variant(interpretation("literal", matching=matching, flow_frame=frame,
-                                         alignment_at="edges" if frame == "self" else "integral"), variant)
+    params = with_variant(
+        interpretation(
+            "literal", matching=matching, flow_frame=frame, alignment_at="edges" if frame == "self" else "integral"
+        ),
+        variant,
+    )
     n_runs = 3
     starts = [CFG.init.sample(CFG.n_agents, np.random.default_rng(s)) for s in range(n_runs)]
     noise = np.random.default_rng(99).standard_normal((n_runs, CFG.steps, CFG.n_agents))
-    batch = simulate_from(np.stack([s[0] for s in starts]), np.stack([s[1] for s in starts]), params, CFG,
-                          noise, record_state=True)
+    batch = simulate_from(
+        np.stack([s[0] for s in starts]), np.stack([s[1] for s in starts]), params, CFG, noise, record_state=True
+    )
     every = CFG.sample_every
     for b, (pos, th) in enumerate(starts):
         ref = run_reference(pos, th, params, CFG.dt_tu, CFG.steps, noise[b], sample_every=every)
@@ -58,19 +63,33 @@ def _scene_run(scene: AnchorScene, params, seed: int):
     noise = np.random.default_rng(seed + 1).standard_normal((1, cfg.steps, cfg.n_agents))
     batch = simulate_from(pos[None], th[None], params, cfg, noise, record_state=True)
     path = scene.positions(np.arange(cfg.steps) * cfg.dt_tu, cfg.anchor_xy_a)
-    ref = run_reference(pos, th, params, cfg.dt_tu, cfg.steps, noise[0], sample_every=cfg.sample_every,
-                        anchor_path=path, anchor_seen_as=scene.seen_as, guard=scene.guard(cfg.dt_tu, cfg.speed))
+    ref = run_reference(
+        pos,
+        th,
+        params,
+        cfg.dt_tu,
+        cfg.steps,
+        noise[0],
+        sample_every=cfg.sample_every,
+        anchor_path=path,
+        anchor_seen_as=scene.seen_as,
+        guard=scene.guard(cfg.dt_tu, cfg.speed),
+    )
     return cfg, pos, th, noise, batch, ref
 
 
-@pytest.mark.parametrize("scene", [
-    AnchorScene(),
-    AnchorScene(motion="circle", circle_radius_a=6.0, circle_period_tu=30.0, seen_as="both"),
-    AnchorScene(motion="guard", circle_radius_a=10.0, circle_period_tu=20.0, guard_speed_u=1.5),
-])
+@pytest.mark.parametrize(
+    "scene",
+    [
+        AnchorScene(),
+        AnchorScene(motion="circle", circle_radius_a=6.0, circle_period_tu=30.0, seen_as="both"),
+        AnchorScene(motion="guard", circle_radius_a=10.0, circle_period_tu=20.0, guard_speed_u=1.5),
+    ],
+)
 @pytest.mark.parametrize("reading", ["literal", "self-referred"])
-def test_vectorised_matches_reference_loop_with_the_delay_in_the_current_frame(scene: AnchorScene,
-                                                                               reading: str) -> None:
+def test_vectorised_matches_reference_loop_with_the_delay_in_the_current_frame(
+    scene: AnchorScene, reading: str
+) -> None:
     """``delay_frame = "current"``: the delayed scene (agents and anchor) in the current body frame."""
     params = with_variant(interpretation(reading, delay_frame="current"), "supplemented")
     cfg, pos, th, noise, batch, ref = _scene_run(scene, params, 12)
@@ -92,14 +111,17 @@ def test_the_delay_frame_does_not_matter_without_delay() -> None:
     assert np.array_equal(a.headings, b.headings) and np.array_equal(a.O, b.O)
 
 
-@pytest.mark.parametrize("scene", [
-    AnchorScene(motion="circle", circle_radius_a=8.0, circle_period_tu=40.0),
-    AnchorScene(motion="path", path=((0.0, 0.0, 0.0), (10.0, 5.0, 0.0), (20.0, 5.0, 5.0))),
-    AnchorScene(seen_as="individual"),
-    AnchorScene(motion="circle", circle_radius_a=5.0, circle_period_tu=30.0, seen_as="both"),
-    AnchorScene(motion="guard", circle_radius_a=12.0, circle_period_tu=25.0, guard_speed_u=1.5),
-    AnchorScene(motion="guard", circle_radius_a=6.0, circle_period_tu=15.0, seen_as="individual"),
-])
+@pytest.mark.parametrize(
+    "scene",
+    [
+        AnchorScene(motion="circle", circle_radius_a=8.0, circle_period_tu=40.0),
+        AnchorScene(motion="path", path=((0.0, 0.0, 0.0), (10.0, 5.0, 0.0), (20.0, 5.0, 5.0))),
+        AnchorScene(seen_as="individual"),
+        AnchorScene(motion="circle", circle_radius_a=5.0, circle_period_tu=30.0, seen_as="both"),
+        AnchorScene(motion="guard", circle_radius_a=12.0, circle_period_tu=25.0, guard_speed_u=1.5),
+        AnchorScene(motion="guard", circle_radius_a=6.0, circle_period_tu=15.0, seen_as="individual"),
+    ],
+)
 def test_vectorised_matches_reference_loop_with_anchor_scenes(scene: AnchorScene) -> None:
     params = with_variant(interpretation("literal", flow_frame="self"), "anchor")
     cfg, pos, th, noise, batch, ref = _scene_run(scene, params, 8)
@@ -136,8 +158,9 @@ def test_a_run_does_not_depend_on_its_batch() -> None:
 def test_noise_drawn_in_chunks_equals_one_draw() -> None:
     rng_a, rng_b = run_rng(1, 2), run_rng(1, 2)
     whole = rng_a.standard_normal((5000, 10))
-    parts = np.concatenate([rng_b.standard_normal((2000, 10)), rng_b.standard_normal((2000, 10)),
-                            rng_b.standard_normal((1000, 10))])
+    parts = np.concatenate(
+        [rng_b.standard_normal((2000, 10)), rng_b.standard_normal((2000, 10)), rng_b.standard_normal((1000, 10))]
+    )
     assert np.array_equal(whole, parts)
 
 

@@ -25,8 +25,15 @@ ROOT = Path(__file__).resolve().parents[1]
 def small_spec(duration: float = 30.0, n: int = 3) -> SweepSpec:
     cfg = SimConfig(duration_tu=duration, window_tu=duration / 2)
     params = with_variant(interpretation(), "supplemented")
-    return SweepSpec(parse_axis("--k-att", f"0.05:0.25:{n}"), parse_axis("--k-par", f"0.05:0.25:{n}"), 2, 7,
-                     params, cfg, {"variant": "supplemented"})
+    return SweepSpec(
+        parse_axis("--k-att", f"0.05:0.25:{n}"),
+        parse_axis("--k-par", f"0.05:0.25:{n}"),
+        2,
+        7,
+        params,
+        cfg,
+        {"variant": "supplemented"},
+    )
 
 
 def test_same_numbers_on_one_or_two_workers(tmp_path: Path) -> None:
@@ -58,8 +65,28 @@ def test_a_different_sweep_in_the_same_folder_is_refused(tmp_path: Path) -> None
 
 
 def sweep_cmd(out: Path) -> list[str]:
-    return [sys.executable, "-m", "deploy.cli", "sim", "sweep", "--k-att", "0.05:0.25:4", "--k-par", "0.05:0.25:4",
-            "--repeats", "2", "--time", "1500", "--window", "500", "--workers", "1", "--out", str(out), "--json"]
+    return [
+        sys.executable,
+        "-m",
+        "deploy.cli",
+        "sim",
+        "sweep",
+        "--k-att",
+        "0.05:0.25:4",
+        "--k-par",
+        "0.05:0.25:4",
+        "--repeats",
+        "2",
+        "--time",
+        "1500",
+        "--window",
+        "500",
+        "--workers",
+        "1",
+        "--out",
+        str(out),
+        "--json",
+    ]
 
 
 def children(pid: int) -> list[int]:
@@ -132,8 +159,9 @@ def test_dask_cluster_gives_the_same_numbers(tmp_path: Path) -> None:
     distributed = pytest.importorskip("distributed")
     spec = small_spec(n=2)
     local = run_sweep(spec, tmp_path / "local", workers=1)
-    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None,
-                                  host="127.0.0.1") as cluster:
+    with distributed.LocalCluster(
+        n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None, host="127.0.0.1"
+    ) as cluster:
         remote = run_sweep(spec, tmp_path / "dask", scheduler=cluster.scheduler_address)
     for name in POINT_FIELDS:
         assert np.array_equal(local[name], remote[name]), name

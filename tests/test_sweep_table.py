@@ -24,8 +24,15 @@ NUMBERS = ("P", "M", "O", "collisions", "collision_agents", "schooling_fraction"
 def spec() -> SweepSpec:
     params = with_variant(interpretation(), "supplemented")
     cfg = SimConfig(duration_tu=30.0, window_tu=15.0)
-    return SweepSpec(parse_axis("--k-att", "0.05:0.25:3"), parse_axis("--k-par", "0.05:0.2:2"), 3, 7, params, cfg,
-                     {"variant": "supplemented", "interpretation": "efference"})
+    return SweepSpec(
+        parse_axis("--k-att", "0.05:0.25:3"),
+        parse_axis("--k-par", "0.05:0.2:2"),
+        3,
+        7,
+        params,
+        cfg,
+        {"variant": "supplemented", "interpretation": "efference"},
+    )
 
 
 def test_the_tables_rows_are_the_npz_grids(tmp_path: Path) -> None:
@@ -61,8 +68,18 @@ def test_the_tables_rows_are_the_npz_grids(tmp_path: Path) -> None:
 def test_the_tables_follow_the_users_umask(tmp_path: Path, umask: int, mode: int) -> None:
     old = os.umask(umask)
     try:
-        run_sweep(SweepSpec((0.1,), (0.1,), 1, 0, with_variant(interpretation(), "supplemented"),
-                            SimConfig(duration_tu=10.0, window_tu=5.0)), tmp_path, workers=1)
+        run_sweep(
+            SweepSpec(
+                (0.1,),
+                (0.1,),
+                1,
+                0,
+                with_variant(interpretation(), "supplemented"),
+                SimConfig(duration_tu=10.0, window_tu=5.0),
+            ),
+            tmp_path,
+            workers=1,
+        )
     finally:
         os.umask(old)
     for name in ("runs.csv", "runs.parquet"):
@@ -72,8 +89,24 @@ def test_the_tables_follow_the_users_umask(tmp_path: Path, umask: int, mode: int
 
 def test_flock_sim_sweep_writes_the_table_beside_the_npz(tmp_path: Path) -> None:
     out = tmp_path / "sweep"
-    result = flock("sim", "sweep", "--k-att", "0.1:0.2:2", "--k-par", "0.1", "--repeats", "2", "--time", "20",
-                   "--window", "10", "--workers", "1", "--out", str(out))
+    result = flock(
+        "sim",
+        "sweep",
+        "--k-att",
+        "0.1:0.2:2",
+        "--k-par",
+        "0.1",
+        "--repeats",
+        "2",
+        "--time",
+        "20",
+        "--window",
+        "10",
+        "--workers",
+        "1",
+        "--out",
+        str(out),
+    )
     assert result.returncode == 0, result.stderr
     table = pq.read_table(out / "runs.parquet")
     _, grids = load_results(out)
@@ -83,8 +116,26 @@ def test_flock_sim_sweep_writes_the_table_beside_the_npz(tmp_path: Path) -> None
 
 def test_every_panels_runs_in_one_table(tmp_path: Path) -> None:
     out = tmp_path / "all"
-    result = flock("sim", "sweep", "--variant", "all", "--k-att", "0.1", "--k-par", "0.1:0.2:2", "--repeats", "1",
-                   "--time", "20", "--window", "10", "--workers", "1", "--out", str(out))
+    result = flock(
+        "sim",
+        "sweep",
+        "--variant",
+        "all",
+        "--k-att",
+        "0.1",
+        "--k-par",
+        "0.1:0.2:2",
+        "--repeats",
+        "1",
+        "--time",
+        "20",
+        "--window",
+        "10",
+        "--workers",
+        "1",
+        "--out",
+        str(out),
+    )
     assert result.returncode == 0, result.stderr
     table = pq.read_table(out / "runs.parquet")
     variants = table.column("variant").to_pylist()

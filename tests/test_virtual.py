@@ -48,8 +48,7 @@ def test_with_the_delay_in_the_current_frame_robots_are_seen_tau_late() -> None:
     params = with_variant(interpretation(), "supplemented").replace(k_noise=0.0)
     assert params.delay_frame == "current"
     delay = params.delay_steps(0.1)
-    flock = VirtualFlock(1, params, 0.1, np.random.default_rng(0), start_xy_a=np.zeros((1, 2)),
-                         start_h=np.zeros(1))
+    flock = VirtualFlock(1, params, 0.1, np.random.default_rng(0), start_xy_a=np.zeros((1, 2)), start_h=np.zeros(1))
     headings = []
     for _ in range(delay + 3):
         flock.step(np.array([[6.0, 4.0]]), np.array([0.0]))

@@ -58,9 +58,14 @@ def panoramas(draw) -> Panorama:
 @st.composite
 def panorama_msgs(draw) -> PanoramaMsg:
     return PanoramaMsg(
-        robot=draw(st.integers(0, 65535)), epoch=draw(st.integers(0, U63)), seq=draw(st.integers(0, U63)),
-        capture_ns=draw(st.integers(0, U63)), scene_ns=draw(st.integers(0, U63)),
-        heading_rad=draw(st.floats(-math.pi, math.pi - 1e-9)), panorama=draw(panoramas()))
+        robot=draw(st.integers(0, 65535)),
+        epoch=draw(st.integers(0, U63)),
+        seq=draw(st.integers(0, U63)),
+        capture_ns=draw(st.integers(0, U63)),
+        scene_ns=draw(st.integers(0, U63)),
+        heading_rad=draw(st.floats(-math.pi, math.pi - 1e-9)),
+        panorama=draw(panoramas()),
+    )
 
 
 @settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
@@ -70,8 +75,13 @@ def test_panorama_round_trip(msg: PanoramaMsg) -> None:
     assert frame.startswith(topic(msg.robot))
     assert len(frame) <= MAX_DATA_BYTES
     got = decode_panorama(frame, msg.robot)
-    assert (got.robot, got.epoch, got.seq, got.capture_ns, got.scene_ns) == \
-        (msg.robot, msg.epoch, msg.seq, msg.capture_ns, msg.scene_ns)
+    assert (got.robot, got.epoch, got.seq, got.capture_ns, got.scene_ns) == (
+        msg.robot,
+        msg.epoch,
+        msg.seq,
+        msg.capture_ns,
+        msg.scene_ns,
+    )
     assert got.heading_rad == pytest.approx(msg.heading_rad, abs=1e-12)
     np.testing.assert_array_equal(got.panorama.edges, msg.panorama.edges)
     if msg.panorama.anchor is None:
@@ -82,7 +92,7 @@ def test_panorama_round_trip(msg: PanoramaMsg) -> None:
 
 def _payload(msg: PanoramaMsg) -> list:
     frame = encode_panorama(msg)
-    return msgpack.unpackb(frame[len(topic(msg.robot)):], raw=False)
+    return msgpack.unpackb(frame[len(topic(msg.robot)) :], raw=False)
 
 
 def _frame(robot: int, fields: list) -> bytes:
@@ -102,20 +112,23 @@ def test_anchor_travels_last(sample: PanoramaMsg) -> None:
     np.testing.assert_array_equal(rows[:-1], sample.panorama.edges)
 
 
-@pytest.mark.parametrize("index, value", [
-    (0, 2),                 # version
-    (1, int(Kind.HELLO)),   # kind
-    (2, 8),                 # robot disagrees with the topic
-    (3, -1),                # epoch
-    (4, 1.0),               # seq as float
-    (5, True),              # capture_ns as bool
-    (7, float("nan")),      # heading
-    (7, 4.0),               # heading out of range
-    (7, 1),                 # heading as int
-    (8, 1),                 # has_anchor as int
-    (9, b"\x00" * 15),      # edges not whole pairs
-    (9, [[0.0, 1.0]]),      # edges as a list
-])
+@pytest.mark.parametrize(
+    "index, value",
+    [
+        (0, 2),  # version
+        (1, int(Kind.HELLO)),  # kind
+        (2, 8),  # robot disagrees with the topic
+        (3, -1),  # epoch
+        (4, 1.0),  # seq as float
+        (5, True),  # capture_ns as bool
+        (7, float("nan")),  # heading
+        (7, 4.0),  # heading out of range
+        (7, 1),  # heading as int
+        (8, 1),  # has_anchor as int
+        (9, b"\x00" * 15),  # edges not whole pairs
+        (9, [[0.0, 1.0]]),  # edges as a list
+    ],
+)
 def test_field_rejections(sample: PanoramaMsg, index: int, value) -> None:
     fields = _payload(sample)
     fields[index] = value
@@ -130,15 +143,18 @@ def _with_edges(sample: PanoramaMsg, rows: np.ndarray, has_anchor: bool) -> byte
     return _frame(sample.robot, fields)
 
 
-@pytest.mark.parametrize("rows, has_anchor", [
-    ([[0.0, float("inf")]], False),        # not finite
-    ([[0.5, 0.2]], False),                 # negative width
-    ([[3.5, 3.6]], False),                 # rise outside [-pi, pi)
-    ([[0.0, 1.0], [0.5, 1.5]], False),     # overlapping objects
-    ([[1.0, 2.0], [0.0, 0.5]], False),     # not sorted
-    (np.zeros((0, 2)), True),              # anchor flag without an anchor
-    ([[0.0, 7.0]], True),                  # anchor wider than 2 pi
-])
+@pytest.mark.parametrize(
+    "rows, has_anchor",
+    [
+        ([[0.0, float("inf")]], False),  # not finite
+        ([[0.5, 0.2]], False),  # negative width
+        ([[3.5, 3.6]], False),  # rise outside [-pi, pi)
+        ([[0.0, 1.0], [0.5, 1.5]], False),  # overlapping objects
+        ([[1.0, 2.0], [0.0, 0.5]], False),  # not sorted
+        (np.zeros((0, 2)), True),  # anchor flag without an anchor
+        ([[0.0, 7.0]], True),  # anchor wider than 2 pi
+    ],
+)
 def test_edge_rejections(sample: PanoramaMsg, rows, has_anchor: bool) -> None:
     with pytest.raises(ProtocolError):
         decode_panorama(_with_edges(sample, np.asarray(rows, float).reshape(-1, 2), has_anchor), sample.robot)
@@ -161,7 +177,7 @@ def test_wrong_robot_and_malformed_topics(sample: PanoramaMsg) -> None:
     frame = encode_panorama(sample)
     with pytest.raises(ProtocolError):
         decode_panorama(frame, robot=8)
-    body = frame[len(topic(sample.robot)):]
+    body = frame[len(topic(sample.robot)) :]
     for bad_topic in (b"pano/", b"pano/x/", b"pano/07/", b"pano/99999999/", b"pan/7/", b""):
         with pytest.raises(ProtocolError):
             decode_panorama(bad_topic + body)
@@ -200,10 +216,16 @@ def test_mutated_messages_decode_or_are_rejected(data) -> None:
 def control_examples() -> list:
     s = LoopSettings(clock="lockstep", frame_period_s=0.05, seed=3)
     return [
-        Hello(3, 1234, "host-a", 99, 5), Config(7, s, 11), ConfigAck(3, 7, 99),
-        FrameAck(3, 7, 12, 100, 110, 120, 130, 359, 18, 0, "ok"), Heartbeat(3, 7, 555, 1, "stale"),
-        Telemetry(3, 7, {"received": 10, "stale_dropped": 2}, "up"), Stop(7, "end of run"), StopAck(3, 7, True),
-        Enable(7, 4, 1000, 400_000_000), Bye(3, "shutdown"),
+        Hello(3, 1234, "host-a", 99, 5),
+        Config(7, s, 11),
+        ConfigAck(3, 7, 99),
+        FrameAck(3, 7, 12, 100, 110, 120, 130, 359, 18, 0, "ok"),
+        Heartbeat(3, 7, 555, 1, "stale"),
+        Telemetry(3, 7, {"received": 10, "stale_dropped": 2}, "up"),
+        Stop(7, "end of run"),
+        StopAck(3, 7, True),
+        Enable(7, 4, 1000, 400_000_000),
+        Bye(3, "shutdown"),
         HostStatus("h1", 77, {"3": 0, "4": 2}, {"3": 0, "4": 1}),
     ]
 
@@ -244,15 +266,20 @@ def test_control_field_types_are_strict(msg) -> None:
     with pytest.raises(ProtocolError):
         decode_control(msgpack.packb(fields + [1]))  # an extra field
     with pytest.raises(ProtocolError):
-        decode_control(msgpack.packb(fields[:-1]))   # a missing field
+        decode_control(msgpack.packb(fields[:-1]))  # a missing field
     with pytest.raises(ProtocolError):
         decode_control(msgpack.packb([WIRE_VERSION + 1, *fields[1:]]))
 
 
 def test_config_settings_are_validated() -> None:
     fields = msgpack.unpackb(encode_control(control_examples()[1]), raw=False)
-    for change in ({"clock": "sometimes"}, {"frame_period_s": -1.0}, {"bogus": 1},
-                   {"model": {"k_att": "high"}}, {"enable_lease_s": 0.01}):
+    for change in (
+        {"clock": "sometimes"},
+        {"frame_period_s": -1.0},
+        {"bogus": 1},
+        {"model": {"k_att": "high"}},
+        {"enable_lease_s": 0.01},
+    ):
         mutated = list(fields)
         mutated[3] = {**to_mapping(LoopSettings()), **change}
         with pytest.raises(ProtocolError):

@@ -61,9 +61,9 @@ class RecordingLink:
         self.commands: list[tuple[int, int, int]] = []  # (time ns, heading deg, speed byte)
         self.state = "up"
         self.command_interval_s: float | None = None
-        self.waits: list[float] = []      # the timeouts the worker waited for delivery with
-        self.undeliverable = False        # the robot never acknowledges
-        self.battery_state = ""           # "" (unread) or one of pyrobot.link.BATTERY_STATES
+        self.waits: list[float] = []  # the timeouts the worker waited for delivery with
+        self.undeliverable = False  # the robot never acknowledges
+        self.battery_state = ""  # "" (unread) or one of pyrobot.link.BATTERY_STATES
 
     def connect(self, timeout_s=None, abort=None) -> None:
         pass
@@ -195,8 +195,15 @@ class Bench:
     def stop(self, epoch: int | None = None) -> None:
         self.control(Stop(self.epoch if epoch is None else epoch, "test"))
 
-    def frame_bytes(self, seq: int | None = None, capture_ns: int | None = None, epoch: int | None = None,
-                    has_anchor: bool = True, pan: int = 0, heading: float = 0.3) -> bytes:
+    def frame_bytes(
+        self,
+        seq: int | None = None,
+        capture_ns: int | None = None,
+        epoch: int | None = None,
+        has_anchor: bool = True,
+        pan: int = 0,
+        heading: float = 0.3,
+    ) -> bytes:
         """A panorama for the worker's robot, as the encoder makes it (the next genuine frame
         unless told otherwise: the next sequence number, captured now)."""
         if seq is None:
@@ -206,8 +213,11 @@ class Bench:
         p = PANORAMAS[pan]
         if not has_anchor:
             p = Panorama(p.edges, None)
-        return encode_panorama(PanoramaMsg(ROBOT, self.epoch if epoch is None else epoch, seq, capture,
-                                           max(0, capture - T0 + 5 * NS), heading, p))
+        return encode_panorama(
+            PanoramaMsg(
+                ROBOT, self.epoch if epoch is None else epoch, seq, capture, max(0, capture - T0 + 5 * NS), heading, p
+            )
+        )
 
     def deliver(self, raw: bytes) -> None:
         self.clock.now += self.transit_ns
@@ -256,6 +266,7 @@ def test_bench_drives_and_stops_on_the_budget(bench: Bench) -> None:
 
 # -- defect 3: a frame from the future ------------------------------------------------------
 
+
 def test_a_frame_from_the_future_is_refused_and_the_stale_rule_holds(bench: Bench) -> None:
     bench.go(3)
     good_at = bench.clock.now
@@ -301,6 +312,7 @@ def test_max_clock_skew_is_a_checked_setting() -> None:
 
 # -- defect 5: only a frame that passes every check moves any state ---------------------------
 
+
 @pytest.mark.parametrize("kind", ["stale", "future", "no-anchor"])
 def test_a_refused_frame_far_ahead_does_not_move_the_sequence(bench: Bench, kind: str) -> None:
     bench.go(2)
@@ -327,6 +339,7 @@ def test_a_refused_frame_does_not_become_the_duplicates_answer(bench: Bench) -> 
 
 
 # -- defect 6: a wire-valid frame is dropped and counted, never fatal ----------------------------
+
 
 def test_a_panorama_without_its_anchor_is_dropped_not_fatal(bench: Bench) -> None:
     bench.go(2)
@@ -358,8 +371,14 @@ def extreme_frames(b: Bench) -> list[tuple[str, bytes]]:
         ("heading pi", raw_panorama(_pano_fields(b.seq + 2, now, heading=math.pi))),
         ("no objects, anchor only", raw_panorama(_pano_fields(b.seq + 3, now, rows=[[0.0, 0.3]]))),
         ("no anchor, no objects", raw_panorama(_pano_fields(b.seq + 3, now, has_anchor=False, rows=[]))),
-        ("tiny widths", raw_panorama(_pano_fields(b.seq + 4, now, rows=[[-math.pi, -math.pi + math.ulp(math.pi)], [0.0, tiny],
-                                                                         [1.0, 1.0 + tiny]]))),
+        (
+            "tiny widths",
+            raw_panorama(
+                _pano_fields(
+                    b.seq + 4, now, rows=[[-math.pi, -math.pi + math.ulp(math.pi)], [0.0, tiny], [1.0, 1.0 + tiny]]
+                )
+            ),
+        ),
         ("a full circle", raw_panorama(_pano_fields(b.seq + 5, now, rows=[[-math.pi, math.pi], [-math.pi, math.pi]]))),
         ("scene back to 0", raw_panorama(_pano_fields(b.seq + 6, now, scene_ns=0))),
     ]
@@ -378,10 +397,13 @@ def test_wire_valid_extremes_never_end_the_worker(bench: Bench) -> None:
         bench.deliver(raw)
         bench.advance(5 * MS)
     bench.seq += 10  # past the sequence numbers the extremes used
-    for msg in (Enable(bench.epoch, U63, 0, 600 * NS), Enable(U63, 0, U63, 1), Stop(U63, ""),
-                Heartbeat(65535, U63, 0, 3, "x" * 64), Config(U63 - 1, LoopSettings(seed=2**63 - 1,
-                                                                                    frame_period_s=1e-4,
-                                                                                    stale_budget_frames=1e4), 0)):
+    for msg in (
+        Enable(bench.epoch, U63, 0, 600 * NS),
+        Enable(U63, 0, U63, 1),
+        Stop(U63, ""),
+        Heartbeat(65535, U63, 0, 3, "x" * 64),
+        Config(U63 - 1, LoopSettings(seed=2**63 - 1, frame_period_s=1e-4, stale_budget_frames=1e4), 0),
+    ):
         bench.control(msg)
     bench.configure(bench.epoch + 1)
     bench.seq = 0

@@ -86,9 +86,9 @@ def test_next_change_bounds_the_wait() -> None:
 
 def test_clock_offset_ignores_late_samples() -> None:
     c = ClockOffset(drift=0.0)
-    c.observe(1000, 1500)        # offset + transit = 500
-    c.observe(2000, 2400)        # 400: better
-    c.observe(3000, 9_000_000)   # a message that waited: ignored
+    c.observe(1000, 1500)  # offset + transit = 500
+    c.observe(2000, 2400)  # 400: better
+    c.observe(3000, 9_000_000)  # a message that waited: ignored
     assert c.to_local(10_000) == 10_400
 
 
@@ -125,17 +125,17 @@ def test_gate_refuses_stamps_from_the_future_and_runs_from_arrival() -> None:
 
 def test_clock_offset_takes_a_large_fall_only_when_confirmed() -> None:
     c = ClockOffset(drift=0.0, jump_s=0.05)
-    c.observe(0, 2 * NS)             # a late first sample: offset 2 s, not yet known
+    c.observe(0, 2 * NS)  # a late first sample: offset 2 s, not yet known
     assert not c.known
-    c.observe(NS, 3 * NS)            # as late: confirmed
+    c.observe(NS, 3 * NS)  # as late: confirmed
     assert c.known and c.to_local(0) == 2 * NS
     c.observe(10 * NS, 10 * NS + 1000)  # the true offset (1 us): a fall of 2 s, unconfirmed
     assert c.to_local(0) == 2 * NS
     c.observe(11 * NS, 11 * NS + 2000)  # confirmed
     assert c.to_local(0) == 1000
-    c.observe(2**63 - 1, 12 * NS)    # one stamp from the far future: ignored
+    c.observe(2**63 - 1, 12 * NS)  # one stamp from the far future: ignored
     c.observe(13 * NS, 13 * NS + 1500)
-    c.observe(2**63 - 1, 14 * NS)    # and again, not twice in a row: still ignored
+    c.observe(2**63 - 1, 14 * NS)  # and again, not twice in a row: still ignored
     assert c.to_local(0) == 1000
     # a forged stamp as the very first sample is not adopted either
     c = ClockOffset(drift=0.0, jump_s=0.05)
@@ -202,10 +202,18 @@ def test_controller_runs_the_reference_loop(delay_tu: float, delay_frame: str) -
     observer = 2
     ctl = Controller(settings, observer, max_speed_m_s=2.0, yaw_offset_rad=0.3)
     for step in range(traj.t.size - 1):
-        pans = compute_panoramas(traj.positions[step], traj.headings[step], anchor=(0.0, 0.0),
-                                 anchor_radius=params.anchor_radius_a)
-        msg = PanoramaMsg(observer, 1, step + 1, 0, int(round(step * dt * TIME_UNIT_S * 1e9)),
-                          wrap_rad(traj.headings[step, observer]), pans[observer])
+        pans = compute_panoramas(
+            traj.positions[step], traj.headings[step], anchor=(0.0, 0.0), anchor_radius=params.anchor_radius_a
+        )
+        msg = PanoramaMsg(
+            observer,
+            1,
+            step + 1,
+            0,
+            int(round(step * dt * TIME_UNIT_S * 1e9)),
+            wrap_rad(traj.headings[step, observer]),
+            pans[observer],
+        )
         cmd = ctl.step(msg)
         assert cmd.state == STATE_DRIVING
         want = traj.headings[step + 1, observer]

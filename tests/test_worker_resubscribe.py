@@ -98,8 +98,9 @@ class Administrator:
             self.send(Heartbeat(0, EPOCH, now, 0, ""))
             self.send(Enable(EPOCH, self.seq, now, int(self.settings.enable_lease_s * NS)))
         self.seq += 1
-        self.publisher.send_frame(encode_panorama(PanoramaMsg(ROBOT, EPOCH, self.seq, now, self.seq * 25_000_000, 0.3,
-                                                   PANORAMAS[0])))
+        self.publisher.send_frame(
+            encode_panorama(PanoramaMsg(ROBOT, EPOCH, self.seq, now, self.seq * 25_000_000, 0.3, PANORAMAS[0]))
+        )
         self.serve(20)
 
     def driving_after(self, seq: int) -> bool:
@@ -124,8 +125,9 @@ def rig():
 
     def start(**kw) -> Worker:
         link = RecordingLink(time.monotonic_ns)
-        w = Worker(WorkerConfig(robot=ROBOT, control=admin.control, data=admin.data, yaw_offset_deg=10.0, **kw),
-                   link=link)
+        w = Worker(
+            WorkerConfig(robot=ROBOT, control=admin.control, data=admin.data, yaw_offset_deg=10.0, **kw), link=link
+        )
         t = threading.Thread(target=w.run, name="worker", daemon=True)
         t.start()
         started.append(w)
@@ -148,8 +150,9 @@ def rig():
 
 
 def _oversized_then_valid(admin: Administrator) -> None:
-    run_until(admin, lambda: admin.worker_id is not None and admin.subscribed(), 20, "hello and subscription",
-              tick=False)
+    run_until(
+        admin, lambda: admin.worker_id is not None and admin.subscribed(), 20, "hello and subscription", tick=False
+    )
     run_until(admin, lambda: admin.driving_after(0), 20, "the worker driving on valid frames")
     mark = admin.seq
     admin.publisher.send_frame(topic(ROBOT) + b"\x00" * (MAX_DATA_BYTES + 100))
@@ -160,8 +163,12 @@ def test_one_oversized_frame_does_not_deafen_the_worker(rig) -> None:
     admin, start = rig
     w = start()
     _oversized_then_valid(admin)
-    run_until(admin, lambda: any(t.counters.get("data_rebuilds", 0) >= 1 for t in admin.telemetry), 10,
-              "telemetry counting the rebuild")
+    run_until(
+        admin,
+        lambda: any(t.counters.get("data_rebuilds", 0) >= 1 for t in admin.telemetry),
+        10,
+        "telemetry counting the rebuild",
+    )
     assert w.counts["data_drops"] >= 1  # the monitor saw it (not the silence fallback)
 
 
@@ -181,11 +188,16 @@ def test_one_oversized_control_message_does_not_deafen_the_worker(rig) -> None:
     rebuilds the socket, is heard and hears again, and acts on frames again."""
     admin, start = rig
     w = start()
-    run_until(admin, lambda: admin.worker_id is not None and admin.subscribed(), 20, "hello and subscription",
-              tick=False)
+    run_until(
+        admin, lambda: admin.worker_id is not None and admin.subscribed(), 20, "hello and subscription", tick=False
+    )
     run_until(admin, lambda: admin.driving_after(0), 20, "the worker driving on valid frames")
     admin.router.send_multipart([admin.worker_id, b"\x00" * (MAX_CONTROL_BYTES + 100)])
     mark = admin.seq
-    run_until(admin, lambda: admin.driving_after(mark) and w.counts["control_rebuilds"] >= 1, 15,
-              "the worker rebuilt its control socket and driving again")
+    run_until(
+        admin,
+        lambda: admin.driving_after(mark) and w.counts["control_rebuilds"] >= 1,
+        15,
+        "the worker rebuilt its control socket and driving again",
+    )
     assert w.counts["control_drops"] >= 1

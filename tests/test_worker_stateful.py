@@ -49,18 +49,18 @@ class WorkerMachine(RuleBasedStateMachine):
         self.skew_ns = s.max_clock_skew_s * NS
         self.lease_ns = int(s.enable_lease_s * NS)
         # the model of what the worker was told
-        self.epoch: int | None = None   # configured epoch
+        self.epoch: int | None = None  # configured epoch
         self.next_epoch = self.b.epoch
         self.stopped = False
         self.heard_ns: float = NEVER
         self.lease_until: float = NEVER
-        self.offset = 0                 # the worker's clock offset estimate (one host: the transit)
+        self.offset = 0  # the worker's clock offset estimate (one host: the transit)
         self.last_seq: int | None = None
         self.frame_until: float = NEVER  # the newest acceptable frame's staleness limit
         self.delivered: list[bytes] = []
         self.acceptable_frames = 0
         self.forged_last = False
-        self.honest_run = 0             # honest clock samples in a row (stamped control messages)
+        self.honest_run = 0  # honest clock samples in a row (stamped control messages)
         self.offset_known = False
 
     def teardown(self) -> None:
@@ -103,8 +103,12 @@ class WorkerMachine(RuleBasedStateMachine):
         age = recv_ns - local
         if age > self.budget_ns or -age > self.skew_ns or msg.panorama.anchor is None:
             return False, NEVER
-        if (self.stopped or not self.link_ok() or recv_ns - self.heard_ns > self.silence_ns
-                or recv_ns > self.lease_until):
+        if (
+            self.stopped
+            or not self.link_ok()
+            or recv_ns - self.heard_ns > self.silence_ns
+            or recv_ns > self.lease_until
+        ):
             return False, NEVER
         return True, min(local, recv_ns) + self.budget_ns
 
@@ -220,7 +224,7 @@ class WorkerMachine(RuleBasedStateMachine):
             i = data.draw(st.integers(0, len(raw) - 1))
             raw[i] = data.draw(st.integers(0, 255))
         elif how == "truncate":
-            raw = raw[:data.draw(st.integers(0, len(raw) - 1))]
+            raw = raw[: data.draw(st.integers(0, len(raw) - 1))]
         elif how == "extend":
             raw += data.draw(st.binary(min_size=1, max_size=64))
         elif how == "oversize":
@@ -228,7 +232,7 @@ class WorkerMachine(RuleBasedStateMachine):
         elif how == "garbage":
             raw = bytearray(topic(ROBOT) + data.draw(st.binary(max_size=256)))
         else:
-            raw = bytearray(topic(ROBOT + 1)) + raw[len(topic(ROBOT)):]
+            raw = bytearray(topic(ROBOT + 1)) + raw[len(topic(ROBOT)) :]
         self.deliver(bytes(raw))
 
     # -- time ---------------------------------------------------------------------------------
@@ -271,10 +275,13 @@ class WorkerMachine(RuleBasedStateMachine):
     @invariant()
     def moves_only_within_every_budget(self) -> None:
         if self.b.link.moving:
-            assert self.b.clock.now <= self.may_drive_until(), (self.b.worker.gate.reason(self.b.clock.now),
-                                                                self.b.clock.now - self.may_drive_until())
+            assert self.b.clock.now <= self.may_drive_until(), (
+                self.b.worker.gate.reason(self.b.clock.now),
+                self.b.clock.now - self.may_drive_until(),
+            )
 
 
-WorkerMachine.TestCase.settings = settings(max_examples=200, stateful_step_count=50, deadline=None,
-                                           suppress_health_check=[HealthCheck.too_slow])
+WorkerMachine.TestCase.settings = settings(
+    max_examples=200, stateful_step_count=50, deadline=None, suppress_health_check=[HealthCheck.too_slow]
+)
 test_worker_acceptance_and_stop_rules = WorkerMachine.TestCase

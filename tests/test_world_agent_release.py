@@ -30,8 +30,7 @@ class ReleasingLab(Lab):
 
 @pytest.fixture(scope="module")
 def lab(tmp_path_factory):
-    with ReleasingLab(tmp_path_factory.mktemp("release"), hosts=1, robots_per_host=2, netns=False,
-                      curve=False) as lab:
+    with ReleasingLab(tmp_path_factory.mktemp("release"), hosts=1, robots_per_host=2, netns=False, curve=False) as lab:
         lab.wait_driving(timeout_s=90)
         yield lab
 
@@ -46,8 +45,11 @@ def test_the_agent_disconnects_a_killed_workers_robot_and_the_new_worker_drives(
     os.kill(pid, signal.SIGKILL)
     # the robot's link was held for the dead worker; the agent's disconnect dropped it: the
     # BOLT stopped (its disconnect counted) before any new worker connected
-    released = lab.wait(lambda: next(iter(lab.events_of("agent-cam", "released", since_ns=t0)), None), 15,
-                        "the agent to release the killed worker's robot")
+    released = lab.wait(
+        lambda: next(iter(lab.events_of("agent-cam", "released", since_ns=t0)), None),
+        15,
+        "the agent to release the killed worker's robot",
+    )
     assert released["robot"] == victim and released["was"] == "held", released
     assert (released["at_ns"] - t0) / 1e9 <= STOP_S, released
     st = lab.world_state()

@@ -22,7 +22,9 @@ from sim.world.client import WorldError
 
 from loophelp import wait_for, world_process
 
-pytestmark = pytest.mark.filterwarnings("ignore::pytest.PytestUnhandledThreadExceptionWarning")  # spherov2's sender thread dies with its link
+pytestmark = pytest.mark.filterwarnings(
+    "ignore::pytest.PytestUnhandledThreadExceptionWarning"
+)  # spherov2's sender thread dies with its link
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -30,11 +32,24 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 CLIENT = os.path.join(ROOT, "tests", "link_client.py")
 
 
-
 def driving_client(info: dict, robot: int) -> subprocess.Popen:
     env = dict(os.environ, PYTHONPATH=ROOT)
-    p = subprocess.Popen([sys.executable, CLIENT, info["tcp_host"], str(info["tcp_port"]), info["names"][robot],
-                          "90", "80", f"held-{info['tcp_port']}"], stdout=subprocess.PIPE, env=env, cwd=ROOT, text=True)
+    p = subprocess.Popen(
+        [
+            sys.executable,
+            CLIENT,
+            info["tcp_host"],
+            str(info["tcp_port"]),
+            info["names"][robot],
+            "90",
+            "80",
+            f"held-{info['tcp_port']}",
+        ],
+        stdout=subprocess.PIPE,
+        env=env,
+        cwd=ROOT,
+        text=True,
+    )
     try:
         line = p.stdout.readline()  # the pipe closes if the client dies: no wait without end
         assert line.strip() == "driving", line
@@ -55,8 +70,16 @@ def kill_driving_client(info: dict, world, robot: int) -> None:
 
 
 def link_to(info: dict, robot: int, **kw) -> SpheroLink:
-    return SpheroLink(LinkConfig(transport="tcp", name=info["names"][robot], tcp_host=info["tcp_host"],
-                                 tcp_port=info["tcp_port"], bt_adapter=f"held-{info['tcp_port']}", **kw))
+    return SpheroLink(
+        LinkConfig(
+            transport="tcp",
+            name=info["names"][robot],
+            tcp_host=info["tcp_host"],
+            tcp_port=info["tcp_port"],
+            bt_adapter=f"held-{info['tcp_port']}",
+            **kw,
+        )
+    )
 
 
 def test_a_killed_clients_link_stays_up_until_a_bluez_disconnect() -> None:

@@ -17,7 +17,7 @@ from shared.errors import ConfigError
 
 from clihelp import flock, flock_child
 
-FLEET = '''# the lab's fleet
+FLEET = """# the lab's fleet
 name = "lab"
 [administrator]
 host = "cam"
@@ -34,7 +34,7 @@ yaw_offset_deg = 12.5   # measured last week
 [[robots]]
 name = "SB-0002"
 address = "AA:BB:CC:DD:EE:02"
-'''
+"""
 
 
 def test_leg_direction_recovers_a_noisy_straight_line():

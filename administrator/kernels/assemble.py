@@ -71,8 +71,7 @@ def _absorb(comps, start, end, used, x, y, reach):
             used[c] = 1
 
 
-def assemble_robots(comps, m, nb, radius, led_offset_r, matrix_side_r, min_white, min_led,
-                    cand, used, out):
+def assemble_robots(comps, m, nb, radius, led_offset_r, matrix_side_r, min_white, min_led, cand, used, out):
     """Group each crop's components into robots: one white half-matrix, a back LED just behind
     it and a front LED further ahead, on one line.
 
@@ -255,8 +254,9 @@ def _led_loglik(comps, row, hues, sigma, outlier, out):
     return h
 
 
-def identify_robots(robots, nr, comps, radius, hues, sigma, outlier, front_index, back_index, keep,
-                    llf, llb, ll, hue_out, best, conf):
+def identify_robots(
+    robots, nr, comps, radius, hues, sigma, outlier, front_index, back_index, keep, llf, llb, ll, hue_out, best, conf
+):
     """Identity of each assembled robot from its two LED hues.
 
     First drops the weaker of any two robots closer than one ``radius`` (shells cannot
@@ -271,8 +271,11 @@ def identify_robots(robots, nr, comps, radius, hues, sigma, outlier, front_index
         keep[i] = 1
     for i in range(nr):
         for j in range(i + 1, nr):
-            if keep[i] and keep[j] and math.hypot(robots[i, R_X] - robots[j, R_X],
-                                                  robots[i, R_Y] - robots[j, R_Y]) < radius:
+            if (
+                keep[i]
+                and keep[j]
+                and math.hypot(robots[i, R_X] - robots[j, R_X], robots[i, R_Y] - robots[j, R_Y]) < radius
+            ):
                 rank_i = robots[i, R_SCORE] + robots[i, R_SINGLE]
                 rank_j = robots[j, R_SCORE] + robots[j, R_SINGLE]
                 if rank_j >= rank_i:

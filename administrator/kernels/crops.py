@@ -89,10 +89,15 @@ def demosaic_crops(raw, boxes, nb, black, wb, scale, top, buf, offsets, tops):
                     # written out (no helper call): this loop runs for every crop pixel
                     if red_row and red_col:  # R site
                         r = c
-                        g = 0.25 * (float(raw[y - 1, x]) + float(raw[y + 1, x]) + float(raw[y, x - 1])
-                                    + float(raw[y, x + 1]))
-                        b = 0.25 * (float(raw[y - 1, x - 1]) + float(raw[y - 1, x + 1]) + float(raw[y + 1, x - 1])
-                                    + float(raw[y + 1, x + 1]))
+                        g = 0.25 * (
+                            float(raw[y - 1, x]) + float(raw[y + 1, x]) + float(raw[y, x - 1]) + float(raw[y, x + 1])
+                        )
+                        b = 0.25 * (
+                            float(raw[y - 1, x - 1])
+                            + float(raw[y - 1, x + 1])
+                            + float(raw[y + 1, x - 1])
+                            + float(raw[y + 1, x + 1])
+                        )
                     elif red_row:  # G on a red row
                         r = 0.5 * (float(raw[y, x - 1]) + float(raw[y, x + 1]))
                         g = c
@@ -102,10 +107,15 @@ def demosaic_crops(raw, boxes, nb, black, wb, scale, top, buf, offsets, tops):
                         g = c
                         b = 0.5 * (float(raw[y, x - 1]) + float(raw[y, x + 1]))
                     else:  # B site
-                        r = 0.25 * (float(raw[y - 1, x - 1]) + float(raw[y - 1, x + 1]) + float(raw[y + 1, x - 1])
-                                    + float(raw[y + 1, x + 1]))
-                        g = 0.25 * (float(raw[y - 1, x]) + float(raw[y + 1, x]) + float(raw[y, x - 1])
-                                    + float(raw[y, x + 1]))
+                        r = 0.25 * (
+                            float(raw[y - 1, x - 1])
+                            + float(raw[y - 1, x + 1])
+                            + float(raw[y + 1, x - 1])
+                            + float(raw[y + 1, x + 1])
+                        )
+                        g = 0.25 * (
+                            float(raw[y - 1, x]) + float(raw[y + 1, x]) + float(raw[y, x - 1]) + float(raw[y, x + 1])
+                        )
                         b = c
                 else:
                     r, g, b = _bilinear(raw, y, x, h, w, False)

@@ -19,8 +19,9 @@ KERNELS = (
 )
 
 # crop component statistics
-(C_CROP, C_KIND, C_COUNT, C_W, C_WX, C_WY, C_WXX, C_WYY, C_WXY, C_R, C_G, C_B, C_NFREE,
- C_NCLIP, C_RA, C_GA, C_BA) = range(17)
+(C_CROP, C_KIND, C_COUNT, C_W, C_WX, C_WY, C_WXX, C_WYY, C_WXY, C_R, C_G, C_B, C_NFREE, C_NCLIP, C_RA, C_GA, C_BA) = (
+    range(17)
+)
 STAT_COLUMNS = 17
 KIND_WHITE = 0.0
 KIND_COLOUR = 1.0
@@ -212,8 +213,29 @@ def _two_means_cut(buf, base, cw, members, n, x0, y0, ax, ay, cut):
     return cut, hi - lo
 
 
-def segment_crops(buf, offsets, tops, boxes, nb, floor_dn, white_dn, white_rel, chroma_dn, chroma_rel, saturation,
-                  clip_dn, min_count, hue_join, split_px, kind_map, hue_map, labels, stack, members, out):
+def segment_crops(
+    buf,
+    offsets,
+    tops,
+    boxes,
+    nb,
+    floor_dn,
+    white_dn,
+    white_rel,
+    chroma_dn,
+    chroma_rel,
+    saturation,
+    clip_dn,
+    min_count,
+    hue_join,
+    split_px,
+    kind_map,
+    hue_map,
+    labels,
+    stack,
+    members,
+    out,
+):
     """Split each demosaiced crop into white (matrix) and coloured (LED) components.
 
     Thresholds adapt to each crop, so that exposure, vignetting and a robot's own brightness

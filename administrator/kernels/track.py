@@ -230,7 +230,7 @@ def track_step(t, tracks, det, d, params_array, scratch, out):
                         sub[j, i] = dist * dist / (2.0 * sigma * sigma) + colour
                 elif math.exp(det_ll[j, i]) >= reacq_conf:
                     sub[j, i] = reacq_cost + colour
-        assign(sub, row_of_col[:m], u[:d + 1], v[:m + 1], p[:m + 1], way[:m + 1], minv[:m + 1], used[:m + 1])
+        assign(sub, row_of_col[:m], u[: d + 1], v[: m + 1], p[: m + 1], way[: m + 1], minv[: m + 1], used[: m + 1])
         for i in range(n):
             j = row_of_col[i]
             if j >= 0 and sub[j, i] < big:

@@ -41,8 +41,14 @@ from shared.wire import STATE_DRIVING
 
 
 def machine() -> dict[str, Any]:
-    return {"cpus": os.cpu_count(), "cpu": cpu_model(), "python": platform.python_version(),
-            "pyzmq": zmq.__version__, "libzmq": zmq.zmq_version(), "load_avg_after": list(os.getloadavg())}
+    return {
+        "cpus": os.cpu_count(),
+        "cpu": cpu_model(),
+        "python": platform.python_version(),
+        "pyzmq": zmq.__version__,
+        "libzmq": zmq.zmq_version(),
+        "load_avg_after": list(os.getloadavg()),
+    }
 
 
 def stages(folder: Path, warmup_s: float = 2.0, seconds: float | None = None) -> dict[str, Any]:
@@ -93,29 +99,61 @@ def stages(folder: Path, warmup_s: float = 2.0, seconds: float | None = None) ->
     out["vision -> worker received (publish + transport)"] = percentiles(transport)
     out["worker (decode, stop rules, model, mailbox)"] = percentiles(worker)
     out["total: capture -> command in the link"] = percentiles(total)
-    return {"stages_ms": out, "frames": len(frames), "scene_s": (frames[-1]["scene_ns"] - frames[0]["scene_ns"]) / 1e9
-            if frames else 0.0, "outcomes": outcomes}
+    return {
+        "stages_ms": out,
+        "frames": len(frames),
+        "scene_s": (frames[-1]["scene_ns"] - frames[0]["scene_ns"]) / 1e9 if frames else 0.0,
+        "outcomes": outcomes,
+    }
 
 
-def bench_command(robots: int, seconds: float, out: Path, as_json: bool, compiled: bool = False,
-                  camera_nice: int = 0, world_nice: int = 0, camera_idle: bool = False, world_idle: bool = False,
-                  loop_fifo: int = 0) -> int:
+def bench_command(
+    robots: int,
+    seconds: float,
+    out: Path,
+    as_json: bool,
+    compiled: bool = False,
+    camera_nice: int = 0,
+    world_nice: int = 0,
+    camera_idle: bool = False,
+    world_idle: bool = False,
+    loop_fifo: int = 0,
+) -> int:
     """``flock run-bench``: see the module docstring (``out``: the run folder, which also
     gets ``bench.json``)."""
     warmup = 2.0
     # the yaw calibration (the delay plus a hold, about 1.5 s) comes first, then the warm-up
-    settings = RunSettings(robots=robots, duration_s=seconds + 8.0 + warmup, clock="realtime", record_every=0,
-                           video_every=0, progress_s=5.0, camera_nice=camera_nice, world_nice=world_nice,
-                           camera_idle=camera_idle, world_idle=world_idle, loop_fifo_priority=loop_fifo)
+    settings = RunSettings(
+        robots=robots,
+        duration_s=seconds + 8.0 + warmup,
+        clock="realtime",
+        record_every=0,
+        video_every=0,
+        progress_s=5.0,
+        camera_nice=camera_nice,
+        world_nice=world_nice,
+        camera_idle=camera_idle,
+        world_idle=world_idle,
+        loop_fifo_priority=loop_fifo,
+    )
     base = RunConfig(run=settings)
     cfg = resolve(dataclasses.replace(base, worker=dataclasses.replace(base.worker, compiled=compiled)))
     summary = Supervisor(cfg, out, print if not as_json else (lambda _t: None)).run()
-    result = {"command": "flock run-bench " + " ".join(sys.argv[2:]), "robots": robots, "compiled": compiled,
-              "camera_nice": camera_nice, "world_nice": world_nice, "camera_idle": camera_idle,
-              "world_idle": world_idle, "loop_fifo_priority": loop_fifo,
-              "machine": machine(),
-              **stages(out, warmup, seconds), "run_complete": summary.get("complete"), "all_stopped": summary.get("all_stopped"),
-              "run_folder": str(out)}
+    result = {
+        "command": "flock run-bench " + " ".join(sys.argv[2:]),
+        "robots": robots,
+        "compiled": compiled,
+        "camera_nice": camera_nice,
+        "world_nice": world_nice,
+        "camera_idle": camera_idle,
+        "world_idle": world_idle,
+        "loop_fifo_priority": loop_fifo,
+        "machine": machine(),
+        **stages(out, warmup, seconds),
+        "run_complete": summary.get("complete"),
+        "all_stopped": summary.get("all_stopped"),
+        "run_folder": str(out),
+    }
     fps = result["frames"] / result["scene_s"] if result["scene_s"] else float("nan")
     result["fps_processed"] = fps
     (out / "bench.json").write_text(json.dumps(result, indent=2) + "\n", encoding="utf-8")
@@ -123,11 +161,15 @@ def bench_command(robots: int, seconds: float, out: Path, as_json: bool, compile
         print(json.dumps(result, indent=2))
         return 0
     m = result["machine"]
-    print(f"closed loop with vision: N = {robots}, {result['frames']} frames in {result['scene_s']:.1f} s "
-          f"({fps:.1f} fps processed, realtime), workers {'compiled' if compiled else 'pure Python'}"
-          + (f", loop under SCHED_FIFO {loop_fifo}" if loop_fifo else ""))
-    print(f"machine: {m['cpus']} CPUs, {m['cpu']}, Python {m['python']}, pyzmq {m['pyzmq']} / libzmq {m['libzmq']}, "
-          f"load after {', '.join(f'{x:.2f}' for x in m['load_avg_after'])}")
+    print(
+        f"closed loop with vision: N = {robots}, {result['frames']} frames in {result['scene_s']:.1f} s "
+        f"({fps:.1f} fps processed, realtime), workers {'compiled' if compiled else 'pure Python'}"
+        + (f", loop under SCHED_FIFO {loop_fifo}" if loop_fifo else "")
+    )
+    print(
+        f"machine: {m['cpus']} CPUs, {m['cpu']}, Python {m['python']}, pyzmq {m['pyzmq']} / libzmq {m['libzmq']}, "
+        f"load after {', '.join(f'{x:.2f}' for x in m['load_avg_after'])}"
+    )
     print(f"{'stage':<52}{'p50 ms':>9}{'p99 ms':>9}{'max ms':>9}{'n':>8}")
     for k, v in result["stages_ms"].items():
         print(f"{k:<52}{v['p50']:>9.3f}{v['p99']:>9.3f}{v['max']:>9.3f}{v['n']:>8}")

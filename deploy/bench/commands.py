@@ -15,19 +15,25 @@ from deploy.cli import subcommands
 
 def register(sub: argparse._SubParsersAction) -> None:
     admin = subcommands(sub, "admin")
-    p = admin.add_parser("bench", help="accuracy and speed of the vision pipeline on simulated frames",
-                         description="Accuracy for N = 10, 20, 40 on simulated frames with noise, blur and "
-                                     "contacts, identity keeping through contacts, and per-stage time per "
-                                     "1920x1200 frame on one core, with a naive full-frame pipeline for "
-                                     "comparison.")
+    p = admin.add_parser(
+        "bench",
+        help="accuracy and speed of the vision pipeline on simulated frames",
+        description="Accuracy for N = 10, 20, 40 on simulated frames with noise, blur and "
+        "contacts, identity keeping through contacts, and per-stage time per "
+        "1920x1200 frame on one core, with a naive full-frame pipeline for "
+        "comparison.",
+    )
     p.add_argument("--json", action="store_true", help="print the figures as JSON")
     p.add_argument("--frames", type=int, default=10, help="frames per N for accuracy (default 10)")
     p.add_argument("--repeats", type=int, default=200, help="timed runs per stage (default 200)")
     p.add_argument("--seed", type=int, default=0, help="seed of scenes and noise (default 0)")
     p.add_argument("--quick", action="store_true", help="a few frames and repeats (a smoke test)")
-    p.add_argument("--robustness", action="store_true",
-                   help="also N = 20 with each realism control pushed past its default (noise, blur, exposure, "
-                        "vignetting, white balance, bleeding, halo, speed)")
+    p.add_argument(
+        "--robustness",
+        action="store_true",
+        help="also N = 20 with each realism control pushed past its default (noise, blur, exposure, "
+        "vignetting, white balance, bleeding, halo, speed)",
+    )
     p.set_defaults(handler=_admin_bench)
 
     loop = subcommands(sub, "loop")
@@ -49,8 +55,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--k-par", type=float, default=0.16)
     p.add_argument("--loopback", action="store_true", help="no network namespaces")
     p.add_argument("--json", action="store_true")
-    p.add_argument("--heartbeat-s", type=float, default=0.05,
-                   help="heartbeat interval of every peer (default 0.05; raise it on a crowded machine)")
+    p.add_argument(
+        "--heartbeat-s",
+        type=float,
+        default=0.05,
+        help="heartbeat interval of every peer (default 0.05; raise it on a crowded machine)",
+    )
     p.add_argument("--liveness", type=int, default=4, help="missed heartbeats before a peer is lost (default 4)")
     p.set_defaults(handler=_loop_scale)
 
@@ -59,16 +69,32 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seconds", type=float, default=30.0, help="scene seconds measured")
     p.add_argument("--out", type=Path, required=True, help="the run folder of the benchmark run")
     p.add_argument("--compiled", action="store_true", help="numba-compiled model kernels in the workers")
-    p.add_argument("--camera-nice", type=int, default=0,
-                   help="niceness of the simulated camera's process (0-19; a real camera takes no CPU)")
-    p.add_argument("--world-nice", type=int, default=0,
-                   help="niceness of the emulated BOLTs' world process (0-19; real BOLTs take no CPU)")
-    p.add_argument("--camera-idle", action="store_true",
-                   help="the simulated camera under SCHED_IDLE (Linux): the loop preempts it at once")
+    p.add_argument(
+        "--camera-nice",
+        type=int,
+        default=0,
+        help="niceness of the simulated camera's process (0-19; a real camera takes no CPU)",
+    )
+    p.add_argument(
+        "--world-nice",
+        type=int,
+        default=0,
+        help="niceness of the emulated BOLTs' world process (0-19; real BOLTs take no CPU)",
+    )
+    p.add_argument(
+        "--camera-idle",
+        action="store_true",
+        help="the simulated camera under SCHED_IDLE (Linux): the loop preempts it at once",
+    )
     p.add_argument("--world-idle", action="store_true", help="the emulated BOLTs' world under SCHED_IDLE (Linux)")
-    p.add_argument("--loop-fifo", type=int, default=0, metavar="PRIORITY",
-                   help="the administrator and the workers under SCHED_FIFO at PRIORITY (1-99; Linux, needs "
-                        "root or CAP_SYS_NICE; 0: the ordinary policy)")
+    p.add_argument(
+        "--loop-fifo",
+        type=int,
+        default=0,
+        metavar="PRIORITY",
+        help="the administrator and the workers under SCHED_FIFO at PRIORITY (1-99; Linux, needs "
+        "root or CAP_SYS_NICE; 0: the ordinary policy)",
+    )
     p.add_argument("--json", action="store_true")
     p.set_defaults(handler=_run_bench)
 
@@ -100,5 +126,15 @@ def _loop_scale(args) -> int:
 def _run_bench(args: argparse.Namespace) -> int:
     from deploy.bench.closed_loop import bench_command
 
-    return bench_command(args.robots, args.seconds, args.out, args.json, args.compiled, args.camera_nice,
-                         args.world_nice, args.camera_idle, args.world_idle, args.loop_fifo)
+    return bench_command(
+        args.robots,
+        args.seconds,
+        args.out,
+        args.json,
+        args.compiled,
+        args.camera_nice,
+        args.world_nice,
+        args.camera_idle,
+        args.world_idle,
+        args.loop_fifo,
+    )

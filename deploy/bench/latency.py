@@ -55,8 +55,13 @@ WORLD_BENCH = Path(__file__).resolve().parents[1] / "examples" / "world-bench.to
 
 def link_idle_latency(info: dict, samples: int) -> dict:
     """Mailbox -> spherov2 write, and -> the BOLT's answer, on a link with nothing queued."""
-    cfg = LinkConfig(transport="tcp", name=info["names"][-1], tcp_host=info["tcp_host"], tcp_port=info["tcp_port"],
-                     bt_adapter="bench")
+    cfg = LinkConfig(
+        transport="tcp",
+        name=info["names"][-1],
+        tcp_host=info["tcp_host"],
+        tcp_port=info["tcp_port"],
+        bt_adapter="bench",
+    )
     to_write, to_ack = [], []
     with SpheroLink(cfg) as link:
         link.connect(timeout_s=30)
@@ -76,10 +81,25 @@ def spawn_workers(hub: LoopHub, info: dict, n: int, compiled: bool) -> list[Chil
     """One ``flock worker`` per robot of the world ``info`` (its ``tcp_host``, ``tcp_port``,
     ``names``), connected to ``hub``: one after another, as on one Bluetooth adapter."""
     extra = ["--compiled"] if compiled else []
-    return [spawn(flock_argv("worker", "--robot", str(r), "--control", hub.endpoints["control"],
-                             "--data", hub.endpoints["data"], "--link", f"tcp://{info['tcp_host']}:{info['tcp_port']}",
-                             "--name", info["names"][r], *extra))
-            for r in range(n)]
+    return [
+        spawn(
+            flock_argv(
+                "worker",
+                "--robot",
+                str(r),
+                "--control",
+                hub.endpoints["control"],
+                "--data",
+                hub.endpoints["data"],
+                "--link",
+                f"tcp://{info['tcp_host']}:{info['tcp_port']}",
+                "--name",
+                info["names"][r],
+                *extra,
+            )
+        )
+        for r in range(n)
+    ]
 
 
 def publish_truth(hub: LoopHub, snap, info: dict, params, n: int, compiled: bool) -> dict:
@@ -129,12 +149,14 @@ def measure(hub: LoopHub, poses: PoseSubscriber, info: dict, params, args) -> di
     return admin
 
 
-def stage_latencies(admin: dict[int, dict], acks: dict[tuple[int, int], FrameAck],
-                    n: int) -> tuple[dict[str, list[float]], dict[str, int]]:
+def stage_latencies(
+    admin: dict[int, dict], acks: dict[tuple[int, int], FrameAck], n: int
+) -> tuple[dict[str, list[float]], dict[str, int]]:
     """Per stage, every measured frame's (ms; see the module docstring), and how the frames
     ended per robot (the workers' ``reason``, or ``skipped (conflated)``: never answered)."""
-    stats: dict[str, list[float]] = {k: [] for k in ("world->admin", "panoramas", "publish", "transport", "worker",
-                                                     "total")}
+    stats: dict[str, list[float]] = {
+        k: [] for k in ("world->admin", "panoramas", "publish", "transport", "worker", "total")
+    }
     states: dict[str, int] = {}
     for seq, a in admin.items():
         stats["world->admin"].append((a["got"] - a["capture"]) / 1e6)
@@ -157,18 +179,24 @@ def stage_latencies(admin: dict[int, dict], acks: dict[tuple[int, int], FrameAck
 def print_latency(result: dict) -> None:
     """The table of :func:`loop_latency`'s ``result``."""
     n, frames, link, states = result["robots"], result["frames"], result["link_idle_ms"], result["frame_outcomes"]
-    print(f"closed loop latency: N = {n}, {frames} frames in {result['seconds']:g} s ({result['fps']:.0f} fps published),"
-          f" compiled={result['compiled']}")
-    print(f"machine: {result['machine']['cpus']} CPUs, {result['machine']['cpu']}, Python {result['machine']['python']},"
-          f" load {', '.join(f'{x:.2f}' for x in result['machine']['load_avg'])}")
+    print(
+        f"closed loop latency: N = {n}, {frames} frames in {result['seconds']:g} s ({result['fps']:.0f} fps published),"
+        f" compiled={result['compiled']}"
+    )
+    print(
+        f"machine: {result['machine']['cpus']} CPUs, {result['machine']['cpu']}, Python {result['machine']['python']},"
+        f" load {', '.join(f'{x:.2f}' for x in result['machine']['load_avg'])}"
+    )
     print(f"{'stage':<22}{'p50 ms':>9}{'p99 ms':>9}{'max ms':>9}{'n':>9}")
     for k, v in result["stages_ms"].items():
         print(f"{k:<22}{v['p50']:>9.3f}{v['p99']:>9.3f}{v['max']:>9.3f}{v['n']:>9}")
     for k, v in link.items():
         print(f"{k:<22}{v['p50']:>9.3f}{v['p99']:>9.3f}{v['max']:>9.3f}{v['n']:>9}  (idle link, not in total)")
     print("frame outcomes:", ", ".join(f"{k} {v}" for k, v in sorted(states.items())))
-    print(f"BOLT command interval: min {result['bolt_min_interval_s'] * 1000:.1f} ms, "
-          f"violations {result['bolt_interval_violations']}")
+    print(
+        f"BOLT command interval: min {result['bolt_min_interval_s'] * 1000:.1f} ms, "
+        f"violations {result['bolt_interval_violations']}"
+    )
 
 
 def loop_latency(args) -> int:
@@ -178,15 +206,20 @@ def loop_latency(args) -> int:
     n = args.robots
     params = with_variant(interpretation(), "anchor").replace(k_noise=0.0)
     settings = LoopSettings(clock="realtime", frame_period_s=args.frame_period, stale_budget_frames=8, model=params)
-    world = spawn(flock_argv("world", "--robots", str(n), "--clock", "realtime", "--frame-period",
-                             str(args.frame_period)) + ["--config", str(WORLD_BENCH)],
-                  ready=True)
+    world = spawn(
+        flock_argv("world", "--robots", str(n), "--clock", "realtime", "--frame-period", str(args.frame_period))
+        + ["--config", str(WORLD_BENCH)],
+        ready=True,
+    )
     info = world.info
     workers: list[Child] = []
     acks: dict[tuple[int, int], FrameAck] = {}
     try:
-        with LoopHub(settings, robots=range(n)) as hub, PoseSubscriber(info["poses"]) as poses, \
-                WorldClient(info["control"]) as wc:
+        with (
+            LoopHub(settings, robots=range(n)) as hub,
+            PoseSubscriber(info["poses"]) as poses,
+            WorldClient(info["control"]) as wc,
+        ):
             hub.control.on_ack = lambda a: acks.__setitem__((a.robot, a.seq), a)
             workers = spawn_workers(hub, info, n, args.compiled)
             hub.wait_ready(range(n), 120)
@@ -208,10 +241,18 @@ def loop_latency(args) -> int:
     frames = len(admin)
     result = {
         "command": "flock loop bench " + " ".join(sys.argv[3:]),
-        "robots": n, "frames": frames, "seconds": args.seconds, "frame_period_s": args.frame_period,
-        "fps": frames / args.seconds if args.seconds else float("nan"), "compiled": args.compiled,
-        "machine": {"cpus": os.cpu_count(), "cpu": cpu_model(), "python": platform.python_version(),
-                    "load_avg": os.getloadavg()},
+        "robots": n,
+        "frames": frames,
+        "seconds": args.seconds,
+        "frame_period_s": args.frame_period,
+        "fps": frames / args.seconds if args.seconds else float("nan"),
+        "compiled": args.compiled,
+        "machine": {
+            "cpus": os.cpu_count(),
+            "cpu": cpu_model(),
+            "python": platform.python_version(),
+            "load_avg": os.getloadavg(),
+        },
         "stages_ms": {k: percentiles(v) for k, v in stats.items()},
         "link_idle_ms": link,
         "frame_outcomes": states,
@@ -247,8 +288,9 @@ def wait_driving_or_explain(lab, timeout_s: float, slice_s: float = 5.0, say=Non
                     say(f"flock loop scale: flapping: {e.get('detail')}")
             if time.monotonic() >= deadline:
                 detail = "; ".join(dict.fromkeys(e.get("detail", "") for e in flaps[-8:]))
-                raise DeadlineError(f"{exc}" + (f" (flapping: {detail})" if detail else
-                                                " (no worker flapped: none was lost and back)")) from None
+                raise DeadlineError(
+                    f"{exc}" + (f" (flapping: {detail})" if detail else " (no worker flapped: none was lost and back)")
+                ) from None
 
 
 def scale(args) -> int:
@@ -262,10 +304,15 @@ def scale(args) -> int:
     per = [cam] + [rest // (hosts - 1) + (1 if i < rest % (hosts - 1) else 0) for i in range(hosts - 1)]
     t_setup = time.monotonic()
     with tempfile.TemporaryDirectory(prefix="visflock-scale-") as d:
-        with Lab(d, hosts=hosts, per_host=per, netns=False if args.loopback else None,
-                 frame_period_s=args.frame_period,
-                 loop={"liveness": args.liveness, "heartbeat_ivl_s": args.heartbeat_s},
-                 model={"k_att": args.k_att, "k_par": args.k_par}) as lab:
+        with Lab(
+            d,
+            hosts=hosts,
+            per_host=per,
+            netns=False if args.loopback else None,
+            frame_period_s=args.frame_period,
+            loop={"liveness": args.liveness, "heartbeat_ivl_s": args.heartbeat_s},
+            model={"k_att": args.k_att, "k_par": args.k_par},
+        ) as lab:
             wait_driving_or_explain(lab, 300)
             setup_s = time.monotonic() - t_setup
             t0 = time.monotonic_ns()
@@ -295,22 +342,44 @@ def scale(args) -> int:
     phase = classify(np.array(P[half:]), np.array(M[half:]), dt_tu) if len(P) > 10 else None
     result = {
         "command": "flock loop scale " + " ".join(sys.argv[3:]),
-        "robots": args.robots, "hosts": hosts, "per_host": per, "network": "network namespaces" if netns else "loopback",
-        "security": "curve", "seconds": args.seconds, "setup_s": round(setup_s, 1),
-        "frame_period_s": args.frame_period, "heartbeat_s": args.heartbeat_s, "liveness": args.liveness,
+        "robots": args.robots,
+        "hosts": hosts,
+        "per_host": per,
+        "network": "network namespaces" if netns else "loopback",
+        "security": "curve",
+        "seconds": args.seconds,
+        "setup_s": round(setup_s, 1),
+        "frame_period_s": args.frame_period,
+        "heartbeat_s": args.heartbeat_s,
+        "liveness": args.liveness,
         "loop_hz": round(frames / span_s, 1) if span_s == span_s else None,
         "target_hz": round(1 / args.frame_period, 1),
         "acted_per_s": round(acted / span_s, 1) if span_s == span_s else None,
-        "latency_ms": {"p50_median_window": float(np.median(p50s)) if p50s else None,
-                       "p99_median_window": float(np.median(p99s)) if p99s else None,
-                       "p99_worst_window": float(np.max(p99s)) if p99s else None, "window_s": 0.5},
+        "latency_ms": {
+            "p50_median_window": float(np.median(p50s)) if p50s else None,
+            "p99_median_window": float(np.median(p99s)) if p99s else None,
+            "p99_worst_window": float(np.max(p99s)) if p99s else None,
+            "window_s": 0.5,
+        },
         "stale_acted": (stats[-1]["stale_acted"] - stats[0]["stale_acted"]) if len(stats) > 1 else None,
         "worker_restarts": workers_restarts,
-        "phase": None if phase is None else {"phase": phase.phase, "P": round(phase.P, 3), "M": round(phase.M, 3),
-                                             "over_tu": round(len(P[half:]) * dt_tu, 1)},
-        "k_att": args.k_att, "k_par": args.k_par, "contacts": contacts,
-        "machine": {"cpus": os.cpu_count(), "cpu": cpu_model(), "python": platform.python_version(),
-                    "load_avg": os.getloadavg()},
+        "phase": None
+        if phase is None
+        else {
+            "phase": phase.phase,
+            "P": round(phase.P, 3),
+            "M": round(phase.M, 3),
+            "over_tu": round(len(P[half:]) * dt_tu, 1),
+        },
+        "k_att": args.k_att,
+        "k_par": args.k_par,
+        "contacts": contacts,
+        "machine": {
+            "cpus": os.cpu_count(),
+            "cpu": cpu_model(),
+            "python": platform.python_version(),
+            "load_avg": os.getloadavg(),
+        },
     }
     print(json.dumps(result, indent=2) if args.json else "\n".join(f"{k}: {v}" for k, v in result.items()))
     return 0

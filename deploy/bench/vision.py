@@ -58,9 +58,15 @@ def palette_for(n: int) -> PaletteConfig:
 def _machine() -> dict[str, str]:
     import numba
 
-    return {"cpu": cpu_model(), "cores": str(os.cpu_count()), "python": platform.python_version(),
-            "numpy": np.__version__, "opencv": cv2.__version__, "numba": numba.__version__,
-            "platform": platform.platform()}
+    return {
+        "cpu": cpu_model(),
+        "cores": str(os.cpu_count()),
+        "python": platform.python_version(),
+        "numpy": np.__version__,
+        "opencv": cv2.__version__,
+        "numba": numba.__version__,
+        "platform": platform.platform(),
+    }
 
 
 def _stressed():
@@ -70,11 +76,18 @@ def _stressed():
         sensor=dataclasses.replace(base.sensor, noise_scale=3.0),
         optics=dataclasses.replace(base.optics, blur_sigma_px=1.6, halo_fraction=0.06),
         exposure=dataclasses.replace(base.exposure, shutter_s=0.0375),
-        appearance=dataclasses.replace(base.appearance, bleed_fraction=0.06))
+        appearance=dataclasses.replace(base.appearance, bleed_fraction=0.06),
+    )
 
 
-def accuracy(n: int, frames: int, rng: np.random.Generator, render_cfg=None, speed_px_s: float = PAPER_SPEED_PX_S,
-             contact_fraction: float = 0.3) -> dict[str, Any]:
+def accuracy(
+    n: int,
+    frames: int,
+    rng: np.random.Generator,
+    render_cfg=None,
+    speed_px_s: float = PAPER_SPEED_PX_S,
+    contact_fraction: float = 0.3,
+) -> dict[str, Any]:
     pal = palette_for(n)
     renderer = Renderer(render_cfg, pal)
     radius = renderer.cfg.appearance.radius_px
@@ -115,8 +128,12 @@ def _moving_frames(n: int, count: int, rng: np.random.Generator) -> list[Frame]:
     dt = 1.0 / 168.0
     frames = []
     for k in range(count):
-        moved = [RobotPose(p.id, p.x_px + p.vx_px_s * k * dt, p.y_px + p.vy_px_s * k * dt, p.heading_rad,
-                           p.vx_px_s, p.vy_px_s) for p in poses]
+        moved = [
+            RobotPose(
+                p.id, p.x_px + p.vx_px_s * k * dt, p.y_px + p.vy_px_s * k * dt, p.heading_rad, p.vx_px_s, p.vy_px_s
+            )
+            for p in poses
+        ]
         frames.append(Frame(renderer.render_raw(moved, rng), k * dt, k))
     return frames
 
@@ -173,9 +190,15 @@ def speed(n: int, repeats: int, rng: np.random.Generator, n_frames: int = 8) -> 
     total = ms(totals)
     naive_ms = {k: ms(v) for k, v in naive.items()}
     return {
-        "robots": n, "repeats": repeats, "stages_ms": ours, "vision_ms": vision, "total_ms": total,
-        "total_p99_ms": 1e3 * float(np.percentile(totals, 99)), "frame_copy_ms": ms(copies),
-        "naive_ms": naive_ms, "naive_over_ours_vision": naive_ms["total"] / vision if vision > 0 else math.nan,
+        "robots": n,
+        "repeats": repeats,
+        "stages_ms": ours,
+        "vision_ms": vision,
+        "total_ms": total,
+        "total_p99_ms": 1e3 * float(np.percentile(totals, 99)),
+        "frame_copy_ms": ms(copies),
+        "naive_ms": naive_ms,
+        "naive_over_ours_vision": naive_ms["total"] / vision if vision > 0 else math.nan,
         "detected": int((res.state.status == 1).sum()),
     }
 
@@ -220,7 +243,9 @@ def run_bench(frames: int = 10, repeats: int = 200, seed: int = 0, with_robustne
         "position_median_px": all(a["position_error_px"]["median"] < GOALS["position_median_px"] for a in acc.values()),
         "heading_median_deg": all(a["heading_error_deg"]["median"] < GOALS["heading_median_deg"] for a in acc.values()),
         "heading_p99_deg": all(a["heading_error_deg"]["p99"] < GOALS["heading_p99_deg"] for a in acc.values()),
-        "identity_no_contact": all(a["identity_accuracy_no_contact"] >= GOALS["identity_no_contact"] for a in acc.values()),
+        "identity_no_contact": all(
+            a["identity_accuracy_no_contact"] >= GOALS["identity_no_contact"] for a in acc.values()
+        ),
         "identity_through_contacts": keep["swaps"] == 0 and keep["identity_kept_in_contact"] == 1.0,
         "time_n10_ms": spd["10"]["total_ms"] <= GOALS["time_n10_ms"],
         "time_n40_ms": spd["40"]["total_ms"] <= GOALS["time_n40_ms"],
@@ -230,46 +255,66 @@ def run_bench(frames: int = 10, repeats: int = 200, seed: int = 0, with_robustne
     return {
         **extra,
         "command": f"flock admin bench --frames {frames} --repeats {repeats} --seed {seed}{flag}",
-        "machine": _machine(), "seconds": round(time.perf_counter() - t_start, 1),
-        "accuracy": acc, "accuracy_stressed_n20": stressed, "identity_keeping": keep, "speed": spd,
-        "goals": GOALS, "goals_met": goals,
+        "machine": _machine(),
+        "seconds": round(time.perf_counter() - t_start, 1),
+        "accuracy": acc,
+        "accuracy_stressed_n20": stressed,
+        "identity_keeping": keep,
+        "speed": spd,
+        "goals": GOALS,
+        "goals_met": goals,
     }
 
 
 def format_report(rep: dict[str, Any]) -> str:
-    lines = [f"$ {rep['command']}", f"machine: {rep['machine']['cpu']} ({rep['machine']['cores']} cores), "
-             f"Python {rep['machine']['python']}, numpy {rep['machine']['numpy']}, OpenCV "
-             f"{rep['machine']['opencv']}, numba {rep['machine']['numba']}", ""]
+    lines = [
+        f"$ {rep['command']}",
+        f"machine: {rep['machine']['cpu']} ({rep['machine']['cores']} cores), "
+        f"Python {rep['machine']['python']}, numpy {rep['machine']['numpy']}, OpenCV "
+        f"{rep['machine']['opencv']}, numba {rep['machine']['numba']}",
+        "",
+    ]
     lines.append("accuracy (vision alone, one frame at a time; ~30% of robots touching; rolling at 62 px/s)")
     lines.append("  N   colours  recall  pos err px med/p99   heading deg med/p99   id no-contact  id contact")
     rows = list(rep["accuracy"].items()) + [("20*", rep["accuracy_stressed_n20"])]
     for n, a in rows:
-        lines.append(f"  {n:<4s}{a['colours']:>6d}  {a['recall']:6.3f}   {a['position_error_px']['median']:6.3f} / "
-                     f"{a['position_error_px']['p99']:6.3f}      {a['heading_error_deg']['median']:5.2f} / "
-                     f"{a['heading_error_deg']['p99']:5.2f}        {a['identity_accuracy_no_contact']:6.3f}"
-                     f"        {a['identity_accuracy_contact']:6.3f}")
+        lines.append(
+            f"  {n:<4s}{a['colours']:>6d}  {a['recall']:6.3f}   {a['position_error_px']['median']:6.3f} / "
+            f"{a['position_error_px']['p99']:6.3f}      {a['heading_error_deg']['median']:5.2f} / "
+            f"{a['heading_error_deg']['p99']:5.2f}        {a['identity_accuracy_no_contact']:6.3f}"
+            f"        {a['identity_accuracy_contact']:6.3f}"
+        )
     lines.append("  20*: stressed (noise x3, blur 1.6 px, halo and bleeding x2, exposure x1.5, 4x speed)")
     k = rep["identity_keeping"]
     lines.append("")
-    lines.append(f"identity keeping ({k['frames']} frames at {k['frame_rate_hz']:g} fps, {k['contact_events']} "
-                 f"contacts): kept {k['identity_kept']:.4f}, in contact {k['identity_kept_in_contact']:.4f} "
-                 f"({k['contact_robot_frames']} robot-frames), swaps {k['swaps']}")
+    lines.append(
+        f"identity keeping ({k['frames']} frames at {k['frame_rate_hz']:g} fps, {k['contact_events']} "
+        f"contacts): kept {k['identity_kept']:.4f}, in contact {k['identity_kept_in_contact']:.4f} "
+        f"({k['contact_robot_frames']} robot-frames), swaps {k['swaps']}"
+    )
     lines.append("")
     lines.append("speed per 1920x1200 RG10 frame, one core, median ms")
     lines.append("  N   " + "  ".join(f"{s:>9s}" for s in STAGES) + "      total   p99   naive vision  ratio  copy")
     for n, s in rep["speed"].items():
-        lines.append(f"  {n:<4s}" + "  ".join(f"{s['stages_ms'][st]:9.3f}" for st in STAGES)
-                     + f"   {s['total_ms']:7.3f} {s['total_p99_ms']:6.2f}   {s['naive_ms']['total']:8.2f}  "
-                       f"{s['naive_over_ours_vision']:6.1f}x {s['frame_copy_ms']:5.2f}")
+        lines.append(
+            f"  {n:<4s}"
+            + "  ".join(f"{s['stages_ms'][st]:9.3f}" for st in STAGES)
+            + f"   {s['total_ms']:7.3f} {s['total_p99_ms']:6.2f}   {s['naive_ms']['total']:8.2f}  "
+            f"{s['naive_over_ours_vision']:6.1f}x {s['frame_copy_ms']:5.2f}"
+        )
     if "robustness_n20" in rep:
         lines.append("")
         lines.append("robustness, N = 20 (one control pushed past its default each)")
-        lines.append("  setting                   recall  pos err px med/p99   heading deg med/p99   id no-contact  id contact")
+        lines.append(
+            "  setting                   recall  pos err px med/p99   heading deg med/p99   id no-contact  id contact"
+        )
         for name, a in rep["robustness_n20"].items():
-            lines.append(f"  {name:<25s} {a['recall']:6.3f}   {a['position_error_px']['median']:6.3f} / "
-                         f"{a['position_error_px']['p99']:6.3f}      {a['heading_error_deg']['median']:5.2f} / "
-                         f"{a['heading_error_deg']['p99']:5.2f}        {a['identity_accuracy_no_contact']:6.3f}"
-                         f"        {a['identity_accuracy_contact']:6.3f}")
+            lines.append(
+                f"  {name:<25s} {a['recall']:6.3f}   {a['position_error_px']['median']:6.3f} / "
+                f"{a['position_error_px']['p99']:6.3f}      {a['heading_error_deg']['median']:5.2f} / "
+                f"{a['heading_error_deg']['p99']:5.2f}        {a['identity_accuracy_no_contact']:6.3f}"
+                f"        {a['identity_accuracy_contact']:6.3f}"
+            )
     lines.append("")
     lines.append("goals: " + ", ".join(f"{g} {'met' if ok else 'MISSED'}" for g, ok in rep["goals_met"].items()))
     lines.append(f"({rep['seconds']} s)")

@@ -21,6 +21,7 @@ def delay_command(args) -> int:
     fleet = _fleet_args(args, "delay")
     total = args.robots * args.steps if fleet is None else None
     with tqdm(total=total, unit="step", desc="delay", dynamic_ncols=True) as bar:
+
         def progress(done: int, total: int) -> None:
             bar.total = total
             bar.n = done
@@ -29,8 +30,17 @@ def delay_command(args) -> int:
         if fleet is None:
             report = measure_delay_sim(args.robots, args.steps, args.delay, args.period, args.seed, progress=progress)
         else:
-            report = measure_delay_fleet(fleet, args.source, args.vision, args.world_poses, args.host, args.steps,
-                                         args.period, args.seed, progress=progress)
+            report = measure_delay_fleet(
+                fleet,
+                args.source,
+                args.vision,
+                args.world_poses,
+                args.host,
+                args.steps,
+                args.period,
+                args.seed,
+                progress=progress,
+            )
     if args.json:
         print(json.dumps(report))
         return 0
@@ -39,9 +49,12 @@ def delay_command(args) -> int:
         print("no step measured")
         return 1
     configured = report.get("configured_delay_s")
-    print(f"delay over {o['n']} steps: median {1000 * o['median_s']:.0f} ms (p10 {1000 * o['p10_s']:.0f}, "
-          f"p90 {1000 * o['p90_s']:.0f})" + ("" if configured is None else f"; configured {1000 * configured:.0f} ms")
-          + f"; tau = {report['tau_tu']:.2f} a/U")
+    print(
+        f"delay over {o['n']} steps: median {1000 * o['median_s']:.0f} ms (p10 {1000 * o['p10_s']:.0f}, "
+        f"p90 {1000 * o['p90_s']:.0f})"
+        + ("" if configured is None else f"; configured {1000 * configured:.0f} ms")
+        + f"; tau = {report['tau_tu']:.2f} a/U"
+    )
     for r, s in report["per_robot"].items():
         if s["n"]:
             print(f"  robot {r}: median {1000 * s['median_s']:.0f} ms over {s['n']} steps")
@@ -54,8 +67,10 @@ def _fleet_args(args, what: str):
     if args.sim:
         return None
     if args.fleet is None or args.source is None:
-        raise ConfigError(f"flock calibrate {what}: --sim (the emulated rig), or --fleet FLEET --source SPEC "
-                          "(the fleet's robots on one host, seen through its camera)")
+        raise ConfigError(
+            f"flock calibrate {what}: --sim (the emulated rig), or --fleet FLEET --source SPEC "
+            "(the fleet's robots on one host, seen through its camera)"
+        )
     from deploy.fleet.plan import load_fleet
 
     return load_fleet(args.fleet)
@@ -64,8 +79,11 @@ def _fleet_args(args, what: str):
 def add_rig_arguments(p) -> None:
     """The options of a calibration on a fleet's own robots."""
     g = p.add_argument_group("on a fleet's robots (without --sim)")
-    g.add_argument("--source", default=None,
-                   help="frames: daheng, harvesters, camera:INDEX, video:PATH, replay:DIR or world (--world-poses)")
+    g.add_argument(
+        "--source",
+        default=None,
+        help="frames: daheng, harvesters, camera:INDEX, video:PATH, replay:DIR or world (--world-poses)",
+    )
     g.add_argument("--vision", type=Path, default=None, help="TOML with the [admin] table for vision")
     g.add_argument("--world-poses", default=None, help="an emulated world's snapshots (--source world)")
     g.add_argument("--host", default="", help="the fleet host whose robots are measured (default: the administrator's)")
@@ -88,6 +106,7 @@ def yaw_command(args) -> int:
         if robots == 0:
             raise ConfigError(f"{args.fleet}: no robots")
     with tqdm(total=robots * 4 if own is None else None, unit="leg", desc="yaw", dynamic_ncols=True) as bar:
+
         def progress(done: int, total: int) -> None:
             bar.total = total
             bar.n = done
@@ -96,8 +115,18 @@ def yaw_command(args) -> int:
         if own is None:
             report = measure_yaw_sim(robots, args.seed, args.leg, args.settle, args.speed, progress=progress)
         else:
-            report = measure_yaw_fleet(own, args.source, args.vision, args.world_poses, args.host, args.seed,
-                                       args.leg, args.settle, args.speed, progress=progress)
+            report = measure_yaw_fleet(
+                own,
+                args.source,
+                args.vision,
+                args.world_poses,
+                args.host,
+                args.seed,
+                args.leg,
+                args.settle,
+                args.speed,
+                progress=progress,
+            )
     measured = {int(r): v["yaw_offset_deg"] for r, v in report["robots"].items() if "yaw_offset_deg" in v}
     if fleet is not None and measured:
         write_yaw_offsets(args.fleet, measured)
@@ -107,11 +136,14 @@ def yaw_command(args) -> int:
     else:
         for r, v in report["robots"].items():
             if "yaw_offset_deg" in v:
-                truth = (f"; true {v['true_yaw_offset_deg']:.2f}, error {v['error_deg']:+.2f}"
-                         if "error_deg" in v else "")
-                print(f"robot {r}: yaw offset {v['yaw_offset_deg']:8.2f} deg (legs {v['accepted']}/{v['legs']}, "
-                      f"spread {v['spread_deg']:.2f}; LED heading says "
-                      f"{v.get('seen_heading_yaw_offset_deg', math.nan):.2f}{truth})")
+                truth = (
+                    f"; true {v['true_yaw_offset_deg']:.2f}, error {v['error_deg']:+.2f}" if "error_deg" in v else ""
+                )
+                print(
+                    f"robot {r}: yaw offset {v['yaw_offset_deg']:8.2f} deg (legs {v['accepted']}/{v['legs']}, "
+                    f"spread {v['spread_deg']:.2f}; LED heading says "
+                    f"{v.get('seen_heading_yaw_offset_deg', math.nan):.2f}{truth})"
+                )
             else:
                 print(f"robot {r}: not measured (no accepted leg)")
         if fleet is not None:
@@ -140,12 +172,20 @@ def _register_yaw(csub) -> None:
     y = csub.add_parser("yaw", help="each robot's yaw offset: drive straight, watch with the camera (-> fleet file)")
     y.add_argument("--sim", action="store_true", help="on the emulated rig (world, simulated camera, vision)")
     y.add_argument("--robots", type=int, default=3, help="robots to calibrate (--sim; default 3)")
-    y.add_argument("--fleet", type=Path, default=None,
-                   help="fleet file: each measured yaw_offset_deg is written into it (with --sim the emulated "
-                        "rig stands in for its robots; with --source its own robots on one host are driven)")
+    y.add_argument(
+        "--fleet",
+        type=Path,
+        default=None,
+        help="fleet file: each measured yaw_offset_deg is written into it (with --sim the emulated "
+        "rig stands in for its robots; with --source its own robots on one host are driven)",
+    )
     y.add_argument("--leg", type=float, default=2.5, help="seconds per straight leg (default 2.5)")
-    y.add_argument("--settle", type=float, default=1.4,
-                   help="seconds of each leg left out: the turn and the rig's delay (default 1.4)")
+    y.add_argument(
+        "--settle",
+        type=float,
+        default=1.4,
+        help="seconds of each leg left out: the turn and the rig's delay (default 1.4)",
+    )
     y.add_argument("--speed", type=float, default=0.14, help="driving speed, m/s (default 0.14 = U)")
     y.add_argument("--seed", type=int, default=0)
     add_rig_arguments(y)

@@ -56,8 +56,15 @@ def onset_time(t_s, seen_rad, t_cmd_s: float, start_rad: float, step_rad: float)
     return float(-intercept / slope)
 
 
-def measure_delay_sim(robots: int = 3, steps: int = 12, delay_s: float = 0.6, period_s: float = 2.0,
-                      seed: int = 0, timeout_s: float = 600.0, progress=None) -> dict[str, Any]:
+def measure_delay_sim(
+    robots: int = 3,
+    steps: int = 12,
+    delay_s: float = 0.6,
+    period_s: float = 2.0,
+    seed: int = 0,
+    timeout_s: float = 600.0,
+    progress=None,
+) -> dict[str, Any]:
     """Heading steps on ``robots`` emulated BOLTs whose rig delay is ``delay_s``; ``steps``
     per robot. Returns the report (see the module docstring)."""
     _check_steps(robots, steps, period_s)
@@ -66,14 +73,30 @@ def measure_delay_sim(robots: int = 3, steps: int = 12, delay_s: float = 0.6, pe
     target = rng.integers(0, 360, robots)
     with EmulatedRig(cfg, list(target), seed, "delay measurement") as rig:
         trials = step_trials(rig, target, steps, period_s, rng, timeout_s, progress)
-    return _report(trials, robots, steps, {"configured_delay_s": cfg.run.delay_s,
-                                           "command_interval_s": cfg.worker.link.command_interval_s,
-                                           "actuation_latency_s": cfg.world.dynamics.actuation_latency_s})
+    return _report(
+        trials,
+        robots,
+        steps,
+        {
+            "configured_delay_s": cfg.run.delay_s,
+            "command_interval_s": cfg.worker.link.command_interval_s,
+            "actuation_latency_s": cfg.world.dynamics.actuation_latency_s,
+        },
+    )
 
 
-def measure_delay_fleet(fleet, source: str, vision_path=None, world_poses: str | None = None, host: str = "",
-                        steps: int = 12, period_s: float = 2.0, seed: int = 0, timeout_s: float = 600.0,
-                        progress=None) -> dict[str, Any]:
+def measure_delay_fleet(
+    fleet,
+    source: str,
+    vision_path=None,
+    world_poses: str | None = None,
+    host: str = "",
+    steps: int = 12,
+    period_s: float = 2.0,
+    seed: int = 0,
+    timeout_s: float = 600.0,
+    progress=None,
+) -> dict[str, Any]:
     """The same heading steps on a fleet's robots on one host (:class:`~deploy.calibrate.rigs.FleetRig`)."""
     rng = np.random.default_rng([seed, 0xDE1A])
     rig = FleetRig(fleet, source, vision_path, world_poses, host, seed, "delay measurement")
@@ -123,11 +146,19 @@ def step_trials(rig, target, steps: int, period_s: float, rng, timeout_s: float,
                     tr["truth"].append(float(truth_h[r]))
                 if t - tr["t_cmd"] > period_s * 0.9:
                     onset = onset_time(tr["t"], tr["seen"], tr["t_cmd"], tr["start"], tr["step"])
-                    truth = None if truth_h is None else onset_time(tr["t"], tr["truth"], tr["t_cmd"],
-                                                                    tr["truth_start"], tr["step"])
-                    trials.append({"robot": r, "step_deg": round(math.degrees(-tr["step"]), 1),
-                                   "delay_s": None if onset is None else onset - tr["t_cmd"],
-                                   "true_pose_delay_s": None if truth is None else truth - tr["t_cmd"]})
+                    truth = (
+                        None
+                        if truth_h is None
+                        else onset_time(tr["t"], tr["truth"], tr["t_cmd"], tr["truth_start"], tr["step"])
+                    )
+                    trials.append(
+                        {
+                            "robot": r,
+                            "step_deg": round(math.degrees(-tr["step"]), 1),
+                            "delay_s": None if onset is None else onset - tr["t_cmd"],
+                            "true_pose_delay_s": None if truth is None else truth - tr["t_cmd"],
+                        }
+                    )
                     del open_trials[r]
             if tr is None and done[r] < steps and t >= next_step[r] and math.isfinite(seen):
                 step_deg = int(rng.integers(60, 151)) * (1 if rng.random() < 0.5 else -1)
@@ -135,9 +166,15 @@ def step_trials(rig, target, steps: int, period_s: float, rng, timeout_s: float,
                 t_cmd = rig.now()  # on the frames' clock, when the step is handed over
                 rig.send((r, int(target[r])))
                 # BOLT headings are clockwise: a step of +d degrees turns the world heading by -d
-                open_trials[r] = {"t_cmd": t_cmd, "start": seen, "step": -math.radians(step_deg),
-                                  "truth_start": None if truth_h is None else float(truth_h[r]), "t": [], "seen": [],
-                                  "truth": []}
+                open_trials[r] = {
+                    "t_cmd": t_cmd,
+                    "start": seen,
+                    "step": -math.radians(step_deg),
+                    "truth_start": None if truth_h is None else float(truth_h[r]),
+                    "t": [],
+                    "seen": [],
+                    "truth": [],
+                }
                 done[r] += 1
                 next_step[r] += period_s
         if progress:
@@ -150,13 +187,27 @@ def _report(trials: list[dict], robots: int, steps: int, setup: dict) -> dict[st
         if not values:
             return {"n": 0}
         v = np.asarray(values)
-        return {"n": int(v.size), "median_s": float(np.median(v)), "p10_s": float(np.percentile(v, 10)),
-                "p90_s": float(np.percentile(v, 90)), "min_s": float(v.min()), "max_s": float(v.max())}
+        return {
+            "n": int(v.size),
+            "median_s": float(np.median(v)),
+            "p10_s": float(np.percentile(v, 10)),
+            "p90_s": float(np.percentile(v, 90)),
+            "min_s": float(v.min()),
+            "max_s": float(v.max()),
+        }
 
     ok = [t["delay_s"] for t in trials if t["delay_s"] is not None]
-    per_robot = {str(r): stats([t["delay_s"] for t in trials if t["robot"] == r and t["delay_s"] is not None])
-                 for r in range(robots)}
-    return {"method": "heading steps at speed 0; onset from a line through the seen slew (15-85 % of the step)",
-            **setup, "steps": len(trials), "unmeasured": sum(t["delay_s"] is None for t in trials),
-            "overall": stats(ok), "per_robot": per_robot, "tau_tu": None if not ok else float(np.median(ok)) / 0.25,
-            "trials": trials}
+    per_robot = {
+        str(r): stats([t["delay_s"] for t in trials if t["robot"] == r and t["delay_s"] is not None])
+        for r in range(robots)
+    }
+    return {
+        "method": "heading steps at speed 0; onset from a line through the seen slew (15-85 % of the step)",
+        **setup,
+        "steps": len(trials),
+        "unmeasured": sum(t["delay_s"] is None for t in trials),
+        "overall": stats(ok),
+        "per_robot": per_robot,
+        "tau_tu": None if not ok else float(np.median(ok)) / 0.25,
+        "trials": trials,
+    }

@@ -48,8 +48,9 @@ class _Rig:
     def _start_links(self, es, links: list, targets: list[int], period_s: float) -> None:
         ctx = multiprocessing.get_context("spawn")
         self._conn, child_conn = ctx.Pipe()
-        self._driver = ctx.Process(target=drive_links, args=(child_conn, links, [int(x) for x in targets], period_s),
-                                   daemon=True)
+        self._driver = ctx.Process(
+            target=drive_links, args=(child_conn, links, [int(x) for x in targets], period_s), daemon=True
+        )
         self._driver.start()
         es.callback(self._stop_driver)
         if not self._conn.poll(60):
@@ -112,14 +113,27 @@ class EmulatedRig(_Rig):
             world_proc = spawn(flock_argv("world", "--config", str(path)), ready=True, timeout_s=60)
             es.callback(stop, world_proc, 5)
             info = world_proc.info
-            links = [LinkConfig(transport="tcp", name=info["names"][r], tcp_host=info["tcp_host"],
-                                tcp_port=info["tcp_port"], bt_adapter=f"rig-{info['tcp_port']}",
-                                identity=identity_pattern(r, cfg.admin.palette)) for r in range(self.robots)]
+            links = [
+                LinkConfig(
+                    transport="tcp",
+                    name=info["names"][r],
+                    tcp_host=info["tcp_host"],
+                    tcp_port=info["tcp_port"],
+                    bt_adapter=f"rig-{info['tcp_port']}",
+                    identity=identity_pattern(r, cfg.admin.palette),
+                )
+                for r in range(self.robots)
+            ]
             self._start_links(es, links, self.targets, cfg.run.frame_period_s)
             self.world = es.enter_context(WorldClient(info["control"], timeout_s=10))
-            self.camera = es.enter_context(WorldCamera(Renderer(cfg.render, cfg.admin.palette), cfg.placement,
-                                                       list(range(self.robots)),
-                                                       np.random.default_rng([self.seed, 0xCA])))
+            self.camera = es.enter_context(
+                WorldCamera(
+                    Renderer(cfg.render, cfg.admin.palette),
+                    cfg.placement,
+                    list(range(self.robots)),
+                    np.random.default_rng([self.seed, 0xCA]),
+                )
+            )
             self.vision = Administrator(cfg.admin)
         except BaseException:
             es.close()
@@ -146,8 +160,17 @@ class FleetRig(_Rig):
     (:func:`deploy.fleet.vision.open_source`) and vision (:func:`deploy.fleet.vision.rig_admin_config`).
     ``fleet_indices``: which of the fleet's robots (positions in the file) these are."""
 
-    def __init__(self, fleet, source: str, vision_path=None, world_poses: str | None = None, host: str = "",
-                 seed: int = 0, what: str = "calibration", targets: list[int] | None = None) -> None:
+    def __init__(
+        self,
+        fleet,
+        source: str,
+        vision_path=None,
+        world_poses: str | None = None,
+        host: str = "",
+        seed: int = 0,
+        what: str = "calibration",
+        targets: list[int] | None = None,
+    ) -> None:
         self.fleet, self.source_spec, self.vision_path, self.world_poses = fleet, source, vision_path, world_poses
         self.host = host or fleet.administrator.host
         self.seed, self.what = seed, what
@@ -165,8 +188,9 @@ class FleetRig(_Rig):
             cfg = rig_admin_config(self.fleet, self.vision_path)
             links = [self.fleet.link_config(p.index, p.adapter, p.relay, self.host) for p in self.placements]
             self._start_links(es, links, self.targets, self.fleet.loop.frame_period_s)
-            self.source = es.enter_context(open_source(self.source_spec, cfg, self.fleet, self.world_poses,
-                                                       seed=self.seed))
+            self.source = es.enter_context(
+                open_source(self.source_spec, cfg, self.fleet, self.world_poses, seed=self.seed)
+            )
             self.vision = Administrator(cfg)
         except BaseException:
             es.close()

@@ -79,25 +79,43 @@ def _check_legs(robots: int, leg_s: float, settle_s: float, speed_m_s: float) ->
         raise InputError(f"--speed {speed_m_s!r}: must be in [0.02, 1] m/s")
 
 
-def measure_yaw_sim(robots: int = 3, seed: int = 0, leg_s: float = 2.5, settle_s: float = 1.4,
-                    speed_m_s: float = 0.14, timeout_s: float = 600.0, progress=None) -> dict[str, Any]:
+def measure_yaw_sim(
+    robots: int = 3,
+    seed: int = 0,
+    leg_s: float = 2.5,
+    settle_s: float = 1.4,
+    speed_m_s: float = 0.14,
+    timeout_s: float = 600.0,
+    progress=None,
+) -> dict[str, Any]:
     """Four straight legs per robot on ``robots`` emulated BOLTs with random yaw offsets;
     returns the report (see the module docstring)."""
     _check_legs(robots, leg_s, settle_s, speed_m_s)
     cfg = read_run_config(None, {"robots": robots, "clock": "realtime", "seed": seed})
     # spread the robots out: a robot driving a 0.3 m leg must not meet a standing one
     world_cfg = cfg.world
-    cfg = dataclasses.replace(cfg, world=dataclasses.replace(
-        world_cfg, init_disc_radius_m=min(1.0, world_cfg.arena_half_m - 0.35)))
+    cfg = dataclasses.replace(
+        cfg, world=dataclasses.replace(world_cfg, init_disc_radius_m=min(1.0, world_cfg.arena_half_m - 0.35))
+    )
     with EmulatedRig(cfg, [0] * robots, seed, "yaw calibration") as rig:
         truth = rig.truth_yaw_rad()  # after the links connected (no yaw reset since)
         legs = drive_legs(rig, cfg.world.dynamics.max_speed_m_s, seed, leg_s, settle_s, speed_m_s, timeout_s, progress)
     return _report(legs, truth, robots, speed_m_s)
 
 
-def measure_yaw_fleet(fleet, source: str, vision_path=None, world_poses: str | None = None, host: str = "",
-                      seed: int = 0, leg_s: float = 2.5, settle_s: float = 1.4, speed_m_s: float = 0.14,
-                      timeout_s: float = 600.0, progress=None) -> dict[str, Any]:
+def measure_yaw_fleet(
+    fleet,
+    source: str,
+    vision_path=None,
+    world_poses: str | None = None,
+    host: str = "",
+    seed: int = 0,
+    leg_s: float = 2.5,
+    settle_s: float = 1.4,
+    speed_m_s: float = 0.14,
+    timeout_s: float = 600.0,
+    progress=None,
+) -> dict[str, Any]:
     """The same legs on a fleet's robots on one host (:class:`deploy.calibrate.rigs.FleetRig`); the
     report's robots are numbered by their position in the fleet file."""
     rig = FleetRig(fleet, source, vision_path, world_poses, host, seed, "yaw calibration")
@@ -111,8 +129,16 @@ def measure_yaw_fleet(fleet, source: str, vision_path=None, world_poses: str | N
     return report
 
 
-def drive_legs(rig, max_speed_m_s: float, seed: int, leg_s: float, settle_s: float, speed_m_s: float,
-               timeout_s: float, progress=None) -> list[dict]:
+def drive_legs(
+    rig,
+    max_speed_m_s: float,
+    seed: int,
+    leg_s: float,
+    settle_s: float,
+    speed_m_s: float,
+    timeout_s: float,
+    progress=None,
+) -> list[dict]:
     """Drive every robot of ``rig`` along its four legs, one robot at a time, and fit each
     leg (see the module docstring)."""
     speed_byte = speed_to_byte(speed_m_s, max_speed_m_s)
@@ -164,8 +190,11 @@ def _leg_result(leg: dict, speed_m_s: float, steady_s: float) -> dict:
     if fit is None:
         return {**out, "accepted": False, "why": "fewer than 3 frames saw the robot"}
     direction, speed, rms = fit
-    out.update(speed_m_s=speed, line_rms_m=rms,
-               offset_rad=math.remainder(direction + math.radians(leg["bolt_deg"]), 2 * math.pi))
+    out.update(
+        speed_m_s=speed,
+        line_rms_m=rms,
+        offset_rad=math.remainder(direction + math.radians(leg["bolt_deg"]), 2 * math.pi),
+    )
     if leg["h"]:
         seen, _ = circular_mean(leg["h"])
         out["seen_heading_offset_rad"] = math.remainder(seen + math.radians(leg["bolt_deg"]), 2 * math.pi)
@@ -192,9 +221,14 @@ def _report(legs: list[dict], truth_rad: list[float] | None, robots: int, speed_
                 row["error_deg"] = round(math.degrees(math.remainder(mean - truth_rad[r], 2 * math.pi)), 2)
         per_robot[str(r)] = row
     errors = [abs(v["error_deg"]) for v in per_robot.values() if "error_deg" in v]
-    return {"method": "four straight legs per robot, direction of travel from a line through the camera's positions",
-            "speed_m_s": speed_m_s, "robots": per_robot, "measured": len(errors),
-            "max_abs_error_deg": max(errors) if errors else None, "legs": legs}
+    return {
+        "method": "four straight legs per robot, direction of travel from a line through the camera's positions",
+        "speed_m_s": speed_m_s,
+        "robots": per_robot,
+        "measured": len(errors),
+        "max_abs_error_deg": max(errors) if errors else None,
+        "legs": legs,
+    }
 
 
 _TABLE = re.compile(r"^\s*\[\[\s*robots\s*\]\]\s*(#.*)?$")
@@ -211,8 +245,10 @@ def write_yaw_offsets(fleet_path: str | Path, offsets_deg: dict[int, float]) -> 
     lines = path.read_text(encoding="utf-8").splitlines(keepends=True)
     starts = [i for i, line in enumerate(lines) if _TABLE.match(line)]
     if len(starts) != len(fleet.robots):
-        raise ConfigError(f"{path}: {len(fleet.robots)} robots but {len(starts)} [[robots]] tables "
-                          "(robots written inline cannot be edited in place)")
+        raise ConfigError(
+            f"{path}: {len(fleet.robots)} robots but {len(starts)} [[robots]] tables "
+            "(robots written inline cannot be edited in place)"
+        )
     for k in sorted(offsets_deg, reverse=True):  # from the end: earlier indices stay valid
         if not 0 <= k < len(starts):
             raise ConfigError(f"robot #{k}: the fleet file has {len(starts)} robots")

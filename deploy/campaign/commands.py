@@ -28,10 +28,20 @@ def campaign_command(args) -> int:
             text = Path(args.config).read_text(encoding="utf-8")
         except FileNotFoundError:
             raise ConfigError(f"{args.config}: no such configuration file") from None
-    spec = CampaignSpec(parse_axis("--k-att", args.k_att), parse_axis("--k-par", args.k_par), args.repeats,
-                        args.duration, args.robots, args.seed, args.sim_repeats, text, args.video)
+    spec = CampaignSpec(
+        parse_axis("--k-att", args.k_att),
+        parse_axis("--k-par", args.k_par),
+        args.repeats,
+        args.duration,
+        args.robots,
+        args.seed,
+        args.sim_repeats,
+        text,
+        args.video,
+    )
     run_config(spec, 0, 0, 0)  # configuration errors now, not after the first run
     with bar(len(spec.runs()), "campaign", unit="run") as line:
+
         def progress(done: int, total: int, what: str) -> None:
             line.set_postfix_str(what, refresh=False)
             set_done(line, done)
@@ -44,8 +54,10 @@ def _print_report(report: dict, args) -> int:
     if args.json:
         print(json.dumps(report))
     else:
-        print(f"image MSE {report['mse']:.2f} %, phase agreement {100 * report['phase_agreement']:.0f} % over "
-              f"{len(report['points'])} points ({report['runs']} runs; simulated tau = {report['tau_tu']:g})")
+        print(
+            f"image MSE {report['mse']:.2f} %, phase agreement {100 * report['phase_agreement']:.0f} % over "
+            f"{len(report['points'])} points ({report['runs']} runs; simulated tau = {report['tau_tu']:g})"
+        )
         print(f"figure: {Path(args.out) / 'comparison.png'}")
     return 0
 
@@ -62,12 +74,26 @@ def _fleet_campaign(args) -> int:
     if len(fleet.robots) < 2:
         raise InputError(f"{rig.fleet_path}: a flock needs at least 2 robots")
     # the campaign is its fleet and its rig: a changed fleet file or source is another campaign
-    text = json.dumps({"fleet": rig.fleet_path.read_text(encoding="utf-8"), "source": rig.source,
-                       "vision": None if rig.vision is None else Path(rig.vision).read_text(encoding="utf-8"),
-                       "tau_tu": rig.tau_tu})
-    spec = CampaignSpec(parse_axis("--k-att", args.k_att), parse_axis("--k-par", args.k_par), args.repeats,
-                        args.duration, len(fleet.robots), args.seed, args.sim_repeats, text)
+    text = json.dumps(
+        {
+            "fleet": rig.fleet_path.read_text(encoding="utf-8"),
+            "source": rig.source,
+            "vision": None if rig.vision is None else Path(rig.vision).read_text(encoding="utf-8"),
+            "tau_tu": rig.tau_tu,
+        }
+    )
+    spec = CampaignSpec(
+        parse_axis("--k-att", args.k_att),
+        parse_axis("--k-par", args.k_par),
+        args.repeats,
+        args.duration,
+        len(fleet.robots),
+        args.seed,
+        args.sim_repeats,
+        text,
+    )
     with bar(len(spec.runs()), "campaign", unit="run") as line:
+
         def progress(done: int, total: int, what: str) -> None:
             line.set_postfix_str(what, refresh=False)
             set_done(line, done)
@@ -81,8 +107,10 @@ def _fleet_campaign(args) -> int:
 
 
 def register(sub) -> None:
-    p = sub.add_parser("campaign", help="the closed loop over a gain grid; the experimental phase diagram "
-                                        "compared with the simulated one")
+    p = sub.add_parser(
+        "campaign",
+        help="the closed loop over a gain grid; the experimental phase diagram compared with the simulated one",
+    )
     p.add_argument("--k-att", default="0.05:0.25:3", help="LO:HI:N or one value (default 0.05:0.25:3)")
     p.add_argument("--k-par", default="0.04:0.24:3", help="LO:HI:N or one value (default 0.04:0.24:3)")
     p.add_argument("--repeats", type=int, default=5, help="runs per point (default 5, as the paper)")
@@ -100,8 +128,12 @@ def register(sub) -> None:
     f.add_argument("--world-control", default=None, help="an emulated world: repositions its robots between runs")
     f.add_argument("--world-poses", default=None, help="the emulated world's snapshots (--source world)")
     f.add_argument("--no-pause", action="store_true", help="do not wait for the robots to be repositioned")
-    f.add_argument("--tau", type=float, default=2.4,
-                   help="the rig's delay in a/U for the simulated diagram (flock calibrate delay; default 2.4)")
+    f.add_argument(
+        "--tau",
+        type=float,
+        default=2.4,
+        help="the rig's delay in a/U for the simulated diagram (flock calibrate delay; default 2.4)",
+    )
     p.add_argument("--out", type=Path, required=True, help="campaign folder (reused to resume)")
     p.add_argument("--json", action="store_true", help="print the comparison as JSON")
     p.set_defaults(handler=campaign_command)

@@ -25,8 +25,12 @@ from deploy.run.supervisor import Supervisor
 from shared.errors import InputError
 
 
-def run_campaign(spec: CampaignSpec, out: Path, progress: Callable[[int, int, str], None] | None = None,
-                 stop: Callable[[], bool] = lambda: False) -> dict[str, Any]:
+def run_campaign(
+    spec: CampaignSpec,
+    out: Path,
+    progress: Callable[[int, int, str], None] | None = None,
+    stop: Callable[[], bool] = lambda: False,
+) -> dict[str, Any]:
     """Run every missing run of ``spec`` in ``out``, then build and compare the diagrams.
 
     ``progress(done, total, text)`` after every run; ``stop()`` is asked between runs (a
@@ -50,6 +54,7 @@ def run_campaign(spec: CampaignSpec, out: Path, progress: Callable[[int, int, st
             log = out / "runs" / f"{spec.run_name(i, j, r)}.log"
             log.parent.mkdir(parents=True, exist_ok=True)
             with open(log, "w", encoding="utf-8") as fh:
+
                 def say(text: str) -> None:
                     fh.write(text + "\n")
                     fh.flush()
@@ -66,7 +71,9 @@ def run_campaign(spec: CampaignSpec, out: Path, progress: Callable[[int, int, st
             progress(n + 1, len(runs), text)
     if len(summaries) < len(runs):
         missing = len(runs) - len(summaries)
-        raise InputError(f"{missing} of {len(runs)} runs are not complete"
-                         + (f" (failed: {', '.join(failed)}; logs in {out / 'runs'})" if failed else "")
-                         + "; run the same command again to continue")
+        raise InputError(
+            f"{missing} of {len(runs)} runs are not complete"
+            + (f" (failed: {', '.join(failed)}; logs in {out / 'runs'})" if failed else "")
+            + "; run the same command again to continue"
+        )
     return compare(out, spec, summaries)

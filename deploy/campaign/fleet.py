@@ -70,9 +70,13 @@ def _fleet_copy(fleet, path: Path, **loop_model) -> Path:
     if live.token_file and not Path(live.token_file).is_absolute():
         live = dataclasses.replace(live, token_file=str(Path(fleet.base) / live.token_file))
     loop = dataclasses.replace(fleet.loop, model=fleet.loop.model.replace(**loop_model)) if loop_model else fleet.loop
-    copy = dataclasses.replace(fleet, administrator=dataclasses.replace(fleet.administrator, command=()),
-                               security=dataclasses.replace(fleet.security, keys=str(fleet.keys_dir.resolve())),
-                               live=live, loop=loop)
+    copy = dataclasses.replace(
+        fleet,
+        administrator=dataclasses.replace(fleet.administrator, command=()),
+        security=dataclasses.replace(fleet.security, keys=str(fleet.keys_dir.resolve())),
+        live=live,
+        loop=loop,
+    )
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(dump_fleet(copy), encoding="utf-8")
     return path
@@ -92,18 +96,37 @@ def series_summary(path: Path, duration_s: float, window_fraction: float = 0.5) 
     dt_tu = float(np.median(np.diff(rows["t_s"]))) / TIME_UNIT_S if rows.size > 1 else 0.1
     phase = classify(win["P"], win["M"], max(dt_tu, 1e-3))
     coll = win["collisions"]
-    return {"complete": True, "all_stopped": True, "phase": phase.phase, "P": phase.P, "M": phase.M,
-            "O": float(np.nanmean(win["O"])), "collisions": float(np.mean(np.nan_to_num(coll) > 0)),
-            "frames": int(rows.size), "window_frames": int(w), "duration_s": duration_s,
-            "frame_rate_hz": 1.0 / (dt_tu * TIME_UNIT_S) if dt_tu > 0 else math.nan,
-            "effective_delay": {"measured_s": math.nan, "measured_tu": math.nan}}
+    return {
+        "complete": True,
+        "all_stopped": True,
+        "phase": phase.phase,
+        "P": phase.P,
+        "M": phase.M,
+        "O": float(np.nanmean(win["O"])),
+        "collisions": float(np.mean(np.nan_to_num(coll) > 0)),
+        "frames": int(rows.size),
+        "window_frames": int(w),
+        "duration_s": duration_s,
+        "frame_rate_hz": 1.0 / (dt_tu * TIME_UNIT_S) if dt_tu > 0 else math.nan,
+        "effective_delay": {"measured_s": math.nan, "measured_tu": math.nan},
+    }
 
 
-def _admin_run(run_fleet: Path, rig: FleetCampaignRig, duration_s: float, series: Path, log: Path,
-               timeout_s: float) -> dict:
+def _admin_run(
+    run_fleet: Path, rig: FleetCampaignRig, duration_s: float, series: Path, log: Path, timeout_s: float
+) -> dict:
     """One administrator run; returns its ``stopped`` event (which robots acknowledged STOP)."""
-    argv = flock_argv("loop", "admin", str(run_fleet), "--source", rig.source, "--duration", f"{duration_s:g}",
-                      "--series", str(series))
+    argv = flock_argv(
+        "loop",
+        "admin",
+        str(run_fleet),
+        "--source",
+        rig.source,
+        "--duration",
+        f"{duration_s:g}",
+        "--series",
+        str(series),
+    )
     if rig.vision is not None:
         argv += ["--vision", str(rig.vision)]
     if rig.world_control:
@@ -129,8 +152,13 @@ def _admin_run(run_fleet: Path, rig: FleetCampaignRig, duration_s: float, series
     return stopped
 
 
-def run_fleet_campaign(spec, rig: FleetCampaignRig, out: Path, progress: Callable[[int, int, str], None] | None = None,
-                       ask: Callable[[str], str] = input) -> dict[str, Any]:
+def run_fleet_campaign(
+    spec,
+    rig: FleetCampaignRig,
+    out: Path,
+    progress: Callable[[int, int, str], None] | None = None,
+    ask: Callable[[str], str] = input,
+) -> dict[str, Any]:
     """Run every missing run of ``spec`` on the fleet ``rig``, then compare with the
     simulator (see the module docstring)."""
     out = Path(out)
@@ -162,23 +190,38 @@ def run_fleet_campaign(spec, rig: FleetCampaignRig, out: Path, progress: Callabl
                 elif rig.pause:
                     ask(f"{where}: reposition the robots, then press Enter ")
                 run_fleet = _fleet_copy(fleet, folder / "fleet.toml", k_att=spec.k_att[i], k_par=spec.k_par[j])
-                stopped = _admin_run(run_fleet, rig, spec.duration_s, folder / "series.csv", folder / "admin.log",
-                                     timeout_s=spec.duration_s + 120.0)
+                stopped = _admin_run(
+                    run_fleet,
+                    rig,
+                    spec.duration_s,
+                    folder / "series.csv",
+                    folder / "admin.log",
+                    timeout_s=spec.duration_s + 120.0,
+                )
                 summary = series_summary(folder / "series.csv", spec.duration_s)
-                summary.update(k_att=spec.k_att[i], k_par=spec.k_par[j], repeat=r,
-                               stop_acked=sorted(stopped.get("acked", [])),
-                               all_stopped=sorted(stopped.get("acked", [])) == sorted(ids))
+                summary.update(
+                    k_att=spec.k_att[i],
+                    k_par=spec.k_par[j],
+                    repeat=r,
+                    stop_acked=sorted(stopped.get("acked", [])),
+                    all_stopped=sorted(stopped.get("acked", [])) == sorted(ids),
+                )
                 (folder / "summary.json").write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")
                 if not summary["all_stopped"]:
-                    raise HardwareError(f"{where}: robots {sorted(set(ids) - set(summary['stop_acked']))} did not "
-                                        "acknowledge STOP")
+                    raise HardwareError(
+                        f"{where}: robots {sorted(set(ids) - set(summary['stop_acked']))} did not acknowledge STOP"
+                    )
             summaries[(i, j, r)] = summary
             if progress:
                 progress(n + 1, len(runs), f"{summary['phase']} at ({spec.k_att[i]:g}, {spec.k_par[j]:g})")
     finally:
         fleet_op(load_fleet(agents), agents, "down")
-    return compare(out, spec, summaries, sim_setup=(fleet.loop.model, fleet.loop.frame_period_s, rig.tau_tu,
-                                                     "the rig's delay: --tau"))
+    return compare(
+        out,
+        spec,
+        summaries,
+        sim_setup=(fleet.loop.model, fleet.loop.frame_period_s, rig.tau_tu, "the rig's delay: --tau"),
+    )
 
 
 def check_rig(args) -> FleetCampaignRig:
@@ -191,5 +234,6 @@ def check_rig(args) -> FleetCampaignRig:
         raise InputError(f"--tau {args.tau!r}: must be in [0, 100] a/U")
     if not Path(args.fleet).exists():
         raise ConfigError(f"{args.fleet}: no such fleet file")
-    return FleetCampaignRig(Path(args.fleet), args.source, args.vision, args.world_control, args.world_poses,
-                    not args.no_pause, args.tau)
+    return FleetCampaignRig(
+        Path(args.fleet), args.source, args.vision, args.world_control, args.world_poses, not args.no_pause, args.tau
+    )

@@ -61,9 +61,17 @@ class CampaignSpec:
             raise InputError(f"--duration {self.duration_s!r}: must be > 0 seconds")
 
     def to_json(self) -> dict[str, Any]:
-        return {"k_att": list(self.k_att), "k_par": list(self.k_par), "repeats": self.repeats,
-                "duration_s": self.duration_s, "robots": self.robots, "seed": self.seed,
-                "sim_repeats": self.sim_repeats, "config_toml": self.config_toml, "keep_video": self.keep_video}
+        return {
+            "k_att": list(self.k_att),
+            "k_par": list(self.k_par),
+            "repeats": self.repeats,
+            "duration_s": self.duration_s,
+            "robots": self.robots,
+            "seed": self.seed,
+            "sim_repeats": self.sim_repeats,
+            "config_toml": self.config_toml,
+            "keep_video": self.keep_video,
+        }
 
     def runs(self) -> list[tuple[int, int, int]]:
         """``(i, j, r)`` in the order they run: repeat by repeat over the grid, so a campaign
@@ -78,8 +86,9 @@ def run_config(spec: CampaignSpec, i: int, j: int, r: int):
     """The resolved :class:`~deploy.run.config.RunConfig` of one run of the campaign."""
     data = tomllib.loads(spec.config_toml) if spec.config_toml else {}
     run = dict(data.get("run", {}))
-    run.update(robots=spec.robots, k_att=spec.k_att[i], k_par=spec.k_par[j], duration_s=spec.duration_s,
-               seed=spec.seed + r)
+    run.update(
+        robots=spec.robots, k_att=spec.k_att[i], k_par=spec.k_par[j], duration_s=spec.duration_s, seed=spec.seed + r
+    )
     if not spec.keep_video:
         run.setdefault("video_every", 0)
         run.setdefault("record_every", 0)
@@ -101,8 +110,10 @@ def prepare_folder(out: Path, spec: CampaignSpec) -> None:
         previous = json.loads(path.read_text(encoding="utf-8"))
         if previous != spec.to_json():
             changed = sorted(k for k in spec.to_json() if previous.get(k) != spec.to_json()[k])
-            raise InputError(f"{out}: holds a different campaign (differs in {', '.join(changed)}); "
-                             "use a new --out or the same options")
+            raise InputError(
+                f"{out}: holds a different campaign (differs in {', '.join(changed)}); "
+                "use a new --out or the same options"
+            )
     else:
         path.write_text(json.dumps(spec.to_json(), indent=2) + "\n", encoding="utf-8")
 
@@ -131,26 +142,38 @@ def simulated_spec(spec: CampaignSpec, summaries: dict, sim_setup: tuple | None 
         model, period_s, tau_tu, why = sim_setup
         dt = period_s / TIME_UNIT_S
         steps = max(2, int(round(spec.duration_s / period_s)))
-        sim = SimConfig(n_agents=spec.robots, dt_tu=dt, duration_tu=steps * dt, window_tu=(steps // 2) * dt,
-                        sample_every_tu=dt)
+        sim = SimConfig(
+            n_agents=spec.robots, dt_tu=dt, duration_tu=steps * dt, window_tu=(steps // 2) * dt, sample_every_tu=dt
+        )
         params = model.replace(delay_tu=round(tau_tu / dt) * dt)
-        return SweepSpec(spec.k_att, spec.k_par, spec.sim_repeats, spec.seed, params, sim,
-                         {"variant": "campaign", "tau_from": why})
+        return SweepSpec(
+            spec.k_att, spec.k_par, spec.sim_repeats, spec.seed, params, sim, {"variant": "campaign", "tau_from": why}
+        )
     cfg = run_config(spec, 0, 0, 0)
     dt = cfg.run.frame_period_s / TIME_UNIT_S
-    delays = [s["effective_delay"]["measured_tu"] for s in summaries.values()
-              if math.isfinite(s.get("effective_delay", {}).get("measured_tu", float("nan")))]
+    delays = [
+        s["effective_delay"]["measured_tu"]
+        for s in summaries.values()
+        if math.isfinite(s.get("effective_delay", {}).get("measured_tu", float("nan")))
+    ]
     if not delays:
-        raise InputError("no run measured its effective delay (the flocks never turned): cannot set the "
-                         "simulator's tau")
+        raise InputError(
+            "no run measured its effective delay (the flocks never turned): cannot set the simulator's tau"
+        )
     tau = round(float(np.median(delays)) / dt) * dt
     any_summary = next(iter(summaries.values()))
     frames, window = any_summary["frames"], any_summary["window_frames"]
-    sim = SimConfig(n_agents=spec.robots, dt_tu=dt, duration_tu=frames * dt, window_tu=window * dt,
-                    sample_every_tu=dt)
+    sim = SimConfig(n_agents=spec.robots, dt_tu=dt, duration_tu=frames * dt, window_tu=window * dt, sample_every_tu=dt)
     params = cfg.loop.model.replace(delay_tu=tau)
-    return SweepSpec(spec.k_att, spec.k_par, spec.sim_repeats, spec.seed, params, sim,
-                     {"variant": "campaign", "tau_from": "median effective delay of the campaign's runs"})
+    return SweepSpec(
+        spec.k_att,
+        spec.k_par,
+        spec.sim_repeats,
+        spec.seed,
+        params,
+        sim,
+        {"variant": "campaign", "tau_from": "median effective delay of the campaign's runs"},
+    )
 
 
 def majority_grid(phases):
@@ -158,8 +181,9 @@ def majority_grid(phases):
     return np.argmax(point_phase_counts(phases), axis=-1)
 
 
-def compare(out: Path, spec: CampaignSpec, summaries: dict, sim_setup: tuple | None = None,
-            rig_label: str = "emulated rig") -> dict[str, Any]:
+def compare(
+    out: Path, spec: CampaignSpec, summaries: dict, sim_setup: tuple | None = None, rig_label: str = "emulated rig"
+) -> dict[str, Any]:
     """Build both diagrams, compare them, draw them side by side; writes ``experiment.npz``,
     ``simulated/``, ``comparison.png`` and ``comparison.json`` (``sim_setup``: see
     :func:`simulated_spec`)."""
@@ -172,24 +196,46 @@ def compare(out: Path, spec: CampaignSpec, summaries: dict, sim_setup: tuple | N
     mse = float(np.mean((img_exp - img_sim) ** 2))
     maj_exp, maj_sim = majority_grid(exp["phase"]), majority_grid(sim["phase"])
     agreement = float(np.mean(maj_exp == maj_sim))
+
     def runs(n: int) -> str:
         return f"{n} run{'' if n == 1 else 's'}"
 
-    sweep_figure(out / "comparison.png", [(f"{rig_label} ({runs(spec.repeats)} per point)", exp),
-                                          (f"simulation ({runs(spec.sim_repeats)}, tau = {sim_spec.params.delay_tu:g})", sim)])
-    points = [{"k_att": spec.k_att[i], "k_par": spec.k_par[j], "experiment": PHASES[maj_exp[i, j]],
-               "simulation": PHASES[maj_sim[i, j]],
-               "experiment_phases": [PHASES[c] for c in exp["phase"][i, j]],
-               "P": float(exp["P"][i, j].mean()), "M": float(exp["M"][i, j].mean()), "O": float(exp["O"][i, j].mean()),
-               "sim_P": float(sim["P"][i, j].mean()), "sim_M": float(sim["M"][i, j].mean()),
-               "sim_O": float(sim["O"][i, j].mean())}
-              for i in range(len(spec.k_att)) for j in range(len(spec.k_par))]
+    sweep_figure(
+        out / "comparison.png",
+        [
+            (f"{rig_label} ({runs(spec.repeats)} per point)", exp),
+            (f"simulation ({runs(spec.sim_repeats)}, tau = {sim_spec.params.delay_tu:g})", sim),
+        ],
+    )
+    points = [
+        {
+            "k_att": spec.k_att[i],
+            "k_par": spec.k_par[j],
+            "experiment": PHASES[maj_exp[i, j]],
+            "simulation": PHASES[maj_sim[i, j]],
+            "experiment_phases": [PHASES[c] for c in exp["phase"][i, j]],
+            "P": float(exp["P"][i, j].mean()),
+            "M": float(exp["M"][i, j].mean()),
+            "O": float(exp["O"][i, j].mean()),
+            "sim_P": float(sim["P"][i, j].mean()),
+            "sim_M": float(sim["M"][i, j].mean()),
+            "sim_O": float(sim["O"][i, j].mean()),
+        }
+        for i in range(len(spec.k_att))
+        for j in range(len(spec.k_par))
+    ]
     delays = [d for d in (s["effective_delay"]["measured_s"] for s in summaries.values()) if math.isfinite(d)]
-    report = {"mse": 100.0 * mse, "mse_unit": "percent (mean squared difference of the colour images in [0, 1])",
-              "phase_agreement": agreement, "runs": len(summaries), "points": points,
-              "tau_tu": sim_spec.params.delay_tu,
-              "effective_delay_s": None if not delays else {"median": float(np.median(delays)),
-                                                            "min": float(np.min(delays)), "max": float(np.max(delays))},
-              "sim_repeats": spec.sim_repeats}
+    report = {
+        "mse": 100.0 * mse,
+        "mse_unit": "percent (mean squared difference of the colour images in [0, 1])",
+        "phase_agreement": agreement,
+        "runs": len(summaries),
+        "points": points,
+        "tau_tu": sim_spec.params.delay_tu,
+        "effective_delay_s": None
+        if not delays
+        else {"median": float(np.median(delays)), "min": float(np.min(delays)), "max": float(np.max(delays))},
+        "sim_repeats": spec.sim_repeats,
+    }
     (out / "comparison.json").write_text(json.dumps(report, indent=2) + "\n", encoding="utf-8")
     return report

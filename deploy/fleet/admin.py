@@ -78,15 +78,26 @@ class AckStats:
         self.window = []
         out = {"acks": self.acks, "acted": self.acted, "stale_acted": self.stale_acted, "n": int(w.size)}
         if w.size:
-            out.update(p50_ms=round(float(np.percentile(w, 50)), 3), p99_ms=round(float(np.percentile(w, 99)), 3),
-                       max_ms=round(float(w.max()), 3))
+            out.update(
+                p50_ms=round(float(np.percentile(w, 50)), 3),
+                p99_ms=round(float(np.percentile(w, 99)), 3),
+                max_ms=round(float(w.max()), 3),
+            )
         return out
 
 
-def run_admin(fleet: Fleet, world_control: str | None, world_poses: str | None, stats_s: float = 1.0,
-              duration_s: float | None = None, epoch: int | None = None, source: str | None = None,
-              vision_path: str | Path | None = None, write_yaw: str | Path | None = None,
-              series: str | Path | None = None) -> int:
+def run_admin(
+    fleet: Fleet,
+    world_control: str | None,
+    world_poses: str | None,
+    stats_s: float = 1.0,
+    duration_s: float | None = None,
+    epoch: int | None = None,
+    source: str | None = None,
+    vision_path: str | Path | None = None,
+    write_yaw: str | Path | None = None,
+    series: str | Path | None = None,
+) -> int:
     """The fleet's administrator: on the world's true poses, or with ``source`` on a frame
     source through vision (:mod:`deploy.fleet.vision`). ``write_yaw``: a fleet file (normally the
     lab's own copy of this fleet) into which every yaw offset the workers measured is
@@ -97,8 +108,10 @@ def run_admin(fleet: Fleet, world_control: str | None, world_poses: str | None, 
     if settings.clock != "realtime":
         raise ConfigError(f"loop.clock = {settings.clock!r}: a fleet runs in realtime")
     if source is None and not (world_control and world_poses):
-        raise ConfigError("without --source the administrator runs on the world's true poses: "
-                          "--world-control and --world-poses are needed")
+        raise ConfigError(
+            "without --source the administrator runs on the world's true poses: "
+            "--world-control and --world-poses are needed"
+        )
     keys = server_keys(fleet) if fleet.curve else None
     stop = {"flag": False}
     for sig in (signal.SIGTERM, signal.SIGINT):
@@ -109,28 +122,44 @@ def run_admin(fleet: Fleet, world_control: str | None, world_poses: str | None, 
         with WorldClient(world_control, timeout_s=10) as world:
             info = world.info()
         names = list(info["names"])
-        if [r.name for r in fleet.robots] != names[:len(fleet.robots)] or len(names) < len(fleet.robots):
+        if [r.name for r in fleet.robots] != names[: len(fleet.robots)] or len(names) < len(fleet.robots):
             raise ConfigError(f"world robots {names[:4]}...: the fleet's robots must be the world's, in order")
     with contextlib.ExitStack() as es:
-        hub = es.enter_context(LoopHub(settings, control=a.bind_control, data=a.bind_data, robots=ids, epoch=epoch,
-                                       keys=keys, hosts=[h.name for h in fleet.hosts]))
+        hub = es.enter_context(
+            LoopHub(
+                settings,
+                control=a.bind_control,
+                data=a.bind_data,
+                robots=ids,
+                epoch=epoch,
+                keys=keys,
+                hosts=[h.name for h in fleet.hosts],
+            )
+        )
         live = es.enter_context(_live_view(fleet, ids, lambda _source: stop.__setitem__("flag", True)))
         stats = AckStats(settings.stale_budget_s, live.latency_ms if live is not None else None)
         hub.control.on_ack = stats.on_ack
         if source is not None:
             cfg = rig_admin_config(fleet, vision_path)
             frames_in = es.enter_context(open_source(source, cfg, fleet, world_poses, seed=settings.seed))
-            loop = VisionLoop(hub, frames_in, Administrator(cfg), ids,
-                              fleet.identity_indices)
+            loop = VisionLoop(hub, frames_in, Administrator(cfg), ids, fleet.identity_indices)
         else:
             poses = es.enter_context(PoseSubscriber(world_poses))
             loop = ClosedLoop(hub, ids, info["radius_m"], poses=poses)
             anchor = tuple(fleet.arena.anchor_m) if settings.model.anchor else None
             if anchor != (0.0, 0.0) and anchor is not None:
-                loop.perceive = lambda snap: truth_frame(snap, ids, info["radius_m"], anchor,
-                                                         settings.model.anchor_radius_a)
-        emit("ready", control=hub.endpoints["control"], data=hub.endpoints["data"], epoch=hub.epoch,
-             robots=ids, curve=keys is not None, live=live.server.url if live is not None else None)
+                loop.perceive = lambda snap: truth_frame(
+                    snap, ids, info["radius_m"], anchor, settings.model.anchor_radius_a
+                )
+        emit(
+            "ready",
+            control=hub.endpoints["control"],
+            data=hub.endpoints["data"],
+            epoch=hub.epoch,
+            robots=ids,
+            curve=keys is not None,
+            live=live.server.url if live is not None else None,
+        )
         recorder = es.enter_context(_SeriesWriter(series, fleet)) if series is not None else None
         seen: dict[int, tuple] = {}
         frames = 0
@@ -149,16 +178,30 @@ def run_admin(fleet: Fleet, world_control: str | None, world_poses: str | None, 
                     key = (w.state, w.worker_state, w.reason)
                     if seen.get(r) != key:
                         seen[r] = key
-                        emit("worker", robot=r, state=w.state, worker_state=w.worker_state, reason=w.reason,
-                             heard_ns=w.last_heard_ns)
+                        emit(
+                            "worker",
+                            robot=r,
+                            state=w.state,
+                            worker_state=w.worker_state,
+                            reason=w.reason,
+                            heard_ns=w.last_heard_ns,
+                        )
                 if time.monotonic() >= next_stats:
                     auth = hub.auth.counts.as_dict() if hub.auth is not None else {}
-                    emit("stats", frames=frames, **stats.take(), invalid=hub.control.invalid,
-                         unauthorised=hub.control.unauthorised, refused=hub.control.refused, auth=auth,
-                         stalls=hub.control.stalls, silence_ms=round(hub.control.silence_ns / 1e6, 1),
-                         longest_gap_ms=round(hub.control.longest_gap_ns / 1e6, 1),
-                         topics=hub.publisher.gate.counts.as_dict(),
-                         hosts={h: r.state for h, r in hub.control.hosts.items()})
+                    emit(
+                        "stats",
+                        frames=frames,
+                        **stats.take(),
+                        invalid=hub.control.invalid,
+                        unauthorised=hub.control.unauthorised,
+                        refused=hub.control.refused,
+                        auth=auth,
+                        stalls=hub.control.stalls,
+                        silence_ms=round(hub.control.silence_ns / 1e6, 1),
+                        longest_gap_ms=round(hub.control.longest_gap_ns / 1e6, 1),
+                        topics=hub.publisher.gate.counts.as_dict(),
+                        hosts={h: r.state for h, r in hub.control.hosts.items()},
+                    )
                     next_stats = time.monotonic() + stats_s
         finally:
             if live is not None:
@@ -242,7 +285,9 @@ class _SeriesWriter:
         ok = np.isfinite(h) & np.isfinite(xy).all(axis=1)
         frame = res.frame
         m = frame_metrics(xy[ok], h[ok], [p.edges for p in frame.panoramas], self.fleet.arena.radius_m)
-        cells = [f"{self.clock.seconds(frame.scene_ns):.4f}"] + ["" if m[k] is None else f"{m[k]:.6f}" for k in ("P", "M", "O", "collisions")]
+        cells = [f"{self.clock.seconds(frame.scene_ns):.4f}"] + [
+            "" if m[k] is None else f"{m[k]:.6f}" for k in ("P", "M", "O", "collisions")
+        ]
         self.fh.write(",".join(cells) + f",{int(ok.sum())}\n")
 
     def __exit__(self, *exc: object) -> None:
@@ -273,16 +318,26 @@ class _FleetLive:
         frame = res.frame
         xy, h = perceived(res, self.identities)
         ok = np.isfinite(h) & np.isfinite(xy).all(axis=1)
-        rows = [{"id": r, "x_m": float(xy[i, 0]), "y_m": float(xy[i, 1]), "heading_rad": float(h[i]),
-                 "status": hub.control.workers[r].state if r in hub.control.workers else "absent"}
-                for i, r in enumerate(self.robots)]
+        rows = [
+            {
+                "id": r,
+                "x_m": float(xy[i, 0]),
+                "y_m": float(xy[i, 1]),
+                "heading_rad": float(h[i]),
+                "status": hub.control.workers[r].state if r in hub.control.workers else "absent",
+            }
+            for i, r in enumerate(self.robots)
+        ]
         radius = self.fleet.arena.radius_m
         # the page draws the panoramas' edges as angles: the units of their distances do not matter
         panos = {r: {"edges": p.edges, "anchor": p.anchor} for r, p in zip(frame.robots, frame.panoramas)}
         metrics = frame_metrics(xy[ok], h[ok], [p.edges for p in frame.panoramas], radius)
         anchor = list(self.fleet.arena.anchor_m) if self.fleet.loop.model.anchor else None
-        self.server.state.update(snapshot(count, self.clock.seconds(frame.scene_ns), now, rows, anchor, None, panos, metrics,
-                                          self.health(hub)))
+        self.server.state.update(
+            snapshot(
+                count, self.clock.seconds(frame.scene_ns), now, rows, anchor, None, panos, metrics, self.health(hub)
+            )
+        )
 
 
 class _NoLive:
@@ -302,11 +357,17 @@ def _live_view(fleet: Fleet, robots: list[int], stop_all):
     if s.token_file and not Path(s.token_file).is_absolute():
         s = dataclasses.replace(s, token_file=str(Path(fleet.base) / s.token_file))
     half = fleet.arena.half_m
-    info = {"robots": len(robots), "clock": "realtime", "arena_m": [[-half, -half], [half, half]],
-            "robot_radius_m": fleet.arena.radius_m,
-            "anchor_radius_m": fleet.loop.model.anchor_radius_a * fleet.arena.radius_m,
-            "anchor": False, "camera_view": False, "history_points": s.history_points,
-            "frame_period_s": fleet.loop.frame_period_s}
+    info = {
+        "robots": len(robots),
+        "clock": "realtime",
+        "arena_m": [[-half, -half], [half, half]],
+        "robot_radius_m": fleet.arena.radius_m,
+        "anchor_radius_m": fleet.loop.model.anchor_radius_a * fleet.arena.radius_m,
+        "anchor": False,
+        "camera_view": False,
+        "history_points": s.history_points,
+        "frame_period_s": fleet.loop.frame_period_s,
+    }
 
     @contextlib.contextmanager
     def serving():

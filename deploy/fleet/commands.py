@@ -18,11 +18,19 @@ def register(sub: argparse._SubParsersAction) -> None:
     r.add_argument("--port", type=int, required=True, help="TCP port workers connect to (0: any free one)")
     r.add_argument("--bind", default="127.0.0.1", help="address to listen on (default 127.0.0.1; 0.0.0.0: all)")
     r.add_argument("--max-links", type=int, default=None, help="robots on this adapter at once (default 7)")
-    r.add_argument("--world", default=None, metavar="HOST:PORT",
-                   help="emulated radio: the robots of the simulated world's link endpoint, through bleak's "
-                        "front end on an emulated backend (fault tests; default: BlueZ)")
-    r.add_argument("--world-control", default=None, metavar="ENDPOINT",
-                   help="with --world: the world's control endpoint, for releasing a robot bleak could not disconnect")
+    r.add_argument(
+        "--world",
+        default=None,
+        metavar="HOST:PORT",
+        help="emulated radio: the robots of the simulated world's link endpoint, through bleak's "
+        "front end on an emulated backend (fault tests; default: BlueZ)",
+    )
+    r.add_argument(
+        "--world-control",
+        default=None,
+        metavar="ENDPOINT",
+        help="with --world: the world's control endpoint, for releasing a robot bleak could not disconnect",
+    )
     r.set_defaults(handler=_relay)
     d = sub.add_parser("deploy", help="fleets over Bluetooth hosts: plan, keys, up/down/status, units")
     dsub = d.add_subparsers(dest="deploy_command", required=True, metavar="ACTION")
@@ -41,9 +49,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("fleet", type=Path)
     p.add_argument("--out", type=Path, required=True, help="file to write it to (mode 0600), for [live] token_file")
     p.set_defaults(handler=_live_token)
-    for op, text in (("up", "start the fleet's host agents (and administrator) over SSH"),
-                     ("down", "stop them (every worker stops its robot)"),
-                     ("status", "what runs where")):
+    for op, text in (
+        ("up", "start the fleet's host agents (and administrator) over SSH"),
+        ("down", "stop them (every worker stops its robot)"),
+        ("status", "what runs where"),
+    ):
         p = dsub.add_parser(op, help=text)
         p.add_argument("fleet", type=Path)
         p.add_argument("--host", action="append", default=None, help="only this host (repeatable)")
@@ -58,32 +68,56 @@ def register(sub: argparse._SubParsersAction) -> None:
     h = sub.add_parser("host", help="the host agent: run this host's workers, restart them, report health")
     h.add_argument("fleet", type=Path)
     h.add_argument("--name", required=True, help="this host's name in the fleet file")
-    h.add_argument("--state-dir", type=Path, default=None, help="status, worker configs, logs (default: host.state_dir)")
+    h.add_argument(
+        "--state-dir", type=Path, default=None, help="status, worker configs, logs (default: host.state_dir)"
+    )
     h.add_argument("--keys", type=Path, default=None, help="key directory (default: the fleet's)")
     h.add_argument("--status", action="store_true", help="print the running agent's status and exit")
     h.add_argument("--stop", action="store_true", help="stop the running agent (SIGTERM) and wait")
-    h.add_argument("--world-control", default=None, metavar="ENDPOINT",
-                   help="the robots are the emulated world's: release a dead worker's robot through "
-                        "the world's disconnect request (default: BlueZ over D-Bus)")
+    h.add_argument(
+        "--world-control",
+        default=None,
+        metavar="ENDPOINT",
+        help="the robots are the emulated world's: release a dead worker's robot through "
+        "the world's disconnect request (default: BlueZ over D-Bus)",
+    )
     h.add_argument("--json", action="store_true")
     h.set_defaults(handler=_host)
 
-    lp = sub.add_parser("loop", help="a fleet's closed loop: its administrator (through vision on a camera, or on the "
-                                     "emulated world's true poses); latency and scale benchmarks")
+    lp = sub.add_parser(
+        "loop",
+        help="a fleet's closed loop: its administrator (through vision on a camera, or on the "
+        "emulated world's true poses); latency and scale benchmarks",
+    )
     lsub = lp.add_subparsers(dest="loop_command", required=True, metavar="ACTION")
-    p = lsub.add_parser("admin", help="a fleet's administrator: on a camera through vision (--source), "
-                                      "or on the simulated world's true poses")
+    p = lsub.add_parser(
+        "admin",
+        help="a fleet's administrator: on a camera through vision (--source), or on the simulated world's true poses",
+    )
     p.add_argument("fleet", type=Path)
-    p.add_argument("--source", default=None,
-                   help="frames through vision: world (the emulated world drawn by the simulated camera), "
-                        "daheng, harvesters, camera:INDEX, video:PATH, replay:DIR (default: the world's true poses)")
+    p.add_argument(
+        "--source",
+        default=None,
+        help="frames through vision: world (the emulated world drawn by the simulated camera), "
+        "daheng, harvesters, camera:INDEX, video:PATH, replay:DIR (default: the world's true poses)",
+    )
     p.add_argument("--vision", type=Path, default=None, help="TOML with the [admin] table: camera, vision, calibration")
     p.add_argument("--world-control", default=None, help="the emulated world's control endpoint")
     p.add_argument("--world-poses", default=None, help="the emulated world's snapshot stream")
-    p.add_argument("--write-yaw", type=Path, default=None, metavar="FLEET_FILE",
-                   help="on exit, write every yaw offset the workers measured into this fleet file")
-    p.add_argument("--series", type=Path, default=None, metavar="CSV",
-                   help="write every frame's P, M, O and contacts (perceived poses) to this CSV file")
+    p.add_argument(
+        "--write-yaw",
+        type=Path,
+        default=None,
+        metavar="FLEET_FILE",
+        help="on exit, write every yaw offset the workers measured into this fleet file",
+    )
+    p.add_argument(
+        "--series",
+        type=Path,
+        default=None,
+        metavar="CSV",
+        help="write every frame's P, M, O and contacts (perceived poses) to this CSV file",
+    )
     p.add_argument("--keys", type=Path, default=None, help="key directory (default: the fleet's)")
     p.add_argument("--stats-s", type=float, default=1.0)
     p.add_argument("--duration", type=float, default=None, help="seconds (default: until SIGTERM)")
@@ -108,9 +142,16 @@ def _keys(args) -> int:
 
     fleet = load_fleet(args.fleet)
     made = make_keys(fleet, overwrite=args.force)
-    report = {"directory": str(fleet.keys_dir), "made": [n for n, m in made if m], "kept": [n for n, m in made if not m]}
-    _print(report, args.json, f"{fleet.keys_dir}: made {len(report['made'])} key pairs, kept {len(report['kept'])} "
-           "(secrets mode 0600)")
+    report = {
+        "directory": str(fleet.keys_dir),
+        "made": [n for n, m in made if m],
+        "kept": [n for n, m in made if not m],
+    }
+    _print(
+        report,
+        args.json,
+        f"{fleet.keys_dir}: made {len(report['made'])} key pairs, kept {len(report['kept'])} (secrets mode 0600)",
+    )
     return 0
 
 
@@ -168,7 +209,8 @@ def _units(args) -> int:
     written.append("visflock-host@.service")
     if host.name == fleet.administrator.host and fleet.administrator.command:
         (args.out / "visflock-admin.service").write_text(
-            render_unit("visflock-admin.service", host, shell_join(*admin_args(fleet, host))), encoding="utf-8")
+            render_unit("visflock-admin.service", host, shell_join(*admin_args(fleet, host))), encoding="utf-8"
+        )
         written.append("visflock-admin.service")
     print("\n".join(str(args.out / w) for w in written))
     return 0
@@ -211,8 +253,17 @@ def _loop_admin(args) -> int:
     fleet = load_fleet(args.fleet)
     if args.keys is not None:
         fleet = dataclasses.replace(fleet, security=dataclasses.replace(fleet.security, keys=str(args.keys.resolve())))
-    return run_admin(fleet, args.world_control, args.world_poses, args.stats_s, args.duration, source=args.source,
-                     vision_path=args.vision, write_yaw=args.write_yaw, series=args.series)
+    return run_admin(
+        fleet,
+        args.world_control,
+        args.world_poses,
+        args.stats_s,
+        args.duration,
+        source=args.source,
+        vision_path=args.vision,
+        write_yaw=args.write_yaw,
+        series=args.series,
+    )
 
 
 def _relay(args: argparse.Namespace) -> int:
@@ -233,8 +284,11 @@ def _relay(args: argparse.Namespace) -> int:
         if not sep or not port.isdigit() or not host:
             raise InputError(f"--world {args.world!r}: expected HOST:PORT")
         client_backend, scanner_backend = WorldRadio(host, int(port)).backends
-        kw = {"client_backend": client_backend, "scanner_backend": scanner_backend,
-              "release": WorldDisconnect(args.world_control) if args.world_control else None}
+        kw = {
+            "client_backend": client_backend,
+            "scanner_backend": scanner_backend,
+            "release": WorldDisconnect(args.world_control) if args.world_control else None,
+        }
     elif args.world_control is not None:
         from shared.errors import InputError
 

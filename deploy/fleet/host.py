@@ -96,14 +96,14 @@ class Slot:
     proc: subprocess.Popen | None = None
     wd_fd: int | None = None
     started_ns: int = 0
-    fed_ns: int = 0            # last watchdog byte (0: none yet)
-    connected: bool = False    # a "+" arrived: the worker's loop runs, its robot is connected
+    fed_ns: int = 0  # last watchdog byte (0: none yet)
+    connected: bool = False  # a "+" arrived: the worker's loop runs, its robot is connected
     restarts: int = 0
-    failures: int = 0          # consecutive short runs, for the backoff
+    failures: int = 0  # consecutive short runs, for the backoff
     next_start_ns: int = 0
     kills: int = 0
     exits: list = field(default_factory=list)
-    releasing: Future | None = None   # the BlueZ-level disconnect of its robot, under way
+    releasing: Future | None = None  # the BlueZ-level disconnect of its robot, under way
     release_started_ns: int = 0
 
 
@@ -112,8 +112,13 @@ def worker_config(fleet: Fleet, place: Placement, keys_dir: Path) -> dict:
     r = fleet.robots[place.index]
     link = fleet.link_config(place.index, place.adapter, place.relay, place.host)
     sec = client_security(fleet, robot_key(place.robot), keys_dir)
-    data = {"robot": place.robot, "control": fleet.administrator.control, "data": fleet.administrator.data,
-            "link": to_mapping(link), "security": to_mapping(sec)}
+    data = {
+        "robot": place.robot,
+        "control": fleet.administrator.control,
+        "data": fleet.administrator.data,
+        "link": to_mapping(link),
+        "security": to_mapping(sec),
+    }
     if r.yaw_offset_deg is not None:
         data["yaw_offset_deg"] = r.yaw_offset_deg
     if fleet.agent.worker_fifo_priority:
@@ -125,8 +130,15 @@ class HostAgent:
     """See the module docstring. ``state_dir``: status file, worker configurations and logs
     (keys are read from ``keys_dir``, default the fleet's)."""
 
-    def __init__(self, fleet: Fleet, name: str, state_dir: str | Path, keys_dir: str | Path | None = None,
-                 python: str = sys.executable, disconnect=None) -> None:
+    def __init__(
+        self,
+        fleet: Fleet,
+        name: str,
+        state_dir: str | Path,
+        keys_dir: str | Path | None = None,
+        python: str = sys.executable,
+        disconnect=None,
+    ) -> None:
         """``disconnect``: a :class:`pyrobot.bluez.RobotDisconnect` for every robot of this
         host; default: BlueZ over D-Bus for robots on this host's own adapters, none for
         relayed ones."""
@@ -209,8 +221,15 @@ class HostAgent:
         env.pop("NOTIFY_SOCKET", None)  # systemd's watchdog is the agent's, not the workers'
         try:
             with open(slot.log_path, "ab") as log:
-                slot.proc = subprocess.Popen(self._argv(slot, w), cwd=ROOT, env=env, stdin=subprocess.DEVNULL,
-                                             stdout=subprocess.DEVNULL, stderr=log, pass_fds=(w,))
+                slot.proc = subprocess.Popen(
+                    self._argv(slot, w),
+                    cwd=ROOT,
+                    env=env,
+                    stdin=subprocess.DEVNULL,
+                    stdout=subprocess.DEVNULL,
+                    stderr=log,
+                    pass_fds=(w,),
+                )
         except OSError as exc:
             os.close(r)
             os.close(w)
@@ -259,8 +278,13 @@ class HostAgent:
             except ProcessLookupError:
                 pass
         slot.kills += 1
-        emit("killed", host=self.name, robot=slot.place.robot, why=why,
-             silent_ms=round((now - (slot.fed_ns or slot.started_ns)) / 1e6, 1))
+        emit(
+            "killed",
+            host=self.name,
+            robot=slot.place.robot,
+            why=why,
+            silent_ms=round((now - (slot.fed_ns or slot.started_ns)) / 1e6, 1),
+        )
         slot.proc.wait(5.0) if slot.proc is not None else None
         self._reap(slot, now, why)
 
@@ -275,8 +299,13 @@ class HostAgent:
         if not slot.connected and b"+" in data:
             slot.connected = True
             slot.state = HOST_RUNNING
-            emit("running", host=self.name, robot=slot.place.robot, pid=slot.proc.pid if slot.proc else 0,
-                 start_ms=round((now - slot.started_ns) / 1e6, 1))
+            emit(
+                "running",
+                host=self.name,
+                robot=slot.place.robot,
+                pid=slot.proc.pid if slot.proc else 0,
+                start_ms=round((now - slot.started_ns) / 1e6, 1),
+            )
 
     def _tick(self, now: int) -> None:
         c = self.cfg
@@ -295,18 +324,37 @@ class HostAgent:
         # One connecting worker per adapter at a time (Bluetooth controllers fail otherwise).
         busy = {s.place.adapter for s in self.slots if s.state == HOST_STARTING}
         for slot in self.slots:
-            if (slot.state == HOST_BACKOFF and now >= slot.next_start_ns and slot.place.adapter not in busy
-                    and self._released(slot, now)):
+            if (
+                slot.state == HOST_BACKOFF
+                and now >= slot.next_start_ns
+                and slot.place.adapter not in busy
+                and self._released(slot, now)
+            ):
                 self._start(slot, now)
                 busy.add(slot.place.adapter)
 
     # -- health -------------------------------------------------------------------------------
 
     def status(self) -> dict:
-        return {"host": self.name, "pid": os.getpid(), "fleet": self.fleet.name, "at_wall": time.time(),
-                "workers": [{"robot": s.place.robot, "name": s.place.name, "adapter": s.place.adapter,
-                             "state": STATE_NAMES[s.state], "pid": s.proc.pid if s.proc else 0,
-                             "restarts": s.restarts, "kills": s.kills, "exits": s.exits} for s in self.slots]}
+        return {
+            "host": self.name,
+            "pid": os.getpid(),
+            "fleet": self.fleet.name,
+            "at_wall": time.time(),
+            "workers": [
+                {
+                    "robot": s.place.robot,
+                    "name": s.place.name,
+                    "adapter": s.place.adapter,
+                    "state": STATE_NAMES[s.state],
+                    "pid": s.proc.pid if s.proc else 0,
+                    "restarts": s.restarts,
+                    "kills": s.kills,
+                    "exits": s.exits,
+                }
+                for s in self.slots
+            ],
+        }
 
     def _write_status(self) -> None:
         tmp = self.status_path.with_suffix(".tmp")
@@ -318,8 +366,9 @@ class HostAgent:
 
         # A ControlClient speaks the control plane's framing; robot 0 is only a placeholder
         # for its constructor's validation, the routing id is the agent's own.
-        return ControlClient(ctx, self.fleet.administrator.control, 0, SocketSettings(), sec,
-                             identity=host_routing_id(self.name))
+        return ControlClient(
+            ctx, self.fleet.administrator.control, 0, SocketSettings(), sec, identity=host_routing_id(self.name)
+        )
 
     def _report(self, health) -> None:
         states = {str(s.place.robot): s.state for s in self.slots}
@@ -332,8 +381,13 @@ class HostAgent:
         ctx = zmq.Context()
         try:
             with self._health_socket(ctx) as health:
-                emit("ready", host=self.name, pid=os.getpid(), robots=[s.place.robot for s in self.slots],
-                     adapters=sorted({s.place.adapter for s in self.slots}))
+                emit(
+                    "ready",
+                    host=self.name,
+                    pid=os.getpid(),
+                    robots=[s.place.robot for s in self.slots],
+                    adapters=sorted({s.place.adapter for s in self.slots}),
+                )
                 sd_notify("READY=1")
                 start_ns = time.monotonic_ns()
                 for slot in self.slots:  # a previous agent's worker may still hold its robot

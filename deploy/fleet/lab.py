@@ -183,9 +183,9 @@ class Proc:
     name: str
     argv: list[str]
     child: Child | None = None
-    restart_s: float | None = None   # None: not restarted by the lab
+    restart_s: float | None = None  # None: not restarted by the lab
     restart_at: float | None = None
-    exits: list[tuple[int, int | None]] = field(default_factory=list)   # (at_ns, status)
+    exits: list[tuple[int, int | None]] = field(default_factory=list)  # (at_ns, status)
     starts: list[int] = field(default_factory=list)
 
     @property
@@ -198,11 +198,26 @@ class Lab:
     host ``cam``); ``robots_per_host``: robots pinned to each host; ``loop``/``agent``/``link``:
     overrides of the fleet's tables."""
 
-    def __init__(self, workdir: str | Path, hosts: int = 2, robots_per_host: int = 2, netns: bool | None = None,
-                 frame_period_s: float = 0.025, loop: dict | None = None, agent: dict | None = None,
-                 link: dict | None = None, model: dict | None = None, curve: bool = True, seed: int = 0,
-                 restart_s: float = 0.5, per_host: list[int] | None = None, tap: bool = False,
-                 world_power: dict | None = None, release_via_world: bool = True, relay: bool = False) -> None:
+    def __init__(
+        self,
+        workdir: str | Path,
+        hosts: int = 2,
+        robots_per_host: int = 2,
+        netns: bool | None = None,
+        frame_period_s: float = 0.025,
+        loop: dict | None = None,
+        agent: dict | None = None,
+        link: dict | None = None,
+        model: dict | None = None,
+        curve: bool = True,
+        seed: int = 0,
+        restart_s: float = 0.5,
+        per_host: list[int] | None = None,
+        tap: bool = False,
+        world_power: dict | None = None,
+        release_via_world: bool = True,
+        relay: bool = False,
+    ) -> None:
         self.workdir = Path(workdir)
         self.workdir.mkdir(parents=True, exist_ok=True)
         self.host_names = ["cam"] + [f"h{i}" for i in range(1, hosts)]
@@ -211,10 +226,21 @@ class Lab:
         self.netns = netns_available() if netns is None else netns
         self.frame_period_s = frame_period_s
         self.loop_over = {"liveness": 3, **(loop or {})}
-        self.agent_over = {"watchdog_s": 0.25, "restart_initial_s": 0.2, "restart_max_s": 2.0, "stable_s": 5.0,
-                           "health_ivl_s": 0.25, **(agent or {})}
-        self.link_over = {"ack_timeout_s": 0.15, "max_ack_timeouts": 3, "backoff_initial_s": 0.1,
-                          "backoff_max_s": 1.0, **(link or {})}
+        self.agent_over = {
+            "watchdog_s": 0.25,
+            "restart_initial_s": 0.2,
+            "restart_max_s": 2.0,
+            "stable_s": 5.0,
+            "health_ivl_s": 0.25,
+            **(agent or {}),
+        }
+        self.link_over = {
+            "ack_timeout_s": 0.15,
+            "max_ack_timeouts": 3,
+            "backoff_initial_s": 0.1,
+            "backoff_max_s": 1.0,
+            **(link or {}),
+        }
         self.model_over = model or {}
         self.curve, self.seed, self.restart_s = curve, seed, restart_s
         self.tap, self.world_power, self.release_via_world = tap, dict(world_power or {}), release_via_world
@@ -247,22 +273,43 @@ class Lab:
     def start(self, timeout_s: float = 120.0) -> None:
         self.net = Net(self.host_names, "cam", self.netns)
         ra = self.net.radio_addr
-        self.ports = {"relay": free_port(), "wctl": free_port(), "wposes": free_port(),
-                      "control": free_port(), "data": free_port(), "tap": free_port(),
-                      "own_relay": free_port()}
+        self.ports = {
+            "relay": free_port(),
+            "wctl": free_port(),
+            "wposes": free_port(),
+            "control": free_port(),
+            "data": free_port(),
+            "tap": free_port(),
+            "own_relay": free_port(),
+        }
         world_cfg = self.workdir / "world.toml"
         # The start disc grows with the flock (the world's default holds about a dozen).
-        disc_m = 0.035 * max(6.0, 3.0 * self.n ** 0.5)
+        disc_m = 0.035 * max(6.0, 3.0 * self.n**0.5)
         text = f'[world]\ntcp_host = "{ra}"\ninit_disc_radius_m = {disc_m:.4f}\n'
         if self.world_power:
             text += "[world.dynamics.power]\n" + "".join(f"{k} = {v!r}\n" for k, v in self.world_power.items())
         world_cfg.write_text(text, encoding="utf-8")
         self.world_control = f"tcp://{ra}:{self.ports['wctl']}"
         self.world_poses = f"tcp://{ra}:{self.ports['wposes']}"
-        world_argv = flock_argv("world", "--robots", str(self.n), "--clock", "realtime", "--frame-period",
-                                str(self.frame_period_s), "--seed", str(self.seed), "--tcp-port",
-                                str(self.ports["relay"]), "--control", self.world_control, "--poses",
-                                self.world_poses, "--config", str(world_cfg))
+        world_argv = flock_argv(
+            "world",
+            "--robots",
+            str(self.n),
+            "--clock",
+            "realtime",
+            "--frame-period",
+            str(self.frame_period_s),
+            "--seed",
+            str(self.seed),
+            "--tcp-port",
+            str(self.ports["relay"]),
+            "--control",
+            self.world_control,
+            "--poses",
+            self.world_poses,
+            "--config",
+            str(world_cfg),
+        )
         self._launch("world", world_argv, restart=True, timeout_s=60)
         self.world = WorldClient(self.world_control, timeout_s=10)
         st = self.world.state()
@@ -276,24 +323,43 @@ class Lab:
         self.plan = plan(self.fleet)
         if self.curve:
             make_keys(self.fleet)
-        admin_argv = self.net.prefix("cam") + flock_argv("loop", "admin", str(self.fleet_path), "--world-control",
-                                                        self.world_control, "--world-poses", self.world_poses,
-                                                        "--stats-s", "0.5")
+        admin_argv = self.net.prefix("cam") + flock_argv(
+            "loop",
+            "admin",
+            str(self.fleet_path),
+            "--world-control",
+            self.world_control,
+            "--world-poses",
+            self.world_poses,
+            "--stats-s",
+            "0.5",
+        )
         self._launch("admin", admin_argv, restart=True, timeout_s=60)
         if self.tapped_host is not None:
             self._start_tap()
         if self.relay_host is not None:
             argv = self.net.prefix(self.relay_host) + flock_argv(
-                "relay", "--adapter", "hci1", "--port", str(self.ports["own_relay"]), "--bind", "127.0.0.1",
-                "--world", f"{ra}:{self.ports['relay']}", "--world-control", self.world_control)
+                "relay",
+                "--adapter",
+                "hci1",
+                "--port",
+                str(self.ports["own_relay"]),
+                "--bind",
+                "127.0.0.1",
+                "--world",
+                f"{ra}:{self.ports['relay']}",
+                "--world-control",
+                self.world_control,
+            )
             self._launch("relay", argv, restart=False, timeout_s=60)
         for h in self.host_names:
             fleet_path = self.fleet_path
             if h == self.tapped_host:
                 fleet_path = self.workdir / f"fleet-{h}.toml"
                 fleet_path.write_text(self.fleet_text(data_port=self.ports["tap"]), encoding="utf-8")
-            argv = self.net.prefix(h) + flock_argv("host", str(fleet_path), "--name", h, "--state-dir",
-                                                   str(self.workdir / "state" / h))
+            argv = self.net.prefix(h) + flock_argv(
+                "host", str(fleet_path), "--name", h, "--state-dir", str(self.workdir / "state" / h)
+            )
             if self.release_via_world:
                 argv += ["--world-control", self.world_control]
             self._launch(f"agent-{h}", argv, restart=False, timeout_s=60)
@@ -301,9 +367,17 @@ class Lab:
     def _start_tap(self) -> None:
         self._tap_ipc = f"ipc://{self.workdir / 'tap.ipc'}"
         addr = self.net.lab_addr
-        argv = self.net.prefix("cam") + [sys.executable, "-c", "import sys; from deploy.fleet.lab import tap_main; "
-                                         "sys.exit(tap_main(sys.argv[1:]))", "--listen", f"{addr}:{self.ports['tap']}",
-                                         "--upstream", f"{addr}:{self.ports['data']}", "--commands", self._tap_ipc]
+        argv = self.net.prefix("cam") + [
+            sys.executable,
+            "-c",
+            "import sys; from deploy.fleet.lab import tap_main; sys.exit(tap_main(sys.argv[1:]))",
+            "--listen",
+            f"{addr}:{self.ports['tap']}",
+            "--upstream",
+            f"{addr}:{self.ports['data']}",
+            "--commands",
+            self._tap_ipc,
+        ]
         if self.curve:
             argv += ["--server-secret", str(self.workdir / "keys" / "admin.key_secret")]
         self._launch("tap", argv, restart=False, timeout_s=30)
@@ -320,8 +394,14 @@ class Lab:
         ``tap`` ``cut``, then ``injected``."""
         if self._tap_cmd is None:
             raise HardwareError("the lab was started without tap=True")
-        self._tap_cmd.send_json({"op": "inject", "robot_topic": f"pano/{robot}/", "frames": [f.hex() for f in frames],
-                                 "stamp_offset_ns": stamp_offset_ns})
+        self._tap_cmd.send_json(
+            {
+                "op": "inject",
+                "robot_topic": f"pano/{robot}/",
+                "frames": [f.hex() for f in frames],
+                "stamp_offset_ns": stamp_offset_ns,
+            }
+        )
 
     def tap_heal(self) -> None:
         """Cut the impostor's connections; reconnections go to the administrator again."""
@@ -351,8 +431,16 @@ class Lab:
             adapters = [{"name": "emu0", "relay": f"tcp://{self.net.radio_addr}:{self.ports['relay']}"}]
             if h == self.relay_host:
                 adapters.append({"name": "hci1", "relay": f"tcp://127.0.0.1:{self.ports['own_relay']}"})
-            hosts.append({"name": h, "address": "127.0.0.1", "runner": "local", "python": sys.executable,
-                          "state_dir": str(self.workdir / "state" / h), "adapters": adapters})
+            hosts.append(
+                {
+                    "name": h,
+                    "address": "127.0.0.1",
+                    "runner": "local",
+                    "python": sys.executable,
+                    "state_dir": str(self.workdir / "state" / h),
+                    "adapters": adapters,
+                }
+            )
         robots = []
         i = 0
         for h, k in zip(self.host_names, self.per_host):
@@ -365,12 +453,22 @@ class Lab:
         loop = {"clock": "realtime", "frame_period_s": self.frame_period_s, **self.loop_over}
         if self.model_over:
             loop["model"] = dict(self.model_over)
-        doc = {"name": "lab", "administrator": {"host": "cam", "address": self.net.lab_addr,
-                                                "control_port": self.ports["control"],
-                                                "data_port": self.ports["data"] if data_port is None else data_port},
-               "security": {"mode": "curve" if self.curve else "plain", "keys": "keys"},
-               "limits": limits, "agent": self.agent_over, "link": self.link_over, "loop": loop,
-               "hosts": hosts, "robots": robots}
+        doc = {
+            "name": "lab",
+            "administrator": {
+                "host": "cam",
+                "address": self.net.lab_addr,
+                "control_port": self.ports["control"],
+                "data_port": self.ports["data"] if data_port is None else data_port,
+            },
+            "security": {"mode": "curve" if self.curve else "plain", "keys": "keys"},
+            "limits": limits,
+            "agent": self.agent_over,
+            "link": self.link_over,
+            "loop": loop,
+            "hosts": hosts,
+            "robots": robots,
+        }
         # More robots than the default palette names: evenly spaced hues, as many as needed.
         if self.n > PaletteSpec().size:
             pal = evenly_spaced(colours_needed(self.n), self.n)
@@ -444,9 +542,13 @@ class Lab:
                 raise DeadlineError(f"lab: {what} not within {timeout_s:g} s")
 
     def events_of(self, source: str | None = None, kind: str | None = None, since_ns: int = 0) -> list[dict]:
-        return [e for s, e in self.events if (source is None or s == source or (source.endswith("*") and
-                s.startswith(source[:-1]))) and (kind is None or e.get("event") == kind)
-                and e.get("at_ns", 0) >= since_ns]
+        return [
+            e
+            for s, e in self.events
+            if (source is None or s == source or (source.endswith("*") and s.startswith(source[:-1])))
+            and (kind is None or e.get("event") == kind)
+            and e.get("at_ns", 0) >= since_ns
+        ]
 
     def world_state(self) -> dict | None:
         try:
@@ -463,8 +565,11 @@ class Lab:
         last: dict[int, dict] = {}
         for e in self.events_of("admin", "worker"):
             last[e["robot"]] = e
-        return {i for i, r in enumerate(st["robots"]) if r["drive"]["speed"] > 0 and r["connected"]
-                and last.get(i, {}).get("worker_state") == 0}
+        return {
+            i
+            for i, r in enumerate(st["robots"])
+            if r["drive"]["speed"] > 0 and r["connected"] and last.get(i, {}).get("worker_state") == 0
+        }
 
     def wait_driving(self, robots=None, timeout_s: float = 60.0) -> None:
         want = set(range(self.n)) if robots is None else set(robots)
@@ -474,10 +579,15 @@ class Lab:
             for e in self.events_of("admin", "worker"):
                 last[e["robot"]] = e["worker_state"]
             return {r for r, s in last.items() if s == 0}
+
         # The administrator's events first (cheap); the world's state (large with many
         # robots, and answered by the world's one loop) only when they all say driving.
-        self.wait(lambda: want <= reported() and want <= self.driving(), timeout_s,
-                  f"robots {sorted(want)} driving", poll_s=0.25 if self.n > 8 else 0.02)
+        self.wait(
+            lambda: want <= reported() and want <= self.driving(),
+            timeout_s,
+            f"robots {sorted(want)} driving",
+            poll_s=0.25 if self.n > 8 else 0.02,
+        )
 
     def worker_pid(self, robot: int) -> int:
         started = [e for s, e in self.events if e.get("event") == "started" and e.get("robot") == robot]

@@ -47,7 +47,9 @@ class PlanError(ConfigError):
 
 def _name(key: str, value: str) -> None:
     if not _NAME.fullmatch(value):
-        raise ConfigError(f"{key} = {value!r}: expected 1..64 letters, digits and _.- (starting with a letter or digit)")
+        raise ConfigError(
+            f"{key} = {value!r}: expected 1..64 letters, digits and _.- (starting with a letter or digit)"
+        )
 
 
 @dataclass(frozen=True)
@@ -272,8 +274,18 @@ class PaletteSpec:
 
 
 # Link settings a fleet may set for every robot (the rest is per robot or per adapter).
-LINK_KEYS = ("scan_timeout_s", "connect_timeout_s", "lock_timeout_s", "ack_timeout_s", "max_ack_timeouts",
-             "backoff_initial_s", "backoff_max_s", "command_interval_s", "close_timeout_s", "max_speed_m_s")
+LINK_KEYS = (
+    "scan_timeout_s",
+    "connect_timeout_s",
+    "lock_timeout_s",
+    "ack_timeout_s",
+    "max_ack_timeouts",
+    "backoff_initial_s",
+    "backoff_max_s",
+    "command_interval_s",
+    "close_timeout_s",
+    "max_speed_m_s",
+)
 
 
 @dataclass(frozen=True)
@@ -305,8 +317,9 @@ class Fleet:
                 raise ConfigError(f"hosts[{i}].name = {h.name!r}: two hosts with one name")
             hosts[h.name] = h
         if self.administrator.host not in hosts:
-            raise ConfigError(f"administrator.host = {self.administrator.host!r}: not one of the hosts "
-                              f"({', '.join(hosts)})")
+            raise ConfigError(
+                f"administrator.host = {self.administrator.host!r}: not one of the hosts ({', '.join(hosts)})"
+            )
         ids, names, identities = {}, {}, {}
         for i, r in enumerate(self.robots):
             rid = self.robot_id(i)
@@ -318,12 +331,16 @@ class Fleet:
             names[r.name] = i
             ident = self.identity_index(i)
             if ident >= self.palette.size:
-                raise ConfigError(f"robots[{i}].identity = {ident!r}: the palette has {self.palette.size} patterns "
-                                  f"({len(self.palette.colours)} colours); add colours under [palette]")
+                raise ConfigError(
+                    f"robots[{i}].identity = {ident!r}: the palette has {self.palette.size} patterns "
+                    f"({len(self.palette.colours)} colours); add colours under [palette]"
+                )
             if ident in identities:
                 other = self.robots[identities[ident]].name
-                raise ConfigError(f"robots[{i}].identity = {ident!r}: robot {other!r} shows the same pattern, so the "
-                                  "camera could not tell them apart")
+                raise ConfigError(
+                    f"robots[{i}].identity = {ident!r}: robot {other!r} shows the same pattern, so the "
+                    "camera could not tell them apart"
+                )
             identities[ident] = i
             if r.host and r.host not in hosts:
                 raise ConfigError(f"robots[{i}].host = {r.host!r}: no such host")
@@ -334,13 +351,18 @@ class Fleet:
             raise ConfigError(f"unknown key link.{unknown[0]} (known: {', '.join(LINK_KEYS)})")
         self.link_config(0, "hci0", "")  # validates the [link] values now, not on a host later
         if self.security.mode == "plain":
-            eps = [self.administrator.control, self.administrator.data,
-                   self.administrator.bind_control, self.administrator.bind_data]
+            eps = [
+                self.administrator.control,
+                self.administrator.data,
+                self.administrator.bind_control,
+                self.administrator.bind_data,
+            ]
             try:
                 require_loopback(eps, "security.mode = 'plain'")
             except ConfigError as exc:
-                raise ConfigError(f"{exc} (plain ZeroMQ between hosts would let anyone on the network drive robots)") \
-                    from None
+                raise ConfigError(
+                    f"{exc} (plain ZeroMQ between hosts would let anyone on the network drive robots)"
+                ) from None
 
     # -- derived ------------------------------------------------------------------------------
 
@@ -448,8 +470,8 @@ def dump_fleet(fleet: Fleet) -> str:
 
 @dataclass(frozen=True)
 class Placement:
-    robot: int          # robot id
-    index: int          # position in the fleet file
+    robot: int  # robot id
+    index: int  # position in the fleet file
     name: str
     host: str
     adapter: str
@@ -471,9 +493,13 @@ class Plan:
     def to_json(self) -> dict:
         hosts = {}
         for h, adapters in self.limits.items():
-            hosts[h] = {"limit": self.host_limits[h], "robots": len(self.on_host(h)),
-                        "adapters": {a: {"limit": lim, "robots": [p.name for p in self.on_adapter(h, a)]}
-                                     for a, lim in adapters.items()}}
+            hosts[h] = {
+                "limit": self.host_limits[h],
+                "robots": len(self.on_host(h)),
+                "adapters": {
+                    a: {"limit": lim, "robots": [p.name for p in self.on_adapter(h, a)]} for a, lim in adapters.items()
+                },
+            }
         return {"robots": [dataclasses.asdict(p) for p in self.placements], "hosts": hosts}
 
 
@@ -505,22 +531,31 @@ def plan(fleet: Fleet, per_adapter: int | None = None, camera_host: int | None =
     def describe(h: str) -> str:
         parts = [f"{a} {load[h][a]}/{lim}" for a, lim in limits[h].items()]
         lim = host_limits[h]
-        tail = f", host limit {lim}" + (" (camera host)" if h == fleet.administrator.host else "") if lim is not None else ""
+        tail = (
+            f", host limit {lim}" + (" (camera host)" if h == fleet.administrator.host else "")
+            if lim is not None
+            else ""
+        )
         return f"{h} [{', '.join(parts)}{tail}]"
 
     # Pinned robots first (adapter pins, then host pins), so free robots never take their place.
-    order = sorted(range(len(fleet.robots)),
-                   key=lambda i: (0 if fleet.robots[i].adapter else 1 if fleet.robots[i].host else 2, i))
+    order = sorted(
+        range(len(fleet.robots)), key=lambda i: (0 if fleet.robots[i].adapter else 1 if fleet.robots[i].host else 2, i)
+    )
     for i in order:
         r = fleet.robots[i]
         if r.adapter:
             h, a = r.host, r.adapter
             if load[h][a] >= limits[h][a]:
-                raise PlanError(f"robot {r.name!r} is pinned to {h}/{a}, which is full: adapter {a} on host {h} "
-                                f"takes at most {limits[h][a]} robots")
+                raise PlanError(
+                    f"robot {r.name!r} is pinned to {h}/{a}, which is full: adapter {a} on host {h} "
+                    f"takes at most {limits[h][a]} robots"
+                )
             if host_room(h) <= 0:
-                raise PlanError(f"robot {r.name!r} is pinned to host {h}, which is full: host {h} takes at most "
-                                f"{host_limits[h]} robots")
+                raise PlanError(
+                    f"robot {r.name!r} is pinned to host {h}, which is full: host {h} takes at most "
+                    f"{host_limits[h]} robots"
+                )
         else:
             candidates = [r.host] if r.host else [h.name for h in fleet.hosts]
             best = None
@@ -534,12 +569,18 @@ def plan(fleet: Fleet, per_adapter: int | None = None, camera_host: int | None =
                     if room > 0 and (best is None or room > best[0]):
                         best = (room, h, a)
             if best is None:
-                where = f"host {r.host}: " + describe(r.host) if r.host else \
-                    "every adapter is full: " + "; ".join(describe(h.name) for h in fleet.hosts)
-                total = sum(min(sum(ad.values()), host_limits[h] if host_limits[h] is not None else 10**9)
-                            for h, ad in limits.items())
-                raise PlanError(f"robot {r.name!r} does not fit ({len(fleet.robots)} robots, room for {total}); "
-                                f"{where}")
+                where = (
+                    f"host {r.host}: " + describe(r.host)
+                    if r.host
+                    else "every adapter is full: " + "; ".join(describe(h.name) for h in fleet.hosts)
+                )
+                total = sum(
+                    min(sum(ad.values()), host_limits[h] if host_limits[h] is not None else 10**9)
+                    for h, ad in limits.items()
+                )
+                raise PlanError(
+                    f"robot {r.name!r} does not fit ({len(fleet.robots)} robots, room for {total}); {where}"
+                )
             _, h, a = best
         load[h][a] += 1
         chosen[i] = (h, a)
@@ -552,8 +593,10 @@ def plan(fleet: Fleet, per_adapter: int | None = None, camera_host: int | None =
 
 
 def format_plan(fleet: Fleet, p: Plan) -> str:
-    lines = [f"fleet {fleet.name}: {len(p.placements)} robots on {len(fleet.hosts)} hosts "
-             f"(administrator on {fleet.administrator.host})"]
+    lines = [
+        f"fleet {fleet.name}: {len(p.placements)} robots on {len(fleet.hosts)} hosts "
+        f"(administrator on {fleet.administrator.host})"
+    ]
     for h in fleet.hosts:
         on = p.on_host(h.name)
         lim = p.host_limits[h.name]

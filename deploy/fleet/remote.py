@@ -73,8 +73,21 @@ class SshRunner:
     def argv(self, command: str) -> list[str]:
         h = self.host
         target = f"{h.ssh_user}@{h.address}" if h.ssh_user else h.address
-        return [self.ssh, "-o", "BatchMode=yes", "-o", "ConnectTimeout=5", "-o", "ServerAliveInterval=5",
-                "-p", str(h.ssh_port), *h.ssh_options, target, "--", command]
+        return [
+            self.ssh,
+            "-o",
+            "BatchMode=yes",
+            "-o",
+            "ConnectTimeout=5",
+            "-o",
+            "ServerAliveInterval=5",
+            "-p",
+            str(h.ssh_port),
+            *h.ssh_options,
+            target,
+            "--",
+            command,
+        ]
 
     def run(self, command: str, stdin: bytes | None = None, timeout_s: float = 30.0) -> Result:
         r = _run(self.argv(command), stdin, timeout_s, f"host {self.host.name} ({self.host.address})")
@@ -111,21 +124,29 @@ def render_unit(name: str, host: HostSpec, args: str = "") -> str:
 
 def admin_args(fleet: Fleet, host: HostSpec) -> list[str]:
     st = host.state_dir
-    return [a.replace("{fleet}", f"{st}/fleet.toml").replace("{keys}", f"{st}/keys").replace("{state}", st)
-            for a in fleet.administrator.command]
+    return [
+        a.replace("{fleet}", f"{st}/fleet.toml").replace("{keys}", f"{st}/keys").replace("{state}", st)
+        for a in fleet.administrator.command
+    ]
 
 
 def _copy(runner: Runner, host: HostSpec, path: str, data: bytes, mode: int) -> None:
-    cmd = f"umask 077 && cat > {shlex.quote(path)}.tmp && chmod {mode:o} {shlex.quote(path)}.tmp && " \
-          f"mv -f {shlex.quote(path)}.tmp {shlex.quote(path)}"
+    cmd = (
+        f"umask 077 && cat > {shlex.quote(path)}.tmp && chmod {mode:o} {shlex.quote(path)}.tmp && "
+        f"mv -f {shlex.quote(path)}.tmp {shlex.quote(path)}"
+    )
     _check(runner.run(cmd, stdin=data), f"host {host.name}: copy {path}")
 
 
 def host_up(fleet: Fleet, fleet_text: bytes, host: HostSpec, runner: Runner, timeout_s: float = 30.0) -> dict:
     robots = [p.robot for p in plan(fleet).on_host(host.name)]
     st = host.state_dir
-    _check(runner.run(f"umask 077 && mkdir -p {shell_join(st)}/keys {shell_join(st)}/logs && chmod 700 {shell_join(st)} {shell_join(st)}/keys"),
-           f"host {host.name}: state directory")
+    _check(
+        runner.run(
+            f"umask 077 && mkdir -p {shell_join(st)}/keys {shell_join(st)}/logs && chmod 700 {shell_join(st)} {shell_join(st)}/keys"
+        ),
+        f"host {host.name}: state directory",
+    )
     _copy(runner, host, f"{st}/fleet.toml", fleet_text, 0o644)
     keys = fleet.keys_dir
     if fleet.curve:
@@ -149,16 +170,24 @@ def host_up(fleet: Fleet, fleet_text: bytes, host: HostSpec, runner: Runner, tim
         started.append("systemd")
     else:
         if host.name == fleet.administrator.host and fleet.administrator.command:
-            cmd = (f"cd {shell_join(st)} && (setsid nohup {_flock(host, *admin_args(fleet, host))} "
-                   f"> {shell_join(st)}/logs/admin.log 2>&1 < /dev/null & echo $! > {shell_join(st)}/admin.pid)")
+            cmd = (
+                f"cd {shell_join(st)} && (setsid nohup {_flock(host, *admin_args(fleet, host))} "
+                f"> {shell_join(st)}/logs/admin.log 2>&1 < /dev/null & echo $! > {shell_join(st)}/admin.pid)"
+            )
             _check(runner.run(cmd), f"host {host.name}: start the administrator")
             started.append("administrator")
         status = _host_status(host, runner)
         if status.get("alive"):
-            return {"host": host.name, "started": [], "note": f"agent already running (pid {status.get('pid')})",
-                    "robots": robots}
-        cmd = (f"cd {shell_join(st)} && (setsid nohup {_flock(host, *agent)} > {shell_join(st)}/logs/agent.log 2>&1 "
-               f"< /dev/null &)")
+            return {
+                "host": host.name,
+                "started": [],
+                "note": f"agent already running (pid {status.get('pid')})",
+                "robots": robots,
+            }
+        cmd = (
+            f"cd {shell_join(st)} && (setsid nohup {_flock(host, *agent)} > {shell_join(st)}/logs/agent.log 2>&1 "
+            f"< /dev/null &)"
+        )
         _check(runner.run(cmd), f"host {host.name}: start the agent")
         started.append("agent")
     deadline = time.monotonic() + timeout_s
@@ -174,8 +203,9 @@ def host_up(fleet: Fleet, fleet_text: bytes, host: HostSpec, runner: Runner, tim
 
 def _host_status(host: HostSpec, runner: Runner) -> dict:
     st = host.state_dir
-    r = runner.run(_flock(host, "host", f"{st}/fleet.toml", "--name", host.name, "--state-dir", st, "--status",
-                          "--json"))
+    r = runner.run(
+        _flock(host, "host", f"{st}/fleet.toml", "--name", host.name, "--state-dir", st, "--status", "--json")
+    )
     if r.code != 0:
         return {"host": host.name, "alive": False, "note": (r.err or r.out).strip()[-300:]}
     try:
@@ -192,19 +222,24 @@ def host_down(fleet: Fleet, host: HostSpec, runner: Runner) -> dict:
             cmd += " visflock-admin.service"
         _check(runner.run(cmd, timeout_s=60), f"host {host.name}: systemctl stop")
         return {"host": host.name, "stopped": True}
-    r = runner.run(_flock(host, "host", f"{st}/fleet.toml", "--name", host.name, "--state-dir", st, "--stop",
-                          "--json"), timeout_s=60)
+    r = runner.run(
+        _flock(host, "host", f"{st}/fleet.toml", "--name", host.name, "--state-dir", st, "--stop", "--json"),
+        timeout_s=60,
+    )
     _check(r, f"host {host.name}: stop")
     out = json.loads(r.out)
     if host.name == fleet.administrator.host and fleet.administrator.command:
-        r2 = runner.run(f"test -f {shell_join(st)}/admin.pid && kill -TERM $(cat {shell_join(st)}/admin.pid) 2>/dev/null; "
-                        f"rm -f {shell_join(st)}/admin.pid; true")
+        r2 = runner.run(
+            f"test -f {shell_join(st)}/admin.pid && kill -TERM $(cat {shell_join(st)}/admin.pid) 2>/dev/null; "
+            f"rm -f {shell_join(st)}/admin.pid; true"
+        )
         out["administrator"] = "signalled" if r2.code == 0 else r2.err.strip()
     return out
 
 
-def fleet_op(fleet: Fleet, fleet_path: Path, op: str, hosts: list[str] | None = None,
-             runner_factory=runner_for) -> list[dict]:
+def fleet_op(
+    fleet: Fleet, fleet_path: Path, op: str, hosts: list[str] | None = None, runner_factory=runner_for
+) -> list[dict]:
     """``up``, ``down`` or ``status`` on every host (or the named ones); one report each.
     A host that fails is reported (``error``) and the others still run."""
     chosen = [fleet.host(h) for h in hosts] if hosts else list(fleet.hosts)

@@ -53,15 +53,17 @@ def rig_admin_config(fleet, path: str | Path | None = None):
     the fleet: palette, robot radius, anchor."""
     cfg = load_admin_config(path)
     identities = fleet.identity_indices
-    palette = dataclasses.replace(fleet.palette.config, robots=max(identities) + 1 if identities else 1,
-                                  matrix_level=cfg.palette.matrix_level)
+    palette = dataclasses.replace(
+        fleet.palette.config, robots=max(identities) + 1 if identities else 1, matrix_level=cfg.palette.matrix_level
+    )
     model = fleet.loop.model
     radius = fleet.arena.radius_m
     anchor_px = None
     if model.anchor:
         anchor_px = tuple(float(v) for v in Calibration(cfg.calibration).arena_to_px([fleet.arena.anchor_m])[0])
-    pano = dataclasses.replace(cfg.panorama, robot_radius_m=radius, anchor_px=anchor_px,
-                               anchor_radius_m=model.anchor_radius_a * radius)
+    pano = dataclasses.replace(
+        cfg.panorama, robot_radius_m=radius, anchor_px=anchor_px, anchor_radius_m=model.anchor_radius_a * radius
+    )
     return dataclasses.replace(cfg, palette=palette, panorama=pano)
 
 
@@ -92,8 +94,13 @@ class WorldFeed(FrameSource):
         self._count += 1
         # received_monotonic: when the snapshot arrived, before it was drawn (the world's clock
         # against this host's, for whoever times commands against frames)
-        return Frame(raw, snap.scene_ns / NS, self._count - 1, "BayerRG10",
-                     {"source": self.name, "world_frame": int(snap.frame), "received_monotonic": received})
+        return Frame(
+            raw,
+            snap.scene_ns / NS,
+            self._count - 1,
+            "BayerRG10",
+            {"source": self.name, "world_frame": int(snap.frame), "received_monotonic": received},
+        )
 
     def close(self) -> None:
         self.camera.close()
@@ -110,11 +117,14 @@ def open_source(spec: str, cfg, fleet, world_poses: str | None = None, seed: int
         placement = CameraPlacement(metres_per_px=c.metres_per_px, origin_px=tuple(c.origin_px), y_up=c.y_up)
         render = RenderConfig()
         if render.sensor.width_px != cfg.camera.width_px or render.sensor.height_px != cfg.camera.height_px:
-            raise ConfigError(f"admin.camera: {cfg.camera.width_px}x{cfg.camera.height_px}, but the simulated camera "
-                              f"draws {render.sensor.width_px}x{render.sensor.height_px}")
+            raise ConfigError(
+                f"admin.camera: {cfg.camera.width_px}x{cfg.camera.height_px}, but the simulated camera "
+                f"draws {render.sensor.width_px}x{render.sensor.height_px}"
+            )
         identities = fleet.identity_indices
-        camera = WorldCamera(Renderer(render, cfg.palette), placement, identities,
-                             np.random.default_rng([seed, 0xCA3E]))
+        camera = WorldCamera(
+            Renderer(render, cfg.palette), placement, identities, np.random.default_rng([seed, 0xCA3E])
+        )
         return WorldFeed(PoseSubscriber(world_poses), camera)
     if kind == "daheng":
         return sources.DahengSource(cfg.camera)

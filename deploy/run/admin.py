@@ -97,8 +97,15 @@ class LiveAdmin:
     ``cfg``: the resolved run configuration; ``folder``: the run folder; ``world_control``:
     the world's control endpoint; ``emit``: where progress lines go (one dict each)."""
 
-    def __init__(self, cfg: RunConfig, folder: Path, world_control: str, camera_endpoint: str,
-                 emit: Callable[[dict], None] | None = None, keys_dir: Path | None = None) -> None:
+    def __init__(
+        self,
+        cfg: RunConfig,
+        folder: Path,
+        world_control: str,
+        camera_endpoint: str,
+        emit: Callable[[dict], None] | None = None,
+        keys_dir: Path | None = None,
+    ) -> None:
         """``keys_dir``: the run's CURVE keys (:func:`deploy.keys.write_run_keys`, made by the
         supervisor): both planes are then CURVE servers that know only this run's workers."""
         self.cfg = cfg
@@ -120,7 +127,7 @@ class LiveAdmin:
         # the parts, made once vision is ready (see run)
         self.vision: RunVision | None = None
         self.motion: AnchorMotion | None = None
-        self.virtual = None      # VirtualAgents, when [virtual] agents
+        self.virtual = None  # VirtualAgents, when [virtual] agents
         self.live: LiveFeed | None = None  # when [live] enabled
         self.recorder: Recording | None = None
         self.video: VideoOutput | None = None
@@ -144,8 +151,10 @@ class LiveAdmin:
             world = es.enter_context(WorldClient(self.world_control, ctx=ctx, timeout_s=10))
             info = world.info()
             if info["robots"] != self.n or info["clock"] != r.clock:
-                raise ConfigError(f"world has {info['robots']} robots on the {info['clock']} clock; "
-                                  f"the run wants {self.n} on {r.clock}")
+                raise ConfigError(
+                    f"world has {info['robots']} robots on the {info['clock']} clock; "
+                    f"the run wants {self.n} on {r.clock}"
+                )
             poses = es.enter_context(PoseSubscriber(info["poses"], ctx=ctx)) if r.clock == "realtime" else None
             keys = None if self.keys_dir is None else load_run_keys(self.keys_dir, self.robots)
             # hosts=(): a run has no host agents, so no health report is taken from anyone
@@ -155,8 +164,11 @@ class LiveAdmin:
             self.camera = es.enter_context(CameraClient(ctx, self.camera_endpoint))
             es.callback(self.camera.stop)
             snap = world.snapshot()
-            log.info("world: %d robots on the %s clock; warming up vision (its kernels compile on the first run)",
-                     self.n, r.clock)
+            log.info(
+                "world: %d robots on the %s clock; warming up vision (its kernels compile on the first run)",
+                self.n,
+                r.clock,
+            )
             self.emit({"event": "warming", "pid": os.getpid()})
             t_warm = time.monotonic()
             RunVision.warm_up(cfg, self.camera, snap)
@@ -167,13 +179,29 @@ class LiveAdmin:
             self.log = es.enter_context(RunLog(self.folder / LOG_NAME))
             self._start_outputs(es)
             self.emit({"event": "ready", "pid": os.getpid(), "curve": keys is not None, **hub.endpoints})
-            self.log.write(start_record(
-                hub.epoch, self.n, r.clock, r.frame_period_s, info, world.state()["yaw_offset_rad"],
-                cfg.world.dynamics.actuation_latency_s, cfg.worker.link.command_interval_s,
-                {"metres_per_px": cfg.placement.metres_per_px, "origin_px": list(cfg.placement.origin_px),
-                 "y_up": cfg.placement.y_up}))
-            log.info("serving: control %s, data %s%s", hub.endpoints.get("control"), hub.endpoints.get("data"),
-                     " (CURVE)" if keys is not None else "")
+            self.log.write(
+                start_record(
+                    hub.epoch,
+                    self.n,
+                    r.clock,
+                    r.frame_period_s,
+                    info,
+                    world.state()["yaw_offset_rad"],
+                    cfg.world.dynamics.actuation_latency_s,
+                    cfg.worker.link.command_interval_s,
+                    {
+                        "metres_per_px": cfg.placement.metres_per_px,
+                        "origin_px": list(cfg.placement.origin_px),
+                        "y_up": cfg.placement.y_up,
+                    },
+                )
+            )
+            log.info(
+                "serving: control %s, data %s%s",
+                hub.endpoints.get("control"),
+                hub.endpoints.get("data"),
+                " (CURVE)" if keys is not None else "",
+            )
             try:
                 self._wait_ready()
                 log.info("every worker ready: %d robots, %d frames to go", self.n, r.frames)
@@ -218,11 +246,17 @@ class LiveAdmin:
         if r.record_every:
             # lockstep waits (bounded) for the recorder so the recording is complete; realtime
             # never waits: a frame the recorder cannot take is counted as skipped
-            self.recorder = Recording(es, self.folder / FRAMES_DIR, r.record_every,
-                                      2.0 if r.clock == "lockstep" else 0.0)
+            self.recorder = Recording(
+                es, self.folder / FRAMES_DIR, r.record_every, 2.0 if r.clock == "lockstep" else 0.0
+            )
         if r.video_every:
-            self.video = VideoOutput(es, self.folder / VIDEO_NAME, self.cfg, self.vision.calibration,
-                                     None if self.live is None else self.live.state)
+            self.video = VideoOutput(
+                es,
+                self.folder / VIDEO_NAME,
+                self.cfg,
+                self.vision.calibration,
+                None if self.live is None else self.live.state,
+            )
 
     def _wait_ready(self) -> None:
         """Every worker configured and holding a live enable lease (else its first frame would
@@ -234,8 +268,10 @@ class LiveAdmin:
             if time.monotonic() >= deadline:
                 missing = sorted(set(self.robots) - self.hub.control.ready(enabled=True))
                 flaps = "; ".join(self._flapping[r] for r in missing if r in self._flapping)
-                raise DeadlineError(f"workers not ready within {self.cfg.run.ready_timeout_s:g} s: robots {missing}"
-                                    + (f" (flapping: {flaps})" if flaps else ""))
+                raise DeadlineError(
+                    f"workers not ready within {self.cfg.run.ready_timeout_s:g} s: robots {missing}"
+                    + (f" (flapping: {flaps})" if flaps else "")
+                )
             self.hub.service(0.05)
             self._events()
 
@@ -285,9 +321,25 @@ class LiveAdmin:
             self.live.hold(frame_index, snap, res, robots, pans, anchor_m, virtual_m)
         if res.dropped is not None:
             self.counts["vision_dropped"] += 1
-        record = frame_record(seq, frame_index, snap, {"snap": snap.wall_ns, "render": t_render, "capture": t_capture,
-                                                       "vision0": t_vis0, "vision": t_vision, "publish": t_pub},
-                              res, robots, pans, anchor_m, virtual_m, self.n)
+        record = frame_record(
+            seq,
+            frame_index,
+            snap,
+            {
+                "snap": snap.wall_ns,
+                "render": t_render,
+                "capture": t_capture,
+                "vision0": t_vis0,
+                "vision": t_vision,
+                "publish": t_pub,
+            },
+            res,
+            robots,
+            pans,
+            anchor_m,
+            virtual_m,
+            self.n,
+        )
         if self.recorder is not None:
             self.recorder.offer(frame_index, raw, snap.scene_ns)
         if self.video is not None:
@@ -341,8 +393,13 @@ class LiveAdmin:
                 self._flapping[ev.robot] = ev.detail
                 rec["detail"] = ev.detail
             self.log.write(rec)
-            log.log(logging.WARNING if ev.kind in ("lost", "flapping") else logging.INFO, "robot %s: worker %s%s",
-                    ev.robot, ev.kind, f" ({ev.detail})" if ev.kind == "flapping" else "")
+            log.log(
+                logging.WARNING if ev.kind in ("lost", "flapping") else logging.INFO,
+                "robot %s: worker %s%s",
+                ev.robot,
+                ev.kind,
+                f" ({ev.detail})" if ev.kind == "flapping" else "",
+            )
             if ev.kind in ("lost", "returned", "bye"):
                 self.emit({"event": ev.kind, "robot": ev.robot})
             elif ev.kind == "flapping":
@@ -357,11 +414,15 @@ class LiveAdmin:
             elif now - since >= grace:
                 self.hub.service(0.0)  # read whatever it may have sent after all
                 if worker.state == "lost":
-                    log.warning("robot %d: worker silent %.1f s after it was lost: asking the supervisor to kill it",
-                                robot, (now - since) / NS)
+                    log.warning(
+                        "robot %d: worker silent %.1f s after it was lost: asking the supervisor to kill it",
+                        robot,
+                        (now - since) / NS,
+                    )
                     self.emit({"event": "kill", "robot": robot})
-                    self.log.write(event_record("killed", robot, time.monotonic_ns(), ev.pid,
-                                                killed="asked the supervisor"))
+                    self.log.write(
+                        event_record("killed", robot, time.monotonic_ns(), ev.pid, killed="asked the supervisor")
+                    )
                     self._lost.pop(robot, None)
 
     def _take_acks(self) -> list:
@@ -392,19 +453,30 @@ class LiveAdmin:
             self._events()
 
     def _progress(self, frame_index: int, snap, record: dict, t0: float, first_ns: int) -> None:
-        cov = [float(np.clip((np.frombuffer(b, "<f8").reshape(-1, 2) @ [-1.0, 1.0]).sum() / (2 * math.pi), 0, 1))
-               for b in record["pano"]]
+        cov = [
+            float(np.clip((np.frombuffer(b, "<f8").reshape(-1, 2) @ [-1.0, 1.0]).sum() / (2 * math.pi), 0, 1))
+            for b in record["pano"]
+        ]
         elapsed = time.monotonic() - t0
         tele = [w.telemetry.counters for w in self.hub.control.workers.values() if w.telemetry is not None]
-        self.emit({"event": "progress", "frame": frame_index, "scene_s": (snap.scene_ns - first_ns) / NS,
-                   "duration_s": self.cfg.run.duration_s,
-                   "wall_s": elapsed, "fps": (frame_index + 1) / elapsed if elapsed > 0 else 0.0,
-                   "P": float(polarization(snap.headings)), "M": float(milling(snap.positions, snap.headings)),
-                   "O": float(np.mean(cov)) if cov else 0.0,
-                   "stale_dropped": int(sum(t.get("stale_dropped", 0) for t in tele)),
-                   "invalid_dropped": int(sum(t.get("invalid_dropped", 0) for t in tele)),
-                   "vision_dropped": int(self.counts["vision_dropped"]), "skipped": int(self.counts["skipped"]),
-                   "inactive": sorted(self.inactive)})
+        self.emit(
+            {
+                "event": "progress",
+                "frame": frame_index,
+                "scene_s": (snap.scene_ns - first_ns) / NS,
+                "duration_s": self.cfg.run.duration_s,
+                "wall_s": elapsed,
+                "fps": (frame_index + 1) / elapsed if elapsed > 0 else 0.0,
+                "P": float(polarization(snap.headings)),
+                "M": float(milling(snap.positions, snap.headings)),
+                "O": float(np.mean(cov)) if cov else 0.0,
+                "stale_dropped": int(sum(t.get("stale_dropped", 0) for t in tele)),
+                "invalid_dropped": int(sum(t.get("invalid_dropped", 0) for t in tele)),
+                "vision_dropped": int(self.counts["vision_dropped"]),
+                "skipped": int(self.counts["skipped"]),
+                "inactive": sorted(self.inactive),
+            }
+        )
 
     # -- clocks -----------------------------------------------------------------------------
 
@@ -494,8 +566,13 @@ class LiveAdmin:
         acked = hub.stop_all(timeout_s=min(3.0, r.stop_timeout_s), reason="end of run")
         self._events()
         self.log.write(stop_record(t_stop, self.stop_reason, sorted(acked), self._take_acks()))
-        log.log(logging.INFO if len(acked) == self.n else logging.WARNING,
-                "stopping (%s): %d of %d robots acknowledged STOP", self.stop_reason, len(acked), self.n)
+        log.log(
+            logging.INFO if len(acked) == self.n else logging.WARNING,
+            "stopping (%s): %d of %d robots acknowledged STOP",
+            self.stop_reason,
+            len(acked),
+            self.n,
+        )
         self.emit({"event": "stopping", "reason": self.stop_reason, "stop_acked": sorted(acked)})
         latency = self.cfg.world.dynamics.actuation_latency_s
         if r.clock == "lockstep":
@@ -510,19 +587,26 @@ class LiveAdmin:
         if r.clock == "realtime":
             deadline = max(deadline, time.monotonic() + latency + 0.1)
         live = {rb for rb, w in hub.control.workers.items() if w.state in ("ready", "hello")}
-        while time.monotonic() < deadline and any(id(hub.control.workers[rb].telemetry) == before.get(rb)
-                                                  for rb in live):
+        while time.monotonic() < deadline and any(
+            id(hub.control.workers[rb].telemetry) == before.get(rb) for rb in live
+        ):
             hub.service(0.02)
         final: dict = {}
         try:
             final = self.world.request("state", timeout_s=3.0)
         except Exception as exc:
             final = {"error": str(exc)}
-        outputs = {name: part.thread.report(30.0) for name, part in (("recorder", self.recorder),
-                                                                        ("video", self.video)) if part is not None}
+        outputs = {
+            name: part.thread.report(30.0)
+            for name, part in (("recorder", self.recorder), ("video", self.video))
+            if part is not None
+        }
         self.log.write(end_record(self.stop_reason, self.counts, hub, final, self.vision.stats, outputs))
-        log.info("end (%s): %s", self.stop_reason, ", ".join(f"{k} {v}" for k, v in sorted(self.counts.items()))
-                 or "nothing dropped or skipped")
+        log.info(
+            "end (%s): %s",
+            self.stop_reason,
+            ", ".join(f"{k} {v}" for k, v in sorted(self.counts.items())) or "nothing dropped or skipped",
+        )
         if self.live is not None:
             self.live.ended()
         self.emit({"event": "end", "reason": self.stop_reason})

@@ -65,17 +65,24 @@ def serve(folder: Path, endpoint: str = "tcp://127.0.0.1:*") -> int:
     warm_rng = np.random.default_rng([r.seed, 0x3A4])
     ctx = zmq.Context()
     try:
-        with WorldCamera(renderer, cfg.placement, ids, np.random.default_rng([r.seed, 0xCA])) as camera, \
-                ctx.socket(zmq.PAIR) as sock:
+        with (
+            WorldCamera(renderer, cfg.placement, ids, np.random.default_rng([r.seed, 0xCA])) as camera,
+            ctx.socket(zmq.PAIR) as sock,
+        ):
             sock.setsockopt(zmq.LINGER, 0)
             sock.setsockopt(zmq.MAXMSGSIZE, MAX_REQUEST)
             sock.bind(endpoint)
             # load (or compile) the sensor kernel before saying ready
             t_warm = time.monotonic()
             renderer.render_raw([], np.random.default_rng(0))
-            log.info("renderer ready after %.1f s (%d robots, %dx%d px); serving at %s", time.monotonic() - t_warm,
-                     r.robots, cfg.render.sensor.width_px, cfg.render.sensor.height_px,
-                     sock.getsockopt_string(zmq.LAST_ENDPOINT))
+            log.info(
+                "renderer ready after %.1f s (%d robots, %dx%d px); serving at %s",
+                time.monotonic() - t_warm,
+                r.robots,
+                cfg.render.sensor.width_px,
+                cfg.render.sensor.height_px,
+                sock.getsockopt_string(zmq.LAST_ENDPOINT),
+            )
             print(json.dumps({"event": "ready", "endpoint": sock.getsockopt_string(zmq.LAST_ENDPOINT)}), flush=True)
             while not stop.is_set():
                 if not sock.poll(100, zmq.POLLIN):
@@ -97,14 +104,22 @@ def serve(folder: Path, endpoint: str = "tcp://127.0.0.1:*") -> int:
                     if op == "render":
                         raw = camera.render(snap)
                     else:
-                        poses = [RobotPose(p.id, p.x_px, p.y_px, p.heading_rad)
-                                 for p in snapshot_poses(snap, ids, cfg.placement)]
+                        poses = [
+                            RobotPose(p.id, p.x_px, p.y_px, p.heading_rad)
+                            for p in snapshot_poses(snap, ids, cfg.placement)
+                        ]
                         raw = renderer.render_raw(poses, warm_rng)
                     t1 = time.monotonic_ns()
-                    head = {"frame": snap.frame, "scene_ns": snap.scene_ns, "render_ns": t0, "done_ns": t1,
-                            "shape": list(raw.shape)}
-                    sock.send_multipart([msgpack.packb(head), np.ascontiguousarray(raw, "<u2").data], zmq.NOBLOCK,
-                                        copy=False)
+                    head = {
+                        "frame": snap.frame,
+                        "scene_ns": snap.scene_ns,
+                        "render_ns": t0,
+                        "done_ns": t1,
+                        "shape": list(raw.shape),
+                    }
+                    sock.send_multipart(
+                        [msgpack.packb(head), np.ascontiguousarray(raw, "<u2").data], zmq.NOBLOCK, copy=False
+                    )
                 except zmq.Again:
                     continue  # the administrator is gone: nothing to answer
                 except Exception as exc:  # a bad request is answered, never acted on

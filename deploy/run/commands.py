@@ -13,27 +13,43 @@ from pathlib import Path
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("run", help="the closed loop end to end: world, administrator (simulated camera, vision), "
-                                   "N workers; writes a run folder",
-                       epilog="exit status: 0 the run completed, every robot confirmed stopped, health ok; "
-                              "3 the same but degraded (summary.json health.degraded says why, thresholds in the "
-                              "[health] table); 130 stopped early (Ctrl-C, SIGTERM, the live page's stop-all), every "
-                              "robot stopped; 1 a part failed or a robot was not confirmed stopped; 2 a configuration "
-                              "or command-line error. flock -v run: debug records in run.log (the supervisor's on the "
-                              "terminal too); flock -q run: only warnings besides the progress and the end")
+    p = sub.add_parser(
+        "run",
+        help="the closed loop end to end: world, administrator (simulated camera, vision), "
+        "N workers; writes a run folder",
+        epilog="exit status: 0 the run completed, every robot confirmed stopped, health ok; "
+        "3 the same but degraded (summary.json health.degraded says why, thresholds in the "
+        "[health] table); 130 stopped early (Ctrl-C, SIGTERM, the live page's stop-all), every "
+        "robot stopped; 1 a part failed or a robot was not confirmed stopped; 2 a configuration "
+        "or command-line error. flock -v run: debug records in run.log (the supervisor's on the "
+        "terminal too); flock -q run: only warnings besides the progress and the end",
+    )
     p.add_argument("--robots", type=int, default=None, help="number of robots (default 10)")
     p.add_argument("--k-att", type=float, default=None, help="attraction gain (default 0.07)")
     p.add_argument("--k-par", type=float, default=None, help="alignment gain (default 0.16)")
     p.add_argument("--duration", type=float, default=None, help="scene time in seconds (default 120)")
     p.add_argument("--clock", choices=("realtime", "lockstep"), default=None, help="default lockstep")
     p.add_argument("--seed", type=int, default=None, help="start positions, yaw offsets, camera noise (default 0)")
-    p.add_argument("--delay", type=float, default=None,
-                   help="the emulated rig's perception-to-action delay, seconds (default 0.6, the paper's median)")
-    p.add_argument("--loop-fifo", type=int, default=None, metavar="PRIORITY",
-                   help="[run] loop_fifo_priority: the administrator and the workers under SCHED_FIFO (1-99, "
-                        "Linux, root or CAP_SYS_NICE; default 0, the ordinary policy)")
-    p.add_argument("--config", type=Path, default=None, help="TOML with [run], [loop], [world], [admin], [render], "
-                                                             "[placement], [worker] tables")
+    p.add_argument(
+        "--delay",
+        type=float,
+        default=None,
+        help="the emulated rig's perception-to-action delay, seconds (default 0.6, the paper's median)",
+    )
+    p.add_argument(
+        "--loop-fifo",
+        type=int,
+        default=None,
+        metavar="PRIORITY",
+        help="[run] loop_fifo_priority: the administrator and the workers under SCHED_FIFO (1-99, "
+        "Linux, root or CAP_SYS_NICE; default 0, the ordinary policy)",
+    )
+    p.add_argument(
+        "--config",
+        type=Path,
+        default=None,
+        help="TOML with [run], [loop], [world], [admin], [render], [placement], [worker] tables",
+    )
     p.add_argument("--out", type=Path, required=True, help="the run folder to create (must be new or empty)")
     p.set_defaults(handler=_run)
 
@@ -49,23 +65,36 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("folder", type=Path)
     p.set_defaults(handler=_run_camera)
 
-    p = sub.add_parser("replay", help="run vision again on a run folder's recorded frames; agreement with the live poses")
+    p = sub.add_parser(
+        "replay", help="run vision again on a run folder's recorded frames; agreement with the live poses"
+    )
     p.add_argument("folder", type=Path)
     p.add_argument("--tol-px", type=float, default=0.5, help="positions closer than this agree (default 0.5 px)")
     p.add_argument("--tol-deg", type=float, default=1.0, help="headings closer than this agree (default 1 deg)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(handler=_replay)
 
-    p = sub.add_parser("export", help="write a run folder's trajectories.parquet and timeseries.parquet from its "
-                                      "log.bin (for folders made before flock run wrote them)")
+    p = sub.add_parser(
+        "export",
+        help="write a run folder's trajectories.parquet and timeseries.parquet from its "
+        "log.bin (for folders made before flock run wrote them)",
+    )
     p.add_argument("folder", type=Path)
     p.add_argument("--force", action="store_true", help="overwrite the tables if the folder has them")
     p.set_defaults(handler=_export)
 
 
 def _overrides(args: argparse.Namespace) -> dict:
-    return {"robots": args.robots, "k_att": args.k_att, "k_par": args.k_par, "duration_s": args.duration,
-            "clock": args.clock, "seed": args.seed, "delay_s": args.delay, "loop_fifo_priority": args.loop_fifo}
+    return {
+        "robots": args.robots,
+        "k_att": args.k_att,
+        "k_par": args.k_par,
+        "duration_s": args.duration,
+        "clock": args.clock,
+        "seed": args.seed,
+        "delay_s": args.delay,
+        "loop_fifo_priority": args.loop_fifo,
+    }
 
 
 def _run(args: argparse.Namespace) -> int:
@@ -96,13 +125,19 @@ def _replay(args: argparse.Namespace) -> int:
         print(json.dumps(report, indent=2))
         return 0
     pd, hd = report["position_difference_px"], report["heading_difference_deg"]
-    print(f"replayed {report['frames']} recorded frames: {report['robot_frames_both']} of "
-          f"{report['robot_frames_live']} robot-frames seen live were seen again; agreement "
-          f"{100 * report['agreement']:.1f} % within {args.tol_px:g} px and {args.tol_deg:g} deg")
-    print(f"difference from the live poses: position p50 {pd['p50']:.3f} px, max {pd['max']:.3f} px; "
-          f"heading p50 {hd['p50']:.3f} deg, max {hd['max']:.3f} deg")
+    print(
+        f"replayed {report['frames']} recorded frames: {report['robot_frames_both']} of "
+        f"{report['robot_frames_live']} robot-frames seen live were seen again; agreement "
+        f"{100 * report['agreement']:.1f} % within {args.tol_px:g} px and {args.tol_deg:g} deg"
+    )
+    print(
+        f"difference from the live poses: position p50 {pd['p50']:.3f} px, max {pd['max']:.3f} px; "
+        f"heading p50 {hd['p50']:.3f} deg, max {hd['max']:.3f} deg"
+    )
     ev = report["error_vs_truth_mm"]
-    print(f"error against the world's truth: live p50 {ev['live']['p50']:.2f} mm, replay p50 {ev['replay']['p50']:.2f} mm")
+    print(
+        f"error against the world's truth: live p50 {ev['live']['p50']:.2f} mm, replay p50 {ev['replay']['p50']:.2f} mm"
+    )
     return 0
 
 

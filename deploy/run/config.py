@@ -190,16 +190,36 @@ class RunConfig:
 
     def __post_init__(self) -> None:
         AdminConfig, WorkerConfig, RenderConfig, CameraPlacement, WorldConfig = _lazy_types()
-        for name, cls in (("world", WorldConfig), ("admin", AdminConfig), ("render", RenderConfig),
-                          ("placement", CameraPlacement), ("worker", WorkerConfig), ("anchor", _anchor_type()),
-                          ("virtual", _virtual_type()), ("live", _live_type())):
+        for name, cls in (
+            ("world", WorldConfig),
+            ("admin", AdminConfig),
+            ("render", RenderConfig),
+            ("placement", CameraPlacement),
+            ("worker", WorkerConfig),
+            ("anchor", _anchor_type()),
+            ("virtual", _virtual_type()),
+            ("live", _live_type()),
+        ):
             if getattr(self, name) is None:
                 object.__setattr__(self, name, cls())
 
     def to_mapping(self) -> dict[str, Any]:
-        return {name: to_mapping(getattr(self, name)) for name in
-                ("run", "loop", "world", "admin", "render", "placement", "worker", "anchor", "virtual", "live",
-                 "health")}
+        return {
+            name: to_mapping(getattr(self, name))
+            for name in (
+                "run",
+                "loop",
+                "world",
+                "admin",
+                "render",
+                "placement",
+                "worker",
+                "anchor",
+                "virtual",
+                "live",
+                "health",
+            )
+        }
 
     def to_toml(self) -> str:
         return dump_toml(self.to_mapping())
@@ -208,16 +228,29 @@ class RunConfig:
 def load_run_config(data: dict[str, Any]) -> RunConfig:
     """A :class:`RunConfig` from parsed TOML (unknown tables or keys raise ``ConfigError``)."""
     AdminConfig, WorkerConfig, RenderConfig, CameraPlacement, WorldConfig = _lazy_types()
-    known = {"run": RunSettings, "loop": LoopSettings, "world": WorldConfig, "admin": AdminConfig,
-             "render": RenderConfig, "placement": CameraPlacement, "worker": WorkerConfig, "anchor": _anchor_type(),
-             "virtual": _virtual_type(), "live": _live_type(), "health": HealthSettings}
+    known = {
+        "run": RunSettings,
+        "loop": LoopSettings,
+        "world": WorldConfig,
+        "admin": AdminConfig,
+        "render": RenderConfig,
+        "placement": CameraPlacement,
+        "worker": WorkerConfig,
+        "anchor": _anchor_type(),
+        "virtual": _virtual_type(),
+        "live": _live_type(),
+        "health": HealthSettings,
+    }
     unknown = sorted(set(data) - set(known))
     if unknown:
         raise ConfigError(f"unknown table [{unknown[0]}] (known: {', '.join(known)})")
     worker = dict(data.get("worker", {}))
     worker.setdefault("robot", 0)
-    parts = {name: from_mapping(cls, data[name] if name != "worker" else worker, prefix=name + ".")
-             for name, cls in known.items() if name in data}
+    parts = {
+        name: from_mapping(cls, data[name] if name != "worker" else worker, prefix=name + ".")
+        for name, cls in known.items()
+        if name in data
+    }
     return RunConfig(**parts)
 
 
@@ -256,23 +289,46 @@ def resolve(cfg: RunConfig) -> RunConfig:
     rep = dataclasses.replace
     world = cfg.world
     if world.physics_dt_s > r.frame_period_s or not math.isclose(
-            r.frame_period_s / world.physics_dt_s, round(r.frame_period_s / world.physics_dt_s), abs_tol=1e-6):
-        raise ConfigError(f"run.frame_period_s = {r.frame_period_s!r}: must be a whole number of "
-                          f"world.physics_dt_s = {world.physics_dt_s!r}")
+        r.frame_period_s / world.physics_dt_s, round(r.frame_period_s / world.physics_dt_s), abs_tol=1e-6
+    ):
+        raise ConfigError(
+            f"run.frame_period_s = {r.frame_period_s!r}: must be a whole number of "
+            f"world.physics_dt_s = {world.physics_dt_s!r}"
+        )
     interval = cfg.worker.link.command_interval_s
-    world = rep(world, robots=r.robots, clock=r.clock, frame_period_s=r.frame_period_s, seed=r.seed,
-                dynamics=rep(world.dynamics, actuation_latency_s=r.actuation_latency_s(interval),
-                             min_command_interval_s=min(world.dynamics.min_command_interval_s, interval)))
+    world = rep(
+        world,
+        robots=r.robots,
+        clock=r.clock,
+        frame_period_s=r.frame_period_s,
+        seed=r.seed,
+        dynamics=rep(
+            world.dynamics,
+            actuation_latency_s=r.actuation_latency_s(interval),
+            min_command_interval_s=min(world.dynamics.min_command_interval_s, interval),
+        ),
+    )
     loop = cfg.loop
     model = loop.model.replace(k_att=r.k_att, k_par=r.k_par)
     liveness = max(loop.liveness, 10 if r.clock == "lockstep" else 6)
-    loop = rep(loop, clock=r.clock, frame_period_s=r.frame_period_s, seed=r.seed, model=model, liveness=liveness,
-               calibration_min_s=max(loop.calibration_min_s, r.delay_s + 0.25))
+    loop = rep(
+        loop,
+        clock=r.clock,
+        frame_period_s=r.frame_period_s,
+        seed=r.seed,
+        model=model,
+        liveness=liveness,
+        calibration_min_s=max(loop.calibration_min_s, r.delay_s + 0.25),
+    )
     admin = cfg.admin
     sensor = cfg.render.sensor
     pano = rep(admin.panorama, anchor_radius_m=model.anchor_radius_a * admin.panorama.robot_radius_m)
-    admin = rep(admin, palette=rep(admin.palette, robots=r.robots), panorama=pano,
-                camera=rep(admin.camera, width_px=sensor.width_px, height_px=sensor.height_px))
+    admin = rep(
+        admin,
+        palette=rep(admin.palette, robots=r.robots),
+        panorama=pano,
+        camera=rep(admin.camera, width_px=sensor.width_px, height_px=sensor.height_px),
+    )
     worker = cfg.worker
     worker = rep(worker, link=rep(worker.link, max_speed_m_s=world.dynamics.max_speed_m_s))
     if r.video_robot >= r.robots:
@@ -283,6 +339,19 @@ def resolve(cfg: RunConfig) -> RunConfig:
         # no channel: the workers' model has no anchor term (the anchor is among the neighbours)
         loop = rep(loop, model=loop.model.replace(anchor=False))
     if cfg.anchor.motion != "static" and admin.panorama.anchor_px is None:
-        raise ConfigError(f"anchor.motion = {cfg.anchor.motion!r}: admin.panorama.anchor_px is unset (no anchor to move)")
-    return RunConfig(run=r, loop=loop, world=world, admin=admin, render=cfg.render, placement=cfg.placement,
-                     worker=worker, anchor=cfg.anchor, virtual=cfg.virtual, live=cfg.live, health=cfg.health)
+        raise ConfigError(
+            f"anchor.motion = {cfg.anchor.motion!r}: admin.panorama.anchor_px is unset (no anchor to move)"
+        )
+    return RunConfig(
+        run=r,
+        loop=loop,
+        world=world,
+        admin=admin,
+        render=cfg.render,
+        placement=cfg.placement,
+        worker=worker,
+        anchor=cfg.anchor,
+        virtual=cfg.virtual,
+        live=cfg.live,
+        health=cfg.health,
+    )

@@ -34,8 +34,12 @@ from shared.wire import STATE_CALIBRATING, STATE_DRIVING, STATE_DROPPED, STATE_S
 TRAJECTORIES_NAME = "trajectories.parquet"
 TIMESERIES_NAME = "timeseries.parquet"
 
-WORKER_STATES = {STATE_DRIVING: "driving", STATE_STOPPED: "stopped", STATE_CALIBRATING: "calibrating",
-                 STATE_DROPPED: "dropped"}
+WORKER_STATES = {
+    STATE_DRIVING: "driving",
+    STATE_STOPPED: "stopped",
+    STATE_CALIBRATING: "calibrating",
+    STATE_DROPPED: "dropped",
+}
 
 # name -> (arrow type, what it is); the order is the file's
 TRAJECTORY_COLUMNS: dict[str, tuple[pa.DataType, str]] = {
@@ -54,12 +58,16 @@ TRAJECTORY_COLUMNS: dict[str, tuple[pa.DataType, str]] = {
     "confidence": (pa.float64(), "vision's identity confidence, 0..1"),
     "published": (pa.bool_(), "the robot was sent a panorama of this frame"),
     "command_heading_deg": (pa.int16(), "heading commanded, the robot's own frame, whole degrees 0..359 (null: none)"),
-    "command_heading_rad": (pa.float64(), "the same command in the arena frame through the true yaw offset, "
-                                          "radians in (-pi, pi] (null: none)"),
+    "command_heading_rad": (
+        pa.float64(),
+        "the same command in the arena frame through the true yaw offset, radians in (-pi, pi] (null: none)",
+    ),
     "command_speed": (pa.int16(), "speed commanded, BOLT units 0..255 (null: none)"),
     "command_latency_s": (pa.float64(), "capture to the command handed to the robot link, seconds (null: none)"),
-    "worker_state": (pa.string(), "the worker's state answering this frame: " + ", ".join(WORKER_STATES.values())
-                                  + " (null: no answer)"),
+    "worker_state": (
+        pa.string(),
+        "the worker's state answering this frame: " + ", ".join(WORKER_STATES.values()) + " (null: no answer)",
+    ),
     "worker_reason": (pa.string(), "the stop rule that held, or ok (null: no answer)"),
 }
 
@@ -101,22 +109,43 @@ def trajectories_table(run) -> pa.Table:
     t = np.repeat(run_seconds(run.scene_ns), n)
     missing = ~_flat(has_cmd, f, n)
     data = {
-        "frame": np.repeat(frame, n), "seq": np.repeat(seq, n), "t_s": t, "robot": np.tile(np.arange(n, dtype=np.int32), f),
-        "x_true_m": _flat(run.true_xy[..., 0], f, n), "y_true_m": _flat(run.true_xy[..., 1], f, n), "heading_true_rad": _flat(run.true_h, f, n),
+        "frame": np.repeat(frame, n),
+        "seq": np.repeat(seq, n),
+        "t_s": t,
+        "robot": np.tile(np.arange(n, dtype=np.int32), f),
+        "x_true_m": _flat(run.true_xy[..., 0], f, n),
+        "y_true_m": _flat(run.true_xy[..., 1], f, n),
+        "heading_true_rad": _flat(run.true_h, f, n),
         "speed_true_m_s": _flat(_speeds(run, f, n), f, n),
-        "x_seen_m": _flat(run.seen_xy[..., 0], f, n), "y_seen_m": _flat(run.seen_xy[..., 1], f, n), "heading_seen_rad": _flat(run.seen_h, f, n),
-        "status": _flat(status, f, n), "confidence": _flat(_confidence(run, f, n), f, n), "published": _flat(published, f, n),
+        "x_seen_m": _flat(run.seen_xy[..., 0], f, n),
+        "y_seen_m": _flat(run.seen_xy[..., 1], f, n),
+        "heading_seen_rad": _flat(run.seen_h, f, n),
+        "status": _flat(status, f, n),
+        "confidence": _flat(_confidence(run, f, n), f, n),
+        "published": _flat(published, f, n),
     }
     arrays = {k: pa.array(v, type=TRAJECTORY_COLUMNS[k][0], from_pandas=False) for k, v in data.items()}
-    for k, v in (("command_heading_deg", cmd_deg), ("command_heading_rad", cmd_rad), ("command_speed", cmd_speed),
-                 ("command_latency_s", cmd_latency)):
+    for k, v in (
+        ("command_heading_deg", cmd_deg),
+        ("command_heading_rad", cmd_rad),
+        ("command_speed", cmd_speed),
+        ("command_latency_s", cmd_latency),
+    ):
         arrays[k] = pa.array(_flat(v, f, n), type=TRAJECTORY_COLUMNS[k][0], mask=missing)
     for k, v in (("worker_state", state), ("worker_reason", reason)):
         arrays[k] = pa.array(list(_flat(v, f, n)), type=TRAJECTORY_COLUMNS[k][0])
     fields = [pa.field(k, typ, metadata={"description": what}) for k, (typ, what) in TRAJECTORY_COLUMNS.items()]
-    return pa.Table.from_arrays([arrays[k] for k in TRAJECTORY_COLUMNS], schema=pa.schema(
-        fields, metadata={"clock": "t_s: seconds since the run's first frame", "robots": str(n),
-                          "run_clock": str(run.start.get("clock", ""))}))
+    return pa.Table.from_arrays(
+        [arrays[k] for k in TRAJECTORY_COLUMNS],
+        schema=pa.schema(
+            fields,
+            metadata={
+                "clock": "t_s: seconds since the run's first frame",
+                "robots": str(n),
+                "run_clock": str(run.start.get("clock", "")),
+            },
+        ),
+    )
 
 
 def _flat(a: np.ndarray, f: int, n: int) -> np.ndarray:

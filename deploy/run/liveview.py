@@ -31,27 +31,52 @@ class LiveFeed:
     ``health()``: the workers' health table (:func:`administrator.live.health_table`);
     ``emit``: where the ``live`` progress line goes."""
 
-    def __init__(self, es: contextlib.ExitStack, cfg: RunConfig, folder: Path, vision,
-                 request_stop: Callable[[str], None], health: Callable[[], dict],
-                 emit: Callable[[dict], None]) -> None:
+    def __init__(
+        self,
+        es: contextlib.ExitStack,
+        cfg: RunConfig,
+        folder: Path,
+        vision,
+        request_stop: Callable[[str], None],
+        health: Callable[[], dict],
+        emit: Callable[[dict], None],
+    ) -> None:
         s = cfg.live
         self.cfg, self.vision, self.health = cfg, vision, health
         self.robots = list(range(cfg.run.robots))
         cam = cfg.admin.camera
-        corners = vision.calibration.px_to_arena([[0.0, 0.0], [cam.width_px, 0.0], [0.0, cam.height_px],
-                                                  [cam.width_px, cam.height_px]])
+        corners = vision.calibration.px_to_arena(
+            [[0.0, 0.0], [cam.width_px, 0.0], [0.0, cam.height_px], [cam.width_px, cam.height_px]]
+        )
         lo, hi = np.min(corners, axis=0), np.max(corners, axis=0)
         pano = cfg.admin.panorama
-        info = {"robots": cfg.run.robots, "clock": cfg.run.clock, "arena_m": [lo.tolist(), hi.tolist()],
-                "robot_radius_m": pano.robot_radius_m, "anchor_radius_m": pano.anchor_radius_m,
-                "anchor": vision.anchor_m is not None, "camera_view": bool(cfg.run.video_every),
-                "history_points": s.history_points, "frame_period_s": cfg.run.frame_period_s}
+        info = {
+            "robots": cfg.run.robots,
+            "clock": cfg.run.clock,
+            "arena_m": [lo.tolist(), hi.tolist()],
+            "robot_radius_m": pano.robot_radius_m,
+            "anchor_radius_m": pano.anchor_radius_m,
+            "anchor": vision.anchor_m is not None,
+            "camera_view": bool(cfg.run.video_every),
+            "history_points": s.history_points,
+            "frame_period_s": cfg.run.frame_period_s,
+        }
         self.server = es.enter_context(LiveServer(s, LiveState(info, s.history_points), request_stop))
         self.state: LiveState = self.server.state
         tmp = folder / "live.json.tmp"
-        tmp.write_text(json.dumps({"url": self.server.url, "host": s.host, "port": self.server.port,
-                                   "token_required": self.server.token is not None, "pid": os.getpid()}) + "\n",
-                       encoding="utf-8")
+        tmp.write_text(
+            json.dumps(
+                {
+                    "url": self.server.url,
+                    "host": s.host,
+                    "port": self.server.port,
+                    "token_required": self.server.token is not None,
+                    "pid": os.getpid(),
+                }
+            )
+            + "\n",
+            encoding="utf-8",
+        )
         tmp.replace(folder / "live.json")
         emit({"event": "live", "url": self.server.url})
         self._next = 0.0
@@ -67,8 +92,16 @@ class LiveFeed:
         """``running``, ``stopping``, ``ended``: what the page says the run is doing."""
         self.state.phase = phase
 
-    def hold(self, frame_index: int, snap, res, published: list[int], pans: list,
-             anchor_m: tuple[float, float] | None, virtual_m: np.ndarray | None) -> None:
+    def hold(
+        self,
+        frame_index: int,
+        snap,
+        res,
+        published: list[int],
+        pans: list,
+        anchor_m: tuple[float, float] | None,
+        virtual_m: np.ndarray | None,
+    ) -> None:
         """Keep frame ``frame_index`` (``snap`` the world's snapshot, ``res`` vision's
         result, the panoramas ``pans`` sent to ``published``, a moving anchor and the virtual
         agents in m) for :meth:`flush`."""
@@ -88,12 +121,31 @@ class LiveFeed:
         frame_index, snap, res, published, pans, anchor_m, virtual_m = pending
         xy, h = res.xy_m, res.heading_m
         seen = np.isfinite(h) & np.isfinite(xy).all(axis=1)
-        rows = [{"id": i, "x_m": float(xy[i, 0]), "y_m": float(xy[i, 1]), "heading_rad": float(h[i]),
-                 "status": "lost" if i in inactive else ("seen" if seen[i] else "unseen")} for i in self.robots]
+        rows = [
+            {
+                "id": i,
+                "x_m": float(xy[i, 0]),
+                "y_m": float(xy[i, 1]),
+                "heading_rad": float(h[i]),
+                "status": "lost" if i in inactive else ("seen" if seen[i] else "unseen"),
+            }
+            for i in self.robots
+        ]
         panos = {i: {"edges": p.edges, "anchor": p.anchor} for i, p in zip(published, pans)}
         metrics = frame_metrics(xy[seen], h[seen], [p.edges for p in pans], self.cfg.admin.panorama.robot_radius_m)
-        self.state.update(snapshot(frame_index, self.clock.seconds(snap.scene_ns), now, rows, anchor_m or self.vision.anchor_m,
-                                   virtual_m, panos, metrics, self.health()))
+        self.state.update(
+            snapshot(
+                frame_index,
+                self.clock.seconds(snap.scene_ns),
+                now,
+                rows,
+                anchor_m or self.vision.anchor_m,
+                virtual_m,
+                panos,
+                metrics,
+                self.health(),
+            )
+        )
 
     def ended(self) -> None:
         """The run is over: the page shows the final health table."""

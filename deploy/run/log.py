@@ -130,7 +130,7 @@ class LogReader:
             if start + length > end:
                 self._tail(end - pos, "incomplete payload")
                 return
-            payload = data[start:start + length]
+            payload = data[start : start + length]
             if zlib.crc32(payload) != crc:
                 self._tail(end - pos, "checksum mismatch")
                 return
@@ -162,21 +162,31 @@ class Ack(NamedTuple):
     reached."""
 
     robot: int
-    seq: int           # the frame answered (its record's ``seq``)
-    capture_ns: int    # when the frame was captured (the administrator's clock)
-    recv_ns: int       # the worker received the panorama
-    queued_ns: int     # the drive command handed to the robot link (0: none, e.g. a dropped frame)
+    seq: int  # the frame answered (its record's ``seq``)
+    capture_ns: int  # when the frame was captured (the administrator's clock)
+    recv_ns: int  # the worker received the panorama
+    queued_ns: int  # the drive command handed to the robot link (0: none, e.g. a dropped frame)
     delivered_ns: int  # the robot acknowledged it (0: not waited for)
-    heading_deg: int   # the BOLT command: heading in the robot's own frame, whole degrees 0..359
-    speed: int         # the BOLT command: speed 0..255
-    state: int         # the worker's ``shared.wire.STATE_*`` code
-    reason: str        # the stop rule that holds, or ``"ok"``
+    heading_deg: int  # the BOLT command: heading in the robot's own frame, whole degrees 0..359
+    speed: int  # the BOLT command: speed 0..255
+    state: int  # the worker's ``shared.wire.STATE_*`` code
+    reason: str  # the stop rule that holds, or ``"ok"``
 
 
 def ack_row(ack: FrameAck) -> list:
     """The run log's row of one worker answer (the fields of :class:`Ack`)."""
-    return [ack.robot, ack.seq, ack.capture_ns, ack.recv_ns, ack.queued_ns, ack.delivered_ns, ack.heading_deg,
-            ack.speed, ack.state, ack.reason]
+    return [
+        ack.robot,
+        ack.seq,
+        ack.capture_ns,
+        ack.recv_ns,
+        ack.queued_ns,
+        ack.delivered_ns,
+        ack.heading_deg,
+        ack.speed,
+        ack.state,
+        ack.reason,
+    ]
 
 
 def acks_of(record: dict[str, Any]) -> list[Ack]:
@@ -185,8 +195,9 @@ def acks_of(record: dict[str, Any]) -> list[Ack]:
     out = []
     for row in rows:
         if len(row) != len(Ack._fields):
-            raise InputError(f"run log: an answer of {len(row)} fields in a {record.get('k')!r} record, "
-                             f"not {len(Ack._fields)}")
+            raise InputError(
+                f"run log: an answer of {len(row)} fields in a {record.get('k')!r} record, not {len(Ack._fields)}"
+            )
         out.append(Ack(*row))
     return out
 
@@ -196,15 +207,33 @@ def f8(a: np.ndarray) -> bytes:
     return np.ascontiguousarray(a, dtype="<f8").tobytes()
 
 
-def start_record(epoch: int, robots: int, clock: str, frame_period_s: float, world: dict, yaw_offset_rad: list,
-                 actuation_latency_s: float, command_interval_s: float, placement: dict) -> dict:
+def start_record(
+    epoch: int,
+    robots: int,
+    clock: str,
+    frame_period_s: float,
+    world: dict,
+    yaw_offset_rad: list,
+    actuation_latency_s: float,
+    command_interval_s: float,
+    placement: dict,
+) -> dict:
     """The first record: what the run is (``world``: the world's ``info``; ``yaw_offset_rad``
     ``(N,)`` every BOLT's true yaw offset; ``placement``: the camera's ``metres_per_px``,
     ``origin_px``, ``y_up``)."""
-    return {"k": "start", "wall_ns": time.monotonic_ns(), "epoch": epoch, "robots": robots, "clock": clock,
-            "frame_period_s": frame_period_s, "world": world, "yaw_offset_rad": yaw_offset_rad,
-            "actuation_latency_s": actuation_latency_s, "command_interval_s": command_interval_s,
-            "placement": placement}
+    return {
+        "k": "start",
+        "wall_ns": time.monotonic_ns(),
+        "epoch": epoch,
+        "robots": robots,
+        "clock": clock,
+        "frame_period_s": frame_period_s,
+        "world": world,
+        "yaw_offset_rad": yaw_offset_rad,
+        "actuation_latency_s": actuation_latency_s,
+        "command_interval_s": command_interval_s,
+        "placement": placement,
+    }
 
 
 def ready_record(robots: list[int]) -> dict:
@@ -212,8 +241,18 @@ def ready_record(robots: list[int]) -> dict:
     return {"k": "ready", "wall_ns": time.monotonic_ns(), "robots": robots}
 
 
-def frame_record(seq: int, frame_index: int, snap, times_ns: dict[str, int], res, published: list[int], pans: list,
-                 anchor_m: tuple[float, float] | None, virtual_m: np.ndarray | None, n: int) -> dict:
+def frame_record(
+    seq: int,
+    frame_index: int,
+    snap,
+    times_ns: dict[str, int],
+    res,
+    published: list[int],
+    pans: list,
+    anchor_m: tuple[float, float] | None,
+    virtual_m: np.ndarray | None,
+    n: int,
+) -> dict:
     """One frame: ``snap`` the world's snapshot (true poses, ``(N, 2)`` m, ``(N,)`` rad and
     m/s), ``res`` vision's result (seen poses, tracker state, stage timings), ``published``
     the robots sent a panorama and ``pans`` theirs (edges ``(K, 2)`` rad, anchor ``(2,)`` or
@@ -227,13 +266,25 @@ def frame_record(seq: int, frame_index: int, snap, times_ns: dict[str, int], res
     status = state.status if state is not None else np.zeros(n, np.int64)
     conf = state.confidence if state is not None else np.zeros(n)
     return {
-        "k": "frame", "seq": seq, "frame": frame_index, "world_frame": snap.frame, "scene_ns": snap.scene_ns,
+        "k": "frame",
+        "seq": seq,
+        "frame": frame_index,
+        "world_frame": snap.frame,
+        "scene_ns": snap.scene_ns,
         "t": dict(times_ns),
-        "vision_s": {k: float(v) for k, v in res.timings_s.items()}, "dropped": res.dropped,
-        "true_xy": f8(snap.positions), "true_h": f8(snap.headings), "speed": f8(snap.speeds),
-        "contacts": snap.contacts, "wall_contacts": snap.wall_contacts,
-        "seen_xy": f8(res.xy_m), "seen_h": f8(res.heading_m), "seen_px": f8(seen_px), "seen_h_px": f8(seen_h_px),
-        "status": np.asarray(status, np.uint8).tobytes(), "confidence": f8(conf),
+        "vision_s": {k: float(v) for k, v in res.timings_s.items()},
+        "dropped": res.dropped,
+        "true_xy": f8(snap.positions),
+        "true_h": f8(snap.headings),
+        "speed": f8(snap.speeds),
+        "contacts": snap.contacts,
+        "wall_contacts": snap.wall_contacts,
+        "seen_xy": f8(res.xy_m),
+        "seen_h": f8(res.heading_m),
+        "seen_px": f8(seen_px),
+        "seen_h_px": f8(seen_h_px),
+        "status": np.asarray(status, np.uint8).tobytes(),
+        "confidence": f8(conf),
         "published": published,
         "pano": [f8(p.edges) for p in pans],
         "anchor": [None if p.anchor is None else [float(p.anchor[0]), float(p.anchor[1])] for p in pans],
@@ -256,9 +307,16 @@ def world_error_record(error: str) -> dict:
 def state_record(asked_ns: int, world_state: dict) -> dict:
     """What every BOLT decoded last, before the stops (``world_state``: the world's
     ``state`` answer)."""
-    return {"k": "state", "asked_ns": asked_ns, "at_ns": time.monotonic_ns(), "robots": [
-        {k: x.get(k) for k in ("connected", "drive", "last_received", "front", "back", "matrix", "counts")}
-        for x in world_state["robots"]], "yaw_offset_rad": world_state["yaw_offset_rad"]}
+    return {
+        "k": "state",
+        "asked_ns": asked_ns,
+        "at_ns": time.monotonic_ns(),
+        "robots": [
+            {k: x.get(k) for k in ("connected", "drive", "last_received", "front", "back", "matrix", "counts")}
+            for x in world_state["robots"]
+        ],
+        "yaw_offset_rad": world_state["yaw_offset_rad"],
+    }
 
 
 def stop_record(at_ns: int, reason: str, acked: list[int], acks: list[list]) -> dict:
@@ -273,23 +331,47 @@ def end_record(reason: str, counts: dict, hub, final: dict, vision_stats, output
     ``{"error": ...}``), the control plane's and publisher's counters, vision's
     (``vision_stats``), the background outputs' (``outputs``)."""
     control = hub.control
-    workers = {str(rb): {"state": w.state, "pid": w.pid, "lost_count": w.lost_count, "stop_acked": w.stop_acked,
-                         "counters": dict(w.telemetry.counters) if w.telemetry is not None else {}}
-               for rb, w in control.workers.items()}
-    robots_final = [{k: x.get(k) for k in ("connected", "drive", "last_received", "front", "back", "counts")}
-                    for x in final.get("robots", [])]
-    return {"k": "end", "at_ns": time.monotonic_ns(), "reason": reason,
-            "counts": dict(counts), "workers": workers, "robots_final": robots_final,
-            "world_frame": final.get("frame"), "total_contacts": final.get("total_contacts"),
-            "control": {"invalid": control.invalid, "refused": control.refused,
-                        "send_failures": control.send_failures,
-                        "unauthorised": control.unauthorised, "stalls": control.stalls,
-                        "rebinds": control.rebinds, "silence_ms": control.silence_ns / 1e6,
-                        "longest_gap_ms": control.longest_gap_ns / 1e6},
-            "publisher": {"sent": hub.publisher.sent, "dropped": hub.publisher.dropped},
-            "vision": {"frames": vision_stats.frames, "processed": vision_stats.processed,
-                       "drops": dict(vision_stats.drops)},
-            "outputs": outputs}
+    workers = {
+        str(rb): {
+            "state": w.state,
+            "pid": w.pid,
+            "lost_count": w.lost_count,
+            "stop_acked": w.stop_acked,
+            "counters": dict(w.telemetry.counters) if w.telemetry is not None else {},
+        }
+        for rb, w in control.workers.items()
+    }
+    robots_final = [
+        {k: x.get(k) for k in ("connected", "drive", "last_received", "front", "back", "counts")}
+        for x in final.get("robots", [])
+    ]
+    return {
+        "k": "end",
+        "at_ns": time.monotonic_ns(),
+        "reason": reason,
+        "counts": dict(counts),
+        "workers": workers,
+        "robots_final": robots_final,
+        "world_frame": final.get("frame"),
+        "total_contacts": final.get("total_contacts"),
+        "control": {
+            "invalid": control.invalid,
+            "refused": control.refused,
+            "send_failures": control.send_failures,
+            "unauthorised": control.unauthorised,
+            "stalls": control.stalls,
+            "rebinds": control.rebinds,
+            "silence_ms": control.silence_ns / 1e6,
+            "longest_gap_ms": control.longest_gap_ns / 1e6,
+        },
+        "publisher": {"sent": hub.publisher.sent, "dropped": hub.publisher.dropped},
+        "vision": {
+            "frames": vision_stats.frames,
+            "processed": vision_stats.processed,
+            "drops": dict(vision_stats.drops),
+        },
+        "outputs": outputs,
+    }
 
 
 class TextLog:

@@ -88,8 +88,12 @@ class Background:
         """Close (``timeout_s``) and say how it went: ``done``, ``skipped``, ``finished``,
         ``error`` (the end record's ``outputs``)."""
         finished = self.close(timeout_s)
-        return {"done": self.done, "skipped": self.skipped, "finished": finished,
-                "error": None if self.error is None else str(self.error)}
+        return {
+            "done": self.done,
+            "skipped": self.skipped,
+            "finished": finished,
+            "error": None if self.error is None else str(self.error),
+        }
 
 
 class Recording:
@@ -136,9 +140,18 @@ class VideoOutput:
         self.thread = Background("video", lambda item: self._job(writer, item))
         es.callback(self.thread.close, 30.0)
 
-    def offer(self, frame_index: int, raw: np.ndarray, res, true_m: np.ndarray, scene_ns: int,
-              published: list[int], pans: list, virtual_m: np.ndarray | None,
-              anchor_m: tuple[float, float] | None) -> None:
+    def offer(
+        self,
+        frame_index: int,
+        raw: np.ndarray,
+        res,
+        true_m: np.ndarray,
+        scene_ns: int,
+        published: list[int],
+        pans: list,
+        virtual_m: np.ndarray | None,
+        anchor_m: tuple[float, float] | None,
+    ) -> None:
         """Frame ``frame_index``: ``raw`` the camera's mosaic, ``res`` vision's result (its
         robots are drawn), ``true_m`` ``(N, 2)`` the true positions (m), ``published``
         and ``pans`` the panoramas sent (the strip shows ``[run] video_robot``'s),
@@ -176,7 +189,7 @@ class VideoOutput:
         h = np.array([s["heading_arena_rad"] if s["heading_arena_rad"] is not None else np.nan for s in seen])
         ok = np.isfinite(h)
         xy = np.array([[s["x_m"] or 0.0, s["y_m"] or 0.0] for s in seen])
-        pm = (f"P {polarization(h[ok]):.2f}  M {milling(xy[ok], h[ok]):.2f}" if ok.sum() > 1 else "")
+        pm = f"P {polarization(h[ok]):.2f}  M {milling(xy[ok], h[ok]):.2f}" if ok.sum() > 1 else ""
         text = f"t = {t_s:7.2f} s   {pm}"
         virtual_px = None if virtual_m is None else self.calibration.arena_to_px(virtual_m)
         return draw_overlay(img, scale, seen, true_px, anchor_px, text, strip, virtual_px)

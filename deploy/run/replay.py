@@ -59,8 +59,14 @@ def replay(folder: str | Path, tol_px: float = 0.5, tol_deg: float = 1.0) -> dic
                 if live_tracked[r] and rep_tracked[r]:
                     both += 1
                     d = float(np.hypot(*(st.xy_px[r] - run.seen_px[i, r])))
-                    dh = math.degrees(abs(math.remainder(float(st.heading_rad[r] - np.frombuffer(
-                        run.frames[i]["seen_h_px"], "<f8")[r]), 2 * math.pi)))
+                    dh = math.degrees(
+                        abs(
+                            math.remainder(
+                                float(st.heading_rad[r] - np.frombuffer(run.frames[i]["seen_h_px"], "<f8")[r]),
+                                2 * math.pi,
+                            )
+                        )
+                    )
                     pos_diff.append(d)
                     head_diff.append(dh)
                     agree += d < tol_px and dh < tol_deg
@@ -79,11 +85,16 @@ def replay(folder: str | Path, tol_px: float = 0.5, tol_deg: float = 1.0) -> dic
 
     live_total = both + live_only
     report = {
-        "frames": compared_frames, "frames_not_in_log": unknown, "robot_frames_live": live_total,
-        "robot_frames_both": both, "live_only": live_only, "replay_only": replay_only,
+        "frames": compared_frames,
+        "frames_not_in_log": unknown,
+        "robot_frames_live": live_total,
+        "robot_frames_both": both,
+        "live_only": live_only,
+        "replay_only": replay_only,
         "agreement": agree / live_total if live_total else float("nan"),
         "tolerance": {"px": tol_px, "deg": tol_deg},
-        "position_difference_px": stats(pos_diff), "heading_difference_deg": stats(head_diff),
+        "position_difference_px": stats(pos_diff),
+        "heading_difference_deg": stats(head_diff),
         "error_vs_truth_mm": {"live": stats(err_live), "replay": stats(err_replay)},
         "vision_drops": dict(admin.stats.drops),
     }

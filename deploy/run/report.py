@@ -42,7 +42,6 @@ from shared.wire import STATE_DRIVING
 CONTACT_TOL_M = 0.001
 
 
-
 def _arr(blob: bytes, shape: tuple[int, ...]) -> np.ndarray:
     return np.frombuffer(blob, "<f8").reshape(shape)
 
@@ -115,9 +114,25 @@ def load_run(folder: str | Path) -> RunData:
         for robot, blob in zip(x["published"], x["pano"]):
             e = _arr(blob, (-1, 2))
             coverage[i, robot] = min(1.0, float((e[:, 1] - e[:, 0]).sum()) / (2 * math.pi))
-    return RunData(start, frames, np.array([x["scene_ns"] for x in frames], np.int64),
-                   np.array([x["seq"] for x in frames], np.int64), true_xy, true_h, seen_xy, seen_h, seen_px, status,
-                   coverage, acks, events, stop, end, reader.tail_bytes, reader.tail_reason)
+    return RunData(
+        start,
+        frames,
+        np.array([x["scene_ns"] for x in frames], np.int64),
+        np.array([x["seq"] for x in frames], np.int64),
+        true_xy,
+        true_h,
+        seen_xy,
+        seen_h,
+        seen_px,
+        status,
+        coverage,
+        acks,
+        events,
+        stop,
+        end,
+        reader.tail_bytes,
+        reader.tail_reason,
+    )
 
 
 def collision_agents_m(positions_m: np.ndarray, radius_m: float = RADIUS_M, tol_m: float = CONTACT_TOL_M) -> np.ndarray:
@@ -149,8 +164,9 @@ def metric_series(run: RunData) -> dict[str, np.ndarray]:
     return out
 
 
-def effective_delay(run: RunData, frame_period_s: float, slew_rate_deg_s: float | None = None,
-                    max_lag_s: float = 2.0) -> dict[str, Any]:
+def effective_delay(
+    run: RunData, frame_period_s: float, slew_rate_deg_s: float | None = None, max_lag_s: float = 2.0
+) -> dict[str, Any]:
     """The rig's perception-to-action delay, measured from the run.
 
     For every frame ``f`` a worker acted on while driving, its answer says which BOLT
@@ -181,8 +197,11 @@ def effective_delay(run: RunData, frame_period_s: float, slew_rate_deg_s: float 
         if i is None or a.state != STATE_DRIVING or a.reason != "ok":
             continue
         desired[i, robot] = yaw[robot] - math.radians(a.heading_deg)
-    out: dict[str, Any] = {"method": "lag minimising the median |true heading - commanded heading|",
-                           "samples": int(np.isfinite(desired).sum()), "measured_s": float("nan")}
+    out: dict[str, Any] = {
+        "method": "lag minimising the median |true heading - commanded heading|",
+        "samples": int(np.isfinite(desired).sum()),
+        "measured_s": float("nan"),
+    }
     if f < 3:
         return out
     t = (run.scene_ns - run.scene_ns[0]) / 1e9
@@ -199,9 +218,12 @@ def effective_delay(run: RunData, frame_period_s: float, slew_rate_deg_s: float 
         ok = np.isfinite(desired) & ((t + lag) <= t[-1])[:, None]
         if ok.sum() < 20:
             continue
-        err = np.concatenate([
-            np.abs(np.angle(np.exp(1j * (np.interp(t[ok[:, c]] + lag, t, unwrapped[:, c]) - desired[ok[:, c], c]))))
-            for c in range(n)])
+        err = np.concatenate(
+            [
+                np.abs(np.angle(np.exp(1j * (np.interp(t[ok[:, c]] + lag, t, unwrapped[:, c]) - desired[ok[:, c], c]))))
+                for c in range(n)
+            ]
+        )
         med[j], p90[j] = float(np.median(err)), float(np.percentile(err, 90))
     if not np.isfinite(med).any():
         return out
@@ -216,15 +238,21 @@ def effective_delay(run: RunData, frame_period_s: float, slew_rate_deg_s: float 
     while hi < len(lags) - 1 and flat[hi + 1]:
         hi += 1
     lag = float(0.5 * (lags[lo] + lags[hi]))
-    if lo == hi and 0 < j < len(lags) - 1 and np.all(np.isfinite(med[j - 1:j + 2])):
+    if lo == hi and 0 < j < len(lags) - 1 and np.all(np.isfinite(med[j - 1 : j + 2])):
         a, b, c = med[j - 1], med[j], med[j + 1]
         denom = a - 2 * b + c
         if denom > 0:
             lag += float(np.clip(0.5 * (a - c) / denom, -0.5, 0.5)) * frame_period_s
-    out.update({"measured_s": lag, "measured_tu": lag / TIME_UNIT_S,
-                "median_error_deg_at_best": math.degrees(med[j]), "p90_error_deg_at_best": math.degrees(p90[j]),
-                "lag_step_s": frame_period_s,
-                "median_error_by_lag_deg": [None if not np.isfinite(e) else round(math.degrees(e), 3) for e in med]})
+    out.update(
+        {
+            "measured_s": lag,
+            "measured_tu": lag / TIME_UNIT_S,
+            "median_error_deg_at_best": math.degrees(med[j]),
+            "p90_error_deg_at_best": math.degrees(p90[j]),
+            "lag_step_s": frame_period_s,
+            "median_error_by_lag_deg": [None if not np.isfinite(e) else round(math.degrees(e), 3) for e in med],
+        }
+    )
     return out
 
 
@@ -249,10 +277,16 @@ def latency(run: RunData) -> dict[str, Any]:
         transport.append((recv - t["vision"]) / 1e6)
         worker.append((queued - recv) / 1e6)
     out = latency_summary(np.array(total))
-    out["stages"] = {k: latency_summary(np.array(v)) for k, v in (
-        ("capture->vision done", vision), ("vision done->worker received", transport),
-        ("worker received->command in link", worker), ("publish, all robots", publish),
-        ("snapshot->command in link", from_snap))}
+    out["stages"] = {
+        k: latency_summary(np.array(v))
+        for k, v in (
+            ("capture->vision done", vision),
+            ("vision done->worker received", transport),
+            ("worker received->command in link", worker),
+            ("publish, all robots", publish),
+            ("snapshot->command in link", from_snap),
+        )
+    }
     return out
 
 
@@ -263,10 +297,12 @@ def vision_accuracy(run: RunData) -> dict[str, Any]:
         return {"robot_frames": 0}
     d = np.hypot(*(run.seen_xy - run.true_xy)[tracked].T) * 1000.0
     dh = np.degrees(np.abs(np.angle(np.exp(1j * (run.seen_h - run.true_h)[tracked]))))
-    return {"robot_frames": int(tracked.sum()), "tracked_fraction": float(tracked.mean()),
-            "position_error_mm": {"p50": float(np.median(d)), "p99": float(np.percentile(d, 99)), "max": float(d.max())},
-            "heading_error_deg": {"p50": float(np.median(dh)), "p99": float(np.percentile(dh, 99)),
-                                  "max": float(dh.max())}}
+    return {
+        "robot_frames": int(tracked.sum()),
+        "tracked_fraction": float(tracked.mean()),
+        "position_error_mm": {"p50": float(np.median(d)), "p99": float(np.percentile(d, 99)), "max": float(d.max())},
+        "heading_error_deg": {"p50": float(np.median(dh)), "p99": float(np.percentile(dh, 99)), "max": float(dh.max())},
+    }
 
 
 def robots_lost(run: RunData) -> dict[str, list[int]]:
@@ -290,8 +326,11 @@ def robots_lost(run: RunData) -> dict[str, list[int]]:
         elif kind == "bye":  # left before the end (an error): its robot no longer takes part
             lost.add(robot)
             last[robot] = "lost"
-    return {"lost": sorted(lost), "returned": sorted(r for r in lost if last[r] == "returned"),
-            "lost_for_good": sorted(r for r in lost if last[r] == "lost")}
+    return {
+        "lost": sorted(lost),
+        "returned": sorted(r for r in lost if last[r] == "returned"),
+        "lost_for_good": sorted(r for r in lost if last[r] == "lost"),
+    }
 
 
 def health(run: RunData, cfg) -> dict[str, Any]:
@@ -314,32 +353,56 @@ def health(run: RunData, cfg) -> dict[str, Any]:
     skipped = int((run.end or {}).get("counts", {}).get("skipped", 0))
     tracked = float((run.status == 1).mean()) if run.status.size else float("nan")
     lost = robots_lost(run)
-    out.update({"achieved_fps": achieved, "achieved_per": per, "rate_fraction": achieved / designed,
-                "wall_fps": wall_fps, "wall_fraction": wall_fps / designed, "skipped_frames": skipped,
-                "skipped_fraction": skipped / (f + skipped) if f + skipped else 0.0, "tracked_fraction": tracked,
-                "robots_lost": lost["lost"], "robots_returned": lost["returned"],
-                "robots_lost_for_good": lost["lost_for_good"], "thresholds": to_mapping(h)})
+    out.update(
+        {
+            "achieved_fps": achieved,
+            "achieved_per": per,
+            "rate_fraction": achieved / designed,
+            "wall_fps": wall_fps,
+            "wall_fraction": wall_fps / designed,
+            "skipped_frames": skipped,
+            "skipped_fraction": skipped / (f + skipped) if f + skipped else 0.0,
+            "tracked_fraction": tracked,
+            "robots_lost": lost["lost"],
+            "robots_returned": lost["returned"],
+            "robots_lost_for_good": lost["lost_for_good"],
+            "thresholds": to_mapping(h),
+        }
+    )
     if f < 2:
         degraded.append(f"{f} frame{'s' if f != 1 else ''} logged: no frame rate, no run to judge")
     else:
         if not achieved >= h.min_rate_fraction * designed:
-            degraded.append(f"achieved {achieved:.1f} frames per {per}, {100 * achieved / designed:.0f} % of the "
-                            f"designed {designed:g} (health.min_rate_fraction {h.min_rate_fraction:g})")
-        if r.clock == "lockstep" and h.min_lockstep_wall_fraction > 0 and not wall_fps >= (
-                h.min_lockstep_wall_fraction * designed):
-            degraded.append(f"lockstep ran at {wall_fps:.1f} frames per wall second, {100 * wall_fps / designed:.0f} % "
-                            f"of the designed {designed:g} (health.min_lockstep_wall_fraction "
-                            f"{h.min_lockstep_wall_fraction:g})")
+            degraded.append(
+                f"achieved {achieved:.1f} frames per {per}, {100 * achieved / designed:.0f} % of the "
+                f"designed {designed:g} (health.min_rate_fraction {h.min_rate_fraction:g})"
+            )
+        if (
+            r.clock == "lockstep"
+            and h.min_lockstep_wall_fraction > 0
+            and not wall_fps >= (h.min_lockstep_wall_fraction * designed)
+        ):
+            degraded.append(
+                f"lockstep ran at {wall_fps:.1f} frames per wall second, {100 * wall_fps / designed:.0f} % "
+                f"of the designed {designed:g} (health.min_lockstep_wall_fraction "
+                f"{h.min_lockstep_wall_fraction:g})"
+            )
         if out["skipped_fraction"] > h.max_skipped_fraction:
-            degraded.append(f"{skipped} frames skipped, {100 * out['skipped_fraction']:.1f} % of the world's "
-                            f"(health.max_skipped_fraction {h.max_skipped_fraction:g})")
+            degraded.append(
+                f"{skipped} frames skipped, {100 * out['skipped_fraction']:.1f} % of the world's "
+                f"(health.max_skipped_fraction {h.max_skipped_fraction:g})"
+            )
         if not tracked >= h.min_tracked_fraction:
-            degraded.append(f"vision tracked {100 * tracked:.1f} % of the robot-frames "
-                            f"(health.min_tracked_fraction {h.min_tracked_fraction:g})")
+            degraded.append(
+                f"vision tracked {100 * tracked:.1f} % of the robot-frames "
+                f"(health.min_tracked_fraction {h.min_tracked_fraction:g})"
+            )
     if len(lost["lost_for_good"]) > h.max_robots_lost:
-        degraded.append(f"robot{'s' if len(lost['lost_for_good']) > 1 else ''} "
-                        f"{', '.join(map(str, lost['lost_for_good']))} lost for good "
-                        f"(health.max_robots_lost {h.max_robots_lost})")
+        degraded.append(
+            f"robot{'s' if len(lost['lost_for_good']) > 1 else ''} "
+            f"{', '.join(map(str, lost['lost_for_good']))} lost for good "
+            f"(health.max_robots_lost {h.max_robots_lost})"
+        )
     out["degraded"] = degraded
     return out
 
@@ -351,10 +414,12 @@ def health_line(h: dict | None) -> str:
     if "achieved_fps" not in h:
         return "health: DEGRADED: " + "; ".join(h.get("degraded", []))
     lost = h.get("robots_lost", [])
-    text = (f"{h['achieved_fps']:.1f} of {h['designed_fps']:g} frames per {h['achieved_per']}"
-            + (f" ({h['wall_fps']:.1f} per wall second)" if h["clock"] == "lockstep" else "")
-            + f", {h['skipped_frames']} skipped, tracked {100 * h['tracked_fraction']:.1f} %, "
-            + (f"robots lost {lost} (returned {h['robots_returned']})" if lost else "no robot lost"))
+    text = (
+        f"{h['achieved_fps']:.1f} of {h['designed_fps']:g} frames per {h['achieved_per']}"
+        + (f" ({h['wall_fps']:.1f} per wall second)" if h["clock"] == "lockstep" else "")
+        + f", {h['skipped_frames']} skipped, tracked {100 * h['tracked_fraction']:.1f} %, "
+        + (f"robots lost {lost} (returned {h['robots_returned']})" if lost else "no robot lost")
+    )
     if h.get("degraded"):
         return "health: DEGRADED: " + "; ".join(h["degraded"]) + f"  [{text}]"
     return f"health: ok ({text})"
@@ -365,53 +430,105 @@ def summarise(run: RunData, cfg, extra: dict | None = None) -> dict[str, Any]:
     r = cfg.run
     series = metric_series(run)
     frames = len(run.frames)
-    out: dict[str, Any] = {"robots": r.robots, "k_att": r.k_att, "k_par": r.k_par, "clock": r.clock, "seed": r.seed,
-                           "frame_period_s": r.frame_period_s, "frames": frames,
-                           "scene_s": float(series["t_s"][-1] + r.frame_period_s) if frames else 0.0}
+    out: dict[str, Any] = {
+        "robots": r.robots,
+        "k_att": r.k_att,
+        "k_par": r.k_par,
+        "clock": r.clock,
+        "seed": r.seed,
+        "frame_period_s": r.frame_period_s,
+        "frames": frames,
+        "scene_s": float(series["t_s"][-1] + r.frame_period_s) if frames else 0.0,
+    }
     if frames >= 2:
         w = max(2, int(round(r.window_fraction * frames)))
         phase = classify(series["P"][-w:], series["M"][-w:], r.frame_period_s / TIME_UNIT_S)
         coll = collision_stats(series["collision_agents"][-w:])
-        out.update({"phase": phase.phase, "P": phase.P, "M": phase.M, "O": float(np.mean(series["O"][-w:])),
-                    "collisions": coll.time_fraction, "collision_stats": coll.to_json(),
-                    "schooling_fraction": phase.schooling_fraction, "milling_fraction": phase.milling_fraction,
-                    "window_frames": w, "window_tu": w * r.frame_period_s / TIME_UNIT_S})
+        out.update(
+            {
+                "phase": phase.phase,
+                "P": phase.P,
+                "M": phase.M,
+                "O": float(np.mean(series["O"][-w:])),
+                "collisions": coll.time_fraction,
+                "collision_stats": coll.to_json(),
+                "schooling_fraction": phase.schooling_fraction,
+                "milling_fraction": phase.milling_fraction,
+                "window_frames": w,
+                "window_tu": w * r.frame_period_s / TIME_UNIT_S,
+            }
+        )
     else:
-        out.update({"phase": None, "P": float("nan"), "M": float("nan"), "O": float("nan"),
-                    "collisions": float("nan")})
+        out.update({"phase": None, "P": float("nan"), "M": float("nan"), "O": float("nan"), "collisions": float("nan")})
     end = run.end or {}
     workers = end.get("workers", {})
     counters = [w.get("counters", {}) for w in workers.values()]
     control = end.get("control", {})
     out["stale_dropped"] = int(sum(c.get("stale_dropped", 0) for c in counters))
-    out["invalid_dropped"] = int(sum(c.get("invalid_dropped", 0) + c.get("control_invalid", 0) for c in counters)
-                                 + control.get("invalid", 0))
-    out["drops"] = {k: int(sum(c.get(k, 0) for c in counters)) for k in
-                    ("stale_dropped", "invalid_dropped", "control_invalid", "out_of_sequence", "epoch_dropped",
-                     "unconfigured_dropped", "duplicates", "paced_out", "undelivered")}
+    out["invalid_dropped"] = int(
+        sum(c.get("invalid_dropped", 0) + c.get("control_invalid", 0) for c in counters) + control.get("invalid", 0)
+    )
+    out["drops"] = {
+        k: int(sum(c.get(k, 0) for c in counters))
+        for k in (
+            "stale_dropped",
+            "invalid_dropped",
+            "control_invalid",
+            "out_of_sequence",
+            "epoch_dropped",
+            "unconfigured_dropped",
+            "duplicates",
+            "paced_out",
+            "undelivered",
+        )
+    }
     out["drops"]["admin_control_invalid"] = int(control.get("invalid", 0))
-    out["vision_dropped"] = int(sum(end.get("vision", {}).get("drops", {}).values())) if end else int(
-        sum(1 for x in run.frames if x.get("dropped")))
+    out["vision_dropped"] = (
+        int(sum(end.get("vision", {}).get("drops", {}).values()))
+        if end
+        else int(sum(1 for x in run.frames if x.get("dropped")))
+    )
     out["frames_missing_answers"] = int(sum(len(x.get("missing", [])) for x in run.frames))
     out["latency_ms"] = latency(run)
     delay = effective_delay(run, r.frame_period_s, cfg.world.dynamics.slew_rate_deg_s)
-    delay.update({"configured_s": r.delay_s, "actuation_latency_s": run.start.get("actuation_latency_s"),
-                  "command_interval_s": run.start.get("command_interval_s")})
+    delay.update(
+        {
+            "configured_s": r.delay_s,
+            "actuation_latency_s": run.start.get("actuation_latency_s"),
+            "command_interval_s": run.start.get("command_interval_s"),
+        }
+    )
     out["effective_delay"] = delay
     out["vision_accuracy"] = vision_accuracy(run)
     out["health"] = health(run, cfg)
     out["events"] = [{k: e.get(k) for k in ("kind", "robot", "killed")} for e in run.events]
     robots_final = end.get("robots_final", [])
-    stopped = [bool(x.get("last_received") is not None and x["last_received"]["speed"] == 0
-                    and x["drive"]["speed"] == 0) or (not x.get("connected") and x["drive"]["speed"] == 0)
-               for x in robots_final]
-    out["robots_final"] = [{"robot": i, "connected": x.get("connected"), "speed_in_effect": x["drive"]["speed"],
-                            "last_commanded_speed": None if x.get("last_received") is None else x["last_received"]["speed"],
-                            "stopped": s} for i, (x, s) in enumerate(zip(robots_final, stopped))]
+    stopped = [
+        bool(x.get("last_received") is not None and x["last_received"]["speed"] == 0 and x["drive"]["speed"] == 0)
+        or (not x.get("connected") and x["drive"]["speed"] == 0)
+        for x in robots_final
+    ]
+    out["robots_final"] = [
+        {
+            "robot": i,
+            "connected": x.get("connected"),
+            "speed_in_effect": x["drive"]["speed"],
+            "last_commanded_speed": None if x.get("last_received") is None else x["last_received"]["speed"],
+            "stopped": s,
+        }
+        for i, (x, s) in enumerate(zip(robots_final, stopped))
+    ]
     out["complete"] = bool(run.end is not None and end.get("reason") == "done")
     out["end_reason"] = end.get("reason", "no end record (the administrator did not finish)")
-    out["log"] = {"records": len(run.frames) + len(run.events) + (run.start is not None) + (run.stop is not None)
-                  + (run.end is not None), "tail_bytes": run.tail_bytes, "tail_reason": run.tail_reason}
+    out["log"] = {
+        "records": len(run.frames)
+        + len(run.events)
+        + (run.start is not None)
+        + (run.stop is not None)
+        + (run.end is not None),
+        "tail_bytes": run.tail_bytes,
+        "tail_reason": run.tail_reason,
+    }
     out["outputs"] = end.get("outputs", {})
     if extra:
         out.update(extra)
@@ -491,8 +608,12 @@ def write_outputs(folder: str | Path, cfg, extra: dict | None = None) -> dict[st
         summary = {"complete": False, "all_stopped": False, "end_reason": str(exc), "frames": 0, **(extra or {})}
         after = summary.get("world_after_workers")
         summary["all_stopped"] = bool(isinstance(after, list) and after and all(x["speed"] == 0 for x in after))
-        summary["health"] = {"clock": cfg.run.clock, "designed_fps": 1.0 / cfg.run.frame_period_s, "frames": 0,
-                             "degraded": [f"no run to judge ({exc})"]}
+        summary["health"] = {
+            "clock": cfg.run.clock,
+            "designed_fps": 1.0 / cfg.run.frame_period_s,
+            "frames": 0,
+            "degraded": [f"no run to judge ({exc})"],
+        }
         (folder / "summary.json").write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")
         write_readme(folder)
         return summary
@@ -503,9 +624,11 @@ def write_outputs(folder: str | Path, cfg, extra: dict | None = None) -> dict[st
     write_tables(folder, run, series)  # trajectories.parquet, timeseries.parquet (deploy/run/export.py)
     if len(run.frames) >= 2:
         r = cfg.run
-        title = (f"N={r.robots} k_att={r.k_att:g} k_par={r.k_par:g} {r.clock} seed {r.seed}\n{summary['phase']} "
-                 f"(P={summary['P']:.2f}, M={summary['M']:.2f}), effective delay "
-                 f"{summary['effective_delay']['measured_s']:.2f} s")
+        title = (
+            f"N={r.robots} k_att={r.k_att:g} k_par={r.k_par:g} {r.clock} seed {r.seed}\n{summary['phase']} "
+            f"(P={summary['P']:.2f}, M={summary['M']:.2f}), effective delay "
+            f"{summary['effective_delay']['measured_s']:.2f} s"
+        )
         plot_metrics(folder / "metrics.png", series, summary, title)
         plot_trajectories(folder / "trajectories.png", run, summary.get("window_frames", 0), title)
     write_readme(folder)
@@ -517,14 +640,14 @@ README_NAME = "README.md"
 FOLDER_FILES = {
     README_NAME: "this file: what each file of the folder is",
     "summary.json": "the run's figures: phase, P, M, O, collisions, latency, effective delay, `health` (frame "
-                    "rate, skipped frames, tracked fraction, lost robots, why the run is degraded if it is)",
+    "rate, skipped frames, tracked fraction, lost robots, why the run is degraded if it is)",
     "run.log": "every process's log records, one a line: UTC time, process, level, logger, message",
     "config.toml": "the resolved configuration that ran (every table, `flock run --config` reads it back)",
     "processes.json": "every process of the run: role, pid, host, robot, command line",
     "log.bin": "the run log: every frame's true and seen poses, panoramas, the workers' answers, events "
-               "(length + CRC + msgpack records; `deploy.run.report.load_run` reads it)",
+    "(length + CRC + msgpack records; `deploy.run.report.load_run` reads it)",
     "trajectories.parquet": "one row per frame and robot: time, true and seen pose, vision's status, the command "
-                            "(`pandas.read_parquet`)",
+    "(`pandas.read_parquet`)",
     "timeseries.parquet": "timeseries.csv as a Parquet table",
     "timeseries.csv": "per frame: time (s, a/U), P, M, O, robots in contact, P and M from vision's poses",
     "metrics.png": "P, M, O and contacts over the run",
@@ -546,8 +669,7 @@ def write_readme(folder: str | Path) -> Path:
     folder = Path(folder)
     path = folder / README_NAME
     names = sorted({p.name for p in folder.iterdir() if not p.name.endswith(".tmp")} | {README_NAME})
-    lines = [f"# {folder.name}: a `flock run` folder", "",
-             "| file | what it is |", "|---|---|"]
+    lines = [f"# {folder.name}: a `flock run` folder", "", "| file | what it is |", "|---|---|"]
     for name in names:
         what = FOLDER_FILES.get(name, "not written by flock run (added later)")
         lines.append(f"| `{name}{'/' if (folder / name).is_dir() else ''}` | {what} |")

@@ -103,9 +103,18 @@ class Proc:
     (the run's ``run.log``); ``name`` is the process's name in the log, ``log_level`` the
     level it logs at."""
 
-    def __init__(self, role: str, argv: list[str], name: str, on_stderr: Callable[[str, str], None],
-                 robot: int | None = None, read_stdout: bool = False, nice: int = 0, idle: bool = False,
-                 log_level: int = logging.INFO) -> None:
+    def __init__(
+        self,
+        role: str,
+        argv: list[str],
+        name: str,
+        on_stderr: Callable[[str, str], None],
+        robot: int | None = None,
+        read_stdout: bool = False,
+        nice: int = 0,
+        idle: bool = False,
+        log_level: int = logging.INFO,
+    ) -> None:
         self.role, self.argv, self.robot, self.name = role, argv, robot, name
 
         def before_exec() -> None:
@@ -115,9 +124,16 @@ class Proc:
         env = dict(os.environ)
         env["PYTHONPATH"] = os.pathsep.join([str(ROOT), env.get("PYTHONPATH", "")]).rstrip(os.pathsep)
         env[PROCESS_ENV], env[LEVEL_ENV] = name, logging.getLevelName(log_level)
-        popen = subprocess.Popen(argv, cwd=ROOT, env=env, stdin=subprocess.DEVNULL,
-                                 stdout=subprocess.PIPE if read_stdout else subprocess.DEVNULL,
-                                 stderr=subprocess.PIPE, start_new_session=True, preexec_fn=before_exec)
+        popen = subprocess.Popen(
+            argv,
+            cwd=ROOT,
+            env=env,
+            stdin=subprocess.DEVNULL,
+            stdout=subprocess.PIPE if read_stdout else subprocess.DEVNULL,
+            stderr=subprocess.PIPE,
+            start_new_session=True,
+            preexec_fn=before_exec,
+        )
         self.child = Child(popen, None)
         self.lines: queue.Queue = queue.Queue()
         self._on_stderr = on_stderr
@@ -168,8 +184,10 @@ class Proc:
             if item.get("event") == kind:
                 return item
             if item.get("event") in ("eof", "error"):
-                raise HardwareError(f"{self.role} ended before {kind!r}: {item.get('error', 'exited')} "
-                                    f"(see {TEXT_LOG_NAME}, process {self.name})")
+                raise HardwareError(
+                    f"{self.role} ended before {kind!r}: {item.get('error', 'exited')} "
+                    f"(see {TEXT_LOG_NAME}, process {self.name})"
+                )
 
     def terminate(self, timeout_s: float, grace_s: float = 0.0) -> int:
         """Wait ``grace_s`` for the process to end by itself (it was asked to), then SIGTERM,
@@ -200,8 +218,13 @@ class Proc:
         return code
 
     def describe(self) -> dict:
-        return {"role": self.role, "pid": self.pid, "host": socket.gethostname(), "robot": self.robot,
-                "argv": self.argv}
+        return {
+            "role": self.role,
+            "pid": self.pid,
+            "host": socket.gethostname(),
+            "robot": self.robot,
+            "argv": self.argv,
+        }
 
 
 class Supervisor:
@@ -212,8 +235,14 @@ class Supervisor:
     and above (a child's at WARNING at least); ``log_level``: the level of ``run.log``, this
     process's and every child's."""
 
-    def __init__(self, cfg: RunConfig, out: Path, say: Callable[[str], None] = print,
-                 console_level: int = logging.INFO, log_level: int = logging.INFO) -> None:
+    def __init__(
+        self,
+        cfg: RunConfig,
+        out: Path,
+        say: Callable[[str], None] = print,
+        console_level: int = logging.INFO,
+        log_level: int = logging.INFO,
+    ) -> None:
         self.cfg, self.out, self.say = cfg, Path(out), say
         self.console_level, self.log_level = console_level, log_level
         self.text_log: TextLog | None = None
@@ -287,9 +316,15 @@ class Supervisor:
         self._levels = levels()
         set_levels(min(logging.getLogger("deploy").getEffectiveLevel(), self.log_level))
         root.addHandler(self._log_handler)
-        log.info("flock run: %d robots, %s clock, %g s of scene time, frame period %g s; folder %s",
-                 self.cfg.run.robots, self.cfg.run.clock, self.cfg.run.duration_s, self.cfg.run.frame_period_s,
-                 self.out, extra=NO_CONSOLE)
+        log.info(
+            "flock run: %d robots, %s clock, %g s of scene time, frame period %g s; folder %s",
+            self.cfg.run.robots,
+            self.cfg.run.clock,
+            self.cfg.run.duration_s,
+            self.cfg.run.frame_period_s,
+            self.out,
+            extra=NO_CONSOLE,
+        )
 
     def _close_log(self) -> None:
         if self.text_log is None:
@@ -305,18 +340,29 @@ class Supervisor:
         # world_idle takes effect once every worker is ready (_watch): at SCHED_IDLE from the
         # start, the world got no CPU while ten workers imported and compiled, its BOLTs
         # answered nobody, and workers gave up connecting (3 of 30 benchmark runs, measured)
-        self.world = self._spawn("world", flock_argv("world", "--config", str(config)), read_stdout=True,
-                                 nice=cfg.run.world_nice)
+        self.world = self._spawn(
+            "world", flock_argv("world", "--config", str(config)), read_stdout=True, nice=cfg.run.world_nice
+        )
         info = self.world.wait_event("ready", 60, self._stop.is_set)
         self.world_info = info
         self.camera = self._spawn("camera", flock_argv("run-camera", str(self.out)), read_stdout=True)
         camera = self.camera.wait_event("ready", 600, self._stop.is_set)
 
         self.keys_dir = make_run_keys(list(range(cfg.run.robots)))
-        self.admin = self._spawn("administrator", flock_argv("run-admin", str(self.out), "--world-control",
-                                                             info["control"], "--camera", camera["endpoint"],
-                                                             "--keys", str(self.keys_dir)),
-                                 read_stdout=True)
+        self.admin = self._spawn(
+            "administrator",
+            flock_argv(
+                "run-admin",
+                str(self.out),
+                "--world-control",
+                info["control"],
+                "--camera",
+                camera["endpoint"],
+                "--keys",
+                str(self.keys_dir),
+            ),
+            read_stdout=True,
+        )
         self.admin.wait_event("warming", 120, self._stop.is_set)
         self._note(logging.INFO, "administrator: compiling vision's kernels (cached after the first run), warming up")
         # a deadline, not an estimate: the first run on a new machine compiles everything
@@ -324,8 +370,10 @@ class Supervisor:
         live = self.out / "live.json"
         if live.exists():
             self._note(logging.INFO, f"live view: {json.loads(live.read_text(encoding='utf-8'))['url']}")
-        self._note(logging.INFO, f"world pid {self.world.pid}, administrator pid {self.admin.pid}; "
-                                 f"starting {cfg.run.robots} workers")
+        self._note(
+            logging.INFO,
+            f"world pid {self.world.pid}, administrator pid {self.admin.pid}; starting {cfg.run.robots} workers",
+        )
         link = f"tcp://{info['tcp_host']}:{info['tcp_port']}"
         for r in range(cfg.run.robots):
             if self._stop.is_set():
@@ -333,9 +381,23 @@ class Supervisor:
             wcfg = self._worker_config(r)
             path = self.out / "workers" / f"robot-{r:02d}.toml"
             path.write_text(dump_toml({"worker": to_mapping(wcfg)}), encoding="utf-8")
-            argv = flock_argv("worker", "--config", str(path), "--robot", str(r), "--control", endpoints["control"],
-                              "--data", endpoints["data"], "--link", link, "--name", info["names"][r],
-                              "--bt-adapter", f"world-{info['tcp_port']}")
+            argv = flock_argv(
+                "worker",
+                "--config",
+                str(path),
+                "--robot",
+                str(r),
+                "--control",
+                endpoints["control"],
+                "--data",
+                endpoints["data"],
+                "--link",
+                link,
+                "--name",
+                info["names"][r],
+                "--bt-adapter",
+                f"world-{info['tcp_port']}",
+            )
             self.workers[r] = self._spawn(f"worker-{r:02d}", argv, robot=r, role="worker")
         self._write_processes()
 
@@ -345,23 +407,37 @@ class Supervisor:
         w = self.cfg.worker
         ident = identity_pattern(robot, self.cfg.admin.palette)
         # the template's matrix region stays (which half faces back depends on the robot)
-        identity = dataclasses.replace(w.link.identity, front=ident.front, back=ident.back,
-                                       matrix_level=ident.matrix_level)
+        identity = dataclasses.replace(
+            w.link.identity, front=ident.front, back=ident.back, matrix_level=ident.matrix_level
+        )
         security = run_client_security(self.keys_dir, robot) if self.keys_dir is not None else w.security
-        return dataclasses.replace(w, robot=robot, link=dataclasses.replace(w.link, identity=identity),
-                                   fifo_priority=self.cfg.run.loop_fifo_priority or w.fifo_priority,
-                                   security=security)
+        return dataclasses.replace(
+            w,
+            robot=robot,
+            link=dataclasses.replace(w.link, identity=identity),
+            fifo_priority=self.cfg.run.loop_fifo_priority or w.fifo_priority,
+            security=security,
+        )
 
-    def _spawn(self, name: str, argv: list[str], robot: int | None = None, role: str | None = None,
-               read_stdout: bool = False, nice: int = 0, idle: bool = False) -> Proc:
+    def _spawn(
+        self,
+        name: str,
+        argv: list[str],
+        robot: int | None = None,
+        role: str | None = None,
+        read_stdout: bool = False,
+        nice: int = 0,
+        idle: bool = False,
+    ) -> Proc:
         proc = Proc(role or name, argv, name, self._child_line, robot, read_stdout, nice, idle, self.log_level)
         self.procs.append(proc)
         self._note(logging.DEBUG, f"started {name}: pid {proc.pid}")
         return proc
 
     def _write_processes(self) -> None:
-        rows = [{"role": "supervisor", "pid": os.getpid(), "host": socket.gethostname(), "robot": None,
-                 "argv": sys.argv}] + [p.describe() for p in self.procs]
+        rows = [
+            {"role": "supervisor", "pid": os.getpid(), "host": socket.gethostname(), "robot": None, "argv": sys.argv}
+        ] + [p.describe() for p in self.procs]
         tmp = self.out / "processes.json.tmp"
         tmp.write_text(json.dumps(rows, indent=2) + "\n", encoding="utf-8")
         tmp.replace(self.out / "processes.json")
@@ -382,17 +458,22 @@ class Supervisor:
                 continue
             kind = item.get("event")
             if kind == "progress":
-                self._progress_line(f"frame {item['frame'] + 1:>6}  t {item['scene_s']:6.1f}/{item['duration_s']:g} s  "
-                         f"P {item['P']:.2f}  M {item['M']:.2f}  O {item['O']:.2f}  {item['fps']:5.1f} fps  "
-                         f"drops: stale {item['stale_dropped']} invalid {item['invalid_dropped']} "
-                         f"vision {item['vision_dropped']}" + (f" skipped {item['skipped']}" if item['skipped'] else "")
-                         + (f"  inactive {item['inactive']}" if item["inactive"] else ""))
+                self._progress_line(
+                    f"frame {item['frame'] + 1:>6}  t {item['scene_s']:6.1f}/{item['duration_s']:g} s  "
+                    f"P {item['P']:.2f}  M {item['M']:.2f}  O {item['O']:.2f}  {item['fps']:5.1f} fps  "
+                    f"drops: stale {item['stale_dropped']} invalid {item['invalid_dropped']} "
+                    f"vision {item['vision_dropped']}"
+                    + (f" skipped {item['skipped']}" if item["skipped"] else "")
+                    + (f"  inactive {item['inactive']}" if item["inactive"] else "")
+                )
             elif kind == "started":
                 if self.cfg.run.world_idle and self.world is not None and self.world.alive():
                     idle_process(self.world.pid)
             elif kind in ("lost", "returned", "bye"):
                 self.events.append(item)
-                self._note(logging.INFO if kind == "bye" else logging.WARNING, f"worker of robot {item['robot']}: {kind}")
+                self._note(
+                    logging.INFO if kind == "bye" else logging.WARNING, f"worker of robot {item['robot']}: {kind}"
+                )
             elif kind == "kill":
                 self.events.append({**item, "killed": self._kill_worker(item.get("robot"))})
             elif kind == "flapping":
@@ -471,7 +552,6 @@ class Supervisor:
             if p.alive():
                 p.terminate(1.0)
         if self.keys_dir is not None:  # every process that read them has ended
-
             remove_run_keys(self.keys_dir)
 
     def _world_final(self) -> dict | None:
@@ -511,10 +591,15 @@ class Supervisor:
                 raise
         try:
             wall = time.monotonic() - t0
-            log.info("stopped (%s) after %.1f s; exit codes %s", self.stop_reason, wall, self.exit_codes,
-                     extra=NO_CONSOLE)
-            extra = {"stop_reason": self.stop_reason, "wall_s": wall, "exit_codes": self.exit_codes,
-                     "world_after_workers": _robots_brief(self.world_final)}
+            log.info(
+                "stopped (%s) after %.1f s; exit codes %s", self.stop_reason, wall, self.exit_codes, extra=NO_CONSOLE
+            )
+            extra = {
+                "stop_reason": self.stop_reason,
+                "wall_s": wall,
+                "exit_codes": self.exit_codes,
+                "world_after_workers": _robots_brief(self.world_final),
+            }
             summary = write_outputs(self.out, self.cfg, extra)
             health = summary.get("health") or {}
             for reason in health.get("degraded", []):
@@ -528,9 +613,14 @@ class Supervisor:
 def _robots_brief(state: dict | None) -> list | dict | None:
     if not state or "robots" not in state:
         return state
-    return [{"connected": x["connected"], "speed": x["drive"]["speed"],
-             "last_received_speed": None if x["last_received"] is None else x["last_received"]["speed"]}
-            for x in state["robots"]]
+    return [
+        {
+            "connected": x["connected"],
+            "speed": x["drive"]["speed"],
+            "last_received_speed": None if x["last_received"] is None else x["last_received"]["speed"],
+        }
+        for x in state["robots"]
+    ]
 
 
 def run_command(cfg: RunConfig, out: Path, verbosity: int = 0) -> int:
@@ -538,12 +628,12 @@ def run_command(cfg: RunConfig, out: Path, verbosity: int = 0) -> int:
     run's health are printed at the end, then the folder and its main files. ``verbosity``
     (``flock -v``: 1, ``-q``: -1): the terminal's notes from debug (1) to warnings (-1),
     run.log's records from debug (1) or info. Exit status: :func:`exit_status`."""
+
     def say(text: str) -> None:
         print(text, flush=True)
 
     console = logging.DEBUG if verbosity > 0 else logging.INFO if verbosity == 0 else logging.WARNING
-    sup = Supervisor(cfg, out, say, console_level=console,
-                     log_level=logging.DEBUG if verbosity > 0 else logging.INFO)
+    sup = Supervisor(cfg, out, say, console_level=console, log_level=logging.DEBUG if verbosity > 0 else logging.INFO)
     previous = {}
     for sig in (signal.SIGINT, signal.SIGTERM):
         previous[sig] = signal.signal(sig, lambda s, _f: sup.request_stop(signal.Signals(s).name))
@@ -554,16 +644,32 @@ def run_command(cfg: RunConfig, out: Path, verbosity: int = 0) -> int:
             signal.signal(sig, handler)
     lat = summary.get("latency_ms", {})
     delay = summary.get("effective_delay", {})
-    print(f"{summary.get('phase')}: P {summary.get('P', float('nan')):.3f}  M {summary.get('M', float('nan')):.3f}  "
-          f"O {summary.get('O', float('nan')):.3f}  collisions {summary.get('collisions', float('nan')):.3f}  "
-          f"frames {summary.get('frames')}  latency p50 {lat.get('p50', float('nan')):.2f} ms "
-          f"p99 {lat.get('p99', float('nan')):.2f} ms  effective delay {delay.get('measured_s', float('nan')):.3f} s")
+    print(
+        f"{summary.get('phase')}: P {summary.get('P', float('nan')):.3f}  M {summary.get('M', float('nan')):.3f}  "
+        f"O {summary.get('O', float('nan')):.3f}  collisions {summary.get('collisions', float('nan')):.3f}  "
+        f"frames {summary.get('frames')}  latency p50 {lat.get('p50', float('nan')):.2f} ms "
+        f"p99 {lat.get('p99', float('nan')):.2f} ms  effective delay {delay.get('measured_s', float('nan')):.3f} s"
+    )
     print(health_line(summary.get("health")))
     code = exit_status(summary, sup.stop_reason)
-    main = [n for n in ("summary.json", TEXT_LOG_NAME, "trajectories.parquet", "timeseries.csv", "metrics.png",
-                        "video.avi", "video.mp4", README_NAME) if (Path(out) / n).exists()]
-    print(f"run folder: {out}  (stopped: {summary.get('stop_reason')}; exit {code}): {', '.join(main)}"
-          + (f" ({README_NAME} says what each file is)" if README_NAME in main else ""))
+    main = [
+        n
+        for n in (
+            "summary.json",
+            TEXT_LOG_NAME,
+            "trajectories.parquet",
+            "timeseries.csv",
+            "metrics.png",
+            "video.avi",
+            "video.mp4",
+            README_NAME,
+        )
+        if (Path(out) / n).exists()
+    ]
+    print(
+        f"run folder: {out}  (stopped: {summary.get('stop_reason')}; exit {code}): {', '.join(main)}"
+        + (f" ({README_NAME} says what each file is)" if README_NAME in main else "")
+    )
     return code
 
 

@@ -33,7 +33,7 @@ STRIP_H = 28
 
 def gamma_lut(bit_depth: int = 10, gamma: float = 0.45, gain: float = 1.0) -> np.ndarray:
     """``(2**bit_depth,)`` uint8 lookup table: ``255 * (gain * v / top) ** gamma``."""
-    top = 2 ** bit_depth - 1
+    top = 2**bit_depth - 1
     v = np.arange(top + 1, dtype=np.float64) / top
     return np.clip(255.0 * np.power(np.clip(gain * v, 0.0, 1.0), gamma), 0, 255).astype(np.uint8)
 
@@ -49,8 +49,9 @@ def preview(raw: np.ndarray, lut: np.ndarray, scale: float) -> np.ndarray:
     factor = 2.0 * scale
     if abs(factor - 1.0) > 1e-9:
         h, w = bgr.shape[:2]
-        bgr = cv2.resize(bgr, (max(2, int(round(w * factor))), max(2, int(round(h * factor)))),
-                         interpolation=cv2.INTER_AREA)
+        bgr = cv2.resize(
+            bgr, (max(2, int(round(w * factor))), max(2, int(round(h * factor)))), interpolation=cv2.INTER_AREA
+        )
     return np.ascontiguousarray(bgr)
 
 
@@ -59,9 +60,16 @@ def _angle_x(phi: np.ndarray | float, width: int) -> np.ndarray:
     return (math.pi - np.asarray(phi, dtype=np.float64)) / (2 * math.pi) * width
 
 
-def draw_overlay(img: np.ndarray, scale_px: float, seen: list[dict], true_px: np.ndarray | None,
-                 anchor_px: tuple[float, float] | None, text: str, strip: dict | None = None,
-                 virtual_px: np.ndarray | None = None) -> np.ndarray:
+def draw_overlay(
+    img: np.ndarray,
+    scale_px: float,
+    seen: list[dict],
+    true_px: np.ndarray | None,
+    anchor_px: tuple[float, float] | None,
+    text: str,
+    strip: dict | None = None,
+    virtual_px: np.ndarray | None = None,
+) -> np.ndarray:
     """Draw on ``img`` (BGR, modified and returned). ``scale_px``: video pixels per camera
     pixel; ``seen``: ``{"id", "x_px", "y_px", "heading_rad", "status"}`` in camera pixels and
     image headings; ``true_px``: ``(N, 2)`` camera pixels of the true positions; ``strip``:
@@ -91,8 +99,16 @@ def draw_overlay(img: np.ndarray, scale_px: float, seen: list[dict], true_px: np
         cv2.circle(img, c, radius, colour, 1, cv2.LINE_AA)
         tip = (int(round(x + 2.0 * radius * math.cos(h))), int(round(y + 2.0 * radius * math.sin(h))))
         cv2.line(img, c, tip, colour, 1, cv2.LINE_AA)
-        cv2.putText(img, str(r["id"]), (c[0] + radius + 2, c[1] - radius), cv2.FONT_HERSHEY_SIMPLEX, 0.45,
-                    colour, 1, cv2.LINE_AA)
+        cv2.putText(
+            img,
+            str(r["id"]),
+            (c[0] + radius + 2, c[1] - radius),
+            cv2.FONT_HERSHEY_SIMPLEX,
+            0.45,
+            colour,
+            1,
+            cv2.LINE_AA,
+        )
     cv2.putText(img, text, (8, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 1, cv2.LINE_AA)
     if strip is not None:
         h, w = img.shape[:2]
@@ -100,7 +116,9 @@ def draw_overlay(img: np.ndarray, scale_px: float, seen: list[dict], true_px: np
         img[y0:, :] = (30, 30, 30)
         for rise, fall in np.asarray(strip["edges"]).reshape(-1, 2):
             # an object across the seam (fall > pi) is drawn in two pieces
-            for a, b in ((rise, min(fall, math.pi)), (-math.pi, fall - 2 * math.pi)) if fall > math.pi else ((rise, fall),):
+            for a, b in (
+                ((rise, min(fall, math.pi)), (-math.pi, fall - 2 * math.pi)) if fall > math.pi else ((rise, fall),)
+            ):
                 if b <= a:
                     continue
                 x1, x0 = _angle_x(a, w), _angle_x(b, w)
@@ -108,13 +126,17 @@ def draw_overlay(img: np.ndarray, scale_px: float, seen: list[dict], true_px: np
         anc = strip.get("anchor")
         if anc is not None:
             rise, fall = anc
-            for a, b in ((rise, min(fall, math.pi)), (-math.pi, fall - 2 * math.pi)) if fall > math.pi else ((rise, fall),):
+            for a, b in (
+                ((rise, min(fall, math.pi)), (-math.pi, fall - 2 * math.pi)) if fall > math.pi else ((rise, fall),)
+            ):
                 if b > a:
-                    cv2.rectangle(img, (int(_angle_x(b, w)), y0 + 1), (int(math.ceil(_angle_x(a, w))), y0 + 6),
-                                  (0, 140, 255), -1)
+                    cv2.rectangle(
+                        img, (int(_angle_x(b, w)), y0 + 1), (int(math.ceil(_angle_x(a, w))), y0 + 6), (0, 140, 255), -1
+                    )
         cv2.line(img, (w // 2, y0), (w // 2, h - 1), (0, 0, 255), 1)
-        cv2.putText(img, f"robot {strip['robot']}", (4, y0 - 4), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (255, 255, 255), 1,
-                    cv2.LINE_AA)
+        cv2.putText(
+            img, f"robot {strip['robot']}", (4, y0 - 4), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (255, 255, 255), 1, cv2.LINE_AA
+        )
     return img
 
 
@@ -147,13 +169,13 @@ def _avi_header_chunks(data: bytes) -> tuple[int | None, int | None]:
         nonlocal avih, strh
         pos = start
         while pos + 8 <= end:
-            tag, size = data[pos:pos + 4], struct.unpack_from("<I", data, pos + 4)[0]
+            tag, size = data[pos : pos + 4], struct.unpack_from("<I", data, pos + 4)[0]
             body = pos + 8
-            if tag == b"LIST" and data[body:body + 4] in (b"hdrl", b"strl"):
+            if tag == b"LIST" and data[body : body + 4] in (b"hdrl", b"strl"):
                 walk(body + 4, min(end, body + size))
             elif tag == b"avih" and avih is None:
                 avih = body
-            elif tag == b"strh" and strh is None and data[body:body + 4] == b"vids":
+            elif tag == b"strh" and strh is None and data[body : body + 4] == b"vids":
                 strh = body
             pos = body + size + (size & 1)  # chunks are padded to even sizes
 

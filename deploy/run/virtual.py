@@ -23,10 +23,15 @@ class VirtualAgents:
         v = self.settings = cfg.virtual
         a = self.radius_m = cfg.admin.panorama.robot_radius_m
         anchor = anchor_m or (0.0, 0.0)
-        self.flock = VirtualFlock(v.agents, cfg.loop.model, cfg.run.frame_period_s / TIME_UNIT_S,
-                                  np.random.default_rng([cfg.run.seed, v.seed, 0x717]),
-                                  anchor_xy_a=(anchor[0] / a, anchor[1] / a), disc_radius_a=v.disc_radius_a,
-                                  min_separation_a=v.min_separation_a)
+        self.flock = VirtualFlock(
+            v.agents,
+            cfg.loop.model,
+            cfg.run.frame_period_s / TIME_UNIT_S,
+            np.random.default_rng([cfg.run.seed, v.seed, 0x717]),
+            anchor_xy_a=(anchor[0] / a, anchor[1] / a),
+            disc_radius_a=v.disc_radius_a,
+            min_separation_a=v.min_separation_a,
+        )
 
     @property
     def positions_a(self) -> np.ndarray:
@@ -37,8 +42,13 @@ class VirtualAgents:
         """``(M, 2)`` arena metres, a fresh array (a background thread may keep it)."""
         return self.flock.positions * self.radius_m
 
-    def step(self, seen_xy_m: np.ndarray, seen_h: np.ndarray, anchor_m: tuple[float, float] | None,
-             anchor_disc_m: np.ndarray | None) -> None:
+    def step(
+        self,
+        seen_xy_m: np.ndarray,
+        seen_h: np.ndarray,
+        anchor_m: tuple[float, float] | None,
+        anchor_disc_m: np.ndarray | None,
+    ) -> None:
         """One frame: the robots as vision saw them (``(N, 2)`` m, ``(N,)`` rad, NaN where
         unseen), a moving anchor this frame (m) and the anchor as a disc among the agents
         (``(1, 2)`` m) when it is seen as an individual."""

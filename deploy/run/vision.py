@@ -49,15 +49,29 @@ class RunVision:
             return None
         return np.array([where], dtype=np.float64)
 
-    def see(self, raw: np.ndarray, scene_ns: int, frame_index: int, anchor_m: tuple[float, float] | None,
-            virtual_m: np.ndarray | None, anchor_disc_m: np.ndarray | None) -> FrameResult:
+    def see(
+        self,
+        raw: np.ndarray,
+        scene_ns: int,
+        frame_index: int,
+        anchor_m: tuple[float, float] | None,
+        virtual_m: np.ndarray | None,
+        anchor_disc_m: np.ndarray | None,
+    ) -> FrameResult:
         """Frame ``frame_index`` (``raw``: the camera's ``(H, W)`` RG10 mosaic at scene time
         ``scene_ns``): poses and every robot's panorama, with the virtual agents ``(M, 2)``
         and the anchor's disc ``(1, 2)`` (m) among what the robots see."""
-        discs = virtual_m if anchor_disc_m is None else (
-            anchor_disc_m if virtual_m is None else np.vstack([virtual_m, anchor_disc_m]))
-        return self.admin.process(Frame(raw, scene_ns / NS, frame_index, "BayerRG10"), virtual_agents_m=discs,
-                                  anchor_m=anchor_m, anchor_channel=self.cfg.anchor.seen_as != "individual")
+        discs = (
+            virtual_m
+            if anchor_disc_m is None
+            else (anchor_disc_m if virtual_m is None else np.vstack([virtual_m, anchor_disc_m]))
+        )
+        return self.admin.process(
+            Frame(raw, scene_ns / NS, frame_index, "BayerRG10"),
+            virtual_agents_m=discs,
+            anchor_m=anchor_m,
+            anchor_channel=self.cfg.anchor.seen_as != "individual",
+        )
 
     @staticmethod
     def to_publish(res: FrameResult, robots: list[int], inactive: set[int]) -> tuple[list[int], list[float], list]:

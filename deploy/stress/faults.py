@@ -67,11 +67,11 @@ from shared.wire import (
 )
 
 NS = 1_000_000_000
-HOLD_S = 1.0          # how long a lasting fault (partition, mute, a tapped data plane) is held
-SIGSTOP_S = 2.0       # the administrator's stall in sigstop-admin (issue 17, defect 2)
+HOLD_S = 1.0  # how long a lasting fault (partition, mute, a tapped data plane) is held
+SIGSTOP_S = 2.0  # the administrator's stall in sigstop-admin (issue 17, defect 2)
 STOP_GOAL_MS = 300.0
 RESUME_GOAL_MS = 3000.0
-FOREIGN_OBSERVE_S = 1.5   # how long foreign-control watches for any effect
+FOREIGN_OBSERVE_S = 1.5  # how long foreign-control watches for any effect
 # The lab's world for `flock faults`: BOLTs that sleep after this much idle time (a real one
 # sleeps after minutes; short here so that robot-asleep fits in a scenario).
 SLEEP_IDLE_S = 2.5
@@ -90,7 +90,7 @@ class Watch:
     def __init__(self, lab: Lab) -> None:
         self.lab = lab
         self.seen: dict[int, list[tuple[str, int]]] = {r: [] for r in range(lab.n)}
-        self.held: set[int] = set()   # robots the world ever reported held for a dead client
+        self.held: set[int] = set()  # robots the world ever reported held for a dead client
 
     def poll(self) -> None:
         st = self.lab.world_state()
@@ -177,10 +177,18 @@ class Scenario:
     stop_timeout_s: float = 10.0
 
     def row(self) -> dict:
-        return {"scenario": self.name, "doc": self.doc, "affected": self.affected,
-                "detect": [f"{s}:{k}" for s, k in self.detect], "evidence": self.evidence,
-                "lasting": self.heal is not None, "hold_s": self.hold_s, "needs": list(self.needs),
-                "must_not_end": list(self.must_not_end), "no_worker_lost": self.no_worker_lost}
+        return {
+            "scenario": self.name,
+            "doc": self.doc,
+            "affected": self.affected,
+            "detect": [f"{s}:{k}" for s, k in self.detect],
+            "evidence": self.evidence,
+            "lasting": self.heal is not None,
+            "hold_s": self.hold_s,
+            "needs": list(self.needs),
+            "must_not_end": list(self.must_not_end),
+            "no_worker_lost": self.no_worker_lost,
+        }
 
 
 def _kill_worker(c: Ctx) -> None:
@@ -213,8 +221,9 @@ def _frame_fields(c: Ctx) -> dict:
 
 
 def _panorama_frame(robot: int, epoch: int, seq: int, capture_ns: int, anchor: bool = True) -> bytes:
-    pans = compute_panoramas([[0.0, 0.0], [0.3, 0.0], [0.0, 0.4]], [0.0, 1.0, 2.0],
-                             anchor=(0.0, 0.0) if anchor else None)
+    pans = compute_panoramas(
+        [[0.0, 0.0], [0.3, 0.0], [0.0, 0.4]], [0.0, 1.0, 2.0], anchor=(0.0, 0.0) if anchor else None
+    )
     return encode_panorama(PanoramaMsg(robot, epoch, seq, capture_ns, capture_ns, 0.0, pans[0]))
 
 
@@ -225,22 +234,27 @@ def _future_frame(c: Ctx) -> None:
 
 def _oversized_frame(c: Ctx) -> None:
     f = _frame_fields(c)
-    rows = b"\x00" * (16 * ((2 * MAX_DATA_BYTES) // 16))   # well past the SUB's MAXMSGSIZE
-    body = msgpack.packb([WIRE_VERSION, int(Kind.PANORAMA), c.robot, f["epoch"], f["seq"], f["now"], f["now"], 0.0,
-                          True, rows], use_bin_type=True)
+    rows = b"\x00" * (16 * ((2 * MAX_DATA_BYTES) // 16))  # well past the SUB's MAXMSGSIZE
+    body = msgpack.packb(
+        [WIRE_VERSION, int(Kind.PANORAMA), c.robot, f["epoch"], f["seq"], f["now"], f["now"], 0.0, True, rows],
+        use_bin_type=True,
+    )
     c.lab.tap_inject(c.robot, [topic(c.robot) + body])
 
 
 def _stale_seq_frame(c: Ctx) -> None:
     f = _frame_fields(c)
-    c.lab.tap_inject(c.robot, [_panorama_frame(c.robot, f["epoch"], f["seq"] + 400, f["now"])], stamp_offset_ns=-10 * NS)
+    c.lab.tap_inject(
+        c.robot, [_panorama_frame(c.robot, f["epoch"], f["seq"] + 400, f["now"])], stamp_offset_ns=-10 * NS
+    )
 
 
 def _anchorless_frame(c: Ctx) -> None:
     f = _frame_fields(c)
     # stamped as it leaves: fresh when it arrives, so that it reaches the model
-    c.lab.tap_inject(c.robot, [_panorama_frame(c.robot, f["epoch"], f["seq"], f["now"], anchor=False)],
-                     stamp_offset_ns=0)
+    c.lab.tap_inject(
+        c.robot, [_panorama_frame(c.robot, f["epoch"], f["seq"], f["now"], anchor=False)], stamp_offset_ns=0
+    )
 
 
 def _heal_tap(c: Ctx) -> None:
@@ -286,18 +300,27 @@ def _foreign_control(c: Ctx) -> None:
     bystander = subprocess.Popen(["sleep", "600"])
     c.state["bystander"] = bystander
     now = time.monotonic_ns()
-    msgs = [HostStatus("x", now, {str(c.robot): 0}, {str(c.robot): 0}),
-            HostStatus(c.host, now, {str(c.robot): 2}, {str(c.robot): 9}),
-            Hello(c.robot, bystander.pid, "x", now, now), Hello(lab.n + 7, bystander.pid, "x", now, now),
-            Heartbeat(c.robot, lab.epoch(), now, 1, "stale"), Bye(c.robot, "foreign")]
+    msgs = [
+        HostStatus("x", now, {str(c.robot): 0}, {str(c.robot): 0}),
+        HostStatus(c.host, now, {str(c.robot): 2}, {str(c.robot): 9}),
+        Hello(c.robot, bystander.pid, "x", now, now),
+        Hello(lab.n + 7, bystander.pid, "x", now, now),
+        Heartbeat(c.robot, lab.epoch(), now, 1, "stale"),
+        Bye(c.robot, "foreign"),
+    ]
     ids = [b"host-x", b"host-" + c.host.encode(), b"robot-%d" % c.robot, b"robot-%d" % (lab.n + 7)]
     keys: list = [None]
     if lab.curve:
         kd = lab.workdir / "keys"
         pub, sec = load_secret(kd / f"host-{c.host}.key_secret")
         keys.append([load_public(kd / "admin.key").decode(), pub.decode(), sec.decode()])
-    arg = {"endpoint": lab.events_of("admin", "ready")[-1]["control"], "ids": [i.hex() for i in ids],
-           "messages": [encode_control(m).hex() for m in msgs], "keys": keys, "linger_s": 0.5}
+    arg = {
+        "endpoint": lab.events_of("admin", "ready")[-1]["control"],
+        "ids": [i.hex() for i in ids],
+        "messages": [encode_control(m).hex() for m in msgs],
+        "keys": keys,
+        "linger_s": 0.5,
+    }
     p = subprocess.Popen(lab.net.prefix("cam") + [sys.executable, "-c", _SENDER, json.dumps(arg)])
     try:
         lab.wait(lambda: p.poll() is not None, 20, "the foreign sender")
@@ -309,49 +332,155 @@ def _foreign_control(c: Ctx) -> None:
         raise RuntimeError(f"the foreign sender failed (status {p.returncode})")
 
 
-TABLE: dict[str, Scenario] = {s.name: s for s in (
-    Scenario("kill-worker", "SIGKILL one worker; its host agent releases the robot (the world keeps a dead "
-             "client's link, as BlueZ does) and restarts the worker", "robot", _kill_worker,
-             detect=(("agent-{host}", "exited"), ("agent-{host}", "released"))),
-    Scenario("kill-worker-held", "kill-worker, counted only where the world kept the dead worker's link up "
-             "(held_ms: kill -> released)", "robot", _kill_worker,
-             detect=(("agent-{host}", "exited"), ("agent-{host}", "released")), needs=("held",)),
-    Scenario("relay-client-gone", "SIGKILL the worker of the robot behind the project's relay: its TCP client is "
-             "gone, and the relay (or the agent's release) must stop and disconnect the robot", "relay",
-             _kill_worker, detect=(("agent-{host}", "exited"), ("agent-{host}", "released")), needs=("relay",)),
-    Scenario("kill-admin", "SIGKILL the administrator; the lab restarts it", "all",
-             lambda c: c.lab.kill("admin", signal.SIGKILL), detect=(("supervisor", "admin"),)),
-    Scenario("kill-world", "SIGKILL the world (every BOLT and link); the lab restarts it", "all",
-             lambda c: c.lab.kill("world", signal.SIGKILL), detect=(("supervisor", "world"),), evidence="worker"),
-    Scenario("sigstop-worker", "SIGSTOP one worker (hung); its agent's watchdog kills it", "robot", _sigstop_worker,
-             detect=(("agent-{host}", "killed"), ("admin", "lost"))),
-    Scenario("sigstop-admin", f"SIGSTOP the administrator {SIGSTOP_S:g} s, then SIGCONT: nothing may blame its "
-             "peers for its own stall", "all", _sigstop_admin, heal=_sigcont_admin, hold_s=SIGSTOP_S,
-             must_not_end=("admin", "world", "workers"), no_worker_lost=True),
-    Scenario("partition-host", "cut one host's lab network link, heal it", "host", _partition, heal=_unpartition,
-             detect=(("admin", "lost"), ("admin", "host-lost")), hold_s=HOLD_S, needs=("netns",)),
-    Scenario("bolt-mute", "one BOLT ignores everything (a hung robot); the worker's link gives up on it",
-             "robot", lambda c: c.lab.world.fault(c.robot, "mute"), heal=lambda c: c.lab.world.fault(c.robot, "ok"),
-             evidence="worker", hold_s=HOLD_S),
-    Scenario("bolt-drop", "one BOLT's link drops (radio loss)", "robot", lambda c: c.lab.world.fault(c.robot, "drop")),
-    Scenario("robot-asleep", f"one BOLT muted past its idle sleep ({SLEEP_IDLE_S:g} s): when it answers again it "
-             "is asleep, and its worker must wake it", "robot", lambda c: c.lab.world.fault(c.robot, "mute"),
-             heal=lambda c: c.lab.world.fault(c.robot, "ok"), evidence="worker", hold_s=SLEEP_IDLE_S + 0.5,
-             needs=("sleep",)),
-    Scenario("future-frame", "the victim host's data plane taken over; its robot gets one panorama stamped 30 s "
-             "ahead, then nothing until the heal", "host", _future_frame, heal=_heal_tap, hold_s=HOLD_S,
-             needs=("tap",), must_not_end=("admin", "workers"), no_worker_lost=True),
-    Scenario("oversized-frame", "as future-frame, with one frame of twice the SUB's MAXMSGSIZE (libzmq drops that "
-             "connection)", "host", _oversized_frame, heal=_heal_tap, hold_s=HOLD_S, needs=("tap",),
-             must_not_end=("admin", "workers"), no_worker_lost=True),
-    Scenario("stale-seq-frame", "as future-frame, with one stale frame whose sequence is 400 ahead", "host",
-             _stale_seq_frame, heal=_heal_tap, hold_s=HOLD_S, needs=("tap",), must_not_end=("admin", "workers"), no_worker_lost=True),
-    Scenario("anchorless-frame", "as future-frame, with one wire-valid panorama without its anchor channel", "host",
-             _anchorless_frame, heal=_heal_tap, hold_s=HOLD_S, needs=("tap",), must_not_end=("admin", "workers"), no_worker_lost=True),
-    Scenario("foreign-control", "plaintext DEALERs (and one holding a host's key) send HostStatus, Hello claiming a "
-             "bystander's pid, Heartbeat, Bye as host-x, host-<h>, robot-<id>: nothing may stop, end or be killed",
-             "none", _foreign_control, must_not_end=("admin", "world", "workers"), no_worker_lost=True),
-)}
+TABLE: dict[str, Scenario] = {
+    s.name: s
+    for s in (
+        Scenario(
+            "kill-worker",
+            "SIGKILL one worker; its host agent releases the robot (the world keeps a dead "
+            "client's link, as BlueZ does) and restarts the worker",
+            "robot",
+            _kill_worker,
+            detect=(("agent-{host}", "exited"), ("agent-{host}", "released")),
+        ),
+        Scenario(
+            "kill-worker-held",
+            "kill-worker, counted only where the world kept the dead worker's link up (held_ms: kill -> released)",
+            "robot",
+            _kill_worker,
+            detect=(("agent-{host}", "exited"), ("agent-{host}", "released")),
+            needs=("held",),
+        ),
+        Scenario(
+            "relay-client-gone",
+            "SIGKILL the worker of the robot behind the project's relay: its TCP client is "
+            "gone, and the relay (or the agent's release) must stop and disconnect the robot",
+            "relay",
+            _kill_worker,
+            detect=(("agent-{host}", "exited"), ("agent-{host}", "released")),
+            needs=("relay",),
+        ),
+        Scenario(
+            "kill-admin",
+            "SIGKILL the administrator; the lab restarts it",
+            "all",
+            lambda c: c.lab.kill("admin", signal.SIGKILL),
+            detect=(("supervisor", "admin"),),
+        ),
+        Scenario(
+            "kill-world",
+            "SIGKILL the world (every BOLT and link); the lab restarts it",
+            "all",
+            lambda c: c.lab.kill("world", signal.SIGKILL),
+            detect=(("supervisor", "world"),),
+            evidence="worker",
+        ),
+        Scenario(
+            "sigstop-worker",
+            "SIGSTOP one worker (hung); its agent's watchdog kills it",
+            "robot",
+            _sigstop_worker,
+            detect=(("agent-{host}", "killed"), ("admin", "lost")),
+        ),
+        Scenario(
+            "sigstop-admin",
+            f"SIGSTOP the administrator {SIGSTOP_S:g} s, then SIGCONT: nothing may blame its peers for its own stall",
+            "all",
+            _sigstop_admin,
+            heal=_sigcont_admin,
+            hold_s=SIGSTOP_S,
+            must_not_end=("admin", "world", "workers"),
+            no_worker_lost=True,
+        ),
+        Scenario(
+            "partition-host",
+            "cut one host's lab network link, heal it",
+            "host",
+            _partition,
+            heal=_unpartition,
+            detect=(("admin", "lost"), ("admin", "host-lost")),
+            hold_s=HOLD_S,
+            needs=("netns",),
+        ),
+        Scenario(
+            "bolt-mute",
+            "one BOLT ignores everything (a hung robot); the worker's link gives up on it",
+            "robot",
+            lambda c: c.lab.world.fault(c.robot, "mute"),
+            heal=lambda c: c.lab.world.fault(c.robot, "ok"),
+            evidence="worker",
+            hold_s=HOLD_S,
+        ),
+        Scenario(
+            "bolt-drop", "one BOLT's link drops (radio loss)", "robot", lambda c: c.lab.world.fault(c.robot, "drop")
+        ),
+        Scenario(
+            "robot-asleep",
+            f"one BOLT muted past its idle sleep ({SLEEP_IDLE_S:g} s): when it answers again it "
+            "is asleep, and its worker must wake it",
+            "robot",
+            lambda c: c.lab.world.fault(c.robot, "mute"),
+            heal=lambda c: c.lab.world.fault(c.robot, "ok"),
+            evidence="worker",
+            hold_s=SLEEP_IDLE_S + 0.5,
+            needs=("sleep",),
+        ),
+        Scenario(
+            "future-frame",
+            "the victim host's data plane taken over; its robot gets one panorama stamped 30 s "
+            "ahead, then nothing until the heal",
+            "host",
+            _future_frame,
+            heal=_heal_tap,
+            hold_s=HOLD_S,
+            needs=("tap",),
+            must_not_end=("admin", "workers"),
+            no_worker_lost=True,
+        ),
+        Scenario(
+            "oversized-frame",
+            "as future-frame, with one frame of twice the SUB's MAXMSGSIZE (libzmq drops that connection)",
+            "host",
+            _oversized_frame,
+            heal=_heal_tap,
+            hold_s=HOLD_S,
+            needs=("tap",),
+            must_not_end=("admin", "workers"),
+            no_worker_lost=True,
+        ),
+        Scenario(
+            "stale-seq-frame",
+            "as future-frame, with one stale frame whose sequence is 400 ahead",
+            "host",
+            _stale_seq_frame,
+            heal=_heal_tap,
+            hold_s=HOLD_S,
+            needs=("tap",),
+            must_not_end=("admin", "workers"),
+            no_worker_lost=True,
+        ),
+        Scenario(
+            "anchorless-frame",
+            "as future-frame, with one wire-valid panorama without its anchor channel",
+            "host",
+            _anchorless_frame,
+            heal=_heal_tap,
+            hold_s=HOLD_S,
+            needs=("tap",),
+            must_not_end=("admin", "workers"),
+            no_worker_lost=True,
+        ),
+        Scenario(
+            "foreign-control",
+            "plaintext DEALERs (and one holding a host's key) send HostStatus, Hello claiming a "
+            "bystander's pid, Heartbeat, Bye as host-x, host-<h>, robot-<id>: nothing may stop, end or be killed",
+            "none",
+            _foreign_control,
+            must_not_end=("admin", "world", "workers"),
+            no_worker_lost=True,
+        ),
+    )
+}
 SCENARIOS = tuple(TABLE)
 
 
@@ -399,8 +528,9 @@ def run_scenario(lab: Lab, name: str, timeout_s: float = 30.0) -> dict:
     host = lab.tapped_host or lab.host_names[-1]
     victims = [p.robot for p in lab.plan.placements if p.host == host]
     c = Ctx(lab, lab.relay_robot if sc.affected == "relay" else victims[0], host, victims)
-    affected = {"robot": [c.robot], "relay": [c.robot], "host": victims, "all": list(range(lab.n)),
-                "none": []}[sc.affected]
+    affected = {"robot": [c.robot], "relay": [c.robot], "host": victims, "all": list(range(lab.n)), "none": []}[
+        sc.affected
+    ]
     result: dict = {"scenario": name, "robots": affected, "stop_evidence": sc.evidence}
     t0 = time.monotonic_ns()
     c.state["healed"] = sc.heal is None
@@ -415,7 +545,7 @@ def run_scenario(lab: Lab, name: str, timeout_s: float = 30.0) -> dict:
     finally:
         if not c.state["healed"]:
             try:
-                sc.heal(c)   # type: ignore[misc]
+                sc.heal(c)  # type: ignore[misc]
             except Exception as exc:  # the heal's own failure is part of the report
                 result.setdefault("error", f"heal: {exc}")
         by = c.state.get("bystander")
@@ -433,9 +563,17 @@ def run_scenario(lab: Lab, name: str, timeout_s: float = 30.0) -> dict:
     stop_ok = sc.affected == "none" or result.get("stop_ms", math.inf) <= STOP_GOAL_MS
     resume_ok = sc.affected == "none" or result.get("resume_ms", math.inf) <= RESUME_GOAL_MS
     lost_ok = not sc.no_worker_lost or result["admin_lost"] == 0
-    result["ok"] = bool("error" not in result and stop_ok and resume_ok and lost_ok and result["stale_acted"] == 0
-                        and not result.get("moved_during_fault", False) and not result["ended"]
-                        and not result.get("disturbed") and not result.get("bystander_killed"))
+    result["ok"] = bool(
+        "error" not in result
+        and stop_ok
+        and resume_ok
+        and lost_ok
+        and result["stale_acted"] == 0
+        and not result.get("moved_during_fault", False)
+        and not result["ended"]
+        and not result.get("disturbed")
+        and not result.get("bystander_killed")
+    )
     return result
 
 
@@ -445,8 +583,9 @@ def _stop_time(lab: Lab, sc: Scenario, watch: Watch, robot: int, t0: int) -> int
     return _worker_stop_report(lab, robot, t0)
 
 
-def _stop_and_resume(lab: Lab, sc: Scenario, c: Ctx, watch: Watch, affected: list[int], t0: int, timeout_s: float,
-                     result: dict) -> None:
+def _stop_and_resume(
+    lab: Lab, sc: Scenario, c: Ctx, watch: Watch, affected: list[int], t0: int, timeout_s: float, result: dict
+) -> None:
     def stopped() -> bool:
         watch.poll()
         return all(_stop_time(lab, sc, watch, r, t0) is not None for r in affected)
@@ -455,8 +594,11 @@ def _stop_and_resume(lab: Lab, sc: Scenario, c: Ctx, watch: Watch, affected: lis
     stops = {r: _stop_time(lab, sc, watch, r, t0) for r in affected}
     result["stop_ms"] = round((max(stops.values()) - t0) / 1e6, 1)
     if sc.name == "bolt-mute":
-        lab.wait(lambda: (watch.poll(), all(watch.first(r, ("down",), t0) for r in affected))[1], timeout_s,
-                 "the muted BOLT's link to drop")
+        lab.wait(
+            lambda: (watch.poll(), all(watch.first(r, ("down",), t0) for r in affected))[1],
+            timeout_s,
+            "the muted BOLT's link to drop",
+        )
         result["link_dropped_ms"] = round((max(watch.first(r, ("down",), t0) for r in affected) - t0) / 1e6, 1)
     end_ns = t0
     if sc.heal is not None:
@@ -466,8 +608,7 @@ def _stop_and_resume(lab: Lab, sc: Scenario, c: Ctx, watch: Watch, affected: lis
         hold_until = start + sc.hold_s
         lab.wait(lambda: (watch.poll(), time.monotonic() >= hold_until)[1], sc.hold_s + 5, "the fault held")
         # Nothing may have started moving while the fault held.
-        result["moved_during_fault"] = any(watch.first(r, ("go",), max(stops.values())) is not None
-                                           for r in affected)
+        result["moved_during_fault"] = any(watch.first(r, ("go",), max(stops.values())) is not None for r in affected)
         sc.heal(c)
         c.state["healed"] = True
         end_ns = time.monotonic_ns()
@@ -480,8 +621,10 @@ def _stop_and_resume(lab: Lab, sc: Scenario, c: Ctx, watch: Watch, affected: lis
 
     def recovered() -> bool:
         watch.poll()
-        return all(watch.first(r, ("go",), max(end_ns, stops[r])) is not None for r in affected) and \
-            set(affected) <= lab.driving()
+        return (
+            all(watch.first(r, ("go",), max(end_ns, stops[r])) is not None for r in affected)
+            and set(affected) <= lab.driving()
+        )
 
     lab.wait(recovered, timeout_s, f"{sc.name}: driving again")
     goes = [watch.first(r, ("go",), max(end_ns, stops[r])) for r in affected]
@@ -521,8 +664,11 @@ def _detection(lab: Lab, sc: Scenario, c: Ctx, watch: Watch, affected: list[int]
         if src == "supervisor":
             times += [t for t, _ in lab.procs[kind].exits if t >= t0][:1]
         else:
-            times += [e["at_ns"] for e in lab.events_of(src, kind, t0)
-                      if kind.startswith("host") or e.get("robot") in affected][:1]
+            times += [
+                e["at_ns"]
+                for e in lab.events_of(src, kind, t0)
+                if kind.startswith("host") or e.get("robot") in affected
+            ][:1]
     reports = [_worker_stop_report(lab, r, t0) for r in affected]
     times += [t for t in reports if t is not None]
     # A worker that commanded a stop had noticed, even where its report cannot reach the
@@ -536,8 +682,16 @@ def _detection(lab: Lab, sc: Scenario, c: Ctx, watch: Watch, affected: list[int]
 def faults_lab(workdir, hosts: int = 2, robots_per_host: int = 2, netns: bool | None = None, **kw) -> Lab:
     """The lab `flock faults` runs its scenarios in: the data tap on the last host, its last
     robot behind the project's relay, BOLTs that sleep after :data:`SLEEP_IDLE_S` idle."""
-    return Lab(workdir, hosts=hosts, robots_per_host=robots_per_host, netns=netns, tap=True, relay=True,
-               world_power={"sleep_after_idle_s": SLEEP_IDLE_S, "will_sleep_notice_s": SLEEP_NOTICE_S}, **kw)
+    return Lab(
+        workdir,
+        hosts=hosts,
+        robots_per_host=robots_per_host,
+        netns=netns,
+        tap=True,
+        relay=True,
+        world_power={"sleep_after_idle_s": SLEEP_IDLE_S, "will_sleep_notice_s": SLEEP_NOTICE_S},
+        **kw,
+    )
 
 
 def run_all(lab: Lab, names=SCENARIOS) -> list[dict]:
@@ -550,27 +704,38 @@ def main(args) -> int:
     if bad:
         raise InputError(f"--only {bad[0]!r}: scenarios are {', '.join(SCENARIOS)}")
     with tempfile.TemporaryDirectory(prefix="visflock-faults-") as d:
-        with faults_lab(d, hosts=args.hosts, robots_per_host=args.robots_per_host,
-                        netns=False if args.loopback else None) as lab:
+        with faults_lab(
+            d, hosts=args.hosts, robots_per_host=args.robots_per_host, netns=False if args.loopback else None
+        ) as lab:
             results = run_all(lab, names)
             mode = "network namespaces" if lab.netns else "loopback"
-    out = {"network": mode, "hosts": args.hosts, "robots": args.hosts * args.robots_per_host,
-           "goal_stop_ms": STOP_GOAL_MS, "goal_resume_ms": RESUME_GOAL_MS,
-           "table": [TABLE[n].row() for n in names], "scenarios": results}
+    out = {
+        "network": mode,
+        "hosts": args.hosts,
+        "robots": args.hosts * args.robots_per_host,
+        "goal_stop_ms": STOP_GOAL_MS,
+        "goal_resume_ms": RESUME_GOAL_MS,
+        "table": [TABLE[n].row() for n in names],
+        "scenarios": results,
+    }
     if args.json:
         print(json.dumps(out, indent=2))
     else:
-        print(f"fault scenarios on {mode}: {out['robots']} robots over {args.hosts} host agents, CURVE "
-              f"(goals: stop <= {STOP_GOAL_MS:g} ms, resume <= {RESUME_GOAL_MS:g} ms)")
+        print(
+            f"fault scenarios on {mode}: {out['robots']} robots over {args.hosts} host agents, CURVE "
+            f"(goals: stop <= {STOP_GOAL_MS:g} ms, resume <= {RESUME_GOAL_MS:g} ms)"
+        )
         print(f"{'scenario':<18}{'detect_ms':>10}{'stop_ms':>9}{'resume_ms':>10}{'stale':>6}  evidence  ok")
         for r in results:
             if "skipped" in r:
                 print(f"{r['scenario']:<18}  skipped: {r['skipped']}")
                 continue
             why = r.get("error") or (f"ended {', '.join(r['ended'])}" if r["ended"] else "")
-            print(f"{r['scenario']:<18}{_f(r.get('detect_ms')):>10}{_f(r.get('stop_ms')):>9}"
-                  f"{_f(r.get('resume_ms')):>10}{r['stale_acted']:>6}  {r['stop_evidence']:<9} "
-                  f"{'yes' if r['ok'] else 'NO ' + why}")
+            print(
+                f"{r['scenario']:<18}{_f(r.get('detect_ms')):>10}{_f(r.get('stop_ms')):>9}"
+                f"{_f(r.get('resume_ms')):>10}{r['stale_acted']:>6}  {r['stop_evidence']:<9} "
+                f"{'yes' if r['ok'] else 'NO ' + why}"
+            )
     return 0 if all(r.get("ok", True) for r in results) else 1
 
 

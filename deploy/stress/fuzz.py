@@ -64,18 +64,35 @@ FLEET_40 = Path(__file__).resolve().parents[1] / "examples" / "fleet-40.toml"
 def _examples():
     pans = compute_panoramas([[0, 0], [3, 0], [0, 4], [-5, 1]], [0.0, 1.0, 2.0, 3.0], anchor=(0.0, 0.0))
     data = [encode_panorama(PanoramaMsg(0, 7, s, 10 + s, 20 + s, 0.5, pans[s % 4])) for s in range(4)]
-    control = [encode_control(m) for m in (
-        Hello(0, 1234, "h", 99, 5), Config(7, LoopSettings(), 11), ConfigAck(0, 7, 99),
-        FrameAck(0, 7, 12, 100, 110, 120, 130, 359, 18, 0, "ok"), Heartbeat(0, 7, 555, 1, "stale"),
-        Telemetry(0, 7, {"received": 10}, "up"), Stop(7, "end"), StopAck(0, 7, True), Enable(8, 4, 1000, 400_000_000),
-        Bye(0, "shutdown"), HostStatus("h1", 77, {"3": 0}, {"3": 1}))]
+    control = [
+        encode_control(m)
+        for m in (
+            Hello(0, 1234, "h", 99, 5),
+            Config(7, LoopSettings(), 11),
+            ConfigAck(0, 7, 99),
+            FrameAck(0, 7, 12, 100, 110, 120, 130, 359, 18, 0, "ok"),
+            Heartbeat(0, 7, 555, 1, "stale"),
+            Telemetry(0, 7, {"received": 10}, "up"),
+            Stop(7, "end"),
+            StopAck(0, 7, True),
+            Enable(8, 4, 1000, 400_000_000),
+            Bye(0, "shutdown"),
+            HostStatus("h1", 77, {"3": 0}, {"3": 1}),
+        )
+    ]
     return data, control
 
 
 _msgpack_values = st.recursive(
-    st.none() | st.booleans() | st.integers(-2**64, 2**64 - 1) | st.floats() | st.text(max_size=20) | st.binary(max_size=40),
+    st.none()
+    | st.booleans()
+    | st.integers(-(2**64), 2**64 - 1)
+    | st.floats()
+    | st.text(max_size=20)
+    | st.binary(max_size=40),
     lambda inner: st.lists(inner, max_size=12) | st.dictionaries(st.text(max_size=8), inner, max_size=6),
-    max_leaves=30)
+    max_leaves=30,
+)
 
 
 def _packed(v) -> bytes:
@@ -97,7 +114,7 @@ def mutated(draw, bases: list[bytes]) -> bytes:
         if op == 0:
             b[i] = draw(st.integers(0, 255))
         elif op == 1:
-            del b[i:i + draw(st.integers(1, 8))]
+            del b[i : i + draw(st.integers(1, 8))]
         elif op == 2:
             b[i:i] = draw(st.binary(min_size=1, max_size=8))
         else:
@@ -106,8 +123,12 @@ def mutated(draw, bases: list[bytes]) -> bytes:
 
 
 def _inputs(bases: list[bytes]):
-    return st.one_of(st.binary(max_size=300), mutated(bases), _msgpack_values.map(_packed),
-                     _msgpack_values.map(lambda v: b"pano/0/" + _packed(v)))
+    return st.one_of(
+        st.binary(max_size=300),
+        mutated(bases),
+        _msgpack_values.map(_packed),
+        _msgpack_values.map(lambda v: b"pano/0/" + _packed(v)),
+    )
 
 
 @st.composite
@@ -120,12 +141,43 @@ def fleet_texts(draw) -> str:
             del lines[i]
         elif op == 1 and "=" in lines[i]:
             key = lines[i].split("=", 1)[0]
-            value = draw(st.sampled_from(['-1', '0', '8', '1e309', '"x"', 'true', '[]', '{}', '"hci0"', '99999',
-                                          '"tcp://h:0"', '3.5', '""', '[[1,2,3]]', '"SB-0000"']))
+            value = draw(
+                st.sampled_from(
+                    [
+                        "-1",
+                        "0",
+                        "8",
+                        "1e309",
+                        '"x"',
+                        "true",
+                        "[]",
+                        "{}",
+                        '"hci0"',
+                        "99999",
+                        '"tcp://h:0"',
+                        "3.5",
+                        '""',
+                        "[[1,2,3]]",
+                        '"SB-0000"',
+                    ]
+                )
+            )
             lines[i] = f"{key}= {value}"
         elif op == 2:
-            lines.insert(i, draw(st.sampled_from(['bogus = 1', '[[robots]]\nname = "SB-2940"', '[[hosts]]',
-                                                  'name = "dup"', '[limits]\nper_adapter = 1'])))
+            lines.insert(
+                i,
+                draw(
+                    st.sampled_from(
+                        [
+                            "bogus = 1",
+                            '[[robots]]\nname = "SB-2940"',
+                            "[[hosts]]",
+                            'name = "dup"',
+                            "[limits]\nper_adapter = 1",
+                        ]
+                    )
+                ),
+            )
         else:
             lines[i] = lines[i][: draw(st.integers(0, len(lines[i])))]
     return "\n".join(lines)
@@ -151,13 +203,19 @@ class Counter:
         return out
 
     def as_dict(self) -> dict:
-        return {"cases": self.cases, "accepted": self.accepted, "rejected": self.rejected,
-                "crashes": len(self.crashes), "crash_examples": self.crashes}
+        return {
+            "cases": self.cases,
+            "accepted": self.accepted,
+            "rejected": self.rejected,
+            "crashes": len(self.crashes),
+            "crash_examples": self.crashes,
+        }
 
 
 def _hyp(n: int, seed: int):
-    return settings(max_examples=n, deadline=None, database=None, derandomize=True,
-                    suppress_health_check=list(HealthCheck))
+    return settings(
+        max_examples=n, deadline=None, database=None, derandomize=True, suppress_health_check=list(HealthCheck)
+    )
 
 
 def fuzz(cases: int, seed: int = 0, worker_sink=None) -> dict:
@@ -171,11 +229,26 @@ def fuzz(cases: int, seed: int = 0, worker_sink=None) -> dict:
         "world_request": (W.decode_request, world_bases, (ProtocolError,), None),
         "world_reply": (W.decode_reply, world_bases, (ProtocolError,), None),
         "world_poses": (W.decode_poses, world_bases, (ProtocolError,), None),
-        "subscription": (lambda b: topic_robot(b) if topic_robot(b) is not None else (_ for _ in ()).throw(
-            ProtocolError("not a robot topic")), [b"pano/3/", b"pano/12/"], (ProtocolError,), None),
+        "subscription": (
+            lambda b: (
+                topic_robot(b)
+                if topic_robot(b) is not None
+                else (_ for _ in ()).throw(ProtocolError("not a robot topic"))
+            ),
+            [b"pano/3/", b"pano/12/"],
+            (ProtocolError,),
+            None,
+        ),
     }
-    weights = {"panorama": 0.25, "control": 0.25, "world_request": 0.08, "world_reply": 0.08, "world_poses": 0.08,
-               "subscription": 0.08, "fleet": 0.18}
+    weights = {
+        "panorama": 0.25,
+        "control": 0.25,
+        "world_request": 0.08,
+        "world_reply": 0.08,
+        "world_poses": 0.08,
+        "subscription": 0.08,
+        "fleet": 0.18,
+    }
     report: dict = {}
     t0 = time.monotonic()
     for name, (fn, bases, rej, sink_kind) in targets.items():
@@ -215,12 +288,18 @@ class WorkerSink:
         self.router = self.ctx.socket(zmq.ROUTER)
         self.router.setsockopt(zmq.LINGER, 0)
         self.router.bind("inproc://fuzz-control")
-        link_cfg = LinkConfig(transport="tcp", name=world_info["names"][0], tcp_host=world_info["tcp_host"],
-                              tcp_port=world_info["tcp_port"], bt_adapter="fuzz")
+        link_cfg = LinkConfig(
+            transport="tcp",
+            name=world_info["names"][0],
+            tcp_host=world_info["tcp_host"],
+            tcp_port=world_info["tcp_port"],
+            bt_adapter="fuzz",
+        )
         self.link = SpheroLink(link_cfg)
         self.link.connect(timeout_s=30)
-        self.worker = Worker(WorkerConfig(robot=0, control="inproc://fuzz-control", link=link_cfg, yaw_offset_deg=0.0),
-                             link=self.link)
+        self.worker = Worker(
+            WorkerConfig(robot=0, control="inproc://fuzz-control", link=link_cfg, yaw_offset_deg=0.0), link=self.link
+        )
         self.ctl = ControlClient(self.ctx, "inproc://fuzz-control", 0, self.worker.cfg.sockets)
         # Configured for epoch 7 (the fuzz bases' epoch), never enabled by us.
         self.worker._on_control(encode_control(Config(7, LoopSettings(), time.monotonic_ns())), self.ctl)
@@ -265,8 +344,12 @@ def main(args) -> int:
         finally:
             stop(world, 5)
     moving = [e for e in bolt["events"] if e[0] == "go"]
-    report["robot"] = {"drive_commands": bolt["counts"]["drives"], "moving_commands": len(moving),
-                       "enable_leases_from_fuzz": sink.enabled_by_fuzz, "worker_counts": counts}
+    report["robot"] = {
+        "drive_commands": bolt["counts"]["drives"],
+        "moving_commands": len(moving),
+        "enable_leases_from_fuzz": sink.enabled_by_fuzz,
+        "worker_counts": counts,
+    }
     ok = report["total_crashes"] == 0 and (not moving or sink.enabled_by_fuzz > 0)
     report["ok"] = ok
     if args.json:
@@ -275,9 +358,13 @@ def main(args) -> int:
         print(f"fuzz: {report['total_cases']} cases in {report['seconds']} s, {report['total_crashes']} crashes")
         for k, v in report.items():
             if isinstance(v, dict) and "cases" in v:
-                print(f"  {k:<14} {v['cases']:>7} cases  {v['accepted']:>6} valid  {v['rejected']:>7} rejected  "
-                      f"{v['crashes']} crashes")
+                print(
+                    f"  {k:<14} {v['cases']:>7} cases  {v['accepted']:>6} valid  {v['rejected']:>7} rejected  "
+                    f"{v['crashes']} crashes"
+                )
         r = report["robot"]
-        print(f"  robot: {r['moving_commands']} moving drive commands, {r['drive_commands']} drive commands in all "
-              f"(stops), worker dropped {counts['invalid_dropped']} data / {counts['control_invalid']} control")
+        print(
+            f"  robot: {r['moving_commands']} moving drive commands, {r['drive_commands']} drive commands in all "
+            f"(stops), worker dropped {counts['invalid_dropped']} data / {counts['control_invalid']} control"
+        )
     return 0 if ok else 1

@@ -40,8 +40,9 @@ def main(args) -> int:
     samples: list[dict] = []
     actions: list[dict] = []
     with tempfile.TemporaryDirectory(prefix="visflock-soak-") as d:
-        with Lab(d, hosts=args.hosts, robots_per_host=args.robots_per_host,
-                 netns=False if args.loopback else None) as lab:
+        with Lab(
+            d, hosts=args.hosts, robots_per_host=args.robots_per_host, netns=False if args.loopback else None
+        ) as lab:
             lab.wait_driving(timeout_s=90)
             t_start = time.monotonic()
             next_action = t_start + rng.expovariate(1.0 / args.kill_every)
@@ -51,8 +52,11 @@ def main(args) -> int:
                 lab.pump(0.05)
                 now = time.monotonic()
                 if now >= next_sample:
-                    roles = {"world": lab.procs["world"].pid, "admin": lab.procs["admin"].pid,
-                             **{n: p.pid for n, p in lab.procs.items() if n.startswith("agent")}}
+                    roles = {
+                        "world": lab.procs["world"].pid,
+                        "admin": lab.procs["admin"].pid,
+                        **{n: p.pid for n, p in lab.procs.items() if n.startswith("agent")},
+                    }
                     s = {"t": round(now - t_start, 1)}
                     for role, pid in roles.items():
                         v = _proc(pid) if pid else None
@@ -105,14 +109,21 @@ def main(args) -> int:
         return {"first": same[0][1], "last": same[-1][1], "over_s": round(same[-1][0] - same[0][0], 1)}
 
     roles = ["world", "admin"] + sorted(n for n in samples[-1] if n.startswith("agent")) if samples else []
-    out = {"minutes": args.minutes, "robots": args.hosts * args.robots_per_host, "hosts": args.hosts,
-           "network": "network namespaces" if lab.netns else "loopback", "actions": len(actions),
-           "action_counts": {k: sum(a["action"] == k for a in actions) for k in {a["action"] for a in actions}},
-           "recovered_at_end": recovered, "stale_acted": stale,
-           "rss_kb": {r: growth(r, "rss_kb") for r in roles}, "fds": {r: growth(r, "fds") for r in roles},
-           "p99_ms_first_minute": float(np.median(first)) if first else None,
-           "p99_ms_last_minute": float(np.median(last)) if last else None,
-           "samples": samples}
+    out = {
+        "minutes": args.minutes,
+        "robots": args.hosts * args.robots_per_host,
+        "hosts": args.hosts,
+        "network": "network namespaces" if lab.netns else "loopback",
+        "actions": len(actions),
+        "action_counts": {k: sum(a["action"] == k for a in actions) for k in {a["action"] for a in actions}},
+        "recovered_at_end": recovered,
+        "stale_acted": stale,
+        "rss_kb": {r: growth(r, "rss_kb") for r in roles},
+        "fds": {r: growth(r, "fds") for r in roles},
+        "p99_ms_first_minute": float(np.median(first)) if first else None,
+        "p99_ms_last_minute": float(np.median(last)) if last else None,
+        "samples": samples,
+    }
     if args.json:
         print(json.dumps(out, indent=2))
     else:

@@ -49,15 +49,28 @@ def _params_array(params: ModelParams) -> np.ndarray:
 def _kernel_params(params: ModelParams) -> KernelParams:
     f = float
     return KernelParams(
-        k_att=f(params.k_att), k_par=f(params.k_par), k_anc=f(params.k_anc), eps=f(params.blind_spot_eps),
-        avoid=f(params.avoidance), avoid_distance=f(params.avoid_distance_a), avoid_strength=f(params.avoid_strength),
-        anchor=f(params.anchor), average=AVERAGE_CODES[params.average],
-        p_att=f(params.att_distance_power), p_par=f(params.par_distance_power), p_anc=f(params.anc_distance_power),
-        align_edges=f(params.alignment_at == "edges"), compensated=f(params.flow_frame == "compensated"),
-        gated=f(params.matching == "gated"), gate_rate=f(params.match_gate_rad_per_tu),
+        k_att=f(params.k_att),
+        k_par=f(params.k_par),
+        k_anc=f(params.k_anc),
+        eps=f(params.blind_spot_eps),
+        avoid=f(params.avoidance),
+        avoid_distance=f(params.avoid_distance_a),
+        avoid_strength=f(params.avoid_strength),
+        anchor=f(params.anchor),
+        average=AVERAGE_CODES[params.average],
+        p_att=f(params.att_distance_power),
+        p_par=f(params.par_distance_power),
+        p_anc=f(params.anc_distance_power),
+        align_edges=f(params.alignment_at == "edges"),
+        compensated=f(params.flow_frame == "compensated"),
+        gated=f(params.matching == "gated"),
+        gate_rate=f(params.match_gate_rad_per_tu),
         wide_formula=f(params.wide_objects == "formula"),
-        c_att=f(params.c_att), c_par=f(params.c_par), c_anc=f(params.c_anc),
-        k_div=f(params.k_div), blind_half=f(0.5 * params.blind_sector_rad),
+        c_att=f(params.c_att),
+        c_par=f(params.c_par),
+        c_anc=f(params.c_anc),
+        k_div=f(params.k_div),
+        blind_half=f(0.5 * params.blind_sector_rad),
         delay_now=f(params.delay_frame == "current"),
     )
 
@@ -78,8 +91,7 @@ class Terms:
 
     def heading_rate(self, params: ModelParams) -> float:
         """``k_att w_att + k_par w_par + k_anc w_anc + k_div w_div`` (rad per time unit), no noise."""
-        return kernels.heading_rate(self.attraction, self.alignment, self.anchor, self.looming,
-                                    kernel_params(params))
+        return kernels.heading_rate(self.attraction, self.alignment, self.anchor, self.looming, kernel_params(params))
 
 
 ZERO_TERMS = Terms(0.0, 0.0, 0.0, 0, 0, 0.0)
@@ -87,8 +99,14 @@ _NO_EDGES = np.zeros((0, 2))  # read only by the kernels
 _NO_ANCHOR = np.zeros(2)
 
 
-def perceive(now: Panorama, previous: Panorama | None, params: ModelParams, dt_tu: float,
-             heading_change_rad: float = 0.0, compiled: bool = False) -> Terms:
+def perceive(
+    now: Panorama,
+    previous: Panorama | None,
+    params: ModelParams,
+    dt_tu: float,
+    heading_change_rad: float = 0.0,
+    compiled: bool = False,
+) -> Terms:
     """The model terms from two consecutive panoramas of one robot.
 
     ``dt_tu``: time between ``previous`` and ``now`` (time units, > 0 when ``previous`` is
@@ -108,9 +126,19 @@ def perceive(now: Panorama, previous: Panorama | None, params: ModelParams, dt_t
     anchor = now.anchor if now.anchor is not None else _NO_ANCHOR
     size = max(edges.shape[0], prev.shape[0]) + 1
     w_att, w_par, w_anc, w_div, n_matched = k.perceive_edges(
-        edges, edges.shape[0], prev, prev.shape[0], previous is not None, float(anchor[0]), float(anchor[1]),
-        float(heading_change_rad), float(dt_tu) if previous is not None else 0.0, _kernel_params_array(params),
-        np.zeros(size, dtype=np.int64), np.zeros((size, 5)), np.zeros((10, size)),
+        edges,
+        edges.shape[0],
+        prev,
+        prev.shape[0],
+        previous is not None,
+        float(anchor[0]),
+        float(anchor[1]),
+        float(heading_change_rad),
+        float(dt_tu) if previous is not None else 0.0,
+        _kernel_params_array(params),
+        np.zeros(size, dtype=np.int64),
+        np.zeros((size, 5)),
+        np.zeros((10, size)),
     )
     return Terms(float(w_att), float(w_par), float(w_anc), int(edges.shape[0]), int(n_matched), float(w_div))
 

@@ -31,13 +31,29 @@ NAN = math.nan
 KernelParams = namedtuple(
     "KernelParams",
     [
-        "k_att", "k_par", "k_anc", "eps",
-        "avoid", "avoid_distance", "avoid_strength",
-        "anchor", "average",
-        "p_att", "p_par", "p_anc",
-        "align_edges", "compensated", "gated", "gate_rate", "wide_formula",
-        "c_att", "c_par", "c_anc",
-        "k_div", "blind_half", "delay_now",
+        "k_att",
+        "k_par",
+        "k_anc",
+        "eps",
+        "avoid",
+        "avoid_distance",
+        "avoid_strength",
+        "anchor",
+        "average",
+        "p_att",
+        "p_par",
+        "p_anc",
+        "align_edges",
+        "compensated",
+        "gated",
+        "gate_rate",
+        "wide_formula",
+        "c_att",
+        "c_par",
+        "c_anc",
+        "k_div",
+        "blind_half",
+        "delay_now",
     ],
 )
 
@@ -191,8 +207,7 @@ def _edge_directions(vx, vy, sin_a, cos_a, slot_trig, c):
     slot_trig[c, 3] = vy * cos_a + vx * sin_a
 
 
-def panoramas(px, py, heading, cos_h, sin_h, n_obs, radius, rise, fall, count, want_trig, slot_trig, edge_trig,
-              work):
+def panoramas(px, py, heading, cos_h, sin_h, n_obs, radius, rise, fall, count, want_trig, slot_trig, edge_trig, work):
     """Binary panoramas of the first ``n_obs`` of ``M`` discs of ``radius``, among all ``M``.
 
     ``px, py``: ``(M,)`` disc centres, observers first (any further discs are seen but do not
@@ -250,8 +265,9 @@ def panoramas(px, py, heading, cos_h, sin_h, n_obs, radius, rise, fall, count, w
                 if bearing != bearing:
                     _edge_directions(1.0, 0.0, sin_a, cos_a, slot_trig[i], c)
                 else:
-                    _edge_directions(ux * cos_h[i] + uy * sin_h[i], uy * cos_h[i] - ux * sin_h[i], sin_a, cos_a,
-                                     slot_trig[i], c)
+                    _edge_directions(
+                        ux * cos_h[i] + uy * sin_h[i], uy * cos_h[i] - ux * sin_h[i], sin_a, cos_a, slot_trig[i], c
+                    )
             if j < n_obs:
                 c = count[j]
                 if bearing != bearing:
@@ -265,8 +281,9 @@ def panoramas(px, py, heading, cos_h, sin_h, n_obs, radius, rise, fall, count, w
                     if bearing != bearing:
                         _edge_directions(1.0, 0.0, sin_a, cos_a, slot_trig[j], c)
                     else:
-                        _edge_directions(-ux * cos_h[j] - uy * sin_h[j], ux * sin_h[j] - uy * cos_h[j], sin_a,
-                                         cos_a, slot_trig[j], c)
+                        _edge_directions(
+                            -ux * cos_h[j] - uy * sin_h[j], ux * sin_h[j] - uy * cos_h[j], sin_a, cos_a, slot_trig[j], c
+                        )
     for i in range(n_obs):
         k = count[i]
         for q in range(k):
@@ -363,7 +380,7 @@ def power(x, p):
         return x
     if p == 2.0:
         return x * x
-    return x ** p
+    return x**p
 
 
 def normalise(total, n, average):
@@ -496,15 +513,15 @@ def alignment(rise, fall, k, trig, prev_rise, prev_fall, prev_half_sine, k_prev,
         s_hi = trig[q, 3]
         side = int_sin_b_trig(c_lo, s_lo, c_hi, s_hi, p.eps)
         if p.align_edges != 0.0:
-            value = ((-div * s_lo + flow * c_lo) * (1.0 + p.eps * c_lo)
-                     + (-div * s_hi + flow * c_hi) * (1.0 + p.eps * c_hi))
+            value = (-div * s_lo + flow * c_lo) * (1.0 + p.eps * c_lo) + (-div * s_hi + flow * c_hi) * (
+                1.0 + p.eps * c_hi
+            )
         else:
             value = -div * side + flow * int_cos_b_trig(rise[q], fall[q], c_lo, s_lo, c_hi, s_hi, p.eps)
         total += power(dist, p.p_par) * value
         if div > 0.0:
             looming -= div * side
-    return (p.c_par * normalise(total, n_matched, p.average), normalise(looming, n_matched, p.average),
-            n_matched)
+    return (p.c_par * normalise(total, n_matched, p.average), normalise(looming, n_matched, p.average), n_matched)
 
 
 def clip_blind_sector(rise, fall, k, half, out_rise, out_fall):
@@ -564,8 +581,25 @@ def half_sines(rise, fall, k, out):
         out[q] = half_width_sine(math.cos(rise[q]), math.sin(rise[q]), math.cos(fall[q]), math.sin(fall[q]))
 
 
-def perceive(rise, fall, k, prev_rise, prev_fall, prev_half_sine, k_prev, has_prev, anchor_half_sine,
-             anchor_cos_diff, dheading, dt, p, match, trig, trig_given, edges_buf):
+def perceive(
+    rise,
+    fall,
+    k,
+    prev_rise,
+    prev_fall,
+    prev_half_sine,
+    k_prev,
+    has_prev,
+    anchor_half_sine,
+    anchor_cos_diff,
+    dheading,
+    dt,
+    p,
+    match,
+    trig,
+    trig_given,
+    edges_buf,
+):
     """The model terms for one observer: ``(w_att, w_par, w_anc, w_div, n_matched)``.
 
     ``rise, fall``: this panorama's ``k`` objects; ``prev_*``: the previous panorama's
@@ -597,8 +631,9 @@ def perceive(rise, fall, k, prev_rise, prev_fall, prev_half_sine, k_prev, has_pr
     w_div = 0.0
     n_matched = 0
     if has_prev and dt > 0.0:
-        w_par, w_div, n_matched = alignment(rise, fall, k, trig, prev_rise, prev_fall, prev_half_sine, k_prev,
-                                            dheading, dt, p, match)
+        w_par, w_div, n_matched = alignment(
+            rise, fall, k, trig, prev_rise, prev_fall, prev_half_sine, k_prev, dheading, dt, p, match
+        )
     w_anc = 0.0
     if p.anchor != 0.0:
         w_anc = anchor_term(anchor_half_sine, anchor_cos_diff, p)
@@ -611,13 +646,35 @@ def params_from_array(a):
     field by field on every call (2.1 us, a quarter of a worker's model step) and an array in
     0.1 us. Every field is a float, so the kernels compute exactly as with the tuple."""
     return KernelParams(
-        a[0], a[1], a[2], a[3], a[4], a[5], a[6], a[7], a[8], a[9], a[10], a[11], a[12], a[13], a[14],
-        a[15], a[16], a[17], a[18], a[19], a[20], a[21], a[22],
+        a[0],
+        a[1],
+        a[2],
+        a[3],
+        a[4],
+        a[5],
+        a[6],
+        a[7],
+        a[8],
+        a[9],
+        a[10],
+        a[11],
+        a[12],
+        a[13],
+        a[14],
+        a[15],
+        a[16],
+        a[17],
+        a[18],
+        a[19],
+        a[20],
+        a[21],
+        a[22],
     )
 
 
-def perceive_edges(edges, k, prev_edges, k_prev, has_prev, anchor_rise, anchor_fall, dheading, dt, p_array, match,
-                   trig, buf):
+def perceive_edges(
+    edges, k, prev_edges, k_prev, has_prev, anchor_rise, anchor_fall, dheading, dt, p_array, match, trig, buf
+):
     """:func:`perceive` for one observer's panoramas as ``(K, 2)`` ``[rise, fall]`` arrays
     (``edges`` with ``k`` rows, ``prev_edges`` with ``k_prev``), the anchor as its interval,
     the parameters as :func:`params_from_array` takes them: the worker's step, one call from
@@ -638,8 +695,25 @@ def perceive_edges(edges, k, prev_edges, k_prev, has_prev, anchor_rise, anchor_f
         prev_fall[q] = prev_edges[q, 1]
     half_sines(prev_rise, prev_fall, k_prev, prev_half_sine)
     anchor_half_sine, anchor_cos_diff = anchor_view(anchor_rise, anchor_fall)
-    return perceive(rise, fall, k, prev_rise, prev_fall, prev_half_sine, k_prev, has_prev, anchor_half_sine,
-                    anchor_cos_diff, dheading, dt, p, match, trig, False, buf[5:])
+    return perceive(
+        rise,
+        fall,
+        k,
+        prev_rise,
+        prev_fall,
+        prev_half_sine,
+        k_prev,
+        has_prev,
+        anchor_half_sine,
+        anchor_cos_diff,
+        dheading,
+        dt,
+        p,
+        match,
+        trig,
+        False,
+        buf[5:],
+    )
 
 
 def heading_rate(w_att, w_par, w_anc, w_div, p):
@@ -651,12 +725,37 @@ def heading_rate(w_att, w_par, w_anc, w_div, p):
 # Compiled together, in this order, by shared.compile (callees before callers); every kernel
 # but the array-level entry points is inlined into its compiled callers.
 KERNELS = (
-    "wrap_angle", "disc_interval", "sort_intervals", "merge_circular", "half_width_sine", "set_trig",
-    "_edge_directions", "panoramas",
-    "anchor_interval", "anchor_intervals", "distance_from_half_sine", "distance_over_radius", "int_sin_b_trig",
-    "int_cos_b_trig", "int_sin_b", "int_cos_b", "object_trig", "power", "normalise", "attraction",
-    "edge_displacement", "match_objects", "alignment", "clip_blind_sector", "anchor_view", "anchor_view_at",
-    "anchor_term", "half_sines", "perceive", "params_from_array", "perceive_edges",
+    "wrap_angle",
+    "disc_interval",
+    "sort_intervals",
+    "merge_circular",
+    "half_width_sine",
+    "set_trig",
+    "_edge_directions",
+    "panoramas",
+    "anchor_interval",
+    "anchor_intervals",
+    "distance_from_half_sine",
+    "distance_over_radius",
+    "int_sin_b_trig",
+    "int_cos_b_trig",
+    "int_sin_b",
+    "int_cos_b",
+    "object_trig",
+    "power",
+    "normalise",
+    "attraction",
+    "edge_displacement",
+    "match_objects",
+    "alignment",
+    "clip_blind_sector",
+    "anchor_view",
+    "anchor_view_at",
+    "anchor_term",
+    "half_sines",
+    "perceive",
+    "params_from_array",
+    "perceive_edges",
     "heading_rate",
 )
 INLINE = KERNELS

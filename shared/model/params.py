@@ -46,33 +46,47 @@ class ModelParams:
     anchor_radius_a: float = setting(1.0, lo=0.0, lo_open=True, hi=1e4, doc="radius of the anchor disc")
 
     delay_tu: float = setting(PAPER_DELAY_TU, lo=0.0, hi=1e3, doc="perception-to-action delay tau")
-    delay_frame: str = setting("current", choices=("past", "current"),
-                               doc="the delayed panorama in the body frame the agent had then (past) or has "
-                                   "now (current: the scene of t - tau turned by the agent's own turn since)")
+    delay_frame: str = setting(
+        "current",
+        choices=("past", "current"),
+        doc="the delayed panorama in the body frame the agent had then (past) or has "
+        "now (current: the scene of t - tau turned by the agent's own turn since)",
+    )
 
-    average: str = setting("mean", choices=("mean", "sum", "field"),
-                           doc="<...>: mean over objects, plain sum, or field average (sum / 2 pi)")
+    average: str = setting(
+        "mean",
+        choices=("mean", "sum", "field"),
+        doc="<...>: mean over objects, plain sum, or field average (sum / 2 pi)",
+    )
     att_distance_power: float = setting(0.0, lo=-4.0, hi=4.0, doc="attraction weight R^p")
     par_distance_power: float = setting(1.0, lo=-4.0, hi=4.0, doc="alignment weight R^p")
     anc_distance_power: float = setting(2.0, lo=-4.0, hi=4.0, doc="anchor weight R^p")
-    alignment_at: str = setting("integral", choices=("integral", "edges"),
-                                doc="alignment integrated over each object or summed at its two edges")
-    flow_frame: str = setting("self", choices=("self", "compensated"),
-                              doc="optic flow in the turning body frame or corrected by own turning")
+    alignment_at: str = setting(
+        "integral",
+        choices=("integral", "edges"),
+        doc="alignment integrated over each object or summed at its two edges",
+    )
+    flow_frame: str = setting(
+        "self", choices=("self", "compensated"), doc="optic flow in the turning body frame or corrected by own turning"
+    )
     matching: str = setting("paper", choices=("paper", "gated"), doc="feature-matching rule")
-    match_gate_rad_per_tu: float = setting(3.0, lo=0.0, lo_open=True, hi=1e3,
-                                           doc="gated rule: largest edge displacement rate matched")
-    wide_objects: str = setting("contact", choices=("contact", "formula"),
-                                doc="objects wider than pi: R = a (contact) or a / sin(dphi / 2)")
+    match_gate_rad_per_tu: float = setting(
+        3.0, lo=0.0, lo_open=True, hi=1e3, doc="gated rule: largest edge displacement rate matched"
+    )
+    wide_objects: str = setting(
+        "contact", choices=("contact", "formula"), doc="objects wider than pi: R = a (contact) or a / sin(dphi / 2)"
+    )
     c_att: float = setting(0.8, lo=0.0, hi=1e3, doc="scale constant of the attraction term")
     c_par: float = setting(0.8, lo=0.0, hi=1e3, doc="scale constant of the alignment term")
     c_anc: float = setting(1.0, lo=0.0, hi=1e3, doc="scale constant of the anchor term")
 
     # Extensions from the paper's future work (off by default: not part of the paper's model).
-    k_div: float = setting(0.0, lo=-10.0, hi=10.0,
-                           doc="looming avoidance gain: turn away from objects whose divergence D > 0")
-    blind_sector_rad: float = setting(0.0, lo=0.0, hi=2.0 * math.pi - 1e-6,
-                                      doc="width of a true blind sector behind the agent (nothing seen there)")
+    k_div: float = setting(
+        0.0, lo=-10.0, hi=10.0, doc="looming avoidance gain: turn away from objects whose divergence D > 0"
+    )
+    blind_sector_rad: float = setting(
+        0.0, lo=0.0, hi=2.0 * math.pi - 1e-6, doc="width of a true blind sector behind the agent (nothing seen there)"
+    )
 
     def __post_init__(self) -> None:
         validate(self)
@@ -106,19 +120,49 @@ class ModelParams:
 # 10 of 10 seeds, and the milling/swarming split of the supplemented panel.
 INTERPRETATIONS: dict[str, dict[str, object]] = {
     "literal": dict(
-        average="mean", att_distance_power=2.0, par_distance_power=0.0, anc_distance_power=2.0,
-        alignment_at="integral", flow_frame="compensated", matching="paper", wide_objects="formula",
-        anchor_radius_a=1.0, c_att=1.0, c_par=1.0, c_anc=1.0, delay_frame="past",
+        average="mean",
+        att_distance_power=2.0,
+        par_distance_power=0.0,
+        anc_distance_power=2.0,
+        alignment_at="integral",
+        flow_frame="compensated",
+        matching="paper",
+        wide_objects="formula",
+        anchor_radius_a=1.0,
+        c_att=1.0,
+        c_par=1.0,
+        c_anc=1.0,
+        delay_frame="past",
     ),
     "self-referred": dict(
-        average="mean", att_distance_power=0.0, par_distance_power=1.0, anc_distance_power=2.0,
-        alignment_at="integral", flow_frame="self", matching="paper", wide_objects="contact",
-        anchor_radius_a=8.0, c_att=0.8, c_par=0.8, c_anc=1.0, delay_frame="past",
+        average="mean",
+        att_distance_power=0.0,
+        par_distance_power=1.0,
+        anc_distance_power=2.0,
+        alignment_at="integral",
+        flow_frame="self",
+        matching="paper",
+        wide_objects="contact",
+        anchor_radius_a=8.0,
+        c_att=0.8,
+        c_par=0.8,
+        c_anc=1.0,
+        delay_frame="past",
     ),
     "efference": dict(
-        average="mean", att_distance_power=0.0, par_distance_power=1.0, anc_distance_power=2.0,
-        alignment_at="integral", flow_frame="self", matching="paper", wide_objects="contact",
-        anchor_radius_a=1.0, c_att=0.8, c_par=0.8, c_anc=1.0, delay_frame="current",
+        average="mean",
+        att_distance_power=0.0,
+        par_distance_power=1.0,
+        anc_distance_power=2.0,
+        alignment_at="integral",
+        flow_frame="self",
+        matching="paper",
+        wide_objects="contact",
+        anchor_radius_a=1.0,
+        c_att=0.8,
+        c_par=0.8,
+        c_anc=1.0,
+        delay_frame="current",
     ),
 }
 DEFAULT_INTERPRETATION = "efference"

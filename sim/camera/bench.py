@@ -50,10 +50,15 @@ def render_bench_command(robots: int, frames: int, as_json: bool) -> int:
     if as_json:
         print(json.dumps(result))
         return 0
-    print(f"machine: {cpu_model()} ({os.cpu_count()} cores), "
-          f"Python {platform.python_version()}, numpy {np.__version__}")
+    print(
+        f"machine: {cpu_model()} ({os.cpu_count()} cores), Python {platform.python_version()}, numpy {np.__version__}"
+    )
     print(f"simulated camera, 1920x1200 RG10, {robots} robots, {frames} frames, one thread:")
-    print(f"  robots' light (signal)  p50 {result['signal_ms']['p50']:6.2f} ms  p99 {result['signal_ms']['p99']:6.2f} ms")
-    print(f"  whole frame (+ sensor)  p50 {result['frame_ms']['p50']:6.2f} ms  p99 {result['frame_ms']['p99']:6.2f} ms"
-          f"  ({result['fps']:.1f} frames/s)")
+    print(
+        f"  robots' light (signal)  p50 {result['signal_ms']['p50']:6.2f} ms  p99 {result['signal_ms']['p99']:6.2f} ms"
+    )
+    print(
+        f"  whole frame (+ sensor)  p50 {result['frame_ms']['p50']:6.2f} ms  p99 {result['frame_ms']['p99']:6.2f} ms"
+        f"  ({result['fps']:.1f} frames/s)"
+    )
     return 0

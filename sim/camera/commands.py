@@ -11,21 +11,33 @@ from pathlib import Path
 def register_render(ssub: argparse._SubParsersAction) -> None:
     """Add ``render`` to the ``flock sim`` subcommands."""
     p = ssub.add_parser(
-        "render", help="render one simulated camera frame from robot poses",
+        "render",
+        help="render one simulated camera frame from robot poses",
         description="Render robots as the overhead camera sees them. Image axes: x_px is the column, "
-                    "y_px the row (pixel centres at integers, y down); heading_rad is atan2(dy, dx) in the "
-                    "image, so +pi/2 points down the image. (x_px, y_px) is where the floor under the "
-                    "robot's centre images.")
-    p.add_argument("--poses", required=True,
-                   help='JSON list of {"id", "x_px", "y_px", "heading_rad"} (optional "vx_px_s", "vy_px_s", '
-                        '"pitch_rad"), or @FILE to read it from a file')
+        "y_px the row (pixel centres at integers, y down); heading_rad is atan2(dy, dx) in the "
+        "image, so +pi/2 points down the image. (x_px, y_px) is where the floor under the "
+        "robot's centre images.",
+    )
+    p.add_argument(
+        "--poses",
+        required=True,
+        help='JSON list of {"id", "x_px", "y_px", "heading_rad"} (optional "vx_px_s", "vy_px_s", '
+        '"pitch_rad"), or @FILE to read it from a file',
+    )
     p.add_argument("--out", type=Path, required=True, help="PNG file to write")
-    p.add_argument("--bayer", action="store_true",
-                   help="write the raw Bayer RG10 mosaic (16-bit single-channel PNG, values 0..1023) instead "
-                        "of an 8-bit colour image")
+    p.add_argument(
+        "--bayer",
+        action="store_true",
+        help="write the raw Bayer RG10 mosaic (16-bit single-channel PNG, values 0..1023) instead "
+        "of an 8-bit colour image",
+    )
     p.add_argument("--seed", type=int, default=0, help="seed of the frame's sensor noise (default 0)")
-    p.add_argument("--config", type=Path, default=None,
-                   help="TOML file: [render] for the camera and scene, [admin.palette] for the patterns")
+    p.add_argument(
+        "--config",
+        type=Path,
+        default=None,
+        help="TOML file: [render] for the camera and scene, [admin.palette] for the patterns",
+    )
     p.set_defaults(handler=_render)
 
     b = ssub.add_parser("render-bench", help="the simulated camera's time per frame (one thread)")
@@ -98,6 +110,16 @@ def _render(args: argparse.Namespace) -> int:
     if not cv2.imwrite(str(args.out), image):
         raise InputError(f"--out {args.out}: could not write the image (is it a .png path?)")
     fmt = f"BayerRG{render_cfg.sensor.bit_depth}" if args.bayer else "BGR8"
-    print(json.dumps({"out": str(args.out), "format": fmt, "width": int(raw.shape[1]),
-                      "height": int(raw.shape[0]), "robots": len(poses), "seed": args.seed}))
+    print(
+        json.dumps(
+            {
+                "out": str(args.out),
+                "format": fmt,
+                "width": int(raw.shape[1]),
+                "height": int(raw.shape[0]),
+                "robots": len(poses),
+                "seed": args.seed,
+            }
+        )
+    )
     return 0

@@ -69,7 +69,10 @@ class OpticsConfig:
     halo_sigma_px: float = setting(6.0, lo=0.5, hi=100.0)
     vignetting: float = setting(0.3, lo=0.0, hi=0.95)
     crosstalk: tuple[tuple[float, float, float], tuple[float, float, float], tuple[float, float, float]] = (
-        (0.82, 0.15, 0.03), (0.10, 0.80, 0.10), (0.03, 0.17, 0.80))
+        (0.82, 0.15, 0.03),
+        (0.10, 0.80, 0.10),
+        (0.03, 0.17, 0.80),
+    )
     white_balance_error: float = setting(0.04, lo=0.0, hi=0.5)
 
     def __post_init__(self) -> None:

@@ -62,10 +62,16 @@ def snapshot_poses(snap, ids: Sequence[int], placement: CameraPlacement) -> list
     vx, vy = v * np.cos(snap.headings), s * v * np.sin(snap.headings)
     out = []
     for i in range(n):
-        lights = Lights(tuple(int(c) for c in snap.front[i]), tuple(int(c) for c in snap.back[i]),
-                        np.asarray(snap.matrix[i], dtype=np.uint8))
-        out.append(RobotPose(int(ids[i]), float(px[i, 0]), float(px[i, 1]), float(h_img[i]),
-                             float(vx[i]), float(vy[i]), 0.0, lights))
+        lights = Lights(
+            tuple(int(c) for c in snap.front[i]),
+            tuple(int(c) for c in snap.back[i]),
+            np.asarray(snap.matrix[i], dtype=np.uint8),
+        )
+        out.append(
+            RobotPose(
+                int(ids[i]), float(px[i, 0]), float(px[i, 1]), float(h_img[i]), float(vx[i]), float(vy[i]), 0.0, lights
+            )
+        )
     return out
 
 
@@ -76,8 +82,9 @@ class WorldCamera:
     recorded lights: none here); ``rng``: the sensor noise, drawn frame by frame, so a seed
     gives the same frames for the same world. A context manager, as every frame source is."""
 
-    def __init__(self, renderer: Renderer, placement: CameraPlacement, ids: Sequence[int],
-                 rng: np.random.Generator) -> None:
+    def __init__(
+        self, renderer: Renderer, placement: CameraPlacement, ids: Sequence[int], rng: np.random.Generator
+    ) -> None:
         if not isinstance(rng, np.random.Generator):
             raise InputError("rng: expected a numpy.random.Generator")
         self.renderer, self.placement, self.ids, self.rng = renderer, placement, list(ids), rng

@@ -20,10 +20,24 @@ KERNELS = ("sensor_raw", "internal_emission", "shell_light", "add_patch")
 MATRIX_SIZE = 8  # dots per side of the BOLT's LED matrix
 
 
-def sensor_raw(signal: np.ndarray, scale: float, prnu: np.ndarray, has_prnu: bool, codes: np.ndarray,
-               quantiles: np.ndarray, noise_scale: float, e_per_dn: float, full_well_e: float, read_noise_e2: float,
-               black_dn: float, top: int, hot_y: np.ndarray, hot_x: np.ndarray, hot_dn: np.ndarray,
-               out: np.ndarray) -> None:
+def sensor_raw(
+    signal: np.ndarray,
+    scale: float,
+    prnu: np.ndarray,
+    has_prnu: bool,
+    codes: np.ndarray,
+    quantiles: np.ndarray,
+    noise_scale: float,
+    e_per_dn: float,
+    full_well_e: float,
+    read_noise_e2: float,
+    black_dn: float,
+    top: int,
+    hot_y: np.ndarray,
+    hot_x: np.ndarray,
+    hot_dn: np.ndarray,
+    out: np.ndarray,
+) -> None:
     """Raw values of one frame into ``out`` ``(H, W)`` uint16.
 
     Per pixel: mean signal ``signal * scale`` (DN above black), times the pixel's gain
@@ -66,9 +80,22 @@ def sensor_raw(signal: np.ndarray, scale: float, prnu: np.ndarray, has_prnu: boo
         out[i, j] = np.uint16(min(max(v, 0.0), top))
 
 
-def internal_emission(x0: int, y0: int, ss: int, cx: float, cy: float, ux: float, uy: float, led_r2: float,
-                      leds: np.ndarray, pitch: float, half_fill: float, matrix: np.ndarray, dot_scale: np.ndarray,
-                      out: np.ndarray) -> None:
+def internal_emission(
+    x0: int,
+    y0: int,
+    ss: int,
+    cx: float,
+    cy: float,
+    ux: float,
+    uy: float,
+    led_r2: float,
+    leds: np.ndarray,
+    pitch: float,
+    half_fill: float,
+    matrix: np.ndarray,
+    dot_scale: np.ndarray,
+    out: np.ndarray,
+) -> None:
     """A robot's sharp internal emission, area-averaged per pixel, into ``out`` ``(h, w, 3)``
     float32 DN (zeroed here) for the pixels ``x0 .. x0 + w - 1``, ``y0 .. y0 + h - 1``.
 
@@ -106,8 +133,14 @@ def internal_emission(x0: int, y0: int, ss: int, cx: float, cy: float, ux: float
                     rx = across / pitch + half_side
                     row = math.floor(ry)
                     col = math.floor(rx)
-                    if (row >= 0 and row < MATRIX_SIZE and abs(ry - row - 0.5) < half_fill
-                            and col >= 0 and col < MATRIX_SIZE and abs(rx - col - 0.5) < half_fill):
+                    if (
+                        row >= 0
+                        and row < MATRIX_SIZE
+                        and abs(ry - row - 0.5) < half_fill
+                        and col >= 0
+                        and col < MATRIX_SIZE
+                        and abs(rx - col - 0.5) < half_fill
+                    ):
                         r_ = int(row)
                         c_ = int(col)
                         acc0 += matrix[r_, c_, 0] * dot_scale[0]
@@ -118,10 +151,28 @@ def internal_emission(x0: int, y0: int, ss: int, cx: float, cy: float, ux: float
             out[i, j, 2] = acc2 * inv
 
 
-def shell_light(x0: int, y0: int, shell_cx: float, shell_cy: float, shell_r: float, floor: np.ndarray,
-                shell_ambient_dn: float, wx0: int, wx1: int, wy0: int, wy1: int, glow_lambda: float,
-                own: np.ndarray, own_weight: float, neighbours: np.ndarray, neighbour_weight: float,
-                specular: np.ndarray, spill_lambda: float, spill_weight: float, patch: np.ndarray) -> None:
+def shell_light(
+    x0: int,
+    y0: int,
+    shell_cx: float,
+    shell_cy: float,
+    shell_r: float,
+    floor: np.ndarray,
+    shell_ambient_dn: float,
+    wx0: int,
+    wx1: int,
+    wy0: int,
+    wy1: int,
+    glow_lambda: float,
+    own: np.ndarray,
+    own_weight: float,
+    neighbours: np.ndarray,
+    neighbour_weight: float,
+    specular: np.ndarray,
+    spill_lambda: float,
+    spill_weight: float,
+    patch: np.ndarray,
+) -> None:
     """Add a robot's shell and the light around it to ``patch`` ``(size, size, 3)`` float32 DN,
     whose pixel ``[i, j]`` is the image's ``(x0 + j, y0 + i)``.
 
@@ -157,8 +208,9 @@ def shell_light(x0: int, y0: int, shell_cx: float, shell_cy: float, shell_r: flo
                         g2 += k * own[q, 4]
                 if neighbour_weight > 0.0:
                     for q in range(neighbours.shape[0]):
-                        k = neighbour_weight * math.exp(-math.sqrt((x - neighbours[q, 0]) ** 2
-                                                                   + (y - neighbours[q, 1]) ** 2) / glow_lambda)
+                        k = neighbour_weight * math.exp(
+                            -math.sqrt((x - neighbours[q, 0]) ** 2 + (y - neighbours[q, 1]) ** 2) / glow_lambda
+                        )
                         g0 += k * neighbours[q, 2]
                         g1 += k * neighbours[q, 3]
                         g2 += k * neighbours[q, 4]
@@ -175,7 +227,11 @@ def shell_light(x0: int, y0: int, shell_cx: float, shell_cy: float, shell_r: flo
             if spill_weight > 0.0 and cover < 1.0:
                 out = 1.0 - cover
                 for q in range(own.shape[0]):
-                    k = out * spill_weight * math.exp(-math.sqrt((x - own[q, 0]) ** 2 + (y - own[q, 1]) ** 2) / spill_lambda)
+                    k = (
+                        out
+                        * spill_weight
+                        * math.exp(-math.sqrt((x - own[q, 0]) ** 2 + (y - own[q, 1]) ** 2) / spill_lambda)
+                    )
                     g0 += k * own[q, 2]
                     g1 += k * own[q, 3]
                     g2 += k * own[q, 4]
@@ -184,8 +240,9 @@ def shell_light(x0: int, y0: int, shell_cx: float, shell_cy: float, shell_r: flo
             patch[i, j, 2] += base + g2
 
 
-def add_patch(signal: np.ndarray, patch: np.ndarray, x0: int, y0: int, response: np.ndarray,
-              vignetting_a: float) -> None:
+def add_patch(
+    signal: np.ndarray, patch: np.ndarray, x0: int, y0: int, response: np.ndarray, vignetting_a: float
+) -> None:
     """Add a robot's light ``patch`` ``(size, size, 3)`` DN, its pixel ``[i, j]`` at the image's
     ``(x0 + j, y0 + i)``, to the mosaic's mean signal ``signal`` ``(H, W)``, through each
     site's colour filter (RGGB: ``response`` ``(3, 3)``, filter by emitter) and the lens's

@@ -35,7 +35,6 @@ SUPERSAMPLE = 4
 _POSE_KEYS = {"id", "x_px", "y_px", "heading_rad", "vx_px_s", "vy_px_s", "pitch_rad"}
 
 
-
 @dataclass(frozen=True, eq=False)
 class Lights:
     """What a robot's lights actually show, as its BOLT was told (the emulated BOLT records it).
@@ -82,11 +81,21 @@ class RobotPose:
     lights: Lights | None = None
 
     def to_json(self) -> dict:
-        out = {"id": self.id, "x_px": self.x_px, "y_px": self.y_px, "heading_rad": self.heading_rad,
-               "vx_px_s": self.vx_px_s, "vy_px_s": self.vy_px_s, "pitch_rad": self.pitch_rad}
+        out = {
+            "id": self.id,
+            "x_px": self.x_px,
+            "y_px": self.y_px,
+            "heading_rad": self.heading_rad,
+            "vx_px_s": self.vx_px_s,
+            "vy_px_s": self.vy_px_s,
+            "pitch_rad": self.pitch_rad,
+        }
         if self.lights is not None:
-            out["lights"] = {"front_rgb": list(self.lights.front_rgb), "back_rgb": list(self.lights.back_rgb),
-                             "matrix": np.asarray(self.lights.matrix).tolist()}
+            out["lights"] = {
+                "front_rgb": list(self.lights.front_rgb),
+                "back_rgb": list(self.lights.back_rgb),
+                "matrix": np.asarray(self.lights.matrix).tolist(),
+            }
         return out
 
 
@@ -200,8 +209,11 @@ class Renderer:
         # hot pixels: a few sites with a large dark signal, the same in every frame
         self._hot = None
         if s.hot_pixels:
-            self._hot = (rng.integers(0, self.shape[0], s.hot_pixels), rng.integers(0, self.shape[1], s.hot_pixels),
-                         rng.uniform(0.2, 1.0, s.hot_pixels).astype(np.float32) * (2 ** s.bit_depth - 1))
+            self._hot = (
+                rng.integers(0, self.shape[0], s.hot_pixels),
+                rng.integers(0, self.shape[1], s.hot_pixels),
+                rng.uniform(0.2, 1.0, s.hot_pixels).astype(np.float32) * (2**s.bit_depth - 1),
+            )
         self._floor: np.ndarray | None = None
         self._floor_level: np.ndarray | None = None
         self._looks: dict[int, _RobotLook] = {}
@@ -283,7 +295,7 @@ class Renderer:
         matrix = np.zeros((MATRIX_SIZE, MATRIX_SIZE, 3), np.float32)
         # the level as the BOLT takes it (one byte per channel), so a robot drawn from the
         # palette and one drawn from what its BOLT was told look the same
-        matrix[MATRIX_SIZE // 2:] = np.float32(round(255 * pat.matrix_level)) / np.float32(255.0)
+        matrix[MATRIX_SIZE // 2 :] = np.float32(round(255 * pat.matrix_level)) / np.float32(255.0)
         return pat.front_rgb, pat.back_rgb, matrix
 
     def _geometry(self, pose: RobotPose) -> tuple[np.ndarray, float, np.ndarray, float]:
@@ -322,8 +334,10 @@ class Renderer:
         emit = np.asarray(a.led_emitter_gain, np.float64)
         led_area = math.pi * (a.led_radius_r * r) ** 2
         out = []
-        for rgb, gain, off, sign in ((front_rgb, look.front_gain, look.front_offset, 1.0),
-                                     (back_rgb, look.back_gain, look.back_offset, -1.0)):
+        for rgb, gain, off, sign in (
+            (front_rgb, look.front_gain, look.front_offset, 1.0),
+            (back_rgb, look.back_gain, look.back_offset, -1.0),
+        ):
             pos = c + (sign * a.led_offset_r * r + off[0]) * u + off[1] * v
             out.append((pos, a.led_dn * led_area * emit * gain * np.asarray(rgb) / 255.0))
         # The matrix as one source at the brightness-weighted centre of its lit dots (the
@@ -349,8 +363,9 @@ class Renderer:
         r = a.radius_px * mag
         emit = np.asarray(a.led_emitter_gain, np.float32)
         leds = np.empty((2, 5), np.float32)
-        for q, (rgb, gain, off, sign) in enumerate(((front_rgb, look.front_gain, look.front_offset, 1.0),
-                                                     (back_rgb, look.back_gain, look.back_offset, -1.0))):
+        for q, (rgb, gain, off, sign) in enumerate(
+            ((front_rgb, look.front_gain, look.front_offset, 1.0), (back_rgb, look.back_gain, look.back_offset, -1.0))
+        ):
             leds[q, 0] = sign * a.led_offset_r * r + off[0]
             leds[q, 1] = off[1]
             leds[q, 2:] = a.led_dn * emit * gain * np.asarray(rgb, np.float32) / 255.0
@@ -359,13 +374,29 @@ class Renderer:
         dot_scale = (np.float32(a.matrix_dot_dn) * emit * look.matrix_gain).astype(np.float32)
         out = np.empty((h, w, 3), np.float32)
         compiled("sim.camera.kernels").internal_emission(
-            x0, y0, SUPERSAMPLE, float(c[0]), float(c[1]), math.cos(pose.heading_rad), math.sin(pose.heading_rad),
-            float((a.led_radius_r * r) ** 2), leds, float(a.matrix_side_r * r / MATRIX_SIZE), a.matrix_fill / 2.0,
-            np.ascontiguousarray(matrix, np.float32), dot_scale, out)
+            x0,
+            y0,
+            SUPERSAMPLE,
+            float(c[0]),
+            float(c[1]),
+            math.cos(pose.heading_rad),
+            math.sin(pose.heading_rad),
+            float((a.led_radius_r * r) ** 2),
+            leds,
+            float(a.matrix_side_r * r / MATRIX_SIZE),
+            a.matrix_fill / 2.0,
+            np.ascontiguousarray(matrix, np.float32),
+            dot_scale,
+            out,
+        )
         return out
 
-    def _robot(self, pose: RobotPose, neighbour_sources: Sequence[tuple[np.ndarray, np.ndarray]],
-               own_sources: Sequence[tuple[np.ndarray, np.ndarray]]) -> tuple[int, int, np.ndarray] | None:
+    def _robot(
+        self,
+        pose: RobotPose,
+        neighbour_sources: Sequence[tuple[np.ndarray, np.ndarray]],
+        own_sources: Sequence[tuple[np.ndarray, np.ndarray]],
+    ) -> tuple[int, int, np.ndarray] | None:
         """The robot's contribution over the floor: ``(x0, y0, (h, w, 3) DN)`` or ``None``
         when it lies wholly outside the image."""
         cfg = self.cfg
@@ -375,8 +406,7 @@ class Renderer:
         mx = pose.vx_px_s * cfg.exposure.shutter_s
         my = pose.vy_px_s * cfg.exposure.shutter_s
         spill_reach = 3.0 * a.spill_length_r * r if a.spill_fraction > 0 else 0.0
-        margin = max(3.0 * max(o.halo_sigma_px if o.halo_fraction > 0 else 0.0, o.blur_sigma_px, 1.0),
-                     spill_reach - r)
+        margin = max(3.0 * max(o.halo_sigma_px if o.halo_fraction > 0 else 0.0, o.blur_sigma_px, 1.0), spill_reach - r)
         half = int(math.ceil(shell_r + margin + 0.5 * math.hypot(mx, my) + abs(shell_c - light_c).max() + 2))
         hh, ww = self.shape
         cx, cy = int(round(shell_c[0])), int(round(shell_c[1]))
@@ -391,7 +421,7 @@ class Renderer:
         inner = self._internal(pose, ix0, iy0, 2 * ih + 1, 2 * ih + 1)
         inner = _gaussian_blur(inner, a.diffuse_sigma_r * r)
         oy, ox = iy0 - y0, ix0 - x0
-        patch[oy:oy + inner.shape[0], ox:ox + inner.shape[1]] += inner
+        patch[oy : oy + inner.shape[0], ox : ox + inner.shape[1]] += inner
         # the shell: ambient look, a highlight of the room light, and glow from its own and
         # its neighbours' lights (on the shell's window only); outside it, the lights spill
         # onto the floor
@@ -405,10 +435,27 @@ class Renderer:
         hx, hy = shell_c + np.asarray(a.specular_offset_r) * shell_r
         specular = np.array([hx, hy, max(0.3, a.specular_radius_r * r), a.specular_dn], np.float64)
         compiled("sim.camera.kernels").shell_light(
-            x0, y0, float(shell_c[0]), float(shell_c[1]), float(shell_r), self._floor_patch(x0, y0, size),
-            float(a.shell_ambient_dn), wx0, wx1, wy0, wy1, lam, _source_rows(own_sources),
-            a.glow_fraction * norm if a.glow_fraction > 0 else 0.0, _source_rows(neighbour_sources),
-            a.bleed_fraction * norm if a.bleed_fraction > 0 else 0.0, specular, lam_s, spill_weight, patch)
+            x0,
+            y0,
+            float(shell_c[0]),
+            float(shell_c[1]),
+            float(shell_r),
+            self._floor_patch(x0, y0, size),
+            float(a.shell_ambient_dn),
+            wx0,
+            wx1,
+            wy0,
+            wy1,
+            lam,
+            _source_rows(own_sources),
+            a.glow_fraction * norm if a.glow_fraction > 0 else 0.0,
+            _source_rows(neighbour_sources),
+            a.bleed_fraction * norm if a.bleed_fraction > 0 else 0.0,
+            specular,
+            lam_s,
+            spill_weight,
+            patch,
+        )
         # motion over the exposure, then the lens
         kernel = _motion_kernel(mx, my)
         if kernel is not None:
@@ -458,8 +505,14 @@ class Renderer:
             if out is None:
                 continue
             x0, y0, patch = out
-            k.add_patch(signal, np.ascontiguousarray(patch, np.float32), x0, y0, self._response.astype(np.float64),
-                        self._vignetting_a)
+            k.add_patch(
+                signal,
+                np.ascontiguousarray(patch, np.float32),
+                x0,
+                y0,
+                self._response.astype(np.float64),
+                self._vignetting_a,
+            )
         return signal
 
     def render_raw(self, poses: Iterable[RobotPose], rng: np.random.Generator) -> np.ndarray:
@@ -472,17 +525,31 @@ class Renderer:
         signal = self._signal(poses)
 
         k = compiled("sim.camera.kernels")
-        e_per_dn = s.e_per_dn_0db / _gain(self.cfg.exposure.gain_db) * (1023.0 / (2 ** s.bit_depth - 1))
+        e_per_dn = s.e_per_dn_0db / _gain(self.cfg.exposure.gain_db) * (1023.0 / (2**s.bit_depth - 1))
         out = np.empty(self.shape, np.uint16)
         empty_i = np.zeros(0, np.int64)
         hot_y, hot_x, hot_dn = self._hot if self._hot is not None else (empty_i, empty_i, np.zeros(0, np.float32))
         prnu = self._prnu if self._prnu is not None else np.ones((1, 1), np.float32)
         # Shot noise is Poisson in the electrons; for the counts that matter here (tens of
         # electrons and up) its Gaussian approximation is exact to well under 1 %.
-        k.sensor_raw(signal, float(self.exposure_scale), prnu, self._prnu is not None, codes, normal_quantiles(),
-                     float(s.noise_scale), float(e_per_dn), float(s.full_well_e), float(s.read_noise_e ** 2),
-                     float(s.black_level_dn), int(2 ** s.bit_depth - 1), hot_y.astype(np.int64),
-                     hot_x.astype(np.int64), hot_dn.astype(np.float32), out)
+        k.sensor_raw(
+            signal,
+            float(self.exposure_scale),
+            prnu,
+            self._prnu is not None,
+            codes,
+            normal_quantiles(),
+            float(s.noise_scale),
+            float(e_per_dn),
+            float(s.full_well_e),
+            float(s.read_noise_e**2),
+            float(s.black_level_dn),
+            int(2**s.bit_depth - 1),
+            hot_y.astype(np.int64),
+            hot_x.astype(np.int64),
+            hot_dn.astype(np.float32),
+            out,
+        )
         return out
 
 

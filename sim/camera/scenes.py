@@ -15,9 +15,18 @@ from shared.errors import InputError
 from sim.camera.render import RobotPose
 
 
-def random_scene(n: int, rng: np.random.Generator, width_px: int = 1920, height_px: int = 1200,
-                 radius_px: float = 15.56, contact_fraction: float = 0.3, speed_px_s: float = 0.0,
-                 gap_px: float = 6.0, border_px: float = 40.0, ids: list[int] | None = None) -> list[RobotPose]:
+def random_scene(
+    n: int,
+    rng: np.random.Generator,
+    width_px: int = 1920,
+    height_px: int = 1200,
+    radius_px: float = 15.56,
+    contact_fraction: float = 0.3,
+    speed_px_s: float = 0.0,
+    gap_px: float = 6.0,
+    border_px: float = 40.0,
+    ids: list[int] | None = None,
+) -> list[RobotPose]:
     """``n`` robots with random headings, about ``contact_fraction`` of them in touching pairs
     (centres ``2 R`` to ``2 R + 1.5`` px apart), the rest at least ``gap_px`` clear of anyone.
 
@@ -70,9 +79,16 @@ def wrap(a: float) -> float:
     return (a + math.pi) % (2 * math.pi) - math.pi
 
 
-def contact_sequence(rng: np.random.Generator, n_frames: int, frame_rate_hz: float = 168.0,
-                     n_free: int = 6, width_px: int = 1920, height_px: int = 1200, radius_px: float = 15.56,
-                     speed_px_s: float = 62.0) -> list[list[RobotPose]]:
+def contact_sequence(
+    rng: np.random.Generator,
+    n_frames: int,
+    frame_rate_hz: float = 168.0,
+    n_free: int = 6,
+    width_px: int = 1920,
+    height_px: int = 1200,
+    radius_px: float = 15.56,
+    speed_px_s: float = 62.0,
+) -> list[list[RobotPose]]:
     """Frames of a scene built to test identity keeping through contact:
 
     - two robots that orbit each other while touching (their centres ``2 R`` apart, headings
@@ -92,8 +108,11 @@ def contact_sequence(rng: np.random.Generator, n_frames: int, frame_rate_hz: flo
     for _robot in range(n_free):
         for _ in range(1000):
             c = (rng.uniform(0.1, 0.9) * width_px, rng.uniform(0.15, 0.85) * height_px)
-            if (math.hypot(c[0] - cx, c[1] - cy) > 8 * r and math.hypot(c[0] - x_mid, c[1] - y_lane) > 12 * r
-                    and all(math.hypot(c[0] - f[0], c[1] - f[1]) > 7 * r for f, _, _ in free)):
+            if (
+                math.hypot(c[0] - cx, c[1] - cy) > 8 * r
+                and math.hypot(c[0] - x_mid, c[1] - y_lane) > 12 * r
+                and all(math.hypot(c[0] - f[0], c[1] - f[1]) > 7 * r for f, _, _ in free)
+            ):
                 break
         free.append((c, 2.0 * r, rng.uniform(-math.pi, math.pi)))
     duration = n_frames / frame_rate_hz
@@ -118,7 +137,15 @@ def contact_sequence(rng: np.random.Generator, n_frames: int, frame_rate_hz: flo
             w = speed_px_s / rad
             ang = phase + w * t
             h = ang + math.pi / 2
-            poses.append(RobotPose(4 + j, c[0] + rad * math.cos(ang), c[1] + rad * math.sin(ang), wrap(h),
-                                   speed_px_s * math.cos(h), speed_px_s * math.sin(h)))
+            poses.append(
+                RobotPose(
+                    4 + j,
+                    c[0] + rad * math.cos(ang),
+                    c[1] + rad * math.sin(ang),
+                    wrap(h),
+                    speed_px_s * math.cos(h),
+                    speed_px_s * math.sin(h),
+                )
+            )
         frames.append(poses)
     return frames

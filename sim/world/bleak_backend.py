@@ -65,7 +65,7 @@ from bleak.exc import BleakDeviceNotFoundError, BleakError
 from sim.world.bolt import EmulatedBolt
 
 SERVICE_UUID = "00010001-574f-4f20-5370-6865726f2121"
-API_UUID = "00010002-574f-4f20-5370-6865726f2121"        # write + notify: API v2 packets
+API_UUID = "00010002-574f-4f20-5370-6865726f2121"  # write + notify: API v2 packets
 SERVICE2_UUID = "00020001-574f-4f20-5370-6865726f2121"
 HANDSHAKE_UUID = "00020005-574f-4f20-5370-6865726f2121"  # the "usetheforce...band" unlock
 MTU = 23  # what the BlueZ backend reports
@@ -77,8 +77,10 @@ _RESP_OK, _RESP_ON_DATA, _RESP_ERROR = 0x00, 0x01, 0xFF
 def _services() -> BleakGATTServiceCollection:
     coll = BleakGATTServiceCollection()
     handle = 1
-    for suuid, chars in ((SERVICE_UUID, [(API_UUID, ["write", "write-without-response", "notify"])]),
-                         (SERVICE2_UUID, [(HANDSHAKE_UUID, ["write", "write-without-response"])])):
+    for suuid, chars in (
+        (SERVICE_UUID, [(API_UUID, ["write", "write-without-response", "notify"])]),
+        (SERVICE2_UUID, [(HANDSHAKE_UUID, ["write", "write-without-response"])]),
+    ):
         service = BleakGATTService(None, handle, suuid)
         coll.add_service(service)
         for cuuid, props in chars:
@@ -107,8 +109,9 @@ class _Session:
 class _Radio:
     """What both radios share: fault knobs, records, and the two bound backend classes."""
 
-    def __init__(self, *, advertise_delay_s: float, advertise_interval_s: float, connect_delay_s: float,
-                 ack_latency_s: float) -> None:
+    def __init__(
+        self, *, advertise_delay_s: float, advertise_interval_s: float, connect_delay_s: float, ack_latency_s: float
+    ) -> None:
         self.advertise_delay_s = advertise_delay_s
         self.advertise_interval_s = advertise_interval_s
         self.connect_delay_s = connect_delay_s
@@ -144,12 +147,14 @@ class _LocalSession(_Session):
     def _deliver(self, packets: list[bytes]) -> None:
         if not packets:
             return
+
         def send() -> None:
             if self.closed or self.on_notify is None:
                 return
             for pkt in packets:
                 for i in range(0, len(pkt), MTU - 3):  # notifications of at most MTU - 3 bytes
-                    self.on_notify(pkt[i:i + MTU - 3])
+                    self.on_notify(pkt[i : i + MTU - 3])
+
         if self.radio.ack_latency_s > 0:
             self.loop.call_later(self.radio.ack_latency_s, send)
         else:
@@ -188,12 +193,24 @@ class EmulatedRadio(_Radio):
     """In-process BOLTs (see the module docstring). ``stop_on_disconnect``: what the BOLT does
     when its link drops; ``tick_s``: how often a connected BOLT's notifications are polled."""
 
-    def __init__(self, bolts: list[EmulatedBolt], *, advertise_delay_s: float = 0.02,
-                 advertise_interval_s: float = 0.05, connect_delay_s: float = 0.0, ack_latency_s: float = 0.0,
-                 tick_s: float = 0.02, stop_on_disconnect: bool = True,
-                 clock_ns: Callable[[], int] = time.monotonic_ns) -> None:
-        super().__init__(advertise_delay_s=advertise_delay_s, advertise_interval_s=advertise_interval_s,
-                         connect_delay_s=connect_delay_s, ack_latency_s=ack_latency_s)
+    def __init__(
+        self,
+        bolts: list[EmulatedBolt],
+        *,
+        advertise_delay_s: float = 0.02,
+        advertise_interval_s: float = 0.05,
+        connect_delay_s: float = 0.0,
+        ack_latency_s: float = 0.0,
+        tick_s: float = 0.02,
+        stop_on_disconnect: bool = True,
+        clock_ns: Callable[[], int] = time.monotonic_ns,
+    ) -> None:
+        super().__init__(
+            advertise_delay_s=advertise_delay_s,
+            advertise_interval_s=advertise_interval_s,
+            connect_delay_s=connect_delay_s,
+            ack_latency_s=ack_latency_s,
+        )
         self.bolts = {b.address: b for b in bolts}
         self.tick_s = tick_s
         self.stop_on_disconnect = stop_on_disconnect
@@ -237,8 +254,9 @@ class EmulatedRadio(_Radio):
 
 
 class _WorldSession(_Session):
-    def __init__(self, radio: WorldRadio, address: str, reader: asyncio.StreamReader,
-                 writer: asyncio.StreamWriter) -> None:
+    def __init__(
+        self, radio: WorldRadio, address: str, reader: asyncio.StreamReader, writer: asyncio.StreamWriter
+    ) -> None:
         self.radio, self.address = radio, address
         self.reader, self.writer = reader, writer
         self.seq = 0
@@ -318,10 +336,22 @@ class WorldRadio(_Radio):
     A BOLT counts as advertising while the world reports it not connected; while the world
     cannot be reached none advertises (a scan goes on and finds them when it is back)."""
 
-    def __init__(self, host: str, port: int, *, advertise_delay_s: float = 0.02, advertise_interval_s: float = 0.05,
-                 connect_delay_s: float = 0.0, io_timeout_s: float = 5.0) -> None:
-        super().__init__(advertise_delay_s=advertise_delay_s, advertise_interval_s=advertise_interval_s,
-                         connect_delay_s=connect_delay_s, ack_latency_s=0.0)
+    def __init__(
+        self,
+        host: str,
+        port: int,
+        *,
+        advertise_delay_s: float = 0.02,
+        advertise_interval_s: float = 0.05,
+        connect_delay_s: float = 0.0,
+        io_timeout_s: float = 5.0,
+    ) -> None:
+        super().__init__(
+            advertise_delay_s=advertise_delay_s,
+            advertise_interval_s=advertise_interval_s,
+            connect_delay_s=connect_delay_s,
+            ack_latency_s=0.0,
+        )
         self.host, self.port, self.io_timeout_s = host, port, io_timeout_s
         self.connected: set[str] = set()  # addresses with a session open through this radio
         self.unreachable = 0  # scan polls that found the world unreachable (nothing advertised)
@@ -377,8 +407,9 @@ class EmulatedBleakScanner(BaseBleakScanner):
 
     radio: _Radio
 
-    def __init__(self, detection_callback, service_uuids, scanning_mode="active", *, bluez: dict | None = None,
-                 **kwargs: Any) -> None:
+    def __init__(
+        self, detection_callback, service_uuids, scanning_mode="active", *, bluez: dict | None = None, **kwargs: Any
+    ) -> None:
         super().__init__(detection_callback, service_uuids)
         self.adapter = (bluez or {}).get("adapter")
         self._task: asyncio.Task | None = None
@@ -403,8 +434,15 @@ class EmulatedBleakScanner(BaseBleakScanner):
         await asyncio.sleep(self.radio.advertise_delay_s)
         while True:
             for name, address in await self.radio.advertising():
-                adv = AdvertisementData(local_name=name, manufacturer_data={}, service_data={},
-                                        service_uuids=[SERVICE_UUID], tx_power=None, rssi=-60, platform_data=())
+                adv = AdvertisementData(
+                    local_name=name,
+                    manufacturer_data={},
+                    service_data={},
+                    service_uuids=[SERVICE_UUID],
+                    tx_power=None,
+                    rssi=-60,
+                    platform_data=(),
+                )
                 device = self.create_or_update_device(address, address, name, {"radio": id(self.radio)}, adv)
                 self.call_detection_callbacks(device, adv)
             await asyncio.sleep(self.radio.advertise_interval_s)
@@ -415,8 +453,16 @@ class EmulatedBleakClient(BaseBleakClient):
 
     radio: _Radio
 
-    def __init__(self, address_or_ble_device: BLEDevice | str, services=None, *, disconnected_callback=None,
-                 timeout: float = 10.0, bluez: dict | None = None, **kwargs: Any) -> None:
+    def __init__(
+        self,
+        address_or_ble_device: BLEDevice | str,
+        services=None,
+        *,
+        disconnected_callback=None,
+        timeout: float = 10.0,
+        bluez: dict | None = None,
+        **kwargs: Any,
+    ) -> None:
         super().__init__(address_or_ble_device, disconnected_callback=disconnected_callback, timeout=timeout)
         self._device = address_or_ble_device if isinstance(address_or_ble_device, BLEDevice) else None
         self.adapter = (bluez or {}).get("adapter")
@@ -447,8 +493,11 @@ class EmulatedBleakClient(BaseBleakClient):
         async with asyncio.timeout(timeout):
             if self._device is None:
                 found = await BleakScanner.find_device_by_address(
-                    self.address, timeout=timeout, bluez={} if self.adapter is None else {"adapter": self.adapter},
-                    backend=self.radio.scanner_backend)
+                    self.address,
+                    timeout=timeout,
+                    bluez={} if self.adapter is None else {"adapter": self.adapter},
+                    backend=self.radio.scanner_backend,
+                )
                 if found is None:
                     raise BleakDeviceNotFoundError(self.address, f"Device with address {self.address} was not found.")
                 self._device = found

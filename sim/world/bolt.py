@@ -88,8 +88,16 @@ class EmulatedBolt:
     ``power``: sleep and battery. World time starts at the first time the BOLT is told.
     """
 
-    def __init__(self, index: int, name: str, address: str, actuation_latency_ns: int,
-                 min_command_interval_ns: int, require_unlock: bool = True, power: BoltPower | None = None) -> None:
+    def __init__(
+        self,
+        index: int,
+        name: str,
+        address: str,
+        actuation_latency_ns: int,
+        min_command_interval_ns: int,
+        require_unlock: bool = True,
+        power: BoltPower | None = None,
+    ) -> None:
         self.index, self.name, self.address = index, name, address
         self.actuation_latency_ns = actuation_latency_ns
         self.min_interval_ns = min_command_interval_ns
@@ -100,23 +108,38 @@ class EmulatedBolt:
         self.muted = False
         self.power = power or BoltPower()
         self.asleep = False
-        self._t0_ns: int | None = None       # world time of the first call: battery and idle start
-        self._now_ns = 0                      # latest world time seen
-        self._active_ns = 0                   # last command that keeps the BOLT awake
-        self._ready_ns = 0                    # secondary processor ready again (after a wake)
-        self._warned = False                  # will-sleep sent for this idle spell
-        self._notices: list[bytes] = []       # notifications not yet sent
-        self.drive = DriveCommand(0, 0, 0, 0)      # the command in effect
+        self._t0_ns: int | None = None  # world time of the first call: battery and idle start
+        self._now_ns = 0  # latest world time seen
+        self._active_ns = 0  # last command that keeps the BOLT awake
+        self._ready_ns = 0  # secondary processor ready again (after a wake)
+        self._warned = False  # will-sleep sent for this idle spell
+        self._notices: list[bytes] = []  # notifications not yet sent
+        self.drive = DriveCommand(0, 0, 0, 0)  # the command in effect
         self._pending: deque[DriveCommand] = deque()
         self.last_received: DriveCommand | None = None
         self.front = (0, 0, 0)
         self.back = (0, 0, 0)
         self.matrix = np.zeros((8, 8, 3), dtype=np.uint8)  # [y, x, rgb]
         self.yaw_resets: deque[int] = deque()  # world times of reset_yaw commands, taken by the world
-        self.counts = dict(packets=0, bad_packets=0, locked_dropped=0, drives=0, led_commands=0,
-                           matrix_commands=0, unknown=0, wrong_target=0, bad_data=0,
-                           interval_violations=0, connects=0, disconnects=0, muted_dropped=0,
-                           not_ready=0, asleep_refused=0, sleeps=0, wakes=0)
+        self.counts = dict(
+            packets=0,
+            bad_packets=0,
+            locked_dropped=0,
+            drives=0,
+            led_commands=0,
+            matrix_commands=0,
+            unknown=0,
+            wrong_target=0,
+            bad_data=0,
+            interval_violations=0,
+            connects=0,
+            disconnects=0,
+            muted_dropped=0,
+            not_ready=0,
+            asleep_refused=0,
+            sleeps=0,
+            wakes=0,
+        )
         self.min_interval_seen_ns: int | None = None
         self.events: deque[tuple[str, int]] = deque(maxlen=256)
         self._moving_received = False
@@ -146,8 +169,14 @@ class EmulatedBolt:
 
     def _notify(self, key: tuple[int, int]) -> None:
         if self.connected:
-            pkt = P.ApiPacket(P.FLAG_IS_ACTIVITY | P.FLAG_HAS_TARGET | P.FLAG_HAS_SOURCE, key[0], key[1], NOTIFY_SEQ,
-                              tid=0x01, sid=PRIMARY)
+            pkt = P.ApiPacket(
+                P.FLAG_IS_ACTIVITY | P.FLAG_HAS_TARGET | P.FLAG_HAS_SOURCE,
+                key[0],
+                key[1],
+                NOTIFY_SEQ,
+                tid=0x01,
+                sid=PRIMARY,
+            )
             self._notices.append(P.encode(pkt))
 
     def fall_asleep(self, now_ns: int) -> None:
@@ -328,7 +357,7 @@ class EmulatedBolt:
                 x1, y1, x2, y2 = d[0], d[1], d[2], d[3]
                 if max(x1, y1, x2, y2) > 7:
                     return P.ERR_BAD_PARAMETER, b""
-                self.matrix[min(y1, y2):max(y1, y2) + 1, min(x1, x2):max(x1, x2) + 1] = list(d[4:7])
+                self.matrix[min(y1, y2) : max(y1, y2) + 1, min(x1, x2) : max(x1, x2) + 1] = list(d[4:7])
             self.counts["matrix_commands"] += 1
             return P.ERR_SUCCESS, b""
         raise AssertionError(f"unhandled command {name}")  # COMMANDS and this method disagree
@@ -344,13 +373,26 @@ class EmulatedBolt:
         """What this BOLT was told, as plain data."""
         last = self.last_received
         return {
-            "name": self.name, "address": self.address, "connected": self.connected, "awake": self.awake,
-            "unlocked": self.unlocked, "muted": self.muted,
+            "name": self.name,
+            "address": self.address,
+            "connected": self.connected,
+            "awake": self.awake,
+            "unlocked": self.unlocked,
+            "muted": self.muted,
             "drive": {"heading_deg": self.drive.heading_deg, "speed": self.drive.speed, "flags": self.drive.flags},
-            "last_received": None if last is None else {"heading_deg": last.heading_deg, "speed": last.speed,
-                                                        "flags": last.flags, "received_ns": last.received_ns},
-            "front": list(self.front), "back": list(self.back), "matrix": self.matrix.tolist(),
-            "counts": dict(self.counts), "events": [list(e) for e in self.events],
+            "last_received": None
+            if last is None
+            else {
+                "heading_deg": last.heading_deg,
+                "speed": last.speed,
+                "flags": last.flags,
+                "received_ns": last.received_ns,
+            },
+            "front": list(self.front),
+            "back": list(self.back),
+            "matrix": self.matrix.tolist(),
+            "counts": dict(self.counts),
+            "events": [list(e) for e in self.events],
             "min_interval_s": None if self.min_interval_seen_ns is None else self.min_interval_seen_ns / 1e9,
             "asleep": self.asleep,
             "battery_v": None if self._t0_ns is None else round(self.battery_v(self._now_ns), 3),

@@ -72,8 +72,7 @@ class WorldClient:
         """Fault injection: ``drop`` the BOLT's link, ``mute`` it (no effect, no answer), ``ok``."""
         return self.request("fault", {"robot": robot, "mode": mode})  # type: ignore[return-value]
 
-    def disconnect(self, robot: int | None = None, address: str | None = None,
-                   timeout_s: float | None = None) -> dict:
+    def disconnect(self, robot: int | None = None, address: str | None = None, timeout_s: float | None = None) -> dict:
         """BlueZ's ``Device1.Disconnect`` on one emulated BOLT, named by index or address:
         ``{robot, address, was, connected}`` (``was``: ``connected``, ``held`` or ``idle``)."""
         if (robot is None) == (address is None):

@@ -36,9 +36,15 @@ def _world(args: argparse.Namespace) -> int:
         except (OSError, tomllib.TOMLDecodeError) as exc:
             raise ConfigError(f"{args.config}: {exc}") from None
     base = dict(data)  # validated once, after the command line's overrides
-    for key, value in (("robots", args.robots), ("clock", args.clock), ("frame_period_s", args.frame_period),
-                       ("seed", args.seed), ("tcp_port", args.tcp_port), ("control", args.control),
-                       ("poses", args.poses)):
+    for key, value in (
+        ("robots", args.robots),
+        ("clock", args.clock),
+        ("frame_period_s", args.frame_period),
+        ("seed", args.seed),
+        ("tcp_port", args.tcp_port),
+        ("control", args.control),
+        ("poses", args.poses),
+    ):
         if value is not None:
             base[key] = value
     cfg = from_mapping(WorldConfig, base, prefix="world.")

@@ -39,11 +39,15 @@ class BoltPower:
     def __post_init__(self) -> None:
         validate(self, "world.dynamics.power.")
         if not self.battery_critical_v < self.battery_low_v:
-            raise ConfigError(f"world.dynamics.power.battery_critical_v = {self.battery_critical_v!r}: must be "
-                              f"below battery_low_v = {self.battery_low_v!r}")
+            raise ConfigError(
+                f"world.dynamics.power.battery_critical_v = {self.battery_critical_v!r}: must be "
+                f"below battery_low_v = {self.battery_low_v!r}"
+            )
         if self.sleep_after_idle_s and self.will_sleep_notice_s >= self.sleep_after_idle_s:
-            raise ConfigError(f"world.dynamics.power.will_sleep_notice_s = {self.will_sleep_notice_s!r}: must be "
-                              f"shorter than sleep_after_idle_s = {self.sleep_after_idle_s!r}")
+            raise ConfigError(
+                f"world.dynamics.power.will_sleep_notice_s = {self.will_sleep_notice_s!r}: must be "
+                f"shorter than sleep_after_idle_s = {self.sleep_after_idle_s!r}"
+            )
 
 
 @dataclass(frozen=True)
@@ -99,11 +103,14 @@ class WorldConfig:
         validate(self, "world.")
         substeps = self.frame_period_s / self.physics_dt_s
         if abs(substeps - round(substeps)) > 1e-6:
-            raise ConfigError(f"world.physics_dt_s = {self.physics_dt_s!r}: must divide frame_period_s = "
-                              f"{self.frame_period_s!r}")
+            raise ConfigError(
+                f"world.physics_dt_s = {self.physics_dt_s!r}: must divide frame_period_s = {self.frame_period_s!r}"
+            )
         if self.init_disc_radius_m + self.radius_m > self.arena_half_m:
-            raise ConfigError(f"world.init_disc_radius_m = {self.init_disc_radius_m!r}: the start disc "
-                              f"leaves the arena (half-width {self.arena_half_m!r})")
+            raise ConfigError(
+                f"world.init_disc_radius_m = {self.init_disc_radius_m!r}: the start disc "
+                f"leaves the arena (half-width {self.arena_half_m!r})"
+            )
 
     @property
     def substeps(self) -> int:

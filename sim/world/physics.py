@@ -37,9 +37,17 @@ def wrap(a: np.ndarray) -> np.ndarray:
     return a - TWO_PI * np.floor((a + math.pi) / TWO_PI)
 
 
-def advance(b: Bodies, target_heading: np.ndarray, target_speed: np.ndarray, dt_s: float,
-            slew_rate_rad_s: float, speed_tau_s: float, radius_m: float, arena_half_m: float,
-            passes: int = 3) -> tuple[int, int]:
+def advance(
+    b: Bodies,
+    target_heading: np.ndarray,
+    target_speed: np.ndarray,
+    dt_s: float,
+    slew_rate_rad_s: float,
+    speed_tau_s: float,
+    radius_m: float,
+    arena_half_m: float,
+    passes: int = 3,
+) -> tuple[int, int]:
     """Advance ``b`` in place by ``dt_s``; returns ``(pairs in contact, wall contacts)``."""
     turn = np.clip(wrap(target_heading - b.heading), -slew_rate_rad_s * dt_s, slew_rate_rad_s * dt_s)
     b.heading = wrap(b.heading + turn)

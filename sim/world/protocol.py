@@ -68,14 +68,18 @@ class WorldSnapshot:
 
     def to_wire(self) -> dict:
         return {
-            "frame": self.frame, "scene_ns": self.scene_ns, "wall_ns": self.wall_ns, "n": self.n,
+            "frame": self.frame,
+            "scene_ns": self.scene_ns,
+            "wall_ns": self.wall_ns,
+            "n": self.n,
             "positions": np.ascontiguousarray(self.positions, "<f8").tobytes(),
             "headings": np.ascontiguousarray(self.headings, "<f8").tobytes(),
             "speeds": np.ascontiguousarray(self.speeds, "<f8").tobytes(),
             "front": np.ascontiguousarray(self.front, np.uint8).tobytes(),
             "back": np.ascontiguousarray(self.back, np.uint8).tobytes(),
             "matrix": np.ascontiguousarray(self.matrix, np.uint8).tobytes(),
-            "contacts": self.contacts, "wall_contacts": self.wall_contacts,
+            "contacts": self.contacts,
+            "wall_contacts": self.wall_contacts,
         }
 
     @classmethod
@@ -94,10 +98,19 @@ class WorldSnapshot:
                     raise ProtocolError(f"snapshot.{key}: expected {shape}, got {a.size} values")
                 return a.reshape(shape).copy()
 
-            snap = cls(_int(d["frame"], 0, 2**63 - 1), _int(d["scene_ns"], 0, 2**63 - 1), _int(d["wall_ns"], 0, 2**63 - 1),
-                       arr("positions", "<f8", (n, 2)), arr("headings", "<f8", (n,)), arr("speeds", "<f8", (n,)),
-                       arr("front", "u1", (n, 3)), arr("back", "u1", (n, 3)), arr("matrix", "u1", (n, 8, 8, 3)),
-                       _int(d["contacts"], 0, 2**63 - 1), _int(d["wall_contacts"], 0, 2**63 - 1))
+            snap = cls(
+                _int(d["frame"], 0, 2**63 - 1),
+                _int(d["scene_ns"], 0, 2**63 - 1),
+                _int(d["wall_ns"], 0, 2**63 - 1),
+                arr("positions", "<f8", (n, 2)),
+                arr("headings", "<f8", (n,)),
+                arr("speeds", "<f8", (n,)),
+                arr("front", "u1", (n, 3)),
+                arr("back", "u1", (n, 3)),
+                arr("matrix", "u1", (n, 8, 8, 3)),
+                _int(d["contacts"], 0, 2**63 - 1),
+                _int(d["wall_contacts"], 0, 2**63 - 1),
+            )
         except KeyError as exc:
             raise ProtocolError(f"snapshot: missing {exc}") from None
         for name in ("positions", "headings", "speeds"):
@@ -155,5 +168,4 @@ def encode_poses(snap: WorldSnapshot) -> bytes:
 def decode_poses(frame: bytes) -> WorldSnapshot:
     if not frame.startswith(POSES_TOPIC):
         raise ProtocolError("poses: missing topic")
-    return WorldSnapshot.from_wire(_unpack(frame[len(POSES_TOPIC):]))
-
+    return WorldSnapshot.from_wire(_unpack(frame[len(POSES_TOPIC) :]))

@@ -53,8 +53,8 @@ log = logging.getLogger(__name__)
 # spherov2's TCP relay protocol (spherov2/adapter/tcp_consts.py)
 OP_SCAN, OP_INIT, OP_SET_CALLBACK, OP_WRITE, OP_FIND, OP_END = 0x00, 0x01, 0x02, 0x03, 0x04, 0xFF
 RESP_OK, RESP_ON_DATA, RESP_ERROR = b"\x00", b"\x01", b"\xff"
-API_UUID = "00010002-574f-4f20-5370-6865726f2121"       # BOLT API characteristic (write + notify)
-UNLOCK_UUID = "00020005-574f-4f20-5370-6865726f2121"    # the unlock handshake characteristic
+API_UUID = "00010002-574f-4f20-5370-6865726f2121"  # BOLT API characteristic (write + notify)
+UNLOCK_UUID = "00020005-574f-4f20-5370-6865726f2121"  # the unlock handshake characteristic
 NOTIFY_CHUNK = 20
 
 
@@ -65,8 +65,9 @@ class World:
         self.cfg = cfg
         rng = np.random.default_rng(cfg.seed)
         a = cfg.radius_m
-        init = InitialConditions(disc_radius_a=cfg.init_disc_radius_m / a,
-                                 min_separation_a=cfg.init_min_separation_m / a)
+        init = InitialConditions(
+            disc_radius_a=cfg.init_disc_radius_m / a, min_separation_a=cfg.init_min_separation_m / a
+        )
         self._init = init
         pos_a, headings = init.sample(cfg.robots, rng)
         self.bodies = Bodies(pos_a * a, wrap(headings), np.zeros(cfg.robots))
@@ -75,9 +76,18 @@ class World:
         else:
             self.yaw_offset = np.zeros(cfg.robots)
         dyn = cfg.dynamics
-        self.bolts = [EmulatedBolt(i, cfg.name(i), cfg.address(i), int(dyn.actuation_latency_s * 1e9),
-                                   int(dyn.min_command_interval_s * 1e9), dyn.require_unlock, dyn.power)
-                      for i in range(cfg.robots)]
+        self.bolts = [
+            EmulatedBolt(
+                i,
+                cfg.name(i),
+                cfg.address(i),
+                int(dyn.actuation_latency_s * 1e9),
+                int(dyn.min_command_interval_s * 1e9),
+                dyn.require_unlock,
+                dyn.power,
+            )
+            for i in range(cfg.robots)
+        ]
         for i, bolt in enumerate(self.bolts):
             # A robot at rest holds the heading it has: its BOLT-frame heading now.
             bolt.drive = DriveCommand(self._bolt_heading(i), 0, 0, 0)
@@ -140,9 +150,16 @@ class World:
             target_h[i] = self.yaw_offset[i] - math.radians(cmd.heading_deg)
             v = byte_to_speed(cmd.speed, dyn.max_speed_m_s)
             target_v[i] = -v if cmd.flags & FLAG_BACKWARD else v
-        pairs, walls = advance(self.bodies, target_h, target_v, self.cfg.physics_dt_s,
-                               math.radians(dyn.slew_rate_deg_s), dyn.speed_tau_s, self.cfg.radius_m,
-                               self.cfg.arena_half_m)
+        pairs, walls = advance(
+            self.bodies,
+            target_h,
+            target_v,
+            self.cfg.physics_dt_s,
+            math.radians(dyn.slew_rate_deg_s),
+            dyn.speed_tau_s,
+            self.cfg.radius_m,
+            self.cfg.arena_half_m,
+        )
         self._frame_contacts += pairs
         self._frame_walls += walls
         self.total_contacts += pairs
@@ -157,17 +174,29 @@ class World:
     def snapshot(self) -> W.WorldSnapshot:
         b = self.bodies
         snap = W.WorldSnapshot(
-            self.frame, self.scene_ns, time.monotonic_ns(), b.pos.copy(), b.heading.copy(), b.speed.copy(),
+            self.frame,
+            self.scene_ns,
+            time.monotonic_ns(),
+            b.pos.copy(),
+            b.heading.copy(),
+            b.speed.copy(),
             np.array([x.front for x in self.bolts], dtype=np.uint8).reshape(-1, 3),
             np.array([x.back for x in self.bolts], dtype=np.uint8).reshape(-1, 3),
             np.stack([x.matrix for x in self.bolts]).astype(np.uint8),
-            self._frame_contacts, self._frame_walls)
+            self._frame_contacts,
+            self._frame_walls,
+        )
         return snap
 
     def state(self) -> dict:
-        return {"frame": self.frame, "scene_ns": self.scene_ns, "total_contacts": self.total_contacts,
-                "yaw_offset_rad": self.yaw_offset.tolist(), "held": sorted(self.held),
-                "robots": [b.state() for b in self.bolts]}
+        return {
+            "frame": self.frame,
+            "scene_ns": self.scene_ns,
+            "total_contacts": self.total_contacts,
+            "yaw_offset_rad": self.yaw_offset.tolist(),
+            "held": sorted(self.held),
+            "robots": [b.state() for b in self.bolts],
+        }
 
     def drop_link(self, index: int) -> str:
         """The link of robot ``index`` goes down now, whoever holds it (a live client's
@@ -218,20 +247,33 @@ class World:
         server = await asyncio.start_server(self._serve_link, self.cfg.tcp_host, self.cfg.tcp_port)
         port = server.sockets[0].getsockname()[1]
         self.info = {
-            "event": "ready", "pid": os.getpid(), "clock": self.cfg.clock, "robots": self.cfg.robots,
-            "names": [b.name for b in self.bolts], "addresses": [b.address for b in self.bolts],
-            "tcp_host": self.cfg.tcp_host, "tcp_port": port,
+            "event": "ready",
+            "pid": os.getpid(),
+            "clock": self.cfg.clock,
+            "robots": self.cfg.robots,
+            "names": [b.name for b in self.bolts],
+            "addresses": [b.address for b in self.bolts],
+            "tcp_host": self.cfg.tcp_host,
+            "tcp_port": port,
             "control": control.getsockopt_string(zmq.LAST_ENDPOINT),
             "poses": poses.getsockopt_string(zmq.LAST_ENDPOINT),
-            "frame_period_s": self.cfg.frame_period_s, "radius_m": self.cfg.radius_m,
-            "arena_half_m": self.cfg.arena_half_m, "max_speed_m_s": self.cfg.dynamics.max_speed_m_s,
+            "frame_period_s": self.cfg.frame_period_s,
+            "radius_m": self.cfg.radius_m,
+            "arena_half_m": self.cfg.arena_half_m,
+            "max_speed_m_s": self.cfg.dynamics.max_speed_m_s,
         }
         self._t0_wall = time.monotonic_ns()
         tasks = [asyncio.ensure_future(self._control_loop(control))]
         if self.cfg.clock == "realtime":
             tasks.append(asyncio.ensure_future(self._ticker()))
-        log.info("serving %d robots on the %s clock: spherov2 at %s:%d, control %s", self.cfg.robots, self.cfg.clock,
-                 self.cfg.tcp_host, port, self.info["control"])
+        log.info(
+            "serving %d robots on the %s clock: spherov2 at %s:%d, control %s",
+            self.cfg.robots,
+            self.cfg.clock,
+            self.cfg.tcp_host,
+            port,
+            self.info["control"],
+        )
         on_ready(self.info)
         try:
             await self._stop.wait()
@@ -355,7 +397,7 @@ class World:
             uuid = API_UUID.encode("ascii")
             for pkt in packets:
                 for i in range(0, len(pkt), NOTIFY_CHUNK):
-                    piece = pkt[i:i + NOTIFY_CHUNK]
+                    piece = pkt[i : i + NOTIFY_CHUNK]
                     writer.write(RESP_ON_DATA + struct.pack("!H", len(uuid)) + uuid + bytes([len(piece)]) + piece)
 
         try:
@@ -441,8 +483,11 @@ class World:
                 else:
                     # The client vanished without ending its link (killed): BlueZ keeps such a
                     # link up, so the BOLT stays connected with its last command.
-                    log.warning("%s (robot %d): its client vanished; the link is held, its last command goes on",
-                                bolt.name, bolt.index)
+                    log.warning(
+                        "%s (robot %d): its client vanished; the link is held, its last command goes on",
+                        bolt.name,
+                        bolt.index,
+                    )
                     del self._writers[bolt.index]
                     self.held.add(bolt.index)
             writer.close()
