@@ -317,11 +317,29 @@ def _sweep(args: argparse.Namespace) -> int:
         print(json.dumps(report if len(report) > 1 else next(iter(report.values()))))
     else:
         for variant, summary in report.items():
-            refs = ", ".join(
-                f"{k}: {v['phase']} ({v['agreement']}/{v['runs']})" for k, v in summary["reference_points"].items()
-            )
-            print(f"{variant}: {refs}  -> {summary['folder']}")
+            print("\n".join(sweep_result_lines(variant, summary)))
     return 0
+
+
+def sweep_result_lines(variant: str, summary: dict) -> list[str]:
+    """What ``flock sim sweep`` says at the end of one variant, each line readable alone:
+    where the results are, then per reference point of the paper its gains, how its runs
+    ended and how many ended in the phase the paper reports there. ``summary``: the sweep's
+    summary.json (:func:`sim.report.write_sweep_outputs`)."""
+    grid = summary["grid"]
+    lines = [
+        f"{variant}: {len(grid['k_att'])} x {len(grid['k_par'])} points, {grid['repeats']} runs each;"
+        f" phase diagram, figures and tables in {summary['folder']}"
+    ]
+    for name, ref in summary["reference_points"].items():
+        ended = ", ".join(f"{phase} in {n}" for phase, n in ref["counts"].items() if n)
+        agree = f"{ref['agreement']} of {ref['runs']} agree"
+        verdict = "as the paper reports" if ref["agreement"] == ref["runs"] else f"the paper reports {name} ({agree})"
+        lines.append(
+            f"{variant}: reference point {name} (k_att {ref['k_att']:g}, k_par {ref['k_par']:g}): "
+            f"{ended} of {ref['runs']} runs; {verdict}"
+        )
+    return lines
 
 
 def _warm(args: argparse.Namespace) -> int:

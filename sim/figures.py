@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import textwrap
 from pathlib import Path
 
 import numpy as np
@@ -111,28 +112,83 @@ def draw_phase_diagram(
     ax.set_title(title, fontsize=10)
 
 
+# what each pure colour of phase_colours means: (label, P, M, O)
+COLOUR_KEY = (
+    ("schooling: P = 1", 1.0, 0.0, 0.0),
+    ("milling: M = 1", 0.0, 1.0, 0.0),
+    ("opaque: O >= 0.5", 0.0, 0.0, 0.5),
+    ("swarming: all 0", 0.0, 0.0, 0.0),
+)
+CAPTION_CHARS_PER_INCH = 15  # 8-point text: about 15 characters an inch, so a wrapped line fits the figure
+
+
+def draw_colour_key(ax, o_scale: float = 0.5) -> None:
+    """The key to :func:`phase_colours` in ``ax``: the (P, M) square at O = 0 and at
+    O = ``o_scale``, with the pure colours named (the axes is labelled ``colour key``)."""
+    from matplotlib.patches import Patch
+
+    n = 11
+    P, M = np.meshgrid(np.linspace(0, 1, n), np.linspace(0, 1, n), indexing="xy")
+    left = phase_colours(P, M, np.zeros_like(P), o_scale)
+    right = phase_colours(P, M, np.full_like(P, o_scale), o_scale)
+    ax.imshow(left, origin="lower", extent=(0, 1, 0, 1), interpolation="nearest")
+    ax.imshow(right, origin="lower", extent=(1.15, 2.15, 0, 1), interpolation="nearest")
+    ax.set_xlim(0, 2.15)
+    ax.set_ylim(0, 1)
+    ax.set_xticks([0, 1, 1.15, 2.15], ["0", "1", "0", "1"], fontsize=7)
+    ax.set_yticks([0, 1], ["0", "1"], fontsize=7)
+    ax.set_xlabel("P (schooling)", fontsize=8)
+    ax.set_ylabel("M (milling)", fontsize=8)
+    ax.set_title(f"colour key\nleft O = 0, right O >= {o_scale:g}", fontsize=8)
+    ax.set_label("colour key")
+    for spine in ax.spines.values():
+        spine.set_visible(False)
+    handles = [
+        Patch(color=phase_colours(np.array(p), np.array(m), np.array(o), o_scale), label=label)
+        for label, p, m, o in COLOUR_KEY
+    ]
+    ax.legend(handles=handles, loc="upper center", bbox_to_anchor=(0.5, -0.6), fontsize=7, frameon=False)
+
+
+def phase_figure(
+    panels: list[tuple[str, dict]],
+    o_level: float = 0.3,
+    markers: list[tuple[str, tuple[float, float]]] | None = None,
+):
+    """Phase diagrams side by side, a colour key at the right and a caption under them that
+    wraps to the figure's width; each panel is ``(title, results arrays)`` of a sweep. Returns
+    the matplotlib figure (the caller saves and closes it)."""
+    plt = pyplot()
+    width_in = 4.2 * len(panels) + 2.2
+    fig = plt.figure(figsize=(width_in, 5.0), layout="constrained")
+    grid = fig.add_gridspec(1, len(panels) + 1, width_ratios=[*([1.0] * len(panels)), 0.45])
+    for k, (title, arrays) in enumerate(panels):
+        ax = fig.add_subplot(grid[0, k])
+        P, M, O = (arrays[name].mean(axis=-1) for name in ("P", "M", "O"))
+        draw_phase_diagram(ax, arrays["k_att"], arrays["k_par"], P, M, O, title, o_level)
+        for label, (x, y) in markers or []:
+            ax.plot(x, y, marker="o", mfc="none", mec="yellow", ms=8)
+            ax.annotate(label, (x, y), color="yellow", fontsize=7, xytext=(4, 4), textcoords="offset points")
+    key = fig.add_subplot(grid[0, -1])
+    draw_colour_key(key)
+    caption = (
+        "Colour: red = P (polarisation, schooling), blue = M (milling), green = O / 0.5 (opacity); "
+        "mean over each point's runs. White lines: P = 0.5 dotted, M = 0.5 dashed, "
+        f"O = {o_level:g} solid. Circles: the paper's reference points."
+    )
+    fig.supxlabel(textwrap.fill(caption, int(width_in * CAPTION_CHARS_PER_INCH)), fontsize=8)
+    return fig
+
+
 def sweep_figure(
     path: Path,
     panels: list[tuple[str, dict]],
     o_level: float = 0.3,
     markers: list[tuple[str, tuple[float, float]]] | None = None,
 ) -> None:
-    """Phase diagrams side by side; each panel is ``(title, results arrays)`` of a sweep."""
+    """:func:`phase_figure` written to ``path`` (PNG, 110 dpi)."""
     plt = pyplot()
-    fig, axes = plt.subplots(1, len(panels), figsize=(4.2 * len(panels) + 0.6, 4.3), squeeze=False)
-    for ax, (title, arrays) in zip(axes[0], panels):
-        P, M, O = (arrays[k].mean(axis=-1) for k in ("P", "M", "O"))
-        draw_phase_diagram(ax, arrays["k_att"], arrays["k_par"], P, M, O, title, o_level)
-        for label, (x, y) in markers or []:
-            ax.plot(x, y, marker="o", mfc="none", mec="yellow", ms=8)
-            ax.annotate(label, (x, y), color="yellow", fontsize=7, xytext=(4, 4), textcoords="offset points")
-    fig.text(
-        0.01,
-        0.01,
-        f"colour: red = P, blue = M, green = O/0.5;  P = 0.5 dotted, M = 0.5 dashed, O = {o_level:g} solid",
-        fontsize=8,
-    )
-    fig.tight_layout(rect=(0, 0.04, 1, 1))
+    fig = phase_figure(panels, o_level, markers)
     fig.savefig(path, dpi=110)
     plt.close(fig)
 

@@ -547,30 +547,45 @@ def write_series(path: Path, series: dict[str, np.ndarray], frame_period_s: floa
             w.writerow([i] + [f"{series[k][i]:.6g}" for k in keys])
 
 
-def plot_metrics(path: Path, series: dict[str, np.ndarray], summary: dict, title: str) -> None:
+def metrics_figure(series: dict[str, np.ndarray], summary: dict, title: str):
+    """P, M, O and contacts against seconds since the run's start (the run's one clock,
+    ``series["t_s"]``), with the model's time (a/U) on a second axis above; vision's P and M
+    dashed and drawn over the true ones. Returns the matplotlib figure (the caller saves and
+    closes it)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(2, 1, figsize=(9, 6), sharex=True)
-    t = series["t_tu"]
+    fig, axes = plt.subplots(2, 1, figsize=(9, 6), sharex=True, layout="constrained")
+    t = series["t_s"]
     ax = axes[0]
-    ax.plot(t, series["P"], label="P (true)", color="tab:blue")
-    ax.plot(t, series["M"], label="M (true)", color="tab:red")
-    ax.plot(t, series["O"], label="O (panoramas sent)", color="tab:green")
-    ax.plot(t, series["P_seen"], color="tab:blue", lw=0.6, alpha=0.5, label="P (vision)")
-    ax.plot(t, series["M_seen"], color="tab:red", lw=0.6, alpha=0.5, label="M (vision)")
+    ax.plot(t, series["P"], label="P (true poses)", color="tab:blue", lw=1.6, zorder=2)
+    ax.plot(t, series["M"], label="M (true poses)", color="tab:red", lw=1.6, zorder=2)
+    ax.plot(t, series["O"], label="O (panoramas sent)", color="tab:green", lw=1.0, zorder=2)
+    # vision's estimates over the truth, dashed and darker: where they agree both stay visible
+    ax.plot(t, series["P_seen"], color="navy", lw=1.0, ls="--", zorder=3, label="P (vision's poses)")
+    ax.plot(t, series["M_seen"], color="darkred", lw=1.0, ls="--", zorder=3, label="M (vision's poses)")
     if "window_frames" in summary and len(t):
-        ax.axvspan(t[-summary["window_frames"]], t[-1], color="0.9", zorder=0)
+        ax.axvspan(t[-summary["window_frames"]], t[-1], color="0.9", zorder=0, label="averaging window")
     ax.axhline(0.5, color="0.5", lw=0.5, ls=":")
     ax.set_ylim(0, 1.02)
+    ax.set_ylabel("order metric (0 to 1)")
     ax.legend(loc="upper left", fontsize=7, ncol=3)
     ax.set_title(title, fontsize=9)
+    top = ax.secondary_xaxis("top", functions=(lambda s: s / TIME_UNIT_S, lambda tu: tu * TIME_UNIT_S))
+    top.set_xlabel(f"model time (a/U, 1 a/U = {TIME_UNIT_S:g} s)", fontsize=8)
     axes[1].plot(t, series["collision_agents"], color="k", lw=0.8)
     axes[1].set_ylabel("robots in contact")
-    axes[1].set_xlabel("time (a/U)")
-    fig.tight_layout()
+    axes[1].set_xlabel("time since the run's start (s)")
+    return fig
+
+
+def plot_metrics(path: Path, series: dict[str, np.ndarray], summary: dict, title: str) -> None:
+    """:func:`metrics_figure` written to ``path`` (PNG, 110 dpi)."""
+    import matplotlib.pyplot as plt
+
+    fig = metrics_figure(series, summary, title)
     fig.savefig(path, dpi=110)
     plt.close(fig)
 
