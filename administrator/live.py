@@ -47,14 +47,22 @@ from urllib.parse import parse_qs, urlsplit
 
 import numpy as np
 
+from shared.bolt import TIME_UNIT_S
 from shared.config import setting, validate
 from shared.errors import ConfigError
-from shared.metrics import collision_agents, milling, polarization
+from shared.metrics import PhaseRule, classify, collision_agents, milling, polarization
 from shared.priority import background_thread
 
 ACTION_HEADER = "X-Visflock"
 COOKIE = "visflock_live"
 MAX_BODY = 4096
+
+TRAIL_S = 5.0  # seconds of the run's clock a robot's trail covers
+TRAIL_POINTS = 250  # and at most this many points of it, whatever the update rate
+PHASE_WINDOW_S = 10.0  # the flock-phase label classifies the last this many seconds of P, M
+LATENCY_BINS = 300  # seconds of the latency plot kept (one p50/p99 bin per second of the run's clock)
+WORKER_GONE = {"lost", "gone", "absent"}  # a worker's state (the control plane's) that counts as lost
+LINK_DOWN = {"down", "unresponsive", "closed"}  # a robot link's state (the worker's telemetry)
 
 
 def _is_loopback(host: str) -> bool:
@@ -118,8 +126,24 @@ class LiveState:
     """What the page shows, handed over by the loop (see the module docstring).
 
     ``info``: what does not change during the run (robots, arena size in metres, camera
-    size); ``update`` takes one snapshot (a JSON-ready dict) and appends its ``metrics`` to the
-    plots' history."""
+    size); ``update`` takes one snapshot (a JSON-ready dict), appends its ``metrics`` to the
+    plots' history and derives from it what the page draws over time (every time in seconds
+    of the run's clock, :mod:`deploy.run.clock`):
+
+    - ``trails``: robot id -> ``[[t_s, x_m, y_m], ...]``, its seen positions of the last
+      :data:`TRAIL_S` seconds (at most :data:`TRAIL_POINTS`), oldest first;
+    - ``lost``: one ``{"id", "kind", "x_m", "y_m", "since_s"}`` per robot not followed now, at
+      its last seen position (``None`` when it was never seen): ``kind`` ``worker`` (its worker
+      lost, gone or absent), ``link`` (its robot link down) or ``unseen`` (vision does not see it);
+    - ``flock_phase``: ``{"label", "P_mean", "M_mean", "window_s"}``, the phase
+      (:func:`shared.metrics.classify`) of the last :data:`PHASE_WINDOW_S` seconds of P, M;
+      ``label`` ``None`` until two samples are in. Apart from ``phase``, the run's own state;
+    - ``latency_history``: ``[[t_s, p50_ms, p99_ms, n], ...]``, capture -> command latency per
+      second of the run's clock (the health table's ``latency_ms`` sampled at each update), the
+      last :data:`LATENCY_BINS` seconds.
+
+    The snapshot's own ``rate`` (:meth:`FrameRate.figures`) and ``run_health``
+    (:func:`run_health`) are passed through."""
 
     def __init__(self, info: dict, history_points: int) -> None:
         self._lock = threading.Lock()
@@ -133,18 +157,102 @@ class LiveState:
         self.stop_source = ""
         self._anchor: tuple[float, float] | None = None
         self.anchor_moves = 0
+        self._trails: dict[int, deque] = {}
+        self._last_seen: dict[int, tuple[float, float, float]] = {}
+        self._lost_since: dict[tuple[int, str], float] = {}
+        self._latency: deque = deque(maxlen=LATENCY_BINS)
+        self._latency_bin: tuple[int, list[float]] | None = None  # (second, samples ms) being filled
 
     def update(self, snapshot: dict) -> None:
         m = snapshot.get("metrics")
         with self._lock:
-            self._snapshot = snapshot
             if m is not None:
                 self._history.append([snapshot["scene_s"], m["P"], m["M"], m["O"], m["collisions"]])
+            t = float(snapshot.get("scene_s", 0.0))
+            derived = {
+                "trails": self._trail(t, snapshot.get("robots", [])),
+                "lost": self._lost(t, snapshot.get("robots", []), snapshot.get("health") or {}),
+                "flock_phase": self._flock_phase(t),
+                "latency_history": self._latency_of(t, snapshot.get("robots", []), snapshot.get("health") or {}),
+                "trail_s": TRAIL_S,
+            }
+            self._snapshot = {**snapshot, **derived}
+
+    def _trail(self, t: float, robots: list[dict]) -> dict[str, list]:
+        for r in robots:
+            if r["x_m"] is None or r["y_m"] is None:
+                continue
+            trail = self._trails.setdefault(r["id"], deque(maxlen=TRAIL_POINTS))
+            if trail and t < trail[-1][0]:
+                trail.clear()  # the clock went back: a new run on the same page
+            trail.append([round(t, 3), r["x_m"], r["y_m"]])
+            self._last_seen[r["id"]] = (t, r["x_m"], r["y_m"])
+        for trail in self._trails.values():
+            while trail and t - trail[0][0] > TRAIL_S:
+                trail.popleft()
+        return {str(k): list(v) for k, v in self._trails.items() if v}
+
+    def _lost(self, t: float, robots: list[dict], health: dict) -> list[dict]:
+        rows = {w.get("robot"): w for w in health.get("robots", [])}
+        out = []
+        for r in robots:
+            w = rows.get(r["id"], {})
+            if r.get("status") in WORKER_GONE or w.get("state") in WORKER_GONE:
+                kind = "worker"
+            elif w.get("link") in LINK_DOWN:
+                kind = "link"
+            elif r["x_m"] is None:
+                kind = "unseen"
+            else:
+                for key in [k for k in self._lost_since if k[0] == r["id"]]:
+                    del self._lost_since[key]
+                continue
+            since = self._lost_since.setdefault((r["id"], kind), t)
+            last = self._last_seen.get(r["id"])
+            x, y = (r["x_m"], r["y_m"]) if r["x_m"] is not None else (last[1:] if last else (None, None))
+            out.append({"id": r["id"], "kind": kind, "x_m": x, "y_m": y, "since_s": round(since, 3)})
+        return out
+
+    def _flock_phase(self, t: float) -> dict:
+        rows = [h for h in self._history if t - h[0] <= PHASE_WINDOW_S and h[1] is not None and h[2] is not None]
+        out: dict = {"label": None, "P_mean": None, "M_mean": None, "window_s": PHASE_WINDOW_S}
+        if len(rows) < 2:
+            return out
+        span_s = rows[-1][0] - rows[0][0]
+        dt_tu = max(span_s / (len(rows) - 1), 1e-6) / TIME_UNIT_S
+        res = classify(np.array([h[1] for h in rows]), np.array([h[2] for h in rows]), dt_tu, PhaseRule())
+        return {"label": res.phase, "P_mean": _finite(res.P), "M_mean": _finite(res.M), "window_s": PHASE_WINDOW_S}
+
+    def _latency_of(self, t: float, robots: list[dict], health: dict) -> list[list]:
+        followed = {r["id"] for r in robots if r.get("status") not in WORKER_GONE}
+        samples = [
+            float(w["latency_ms"])
+            for w in health.get("robots", [])
+            if w.get("latency_ms") is not None and w.get("robot") in followed and w.get("state") not in WORKER_GONE
+        ]
+        second = math.floor(t)
+        if self._latency_bin is not None and self._latency_bin[0] != second:
+            done, values = self._latency_bin
+            if values:
+                v = np.asarray(values)
+                self._latency.append(
+                    [done, round(float(np.percentile(v, 50)), 3), round(float(np.percentile(v, 99)), 3), v.size]
+                )
+            self._latency_bin = None
+        if self._latency_bin is None:
+            self._latency_bin = (second, [])
+        self._latency_bin[1].extend(samples)
+        return list(self._latency)
 
     def update_health(self, health: dict) -> None:
         """Replace the newest snapshot's health table (after the last frame)."""
         with self._lock:
             self._snapshot = {**self._snapshot, "health": health}
+
+    def update_run_health(self, rate: dict, run_health: dict) -> None:
+        """Replace the newest snapshot's ``rate`` and ``run_health`` (after the last frame)."""
+        with self._lock:
+            self._snapshot = {**self._snapshot, "rate": rate, "run_health": run_health}
 
     def set_view(self, jpeg: bytes) -> None:
         with self._lock:
@@ -451,14 +559,19 @@ def snapshot(
     panoramas: dict[int, dict],
     metrics: dict,
     health: dict,
+    rate: dict | None = None,
+    run_health: dict | None = None,
 ) -> dict:
     """One snapshot for :meth:`LiveState.update` from the loop's numbers, JSON-safe.
 
     ``robots``: one dict per robot (``id``, ``x_m``, ``y_m``, ``heading_rad`` (``None`` when
     not seen), ``status``); ``anchor_m``: ``(2,)`` or ``None``; ``virtual_m``: ``(V, 2)`` or
     ``None``; ``panoramas``: robot id -> ``{"edges": (K, 2) rad, "anchor": (2,) rad or None}``;
-    ``metrics``: ``P``, ``M``, ``O``, ``collisions``."""
+    ``metrics``: ``P``, ``M``, ``O``, ``collisions``; ``rate``: :meth:`FrameRate.figures`;
+    ``run_health``: :func:`run_health` (both ``None`` when the feed does not know them)."""
     return {
+        "rate": rate,
+        "run_health": run_health,
         "frame": int(frame),
         "scene_s": round(float(scene_s), 4),
         "wall_s": round(float(wall_s), 3),
@@ -504,6 +617,104 @@ def frame_metrics(xy_m, heading_rad, edges: list, radius_m: float) -> dict:
         "O": float(np.mean(cov)) if cov else None,
         "collisions": float(collision_agents(xy / radius_m, radius=contact)) / n if n else None,
     }
+
+
+class FrameRate:
+    """The frame rate and skipped frames as the administrator's loop sees them, for the page
+    (``summary.json`` ``health`` has the final figures, from the log).
+
+    ``designed_fps``: ``1 / frame_period_s``; ``per``: what the achieved rate counts frames
+    per, ``"wall second"`` (realtime) or ``"scene second"`` (lockstep, as ``summary.json``);
+    ``recent_s``: the wall window of ``recent_wall_fps``."""
+
+    def __init__(self, designed_fps: float, per: str = "wall second", recent_s: float = 5.0) -> None:
+        self.designed_fps, self.per, self.recent_s = float(designed_fps), per, float(recent_s)
+        self.frames = 0
+        self.skipped = 0
+        self.robot_frames = 0
+        self.seen_robot_frames = 0
+        self._first: tuple[float, float] | None = None  # (wall s, run s) of the first frame
+        self._last: tuple[float, float] = (0.0, 0.0)
+        self._last_world: int | None = None
+        self._recent: deque = deque()
+
+    def frame(
+        self, wall_s: float, run_s: float, world_frame: int | None = None, seen: int = 0, robots: int = 0
+    ) -> None:
+        """One frame processed at ``wall_s`` (s, monotonic), ``run_s`` (s, the run's clock);
+        ``world_frame``: the source's frame number (a gap counts as skipped frames), ``seen``
+        of ``robots`` robots tracked in it."""
+        self.frames += 1
+        if world_frame is not None:
+            if self._last_world is not None and world_frame > self._last_world + 1:
+                self.skipped += world_frame - self._last_world - 1
+            self._last_world = int(world_frame)
+        self.robot_frames += robots
+        self.seen_robot_frames += seen
+        if self._first is None:
+            self._first = (wall_s, run_s)
+        self._last = (wall_s, run_s)
+        self._recent.append(wall_s)
+        while self._recent and wall_s - self._recent[0] > self.recent_s:
+            self._recent.popleft()
+
+    def figures(self) -> dict:
+        """``achieved_fps`` (frames per ``achieved_per``, over the run so far), ``wall_fps``,
+        ``recent_wall_fps`` (the last ``recent_s``), ``designed_fps``, ``frames``,
+        ``skipped_frames``, ``skipped_fraction`` (of the source's frames), ``tracked_fraction``
+        (of the robot-frames); a rate is ``None`` before two frames."""
+        wall_fps = achieved = recent = None
+        if self._first is not None and self.frames >= 2:
+            wall_span, run_span = self._last[0] - self._first[0], self._last[1] - self._first[1]
+            wall_fps = (self.frames - 1) / wall_span if wall_span > 0 else None
+            scene_fps = (self.frames - 1) / run_span if run_span > 0 else None
+            achieved = scene_fps if self.per == "scene second" else wall_fps
+            if len(self._recent) >= 2 and self._recent[-1] > self._recent[0]:
+                recent = (len(self._recent) - 1) / (self._recent[-1] - self._recent[0])
+        total = self.frames + self.skipped
+        return {
+            "achieved_fps": _finite(achieved, 2),
+            "achieved_per": self.per,
+            "wall_fps": _finite(wall_fps, 2),
+            "recent_wall_fps": _finite(recent, 2),
+            "designed_fps": _finite(self.designed_fps, 3),
+            "frames": self.frames,
+            "skipped_frames": self.skipped,
+            "skipped_fraction": round(self.skipped / total, 4) if total else 0.0,
+            "tracked_fraction": _finite(self.seen_robot_frames / self.robot_frames) if self.robot_frames else None,
+        }
+
+
+def run_health(
+    rate: dict,
+    lost_robots: list[int],
+    min_rate_fraction: float,
+    max_skipped_fraction: float,
+    max_robots_lost: int,
+    final: bool = False,
+) -> dict:
+    """The run's health as the administrator knows it (``rate``: :meth:`FrameRate.figures`;
+    ``lost_robots``: robots not followed now), against the thresholds of ``[health]``:
+    ``{"degraded": [reasons], "lost_robots", "final"}``; ``final``: the run is over (the last
+    word is still ``summary.json`` ``health``, which also judges the tracked fraction)."""
+    degraded = []
+    designed, achieved = rate["designed_fps"], rate["achieved_fps"]
+    if achieved is not None and designed and achieved < min_rate_fraction * designed:
+        degraded.append(
+            f"achieved {achieved:.1f} frames per {rate['achieved_per']}, {100 * achieved / designed:.0f} % of the "
+            f"designed {designed:g} (health.min_rate_fraction {min_rate_fraction:g})"
+        )
+    if rate["skipped_fraction"] > max_skipped_fraction:
+        degraded.append(
+            f"{rate['skipped_frames']} frames skipped, {100 * rate['skipped_fraction']:.1f} % of the source's "
+            f"(health.max_skipped_fraction {max_skipped_fraction:g})"
+        )
+    if len(lost_robots) > max_robots_lost:
+        degraded.append(
+            f"robot{'s' if len(lost_robots) > 1 else ''} {', '.join(map(str, sorted(lost_robots)))} lost "
+            f"(health.max_robots_lost {max_robots_lost})"
+        )
+    return {"degraded": degraded, "lost_robots": sorted(lost_robots), "final": bool(final)}
 
 
 BATTERY_NAMES = {1: "ok", 2: "low", 3: "critical"}  # the worker's battery_state counter

@@ -31,7 +31,16 @@ from pathlib import Path
 import numpy as np
 
 from administrator.hub import LoopHub
-from administrator.live import LiveServer, LiveState, frame_metrics, health_table, snapshot
+from administrator.live import (
+    WORKER_GONE,
+    FrameRate,
+    LiveServer,
+    LiveState,
+    frame_metrics,
+    health_table,
+    run_health,
+    snapshot,
+)
 from administrator.pipeline import Administrator, FrameResult
 from administrator.truth import ClosedLoop, truth_frame
 from deploy.calibrate.yaw import write_yaw_offsets
@@ -39,6 +48,7 @@ from deploy.fleet.plan import Fleet, load_fleet
 from deploy.fleet.vision import VisionLoop, open_source, rig_admin_config
 from deploy.keys import server_keys
 from deploy.run.clock import RunClock
+from deploy.run.config import HealthSettings
 from shared.errors import ConfigError
 from shared.wire import STATE_DRIVING, FrameAck
 from sim.world.client import PoseSubscriber, WorldClient
@@ -211,8 +221,7 @@ def run_admin(
             if write_yaw is not None:
                 _write_yaw(fleet, hub, write_yaw)
             if live is not None:
-                live.server.state.phase = "ended"
-                live.server.state.update_health(live.health(hub))
+                live.ended(hub)
     return 0
 
 
@@ -305,19 +314,42 @@ class _FleetLive:
         self.latency_ms: dict[int, float] = {}
         self._next = 0.0
         self.clock = RunClock()  # the page says seconds since start: the camera's clock is not
+        self.rate = FrameRate(1.0 / fleet.loop.frame_period_s, "wall second")
+        # a fleet file has no [health]: the page judges the run against flock run's defaults
+        self.thresholds = HealthSettings()
 
     def health(self, hub) -> dict:
         return health_table(hub.control, self.robots, self.latency_ms)
 
+    def run_health(self, hub, final: bool = False) -> dict:
+        """The run's health on the page (:func:`administrator.live.run_health`): a robot
+        whose worker is lost, gone or absent counts as lost."""
+        lost = [r for r in self.robots if r not in hub.control.workers or hub.control.workers[r].state in WORKER_GONE]
+        t = self.thresholds
+        return run_health(
+            self.rate.figures(), lost, t.min_rate_fraction, t.max_skipped_fraction, t.max_robots_lost, final
+        )
+
+    def ended(self, hub) -> None:
+        """The run is over: the final health table and the run's health on the page."""
+        self.server.state.phase = "ended"
+        self.server.state.update_health(self.health(hub))
+        self.server.state.update_run_health(self.rate.figures(), self.run_health(hub, final=True))
+
     def frame(self, count: int, res, hub) -> None:
         now = time.monotonic()
-        if res is None or res.frame is None or now < self._next:
+        if res is None or res.frame is None:
             return
-        self._next = now + 1.0 / self.fleet.live.update_hz
-
         frame = res.frame
         xy, h = perceived(res, self.identities)
         ok = np.isfinite(h) & np.isfinite(xy).all(axis=1)
+        # the source's frame number (the world's snapshot, or the camera's frame): a gap is
+        # frames this loop was too slow for
+        number = getattr(res.snapshot, "frame", getattr(res.snapshot, "frame_id", None))
+        self.rate.frame(now, self.clock.seconds(frame.scene_ns), number, int(ok.sum()), len(self.robots))
+        if now < self._next:
+            return
+        self._next = now + 1.0 / self.fleet.live.update_hz
         rows = [
             {
                 "id": r,
@@ -335,7 +367,17 @@ class _FleetLive:
         anchor = list(self.fleet.arena.anchor_m) if self.fleet.loop.model.anchor else None
         self.server.state.update(
             snapshot(
-                count, self.clock.seconds(frame.scene_ns), now, rows, anchor, None, panos, metrics, self.health(hub)
+                count,
+                self.clock.seconds(frame.scene_ns),
+                now,
+                rows,
+                anchor,
+                None,
+                panos,
+                metrics,
+                self.health(hub),
+                self.rate.figures(),
+                self.run_health(hub),
             )
         )
 
@@ -367,6 +409,7 @@ def _live_view(fleet: Fleet, robots: list[int], stop_all):
         "camera_view": False,
         "history_points": s.history_points,
         "frame_period_s": fleet.loop.frame_period_s,
+        "arena_outline_m": [[-half, -half], [half, half]],
     }
 
     @contextlib.contextmanager

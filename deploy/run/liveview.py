@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from administrator.live import LiveServer, LiveState, frame_metrics, snapshot
+from administrator.live import FrameRate, LiveServer, LiveState, frame_metrics, run_health, snapshot
 from deploy.run.clock import RunClock
 from deploy.run.config import RunConfig
 
@@ -50,6 +50,7 @@ class LiveFeed:
         )
         lo, hi = np.min(corners, axis=0), np.max(corners, axis=0)
         pano = cfg.admin.panorama
+        half = float(cfg.world.arena_half_m)  # the walls: the world's square arena, centred
         info = {
             "robots": cfg.run.robots,
             "clock": cfg.run.clock,
@@ -60,6 +61,7 @@ class LiveFeed:
             "camera_view": bool(cfg.run.video_every),
             "history_points": s.history_points,
             "frame_period_s": cfg.run.frame_period_s,
+            "arena_outline_m": [[-half, -half], [half, half]],
         }
         self.server = es.enter_context(LiveServer(s, LiveState(info, s.history_points), request_stop))
         self.state: LiveState = self.server.state
@@ -81,7 +83,10 @@ class LiveFeed:
         emit({"event": "live", "url": self.server.url})
         self._next = 0.0
         self._pending: tuple | None = None
+        self._inactive: set[int] = set()  # the robots the loop no longer waited for, at the last update
         self.clock = RunClock()  # the page's times: seconds since the run's first frame
+        per = "scene second" if cfg.run.clock == "lockstep" else "wall second"
+        self.rate = FrameRate(1.0 / cfg.run.frame_period_s, per)
 
     @property
     def anchor_request(self) -> tuple[float, float] | None:
@@ -105,8 +110,18 @@ class LiveFeed:
         """Keep frame ``frame_index`` (``snap`` the world's snapshot, ``res`` vision's
         result, the panoramas ``pans`` sent to ``published``, a moving anchor and the virtual
         agents in m) for :meth:`flush`."""
-        self.clock.seconds(snap.scene_ns)  # every frame passes here, frame 0 first: the run's start
+        run_s = self.clock.seconds(snap.scene_ns)  # every frame passes here, frame 0 first: the run's start
+        seen = int((np.isfinite(res.heading_m) & np.isfinite(res.xy_m).all(axis=1)).sum())
+        # the world's frame counter: a gap is frames the pipeline was too slow for (realtime)
+        self.rate.frame(time.monotonic(), run_s, getattr(snap, "frame", None), seen, len(self.robots))
         self._pending = (frame_index, snap, res, published, pans, anchor_m, virtual_m)
+
+    def _run_health(self, inactive: set[int], final: bool = False) -> dict:
+        h = self.cfg.health
+        lost = sorted(inactive)
+        return run_health(
+            self.rate.figures(), lost, h.min_rate_fraction, h.max_skipped_fraction, h.max_robots_lost, final
+        )
 
     def flush(self, inactive: set[int]) -> None:
         """Hand the page the frame held, if one is and an update is due (``inactive``: the
@@ -144,10 +159,15 @@ class LiveFeed:
                 panos,
                 metrics,
                 self.health(),
+                self.rate.figures(),
+                self._run_health(inactive),
             )
         )
+        self._inactive = set(inactive)
 
     def ended(self) -> None:
-        """The run is over: the page shows the final health table."""
+        """The run is over: the page shows the final health table and the run's health as
+        the administrator saw it (``summary.json`` has the last word)."""
         self.state.phase = "ended"
         self.state.update_health(self.health())
+        self.state.update_run_health(self.rate.figures(), self._run_health(self._inactive, final=True))
