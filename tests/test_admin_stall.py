@@ -99,7 +99,8 @@ ctx.term()
 def test_a_run_takes_no_orders_from_a_process_it_did_not_start(tmp_path) -> None:
     decoy = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(300)"])
     out = tmp_path / "out"
-    run = FlockRun(out, write_config(tmp_path / "run.toml", duration_s=12.0, **RUN), tmp_path)
+    # 6 s: the orders arrive at frame 20, and the run ends on its own seconds after them
+    run = FlockRun(out, write_config(tmp_path / "run.toml", duration_s=6.0, **RUN), tmp_path)
     try:
         run.wait_frame(20, 240)
         argv = next(p["argv"] for p in run.processes() if p["role"] == "worker")

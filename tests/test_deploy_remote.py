@@ -398,16 +398,32 @@ def test_calibrations_on_a_fleets_own_robots(tmp_path) -> None:
             wposes,
             "--steps",
             "4",
+            # 1.5 s: the world's 0.3 s latency and a turn fit with room (measured median within
+            # 0.045 s of the truth, as with 2.5 s)
             "--period",
-            "2.5",
+            "1.5",
             "--json",
         )
         assert r.returncode == 0, r.stderr[-3000:]
         delay = json.loads(r.stdout)
         assert delay["host"] == "a" and delay["overall"]["n"] >= 6
         assert abs(delay["overall"]["median_s"] - (latency + 0.0375)) < 0.08, delay["overall"]
+        # shorter legs than the default: the world's delay is half the default's 0.6 s, so 0.9 s
+        # of settling covers it and a half turn (offsets within 0.01 degrees, as with the default)
         r = flock_child(
-            "calibrate", "yaw", "--fleet", str(fleet), "--source", "world", "--world-poses", wposes, "--json"
+            "calibrate",
+            "yaw",
+            "--fleet",
+            str(fleet),
+            "--source",
+            "world",
+            "--world-poses",
+            wposes,
+            "--leg",
+            "1.8",
+            "--settle",
+            "0.9",
+            "--json",
         )
         assert r.returncode == 0, r.stderr[-3000:]
         yaw = json.loads(r.stdout)
