@@ -6,6 +6,12 @@ overlays, and a schematic of the arena with ids, headings, the anchor and any vi
 every robot's panorama, live P, M, O and collision plots, the health of every robot's worker
 and of every host, a stop-all button, and a click on the schematic moves the anchor.
 
+Over the run it also keeps what the page draws over time (:class:`LiveState`): every robot's
+trail, marks for the robots not followed (worker lost, link down, not seen), the flock's phase
+(apart from the run's state), the capture -> command latency per second, and shows the
+achieved frame rate beside the designed one, the skipped frames and the run's health
+(:class:`FrameRate`, :func:`run_health`); the schematic has the arena's walls and a scale bar.
+
 The administrator's loop never waits on the page: it hands a small snapshot to
 :class:`LiveState` (a lock held for a dict assignment) at most ``update_hz`` times per second,
 and the server's threads turn that into JSON when a browser asks. Requests from the page go the
@@ -131,7 +137,7 @@ class LiveState:
     of the run's clock, :mod:`deploy.run.clock`):
 
     - ``trails``: robot id -> ``[[t_s, x_m, y_m], ...]``, its seen positions of the last
-      :data:`TRAIL_S` seconds (at most :data:`TRAIL_POINTS`), oldest first;
+      ``trail_s`` (:data:`TRAIL_S`) seconds (at most :data:`TRAIL_POINTS`), oldest first;
     - ``lost``: one ``{"id", "kind", "x_m", "y_m", "since_s"}`` per robot not followed now, at
       its last seen position (``None`` when it was never seen): ``kind`` ``worker`` (its worker
       lost, gone or absent), ``link`` (its robot link down) or ``unseen`` (vision does not see it);
@@ -165,17 +171,21 @@ class LiveState:
 
     def update(self, snapshot: dict) -> None:
         m = snapshot.get("metrics")
-        with self._lock:
-            if m is not None:
+        if m is not None:
+            with self._lock:
                 self._history.append([snapshot["scene_s"], m["P"], m["M"], m["O"], m["collisions"]])
-            t = float(snapshot.get("scene_s", 0.0))
-            derived = {
-                "trails": self._trail(t, snapshot.get("robots", [])),
-                "lost": self._lost(t, snapshot.get("robots", []), snapshot.get("health") or {}),
-                "flock_phase": self._flock_phase(t),
-                "latency_history": self._latency_of(t, snapshot.get("robots", []), snapshot.get("health") or {}),
-                "trail_s": TRAIL_S,
-            }
+        # outside the lock: only this (the loop's) thread changes what these read, and the
+        # page's threads never wait on it (about 0.2 ms an update with 12 robots)
+        t = float(snapshot.get("scene_s", 0.0))
+        robots, health = snapshot.get("robots", []), snapshot.get("health") or {}
+        derived = {
+            "trails": self._trail(t, robots),
+            "lost": self._lost(t, robots, health),
+            "flock_phase": self._flock_phase(t),
+            "latency_history": self._latency_of(t, robots, health),
+            "trail_s": TRAIL_S,
+        }
+        with self._lock:
             self._snapshot = {**snapshot, **derived}
 
     def _trail(self, t: float, robots: list[dict]) -> dict[str, list]:

@@ -12,6 +12,7 @@ import contextlib
 import json
 import math
 import os
+import socket
 import time
 import urllib.request
 from types import SimpleNamespace
@@ -138,7 +139,7 @@ def test_the_state_carries_rate_skipped_latency_trails_and_the_arena(feed):
     assert rate["designed_fps"] == pytest.approx(1 / PERIOD_S)
     assert rate["achieved_per"] == "wall second" and 0 < rate["achieved_fps"] < 100
     assert rate["tracked_fraction"] == 1.0
-    # 2 of 42 frames skipped is past health.max_skipped_fraction (0.05 is not: 4.8 %)
+    # 2 of 42 frames skipped (4.8 %) is within health.max_skipped_fraction (5 %)
     assert not any("skipped" in d for d in s["run_health"]["degraded"])
     assert s["info"]["arena_outline_m"] == [[-1.35, -1.35], [1.35, 1.35]]
     # one clock: the run's seconds, frame 0 at 0 s (the skip moves the scene on)
@@ -200,6 +201,64 @@ def test_trails_are_bounded_in_points_and_seconds():
         state.update(snapshot(k, 10.0 + k, 0.0, robots, None, None, {}, {"P": 1.0}, {"robots": [], "hosts": []}))
     trail = json.loads(state.state_json(None))["trails"]["0"]
     assert [p[0] for p in trail] == [14.0, 15.0, 16.0, 17.0, 18.0, 19.0]
+
+
+def test_the_fleet_administrators_feed_gives_the_same_keys():
+    """``flock loop admin``'s feed (the world's true poses): rate, skipped, lost robots by
+    kind (a lost worker, a link down), latency, phase."""
+    from administrator.live import LiveServer, LiveSettings
+    from deploy.fleet.admin import _FleetLive
+
+    fleet = SimpleNamespace(
+        identity_indices=list(range(N)),
+        loop=SimpleNamespace(frame_period_s=PERIOD_S, model=SimpleNamespace(anchor=False)),
+        live=SimpleNamespace(update_hz=100.0),
+        arena=SimpleNamespace(radius_m=0.036, anchor_m=(0.0, 0.0)),
+    )
+    here = socket.gethostname()
+
+    def worker(r: int, state: str = "ready", link: str = "up"):
+        return SimpleNamespace(
+            state=state,
+            host=here,
+            pid=100 + r,
+            last_heard_ns=time.monotonic_ns(),
+            telemetry=SimpleNamespace(link=link, counters={}),
+            reason="ok",
+        )
+
+    workers = {r: worker(r) for r in range(N)}
+    workers[1] = worker(1, link="down")
+    workers[2] = worker(2, state="lost")
+    hub = SimpleNamespace(control=SimpleNamespace(workers=workers, hosts={}))
+    info = {"robots": N, "arena_m": [[-1.35, -1.35], [1.35, 1.35]], "history_points": 100}
+    with LiveServer(LiveSettings(), LiveState(info, 100), lambda _s: None) as server:
+        live = _FleetLive(fleet, list(range(N)), server)
+        live.latency_ms.update({r: 30.0 for r in range(N)})
+        world_frame = 0
+        for k in range(20):
+            xy, h = milling_poses(k)
+            world_frame += 3 if k == 10 else 1  # two frames the loop was too slow for
+            pans = [SimpleNamespace(edges=np.array([[-0.2, 0.2]]), anchor=None) for _ in range(N)]
+            frame = SimpleNamespace(robots=list(range(N)), panoramas=pans, scene_ns=int(world_frame * PERIOD_S * 1e9))
+            res = SimpleNamespace(frame=frame, snapshot=SimpleNamespace(positions=xy, headings=h, frame=world_frame))
+            live.frame(k + 1, res, hub)
+            time.sleep(0.0105)
+        live.ended(hub)
+        with urllib.request.urlopen(f"{server.url}state.json", timeout=5) as r:
+            s = json.loads(r.read())
+    assert s["rate"]["frames"] == 20 and s["rate"]["skipped_frames"] == 2
+    assert {m["id"]: m["kind"] for m in s["lost"]} == {1: "link", 2: "worker"}
+    assert s["run_health"] == {
+        "degraded": [
+            "2 frames skipped, 9.1 % of the source's (health.max_skipped_fraction 0.05)",
+            "robot 2 lost (health.max_robots_lost 0)",
+        ],
+        "lost_robots": [2],
+        "final": True,
+    }
+    assert s["phase"] == "ended" and s["flock_phase"]["label"] == "milling"
+    assert s["latency_history"] and all(b[1] == b[2] == 30.0 for b in s["latency_history"])
 
 
 def browser_or_skip():
