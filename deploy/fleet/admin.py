@@ -345,7 +345,7 @@ class _FleetLive:
         ok = np.isfinite(h) & np.isfinite(xy).all(axis=1)
         # the source's frame number (the world's snapshot, or the camera's frame): a gap is
         # frames this loop was too slow for
-        number = getattr(res.snapshot, "frame", getattr(res.snapshot, "frame_id", None))
+        number = res.snapshot.frame_id if isinstance(res.snapshot, FrameResult) else res.snapshot.frame
         self.rate.frame(now, self.clock.seconds(frame.scene_ns), number, int(ok.sum()), len(self.robots))
         if now < self._next:
             return
