@@ -112,8 +112,9 @@ class LiveFeed:
         agents in m) for :meth:`flush`."""
         run_s = self.clock.seconds(snap.scene_ns)  # every frame passes here, frame 0 first: the run's start
         seen = int((np.isfinite(res.heading_m) & np.isfinite(res.xy_m).all(axis=1)).sum())
-        # the world's frame counter: a gap is frames the pipeline was too slow for (realtime)
-        self.rate.frame(time.monotonic(), run_s, snap.frame, seen, len(self.robots))
+        # the world's frame counter: a gap is frames the pipeline was too slow for (realtime);
+        # a snapshot without one (a stand-in world) counts none
+        self.rate.frame(time.monotonic(), run_s, getattr(snap, "frame", None), seen, len(self.robots))
         self._pending = (frame_index, snap, res, published, pans, anchor_m, virtual_m)
 
     def _run_health(self, inactive: set[int], final: bool = False) -> dict:
