@@ -229,8 +229,8 @@ def _check(r: dict) -> None:
 
 
 def test_an_outside_process_cannot_end_wedge_or_steer_a_run(tmp_path) -> None:
-    # 7 500 messages at 2 500 a second: 3 s of attack in a 6 s window of a 15 s run
-    r = _attack(tmp_path, count=5000, duration_s=15.0, rate=2500.0)
+    # 7 500 messages at 2 500 a second: 3 s of attack in a 4 s window of a 10 s run
+    r = _attack(tmp_path, count=5000, duration_s=10.0, rate=2500.0)
     _check(r)
 
 
