@@ -5,6 +5,7 @@ BleakAdapter and BOLT toy, and pyrobot.link's bleak transport, on top of it."""
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import threading
 import time
 
@@ -188,21 +189,29 @@ def test_an_idle_link_keeps_its_robot_awake() -> None:
     from sim.world.config import BoltPower
 
     # keep-alive well under the sleep time; and on will-sleep at once (keep-alive too slow)
-    # (margins of a second or more against a loaded machine's scheduling)
-    for keepalive_s, power in (
+    # (margins of a second or more against a loaded machine's scheduling); both cases watched
+    # in the same 3.5 s, each its own robot, radio and adapter
+    cases = (
         (0.2, BoltPower(sleep_after_idle_s=1.5, will_sleep_notice_s=0.1)),
         (60.0, BoltPower(sleep_after_idle_s=1.5, will_sleep_notice_s=1.2)),
-    ):
-        (bolt,) = make_bolts(1, power=power)
-        radio = EmulatedRadio([bolt])
-        with bleak_link(radio, keepalive_s=keepalive_s) as link:
+    )
+    with contextlib.ExitStack() as stack:
+        watched = []
+        for i, (keepalive_s, power) in enumerate(cases):
+            (bolt,) = make_bolts(1, power=power)
+            link = stack.enter_context(
+                bleak_link(EmulatedRadio([bolt]), keepalive_s=keepalive_s, bt_adapter=f"hci{i + 1}")
+            )
             link.connect(timeout_s=10)
             assert link.wait_delivered(link.stop(), 5)
-            t_end = time.monotonic() + 3.5
-            while time.monotonic() < t_end:
+            watched.append((keepalive_s, bolt, link))
+        t_end = time.monotonic() + 3.5
+        while time.monotonic() < t_end:
+            for keepalive_s, bolt, _ in watched:
                 assert bolt.awake, f"slept with keepalive_s={keepalive_s}"
-                time.sleep(0.05)
-            assert bolt.counts["sleeps"] == 0 and link.stats().keepalives >= 1
+            time.sleep(0.05)
+        for keepalive_s, bolt, link in watched:
+            assert bolt.counts["sleeps"] == 0 and link.stats().keepalives >= 1, keepalive_s
 
 
 def test_battery_is_read_at_connect_and_periodically() -> None:
