@@ -141,15 +141,25 @@ def test_killed_sweep_resumes_to_the_same_result(tmp_path: Path) -> None:
     done = len(list((killed / "points").glob("*.npz")))
     assert 0 < done < 16, f"expected a sweep killed part-way, found {done} points"
     assert not (killed / "results.npz").exists()
-    resumed = subprocess.run(sweep_cmd(killed), cwd=ROOT, capture_output=True, text=True, timeout=600)
-    assert resumed.returncode == 0, resumed.stderr
-    straight = subprocess.run(sweep_cmd(tmp_path / "straight"), cwd=ROOT, capture_output=True, text=True, timeout=600)
-    assert straight.returncode == 0, straight.stderr
+    # the resumed and the straight sweep at once: one worker each, and two cores
+    both = {
+        name: subprocess.Popen(sweep_cmd(out), cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        for name, out in (("resumed", killed), ("straight", tmp_path / "straight"))
+    }
+    try:
+        done_both = {name: p.communicate(timeout=600) for name, p in both.items()}
+    finally:
+        for p in both.values():
+            p.kill()
+            p.wait(30)
+    for name, p in both.items():
+        assert p.returncode == 0, (name, done_both[name][1])
+    resumed_stdout = done_both["resumed"][0]
     _, a = load_results(killed)
     _, b = load_results(tmp_path / "straight")
     for name in POINT_FIELDS:
         assert np.array_equal(a[name], b[name]), name
-    summary = json.loads(resumed.stdout)
+    summary = json.loads(resumed_stdout)
     assert set(summary["reference_points"]) == {"swarming", "bistable", "milling"}
     for name in ("phase_diagram.png", "collisions.png", "reference_series.png", "summary.json", "sweep.json"):
         assert (killed / name).stat().st_size > 0
