@@ -3,11 +3,13 @@ camera, vision, tracking, panoramas), workers (spherov2 client), emulated BOLTs.
 
 One lockstep run of three robots is shared by several tests: after ~100 frames worker 1 is
 killed (SIGKILL), the run goes on, then the run's process group gets SIGINT (Ctrl-C). A second
-run has its administrator killed with SIGKILL (the run log must survive it).
+run has its administrator killed with SIGKILL (the run log must survive it). Every run of the
+module starts at once (the ``started`` fixture).
 """
 
 from __future__ import annotations
 
+import concurrent.futures
 import json
 import math
 import os
@@ -29,10 +31,8 @@ RUN = dict(robots=3, duration_s=60.0, clock="lockstep", seed=3, record_every=10,
 KILLED = 1
 
 
-@pytest.fixture(scope="module")
-def interrupted(tmp_path_factory):
+def run_interrupted(base: Path) -> dict:
     """The shared run: kill worker 1 at frame ~100, carry on ~100 frames, then Ctrl-C."""
-    base = tmp_path_factory.mktemp("run")
     out = base / "out"
     run = FlockRun(out, write_config(base / "run.toml", **RUN), base)
     try:
@@ -48,6 +48,28 @@ def interrupted(tmp_path_factory):
     finally:
         run.kill()
     return {"out": out, "code": code, "lines": run.lines, "procs": procs, "victim": victim}
+
+
+@pytest.fixture(scope="module")
+def started(request, tmp_path_factory):
+    """The module's runs (``interrupted``, ``seed_11``, ``scenes``: six ``flock run`` process
+    trees), each group driven on its own thread, all started at once when the first test needs
+    one of them: lockstep waits for every answer, so load changes no run, and one run's
+    start-up, which costs more than its seconds of frames, overlaps the others'. Only the
+    groups the selected tests use are started. ``name ->`` the group's future."""
+    groups = {"interrupted": run_interrupted, "seed_11": run_seed_11, "scenes": run_scenes}
+    wanted = {n for item in request.session.items if item.module is request.module for n in item.fixturenames}
+    with concurrent.futures.ThreadPoolExecutor(len(groups)) as pool:
+        yield {
+            name: pool.submit(body, tmp_path_factory.mktemp(name.replace("_", "-")))
+            for name, body in groups.items()
+            if name in wanted
+        }
+
+
+@pytest.fixture(scope="module")
+def interrupted(started) -> dict:
+    return started["interrupted"].result()
 
 
 @pytest.fixture(scope="module")
@@ -197,13 +219,9 @@ def test_replay_agrees_with_the_live_poses(interrupted):
     assert report["error_vs_truth_mm"]["replay"]["p50"] < 2.0  # vision is right, not only repeatable
 
 
-@pytest.fixture(scope="module")
-def seed_11(tmp_path_factory) -> dict:
-    """Two lockstep runs of seed 11, started at once (lockstep waits for every answer, so load
-    changes no run, and each run's start-up, more than its seconds of frames, overlaps the
-    other's): ``a`` runs its 3 s; ``killed`` is to run 60 s, but its administrator is killed
-    (SIGKILL) after frame 60."""
-    base = tmp_path_factory.mktemp("seed-11")
+def run_seed_11(base: Path) -> dict:
+    """Two lockstep runs of seed 11, started at once: ``a`` runs its 3 s; ``killed`` is to run
+    60 s, but its administrator is killed (SIGKILL) after frame 60."""
     runs: dict[str, FlockRun] = {}
     try:
         for name, duration in (("a", 3.0), ("killed", 60.0)):
@@ -232,6 +250,11 @@ def seed_11(tmp_path_factory) -> dict:
         for run in runs.values():
             run.kill()
     return {"a": base / "a", "killed": base / "killed", "killed_code": killed_code, "killed_procs": procs}
+
+
+@pytest.fixture(scope="module")
+def seed_11(started) -> dict:
+    return started["seed_11"].result()
 
 
 def test_the_log_survives_a_kill_of_the_administrator(seed_11):
@@ -266,8 +289,7 @@ def test_lockstep_runs_are_deterministic_for_a_seed(seed_11):
 def lockstep_frames(tmp_path, runs: dict[str, dict]) -> dict[str, list[dict]]:
     """Run ``flock run`` in lockstep for each ``name -> settings`` (``[run]`` keys, or tables
     as dicts), all at once, with no recording or video; ``name ->`` the frame records of its
-    log. At once: lockstep waits for every answer, so load changes no run, and a run's
-    start-up costs more than its 2 s of frames."""
+    log."""
     started = {}
     try:
         for name, settings in runs.items():
@@ -284,14 +306,13 @@ def lockstep_frames(tmp_path, runs: dict[str, dict]) -> dict[str, list[dict]]:
 GUARD = {"motion": "guard", "circle_radius_a": 12.0, "circle_period_tu": 20.0, "guard_speed_u": 3.0}
 
 
-@pytest.fixture(scope="module")
-def scenes(tmp_path_factory) -> dict[str, list[dict]]:
+def run_scenes(base: Path) -> dict[str, list[dict]]:
     """The frames of three lockstep runs, for four tests: a moving anchor with 30 virtual
     agents (neither changes what the other's test checks: the anchor's channel is occluded by
     no disc, and the anchor is no disc among the edges), a guard dog, the anchor seen as an
     individual."""
     return lockstep_frames(
-        tmp_path_factory.mktemp("scenes"),
+        base,
         {
             "anchor-virtual": dict(
                 robots=3,
@@ -304,6 +325,11 @@ def scenes(tmp_path_factory) -> dict[str, list[dict]]:
             "individual": dict(robots=3, duration_s=1.5, seed=4, anchor={"seen_as": "individual"}),
         },
     )
+
+
+@pytest.fixture(scope="module")
+def scenes(started) -> dict[str, list[dict]]:
+    return started["scenes"].result()
 
 
 def test_a_moving_anchor_is_what_the_workers_see(scenes):
