@@ -9,11 +9,12 @@ A second run is attacked from an outside process while it runs: a plaintext heal
 from ``host-x`` (which once ended the administrator with an AttributeError) and a plaintext
 HELLO claiming robot 0 with the pid of a process the run did not start. The run completes
 (its planes are CURVE with this run's keys: the attacker gets no handshake) and the decoy
-lives.
+lives. The two runs overlap (the ``attacked_started`` fixture).
 """
 
 from __future__ import annotations
 
+import concurrent.futures
 import json
 import os
 import signal
@@ -21,6 +22,9 @@ import socket
 import subprocess
 import sys
 import time
+from pathlib import Path
+
+import pytest
 
 from deploy.run.log import acks_of, read_log
 from shared.wire import STATE_DRIVING, WIRE_VERSION
@@ -44,7 +48,21 @@ def pids(run: FlockRun, role: str) -> dict:
     return {p["robot"]: p["pid"] for p in run.processes() if p["role"] == role}
 
 
-def test_a_frozen_administrator_does_not_kill_its_fleet_and_the_robots_drive_again(tmp_path) -> None:
+@pytest.fixture(scope="module")
+def attacked_started(request, tmp_path_factory):
+    """The attacked run (:func:`attacked_run`), started on a thread when the freeze test starts,
+    if its own test is selected: both wait on realtime runs of their own, so they overlap. The
+    future of its result (``None`` when not selected)."""
+    if not any(
+        item.name == "test_a_run_takes_no_orders_from_a_process_it_did_not_start" for item in request.session.items
+    ):
+        yield None
+        return
+    with concurrent.futures.ThreadPoolExecutor(1) as pool:
+        yield pool.submit(attacked_run, tmp_path_factory.mktemp("attacked"))
+
+
+def test_a_frozen_administrator_does_not_kill_its_fleet_and_the_robots_drive_again(tmp_path, attacked_started) -> None:
     out = tmp_path / "out"
     # 12 s: 2 s before the freeze, 2 s frozen, then 10 s for the robots to drive again (3 s
     # allowed) and the run to end on its own
@@ -96,7 +114,9 @@ ctx.term()
 """
 
 
-def test_a_run_takes_no_orders_from_a_process_it_did_not_start(tmp_path) -> None:
+def attacked_run(tmp_path: Path) -> None:
+    """The second run of the module's docstring, with its checks (on a thread: see
+    :func:`attacked_started`)."""
     decoy = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(300)"])
     out = tmp_path / "out"
     # 6 s: the orders arrive at frame 20, and the run ends on its own seconds after them
@@ -119,3 +139,7 @@ def test_a_run_takes_no_orders_from_a_process_it_did_not_start(tmp_path) -> None
     assert code == 0, "\n".join(run.lines[-20:])
     summary = json.loads((out / "summary.json").read_text())
     assert summary["complete"] and summary["all_stopped"]
+
+
+def test_a_run_takes_no_orders_from_a_process_it_did_not_start(attacked_started) -> None:
+    attacked_started.result()  # its checks are in attacked_run: a failed one raises here
