@@ -56,6 +56,7 @@ import numpy as np
 from shared.bolt import TIME_UNIT_S
 from shared.config import setting, validate
 from shared.errors import ConfigError
+from shared.health import lost_reason, rate_reason, skipped_reason
 from shared.metrics import PhaseRule, classify, collision_agents, milling, polarization
 from shared.priority import background_thread
 
@@ -707,23 +708,15 @@ def run_health(
     ``lost_robots``: robots not followed now), against the thresholds of ``[health]``:
     ``{"degraded": [reasons], "lost_robots", "final"}``; ``final``: the run is over (the last
     word is still ``summary.json`` ``health``, which also judges the tracked fraction)."""
-    degraded = []
     designed, achieved = rate["designed_fps"], rate["achieved_fps"]
-    if achieved is not None and designed and achieved < min_rate_fraction * designed:
-        degraded.append(
-            f"achieved {achieved:.1f} frames per {rate['achieved_per']}, {100 * achieved / designed:.0f} % of the "
-            f"designed {designed:g} (health.min_rate_fraction {min_rate_fraction:g})"
-        )
-    if rate["skipped_fraction"] > max_skipped_fraction:
-        degraded.append(
-            f"{rate['skipped_frames']} frames skipped, {100 * rate['skipped_fraction']:.1f} % of the source's "
-            f"(health.max_skipped_fraction {max_skipped_fraction:g})"
-        )
-    if len(lost_robots) > max_robots_lost:
-        degraded.append(
-            f"robot{'s' if len(lost_robots) > 1 else ''} {', '.join(map(str, sorted(lost_robots)))} lost "
-            f"(health.max_robots_lost {max_robots_lost})"
-        )
+    reasons = [
+        None
+        if achieved is None or not designed
+        else rate_reason(achieved, rate["achieved_per"], designed, min_rate_fraction, "health.min_rate_fraction"),
+        skipped_reason(rate["skipped_frames"], rate["skipped_fraction"], "the source's", max_skipped_fraction),
+        lost_reason(lost_robots, "lost", max_robots_lost),
+    ]
+    degraded = [r for r in reasons if r is not None]
     return {"degraded": degraded, "lost_robots": sorted(lost_robots), "final": bool(final)}
 
 

@@ -36,6 +36,7 @@ from deploy.run.log import LOG_NAME, Ack, LogReader, acks_of
 from shared.bolt import RADIUS_M, TIME_UNIT_S
 from shared.config import to_mapping
 from shared.errors import InputError
+from shared.health import lost_reason, rate_reason, skipped_reason
 from shared.metrics import classify, collision_agents, collision_stats, milling, polarization
 from shared.wire import STATE_DRIVING
 
@@ -341,7 +342,7 @@ def health(run: RunData, cfg) -> dict[str, Any]:
     designed = 1.0 / r.frame_period_s
     f = len(run.frames)
     out: dict[str, Any] = {"clock": r.clock, "designed_fps": designed, "frames": f}
-    degraded: list[str] = []
+    degraded: list[str | None] = []
     capture = np.array([x["t"]["capture"] for x in run.frames], np.int64) if f else np.zeros(0, np.int64)
     wall_span_s = float(capture[-1] - capture[0]) / 1e9 if f >= 2 else 0.0
     scene_span_s = float(run.scene_ns[-1] - run.scene_ns[0]) / 1e9 if f >= 2 else 0.0
@@ -372,38 +373,18 @@ def health(run: RunData, cfg) -> dict[str, Any]:
     if f < 2:
         degraded.append(f"{f} frame{'s' if f != 1 else ''} logged: no frame rate, no run to judge")
     else:
-        if not achieved >= h.min_rate_fraction * designed:
-            degraded.append(
-                f"achieved {achieved:.1f} frames per {per}, {100 * achieved / designed:.0f} % of the "
-                f"designed {designed:g} (health.min_rate_fraction {h.min_rate_fraction:g})"
-            )
-        if (
-            r.clock == "lockstep"
-            and h.min_lockstep_wall_fraction > 0
-            and not wall_fps >= (h.min_lockstep_wall_fraction * designed)
-        ):
-            degraded.append(
-                f"lockstep ran at {wall_fps:.1f} frames per wall second, {100 * wall_fps / designed:.0f} % "
-                f"of the designed {designed:g} (health.min_lockstep_wall_fraction "
-                f"{h.min_lockstep_wall_fraction:g})"
-            )
-        if out["skipped_fraction"] > h.max_skipped_fraction:
-            degraded.append(
-                f"{skipped} frames skipped, {100 * out['skipped_fraction']:.1f} % of the world's "
-                f"(health.max_skipped_fraction {h.max_skipped_fraction:g})"
-            )
+        degraded.append(rate_reason(achieved, per, designed, h.min_rate_fraction, "health.min_rate_fraction"))
+        if r.clock == "lockstep" and h.min_lockstep_wall_fraction > 0:
+            key = "health.min_lockstep_wall_fraction"
+            degraded.append(rate_reason(wall_fps, "wall second", designed, h.min_lockstep_wall_fraction, key))
+        degraded.append(skipped_reason(skipped, out["skipped_fraction"], "the world's", h.max_skipped_fraction))
         if not tracked >= h.min_tracked_fraction:
             degraded.append(
                 f"vision tracked {100 * tracked:.1f} % of the robot-frames "
                 f"(health.min_tracked_fraction {h.min_tracked_fraction:g})"
             )
-    if len(lost["lost_for_good"]) > h.max_robots_lost:
-        degraded.append(
-            f"robot{'s' if len(lost['lost_for_good']) > 1 else ''} "
-            f"{', '.join(map(str, lost['lost_for_good']))} lost for good "
-            f"(health.max_robots_lost {h.max_robots_lost})"
-        )
-    out["degraded"] = degraded
+    degraded.append(lost_reason(lost["lost_for_good"], "lost for good", h.max_robots_lost))
+    out["degraded"] = [x for x in degraded if x is not None]
     return out
 
 
