@@ -31,6 +31,7 @@ from typing import Any
 import numpy as np
 
 from administrator.truth import latency_summary
+from deploy.run.clock import run_seconds
 from deploy.run.export import write_tables
 from deploy.run.log import LOG_NAME, Ack, LogReader, acks_of
 from shared.bolt import RADIUS_M, TIME_UNIT_S
@@ -142,8 +143,8 @@ def collision_agents_m(positions_m: np.ndarray, radius_m: float = RADIUS_M, tol_
 
 
 def metric_series(run: RunData) -> dict[str, np.ndarray]:
-    """Per-frame metrics (see the module docstring); ``t_s`` scene seconds from the first frame."""
-    t = (run.scene_ns - (run.scene_ns[0] if run.scene_ns.size else 0)) / 1e9
+    """Per-frame metrics (see the module docstring); ``t_s`` on the run's clock (seconds from the first frame)."""
+    t = run_seconds(run.scene_ns)
     out = {"t_s": t, "t_tu": t / TIME_UNIT_S}
     if run.scene_ns.size == 0:
         for k in ("P", "M", "O", "collision_agents", "P_seen", "M_seen"):
@@ -205,7 +206,7 @@ def effective_delay(
     }
     if f < 3:
         return out
-    t = (run.scene_ns - run.scene_ns[0]) / 1e9
+    t = run_seconds(run.scene_ns)
     if slew_rate_deg_s is not None:
         dt = np.diff(t)[:, None]
         turn = np.abs(np.angle(np.exp(1j * np.diff(desired, axis=0)))) / np.where(dt > 0, dt, np.nan)
