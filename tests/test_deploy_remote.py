@@ -5,7 +5,6 @@ systemd units and the host agent's sd_notify."""
 
 from __future__ import annotations
 
-import concurrent.futures
 import json
 import os
 import shutil
@@ -26,14 +25,7 @@ SSHD = shutil.which("sshd") or ("/usr/sbin/sshd" if os.path.exists("/usr/sbin/ss
 
 
 def fleet_file(
-    tmp: Path,
-    info: dict,
-    hosts: list[dict],
-    wctl: str,
-    wposes: str,
-    admin_extra: tuple = (),
-    loop: dict | None = None,
-    cli=flock,
+    tmp: Path, info: dict, hosts: list[dict], wctl: str, wposes: str, admin_extra: tuple = (), loop: dict | None = None
 ) -> Path:
     cport, dport = free_port(), free_port()
     relay = f"tcp://{info['tcp_host']}:{info['tcp_port']}"
@@ -74,7 +66,7 @@ def fleet_file(
         tomli_w.dumps(doc) + "".join(f'\n[[robots]]\nname = "{r["name"]}"\nhost = "{r["host"]}"\n' for r in robots),
         encoding="utf-8",
     )
-    r = cli("deploy", "keys", str(p))
+    r = flock("deploy", "keys", str(p))
     assert r.returncode == 0, r.stderr
     return p
 
@@ -316,40 +308,20 @@ def test_units_render_and_agent_notifies_systemd(tmp_path) -> None:
         s.close()
 
 
-@pytest.fixture(scope="module")
-def fleet_campaign_started(request, tmp_path_factory):
-    """The fleet campaign (:func:`fleet_campaign`), started on a thread when the calibrations
-    test starts, if its own test is selected: both wait on realtime runs of their own emulated
-    worlds, so they overlap. The future of its result (``None`` when not selected)."""
-    if not any(item.name == "test_a_fleet_campaign_with_vision_in_the_loop" for item in request.session.items):
-        yield None
-        return
-    with concurrent.futures.ThreadPoolExecutor(1) as pool:
-        yield pool.submit(fleet_campaign, tmp_path_factory.mktemp("fleet-campaign"))
-
-
-def fleet_campaign(tmp_path: Path) -> None:
+def test_a_fleet_campaign_with_vision_in_the_loop(tmp_path) -> None:
     """``flock campaign --fleet``: host agents started once, the administrator run per
     (point, repeat) on the world drawn by the simulated camera, the world repositioning the
     robots between runs, each run's phase from the poses vision saw; the diagrams compared
-    with the simulator's; the agents stopped at the end, every robot still. Run on a thread
-    (see :func:`fleet_campaign_started`): every command as a child process with a lock
-    directory of its own (the in-process CLI redirects this process's ``sys.stdout``)."""
-    (tmp_path / "locks").mkdir()
-    env = {**os.environ, "VISFLOCK_LOCK_DIR": str(tmp_path / "locks")}
-
-    def cli(*args: str) -> subprocess.CompletedProcess:
-        return flock_child(*args, env=env)
-
+    with the simulator's; the agents stopped at the end, every robot still."""
     wctl, wposes = f"tcp://127.0.0.1:{free_port()}", f"tcp://127.0.0.1:{free_port()}"
     out = tmp_path / "campaign"
     with world_process(3, "realtime", "--control", wctl, "--poses", wposes) as (_, info, world):
         hosts = [{"name": "a", "address": "127.0.0.1", "runner": "local", "state_dir": str(tmp_path / "st-a")}]
         loop = {"frame_period_s": 0.1, "heartbeat_ivl_s": 0.1, "liveness": 8, "calibration_min_s": 1.0}
-        fleet = fleet_file(tmp_path, info, hosts, wctl, wposes, (), loop, cli)
+        fleet = fleet_file(tmp_path, info, hosts, wctl, wposes, (), loop)
         start = world.snapshot().positions.copy()
         # as a child, like up: the host agents it starts must not be this process's children
-        r = cli(
+        r = flock_child(
             "campaign",
             "--fleet",
             str(fleet),
@@ -384,12 +356,12 @@ def fleet_campaign(tmp_path: Path) -> None:
         state = world.state()
         assert all(b["drive"]["speed"] == 0 for b in state["robots"])
         assert not (world.snapshot().positions == start).all()  # they moved (and were repositioned)
-    s = cli("deploy", "status", str(fleet), "--json")
+    s = flock("deploy", "status", str(fleet), "--json")
     assert s.returncode == 1 and not any(h["alive"] for h in json.loads(s.stdout))
     assert (out / "comparison.png").stat().st_size > 10_000
 
 
-def test_calibrations_on_a_fleets_own_robots(tmp_path, fleet_campaign_started) -> None:
+def test_calibrations_on_a_fleets_own_robots(tmp_path) -> None:
     """``flock calibrate delay|yaw --fleet FLEET --source SPEC``: the fleet's robots on one
     host, linked through that host's adapter (here its relay to the emulated world), seen
     through the frame source (here the world drawn by the simulated camera) and vision: the
@@ -459,7 +431,3 @@ def test_calibrations_on_a_fleets_own_robots(tmp_path, fleet_campaign_started) -
     assert yaw["written"]["robots"] == [0, 1]
     for k, spec in enumerate(load_fleet(fleet).robots):
         assert abs(math.remainder(math.radians(spec.yaw_offset_deg) - truth[k], 2 * math.pi)) < math.radians(1.0)
-
-
-def test_a_fleet_campaign_with_vision_in_the_loop(fleet_campaign_started) -> None:
-    fleet_campaign_started.result()  # its checks are in fleet_campaign: a failed one raises here
