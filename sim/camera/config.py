@@ -96,6 +96,17 @@ class AppearanceConfig:
     highlight of the room light; the lights spill onto the floor around it. Real robots
     differ: each robot gets its own LED brightness, colour balance and LED position error
     (``*_jitter``), drawn once from ``variation_seed`` and its id, which vision never sees.
+
+    ``led_mixing``: the light an RGB LED emits (rows: its red, green, blue output) per unit
+    of each command channel (columns), for the two LEDs and the matrix: emitter imbalance on
+    the diagonal (a red die 25 % stronger and a blue one 25 % weaker: ``1.25`` and ``0.75``),
+    crosstalk off it (a red command that also lights a little green). The identity (the
+    default) is the nominal LED. ``led_mixing_jitter`` makes every robot's LEDs differ: each
+    entry of each LED's matrix is scaled by ``1 + jitter * U(-1, 1)``, drawn per robot.
+    The highlight of the room light on the shell (``specular_dn`` at its peak, a Gaussian of
+    ``specular_radius_r`` at ``specular_offset_r`` from the shell's centre in the image, the
+    same for every robot as a ceiling light is) is broad and smooth when its radius is a
+    quarter of the shell's or more: a real ceiling light's (450-650 DN).
     """
 
     radius_px: float = setting(15.56, lo=2.0, hi=500.0)
@@ -103,6 +114,12 @@ class AppearanceConfig:
     led_radius_r: float = setting(0.16, lo=0.02, hi=0.5)
     led_dn: float = setting(1500.0, lo=0.0, hi=1e5, doc="a full-command LED channel, DN at the reference exposure")
     led_emitter_gain: tuple[float, float, float] = (1.0, 0.95, 0.85)
+    led_mixing: tuple[tuple[float, float, float], tuple[float, float, float], tuple[float, float, float]] = (
+        (1.0, 0.0, 0.0),
+        (0.0, 1.0, 0.0),
+        (0.0, 0.0, 1.0),
+    )
+    led_mixing_jitter: float = setting(0.0, lo=0.0, hi=0.5, doc="per-robot spread of each led_mixing entry")
     matrix_side_r: float = setting(0.80, lo=0.1, hi=1.4)
     matrix_fill: float = setting(0.7, lo=0.1, hi=1.0, doc="lit fraction of each dot pitch (per axis)")
     matrix_dot_dn: float = setting(1100.0, lo=0.0, hi=1e5, doc="a full-white dot, DN at the reference exposure")
@@ -126,6 +143,10 @@ class AppearanceConfig:
         validate(self, "appearance.")
         if any(not 0.0 <= g <= 2.0 for g in self.led_emitter_gain):
             raise ConfigError(f"appearance.led_emitter_gain = {self.led_emitter_gain!r}: entries in [0, 2]")
+        if len(self.led_mixing) != 3 or any(
+            len(row) != 3 or any(not 0.0 <= v <= 2.0 for v in row) for row in self.led_mixing
+        ):
+            raise ConfigError(f"appearance.led_mixing = {self.led_mixing!r}: a 3x3 matrix, entries in [0, 2]")
         if self.led_offset_r + self.led_radius_r > 1.0:
             raise ConfigError("appearance.led_offset_r + led_radius_r: the LEDs must lie inside the shell")
 

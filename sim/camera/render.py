@@ -185,6 +185,22 @@ class _RobotLook:
     matrix_gain: np.ndarray
     front_offset: np.ndarray  # (2,) (along, across) the heading, px
     back_offset: np.ndarray
+    # (3, 3, 3): the front LED's, the back LED's and the matrix's emitted RGB per commanded
+    # RGB (appearance.led_mixing with this robot's spread); None: the nominal LED
+    mixing: np.ndarray | None = None
+
+    def emitted(self, which: int, rgb) -> np.ndarray:
+        """``(3,)`` float32 emitter drive (fractions of full) of LED ``which`` (0 front, 1
+        back) commanded ``rgb`` (0..255)."""
+        if self.mixing is None:
+            return np.asarray(rgb, np.float32) / np.float32(255.0)
+        return (self.mixing[which] @ (np.asarray(rgb, np.float64) / 255.0)).astype(np.float32)
+
+    def emitted_matrix(self, matrix: np.ndarray) -> np.ndarray:
+        """``(8, 8, 3)`` float32 emitter drive of the matrix commanded ``matrix`` (fractions)."""
+        if self.mixing is None:
+            return matrix
+        return np.ascontiguousarray(matrix @ self.mixing[2].T.astype(np.float32), np.float32)
 
 
 class Renderer:
@@ -277,7 +293,14 @@ class Renderer:
                 return (overall * (1.0 + a.colour_jitter * rng.uniform(-1, 1, 3))).astype(np.float32)
 
             jit = a.position_jitter_r * a.radius_px
-            look = _RobotLook(gains(), gains(), gains(), jit * rng.standard_normal(2), jit * rng.standard_normal(2))
+            g = (gains(), gains(), gains(), jit * rng.standard_normal(2), jit * rng.standard_normal(2))
+            base = np.asarray(a.led_mixing, np.float64)
+            mixing = None
+            if a.led_mixing_jitter > 0 or not np.array_equal(base, np.eye(3)):
+                # drawn after the other differences, so they stay those of a nominal robot
+                spread = 1.0 + a.led_mixing_jitter * rng.uniform(-1, 1, (3, 3, 3)) if a.led_mixing_jitter else 1.0
+                mixing = np.broadcast_to(base, (3, 3, 3)) * spread
+            look = _RobotLook(*g, mixing)
             self._looks[ident] = look
         return look
 
@@ -339,10 +362,14 @@ class Renderer:
             (back_rgb, look.back_gain, look.back_offset, -1.0),
         ):
             pos = c + (sign * a.led_offset_r * r + off[0]) * u + off[1] * v
-            out.append((pos, a.led_dn * led_area * emit * gain * np.asarray(rgb) / 255.0))
+            if look.mixing is None:
+                out.append((pos, a.led_dn * led_area * emit * gain * np.asarray(rgb) / 255.0))
+            else:
+                out.append((pos, a.led_dn * led_area * emit * gain * look.emitted(0 if sign > 0 else 1, rgb)))
         # The matrix as one source at the brightness-weighted centre of its lit dots (the
         # back half's centre, a quarter side behind the centre, for the identity pattern).
         pitch = a.matrix_side_r * r / MATRIX_SIZE
+        matrix = look.emitted_matrix(matrix)
         weight = matrix.astype(np.float64).sum(axis=2)
         total = float(weight.sum())
         if total > 0:
@@ -368,7 +395,10 @@ class Renderer:
         ):
             leds[q, 0] = sign * a.led_offset_r * r + off[0]
             leds[q, 1] = off[1]
-            leds[q, 2:] = a.led_dn * emit * gain * np.asarray(rgb, np.float32) / 255.0
+            if look.mixing is None:
+                leds[q, 2:] = a.led_dn * emit * gain * np.asarray(rgb, np.float32) / 255.0
+            else:
+                leds[q, 2:] = a.led_dn * emit * gain * look.emitted(q, rgb)
         # Matrix dots: row y = 0 at the front edge, y = 7 at the back; column x across the
         # heading. Each dot lights ``matrix_fill`` of its pitch per axis.
         dot_scale = (np.float32(a.matrix_dot_dn) * emit * look.matrix_gain).astype(np.float32)
@@ -385,7 +415,7 @@ class Renderer:
             leds,
             float(a.matrix_side_r * r / MATRIX_SIZE),
             a.matrix_fill / 2.0,
-            np.ascontiguousarray(matrix, np.float32),
+            np.ascontiguousarray(look.emitted_matrix(matrix), np.float32),
             dot_scale,
             out,
         )
