@@ -3,17 +3,23 @@ PYTHON ?= $(shell command -v python3.11 || command -v python3)
 VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
+TEST_STAMP := $(VENV)/.installed-test
 
 .PHONY: run test test-full lint format clean
 
-# Installing also compiles the simulator's kernels into the shared disk cache (flock sim warm),
-# so that the first command does not wait for the compiler.
+# Installing also compiles every kernel a first command calls (simulator, vision, worker) into the
+# shared disk cache, one process per core (flock warm), so that no first command waits for the compiler.
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
-	$(BIN)/python -m pip install --quiet -e '.[test]'
-	$(BIN)/flock sim warm
+	$(BIN)/python -m pip install --quiet -e .
+	$(BIN)/flock warm
 	touch $(STAMP)
+
+# the test and lint tools (pytest, ruff, hypothesis, playwright, pandas, dask) only where tests run
+$(TEST_STAMP): $(STAMP)
+	$(BIN)/python -m pip install --quiet -e '.[test]'
+	touch $(TEST_STAMP)
 
 # The paper's system end to end on the emulated rig: 10 robots at the paper's milling point,
 # two minutes of scene time, lockstep (deterministic); a new run folder each time.
@@ -21,18 +27,18 @@ RUN_OUT ?= runs/run-$(shell date +%Y%m%d-%H%M%S)
 run: $(STAMP)
 	$(BIN)/flock run --robots 10 --k-att 0.07 --k-par 0.16 --duration 120 --clock lockstep --seed 0 --out $(RUN_OUT)
 
-test: $(STAMP)
+test: $(TEST_STAMP)
 	$(BIN)/python -m pytest -q
 
-test-full: $(STAMP)
+test-full: $(TEST_STAMP)
 	$(BIN)/python -m pytest -q --runslow
 
 # ruff's lint and format checks (configured in pyproject.toml); `make format` rewrites in place
-lint: $(STAMP)
+lint: $(TEST_STAMP)
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
 
-format: $(STAMP)
+format: $(TEST_STAMP)
 	$(BIN)/ruff check --fix .
 	$(BIN)/ruff format .
 

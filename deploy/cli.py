@@ -77,6 +77,38 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--anchor-radius", type=float, default=1.0, help="anchor disc radius")
     p.add_argument("--json", action="store_true", help="print JSON (the only output format)")
     p.set_defaults(handler=_panorama)
+    w = sub.add_parser(
+        "warm",
+        help="compile every kernel a first command calls (simulator, vision, worker) into the disk cache, "
+        "one process per core; make does it at install",
+    )
+    w.add_argument(
+        "--only",
+        action="append",
+        metavar="FAMILY",
+        help="warm only this family (simulator, vision, worker); repeatable",
+    )
+    w.add_argument("--json", action="store_true", help="print each family's wall time and compiled kernels as JSON")
+    w.set_defaults(handler=_warm)
+
+
+def _warm(args: argparse.Namespace) -> int:
+    from deploy.warm import FAMILIES, warm
+    from shared.compile import cache_root
+    from shared.errors import InputError
+    from shared.progress import activity
+
+    if args.only and (bad := [f for f in args.only if f not in FAMILIES]):
+        raise InputError(f"--only {bad[0]}: expected one of {', '.join(FAMILIES)}")
+    with activity("compiling kernels (first install only, cached after)"):
+        done = warm(args.only)
+    if args.json:
+        print(json.dumps(done, indent=2))
+    for name, got in done.items():
+        what = f"compiled {len(got['compiled'])} kernels" if got["compiled"] else "already compiled"
+        print(f"{name}: {what}, {got['s']:.1f} s", file=sys.stderr)
+    print(f"kernel cache: {cache_root()}", file=sys.stderr)
+    return 0
 
 
 def _panorama(args: argparse.Namespace) -> int:
