@@ -389,7 +389,7 @@ def _study(args: argparse.Namespace) -> int:
     from shared.progress import bar, set_done
     from sim.config import SimConfig
     from sim.report import reference_runs
-    from sim.reproduction import claims_markdown, summarise_reference_runs, write_study
+    from sim.reproduction import claims_markdown, summarise_reference_runs, write_study, write_study_tables
     from sim.sweep import REFERENCE_POINTS, SweepSpec, run_sweep
 
     if args.ref_repeats < 1:
@@ -453,6 +453,13 @@ def _study(args: argparse.Namespace) -> int:
     refs_half_dt = measure_refs(half, f"reference points, dt = {half.sim.dt_tu:g}")
     label = f"{args.interpretation} {' '.join(args.overrides)}".strip()
     report = write_study(args.out, label, panels, refs, refs_half_dt)
+    write_study_tables(
+        args.out,
+        [variant for variant, _ in specs],
+        {ref_spec.sim.dt_tu: refs, half.sim.dt_tu: refs_half_dt},
+        args.seed,
+        {"interpretation": args.interpretation, "overrides": " ".join(args.overrides)},
+    )
     if args.json:
         print(json.dumps(report))
     else:

@@ -26,11 +26,13 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
 
 from shared.errors import InputError
 from shared.metrics import PHASES, PhaseRule, majority_phase
 from sim.figures import sweep_figure
-from sim.sweep import PHASE_CODES, REFERENCE_POINTS, point_phase_counts
+from sim.sweep import PHASE_CODES, REFERENCE_POINTS, point_phase_counts, write_table
 
 CODE = {name: code for name, code in PHASE_CODES.items()}
 RULE_SETS = ("strict", "paper-text")
@@ -183,7 +185,69 @@ def summarise_reference_runs(runs: Sequence[dict[str, Any]]) -> dict[str, Any]:
         "run_P": [float(r["P"]) for r in runs],
         "run_M": [float(r["M"]) for r in runs],
         "run_collisions_whole": [float(r["collisions_whole"]) for r in runs],
+        "run_O": [float(r["O"]) for r in runs],
+        "run_collisions": [float(r["collisions"]) for r in runs],
     }
+
+
+# The reference-point runs as a long-form table (``reference_runs.parquet`` / ``.csv``):
+# (name, pyarrow type, meaning). Run ``run`` of a point is driven by the generator (seed, run).
+REFERENCE_RUN_COLUMNS = (
+    ("point", pa.string(), "the paper's reference point (sim.sweep.REFERENCE_POINTS)"),
+    ("k_att", pa.float64(), "attraction gain"),
+    ("k_par", pa.float64(), "alignment gain"),
+    ("dt", pa.float64(), "time step, a/U (the study also runs every point at half its dt)"),
+    ("seed", pa.int64(), "the study's seed"),
+    ("run", pa.int64(), "repeat index r: the run's generator is (seed, r)"),
+    ("P", pa.float64(), "polarisation, window mean"),
+    ("M", pa.float64(), "milling, window mean"),
+    ("O", pa.float64(), "opacity, window mean"),
+    ("collisions", pa.float64(), "fraction of the window's samples with a collision"),
+    ("collisions_whole_run", pa.float64(), "fraction of every sample from t = 0 with a collision"),
+    ("phase", pa.string(), "phase by the window's rule (shared.metrics.PHASES)"),
+)
+
+
+def reference_runs_table(refs_by_dt: dict[float, dict[str, Any]], seed: int, labels: dict[str, str]) -> pa.Table:
+    """Every reference-point run of a study, one row per run (:data:`REFERENCE_RUN_COLUMNS`):
+    ``refs_by_dt`` maps the time step (a/U) to the points' :func:`summarise_reference_runs`;
+    ``labels`` (variant, interpretation) go into the table's metadata."""
+    rows: dict[str, list] = {name: [] for name, _, _ in REFERENCE_RUN_COLUMNS}
+    for dt, refs in refs_by_dt.items():
+        for point, ref in refs.items():
+            k_att, k_par = REFERENCE_POINTS[point]
+            for r, phase in enumerate(ref["run_phases"]):
+                values = {
+                    "point": point,
+                    "k_att": k_att,
+                    "k_par": k_par,
+                    "dt": dt,
+                    "seed": seed,
+                    "run": r,
+                    "P": ref["run_P"][r],
+                    "M": ref["run_M"][r],
+                    "O": ref["run_O"][r],
+                    "collisions": ref["run_collisions"][r],
+                    "collisions_whole_run": ref["run_collisions_whole"][r],
+                    "phase": phase,
+                }
+                for name, value in values.items():
+                    rows[name].append(value)
+    schema = pa.schema(
+        [pa.field(name, kind, metadata={"description": meaning}) for name, kind, meaning in REFERENCE_RUN_COLUMNS],
+        metadata={"labels_json": json.dumps(labels)},
+    )
+    return pa.table({name: pa.array(rows[name], type=kind) for name, kind, _ in REFERENCE_RUN_COLUMNS}, schema=schema)
+
+
+def write_study_tables(
+    out: Path, variants: Sequence[str], refs_by_dt: dict[float, dict[str, Any]], seed: int, labels: dict[str, str]
+) -> None:
+    """The study's long-form tables in ``out``: ``runs.parquet`` / ``.csv``, every panel's runs
+    (each panel's own ``VARIANT/runs.parquet``, the ``variant`` column telling them apart), and
+    ``reference_runs.parquet`` / ``.csv`` (:func:`reference_runs_table`)."""
+    write_table(out, pa.concat_tables([pq.read_table(out / v / "runs.parquet") for v in variants]))
+    write_table(out, reference_runs_table(refs_by_dt, seed, labels), stem="reference_runs")
 
 
 def _mesh(arrays: dict) -> tuple[np.ndarray, np.ndarray]:

@@ -388,18 +388,18 @@ def write_runs_table(out: Path, spec: SweepSpec, grids: dict[str, np.ndarray]) -
     return write_table(out, runs_table(spec, grids))
 
 
-def write_table(out: Path, table: pa.Table) -> pa.Table:
-    """``table`` as ``out/runs.parquet`` and ``out/runs.csv``; several sweeps' tables
+def write_table(out: Path, table: pa.Table, stem: str = "runs") -> pa.Table:
+    """``table`` as ``out/STEM.parquet`` and ``out/STEM.csv``; several sweeps' tables
     (``pa.concat_tables``, the same columns) make one long-form table of them all."""
     sink = pa.BufferOutputStream()
     pq.write_table(table, sink)
-    _atomic_bytes(out / "runs.parquet", sink.getvalue().to_pybytes())
+    _atomic_bytes(out / f"{stem}.parquet", sink.getvalue().to_pybytes())
     text = io.StringIO()
     writer = csv.writer(text, lineterminator="\n")
     writer.writerow(table.column_names)
     # repr of a float round-trips exactly, so the CSV's numbers are the NPZ's
     writer.writerows(zip(*(table.column(name).to_pylist() for name in table.column_names)))
-    _atomic_bytes(out / "runs.csv", text.getvalue().encode("utf-8"))
+    _atomic_bytes(out / f"{stem}.csv", text.getvalue().encode("utf-8"))
     return table
 
 

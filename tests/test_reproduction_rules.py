@@ -5,9 +5,11 @@ same runs."""
 from __future__ import annotations
 
 import json
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
+import pyarrow.parquet as pq
 import pytest
 
 from shared.errors import InputError
@@ -226,3 +228,24 @@ def test_a_reduced_study_scores_both_rule_sets_from_the_same_runs(tmp_path: Path
         f"strict: {report['passed']['strict']} of 16 claims pass; paper-text: {report['passed']['paper-text']} of 16."
         in md
     )
+    # the study's runs in long form: every panel's runs, and every reference-point run at both dt
+    panels = pq.read_table(out / "runs.parquet")
+    assert panels.num_rows == 4 * 2 * 2 and set(panels.column("variant").to_pylist()) == {
+        "original",
+        "avoidance",
+        "anchor",
+        "supplemented",
+    }
+    refs = pq.read_table(out / "reference_runs.parquet").to_pylist()
+    dts = sorted({row["dt"] for row in refs})
+    assert len(refs) == 3 * 3 * 2 and len(dts) == 2 and dts[0] == pytest.approx(dts[1] / 2)
+    for name, ref in report["reference_points"].items():
+        rows = sorted((row for row in refs if row["point"] == name and row["dt"] == dts[1]), key=lambda r: r["run"])
+        assert [row["phase"] for row in rows] == ref["run_phases"]
+        assert [row["P"] for row in rows] == ref["run_P"] and [row["M"] for row in rows] == ref["run_M"]
+        assert np.mean([row["collisions"] for row in rows]) == pytest.approx(ref["collisions"])
+        half = [row for row in refs if row["point"] == name and row["dt"] == dts[0]]
+        assert sorted(Counter(row["phase"] for row in half).items()) == sorted(
+            report["reference_points_half_dt"][name]["counts"].items()
+        )
+    assert (out / "reference_runs.csv").read_text().splitlines()[0].startswith("point,k_att,k_par,dt,seed,run,P,M,O")
