@@ -69,7 +69,9 @@ class VisionConfig:
     thresholds adapt to each crop (see :func:`administrator.kernels.segment.segment_crops`).
     ``measured_hues_deg``: the hue the camera actually sees for each palette colour (empty:
     the colours' nominal hues); measure them with ``flock admin palette --measure`` on a rig
-    whose filters and LEDs shift hues.
+    whose filters and LEDs shift hues. ``colour_model``: a file written by ``flock calibrate
+    colours`` (each colour as the camera saw each robot show it, a Gaussian in rg
+    chromaticity); when set, identity comes from it and the hues are not used.
     """
 
     robot_radius_px: float = setting(15.5, lo=2.0, hi=500.0)
@@ -105,6 +107,9 @@ class VisionConfig:
     hue_sigma_deg: float = setting(9.0, lo=0.5, hi=90.0)
     hue_outlier: float = setting(1e-3, lo=0.0, hi=1.0, doc="likelihood floor: a hue far from every colour")
     measured_hues_deg: tuple[float, ...] = ()
+    colour_model: str = setting(
+        "", doc="a measured colour model file (flock calibrate colours): identity from it, not from hues"
+    )
     contact_margin_px: float = setting(3.0, lo=0.0, hi=100.0)
     max_candidates: int = setting(512, lo=1, hi=100000)
     strict: bool = setting(False, doc="raise InputError on bad frames instead of counting a drop")

@@ -17,9 +17,11 @@ Image conventions: ``x_px`` column, ``y_px`` row, pixel centres at integers; hea
 
 from __future__ import annotations
 
+import json
 import math
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 
@@ -29,7 +31,8 @@ from administrator.kernels.assemble import R_CROP, R_HEADING, R_SCORE, R_SINGLE,
 from administrator.kernels.labels import COARSE_COLUMNS
 from administrator.kernels.segment import STAT_COLUMNS
 from shared.compile import compiled
-from shared.errors import InputError
+from shared.errors import ConfigError, InputError
+from shared.palette import ColourModel
 
 # the stages' kernel modules in calling order (a module calls the kernels of those before it)
 KERNEL_MODULES = (
@@ -68,7 +71,9 @@ class Detections:
     its argmax and max; ``quality`` ``(D,)`` in [0, 1] (how well the lights fit a robot);
     ``single`` ``(D,)`` only one LED was found; ``front_hue_deg``, ``back_hue_deg`` (NaN if
     missing); ``candidate`` ``(D,)`` the coarse candidate (crop) each came from;
-    ``n_candidates`` how many crops there were; ``dropped`` why the frame was not processed.
+    ``n_candidates`` how many crops there were; ``dropped`` why the frame was not processed;
+    ``chroma`` ``(D, 2, 2)`` the front and back LEDs' rg chromaticity (NaN if missing), what a
+    measured colour model (:class:`shared.palette.ColourModel`) describes.
     """
 
     xy_px: np.ndarray
@@ -84,6 +89,7 @@ class Detections:
     n_candidates: int = 0
     dropped: str | None = None
     timings_s: dict[str, float] = field(default_factory=dict)
+    chroma: np.ndarray = field(default_factory=lambda: np.zeros((0, 2, 2)))
 
     @classmethod
     def empty(cls, n_ids: int, dropped: str | None = None) -> Detections:
@@ -122,6 +128,11 @@ class Vision:
         if len(hues) != len(pal.colours):
             raise InputError(f"vision.measured_hues_deg: {len(hues)} hues for {len(pal.colours)} palette colours")
         self.hues = np.asarray(hues, dtype=np.float64)
+        self.colour_model = load_colour_model(v.colour_model) if v.colour_model else None
+        # (N, 2, 5): identity k's front and back LED as the camera sees them (measured model)
+        self.id_model = (
+            None if self.colour_model is None else np.asarray(self.colour_model.identity_table(pal), np.float64)
+        )
         self.radius = v.robot_radius_px
         self._k = None
         self._shape: tuple[int, int] | None = None
@@ -349,27 +360,35 @@ class Vision:
         hues = np.zeros((nr, 2))
         best = np.zeros(nr, np.int64)
         conf = np.zeros(nr)
-        d = self.kernels.identify_robots(
-            robots,
-            nr,
-            comps,
-            self.radius,
-            self.hues,
-            v.hue_sigma_deg,
-            v.hue_outlier,
-            self.front_index,
-            self.back_index,
-            keep,
-            np.zeros(c),
-            np.zeros(c),
-            ll,
-            hues,
-            best,
-            conf,
-        )
+        chroma = np.zeros((nr, 2, 2))
+        if self.id_model is None:
+            d = self.kernels.identify_robots(
+                robots,
+                nr,
+                comps,
+                self.radius,
+                self.hues,
+                v.hue_sigma_deg,
+                v.hue_outlier,
+                self.front_index,
+                self.back_index,
+                keep,
+                np.zeros(c),
+                np.zeros(c),
+                ll,
+                hues,
+                chroma,
+                best,
+                conf,
+            )
+        else:
+            d = self.kernels.identify_measured(
+                robots, nr, comps, self.radius, self.id_model, v.hue_outlier, keep, ll, hues, chroma, best, conf
+            )
         robots = robots[keep.astype(bool)]
-        ll, hues, best, conf = ll[:d], hues[:d], best[:d], conf[:d]
+        ll, hues, best, conf, chroma = ll[:d], hues[:d], best[:d], conf[:d], chroma[:d]
         hues[hues < 0] = np.nan
+        chroma[chroma < 0] = np.nan
         single = robots[:, R_SINGLE] > 0
         quality = np.clip(1.0 - robots[:, R_SCORE], 0.0, 1.0) * np.where(single, 0.5, 1.0)
         xy = robots[:, R_X : R_Y + 1].copy()
@@ -394,7 +413,22 @@ class Vision:
             hues[:, 1],
             robots[:, R_CROP].astype(np.int64),
             nb,
+            chroma=chroma,
         )
+
+
+def load_colour_model(path: str | Path) -> ColourModel:
+    """The measured colour model in the JSON file ``path`` (``flock calibrate colours``);
+    ``ConfigError`` naming the file when it cannot be read or is not one."""
+    p = Path(path)
+    try:
+        data = json.loads(p.read_text(encoding="utf-8"))
+    except (OSError, ValueError) as exc:
+        raise ConfigError(f"vision.colour_model = {str(p)!r}: cannot read it ({exc})") from None
+    try:
+        return ColourModel.from_json(data)
+    except ConfigError as exc:
+        raise ConfigError(f"vision.colour_model = {str(p)!r}: {exc}") from None
 
 
 def measure_hues(detections: list[Detections], cfg: AdminConfig, min_confidence: float = 0.9) -> list[float | None]:
@@ -434,4 +468,4 @@ def contact_pairs(xy_px: np.ndarray, radius_px: float, margin_px: float) -> list
     return list(zip(i.tolist(), j.tolist()))
 
 
-__all__ = ["Detections", "Vision", "contact_pairs", "hue_deg", "measure_hues"]
+__all__ = ["Detections", "Vision", "contact_pairs", "hue_deg", "load_colour_model", "measure_hues"]

@@ -188,3 +188,144 @@ def evenly_spaced(n_colours: int, robots: int, start_deg: float = 0.0) -> Palett
 def colours_needed(robots: int) -> int:
     """The fewest colours whose ordered pairs cover ``robots`` identities."""
     return max(2, math.ceil(math.sqrt(robots)))
+
+
+# ---------------------------------------------------------------- measured colour models
+
+COLOUR_MODEL_FORMAT = "visflock-colour-model"
+LEDS = ("front", "back")
+
+
+@dataclass(frozen=True)
+class ChromaGaussian:
+    """How the camera sees one LED colour: a Gaussian in rg chromaticity
+    (``r = R / (R + G + B)``, ``g = G / (R + G + B)``, both in [0, 1]): ``mean`` ``(r, g)``,
+    ``cov`` the 2x2 covariance (symmetric, positive definite), from ``n`` measurements."""
+
+    mean: tuple[float, float]
+    cov: tuple[tuple[float, float], tuple[float, float]]
+    n: int = 0
+
+    def __post_init__(self) -> None:
+        (a, b), (b2, c) = self.cov
+        if not all(math.isfinite(v) for v in (*self.mean, a, b, b2, c)) or abs(b - b2) > 1e-12:
+            raise ConfigError(f"colour model: covariance {self.cov!r} is not a finite symmetric matrix")
+        if a <= 0 or c <= 0 or a * c - b * b <= 0:
+            raise ConfigError(f"colour model: covariance {self.cov!r} is not positive definite")
+
+    def precision(self) -> tuple[float, float, float]:
+        """``(P_xx, P_xy, P_yy)`` of the inverse covariance."""
+        (a, b), (_, c) = self.cov
+        det = a * c - b * b
+        return (c / det, -b / det, a / det)
+
+    def to_json(self) -> dict:
+        return {
+            "mean": [round(v, 6) for v in self.mean],
+            "cov": [[float(f"{v:.6g}") for v in r] for r in self.cov],
+            "n": self.n,
+        }
+
+    @classmethod
+    def from_json(cls, data: object, where: str) -> ChromaGaussian:
+        try:
+            mean = tuple(float(v) for v in data["mean"])
+            cov = tuple(tuple(float(v) for v in row) for row in data["cov"])
+            n = int(data.get("n", 0))
+        except (TypeError, KeyError, ValueError) as exc:
+            raise ConfigError(f"{where}: expected {{'mean': [r, g], 'cov': [[..], [..]], 'n'}} ({exc})") from None
+        if len(mean) != 2 or len(cov) != 2 or any(len(r) != 2 for r in cov):
+            raise ConfigError(f"{where}: mean must have 2 values and cov be 2x2")
+        try:
+            return cls(mean, cov, n)
+        except ConfigError as exc:
+            raise ConfigError(f"{where}: {exc}") from None
+
+
+@dataclass(frozen=True)
+class ColourModel:
+    """The palette's colours as this camera sees them (``flock calibrate colours`` measures it):
+    ``pooled[c]`` the Gaussian of colour ``c`` over every robot and LED measured (``None``:
+    not measured), and ``robots``, per measured identity, ``(identity, front, back)`` with
+    ``front[c]``, ``back[c]`` that robot's LED showing colour ``c`` (``None``: not measured;
+    robots differ, so their own model wins over the pooled one). ``colours`` are the LED
+    commands it was measured with: a model is refused for a palette of other colours."""
+
+    colours: tuple[Rgb, ...]
+    pooled: tuple[ChromaGaussian | None, ...]
+    robots: tuple[tuple[int, tuple[ChromaGaussian | None, ...], tuple[ChromaGaussian | None, ...]], ...] = ()
+
+    def __post_init__(self) -> None:
+        c = len(self.colours)
+        if len(self.pooled) != c:
+            raise ConfigError(f"colour model: {len(self.pooled)} pooled colours for {c} palette colours")
+        for ident, front, back in self.robots:
+            if len(front) != c or len(back) != c:
+                raise ConfigError(f"colour model: robot {ident} has {len(front)}/{len(back)} colours, expected {c}")
+
+    def gaussian(self, identity: int, led: int, colour: int) -> ChromaGaussian:
+        """Robot ``identity``'s LED ``led`` (0 front, 1 back) showing colour ``colour``: its own
+        measurement, else the pooled one; ``ConfigError`` when the colour was never measured."""
+        for ident, front, back in self.robots:
+            if ident == identity:
+                g = (front, back)[led][colour]
+                if g is not None:
+                    return g
+        g = self.pooled[colour]
+        if g is None:
+            raise ConfigError(f"colour model: colour {colour} {self.colours[colour]!r} was never measured")
+        return g
+
+    def identity_table(self, palette: PaletteConfig) -> list[list[tuple[float, ...]]]:
+        """``[identity][led]`` = ``(mean r, mean g, P_xx, P_xy, P_yy)`` for identities ``0 ..
+        palette.robots - 1`` (what vision's kernel takes); ``ConfigError`` when ``palette``'s
+        colours are not those measured."""
+        if tuple(tuple(c) for c in palette.colours) != tuple(tuple(c) for c in self.colours):
+            raise ConfigError(
+                f"colour model: measured for colours {list(map(list, self.colours))}, "
+                f"but the palette has {list(map(list, palette.colours))}: measure again"
+            )
+        out = []
+        for k in range(palette.robots):
+            f, b = palette.indices(k)
+            out.append(
+                [(*self.gaussian(k, led, c).mean, *self.gaussian(k, led, c).precision()) for led, c in ((0, f), (1, b))]
+            )
+        return out
+
+    def to_json(self) -> dict:
+        def many(gs):
+            return [None if g is None else g.to_json() for g in gs]
+
+        return {
+            "format": COLOUR_MODEL_FORMAT,
+            "version": 1,
+            "space": "rg chromaticity: r = R / (R + G + B), g = G / (R + G + B)",
+            "colours": [list(c) for c in self.colours],
+            "pooled": many(self.pooled),
+            "robots": [{"id": i, "front": many(f), "back": many(b)} for i, f, b in self.robots],
+        }
+
+    @classmethod
+    def from_json(cls, data: object) -> ColourModel:
+        if not isinstance(data, dict) or data.get("format") != COLOUR_MODEL_FORMAT:
+            raise ConfigError(f"colour model: not a {COLOUR_MODEL_FORMAT!r} file")
+        if data.get("version") != 1:
+            raise ConfigError(f"colour model: version {data.get('version')!r}, this code reads version 1")
+
+        def many(items, where):
+            if not isinstance(items, list):
+                raise ConfigError(f"{where}: expected a list")
+            return tuple(
+                None if g is None else ChromaGaussian.from_json(g, f"{where}[{i}]") for i, g in enumerate(items)
+            )
+
+        try:
+            colours = tuple(tuple(int(v) for v in c) for c in data["colours"])
+            robots = tuple(
+                (int(r["id"]), many(r["front"], f"robots[{j}].front"), many(r["back"], f"robots[{j}].back"))
+                for j, r in enumerate(data.get("robots", []))
+            )
+        except (TypeError, KeyError, ValueError) as exc:
+            raise ConfigError(f"colour model: malformed ({type(exc).__name__}: {exc})") from None
+        return cls(colours, many(data.get("pooled"), "pooled"), robots)

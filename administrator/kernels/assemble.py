@@ -1,5 +1,7 @@
 """Assemble crop components into robots (white half, back LED just behind it, front LED
-ahead, on one line: centre and heading) and identify each from its LEDs' hues.
+ahead, on one line: centre and heading) and identify each from its LEDs' colours: by hue
+distance to the palette's hues (:func:`identify_robots`), or by a measured colour model, a
+Gaussian per identity and LED in rg chromaticity (:func:`identify_measured`).
 
 Assembled robots are rows of ``ROBOT_COLUMNS`` floats (see the ``R_*`` indices).
 """
@@ -36,7 +38,12 @@ KERNELS = (
     "_absorb",
     "assemble_robots",
     "_led_loglik",
+    "_led_hue",
+    "_dedupe",
+    "_led_chroma",
     "identify_robots",
+    "_gauss_lik",
+    "identify_measured",
 )
 
 # assembled robots
@@ -254,19 +261,19 @@ def _led_loglik(comps, row, hues, sigma, outlier, out):
     return h
 
 
-def identify_robots(
-    robots, nr, comps, radius, hues, sigma, outlier, front_index, back_index, keep, llf, llb, ll, hue_out, best, conf
-):
-    """Identity of each assembled robot from its two LED hues.
+def _led_hue(comps, row):
+    """Hue of LED component ``row`` as :func:`_led_loglik` takes it; -1 when missing or grey."""
+    if row < 0:
+        return -1.0
+    if comps[row, C_NFREE] > 0:
+        return hue(comps[row, C_R], comps[row, C_G], comps[row, C_B])
+    return hue(comps[row, C_RA], comps[row, C_GA], comps[row, C_BA])
 
-    First drops the weaker of any two robots closer than one ``radius`` (shells cannot
-    overlap: such a pair is one robot seen twice, from fragments of its lights), marking
-    ``keep``. Then, per kept robot ``j``, ``ll[j, k]`` = log p(identity k | colours) under a
-    flat prior over the identities in play (identity ``k`` shows colours ``front_index[k]``,
-    ``back_index[k]``), ``best[j]`` its argmax, ``conf[j]`` that posterior, ``hue_out[j]``
-    the front and back hues (-1 when missing). Returns the number kept (rows ``0 .. kept - 1``
-    of the outputs, in the order of ``robots``).
-    """
+
+def _dedupe(robots, nr, radius, keep):
+    """Mark in ``keep`` the robots to keep: of any two closer than one ``radius`` (shells
+    cannot overlap: such a pair is one robot seen twice, from fragments of its lights) the
+    weaker goes."""
     for i in range(nr):
         keep[i] = 1
     for i in range(nr):
@@ -282,6 +289,60 @@ def identify_robots(
                     keep[j] = 0
                 else:
                     keep[i] = 0
+
+
+def _led_chroma(comps, row, out, d, led):
+    """rg chromaticity ``R / (R + G + B), G / (R + G + B)`` of LED component ``row`` into
+    ``out[d, led]`` (from the pixels that did not clip, or all when every one clipped); -1
+    for a missing LED. Returns whether there is one."""
+    if row < 0:
+        out[d, led, 0] = -1.0
+        out[d, led, 1] = -1.0
+        return False
+    if comps[row, C_NFREE] > 0:
+        r, g, b = comps[row, C_R], comps[row, C_G], comps[row, C_B]
+    else:
+        r, g, b = comps[row, C_RA], comps[row, C_GA], comps[row, C_BA]
+    total = r + g + b
+    if total <= 0.0:
+        out[d, led, 0] = -1.0
+        out[d, led, 1] = -1.0
+        return False
+    out[d, led, 0] = r / total
+    out[d, led, 1] = g / total
+    return True
+
+
+def identify_robots(
+    robots,
+    nr,
+    comps,
+    radius,
+    hues,
+    sigma,
+    outlier,
+    front_index,
+    back_index,
+    keep,
+    llf,
+    llb,
+    ll,
+    hue_out,
+    chroma_out,
+    best,
+    conf,
+):
+    """Identity of each assembled robot from its two LED hues.
+
+    First drops the weaker of any two robots closer than one ``radius`` (:func:`_dedupe`),
+    marking ``keep``. Then, per kept robot ``j``, ``ll[j, k]`` = log p(identity k | colours)
+    under a flat prior over the identities in play (identity ``k`` shows colours
+    ``front_index[k]``, ``back_index[k]``), ``best[j]`` its argmax, ``conf[j]`` that
+    posterior, ``hue_out[j]`` the front and back hues (-1 when missing), ``chroma_out[j]``
+    ``(2, 2)`` their rg chromaticities (-1 when missing). Returns the number kept (rows
+    ``0 .. kept - 1`` of the outputs, in the order of ``robots``).
+    """
+    _dedupe(robots, nr, radius, keep)
     n_ids = front_index.shape[0]
     d = 0
     for i in range(nr):
@@ -289,9 +350,61 @@ def identify_robots(
             continue
         hue_out[d, 0] = _led_loglik(comps, int(robots[i, R_FRONT]), hues, sigma, outlier, llf)
         hue_out[d, 1] = _led_loglik(comps, int(robots[i, R_BACK]), hues, sigma, outlier, llb)
+        _led_chroma(comps, int(robots[i, R_FRONT]), chroma_out, d, 0)
+        _led_chroma(comps, int(robots[i, R_BACK]), chroma_out, d, 1)
         top = -1e300
         for k in range(n_ids):
             v = llf[front_index[k]] + llb[back_index[k]]
+            ll[d, k] = v
+            if v > top:
+                top = v
+                best[d] = k
+        total = 0.0
+        for k in range(n_ids):
+            total += math.exp(ll[d, k] - top)
+        norm = top + math.log(total)
+        for k in range(n_ids):
+            ll[d, k] -= norm
+        conf[d] = math.exp(ll[d, best[d]])
+        d += 1
+    return d
+
+
+def _gauss_lik(x, y, model, k, led, outlier):
+    """Likelihood (unnormalised Gaussian plus the ``outlier`` floor) of chromaticity
+    ``(x, y)`` under ``model[k, led]`` = ``(mean x, mean y, P_xx, P_xy, P_yy)``, ``P`` the
+    inverse covariance."""
+    dx = x - model[k, led, 0]
+    dy = y - model[k, led, 1]
+    q = model[k, led, 2] * dx * dx + 2.0 * model[k, led, 3] * dx * dy + model[k, led, 4] * dy * dy
+    return math.exp(-0.5 * q) + outlier
+
+
+def identify_measured(robots, nr, comps, radius, model, outlier, keep, ll, hue_out, chroma_out, best, conf):
+    """Identity of each assembled robot from a measured colour model: ``model`` ``(N, 2, 5)``
+    the Gaussian of identity ``k``'s front (``[k, 0]``) and back (``[k, 1]``) LED in rg
+    chromaticity, as the camera saw that robot show its colours (see :func:`_gauss_lik`).
+    ``ll[j, k]`` = log p(identity k | colours) under a flat prior: the two LEDs' likelihoods
+    multiplied (a missing LED says nothing). Outputs as :func:`identify_robots`'s."""
+    _dedupe(robots, nr, radius, keep)
+    n_ids = model.shape[0]
+    d = 0
+    for i in range(nr):
+        if not keep[i]:
+            continue
+        fr = int(robots[i, R_FRONT])
+        br = int(robots[i, R_BACK])
+        hue_out[d, 0] = _led_hue(comps, fr)
+        hue_out[d, 1] = _led_hue(comps, br)
+        has_f = _led_chroma(comps, fr, chroma_out, d, 0)
+        has_b = _led_chroma(comps, br, chroma_out, d, 1)
+        top = -1e300
+        for k in range(n_ids):
+            v = 0.0
+            if has_f:
+                v += math.log(_gauss_lik(chroma_out[d, 0, 0], chroma_out[d, 0, 1], model, k, 0, outlier))
+            if has_b:
+                v += math.log(_gauss_lik(chroma_out[d, 1, 0], chroma_out[d, 1, 1], model, k, 1, outlier))
             ll[d, k] = v
             if v > top:
                 top = v

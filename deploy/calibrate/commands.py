@@ -155,6 +155,7 @@ def register(sub) -> None:
     p = sub.add_parser("calibrate", help="measure the rig: the loop's delay, the robots' yaw offsets")
     csub = p.add_subparsers(dest="calibrate_command", required=True)
     _register_yaw(csub)
+    _register_colours(csub)
     d = csub.add_parser("delay", help="heading steps seen by the camera: the delay's distribution (sets tau)")
     d.add_argument("--sim", action="store_true", help="on the emulated rig (world, simulated camera, vision)")
     d.add_argument("--fleet", type=Path, default=None, help="fleet file: measure its robots (with --source)")
@@ -191,3 +192,66 @@ def _register_yaw(csub) -> None:
     add_rig_arguments(y)
     y.add_argument("--json", action="store_true")
     y.set_defaults(handler=yaw_command)
+
+
+def colours_command(args) -> int:
+    """``flock calibrate colours``."""
+    from tqdm import tqdm
+
+    from deploy.calibrate.colours import measure_colours_fleet, measure_colours_sim, write_colour_model
+
+    fleet = _fleet_args(args, "colours")
+    with tqdm(total=None, unit="round", desc="colours", dynamic_ncols=True) as bar:
+
+        def progress(done: int, total: int) -> None:
+            bar.total = total
+            bar.n = done
+            bar.refresh()
+
+        if fleet is None:
+            model, report = measure_colours_sim(
+                args.robots, args.seed, args.config, args.frames, args.settle, progress=progress
+            )
+        else:
+            model, report = measure_colours_fleet(
+                fleet,
+                args.source,
+                args.vision,
+                args.world_poses,
+                args.host,
+                args.seed,
+                args.frames,
+                args.settle,
+                progress=progress,
+            )
+    write_colour_model(args.out, model)
+    report["written"] = str(args.out)
+    if args.json:
+        print(json.dumps(report))
+    else:
+        print(f"measured robots {report['located']} of {report['robots']}, {report['misses']} misses")
+        for c, g in enumerate(report["pooled"]):
+            print(f"  colour {c}: " + ("not measured" if g is None else f"rg {g['mean']} over {g['n']}"))
+        if report["separations"]:
+            s = report["separations"][0]
+            print(f"closest pair: colours {s['colours']}, {s['sigmas']} sigmas apart")
+        print(f"written to {args.out}: set [admin.vision] colour_model = {json.dumps(str(args.out))}")
+    return 0 if len(report["located"]) == len(report["robots"]) else 1
+
+
+def _register_colours(csub) -> None:
+    c = csub.add_parser(
+        "colours",
+        help="how the camera sees each palette colour on each robot: the robots show them (-> colour model file)",
+    )
+    c.add_argument("--sim", action="store_true", help="on the emulated rig (world, simulated camera, vision)")
+    c.add_argument("--fleet", type=Path, default=None, help="fleet file: measure its robots (with --source)")
+    c.add_argument("--robots", type=int, default=3, help="robots to measure (--sim; default 3)")
+    c.add_argument("--config", type=Path, default=None, help="run configuration of the emulated rig (--sim)")
+    c.add_argument("--frames", type=int, default=4, help="frames measured per colour (default 4)")
+    c.add_argument("--settle", type=float, default=0.3, help="seconds after the robots changed lights (default 0.3)")
+    c.add_argument("--out", type=Path, required=True, help="the colour model file to write (JSON)")
+    c.add_argument("--seed", type=int, default=0)
+    add_rig_arguments(c)
+    c.add_argument("--json", action="store_true")
+    c.set_defaults(handler=colours_command)

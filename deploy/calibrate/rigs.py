@@ -8,6 +8,7 @@ host (:class:`FleetRig`: its adapters, its camera). :mod:`deploy.calibrate.delay
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import math
 import multiprocessing
 import tempfile
@@ -39,13 +40,15 @@ class _Rig:
     administrator's vision. ``frame()`` -> ``(t_s, result, true headings or None)``;
     ``heading(result, k)``, ``position(result, k)``: robot ``k`` as vision saw it;
     ``send((k, heading[, speed]))``; ``check()`` raises when the link process died;
-    ``truth_yaw_rad()``: the robots' true yaw offsets where they are known (emulation)."""
+    ``truth_yaw_rad()``: the robots' true yaw offsets where they are known (emulation);
+    ``show(patterns)``: the robots show other lights."""
 
     what = "calibration"
     robots = 0
     identities: list[int] = []
 
     def _start_links(self, es, links: list, targets: list[int], period_s: float) -> None:
+        self._links, self._period_s = list(links), period_s
         ctx = multiprocessing.get_context("spawn")
         self._conn, child_conn = ctx.Pipe()
         self._driver = ctx.Process(
@@ -58,6 +61,16 @@ class _Rig:
         hello = self._conn.recv()
         if "error" in hello:
             raise DeadlineError(f"{self.what}: {hello['error']}")
+
+    def show(self, patterns: list) -> None:
+        """Robot ``k`` shows ``patterns[k]`` (an :class:`~shared.bolt.IdentityPattern`): a link
+        shows its pattern on every connect, so the links are reconnected with these (each
+        robot's target heading stays). Returns once every link is connected again."""
+        if len(patterns) != len(self._links):
+            raise ConfigError(f"{self.what}: {len(patterns)} patterns for {len(self._links)} robots")
+        self._stop_driver()
+        links = [dataclasses.replace(link, identity=p) for link, p in zip(self._links, patterns)]
+        self._start_links(self._es, links, self.targets, self._period_s)
 
     def now(self) -> float:
         """The frames' clock now (seconds): frame times and this are comparable."""
