@@ -131,6 +131,25 @@ def register(sub: argparse._SubParsersAction) -> None:
     se.add_argument("--out", type=Path, required=True, help="JSON-lines file (appended; a restart continues)")
     se.set_defaults(handler=_search)
 
+    ds = ssub.add_parser("delay-scan", help="one point's switching between milling and schooling against the delay tau")
+    ds.add_argument("--k-att", type=_finite, default=0.20, help="attraction gain (default 0.20: the bistable point)")
+    ds.add_argument("--k-par", type=_finite, default=0.25, help="alignment gain (default 0.25)")
+    ds.add_argument(
+        "--taus", default="0,0.6,1.2,1.8,2.4,3.0", help="delays in a/U, comma-separated (default 0,0.6,1.2,1.8,2.4,3.0)"
+    )
+    ds.add_argument("--repeats", type=int, default=10, help="runs per delay (default 10)")
+    ds.add_argument("--time", type=_finite, default=5000.0, help="duration in a/U (default 5000)")
+    ds.add_argument("--window", type=_finite, default=1000.0, help="averaging window at the end (default 1000)")
+    ds.add_argument("--dt", type=_finite, default=0.1, help="time step in a/U (default 0.1)")
+    ds.add_argument("--robots", type=int, default=10, help="agents per run (default 10)")
+    ds.add_argument("--seed", type=int, default=0, help="experiment seed (run r uses (seed, r) at every delay)")
+    ds.add_argument("--workers", type=int, default=None, help="local processes (default: all cores)")
+    add_model_arguments(ds)
+    ds.add_argument("--out", type=Path, required=True, help="folder to write (new or empty)")
+    ds.add_argument("--force", action="store_true", help="write into a folder that holds an earlier result")
+    ds.add_argument("--json", action="store_true", help="print the per-delay summary as JSON")
+    ds.set_defaults(handler=_delay_scan)
+
     b = ssub.add_parser("bench", help="simulator throughput (agent-steps/s) and the paper preset's projected time")
     b.add_argument("--quick", action="store_true", help="shorter runs (a smoke test, noisier figures)")
     b.add_argument("--json", action="store_true", help="print the figures as JSON")
@@ -464,6 +483,71 @@ def _study(args: argparse.Namespace) -> int:
         print(json.dumps(report))
     else:
         print(claims_markdown(report["claims"]))
+    return 0
+
+
+def _delay_scan(args: argparse.Namespace) -> int:
+    import os
+
+    from shared.errors import ConfigError
+    from shared.folders import claim_folder
+    from shared.progress import bar, set_done
+    from sim.config import SimConfig
+    from sim.delayscan import delay_scan, summarise, write_outputs
+
+    try:
+        taus = [float(v) for v in args.taus.split(",") if v.strip()]
+    except ValueError:
+        raise InputError(f"--taus {args.taus!r}: expected comma-separated numbers") from None
+    if args.repeats < 1:
+        raise InputError(f"--repeats {args.repeats}: must be >= 1")
+    if args.robots < 1:
+        raise InputError(f"--robots {args.robots}: must be >= 1")
+    sample = max(args.dt, round(1.0 / args.dt) * args.dt) if args.dt < 1 else args.dt
+    params = build_params(args, args.k_att, args.k_par)
+    try:
+        cfg = SimConfig(
+            n_agents=args.robots, dt_tu=args.dt, duration_tu=args.time, window_tu=args.window, sample_every_tu=sample
+        )
+    except ConfigError as exc:
+        raise InputError(
+            str(exc).replace("duration_tu", "--time").replace("window_tu", "--window").replace("dt_tu", "--dt")
+        ) from None
+    try:
+        for tau in taus:
+            params.replace(delay_tu=tau).delay_steps(args.dt)
+    except ConfigError as exc:
+        raise InputError(f"--taus: {exc}".replace("delay_tu", "tau")) from None
+    claim_folder(args.out, args.force)
+    workers = args.workers or os.cpu_count() or 1
+    with bar(len(taus), "delays", unit="tau") as line:
+        table = delay_scan(
+            params,
+            cfg,
+            args.seed,
+            args.repeats,
+            taus,
+            workers=min(workers, len(taus)),
+            progress=lambda k: set_done(line, k),
+        )
+    summary = summarise(table)
+    title = (
+        f"{args.variant} ({args.interpretation}) at k_att {args.k_att:g}, k_par {args.k_par:g}: "
+        f"{args.repeats} runs of {args.time:g} a/U per delay"
+    )
+    write_outputs(args.out, table, summary, title)
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        for s in summary.values():
+            counts = ", ".join(f"{p} {n}" for p, n in s["counts"].items())
+            across = "bistable across runs" if s["bistable_across_runs"] else "not bistable across runs"
+            print(
+                f"tau {s['tau']:g}: {counts}; {across}; schooling {s['schooling_fraction']:.0%}, "
+                f"milling {s['milling_fraction']:.0%} of the window; "
+                f"{s['switches_per_1000_tu']:.2f} switches per 1000 a/U ({s['runs_that_switched']} of {s['runs']} runs switched)"
+            )
+        print(f"table, summary and figure in {args.out}", file=sys.stderr)
     return 0
 
 
