@@ -1,4 +1,5 @@
-"""Pixel to arena coordinates: a scale and origin, or a homography from four floor marks.
+"""Pixel to arena coordinates: a scale and origin, a homography from four floor marks, or the
+plane ``flock calibrate camera`` measured, each after undoing the lens when one is calibrated.
 
 Image points are ``(x_px, y_px)``: column, row (y down). Arena points are ``(x_m, y_m)`` in
 metres in the arena frame the panoramas use: headings counter-clockwise from +x *seen from
@@ -7,6 +8,11 @@ viewer's "down", so with ``y_up`` (the default) the scale mode flips y. A homogr
 whatever handedness its four arena points define; :attr:`Calibration.mirrored` says whether it
 flips orientation relative to the image (it should, for a camera that looks down and does not
 mirror its image).
+
+With a lens (``camera_matrix``, ``distortion``), the detected points, not the frames, are
+undistorted (OpenCV's model, :mod:`shared.lens`): a few points per frame instead of two
+million pixels, so vision's cost stays. A heading is the direction, in the arena, from the
+undistorted point to the undistorted point one pixel along the image heading.
 """
 
 from __future__ import annotations
@@ -18,6 +24,7 @@ import numpy as np
 from administrator.config import CalibrationConfig
 from shared.arrays import as_points
 from shared.errors import ConfigError, InputError
+from shared.lens import LensModel
 
 
 def homography_from_points(src: object, dst: object) -> np.ndarray:
@@ -55,19 +62,43 @@ def homography_from_points(src: object, dst: object) -> np.ndarray:
 class Calibration:
     """Maps image pixels to arena metres and back, and image headings to arena headings."""
 
+    HEADING_STEP_PX = 1.0
+
     def __init__(self, cfg: CalibrationConfig | None = None) -> None:
         self.cfg = cfg or CalibrationConfig()
         c = self.cfg
+        self.lens = LensModel(c.camera_matrix, c.lens_model, c.distortion) if c.camera_matrix else None
+        self.camera_matrix = None if self.lens is None else self.lens.camera_matrix
         if c.mode == "scale":
             s = c.metres_per_px
             sy = -s if c.y_up else s
-            self.h = np.array([[s, 0.0, -s * c.origin_px[0]], [0.0, sy, -sy * c.origin_px[1]], [0.0, 0.0, 1.0]])
+            ox, oy = self.undistort([c.origin_px])[0]
+            self.h = np.array([[s, 0.0, -s * ox], [0.0, sy, -sy * oy], [0.0, 0.0, 1.0]])
+        elif c.mode == "homography":
+            self.h = homography_from_points(self.undistort(c.image_points), c.arena_points)
         else:
-            self.h = homography_from_points(c.image_points, c.arena_points)
+            self.h = np.asarray(c.homography, dtype=np.float64)
+            if self.h.shape != (3, 3) or not np.all(np.isfinite(self.h)):
+                raise ConfigError("calibration.homography: expected a finite 3 x 3 matrix")
         try:
             self.h_inv = np.linalg.inv(self.h)
         except np.linalg.LinAlgError:
             raise ConfigError("calibration: the mapping is not invertible") from None
+
+    @property
+    def has_lens(self) -> bool:
+        return self.lens is not None
+
+    def undistort(self, points_px: object) -> np.ndarray:
+        """``(N, 2)`` pixels as seen to pixels of the lens's perfect pinhole (the same
+        points without a lens)."""
+        pts = as_points("points_px", points_px)
+        return pts if self.lens is None else self.lens.undistort(pts)
+
+    def distort(self, points_px: object) -> np.ndarray:
+        """The inverse of :meth:`undistort`."""
+        pts = as_points("points_px", points_px)
+        return pts if self.lens is None else self.lens.distort(pts)
 
     @property
     def mirrored(self) -> bool:
@@ -85,14 +116,14 @@ class Calibration:
 
     def px_to_arena(self, points_px: object) -> np.ndarray:
         """``(N, 2)`` image points (px) to ``(N, 2)`` arena points (m)."""
-        return self._apply(self.h, as_points("points_px", points_px))
+        return self._apply(self.h, self.undistort(points_px))
 
     def arena_to_px(self, points_m: object) -> np.ndarray:
         """``(N, 2)`` arena points (m) to ``(N, 2)`` image points (px)."""
-        return self._apply(self.h_inv, as_points("points_m", points_m))
+        return self.distort(self._apply(self.h_inv, as_points("points_m", points_m)))
 
-    def _jacobian(self, pts: np.ndarray) -> np.ndarray:
-        """``(N, 2, 2)`` derivative of the image-to-arena map at ``pts`` (px)."""
+    def _plane_jacobian(self, pts: np.ndarray) -> np.ndarray:
+        """``(N, 2, 2)`` derivative of the plane map (undistorted px to m) at ``pts``."""
         h = self.h
         num = pts @ h[:2, :2].T + h[:2, 2]  # (N, 2)
         z = pts @ h[2, :2] + h[2, 2]  # (N,)
@@ -101,17 +132,38 @@ class Calibration:
         b = num[:, :, None] * h[2, :2][None, None, :]
         return (a - b) / (z * z)[:, None, None]
 
+    def _jacobian(self, pts: np.ndarray) -> np.ndarray:
+        """``(N, 2, 2)`` derivative of the image-to-arena map at ``pts`` (px): exact without
+        a lens, central differences of half a pixel through it."""
+        if self.lens is None:
+            return self._plane_jacobian(pts)
+        d = 0.5
+        n = pts.shape[0]
+        offsets = np.array([[d, 0.0], [-d, 0.0], [0.0, d], [0.0, -d]])
+        m = self.px_to_arena((pts[:, None, :] + offsets[None]).reshape(-1, 2)).reshape(n, 4, 2)
+        return np.stack([(m[:, 0] - m[:, 1]) / (2 * d), (m[:, 2] - m[:, 3]) / (2 * d)], axis=2)
+
     def heading_px_to_arena(self, points_px: object, headings_px: object) -> np.ndarray:
         """``(N,)`` image headings (rad, ``atan2(dy, dx)`` with y down) at ``points_px`` to
         arena headings (rad, counter-clockwise from the arena's +x)."""
+        return self.poses_px_to_arena(points_px, headings_px)[1]
+
+    def poses_px_to_arena(self, points_px: object, headings_px: object) -> tuple[np.ndarray, np.ndarray]:
+        """``(N, 2)`` image points (px) and their ``(N,)`` image headings (rad) to arena points
+        (m) and headings (rad): :meth:`px_to_arena` and :meth:`heading_px_to_arena` at once
+        (through a lens, one undistortion of the points and of the points a pixel ahead)."""
         pts = as_points("points_px", points_px)
         th = np.asarray(headings_px, dtype=np.float64).reshape(-1)
         if th.shape[0] != pts.shape[0]:
             raise InputError(f"headings_px: expected {pts.shape[0]} values, got {th.shape[0]}")
-        jac = self._jacobian(pts)
         u = np.stack([np.cos(th), np.sin(th)], axis=1)
-        v = np.einsum("nij,nj->ni", jac, u)
-        return np.arctan2(v[:, 1], v[:, 0])
+        if self.lens is None:
+            v = np.einsum("nij,nj->ni", self._plane_jacobian(pts), u)
+            return self._apply(self.h, pts), np.arctan2(v[:, 1], v[:, 0])
+        n = pts.shape[0]
+        m = self._apply(self.h, self.lens.undistort(np.concatenate([pts, pts + self.HEADING_STEP_PX * u])))
+        v = m[n:] - m[:n]
+        return m[:n], np.arctan2(v[:, 1], v[:, 0])
 
     def heading_arena_to_px(self, points_m: object, headings_m: object) -> np.ndarray:
         """The inverse of :meth:`heading_px_to_arena`."""

@@ -14,6 +14,7 @@ from typing import Literal
 
 from shared.config import load_toml, setting, validate
 from shared.errors import ConfigError
+from shared.lens import LENS_MODELS, check_coefficients
 from shared.palette import PaletteConfig
 
 PixelFormat = Literal["BayerRG10", "BayerRG8", "BGR8"]
@@ -160,20 +161,40 @@ class CalibrationConfig:
     frame counter-clockwise-positive seen from above, as the panoramas assume).
     ``mode = "homography"``: four marked floor points, ``image_points`` (px) and the same
     points' ``arena_points`` (m), define a plane homography (handles a tilted camera).
+    ``mode = "plane"``: ``homography``, the ``(3, 3)`` map from undistorted pixels to arena
+    metres, as ``flock calibrate camera`` writes it.
+
+    The lens: ``camera_matrix`` (``(3, 3)``, px; empty: a perfect lens), ``distortion``
+    (OpenCV's coefficients: ``(k1, k2, p1, p2, k3)`` for ``lens_model = "pinhole"``,
+    ``(k1, k2, k3, k4)`` for ``"fisheye"``). With a lens, detected points are undistorted
+    before the plane mapping; ``origin_px`` and ``image_points`` stay pixels as seen, and
+    ``metres_per_px`` applies to undistorted pixels.
     """
 
-    mode: Literal["scale", "homography"] = setting("scale", choices=("scale", "homography"))
+    mode: Literal["scale", "homography", "plane"] = setting("scale", choices=("scale", "homography", "plane"))
     metres_per_px: float = setting(2.7 / 1200.0, lo=1e-7, hi=10.0)
     origin_px: tuple[float, float] = (959.5, 599.5)
     y_up: bool = True
     image_points: tuple[tuple[float, float], ...] = ()
     arena_points: tuple[tuple[float, float], ...] = ()
+    homography: tuple[tuple[float, float, float], ...] = ()
+    camera_matrix: tuple[tuple[float, float, float], ...] = ()
+    distortion: tuple[float, ...] = ()
+    lens_model: Literal["pinhole", "fisheye"] = setting("pinhole", choices=LENS_MODELS)
 
     def __post_init__(self) -> None:
         validate(self, "calibration.")
         if self.mode == "homography":
             if len(self.image_points) != 4 or len(self.arena_points) != 4:
                 raise ConfigError("calibration: mode = 'homography' needs four image_points and four arena_points")
+        if self.mode == "plane" and len(self.homography) != 3:
+            raise ConfigError("calibration: mode = 'plane' needs a 3 x 3 homography")
+        if self.camera_matrix and len(self.camera_matrix) != 3:
+            raise ConfigError("calibration.camera_matrix: expected 3 x 3")
+        if self.distortion and not self.camera_matrix:
+            raise ConfigError("calibration.distortion needs the camera_matrix it was measured with")
+        if self.camera_matrix:
+            check_coefficients(self.lens_model, self.distortion)
 
 
 @dataclass(frozen=True)

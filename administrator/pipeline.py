@@ -156,8 +156,7 @@ class Administrator:
         xy_m = np.full((n, 2), np.nan)
         heading_m = np.full(n, np.nan)
         if vis.any():
-            xy_m[vis] = self.calibration.px_to_arena(state.xy_px[vis])
-            heading_m[vis] = self.calibration.heading_px_to_arena(state.xy_px[vis], state.heading_rad[vis])
+            xy_m[vis], heading_m[vis] = self.calibration.poses_px_to_arena(state.xy_px[vis], state.heading_rad[vis])
         t1 = time.perf_counter()
         timings["track"] = t1 - t0
         panoramas = self.panoramas(

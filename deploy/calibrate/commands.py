@@ -156,6 +156,7 @@ def register(sub) -> None:
     csub = p.add_subparsers(dest="calibrate_command", required=True)
     _register_yaw(csub)
     _register_colours(csub)
+    _register_camera(csub)
     d = csub.add_parser("delay", help="heading steps seen by the camera: the delay's distribution (sets tau)")
     d.add_argument("--sim", action="store_true", help="on the emulated rig (world, simulated camera, vision)")
     d.add_argument("--fleet", type=Path, default=None, help="fleet file: measure its robots (with --source)")
@@ -255,3 +256,102 @@ def _register_colours(csub) -> None:
     add_rig_arguments(c)
     c.add_argument("--json", action="store_true")
     c.set_defaults(handler=colours_command)
+
+
+def camera_command(args) -> int:
+    """``flock calibrate camera``."""
+    import dataclasses
+    import tomllib
+
+    from administrator.sources import read_image
+    from deploy.calibrate.camera import calibrate_camera, calibrate_camera_sim, load_markers, write_calibration
+    from shared.config import from_mapping
+    from sim.camera.board import BoardSpec
+    from sim.camera.config import RenderConfig
+
+    try:
+        sx, sy = (int(v) for v in args.squares.lower().split("x"))
+    except ValueError:
+        raise ConfigError(f"--squares {args.squares!r}: expected COLUMNSxROWS, e.g. 10x7") from None
+    spec = BoardSpec(sx, sy, args.square_m, args.marker_m, args.dictionary)
+    if args.sim:
+        data: dict = {}
+        if args.config is not None:
+            try:
+                data = tomllib.loads(args.config.read_text(encoding="utf-8"))
+            except FileNotFoundError:
+                raise ConfigError(f"{args.config}: no such configuration file") from None
+            except tomllib.TOMLDecodeError as exc:
+                raise ConfigError(f"{args.config}: not valid TOML ({exc})") from None
+        render = from_mapping(RenderConfig, data.get("render", {}), prefix="render.")
+        lens = render.lens
+        if args.barrel is not None:
+            lens = dataclasses.replace(lens, model="pinhole", k1=-args.barrel / 100.0 / _corner_radius2(render))
+        if args.roll is not None:
+            lens = dataclasses.replace(lens, roll_deg=args.roll)
+        render = dataclasses.replace(render, lens=lens)
+        admin, report = calibrate_camera_sim(render, args.views, args.seed, args.model, spec)
+    else:
+        if not args.board or not args.floor or args.markers is None:
+            raise ConfigError("flock calibrate camera: --sim, or --board IMAGE... --floor IMAGE... --markers FILE")
+        dictionary, markers = load_markers(args.markers)
+        spec = dataclasses.replace(spec, dictionary=dictionary)
+        boards = [read_image(p) for p in args.board]
+        floors = [read_image(p) for p in args.floor]
+        admin, report = calibrate_camera(boards, floors, spec, markers, args.model)
+    write_calibration(args.out, admin)
+    report["written"] = str(args.out)
+    if args.json:
+        print(json.dumps(report))
+        return 0
+    k = report["camera_matrix"]
+    print(
+        f"lens ({report['lens_model']}) from {report['views']} board views of {report['board_frames']}, "
+        f"{report['corners']} corners: reprojection {report['reprojection_rms_px']:.3f} px rms"
+    )
+    print(f"  focal {k[0][0]:.1f} x {k[1][1]:.1f} px, principal point ({k[0][2]:.1f}, {k[1][2]:.1f}) px")
+    print("  distortion " + ", ".join(f"{v:+.5f}" for v in report["distortion"]))
+    r = report["plane_residual_mm"]
+    print(
+        f"arena plane from {len(report['markers_seen'])} floor markers: residual median {r['median']:.2f} mm, "
+        f"max {r['max']:.2f} mm; camera {report['camera_height_m']:.3f} m above it"
+    )
+    for name, e in report.get("arena_error", {}).items():
+        print(
+            f"  robots in the arena, {name:>21}: median {e['median_mm']:5.2f} mm, p95 {e['p95_mm']:5.2f} mm, "
+            f"heading p95 {e['heading_p95_deg']:.2f} deg ({e['found']}/{e['truth']} found)"
+        )
+    print(f"written to {args.out}: its [admin.calibration] and [admin.vision] keys go into vision's configuration")
+    return 0
+
+
+def _corner_radius2(render) -> float:
+    """The image corner's squared normalised radius for the simulated camera (``--barrel``)."""
+    sc, s = render.scene, render.sensor
+    f = render.lens.focal_px or sc.camera_height_px
+    cx, cy = sc.principal_point_px
+    return max(((x - cx) ** 2 + (y - cy) ** 2) / f**2 for x in (0, s.width_px - 1) for y in (0, s.height_px - 1))
+
+
+def _register_camera(csub) -> None:
+    c = csub.add_parser(
+        "camera",
+        help="the lens (ChArUco board views) and the arena's plane (floor markers) -> [admin.calibration]",
+    )
+    c.add_argument("--sim", action="store_true", help="on the emulated rig's simulated camera, through its lens")
+    c.add_argument("--config", type=Path, default=None, help="TOML whose [render] (with [render.lens]) is the camera")
+    c.add_argument("--barrel", type=float, default=None, help="--sim: barrel distortion at the image corner, %%")
+    c.add_argument("--roll", type=float, default=None, help="--sim: the camera's roll about its axis, degrees")
+    c.add_argument("--views", type=int, default=16, help="--sim: board views rendered (default 16)")
+    c.add_argument("--board", nargs="*", default=[], help="images of the ChArUco board, tilted, over the whole view")
+    c.add_argument("--floor", nargs="*", default=[], help="images of the floor markers")
+    c.add_argument("--markers", type=Path, default=None, help="TOML: dictionary and [[markers]] id, x_m, y_m, side_m")
+    c.add_argument("--squares", default="10x7", help="the board's squares, COLUMNSxROWS (default 10x7)")
+    c.add_argument("--square-m", type=float, default=0.1, help="a square's side, m (default 0.1)")
+    c.add_argument("--marker-m", type=float, default=0.075, help="a board marker's side, m (default 0.075)")
+    c.add_argument("--dictionary", default="DICT_4X4_100", help="the board's ArUco dictionary (default DICT_4X4_100)")
+    c.add_argument("--model", choices=("pinhole", "fisheye"), default="pinhole", help="lens model (default pinhole)")
+    c.add_argument("--out", type=Path, default=Path("camera-calibration.toml"), help="the calibration file to write")
+    c.add_argument("--seed", type=int, default=0)
+    c.add_argument("--json", action="store_true")
+    c.set_defaults(handler=camera_command)

@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 
 from shared.config import setting, validate
 from shared.errors import ConfigError
+from sim.camera.lens import LensConfig
 
 REFERENCE_SHUTTER_S = 0.025
 REFERENCE_GAIN_DB = 5.0
@@ -176,3 +177,4 @@ class RenderConfig:
     optics: OpticsConfig = field(default_factory=OpticsConfig)
     appearance: AppearanceConfig = field(default_factory=AppearanceConfig)
     scene: SceneConfig = field(default_factory=SceneConfig)
+    lens: LensConfig = field(default_factory=LensConfig)

@@ -30,6 +30,7 @@ from shared.errors import InputError
 from shared.palette import PaletteConfig
 from sim.camera.config import REFERENCE_GAIN_DB, REFERENCE_SHUTTER_S, RenderConfig
 from sim.camera.kernels import MATRIX_SIZE  # the BOLT's 8 x 8 LED matrix (plain Python module)
+from sim.camera.lens import apply_lens
 
 SUPERSAMPLE = 4
 _POSE_KEYS = {"id", "x_px", "y_px", "heading_rad", "vx_px_s", "vy_px_s", "pitch_rad"}
@@ -543,7 +544,8 @@ class Renderer:
                 self._response.astype(np.float64),
                 self._vignetting_a,
             )
-        return signal
+        sc = self.cfg.scene
+        return apply_lens(signal, self.cfg.lens, sc.principal_point_px, sc.camera_height_px)
 
     def render_raw(self, poses: Iterable[RobotPose], rng: np.random.Generator) -> np.ndarray:
         """``(H, W)`` uint16 raw Bayer RGGB mosaic, values in ``[0, 2**bit_depth - 1]``

@@ -1,0 +1,162 @@
+"""The lens in the administrator's calibration and ``flock calibrate camera``: old calibration
+files keep working, a lens is undone on detected points, and on the simulated camera with
+0.6 % barrel distortion and a 0.4 degree roll the calibration from a ChArUco board and floor
+markers puts robots within 3 mm (median) where the homography alone is off by centimetres."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import cv2
+import numpy as np
+import pytest
+
+from administrator.calibration import Calibration
+from administrator.config import AdminConfig, CalibrationConfig, load_admin_config
+from deploy.calibrate.camera import (
+    arena_error,
+    calibrate_camera,
+    calibration_toml,
+    homography_only,
+    load_markers,
+    markers_toml,
+    simulated_frames,
+)
+from shared.errors import ConfigError
+from sim.camera.board import BoardSpec, default_floor_markers
+from sim.camera.config import RenderConfig
+from sim.camera.feed import CameraPlacement
+from sim.camera.lens import LensConfig
+
+from clihelp import flock
+
+K = ((1022.0, 0.0, 961.5), (0.0, 1022.0, 597.0), (0.0, 0.0, 1.0))
+# 0.6 % barrel at the default camera's image corner (k1 = -0.006 / r_c^2, r_c^2 = 1.232)
+RIG = RenderConfig(lens=LensConfig(k1=-0.006 / 1.232, roll_deg=0.4))
+
+
+def test_old_calibrations_map_as_before():
+    """Without a lens nothing changes: scale and four-mark homography as they always were."""
+    cal = Calibration(CalibrationConfig(metres_per_px=0.002, origin_px=(100.0, 50.0)))
+    assert not cal.has_lens
+    np.testing.assert_allclose(cal.px_to_arena([[110.0, 60.0]]), [[0.02, -0.02]], atol=1e-12)
+    xy, th = cal.poses_px_to_arena([[110.0, 60.0]], [math.pi / 2])
+    assert th[0] == pytest.approx(-math.pi / 2)
+    np.testing.assert_allclose(xy, [[0.02, -0.02]], atol=1e-12)
+
+
+def test_a_lens_of_no_distortion_is_no_lens():
+    base = CalibrationConfig(metres_per_px=0.002, origin_px=(961.5, 597.0))
+    flat = Calibration(dataclasses.replace(base, camera_matrix=K, distortion=(0.0,) * 5))
+    plain = Calibration(base)
+    p = np.random.default_rng(0).uniform([0, 0], [1920, 1200], (50, 2))
+    th = np.random.default_rng(1).uniform(-math.pi, math.pi, 50)
+    np.testing.assert_allclose(flat.px_to_arena(p), plain.px_to_arena(p), atol=1e-9)
+    np.testing.assert_allclose(flat.heading_px_to_arena(p, th), plain.heading_px_to_arena(p, th), atol=1e-9)
+
+
+@pytest.mark.parametrize("model,dist", [("pinhole", (-0.005, 0.001, 2e-4, -1e-4, 0.0)), ("fisheye", (-0.01, 0, 0, 0))])
+def test_through_a_lens_points_and_headings_round_trip(model, dist):
+    cal = Calibration(CalibrationConfig(camera_matrix=K, distortion=dist, lens_model=model))
+    p = np.random.default_rng(2).uniform([50, 50], [1870, 1150], (40, 2))
+    th = np.random.default_rng(3).uniform(-math.pi, math.pi, 40)
+    m = cal.px_to_arena(p)
+    np.testing.assert_allclose(cal.arena_to_px(m), p, atol=1e-6)
+    xy, hm = cal.poses_px_to_arena(p, th)
+    np.testing.assert_allclose(xy, m)
+    back = cal.heading_arena_to_px(m, hm)
+    np.testing.assert_allclose(np.angle(np.exp(1j * (back - th))), 0.0, atol=1e-3)
+    # the scale is the undistorted one: near the corners a barrel lens packs more floor per pixel
+    assert cal.metres_per_px_at((40.0, 40.0)) > 1.003 * cal.metres_per_px_at((961.5, 597.0))
+
+
+def test_calibration_keys_are_checked():
+    with pytest.raises(ConfigError, match="3 x 3 homography"):
+        CalibrationConfig(mode="plane")
+    with pytest.raises(ConfigError, match="camera_matrix it was measured with"):
+        CalibrationConfig(distortion=(0.1,))
+    with pytest.raises(ConfigError, match="four coefficients"):
+        CalibrationConfig(camera_matrix=K, distortion=(0.1,), lens_model="fisheye")
+    with pytest.raises(ConfigError, match="positive focal"):
+        Calibration(CalibrationConfig(camera_matrix=((0, 0, 0), (0, 0, 0), (0, 0, 1))))
+
+
+def test_markers_file_round_trips_and_is_checked(tmp_path):
+    path = tmp_path / "markers.toml"
+    path.write_text(markers_toml("DICT_4X4_100", default_floor_markers()))
+    dictionary, markers = load_markers(path)
+    assert dictionary == "DICT_4X4_100" and markers == default_floor_markers()
+    path.write_text("[[markers]]\nid = 1\nx_m = 0.0\n")
+    with pytest.raises(ConfigError, match="needs id, x_m, y_m"):
+        load_markers(path)
+
+
+@pytest.fixture(scope="module")
+def rig_frames():
+    """Twelve board views and one floor frame of the simulated camera through the lens."""
+    return simulated_frames(RIG, BoardSpec(), default_floor_markers(), CameraPlacement(), views=12, seed=0)
+
+
+@pytest.fixture(scope="module")
+def calibrated(rig_frames):
+    boards, floor = rig_frames
+    return calibrate_camera(boards, floor, BoardSpec(), default_floor_markers())
+
+
+def test_goal_arena_error_within_3_mm_after_calibrate_camera(calibrated, rig_frames):
+    """Issue 21's goal: <= 3 mm median on the simulated camera with 0.6 % barrel and 0.4 deg
+    of roll; today's four-mark homography is off by 2-4 mm, the default scale by 5-18 mm."""
+    admin, report = calibrated
+    assert report["views"] >= 10 and report["reprojection_rms_px"] < 0.5
+    assert report["markers_seen"] == [m.id for m in default_floor_markers()]
+    assert report["camera_height_m"] == pytest.approx(2.3, abs=0.02)
+    placement = CameraPlacement()
+    lens = arena_error(RIG, admin, placement, frames=3)
+    assert lens["found"] == lens["truth"]
+    assert lens["median_mm"] <= 3.0 and lens["p95_mm"] <= 4.0, lens
+    four = arena_error(
+        RIG, homography_only(rig_frames[1], BoardSpec(), default_floor_markers(), four=True), placement, frames=3
+    )
+    assert four["median_mm"] > 2 * lens["median_mm"], (four, lens)
+    scale = arena_error(RIG, AdminConfig(), placement, frames=3)  # the default calibration
+    assert scale["median_mm"] > 5.0 and scale["p95_mm"] > 10.0, scale
+    # the roll is in the plane: the image's rows run 0.4 degrees clockwise of the arena's x
+    cal = Calibration(admin.calibration)
+    a, b = cal.px_to_arena([[460.0, 597.0], [1460.0, 597.0]])
+    assert math.degrees(math.atan2(b[1] - a[1], b[0] - a[0])) == pytest.approx(-0.4, abs=0.05)
+
+
+def test_the_calibration_file_loads_back(calibrated, tmp_path):
+    admin, _ = calibrated
+    path = tmp_path / "camera.toml"
+    path.write_text(calibration_toml(admin))
+    loaded = load_admin_config(path)
+    assert loaded.calibration == admin.calibration
+    assert loaded.vision.principal_point_px == admin.vision.principal_point_px
+    p = np.array([[100.0, 100.0], [1800.0, 1100.0]])
+    np.testing.assert_allclose(
+        Calibration(loaded.calibration).px_to_arena(p), Calibration(admin.calibration).px_to_arena(p)
+    )
+
+
+def test_flock_calibrate_camera_on_image_files(rig_frames, tmp_path):
+    """The real rig's path: frames as image files (16-bit Bayer PNGs), a markers file."""
+    boards, floor = rig_frames
+    names = []
+    for k, f in enumerate(boards[:8]):
+        names.append(str(tmp_path / f"board{k}.png"))
+        cv2.imwrite(names[-1], f.image)
+    cv2.imwrite(str(tmp_path / "floor.png"), floor[0].image)
+    (tmp_path / "markers.toml").write_text(markers_toml("DICT_4X4_100", default_floor_markers()))
+    out = tmp_path / "cal.toml"
+    res = flock(
+        "calibrate", "camera", "--board", *names, "--floor", str(tmp_path / "floor.png"),
+        "--markers", str(tmp_path / "markers.toml"), "--out", str(out),
+    )  # fmt: skip
+    assert res.returncode == 0, res.stderr
+    assert "8 board views of 8" in res.stdout and "15 floor markers" in res.stdout
+    cal = load_admin_config(out).calibration
+    assert cal.mode == "plane" and cal.lens_model == "pinhole" and len(cal.distortion) == 5
+    res = flock("calibrate", "camera", "--board", *names, "--out", str(out))
+    assert res.returncode == 2 and "--markers FILE" in res.stderr
