@@ -45,11 +45,12 @@ from administrator.pipeline import Administrator, FrameResult
 from administrator.truth import ClosedLoop, truth_frame
 from deploy.calibrate.yaw import write_yaw_offsets
 from deploy.fleet.plan import Fleet, load_fleet
-from deploy.fleet.vision import VisionLoop, open_source, rig_admin_config
+from deploy.fleet.record import FleetRecorder
+from deploy.fleet.vision import VisionLoop, WorldFeed, open_source, rig_admin_config
 from deploy.keys import server_keys
 from deploy.run.clock import RunClock
-from deploy.run.config import HealthSettings
-from shared.errors import ConfigError
+from deploy.run.config import HealthSettings, read_run_config
+from shared.errors import ConfigError, DeadlineError
 from shared.wire import STATE_DRIVING, FrameAck
 from sim.world.client import PoseSubscriber, WorldClient
 
@@ -107,13 +108,25 @@ def run_admin(
     vision_path: str | Path | None = None,
     write_yaw: str | Path | None = None,
     series: str | Path | None = None,
+    out: str | Path | None = None,
 ) -> int:
     """The fleet's administrator: on the world's true poses, or with ``source`` on a frame
     source through vision (:mod:`deploy.fleet.vision`). ``write_yaw``: a fleet file (normally the
     lab's own copy of this fleet) into which every yaw offset the workers measured is
     written when the administrator stops. ``series``: a CSV file of every published frame's
     P, M, O and share of robots in contact, from the poses as this administrator perceived
-    them (what a campaign's phase is computed from)."""
+    them (what a campaign's phase is computed from). ``out``: a run folder prepared by
+    ``flock run --fleet`` (its ``config.toml``): the run log, recorded frames and video go
+    there (:mod:`deploy.fleet.record`), vision takes its ``[admin]``, and the run lasts its
+    ``run.duration_s`` from the moment every worker is ready (``run.ready_timeout_s`` at
+    most)."""
+    run_cfg = None
+    if out is not None:
+        if source is None:
+            raise ConfigError("--out: a run folder is written from a frame source (--source)")
+        run_cfg = read_run_config(Path(out) / "config.toml")
+        if duration_s is not None:
+            raise ConfigError("--out: the run's duration is its config.toml's run.duration_s, not --duration")
     settings = fleet.loop
     if settings.clock != "realtime":
         raise ConfigError(f"loop.clock = {settings.clock!r}: a fleet runs in realtime")
@@ -135,6 +148,13 @@ def run_admin(
         if [r.name for r in fleet.robots] != names[: len(fleet.robots)] or len(names) < len(fleet.robots):
             raise ConfigError(f"world robots {names[:4]}...: the fleet's robots must be the world's, in order")
     with contextlib.ExitStack() as es:
+        frames_in = cfg = None
+        if source is not None:
+            cfg = rig_admin_config(fleet, vision_path) if run_cfg is None else run_cfg.admin
+            frames_in = es.enter_context(open_source(source, cfg, fleet, world_poses, seed=settings.seed))
+            # before the planes exist: the first frames compile the renderer's and vision's
+            # kernels, a second of silence a worker's handshake could fall into
+            warm_up(frames_in, cfg)
         hub = es.enter_context(
             LoopHub(
                 settings,
@@ -149,10 +169,14 @@ def run_admin(
         live = es.enter_context(_live_view(fleet, ids, lambda _source: stop.__setitem__("flag", True)))
         stats = AckStats(settings.stale_budget_s, live.latency_ms if live is not None else None)
         hub.control.on_ack = stats.on_ack
+        recorder = None
         if source is not None:
-            cfg = rig_admin_config(fleet, vision_path)
-            frames_in = es.enter_context(open_source(source, cfg, fleet, world_poses, seed=settings.seed))
-            loop = VisionLoop(hub, frames_in, Administrator(cfg), ids, fleet.identity_indices)
+            vision = Administrator(cfg)
+            loop = VisionLoop(hub, frames_in, vision, ids, fleet.identity_indices)
+            if run_cfg is not None:
+                recorder = FleetRecorder(es, Path(out), run_cfg, fleet, source, vision.calibration, world_control)
+                hub.control.on_ack = lambda ack: (stats.on_ack(ack), recorder.on_ack(ack))
+                recorder.start(hub.epoch)
         else:
             poses = es.enter_context(PoseSubscriber(world_poses))
             loop = ClosedLoop(hub, ids, info["radius_m"], poses=poses)
@@ -170,20 +194,27 @@ def run_admin(
             curve=keys is not None,
             live=live.server.url if live is not None else None,
         )
-        recorder = es.enter_context(_SeriesWriter(series, fleet)) if series is not None else None
+        series_out = es.enter_context(_SeriesWriter(series, fleet)) if series is not None else None
         seen: dict[int, tuple] = {}
         frames = 0
         next_stats = time.monotonic() + stats_s
         end = None if duration_s is None else time.monotonic() + duration_s
+        run = None if recorder is None else _RunClock(run_cfg, recorder, hub, ids)
+        reason = "done"
         try:
             while not stop["flag"] and (end is None or time.monotonic() < end):
                 res = loop.step_realtime(0.2)
                 frames += res is not None
                 if live is not None:
                     live.frame(frames, res, hub)
-                if recorder is not None and res is not None:
-                    recorder.write(res)
-                emit_events(hub)
+                if series_out is not None and res is not None:
+                    series_out.write(res)
+                if run is not None:
+                    if res is not None:
+                        run.frame(res, loop, frames_in)
+                    if run.over():
+                        break
+                emit_events(hub, None if recorder is None else recorder.event)
                 for r, w in hub.control.workers.items():
                     key = (w.state, w.worker_state, w.reason)
                     if seen.get(r) != key:
@@ -213,11 +244,24 @@ def run_admin(
                         hosts={h: r.state for h, r in hub.control.hosts.items()},
                     )
                     next_stats = time.monotonic() + stats_s
+            if stop["flag"]:
+                reason = "signal"
+        except Exception as exc:
+            reason = f"error: {type(exc).__name__}: {exc}"
+            raise
         finally:
             if live is not None:
                 live.server.state.phase = "stopping"
+            if run is not None and run.failed:
+                reason = run.failed
+            t_stop = time.monotonic_ns()
             acked = hub.stop_all(1.0, reason="administrator exit")
             emit("stopped", acked=sorted(acked))
+            if recorder is not None:
+                emit_events(hub, recorder.event)
+                recorder.stop(t_stop, reason, sorted(acked))
+                recorder.end(reason, hub, vision.stats)
+                emit("end", reason=reason)
             if write_yaw is not None:
                 _write_yaw(fleet, hub, write_yaw)
             if live is not None:
@@ -225,11 +269,83 @@ def run_admin(
     return 0
 
 
-def emit_events(hub) -> None:
+def warm_up(source, cfg, frames: int = 2, timeout_s: float = 30.0) -> None:
+    """Read ``frames`` frames from ``source`` and run them through a throwaway vision
+    pipeline (``cfg``), so that compiling kernels happens before anyone waits on this process;
+    a source that gives no frame within ``timeout_s`` is left to the loop to report."""
+    warm = Administrator(cfg)
+    for _ in range(frames):
+        try:
+            warm.process(source.read(timeout_s))
+        except DeadlineError:
+            return
+
+
+class _RunClock:
+    """A run folder's clock on a fleet: the run starts when every worker is ready (the
+    ``ready`` record; ``run.ready_timeout_s`` at most, else the run fails) and lasts
+    ``run.duration_s`` of the frames' own time; frames are logged from the first one on (the
+    workers measure their yaw offsets on them). Progress lines as ``flock run``'s."""
+
+    def __init__(self, cfg, recorder: FleetRecorder, hub, ids: list[int]) -> None:
+        self.cfg, self.recorder, self.hub, self.ids = cfg, recorder, hub, ids
+        self.t0 = time.monotonic()
+        self.ready_deadline = self.t0 + cfg.run.ready_timeout_s
+        self.ready_at: int | None = None  # the first frame's scene time (ns) once every worker was ready
+        self.last_ns: int | None = None
+        self.failed = ""
+        self._next_progress = self.t0
+
+    def frame(self, res, loop: VisionLoop, source) -> None:
+        rec = self.recorder
+        truth = source.last_snapshot if isinstance(source, WorldFeed) else None
+        raw = loop.last_frame
+        t = loop.times_ns
+        snap_ns = int(raw.meta["received_monotonic"] * NS) if "received_monotonic" in raw.meta else t["capture"]
+        times = {"snap": snap_ns, "render": snap_ns, "vision0": t["capture"], **t}
+        figures = rec.frame(res, raw, truth, times)
+        self.last_ns = res.frame.scene_ns
+        if self.ready_at is None and set(self.ids) <= self.hub.control.ready(enabled=True):
+            self.ready_at = self.last_ns
+            rec.ready(sorted(self.hub.control.ready()))
+            emit("started", robots=len(self.ids))
+        now = time.monotonic()
+        if now >= self._next_progress:
+            self._next_progress = now + self.cfg.run.progress_s
+            tele = [w.telemetry.counters for w in self.hub.control.workers.values() if w.telemetry is not None]
+            emit(
+                "progress",
+                **figures,
+                scene_s=0.0 if self.ready_at is None else (self.last_ns - self.ready_at) / NS,
+                duration_s=self.cfg.run.duration_s,
+                wall_s=now - self.t0,
+                fps=rec.frames / (now - self.t0) if now > self.t0 else 0.0,
+                stale_dropped=int(sum(x.get("stale_dropped", 0) for x in tele)),
+                invalid_dropped=int(sum(x.get("invalid_dropped", 0) for x in tele)),
+                vision_dropped=int(rec.counts["vision_dropped"]),
+                skipped=int(rec.counts["skipped"]),
+                ready=self.ready_at is not None,
+            )
+
+    def over(self) -> bool:
+        """The run's time is up, or its workers were not ready in time (:attr:`failed`)."""
+        if self.ready_at is None:
+            if time.monotonic() >= self.ready_deadline:
+                missing = sorted(set(self.ids) - self.hub.control.ready(enabled=True))
+                self.failed = f"error: workers not ready within {self.cfg.run.ready_timeout_s:g} s: robots {missing}"
+                return True
+            return False
+        return self.last_ns is not None and self.last_ns - self.ready_at >= self.cfg.run.duration_s * NS
+
+
+def emit_events(hub, record=None) -> None:
     """One JSON line per control-plane event, taken off ``hub.events``: host events name the
-    host (they have no worker), ``flapping`` carries what was seen."""
+    host (they have no worker), ``flapping`` carries what was seen; ``record``: also given
+    each event (a run folder's log)."""
     while hub.events:
         ev = hub.events.popleft()
+        if record is not None:
+            record(ev)
         if ev.worker is None:
             emit(ev.kind, host=ev.host, ev_ns=ev.at_ns)
         elif ev.kind == "flapping":

@@ -118,6 +118,14 @@ def register(sub: argparse._SubParsersAction) -> None:
         metavar="CSV",
         help="write every frame's P, M, O and contacts (perceived poses) to this CSV file",
     )
+    p.add_argument(
+        "--out",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="(started by flock run --fleet) with --source: write the run log, recorded frames and "
+        "video into the run folder DIR prepared by flock run (its config.toml)",
+    )
     p.add_argument("--keys", type=Path, default=None, help="key directory (default: the fleet's)")
     p.add_argument("--stats-s", type=float, default=1.0)
     p.add_argument("--duration", type=float, default=None, help="seconds (default: until SIGTERM)")
@@ -263,6 +271,7 @@ def _loop_admin(args) -> int:
         vision_path=args.vision,
         write_yaw=args.write_yaw,
         series=args.series,
+        out=args.out,
     )
 
 

@@ -51,7 +51,13 @@ SOURCES = ("world", "daheng", "harvesters", "camera:INDEX", "video:PATH", "repla
 def rig_admin_config(fleet, path: str | Path | None = None):
     """The vision configuration (``[admin]`` of ``path``, or the defaults) made to agree with
     the fleet: palette, robot radius, anchor."""
-    cfg = load_admin_config(path)
+    return fleet_admin_config(fleet, load_admin_config(path))
+
+
+def fleet_admin_config(fleet, cfg):
+    """``cfg`` (an :class:`administrator.config.AdminConfig`) made to agree with the fleet:
+    the palette (the fleet's colours, every identity its robots use), the robots' radius, the
+    anchor (``arena.anchor_m`` at the model's ``anchor_radius_a`` when the model has one)."""
     identities = fleet.identity_indices
     palette = dataclasses.replace(
         fleet.palette.config, robots=max(identities) + 1 if identities else 1, matrix_level=cfg.palette.matrix_level
@@ -77,6 +83,7 @@ class WorldFeed(FrameSource):
 
     def __init__(self, poses, camera) -> None:
         self.poses, self.camera = poses, camera
+        self.last_snapshot = None  # the world's snapshot of the newest frame (its true poses)
         self._last = -1
         self._count = 0
 
@@ -90,6 +97,7 @@ class WorldFeed(FrameSource):
             snap = self.poses.recv(remaining)
             received = time.monotonic()
         self._last = snap.frame
+        self.last_snapshot = snap
         raw = self.camera.render(snap)
         self._count += 1
         # received_monotonic: when the snapshot arrived, before it was drawn (the world's clock
@@ -154,6 +162,8 @@ class VisionLoop:
         self.robots = list(robots)
         self.by_identity = dict(zip(identities, self.robots))
         self.last = None  # the newest vision result
+        self.last_frame: Frame | None = None  # the newest raw frame (a run folder records it)
+        self.times_ns: dict[str, int] = {}  # the newest step's capture, vision, publish (monotonic ns)
 
     def step_realtime(self, timeout_s: float = 1.0):
         self.hub.service(0.0)
@@ -175,6 +185,8 @@ class VisionLoop:
             pans.append(pan)
         loop_frame = PanoramaFrame(t_capture, int(round(frame.capture_time_s * NS)), ids, headings, pans)
         seq = self.hub.publish_frame(loop_frame)
+        self.last_frame = frame
+        self.times_ns = {"capture": t_capture, "vision": t_vision, "publish": time.monotonic_ns()}
         self.vision.between_frames()
         self.hub.service(0.0)
         return StepResult(seq, res, stage_ns={"vision": t_vision - t_capture}, frame=loop_frame)

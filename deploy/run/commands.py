@@ -51,6 +51,25 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="TOML with [run], [loop], [world], [admin], [render], [placement], [worker] tables",
     )
     p.add_argument("--out", type=Path, required=True, help="the run folder to create (must be new or empty)")
+    p.add_argument(
+        "--fleet",
+        type=Path,
+        default=None,
+        help="[run] fleet: run on this fleet's robots and host agents instead of the emulated rig "
+        "(run it on the administrator's host; the same run folder)",
+    )
+    p.add_argument(
+        "--source",
+        default=None,
+        help="[run] source, with --fleet: the frames: daheng, harvesters, camera:INDEX, video:PATH, "
+        "replay:DIR, or world (the emulated world drawn by the simulated camera, with --world-poses)",
+    )
+    p.add_argument("--world-poses", default=None, help="with --fleet --source world: the world's snapshot stream")
+    p.add_argument(
+        "--world-control",
+        default=None,
+        help="with --fleet: an emulated world's control endpoint (true yaw offsets and the BOLTs' final state)",
+    )
     p.set_defaults(handler=_run)
 
     # internal (started by flock run): registered without a help line, so left out of flock --help
@@ -94,15 +113,27 @@ def _overrides(args: argparse.Namespace) -> dict:
         "seed": args.seed,
         "delay_s": args.delay,
         "loop_fifo_priority": args.loop_fifo,
+        "fleet": None if args.fleet is None else str(args.fleet),
+        "source": args.source,
     }
 
 
 def _run(args: argparse.Namespace) -> int:
-    from deploy.run.config import read_run_config
+    from deploy.run.config import read_run_config, run_fleet_path
     from deploy.run.supervisor import run_command
+    from shared.errors import InputError
 
     cfg = read_run_config(args.config, _overrides(args))
-    return run_command(cfg, args.out, getattr(args, "verbosity", 0))
+    fleet = run_fleet_path(args.config, _overrides(args))
+    if fleet is None:
+        if args.world_poses or args.world_control:
+            raise InputError("--world-poses, --world-control: only with --fleet (the emulated rig has its own world)")
+        return run_command(cfg, args.out, getattr(args, "verbosity", 0))
+    from deploy.fleet.run import run_fleet_command
+
+    if cfg.run.source == "world" and not args.world_poses:
+        raise InputError("--source world: needs --world-poses (the world's snapshots)")
+    return run_fleet_command(cfg, args.out, fleet, args.world_control, args.world_poses, getattr(args, "verbosity", 0))
 
 
 def _run_admin(args: argparse.Namespace) -> int:

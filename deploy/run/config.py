@@ -31,6 +31,8 @@ from typing import Any
 
 from administrator.config import AdminConfig
 from administrator.live import LiveSettings
+from deploy.fleet.plan import load_fleet
+from deploy.fleet.vision import fleet_admin_config
 from pyrobot.worker import WorkerConfig
 from shared.bolt import COMMAND_INTERVAL_S, TIME_UNIT_S
 from shared.config import dump_toml, from_mapping, setting, to_mapping, validate
@@ -101,7 +103,16 @@ class RunSettings:
       policy; 1-99 runs them under Linux's SCHED_FIFO at that priority (:mod:`shared.priority`:
       each runs until it waits, so N workers woken by one frame answer one after the other
       instead of preempting each other; needs root, CAP_SYS_NICE or ``ulimit -r``; checked
-      before anything starts). Their bulk threads (video, recorder, live view) stay ordinary.
+      before anything starts). Their bulk threads (video, recorder, live view) stay ordinary;
+    - ``fleet``, ``source``: a fleet file (relative to this configuration's folder): the run
+      is on that fleet's robots and host agents instead of the emulated rig (``flock run
+      --fleet``), with frames from ``source`` (``daheng``, ``harvesters``, ``camera:INDEX``,
+      ``video:PATH``, ``replay:DIR``, or ``world``: the emulated world drawn by the simulated
+      camera). The
+      fleet file decides the robots, the loop (``[loop]``, ``[link]``, the gains unless
+      ``--k-att``/``--k-par`` are given) and the live view; this file's ``[admin]`` is vision's,
+      its ``[run]`` the duration, recording, video and stop settings, its ``[health]`` the
+      thresholds. ``""``: the emulated rig.
     """
 
     robots: int = setting(10, lo=1, hi=36)
@@ -130,9 +141,15 @@ class RunSettings:
     camera_idle: bool = False
     world_idle: bool = False
     loop_fifo_priority: int = setting(0, lo=0, hi=99)
+    fleet: str = ""
+    source: str = ""
 
     def __post_init__(self) -> None:
         validate(self, "run.")
+        if self.source and not self.fleet:
+            raise ConfigError(
+                f"run.source = {self.source!r}: a frame source needs run.fleet (the emulated rig has its own camera)"
+            )
 
     @property
     def frames(self) -> int:
@@ -254,9 +271,34 @@ def load_run_config(data: dict[str, Any]) -> RunConfig:
     return RunConfig(**parts)
 
 
+def _fleet_path(path: str | Path | None, data: dict[str, Any], given: dict[str, Any]) -> Path | None:
+    if given.get("fleet"):
+        return Path(given["fleet"])
+    fleet = data.get("run", {}).get("fleet")
+    if not fleet:
+        return None
+    fleet_path = Path(str(fleet))
+    return Path(path).parent / fleet_path if path is not None and not fleet_path.is_absolute() else fleet_path
+
+
+def run_fleet_path(path: str | Path | None, overrides: dict[str, Any] | None = None) -> Path | None:
+    """The fleet file a run's configuration names (``overrides["fleet"]``, the command line's,
+    relative to the working directory; else ``[run] fleet`` of ``path``, relative to its
+    folder), or ``None``: the emulated rig."""
+    data: dict[str, Any] = {}
+    if path is not None:
+        try:
+            data = tomllib.loads(Path(path).read_text(encoding="utf-8"))
+        except (FileNotFoundError, tomllib.TOMLDecodeError):
+            data = {}  # read_run_config says what is wrong with it
+    return _fleet_path(path, data, {k: v for k, v in (overrides or {}).items() if v is not None})
+
+
 def read_run_config(path: str | Path | None, overrides: dict[str, Any] | None = None) -> RunConfig:
     """The configuration in ``path`` (TOML; ``None``: defaults), ``overrides`` applied to its
-    ``[run]`` table (the command line's options), resolved."""
+    ``[run]`` table (the command line's options), resolved: on the emulated rig by
+    :func:`resolve`, on a fleet (``[run] fleet``, relative to ``path``'s folder; an override's
+    ``fleet`` relative to the working directory) by :func:`resolve_fleet`."""
     data: dict[str, Any] = {}
     if path is not None:
         try:
@@ -265,10 +307,64 @@ def read_run_config(path: str | Path | None, overrides: dict[str, Any] | None = 
             raise ConfigError(f"{path}: no such configuration file") from None
         except tomllib.TOMLDecodeError as exc:
             raise ConfigError(f"{path}: not valid TOML ({exc})") from None
-    if overrides:
+    given = {k: v for k, v in (overrides or {}).items() if v is not None}
+    fleet_path = _fleet_path(path, data, given)
+    if given:
         data = dict(data)
-        data["run"] = {**data.get("run", {}), **{k: v for k, v in overrides.items() if v is not None}}
-    return resolve(load_run_config(data))
+        data["run"] = {**data.get("run", {}), **given}
+    cfg = load_run_config(data)
+    if fleet_path is None:
+        return resolve(cfg)
+    return resolve_fleet(cfg, load_fleet(fleet_path), given)
+
+
+# [run] keys a fleet decides itself: a command-line value for them is refused, not ignored
+FLEET_DECIDES = {
+    "robots": "the fleet file's [[robots]]",
+    "delay_s": "the rig's own (flock calibrate delay measures it)",
+    "loop_fifo_priority": "the fleet's [agent] worker_fifo_priority",
+}
+
+
+def resolve_fleet(cfg: RunConfig, fleet, given: dict[str, Any] | None = None) -> RunConfig:
+    """The run on ``fleet`` (a :class:`deploy.fleet.plan.Fleet`): ``[run]`` takes the fleet's
+    robots, realtime clock, frame period and seed, and its model's gains unless ``given`` (the
+    command line's overrides) names ``k_att``/``k_par``, which then go into the fleet's model;
+    ``[loop]`` is the fleet's; ``[admin]`` is vision's made to agree with the fleet
+    (:func:`deploy.fleet.vision.fleet_admin_config`); ``[placement]`` is the camera's
+    calibration (where the simulated camera hangs for ``source = "world"``). Idempotent, so
+    the run folder's ``config.toml`` reads back to what ran."""
+    given = given or {}
+    r = cfg.run
+    for key, why in FLEET_DECIDES.items():
+        if key in given:
+            raise ConfigError(f"run.{key} = {given[key]!r}: on a fleet it is {why}")
+    if r.clock != "realtime" and "clock" in given:
+        raise ConfigError(f"run.clock = {r.clock!r}: a fleet runs in realtime")
+    if not r.source:
+        raise ConfigError(
+            "run.source: a fleet run needs a frame source (daheng, harvesters, camera:INDEX, "
+            "video:PATH, replay:DIR, world)"
+        )
+    rep = dataclasses.replace
+    gains = {k: given[k] for k in ("k_att", "k_par") if k in given}
+    model = fleet.loop.model.replace(**gains) if gains else fleet.loop.model
+    loop = rep(fleet.loop, model=model)
+    n = len(fleet.robots)
+    run = rep(
+        r,
+        robots=n,
+        clock="realtime",
+        frame_period_s=loop.frame_period_s,
+        seed=loop.seed,
+        k_att=model.k_att,
+        k_par=model.k_par,
+        video_robot=min(r.video_robot, n - 1),
+    )
+    admin = fleet_admin_config(rep(fleet, loop=loop), cfg.admin)
+    c = admin.calibration
+    placement = CameraPlacement(metres_per_px=c.metres_per_px, origin_px=tuple(c.origin_px), y_up=c.y_up)
+    return rep(cfg, run=run, loop=loop, admin=admin, placement=placement, world=rep(cfg.world, robots=n))
 
 
 def resolve(cfg: RunConfig) -> RunConfig:

@@ -108,10 +108,11 @@ class Recording:
         self.thread = Background("recorder", rec.write)
         es.callback(self.thread.close, 30.0)
 
-    def offer(self, frame_index: int, raw: np.ndarray, scene_ns: int) -> None:
-        """``raw``: the camera's ``(H, W)`` RG10 mosaic of frame ``frame_index``."""
+    def offer(self, frame_index: int, raw: np.ndarray, scene_ns: int, pixel_format: str = "BayerRG10") -> None:
+        """``raw``: the camera's image of frame ``frame_index`` (``(H, W)`` RG10 mosaic, or
+        what ``pixel_format`` says: :class:`administrator.frames.Frame`)."""
         if frame_index % self.every == 0:
-            self.thread.offer(Frame(raw, scene_ns / NS, frame_index, "BayerRG10"), self.wait_s)
+            self.thread.offer(Frame(raw, scene_ns / NS, frame_index, pixel_format), self.wait_s)
 
 
 class VideoOutput:
@@ -137,6 +138,7 @@ class VideoOutput:
         self.wait_s = 1.0 if r.clock == "lockstep" else 0.0
         writer = es.enter_context(VideoWriter(path, fps=1.0 / (r.frame_period_s * r.video_every)))
         self._lut = gamma_lut(cfg.render.sensor.bit_depth)
+        self._lut8 = gamma_lut(8)  # an 8-bit mosaic (BayerRG8)
         self.thread = Background("video", lambda item: self._job(writer, item))
         es.callback(self.thread.close, 30.0)
 
@@ -181,7 +183,11 @@ class VideoOutput:
         """The video's BGR picture of one frame (see :meth:`offer` for the arguments; ``t_s``
         the frame's time on the run's clock)."""
         scale = self.cfg.run.video_scale
-        img = preview(raw, self._lut, scale)
+        if raw.ndim == 3:  # a colour camera's BGR picture (camera:INDEX, video:PATH): only resized
+            h, w = raw.shape[:2]
+            img = cv2.resize(raw, (max(2, int(round(w * scale))), max(2, int(round(h * scale)))))
+        else:
+            img = preview(raw, self._lut if raw.dtype != np.uint8 else self._lut8, scale)
         true_px, _ = self.cfg.placement.to_image(true_m, np.zeros(true_m.shape[0]))
         anchor_px = self.cfg.admin.panorama.anchor_px
         if anchor_m is not None:  # a moving anchor where it was this frame

@@ -41,6 +41,8 @@ def replay(folder: str | Path, tol_px: float = 0.5, tol_deg: float = 1.0) -> dic
     by_frame = {int(x["frame"]): i for i, x in enumerate(run.frames)}
     admin = Administrator(cfg.admin)
     n = run.n
+    # vision knows a robot by its pattern's index: robot r's on a fleet is the start record's
+    ident = list((run.start.get("world") or {}).get("identities") or range(n))
     pos_diff, head_diff, err_live, err_replay = [], [], [], []
     agree = both = live_only = replay_only = compared_frames = 0
     unknown = 0
@@ -53,16 +55,17 @@ def replay(folder: str | Path, tol_px: float = 0.5, tol_deg: float = 1.0) -> dic
                 continue
             compared_frames += 1
             st = res.state
-            rep_tracked = (st.status == 1) if st is not None else np.zeros(n, bool)
+            rep_tracked = (st.status[ident] == 1) if st is not None else np.zeros(n, bool)
             live_tracked = run.status[i] == 1
             for r in range(n):
                 if live_tracked[r] and rep_tracked[r]:
                     both += 1
-                    d = float(np.hypot(*(st.xy_px[r] - run.seen_px[i, r])))
+                    v = ident[r]
+                    d = float(np.hypot(*(st.xy_px[v] - run.seen_px[i, r])))
                     dh = math.degrees(
                         abs(
                             math.remainder(
-                                float(st.heading_rad[r] - np.frombuffer(run.frames[i]["seen_h_px"], "<f8")[r]),
+                                float(st.heading_rad[v] - np.frombuffer(run.frames[i]["seen_h_px"], "<f8")[r]),
                                 2 * math.pi,
                             )
                         )
@@ -71,7 +74,7 @@ def replay(folder: str | Path, tol_px: float = 0.5, tol_deg: float = 1.0) -> dic
                     head_diff.append(dh)
                     agree += d < tol_px and dh < tol_deg
                     err_live.append(1000 * float(np.hypot(*(run.seen_xy[i, r] - run.true_xy[i, r]))))
-                    err_replay.append(1000 * float(np.hypot(*(res.xy_m[r] - run.true_xy[i, r]))))
+                    err_replay.append(1000 * float(np.hypot(*(res.xy_m[v] - run.true_xy[i, r]))))
                 elif live_tracked[r]:
                     live_only += 1
                 elif rep_tracked[r]:

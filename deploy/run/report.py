@@ -163,7 +163,62 @@ def metric_series(run: RunData) -> dict[str, np.ndarray]:
             ps[i] = polarization(run.seen_h[i, ok])
             ms[i] = milling(run.seen_xy[i, ok], run.seen_h[i, ok])
     out["P_seen"], out["M_seen"] = ps, ms
+    if not has_truth(run):
+        # a real camera: no true poses; the order metrics and contacts are vision's
+        out["P"], out["M"] = np.nan_to_num(ps, nan=0.0), np.nan_to_num(ms, nan=0.0)
+        out["collision_agents"] = collision_agents_m(run.seen_xy)  # an unseen robot (NaN) touches nobody
     return out
+
+
+def has_truth(run: RunData) -> bool:
+    """Whether the log has true poses (the emulated world's): a fleet on a real camera has none."""
+    return bool(run.true_h.size and np.isfinite(run.true_h).any())
+
+
+def on_fleet(run: RunData) -> bool:
+    """Whether the run was on a fleet (``flock run --fleet``), not the emulated rig."""
+    return (run.start.get("world") or {}).get("rig") == "fleet"
+
+
+def rig_statement(run: RunData) -> dict[str, Any]:
+    """``summary.json`` ``rig``: which rig the run was on and what of the folder exists only
+    on one rig: true poses, true yaw offsets and the BOLTs' final state are the emulated
+    world's (a fleet has them only when its frames and control are an emulated world's), host
+    agents only a fleet's."""
+    truth = has_truth(run)
+    yaw = bool(np.isfinite(np.asarray(run.start.get("yaw_offset_rad") or [np.nan], dtype=np.float64)).all())
+    final = bool((run.end or {}).get("robots_final"))
+    missing = []
+    if not truth:
+        missing.append(
+            "true poses: P, M and collisions are from vision's poses, no vision_accuracy, "
+            "trajectories' true columns NaN"
+        )
+    if not yaw:
+        missing.append("true yaw offsets: no effective_delay (flock calibrate delay measures the rig's)")
+    if not final:
+        missing.append("the BOLTs' final state: robots_final empty, all_stopped from the STOP acknowledgements")
+    if not on_fleet(run):
+        return {
+            "kind": "emulated",
+            "true_poses": truth,
+            "true_yaw_offsets": yaw,
+            "bolts_final_state": final,
+            "not_on_this_rig": ["host agents (a fleet's processes.json rows and summary hosts)"],
+        }
+    w = run.start["world"]
+    return {
+        "kind": "fleet",
+        "fleet": w.get("fleet"),
+        "source": w.get("source"),
+        "robot_ids": w.get("robot_ids"),
+        "true_poses": truth,
+        "true_yaw_offsets": yaw,
+        "bolts_final_state": final,
+        "metrics_from": "true poses" if truth else "vision's poses",
+        "only_on_the_emulated_rig": missing,
+        "only_on_this_rig": ["host agents and their workers: processes.json (host, pid, robot), summary hosts"],
+    }
 
 
 def effective_delay(
@@ -297,6 +352,8 @@ def vision_accuracy(run: RunData) -> dict[str, Any]:
     tracked = run.status == 1
     if not tracked.any():
         return {"robot_frames": 0}
+    if not has_truth(run):  # a real camera: nothing to compare vision with
+        return {"robot_frames": int(tracked.sum()), "tracked_fraction": float(tracked.mean()), "truth": False}
     d = np.hypot(*(run.seen_xy - run.true_xy)[tracked].T) * 1000.0
     dh = np.degrees(np.abs(np.angle(np.exp(1j * (run.seen_h - run.true_h)[tracked]))))
     return {
@@ -512,11 +569,14 @@ def summarise(run: RunData, cfg, extra: dict | None = None) -> dict[str, Any]:
         "tail_reason": run.tail_reason,
     }
     out["outputs"] = end.get("outputs", {})
+    out["rig"] = rig_statement(run)
     if extra:
         out.update(extra)
     after = out.get("world_after_workers")
     after_ok = isinstance(after, list) and len(after) == r.robots and all(x["speed"] == 0 for x in after)
-    out["all_stopped"] = bool((len(stopped) == r.robots and all(stopped)) or after_ok)
+    # a fleet without an emulated world: what is known is which robots acknowledged STOP
+    acked_ok = on_fleet(run) and not robots_final and sorted((run.stop or {}).get("acked", [])) == list(range(r.robots))
+    out["all_stopped"] = bool((len(stopped) == r.robots and all(stopped)) or after_ok or acked_ok)
     return out
 
 
@@ -579,7 +639,8 @@ def plot_trajectories(path: Path, run: RunData, window_frames: int, title: str) 
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(6, 6))
-    xy = run.true_xy[-window_frames:] if window_frames else run.true_xy
+    paths = run.true_xy if has_truth(run) else run.seen_xy  # a real camera: vision's paths
+    xy = paths[-window_frames:] if window_frames else paths
     for i in range(run.n):
         ax.plot(xy[:, i, 0], xy[:, i, 1], lw=0.6)
         ax.plot(xy[-1, i, 0], xy[-1, i, 1], "o", ms=3, color="k")
@@ -652,6 +713,7 @@ FOLDER_FILES = {
     "video.avi": "the camera's view with vision's detections and one robot's panorama",
     "video.mp4": "the camera's view with vision's detections and one robot's panorama",
     "live.json": "the live view's address while the run went on",
+    "fleet.toml": "the fleet the run was on (flock run --fleet): its copy, with the run's gains",
     "camera": "every record_every-th raw camera frame, for `flock replay`",
     "workers": "each worker's configuration (robot-NN.toml)",
     "logs": "each process's stderr (runs before run.log)",
