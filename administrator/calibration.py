@@ -64,9 +64,23 @@ class Calibration:
 
     HEADING_STEP_PX = 1.0
 
-    def __init__(self, cfg: CalibrationConfig | None = None) -> None:
+    def __init__(
+        self, cfg: CalibrationConfig | None = None, parallax: tuple[tuple[float, float], float] | None = None
+    ) -> None:
+        """``parallax``: ``(principal_point_px, scale)`` when the robot positions given to
+        :meth:`poses_px_to_arena` are lights vision already moved towards that point by
+        ``scale`` (``(H - h) / H``, its parallax correction in the image as seen); through a
+        lens that correction is redone where it holds, in undistorted pixels about the lens's
+        principal point (for a lens bending the corners by a few per cent it differs by under
+        a pixel; for a fisheye by several)."""
         self.cfg = cfg or CalibrationConfig()
         c = self.cfg
+        self.parallax = None
+        if parallax is not None:
+            centre, scale = parallax
+            if not 0.0 < float(scale) <= 1.0:
+                raise ConfigError(f"calibration: parallax scale {scale!r} must be in (0, 1]")
+            self.parallax = (np.asarray(centre, dtype=np.float64).reshape(2), float(scale))
         self.lens = LensModel(c.camera_matrix, c.lens_model, c.distortion) if c.camera_matrix else None
         self.camera_matrix = None if self.lens is None else self.lens.camera_matrix
         if c.mode == "scale":
@@ -149,9 +163,11 @@ class Calibration:
         return self.poses_px_to_arena(points_px, headings_px)[1]
 
     def poses_px_to_arena(self, points_px: object, headings_px: object) -> tuple[np.ndarray, np.ndarray]:
-        """``(N, 2)`` image points (px) and their ``(N,)`` image headings (rad) to arena points
-        (m) and headings (rad): :meth:`px_to_arena` and :meth:`heading_px_to_arena` at once
-        (through a lens, one undistortion of the points and of the points a pixel ahead)."""
+        """``(N, 2)`` robot positions (px, as vision reports them) and their ``(N,)`` image
+        headings (rad) to arena points (m) and headings (rad): :meth:`px_to_arena` and
+        :meth:`heading_px_to_arena` at once (through a lens, one undistortion of the points and
+        of the points a pixel ahead, the parallax redone in undistorted pixels when the
+        calibration knows vision's)."""
         pts = as_points("points_px", points_px)
         th = np.asarray(headings_px, dtype=np.float64).reshape(-1)
         if th.shape[0] != pts.shape[0]:
@@ -161,7 +177,14 @@ class Calibration:
             v = np.einsum("nij,nj->ni", self._plane_jacobian(pts), u)
             return self._apply(self.h, pts), np.arctan2(v[:, 1], v[:, 0])
         n = pts.shape[0]
-        m = self._apply(self.h, self.lens.undistort(np.concatenate([pts, pts + self.HEADING_STEP_PX * u])))
+        both = np.concatenate([pts, pts + self.HEADING_STEP_PX * u])
+        if self.parallax is None:
+            und = self.lens.undistort(both)
+        else:
+            centre, scale = self.parallax
+            c = self.lens.camera_matrix[:2, 2]
+            und = c + (self.lens.undistort(centre + (both - centre) / scale) - c) * scale
+        m = self._apply(self.h, und)
         v = m[n:] - m[:n]
         return m[:n], np.arctan2(v[:, 1], v[:, 0])
 

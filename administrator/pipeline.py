@@ -108,7 +108,9 @@ class Administrator:
         self.tracker = Tracker(
             self.cfg.tracker, self.vision.ids, self.cfg.vision.robot_radius_px, self.cfg.vision.contact_margin_px
         )
-        self.calibration = Calibration(self.cfg.calibration)
+        v = self.cfg.vision
+        parallax = (v.principal_point_px, (v.camera_height_m - v.light_height_m) / v.camera_height_m)
+        self.calibration = Calibration(self.cfg.calibration, parallax)
         self.stats = PipelineStats()
         anchor = self.cfg.panorama.anchor_px
         self.anchor_m = None if anchor is None else tuple(self.calibration.px_to_arena([anchor])[0])

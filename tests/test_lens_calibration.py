@@ -17,6 +17,7 @@ from administrator.config import AdminConfig, CalibrationConfig, load_admin_conf
 from deploy.calibrate.camera import (
     arena_error,
     calibrate_camera,
+    calibrate_camera_sim,
     calibration_toml,
     homography_only,
     load_markers,
@@ -69,6 +70,25 @@ def test_through_a_lens_points_and_headings_round_trip(model, dist):
     np.testing.assert_allclose(np.angle(np.exp(1j * (back - th))), 0.0, atol=1e-3)
     # the scale is the undistorted one: near the corners a barrel lens packs more floor per pixel
     assert cal.metres_per_px_at((40.0, 40.0)) > 1.003 * cal.metres_per_px_at((961.5, 597.0))
+
+
+def test_the_parallax_is_redone_in_undistorted_pixels():
+    """Vision scales lights towards the principal point in the image as seen; through a
+    perfect lens redoing it changes nothing, through a fisheye it moves corner robots by
+    pixels (the lights' offset shrinks with the lens's magnification there)."""
+    base = CalibrationConfig(metres_per_px=0.002, origin_px=(961.5, 597.0), camera_matrix=K)
+    parallax = ((961.5, 597.0), (2.3 - 0.047) / 2.3)
+    p = np.array([[40.0, 30.0], [961.5, 597.0], [1500.0, 1000.0]])
+    th = np.array([0.3, -1.0, 2.0])
+    flat = Calibration(base, parallax)
+    xy, hm = flat.poses_px_to_arena(p, th)
+    np.testing.assert_allclose(xy, flat.px_to_arena(p), atol=1e-9)
+    np.testing.assert_allclose(hm, Calibration(base).heading_px_to_arena(p, th), atol=1e-6)
+    fish = dataclasses.replace(base, lens_model="fisheye", distortion=(0.0,) * 4)
+    moved = Calibration(fish, parallax).poses_px_to_arena(p, th)[0] - Calibration(fish).px_to_arena(p)
+    assert np.hypot(*moved[0]) > 0.01 and np.hypot(*moved[1]) < 1e-9  # 1 cm in the corner, none on the axis
+    with pytest.raises(ConfigError, match="parallax scale"):
+        Calibration(base, ((0.0, 0.0), 1.5))
 
 
 def test_calibration_keys_are_checked():
@@ -160,3 +180,14 @@ def test_flock_calibrate_camera_on_image_files(rig_frames, tmp_path):
     assert cal.mode == "plane" and cal.lens_model == "pinhole" and len(cal.distortion) == 5
     res = flock("calibrate", "camera", "--board", *names, "--out", str(out))
     assert res.returncode == 2 and "--markers FILE" in res.stderr
+
+
+def test_a_fisheye_lens_calibrates_too():
+    """``--model fisheye`` (cv2.fisheye) on a simulated equidistant lens, where a homography
+    alone is off by decimetres (fewer views and frames than the goal's test: a smoke check
+    with a wide margin)."""
+    rig = RenderConfig(lens=LensConfig(model="fisheye", k1=-0.02, k2=0.001, roll_deg=0.4))
+    admin, report = calibrate_camera_sim(rig, views=10, seed=2, model="fisheye", evaluate_frames=0)
+    assert admin.calibration.lens_model == "fisheye" and len(admin.calibration.distortion) == 4
+    err = arena_error(rig, admin, CameraPlacement(), frames=2)
+    assert err["median_mm"] <= 3.0 and err["found"] >= 0.9 * err["truth"], err

@@ -275,8 +275,8 @@ def arena_error(
             if hit.size == 0:
                 continue
             j = hit[np.argmax(det.identity_confidence[hit])]
-            xy_m = cal.px_to_arena(det.xy_px[j : j + 1])[0]
-            th_m = cal.heading_px_to_arena(det.xy_px[j : j + 1], det.heading_rad[j : j + 1])[0]
+            xy, th = cal.poses_px_to_arena(det.xy_px[j : j + 1], det.heading_rad[j : j + 1])
+            xy_m, th_m = xy[0], th[0]
             true_m = (
                 np.array([(p.x_px - placement.origin_px[0]), -(p.y_px - placement.origin_px[1])])
                 * placement.metres_per_px
