@@ -133,6 +133,15 @@ class TrackerConfig:
     unassigned at ``unassigned_cost``. A robot unseen for ``lost_after_s`` is lost; it is found
     again by a detection whose colours say it is that robot with confidence at least
     ``reacquire_confidence``.
+
+    Front and back: a robot cannot turn faster than ``max_turn_deg_s``, so a reading whose
+    heading is more than a quarter turn from the track's, when the turn bound (plus
+    ``heading_tolerance_deg``) allows less, has front and back swapped (a highlight taken for
+    the half matrix) and is turned back; its LEDs' colours are read swapped too. A new track's
+    orientation is *settled* when its frame's half-matrix contrast reaches
+    ``orientation_settle``, or when it has travelled ``settle_frames`` frames faster than
+    ``settle_speed_px_s`` (BOLTs drive forwards: travel backwards turns an unsettled track
+    round); until then ``TrackState.heading_settled`` says so.
     """
 
     sigma_px: float = setting(1.5, lo=0.01, hi=1000.0)
@@ -147,6 +156,15 @@ class TrackerConfig:
     velocity_gain: float = setting(0.4, lo=0.0, hi=1.0, doc="how fast the velocity estimate follows")
     confidence_tau_s: float = setting(0.25, lo=1e-3, hi=3600.0)
     identity_memory: float = setting(0.8, lo=0.0, hi=0.999, doc="weight of past identity evidence")
+    max_turn_deg_s: float = setting(720.0, lo=1.0, hi=1e5, doc="the fastest a robot turns")
+    heading_tolerance_deg: float = setting(20.0, lo=0.0, hi=80.0, doc="a heading reading's error, besides the turn")
+    orientation_settle: float = setting(
+        0.45, lo=0.0, hi=1.0, doc="a frame's half-matrix contrast that settles front from back on its own"
+    )
+    settle_speed_px_s: float = setting(
+        40.0, lo=0.0, hi=1e5, doc="moving faster, the direction of travel settles front from back (0: off)"
+    )
+    settle_frames: int = setting(6, lo=1, hi=10000, doc="frames of travel that settle it")
 
     def __post_init__(self) -> None:
         validate(self, "tracker.")

@@ -18,6 +18,7 @@ both keep their identities because the colour term, not only proximity, decides 
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -40,7 +41,8 @@ class TrackState:
     ``(N, 2)``; ``status`` ``(N,)`` codes (``STATUS_NAMES``); ``confidence`` ``(N,)`` in [0, 1];
     ``detection`` ``(N,)`` index of the detection assigned this frame or -1; ``contacts``
     pairs of ids in contact; ``events`` ``(kind, id)`` with kind ``found``, ``lost``,
-    ``contact`` (start), ``separated``.
+    ``contact`` (start), ``separated``; ``heading_settled`` ``(N,)`` bool: which end is the
+    robot's front is settled (by a clear frame, the turn bound or its travel), not a guess.
     """
 
     ids: np.ndarray
@@ -52,6 +54,7 @@ class TrackState:
     detection: np.ndarray
     contacts: list[tuple[int, int]] = field(default_factory=list)
     events: list[tuple[str, int]] = field(default_factory=list)
+    heading_settled: np.ndarray | None = None
 
     def visible(self, include_coasting: bool = True) -> np.ndarray:
         """``(N,)`` bool: robots with a usable pose this frame."""
@@ -82,6 +85,10 @@ class Tracker:
             status=np.full(n, UNSEEN, np.int64),
             evidence=np.zeros(n),
             quality=np.zeros(n),
+            settled=np.zeros(n),
+            travel=np.zeros(n),
+            flips=np.zeros(n),
+            unsettled=np.zeros(n),
         )
         self._contacts: set[tuple[int, int]] = set()
         self._k = None
@@ -100,9 +107,21 @@ class Tracker:
             identity_memory=float(cfg.identity_memory),
             confidence_tau_s=float(cfg.confidence_tau_s),
             contact_px=2.0 * self.radius + self.margin,
+            max_turn_rad_s=math.radians(cfg.max_turn_deg_s),
+            heading_tolerance_rad=math.radians(cfg.heading_tolerance_deg),
+            orientation_settle=float(cfg.orientation_settle),
+            settle_speed_px_s=float(cfg.settle_speed_px_s),
+            settle_frames=float(cfg.settle_frames),
         )
         self._params = np.array(params, dtype=np.float64)  # as track_step takes them (tracker_params)
         self.frames = 0
+
+    @property
+    def heading_flips(self) -> dict[str, int]:
+        """Readings with front and back swapped that the turn bound or travel turned back
+        (``corrected``), and those a quarter turn off that nothing could settle
+        (``unsettled``: reported, taken as read), over every track so far."""
+        return {"corrected": int(self.tracks.flips.sum()), "unsettled": int(self.tracks.unsettled.sum())}
 
     @property
     def kernels(self):
@@ -161,6 +180,11 @@ class Tracker:
             heading=det.heading_rad,
             loglik=np.ascontiguousarray(ll),
             quality=det.quality,
+            loglik_flipped=np.ascontiguousarray(
+                ll if det.identity_loglik_flipped is None else det.identity_loglik_flipped
+            ),
+            # a detection that says nothing of its orientation is taken as clear (no flip test)
+            orientation=det.orientation if det.orientation.shape[0] == d else np.ones(d),
         )
         n_pairs = self.kernels.track_step(float(t_s), self.tracks, detected, d, self._params, scratch, out)
         event, pairs, tracks = out.event, out.pairs, self.tracks
@@ -186,4 +210,5 @@ class Tracker:
             out.assigned,
             sorted(now),
             events,
+            tracks.settled > 0,
         )

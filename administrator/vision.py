@@ -27,7 +27,18 @@ import numpy as np
 
 from administrator.config import AdminConfig
 from administrator.frames import Frame
-from administrator.kernels.assemble import R_CROP, R_HEADING, R_SCORE, R_SINGLE, R_X, R_Y, ROBOT_COLUMNS
+from administrator.kernels.assemble import (
+    ORIENT_ACROSS,
+    ORIENT_ALONG,
+    R_CROP,
+    R_HEADING,
+    R_ORIENT,
+    R_SCORE,
+    R_SINGLE,
+    R_X,
+    R_Y,
+    ROBOT_COLUMNS,
+)
 from administrator.kernels.labels import COARSE_COLUMNS
 from administrator.kernels.segment import STAT_COLUMNS
 from shared.compile import compiled
@@ -73,7 +84,11 @@ class Detections:
     missing); ``candidate`` ``(D,)`` the coarse candidate (crop) each came from;
     ``n_candidates`` how many crops there were; ``dropped`` why the frame was not processed;
     ``chroma`` ``(D, 2, 2)`` the front and back LEDs' rg chromaticity (NaN if missing), what a
-    measured colour model (:class:`shared.palette.ColourModel`) describes.
+    measured colour model (:class:`shared.palette.ColourModel`) describes; ``orientation``
+    ``(D,)`` in [0, 1], how clearly the half matrix says which end is the back (its white light
+    behind against ahead: near 0, a highlight or a fragment the frame cannot settle);
+    ``identity_loglik_flipped`` ``(D, N)`` as ``identity_loglik`` for each robot turned round
+    (``None``: as ``identity_loglik`` with front and back unknown to have been misread).
     """
 
     xy_px: np.ndarray
@@ -90,6 +105,8 @@ class Detections:
     dropped: str | None = None
     timings_s: dict[str, float] = field(default_factory=dict)
     chroma: np.ndarray = field(default_factory=lambda: np.zeros((0, 2, 2)))
+    orientation: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    identity_loglik_flipped: np.ndarray | None = None
 
     @classmethod
     def empty(cls, n_ids: int, dropped: str | None = None) -> Detections:
@@ -173,6 +190,7 @@ class Vision:
         self.cand = np.zeros((4096, 4))
         self.used = np.zeros(self.max_comps, np.int64)
         self.robots = np.zeros((self.max_robots, ROBOT_COLUMNS))
+        self.orient_scratch = np.zeros(ORIENT_ALONG * ORIENT_ACROSS)
         self.wb = np.asarray(v.white_balance, np.float64)
         self._shape = shape
         self._floor = None
@@ -312,6 +330,9 @@ class Vision:
             self.used,
             self.robots,
         )
+        k.orient_robots(
+            self.robots, nr, self.buf, self.offsets, self.boxes, v.matrix_side_r * r, floor / 2.0, self.orient_scratch
+        )
         det = self._identify(self.robots[:nr], self.comps, nb)
         times["identify"] = time.perf_counter() - t2
         det.timings_s = times
@@ -361,6 +382,7 @@ class Vision:
         best = np.zeros(nr, np.int64)
         conf = np.zeros(nr)
         chroma = np.zeros((nr, 2, 2))
+        llx = np.zeros((nr, n_ids))
         if self.id_model is None:
             d = self.kernels.identify_robots(
                 robots,
@@ -376,6 +398,7 @@ class Vision:
                 np.zeros(c),
                 np.zeros(c),
                 ll,
+                llx,
                 hues,
                 chroma,
                 best,
@@ -383,10 +406,10 @@ class Vision:
             )
         else:
             d = self.kernels.identify_measured(
-                robots, nr, comps, self.radius, self.id_model, v.hue_outlier, keep, ll, hues, chroma, best, conf
+                robots, nr, comps, self.radius, self.id_model, v.hue_outlier, keep, ll, llx, hues, chroma, best, conf
             )
         robots = robots[keep.astype(bool)]
-        ll, hues, best, conf, chroma = ll[:d], hues[:d], best[:d], conf[:d], chroma[:d]
+        ll, llx, hues, best, conf, chroma = ll[:d], llx[:d], hues[:d], best[:d], conf[:d], chroma[:d]
         hues[hues < 0] = np.nan
         chroma[chroma < 0] = np.nan
         single = robots[:, R_SINGLE] > 0
@@ -414,6 +437,8 @@ class Vision:
             robots[:, R_CROP].astype(np.int64),
             nb,
             chroma=chroma,
+            orientation=robots[:, R_ORIENT].copy(),
+            identity_loglik_flipped=llx,
         )
 
 

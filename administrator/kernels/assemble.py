@@ -37,8 +37,11 @@ KERNELS = (
     "_white_axis",
     "_absorb",
     "assemble_robots",
+    "_rect_quantile",
+    "orient_robots",
     "_led_loglik",
     "_led_hue",
+    "_normalise",
     "_dedupe",
     "_led_chroma",
     "identify_robots",
@@ -47,8 +50,11 @@ KERNELS = (
 )
 
 # assembled robots
-(R_CROP, R_X, R_Y, R_HEADING, R_WHITE, R_FRONT, R_BACK, R_SCORE, R_SINGLE) = range(9)
-ROBOT_COLUMNS = 9
+(R_CROP, R_X, R_Y, R_HEADING, R_WHITE, R_FRONT, R_BACK, R_SCORE, R_SINGLE, R_ORIENT) = range(10)
+ROBOT_COLUMNS = 10
+# the half-matrix test's samples: along the heading (behind the centre) x across it
+ORIENT_ALONG = 4
+ORIENT_ACROSS = 7
 
 
 def _white_axis(comps, w):
@@ -177,6 +183,60 @@ def assemble_robots(comps, m, nb, radius, led_offset_r, matrix_side_r, min_white
             out[n_out, R_SINGLE] = 0.0
             n_out += 1
             _absorb(comps, start, end, used, x, y, reach)
+        # A white half left over with two LEDs left that make a robot's pair: a highlight of
+        # the room light on the shell pulled its centroid off (or made it round), so the pair
+        # is taken on a looser test; orient_robots then says which end is the front.
+        for w in range(start, end):
+            if used[w] or comps[w, C_KIND] != KIND_WHITE or comps[w, C_COUNT] < min_white:
+                continue
+            wx = comps[w, C_WX] / comps[w, C_W]
+            wy = comps[w, C_WY] / comps[w, C_W]
+            best_score = 1e18
+            best_f = -1
+            best_b = -1
+            for f in range(start, end):
+                if used[f] or comps[f, C_KIND] != KIND_COLOUR or comps[f, C_COUNT] < min_led:
+                    continue
+                fx = comps[f, C_WX] / comps[f, C_W]
+                fy = comps[f, C_WY] / comps[f, C_W]
+                for b in range(f + 1, end):
+                    if used[b] or comps[b, C_KIND] != KIND_COLOUR or comps[b, C_COUNT] < min_led:
+                        continue
+                    bx = comps[b, C_WX] / comps[b, C_W]
+                    by = comps[b, C_WY] / comps[b, C_W]
+                    s = math.hypot(fx - bx, fy - by)
+                    if s < 0.8 * sep0 or s > 1.2 * sep0:
+                        continue
+                    e = math.hypot(wx - 0.5 * (fx + bx), wy - 0.5 * (fy + by))
+                    if e > 0.8 * radius:
+                        continue
+                    score = e / radius + abs(s - sep0) / sep0 + 0.5
+                    if score < best_score:
+                        best_score = score
+                        best_f = f
+                        best_b = b
+            if best_f < 0 or n_out >= out.shape[0]:
+                continue
+            used[w] = 1
+            used[best_f] = 1
+            used[best_b] = 1
+            fx = comps[best_f, C_WX] / comps[best_f, C_W]
+            fy = comps[best_f, C_WY] / comps[best_f, C_W]
+            bx = comps[best_b, C_WX] / comps[best_b, C_W]
+            by = comps[best_b, C_WY] / comps[best_b, C_W]
+            x = 0.5 * (fx + bx)
+            y = 0.5 * (fy + by)
+            out[n_out, R_CROP] = k
+            out[n_out, R_X] = x
+            out[n_out, R_Y] = y
+            out[n_out, R_HEADING] = math.atan2(fy - by, fx - bx)
+            out[n_out, R_WHITE] = w
+            out[n_out, R_FRONT] = best_f
+            out[n_out, R_BACK] = best_b
+            out[n_out, R_SCORE] = best_score
+            out[n_out, R_SINGLE] = 0.0
+            n_out += 1
+            _absorb(comps, start, end, used, x, y, reach)
         # a white half with only one LED left: pose from the white centroid and that LED
         for w in range(start, end):
             if used[w] or comps[w, C_KIND] != KIND_WHITE or comps[w, C_COUNT] < min_white:
@@ -231,6 +291,74 @@ def assemble_robots(comps, m, nb, radius, led_offset_r, matrix_side_r, min_white
     return n_out
 
 
+def _rect_quantile(buf, base, x0, y0, cw, ch, cx, cy, ux, uy, sign, side, scratch):
+    """The lower quartile of the min channel (white light) over the half-matrix rectangle
+    behind (``sign = -1``) or ahead of (``+1``) the centre ``(cx, cy)`` along ``(ux, uy)``:
+    ``ORIENT_ALONG x ORIENT_ACROSS`` samples, nearest pixel; -1 when fewer than half lie in
+    the crop. A quartile, not a mean: the half matrix lights its whole rectangle, a
+    highlight only part of one."""
+    n = 0
+    half = 0.5 * side
+    for i in range(ORIENT_ALONG):
+        a = sign * (i + 0.5) / ORIENT_ALONG * half
+        for j in range(ORIENT_ACROSS):
+            c = (j - 0.5 * (ORIENT_ACROSS - 1)) / (0.5 * (ORIENT_ACROSS - 1)) * 0.8 * half
+            px = int(math.floor(cx + a * ux - c * uy + 0.5)) - x0
+            py = int(math.floor(cy + a * uy + c * ux + 0.5)) - y0
+            if px < 0 or py < 0 or px >= cw or py >= ch:
+                continue
+            v = buf[base + py * cw + px, 3]
+            # insertion into the sorted scratch
+            k = n
+            while k > 0 and scratch[k - 1] > v:
+                scratch[k] = scratch[k - 1]
+                k -= 1
+            scratch[k] = v
+            n += 1
+    if 2 * n < ORIENT_ALONG * ORIENT_ACROSS:
+        return -1.0
+    return scratch[n // 4]
+
+
+def orient_robots(robots, nr, buf, offsets, boxes, matrix_side_px, floor_dn, scratch):
+    """Front or back, from the half matrix's shape: per robot, the white light over the
+    rectangle the half matrix fills behind the LEDs' midpoint against the same rectangle
+    ahead of it (:func:`_rect_quantile`, above ``floor_dn``). ``R_ORIENT`` gets the
+    contrast ``(behind - ahead) / max(behind, ahead)`` in ``[-1, 1]``; a two-LED robot
+    whose rectangle ahead is the brighter is turned round (LEDs swapped, heading + pi):
+    the assembly took a broad highlight for the half matrix. A one-LED robot keeps its
+    orientation (its position depends on it) and only gets the contrast. ``scratch``:
+    ``(ORIENT_ALONG * ORIENT_ACROSS,)``."""
+    for i in range(nr):
+        k = int(robots[i, R_CROP])
+        x0 = boxes[k, 0]
+        y0 = boxes[k, 1]
+        cw = boxes[k, 2] - x0
+        ch = boxes[k, 3] - y0
+        ux = math.cos(robots[i, R_HEADING])
+        uy = math.sin(robots[i, R_HEADING])
+        cx = robots[i, R_X]
+        cy = robots[i, R_Y]
+        behind = _rect_quantile(buf, offsets[k], x0, y0, cw, ch, cx, cy, ux, uy, -1.0, matrix_side_px, scratch)
+        ahead = _rect_quantile(buf, offsets[k], x0, y0, cw, ch, cx, cy, ux, uy, 1.0, matrix_side_px, scratch)
+        if behind < 0.0 or ahead < 0.0:
+            robots[i, R_ORIENT] = 0.0
+            continue
+        behind = max(behind - floor_dn, 0.0)
+        ahead = max(ahead - floor_dn, 0.0)
+        top = max(behind, ahead)
+        contrast = (behind - ahead) / top if top > 0.0 else 0.0
+        if contrast < 0.0 and robots[i, R_SINGLE] == 0.0:
+            f = robots[i, R_FRONT]
+            robots[i, R_FRONT] = robots[i, R_BACK]
+            robots[i, R_BACK] = f
+            h = robots[i, R_HEADING] + math.pi
+            robots[i, R_HEADING] = h - 2.0 * math.pi if h > math.pi else h
+            contrast = -contrast
+        robots[i, R_ORIENT] = contrast
+    return nr
+
+
 def _led_loglik(comps, row, hues, sigma, outlier, out):
     """Normalised log-likelihood of each palette colour (``out`` (C,)) for LED component
     ``row`` (-1: missing, all colours equally likely); returns its hue (-1 when none).
@@ -268,6 +396,16 @@ def _led_hue(comps, row):
     if comps[row, C_NFREE] > 0:
         return hue(comps[row, C_R], comps[row, C_G], comps[row, C_B])
     return hue(comps[row, C_RA], comps[row, C_GA], comps[row, C_BA])
+
+
+def _normalise(ll, d, n_ids, top):
+    """Row ``d`` of ``ll`` minus its log-sum-exp (``top`` its maximum)."""
+    total = 0.0
+    for k in range(n_ids):
+        total += math.exp(ll[d, k] - top)
+    norm = top + math.log(total)
+    for k in range(n_ids):
+        ll[d, k] -= norm
 
 
 def _dedupe(robots, nr, radius, keep):
@@ -327,6 +465,7 @@ def identify_robots(
     llf,
     llb,
     ll,
+    llx,
     hue_out,
     chroma_out,
     best,
@@ -339,8 +478,10 @@ def identify_robots(
     under a flat prior over the identities in play (identity ``k`` shows colours
     ``front_index[k]``, ``back_index[k]``), ``best[j]`` its argmax, ``conf[j]`` that
     posterior, ``hue_out[j]`` the front and back hues (-1 when missing), ``chroma_out[j]``
-    ``(2, 2)`` their rg chromaticities (-1 when missing). Returns the number kept (rows
-    ``0 .. kept - 1`` of the outputs, in the order of ``robots``).
+    ``(2, 2)`` their rg chromaticities (-1 when missing), ``llx[j]`` the same as ``ll[j]``
+    for the robot turned round (its LEDs swapped: what the tracker uses when the frame took
+    a highlight for the half matrix). Returns the number kept (rows ``0 .. kept - 1`` of the
+    outputs, in the order of ``robots``).
     """
     _dedupe(robots, nr, radius, keep)
     n_ids = front_index.shape[0]
@@ -353,12 +494,17 @@ def identify_robots(
         _led_chroma(comps, int(robots[i, R_FRONT]), chroma_out, d, 0)
         _led_chroma(comps, int(robots[i, R_BACK]), chroma_out, d, 1)
         top = -1e300
+        topx = -1e300
         for k in range(n_ids):
             v = llf[front_index[k]] + llb[back_index[k]]
             ll[d, k] = v
             if v > top:
                 top = v
                 best[d] = k
+            vx = llf[back_index[k]] + llb[front_index[k]]
+            llx[d, k] = vx
+            topx = max(topx, vx)
+        _normalise(llx, d, n_ids, topx)
         total = 0.0
         for k in range(n_ids):
             total += math.exp(ll[d, k] - top)
@@ -380,7 +526,7 @@ def _gauss_lik(x, y, model, k, led, outlier):
     return math.exp(-0.5 * q) + outlier
 
 
-def identify_measured(robots, nr, comps, radius, model, outlier, keep, ll, hue_out, chroma_out, best, conf):
+def identify_measured(robots, nr, comps, radius, model, outlier, keep, ll, llx, hue_out, chroma_out, best, conf):
     """Identity of each assembled robot from a measured colour model: ``model`` ``(N, 2, 5)``
     the Gaussian of identity ``k``'s front (``[k, 0]``) and back (``[k, 1]``) LED in rg
     chromaticity, as the camera saw that robot show its colours (see :func:`_gauss_lik`).
@@ -399,16 +545,23 @@ def identify_measured(robots, nr, comps, radius, model, outlier, keep, ll, hue_o
         has_f = _led_chroma(comps, fr, chroma_out, d, 0)
         has_b = _led_chroma(comps, br, chroma_out, d, 1)
         top = -1e300
+        topx = -1e300
         for k in range(n_ids):
             v = 0.0
+            vx = 0.0
             if has_f:
                 v += math.log(_gauss_lik(chroma_out[d, 0, 0], chroma_out[d, 0, 1], model, k, 0, outlier))
+                vx += math.log(_gauss_lik(chroma_out[d, 0, 0], chroma_out[d, 0, 1], model, k, 1, outlier))
             if has_b:
                 v += math.log(_gauss_lik(chroma_out[d, 1, 0], chroma_out[d, 1, 1], model, k, 1, outlier))
+                vx += math.log(_gauss_lik(chroma_out[d, 1, 0], chroma_out[d, 1, 1], model, k, 0, outlier))
             ll[d, k] = v
+            llx[d, k] = vx
             if v > top:
                 top = v
                 best[d] = k
+            topx = max(topx, vx)
+        _normalise(llx, d, n_ids, topx)
         total = 0.0
         for k in range(n_ids):
             total += math.exp(ll[d, k] - top)

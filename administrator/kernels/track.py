@@ -15,6 +15,8 @@ import numpy as np
 KERNELS = (
     "assign",
     "tracker_params",
+    "_wrap",
+    "_reads_flipped",
     "track_step",
 )
 INLINE = ("tracker_params",)
@@ -36,20 +38,48 @@ class TrackerParams(NamedTuple):
     identity_memory: float
     confidence_tau_s: float
     contact_px: float  # two robots closer than this (centre to centre) are in contact
+    max_turn_rad_s: float
+    heading_tolerance_rad: float
+    orientation_settle: float
+    settle_speed_px_s: float
+    settle_frames: float
 
 
 def tracker_params(a):
     """The :class:`TrackerParams` held in a float64 array ``a`` (its fields in order): how
     :func:`track_step` takes them, because numba types a tuple argument field by field on every
     call (1.8 us for these 13, 0.2 us for the array)."""
-    return TrackerParams(a[0], a[1], a[2], a[3], a[4], a[5], a[6], a[7], a[8], a[9], a[10], a[11], a[12])
+    return TrackerParams(
+        a[0],
+        a[1],
+        a[2],
+        a[3],
+        a[4],
+        a[5],
+        a[6],
+        a[7],
+        a[8],
+        a[9],
+        a[10],
+        a[11],
+        a[12],
+        a[13],
+        a[14],
+        a[15],
+        a[16],
+        a[17],
+    )
 
 
 class Tracks(NamedTuple):
     """Every identity's state (``N`` rows), updated in place: ``pos`` ``(N, 2)`` px and
     ``vel`` ``(N, 2)`` px/s, ``heading`` ``(N,)`` rad, ``t_seen`` ``(N,)`` s, ``status``
     ``(N,)`` int64 (0 unseen, 1 tracked, 2 coasting, 3 lost), ``evidence`` ``(N,)`` the
-    remembered identity probability, ``quality`` ``(N,)`` the last detection's."""
+    remembered identity probability, ``quality`` ``(N,)`` the last detection's; front and
+    back: ``settled`` ``(N,)`` 1 when the heading's orientation is settled, ``travel`` ``(N,)``
+    frames of travel backwards (> 0) or forwards (< 0) in a row, ``flips`` ``(N,)`` readings
+    turned back by the turn bound, ``unsettled`` ``(N,)`` readings a quarter turn or more off
+    that neither the turn bound nor the frame could settle (reported, taken as read)."""
 
     pos: np.ndarray
     vel: np.ndarray
@@ -58,16 +88,24 @@ class Tracks(NamedTuple):
     status: np.ndarray
     evidence: np.ndarray
     quality: np.ndarray
+    settled: np.ndarray
+    travel: np.ndarray
+    flips: np.ndarray
+    unsettled: np.ndarray
 
 
 class Detected(NamedTuple):
     """One frame's detections (``D`` rows): ``xy`` ``(D, 2)`` px, ``heading`` ``(D,)`` rad,
-    ``loglik`` ``(D, N)`` log p(colours | identity), ``quality`` ``(D,)`` in [0, 1]."""
+    ``loglik`` ``(D, N)`` log p(colours | identity), ``quality`` ``(D,)`` in [0, 1];
+    ``loglik_flipped`` ``(D, N)`` the same with front and back swapped, ``orientation``
+    ``(D,)`` the half matrix's contrast in [0, 1] (:func:`administrator.kernels.assemble.orient_robots`)."""
 
     xy: np.ndarray
     heading: np.ndarray
     loglik: np.ndarray
     quality: np.ndarray
+    loglik_flipped: np.ndarray
+    orientation: np.ndarray
 
 
 class AssignScratch(NamedTuple):
@@ -154,6 +192,21 @@ def assign(cost, row_of_col, u, v, p, way, minv, used):
     return total
 
 
+def _wrap(a):
+    """``a`` (rad) in ``[-pi, pi)``."""
+    return a - 2.0 * math.pi * math.floor((a + math.pi) / (2.0 * math.pi))
+
+
+def _reads_flipped(heading_track, heading_det, dt, bound_rate, tolerance):
+    """Whether a reading ``heading_det`` is the track's robot turned round: more than a
+    quarter turn from ``heading_track`` when the robot can have turned less in ``dt``."""
+    if not math.isfinite(heading_track):
+        return False
+    if bound_rate * dt + tolerance >= 0.5 * math.pi:
+        return False
+    return abs(_wrap(heading_det - heading_track)) > 0.5 * math.pi
+
+
 def track_step(t, tracks, det, d, params_array, scratch, out):
     """One tracker step for ``N`` identities and ``d`` detections at time ``t`` (s) (see
     :class:`administrator.tracking.Tracker` for the model): updates ``tracks`` (a
@@ -174,6 +227,17 @@ def track_step(t, tracks, det, d, params_array, scratch, out):
     det_heading = det.heading
     det_ll = det.loglik
     det_quality = det.quality
+    det_llx = det.loglik_flipped
+    det_orient = det.orientation
+    settled = tracks.settled
+    travel = tracks.travel
+    flips = tracks.flips
+    unsettled = tracks.unsettled
+    turn_rate = params.max_turn_rad_s
+    turn_tol = params.heading_tolerance_rad
+    settle_c = params.orientation_settle
+    settle_v = params.settle_speed_px_s
+    settle_n = params.settle_frames
     cost = scratch.cost
     row_of_col = scratch.row_of_col
     u = scratch.u
@@ -221,6 +285,8 @@ def track_step(t, tracks, det, d, params_array, scratch, out):
                 dt = t - t_seen[i]
                 active = (status[i] == 1 or status[i] == 2) and dt <= lost_after
                 colour = colour_w * (top - det_ll[j, i])
+                if active and _reads_flipped(heading[i], det_heading[j], dt, turn_rate, turn_tol):
+                    colour = colour_w * max(0.0, top - det_llx[j, i])
                 if active:
                     px = pos[i, 0] + vel[i, 0] * dt
                     py = pos[i, 1] + vel[i, 1] * dt
@@ -247,14 +313,51 @@ def track_step(t, tracks, det, d, params_array, scratch, out):
                 vel[i, 0] = 0.0
                 vel[i, 1] = 0.0
                 event[i] = 1
+            hd = det_heading[j]
+            contrast = det_orient[j]
             pr = math.exp(det_ll[j, i])
+            if not active or not math.isfinite(heading[i]):
+                settled[i] = 1.0 if contrast >= settle_c else 0.0
+                travel[i] = 0.0
+            elif abs(_wrap(hd - heading[i])) > 0.5 * math.pi:
+                if _reads_flipped(heading[i], hd, dt, turn_rate, turn_tol):
+                    if settled[i] > 0.0 or contrast < settle_c:
+                        # the robot cannot have turned round: this frame's front is its back
+                        hd = _wrap(hd + math.pi)
+                        pr = math.exp(det_llx[j, i])
+                        flips[i] += 1.0
+                    else:
+                        settled[i] = 1.0  # a clear frame corrects an orientation never settled
+                        travel[i] = 0.0
+                elif contrast < settle_c:
+                    unsettled[i] += 1.0  # long unseen, an unclear frame: reported, taken as read
+                    settled[i] = 0.0
+                    travel[i] = 0.0
+            elif contrast >= settle_c:
+                settled[i] = 1.0
             if status[i] == 0 or status[i] == 3:
                 evidence[i] = pr
             else:
                 evidence[i] = memory * evidence[i] + (1.0 - memory) * pr
             pos[i, 0] = det_xy[j, 0]
             pos[i, 1] = det_xy[j, 1]
-            heading[i] = det_heading[j]
+            heading[i] = hd
+            if settle_v > 0.0 and active:
+                # BOLTs drive forwards: steady travel settles which end is the front
+                speed = math.hypot(vel[i, 0], vel[i, 1])
+                if speed >= settle_v:
+                    off = abs(_wrap(math.atan2(vel[i, 1], vel[i, 0]) - hd))
+                    if off > 0.75 * math.pi:
+                        travel[i] = max(travel[i], 0.0) + 1.0
+                    elif off < 0.25 * math.pi:
+                        travel[i] = min(travel[i], 0.0) - 1.0
+                    if travel[i] >= settle_n and settled[i] == 0.0:
+                        heading[i] = _wrap(hd + math.pi)
+                        flips[i] += 1.0
+                        settled[i] = 1.0
+                        travel[i] = 0.0
+                    elif travel[i] <= -settle_n:
+                        settled[i] = 1.0
             t_seen[i] = t
             quality[i] = det_quality[j]
             status[i] = 1
