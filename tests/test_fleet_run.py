@@ -132,6 +132,9 @@ def test_a_fleet_run_writes_the_emulated_runs_folder_and_replays(lab) -> None:
     assert summary["rig"]["kind"] == "fleet" and summary["rig"]["source"] == "world"
     assert summary["rig"]["true_poses"] and summary["rig"]["only_on_the_emulated_rig"] == []
     assert summary["health"]["robots_lost"] == [] and summary["outputs"]["recorder"]["done"] >= 3
+    disk = summary["disk"]  # what the recording costs, and what it dropped rather than wait
+    assert disk["camera_bytes"] > 0 and disk["camera_mb_per_minute"] > 0 and disk["recorder_frames"] >= 3
+    assert disk["recorder_dropped"] + disk["recorder_frames"] == len(range(0, summary["frames"], 4))
     assert [h["host"] for h in summary["hosts"]] == ["a"]
     roles = [(p["role"], p["host"], p["robot"]) for p in json.loads((out / "processes.json").read_text())]
     assert ("host-agent", "a", None) in roles and {x for x in roles if x[0] == "worker"} == {

@@ -33,7 +33,7 @@ import numpy as np
 from administrator.truth import latency_summary
 from deploy.run.clock import run_seconds
 from deploy.run.export import write_tables
-from deploy.run.log import LOG_NAME, Ack, LogReader, acks_of
+from deploy.run.log import FRAMES_DIR, LOG_NAME, Ack, LogReader, acks_of
 from shared.bolt import RADIUS_M, TIME_UNIT_S
 from shared.config import to_mapping
 from shared.errors import InputError
@@ -580,6 +580,31 @@ def summarise(run: RunData, cfg, extra: dict | None = None) -> dict[str, Any]:
     return out
 
 
+def disk_use(folder: Path, run: RunData) -> dict[str, Any]:
+    """``summary.json`` ``disk``: bytes of the recorded frames (``camera/``), the video and the
+    log, and each per minute of the run (its frames' span on the capture clock); the
+    recorder's and the video's frames written and dropped (a frame that found their bounded
+    queue full: capture never waits for them)."""
+
+    def size(path: Path) -> int:
+        if path.is_file():
+            return path.stat().st_size
+        return sum(p.stat().st_size for p in path.rglob("*") if p.is_file()) if path.is_dir() else 0
+
+    capture = [x["t"]["capture"] for x in run.frames]
+    minutes = (capture[-1] - capture[0]) / 60e9 if len(capture) >= 2 else 0.0
+    out: dict[str, Any] = {"minutes": minutes}
+    for key, path in (("camera", folder / FRAMES_DIR), ("video", folder / "video.avi"), ("log", folder / LOG_NAME)):
+        b = size(path)
+        out[f"{key}_bytes"] = b
+        out[f"{key}_mb_per_minute"] = b / 1e6 / minutes if minutes > 0 else float("nan")
+    outputs = (run.end or {}).get("outputs", {})
+    for key in ("recorder", "video"):
+        if key in outputs:
+            out[f"{key}_frames"], out[f"{key}_dropped"] = outputs[key]["done"], outputs[key]["skipped"]
+    return out
+
+
 def write_series(path: Path, series: dict[str, np.ndarray], frame_period_s: float) -> None:
     keys = ["t_s", "t_tu", "P", "M", "O", "collision_agents", "P_seen", "M_seen"]
     with path.open("w", newline="", encoding="utf-8") as fh:
@@ -678,6 +703,7 @@ def write_outputs(folder: str | Path, cfg, extra: dict | None = None) -> dict[st
     series = metric_series(run)
     write_series(folder / "timeseries.csv", series, cfg.run.frame_period_s)
     summary = summarise(run, cfg, extra)
+    summary["disk"] = disk_use(folder, run)
     (folder / "summary.json").write_text(json.dumps(summary, indent=2, default=_json_default) + "\n", encoding="utf-8")
     write_tables(folder, run, series)  # trajectories.parquet, timeseries.parquet (deploy/run/export.py)
     if len(run.frames) >= 2:
