@@ -191,3 +191,17 @@ def test_a_fisheye_lens_calibrates_too():
     assert admin.calibration.lens_model == "fisheye" and len(admin.calibration.distortion) == 4
     err = arena_error(rig, admin, CameraPlacement(), frames=2)
     assert err["median_mm"] <= 3.0 and err["found"] >= 0.9 * err["truth"], err
+
+
+def test_flock_calibrate_camera_prints_its_targets(tmp_path):
+    """``--print DIR``: a board and markers the calibration then finds, and the markers file."""
+    res = flock("calibrate", "camera", "--print", str(tmp_path), "--dpi", "60")
+    assert res.returncode == 0, res.stderr
+    board = cv2.imread(str(tmp_path / "board.png"), cv2.IMREAD_GRAYSCALE)
+    _, ids, _, _ = cv2.aruco.CharucoDetector(BoardSpec().board()).detectBoard(board)
+    assert len(ids) == 9 * 6  # every inner corner of the 10 x 7 board
+    dictionary, markers = load_markers(tmp_path / "markers.toml")
+    assert markers == default_floor_markers()
+    mark = cv2.imread(str(tmp_path / f"marker-{markers[0].id}.png"), cv2.IMREAD_GRAYSCALE)
+    found = cv2.aruco.ArucoDetector(BoardSpec(dictionary=dictionary).aruco_dictionary()).detectMarkers(mark)[1]
+    assert found.ravel().tolist() == [markers[0].id]

@@ -405,3 +405,30 @@ def markers_toml(dictionary: str, markers: Sequence[FloorMarker]) -> str:
     """The markers file :func:`load_markers` reads."""
     rows = [{"id": m.id, "x_m": m.x_m, "y_m": m.y_m, "side_m": m.side_m, "angle_deg": m.angle_deg} for m in markers]
     return tomli_w.dumps({"dictionary": dictionary, "markers": rows})
+
+
+def print_targets(folder: str | Path, spec: BoardSpec, markers: Sequence[FloorMarker], dpi: int = 150) -> list[Path]:
+    """The printable targets into ``folder``: ``board.png`` (the ChArUco board at ``dpi``, a
+    one-square white margin), ``marker-<id>.png`` (each floor marker with a quiet zone of a
+    quarter of its side) and ``markers.toml`` (their planned arena places: edit them to the
+    places measured on the floor). Returns the files written."""
+    import cv2
+
+    if not 30 <= dpi <= 1200:
+        raise InputError(f"dpi {dpi}: expected 30..1200")
+    out = Path(folder)
+    out.mkdir(parents=True, exist_ok=True)
+    px_per_m = dpi / 0.0254
+    w, h = (int(round((v + 2 * spec.square_m) * px_per_m)) for v in spec.size_m)
+    margin = int(round(spec.square_m * px_per_m))
+    written = [out / "board.png"]
+    cv2.imwrite(str(written[0]), spec.board().generateImage((w, h), marginSize=margin, borderBits=1))
+    dictionary = spec.aruco_dictionary()
+    for m in markers:
+        side = int(round(m.side_m * px_per_m))
+        img = cv2.aruco.generateImageMarker(dictionary, m.id, side, borderBits=1)
+        written.append(out / f"marker-{m.id}.png")
+        cv2.imwrite(str(written[-1]), np.pad(img, side // 4, constant_values=255))
+    written.append(out / "markers.toml")
+    written[-1].write_text(markers_toml(spec.dictionary, markers), encoding="utf-8")
+    return written

@@ -274,6 +274,14 @@ def camera_command(args) -> int:
     except ValueError:
         raise ConfigError(f"--squares {args.squares!r}: expected COLUMNSxROWS, e.g. 10x7") from None
     spec = BoardSpec(sx, sy, args.square_m, args.marker_m, args.dictionary)
+    if args.print is not None:
+        from deploy.calibrate.camera import print_targets
+        from sim.camera.board import default_floor_markers
+
+        markers = load_markers(args.markers)[1] if args.markers is not None else default_floor_markers()
+        files = print_targets(args.print, spec, markers, args.dpi)
+        print(f"wrote {len(files)} files to {args.print}: board.png, {len(markers)} floor markers, markers.toml")
+        return 0
     if args.sim:
         data: dict = {}
         if args.config is not None:
@@ -352,6 +360,14 @@ def _register_camera(csub) -> None:
     c.add_argument("--dictionary", default="DICT_4X4_100", help="the board's ArUco dictionary (default DICT_4X4_100)")
     c.add_argument("--model", choices=("pinhole", "fisheye"), default="pinhole", help="lens model (default pinhole)")
     c.add_argument("--out", type=Path, default=Path("camera-calibration.toml"), help="the calibration file to write")
+    c.add_argument(
+        "--print",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="write the printable board, floor markers (--markers' or 15 over the view) and markers.toml; no calibration",
+    )
+    c.add_argument("--dpi", type=int, default=150, help="--print: resolution of the images (default 150)")
     c.add_argument("--seed", type=int, default=0)
     c.add_argument("--json", action="store_true")
     c.set_defaults(handler=camera_command)
