@@ -205,3 +205,26 @@ def test_flock_calibrate_camera_prints_its_targets(tmp_path):
     mark = cv2.imread(str(tmp_path / f"marker-{markers[0].id}.png"), cv2.IMREAD_GRAYSCALE)
     found = cv2.aruco.ArucoDetector(BoardSpec(dictionary=dictionary).aruco_dictionary()).detectMarkers(mark)[1]
     assert found.ravel().tolist() == [markers[0].id]
+
+
+def test_flock_calibrate_camera_from_a_source(rig_frames, tmp_path):
+    """``--source``: frames as a camera gives them while the board moves (here a recording:
+    the floor, then every board view twice); each distinct view is kept once, the floor frame
+    is the one showing the markers."""
+    from administrator.frames import Frame
+    from administrator.sources import FrameRecorder
+
+    boards, floor = rig_frames
+    seq = [floor[0]] + [f for f in boards[:6] for _ in range(2)]
+    with FrameRecorder(tmp_path / "rec") as rec:
+        for k, f in enumerate(seq):
+            rec.write(Frame(f.image, k / 168.0, k, "BayerRG10"))
+    (tmp_path / "markers.toml").write_text(markers_toml("DICT_4X4_100", default_floor_markers()))
+    out = tmp_path / "cal.toml"
+    res = flock(
+        "calibrate", "camera", "--source", f"replay:{tmp_path / 'rec'}", "--markers", str(tmp_path / "markers.toml"),
+        "--seconds", "30", "--out", str(out),
+    )  # fmt: skip
+    assert res.returncode == 0, res.stderr
+    assert "6 board views of 6" in res.stdout and "15 floor markers" in res.stdout
+    assert load_admin_config(out).calibration.mode == "plane"

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import time
 import tomllib
 from collections.abc import Sequence
 from pathlib import Path
@@ -32,9 +33,9 @@ import numpy as np
 import tomli_w
 
 from administrator.config import AdminConfig, CalibrationConfig
-from administrator.frames import Frame
+from administrator.frames import EndOfStream, Frame, FrameSource
 from administrator.pipeline import Administrator
-from shared.errors import ConfigError, InputError
+from shared.errors import ConfigError, DeadlineError, InputError
 from shared.lens import undistort_px
 from shared.palette import PaletteConfig
 from sim.camera.board import BoardSpec, FloorMarker, TargetRenderer, calibration_poses, default_floor_markers
@@ -94,6 +95,66 @@ def marker_points(
     if not img:
         return np.zeros((0, 2)), np.zeros((0, 2)), []
     return np.concatenate(img), np.concatenate(arena), seen
+
+
+def _view_signature(spec: BoardSpec, obj: np.ndarray, img: np.ndarray) -> np.ndarray | None:
+    """``(4, 2)`` where the board's four outer inner corners image in this view (through the
+    board-to-image homography of the corners found): the pose, as far as telling views apart
+    needs (place, size, turn and tilt)."""
+    import cv2
+
+    h, _ = cv2.findHomography(obj[:, :2], img, 0)
+    if h is None:
+        return None
+    w, d = (spec.squares_x - 1) * spec.square_m, (spec.squares_y - 1) * spec.square_m
+    q = np.array([[spec.square_m, spec.square_m, 1.0], [w, spec.square_m, 1.0], [w, d, 1.0], [spec.square_m, d, 1.0]])
+    p = q @ h.T
+    return p[:, :2] / p[:, 2:]
+
+
+def frames_from_source(
+    source: FrameSource,
+    spec: BoardSpec,
+    markers: Sequence[FloorMarker],
+    views: int,
+    seconds: float,
+    min_change: float = 0.05,
+    clock=time.monotonic,
+) -> tuple[list[Frame], list[Frame]]:
+    """``(board frames, [floor frame])`` from a live source while someone moves the board
+    under the camera: a frame with the board (at least :data:`MIN_CORNERS` corners) is kept as
+    a view when its corners moved by more than ``min_change`` of the image's width from every
+    view kept so far; the floor frame is the one where the most known floor markers show.
+    Stops at ``views`` views, at the end of a finite source, or after ``seconds``."""
+    if views < 1 or not seconds > 0:
+        raise InputError(f"views {views}, seconds {seconds}: need views >= 1 and seconds > 0")
+    deadline = clock() + seconds
+    dictionary = spec.aruco_dictionary()
+    boards: list[Frame] = []
+    kept: list[np.ndarray] = []
+    floor, floor_seen = None, 0
+    while len(boards) < views:
+        left = deadline - clock()
+        if left <= 0:
+            break
+        try:
+            frame = source.read(timeout_s=min(1.0, left))
+        except DeadlineError:
+            continue
+        except EndOfStream:
+            break
+        grey = grey_of(frame)
+        pts = board_points(grey, spec)
+        if pts is not None:
+            sig = _view_signature(spec, *pts)
+            far = min_change * grey.shape[1]
+            if sig is not None and all(np.abs(sig - k).max() > far for k in kept):
+                boards.append(frame)
+                kept.append(sig)
+        _, _, seen = marker_points(grey, dictionary, markers)
+        if len(seen) > floor_seen:
+            floor, floor_seen = frame, len(seen)
+    return boards, [] if floor is None else [floor]
 
 
 def intrinsics(

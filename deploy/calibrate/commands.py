@@ -300,12 +300,26 @@ def camera_command(args) -> int:
         render = dataclasses.replace(render, lens=lens)
         admin, report = calibrate_camera_sim(render, args.views, args.seed, args.model, spec)
     else:
-        if not args.board or not args.floor or args.markers is None:
-            raise ConfigError("flock calibrate camera: --sim, or --board IMAGE... --floor IMAGE... --markers FILE")
+        if args.markers is None or not (args.source or (args.board and args.floor)):
+            raise ConfigError(
+                "flock calibrate camera: --sim, or --board IMAGE... --floor IMAGE... --markers FILE, "
+                "or --source SPEC --markers FILE"
+            )
         dictionary, markers = load_markers(args.markers)
         spec = dataclasses.replace(spec, dictionary=dictionary)
         boards = [read_image(p) for p in args.board]
         floors = [read_image(p) for p in args.floor]
+        if args.source:
+            from administrator.config import load_admin_config
+            from deploy.calibrate.camera import frames_from_source
+            from deploy.fleet.vision import open_source
+
+            if args.source.startswith("world"):
+                raise ConfigError("flock calibrate camera --source world: use --sim for the simulated camera")
+            with open_source(args.source, load_admin_config(args.vision), None) as source:
+                seen, floor = frames_from_source(source, spec, markers, args.views, args.seconds)
+            boards += seen
+            floors = floors or floor
         admin, report = calibrate_camera(boards, floors, spec, markers, args.model)
     write_calibration(args.out, admin)
     report["written"] = str(args.out)
@@ -350,7 +364,16 @@ def _register_camera(csub) -> None:
     c.add_argument("--config", type=Path, default=None, help="TOML whose [render] (with [render.lens]) is the camera")
     c.add_argument("--barrel", type=float, default=None, help="--sim: barrel distortion at the image corner, %%")
     c.add_argument("--roll", type=float, default=None, help="--sim: the camera's roll about its axis, degrees")
-    c.add_argument("--views", type=int, default=16, help="--sim: board views rendered (default 16)")
+    c.add_argument(
+        "--views", type=int, default=16, help="board views rendered (--sim) or kept from --source (default 16)"
+    )
+    c.add_argument(
+        "--source",
+        default=None,
+        help="frames while the board moves under the camera: daheng, harvesters, camera:INDEX, video:PATH, replay:DIR",
+    )
+    c.add_argument("--seconds", type=float, default=120.0, help="--source: the longest it watches (default 120)")
+    c.add_argument("--vision", type=Path, default=None, help="--source: TOML with the [admin] table (camera settings)")
     c.add_argument("--board", nargs="*", default=[], help="images of the ChArUco board, tilted, over the whole view")
     c.add_argument("--floor", nargs="*", default=[], help="images of the floor markers")
     c.add_argument("--markers", type=Path, default=None, help="TOML: dictionary and [[markers]] id, x_m, y_m, side_m")
