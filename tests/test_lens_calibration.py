@@ -187,7 +187,7 @@ def test_a_fisheye_lens_calibrates_too():
     alone is off by decimetres (fewer views and frames than the goal's test: a smoke check
     with a wide margin)."""
     rig = RenderConfig(lens=LensConfig(model="fisheye", k1=-0.02, k2=0.001, roll_deg=0.4))
-    admin, report = calibrate_camera_sim(rig, views=10, seed=2, model="fisheye", evaluate_frames=0)
+    admin, report = calibrate_camera_sim(rig, views=8, seed=2, model="fisheye", evaluate_frames=0)
     assert admin.calibration.lens_model == "fisheye" and len(admin.calibration.distortion) == 4
     err = arena_error(rig, admin, CameraPlacement(), frames=2)
     assert err["median_mm"] <= 3.0 and err["found"] >= 0.9 * err["truth"], err
