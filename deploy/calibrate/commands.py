@@ -1,7 +1,9 @@
 """``flock calibrate delay`` and ``flock calibrate yaw``: measuring the rig, on the emulated rig
 (``--sim``) or on a fleet's own robots on one host (``--fleet FLEET --source SPEC``). The
 measurements are :mod:`deploy.calibrate.delay` and :mod:`deploy.calibrate.yaw`; handlers import
-them themselves (``flock --help`` stays fast)."""
+them themselves (``flock --help`` stays fast). ``flock calibrate camera`` (the lens and the
+arena's plane, :mod:`deploy.calibrate.camera`) works from frames: the simulated camera's
+(``--sim``), image files or a frame source."""
 
 from __future__ import annotations
 
@@ -152,7 +154,9 @@ def yaw_command(args) -> int:
 
 
 def register(sub) -> None:
-    p = sub.add_parser("calibrate", help="measure the rig: the loop's delay, the robots' yaw offsets")
+    p = sub.add_parser(
+        "calibrate", help="measure the rig: the loop's delay, the robots' yaw offsets and colours, the camera's lens"
+    )
     csub = p.add_subparsers(dest="calibrate_command", required=True)
     _register_yaw(csub)
     _register_colours(csub)
