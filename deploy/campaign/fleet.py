@@ -9,14 +9,17 @@ run (point, repeat), in the order of :meth:`CampaignSpec.runs`:
    somewhere new, from seed ``seed + r`` (the same start positions across the grid, as in a
    sweep); otherwise the campaign waits for a person: "reposition the robots, then press
    Enter" (``--no-pause`` skips the wait);
-2. the administrator (``flock loop admin RUNFLEET --source SPEC --duration D --series
-   series.csv``) with the point's gains in the run's copy of the fleet; the workers, already
-   running under their agents, take the new configuration from its first message, measure
-   nothing again (each keeps its robot's yaw offset) and drive; the administrator records
-   every frame's P, M, O and contacts from the poses it perceived, and stops every robot when
-   it ends;
-3. the run's ``summary.json``: the phase (:func:`shared.metrics.classify` over the last half
-   of the run), window means, the share of frames with robots in contact.
+2. the run, into its own run folder ``runs/<point>_r<repeat>/``, by ``flock run --fleet``'s
+   path (:class:`deploy.fleet.run.FleetSupervisor` without ``deploy up``/``down``): the run's
+   copy of the fleet with the point's gains, ``config.toml``, the administrator (``flock loop
+   admin fleet.toml --source SPEC --out DIR``): the workers, already running under their
+   agents, take the new configuration from its first message, measure nothing again (each
+   keeps its robot's yaw offset) and drive; every frame goes into the run log, and every
+   robot is stopped when the run ends;
+3. the run's folder completed from its log, as ``flock run``'s (:func:`deploy.run.report.
+   write_outputs`): ``summary.json`` with the phase (:func:`shared.metrics.classify` over the
+   last ``window_fraction``), window means, contacts, health, which robots acknowledged STOP,
+   so an emulated and a real campaign's run folders compare file by file.
 
 At the end (or on any failure) the host agents are stopped (``deploy down``: every worker
 stops its robot). The diagrams and their comparison are the emulated campaign's
@@ -28,23 +31,19 @@ paper's 2.4 by default). Resumable like any campaign: complete runs are kept.
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 import shutil
-import subprocess
+import tomllib
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
-from deploy.campaign.grid import compare, prepare_folder
+from deploy.campaign.grid import compare, complete_summary, prepare_folder
 from deploy.fleet.plan import dump_fleet, load_fleet
 from deploy.fleet.remote import fleet_op
-from deploy.processes import flock_argv
-from shared.bolt import TIME_UNIT_S
+from deploy.fleet.run import FLEET_NAME, FleetSupervisor
+from deploy.run.config import RunConfig, load_run_config, resolve_fleet
 from shared.errors import ConfigError, HardwareError, InputError
-from shared.metrics import classify
 from sim.world.client import WorldClient
 
 NS = 1_000_000_000
@@ -82,74 +81,20 @@ def _fleet_copy(fleet, path: Path, **loop_model) -> Path:
     return path
 
 
-def series_summary(path: Path, duration_s: float, window_fraction: float = 0.5) -> dict[str, Any]:
-    """A run's summary from its ``series.csv``: the phase over the last ``window_fraction``
-    of the frames, window means of P, M, O, the share of frames with robots in contact."""
-    rows = np.genfromtxt(path, delimiter=",", names=True, filling_values=np.nan)
-    rows = np.atleast_1d(rows)
-    ok = np.isfinite(rows["P"]) & np.isfinite(rows["M"])
-    rows = rows[ok]
-    if rows.size < 10:
-        raise HardwareError(f"{path}: {rows.size} frames with a flock in view: the run did not happen")
-    w = max(2, int(round(window_fraction * rows.size)))
-    win = rows[-w:]
-    dt_tu = float(np.median(np.diff(rows["t_s"]))) / TIME_UNIT_S if rows.size > 1 else 0.1
-    phase = classify(win["P"], win["M"], max(dt_tu, 1e-3))
-    coll = win["collisions"]
-    return {
-        "complete": True,
-        "all_stopped": True,
-        "phase": phase.phase,
-        "P": phase.P,
-        "M": phase.M,
-        "O": float(np.nanmean(win["O"])),
-        "collisions": float(np.mean(np.nan_to_num(coll) > 0)),
-        "frames": int(rows.size),
-        "window_frames": int(w),
-        "duration_s": duration_s,
-        "frame_rate_hz": 1.0 / (dt_tu * TIME_UNIT_S) if dt_tu > 0 else math.nan,
-        "effective_delay": {"measured_s": math.nan, "measured_tu": math.nan},
-    }
-
-
-def _admin_run(
-    run_fleet: Path, rig: FleetCampaignRig, duration_s: float, series: Path, log: Path, timeout_s: float
-) -> dict:
-    """One administrator run; returns its ``stopped`` event (which robots acknowledged STOP)."""
-    argv = flock_argv(
-        "loop",
-        "admin",
-        str(run_fleet),
-        "--source",
-        rig.source,
-        "--duration",
-        f"{duration_s:g}",
-        "--series",
-        str(series),
-    )
+def fleet_run_config(spec, rig: FleetCampaignRig, fleet, i: int, j: int) -> RunConfig:
+    """The run configuration of the point ``(i, j)`` on the fleet: vision's ``[admin]`` from
+    ``--vision`` when given, the point's gains in the fleet's model, the campaign's duration;
+    no video or recorded frames unless the spec keeps them (a fleet campaign's
+    ``config_toml`` is what identifies it: fleet, source, vision, tau)."""
+    data: dict[str, Any] = {}
     if rig.vision is not None:
-        argv += ["--vision", str(rig.vision)]
-    if rig.world_control:
-        argv += ["--world-control", rig.world_control]
-    if rig.world_poses:
-        argv += ["--world-poses", rig.world_poses]
-    with open(log, "wb") as err:
-        proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=err, text=True)
-        try:
-            out, _ = proc.communicate(timeout=timeout_s)
-        except subprocess.TimeoutExpired:
-            proc.terminate()  # it stops every robot on SIGTERM
-            try:
-                out, _ = proc.communicate(timeout=10)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                out, _ = proc.communicate()
-            raise HardwareError(f"the administrator did not finish within {timeout_s:g} s (log: {log})") from None
-    events = [json.loads(x) for x in out.splitlines() if x.startswith("{")]
-    stopped = next((e for e in events if e.get("event") == "stopped"), None)
-    if proc.returncode != 0 or stopped is None:
-        raise HardwareError(f"the administrator exited with {proc.returncode} (log: {log})")
-    return stopped
+        data["admin"] = tomllib.loads(Path(rig.vision).read_text(encoding="utf-8")).get("admin", {})
+    run: dict[str, Any] = {"duration_s": spec.duration_s, "fleet": FLEET_NAME, "source": rig.source}
+    if not spec.keep_video:
+        run.setdefault("video_every", 0)
+        run.setdefault("record_every", 0)
+    cfg = load_run_config({**data, "run": run})
+    return resolve_fleet(cfg, fleet, {"k_att": spec.k_att[i], "k_par": spec.k_par[j]})
 
 
 def run_fleet_campaign(
@@ -175,10 +120,7 @@ def run_fleet_campaign(
             raise HardwareError(f"deploy up: {bad[0]['host']}: {bad[0]['error']}")
         for n, (i, j, r) in enumerate(runs):
             folder = out / "runs" / spec.run_name(i, j, r)
-            try:
-                summary = json.loads((folder / "summary.json").read_text(encoding="utf-8"))
-            except (FileNotFoundError, json.JSONDecodeError):
-                summary = None
+            summary = complete_summary(folder)
             if summary is None:
                 if folder.exists():
                     shutil.rmtree(folder)
@@ -189,28 +131,28 @@ def run_fleet_campaign(
                         world.place(spec.seed + r)
                 elif rig.pause:
                     ask(f"{where}: reposition the robots, then press Enter ")
-                run_fleet = _fleet_copy(fleet, folder / "fleet.toml", k_att=spec.k_att[i], k_par=spec.k_par[j])
-                stopped = _admin_run(
-                    run_fleet,
-                    rig,
-                    spec.duration_s,
-                    folder / "series.csv",
-                    folder / "admin.log",
-                    timeout_s=spec.duration_s + 120.0,
-                )
-                summary = series_summary(folder / "series.csv", spec.duration_s)
-                summary.update(
-                    k_att=spec.k_att[i],
-                    k_par=spec.k_par[j],
-                    repeat=r,
-                    stop_acked=sorted(stopped.get("acked", [])),
-                    all_stopped=sorted(stopped.get("acked", [])) == sorted(ids),
-                )
-                (folder / "summary.json").write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")
-                if not summary["all_stopped"]:
-                    raise HardwareError(
-                        f"{where}: robots {sorted(set(ids) - set(summary['stop_acked']))} did not acknowledge STOP"
+                # one run folder per point and repeat, through flock run --fleet's path (the
+                # agents already run: the workers take the point's gains from the new CONFIG)
+                cfg = fleet_run_config(spec, rig, fleet, i, j)
+                with open(out / "runs" / f"{spec.run_name(i, j, r)}.log", "w", encoding="utf-8") as fh:
+                    sup = FleetSupervisor(
+                        cfg,
+                        folder,
+                        rig.fleet_path,
+                        rig.world_control,
+                        rig.world_poses,
+                        say=lambda text, fh=fh: (fh.write(text + "\n"), fh.flush()),
+                        start_agents=False,
+                        extra={"repeat": r},
                     )
+                    summary = sup.run()
+                acked = summary.get("stop_acked") or []
+                if not summary.get("complete"):
+                    raise HardwareError(f"{where}: the run did not complete ({summary.get('end_reason')}; {folder})")
+                if sorted(acked) != sorted(ids):
+                    summary["all_stopped"] = False
+                if not summary["all_stopped"]:
+                    raise HardwareError(f"{where}: robots {sorted(set(ids) - set(acked))} did not acknowledge STOP")
             summaries[(i, j, r)] = summary
             if progress:
                 progress(n + 1, len(runs), f"{summary['phase']} at ({spec.k_att[i]:g}, {spec.k_par[j]:g})")

@@ -100,7 +100,13 @@ class FleetSupervisor:
         say=print,
         console_level: int = logging.INFO,
         log_level: int = logging.INFO,
+        start_agents: bool = True,
+        extra: dict | None = None,
     ) -> None:
+        """``start_agents``: ``deploy up`` before the run and ``down`` after it (a campaign
+        whose agents run across its runs says False); ``extra``: keys added to the summary."""
+        self.start_agents, self.extra = start_agents, dict(extra or {})
+        self.stop_acked: list[int] | None = None  # fleet ids that acknowledged the final STOP
         self.cfg, self.out, self.fleet_path = cfg, Path(out), Path(fleet_path)
         self.world_control, self.world_poses = world_control, world_poses
         self.say, self.console_level, self.log_level = say, console_level, log_level
@@ -175,11 +181,12 @@ class FleetSupervisor:
 
     def _start(self, fleet_file: Path) -> None:
         fleet = load_fleet(fleet_file)
-        self.started = fleet_op(fleet, fleet_file, "up")
-        bad = [h for h in self.started if "error" in h]
-        if bad:
-            raise HardwareError(f"deploy up: host {bad[0]['host']}: {bad[0]['error']}")
-        self._note(logging.INFO, f"host agents up: {', '.join(h['host'] for h in self.started)}")
+        if self.start_agents:
+            self.started = fleet_op(fleet, fleet_file, "up")
+            bad = [h for h in self.started if "error" in h]
+            if bad:
+                raise HardwareError(f"deploy up: host {bad[0]['host']}: {bad[0]['error']}")
+            self._note(logging.INFO, f"host agents up: {', '.join(h['host'] for h in self.started)}")
         argv = flock_argv("loop", "admin", str(fleet_file), "--source", self.cfg.run.source, "--out", str(self.out))
         if self.world_control:
             argv += ["--world-control", self.world_control]
@@ -246,6 +253,8 @@ class FleetSupervisor:
             elif kind in ("lost", "returned", "bye", "flapping", "host-lost", "host-up"):
                 self.events.append(item)
                 self._note(logging.WARNING if kind != "bye" else logging.INFO, f"{kind}: {json.dumps(item)}")
+            elif kind == "stopped":
+                self.stop_acked = sorted(item.get("acked", []))
             elif kind == "end":
                 self.request_stop(self.stop_reason or item.get("reason") or "done")
             elif kind == "eof":
@@ -256,7 +265,14 @@ class FleetSupervisor:
             if self.admin.alive():
                 os.kill(self.admin.pid, signal.SIGTERM)  # it stops every robot, then exits
             self.exit_codes["administrator"] = self.admin.terminate(2.0, grace_s=self.cfg.run.stop_timeout_s + 30.0)
-        if fleet_file is not None and self.started:
+            while True:  # what it said after the watch ended: which robots acknowledged STOP
+                try:
+                    item = self.admin.lines.get_nowait()
+                except queue.Empty:
+                    break
+                if item.get("event") == "stopped":
+                    self.stop_acked = sorted(item.get("acked", []))
+        if fleet_file is not None and self.start_agents and self.started:
             down = fleet_op(load_fleet(fleet_file), fleet_file, "down")
             for h in down:
                 if "error" in h:
@@ -312,6 +328,8 @@ class FleetSupervisor:
                 ],
                 "world_after_workers": self._world_after(),
                 "fleet_events": self.events,
+                "stop_acked": self.stop_acked,
+                **self.extra,
             }
             summary = write_outputs(self.out, self.cfg, extra)
             log.info(health_line(summary.get("health")), extra=NO_CONSOLE)
