@@ -52,7 +52,7 @@ EMULATED_FOLDER = {
 
 # the software camera draws about 20 frames a second here: a 0.1 s frame period keeps up
 LOOP = {"frame_period_s": 0.1, "heartbeat_ivl_s": 0.1, "liveness": 8, "calibration_min_s": 1.0, "telemetry_ivl_s": 0.2}
-RUN_TOML = "[run]\nrecord_every = 4\nvideo_every = 1\nprogress_s = 0.5\n"
+RUN_TOML = "[run]\nrecord_every = 4\nvideo_every = 1\nprogress_s = 0.5\nready_timeout_s = 60\n"
 
 
 @pytest.fixture(scope="module")
@@ -74,7 +74,9 @@ def lab(tmp_path_factory):
                 "control_port": free_port(),
                 "data_port": free_port(),
             },
-            "agent": {"health_ivl_s": 0.2},
+            # a worker starved of the shared 2 cores for 250 ms is not hung (the watchdog's own
+            # tests are the fault scenarios'): killed, its link held by the world, it would be lost
+            "agent": {"health_ivl_s": 0.2, "watchdog_s": 3.0},
             "loop": LOOP,
             "hosts": [
                 {
