@@ -158,6 +158,7 @@ def measure_colours(rig, palette: PaletteConfig, frames: int, settle_s: float, t
     reach = 0.6 * rig.vision.vision.radius
     xy = np.full((n, 2), np.nan)
     done = 0
+    dropped: dict[str, int] = {}
 
     def frames_after_show(count: int) -> list:
         # the links connected showing the patterns; frames from settle_s on show them
@@ -165,10 +166,15 @@ def measure_colours(rig, palette: PaletteConfig, frames: int, settle_s: float, t
         out = []
         while len(out) < count:
             if time.monotonic() > deadline:
-                raise DeadlineError(f"colour calibration: not done within {timeout_s:g} s")
+                raise DeadlineError(
+                    f"colour calibration: not done within {timeout_s:g} s"
+                    + (f" (frames dropped: {dropped})" if dropped else "")
+                )
             rig.check()
             t, res, _ = rig.frame()
-            if t >= t_show + settle_s and res.dropped is None:
+            if res.dropped is not None:
+                dropped[res.dropped] = dropped.get(res.dropped, 0) + 1
+            elif t >= t_show + settle_s:
                 out.append(res.detections)
         return out
 
