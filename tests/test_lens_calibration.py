@@ -228,3 +228,14 @@ def test_flock_calibrate_camera_from_a_source(rig_frames, tmp_path):
     assert res.returncode == 0, res.stderr
     assert "6 board views of 6" in res.stdout and "15 floor markers" in res.stdout
     assert load_admin_config(out).calibration.mode == "plane"
+
+
+def test_the_plane_from_the_board_lying_on_the_floor(rig_frames):
+    """``floor_board``: the board face up at a measured arena place instead of markers: the
+    arena within 3 mm (median) over the whole view, from a 1 m board in the middle."""
+    at = (-0.3, 0.5, 10.0)
+    _, floor = simulated_frames(RIG, BoardSpec(), [], CameraPlacement(), views=1, seed=5, floor_board=at)
+    admin, report = calibrate_camera(rig_frames[0], floor[1:], BoardSpec(), [], floor_board=at)
+    assert report["floor_board_corners"] == 54 and report["markers_seen"] == []
+    err = arena_error(RIG, admin, CameraPlacement(), frames=2)
+    assert err["median_mm"] <= 3.0, err

@@ -38,7 +38,14 @@ from administrator.pipeline import Administrator
 from shared.errors import ConfigError, DeadlineError, InputError
 from shared.lens import undistort_px
 from shared.palette import PaletteConfig
-from sim.camera.board import BoardSpec, FloorMarker, TargetRenderer, calibration_poses, default_floor_markers
+from sim.camera.board import (
+    BoardPose,
+    BoardSpec,
+    FloorMarker,
+    TargetRenderer,
+    calibration_poses,
+    default_floor_markers,
+)
 from sim.camera.config import RenderConfig
 from sim.camera.feed import CameraPlacement
 from sim.camera.render import Renderer
@@ -187,7 +194,10 @@ def plane(
     import cv2
 
     if image_px.shape[0] < 8:
-        raise InputError(f"arena plane: {image_px.shape[0] // 4} floor markers seen, at least 2 needed (4+ spread out)")
+        raise InputError(
+            f"arena plane: {image_px.shape[0]} points on the floor (marker or board corners), at least 8 "
+            "needed (four or more markers spread out)"
+        )
     und = undistort_px(image_px, camera_matrix, model, distortion)
     h, _ = cv2.findHomography(und, arena_m, 0)
     if h is None:
@@ -208,15 +218,29 @@ def camera_height_m(homography: np.ndarray, camera_matrix: np.ndarray) -> float:
     return float(abs(centre[2]))
 
 
+def board_on_floor_m(obj: np.ndarray, placement: tuple[float, float, float]) -> np.ndarray:
+    """``(N, 2)`` arena points (m) of board points ``obj`` (``(N, 3)``, the board's frame: origin
+    at the printed top-left corner, x along the top edge, y down the print) for a board lying
+    face up with that corner at arena ``(x_m, y_m)`` and its top edge turned ``angle_deg``
+    counter-clockwise from the arena's +x (``placement = (x_m, y_m, angle_deg)``)."""
+    x, y, angle = placement
+    a = math.radians(angle)
+    along, down = np.array([math.cos(a), math.sin(a)]), np.array([math.sin(a), -math.cos(a)])
+    return np.array([x, y]) + obj[:, :1] * along + obj[:, 1:2] * down
+
+
 def calibrate_camera(
     board_frames: Sequence[Frame],
     floor_frames: Sequence[Frame],
     spec: BoardSpec,
     markers: Sequence[FloorMarker],
     model: str = "pinhole",
+    floor_board: tuple[float, float, float] | None = None,
 ) -> tuple[AdminConfig, dict[str, Any]]:
     """The calibration from frames: ``(AdminConfig`` with the calibration and vision's principal
-    point and camera height, ``report)``."""
+    point and camera height, ``report)``. The plane comes from the ``markers`` seen in the
+    floor frames and, with ``floor_board`` (see :func:`board_on_floor_m`), from the board lying
+    on the floor in them."""
     if not board_frames or not floor_frames:
         raise InputError("camera calibration: needs board frames and at least one floor frame")
     shape = board_frames[0].image.shape[:2]
@@ -230,11 +254,19 @@ def calibrate_camera(
     k, d, rms = intrinsics(views, (shape[1], shape[0]), model)
     dictionary = spec.aruco_dictionary()
     img, arena, seen = [], [], set()
+    floor_corners = 0
     for f in floor_frames:
-        i, a, s = marker_points(grey_of(f), dictionary, markers)
+        grey = grey_of(f)
+        i, a, s = marker_points(grey, dictionary, markers)
         img.append(i)
         arena.append(a)
         seen.update(s)
+        if floor_board is not None:
+            pts = board_points(grey, spec)
+            if pts is not None:
+                img.append(pts[1])
+                arena.append(board_on_floor_m(pts[0], floor_board))
+                floor_corners += pts[1].shape[0]
     h, res = plane(np.concatenate(img), np.concatenate(arena), k, d, model)
     height = camera_height_m(h, k)
     cal = CalibrationConfig(
@@ -257,6 +289,7 @@ def calibrate_camera(
         "distortion": d.tolist(),
         "lens_model": model,
         "markers_seen": sorted(seen),
+        "floor_board_corners": floor_corners,
         "plane_residual_mm": {"median": 1e3 * float(np.median(res)), "max": 1e3 * float(res.max())},
         "camera_height_m": height,
     }
@@ -293,9 +326,11 @@ def simulated_frames(
     placement: CameraPlacement,
     views: int,
     seed: int,
+    floor_board: tuple[float, float, float] | None = None,
 ) -> tuple[list[Frame], list[Frame]]:
     """``(board frames, floor frames)`` of the simulated camera (raw RG10): the board at
-    ``views`` hand-held poses, then the markers on the floor."""
+    ``views`` hand-held poses, then the markers on the floor, then (``floor_board``, see
+    :func:`board_on_floor_m`) the board lying on the floor."""
     rng = np.random.default_rng([seed, 0xCA11B])
     renderer = TargetRenderer(render_cfg)
     boards = []
@@ -304,6 +339,14 @@ def simulated_frames(
         boards.append(Frame(renderer.render_raw([], rng), 0.0, k))
     renderer.show_markers(markers, spec.aruco_dictionary(), placement)
     floor = [Frame(renderer.render_raw([], rng), 0.0, views)]
+    if floor_board is not None:
+        if not placement.y_up:
+            raise ConfigError("floor_board: the simulated placement must have y up")
+        bw, bh = spec.size_m
+        centre = board_on_floor_m(np.array([[bw / 2, bh / 2, 0.0]]), floor_board)
+        px, _ = placement.to_image(centre, np.zeros(1))
+        renderer.show_board(spec, BoardPose(float(px[0, 0]), float(px[0, 1]), 0.0, -floor_board[2]), placement)
+        floor.append(Frame(renderer.render_raw([], rng), 0.0, views + 1))
     return boards, floor
 
 
@@ -399,18 +442,20 @@ def calibrate_camera_sim(
     spec: BoardSpec | None = None,
     markers: Sequence[FloorMarker] | None = None,
     evaluate_frames: int = 6,
+    floor_board: tuple[float, float, float] | None = None,
 ) -> tuple[AdminConfig, dict[str, Any]]:
     """The camera calibration on the emulated rig's simulated camera (its lens as
     ``render_cfg.lens`` says), and vision's arena error with it, with the default scale
     calibration and with homographies alone (``report["arena_error"]``; ``evaluate_frames``
     0 skips it): the lens model, a least-squares homography over every marker corner, today's
-    four-mark homography and the default scale calibration. The camera hangs at the default placement (the default scale calibration's)."""
+    four-mark homography and the default scale calibration. ``floor_board``: the board also
+    lies on the floor there (its corners join the plane's points). The camera hangs at the default placement (the default scale calibration's)."""
     render_cfg = render_cfg or RenderConfig()
     spec = spec or BoardSpec()
     markers = list(markers) if markers is not None else default_floor_markers()
     placement = CameraPlacement()
-    boards, floor = simulated_frames(render_cfg, spec, markers, placement, views, seed)
-    admin, report = calibrate_camera(boards, floor, spec, markers, model)
+    boards, floor = simulated_frames(render_cfg, spec, markers, placement, views, seed, floor_board)
+    admin, report = calibrate_camera(boards, floor, spec, markers, model, floor_board)
     lens = render_cfg.lens
     report["true_lens"] = {"model": lens.model, "coefficients": list(lens.coefficients), "roll_deg": lens.roll_deg}
     if evaluate_frames > 0:

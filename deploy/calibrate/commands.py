@@ -278,6 +278,14 @@ def camera_command(args) -> int:
     except ValueError:
         raise ConfigError(f"--squares {args.squares!r}: expected COLUMNSxROWS, e.g. 10x7") from None
     spec = BoardSpec(sx, sy, args.square_m, args.marker_m, args.dictionary)
+    floor_board = None
+    if args.floor_board is not None:
+        try:
+            floor_board = tuple(float(v) for v in args.floor_board.split(","))
+        except ValueError:
+            floor_board = ()
+        if len(floor_board) != 3:
+            raise ConfigError(f"--floor-board {args.floor_board!r}: expected X_M,Y_M,ANGLE_DEG")
     if args.print is not None:
         from deploy.calibrate.camera import print_targets
         from sim.camera.board import default_floor_markers
@@ -302,15 +310,17 @@ def camera_command(args) -> int:
         if args.roll is not None:
             lens = dataclasses.replace(lens, roll_deg=args.roll)
         render = dataclasses.replace(render, lens=lens)
-        admin, report = calibrate_camera_sim(render, args.views, args.seed, args.model, spec)
+        admin, report = calibrate_camera_sim(render, args.views, args.seed, args.model, spec, floor_board=floor_board)
     else:
-        if args.markers is None or not (args.source or (args.board and args.floor)):
+        if (args.markers is None and floor_board is None) or not (args.source or (args.board and args.floor)):
             raise ConfigError(
                 "flock calibrate camera: --sim, or --board IMAGE... --floor IMAGE... --markers FILE, "
-                "or --source SPEC --markers FILE"
+                "or --source SPEC --markers FILE (--floor-board X,Y,ANGLE for the board on the floor)"
             )
-        dictionary, markers = load_markers(args.markers)
-        spec = dataclasses.replace(spec, dictionary=dictionary)
+        markers = []
+        if args.markers is not None:
+            dictionary, markers = load_markers(args.markers)
+            spec = dataclasses.replace(spec, dictionary=dictionary)
         boards = [read_image(p) for p in args.board]
         floors = [read_image(p) for p in args.floor]
         if args.source:
@@ -324,7 +334,7 @@ def camera_command(args) -> int:
                 seen, floor = frames_from_source(source, spec, markers, args.views, args.seconds)
             boards += seen
             floors = floors or floor
-        admin, report = calibrate_camera(boards, floors, spec, markers, args.model)
+        admin, report = calibrate_camera(boards, floors, spec, markers, args.model, floor_board)
     write_calibration(args.out, admin)
     report["written"] = str(args.out)
     if args.json:
@@ -339,7 +349,9 @@ def camera_command(args) -> int:
     print("  distortion " + ", ".join(f"{v:+.5f}" for v in report["distortion"]))
     r = report["plane_residual_mm"]
     print(
-        f"arena plane from {len(report['markers_seen'])} floor markers: residual median {r['median']:.2f} mm, "
+        f"arena plane from {len(report['markers_seen'])} floor markers"
+        + (f" and {report['floor_board_corners']} board corners" if report["floor_board_corners"] else "")
+        + f": residual median {r['median']:.2f} mm, "
         f"max {r['max']:.2f} mm; camera {report['camera_height_m']:.3f} m above it"
     )
     for name, e in report.get("arena_error", {}).items():
@@ -381,6 +393,13 @@ def _register_camera(csub) -> None:
     c.add_argument("--board", nargs="*", default=[], help="images of the ChArUco board, tilted, over the whole view")
     c.add_argument("--floor", nargs="*", default=[], help="images of the floor markers")
     c.add_argument("--markers", type=Path, default=None, help="TOML: dictionary and [[markers]] id, x_m, y_m, side_m")
+    c.add_argument(
+        "--floor-board",
+        default=None,
+        metavar="X_M,Y_M,ANGLE_DEG",
+        help="the board also lies face up in the floor frames: its printed top-left corner at arena (X, Y), "
+        "its top edge ANGLE degrees counter-clockwise from +x (--floor-board=-0.3,0.5,10 for a negative X)",
+    )
     c.add_argument("--squares", default="10x7", help="the board's squares, COLUMNSxROWS (default 10x7)")
     c.add_argument("--square-m", type=float, default=0.1, help="a square's side, m (default 0.1)")
     c.add_argument("--marker-m", type=float, default=0.075, help="a board marker's side, m (default 0.075)")
