@@ -5,11 +5,14 @@ robots, one host agent on loopback (the local runner) starts a worker per robot 
 its BOLT through spherov2 and the adapter's relay, and the fleet's camera is the world drawn
 by the simulated camera (``--source world``). The run folder holds the files ``flock run``
 writes on the emulated rig, ``flock replay`` runs on its recorded frames, and a SIGKILLed
-administrator leaves a log that reads to its last complete record.
+administrator leaves a log that reads to its last complete record (the administrator alone;
+with ``--runslow`` also mid-run under ``flock run --fleet``, whose supervisor then completes
+the folder).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import signal
@@ -21,8 +24,11 @@ from pathlib import Path
 import pytest
 import tomli_w
 
+from deploy.fleet.plan import load_fleet
+from deploy.fleet.run import run_fleet_copy
+from deploy.run.config import read_run_config
 from deploy.run.log import LogReader
-from deploy.run.report import load_run
+from deploy.run.report import load_run, write_outputs
 from shared.wire import STATE_DRIVING
 
 from clihelp import flock
@@ -120,7 +126,7 @@ def test_a_fleet_run_writes_the_emulated_runs_folder_and_replays(lab) -> None:
     stopped, and ``flock replay`` agrees with the live poses."""
     tmp = lab["tmp"]
     config = tmp / "run.toml"
-    config.write_text(RUN_TOML + f'duration_s = 3\nfleet = "{lab["fleet"].name}"\nsource = "world"\n')
+    config.write_text(RUN_TOML + f'duration_s = 2\nfleet = "{lab["fleet"].name}"\nsource = "world"\n')
     out = tmp / "run"
     # as a child, like deploy up: the host agents it starts must not be this process's children
     r = subprocess.run(
@@ -157,6 +163,52 @@ def test_a_fleet_run_writes_the_emulated_runs_folder_and_replays(lab) -> None:
 
 
 def test_a_killed_fleet_administrator_leaves_a_log_read_to_its_last_frame(lab) -> None:
+    """The fleet's administrator alone (``flock loop admin FLEET --source world --out DIR`` on
+    a folder prepared as ``flock run --fleet`` prepares it), SIGKILLed while it logs frames:
+    the log reads to its last complete record, a frame, and the folder is completed from it."""
+    tmp = lab["tmp"]
+    out = tmp / "admin-only"
+    out.mkdir()
+    cfg = read_run_config(None, {"fleet": str(lab["fleet"]), "source": "world", "record_every": 4})
+    run_fleet_copy(load_fleet(lab["fleet"]), out / "fleet.toml", cfg)
+    ran = dataclasses.replace(cfg, run=dataclasses.replace(cfg.run, fleet="fleet.toml"))
+    (out / "config.toml").write_text(ran.to_toml(), encoding="utf-8")
+    argv = ["loop", "admin", str(out / "fleet.toml"), "--source", "world", "--world-poses", lab["wposes"]]
+    admin = subprocess.Popen(
+        [sys.executable, "-m", "deploy.cli", *argv, "--out", str(out)],
+        cwd=ROOT,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    try:
+        # no workers: it logs every frame while it waits for them to be ready
+        wait_for(lambda: frames_logged(out) >= 10, 60, "ten frames logged", poll_s=0.05)
+        admin.send_signal(signal.SIGKILL)
+        assert admin.wait(10) == -signal.SIGKILL
+    finally:
+        if admin.poll() is None:
+            admin.kill()
+            admin.wait(10)
+    reader = LogReader(out / "log.bin")
+    records = list(reader)
+    frames = [x for x in records if x["k"] == "frame"]
+    assert records[0]["k"] == "start" and records[-1]["k"] == "frame" and len(frames) >= 10
+    assert [x["frame"] for x in frames] == list(range(len(frames)))
+    assert reader.tail_bytes < 64 * 1024  # at most the record being written when it died
+    summary = write_outputs(out, cfg, {})
+    assert not summary["complete"] and summary["frames"] == len(frames) and summary["log"]["records"] == len(records)
+    assert (out / "trajectories.parquet").exists() and (out / "camera" / "frames.csv").exists()
+
+
+def frames_logged(folder: Path) -> int:
+    try:
+        return sum(1 for x in LogReader(folder / "log.bin") if x.get("k") == "frame")
+    except Exception:  # not there yet
+        return 0
+
+
+@pytest.mark.slow
+def test_a_killed_administrator_mid_run_and_the_supervisor_completes_the_folder(lab) -> None:
     """``flock run --fleet --source world``: SIGKILL its administrator mid-run; the log reads
     to its last complete record (a frame: nothing after it, no end record), the supervisor
     stops the robots (``deploy down``) and completes the folder from the log."""
@@ -181,14 +233,7 @@ def test_a_killed_fleet_administrator_leaves_a_log_read_to_its_last_frame(lab) -
             return next((p["pid"] for p in rows if p["role"] == "administrator"), None)
 
         pid = wait_for(admin_pid, 90, "the administrator in processes.json", poll_s=0.1)
-
-        def frames_logged() -> int:
-            try:
-                return sum(1 for x in LogReader(out / "log.bin") if x.get("k") == "frame")
-            except Exception:
-                return 0
-
-        wait_for(lambda: frames_logged() >= 10, 60, "ten frames logged", poll_s=0.1)
+        wait_for(lambda: frames_logged(out) >= 10, 60, "ten frames logged", poll_s=0.1)
         os.kill(pid, signal.SIGKILL)
         stdout, stderr = proc.communicate(timeout=120)
     finally:
