@@ -8,14 +8,16 @@ import dataclasses
 import json
 import math
 import time
+import tomllib
 from pathlib import Path
 
 import numpy as np
 import pytest
+import tomli_w
 
 from deploy.fleet.plan import load_fleet
 from deploy.fleet.run import run_fleet_copy
-from deploy.run.config import RunConfig, RunSettings, read_run_config
+from deploy.run.config import RunConfig, RunSettings, read_run_config, run_fleet
 from deploy.run.log import RunLog, frame_record, ready_record, start_record, stop_record
 from deploy.run.report import load_run, write_outputs
 from shared.errors import ConfigError
@@ -77,6 +79,33 @@ def test_the_run_takes_the_fleets_robots_clock_and_gains(tmp_path, fleet_file) -
     assert read_run_config(folder / "config.toml") == ran
 
 
+def inline(fleet_text: str) -> str:
+    """The fleet file's tables as the run TOML's ``[fleet]`` table."""
+    return tomli_w.dumps({"fleet": tomllib.loads(fleet_text)})
+
+
+def test_one_toml_describes_the_run_and_its_fleet(tmp_path, fleet_file) -> None:
+    """A ``[fleet]`` table in the run's TOML is the fleet file's tables in the same file: the
+    same run as ``[run] fleet = FILE``; both at once, or a bad key in it, are refused naming
+    it."""
+    run = '[run]\nsource = "daheng"\nduration_s = 30\n'
+    one = tmp_path / "one.toml"
+    one.write_text(run + inline(FLEET), encoding="utf-8")
+    two = fleet_file.parent / "run.toml"
+    two.write_text(run + 'fleet = "fleet.toml"\n', encoding="utf-8")
+    a, b = read_run_config(one), read_run_config(two)
+    assert dataclasses.replace(b, run=dataclasses.replace(b.run, fleet="")) == a
+    assert run_fleet(one).robot_ids == run_fleet(two).robot_ids == [0, 1, 2] and run_fleet(None) is None
+    both = tmp_path / "both.toml"
+    both.write_text(run + 'fleet = "x.toml"\n' + inline(FLEET), encoding="utf-8")
+    with pytest.raises(ConfigError, match=r"\[fleet\] and run\.fleet = .*x\.toml.*: a run has one fleet"):
+        read_run_config(both)
+    bad = tmp_path / "bad.toml"
+    bad.write_text(run + inline(FLEET.replace('runner = "local"', 'runner = "local"\nsize = 3')), encoding="utf-8")
+    with pytest.raises(ConfigError, match=r"\[fleet\]: unknown key hosts\[0\]\.size"):
+        read_run_config(bad)
+
+
 @pytest.mark.parametrize(
     "overrides, message",
     [
@@ -95,7 +124,7 @@ def test_what_a_fleet_decides_is_refused_naming_the_key(fleet_file, overrides, m
 def test_flock_run_refuses_what_only_the_other_rig_has(tmp_path, fleet_file) -> None:
     out = str(tmp_path / "out")
     r = flock("run", "--source", "daheng", "--out", out)
-    assert r.returncode == 2 and "run.source = 'daheng': a frame source needs run.fleet" in r.stderr
+    assert r.returncode == 2 and "run.source = 'daheng': a frame source needs a fleet" in r.stderr
     r = flock("run", "--world-poses", "tcp://127.0.0.1:1", "--out", out)
     assert r.returncode == 2 and "only with --fleet" in r.stderr
     r = flock("run", "--fleet", str(fleet_file), "--source", "world", "--out", out)

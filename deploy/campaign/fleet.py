@@ -138,7 +138,7 @@ def run_fleet_campaign(
                     sup = FleetSupervisor(
                         cfg,
                         folder,
-                        rig.fleet_path,
+                        fleet,
                         rig.world_control,
                         rig.world_poses,
                         say=lambda text, fh=fh: (fh.write(text + "\n"), fh.flush()),

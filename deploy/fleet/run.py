@@ -86,15 +86,15 @@ def write_worker_configs(fleet: Fleet, folder: Path) -> None:
 
 class FleetSupervisor:
     """One run on a fleet (see the module docstring). ``cfg``: the run's configuration
-    resolved on the fleet (:func:`deploy.run.config.resolve_fleet`); ``fleet_path``: the
-    lab's fleet file; ``world_control``/``world_poses``: an emulated world's endpoints
+    resolved on the fleet (:func:`deploy.run.config.resolve_fleet`); ``fleet``: the lab's
+    fleet (:class:`deploy.fleet.plan.Fleet`); ``world_control``/``world_poses``: an emulated world's endpoints
     (``source = "world"``), or ``None``."""
 
     def __init__(
         self,
         cfg: RunConfig,
         out: Path,
-        fleet_path: Path,
+        fleet: Fleet,
         world_control: str | None = None,
         world_poses: str | None = None,
         say=print,
@@ -107,7 +107,7 @@ class FleetSupervisor:
         whose agents run across its runs says False); ``extra``: keys added to the summary."""
         self.start_agents, self.extra = start_agents, dict(extra or {})
         self.stop_acked: list[int] | None = None  # fleet ids that acknowledged the final STOP
-        self.cfg, self.out, self.fleet_path = cfg, Path(out), Path(fleet_path)
+        self.cfg, self.out, self.fleet = cfg, Path(out), fleet
         self.world_control, self.world_poses = world_control, world_poses
         self.say, self.console_level, self.log_level = say, console_level, log_level
         self.text_log: TextLog | None = None
@@ -155,15 +155,15 @@ class FleetSupervisor:
         logging.getLogger().addHandler(self._handler)
         r = self.cfg.run
         log.info(
-            "flock run --fleet %s: %d robots, source %s, %g s from every worker ready; folder %s",
-            self.fleet_path,
+            "flock run --fleet (fleet %s): %d robots, source %s, %g s from every worker ready; folder %s",
+            self.fleet.name,
             r.robots,
             r.source,
             r.duration_s,
             self.out,
             extra=NO_CONSOLE,
         )
-        fleet_file = run_fleet_copy(load_fleet(self.fleet_path), self.out / FLEET_NAME, self.cfg)
+        fleet_file = run_fleet_copy(self.fleet, self.out / FLEET_NAME, self.cfg)
         write_worker_configs(load_fleet(fleet_file), self.out / "workers")
         cfg = dataclasses.replace(self.cfg, run=dataclasses.replace(self.cfg.run, fleet=FLEET_NAME))
         (self.out / CONFIG_NAME).write_text(cfg.to_toml(), encoding="utf-8")
@@ -341,7 +341,7 @@ class FleetSupervisor:
 def run_fleet_command(
     cfg: RunConfig,
     out: Path,
-    fleet_path: Path,
+    fleet: Fleet,
     world_control: str | None = None,
     world_poses: str | None = None,
     verbosity: int = 0,
@@ -355,7 +355,7 @@ def run_fleet_command(
     sup = FleetSupervisor(
         cfg,
         out,
-        fleet_path,
+        fleet,
         world_control,
         world_poses,
         say,

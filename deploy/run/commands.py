@@ -55,8 +55,8 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--fleet",
         type=Path,
         default=None,
-        help="[run] fleet: run on this fleet's robots and host agents instead of the emulated rig "
-        "(run it on the administrator's host; the same run folder)",
+        help="[run] fleet (or a [fleet] table in --config): run on this fleet's robots and host "
+        "agents instead of the emulated rig (run it on the administrator's host; the same run folder)",
     )
     p.add_argument(
         "--source",
@@ -119,12 +119,12 @@ def _overrides(args: argparse.Namespace) -> dict:
 
 
 def _run(args: argparse.Namespace) -> int:
-    from deploy.run.config import read_run_config, run_fleet_path
+    from deploy.run.config import read_run_config, run_fleet
     from deploy.run.supervisor import run_command
     from shared.errors import InputError
 
     cfg = read_run_config(args.config, _overrides(args))
-    fleet = run_fleet_path(args.config, _overrides(args))
+    fleet = run_fleet(args.config, _overrides(args))
     if fleet is None:
         if args.world_poses or args.world_control:
             raise InputError("--world-poses, --world-control: only with --fleet (the emulated rig has its own world)")

@@ -31,7 +31,7 @@ from typing import Any
 
 from administrator.config import AdminConfig
 from administrator.live import LiveSettings
-from deploy.fleet.plan import load_fleet
+from deploy.fleet.plan import fleet_from_mapping, load_fleet
 from deploy.fleet.vision import fleet_admin_config
 from pyrobot.worker import WorkerConfig
 from shared.bolt import COMMAND_INTERVAL_S, TIME_UNIT_S
@@ -104,8 +104,8 @@ class RunSettings:
       each runs until it waits, so N workers woken by one frame answer one after the other
       instead of preempting each other; needs root, CAP_SYS_NICE or ``ulimit -r``; checked
       before anything starts). Their bulk threads (video, recorder, live view) stay ordinary;
-    - ``fleet``, ``source``: a fleet file (relative to this configuration's folder): the run
-      is on that fleet's robots and host agents instead of the emulated rig (``flock run
+    - ``fleet``, ``source``: a fleet file (relative to this configuration's folder; or the
+      fleet file's tables in this one under ``[fleet]``): the run is on that fleet's robots and host agents instead of the emulated rig (``flock run
       --fleet``), with frames from ``source`` (``daheng``, ``harvesters``, ``camera:INDEX``,
       ``video:PATH``, ``replay:DIR``, or ``world``: the emulated world drawn by the simulated
       camera). The
@@ -146,10 +146,6 @@ class RunSettings:
 
     def __post_init__(self) -> None:
         validate(self, "run.")
-        if self.source and not self.fleet:
-            raise ConfigError(
-                f"run.source = {self.source!r}: a frame source needs run.fleet (the emulated rig has its own camera)"
-            )
 
     @property
     def frames(self) -> int:
@@ -281,17 +277,43 @@ def _fleet_path(path: str | Path | None, data: dict[str, Any], given: dict[str, 
     return Path(path).parent / fleet_path if path is not None and not fleet_path.is_absolute() else fleet_path
 
 
-def run_fleet_path(path: str | Path | None, overrides: dict[str, Any] | None = None) -> Path | None:
-    """The fleet file a run's configuration names (``overrides["fleet"]``, the command line's,
-    relative to the working directory; else ``[run] fleet`` of ``path``, relative to its
-    folder), or ``None``: the emulated rig."""
-    data: dict[str, Any] = {}
-    if path is not None:
-        try:
-            data = tomllib.loads(Path(path).read_text(encoding="utf-8"))
-        except (FileNotFoundError, tomllib.TOMLDecodeError):
-            data = {}  # read_run_config says what is wrong with it
-    return _fleet_path(path, data, {k: v for k, v in (overrides or {}).items() if v is not None})
+def _inline_fleet(path: str | Path | None, data: dict[str, Any], named: Path | None):
+    """The ``[fleet]`` table of the run's TOML (the fleet file's tables under ``fleet.``), or
+    ``None``; relative paths in it are relative to the configuration's folder."""
+    table = data.get("fleet")
+    if table is None:
+        return None
+    if named is not None:
+        raise ConfigError(f"[fleet] and run.fleet = {str(named)!r}: a run has one fleet (the table or the file)")
+    try:
+        return fleet_from_mapping(table, str(Path(path).parent) if path is not None else ".")
+    except ConfigError as exc:
+        raise ConfigError(f"[fleet]: {exc}") from None
+
+
+def _toml(path: str | Path | None) -> dict[str, Any]:
+    if path is None:
+        return {}
+    try:
+        return tomllib.loads(Path(path).read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: no such configuration file") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path}: not valid TOML ({exc})") from None
+
+
+def run_fleet(path: str | Path | None, overrides: dict[str, Any] | None = None):
+    """The fleet a run's configuration names (a :class:`deploy.fleet.plan.Fleet`):
+    ``overrides["fleet"]`` (the command line's, relative to the working directory), else
+    ``[run] fleet`` of ``path`` (relative to its folder), else its ``[fleet]`` table; ``None``:
+    the emulated rig."""
+    data = _toml(path)
+    given = {k: v for k, v in (overrides or {}).items() if v is not None}
+    named = _fleet_path(path, data, given)
+    inline = _inline_fleet(path, data, named)
+    if inline is not None:
+        return inline
+    return None if named is None else load_fleet(named)
 
 
 def read_run_config(path: str | Path | None, overrides: dict[str, Any] | None = None) -> RunConfig:
@@ -299,23 +321,17 @@ def read_run_config(path: str | Path | None, overrides: dict[str, Any] | None = 
     ``[run]`` table (the command line's options), resolved: on the emulated rig by
     :func:`resolve`, on a fleet (``[run] fleet``, relative to ``path``'s folder; an override's
     ``fleet`` relative to the working directory) by :func:`resolve_fleet`."""
-    data: dict[str, Any] = {}
-    if path is not None:
-        try:
-            data = tomllib.loads(Path(path).read_text(encoding="utf-8"))
-        except FileNotFoundError:
-            raise ConfigError(f"{path}: no such configuration file") from None
-        except tomllib.TOMLDecodeError as exc:
-            raise ConfigError(f"{path}: not valid TOML ({exc})") from None
+    data = _toml(path)
     given = {k: v for k, v in (overrides or {}).items() if v is not None}
     fleet_path = _fleet_path(path, data, given)
+    fleet = _inline_fleet(path, data, fleet_path)
+    data = {k: v for k, v in data.items() if k != "fleet"}
     if given:
-        data = dict(data)
         data["run"] = {**data.get("run", {}), **given}
     cfg = load_run_config(data)
-    if fleet_path is None:
+    if fleet is None and fleet_path is None:
         return resolve(cfg)
-    return resolve_fleet(cfg, load_fleet(fleet_path), given)
+    return resolve_fleet(cfg, fleet if fleet is not None else load_fleet(fleet_path), given)
 
 
 # [run] keys a fleet decides itself: a command-line value for them is refused, not ignored
@@ -382,6 +398,11 @@ def resolve(cfg: RunConfig) -> RunConfig:
     - worker: the speed calibration the world uses.
     """
     r = cfg.run
+    if r.source:
+        raise ConfigError(
+            f"run.source = {r.source!r}: a frame source needs a fleet (run.fleet or a [fleet] table; "
+            "the emulated rig has its own camera)"
+        )
     rep = dataclasses.replace
     world = cfg.world
     if world.physics_dt_s > r.frame_period_s or not math.isclose(
