@@ -153,8 +153,10 @@ def run_admin(
             cfg = rig_admin_config(fleet, vision_path) if run_cfg is None else run_cfg.admin
             frames_in = es.enter_context(open_source(source, cfg, fleet, world_poses, seed=settings.seed))
             # before the planes exist: the first frames compile the renderer's and vision's
-            # kernels, a second of silence a worker's handshake could fall into
-            warm_up(frames_in, cfg)
+            # kernels, a second of silence a worker's handshake could fall into (a recording's
+            # frames are the run's own: none is spent on it)
+            if source.partition(":")[0] not in ("video", "replay"):
+                warm_up(frames_in, cfg)
         hub = es.enter_context(
             LoopHub(
                 settings,
