@@ -132,22 +132,30 @@ def test_flock_run_refuses_what_only_the_other_rig_has(tmp_path, fleet_file) -> 
     assert not (tmp_path / "out").exists()
 
 
-def _camera_only_log(folder: Path, n: int = 3, frames: int = 60, period_s: float = 0.05) -> None:
+def _camera_only_log(
+    folder: Path, n: int = 3, frames: int = 60, period_s: float = 0.05, emulated: bool = False
+) -> None:
     """A fleet run's log as a real camera gives it: vision's poses of ``n`` robots milling on
-    a circle, no true poses (NaN), no true yaw offsets, every robot acknowledging STOP."""
+    a circle, no true poses (NaN), no true yaw offsets, every robot acknowledging STOP.
+    ``emulated``: the same as the emulated rig's log, the world's poses equal to vision's."""
     nan = np.full(n, np.nan)
     world = {"rig": "fleet", "fleet": "lab", "source": "daheng", "robot_ids": list(range(n)), "identities": [0, 4, 2]}
+    yaw = [math.nan] * n
+    if emulated:
+        world, yaw = {"robots": n, "clock": "realtime"}, [0.0] * n
     with RunLog(folder / "log.bin") as log:
-        log.write(start_record(1, n, "realtime", period_s, world, [math.nan] * n, math.nan, 0.075, {}))
+        log.write(start_record(1, n, "realtime", period_s, world, yaw, math.nan, 0.075, {}))
         log.write(ready_record(list(range(n))))
         t0 = time.monotonic_ns()
         for k in range(frames):
             a = 2 * np.pi * np.arange(n) / n + 0.05 * k
             xy = 0.4 * np.stack([np.cos(a), np.sin(a)], axis=1)
 
-            class Truth:  # a real camera's: nothing known
+            class Truth:  # a real camera's: nothing known (the emulated world's: vision's poses)
                 frame, scene_ns, wall_ns = k, int(k * period_s * 1e9), t0
                 positions, headings, speeds = np.full((n, 2), np.nan), nan, nan
+                if emulated:
+                    positions, headings, speeds = xy, a + np.pi / 2, np.zeros(n)
                 contacts = wall_contacts = 0
 
             class Track:
@@ -185,3 +193,17 @@ def test_a_camera_only_fleet_run_says_what_it_lacks(tmp_path) -> None:
     assert json.loads((tmp_path / "summary.json").read_text())["rig"] == rig
     run = load_run(tmp_path)
     assert np.isnan(run.true_xy).all() and run.n == 3
+
+
+def test_the_emulated_rigs_summary_says_what_a_fleet_lacks(tmp_path) -> None:
+    """The same log from the emulated rig: true poses and yaw offsets known, ``rig`` names
+    what only a fleet has; acknowledged STOPs alone do not count as stopped there (its BOLTs'
+    final state does)."""
+    _camera_only_log(tmp_path, emulated=True)
+    cfg = RunConfig(run=RunSettings(robots=3, clock="realtime", frame_period_s=0.05))
+    summary = write_outputs(tmp_path, cfg, {"stop_reason": "done"})
+    rig = summary["rig"]
+    assert rig["kind"] == "emulated" and rig["true_poses"] and rig["true_yaw_offsets"]
+    assert "host agents" in rig["not_on_this_rig"][0] and "only_on_the_emulated_rig" not in rig
+    assert summary["vision_accuracy"]["position_error_mm"]["max"] == pytest.approx(0.0, abs=1e-9)
+    assert summary["phase"] == "milling" and not summary["all_stopped"]
