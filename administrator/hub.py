@@ -582,7 +582,13 @@ class ControlServer:
                 events.append(Event("lost", rec.robot, rec, now))
         if now >= self._next_hb:
             for rec in self.workers.values():
-                if rec.state in ("hello", "ready"):
+                if rec.state == "hello":
+                    # CONFIG again until it is acknowledged: a worker whose ConfigAck was lost
+                    # (a rebind dropped the connection it was queued on) holds this epoch's
+                    # settings, never says HELLO again and would wait for a lease for ever; it
+                    # acknowledges a repeated CONFIG of its epoch, which changes nothing else
+                    self._config(rec)
+                elif rec.state == "ready":
                     self._send(rec.identity, Heartbeat(0, self.epoch, now, 0, ""))
             self._next_hb = now + int(s.heartbeat_ivl_s * NS)
         if now >= self._next_enable:

@@ -80,7 +80,7 @@ def plane():
     clock = Clock()
     made = []
 
-    def make(robots=(0, 1), **kw):
+    def make(robots=(0, 1), ack=True, **kw):
         server = ControlServer(
             ctx, f"inproc://control-{next(_eps)}", SETTINGS, SOCK, epoch=7, robots=robots, clock=clock, **kw
         )
@@ -89,6 +89,8 @@ def plane():
         for p in peers.values():
             p.hello()
         server.service(0.0)
+        if not ack:
+            return server, peers, clock
         for p in peers.values():
             assert any(isinstance(m, Config) for m in p.inbox())
             p.send(ConfigAck(p.robot, 7, p.session))
@@ -268,3 +270,25 @@ def test_after_a_freeze_a_worker_that_reconnected_is_heard_again(plane) -> None:
             s.close(0)
         server.close()
         ctx.term()
+
+
+def test_a_lost_config_ack_is_answered_with_config_until_one_arrives(plane) -> None:
+    # The worker took CONFIG, but its ConfigAck never arrived (a rebind dropped the connection
+    # it was queued on): it holds this epoch's settings, says HELLO no more, and heartbeats
+    # "no-enable". The administrator configures it again at every heartbeat until it answers.
+    server, peers, clock = plane(robots=(0,), ack=False)
+    peer = peers[0]
+    first = peer.inbox()
+    assert first and all(isinstance(m, Config) for m in first)
+    for _ in range(3):
+        serve_for(server, peers, clock, SETTINGS.heartbeat_ivl_s)
+        got = peer.inbox()
+        assert any(isinstance(m, Config) and m.epoch == 7 for m in got), got
+        assert not any(isinstance(m, Enable) for m in got)  # no lease to a worker not yet joined
+        assert server.workers[0].state == "hello"
+    peer.send(ConfigAck(0, 7, peer.session))
+    assert [e.kind for e in server.service(0.0)] == ["joined"]
+    peer.inbox()
+    serve_for(server, peers, clock, max(SETTINGS.heartbeat_ivl_s, SETTINGS.enable_ivl_s) + 0.05)
+    got = peer.inbox()
+    assert any(isinstance(m, Enable) for m in got) and not any(isinstance(m, Config) for m in got)
