@@ -8,11 +8,12 @@ robot's own geometry is in robot radii (``_r``); brightness in 10-bit digital nu
 
 from __future__ import annotations
 
+import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
-from shared.config import load_toml, setting, validate
+from shared.config import from_mapping, setting, validate
 from shared.errors import ConfigError
 from shared.lens import LENS_MODELS, check_coefficients
 from shared.palette import PaletteConfig
@@ -109,7 +110,9 @@ class VisionConfig:
     hue_outlier: float = setting(1e-3, lo=0.0, hi=1.0, doc="likelihood floor: a hue far from every colour")
     measured_hues_deg: tuple[float, ...] = ()
     colour_model: str = setting(
-        "", doc="a measured colour model file (flock calibrate colours): identity from it, not from hues"
+        "",
+        doc="a measured colour model file (flock calibrate colours; relative to this configuration's folder): "
+        "identity from it, not from hues",
     )
     contact_margin_px: float = setting(3.0, lo=0.0, hi=100.0)
     max_candidates: int = setting(512, lo=1, hi=100000)
@@ -241,9 +244,34 @@ class AdminConfig:
     panorama: PanoramaConfig = field(default_factory=PanoramaConfig)
 
 
+# the [admin] keys that name a file: (table, key)
+FILE_KEYS = (("vision", "colour_model"),)
+
+
+def files_beside(admin_table: dict[str, Any], folder: str | Path) -> dict[str, Any]:
+    """``admin_table`` (an ``[admin]`` table as read from a file in ``folder``) with every
+    relative file it names (:data:`FILE_KEYS`) made absolute against ``folder``: a
+    configuration means the files beside it, wherever the command runs and wherever a run
+    folder's copy of it is read."""
+    out = dict(admin_table)
+    for table, key in FILE_KEYS:
+        sub = out.get(table)
+        if isinstance(sub, dict) and isinstance(sub.get(key), str) and sub[key]:
+            named = Path(sub[key]).expanduser()
+            out[table] = {**sub, key: str(named if named.is_absolute() else (Path(folder) / named).resolve())}
+    return out
+
+
 def load_admin_config(path: str | Path | None) -> AdminConfig:
-    """The ``[admin]`` table of a TOML file (defaults for whatever it leaves out); ``None``
-    gives the defaults."""
+    """The ``[admin]`` table of a TOML file (defaults for whatever it leaves out; the files it
+    names relative to its folder, :func:`files_beside`); ``None`` gives the defaults."""
     if path is None:
         return AdminConfig()
-    return load_toml(path, AdminConfig, table="admin")
+    path = Path(path)
+    try:
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: no such configuration file") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path}: not valid TOML ({exc})") from None
+    return from_mapping(AdminConfig, files_beside(data.get("admin", {}), path.parent), prefix="admin.")

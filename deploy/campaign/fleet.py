@@ -38,6 +38,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from administrator.config import files_beside
 from deploy.campaign.grid import compare, complete_summary, prepare_folder
 from deploy.fleet.plan import dump_fleet, load_fleet
 from deploy.fleet.remote import fleet_op
@@ -88,7 +89,8 @@ def fleet_run_config(spec, rig: FleetCampaignRig, fleet, i: int, j: int) -> RunC
     ``config_toml`` is what identifies it: fleet, source, vision, tau)."""
     data: dict[str, Any] = {}
     if rig.vision is not None:
-        data["admin"] = tomllib.loads(Path(rig.vision).read_text(encoding="utf-8")).get("admin", {})
+        vision = Path(rig.vision)
+        data["admin"] = files_beside(tomllib.loads(vision.read_text(encoding="utf-8")).get("admin", {}), vision.parent)
     run: dict[str, Any] = {"duration_s": spec.duration_s, "fleet": FLEET_NAME, "source": rig.source}
     if not spec.keep_video:
         run.setdefault("video_every", 0)

@@ -29,7 +29,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from administrator.config import AdminConfig
+from administrator.config import AdminConfig, files_beside
 from administrator.live import LiveSettings
 from deploy.fleet.plan import fleet_from_mapping, load_fleet
 from deploy.fleet.vision import fleet_admin_config
@@ -326,6 +326,8 @@ def read_run_config(path: str | Path | None, overrides: dict[str, Any] | None = 
     fleet_path = _fleet_path(path, data, given)
     fleet = _inline_fleet(path, data, fleet_path)
     data = {k: v for k, v in data.items() if k != "fleet"}
+    if path is not None and isinstance(data.get("admin"), dict):
+        data["admin"] = files_beside(data["admin"], Path(path).parent)
     if given:
         data["run"] = {**data.get("run", {}), **given}
     cfg = load_run_config(data)
