@@ -8,6 +8,7 @@ on which batch, process or cluster worker computed it.
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -30,7 +31,22 @@ def run_rng(seed: int, run_id: int) -> np.random.Generator:
 
 def kernels():
     """The model's and the simulator's kernels, compiled (on the first call; cached on disk)."""
+    allow_overlap_checks()
     return compiled("shared.model.kernels", "sim.kernels")
+
+
+@functools.cache
+def allow_overlap_checks() -> None:
+    """Let LLVM's loop vectoriser check up to 1000 pairs of arrays for overlap at run time
+    (default 8): numba cannot tell it that a kernel's arrays never overlap, and the pair loop
+    (:func:`sim.kernels.pair_stage`) reads 8 rows and writes 12, so with the default it stays
+    scalar (2.6 times slower, measured alone). A process-wide LLVM setting; it only ever lets
+    more loops vectorise, and only matters while compiling (every compile of the simulator's
+    kernels goes through :func:`kernels`)."""
+    from numba.core import codegen
+
+    codegen.ll.set_option("", "-runtime-memory-check-threshold=1000")
+    codegen.ll.set_option("", "-vectorize-memory-check-threshold=1000")
 
 
 @dataclass
@@ -108,6 +124,7 @@ def simulate_from(
     now_count = np.zeros(n, dtype=np.int64)
     anc_half, anc_diff = np.zeros(n), np.zeros(n)
     head_cos, head_sin = np.zeros((n_runs, n)), np.zeros((n_runs, n))
+    head_wrap = np.zeros((n_runs, n))
     match = np.zeros(size + 1, dtype=np.int64)
     slot_trig = np.zeros((n, size, 4))
     edge_trig = np.zeros((n, size + 1, 5))
@@ -124,6 +141,13 @@ def simulate_from(
     anchor_out = np.zeros((n_runs, n_samples, 2) if record_state else (n_runs, 1, 2))
     disc_x, disc_y = np.zeros(n + 1), np.zeros(n + 1)
     scene_x, scene_y = np.zeros(n), np.zeros(n)
+    # The pair stage's scratch (sim.kernels.pair_stage), and each observer's sorted order.
+    discs = n + int(anchor_disc)
+    n_pairs = max(n * (discs - 1) - n * (n - 1) // 2, 1)
+    scene, head = np.zeros((2, n + 1, 1)), np.zeros((3, n, 1))
+    gathered, pairs = np.zeros((8, n_pairs)), np.zeros((12, n_pairs))
+    unsorted = np.zeros((2, size))
+    order = np.ascontiguousarray(np.broadcast_to(np.arange(size, dtype=np.int64), (n_runs, n, size)))
     noise_scale = params.k_noise * math.sqrt(cfg.dt_tu)
     guard = cfg.anchor.guard(cfg.dt_tu, cfg.speed)
     dog = np.zeros((n_runs, 2))  # each run's guard dog (placed on its first step)
@@ -174,6 +198,7 @@ def simulate_from(
             prev_th,
             head_cos,
             head_sin,
+            head_wrap,
             ring,
             ring_pos,
             ring_xy,
@@ -189,6 +214,12 @@ def simulate_from(
             edges_buf,
             scene_x,
             scene_y,
+            scene,
+            head,
+            gathered,
+            pairs,
+            order,
+            unsorted,
             out,
             o_px,
             o_py,

@@ -2,16 +2,214 @@
 
 Calls the model core's kernels (:mod:`shared.model.kernels`) for every agent, in exactly the
 order of :mod:`sim.reference`; only the bookkeeping (state arrays with the batch axis first,
-the delay ring buffer, in-loop metrics) lives here. Compiled by :func:`shared.compile.compiled`.
+the delay ring buffer, in-loop metrics) lives here, and the panoramas the agents perceive,
+computed as the model core's are but faster (:func:`pair_stage`, :func:`merge_pairs`: a
+vectorised pair loop, the sort started from last step's order; the same objects within an ulp
+or two, which keeps the agreement with the one-run loop at 1e-9). Compiled by
+:func:`shared.compile.compiled`.
 """
 
 from __future__ import annotations
 
 import math
 
-from shared.model.kernels import anchor_view_at, heading_rate, panoramas, perceive
+from shared.model.kernels import (
+    anchor_view_at,
+    heading_rate,
+    merge_circular,
+    panoramas,
+    perceive,
+    set_trig,
+    wrap_angle,
+)
 
 TWO_PI = 2.0 * math.pi
+PI = math.pi
+HALF_PI = 0.5 * math.pi
+QUARTER_PI = 0.25 * math.pi
+# Cephes' atan (S. Moshier): a rational approximation, 1.8e-16 relative on |x| <= 0.66.
+TAN_PI_8 = 0.41421356237309504880
+ATAN_MOREBITS = 6.123233995736765886130e-17
+ATAN_P = (
+    -8.750608600031904122785e-1,
+    -1.615753718733365076637e1,
+    -7.500855792314704667340e1,
+    -1.228866684490136173410e2,
+    -6.485021904942025371773e1,
+)
+ATAN_Q = (
+    2.485846490142306297962e1,
+    1.650270098316988542046e2,
+    4.328810604912902668951e2,
+    4.853903996359136964868e2,
+    1.945506571482613964425e2,
+)
+
+
+def fast_atan2(y, x):
+    """``atan2(y, x)`` in ``[-pi, pi]``, within 2 ulp of libm's (``tests/test_sim_speed_kernels.py``;
+    ``(0, 0)`` gives 0 like it), with no branch: every choice is a select, so a loop of it
+    vectorises (libm's atan2 and asin are calls, which a vector loop cannot hold).
+
+    Cephes' atan (S. Moshier) after reducing ``t = min / max`` of ``|x|, |y|`` to
+    ``|t| <= tan(pi / 8)`` (``t > tan(pi / 8)`` becomes ``(t - 1) / (t + 1)`` plus ``pi / 4``)."""
+    ax = abs(x)
+    ay = abs(y)
+    mx = ax if ax >= ay else ay
+    mn = ay if ax >= ay else ax
+    big = mn > TAN_PI_8 * mx
+    num = mn - mx if big else mn
+    den = mn + mx if big else mx
+    den = den if mx > 0.0 else 1.0
+    t = num / den
+    z = t * t
+    poly_p = (((ATAN_P[0] * z + ATAN_P[1]) * z + ATAN_P[2]) * z + ATAN_P[3]) * z + ATAN_P[4]
+    poly_q = ((((z + ATAN_Q[0]) * z + ATAN_Q[1]) * z + ATAN_Q[2]) * z + ATAN_Q[3]) * z + ATAN_Q[4]
+    r = t * (z * poly_p / poly_q) + t
+    r = r + (QUARTER_PI + 0.5 * ATAN_MOREBITS if big else 0.0)
+    r = (HALF_PI + ATAN_MOREBITS) - r if ay > ax else r
+    r = (PI + 2.0 * ATAN_MOREBITS) - r if x < 0.0 else r
+    return -r if y < 0.0 else r
+
+
+def wrap_near(x):
+    """:func:`shared.model.kernels.wrap_angle` of ``x`` in ``(-3 pi, 3 pi)``, the same number,
+    with selects instead of branches (vectorises)."""
+    y = x - TWO_PI if x >= PI else x
+    y = y + TWO_PI if x < -PI else y
+    return -PI if y >= PI else y
+
+
+def pair_stage(scene, head, n_obs, m, radius, gathered, out):
+    """Step one of the panoramas of ``B`` runs (the simulator passes one): every pair's two
+    intervals and their edges' directions, what :func:`shared.model.kernels.panoramas` computes
+    pair by pair, as one loop over every (pair, run) that vectorises: :func:`fast_atan2` stands
+    in for libm's atan2 and asin (calls, which a vector loop cannot hold), and the loop reads one
+    array and writes one, so the compiler's overlap checks run once per call (they need
+    :func:`sim.batch.allow_overlap_checks`) instead of once per pair.
+
+    ``scene``: ``(2, M, B)`` the discs' ``x, y``, observers first; ``head``: ``(3, N, B)`` each
+    observer's heading wrapped into ``[-pi, pi)`` (:func:`wrap_near` needs it so), its cos and
+    sin. ``gathered``: ``(8, P * B)`` scratch, ``P`` the pairs ``(i, j)``, ``i < j``, ``i < n_obs``
+    (:func:`pair_index`). Writes ``out`` ``(12, P * B)``, column ``pair * B + run``: rows 0-5
+    ``i``'s view of ``j``, rows 6-11 ``j``'s of ``i`` (meaningless when ``j >= n_obs``), each
+    ``(rise, fall, cos rise, sin rise, cos fall, sin fall)``: ``panoramas``'s numbers but for the
+    rises' last ulp or two (the edges' directions are the same arithmetic)."""
+    n_runs = scene.shape[2]
+    t = 0
+    for i in range(n_obs):
+        for j in range(i + 1, m):
+            both = j < n_obs
+            for b in range(n_runs):
+                gathered[0, t] = scene[0, j, b] - scene[0, i, b]
+                gathered[1, t] = scene[1, j, b] - scene[1, i, b]
+                gathered[2, t] = head[0, i, b]
+                gathered[3, t] = head[1, i, b]
+                gathered[4, t] = head[2, i, b]
+                gathered[5, t] = head[0, j, b] if both else 0.0
+                gathered[6, t] = head[1, j, b] if both else 1.0
+                gathered[7, t] = head[2, j, b] if both else 0.0
+                t += 1
+    r2 = radius * radius
+    total = t
+    for t in range(total):
+        dx = gathered[0, t]
+        dy = gathered[1, t]
+        d2 = dx * dx + dy * dy
+        d = math.sqrt(d2)
+        far = d2 > r2
+        apart = d2 > 0.0
+        root = math.sqrt(d2 - r2 if far else 0.0)
+        alpha = fast_atan2(radius, root) if far else HALF_PI
+        bearing = fast_atan2(dy, dx)
+        inv = d if apart else 1.0
+        ux = dx / inv if apart else 0.0
+        uy = dy / inv if apart else 0.0
+        sin_a = radius / d if far else 1.0
+        cos_a = root / d if far else 0.0
+        width = 2.0 * alpha
+        start = wrap_near(bearing - gathered[2, t] - alpha) if apart else -alpha
+        vx = ux * gathered[3, t] + uy * gathered[4, t] if apart else 1.0
+        vy = uy * gathered[3, t] - ux * gathered[4, t] if apart else 0.0
+        out[0, t] = start
+        out[1, t] = start + width
+        out[2, t] = vx * cos_a + vy * sin_a
+        out[3, t] = vy * cos_a - vx * sin_a
+        out[4, t] = vx * cos_a - vy * sin_a
+        out[5, t] = vy * cos_a + vx * sin_a
+        start = wrap_near(bearing + PI - gathered[5, t] - alpha) if apart else -alpha
+        vx = -ux * gathered[6, t] - uy * gathered[7, t] if apart else 1.0
+        vy = ux * gathered[7, t] - uy * gathered[6, t] if apart else 0.0
+        out[6, t] = start
+        out[7, t] = start + width
+        out[8, t] = vx * cos_a + vy * sin_a
+        out[9, t] = vy * cos_a - vx * sin_a
+        out[10, t] = vx * cos_a - vy * sin_a
+        out[11, t] = vy * cos_a + vx * sin_a
+
+
+def pair_index(i, j, m):
+    """Index of pair ``(i, j)``, ``i < j < m``, in :func:`pair_stage`'s order: row by row, row
+    ``i`` holding ``(i, i + 1) ... (i, m - 1)``."""
+    return i * (m - 1) - (i * (i - 1)) // 2 + (j - i - 1)
+
+
+def merge_pairs(pairs, b, n_runs, n_obs, m, rise, fall, count, slot_trig, edge_trig, work, order, unsorted):
+    """Steps two and three of run ``b``'s panoramas from :func:`pair_stage`'s ``pairs``: each
+    observer's intervals merged, and the objects' trig, into ``rise, fall, count, edge_trig`` as
+    :func:`shared.model.kernels.panoramas` writes them (``slot_trig`` ``(n_obs, K, 4)``,
+    ``work`` ``(3, K)`` int and ``unsorted`` ``(2, K)``: scratch).
+
+    The intervals go to the merge's insertion sort in ``order`` ``(n_obs, K)`` int, the order it
+    sorted them into last step (interval ``c`` is of disc ``c``, or ``c + 1`` from ``c = i`` on;
+    the identity at first), and this step's sorted order is left there: bearings move little
+    in a step, so the sort has next to nothing to move. A stable sort's result does not depend
+    on where it starts (but for exactly equal rises, a numerical accident), so the panoramas
+    are those of the disc order."""
+    slot = work[0]
+    rise_slot = work[1]
+    fall_slot = work[2]
+    intervals = m - 1
+    for i in range(n_obs):
+        for c in range(intervals):
+            if c < i:
+                t = pair_index(c, i, m) * n_runs + b
+                e = 6
+            else:
+                t = pair_index(i, c + 1, m) * n_runs + b
+                e = 0
+            unsorted[0, c] = pairs[e, t]
+            unsorted[1, c] = pairs[e + 1, t]
+            slot_trig[i, c, 0] = pairs[e + 2, t]
+            slot_trig[i, c, 1] = pairs[e + 3, t]
+            slot_trig[i, c, 2] = pairs[e + 4, t]
+            slot_trig[i, c, 3] = pairs[e + 5, t]
+        # Read in disc order above (the branch on c < i is then predictable), handed to the sort
+        # in last step's order here (a gather, no branch).
+        for q in range(intervals):
+            c = order[i, q]
+            rise[i, q] = unsorted[0, c]
+            fall[i, q] = unsorted[1, c]
+            slot[q] = c
+        # In place: the merge writes object k only after reading interval q >= k.
+        k = merge_circular(rise[i], fall[i], slot, intervals, rise[i], fall[i], rise_slot, fall_slot)
+        for q in range(intervals):
+            order[i, q] = slot[q]
+        count[i] = k
+        for q in range(k):
+            r = rise_slot[q]
+            f = fall_slot[q]
+            if r < 0:
+                c_lo = math.cos(rise[i, q])
+                s_lo = math.sin(rise[i, q])
+                c_hi = math.cos(fall[i, q])
+                s_hi = math.sin(fall[i, q])
+            else:
+                c_lo = slot_trig[i, r, 0]
+                s_lo = slot_trig[i, r, 1]
+                c_hi = slot_trig[i, f, 2]
+                s_hi = slot_trig[i, f, 3]
+            set_trig(edge_trig[i], q, c_lo, s_lo, c_hi, s_hi)
 
 
 def sample_metrics(px, py, th, count, rise, fall, radius):
@@ -152,6 +350,7 @@ def step_batch(
     prev_th,
     head_cos,
     head_sin,
+    head_wrap,
     ring,
     ring_pos,
     ring_xy,
@@ -167,6 +366,12 @@ def step_batch(
     edges_buf,
     scene_x,
     scene_y,
+    scene,
+    head,
+    gathered,
+    pairs,
+    order,
+    unsorted,
     out_metrics,
     out_px,
     out_py,
@@ -185,7 +390,10 @@ def step_batch(
     ``prev_half`` ``(B, N, K)`` the previous objects' half-width sines (kept from the terms'
     ``trig``, so no object's sine is computed twice); ``count, prev_count``: ``(B, N)`` int;
     ``has_prev``: ``(B,)`` int; ``prev_th``: ``(B, N)``. ``head_cos, head_sin``: ``(B, N)``
-    scratch, the cos and sin of each heading (set on entry, then kept from the integration).
+    scratch, the cos and sin of each heading (set on entry, then kept from the integration), and
+    ``head_wrap`` ``(B, N)`` the heading wrapped into ``[-pi, pi)``, the one the panoramas are
+    measured from: a milling agent's heading grows without bound, and every bearing taken from
+    it would need wrap_angle's slow path (a division and a floor, 8 % of the step, perf).
     Delay ring ``ring``: ``(B, max(delay_steps, 1), N, 4)``, write position ``ring_pos``: ``(B,)``.
     With ``p.delay_now`` (``delay_frame = "current"``) the ring holds the scene instead:
     ``ring_xy`` ``(B, max(delay_steps, 1), N + 1, 2)``, every agent's position and the
@@ -194,7 +402,12 @@ def step_batch(
     ``(N, K)``, ``now_count`` ``(N,)``: the current panoramas, for the opacity samples.
     Scratch: ``anc_half, anc_diff``: ``(N,)`` (the anchor's view, ``anchor_view_at``); ``match``:
     ``(N + 1,)`` int; ``slot_trig`` ``(N, K, 4)``, ``edge_trig`` ``(N, K + 1, 5)`` and ``work``
-    ``(3, K)`` int (the panoramas' edge trig); ``edges_buf``: ``(5, N + 1)``; ``scene_x, scene_y``: ``(N,)`` (the delayed scene's agents). Samples of the step ``s`` state, for ``(step0 + s) % sample_every == 0`` and ``step0 + s >= sample_from``
+    ``(3, K)`` int (the panoramas' edge trig); ``edges_buf``: ``(5, N + 1)``; ``scene_x, scene_y``: ``(N,)`` (the delayed scene's agents). The panoramas the agents perceive
+    are :func:`pair_stage` then :func:`merge_pairs` (``scene`` ``(2, N + 1, 1)``, ``head``
+    ``(3, N, 1)``, ``gathered`` ``(8, P)``, ``pairs`` ``(12, P)`` scratch, ``P`` the pairs of
+    ``N`` observers among ``N`` discs, ``N + 1`` with ``anchor_disc``; ``order`` ``(B, N, K)``
+    int each observer's intervals as the merge last sorted them, the identity at first, and
+    ``unsorted`` ``(2, K)`` scratch). Samples of the step ``s`` state, for ``(step0 + s) % sample_every == 0`` and ``step0 + s >= sample_from``
     (a sweep needs only its window's: samples cost a tenth of the run),
     go to ``out_metrics[b, j] = (P, M, O, collision agents)`` (``(B, S, 4)``) and, when
     ``record_state``, to ``out_px, out_py, out_th`` ``(B, S, N)``; ``j`` counts samples from
@@ -203,17 +416,17 @@ def step_batch(
     """
     n_runs = px.shape[0]
     n = px.shape[1]
+    m = n + 1 if anchor_disc else n
     written = 0
     scene_delay = p.delay_now != 0.0 and delay_steps > 0
-    # want_trig as runtime booleans, not the constants True and False: numba compiles a callee
-    # once per literal argument, and the two constants cost a second compile of
-    # scene_panoramas (6 to 9 s of a cold start, measured); non-literal booleans cost one.
-    trig_on = n >= 0
-    trig_off = not trig_on
+    # want_trig as a runtime boolean, not the constant False: numba compiles a callee once per
+    # literal argument (6 to 9 s of a cold start for a second scene_panoramas, measured).
+    trig_off = n < 0
     for b in range(n_runs):
         for i in range(n):
             head_cos[b, i] = math.cos(th[b, i])
             head_sin[b, i] = math.sin(th[b, i])
+            head_wrap[b, i] = wrap_angle(th[b, i])
     for b in range(n_runs):
         written = 0
         for s in range(n_steps):
@@ -252,26 +465,17 @@ def step_batch(
                 ring_xy[b, pos, n, 0] = ax
                 ring_xy[b, pos, n, 1] = ay
             if perceives:
-                scene_panoramas(
-                    sx,
-                    sy,
-                    h,
-                    head_cos[b],
-                    head_sin[b],
-                    n,
-                    sax,
-                    say,
-                    anchor_disc,
-                    disc_x,
-                    disc_y,
-                    radius,
-                    rise[b],
-                    fall[b],
-                    count[b],
-                    trig_on,
-                    slot_trig,
-                    edge_trig,
-                    work,
+                for i in range(n):
+                    scene[0, i, 0] = sx[i]
+                    scene[1, i, 0] = sy[i]
+                    head[0, i, 0] = head_wrap[b, i]
+                    head[1, i, 0] = head_cos[b, i]
+                    head[2, i, 0] = head_sin[b, i]
+                scene[0, n, 0] = sax
+                scene[1, n, 0] = say
+                pair_stage(scene, head, n, m, radius, gathered, pairs)
+                merge_pairs(
+                    pairs, 0, 1, n, m, rise[b], fall[b], count[b], slot_trig, edge_trig, work, order[b], unsorted
                 )
                 if p.anchor != 0.0:
                     for i in range(n):
@@ -284,7 +488,7 @@ def step_batch(
                     scene_panoramas(
                         x,
                         y,
-                        h,
+                        head_wrap[b],
                         head_cos[b],
                         head_sin[b],
                         n,
@@ -373,6 +577,7 @@ def step_batch(
                 sn = math.sin(h[i])
                 head_cos[b, i] = c
                 head_sin[b, i] = sn
+                head_wrap[b, i] = wrap_angle(h[i])
                 x[i] = x[i] + speed * dt * c
                 y[i] = y[i] + speed * dt * sn
     return written
@@ -498,5 +703,16 @@ def step_virtual(
         y[i] = y[i] + speed * dt * math.sin(h[i])
 
 
-KERNELS = ("sample_metrics", "guard_dog_step", "scene_panoramas", "step_batch", "step_virtual")
-INLINE = ("sample_metrics",)
+KERNELS = (
+    "fast_atan2",
+    "wrap_near",
+    "pair_index",
+    "pair_stage",
+    "merge_pairs",
+    "sample_metrics",
+    "guard_dog_step",
+    "scene_panoramas",
+    "step_batch",
+    "step_virtual",
+)
+INLINE = ("fast_atan2", "wrap_near", "pair_index", "pair_stage", "merge_pairs", "sample_metrics")
