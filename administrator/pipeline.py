@@ -94,9 +94,13 @@ class FrameResult:
 
 @dataclass
 class PipelineStats:
+    """Frames seen and processed, drops by reason, and the tracker's front/back flips so far
+    (:attr:`administrator.tracking.Tracker.heading_flips`: ``corrected``, ``unsettled``)."""
+
     frames: int = 0
     processed: int = 0
     drops: Counter = field(default_factory=Counter)
+    heading_flips: dict = field(default_factory=lambda: {"corrected": 0, "unsettled": 0})
 
 
 class Administrator:
@@ -153,6 +157,7 @@ class Administrator:
         timings = dict(det.timings_s)
         t0 = time.perf_counter()
         state = self.tracker.update(frame.capture_time_s, det)
+        self.stats.heading_flips = self.tracker.heading_flips
         n = state.ids.shape[0]
         vis = state.visible(self.cfg.panorama.include_coasting)
         xy_m = np.full((n, 2), np.nan)

@@ -77,6 +77,9 @@ def test_a_healthy_run_says_so_and_exits_0(runs):
     assert h["thresholds"]["min_rate_fraction"] == 0.8 and h["thresholds"]["max_robots_lost"] == 0
     assert h["degraded"] == []
     assert "health: ok (40.0 of 40 frames per scene second" in r["stdout"]
+    # the tracker's front/back flips reach the summary (clean frames: none left unsettled)
+    flips = r["summary"]["heading_flips"]
+    assert set(flips) == {"corrected", "unsettled"} and flips["unsettled"] == 0 and flips["corrected"] >= 0
 
 
 def test_a_degraded_run_exits_3_and_says_why(runs):

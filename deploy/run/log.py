@@ -369,6 +369,7 @@ def end_record(reason: str, counts: dict, hub, final: dict, vision_stats, output
             "frames": vision_stats.frames,
             "processed": vision_stats.processed,
             "drops": dict(vision_stats.drops),
+            "heading_flips": dict(vision_stats.heading_flips),
         },
         "outputs": outputs,
     }

@@ -527,6 +527,9 @@ def summarise(run: RunData, cfg, extra: dict | None = None) -> dict[str, Any]:
         if end
         else int(sum(1 for x in run.frames if x.get("dropped")))
     )
+    # front/back readings the tracker turned back (corrected) or could not settle (unsettled,
+    # taken as read): a run with unsettled ones had robots whose heading vision could not tell
+    out["heading_flips"] = (end.get("vision", {}) if end else {}).get("heading_flips")
     out["frames_missing_answers"] = int(sum(len(x.get("missing", [])) for x in run.frames))
     out["latency_ms"] = latency(run)
     delay = effective_delay(run, r.frame_period_s, cfg.world.dynamics.slew_rate_deg_s)
