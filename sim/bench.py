@@ -2,7 +2,7 @@
 
 Measured in one run, so the ratios hold on a noisy machine: agent-steps per second for
 N = 10, 40, 200 with the full model (occlusion, optic flow, anchor, delay), for the
-vectorised simulator in one process and in one process per core, and for the one-run loop
+vectorised simulator in one process and in one process per core (N = 10 and 200), and for the one-run loop
 over the model core's public API; peak memory; the projected wall time of ``--preset paper``.
 """
 
@@ -201,7 +201,7 @@ def run_bench(quick: bool = False, progress: Callable[[int, int, str], None] | N
     sizes = {10: (10, 100.0, 20.0), 40: (4, 50.0, 4.0), 200: (2, 10.0, 0.5)}
     if quick:
         sizes = {10: (4, 20.0, 5.0), 40: (2, 10.0, 1.0), 200: (1, 2.0, 0.2)}
-    total = 2 * len(sizes) + 3
+    total = 2 * len(sizes) + 4
     done = 0
 
     def step(name: str) -> None:
@@ -219,6 +219,9 @@ def run_bench(quick: bool = False, progress: Callable[[int, int, str], None] | N
     runs10, duration10, _ = sizes[10]
     step(f"N = 10 on {workers} cores")
     all_cores = parallel_rate(10, runs10, duration10, workers) if workers > 1 else vec["10"]
+    runs200, duration200, _ = sizes[200]
+    step(f"N = 200 on {workers} cores")
+    all_cores_200 = parallel_rate(200, runs200, duration200, workers) if workers > 1 else vec["200"]
     step("mixed reality")
     mixed = mixed_reality_ms(frames=50 if quick else 200)
     step("kernel split")
@@ -229,7 +232,7 @@ def run_bench(quick: bool = False, progress: Callable[[int, int, str], None] | N
         "agent_steps_per_s": vec,
         "loop_agent_steps_per_s": loop,
         "speedup_over_loop": {k: vec[k] / loop[k] for k in vec},
-        "agent_steps_per_s_all_cores": {"10": all_cores},
+        "agent_steps_per_s_all_cores": {"10": all_cores, "200": all_cores_200},
         "cores": workers,
         "paper_preset_agent_steps": PAPER_AGENT_STEPS,
         "paper_preset_projected_s": PAPER_AGENT_STEPS / all_cores,
