@@ -7,7 +7,7 @@ Per accepted panorama (the same sequence as :mod:`sim.reference` runs for one ag
    compensation, through :func:`shared.model.core.perceive`;
 2. the delay line (``model.delay_tu``, whole frames; the paper uses 0 on robots because the
    robots bring their own delay);
-3. ``desired += dt * rate + k_noise * sqrt(dt) * xi`` with ``dt`` from the scene clock;
+3. ``desired += dt * rate + noise_per_step(dt) * xi`` (``k_noise sqrt(dt)`` by default) with ``dt`` from the scene clock;
 4. the desired world heading becomes a BOLT heading through the robot's yaw offset, and the
    speed ``U`` a speed byte: ONE ``drive_with_heading`` command.
 
@@ -202,8 +202,8 @@ class Controller:
 
     def _turn(self, msg: PanoramaMsg, rate: float, dt_tu: float) -> Command:
         step = dt_tu * rate
-        if self.params.k_noise > 0:
-            step += self.params.k_noise * math.sqrt(dt_tu) * float(self.rng.standard_normal())
+        if self.params.k_noise > 0 and dt_tu > 0:
+            step += self.params.noise_per_step(dt_tu) * float(self.rng.standard_normal())
         self.desired = wrap_rad(self.desired + step)
         self._previous, self._previous_scene_ns, self._previous_heading = msg.panorama, msg.scene_ns, msg.heading_rad
         bolt = world_to_bolt_deg(self.desired, self.yaw_offset)

@@ -9,7 +9,6 @@ on which batch, process or cluster worker computed it.
 from __future__ import annotations
 
 import functools
-import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
@@ -139,7 +138,6 @@ def simulate_from(
     shape_state = (n_runs, n_samples, n) if record_state else (n_runs, 1, n)
     spx, spy, sth = np.zeros(shape_state), np.zeros(shape_state), np.zeros(shape_state)
     anchor_out = np.zeros((n_runs, n_samples, 2) if record_state else (n_runs, 1, 2))
-    disc_x, disc_y = np.zeros(n + 1), np.zeros(n + 1)
     scene_x, scene_y = np.zeros(n), np.zeros(n)
     # The pair stage's scratch (sim.kernels.pair_stage), and each observer's sorted order.
     discs = n + int(anchor_disc)
@@ -148,7 +146,7 @@ def simulate_from(
     gathered, pairs = np.zeros((8, n_pairs)), np.zeros((12, n_pairs))
     unsorted = np.zeros((2, size))
     order = np.ascontiguousarray(np.broadcast_to(np.arange(size, dtype=np.int64), (n_runs, n, size)))
-    noise_scale = params.k_noise * math.sqrt(cfg.dt_tu)
+    noise_scale = params.noise_per_step(cfg.dt_tu)
     guard = cfg.anchor.guard(cfg.dt_tu, cfg.speed)
     dog = np.zeros((n_runs, 2))  # each run's guard dog (placed on its first step)
     done = 0
@@ -181,8 +179,6 @@ def simulate_from(
             dog,
             params.anchor_radius_a * cfg.radius,
             anchor_disc,
-            disc_x,
-            disc_y,
             noise_scale,
             xi,
             every,

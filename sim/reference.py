@@ -10,7 +10,7 @@ Step ``n`` (state ``x_n, theta_n`` at ``t_n = n dt``):
 3. the terms pass through a delay line of ``tau / dt`` steps (zeros until it fills); with
    ``delay_frame = "current"`` the scene does instead: step ``n`` perceives every position of
    step ``n - tau / dt`` in the current body frame (no terms before that step);
-4. ``theta_{n+1} = theta_n + dt * rate + k_noise * sqrt(dt) * xi_n``;
+4. ``theta_{n+1} = theta_n + dt * rate + noise_per_step(dt) * xi_n`` (``k_noise sqrt(dt)`` by default);
 5. ``x_{n+1} = x_n + U dt e(theta_{n+1})`` (the heading just chosen is the one driven).
 
 Samples (metrics, and optionally the state) are taken of state ``n`` before the update when
@@ -19,7 +19,6 @@ Samples (metrics, and optionally the state) are taken of state ``n`` before the 
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -85,7 +84,7 @@ def run_reference(
     disc = anchor_seen_as in ("individual", "both")
     path = np.tile(np.asarray(anchor_xy, dtype=np.float64), (steps, 1)) if anchor_path is None else anchor_path
     samples: dict[str, list] = {k: [] for k in ("t", "pos", "th", "P", "M", "O", "C")}
-    noise_scale = params.k_noise * math.sqrt(dt_tu)
+    noise_scale = params.noise_per_step(dt_tu)
     dog = np.zeros(2)
     # delay_frame = "current": the delay holds the scene (positions, anchor), not the terms;
     # each agent perceives the scene of lag steps ago in its current body frame.

@@ -108,7 +108,7 @@ class VirtualFlock:
             head = np.asarray(start_h, dtype=np.float64).reshape(n)
         self._x, self._y = pos[:, 0].copy(), pos[:, 1].copy()
         self._h = head.copy()
-        self._noise_scale = params.k_noise * math.sqrt(self.dt)
+        self._noise_scale = params.noise_per_step(self.dt)
         self._prev = None  # per-agent previous panoramas, kept across robot counts
         self._prev_th = self._h.copy()
         self._ring = np.zeros((max(self.delay, 1), n, 4))

@@ -26,6 +26,7 @@ Variant = Literal["original", "avoidance", "anchor", "supplemented"]
 
 VARIANTS: tuple[str, ...] = ("original", "avoidance", "anchor", "supplemented")
 PAPER_DELAY_TU = 2.4  # median robot-in-the-loop delay, 600 ms at 4 a/s
+NOISE_STEPS = ("sqrt_dt", "per_step", "dt")  # readings of how k_eta enters a step (ModelParams.noise_step)
 
 
 @dataclass(frozen=True)
@@ -36,6 +37,12 @@ class ModelParams:
     k_par: float = setting(0.16, lo=-10.0, hi=10.0, doc="alignment gain k_parallel")
     k_anc: float = setting(0.005, lo=-10.0, hi=10.0, doc="anchor gain k_c")
     k_noise: float = setting(0.01, lo=0.0, hi=10.0, doc="heading noise k_eta (Wiener increment)")
+    noise_step: str = setting(
+        "sqrt_dt",
+        choices=NOISE_STEPS,
+        doc="how k_eta enters one step of dt: k_eta sqrt(dt) xi (a Wiener increment), k_eta xi per step, "
+        "or dt k_eta xi",
+    )
     blind_spot_eps: float = setting(1.0, lo=0.0, hi=1.0, doc="b(phi) = 1 + eps cos(phi)")
 
     avoidance: bool = setting(True, doc="invert attraction for near objects (A = avoid_strength)")
@@ -97,6 +104,15 @@ class ModelParams:
         if unknown:
             raise ConfigError(f"unknown model parameter {sorted(unknown)[0]}")
         return dataclasses.replace(self, **changes)
+
+    def noise_per_step(self, dt_tu: float) -> float:
+        """The standard deviation of one step's heading noise (rad) at a step of ``dt_tu``
+        (a/U): ``k_noise`` times ``sqrt(dt)``, ``1`` or ``dt`` (``noise_step``). The paper gives
+        ``k_eta`` but not how it enters a step; at ``dt = 0.1`` the three differ tenfold each."""
+        if dt_tu <= 0:
+            raise ConfigError(f"dt = {dt_tu!r}: must be > 0")
+        scale = {"sqrt_dt": math.sqrt(dt_tu), "per_step": 1.0, "dt": dt_tu}[self.noise_step]
+        return self.k_noise * scale
 
     def delay_steps(self, dt_tu: float) -> int:
         """The delay as a whole number of steps of ``dt_tu``; raises if it is not one."""
