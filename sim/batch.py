@@ -138,7 +138,6 @@ def simulate_from(
     shape_state = (n_runs, n_samples, n) if record_state else (n_runs, 1, n)
     spx, spy, sth = np.zeros(shape_state), np.zeros(shape_state), np.zeros(shape_state)
     anchor_out = np.zeros((n_runs, n_samples, 2) if record_state else (n_runs, 1, 2))
-    disc_x, disc_y = np.zeros(n + 1), np.zeros(n + 1)
     scene_x, scene_y = np.zeros(n), np.zeros(n)
     # The pair stage's scratch (sim.kernels.pair_stage), and each observer's sorted order.
     discs = n + int(anchor_disc)
@@ -180,8 +179,6 @@ def simulate_from(
             dog,
             params.anchor_radius_a * cfg.radius,
             anchor_disc,
-            disc_x,
-            disc_y,
             noise_scale,
             xi,
             every,

@@ -281,42 +281,6 @@ def guard_dog_step(dog, x, y, n, t, first, guard):
         dog[1] += dy / dist * guard[3]
 
 
-def scene_panoramas(
-    x,
-    y,
-    h,
-    cos_h,
-    sin_h,
-    n,
-    ax,
-    ay,
-    anchor_disc,
-    disc_x,
-    disc_y,
-    radius,
-    rise,
-    fall,
-    count,
-    want_trig,
-    slot_trig,
-    edge_trig,
-    work,
-):
-    """The ``n`` agents' panoramas of agents at ``x, y`` ``(N,)`` with headings ``h``; with
-    ``anchor_disc`` the anchor at ``(ax, ay)`` is one more disc among them (``disc_x, disc_y``:
-    ``(N + 1,)`` scratch). Writes ``rise, fall`` ``(N, K)`` and ``count`` ``(N,)``, and with
-    ``want_trig`` the objects' trig to ``edge_trig`` (:func:`shared.model.kernels.panoramas`)."""
-    if anchor_disc:
-        for i in range(n):
-            disc_x[i] = x[i]
-            disc_y[i] = y[i]
-        disc_x[n] = ax
-        disc_y[n] = ay
-        panoramas(disc_x, disc_y, h, cos_h, sin_h, n, radius, rise, fall, count, want_trig, slot_trig, edge_trig, work)
-    else:
-        panoramas(x, y, h, cos_h, sin_h, n, radius, rise, fall, count, want_trig, slot_trig, edge_trig, work)
-
-
 def step_batch(
     px,
     py,
@@ -333,8 +297,6 @@ def step_batch(
     dog,
     anchor_radius,
     anchor_disc,
-    disc_x,
-    disc_y,
     noise_scale,
     noise,
     sample_every,
@@ -385,7 +347,7 @@ def step_batch(
     ``anchor_xy``: ``(n_steps, 2)`` the anchor's position at each step (a moving anchor is a
     path), unless ``guard[0]`` (``(4,)``, :func:`guard_dog_step`): then the anchor is each
     run's guard dog, ``dog`` ``(B, 2)``, moved at the start of every step; with ``anchor_disc`` the anchor is also a static individual every agent sees among
-    its neighbours (a disc of the agents' radius; ``disc_x, disc_y``: ``(N + 1,)`` scratch).
+    its neighbours (a disc of the agents' radius).
     Panorama buffers ``rise, fall, prev_rise, prev_fall``: ``(B, N, K)``, and
     ``prev_half`` ``(B, N, K)`` the previous objects' half-width sines (kept from the terms'
     ``trig``, so no object's sine is computed twice); ``count, prev_count``: ``(B, N)`` int;
@@ -419,9 +381,6 @@ def step_batch(
     m = n + 1 if anchor_disc else n
     written = 0
     scene_delay = p.delay_now != 0.0 and delay_steps > 0
-    # want_trig as a runtime boolean, not the constant False: numba compiles a callee once per
-    # literal argument (6 to 9 s of a cold start for a second scene_panoramas, measured).
-    trig_off = n < 0
     for b in range(n_runs):
         for i in range(n):
             head_cos[b, i] = math.cos(th[b, i])
@@ -464,13 +423,27 @@ def step_batch(
                     ring_xy[b, pos, i, 1] = y[i]
                 ring_xy[b, pos, n, 0] = ax
                 ring_xy[b, pos, n, 1] = ay
+            for i in range(n):
+                head[0, i, 0] = head_wrap[b, i]
+                head[1, i, 0] = head_cos[b, i]
+                head[2, i, 0] = head_sin[b, i]
+            if sampled and scene_delay:
+                # Opacity is of the flock as it is, not as the agents last saw it. Before the
+                # perceived panoramas, which then take edge_trig over; the sort starts from and
+                # leaves an order that stays a permutation (the result does not depend on it).
+                for i in range(n):
+                    scene[0, i, 0] = x[i]
+                    scene[1, i, 0] = y[i]
+                scene[0, n, 0] = ax
+                scene[1, n, 0] = ay
+                pair_stage(scene, head, n, m, radius, gathered, pairs)
+                merge_pairs(
+                    pairs, 0, 1, n, m, now_rise, now_fall, now_count, slot_trig, edge_trig, work, order[b], unsorted
+                )
             if perceives:
                 for i in range(n):
                     scene[0, i, 0] = sx[i]
                     scene[1, i, 0] = sy[i]
-                    head[0, i, 0] = head_wrap[b, i]
-                    head[1, i, 0] = head_cos[b, i]
-                    head[2, i, 0] = head_sin[b, i]
                 scene[0, n, 0] = sax
                 scene[1, n, 0] = say
                 pair_stage(scene, head, n, m, radius, gathered, pairs)
@@ -484,28 +457,6 @@ def step_batch(
                         anc_diff[i] = c0
             if sampled:
                 if scene_delay:
-                    # Opacity is of the flock as it is, not as the agents last saw it.
-                    scene_panoramas(
-                        x,
-                        y,
-                        head_wrap[b],
-                        head_cos[b],
-                        head_sin[b],
-                        n,
-                        ax,
-                        ay,
-                        anchor_disc,
-                        disc_x,
-                        disc_y,
-                        radius,
-                        now_rise,
-                        now_fall,
-                        now_count,
-                        trig_off,
-                        slot_trig,
-                        edge_trig,
-                        work,
-                    )
                     pol, mill, opac, agents = sample_metrics(x, y, h, now_count, now_rise, now_fall, radius)
                 else:
                     pol, mill, opac, agents = sample_metrics(x, y, h, count[b], rise[b], fall[b], radius)
@@ -711,8 +662,7 @@ KERNELS = (
     "merge_pairs",
     "sample_metrics",
     "guard_dog_step",
-    "scene_panoramas",
     "step_batch",
     "step_virtual",
 )
-INLINE = ("fast_atan2", "wrap_near", "pair_index", "pair_stage", "merge_pairs", "sample_metrics")
+INLINE = ("fast_atan2", "wrap_near", "pair_index", "sample_metrics")
