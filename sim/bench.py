@@ -22,7 +22,7 @@ from shared.compile import compiled
 from shared.model.core import kernel_params
 from shared.model.params import interpretation, with_variant
 from shared.panorama import compute_panoramas
-from sim.batch import run_rng, simulate
+from sim.batch import kernels, run_rng, simulate
 from sim.config import InitialConditions, SimConfig
 from sim.reference import run_reference
 from sim.virtual import VirtualFlock
@@ -118,13 +118,28 @@ def mixed_reality_ms(virtual: int = 200, robots: int = 10, frames: int = 200, se
 
 def kernel_split_us(n: int = 10, reps: int = 100_000, seed: int = 0) -> dict[str, float]:
     """Where a step's time goes, one core: microseconds per step of ``n`` agents for the
-    panoramas (:func:`shared.model.kernels.panoramas`) and for every agent's terms
-    (:func:`~shared.model.kernels.perceive` against a previous panorama), each in a compiled
-    loop of ``reps`` calls, next to the whole vectorised step (:func:`vectorised_rate`)."""
+    model core's panoramas (:func:`shared.model.kernels.panoramas`, what the administrator
+    runs), the simulator's (:func:`sim.kernels.pair_stage` then :func:`~sim.kernels.merge_pairs`,
+    key ``sim_panoramas_us``) and every agent's terms (:func:`~shared.model.kernels.perceive`
+    against a previous panorama), each in a compiled loop of ``reps`` calls, next to the whole
+    vectorised step (:func:`vectorised_rate`); ``rest_us`` is what the step spends besides the
+    simulator's panoramas and the terms."""
     import numba
 
     k = compiled("shared.model.kernels")
     pan, perc = k.panoramas, k.perceive
+    ks = kernels()
+    stage, merge = ks.pair_stage, ks.merge_pairs
+
+    @numba.njit(cache=False, _nrt=False, error_model="numpy")
+    def loop_sim_panoramas(
+        scene, head, gathered, pairs, reps, rise, fall, count, slot_trig, edge_trig, work, order, unsorted
+    ):  # pragma: no cover
+        n_obs = head.shape[1]
+        for _ in range(reps):
+            stage(scene, head, n_obs, n_obs, 1.0, gathered, pairs)
+            merge(pairs, 0, 1, n_obs, n_obs, rise, fall, count, slot_trig, edge_trig, work, order, unsorted)
+        return count[0]
 
     @numba.njit(cache=False, _nrt=False)
     def loop_panoramas(px, py, h, ch, sh, reps, rise, fall, count, slot_trig, edge_trig, work):  # pragma: no cover
@@ -174,6 +189,19 @@ def kernel_split_us(n: int = 10, reps: int = 100_000, seed: int = 0) -> dict[str
     t = time.perf_counter()
     loop_panoramas(px, py, h, ch, sh, reps, rise, fall, count, slot_trig, edge_trig, work)
     panoramas = (time.perf_counter() - t) / reps * 1e6
+    scene, head = np.zeros((2, n + 1, 1)), np.zeros((3, n, 1))
+    scene[0, :n, 0], scene[1, :n, 0] = px, py
+    head[0, :, 0], head[1, :, 0], head[2, :, 0] = np.array([k.wrap_angle(a) for a in h]), ch, sh
+    n_pairs = max(n * (n - 1) // 2, 1)
+    gathered, pairs = np.zeros((8, n_pairs)), np.zeros((12, n_pairs))
+    order, unsorted = np.ascontiguousarray(np.broadcast_to(np.arange(n), (n, n))), np.zeros((2, n))
+    s_rise, s_fall, s_count = np.zeros((n, n)), np.zeros((n, n)), np.zeros(n, np.int64)
+    sim_args = (scene, head, gathered, pairs)
+    sim_bufs = (s_rise, s_fall, s_count, slot_trig, np.zeros((n, n + 1, 5)), work, order, unsorted)
+    loop_sim_panoramas(*sim_args, 1, *sim_bufs)
+    t = time.perf_counter()
+    loop_sim_panoramas(*sim_args, reps, *sim_bufs)
+    sim_panoramas = (time.perf_counter() - t) / reps * 1e6
     p = kernel_params(_params())
     match, eb = np.zeros(n + 1, np.int64), np.zeros((5, n + 1))
     phalf = np.zeros((n, n))
@@ -188,9 +216,10 @@ def kernel_split_us(n: int = 10, reps: int = 100_000, seed: int = 0) -> dict[str
         "agents": n,
         "objects_per_panorama": float(count.mean()),
         "panoramas_us": panoramas,
+        "sim_panoramas_us": sim_panoramas,
         "terms_us": terms,
         "whole_step_us": whole,
-        "rest_us": whole - panoramas - terms,
+        "rest_us": whole - sim_panoramas - terms,
     }
 
 
