@@ -145,7 +145,10 @@ def simulate_from(
     scene, head = np.zeros((2, n + 1, 1)), np.zeros((3, n, 1))
     gathered, pairs = np.zeros((8, n_pairs)), np.zeros((12, n_pairs))
     unsorted = np.zeros((2, size))
-    order = np.ascontiguousarray(np.broadcast_to(np.arange(size, dtype=np.int64), (n_runs, n, size)))
+    # a fresh writable array: ascontiguousarray of a broadcast view with every repeated axis of
+    # length 1 (one run of one agent) would return the read-only view itself
+    order = np.empty((n_runs, n, size), dtype=np.int64)
+    order[...] = np.arange(size, dtype=np.int64)
     noise_scale = params.noise_per_step(cfg.dt_tu)
     guard = cfg.anchor.guard(cfg.dt_tu, cfg.speed)
     dog = np.zeros((n_runs, 2))  # each run's guard dog (placed on its first step)
