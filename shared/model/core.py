@@ -72,6 +72,7 @@ def _kernel_params(params: ModelParams) -> KernelParams:
         k_div=f(params.k_div),
         blind_half=f(0.5 * params.blind_sector_rad),
         delay_now=f(params.delay_frame == "current"),
+        inverse_width=f(params.neighbour_distance == "inverse_width"),
     )
 
 

@@ -54,6 +54,7 @@ KernelParams = namedtuple(
         "k_div",
         "blind_half",
         "delay_now",
+        "inverse_width",
     ],
 )
 
@@ -329,11 +330,16 @@ def distance_over_radius(width, wide_formula):
     ``wide_formula == 0`` an object wider than ``pi`` is taken at contact distance (``R = a``).
     A full panorama is at contact distance in both readings.
     """
-    return distance_from_half_sine(width, math.sin(0.5 * width), wide_formula)
+    return distance_from_half_sine(width, math.sin(0.5 * width), wide_formula, 0.0)
 
 
-def distance_from_half_sine(width, sin_half, wide_formula):
-    """:func:`distance_over_radius` given ``sin(width / 2)`` already computed."""
+def distance_from_half_sine(width, sin_half, wide_formula, inverse_width):
+    """:func:`distance_over_radius` given ``sin(width / 2)`` already computed; with
+    ``inverse_width != 0`` the ``neighbour_distance = "inverse_width"`` reading instead,
+    ``R / a = 1 / width`` (the paper: R "inversely depends on this optical size"; 3.18 at
+    ``width = pi / 10``, under 1 for an object wider than a radian)."""
+    if inverse_width != 0.0:
+        return 1.0 / width
     if width >= PI and (wide_formula == 0.0 or width >= TWO_PI):
         return 1.0
     return 1.0 / sin_half
@@ -396,7 +402,7 @@ def attraction(rise, fall, k, trig, p):
     """Attraction with avoidance ``< sum_k R^p A(R) int b sin >`` over ``k`` objects."""
     total = 0.0
     for q in range(k):
-        r = distance_from_half_sine(fall[q] - rise[q], trig[q, 4], p.wide_formula)
+        r = distance_from_half_sine(fall[q] - rise[q], trig[q, 4], p.wide_formula, p.inverse_width)
         factor = 1.0
         if p.avoid != 0.0 and r < p.avoid_distance:
             factor = p.avoid_strength
@@ -503,8 +509,8 @@ def alignment(rise, fall, k, trig, prev_rise, prev_fall, prev_half_sine, k_prev,
             continue
         width = fall[q] - rise[q]
         width_prev = prev_fall[r] - prev_rise[r]
-        dist = distance_from_half_sine(width, trig[q, 4], p.wide_formula)
-        dist_prev = distance_from_half_sine(width_prev, prev_half_sine[r], p.wide_formula)
+        dist = distance_from_half_sine(width, trig[q, 4], p.wide_formula, p.inverse_width)
+        dist_prev = distance_from_half_sine(width_prev, prev_half_sine[r], p.wide_formula, p.inverse_width)
         flow = wrap_angle(0.5 * (rise[q] + fall[q]) - 0.5 * (prev_rise[r] + prev_fall[r])) / dt + own
         div = math.log(dist_prev / dist) / dt
         c_lo = trig[q, 0]
@@ -642,7 +648,7 @@ def perceive(
 
 def params_from_array(a):
     """The :class:`KernelParams` held in a float64 array ``a`` (its fields in order): how the
-    worker's :func:`perceive_edges` takes them, because numba types a 23-field tuple argument
+    worker's :func:`perceive_edges` takes them, because numba types a 24-field tuple argument
     field by field on every call (2.1 us, a quarter of a worker's model step) and an array in
     0.1 us. Every field is a float, so the kernels compute exactly as with the tuple."""
     return KernelParams(
@@ -669,6 +675,7 @@ def params_from_array(a):
         a[20],
         a[21],
         a[22],
+        a[23],
     )
 
 

@@ -83,6 +83,12 @@ class ModelParams:
     wide_objects: str = setting(
         "contact", choices=("contact", "formula"), doc="objects wider than pi: R = a (contact) or a / sin(dphi / 2)"
     )
+    neighbour_distance: str = setting(
+        "half_sine",
+        choices=("half_sine", "inverse_width"),
+        doc="a neighbour's apparent distance R from its angular width w: a / sin(w / 2) (exact for a disc), "
+        "or a / w (R 'inversely depends on this optical size'); the anchor's is a / sin(w / 2) in both",
+    )
     c_att: float = setting(0.8, lo=0.0, hi=1e3, doc="scale constant of the attraction term")
     c_par: float = setting(0.8, lo=0.0, hi=1e3, doc="scale constant of the alignment term")
     c_anc: float = setting(1.0, lo=0.0, hi=1e3, doc="scale constant of the anchor term")
