@@ -545,7 +545,8 @@ def _delay_scan(args: argparse.Namespace) -> int:
             print(
                 f"tau {s['tau']:g}: {counts}; {across}; schooling {s['schooling_fraction']:.0%}, "
                 f"milling {s['milling_fraction']:.0%} of the window; "
-                f"{s['switches_per_1000_tu']:.2f} switches per 1000 a/U ({s['runs_that_switched']} of {s['runs']} runs switched)"
+                f"{s['switches_per_1000_tu']:.2f} switches per 1000 a/U ({s['runs_that_switched']} of {s['runs']} runs switched); "
+                f"collisions {s['collisions_whole_run']:.1%} of the run"
             )
         print(f"table, summary and figure in {args.out}", file=sys.stderr)
     return 0

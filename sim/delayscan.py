@@ -11,7 +11,8 @@ does (:class:`shared.metrics.PhaseRule`: schooling, milling or neither), and cou
   samples labelled neither in between are skipped, so a passage through swarming between a
   mill and a school is one switch), over the whole run and per 1000 a/U;
 - the run's phase by the within-run rule, and whether the point's runs are bistable across
-  runs (:func:`sim.reproduction.bistable_across_runs`).
+  runs (:func:`sim.reproduction.bistable_across_runs`);
+- the share of the time in collision, over the window and over the whole run.
 
 Run ``r`` at every tau is driven by the same generator ``(seed, r)``: the taus differ only by
 the delay. One row per run in ``delay_scan.parquet`` / ``.csv`` (:data:`COLUMNS`), the
@@ -31,7 +32,7 @@ import numpy as np
 import pyarrow as pa
 
 from shared.errors import InputError
-from shared.metrics import PHASES, PhaseRule, classify, moving_average
+from shared.metrics import PHASES, PhaseRule, classify, collision_stats, moving_average
 from shared.model.params import ModelParams
 from sim.batch import simulate
 from sim.config import SimConfig
@@ -52,6 +53,8 @@ COLUMNS = (
     ("neither_fraction", pa.float64(), "fraction of the window labelled neither"),
     ("switches", pa.int64(), "milling <-> schooling changes over the whole run"),
     ("switches_per_1000_tu", pa.float64(), "switches per 1000 a/U of the whole run"),
+    ("collisions", pa.float64(), "fraction of the window's samples with a collision"),
+    ("collisions_whole_run", pa.float64(), "fraction of every sample from t = 0 with a collision"),
 )
 
 
@@ -99,6 +102,8 @@ def scan_tau(params: ModelParams, cfg: SimConfig, seed: int, repeats: int, tau: 
                 "neither_fraction": 1.0 - phase.schooling_fraction - phase.milling_fraction,
                 "switches": switches,
                 "switches_per_1000_tu": 1000.0 * switches / cfg.duration_tu,
+                "collisions": collision_stats(result.collision_agents[r, w]).time_fraction,
+                "collisions_whole_run": collision_stats(result.collision_agents[r]).time_fraction,
             }
         )
     return rows
@@ -166,6 +171,8 @@ def summarise(table: pa.Table) -> dict[str, dict[str, Any]]:
             "neither_fraction": float(np.mean([row["neither_fraction"] for row in runs])),
             "switches_per_1000_tu": float(np.mean([row["switches_per_1000_tu"] for row in runs])),
             "runs_that_switched": sum(row["switches"] > 0 for row in runs),
+            "collisions": float(np.mean([row["collisions"] for row in runs])),
+            "collisions_whole_run": float(np.mean([row["collisions_whole_run"] for row in runs])),
         }
     return out
 

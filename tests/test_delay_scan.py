@@ -51,8 +51,10 @@ def test_a_short_scan_writes_its_table_summary_and_figure(tmp_path: Path):
         assert s["counts"] == {p: n for p in s["counts"] if (n := [r["phase"] for r in runs].count(p))}
         assert s["bistable_within_runs"] == sum(r["phase"] == "bistable" for r in runs)
         assert s["switches_per_1000_tu"] == pytest.approx(np.mean([1000 * r["switches"] / 300 for r in runs]))
+        assert s["collisions_whole_run"] == pytest.approx(np.mean([r["collisions_whole_run"] for r in runs]))
         for r in runs:
             assert r["schooling_fraction"] + r["milling_fraction"] + r["neither_fraction"] == pytest.approx(1.0)
+            assert 0.0 <= r["collisions"] <= 1.0 and 0.0 <= r["collisions_whole_run"] <= 1.0
     # run r is the same generator at every delay: at tau 0 and 1.2 the runs differ only by the delay
     assert [r["run"] for r in rows] == [0, 1, 2, 0, 1, 2]
     assert (out / "delay_scan.png").stat().st_size > 10_000
