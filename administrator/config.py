@@ -8,12 +8,11 @@ robot's own geometry is in robot radii (``_r``); brightness in 10-bit digital nu
 
 from __future__ import annotations
 
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
-from shared.config import from_mapping, setting, validate
+from shared.config import from_mapping, read_toml, setting, validate
 from shared.errors import ConfigError
 from shared.lens import LENS_MODELS, check_coefficients
 from shared.palette import PaletteConfig
@@ -268,10 +267,5 @@ def load_admin_config(path: str | Path | None) -> AdminConfig:
     if path is None:
         return AdminConfig()
     path = Path(path)
-    try:
-        data = tomllib.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise ConfigError(f"{path}: no such configuration file") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{path}: not valid TOML ({exc})") from None
+    data = read_toml(path)
     return from_mapping(AdminConfig, files_beside(data.get("admin", {}), path.parent), prefix="admin.")

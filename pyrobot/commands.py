@@ -32,18 +32,14 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def build_config(args: argparse.Namespace):
-    import tomllib
 
     from pyrobot.worker import WorkerConfig
-    from shared.config import from_mapping, to_mapping
-    from shared.errors import ConfigError, InputError
+    from shared.config import from_mapping, read_toml, to_mapping
+    from shared.errors import InputError
 
     data: dict = {}
     if args.config is not None:
-        try:
-            data = tomllib.loads(args.config.read_text(encoding="utf-8")).get("worker", {})
-        except (OSError, tomllib.TOMLDecodeError) as exc:
-            raise ConfigError(f"{args.config}: {exc}") from None
+        data = read_toml(args.config).get("worker", {})
     base = dict(data)  # validated once, after the command line's overrides
     link = base["link"] = dict(base.get("link", {}))
     identity_given = "identity" in link

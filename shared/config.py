@@ -193,15 +193,25 @@ def to_mapping(obj: Any) -> dict[str, Any]:
     return out
 
 
-def load_toml(path: str | Path, cls: type[T], table: str | None = None) -> T:
-    """Read ``path`` (TOML) into ``cls``; ``table`` selects a sub-table such as ``"model"``."""
+def read_toml(path: str | Path, what: str = "configuration file") -> dict[str, Any]:
+    """The TOML file ``path`` as a dict; a missing file or bad TOML raises :class:`ConfigError`
+    naming the file (``what`` it is meant to be) and, for bad TOML, where."""
     path = Path(path)
     try:
-        data = tomllib.loads(path.read_text(encoding="utf-8"))
+        return tomllib.loads(path.read_text(encoding="utf-8"))
     except FileNotFoundError:
-        raise ConfigError(f"{path}: no such configuration file") from None
+        raise ConfigError(f"{path}: no such {what}") from None
+    except IsADirectoryError:
+        raise ConfigError(f"{path}: a folder, not a {what}") from None
+    except UnicodeDecodeError:
+        raise ConfigError(f"{path}: not text (a {what} is TOML)") from None
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path}: not valid TOML ({exc})") from None
+
+
+def load_toml(path: str | Path, cls: type[T], table: str | None = None) -> T:
+    """Read ``path`` (TOML) into ``cls``; ``table`` selects a sub-table such as ``"model"``."""
+    data = read_toml(path)
     if table is not None:
         data = data.get(table, {})
         return from_mapping(cls, data, prefix=table + ".")

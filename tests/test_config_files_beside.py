@@ -42,3 +42,19 @@ def test_a_bad_vision_file_is_refused_naming_it(tmp_path: Path) -> None:
     (tmp_path / "typo.toml").write_text("[admin.vision]\ncolour_modle = 'x'\n")
     with pytest.raises(ConfigError, match="colour_modle"):
         load_admin_config(tmp_path / "typo.toml")
+
+
+def test_every_configuration_reader_names_the_file_and_what_is_wrong(tmp_path: Path) -> None:
+    from shared.config import read_toml
+
+    (tmp_path / "bad.toml").write_text("x = [\n")
+    (tmp_path / "binary.toml").write_bytes(b"\xff\xfe\x00")
+    cases = {
+        tmp_path / "missing.toml": "missing.toml: no such markers file",
+        tmp_path / "bad.toml": "bad.toml: not valid TOML",
+        tmp_path / "binary.toml": "binary.toml: not text",
+        tmp_path: "a folder, not a markers file",
+    }
+    for path, words in cases.items():
+        with pytest.raises(ConfigError, match=words):
+            read_toml(path, "markers file")

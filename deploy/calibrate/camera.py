@@ -24,7 +24,6 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
-import tomllib
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -35,6 +34,7 @@ import tomli_w
 from administrator.config import AdminConfig, CalibrationConfig
 from administrator.frames import EndOfStream, Frame, FrameSource
 from administrator.pipeline import Administrator
+from shared.config import read_toml
 from shared.errors import ConfigError, DeadlineError, InputError
 from shared.lens import undistort_px
 from shared.palette import PaletteConfig
@@ -476,12 +476,7 @@ def load_markers(path: str | Path) -> tuple[str, list[FloorMarker]]:
     """``(dictionary name, markers)`` from a TOML file: ``dictionary = "DICT_4X4_100"`` and
     ``[[markers]]`` tables of ``id``, ``x_m``, ``y_m`` (the centre in the arena) and optional
     ``side_m`` (0.15) and ``angle_deg`` (0: the printed top towards the arena's +y)."""
-    try:
-        data = tomllib.loads(Path(path).read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise ConfigError(f"{path}: no such markers file") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{path}: not valid TOML ({exc})") from None
+    data = read_toml(path, "markers file")
     unknown = sorted(set(data) - {"dictionary", "markers"})
     if unknown:
         raise ConfigError(f"{path}: unknown key {unknown[0]!r} (known: dictionary, markers)")

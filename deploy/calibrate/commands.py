@@ -265,11 +265,10 @@ def _register_colours(csub) -> None:
 def camera_command(args) -> int:
     """``flock calibrate camera``."""
     import dataclasses
-    import tomllib
 
     from administrator.sources import read_image
     from deploy.calibrate.camera import calibrate_camera, calibrate_camera_sim, load_markers, write_calibration
-    from shared.config import from_mapping
+    from shared.config import from_mapping, read_toml
     from sim.camera.board import BoardSpec
     from sim.camera.config import RenderConfig
 
@@ -297,12 +296,7 @@ def camera_command(args) -> int:
     if args.sim:
         data: dict = {}
         if args.config is not None:
-            try:
-                data = tomllib.loads(args.config.read_text(encoding="utf-8"))
-            except FileNotFoundError:
-                raise ConfigError(f"{args.config}: no such configuration file") from None
-            except tomllib.TOMLDecodeError as exc:
-                raise ConfigError(f"{args.config}: not valid TOML ({exc})") from None
+            data = read_toml(args.config)
         render = from_mapping(RenderConfig, data.get("render", {}), prefix="render.")
         lens = render.lens
         if args.barrel is not None:

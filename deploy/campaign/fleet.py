@@ -33,7 +33,6 @@ from __future__ import annotations
 import dataclasses
 import math
 import shutil
-import tomllib
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -44,6 +43,7 @@ from deploy.fleet.plan import dump_fleet, load_fleet
 from deploy.fleet.remote import fleet_op
 from deploy.fleet.run import FLEET_NAME, FleetSupervisor
 from deploy.run.config import RunConfig, load_run_config, resolve_fleet
+from shared.config import read_toml
 from shared.errors import ConfigError, HardwareError, InputError
 from sim.world.client import WorldClient
 
@@ -90,7 +90,7 @@ def fleet_run_config(spec, rig: FleetCampaignRig, fleet, i: int, j: int) -> RunC
     data: dict[str, Any] = {}
     if rig.vision is not None:
         vision = Path(rig.vision)
-        data["admin"] = files_beside(tomllib.loads(vision.read_text(encoding="utf-8")).get("admin", {}), vision.parent)
+        data["admin"] = files_beside(read_toml(vision, "vision file").get("admin", {}), vision.parent)
     run: dict[str, Any] = {"duration_s": spec.duration_s, "fleet": FLEET_NAME, "source": rig.source}
     if not spec.keep_video:
         run.setdefault("video_every", 0)

@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -35,7 +34,7 @@ from deploy.fleet.plan import fleet_from_mapping, load_fleet
 from deploy.fleet.vision import fleet_admin_config
 from pyrobot.worker import WorkerConfig
 from shared.bolt import COMMAND_INTERVAL_S, TIME_UNIT_S
-from shared.config import dump_toml, from_mapping, setting, to_mapping, validate
+from shared.config import dump_toml, from_mapping, read_toml, setting, to_mapping, validate
 from shared.errors import ConfigError
 from shared.loop_settings import CLOCKS, LoopSettings
 from shared.model.params import PAPER_DELAY_TU
@@ -292,14 +291,7 @@ def _inline_fleet(path: str | Path | None, data: dict[str, Any], named: Path | N
 
 
 def _toml(path: str | Path | None) -> dict[str, Any]:
-    if path is None:
-        return {}
-    try:
-        return tomllib.loads(Path(path).read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise ConfigError(f"{path}: no such configuration file") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{path}: not valid TOML ({exc})") from None
+    return {} if path is None else read_toml(path)
 
 
 def run_fleet(path: str | Path | None, overrides: dict[str, Any] | None = None):

@@ -54,21 +54,14 @@ def _render_bench(args: argparse.Namespace) -> int:
 
 
 def _load(args: argparse.Namespace, max_id: int):
-    import tomllib
 
-    from shared.config import from_mapping
-    from shared.errors import ConfigError
+    from shared.config import from_mapping, read_toml
     from shared.palette import PaletteConfig
     from sim.camera.config import RenderConfig
 
     data: dict = {}
     if args.config is not None:
-        try:
-            data = tomllib.loads(args.config.read_text(encoding="utf-8"))
-        except FileNotFoundError:
-            raise ConfigError(f"{args.config}: no such configuration file") from None
-        except tomllib.TOMLDecodeError as exc:
-            raise ConfigError(f"{args.config}: not valid TOML ({exc})") from None
+        data = read_toml(args.config)
     render = from_mapping(RenderConfig, data.get("render", {}), prefix="render.")
     pal_data = dict(data.get("admin", {}).get("palette", {}))
     if "robots" not in pal_data:

@@ -27,14 +27,9 @@ def _world(args: argparse.Namespace) -> int:
 
     data: dict = {}
     if args.config is not None:
-        import tomllib
+        from shared.config import read_toml
 
-        from shared.errors import ConfigError
-
-        try:
-            data = tomllib.loads(args.config.read_text(encoding="utf-8")).get("world", {})
-        except (OSError, tomllib.TOMLDecodeError) as exc:
-            raise ConfigError(f"{args.config}: {exc}") from None
+        data = read_toml(args.config).get("world", {})
     base = dict(data)  # validated once, after the command line's overrides
     for key, value in (
         ("robots", args.robots),
