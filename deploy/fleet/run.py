@@ -41,12 +41,12 @@ from deploy.fleet.plan import Fleet, dump_fleet, load_fleet, plan
 from deploy.fleet.remote import fleet_op
 from deploy.processes import flock_argv
 from deploy.run.config import RunConfig
-from deploy.run.log import TEXT_LOG_NAME, TextLog, TextLogHandler
+from deploy.run.log import TEXT_LOG_NAME, TextLog, TextLogHandler, child_line
 from deploy.run.report import README_NAME, health_line, write_outputs
 from deploy.run.supervisor import EXIT_FAILED, Proc, exit_status
 from shared.config import dump_toml
 from shared.errors import DeadlineError, HardwareError, InputError
-from shared.logs import NO_CONSOLE, STDERR_LEVEL, format_line, levels, parse_line, set_levels
+from shared.logs import NO_CONSOLE, levels, set_levels
 from sim.world.client import WorldClient
 
 FLEET_NAME = "fleet.toml"
@@ -130,17 +130,7 @@ class FleetSupervisor:
             self.say(text)
 
     def _child_line(self, name: str, line: str) -> None:
-        if self.text_log is None:
-            return
-        rec = parse_line(line)
-        if rec is None:
-            if line.strip():
-                self.text_log.write(format_line(name, STDERR_LEVEL, "stderr", line))
-            return
-        self.text_log.write(line)
-        level = logging.getLevelName(rec["level"])
-        if isinstance(level, int) and level >= max(logging.WARNING, self.console_level):
-            self.say(f"{name}: {rec['level'].lower()}: {rec['message']}")
+        child_line(self.text_log, self.say, self.console_level, name, line)
 
     # -- the folder -----------------------------------------------------------------------
 

@@ -42,7 +42,7 @@ import msgpack
 import numpy as np
 
 from shared.errors import InputError
-from shared.logs import LineFormatter
+from shared.logs import STDERR_LEVEL, LineFormatter, format_line, parse_line
 from shared.wire import FrameAck
 
 # a run folder's layout: the log, the recorded camera frames (what `flock replay` reads)
@@ -405,6 +405,23 @@ class TextLog:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+def child_line(text_log: TextLog | None, say, console_level: int, name: str, line: str) -> None:
+    """One line of child ``name``'s stderr: into ``run.log`` (``text_log``; a line that is not a
+    log record goes in as that child's ``stderr`` record), and its warnings and worse, at or
+    above ``console_level``, to the terminal through ``say``."""
+    if text_log is None:
+        return
+    rec = parse_line(line)
+    if rec is None:
+        if line.strip():
+            text_log.write(format_line(name, STDERR_LEVEL, "stderr", line))
+        return
+    text_log.write(line)
+    level = logging.getLevelName(rec["level"])
+    if isinstance(level, int) and level >= max(logging.WARNING, console_level):
+        say(f"{name}: {rec['level'].lower()}: {rec['message']}")
 
 
 class TextLogHandler(logging.Handler):

@@ -58,12 +58,12 @@ from pathlib import Path
 from deploy.keys import make_run_keys, remove_run_keys, run_client_security
 from deploy.processes import ROOT, Child, flock_argv, stand_in_priority
 from deploy.run.config import RunConfig
-from deploy.run.log import TEXT_LOG_NAME, TextLog, TextLogHandler
+from deploy.run.log import TEXT_LOG_NAME, TextLog, TextLogHandler, child_line
 from deploy.run.report import README_NAME, health_line, write_outputs
 from shared.bolt import identity_pattern
 from shared.config import dump_toml, to_mapping
 from shared.errors import DeadlineError, HardwareError, InputError
-from shared.logs import LEVEL_ENV, NO_CONSOLE, PROCESS_ENV, STDERR_LEVEL, format_line, levels, parse_line, set_levels
+from shared.logs import LEVEL_ENV, NO_CONSOLE, PROCESS_ENV, levels, set_levels
 from shared.priority import check_fifo
 from sim.world.client import WorldClient
 
@@ -279,17 +279,7 @@ class Supervisor:
 
     def _child_line(self, name: str, line: str) -> None:
         """One line of child ``name``'s stderr, into run.log; its warnings to the terminal."""
-        rec = parse_line(line)
-        if self.text_log is None:
-            return
-        if rec is None:
-            if line.strip():
-                self.text_log.write(format_line(name, STDERR_LEVEL, "stderr", line))
-            return
-        self.text_log.write(line)
-        level = logging.getLevelName(rec["level"])
-        if isinstance(level, int) and level >= max(logging.WARNING, self.console_level):
-            self.say(f"{name}: {rec['level'].lower()}: {rec['message']}")
+        child_line(self.text_log, self.say, self.console_level, name, line)
 
     # -- start --------------------------------------------------------------------------------
 
