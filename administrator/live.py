@@ -56,7 +56,7 @@ import numpy as np
 from shared.bolt import TIME_UNIT_S
 from shared.config import setting, validate
 from shared.errors import ConfigError
-from shared.health import lost_reason, rate_reason, skipped_reason
+from shared.health import lost_reason, rate_reason, skipped_reason, tracked_reason
 from shared.metrics import PhaseRule, classify, collision_agents, milling, polarization
 from shared.priority import background_thread
 
@@ -703,17 +703,20 @@ def run_health(
     max_skipped_fraction: float,
     max_robots_lost: int,
     final: bool = False,
+    min_tracked_fraction: float = 0.0,
 ) -> dict:
-    """The run's health as the administrator knows it (``rate``: :meth:`FrameRate.figures`;
-    ``lost_robots``: robots not followed now), against the thresholds of ``[health]``:
-    ``{"degraded": [reasons], "lost_robots", "final"}``; ``final``: the run is over (the last
-    word is still ``summary.json`` ``health``, which also judges the tracked fraction)."""
+    """The run's health as the administrator knows it (``rate``: :meth:`FrameRate.figures`,
+    whose tracked fraction is judged against ``min_tracked_fraction``; ``lost_robots``: robots
+    not followed now), against the thresholds of ``[health]``: ``{"degraded": [reasons],
+    "lost_robots", "final"}``; ``final``: the run is over (the last word is still
+    ``summary.json`` ``health``, from the whole log)."""
     designed, achieved = rate["designed_fps"], rate["achieved_fps"]
     reasons = [
         None
         if achieved is None or not designed
         else rate_reason(achieved, rate["achieved_per"], designed, min_rate_fraction, "health.min_rate_fraction"),
         skipped_reason(rate["skipped_frames"], rate["skipped_fraction"], "the source's", max_skipped_fraction),
+        tracked_reason(rate.get("tracked_fraction"), min_tracked_fraction),
         lost_reason(lost_robots, "lost", max_robots_lost),
     ]
     degraded = [r for r in reasons if r is not None]

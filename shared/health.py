@@ -24,6 +24,14 @@ def skipped_reason(skipped: int, fraction: float, of: str, max_fraction: float) 
     return f"{skipped} frames skipped, {100 * fraction:.1f} % of {of} (health.max_skipped_fraction {max_fraction:g})"
 
 
+def tracked_reason(tracked_fraction: float | None, min_fraction: float) -> str | None:
+    """Vision saw fewer than ``min_fraction`` of the robot-frames (a NaN fraction counts as
+    below; ``None``: nothing to judge yet)."""
+    if tracked_fraction is None or tracked_fraction >= min_fraction:
+        return None
+    return f"vision tracked {100 * tracked_fraction:.1f} % of the robot-frames (health.min_tracked_fraction {min_fraction:g})"
+
+
 def lost_reason(robots: list[int], how: str, max_lost: int) -> str | None:
     """More than ``max_lost`` robots lost (``how``: "lost", "lost for good")."""
     if len(robots) <= max_lost:

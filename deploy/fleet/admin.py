@@ -445,7 +445,13 @@ class _FleetLive:
         lost = [r for r in self.robots if r not in hub.control.workers or hub.control.workers[r].state in WORKER_GONE]
         t = self.thresholds
         return run_health(
-            self.rate.figures(), lost, t.min_rate_fraction, t.max_skipped_fraction, t.max_robots_lost, final
+            self.rate.figures(),
+            lost,
+            t.min_rate_fraction,
+            t.max_skipped_fraction,
+            t.max_robots_lost,
+            final,
+            t.min_tracked_fraction,
         )
 
     def ended(self, hub) -> None:

@@ -121,7 +121,13 @@ class LiveFeed:
         h = self.cfg.health
         lost = sorted(inactive)
         return run_health(
-            self.rate.figures(), lost, h.min_rate_fraction, h.max_skipped_fraction, h.max_robots_lost, final
+            self.rate.figures(),
+            lost,
+            h.min_rate_fraction,
+            h.max_skipped_fraction,
+            h.max_robots_lost,
+            final,
+            h.min_tracked_fraction,
         )
 
     def flush(self, inactive: set[int]) -> None:

@@ -37,7 +37,7 @@ from deploy.run.log import FRAMES_DIR, LOG_NAME, Ack, LogReader, acks_of
 from shared.bolt import RADIUS_M, TIME_UNIT_S
 from shared.config import to_mapping
 from shared.errors import InputError
-from shared.health import lost_reason, rate_reason, skipped_reason
+from shared.health import lost_reason, rate_reason, skipped_reason, tracked_reason
 from shared.metrics import classify, collision_agents, collision_stats, milling, polarization
 from shared.wire import STATE_DRIVING
 
@@ -436,11 +436,7 @@ def health(run: RunData, cfg) -> dict[str, Any]:
             key = "health.min_lockstep_wall_fraction"
             degraded.append(rate_reason(wall_fps, "wall second", designed, h.min_lockstep_wall_fraction, key))
         degraded.append(skipped_reason(skipped, out["skipped_fraction"], "the world's", h.max_skipped_fraction))
-        if not tracked >= h.min_tracked_fraction:
-            degraded.append(
-                f"vision tracked {100 * tracked:.1f} % of the robot-frames "
-                f"(health.min_tracked_fraction {h.min_tracked_fraction:g})"
-            )
+        degraded.append(tracked_reason(tracked, h.min_tracked_fraction))
     degraded.append(lost_reason(lost["lost_for_good"], "lost for good", h.max_robots_lost))
     out["degraded"] = [x for x in degraded if x is not None]
     return out
