@@ -146,8 +146,9 @@ class LiveState:
       (:func:`shared.metrics.classify`) of the last :data:`PHASE_WINDOW_S` seconds of P, M;
       ``label`` ``None`` until two samples are in. Apart from ``phase``, the run's own state;
     - ``latency_history``: ``[[t_s, p50_ms, p99_ms, n], ...]``, capture -> command latency per
-      second of the run's clock (the health table's ``latency_ms`` sampled at each update), the
-      last :data:`LATENCY_BINS` seconds.
+      second of the run's clock, the last :data:`LATENCY_BINS` seconds: every acted frame's
+      (:meth:`add_latencies`), or, from a loop that does not report them, the health table's
+      ``latency_ms`` sampled at each update.
 
     The snapshot's own ``rate`` (:meth:`FrameRate.figures`) and ``run_health``
     (:func:`run_health`) are passed through."""
@@ -169,6 +170,7 @@ class LiveState:
         self._lost_since: dict[tuple[int, str], float] = {}
         self._latency: deque = deque(maxlen=LATENCY_BINS)
         self._latency_bin: tuple[int, list[float]] | None = None  # (second, samples ms) being filled
+        self._latency_fed = False  # the loop reports every frame's latencies (add_latencies)
 
     def update(self, snapshot: dict) -> None:
         m = snapshot.get("metrics")
@@ -234,13 +236,25 @@ class LiveState:
         res = classify(np.array([h[1] for h in rows]), np.array([h[2] for h in rows]), dt_tu, PhaseRule())
         return {"label": res.phase, "P_mean": _finite(res.P), "M_mean": _finite(res.M), "window_s": PHASE_WINDOW_S}
 
+    def add_latencies(self, t_s: float, samples_ms) -> None:
+        """The capture -> command latencies (ms) of the robots that acted on the frame at run
+        time ``t_s``: the plot's bins then hold every frame's, not one sample per page update.
+        From the loop's thread, as :meth:`update`."""
+        self._latency_fed = True
+        self._bin_latency(float(t_s), [float(x) for x in samples_ms])
+
     def _latency_of(self, t: float, robots: list[dict], health: dict) -> list[list]:
-        followed = {r["id"] for r in robots if r.get("status") not in WORKER_GONE}
-        samples = [
-            float(w["latency_ms"])
-            for w in health.get("robots", [])
-            if w.get("latency_ms") is not None and w.get("robot") in followed and w.get("state") not in WORKER_GONE
-        ]
+        if not self._latency_fed:
+            followed = {r["id"] for r in robots if r.get("status") not in WORKER_GONE}
+            samples = [
+                float(w["latency_ms"])
+                for w in health.get("robots", [])
+                if w.get("latency_ms") is not None and w.get("robot") in followed and w.get("state") not in WORKER_GONE
+            ]
+            self._bin_latency(t, samples)
+        return list(self._latency)
+
+    def _bin_latency(self, t: float, samples: list[float]) -> None:
         second = math.floor(t)
         if self._latency_bin is not None and self._latency_bin[0] != second:
             done, values = self._latency_bin
@@ -253,7 +267,6 @@ class LiveState:
         if self._latency_bin is None:
             self._latency_bin = (second, [])
         self._latency_bin[1].extend(samples)
-        return list(self._latency)
 
     def update_health(self, health: dict) -> None:
         """Replace the newest snapshot's health table (after the last frame)."""

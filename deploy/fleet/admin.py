@@ -65,9 +65,12 @@ class AckStats:
     """Running figures over the acknowledgements (``stale_acted`` counts every acted frame
     whose capture was older than the budget when its command went to the link)."""
 
-    def __init__(self, budget_s: float, latest_ms: dict[int, float] | None = None) -> None:
+    def __init__(
+        self, budget_s: float, latest_ms: dict[int, float] | None = None, samples_ms: list[float] | None = None
+    ) -> None:
         self.budget_ns = int(budget_s * NS)
         self.latest_ms = latest_ms  # robot -> its newest capture -> command (ms), for the live view
+        self.samples_ms = samples_ms  # every acted frame's capture -> command (ms), for the live plot
         self.acks = 0
         self.acted = 0
         self.stale_acted = 0
@@ -80,6 +83,8 @@ class AckStats:
             age = ack.queued_ns - ack.capture_ns
             if self.latest_ms is not None:
                 self.latest_ms[ack.robot] = age / 1e6
+            if self.samples_ms is not None:
+                self.samples_ms.append(age / 1e6)
             if age > self.budget_ns:
                 self.stale_acted += 1
             self.window.append(age / 1e6)
@@ -169,7 +174,11 @@ def run_admin(
             )
         )
         live = es.enter_context(_live_view(fleet, ids, lambda _source: stop.__setitem__("flag", True)))
-        stats = AckStats(settings.stale_budget_s, live.latency_ms if live is not None else None)
+        stats = AckStats(
+            settings.stale_budget_s,
+            live.latency_ms if live is not None else None,
+            live.latency_samples if live is not None else None,
+        )
         hub.control.on_ack = stats.on_ack
         recorder = None
         if source is not None:
@@ -430,6 +439,7 @@ class _FleetLive:
         self.fleet, self.robots, self.server = fleet, robots, server
         self.identities = fleet.identity_indices
         self.latency_ms: dict[int, float] = {}
+        self.latency_samples: list[float] = []  # the acknowledgements' latencies since the last frame (AckStats)
         self._next = 0.0
         self.clock = RunClock()  # the page says seconds since start: the camera's clock is not
         self.rate = FrameRate(1.0 / fleet.loop.frame_period_s, "wall second")
@@ -470,7 +480,11 @@ class _FleetLive:
         # the source's frame number (the world's snapshot, or the camera's frame): a gap is
         # frames this loop was too slow for
         number = res.snapshot.frame_id if isinstance(res.snapshot, FrameResult) else res.snapshot.frame
-        self.rate.frame(now, self.clock.seconds(frame.scene_ns), number, int(ok.sum()), len(self.robots))
+        run_s = self.clock.seconds(frame.scene_ns)
+        self.rate.frame(now, run_s, number, int(ok.sum()), len(self.robots))
+        samples, self.latency_samples[:] = list(self.latency_samples), []
+        if samples:
+            self.server.state.add_latencies(run_s, samples)
         if now < self._next:
             return
         self._next = now + 1.0 / self.fleet.live.update_hz

@@ -427,9 +427,13 @@ class LiveAdmin:
 
     def _take_acks(self) -> list:
         acks, self._acks[:] = list(self._acks), []
+        samples = []
         for a in acks:  # for the live view: capture -> command in the link, as summary.json counts it
             if a.queued_ns and a.capture_ns:
                 self._latency_ms[a.robot] = (a.queued_ns - a.capture_ns) / 1e6
+                samples.append(self._latency_ms[a.robot])
+        if self.live is not None:
+            self.live.latencies(samples)
         return [ack_row(a) for a in acks]
 
     def _wait_acks(self, seq: int, want: set[int]) -> set[int]:

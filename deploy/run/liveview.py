@@ -65,6 +65,7 @@ class LiveFeed:
         }
         self.server = es.enter_context(LiveServer(s, LiveState(info, s.history_points), request_stop))
         self.state: LiveState = self.server.state
+        self._held_s = 0.0  # run time of the frame held last (hold)
         tmp = folder / "live.json.tmp"
         tmp.write_text(
             json.dumps(
@@ -111,6 +112,7 @@ class LiveFeed:
         result, the panoramas ``pans`` sent to ``published``, a moving anchor and the virtual
         agents in m) for :meth:`flush`."""
         run_s = self.clock.seconds(snap.scene_ns)  # every frame passes here, frame 0 first: the run's start
+        self._held_s = run_s
         seen = int((np.isfinite(res.heading_m) & np.isfinite(res.xy_m).all(axis=1)).sum())
         # the world's frame counter: a gap is frames the pipeline was too slow for (realtime);
         # a snapshot without one (a stand-in world) counts none
@@ -129,6 +131,12 @@ class LiveFeed:
             final,
             h.min_tracked_fraction,
         )
+
+    def latencies(self, samples_ms: list[float]) -> None:
+        """The capture -> command latencies (ms) the acknowledgements of the frame held last
+        reported: into the page's latency plot, every frame's."""
+        if samples_ms:
+            self.state.add_latencies(self._held_s, samples_ms)
 
     def flush(self, inactive: set[int]) -> None:
         """Hand the page the frame held, if one is and an update is due (``inactive``: the
