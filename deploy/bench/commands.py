@@ -1,6 +1,6 @@
 """Benchmark commands: ``flock admin bench`` (vision on simulated frames), ``flock loop bench``
 and ``flock loop scale`` (closed-loop latency and scale), ``flock run-bench`` (the emulated rig's
-latency per stage). ``admin bench`` and ``loop ...`` join the groups ``administrator.commands`` and
+latency per stage), ``flock record-bench`` (the run's recorder at a camera's rate). ``admin bench`` and ``loop ...`` join the groups ``administrator.commands`` and
 ``deploy.fleet.commands`` made. Handlers import what they need themselves (``flock --help``
 stays fast)."""
 
@@ -98,6 +98,34 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--json", action="store_true")
     p.set_defaults(handler=_run_bench)
 
+    p = sub.add_parser(
+        "record-bench",
+        help="the run's recorder at a camera's rate: frames/s written, drops, MB/min",
+        description="Offers every frame to the run's recorder (camera/ of a run folder) at --rate "
+        "for --seconds, never waiting for room, while the loop's vision runs on each frame: frames "
+        "written and dropped, frames/s written, MB written per minute, how long an offer took and "
+        "how late the loop started its frames.",
+    )
+    p.add_argument(
+        "--format",
+        action="append",
+        choices=("rg10", "mono8", "bgr8"),
+        help="1920x1200 frames: rg10 (Bayer RG10, 16 bits a pixel), mono8, bgr8 (colour); repeat for "
+        "several (default: all three)",
+    )
+    p.add_argument("--rate", type=float, default=40.0, help="frames offered per second (default 40)")
+    p.add_argument("--seconds", type=float, default=10.0, help="seconds offered per format (default 10)")
+    p.add_argument(
+        "--layout",
+        choices=("raw", "png", "none"),
+        default="raw",
+        help="raw chunks (the recorder), png (the layout before) or none (the loop alone, no recorder)",
+    )
+    p.add_argument("--no-vision", action="store_true", help="the loop offers frames without running vision on them")
+    p.add_argument("--busy", type=int, default=0, help="processes spinning beside the loop (default 0)")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(handler=_record_bench)
+
 
 def _admin_bench(args: argparse.Namespace) -> int:
     from deploy.bench.vision import format_report, run_bench
@@ -137,4 +165,18 @@ def _run_bench(args: argparse.Namespace) -> int:
         args.camera_idle,
         args.world_idle,
         args.loop_fifo,
+    )
+
+
+def _record_bench(args: argparse.Namespace) -> int:
+    from deploy.bench.recording import record_bench_command
+
+    return record_bench_command(
+        args.format or ["rg10", "mono8", "bgr8"],
+        args.rate,
+        args.seconds,
+        args.layout,
+        not args.no_vision,
+        args.busy,
+        args.json,
     )
