@@ -38,6 +38,7 @@ from shared.palette import DEFAULT_COLOURS, PaletteConfig
 MAX_LINKS = 7  # a Linux Bluetooth controller: at most seven links per interface (the paper)
 _NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,63}")
 _BT_NAME = re.compile(r"[A-Za-z0-9 _.:-]{1,64}")
+WORLD_RELAY = "world"  # an adapter's relay on the emulated rig: the world flock run starts
 _RELAY = re.compile(r"tcp://([A-Za-z0-9_.:-]+|\[[0-9a-fA-F:]+\]):(\d{1,5})")
 
 
@@ -58,7 +59,9 @@ class AdapterSpec:
     its controller holds (at most 7); ``max_robots``: this adapter's planning limit instead of
     ``limits.per_adapter``; ``relay``: ``tcp://HOST:PORT`` when the adapter sits behind
     spherov2's TCP relay (its ``tcp_server`` on the host with the dongle) or is the simulated
-    world's emulated radio; empty: bleak on this adapter, on this host."""
+    world's emulated radio at a known address; ``"world"``: the relay of the emulated world
+    ``flock run`` starts itself (the emulated rig: every adapter of the fleet says so, every
+    host is local); empty: bleak on this adapter, on this host."""
 
     name: str = "hci0"
     capacity: int = setting(MAX_LINKS, lo=1, hi=MAX_LINKS)
@@ -70,12 +73,17 @@ class AdapterSpec:
         _name("name", self.name)
         if self.max_robots is not None and not 0 <= self.max_robots <= MAX_LINKS:
             raise ConfigError(f"max_robots = {self.max_robots!r}: must be 0..{MAX_LINKS}")
-        if self.relay:
+        if self.relay and self.relay != WORLD_RELAY:
             m = _RELAY.fullmatch(self.relay)
             if not m or not 1 <= int(m.group(2)) <= 65535:
                 raise ConfigError(f"relay = {self.relay!r}: expected tcp://HOST:PORT")
 
     def relay_host_port(self) -> tuple[str, int]:
+        if self.relay == WORLD_RELAY:
+            raise ConfigError(
+                f"relay = {WORLD_RELAY!r}: the emulated world's relay, which only flock run's emulated rig "
+                "starts (its address is chosen then); a host agent needs tcp://HOST:PORT"
+            )
         m = _RELAY.fullmatch(self.relay)
         assert m is not None  # checked in __post_init__
         return m.group(1).strip("[]"), int(m.group(2))
@@ -402,6 +410,12 @@ class Fleet:
     def keys_dir(self) -> Path:
         p = Path(self.security.keys)
         return p if p.is_absolute() else Path(self.base) / p
+
+    @property
+    def on_world(self) -> bool:
+        """Whether the robots are the emulated world's (an adapter's ``relay`` is ``"world"``):
+        the fleet is the emulated rig's (:func:`deploy.run.config.resolve_emulated`)."""
+        return any(a.relay == WORLD_RELAY for h in self.hosts for a in h.adapters)
 
     @property
     def curve(self) -> bool:

@@ -57,15 +57,13 @@ log = logging.getLogger(__name__)
 
 def run_fleet_copy(fleet: Fleet, path: Path, cfg: RunConfig) -> Path:
     """The run's fleet at ``path``: no administrator command (the run starts its own),
-    absolute key and live-token paths (it lives in the run folder), the run's gains."""
-    live = fleet.live
-    if live.token_file and not Path(live.token_file).is_absolute():
-        live = dataclasses.replace(live, token_file=str(Path(fleet.base) / live.token_file))
+    absolute key paths (it lives in the run folder), the run's gains and live view (``cfg.live``:
+    the run's ``[live]``, or the fleet's with its token file's path made absolute)."""
     copy = dataclasses.replace(
         fleet,
         administrator=dataclasses.replace(fleet.administrator, command=()),
         security=dataclasses.replace(fleet.security, keys=str(fleet.keys_dir.resolve())),
-        live=live,
+        live=cfg.live,
         loop=cfg.loop,
     )
     path.write_text(dump_fleet(copy), encoding="utf-8")

@@ -28,10 +28,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from administrator.calibration import Calibration
 from administrator.config import AdminConfig, files_beside
 from administrator.live import LiveSettings
-from deploy.fleet.plan import fleet_from_mapping, load_fleet
+from deploy.fleet.plan import WORLD_RELAY, Fleet, fleet_from_mapping, load_fleet
 from deploy.fleet.vision import fleet_admin_config
+from pyrobot.link import LinkConfig
 from pyrobot.worker import WorkerConfig
 from shared.bolt import COMMAND_INTERVAL_S, TIME_UNIT_S
 from shared.config import dump_toml, from_mapping, read_toml, setting, to_mapping, validate
@@ -108,10 +110,12 @@ class RunSettings:
       --fleet``), with frames from ``source`` (``daheng``, ``harvesters``, ``camera:INDEX``,
       ``video:PATH``, ``replay:DIR``, or ``world``: the emulated world drawn by the simulated
       camera). The
-      fleet file decides the robots, the loop (``[loop]``, ``[link]``, the gains unless
-      ``--k-att``/``--k-par`` are given) and the live view; this file's ``[admin]`` is vision's,
-      its ``[run]`` the duration, recording, video and stop settings, its ``[health]`` the
-      thresholds. ``""``: the emulated rig.
+      fleet file decides the robots and the loop (``[loop]``, ``[link]``, the gains unless
+      ``--k-att``/``--k-par`` are given); this file's ``[admin]`` is vision's, its ``[run]``
+      the duration, recording, video and stop settings, its ``[health]`` the thresholds, its
+      ``[live]`` (if it has one; else the fleet's) the live view. ``""``: the emulated rig, or
+      a fleet whose adapters are ``relay = "world"`` (the emulated rig described as a fleet:
+      docs/getting-started/emulated-rig.md).
     """
 
     robots: int = setting(10, lo=1, hi=36)
@@ -237,6 +241,9 @@ class RunConfig:
         return dump_toml(self.to_mapping())
 
 
+RUN_TABLES = ("run", "loop", "world", "admin", "render", "placement", "worker", "anchor", "virtual", "live", "health")
+
+
 def load_run_config(data: dict[str, Any]) -> RunConfig:
     """A :class:`RunConfig` from parsed TOML (unknown tables or keys raise ``ConfigError``)."""
     AdminConfig, WorkerConfig, RenderConfig, CameraPlacement, WorldConfig = _lazy_types()
@@ -255,7 +262,9 @@ def load_run_config(data: dict[str, Any]) -> RunConfig:
     }
     unknown = sorted(set(data) - set(known))
     if unknown:
-        raise ConfigError(f"unknown table [{unknown[0]}] (known: {', '.join(known)})")
+        raise ConfigError(
+            f"unknown table [{unknown[0]}] (known: {', '.join(known)}; a fleet's: {', '.join(FLEET_ONLY)})"
+        )
     worker = dict(data.get("worker", {}))
     worker.setdefault("robot", 0)
     parts = {
@@ -276,36 +285,71 @@ def _fleet_path(path: str | Path | None, data: dict[str, Any], given: dict[str, 
     return Path(path).parent / fleet_path if path is not None and not fleet_path.is_absolute() else fleet_path
 
 
+# A fleet file's top-level keys. In a run's TOML they describe the run's fleet in the same
+# file (one schema): [loop] and [live] are then the run's and the fleet's at once.
+FLEET_KEYS = tuple(f.name for f in dataclasses.fields(Fleet) if f.name != "base")
+FLEET_ONLY = tuple(k for k in FLEET_KEYS if k not in ("loop", "live"))
+
+
 def _inline_fleet(path: str | Path | None, data: dict[str, Any], named: Path | None):
-    """The ``[fleet]`` table of the run's TOML (the fleet file's tables under ``fleet.``), or
-    ``None``; relative paths in it are relative to the configuration's folder."""
+    """The fleet the run's TOML holds itself, or ``None``: its ``[fleet]`` table (the fleet
+    file's tables under ``fleet.``), or the fleet file's tables at its top level (``[[hosts]]``,
+    ``[[robots]]``, ``[administrator]``, ... beside ``[run]``; its ``[loop]`` and ``[live]``
+    the fleet's). Relative paths in it are relative to the configuration's folder."""
+    base = str(Path(path).parent) if path is not None else "."
+    top = [k for k in FLEET_ONLY if k in data]
     table = data.get("fleet")
-    if table is None:
+    if table is None and not top:
         return None
+    if table is not None and top:
+        raise ConfigError(f"[fleet] and {top[0]}: a run has one fleet (the [fleet] table or the fleet's tables)")
     if named is not None:
-        raise ConfigError(f"[fleet] and run.fleet = {str(named)!r}: a run has one fleet (the table or the file)")
+        what = "[fleet]" if table is not None else top[0]
+        raise ConfigError(f"{what} and run.fleet = {str(named)!r}: a run has one fleet (the tables or the file)")
+    if table is None:
+        return fleet_from_mapping({k: data[k] for k in FLEET_KEYS if k in data}, base)
     try:
-        return fleet_from_mapping(table, str(Path(path).parent) if path is not None else ".")
+        return fleet_from_mapping(table, base)
     except ConfigError as exc:
         raise ConfigError(f"[fleet]: {exc}") from None
+
+
+def _load_fleet(path: Path) -> Fleet:
+    """The fleet file ``path`` (:func:`deploy.fleet.plan.load_fleet`); one holding a run's
+    tables too is refused naming the table (it is a ``--config``: the run and its fleet)."""
+    data = read_toml(path)
+    run_tables = [k for k in data if k not in FLEET_KEYS and k in RUN_TABLES]
+    if run_tables:
+        raise ConfigError(
+            f"{path}: [{run_tables[0]}] is a run's table: give this file as --config (a run and its fleet "
+            "in one file), or the fleet's tables alone as --fleet"
+        )
+    return load_fleet(path)
 
 
 def _toml(path: str | Path | None) -> dict[str, Any]:
     return {} if path is None else read_toml(path)
 
 
-def run_fleet(path: str | Path | None, overrides: dict[str, Any] | None = None):
-    """The fleet a run's configuration names (a :class:`deploy.fleet.plan.Fleet`):
+def configured_fleet(path: str | Path | None, overrides: dict[str, Any] | None = None) -> Fleet | None:
+    """The fleet a run's configuration describes (a :class:`deploy.fleet.plan.Fleet`):
     ``overrides["fleet"]`` (the command line's, relative to the working directory), else
-    ``[run] fleet`` of ``path`` (relative to its folder), else its ``[fleet]`` table; ``None``:
-    the emulated rig."""
+    ``[run] fleet`` of ``path`` (relative to its folder), else its ``[fleet]`` table or its
+    top-level fleet tables; ``None``: none (the short form of the emulated rig)."""
     data = _toml(path)
     given = {k: v for k, v in (overrides or {}).items() if v is not None}
     named = _fleet_path(path, data, given)
     inline = _inline_fleet(path, data, named)
     if inline is not None:
         return inline
-    return None if named is None else load_fleet(named)
+    return None if named is None else _load_fleet(named)
+
+
+def run_fleet(path: str | Path | None, overrides: dict[str, Any] | None = None) -> Fleet | None:
+    """The fleet whose host agents run the run (:func:`configured_fleet`), or ``None``: the
+    emulated rig (no fleet, or a fleet whose robots are the emulated world's)."""
+    fleet = configured_fleet(path, overrides)
+    return None if fleet is None or fleet.on_world else fleet
 
 
 def read_run_config(path: str | Path | None, overrides: dict[str, Any] | None = None) -> RunConfig:
@@ -317,15 +361,22 @@ def read_run_config(path: str | Path | None, overrides: dict[str, Any] | None = 
     given = {k: v for k, v in (overrides or {}).items() if v is not None}
     fleet_path = _fleet_path(path, data, given)
     fleet = _inline_fleet(path, data, fleet_path)
-    data = {k: v for k, v in data.items() if k != "fleet"}
+    own = set(data)  # the tables the run's TOML has itself
+    one_file = fleet is not None and "fleet" not in data  # the fleet's tables beside the run's
+    data = {k: v for k, v in data.items() if k != "fleet" and k not in FLEET_ONLY}
     if path is not None and isinstance(data.get("admin"), dict):
         data["admin"] = files_beside(data["admin"], Path(path).parent)
+    written = dict(data.get("run", {}))
     if given:
         data["run"] = {**data.get("run", {}), **given}
     cfg = load_run_config(data)
     if fleet is None and fleet_path is None:
         return resolve(cfg)
-    return resolve_fleet(cfg, fleet if fleet is not None else load_fleet(fleet_path), given)
+    fleet = fleet if fleet is not None else _load_fleet(fleet_path)
+    if fleet.on_world:
+        own_loop = "loop" in own and not one_file
+        return resolve_emulated(cfg, fleet, given, written, own_live="live" in own, own_loop=own_loop)
+    return resolve_fleet(cfg, fleet, given, own_live="live" in own)
 
 
 # [run] keys a fleet decides itself: a command-line value for them is refused, not ignored
@@ -336,14 +387,15 @@ FLEET_DECIDES = {
 }
 
 
-def resolve_fleet(cfg: RunConfig, fleet, given: dict[str, Any] | None = None) -> RunConfig:
+def resolve_fleet(cfg: RunConfig, fleet, given: dict[str, Any] | None = None, own_live: bool = False) -> RunConfig:
     """The run on ``fleet`` (a :class:`deploy.fleet.plan.Fleet`): ``[run]`` takes the fleet's
     robots, realtime clock, frame period and seed, and its model's gains unless ``given`` (the
     command line's overrides) names ``k_att``/``k_par``, which then go into the fleet's model;
     ``[loop]`` is the fleet's; ``[admin]`` is vision's made to agree with the fleet
     (:func:`deploy.fleet.vision.fleet_admin_config`); ``[placement]`` is the camera's
-    calibration (where the simulated camera hangs for ``source = "world"``). Idempotent, so
-    the run folder's ``config.toml`` reads back to what ran."""
+    calibration (where the simulated camera hangs for ``source = "world"``); ``[live]`` is the
+    run's when its TOML has the table (``own_live``), else the fleet's. Idempotent, so the run
+    folder's ``config.toml`` reads back to what ran."""
     given = given or {}
     r = cfg.run
     for key, why in FLEET_DECIDES.items():
@@ -374,7 +426,161 @@ def resolve_fleet(cfg: RunConfig, fleet, given: dict[str, Any] | None = None) ->
     admin = fleet_admin_config(rep(fleet, loop=loop), cfg.admin)
     c = admin.calibration
     placement = CameraPlacement(metres_per_px=c.metres_per_px, origin_px=tuple(c.origin_px), y_up=c.y_up)
-    return rep(cfg, run=run, loop=loop, admin=admin, placement=placement, world=rep(cfg.world, robots=n))
+    live = cfg.live if own_live else fleet_live(fleet)
+    return rep(cfg, run=run, loop=loop, admin=admin, placement=placement, world=rep(cfg.world, robots=n), live=live)
+
+
+def fleet_live(fleet: Fleet):
+    """The fleet's ``[live]`` with its token file's path made absolute (it is relative to the
+    fleet file's folder)."""
+    live = fleet.live
+    if live.token_file and not Path(live.token_file).is_absolute():
+        live = dataclasses.replace(live, token_file=str(Path(fleet.base) / live.token_file))
+    return live
+
+
+# [run] keys the emulated fleet decides, with where: a value written for them in [run] that
+# disagrees is refused, not ignored (the command line's --seed, --k-att, --k-par still win)
+EMULATED_FLEET_DECIDES = {
+    "robots": "the fleet's [[robots]]",
+    "frame_period_s": "loop.frame_period_s",
+    "seed": "loop.seed",
+    "k_att": "loop.model.k_att",
+    "k_par": "loop.model.k_par",
+    "loop_fifo_priority": "agent.worker_fifo_priority",
+}
+
+
+def check_emulated_fleet(fleet: Fleet, name_prefix: str | None = None) -> str:
+    """Refuse what the emulated rig cannot be, naming the key: every host local and every
+    adapter the world's relay, robots ``i`` with id and identity ``i`` named as the world
+    names its BOLTs (``<prefix>000``, ``<prefix>001``, ... in the fleet's order), no known
+    yaw offsets or addresses (the world draws them from the seed). The world's name prefix."""
+    for i, h in enumerate(fleet.hosts):
+        for j, a in enumerate(h.adapters):
+            if a.relay != WORLD_RELAY:
+                raise ConfigError(
+                    f"hosts[{i}].adapters[{j}].relay = {a.relay!r}: a fleet's robots are all the emulated "
+                    f"world's (relay = {WORLD_RELAY!r}, the emulated rig) or none"
+                )
+        if h.runner != "local":
+            raise ConfigError(
+                f"hosts[{i}].runner = {h.runner!r}: the emulated rig's hosts are this machine (runner = 'local')"
+            )
+    if not fleet.robots:
+        raise ConfigError("robots = []: the emulated rig needs at least one robot")
+    first = fleet.robots[0].name
+    prefix = first[:-3] if name_prefix is None and first.endswith("000") else name_prefix
+    for i, r in enumerate(fleet.robots):
+        expected = f"{prefix or 'SB-E'}{i:03d}"
+        if r.name != expected:
+            raise ConfigError(
+                f"robots[{i}].name = {r.name!r}: the emulated world names its BOLTs <prefix>000, <prefix>001, "
+                f"... in the fleet's order (here {expected!r})"
+            )
+        for key, value in (("id", fleet.robot_id(i)), ("identity", fleet.identity_index(i))):
+            if value != i:
+                raise ConfigError(f"robots[{i}].{key} = {value!r}: on the emulated rig robot {i} has {key} {i}")
+        if r.yaw_offset_deg is not None:
+            raise ConfigError(
+                f"robots[{i}].yaw_offset_deg = {r.yaw_offset_deg!r}: the emulated world draws its yaw "
+                "offsets (world.yaw_offsets, from the seed); the worker measures them"
+            )
+        if r.address:
+            raise ConfigError(f"robots[{i}].address = {r.address!r}: the emulated world gives its BOLTs' addresses")
+    return prefix or "SB-E"
+
+
+def resolve_emulated(
+    cfg: RunConfig,
+    fleet: Fleet,
+    given: dict[str, Any] | None = None,
+    written: dict[str, Any] | None = None,
+    own_live: bool = False,
+    own_loop: bool = False,
+) -> RunConfig:
+    """The emulated rig described as a fleet (its hosts local, its adapters the world's relay;
+    :func:`check_emulated_fleet`), resolved as the short form (:func:`resolve`) would be:
+
+    - the fleet's ``[[robots]]`` are the world's BOLTs (their number and names);
+    - the fleet's ``[loop]`` is the loop: frame period, seed and gains (the command line's
+      ``--seed``, ``--k-att``, ``--k-par`` win); the clock is ``[run] clock`` (lockstep by
+      default: the emulated rig's);
+    - ``[palette]`` the identity colours; ``[arena]`` the world's half-width and the robots'
+      radius, and the anchor (``anchor_m``, when the model has one); ``[link]`` the workers'
+      link settings; ``agent.worker_fifo_priority`` the loop's FIFO priority; ``[live]`` the
+      live view unless the run's TOML has its own (``own_live``);
+    - the fleet's administrator, security, limits and the rest of ``[agent]`` are a real
+      fleet's; the emulated rig starts its own processes and keys on this machine.
+
+    ``given``: the command line's ``[run]`` overrides; ``written``: the ``[run]`` table as the
+    TOML wrote it (a value there the fleet decides otherwise is refused, naming both keys);
+    ``own_loop``: the TOML has a ``[loop]`` of its own besides the fleet's (refused)."""
+    given, written = given or {}, written or {}
+    prefix = check_emulated_fleet(fleet, cfg.world.name_prefix if cfg.world.name_prefix != "SB-E" else None)
+    if own_loop:
+        raise ConfigError("[loop]: on a fleet the loop is the fleet's [loop] (a run has one)")
+    for key in ("robots", "loop_fifo_priority"):
+        if key in given:
+            raise ConfigError(f"run.{key} = {given[key]!r}: on a fleet it is {EMULATED_FLEET_DECIDES[key]}")
+    if cfg.run.source:
+        raise ConfigError(
+            f"run.source = {cfg.run.source!r}: the fleet's robots are the emulated world's (relay = "
+            f"{WORLD_RELAY!r}), drawn by the emulated rig's own camera"
+        )
+    rep = dataclasses.replace
+    model = fleet.loop.model
+    decided = {
+        "robots": len(fleet.robots),
+        "frame_period_s": fleet.loop.frame_period_s,
+        "seed": given.get("seed", fleet.loop.seed),
+        "k_att": given.get("k_att", model.k_att),
+        "k_par": given.get("k_par", model.k_par),
+        "loop_fifo_priority": fleet.agent.worker_fifo_priority,
+    }
+    for key, where in EMULATED_FLEET_DECIDES.items():
+        if key in written and key not in given and written[key] != decided[key]:
+            raise ConfigError(f"run.{key} = {written[key]!r}: on a fleet it is {where} ({decided[key]!r})")
+    run = rep(cfg.run, fleet="", **decided)  # resolved, the short form: what the run folder keeps
+    radius = fleet.arena.radius_m
+    world = rep(cfg.world, arena_half_m=fleet.arena.half_m, radius_m=radius, name_prefix=prefix)
+    admin = cfg.admin
+    pano = rep(admin.panorama, robot_radius_m=radius)
+    if model.anchor:
+        anchor_px = tuple(float(v) for v in Calibration(admin.calibration).arena_to_px([fleet.arena.anchor_m])[0])
+        # the configured anchor is kept where the fleet's lands on it up to round-off, so the
+        # fleet form and the short form run bit for bit the same
+        if pano.anchor_px is None or max(abs(a - b) for a, b in zip(anchor_px, pano.anchor_px)) > 1e-6:
+            pano = rep(pano, anchor_px=anchor_px)
+    palette = rep(admin.palette, colours=tuple(tuple(c) for c in fleet.palette.colours), robots=len(fleet.robots))
+    admin = rep(admin, palette=palette, panorama=pano)
+    worker = cfg.worker
+    if fleet.link:
+        worker = rep(worker, link=from_mapping(LinkConfig, {**to_mapping(worker.link), **fleet.link}, prefix="link."))
+    live = cfg.live if own_live else fleet_live(fleet)
+    return resolve(rep(cfg, run=run, loop=fleet.loop, world=world, admin=admin, worker=worker, live=live))
+
+
+def emulated_fleet(robots: int, world=None) -> Fleet:
+    """The fleet the short form ``flock run --robots N`` stands for: one local host whose
+    adapter is the emulated world's relay, robots named as the world (``world``: a
+    :class:`~sim.world.config.WorldConfig`, its ``name_prefix``) names its BOLTs."""
+    world = world if world is not None else WorldConfig()
+    return fleet_from_mapping(
+        {
+            "name": "emulated",
+            "administrator": {"host": "local", "address": "127.0.0.1"},
+            "hosts": [
+                {
+                    "name": "local",
+                    "address": "127.0.0.1",
+                    "runner": "local",
+                    "adapters": [{"name": "world0", "relay": WORLD_RELAY}],
+                }
+            ],
+            "robots": [{"name": world.name(i)} for i in range(robots)],
+        }
+    )
 
 
 def resolve(cfg: RunConfig) -> RunConfig:
