@@ -74,6 +74,11 @@ class LoopSettings:
                 f"enable_lease_s = {self.enable_lease_s!r}: must exceed enable_ivl_s = "
                 f"{self.enable_ivl_s!r} or every lease lapses before it is renewed"
             )
+        if self.model.matching == "exact":
+            raise ConfigError(
+                "model.matching = 'exact': the exact optic flow needs the simulated kinematics, which a "
+                "robot does not have (a simulator option): use 'paper' or 'gated'"
+            )
         if self.model.delay_tu > 0:
             self.model.delay_steps(self.frame_period_s / TIME_UNIT_S)
 

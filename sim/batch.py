@@ -149,6 +149,13 @@ def simulate_from(
     # length 1 (one run of one agent) would return the read-only view itself
     order = np.empty((n_runs, n, size), dtype=np.int64)
     order[...] = np.arange(size, dtype=np.int64)
+    # The exact optic flow's buffers (matching = "exact"), a token size otherwise: untouched then.
+    exact = params.matching == "exact"
+    edge_disc = np.zeros((n, size + 1, 2) if exact else (1, 1, 2), dtype=np.int64)
+    rates = np.zeros((n, size + 1, 2) if exact else (n, 1, 2))
+    scene_v = np.zeros((2, n + 1))
+    ring_v = np.zeros((n_runs, max(delay, 1), n + 1, 2) if exact and scene_delay else (n_runs, 1, 1, 2))
+    anchor_prev = np.zeros((n_runs, 2))
     noise_scale = params.noise_per_step(cfg.dt_tu)
     guard = cfg.anchor.guard(cfg.dt_tu, cfg.speed)
     dog = np.zeros((n_runs, 2))  # each run's guard dog (placed on its first step)
@@ -225,6 +232,11 @@ def simulate_from(
             o_th,
             o_anchor,
             record_state,
+            edge_disc,
+            rates,
+            scene_v,
+            ring_v,
+            anchor_prev,
         )
         metrics[:, sample0 : sample0 + written] = out[:, :written]
         if record_state:

@@ -133,12 +133,14 @@ def kernel_split_us(n: int = 10, reps: int = 100_000, seed: int = 0) -> dict[str
 
     @numba.njit(cache=False, _nrt=False, error_model="numpy")
     def loop_sim_panoramas(
-        scene, head, gathered, pairs, reps, rise, fall, count, slot_trig, edge_trig, work, order, unsorted
+        scene, head, gathered, pairs, reps, rise, fall, count, slot_trig, edge_trig, work, order, unsorted, discs
     ):  # pragma: no cover
         n_obs = head.shape[1]
         for _ in range(reps):
             stage(scene, head, n_obs, n_obs, 1.0, gathered, pairs)
-            merge(pairs, 0, 1, n_obs, n_obs, rise, fall, count, slot_trig, edge_trig, work, order, unsorted)
+            merge(
+                pairs, 0, 1, n_obs, n_obs, rise, fall, count, slot_trig, edge_trig, work, order, unsorted, False, discs
+            )
         return count[0]
 
     @numba.njit(cache=False, _nrt=False)
@@ -170,6 +172,7 @@ def kernel_split_us(n: int = 10, reps: int = 100_000, seed: int = 0) -> dict[str
                     edge_trig[i],
                     True,
                     eb,
+                    edge_trig[i],  # the exact flow's rates, unread: the benched reading matches
                 )
                 acc += w[0]
         return acc
@@ -197,7 +200,8 @@ def kernel_split_us(n: int = 10, reps: int = 100_000, seed: int = 0) -> dict[str
     order, unsorted = np.ascontiguousarray(np.broadcast_to(np.arange(n), (n, n))), np.zeros((2, n))
     s_rise, s_fall, s_count = np.zeros((n, n)), np.zeros((n, n)), np.zeros(n, np.int64)
     sim_args = (scene, head, gathered, pairs)
-    sim_bufs = (s_rise, s_fall, s_count, slot_trig, np.zeros((n, n + 1, 5)), work, order, unsorted)
+    discs = np.zeros((n, n + 1, 2), np.int64)  # untouched: the bench runs matched flow
+    sim_bufs = (s_rise, s_fall, s_count, slot_trig, np.zeros((n, n + 1, 5)), work, order, unsorted, discs)
     loop_sim_panoramas(*sim_args, 1, *sim_bufs)
     t = time.perf_counter()
     loop_sim_panoramas(*sim_args, reps, *sim_bufs)

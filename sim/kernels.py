@@ -154,7 +154,9 @@ def pair_index(i, j, m):
     return i * (m - 1) - (i * (i - 1)) // 2 + (j - i - 1)
 
 
-def merge_pairs(pairs, b, n_runs, n_obs, m, rise, fall, count, slot_trig, edge_trig, work, order, unsorted):
+def merge_pairs(
+    pairs, b, n_runs, n_obs, m, rise, fall, count, slot_trig, edge_trig, work, order, unsorted, keep_discs, edge_disc
+):
     """Steps two and three of run ``b``'s panoramas from :func:`pair_stage`'s ``pairs``: each
     observer's intervals merged, and the objects' trig, into ``rise, fall, count, edge_trig`` as
     :func:`shared.model.kernels.panoramas` writes them (``slot_trig`` ``(n_obs, K, 4)``,
@@ -165,7 +167,11 @@ def merge_pairs(pairs, b, n_runs, n_obs, m, rise, fall, count, slot_trig, edge_t
     the identity at first), and this step's sorted order is left there: bearings move little
     in a step, so the sort has next to nothing to move. A stable sort's result does not depend
     on where it starts (but for exactly equal rises, a numerical accident), so the panoramas
-    are those of the disc order."""
+    are those of the disc order.
+
+    With ``keep_discs`` (the exact optic flow), ``edge_disc`` ``(n_obs, >= K, 2)`` int also gets
+    the disc of each object's rising and falling edge (``-1`` for a full panorama), for
+    :func:`exact_edge_rates`; without it ``edge_disc`` is not touched."""
     slot = work[0]
     rise_slot = work[1]
     fall_slot = work[2]
@@ -210,6 +216,40 @@ def merge_pairs(pairs, b, n_runs, n_obs, m, rise, fall, count, slot_trig, edge_t
                 c_hi = slot_trig[i, f, 2]
                 s_hi = slot_trig[i, f, 3]
             set_trig(edge_trig[i], q, c_lo, s_lo, c_hi, s_hi)
+            if keep_discs:
+                # interval c is of disc c below the observer's own index, of disc c + 1 from it on
+                edge_disc[i, q, 0] = r if r < i else r + 1
+                edge_disc[i, q, 1] = f if f < i else f + 1
+                if r < 0:
+                    edge_disc[i, q, 0] = -1
+                    edge_disc[i, q, 1] = -1
+
+
+def exact_edge_rates(scene, scene_v, i, k, edge_disc, radius, turn, rates):
+    """The exact optic flow of observer ``i``'s ``k`` objects: ``rates[q] = (rise', fall')``,
+    the body-frame angular rates (rad per time unit) of each object's edges, from the discs'
+    positions ``scene`` ``(2, M, 1)`` and velocities ``scene_v`` ``(2, M)``, the edges' discs
+    ``edge_disc`` ``(>= k, 2)`` (:func:`merge_pairs`) and the observer's own turning rate
+    ``turn``: ``beta' -+ alpha' - turn`` (:mod:`sim.exactflow` has the derivation). A full
+    panorama's picture and a coincident disc's do not move: 0."""
+    r2 = radius * radius
+    for q in range(k):
+        for e in range(2):
+            j = edge_disc[q, e]
+            if j < 0:
+                rates[q, e] = 0.0
+                continue
+            dx = scene[0, j, 0] - scene[0, i, 0]
+            dy = scene[1, j, 0] - scene[1, i, 0]
+            vx = scene_v[0, j] - scene_v[0, i]
+            vy = scene_v[1, j] - scene_v[1, i]
+            d2 = dx * dx + dy * dy
+            if d2 == 0.0:
+                rates[q, e] = 0.0
+                continue
+            beta = (dx * vy - dy * vx) / d2
+            alpha = -radius * (dx * vx + dy * vy) / (d2 * math.sqrt(d2 - r2)) if d2 > r2 else 0.0
+            rates[q, e] = (beta - alpha if e == 0 else beta + alpha) - turn
 
 
 def sample_metrics(px, py, th, count, rise, fall, radius):
@@ -340,6 +380,11 @@ def step_batch(
     out_th,
     out_anchor,
     record_state,
+    edge_disc,
+    rates,
+    scene_v,
+    ring_v,
+    anchor_prev,
 ):
     """Advance ``B`` runs by ``n_steps`` steps, in place.
 
@@ -374,6 +419,13 @@ def step_batch(
     go to ``out_metrics[b, j] = (P, M, O, collision agents)`` (``(B, S, 4)``) and, when
     ``record_state``, to ``out_px, out_py, out_th`` ``(B, S, N)``; ``j`` counts samples from
     the first sampled step of this call, and the anchor's position to ``out_anchor`` ``(B, S, 2)``.
+    With ``p.exact`` (``matching = "exact"``) the alignment's flow comes from the kinematics
+    instead of matching (:func:`exact_edge_rates`): ``edge_disc`` ``(N, K + 1, 2)`` int and
+    ``rates`` ``(N, K + 1, 2)`` scratch, ``scene_v`` ``(2, N + 1)`` the perceived discs'
+    velocities (an agent's is ``U e(theta)``, the one that brought it where it is; the anchor's,
+    its last step's displacement over ``dt``), ``ring_v`` ``(B, max(delay_steps, 1), N + 1, 2)``
+    the velocities beside ``ring_xy`` and ``anchor_prev`` ``(B, 2)`` the anchor's last position;
+    without it none of these is touched.
     Returns the number of samples written per run.
     """
     n_runs = px.shape[0]
@@ -381,6 +433,7 @@ def step_batch(
     m = n + 1 if anchor_disc else n
     written = 0
     scene_delay = p.delay_now != 0.0 and delay_steps > 0
+    exact = p.exact != 0.0
     for b in range(n_runs):
         for i in range(n):
             head_cos[b, i] = math.cos(th[b, i])
@@ -401,6 +454,25 @@ def step_batch(
                 ay = anchor_xy[s, 1]
             sampled = (step0 + s) % sample_every == 0 and step0 + s >= sample_from
             pos = ring_pos[b]
+            if exact:
+                # every disc's velocity now (row n: the anchor, 0 before it has moved once)
+                for i in range(n):
+                    scene_v[0, i] = speed * head_cos[b, i]
+                    scene_v[1, i] = speed * head_sin[b, i]
+                first = step0 + s == 0
+                scene_v[0, n] = 0.0 if first else (ax - anchor_prev[b, 0]) / dt
+                scene_v[1, n] = 0.0 if first else (ay - anchor_prev[b, 1]) / dt
+                anchor_prev[b, 0] = ax
+                anchor_prev[b, 1] = ay
+                if scene_delay:
+                    # the velocities of the scene perceived (delay_steps ago) in, this step's out
+                    for i in range(n + 1):
+                        vx = ring_v[b, pos, i, 0]
+                        vy = ring_v[b, pos, i, 1]
+                        ring_v[b, pos, i, 0] = scene_v[0, i]
+                        ring_v[b, pos, i, 1] = scene_v[1, i]
+                        scene_v[0, i] = vx
+                        scene_v[1, i] = vy
             # What the agents perceive this step: the scene now, or (scene_delay) the scene
             # of delay_steps ago, which the ring slot about to be overwritten holds.
             sx = x
@@ -438,7 +510,21 @@ def step_batch(
                 scene[1, n, 0] = ay
                 pair_stage(scene, head, n, m, radius, gathered, pairs)
                 merge_pairs(
-                    pairs, 0, 1, n, m, now_rise, now_fall, now_count, slot_trig, edge_trig, work, order[b], unsorted
+                    pairs,
+                    0,
+                    1,
+                    n,
+                    m,
+                    now_rise,
+                    now_fall,
+                    now_count,
+                    slot_trig,
+                    edge_trig,
+                    work,
+                    order[b],
+                    unsorted,
+                    False,
+                    edge_disc,
                 )
             if perceives:
                 for i in range(n):
@@ -448,7 +534,21 @@ def step_batch(
                 scene[1, n, 0] = say
                 pair_stage(scene, head, n, m, radius, gathered, pairs)
                 merge_pairs(
-                    pairs, 0, 1, n, m, rise[b], fall[b], count[b], slot_trig, edge_trig, work, order[b], unsorted
+                    pairs,
+                    0,
+                    1,
+                    n,
+                    m,
+                    rise[b],
+                    fall[b],
+                    count[b],
+                    slot_trig,
+                    edge_trig,
+                    work,
+                    order[b],
+                    unsorted,
+                    exact,
+                    edge_disc,
                 )
                 if p.anchor != 0.0:
                     for i in range(n):
@@ -475,6 +575,17 @@ def step_batch(
             for i in range(n):
                 rate = 0.0
                 if perceives:
+                    if exact and has_prev[b] != 0:
+                        exact_edge_rates(
+                            scene,
+                            scene_v,
+                            i,
+                            count[b, i],
+                            edge_disc[i],
+                            radius,
+                            wrap_angle(h[i] - prev_th[b, i]) / dt,
+                            rates[i],
+                        )
                     w_att, w_par, w_anc, w_div, n_matched = perceive(
                         rise[b, i],
                         fall[b, i],
@@ -493,6 +604,7 @@ def step_batch(
                         edge_trig[i],
                         True,
                         edges_buf,
+                        rates[i],
                     )
                     if delay_steps > 0 and not scene_delay:
                         d_att = ring[b, pos, i, 0]
@@ -621,6 +733,7 @@ def step_virtual(
                 trig,
                 False,
                 edges_buf,
+                trig,  # the exact flow's rates, never read: sim.virtual refuses matching = "exact"
             )
             if delay_steps > 0:
                 d_att = ring[pos, i, 0]
@@ -660,6 +773,7 @@ KERNELS = (
     "pair_index",
     "pair_stage",
     "merge_pairs",
+    "exact_edge_rates",
     "sample_metrics",
     "guard_dog_step",
     "step_batch",

@@ -10,6 +10,9 @@ Step ``n`` (state ``x_n, theta_n`` at ``t_n = n dt``):
 3. the terms pass through a delay line of ``tau / dt`` steps (zeros until it fills); with
    ``delay_frame = "current"`` the scene does instead: step ``n`` perceives every position of
    step ``n - tau / dt`` in the current body frame (no terms before that step);
+   with ``matching = "exact"`` the optic flow is the true kinematics' instead of matching's
+   (:func:`sim.exactflow.edge_rates`: each agent moves at ``U e(theta_n)``, the velocity that
+   brought it to ``x_n``; the anchor at its last step's displacement over ``dt``);
 4. ``theta_{n+1} = theta_n + dt * rate + noise_per_step(dt) * xi_n`` (``k_noise sqrt(dt)`` by default);
 5. ``x_{n+1} = x_n + U dt e(theta_{n+1})`` (the heading just chosen is the one driven).
 
@@ -26,8 +29,10 @@ import numpy as np
 from shared.errors import InputError
 from shared.metrics import collision_agents, milling, polarization
 from shared.model.core import DelayLine, Terms, perceive
+from shared.model.kernels import wrap_angle
 from shared.model.params import ModelParams
 from shared.panorama import compute_panoramas
+from sim.exactflow import edge_rates
 from sim.kernels import guard_dog_step
 
 
@@ -90,7 +95,19 @@ def run_reference(
     # each agent perceives the scene of lag steps ago in its current body frame.
     lag = params.delay_steps(dt_tu)
     scene_delay = params.delay_frame == "current" and lag > 0
-    scenes: list[tuple[np.ndarray, np.ndarray]] = []
+    scenes: list[tuple[np.ndarray, ...]] = []
+    exact = params.matching == "exact"
+    last_where = None
+
+    def rates_of(i: int, pan, xy: np.ndarray, where: np.ndarray, v: np.ndarray, v_anchor: np.ndarray) -> np.ndarray:
+        # observer i's edges' body-frame rates among every other disc of the perceived scene
+        others = np.arange(n) != i
+        discs_xy, discs_v = xy[others], v[others]
+        if disc:
+            discs_xy = np.vstack([discs_xy, where[None, :]])
+            discs_v = np.vstack([discs_v, v_anchor[None, :]])
+        turn = wrap_angle(float(theta[i] - previous_theta[i])) / dt_tu
+        return edge_rates(pan.edges, xy[i], v[i], float(theta[i]), turn, discs_xy, discs_v, radius)
 
     def view(xy: np.ndarray, where: np.ndarray) -> list:
         return compute_panoramas(
@@ -108,11 +125,17 @@ def run_reference(
         if guard is not None and guard[0] != 0.0:
             guard_dog_step(dog, x[:, 0], x[:, 1], n, step * dt_tu, step == 0, guard)
             where = dog.copy()
+        where = np.array(where, dtype=np.float64)
+        # the velocities of now: U e(theta_n) brought each agent to x_n
+        v_now = speed * np.stack([np.cos(theta), np.sin(theta)], axis=1)
+        v_anchor_now = np.zeros(2) if last_where is None else (where - last_where) / dt_tu
+        last_where = where
         if scene_delay:
-            scenes.append((x.copy(), np.array(where, dtype=np.float64)))
-            pans = view(*scenes.pop(0)) if len(scenes) > lag else None
+            scenes.append((x.copy(), where, v_now, v_anchor_now))
+            seen_scene = scenes.pop(0) if len(scenes) > lag else None
         else:
-            pans = view(x, where)
+            seen_scene = (x, where, v_now, v_anchor_now)
+        pans = view(seen_scene[0], seen_scene[1]) if seen_scene is not None else None
         if step % sample_every == 0:
             samples["t"].append(step * dt_tu)
             samples["pos"].append(x.copy())
@@ -135,6 +158,7 @@ def run_reference(
                         dt_tu,
                         heading_change_rad=theta[i] - previous_theta[i],
                         compiled=compiled,
+                        edge_rates=rates_of(i, pans[i], *seen_scene) if exact else None,
                     )
                 # With the scene delayed, the terms act at once; otherwise they are delayed.
                 delayed: Terms = terms if scene_delay else delay[i].push(terms)

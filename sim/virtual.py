@@ -94,6 +94,11 @@ class VirtualFlock:
             raise InputError("rng: expected a numpy.random.Generator")
         if n < 1:
             raise InputError(f"virtual agents: n = {n}: must be >= 1")
+        if params.matching == "exact":
+            # the robots' true velocities and turning are not known, only what the camera saw
+            raise InputError(
+                "virtual agents: matching = 'exact' needs every disc's true kinematics: use 'paper' or 'gated'"
+            )
         self.n, self.params, self.dt, self.rng = n, params, float(dt_tu), rng
         self.anchor = tuple(map(float, anchor_xy_a))
         self.speed, self.radius = speed, radius

@@ -79,6 +79,7 @@ def test_alignment_term_matches_quadrature_of_the_integrand() -> None:
         dt,
         kp,
         match,
+        None,  # the exact flow's rates: not read under matching
     )
     assert n == 2
     assert w == pytest.approx(expected, abs=1e-9)
@@ -364,6 +365,6 @@ def test_the_parameter_array_holds_every_kernel_parameter_in_order():
     from shared.model.params import ModelParams
 
     kp = kernel_params(ModelParams(k_att=0.07, k_par=0.16, k_noise=0.0))
-    assert len(kernels.KernelParams._fields) == 24
+    assert len(kernels.KernelParams._fields) == 25
     assert all(isinstance(v, float) for v in kp)
     assert kernels.params_from_array(np.array(kp, dtype=np.float64)) == kp

@@ -80,7 +80,8 @@ def test_pair_stage_and_merge_give_the_model_cores_panoramas(n: int, anchor_disc
         for order in (identity.copy(), scrambled.copy()):
             r2, f2, c2 = np.zeros((n, size)), np.zeros((n, size)), np.zeros(n, np.int64)
             t2 = np.zeros((n, size + 1, 5))
-            k.merge_pairs(pairs, 0, 1, n, m, r2, f2, c2, slot_trig, t2, work, order, unsorted)
+            discs = np.full((n, size + 1, 2), -2, np.int64)
+            k.merge_pairs(pairs, 0, 1, n, m, r2, f2, c2, slot_trig, t2, work, order, unsorted, True, discs)
             assert np.array_equal(c2, count)
             for i in range(n):
                 q = count[i]

@@ -73,6 +73,7 @@ def _kernel_params(params: ModelParams) -> KernelParams:
         blind_half=f(0.5 * params.blind_sector_rad),
         delay_now=f(params.delay_frame == "current"),
         inverse_width=f(params.neighbour_distance == "inverse_width"),
+        exact=f(params.matching == "exact"),
     )
 
 
@@ -107,6 +108,7 @@ def perceive(
     dt_tu: float,
     heading_change_rad: float = 0.0,
     compiled: bool = False,
+    edge_rates: np.ndarray | None = None,
 ) -> Terms:
     """The model terms from two consecutive panoramas of one robot.
 
@@ -114,6 +116,11 @@ def perceive(
     given); ``heading_change_rad``: the robot's own heading change over that time (used when
     ``params.flow_frame == "compensated"``). Without ``previous`` there is no optic flow and
     the alignment term is 0.
+
+    ``edge_rates``: ``(K, 2)``, the angular rates of each object's rising and falling edge in
+    the robot's body frame (rad per time unit, its own turning included), required with a
+    ``previous`` panorama under ``params.matching == "exact"`` and read only then: the flow from the true kinematics, which only a
+    simulator knows (``sim.exactflow``); matching then plays no part.
     """
     if previous is not None and not (math.isfinite(dt_tu) and dt_tu > 0):
         raise InputError(f"dt_tu: must be a finite number > 0, got {dt_tu!r}")
@@ -121,8 +128,19 @@ def perceive(
         raise InputError(f"heading_change_rad: must be finite, got {heading_change_rad!r}")
     if params.anchor and now.anchor is None:
         raise InputError("now: the parameters use the anchor but the panorama has no anchor channel")
-    k = kernel_backend(compiled)
     edges = np.ascontiguousarray(now.edges)
+    if params.matching == "exact" and previous is not None:
+        if edge_rates is None:
+            raise InputError(
+                "matching = 'exact': the exact optic flow needs the simulated kinematics (edge_rates); "
+                "a robot sees only panoramas: use matching = 'paper' or 'gated'"
+            )
+        rates = np.ascontiguousarray(edge_rates, dtype=np.float64)
+        if rates.shape != (edges.shape[0], 2) or not np.all(np.isfinite(rates)):
+            raise InputError(f"edge_rates: expected finite ({edges.shape[0]}, 2), got shape {rates.shape}")
+    else:
+        rates = _NO_EDGES
+    k = kernel_backend(compiled)
     prev = np.ascontiguousarray(previous.edges) if previous is not None else _NO_EDGES
     anchor = now.anchor if now.anchor is not None else _NO_ANCHOR
     size = max(edges.shape[0], prev.shape[0]) + 1
@@ -140,6 +158,7 @@ def perceive(
         np.zeros(size, dtype=np.int64),
         np.zeros((size, 5)),
         np.zeros((10, size)),
+        rates,
     )
     return Terms(float(w_att), float(w_par), float(w_anc), int(edges.shape[0]), int(n_matched), float(w_div))
 

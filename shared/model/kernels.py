@@ -55,6 +55,7 @@ KernelParams = namedtuple(
         "blind_half",
         "delay_now",
         "inverse_width",
+        "exact",
     ],
 )
 
@@ -486,7 +487,7 @@ def edge_displacement(r1, f1, r0, f0):
     return a if a > b else b
 
 
-def alignment(rise, fall, k, trig, prev_rise, prev_fall, prev_half_sine, k_prev, dheading, dt, p, match):
+def alignment(rise, fall, k, trig, prev_rise, prev_fall, prev_half_sine, k_prev, dheading, dt, p, match, rates):
     """Alignment from optic flow, ``< sum_k R^p int (-D sin phi + O cos phi) b >`` over matched k.
 
     ``prev_half_sine``: ``sin(width / 2)`` of each previous object (:func:`half_sines`).
@@ -495,8 +496,11 @@ def alignment(rise, fall, k, trig, prev_rise, prev_fall, prev_half_sine, k_prev,
     ``dheading / dt`` when the flow is compensated for the observer's own turning) and
     divergence ``D = -d ln R / dt``. Also the looming term ``< sum_k -max(D, 0) int b sin >``
     (turn away from what approaches; used when ``k_div != 0``). Returns
-    ``(w_par, w_div, n_matched)``.
+    ``(w_par, w_div, n_matched)``. With ``p.exact`` (``matching = "exact"``) nothing is matched:
+    :func:`alignment_exact` takes every object's flow from ``rates`` instead (read only then).
     """
+    if p.exact != 0.0:
+        return alignment_exact(rise, fall, k, trig, rates, dheading, dt, p)
     n_matched = match_objects(rise, fall, k, prev_rise, prev_fall, k_prev, dt, p, match)
     if n_matched == 0:
         return 0.0, 0.0, 0
@@ -528,6 +532,52 @@ def alignment(rise, fall, k, trig, prev_rise, prev_fall, prev_half_sine, k_prev,
         if div > 0.0:
             looming -= div * side
     return (p.c_par * normalise(total, n_matched, p.average), normalise(looming, n_matched, p.average), n_matched)
+
+
+def exact_divergence(width, sin_half, width_rate, wide_formula, inverse_width):
+    """``D = -d ln R / dt`` of an object of ``width`` (``sin_half = sin(width / 2)``) widening at
+    ``width_rate`` (rad per time unit), for the apparent distance
+    :func:`distance_from_half_sine` gives it: ``(w' / 2) cot(w / 2)`` for ``R = a / sin(w / 2)``,
+    ``w' / w`` for ``R = a / w``, and 0 where ``R`` is held at contact distance."""
+    if inverse_width != 0.0:
+        return width_rate / width
+    if width >= PI and (wide_formula == 0.0 or width >= TWO_PI):
+        return 0.0
+    return 0.5 * width_rate * math.cos(0.5 * width) / sin_half
+
+
+def alignment_exact(rise, fall, k, trig, rates, dheading, dt, p):
+    """:func:`alignment` with the exact optic flow (``matching = "exact"``): every one of the
+    ``k`` objects has a flow, from ``rates`` ``(>= k, 2)``, the angular rates of its rising and
+    falling edges in the observer's body frame (rad per time unit, the observer's own turning
+    included, as a panorama shows them; :mod:`sim.exactflow`). Its centre's rate is ``O`` (plus
+    ``dheading / dt`` when compensated, as for matched objects) and its width's rate gives ``D``
+    (:func:`exact_divergence`). Returns ``(w_par, w_div, k)``."""
+    if k == 0:
+        return 0.0, 0.0, 0
+    own = wrap_angle(dheading) / dt if p.compensated != 0.0 else 0.0
+    total = 0.0
+    looming = 0.0
+    for q in range(k):
+        width = fall[q] - rise[q]
+        dist = distance_from_half_sine(width, trig[q, 4], p.wide_formula, p.inverse_width)
+        flow = 0.5 * (rates[q, 0] + rates[q, 1]) + own
+        div = exact_divergence(width, trig[q, 4], rates[q, 1] - rates[q, 0], p.wide_formula, p.inverse_width)
+        c_lo = trig[q, 0]
+        s_lo = trig[q, 1]
+        c_hi = trig[q, 2]
+        s_hi = trig[q, 3]
+        side = int_sin_b_trig(c_lo, s_lo, c_hi, s_hi, p.eps)
+        if p.align_edges != 0.0:
+            value = (-div * s_lo + flow * c_lo) * (1.0 + p.eps * c_lo) + (-div * s_hi + flow * c_hi) * (
+                1.0 + p.eps * c_hi
+            )
+        else:
+            value = -div * side + flow * int_cos_b_trig(rise[q], fall[q], c_lo, s_lo, c_hi, s_hi, p.eps)
+        total += power(dist, p.p_par) * value
+        if div > 0.0:
+            looming -= div * side
+    return p.c_par * normalise(total, k, p.average), normalise(looming, k, p.average), k
 
 
 def clip_blind_sector(rise, fall, k, half, out_rise, out_fall):
@@ -605,6 +655,7 @@ def perceive(
     trig,
     trig_given,
     edges_buf,
+    rates,
 ):
     """The model terms for one observer: ``(w_att, w_par, w_anc, w_div, n_matched)``.
 
@@ -616,7 +667,9 @@ def perceive(
     int; ``trig``: ``(>= k + 1, 5)``, left holding this panorama's :func:`object_trig` (with
     ``trig_given`` it holds them already, as :func:`panoramas` makes them, unless a blind sector
     changes the objects);
-    ``edges_buf``: ``(5, >= max(k, k_prev) + 1)`` (used only with a blind sector). Terms
+    ``edges_buf``: ``(5, >= max(k, k_prev) + 1)`` (used only with a blind sector); ``rates``:
+    ``(>= k, 2)`` the objects' exact edge rates (:func:`alignment_exact`, read only with
+    ``p.exact``; ``matching = "exact"`` excludes a blind sector). Terms
     switched off by ``p`` are 0; the anchor is virtual and is seen even in the blind sector.
     """
     if p.blind_half > 0.0:
@@ -638,7 +691,7 @@ def perceive(
     n_matched = 0
     if has_prev and dt > 0.0:
         w_par, w_div, n_matched = alignment(
-            rise, fall, k, trig, prev_rise, prev_fall, prev_half_sine, k_prev, dheading, dt, p, match
+            rise, fall, k, trig, prev_rise, prev_fall, prev_half_sine, k_prev, dheading, dt, p, match, rates
         )
     w_anc = 0.0
     if p.anchor != 0.0:
@@ -648,7 +701,7 @@ def perceive(
 
 def params_from_array(a):
     """The :class:`KernelParams` held in a float64 array ``a`` (its fields in order): how the
-    worker's :func:`perceive_edges` takes them, because numba types a 24-field tuple argument
+    worker's :func:`perceive_edges` takes them, because numba types a 25-field tuple argument
     field by field on every call (2.1 us, a quarter of a worker's model step) and an array in
     0.1 us. Every field is a float, so the kernels compute exactly as with the tuple."""
     return KernelParams(
@@ -676,18 +729,19 @@ def params_from_array(a):
         a[21],
         a[22],
         a[23],
+        a[24],
     )
 
 
 def perceive_edges(
-    edges, k, prev_edges, k_prev, has_prev, anchor_rise, anchor_fall, dheading, dt, p_array, match, trig, buf
+    edges, k, prev_edges, k_prev, has_prev, anchor_rise, anchor_fall, dheading, dt, p_array, match, trig, buf, rates
 ):
     """:func:`perceive` for one observer's panoramas as ``(K, 2)`` ``[rise, fall]`` arrays
     (``edges`` with ``k`` rows, ``prev_edges`` with ``k_prev``), the anchor as its interval,
     the parameters as :func:`params_from_array` takes them: the worker's step, one call from
     Python instead of three plus six array copies. Scratch:
     ``match`` ``(>= n,)`` int, ``trig`` ``(>= n, 5)``, ``buf`` ``(10, >= n)`` with
-    ``n = max(k, k_prev) + 1``. Same arithmetic as :func:`perceive` (the same inlined code)."""
+    ``n = max(k, k_prev) + 1``; ``rates`` ``(>= k, 2)``: :func:`perceive`'s. Same arithmetic as :func:`perceive` (the same inlined code)."""
     p = params_from_array(p_array)
     rise = buf[0]
     fall = buf[1]
@@ -720,6 +774,7 @@ def perceive_edges(
         trig,
         False,
         buf[5:],
+        rates,
     )
 
 
@@ -754,6 +809,8 @@ KERNELS = (
     "attraction",
     "edge_displacement",
     "match_objects",
+    "exact_divergence",
+    "alignment_exact",
     "alignment",
     "clip_blind_sector",
     "anchor_view",

@@ -20,7 +20,7 @@ from shared.errors import ConfigError
 Average = Literal["mean", "sum", "field"]
 AlignmentAt = Literal["integral", "edges"]
 FlowFrame = Literal["self", "compensated"]
-Matching = Literal["paper", "gated"]
+Matching = Literal["paper", "gated", "exact"]
 WideObjects = Literal["contact", "formula"]
 Variant = Literal["original", "avoidance", "anchor", "supplemented"]
 
@@ -76,7 +76,12 @@ class ModelParams:
     flow_frame: str = setting(
         "self", choices=("self", "compensated"), doc="optic flow in the turning body frame or corrected by own turning"
     )
-    matching: str = setting("paper", choices=("paper", "gated"), doc="feature-matching rule")
+    matching: str = setting(
+        "paper",
+        choices=("paper", "gated", "exact"),
+        doc="feature-matching rule; exact: no matching, every edge's angular rate from the simulated "
+        "kinematics (simulator only: a robot has no exact flow)",
+    )
     match_gate_rad_per_tu: float = setting(
         3.0, lo=0.0, lo_open=True, hi=1e3, doc="gated rule: largest edge displacement rate matched"
     )
@@ -103,6 +108,9 @@ class ModelParams:
 
     def __post_init__(self) -> None:
         validate(self)
+        if self.matching == "exact" and self.blind_sector_rad > 0.0:
+            # a clipped edge's rate is the sector border's, which the simulator does not track
+            raise ConfigError("matching = 'exact' does not combine with blind_sector_rad > 0")
 
     def replace(self, **changes: object) -> ModelParams:
         """A copy with some fields changed (validated)."""
