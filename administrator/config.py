@@ -15,7 +15,7 @@ from typing import Any, Literal
 from shared.config import from_mapping, read_toml, setting, validate
 from shared.errors import ConfigError
 from shared.lens import LENS_MODELS, check_coefficients
-from shared.palette import PaletteConfig
+from shared.palette import PaletteConfig, with_palette_file
 
 PixelFormat = Literal["BayerRG10", "BayerRG8", "BGR8"]
 PIXEL_FORMATS: tuple[str, ...] = ("BayerRG10", "BayerRG8", "BGR8")
@@ -251,13 +251,16 @@ def files_beside(admin_table: dict[str, Any], folder: str | Path) -> dict[str, A
     """``admin_table`` (an ``[admin]`` table as read from a file in ``folder``) with every
     relative file it names (:data:`FILE_KEYS`) made absolute against ``folder``: a
     configuration means the files beside it, wherever the command runs and wherever a run
-    folder's copy of it is read."""
+    folder's copy of it is read. A palette file (``[admin.palette] file``) is also read: its
+    colours become the table's ``colours`` (:func:`shared.palette.with_palette_file`)."""
     out = dict(admin_table)
     for table, key in FILE_KEYS:
         sub = out.get(table)
         if isinstance(sub, dict) and isinstance(sub.get(key), str) and sub[key]:
             named = Path(sub[key]).expanduser()
             out[table] = {**sub, key: str(named if named.is_absolute() else (Path(folder) / named).resolve())}
+    if isinstance(out.get("palette"), dict):
+        out["palette"] = with_palette_file(out["palette"], folder)
     return out
 
 

@@ -10,14 +10,18 @@ consecutive identities differs pairwise in *both* LEDs, so a fleet of at most ``
 still tells every robot apart when one of its two LEDs is misread.
 
 The palette is configuration shared by the administrator (vision), the simulated camera (what
-it renders) and the workers (what they set on their robot), so it lives here, free of I/O.
+it renders) and the workers (what they set on their robot), so it lives here; its only I/O is
+reading a palette file (:func:`read_palette_file`) when a configuration names one.
 """
 
 from __future__ import annotations
 
 import colorsys
+import json
 import math
 from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
 
 from shared.config import setting, validate
 from shared.errors import ConfigError, InputError
@@ -116,11 +120,20 @@ class PaletteConfig:
     ``colours``: LED commands (R, G, B in 0..255), saturated and at least
     ``MIN_HUE_SEPARATION_DEG`` apart in hue; ``robots``: identities ``0 .. robots - 1`` are in
     play (at most ``len(colours) ** 2``); ``matrix_level``: white level of the back half matrix.
+    ``file``: a palette file (``flock calibrate colours --choose`` writes one,
+    :func:`read_palette_file`), read when the configuration is loaded: its colours are the
+    palette's (:func:`with_palette_file`), so the workers, the simulated camera and vision
+    all take them from it.
     """
 
     colours: tuple[tuple[int, int, int], ...] = DEFAULT_COLOURS
     robots: int = setting(10, lo=1, hi=4096)
     matrix_level: float = setting(0.5, lo=0.05, hi=1.0)
+    file: str = setting(
+        "",
+        doc="a palette file (flock calibrate colours --choose; relative to this configuration's folder): "
+        "the colours from it",
+    )
 
     def __post_init__(self) -> None:
         validate(self, "palette.")
@@ -190,6 +203,83 @@ def colours_needed(robots: int) -> int:
     return max(2, math.ceil(math.sqrt(robots)))
 
 
+# ---------------------------------------------------------------- palette files
+
+PALETTE_FORMAT = "visflock-palette"
+PALETTE_KEYS = ("format", "version", "colours", "measured")
+
+
+def palette_json(colours: tuple[Rgb, ...], measured: dict[str, Any] | None = None) -> dict[str, Any]:
+    """A palette file's content: ``colours`` (LED commands 0..255, in palette order) and
+    ``measured``, free-form notes of how they were chosen (not read back)."""
+    out: dict[str, Any] = {"format": PALETTE_FORMAT, "version": 1, "colours": [list(map(int, c)) for c in colours]}
+    if measured is not None:
+        out["measured"] = measured
+    return out
+
+
+def palette_file_colours(data: object, where: str = "palette.file") -> tuple[Rgb, ...]:
+    """The colours of a parsed palette file (:func:`palette_json`); ``ConfigError`` naming
+    ``where`` and the key for an unknown key, another format or version, fewer than two
+    colours, a colour that is not three integers 0..255, or a colour given twice."""
+    if not isinstance(data, dict):
+        raise ConfigError(f"{where}: expected a JSON object, got {type(data).__name__}")
+    unknown = sorted(set(data) - set(PALETTE_KEYS))
+    if unknown:
+        raise ConfigError(f"{where}: unknown key {unknown[0]!r} (known: {', '.join(PALETTE_KEYS)})")
+    if data.get("format") != PALETTE_FORMAT:
+        raise ConfigError(f"{where}: format = {data.get('format')!r}, expected {PALETTE_FORMAT!r}")
+    if data.get("version") != 1:
+        raise ConfigError(f"{where}: version = {data.get('version')!r}, this code reads version 1")
+    colours = data.get("colours")
+    if not isinstance(colours, list) or len(colours) < 2:
+        n = len(colours) if isinstance(colours, list) else colours
+        raise ConfigError(f"{where}: colours: need a list of at least 2 colours, got {n!r}")
+    out: list[Rgb] = []
+    for i, c in enumerate(colours):
+        if (
+            not isinstance(c, list)
+            or len(c) != 3
+            or any(isinstance(v, bool) or not isinstance(v, int) or not 0 <= v <= 255 for v in c)
+        ):
+            raise ConfigError(f"{where}: colours[{i}] = {c!r}: expected three integers 0..255")
+        rgb = (c[0], c[1], c[2])
+        if rgb in out:
+            raise ConfigError(f"{where}: colours[{i}] = {c!r} is colours[{out.index(rgb)}] again")
+        out.append(rgb)
+    return tuple(out)
+
+
+def read_palette_file(path: str | Path, where: str = "palette.file") -> tuple[Rgb, ...]:
+    """The colours of the palette file at ``path`` (:func:`palette_file_colours`)."""
+    p = Path(path)
+    label = f"{where} = {str(p)!r}"
+    try:
+        data = json.loads(p.read_text(encoding="utf-8"))
+    except (OSError, ValueError) as exc:
+        raise ConfigError(f"{label}: cannot read it ({exc})") from None
+    return palette_file_colours(data, label)
+
+
+def with_palette_file(table: dict[str, Any], folder: str | Path, where: str = "admin.palette") -> dict[str, Any]:
+    """A ``[palette]`` table as read from a file in ``folder``, its ``file`` (if any) made
+    absolute against ``folder`` and read: the table's ``colours`` are the file's. A table that
+    names both must give the same colours (a run folder's resolved copy does)."""
+    name = table.get("file")
+    if not isinstance(name, str) or not name:
+        return table
+    named = Path(name).expanduser()
+    path = named if named.is_absolute() else (Path(folder) / named).resolve()
+    colours = read_palette_file(path, f"{where}.file")
+    given = table.get("colours")
+    if given is not None and [list(c) for c in given] != [list(c) for c in colours]:
+        raise ConfigError(
+            f"{where}.colours = {given!r} and {where}.file = {str(path)!r} ({[list(c) for c in colours]}) "
+            "disagree: give one of them"
+        )
+    return {**table, "file": str(path), "colours": [list(c) for c in colours]}
+
+
 # ---------------------------------------------------------------- measured colour models
 
 COLOUR_MODEL_FORMAT = "visflock-colour-model"
@@ -242,6 +332,19 @@ class ChromaGaussian:
             raise ConfigError(f"{where}: {exc}") from None
 
 
+def bhattacharyya(a: ChromaGaussian, b: ChromaGaussian) -> float:
+    """Bhattacharyya distance between two chromaticity Gaussians (0 for the same one; the
+    chance a Bayes decision between them errs is at most ``exp(-distance) / 2``)."""
+    (a00, a01), (_, a11) = a.cov
+    (b00, b01), (_, b11) = b.cov
+    s00, s01, s11 = (a00 + b00) / 2, (a01 + b01) / 2, (a11 + b11) / 2
+    det = s00 * s11 - s01 * s01
+    dx, dy = a.mean[0] - b.mean[0], a.mean[1] - b.mean[1]
+    maha = (s11 * dx * dx - 2 * s01 * dx * dy + s00 * dy * dy) / det
+    det_a, det_b = a00 * a11 - a01 * a01, b00 * b11 - b01 * b01
+    return maha / 8 + 0.5 * math.log(det / math.sqrt(det_a * det_b))
+
+
 @dataclass(frozen=True)
 class ColourModel:
     """The palette's colours as this camera sees them (``flock calibrate colours`` measures it):
@@ -275,6 +378,18 @@ class ColourModel:
         if g is None:
             raise ConfigError(f"colour model: colour {colour} {self.colours[colour]!r} was never measured")
         return g
+
+    def subset(self, indices: tuple[int, ...] | list[int]) -> ColourModel:
+        """The model of colours ``indices`` only, in that order (the palette chosen from
+        measured candidates)."""
+        idx = [int(i) for i in indices]
+        if not idx or any(not 0 <= i < len(self.colours) for i in idx) or len(set(idx)) != len(idx):
+            raise InputError(f"colour model subset {idx}: distinct indices in [0, {len(self.colours) - 1}]")
+        return ColourModel(
+            tuple(self.colours[i] for i in idx),
+            tuple(self.pooled[i] for i in idx),
+            tuple((k, tuple(f[i] for i in idx), tuple(b[i] for i in idx)) for k, f, b in self.robots),
+        )
 
     def identity_table(self, palette: PaletteConfig) -> list[list[tuple[float, ...]]]:
         """``[identity][led]`` = ``(mean r, mean g, P_xx, P_xy, P_yy)`` for identities ``0 ..

@@ -30,7 +30,9 @@ def delay_command(args) -> int:
             bar.refresh()
 
         if fleet is None:
-            report = measure_delay_sim(args.robots, args.steps, args.delay, args.period, args.seed, progress=progress)
+            report = measure_delay_sim(
+                args.robots, args.steps, args.delay, args.period, args.seed, progress=progress, out=args.out
+            )
         else:
             report = measure_delay_fleet(
                 fleet,
@@ -42,10 +44,13 @@ def delay_command(args) -> int:
                 args.period,
                 args.seed,
                 progress=progress,
+                out=args.out,
             )
     if args.json:
         print(json.dumps(report))
         return 0
+    if args.out is not None:
+        print(f"run folder: {args.out}  (calibration.json: this report)")
     o = report["overall"]
     if o["n"] == 0:
         print("no step measured")
@@ -76,6 +81,17 @@ def _fleet_args(args, what: str):
     from deploy.fleet.plan import load_fleet
 
     return load_fleet(args.fleet)
+
+
+def add_out_argument(p) -> None:
+    """``--out``: the calibration's run folder (:mod:`deploy.calibrate.record`)."""
+    p.add_argument(
+        "--out",
+        type=Path,
+        default=None,
+        help="write the calibration's run folder here (empty or new): the files a run on the same rig writes "
+        "(log.bin, camera/, video.avi, summary.json, ...) and calibration.json, its report",
+    )
 
 
 def add_rig_arguments(p) -> None:
@@ -115,7 +131,9 @@ def yaw_command(args) -> int:
             bar.refresh()
 
         if own is None:
-            report = measure_yaw_sim(robots, args.seed, args.leg, args.settle, args.speed, progress=progress)
+            report = measure_yaw_sim(
+                robots, args.seed, args.leg, args.settle, args.speed, progress=progress, out=args.out
+            )
         else:
             report = measure_yaw_fleet(
                 own,
@@ -128,6 +146,7 @@ def yaw_command(args) -> int:
                 args.settle,
                 args.speed,
                 progress=progress,
+                out=args.out,
             )
     measured = {int(r): v["yaw_offset_deg"] for r, v in report["robots"].items() if "yaw_offset_deg" in v}
     if fleet is not None and measured:
@@ -150,6 +169,8 @@ def yaw_command(args) -> int:
                 print(f"robot {r}: not measured (no accepted leg)")
         if fleet is not None:
             print(f"written to {args.fleet}: robots {sorted(measured)}")
+        if args.out is not None:
+            print(f"run folder: {args.out}  (calibration.json: this report)")
     return 0 if len(measured) == len(report["robots"]) else 1
 
 
@@ -170,6 +191,7 @@ def register(sub) -> None:
     d.add_argument("--delay", type=float, default=0.6, help="the emulated rig's configured delay, s (default 0.6)")
     d.add_argument("--seed", type=int, default=0)
     add_rig_arguments(d)
+    add_out_argument(d)
     d.add_argument("--json", action="store_true")
     d.set_defaults(handler=delay_command)
 
@@ -195,6 +217,7 @@ def _register_yaw(csub) -> None:
     y.add_argument("--speed", type=float, default=0.14, help="driving speed, m/s (default 0.14 = U)")
     y.add_argument("--seed", type=int, default=0)
     add_rig_arguments(y)
+    add_out_argument(y)
     y.add_argument("--json", action="store_true")
     y.set_defaults(handler=yaw_command)
 
@@ -203,9 +226,16 @@ def colours_command(args) -> int:
     """``flock calibrate colours``."""
     from tqdm import tqdm
 
-    from deploy.calibrate.colours import measure_colours_fleet, measure_colours_sim, write_colour_model
+    from deploy.calibrate.colours import (
+        candidate_colours,
+        choose_and_write,
+        measure_colours_fleet,
+        measure_colours_sim,
+        write_colour_model,
+    )
 
     fleet = _fleet_args(args, "colours")
+    candidates = candidate_colours(args.candidates) if args.choose is not None else None
     with tqdm(total=None, unit="round", desc="colours", dynamic_ncols=True) as bar:
 
         def progress(done: int, total: int) -> None:
@@ -215,7 +245,7 @@ def colours_command(args) -> int:
 
         if fleet is None:
             model, report = measure_colours_sim(
-                args.robots, args.seed, args.config, args.frames, args.settle, progress=progress
+                args.robots, args.seed, args.config, args.frames, args.settle, progress=progress, candidates=candidates
             )
         else:
             model, report = measure_colours_fleet(
@@ -228,7 +258,10 @@ def colours_command(args) -> int:
                 args.frames,
                 args.settle,
                 progress=progress,
+                candidates=candidates,
             )
+    if args.choose is not None:
+        model, report["choice"] = choose_and_write(model, report, args.choose, args.colours)
     write_colour_model(args.out, model)
     report["written"] = str(args.out)
     if args.json:
@@ -240,6 +273,15 @@ def colours_command(args) -> int:
         if report["separations"]:
             s = report["separations"][0]
             print(f"closest pair: colours {s['colours']}, {s['sigmas']} sigmas apart")
+        if "choice" in report:
+            ch = report["choice"]
+            worst = ch["chosen_worst"]
+            print(
+                f"chosen colours {ch['chosen']}: closest pair {worst['colours']}, Bhattacharyya {worst['bhattacharyya']}"
+            )
+            if "palette_worst" in ch:
+                print(f"  (the palette's own closest pair: Bhattacharyya {ch['palette_worst']['bhattacharyya']})")
+            print(f"palette written to {args.choose}: set [admin.palette] file = {json.dumps(str(args.choose))}")
         print(f"written to {args.out}: set [admin.vision] colour_model = {json.dumps(str(args.out))}")
     return 0 if len(report["located"]) == len(report["robots"]) else 1
 
@@ -256,6 +298,18 @@ def _register_colours(csub) -> None:
     c.add_argument("--frames", type=int, default=4, help="frames measured per colour (default 4)")
     c.add_argument("--settle", type=float, default=0.3, help="seconds after the robots changed lights (default 0.3)")
     c.add_argument("--out", type=Path, required=True, help="the colour model file to write (JSON)")
+    c.add_argument(
+        "--choose",
+        type=Path,
+        default=None,
+        metavar="PALETTE",
+        help="show --candidates colours instead, choose the best separated as the palette and write it here "
+        "(JSON; [admin.palette] file), --out the chosen colours' model",
+    )
+    c.add_argument(
+        "--candidates", type=int, default=12, help="--choose: hues measured, evenly spaced from red (default 12)"
+    )
+    c.add_argument("--colours", type=int, default=None, help="--choose: colours chosen (default: the palette's)")
     c.add_argument("--seed", type=int, default=0)
     add_rig_arguments(c)
     c.add_argument("--json", action="store_true")

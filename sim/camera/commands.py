@@ -56,7 +56,7 @@ def _render_bench(args: argparse.Namespace) -> int:
 def _load(args: argparse.Namespace, max_id: int):
 
     from shared.config import from_mapping, read_toml
-    from shared.palette import PaletteConfig
+    from shared.palette import PaletteConfig, with_palette_file
     from sim.camera.config import RenderConfig
 
     data: dict = {}
@@ -64,6 +64,8 @@ def _load(args: argparse.Namespace, max_id: int):
         data = read_toml(args.config)
     render = from_mapping(RenderConfig, data.get("render", {}), prefix="render.")
     pal_data = dict(data.get("admin", {}).get("palette", {}))
+    if args.config is not None:
+        pal_data = with_palette_file(pal_data, args.config.parent)
     if "robots" not in pal_data:
         # enough patterns for the ids asked for (the palette's capacity still bounds them)
         colours = pal_data.get("colours")
