@@ -12,19 +12,31 @@ ceiling-light highlights (a small sharp one and a broad one) fixed in the image;
 floor with tape lines; vignetting; a Gaussian lens blur; colour filters with crosstalk; an
 IMX174-like sensor (shot noise from the electron count, read noise, column pattern noise,
 black level, 10-bit clipping) and an RGGB Bayer mosaic out.
+
+``HARSH_MIXING`` is the issue's colour balance: red dies 28 % up, blue 28 % down, 6-10 %
+crosstalk, robots 4 % apart, so the camera sees magenta LEDs at 330-336 degrees of hue (the
+issue measured 330-337); :class:`ForeignRig` shows the robots' lights as their links were last told, for
+``flock calibrate colours``'s routine on these frames.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
 
+from administrator.config import AdminConfig
+from administrator.frames import Frame
+from administrator.pipeline import Administrator
 from shared.palette import PaletteConfig
 
 SS = 3  # supersampling per axis
+# emitted R, G, B per command channel (rows), and the per-robot spread of each entry
+HARSH_MIXING = ((1.28, 0.08, 0.10), (0.06, 1.0, 0.06), (0.02, 0.10, 0.72))
+HARSH_SPREAD = 0.04
 
 
 @dataclass(frozen=True)
@@ -99,6 +111,8 @@ class ForeignCamera:
         self.floor = np.repeat(floor[..., None], 3, axis=2).astype(np.float32)
         self.column = (c.column_noise_dn * rng.standard_normal(c.width)).astype(np.float32)
         self._mix: dict[int, np.ndarray] = {}
+        # a still robot's patch, per lights shown (the calibration's frames repeat them)
+        self._patches: dict[tuple, tuple] = {}
 
     def mixing(self, ident: int) -> np.ndarray:
         m = self._mix.get(ident)
@@ -116,7 +130,16 @@ class ForeignCamera:
         return np.asarray(front, float) / 255, np.asarray(back, float) / 255, level / 255
 
     def _patch(self, rb: ForeignRobot):
-        """``(x0, y0, (h, w, 3) radiance in DN, shell coverage (h, w))``."""
+        """``(x0, y0, (h, w, 3) radiance in DN, shell coverage (h, w))``, read-only."""
+        key = (rb.id, rb.x, rb.y, rb.heading, rb.front, rb.back, rb.matrix_level)
+        hit = self._patches.get(key)
+        if hit is None:
+            if len(self._patches) >= 512:
+                self._patches.clear()
+            hit = self._patches[key] = self._draw_patch(rb)
+        return hit
+
+    def _draw_patch(self, rb: ForeignRobot):
         c = self.cfg
         r = c.radius_px
         pp = np.asarray(c.principal_point)
@@ -244,3 +267,47 @@ def circling(n: int, frames: int, rng: np.random.Generator, cfg: ForeignConfig, 
             )
         out.append(robots)
     return out
+
+
+def foreign_admin(cfg: ForeignConfig, palette: PaletteConfig, colour_model: str = "") -> AdminConfig:
+    """Vision's configuration for ``cfg``'s frames (their size, the image centre as the
+    principal point), identifying with ``colour_model`` when given."""
+    a = AdminConfig(palette=palette)
+    return dataclasses.replace(
+        a,
+        camera=dataclasses.replace(a.camera, width_px=cfg.width, height_px=cfg.height),
+        vision=dataclasses.replace(
+            a.vision, principal_point_px=((cfg.width - 1) / 2, (cfg.height - 1) / 2), colour_model=colour_model
+        ),
+    )
+
+
+class ForeignRig:
+    """Still robots on the foreign camera, their lights as their links were last told (the
+    rig protocol of :mod:`deploy.calibrate.rigs`), seen by the administrator at 42 frames/s."""
+
+    def __init__(self, cam: ForeignCamera, robots: list[ForeignRobot], seed: int = 9) -> None:
+        self.cam, self.poses = cam, robots
+        self.robots = len(robots)
+        self.identities = [r.id for r in robots]
+        self.vision = Administrator(foreign_admin(cam.cfg, cam.palette))
+        self.rng = np.random.default_rng(seed)
+        self.t = 0.0
+        self.patterns = [None] * self.robots
+
+    def show(self, patterns) -> None:
+        self.patterns = list(patterns)
+
+    def now(self) -> float:
+        return self.t
+
+    def check(self) -> None:
+        pass
+
+    def frame(self):
+        robots = [
+            dataclasses.replace(r, front=p.front, back=p.back, matrix_level=p.matrix_level)
+            for r, p in zip(self.poses, self.patterns)
+        ]
+        self.t += 1 / 42
+        return self.t, self.vision.process(Frame(self.cam.raw(robots, self.rng), self.t, int(self.t * 42))), None
