@@ -23,17 +23,22 @@ per second on a 2-core machine) and of the vision's heading noise (about 1 degre
 The result: every step's delay, per robot and overall (median, p10, p90), against the
 configured delay of the emulated rig. On a fleet's own robots (``--fleet FLEET --source
 SPEC``, :class:`~deploy.calibrate.rigs.FleetRig`) the same steps are driven through one host's adapters and watched
-through its camera; only the rig differs (``frame``, ``now``, ``send``).
+through its camera; only the rig differs (``frame``, ``now``, ``send``). With ``out`` either
+writes its run folder there (:mod:`deploy.calibrate.record`: the run's files and
+``calibration.json``).
 """
 
 from __future__ import annotations
 
+import contextlib
 import math
 import time
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from deploy.calibrate.record import emulated_recorder, fleet_recorder
 from deploy.calibrate.rigs import EmulatedRig, FleetRig
 from deploy.run.config import read_run_config
 from shared.errors import DeadlineError, InputError
@@ -64,25 +69,33 @@ def measure_delay_sim(
     seed: int = 0,
     timeout_s: float = 600.0,
     progress=None,
+    out: str | Path | None = None,
 ) -> dict[str, Any]:
     """Heading steps on ``robots`` emulated BOLTs whose rig delay is ``delay_s``; ``steps``
-    per robot. Returns the report (see the module docstring)."""
+    per robot. Returns the report (see the module docstring); ``out``: its run folder."""
     _check_steps(robots, steps, period_s)
     cfg = read_run_config(None, {"robots": robots, "delay_s": delay_s, "clock": "realtime", "seed": seed})
     rng = np.random.default_rng([seed, 0xDE1A])
     target = rng.integers(0, 360, robots)
-    with EmulatedRig(cfg, list(target), seed, "delay measurement") as rig:
-        trials = step_trials(rig, target, steps, period_s, rng, timeout_s, progress)
-    return _report(
-        trials,
-        robots,
-        steps,
-        {
-            "configured_delay_s": cfg.run.delay_s,
-            "command_interval_s": cfg.worker.link.command_interval_s,
-            "actuation_latency_s": cfg.world.dynamics.actuation_latency_s,
-        },
-    )
+    rig = EmulatedRig(cfg, list(target), seed, "delay measurement")
+    with contextlib.ExitStack() as es:
+        rig.record = None if out is None else es.enter_context(emulated_recorder(out, cfg, "delay"))
+        with rig:
+            trials = step_trials(rig, target, steps, period_s, rng, timeout_s, progress)
+        report = _report(
+            trials,
+            robots,
+            steps,
+            {
+                "configured_delay_s": cfg.run.delay_s,
+                "command_interval_s": cfg.worker.link.command_interval_s,
+                "actuation_latency_s": cfg.world.dynamics.actuation_latency_s,
+            },
+        )
+        if rig.record is not None:
+            report["run_folder"] = str(out)
+            rig.record.finish(report)
+    return report
 
 
 def measure_delay_fleet(
@@ -96,17 +109,25 @@ def measure_delay_fleet(
     seed: int = 0,
     timeout_s: float = 600.0,
     progress=None,
+    out: str | Path | None = None,
 ) -> dict[str, Any]:
-    """The same heading steps on a fleet's robots on one host (:class:`~deploy.calibrate.rigs.FleetRig`)."""
+    """The same heading steps on a fleet's robots on one host (:class:`~deploy.calibrate.rigs.FleetRig`);
+    ``out``: its run folder."""
     rng = np.random.default_rng([seed, 0xDE1A])
     rig = FleetRig(fleet, source, vision_path, world_poses, host, seed, "delay measurement")
     _check_steps(rig.robots, steps, period_s)
     target = rng.integers(0, 360, rig.robots)
     rig.targets = [int(x) for x in target]
-    with rig:
-        trials = step_trials(rig, target, steps, period_s, rng, timeout_s, progress)
-    report = _report(trials, rig.robots, steps, {"host": rig.host, "source": source})
-    report["robot_names"] = {str(k): fleet.robots[i].name for k, i in enumerate(rig.fleet_indices)}
+    with contextlib.ExitStack() as es:
+        if out is not None:
+            rig.record = es.enter_context(fleet_recorder(out, fleet, source, vision_path, "delay", rig.host))
+        with rig:
+            trials = step_trials(rig, target, steps, period_s, rng, timeout_s, progress)
+        report = _report(trials, rig.robots, steps, {"host": rig.host, "source": source})
+        report["robot_names"] = {str(k): fleet.robots[i].name for k, i in enumerate(rig.fleet_indices)}
+        if rig.record is not None:
+            report["run_folder"] = str(out)
+            rig.record.finish(report)
     return report
 
 

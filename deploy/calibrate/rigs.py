@@ -41,11 +41,20 @@ class _Rig:
     ``heading(result, k)``, ``position(result, k)``: robot ``k`` as vision saw it;
     ``send((k, heading[, speed]))``; ``check()`` raises when the link process died;
     ``truth_yaw_rad()``: the robots' true yaw offsets where they are known (emulation);
-    ``show(patterns)``: the robots show other lights."""
+    ``show(patterns)``: the robots show other lights. ``record``: a
+    :class:`deploy.calibrate.record.RigRecorder` writing the calibration's run folder (every
+    frame and target), or ``None``."""
 
     what = "calibration"
     robots = 0
     identities: list[int] = []
+    record = None
+    log_index: list[int] = []  # robot k's row in the run folder's log
+
+    def _start_record(self, yaw_offset_rad, command_interval_s: float, processes: list[dict], world_state=None) -> None:
+        if self.record is not None:
+            processes = [*processes, {"role": "links", "pid": self._driver.pid, "robot": None}]
+            self.record.start(int(time.time() * 1000), yaw_offset_rad, command_interval_s, processes, world_state)
 
     def _start_links(self, es, links: list, targets: list[int], period_s: float) -> None:
         self._links, self._period_s = list(links), period_s
@@ -88,6 +97,8 @@ class _Rig:
 
     def send(self, target: tuple) -> None:
         self._conn.send(target)
+        if self.record is not None:
+            self.record.command(self.log_index[target[0]], target[1], target[2] if len(target) > 2 else None)
 
     def check(self) -> None:
         if not self._driver.is_alive():
@@ -115,6 +126,7 @@ class EmulatedRig(_Rig):
         self.cfg, self.targets, self.seed, self.what = cfg, [int(x) for x in targets], seed, what
         self.robots = cfg.run.robots
         self.identities = list(range(self.robots))
+        self.log_index = list(range(self.robots))
 
     def __enter__(self) -> EmulatedRig:
         cfg = self.cfg
@@ -148,6 +160,12 @@ class EmulatedRig(_Rig):
                 )
             )
             self.vision = Administrator(cfg.admin)
+            self._start_record(
+                self.truth_yaw_rad(),
+                cfg.worker.link.command_interval_s,
+                [{"role": "world", "pid": world_proc.pid, "robot": None}],
+                self.world.state,
+            )
         except BaseException:
             es.close()
             raise
@@ -156,7 +174,13 @@ class EmulatedRig(_Rig):
     def frame(self):
         snap = self.world.snapshot()
         t = snap.scene_ns / NS
-        res = self.vision.process(Frame(self.camera.render(snap), t, int(snap.frame), "BayerRG10"))
+        t_capture = time.monotonic_ns()
+        frame = Frame(self.camera.render(snap), t, int(snap.frame), "BayerRG10")
+        t_vision0 = time.monotonic_ns()
+        res = self.vision.process(frame)
+        if self.record is not None:
+            times = {"capture": t_capture, "vision0": t_vision0, "vision": time.monotonic_ns()}
+            self.record.frame(frame, res, snap, times)
         return t, res, snap.headings
 
     def now(self) -> float:
@@ -193,6 +217,7 @@ class FleetRig(_Rig):
         self.robots = len(self.placements)
         self.fleet_indices = [p.index for p in self.placements]
         self.identities = [fleet.identity_index(i) for i in self.fleet_indices]
+        self.log_index = list(self.fleet_indices)  # the log has every robot of the fleet, in its order
         self.targets = [0] * self.robots if targets is None else [int(x) for x in targets]
 
     def __enter__(self) -> FleetRig:
@@ -205,6 +230,8 @@ class FleetRig(_Rig):
                 open_source(self.source_spec, cfg, self.fleet, self.world_poses, seed=self.seed)
             )
             self.vision = Administrator(cfg)
+            command_interval_s = self.fleet.link_config(self.fleet_indices[0], "x", "").command_interval_s
+            self._start_record(None, command_interval_s, [])
         except BaseException:
             es.close()
             raise
@@ -212,11 +239,19 @@ class FleetRig(_Rig):
 
     def frame(self):
         frame = self.source.read(1.0)
+        t_capture = time.monotonic_ns()
         # the frames' clock against this host's: a live camera stamps this host's monotonic
         # clock (offset about 0); a recording or the emulated world has its own
         received = frame.meta.get("received_monotonic", time.monotonic())
         self._offset = frame.capture_time_s - received
-        return frame.capture_time_s, self.vision.process(frame), None
+        t_vision0 = time.monotonic_ns()
+        res = self.vision.process(frame)
+        if self.record is not None:
+            # the emulated world's snapshot the frame was drawn from: its true poses (--source world)
+            snap = getattr(self.source, "last_snapshot", None)
+            times = {"capture": t_capture, "vision0": t_vision0, "vision": time.monotonic_ns()}
+            self.record.frame(frame, res, snap, times)
+        return frame.capture_time_s, res, None
 
     def now(self) -> float:
         return time.monotonic() + self._offset

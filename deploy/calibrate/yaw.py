@@ -23,11 +23,13 @@ emulated BOLT per robot of the file, in its order) and each measured offset is w
 the file as that robot's ``yaw_offset_deg`` (the file's text is edited in place: comments
 and layout stay). Without ``--sim``, ``--fleet FLEET --source SPEC`` drives the fleet's own
 robots on one host (:class:`deploy.calibrate.rigs.FleetRig`: that host's adapters, the camera through
-vision) and writes their offsets into the file.
+vision) and writes their offsets into the file. With ``out`` either writes its run folder there
+(:mod:`deploy.calibrate.record`: the run's files and ``calibration.json``).
 """
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import math
 import re
@@ -37,6 +39,7 @@ from typing import Any
 
 import numpy as np
 
+from deploy.calibrate.record import emulated_recorder, fleet_recorder
 from deploy.calibrate.rigs import EmulatedRig, FleetRig
 from deploy.fleet.plan import load_fleet, parse_fleet
 from deploy.run.config import read_run_config
@@ -87,9 +90,10 @@ def measure_yaw_sim(
     speed_m_s: float = 0.14,
     timeout_s: float = 600.0,
     progress=None,
+    out: str | Path | None = None,
 ) -> dict[str, Any]:
     """Four straight legs per robot on ``robots`` emulated BOLTs with random yaw offsets;
-    returns the report (see the module docstring)."""
+    returns the report (see the module docstring); ``out``: its run folder."""
     _check_legs(robots, leg_s, settle_s, speed_m_s)
     cfg = read_run_config(None, {"robots": robots, "clock": "realtime", "seed": seed})
     # spread the robots out: a robot driving a 0.3 m leg must not meet a standing one
@@ -97,10 +101,18 @@ def measure_yaw_sim(
     cfg = dataclasses.replace(
         cfg, world=dataclasses.replace(world_cfg, init_disc_radius_m=min(1.0, world_cfg.arena_half_m - 0.35))
     )
-    with EmulatedRig(cfg, [0] * robots, seed, "yaw calibration") as rig:
-        truth = rig.truth_yaw_rad()  # after the links connected (no yaw reset since)
-        legs = drive_legs(rig, cfg.world.dynamics.max_speed_m_s, seed, leg_s, settle_s, speed_m_s, timeout_s, progress)
-    return _report(legs, truth, robots, speed_m_s)
+    rig = EmulatedRig(cfg, [0] * robots, seed, "yaw calibration")
+    with contextlib.ExitStack() as es:
+        rig.record = None if out is None else es.enter_context(emulated_recorder(out, cfg, "yaw"))
+        with rig:
+            truth = rig.truth_yaw_rad()  # after the links connected (no yaw reset since)
+            max_speed = cfg.world.dynamics.max_speed_m_s
+            legs = drive_legs(rig, max_speed, seed, leg_s, settle_s, speed_m_s, timeout_s, progress)
+        report = _report(legs, truth, robots, speed_m_s)
+        if rig.record is not None:
+            report["run_folder"] = str(out)
+            rig.record.finish(report)
+    return report
 
 
 def measure_yaw_fleet(
@@ -115,17 +127,24 @@ def measure_yaw_fleet(
     speed_m_s: float = 0.14,
     timeout_s: float = 600.0,
     progress=None,
+    out: str | Path | None = None,
 ) -> dict[str, Any]:
     """The same legs on a fleet's robots on one host (:class:`deploy.calibrate.rigs.FleetRig`); the
-    report's robots are numbered by their position in the fleet file."""
+    report's robots are numbered by their position in the fleet file; ``out``: its run folder."""
     rig = FleetRig(fleet, source, vision_path, world_poses, host, seed, "yaw calibration")
     _check_legs(rig.robots, leg_s, settle_s, speed_m_s)
     max_speed = fleet.link_config(rig.fleet_indices[0], "x", "").max_speed_m_s
-    with rig:
-        legs = drive_legs(rig, max_speed, seed, leg_s, settle_s, speed_m_s, timeout_s, progress)
-    report = _report(legs, None, rig.robots, speed_m_s)
-    report["robots"] = {str(rig.fleet_indices[int(k)]): v for k, v in report["robots"].items()}
-    report["host"], report["source"] = rig.host, source
+    with contextlib.ExitStack() as es:
+        if out is not None:
+            rig.record = es.enter_context(fleet_recorder(out, fleet, source, vision_path, "yaw", rig.host))
+        with rig:
+            legs = drive_legs(rig, max_speed, seed, leg_s, settle_s, speed_m_s, timeout_s, progress)
+        report = _report(legs, None, rig.robots, speed_m_s)
+        report["robots"] = {str(rig.fleet_indices[int(k)]): v for k, v in report["robots"].items()}
+        report["host"], report["source"] = rig.host, source
+        if rig.record is not None:
+            report["run_folder"] = str(out)
+            rig.record.finish(report)
     return report
 
 

@@ -93,6 +93,52 @@ def unknown_truth(n: int, number: int, scene_ns: int, wall_ns: int) -> Truth:
     return Truth(number, scene_ns, wall_ns, np.full((n, 2), np.nan), nan, nan.copy())
 
 
+def truth_of(snapshot, n: int, number: int, scene_ns: int, capture_ns: int) -> Truth:
+    """What the log keeps of the world's ``snapshot`` (a
+    :class:`sim.world.protocol.WorldSnapshot`, its first ``n`` robots) at frame ``number``, or
+    of a real camera's frame (``snapshot`` ``None``: NaN poses)."""
+    if snapshot is None:
+        return unknown_truth(n, number, scene_ns, capture_ns)
+    return Truth(
+        number,
+        scene_ns,
+        snapshot.wall_ns,
+        np.asarray(snapshot.positions)[:n],
+        np.asarray(snapshot.headings)[:n],
+        np.asarray(snapshot.speeds)[:n],
+        int(snapshot.contacts),
+        int(snapshot.wall_contacts),
+    )
+
+
+def seen_in_order(res, identities: list[int]) -> _Seen:
+    """Vision's result ``res`` in the log's robot order: row ``i`` is identity ``identities[i]``."""
+    st = res.state
+    return _Seen(
+        None
+        if st is None
+        else _Track(st.xy_px[identities], st.heading_rad[identities], st.status[identities], st.confidence[identities]),
+        res.xy_m[identities],
+        res.heading_m[identities],
+        res.timings_s,
+        res.dropped,
+    )
+
+
+def frame_figures(k: int, seen: _Seen, pans: list) -> dict:
+    """The progress figures of log frame ``k``: P and M of vision's poses, O of the panoramas
+    sent, the robots seen."""
+    ok = np.isfinite(seen.heading_m) & np.isfinite(seen.xy_m).all(axis=1)
+    cov = [float(np.clip((p.edges[:, 1] - p.edges[:, 0]).sum() / (2 * np.pi), 0, 1)) for p in pans]
+    return {
+        "frame": k,
+        "P": float(polarization(seen.heading_m[ok])) if ok.sum() else float("nan"),
+        "M": float(milling(seen.xy_m[ok], seen.heading_m[ok])) if ok.sum() > 1 else float("nan"),
+        "O": float(np.mean(cov)) if cov else 0.0,
+        "seen": int(ok.sum()),
+    }
+
+
 class FleetRecorder:
     """Writes a fleet run's log, recorded frames and video into ``folder`` (see the module
     docstring). ``cfg``: the run's configuration (``folder/config.toml``), ``fleet``: its
@@ -212,30 +258,8 @@ class FleetRecorder:
         self._last_number = number
         times = dict(times_ns)
         scene_ns = int(published_frame.scene_ns)
-        if truth is None:
-            truth = unknown_truth(self.n, number, scene_ns, times.get("capture", 0))
-        else:
-            truth = Truth(
-                number,
-                scene_ns,
-                truth.wall_ns,
-                np.asarray(truth.positions)[: self.n],
-                np.asarray(truth.headings)[: self.n],
-                np.asarray(truth.speeds)[: self.n],
-                int(truth.contacts),
-                int(truth.wall_contacts),
-            )
-        ident = self.identities
-        st = res.state
-        seen = _Seen(
-            None
-            if st is None
-            else _Track(st.xy_px[ident], st.heading_rad[ident], st.status[ident], st.confidence[ident]),
-            res.xy_m[ident],
-            res.heading_m[ident],
-            res.timings_s,
-            res.dropped,
-        )
+        truth = truth_of(truth, self.n, number, scene_ns, times.get("capture", 0))
+        seen = seen_in_order(res, self.identities)
         if res.dropped is not None:
             self.counts["vision_dropped"] += 1
         published = [self.index[r] for r in published_frame.robots]
@@ -248,15 +272,7 @@ class FleetRecorder:
         if self.video is not None:
             self.video.offer(k, raw.image, res, truth.positions, scene_ns, published, pans, None, anchor_m)
         self.frames += 1
-        ok = np.isfinite(seen.heading_m) & np.isfinite(seen.xy_m).all(axis=1)
-        cov = [float(np.clip((p.edges[:, 1] - p.edges[:, 0]).sum() / (2 * np.pi), 0, 1)) for p in pans]
-        return {
-            "frame": k,
-            "P": float(polarization(seen.heading_m[ok])) if ok.sum() else float("nan"),
-            "M": float(milling(seen.xy_m[ok], seen.heading_m[ok])) if ok.sum() > 1 else float("nan"),
-            "O": float(np.mean(cov)) if cov else 0.0,
-            "seen": int(ok.sum()),
-        }
+        return frame_figures(k, seen, pans)
 
     def stop(self, at_ns: int, reason: str, acked: list[int]) -> None:
         """Every robot was sent STOP at ``at_ns``; ``acked``: the fleet ids that acknowledged."""
