@@ -144,6 +144,12 @@ def test_a_fleet_run_writes_the_emulated_runs_folder_and_replays(lab) -> None:
     assert disk["camera_bytes"] > 0 and disk["camera_mb_per_minute"] > 0 and disk["recorder_frames"] >= 3
     assert disk["recorder_dropped"] + disk["recorder_frames"] == len(range(0, summary["frames"], 4))
     assert [h["host"] for h in summary["hosts"]] == ["a"]
+    # every worker's own records are in run.log, named by robot and host, as on the emulated rig
+    workers = {line.split(" ")[1] for line in (out / "run.log").read_text().splitlines() if " pyrobot.worker: " in line}
+    assert workers == {"worker-00@a", "worker-01@a"}, workers
+    assert (
+        summary["worker_logs"]["errors"] == {} and summary["worker_logs"]["workers"]["worker-01@a"]["copied_lines"] > 0
+    )
     roles = [(p["role"], p["host"], p["robot"]) for p in json.loads((out / "processes.json").read_text())]
     assert ("host-agent", "a", None) in roles and {x for x in roles if x[0] == "worker"} == {
         ("worker", "a", 0),

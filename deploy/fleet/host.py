@@ -52,6 +52,7 @@ from pyrobot.bluez import BluezDisconnect, Robot
 from pyrobot.bus import ControlClient
 from shared.config import dump_toml, to_mapping
 from shared.errors import ConfigError
+from shared.logs import LEVEL_ENV
 from shared.wire import (
     HOST_BACKOFF,
     HOST_RUNNING,
@@ -219,6 +220,9 @@ class HostAgent:
         env = dict(os.environ)
         env["PYTHONPATH"] = os.pathsep.join([str(ROOT), env.get("PYTHONPATH", "")]).rstrip(os.pathsep)
         env.pop("NOTIFY_SOCKET", None)  # systemd's watchdog is the agent's, not the workers'
+        # info records, as the emulated rig's workers log: a run copies them into its run.log
+        # (deploy.fleet.workerlogs); a handful per worker and run, not per frame
+        env.setdefault(LEVEL_ENV, "INFO")
         try:
             with open(slot.log_path, "ab") as log:
                 slot.proc = subprocess.Popen(

@@ -42,6 +42,10 @@ class Result:
 class Runner(Protocol):
     def run(self, command: str, stdin: bytes | None = None, timeout_s: float = 30.0) -> Result: ...
 
+    def argv(self, command: str) -> list[str]:
+        """The argv that runs ``command`` on the host (for a command that streams)."""
+        ...
+
 
 def _run(argv: list[str], stdin: bytes | None, timeout_s: float, what: str) -> Result:
     try:
@@ -59,8 +63,11 @@ class LocalRunner:
     def __init__(self, host: HostSpec) -> None:
         self.host = host
 
+    def argv(self, command: str) -> list[str]:
+        return ["bash", "-c", command]
+
     def run(self, command: str, stdin: bytes | None = None, timeout_s: float = 30.0) -> Result:
-        return _run(["bash", "-c", command], stdin, timeout_s, f"host {self.host.name} (local)")
+        return _run(self.argv(command), stdin, timeout_s, f"host {self.host.name} (local)")
 
 
 class SshRunner:

@@ -3,7 +3,8 @@
 
 Run it on the fleet's administrator host (the camera machine). Steps, each with a deadline:
 
-1. the folder: ``run.log`` (this process's records and the administrator's), the run's copy
+1. the folder: ``run.log`` (this process's records, the administrator's and every worker's,
+   copied from its host as they are written: :mod:`deploy.fleet.workerlogs`), the run's copy
    of the fleet (``fleet.toml``: no administrator command, absolute key paths, the run's gains)
    and ``config.toml`` (``[run] fleet = "fleet.toml"``: ``flock run --config`` and ``flock
    replay`` read it back);
@@ -39,6 +40,7 @@ from pathlib import Path
 from deploy.fleet.host import worker_config
 from deploy.fleet.plan import Fleet, dump_fleet, load_fleet, plan
 from deploy.fleet.remote import fleet_op
+from deploy.fleet.workerlogs import WorkerLogs
 from deploy.processes import flock_argv
 from deploy.run.config import RunConfig
 from deploy.run.log import TEXT_LOG_NAME, TextLog, TextLogHandler, child_line
@@ -116,6 +118,8 @@ class FleetSupervisor:
         self.exit_codes: dict[str, int] = {}
         self.events: list[dict] = []
         self.started: list[dict] = []
+        self.worker_logs: WorkerLogs | None = None  # the workers' lines into run.log
+        self.worker_log_report: dict | None = None
 
     def request_stop(self, reason: str) -> None:
         if not self.stop_reason:
@@ -169,6 +173,9 @@ class FleetSupervisor:
 
     def _start(self, fleet_file: Path) -> None:
         fleet = load_fleet(fleet_file)
+        self.worker_logs = WorkerLogs(fleet, self._child_line)
+        self.worker_logs.mark()  # before any worker of this run writes a line
+        self.worker_logs.start()
         if self.start_agents:
             self.started = fleet_op(fleet, fleet_file, "up")
             bad = [h for h in self.started if "error" in h]
@@ -265,6 +272,10 @@ class FleetSupervisor:
             for h in down:
                 if "error" in h:
                     self._note(logging.ERROR, f"deploy down: host {h['host']}: {h['error']}")
+        if self.worker_logs is not None:  # after down: the workers' last lines (their robots stopped)
+            self.worker_log_report = self.worker_logs.stop()
+            for host, why in self.worker_log_report["errors"].items():
+                self._note(logging.WARNING, f"host {host}: its workers' lines are not in run.log ({why})")
 
     def _world_after(self) -> list | dict | None:
         """An emulated world's BOLTs once every worker left: each one's speed."""
@@ -317,6 +328,7 @@ class FleetSupervisor:
                 "world_after_workers": self._world_after(),
                 "fleet_events": self.events,
                 "stop_acked": self.stop_acked,
+                "worker_logs": self.worker_log_report,
                 **self.extra,
             }
             summary = write_outputs(self.out, self.cfg, extra)
