@@ -17,6 +17,7 @@ import tomli_w
 from test_fleet_run import EMULATED_FOLDER
 
 from deploy.fleet.plan import dump_fleet, load_fleet
+from deploy.fleet.remote import fleet_op
 from deploy.fleet.run import run_fleet_copy
 from deploy.run.config import configured_fleet, emulated_fleet, read_run_config, run_fleet
 from deploy.run.log import read_log
@@ -150,6 +151,12 @@ def test_a_run_value_the_fleet_decides_otherwise_is_refused(tmp_path) -> None:
     host = load_fleet(fleet).hosts[0]
     with pytest.raises(ConfigError, match=r"relay = 'world': the emulated world's relay"):
         host.adapters[0].relay_host_port()
+    with pytest.raises(ConfigError, match=r"its robots are the emulated world's .* no host agents"):
+        fleet_op(load_fleet(fleet), fleet, "up")
+    typo = tmp_path / "typo.toml"  # a fleet's table without the fleet: a misplaced [admin.palette]
+    typo.write_text("[run]\nrobots = 2\n[palette]\ncolours = [[255, 0, 0]]\n", encoding="utf-8")
+    with pytest.raises(ConfigError, match=r"palette: a fleet file's key, but this file has no \[\[hosts\]\]"):
+        read_run_config(typo)
 
 
 RUN = {"record_every": 4, "video_every": 1, "duration_s": 0.5}

@@ -248,7 +248,13 @@ def fleet_op(
     fleet: Fleet, fleet_path: Path, op: str, hosts: list[str] | None = None, runner_factory=runner_for
 ) -> list[dict]:
     """``up``, ``down`` or ``status`` on every host (or the named ones); one report each.
-    A host that fails is reported (``error``) and the others still run."""
+    A host that fails is reported (``error``) and the others still run. A fleet of the emulated
+    world's robots (an adapter's ``relay = "world"``) has no host agents to start: refused."""
+    if op == "up" and fleet.on_world:
+        raise ConfigError(
+            f"deploy up {fleet_path}: its robots are the emulated world's (relay = 'world'): flock run "
+            "--fleet runs it as the emulated rig, with no host agents"
+        )
     chosen = [fleet.host(h) for h in hosts] if hosts else list(fleet.hosts)
     text = fleet_path.read_bytes()
     out = []

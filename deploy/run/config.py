@@ -307,6 +307,11 @@ def _inline_fleet(path: str | Path | None, data: dict[str, Any], named: Path | N
         what = "[fleet]" if table is not None else top[0]
         raise ConfigError(f"{what} and run.fleet = {str(named)!r}: a run has one fleet (the tables or the file)")
     if table is None:
+        if "hosts" not in data:
+            raise ConfigError(
+                f"{top[0]}: a fleet file's key, but this file has no [[hosts]] (a run's TOML holds its "
+                f"fleet's tables whole; the run's own tables are {', '.join(RUN_TABLES)})"
+            )
         return fleet_from_mapping({k: data[k] for k in FLEET_KEYS if k in data}, base)
     try:
         return fleet_from_mapping(table, base)
