@@ -1,6 +1,7 @@
-"""The run's recorder (deploy/run/outputs.py): every frame kept raw in ``.npy`` chunks, fast
-enough for a camera's rate, drops counted and the loop never held up; ``flock replay``
-(deploy/run/replay.py) reads the chunked layout and the PNG one of older run folders."""
+"""The run's recorder (deploy/run/outputs.py, administrator/recording.py): every frame kept raw
+in ``.npy`` chunks, fast enough for a camera's rate, drops counted and the loop never held up;
+``flock replay`` (deploy/run/replay.py) and the ``replay:DIR`` source read the chunked layout
+and the PNG one of older run folders."""
 
 from __future__ import annotations
 
@@ -15,9 +16,11 @@ import numpy as np
 import pytest
 
 from administrator.frames import Frame
+from administrator.recording import NPY_HEADER_BYTES, ChunkRecorder, RecordedFrames
 from administrator.sources import FrameRecorder
-from deploy.run.outputs import NPY_HEADER_BYTES, Background, ChunkRecorder, Recording
-from deploy.run.replay import RecordedFrames, replay
+from deploy.fleet.vision import open_source
+from deploy.run.outputs import Background, Recording
+from deploy.run.replay import replay
 
 from clihelp import flock
 
@@ -162,3 +165,17 @@ def test_flock_replay_reads_the_new_layout_and_an_older_runs_pngs(run_folder, tm
     assert again == new
     res = flock("replay", str(old))
     assert res.returncode == 0, res.stderr
+
+
+def test_the_replay_source_reads_either_layout(tmp_path):
+    """``--source replay:DIR`` (a fleet's administrator, a calibration) on a run's ``camera/``."""
+    frames = frames_of(np.random.default_rng(4))[:3]
+    with FrameRecorder(tmp_path / "png") as old, ChunkRecorder(tmp_path / "raw") as new:
+        for f in frames:
+            old.write(f)
+            new.write(f)
+    for layout in ("png", "raw"):
+        with open_source(f"replay:{tmp_path / layout}", None, None) as src:
+            got = list(src)
+        assert [g.frame_id for g in got] == [f.frame_id for f in frames]
+        assert all(np.array_equal(g.image, f.image) for g, f in zip(got, frames, strict=True))

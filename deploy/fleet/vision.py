@@ -37,6 +37,7 @@ from administrator.calibration import Calibration
 from administrator.config import load_admin_config
 from administrator.frames import Frame, FrameSource
 from administrator.hub import PanoramaFrame
+from administrator.recording import RecordedFrames
 from administrator.truth import StepResult
 from shared.errors import ConfigError, DeadlineError, InputError
 from sim.camera.config import RenderConfig
@@ -146,7 +147,7 @@ def open_source(spec: str, cfg, fleet, world_poses: str | None = None, seed: int
     if kind == "video" and arg:
         return sources.VideoSource(Path(arg), cfg.camera.read_timeout_s, cfg.camera.max_timeouts)
     if kind == "replay" and arg:
-        return sources.ReplaySource(Path(arg), pace=True)
+        return RecordedFrames(Path(arg), pace=True)  # either layout: raw chunks or PNGs
     raise InputError(f"--source {spec!r}: expected one of {', '.join(SOURCES)}")
 
 

@@ -6,18 +6,14 @@ every ``video_every``-th becomes a frame of ``video.avi`` by :class:`VideoOutput
 :class:`Background` thread, so the disk and the video codec do not hold up the loop; a frame
 that does not fit the queue in time is counted as skipped, never silently lost.
 
-The frames are kept raw (:class:`ChunkRecorder`): appended unencoded to ``.npy`` chunks, so a
-frame costs a copy into the page cache (a 1920x1200 RG10 frame about 7 ms of one core, against
-about 45 ms to encode it as PNG) and a camera's full rate can be recorded; a chunk opens in one
-line (``numpy.load(path, mmap_mode="r")``, ``(frames, H, W)`` or ``(frames, H, W, 3)``).
-:class:`deploy.run.replay.RecordedFrames` reads this layout and the PNG one of older runs.
+The frames are kept raw (:class:`administrator.recording.ChunkRecorder`: ``.npy`` chunks, a
+copy into the page cache per frame), so a camera's full rate can be recorded;
+:class:`administrator.recording.RecordedFrames` reads them and the PNG layout of older runs.
 """
 
 from __future__ import annotations
 
 import contextlib
-import csv
-import os
 import queue
 import threading
 import time
@@ -29,10 +25,10 @@ import cv2
 import numpy as np
 
 from administrator.frames import Frame
+from administrator.recording import ChunkRecorder
 from deploy.run.clock import RunClock
 from deploy.run.config import RunConfig
 from deploy.run.video import VideoWriter, draw_overlay, gamma_lut, preview
-from shared.errors import HardwareError, InputError
 from shared.metrics import milling, polarization
 from shared.priority import background_thread
 
@@ -40,7 +36,7 @@ NS = 1_000_000_000
 
 
 class Background:
-    """One worker thread taking jobs from a bounded queue (the PNG recorder, the video).
+    """One worker thread taking jobs from a bounded queue (the recorder, the video).
 
     ``offer`` waits at most ``wait_s`` for room; a job that does not fit is counted in
     ``skipped``, never silently lost. ``close`` finishes the queue within a deadline."""
@@ -108,129 +104,8 @@ class Background:
         }
 
 
-# camera/ in the chunked layout: frames.csv names each frame's chunk and its slot in it
-INDEX_NAME = "frames.csv"
-CHUNKS_DIR = "chunks"
-INDEX_FIELDS = ["frame_id", "capture_time_s", "pixel_format", "file", "slot"]
-CHUNK_BYTES = 256 * 2**20  # about 55 RG10 frames of 1920x1200: files a tool can hold, few of them
-NPY_HEADER_BYTES = 128  # fixed, so the header is rewritten in place when a chunk closes short
-_NPY_MAGIC = b"\x93NUMPY\x01\x00"
-
-
-def npy_header(dtype: np.dtype, shape: tuple[int, ...]) -> bytes:
-    """A ``.npy`` (format 1.0) header of exactly :data:`NPY_HEADER_BYTES` bytes for a C-ordered
-    array of ``dtype`` and ``shape``."""
-    text = repr({"descr": np.lib.format.dtype_to_descr(np.dtype(dtype)), "fortran_order": False, "shape": shape})
-    room = NPY_HEADER_BYTES - len(_NPY_MAGIC) - 2
-    if len(text) + 1 > room:
-        raise InputError(f"recording: a frame of shape {shape[1:]} does not fit a {NPY_HEADER_BYTES}-byte header")
-    body = (text + " " * (room - len(text) - 1) + "\n").encode("latin1")
-    return _NPY_MAGIC + room.to_bytes(2, "little") + body
-
-
-def read_npy_header(path: Path) -> tuple[np.dtype, tuple[int, ...], int]:
-    """``(dtype, shape, data offset in bytes)`` of the ``.npy`` file at ``path``."""
-    with path.open("rb") as fh:
-        version = np.lib.format.read_magic(fh)
-        if version == (1, 0):
-            shape, fortran, dtype = np.lib.format.read_array_header_1_0(fh)
-        elif version == (2, 0):
-            shape, fortran, dtype = np.lib.format.read_array_header_2_0(fh)
-        else:
-            raise InputError(f"{path}: .npy version {version} not read here")
-        if fortran:
-            raise InputError(f"{path}: a Fortran-ordered array is not a recording's chunk")
-        return dtype, tuple(shape), fh.tell()
-
-
-class ChunkRecorder:
-    """Writes frames raw into ``folder`` for :class:`deploy.run.replay.RecordedFrames`.
-
-    ``folder/chunks/NNNNNN.npy``: consecutive frames of one shape, dtype and pixel format, a
-    ``(K, H, W[, 3])`` array of at most ``chunk_bytes`` (a new chunk when the format changes
-    or the chunk is full); ``folder/frames.csv``: one row per frame (id, capture time, pixel
-    format, chunk, slot), written and flushed after the frame's bytes, so a crash loses at
-    most the frame being written. A chunk is created at its full size (sparse: unwritten
-    slots are zeros and take no disk) with a header saying so, so it opens even after a
-    crash; closing it shortens the file and its header to the frames written."""
-
-    def __init__(self, folder: str | Path, chunk_bytes: int = CHUNK_BYTES) -> None:
-        if chunk_bytes < 1:
-            raise InputError(f"chunk_bytes = {chunk_bytes}: must be >= 1")
-        self.folder = Path(folder)
-        (self.folder / CHUNKS_DIR).mkdir(parents=True, exist_ok=True)
-        self.chunk_bytes = chunk_bytes
-        self._fh = (self.folder / INDEX_NAME).open("w", newline="", encoding="utf-8")
-        self._csv = csv.writer(self._fh)
-        self._csv.writerow(INDEX_FIELDS)
-        self._fh.flush()
-        self.count = 0
-        self.bytes = 0
-        self.chunks = 0
-        self._fd: int | None = None
-        self._key: tuple | None = None  # (shape, dtype, pixel format) of the open chunk
-        self._slots = self._used = self._frame_bytes = 0
-        self._name = ""
-
-    def _open_chunk(self, image: np.ndarray, key: tuple) -> None:
-        self._close_chunk()
-        self._frame_bytes = image.nbytes
-        self._slots = max(1, self.chunk_bytes // max(1, image.nbytes))
-        self._name = f"{CHUNKS_DIR}/{self.chunks:06d}.npy"
-        fd = os.open(self.folder / self._name, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
-        self._fd, self._key, self._used = fd, key, 0
-        self.chunks += 1
-        self._pwrite(npy_header(image.dtype, (self._slots, *image.shape)), 0)
-        os.ftruncate(fd, NPY_HEADER_BYTES + self._slots * self._frame_bytes)
-
-    def _pwrite(self, data, offset: int) -> None:
-        view = memoryview(data).cast("B")
-        while view.nbytes:
-            n = os.pwrite(self._fd, view, offset)
-            if n <= 0:
-                raise HardwareError(f"recording {self.folder / self._name}: the disk took no bytes")
-            view, offset = view[n:], offset + n
-
-    def _close_chunk(self) -> None:
-        if self._fd is None:
-            return
-        try:
-            if self._used < self._slots:  # closed short: the file and its header say what was written
-                self._pwrite(npy_header(np.dtype(self._key[1]), (self._used, *self._key[0])), 0)
-                os.ftruncate(self._fd, NPY_HEADER_BYTES + self._used * self._frame_bytes)
-        finally:
-            os.close(self._fd)
-            self._fd = None
-
-    def write(self, frame: Frame) -> None:
-        """Append ``frame`` (its image as :class:`administrator.frames.Frame` says)."""
-        image = np.ascontiguousarray(frame.image)
-        key = (image.shape, image.dtype.str, frame.pixel_format)
-        if self._fd is None or key != self._key or self._used >= self._slots:
-            self._open_chunk(image, key)
-        self._pwrite(image, NPY_HEADER_BYTES + self._used * self._frame_bytes)
-        self._csv.writerow([frame.frame_id, repr(frame.capture_time_s), frame.pixel_format, self._name, self._used])
-        self._fh.flush()
-        self._used += 1
-        self.count += 1
-        self.bytes += image.nbytes
-
-    def close(self) -> None:
-        try:
-            self._close_chunk()
-        finally:
-            if not self._fh.closed:
-                self._fh.close()
-
-    def __enter__(self) -> ChunkRecorder:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
-
-
 class Recording:
-    """Every ``every``-th raw frame into ``folder`` (raw chunks, :class:`ChunkRecorder`).
+    """Every ``every``-th raw frame into ``folder`` (raw chunks, :class:`administrator.recording.ChunkRecorder`).
     ``wait_s``: how long a frame may wait for room (lockstep waits so the recording is
     complete; realtime never waits); ``queue_frames``: the frames the queue holds while the
     disk is slow (memory: that many frames). Opened on ``es``, which closes the thread
