@@ -48,7 +48,8 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--config",
         type=Path,
         default=None,
-        help="TOML with [run], [loop], [world], [admin], [render], [placement], [worker] tables",
+        help="TOML with [run], [loop], [world], [admin], [render], [placement], [worker] tables, "
+        "and optionally the run's fleet's ([[hosts]], [[robots]], [administrator], ...: one file for either rig)",
     )
     p.add_argument("--out", type=Path, required=True, help="the run folder to create (must be new or empty)")
     p.add_argument(
@@ -56,7 +57,8 @@ def register(sub: argparse._SubParsersAction) -> None:
         type=Path,
         default=None,
         help="[run] fleet (or a [fleet] table in --config): run on this fleet's robots and host "
-        "agents instead of the emulated rig (run it on the administrator's host; the same run folder)",
+        "agents instead of the emulated rig (run it on the administrator's host; the same run folder); "
+        'a fleet whose adapters are relay = "world" (hosts local) is the emulated rig itself',
     )
     p.add_argument(
         "--source",
@@ -127,7 +129,10 @@ def _run(args: argparse.Namespace) -> int:
     fleet = run_fleet(args.config, _overrides(args))
     if fleet is None:
         if args.world_poses or args.world_control:
-            raise InputError("--world-poses, --world-control: only with --fleet (the emulated rig has its own world)")
+            raise InputError(
+                "--world-poses, --world-control: only with --fleet on host agents (the emulated rig, "
+                "also written as a fleet of relay = 'world', has its own world)"
+            )
         return run_command(cfg, args.out, getattr(args, "verbosity", 0))
     from deploy.fleet.run import run_fleet_command
 
