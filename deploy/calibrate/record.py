@@ -53,11 +53,14 @@ from deploy.run.outputs import Recording, VideoOutput
 from deploy.run.report import README_NAME, write_outputs
 from shared.config import read_toml
 from shared.errors import InputError
+from shared.logs import NO_CONSOLE, levels, set_levels
 
 CALIBRATION_NAME = "calibration.json"
 CONFIG_NAME = "config.toml"
 PROCESSES_NAME = "processes.json"
 CALIBRATION_ROW = "the calibration's report (what `flock calibrate` printed as --json)"
+
+log = logging.getLogger(__name__)
 
 
 def fleet_rig_config(fleet, source: str, vision_path: str | Path | None = None) -> RunConfig:
@@ -141,8 +144,18 @@ class RigRecorder:
             (self.folder / CONFIG_NAME).write_text(self._config_toml(), encoding="utf-8")
             text_log = es.enter_context(TextLog(self.folder / TEXT_LOG_NAME))
             handler = TextLogHandler(text_log, f"calibrate-{self.what}", logging.INFO)
+            es.callback(set_levels, levels())
+            set_levels(min(logging.getLogger("deploy").getEffectiveLevel(), logging.INFO))
             logging.getLogger().addHandler(handler)
             es.callback(logging.getLogger().removeHandler, handler)
+            log.info(
+                "flock calibrate %s on the %s rig: %d robots in the log; folder %s",
+                self.what,
+                self.rig.get("rig"),
+                self.n,
+                self.folder,
+                extra=NO_CONSOLE,
+            )
             self.log = es.enter_context(RunLog(self.folder / LOG_NAME))
             r = self.cfg.run
             # realtime: a frame the recorder or the codec cannot take at once is counted, not waited for
@@ -189,6 +202,7 @@ class RigRecorder:
             )
         )
         self._world_state = world_state
+        log.info("the rig is up: %s", json.dumps(processes), extra=NO_CONSOLE)
         me = {"role": "calibration", "pid": os.getpid(), "host": socket.gethostname(), "robot": None, "argv": sys.argv}
         self.processes = [me, *processes]
         tmp = self.folder / (PROCESSES_NAME + ".tmp")
@@ -263,6 +277,14 @@ class RigRecorder:
                 "total_contacts": final.get("total_contacts"),
                 "outputs": outputs,
             }
+        )
+        log.info(
+            "ended (%s): %d frames logged, counts %s, outputs %s",
+            reason,
+            self.frames,
+            json.dumps(dict(self.counts)),
+            json.dumps(outputs),
+            extra=NO_CONSOLE,
         )
         self._es.close()
         if report is not None:  # before the folder's README is written, which lists it
