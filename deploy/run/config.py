@@ -361,7 +361,9 @@ def read_run_config(path: str | Path | None, overrides: dict[str, Any] | None = 
     """The configuration in ``path`` (TOML; ``None``: defaults), ``overrides`` applied to its
     ``[run]`` table (the command line's options), resolved: on the emulated rig by
     :func:`resolve`, on a fleet (``[run] fleet``, relative to ``path``'s folder; an override's
-    ``fleet`` relative to the working directory) by :func:`resolve_fleet`."""
+    ``fleet`` relative to the working directory; a ``[fleet]`` table; the fleet's tables in
+    ``path`` itself) by :func:`resolve_fleet`, on a fleet of the emulated world's robots by
+    :func:`resolve_emulated` (the same as the short form)."""
     data = _toml(path)
     given = {k: v for k, v in (overrides or {}).items() if v is not None}
     fleet_path = _fleet_path(path, data, given)
@@ -378,10 +380,11 @@ def read_run_config(path: str | Path | None, overrides: dict[str, Any] | None = 
     if fleet is None and fleet_path is None:
         return resolve(cfg)
     fleet = fleet if fleet is not None else _load_fleet(fleet_path)
+    # in one file, [loop] and [live] are the fleet's (a relative live.token_file: its folder's)
+    own_loop, own_live = ("loop" in own and not one_file), ("live" in own and not one_file)
     if fleet.on_world:
-        own_loop = "loop" in own and not one_file
-        return resolve_emulated(cfg, fleet, given, written, own_live="live" in own, own_loop=own_loop)
-    return resolve_fleet(cfg, fleet, given, own_live="live" in own)
+        return resolve_emulated(cfg, fleet, given, written, own_live=own_live, own_loop=own_loop)
+    return resolve_fleet(cfg, fleet, given, own_live=own_live)
 
 
 # [run] keys a fleet decides itself: a command-line value for them is refused, not ignored
