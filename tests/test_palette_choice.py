@@ -205,3 +205,35 @@ def test_a_palette_file_too_close_in_hue_or_disagreeing_is_refused(tmp_path):
         load_admin_config(tmp_path / "b.toml")
     with pytest.raises(ConfigError, match="cannot read"):
         read_palette_file(tmp_path / "missing.json")
+
+
+@pytest.mark.slow
+def test_calibrate_colours_choose_on_the_emulated_rig(tmp_path):
+    import subprocess
+    import sys
+
+    rig = tmp_path / "rig.toml"
+    rig.write_text(
+        "[render.appearance]\nled_mixing = " + json.dumps([list(r) for r in STRONG]) + "\nled_mixing_jitter = 0.08\n"
+    )
+    cmd = [sys.executable, "-m", "deploy.cli", "calibrate", "colours", "--sim", "--robots", "3", "--config", str(rig)]
+    proc = subprocess.run(
+        cmd + ["--choose", str(tmp_path / "palette.json"), "--out", str(tmp_path / "colours.json"), "--json"],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert proc.stdout, proc.stderr[-2000:]
+    report = json.loads(proc.stdout)
+    # robot 1 shows yellow, which this camera loses beside the matrix: not every robot located
+    assert proc.returncode == (0 if report["located"] == report["robots"] else 1)
+    assert {0, 2} <= set(report["located"])
+    chosen = read_palette_file(tmp_path / "palette.json")
+    assert [list(c) for c in chosen] == report["choice"]["chosen"] and (255, 255, 0) not in chosen
+    run = tmp_path / "run.toml"
+    run.write_text(
+        rig.read_text() + '[admin.palette]\nfile = "palette.json"\n[admin.vision]\ncolour_model = "colours.json"\n'
+    )
+    cfg = read_run_config(run, {"robots": 3})
+    assert cfg.admin.palette.colours == chosen
+    Vision(cfg.admin)  # the model is of the palette's colours
