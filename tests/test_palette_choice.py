@@ -237,3 +237,37 @@ def test_calibrate_colours_choose_on_the_emulated_rig(tmp_path):
     cfg = read_run_config(run, {"robots": 3})
     assert cfg.admin.palette.colours == chosen
     Vision(cfg.admin)  # the model is of the palette's colours
+
+
+FLEET = """
+name = "chosen"
+[administrator]
+host = "cam"
+address = "10.0.0.1"
+[[hosts]]
+name = "cam"
+address = "10.0.0.1"
+adapters = [{ name = "hci0" }]
+[palette]
+file = "palette.json"
+""" + "".join(f'[[robots]]\nname = "SB-{i:04X}"\n' for i in range(4))
+
+
+def test_a_fleet_takes_its_colours_from_the_palette_file(tmp_path):
+    from deploy.fleet.plan import dump_fleet, load_fleet, parse_fleet
+    from deploy.fleet.vision import fleet_admin_config
+
+    colours = ((255, 0, 0), (255, 128, 0), (0, 255, 0), (0, 128, 255), (0, 0, 255), (128, 0, 255))
+    write_palette(tmp_path / "palette.json", colours)
+    (tmp_path / "fleet.toml").write_text(FLEET)
+    fleet = load_fleet(tmp_path / "fleet.toml")
+    assert fleet.palette.colours == colours
+    # what each worker sets on its robot and what vision decodes
+    assert fleet.identity(3).front == colours[fleet.palette.config.indices(fleet.identity_index(3))[0]]
+    assert fleet_admin_config(fleet, AdminConfig()).palette.colours == colours
+    # the fleet's copy in a run folder reads back (the file and its colours agree)
+    assert parse_fleet(dump_fleet(fleet), base=str(tmp_path)).palette == fleet.palette
+    (tmp_path / "bad.json").write_text('{"format": "visflock-palette", "version": 1, "colours": [[255, 0, 0]]}')
+    (tmp_path / "bad.toml").write_text(FLEET.replace("palette.json", "bad.json"))
+    with pytest.raises(ConfigError, match="palette.file.*at least 2 colours"):
+        load_fleet(tmp_path / "bad.toml")

@@ -33,7 +33,7 @@ from shared.config import dump_toml, from_mapping, setting, to_mapping, validate
 from shared.curve import require_loopback
 from shared.errors import ConfigError
 from shared.loop_settings import LoopSettings
-from shared.palette import DEFAULT_COLOURS, PaletteConfig
+from shared.palette import DEFAULT_COLOURS, PaletteConfig, with_palette_file
 
 MAX_LINKS = 7  # a Linux Bluetooth controller: at most seven links per interface (the paper)
 _NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,63}")
@@ -267,6 +267,9 @@ class PaletteSpec:
     robots under one camera. Default: the project's six colours (36 robots)."""
 
     colours: tuple[tuple[int, int, int], ...] = DEFAULT_COLOURS
+    file: str = setting(
+        "", doc="a palette file (flock calibrate colours --choose; relative to the fleet file): the colours from it"
+    )
 
     def __post_init__(self) -> None:
         self.config  # noqa: B018 -- validates colours (range, saturation, hue separation) with the palette's rule
@@ -463,6 +466,9 @@ def fleet_from_mapping(data: Mapping[str, Any], base: str = ".") -> Fleet:
     link = data.get("link", {})
     if not isinstance(link, Mapping):
         raise ConfigError(f"link: expected a table, got {link!r:.60}")
+    palette = data.get("palette")
+    if isinstance(palette, Mapping):
+        data = {**data, "palette": with_palette_file(dict(palette), base, "palette")}
     return from_mapping(Fleet, {**data, "link": dict(link), "base": base})
 
 
