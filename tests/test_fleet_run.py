@@ -34,6 +34,8 @@ from shared.wire import STATE_DRIVING
 from clihelp import flock
 from loophelp import free_port, wait_for, world_process
 
+pytestmark = pytest.mark.rig
+
 ROOT = Path(__file__).resolve().parents[1]
 
 # what `flock run` writes on the emulated rig with the live view, the recorder and the video
@@ -145,7 +147,9 @@ def test_a_fleet_run_writes_the_emulated_runs_folder_and_replays(lab) -> None:
     assert disk["recorder_dropped"] + disk["recorder_frames"] == len(range(0, summary["frames"], 4))
     assert [h["host"] for h in summary["hosts"]] == ["a"]
     # every worker's own records are in run.log, named by robot and host, as on the emulated rig
-    workers = {line.split(" ")[1] for line in (out / "run.log").read_text().splitlines() if " pyrobot.worker: " in line}
+    text = (out / "run.log").read_text()
+    assert " administrator INFO deploy.fleet.admin: every worker ready: 2 robots" in text  # and the administrator's
+    workers = {line.split(" ")[1] for line in text.splitlines() if " pyrobot.worker: " in line}
     assert workers == {"worker-00@a", "worker-01@a"}, workers
     assert (
         summary["worker_logs"]["errors"] == {} and summary["worker_logs"]["workers"]["worker-01@a"]["copied_lines"] > 0

@@ -24,6 +24,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import json
+import logging
 import signal
 import time
 from pathlib import Path
@@ -51,10 +52,20 @@ from deploy.keys import server_keys
 from deploy.run.clock import RunClock
 from deploy.run.config import HealthSettings, read_run_config
 from shared.errors import ConfigError, DeadlineError
-from shared.wire import STATE_DRIVING, FrameAck
+from shared.wire import STATE_CALIBRATING, STATE_DRIVING, STATE_DROPPED, STATE_STOPPED, FrameAck
 from sim.world.client import PoseSubscriber, WorldClient
 
 NS = 1_000_000_000
+
+# its records go to stderr, which flock run --fleet files in the run's run.log (as the
+# emulated administrator's: when it serves, each worker's state, every worker ready, the stop)
+log = logging.getLogger(__name__)
+WORKER_STATES = {
+    STATE_DRIVING: "driving",
+    STATE_STOPPED: "stopped",
+    STATE_CALIBRATING: "calibrating",
+    STATE_DROPPED: "dropping frames",
+}
 
 
 def emit(event: str, **fields) -> None:
@@ -196,6 +207,15 @@ def run_admin(
                 loop.perceive = lambda snap: truth_frame(
                     snap, ids, info["radius_m"], anchor, settings.model.anchor_radius_a
                 )
+        log.info(
+            "serving %d robots of fleet %s: control %s, data %s (%s); frames from %s",
+            len(ids),
+            fleet.name,
+            hub.endpoints["control"],
+            hub.endpoints["data"],
+            "CURVE" if keys is not None else "plain",
+            source or "the world's true poses",
+        )
         emit(
             "ready",
             control=hub.endpoints["control"],
@@ -229,6 +249,9 @@ def run_admin(
                 for r, w in hub.control.workers.items():
                     key = (w.state, w.worker_state, w.reason)
                     if seen.get(r) != key:
+                        if seen.get(r, (None,))[0] != w.state:  # joined, lost, gone: not every frame's state
+                            doing = WORKER_STATES.get(w.worker_state, str(w.worker_state))
+                            log.info("robot %d: worker %s, %s (%s)", r, w.state, doing, w.reason or "-")
                         seen[r] = key
                         emit(
                             "worker",
@@ -267,6 +290,7 @@ def run_admin(
                 reason = run.failed
             t_stop = time.monotonic_ns()
             acked = hub.stop_all(1.0, reason="administrator exit")
+            log.info("stopping (%s): %d of %d robots acknowledged STOP", reason, len(acked), len(ids))
             emit("stopped", acked=sorted(acked))
             if recorder is not None:
                 emit_events(hub, recorder.event)
@@ -319,6 +343,7 @@ class _RunClock:
         if self.ready_at is None and set(self.ids) <= self.hub.control.ready(enabled=True):
             self.ready_at = self.last_ns
             rec.ready(sorted(self.hub.control.ready()))
+            log.info("every worker ready: %d robots, %g s to go", len(self.ids), self.cfg.run.duration_s)
             emit("started", robots=len(self.ids))
         now = time.monotonic()
         if now >= self._next_progress:
