@@ -27,11 +27,17 @@ RUN_OUT ?= runs/run-$(shell date +%Y%m%d-%H%M%S)
 run: $(STAMP)
 	$(BIN)/flock run --robots 10 --k-att 0.07 --k-par 0.16 --duration 120 --clock lockstep --seed 0 --out $(RUN_OUT)
 
+# Two passes: what computes (the model, the simulator, vision, lockstep runs) on every core,
+# then what runs against the wall clock (marked rig) one test at a time, since two rigs side
+# by side starve each other's deadlines on a 2-core machine. Both passes always run.
+PYTEST_PASSES = $(BIN)/python -m pytest -q -m "not rig" -n auto --dist loadfile $(1); a=$$?; \
+	$(BIN)/python -m pytest -q -m rig $(1); b=$$?; exit $$(( a || b ))
+
 test: $(TEST_STAMP)
-	$(BIN)/python -m pytest -q
+	$(call PYTEST_PASSES,)
 
 test-full: $(TEST_STAMP)
-	$(BIN)/python -m pytest -q --runslow
+	$(call PYTEST_PASSES,--runslow)
 
 # ruff's lint and format checks (configured in pyproject.toml); `make format` rewrites in place
 lint: $(TEST_STAMP)

@@ -1,6 +1,12 @@
 """Test configuration: fixtures every test shares, and --runslow, which runs the long
 reproductions that CI runs only in reduced form.
 
+``make test`` runs the suite in two passes: every test not marked ``rig`` under pytest-xdist on
+every core (``--dist loadfile``: a module's tests and its module fixtures stay in one process),
+then the ``rig`` tests one at a time. A module marks itself ``pytestmark = pytest.mark.rig`` when
+it drives processes against the wall clock (an emulated rig in real time, a fleet, a timed link):
+their deadlines and measured delays hold on a loaded 2-core machine, not beside another rig.
+
 The checkout under test comes first on ``sys.path`` through ``pythonpath`` in pyproject's
 ``[tool.pytest.ini_options]``, not from here.
 """

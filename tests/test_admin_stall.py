@@ -31,6 +31,8 @@ from shared.wire import STATE_DRIVING, WIRE_VERSION
 
 from runhelp import FlockRun, alive, write_config
 
+pytestmark = pytest.mark.rig
+
 # realtime on a shared machine, and frozen on purpose: the frame rate is not what these
 # tests judge (exit 0 must not depend on the machine's speed), the rest of the health is
 RUN = dict(

@@ -33,6 +33,8 @@ from shared.wire import STATE_DRIVING
 
 from runhelp import FlockRun, alive, write_config
 
+pytestmark = pytest.mark.rig
+
 ADVERSARY = Path(__file__).resolve().parent / "adversary.py"
 
 

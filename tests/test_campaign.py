@@ -18,6 +18,8 @@ from shared.errors import InputError
 
 from clihelp import flock, flock_child
 
+pytestmark = pytest.mark.rig
+
 ARGS = [
     "--k-att",
     "0.07:0.25:2",

@@ -11,6 +11,8 @@ import pytest
 from deploy.calibrate.delay import measure_delay_sim, onset_time
 from shared.errors import InputError
 
+pytestmark = pytest.mark.rig
+
 
 def test_onset_is_where_the_slew_line_leaves_the_start() -> None:
     # a turn of -90 degrees starting 0.6 s after the command, at 360 deg/s, sampled at 10 Hz

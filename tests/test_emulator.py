@@ -23,6 +23,8 @@ from sim.world.physics import Bodies, advance, resolve_contacts
 
 from loophelp import wait_for, world_process
 
+pytestmark = pytest.mark.rig
+
 # -- packets ----------------------------------------------------------------------------------
 
 ids = st.integers(0, 255)

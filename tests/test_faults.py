@@ -14,6 +14,8 @@ import pytest
 from deploy.stress.faults import RESUME_GOAL_MS, SCENARIOS, STOP_GOAL_MS, TABLE, faults_lab, main, run_scenario
 from shared.errors import InputError
 
+pytestmark = pytest.mark.rig
+
 MARGIN_MS = 150.0  # scheduling on a loaded 2-core machine (the goal itself is 300 ms)
 RESUME_MARGIN_MS = 3000.0  # likewise for driving again (the goal itself is 3 s)
 # Found by these scenarios and not fixed yet (reported): a result beyond the margins there is

@@ -4,9 +4,13 @@ rejection is counted, and a real worker fed every case never moves its emulated 
 
 from __future__ import annotations
 
+import pytest
+
 from deploy.stress.fuzz import WorkerSink, fuzz
 
 from loophelp import world_process
+
+pytestmark = pytest.mark.rig
 
 
 def test_fuzz_no_crash_no_motion(tmp_path) -> None:

@@ -20,6 +20,8 @@ from sim.world.bolt import EmulatedBolt
 
 from loophelp import wait_for, world_process
 
+pytestmark = pytest.mark.rig
+
 
 def make_bolts(n: int = 1, **kw) -> list[EmulatedBolt]:
     return [EmulatedBolt(i, f"SB-E{i:03d}", f"EM:00:00:00:00:{i:02X}", 0, 0, **kw) for i in range(n)]

@@ -22,6 +22,8 @@ import pytest
 from administrator.live import ACTION_HEADER, LiveServer, LiveSettings, LiveState, fleet_token, snapshot
 from shared.errors import ConfigError
 
+pytestmark = pytest.mark.rig
+
 INFO = {
     "robots": 2,
     "clock": "lockstep",

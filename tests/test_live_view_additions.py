@@ -25,6 +25,8 @@ from administrator.live import TRAIL_POINTS, TRAIL_S, LiveState, snapshot
 from deploy.run.config import load_run_config, resolve
 from deploy.run.liveview import LiveFeed
 
+pytestmark = pytest.mark.rig
+
 N = 6
 PERIOD_S = 0.1  # scene seconds between the frames fed
 

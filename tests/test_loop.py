@@ -26,6 +26,8 @@ from sim.world.client import PoseSubscriber
 
 from loophelp import wait_for, worker_processes, world_process
 
+pytestmark = pytest.mark.rig
+
 PARAMS = with_variant(interpretation(), "anchor").replace(k_noise=0.0)
 SLACK_S = 0.12  # scheduling margin on a loaded 2-core machine
 LINK_INTERVAL_S = 0.075 + 0.03  # a stop may wait behind the BOLT's command interval, then

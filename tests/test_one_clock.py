@@ -31,6 +31,8 @@ from shared.errors import InputError
 
 from runhelp import FlockRun, write_config
 
+pytestmark = pytest.mark.rig
+
 NS = 1_000_000_000
 WORLD_START_NS = 146 * NS  # where the world's clock stood at the run's first frame
 

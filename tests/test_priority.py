@@ -15,6 +15,8 @@ from shared.priority import check_fifo
 
 from clihelp import flock
 
+pytestmark = pytest.mark.rig
+
 linux_only = pytest.mark.skipif(not hasattr(os, "sched_setscheduler"), reason="Linux scheduling API")
 
 

@@ -33,9 +33,10 @@ from sim.world.bolt import EmulatedBolt
 from clihelp import flock
 from loophelp import wait_for
 
-pytestmark = pytest.mark.filterwarnings(
-    "ignore::pytest.PytestUnhandledThreadExceptionWarning"
-)  # spherov2's sender thread dies with its link
+pytestmark = [
+    pytest.mark.rig,
+    pytest.mark.filterwarnings("ignore::pytest.PytestUnhandledThreadExceptionWarning"),
+]  # spherov2's sender thread dies with its link
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 ADAPTER = "hci3"

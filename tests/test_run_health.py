@@ -18,7 +18,7 @@ from deploy.run.supervisor import EXIT_DEGRADED, EXIT_OK
 from shared.logs import parse_line
 
 ROOT = Path(__file__).resolve().parents[1]
-pytestmark = pytest.mark.timeout(600)
+pytestmark = [pytest.mark.rig, pytest.mark.timeout(600)]
 
 
 def _start(*args: str) -> subprocess.Popen:

@@ -16,6 +16,8 @@ import pytest
 
 from deploy.fleet.lab import Lab
 
+pytestmark = pytest.mark.rig
+
 STOP_S = 3.0  # kill -> robot stopped by the agent's disconnect (generous: a loaded 2-core machine)
 
 

@@ -22,9 +22,10 @@ from sim.world.client import WorldError
 
 from loophelp import wait_for, world_process
 
-pytestmark = pytest.mark.filterwarnings(
-    "ignore::pytest.PytestUnhandledThreadExceptionWarning"
-)  # spherov2's sender thread dies with its link
+pytestmark = [
+    pytest.mark.rig,
+    pytest.mark.filterwarnings("ignore::pytest.PytestUnhandledThreadExceptionWarning"),
+]  # spherov2's sender thread dies with its link
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 

@@ -17,6 +17,8 @@ from shared.errors import ConfigError
 
 from clihelp import flock, flock_child
 
+pytestmark = pytest.mark.rig
+
 FLEET = """# the lab's fleet
 name = "lab"
 [administrator]
