@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import contextlib
 import csv
+import os
 import shutil
 import threading
 import time
@@ -179,3 +180,19 @@ def test_the_replay_source_reads_either_layout(tmp_path):
             got = list(src)
         assert [g.frame_id for g in got] == [f.frame_id for f in frames]
         assert all(np.array_equal(g.image, f.image) for g, f in zip(got, frames, strict=True))
+
+
+def test_a_realtime_recorder_yields_the_cores_to_the_loop(tmp_path):
+    """Realtime (never waiting): the writer runs 10 steps nicer than the loop, so a short
+    machine drops frames (counted) rather than making the loop late; lockstep waits for it,
+    which then runs at the loop's own priority."""
+    mine = os.getpriority(os.PRIO_PROCESS, 0)
+    with contextlib.ExitStack() as es:
+        realtime, lockstep = Recording(es, tmp_path / "a", 1, 0.0), Recording(es, tmp_path / "b", 1, 2.0)
+        realtime.offer(0, np.zeros((4, 4), np.uint16), 0)
+        lockstep.offer(0, np.zeros((4, 4), np.uint16), 0)
+        deadline = time.monotonic() + 5
+        while (realtime.thread.done, lockstep.thread.done) != (1, 1) and time.monotonic() < deadline:
+            time.sleep(0.01)
+        tids = [r.thread._thread.native_id for r in (realtime, lockstep)]
+        assert [os.getpriority(os.PRIO_PROCESS, t) for t in tids] == [min(19, mine + 10), mine]

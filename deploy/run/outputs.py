@@ -14,6 +14,7 @@ copy into the page cache per frame), so a camera's full rate can be recorded;
 from __future__ import annotations
 
 import contextlib
+import os
 import queue
 import threading
 import time
@@ -33,15 +34,22 @@ from shared.metrics import milling, polarization
 from shared.priority import background_thread
 
 NS = 1_000_000_000
+BACKGROUND_NICE = 10  # a bulk thread's niceness above its process's
 
 
 class Background:
     """One worker thread taking jobs from a bounded queue (the recorder, the video).
 
     ``offer`` waits at most ``wait_s`` for room; a job that does not fit is counted in
-    ``skipped``, never silently lost. ``close`` finishes the queue within a deadline."""
+    ``skipped``, never silently lost. ``close`` finishes the queue within a deadline. The
+    thread runs ``nice`` steps below the loop (Linux: per thread; a realtime loop's outputs,
+    :data:`BACKGROUND_NICE`), so when the cores are short the loop preempts it and the queue
+    overflows, counted, instead of the loop being late (a full-rate recording's copy into the
+    page cache is most of a core); a lockstep loop waits for its outputs, which then run at
+    its own priority."""
 
-    def __init__(self, name: str, job: Callable[[Any], None], size: int = 4) -> None:
+    def __init__(self, name: str, job: Callable[[Any], None], size: int = 4, nice: int = 0) -> None:
+        self._nice = nice
         self._q: queue.Queue = queue.Queue(maxsize=size)
         self._job = job
         self.done = 0
@@ -53,6 +61,10 @@ class Background:
 
     def _run(self) -> None:
         background_thread()  # bulk work: under SCHED_FIFO it would hold a CPU against the workers
+        if self._nice > 0 and hasattr(os, "setpriority"):
+            tid = threading.get_native_id()
+            with contextlib.suppress(OSError):  # raising one's own niceness is always allowed
+                os.setpriority(os.PRIO_PROCESS, tid, min(19, os.getpriority(os.PRIO_PROCESS, tid) + self._nice))
         while True:
             item = self._q.get()
             if item is None:
@@ -116,7 +128,7 @@ class Recording:
     ) -> None:
         rec = es.enter_context(ChunkRecorder(folder))
         self.every, self.wait_s = every, wait_s
-        self.thread = Background("recorder", rec.write, size=queue_frames)
+        self.thread = Background("recorder", rec.write, queue_frames, BACKGROUND_NICE if wait_s == 0 else 0)
         es.callback(self.thread.close, 30.0)
 
     def offer(self, frame_index: int, raw: np.ndarray, scene_ns: int, pixel_format: str = "BayerRG10") -> None:
@@ -151,7 +163,8 @@ class VideoOutput:
         writer = es.enter_context(VideoWriter(path, fps=1.0 / (r.frame_period_s * r.video_every)))
         self._lut = gamma_lut(cfg.render.sensor.bit_depth)
         self._lut8 = gamma_lut(8)  # an 8-bit mosaic (BayerRG8)
-        self.thread = Background("video", lambda item: self._job(writer, item))
+        nice = BACKGROUND_NICE if self.wait_s == 0 else 0
+        self.thread = Background("video", lambda item: self._job(writer, item), nice=nice)
         es.callback(self.thread.close, 30.0)
 
     def offer(
