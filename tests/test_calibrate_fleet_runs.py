@@ -15,8 +15,12 @@ import numpy as np
 import pytest
 import tomli_w
 
+from administrator.frames import Frame
+from administrator.pipeline import Administrator
 from deploy.calibrate.delay import measure_delay_fleet, measure_delay_sim
+from deploy.calibrate.record import emulated_recorder
 from deploy.fleet.plan import load_fleet
+from deploy.run.config import read_run_config
 from deploy.run.log import LogReader
 from deploy.run.replay import replay
 from deploy.run.report import load_run
@@ -123,3 +127,25 @@ def test_an_occupied_folder_is_refused(tmp_path) -> None:
     (tmp_path / "x").write_text("")
     with pytest.raises(Exception, match="not empty"):
         measure_delay_sim(robots=1, steps=1, period_s=1.0, out=tmp_path)
+
+
+def test_a_calibration_that_fails_still_leaves_a_folder_read_to_its_end(tmp_path) -> None:
+    """An error mid-calibration (here raised after three frames of an empty arena): the log
+    ends with why, the folder is completed from it, and there is no report."""
+    cfg = read_run_config(None, {"robots": 2, "clock": "realtime", "video_every": 1, "record_every": 1})
+    vision = Administrator(cfg.admin)
+    out = tmp_path / "failed"
+    with pytest.raises(RuntimeError, match="link lost"):
+        with emulated_recorder(out, cfg, "yaw") as rec:
+            rec.start(0, [0.1, 0.2], 0.075, [])
+            for k in range(3):
+                frame = Frame(np.zeros((1200, 1920), np.uint16), 0.05 * k, k)
+                rec.frame(frame, vision.process(frame), None, {"capture": k, "vision0": k, "vision": k})
+            rec.command(1, 90, 40)
+            raise RuntimeError("link lost")
+    records = list(LogReader(out / "log.bin"))
+    assert [x["k"] for x in records] == ["start", "frame", "frame", "frame", "event", "end"]
+    assert records[-1]["reason"] == "error: link lost" and records[-1]["outputs"]["recorder"]["done"] == 3
+    assert not (out / "calibration.json").exists()
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["frames"] == 3 and summary["stop_reason"] == "error: link lost"
