@@ -22,6 +22,7 @@ from administrator.sources import FrameRecorder
 from deploy.fleet.vision import open_source
 from deploy.run.outputs import Background, Recording
 from deploy.run.replay import replay
+from shared.errors import InputError
 
 from clihelp import flock
 
@@ -196,3 +197,16 @@ def test_a_realtime_recorder_yields_the_cores_to_the_loop(tmp_path):
             time.sleep(0.01)
         tids = [r.thread._thread.native_id for r in (realtime, lockstep)]
         assert [os.getpriority(os.PRIO_PROCESS, t) for t in tids] == [min(19, mine + 10), mine]
+
+
+def test_the_png_layout_stays_available(tmp_path):
+    """``layout = "png"``: a quarter of the disk for slow strides, read back the same."""
+    frames = frames_of(np.random.default_rng(5))[:4]
+    with contextlib.ExitStack() as es:
+        rec = Recording(es, tmp_path, 1, 2.0, layout="png")
+        for f in frames:
+            rec.offer(f.frame_id, f.image, int(f.capture_time_s * 1e9), f.pixel_format)
+    got = RecordedFrames(tmp_path)
+    assert not got.chunked and all(np.array_equal(g.image, f.image) for g, f in zip(got, frames, strict=True))
+    with pytest.raises(InputError, match="layout"), contextlib.ExitStack() as es:
+        Recording(es, tmp_path / "x", 1, 0.0, layout="tiff")

@@ -37,7 +37,6 @@ import numpy as np
 from administrator.config import AdminConfig, PaletteConfig
 from administrator.frames import Frame
 from administrator.pipeline import Administrator
-from administrator.sources import FrameRecorder
 from deploy.run.outputs import Background, Recording
 from shared.benchmarks import cpu_model, percentiles
 from shared.errors import InputError
@@ -73,19 +72,14 @@ def as_format(raw: np.ndarray, fmt: str) -> np.ndarray:
     return mono if fmt == "mono8" else cv2.cvtColor(mono, cv2.COLOR_BayerRG2BGR)
 
 
-class _PngRecording:
-    """The layout before, for comparison: PNGs on the same bounded queue, never waited for;
-    ``png`` False: nothing written (the loop alone)."""
+class _NoRecording:
+    """The loop alone (``layout`` ``none``): every offer taken, nothing written."""
 
-    def __init__(self, es: contextlib.ExitStack, folder: Path, png: bool = True) -> None:
-        rec = es.enter_context(FrameRecorder(folder)) if png else None
-        self.thread = Background("recorder", rec.write if rec is not None else lambda _item: None)
-        self.png = png
-        es.callback(self.thread.close, 30.0)
+    def __init__(self) -> None:
+        self.thread = Background("recorder", lambda _item: None)
 
     def offer(self, k: int, raw: np.ndarray, scene_ns: int, pixel_format: str) -> None:
-        if self.png:
-            self.thread.offer(Frame(raw, scene_ns / 1e9, k, pixel_format), 0.0)
+        pass
 
 
 def record_bench(
@@ -124,10 +118,7 @@ def record_bench(
             folder = Path(out) if out is not None else Path(es.enter_context(tempfile.TemporaryDirectory()))
             folder = folder / "camera"
             with contextlib.ExitStack() as rec_es:
-                if layout == "raw":
-                    rec = Recording(rec_es, folder, 1, 0.0)
-                else:
-                    rec = _PngRecording(rec_es, folder, layout == "png")
+                rec = _NoRecording() if layout == "none" else Recording(rec_es, folder, 1, 0.0, layout=layout)
                 cpu0 = os.times()
                 t0 = time.monotonic()
                 for k in range(n):

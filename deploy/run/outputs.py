@@ -27,14 +27,17 @@ import numpy as np
 
 from administrator.frames import Frame
 from administrator.recording import ChunkRecorder
+from administrator.sources import FrameRecorder
 from deploy.run.clock import RunClock
 from deploy.run.config import RunConfig
 from deploy.run.video import VideoWriter, draw_overlay, gamma_lut, preview
+from shared.errors import InputError
 from shared.metrics import milling, polarization
 from shared.priority import background_thread
 
 NS = 1_000_000_000
 BACKGROUND_NICE = 10  # a bulk thread's niceness above its process's
+RECORD_LAYOUTS = ("raw", "png")
 
 
 class Background:
@@ -117,16 +120,26 @@ class Background:
 
 
 class Recording:
-    """Every ``every``-th raw frame into ``folder`` (raw chunks, :class:`administrator.recording.ChunkRecorder`).
-    ``wait_s``: how long a frame may wait for room (lockstep waits so the recording is
-    complete; realtime never waits); ``queue_frames``: the frames the queue holds while the
-    disk is slow (memory: that many frames). Opened on ``es``, which closes the thread
-    (bounded) before the recorder."""
+    """Every ``every``-th raw frame into ``folder``: ``layout`` ``"raw"`` (chunks,
+    :class:`administrator.recording.ChunkRecorder`: a camera's full rate) or ``"png"`` (the
+    layout before, :class:`administrator.sources.FrameRecorder`: a quarter of the disk for an
+    RG10 frame, at about 45 ms of a core each). ``wait_s``: how long a frame may wait for room
+    (lockstep waits so the recording is complete; realtime never waits); ``queue_frames``: the
+    frames the queue holds while the disk is slow (memory: that many frames). Opened on
+    ``es``, which closes the thread (bounded) before the recorder."""
 
     def __init__(
-        self, es: contextlib.ExitStack, folder: Path, every: int, wait_s: float, queue_frames: int = 16
+        self,
+        es: contextlib.ExitStack,
+        folder: Path,
+        every: int,
+        wait_s: float,
+        queue_frames: int = 16,
+        layout: str = "raw",
     ) -> None:
-        rec = es.enter_context(ChunkRecorder(folder))
+        if layout not in RECORD_LAYOUTS:
+            raise InputError(f"recording layout {layout!r}: one of {', '.join(RECORD_LAYOUTS)}")
+        rec = es.enter_context(ChunkRecorder(folder) if layout == "raw" else FrameRecorder(folder))
         self.every, self.wait_s = every, wait_s
         self.thread = Background("recorder", rec.write, queue_frames, BACKGROUND_NICE if wait_s == 0 else 0)
         es.callback(self.thread.close, 30.0)
