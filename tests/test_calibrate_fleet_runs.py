@@ -55,6 +55,12 @@ def folders(tmp_path_factory):
     """One delay calibration on the emulated rig and one on a fleet of a world's two BOLTs,
     each into its run folder; their reports."""
     tmp = tmp_path_factory.mktemp("calfolders")
+    with pytest.MonkeyPatch.context() as mp:  # adapter locks of our own (the autouse one is per test)
+        mp.setenv("VISFLOCK_LOCK_DIR", str(tmp_path_factory.mktemp("locks")))
+        return _calibrate_both(tmp)
+
+
+def _calibrate_both(tmp: Path) -> dict:
     sim = measure_delay_sim(robots=2, steps=STEPS, period_s=PERIOD_S, seed=3, out=tmp / "sim")
     wctl, wposes = f"tcp://127.0.0.1:{free_port()}", f"tcp://127.0.0.1:{free_port()}"
     with world_process(2, "realtime", "--control", wctl, "--poses", wposes) as (_, info, _world):

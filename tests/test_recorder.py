@@ -145,7 +145,9 @@ def run_folder(tmp_path_factory) -> Path:
     config = tmp / "run.toml"
     config.write_text("[run]\nrecord_every = 1\nvideo_every = 0\n")
     out = tmp / "run"
-    res = flock("run", "--robots", "2", "--duration", "0.25", "--config", str(config), "--out", str(out))
+    with pytest.MonkeyPatch.context() as mp:  # adapter locks of our own (the autouse one is per test)
+        mp.setenv("VISFLOCK_LOCK_DIR", str(tmp_path_factory.mktemp("locks")))
+        res = flock("run", "--robots", "2", "--duration", "0.25", "--config", str(config), "--out", str(out))
     assert res.returncode == 0, res.stdout[-2000:] + res.stderr[-2000:]
     return out
 
