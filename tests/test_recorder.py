@@ -97,6 +97,7 @@ def test_the_png_layout_of_older_runs_reads_the_same(tmp_path):
         assert np.array_equal(x.image, y.image)
 
 
+@pytest.mark.rig  # against the wall clock: one at a time
 def test_an_offer_never_waits_and_every_frame_is_written_or_counted():
     """A writer stuck on the disk: the loop's offers return at once, the queue's overflow is
     counted as skipped, and once the disk comes back what was queued is written."""
@@ -115,6 +116,7 @@ def test_an_offer_never_waits_and_every_frame_is_written_or_counted():
     assert written == sorted(written) and report["busy_s"] > 0
 
 
+@pytest.mark.rig  # against the wall clock: one at a time
 def test_the_recorder_keeps_up_with_a_camera_rate(tmp_path):
     """Every frame offered at 100 frames/s for 0.5 s (640x480 RG10, a tenth of a full frame's
     bytes) is written: none dropped, each in the index, the offers immediate."""
