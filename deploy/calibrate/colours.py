@@ -318,12 +318,17 @@ def measure_colours_sim(
     timeout_s: float = 300.0,
     progress=None,
     candidates: tuple[Rgb, ...] | None = None,
+    cfg=None,
 ):
     """The routine on the emulated rig (``config_path``: a run configuration, e.g. with the
-    simulated camera's ``[render.appearance] led_mixing``); returns ``(model, report)``."""
-    if robots < 1:
-        raise InputError(f"--robots {robots}: must be >= 1")
-    cfg = read_run_config(config_path, {"robots": robots, "clock": "realtime", "seed": seed})
+    simulated camera's ``[render.appearance] led_mixing``); returns ``(model, report)``.
+    ``cfg``: the emulated rig's resolved :class:`~deploy.run.config.RunConfig` instead (an
+    emulated fleet's: its robots, palette, arena, loop; realtime)."""
+    if cfg is None:
+        if robots < 1:
+            raise InputError(f"--robots {robots}: must be >= 1")
+        cfg = read_run_config(config_path, {"robots": robots, "clock": "realtime", "seed": seed})
+    robots = cfg.run.robots
     with EmulatedRig(cfg, [0] * robots, seed, "colour calibration") as rig:
         return measure_colours(rig, cfg.admin.palette, frames, settle_s, timeout_s, progress, candidates)
 

@@ -20,8 +20,10 @@ def delay_command(args) -> int:
 
     from deploy.calibrate.delay import measure_delay_fleet, measure_delay_sim
 
-    fleet = _fleet_args(args, "delay")
-    total = args.robots * args.steps if fleet is None else None
+    emulated = _emulated_fleet(args, "delay", seed=args.seed, delay_s=args.delay)
+    fleet = _fleet_args(args, "delay") if emulated is None else None
+    robots = args.robots if emulated is None else emulated.run.robots
+    total = robots * args.steps if fleet is None else None
     with tqdm(total=total, unit="step", desc="delay", dynamic_ncols=True) as bar:
 
         def progress(done: int, total: int) -> None:
@@ -31,7 +33,7 @@ def delay_command(args) -> int:
 
         if fleet is None:
             report = measure_delay_sim(
-                args.robots, args.steps, args.delay, args.period, args.seed, progress=progress, out=args.out
+                robots, args.steps, args.delay, args.period, args.seed, progress=progress, out=args.out, cfg=emulated
             )
         else:
             report = measure_delay_fleet(
@@ -66,6 +68,32 @@ def delay_command(args) -> int:
         if s["n"]:
             print(f"  robot {r}: median {1000 * s['median_s']:.0f} ms over {s['n']} steps")
     return 0
+
+
+FLEET_HELP = (
+    "fleet file: measure its robots (with --source); a fleet of relay = 'world' adapters is the emulated rig "
+    "(as --sim, with its robots, palette, arena and loop)"
+)
+
+
+def _emulated_fleet(args, what: str, **overrides):
+    """The emulated rig's resolved configuration when ``--fleet FLEET`` is the emulated rig
+    described as a fleet (its adapters ``relay = "world"``): the calibration then runs as
+    ``--sim`` with the fleet's robots, palette, arena and loop, in realtime (``overrides``:
+    the ``[run]`` values the calibration sets, e.g. its seed). ``None``: no such fleet."""
+    from deploy.run.config import emulated_run_config
+
+    if args.fleet is None or not Path(args.fleet).exists():
+        return None
+    cfg = emulated_run_config(args.fleet, {**overrides, "clock": "realtime"})
+    if cfg is not None:
+        for option in ("source", "vision", "world_poses"):
+            if getattr(args, option, None) is not None:
+                raise ConfigError(
+                    f"flock calibrate {what} --{option.replace('_', '-')}: {args.fleet}'s robots are the emulated "
+                    "world's (relay = 'world'): the calibration runs on the emulated rig, its own camera"
+                )
+    return cfg
 
 
 def _fleet_args(args, what: str):
@@ -113,10 +141,12 @@ def yaw_command(args) -> int:
 
     from deploy.calibrate.yaw import measure_yaw_fleet, measure_yaw_sim, write_yaw_offsets
 
-    own = _fleet_args(args, "yaw") if not (args.sim and args.fleet is not None) else None
+    emulated = _emulated_fleet(args, "yaw", seed=args.seed)
+    own = _fleet_args(args, "yaw") if emulated is None and not (args.sim and args.fleet is not None) else None
     fleet = own
-    robots = args.robots
-    if args.sim and args.fleet is not None:  # the emulated rig stands in for the fleet's robots
+    robots = args.robots if emulated is None else emulated.run.robots
+    # an emulated fleet's yaw offsets are the world's (drawn from its seed): not written into it
+    if emulated is None and args.sim and args.fleet is not None:  # the emulated rig stands in for the fleet's robots
         from deploy.fleet.plan import load_fleet
 
         fleet = load_fleet(args.fleet)
@@ -132,7 +162,7 @@ def yaw_command(args) -> int:
 
         if own is None:
             report = measure_yaw_sim(
-                robots, args.seed, args.leg, args.settle, args.speed, progress=progress, out=args.out
+                robots, args.seed, args.leg, args.settle, args.speed, progress=progress, out=args.out, cfg=emulated
             )
         else:
             report = measure_yaw_fleet(
@@ -184,7 +214,7 @@ def register(sub) -> None:
     _register_camera(csub)
     d = csub.add_parser("delay", help="heading steps seen by the camera: the delay's distribution (sets tau)")
     d.add_argument("--sim", action="store_true", help="on the emulated rig (world, simulated camera, vision)")
-    d.add_argument("--fleet", type=Path, default=None, help="fleet file: measure its robots (with --source)")
+    d.add_argument("--fleet", type=Path, default=None, help=FLEET_HELP)
     d.add_argument("--robots", type=int, default=3, help="robots measured at once (--sim; default 3)")
     d.add_argument("--steps", type=int, default=12, help="heading steps per robot (default 12)")
     d.add_argument("--period", type=float, default=2.0, help="seconds between a robot's steps (default 2)")
@@ -205,7 +235,8 @@ def _register_yaw(csub) -> None:
         type=Path,
         default=None,
         help="fleet file: each measured yaw_offset_deg is written into it (with --sim the emulated "
-        "rig stands in for its robots; with --source its own robots on one host are driven)",
+        "rig stands in for its robots; with --source its own robots on one host are driven); a fleet of "
+        "relay = 'world' adapters is the emulated rig (as --sim, with its robots; nothing written)",
     )
     y.add_argument("--leg", type=float, default=2.5, help="seconds per straight leg (default 2.5)")
     y.add_argument(
@@ -234,7 +265,10 @@ def colours_command(args) -> int:
         write_colour_model,
     )
 
-    fleet = _fleet_args(args, "colours")
+    emulated = _emulated_fleet(args, "colours", seed=args.seed)
+    if emulated is not None and args.config is not None:
+        raise ConfigError(f"flock calibrate colours --config: {args.fleet} is the emulated rig's configuration")
+    fleet = _fleet_args(args, "colours") if emulated is None else None
     candidates = candidate_colours(args.candidates) if args.choose is not None else None
     with tqdm(total=None, unit="round", desc="colours", dynamic_ncols=True) as bar:
 
@@ -245,7 +279,14 @@ def colours_command(args) -> int:
 
         if fleet is None:
             model, report = measure_colours_sim(
-                args.robots, args.seed, args.config, args.frames, args.settle, progress=progress, candidates=candidates
+                args.robots,
+                args.seed,
+                args.config,
+                args.frames,
+                args.settle,
+                progress=progress,
+                candidates=candidates,
+                cfg=emulated,
             )
         else:
             model, report = measure_colours_fleet(
@@ -292,7 +333,7 @@ def _register_colours(csub) -> None:
         help="how the camera sees each palette colour on each robot: the robots show them (-> colour model file)",
     )
     c.add_argument("--sim", action="store_true", help="on the emulated rig (world, simulated camera, vision)")
-    c.add_argument("--fleet", type=Path, default=None, help="fleet file: measure its robots (with --source)")
+    c.add_argument("--fleet", type=Path, default=None, help=FLEET_HELP)
     c.add_argument("--robots", type=int, default=3, help="robots to measure (--sim; default 3)")
     c.add_argument("--config", type=Path, default=None, help="run configuration of the emulated rig (--sim)")
     c.add_argument("--frames", type=int, default=4, help="frames measured per colour (default 4)")

@@ -70,11 +70,17 @@ def measure_delay_sim(
     timeout_s: float = 600.0,
     progress=None,
     out: str | Path | None = None,
+    cfg=None,
 ) -> dict[str, Any]:
     """Heading steps on ``robots`` emulated BOLTs whose rig delay is ``delay_s``; ``steps``
-    per robot. Returns the report (see the module docstring); ``out``: its run folder."""
+    per robot. Returns the report (see the module docstring); ``out``: its run folder.
+    ``cfg``: the emulated rig's resolved :class:`~deploy.run.config.RunConfig` instead (an
+    emulated fleet's: its robots, palette, arena, loop; realtime), ``robots`` and ``delay_s``
+    then its own."""
+    if cfg is None:
+        cfg = read_run_config(None, {"robots": robots, "delay_s": delay_s, "clock": "realtime", "seed": seed})
+    robots = cfg.run.robots
     _check_steps(robots, steps, period_s)
-    cfg = read_run_config(None, {"robots": robots, "delay_s": delay_s, "clock": "realtime", "seed": seed})
     rng = np.random.default_rng([seed, 0xDE1A])
     target = rng.integers(0, 360, robots)
     rig = EmulatedRig(cfg, list(target), seed, "delay measurement")

@@ -91,11 +91,16 @@ def measure_yaw_sim(
     timeout_s: float = 600.0,
     progress=None,
     out: str | Path | None = None,
+    cfg=None,
 ) -> dict[str, Any]:
     """Four straight legs per robot on ``robots`` emulated BOLTs with random yaw offsets;
-    returns the report (see the module docstring); ``out``: its run folder."""
+    returns the report (see the module docstring); ``out``: its run folder. ``cfg``: the
+    emulated rig's resolved :class:`~deploy.run.config.RunConfig` instead (an emulated
+    fleet's; realtime), ``robots`` then its own."""
+    if cfg is None:
+        cfg = read_run_config(None, {"robots": robots, "clock": "realtime", "seed": seed})
+    robots = cfg.run.robots
     _check_legs(robots, leg_s, settle_s, speed_m_s)
-    cfg = read_run_config(None, {"robots": robots, "clock": "realtime", "seed": seed})
     # spread the robots out: a robot driving a 0.3 m leg must not meet a standing one
     world_cfg = cfg.world
     cfg = dataclasses.replace(

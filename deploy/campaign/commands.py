@@ -1,5 +1,6 @@
 """``flock campaign``: the command line of a campaign on the emulated rig (``--sim``,
-:mod:`deploy.campaign.emulated`) or on a fleet's robots (``--fleet``, :mod:`deploy.campaign.fleet`)."""
+:mod:`deploy.campaign.emulated`; also ``--fleet`` of a fleet whose adapters are the emulated
+world's relay) or on a fleet's robots (``--fleet``, :mod:`deploy.campaign.fleet`)."""
 
 from __future__ import annotations
 
@@ -18,12 +19,18 @@ def campaign_command(args) -> int:
 
     if args.sim == (args.fleet is not None):
         raise ConfigError("flock campaign: give exactly one of --sim (the emulated rig) and --fleet FLEET")
-    if args.fleet is not None:
+    emulated = _emulated_fleet(args)
+    if args.fleet is not None and emulated is None:
         return _fleet_campaign(args)
-    if args.robots < 2:
-        raise InputError(f"--robots {args.robots}: a flock needs at least 2 robots")
+    robots = args.robots if emulated is None else emulated[0].run.robots
+    if robots < 2:
+        raise InputError(f"--robots {robots}: a flock needs at least 2 robots")
     text = ""
-    if args.config is not None:
+    if emulated is not None:
+        # the fleet resolved as the short form: each run's [run] then takes the point's gains,
+        # the repeat's seed and the campaign's duration, as any --sim campaign's
+        text = emulated[1]
+    elif args.config is not None:
         try:
             text = Path(args.config).read_text(encoding="utf-8")
         except FileNotFoundError:
@@ -33,7 +40,7 @@ def campaign_command(args) -> int:
         parse_axis("--k-par", args.k_par),
         args.repeats,
         args.duration,
-        args.robots,
+        robots,
         args.seed,
         args.sim_repeats,
         text,
@@ -48,6 +55,45 @@ def campaign_command(args) -> int:
 
         report = run_campaign(spec, args.out, progress)
     return _print_report(report, args)
+
+
+def _emulated_fleet(args):
+    """The emulated rig's configuration and the campaign's text of it
+    (:func:`deploy.campaign.grid.emulated_campaign_config`) when the campaign's fleet
+    (``--fleet``, or the fleet ``--config`` names or holds) is the emulated rig described as a
+    fleet (its adapters ``relay = "world"``), else ``None``: such a campaign runs as ``--sim``
+    does, with the fleet's robots, palette, arena and loop. ``--sim`` with a real fleet's file
+    is refused, as are a real rig's options with an emulated fleet."""
+    from deploy.campaign.grid import emulated_campaign_config
+    from deploy.run.config import configured_fleet
+
+    if args.fleet is not None:
+        if not Path(args.fleet).exists():
+            return None  # check_rig names what is missing
+        path, overrides = (args.fleet, None) if args.config is None else (args.config, {"fleet": str(args.fleet)})
+    elif args.config is not None and Path(args.config).exists():
+        path, overrides = args.config, None
+    else:
+        return None
+    emulated = emulated_campaign_config(path, overrides)
+    if emulated is None and args.sim and configured_fleet(path, overrides) is not None:
+        raise ConfigError(
+            f"--sim --config {path}: its fleet's robots are real (a relay other than 'world'): "
+            "run the campaign on them with --fleet"
+        )
+    if emulated is not None and args.fleet is not None:
+        for option, value in (
+            ("--source", args.source),
+            ("--vision", args.vision),
+            ("--world-control", args.world_control),
+            ("--world-poses", args.world_poses),
+        ):
+            if value is not None:
+                raise ConfigError(
+                    f"{option}: {args.fleet}'s robots are the emulated world's (relay = 'world'): "
+                    "the campaign runs on the emulated rig, its own camera and world"
+                )
+    return emulated
 
 
 def _print_report(report: dict, args) -> int:
@@ -122,7 +168,13 @@ def register(sub) -> None:
     p.add_argument("--video", action="store_true", help="keep each run's video and recorded frames")
     p.add_argument("--sim", action="store_true", help="on the emulated rig (world, simulated camera, vision)")
     f = p.add_argument_group("a fleet's campaign (--fleet FLEET): its robots, host agents, a camera")
-    f.add_argument("--fleet", type=Path, default=None, help="fleet file: run on its robots")
+    f.add_argument(
+        "--fleet",
+        type=Path,
+        default=None,
+        help="fleet file: run on its robots (a fleet of relay = 'world' adapters is the emulated rig: "
+        "the campaign runs as --sim with its robots, palette, arena and loop)",
+    )
     f.add_argument("--source", default=None, help="frame source of the administrator (as flock loop admin --source)")
     f.add_argument("--vision", type=Path, default=None, help="TOML with the [admin] table for vision")
     f.add_argument("--world-control", default=None, help="an emulated world: repositions its robots between runs")

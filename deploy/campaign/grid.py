@@ -24,8 +24,9 @@ from typing import Any
 
 import numpy as np
 
-from deploy.run.config import load_run_config, resolve
+from deploy.run.config import emulated_run_config, load_run_config, resolve
 from shared.bolt import TIME_UNIT_S
+from shared.config import dump_toml, read_toml
 from shared.errors import InputError
 from shared.metrics import PHASES
 from sim.config import SimConfig
@@ -93,6 +94,25 @@ def run_config(spec: CampaignSpec, i: int, j: int, r: int):
         run.setdefault("video_every", 0)
         run.setdefault("record_every", 0)
     return resolve(load_run_config({**data, "run": run}))
+
+
+def emulated_campaign_config(path: str | Path, overrides: dict[str, Any] | None = None):
+    """``(cfg, text)`` when ``path`` (a fleet file, or a run's TOML naming or holding its
+    fleet; ``overrides`` as :func:`deploy.run.config.read_run_config`'s) describes the
+    emulated rig as a fleet (its adapters ``relay = "world"``), else ``None``: ``cfg`` the
+    resolved short form (:func:`deploy.run.config.emulated_run_config`), ``text`` its TOML as
+    a campaign's ``config_toml`` (each run's ``[run]`` then takes the point's gains, the
+    repeat's seed and the campaign's duration; the video and recorded frames are the
+    campaign's ``--video`` unless the file's ``[run]`` sets them)."""
+    cfg = emulated_run_config(path, overrides)
+    if cfg is None:
+        return None
+    data = cfg.to_mapping()
+    written = read_toml(path).get("run", {})
+    for key in ("video_every", "record_every"):
+        if key not in written:
+            del data["run"][key]
+    return cfg, dump_toml(data)
 
 
 def complete_summary(folder: Path) -> dict | None:

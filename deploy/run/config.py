@@ -357,6 +357,18 @@ def run_fleet(path: str | Path | None, overrides: dict[str, Any] | None = None) 
     return None if fleet is None or fleet.on_world else fleet
 
 
+def emulated_run_config(path: str | Path | None, overrides: dict[str, Any] | None = None) -> RunConfig | None:
+    """The configuration of ``path`` (a fleet file, or a run's TOML naming or holding its
+    fleet; ``overrides`` as :func:`read_run_config`'s) when its fleet is the emulated rig's
+    (every adapter ``relay = "world"``), resolved as the short form; ``None`` when it has no
+    fleet or a fleet of real robots. Campaigns and calibrations given such a fleet run on the
+    emulated rig, so one file serves either rig."""
+    fleet = configured_fleet(path, overrides)
+    if fleet is None or not fleet.on_world:
+        return None
+    return read_run_config(path, overrides)
+
+
 def read_run_config(path: str | Path | None, overrides: dict[str, Any] | None = None) -> RunConfig:
     """The configuration in ``path`` (TOML; ``None``: defaults), ``overrides`` applied to its
     ``[run]`` table (the command line's options), resolved: on the emulated rig by

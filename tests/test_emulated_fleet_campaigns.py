@@ -1,0 +1,142 @@
+"""Campaigns and calibrations on an emulated fleet (a fleet file whose adapters are
+``relay = "world"``): ``flock campaign --fleet F`` and ``flock calibrate delay|yaw|colours
+--fleet F`` run on the emulated rig as ``--sim`` does, with the fleet's robots, palette, arena
+and loop, so one file serves either rig; the options of a real fleet's rig are refused, naming
+the option."""
+
+from __future__ import annotations
+
+import json
+import tomllib
+from pathlib import Path
+
+import pytest
+
+from deploy.campaign.grid import CampaignSpec, emulated_campaign_config, run_config
+from deploy.run.config import emulated_run_config
+
+from clihelp import flock, flock_child
+
+PALETTE = [[255, 0, 0], [0, 255, 0], [0, 0, 255], [255, 0, 255]]
+
+FLEET = f"""name = "emulated"
+[administrator]
+host = "local"
+address = "127.0.0.1"
+[[hosts]]
+name = "local"
+address = "127.0.0.1"
+runner = "local"
+adapters = [{{ name = "world0", relay = "world" }}]
+[[robots]]
+name = "SB-E000"
+[[robots]]
+name = "SB-E001"
+[[robots]]
+name = "SB-E002"
+[palette]
+colours = {json.dumps(PALETTE)}
+[arena]
+half_m = 1.1
+[loop]
+frame_period_s = 0.05
+seed = 4
+[loop.model]
+k_att = 0.07
+k_par = 0.16
+"""
+
+REAL = FLEET.replace('relay = "world"', 'relay = ""')
+
+
+@pytest.fixture()
+def fleet_file(tmp_path: Path) -> Path:
+    path = tmp_path / "fleet.toml"
+    path.write_text(FLEET, encoding="utf-8")
+    return path
+
+
+def _fleet_form(cfg) -> None:
+    """``cfg`` is the fleet's rig: its robots, palette, arena and frame period."""
+    assert cfg.run.robots == 3 and cfg.world.robots == 3
+    assert [list(c) for c in cfg.admin.palette.colours] == PALETTE
+    assert cfg.world.arena_half_m == 1.1 and cfg.run.frame_period_s == 0.05
+
+
+def test_a_campaign_run_on_an_emulated_fleet_is_the_fleets_rig(fleet_file: Path) -> None:
+    cfg = emulated_run_config(fleet_file)
+    _fleet_form(cfg)
+    assert cfg.run.seed == 4 and cfg.run.fleet == ""
+    # each run of the campaign: the fleet's rig with the point's gains and the repeat's seed
+    again, text = emulated_campaign_config(fleet_file)
+    assert again == cfg
+    spec = CampaignSpec((0.1, 0.2), (0.3,), 2, 5.0, cfg.run.robots, 7, 2, text)
+    run = run_config(spec, 1, 0, 1)
+    _fleet_form(run)
+    assert (run.run.k_att, run.run.k_par, run.run.seed, run.run.duration_s) == (0.2, 0.3, 8, 5.0)
+    assert run.loop.model.k_att == 0.2 and run.run.video_every == 0  # no video unless --video
+    assert run_config(CampaignSpec((0.1,), (0.3,), 1, 5.0, 3, 7, 2, text, keep_video=True), 0, 0, 0).run.video_every
+    # a real fleet's file is no emulated rig; a file without a fleet neither
+    real = fleet_file.with_name("real.toml")
+    real.write_text(REAL, encoding="utf-8")
+    assert emulated_run_config(real) is None
+    plain = fleet_file.with_name("run.toml")
+    plain.write_text("[run]\nrobots = 3\n", encoding="utf-8")
+    assert emulated_run_config(plain) is None
+
+
+def test_the_real_rigs_options_are_refused_on_an_emulated_fleet(fleet_file: Path, tmp_path: Path) -> None:
+    out = str(tmp_path / "c")
+    for args, why in (
+        (["--source", "daheng"], "--source: "),
+        (["--world-poses", "tcp://127.0.0.1:1"], "--world-poses: "),
+    ):
+        proc = flock("campaign", "--fleet", str(fleet_file), *args, "--out", out)
+        assert proc.returncode == 2 and why in proc.stderr and "emulated world's" in proc.stderr, proc.stderr
+    for what in ("delay", "yaw", "colours"):
+        extra = ["--out", str(tmp_path / "m.json")] if what == "colours" else []
+        proc = flock("calibrate", what, "--fleet", str(fleet_file), "--source", "world", *extra)
+        assert proc.returncode == 2 and f"flock calibrate {what} --source" in proc.stderr, proc.stderr
+    real = tmp_path / "real.toml"
+    real.write_text(REAL + '\n[run]\nclock = "realtime"\n', encoding="utf-8")
+    proc = flock("campaign", "--sim", "--config", str(real), "--out", out)
+    assert proc.returncode == 2 and "run the campaign on them with --fleet" in proc.stderr, proc.stderr
+    # a real fleet still goes to deploy up's path, which wants its frame source
+    real_fleet = tmp_path / "real-fleet.toml"
+    real_fleet.write_text(REAL, encoding="utf-8")
+    proc = flock("campaign", "--fleet", str(real_fleet), "--out", out)
+    assert proc.returncode == 2 and "needs --source" in proc.stderr, proc.stderr
+
+
+@pytest.mark.rig
+def test_flock_campaign_fleet_on_an_emulated_fleet_writes_its_run_folders(fleet_file: Path, tmp_path: Path) -> None:
+    out = tmp_path / "campaign"
+    args = ["--k-att", "0.1", "--k-par", "0.2", "--repeats", "1", "--duration", "3", "--sim-repeats", "2"]
+    proc = flock_child("campaign", "--fleet", str(fleet_file), *args, "--out", str(out), "--json", timeout_s=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    report = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert report["runs"] == 1
+    folder = out / "runs" / "00_00_r0"
+    summary = json.loads((folder / "summary.json").read_text())
+    assert summary["complete"] and summary["robots"] == 3 and summary["k_att"] == pytest.approx(0.1)
+    written = tomllib.loads((folder / "config.toml").read_text())
+    assert written["world"]["arena_half_m"] == 1.1 and written["admin"]["palette"]["colours"] == PALETTE
+    assert written["run"]["frame_period_s"] == 0.05 and written["run"]["seed"] == 0
+    # the same campaign given as --sim --config of the same file is the same campaign (resumes)
+    again = flock_child("campaign", "--sim", "--config", str(fleet_file), *args, "--out", str(out), "--json")
+    assert again.returncode == 0, again.stderr[-3000:]
+
+
+@pytest.mark.rig
+def test_flock_calibrate_delay_fleet_on_an_emulated_fleet(fleet_file: Path, tmp_path: Path) -> None:
+    out = tmp_path / "delay"
+    proc = flock_child(
+        "calibrate", "delay", "--fleet", str(fleet_file), "--steps", "1", "--period", "1.5", "--out", str(out), "--json"
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    report = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert report["configured_delay_s"] == 0.6 and report["overall"]["n"] >= 2
+    assert sorted(report["per_robot"]) == ["0", "1", "2"]
+    written = tomllib.loads((out / "config.toml").read_text())
+    assert written["run"]["robots"] == 3 and written["admin"]["palette"]["colours"] == PALETTE
+    assert json.loads((out / "summary.json").read_text())["rig"]["kind"] != "fleet"
