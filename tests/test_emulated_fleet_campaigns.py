@@ -6,14 +6,18 @@ the option."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import tomllib
 from pathlib import Path
 
 import pytest
 
+from deploy.campaign.fleet import FleetCampaignRig, fleet_run_config
 from deploy.campaign.grid import CampaignSpec, emulated_campaign_config, run_config
+from deploy.fleet.plan import load_fleet
 from deploy.run.config import emulated_run_config
+from shared.errors import ConfigError
 
 from clihelp import flock, flock_child
 
@@ -140,3 +144,22 @@ def test_flock_calibrate_delay_fleet_on_an_emulated_fleet(fleet_file: Path, tmp_
     written = tomllib.loads((out / "config.toml").read_text())
     assert written["run"]["robots"] == 3 and written["admin"]["palette"]["colours"] == PALETTE
     assert json.loads((out / "summary.json").read_text())["rig"]["kind"] != "fleet"
+
+
+def test_a_fleet_campaigns_live_view_is_its_configurations(tmp_path: Path) -> None:
+    """A campaign on a real fleet follows its configuration's ``[live]`` (as ``flock run
+    --config C --fleet F``), the fleet file's without one."""
+    real = tmp_path / "real.toml"
+    real.write_text(REAL + "[live]\nport = 8123\n", encoding="utf-8")
+    fleet = load_fleet(real)
+    spec = CampaignSpec((0.1,), (0.3,), 1, 5.0, 3, 0, 2)
+    rig = FleetCampaignRig(real, "daheng")
+    assert fleet_run_config(spec, rig, fleet, 0, 0).live.port == 8123  # the fleet's
+    config = tmp_path / "campaign.toml"
+    config.write_text("[live]\nport = 8124\nupdate_hz = 2.0\n[run]\nvideo_every = 3\n", encoding="utf-8")
+    cfg = fleet_run_config(spec, dataclasses.replace(rig, config=config), fleet, 0, 0)
+    assert (cfg.live.port, cfg.live.update_hz, cfg.run.video_every) == (8124, 2.0, 3)
+    assert (cfg.run.k_att, cfg.run.source, cfg.run.robots) == (0.1, "daheng", 3)
+    config.write_text(f'[run]\nfleet = "{real}"\n', encoding="utf-8")
+    with pytest.raises(ConfigError, match="run.fleet: a fleet campaign's fleet is --fleet's"):
+        fleet_run_config(spec, dataclasses.replace(rig, config=config), fleet, 0, 0)

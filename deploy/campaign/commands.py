@@ -125,6 +125,7 @@ def _fleet_campaign(args) -> int:
             "fleet": rig.fleet_path.read_text(encoding="utf-8"),
             "source": rig.source,
             "vision": None if rig.vision is None else Path(rig.vision).read_text(encoding="utf-8"),
+            **({} if rig.config is None else {"config": rig.config.read_text(encoding="utf-8")}),
             "tau_tu": rig.tau_tu,
         }
     )
@@ -164,7 +165,13 @@ def register(sub) -> None:
     p.add_argument("--robots", type=int, default=10, help="robots (default 10)")
     p.add_argument("--seed", type=int, default=0, help="repeat r starts from seed + r")
     p.add_argument("--sim-repeats", type=int, default=10, help="simulated runs per point (default 10)")
-    p.add_argument("--config", type=Path, default=None, help="run configuration TOML (as flock run --config)")
+    p.add_argument(
+        "--config",
+        type=Path,
+        default=None,
+        help="run configuration TOML (as flock run --config; with a --fleet of real robots its tables, "
+        "[live] among them, apply to every run, as flock run --config C --fleet F)",
+    )
     p.add_argument("--video", action="store_true", help="keep each run's video and recorded frames")
     p.add_argument("--sim", action="store_true", help="on the emulated rig (world, simulated camera, vision)")
     f = p.add_argument_group("a fleet's campaign (--fleet FLEET): its robots, host agents, a camera")

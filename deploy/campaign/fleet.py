@@ -42,7 +42,7 @@ from deploy.campaign.grid import compare, complete_summary, prepare_folder
 from deploy.fleet.plan import dump_fleet, load_fleet
 from deploy.fleet.remote import fleet_op
 from deploy.fleet.run import FLEET_NAME, FleetSupervisor
-from deploy.run.config import RunConfig, load_run_config, resolve_fleet
+from deploy.run.config import FLEET_ONLY, RunConfig, load_run_config, resolve_fleet
 from shared.config import read_toml
 from shared.errors import ConfigError, HardwareError, InputError
 from sim.world.client import WorldClient
@@ -61,6 +61,7 @@ class FleetCampaignRig:
     world_poses: str | None = None
     pause: bool = True
     tau_tu: float = 2.4
+    config: Path | None = None
 
 
 def _fleet_copy(fleet, path: Path, **loop_model) -> Path:
@@ -83,20 +84,37 @@ def _fleet_copy(fleet, path: Path, **loop_model) -> Path:
 
 
 def fleet_run_config(spec, rig: FleetCampaignRig, fleet, i: int, j: int) -> RunConfig:
-    """The run configuration of the point ``(i, j)`` on the fleet: vision's ``[admin]`` from
-    ``--vision`` when given, the point's gains in the fleet's model, the campaign's duration;
-    no video or recorded frames unless the spec keeps them (a fleet campaign's
-    ``config_toml`` is what identifies it: fleet, source, vision, tau)."""
+    """The run configuration of the point ``(i, j)`` on the fleet, as ``flock run --config
+    C --fleet F`` resolves it: the tables of ``--config`` when given (its ``[live]`` the
+    runs' live view, else the fleet's), vision's ``[admin]`` from ``--vision`` when given,
+    the point's gains in the fleet's model, the campaign's duration; no video or recorded
+    frames unless the spec keeps them or ``[run]`` sets them (a fleet campaign's
+    ``config_toml`` is what identifies it: fleet, source, vision, configuration, tau)."""
     data: dict[str, Any] = {}
+    if rig.config is not None:
+        config = Path(rig.config)
+        data = dict(read_toml(config, "configuration"))
+        fleet_tables = [k for k in data if k in FLEET_ONLY or k == "fleet"]
+        if fleet_tables or data.get("run", {}).get("fleet"):
+            what = fleet_tables[0] if fleet_tables else "run.fleet"
+            raise ConfigError(f"{config}: {what}: a fleet campaign's fleet is --fleet's (a run has one)")
+        if isinstance(data.get("admin"), dict):
+            data["admin"] = files_beside(data["admin"], config.parent)
     if rig.vision is not None:
         vision = Path(rig.vision)
         data["admin"] = files_beside(read_toml(vision, "vision file").get("admin", {}), vision.parent)
-    run: dict[str, Any] = {"duration_s": spec.duration_s, "fleet": FLEET_NAME, "source": rig.source}
+    run: dict[str, Any] = {
+        **data.get("run", {}),
+        "duration_s": spec.duration_s,
+        "fleet": FLEET_NAME,
+        "source": rig.source,
+    }
     if not spec.keep_video:
         run.setdefault("video_every", 0)
         run.setdefault("record_every", 0)
     cfg = load_run_config({**data, "run": run})
-    return resolve_fleet(cfg, fleet, {"k_att": spec.k_att[i], "k_par": spec.k_par[j]})
+    gains = {"k_att": spec.k_att[i], "k_par": spec.k_par[j]}
+    return resolve_fleet(cfg, fleet, gains, own_live="live" in data)
 
 
 def run_fleet_campaign(
@@ -178,6 +196,15 @@ def check_rig(args) -> FleetCampaignRig:
         raise InputError(f"--tau {args.tau!r}: must be in [0, 100] a/U")
     if not Path(args.fleet).exists():
         raise ConfigError(f"{args.fleet}: no such fleet file")
+    if args.config is not None and not Path(args.config).exists():
+        raise ConfigError(f"{args.config}: no such configuration file")
     return FleetCampaignRig(
-        Path(args.fleet), args.source, args.vision, args.world_control, args.world_poses, not args.no_pause, args.tau
+        Path(args.fleet),
+        args.source,
+        args.vision,
+        args.world_control,
+        args.world_poses,
+        not args.no_pause,
+        args.tau,
+        None if args.config is None else Path(args.config),
     )
