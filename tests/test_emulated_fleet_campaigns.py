@@ -163,3 +163,26 @@ def test_a_fleet_campaigns_live_view_is_its_configurations(tmp_path: Path) -> No
     config.write_text(f'[run]\nfleet = "{real}"\n', encoding="utf-8")
     with pytest.raises(ConfigError, match="run.fleet: a fleet campaign's fleet is --fleet's"):
         fleet_run_config(spec, dataclasses.replace(rig, config=config), fleet, 0, 0)
+
+
+@pytest.mark.rig
+def test_flock_calibrate_colours_on_an_emulated_fleet_writes_its_run_folder(fleet_file: Path, tmp_path: Path) -> None:
+    """``--run-folder DIR``: the files delay's and yaw's ``--out`` write, ``calibration.json``
+    named in the folder's README by the run's own list; ``flock replay`` runs on it."""
+    folder, model = tmp_path / "colours", tmp_path / "model.json"
+    proc = flock_child(
+        "calibrate", "colours", "--fleet", str(fleet_file), "--frames", "2", "--out", str(model),
+        "--run-folder", str(folder), "--json",
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    report = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert report["located"] == [0, 1, 2] and report["colours"] == PALETTE and model.is_file()
+    assert {"calibration.json", "camera", "config.toml", "log.bin", "run.log", "summary.json", "video.avi"} <= {
+        p.name for p in folder.iterdir()
+    }
+    written = json.loads((folder / "calibration.json").read_text())
+    assert written["pooled"] == report["pooled"] and written["run_folder"] == str(folder)
+    summary = json.loads((folder / "summary.json").read_text())
+    assert summary["calibration"] == "colours" and summary["complete"]
+    assert "| `calibration.json` | the calibration's report" in (folder / "README.md").read_text()
+    assert flock("replay", str(folder)).returncode == 0

@@ -31,6 +31,7 @@ emulated rig (``--sim``) or on a fleet's own robots on one host (``--fleet --sou
 
 from __future__ import annotations
 
+import contextlib
 import itertools
 import json
 import math
@@ -41,6 +42,7 @@ from typing import Any
 import numpy as np
 
 from administrator.vision import Detections
+from deploy.calibrate.record import emulated_recorder, fleet_recorder
 from deploy.calibrate.rigs import EmulatedRig, FleetRig
 from deploy.run.config import read_run_config
 from shared.bolt import IdentityPattern, identity_pattern
@@ -319,9 +321,11 @@ def measure_colours_sim(
     progress=None,
     candidates: tuple[Rgb, ...] | None = None,
     cfg=None,
+    out: str | Path | None = None,
 ):
     """The routine on the emulated rig (``config_path``: a run configuration, e.g. with the
-    simulated camera's ``[render.appearance] led_mixing``); returns ``(model, report)``.
+    simulated camera's ``[render.appearance] led_mixing``); returns ``(model, report)``;
+    ``out``: its run folder (:mod:`deploy.calibrate.record`).
     ``cfg``: the emulated rig's resolved :class:`~deploy.run.config.RunConfig` instead (an
     emulated fleet's: its robots, palette, arena, loop; realtime)."""
     if cfg is None:
@@ -329,8 +333,15 @@ def measure_colours_sim(
             raise InputError(f"--robots {robots}: must be >= 1")
         cfg = read_run_config(config_path, {"robots": robots, "clock": "realtime", "seed": seed})
     robots = cfg.run.robots
-    with EmulatedRig(cfg, [0] * robots, seed, "colour calibration") as rig:
-        return measure_colours(rig, cfg.admin.palette, frames, settle_s, timeout_s, progress, candidates)
+    rig = EmulatedRig(cfg, [0] * robots, seed, "colour calibration")
+    with contextlib.ExitStack() as es:
+        rig.record = None if out is None else es.enter_context(emulated_recorder(out, cfg, "colours"))
+        with rig:
+            model, report = measure_colours(rig, cfg.admin.palette, frames, settle_s, timeout_s, progress, candidates)
+        if rig.record is not None:
+            report["run_folder"] = str(out)
+            rig.record.finish(report)
+    return model, report
 
 
 def measure_colours_fleet(
@@ -345,11 +356,22 @@ def measure_colours_fleet(
     timeout_s: float = 600.0,
     progress=None,
     candidates: tuple[Rgb, ...] | None = None,
+    out: str | Path | None = None,
 ):
-    """The routine on a fleet's robots on one host (:class:`deploy.calibrate.rigs.FleetRig`)."""
+    """The routine on a fleet's robots on one host (:class:`deploy.calibrate.rigs.FleetRig`);
+    ``out``: its run folder (:mod:`deploy.calibrate.record`)."""
     rig = FleetRig(fleet, source, vision_path, world_poses, host, seed, "colour calibration")
-    with rig:
-        return measure_colours(rig, rig.vision.cfg.palette, frames, settle_s, timeout_s, progress, candidates)
+    with contextlib.ExitStack() as es:
+        if out is not None:
+            rig.record = es.enter_context(fleet_recorder(out, fleet, source, vision_path, "colours", rig.host))
+        with rig:
+            model, report = measure_colours(
+                rig, rig.vision.cfg.palette, frames, settle_s, timeout_s, progress, candidates
+            )
+        if rig.record is not None:
+            report["run_folder"] = str(out)
+            rig.record.finish(report)
+    return model, report
 
 
 # a candidate the camera missed on more robot-frames than this is not chosen (too dim to find)

@@ -287,6 +287,7 @@ def colours_command(args) -> int:
                 progress=progress,
                 candidates=candidates,
                 cfg=emulated,
+                out=args.run_folder,
             )
         else:
             model, report = measure_colours_fleet(
@@ -300,6 +301,7 @@ def colours_command(args) -> int:
                 args.settle,
                 progress=progress,
                 candidates=candidates,
+                out=args.run_folder,
             )
     if args.choose is not None:
         model, report["choice"] = choose_and_write(model, report, args.choose, args.colours)
@@ -324,6 +326,8 @@ def colours_command(args) -> int:
                 print(f"  (the palette's own closest pair: Bhattacharyya {ch['palette_worst']['bhattacharyya']})")
             print(f"palette written to {args.choose}: set [admin.palette] file = {json.dumps(str(args.choose))}")
         print(f"written to {args.out}: set [admin.vision] colour_model = {json.dumps(str(args.out))}")
+        if args.run_folder is not None:
+            print(f"run folder: {args.run_folder}  (calibration.json: the measurement's report)")
     return 0 if len(report["located"]) == len(report["robots"]) else 1
 
 
@@ -339,6 +343,14 @@ def _register_colours(csub) -> None:
     c.add_argument("--frames", type=int, default=4, help="frames measured per colour (default 4)")
     c.add_argument("--settle", type=float, default=0.3, help="seconds after the robots changed lights (default 0.3)")
     c.add_argument("--out", type=Path, required=True, help="the colour model file to write (JSON)")
+    c.add_argument(
+        "--run-folder",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="write the calibration's run folder here (empty or new), as delay and yaw --out do: the files a run "
+        "on the same rig writes (log.bin, camera/, video.avi, summary.json, ...) and calibration.json, its report",
+    )
     c.add_argument(
         "--choose",
         type=Path,

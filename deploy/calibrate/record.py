@@ -1,4 +1,5 @@
-"""A calibration's run folder: ``flock calibrate delay|yaw --out DIR`` writes the files a run
+"""A calibration's run folder: ``flock calibrate delay|yaw --out DIR`` (``colours
+--run-folder DIR``) writes the files a run
 writes on the same rig, plus the calibration's report, so that a calibration on the emulated
 rig (``--sim``) and one on a fleet's robots (``--fleet FLEET --source SPEC``) compare file
 by file.
@@ -50,7 +51,7 @@ from deploy.run.log import (
     state_record,
 )
 from deploy.run.outputs import Recording, VideoOutput
-from deploy.run.report import README_NAME, write_outputs
+from deploy.run.report import write_outputs
 from shared.config import read_toml
 from shared.errors import InputError
 from shared.logs import NO_CONSOLE, levels, set_levels
@@ -58,7 +59,6 @@ from shared.logs import NO_CONSOLE, levels, set_levels
 CALIBRATION_NAME = "calibration.json"
 CONFIG_NAME = "config.toml"
 PROCESSES_NAME = "processes.json"
-CALIBRATION_ROW = "the calibration's report (what `flock calibrate` printed as --json)"
 
 log = logging.getLogger(__name__)
 
@@ -294,23 +294,11 @@ class RigRecorder:
         summary = {}
         if self._started:
             summary = write_outputs(self.folder, self.cfg, {"calibration": self.what, "stop_reason": reason})
-            _readme_row(self.folder)
         return summary
 
     def __exit__(self, exc_type, exc, tb) -> None:
         if not self._finished:
             self.finish(None, f"error: {exc}" if exc is not None else "done")
-
-
-def _readme_row(folder: Path) -> None:
-    """``README.md`` says what ``calibration.json`` is (the run's own list does not know it)."""
-    path = folder / README_NAME
-    if path.is_file() and (folder / CALIBRATION_NAME).is_file():
-        text = path.read_text(encoding="utf-8").replace(
-            f"| `{CALIBRATION_NAME}` | not written by flock run (added later) |",
-            f"| `{CALIBRATION_NAME}` | {CALIBRATION_ROW} |",
-        )
-        path.write_text(text, encoding="utf-8")
 
 
 def _json_default(obj: object) -> object:

@@ -744,6 +744,7 @@ FOLDER_FILES = {
     "logs": "each process's stderr (runs before run.log)",
     "replay.json": "`flock replay`'s comparison of vision run again on camera/ with the live poses",
     "bench.json": "`flock run-bench`'s latency figures per stage",
+    "calibration.json": "the calibration's report (what `flock calibrate` printed as --json)",
 }
 
 
