@@ -169,7 +169,11 @@ class FleetRecorder:
         self.log = es.enter_context(RunLog(self.folder / LOG_NAME))
         r = cfg.run
         # realtime: a frame the recorder or the codec cannot take at once is counted, not waited for
-        self.recorder = Recording(es, self.folder / FRAMES_DIR, r.record_every, 0.0) if r.record_every else None
+        self.recorder = (
+            Recording(es, self.folder / FRAMES_DIR, r.record_every, 0.0, layout=r.record_format)
+            if r.record_every
+            else None
+        )
         self.video = VideoOutput(es, self.folder / VIDEO_NAME, cfg, calibration) if r.video_every else None
 
     # -- what the loop hands over ---------------------------------------------------------

@@ -247,7 +247,11 @@ class LiveAdmin:
             # lockstep waits (bounded) for the recorder so the recording is complete; realtime
             # never waits: a frame the recorder cannot take is counted as skipped
             self.recorder = Recording(
-                es, self.folder / FRAMES_DIR, r.record_every, 2.0 if r.clock == "lockstep" else 0.0
+                es,
+                self.folder / FRAMES_DIR,
+                r.record_every,
+                2.0 if r.clock == "lockstep" else 0.0,
+                layout=r.record_format,
             )
         if r.video_every:
             self.video = VideoOutput(

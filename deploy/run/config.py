@@ -46,6 +46,9 @@ from sim.config import AnchorScene
 from sim.virtual import VirtualAgents
 from sim.world.config import WorldConfig
 
+# how a run keeps its recorded frames (deploy.run.outputs.Recording's layouts)
+RECORD_FORMATS = ("raw", "png")
+
 
 def _lazy_types():
     # The configuration pulls in every part's settings; imported here so ``flock --help``
@@ -81,7 +84,11 @@ class RunSettings:
       after a command arrives (the other half-interval is the wait for the next command);
       the effective delay is measured and recorded in ``summary.json``;
     - ``record_every``: keep every ``record_every``-th raw camera frame for ``flock replay``
-      (0: none); ``video_every``: one video frame every ``video_every`` frames (0: none);
+      (0: none); ``record_format``: how they are kept, ``raw`` (``camera/chunks/*.npy``, a
+      copy per frame: a camera's full rate) or ``png`` (one PNG per frame, about 45 ms of a
+      core each, about a quarter of the disk of a raw RG10 frame: for slow strides and small
+      folders); ``flock replay`` reads either; ``video_every``: one video frame every
+      ``video_every`` frames (0: none);
       ``video_scale``: video size relative to the camera; ``video_robot``: the robot whose
       panorama strip the video shows (-1: none);
     - ``window_fraction``: the share of the run (its end) whose P, M decide the phase;
@@ -127,6 +134,7 @@ class RunSettings:
     frame_period_s: float = setting(0.025, lo=0.005, hi=1.0)
     delay_s: float = setting(PAPER_DELAY_TU * TIME_UNIT_S, lo=0.0, hi=2.0)
     record_every: int = setting(80, lo=0, hi=1_000_000)
+    record_format: str = setting("raw", choices=RECORD_FORMATS)
     video_every: int = setting(2, lo=0, hi=1_000_000)
     video_scale: float = setting(0.5, lo=0.1, hi=1.0)
     video_robot: int = setting(0, lo=-1, hi=35)

@@ -6,9 +6,10 @@ every ``video_every``-th becomes a frame of ``video.avi`` by :class:`VideoOutput
 :class:`Background` thread, so the disk and the video codec do not hold up the loop; a frame
 that does not fit the queue in time is counted as skipped, never silently lost.
 
-The frames are kept raw (:class:`administrator.recording.ChunkRecorder`: ``.npy`` chunks, a
-copy into the page cache per frame), so a camera's full rate can be recorded;
-:class:`administrator.recording.RecordedFrames` reads them and the PNG layout of older runs.
+The frames are kept raw by default (``[run] record_format = "raw"``:
+:class:`administrator.recording.ChunkRecorder`, ``.npy`` chunks, a copy into the page cache
+per frame), so a camera's full rate can be recorded, or as PNGs (``"png"``: slow strides,
+small folders); :class:`administrator.recording.RecordedFrames` reads either.
 """
 
 from __future__ import annotations
@@ -29,7 +30,7 @@ from administrator.frames import Frame
 from administrator.recording import ChunkRecorder
 from administrator.sources import FrameRecorder
 from deploy.run.clock import RunClock
-from deploy.run.config import RunConfig
+from deploy.run.config import RECORD_FORMATS, RunConfig
 from deploy.run.video import VideoWriter, draw_overlay, gamma_lut, preview
 from shared.errors import InputError
 from shared.metrics import milling, polarization
@@ -37,7 +38,7 @@ from shared.priority import background_thread
 
 NS = 1_000_000_000
 BACKGROUND_NICE = 10  # a bulk thread's niceness above its process's
-RECORD_LAYOUTS = ("raw", "png")
+RECORD_LAYOUTS = RECORD_FORMATS  # [run] record_format
 
 
 class Background:

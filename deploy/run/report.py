@@ -580,15 +580,16 @@ def summarise(run: RunData, cfg, extra: dict | None = None) -> dict[str, Any]:
 
 
 def disk_use(folder: Path, run: RunData) -> dict[str, Any]:
-    """``summary.json`` ``disk``: bytes of the recorded frames (``camera/``), the video and the
-    log, and each per minute of the run (its frames' span on the capture clock); the
-    recorder's and the video's frames written and dropped (a frame that found their bounded
-    queue full: capture never waits for them)."""
+    """``summary.json`` ``disk``: bytes on disk (allocated blocks) of the recorded frames
+    (``camera/``), the video and the log, and each per minute of the run (its frames' span on
+    the capture clock); the recorder's and the video's frames written and dropped (a frame
+    that found their bounded queue full: capture never waits for them)."""
 
     def size(path: Path) -> int:
+        # the blocks on disk: a crashed run's last chunk is sparse (created at its full size)
         if path.is_file():
-            return path.stat().st_size
-        return sum(p.stat().st_size for p in path.rglob("*") if p.is_file()) if path.is_dir() else 0
+            return path.stat().st_blocks * 512
+        return sum(p.stat().st_blocks * 512 for p in path.rglob("*") if p.is_file()) if path.is_dir() else 0
 
     capture = [x["t"]["capture"] for x in run.frames]
     minutes = (capture[-1] - capture[0]) / 60e9 if len(capture) >= 2 else 0.0
