@@ -77,10 +77,10 @@ def measure_delay_sim(
     ``cfg``: the emulated rig's resolved :class:`~deploy.run.config.RunConfig` instead (an
     emulated fleet's: its robots, palette, arena, loop; realtime), ``robots`` and ``delay_s``
     then its own."""
+    robots = robots if cfg is None else cfg.run.robots
+    _check_steps(robots, steps, period_s)
     if cfg is None:
         cfg = read_run_config(None, {"robots": robots, "delay_s": delay_s, "clock": "realtime", "seed": seed})
-    robots = cfg.run.robots
-    _check_steps(robots, steps, period_s)
     rng = np.random.default_rng([seed, 0xDE1A])
     target = rng.integers(0, 360, robots)
     rig = EmulatedRig(cfg, list(target), seed, "delay measurement")

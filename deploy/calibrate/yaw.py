@@ -97,10 +97,10 @@ def measure_yaw_sim(
     returns the report (see the module docstring); ``out``: its run folder. ``cfg``: the
     emulated rig's resolved :class:`~deploy.run.config.RunConfig` instead (an emulated
     fleet's; realtime), ``robots`` then its own."""
+    robots = robots if cfg is None else cfg.run.robots
+    _check_legs(robots, leg_s, settle_s, speed_m_s)
     if cfg is None:
         cfg = read_run_config(None, {"robots": robots, "clock": "realtime", "seed": seed})
-    robots = cfg.run.robots
-    _check_legs(robots, leg_s, settle_s, speed_m_s)
     # spread the robots out: a robot driving a 0.3 m leg must not meet a standing one
     world_cfg = cfg.world
     cfg = dataclasses.replace(
