@@ -17,6 +17,7 @@ import numpy as np
 from shared.compile import compiled
 from shared.errors import InputError
 from shared.model.core import kernel_params
+from shared.model.kernels import KernelParams
 from shared.model.params import ModelParams
 from sim.config import SimConfig
 
@@ -46,6 +47,14 @@ def allow_overlap_checks() -> None:
 
     codegen.ll.set_option("", "-runtime-memory-check-threshold=1000")
     codegen.ll.set_option("", "-vectorize-memory-check-threshold=1000")
+
+
+def simulator_params(params: ModelParams) -> KernelParams:
+    """The kernels' parameters as the simulator runs them: the model core's with ``sim_arith``,
+    the distance ratio's log by its series and the alignment's rates as products by ``1 / dt``
+    (:func:`shared.model.kernels.log_ratio`, :func:`~shared.model.kernels.per_time`: each
+    within 2 ulp of the core's, which the worker and the one-run loop keep)."""
+    return kernel_params(params)._replace(sim_arith=1.0)
 
 
 @dataclass
@@ -96,12 +105,11 @@ def simulate_from(
     if isinstance(noise, np.ndarray) and noise.shape != (n_runs, steps, n):
         raise InputError(f"noise: expected shape {(n_runs, steps, n)}, got {noise.shape}")
     k = kernels()
-    kp = kernel_params(params)
     delay = params.delay_steps(cfg.dt_tu)
     anchor_disc = cfg.anchor.seen_as in ("individual", "both")
     if cfg.anchor.seen_as == "individual":
         params = params.replace(anchor=False)
-        kp = kernel_params(params)
+    kp = simulator_params(params)
     size = max(n - 1 + int(anchor_disc), 1)
     px = np.ascontiguousarray(pos[:, :, 0])
     py = np.ascontiguousarray(pos[:, :, 1])

@@ -19,10 +19,9 @@ from typing import Any
 import numpy as np
 
 from shared.compile import compiled
-from shared.model.core import kernel_params
 from shared.model.params import interpretation, with_variant
 from shared.panorama import compute_panoramas
-from sim.batch import kernels, run_rng, simulate
+from sim.batch import kernels, run_rng, simulate, simulator_params
 from sim.config import InitialConditions, SimConfig
 from sim.reference import run_reference
 from sim.virtual import VirtualFlock
@@ -206,7 +205,7 @@ def kernel_split_us(n: int = 10, reps: int = 100_000, seed: int = 0) -> dict[str
     t = time.perf_counter()
     loop_sim_panoramas(*sim_args, reps, *sim_bufs)
     sim_panoramas = (time.perf_counter() - t) / reps * 1e6
-    p = kernel_params(_params())
+    p = simulator_params(_params())
     match, eb = np.zeros(n + 1, np.int64), np.zeros((5, n + 1))
     phalf = np.zeros((n, n))
     for i in range(n):

@@ -365,6 +365,6 @@ def test_the_parameter_array_holds_every_kernel_parameter_in_order():
     from shared.model.params import ModelParams
 
     kp = kernel_params(ModelParams(k_att=0.07, k_par=0.16, k_noise=0.0))
-    assert len(kernels.KernelParams._fields) == 25
+    assert len(kernels.KernelParams._fields) == 26
     assert all(isinstance(v, float) for v in kp)
     assert kernels.params_from_array(np.array(kp, dtype=np.float64)) == kp

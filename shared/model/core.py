@@ -74,6 +74,7 @@ def _kernel_params(params: ModelParams) -> KernelParams:
         delay_now=f(params.delay_frame == "current"),
         inverse_width=f(params.neighbour_distance == "inverse_width"),
         exact=f(params.matching == "exact"),
+        sim_arith=0.0,  # libm's log, rates divided by dt: the worker's, the reference loop's (sim.batch: 1)
     )
 
 

@@ -56,6 +56,7 @@ KernelParams = namedtuple(
         "delay_now",
         "inverse_width",
         "exact",
+        "sim_arith",
     ],
 )
 
@@ -480,6 +481,32 @@ def match_objects(rise, fall, k, prev_rise, prev_fall, k_prev, dt, p, match):
     return matched
 
 
+def log_ratio(x, series):
+    """``log(x)`` of an apparent distance's ratio between two steps: libm's, or with ``series``
+    (``KernelParams.sim_arith``, the simulator's) for ``|x - 1| <= 1 / 16`` (99.6 % of them in
+    the bench's flock) the series ``2 atanh(u)``, ``u = (x - 1) / (x + 1)``, within 2 ulp of
+    libm's (``tests/test_sim_fast_log.py``): inline arithmetic instead of a call, around which
+    the compiled step spills its registers (libm's log was a tenth of the simulator's step at
+    N = 10, perf)."""
+    if series != 0.0:
+        d = x - 1.0  # exact for x in [1/2, 2] (Sterbenz)
+        if abs(d) <= 0.0625:
+            u = d / (2.0 + d)
+            u2 = u * u
+            # |u| <= 1 / 31: the first term left out, u^12 / 13, is under 1e-19 of the sum
+            poly = u2 * (1.0 / 3.0 + u2 * (1.0 / 5.0 + u2 * (1.0 / 7.0 + u2 * (1.0 / 9.0 + u2 * (1.0 / 11.0)))))
+            return 2.0 * (u + u * poly)
+    return math.log(x)
+
+
+def per_time(x, dt, sim_arith):
+    """``x / dt``; with ``sim_arith`` (the simulator's) ``x * (1 / dt)``, within an ulp or two of
+    it and a product instead of a division (one ``1 / dt`` for a whole loop)."""
+    if sim_arith != 0.0:
+        return x * (1.0 / dt)
+    return x / dt
+
+
 def edge_displacement(r1, f1, r0, f0):
     """The larger angular displacement of the rising and falling edges between two objects."""
     a = abs(wrap_angle(r1 - r0))
@@ -515,8 +542,9 @@ def alignment(rise, fall, k, trig, prev_rise, prev_fall, prev_half_sine, k_prev,
         width_prev = prev_fall[r] - prev_rise[r]
         dist = distance_from_half_sine(width, trig[q, 4], p.wide_formula, p.inverse_width)
         dist_prev = distance_from_half_sine(width_prev, prev_half_sine[r], p.wide_formula, p.inverse_width)
-        flow = wrap_angle(0.5 * (rise[q] + fall[q]) - 0.5 * (prev_rise[r] + prev_fall[r])) / dt + own
-        div = math.log(dist_prev / dist) / dt
+        flow = per_time(wrap_angle(0.5 * (rise[q] + fall[q]) - 0.5 * (prev_rise[r] + prev_fall[r])), dt, p.sim_arith)
+        flow += own
+        div = per_time(log_ratio(dist_prev / dist, p.sim_arith), dt, p.sim_arith)
         c_lo = trig[q, 0]
         s_lo = trig[q, 1]
         c_hi = trig[q, 2]
@@ -529,8 +557,8 @@ def alignment(rise, fall, k, trig, prev_rise, prev_fall, prev_half_sine, k_prev,
         else:
             value = -div * side + flow * int_cos_b_trig(rise[q], fall[q], c_lo, s_lo, c_hi, s_hi, p.eps)
         total += power(dist, p.p_par) * value
-        if div > 0.0:
-            looming -= div * side
+        # a select, not a branch (the sign of div is a coin toss; x - 0.0 is x to the bit)
+        looming -= div * side if div > 0.0 else 0.0
     return (p.c_par * normalise(total, n_matched, p.average), normalise(looming, n_matched, p.average), n_matched)
 
 
@@ -575,8 +603,7 @@ def alignment_exact(rise, fall, k, trig, rates, dheading, dt, p):
         else:
             value = -div * side + flow * int_cos_b_trig(rise[q], fall[q], c_lo, s_lo, c_hi, s_hi, p.eps)
         total += power(dist, p.p_par) * value
-        if div > 0.0:
-            looming -= div * side
+        looming -= div * side if div > 0.0 else 0.0
     return p.c_par * normalise(total, k, p.average), normalise(looming, k, p.average), k
 
 
@@ -730,6 +757,7 @@ def params_from_array(a):
         a[22],
         a[23],
         a[24],
+        a[25],
     )
 
 
@@ -807,6 +835,8 @@ KERNELS = (
     "power",
     "normalise",
     "attraction",
+    "log_ratio",
+    "per_time",
     "edge_displacement",
     "match_objects",
     "exact_divergence",
