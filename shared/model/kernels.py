@@ -728,7 +728,7 @@ def perceive(
 
 def params_from_array(a):
     """The :class:`KernelParams` held in a float64 array ``a`` (its fields in order): how the
-    worker's :func:`perceive_edges` takes them, because numba types a 25-field tuple argument
+    worker's :func:`perceive_edges` takes them, because numba types a 26-field tuple argument
     field by field on every call (2.1 us, a quarter of a worker's model step) and an array in
     0.1 us. Every field is a float, so the kernels compute exactly as with the tuple."""
     return KernelParams(
