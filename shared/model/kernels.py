@@ -514,6 +514,23 @@ def edge_displacement(r1, f1, r0, f0):
     return a if a > b else b
 
 
+def object_alignment(rise, fall, trig, q, dist, flow, div, p):
+    """Object ``q``'s share of the alignment sum, ``R^p int (-D sin phi + O cos phi) b`` (or the
+    two edges' values under ``alignment_at = "edges"``), from its apparent distance ``dist``
+    (a), flow ``O`` and divergence ``D`` (rad and 1 per time unit), matched or exact. Returns
+    ``(term, side)``, ``side = int b sin`` for the looming sum."""
+    c_lo = trig[q, 0]
+    s_lo = trig[q, 1]
+    c_hi = trig[q, 2]
+    s_hi = trig[q, 3]
+    side = int_sin_b_trig(c_lo, s_lo, c_hi, s_hi, p.eps)
+    if p.align_edges != 0.0:
+        value = (-div * s_lo + flow * c_lo) * (1.0 + p.eps * c_lo) + (-div * s_hi + flow * c_hi) * (1.0 + p.eps * c_hi)
+    else:
+        value = -div * side + flow * int_cos_b_trig(rise[q], fall[q], c_lo, s_lo, c_hi, s_hi, p.eps)
+    return power(dist, p.p_par) * value, side
+
+
 def alignment(rise, fall, k, trig, prev_rise, prev_fall, prev_half_sine, k_prev, dheading, dt, p, match, rates):
     """Alignment from optic flow, ``< sum_k R^p int (-D sin phi + O cos phi) b >`` over matched k.
 
@@ -545,18 +562,8 @@ def alignment(rise, fall, k, trig, prev_rise, prev_fall, prev_half_sine, k_prev,
         flow = per_time(wrap_angle(0.5 * (rise[q] + fall[q]) - 0.5 * (prev_rise[r] + prev_fall[r])), dt, p.sim_arith)
         flow += own
         div = per_time(log_ratio(dist_prev / dist, p.sim_arith), dt, p.sim_arith)
-        c_lo = trig[q, 0]
-        s_lo = trig[q, 1]
-        c_hi = trig[q, 2]
-        s_hi = trig[q, 3]
-        side = int_sin_b_trig(c_lo, s_lo, c_hi, s_hi, p.eps)
-        if p.align_edges != 0.0:
-            value = (-div * s_lo + flow * c_lo) * (1.0 + p.eps * c_lo) + (-div * s_hi + flow * c_hi) * (
-                1.0 + p.eps * c_hi
-            )
-        else:
-            value = -div * side + flow * int_cos_b_trig(rise[q], fall[q], c_lo, s_lo, c_hi, s_hi, p.eps)
-        total += power(dist, p.p_par) * value
+        term, side = object_alignment(rise, fall, trig, q, dist, flow, div, p)
+        total += term
         # a select, not a branch (the sign of div is a coin toss; x - 0.0 is x to the bit)
         looming -= div * side if div > 0.0 else 0.0
     return (p.c_par * normalise(total, n_matched, p.average), normalise(looming, n_matched, p.average), n_matched)
@@ -591,18 +598,8 @@ def alignment_exact(rise, fall, k, trig, rates, dheading, dt, p):
         dist = distance_from_half_sine(width, trig[q, 4], p.wide_formula, p.inverse_width)
         flow = 0.5 * (rates[q, 0] + rates[q, 1]) + own
         div = exact_divergence(width, trig[q, 4], rates[q, 1] - rates[q, 0], p.wide_formula, p.inverse_width)
-        c_lo = trig[q, 0]
-        s_lo = trig[q, 1]
-        c_hi = trig[q, 2]
-        s_hi = trig[q, 3]
-        side = int_sin_b_trig(c_lo, s_lo, c_hi, s_hi, p.eps)
-        if p.align_edges != 0.0:
-            value = (-div * s_lo + flow * c_lo) * (1.0 + p.eps * c_lo) + (-div * s_hi + flow * c_hi) * (
-                1.0 + p.eps * c_hi
-            )
-        else:
-            value = -div * side + flow * int_cos_b_trig(rise[q], fall[q], c_lo, s_lo, c_hi, s_hi, p.eps)
-        total += power(dist, p.p_par) * value
+        term, side = object_alignment(rise, fall, trig, q, dist, flow, div, p)
+        total += term
         looming -= div * side if div > 0.0 else 0.0
     return p.c_par * normalise(total, k, p.average), normalise(looming, k, p.average), k
 
@@ -840,6 +837,7 @@ KERNELS = (
     "edge_displacement",
     "match_objects",
     "exact_divergence",
+    "object_alignment",
     "alignment_exact",
     "alignment",
     "clip_blind_sector",
