@@ -1,5 +1,6 @@
-"""Frame sources: the simulated feed, OpenCV (video file or camera), a replayed recording, and
-industrial cameras (Daheng through gxipy, any GenTL camera through harvesters).
+"""Frame sources: the simulated feed, OpenCV (video file or camera), and industrial cameras
+(Daheng through gxipy, any GenTL camera through harvesters); a replayed recording is
+:class:`administrator.recording.RecordedFrames`.
 
 All follow :class:`~administrator.frames.FrameSource`: ``read(timeout_s)`` gives a
 :class:`~administrator.frames.Frame` or raises ``DeadlineError`` (nothing in time),
@@ -22,6 +23,7 @@ import numpy as np
 
 from administrator.config import CameraConfig
 from administrator.frames import EndOfStream, Frame, FrameSource
+from administrator.recording import INDEX_NAME, PNG_FIELDS
 from shared.errors import DeadlineError, HardwareError, InputError
 
 Clock = Callable[[], float]
@@ -202,14 +204,13 @@ class VideoSource(FrameSource):
             self.cap = None
 
 
-# --------------------------------------------------------------------------- recording / replay
-_INDEX = "frames.csv"
-_INDEX_FIELDS = ["frame_id", "capture_time_s", "pixel_format", "file"]
+# --------------------------------------------------------------------------- recording (PNG layout)
 
 
 class FrameRecorder:
-    """Writes frames to a folder for :class:`ReplaySource`: one lossless PNG per frame (16-bit
-    for RG10, keeping the raw mosaic) and ``frames.csv`` with ids, capture times and formats.
+    """Writes frames to a folder that :class:`administrator.recording.RecordedFrames` replays:
+    one lossless PNG per frame (16-bit for RG10, keeping the raw mosaic) and ``frames.csv``
+    with ids, capture times and formats (the older runs' layout; a run keeps raw chunks).
     The index is flushed per frame, so a crash loses at most the frame being written."""
 
     def __init__(self, folder: str | Path) -> None:
@@ -218,9 +219,9 @@ class FrameRecorder:
         self.cv2 = cv2
         self.folder = Path(folder)
         (self.folder / "frames").mkdir(parents=True, exist_ok=True)
-        self._fh = (self.folder / _INDEX).open("w", newline="", encoding="utf-8")
+        self._fh = (self.folder / INDEX_NAME).open("w", newline="", encoding="utf-8")
         self._csv = csv.writer(self._fh)
-        self._csv.writerow(_INDEX_FIELDS)
+        self._csv.writerow(PNG_FIELDS)
         self.count = 0
 
     def write(self, frame: Frame) -> None:
@@ -242,68 +243,6 @@ class FrameRecorder:
         self.close()
 
 
-class ReplaySource(FrameSource):
-    """A recorded run's frames, in order, with their original capture times and ids.
-
-    ``pace``: deliver them at their original rate on ``clock`` (waits through ``sleep``, and a
-    read that would wait past its deadline raises ``DeadlineError``); otherwise as fast as
-    they are read. A frame file that is missing or unreadable is given as an empty frame (the
-    pipeline counts it as a drop), so one bad file does not end the replay.
-    """
-
-    name = "replay"
-
-    def __init__(
-        self,
-        folder: str | Path,
-        pace: bool = False,
-        clock: Clock = time.monotonic,
-        sleep: Callable[[float], None] = time.sleep,
-    ) -> None:
-        import cv2
-
-        self.cv2 = cv2
-        self.folder = Path(folder)
-        index = self.folder / _INDEX
-        if not index.is_file():
-            raise HardwareError(f"replay {self.folder}: no {_INDEX} (not a recording made by FrameRecorder)")
-        with index.open(newline="", encoding="utf-8") as fh:
-            reader = csv.DictReader(fh)
-            if reader.fieldnames != _INDEX_FIELDS:
-                raise InputError(f"replay {index}: expected columns {_INDEX_FIELDS}, got {reader.fieldnames}")
-            self.rows = []
-            for n, row in enumerate(reader, start=2):
-                try:
-                    self.rows.append(
-                        (int(row["frame_id"]), float(row["capture_time_s"]), row["pixel_format"], row["file"])
-                    )
-                except (TypeError, ValueError):
-                    raise InputError(f"replay {index}, line {n}: malformed row {row!r}") from None
-        self.pace, self.clock, self.sleep = pace, clock, sleep
-        self.pos = 0
-        self._start: tuple[float, float] | None = None
-
-    def read(self, timeout_s: float | None = None) -> Frame:
-        if self.pos >= len(self.rows):
-            raise EndOfStream(f"replay {self.folder}: end after {len(self.rows)} frames")
-        fid, t, fmt, name = self.rows[self.pos]
-        if self.pace:
-            if self._start is None:
-                self._start = (self.clock(), t)
-            wait = self._start[0] + (t - self._start[1]) - self.clock()
-            if timeout_s is not None and wait > timeout_s:
-                self.sleep(timeout_s)
-                raise DeadlineError(f"replay: next frame due in {wait:.3g} s, past the deadline")
-            if wait > 0:
-                self.sleep(wait)
-        self.pos += 1
-        img = self.cv2.imread(str(self.folder / name), self.cv2.IMREAD_UNCHANGED)
-        if img is None:
-            img = np.zeros((0, 0), np.uint16)
-        return Frame(img, t, fid, fmt, {"source": str(self.folder / name)})
-
-
-# --------------------------------------------------------------------------- Daheng (gxipy)
 GXIPY_MISSING = (
     "the Daheng camera needs Daheng's Galaxy SDK and its Python package gxipy, which is not on "
     "PyPI: install the Galaxy SDK for your platform from Daheng Imaging (it ships gxipy under "
@@ -541,7 +480,6 @@ __all__ = [
     "SimulatedSource",
     "VideoSource",
     "FrameRecorder",
-    "ReplaySource",
     "DahengSource",
     "HarvestersSource",
     "read_image",

@@ -11,12 +11,12 @@ import pytest
 
 from administrator.config import CameraConfig
 from administrator.frames import EndOfStream, Frame
+from administrator.recording import RecordedFrames
 from administrator.sources import (
     GXIPY_MISSING,
     DahengSource,
     FrameRecorder,
     HarvestersSource,
-    ReplaySource,
     SimulatedSource,
     VideoSource,
     read_image,
@@ -106,7 +106,7 @@ def test_record_and_replay_keep_raw_frames_and_times(tmp_path):
     with FrameRecorder(tmp_path / "rec") as rec:
         for f in frames:
             rec.write(f)
-    replay = list(ReplaySource(tmp_path / "rec"))
+    replay = list(RecordedFrames(tmp_path / "rec"))
     assert [f.frame_id for f in replay] == [10, 11, 12, 13]
     assert [f.capture_time_s for f in replay] == [f.capture_time_s for f in frames]
     assert all(np.array_equal(a.image, b.image) and b.image.dtype == np.uint16 for a, b in zip(frames, replay))
@@ -119,7 +119,7 @@ def test_replay_paced_and_a_missing_file_is_an_empty_frame(tmp_path):
             rec.write(f)
     (tmp_path / "rec" / "frames" / "00000001.png").unlink()
     clock = FakeClock()
-    src = ReplaySource(tmp_path / "rec", pace=True, clock=clock, sleep=clock.sleep)
+    src = RecordedFrames(tmp_path / "rec", pace=True, clock=clock, sleep=clock.sleep)
     assert src.read(1.0).frame_id == 0
     with pytest.raises(DeadlineError):
         src.read(0.1)
@@ -130,10 +130,10 @@ def test_replay_paced_and_a_missing_file_is_an_empty_frame(tmp_path):
 
 def test_replay_of_a_folder_that_is_not_a_recording(tmp_path):
     with pytest.raises(HardwareError, match="frames.csv"):
-        ReplaySource(tmp_path)
+        RecordedFrames(tmp_path)
     (tmp_path / "frames.csv").write_text("a,b\n1,2\n", encoding="utf-8")
     with pytest.raises(InputError, match="expected columns"):
-        ReplaySource(tmp_path)
+        RecordedFrames(tmp_path)
 
 
 def test_read_image_formats(tmp_path):
