@@ -68,9 +68,11 @@ def test_reduced_study_of_the_default_reading(tmp_path: Path) -> None:
 
 def test_the_default_reading_mills_where_the_paper_does_and_self_referred_does_not() -> None:
     """The supplemented model (delay 2.4) under the default reading (``efference``): the
-    paper's milling point mills and its swarming point swarms (4 seeds, 2000 a/U; measured 10
-    of 10 each over 5000 a/U). Under ``self-referred`` (8 a anchor, the delayed panorama in
-    its own body frame) the milling point does not mill: the delay breaks the mill."""
+    paper's milling point mills and its swarming point swarms (4 seeds over the paper's
+    5000 a/U, the last 1000 averaged, where the study's 10 seeds are 10 of 10 each; at 2000
+    a/U some seeds are still forming their mill). Under ``self-referred`` (8 a anchor, the
+    delayed panorama in its own body frame) the milling point does not mill: the delay breaks
+    the mill."""
     from collections import Counter
 
     from shared.model.params import interpretation, with_variant
@@ -78,7 +80,7 @@ def test_the_default_reading_mills_where_the_paper_does_and_self_referred_does_n
     from sim.config import SimConfig
     from sim.run import summarise
 
-    cfg = SimConfig(duration_tu=2000.0, window_tu=1000.0)
+    cfg = SimConfig(duration_tu=5000.0, window_tu=1000.0)
     phases = {}
     for reading in ("efference", "self-referred"):
         params = with_variant(interpretation(reading), "supplemented")
