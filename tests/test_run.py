@@ -27,6 +27,8 @@ from shared.wire import STATE_DRIVING
 
 from runhelp import FlockRun, alive, write_config
 
+pytestmark = pytest.mark.rig
+
 RUN = dict(robots=3, duration_s=60.0, clock="lockstep", seed=3, record_every=10, video_every=4, progress_s=0.3)
 KILLED = 1
 
