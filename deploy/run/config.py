@@ -655,10 +655,7 @@ def resolve(cfg: RunConfig) -> RunConfig:
     )
     loop = cfg.loop
     model = loop.model.replace(k_att=r.k_att, k_par=r.k_par)
-    # In lockstep a worker noticed silent is dropped from the frame's wait, and the run is no
-    # longer the seed's: 2 s of silence (a loaded machine starves a process that long; a hung
-    # worker still costs only that and the kill grace) before that happens, 0.3 s in realtime.
-    liveness = max(loop.liveness, 40 if r.clock == "lockstep" else 6)
+    liveness = max(loop.liveness, 10 if r.clock == "lockstep" else 6)
     loop = rep(
         loop,
         clock=r.clock,
