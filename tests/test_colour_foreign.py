@@ -11,7 +11,7 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
-from foreign_camera import ForeignCamera, ForeignConfig, ForeignRobot, circling, scene
+from foreign_camera import ForeignCamera, ForeignConfig, ForeignRig, ForeignRobot, circling, foreign_admin, scene
 
 from administrator.config import AdminConfig
 from administrator.evaluate import Score
@@ -28,43 +28,7 @@ CFG = ForeignConfig(width=960, height=600, principal_point=(478.0, 301.5), mixin
 
 
 def _admin(model: str = "") -> AdminConfig:
-    a = AdminConfig(palette=PAL)
-    return dataclasses.replace(
-        a,
-        camera=dataclasses.replace(a.camera, width_px=CFG.width, height_px=CFG.height),
-        vision=dataclasses.replace(a.vision, principal_point_px=(479.5, 299.5), colour_model=model),
-    )
-
-
-class ForeignRig:
-    """Still robots on the foreign camera, their lights as their links were last told (the
-    rig protocol of :mod:`deploy.calibrate.rigs`)."""
-
-    def __init__(self, cam: ForeignCamera, robots: list[ForeignRobot]) -> None:
-        self.cam, self.poses = cam, robots
-        self.robots = len(robots)
-        self.identities = [r.id for r in robots]
-        self.vision = Administrator(_admin())
-        self.rng = np.random.default_rng(9)
-        self.t = 0.0
-        self.patterns = [None] * self.robots
-
-    def show(self, patterns) -> None:
-        self.patterns = list(patterns)
-
-    def now(self) -> float:
-        return self.t
-
-    def check(self) -> None:
-        pass
-
-    def frame(self):
-        robots = [
-            dataclasses.replace(r, front=p.front, back=p.back, matrix_level=p.matrix_level)
-            for r, p in zip(self.poses, self.patterns)
-        ]
-        self.t += 1 / 42
-        return self.t, self.vision.process(Frame(self.cam.raw(robots, self.rng), self.t, int(self.t * 42))), None
+    return foreign_admin(CFG, PAL, model)
 
 
 @pytest.fixture(scope="module")
