@@ -136,6 +136,13 @@ class Controller:
         self._scene_delay = DelayLine(self._delay_steps, initial=None)
         self._previous_frame = 0.0
 
+    def unsent(self, last_sent_deg: int | None) -> None:
+        """The last step's command never reached the link (its frame went stale while it was
+        computed): forget the step, as after a stop, and hold where the robot was last told
+        to point (``last_sent_deg``, :attr:`last_bolt_deg` before that step)."""
+        self.reset()
+        self.last_bolt_deg = last_sent_deg
+
     def hold(self) -> Command:
         """The command that holds the robot still: speed 0, pointing where it was last sent
         (or where the camera last saw it), so stopping never turns the robot."""

@@ -514,6 +514,7 @@ class Worker:
             self._reason = blocked
             self._ack(ctl, msg, recv_ns, 0, 0, self.controller.hold(), STATE_STOPPED, blocked, remember=False)
             return
+        sent_deg = self.controller.last_bolt_deg
         try:
             cmd = self.controller.step(msg)
         except (InputError, ArithmeticError):
@@ -525,6 +526,26 @@ class Worker:
             self._ack(ctl, msg, recv_ns, 0, 0, self.controller.hold(), STATE_DROPPED, "unusable", remember=False)
             return
         self.seq.commit(msg.seq)
+        # Every rule was checked on arrival; a preempted step (a loaded host) can outlast
+        # what was left of the frame's budget, the lease or the silence allowance, and a
+        # command is not acted on if a rule holds by the time it would reach the link. The
+        # frame is consumed (a re-send of it is a duplicate and gets this answer), but it
+        # never counts as the newest panorama, and the controller forgets the step.
+        done_ns = self.clock()
+        if self.gate.timing(msg.capture_ns, done_ns) == "stale":
+            blocked, state = "stale", STATE_DROPPED
+            self.counts["stale_dropped"] += 1
+        else:
+            blocked, state = self._hold_reason(done_ns, need_panorama=False), STATE_STOPPED
+        if blocked is not None:
+            self.controller.unsent(sent_deg)
+            if self._moving:
+                self._stop_robot()
+                self.counts["stops"] += 1
+            if state == STATE_STOPPED:
+                self._reason = blocked
+            self._ack(ctl, msg, recv_ns, 0, 0, self.controller.hold(), state, blocked)
+            return
         self.gate.accepted(msg.capture_ns, recv_ns)
         self.counts["acted"] += 1
         queued = delivered = 0

@@ -4,7 +4,7 @@ Hypothesis drives one real :class:`~pyrobot.worker.Worker` (its control and data
 its stop rules, called as its loop calls them; a recording robot link and a made-up clock,
 see :class:`test_worker_data_plane.Bench`) with random sequences of genuine, stale,
 future-stamped, replayed, wrong-epoch, anchorless, mutated, truncated and oversized frames
-(real wire bytes from the project's encoder), heartbeats, enable leases, STOPs, CONFIGs of the
+(real wire bytes from the project's encoder), a model step that takes long, heartbeats, enable leases, STOPs, CONFIGs of the
 same or a new epoch, control stamps from the future, the robot link going down and up, its
 battery going critical, and time passing.
 
@@ -12,7 +12,10 @@ A small model of the administrator's side says which frames are ACCEPTABLE: they
 for the configured epoch, newer than the last acceptable one, no older than the staleness
 budget and not stamped later than their arrival beyond the skew, carry the anchor the model
 needs, and arrive while the robot may drive (configured, not stopped, heard from within the
-silence budget, under a live lease, link up, battery not critical). Invariants:
+silence budget, under a live lease, link up, battery not critical). An acceptable frame still
+within its budget, its lease and the silence allowance when the model's step ends is acted on;
+one that went stale during the step is consumed (its sequence number is used) but never moves
+the robot. Invariants:
 
 - the robot is never commanded to move by a frame that is not acceptable;
 - while it is told to move, the newest acceptable frame is within its budget (counted from
@@ -62,6 +65,7 @@ class WorkerMachine(RuleBasedStateMachine):
         self.forged_last = False
         self.honest_run = 0  # honest clock samples in a row (stamped control messages)
         self.offset_known = False
+        self.step_ns = 0  # how long the worker's model step takes on the made-up clock
 
     def teardown(self) -> None:
         self.b.close()
@@ -86,41 +90,68 @@ class WorkerMachine(RuleBasedStateMachine):
                 self.offset = self.b.transit_ns
                 self.offset_known = True
 
-    def acceptable(self, raw: bytes, recv_ns: int) -> tuple[bool, float]:
-        """Whether the worker may act on ``raw`` arriving at ``recv_ns``, and the staleness
-        limit it then sets."""
+    def acceptable(self, raw: bytes, recv_ns: int) -> tuple[bool, float, float]:
+        """Whether the worker may act on ``raw`` arriving at ``recv_ns``, the staleness
+        limit it then sets, and the frame's capture on the worker's clock."""
         try:
             msg = decode_panorama(raw, ROBOT)
         except ProtocolError:
-            return False, NEVER
+            return False, NEVER, NEVER
         if self.epoch is None or msg.epoch != self.epoch:
-            return False, NEVER
+            return False, NEVER, NEVER
         if self.last_seq is not None and msg.seq <= self.last_seq:
-            return False, NEVER
+            return False, NEVER, NEVER
         if not self.offset_known:
-            return False, NEVER
+            return False, NEVER, NEVER
         local = int(msg.capture_ns + float(self.offset))
         age = recv_ns - local
         if age > self.budget_ns or -age > self.skew_ns or msg.panorama.anchor is None:
-            return False, NEVER
+            return False, NEVER, NEVER
         if (
             self.stopped
             or not self.link_ok()
             or recv_ns - self.heard_ns > self.silence_ns
             or recv_ns > self.lease_until
         ):
-            return False, NEVER
-        return True, min(local, recv_ns) + self.budget_ns
+            return False, NEVER, NEVER
+        return True, min(local, recv_ns) + self.budget_ns, local
 
     def moving_commands(self) -> int:
         return sum(1 for c in self.b.link.commands if c[2] > 0)
 
+    def slow_model(self) -> None:
+        """Let the worker's model step take :attr:`step_ns` (the controller is made at each
+        CONFIG, so it is wrapped again whenever it is new)."""
+        controller = self.b.worker.controller
+        if controller is None or getattr(controller.step, "slowed", False):
+            return
+        real_step = controller.step
+
+        def step(msg):
+            cmd = real_step(msg)
+            self.b.clock.now += self.step_ns
+            return cmd
+
+        step.slowed = True
+        controller.step = step
+
     def deliver(self, raw: bytes) -> None:
-        ok, until = self.acceptable(raw, self.b.clock.now + self.b.transit_ns)
+        recv = self.b.clock.now + self.b.transit_ns
+        ok, until, local = self.acceptable(raw, recv)
+        done = recv + self.step_ns  # when the command would reach the link
+        went_stale = ok and (
+            done - local > self.budget_ns or done > self.lease_until or done - self.heard_ns > self.silence_ns
+        )
+        was_moving = self.b.link.moving
         before = self.moving_commands()
+        self.slow_model()
         self.b.deliver(raw)
         self.delivered.append(raw)
-        if ok:
+        if went_stale:
+            self.last_seq = decode_panorama(raw, ROBOT).seq  # consumed, not acted on
+            assert self.moving_commands() == before, "told to move by a frame that went stale in the model"
+            assert not (was_moving and self.b.link.moving), "a frame that went stale left the robot moving"
+        elif ok:
             self.acceptable_frames += 1
             self.last_seq = decode_panorama(raw, ROBOT).seq
             self.frame_until = max(self.frame_until, until)
@@ -250,12 +281,19 @@ class WorkerMachine(RuleBasedStateMachine):
         if was_moving and new:
             assert new[0][0] <= max(start, limit + 2), (new[0][0] - limit, "stopped late")
 
+    @rule(step_ms=st.one_of(st.just(0), st.integers(1, 30), st.integers(30, 300)))
+    def model_takes(self, step_ms: int) -> None:
+        """The host is loaded: from now on every model step takes ``step_ms``."""
+        self.step_ns = step_ms * MS
+
     # -- recovery -----------------------------------------------------------------------------
 
     @rule()
     def good_run(self) -> None:
         """Genuine frames one period apart with live heartbeats and leases (and, when a STOP
-        holds, the next epoch's CONFIG; the link comes back): the robot drives again."""
+        holds, the next epoch's CONFIG; the link comes back; the model is quick again): the
+        robot drives again."""
+        self.step_ns = 0
         if self.epoch is None or self.stopped:
             self.configure(True)
         self.link(True)
