@@ -18,6 +18,7 @@ import os
 import sys
 
 from shared.errors import VisflockError
+from shared.lifetime import adopt_lifetime
 from shared.logs import PROCESS_ENV, configure, env_level, level_of
 
 COMMAND_MODULES = (
@@ -200,6 +201,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    adopt_lifetime()  # a child of flock run: die with it, at the priority it gave
     parser = build_parser()
     args = parser.parse_args(argv)
     args.verbosity = args.verbose - args.quiet

@@ -90,18 +90,3 @@ def stop(child: Child, timeout_s: float = 5.0, sig: int = signal.SIGTERM) -> int
     finally:
         if child.popen.stdout is not None:
             child.popen.stdout.close()
-
-
-def stand_in_priority(nice: int, idle: bool) -> None:
-    """Lower this process's CPU priority: it stands in for hardware (the camera, the BOLTs)
-    that takes no CPU from the loop on a rig.
-
-    ``idle``: the SCHED_IDLE policy, under which any ordinary process that wakes takes the
-    CPU at once; a niced process keeps it until its slice runs out (milliseconds under
-    Linux's EEVDF scheduler), which lands in the loop's latency. Else ``nice`` (0-19)."""
-    if idle:
-        if not hasattr(os, "sched_setscheduler"):
-            raise HardwareError("SCHED_IDLE: this platform has no sched_setscheduler (Linux only)")
-        os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
-    elif nice:
-        os.nice(nice)

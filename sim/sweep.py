@@ -19,14 +19,12 @@ and ``runs.parquet`` beside ``results.npz``: ``pandas.read_parquet(DIR / "runs.p
 from __future__ import annotations
 
 import csv
-import ctypes
 import dataclasses
 import io
 import json
 import math
 import multiprocessing
 import os
-import signal
 import tempfile
 from collections.abc import Callable, Iterable
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
@@ -40,6 +38,7 @@ import pyarrow.parquet as pq
 
 from shared.config import from_mapping, to_mapping
 from shared.errors import ConfigError, InputError
+from shared.lifetime import die_with_parent
 from shared.metrics import PHASES, PhaseRule, classify, collision_stats
 from shared.model.params import ModelParams
 from sim.batch import simulate
@@ -254,18 +253,12 @@ def warm_kernels(spec: SweepSpec, i: int, j: int) -> None:
     simulate(spec.point_params(i, j), cfg, spec.seed, [0], window_only=True)
 
 
-def _die_with_parent(parent_pid: int) -> None:
-    """Pool worker initialiser: SIGTERM when the sweep's process dies (Linux), so a killed
-    sweep leaves no worker computing for nobody (orphans held both cores for minutes). A
-    parent that died while this worker was still importing is caught by the pid check.
-    Workers draw no progress of their own: the parent's bar is the one line."""
+def _pool_worker_start(parent_pid: int) -> None:
+    """Pool worker initialiser: SIGTERM when the sweep's process dies, so a killed sweep
+    leaves no worker computing for nobody (orphans held both cores for minutes). Workers draw
+    no progress of their own: the parent's bar is the one line."""
     os.environ["VISFLOCK_PROGRESS"] = "off"
-    try:
-        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # 1 = PR_SET_PDEATHSIG
-    except OSError:  # not Linux: a killed sweep's workers finish their point and exit
-        pass
-    if os.getppid() != parent_pid:
-        os._exit(1)
+    die_with_parent(parent_pid)
 
 
 def _run_local(spec_json: dict, todo: list[tuple[int, int]], store: Callable, workers: int) -> None:
@@ -277,7 +270,7 @@ def _run_local(spec_json: dict, todo: list[tuple[int, int]], store: Callable, wo
     # Spawned workers do not inherit a half-initialised numba or thread state from the parent.
     ctx = multiprocessing.get_context("spawn")
     with ProcessPoolExecutor(
-        max_workers=workers, mp_context=ctx, initializer=_die_with_parent, initargs=(os.getpid(),)
+        max_workers=workers, mp_context=ctx, initializer=_pool_worker_start, initargs=(os.getpid(),)
     ) as pool:
         pending = {}
         queue = list(todo)

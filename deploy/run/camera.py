@@ -39,9 +39,9 @@ import msgpack
 import numpy as np
 import zmq
 
-from deploy.processes import stand_in_priority
 from deploy.run.config import read_run_config
 from shared.errors import DeadlineError, HardwareError
+from shared.lifetime import stand_in_priority
 from sim.camera.feed import WorldCamera, snapshot_poses
 from sim.camera.render import Renderer, RobotPose
 from sim.world.protocol import WorldSnapshot

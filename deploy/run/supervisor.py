@@ -40,7 +40,6 @@ too. A child's warnings and errors are shown on the terminal as well.
 
 from __future__ import annotations
 
-import ctypes
 import dataclasses
 import json
 import logging
@@ -56,32 +55,22 @@ from collections.abc import Callable
 from pathlib import Path
 
 from deploy.keys import make_run_keys, remove_run_keys, run_client_security
-from deploy.processes import ROOT, Child, flock_argv, stand_in_priority
+from deploy.processes import ROOT, Child, flock_argv
 from deploy.run.config import RunConfig
 from deploy.run.log import TEXT_LOG_NAME, TextLog, TextLogHandler, child_line
 from deploy.run.report import README_NAME, health_line, write_outputs
 from shared.bolt import identity_pattern
 from shared.config import dump_toml, to_mapping
 from shared.errors import DeadlineError, HardwareError, InputError
+from shared.lifetime import child_environment
 from shared.logs import LEVEL_ENV, NO_CONSOLE, PROCESS_ENV, levels, set_levels
 from shared.priority import check_fifo
 from sim.world.client import WorldClient
 
-PR_SET_PDEATHSIG = 1
 # flock run's exit statuses (2, a configuration error, is deploy.cli's): see run_command
 EXIT_OK, EXIT_FAILED, EXIT_DEGRADED, EXIT_STOPPED = 0, 1, 3, 130
 
 log = logging.getLogger(__name__)
-
-
-def _die_with_parent() -> None:
-    """In the child, before exec: SIGTERM when the supervisor dies (Linux), so a killed
-    supervisor leaves no robot driving and no process behind."""
-    try:
-        libc = ctypes.CDLL("libc.so.6", use_errno=True)
-        libc.prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
-    except OSError:  # not Linux: the supervisor's own shutdown is the only guarantee
-        pass
 
 
 def idle_process(pid: int) -> int:
@@ -117,11 +106,11 @@ class Proc:
     ) -> None:
         self.role, self.argv, self.robot, self.name = role, argv, robot, name
 
-        def before_exec() -> None:
-            _die_with_parent()
-            stand_in_priority(nice, idle)
-
         env = dict(os.environ)
+        # SIGTERM when the supervisor dies, and the stand-in's priority: the child sets both
+        # itself at its start (shared.lifetime), since code between fork and exec is unsafe
+        # in a parent with threads
+        env.update(child_environment(os.getpid(), nice, idle))
         env["PYTHONPATH"] = os.pathsep.join([str(ROOT), env.get("PYTHONPATH", "")]).rstrip(os.pathsep)
         env[PROCESS_ENV], env[LEVEL_ENV] = name, logging.getLevelName(log_level)
         popen = subprocess.Popen(
@@ -132,7 +121,6 @@ class Proc:
             stdout=subprocess.PIPE if read_stdout else subprocess.DEVNULL,
             stderr=subprocess.PIPE,
             start_new_session=True,
-            preexec_fn=before_exec,
         )
         self.child = Child(popen, None)
         self.lines: queue.Queue = queue.Queue()
