@@ -15,14 +15,15 @@ import pytest
 from administrator.config import AdminConfig
 from administrator.evaluate import Score
 from administrator.frames import Frame
-from administrator.pipeline import Administrator
 from administrator.vision import Vision
 from deploy.calibrate.colours import colour_pattern, measure_colours, separations, write_colour_model
 from shared.errors import ConfigError
 from shared.palette import ChromaGaussian, ColourModel, PaletteConfig, evenly_spaced
 from sim.camera.config import AppearanceConfig, RenderConfig
-from sim.camera.render import Lights, Renderer
+from sim.camera.render import Renderer
 from sim.camera.scenes import random_scene
+
+from rendered_rig import RenderedRig
 
 IMBALANCE = ((1.25, 0.06, 0.02), (0.05, 1.0, 0.05), (0.02, 0.08, 0.75))
 RADIUS = 15.56
@@ -31,43 +32,6 @@ PAPER_SPEED_PX_S = 62.0
 
 def _render_cfg() -> RenderConfig:
     return RenderConfig(appearance=AppearanceConfig(led_mixing=IMBALANCE, led_mixing_jitter=0.05))
-
-
-class RenderedRig:
-    """A rig without processes: still robots drawn by the simulated camera with the lights
-    their links were last told to show, seen by the administrator (the rig protocol of
-    :mod:`deploy.calibrate.rigs`)."""
-
-    def __init__(self, renderer: Renderer, admin: AdminConfig, poses, seed: int = 0) -> None:
-        self.renderer, self.poses = renderer, poses
-        self.robots = len(poses)
-        self.identities = [p.id for p in poses]
-        self.vision = Administrator(admin)
-        self.rng = np.random.default_rng(seed)
-        self.t = 0.0
-        self.shown = []
-        self.patterns = [None] * self.robots
-
-    def show(self, patterns) -> None:
-        self.patterns = list(patterns)
-        self.shown.append(self.patterns)
-
-    def now(self) -> float:
-        return self.t
-
-    def check(self) -> None:
-        pass
-
-    def frame(self):
-        poses = []
-        for p, pat in zip(self.poses, self.patterns):
-            m = np.zeros((8, 8, 3), np.uint8)
-            x1, y1, x2, y2 = pat.matrix_region
-            m[y1 : y2 + 1, x1 : x2 + 1] = pat.matrix_level
-            poses.append(dataclasses.replace(p, lights=Lights(pat.front, pat.back, m)))
-        raw = self.renderer.render_raw(poses, self.rng)
-        self.t += 1 / 42
-        return self.t, self.vision.process(Frame(raw, self.t, int(self.t * 42))), None
 
 
 @pytest.fixture(scope="module")

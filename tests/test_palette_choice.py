@@ -16,7 +16,6 @@ import pytest
 from administrator.config import AdminConfig, load_admin_config
 from administrator.evaluate import Score
 from administrator.frames import Frame
-from administrator.pipeline import Administrator
 from administrator.vision import Vision
 from deploy.calibrate.colours import (
     candidate_colours,
@@ -32,46 +31,15 @@ from shared.bolt import identity_pattern
 from shared.errors import ConfigError
 from shared.palette import DEFAULT_COLOURS, PaletteConfig, read_palette_file
 from sim.camera.config import AppearanceConfig, RenderConfig
-from sim.camera.render import Lights, Renderer
+from sim.camera.render import Renderer
 from sim.camera.scenes import random_scene
+
+from rendered_rig import RenderedRig
 
 RADIUS = 15.56
 # a strong imbalance: red die 30 % up, blue 55 % down (the white matrix looks yellow), 8 % apart
 STRONG = ((1.3, 0.08, 0.03), (0.06, 1.0, 0.08), (0.03, 0.1, 0.45))
 RENDER = RenderConfig(appearance=AppearanceConfig(led_mixing=STRONG, led_mixing_jitter=0.08))
-
-
-class RenderedRig:
-    """Still robots drawn by the simulated camera with the lights their links were last told
-    to show, seen by the administrator (the rig protocol of :mod:`deploy.calibrate.rigs`)."""
-
-    def __init__(self, renderer: Renderer, admin: AdminConfig, poses) -> None:
-        self.renderer, self.poses = renderer, poses
-        self.robots = len(poses)
-        self.identities = [p.id for p in poses]
-        self.vision = Administrator(admin)
-        self.rng = np.random.default_rng(0)
-        self.t = 0.0
-        self.patterns = [None] * self.robots
-
-    def show(self, patterns) -> None:
-        self.patterns = list(patterns)
-
-    def now(self) -> float:
-        return self.t
-
-    def check(self) -> None:
-        pass
-
-    def frame(self):
-        poses = []
-        for p, pat in zip(self.poses, self.patterns):
-            m = np.zeros((8, 8, 3), np.uint8)
-            x1, y1, x2, y2 = pat.matrix_region
-            m[y1 : y2 + 1, x1 : x2 + 1] = pat.matrix_level
-            poses.append(dataclasses.replace(p, lights=Lights(pat.front, pat.back, m)))
-        self.t += 1 / 42
-        return self.t, self.vision.process(Frame(self.renderer.render_raw(poses, self.rng), self.t, 0)), None
 
 
 def _identified(palette: PaletteConfig, model_path: Path, frames: int = 10, seed: int = 11) -> float:
