@@ -25,6 +25,7 @@ import time
 from pathlib import Path
 
 import pytest
+from scenehelp import wait_scene
 
 from deploy.run.log import acks_of, read_log
 from shared.wire import STATE_DRIVING, WIRE_VERSION
@@ -66,11 +67,12 @@ def attacked_started(request, tmp_path_factory):
 
 def test_a_frozen_administrator_does_not_kill_its_fleet_and_the_robots_drive_again(tmp_path, attacked_started) -> None:
     out = tmp_path / "out"
-    # 12 s: 2 s before the freeze, 2 s frozen, then 10 s for the robots to drive again (3 s
-    # allowed) and the run to end on its own
-    run = FlockRun(out, write_config(tmp_path / "run.toml", duration_s=12.0, **RUN), tmp_path)
+    # 8 s of scene time: 1.5 s to 2 s before the freeze (the robots drive from about 1 s), 2 s
+    # frozen, then 4 s for the robots to drive again (3 s allowed) and the run to end on its
+    # own. Scene seconds, not frames: a loaded machine's administrator skips frames.
+    run = FlockRun(out, write_config(tmp_path / "run.toml", duration_s=8.0, **RUN), tmp_path)
     try:
-        run.wait_frame(80, 240)
+        t_freeze = wait_scene(run, 1.5, 240)
         admin = pids(run, "administrator")[None]
         workers = pids(run, "worker")
         os.kill(admin, signal.SIGSTOP)
@@ -79,7 +81,7 @@ def test_a_frozen_administrator_does_not_kill_its_fleet_and_the_robots_drive_aga
         finally:
             os.kill(admin, signal.SIGCONT)
         t_cont = time.monotonic_ns()
-        run.wait_frame(run.frame + 60, 60)
+        wait_scene(run, t_freeze + 2.0 + 1.5, 60)  # the world's clock went on through the freeze
         assert all(alive(pid) for pid in workers.values()), "a worker died after the administrator's freeze"
         code = run.wait(120)
     finally:

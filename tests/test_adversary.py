@@ -25,6 +25,7 @@ import time
 from pathlib import Path
 
 import pytest
+from scenehelp import wait_scene
 
 from deploy.fleet.lab import Lab
 from deploy.run.log import read_log
@@ -90,9 +91,10 @@ def _listening(pids: list[int]) -> list[str]:
     return [f"127.0.0.1:{p}" for p in sorted(ports)]
 
 
-def _attack(tmp_path: Path, count: int, duration_s: float, rate: float) -> dict:
+def _attack(tmp_path: Path, count: int, duration_s: float, rate: float, attack_s: float | None = None) -> dict:
     """Two attacks on one run: an outsider without keys (``count`` messages), then a process
-    holding robot 0's key (``count // 2``), when the run has per-run keys."""
+    holding robot 0's key (``count // 2``), when the run has per-run keys; each attack ends
+    after ``attack_s`` at most (default 40 % of the run's ``duration_s``)."""
     robots = 3
     locks = tmp_path / "locks"
     locks.mkdir()
@@ -116,7 +118,7 @@ def _attack(tmp_path: Path, count: int, duration_s: float, rate: float) -> dict:
     bystander = subprocess.Popen(["sleep", "600"])
     reports = {}
     try:
-        run.wait_frame(40, 600)
+        wait_scene(run, 1.0, 600)  # seconds, not frames: a loaded machine's administrator skips frames
         before = {(p["role"], p["robot"]): p["pid"] for p in run.processes()}
         ep = _endpoints(run)
         base = [
@@ -139,7 +141,7 @@ def _attack(tmp_path: Path, count: int, duration_s: float, rate: float) -> dict:
             "--claim-pid",
             str(before[("worker", 0)]),
             "--seconds",
-            str(duration_s * 0.4),
+            str(duration_s * 0.4 if attack_s is None else attack_s),
             "--rate",
             str(rate),
         ]
@@ -231,8 +233,9 @@ def _check(r: dict) -> None:
 
 
 def test_an_outside_process_cannot_end_wedge_or_steer_a_run(tmp_path) -> None:
-    # 7 500 messages at 2 500 a second: 3 s of attack in a 4 s window of a 10 s run
-    r = _attack(tmp_path, count=5000, duration_s=10.0, rate=2500.0)
+    # 7 500 messages at 2 500 a second: 3 s of attack (each phase within 4 s) from scene time
+    # 1 s, then about 3 s of the run left to show the robots still act on frames (1 s needed)
+    r = _attack(tmp_path, count=5000, duration_s=8.0, rate=2500.0, attack_s=4.0)
     _check(r)
 
 

@@ -339,8 +339,10 @@ def test_a_fleet_campaign_with_vision_in_the_loop(tmp_path) -> None:
             "0.04",
             "--repeats",
             "2",
+            # 3 s a run: at 10 frames a second or more, past the 20 frames checked below, and
+            # what is judged (folders, repositioning, a phase, the comparison) needs no longer
             "--duration",
-            "8",
+            "3",
             "--sim-repeats",
             "2",
             "--out",
@@ -367,8 +369,9 @@ def test_calibrations_on_a_fleets_own_robots(tmp_path) -> None:
     """``flock calibrate delay|yaw --fleet FLEET --source SPEC``: the fleet's robots on one
     host, linked through that host's adapter (here its relay to the emulated world), seen
     through the frame source (here the world drawn by the simulated camera) and vision: the
-    delay comes out as the world's configured one, the yaw offsets as the world's, and the
-    offsets are written into the fleet file."""
+    delay comes out as the world's configured one (host a's two robots, the administrator's
+    host by default), the yaw offset as the world's (host b's one robot, ``--host b``), and
+    the offset is written into the fleet file at that robot's row, the other rows left alone."""
     import math
 
     from deploy.fleet.plan import load_fleet
@@ -376,17 +379,22 @@ def test_calibrations_on_a_fleets_own_robots(tmp_path) -> None:
     latency = 0.3  # the world's actuation latency; the rig adds half a command interval on average
     world_cfg = tmp_path / "world.toml"
     world_cfg.write_text(
-        f"[world]\nclock = 'realtime'\nrobots = 2\ninit_disc_radius_m = 0.8\n"
+        f"[world]\nclock = 'realtime'\nrobots = 3\ninit_disc_radius_m = 0.8\n"
         f"[world.dynamics]\nactuation_latency_s = {latency}\n",
         encoding="utf-8",
     )
     wctl, wposes = f"tcp://127.0.0.1:{free_port()}", f"tcp://127.0.0.1:{free_port()}"
-    with world_process(2, "realtime", "--config", str(world_cfg), "--control", wctl, "--poses", wposes) as (
+    with world_process(3, "realtime", "--config", str(world_cfg), "--control", wctl, "--poses", wposes) as (
         _,
         info,
         world,
     ):
-        hosts = [{"name": "a", "address": "127.0.0.1", "runner": "local", "state_dir": str(tmp_path / "st-a")}]
+        # robots 0 and 2 on host a, robot 1 on host b: the yaw legs are driven one robot at a
+        # time, so one robot there measures the fleet path (and its row in the file) in half the time
+        hosts = [
+            {"name": h, "address": "127.0.0.1", "runner": "local", "state_dir": str(tmp_path / f"st-{h}")}
+            for h in ("a", "b")
+        ]
         fleet = fleet_file(tmp_path, info, hosts, wctl, wposes)
         # as children, like up: the robots' workers they start must not be this process's children
         r = flock_child(
@@ -425,11 +433,14 @@ def test_calibrations_on_a_fleets_own_robots(tmp_path) -> None:
             "1.8",
             "--settle",
             "0.9",
+            "--host",
+            "b",
             "--json",
         )
         assert r.returncode == 0, r.stderr[-3000:]
         yaw = json.loads(r.stdout)
         truth = world.state()["yaw_offset_rad"]
-    assert yaw["written"]["robots"] == [0, 1]
-    for k, spec in enumerate(load_fleet(fleet).robots):
-        assert abs(math.remainder(math.radians(spec.yaw_offset_deg) - truth[k], 2 * math.pi)) < math.radians(1.0)
+    assert yaw["host"] == "b" and yaw["written"]["robots"] == [1]
+    robots = load_fleet(fleet).robots
+    assert robots[0].yaw_offset_deg is None and robots[2].yaw_offset_deg is None  # host a's rows untouched
+    assert abs(math.remainder(math.radians(robots[1].yaw_offset_deg) - truth[1], 2 * math.pi)) < math.radians(1.0)

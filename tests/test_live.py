@@ -228,9 +228,7 @@ def test_the_live_page_in_chromium_shows_the_run_moves_the_anchor_and_stops_ever
     )
     run = FlockRun(out, cfg, tmp_path)
     try:
-        run.wait_line(lambda line: line.startswith("live view: http://127.0.0.1:"), 600, "the live view's address")
-        url = json.loads((out / "live.json").read_text())["url"]
-        run.wait_frame(20, 120)
+        # the browser starts while the run does (each takes seconds), and opens the page once it is served
         with sync_playwright() as p:
             browser = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
             try:
@@ -238,6 +236,11 @@ def test_the_live_page_in_chromium_shows_the_run_moves_the_anchor_and_stops_ever
                 page = browser.new_context(bypass_csp=True).new_page()
                 errors: list[str] = []
                 page.on("pageerror", lambda e: errors.append(str(e)))
+                run.wait_line(
+                    lambda line: line.startswith("live view: http://127.0.0.1:"), 600, "the live view's address"
+                )
+                url = json.loads((out / "live.json").read_text())["url"]
+                run.wait_frame(20, 120)
                 page.goto(url)
                 page.wait_for_function(
                     "document.getElementById('run-info').textContent === '3 robots, lockstep'", timeout=20_000

@@ -206,13 +206,14 @@ def test_a_fifo_run_puts_the_workers_at_its_priority_and_the_administrator_one_b
     from runhelp import FlockRun, write_config
 
     out = tmp_path / "out"
-    # 3 s: the checks need frame 40 (1 s); the rest shows the run completes under the policies
+    # 2 s: the checks need frame 40 (1 s) and take a fraction of a second after it; the rest
+    # shows the run completes under the policies
     run = FlockRun(
         out,
         write_config(
             tmp_path / "run.toml",
             robots=2,
-            duration_s=3.0,
+            duration_s=2.0,
             clock="lockstep",
             record_every=0,
             video_every=0,
