@@ -6,6 +6,8 @@ module (not the rig's vision and renderer) to run :func:`drive_links`.
 
 from __future__ import annotations
 
+import dataclasses
+import threading
 import time
 
 from pyrobot.link import SpheroLink
@@ -15,15 +17,14 @@ def drive_links(conn, link_configs: list, targets: list[int], period_s: float) -
     """The link process: connect every robot (``link_configs``: each one's
     :class:`~pyrobot.link.LinkConfig`, one at a time, as on one adapter), then hand each
     robot's target to its link every ``period_s`` and a new target at once; a target is
-    ``(robot, heading)`` (speed 0) or ``(robot, heading, speed byte)``. ``None`` stops every
-    robot and closes the links."""
-    links = []
+    ``(robot, heading)`` (speed 0) or ``(robot, heading, speed byte)``. ``{"show":
+    patterns}`` reconnects every link showing ``patterns[k]`` (a link shows its identity on
+    connect), each target heading kept at speed 0, and answers ``{"ready": True}`` as the first connect does.
+    ``None`` stops every robot and closes the links."""
+    links: list[SpheroLink] = []
     speeds = [0] * len(link_configs)
     try:
-        for cfg in link_configs:
-            link = SpheroLink(cfg)
-            link.connect(timeout_s=30)
-            links.append(link)
+        _connect(links, link_configs)
         conn.send({"ready": True})
         next_tick = time.monotonic()
         while True:
@@ -31,6 +32,18 @@ def drive_links(conn, link_configs: list, targets: list[int], period_s: float) -
                 msg = conn.recv()
                 if msg is None:
                     break
+                if isinstance(msg, dict):
+                    # new lights: the same process reconnects (a new one would pay an
+                    # interpreter's start-up and imports per change, several per calibration)
+                    link_configs = [dataclasses.replace(c, identity=p) for c, p in zip(link_configs, msg["show"])]
+                    _close(links)
+                    speeds = [0] * len(link_configs)
+                    _connect(links, link_configs)
+                    for r, link in enumerate(links):
+                        link.drive(targets[r], 0)
+                    conn.send({"ready": True})
+                    next_tick = time.monotonic() + period_s
+                    continue
                 r, heading, *speed = msg
                 targets[r] = heading
                 speeds[r] = speed[0] if speed else 0
@@ -45,5 +58,23 @@ def drive_links(conn, link_configs: list, targets: list[int], period_s: float) -
         except OSError:
             pass
     finally:
-        for link in links:
-            link.close()
+        _close(links)
+
+
+def _connect(links: list, link_configs: list) -> None:
+    """Connect a link per configuration into ``links``, one at a time (as on one adapter)."""
+    for cfg in link_configs:
+        link = SpheroLink(cfg)
+        links.append(link)  # closed by the caller even when its connect fails
+        link.connect(timeout_s=30)
+
+
+def _close(links: list) -> None:
+    """Stop and disconnect every link of ``links`` at once (each waits for its robot to
+    acknowledge the stop), and empty it."""
+    threads = [threading.Thread(target=link.close, daemon=True) for link in links]
+    for t in threads:
+        t.start()
+    for t, link in zip(threads, links):
+        t.join(2 * link.config.close_timeout_s + 1.0)  # close's own two bounded waits
+    links.clear()

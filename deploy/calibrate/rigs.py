@@ -26,8 +26,8 @@ from deploy.processes import flock_argv, spawn, stop
 from pyrobot.link import LinkConfig
 from shared.bolt import identity_pattern
 from shared.errors import ConfigError, DeadlineError
-from sim.camera.feed import WorldCamera
-from sim.camera.render import Renderer
+from sim.camera.feed import WorldCamera, snapshot_poses
+from sim.camera.render import Renderer, RobotPose
 from sim.world.client import WorldClient
 
 NS = 1_000_000_000
@@ -57,6 +57,11 @@ class _Rig:
             self.record.start(int(time.time() * 1000), yaw_offset_rad, command_interval_s, processes, world_state)
 
     def _start_links(self, es, links: list, targets: list[int], period_s: float) -> None:
+        self._spawn_links(es, links, targets, period_s)
+        self._await_links("did not connect within 60 s")
+
+    def _spawn_links(self, es, links: list, targets: list[int], period_s: float) -> None:
+        """Start the link process (it connects the robots meanwhile: :meth:`_await_links`)."""
         self._links, self._period_s = list(links), period_s
         ctx = multiprocessing.get_context("spawn")
         self._conn, child_conn = ctx.Pipe()
@@ -65,21 +70,27 @@ class _Rig:
         )
         self._driver.start()
         es.callback(self._stop_driver)
-        if not self._conn.poll(60):
-            raise DeadlineError(f"{self.what}: the robot links did not connect within 60 s")
-        hello = self._conn.recv()
-        if "error" in hello:
-            raise DeadlineError(f"{self.what}: {hello['error']}")
 
     def show(self, patterns: list) -> None:
         """Robot ``k`` shows ``patterns[k]`` (an :class:`~shared.bolt.IdentityPattern`): a link
         shows its pattern on every connect, so the links are reconnected with these (each
-        robot's target heading stays). Returns once every link is connected again."""
+        robot's target heading stays; the link process stays). Returns once every link is
+        connected again."""
         if len(patterns) != len(self._links):
             raise ConfigError(f"{self.what}: {len(patterns)} patterns for {len(self._links)} robots")
-        self._stop_driver()
-        links = [dataclasses.replace(link, identity=p) for link, p in zip(self._links, patterns)]
-        self._start_links(self._es, links, self.targets, self._period_s)
+        self.check()
+        self._links = [dataclasses.replace(link, identity=p) for link, p in zip(self._links, patterns)]
+        self._conn.send({"show": list(patterns)})
+        self._await_links("did not connect again within 60 s")
+
+    def _await_links(self, late: str) -> None:
+        """The link process's answer that every link is connected (raises with ``late``, or
+        with the process's error)."""
+        if not self._conn.poll(60):
+            raise DeadlineError(f"{self.what}: the robot links {late}")
+        hello = self._conn.recv()
+        if "error" in hello:
+            raise DeadlineError(f"{self.what}: {hello['error']}")
 
     def now(self) -> float:
         """The frames' clock now (seconds): frame times and this are comparable."""
@@ -149,17 +160,17 @@ class EmulatedRig(_Rig):
                 )
                 for r in range(self.robots)
             ]
-            self._start_links(es, links, self.targets, cfg.run.frame_period_s)
+            self._spawn_links(es, links, self.targets, cfg.run.frame_period_s)
             self.world = es.enter_context(WorldClient(info["control"], timeout_s=10))
+            renderer = Renderer(cfg.render, cfg.admin.palette)
             self.camera = es.enter_context(
-                WorldCamera(
-                    Renderer(cfg.render, cfg.admin.palette),
-                    cfg.placement,
-                    list(range(self.robots)),
-                    np.random.default_rng([self.seed, 0xCA]),
-                )
+                WorldCamera(renderer, cfg.placement, list(range(self.robots)), np.random.default_rng([self.seed, 0xCA]))
             )
             self.vision = Administrator(cfg.admin)
+            # while the links connect in their process: the camera's and vision's kernels
+            # load (or compile), which the first frame would otherwise wait for (seconds)
+            warm_up(cfg, renderer, self.world.snapshot())
+            self._await_links("did not connect within 60 s")
             self._start_record(
                 self.truth_yaw_rad(),
                 cfg.worker.link.command_interval_s,
@@ -188,6 +199,20 @@ class EmulatedRig(_Rig):
 
     def truth_yaw_rad(self) -> list[float]:
         return list(self.world.state()["yaw_offset_rad"])
+
+
+def warm_up(cfg, renderer: Renderer, snap) -> None:
+    """Render ``snap`` (the robots where they stand, showing the palette's patterns) twice
+    and see it with a vision of ``cfg.admin`` that is then discarded: the renderer's and
+    vision's kernels are loaded, and neither the rig's camera noise nor its tracker is
+    touched."""
+    poses = [
+        RobotPose(p.id, p.x_px, p.y_px, p.heading_rad)
+        for p in snapshot_poses(snap, list(range(len(snap.positions))), cfg.placement)
+    ]
+    rng, warm = np.random.default_rng(0), Administrator(cfg.admin)
+    for k in range(2):
+        warm.process(Frame(renderer.render_raw(poses, rng), k * cfg.run.frame_period_s, k, "BayerRG10"))
 
 
 class FleetRig(_Rig):
