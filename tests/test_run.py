@@ -1,9 +1,11 @@
 """``flock run`` end to end on real processes over loopback: world, administrator (simulated
 camera, vision, tracking, panoramas), workers (spherov2 client), emulated BOLTs.
 
-One lockstep run of three robots is shared by several tests: after ~100 frames worker 1 is
-killed (SIGKILL), the run goes on, then the run's process group gets SIGINT (Ctrl-C). A second
-run has its administrator killed with SIGKILL (the run log must survive it). Every run of the
+One lockstep run of three robots is shared by several tests: after ~60 frames (the workers
+drive from about frame 40 on) worker 1 is killed (SIGKILL), the run goes on ~100 frames, then
+the run's process group gets SIGINT (Ctrl-C). A second run has its administrator killed with
+SIGKILL (the run log must survive it); it is the guard-dog scene's run made to last longer,
+so the scene's complete run also shows that a lockstep run is its seed's. Every run of the
 module starts at once (the ``started`` fixture).
 """
 
@@ -29,22 +31,25 @@ from runhelp import FlockRun, alive, write_config
 
 pytestmark = pytest.mark.rig
 
-RUN = dict(robots=3, duration_s=60.0, clock="lockstep", seed=3, record_every=10, video_every=4, progress_s=0.3)
+RUN = dict(robots=3, duration_s=60.0, clock="lockstep", seed=3, record_every=6, video_every=4, progress_s=0.3)
 KILLED = 1
+KILL_AT, CARRY_ON = 60, 100  # frames before the kill, and at least after it
+GUARD = {"motion": "guard", "circle_radius_a": 12.0, "circle_period_tu": 20.0, "guard_speed_u": 3.0}
+GUARD_RUN = dict(robots=2, seed=6, anchor=GUARD)  # the guard-dog scene, also the killed run's
 
 
 def run_interrupted(base: Path) -> dict:
-    """The shared run: kill worker 1 at frame ~100, carry on ~100 frames, then Ctrl-C."""
+    """The shared run: kill worker 1 at frame ~60, carry on ~100 frames, then Ctrl-C."""
     out = base / "out"
     run = FlockRun(out, write_config(base / "run.toml", **RUN), base)
     try:
-        run.wait_frame(100, 120)
+        run.wait_frame(KILL_AT, 120)
         procs = {(p["role"], p["robot"]): p for p in run.processes()}
         victim = procs[("worker", KILLED)]["pid"]
         os.kill(victim, signal.SIGKILL)
         killed_at = run.frame
         run.wait_line(lambda line: f"robot {KILLED}: lost" in line, 30, "the administrator to notice the killed worker")
-        run.wait_frame(killed_at + 100, 60)
+        run.wait_frame(killed_at + CARRY_ON, 60)
         run.ctrl_c()
         code = run.wait(90)
     finally:
@@ -54,12 +59,12 @@ def run_interrupted(base: Path) -> dict:
 
 @pytest.fixture(scope="module")
 def started(request, tmp_path_factory):
-    """The module's runs (``interrupted``, ``seed_11``, ``scenes``: six ``flock run`` process
+    """The module's runs (``interrupted``, ``killed``, ``scenes``: five ``flock run`` process
     trees), each group driven on its own thread, all started at once when the first test needs
     one of them: lockstep waits for every answer, so load changes no run, and one run's
     start-up, which costs more than its seconds of frames, overlaps the others'. Only the
     groups the selected tests use are started. ``name ->`` the group's future."""
-    groups = {"interrupted": run_interrupted, "seed_11": run_seed_11, "scenes": run_scenes}
+    groups = {"interrupted": run_interrupted, "killed": run_killed, "scenes": run_scenes}
     wanted = {n for item in request.session.items if item.module is request.module for n in item.fixturenames}
     with concurrent.futures.ThreadPoolExecutor(len(groups)) as pool:
         yield {
@@ -182,7 +187,7 @@ def test_the_run_folder(interrupted, summary):
         assert key in summary, key
     assert summary["phase"] in ("schooling", "milling", "swarming", "bistable")
     assert 0 <= summary["P"] <= 1 and 0 <= summary["M"] <= 1 and 0 <= summary["O"] <= 1
-    assert summary["frames"] >= 200 and summary["invalid_dropped"] == 0
+    assert summary["frames"] >= KILL_AT + CARRY_ON and summary["invalid_dropped"] == 0
     lat = summary["latency_ms"]
     assert 0 < lat["p50"] <= lat["p99"] < 1000
     # the emulated rig's delay: configured as the paper's 600 ms, measured from the run
@@ -205,9 +210,9 @@ def test_the_run_folder(interrupted, summary):
         n += 1
         assert frame.shape == (600, 960, 3)
     video.release()
-    assert n == summary["outputs"]["video"]["done"] >= summary["frames"] // 4 - 1
+    assert n == summary["outputs"]["video"]["done"] >= summary["frames"] // RUN["video_every"] - 1
     recorded = (out / "camera" / "frames.csv").read_text().splitlines()
-    assert len(recorded) - 1 == summary["outputs"]["recorder"]["done"] >= summary["frames"] // 10 - 1
+    assert len(recorded) - 1 == summary["outputs"]["recorder"]["done"] >= summary["frames"] // RUN["record_every"] - 1
 
 
 def test_replay_agrees_with_the_live_poses(interrupted):
@@ -221,48 +226,42 @@ def test_replay_agrees_with_the_live_poses(interrupted):
     assert report["error_vs_truth_mm"]["replay"]["p50"] < 2.0  # vision is right, not only repeatable
 
 
-def run_seed_11(base: Path) -> dict:
-    """Two lockstep runs of seed 11, started at once: ``a`` runs its 3 s; ``killed`` is to run
-    60 s, but its administrator is killed (SIGKILL) after frame 60."""
-    runs: dict[str, FlockRun] = {}
+def run_killed(base: Path) -> dict:
+    """The guard-dog scene's lockstep run (``GUARD_RUN``, as ``scenes`` runs it) set to last
+    60 s, its administrator killed (SIGKILL) after frame 60."""
+    run = FlockRun(
+        base / "killed",
+        write_config(
+            base / "killed.toml",
+            **GUARD_RUN,
+            duration_s=60.0,
+            clock="lockstep",
+            record_every=0,
+            video_every=0,
+            progress_s=0.3,
+        ),
+        base,
+    )
     try:
-        for name, duration in (("a", 3.0), ("killed", 60.0)):
-            runs[name] = FlockRun(
-                base / name,
-                write_config(
-                    base / f"{name}.toml",
-                    robots=2,
-                    duration_s=duration,
-                    clock="lockstep",
-                    seed=11,
-                    record_every=0,
-                    video_every=0,
-                    progress_s=0.3,
-                ),
-                base,
-            )
-        killed = runs["killed"]
-        killed.wait_frame(60, 120)
-        procs = killed.processes()
+        run.wait_frame(60, 120)
+        procs = run.processes()
         admin = next(p["pid"] for p in procs if p["role"] == "administrator")
         os.kill(admin, signal.SIGKILL)
-        killed_code = killed.wait(60)
-        assert runs["a"].wait(120) == 0, runs["a"].lines[-10:]
+        code = run.wait(60)
     finally:
-        for run in runs.values():
-            run.kill()
-    return {"a": base / "a", "killed": base / "killed", "killed_code": killed_code, "killed_procs": procs}
+        run.kill()
+    return {"out": base / "killed", "code": code, "procs": procs}
 
 
 @pytest.fixture(scope="module")
-def seed_11(started) -> dict:
-    return started["seed_11"].result()
+def killed(started) -> dict:
+    return started["killed"].result()
 
 
-def test_the_log_survives_a_kill_of_the_administrator(seed_11):
-    out = seed_11["killed"]
-    assert seed_11["killed_code"] == 1
-    for p in seed_11["killed_procs"]:
+def test_the_log_survives_a_kill_of_the_administrator(killed):
+    out = killed["out"]
+    assert killed["code"] == 1
+    for p in killed["procs"]:
         assert not alive(p["pid"]), p
     reader = LogReader(out / "log.bin")
     recs = list(reader)
@@ -276,10 +275,12 @@ def test_the_log_survives_a_kill_of_the_administrator(seed_11):
     assert summary["all_stopped"]  # the workers stopped their robots when told to exit
 
 
-def test_lockstep_runs_are_deterministic_for_a_seed(seed_11):
+def test_lockstep_runs_are_deterministic_for_a_seed(scenes, killed):
     """Same seed, same run: positions bit for bit (a shorter run, here one whose administrator
-    was killed, is a prefix of a longer)."""
-    a, b = ([f["true_xy"] for f in frames_of(read_log(seed_11[name] / "log.bin"))] for name in ("a", "killed"))
+    was killed, is a prefix of a longer: the guard-dog scene's 3 s, whose anchor moves by what
+    vision saw)."""
+    a = [f["true_xy"] for f in scenes["guard"]]
+    b = [f["true_xy"] for f in frames_of(read_log(killed["out"] / "log.bin"))]
     n = min(len(a), len(b))
     assert len(a) == 120 and n >= 59
     assert a[:n] == b[:n]
@@ -305,9 +306,6 @@ def lockstep_frames(tmp_path, runs: dict[str, dict]) -> dict[str, list[dict]]:
     return {name: frames_of(read_log(tmp_path / name / "log.bin")) for name in runs}
 
 
-GUARD = {"motion": "guard", "circle_radius_a": 12.0, "circle_period_tu": 20.0, "guard_speed_u": 3.0}
-
-
 def run_scenes(base: Path) -> dict[str, list[dict]]:
     """The frames of three lockstep runs, for four tests: a moving anchor with 30 virtual
     agents (neither changes what the other's test checks: the anchor's channel is occluded by
@@ -317,14 +315,14 @@ def run_scenes(base: Path) -> dict[str, list[dict]]:
         base,
         {
             "anchor-virtual": dict(
-                robots=3,
+                robots=2,
                 duration_s=2.0,
                 seed=5,
                 virtual={"agents": 30, "disc_radius_a": 20.0},
                 anchor={"motion": "circle", "circle_radius_a": 10.0, "circle_period_tu": 20.0},
             ),
-            "guard": dict(robots=3, duration_s=2.0, seed=6, anchor=GUARD),
-            "individual": dict(robots=3, duration_s=1.5, seed=4, anchor={"seen_as": "individual"}),
+            "guard": dict(duration_s=3.0, **GUARD_RUN),
+            "individual": dict(robots=2, duration_s=1.5, seed=4, anchor={"seen_as": "individual"}),
         },
     )
 
@@ -372,7 +370,7 @@ def test_a_guard_dog_patrols_around_the_flock_the_camera_sees(scenes):
     from sim.kernels import guard_dog_step
 
     frames = scenes["guard"]
-    assert len(frames) == 80
+    assert len(frames) == 120
     guard = AnchorScene(**GUARD).guard(0.025 / TIME_UNIT_S, 1.0)
     base = frames[0]["anchor_m"]
     dog, prev, steps = None, None, []
