@@ -13,6 +13,7 @@ secret, the administrator's public key; secrets written 0600), start the host ag
 for the agent's status file to show it alive. The administrator's host also gets the
 administrator, when the fleet names its ``command``. ``down`` asks each agent to stop
 (SIGTERM: every worker stops its robot) and waits. ``status`` reads each agent's status file.
+Every host at once (a thread each): no host waits for another's round trips and agent start.
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ import json
 import shlex
 import subprocess
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Protocol
@@ -247,9 +249,10 @@ def host_down(fleet: Fleet, host: HostSpec, runner: Runner) -> dict:
 def fleet_op(
     fleet: Fleet, fleet_path: Path, op: str, hosts: list[str] | None = None, runner_factory=runner_for
 ) -> list[dict]:
-    """``up``, ``down`` or ``status`` on every host (or the named ones); one report each.
-    A host that fails is reported (``error``) and the others still run. A fleet of the emulated
-    world's robots (an adapter's ``relay = "world"``) has no host agents to start: refused."""
+    """``up``, ``down`` or ``status`` on every host (or the named ones), all at once; one
+    report each, in the fleet's order of hosts. A host that fails is reported (``error``) and
+    the others still run. A fleet of the emulated world's robots (an adapter's ``relay =
+    "world"``) has no host agents to start: refused."""
     if op == "up" and fleet.on_world:
         raise ConfigError(
             f"deploy up {fleet_path}: its robots are the emulated world's (relay = 'world'): flock run "
@@ -257,18 +260,21 @@ def fleet_op(
         )
     chosen = [fleet.host(h) for h in hosts] if hosts else list(fleet.hosts)
     text = fleet_path.read_bytes()
-    out = []
-    for h in chosen:
+
+    def one(h: HostSpec) -> dict:
         runner = runner_factory(h)
         try:
             if op == "up":
-                out.append(host_up(fleet, text, h, runner))
-            elif op == "down":
-                out.append(host_down(fleet, h, runner))
-            elif op == "status":
-                out.append(_host_status(h, runner))
-            else:
-                raise ConfigError(f"deploy {op!r}: expected up, down or status")
+                return host_up(fleet, text, h, runner)
+            if op == "down":
+                return host_down(fleet, h, runner)
+            if op == "status":
+                return _host_status(h, runner)
+            raise ConfigError(f"deploy {op!r}: expected up, down or status")
         except (HardwareError, DeadlineError, ConfigError) as exc:
-            out.append({"host": h.name, "error": str(exc)})
-    return out
+            return {"host": h.name, "error": str(exc)}
+
+    if len(chosen) <= 1:
+        return [one(h) for h in chosen]
+    with ThreadPoolExecutor(len(chosen), thread_name_prefix="deploy") as pool:
+        return list(pool.map(one, chosen))
