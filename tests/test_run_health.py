@@ -1,6 +1,6 @@
 """flock run's health, exit status, run.log, README.md and -v/-q, on two short real runs
-started at once: a healthy one (lockstep, 3 robots, 3 s, ``flock -v``) and one made to degrade
-(lockstep, 2 robots, 1 s, ``flock -q``, ``[health] min_lockstep_wall_fraction = 1``: the
+started at once: a healthy one (lockstep, 3 robots, 2 s, ``flock -v``) and one made to degrade
+(lockstep, 2 robots, 0.25 s, ``flock -q``, ``[health] min_lockstep_wall_fraction = 1``: the
 frame period is 5 ms, so the run would have to go at 200 frames per wall second while the
 camera alone renders a 1920x1200 frame in tens of milliseconds)."""
 
@@ -42,12 +42,12 @@ def runs(tmp_path_factory):
     cfg.write_text("[run]\nframe_period_s = 0.005\n\n[health]\nmin_lockstep_wall_fraction = 1.0\n", encoding="utf-8")
     procs = {
         "healthy": (
-            _start("-v", "run", "--robots", "3", "--duration", "3", "--out", str(base / "healthy")),
+            _start("-v", "run", "--robots", "3", "--duration", "2", "--out", str(base / "healthy")),
             base / "healthy",
         ),
         "degraded": (
             _start(
-                "-q", "run", "--robots", "2", "--duration", "1", "--config", str(cfg), "--out", str(base / "degraded")
+                "-q", "run", "--robots", "2", "--duration", "0.25", "--config", str(cfg), "--out", str(base / "degraded")
             ),
             base / "degraded",
         ),
@@ -67,7 +67,7 @@ def test_a_healthy_run_says_so_and_exits_0(runs):
     assert h["clock"] == "lockstep" and h["designed_fps"] == pytest.approx(40.0)
     assert h["achieved_per"] == "scene second" and h["achieved_fps"] == pytest.approx(40.0)
     assert h["rate_fraction"] == pytest.approx(1.0)
-    assert h["frames"] == r["summary"]["frames"] == 120
+    assert h["frames"] == r["summary"]["frames"] == 80
     assert 0 < h["wall_fps"] < 1000
     assert h["skipped_frames"] == 0 and h["skipped_fraction"] == 0.0
     # vision finds every robot from the first frame on in lockstep: a few frames of start-up
@@ -112,7 +112,7 @@ def test_run_log_holds_every_process(runs):
     )
     assert any(x["logger"] == "deploy.run.camera" for x in by["camera"])
     # the supervisor's console is in it too: progress lines and the health
-    assert any(x["message"].startswith("frame    120") for x in by["supervisor"])
+    assert any(x["message"].startswith("frame     80") for x in by["supervisor"])
     assert any(x["message"].startswith("health: ok") for x in by["supervisor"])
     assert not (r["folder"] / "logs").exists()
 
