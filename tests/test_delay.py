@@ -26,7 +26,9 @@ def test_onset_is_where_the_slew_line_leaves_the_start() -> None:
 
 
 def test_the_emulated_rigs_delay_is_recovered() -> None:
-    report = measure_delay_sim(robots=2, steps=4, delay_s=0.6, period_s=1.6, seed=3)
+    # 8 steps as 4 robots x 2 (robot r steps at phase r / 4 of the period): the routine lasts
+    # half as long as 2 robots x 4 steps
+    report = measure_delay_sim(robots=4, steps=2, delay_s=0.6, period_s=1.6, seed=3)
     o = report["overall"]
     assert report["unmeasured"] == 0 and o["n"] == 8, report
     # 0.6 s = 562.5 ms actuation + on average half of spherov2's 75 ms command interval
