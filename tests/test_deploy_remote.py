@@ -5,6 +5,7 @@ systemd units and the host agent's sd_notify."""
 
 from __future__ import annotations
 
+import http.client
 import json
 import os
 import shutil
@@ -111,37 +112,25 @@ def up_status_down(fleet: Path, world, n: int, before_down=None) -> None:
     assert s.returncode == 1 and not any(h["alive"] for h in json.loads(s.stdout))
 
 
-def test_deploy_up_status_down_local(tmp_path) -> None:
-    wctl, wposes = f"tcp://127.0.0.1:{free_port()}", f"tcp://127.0.0.1:{free_port()}"
-    with world_process(3, "realtime", "--control", wctl, "--poses", wposes) as (_, info, world):
-        hosts = [
-            {"name": "a", "address": "127.0.0.1", "runner": "local", "state_dir": str(tmp_path / "st-a")},
-            {"name": "b", "address": "127.0.0.1", "runner": "local", "state_dir": str(tmp_path / "st-b")},
-        ]
-        fleet = fleet_file(tmp_path, info, hosts, wctl, wposes)
-        up_status_down(fleet, world, 3)
-        # only the keys a host needs went to it: b has no administrator secret, no other robot's
-        keys_b = sorted(p.name for p in (tmp_path / "st-b" / "keys").iterdir())
-        assert keys_b == ["admin.key", "host-b.key_secret", "robot-1.key_secret"]
-        assert oct((tmp_path / "st-b" / "keys" / "robot-1.key_secret").stat().st_mode & 0o777) == "0o600"
-
-
-def test_deploy_with_vision_in_the_loop(tmp_path) -> None:
-    """The real rig's path with emulators at both hardware boundaries: ``deploy up`` starts
-    the host agents and an administrator on a frame source (``--source world``: the emulated
+@pytest.fixture(scope="module")
+def vision_deploy(tmp_path_factory) -> dict:
+    """The real rig's path with emulators at both hardware boundaries, shared by the two tests
+    below (one deploy: its start-up costs more than their checks): ``deploy up`` starts the
+    host agents of hosts a (robots 0 and 2, and the administrator) and b (robot 1) through the
+    local runner, and an administrator on a frame source (``--source world``: the emulated
     world drawn by the simulated camera, each BOLT as its worker lit it through spherov2), so
     every robot drives only once vision has found it by its LED pattern and its worker has
     measured its yaw from what the camera saw; ``down`` stops them all, and the administrator
-    writes the yaw offsets the workers measured into the lab's fleet file (``--write-yaw``)."""
-    import http.client
-    import math
-
-    from deploy.fleet.plan import load_fleet
-
+    writes the yaw offsets the workers measured into the lab's fleet file (``--write-yaw``).
+    Returns the folder and the world's true yaw offsets (rad)."""
+    tmp_path = tmp_path_factory.mktemp("deploy")
     wctl, wposes = f"tcp://127.0.0.1:{free_port()}", f"tcp://127.0.0.1:{free_port()}"
     master = tmp_path / "fleet.toml"
     with world_process(3, "realtime", "--control", wctl, "--poses", wposes) as (_, info, world):
-        hosts = [{"name": "a", "address": "127.0.0.1", "runner": "local", "state_dir": str(tmp_path / "st-a")}]
+        hosts = [
+            {"name": h, "address": "127.0.0.1", "runner": "local", "state_dir": str(tmp_path / f"st-{h}")}
+            for h in ("a", "b")
+        ]
         # the software camera draws about 10 frames a second here: the budgets follow the frame rate
         loop = {
             "frame_period_s": 0.1,
@@ -172,11 +161,31 @@ def test_deploy_with_vision_in_the_loop(tmp_path) -> None:
             fleet, world, 3, before_down=lambda: wait_for(yaw_known, 30, "every yaw offset reported", poll_s=0.2)
         )
         truth = world.state()["yaw_offset_rad"]
-    log = (tmp_path / "st-a" / "logs").glob("admin*")
+    return {"tmp": tmp_path, "fleet": master, "truth": truth}
+
+
+def test_deploy_up_status_down_local(vision_deploy) -> None:
+    """Up, status and down through the local runner on two hosts (:func:`vision_deploy`)."""
+    tmp_path = vision_deploy["tmp"]
+    # only the keys a host needs went to it: b has no administrator secret, no other robot's
+    keys_b = sorted(p.name for p in (tmp_path / "st-b" / "keys").iterdir())
+    assert keys_b == ["admin.key", "host-b.key_secret", "robot-1.key_secret"]
+    assert oct((tmp_path / "st-b" / "keys" / "robot-1.key_secret").stat().st_mode & 0o777) == "0o600"
+
+
+def test_deploy_with_vision_in_the_loop(vision_deploy) -> None:
+    """The administrator ``up`` started on the world's camera (:func:`vision_deploy`) wrote the
+    yaw offsets its workers measured into the fleet file, and nothing in its log failed."""
+    import math
+
+    from deploy.fleet.plan import load_fleet
+
+    log = (vision_deploy["tmp"] / "st-a" / "logs").glob("admin*")
     text = "".join(p.read_text(errors="replace") for p in log)
     assert "Traceback" not in text, text[-2000:]
-    written = [r.yaw_offset_deg for r in load_fleet(master).robots]
-    for got, want in zip(written, truth):
+    written = [r.yaw_offset_deg for r in load_fleet(vision_deploy["fleet"]).robots]
+    truth = vision_deploy["truth"]
+    for got, want in zip(written, truth, strict=True):
         # measured by the workers from the LED heading vision saw while each robot held still
         assert abs(math.remainder(math.radians(got) - want, 2 * math.pi)) < math.radians(5), (written, truth)
 
