@@ -141,7 +141,7 @@ def test_a_realtime_run_shows_one_clock_from_its_first_frame(tmp_path):
     """The world runs while vision warms up, so its clock is seconds ahead at frame 0; on this
     2-core machine the loop also skips frames. The page, the table and the video count from
     frame 0, and the video lasts what the scene did."""
-    duration_s = 4.0
+    duration_s = 3.0
     out = tmp_path / "run"
     run = FlockRun(
         out,
