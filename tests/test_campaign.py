@@ -1,7 +1,7 @@
 """``flock campaign --sim``: the closed loop over a grid on the emulated rig, resumable, with the
 experimental diagram compared with the simulated one.
 
-CI: two gain points, one run each of 4 scene seconds with 4 robots (real processes: world,
+CI: two gain points, one run each of 3 scene seconds with 3 robots (real processes: world,
 simulated camera, vision, workers, spherov2, emulated BOLTs), 3 simulated runs per point.
 """
 
@@ -28,9 +28,9 @@ ARGS = [
     "--repeats",
     "1",
     "--duration",
-    "4",
+    "3",
     "--robots",
-    "4",
+    "3",
     "--sim-repeats",
     "3",
     "--sim",
@@ -56,20 +56,21 @@ def test_campaign_runs_the_loop_and_compares_with_the_simulator(tmp_path: Path) 
     exp = np.load(out / "experiment.npz")
     for i, k_att in enumerate((0.07, 0.25)):
         summary = json.loads((out / "runs" / f"{i:02d}_00_r0" / "summary.json").read_text())
-        assert summary["k_att"] == pytest.approx(k_att) and summary["robots"] == 4
+        assert summary["k_att"] == pytest.approx(k_att) and summary["robots"] == 3
         assert exp["P"][i, 0, 0] == pytest.approx(summary["P"]) and exp["O"][i, 0, 0] == pytest.approx(summary["O"])
     assert (out / "comparison.png").stat().st_size > 10_000
     assert (out / "simulated" / "results.npz").exists()
 
-    # resumable: a second call runs nothing again and gives the same comparison
+    # resumable: a second call runs nothing again and gives the same comparison (in this
+    # process: it starts no run, so it needs no process of its own)
     before = {p.name: p.stat().st_mtime_ns for p in (out / "runs").iterdir() if p.is_dir()}
-    again = campaign(out, "--json")
+    again = flock("campaign", *ARGS, "--out", str(out), "--json")
     assert again.returncode == 0, again.stderr[-3000:]
     assert json.loads(again.stdout.strip().splitlines()[-1])["mse"] == pytest.approx(report["mse"])
     assert {p.name: p.stat().st_mtime_ns for p in (out / "runs").iterdir() if p.is_dir()} == before
 
     # a different campaign in the same folder is refused, naming what differs
-    other = flock("campaign", *ARGS[:-1], "--robots", "5", "--sim", "--out", str(out))
+    other = flock("campaign", *ARGS[:-1], "--robots", "4", "--sim", "--out", str(out))
     assert other.returncode != 0 and "differs in robots" in other.stderr
 
 

@@ -126,8 +126,9 @@ def test_flock_campaign_fleet_on_an_emulated_fleet_writes_its_run_folders(fleet_
     written = tomllib.loads((folder / "config.toml").read_text())
     assert written["world"]["arena_half_m"] == 1.1 and written["admin"]["palette"]["colours"] == PALETTE
     assert written["run"]["frame_period_s"] == 0.05 and written["run"]["seed"] == 0
-    # the same campaign given as --sim --config of the same file is the same campaign (resumes)
-    again = flock_child("campaign", "--sim", "--config", str(fleet_file), *args, "--out", str(out), "--json")
+    # the same campaign given as --sim --config of the same file is the same campaign (resumes:
+    # it starts no run, so in this process)
+    again = flock("campaign", "--sim", "--config", str(fleet_file), *args, "--out", str(out), "--json")
     assert again.returncode == 0, again.stderr[-3000:]
 
 
