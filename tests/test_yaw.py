@@ -87,10 +87,11 @@ def test_calibrate_yaw_on_the_emulated_rig_recovers_the_offsets_into_the_fleet_f
     path = tmp_path / "fleet.toml"
     path.write_text(FLEET, encoding="utf-8")
     # as a child: the emulated rig's world, link and camera processes are its children
-    # legs of 1.8 s (the default is 2.5), 1.1 s settling (the rig's 0.6 s delay and a half turn):
-    # errors within 0.01 degrees, as with the default (1.6 s legs, 1.0 s settling: 0.7 degrees)
+    # legs of 1.6 s (the default is 2.5), 1.1 s settling (the rig's 0.6 s delay and a half turn):
+    # a line through 0.5 s of steady driving, errors within 0.05 degrees as with 1.8 s legs
+    # (1.0 s settling, inside the turn: 0.7 degrees)
     r = flock_child(
-        "calibrate", "yaw", "--sim", "--fleet", str(path), "--seed", "4", "--leg", "1.8", "--settle", "1.1", "--json"
+        "calibrate", "yaw", "--sim", "--fleet", str(path), "--seed", "4", "--leg", "1.6", "--settle", "1.1", "--json"
     )
     assert r.returncode == 0, r.stderr[-2000:]
     report = json.loads(r.stdout)
