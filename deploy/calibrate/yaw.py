@@ -47,6 +47,7 @@ from shared.bolt import speed_to_byte
 from shared.errors import ConfigError, DeadlineError, InputError
 
 NS = 1_000_000_000
+LOCK_FRAMES = 3  # frames in a row seeing every robot before the first leg (at most 1 s)
 
 
 def leg_direction(t_s, xy_m) -> tuple[float, float, float] | None:
@@ -174,16 +175,22 @@ def drive_legs(
     base = {r: int(rng.integers(0, 360)) for r in range(robots)}
     current: dict | None = None
     t_start = None
+    locked = 0  # frames in a row in which vision saw every robot
     while plan or current is not None:
         if time.monotonic() > deadline:
             raise DeadlineError(f"yaw calibration: not finished within {timeout_s:g} s")
         rig.check()
         t, res, _ = rig.frame()
         if t_start is None:
-            t_start = t + 1.0  # vision locks on to every robot first
+            t_start = t + 1.0  # at the latest: vision locks on to every robot first
         if current is None:
             if t < t_start:
-                continue
+                # a fixed second only while vision misses a robot: seen in LOCK_FRAMES frames
+                # in a row, the legs start
+                seen = res.state is not None and all(_seen(rig, res, k) for k in range(robots))
+                locked = locked + 1 if seen else 0
+                if locked < LOCK_FRAMES:
+                    continue
             r, k = plan.pop(0)
             bolt = (base[r] + (0, 180, 90, 270)[k]) % 360
             t_cmd = rig.now()
@@ -205,6 +212,10 @@ def drive_legs(
             if progress:
                 progress(len(legs), robots * 4)
     return legs
+
+
+def _seen(rig, res, k: int) -> bool:
+    return bool(np.all(np.isfinite(rig.position(res, k)))) and math.isfinite(rig.heading(res, k))
 
 
 def _leg_result(leg: dict, speed_m_s: float, steady_s: float) -> dict:
