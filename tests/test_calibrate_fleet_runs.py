@@ -8,6 +8,7 @@ robot, and ``flock replay`` runs on either folder."""
 from __future__ import annotations
 
 import json
+import subprocess
 import sys
 from pathlib import Path
 
@@ -54,7 +55,7 @@ STEPS, PERIOD_S = 1, 1.5
 @pytest.fixture(scope="module")
 def folders(tmp_path_factory):
     """One delay calibration on the emulated rig and one on a fleet of a world's two BOLTs,
-    each into its run folder; their reports."""
+    at once, each into its run folder; their reports."""
     tmp = tmp_path_factory.mktemp("calfolders")
     with pytest.MonkeyPatch.context() as mp:  # adapter locks of our own (the autouse one is per test)
         mp.setenv("VISFLOCK_LOCK_DIR", str(tmp_path_factory.mktemp("locks")))
@@ -62,7 +63,27 @@ def folders(tmp_path_factory):
 
 
 def _calibrate_both(tmp: Path) -> dict:
-    sim = measure_delay_sim(robots=2, steps=STEPS, period_s=PERIOD_S, seed=3, out=tmp / "sim")
+    # the emulated rig's calibration in a process of its own (``flock calibrate delay --sim``,
+    # which prints the report) while this one drives the fleet's: both wait on the wall clock
+    # far more than they compute
+    sim_proc = subprocess.Popen(
+        [sys.executable, "-m", "deploy.cli", "calibrate", "delay", "--sim", "--robots", "2", "--steps", str(STEPS),
+         "--period", str(PERIOD_S), "--seed", "3", "--out", str(tmp / "sim"), "--json"],
+        cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    try:
+        real = _calibrate_fleet(tmp)
+        stdout, stderr = sim_proc.communicate(timeout=300)
+    finally:
+        if sim_proc.poll() is None:
+            sim_proc.kill()
+            sim_proc.wait(5)
+    assert sim_proc.returncode == 0, stderr[-3000:]
+    sim = json.loads(stdout.strip().splitlines()[-1])
+    return {"sim": (tmp / "sim", sim), "fleet": (tmp / "fleet", real)}
+
+
+def _calibrate_fleet(tmp: Path) -> dict:
     wctl, wposes = f"tcp://127.0.0.1:{free_port()}", f"tcp://127.0.0.1:{free_port()}"
     with world_process(2, "realtime", "--control", wctl, "--poses", wposes) as (_, info, _world):
         doc = {
@@ -89,8 +110,7 @@ def _calibrate_both(tmp: Path) -> dict:
             tomli_w.dumps(doc) + "".join(f'\n[[robots]]\nname = "{n}"\n' for n in info["names"]), encoding="utf-8"
         )
         fleet = load_fleet(path)
-        real = measure_delay_fleet(fleet, "world", None, wposes, "", STEPS, PERIOD_S, seed=3, out=tmp / "fleet")
-    return {"sim": (tmp / "sim", sim), "fleet": (tmp / "fleet", real)}
+        return measure_delay_fleet(fleet, "world", None, wposes, "", STEPS, PERIOD_S, seed=3, out=tmp / "fleet")
 
 
 def test_emulated_and_fleet_calibrations_write_the_same_files(folders) -> None:
