@@ -6,8 +6,10 @@ the option."""
 
 from __future__ import annotations
 
+import concurrent.futures
 import dataclasses
 import json
+import os
 import tomllib
 from pathlib import Path
 
@@ -112,11 +114,33 @@ def test_the_real_rigs_options_are_refused_on_an_emulated_fleet(fleet_file: Path
     assert proc.returncode == 2 and "needs --source" in proc.stderr, proc.stderr
 
 
+CAMPAIGN = ["--k-att", "0.1", "--k-par", "0.2", "--repeats", "1", "--duration", "3", "--sim-repeats", "2"]
+
+
+@pytest.fixture(scope="module")
+def on_the_fleet(tmp_path_factory) -> dict:
+    """``flock campaign --fleet F`` and ``flock calibrate colours --fleet F`` on one emulated
+    fleet, at once (the campaign runs in lockstep, the colours wait on still robots; each as a
+    shell runs it, its rig its children): ``"fleet"``, ``"base"`` (the folder both write in),
+    and each command's completed process."""
+    base = tmp_path_factory.mktemp("on-the-fleet")
+    fleet = base / "fleet.toml"
+    fleet.write_text(FLEET, encoding="utf-8")
+    env = dict(os.environ, VISFLOCK_LOCK_DIR=str(tmp_path_factory.mktemp("locks")))
+    commands = {
+        "campaign": ["campaign", "--fleet", str(fleet), *CAMPAIGN, "--out", str(base / "campaign"), "--json"],
+        "colours": ["calibrate", "colours", "--fleet", str(fleet), "--frames", "2", "--out", str(base / "model.json"),
+                    "--run-folder", str(base / "colours"), "--json"],
+    }  # fmt: skip
+    with concurrent.futures.ThreadPoolExecutor(len(commands)) as pool:
+        done = {name: pool.submit(flock_child, *argv, timeout_s=600, env=env) for name, argv in commands.items()}
+        return {"fleet": fleet, "base": base, **{name: future.result() for name, future in done.items()}}
+
+
 @pytest.mark.rig
-def test_flock_campaign_fleet_on_an_emulated_fleet_writes_its_run_folders(fleet_file: Path, tmp_path: Path) -> None:
-    out = tmp_path / "campaign"
-    args = ["--k-att", "0.1", "--k-par", "0.2", "--repeats", "1", "--duration", "3", "--sim-repeats", "2"]
-    proc = flock_child("campaign", "--fleet", str(fleet_file), *args, "--out", str(out), "--json", timeout_s=600)
+def test_flock_campaign_fleet_on_an_emulated_fleet_writes_its_run_folders(on_the_fleet: dict) -> None:
+    fleet_file, out, args = on_the_fleet["fleet"], on_the_fleet["base"] / "campaign", CAMPAIGN
+    proc = on_the_fleet["campaign"]
     assert proc.returncode == 0, proc.stderr[-3000:]
     report = json.loads(proc.stdout.strip().splitlines()[-1])
     assert report["runs"] == 1
@@ -167,14 +191,11 @@ def test_a_fleet_campaigns_live_view_is_its_configurations(tmp_path: Path) -> No
 
 
 @pytest.mark.rig
-def test_flock_calibrate_colours_on_an_emulated_fleet_writes_its_run_folder(fleet_file: Path, tmp_path: Path) -> None:
+def test_flock_calibrate_colours_on_an_emulated_fleet_writes_its_run_folder(on_the_fleet: dict) -> None:
     """``--run-folder DIR``: the files delay's and yaw's ``--out`` write, ``calibration.json``
     named in the folder's README by the run's own list; ``flock replay`` runs on it."""
-    folder, model = tmp_path / "colours", tmp_path / "model.json"
-    proc = flock_child(
-        "calibrate", "colours", "--fleet", str(fleet_file), "--frames", "2", "--out", str(model),
-        "--run-folder", str(folder), "--json",
-    )  # fmt: skip
+    folder, model = on_the_fleet["base"] / "colours", on_the_fleet["base"] / "model.json"
+    proc = on_the_fleet["colours"]
     assert proc.returncode == 0, proc.stderr[-3000:]
     report = json.loads(proc.stdout.strip().splitlines()[-1])
     assert report["located"] == [0, 1, 2] and report["colours"] == PALETTE and model.is_file()
