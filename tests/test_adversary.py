@@ -91,10 +91,9 @@ def _listening(pids: list[int]) -> list[str]:
     return [f"127.0.0.1:{p}" for p in sorted(ports)]
 
 
-def _attack(tmp_path: Path, count: int, duration_s: float, rate: float, attack_s: float | None = None) -> dict:
+def _attack(tmp_path: Path, count: int, duration_s: float, rate: float) -> dict:
     """Two attacks on one run: an outsider without keys (``count`` messages), then a process
-    holding robot 0's key (``count // 2``), when the run has per-run keys; each attack ends
-    after ``attack_s`` at most (default 40 % of the run's ``duration_s``)."""
+    holding robot 0's key (``count // 2``), when the run has per-run keys."""
     robots = 3
     locks = tmp_path / "locks"
     locks.mkdir()
@@ -141,7 +140,7 @@ def _attack(tmp_path: Path, count: int, duration_s: float, rate: float, attack_s
             "--claim-pid",
             str(before[("worker", 0)]),
             "--seconds",
-            str(duration_s * 0.4 if attack_s is None else attack_s),
+            str(duration_s * 0.4),
             "--rate",
             str(rate),
         ]
@@ -233,9 +232,10 @@ def _check(r: dict) -> None:
 
 
 def test_an_outside_process_cannot_end_wedge_or_steer_a_run(tmp_path) -> None:
-    # 7 500 messages at 2 500 a second: 3 s of attack (each phase within 4 s) from scene time
-    # 1 s, then about 3 s of the run left to show the robots still act on frames (1 s needed)
-    r = _attack(tmp_path, count=5000, duration_s=8.0, rate=2500.0, attack_s=4.0)
+    # 7 500 messages at 2 500 a second: 3 s of attack in a 4 s window of a 10 s run (from scene
+    # time 1 s; on a loaded machine the two attacks and their start-ups took 6 s, so an 8 s run
+    # left no second after them to show the robots still act on frames)
+    r = _attack(tmp_path, count=5000, duration_s=10.0, rate=2500.0)
     _check(r)
 
 
