@@ -25,12 +25,12 @@ import time
 from pathlib import Path
 
 import pytest
-from scenehelp import wait_scene
 
 from deploy.run.log import acks_of, read_log
 from shared.wire import STATE_DRIVING, WIRE_VERSION
 
 from runhelp import FlockRun, alive, write_config
+from scenehelp import wait_scene
 
 pytestmark = pytest.mark.rig
 

@@ -25,7 +25,6 @@ import time
 from pathlib import Path
 
 import pytest
-from scenehelp import wait_scene
 
 from deploy.fleet.lab import Lab
 from deploy.run.log import read_log
@@ -33,6 +32,7 @@ from shared.loop_settings import LoopSettings
 from shared.wire import STATE_DRIVING
 
 from runhelp import FlockRun, alive, write_config
+from scenehelp import wait_scene
 
 pytestmark = pytest.mark.rig
 

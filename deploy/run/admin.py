@@ -31,7 +31,8 @@ rendering and the transfer stand in for the camera's exposure and transfer, whic
 paper's rig cost the administrator no CPU. The snapshot's own time is logged too.
 
 Progress goes to stdout as JSON lines (``{"event": "progress", ...}``); the first line is
-``{"event": "ready", "control": ..., "data": ...}`` with the endpoints the workers connect to.
+``{"event": "warming", "control": ..., "data": ...}`` with the endpoints the workers connect to
+once they are bound (the workers start while vision warms up), then ``{"event": "ready", ...}``.
 SIGINT/SIGTERM end the run at the next frame boundary: every robot is sent STOP (and must
 acknowledge it) before anything closes; in lockstep the world is then advanced until the stops
 have taken effect, and the final state of every BOLT is logged.
@@ -169,7 +170,7 @@ class LiveAdmin:
                 self.n,
                 r.clock,
             )
-            self.emit({"event": "warming", "pid": os.getpid()})
+            self.emit({"event": "warming", "pid": os.getpid(), **hub.endpoints})
             t_warm = time.monotonic()
             RunVision.warm_up(cfg, self.camera, snap)
             self.vision = RunVision(cfg)

@@ -321,9 +321,11 @@ class Supervisor:
         self.world = self._spawn(
             "world", flock_argv("world", "--config", str(config)), read_stdout=True, nice=cfg.run.world_nice
         )
+        # the camera draws the snapshots the administrator sends it and needs nothing of the
+        # world's: both start together (each takes a second or so to import and warm up)
+        self.camera = self._spawn("camera", flock_argv("run-camera", str(self.out)), read_stdout=True)
         info = self.world.wait_event("ready", 60, self._stop.is_set)
         self.world_info = info
-        self.camera = self._spawn("camera", flock_argv("run-camera", str(self.out)), read_stdout=True)
         camera = self.camera.wait_event("ready", 600, self._stop.is_set)
 
         self.keys_dir = make_run_keys(list(range(cfg.run.robots)))
@@ -341,17 +343,25 @@ class Supervisor:
             ),
             read_stdout=True,
         )
-        self.admin.wait_event("warming", 120, self._stop.is_set)
+        # The administrator's sockets are bound before it warms vision up: the workers start
+        # then, and connect their robots meanwhile (their HELLOs wait in the sockets).
+        endpoints = self.admin.wait_event("warming", 120, self._stop.is_set)
         self._note(logging.INFO, "administrator: compiling vision's kernels (cached after the first run), warming up")
-        # a deadline, not an estimate: the first run on a new machine compiles everything
-        endpoints = self.admin.wait_event("ready", 900, self._stop.is_set)
-        live = self.out / "live.json"
-        if live.exists():
-            self._note(logging.INFO, f"live view: {json.loads(live.read_text(encoding='utf-8'))['url']}")
         self._note(
             logging.INFO,
             f"world pid {self.world.pid}, administrator pid {self.admin.pid}; starting {cfg.run.robots} workers",
         )
+        self._start_workers(info, endpoints)
+        # a deadline, not an estimate: the first run on a new machine compiles everything
+        self.admin.wait_event("ready", 900, self._stop.is_set)
+        live = self.out / "live.json"
+        if live.exists():
+            self._note(logging.INFO, f"live view: {json.loads(live.read_text(encoding='utf-8'))['url']}")
+
+    def _start_workers(self, info: dict, endpoints: dict) -> None:
+        """One worker per robot, on the world's robots (``info``, the world's ready line) and
+        the administrator's sockets (``endpoints``: ``control``, ``data``)."""
+        cfg = self.cfg
         link = f"tcp://{info['tcp_host']}:{info['tcp_port']}"
         for r in range(cfg.run.robots):
             if self._stop.is_set():
