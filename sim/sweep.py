@@ -232,7 +232,8 @@ def run_sweep(
         if scheduler:
             _run_dask(scheduler, spec_json, todo, store)
         else:
-            workers = workers or os.cpu_count() or 1
+            # more processes than points would only start and compile for nothing
+            workers = min(workers or os.cpu_count() or 1, len(todo))
             if workers > 1:
                 warm_kernels(spec, *todo[0])
             _run_local(spec_json, todo, store, workers)
