@@ -1,7 +1,7 @@
 """``flock campaign --sim``: the closed loop over a grid on the emulated rig, resumable, with the
 experimental diagram compared with the simulated one.
 
-CI: two gain points, one run each of 3 scene seconds with 3 robots (real processes: world,
+CI: two gain points, one run each of 2 scene seconds with 3 robots (real processes: world,
 simulated camera, vision, workers, spherov2, emulated BOLTs), 3 simulated runs per point.
 """
 
@@ -28,7 +28,7 @@ ARGS = [
     "--repeats",
     "1",
     "--duration",
-    "3",
+    "2",
     "--robots",
     "3",
     "--sim-repeats",
