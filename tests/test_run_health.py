@@ -47,7 +47,16 @@ def runs(tmp_path_factory):
         ),
         "degraded": (
             _start(
-                "-q", "run", "--robots", "2", "--duration", "0.25", "--config", str(cfg), "--out", str(base / "degraded")
+                "-q",
+                "run",
+                "--robots",
+                "2",
+                "--duration",
+                "0.25",
+                "--config",
+                str(cfg),
+                "--out",
+                str(base / "degraded"),
             ),
             base / "degraded",
         ),
