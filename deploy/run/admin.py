@@ -45,6 +45,7 @@ import json
 import logging
 import math
 import os
+import selectors
 import signal
 import threading
 import time
@@ -79,7 +80,7 @@ from deploy.run.outputs import Recording, VideoOutput
 from deploy.run.virtual import virtual_agents
 from deploy.run.vision import RunVision
 from shared.bolt import TIME_UNIT_S
-from shared.errors import ConfigError, DeadlineError
+from shared.errors import ConfigError, DeadlineError, InputError
 from shared.heap import settle_heap
 from shared.metrics import milling, polarization
 from shared.priority import FrameUrgency, enter_fifo
@@ -619,6 +620,30 @@ class LiveAdmin:
         if self.live is not None:
             self.live.ended()
         self.emit({"event": "end", "reason": self.stop_reason})
+
+
+ENDPOINTS_TIMEOUT_S = 660.0  # the supervisor's waits for the world (60 s) and the camera (600 s)
+
+
+def read_endpoints(stream, timeout_s: float = ENDPOINTS_TIMEOUT_S) -> dict:
+    """The one JSON line ``{"world_control": ..., "camera": ...}`` the supervisor writes on
+    this process's stdin once the world and the camera are ready; InputError if the line is
+    not that, or if the stream ends first (the supervisor gave up), DeadlineError after
+    ``timeout_s``."""
+    with selectors.DefaultSelector() as sel:
+        sel.register(stream, selectors.EVENT_READ)
+        if not sel.select(timeout_s):
+            raise DeadlineError(f"flock run-admin: no endpoints on stdin within {timeout_s:g} s")
+    line = stream.readline(65536)
+    if not line:
+        raise InputError("flock run-admin: stdin ended before the endpoints (the supervisor gave up)")
+    try:
+        item = json.loads(line)
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise InputError(f"flock run-admin: stdin: not a JSON line of endpoints ({exc})") from exc
+    if not isinstance(item, dict) or not all(isinstance(item.get(k), str) for k in ("world_control", "camera")):
+        raise InputError('flock run-admin: stdin: expected {"world_control": ..., "camera": ...}')
+    return item
 
 
 def main_admin(folder: Path, world_control: str, camera: str, keys_dir: Path | None = None) -> int:

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
 
 
@@ -77,8 +78,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     # internal (started by flock run): registered without a help line, so left out of flock --help
     p = sub.add_parser("run-admin", description="(started by flock run) the administrator process of a run folder")
     p.add_argument("folder", type=Path)
-    p.add_argument("--world-control", required=True)
-    p.add_argument("--camera", required=True, help="the camera process's endpoint")
+    p.add_argument("--world-control", default=None)
+    p.add_argument("--camera", default=None, help="the camera process's endpoint")
+    p.add_argument(
+        "--endpoints-on-stdin",
+        action="store_true",
+        help="read both endpoints as one JSON line on stdin (world_control, camera), after the imports",
+    )
     p.add_argument("--keys", type=Path, default=None, help="the run's CURVE key directory (made by flock run)")
     p.set_defaults(handler=_run_admin)
 
@@ -142,9 +148,17 @@ def _run(args: argparse.Namespace) -> int:
 
 
 def _run_admin(args: argparse.Namespace) -> int:
-    from deploy.run.admin import main_admin
+    from deploy.run.admin import main_admin, read_endpoints
+    from shared.errors import InputError
 
-    return main_admin(args.folder, args.world_control, args.camera, args.keys)
+    if args.endpoints_on_stdin:
+        endpoints = read_endpoints(sys.stdin.buffer)
+        world_control, camera = endpoints["world_control"], endpoints["camera"]
+    elif args.world_control and args.camera:
+        world_control, camera = args.world_control, args.camera
+    else:
+        raise InputError("flock run-admin: --world-control and --camera, or --endpoints-on-stdin")
+    return main_admin(args.folder, world_control, camera, args.keys)
 
 
 def _run_camera(args: argparse.Namespace) -> int:

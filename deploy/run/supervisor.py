@@ -103,7 +103,9 @@ class Proc:
         nice: int = 0,
         idle: bool = False,
         log_level: int = logging.INFO,
+        write_stdin: bool = False,
     ) -> None:
+        """``write_stdin``: the child reads what it is told later (:meth:`tell`) on its stdin."""
         self.role, self.argv, self.robot, self.name = role, argv, robot, name
 
         env = dict(os.environ)
@@ -117,7 +119,7 @@ class Proc:
             argv,
             cwd=ROOT,
             env=env,
-            stdin=subprocess.DEVNULL,
+            stdin=subprocess.PIPE if write_stdin else subprocess.DEVNULL,
             stdout=subprocess.PIPE if read_stdout else subprocess.DEVNULL,
             stderr=subprocess.PIPE,
             start_new_session=True,
@@ -156,6 +158,16 @@ class Proc:
             if isinstance(item, dict):
                 self.lines.put(item)
         self.lines.put({"event": "eof"})
+
+    def tell(self, item: dict) -> None:
+        """One JSON line to the child's stdin, then its end (``write_stdin`` children); a child
+        that already ended is found by :meth:`wait_event`."""
+        stdin = self.child.popen.stdin
+        try:
+            stdin.write(json.dumps(item).encode("utf-8") + b"\n")
+            stdin.close()
+        except (BrokenPipeError, ValueError):
+            pass
 
     def wait_event(self, kind: str, timeout_s: float, cancelled: Callable[[], bool] = lambda: False) -> dict:
         """The next line whose ``event`` is ``kind``; DeadlineError after ``timeout_s``,
@@ -324,25 +336,18 @@ class Supervisor:
         # the camera draws the snapshots the administrator sends it and needs nothing of the
         # world's: both start together (each takes a second or so to import and warm up)
         self.camera = self._spawn("camera", flock_argv("run-camera", str(self.out)), read_stdout=True)
-        info = self.world.wait_event("ready", 60, self._stop.is_set)
-        self.world_info = info
-        camera = self.camera.wait_event("ready", 600, self._stop.is_set)
-
+        # the administrator imports meanwhile, and is told both endpoints on its stdin
         self.keys_dir = make_run_keys(list(range(cfg.run.robots)))
         self.admin = self._spawn(
             "administrator",
-            flock_argv(
-                "run-admin",
-                str(self.out),
-                "--world-control",
-                info["control"],
-                "--camera",
-                camera["endpoint"],
-                "--keys",
-                str(self.keys_dir),
-            ),
+            flock_argv("run-admin", str(self.out), "--endpoints-on-stdin", "--keys", str(self.keys_dir)),
             read_stdout=True,
+            write_stdin=True,
         )
+        info = self.world.wait_event("ready", 60, self._stop.is_set)
+        self.world_info = info
+        camera = self.camera.wait_event("ready", 600, self._stop.is_set)
+        self.admin.tell({"world_control": info["control"], "camera": camera["endpoint"]})
         # The administrator's sockets are bound before it warms vision up: the workers start
         # then, and connect their robots meanwhile (their HELLOs wait in the sockets).
         endpoints = self.admin.wait_event("warming", 120, self._stop.is_set)
@@ -416,8 +421,11 @@ class Supervisor:
         read_stdout: bool = False,
         nice: int = 0,
         idle: bool = False,
+        write_stdin: bool = False,
     ) -> Proc:
-        proc = Proc(role or name, argv, name, self._child_line, robot, read_stdout, nice, idle, self.log_level)
+        proc = Proc(
+            role or name, argv, name, self._child_line, robot, read_stdout, nice, idle, self.log_level, write_stdin
+        )
         self.procs.append(proc)
         self._note(logging.DEBUG, f"started {name}: pid {proc.pid}")
         return proc
