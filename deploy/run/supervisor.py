@@ -11,6 +11,10 @@ SIGTERM from the kernel if the supervisor itself dies, so nothing outlives it):
    panoramas, publishing, the run log, the video and the recorded frames;
 4. N workers (``flock worker``): the model, spherov2's BOLT client, the stop rules.
 
+The first three start together (the administrator is told the world's and the camera's
+endpoints on its stdin once they are ready); the workers start once the administrator's
+sockets are bound, while it warms vision up.
+
 The administrator's two planes are CURVE servers even on loopback, with keys made for this
 run only (:func:`deploy.keys.make_run_keys`: a 0700 directory, 0600 secrets, removed at the
 end): it takes orders only from the workers this supervisor started, never from another
