@@ -333,7 +333,9 @@ def measure_colours_sim(
             raise InputError(f"--robots {robots}: must be >= 1")
         cfg = read_run_config(config_path, {"robots": robots, "clock": "realtime", "seed": seed})
     robots = cfg.run.robots
-    rig = EmulatedRig(cfg, [0] * robots, seed, "colour calibration")
+    # the links connect showing the first round's lights (robot 0 alone): one reconnect less
+    first = [identity_pattern(0, cfg.admin.palette) if j == 0 else DARK for j in range(robots)]
+    rig = EmulatedRig(cfg, [0] * robots, seed, "colour calibration", first)
     with contextlib.ExitStack() as es:
         rig.record = None if out is None else es.enter_context(emulated_recorder(out, cfg, "colours"))
         with rig:

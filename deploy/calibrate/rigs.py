@@ -78,6 +78,8 @@ class _Rig:
         connected again."""
         if len(patterns) != len(self._links):
             raise ConfigError(f"{self.what}: {len(patterns)} patterns for {len(self._links)} robots")
+        if list(patterns) == [link.identity for link in self._links]:
+            return  # shown already
         self.check()
         self._links = [dataclasses.replace(link, identity=p) for link, p in zip(self._links, patterns)]
         self._conn.send({"show": list(patterns)})
@@ -131,10 +133,12 @@ class _Rig:
 class EmulatedRig(_Rig):
     """A calibration's emulated rig: a realtime world of ``cfg``'s robots behind spherov2's
     TCP relay, the simulated camera drawing it, vision. ``targets``: each robot's first BOLT
-    heading. Also ``world`` (a :class:`~sim.world.client.WorldClient`), for the truth."""
+    heading; ``patterns``: what each robot shows first (default its identity pattern). Also
+    ``world`` (a :class:`~sim.world.client.WorldClient`), for the truth."""
 
-    def __init__(self, cfg, targets: list[int], seed: int, what: str) -> None:
+    def __init__(self, cfg, targets: list[int], seed: int, what: str, patterns: list | None = None) -> None:
         self.cfg, self.targets, self.seed, self.what = cfg, [int(x) for x in targets], seed, what
+        self.patterns = patterns
         self.robots = cfg.run.robots
         self.identities = list(range(self.robots))
         self.log_index = list(range(self.robots))
@@ -156,7 +160,7 @@ class EmulatedRig(_Rig):
                     tcp_host=info["tcp_host"],
                     tcp_port=info["tcp_port"],
                     bt_adapter=f"rig-{info['tcp_port']}",
-                    identity=identity_pattern(r, cfg.admin.palette),
+                    identity=identity_pattern(r, cfg.admin.palette) if self.patterns is None else self.patterns[r],
                 )
                 for r in range(self.robots)
             ]
