@@ -30,7 +30,8 @@ run: $(STAMP)
 # Two passes: what computes (the model, the simulator, vision, lockstep runs) on every core,
 # then what runs against the wall clock (marked rig) one test at a time, since two rigs side
 # by side starve each other's deadlines on a 2-core machine. Both passes always run.
-PYTEST_PASSES = $(BIN)/python -m pytest -q -m "not rig" -n auto --dist loadfile $(1); a=$$?; \
+PYTEST_PASSES = $(BIN)/python -m pytest -q -m "not rig" -n auto --dist loadfile --no-loadscope-reorder \
+	-p tests.xdist_order $(1); a=$$?; \
 	$(BIN)/python -m pytest -q -m rig $(1); b=$$?; exit $$(( a || b ))
 
 test: $(TEST_STAMP)

@@ -16,20 +16,20 @@ reported in docs/explanations/reproduction.md with their measured values.
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
+from clihelp import flock
 
 
 def study(out: Path, *args: str) -> dict:
-    cmd = [sys.executable, "-m", "deploy.cli", "sim", "study", "--out", str(out), "--json", *args]
-    proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=3000)
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    return json.loads(proc.stdout)
+    """``flock sim study`` in this process: no interpreter start-up, and no pool's (the study's
+    numbers are the same on any number of workers: test_sweep's one or two workers and Dask)
+    unless ``args`` asks for one."""
+    code, stdout, stderr = flock("sim", "study", "--out", str(out), "--json", *args)
+    assert code == 0, stderr[-3000:]
+    return json.loads(stdout)
 
 
 def test_reduced_study_of_the_default_reading(tmp_path: Path) -> None:
@@ -49,6 +49,8 @@ def test_reduced_study_of_the_default_reading(tmp_path: Path) -> None:
         "4",
         "--ref-time",
         "2000",
+        "--workers",
+        "1",
     )
     assert report["label"] == "efference"
     assert report["total"] == 16 and set(report["claims"]) == {"strict", "paper-text"}
