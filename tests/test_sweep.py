@@ -141,20 +141,17 @@ def test_killed_sweep_resumes_to_the_same_result(tmp_path: Path) -> None:
     done = len(list((killed / "points").glob("*.npz")))
     assert 0 < done < 16, f"expected a sweep killed part-way, found {done} points"
     assert not (killed / "results.npz").exists()
-    # the resumed and the straight sweep at once: one worker each, and two cores
-    both = {
-        name: subprocess.Popen(sweep_cmd(out), cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-        for name, out in (("resumed", killed), ("straight", tmp_path / "straight"))
-    }
+    # the resumed sweep (a process, as the killed one was) and the straight one (the same
+    # command, in this process: no interpreter start-up) at once: one worker each, two cores
+    resumed = subprocess.Popen(sweep_cmd(killed), cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
-        done_both = {name: p.communicate(timeout=600) for name, p in both.items()}
+        straight = flock(*sweep_cmd(tmp_path / "straight")[3:])
+        resumed_stdout, resumed_stderr = resumed.communicate(timeout=600)
     finally:
-        for p in both.values():
-            p.kill()
-            p.wait(30)
-    for name, p in both.items():
-        assert p.returncode == 0, (name, done_both[name][1])
-    resumed_stdout = done_both["resumed"][0]
+        resumed.kill()
+        resumed.wait(30)
+    assert straight.returncode == 0, straight.stderr
+    assert resumed.returncode == 0, resumed_stderr
     _, a = load_results(killed)
     _, b = load_results(tmp_path / "straight")
     for name in POINT_FIELDS:
