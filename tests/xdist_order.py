@@ -17,8 +17,9 @@ from collections import Counter
 
 import pytest
 
-# by wall time in pass 1 (2 cores), longest first: about 50, 45 (when its examples run), 30,
-# 25, 22, 20, 19, 15, 15, 14, 13 s
+# by wall time in pass 1 (2 cores, other work beside it), longest first: from about 50 s
+# (test_run_vs_sim; test_worker_stateful about 65 s when its examples run) down to about 10 s;
+# the first two start at once, one on each worker
 LONGEST_FIRST = (
     "test_run_vs_sim.py",
     "test_worker_stateful.py",
