@@ -257,12 +257,15 @@ class Renderer:
     def _vignetting_a(self) -> float:
         return (1.0 / math.sqrt(1.0 - self.cfg.optics.vignetting)) - 1.0
 
-    def _cfa_response(self, x0: int, y0: int, h: int, w: int) -> np.ndarray:
-        """``(h, w, 3)``: each pixel's response to the three emitters (its filter's row)."""
+    def _cfa_filters(self, x0: int, y0: int, h: int, w: int) -> np.ndarray:
+        """``(h, w)`` int: each pixel's filter (a row of :attr:`_response`)."""
         rows = (np.arange(y0, y0 + h) % 2)[:, None]
         cols = (np.arange(x0, x0 + w) % 2)[None, :]
-        idx = self._cfa_index[rows, cols]
-        return self._response[idx]
+        return self._cfa_index[rows, cols]
+
+    def _cfa_response(self, x0: int, y0: int, h: int, w: int) -> np.ndarray:
+        """``(h, w, 3)``: each pixel's response to the three emitters (its filter's row)."""
+        return self._response[self._cfa_filters(x0, y0, h, w)]
 
     def floor_signal(self) -> np.ndarray:
         """``(H, W)`` float32 mean signal of the empty floor, DN at the reference exposure."""
@@ -278,8 +281,11 @@ class Renderer:
             texture = cv2.resize(coarse, (w, h), interpolation=cv2.INTER_CUBIC)
             texture = 1.0 + sc.floor_texture * texture / max(1e-6, float(coarse.std()))
             self._floor_level = (sc.floor_dn * np.clip(texture, 0.0, None)).astype(np.float32)
-            ys, xs = np.mgrid[0:h, 0:w].astype(np.float32)
-            grey = self._cfa_response(0, 0, h, w).sum(axis=2)  # a grey floor, through the filters
+            # a row and a column of coordinates broadcast to the same numbers as a full grid
+            xs = np.arange(w, dtype=np.float32)[None, :]
+            ys = np.arange(h, dtype=np.float32)[:, None]
+            # a grey floor through the filters: each filter's response summed once, not per pixel
+            grey = self._response.sum(axis=-1)[self._cfa_filters(0, 0, h, w)]
             self._floor = (self._floor_level * grey * self.vignetting(xs, ys)).astype(np.float32)
         return self._floor
 
