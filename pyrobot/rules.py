@@ -150,6 +150,16 @@ class DriveGate:
             return "future"
         return None
 
+    def expired(self, capture_remote_ns: int, recv_ns: int, now_ns: int) -> bool:
+        """Whether a panorama that passed :meth:`timing` on its arrival at ``recv_ns`` is past
+        its budget at ``now_ns``, counted as :meth:`accepted` counts it: from its capture, or
+        from its arrival if the stamp says later."""
+        s = self.settings
+        if s is None or not self.offset.known:
+            return True
+        local = min(self.offset.to_local(capture_remote_ns), recv_ns)
+        return now_ns - local > s.stale_budget_s * NS
+
     def accepted(self, capture_remote_ns: int, recv_ns: int) -> None:
         """A panorama received at ``recv_ns`` passed every check and was acted on. It counts
         as captured no later than it was received: the stale rule runs from there at the

@@ -532,7 +532,7 @@ class Worker:
         # frame is consumed (a re-send of it is a duplicate and gets this answer), but it
         # never counts as the newest panorama, and the controller forgets the step.
         done_ns = self.clock()
-        if self.gate.timing(msg.capture_ns, done_ns) == "stale":
+        if self.gate.expired(msg.capture_ns, recv_ns, done_ns):
             blocked, state = "stale", STATE_DROPPED
             self.counts["stale_dropped"] += 1
         else:

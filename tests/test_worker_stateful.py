@@ -90,31 +90,31 @@ class WorkerMachine(RuleBasedStateMachine):
                 self.offset = self.b.transit_ns
                 self.offset_known = True
 
-    def acceptable(self, raw: bytes, recv_ns: int) -> tuple[bool, float, float]:
-        """Whether the worker may act on ``raw`` arriving at ``recv_ns``, the staleness
-        limit it then sets, and the frame's capture on the worker's clock."""
+    def acceptable(self, raw: bytes, recv_ns: int) -> tuple[bool, float]:
+        """Whether the worker may act on ``raw`` arriving at ``recv_ns``, and the staleness
+        limit it then sets."""
         try:
             msg = decode_panorama(raw, ROBOT)
         except ProtocolError:
-            return False, NEVER, NEVER
+            return False, NEVER
         if self.epoch is None or msg.epoch != self.epoch:
-            return False, NEVER, NEVER
+            return False, NEVER
         if self.last_seq is not None and msg.seq <= self.last_seq:
-            return False, NEVER, NEVER
+            return False, NEVER
         if not self.offset_known:
-            return False, NEVER, NEVER
+            return False, NEVER
         local = int(msg.capture_ns + float(self.offset))
         age = recv_ns - local
         if age > self.budget_ns or -age > self.skew_ns or msg.panorama.anchor is None:
-            return False, NEVER, NEVER
+            return False, NEVER
         if (
             self.stopped
             or not self.link_ok()
             or recv_ns - self.heard_ns > self.silence_ns
             or recv_ns > self.lease_until
         ):
-            return False, NEVER, NEVER
-        return True, min(local, recv_ns) + self.budget_ns, local
+            return False, NEVER
+        return True, min(local, recv_ns) + self.budget_ns
 
     def moving_commands(self) -> int:
         return sum(1 for c in self.b.link.commands if c[2] > 0)
@@ -137,11 +137,9 @@ class WorkerMachine(RuleBasedStateMachine):
 
     def deliver(self, raw: bytes) -> None:
         recv = self.b.clock.now + self.b.transit_ns
-        ok, until, local = self.acceptable(raw, recv)
+        ok, until = self.acceptable(raw, recv)
         done = recv + self.step_ns  # when the command would reach the link
-        went_stale = ok and (
-            done - local > self.budget_ns or done > self.lease_until or done - self.heard_ns > self.silence_ns
-        )
+        went_stale = ok and (done > until or done > self.lease_until or done - self.heard_ns > self.silence_ns)
         was_moving = self.b.link.moving
         before = self.moving_commands()
         self.slow_model()
