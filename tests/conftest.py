@@ -6,6 +6,11 @@ every core (``--dist loadfile``: a module's tests and its module fixtures stay i
 then the ``rig`` tests one at a time. A module marks itself ``pytestmark = pytest.mark.rig`` when
 it drives processes against the wall clock (an emulated rig in real time, a fleet, a timed link):
 their deadlines and measured delays hold on a loaded 2-core machine, not beside another rig.
+The first pass hands its longest modules out first (``tests/xdist_order.py``).
+
+A process started from a thread other than the test's gets ``env=`` explicitly: with
+``env=None`` CPython's vfork child execs the shared ``environ``, which fixtures on the main
+thread change meanwhile (``monkeypatch.setenv``), and exec then fails with EFAULT.
 
 The checkout under test comes first on ``sys.path`` through ``pythonpath`` in pyproject's
 ``[tool.pytest.ini_options]``, not from here.

@@ -121,7 +121,11 @@ ctx.term()
 def attacked_run(tmp_path: Path) -> None:
     """The second run of the module's docstring, with its checks (on a thread: see
     :func:`attacked_started`)."""
-    decoy = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(300)"])
+    # An environment of its own for every process started on this thread: with env=None the
+    # child (vfork) execs the shared environ, which the main thread's fixtures change meanwhile
+    # (monkeypatch.setenv reallocates it), and exec failed with EFAULT.
+    env = dict(os.environ)
+    decoy = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(300)"], env=env)
     out = tmp_path / "out"
     # 6 s: the orders arrive at frame 20, and the run ends on its own seconds after them
     run = FlockRun(out, write_config(tmp_path / "run.toml", duration_s=6.0, **RUN), tmp_path)
@@ -133,6 +137,7 @@ def attacked_run(tmp_path: Path) -> None:
             [sys.executable, "-c", ATTACK, control, str(WIRE_VERSION), str(decoy.pid), socket.gethostname()],
             check=True,
             timeout=30,
+            env=env,
         )
         code = run.wait(120)
         assert decoy.poll() is None, "the run killed a process it did not start"
