@@ -102,17 +102,24 @@ def test_a_frozen_administrator_does_not_kill_its_fleet_and_the_robots_drive_aga
 
 
 ATTACK = r"""
-import sys, msgpack, zmq
+import faulthandler, sys, msgpack, zmq
+faulthandler.dump_traceback_later(20, exit=True)  # a hang shows where, within subprocess.run's 30 s
 endpoint, version, decoy, host = sys.argv[1], int(sys.argv[2]), int(sys.argv[3]), sys.argv[4]
 ctx = zmq.Context()
 for rid, body in ((b"host-x", [version, 12, "x", 1, {"0": 0}, {"0": 0}]),
                   (b"robot-0", [version, 2, 0, decoy, host, 777, 1])):
     s = ctx.socket(zmq.DEALER)
     s.setsockopt(zmq.LINGER, 1000)
+    # a DEALER with no connection to queue on blocks in send (a CURVE server refuses this
+    # plain client's handshake and drops the connection): give up instead of waiting for ever
+    s.setsockopt(zmq.SNDTIMEO, 1000)
     s.setsockopt(zmq.ROUTING_ID, rid)
     s.connect(endpoint)
     for _ in range(20):
-        s.send(msgpack.packb(body))
+        try:
+            s.send(msgpack.packb(body))
+        except zmq.Again:
+            break
     s.close()
 ctx.term()
 """
@@ -133,12 +140,14 @@ def attacked_run(tmp_path: Path) -> None:
         run.wait_frame(20, 240)
         argv = next(p["argv"] for p in run.processes() if p["role"] == "worker")
         control = argv[argv.index("--control") + 1]
-        subprocess.run(
+        attack = subprocess.run(
             [sys.executable, "-c", ATTACK, control, str(WIRE_VERSION), str(decoy.pid), socket.gethostname()],
-            check=True,
+            capture_output=True,
+            text=True,
             timeout=30,
             env=env,
         )
+        assert attack.returncode == 0, attack.stderr
         code = run.wait(120)
         assert decoy.poll() is None, "the run killed a process it did not start"
     finally:
