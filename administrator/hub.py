@@ -568,6 +568,9 @@ class ControlServer:
         rec.status = msg
 
     def _periodic(self, now: int, events: list[Event]) -> None:
+        # A look at the clock first: this process may have been frozen since the last one
+        # (SIGSTOP while it read its queue), and nobody is judged on a silence it slept through.
+        self._tick(now, 0, scheduling=False)
         s = self.settings
         awake = now - self._wake_ns - self._rejoin_ns  # how long the peers have had to rejoin
         for h in self.hosts.values():

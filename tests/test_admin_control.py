@@ -142,6 +142,31 @@ def test_a_stalled_administrator_does_not_blame_its_peers(plane) -> None:
     assert server.silence_ns == int(SETTINGS.silence_s * NS)
 
 
+def test_a_freeze_while_the_queue_is_read_blames_nobody(plane) -> None:
+    """The administrator is stopped for 2 s half-way through a service, while it reads its
+    queue (a full suite's frozen-administrator test: a worker whose connection dropped during
+    the freeze was lost at the wake): the silence it slept through is its own."""
+    server, peers, clock = plane()
+    serve_for(server, peers, clock, 0.5)
+    handle = server._handle
+
+    def frozen_once(frames, events):
+        server._handle = handle
+        clock.advance(2.0)  # SIGSTOP, then SIGCONT, inside the drain
+        handle(frames, events)
+
+    server._handle = frozen_once
+    peers[0].heartbeat(7)  # robot 1's connection went with the freeze: nothing of it queued
+    events = server.service(0.0)
+    assert [e for e in events if e.kind == "lost"] == []
+    assert server.stalls == 1
+    # the grace counts from the wake, as after any stall
+    grace_s = SETTINGS.silence_s + (SOCK.reconnect_ivl_max_ms + SOCK.heartbeat_ivl_ms) / 1000
+    assert [e for e in serve_for(server, peers, clock, grace_s - 0.05, talking=[0]) if e.kind == "lost"] == []
+    late = serve_for(server, peers, clock, 0.2, talking=[0])
+    assert [(e.kind, e.robot) for e in late if e.kind == "lost"] == [("lost", 1)]
+
+
 def test_after_a_stall_a_silent_peer_gets_a_grace_counted_from_the_wake(plane) -> None:
     server, peers, clock = plane()
     serve_for(server, peers, clock, 0.5)
