@@ -157,14 +157,18 @@ class DriveGate:
         s = self.settings
         if s is None or not self.offset.known:
             return True
-        local = min(self.offset.to_local(capture_remote_ns), recv_ns)
-        return now_ns - local > s.stale_budget_s * NS
+        return now_ns - self._counted_capture_ns(capture_remote_ns, recv_ns) > s.stale_budget_s * NS
+
+    def _counted_capture_ns(self, capture_remote_ns: int, recv_ns: int) -> int:
+        """When a panorama counts as captured (local clock): its stamp, but no later than it
+        arrived, whatever the stamp says."""
+        return min(self.offset.to_local(capture_remote_ns), recv_ns)
 
     def accepted(self, capture_remote_ns: int, recv_ns: int) -> None:
         """A panorama received at ``recv_ns`` passed every check and was acted on. It counts
         as captured no later than it was received: the stale rule runs from there at the
         latest, whatever the stamp says."""
-        local = min(self.offset.to_local(capture_remote_ns), recv_ns)
+        local = self._counted_capture_ns(capture_remote_ns, recv_ns)
         if self._newest_capture_ns is None or local > self._newest_capture_ns:
             self._newest_capture_ns = local
 

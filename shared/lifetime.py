@@ -3,8 +3,7 @@ hardware: set by the child itself, at its start, from what its parent put in its
 
 Why the child and not the parent's ``preexec_fn``: code run between fork and exec is unsafe in a
 parent with threads (CPython's subprocess documentation), and a supervisor has them (log
-readers, the live view, the camera's recorder); one of its spawns failed with EFAULT from exec.
-The child asks Linux for SIGTERM on its parent's death and then checks that the parent it was
+readers, the live view, the camera's recorder). The child asks Linux for SIGTERM on its parent's death and then checks that the parent it was
 started by is still its parent, which closes the window in which the parent could have died
 before the request. A supervisor or sweep killed, even by SIGKILL, leaves no robot driving and
 no process computing for nobody.
