@@ -27,12 +27,11 @@ RUN_OUT ?= runs/run-$(shell date +%Y%m%d-%H%M%S)
 run: $(STAMP)
 	$(BIN)/flock run --robots 10 --k-att 0.07 --k-par 0.16 --duration 120 --clock lockstep --seed 0 --out $(RUN_OUT)
 
-# Two passes: what computes (the model, the simulator, vision, lockstep runs) on every core,
-# then what runs against the wall clock (marked rig) one test at a time, since two rigs side
-# by side starve each other's deadlines on a 2-core machine. Both passes always run.
-PYTEST_PASSES = $(BIN)/python -m pytest -q -m "not rig" -n auto --dist loadfile --no-loadscope-reorder \
-	-p tests.xdist_order $(1); a=$$?; \
-	$(BIN)/python -m pytest -q -m rig $(1); b=$$?; exit $$(( a || b ))
+# Two passes side by side (tests/passes.py): what runs against the wall clock (marked rig) one
+# test at a time, since two rigs side by side starve each other's deadlines on a 2-core machine,
+# and beside it what computes (the model, the simulator, vision, lockstep runs) on every core
+# under SCHED_IDLE, on the CPU time the rigs leave. Both passes always run.
+PYTEST_PASSES = $(BIN)/python tests/passes.py $(1)
 
 test: $(TEST_STAMP)
 	$(call PYTEST_PASSES,)

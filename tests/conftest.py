@@ -1,12 +1,13 @@
 """Test configuration: fixtures every test shares, and --runslow, which runs the long
 reproductions that CI runs only in reduced form.
 
-``make test`` runs the suite in two passes: every test not marked ``rig`` under pytest-xdist on
-every core (``--dist loadfile``: a module's tests and its module fixtures stay in one process),
-then the ``rig`` tests one at a time. A module marks itself ``pytestmark = pytest.mark.rig`` when
-it drives processes against the wall clock (an emulated rig in real time, a fleet, a timed link):
+``make test`` runs the suite in two passes side by side (``tests/passes.py``): the ``rig`` tests
+one at a time, and beside them every other test under pytest-xdist on every core (``--dist
+loadfile``: a module's tests and its module fixtures stay in one process) under SCHED_IDLE, on
+the CPU time the rigs leave. A module marks itself ``pytestmark = pytest.mark.rig`` when it
+drives processes against the wall clock (an emulated rig in real time, a fleet, a timed link):
 their deadlines and measured delays hold on a loaded 2-core machine, not beside another rig.
-The first pass hands its longest modules out first (``tests/xdist_order.py``).
+The computing pass hands its longest modules out first (``tests/xdist_order.py``).
 
 A process started from a thread other than the test's gets ``env=`` explicitly: with
 ``env=None`` CPython's vfork child execs the shared ``environ``, which fixtures on the main

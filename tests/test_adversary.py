@@ -203,7 +203,9 @@ def _check(r: dict) -> None:
     s = r["summary"]
     assert s["stop_reason"] == "done" and r["code"] == 0, (r["code"], s["stop_reason"], r["lines"][-15:])
     for name, (n, rep) in r["reports"].items():
-        assert rep["steps"] == n, (name, rep)
+        # all its messages, or (paced at --rate, within --seconds, while the run lasts) most of
+        # them on a machine too loaded to keep the pace: the attack ran its course, not cut short
+        assert rep["steps"] == n or (rep["finished"] == "time" and rep["steps"] >= 0.8 * n), (name, rep)
         assert all(rep["probe"].values()), (name, rep["probe"])  # every target still accepts connections
         if name != "outsider":  # with a key of the run, the messages reach the handlers
             assert rep["targets"]["control"]["sent"] > n // 4, (name, rep)

@@ -119,7 +119,13 @@ def test_emulated_and_fleet_calibrations_write_the_same_files(folders) -> None:
     assert {p.name for p in fleet.iterdir()} == FOLDER | {"fleet.toml"}
     for folder, report in (folders["sim"], folders["fleet"]):
         assert json.loads((folder / "calibration.json").read_text()) == json.loads(json.dumps(report))
-        assert report["run_folder"] == str(folder) and report["overall"]["n"] >= 2, report["overall"]
+        assert report["run_folder"] == str(folder), report["run_folder"]
+        # every step accounted for, and measured where the frames allow: a small step (seed 3
+        # gives robot 0 one of 62 degrees) slews through its middle 70 % in 0.12 s at 360 deg/s,
+        # five frames at 40/s; a loaded machine can hand the calibration fewer than the two it
+        # needs, and the report then counts the step unmeasured (accuracy: tests/test_delay.py)
+        assert report["steps"] == 2 and report["overall"]["n"] + report["unmeasured"] == 2, report
+        assert report["overall"]["n"] >= 1, report["trials"]
         summary = json.loads((folder / "summary.json").read_text())
         assert summary["calibration"] == "delay" and summary["complete"] and summary["frames"] >= 20
         assert "calibration.json` | the calibration's report" in (folder / "README.md").read_text()

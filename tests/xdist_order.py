@@ -1,12 +1,12 @@
-"""The order in which ``make test``'s first pass hands modules to pytest-xdist's workers:
+"""The order in which ``make test``'s computing pass hands modules to pytest-xdist's workers:
 the long ones first (longest-processing-time-first), so that none of them starts last and runs
 alone on one core while the other core has nothing left to do.
 
-Loaded by the pass with ``-p tests.xdist_order --no-loadscope-reorder`` (see the Makefile).
+Loaded by the computing pass with ``-p tests.xdist_order --no-loadscope-reorder`` (``tests/passes.py``).
 Under ``--dist loadfile`` a module is one unit of work, handed out in collection order once
 ``--no-loadscope-reorder`` is given; xdist's default order, by number of tests, puts a long
 module of one or two tests (``test_run_vs_sim``: two ``flock run`` of 400 frames, about 50 s)
-at the very end. :data:`LONGEST_FIRST` are pass 1's longest modules, by wall time measured in
+at the very end. :data:`LONGEST_FIRST` are the computing pass's longest modules, by wall time measured in
 the pass; every other module follows them, the one with more tests first (xdist's default).
 A module renamed or gone from the list only loses its place, nothing else.
 """
@@ -17,7 +17,7 @@ from collections import Counter
 
 import pytest
 
-# by wall time in pass 1 (2 cores, other work beside it), longest first: from about 50 s
+# by wall time in the computing pass (2 cores, other work beside it), longest first: from about 50 s
 # (test_run_vs_sim; test_worker_stateful about 65 s when its examples run) down to about 10 s;
 # the first two start at once, one on each worker
 LONGEST_FIRST = (

@@ -1,0 +1,75 @@
+"""``make test``'s runner (``tests/passes.py``): the computing pass under SCHED_IDLE in a session
+of its own, its output kept, and stopped as a group when the suite is interrupted."""
+
+from __future__ import annotations
+
+import os
+import signal
+import sys
+import tempfile
+import time
+
+import pytest
+
+from tests import passes
+
+needs_idle = pytest.mark.skipif(not hasattr(os, "SCHED_IDLE"), reason="Linux's SCHED_IDLE policy")
+
+
+@needs_idle
+def test_the_computing_pass_runs_idle_in_a_session_of_its_own_and_its_output_is_kept() -> None:
+    probe = (
+        "import os, subprocess, sys\n"
+        "child = subprocess.run([sys.executable, '-c', 'import os; print(os.sched_getscheduler(0))'],"
+        " capture_output=True, text=True).stdout.strip()\n"
+        "print(os.sched_getscheduler(0), child, os.getsid(0) == os.getpid())\n"
+        "print('to stderr', file=sys.stderr)\n"
+    )
+    with tempfile.TemporaryFile() as log:
+        pid = passes.spawn_idle([sys.executable, "-c", probe], log.fileno())
+        assert passes.wait_exit_code(pid, 30) == 0
+        log.seek(0)
+        lines = log.read().decode().split("\n")
+    # the policy is inherited by what the pass starts (xdist's workers, the tests' processes)
+    assert lines[0].split() == [str(os.SCHED_IDLE), str(os.SCHED_IDLE), "True"]
+    assert "to stderr" in lines
+
+
+def gone(pid: int) -> bool:
+    """No such process, or only its zombie (whoever adopted it has not reaped it yet)."""
+    try:
+        with open(f"/proc/{pid}/stat") as stat:
+            return stat.read().rsplit(")", 1)[1].split()[0] in ("Z", "X")
+    except FileNotFoundError:
+        return True
+
+
+@needs_idle
+def test_an_interrupted_suite_stops_the_computing_pass_and_all_it_started() -> None:
+    leader = (
+        "import subprocess, sys, time\n"
+        "child = subprocess.Popen([sys.executable, '-c', 'import time; time.sleep(60)'])\n"
+        "print(child.pid, flush=True)\n"
+        "time.sleep(60)\n"
+    )
+    with tempfile.TemporaryFile() as log:
+        pid = passes.spawn_idle([sys.executable, "-c", leader], log.fileno())
+        deadline = time.monotonic() + 30
+        while not os.pread(log.fileno(), 100, 0).endswith(b"\n"):
+            assert time.monotonic() < deadline, "the child never started"
+            time.sleep(0.05)
+        grandchild = int(os.pread(log.fileno(), 100, 0))
+        code = passes.stop_group(pid)
+    assert code == -signal.SIGINT
+    # the grandchild was in the group too: nothing of the pass is left
+    deadline = time.monotonic() + 10
+    while not gone(grandchild):
+        assert time.monotonic() < deadline, "the pass's grandchild outlived the interrupt"
+        time.sleep(0.05)
+
+
+def test_serial_is_chosen_when_asked(monkeypatch) -> None:
+    monkeypatch.setenv("VISFLOCK_TEST_PASSES", "serial")
+    assert not passes.side_by_side_possible()
+    monkeypatch.delenv("VISFLOCK_TEST_PASSES")
+    assert passes.side_by_side_possible() == hasattr(os, "SCHED_IDLE")
