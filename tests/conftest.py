@@ -7,6 +7,11 @@ loadfile``: a module's tests and its module fixtures stay in one process) under 
 the CPU time the rigs leave. A module marks itself ``pytestmark = pytest.mark.rig`` when it
 drives processes against the wall clock (an emulated rig in real time, a fleet, a timed link):
 their deadlines and measured delays hold on a loaded 2-core machine, not beside another rig.
+A rig module whose deadlines sit at the edge of what a loaded machine gives (an attack on a
+run, a frozen administrator, a fleet's watchdogs, a calibration's frames) marks itself
+``alone`` as well: it runs last in the rig pass, once the computing
+pass has ended (``VISFLOCK_COMPUTING_PASS_PID``), since even an idle-policy neighbour costs a
+rig some 10 % (shared caches; the rig pass takes 30-40 s longer beside it).
 The computing pass hands its longest modules out first (``tests/xdist_order.py``).
 
 A process started from a thread other than the test's gets ``env=`` explicitly: with
@@ -19,7 +24,15 @@ The checkout under test comes first on ``sys.path`` through ``pythonpath`` in py
 
 from __future__ import annotations
 
+import os
+import time
+
 import pytest
+
+from tests.passes import BESIDE_ENV
+
+# the computing pass takes 2 to 4 minutes; a test marked alone waits no longer than this for it
+ALONE_WAIT_S = 600.0
 
 # fixtures that live with their helpers: bus_address (a private D-Bus daemon) in bluezhelp
 pytest_plugins = ["bluezhelp"]
@@ -30,12 +43,36 @@ def pytest_addoption(parser: pytest.Parser) -> None:
 
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    # the tests that want the machine to themselves last, so that they rarely wait (below)
+    items[:] = [i for i in items if "alone" not in i.keywords] + [i for i in items if "alone" in i.keywords]
     if config.getoption("--runslow"):
         return
     skip = pytest.mark.skip(reason="slow: run with --runslow (make test-full)")
     for item in items:
         if "slow" in item.keywords:
             item.add_marker(skip)
+
+
+def pytest_runtest_setup(item: pytest.Item) -> None:
+    """A test marked ``alone`` starts once the computing pass beside the rig pass has ended."""
+    pid = os.environ.get(BESIDE_ENV)
+    if pid and "alone" in item.keywords:
+        wait_until_ended(int(pid), ALONE_WAIT_S)
+
+
+def wait_until_ended(pid: int, timeout_s: float) -> bool:
+    """Whether process ``pid`` (not ours: polled) ended, or is a zombie, within ``timeout_s``;
+    past it the test runs anyway, beside it, rather than the suite hang."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        try:
+            with open(f"/proc/{pid}/stat", encoding="ascii") as stat:
+                if stat.read().rsplit(")", 1)[1].split()[0] in ("Z", "X"):
+                    return True
+        except FileNotFoundError:
+            return True
+        time.sleep(0.2)
+    return False
 
 
 @pytest.fixture(autouse=True)

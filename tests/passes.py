@@ -2,7 +2,9 @@
 
 - **The rig pass** (tests marked ``rig``: emulated rigs, fleets and timed links against the wall
   clock) runs one test at a time at the ordinary priority, its output on the terminal as it
-  goes. Two rigs side by side would starve each other's deadlines on a 2-core machine.
+  goes. Two rigs side by side would starve each other's deadlines on a 2-core machine. Its
+  tests marked ``alone`` (those whose deadlines sit at the edge of a loaded machine) run last, once the
+  computing pass has ended (``tests/conftest.py``).
 - **The computing pass** (everything else: the model, the simulator, vision, lockstep runs)
   runs under pytest-xdist on every core, under Linux's SCHED_IDLE policy, which every process
   it starts inherits. An idle-policy process gets a CPU only when no ordinary process wants it,
@@ -27,6 +29,8 @@ import sys
 import tempfile
 import time
 
+# the rig pass's tests marked ``alone`` wait for this pid to end (tests/conftest.py)
+BESIDE_ENV = "VISFLOCK_COMPUTING_PASS_PID"
 COMPUTING = ["-q", "-m", "not rig", "-n", "auto", "--dist", "loadfile", "--no-loadscope-reorder"]
 COMPUTING += ["-p", "tests.xdist_order"]
 RIG = ["-q", "-m", "rig"]
@@ -104,7 +108,7 @@ def side_by_side(extra: list[str]) -> int:
     signal.signal(signal.SIGTERM, interrupted)
     with tempfile.TemporaryFile(prefix="visflock-computing-pass-") as log:
         computing = spawn_idle(pytest_command(COMPUTING, extra), log.fileno())
-        rig = subprocess.Popen(pytest_command(RIG, extra))
+        rig = subprocess.Popen(pytest_command(RIG, extra), env=dict(os.environ, **{BESIDE_ENV: str(computing)}))
         try:
             rig_code = rig.wait()
             computing_code = wait_exit_code(computing)

@@ -32,7 +32,7 @@ from shared.wire import STATE_DRIVING, WIRE_VERSION
 from runhelp import FlockRun, alive, write_config
 from scenehelp import wait_scene
 
-pytestmark = pytest.mark.rig
+pytestmark = [pytest.mark.rig, pytest.mark.alone]
 
 # realtime on a shared machine, and frozen on purpose: the frame rate is not what these
 # tests judge (exit 0 must not depend on the machine's speed), the rest of the health is

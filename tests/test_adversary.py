@@ -34,7 +34,7 @@ from shared.wire import STATE_DRIVING
 from runhelp import FlockRun, alive, write_config
 from scenehelp import wait_scene
 
-pytestmark = pytest.mark.rig
+pytestmark = [pytest.mark.rig, pytest.mark.alone]
 
 ADVERSARY = Path(__file__).resolve().parent / "adversary.py"
 

@@ -30,7 +30,7 @@ from clihelp import flock
 from loophelp import free_port, world_process
 
 ROOT = Path(__file__).resolve().parents[1]
-pytestmark = pytest.mark.rig  # realtime calibrations against the wall clock
+pytestmark = [pytest.mark.rig, pytest.mark.alone]  # realtime calibrations against the wall clock
 
 # what both folders hold (the fleet's also its copy of the fleet file)
 FOLDER = {

@@ -21,7 +21,7 @@ import tomli_w
 from clihelp import flock, flock_child
 from loophelp import free_port, wait_for, world_process
 
-pytestmark = pytest.mark.rig
+pytestmark = [pytest.mark.rig, pytest.mark.alone]
 
 ROOT = Path(__file__).resolve().parents[1]
 SSHD = shutil.which("sshd") or ("/usr/sbin/sshd" if os.path.exists("/usr/sbin/sshd") else None)

@@ -124,7 +124,14 @@ def test_a_worker_sees_only_its_own_robot(ctx) -> None:
         for r in others:
             pub.publish(msg(r, 5))
         pub.publish(msg(1, 6))
-        raw = wait_for(sub.recv, 5, "robot 1's frame")
+
+        def past_the_probes():
+            # a probe of the handshake still in flight when it drained (seq 0) may land first;
+            # it came before robot 1's frame on the same connection, so nothing comes after 6
+            raw = sub.recv()
+            return None if raw is None or decode_panorama(raw, 1).seq == 0 else raw
+
+        raw = wait_for(past_the_probes, 5, "robot 1's frame")
         assert decode_panorama(raw, 1).seq == 6
         assert sub.recv() is None
 

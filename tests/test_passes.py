@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import os
 import signal
+import subprocess
 import sys
 import tempfile
 import time
@@ -73,3 +74,32 @@ def test_serial_is_chosen_when_asked(monkeypatch) -> None:
     assert not passes.side_by_side_possible()
     monkeypatch.delenv("VISFLOCK_TEST_PASSES")
     assert passes.side_by_side_possible() == hasattr(os, "SCHED_IDLE")
+
+
+def test_a_test_marked_alone_waits_for_the_computing_pass_to_end() -> None:
+    from tests.conftest import wait_until_ended
+
+    beside = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    try:
+        assert not wait_until_ended(beside.pid, 0.3)
+        beside.kill()
+        # not reaped yet (the runner reaps it only after the rig pass): a zombie has ended
+        assert wait_until_ended(beside.pid, 10)
+    finally:
+        beside.kill()
+        beside.wait()
+    assert wait_until_ended(beside.pid, 10)  # reaped: gone
+
+
+def test_the_rig_pass_runs_its_alone_modules_last() -> None:
+    listed = subprocess.run(
+        [sys.executable, "-m", "pytest", "--collect-only", "-q", "-m", "rig", "-p", "no:cacheprovider"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    modules = [line.split("::")[0] for line in listed.stdout.splitlines() if "::" in line]
+    alone = ["tests/test_adversary.py", "tests/test_admin_stall.py", "tests/test_calibrate_fleet_runs.py"]
+    alone.append("tests/test_deploy_remote.py")
+    first_alone = min(modules.index(m) for m in alone)
+    assert set(modules[first_alone:]) == set(alone), listed.stdout[-2000:]
