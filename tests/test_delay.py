@@ -11,7 +11,7 @@ import pytest
 from deploy.calibrate.delay import measure_delay_sim, onset_time
 from shared.errors import InputError
 
-pytestmark = pytest.mark.rig
+pytestmark = [pytest.mark.rig, pytest.mark.alone]
 
 
 def test_onset_is_where_the_slew_line_leaves_the_start() -> None:

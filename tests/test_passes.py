@@ -100,6 +100,6 @@ def test_the_rig_pass_runs_its_alone_modules_last() -> None:
     )
     modules = [line.split("::")[0] for line in listed.stdout.splitlines() if "::" in line]
     alone = ["tests/test_adversary.py", "tests/test_admin_stall.py", "tests/test_calibrate_fleet_runs.py"]
-    alone.append("tests/test_deploy_remote.py")
+    alone += ["tests/test_delay.py", "tests/test_deploy_remote.py"]
     first_alone = min(modules.index(m) for m in alone)
     assert set(modules[first_alone:]) == set(alone), listed.stdout[-2000:]
