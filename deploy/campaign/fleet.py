@@ -31,6 +31,7 @@ paper's 2.4 by default). Resumable like any campaign: complete runs are kept.
 from __future__ import annotations
 
 import dataclasses
+import logging
 import math
 import shutil
 from collections.abc import Callable
@@ -177,7 +178,10 @@ def run_fleet_campaign(
             if progress:
                 progress(n + 1, len(runs), f"{summary['phase']} at ({spec.k_att[i]:g}, {spec.k_par[j]:g})")
     finally:
-        fleet_op(load_fleet(agents), agents, "down")
+        # said, not raised: an error here must not hide the one that ended the campaign
+        for h in fleet_op(load_fleet(agents), agents, "down"):
+            if "error" in h:
+                logging.getLogger(__name__).error("deploy down: host %s: %s", h["host"], h["error"])
     return compare(
         out,
         spec,
