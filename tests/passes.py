@@ -3,8 +3,8 @@
 - **The rig pass** (tests marked ``rig``: emulated rigs, fleets and timed links against the wall
   clock) runs one test at a time at the ordinary priority, its output on the terminal as it
   goes. Two rigs side by side would starve each other's deadlines on a 2-core machine. Its
-  tests marked ``alone`` (those whose deadlines sit at the edge of a loaded machine) run last, once the
-  computing pass has ended (``tests/conftest.py``).
+  tests marked ``alone`` (those whose deadlines sit at the edge of a loaded machine) run
+  last, once the computing pass has ended (``tests/conftest.py``).
 - **The computing pass** (everything else: the model, the simulator, vision, lockstep runs)
   runs under pytest-xdist on every core, under Linux's SCHED_IDLE policy, which every process
   it starts inherits. An idle-policy process gets a CPU only when no ordinary process wants it,
@@ -54,18 +54,21 @@ def serial(extra: list[str]) -> int:
 
 
 # glibc's posix_spawn takes only the realtime policies, so the child takes SCHED_IDLE itself
-# before it execs the pass
+# before it execs the pass, and SIGINT (pytest's graceful end) should this runner die
 IDLE_EXEC = (
-    "import os, sys; os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0)); os.execv(sys.argv[1], sys.argv[1:])"
+    "import os, signal, sys; sys.path.insert(0, sys.argv[1]); from shared.lifetime import die_with_parent; "
+    "die_with_parent(int(sys.argv[2]), signal.SIGINT); "
+    "os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0)); os.execv(sys.argv[3], sys.argv[3:])"
 )
+CHECKOUT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
 def spawn_idle(argv: list[str], log_fd: int) -> int:
-    """``argv`` under SCHED_IDLE in a session of its own, stdout and stderr to ``log_fd``."""
+    """``argv`` under SCHED_IDLE in a session of its own, stdout and stderr to ``log_fd``,
+    interrupted (SIGINT) if this process dies before it."""
     actions = [(os.POSIX_SPAWN_DUP2, log_fd, 1), (os.POSIX_SPAWN_DUP2, log_fd, 2)]
-    return os.posix_spawn(
-        sys.executable, [sys.executable, "-c", IDLE_EXEC, *argv], dict(os.environ), file_actions=actions, setsid=True
-    )
+    wrapper = [sys.executable, "-c", IDLE_EXEC, CHECKOUT, str(os.getpid()), *argv]
+    return os.posix_spawn(sys.executable, wrapper, dict(os.environ), file_actions=actions, setsid=True)
 
 
 def wait_exit_code(pid: int, timeout_s: float | None = None) -> int | None:

@@ -103,3 +103,33 @@ def test_the_rig_pass_runs_its_alone_modules_last() -> None:
     alone += ["tests/test_delay.py", "tests/test_deploy_remote.py"]
     first_alone = min(modules.index(m) for m in alone)
     assert set(modules[first_alone:]) == set(alone), listed.stdout[-2000:]
+
+
+@needs_idle
+def test_the_computing_pass_is_interrupted_if_its_runner_dies() -> None:
+    runner = (
+        "import sys, time\n"
+        f"sys.path.insert(0, {passes.CHECKOUT!r})\n"
+        "from tests import passes\n"
+        "log = open(sys.argv[1], 'wb')\n"
+        "passes.spawn_idle([sys.executable, '-c', 'import os, time; print(os.getpid(), flush=True); time.sleep(60)'],"
+        " log.fileno())\n"
+        "time.sleep(60)\n"
+    )
+    with tempfile.NamedTemporaryFile() as log:
+        parent = subprocess.Popen([sys.executable, "-c", runner, log.name])
+        try:
+            deadline = time.monotonic() + 30
+            while not os.pread(log.fileno(), 100, 0).endswith(b"\n"):
+                assert time.monotonic() < deadline, "the pass never started"
+                time.sleep(0.05)
+            child = int(os.pread(log.fileno(), 100, 0))
+            parent.kill()
+            parent.wait()
+            deadline = time.monotonic() + 10
+            while not gone(child):
+                assert time.monotonic() < deadline, "the pass outlived its runner"
+                time.sleep(0.05)
+        finally:
+            parent.kill()
+            parent.wait()
