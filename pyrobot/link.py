@@ -45,7 +45,9 @@ it, shows the identity pattern again (retrying while the robot is not ready, up 
 Sleep and battery: a BOLT sleeps after some idle time and then ignores drive commands. When
 nothing was written for ``keepalive_s`` the link sends a wake (harmless when awake); on the
 BOLT's will-sleep notification it sends one at once; on did-sleep it wakes the robot, shows the
-identity again and re-sends the newest command. The battery's voltage state (19/23) and voltage
+identity again and re-sends the newest command. New lights (:meth:`SpheroLink.show_identity`,
+a calibration's) go out on the live link at the sender's next slot, before a drive command
+waiting but never before a stop, and on every reconnect after. The battery's voltage state (19/23) and voltage
 (19/3) are read at connect and every ``battery_period_s`` (``LinkStats.battery_state``,
 ``battery_v``); the worker holds a robot whose battery is critical.
 
@@ -172,6 +174,7 @@ class RobotLink(Protocol):
 
     def connect(self, timeout_s: float | None = None, abort: Callable[[], bool] | None = None) -> None: ...
     def set_identity(self, pattern: IdentityPattern) -> None: ...
+    def show_identity(self, pattern: IdentityPattern, timeout_s: float) -> bool: ...
     def drive(self, heading_deg: int, speed: int) -> int: ...
     def stop(self) -> int: ...
     def wait_delivered(self, ticket: int, timeout_s: float) -> bool: ...
@@ -451,6 +454,10 @@ class SpheroLink:
         self._connect_error: BaseException | None = None
         self._cancel = threading.Event()
         self._identity = config.identity
+        # lights asked for on the live link, and the newest request the robot has shown
+        self._show_wanted = 0
+        self._show_done = 0
+        self._stop_wanted = False  # stop() or close() posted: that command goes before any lights
         self._interval = config.command_interval_s
         self._last_heading = 0
         self._state = "idle"
@@ -512,6 +519,29 @@ class SpheroLink:
         """Use ``pattern``; sent on every (re)connect. Set it before :meth:`connect`."""
         self._identity = pattern
 
+    def show_identity(self, pattern: IdentityPattern, timeout_s: float) -> bool:
+        """Show ``pattern`` now, on the live link (a reconnect would cost a scan and a
+        handshake; on a BOLT, seconds), and on every reconnect from now on. True once the robot
+        has acknowledged it within ``timeout_s``; False past it (still shown when the link
+        allows) or when the link is closing. The pattern's three packets go out at the sender's
+        next slot, before a drive command waiting then (not before a :meth:`stop`), which
+        follows them: meant for a robot at speed 0 (a calibration), not between a moving
+        robot's commands."""
+        with self._cond:
+            if self._closing:
+                return False
+            self._identity = pattern
+            self._show_wanted += 1
+            wanted = self._show_wanted
+            self._cond.notify_all()
+            deadline = time.monotonic() + timeout_s
+            while self._show_done < wanted:
+                remaining = deadline - time.monotonic()
+                if remaining <= 0 or self._closing:
+                    return False
+                self._cond.wait(remaining)
+            return True
+
     def set_command_interval(self, seconds: float) -> None:
         """The pause spherov2's sender keeps after each packet. ``0`` when the caller paces
         commands itself (the lockstep clock paces them in simulated time)."""
@@ -529,6 +559,7 @@ class SpheroLink:
 
     def stop(self) -> int:
         with self._cond:
+            self._stop_wanted = True
             return self._post(self._last_heading, 0, force=True)
 
     def wait_delivered(self, ticket: int, timeout_s: float) -> bool:
@@ -546,6 +577,7 @@ class SpheroLink:
         """Stop the robot (bounded wait for its acknowledgement), then disconnect."""
         with self._cond:
             self._closing = True
+            self._stop_wanted = True
             ticket = self._post(self._last_heading, 0, force=True)
             self._cond.notify_all()
         if self._started and self._toy is not None:
@@ -609,7 +641,7 @@ class SpheroLink:
 
     def _chore_due_ns(self) -> int:
         """When the sender next has housekeeping to do (0: now)."""
-        if self._need_wake:
+        if self._need_wake or self._show_done < self._show_wanted:
             return 0
         return min(self._keepalive_due_ns, self._battery_due_ns)
 
@@ -644,8 +676,13 @@ class SpheroLink:
                     break
                 need_connect = self._toy is None
                 cmd = None
-                if not need_connect and not self._need_wake:  # a sleeping robot is woken first
+                # a sleeping robot is woken first, and lights asked for are shown before the
+                # commands waiting, but for a stop: stopping wins
+                show_first = self._show_done < self._show_wanted and not self._stop_wanted
+                if not need_connect and not self._need_wake and not show_first:
                     cmd, self._pending = self._pending, None
+                    if cmd is not None:
+                        self._stop_wanted = False
             if need_connect:
                 started = time.monotonic()
                 try:
@@ -746,6 +783,8 @@ class SpheroLink:
             # the robot stopped when it slept: the newest command again, unless a newer waits
             if self._last_cmd is not None:
                 self._requeue(self._last_cmd)
+        elif self._show_done < self._show_wanted:
+            self._show_identity(toy)
         elif time.monotonic_ns() >= self._battery_due_ns:
             self._battery_due_ns = time.monotonic_ns() + int(self.config.battery_period_s * 1e9)
             self._read_battery(toy)
@@ -883,13 +922,17 @@ class SpheroLink:
             toy.wake()
 
     def _show_identity(self, toy) -> None:
-        p = self._identity
+        with self._cond:  # the pattern and the request it answers, read together
+            p, wanted = self._identity, self._show_wanted
         self._wrote()
         # Front and back LEDs in one command: mask bits 0..5 = front R, G, B, back R, G, B.
         toy.set_all_leds_with_8_bit_mask(0x3F, [*p.front, *p.back])
         toy.draw_compressed_frame_player_fill(0, 0, 7, 7, 0, 0, 0)
         x1, y1, x2, y2 = p.matrix_region
         toy.draw_compressed_frame_player_fill(x1, y1, x2, y2, p.matrix_level, p.matrix_level, p.matrix_level)
+        with self._cond:
+            self._show_done = max(self._show_done, wanted)
+            self._cond.notify_all()
 
     def _teardown(self) -> None:
         toy, self._toy = self._toy, None

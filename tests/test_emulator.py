@@ -6,6 +6,7 @@ from __future__ import annotations
 import math
 import os
 import signal
+import threading
 import time
 
 import numpy as np
@@ -384,6 +385,77 @@ def test_link_reconnects_after_a_drop_and_a_hang() -> None:
             assert link.wait_delivered(ticket, 10)
             assert link.stats().ack_timeouts >= 2 and link.stats().connects == 3
             assert world.state()["robots"][0]["last_received"]["heading_deg"] == 30
+
+
+# spherov2's own sender thread dies with "Connection is lost" when its link drops: expected.
+@pytest.mark.filterwarnings("ignore::pytest.PytestUnhandledThreadExceptionWarning")
+def test_new_lights_are_shown_on_the_live_link_between_a_stream_of_commands() -> None:
+    before, after = identity_pattern(2), identity_pattern(7)
+    with world_process(1, "realtime") as (_, info, world):
+        with link_to(info, 0, identity=before) as link:
+            link.connect(timeout_s=20)
+            # a command every 10 ms, as a calibration's link process posts one every frame:
+            # one is always waiting, and the lights must not wait behind them for ever
+            streaming = threading.Event()
+            streaming.set()
+
+            def stream() -> None:
+                k = 0
+                while streaming.is_set():
+                    link.drive(k % 360, 0)
+                    k += 1
+                    time.sleep(0.01)
+
+            sender = threading.Thread(target=stream, daemon=True)
+            sender.start()
+            try:
+                assert link.show_identity(after, 5)
+                r = world.state()["robots"][0]
+                assert tuple(r["front"]) == after.front and tuple(r["back"]) == after.back
+                assert r["matrix"] == [[list(c) for c in row] for row in after.matrix()]
+                assert r["counts"]["connects"] == 1 and link.stats().connects == 1  # no reconnect
+                drives = r["counts"]["drives"]
+                wait_for(lambda: world.state()["robots"][0]["counts"]["drives"] > drives, 5, "commands after")
+            finally:
+                streaming.clear()
+                sender.join(5)
+            assert world.state()["robots"][0]["counts"]["interval_violations"] == 0
+            # and the new lights from now on: a reconnect shows them, not the first ones
+            world.fault(0, "drop")
+            wait_for(lambda: link.wait_delivered(link.drive(20, 0), 0.1), 10, "a command after the drop")
+            r = world.state()["robots"][0]
+            assert r["counts"]["connects"] == 2 and tuple(r["front"]) == after.front
+        assert not link.show_identity(before, 1)  # closed: nothing more is sent
+
+
+def test_a_stop_goes_before_new_lights_waiting() -> None:
+    with world_process(1, "realtime") as (child, info, world):
+        with link_to(info, 0, ack_timeout_s=2.0) as link:
+            link.connect(timeout_s=20)
+            assert link.wait_delivered(link.drive(10, 30), 5)
+            sent = link.stats().sent
+            # the world frozen with a command in flight: the lights and a stop both wait
+            os.kill(child.pid, signal.SIGSTOP)
+            try:
+                link.drive(20, 30)
+                wait_for(lambda: link.stats().sent > sent, 5, "the command in flight")
+                at_show: list = []
+
+                def show() -> None:
+                    shown = link.show_identity(identity_pattern(7), 10)
+                    at_show.append((shown, link.delivered_ticket))
+
+                shower = threading.Thread(target=show, daemon=True)
+                shower.start()
+                # the link's own count of lights asked for (private: only it knows)
+                wait_for(lambda: link._show_wanted == 1, 5, "the lights asked for")
+                stop_ticket = link.stop()
+            finally:
+                os.kill(child.pid, signal.SIGCONT)
+            shower.join(15)
+            # when the robot acknowledged its lights, it had acknowledged the stop already
+            assert at_show == [(True, at_show[0][1])] and at_show[0][1] >= stop_ticket, (at_show, stop_ticket)
+            assert world.state()["robots"][0]["last_received"]["speed"] == 0
 
 
 def test_a_robot_put_to_sleep_in_the_world_is_woken_shown_and_driven_again() -> None:

@@ -6,11 +6,15 @@ module (not the rig's vision and renderer) to run :func:`drive_links`.
 
 from __future__ import annotations
 
-import dataclasses
 import threading
 import time
 
 from pyrobot.link import SpheroLink
+from shared.errors import DeadlineError
+
+# a link's new lights: three packets, acknowledged within a second on a BOLT; a link that is
+# reconnecting meanwhile shows them on connect, which has its own 30 s
+SHOW_TIMEOUT_S = 35.0
 
 
 def drive_links(conn, link_configs: list, targets: list[int], period_s: float) -> None:
@@ -18,9 +22,10 @@ def drive_links(conn, link_configs: list, targets: list[int], period_s: float) -
     :class:`~pyrobot.link.LinkConfig`, one at a time, as on one adapter), then hand each
     robot's target to its link every ``period_s`` and a new target at once; a target is
     ``(robot, heading)`` (speed 0) or ``(robot, heading, speed byte)``. ``{"show":
-    patterns}`` reconnects every link showing ``patterns[k]`` (a link shows its identity on
-    connect), each target heading kept at speed 0, and answers ``{"ready": True}`` as the first connect does.
-    ``None`` stops every robot and closes the links."""
+    patterns}``: every link shows ``patterns[k]`` on its live connection (and on any
+    reconnect), each target heading kept at speed 0, and answers ``{"ready": True}`` once
+    every robot has acknowledged its lights, as the first connect does. ``None`` stops every
+    robot and closes the links."""
     links: list[SpheroLink] = []
     speeds = [0] * len(link_configs)
     try:
@@ -33,14 +38,12 @@ def drive_links(conn, link_configs: list, targets: list[int], period_s: float) -
                 if msg is None:
                     break
                 if isinstance(msg, dict):
-                    # new lights: the same process reconnects (a new one would pay an
-                    # interpreter's start-up and imports per change, several per calibration)
-                    link_configs = [dataclasses.replace(c, identity=p) for c, p in zip(link_configs, msg["show"])]
-                    _close(links)
-                    speeds = [0] * len(link_configs)
-                    _connect(links, link_configs)
+                    # new lights on the live links: a reconnect per change would cost a scan
+                    # and a handshake per robot (seconds on a BOLT), a dozen times a calibration
+                    speeds = [0] * len(links)
                     for r, link in enumerate(links):
                         link.drive(targets[r], 0)
+                    _show(links, msg["show"])
                     conn.send({"ready": True})
                     next_tick = time.monotonic() + period_s
                     continue
@@ -67,6 +70,24 @@ def _connect(links: list, link_configs: list) -> None:
         link = SpheroLink(cfg)
         links.append(link)  # closed by the caller even when its connect fails
         link.connect(timeout_s=30)
+
+
+def _show(links: list, patterns: list) -> None:
+    """Every link of ``links`` shows its pattern of ``patterns``, all at once; raises once one
+    robot has not acknowledged its lights within ``SHOW_TIMEOUT_S``."""
+    shown = [False] * len(links)
+
+    def one(r: int) -> None:
+        shown[r] = links[r].show_identity(patterns[r], SHOW_TIMEOUT_S)
+
+    threads = [threading.Thread(target=one, args=(r,), daemon=True) for r in range(len(links))]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(SHOW_TIMEOUT_S + 1.0)
+    late = [links[r].config.name for r in range(len(links)) if not shown[r]]
+    if late:
+        raise DeadlineError(f"robots {late}: new lights not acknowledged within {SHOW_TIMEOUT_S:g} s")
 
 
 def _close(links: list) -> None:

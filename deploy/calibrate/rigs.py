@@ -72,10 +72,9 @@ class _Rig:
         es.callback(self._stop_driver)
 
     def show(self, patterns: list) -> None:
-        """Robot ``k`` shows ``patterns[k]`` (an :class:`~shared.bolt.IdentityPattern`): a link
-        shows its pattern on every connect, so the links are reconnected with these (each
-        robot's target heading stays; the link process stays). Returns once every link is
-        connected again."""
+        """Robot ``k`` shows ``patterns[k]`` (an :class:`~shared.bolt.IdentityPattern`) on its
+        live link, and on any reconnect (each robot's target heading stays). Returns once every
+        robot has acknowledged its lights."""
         if len(patterns) != len(self._links):
             raise ConfigError(f"{self.what}: {len(patterns)} patterns for {len(self._links)} robots")
         if list(patterns) == [link.identity for link in self._links]:
@@ -83,7 +82,7 @@ class _Rig:
         self.check()
         self._links = [dataclasses.replace(link, identity=p) for link, p in zip(self._links, patterns)]
         self._conn.send({"show": list(patterns)})
-        self._await_links("did not connect again within 60 s")
+        self._await_links("did not show their new lights within 60 s")
 
     def _await_links(self, late: str) -> None:
         """The link process's answer that every link is connected (raises with ``late``, or
