@@ -13,6 +13,7 @@ import time
 import pytest
 
 from tests import passes
+from tests.conftest import wait_until_ended
 
 needs_idle = pytest.mark.skipif(not hasattr(os, "SCHED_IDLE"), reason="Linux's SCHED_IDLE policy")
 
@@ -36,13 +37,13 @@ def test_the_computing_pass_runs_idle_in_a_session_of_its_own_and_its_output_is_
     assert "to stderr" in lines
 
 
-def gone(pid: int) -> bool:
-    """No such process, or only its zombie (whoever adopted it has not reaped it yet)."""
-    try:
-        with open(f"/proc/{pid}/stat") as stat:
-            return stat.read().rsplit(")", 1)[1].split()[0] in ("Z", "X")
-    except FileNotFoundError:
-        return True
+def printed_pid(log) -> int:
+    """The pid a spawned process printed as its first line into ``log``."""
+    deadline = time.monotonic() + 30
+    while not os.pread(log.fileno(), 100, 0).endswith(b"\n"):
+        assert time.monotonic() < deadline, "the process never printed its pid"
+        time.sleep(0.05)
+    return int(os.pread(log.fileno(), 100, 0))
 
 
 @needs_idle
@@ -55,18 +56,11 @@ def test_an_interrupted_suite_stops_the_computing_pass_and_all_it_started() -> N
     )
     with tempfile.TemporaryFile() as log:
         pid = passes.spawn_idle([sys.executable, "-c", leader], log.fileno())
-        deadline = time.monotonic() + 30
-        while not os.pread(log.fileno(), 100, 0).endswith(b"\n"):
-            assert time.monotonic() < deadline, "the child never started"
-            time.sleep(0.05)
-        grandchild = int(os.pread(log.fileno(), 100, 0))
+        grandchild = printed_pid(log)
         code = passes.stop_group(pid)
     assert code == -signal.SIGINT
     # the grandchild was in the group too: nothing of the pass is left
-    deadline = time.monotonic() + 10
-    while not gone(grandchild):
-        assert time.monotonic() < deadline, "the pass's grandchild outlived the interrupt"
-        time.sleep(0.05)
+    assert wait_until_ended(grandchild, 10), "the pass's grandchild outlived the interrupt"
 
 
 def test_serial_is_chosen_when_asked(monkeypatch) -> None:
@@ -77,8 +71,6 @@ def test_serial_is_chosen_when_asked(monkeypatch) -> None:
 
 
 def test_a_test_marked_alone_waits_for_the_computing_pass_to_end() -> None:
-    from tests.conftest import wait_until_ended
-
     beside = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
     try:
         assert not wait_until_ended(beside.pid, 0.3)
@@ -119,17 +111,10 @@ def test_the_computing_pass_is_interrupted_if_its_runner_dies() -> None:
     with tempfile.NamedTemporaryFile() as log:
         parent = subprocess.Popen([sys.executable, "-c", runner, log.name])
         try:
-            deadline = time.monotonic() + 30
-            while not os.pread(log.fileno(), 100, 0).endswith(b"\n"):
-                assert time.monotonic() < deadline, "the pass never started"
-                time.sleep(0.05)
-            child = int(os.pread(log.fileno(), 100, 0))
+            child = printed_pid(log)
             parent.kill()
             parent.wait()
-            deadline = time.monotonic() + 10
-            while not gone(child):
-                assert time.monotonic() < deadline, "the pass outlived its runner"
-                time.sleep(0.05)
+            assert wait_until_ended(child, 10), "the pass outlived its runner"
         finally:
             parent.kill()
             parent.wait()
