@@ -9,9 +9,9 @@ drives processes against the wall clock (an emulated rig in real time, a fleet, 
 their deadlines and measured delays hold on a loaded 2-core machine, not beside another rig.
 A rig module whose deadlines sit at the edge of what a loaded machine gives (an attack on a
 run, a frozen administrator, a fleet's watchdogs, a delay calibration's frames) marks itself
-``alone`` as well: it runs last in the rig pass, once the computing
-pass has ended (``VISFLOCK_COMPUTING_PASS_PID``), since even an idle-policy neighbour costs a
-rig some 10 % (shared caches; the rig pass takes 30-40 s longer beside it).
+``alone`` as well: it runs last in the rig pass, once the computing pass has ended
+(``VISFLOCK_COMPUTING_PASS_PID``), since even an idle-policy neighbour costs a rig some 10 %
+(the rig pass takes 30-40 s longer beside it).
 The computing pass hands its longest modules out first (``tests/xdist_order.py``).
 
 A process started from a thread other than the test's gets ``env=`` explicitly: with
