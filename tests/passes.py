@@ -8,9 +8,9 @@
 - **The computing pass** (everything else: the model, the simulator, vision, lockstep runs)
   runs under pytest-xdist on every core, under Linux's SCHED_IDLE policy, which every process
   it starts inherits. An idle-policy process gets a CPU only when no ordinary process wants it,
-  and yields it the moment one wakes: the rig pass keeps its deadlines, and the computing pass
-  lives on the CPU time a rig leaves while it waits on its clock (about a core, on average).
-  Its output is printed when both have ended.
+  and yields it the moment one wakes: the computing pass lives on the CPU time a rig leaves
+  while it waits on its clock (about a core, on average), and the rig pass takes about 10 %
+  longer beside it than alone. Its output is printed when both have ended.
 
 Without SCHED_IDLE (not Linux), or with ``VISFLOCK_TEST_PASSES=serial``, the computing pass runs
 first and the rig pass after it, as two ordinary runs. Arguments are handed to both passes
