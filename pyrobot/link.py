@@ -520,8 +520,8 @@ class SpheroLink:
         self._identity = pattern
 
     def show_identity(self, pattern: IdentityPattern, timeout_s: float) -> bool:
-        """Show ``pattern`` now, on the live link (a reconnect would cost a scan and a
-        handshake; on a BOLT, seconds), and on every reconnect from now on. True once the robot
+        """Show ``pattern`` now, on the live link (a reconnect would cost a scan, a connect
+        and the adapter's lock), and on every reconnect from now on. True once the robot
         has acknowledged it within ``timeout_s``; False past it (still shown when the link
         allows) or when the link is closing. The pattern's three packets go out at the sender's
         next slot, before a drive command waiting then (not before a :meth:`stop`), which

@@ -31,6 +31,8 @@ import pytest
 
 from tests.passes import BESIDE_ENV
 
+from runhelp import alive
+
 # the computing pass takes 2 to 4 minutes; a test marked alone waits no longer than this for it
 ALONE_WAIT_S = 600.0
 
@@ -65,11 +67,7 @@ def wait_until_ended(pid: int, timeout_s: float) -> bool:
     past it the test runs anyway, beside it, rather than the suite hang."""
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
-        try:
-            with open(f"/proc/{pid}/stat", encoding="ascii") as stat:
-                if stat.read().rsplit(")", 1)[1].split()[0] in ("Z", "X"):
-                    return True
-        except FileNotFoundError:
+        if not alive(pid):
             return True
         time.sleep(0.2)
     return False

@@ -39,7 +39,7 @@ def drive_links(conn, link_configs: list, targets: list[int], period_s: float) -
                     break
                 if isinstance(msg, dict):
                     # new lights on the live links: a reconnect per change would cost a scan
-                    # and a handshake per robot (seconds on a BOLT), a dozen times a calibration
+                    # and a connect per robot, one robot at a time, a dozen times a calibration
                     speeds = [0] * len(links)
                     for r, link in enumerate(links):
                         link.drive(targets[r], 0)
@@ -75,17 +75,9 @@ def _connect(links: list, link_configs: list) -> None:
 def _show(links: list, patterns: list) -> None:
     """Every link of ``links`` shows its pattern of ``patterns``, all at once; raises once one
     robot has not acknowledged its lights within ``SHOW_TIMEOUT_S``."""
-    shown = [False] * len(links)
-
-    def one(r: int) -> None:
-        shown[r] = links[r].show_identity(patterns[r], SHOW_TIMEOUT_S)
-
-    threads = [threading.Thread(target=one, args=(r,), daemon=True) for r in range(len(links))]
-    for t in threads:
-        t.start()
-    for t in threads:
-        t.join(SHOW_TIMEOUT_S + 1.0)
-    late = [links[r].config.name for r in range(len(links)) if not shown[r]]
+    calls = [lambda r=r: links[r].show_identity(patterns[r], SHOW_TIMEOUT_S) for r in range(len(links))]
+    shown = _at_once(calls, SHOW_TIMEOUT_S + 1.0)
+    late = [link.config.name for link, ok in zip(links, shown) if not ok]
     if late:
         raise DeadlineError(f"robots {late}: new lights not acknowledged within {SHOW_TIMEOUT_S:g} s")
 
@@ -93,9 +85,25 @@ def _show(links: list, patterns: list) -> None:
 def _close(links: list) -> None:
     """Stop and disconnect every link of ``links`` at once (each waits for its robot to
     acknowledge the stop), and empty it."""
-    threads = [threading.Thread(target=link.close, daemon=True) for link in links]
+    # close's own two bounded waits
+    _at_once(
+        [link.close for link in links], max((2 * link.config.close_timeout_s + 1.0 for link in links), default=0.0)
+    )
+    links.clear()
+
+
+def _at_once(calls: list, timeout_s: float) -> list:
+    """Run every call of ``calls`` in a thread of its own and return their results, ``None``
+    for a call still running after ``timeout_s`` (its thread is a daemon, left behind)."""
+    results = [None] * len(calls)
+
+    def one(k: int) -> None:
+        results[k] = calls[k]()
+
+    threads = [threading.Thread(target=one, args=(k,), daemon=True) for k in range(len(calls))]
     for t in threads:
         t.start()
-    for t, link in zip(threads, links):
-        t.join(2 * link.config.close_timeout_s + 1.0)  # close's own two bounded waits
-    links.clear()
+    deadline = time.monotonic() + timeout_s
+    for t in threads:
+        t.join(max(0.0, deadline - time.monotonic()))
+    return results
