@@ -72,6 +72,56 @@ def fast_atan2(y, x):
     return -r if y < 0.0 else r
 
 
+# Cephes' sin and cos (S. Moshier) on |r| <= pi / 4, and pi / 2 in three parts whose first two
+# have few enough bits that k times them is exact for |k| < 2^29 (Cody and Waite's reduction).
+SIN_P = (
+    1.58962301576546568060e-10,
+    -2.50507477628578072866e-8,
+    2.75573136213857245213e-6,
+    -1.98412698295895385996e-4,
+    8.33333333332211858878e-3,
+    -1.66666666666666307295e-1,
+)
+COS_P = (
+    -1.13585365213876817300e-11,
+    2.08757008419747316778e-9,
+    -2.75573141792967388112e-7,
+    2.48015872888517045348e-5,
+    -1.38888888888730564116e-3,
+    4.16666666666665929218e-2,
+)
+PIO2_1 = 1.570796251296997070312
+PIO2_2 = 7.549789415861596353e-8
+PIO2_3 = 5.390302858158119053e-15
+TWO_OVER_PI = 0.63661977236758134308
+
+
+def fast_sincos(x):
+    """``(cos x, sin x)`` within 2e-16 of libm's (``tests/test_sim_speed_kernels.py``) for
+    ``|x| < 1e6`` (a milling heading after millions of turns), with no branch: a loop of it
+    vectorises, where libm's sincos is a call around which the loop spills its registers.
+
+    ``x = k pi / 2 + r``, ``|r| <= pi / 4`` (Cody-Waite), Cephes' polynomials for ``r``, and
+    the quadrant ``k mod 4`` swaps and negates them."""
+    k = math.floor(x * TWO_OVER_PI + 0.5)
+    r = ((x - k * PIO2_1) - k * PIO2_2) - k * PIO2_3
+    z = r * r
+    sin_r = r + r * z * (((((SIN_P[0] * z + SIN_P[1]) * z + SIN_P[2]) * z + SIN_P[3]) * z + SIN_P[4]) * z + SIN_P[5])
+    cos_r = (
+        1.0
+        - 0.5 * z
+        + z * z * (((((COS_P[0] * z + COS_P[1]) * z + COS_P[2]) * z + COS_P[3]) * z + COS_P[4]) * z + COS_P[5])
+    )
+    quadrant = int(k) & 3
+    c = -sin_r if quadrant == 1 else cos_r
+    c = -cos_r if quadrant == 2 else c
+    c = sin_r if quadrant == 3 else c
+    sn = cos_r if quadrant == 1 else sin_r
+    sn = -sin_r if quadrant == 2 else sn
+    sn = -cos_r if quadrant == 3 else sn
+    return c, sn
+
+
 def wrap_near(x):
     """:func:`shared.model.kernels.wrap_angle` of ``x`` in ``(-3 pi, 3 pi)``, the same number,
     with selects instead of branches (vectorises)."""
@@ -177,21 +227,24 @@ def merge_pairs(
     fall_slot = work[2]
     intervals = m - 1
     for i in range(n_obs):
-        for c in range(intervals):
-            if c < i:
-                t = pair_index(c, i, m) * n_runs + b
-                e = 6
-            else:
-                t = pair_index(i, c + 1, m) * n_runs + b
-                e = 0
-            unsorted[0, c] = pairs[e, t]
-            unsorted[1, c] = pairs[e + 1, t]
-            slot_trig[i, c, 0] = pairs[e + 2, t]
-            slot_trig[i, c, 1] = pairs[e + 3, t]
-            slot_trig[i, c, 2] = pairs[e + 4, t]
-            slot_trig[i, c, 3] = pairs[e + 5, t]
-        # Read in disc order above (the branch on c < i is then predictable), handed to the sort
-        # in last step's order here (a gather, no branch).
+        # Read in disc order (the discs below i saw i second, in rows 6-11), handed to the sort
+        # in last step's order below (a gather, no branch).
+        for c in range(i):
+            t = pair_index(c, i, m) * n_runs + b
+            unsorted[0, c] = pairs[6, t]
+            unsorted[1, c] = pairs[7, t]
+            slot_trig[i, c, 0] = pairs[8, t]
+            slot_trig[i, c, 1] = pairs[9, t]
+            slot_trig[i, c, 2] = pairs[10, t]
+            slot_trig[i, c, 3] = pairs[11, t]
+        for c in range(i, intervals):
+            t = pair_index(i, c + 1, m) * n_runs + b
+            unsorted[0, c] = pairs[0, t]
+            unsorted[1, c] = pairs[1, t]
+            slot_trig[i, c, 0] = pairs[2, t]
+            slot_trig[i, c, 1] = pairs[3, t]
+            slot_trig[i, c, 2] = pairs[4, t]
+            slot_trig[i, c, 3] = pairs[5, t]
         for q in range(intervals):
             c = order[i, q]
             rise[i, q] = unsorted[0, c]
@@ -636,8 +689,7 @@ def step_batch(
             if perceives:
                 has_prev[b] = 1
             for i in range(n):
-                c = math.cos(h[i])
-                sn = math.sin(h[i])
+                c, sn = fast_sincos(h[i])
                 head_cos[b, i] = c
                 head_sin[b, i] = sn
                 head_wrap[b, i] = wrap_angle(h[i])
@@ -769,6 +821,7 @@ def step_virtual(
 
 KERNELS = (
     "fast_atan2",
+    "fast_sincos",
     "wrap_near",
     "pair_index",
     "pair_stage",
@@ -779,4 +832,4 @@ KERNELS = (
     "step_batch",
     "step_virtual",
 )
-INLINE = ("fast_atan2", "wrap_near", "pair_index", "sample_metrics")
+INLINE = ("fast_atan2", "fast_sincos", "wrap_near", "pair_index", "sample_metrics")

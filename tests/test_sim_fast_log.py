@@ -1,16 +1,17 @@
 """The simulator's arithmetic (KernelParams.sim_arith): the distance ratio's log by its series
-(shared.model.kernels.log_ratio) and rates as products by 1 / dt (per_time), each within 2 ulp
+(shared.model.kernels.log_ratio, and sine_log_ratio from the half-width sines) and rates as products by 1 / dt (per_time), each within 2 ulp
 of the model core's, compiled and plain alike; the worker's parameters keep the core's exactly."""
 
 from __future__ import annotations
 
+import decimal
 import math
 
 import numpy as np
 
 from shared.compile import compiled
 from shared.model.core import kernel_params
-from shared.model.kernels import log_ratio
+from shared.model.kernels import by_half_sine, log_ratio, sine_log_ratio
 from shared.model.params import ModelParams
 from sim.batch import simulator_params
 
@@ -62,3 +63,31 @@ def test_only_the_simulator_takes_the_series() -> None:
     sim = simulator_params(params)
     assert sim.sim_arith == 1.0
     assert sim._replace(sim_arith=0.0) == kernel_params(params)
+
+
+def _exact_log_ratio(s: float, s_prev: float) -> float:
+    with decimal.localcontext() as ctx:
+        ctx.prec = 50
+        return float((decimal.Decimal(s) / decimal.Decimal(s_prev)).ln())
+
+
+def test_the_sines_log_ratio_is_within_two_ulp_of_the_exact_log_compiled_and_plain() -> None:
+    fast = compiled("shared.model.kernels").sine_log_ratio
+    rng = np.random.default_rng(2)
+    s_prev = np.exp(rng.uniform(-6.0, 0.0, 3000))  # sin(w / 2) of objects from far to touching
+    s = np.minimum(s_prev * _ratios()[: s_prev.size], 1.0)
+    want = np.array([_exact_log_ratio(a, b) for a, b in zip(s, s_prev)])
+    got = np.array([fast(a, b) for a, b in zip(s, s_prev)])
+    assert np.all(np.abs(got - want) <= 2.0 * np.spacing(np.abs(want)))
+    assert all(sine_log_ratio(a, b) == g for a, b, g in zip(s[::37], s_prev[::37], got[::37]))
+    assert fast(0.3, 0.3) == 0.0
+    # log(R_prev / R) for R = a / sin(w / 2): what the divisions it saves would compute
+    assert abs(fast(0.2, 0.25) - log_ratio((1.0 / 0.25) / (1.0 / 0.2), 1.0)) < 1e-15
+
+
+def test_only_distances_from_the_half_sine_take_the_sines_log_ratio() -> None:
+    assert by_half_sine(1.0, 0.0, 0.0)
+    assert not by_half_sine(1.0, 0.0, 1.0)  # R = a / w
+    assert not by_half_sine(math.pi, 0.0, 0.0)  # held at contact distance
+    assert by_half_sine(math.pi + 0.1, 1.0, 0.0)  # the wide formula's R grows again
+    assert not by_half_sine(2.0 * math.pi, 1.0, 0.0)  # a full panorama

@@ -1,5 +1,6 @@
 """The simulator's fast panoramas (sim.kernels: pair_stage, merge_pairs, fast_atan2) against the
-model core's (shared.model.kernels.panoramas): the same objects, to the last ulp or two."""
+model core's (shared.model.kernels.panoramas): the same objects, to the last ulp or two; and its
+heading's cos and sin (fast_sincos) against libm's."""
 
 from __future__ import annotations
 
@@ -25,6 +26,23 @@ def test_fast_atan2_is_within_two_ulp_of_libm() -> None:
     from sim.kernels import fast_atan2
 
     assert fast_atan2(ys[0], xs[0]) == got[0]
+
+
+def test_fast_sincos_is_within_an_ulp_of_one_of_libm_for_any_heading() -> None:
+    k = kernels()
+    rng = np.random.default_rng(1)
+    # headings of a few turns, of a long milling run, of millions of turns; the quadrants' seams
+    xs = np.concatenate(
+        [rng.uniform(-4.0, 4.0, 20000), rng.uniform(-3e3, 3e3, 20000), rng.uniform(-1e6, 1e6, 5000)]
+        + [np.arange(-40, 41) * np.pi / 4, [0.0, -0.0, 1e-300, -1e-12]]
+    )
+    got = np.array([k.fast_sincos(x) for x in xs])
+    assert np.abs(got[:, 0] - np.cos(xs)).max() <= 2.3e-16
+    assert np.abs(got[:, 1] - np.sin(xs)).max() <= 2.3e-16
+    assert np.count_nonzero(got[:, 0] != np.cos(xs)) > 0  # the polynomials ran, not libm
+    from sim.kernels import fast_sincos
+
+    assert fast_sincos(xs[7]) == tuple(got[7])
 
 
 def test_wrap_near_is_wrap_angle_in_its_range() -> None:

@@ -132,21 +132,26 @@ def merge_circular(start, end, slot, m, out_rise, out_fall, rise_slot, fall_slot
     cur_e = end[0]
     slot_s = slot[0]
     slot_e = slot[0]
+    # Without a branch: whether the next interval overlaps is a coin toss, and a mispredicted
+    # branch per interval was most of the simulator's merge (measured). The object being built
+    # is written at k every time, and k moves on when an interval starts a new one (in place,
+    # k < q: interval q is read before anything is written over it).
     for q in range(1, m):
-        if start[q] <= cur_e:
-            if end[q] > cur_e:
-                cur_e = end[q]
-                slot_e = slot[q]
-        else:
-            out_rise[k] = cur_s
-            out_fall[k] = cur_e
-            rise_slot[k] = slot_s
-            fall_slot[k] = slot_e
-            k += 1
-            cur_s = start[q]
-            cur_e = end[q]
-            slot_s = slot[q]
-            slot_e = slot[q]
+        s = start[q]
+        e = end[q]
+        w = slot[q]
+        new = s > cur_e
+        out_rise[k] = cur_s
+        out_fall[k] = cur_e
+        rise_slot[k] = slot_s
+        fall_slot[k] = slot_e
+        k += 1 if new else 0
+        # a new object's end is always beyond the last one's, so one test serves both cases
+        longer = e > cur_e
+        slot_e = w if longer else slot_e
+        cur_e = e if longer else cur_e
+        cur_s = s if new else cur_s
+        slot_s = w if new else slot_s
     out_rise[k] = cur_s
     out_fall[k] = cur_e
     rise_slot[k] = slot_s
@@ -499,6 +504,30 @@ def log_ratio(x, series):
     return math.log(x)
 
 
+def sine_log_ratio(sin_half, sin_half_prev):
+    """``log(R_prev / R) = log(sin_half / sin_half_prev)`` for apparent distances
+    ``R = a / sin(w / 2)`` (the simulator's: :func:`log_ratio`'s series, or libm's log,
+    without the three divisions that make the two distances and their ratio). With
+    ``x = s / s_prev`` the series' ``u = (x - 1) / (x + 1)`` is ``(s - s_prev) / (s + s_prev)``,
+    and ``|x - 1| <= 1 / 16`` is ``|s - s_prev| <= s_prev / 16``; the difference is exact there
+    (Sterbenz)."""
+    d = sin_half - sin_half_prev
+    if abs(d) <= 0.0625 * sin_half_prev:
+        u = d / (sin_half + sin_half_prev)
+        u2 = u * u
+        poly = u2 * (1.0 / 3.0 + u2 * (1.0 / 5.0 + u2 * (1.0 / 7.0 + u2 * (1.0 / 9.0 + u2 * (1.0 / 11.0)))))
+        return 2.0 * (u + u * poly)
+    return math.log(sin_half / sin_half_prev)
+
+
+def by_half_sine(width, wide_formula, inverse_width):
+    """Whether :func:`distance_from_half_sine` gives an object of ``width`` ``a / sin(w / 2)``
+    (not the inverse width, not held at contact distance)."""
+    if inverse_width != 0.0:
+        return False
+    return not (width >= PI and (wide_formula == 0.0 or width >= TWO_PI))
+
+
 def per_time(x, dt, sim_arith):
     """``x / dt``; with ``sim_arith`` (the simulator's) ``x * (1 / dt)``, within an ulp or two of
     it and a product instead of a division (one ``1 / dt`` for a whole loop)."""
@@ -558,10 +587,18 @@ def alignment(rise, fall, k, trig, prev_rise, prev_fall, prev_half_sine, k_prev,
         width = fall[q] - rise[q]
         width_prev = prev_fall[r] - prev_rise[r]
         dist = distance_from_half_sine(width, trig[q, 4], p.wide_formula, p.inverse_width)
-        dist_prev = distance_from_half_sine(width_prev, prev_half_sine[r], p.wide_formula, p.inverse_width)
         flow = per_time(wrap_angle(0.5 * (rise[q] + fall[q]) - 0.5 * (prev_rise[r] + prev_fall[r])), dt, p.sim_arith)
         flow += own
-        div = per_time(log_ratio(dist_prev / dist, p.sim_arith), dt, p.sim_arith)
+        if (
+            p.sim_arith != 0.0
+            and by_half_sine(width, p.wide_formula, p.inverse_width)
+            and by_half_sine(width_prev, p.wide_formula, p.inverse_width)
+        ):
+            # one division instead of a chain of four (the step's longest latency, perf)
+            div = per_time(sine_log_ratio(trig[q, 4], prev_half_sine[r]), dt, p.sim_arith)
+        else:
+            dist_prev = distance_from_half_sine(width_prev, prev_half_sine[r], p.wide_formula, p.inverse_width)
+            div = per_time(log_ratio(dist_prev / dist, p.sim_arith), dt, p.sim_arith)
         term, side = object_alignment(rise, fall, trig, q, dist, flow, div, p)
         total += term
         # a select, not a branch (the sign of div is a coin toss; x - 0.0 is x to the bit)
@@ -833,6 +870,8 @@ KERNELS = (
     "normalise",
     "attraction",
     "log_ratio",
+    "sine_log_ratio",
+    "by_half_sine",
     "per_time",
     "edge_displacement",
     "match_objects",
