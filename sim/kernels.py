@@ -222,7 +222,6 @@ def merge_pairs(
     With ``keep_discs`` (the exact optic flow), ``edge_disc`` ``(n_obs, >= K, 2)`` int also gets
     the disc of each object's rising and falling edge (``-1`` for a full panorama), for
     :func:`exact_edge_rates`; without it ``edge_disc`` is not touched."""
-    slot = work[0]
     rise_slot = work[1]
     fall_slot = work[2]
     intervals = m - 1
@@ -249,11 +248,9 @@ def merge_pairs(
             c = order[i, q]
             rise[i, q] = unsorted[0, c]
             fall[i, q] = unsorted[1, c]
-            slot[q] = c
-        # In place: the merge writes object k only after reading interval q >= k.
-        k = merge_circular(rise[i], fall[i], slot, intervals, rise[i], fall[i], rise_slot, fall_slot)
-        for q in range(intervals):
-            order[i, q] = slot[q]
+        # In place: the merge writes object k only after reading interval q >= k; the sort
+        # leaves this step's order in order[i] for the next.
+        k = merge_circular(rise[i], fall[i], order[i], intervals, rise[i], fall[i], rise_slot, fall_slot)
         count[i] = k
         for q in range(k):
             r = rise_slot[q]
