@@ -222,6 +222,9 @@ class Worker:
     def run(self) -> int:
         if self.cfg.compiled:  # before anyone waits on this process (see warm_up_kernels)
             warm_up_kernels()
+        # The full collection now, before the connect's first watchdog byte: later, a walk of the
+        # heap (26 ms quiet, far longer on a loaded machine) is silence the host agent counts.
+        settle_heap()
         ctx = zmq.Context()
         sec = self.cfg.security
         try:
@@ -242,7 +245,8 @@ class Worker:
                     ControlClient(ctx, self.cfg.control, self.robot, self.cfg.sockets, sec, watch=True) as ctl,
                     PanoramaSubscriber(ctx, self.cfg.data, self.robot, self.cfg.sockets, sec) as sub,
                 ):
-                    settle_heap()
+                    self.feed_watchdog(b".")
+                    settle_heap(collect=False)
                     if self.cfg.fifo_priority:
                         enter_fifo(self.cfg.fifo_priority)
                         self._urgency = FrameUrgency(self.cfg.fifo_priority)

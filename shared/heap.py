@@ -12,11 +12,15 @@ from __future__ import annotations
 import gc
 
 
-def settle_heap() -> int:
+def settle_heap(collect: bool = True) -> int:
     """Collect once, then freeze every surviving object out of future collections.
 
-    Call at the end of a long-running process's set-up, before its loop starts. Returns the
-    number of objects frozen."""
-    gc.collect()
+    Call at the end of a long-running process's set-up, before its loop starts. A process
+    watched for silence (a fleet worker) collects early, before anything counts its pauses,
+    and at the end only freezes what set-up added (``collect=False``: no walk of the heap,
+    microseconds; the little garbage set-up left is frozen with it). Returns the number of
+    objects frozen."""
+    if collect:
+        gc.collect()
     gc.freeze()
     return gc.get_freeze_count()

@@ -53,7 +53,10 @@ def fleet_file(
             ],
         },
         "limits": {"camera_host": 5},
-        "agent": {"health_ivl_s": 0.2},
+        # A worker starved of the shared 2 cores for 250 ms is not hung (the watchdog's own tests
+        # are the fault scenarios'): killed, its link held by the world standing in for a relay,
+        # it would be lost to the run (seen once: a starting worker killed 288 ms silent).
+        "agent": {"health_ivl_s": 0.2, "watchdog_s": 3.0},
         "hosts": [
             {**h, "adapters": [{"name": "emu0", "relay": relay}], "python": f"env PYTHONPATH={ROOT} {sys.executable}"}
             for h in hosts

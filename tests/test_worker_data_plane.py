@@ -14,6 +14,7 @@ import msgpack
 import numpy as np
 import pytest
 
+import pyrobot.worker as worker_module
 from pyrobot.link import LinkStats
 from pyrobot.rules import NS
 from pyrobot.worker import Worker, WorkerConfig
@@ -36,6 +37,8 @@ from shared.wire import (
     encode_panorama,
     topic,
 )
+
+from loophelp import free_port
 
 MS = 1_000_000
 ROBOT = 3
@@ -431,3 +434,46 @@ def test_repeated_stops_do_not_hold_the_loop(bench: Bench) -> None:
     assert sum(bench.link.waits) == bench.link.waits[0]
     acks = [m for m in bench.sink.sent if type(m).__name__ == "StopAck"]
     assert len(acks) == 256 and not any(a.delivered for a in acks)
+
+
+class ConnectingLink(RecordingLink):
+    """A link whose connect reports progress once, as SpheroLink's connect loop does."""
+
+    def connect(self, timeout_s=None, abort=None) -> None:
+        if abort is not None:
+            abort()
+
+
+def test_the_worker_walks_its_heap_before_its_watchdog_counts(monkeypatch) -> None:
+    """The host agent counts a worker's silence from its first watchdog byte (the connect's),
+    and a full collection is silence: a loaded machine once stretched one past the agent's
+    250 ms and a starting worker was killed. The worker collects before it connects, and after
+    its set-up only freezes (no walk of the heap), feeding the watchdog first."""
+    read_end, write_end = os.pipe()
+    os.set_blocking(read_end, False)
+    fed = bytearray()
+    calls = []
+
+    def drain() -> None:
+        try:
+            fed.extend(os.read(read_end, 65536))
+        except BlockingIOError:
+            pass
+
+    cfg = WorkerConfig(robot=ROBOT, control=f"tcp://127.0.0.1:{free_port()}", data=f"tcp://127.0.0.1:{free_port()}")
+    worker = Worker(cfg, link=ConnectingLink(FakeClock()), watchdog_fd=write_end)
+
+    def settle(collect: bool = True) -> int:
+        drain()
+        calls.append((collect, bytes(fed)))
+        if fed:
+            worker.request_shutdown()  # connected and set up: the loop need not run
+        return 0
+
+    monkeypatch.setattr(worker_module, "settle_heap", settle)
+    try:
+        assert worker.run() == 0
+    finally:
+        os.close(read_end)
+        os.close(write_end)
+    assert calls == [(True, b""), (False, b"..")]  # the connect's byte, then set-up's
