@@ -204,6 +204,18 @@ def pair_index(i, j, m):
     return i * (m - 1) - (i * (i - 1)) // 2 + (j - i - 1)
 
 
+def read_interval(pairs, t, e, unsorted, slot_trig, c):
+    """Interval ``c`` of an observer from :func:`pair_stage`'s column ``t``, rows ``e`` to
+    ``e + 5`` (``e = 0``: the pair's first disc's view, ``6``: its second's): its rise and fall
+    to ``unsorted[:, c]``, its edges' cos and sin to ``slot_trig[c]``."""
+    unsorted[0, c] = pairs[e, t]
+    unsorted[1, c] = pairs[e + 1, t]
+    slot_trig[c, 0] = pairs[e + 2, t]
+    slot_trig[c, 1] = pairs[e + 3, t]
+    slot_trig[c, 2] = pairs[e + 4, t]
+    slot_trig[c, 3] = pairs[e + 5, t]
+
+
 def merge_pairs(
     pairs, b, n_runs, n_obs, m, rise, fall, count, slot_trig, edge_trig, work, order, unsorted, keep_discs, edge_disc
 ):
@@ -229,21 +241,9 @@ def merge_pairs(
         # Read in disc order (the discs below i saw i second, in rows 6-11), handed to the sort
         # in last step's order below (a gather, no branch).
         for c in range(i):
-            t = pair_index(c, i, m) * n_runs + b
-            unsorted[0, c] = pairs[6, t]
-            unsorted[1, c] = pairs[7, t]
-            slot_trig[i, c, 0] = pairs[8, t]
-            slot_trig[i, c, 1] = pairs[9, t]
-            slot_trig[i, c, 2] = pairs[10, t]
-            slot_trig[i, c, 3] = pairs[11, t]
+            read_interval(pairs, pair_index(c, i, m) * n_runs + b, 6, unsorted, slot_trig[i], c)
         for c in range(i, intervals):
-            t = pair_index(i, c + 1, m) * n_runs + b
-            unsorted[0, c] = pairs[0, t]
-            unsorted[1, c] = pairs[1, t]
-            slot_trig[i, c, 0] = pairs[2, t]
-            slot_trig[i, c, 1] = pairs[3, t]
-            slot_trig[i, c, 2] = pairs[4, t]
-            slot_trig[i, c, 3] = pairs[5, t]
+            read_interval(pairs, pair_index(i, c + 1, m) * n_runs + b, 0, unsorted, slot_trig[i], c)
         for q in range(intervals):
             c = order[i, q]
             rise[i, q] = unsorted[0, c]
@@ -822,6 +822,7 @@ KERNELS = (
     "wrap_near",
     "pair_index",
     "pair_stage",
+    "read_interval",
     "merge_pairs",
     "exact_edge_rates",
     "sample_metrics",
@@ -829,4 +830,4 @@ KERNELS = (
     "step_batch",
     "step_virtual",
 )
-INLINE = ("fast_atan2", "fast_sincos", "wrap_near", "pair_index", "sample_metrics")
+INLINE = ("fast_atan2", "fast_sincos", "wrap_near", "pair_index", "read_interval", "sample_metrics")
