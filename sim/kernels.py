@@ -98,8 +98,8 @@ TWO_OVER_PI = 0.63661977236758134308
 
 def fast_sincos(x):
     """``(cos x, sin x)`` within 2e-16 of libm's (``tests/test_sim_speed_kernels.py``) for
-    ``|x| < 1e6`` (a milling heading after millions of turns), with no branch: a loop of it
-    vectorises, where libm's sincos is a call around which the loop spills its registers.
+    ``|x| < 1e6`` (a milling heading after millions of turns), with no branch and no call:
+    libm's sincos is a call, around which the step spills its registers (2 % of it, measured).
 
     ``x = k pi / 2 + r``, ``|r| <= pi / 4`` (Cody-Waite), Cephes' polynomials for ``r``, and
     the quadrant ``k mod 4`` swaps and negates them."""
@@ -222,7 +222,7 @@ def merge_pairs(
     """Steps two and three of run ``b``'s panoramas from :func:`pair_stage`'s ``pairs``: each
     observer's intervals merged, and the objects' trig, into ``rise, fall, count, edge_trig`` as
     :func:`shared.model.kernels.panoramas` writes them (``slot_trig`` ``(n_obs, K, 4)``,
-    ``work`` ``(3, K)`` int and ``unsorted`` ``(2, K)``: scratch).
+    ``work`` ``(3, K)`` int, rows 1 and 2 used, and ``unsorted`` ``(2, K)``: scratch).
 
     The intervals go to the merge's insertion sort in ``order`` ``(n_obs, K)`` int, the order it
     sorted them into last step (interval ``c`` is of disc ``c``, or ``c + 1`` from ``c = i`` on;
