@@ -71,14 +71,19 @@ def _exact_log_ratio(s: float, s_prev: float) -> float:
         return float((decimal.Decimal(s) / decimal.Decimal(s_prev)).ln())
 
 
-def test_the_sines_log_ratio_is_within_two_ulp_of_the_exact_log_compiled_and_plain() -> None:
+def test_the_sines_log_ratio_is_its_series_within_two_ulp_or_libms_log_compiled_and_plain() -> None:
     fast = compiled("shared.model.kernels").sine_log_ratio
     rng = np.random.default_rng(2)
     s_prev = np.exp(rng.uniform(-6.0, 0.0, 3000))  # sin(w / 2) of objects from far to touching
-    s = np.minimum(s_prev * _ratios()[: s_prev.size], 1.0)
-    want = np.array([_exact_log_ratio(a, b) for a, b in zip(s, s_prev)])
+    s = np.minimum(s_prev * rng.choice(_ratios(), s_prev.size), 1.0)
     got = np.array([fast(a, b) for a, b in zip(s, s_prev)])
-    assert np.all(np.abs(got - want) <= 2.0 * np.spacing(np.abs(want)))
+    # both of its ways ran: the series within 2 ulp of the exact log, and beyond it (a merge, a
+    # wide object) libm's log of the ratio, to the bit
+    near = np.abs(s - s_prev) <= 0.0625 * s_prev
+    assert 0 < np.count_nonzero(near) < s.size
+    want = np.array([_exact_log_ratio(a, b) for a, b in zip(s[near], s_prev[near])])
+    assert np.all(np.abs(got[near] - want) <= 2.0 * np.spacing(np.abs(want)))
+    assert all(g == math.log(a / b) for a, b, g in zip(s[~near], s_prev[~near], got[~near]))
     assert all(sine_log_ratio(a, b) == g for a, b, g in zip(s[::37], s_prev[::37], got[::37]))
     assert fast(0.3, 0.3) == 0.0
     # log(R_prev / R) for R = a / sin(w / 2): what the divisions it saves would compute

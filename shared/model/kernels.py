@@ -340,6 +340,18 @@ def distance_over_radius(width, wide_formula):
     return distance_from_half_sine(width, math.sin(0.5 * width), wide_formula, 0.0)
 
 
+def held_at_contact(width, wide_formula):
+    """Whether an object of ``width`` is taken at contact distance, ``R = a``: a full panorama,
+    or wider than ``pi`` unless ``wide_formula`` (see :func:`distance_over_radius`)."""
+    return width >= PI and (wide_formula == 0.0 or width >= TWO_PI)
+
+
+def by_half_sine(width, wide_formula, inverse_width):
+    """Whether :func:`distance_from_half_sine` gives an object of ``width`` ``a / sin(w / 2)``
+    (not the inverse width, not held at contact distance)."""
+    return inverse_width == 0.0 and not held_at_contact(width, wide_formula)
+
+
 def distance_from_half_sine(width, sin_half, wide_formula, inverse_width):
     """:func:`distance_over_radius` given ``sin(width / 2)`` already computed; with
     ``inverse_width != 0`` the ``neighbour_distance = "inverse_width"`` reading instead,
@@ -347,7 +359,7 @@ def distance_from_half_sine(width, sin_half, wide_formula, inverse_width):
     ``width = pi / 10``, under 1 for an object wider than a radian)."""
     if inverse_width != 0.0:
         return 1.0 / width
-    if width >= PI and (wide_formula == 0.0 or width >= TWO_PI):
+    if held_at_contact(width, wide_formula):
         return 1.0
     return 1.0 / sin_half
 
@@ -520,14 +532,6 @@ def sine_log_ratio(sin_half, sin_half_prev):
     return math.log(sin_half / sin_half_prev)
 
 
-def by_half_sine(width, wide_formula, inverse_width):
-    """Whether :func:`distance_from_half_sine` gives an object of ``width`` ``a / sin(w / 2)``
-    (not the inverse width, not held at contact distance)."""
-    if inverse_width != 0.0:
-        return False
-    return not (width >= PI and (wide_formula == 0.0 or width >= TWO_PI))
-
-
 def per_time(x, dt, sim_arith):
     """``x / dt``; with ``sim_arith`` (the simulator's) ``x * (1 / dt)``, within an ulp or two of
     it and a product instead of a division (one ``1 / dt`` for a whole loop)."""
@@ -613,7 +617,7 @@ def exact_divergence(width, sin_half, width_rate, wide_formula, inverse_width):
     ``w' / w`` for ``R = a / w``, and 0 where ``R`` is held at contact distance."""
     if inverse_width != 0.0:
         return width_rate / width
-    if width >= PI and (wide_formula == 0.0 or width >= TWO_PI):
+    if held_at_contact(width, wide_formula):
         return 0.0
     return 0.5 * width_rate * math.cos(0.5 * width) / sin_half
 
@@ -859,6 +863,8 @@ KERNELS = (
     "panoramas",
     "anchor_interval",
     "anchor_intervals",
+    "held_at_contact",
+    "by_half_sine",
     "distance_from_half_sine",
     "distance_over_radius",
     "int_sin_b_trig",
@@ -871,7 +877,6 @@ KERNELS = (
     "attraction",
     "log_ratio",
     "sine_log_ratio",
-    "by_half_sine",
     "per_time",
     "edge_displacement",
     "match_objects",
