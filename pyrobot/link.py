@@ -134,7 +134,9 @@ class LinkConfig:
     backoff_initial_s: float = setting(0.2, lo=0.01, hi=60.0)
     backoff_max_s: float = setting(5.0, lo=0.01, hi=600.0)
     command_interval_s: float = setting(COMMAND_INTERVAL_S, lo=0.0, hi=1.0)
-    close_timeout_s: float = setting(2.0, lo=0.05, hi=60.0)
+    close_timeout_s: float = setting(
+        2.0, lo=0.05, hi=60.0, doc="how long close() waits for its stop, through a reconnect if the link is down"
+    )
     keepalive_s: float = setting(10.0, lo=0.1, hi=600.0, doc="wake a robot nothing was sent to for this long")
     battery_period_s: float = setting(30.0, lo=0.5, hi=3600.0, doc="how often the battery state is read")
     wake_retry_s: float = setting(2.0, lo=0.0, hi=60.0, doc="how long a robot may answer 'not ready' after a wake")
@@ -574,13 +576,18 @@ class SpheroLink:
             return True
 
     def close(self) -> None:
-        """Stop the robot (bounded wait for its acknowledgement), then disconnect."""
+        """Stop the robot (bounded wait for its acknowledgement), then disconnect.
+
+        The wait covers a link that is down and reconnecting too: a robot whose link dropped
+        may keep rolling its last command (whether a BOLT stops when its link drops is not
+        known), and the stop is the last chance to stop it. A link that never connected sent
+        nothing, so it does not wait."""
         with self._cond:
             self._closing = True
             self._stop_wanted = True
             ticket = self._post(self._last_heading, 0, force=True)
             self._cond.notify_all()
-        if self._started and self._toy is not None:
+        if self._started and self._connected_once.is_set():
             self.wait_delivered(ticket, self.config.close_timeout_s)
         self._cancel.set()
         with self._cond:
@@ -695,7 +702,7 @@ class SpheroLink:
                     self._state = "down"
                     if isinstance(exc, RobotError):
                         self._robot_error(exc)
-                    if self._back_off(started + backoff, exc):
+                    if self._back_off(started, backoff, exc):
                         break
                     backoff = min(backoff * 2, self.config.backoff_max_s)
                 continue
@@ -738,20 +745,24 @@ class SpheroLink:
                 self._drop(cmd)
         self._teardown()
 
-    def _back_off(self, until: float, exc: Exception) -> bool:
-        """Wait before the next connect attempt, until ``until`` (monotonic s); True when closed.
+    def _back_off(self, started: float, backoff: float, exc: Exception) -> bool:
+        """Wait before the next connect attempt, ``backoff`` s from ``started`` (monotonic s, the
+        failed attempt's start); True when closed.
 
         The backoff counts from the start of the failed attempt: one that failed slowly (a
         scan that found nothing for ``scan_timeout_s``) has waited already. When the relay
         itself could not be reached, it is probed every ``backoff_initial_s`` meanwhile and
         the next attempt starts as soon as it accepts: a restarted relay is used at once, not
-        a grown backoff later."""
+        a grown backoff later. Once the link is closing, a stop is owed: the backoff is the
+        shortest, ``backoff_initial_s``, not the grown one (the wait is in steps of it, so a
+        close during a long backoff is noticed)."""
         probe = isinstance(exc, _RelayUnreachable)
+        step = self.config.backoff_initial_s
         while True:
-            remaining = until - time.monotonic()
+            remaining = started + (step if self._closing else backoff) - time.monotonic()
             if remaining <= 0:
                 return self._cancel.is_set()
-            if self._cancel.wait(min(remaining, self.config.backoff_initial_s) if probe else remaining):
+            if self._cancel.wait(min(remaining, step)):
                 return True
             if probe and self._relay_reachable():
                 return self._cancel.is_set()
