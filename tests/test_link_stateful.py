@@ -1,6 +1,7 @@
 """A stateful property test of the robot link's mailbox and sender (:class:`pyrobot.link.SpheroLink`).
 
-Hypothesis drives one real link, with spherov2's BOLT client on bleak's real front end, against
+Hypothesis drives one real link, with spherov2's BOLT client on bleak's real front end (and,
+in :class:`RelayLinkMachine`, on spherov2's TCP adapter through the project's relay), against
 an emulated BOLT (:mod:`sim.world.bleak_backend`, packets as the firmware answers them) with
 random sequences of drive commands, stops, the robot falling silent (it receives nothing and
 answers nothing) and coming back, its side dropping the link, the robot going out of range
@@ -27,6 +28,7 @@ allow; so the module is not a ``rig`` module, and runs beside the others.
 
 from __future__ import annotations
 
+import tempfile
 import time
 
 import pytest
@@ -40,6 +42,7 @@ from hypothesis.stateful import (
     rule,
     run_state_machine_as_test,
 )
+from test_relay import RunningRelay
 
 from pyrobot.link import LinkConfig, SpheroLink
 from sim.world.bleak_backend import EmulatedRadio
@@ -65,14 +68,18 @@ class RecordingBolt(EmulatedBolt):
 
 
 class LinkMachine(RuleBasedStateMachine):
+    """The robot link on bleak (the worker's own adapter)."""
+
+    # a stop the link was not given (the relay's, when a client is gone) is allowed: a stop
+    # is always safe; the direct link sends only what it is given
+    foreign_stops = False
+
     def __init__(self, close_timeout_s: float = LIVENESS_S) -> None:
         super().__init__()
         self.bolt = RecordingBolt(0, "SB-E000", "EM:00:00:00:00:00", 0, 0)
         self.radio = EmulatedRadio([self.bolt])
-        config = LinkConfig(
-            transport="bleak",
+        timing = dict(
             name="SB-E000",
-            bt_adapter=f"hci-stateful-{id(self)}",
             ack_timeout_s=0.2,
             max_ack_timeouts=2,
             backoff_initial_s=0.02,
@@ -82,7 +89,7 @@ class LinkMachine(RuleBasedStateMachine):
             command_interval_s=0.0,
             close_timeout_s=close_timeout_s,
         )
-        self.link = SpheroLink(config, bleak_backends=self.radio.backends)
+        self.link = self.open_link(timing)
         self.link.connect(timeout_s=LIVENESS_S)
         # what the link was given, ticket -> (heading, speed); ticket 0: nothing yet
         self.posted: dict[int, tuple[int, int]] = {}
@@ -97,6 +104,10 @@ class LinkMachine(RuleBasedStateMachine):
     def robot_kind(self, stop_on_disconnect: bool) -> None:
         # whether a BOLT stops when its link drops is not known: both kinds
         self.radio.stop_on_disconnect = stop_on_disconnect
+
+    def open_link(self, timing: dict) -> SpheroLink:
+        config = LinkConfig(transport="bleak", bt_adapter=f"hci-stateful-{id(self)}", **timing)
+        return SpheroLink(config, bleak_backends=self.radio.backends)
 
     def teardown(self) -> None:
         if not self.closed:
@@ -119,6 +130,8 @@ class LinkMachine(RuleBasedStateMachine):
             by_command.setdefault(self.posted[t], []).append(t)
         for command in executed:
             later = [t for t in by_command.get(command, []) if t >= floor]
+            if not later and self.foreign_stops and command[1] == 0:
+                continue
             assert later, f"executed {command} after ticket {floor}: posted {self.posted}, executed {executed}"
             floor = later[0]
             tickets.append(floor)
@@ -238,7 +251,12 @@ class LinkMachine(RuleBasedStateMachine):
         else:
             self.link.drive(self.heading, speed)
         assert self.link.wait_delivered(self.newest + 1, 0.0) is False
-        assert self.executed() == self.at_close
+        self.nothing_since_close()
+
+    def nothing_since_close(self) -> None:
+        later = self.executed()[len(self.at_close) :]
+        assert self.executed()[: len(self.at_close)] == self.at_close
+        assert all(self.foreign_stops and speed == 0 for _, speed in later), later
 
     # -- invariants --------------------------------------------------------------------------------
 
@@ -256,13 +274,45 @@ class LinkMachine(RuleBasedStateMachine):
 MACHINE_SETTINGS = dict(deadline=None, stateful_step_count=20, suppress_health_check=[HealthCheck.too_slow])
 
 
+class RelayLinkMachine(LinkMachine):
+    """The same link over TCP to the project's relay (``flock relay``, :mod:`pyrobot.relay`)
+    in front of the emulated BOLT: spherov2's ``TCPAdapter`` on the worker's side, bleak's
+    front end on the relay's. The relay stops a robot whose client is gone (a dropped or
+    closed link), so a stop the link was not given may appear."""
+
+    foreign_stops = True
+
+    def open_link(self, timing: dict) -> SpheroLink:
+        self.lock_dir = tempfile.TemporaryDirectory()
+        self.relay = RunningRelay(self.radio, self.lock_dir.name).__enter__()
+        config = LinkConfig(
+            transport="tcp", tcp_host="127.0.0.1", tcp_port=self.relay.port, bt_adapter=f"client-{id(self)}", **timing
+        )
+        return SpheroLink(config)
+
+    def teardown(self) -> None:
+        try:
+            super().teardown()
+        finally:
+            self.relay.__exit__(None, None, None)
+            self.lock_dir.cleanup()
+
+
 def test_link_state_machine() -> None:
     run_state_machine_as_test(LinkMachine, settings=settings(max_examples=25, **MACHINE_SETTINGS))
 
 
+# spherov2's TCPAdapter's reading thread dies with its connection when the relay drops it: expected
+@pytest.mark.filterwarnings("ignore::pytest.PytestUnhandledThreadExceptionWarning")
+def test_link_state_machine_through_the_relay() -> None:
+    run_state_machine_as_test(RelayLinkMachine, settings=settings(max_examples=15, **MACHINE_SETTINGS))
+
+
 @pytest.mark.slow
-def test_link_state_machine_long() -> None:
-    run_state_machine_as_test(LinkMachine, settings=settings(max_examples=400, **MACHINE_SETTINGS))
+@pytest.mark.filterwarnings("ignore::pytest.PytestUnhandledThreadExceptionWarning")
+@pytest.mark.parametrize("machine", [LinkMachine, RelayLinkMachine], ids=["bleak", "relay"])
+def test_link_state_machine_long(machine) -> None:
+    run_state_machine_as_test(machine, settings=settings(max_examples=400, **MACHINE_SETTINGS))
 
 
 def test_the_recorder_sees_what_spherov2_sends() -> None:
@@ -317,8 +367,9 @@ def test_a_close_out_of_range_gives_up_and_sends_nothing_later() -> None:
         machine.link.drive(5, 40)
         machine.link.stop()
         deadline = time.monotonic() + 1.0
+        machine.at_close = executed
         while time.monotonic() < deadline:  # a second in which a live sender would have sent
-            assert machine.executed() == executed
+            machine.nothing_since_close()
             time.sleep(0.05)
         with machine.radio.lock:
             assert not machine.bolt.connected
