@@ -29,6 +29,7 @@ allow; so the module is not a ``rig`` module, and runs beside the others.
 from __future__ import annotations
 
 import tempfile
+import threading
 import time
 
 import pytest
@@ -375,3 +376,20 @@ def test_a_close_out_of_range_gives_up_and_sends_nothing_later() -> None:
             assert not machine.bolt.connected
     finally:
         machine.teardown()
+
+
+def test_a_link_that_starts_closing_during_a_long_backoff_retries_at_once() -> None:
+    """The other half of the close through a reconnect: a backoff grown long (here 600 s) is
+    cut to ``backoff_initial_s`` once the link is closing, also when the close comes while it
+    waits, so the stop is not held behind it (the deadline is far below the grown backoff)."""
+    config = LinkConfig(transport="bleak", name="SB-E000", backoff_initial_s=0.01, backoff_max_s=600.0)
+    link = SpheroLink(config, bleak_backends=EmulatedRadio([]).backends)
+    results: list[bool] = []
+    waiter = threading.Thread(target=lambda: results.append(link._back_off(time.monotonic(), 600.0, OSError("down"))))
+    waiter.start()
+    with link._cond:
+        link._closing = True  # what close() sets first
+    waiter.join(LIVENESS_S)
+    assert results == [False]  # not cancelled: try to connect again, the stop is owed
+    link._cancel.set()
+    assert link._back_off(time.monotonic(), 600.0, OSError("down")) is True  # cancelled: give up
