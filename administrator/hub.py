@@ -156,7 +156,7 @@ class WorkerRecord:
     pid: int
     host: str
     session: int
-    state: str = "hello"  # hello -> ready -> (lost <-> ready) -> gone
+    state: str = "hello"  # hello -> ready -> gone, and hello or ready -> lost -> back to it
     last_heard_ns: int = 0
     worker_state: int = 1  # the STATE_* code it last reported
     reason: str = "unconfigured"  # the stop rule it last reported holding ("ok": none)
@@ -166,6 +166,7 @@ class WorkerRecord:
     telemetry: Telemetry | None = None
     stop_acked: bool = False
     lost_count: int = 0
+    lost_from: str = "ready"  # the state it was lost from, which it returns to when heard again
     silences_ms: list[float] = field(default_factory=list)  # the silences after which it came back
     admin_silent_count: int = 0  # how often it reported that it could not hear the administrator
 
@@ -268,7 +269,12 @@ class ControlServer:
         now = clock()
         self._next_hb = now
         self._next_enable = now
-        self._stopped = False
+        # What this epoch's administrator decided per robot, kept beyond any one worker process
+        # (a restarted worker is a new record): robots withheld from driving, and STOPs latched
+        # (robot -> reason; None: every robot, with _stop_all_reason).
+        self._withheld: set[int] = set()
+        self._stops: dict[int, str] = {}
+        self._stop_all_reason: str | None = None
         self._last_tick_ns = now  # the end of this process's last look at the clock in service()
         self._wake_ns = -(1 << 62)  # the last wake from a stall (none yet: a worker is judged from its HELLO)
         self._last_stall_ns = -(1 << 62)
@@ -325,6 +331,11 @@ class ControlServer:
 
     def _config(self, rec: WorkerRecord) -> None:
         self._send(rec.identity, Config(self.epoch, self.settings_sent, self.clock()))
+        # a STOP of this epoch goes with every CONFIG: a worker process that started (or lost
+        # its CONFIG) after the STOP was sent holds it too
+        reason = self._stops.get(rec.robot, self._stop_all_reason)
+        if reason is not None:
+            self._send(rec.identity, Stop(self.epoch, reason[:64]))
 
     # -- liveness -----------------------------------------------------------------------------
 
@@ -379,14 +390,26 @@ class ControlServer:
 
     def set_enabled(self, robot: int, enabled: bool) -> None:
         """Withhold (or grant again) one robot's permission to drive; it stops when its lease
-        lapses, within ``enable_lease_s``."""
+        lapses, within ``enable_lease_s``. Kept for the robot, not its worker process: a worker
+        that joins or restarts later is withheld too."""
+        if enabled:
+            self._withheld.discard(robot)
+        else:
+            self._withheld.add(robot)
         if robot in self.workers:
             self.workers[robot].enabled = enabled
 
     def stop(self, robots: Iterable[int] | None = None, reason: str = "stop") -> None:
-        """Send STOP (latched for this epoch) to ``robots`` (default all known)."""
-        targets = self.workers.keys() if robots is None else robots
-        for r in list(targets):
+        """Send STOP (latched for this epoch) to ``robots`` (default all, known or not yet);
+        a worker process that says HELLO later, a restarted one included, gets it with its CONFIG."""
+        if robots is None:
+            self._stop_all_reason = reason
+            targets = list(self.workers)
+        else:
+            targets = list(robots)
+            for r in targets:
+                self._stops[r] = reason
+        for r in targets:
             rec = self.workers.get(r)
             if rec is not None:
                 rec.stop_acked = False
@@ -480,7 +503,15 @@ class ControlServer:
         rec = self.workers.get(robot)
         if isinstance(msg, Hello):
             if rec is None or rec.session != msg.session or rec.state == "gone":
-                rec = WorkerRecord(robot, identity, msg.pid, msg.host, msg.session, last_heard_ns=now)
+                rec = WorkerRecord(
+                    robot,
+                    identity,
+                    msg.pid,
+                    msg.host,
+                    msg.session,
+                    last_heard_ns=now,
+                    enabled=robot not in self._withheld,
+                )
                 self.workers[robot] = rec
             rec.last_heard_ns = now
             if rec.state == "lost":
@@ -494,7 +525,9 @@ class ControlServer:
         silent_ns = now - rec.last_heard_ns
         rec.last_heard_ns = now
         if rec.state == "lost" and not isinstance(msg, Bye):
-            rec.state = "ready"
+            # back where it was: one lost before it acknowledged this epoch's CONFIG is still
+            # owed it (and gets no lease) until it does
+            rec.state = rec.lost_from
             events.append(Event("returned", robot, rec, now))
             self._returned(rec, silent_ns, now, events)
         if isinstance(msg, ConfigAck):
@@ -580,6 +613,7 @@ class ControlServer:
         silence = self.silence_ns
         for rec in self.workers.values():
             if rec.state in ("hello", "ready") and now - rec.last_heard_ns > silence and awake > silence:
+                rec.lost_from = rec.state
                 rec.state = "lost"
                 rec.lost_count += 1
                 events.append(Event("lost", rec.robot, rec, now))
