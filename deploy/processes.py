@@ -10,8 +10,10 @@ from __future__ import annotations
 
 import json
 import os
+import random
 import selectors
 import signal
+import socket
 import subprocess
 import sys
 import time
@@ -21,6 +23,34 @@ from pathlib import Path
 from shared.errors import DeadlineError, HardwareError
 
 ROOT = Path(__file__).resolve().parents[1]
+# Where free_port looks: below the kernel's ephemeral range (Linux's default 32768-60999), which
+# no connect() or bind to port 0 anywhere on the host is handed.
+PORTS_BELOW_EPHEMERAL = (10000, 32768)
+
+
+def free_port(host: str = "127.0.0.1") -> int:
+    """A TCP port on ``host`` that was free a moment ago, for a process that must be told its
+    port before it binds (a lab's fleet file). Chosen at random below the kernel's ephemeral
+    range: a port taken from that range (``bind(0)``) can be handed to any other socket's
+    ``connect()`` or ``bind(0)`` between this choice and the bind, which the whole test suite
+    (loopback, random ports) made happen; below it only another explicit choice can."""
+    lo, hi = PORTS_BELOW_EPHEMERAL
+    try:
+        hi = min(hi, int(Path("/proc/sys/net/ipv4/ip_local_port_range").read_text().split()[0]))
+    except (OSError, ValueError, IndexError):
+        pass
+    chooser = random.SystemRandom()  # not the science's randomness: no seed wanted
+    for _ in range(64) if hi - lo >= 1000 else ():
+        port = chooser.randrange(lo, hi)
+        with socket.socket() as s:
+            try:
+                s.bind((host, port))
+            except OSError:
+                continue  # in use
+            return port
+    with socket.socket() as s:  # an ephemeral range that leaves no room below it: take the kernel's
+        s.bind((host, 0))
+        return s.getsockname()[1]
 
 
 @dataclass

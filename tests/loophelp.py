@@ -6,20 +6,11 @@ Nothing here sleeps to "let things connect": every wait polls a condition with a
 from __future__ import annotations
 
 import contextlib
-import socket
 import time
 from collections.abc import Callable, Iterator
 
 from deploy.processes import Child, flock_argv, spawn, stop
 from sim.world.client import WorldClient
-
-
-def free_port() -> int:
-    """A TCP port on loopback that was free a moment ago (for a process that must be told its
-    port before it binds)."""
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def wait_for(

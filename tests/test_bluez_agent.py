@@ -14,8 +14,9 @@ import sys
 import threading
 import time
 
+from deploy.processes import free_port
+
 from bluezhelp import ADDRESS, StandInBluez, connected_bolt, needs_dbus
-from loophelp import free_port
 
 pytestmark = needs_dbus
 

@@ -21,13 +21,14 @@ from administrator.pipeline import Administrator
 from deploy.calibrate.delay import measure_delay_fleet, measure_delay_sim
 from deploy.calibrate.record import emulated_recorder
 from deploy.fleet.plan import load_fleet
+from deploy.processes import free_port
 from deploy.run.config import read_run_config
 from deploy.run.log import LogReader
 from deploy.run.replay import replay
 from deploy.run.report import load_run
 
 from clihelp import flock
-from loophelp import free_port, world_process
+from loophelp import world_process
 
 ROOT = Path(__file__).resolve().parents[1]
 pytestmark = [pytest.mark.rig, pytest.mark.alone]  # realtime calibrations against the wall clock

@@ -18,8 +18,10 @@ from pathlib import Path
 import pytest
 import tomli_w
 
+from deploy.processes import free_port
+
 from clihelp import flock, flock_child
-from loophelp import free_port, wait_for, world_process
+from loophelp import wait_for, world_process
 
 pytestmark = [pytest.mark.rig, pytest.mark.alone]
 

@@ -26,13 +26,14 @@ import tomli_w
 
 from deploy.fleet.plan import load_fleet
 from deploy.fleet.run import run_fleet_copy
+from deploy.processes import free_port
 from deploy.run.config import read_run_config
 from deploy.run.log import LogReader
 from deploy.run.report import load_run, write_outputs
 from shared.wire import STATE_DRIVING
 
 from clihelp import flock
-from loophelp import free_port, wait_for, world_process
+from loophelp import wait_for, world_process
 
 pytestmark = pytest.mark.rig
 

@@ -311,10 +311,8 @@ def test_the_fleet_administrators_live_view_shows_the_world_and_stops_it(tmp_pat
 
     import tomli_w
 
-    from deploy.processes import flock_argv, spawn, stop
+    from deploy.processes import flock_argv, free_port, spawn, stop
     from sim.world.client import WorldClient
-
-    from loophelp import free_port
 
     world = spawn(flock_argv("world", "--robots", "3", "--clock", "realtime"), ready=True, timeout_s=30)
     admin = None

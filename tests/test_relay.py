@@ -229,7 +229,7 @@ def test_a_refused_write_fails_the_link_at_once_not_after_acknowledgement_timeou
 
 
 def test_a_restarted_relay_is_used_at_once_not_after_the_grown_backoff(tmp_path) -> None:
-    from deploy.fleet.lab import free_port
+    from deploy.processes import free_port
 
     port = free_port()
     radio = EmulatedRadio(bolts(1))

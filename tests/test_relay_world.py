@@ -24,7 +24,7 @@ import time
 
 import pytest
 
-from deploy.fleet.lab import free_port
+from deploy.processes import free_port
 from pyrobot.link import LinkConfig, SpheroLink
 from sim.world.bleak_backend import WorldRadio
 

@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 
 import pyrobot.worker as worker_module
+from deploy.processes import free_port
 from pyrobot.link import LinkStats
 from pyrobot.rules import NS
 from pyrobot.worker import Worker, WorkerConfig
@@ -37,8 +38,6 @@ from shared.wire import (
     encode_panorama,
     topic,
 )
-
-from loophelp import free_port
 
 MS = 1_000_000
 ROBOT = 3

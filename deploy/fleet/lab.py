@@ -64,7 +64,7 @@ import zmq
 
 from deploy.fleet.plan import PaletteSpec, load_fleet, plan
 from deploy.keys import make_keys
-from deploy.processes import Child, flock_argv, spawn, stop
+from deploy.processes import Child, flock_argv, free_port, spawn, stop
 from shared.curve import load_secret
 from shared.errors import DeadlineError, HardwareError
 from shared.palette import colours_needed, evenly_spaced
@@ -168,12 +168,6 @@ class Net:
         for link in self._links:
             _ip("link", "del", link, check=False)
         self._made, self._links = [], []
-
-
-def free_port(host: str = "127.0.0.1") -> int:
-    with socket.socket() as s:
-        s.bind((host, 0))
-        return s.getsockname()[1]
 
 
 @dataclass
