@@ -28,6 +28,7 @@ import zmq
 from hypothesis import HealthCheck, settings
 from hypothesis import strategies as st
 from hypothesis.stateful import RuleBasedStateMachine, invariant, precondition, rule, run_state_machine_as_test
+from test_admin_control import Clock
 
 from administrator.hub import ControlServer
 from pyrobot.bus import ControlClient
@@ -42,14 +43,6 @@ SOCK = SocketSettings(data_linger_ms=0, control_linger_ms=0)
 SETTINGS = LoopSettings(heartbeat_ivl_s=0.1, liveness=5, enable_ivl_s=0.05, enable_lease_s=0.2)
 DEADLINE_S = 10.0  # for a message to cross an inproc pipe: never a figure under test
 _endpoints = itertools.count()
-
-
-class Clock:
-    def __init__(self) -> None:
-        self.ns = 10 * NS
-
-    def __call__(self) -> int:
-        return self.ns
 
 
 class ControlMachine(RuleBasedStateMachine):
