@@ -40,17 +40,16 @@ def free_port(host: str = "127.0.0.1") -> int:
     except (OSError, ValueError, IndexError):
         pass
     chooser = random.SystemRandom()  # not the science's randomness: no seed wanted
-    for _ in range(64) if hi - lo >= 1000 else ():
-        port = chooser.randrange(lo, hi)
+    # an ephemeral range that leaves no room below it: the kernel's choice (port 0) after all
+    candidates = [chooser.randrange(lo, hi) for _ in range(64)] if hi - lo >= 1000 else []
+    for port in [*candidates, 0]:
         with socket.socket() as s:
             try:
                 s.bind((host, port))
             except OSError:
                 continue  # in use
-            return port
-    with socket.socket() as s:  # an ephemeral range that leaves no room below it: take the kernel's
-        s.bind((host, 0))
-        return s.getsockname()[1]
+            return s.getsockname()[1]
+    raise OSError(f"no free TCP port on {host}")
 
 
 @dataclass

@@ -21,7 +21,6 @@ says what the server was told. Invariants, checked on every message a worker rec
 from __future__ import annotations
 
 import itertools
-import time
 
 import pytest
 import zmq
@@ -34,6 +33,8 @@ from administrator.hub import ControlServer
 from pyrobot.bus import ControlClient
 from shared.loop_settings import LoopSettings
 from shared.wire import Bye, Config, ConfigAck, Enable, Heartbeat, Hello, SocketSettings, Stop, decode_control
+
+from loophelp import wait_for
 
 NS = 1_000_000_000
 MS = 1_000_000
@@ -81,12 +82,8 @@ class ControlMachine(RuleBasedStateMachine):
 
     def handled(self, robot: int, condition) -> None:
         """Serve until the server has handled what ``robot`` just sent (``condition()``)."""
-        deadline = time.monotonic() + DEADLINE_S
-        while True:
-            self.serve()
-            if condition():
-                return
-            assert time.monotonic() < deadline, f"robot {robot}'s message was not handled"
+        self.serve()
+        wait_for(condition, DEADLINE_S, f"robot {robot}'s message to be handled", between=self.serve)
 
     def serve(self) -> None:
         """One service at the current time, then every message the workers got, judged."""
@@ -190,10 +187,12 @@ class ControlMachine(RuleBasedStateMachine):
         self.drain()
         self.server.stop(None if only is None else [only])
         self.stopped.update(targets)
-        deadline = time.monotonic() + DEADLINE_S
-        while not all(self.stops_got[r] > before[r] for r in known):
-            self.serve()
-            assert time.monotonic() < deadline, f"STOP did not reach {known}"
+        wait_for(
+            lambda: all(self.stops_got[r] > before[r] for r in known),
+            DEADLINE_S,
+            f"STOP to reach {known}",
+            between=self.serve,
+        )
 
     @rule(ms=st.integers(1, 150))
     def advance(self, ms: int) -> None:

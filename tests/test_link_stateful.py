@@ -50,6 +50,8 @@ from sim.world.bleak_backend import EmulatedRadio
 from sim.world.bolt import COMMANDS, EmulatedBolt
 from sim.world.packets import ERR_SUCCESS
 
+from loophelp import wait_for
+
 DRIVE = next(key for key, (name, _) in COMMANDS.items() if name == "drive_with_heading")
 LIVENESS_S = 20.0  # a deadline for what must happen, never a figure under test
 
@@ -191,10 +193,7 @@ class LinkMachine(RuleBasedStateMachine):
         self.in_range = False
         if noticed and not self.closed:
             self.drive(7)
-            deadline = time.monotonic() + LIVENESS_S
-            while self.link.stats().state == "up":
-                assert time.monotonic() < deadline, "the link did not notice the drop"
-                time.sleep(0.01)
+            wait_for(lambda: self.link.stats().state != "up", LIVENESS_S, "the link to notice the drop")
 
     @precondition(lambda self: not self.in_range)
     @rule()
